@@ -1,0 +1,27 @@
+# Every target creates or reuses .venv (see .ci/bootstrap) before it runs.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
+export ROS_LOG_DIR ?= $(CURDIR)/build/ros_log
+export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/config/fastdds_shm.xml
+
+.PHONY: venv demo test lint bench clean
+
+venv:
+	@VENV=$(VENV) bash .ci/bootstrap
+
+demo: venv
+	$(PY) -m cross_pcr_ros.demo
+
+lint: venv
+	$(VENV)/bin/ruff check cross_pcr_ros test setup.py launch
+
+test: venv lint
+	$(PY) -m pytest -q test
+
+bench: venv
+	$(PY) -m cross_pcr_ros.cli evaluate ../shared/data/manifest.json --output docs/results_real.json
+
+clean:
+	rm -rf build install log .pytest_cache .ruff_cache

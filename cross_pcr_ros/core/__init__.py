@@ -1,0 +1,27 @@
+"""ROS-free Cross-PCR registration core.
+
+Typical use::
+
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+
+    registrar = Registrar(RegistrarConfig())
+    result = registrar.register(source_points, target_points)
+    print(result.T_target_source, result.accepted, result.reason)
+
+Staged use (prepare the map once, register many frames)::
+
+    map_cloud = registrar.prepare(map_points)
+    for frame in frames:
+        result = registrar.register(frame, map_cloud)
+"""
+
+from .config import RegistrarConfig
+from .errors import (ConfigError, CrossPCRError, InputError, MissingDependencyError,
+                     RegistrationError)
+from .registrar import PreparedCloud, Registrar, register
+from .result import RegistrationResult
+
+__all__ = [
+    'ConfigError', 'CrossPCRError', 'InputError', 'MissingDependencyError', 'PreparedCloud',
+    'Registrar', 'RegistrarConfig', 'RegistrationError', 'RegistrationResult', 'register',
+]

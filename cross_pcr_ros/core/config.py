@@ -1,0 +1,395 @@
+"""Configuration tree of the registration core.
+
+The configuration is a tree of frozen dataclasses, one per concern. Every leaf is a value a ROS
+parameter can hold (bool, int, float, str). Each field carries its meaning, unit and range in its
+metadata; that text feeds the YAML file, the ROS parameter descriptors and the CLI help.
+
+Lengths marked ``[voxels]`` are multiples of :attr:`PyramidConfig.voxel_size`, so one set of
+defaults works for a 5 cm indoor voxel and a 50 cm outdoor voxel alike.
+
+The same tree loads from a plain nested mapping, from dotted keys (``sparse.top_k=1``) and from a
+ROS 2 parameter file (``<node>: {ros__parameters: {...}}``), where the ``ros`` section belongs to
+the node and is skipped here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from .errors import ConfigError
+
+#: Top-level key of a parameter file that holds the node's own settings (not the core's).
+ROS_SECTION = 'ros'
+
+
+def param(default: Any, doc: str, *, unit: str = '', low: float | None = None,
+          high: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
+    """Declare a config leaf with its documentation, unit and valid range (inclusive)."""
+    return field(default=default, metadata={
+        'doc': doc, 'unit': unit, 'low': low, 'high': high, 'choices': choices})
+
+
+@dataclass(frozen=True)
+class PyramidConfig:
+    """Voxel pyramid built from each input cloud (grid subsampling to voxel barycentres)."""
+
+    voxel_size: float = param(
+        0.05, 'Voxel size of the dense level; all [voxels] lengths scale with it.', unit='m',
+        low=1e-4, high=100.0)
+    num_levels: int = param(
+        3, 'Pyramid levels; level l has voxel voxel_size * 2^l, the last one is the sparse '
+        'level.', low=2, high=6)
+    max_dense_points: int = param(
+        8000, 'Cap on dense-level points per cloud (random subset beyond it).', low=100,
+        high=1_000_000)
+    max_sparse_points: int = param(
+        800, 'Cap on sparse-level points per cloud (farthest point sampling beyond it).',
+        low=16, high=20_000)
+    min_range: float = param(
+        0.0, 'Source points closer than this to the source origin are dropped (0 = off).',
+        unit='m', low=0.0)
+    max_range: float = param(
+        0.0, 'Source points farther than this from the source origin are dropped (0 = off).',
+        unit='m', low=0.0)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Local descriptors computed on the dense level and pooled onto the sparse level."""
+
+    backend: str = param(
+        'fpfh', 'Feature extractor: fpfh (sign-invariant FPFH on radius normals).',
+        choices=('fpfh',))
+    normal_radius: float = param(
+        6.0, 'Radius of the normal estimation neighbourhood.', unit='voxels', low=1.0,
+        high=100.0)
+    feature_radius: float = param(
+        16.0, 'Radius of the descriptor support.', unit='voxels', low=1.0, high=200.0)
+    max_neighbors: int = param(
+        100, 'Neighbour cap for normals and descriptors.', low=8, high=1000)
+    device: str = param(
+        'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.')
+
+
+@dataclass(frozen=True)
+class SparseMatchingConfig:
+    """Loose generation (one-to-many) then strict selection on the sparse level."""
+
+    top_k: int = param(
+        3, 'Candidates per source sparse point by feature similarity (1 = one-to-one '
+        'ablation).', low=1, high=32)
+    mutual: bool = param(
+        False, 'Also keep the target-to-source top-k candidates (symmetric generation).')
+    sigma: float = param(
+        2.0, 'Consistency threshold sigma_d on pairwise length differences (TRIM).',
+        unit='voxels', low=0.1, high=100.0)
+    spectral: bool = param(
+        True, 'Pick key correspondences by spectral matching; off = strict-selection '
+        'ablation (all candidates kept, best by feature similarity).')
+    num_keys: int = param(
+        100, 'Number of key correspondences kept by spectral matching.', low=1, high=2000)
+    nms_radius: float = param(
+        2.0, 'Spatial non-maximum suppression radius among key correspondences.',
+        unit='voxels', low=0.0, high=100.0)
+    power_iterations: int = param(
+        15, 'Power-iteration steps for the leading eigenvector.', low=1, high=200)
+    second_order: str = param(
+        'hadamard', 'Second-order consistency: hadamard (S_s * ((S_k * W_k) S_s)), product '
+        '(the paper-literal S_s * (S_k W_k S_s)), off.', choices=('hadamard', 'product', 'off'))
+    k_filter: int = param(
+        20, 'Refined correspondences kept per key correspondence.', low=1, high=500)
+    max_candidates: int = param(
+        4000, 'Cap on candidate sparse correspondences (highest similarity kept).', low=16,
+        high=100_000)
+
+
+@dataclass(frozen=True)
+class DenseMatchingConfig:
+    """Prior-guided global dense matching (grows one dense group per refined sparse match)."""
+
+    enabled: bool = param(
+        True, 'Run the dense stage; off = one-stage (sparse only) ablation.')
+    top_k: int = param(
+        3, 'Candidates per source dense point by feature similarity.', low=1, high=32)
+    group_size: int = param(
+        40, 'Dense correspondences kept per refined sparse correspondence.', low=3, high=1000)
+    max_candidates: int = param(
+        20000, 'Cap on candidate dense correspondences (highest similarity kept).', low=100,
+        high=1_000_000)
+    max_groups: int = param(
+        400, 'Cap on refined sparse correspondences that seed a group (hypotheses).', low=1,
+        high=10_000)
+    chunk_size: int = param(
+        4096, 'Columns of the sparse-to-dense consistency matrix processed at once.', low=64,
+        high=1_000_000)
+
+
+@dataclass(frozen=True)
+class EstimationConfig:
+    """Per-group weighted SVD and hypothesis selection."""
+
+    tau: float = param(
+        2.0, 'Truncation distance tau_0 of the chamfer-like hypothesis score.', unit='voxels',
+        low=0.1, high=100.0)
+    rescore_top: int = param(
+        5, 'Best hypotheses refined and re-scored on the dense level (0 = the paper\'s sparse '
+        'count alone).', low=0, high=100)
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """Final local refinement, robust to density differences."""
+
+    method: str = param(
+        'point_to_plane', 'Refinement: point_to_plane (normals of the denser cloud), gicp, '
+        'none.', choices=('point_to_plane', 'gicp', 'none'))
+    max_iterations: int = param(30, 'ICP iterations.', low=1, high=500)
+    max_correspondence_distance: float = param(
+        3.0, 'ICP correspondence gate.', unit='voxels', low=0.1, high=100.0)
+
+
+@dataclass(frozen=True)
+class AcceptanceConfig:
+    """Self-check of the final answer; a rejected result says why."""
+
+    inlier_distance: float = param(
+        2.0, 'Distance under which a dense source point counts as an inlier for fitness.',
+        unit='voxels', low=0.1, high=100.0)
+    min_fitness: float = param(
+        0.3, 'Minimum fraction of dense source points within inlier_distance of the target.',
+        low=0.0, high=1.0)
+    min_inliers: int = param(30, 'Minimum number of inlier dense source points.', low=0)
+    min_normal_eigenvalue: float = param(
+        0.03, 'Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the '
+        'view is degenerate (a wall, a floor-wall corner).', low=0.0, high=0.34)
+    max_ambiguity: float = param(
+        0.9, 'Reject when a distinct hypothesis scores at least this fraction of the best '
+        '(1 = never reject as ambiguous).', low=0.0, high=1.0)
+    distinct_rotation: float = param(
+        10.0, 'Hypotheses further apart than this rotation are distinct.', unit='deg',
+        low=0.0, high=180.0)
+    distinct_translation: float = param(
+        6.0, 'Hypotheses further apart than this translation are distinct.', unit='voxels',
+        low=0.0)
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """How an initial guess ``init_T_target_source`` is used when one is given."""
+
+    mode: str = param(
+        'seed', 'seed: add the guess (refined) as a hypothesis; restrict: also keep only '
+        'candidates consistent with the guess and reject answers far from it.',
+        choices=('seed', 'restrict'))
+    translation_radius: float = param(
+        1.0, 'restrict: accepted deviation of the answer from the guess.', unit='m', low=0.0)
+    rotation_radius: float = param(
+        30.0, 'restrict: accepted rotation of the answer away from the guess.', unit='deg',
+        low=0.0, high=180.0)
+
+
+@dataclass(frozen=True)
+class RegistrarConfig:
+    """Root of the configuration tree."""
+
+    pyramid: PyramidConfig = field(default_factory=PyramidConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    sparse: SparseMatchingConfig = field(default_factory=SparseMatchingConfig)
+    dense: DenseMatchingConfig = field(default_factory=DenseMatchingConfig)
+    estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+    prior: PriorConfig = field(default_factory=PriorConfig)
+    seed: int = param(0, 'Seed of every random choice (subsampling caps).', low=0)
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> 'RegistrarConfig':
+        """Build from a nested mapping; missing keys keep their defaults.
+
+        :raises ConfigError: on an unknown key or a bad value, naming its dotted path.
+        """
+        return _build(cls, data or {}, '')
+
+    @classmethod
+    def from_flat(cls, flat: Mapping[str, Any]) -> 'RegistrarConfig':
+        """Build from dotted keys, e.g. ``{'sparse.top_k': 1}``."""
+        return cls.from_dict(_unflatten(flat))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> 'RegistrarConfig':
+        """Load a plain nested YAML file or a ROS 2 parameter file.
+
+        In a ROS 2 parameter file the first node's ``ros__parameters`` are read and its ``ros``
+        section (the node's own settings) is skipped.
+        """
+        return cls.from_dict(load_yaml_tree(path))
+
+    def replace(self, **overrides: Any) -> 'RegistrarConfig':
+        """Return a copy with dotted-key overrides applied, e.g. ``replace(**{'sparse.top_k': 1})``."""
+        tree = self.to_dict()
+        for key, value in _unflatten(overrides).items():
+            _merge(tree, {key: value})
+        return RegistrarConfig.from_dict(tree)
+
+    # -- export -------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Nested plain-dict form (round-trips through :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+    def flat(self) -> dict[str, Any]:
+        """Dotted-key form, e.g. ``{'pyramid.voxel_size': 0.05, ...}``."""
+        return dict(_flatten(self.to_dict(), ''))
+
+
+@dataclass(frozen=True)
+class LeafSpec:
+    """Description of one config leaf (used for ROS parameter descriptors and CLI help)."""
+
+    key: str
+    default: Any
+    type: type
+    doc: str
+    unit: str
+    low: float | None
+    high: float | None
+    choices: tuple[str, ...] | None
+
+    def describe(self) -> str:
+        """One-line human description: meaning, unit, range."""
+        text = self.doc
+        if self.unit:
+            text += f' [{self.unit}]'
+        if self.choices:
+            text += ' One of: ' + ', '.join(self.choices) + '.'
+        elif self.low is not None or self.high is not None:
+            lo = '-inf' if self.low is None else f'{self.low:g}'
+            hi = 'inf' if self.high is None else f'{self.high:g}'
+            text += f' Range [{lo}, {hi}].'
+        return text
+
+
+def leaf_specs(cls: type = RegistrarConfig, prefix: str = '') -> Iterator[LeafSpec]:
+    """Yield the spec of every leaf of the config tree, depth first, in declaration order."""
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from leaf_specs(type(value), key + '.')
+            continue
+        meta = f.metadata
+        yield LeafSpec(key, value, type(value), meta.get('doc', ''), meta.get('unit', ''),
+                       meta.get('low'), meta.get('high'), meta.get('choices'))
+
+
+def load_yaml_tree(path: str | Path) -> dict[str, Any]:
+    """Read a YAML config file into the nested core mapping (see :meth:`RegistrarConfig.from_yaml`)."""
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f'cannot read config file {path}: {exc}') from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f'config file {path} must hold a mapping, got {type(data).__name__}')
+    for value in data.values():
+        if isinstance(value, dict) and 'ros__parameters' in value:
+            data = value['ros__parameters'] or {}
+            break
+    data = dict(_unflatten(data))
+    data.pop(ROS_SECTION, None)
+    return data
+
+
+# -- internals ------------------------------------------------------------------------------------
+def _build(cls: type, data: Mapping[str, Any], prefix: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f'{prefix.rstrip(".") or "config"} must be a mapping, got {data!r}')
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f'unknown config key {prefix}{unknown[0]} (known under '
+                          f'{prefix.rstrip(".") or "the root"}: {", ".join(fields)})')
+    kwargs = {}
+    defaults = cls()
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        key = prefix + name
+        default = getattr(defaults, name)
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), data[name], key + '.')
+        else:
+            kwargs[name] = _coerce(key, data[name], default, f.metadata)
+    return cls(**kwargs)
+
+
+def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
+    kind = type(default)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f'{key} must be a bool, got {value!r}')
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ConfigError(f'{key} must be an int, got {value!r}')
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f'{key} must be a number, got {value!r}')
+        value = float(value)
+        if value != value or value in (float('inf'), float('-inf')):
+            raise ConfigError(f'{key} must be finite, got {value!r}')
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f'{key} must be a string, got {value!r}')
+    choices = meta.get('choices')
+    if choices and value not in choices:
+        raise ConfigError(f'{key} must be one of {", ".join(choices)}, got {value!r}')
+    low, high = meta.get('low'), meta.get('high')
+    if low is not None and value < low:
+        raise ConfigError(f'{key} must be >= {low:g}, got {value!r}')
+    if high is not None and value > high:
+        raise ConfigError(f'{key} must be <= {high:g}, got {value!r}')
+    return value
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str) -> Iterator[tuple[str, Any]]:
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            yield from _flatten(value, f'{prefix}{key}.')
+        else:
+            yield prefix + key, value
+
+
+def _unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for key, value in flat.items():
+        parts = str(key).split('.')
+        node = tree
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f'config key {key} conflicts with a value at {part}')
+            node = child
+        if isinstance(value, Mapping):
+            value = _unflatten(value)
+            if isinstance(node.get(parts[-1]), dict):
+                _merge(node[parts[-1]], value)
+                continue
+        node[parts[-1]] = value
+    return tree
+
+
+def _merge(base: dict[str, Any], update: Mapping[str, Any]) -> None:
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value

@@ -1,0 +1,30 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'cross_pcr_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
+    zip_safe=True,
+    maintainer='cross_pcr_ros maintainers',
+    maintainer_email='maintainers@cross-pcr-ros.invalid',
+    description='Cross-source point cloud registration (Cross-PCR) with a ROS 2 registrar node.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'registrar = cross_pcr_ros.ros.node:main',
+            'cross-pcr = cross_pcr_ros.cli:main',
+        ],
+    },
+)
