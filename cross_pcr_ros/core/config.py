@@ -135,7 +135,7 @@ class EstimationConfig:
         2.0, 'Truncation distance tau_0 of the chamfer-like hypothesis score.', unit='voxels',
         low=0.1, high=100.0)
     rescore_top: int = param(
-        5, 'Best hypotheses refined and re-scored on the dense level (0 = the paper\'s sparse '
+        5, "Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse "
         'count alone).', low=0, high=100)
 
 
@@ -229,7 +229,7 @@ class RegistrarConfig:
         return cls.from_dict(load_yaml_tree(path))
 
     def replace(self, **overrides: Any) -> 'RegistrarConfig':
-        """Return a copy with dotted-key overrides applied, e.g. ``replace(**{'sparse.top_k': 1})``."""
+        """Copy with dotted-key overrides, e.g. ``replace(**{'sparse.top_k': 1})``."""
         tree = self.to_dict()
         for key, value in _unflatten(overrides).items():
             _merge(tree, {key: value})
@@ -287,7 +287,7 @@ def leaf_specs(cls: type = RegistrarConfig, prefix: str = '') -> Iterator[LeafSp
 
 
 def load_yaml_tree(path: str | Path) -> dict[str, Any]:
-    """Read a YAML config file into the nested core mapping (see :meth:`RegistrarConfig.from_yaml`)."""
+    """Read a YAML config file into the nested core mapping (see ``from_yaml``)."""
     import yaml
 
     path = Path(path)

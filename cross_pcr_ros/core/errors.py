@@ -1,4 +1,4 @@
-"""Package exceptions. Every error raised at a public boundary derives from :class:`CrossPCRError`."""
+"""Package exceptions; every error raised at a public boundary derives from CrossPCRError."""
 
 
 class CrossPCRError(Exception):

@@ -1,35 +1,440 @@
-"""Registrar facade (work in progress: the matching chain is being filled in)."""
+"""The registrar facade: the Cross-PCR chain from raw clouds to a checked transform.
+
+Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`):
+
+1. voxel pyramid of each cloud (dense level ``voxel_size``, sparse level ``voxel_size * 2^(L-1)``);
+2. normals and descriptors (:mod:`~cross_pcr_ros.core.features`);
+3. one-to-many sparse candidates by feature similarity;
+4. key correspondences by spectral matching with spatial NMS;
+5. weighted second-order consistency filtering -> refined sparse set G';
+6. prior-guided global dense matching: one dense group per refined sparse correspondence;
+7. weighted SVD per group (batched) -> hypotheses;
+8. selection by the truncated chamfer-like count (tau_0), optionally re-scored on the dense level
+   after a short refinement;
+9. final refinement (point-to-plane ICP on the denser cloud's normals, or GICP);
+10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior).
+
+An initial guess ``init_T_target_source`` always enters as an extra hypothesis
+(``prior.mode = seed``); with ``prior.mode = restrict`` candidates inconsistent with the guess
+are dropped before matching and answers further than the prior radii from it are rejected.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+import logging
+import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 
+from . import estimation, matching
 from .config import RegistrarConfig
+from .errors import InputError
+from .features import FeatureInput, make_extractor
+from .geometry import as_points, as_transform, relative_motion, transform_points, weighted_kabsch
+from .pointcloud import build_pyramid, cap_points, estimate_normals, farthest_point_sampling
+from .pointcloud import normal_degeneracy
 from .result import RegistrationResult
 
+LOG = logging.getLogger(__name__)
 
-@dataclass(frozen=True)
+#: Fewer dense points than this and a cloud cannot be registered meaningfully.
+MIN_DENSE_POINTS = 10
+
+
+@dataclass(frozen=True, eq=False)
 class PreparedCloud:
-    """A cloud after preprocessing (pyramid, normals, features); reusable across calls."""
+    """A cloud after preprocessing, reusable across many :meth:`Registrar.register` calls.
 
-    points: np.ndarray
+    :ivar levels: pyramid levels, densest first, (N_l, 3) float32 [m].
+    :ivar normals: (N_0, 3) float32 unit normals of the dense level.
+    :ivar dense_features: (N_0, C) float32 L2-normalised descriptors of the dense level.
+    :ivar sparse_features: (N_L, C) float32 L2-normalised descriptors of the sparse level.
+    :ivar surface_density: mean number of dense neighbours within the normal radius (higher
+        means more completely sampled surfaces; used to pick the plane cloud for ICP).
+    :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
+    :ivar num_input_points: finite points of the raw input.
+    :ivar prepare_ms: preparation wall time [ms].
+    """
+
+    levels: tuple[np.ndarray, ...]
+    normals: np.ndarray
+    dense_features: np.ndarray
+    sparse_features: np.ndarray
+    surface_density: float
+    voxel_size: float
+    backend: str
+    num_input_points: int
+    prepare_ms: float
+    dense_tree: cKDTree = field(repr=False)
+    sparse_tree: cKDTree = field(repr=False)
+
+    @property
+    def dense(self) -> np.ndarray:
+        """(N_0, 3) dense-level points [m]."""
+        return self.levels[0]
+
+    @property
+    def sparse(self) -> np.ndarray:
+        """(N_L, 3) sparse-level points [m]."""
+        return self.levels[-1]
 
 
 class Registrar:
-    """Cross-PCR registration with a fixed configuration."""
+    """Cross-PCR registration with a fixed configuration.
+
+    :param config: configuration tree; defaults suit indoor scenes at a 5 cm dense voxel.
+    """
 
     def __init__(self, config: RegistrarConfig | None = None) -> None:
         self.config = config or RegistrarConfig()
+        self._extractor = make_extractor(self.config.features)
 
-    def prepare(self, cloud: np.ndarray, *, viewpoint=None) -> PreparedCloud:
-        raise NotImplementedError
+    def __repr__(self) -> str:
+        return (f'Registrar(voxel_size={self.config.pyramid.voxel_size}, '
+                f'features={self.config.features.backend})')
 
-    def register(self, source, target, *, init_T_target_source=None) -> RegistrationResult:
-        raise NotImplementedError
+    # -- staged API ---------------------------------------------------------------------------
+    def prepare(self, cloud: np.ndarray | PreparedCloud, *,
+                viewpoint: np.ndarray | None = None, name: str = 'cloud',
+                apply_range_gate: bool = False) -> PreparedCloud:
+        """Build the pyramid, normals and features of a cloud once.
+
+        :param cloud: (N, 3+) points [m] in the cloud's own frame (or an already prepared
+            cloud, returned as is).
+        :param viewpoint: (3,) point the normals are oriented towards (the sensor origin for a
+            single scan); ``None`` = the cloud centroid. Descriptors are sign-invariant, so this
+            only matters for visualisation and the learned backends.
+        :param name: argument name used in error messages.
+        :param apply_range_gate: apply ``pyramid.min_range`` / ``max_range`` around the origin
+            (done for the source in :meth:`register`).
+        :raises InputError: on malformed input or too few finite points.
+        """
+        if isinstance(cloud, PreparedCloud):
+            self._check_prepared(cloud, name)
+            return cloud
+        start = time.perf_counter()
+        cfg = self.config
+        points = as_points(cloud, name)
+        if apply_range_gate and (cfg.pyramid.min_range > 0 or cfg.pyramid.max_range > 0):
+            rng_ = np.linalg.norm(points, axis=1)
+            keep = rng_ >= cfg.pyramid.min_range
+            if cfg.pyramid.max_range > 0:
+                keep &= rng_ <= cfg.pyramid.max_range
+            points = points[keep]
+        voxel = cfg.pyramid.voxel_size
+        levels = build_pyramid(points, voxel, cfg.pyramid.num_levels)
+        rng = np.random.default_rng(cfg.seed)
+        levels[0] = cap_points(levels[0], cfg.pyramid.max_dense_points, rng)
+        if len(levels[-1]) > cfg.pyramid.max_sparse_points:
+            levels[-1] = levels[-1][farthest_point_sampling(levels[-1],
+                                                            cfg.pyramid.max_sparse_points)]
+        if len(levels[0]) < MIN_DENSE_POINTS or len(levels[-1]) < 3:
+            raise InputError(f'{name} has too few points after voxel downsampling at '
+                             f'{voxel:g} m ({len(points)} finite points -> {len(levels[0])} '
+                             f'dense, {len(levels[-1])} sparse); a smaller '
+                             f'pyramid.voxel_size may help')
+        radius = cfg.features.normal_radius * voxel
+        normals, _ = estimate_normals(levels[0], radius, max_neighbors=cfg.features.max_neighbors,
+                                      viewpoint=viewpoint)
+        dense_tree = cKDTree(levels[0])
+        density = float(np.mean(dense_tree.query_ball_point(levels[0][:512], radius,
+                                                            return_length=True)))
+        feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
+        dense_features, sparse_features = self._extractor.extract(feats)
+        return PreparedCloud(
+            levels=tuple(levels), normals=normals, dense_features=dense_features,
+            sparse_features=sparse_features, surface_density=density, voxel_size=voxel,
+            backend=self._extractor.name, num_input_points=len(points),
+            prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
+            sparse_tree=cKDTree(levels[-1]))
+
+    def register(self, source: np.ndarray | PreparedCloud, target: np.ndarray | PreparedCloud,
+                 *, init_T_target_source: np.ndarray | None = None) -> RegistrationResult:
+        """Estimate ``T_target_source`` mapping source points into the target frame.
+
+        :param source: (N, 3+) source points [m] in the source frame (e.g. a depth camera), or a
+            :class:`PreparedCloud`.
+        :param target: (M, 3+) target points [m] in the target frame (e.g. a LiDAR map), or a
+            :class:`PreparedCloud` (prepare a map once, register many frames against it).
+        :param init_T_target_source: optional (4, 4) initial guess (see :mod:`this module
+            <cross_pcr_ros.core.registrar>` for how it is used).
+        :returns: a :class:`RegistrationResult`; ``accepted`` is False with a ``reason`` when the
+            self-check fails (the transform is then the best guess, not to be trusted).
+        :raises InputError: on malformed inputs.
+        """
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        init = None
+        if init_T_target_source is not None:
+            init = as_transform(init_T_target_source, 'init_T_target_source')
+        tick = time.perf_counter()
+        src = self.prepare(source, name='source', apply_range_gate=True,
+                           viewpoint=np.zeros(3) if not isinstance(source, PreparedCloud)
+                           else None)
+        timings['prepare_source'] = (time.perf_counter() - tick) * 1e3
+        tick = time.perf_counter()
+        tgt = self.prepare(target, name='target')
+        timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
+        core = self._match_and_estimate(src, tgt, init, timings)
+        timings['total'] = (time.perf_counter() - t_start) * 1e3
+        return RegistrationResult(timings_ms=timings, **core)
+
+    # -- the chain ----------------------------------------------------------------------------
+    def _match_and_estimate(self, src: PreparedCloud, tgt: PreparedCloud,
+                            init: np.ndarray | None, timings: dict[str, float]) -> dict:
+        cfg = self.config
+        voxel = cfg.pyramid.voxel_size
+        sigma = cfg.sparse.sigma * voxel
+        info: dict = {}
+        clock = _Clock(timings)
+
+        # 3. Loose generation on the sparse level.
+        pairs, sims = matching.topk_candidates(
+            src.sparse_features, tgt.sparse_features, cfg.sparse.top_k, mutual=cfg.sparse.mutual,
+            max_candidates=cfg.sparse.max_candidates)
+        if init is not None and cfg.prior.mode == 'restrict':
+            keep = self._consistent_with_prior(src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]],
+                                               init, src.sparse)
+            pairs, sims = pairs[keep], sims[keep]
+        cs, ct = src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]]
+        info['num_sparse_candidates'] = int(len(pairs))
+        clock.lap('sparse_candidates')
+
+        hypotheses = np.zeros((0, 4, 4))
+        group_pairs = np.zeros((0, 2), dtype=np.int64)
+        if len(pairs) >= 3:
+            # 4. Key correspondences.
+            if cfg.sparse.spectral:
+                key_scores = matching.spectral_scores(cs, ct, sigma,
+                                                      iterations=cfg.sparse.power_iterations)
+            else:
+                key_scores = sims
+            keys = matching.select_keys(cs, key_scores, cfg.sparse.num_keys,
+                                        cfg.sparse.nms_radius * voxel)
+            info['num_keys'] = int(len(keys))
+            clock.lap('spectral')
+            # 5. Strict selection: second-order consistency around every key.
+            groups, group_w, refined = matching.refine_sparse(
+                cs[keys], ct[keys], cs, ct, sigma, cfg.sparse.k_filter, cfg.sparse.second_order)
+            refined = refined[:cfg.dense.max_groups]
+            info['num_refined'] = int(len(refined))
+            clock.lap('second_order')
+            if cfg.dense.enabled and len(refined) > 0:
+                hypotheses, group_pairs = self._dense_stage(src, tgt, cs[refined], ct[refined],
+                                                            init, info, clock)
+            else:
+                hypotheses, group_pairs = self._sparse_hypotheses(src, tgt, pairs, cs, ct,
+                                                                  groups, group_w)
+                clock.lap('svd')
+        if init is not None:
+            hypotheses = np.concatenate([hypotheses, init[None]])
+        info['num_hypotheses'] = int(len(hypotheses))
+        if len(hypotheses) == 0:
+            T0 = np.eye(4)
+            return self._finish(src, tgt, T0, group_pairs, 0, 0.0, info, clock,
+                                reject='no_hypotheses: no consistent correspondences found')
+
+        # 8. Hypothesis selection by the truncated chamfer-like count on the sparse level.
+        scores = estimation.truncated_count_scores(hypotheses, src.sparse, tgt.sparse_tree,
+                                                   cfg.estimation.tau * voxel)
+        clock.lap('selection')
+        acc = cfg.acceptance
+        top = estimation.distinct_order(hypotheses, scores, rotation_deg=acc.distinct_rotation,
+                                        translation=acc.distinct_translation * voxel,
+                                        limit=max(cfg.estimation.rescore_top, 2))
+        if cfg.estimation.rescore_top > 0:
+            # Re-score the best distinct hypotheses on the dense level after a short refinement.
+            candidates = top[:cfg.estimation.rescore_top]
+            refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10)
+                                  for i in candidates])
+            dense_fit = np.array([self._fitness(src, tgt, T)[0] for T in refined_T])
+            order = np.argsort(-dense_fit, kind='stable')
+            best_T = refined_T[order[0]]
+            fits = dense_fit[order]
+            # Distinctness is judged again after refinement (two may converge to one pose).
+            rot, trans = relative_motion(refined_T[order[0]][None], refined_T[order])
+            distinct = (rot >= acc.distinct_rotation) | (trans >= acc.distinct_translation * voxel)
+            second = fits[1:][distinct[1:]]
+            info['ambiguity'] = float(second.max() / max(fits[0], 1e-12)) if len(second) else 0.0
+            winner_score = float(scores[candidates[order[0]]])
+            clock.lap('rescoring')
+        else:
+            best_T = hypotheses[top[0]]
+            info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
+                                 if len(top) > 1 else 0.0)
+            winner_score = float(scores[top[0]])
+        # 9. Final refinement.
+        T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations)
+        clock.lap('refinement')
+        return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
+                            init=init)
+
+    def _dense_stage(self, src, tgt, seed_src, seed_tgt, init, info, clock):
+        cfg = self.config
+        voxel = cfg.pyramid.voxel_size
+        sigma = cfg.sparse.sigma * voxel
+        dpairs, _ = matching.topk_candidates(src.dense_features, tgt.dense_features,
+                                             cfg.dense.top_k,
+                                             max_candidates=cfg.dense.max_candidates)
+        if init is not None and cfg.prior.mode == 'restrict':
+            keep = self._consistent_with_prior(src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]],
+                                               init, src.dense)
+            dpairs = dpairs[keep]
+        info['num_dense_candidates'] = int(len(dpairs))
+        ds, dt = src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]]
+        groups, weights = matching.dense_groups(seed_src, seed_tgt, ds, dt, sigma,
+                                                cfg.dense.group_size, cfg.sparse.second_order,
+                                                cfg.dense.chunk_size)
+        clock.lap('dense')
+        # Each group: its dense members plus the seed itself (weight = the group's best score).
+        valid = groups >= 0
+        safe = np.where(valid, groups, 0)
+        P = np.concatenate([ds[safe], seed_src[:, None]], axis=1)
+        Q = np.concatenate([dt[safe], seed_tgt[:, None]], axis=1)
+        seed_w = weights.max(axis=1, initial=0.0)[:, None]
+        W = np.concatenate([np.where(valid, weights, 0.0), np.maximum(seed_w, 1e-3)], axis=1)
+        enough = (valid.sum(axis=1) >= 3)
+        hyps = weighted_kabsch(P[enough], Q[enough], W[enough]) if enough.any() else \
+            np.zeros((0, 4, 4))
+        used = np.unique(groups[valid])
+        clock.lap('svd')
+        return hyps, dpairs[used]
+
+    def _sparse_hypotheses(self, src, tgt, pairs, cs, ct, groups, group_w):
+        """One-stage ablation: one hypothesis per key from its refined sparse group."""
+        valid = groups >= 0
+        enough = valid.sum(axis=1) >= 3
+        if not enough.any():
+            return np.zeros((0, 4, 4)), np.zeros((0, 2), dtype=np.int64)
+        safe = np.where(valid, groups, 0)
+        hyps = weighted_kabsch(cs[safe][enough], ct[safe][enough],
+                               np.where(valid, group_w, 0.0)[enough])
+        used = np.unique(groups[valid])
+        # Report sparse correspondences at their nearest dense points.
+        _, si = src.dense_tree.query(cs[used], k=1)
+        _, ti = tgt.dense_tree.query(ct[used], k=1)
+        return hyps, np.stack([si, ti], axis=1).astype(np.int64)
+
+    def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
+                               cloud: np.ndarray) -> np.ndarray:
+        """Mask of correspondences whose target end lies where the prior can put the source end."""
+        prior = self.config.prior
+        centre = cloud.mean(axis=0)
+        lever = np.linalg.norm(p - centre, axis=1)
+        slack = (prior.translation_radius + lever * 2 * np.sin(np.radians(prior.rotation_radius)
+                                                               / 2)
+                 + 2 * self.config.pyramid.voxel_size * 2 ** (self.config.pyramid.num_levels - 1))
+        return np.linalg.norm(transform_points(init, p) - q, axis=1) <= slack
+
+    def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
+                iterations: int) -> np.ndarray:
+        cfg = self.config.refinement
+        voxel = self.config.pyramid.voxel_size
+        gate = cfg.max_correspondence_distance * voxel
+        if cfg.method == 'none':
+            return T
+        if cfg.method == 'gicp':
+            return estimation.gicp(T, src.dense, tgt.dense, max_distance=gate,
+                                   iterations=iterations,
+                                   neighbor_radius=self.config.features.normal_radius * voxel)
+        # Planes from the more completely sampled cloud (the camera, against a LiDAR map).
+        if src.surface_density > tgt.surface_density:
+            T_inv = estimation.point_to_plane_icp(
+                np.linalg.inv(T), tgt.dense, src.dense_tree, src.dense, src.normals,
+                max_distance=gate, iterations=iterations)
+            return np.linalg.inv(T_inv)
+        return estimation.point_to_plane_icp(T, src.dense, tgt.dense_tree, tgt.dense,
+                                             tgt.normals, max_distance=gate,
+                                             iterations=iterations)
+
+    def _fitness(self, src: PreparedCloud, tgt: PreparedCloud,
+                 T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        threshold = self.config.acceptance.inlier_distance * self.config.pyramid.voxel_size
+        moved = transform_points(T, src.dense.astype(np.float64))
+        dist, _ = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold, workers=-1)
+        inl = np.isfinite(dist)
+        return float(inl.mean()), inl, dist
+
+    def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
+                reject: str | None = None) -> dict:
+        cfg = self.config
+        acc = cfg.acceptance
+        voxel = cfg.pyramid.voxel_size
+        fitness, inl, dist = self._fitness(src, tgt, T)
+        rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float('nan')
+        threshold = acc.inlier_distance * voxel
+        if len(corr):
+            res = np.linalg.norm(transform_points(T, src.dense[corr[:, 0]].astype(np.float64))
+                                 - tgt.dense[corr[:, 1]], axis=1)
+            inlier_mask = res < threshold
+        else:
+            inlier_mask = np.zeros(0, dtype=bool)
+        eig = normal_degeneracy(src.normals[inl]) if inl.any() else 0.0
+        info['normal_eigenvalue'] = eig
+        info['num_dense_inliers'] = int(inl.sum())
+        info['source_points'] = int(src.num_input_points)
+        info['target_points'] = int(tgt.num_input_points)
+        info['backend'] = src.backend
+        reason = 'ok'
+        if reject is not None:
+            reason = reject
+        elif not np.isfinite(T).all():
+            reason = 'non_finite: the estimate is not finite'
+        elif fitness < acc.min_fitness:
+            reason = f'low_fitness: {fitness:.3f} < acceptance.min_fitness {acc.min_fitness:g}'
+        elif inl.sum() < acc.min_inliers:
+            reason = (f'too_few_inliers: {int(inl.sum())} < acceptance.min_inliers '
+                      f'{acc.min_inliers}')
+        elif eig < acc.min_normal_eigenvalue:
+            reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
+                      f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
+                      '(the view constrains some direction poorly)')
+        elif info.get('ambiguity', 0.0) >= acc.max_ambiguity:
+            reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
+                      f'(acceptance.max_ambiguity {acc.max_ambiguity:g})')
+        elif init is not None and cfg.prior.mode == 'restrict':
+            rot, trans = relative_motion(init, T)
+            info['prior_rotation_deg'] = float(rot)
+            info['prior_translation'] = float(trans)
+            if trans > cfg.prior.translation_radius or rot > cfg.prior.rotation_radius:
+                reason = (f'far_from_prior: {float(trans):.2f} m / {float(rot):.1f} deg from the '
+                          'initial guess (prior.translation_radius / rotation_radius)')
+        if not np.isfinite(T).all():
+            T = np.eye(4)
+        clock.lap('acceptance')
+        if reason != 'ok':
+            LOG.debug('registration rejected: %s', reason)
+        return dict(T_target_source=T, fitness=fitness, inlier_rmse=rmse,
+                    correspondence_set=corr.astype(np.int64), source_points=src.dense,
+                    target_points=tgt.dense, inlier_mask=inlier_mask,
+                    num_hypotheses=int(num_hypotheses), score=float(score),
+                    accepted=reason == 'ok', reason=reason, info=info)
+
+    def _check_prepared(self, cloud: PreparedCloud, name: str) -> None:
+        if abs(cloud.voxel_size - self.config.pyramid.voxel_size) > 1e-12 or \
+                cloud.backend != self._extractor.name:
+            raise InputError(f'{name} was prepared with voxel_size {cloud.voxel_size:g} and '
+                             f'features {cloud.backend!r}, but this registrar uses '
+                             f'{self.config.pyramid.voxel_size:g} and '
+                             f'{self._extractor.name!r}; prepare it again')
 
 
-def register(source, target, *, config=None, init_T_target_source=None) -> RegistrationResult:
+class _Clock:
+    """Accumulates stage wall times [ms] into a dict."""
+
+    def __init__(self, timings: dict[str, float]) -> None:
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + (now - self.last) * 1e3
+        self.last = now
+
+
+def register(source: np.ndarray, target: np.ndarray, *, config: RegistrarConfig | None = None,
+             init_T_target_source: np.ndarray | None = None) -> RegistrationResult:
     """One-call registration: ``Registrar(config).register(source, target, ...)``."""
     return Registrar(config).register(source, target, init_T_target_source=init_T_target_source)

@@ -1,0 +1,140 @@
+"""Hypothesis scoring and local refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import MissingDependencyError
+
+
+def truncated_count_scores(hypotheses: np.ndarray, source: np.ndarray, target_tree: cKDTree,
+                           tau: float, *, chunk: int = 64) -> np.ndarray:
+    """Chamfer-like truncated score of each hypothesis.
+
+    ``score(T) = 1/N sum_n 1[min_m |T p_n - q_m| < tau]``: the fraction of source points that land
+    within ``tau`` of the target after applying T (one-sided truncated inlier count).
+
+    :param hypotheses: (H, 4, 4) T_target_source candidates.
+    :param source: (N, 3) source points [m] (the sparse level in the paper).
+    :param target_tree: KD-tree of the target points [m].
+    :param tau: truncation distance tau_0 [m].
+    :returns: (H,) float64 scores in [0, 1].
+    """
+    scores = np.empty(len(hypotheses))
+    src = source.astype(np.float64)
+    for start in range(0, len(hypotheses), chunk):
+        T = hypotheses[start:start + chunk]
+        moved = np.einsum('hij,nj->hni', T[:, :3, :3], src) + T[:, None, :3, 3]
+        dist, _ = target_tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=tau,
+                                    workers=-1)
+        scores[start:start + len(T)] = np.isfinite(dist).reshape(len(T), -1).mean(axis=1)
+    return scores
+
+
+def distinct_order(hypotheses: np.ndarray, scores: np.ndarray, *, rotation_deg: float,
+                   translation: float, limit: int) -> np.ndarray:
+    """Indices of the best-scoring hypotheses that are pairwise distinct, best first.
+
+    Two hypotheses are the same pose when they differ by less than ``rotation_deg`` and less
+    than ``translation`` [m].
+    """
+    from .geometry import relative_motion
+
+    chosen: list[int] = []
+    for i in np.argsort(-scores, kind='stable'):
+        if chosen:
+            rot, trans = relative_motion(hypotheses[chosen], hypotheses[i][None])
+            if np.any((rot < rotation_deg) & (trans < translation)):
+                continue
+        chosen.append(int(i))
+        if len(chosen) == limit:
+            break
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTree,
+                       fixed_points: np.ndarray, fixed_normals: np.ndarray, *,
+                       max_distance: float, iterations: int = 30,
+                       tolerance: float = 1e-6) -> np.ndarray:
+    """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)).
+
+    Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
+    ``max_distance``. The planes come from the fixed cloud, so its normals should be the
+    reliable ones (the denser cloud).
+
+    :param T_init: (4, 4) initial transform mapping moving points into the fixed frame.
+    :param moving: (N, 3) moving points [m]; ``fixed_points`` (M, 3) [m] with (M, 3) unit
+        ``fixed_normals`` (zero rows are ignored) and their KD-tree ``fixed_tree``.
+    :param max_distance: correspondence gate [m]; the kernel scale is a third of it.
+    :returns: (4, 4) float64 refined transform.
+    """
+    T = T_init.astype(np.float64).copy()
+    src = moving.astype(np.float64)
+    has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
+    scale = max_distance / 3.0
+    for _ in range(iterations):
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=-1)
+        ok = np.isfinite(dist)
+        ok[ok] &= has_normal[idx[ok]]
+        if ok.sum() < 6:
+            break
+        p = moved[ok]
+        q = fixed_points[idx[ok]].astype(np.float64)
+        n = fixed_normals[idx[ok]].astype(np.float64)
+        r = np.einsum('nd,nd->n', n, p - q)
+        J = np.hstack([np.cross(p, n), n])  # d r / d (omega, tau)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+        H = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        try:
+            delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        T = _se3_exp(delta) @ T
+        if np.linalg.norm(delta) < tolerance:
+            break
+    return T
+
+
+def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_distance: float,
+         iterations: int = 30, neighbor_radius: float) -> np.ndarray:
+    """Generalized ICP through Open3D (plane-to-plane), for users who prefer it."""
+    try:
+        import open3d as o3d
+    except ImportError as exc:  # pragma: no cover - open3d is a declared dependency
+        raise MissingDependencyError('refinement.method=gicp needs open3d: '
+                                     'pip install open3d==0.20.0') from exc
+    reg = o3d.pipelines.registration
+
+    def cloud(points: np.ndarray) -> 'o3d.geometry.PointCloud':
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+        pc.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(neighbor_radius, 30))
+        return pc
+
+    result = reg.registration_generalized_icp(
+        cloud(moving), cloud(fixed), max_distance, T_init,
+        reg.TransformationEstimationForGeneralizedICP(),
+        reg.ICPConvergenceCriteria(max_iteration=iterations))
+    return np.asarray(result.transformation, dtype=np.float64)
+
+
+def _se3_exp(delta: np.ndarray) -> np.ndarray:
+    """Exponential map of a twist ``(omega, tau)`` (rotation vector first)."""
+    omega, tau = delta[:3], delta[3:]
+    theta = np.linalg.norm(omega)
+    K = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]], [-omega[1], omega[0], 0]])
+    if theta < 1e-12:
+        R = np.eye(3) + K
+        V = np.eye(3) + 0.5 * K
+    else:
+        a = np.sin(theta) / theta
+        b = (1 - np.cos(theta)) / theta ** 2
+        c = (1 - a) / theta ** 2
+        R = np.eye(3) + a * K + b * K @ K
+        V = np.eye(3) + b * K + c * K @ K
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = V @ tau
+    return T

@@ -1,0 +1,173 @@
+"""Feature extractors behind one interface.
+
+An extractor turns a prepared pyramid into dense-level and sparse-level descriptors. The first
+backend is handcrafted (a sign-invariant FPFH, see :class:`SignInvariantFPFH`); the learned
+Cross-PCR network plugs in through the same :class:`FeatureExtractor` interface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
+
+from .config import FeatureConfig
+from .errors import ConfigError
+
+NUM_BINS = 11
+
+
+@dataclass(frozen=True)
+class FeatureInput:
+    """What an extractor sees of one cloud.
+
+    :ivar levels: pyramid levels, densest first, each (N_l, 3) float32 [m].
+    :ivar normals: (N_0, 3) float32 unit normals of the dense level (0 rows where undefined).
+    :ivar voxel_size: dense-level voxel [m].
+    """
+
+    levels: tuple[np.ndarray, ...]
+    normals: np.ndarray
+    voxel_size: float
+
+
+class FeatureExtractor(Protocol):
+    """Interface of every feature backend."""
+
+    name: str
+
+    def extract(self, cloud: FeatureInput) -> tuple[np.ndarray, np.ndarray]:
+        """Return (N_dense, C) and (N_sparse, C) float32 L2-normalised descriptors.
+
+        Dense rows follow ``cloud.levels[0]`` and sparse rows ``cloud.levels[-1]``.
+        """
+        ...
+
+
+def sign_invariant_pair_features(p: np.ndarray, n_p: np.ndarray, q: np.ndarray,
+                                 n_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Darboux-frame angle features of point pairs that do not change when a normal flips.
+
+    With ``u = n_p``, ``d = (q - p) / |q - p|``, ``v = u x d``, ``w = u x v`` the classic PFH
+    features are ``alpha = v . n_q``, ``phi = u . d`` and ``theta = atan2(w . n_q, u . n_q)``.
+    Flipping ``n_p`` or ``n_q`` changes their signs only, so ``|alpha|``, ``|phi|`` and
+    ``atan2(|w . n_q|, |u . n_q|)`` are invariant. That matters across sources: normals of a
+    merged LiDAR map point inconsistently.
+
+    :param p: (M, 3) query points; ``n_p`` their (M, 3) unit normals.
+    :param q: (M, 3) neighbour points; ``n_q`` their (M, 3) unit normals.
+    :returns: three (M,) arrays in [0, 1], [0, 1] and [0, pi/2].
+    """
+    d = q - p
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    v = np.cross(n_p, d)
+    v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+    w = np.cross(n_p, v)
+    alpha = np.abs(np.einsum('md,md->m', v, n_q))
+    phi = np.abs(np.einsum('md,md->m', n_p, d))
+    theta = np.arctan2(np.abs(np.einsum('md,md->m', w, n_q)),
+                       np.abs(np.einsum('md,md->m', n_p, n_q)))
+    return alpha, phi, theta
+
+
+class SignInvariantFPFH:
+    """Fast point feature histograms made invariant to normal sign, on a uniform level.
+
+    Descriptors are computed on pyramid level 1 (twice the dense voxel), where a camera cloud and
+    a LiDAR map have comparable sampling, with radius neighbourhoods (a large support, about
+    ``feature_radius`` x voxel, spans several LiDAR rings). Dense and sparse points take the
+    descriptor of their nearest level-1 point, the sparse ones averaged over the points of their
+    voxel. 33 dimensions: three 11-bin histograms (|alpha|, |phi|, |theta|).
+    """
+
+    name = 'fpfh'
+
+    def __init__(self, config: FeatureConfig) -> None:
+        self.config = config
+
+    def extract(self, cloud: FeatureInput) -> tuple[np.ndarray, np.ndarray]:
+        """See :meth:`FeatureExtractor.extract`."""
+        cfg = self.config
+        dense = cloud.levels[0]
+        base_level = 1 if len(cloud.levels) > 2 else 0
+        base = cloud.levels[base_level]
+        dense_tree = cKDTree(dense)
+        # Normals of the base level: those of the nearest dense point.
+        _, nearest_dense = dense_tree.query(base, k=1, workers=-1)
+        normals = cloud.normals[nearest_dense].astype(np.float64)
+        base_features = fpfh(base.astype(np.float64), normals,
+                             radius=cfg.feature_radius * cloud.voxel_size,
+                             max_neighbors=cfg.max_neighbors)
+        base_tree = cKDTree(base)
+        _, nearest = base_tree.query(dense, k=1, workers=-1)
+        dense_features = base_features[nearest]
+        sparse = cloud.levels[-1]
+        sparse_voxel = cloud.voxel_size * 2 ** (len(cloud.levels) - 1)
+        k = min(8, len(base))
+        dist, idx = base_tree.query(sparse, k=k, distance_upper_bound=sparse_voxel, workers=-1)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        valid = np.isfinite(dist)
+        valid[:, 0] = True  # the nearest always counts, even beyond the radius
+        idx = np.where(valid, idx, idx[:, :1])
+        sparse_features = (base_features[idx] * valid[..., None]).sum(1)
+        return _l2_normalise(dense_features), _l2_normalise(sparse_features)
+
+
+def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
+         max_neighbors: int) -> np.ndarray:
+    """Sign-invariant FPFH descriptors.
+
+    ``FPFH(p) = SPFH(p) + 1/k sum_i SPFH(q_i) / |p - q_i|`` (distance-weighted as in Rusu et al.),
+    each SPFH being three normalised 11-bin histograms of the pair features of
+    :func:`sign_invariant_pair_features` over the radius neighbourhood.
+
+    :param points: (N, 3) points [m]; ``normals``: (N, 3) unit normals (zero rows ignored).
+    :param radius: support radius [m].
+    :param max_neighbors: neighbour cap (nearest kept).
+    :returns: (N, 33) float32 descriptors (not normalised).
+    """
+    n = len(points)
+    k = int(min(max_neighbors + 1, n))
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius, workers=-1)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    has_normal = np.linalg.norm(normals, axis=1) > 0.5
+    valid = np.isfinite(dist) & (dist > 0)
+    valid &= has_normal[np.minimum(idx, n - 1)] & has_normal[:, None]
+    rows, cols = np.nonzero(valid)
+    nbr = idx[rows, cols]
+    alpha, phi, theta = sign_invariant_pair_features(points[rows], normals[rows], points[nbr],
+                                                     normals[nbr])
+    width = 3 * NUM_BINS
+    spfh = np.zeros(n * width, dtype=np.float64)
+    bins = [np.minimum((alpha * NUM_BINS).astype(np.int64), NUM_BINS - 1),
+            np.minimum((phi * NUM_BINS).astype(np.int64), NUM_BINS - 1),
+            np.minimum((theta / (np.pi / 2) * NUM_BINS).astype(np.int64), NUM_BINS - 1)]
+    for j, b in enumerate(bins):
+        spfh += np.bincount(rows * width + j * NUM_BINS + b, minlength=n * width)
+    spfh = spfh.reshape(n, width)
+    counts = valid.sum(axis=1)
+    spfh /= np.maximum(counts, 1)[:, None] / 100.0
+    weights = 1.0 / np.maximum(dist[rows, cols], 1e-6)
+    pooled = csr_matrix((weights, (rows, nbr)), shape=(n, n)) @ spfh
+    out = spfh + pooled / np.maximum(counts, 1)[:, None]
+    # Renormalise each histogram to sum 100 so descriptor scale is density independent.
+    out = out.reshape(n, 3, NUM_BINS)
+    out /= np.maximum(out.sum(axis=2, keepdims=True), 1e-12) / 100.0
+    return out.reshape(n, 3 * NUM_BINS).astype(np.float32)
+
+
+def make_extractor(config: FeatureConfig) -> FeatureExtractor:
+    """Build the extractor named by ``config.backend``."""
+    if config.backend == 'fpfh':
+        return SignInvariantFPFH(config)
+    raise ConfigError(f'features.backend: unknown backend {config.backend!r}')
+
+
+def _l2_normalise(features: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(features, axis=1, keepdims=True)
+    return np.ascontiguousarray(features / np.maximum(norm, 1e-12), dtype=np.float32)

@@ -1,0 +1,132 @@
+"""SE(3) helpers, input validation and batched weighted Kabsch."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+
+def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> np.ndarray:
+    """Validate and convert an input cloud to a contiguous (N, 3) float32 array.
+
+    Extra columns (intensity, colour) are dropped; rows with a non-finite coordinate are removed.
+
+    :param points: array-like of shape (N, >=3), any real dtype.
+    :param name: argument name used in error messages.
+    :param min_points: minimum number of finite points required.
+    :raises InputError: on a wrong shape or dtype, or fewer than ``min_points`` finite points.
+    """
+    try:
+        array = np.asarray(points)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f'{name} is not array-like: {exc}') from exc
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise InputError(f'{name} must have shape (N, 3) or (N, >3), got {array.shape} '
+                         f'({array.dtype})')
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
+    xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        xyz = np.ascontiguousarray(xyz[finite])
+    if len(xyz) < min_points:
+        raise InputError(f'{name} has {len(xyz)} finite points of {len(array)}; at least '
+                         f'{min_points} needed')
+    return xyz
+
+
+def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) -> np.ndarray:
+    """Validate a rigid transform and return it as a (4, 4) float64 array.
+
+    :raises InputError: if it is not 4x4, not finite, or its rotation is not orthonormal with
+        determinant +1 (within ``tol``), or its last row is not ``[0, 0, 0, 1]``.
+    """
+    try:
+        T = np.array(matrix, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f'{name} is not a numeric 4x4 matrix: {exc}') from exc
+    if T.shape != (4, 4):
+        raise InputError(f'{name} must be 4x4, got shape {T.shape}')
+    if not np.isfinite(T).all():
+        raise InputError(f'{name} has non-finite entries')
+    R = T[:3, :3]
+    if (np.abs(R.T @ R - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1.0) > tol
+            or np.abs(T[3] - [0, 0, 0, 1]).max() > tol):
+        raise InputError(f'{name} is not a rigid transform (rotation not orthonormal, det != 1, '
+                         f'or last row != [0, 0, 0, 1])')
+    return T
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) transform to (N, 3) points; returns (N, 3) in the points' dtype."""
+    return (points @ T[:3, :3].T.astype(points.dtype) + T[:3, 3].astype(points.dtype))
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angle(s) of (..., 3, 3) rotation matrices, in degrees."""
+    trace = np.trace(R, axis1=-2, axis2=-1)
+    return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def relative_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation angle [deg] and translation distance [m] between transforms.
+
+    :param T_a: (..., 4, 4) transforms; broadcast against ``T_b``.
+    :param T_b: (..., 4, 4) transforms.
+    :returns: angle of ``R_a^T R_b`` in degrees, and ``|t_a - t_b|`` in metres.
+    """
+    R = np.swapaxes(T_a[..., :3, :3], -1, -2) @ T_b[..., :3, :3]
+    return rotation_angle_deg(R), np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
+
+
+def weighted_kabsch(source: np.ndarray, target: np.ndarray,
+                    weights: np.ndarray | None = None) -> np.ndarray:
+    """Batched weighted rigid fit (Kabsch / Umeyama without scale) with determinant correction.
+
+    Solves ``argmin_{R,t} sum_k w_k |R p_k + t - q_k|^2`` per batch element.
+
+    :param source: (B, K, 3) or (K, 3) source points p.
+    :param target: (B, K, 3) or (K, 3) target points q.
+    :param weights: (B, K) or (K,) non-negative weights; ``None`` = uniform. A batch element with
+        all-zero weights falls back to uniform weights.
+    :returns: (B, 4, 4) or (4, 4) float64 transforms mapping source into target.
+    """
+    single = source.ndim == 2
+    P = np.atleast_3d(source.astype(np.float64)).reshape(-1, source.shape[-2], 3)
+    Q = np.atleast_3d(target.astype(np.float64)).reshape(-1, target.shape[-2], 3)
+    if weights is None:
+        W = np.ones(P.shape[:2])
+    else:
+        W = np.asarray(weights, dtype=np.float64).reshape(P.shape[:2]).clip(min=0.0)
+    total = W.sum(axis=1, keepdims=True)
+    empty = total[:, 0] <= 0
+    if empty.any():
+        W[empty] = 1.0
+        total = W.sum(axis=1, keepdims=True)
+    W = W / total
+    p_mean = np.einsum('bk,bkd->bd', W, P)
+    q_mean = np.einsum('bk,bkd->bd', W, Q)
+    Pc = P - p_mean[:, None]
+    Qc = Q - q_mean[:, None]
+    H = np.einsum('bk,bki,bkj->bij', W, Pc, Qc)  # (B, 3, 3)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
+    d[d == 0] = 1.0
+    D = np.zeros((len(d), 3, 3))
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = Vt.transpose(0, 2, 1) @ D @ U.transpose(0, 2, 1)
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = q_mean - np.einsum('bij,bj->bi', R, p_mean)
+    return T[0] if single else T

@@ -1,0 +1,245 @@
+"""Correspondence generation and consistency filtering ("loose generation, strict selection").
+
+A correspondence ``g = (p, q)`` pairs a source point with a target point. Two correspondences
+``a`` and ``b`` are consistent when the rigid motion preserves their lengths:
+``TRIM(a, b) = | |p_a - p_b| - |q_a - q_b| |`` (translation and rotation invariant measurement).
+
+All functions are pure numpy on float32 arrays; every matrix is bounded by a cap or processed in
+column chunks, so memory does not grow with the square of the input size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
+                  tgt_b: np.ndarray) -> np.ndarray:
+    """Pairwise TRIM between correspondence sets ``a`` and ``b``.
+
+    :param src_a: (A, 3) source ends of set a; ``tgt_a`` (A, 3) target ends [m].
+    :param src_b: (B, 3) source ends of set b; ``tgt_b`` (B, 3) target ends [m].
+    :returns: (A, B) float32 length differences [m].
+    """
+    return np.abs(_pairwise_dist(src_a, src_b) - _pairwise_dist(tgt_a, tgt_b))
+
+
+def topk_candidates(feat_src: np.ndarray, feat_tgt: np.ndarray, k: int, *, mutual: bool = False,
+                    max_candidates: int | None = None,
+                    chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-many correspondence generation by cosine feature similarity.
+
+    Every source point keeps its ``k`` most similar target points (``k = 1`` is classic
+    one-to-one nearest-neighbour matching). With ``mutual`` the target points' ``k`` most similar
+    source points are added too.
+
+    :param feat_src: (N, C) L2-normalised source features.
+    :param feat_tgt: (M, C) L2-normalised target features.
+    :param k: candidates per point.
+    :param max_candidates: keep at most this many candidates, the most similar first.
+    :returns: (K, 2) int64 ``(source_index, target_index)`` pairs, unique, sorted by decreasing
+        similarity, and their (K,) float32 similarities.
+    """
+    pairs, sims = _topk_rows(feat_src, feat_tgt, k, chunk)
+    if mutual:
+        rev_pairs, rev_sims = _topk_rows(feat_tgt, feat_src, k, chunk)
+        pairs = np.vstack([pairs, rev_pairs[:, ::-1]])
+        sims = np.concatenate([sims, rev_sims])
+        key = pairs[:, 0] * (len(feat_tgt) + 1) + pairs[:, 1]
+        _, first = np.unique(key, return_index=True)
+        pairs, sims = pairs[first], sims[first]
+    order = np.argsort(-sims, kind='stable')
+    if max_candidates is not None:
+        order = order[:max_candidates]
+    return pairs[order], sims[order]
+
+
+def spectral_scores(src: np.ndarray, tgt: np.ndarray, sigma: float, *,
+                    iterations: int = 15) -> np.ndarray:
+    """Leading eigenvector of the compatibility matrix, by power iteration.
+
+    ``M_ab = max(0, 1 - TRIM_ab^2 / sigma^2)`` with a zero diagonal (Leordeanu and Hebert's
+    spectral matching). Inliers form a dense block of M and get large entries.
+
+    :param src: (K, 3) source ends; ``tgt``: (K, 3) target ends [m].
+    :param sigma: consistency scale sigma_d [m].
+    :returns: (K,) float32 non-negative scores with unit L2 norm.
+    """
+    M = np.clip(1.0 - trim_distance(src, tgt, src, tgt) ** 2 / sigma ** 2, 0.0, None)
+    np.fill_diagonal(M, 0.0)
+    v = np.ones(len(src), dtype=np.float32)
+    for _ in range(iterations):
+        v = M @ v
+        norm = np.linalg.norm(v)
+        if norm == 0:
+            return np.zeros(len(src), dtype=np.float32)
+        v /= norm
+    return v.astype(np.float32)
+
+
+def select_keys(src: np.ndarray, scores: np.ndarray, num_keys: int,
+                nms_radius: float) -> np.ndarray:
+    """Key correspondences: best scores first, with spatial non-maximum suppression.
+
+    A candidate is skipped when an already chosen key has its source end within ``nms_radius``,
+    so keys spread over the scene instead of piling up on one good patch.
+
+    :param src: (K, 3) source ends [m]; ``scores``: (K,) scores.
+    :returns: indices (<= num_keys,) int64 into the candidates, best first.
+    """
+    order = np.argsort(-scores, kind='stable')
+    if nms_radius <= 0:
+        return order[:num_keys]
+    tree = cKDTree(src)
+    suppressed = np.zeros(len(src), dtype=bool)
+    keys = []
+    for i in order:
+        if suppressed[i]:
+            continue
+        keys.append(i)
+        if len(keys) == num_keys:
+            break
+        suppressed[tree.query_ball_point(src[i], nms_radius)] = True
+    return np.asarray(keys, dtype=np.int64)
+
+
+def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray,
+                        tgt: np.ndarray, sigma: float, mode: str = 'hadamard') -> np.ndarray:
+    """Weighted second-order consistency of every correspondence with every key.
+
+    ``S_s[i, j] = 1[TRIM(key_i, g_j) <= sigma]``, ``S_k`` the same among keys and
+    ``W_k = exp(-TRIM^2 / (2 sigma^2))`` among keys. Modes:
+
+    - ``hadamard``: ``S* = S_s * ((S_k * W_k) @ S_s)`` -- entry (i, j) counts (with weights) the
+      keys consistent with both key i and g_j, which is how the method describes it;
+    - ``product``: ``S* = S_s * (S_k @ W_k @ S_s)``, the formula as printed;
+    - ``off``: ``S* = S_s`` (first-order consistency only, an ablation).
+
+    :param key_src: (A, 3), ``key_tgt``: (A, 3) key correspondences [m].
+    :param src: (B, 3), ``tgt``: (B, 3) correspondences to score [m].
+    :returns: (A, B) float32 scores.
+    """
+    S_s = (trim_distance(key_src, key_tgt, src, tgt) <= sigma).astype(np.float32)
+    if mode == 'off':
+        return S_s
+    d_k = trim_distance(key_src, key_tgt, key_src, key_tgt)
+    S_k = (d_k <= sigma).astype(np.float32)
+    W_k = np.exp(-d_k ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
+    if mode == 'hadamard':
+        return S_s * ((S_k * W_k) @ S_s)
+    if mode == 'product':
+        return S_s * (S_k @ (W_k @ S_s))
+    raise ValueError(f'unknown second-order mode {mode!r}')
+
+
+def refine_sparse(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray, tgt: np.ndarray,
+                  sigma: float, k_filter: int, mode: str = 'hadamard'
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Strict selection: each key keeps its ``k_filter`` best-scoring correspondences.
+
+    :returns: ``groups`` (A, k) int64 indices into the candidates (-1 where a key has fewer
+        consistent ones), their (A, k) float32 scores, and the union ``refined`` (R,) int64 of
+        all kept indices (the refined sparse set G'), ordered by decreasing best score.
+    """
+    scores = second_order_scores(key_src, key_tgt, src, tgt, sigma, mode)
+    groups, weights = _topk_positive(scores, k_filter)
+    flat = groups[groups >= 0]
+    flat_w = weights[groups >= 0]
+    best = np.zeros(len(src), dtype=np.float32)
+    np.maximum.at(best, flat, flat_w)
+    refined = np.unique(flat)
+    refined = refined[np.argsort(-best[refined], kind='stable')]
+    return groups, weights, refined
+
+
+def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tgt: np.ndarray,
+                 sigma: float, group_size: int, mode: str = 'hadamard',
+                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Prior-guided global dense matching.
+
+    Every refined sparse correspondence (seed) i collects the ``group_size`` dense
+    correspondences with the highest sparse-to-dense second-order score
+    ``S*_s2d = S_s2d * ((S'_s * W'_s) @ S_s2d)`` over the whole scene (no spatial patch), so a
+    wrong seed cannot corrupt a region. Columns are processed in chunks of ``chunk``.
+
+    :param seed_src: (A, 3), ``seed_tgt``: (A, 3) refined sparse correspondences [m].
+    :param src: (D, 3), ``tgt``: (D, 3) dense candidate correspondences [m].
+    :returns: (A, group_size) int64 indices into the dense candidates (-1 = empty slot) and
+        their (A, group_size) float32 scores (0 for empty slots).
+    """
+    A = len(seed_src)
+    d_s = trim_distance(seed_src, seed_tgt, seed_src, seed_tgt)
+    S_s = (d_s <= sigma).astype(np.float32)
+    W_s = np.exp(-d_s ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
+    if mode == 'hadamard':
+        mixer = S_s * W_s
+    elif mode == 'product':
+        mixer = S_s @ W_s
+    else:
+        mixer = None
+    best_idx = np.full((A, 0), -1, dtype=np.int64)
+    best_val = np.zeros((A, 0), dtype=np.float32)
+    for start in range(0, len(src), chunk):
+        stop = min(start + chunk, len(src))
+        S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop])
+             <= sigma).astype(np.float32)
+        scores = S if mixer is None else S * (mixer @ S)
+        idx, val = _topk_positive(scores, group_size)
+        idx = np.where(idx >= 0, idx + start, -1)
+        best_idx = np.hstack([best_idx, idx])
+        best_val = np.hstack([best_val, val])
+        if best_idx.shape[1] > group_size:
+            keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
+            best_idx = np.take_along_axis(best_idx, keep, axis=1)
+            best_val = np.take_along_axis(best_val, keep, axis=1)
+    return best_idx, best_val
+
+
+# -- internals ------------------------------------------------------------------------------------
+def _pairwise_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # Centre first: the expanded form loses precision far from the origin in float32.
+    centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
+    a = (a - centre).astype(np.float32)
+    b = (b - centre).astype(np.float32)
+    sq = (np.einsum('ij,ij->i', a, a)[:, None] + np.einsum('ij,ij->i', b, b)[None, :]
+          - 2.0 * (a @ b.T))
+    return np.sqrt(np.clip(sq, 0.0, None))
+
+
+def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
+               chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    k = min(k, len(feat_b))
+    rows, cols, sims = [], [], []
+    for start in range(0, len(feat_a), chunk):
+        sim = feat_a[start:start + chunk] @ feat_b.T  # (c, M)
+        top = np.argpartition(-sim, k - 1, axis=1)[:, :k] if k < sim.shape[1] else \
+            np.broadcast_to(np.arange(sim.shape[1]), sim.shape)
+        rows.append(np.repeat(np.arange(start, start + len(sim)), top.shape[1]))
+        cols.append(top.reshape(-1))
+        sims.append(np.take_along_axis(sim, top, axis=1).reshape(-1))
+    pairs = np.stack([np.concatenate(rows), np.concatenate(cols)], axis=1).astype(np.int64)
+    return pairs, np.concatenate(sims).astype(np.float32)
+
+
+def _topk_positive(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row top-k of positive entries: (R, k) indices (-1 where none) and values."""
+    k_eff = min(k, scores.shape[1])
+    if k_eff == 0:
+        return (np.full((len(scores), k), -1, dtype=np.int64),
+                np.zeros((len(scores), k), dtype=np.float32))
+    if k_eff < scores.shape[1]:
+        top = np.argpartition(-scores, k_eff - 1, axis=1)[:, :k_eff]
+    else:
+        top = np.broadcast_to(np.arange(scores.shape[1]), scores.shape).copy()
+    val = np.take_along_axis(scores, top, axis=1)
+    order = np.argsort(-val, axis=1, kind='stable')
+    top = np.take_along_axis(top, order, axis=1)
+    val = np.take_along_axis(val, order, axis=1)
+    top = np.where(val > 0, top, -1)
+    val = np.where(val > 0, val, 0.0).astype(np.float32)
+    if k_eff < k:
+        pad = k - k_eff
+        top = np.hstack([top, np.full((len(top), pad), -1, dtype=np.int64)])
+        val = np.hstack([val, np.zeros((len(val), pad), dtype=np.float32)])
+    return top.astype(np.int64), val
