@@ -72,9 +72,16 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Rotation angle(s) of (..., 3, 3) rotation matrices, in degrees."""
-    trace = np.trace(R, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
+    """Rotation angle(s) of (..., 3, 3) rotation matrices, in degrees.
+
+    Uses ``atan2(|axis| sin, cos)`` rather than ``arccos((tr R - 1) / 2)``, which loses precision
+    near 0 (a 1e-7 error in the trace reads as 0.05 deg).
+    """
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    vee = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                    R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    sin = np.linalg.norm(vee, axis=-1) / 2.0
+    return np.degrees(np.arctan2(sin, cos))
 
 
 def relative_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,56 @@
+"""Config tree: construction, validation, dotted keys, YAML."""
+
+import dataclasses
+
+import pytest
+
+from cross_pcr_ros.core import ConfigError, RegistrarConfig
+from cross_pcr_ros.core.config import leaf_specs
+
+
+def test_round_trip_and_flat_keys():
+    cfg = RegistrarConfig()
+    assert RegistrarConfig.from_dict(cfg.to_dict()) == cfg
+    assert RegistrarConfig.from_flat(cfg.flat()) == cfg
+    assert cfg.flat()['pyramid.voxel_size'] == 0.05
+
+
+def test_replace_with_dotted_keys_and_frozen():
+    cfg = RegistrarConfig().replace(**{'sparse.top_k': 1, 'dense.enabled': False})
+    assert cfg.sparse.top_k == 1 and cfg.dense.enabled is False
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.sparse.top_k = 3
+
+
+@pytest.mark.parametrize('key, value, message', [
+    ('sparse.nope', 1, 'sparse.nope'),
+    ('pyramid.voxel_size', -1.0, 'pyramid.voxel_size'),
+    ('sparse.second_order', 'maybe', 'one of'),
+    ('dense.enabled', 'yes', 'bool'),
+    ('sparse.top_k', 2.5, 'int'),
+    ('bogus', 1, 'bogus'),
+])
+def test_bad_values_name_their_key(key, value, message):
+    with pytest.raises(ConfigError, match=message):
+        RegistrarConfig.from_flat({key: value})
+
+
+def test_yaml_plain_and_ros_forms(tmp_path):
+    plain = tmp_path / 'plain.yaml'
+    plain.write_text('pyramid:\n  voxel_size: 0.1\nsparse:\n  top_k: 2\n')
+    cfg = RegistrarConfig.from_yaml(plain)
+    assert cfg.pyramid.voxel_size == 0.1 and cfg.sparse.top_k == 2
+    ros = tmp_path / 'ros.yaml'
+    ros.write_text('registrar:\n  ros__parameters:\n    ros:\n      map_frame: map\n'
+                   '    pyramid.voxel_size: 0.2\n')
+    assert RegistrarConfig.from_yaml(ros).pyramid.voxel_size == 0.2
+
+
+def test_every_leaf_is_documented_and_ros_typed():
+    specs = list(leaf_specs())
+    assert len(specs) == len(RegistrarConfig().flat())
+    for spec in specs:
+        assert spec.doc, spec.key
+        assert spec.type in (bool, int, float, str), spec.key
+        if spec.choices:
+            assert spec.default in spec.choices

@@ -1,0 +1,185 @@
+"""Each matching stage on synthetic correspondences with known inliers and outliers."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from cross_pcr_ros.core import estimation, matching
+from cross_pcr_ros.core.geometry import relative_motion, transform_points, weighted_kabsch
+
+
+def make_correspondences(seed, n_in=80, n_out=320, noise=0.01, extent=3.0):
+    """Inliers follow a known rigid motion; outliers pair random points."""
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    T[:3, 3] = rng.uniform(-2, 2, 3)
+    src_in = rng.uniform(-extent, extent, (n_in, 3))
+    tgt_in = transform_points(T, src_in) + rng.normal(scale=noise, size=(n_in, 3))
+    src_out = rng.uniform(-extent, extent, (n_out, 3))
+    tgt_out = transform_points(T, rng.uniform(-extent, extent, (n_out, 3)))
+    src = np.vstack([src_in, src_out]).astype(np.float32)
+    tgt = np.vstack([tgt_in, tgt_out]).astype(np.float32)
+    perm = rng.permutation(len(src))
+    is_inlier = np.r_[np.ones(n_in, bool), np.zeros(n_out, bool)][perm]
+    return src[perm], tgt[perm], is_inlier, T
+
+
+def test_trim_distance_matches_brute_force():
+    rng = np.random.default_rng(0)
+    a_s, a_t, b_s, b_t = (rng.normal(size=(n, 3)) + 100.0 for n in (7, 7, 9, 9))
+    ref = np.array([[abs(np.linalg.norm(a_s[i] - b_s[j]) - np.linalg.norm(a_t[i] - b_t[j]))
+                     for j in range(9)] for i in range(7)])
+    np.testing.assert_allclose(matching.trim_distance(a_s, a_t, b_s, b_t), ref, atol=2e-3)
+
+
+def test_one_to_many_recovers_matches_one_to_one_misses():
+    rng = np.random.default_rng(1)
+    n = 200
+    tgt = rng.normal(size=(n, 16))
+    tgt /= np.linalg.norm(tgt, axis=1, keepdims=True)
+    # Source features: the true match (same index) is only the 2nd or 3rd most similar for
+    # 60 % of points, because a distractor is made more similar.
+    src = tgt + rng.normal(scale=0.05, size=tgt.shape)
+    distract = rng.random(n) < 0.6
+    src[distract] = 0.45 * src[distract] + 0.55 * tgt[(np.arange(n) + 1) % n][distract]
+    src /= np.linalg.norm(src, axis=1, keepdims=True)
+    truth = lambda pairs: np.count_nonzero(pairs[:, 0] == pairs[:, 1])  # noqa: E731
+    one, _ = matching.topk_candidates(src, tgt, 1)
+    many, sims = matching.topk_candidates(src, tgt, 3)
+    assert len(many) == 3 * n and np.all(np.diff(sims) <= 1e-6)
+    assert truth(one) <= 0.5 * n and truth(many) >= 0.75 * n
+    capped, _ = matching.topk_candidates(src, tgt, 3, max_candidates=50)
+    assert len(capped) == 50
+    mutual, _ = matching.topk_candidates(src, tgt, 1, mutual=True)
+    assert len(np.unique(mutual, axis=0)) == len(mutual) >= len(one)
+
+
+def test_topk_chunking_is_exact():
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(300, 8)), rng.normal(size=(150, 8))
+    p1, s1 = matching.topk_candidates(a, b, 3, chunk=7)
+    p2, s2 = matching.topk_candidates(a, b, 3, chunk=4096)
+    assert set(map(tuple, p1)) == set(map(tuple, p2))
+    np.testing.assert_allclose(np.sort(s1), np.sort(s2), rtol=1e-6)
+
+
+def test_spectral_keys_are_inliers():
+    src, tgt, inlier, _ = make_correspondences(3)
+    scores = matching.spectral_scores(src, tgt, sigma=0.1)
+    assert scores[inlier].mean() > 5 * scores[~inlier].mean()
+    keys = matching.select_keys(src, scores, 30, nms_radius=0.0)
+    assert inlier[keys].mean() >= 0.95
+    spread = matching.select_keys(src, scores, 30, nms_radius=1.0)
+    # NMS: no two keys closer than the radius in the source.
+    d = np.linalg.norm(src[spread][:, None] - src[spread][None], axis=-1)
+    assert d[np.triu_indices(len(spread), 1)].min() >= 1.0
+
+
+@pytest.mark.parametrize('mode', ['hadamard', 'product', 'off'])
+def test_second_order_filtering_raises_precision(mode):
+    src, tgt, inlier, T = make_correspondences(4, n_in=60, n_out=540)
+    keys = matching.select_keys(src, matching.spectral_scores(src, tgt, 0.1), 20, 0.0)
+    groups, weights, refined = matching.refine_sparse(src[keys], tgt[keys], src, tgt, 0.1, 20,
+                                                      mode)
+    assert groups.shape == (len(keys), 20) and weights.shape == groups.shape
+    assert inlier.mean() == pytest.approx(0.1)
+    # First-order only ('off') is weaker: random pairs agree with a single key by chance.
+    assert inlier[refined].mean() >= (0.9 if mode != 'off' else 0.2)
+
+
+def test_hadamard_and_literal_product_differ_and_hadamard_counts_common_keys():
+    src, tgt, _, _ = make_correspondences(5, n_in=10, n_out=10)
+    k_s, k_t = src[:4], tgt[:4]
+    had = matching.second_order_scores(k_s, k_t, src, tgt, 0.1, 'hadamard')
+    prod = matching.second_order_scores(k_s, k_t, src, tgt, 0.1, 'product')
+    # Independent reference for the Hadamard form.
+    d_ks = matching.trim_distance(k_s, k_t, src, tgt)
+    d_kk = matching.trim_distance(k_s, k_t, k_s, k_t)
+    S_s, S_k = d_ks <= 0.1, d_kk <= 0.1
+    W_k = np.exp(-d_kk ** 2 / 0.02)
+    ref = np.zeros_like(had)
+    for i in range(4):
+        for j in range(len(src)):
+            if S_s[i, j]:
+                ref[i, j] = sum(W_k[i, m] for m in range(4) if S_k[i, m] and S_s[m, j])
+    np.testing.assert_allclose(had, ref, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(had, prod)
+
+
+def test_dense_groups_collect_inliers_and_chunking_is_exact():
+    src, tgt, inlier, T = make_correspondences(6, n_in=300, n_out=900, noise=0.005)
+    seeds = np.flatnonzero(inlier)[:15]
+    dense_idx = np.setdiff1d(np.arange(len(src)), seeds)
+    d_s, d_t, d_in = src[dense_idx], tgt[dense_idx], inlier[dense_idx]
+    groups, weights = matching.dense_groups(src[seeds], tgt[seeds], d_s, d_t, 0.1, 40,
+                                            chunk=100)
+    assert groups.shape == (15, 40)
+    assert d_in[groups[groups >= 0]].mean() >= 0.95
+    groups_big, weights_big = matching.dense_groups(src[seeds], tgt[seeds], d_s, d_t, 0.1, 40,
+                                                    chunk=100_000)
+    np.testing.assert_allclose(np.sort(weights, axis=1), np.sort(weights_big, axis=1),
+                               rtol=1e-5)
+    # One weighted SVD per group recovers the motion.
+    safe = np.where(groups >= 0, groups, 0)
+    hyps = weighted_kabsch(d_s[safe], d_t[safe], np.where(groups >= 0, weights, 0.0))
+    rot, trans = relative_motion(hyps, T[None])
+    assert rot.max() < 1.0 and trans.max() < 0.05
+
+
+def test_truncated_count_matches_brute_force_and_picks_truth():
+    rng = np.random.default_rng(7)
+    src = rng.uniform(-2, 2, (300, 3))
+    T = np.eye(4)
+    T[:3, 3] = [0.5, -0.2, 0.1]
+    tgt = transform_points(T, src[:200]) + rng.normal(scale=0.01, size=(200, 3))
+    wrong = T.copy()
+    wrong[:3, 3] += 0.5
+    hyps = np.stack([np.eye(4), T, wrong])
+    scores = estimation.truncated_count_scores(hyps, src, cKDTree(tgt), 0.1, chunk=2)
+    brute = [np.mean(np.min(np.linalg.norm(transform_points(H, src)[:, None] - tgt[None],
+                                           axis=-1), axis=1) < 0.1) for H in hyps]
+    np.testing.assert_allclose(scores, brute)
+    assert np.argmax(scores) == 1 and scores[1] == pytest.approx(200 / 300, abs=0.01)
+
+
+def test_distinct_order_merges_near_duplicates():
+    T = np.eye(4)
+    near = T.copy()
+    near[:3, 3] = [0.01, 0, 0]
+    far = T.copy()
+    far[:3, 3] = [1.0, 0, 0]
+    order = estimation.distinct_order(np.stack([T, near, far]), np.array([0.9, 0.8, 0.5]),
+                                      rotation_deg=5.0, translation=0.1, limit=5)
+    assert order.tolist() == [0, 2]
+
+
+def box_scene(rng, n=6000):
+    """Points on floor, two walls and a box: a well-constrained scene."""
+    pts = []
+    for axis, offset in ((2, 0.0), (0, -2.0), (1, -2.0)):
+        p = rng.uniform(-2, 2, (n // 4, 3))
+        p[:, axis] = offset
+        pts.append(p)
+    box = rng.uniform(-0.3, 0.3, (n // 4, 3))
+    face = rng.integers(0, 3, len(box))
+    box[np.arange(len(box)), face] = 0.3 * np.sign(rng.normal(size=len(box)))
+    pts.append(box + [0.5, 0.5, 0.3])
+    return np.vstack(pts)
+
+
+def test_point_to_plane_icp_converges_from_small_error():
+    from cross_pcr_ros.core.pointcloud import estimate_normals
+
+    rng = np.random.default_rng(8)
+    tgt = box_scene(rng).astype(np.float32)
+    normals, _ = estimate_normals(tgt, 0.15)
+    T_true = np.eye(4)
+    T_true[:3, :3] = Rotation.from_rotvec([0.02, -0.03, 0.05]).as_matrix()
+    T_true[:3, 3] = [0.05, -0.04, 0.03]
+    src = transform_points(np.linalg.inv(T_true), box_scene(rng)).astype(np.float32)
+    est = estimation.point_to_plane_icp(np.eye(4), src, cKDTree(tgt), tgt, normals,
+                                        max_distance=0.3, iterations=40)
+    rot, trans = relative_motion(est, T_true)
+    assert rot < 0.3 and trans < 0.01
