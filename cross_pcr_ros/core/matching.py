@@ -213,13 +213,28 @@ def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
     rows, cols, sims = [], [], []
     for start in range(0, len(feat_a), chunk):
         sim = feat_a[start:start + chunk] @ feat_b.T  # (c, M)
-        top = np.argpartition(-sim, k - 1, axis=1)[:, :k] if k < sim.shape[1] else \
-            np.broadcast_to(np.arange(sim.shape[1]), sim.shape)
-        rows.append(np.repeat(np.arange(start, start + len(sim)), top.shape[1]))
+        top = _row_topk(sim, k)
+        rows.append(np.repeat(np.arange(start, start + len(sim)), k))
         cols.append(top.reshape(-1))
         sims.append(np.take_along_axis(sim, top, axis=1).reshape(-1))
     pairs = np.stack([np.concatenate(rows), np.concatenate(cols)], axis=1).astype(np.int64)
     return pairs, np.concatenate(sims).astype(np.float32)
+
+
+def _row_topk(values: np.ndarray, k: int) -> np.ndarray:
+    """(R, k) column indices of the k largest entries per row (unordered for large k)."""
+    if k >= values.shape[1]:
+        return np.broadcast_to(np.arange(values.shape[1]), values.shape).copy()
+    if k > 8:
+        return np.argpartition(-values, k - 1, axis=1)[:, :k]
+    # A few argmax passes are far cheaper than a partition for small k.
+    work = values.copy()
+    out = np.empty((len(values), k), dtype=np.int64)
+    rows = np.arange(len(values))
+    for j in range(k):
+        out[:, j] = np.argmax(work, axis=1)
+        work[rows, out[:, j]] = -np.inf
+    return out
 
 
 def _topk_positive(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -228,10 +243,7 @@ def _topk_positive(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     if k_eff == 0:
         return (np.full((len(scores), k), -1, dtype=np.int64),
                 np.zeros((len(scores), k), dtype=np.float32))
-    if k_eff < scores.shape[1]:
-        top = np.argpartition(-scores, k_eff - 1, axis=1)[:, :k_eff]
-    else:
-        top = np.broadcast_to(np.arange(scores.shape[1]), scores.shape).copy()
+    top = _row_topk(scores, k_eff)
     val = np.take_along_axis(scores, top, axis=1)
     order = np.argsort(-val, axis=1, kind='stable')
     top = np.take_along_axis(top, order, axis=1)

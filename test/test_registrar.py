@@ -1,0 +1,142 @@
+"""End to end on real 3DMatch scans with ground truth (../shared/data) and API behaviour."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cross_pcr_ros.core import (InputError, PreparedCloud, Registrar, RegistrarConfig,
+                                RegistrationResult, register)
+from cross_pcr_ros.core.geometry import relative_motion
+from cross_pcr_ros.core.pointcloud import voxel_downsample
+
+DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').exists(),
+                                reason='shared data folder not found')
+
+
+def load_pair(name):
+    entry = next(e for e in json.loads((DATA / 'manifest.json').read_text())
+                 if e['name'] == name)
+    src = np.load(DATA / entry['source'])[:, :3].astype(np.float32)
+    tgt = np.load(DATA / entry['target'])[:, :3].astype(np.float32)
+    return src, tgt, np.array(entry['gt'])
+
+
+@pytest.fixture(scope='module')
+def demo_pair():
+    return load_pair('3dmatch-geotransformer-demo')
+
+
+def success(result, gt, re_max=15.0, te_max=0.3):
+    rot, trans = relative_motion(result.T_target_source, gt)
+    return float(rot) < re_max and float(trans) < te_max
+
+
+@needs_data
+@pytest.mark.parametrize('target_voxel', [None, 0.05, 0.1])
+def test_real_3dmatch_pair_registers_under_density_difference(demo_pair, target_voxel):
+    """The paper's 3DMatch-DD protocol: only the target is voxel-downsampled."""
+    src, tgt, gt = demo_pair
+    if target_voxel:
+        tgt = voxel_downsample(tgt, target_voxel)
+    result = Registrar().register(src, tgt)
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert result.accepted, result.reason
+    assert rot < 5.0 and trans < 0.2, (rot, trans)
+    # Correspondences are mostly right under the ground truth (IR at 0.1 m).
+    res = np.linalg.norm(result.correspondences_source @ gt[:3, :3].T + gt[:3, 3]
+                         - result.correspondences_target, axis=1)
+    assert np.mean(res < 0.1) > 0.1
+
+
+@needs_data
+def test_staged_and_one_call_give_the_same_transform(demo_pair):
+    src, tgt, _ = demo_pair
+    registrar = Registrar()
+    prepared_map = registrar.prepare(tgt)
+    assert isinstance(prepared_map, PreparedCloud)
+    staged = registrar.register(src, prepared_map)
+    one_call = register(src, tgt)
+    np.testing.assert_allclose(staged.T_target_source, one_call.T_target_source, atol=1e-9)
+    # Deterministic under the same seed.
+    again = registrar.register(src, prepared_map)
+    np.testing.assert_array_equal(staged.T_target_source, again.T_target_source)
+
+
+@needs_data
+def test_result_object_is_complete_and_read_only(demo_pair):
+    src, tgt, _ = demo_pair
+    result = Registrar().register(src, tgt)
+    assert isinstance(result, RegistrationResult)
+    assert result.T_target_source.shape == (4, 4) and result.T_target_source.dtype == np.float64
+    assert 0.0 <= result.fitness <= 1.0 and np.isfinite(result.inlier_rmse)
+    assert result.correspondence_set.shape[1] == 2
+    assert result.inlier_mask.shape == (result.num_correspondences,)
+    assert result.num_hypotheses > 0 and result.timings_ms['total'] > 0
+    for stage in ('sparse_candidates', 'spectral', 'second_order', 'dense', 'svd', 'selection',
+                  'refinement'):
+        assert stage in result.timings_ms
+    with pytest.raises(ValueError):
+        result.T_target_source[0, 0] = 2.0
+    assert 'accepted' in repr(result)
+    json.dumps(result.to_dict())
+
+
+@needs_data
+@pytest.mark.parametrize('overrides', [
+    {'sparse.top_k': 1},                      # one-to-one generation
+    {'sparse.second_order': 'product'},       # paper-literal product form
+    {'sparse.second_order': 'off'},
+    {'dense.enabled': False},                 # one stage
+    {'estimation.rescore_top': 0},            # the paper's sparse count alone
+    {'refinement.method': 'gicp'},
+])
+def test_ablation_switches_run_and_still_register_easy_pair(demo_pair, overrides):
+    src, tgt, gt = demo_pair
+    result = Registrar(RegistrarConfig().replace(**overrides)).register(src, tgt)
+    assert result.num_hypotheses > 0
+    assert success(result, gt), (overrides, relative_motion(result.T_target_source, gt))
+
+
+@needs_data
+def test_initial_guess_seed_and_restrict(demo_pair):
+    src, tgt, gt = demo_pair
+    seeded = Registrar().register(src, tgt, init_T_target_source=gt)
+    assert success(seeded, gt, 5.0, 0.2)
+    cfg = RegistrarConfig().replace(**{'prior.mode': 'restrict'})
+    restricted = Registrar(cfg).register(src, tgt, init_T_target_source=gt)
+    assert restricted.accepted and success(restricted, gt, 5.0, 0.2)
+    # A guess far from the truth: the restricted search cannot reach the true pose, and the
+    # answer, wherever it lands, must not be accepted as right.
+    far = gt.copy()
+    far[:3, 3] += [2.0, 0.0, 0.0]
+    wrong = Registrar(cfg).register(src, tgt, init_T_target_source=far)
+    assert not (wrong.accepted and not success(wrong, gt))
+
+
+def test_bad_inputs_raise_clear_errors():
+    registrar = Registrar()
+    good = np.random.default_rng(0).uniform(-1, 1, (2000, 3))
+    with pytest.raises(InputError, match='source'):
+        registrar.register(np.zeros((10, 2)), good)
+    with pytest.raises(InputError, match='target'):
+        registrar.register(good, np.full((100, 3), np.nan))
+    with pytest.raises(InputError, match='too few points'):
+        registrar.register(good, np.zeros((50, 3)))
+    with pytest.raises(InputError, match='init_T_target_source'):
+        registrar.register(good, good, init_T_target_source=np.eye(3))
+    prepared = Registrar(RegistrarConfig().replace(**{'pyramid.voxel_size': 0.1})).prepare(good)
+    with pytest.raises(InputError, match='prepare it again'):
+        registrar.register(good, prepared)
+
+
+def test_featureless_input_is_rejected_not_trusted():
+    # A single plane: translation in the plane is unobservable, so the answer must be rejected.
+    rng = np.random.default_rng(1)
+    plane = np.c_[rng.uniform(-2, 2, (20000, 2)), np.zeros(20000)].astype(np.float32)
+    shifted = plane + np.array([0.3, 0.1, 0.0], np.float32)
+    result = Registrar().register(plane, shifted)
+    assert not result.accepted
+    assert np.isfinite(result.T_target_source).all()
