@@ -1,0 +1,388 @@
+"""``cross-pcr``: command-line registration, evaluation and configuration.
+
+Subcommands::
+
+    cross-pcr register SOURCE TARGET [--config FILE] [--set KEY=VALUE ...] [--init FILE]
+                       [--output result.json] [--correspondences corr.ply]
+    cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
+                       [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
+    cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
+
+``--set`` values are parsed as YAML scalars (``--set sparse.top_k=1 --set
+refinement.method=none``). The manifest format of ``evaluate`` is documented in
+:mod:`cross_pcr_ros.evaluation.evaluate`.
+
+Exit status: 0 when the command ran (a rejected registration included), 2 on bad input (missing
+file, unknown config key, malformed matrix or manifest) with a one-line message on stderr, 130 on
+interrupt. Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so
+``cross-pcr --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+from pathlib import Path
+import sys
+import textwrap
+from typing import Any, Sequence
+
+from . import __version__
+
+PROG = 'cross-pcr'
+#: Names of the Open3D baselines (``cross_pcr_ros.evaluation.baselines.BASELINES``); listed here
+#: so that building the parser imports nothing heavy.
+BASELINE_NAMES = ('fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: Colours (RGB in [0, 1]) of the correspondence cloud written by ``register``.
+INLIER_COLOR = (0.0, 0.8, 0.0)
+OUTLIER_COLOR = (0.9, 0.0, 0.0)
+
+# Named explicitly: under `python -m` __name__ is '__main__', outside the package's logger.
+_log = logging.getLogger('cross_pcr_ros.cli')
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``cross-pcr`` command line.
+
+    :param argv: arguments without the program name (``None``: ``sys.argv[1:]``).
+    :returns: the exit status (0 ran, 2 bad input, 130 interrupted).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse exits on --help and on usage errors
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    args.argv = argv
+    from .core.errors import CrossPCRError
+
+    package_logger = logging.getLogger('cross_pcr_ros')
+    old_level = package_logger.level
+    handler = _configure_logging(args.verbose)
+    try:
+        return args.run(args)
+    except CrossPCRError as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        where = f'{exc.filename}: ' if exc.filename else ''
+        return _fail(f'{where}{exc.strerror or exc}')
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
+    finally:
+        package_logger.removeHandler(handler)
+        package_logger.setLevel(old_level)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``cross-pcr`` (one subparser per subcommand)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument('-v', '--verbose', action='count', default=argparse.SUPPRESS,
+                        help='log more (-v info, -vv debug)')
+    configured = argparse.ArgumentParser(add_help=False)
+    configured.add_argument('--config', metavar='FILE', type=Path,
+                            help='registrar config: YAML file or ROS 2 parameter file')
+    configured.add_argument('--set', metavar='KEY=VALUE', dest='overrides', action='append',
+                            type=_parse_override, default=[],
+                            help='override one config leaf, value parsed as YAML, e.g. '
+                                 '--set sparse.top_k=1 (repeatable; see `cross-pcr config`)')
+
+    parser = argparse.ArgumentParser(
+        prog=PROG, description='Cross-source point cloud registration (Cross-PCR).')
+    parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
+    parser.add_argument('-v', '--verbose', action='count', default=0,
+                        help='log more (-v info, -vv debug)')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+
+    reg = sub.add_parser(
+        'register', parents=[common, configured], help='register SOURCE onto TARGET',
+        description='Register SOURCE onto TARGET and print a one-line summary. Clouds: .ply, '
+                    '.pcd, .npy, .xyz, .txt.')
+    reg.add_argument('source', type=Path, help='source cloud (mapped into the target frame)')
+    reg.add_argument('target', type=Path, help='target cloud')
+    reg.add_argument('--init', metavar='FILE', type=Path,
+                     help='initial guess T_target_source: 4x4 matrix file (.txt, .npy)')
+    reg.add_argument('--output', '-o', metavar='JSON', type=Path,
+                     help='write the result (T_target_source, fitness, inlier_rmse, counts, '
+                          'verdict, timings_ms) as JSON')
+    reg.add_argument('--correspondences', metavar='PLY', type=Path,
+                     help='write both ends of each final correspondence in the target frame, '
+                          'inliers green, outliers red')
+    reg.set_defaults(run=_cmd_register)
+
+    ev = sub.add_parser(
+        'evaluate', parents=[common, configured], help='benchmark a manifest of pairs',
+        description='Register every pair of a manifest (JSON list of {"name", "source", '
+                    '"target", "gt"}; relative paths against the manifest folder) and report '
+                    'RR, IR, FMR, RE, TE and time.')
+    ev.add_argument('manifest', type=Path, help='manifest JSON file')
+    ev.add_argument('--output', '-o', metavar='JSON', type=Path,
+                    help='write per-pair records and the summary as JSON')
+    ev.add_argument('--target-voxel', metavar='V', type=_positive_float,
+                    help='3DMatch-DD protocol: voxel-downsample only the target [m]')
+    ev.add_argument('--baseline', metavar='NAME', dest='baselines', action='append',
+                    choices=BASELINE_NAMES, default=[],
+                    help='also run an Open3D baseline (repeatable): ' + ', '.join(BASELINE_NAMES))
+    ev.add_argument('--baseline-voxel', metavar='V', type=_positive_float,
+                    help='voxel size of the baselines [m] (default: pyramid.voxel_size)')
+    ev.add_argument('--criterion', choices=('cross_source', 'rmse'), default='cross_source',
+                    help='success: cross_source (RE < 15 deg and TE < 0.3 m, default) or rmse '
+                         '(RMSE < 0.2 m)')
+    ev.set_defaults(run=_cmd_evaluate)
+
+    cfg = sub.add_parser(
+        'config', parents=[common, configured], help='print the configuration',
+        description='Print the registrar configuration (defaults, or a file with overrides) '
+                    'with the meaning, unit and range of each leaf.')
+    cfg.add_argument('--format', choices=('yaml', 'json'), default='yaml',
+                     help='yaml (commented, loadable with --config) or json')
+    cfg.set_defaults(run=_cmd_config)
+    return parser
+
+
+# -- subcommands ----------------------------------------------------------------------------------
+def _cmd_register(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .core import Registrar
+    from .core.errors import InputError
+    from .data.io import read_point_cloud, read_transform
+
+    config = _load_config(args)
+    source = read_point_cloud(_existing(args.source, 'source'))
+    target = read_point_cloud(_existing(args.target, 'target'))
+    init = None
+    if args.init is not None:
+        try:
+            init = read_transform(args.init)
+        except InputError as exc:
+            raise InputError(f'--init: {exc}') from exc
+    result = Registrar(config).register(source, target, init_T_target_source=init)
+    print(repr(result))
+    if args.output is not None:
+        _write_json(args.output, result.to_dict())
+        _log.info('wrote %s', args.output)
+    if args.correspondences is not None:
+        from .data.io import write_point_cloud
+
+        T = np.asarray(result.T_target_source, dtype=np.float64)
+        src = np.asarray(result.correspondences_source, dtype=np.float64)
+        ends = np.concatenate([src @ T[:3, :3].T + T[:3, 3],
+                               np.asarray(result.correspondences_target, dtype=np.float64)])
+        inlier = np.tile(np.asarray(result.inlier_mask, dtype=bool), 2)
+        colors = np.where(inlier[:, None], INLIER_COLOR, OUTLIER_COLOR)
+        _parent(args.correspondences)
+        write_point_cloud(args.correspondences, ends.astype(np.float32),
+                          colors=colors.astype(np.float32))
+        _log.info('wrote %s (%d correspondences)', args.correspondences, len(src))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .core import Registrar
+    from .evaluation.evaluate import evaluate, format_table, load_manifest
+
+    config = _load_config(args)
+    pairs = load_manifest(_existing(args.manifest, 'manifest'))
+    baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
+    progress = _Progress()
+    try:
+        report = evaluate(
+            pairs, Registrar(config), target_voxel=args.target_voxel,
+            baselines=tuple(dict.fromkeys(args.baselines)), baseline_voxel=baseline_voxel,
+            criterion=args.criterion, on_record=progress,
+            settings={'manifest': str(args.manifest), 'config': config.to_dict(),
+                      'command': [PROG, *args.argv]})
+    finally:
+        progress.close()
+    print(format_table(report))
+    if args.output is not None:
+        _write_json(args.output, report.to_dict())
+        _log.info('wrote %s', args.output)
+    return 0
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    config = _load_config(args)
+    if args.format == 'json':
+        print(json.dumps(config.to_dict(), indent=2))
+    else:
+        print(format_config_yaml(config), end='')
+    return 0
+
+
+def format_config_yaml(config: Any) -> str:
+    """Commented YAML of a :class:`~cross_pcr_ros.core.RegistrarConfig`.
+
+    Each leaf is preceded by its description (meaning, unit, range) and, where the value differs
+    from the default, the default. The text loads back with ``RegistrarConfig.from_yaml``.
+    """
+    from .core.config import RegistrarConfig, leaf_specs
+
+    values = config.flat()
+    lines = ['# Cross-PCR registrar configuration (load with --config FILE).',
+             '# [voxels] lengths are multiples of pyramid.voxel_size.']
+    opened: list[str] = []
+    for spec in leaf_specs(RegistrarConfig):
+        parts = spec.key.split('.')
+        sections = parts[:-1]
+        common = 0
+        while (common < min(len(opened), len(sections))
+               and opened[common] == sections[common]):
+            common += 1
+        for depth in range(common, len(sections)):
+            indent = '  ' * depth
+            doc = _section_doc(RegistrarConfig, sections[:depth + 1])
+            lines.append('')
+            if doc:
+                lines.extend(_comment(doc, indent))
+            lines.append(f'{indent}{sections[depth]}:')
+        if not sections and opened:
+            lines.append('')
+        opened = sections
+        indent = '  ' * len(sections)
+        value = values[spec.key]
+        text = spec.describe()
+        if value != spec.default:
+            text += f' Default: {_yaml_scalar(spec.default)}.'
+        lines.extend(_comment(text, indent))
+        lines.append(f'{indent}{parts[-1]}: {_yaml_scalar(value)}')
+    return '\n'.join(lines) + '\n'
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _load_config(args: argparse.Namespace) -> Any:
+    from .core.config import RegistrarConfig
+
+    config = RegistrarConfig()
+    if args.config is not None:
+        config = RegistrarConfig.from_yaml(_existing(args.config, '--config'))
+    if args.overrides:
+        config = config.replace(**dict(args.overrides))
+    return config
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    import yaml
+
+    key, sep, raw = text.partition('=')
+    key = key.strip()
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f'expected KEY=VALUE, got {text!r}')
+    raw = raw.strip()
+    try:
+        value = yaml.safe_load(raw) if raw else ''
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f'cannot parse the value of {key}: {exc}') from None
+    if isinstance(value, bool) and raw.lower() not in ('true', 'false'):
+        # YAML 1.2 (and ROS parameter files) read only true/false as booleans: keep off, no, on
+        # and yes as the strings they are here.
+        value = raw
+    return key, value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
+    if not value > 0 or value == float('inf'):
+        raise argparse.ArgumentTypeError(f'expected a positive number, got {text!r}')
+    return value
+
+
+def _existing(path: Path, what: str) -> Path:
+    from .core.errors import InputError
+
+    if not path.exists():
+        raise InputError(f'{what} file not found: {path}')
+    if not path.is_file():
+        raise InputError(f'{what} is not a file: {path}')
+    return path
+
+
+def _write_json(path: Path, document: Any) -> None:
+    _parent(path)
+    path.write_text(json.dumps(document, indent=2) + '\n')
+
+
+def _parent(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+
+def _fail(message: str) -> int:
+    print(f'{PROG}: error: {message}', file=sys.stderr)
+    return 2
+
+
+def _yaml_scalar(value: Any) -> str:
+    # JSON scalars and lists are valid YAML, and quoting keeps strings such as 'off' strings.
+    return json.dumps(value)
+
+
+def _comment(text: str, indent: str) -> list[str]:
+    return textwrap.wrap(text, width=99, initial_indent=indent + '# ',
+                         subsequent_indent=indent + '# ')
+
+
+def _section_doc(root: type, path: list[str]) -> str:
+    node: Any = root()
+    for name in path:
+        node = getattr(node, name, None)
+    if node is None or not dataclasses.is_dataclass(node):
+        return ''
+    return (type(node).__doc__ or '').strip().split('\n')[0]
+
+
+class _CliHandler(logging.StreamHandler):
+    """Marks the handler the CLI installs, so that it removes only its own."""
+
+
+def _configure_logging(verbosity: int) -> logging.Handler:
+    handler = _CliHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter('%(levelname)s %(name)s: %(message)s'))
+    logger = logging.getLogger('cross_pcr_ros')
+    for old in [h for h in logger.handlers if isinstance(h, _CliHandler)]:
+        logger.removeHandler(old)
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG if verbosity >= 2 else
+                    logging.INFO if verbosity == 1 else logging.WARNING)
+    return handler
+
+
+class _Progress:
+    """Per-registration progress on stderr: a tqdm bar when tqdm is installed, else lines."""
+
+    def __init__(self) -> None:
+        self._bar = None
+        try:
+            import tqdm
+        except ImportError:
+            self._tqdm = None
+        else:
+            self._tqdm = tqdm.tqdm
+
+    def __call__(self, done: int, total: int, record: Any) -> None:
+        status = 'ok' if record.success else 'fail'
+        text = (f'{record.name} {record.method}: {status}, RE {record.rotation_error_deg:.2f} '
+                f'deg, TE {record.translation_error:.3f} m, {record.time_s:.2f} s')
+        if self._tqdm is not None:
+            if self._bar is None:
+                self._bar = self._tqdm(total=total, unit='reg', file=sys.stderr)
+            self._bar.set_postfix_str(text, refresh=False)
+            self._bar.update(1)
+        else:
+            print(f'[{done}/{total}] {text}', file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+if __name__ == '__main__':
+    sys.exit(main())

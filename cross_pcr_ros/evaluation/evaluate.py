@@ -1,0 +1,384 @@
+"""Benchmark harness: run a manifest of pairs with ground truth and report the paper's metrics.
+
+Manifest format
+---------------
+A JSON list with one object per pair::
+
+    [
+      {
+        "name": "3dmatch-demo",                 (optional; default "<source stem>-><target stem>")
+        "source": "3dmatch/demo/src.npy",       (cloud file: .ply .pcd .npy .xyz .txt)
+        "target": "3dmatch/demo/ref.npy",
+        "gt": [[r00, r01, r02, tx], [r10, r11, r12, ty], [r20, r21, r22, tz], [0, 0, 0, 1]]
+      }
+    ]
+
+``gt`` is the ground-truth ``T_target_source`` (it maps source points into the target frame),
+either a 4x4 nested list (row-major) or the path of a transform file. Relative paths are resolved
+against the folder that holds the manifest; absolute paths are allowed. Other keys are ignored.
+
+Per pair and method the harness records (:class:`PairRecord`): the estimated ``T_target_source``,
+RE [deg], TE [m], the RMSE of the source cloud under estimate vs ground truth [m], IR at 0.1 m of
+the method's correspondences, the method's own verdict (``accepted``, ``reason``), success and
+wall time [s]. :class:`MethodReport` adds the summary
+(:class:`~cross_pcr_ros.evaluation.metrics.BenchmarkSummary`).
+
+For the Open3D baselines IR is measured on the putative FPFH matches and there is no verdict
+(``accepted`` is ``null``). With ``target_voxel`` the paper's 3DMatch-DD protocol is applied:
+only the target is voxel-downsampled before registration.
+
+``results.json`` (:meth:`EvaluationReport.to_dict`) holds ``pairs`` and ``summary`` of the
+registrar, the settings of the run (``manifest``, ``criterion``, ``target_voxel``,
+``inlier_threshold``, ``config``, ``versions``) and, when baselines ran, ``baselines``:
+``{name: {"voxel_size", "pairs", "summary"}}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import json
+import math
+from pathlib import Path
+import platform
+import time
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from ..core.errors import CrossPCRError, InputError
+from ..core.geometry import as_transform
+from ..core.pointcloud import voxel_downsample
+from ..data.io import read_point_cloud, read_transform
+from . import metrics
+
+#: Method name of the registrar in reports.
+CROSS_PCR = 'cross_pcr'
+
+
+class SupportsRegister(Protocol):
+    """Anything with the :meth:`Registrar.register` signature."""
+
+    def register(self, source: np.ndarray, target: np.ndarray, *,
+                 init_T_target_source: np.ndarray | None = None) -> Any: ...
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One manifest entry.
+
+    :ivar name: pair name.
+    :ivar source: path of the source cloud.
+    :ivar target: path of the target cloud.
+    :ivar T_target_source: (4, 4) float64 ground truth, source to target frame.
+    """
+
+    name: str
+    source: Path
+    target: Path
+    T_target_source: np.ndarray
+
+
+@dataclass(frozen=True)
+class PairRecord:
+    """Outcome of one method on one pair.
+
+    :ivar name: pair name.
+    :ivar method: ``cross_pcr`` or a baseline name.
+    :ivar T_target_source: (4, 4) estimate, or ``None`` when the method raised an error.
+    :ivar rotation_error_deg: RE [deg] (``nan`` without an estimate).
+    :ivar translation_error: TE [m].
+    :ivar rmse: RMSE of the source cloud under estimate vs ground truth [m].
+    :ivar inlier_ratio: IR of the method's correspondences under the ground truth.
+    :ivar num_correspondences: number of correspondences the IR is measured on.
+    :ivar accepted: the method's own verdict (``None`` for methods without a self-check).
+    :ivar reason: why it was rejected (``ok`` when accepted, ``error: ...`` on an error).
+    :ivar success: whether the pair meets the success criterion.
+    :ivar time_s: wall time of the registration [s] (loading excluded).
+    """
+
+    name: str
+    method: str
+    T_target_source: np.ndarray | None
+    rotation_error_deg: float
+    translation_error: float
+    rmse: float
+    inlier_ratio: float
+    num_correspondences: int
+    accepted: bool | None
+    reason: str
+    success: bool
+    time_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form; ``nan`` becomes ``None``."""
+        T = None if self.T_target_source is None else np.asarray(self.T_target_source).tolist()
+        return {
+            'name': self.name,
+            'method': self.method,
+            'T_target_source': T,
+            'rotation_error_deg': _num(self.rotation_error_deg),
+            'translation_error': _num(self.translation_error),
+            'rmse': _num(self.rmse),
+            'inlier_ratio': _num(self.inlier_ratio),
+            'num_correspondences': int(self.num_correspondences),
+            'accepted': self.accepted,
+            'reason': self.reason,
+            'success': bool(self.success),
+            'time_s': _num(self.time_s),
+        }
+
+
+@dataclass(frozen=True)
+class MethodReport:
+    """All records of one method and their summary."""
+
+    method: str
+    records: tuple[PairRecord, ...]
+    summary: metrics.BenchmarkSummary
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"pairs": [...], "summary": {...}}``."""
+        return {'pairs': [r.to_dict() for r in self.records], 'summary': self.summary.to_dict()}
+
+
+@dataclass(frozen=True)
+class EvaluationReport:
+    """Result of :func:`evaluate`: the registrar's report, the baselines' and the settings."""
+
+    cross_pcr: MethodReport
+    baselines: dict[str, MethodReport] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def methods(self) -> list[MethodReport]:
+        """The registrar's report first, then the baselines' in run order."""
+        return [self.cross_pcr, *self.baselines.values()]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``results.json`` document (see the module docstring)."""
+        out = dict(self.settings)
+        out.update(self.cross_pcr.to_dict())
+        if self.baselines:
+            voxel = self.settings.get('baseline_voxel')
+            out['baselines'] = {name: {'voxel_size': voxel, **report.to_dict()}
+                                for name, report in self.baselines.items()}
+        return out
+
+
+def load_manifest(path: str | Path) -> list[Pair]:
+    """Read and validate a manifest (format in the module docstring).
+
+    :param path: manifest JSON file.
+    :returns: the pairs, with resolved paths and validated ground truth.
+    :raises InputError: on an unreadable file, a malformed entry or a missing cloud file; the
+        message names the entry.
+    """
+    path = Path(path)
+    try:
+        entries = json.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(f'cannot read manifest {path}: {exc.strerror or exc}') from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f'manifest {path} is not valid JSON: {exc}') from exc
+    if not isinstance(entries, list) or not entries:
+        raise InputError(f'manifest {path} must be a non-empty JSON list of pairs')
+    root = path.parent
+    pairs = []
+    for index, entry in enumerate(entries):
+        where = f'manifest {path}: pair {index}'
+        if not isinstance(entry, dict):
+            raise InputError(f'{where} must be an object, got {type(entry).__name__}')
+        missing = [key for key in ('source', 'target', 'gt') if key not in entry]
+        if missing:
+            raise InputError(f'{where} lacks {", ".join(missing)}')
+        files = {}
+        for key in ('source', 'target'):
+            if not isinstance(entry[key], str) or not entry[key]:
+                raise InputError(f'{where}: {key} must be a file path')
+            files[key] = _resolve(root, entry[key])
+        name = entry.get('name') or f'{files["source"].stem}->{files["target"].stem}'
+        where = f'manifest {path}: pair {index} ({name})'
+        for key, file in files.items():
+            if not file.is_file():
+                raise InputError(f'{where}: {key} file not found: {file}')
+        gt = entry['gt']
+        if isinstance(gt, str):
+            gt_file = _resolve(root, gt)
+            if not gt_file.is_file():
+                raise InputError(f'{where}: gt file not found: {gt_file}')
+            gt = read_transform(gt_file)
+        T_gt = as_transform(gt, f'{where}: gt')
+        T_gt.setflags(write=False)
+        pairs.append(Pair(str(name), files['source'], files['target'], T_gt))
+    return pairs
+
+
+def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
+             target_voxel: float | None = None, baselines: Sequence[str] = (),
+             baseline_voxel: float = 0.05, criterion: str = metrics.CROSS_SOURCE,
+             inlier_threshold: float = metrics.INLIER_THRESHOLD,
+             on_record: Callable[[int, int, PairRecord], None] | None = None,
+             settings: dict[str, Any] | None = None) -> EvaluationReport:
+    """Register every pair with the registrar (and the baselines) and score the results.
+
+    Each pair's clouds are loaded once and shared by all methods. An error the registrar raises
+    on one pair (a :class:`~cross_pcr_ros.core.errors.CrossPCRError`) is recorded as a failure of
+    that pair, with the message as reason; the run goes on.
+
+    :param pairs: pairs from :func:`load_manifest`.
+    :param registrar: a :class:`~cross_pcr_ros.core.Registrar` (or anything with its
+        ``register``).
+    :param target_voxel: 3DMatch-DD protocol: voxel-downsample only the target with this voxel
+        [m] (``None`` = off).
+    :param baselines: names from :data:`~cross_pcr_ros.evaluation.baselines.BASELINES` to run
+        as well.
+    :param baseline_voxel: the baselines' voxel size [m].
+    :param criterion: success criterion, ``cross_source`` or ``rmse``.
+    :param inlier_threshold: residual bound of the inlier ratio [m].
+    :param on_record: called as ``on_record(done, total, record)`` after each registration.
+    :param settings: extra entries for the report's settings (e.g. the manifest path).
+    """
+    if criterion not in metrics.SUCCESS_CRITERIA:
+        raise InputError(f'unknown success criterion {criterion!r}; one of '
+                         f'{", ".join(metrics.SUCCESS_CRITERIA)}')
+    if target_voxel is not None and not target_voxel > 0:
+        raise InputError(f'target_voxel must be > 0, got {target_voxel!r}')
+    if baselines:
+        from . import baselines as baseline_module
+
+        unknown = [b for b in baselines if b not in baseline_module.BASELINES]
+        if unknown:
+            raise InputError(f'unknown baseline {unknown[0]!r}; one of '
+                             f'{", ".join(baseline_module.BASELINES)}')
+    methods = [CROSS_PCR, *baselines]
+    records: dict[str, list[PairRecord]] = {m: [] for m in methods}
+    total = len(pairs) * len(methods)
+    done = 0
+    for pair in pairs:
+        source = read_point_cloud(pair.source)
+        target = read_point_cloud(pair.target)
+        if target_voxel is not None:
+            target = voxel_downsample(target, float(target_voxel))
+        for method in methods:
+            if method == CROSS_PCR:
+                record = _run_registrar(pair, registrar, source, target, criterion,
+                                        inlier_threshold)
+            else:
+                record = _run_baseline(pair, method, source, target, baseline_voxel, criterion,
+                                       inlier_threshold)
+            records[method].append(record)
+            done += 1
+            if on_record is not None:
+                on_record(done, total, record)
+    reports = {m: MethodReport(m, tuple(r), summarize_records(r)) for m, r in records.items()}
+    run_settings = {
+        'criterion': criterion,
+        'target_voxel': target_voxel,
+        'inlier_threshold': inlier_threshold,
+        'baseline_voxel': baseline_voxel if baselines else None,
+        'versions': _versions(),
+    }
+    run_settings.update(settings or {})
+    return EvaluationReport(reports.pop(CROSS_PCR), reports, run_settings)
+
+
+def summarize_records(records: Sequence[PairRecord]) -> metrics.BenchmarkSummary:
+    """:func:`~cross_pcr_ros.evaluation.metrics.summarize` over records of one method."""
+    return metrics.summarize(
+        [r.success for r in records], [r.inlier_ratio for r in records],
+        [r.rotation_error_deg for r in records], [r.translation_error for r in records],
+        [r.time_s for r in records], [r.accepted for r in records])
+
+
+def format_table(report: EvaluationReport) -> str:
+    """Fixed-width table of every record, then one summary line per method."""
+    width = max([4] + [len(r.name) for m in report.methods for r in m.records])
+    width = min(width, 40)
+    mwidth = max(len(m.method) for m in report.methods)
+    head = (f'{"pair":<{width}}  {"method":<{mwidth}}  {"RE[deg]":>8}  {"TE[m]":>7}  '
+            f'{"IR":>6}  {"acc":>3}  {"ok":>2}  {"time[s]":>7}  reason')
+    lines = [head, '-' * len(head)]
+    for index in range(len(report.cross_pcr.records)):
+        for method in report.methods:
+            r = method.records[index]
+            acc = '-' if r.accepted is None else ('yes' if r.accepted else 'no')
+            lines.append(
+                f'{_clip(r.name, width):<{width}}  {r.method:<{mwidth}}  '
+                f'{_fmt(r.rotation_error_deg, 8, 2)}  {_fmt(r.translation_error, 7, 3)}  '
+                f'{_fmt(100.0 * r.inlier_ratio, 5, 1)}%  {acc:>3}  '
+                f'{"y" if r.success else "n":>2}  {_fmt(r.time_s, 7, 2)}  {r.reason or "-"}')
+    lines.append('')
+    for method in report.methods:
+        lines.append(f'{method.method:<{mwidth}}  {method.summary}')
+    return '\n'.join(lines)
+
+
+# -- internals ------------------------------------------------------------------------------------
+def _run_registrar(pair: Pair, registrar: SupportsRegister, source: np.ndarray,
+                   target: np.ndarray, criterion: str, threshold: float) -> PairRecord:
+    start = time.perf_counter()
+    try:
+        result = registrar.register(source, target)
+    except CrossPCRError as exc:
+        return _failure(pair, CROSS_PCR, f'error: {exc}', time.perf_counter() - start, False)
+    elapsed = time.perf_counter() - start
+    ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
+                              pair.T_target_source, threshold)
+    return _score(pair, CROSS_PCR, source, result.T_target_source, ir,
+                  result.num_correspondences, bool(result.accepted), str(result.reason),
+                  elapsed, criterion)
+
+
+def _run_baseline(pair: Pair, method: str, source: np.ndarray, target: np.ndarray,
+                  voxel: float, criterion: str, threshold: float) -> PairRecord:
+    from .baselines import run_baseline
+
+    try:
+        result = run_baseline(method, source, target, voxel_size=voxel)
+    except CrossPCRError as exc:
+        return _failure(pair, method, f'error: {exc}', math.nan, None)
+    ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
+                              pair.T_target_source, threshold)
+    return _score(pair, method, source, result.T_target_source, ir,
+                  len(result.correspondences_source), None, '', result.time_s, criterion)
+
+
+def _score(pair: Pair, method: str, source: np.ndarray, T_est: np.ndarray, ir: float,
+           num_correspondences: int, accepted: bool | None, reason: str, time_s: float,
+           criterion: str) -> PairRecord:
+    T_est = np.array(T_est, dtype=np.float64)
+    re, te = metrics.transform_errors(T_est, pair.T_target_source)
+    rmse = metrics.alignment_rmse(source, T_est, pair.T_target_source)
+    success = metrics.is_success(re, te, rmse=rmse, criterion=criterion)
+    return PairRecord(pair.name, method, T_est, re, te, rmse, ir, int(num_correspondences),
+                      accepted, reason, success, float(time_s))
+
+
+def _failure(pair: Pair, method: str, reason: str, time_s: float,
+             accepted: bool | None) -> PairRecord:
+    return PairRecord(pair.name, method, None, math.nan, math.nan, math.nan, 0.0, 0, accepted,
+                      reason, False, float(time_s))
+
+
+def _resolve(root: Path, value: str) -> Path:
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else root / path
+
+
+def _versions() -> dict[str, str]:
+    from .. import __version__
+
+    return {'cross_pcr_ros': __version__, 'numpy': np.__version__,
+            'python': platform.python_version()}
+
+
+def _num(value: float) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _fmt(value: float, width: int, digits: int) -> str:
+    return f'{"-":>{width}}' if not math.isfinite(value) else f'{value:{width}.{digits}f}'
+
+
+def _clip(text: str, width: int) -> str:
+    return text if len(text) <= width else text[:width - 1] + '~'

@@ -1,0 +1,291 @@
+"""Registration metrics (numpy), with the names and units of the Cross-PCR paper.
+
+Per pair:
+
+- RE, :func:`rotation_error_deg`: ``arccos((tr(R_est^T R_gt) - 1) / 2)`` [deg];
+- TE, :func:`translation_error`: ``|t_est - t_gt|`` [m];
+- IR, :func:`inlier_ratio`: fraction of correspondences whose residual under the ground truth is
+  below 0.1 m;
+- :func:`alignment_rmse`: RMSE between the source points mapped by the ground truth and by the
+  estimate [m] (the same-source success criterion).
+
+A pair is a success (:func:`is_success`) under the cross-source criterion when RE < 15 deg and
+TE < 0.3 m (the default), or under the same-source criterion when the RMSE is below 0.2 m.
+
+Over a benchmark (:func:`summarize`): RR, the fraction of successful pairs; IR, the mean inlier
+ratio; FMR, the fraction of pairs with IR > 5 %; RE and TE as means over the successful pairs;
+the median time; and the acceptance precision, the fraction of results the registrar accepted that
+are successes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..core.errors import InputError
+
+#: Success criteria understood by :func:`is_success`.
+CROSS_SOURCE = 'cross_source'
+RMSE = 'rmse'
+SUCCESS_CRITERIA = (CROSS_SOURCE, RMSE)
+
+#: Paper thresholds.
+MAX_ROTATION_ERROR_DEG = 15.0
+MAX_TRANSLATION_ERROR = 0.3
+MAX_RMSE = 0.2
+INLIER_THRESHOLD = 0.1
+FMR_THRESHOLD = 0.05
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Geodesic angle between two rotations.
+
+    :param R_est: (3, 3) estimated rotation.
+    :param R_gt: (3, 3) ground-truth rotation.
+    :returns: ``arccos((tr(R_est^T R_gt) - 1) / 2)`` in degrees, in [0, 180]; the cosine is
+        clipped to [-1, 1] so round-off never gives ``nan``.
+    """
+    R_est = _matrix('R_est', R_est, 3)
+    R_gt = _matrix('R_gt', R_gt, 3)
+    cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Euclidean distance between two translations.
+
+    :param t_est: (3,) estimated translation [m].
+    :param t_gt: (3,) ground-truth translation [m].
+    :returns: ``|t_est - t_gt|`` [m].
+    """
+    t_est = _vector('t_est', t_est)
+    t_gt = _vector('t_gt', t_gt)
+    return float(np.linalg.norm(t_est - t_gt))
+
+
+def transform_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """Rotation and translation error of an estimated ``T_target_source``.
+
+    :param T_est: (4, 4) estimated transform, source to target frame.
+    :param T_gt: (4, 4) ground-truth transform, source to target frame.
+    :returns: ``(RE [deg], TE [m])``.
+    """
+    T_est = _matrix('T_est', T_est, 4)
+    T_gt = _matrix('T_gt', T_gt, 4)
+    return (rotation_error_deg(T_est[:3, :3], T_gt[:3, :3]),
+            translation_error(T_est[:3, 3], T_gt[:3, 3]))
+
+
+def inlier_ratio(src_corr: np.ndarray, tgt_corr: np.ndarray, T_gt: np.ndarray,
+                 threshold: float = INLIER_THRESHOLD) -> float:
+    """Fraction of correspondences that the ground truth maps within ``threshold``.
+
+    Correspondence ``k`` is an inlier when ``|R_gt src_corr[k] + t_gt - tgt_corr[k]| < threshold``.
+
+    :param src_corr: (K, 3) source ends, source frame [m].
+    :param tgt_corr: (K, 3) target ends, target frame [m].
+    :param T_gt: (4, 4) ground-truth ``T_target_source``.
+    :param threshold: inlier residual bound [m].
+    :returns: IR in [0, 1]; 0 when there are no correspondences.
+    """
+    src = _points('src_corr', src_corr)
+    tgt = _points('tgt_corr', tgt_corr)
+    if len(src) != len(tgt):
+        raise InputError(f'src_corr and tgt_corr differ in length: {len(src)} vs {len(tgt)}')
+    if len(src) == 0:
+        return 0.0
+    residual = np.linalg.norm(transform_points(T_gt, src) - tgt, axis=1)
+    return float(np.mean(residual < threshold))
+
+
+def alignment_rmse(points_source: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    """RMSE between source points mapped by the estimate and by the ground truth.
+
+    :param points_source: (N, 3) source points, source frame [m].
+    :param T_est: (4, 4) estimated ``T_target_source``.
+    :param T_gt: (4, 4) ground-truth ``T_target_source``.
+    :returns: ``sqrt(mean_i |T_est p_i - T_gt p_i|^2)`` [m]; ``nan`` for an empty cloud.
+    """
+    points = _points('points_source', points_source)
+    if len(points) == 0:
+        return math.nan
+    diff = transform_points(T_est, points) - transform_points(T_gt, points)
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+
+
+def is_success(rotation_error: float, translation_error: float, *, rmse: float | None = None,
+               criterion: str = CROSS_SOURCE,
+               max_rotation_error_deg: float = MAX_ROTATION_ERROR_DEG,
+               max_translation_error: float = MAX_TRANSLATION_ERROR,
+               max_rmse: float = MAX_RMSE) -> bool:
+    """Whether a registration counts towards the registration recall.
+
+    :param rotation_error: RE [deg] (``nan`` when the pair produced no transform).
+    :param translation_error: TE [m].
+    :param rmse: :func:`alignment_rmse` [m]; needed by the ``rmse`` criterion.
+    :param criterion: ``cross_source`` (RE < 15 deg and TE < 0.3 m) or ``rmse`` (RMSE < 0.2 m).
+    :returns: ``True`` on success; ``False`` when a needed error is ``nan``.
+    """
+    if criterion == CROSS_SOURCE:
+        return bool(rotation_error < max_rotation_error_deg
+                    and translation_error < max_translation_error)
+    if criterion == RMSE:
+        if rmse is None:
+            raise InputError('the rmse success criterion needs the alignment rmse')
+        return bool(rmse < max_rmse)
+    raise InputError(f'unknown success criterion {criterion!r}; one of '
+                     f'{", ".join(SUCCESS_CRITERIA)}')
+
+
+def registration_recall(success: Sequence[bool]) -> float:
+    """Fraction of successful pairs (``nan`` for no pairs)."""
+    flags = np.asarray(success, dtype=bool)
+    return float(flags.mean()) if flags.size else math.nan
+
+
+def feature_matching_recall(inlier_ratios: Sequence[float],
+                            threshold: float = FMR_THRESHOLD) -> float:
+    """Fraction of pairs whose inlier ratio exceeds ``threshold`` (``nan`` values are ignored).
+
+    :param inlier_ratios: (P,) per-pair IR in [0, 1].
+    :param threshold: IR a pair must exceed, 0.05 in the paper.
+    :returns: FMR in [0, 1]; ``nan`` when no pair has an IR.
+    """
+    ratios = np.asarray(inlier_ratios, dtype=float)
+    ratios = ratios[np.isfinite(ratios)]
+    return float(np.mean(ratios > threshold)) if ratios.size else math.nan
+
+
+@dataclass(frozen=True)
+class BenchmarkSummary:
+    """Aggregate metrics over a set of pairs; ``nan`` where a metric has no data.
+
+    :ivar num_pairs: number of pairs.
+    :ivar num_successes: pairs meeting the success criterion.
+    :ivar registration_recall: RR, ``num_successes / num_pairs``.
+    :ivar inlier_ratio: IR, mean over the pairs that have one.
+    :ivar feature_matching_recall: FMR, fraction of pairs with IR above ``fmr_threshold``.
+    :ivar rotation_error_deg: mean RE over the successful pairs [deg].
+    :ivar translation_error: mean TE over the successful pairs [m].
+    :ivar median_time_s: median wall time per pair [s].
+    :ivar num_accepted: pairs the method accepted (``None`` for methods without a self-check).
+    :ivar acceptance_precision: fraction of accepted pairs that are successes.
+    """
+
+    num_pairs: int
+    num_successes: int
+    registration_recall: float
+    inlier_ratio: float
+    feature_matching_recall: float
+    rotation_error_deg: float
+    translation_error: float
+    median_time_s: float
+    num_accepted: int | None
+    acceptance_precision: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form; ``nan`` becomes ``None``."""
+        return {k: _finite_or_none(v) for k, v in asdict(self).items()}
+
+    def __str__(self) -> str:
+        return (f'RR {_pct(self.registration_recall)} ({self.num_successes}/{self.num_pairs})  '
+                f'IR {_pct(self.inlier_ratio)}  FMR {_pct(self.feature_matching_recall)}  '
+                f'RE {self.rotation_error_deg:.2f} deg  TE {self.translation_error:.3f} m  '
+                f'median time {self.median_time_s:.2f} s  '
+                + ('no self-check' if self.num_accepted is None else
+                   f'accepted {self.num_accepted} (precision '
+                   f'{_pct(self.acceptance_precision)})'))
+
+
+def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],
+              rotation_errors: Sequence[float], translation_errors: Sequence[float],
+              times_s: Sequence[float], accepted: Sequence[bool | None] | None = None, *,
+              fmr_threshold: float = FMR_THRESHOLD) -> BenchmarkSummary:
+    """Aggregate per-pair metrics.
+
+    :param success: (P,) success flags.
+    :param inlier_ratios: (P,) IR per pair (``nan`` where unknown).
+    :param rotation_errors: (P,) RE [deg] (``nan`` where the pair produced no transform).
+    :param translation_errors: (P,) TE [m].
+    :param times_s: (P,) wall time per pair [s].
+    :param accepted: (P,) the method's own verdict per pair; ``None`` (or all entries ``None``)
+        for methods without one.
+    :param fmr_threshold: IR a pair must exceed to count towards FMR.
+    """
+    flags = np.asarray(success, dtype=bool)
+    re = np.asarray(rotation_errors, dtype=float)
+    te = np.asarray(translation_errors, dtype=float)
+    times = np.asarray(times_s, dtype=float)
+    ratios = np.asarray(inlier_ratios, dtype=float)
+    n = len(flags)
+    if not (len(re) == len(te) == len(times) == len(ratios) == n):
+        raise InputError('summarize: all per-pair sequences must have the same length')
+    verdict = np.zeros(n, dtype=bool)
+    has_verdict = accepted is not None and any(a is not None for a in accepted)
+    if accepted is not None:
+        if len(accepted) != n:
+            raise InputError('summarize: accepted must have one entry per pair')
+        verdict = np.array([bool(a) for a in accepted], dtype=bool)
+    finite_ratios = ratios[np.isfinite(ratios)]
+    num_accepted = int(verdict.sum())
+    return BenchmarkSummary(
+        num_pairs=n,
+        num_successes=int(flags.sum()),
+        registration_recall=registration_recall(flags),
+        inlier_ratio=float(finite_ratios.mean()) if finite_ratios.size else math.nan,
+        feature_matching_recall=feature_matching_recall(ratios, fmr_threshold),
+        rotation_error_deg=float(re[flags].mean()) if flags.any() else math.nan,
+        translation_error=float(te[flags].mean()) if flags.any() else math.nan,
+        median_time_s=float(np.median(times)) if n else math.nan,
+        num_accepted=num_accepted if has_verdict else None,
+        acceptance_precision=(float(flags[verdict].mean()) if num_accepted else math.nan),
+    )
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a rigid transform.
+
+    :param T: (4, 4) transform.
+    :param points: (N, 3) points [m].
+    :returns: (N, 3) float64 ``points @ R^T + t``.
+    """
+    T = _matrix('T', T, 4)
+    return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+
+
+# -- internals ------------------------------------------------------------------------------------
+def _matrix(name: str, value: Any, size: int) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != (size, size):
+        raise InputError(f'{name} must be ({size}, {size}), got shape {array.shape}')
+    return array
+
+
+def _vector(name: str, value: Any) -> np.ndarray:
+    array = np.asarray(value, dtype=float).reshape(-1)
+    if array.shape != (3,):
+        raise InputError(f'{name} must have 3 elements, got shape {np.shape(value)}')
+    return array
+
+
+def _points(name: str, value: Any) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.size == 0:
+        return array.reshape(0, 3)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise InputError(f'{name} must be (N, 3), got shape {array.shape}')
+    return array
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _pct(value: float) -> str:
+    return '  n/a' if not math.isfinite(value) else f'{100.0 * value:5.1f}%'

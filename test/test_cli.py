@@ -1,0 +1,416 @@
+"""The ``cross-pcr`` command line, through ``main(argv)``.
+
+Plumbing tests use a fake registrar; the end-to-end tests run the real one on the shared pairs.
+"""
+
+import json
+import math
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+import yaml
+
+import cross_pcr_ros.core
+from cross_pcr_ros import cli
+from cross_pcr_ros.core import RegistrarConfig, RegistrationResult
+from cross_pcr_ros.core.config import leaf_specs
+from cross_pcr_ros.core.errors import RegistrationError
+from cross_pcr_ros.data.io import read_point_cloud, read_point_cloud_fields, read_transform
+from cross_pcr_ros.evaluation import metrics
+from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / 'shared' / 'data'
+DEMO = DATA / '3dmatch' / 'geotransformer_demo'
+
+RESULT_KEYS = {'T_target_source', 'fitness', 'inlier_rmse', 'num_correspondences', 'num_inliers',
+               'accepted', 'reason', 'timings_ms'}
+RECORD_KEYS = {'name', 'method', 'T_target_source', 'rotation_error_deg', 'translation_error',
+               'rmse', 'inlier_ratio', 'num_correspondences', 'accepted', 'reason', 'success',
+               'time_s'}
+SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_ratio',
+                'feature_matching_recall', 'rotation_error_deg', 'translation_error',
+                'median_time_s', 'num_accepted', 'acceptance_precision'}
+
+
+# -- fixtures -------------------------------------------------------------------------------------
+def _gt():
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', [10.0, -20.0, 30.0], degrees=True).as_matrix()
+    T[:3, 3] = [0.4, -0.2, 1.0]
+    return T
+
+
+class FakeRegistrar:
+    """Stands in for the core registrar: answers ``T`` with 7 inlier and 3 outlier matches."""
+
+    T = _gt()
+    accepted = True
+    fail = False
+    calls = []
+
+    def __init__(self, config=None):
+        self.config = config
+
+    def register(self, source, target, *, init_T_target_source=None):
+        type(self).calls.append({'config': self.config, 'source': source, 'target': target,
+                                 'init': init_T_target_source})
+        if self.fail:
+            raise RegistrationError('too few points')
+        src = np.asarray(source[:10], dtype=np.float32)
+        tgt = metrics.transform_points(_gt(), src).astype(np.float32)
+        tgt[7:] += 1.0
+        return RegistrationResult(
+            T_target_source=np.array(self.T), fitness=0.7, inlier_rmse=0.01,
+            correspondence_set=np.stack([np.arange(10), np.arange(10)], axis=1),
+            source_points=src, target_points=tgt,
+            inlier_mask=np.arange(10) < 7, num_hypotheses=5, score=0.6,
+            accepted=self.accepted, reason='ok' if self.accepted else 'ambiguous',
+            timings_ms={'total': 12.5})
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    FakeRegistrar.calls = []
+    monkeypatch.setattr(cross_pcr_ros.core, 'Registrar', FakeRegistrar)
+    return FakeRegistrar
+
+
+@pytest.fixture
+def clouds(tmp_path):
+    rng = np.random.default_rng(0)
+    source = rng.uniform(-1.0, 1.0, size=(500, 3)).astype(np.float32)
+    target = metrics.transform_points(_gt(), source).astype(np.float32)
+    np.save(tmp_path / 'source.npy', source)
+    np.save(tmp_path / 'target.npy', target)
+    return tmp_path / 'source.npy', tmp_path / 'target.npy'
+
+
+def _run(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _user_error(capsys, *argv, match):
+    code, out, err = _run(capsys, *argv)
+    assert code == 2, (out, err)
+    assert 'Traceback' not in err
+    lines = err.strip().splitlines()
+    assert lines and match in lines[-1], err
+    return lines[-1]
+
+
+# -- basics ---------------------------------------------------------------------------------------
+def test_help_and_version(capsys):
+    code, out, _ = _run(capsys, '--help')
+    assert code == 0
+    for command in ('register', 'evaluate', 'config'):
+        assert command in out
+    code, out, _ = _run(capsys, '--version')
+    assert code == 0 and out.startswith('cross-pcr ')
+    code, _, err = _run(capsys)
+    assert code == 2 and 'usage' in err
+
+
+def test_import_and_help_stay_light():
+    code = ('import sys\n'
+            'from cross_pcr_ros import cli\n'
+            'assert cli.main(["register", "--help"]) == 0\n'
+            'heavy = [m for m in ("torch", "open3d", "rclpy") if m in sys.modules]\n'
+            'assert not heavy, heavy\n')
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    done = subprocess.run([sys.executable, '-c', code], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+
+
+def test_baseline_names_match_the_registry():
+    from cross_pcr_ros.evaluation.baselines import BASELINES
+
+    assert cli.BASELINE_NAMES == tuple(BASELINES)
+
+
+@pytest.mark.parametrize('text, key, value', [
+    ('sparse.top_k=1', 'sparse.top_k', 1),
+    ('pyramid.voxel_size=0.1', 'pyramid.voxel_size', 0.1),
+    ('dense.enabled=false', 'dense.enabled', False),
+    ('refinement.method=none', 'refinement.method', 'none'),
+    ('sparse.second_order=off', 'sparse.second_order', 'off'),
+    ('acceptance.max_ambiguity=1', 'acceptance.max_ambiguity', 1),
+    ('features.device=cuda:0', 'features.device', 'cuda:0'),
+    ('a.b=x=y', 'a.b', 'x=y'),
+    (' seed = 3', 'seed', 3),
+])
+def test_set_values_parse_as_yaml_scalars(text, key, value):
+    assert cli._parse_override(text) == (key, value)
+
+
+# -- register -------------------------------------------------------------------------------------
+def test_register_writes_result_and_correspondences(capsys, fake, clouds, tmp_path):
+    out_json = tmp_path / 'out' / 'result.json'
+    corr = tmp_path / 'out' / 'corr.ply'
+    code, out, err = _run(capsys, 'register', *clouds, '--output', out_json,
+                          '--correspondences', corr)
+    assert code == 0, err
+    assert out.count('\n') == 1 and out.startswith('RegistrationResult(accepted')
+    result = json.loads(out_json.read_text())
+    assert RESULT_KEYS <= set(result)
+    assert np.allclose(result['T_target_source'], fake.T)
+    assert np.array(result['T_target_source']).shape == (4, 4)
+    assert (result['num_correspondences'], result['num_inliers']) == (10, 7)
+    assert result['accepted'] is True and result['reason'] == 'ok'
+    assert result['timings_ms'] == {'total': 12.5}
+    # Both ends of each correspondence in the target frame, inliers green, outliers red.
+    fields = read_point_cloud_fields(corr)
+    assert fields.xyz.shape == (20, 3)
+    assert fields.colors is not None
+    green = (fields.colors[:, 1] > 150) & (fields.colors[:, 0] < 50)
+    red = (fields.colors[:, 0] > 150) & (fields.colors[:, 1] < 50)
+    assert green.sum() == 14 and red.sum() == 6
+    source = np.load(clouds[0])[:10]
+    mapped = metrics.transform_points(fake.T, source)
+    assert np.allclose(fields.xyz[:7], mapped[:7], atol=1e-5)
+    assert np.allclose(fields.xyz[10:17], mapped[:7], atol=1e-5)
+
+
+def test_register_passes_config_overrides_and_init(capsys, fake, clouds, tmp_path):
+    config = tmp_path / 'config.yaml'
+    config.write_text('pyramid:\n  voxel_size: 0.1\nsparse:\n  top_k: 5\n')
+    init = tmp_path / 'init.txt'
+    np.savetxt(init, _gt())
+    code, _, err = _run(capsys, 'register', *clouds, '--config', config,
+                        '--set', 'sparse.top_k=1', '--set', 'refinement.method=none',
+                        '--init', init, '-v')
+    assert code == 0, err
+    call = fake.calls[-1]
+    assert call['config'].pyramid.voxel_size == 0.1
+    assert call['config'].sparse.top_k == 1
+    assert call['config'].refinement.method == 'none'
+    assert np.allclose(call['init'], _gt())
+    assert call['source'].shape == (500, 3)
+
+
+def test_rejected_registration_still_exits_zero(capsys, fake, clouds, tmp_path):
+    fake.accepted = False
+    try:
+        code, out, _ = _run(capsys, 'register', *clouds, '-o', tmp_path / 'r.json')
+    finally:
+        fake.accepted = True
+    assert code == 0
+    assert 'rejected: ambiguous' in out
+    assert json.loads((tmp_path / 'r.json').read_text())['accepted'] is False
+
+
+def test_register_bad_inputs_exit_2(capsys, fake, clouds, tmp_path):
+    source, target = clouds
+    _user_error(capsys, 'register', tmp_path / 'nope.ply', target, match='not found')
+    _user_error(capsys, 'register', source, target, '--set', 'sparse.nope=1',
+                match='sparse.nope')
+    _user_error(capsys, 'register', source, target, '--set', 'sparse.top_k=many',
+                match='sparse.top_k')
+    _user_error(capsys, 'register', source, target, '--set', 'sparse.top_k', match='KEY=VALUE')
+    _user_error(capsys, 'register', source, target, '--config', tmp_path / 'none.yaml',
+                match='not found')
+    bad_config = tmp_path / 'bad.yaml'
+    bad_config.write_text('pyramid:\n  voxel_sise: 0.1\n')
+    _user_error(capsys, 'register', source, target, '--config', bad_config,
+                match='pyramid.voxel_sise')
+    three = tmp_path / 'three.txt'
+    np.savetxt(three, np.eye(3))
+    _user_error(capsys, 'register', source, target, '--init', three, match='--init')
+    scaled = tmp_path / 'scaled.txt'
+    np.savetxt(scaled, np.diag([2.0, 2.0, 2.0, 1.0]))
+    _user_error(capsys, 'register', source, target, '--init', scaled, match='scaled.txt')
+    garbage = tmp_path / 'garbage.txt'
+    garbage.write_text('1 2 3 4\nfour rows of\nnumbers please\n!\n')
+    _user_error(capsys, 'register', source, target, '--init', garbage, match='--init')
+    _user_error(capsys, 'register', source, target, '--init', tmp_path / 'none.txt',
+                match='--init')
+    broken = tmp_path / 'broken.npy'
+    broken.write_bytes(b'not a numpy file')
+    _user_error(capsys, 'register', broken, target, match='broken.npy')
+    assert fake.calls == []
+
+
+# -- config ---------------------------------------------------------------------------------------
+def test_config_prints_every_leaf_with_its_description(capsys, tmp_path):
+    code, out, _ = _run(capsys, 'config')
+    assert code == 0
+    loaded = yaml.safe_load(out)
+    assert RegistrarConfig.from_dict(loaded) == RegistrarConfig()
+    flat = RegistrarConfig.from_dict(loaded).flat()
+    comments = ' '.join(line.strip().lstrip('# ') for line in out.splitlines()
+                        if line.strip().startswith('#'))
+    for spec in leaf_specs():
+        assert spec.key in flat
+        assert spec.doc.split()[0] in comments
+    # The printed text is a loadable config file.
+    path = tmp_path / 'printed.yaml'
+    path.write_text(out)
+    assert RegistrarConfig.from_yaml(path) == RegistrarConfig()
+
+
+def test_config_shows_overrides_and_json(capsys):
+    code, out, _ = _run(capsys, 'config', '--format', 'yaml', '--set', 'sparse.top_k=1',
+                        '--set', 'refinement.method=none')
+    assert code == 0
+    loaded = RegistrarConfig.from_dict(yaml.safe_load(out))
+    assert loaded.sparse.top_k == 1 and loaded.refinement.method == 'none'
+    assert 'Default: 3.' in out
+    code, out, _ = _run(capsys, 'config', '--format', 'json')
+    assert code == 0
+    assert json.loads(out) == RegistrarConfig().to_dict()
+
+
+# -- evaluate -------------------------------------------------------------------------------------
+def _manifest(tmp_path, clouds, **extra):
+    gt_file = tmp_path / 'gt.txt'
+    np.savetxt(gt_file, _gt())
+    entries = [
+        {'name': 'relative', 'source': 'source.npy', 'target': 'target.npy',
+         'gt': _gt().tolist()},
+        {'source': str(clouds[0]), 'target': str(clouds[1]), 'gt': 'gt.txt', 'difficulty': 1},
+    ]
+    path = tmp_path / 'manifest.json'
+    path.write_text(json.dumps(entries))
+    return path
+
+
+def test_manifest_paths_and_names(tmp_path, clouds):
+    pairs = load_manifest(_manifest(tmp_path, clouds))
+    assert [p.name for p in pairs] == ['relative', 'source->target']
+    assert pairs[0].source == tmp_path / 'source.npy'
+    assert np.allclose(pairs[1].T_target_source, _gt())
+
+
+def test_evaluate_writes_records_and_summary(capsys, fake, clouds, tmp_path):
+    out_json = tmp_path / 'results.json'
+    code, out, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o', out_json)
+    assert code == 0, err
+    assert 'relative' in out and 'RR 100.0%' in out
+    assert '[2/2]' in err or 'reg' in err  # plain progress lines, or a tqdm bar
+    doc = json.loads(out_json.read_text())
+    assert {'pairs', 'summary', 'config', 'criterion', 'target_voxel', 'manifest'} <= set(doc)
+    assert 'baselines' not in doc
+    assert len(doc['pairs']) == 2
+    for record in doc['pairs']:
+        assert set(record) == RECORD_KEYS
+        assert record['method'] == 'cross_pcr'
+        assert record['success'] is True and record['accepted'] is True
+        assert record['rotation_error_deg'] == pytest.approx(0.0, abs=1e-3)
+        assert record['translation_error'] == pytest.approx(0.0, abs=1e-6)
+        assert record['inlier_ratio'] == pytest.approx(0.7)
+    summary = doc['summary']
+    assert set(summary) == SUMMARY_KEYS
+    assert summary['registration_recall'] == 1.0
+    assert summary['inlier_ratio'] == pytest.approx(0.7)
+    assert summary['feature_matching_recall'] == 1.0
+    assert summary['acceptance_precision'] == 1.0
+
+
+def test_evaluate_counts_failures_and_applies_target_voxel(capsys, fake, clouds, tmp_path):
+    wrong = _gt()
+    wrong[:3, 3] += [0.0, 0.0, 0.5]
+    fake.T = wrong
+    try:
+        code, _, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o',
+                            tmp_path / 'r.json', '--target-voxel', '0.5', '--set', 'seed=4')
+    finally:
+        fake.T = _gt()
+    assert code == 0, err
+    assert all(len(c['target']) < 500 for c in fake.calls)
+    assert all(len(c['source']) == 500 for c in fake.calls)
+    assert fake.calls[0]['config'].seed == 4
+    doc = json.loads((tmp_path / 'r.json').read_text())
+    assert doc['target_voxel'] == 0.5
+    assert [r['success'] for r in doc['pairs']] == [False, False]
+    assert doc['pairs'][0]['translation_error'] == pytest.approx(0.5)
+    assert doc['summary']['registration_recall'] == 0.0
+    assert doc['summary']['rotation_error_deg'] is None
+    assert doc['summary']['acceptance_precision'] == 0.0
+
+
+def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
+    fake.fail = True
+    try:
+        code, out, _ = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o',
+                            tmp_path / 'r.json')
+    finally:
+        fake.fail = False
+    assert code == 0
+    doc = json.loads((tmp_path / 'r.json').read_text())
+    assert doc['pairs'][0]['reason'] == 'error: too few points'
+    assert doc['pairs'][0]['T_target_source'] is None
+    assert 'error: too few points' in out
+
+
+@pytest.mark.parametrize('content, match', [
+    ('{"source": "a"}', 'non-empty JSON list'),
+    ('[]', 'non-empty JSON list'),
+    ('[{"source": "source.npy", "target": "target.npy"}]', 'lacks gt'),
+    ('[{"source": "source.npy", "target": "gone.npy", "gt": "gt.txt"}]', 'not found'),
+    ('[{"source": "source.npy", "target": "target.npy", "gt": [[1, 0], [0, 1]]}]', '4x4'),
+    ('[{"name": "x", "source": "source.npy", "target": "target.npy", "gt": "gone.txt"}]',
+     'pair 0 (x): gt file not found'),
+    ('[oops', 'not valid JSON'),
+])
+def test_evaluate_bad_manifest_exits_2(capsys, fake, clouds, tmp_path, content, match):
+    path = tmp_path / 'bad.json'
+    path.write_text(content)
+    _user_error(capsys, 'evaluate', path, match=match)
+    _user_error(capsys, 'evaluate', tmp_path / 'missing.json', match='not found')
+    assert fake.calls == []
+
+
+def test_evaluate_bad_options_exit_2(capsys, fake, clouds, tmp_path):
+    manifest = _manifest(tmp_path, clouds)
+    _user_error(capsys, 'evaluate', manifest, '--target-voxel', '-1', match='positive')
+    _user_error(capsys, 'evaluate', manifest, '--baseline', 'icp', match='invalid choice')
+
+
+# -- end to end on real pairs ---------------------------------------------------------------------
+def test_register_real_pair(capsys, tmp_path):
+    out_json = tmp_path / 'result.json'
+    corr = tmp_path / 'corr.ply'
+    code, out, err = _run(capsys, 'register', DEMO / 'src.npy', DEMO / 'ref.npy',
+                          '--output', out_json, '--correspondences', corr)
+    assert code == 0, err
+    assert out.startswith('RegistrationResult(')
+    result = json.loads(out_json.read_text())
+    assert RESULT_KEYS <= set(result)
+    re, te = metrics.transform_errors(np.array(result['T_target_source']),
+                                      np.load(DEMO / 'gt.npy'))
+    assert re < 15.0 and te < 0.3, (re, te)
+    assert len(read_point_cloud(corr)) == 2 * result['num_correspondences']
+
+
+def test_evaluate_real_pairs(capsys, tmp_path):
+    shared = json.loads((DATA / 'manifest.json').read_text())
+    demo = dict(shared[0], source=str(DATA / shared[0]['source']),
+                target=str(DATA / shared[0]['target']))
+    kitchen_gt = read_transform(DATA / '3dmatch' / 'redkitchen_21_34' / 'T_21_34.txt')
+    assert np.allclose(kitchen_gt, shared[1]['gt'], atol=1e-6)
+    manifest = tmp_path / 'manifest.json'
+    manifest.write_text(json.dumps([demo]))
+    out_json = tmp_path / 'results.json'
+    code, out, err = _run(capsys, 'evaluate', manifest, '--output', out_json,
+                          '--baseline', 'fpfh_ransac')
+    assert code == 0, err
+    doc = json.loads(out_json.read_text())
+    assert doc['summary']['num_pairs'] == 1
+    record = doc['pairs'][0]
+    assert record['name'] == '3dmatch-geotransformer-demo'
+    assert record['success'] is True, record
+    assert math.isfinite(record['time_s']) and record['num_correspondences'] > 0
+    baseline = doc['baselines']['fpfh_ransac']
+    assert set(baseline['pairs'][0]) == RECORD_KEYS
+    assert baseline['pairs'][0]['accepted'] is None
+    assert baseline['voxel_size'] == pytest.approx(0.05)
+    assert baseline['summary']['num_accepted'] is None
+    assert 'fpfh_ransac' in out and 'cross_pcr' in out
