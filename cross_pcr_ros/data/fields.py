@@ -1,0 +1,67 @@
+"""The full content of a point cloud file: coordinates, layout, colours and every other field."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+
+@dataclass(frozen=True, repr=False)
+class PointCloudFields:
+    """A point cloud as stored in its file, organised layout and invalid points kept.
+
+    :ivar path: the file it came from.
+    :ivar xyz: float32 coordinates in the file's frame [m]: (H, W, 3) for an organised cloud
+        (a PCD with ``HEIGHT > 1``, or an (H, W, C) ``.npy``), otherwise (N, 3). Missing points
+        stay NaN.
+    :ivar colors: uint8 RGB with the leading shape of ``xyz`` plus (3,), or None.
+    :ivar fields: every stored field by name (including ``x``, ``y``, ``z``) with its stored dtype
+        and the leading shape of ``xyz``; a field with ``COUNT > 1`` gets a trailing axis.
+    :ivar viewpoint: (7,) float64 PCD acquisition viewpoint ``tx ty tz qw qx qy qz``, or None.
+    """
+
+    path: str
+    xyz: np.ndarray
+    colors: np.ndarray | None
+    fields: Mapping[str, np.ndarray]
+    viewpoint: np.ndarray | None = None
+
+    @property
+    def organized(self) -> bool:
+        """Whether the cloud keeps an image layout (``xyz`` is (H, W, 3))."""
+        return self.xyz.ndim == 3
+
+    @property
+    def height(self) -> int:
+        """Rows of the layout (1 for an unorganised cloud)."""
+        return self.xyz.shape[0] if self.organized else 1
+
+    @property
+    def width(self) -> int:
+        """Columns of the layout (the point count for an unorganised cloud)."""
+        return self.xyz.shape[1] if self.organized else self.xyz.shape[0]
+
+    @property
+    def finite_mask(self) -> np.ndarray:
+        """Bool mask, shape of ``xyz`` without its last axis: all three coordinates finite."""
+        return np.isfinite(self.xyz).all(axis=-1)
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) float32 finite points, in storage (row-major) order."""
+        return np.ascontiguousarray(self.xyz[self.finite_mask], dtype=np.float32)
+
+    @property
+    def point_colors(self) -> np.ndarray | None:
+        """(N, 3) uint8 colours of :attr:`points`, or None."""
+        if self.colors is None:
+            return None
+        return np.ascontiguousarray(self.colors[self.finite_mask])
+
+    def __repr__(self) -> str:
+        layout = f'{self.height}x{self.width}' if self.organized else f'{self.width}'
+        valid = int(self.finite_mask.sum())
+        return (f'PointCloudFields(path={self.path!r}, layout={layout}, finite={valid}, '
+                f'colors={self.colors is not None}, fields={list(self.fields)})')

@@ -1,0 +1,299 @@
+"""Point cloud and transform files.
+
+Point clouds: ``.ply`` (ascii, binary), ``.pcd`` (ascii, binary, binary_compressed), ``.npy``
+(N x C or H x W x C, C >= 3; the first three columns are x y z) and ``.xyz`` / ``.txt`` / ``.csv``
+(whitespace or comma separated, first three columns, ``#`` comments). Every reader here is our
+own code on numpy; none needs Open3D.
+
+Transforms: a 4 x 4 rigid matrix as text (4 rows of 4 numbers) or ``.npy``.
+
+Every problem raises :class:`~cross_pcr_ros.core.errors.InputError` naming the file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+
+from ..core.errors import InputError
+from .fields import PointCloudFields
+from .pcd import read_pcd, write_pcd
+from .ply import read_ply, write_ply
+
+#: Extensions :func:`read_point_cloud` understands (lower case).
+POINT_CLOUD_EXTENSIONS = ('.ply', '.pcd', '.npy', '.xyz', '.txt', '.csv')
+#: Tolerance of the rigidity check of :func:`read_transform` (absolute, per entry).
+RIGID_TOLERANCE = 1e-3
+
+_COMMENT = re.compile(rb'#[^\r\n]*')
+_SEPARATORS = bytes.maketrans(b',;', b'  ')
+
+
+def _extension(path: str, allowed: tuple[str, ...]) -> str:
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in allowed:
+        raise InputError(f'{path}: unknown point cloud extension {ext or "(none)"!r} '
+                         f'(expected one of {", ".join(allowed)})')
+    return ext
+
+
+def _check_exists(path: str) -> None:
+    if not os.path.exists(path):
+        raise InputError(f'{path}: no such file')
+    if os.path.isdir(path):
+        raise InputError(f'{path}: is a directory, not a file')
+
+
+def read_point_cloud_fields(path: str | os.PathLike) -> PointCloudFields:
+    """Read a point cloud file keeping its layout, invalid points, colours and extra fields.
+
+    :param path: a file with one of :data:`POINT_CLOUD_EXTENSIONS`.
+    :return: the cloud as stored; ``xyz`` is (H, W, 3) for an organised PCD (``HEIGHT > 1``)
+        or an (H, W, C) ``.npy``, else (N, 3); float32 [m], NaN kept.
+    :raises InputError: the file is missing or unreadable, has an unknown extension or a
+        malformed content.
+    """
+    path = os.fspath(path)
+    ext = _extension(path, POINT_CLOUD_EXTENSIONS)
+    _check_exists(path)
+    if ext == '.pcd':
+        return read_pcd(path)
+    if ext == '.ply':
+        return read_ply(path)
+    if ext == '.npy':
+        return _read_npy(path)
+    return _read_text(path)
+
+
+def read_point_cloud(path: str | os.PathLike) -> np.ndarray:
+    """Read the finite points of a point cloud file.
+
+    :param path: a file with one of :data:`POINT_CLOUD_EXTENSIONS`.
+    :return: (N, 3) float32 C-contiguous points in the file's frame [m]; points with a NaN or
+        infinite coordinate are dropped, the rest keep their stored order.
+    :raises InputError: the file is missing, has an unknown extension, a malformed content or
+        no finite point.
+    """
+    cloud = read_point_cloud_fields(path)
+    points = cloud.points
+    if points.shape[0] == 0:
+        total = int(np.prod(cloud.xyz.shape[:-1]))
+        raise InputError(f'{cloud.path}: point cloud has no finite points ({total} stored)')
+    return points
+
+
+def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
+    """A cloud from an (..., C) numeric table: x y z, then ``c3, c4, ...``."""
+    if table.ndim not in (2, 3) or table.shape[-1] < 3:
+        raise InputError(f'{path}: expected an N x C (or H x W x C) array with C >= 3, got '
+                         f'shape {table.shape}')
+    if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
+        raise InputError(f'{path}: expected a real numeric array, got dtype {table.dtype}')
+    xyz = np.ascontiguousarray(table[..., :3], dtype=np.float32)
+    fields = {'x': xyz[..., 0], 'y': xyz[..., 1], 'z': xyz[..., 2]}
+    for c in range(3, table.shape[-1]):
+        fields[f'c{c}'] = table[..., c]
+    colors = None
+    if table.shape[-1] == 6:
+        rgb = table[..., 3:6]
+        if rgb.size and np.all((rgb >= 0) & (rgb <= 255) & (rgb == np.round(rgb))):
+            colors = rgb.astype(np.uint8)
+    return PointCloudFields(path=path, xyz=xyz, colors=colors, fields=fields)
+
+
+def _read_npy(path: str) -> PointCloudFields:
+    try:
+        table = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        raise InputError(f'{path}: not a readable .npy array: {err}') from err
+    return _table_fields(path, table)
+
+
+def _numeric(tokens: list[bytes]) -> bool:
+    try:
+        [float(t) for t in tokens]
+    except ValueError:
+        return False
+    return True
+
+
+def _text_rows(raw: bytes) -> list[list[bytes]]:
+    """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate."""
+    if b'#' in raw:
+        raw = _COMMENT.sub(b'', raw)
+    raw = raw.translate(_SEPARATORS)
+    return [line.split() for line in raw.splitlines()]
+
+
+def _read_text(path: str) -> PointCloudFields:
+    try:
+        with open(path, 'rb') as f:
+            rows = _text_rows(f.read())
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    numbers = [i for i, r in enumerate(rows, start=1) if r]
+    rows = [r for r in rows if r]
+    if rows and not _numeric(rows[0]):
+        rows, numbers = rows[1:], numbers[1:]  # a header row such as "x,y,z"
+    widths = [len(r) for r in rows]
+    width = min(widths, default=3)
+    if width < 3:
+        number = numbers[widths.index(width)]
+        raise InputError(f'{path}: line {number} has {width} values, at least 3 expected')
+    try:
+        if max(widths, default=width) == width:
+            flat = [t for r in rows for t in r]
+        else:
+            flat = [t for r in rows for t in r[:width]]
+        table = np.array(flat, dtype=np.float64).reshape(-1, width)
+    except ValueError as err:
+        raise InputError(f'{path}: text point cloud has a non-numeric value: {err}') from err
+    return _table_fields(path, table)
+
+
+def _as_points(path: str, points: np.ndarray) -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.ndim not in (2, 3) or arr.shape[-1] != 3:
+        raise InputError(f'{path}: points must be (N, 3) or (H, W, 3), got shape {arr.shape}')
+    if not np.issubdtype(arr.dtype, np.number):
+        raise InputError(f'{path}: points must be numeric, got dtype {arr.dtype}')
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def _as_colors(path: str, colors: np.ndarray | None, lead: tuple[int, ...]) -> np.ndarray | None:
+    if colors is None:
+        return None
+    rgb = np.asarray(colors)
+    if rgb.shape != lead + (3,):
+        raise InputError(f'{path}: colors must have shape {lead + (3,)}, got {rgb.shape}')
+    if rgb.dtype == np.uint8:
+        return rgb
+    if np.issubdtype(rgb.dtype, np.floating):
+        if rgb.size and not (np.nanmin(rgb) >= 0.0 and np.nanmax(rgb) <= 1.0):
+            raise InputError(f'{path}: float colors must lie in [0, 1]')
+        return np.round(np.nan_to_num(rgb) * 255.0).astype(np.uint8)
+    if np.issubdtype(rgb.dtype, np.integer):
+        if rgb.size and not (rgb.min() >= 0 and rgb.max() <= 255):
+            raise InputError(f'{path}: integer colors must lie in [0, 255]')
+        return rgb.astype(np.uint8)
+    raise InputError(f'{path}: colors must be uint8 or float in [0, 1], got {rgb.dtype}')
+
+
+def write_point_cloud(path: str | os.PathLike, points: np.ndarray,
+                      colors: np.ndarray | None = None, *, pcd_data: str = 'binary') -> None:
+    """Write a point cloud file; the extension picks the format.
+
+    - ``.ply``: binary little endian, float ``x y z`` and uchar ``red green blue``.
+    - ``.pcd``: float ``x y z`` and packed ``rgb``; an (H, W, 3) input stays organised.
+    - ``.npy``: float32 (N, 3), or (N, 6) with the colours as 0-255 values in columns 3-5.
+    - ``.xyz`` / ``.txt`` / ``.csv``: one point a line, ``x y z [r g b]``, space separated
+      (comma separated for ``.csv``).
+
+    :param path: the output path.
+    :param points: (N, 3) or (H, W, 3) coordinates [m], converted to float32. Only ``.pcd`` and
+        ``.npy`` keep an (H, W) layout; other formats flatten it.
+    :param colors: RGB with the leading shape of ``points``: uint8, or float in [0, 1].
+    :param pcd_data: PCD data kind: ``binary``, ``ascii`` or ``binary_compressed``.
+    :raises InputError: unknown extension, wrong shapes or colour range.
+    """
+    path = os.fspath(path)
+    ext = _extension(path, POINT_CLOUD_EXTENSIONS)
+    xyz = _as_points(path, points)
+    rgb = _as_colors(path, colors, xyz.shape[:-1])
+    if ext == '.pcd':
+        write_pcd(path, xyz, rgb, data=pcd_data)
+    elif ext == '.ply':
+        write_ply(path, xyz.reshape(-1, 3), None if rgb is None else rgb.reshape(-1, 3))
+    elif ext == '.npy':
+        table = xyz if rgb is None else np.concatenate([xyz, rgb.astype(np.float32)], axis=-1)
+        np.save(path, table)
+    else:
+        table = xyz.reshape(-1, 3).astype(np.float64)
+        fmt = ['%.9g'] * 3
+        if rgb is not None:
+            table = np.concatenate([table, rgb.reshape(-1, 3).astype(np.float64)], axis=1)
+            fmt += ['%d'] * 3
+        np.savetxt(path, table, fmt=fmt, delimiter=',' if ext == '.csv' else ' ')
+
+
+def check_rigid(T: np.ndarray, *, name: str = 'transform',
+                tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
+    """Validate a 4 x 4 rigid transform.
+
+    :param T: the matrix.
+    :param name: what to call it in the error message (a file path, an argument name).
+    :param tolerance: absolute tolerance per entry of ``R^T R - I``, of ``det R - 1`` and of the
+        last row against ``0 0 0 1``.
+    :return: (4, 4) float64 copy of ``T``.
+    :raises InputError: wrong shape, non-finite entries, a non-orthonormal or reflecting
+        rotation, or a last row other than ``0 0 0 1``.
+    """
+    T = np.array(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputError(f'{name}: expected a 4 x 4 transform, got shape {T.shape}')
+    if not np.isfinite(T).all():
+        raise InputError(f'{name}: transform has non-finite entries')
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > tolerance:
+        raise InputError(f'{name}: last row of the transform is {T[3].tolist()}, expected '
+                         '[0, 0, 0, 1]')
+    R = T[:3, :3]
+    error = np.abs(R.T @ R - np.eye(3)).max()
+    if error > tolerance:
+        raise InputError(f'{name}: rotation is not orthonormal (max |R^T R - I| = {error:.3g} > '
+                         f'{tolerance:g})')
+    det = np.linalg.det(R)
+    if abs(det - 1.0) > tolerance:
+        raise InputError(f'{name}: rotation has determinant {det:.6g}, expected +1')
+    return T
+
+
+def read_transform(path: str | os.PathLike) -> np.ndarray:
+    """Read a rigid transform, e.g. a ground truth ``T_target_source``.
+
+    :param path: a text file of 4 rows of 4 numbers (whitespace or comma separated, ``#``
+        comments), or a ``.npy`` holding a (4, 4) array.
+    :return: (4, 4) float64 homogeneous transform (rotation block and translation in metres).
+    :raises InputError: missing file, malformed content or a transform that is not rigid
+        within :data:`RIGID_TOLERANCE`.
+    """
+    path = os.fspath(path)
+    _check_exists(path)
+    if path.lower().endswith('.npy'):
+        try:
+            T = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as err:
+            raise InputError(f'{path}: not a readable .npy array: {err}') from err
+        if not np.issubdtype(T.dtype, np.number):
+            raise InputError(f'{path}: expected a numeric array, got dtype {T.dtype}')
+        return check_rigid(T, name=path)
+    try:
+        with open(path, 'rb') as f:
+            raw = f.read()
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    rows = [r for r in _text_rows(raw) if r]
+    if len(rows) != 4 or any(len(r) != 4 for r in rows):
+        raise InputError(f'{path}: expected 4 rows of 4 numbers, got rows of '
+                         f'{[len(r) for r in rows]} numbers')
+    try:
+        T = np.array(rows, dtype=np.float64)
+    except ValueError as err:
+        raise InputError(f'{path}: transform has a non-numeric entry: {err}') from err
+    return check_rigid(T, name=path)
+
+
+def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:
+    """Write a rigid transform as text (4 rows, full float64 precision) or ``.npy``.
+
+    :param path: the output path; ``.npy`` writes a binary array, anything else text.
+    :param T: (4, 4) rigid transform.
+    :raises InputError: ``T`` is not a rigid 4 x 4 transform.
+    """
+    path = os.fspath(path)
+    T = check_rigid(T, name=path)
+    if path.lower().endswith('.npy'):
+        np.save(path, T)
+    else:
+        np.savetxt(path, T, fmt='%.17g')

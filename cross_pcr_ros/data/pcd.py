@@ -1,0 +1,261 @@
+"""PCD (Point Cloud Library) files: ``ascii``, ``binary`` and ``binary_compressed`` data.
+
+The header names the fields with their byte size, type (``F`` float, ``I`` signed, ``U``
+unsigned) and count, then ``WIDTH`` x ``HEIGHT`` (``HEIGHT > 1`` is an organised cloud),
+``VIEWPOINT``, ``POINTS`` and the ``DATA`` kind. ``binary`` data is an array of packed records;
+``binary_compressed`` data is ``uint32 compressed_size, uint32 size`` then an LZF stream of the
+fields one after another (all ``x``, then all ``y``, ...). Colour is a 4-byte field ``rgb`` or
+``rgba`` holding ``0xAARRGGBB``, stored as ``F`` (the bits of a float) or ``U``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from ..core.errors import InputError
+from .fields import PointCloudFields
+from .lzf import lzf_compress, lzf_decompress
+
+_TYPES = {('F', 4): '<f4', ('F', 8): '<f8',
+          ('I', 1): 'i1', ('I', 2): '<i2', ('I', 4): '<i4', ('I', 8): '<i8',
+          ('U', 1): 'u1', ('U', 2): '<u2', ('U', 4): '<u4', ('U', 8): '<u8'}
+_DATA_KINDS = ('ascii', 'binary', 'binary_compressed')
+_MAX_HEADER_LINES = 100
+
+
+def _parse_header(path: str, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """Return the header entries (key -> tokens) and the offset of the data."""
+    header: dict[str, list[str]] = {}
+    pos = 0
+    for _ in range(_MAX_HEADER_LINES):
+        end = raw.find(b'\n', pos)
+        if end < 0:
+            raise InputError(f'{path}: PCD header has no DATA line')
+        line = raw[pos:end].decode('ascii', errors='replace').strip()
+        pos = end + 1
+        if not line or line.startswith('#'):
+            continue
+        key, *tokens = line.split()
+        header[key.upper()] = tokens
+        if key.upper() == 'DATA':
+            return header, pos
+    raise InputError(f'{path}: PCD header has no DATA line in its first '
+                     f'{_MAX_HEADER_LINES} lines')
+
+
+def _header_ints(path: str, header: dict[str, list[str]], key: str) -> list[int]:
+    try:
+        return [int(t) for t in header[key]]
+    except KeyError:
+        raise InputError(f'{path}: PCD header lacks {key}') from None
+    except ValueError as err:
+        raise InputError(f'{path}: PCD header {key} is not a list of integers: '
+                         f'{header[key]}') from err
+
+
+def _record_dtype(path: str, header: dict[str, list[str]]) -> tuple[np.dtype, list[str]]:
+    """The packed record dtype and the field names as written (padding fields are ``_``)."""
+    names = header.get('FIELDS', header.get('COLUMNS'))
+    if not names:
+        raise InputError(f'{path}: PCD header lacks FIELDS')
+    sizes = _header_ints(path, header, 'SIZE')
+    types = [t.upper() for t in header.get('TYPE', [])]
+    counts = _header_ints(path, header, 'COUNT') if 'COUNT' in header else [1] * len(names)
+    if not len(sizes) == len(types) == len(counts) == len(names):
+        raise InputError(f'{path}: PCD header has {len(names)} FIELDS but {len(sizes)} SIZE, '
+                         f'{len(types)} TYPE and {len(counts)} COUNT entries')
+    unique: list[str] = []
+    formats = []
+    for i, (name, size, kind, count) in enumerate(zip(names, sizes, types, counts)):
+        if (kind, size) not in _TYPES:
+            raise InputError(f'{path}: PCD field {name!r} has unsupported TYPE {kind} '
+                             f'SIZE {size}')
+        if count < 1:
+            raise InputError(f'{path}: PCD field {name!r} has COUNT {count}')
+        # Padding fields are all called '_'; any repeated name gets a suffix.
+        label = name if name != '_' and name not in unique else f'_{name}{i}'
+        unique.append(label)
+        formats.append((label, _TYPES[kind, size], (count,)) if count > 1
+                       else (label, _TYPES[kind, size]))
+    return np.dtype(formats), names
+
+
+def _unpack_colors(packed: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 RGB from a 4-byte packed ``rgb``/``rgba`` field (float bits or uint)."""
+    bits = packed.view(np.uint32) if packed.dtype.kind == 'f' else packed.astype(np.uint32)
+    return np.stack([(bits >> 16) & 0xFF, (bits >> 8) & 0xFF, bits & 0xFF],
+                    axis=-1).astype(np.uint8)
+
+
+def read_pcd(path: str | os.PathLike) -> PointCloudFields:
+    """Read a PCD file with all its fields and its organised layout.
+
+    :param path: a ``.pcd`` file with ``x``, ``y`` and ``z`` fields.
+    :return: the cloud; ``xyz`` is (HEIGHT, WIDTH, 3) when ``HEIGHT > 1``, else (N, 3).
+    :raises InputError: on a malformed header, truncated or corrupt data, or missing x/y/z.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, 'rb') as f:
+            raw = f.read()
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    header, offset = _parse_header(path, raw)
+    dtype, names = _record_dtype(path, header)
+    width = _header_ints(path, header, 'WIDTH')[0] if 'WIDTH' in header else None
+    height = _header_ints(path, header, 'HEIGHT')[0] if 'HEIGHT' in header else 1
+    points = _header_ints(path, header, 'POINTS')[0] if 'POINTS' in header else None
+    if width is None and points is None:
+        raise InputError(f'{path}: PCD header has neither WIDTH nor POINTS')
+    width = width if width is not None else points // max(height, 1)
+    points = points if points is not None else width * height
+    if width * height != points:
+        raise InputError(f'{path}: PCD WIDTH x HEIGHT = {width} x {height} does not match '
+                         f'POINTS {points}')
+    kind = header['DATA'][0].lower() if header['DATA'] else ''
+    body = raw[offset:]
+    if kind == 'ascii':
+        record = _read_ascii(path, body, dtype, points)
+    elif kind == 'binary':
+        if len(body) < points * dtype.itemsize:
+            raise InputError(f'{path}: PCD binary data holds {len(body)} bytes, '
+                             f'{points * dtype.itemsize} expected for {points} points')
+        record = np.frombuffer(body, dtype=dtype, count=points)
+    elif kind == 'binary_compressed':
+        record = _read_compressed(path, body, dtype, points)
+    else:
+        raise InputError(f'{path}: unsupported PCD DATA kind {kind!r} (expected one of '
+                         f'{", ".join(_DATA_KINDS)})')
+    for axis in 'xyz':
+        if axis not in dtype.names:
+            raise InputError(f'{path}: PCD has no {axis!r} field (fields: {names})')
+    lead = (height, width) if height > 1 else (points,)
+    fields = {name: np.ascontiguousarray(record[name]).reshape(lead + record[name].shape[1:])
+              for name in dtype.names if not name.startswith('_')}
+    xyz = np.stack([fields[a] for a in 'xyz'], axis=-1).astype(np.float32, copy=False)
+    colors = None
+    for name in ('rgb', 'rgba'):
+        field = fields.get(name)
+        if field is not None and field.dtype.itemsize == 4 and field.shape == lead:
+            colors = _unpack_colors(field)
+            break
+    viewpoint = None
+    if len(header.get('VIEWPOINT', [])) == 7:
+        try:
+            viewpoint = np.array([float(t) for t in header['VIEWPOINT']])
+        except ValueError:
+            viewpoint = None
+    return PointCloudFields(path=path, xyz=xyz, colors=colors, fields=fields,
+                            viewpoint=viewpoint)
+
+
+def _read_ascii(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndarray:
+    columns = sum(int(np.prod(dtype[name].shape)) for name in dtype.names)
+    tokens = body.split()
+    if len(tokens) < points * columns:
+        raise InputError(f'{path}: PCD ascii data holds {len(tokens)} values, '
+                         f'{points * columns} expected for {points} points')
+    try:
+        values = np.array(tokens[:points * columns], dtype=np.float64)
+    except ValueError as err:
+        raise InputError(f'{path}: PCD ascii data has a non-numeric value: {err}') from err
+    values = values.reshape(points, columns)
+    record = np.empty(points, dtype=dtype)
+    col = 0
+    for name in dtype.names:
+        width = int(np.prod(dtype[name].shape))
+        column = values[:, col:col + width].reshape((points,) + dtype[name].shape)
+        target = record[name]
+        if target.dtype.kind == 'f' and name in ('rgb', 'rgba'):
+            # PCL writes a float rgb as the decimal value of the float holding the bits.
+            target[...] = column.astype(np.float32)
+        else:
+            target[...] = column
+        col += width
+    return record
+
+
+def _read_compressed(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndarray:
+    if len(body) < 8:
+        raise InputError(f'{path}: PCD binary_compressed data lacks its size header')
+    compressed_size, size = (int(v) for v in np.frombuffer(body[:8], dtype='<u4'))
+    if size != points * dtype.itemsize:
+        raise InputError(f'{path}: PCD binary_compressed data decodes to {size} bytes, '
+                         f'{points * dtype.itemsize} expected for {points} points')
+    if len(body) < 8 + compressed_size:
+        raise InputError(f'{path}: PCD binary_compressed data is truncated ({len(body) - 8} of '
+                         f'{compressed_size} bytes)')
+    try:
+        raw = lzf_decompress(body[8:8 + compressed_size], size) if size else b''
+    except ValueError as err:
+        raise InputError(f'{path}: PCD binary_compressed data is corrupt: {err}') from err
+    record = np.empty(points, dtype=dtype)
+    offset = 0
+    for name in dtype.names:
+        sub = dtype[name]
+        base = sub.base if sub.shape else sub
+        count = int(np.prod(sub.shape)) if sub.shape else 1
+        column = np.frombuffer(raw, dtype=base, count=points * count, offset=offset)
+        record[name] = column.reshape((points,) + sub.shape)
+        offset += points * count * base.itemsize
+    return record
+
+
+def _pack_colors(colors: np.ndarray) -> np.ndarray:
+    """Float32 ``rgb`` field (PCL convention) from (..., 3) uint8 colours."""
+    c = colors.astype(np.uint32)
+    bits = (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+    return bits.astype(np.uint32).view(np.float32)
+
+
+def write_pcd(path: str | os.PathLike, xyz: np.ndarray, colors: np.ndarray | None = None, *,
+              data: str = 'binary') -> None:
+    """Write a PCD file with fields ``x y z`` (and ``rgb`` when colours are given).
+
+    :param path: the output ``.pcd`` path.
+    :param xyz: (N, 3), or (H, W, 3) for an organised cloud, float32 coordinates [m]; NaN marks
+        a missing point and is written as is.
+    :param colors: uint8 RGB with the leading shape of ``xyz`` plus (3,), or None.
+    :param data: ``ascii``, ``binary`` or ``binary_compressed``.
+    """
+    path = os.fspath(path)
+    if data not in _DATA_KINDS:
+        raise InputError(f'{path}: unknown PCD data kind {data!r} (expected one of '
+                         f'{", ".join(_DATA_KINDS)})')
+    xyz = np.asarray(xyz, dtype=np.float32)
+    height, width = xyz.shape[:2] if xyz.ndim == 3 else (1, xyz.shape[0])
+    flat = xyz.reshape(-1, 3)
+    columns = [('x', flat[:, 0]), ('y', flat[:, 1]), ('z', flat[:, 2])]
+    if colors is not None:
+        columns.append(('rgb', _pack_colors(np.asarray(colors).reshape(-1, 3))))
+    names = ' '.join(name for name, _ in columns)
+    header = ('# .PCD v0.7 - Point Cloud Data file format\n'
+              'VERSION 0.7\n'
+              f'FIELDS {names}\n'
+              f'SIZE {" ".join("4" for _ in columns)}\n'
+              f'TYPE {" ".join("F" for _ in columns)}\n'
+              f'COUNT {" ".join("1" for _ in columns)}\n'
+              f'WIDTH {width}\n'
+              f'HEIGHT {height}\n'
+              'VIEWPOINT 0 0 0 1 0 0 0\n'
+              f'POINTS {flat.shape[0]}\n'
+              f'DATA {data}\n').encode('ascii')
+    if data == 'ascii':
+        table = np.stack([c for _, c in columns], axis=1)
+        fmt = ['%.9g'] * 3 + (['%.9g'] if colors is not None else [])
+        lines = [' '.join(f % v for f, v in zip(fmt, row)) for row in table.tolist()]
+        body = ('\n'.join(lines) + '\n').encode('ascii') if lines else b''
+    elif data == 'binary':
+        record = np.empty(flat.shape[0], dtype=[(name, '<f4') for name, _ in columns])
+        for name, column in columns:
+            record[name] = column
+        body = record.tobytes()
+    else:
+        raw = b''.join(np.ascontiguousarray(c, dtype='<f4').tobytes() for _, c in columns)
+        packed = lzf_compress(raw)
+        body = np.array([len(packed), len(raw)], dtype='<u4').tobytes() + packed
+    with open(path, 'wb') as f:
+        f.write(header)
+        f.write(body)

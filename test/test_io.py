@@ -1,0 +1,426 @@
+"""Point cloud and transform files: round trips, hand-written files, real data, bad inputs."""
+
+from pathlib import Path
+import struct
+
+import numpy as np
+import pytest
+
+from cross_pcr_ros.core.errors import InputError
+from cross_pcr_ros.data import (
+    read_point_cloud,
+    read_point_cloud_fields,
+    read_transform,
+    write_point_cloud,
+    write_transform,
+)
+from cross_pcr_ros.data.lzf import lzf_compress, lzf_decompress
+
+DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason='shared data folder not present')
+
+
+def _cloud(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-5.0, 5.0, size=(n, 3)).astype(np.float32)
+    colors = rng.integers(0, 256, size=(n, 3)).astype(np.uint8)
+    return points, colors
+
+
+def _o3d():
+    return pytest.importorskip('open3d')
+
+
+# --- round trips ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize('ext', ['.ply', '.pcd', '.npy', '.xyz', '.txt', '.csv'])
+def test_round_trip_points(tmp_path, ext):
+    points, _ = _cloud()
+    path = tmp_path / f'cloud{ext}'
+    write_point_cloud(path, points)
+    back = read_point_cloud(path)
+    assert back.dtype == np.float32 and back.shape == points.shape and back.flags.c_contiguous
+    np.testing.assert_array_equal(back, points)  # float32 survives text at 9 digits
+
+
+@pytest.mark.parametrize('ext', ['.ply', '.pcd', '.npy', '.xyz', '.csv'])
+def test_round_trip_colors(tmp_path, ext):
+    points, colors = _cloud()
+    path = tmp_path / f'cloud{ext}'
+    write_point_cloud(path, points, colors)
+    cloud = read_point_cloud_fields(path)
+    np.testing.assert_array_equal(cloud.points, points)
+    np.testing.assert_array_equal(cloud.point_colors, colors)
+
+
+def test_float_colors_are_scaled(tmp_path):
+    points, colors = _cloud(10)
+    write_point_cloud(tmp_path / 'c.ply', points, colors / 255.0)
+    np.testing.assert_array_equal(read_point_cloud_fields(tmp_path / 'c.ply').colors, colors)
+
+
+@pytest.mark.parametrize('data', ['ascii', 'binary', 'binary_compressed'])
+def test_round_trip_organised_pcd(tmp_path, data):
+    points, colors = _cloud(12 * 9)
+    grid = points.reshape(9, 12, 3).copy()
+    grid[2, 3] = np.nan
+    grid[5, :4] = np.nan
+    path = tmp_path / 'frame.pcd'
+    write_point_cloud(path, grid, colors.reshape(9, 12, 3), pcd_data=data)
+    cloud = read_point_cloud_fields(path)
+    assert cloud.organized and (cloud.height, cloud.width) == (9, 12)
+    np.testing.assert_array_equal(cloud.xyz, grid)  # NaN positions compare equal
+    np.testing.assert_array_equal(cloud.colors, colors.reshape(9, 12, 3))
+    flat = read_point_cloud(path)
+    assert flat.shape == (9 * 12 - 5, 3)
+    np.testing.assert_array_equal(flat, grid[np.isfinite(grid).all(axis=-1)])
+
+
+def test_npy_keeps_first_three_columns_and_layout(tmp_path):
+    table = np.arange(4 * 5 * 7, dtype=np.float64).reshape(4, 5, 7)
+    np.save(tmp_path / 'wide.npy', table)
+    cloud = read_point_cloud_fields(tmp_path / 'wide.npy')
+    assert cloud.organized and cloud.xyz.shape == (4, 5, 3)
+    np.testing.assert_array_equal(read_point_cloud(tmp_path / 'wide.npy'),
+                                  table[..., :3].reshape(-1, 3).astype(np.float32))
+    np.testing.assert_array_equal(cloud.fields['c6'], table[..., 6])
+
+
+def test_writer_checks_its_inputs(tmp_path):
+    points, colors = _cloud(10)
+    with pytest.raises(InputError, match='shape'):
+        write_point_cloud(tmp_path / 'a.ply', points[:, :2])
+    with pytest.raises(InputError, match='colors'):
+        write_point_cloud(tmp_path / 'a.ply', points, colors[:5])
+    with pytest.raises(InputError, match=r'\[0, 1\]'):
+        write_point_cloud(tmp_path / 'a.ply', points, colors * 2.0)
+    with pytest.raises(InputError, match='extension'):
+        write_point_cloud(tmp_path / 'a.las', points)
+    with pytest.raises(InputError, match='data kind'):
+        write_point_cloud(tmp_path / 'a.pcd', points, pcd_data='zip')
+
+
+# --- hand-written files --------------------------------------------------------------------
+
+ASCII_PCD = b"""# .PCD v0.7 - Point Cloud Data file format
+VERSION 0.7
+FIELDS x y z intensity rgb
+SIZE 4 4 4 2 4
+TYPE F F F U F
+COUNT 1 1 1 1 1
+WIDTH 2
+HEIGHT 2
+VIEWPOINT 0 0 0 1 0 0 0
+POINTS 4
+DATA ascii
+1.0 2.0 3.0 10 4.808e+06
+nan nan nan 0 0
+-1.5 0.25 7 65535 0
+4 5 6 3 2.3509886e-38
+"""
+
+
+def test_ascii_pcd_snippet(tmp_path):
+    path = tmp_path / 'snippet.pcd'
+    path.write_bytes(ASCII_PCD)
+    cloud = read_point_cloud_fields(path)
+    assert cloud.organized and cloud.xyz.shape == (2, 2, 3)
+    np.testing.assert_array_equal(cloud.points, [[1, 2, 3], [-1.5, 0.25, 7], [4, 5, 6]])
+    assert cloud.fields['intensity'].dtype == np.uint16
+    assert cloud.fields['intensity'].tolist() == [[10, 0], [65535, 3]]
+    # 4.808e+06 is the float whose bits are 0x4A92BA80 -> r, g, b = 0x92, 0xBA, 0x80;
+    # 2.3509886e-38 is 0x00FFFFFF (white).
+    np.testing.assert_array_equal(cloud.colors[0, 0], [0x92, 0xBA, 0x80])
+    np.testing.assert_array_equal(cloud.colors[1, 1], [255, 255, 255])
+    np.testing.assert_array_equal(cloud.viewpoint, [0, 0, 0, 1, 0, 0, 0])
+
+
+def test_binary_pcd_with_padding_and_count(tmp_path):
+    # x y z as doubles, a 3-byte padding field '_', a 2-vector normal_xy and a uint8 label.
+    record = np.dtype([('x', '<f8'), ('y', '<f8'), ('z', '<f8'), ('_', 'u1', (3,)),
+                       ('nxy', '<f4', (2,)), ('label', 'u1')])
+    data = np.zeros(3, dtype=record)
+    data['x'], data['y'], data['z'] = [1, 2, 3], [4, 5, 6], [7, 8, 9]
+    data['nxy'] = [[0.5, 0.25]] * 3
+    data['label'] = [1, 2, 3]
+    header = (b'VERSION .7\nFIELDS x y z _ nxy label\nSIZE 8 8 8 1 4 1\nTYPE F F F U F U\n'
+              b'COUNT 1 1 1 3 2 1\nWIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA binary\n')
+    path = tmp_path / 'padded.pcd'
+    path.write_bytes(header + data.tobytes())
+    cloud = read_point_cloud_fields(path)
+    np.testing.assert_array_equal(cloud.points, [[1, 4, 7], [2, 5, 8], [3, 6, 9]])
+    assert cloud.fields['nxy'].shape == (3, 2)
+    assert cloud.fields['label'].tolist() == [1, 2, 3]
+    assert '_' not in cloud.fields and cloud.colors is None
+
+
+ASCII_PLY = b"""ply
+format ascii 1.0
+comment hand written
+element vertex 3
+property float x
+property float y
+property float z
+property uchar red
+property uchar green
+property uchar blue
+property float quality
+element face 1
+property list uchar int vertex_indices
+end_header
+0 0 0 255 0 0 0.5
+1 0 0 0 255 0 0.25
+0 1 0.5 0 0 255 1
+3 0 1 2
+"""
+
+
+def test_ascii_ply_snippet(tmp_path):
+    path = tmp_path / 'snippet.ply'
+    path.write_bytes(ASCII_PLY)
+    cloud = read_point_cloud_fields(path)
+    np.testing.assert_array_equal(cloud.points, [[0, 0, 0], [1, 0, 0], [0, 1, 0.5]])
+    np.testing.assert_array_equal(cloud.colors, [[255, 0, 0], [0, 255, 0], [0, 0, 255]])
+    np.testing.assert_allclose(cloud.fields['quality'], [0.5, 0.25, 1.0])
+
+
+def test_big_endian_ply_after_a_skipped_element(tmp_path):
+    header = (b'ply\nformat binary_big_endian 1.0\nelement camera 1\nproperty double fx\n'
+              b'element vertex 2\nproperty double x\nproperty double y\nproperty double z\n'
+              b'property short tag\nend_header\n')
+    body = struct.pack('>d', 525.0) + struct.pack('>dddh', 1, 2, 3, -7) + \
+        struct.pack('>dddh', 4, 5, 6, 9)
+    path = tmp_path / 'big.ply'
+    path.write_bytes(header + body)
+    cloud = read_point_cloud_fields(path)
+    np.testing.assert_array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
+    assert cloud.fields['tag'].tolist() == [-7, 9]
+
+
+def test_text_cloud_with_comments_commas_and_header(tmp_path):
+    path = tmp_path / 'c.txt'
+    path.write_text('x,y,z,intensity\n# a comment\n1,2,3,9\n4, 5, 6, 8  # trailing\n\n'
+                    '7 8 9 7\n')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+
+
+# --- LZF and compressed PCD ----------------------------------------------------------------
+
+def test_lzf_hand_made_stream_with_overlapping_copy():
+    # Literal 'ab', then copy 7 bytes from 2 back (overlapping): 'ab' + 'ababab' + 'a'.
+    stream = bytes([1]) + b'ab' + bytes([(5 << 5) | 0, 1])
+    assert lzf_decompress(stream) == b'ababababa'
+    # Long match: length code 7 plus an extra byte.
+    stream = bytes([0]) + b'z' + bytes([(7 << 5) | 0, 40, 0])
+    assert lzf_decompress(stream) == b'z' * (1 + 7 + 40 + 2)
+
+
+@pytest.mark.parametrize('payload', [b'', b'a', bytes(range(256)) * 40, b'\x7f\xc0\x00\x00' * 5000,
+                                     np.random.default_rng(1).bytes(3000)])
+def test_lzf_round_trip(payload):
+    packed = lzf_compress(payload)
+    assert lzf_decompress(packed, len(payload)) == payload
+
+
+def test_lzf_rejects_corrupt_streams():
+    with pytest.raises(ValueError):
+        lzf_decompress(bytes([(1 << 5), 5]))  # back-reference before the start
+    with pytest.raises(ValueError):
+        lzf_decompress(bytes([10]) + b'abc')  # literal run overruns
+    with pytest.raises(ValueError):
+        lzf_decompress(bytes([0]) + b'a', expected_size=5)
+
+
+def test_compressed_pcd_written_by_open3d(tmp_path):
+    o3d = _o3d()
+    points, colors = _cloud(2000, seed=3)
+    points[::7] = points[0]  # some repetition so the stream has back-references
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    cloud.colors = o3d.utility.Vector3dVector(colors / 255.0)
+    path = tmp_path / 'o3d.pcd'
+    assert o3d.io.write_point_cloud(str(path), cloud, compressed=True)
+    assert b'binary_compressed' in path.read_bytes()[:400]
+    ours = read_point_cloud_fields(path)
+    np.testing.assert_array_equal(ours.points, points)
+    np.testing.assert_array_equal(ours.point_colors, colors)
+
+
+def test_compressed_pcd_read_by_open3d(tmp_path):
+    o3d = _o3d()
+    points, colors = _cloud(1500, seed=4)
+    path = tmp_path / 'ours.pcd'
+    write_point_cloud(path, points, colors, pcd_data='binary_compressed')
+    theirs = o3d.io.read_point_cloud(str(path))
+    np.testing.assert_array_equal(np.asarray(theirs.points, dtype=np.float32), points)
+    np.testing.assert_allclose(np.asarray(theirs.colors) * 255.0, colors, atol=1e-6)
+
+
+# --- real files ----------------------------------------------------------------------------
+
+@needs_data
+def test_real_npy():
+    path = DATA / '3dmatch' / 'geotransformer_demo' / 'src.npy'
+    points = read_point_cloud(path)
+    np.testing.assert_array_equal(points, np.load(path)[:, :3].astype(np.float32))
+    assert points.shape == (15953, 3)
+
+
+@needs_data
+def test_real_ply_matches_open3d():
+    o3d = _o3d()
+    path = DATA / 'lidar' / 'small_gicp' / 'source.ply'
+    cloud = read_point_cloud_fields(path)
+    reference = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float32)
+    np.testing.assert_array_equal(cloud.points, reference)
+    assert 'scalar_intensity' in cloud.fields
+
+
+@needs_data
+@pytest.mark.parametrize('name', sorted(p.name for p in (DATA / 'kinect' / 'pcl').glob('*.pcd'))
+                         if (DATA / 'kinect' / 'pcl').is_dir() else [])
+def test_real_kinect_pcd_matches_open3d(name):
+    o3d = _o3d()
+    path = DATA / 'kinect' / 'pcl' / name
+    cloud = read_point_cloud_fields(path)
+    assert cloud.organized and cloud.xyz.shape == (480, 640, 3)
+    assert cloud.colors is not None
+    reference = o3d.io.read_point_cloud(str(path), remove_nan_points=True,
+                                        remove_infinite_points=True)
+    points = cloud.points
+    assert points.shape[0] == len(reference.points)
+    assert 0 < points.shape[0] < 640 * 480  # real frames have missing depth
+    np.testing.assert_array_equal(points, np.asarray(reference.points, dtype=np.float32))
+    np.testing.assert_allclose(cloud.point_colors, np.asarray(reference.colors) * 255.0,
+                               atol=1e-6)
+    np.testing.assert_array_equal(read_point_cloud(path), points)
+
+
+@needs_data
+@pytest.mark.parametrize('relative', ['lidar/small_gicp/T_target_source.txt',
+                                      '3dmatch/redkitchen_21_34/T_21_34.txt',
+                                      '3dmatch/geotransformer_demo/gt.npy'])
+def test_real_transforms(relative):
+    T = read_transform(DATA / relative)
+    assert T.shape == (4, 4) and T.dtype == np.float64
+    np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-3)
+
+
+# --- transforms ----------------------------------------------------------------------------
+
+def _rigid(seed=0):
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = q, rng.normal(size=3)
+    return T
+
+
+@pytest.mark.parametrize('name', ['T.txt', 'T.npy', 'T_gt.log'])
+def test_transform_round_trip(tmp_path, name):
+    T = _rigid()
+    write_transform(tmp_path / name, T)
+    np.testing.assert_array_equal(read_transform(tmp_path / name), T)
+
+
+def test_transform_text_forms(tmp_path):
+    path = tmp_path / 'T.txt'
+    path.write_text('# ground truth\n1, 0, 0, 1\n0 1 0 2\n0 0 1 3  # z\n0 0 0 1')
+    np.testing.assert_array_equal(read_transform(path)[:3, 3], [1, 2, 3])
+
+
+@pytest.mark.parametrize('text, message', [
+    ('2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n', 'orthonormal'),
+    ('-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n', 'determinant'),
+    ('1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1\n', 'last row'),
+    ('1 0 0 0\n0 1 0 0\n0 0 1 0\n', '4 rows of 4'),
+    ('1 0 0\n0 1 0\n0 0 1\n0 0 0\n', '4 rows of 4'),
+    ('1 0 0 0\n0 1 0 0\n0 0 1 x\n0 0 0 1\n', 'non-numeric'),
+    ('1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n', 'non-finite'),
+])
+def test_bad_transforms(tmp_path, text, message):
+    path = tmp_path / 'T.txt'
+    path.write_text(text)
+    with pytest.raises(InputError, match=message) as info:
+        read_transform(path)
+    assert str(path) in str(info.value)
+
+
+def test_transform_tolerance_and_writer_check(tmp_path):
+    T = _rigid(1)
+    T[:3, :3] *= 1.0 + 2e-4  # within 1e-3
+    write_transform(tmp_path / 'ok.txt', T)
+    read_transform(tmp_path / 'ok.txt')
+    with pytest.raises(InputError, match='4 x 4'):
+        write_transform(tmp_path / 'bad.txt', np.eye(3))
+    np.save(tmp_path / 'bad.npy', np.eye(3))
+    with pytest.raises(InputError, match='4 x 4'):
+        read_transform(tmp_path / 'bad.npy')
+    with pytest.raises(InputError, match='no such file'):
+        read_transform(tmp_path / 'missing.txt')
+
+
+# --- bad point clouds ----------------------------------------------------------------------
+
+def _raises(path, message):
+    with pytest.raises(InputError, match=message) as info:
+        read_point_cloud(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_and_unknown_extension(tmp_path):
+    _raises(tmp_path / 'missing.pcd', 'no such file')
+    (tmp_path / 'cloud.las').write_bytes(b'LASF')
+    _raises(tmp_path / 'cloud.las', 'extension')
+    _raises(tmp_path / 'noext', 'extension')
+    (tmp_path / 'dir.ply').mkdir()
+    _raises(tmp_path / 'dir.ply', 'directory')
+
+
+def test_empty_clouds(tmp_path):
+    (tmp_path / 'empty.xyz').write_text('# nothing\n')
+    _raises(tmp_path / 'empty.xyz', 'no finite points')
+    write_point_cloud(tmp_path / 'nan.pcd', np.full((4, 3), np.nan, np.float32))
+    _raises(tmp_path / 'nan.pcd', 'no finite points')
+    write_point_cloud(tmp_path / 'zero.ply', np.zeros((0, 3), np.float32))
+    _raises(tmp_path / 'zero.ply', 'no finite points')
+
+
+def test_wrong_shapes_and_types(tmp_path):
+    np.save(tmp_path / 'flat.npy', np.zeros((10, 2)))
+    _raises(tmp_path / 'flat.npy', 'C >= 3')
+    np.save(tmp_path / 'vec.npy', np.zeros(9))
+    _raises(tmp_path / 'vec.npy', 'C >= 3')
+    np.save(tmp_path / 'str.npy', np.array([['a', 'b', 'c']]))
+    _raises(tmp_path / 'str.npy', 'numeric')
+    (tmp_path / 'two.xyz').write_text('1 2 3\n4 5\n')
+    _raises(tmp_path / 'two.xyz', 'line 2')
+    (tmp_path / 'junk.npy').write_bytes(b'not an array')
+    _raises(tmp_path / 'junk.npy', 'npy')
+
+
+def test_malformed_pcd_and_ply(tmp_path):
+    points, _ = _cloud(20)
+    write_point_cloud(tmp_path / 'good.pcd', points)
+    raw = (tmp_path / 'good.pcd').read_bytes()
+    (tmp_path / 'truncated.pcd').write_bytes(raw[:-10])
+    _raises(tmp_path / 'truncated.pcd', 'binary data holds')
+    (tmp_path / 'nodata.pcd').write_bytes(raw.split(b'DATA')[0])
+    _raises(tmp_path / 'nodata.pcd', 'no DATA')
+    (tmp_path / 'mismatch.pcd').write_bytes(raw.replace(b'POINTS 20', b'POINTS 21'))
+    _raises(tmp_path / 'mismatch.pcd', 'does not match')
+    (tmp_path / 'kind.pcd').write_bytes(raw.replace(b'DATA binary', b'DATA zip'))
+    _raises(tmp_path / 'kind.pcd', 'DATA kind')
+    (tmp_path / 'noz.pcd').write_bytes(ASCII_PCD.replace(b'FIELDS x y z', b'FIELDS x y w'))
+    _raises(tmp_path / 'noz.pcd', "no 'z' field")
+    write_point_cloud(tmp_path / 'c.pcd', points, pcd_data='binary_compressed')
+    raw = (tmp_path / 'c.pcd').read_bytes()
+    (tmp_path / 'corrupt.pcd').write_bytes(raw[:-20])
+    _raises(tmp_path / 'corrupt.pcd', 'truncated')
+    (tmp_path / 'bad.ply').write_bytes(b'solid cube\n')
+    _raises(tmp_path / 'bad.ply', 'not a PLY')
+    (tmp_path / 'noy.ply').write_bytes(ASCII_PLY.replace(b'property float y', b'property float w'))
+    _raises(tmp_path / 'noy.ply', "no 'y' property")
+    write_point_cloud(tmp_path / 'short.ply', points)
+    (tmp_path / 'short.ply').write_bytes((tmp_path / 'short.ply').read_bytes()[:-5])
+    _raises(tmp_path / 'short.ply', 'truncated')
