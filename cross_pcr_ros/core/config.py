@@ -68,8 +68,12 @@ class FeatureConfig:
         high=100.0)
     feature_radius: float = param(
         16.0, 'Radius of the descriptor support.', unit='voxels', low=1.0, high=200.0)
+    level: int = param(
+        1, 'Pyramid level the descriptors are computed on (coarser levels look alike across '
+        'sensors of different density); dense and sparse points take the nearest one.',
+        low=0, high=5)
     max_neighbors: int = param(
-        100, 'Neighbour cap for normals and descriptors.', low=8, high=1000)
+        300, 'Neighbour cap for normals and descriptors.', low=8, high=5000)
     device: str = param(
         'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.')
 
@@ -81,6 +85,10 @@ class SparseMatchingConfig:
     top_k: int = param(
         3, 'Candidates per source sparse point by feature similarity (1 = one-to-one '
         'ablation).', low=1, high=32)
+    saliency_quantile: float = param(
+        0.0, 'Drop the sparse points whose surface variation is below this quantile of the '
+        'cloud (0 = keep all); featureless walls and floors then stop flooding the candidates.',
+        low=0.0, high=0.95)
     mutual: bool = param(
         False, 'Also keep the target-to-source top-k candidates (symmetric generation).')
     sigma: float = param(

@@ -92,7 +92,7 @@ class SignInvariantFPFH:
         """See :meth:`FeatureExtractor.extract`."""
         cfg = self.config
         dense = cloud.levels[0]
-        base_level = 1 if len(cloud.levels) > 2 else 0
+        base_level = min(cfg.level, len(cloud.levels) - 1)
         base = cloud.levels[base_level]
         dense_tree = cKDTree(dense)
         # Normals of the base level: those of the nearest dense point.

@@ -136,9 +136,17 @@ class Registrar:
                              f'dense, {len(levels[-1])} sparse); a smaller '
                              f'pyramid.voxel_size may help')
         radius = cfg.features.normal_radius * voxel
-        normals, _ = estimate_normals(levels[0], radius, max_neighbors=cfg.features.max_neighbors,
-                                      viewpoint=viewpoint)
+        normals, variation = estimate_normals(levels[0], radius,
+                                              max_neighbors=cfg.features.max_neighbors,
+                                              viewpoint=viewpoint)
         dense_tree = cKDTree(levels[0])
+        if cfg.sparse.saliency_quantile > 0 and len(levels[-1]) > 16:
+            # Plain walls match everywhere: keep the sparse points with the most curvature.
+            _, near = dense_tree.query(levels[-1], k=1)
+            var = variation[near]
+            keep = var >= np.quantile(var, cfg.sparse.saliency_quantile)
+            if keep.sum() >= 8:
+                levels[-1] = levels[-1][keep]
         density = float(np.mean(dense_tree.query_ball_point(levels[0][:512], radius,
                                                             return_length=True)))
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
