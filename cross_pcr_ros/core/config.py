@@ -176,6 +176,14 @@ class AcceptanceConfig:
     max_ambiguity: float = param(
         0.9, 'Reject when a distinct hypothesis scores at least this fraction of the best '
         '(1 = never reject as ambiguous).', low=0.0, high=1.0)
+    free_space_check: bool = param(
+        True, 'The source is one scan from its frame origin (a depth frame, one LiDAR sweep): '
+        'reject poses that put target points on observed rays in front of observed surfaces.')
+    max_free_space_violation: float = param(
+        0.1, 'Largest accepted fraction of such target points.', low=0.0, high=1.0)
+    free_space_margin: float = param(
+        3.0, 'Depth tolerance in front of an observed surface for the free-space check.',
+        unit='voxels', low=0.0, high=100.0)
     distinct_rotation: float = param(
         10.0, 'Hypotheses further apart than this rotation are distinct.', unit='deg',
         low=0.0, high=180.0)

@@ -138,3 +138,45 @@ def _se3_exp(delta: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = V @ tau
     return T
+
+
+def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target: np.ndarray,
+                         *, margin: float, angular_tolerance: float = 0.02,
+                         min_range: float = 0.1) -> tuple[float, int]:
+    """Fraction of target points that a single-viewpoint source scan says cannot be there.
+
+    The source is taken to be one scan from its frame origin (a depth camera frame, one LiDAR
+    sweep): every source point certifies that the ray from the origin to it is empty. A target
+    point moved into the source frame that lies on such a ray, more than ``margin`` in front of
+    the observed surface, would have been seen: the pose is then wrong. Plane-aligned but wrong
+    poses (a 180 degree flip in a box room) collect such violations from furniture and walls,
+    even when their overlap looks as good as the truth's.
+
+    :param T_target_source: (4, 4) hypothesis.
+    :param source: (N, 3) source points in the source (sensor) frame [m].
+    :param target: (M, 3) target points in the target frame [m].
+    :param margin: depth tolerance in front of the observed surface [m].
+    :param angular_tolerance: chord distance between unit ray directions that counts as the
+        same ray (0.02 is about 1.1 degrees).
+    :returns: violation fraction among target points that fall on an observed ray, and that
+        number of target points.
+    """
+    src = source.astype(np.float64)
+    r_s = np.linalg.norm(src, axis=1)
+    ok = r_s > min_range
+    src, r_s = src[ok], r_s[ok]
+    if len(src) < 3:
+        return 0.0, 0
+    rays = cKDTree(src / r_s[:, None])
+    T_inv = np.linalg.inv(T_target_source)
+    moved = target.astype(np.float64) @ T_inv[:3, :3].T + T_inv[:3, 3]
+    r_m = np.linalg.norm(moved, axis=1)
+    keep = r_m > min_range
+    moved, r_m = moved[keep], r_m[keep]
+    dist, idx = rays.query(moved / r_m[:, None], k=1, distance_upper_bound=angular_tolerance,
+                           workers=-1)
+    on_ray = np.isfinite(dist)
+    if not on_ray.any():
+        return 0.0, 0
+    in_front = r_m[on_ray] < r_s[idx[on_ray]] - margin
+    return float(in_front.mean()), int(on_ray.sum())

@@ -111,8 +111,10 @@ class SignInvariantFPFH:
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         valid = np.isfinite(dist)
-        valid[:, 0] = True  # the nearest always counts, even beyond the radius
-        idx = np.where(valid, idx, idx[:, :1])
+        # The nearest base point always counts, even beyond the radius.
+        _, first = base_tree.query(sparse, k=1, workers=-1)
+        idx = np.where(valid, idx, first[:, None])
+        valid[:, 0] = True
         sparse_features = (base_features[idx] * valid[..., None]).sum(1)
         return _l2_normalise(dense_features), _l2_normalise(sparse_features)
 

@@ -49,6 +49,8 @@ class PreparedCloud:
 
     :ivar levels: pyramid levels, densest first, (N_l, 3) float32 [m].
     :ivar normals: (N_0, 3) float32 unit normals of the dense level.
+    :ivar variation: (N_0,) float32 surface variation lambda_min / sum(lambda) of the dense
+        level at the normal radius (0 on planes, up to 1/3 at corners and clutter).
     :ivar dense_features: (N_0, C) float32 L2-normalised descriptors of the dense level.
     :ivar sparse_features: (N_L, C) float32 L2-normalised descriptors of the sparse level.
     :ivar surface_density: mean number of dense neighbours within the normal radius (higher
@@ -60,6 +62,7 @@ class PreparedCloud:
 
     levels: tuple[np.ndarray, ...]
     normals: np.ndarray
+    variation: np.ndarray
     dense_features: np.ndarray
     sparse_features: np.ndarray
     surface_density: float
@@ -152,7 +155,8 @@ class Registrar:
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
         dense_features, sparse_features = self._extractor.extract(feats)
         return PreparedCloud(
-            levels=tuple(levels), normals=normals, dense_features=dense_features,
+            levels=tuple(levels), normals=normals, variation=variation,
+            dense_features=dense_features,
             sparse_features=sparse_features, surface_density=density, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
@@ -380,6 +384,10 @@ class Registrar:
         else:
             inlier_mask = np.zeros(0, dtype=bool)
         eig = normal_degeneracy(src.normals[inl]) if inl.any() else 0.0
+        violation, on_ray = estimation.free_space_violation(
+            T, src.dense, tgt.dense, margin=acc.free_space_margin * voxel)
+        info['free_space_violation'] = violation
+        info['free_space_samples'] = on_ray
         info['normal_eigenvalue'] = eig
         info['num_dense_inliers'] = int(inl.sum())
         info['source_points'] = int(src.num_input_points)

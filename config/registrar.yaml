@@ -1,0 +1,178 @@
+registrar:
+  ros__parameters:
+    pyramid:
+      # Voxel size of the dense level; all [voxels] lengths scale with it. [m] Range [0.0001, 100].
+      voxel_size: 0.05
+      # Pyramid levels; level l has voxel voxel_size * 2^l, the last one is the sparse level. Range
+      # [2, 6].
+      num_levels: 3
+      # Cap on dense-level points per cloud (random subset beyond it). Range [100, 1e+06].
+      max_dense_points: 8000
+      # Cap on sparse-level points per cloud (farthest point sampling beyond it). Range [16,
+      # 20000].
+      max_sparse_points: 800
+      # Source points closer than this to the source origin are dropped (0 = off). [m] Range [0,
+      # inf].
+      min_range: 0.0
+      # Source points farther than this from the source origin are dropped (0 = off). [m] Range [0,
+      # inf].
+      max_range: 0.0
+    features:
+      # Feature extractor: fpfh (sign-invariant FPFH on radius normals). One of: fpfh. (read-only)
+      backend: 'fpfh'
+      # Radius of the normal estimation neighbourhood. [voxels] Range [1, 100].
+      normal_radius: 6.0
+      # Radius of the descriptor support. [voxels] Range [1, 200].
+      feature_radius: 16.0
+      # Pyramid level the descriptors are computed on (coarser levels look alike across sensors of
+      # different density); dense and sparse points take the nearest one. Range [0, 5].
+      level: 1
+      # Neighbour cap for normals and descriptors. Range [8, 5000].
+      max_neighbors: 300
+      # Torch device for learned backends: auto, cpu, cuda, cuda:N. (read-only)
+      device: 'auto'
+    sparse:
+      # Candidates per source sparse point by feature similarity (1 = one-to-one ablation). Range
+      # [1, 32].
+      top_k: 3
+      # Drop the sparse points whose surface variation is below this quantile of the cloud (0 =
+      # keep all); featureless walls and floors then stop flooding the candidates. Range [0, 0.95].
+      saliency_quantile: 0.0
+      # Also keep the target-to-source top-k candidates (symmetric generation).
+      mutual: false
+      # Consistency threshold sigma_d on pairwise length differences (TRIM). [voxels] Range [0.1,
+      # 100].
+      sigma: 2.0
+      # Pick key correspondences by spectral matching; off = strict-selection ablation (all
+      # candidates kept, best by feature similarity).
+      spectral: true
+      # Number of key correspondences kept by spectral matching. Range [1, 2000].
+      num_keys: 100
+      # Spatial non-maximum suppression radius among key correspondences. [voxels] Range [0, 100].
+      nms_radius: 2.0
+      # Power-iteration steps for the leading eigenvector. Range [1, 200].
+      power_iterations: 15
+      # Second-order consistency: hadamard (S_s * ((S_k * W_k) S_s)), product (the paper-literal
+      # S_s * (S_k W_k S_s)), off. One of: hadamard, product, off.
+      second_order: 'hadamard'
+      # Refined correspondences kept per key correspondence. Range [1, 500].
+      k_filter: 20
+      # Cap on candidate sparse correspondences (highest similarity kept). Range [16, 100000].
+      max_candidates: 4000
+    dense:
+      # Run the dense stage; off = one-stage (sparse only) ablation.
+      enabled: true
+      # Candidates per source dense point by feature similarity. Range [1, 32].
+      top_k: 3
+      # Dense correspondences kept per refined sparse correspondence. Range [3, 1000].
+      group_size: 40
+      # Cap on candidate dense correspondences (highest similarity kept). Range [100, 1e+06].
+      max_candidates: 20000
+      # Cap on refined sparse correspondences that seed a group (hypotheses). Range [1, 10000].
+      max_groups: 400
+      # Columns of the sparse-to-dense consistency matrix processed at once. Range [64, 1e+06].
+      chunk_size: 4096
+    estimation:
+      # Truncation distance tau_0 of the chamfer-like hypothesis score. [voxels] Range [0.1, 100].
+      tau: 2.0
+      # Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse count
+      # alone). Range [0, 100].
+      rescore_top: 5
+    refinement:
+      # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
+      # point_to_plane, gicp, none.
+      method: 'point_to_plane'
+      # ICP iterations. Range [1, 500].
+      max_iterations: 30
+      # ICP correspondence gate. [voxels] Range [0.1, 100].
+      max_correspondence_distance: 3.0
+    acceptance:
+      # Distance under which a dense source point counts as an inlier for fitness. [voxels] Range
+      # [0.1, 100].
+      inlier_distance: 2.0
+      # Minimum fraction of dense source points within inlier_distance of the target. Range [0, 1].
+      min_fitness: 0.3
+      # Minimum number of inlier dense source points. Range [0, inf].
+      min_inliers: 30
+      # Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the view is
+      # degenerate (a wall, a floor-wall corner). Range [0, 0.34].
+      min_normal_eigenvalue: 0.03
+      # Reject when a distinct hypothesis scores at least this fraction of the best (1 = never
+      # reject as ambiguous). Range [0, 1].
+      max_ambiguity: 0.9
+      # The source is one scan from its frame origin (a depth frame, one LiDAR sweep): reject poses
+      # that put target points on observed rays in front of observed surfaces.
+      free_space_check: true
+      # Largest accepted fraction of such target points. Range [0, 1].
+      max_free_space_violation: 0.1
+      # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
+      # [0, 100].
+      free_space_margin: 3.0
+      # Hypotheses further apart than this rotation are distinct. [deg] Range [0, 180].
+      distinct_rotation: 10.0
+      # Hypotheses further apart than this translation are distinct. [voxels] Range [0, inf].
+      distinct_translation: 6.0
+    prior:
+      # seed: add the guess (refined) as a hypothesis; restrict: also keep only candidates
+      # consistent with the guess and reject answers far from it. One of: seed, restrict.
+      mode: 'seed'
+      # restrict: accepted deviation of the answer from the guess. [m] Range [0, inf].
+      translation_radius: 1.0
+      # restrict: accepted rotation of the answer away from the guess. [deg] Range [0, 180].
+      rotation_radius: 30.0
+    # Seed of every random choice (subsampling caps). Range [0, inf].
+    seed: 0
+    ros:
+      # Map cloud file (.pcd, .ply, .npy, map frame) loaded at start; empty = take the map from the
+      # map topic instead. (read-only)
+      map_file: ''
+      # Frame of the map: header.frame_id of every output; a map message in another frame is
+      # refused. Empty = use the map message's frame.
+      map_frame: 'map'
+      # Required frame of input clouds (child frame of ~/transform). Empty = accept any frame and
+      # use each cloud's header.frame_id.
+      camera_frame: ''
+      # Durability of the map subscription; volatile is needed for map publishers that are volatile
+      # (e.g. pcl_ros pcd_to_pointcloud). One of: transient_local, volatile. (read-only)
+      map_durability: 'transient_local'
+      # Reliability of the map subscription (best_effort also matches best-effort publishers). One
+      # of: reliable, best_effort. (read-only)
+      map_reliability: 'reliable'
+      # Reliability of the cloud subscription; best_effort matches every publisher, reliable only
+      # reliable ones. One of: best_effort, reliable. (read-only)
+      cloud_reliability: 'best_effort'
+      # Clouds buffered for the worker; when full the oldest is dropped (and counted). Range [1,
+      # 1000]. (read-only)
+      cloud_queue_size: 1
+      # Refuse clouds whose stamp is older than this on the node clock (sim time aware); 0 = off.
+      # [s] Range [0, 3600].
+      max_frame_age: 0.0
+      # Refuse clouds with fewer finite points. Range [1, 1e+08].
+      min_points: 100
+      # Pass the last accepted transform (or ~/initial_guess) to the registrar as
+      # init_T_target_source.
+      use_previous_as_prior: true
+      # Forget the prior after this many consecutive rejections (global relocalisation); 0 = never.
+      # Range [0, 1e+06].
+      reset_prior_after_rejects: 3
+      # Also publish ~/transform for rejected results (the status says they were rejected); ~/pose
+      # is never published for them.
+      publish_rejected_transform: false
+      # Publish ~/aligned_cloud (the input cloud in the map frame) while it has subscribers.
+      publish_aligned_cloud: true
+      # Publish ~/correspondences and ~/correspondence_markers while they have subscribers.
+      publish_correspondences: true
+      # Cap on correspondence lines in ~/correspondence_markers. Range [1, 1e+06].
+      max_marker_lines: 2000
+      # Lower bound of the residual standard deviation used in the pose covariance. [m] Range
+      # [1e-06, 10].
+      covariance_noise_floor: 0.01
+      # Multiplier of the pose covariance (correspondences are not independent; > 1 is more
+      # honest). Range [1e-06, 1e+06].
+      covariance_scale: 1.0
+      # Rejections with the same reason are logged at most once per this period. [s] Range [0,
+      # 3600].
+      log_throttle: 5.0
+      # Period of the /diagnostics status while no cloud arrives. [s] Range [0.05, 3600].
+      # (read-only)
+      status_period: 1.0

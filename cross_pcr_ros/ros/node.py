@@ -1,0 +1,732 @@
+"""The ``registrar`` node: registers camera clouds against a prepared map.
+
+Inputs
+    ``map`` (sensor_msgs/PointCloud2, reliable + transient-local by default, see
+    ``ros.map_durability`` / ``ros.map_reliability``), unless ``ros.map_file`` names a file.
+    ``cloud`` (sensor_msgs/PointCloud2, best-effort sensor-data QoS, latest frames only).
+    ``~/initial_guess`` (geometry_msgs/PoseWithCovarianceStamped): camera pose in the map frame
+    used as the next prior.
+
+Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
+    ``~/transform`` (geometry_msgs/TransformStamped): ``T_map_camera``, i.e.
+    ``p_map = T * p_camera``; ``header.frame_id`` is the map frame, ``child_frame_id`` the camera
+    frame. Published for accepted results (and rejected ones with
+    ``ros.publish_rejected_transform``).
+    ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped): the same pose, accepted results only,
+    with the covariance of :mod:`cross_pcr_ros.ros.covariance`.
+    ``~/correspondences`` (PointCloud2 x, y, z, rgb): both ends of every final correspondence in
+    the map frame, inliers green, outliers red. ``~/correspondence_markers``
+    (visualization_msgs/MarkerArray, one LINE_LIST). ``~/aligned_cloud`` (PointCloud2): the input
+    cloud moved into the map frame. These three are computed only while subscribed, for every
+    registered cloud (rejected ones too, to show why).
+    ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, one status named ``registrar:
+    registration``): per attempt, stamped like the cloud: accepted, or the reject / skip reason,
+    fitness, RMSE, hypothesis score, per-stage timings, queue latency and counters (received,
+    dropped, processed, accepted, rejected, skipped, errors). The last one is repeated every
+    ``ros.status_period`` on the node clock with ``seconds_since_status``.
+
+QoS: ``~/transform`` and ``~/pose`` are reliable + transient-local (depth 1, a late subscriber
+gets the last pose); the debug outputs are reliable + volatile (depth 1).
+
+Services
+    ``~/reset`` (std_srvs/Trigger): forget the prior (next frame is a global relocalisation).
+
+Callbacks only store messages; a worker thread prepares maps and registers clouds, so the
+executor never stalls. Bad input is logged (throttled per reason) and skipped; nothing published
+ever holds a NaN.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+import logging
+import math
+import sys
+import threading
+import time
+import traceback
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped, TransformStamped
+import numpy as np
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.logging import LoggingSeverity
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile,
+                       ReliabilityPolicy)
+from rclpy.time import Time
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import ColorRGBA
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ..core import CrossPCRError, Registrar
+from ..core.errors import ConfigError
+from .covariance import pose_covariance
+from .params import (core_config, declare_parameters, node_settings, NodeSettings,
+                     parameter_specs, parameter_values)
+from .pointcloud2 import (PointCloud2Error, pointcloud2_to_xyz, pointcloud2_to_xyz_rgb,
+                          xyz_to_pointcloud2)
+
+__all__ = ['RegistrarNode', 'RosLogHandler', 'main']
+
+#: Python logger whose records (the library's) are forwarded to the node's ROS logger.
+PACKAGE_LOGGER = 'cross_pcr_ros'
+
+#: Core parameters whose change rebuilds the registrar (and re-prepares the map).
+_CORE_KEYS = frozenset(spec.name for spec in parameter_specs() if spec.core and not spec.read_only)
+
+_GREEN = np.array([0, 255, 0], dtype=np.uint8)
+_RED = np.array([255, 0, 0], dtype=np.uint8)
+
+
+class RosLogHandler(logging.Handler):
+    """Forward Python ``logging`` records to an rclpy logger (at the matching severity)."""
+
+    def __init__(self, ros_logger: Any) -> None:
+        super().__init__()
+        self._ros_logger = ros_logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = f'[{record.name}] {self.format(record)}'
+            if record.levelno >= logging.ERROR:
+                self._ros_logger.error(text)
+            elif record.levelno >= logging.WARNING:
+                self._ros_logger.warning(text)
+            elif record.levelno >= logging.INFO:
+                self._ros_logger.info(text)
+            else:
+                self._ros_logger.debug(text)
+        except Exception:  # a log call must never break the caller
+            self.handleError(record)
+
+
+class _Throttle:
+    """Per-key log throttle: the first occurrence always passes, then one per period."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def check(self, key: str, period: float) -> int | None:
+        """Return the number of suppressed repeats when ``key`` may be logged, else ``None``."""
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < period:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._suppressed.pop(key, 0)
+
+
+@dataclass
+class _Frame:
+    msg: PointCloud2
+    received: float  # time.monotonic() at arrival
+
+
+class _Rejected(Exception):
+    """A frame is skipped: ``kind`` is the throttling key, ``reason`` the full text."""
+
+    def __init__(self, kind: str, reason: str, level: bytes = DiagnosticStatus.WARN) -> None:
+        super().__init__(reason)
+        self.kind, self.reason, self.level = kind, reason, level
+
+
+def _qos(reliability: str, durability: str, depth: int) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=(ReliabilityPolicy.BEST_EFFORT if reliability == 'best_effort'
+                     else ReliabilityPolicy.RELIABLE),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if durability == 'transient_local'
+                    else DurabilityPolicy.VOLATILE))
+
+
+def _strip_frame(frame_id: str) -> str:
+    return frame_id.lstrip('/')
+
+
+class RegistrarNode(Node):
+    """ROS 2 node ``registrar`` wrapping :class:`cross_pcr_ros.core.Registrar`.
+
+    :param kwargs: forwarded to :class:`rclpy.node.Node` (``context``, ``parameter_overrides``,
+        ``cli_args``, ...).
+    :raises rclpy.exceptions.InvalidParameterValueException: a parameter value is invalid.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('registrar', **kwargs)
+        declare_parameters(self)
+        values = parameter_values(self)
+        self._settings: NodeSettings = node_settings(values)
+        self._registrar = Registrar(core_config(values))
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+
+        # The library logs through Python logging; show its records in the ROS log.
+        self._log_handler = RosLogHandler(self.get_logger())
+        self._package_logger = logging.getLogger(PACKAGE_LOGGER)
+        self._saved_level = self._package_logger.level
+        self._package_logger.addHandler(self._log_handler)
+        debug = self.get_logger().get_effective_level() <= LoggingSeverity.DEBUG
+        self._package_logger.setLevel(logging.DEBUG if debug else logging.INFO)
+
+        # State shared with the worker thread (guarded by _cond).
+        self._cond = threading.Condition()
+        self._frames: deque[_Frame] = deque(maxlen=self._settings.cloud_queue_size)
+        self._map_job: tuple[str, Any] | None = None
+        self._config_dirty = False
+        self._stop = False
+        self._counters = dict.fromkeys(
+            ('frames_received', 'frames_dropped', 'frames_processed', 'frames_accepted',
+             'frames_rejected', 'frames_skipped', 'maps_received', 'errors'), 0)
+        # Owned by the worker thread.
+        self._map_points: np.ndarray | None = None
+        self._map_frame = ''
+        self._prepared = None
+        self._prior: np.ndarray | None = None
+        self._consecutive_rejects = 0
+        self._throttle = _Throttle()
+        self._last_status = self._status(DiagnosticStatus.WARN, 'waiting for a map', {})
+        self._last_status_time = time.monotonic()
+
+        s = self._settings
+        self._sensor_group = MutuallyExclusiveCallbackGroup()
+        self._map_group = MutuallyExclusiveCallbackGroup()
+        self._service_group = MutuallyExclusiveCallbackGroup()
+
+        latched = _qos('reliable', 'transient_local', 1)
+        debug_qos = _qos('reliable', 'volatile', 1)
+        self._transform_pub = self.create_publisher(TransformStamped, '~/transform', latched)
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', latched)
+        self._corr_pub = self.create_publisher(PointCloud2, '~/correspondences', debug_qos)
+        self._marker_pub = self.create_publisher(MarkerArray, '~/correspondence_markers',
+                                                 debug_qos)
+        self._aligned_pub = self.create_publisher(PointCloud2, '~/aligned_cloud', debug_qos)
+        self._status_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+
+        self._cloud_sub = self.create_subscription(
+            PointCloud2, 'cloud', self._on_cloud,
+            _qos(s.cloud_reliability, 'volatile', s.cloud_queue_size),
+            callback_group=self._sensor_group,
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=lambda info: self._on_incompatible_qos('cloud', info)))
+        self._map_sub = None
+        if s.map_file:
+            self._map_job = ('file', s.map_file)
+        else:
+            self._map_sub = self.create_subscription(
+                PointCloud2, 'map', self._on_map,
+                _qos(s.map_reliability, s.map_durability, 1), callback_group=self._map_group,
+                event_callbacks=SubscriptionEventCallbacks(
+                    incompatible_qos=lambda info: self._on_incompatible_qos('map', info)))
+        self._guess_sub = self.create_subscription(
+            PoseWithCovarianceStamped, '~/initial_guess', self._on_initial_guess, 1,
+            callback_group=self._service_group)
+        self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset,
+                                              callback_group=self._service_group)
+        self._status_timer = self.create_timer(s.status_period, self._on_status_timer,
+                                               callback_group=self._service_group)
+
+        self._worker = threading.Thread(target=self._run_worker, name='registrar-worker',
+                                        daemon=True)
+        self._worker.start()
+        source = f'file {s.map_file}' if s.map_file else f'topic {self._map_sub.topic_name}'
+        self.get_logger().info(
+            f'registrar ready: map from {source}, clouds on {self._cloud_sub.topic_name}, '
+            f'voxel {self._registrar.config.pyramid.voxel_size:g} m')
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def destroy_node(self) -> None:
+        """Stop the worker thread, detach the log handler, then destroy the node."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=10.0)
+        self._package_logger.removeHandler(self._log_handler)
+        self._package_logger.setLevel(self._saved_level)
+        super().destroy_node()
+
+    # -- callbacks (store only) ---------------------------------------------------------------
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        with self._cond:
+            self._counters['frames_received'] += 1
+            if len(self._frames) == self._frames.maxlen:
+                self._counters['frames_dropped'] += 1
+            self._frames.append(_Frame(msg, time.monotonic()))
+            self._cond.notify_all()
+
+    def _on_map(self, msg: PointCloud2) -> None:
+        with self._cond:
+            self._counters['maps_received'] += 1
+            self._map_job = ('msg', msg)
+            self._cond.notify_all()
+
+    def _on_initial_guess(self, msg: PoseWithCovarianceStamped) -> None:
+        frame = _strip_frame(msg.header.frame_id)
+        map_frame = self._output_map_frame()
+        if frame and map_frame and frame != map_frame:
+            self.get_logger().warning(
+                f'initial guess ignored: its frame {frame!r} is not the map frame '
+                f'{map_frame!r}')
+            return
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+        values = np.array([p.x, p.y, p.z], dtype=np.float64)
+        if not (np.isfinite(quat).all() and np.isfinite(values).all()) or \
+                np.linalg.norm(quat) < 1e-9:
+            self.get_logger().warning('initial guess ignored: non-finite or zero quaternion')
+            return
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
+        T[:3, 3] = values
+        with self._cond:
+            self._prior = T
+            self._consecutive_rejects = 0
+        self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
+        with self._cond:
+            self._prior = None
+            self._consecutive_rejects = 0
+        response.success = True
+        response.message = 'prior cleared; the next frame is registered globally'
+        return response
+
+    def _on_incompatible_qos(self, which: str, info: Any) -> None:
+        try:
+            kind = QoSPolicyKind(info.last_policy_kind)
+        except ValueError:
+            kind = info.last_policy_kind
+        if which == 'map':
+            hint = {
+                QoSPolicyKind.DURABILITY: 'set ros.map_durability to volatile (the map '
+                                          'publisher is volatile)',
+                QoSPolicyKind.RELIABILITY: 'set ros.map_reliability to best_effort (the map '
+                                           'publisher is best-effort)',
+            }.get(kind, "check the map publisher's QoS")
+        else:
+            hint = {
+                QoSPolicyKind.RELIABILITY: 'set ros.cloud_reliability to best_effort (the '
+                                           'cloud publisher is best-effort)',
+            }.get(kind, "check the cloud publisher's QoS")
+        name = getattr(kind, 'name', str(kind))
+        self.get_logger().error(
+            f'{which} subscription cannot receive from a publisher: incompatible {name} QoS '
+            f'({info.total_count} publisher(s)); {hint}',
+            throttle_duration_sec=5.0)
+
+    def _on_parameters_set(self, params: list[Parameter]) -> None:
+        names = {p.name for p in params}
+        values = parameter_values(self)
+        try:
+            settings = node_settings(values)
+        except ConfigError as exc:  # validated already; keep the old settings if not
+            self.get_logger().error(f'parameter update not applied: {exc}')
+            return
+        with self._cond:
+            self._settings = settings
+            if names & _CORE_KEYS:
+                self._config_dirty = True
+                self._cond.notify_all()
+
+    def _on_status_timer(self) -> None:
+        with self._cond:
+            counters = dict(self._counters)
+        counters['seconds_since_status'] = round(time.monotonic() - self._last_status_time, 3)
+        status = self._last_status
+        values = [kv for kv in status.values if kv.key not in counters]
+        values += [KeyValue(key=k, value=str(v)) for k, v in counters.items()]
+        fresh = DiagnosticStatus(level=status.level, name=status.name, message=status.message,
+                                 hardware_id=status.hardware_id, values=values)
+        self._publish_status(fresh, self.get_clock().now().to_msg())
+
+    # -- worker -------------------------------------------------------------------------------
+    def _run_worker(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._stop or self._map_job or self._config_dirty or self._frames):
+                    self._cond.wait()
+                if self._stop:
+                    return
+                map_job, self._map_job = self._map_job, None
+                rebuild, self._config_dirty = self._config_dirty, False
+                frame = None
+                if map_job is None and not rebuild:
+                    frame = self._frames.popleft()
+            try:
+                if map_job is not None:
+                    self._load_map(*map_job)
+                elif rebuild:
+                    self._rebuild()
+                else:
+                    self._process(frame)
+            except Exception:  # the worker must survive anything
+                with self._cond:
+                    self._counters['errors'] += 1
+                if not self._stop:
+                    self.get_logger().error('unexpected error in the registrar worker:\n'
+                                            + traceback.format_exc())
+
+    def _output_map_frame(self) -> str:
+        return _strip_frame(self._settings.map_frame) or self._map_frame
+
+    def _load_map(self, kind: str, payload: Any) -> None:
+        t0 = time.perf_counter()
+        wanted = _strip_frame(self._settings.map_frame)
+        try:
+            if kind == 'file':
+                points, frame, origin = _read_map_file(payload), wanted or 'map', payload
+            else:
+                frame = _strip_frame(payload.header.frame_id)
+                origin = f'topic {self._map_sub.topic_name}'
+                if wanted and frame != wanted:
+                    raise CrossPCRError(f'map frame {frame!r} is not ros.map_frame {wanted!r} '
+                                        '(set ros.map_frame to accept it)')
+                points = pointcloud2_to_xyz(payload)
+            prepared = self._registrar.prepare(points)
+        except CrossPCRError as exc:
+            self.get_logger().error(f'map refused: {exc}')
+            self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}', {}, None)
+            return
+        self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
+        with self._cond:
+            self._prior = None
+            self._consecutive_rejects = 0
+        self.get_logger().info(
+            f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
+            f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
+        self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds', {}, None)
+
+    def _rebuild(self) -> None:
+        try:
+            config = core_config(parameter_values(self))
+        except ConfigError as exc:
+            self.get_logger().error(f'config not applied: {exc}')
+            return
+        self._registrar = Registrar(config)
+        self.get_logger().info('core parameters changed: registrar rebuilt')
+        if self._map_points is not None:
+            try:
+                self._prepared = self._registrar.prepare(self._map_points)
+            except CrossPCRError as exc:
+                self._prepared = None
+                self.get_logger().error(f'map refused after the parameter change: {exc}')
+
+    def _process(self, frame: _Frame) -> None:
+        s = self._settings
+        msg = frame.msg
+        stamp = msg.header.stamp
+        t0 = time.perf_counter()
+        values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
+        try:
+            result, child, points, colours = self._register(frame, values)
+        except _Rejected as rej:
+            with self._cond:
+                self._counters['frames_skipped'] += 1
+            self._log_rejection(rej.kind, f'cloud skipped: {rej.reason}')
+            self._set_status(rej.level, f'skipped: {rej.reason}', values, stamp)
+            return
+
+        T = np.asarray(result.T_target_source, dtype=np.float64)
+        accepted = bool(result.accepted)
+        with self._cond:
+            self._counters['frames_processed'] += 1
+            self._counters['frames_accepted' if accepted else 'frames_rejected'] += 1
+            if accepted:
+                self._prior = T.copy()
+                self._consecutive_rejects = 0
+            else:
+                self._consecutive_rejects += 1
+                if (s.reset_prior_after_rejects
+                        and self._consecutive_rejects >= s.reset_prior_after_rejects):
+                    self._prior = None
+        if self._stop:
+            return
+        map_frame = self._output_map_frame()
+        if accepted or s.publish_rejected_transform:
+            self._transform_pub.publish(self._transform_msg(T, stamp, map_frame, child))
+        if accepted:
+            self._pose_pub.publish(self._pose_msg(T, result, stamp, map_frame))
+        self._publish_debug(result, T, points, colours, stamp, map_frame)
+
+        values.update({
+            'accepted': accepted, 'reason': result.reason, 'fitness': result.fitness,
+            'inlier_rmse': result.inlier_rmse, 'score': result.score,
+            'num_hypotheses': result.num_hypotheses,
+            'num_correspondences': result.num_correspondences,
+            'num_inliers': result.num_inliers, 'translation': T[:3, 3].round(4).tolist(),
+            'consecutive_rejects': self._consecutive_rejects,
+            'node_ms': 1e3 * (time.perf_counter() - t0),
+        })
+        values.update({f'time_{k}_ms': v for k, v in result.timings_ms.items()})
+        values.update({f'info_{k}': v for k, v in result.info.items()})
+        if accepted:
+            self._set_status(DiagnosticStatus.OK, 'accepted', values, stamp)
+        else:
+            self._log_rejection('rejected:' + str(result.reason).split(':')[0],
+                                f'registration rejected: {result.reason} '
+                                f'(fitness {result.fitness:.3f})')
+            self._set_status(DiagnosticStatus.WARN, f'rejected: {result.reason}', values, stamp)
+
+    def _register(self, frame: _Frame, values: dict[str, Any]):
+        """Validate and decode a frame, then register it (raises :class:`_Rejected`)."""
+        s = self._settings
+        msg = frame.msg
+        frame_id = _strip_frame(msg.header.frame_id)
+        wanted = _strip_frame(s.camera_frame)
+        if wanted and frame_id != wanted:
+            raise _Rejected('wrong frame', f'cloud frame {frame_id!r} is not ros.camera_frame '
+                            f'{wanted!r}')
+        child = wanted or frame_id
+        if not child:
+            raise _Rejected('no frame', 'cloud has an empty header.frame_id and '
+                            'ros.camera_frame is empty')
+        values['input_frame'] = frame_id
+        if s.max_frame_age > 0.0:
+            age = (self.get_clock().now() - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
+            values['input_age_s'] = age
+            if age > s.max_frame_age:
+                raise _Rejected('stale', f'cloud is {age:.3f} s old (ros.max_frame_age '
+                                f'{s.max_frame_age:g} s)')
+        want_colours = s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0
+        try:
+            if want_colours:
+                points, colours = pointcloud2_to_xyz_rgb(msg)
+            else:
+                points, colours = pointcloud2_to_xyz(msg), None
+        except PointCloud2Error as exc:
+            raise _Rejected('malformed', f'malformed cloud: {exc}') from exc
+        total = int(msg.width) * int(msg.height)
+        values.update({'input_points': total, 'finite_points': len(points)})
+        if len(points) == 0:
+            raise _Rejected('empty', f'empty cloud (0 finite points of {total})')
+        if len(points) < s.min_points:
+            raise _Rejected('too few points', f'{len(points)} finite points of {total}, '
+                            f'fewer than ros.min_points {s.min_points}')
+        if self._prepared is None:
+            raise _Rejected('no map', 'no map yet (publish one on '
+                            f'{self._map_sub.topic_name if self._map_sub else "the map topic"}'
+                            ' or set ros.map_file)')
+        with self._cond:
+            prior = self._prior if s.use_previous_as_prior else None
+        values['prior'] = prior is not None
+        try:
+            result = self._registrar.register(points, self._prepared,
+                                              init_T_target_source=prior)
+        except CrossPCRError as exc:
+            raise _Rejected('registration error', f'registration failed: {exc}') from exc
+        except Exception as exc:
+            with self._cond:
+                self._counters['errors'] += 1
+            self.get_logger().error('registration crashed:\n' + traceback.format_exc())
+            raise _Rejected('internal error', f'internal error: {type(exc).__name__}: {exc}',
+                            DiagnosticStatus.ERROR) from exc
+        if not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all():
+            raise _Rejected('non-finite', 'registration returned a non-finite transform',
+                            DiagnosticStatus.ERROR)
+        return result, child, points, colours
+
+    # -- message builders ---------------------------------------------------------------------
+    @staticmethod
+    def _transform_msg(T: np.ndarray, stamp, map_frame: str, child: str) -> TransformStamped:
+        msg = TransformStamped()
+        msg.header.stamp = stamp
+        msg.header.frame_id = map_frame
+        msg.child_frame_id = child
+        q = _quaternion(T)
+        msg.transform.translation.x, msg.transform.translation.y, \
+            msg.transform.translation.z = (float(v) for v in T[:3, 3])
+        r = msg.transform.rotation
+        r.x, r.y, r.z, r.w = (float(v) for v in q)
+        return msg
+
+    def _pose_msg(self, T: np.ndarray, result, stamp, map_frame: str) -> PoseWithCovarianceStamped:
+        s = self._settings
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp = stamp
+        msg.header.frame_id = map_frame
+        p = msg.pose.pose.position
+        p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+        o = msg.pose.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+        mask = np.asarray(result.inlier_mask, dtype=bool)
+        src, tgt = result.correspondences_source, result.correspondences_target
+        if len(mask) == len(src):
+            src, tgt = src[mask], tgt[mask]
+        cov = pose_covariance(T, src, tgt, noise_floor=s.covariance_noise_floor,
+                              scale=s.covariance_scale)
+        msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+        return msg
+
+    def _publish_debug(self, result, T: np.ndarray, points: np.ndarray,
+                       colours: np.ndarray | None, stamp, map_frame: str) -> None:
+        s = self._settings
+        R, t = T[:3, :3], T[:3, 3]
+        if s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0:
+            aligned = (points.astype(np.float64) @ R.T + t).astype(np.float32)
+            keep = np.isfinite(aligned).all(axis=1)
+            self._aligned_pub.publish(xyz_to_pointcloud2(
+                aligned[keep], frame_id=map_frame, stamp=stamp,
+                rgb=None if colours is None else colours[keep]))
+        want_cloud = self._corr_pub.get_subscription_count() > 0
+        want_markers = self._marker_pub.get_subscription_count() > 0
+        if not (s.publish_correspondences and (want_cloud or want_markers)):
+            return
+        src = np.asarray(result.correspondences_source, dtype=np.float64) @ R.T + t
+        tgt = np.asarray(result.correspondences_target, dtype=np.float64)
+        inlier = np.asarray(result.inlier_mask, dtype=bool)
+        if len(inlier) != len(src):
+            inlier = np.zeros(len(src), dtype=bool)
+        keep = np.isfinite(src).all(axis=1) & np.isfinite(tgt).all(axis=1)
+        src, tgt, inlier = src[keep], tgt[keep], inlier[keep]
+        colour = np.where(inlier[:, None], _GREEN, _RED).astype(np.uint8)
+        if want_cloud:
+            self._corr_pub.publish(xyz_to_pointcloud2(
+                np.concatenate([src, tgt]).astype(np.float32), frame_id=map_frame,
+                stamp=stamp, rgb=np.concatenate([colour, colour])))
+        if want_markers:
+            self._marker_pub.publish(self._markers(src, tgt, inlier, stamp, map_frame))
+
+    def _markers(self, src: np.ndarray, tgt: np.ndarray, inlier: np.ndarray, stamp,
+                 map_frame: str) -> MarkerArray:
+        cap = self._settings.max_marker_lines
+        if len(src) > cap:
+            pick = np.linspace(0, len(src) - 1, cap).astype(np.int64)
+            src, tgt, inlier = src[pick], tgt[pick], inlier[pick]
+        marker = Marker()
+        marker.header.stamp = stamp
+        marker.header.frame_id = map_frame
+        marker.ns = 'correspondences'
+        marker.id = 0
+        marker.type = Marker.LINE_LIST
+        marker.action = Marker.ADD if len(src) else Marker.DELETE
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = max(0.2 * self._registrar.config.pyramid.voxel_size, 1e-3)
+        green = ColorRGBA(r=0.0, g=1.0, b=0.0, a=1.0)
+        red = ColorRGBA(r=1.0, g=0.0, b=0.0, a=1.0)
+        for a, b, ok in zip(src, tgt, inlier):
+            marker.points.append(Point(x=float(a[0]), y=float(a[1]), z=float(a[2])))
+            marker.points.append(Point(x=float(b[0]), y=float(b[1]), z=float(b[2])))
+            c = green if ok else red
+            marker.colors.extend((c, c))
+        return MarkerArray(markers=[marker])
+
+    # -- status and logs ----------------------------------------------------------------------
+    def _status(self, level: bytes, message: str, values: dict[str, Any]) -> DiagnosticStatus:
+        with self._cond:
+            counters = dict(self._counters)
+        map_points = 0 if self._map_points is None else len(self._map_points)
+        items = {**values, **counters, 'map_points': map_points,
+                 'map_frame': self._output_map_frame()}
+        return DiagnosticStatus(
+            level=level,
+            name=f'{self.get_name()}: registration', message=message,
+            hardware_id=self.get_fully_qualified_name(),
+            values=[KeyValue(key=k, value=_format_value(v)) for k, v in items.items()])
+
+    def _set_status(self, level: bytes, message: str, values: dict[str, Any], stamp) -> None:
+        status = self._status(level, message, values)
+        self._last_status, self._last_status_time = status, time.monotonic()
+        if not self._stop:
+            self._publish_status(status, stamp or self.get_clock().now().to_msg())
+
+    def _publish_status(self, status: DiagnosticStatus, stamp) -> None:
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = stamp
+        try:
+            self._status_pub.publish(array)
+        except Exception:  # publishing during shutdown
+            if not self._stop and rclpy.ok(context=self.context):
+                raise
+
+    def _log_rejection(self, kind: str, text: str) -> None:
+        suppressed = self._throttle.check(kind, self._settings.log_throttle)
+        if suppressed is None:
+            return
+        if suppressed:
+            text += f' ({suppressed} similar since the last report)'
+        self.get_logger().warning(text)
+
+
+def _quaternion(T: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) unit quaternion of the rotation block of ``T``."""
+    q = Rotation.from_matrix(np.asarray(T, dtype=np.float64)[:3, :3]).as_quat()
+    return q / np.linalg.norm(q)
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, (bool, np.bool_)):
+        return 'true' if value else 'false'
+    if isinstance(value, (float, np.floating)):
+        return f'{float(value):.6g}' if math.isfinite(value) else 'nan'
+    if isinstance(value, np.ndarray):
+        return str(value.tolist())
+    return str(value)
+
+
+def _read_map_file(path: str) -> np.ndarray:
+    """(N, 3) float32 finite points of a map file (.pcd, .ply, .npy, ...)."""
+    try:
+        from ..data.io import read_point_cloud
+    except ImportError:  # reader module not available: fall back to Open3D / numpy
+        return _read_map_file_fallback(path)
+    return read_point_cloud(path)
+
+
+def _read_map_file_fallback(path: str) -> np.ndarray:
+    from ..core.errors import InputError
+
+    if path.endswith('.npy'):
+        points = np.load(path)
+    else:
+        try:
+            import open3d as o3d
+        except ImportError as exc:
+            raise InputError(f'cannot read {path}: pip install open3d') from exc
+        points = np.asarray(o3d.io.read_point_cloud(path).points)
+    points = np.asarray(points, dtype=np.float32).reshape(-1, points.shape[-1])[:, :3]
+    points = np.ascontiguousarray(points[np.isfinite(points).all(axis=1)])
+    if len(points) == 0:
+        raise InputError(f'{path}: no finite point')
+    return points
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the registrar node until shutdown (``ros2 run cross_pcr_ros registrar``).
+
+    :param args: command line (``--ros-args ...``); ``sys.argv`` when ``None``.
+    :returns: process exit status (0, or 1 when the node could not start).
+    """
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = RegistrarNode()
+        executor = MultiThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (InvalidParameterValueException, InvalidParameterTypeException,
+            ConfigError) as exc:
+        print(f'registrar: invalid parameter: {exc}', file=sys.stderr)
+        status = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())

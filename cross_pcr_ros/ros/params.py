@@ -1,0 +1,290 @@
+"""ROS parameters of the registrar node: the core config tree plus the node's own settings.
+
+Every leaf of :class:`~cross_pcr_ros.core.config.RegistrarConfig` becomes a parameter under its
+dotted key (``pyramid.voxel_size``); the node's own settings live under ``ros.``
+(``ros.map_frame``), the section the core config skips when it reads a parameter file. Each
+parameter gets a descriptor with its meaning, unit and range from the same metadata that documents
+the config, and a set-parameters callback validates every change before it is applied.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Any, Callable, Iterable, Mapping
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from ..core.config import LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECTION
+from ..core.errors import ConfigError
+
+__all__ = [
+    'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters', 'default_parameters',
+    'node_settings', 'parameter_specs', 'render_yaml', 'validate_parameters',
+]
+
+_PREFIX = ROS_SECTION + '.'
+
+#: Core leaves that cannot change while the node runs (they select code, not numbers).
+STRUCTURAL_CORE_KEYS = frozenset({'features.backend', 'features.device'})
+
+_INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """The node's own settings (parameters ``ros.<name>``); the core never sees them."""
+
+    map_file: str = param(
+        '', 'Map cloud file (.pcd, .ply, .npy, map frame) loaded at start; empty = take the map '
+        'from the map topic instead.')
+    map_frame: str = param(
+        'map', 'Frame of the map: header.frame_id of every output; a map message in another '
+        "frame is refused. Empty = use the map message's frame.")
+    camera_frame: str = param(
+        '', 'Required frame of input clouds (child frame of ~/transform). Empty = accept any '
+        "frame and use each cloud's header.frame_id.")
+    map_durability: str = param(
+        'transient_local', 'Durability of the map subscription; volatile is needed for map '
+        'publishers that are volatile (e.g. pcl_ros pcd_to_pointcloud).',
+        choices=('transient_local', 'volatile'))
+    map_reliability: str = param(
+        'reliable', 'Reliability of the map subscription (best_effort also matches best-effort '
+        'publishers).', choices=('reliable', 'best_effort'))
+    cloud_reliability: str = param(
+        'best_effort', 'Reliability of the cloud subscription; best_effort matches every '
+        'publisher, reliable only reliable ones.', choices=('best_effort', 'reliable'))
+    cloud_queue_size: int = param(
+        1, 'Clouds buffered for the worker; when full the oldest is dropped (and counted).',
+        low=1, high=1000)
+    max_frame_age: float = param(
+        0.0, 'Refuse clouds whose stamp is older than this on the node clock (sim time '
+        'aware); 0 = off.', unit='s', low=0.0, high=3600.0)
+    min_points: int = param(
+        100, 'Refuse clouds with fewer finite points.', low=1, high=100_000_000)
+    use_previous_as_prior: bool = param(
+        True, 'Pass the last accepted transform (or ~/initial_guess) to the registrar as '
+        'init_T_target_source.')
+    reset_prior_after_rejects: int = param(
+        3, 'Forget the prior after this many consecutive rejections (global relocalisation); '
+        '0 = never.', low=0, high=1_000_000)
+    publish_rejected_transform: bool = param(
+        False, 'Also publish ~/transform for rejected results (the status says they were '
+        'rejected); ~/pose is never published for them.')
+    publish_aligned_cloud: bool = param(
+        True, 'Publish ~/aligned_cloud (the input cloud in the map frame) while it has '
+        'subscribers.')
+    publish_correspondences: bool = param(
+        True, 'Publish ~/correspondences and ~/correspondence_markers while they have '
+        'subscribers.')
+    max_marker_lines: int = param(
+        2000, 'Cap on correspondence lines in ~/correspondence_markers.', low=1,
+        high=1_000_000)
+    covariance_noise_floor: float = param(
+        0.01, 'Lower bound of the residual standard deviation used in the pose covariance.',
+        unit='m', low=1e-6, high=10.0)
+    covariance_scale: float = param(
+        1.0, 'Multiplier of the pose covariance (correspondences are not independent; > 1 is '
+        'more honest).', low=1e-6, high=1e6)
+    log_throttle: float = param(
+        5.0, 'Rejections with the same reason are logged at most once per this period.',
+        unit='s', low=0.0, high=3600.0)
+    status_period: float = param(
+        1.0, 'Period of the /diagnostics status while no cloud arrives.', unit='s', low=0.05,
+        high=3600.0)
+
+
+#: Node settings that only take effect when the node starts.
+STRUCTURAL_NODE_KEYS = frozenset(_PREFIX + k for k in (
+    'map_file', 'map_durability', 'map_reliability', 'cloud_reliability', 'cloud_queue_size',
+    'status_period'))
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One declared parameter: its leaf spec, whether it is core or node, and read-only."""
+
+    leaf: LeafSpec
+    core: bool
+    read_only: bool
+
+    @property
+    def name(self) -> str:
+        """Full parameter name (``pyramid.voxel_size``, ``ros.map_frame``)."""
+        return self.leaf.key
+
+    def descriptor(self) -> ParameterDescriptor:
+        """ROS descriptor: description, range or choices, read-only flag."""
+        leaf = self.leaf
+        desc = ParameterDescriptor(name=leaf.key, description=leaf.describe(),
+                                   read_only=self.read_only)
+        if leaf.choices:
+            desc.additional_constraints = 'One of: ' + ', '.join(leaf.choices)
+        if leaf.type is float and (leaf.low is not None or leaf.high is not None):
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=-math.inf if leaf.low is None else float(leaf.low),
+                to_value=math.inf if leaf.high is None else float(leaf.high), step=0.0)]
+        elif leaf.type is int and (leaf.low is not None or leaf.high is not None):
+            desc.integer_range = [IntegerRange(
+                from_value=_INT64_MIN if leaf.low is None else int(leaf.low),
+                to_value=_INT64_MAX if leaf.high is None else int(leaf.high), step=1)]
+        return desc
+
+
+def parameter_specs() -> list[ParameterSpec]:
+    """Every parameter the node declares: core leaves first, then ``ros.*``, in order."""
+    specs = [ParameterSpec(leaf, True, leaf.key in STRUCTURAL_CORE_KEYS)
+             for leaf in leaf_specs(RegistrarConfig)]
+    specs += [ParameterSpec(leaf, False, leaf.key in STRUCTURAL_NODE_KEYS)
+              for leaf in leaf_specs(NodeSettings, _PREFIX)]
+    return specs
+
+
+def default_parameters() -> dict[str, Any]:
+    """``{name: default}`` of every declared parameter (what ``config/registrar.yaml`` holds)."""
+    return {spec.name: spec.leaf.default for spec in parameter_specs()}
+
+
+def core_config(values: Mapping[str, Any]) -> RegistrarConfig:
+    """Build the core config from parameter values (``ros.*`` and unknown names ignored).
+
+    :raises ConfigError: naming the first bad key.
+    """
+    core_keys = {spec.name for spec in parameter_specs() if spec.core}
+    return RegistrarConfig.from_flat({k: v for k, v in values.items() if k in core_keys})
+
+
+def node_settings(values: Mapping[str, Any]) -> NodeSettings:
+    """Build the node settings from parameter values (``ros.*``; others ignored).
+
+    :raises ConfigError: naming the first bad key.
+    """
+    kwargs = {}
+    for spec in parameter_specs():
+        if spec.core or spec.name not in values:
+            continue
+        value = _check_leaf(spec.leaf, values[spec.name])
+        kwargs[spec.name[len(_PREFIX):]] = value
+    return NodeSettings(**kwargs)
+
+
+def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) -> str | None:
+    """Check a batch of parameter changes against the current values.
+
+    :param changes: ``{name: new value}``.
+    :param current: ``{name: value}`` of the parameters declared so far.
+    :returns: ``None`` when the batch is valid, else the reason naming the parameter.
+    """
+    merged = {**current, **changes}
+    try:
+        if any(spec.core and spec.name in changes for spec in parameter_specs()):
+            core_config(merged)
+        node_settings({k: v for k, v in changes.items() if k.startswith(_PREFIX)})
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
+def declare_parameters(node: Node) -> Callable[[list[Parameter]], SetParametersResult]:
+    """Declare every parameter on ``node`` with its descriptor and install the validator.
+
+    Values come from the node's overrides (``--params-file``, ``-p``) and default to the
+    config defaults. The validator runs for the declaration too, so a bad value in a
+    parameter file fails the node's start with the reason.
+
+    :returns: the installed set-parameters callback.
+    :raises rclpy.exceptions.InvalidParameterValueException: on a bad override.
+    """
+    def on_set(params: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in params}
+        current = {name: node.get_parameter(name).value for name in names
+                   if node.has_parameter(name)}
+        reason = validate_parameters(changes, current)
+        return SetParametersResult(successful=reason is None, reason=reason or '')
+
+    specs = parameter_specs()
+    names = [spec.name for spec in specs]
+    node.add_on_set_parameters_callback(on_set)
+    node.declare_parameters('', [(spec.name, spec.leaf.default, spec.descriptor())
+                                 for spec in specs])
+    return on_set
+
+
+def parameter_values(node: Node, names: Iterable[str] | None = None) -> dict[str, Any]:
+    """Current ``{name: value}`` of the declared parameters (all when ``names`` is None)."""
+    names = [spec.name for spec in parameter_specs()] if names is None else list(names)
+    return {p.name: p.value for p in node.get_parameters(names)}
+
+
+def render_yaml(node_name: str = 'registrar') -> str:
+    """Parameter file with every parameter at its default and its description as a comment.
+
+    The output is what ``config/registrar.yaml`` ships (``python -m cross_pcr_ros.ros.params``
+    prints it).
+    """
+    lines = [f'{node_name}:', '  ros__parameters:']
+    section = None
+    for spec in parameter_specs():
+        parts = spec.name.split('.')
+        if len(parts) > 2:
+            raise ConfigError(f'parameter {spec.name} is nested too deep for render_yaml')
+        if len(parts) == 2 and parts[0] != section:
+            section = parts[0]
+            lines.append(f'    {section}:')
+        indent = '      ' if len(parts) == 2 else '    '
+        if len(parts) == 1:
+            section = None
+        entry = f'{indent}{parts[-1]}: {_yaml_scalar(spec.leaf.default)}'
+        comment = spec.leaf.describe() + (' (read-only)' if spec.read_only else '')
+        lines.extend(_wrap_comment(indent, comment))
+        lines.append(entry)
+    return '\n'.join(lines) + '\n'
+
+
+def _wrap_comment(indent: str, text: str, width: int = 99) -> list[str]:
+    out, line = [], indent + '#'
+    for word in text.split():
+        if len(line) + 1 + len(word) > width and line != indent + '#':
+            out.append(line)
+            line = indent + '#'
+        line += ' ' + word
+    out.append(line)
+    return out
+
+
+def _yaml_scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        text = repr(value)
+        if 'e' in text and '.' not in text.split('e')[0]:
+            mantissa, exponent = text.split('e')
+            text = f'{mantissa}.0e{exponent}'
+        return text
+    if isinstance(value, int):
+        return str(value)
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+def _check_leaf(leaf: LeafSpec, value: Any) -> Any:
+    kind = leaf.type
+    ok = (isinstance(value, bool) if kind is bool
+          else isinstance(value, kind) and not isinstance(value, bool))
+    if not ok:
+        raise ConfigError(f'{leaf.key} must be a {kind.__name__}, got {value!r}')
+    if kind is float and not math.isfinite(value):
+        raise ConfigError(f'{leaf.key} must be finite, got {value!r}')
+    if leaf.choices and value not in leaf.choices:
+        raise ConfigError(f'{leaf.key} must be one of {", ".join(leaf.choices)}, got {value!r}')
+    if leaf.low is not None and value < leaf.low:
+        raise ConfigError(f'{leaf.key} must be >= {leaf.low:g}, got {value!r}')
+    if leaf.high is not None and value > leaf.high:
+        raise ConfigError(f'{leaf.key} must be <= {leaf.high:g}, got {value!r}')
+    return value
+
+
+if __name__ == '__main__':
+    print(render_yaml(), end='')

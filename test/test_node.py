@@ -1,0 +1,583 @@
+"""The registrar node in its own process, driven through real rclpy publishers and subscribers.
+
+The map is a real 3DMatch fragment; the camera cloud is a part of it moved into a camera frame
+by a known transform (with depth noise and NaN points), so the expected answer is known exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+import numpy as np
+import pytest
+from rcl_interfaces.msg import Log
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data, ReliabilityPolicy
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from cross_pcr_ros.ros.covariance import pose_covariance
+from cross_pcr_ros.ros.node import PACKAGE_LOGGER, RegistrarNode, RosLogHandler
+from cross_pcr_ros.ros.pointcloud2 import pointcloud2_to_xyz_rgb, xyz_to_pointcloud2
+
+ROOT = Path(__file__).resolve().parents[1]
+MAP_FILE = ROOT / '..' / 'shared' / 'data' / '3dmatch' / 'geotransformer_demo' / 'ref.npy'
+PARAMS = ROOT / 'config' / 'registrar.yaml'
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+pytestmark = pytest.mark.skipif(not MAP_FILE.is_file(), reason='shared 3DMatch data missing')
+
+
+def _env(domain_id: int, **extra: str) -> dict:
+    path = [str(ROOT)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONPATH=os.pathsep.join(path),
+                **extra)
+
+
+class NodeProcess:
+    """``python -m cross_pcr_ros.ros.node`` with the shipped parameter file, output to a file."""
+
+    def __init__(self, domain_id: int, log_path: Path, *overrides: str) -> None:
+        self.log_path = log_path
+        args = [sys.executable, '-m', 'cross_pcr_ros.ros.node', '--ros-args',
+                '--params-file', str(PARAMS)]
+        for item in overrides:
+            args += ['-p', item]
+        self._log = open(log_path, 'wb')
+        self.proc = subprocess.Popen(args, cwd=ROOT, env=_env(domain_id), stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors='replace')
+
+    def stop(self) -> int:
+        if self.alive():
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+class Peer:
+    """The test side: one node in its own context, spun from the test thread only."""
+
+    def __init__(self, domain_id: int, node_log: NodeProcess | None = None) -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node('registrar_test_peer', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.node_log = node_log
+        self.received: dict[str, list] = {}
+
+    def record(self, msg_type, topic: str, qos, key: str | None = None) -> list:
+        store = self.received.setdefault(key or topic, [])
+        self.node.create_subscription(msg_type, topic, store.append, qos)
+        return store
+
+    def spin_until(self, predicate, what: str, timeout: float = 30.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            value = predicate()
+            if value:
+                return value
+            if self.node_log is not None and not self.node_log.alive():
+                pytest.fail(f'registrar died while waiting for {what}:\n'
+                            + self.node_log.output()[-3000:])
+            self.executor.spin_once(timeout_sec=0.05)
+        log = self.node_log.output()[-3000:] if self.node_log else ''
+        pytest.fail(f'timed out after {timeout:g} s waiting for {what}\n{log}')
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.executor.shutdown()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _stamped(items: list, sec: int):
+    return [m for m in items if m.header.stamp.sec == sec]
+
+
+def _status(array: DiagnosticArray) -> tuple[str, dict]:
+    status = array.status[0]
+    return status.message, {kv.key: kv.value for kv in status.values}
+
+
+def _rotation_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    cos = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _transform_of(msg: TransformStamped) -> np.ndarray:
+    t, q = msg.transform.translation, msg.transform.rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = [t.x, t.y, t.z]
+    return T
+
+
+@pytest.fixture(scope='module')
+def scene():
+    """(map points, camera points with NaN rows, T_map_camera ground truth)."""
+    map_points = np.load(MAP_FILE).astype(np.float32)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('zyx', [40.0, 10.0, -5.0], degrees=True).as_matrix()
+    T[:3, 3] = [0.5, -0.3, 0.2]
+    part = map_points[map_points[:, 0] < np.quantile(map_points[:, 0], 0.7)]
+    camera = (part - T[:3, 3]) @ T[:3, :3]                   # p_camera = R^T (p_map - t)
+    camera += np.random.default_rng(0).normal(scale=0.005, size=camera.shape)
+    camera = np.concatenate([camera, np.full((100, 3), np.nan)]).astype(np.float32)
+    return map_points, camera, T
+
+
+@pytest.fixture(scope='module')
+def registrar(scene, new_domain_id, tmp_path_factory):
+    """A running node (map from the topic) and a peer wired to all its topics."""
+    domain = new_domain_id()
+    proc = NodeProcess(domain, tmp_path_factory.mktemp('node') / 'registrar.log',
+                       'ros.camera_frame:=camera', 'ros.log_throttle:=0.0')
+    peer = Peer(domain, proc)
+    try:
+        peer.record(TransformStamped, '/registrar/transform', LATCHED, 'transform')
+        peer.record(PoseWithCovarianceStamped, '/registrar/pose', LATCHED, 'pose')
+        peer.record(PointCloud2, '/registrar/aligned_cloud', 1, 'aligned')
+        peer.record(PointCloud2, '/registrar/correspondences', 1, 'corr')
+        peer.record(MarkerArray, '/registrar/correspondence_markers', 1, 'markers')
+        peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
+        peer.record(Log, '/rosout', QoSProfile(depth=500, durability=DurabilityPolicy.
+                                               TRANSIENT_LOCAL), 'rosout')
+        peer.map_pub = peer.node.create_publisher(PointCloud2, 'map', LATCHED)
+        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
+        peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
+                        and peer.map_pub.get_subscription_count() > 0, 'the node to subscribe')
+        for topic in ('/registrar/transform', '/registrar/pose', '/registrar/aligned_cloud',
+                      '/registrar/correspondences', '/registrar/correspondence_markers'):
+            peer.spin_until(lambda: peer.node.count_publishers(topic) > 0, f'{topic} publisher')
+        peer.map_pub.publish(xyz_to_pointcloud2(scene[0], frame_id='map'))
+        peer.spin_until(lambda: any(_status(m)[0].startswith('map ready')
+                                    for m in peer.received['status']), 'the map to be prepared')
+        # Debug outputs are computed only for subscribers the node has discovered: warm up
+        # until one cloud brought all of them back.
+        for sec in range(10, 40):
+            send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
+            peer.spin_for(0.2)
+            if all(_stamped(peer.received[k], sec) for k in ('aligned', 'corr')) and any(
+                    m.markers[0].header.stamp.sec == sec for m in peer.received['markers']):
+                break
+        else:
+            pytest.fail('the node never published its debug outputs')
+        yield peer
+    finally:
+        peer.close()
+        rc = proc.stop()
+    assert rc == 0, f'registrar exited with {rc}:\n{proc.output()[-3000:]}'
+
+
+def send(peer: Peer, msg: PointCloud2, sec: int, *, resend: float = 3.0):
+    """Publish a cloud stamped ``sec`` until the node reports on it; return its status."""
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, 0
+    last = -np.inf
+
+    def reported():
+        nonlocal last
+        if time.monotonic() - last > resend:   # best effort: the first one may predate matching
+            peer.cloud_pub.publish(msg)
+            last = time.monotonic()
+        return next((m for m in reversed(peer.received['status'])
+                     if m.header.stamp.sec == sec), None)
+
+    return _status(peer.spin_until(reported, f'the status of cloud {sec}'))
+
+
+def test_registers_a_cloud_and_publishes_every_output(registrar, scene):
+    peer = registrar
+    _, camera, T_true = scene
+    message, values = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'), 100)
+    assert message == 'accepted' and values['accepted'] == 'true' and values['reason'] == 'ok'
+    assert int(values['finite_points']) == len(camera) - 100
+    assert float(values['time_total_ms']) > 0 and 'frames_dropped' in values
+
+    transform = peer.spin_until(lambda: _stamped(peer.received['transform'], 100), 'transform')[0]
+    assert (transform.header.frame_id, transform.child_frame_id) == ('map', 'camera')
+    T = _transform_of(transform)
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
+    assert _rotation_deg(T[:3, :3], T_true[:3, :3]) < 1.0
+
+    pose = peer.spin_until(lambda: _stamped(peer.received['pose'], 100), 'pose')[0]
+    assert pose.header.frame_id == 'map'
+    p = pose.pose.pose.position
+    assert np.allclose([p.x, p.y, p.z], T[:3, 3])
+    cov = np.asarray(pose.pose.covariance).reshape(6, 6)
+    assert np.isfinite(cov).all() and np.allclose(cov, cov.T)
+    assert (np.linalg.eigvalsh(cov) > 0).all() and (np.diag(cov) < 1.0).all()
+
+    aligned = peer.spin_until(lambda: _stamped(peer.received['aligned'], 100), 'aligned')[0]
+    points, _ = pointcloud2_to_xyz_rgb(aligned)
+    finite = camera[np.isfinite(camera).all(axis=1)]
+    assert aligned.header.frame_id == 'map' and aligned.is_dense
+    np.testing.assert_allclose(points, finite @ T[:3, :3].T + T[:3, 3], atol=1e-4)
+
+    corr = peer.spin_until(lambda: _stamped(peer.received['corr'], 100), 'correspondences')[0]
+    ends, colours = pointcloud2_to_xyz_rgb(corr)
+    assert len(ends) == corr.width * corr.height == 2 * int(values['num_correspondences'])
+    assert colours is not None and np.isfinite(ends).all()
+    green = (colours == [0, 255, 0]).all(axis=1)
+    assert (green | (colours == [255, 0, 0]).all(axis=1)).all()
+    assert green.sum() == 2 * int(values['num_inliers']) > 0
+
+    markers = peer.spin_until(lambda: [m for m in peer.received['markers']
+                                       if m.markers[0].header.stamp.sec == 100], 'markers')[0]
+    line = markers.markers[0]
+    assert line.type == Marker.LINE_LIST and line.header.frame_id == 'map'
+    assert len(line.points) == len(line.colors) > 0 and len(line.points) % 2 == 0
+    assert all(np.isfinite([q.x, q.y, q.z]).all() for q in line.points)
+
+
+def _parameter_setter(peer: Peer):
+    client = AsyncParameterClient(peer.node, '/registrar')
+    assert client.wait_for_services(timeout_sec=10.0)
+
+    def set_param(name, value):
+        future = client.set_parameters([Parameter(name, value=value)])
+        peer.spin_until(future.done, f'setting {name}')
+        return future.result().results[0]
+
+    return set_param
+
+
+def test_pose_is_published_only_when_accepted(registrar, scene):
+    peer = registrar
+    set_param = _parameter_setter(peer)
+    refused = set_param('pyramid.voxel_size', -1.0)
+    assert not refused.successful and 'pyramid.voxel_size' in refused.reason
+
+    assert set_param('acceptance.min_inliers', 10_000_000).successful
+    try:
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 101)
+        assert message.startswith('rejected:') and values['accepted'] == 'false'
+        assert 'inlier' in values['reason']
+        peer.spin_for(1.0)
+        assert not _stamped(peer.received['pose'], 101)
+        assert not _stamped(peer.received['transform'], 101)   # default: accepted only
+        rosout = [m.msg for m in peer.received['rosout'] if m.name == 'registrar']
+        assert any('registration rejected' in m for m in rosout)
+    finally:
+        assert set_param('acceptance.min_inliers', 30).successful
+    message, _ = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 102)
+    assert message == 'accepted'
+    peer.spin_until(lambda: _stamped(peer.received['pose'], 102), 'pose after the reset')
+
+
+def test_stale_clouds_are_skipped(registrar, scene):
+    peer = registrar
+    set_param = _parameter_setter(peer)
+    assert set_param('ros.max_frame_age', 5.0).successful
+    try:
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 150)
+    finally:
+        assert set_param('ros.max_frame_age', 0.0).successful
+    assert message.startswith('skipped: cloud is') and 'ros.max_frame_age 5 s' in message
+    assert float(values['input_age_s']) > 5.0
+
+
+def _malformed_length(camera):
+    msg = xyz_to_pointcloud2(camera[:500], frame_id='camera')
+    msg.data = bytes(msg.data)[:-5]
+    return msg
+
+
+def _missing_z(camera):
+    msg = xyz_to_pointcloud2(camera[:500], frame_id='camera')
+    msg.fields = msg.fields[:2]
+    return msg
+
+
+def _unknown_type(camera):
+    msg = xyz_to_pointcloud2(camera[:500], frame_id='camera')
+    msg.fields[0].datatype = 42
+    return msg
+
+
+def _organised_nan(camera):
+    return xyz_to_pointcloud2(np.full((48, 64, 3), np.nan, dtype=np.float32), frame_id='camera')
+
+
+@pytest.mark.parametrize('make, sec, expected', [
+    (_malformed_length, 200, 'malformed cloud: PointCloud2 data has'),
+    (_missing_z, 201, 'lacks the field(s) z'),
+    (_unknown_type, 202, 'unknown datatype 42'),
+    (lambda c: xyz_to_pointcloud2(c[:0], frame_id='camera'), 203, 'empty cloud'),
+    (_organised_nan, 204, 'empty cloud (0 finite points of 3072)'),
+    (lambda c: xyz_to_pointcloud2(c[:50], frame_id='camera'), 205, 'fewer than ros.min_points'),
+    (lambda c: xyz_to_pointcloud2(c, frame_id='base_link'), 206, "'base_link' is not ros.camera"),
+])
+def test_bad_clouds_are_logged_and_skipped(registrar, scene, make, sec, expected):
+    peer = registrar
+    message, values = send(peer, make(scene[1]), sec)
+    assert message.startswith('skipped:') and expected in message
+    peer.spin_until(lambda: any(expected in m.msg for m in peer.received['rosout']
+                                if m.name == 'registrar' and m.level == Log.WARN),
+                    f'a logged rejection containing {expected!r}')
+    assert not _stamped(peer.received['transform'], sec)
+    assert peer.node_log.alive()
+
+
+def test_node_keeps_working_after_bad_input(registrar, scene):
+    peer = registrar
+    message, _ = send(peer, _malformed_length(scene[1]), 299)
+    assert message.startswith('skipped: malformed')
+    message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 300)
+    assert message == 'accepted' and int(values['frames_skipped']) >= 1
+    assert int(values['errors']) == 0 and peer.node_log.alive()
+
+
+def test_latest_frame_wins_and_drops_are_counted(registrar, scene):
+    peer = registrar
+    _, before = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 400)
+    msg = xyz_to_pointcloud2(scene[1], frame_id='camera')
+    burst = range(401, 406)
+    for sec in burst:                      # much faster than the worker registers them
+        msg.header.stamp.sec = sec
+        peer.cloud_pub.publish(msg)
+        peer.spin_for(0.02)
+    message, after = _status(peer.spin_until(
+        lambda: _stamped(peer.received['status'], 405), 'the status of the last cloud')[-1])
+    assert message == 'accepted'                           # the freshest frame is registered
+    processed = {m.header.stamp.sec for m in peer.received['status']} & set(burst)
+    assert len(processed) <= 3
+    resent = len(_stamped(peer.received['status'], 400)) - 1   # a slow first send is resent
+    received = int(after['frames_received']) - int(before['frames_received'])
+    dropped = int(after['frames_dropped']) - int(before['frames_dropped'])
+    assert received == len(processed) + resent + dropped   # every frame seen is accounted for
+
+
+def test_reset_service_and_initial_guess(registrar, scene):
+    peer = registrar
+    client = peer.node.create_client(Trigger, '/registrar/reset')
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(Trigger.Request())
+    peer.spin_until(future.done, 'reset')
+    assert future.result().success
+    message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 301)
+    assert message == 'accepted' and values['prior'] == 'false'
+
+    guess = PoseWithCovarianceStamped()
+    guess.header.frame_id = 'map'
+    guess.pose.pose.position.x, guess.pose.pose.position.y = 0.45, -0.25
+    guess.pose.pose.orientation.w = 1.0
+    pub = peer.node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess', 1)
+    peer.spin_until(lambda: pub.get_subscription_count() > 0, 'initial guess subscription')
+    pub.publish(guess)
+    peer.spin_until(lambda: any('initial guess set' in m.msg for m in peer.received['rosout']),
+                    'the initial guess to be taken')
+    message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 302)
+    assert message == 'accepted' and values['prior'] == 'true'
+
+
+def test_incompatible_map_qos_names_the_parameter(registrar):
+    peer = registrar
+    volatile = peer.node.create_publisher(PointCloud2, 'map', QoSProfile(
+        depth=1, durability=DurabilityPolicy.VOLATILE))
+    try:
+        peer.spin_until(lambda: any('ros.map_durability' in m.msg
+                                    for m in peer.received['rosout'] if m.name == 'registrar'),
+                        'the incompatible-QoS report')
+    finally:
+        peer.node.destroy_publisher(volatile)
+
+
+def test_nothing_published_holds_nan(registrar):
+    peer = registrar
+    for msg in peer.received['aligned'] + peer.received['corr']:
+        points, _ = pointcloud2_to_xyz_rgb(msg)
+        assert len(points) == msg.width * msg.height
+    for msg in peer.received['transform']:
+        assert np.isfinite(_transform_of(msg)).all()
+    for msg in peer.received['pose']:
+        assert np.isfinite(np.asarray(msg.pose.covariance)).all()
+    assert peer.received['transform'] and peer.received['aligned']
+
+
+def test_map_from_file(scene, new_domain_id, tmp_path):
+    domain = new_domain_id()
+    proc = NodeProcess(domain, tmp_path / 'registrar.log', f'ros.map_file:={MAP_FILE.resolve()}',
+                       'ros.map_frame:=world')
+    peer = Peer(domain, proc)
+    try:
+        transforms = peer.record(TransformStamped, '/registrar/transform', LATCHED)
+        statuses = peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
+        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
+        peer.spin_until(lambda: any(_status(m)[0].startswith('map ready') for m in statuses),
+                        'the map file to be prepared')
+        assert peer.node.count_subscribers('map') == 0
+        peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0, 'subscription')
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='cam'), 7)
+        assert message == 'accepted' and values['map_frame'] == 'world'
+        msg = peer.spin_until(lambda: _stamped(transforms, 7), 'transform')[0]
+        assert (msg.header.frame_id, msg.child_frame_id) == ('world', 'cam')
+        assert np.linalg.norm(_transform_of(msg)[:3, 3] - scene[2][:3, 3]) < 0.02
+    finally:
+        peer.close()
+        assert proc.stop() == 0, proc.output()[-3000:]
+
+
+def test_bad_parameter_file_value_fails_the_start(new_domain_id, tmp_path):
+    proc = NodeProcess(new_domain_id(), tmp_path / 'registrar.log', 'sparse.second_order:=maybe')
+    assert proc.proc.wait(timeout=60) == 1
+    assert 'sparse.second_order must be one of' in proc.output()
+    proc.stop()
+
+
+# -- transport --------------------------------------------------------------------------------
+_PUBLISHER = textwrap.dedent("""
+    import time, numpy as np, rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+    from cross_pcr_ros.ros.pointcloud2 import xyz_to_pointcloud2
+    rclpy.init()
+    node = rclpy.create_node('big_cloud_publisher')
+    pub = node.create_publisher(PointCloud2, 'big', qos_profile_sensor_data)
+    end = time.monotonic() + 30
+    while pub.get_subscription_count() == 0 and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    points = np.random.default_rng(0).random((300000, 3), dtype=np.float32)
+    msg = xyz_to_pointcloud2(points, frame_id='camera', rgb=np.zeros((300000, 3), np.uint8))
+    for i in range(20):
+        msg.header.stamp.sec = i
+        pub.publish(msg)
+        time.sleep(0.1)
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+_SUBSCRIBER = textwrap.dedent("""
+    import time, rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+    rclpy.init()
+    node = rclpy.create_node('big_cloud_subscriber')
+    got, last = set(), [time.monotonic() + 30]   # quiet period ends the wait
+    def on_cloud(msg):
+        if len(msg.data) == 300000 * 16:
+            got.add(msg.header.stamp.sec)
+            last[0] = time.monotonic()
+    node.create_subscription(PointCloud2, 'big', on_cloud, qos_profile_sensor_data)
+    while len(got) < 20 and time.monotonic() - last[0] < 3.0:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print(len(got), flush=True)
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+def test_large_best_effort_clouds_arrive_with_the_shm_profile(new_domain_id):
+    """300k points (4.8 MB) on sensor-data QoS between processes: with the shipped profile
+    (almost) all arrive; without it most are silently lost."""
+    env = _env(new_domain_id(), FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / 'config' /
+                                                                   'fastdds_shm.xml'))
+    sub = subprocess.Popen([sys.executable, '-c', _SUBSCRIBER], cwd=ROOT, env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pub = subprocess.run([sys.executable, '-c', _PUBLISHER], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=90)
+    assert pub.returncode == 0, pub.stderr
+    try:
+        out, err = sub.communicate(timeout=45)
+    finally:
+        if sub.poll() is None:
+            sub.kill()
+    assert sub.returncode == 0, err
+    assert int(out.split()[-1]) >= 18, f'only {out.strip()} of 20 clouds arrived\n{err}'
+
+
+# -- in-process ---------------------------------------------------------------------------------
+class _FakeRosLogger:
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, level):
+        return lambda text: self.calls.append((level, text))
+
+
+def test_library_log_records_reach_the_ros_logger():
+    fake = _FakeRosLogger()
+    handler = RosLogHandler(fake)
+    logger = logging.getLogger('cross_pcr_ros.core.some_module')
+    logger.addHandler(handler)
+    try:
+        logger.warning('voxel %s too small', 0.01)
+        logger.error('boom')
+    finally:
+        logger.removeHandler(handler)
+    assert fake.calls == [('warning', '[cross_pcr_ros.core.some_module] voxel 0.01 too small'),
+                          ('error', '[cross_pcr_ros.core.some_module] boom')]
+
+
+def test_node_attaches_and_detaches_its_log_handler(new_domain_id):
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=new_domain_id())
+    package = logging.getLogger(PACKAGE_LOGGER)
+    try:
+        node = RegistrarNode(context=context)
+        assert node.get_name() == 'registrar'
+        assert any(isinstance(h, RosLogHandler) for h in package.handlers)
+        node.destroy_node()
+        assert not any(isinstance(h, RosLogHandler) for h in package.handlers)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_pose_covariance_matches_the_analytic_translation_variance():
+    rng = np.random.default_rng(0)
+    source = rng.uniform(-2, 2, size=(4000, 3))
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', [10, 20, 30], degrees=True).as_matrix()
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    sigma = 0.02
+    target = source @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=sigma, size=source.shape)
+    cov = pose_covariance(T, source, target, noise_floor=1e-4)
+    # Points centred on the camera origin: translation and rotation decouple, and the
+    # translation variance is sigma^2 / K per axis.
+    np.testing.assert_allclose(np.diag(cov)[:3], sigma ** 2 / len(source), rtol=0.1)
+    assert np.all(np.diag(cov)[3:] < np.diag(cov)[:3])
+    floored = pose_covariance(T, source, target, noise_floor=0.1)
+    np.testing.assert_allclose(np.diag(floored)[:3], 0.1 ** 2 / len(source), rtol=0.05)
+    assert np.allclose(pose_covariance(T, source, target, noise_floor=1e-4, scale=4.0), 4 * cov)
+
+
+def test_pose_covariance_of_a_degenerate_view_is_finite_and_capped():
+    line = np.zeros((100, 3))
+    line[:, 0] = np.linspace(-1, 1, 100)     # rotation about x is unobservable
+    cov = pose_covariance(np.eye(4), line, line, max_variance=50.0)
+    eig = np.linalg.eigvalsh(cov)
+    assert np.isfinite(cov).all() and eig.min() > 0 and np.isclose(eig.max(), 50.0)
+    assert np.isclose(cov[3, 3], 50.0)
+    assert np.allclose(pose_covariance(np.eye(4), line[:0], line[:0]), np.eye(6) * 1e2)

@@ -1,0 +1,209 @@
+"""Node parameters: the shipped YAML equals the declared defaults, descriptors, validation,
+and the shipped Fast DDS profile and launch file."""
+
+import ast
+from pathlib import Path
+import sys
+import types
+import xml.etree.ElementTree as ET
+
+import pytest
+import rclpy
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.parameter import Parameter
+import yaml
+
+from cross_pcr_ros.core import RegistrarConfig
+from cross_pcr_ros.core.config import leaf_specs
+from cross_pcr_ros.ros.params import (core_config, declare_parameters, default_parameters,
+                                      node_settings, NodeSettings, parameter_specs,
+                                      parameter_values, render_yaml, validate_parameters)
+
+ROOT = Path(__file__).resolve().parents[1]
+YAML = ROOT / 'config' / 'registrar.yaml'
+REGENERATE = 'regenerate it with: python -m cross_pcr_ros.ros.params > config/registrar.yaml'
+
+
+def _flatten(tree, prefix=''):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f'{prefix}{key}.'))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _yaml_parameters() -> dict:
+    data = yaml.safe_load(YAML.read_text())
+    assert list(data) == ['registrar'] and list(data['registrar']) == ['ros__parameters']
+    return _flatten(data['registrar']['ros__parameters'])
+
+
+@pytest.fixture
+def node(new_domain_id):
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=new_domain_id())
+    created = []
+
+    def make(**overrides):
+        n = rclpy.create_node('registrar', context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in overrides.items()])
+        created.append(n)
+        declare_parameters(n)
+        return n
+
+    yield make
+    for n in created:
+        n.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+def test_yaml_equals_declared_defaults_exactly():
+    shipped = _yaml_parameters()
+    defaults = default_parameters()
+    assert list(shipped) == list(defaults), REGENERATE
+    for key, value in defaults.items():
+        assert shipped[key] == value and type(shipped[key]) is type(value), (key, REGENERATE)
+
+
+def test_yaml_is_the_rendered_defaults_and_loads_as_the_default_config():
+    assert YAML.read_text() == render_yaml(), REGENERATE
+    assert RegistrarConfig.from_yaml(YAML) == RegistrarConfig()
+    assert core_config(_yaml_parameters()) == RegistrarConfig()
+    assert node_settings(_yaml_parameters()) == NodeSettings()
+
+
+def test_every_core_leaf_and_node_setting_is_a_parameter():
+    names = [spec.name for spec in parameter_specs()]
+    assert len(names) == len(set(names))
+    assert [s.key for s in leaf_specs()] == [s.name for s in parameter_specs() if s.core]
+    assert all(n.startswith('ros.') for s, n in zip(parameter_specs(), names) if not s.core)
+    assert {'ros.map_file', 'ros.map_frame', 'ros.camera_frame', 'ros.map_durability',
+            'ros.map_reliability', 'ros.publish_aligned_cloud', 'ros.max_frame_age'} <= set(names)
+
+
+def test_live_node_declares_the_yaml_with_descriptors(node):
+    n = node()
+    declared = {name: n.get_parameter(name).value for name in default_parameters()}
+    assert declared == _yaml_parameters()
+    everything = set(n.list_parameters([], 0).names)  # what a parameter client lists
+    assert everything - set(declared) <= {'use_sim_time', 'start_type_description_service'}
+
+    voxel = n.describe_parameter('pyramid.voxel_size')
+    assert 'Voxel size' in voxel.description and '[m]' in voxel.description
+    assert voxel.floating_point_range[0].from_value == pytest.approx(1e-4)
+    assert voxel.floating_point_range[0].to_value == pytest.approx(100.0)
+    levels = n.describe_parameter('pyramid.num_levels')
+    assert (levels.integer_range[0].from_value, levels.integer_range[0].to_value) == (2, 6)
+    assert n.describe_parameter('features.backend').read_only
+    assert n.describe_parameter('ros.map_durability').read_only
+    assert 'volatile' in n.describe_parameter('ros.map_durability').additional_constraints
+    assert not n.describe_parameter('acceptance.min_fitness').read_only
+
+
+def test_overrides_reach_the_configs(node):
+    n = node(**{'pyramid.voxel_size': 0.1, 'ros.map_frame': 'world', 'sparse.top_k': 1})
+    values = parameter_values(n)
+    assert core_config(values).pyramid.voxel_size == 0.1
+    assert core_config(values).sparse.top_k == 1
+    assert node_settings(values).map_frame == 'world'
+
+
+@pytest.mark.parametrize('name, value, reason', [
+    ('pyramid.voxel_size', -1.0, 'out of range'),             # descriptor range
+    ('sparse.second_order', 'maybe', 'sparse.second_order must be one of'),
+    ('ros.map_frame', 3, 'Wrong parameter type'),
+    ('ros.map_durability', 'durable', 'read-only'),
+    ('features.device', 'cuda', 'read-only'),
+    ('acceptance.min_fitness', 1.5, 'out of range'),
+])
+def test_bad_changes_are_refused_with_a_reason(node, name, value, reason):
+    n = node()
+    before = n.get_parameter(name).value
+    result = n.set_parameters([Parameter(name, value=value)])[0]
+    assert not result.successful and reason in result.reason
+    assert n.get_parameter(name).value == before
+
+
+def test_good_change_is_applied(node):
+    n = node()
+    result = n.set_parameters([Parameter('acceptance.min_fitness', value=0.5)])[0]
+    assert result.successful
+    assert core_config(parameter_values(n)).acceptance.min_fitness == 0.5
+
+
+def test_bad_override_fails_the_start(node):
+    with pytest.raises(InvalidParameterValueException):
+        node(**{'sparse.second_order': 'maybe'})
+
+
+def test_validate_parameters_without_a_node():
+    assert validate_parameters({'sparse.top_k': 2}, {}) is None
+    assert 'sparse.top_k' in validate_parameters({'sparse.top_k': 0}, {})
+    assert 'ros.max_frame_age' in validate_parameters({'ros.max_frame_age': -1.0}, {})
+    assert 'ros.min_points' in validate_parameters({'ros.min_points': 1.5}, {})
+
+
+# -- shipped transport profile and launch file ----------------------------------------------------
+def test_fastdds_profile_is_shm_plus_loopback_udp():
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(ROOT / 'config' / 'fastdds_shm.xml').getroot()
+    descriptors = {d.findtext('f:transport_id', namespaces=ns): d
+                   for d in root.iterfind('.//f:transport_descriptor', ns)}
+    types_ = {k: d.findtext('f:type', namespaces=ns) for k, d in descriptors.items()}
+    assert sorted(types_.values()) == ['SHM', 'UDPv4']
+    shm = next(d for d in descriptors.values() if d.findtext('f:type', namespaces=ns) == 'SHM')
+    assert int(shm.findtext('f:segment_size', namespaces=ns)) >= 8 * 2 ** 20
+    udp = next(d for d in descriptors.values() if d.findtext('f:type', namespaces=ns) == 'UDPv4')
+    assert [a.text for a in udp.iterfind('.//f:address', ns)] == ['127.0.0.1']
+    participant = root.find('f:participant', ns)
+    assert participant.get('is_default_profile') == 'true'
+    assert participant.findtext('.//f:useBuiltinTransports', namespaces=ns) == 'false'
+    used = [t.text for t in participant.iterfind('.//f:userTransports/f:transport_id', ns)]
+    assert sorted(used) == sorted(descriptors)
+
+
+class _Recorder:
+    """Stand-in for a launch action class: records its arguments."""
+
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+
+def test_launch_file_builds_with_the_shipped_files(monkeypatch):
+    source = (ROOT / 'launch' / 'registrar.launch.py').read_text()
+    ast.parse(source)   # launch / launch_ros are not installable here: stub them
+    stubs = {
+        'launch': {'LaunchDescription': lambda actions: list(actions)},
+        'launch.actions': {'DeclareLaunchArgument': _Recorder,
+                           'SetEnvironmentVariable': _Recorder},
+        'launch.conditions': {'IfCondition': _Recorder},
+        'launch.substitutions': {'LaunchConfiguration': lambda name: ('arg', name)},
+        'launch_ros': {},
+        'launch_ros.actions': {'Node': _Recorder},
+        'launch_ros.parameter_descriptions': {'ParameterValue': _Recorder},
+        'ament_index_python': {},
+        'ament_index_python.packages': {
+            'get_package_share_directory': lambda pkg: str(ROOT) if pkg == 'cross_pcr_ros'
+            else pytest.fail(pkg)},
+    }
+    for name, attrs in stubs.items():
+        module = types.ModuleType(name)
+        module.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, module)
+    namespace: dict = {}
+    exec(compile(source, 'registrar.launch.py', 'exec'), namespace)
+    actions = namespace['generate_launch_description']()
+
+    env = next(a for a in actions if isinstance(a, _Recorder) and a.args
+               and a.args[0] == 'FASTRTPS_DEFAULT_PROFILES_FILE')
+    assert Path(env.args[1]) == ROOT / 'config' / 'fastdds_shm.xml'
+    assert 'condition' in env.kwargs
+    node = next(a for a in actions if isinstance(a, _Recorder) and 'executable' in a.kwargs)
+    assert node.kwargs['package'] == 'cross_pcr_ros'
+    assert node.kwargs['executable'] == 'registrar' and node.kwargs['name'] == 'registrar'
+    params_arg = next(a for a in actions if isinstance(a, _Recorder) and a.args
+                      and a.args[0] == 'params_file')
+    assert Path(params_arg.kwargs['default_value']) == YAML
+    assert node.kwargs['parameters'][0] == ('arg', 'params_file')
