@@ -18,8 +18,11 @@ registrar:
       # inf].
       max_range: 0.0
     features:
-      # Feature extractor: fpfh (sign-invariant FPFH on radius normals). One of: fpfh. (read-only)
+      # Feature extractor: fpfh (sign-invariant FPFH on radius normals) or learned (the Cross-PCR
+      # network; needs torch and a checkpoint). One of: fpfh, learned. (read-only)
       backend: 'fpfh'
+      # Checkpoint of the learned backend; empty = the one shipped in the package.
+      checkpoint: ''
       # Radius of the normal estimation neighbourhood. [voxels] Range [1, 100].
       normal_radius: 6.0
       # Radius of the descriptor support. [voxels] Range [1, 200].

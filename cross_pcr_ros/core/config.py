@@ -61,8 +61,10 @@ class FeatureConfig:
     """Local descriptors computed on the dense level and pooled onto the sparse level."""
 
     backend: str = param(
-        'fpfh', 'Feature extractor: fpfh (sign-invariant FPFH on radius normals).',
-        choices=('fpfh',))
+        'fpfh', 'Feature extractor: fpfh (sign-invariant FPFH on radius normals) or learned '
+        '(the Cross-PCR network; needs torch and a checkpoint).', choices=('fpfh', 'learned'))
+    checkpoint: str = param(
+        '', 'Checkpoint of the learned backend; empty = the one shipped in the package.')
     normal_radius: float = param(
         6.0, 'Radius of the normal estimation neighbourhood.', unit='voxels', low=1.0,
         high=100.0)

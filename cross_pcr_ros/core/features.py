@@ -8,14 +8,14 @@ Cross-PCR network plugs in through the same :class:`FeatureExtractor` interface.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from .config import FeatureConfig
-from .errors import ConfigError
+from .errors import ConfigError, MissingDependencyError
 
 NUM_BINS = 11
 
@@ -34,16 +34,47 @@ class FeatureInput:
     voxel_size: float
 
 
+@dataclass(frozen=True, eq=False)
+class CloudFeatures:
+    """Per-cloud output of :meth:`FeatureExtractor.encode`, cached in a prepared cloud.
+
+    :ivar dense: (N_0, C) float32 L2-normalised descriptors of the dense level.
+    :ivar sparse: (N_L, C) float32 L2-normalised descriptors of the sparse level.
+    :ivar state: backend-private data the pairwise step needs (e.g. encoder features before
+        cross-attention); ``None`` for backends without a pairwise step.
+    """
+
+    dense: np.ndarray
+    sparse: np.ndarray
+    state: Any = None
+
+
+@dataclass(frozen=True, eq=False)
+class PairFeatures:
+    """Descriptors of one source/target pair, ready for matching (rows as in the levels)."""
+
+    source_dense: np.ndarray
+    source_sparse: np.ndarray
+    target_dense: np.ndarray
+    target_sparse: np.ndarray
+
+
 class FeatureExtractor(Protocol):
-    """Interface of every feature backend."""
+    """Interface of every feature backend.
+
+    ``encode`` runs once per cloud (a map is encoded once and reused); ``pair`` runs once per
+    registration and may let the two clouds see each other (cross-attention in the learned
+    backend). Handcrafted backends return the per-cloud descriptors unchanged.
+    """
 
     name: str
 
-    def extract(self, cloud: FeatureInput) -> tuple[np.ndarray, np.ndarray]:
-        """Return (N_dense, C) and (N_sparse, C) float32 L2-normalised descriptors.
+    def encode(self, cloud: FeatureInput) -> CloudFeatures:
+        """Per-cloud descriptors; dense rows follow ``levels[0]``, sparse ``levels[-1]``."""
+        ...
 
-        Dense rows follow ``cloud.levels[0]`` and sparse rows ``cloud.levels[-1]``.
-        """
+    def pair(self, source: CloudFeatures, target: CloudFeatures) -> PairFeatures:
+        """Descriptors for matching this source against this target."""
         ...
 
 
@@ -88,8 +119,12 @@ class SignInvariantFPFH:
     def __init__(self, config: FeatureConfig) -> None:
         self.config = config
 
-    def extract(self, cloud: FeatureInput) -> tuple[np.ndarray, np.ndarray]:
-        """See :meth:`FeatureExtractor.extract`."""
+    def pair(self, source: CloudFeatures, target: CloudFeatures) -> PairFeatures:
+        """No pairwise step: the per-cloud descriptors are used as they are."""
+        return PairFeatures(source.dense, source.sparse, target.dense, target.sparse)
+
+    def encode(self, cloud: FeatureInput) -> CloudFeatures:
+        """See :meth:`FeatureExtractor.encode`."""
         cfg = self.config
         dense = cloud.levels[0]
         base_level = min(cfg.level, len(cloud.levels) - 1)
@@ -116,7 +151,7 @@ class SignInvariantFPFH:
         idx = np.where(valid, idx, first[:, None])
         valid[:, 0] = True
         sparse_features = (base_features[idx] * valid[..., None]).sum(1)
-        return _l2_normalise(dense_features), _l2_normalise(sparse_features)
+        return CloudFeatures(_l2_normalise(dense_features), _l2_normalise(sparse_features))
 
 
 def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
@@ -167,6 +202,14 @@ def make_extractor(config: FeatureConfig) -> FeatureExtractor:
     """Build the extractor named by ``config.backend``."""
     if config.backend == 'fpfh':
         return SignInvariantFPFH(config)
+    if config.backend == 'learned':
+        try:
+            from ..model.extractor import LearnedExtractor
+        except ImportError as exc:
+            raise MissingDependencyError(
+                f'features.backend=learned needs torch ({exc}): pip install torch==2.13.0'
+            ) from exc
+        return LearnedExtractor(config)
     raise ConfigError(f'features.backend: unknown backend {config.backend!r}')
 
 

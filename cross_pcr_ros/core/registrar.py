@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from . import estimation, matching
 from .config import RegistrarConfig
 from .errors import InputError
-from .features import FeatureInput, make_extractor
+from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import as_points, as_transform, relative_motion, transform_points, weighted_kabsch
 from .pointcloud import build_pyramid, cap_points, estimate_normals, farthest_point_sampling
 from .pointcloud import normal_degeneracy
@@ -51,8 +51,7 @@ class PreparedCloud:
     :ivar normals: (N_0, 3) float32 unit normals of the dense level.
     :ivar variation: (N_0,) float32 surface variation lambda_min / sum(lambda) of the dense
         level at the normal radius (0 on planes, up to 1/3 at corners and clutter).
-    :ivar dense_features: (N_0, C) float32 L2-normalised descriptors of the dense level.
-    :ivar sparse_features: (N_L, C) float32 L2-normalised descriptors of the sparse level.
+    :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`).
     :ivar surface_density: mean number of dense neighbours within the normal radius (higher
         means more completely sampled surfaces; used to pick the plane cloud for ICP).
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
@@ -63,8 +62,7 @@ class PreparedCloud:
     levels: tuple[np.ndarray, ...]
     normals: np.ndarray
     variation: np.ndarray
-    dense_features: np.ndarray
-    sparse_features: np.ndarray
+    features: CloudFeatures
     surface_density: float
     voxel_size: float
     backend: str
@@ -153,11 +151,10 @@ class Registrar:
         density = float(np.mean(dense_tree.query_ball_point(levels[0][:512], radius,
                                                             return_length=True)))
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
-        dense_features, sparse_features = self._extractor.extract(feats)
+        features = self._extractor.encode(feats)
         return PreparedCloud(
             levels=tuple(levels), normals=normals, variation=variation,
-            dense_features=dense_features,
-            sparse_features=sparse_features, surface_density=density, voxel_size=voxel,
+            features=features, surface_density=density, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
             sparse_tree=cKDTree(levels[-1]))
@@ -202,9 +199,11 @@ class Registrar:
         info: dict = {}
         clock = _Clock(timings)
 
+        feats = self._extractor.pair(src.features, tgt.features)
+        clock.lap('pair_features')
         # 3. Loose generation on the sparse level.
         pairs, sims = matching.topk_candidates(
-            src.sparse_features, tgt.sparse_features, cfg.sparse.top_k, mutual=cfg.sparse.mutual,
+            feats.source_sparse, feats.target_sparse, cfg.sparse.top_k, mutual=cfg.sparse.mutual,
             max_candidates=cfg.sparse.max_candidates)
         if init is not None and cfg.prior.mode == 'restrict':
             keep = self._consistent_with_prior(src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]],
@@ -234,8 +233,8 @@ class Registrar:
             info['num_refined'] = int(len(refined))
             clock.lap('second_order')
             if cfg.dense.enabled and len(refined) > 0:
-                hypotheses, group_pairs = self._dense_stage(src, tgt, cs[refined], ct[refined],
-                                                            init, info, clock)
+                hypotheses, group_pairs = self._dense_stage(src, tgt, feats, cs[refined],
+                                                            ct[refined], init, info, clock)
             else:
                 hypotheses, group_pairs = self._sparse_hypotheses(src, tgt, pairs, cs, ct,
                                                                   groups, group_w)
@@ -283,11 +282,13 @@ class Registrar:
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init)
 
-    def _dense_stage(self, src, tgt, seed_src, seed_tgt, init, info, clock):
+    def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
+                     seed_src: np.ndarray, seed_tgt: np.ndarray, init: np.ndarray | None,
+                     info: dict, clock: '_Clock') -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
         voxel = cfg.pyramid.voxel_size
         sigma = cfg.sparse.sigma * voxel
-        dpairs, _ = matching.topk_candidates(src.dense_features, tgt.dense_features,
+        dpairs, _ = matching.topk_candidates(feats.source_dense, feats.target_dense,
                                              cfg.dense.top_k,
                                              max_candidates=cfg.dense.max_candidates)
         if init is not None and cfg.prior.mode == 'restrict':
