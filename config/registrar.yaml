@@ -27,6 +27,9 @@ registrar:
       normal_radius: 6.0
       # Radius of the descriptor support. [voxels] Range [1, 200].
       feature_radius: 16.0
+      # Radius of a second, wider descriptor computed one level coarser and concatenated (0 = off).
+      # [voxels] Range [0, 400].
+      context_radius: 0.0
       # Pyramid level the descriptors are computed on (coarser levels look alike across sensors of
       # different density); dense and sparse points take the nearest one. Range [0, 5].
       level: 1

@@ -70,6 +70,9 @@ class FeatureConfig:
         high=100.0)
     feature_radius: float = param(
         16.0, 'Radius of the descriptor support.', unit='voxels', low=1.0, high=200.0)
+    context_radius: float = param(
+        0.0, 'Radius of a second, wider descriptor computed one level coarser and concatenated '
+        '(0 = off).', unit='voxels', low=0.0, high=400.0)
     level: int = param(
         1, 'Pyramid level the descriptors are computed on (coarser levels look alike across '
         'sensors of different density); dense and sparse points take the nearest one.',

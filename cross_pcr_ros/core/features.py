@@ -133,10 +133,22 @@ class SignInvariantFPFH:
         # Normals of the base level: those of the nearest dense point.
         _, nearest_dense = dense_tree.query(base, k=1, workers=-1)
         normals = cloud.normals[nearest_dense].astype(np.float64)
-        base_features = fpfh(base.astype(np.float64), normals,
-                             radius=cfg.feature_radius * cloud.voxel_size,
-                             max_neighbors=cfg.max_neighbors)
+        base_features = _l2_normalise(fpfh(base.astype(np.float64), normals,
+                                           radius=cfg.feature_radius * cloud.voxel_size,
+                                           max_neighbors=cfg.max_neighbors))
         base_tree = cKDTree(base)
+        if cfg.context_radius > 0:
+            # A second, wider descriptor one level coarser, concatenated: local shape alone
+            # repeats all over a room; the wider context tells the repeats apart.
+            ctx_level = min(base_level + 1, len(cloud.levels) - 1)
+            ctx = cloud.levels[ctx_level]
+            _, near_ctx = dense_tree.query(ctx, k=1, workers=-1)
+            ctx_features = _l2_normalise(fpfh(ctx.astype(np.float64),
+                                              cloud.normals[near_ctx].astype(np.float64),
+                                              radius=cfg.context_radius * cloud.voxel_size,
+                                              max_neighbors=cfg.max_neighbors))
+            _, near_base = cKDTree(ctx).query(base, k=1, workers=-1)
+            base_features = np.hstack([base_features, ctx_features[near_base]])
         _, nearest = base_tree.query(dense, k=1, workers=-1)
         dense_features = base_features[nearest]
         sparse = cloud.levels[-1]

@@ -278,6 +278,10 @@ class Registrar:
             winner_score = float(scores[top[0]])
         # 9. Final refinement.
         T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations)
+        # Support: how many independent groups voted for (about) this pose.
+        rot, trans = relative_motion(T[None], hypotheses)
+        info['support'] = int(np.count_nonzero((rot < acc.distinct_rotation)
+                                               & (trans < acc.distinct_translation * voxel)))
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init)
