@@ -364,10 +364,9 @@ def test_latest_frame_wins_and_drops_are_counted(registrar, scene):
     _, before = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 400)
     msg = xyz_to_pointcloud2(scene[1], frame_id='camera')
     burst = range(401, 406)
-    for sec in burst:                      # much faster than the worker registers them
+    for sec in burst:  # back to back: far faster than the worker registers them
         msg.header.stamp.sec = sec
         peer.cloud_pub.publish(msg)
-        peer.spin_for(0.02)
     message, after = _status(peer.spin_until(
         lambda: _stamped(peer.received['status'], 405), 'the status of the last cloud')[-1])
     assert message == 'accepted'                           # the freshest frame is registered
