@@ -83,7 +83,7 @@ registrar:
       tau: 2.0
       # Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse count
       # alone). Range [0, 100].
-      rescore_top: 5
+      rescore_top: 10
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.
@@ -105,12 +105,12 @@ registrar:
       min_normal_eigenvalue: 0.03
       # Reject when a distinct hypothesis scores at least this fraction of the best (1 = never
       # reject as ambiguous). Range [0, 1].
-      max_ambiguity: 0.9
+      max_ambiguity: 0.75
       # The source is one scan from its frame origin (a depth frame, one LiDAR sweep): reject poses
       # that put target points on observed rays in front of observed surfaces.
       free_space_check: true
       # Largest accepted fraction of such target points. Range [0, 1].
-      max_free_space_violation: 0.1
+      max_free_space_violation: 0.05
       # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
       # [0, 100].
       free_space_margin: 3.0

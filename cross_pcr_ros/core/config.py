@@ -148,7 +148,7 @@ class EstimationConfig:
         2.0, 'Truncation distance tau_0 of the chamfer-like hypothesis score.', unit='voxels',
         low=0.1, high=100.0)
     rescore_top: int = param(
-        5, "Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse "
+        10, "Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse "
         'count alone).', low=0, high=100)
 
 
@@ -179,13 +179,13 @@ class AcceptanceConfig:
         0.03, 'Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the '
         'view is degenerate (a wall, a floor-wall corner).', low=0.0, high=0.34)
     max_ambiguity: float = param(
-        0.9, 'Reject when a distinct hypothesis scores at least this fraction of the best '
+        0.75, 'Reject when a distinct hypothesis scores at least this fraction of the best '
         '(1 = never reject as ambiguous).', low=0.0, high=1.0)
     free_space_check: bool = param(
         True, 'The source is one scan from its frame origin (a depth frame, one LiDAR sweep): '
         'reject poses that put target points on observed rays in front of observed surfaces.')
     max_free_space_violation: float = param(
-        0.1, 'Largest accepted fraction of such target points.', low=0.0, high=1.0)
+        0.05, 'Largest accepted fraction of such target points.', low=0.0, high=1.0)
     free_space_margin: float = param(
         3.0, 'Depth tolerance in front of an observed surface for the free-space check.',
         unit='voxels', low=0.0, high=100.0)

@@ -173,10 +173,17 @@ def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target
     r_m = np.linalg.norm(moved, axis=1)
     keep = r_m > min_range
     moved, r_m = moved[keep], r_m[keep]
-    dist, idx = rays.query(moved / r_m[:, None], k=1, distance_upper_bound=angular_tolerance,
+    k = min(4, len(src))
+    dist, idx = rays.query(moved / r_m[:, None], k=k, distance_upper_bound=angular_tolerance,
                            workers=-1)
-    on_ray = np.isfinite(dist)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    found = np.isfinite(dist)
+    on_ray = found.sum(axis=1) >= 2
     if not on_ray.any():
         return 0.0, 0
-    in_front = r_m[on_ray] < r_s[idx[on_ray]] - margin
+    # Every nearby ray must pass well behind the target point: a single ray next to a
+    # silhouette edge may hit the background while the point sits on the foreground object.
+    ranges = np.where(found, r_s[np.minimum(idx, len(src) - 1)], np.inf)[on_ray]
+    in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)
     return float(in_front.mean()), int(on_ray.sum())

@@ -415,6 +415,10 @@ class Registrar:
         elif info.get('ambiguity', 0.0) >= acc.max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
                       f'(acceptance.max_ambiguity {acc.max_ambiguity:g})')
+        elif acc.free_space_check and violation > acc.max_free_space_violation:
+            reason = (f'free_space_violation: {violation:.3f} of the target points seen by the '
+                      'source lie in front of observed surfaces '
+                      f'(acceptance.max_free_space_violation {acc.max_free_space_violation:g})')
         elif init is not None and cfg.prior.mode == 'restrict':
             rot, trans = relative_motion(init, T)
             info['prior_rotation_deg'] = float(rot)

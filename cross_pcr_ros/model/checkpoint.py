@@ -1,0 +1,88 @@
+"""Checkpoints of :class:`~cross_pcr_ros.model.network.CrossPCRNet`.
+
+A checkpoint is a plain dict ``{'format', 'config', 'state_dict', 'extra'}`` of builtins and
+tensors, so it loads with ``torch.load(weights_only=True)`` (no pickled code runs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..core.errors import ConfigError
+from .network import CrossPCRNet, ModelConfig
+
+FORMAT = 'cross_pcr_ros.model/1'
+
+
+def save_checkpoint(path: str | os.PathLike, model: CrossPCRNet, config: ModelConfig,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write the weights, the config and extra information (e.g. training statistics).
+
+    Written to a temporary file and renamed, so a reader never sees half a checkpoint.
+
+    :param path: target file (``.pt``); parent folders are created.
+    :param model: the network (any device; tensors are saved on the CPU).
+    :param config: its config.
+    :param extra: builtins (numbers, strings, lists, dicts; numpy values and paths are
+        converted), e.g. epoch and metrics.
+    :returns: the path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    payload = {'format': FORMAT, 'config': config.to_dict(), 'state_dict': state,
+               'extra': _plain(dict(extra or {}))}
+    tmp = path.with_name(path.name + '.tmp')
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _plain(value: Any) -> Any:
+    """Numpy scalars and arrays, tuples and paths as builtins (``weights_only`` loads those)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return value
+
+
+def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cpu'
+                    ) -> tuple[CrossPCRNet, ModelConfig, dict[str, Any]]:
+    """Load a checkpoint on the CPU (``weights_only``, strict keys), then move it.
+
+    :param path: file written by :func:`save_checkpoint`.
+    :param device: where the model goes.
+    :returns: ``(model in eval mode on device, config, extra)``.
+    :raises ConfigError: when the file is not a checkpoint of this format or its keys differ.
+    """
+    payload = torch.load(path, map_location='cpu', weights_only=True)
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
+        raise ConfigError(f'{path} is not a {FORMAT} checkpoint')
+    config = ModelConfig.from_dict(payload['config'])
+    model = CrossPCRNet(config)
+    try:
+        model.load_state_dict(payload['state_dict'], strict=True)
+    except RuntimeError as exc:
+        raise ConfigError(f'{path}: weights do not fit the stored config: {exc}') from exc
+    model.to(device).eval()
+    return model, config, dict(payload.get('extra', {}))
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file (recorded in run folders next to results)."""
+    digest = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,130 @@
+"""The learned feature backend (``features.backend: learned``) behind the core's interface.
+
+:meth:`LearnedExtractor.encode` runs the per-cloud part of :class:`CrossPCRNet` (kept on the
+device in the returned state, so a map is encoded once), :meth:`LearnedExtractor.pair` the
+attention backbone for one source/target pair.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..core.config import FeatureConfig
+from ..core.errors import ConfigError, InputError, MissingDependencyError
+from ..core.features import CloudFeatures, FeatureInput, PairFeatures
+from .checkpoint import load_checkpoint, sha256_of
+from .network import Encoded
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
+"""Checkpoint used when ``features.checkpoint`` is empty."""
+
+_log = logging.getLogger(__name__)
+
+
+def resolve_device(spec: str) -> torch.device:
+    """Torch device from ``features.device``: ``auto`` (CUDA when present), ``cpu``, ``cuda``,
+    ``cuda:N``.
+
+    :raises ConfigError: on an unknown name or a CUDA device that is not there.
+    """
+    if spec == 'auto':
+        spec = 'cuda' if torch.cuda.is_available() else 'cpu'
+    try:
+        device = torch.device(spec)
+    except RuntimeError as exc:
+        raise ConfigError(f'features.device: unknown device {spec!r} (auto, cpu, cuda, '
+                          f'cuda:N)') from exc
+    if device.type == 'cuda':
+        if not torch.cuda.is_available():
+            raise ConfigError(f'features.device={spec!r} but CUDA is not available; use auto '
+                              f'or cpu')
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f'features.device={spec!r} but only '
+                              f'{torch.cuda.device_count()} CUDA device(s) exist')
+        if device.index is None:
+            # Tensors report an index; compare like with like.
+            device = torch.device('cuda', torch.cuda.current_device())
+    elif device.type != 'cpu':
+        raise ConfigError(f'features.device: unsupported device {spec!r} (auto, cpu, cuda, '
+                          f'cuda:N)')
+    return device
+
+
+def _numpy(x: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().float().cpu().numpy(), dtype=np.float32)
+
+
+class LearnedExtractor:
+    """Cross-PCR network features.
+
+    :param config: the registrar's feature config; uses ``checkpoint`` and ``device``.
+    :raises MissingDependencyError: when the checkpoint file does not exist.
+    :raises ConfigError: on a bad device or a file that is not a checkpoint.
+    """
+
+    name = 'learned'
+
+    def __init__(self, config: FeatureConfig) -> None:
+        self.config = config
+        self.device = resolve_device(config.device)
+        path = Path(config.checkpoint) if config.checkpoint else DEFAULT_CHECKPOINT
+        if not path.is_file():
+            which = ('features.checkpoint' if config.checkpoint
+                     else 'the default checkpoint (features.checkpoint is empty)')
+            raise MissingDependencyError(
+                f'{which}: no file at {path}. Train one with `cross-pcr train ...` and pass it '
+                f'as features.checkpoint, or use features.backend=fpfh')
+        self.checkpoint = path
+        self.checkpoint_sha256 = sha256_of(path)
+        self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device)
+        _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
+                  self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
+
+    def __repr__(self) -> str:
+        return f'LearnedExtractor({self.checkpoint.name}, device={self.device})'
+
+    def _check_input(self, cloud: FeatureInput) -> None:
+        cfg = self.model_config
+        if not math.isclose(cloud.voxel_size, cfg.voxel_size, rel_tol=1e-6):
+            raise ConfigError(f'pyramid.voxel_size={cloud.voxel_size:g} m but checkpoint '
+                              f'{self.checkpoint.name} was trained with voxel_size '
+                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match')
+        if len(cloud.levels) != cfg.num_levels:
+            raise ConfigError(f'pyramid.num_levels={len(cloud.levels)} but checkpoint '
+                              f'{self.checkpoint.name} was trained with {cfg.num_levels} '
+                              f'levels; set pyramid.num_levels to match')
+
+    def encode(self, cloud: FeatureInput) -> CloudFeatures:
+        """See :meth:`cross_pcr_ros.core.features.FeatureExtractor.encode`.
+
+        ``dense`` is the (N_0, dense_dim) decoder output and ``sparse`` the (N_L, d_model)
+        sparse features before attention, both L2-normalised; ``state`` is the device-side
+        :class:`~cross_pcr_ros.model.network.Encoded` that :meth:`pair` needs.
+        """
+        self._check_input(cloud)
+        with torch.inference_mode():
+            pyr = self.model.pyramid(cloud.levels, self.device)
+            encoded = self.model.encode(pyr)
+            dense = _numpy(F.normalize(encoded.dense, dim=1))
+            sparse = _numpy(F.normalize(encoded.sparse, dim=1))
+        return CloudFeatures(dense=dense, sparse=sparse, state=encoded)
+
+    def pair(self, source: CloudFeatures, target: CloudFeatures) -> PairFeatures:
+        """See :meth:`cross_pcr_ros.core.features.FeatureExtractor.pair`: cross-attention."""
+        for name, feats in (('source', source), ('target', target)):
+            if not isinstance(feats.state, Encoded):
+                raise InputError(f'{name} features were not made by the learned backend; '
+                                 f'prepare the cloud again')
+        src, tgt = source.state, target.state
+        with torch.inference_mode():
+            if src.dense.device != self.device or tgt.dense.device != self.device:
+                raise InputError(f'prepared clouds live on {src.dense.device} and '
+                                 f'{tgt.dense.device}, this backend on {self.device}')
+            out = self.model.pair(src, tgt)
+        return PairFeatures(*(_numpy(x) for x in out))

@@ -1,0 +1,445 @@
+"""The learned backend: neighbour tables, KPConv against a slow reference, encoders, attention,
+checkpoints, the extractor and the registrar with ``features.backend=learned``.
+
+Everything runs on tiny clouds (a few hundred points) and tiny widths, on the CPU; the CUDA
+check runs only where a GPU is present.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip('torch')
+
+from cross_pcr_ros.core import Registrar, RegistrarConfig  # noqa: E402
+from cross_pcr_ros.core.config import FeatureConfig  # noqa: E402
+from cross_pcr_ros.core.errors import ConfigError, MissingDependencyError  # noqa: E402
+from cross_pcr_ros.core.features import FeatureInput  # noqa: E402
+from cross_pcr_ros.core.pointcloud import build_pyramid  # noqa: E402
+from cross_pcr_ros.model.attention import (  # noqa: E402
+    AttentionBackbone, GeometricStructureEmbedding, MultiHeadAttention, farthest_point_indices,
+    sinusoidal_embedding)
+from cross_pcr_ros.model.checkpoint import load_checkpoint, save_checkpoint, sha256_of  # noqa
+from cross_pcr_ros.model.encoder import make_encoder  # noqa: E402
+from cross_pcr_ros.model.extractor import LearnedExtractor  # noqa: E402
+from cross_pcr_ros.model.kpconv import (  # noqa: E402
+    KPConv, Neighborhood, ResidualBlock, UnaryBlock, kernel_points)
+from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig  # noqa: E402
+from cross_pcr_ros.model.pyramid import build_pyramid_tensors, radius_neighbors  # noqa: E402
+
+VOXEL = 0.05
+TINY = ModelConfig(voxel_size=VOXEL, widths=(8, 16, 16), dense_dim=8, norm_groups=4,
+                   d_model=16, num_heads=2, d_ffn=32, attention_blocks=('self', 'cross'),
+                   sparse_dim=16, max_keys=64)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def one_thread():
+    """Tiny tensors: threading costs more than it gains (and CI cores are shared)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def corner(seed=0, size=0.5, n=1500):
+    """Three orthogonal patches (floor and two walls) with some clutter, (n, 3) float32 [m]."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0.0, size, (n, 3))
+    axis = np.where(rng.random(n) < 0.05, 3, rng.integers(0, 3, n))
+    for a in range(3):
+        p[axis == a, a] = rng.normal(0.0, 0.003, (axis == a).sum())
+    return p.astype(np.float32)
+
+
+def levels_of(points, num_levels=3):
+    return build_pyramid(points, VOXEL, num_levels)
+
+
+@pytest.fixture(scope='module')
+def tiny_levels():
+    levels = levels_of(corner())
+    assert 150 < len(levels[0]) < 600 and len(levels[-1]) >= 8
+    return levels
+
+
+@pytest.fixture(scope='module')
+def tiny_pyr(tiny_levels):
+    return build_pyramid_tensors(tiny_levels, voxel_size=VOXEL)
+
+
+def tiny_net(seed=0, **changes):
+    torch.manual_seed(seed)
+    return CrossPCRNet(TINY.replace(**changes))
+
+
+# -- neighbour tables -------------------------------------------------------------------------
+
+def brute_force_neighbors(queries, supports, radius, limit):
+    d = np.linalg.norm(queries[:, None] - supports[None], axis=2)
+    rows = []
+    for row in d:
+        order = np.argsort(row, kind='stable')
+        rows.append([j for j in order if row[j] < radius][:limit])
+    width = max(1, max(len(r) for r in rows))
+    out = np.full((len(queries), width), len(supports), dtype=np.int64)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+    return out
+
+
+def test_radius_neighbors_equal_brute_force():
+    rng = np.random.default_rng(1)
+    supports = rng.uniform(0, 1, (200, 3))
+    queries = rng.uniform(0, 1, (50, 3))
+    for radius, limit in [(0.15, 5), (0.3, 40), (0.01, 3), (5.0, 1)]:
+        table = radius_neighbors(queries, supports, radius, limit)
+        assert np.array_equal(table, brute_force_neighbors(queries, supports, radius, limit))
+
+
+def test_pyramid_tables_equal_brute_force(tiny_levels, tiny_pyr):
+    pyr, lv = tiny_pyr, [lvl.astype(np.float64) for lvl in tiny_levels]
+    limits = (38, 36, 36)
+    assert pyr.num_levels == 3 and pyr.radii == pytest.approx((0.125, 0.25, 0.5))
+    for level in range(3):
+        r = pyr.radii[level]
+        assert np.array_equal(pyr.neighbors[level].numpy(),
+                              brute_force_neighbors(lv[level], lv[level], r, limits[level]))
+        subset = pyr.fps_indices[level].numpy()
+        assert len(subset) == math.ceil(len(lv[level]) / 2) and len(set(subset)) == len(subset)
+        assert np.array_equal(pyr.fps_neighbors[level].numpy(), brute_force_neighbors(
+            lv[level], lv[level][subset], 1.26 * r, limits[level]))
+    for level in range(2):
+        r = pyr.radii[level]
+        fine, coarse = lv[level], lv[level + 1]
+        assert np.array_equal(pyr.subsampling[level].numpy(),
+                              brute_force_neighbors(coarse, fine, r, limits[level]))
+        d = np.linalg.norm(fine[:, None] - coarse[None], axis=2)
+        assert np.array_equal(pyr.upsampling[level].numpy(), d.argmin(axis=1))
+        idx = pyr.interp_indices[level].numpy()
+        assert np.array_equal(idx, np.argsort(d, axis=1)[:, :3])
+        w = pyr.interp_weights[level].numpy()
+        expect = 1.0 / np.maximum(np.take_along_axis(d, idx, axis=1), 1e-8)
+        assert np.allclose(w, expect / expect.sum(1, keepdims=True), atol=1e-5)
+
+
+def test_pyramid_handles_tiny_levels():
+    levels = [np.random.default_rng(0).uniform(0, 0.3, (20, 3)).astype(np.float32),
+              np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2]], np.float32),
+              np.array([[0.15, 0.15, 0.15]], np.float32)]
+    pyr = build_pyramid_tensors(levels, voxel_size=VOXEL)
+    assert pyr.interp_indices[1].shape == (2, 1) and pyr.fps_indices[2].tolist() == [0]
+    assert pyr.neighbors[2].tolist() == [[0]]
+
+
+# -- KPConv -----------------------------------------------------------------------------------
+
+def reference_kpconv(features, queries, supports, neighbors, kernel, sigma, weights):
+    """Literal per-point, per-neighbour, per-kernel-point loops (float64)."""
+    n = len(supports)
+    out = np.zeros((len(queries), weights.shape[2]))
+    for i, q in enumerate(queries):
+        count = 0
+        for j in neighbors[i]:
+            if j >= n:
+                continue
+            count += 1
+            for k, kp in enumerate(kernel):
+                h = max(0.0, 1.0 - np.linalg.norm(supports[j] - q - kp) / sigma)
+                out[i] += h * features[j] @ weights[k]
+        out[i] /= max(count, 1)
+    return out
+
+
+@pytest.mark.parametrize('strided', [False, True])
+def test_kpconv_equals_slow_reference(strided):
+    rng = np.random.default_rng(2)
+    supports = rng.uniform(0, 0.3, (40, 3))
+    queries = supports[::3] if strided else supports
+    radius = 0.1
+    neighbors = radius_neighbors(queries, supports, radius, 12)
+    conv = KPConv(5, 4, radius=radius, sigma=0.8 * radius).double()
+    feats = rng.normal(size=(40, 5))
+    q_t = torch.from_numpy(np.ascontiguousarray(queries))
+    s_t = torch.from_numpy(supports)
+    nbhd = Neighborhood(q_t if strided else s_t, s_t, torch.from_numpy(neighbors))
+    got = conv(torch.from_numpy(feats), nbhd).detach().numpy()
+    expect = reference_kpconv(feats, queries, supports, neighbors, conv.kernel.double().numpy(),
+                              0.8 * radius, conv.weights.detach().numpy())
+    assert np.abs(expect).max() > 1e-3
+    np.testing.assert_allclose(got, expect, rtol=1e-10, atol=1e-12)
+
+
+def test_kernel_points_fixed_arrangement():
+    kp = kernel_points(15)
+    assert kp.shape == (15, 3) and torch.all(kp[0] == 0)
+    assert torch.allclose(kp[1:].norm(dim=1), torch.ones(14, dtype=torch.float64))
+    assert torch.equal(kp, kernel_points(15))
+    # Well spread: no two shell points closer than 0.7 (unit sphere).
+    d = torch.cdist(kp[1:], kp[1:]) + 10 * torch.eye(14, dtype=torch.float64)
+    assert d.min() > 0.7
+
+
+def test_blocks_shapes_and_gradients(tiny_pyr):
+    pts, nbrs = tiny_pyr.points, tiny_pyr.neighbors
+    level = Neighborhood(pts[0], pts[0], nbrs[0])
+    down = Neighborhood(pts[1], pts[0], tiny_pyr.subsampling[0])
+    x = torch.randn(len(pts[0]), 6, requires_grad=True)
+    block = ResidualBlock(6, 16, 4, radius=0.125, sigma=0.1)
+    strided = ResidualBlock(16, 16, 4, radius=0.125, sigma=0.1, strided=True)
+    y = block(x, level)
+    z = strided(y, down)
+    u = UnaryBlock(16, 8, 4)(z)
+    assert y.shape == (len(pts[0]), 16) and z.shape == (len(pts[1]), 16) and u.shape[1] == 8
+    u.square().sum().backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match='strided'):
+        block(x, down)
+
+
+# -- encoders and attention -------------------------------------------------------------------
+
+@pytest.mark.parametrize('kind', ['dre', 'kpconv_fpn'])
+def test_encoders_run_and_backpropagate(kind, tiny_pyr):
+    torch.manual_seed(0)
+    encoder = make_encoder(TINY, kind)
+    ones = torch.ones(len(tiny_pyr.points[0]), 1)
+    dense, sparse = encoder(tiny_pyr, ones)
+    assert dense.shape == (len(tiny_pyr.points[0]), TINY.dense_dim)
+    assert sparse.shape == (len(tiny_pyr.points[-1]), TINY.widths[-1])
+    (dense.square().mean() + sparse.square().mean()).backward()
+    missing = [n for n, p in encoder.named_parameters() if p.grad is None]
+    assert not missing
+
+
+def test_dre_has_three_multi_density_blocks():
+    encoder = make_encoder(TINY, 'dre')
+    assert len(encoder.blocks) == 3
+    assert encoder.blocks[0].denser is None and encoder.blocks[1].denser is not None
+
+
+def test_embedding_chunked_equals_unchunked_and_keys_are_columns():
+    torch.manual_seed(0)
+    pts = torch.rand(40, 3)
+    emb = GeometricStructureEmbedding(16, sigma_d=0.2, sigma_a=15.0)
+    full = emb(pts)
+    assert full.shape == (40, 40, 16)
+    for rows in (1, 7, 40):
+        assert torch.allclose(emb(pts, chunk_rows=rows), full, atol=1e-6)
+    keys = farthest_point_indices(pts, 10)
+    assert torch.allclose(emb(pts, keys), full[:, keys], atol=1e-6)
+
+
+def test_embedding_table_matches_exact_evaluation():
+    torch.manual_seed(0)
+    pts = torch.rand(30, 3) * 3
+    table = GeometricStructureEmbedding(32, sigma_d=0.2, sigma_a=15.0)
+    exact = GeometricStructureEmbedding(32, sigma_d=0.2, sigma_a=15.0, table_step=0.0)
+    exact.load_state_dict(table.state_dict())
+    assert torch.allclose(table(pts), exact(pts), atol=2e-4)
+
+
+def test_embedding_matches_definition():
+    """Distance and angle terms written out for one (query, key) pair."""
+    torch.manual_seed(0)
+    pts = torch.rand(8, 3, dtype=torch.float64)
+    emb = GeometricStructureEmbedding(8, sigma_d=0.3, sigma_a=15.0, angle_k=3,
+                                      table_step=0.0).double()
+    out = emb(pts)
+    i, j = 2, 5
+    d = pts - pts[i]
+    knn = torch.argsort(d.norm(dim=1))[1:4]
+    angles = []
+    for x in knn:
+        a, b = d[x], d[j]
+        angles.append(torch.atan2(torch.linalg.cross(a, b).norm(), a @ b))
+    angle_terms = [emb.proj_a(sinusoidal_embedding(torch.stack([t]) * 12 / math.pi, 8))
+                   for t in angles]
+    expect = (emb.proj_d(sinusoidal_embedding(torch.stack([d[j].norm()]) / 0.3, 8))
+              + torch.stack(angle_terms).amax(dim=0))
+    assert torch.allclose(out[i, j], expect[0], atol=1e-10)
+
+
+def test_geometric_attention_equals_explicit_projection():
+    torch.manual_seed(0)
+    layer = MultiHeadAttention(16, 4, geometric=True).double()
+    x = torch.randn(7, 16, dtype=torch.float64)
+    e = torch.randn(7, 7, 16, dtype=torch.float64)
+    got = layer(x, x, e)
+    # Written out: scores = (q . k + q . W_P e) / sqrt(d_head) per head.
+    q = layer.proj_q(x).view(7, 4, 4)
+    k = layer.proj_k(x).view(7, 4, 4)
+    v = layer.proj_v(x).view(7, 4, 4)
+    p = layer.proj_p(e).view(7, 7, 4, 4)
+    scores = (torch.einsum('nhc,mhc->hnm', q, k) + torch.einsum('nhc,nmhc->hnm', q, p)) / 2.0
+    context = torch.einsum('hnm,mhc->nhc', scores.softmax(-1), v).reshape(7, 16)
+    expect = layer.norm(x + layer.proj_out(context))
+    assert torch.allclose(got, expect, atol=1e-12)
+
+
+def test_backbone_is_symmetric_in_source_and_target():
+    torch.manual_seed(0)
+    backbone = AttentionBackbone(('self', 'cross') * 2, 16, 2, 32)
+    emb = GeometricStructureEmbedding(16, sigma_d=0.2, sigma_a=15.0)
+    ps, pt = torch.rand(9, 3), torch.rand(6, 3)
+    fs, ft = torch.randn(9, 16), torch.randn(6, 16)
+    es, et = emb(ps), emb(pt)
+    a, b = backbone(fs, ft, source_embedding=es, target_embedding=et)
+    b2, a2 = backbone(ft, fs, source_embedding=et, target_embedding=es)
+    assert a.shape == (9, 16) and b.shape == (6, 16)
+    assert torch.allclose(a, a2, atol=1e-6) and torch.allclose(b, b2, atol=1e-6)
+
+
+# -- the network ------------------------------------------------------------------------------
+
+def test_network_shapes_and_backward_through_everything(tiny_pyr):
+    net = tiny_net()
+    src_pyr = tiny_pyr
+    tgt_pyr = net.pyramid(levels_of(corner(seed=3)))
+    out = net(src_pyr, tgt_pyr)
+    n0, nl = len(src_pyr.points[0]), len(src_pyr.points[-1])
+    m0, ml = len(tgt_pyr.points[0]), len(tgt_pyr.points[-1])
+    assert [tuple(o.shape) for o in out] == [(n0, 8), (nl, 16), (m0, 8), (ml, 16)]
+    for o in out:
+        assert torch.allclose(o.norm(dim=1), torch.ones(len(o)), atol=1e-5)
+    # A loss that couples the clouds reaches every parameter, cross-attention included.
+    loss = (out[0][:5] @ out[2][:5].T).sum() + (out[1] @ out[3].T).square().sum()
+    loss.backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None]
+    assert not missing
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters())
+
+
+def test_forward_is_pair_of_encodes(tiny_pyr):
+    net = tiny_net().eval()
+    with torch.no_grad():
+        a = net(tiny_pyr, tiny_pyr)
+        b = net.pair(net.encode(tiny_pyr), net.encode(tiny_pyr))
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_key_cap_keeps_every_superpoint_a_query(tiny_pyr):
+    net = tiny_net(max_keys=5).eval()
+    with torch.no_grad():
+        enc = net.encode(tiny_pyr)
+        out = net.pair(enc, enc)
+    nl = len(tiny_pyr.points[-1])
+    assert enc.keys.shape == (5,) and enc.embedding.shape == (nl, 5, 16)
+    assert out[1].shape == (nl, 16) and torch.isfinite(out[1]).all()
+
+
+def test_cpu_determinism_under_fixed_seed(tiny_pyr):
+    a = tiny_net(seed=7).eval()
+    b = tiny_net(seed=7).eval()
+    with torch.no_grad():
+        out_a, out_b = a(tiny_pyr, tiny_pyr), b(tiny_pyr, tiny_pyr)
+        again = a(tiny_pyr, tiny_pyr)
+    assert all(torch.equal(x, y) for x, y in zip(out_a, out_b))
+    assert all(torch.equal(x, y) for x, y in zip(out_a, again))
+
+
+def test_model_config_round_trip_and_validation():
+    cfg = ModelConfig()
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert isinstance(cfg.to_dict()['widths'], list)
+    with pytest.raises(ConfigError, match='unknown keys'):
+        ModelConfig.from_dict({'widths_typo': [1, 2, 3]})
+    with pytest.raises(ConfigError, match='widths'):
+        ModelConfig(widths=(8, 16))
+    with pytest.raises(ConfigError, match='encoder'):
+        ModelConfig(encoder='pointnet')
+
+
+def test_checkpoint_round_trip(tmp_path, tiny_pyr):
+    net = tiny_net().eval()
+    path = save_checkpoint(tmp_path / 'tiny.pt', net, net.config,
+                           {'epoch': 3, 'rr': np.float32(0.5)})
+    loaded, cfg, extra = load_checkpoint(path, device='cpu')
+    assert cfg == net.config and extra == {'epoch': 3, 'rr': 0.5} and not loaded.training
+    with torch.no_grad():
+        assert all(torch.equal(x, y) for x, y in zip(net(tiny_pyr, tiny_pyr),
+                                                      loaded(tiny_pyr, tiny_pyr)))
+    assert len(sha256_of(path)) == 64
+    # Strict keys: a checkpoint whose weights do not fit its config is refused.
+    payload = torch.load(path, weights_only=True)
+    payload['state_dict'].pop('output_proj.weight')
+    torch.save(payload, tmp_path / 'broken.pt')
+    with pytest.raises(ConfigError, match='do not fit'):
+        load_checkpoint(tmp_path / 'broken.pt')
+
+
+# -- the extractor and the registrar ----------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def tiny_checkpoint(tmp_path_factory):
+    net = tiny_net()
+    return save_checkpoint(tmp_path_factory.mktemp('ckpt') / 'tiny.pt', net, net.config,
+                           {'note': 'random init'})
+
+
+def test_learned_extractor_end_to_end(tiny_checkpoint, tiny_levels):
+    extractor = LearnedExtractor(FeatureConfig(backend='learned',
+                                               checkpoint=str(tiny_checkpoint), device='cpu'))
+    normals = np.zeros_like(tiny_levels[0])
+    cloud = FeatureInput(levels=tuple(tiny_levels), normals=normals, voxel_size=VOXEL)
+    feats = extractor.encode(cloud)
+    assert feats.dense.shape == (len(tiny_levels[0]), 8) and feats.dense.dtype == np.float32
+    assert feats.sparse.shape == (len(tiny_levels[-1]), 16)
+    other = extractor.encode(FeatureInput(levels=tuple(levels_of(corner(seed=5))),
+                                          normals=np.zeros((1, 3), np.float32),
+                                          voxel_size=VOXEL))
+    pair = extractor.pair(feats, other)
+    for x in (feats.dense, feats.sparse, pair.source_dense, pair.source_sparse,
+              pair.target_dense, pair.target_sparse):
+        assert np.isfinite(x).all()
+        np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-5)
+    assert pair.source_dense.shape == feats.dense.shape
+    assert pair.target_sparse.shape == (len(other.sparse), 16)
+    with pytest.raises(ConfigError, match='voxel_size'):
+        extractor.encode(FeatureInput(levels=tuple(tiny_levels), normals=normals,
+                                      voxel_size=0.1))
+    with pytest.raises(ConfigError, match='num_levels'):
+        extractor.encode(FeatureInput(levels=tuple(tiny_levels[:2]), normals=normals,
+                                      voxel_size=VOXEL))
+
+
+def test_missing_checkpoint_says_how_to_train(tmp_path):
+    with pytest.raises(MissingDependencyError, match='cross-pcr train'):
+        LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tmp_path / 'no.pt')))
+
+
+def test_registrar_with_learned_backend_registers(tiny_checkpoint):
+    config = RegistrarConfig().replace(**{'features.backend': 'learned',
+                                          'features.checkpoint': str(tiny_checkpoint),
+                                          'features.device': 'cpu'})
+    registrar = Registrar(config)
+    target = corner(seed=11, size=0.8, n=3000)
+    angle = 0.2
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                    [0, 0, 1]], np.float32)
+    source = (target - 0.4) @ rot + np.float32(0.05)
+    result = registrar.register(source, target)
+    assert result.T_target_source.shape == (4, 4)
+    assert np.isfinite(result.T_target_source).all()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason='no CUDA device')
+def test_cuda_forward_matches_cpu(tiny_levels):
+    net = tiny_net().eval()
+    cpu_pyr = net.pyramid(tiny_levels)
+    with torch.no_grad():
+        expect = net(cpu_pyr, cpu_pyr)
+        gpu = net.to('cuda')
+        got = gpu(cpu_pyr.to('cuda'), net.pyramid(tiny_levels, 'cuda'))
+    for x, y in zip(expect, got):
+        assert y.device.type == 'cuda'
+        torch.testing.assert_close(y.cpu(), x, atol=1e-4, rtol=1e-4)
+
+
+def test_farthest_point_sampling_equals_core_reference():
+    from cross_pcr_ros.core.pointcloud import farthest_point_sampling as reference
+    from cross_pcr_ros.model.pyramid import farthest_point_sampling
+    pts = np.random.default_rng(4).uniform(0, 1, (300, 3)).astype(np.float32)
+    assert np.array_equal(farthest_point_sampling(pts, 60), reference(pts.astype(np.float64), 60))
+    assert np.array_equal(farthest_point_sampling(pts, 400), np.arange(300))
