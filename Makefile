@@ -21,7 +21,7 @@ test: venv lint
 	$(PY) -m pytest -q test
 
 bench: venv
-	$(PY) -m cross_pcr_ros.cli evaluate ../shared/data/manifest.json --output docs/results_real.json
+	$(PY) -m cross_pcr_ros.cli bench --output-dir docs
 
 clean:
 	rm -rf build install log .pytest_cache .ruff_cache

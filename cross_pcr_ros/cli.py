@@ -142,6 +142,107 @@ def build_parser() -> argparse.ArgumentParser:
     cfg.add_argument('--format', choices=('yaml', 'json'), default='yaml',
                      help='yaml (commented, loadable with --config) or json')
     cfg.set_defaults(run=_cmd_config)
+
+    bench = sub.add_parser(
+        'bench', parents=[common, configured], help='run the benchmark suite',
+        description='Run the registrar and the Open3D baselines on the real pairs of the data '
+                    'manifest, the 3DMatch-DD protocol and the synthetic cross-source pairs '
+                    '(depth camera vs 16-beam LiDAR map, vs SfM-like cloud); write '
+                    'benchmarks.md and benchmarks.json. Each dataset applies its own config '
+                    'overrides on top of --config / --set (listed in the report).')
+    bench.add_argument('--quick', action='store_true',
+                       help='smoke test in about a minute: synthetic seeds 1000:1002 (SfM-like '
+                            'pairs 1000 only), 3DMatch-DD target voxel 0.1')
+    bench.add_argument('--output-dir', metavar='DIR', type=Path, default=Path('docs'),
+                       help='folder of benchmarks.md and benchmarks.json (default: docs)')
+    bench.add_argument('--data', metavar='DIR', type=Path,
+                       help='folder of manifest.json (default: ../shared/data next to the '
+                            'working directory or the repository)')
+    bench.add_argument('--synthetic-seeds', metavar='A:B',
+                       help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1000:1020; '
+                            'nothing is tuned on them)')
+    bench.add_argument('--methods', metavar='LIST',
+                       help='comma-separated methods (cross_pcr always runs; default: '
+                            'cross_pcr,' + ','.join(BASELINE_NAMES) + ')')
+    bench.add_argument('--datasets', metavar='LIST',
+                       help='comma-separated datasets (default: real,3dmatch_dd,'
+                            'synthetic_lidar,synthetic_sfm)')
+    bench.add_argument('--pairs', metavar='LIST',
+                       help='only these manifest pairs, by name (real and 3dmatch_dd)')
+    bench.add_argument('--target-voxels', metavar='LIST',
+                       help='3DMatch-DD target voxels [m] (default 0.05,0.1)')
+    bench.set_defaults(run=_cmd_bench)
+
+    synth = sub.add_parser(
+        'synth', parents=[common], help='write training samples (.npz)',
+        description='Write training samples (voxel pyramids, ground truth T_target_source, '
+                    'metadata) as .npz files, one per pair: synthetic pairs by seed, or the '
+                    'pairs of a real dataset (--from DIR, 3DMatch or 3DCSR layout). Seed '
+                    'splits: train 10000:20000, val 20000:21000; 1000-1099 are the benchmark '
+                    'test seeds. Existing files are kept, so a stopped run resumes.')
+    synth.add_argument('--out', metavar='DIR', type=Path, required=True, help='output folder')
+    synth.add_argument('--seeds', metavar='A:B',
+                       help='synthetic seeds: A:B (A to B-1), a,b,c, or train / val / test')
+    synth.add_argument('--kind', default='mixed',
+                       choices=('mixed', 'lidar', 'sfm', 'cross', 'same', 'camera_lidar',
+                                'camera_sfm', 'camera_camera', 'lidar_lidar'),
+                       help='pair kinds: lidar (camera vs LiDAR map), sfm (camera vs SfM-like '
+                            'cloud), same (camera vs camera, LiDAR vs LiDAR), mixed (all, '
+                            'default)')
+    synth.add_argument('--rotation', choices=('so3', 'yaw', 'none'),
+                       help='random source rotation: so3 (default), yaw (about gravity), none')
+    synth.add_argument('--from', dest='real', metavar='DIR', type=Path,
+                       help='convert the pairs of a 3DMatch or 3DCSR folder instead')
+    synth.add_argument('--seed', type=int, default=0,
+                       help='augmentation seed of --from pairs (default 0)')
+    synth.add_argument('--no-augment', action='store_true',
+                       help='no density, noise or rotation augmentation')
+    synth.add_argument('--set', metavar='KEY=VALUE', dest='data_overrides', action='append',
+                       type=_parse_override, default=[],
+                       help='override a data setting, e.g. --set camera_width=320 (repeatable; '
+                            'see docs/training.md)')
+    synth.add_argument('--overwrite', action='store_true', help='rewrite existing samples')
+    synth.set_defaults(run=_cmd_synth)
+
+    train = sub.add_parser(
+        'train', parents=[common], help='train the Cross-PCR network',
+        description='Train the learned features on a folder of samples (cross-pcr synth) or a '
+                    '3DMatch / 3DCSR folder; validate with IR, FMR and RR; write a run folder '
+                    '(config, command, versions, metrics.jsonl, validation curve, '
+                    'checkpoints/last.pt and best.pt). Multi-GPU: torchrun --nproc_per_node N '
+                    '-m cross_pcr_ros.cli train ...')
+    train.add_argument('--data', metavar='DIR', type=Path, required=True,
+                       help='training data folder')
+    train.add_argument('--val-data', metavar='DIR', type=Path,
+                       help='validation data folder (default: no validation)')
+    train.add_argument('--out', metavar='DIR', type=Path, default=Path('runs/train'),
+                       help='run folder (default: runs/train)')
+    train.add_argument('--epochs', type=int, help='epochs (default 40)')
+    train.add_argument('--lr', type=_positive_float, help='Adam learning rate (default 1e-4)')
+    train.add_argument('--device', default='auto',
+                       help='auto (default), cpu, cuda, cuda:N')
+    train.add_argument('--resume', action='store_true',
+                       help='continue the run in --out from its last checkpoint')
+    train.add_argument('--max-steps', type=int, help='stop after N steps in total')
+    train.add_argument('--seed', type=int, help='seed of order and augmentation (default 0)')
+    train.add_argument('--val-every', type=int,
+                       help='validate every N steps (default: after each epoch)')
+    train.add_argument('--val-pairs', type=int, help='validation pairs for IR / FMR (32)')
+    train.add_argument('--rr-pairs', type=int,
+                       help='validation pairs registered for RR (default 4, 0 = off)')
+    train.add_argument('--workers', type=int, help='data loader workers (default 0)')
+    train.add_argument('--threads', type=int,
+                       help='torch CPU threads (default: torch decides; 1 is often fastest on '
+                            'a busy CPU)')
+    train.add_argument('--model', metavar='KEY=VALUE', dest='model_overrides',
+                       action='append', type=_parse_override, default=[],
+                       help='override a model setting, e.g. --model d_model=256 (repeatable)')
+    train.add_argument('--loss', metavar='KEY=VALUE', dest='loss_overrides', action='append',
+                       type=_parse_override, default=[], help='override a loss setting')
+    train.add_argument('--data-set', metavar='KEY=VALUE', dest='data_overrides',
+                       action='append', type=_parse_override, default=[],
+                       help='override a data setting (real-data folders only)')
+    train.set_defaults(run=_cmd_train)
     return parser
 
 
@@ -214,6 +315,141 @@ def _cmd_config(args: argparse.Namespace) -> int:
     else:
         print(format_config_yaml(config), end='')
     return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .evaluation import bench
+
+    config = _load_config(args)
+    seeds = bench.QUICK_SEEDS if args.quick else bench.DEFAULT_SEEDS
+    sfm_seeds = bench.QUICK_SFM_SEEDS if args.quick else None
+    if args.synthetic_seeds is not None:
+        seeds = bench.parse_seeds(args.synthetic_seeds)
+        sfm_seeds = None
+    voxels = bench.QUICK_TARGET_VOXELS if args.quick else bench.DEFAULT_TARGET_VOXELS
+    if args.target_voxels is not None:
+        voxels = bench.parse_voxels(args.target_voxels)
+    progress = _Progress()
+    try:
+        report = bench.run_bench(
+            data_dir=args.data,
+            datasets=(bench.DATASET_GROUPS if args.datasets is None
+                      else bench.parse_list(args.datasets)),
+            methods=bench.METHODS if args.methods is None else bench.parse_list(args.methods),
+            seeds=seeds, sfm_seeds=sfm_seeds, target_voxels=voxels,
+            pair_names=None if args.pairs is None else bench.parse_list(args.pairs),
+            config=config, quick=args.quick, command=[PROG, *args.argv], on_record=progress)
+    finally:
+        progress.close()
+    print(bench.format_overview(report))
+    markdown, document = bench.write_report(report, args.output_dir)
+    print(f'wrote {markdown} and {document} ({report.wall_time_s:.0f} s)')
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from .core.errors import InputError
+    from .model import data
+
+    config = data.DataConfig().replace(**dict(args.data_overrides))
+    config = config.replace(kind=args.kind)
+    if args.rotation is not None:
+        config = config.replace(rotation=args.rotation)
+    augment = not args.no_augment
+    if args.real is not None:
+        dataset = data.open_dataset(args.real, config, augment=augment, seed=args.seed)
+        if not isinstance(dataset, data.RealPairDataset):
+            raise InputError(f'--from {args.real}: expected a 3DMatch or 3DCSR folder')
+        seeds = None
+    else:
+        if args.seeds is None:
+            raise InputError('synth: give --seeds A:B (or --from DIR)')
+        seeds = data.parse_seeds(args.seeds)
+        clash = data.split_overlap(seeds, 'test')
+        if clash:
+            _log.warning('%d of the seeds are benchmark test seeds (1000-1099)', len(clash))
+        dataset = data.SyntheticPairDataset(seeds, config, augment=augment)
+    bar, lines = _bar(len(dataset), 'pair'), []
+
+    def on_sample(done: int, total: int, sample: Any) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+        else:
+            print(f'[{done}/{total}] {sample!r}', file=sys.stderr, flush=True)
+        lines.append(sample.name)
+
+    try:
+        paths = data.write_samples(dataset, args.out, on_sample=on_sample,
+                                   overwrite=args.overwrite)
+    finally:
+        if bar is not None:
+            bar.close()
+    log = args.out / 'synth.json'
+    document = json.loads(log.read_text()) if log.exists() else {'invocations': []}
+    document['invocations'].append({
+        'command': [PROG, *args.argv], 'version': __version__, 'data_config': config.to_dict(),
+        'augment': augment, 'from': None if args.real is None else str(args.real),
+        'seeds': None if seeds is None else [min(seeds), max(seeds) + 1],
+        'written': len(lines), 'kept': len(paths) - len(lines)})
+    _write_json(log, document)
+    print(f'{len(paths)} samples in {args.out} ({len(lines)} written)')
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import os
+
+    from .model import train as training
+    from .model.data import DataConfig
+    from .model.network import ModelConfig
+
+    model_config = (ModelConfig().replace(**dict(args.model_overrides))
+                    if args.model_overrides else None)
+    config = training.train_config_from(
+        data=str(args.data), val_data=None if args.val_data is None else str(args.val_data),
+        out=str(args.out), epochs=args.epochs, lr=args.lr, device=args.device,
+        resume=args.resume, max_steps=args.max_steps, seed=args.seed,
+        val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
+        workers=args.workers, threads=args.threads)
+    main_rank = int(os.environ.get('RANK', '0')) == 0
+    bar = _bar(None, 'step') if main_rank else None
+
+    def on_step(step: int, total: int, record: dict) -> None:
+        text = f'loss {record["loss"]:.4f}, {record["step_time_s"]:.2f} s/step'
+        if bar is not None:
+            bar.total = total
+            bar.set_postfix_str(text, refresh=False)
+            bar.update(step - bar.n)
+        elif step == 1 or step % config.log_every == 0 or step == total:
+            print(f'[{step}/{total}] epoch {record["epoch"]} {text}', file=sys.stderr,
+                  flush=True)
+
+    try:
+        result = training.train(
+            config, model_config=model_config,
+            loss_config=training.loss_config_from(dict(args.loss_overrides)),
+            data_config=DataConfig().replace(**dict(args.data_overrides)),
+            command=[PROG, *args.argv], on_step=on_step if main_rank else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    if main_rank:
+        best = result.best
+        scores = ', '.join(f'{k} {best[k]:.3f}' for k in (
+            'inlier_ratio', 'feature_matching_recall', 'registration_recall')
+            if isinstance(best.get(k), float) and best[k] == best[k])
+        print(f'{result.steps} steps; run folder {result.run_dir}'
+              + (f'; best: {scores}' if scores else ''))
+    return 0
+
+
+def _bar(total: int | None, unit: str) -> Any:
+    """A tqdm bar on stderr, or None when tqdm is not installed."""
+    try:
+        import tqdm
+    except ImportError:
+        return None
+    return tqdm.tqdm(total=total, unit=unit, file=sys.stderr)
 
 
 def format_config_yaml(config: Any) -> str:

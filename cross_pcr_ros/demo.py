@@ -9,8 +9,11 @@ What it does, end to end, with real ROS 2 pub/sub between two processes:
    shared-memory Fast DDS profile;
 3. publishes the map (reliable, transient local) and the organised camera cloud (best effort,
    NaN for missing depth) from this process;
-4. waits for ``/registrar/transform`` (or the reject reason on ``/diagnostics``) and prints the
-   estimated ``T_map_camera``, the simulation's ground truth and the error between them.
+4. asks for a global relocalisation (no prior), then for a localisation from a rough initial
+   guess on ``/registrar/initial_guess`` (the true pose moved by 0.3 m and 10 deg, as a user would
+   click it in RViz); for each it waits for ``/registrar/transform`` or the reject reason on
+   ``/diagnostics`` and prints the estimated ``T_map_camera``, the simulation's ground truth and
+   the error between them.
 
 Run ``python -m cross_pcr_ros.demo --help`` for options (``--seed`` picks another scene).
 """
@@ -81,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                                            'ROS_LOG_DIR')})
     params = _share_file('config', 'registrar.yaml')
     node_cmd = [sys.executable, '-m', 'cross_pcr_ros.ros.node', '--ros-args',
-                '--params-file', str(params), '-p', 'ros.map_frame:=map']
+                '--params-file', str(params), '-p', 'ros.map_frame:=map',
+                '-p', 'prior.mode:=restrict']
     print(f'[demo] starting the registrar node (domain {domain}): {" ".join(node_cmd[1:])}')
     node_proc = subprocess.Popen(node_cmd, env=env)
     try:
@@ -97,9 +101,10 @@ def main(argv: list[str] | None = None) -> int:
 def _run_client(pair, domain: int, timeout: float, relative_motion) -> int:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import TransformStamped
+    from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
     from rclpy.qos import (DurabilityPolicy, QoSProfile, qos_profile_sensor_data,
                            ReliabilityPolicy)
+    from scipy.spatial.transform import Rotation
     from sensor_msgs.msg import PointCloud2
 
     from cross_pcr_ros.ros.pointcloud2 import xyz_to_pointcloud2
@@ -111,79 +116,109 @@ def _run_client(pair, domain: int, timeout: float, relative_motion) -> int:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         map_pub = node.create_publisher(PointCloud2, 'map', map_qos)
         cloud_pub = node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
-        got: dict = {}
+        guess_pub = node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess',
+                                          1)
+        transforms: dict[int, TransformStamped] = {}
+        statuses: dict[int, dict] = {}
         node.create_subscription(TransformStamped, '/registrar/transform',
-                                 lambda m: got.setdefault('transform', m), 10)
+                                 lambda m: transforms.setdefault(m.header.stamp.sec, m), 10)
 
         def on_status(msg: DiagnosticArray) -> None:
             for status in msg.status:
                 values = {kv.key: kv.value for kv in status.values}
                 if 'accepted' in values:  # the status of a registration attempt
-                    got['status'] = values
+                    statuses.setdefault(msg.header.stamp.sec, values)
 
         node.create_subscription(DiagnosticArray, '/diagnostics', on_status, 10)
-
         deadline = time.monotonic() + timeout
+
+        def spin_until(done, what: str) -> bool:
+            while not done():
+                if time.monotonic() > deadline:
+                    print(f'[demo] timed out waiting for {what}', file=sys.stderr)
+                    return False
+                rclpy.spin_once(node, timeout_sec=0.05)
+            return True
+
         print('[demo] waiting for the node to subscribe ...')
-        while (map_pub.get_subscription_count() == 0 or cloud_pub.get_subscription_count() == 0):
-            rclpy.spin_once(node, timeout_sec=0.1)
-            if time.monotonic() > deadline:
-                print('[demo] the node did not come up in time', file=sys.stderr)
-                return 1
-        stamp = node.get_clock().now().to_msg()
-        map_pub.publish(xyz_to_pointcloud2(pair.target, frame_id='map', stamp=stamp))
-        print(f'[demo] published map: {len(pair.target)} LiDAR points')
-        cloud = xyz_to_pointcloud2(pair.source_organized, frame_id='camera', stamp=stamp)
-        sent = 0
-        next_send = 0.0
-        while 'transform' not in got and 'status' not in got:
-            now = time.monotonic()
-            if now > deadline:
-                print('[demo] no answer from the node in time', file=sys.stderr)
-                return 1
-            if now >= next_send:
-                cloud.header.stamp = node.get_clock().now().to_msg()
-                cloud_pub.publish(cloud)
-                sent += 1
-                if sent == 1:
-                    print(f'[demo] publishing camera cloud: {pair.source_organized.shape[1]} x '
-                          f'{pair.source_organized.shape[0]} organised, '
-                          f'{len(pair.source)} valid points')
-                next_send = now + 2.0
+        if not spin_until(lambda: (map_pub.get_subscription_count() > 0
+                                   and cloud_pub.get_subscription_count() > 0
+                                   and guess_pub.get_subscription_count() > 0), 'the node'):
+            return 1
+        map_pub.publish(xyz_to_pointcloud2(pair.target, frame_id='map',
+                                           stamp=node.get_clock().now().to_msg()))
+        print(f'[demo] published map: {len(pair.target)} LiDAR points (16 beams, 3 scans)')
+        cloud = xyz_to_pointcloud2(pair.source_organized, frame_id='camera')
+        print(f'[demo] camera cloud: {pair.source_organized.shape[1]} x '
+              f'{pair.source_organized.shape[0]} organised, {len(pair.source)} valid points')
+
+        def attempt(sec: int) -> tuple[dict, TransformStamped | None] | None:
+            cloud.header.stamp.sec, cloud.header.stamp.nanosec = sec, 0
+            next_send = 0.0
+            while sec not in statuses:  # best effort: resend until the node has it
+                if time.monotonic() > deadline:
+                    print('[demo] no answer from the node in time', file=sys.stderr)
+                    return None
+                if time.monotonic() >= next_send:
+                    cloud_pub.publish(cloud)
+                    next_send = time.monotonic() + 3.0
+                rclpy.spin_once(node, timeout_sec=0.05)
+            end = time.monotonic() + 1.0
+            while sec not in transforms and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            return statuses[sec], transforms.get(sec)
+
+        print('\n[demo] 1) global relocalisation: no prior')
+        answer = attempt(1)
+        if answer is None:
+            return 1
+        ok = _report(pair, *answer, relative_motion)
+
+        print("\n[demo] 2) localisation from a rough initial guess, as from RViz's "
+              '"2D Pose Estimate": the true pose moved by 0.3 m and turned by 10 deg')
+        guess_T = pair.T_target_source.copy()
+        guess_T[:3, :3] = Rotation.from_euler('z', 10, degrees=True).as_matrix() @ guess_T[:3, :3]
+        guess_T[:3, 3] += [0.2, -0.2, 0.1]
+        guess = PoseWithCovarianceStamped()
+        guess.header.frame_id = 'map'
+        guess.pose.pose.position.x, guess.pose.pose.position.y, guess.pose.pose.position.z = (
+            float(v) for v in guess_T[:3, 3])
+        qx, qy, qz, qw = Rotation.from_matrix(guess_T[:3, :3]).as_quat()
+        o = guess.pose.pose.orientation
+        o.x, o.y, o.z, o.w = float(qx), float(qy), float(qz), float(qw)
+        guess_pub.publish(guess)
+        for _ in range(10):
             rclpy.spin_once(node, timeout_sec=0.05)
-        # The status of the same attempt follows the transform closely.
-        end = time.monotonic() + 2.0
-        while 'status' not in got and time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
-        return _report(pair, got, relative_motion)
+        answer = attempt(2)
+        if answer is None:
+            return 1
+        ok = _report(pair, *answer, relative_motion) or ok
+        return 0
     finally:
         rclpy.try_shutdown()
 
 
-def _report(pair, got: dict, relative_motion) -> int:
+def _report(pair, status: dict, transform, relative_motion) -> bool:
+    """Print one attempt; returns whether it was accepted and right."""
     np.set_printoptions(precision=4, suppress=True)
-    status = got.get('status', {})
-    print('[demo] node status: ' + ', '.join(f'{k}={v}' for k, v in sorted(status.items())
-                                             if k in ('accepted', 'reason', 'fitness',
-                                                      'inlier_rmse', 'num_hypotheses',
-                                                      'time_total_ms', 'node_ms')))
-    gt = pair.T_target_source
-    print('[demo] ground truth T_map_camera:\n' + str(gt))
-    if 'transform' not in got:
-        print('[demo] the node rejected the frame and published no transform '
-              f'(reason: {status.get("reason", "unknown")})')
-        return 0
-    tf = got['transform'].transform
+    print('[demo] node status: ' + ', '.join(
+        f'{k}={status[k]}' for k in ('accepted', 'reason', 'fitness', 'inlier_rmse',
+                                     'num_hypotheses', 'time_total_ms') if k in status))
+    if transform is None:
+        print('[demo] the node did not trust this answer and published no transform')
+        return False
+    tf = transform.transform
     T = np.eye(4)
     T[:3, :3] = _quaternion_to_matrix(tf.rotation)
     T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-    rot, trans = relative_motion(T, gt)
-    print('[demo] estimated T_map_camera (from /registrar/transform):\n' + str(T))
-    ok = rot < 15.0 and trans < 0.3
+    rot, trans = relative_motion(T, pair.T_target_source)
+    print('[demo] ground truth T_map_camera:\n' + str(pair.T_target_source))
+    print('[demo] estimated T_map_camera (/registrar/transform):\n' + str(T))
+    ok = bool(rot < 15.0 and trans < 0.3)
     print(f'[demo] error vs ground truth: rotation {float(rot):.2f} deg, translation '
           f'{float(trans):.3f} m -> {"SUCCESS" if ok else "FAILURE"} '
           '(criterion RE < 15 deg, TE < 0.3 m)')
-    return 0
+    return ok
 
 
 if __name__ == '__main__':

@@ -187,3 +187,4 @@ def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target
     ranges = np.where(found, r_s[np.minimum(idx, len(src) - 1)], np.inf)[on_ray]
     in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)
     return float(in_front.mean()), int(on_ray.sum())
+

@@ -52,8 +52,6 @@ class PreparedCloud:
     :ivar variation: (N_0,) float32 surface variation lambda_min / sum(lambda) of the dense
         level at the normal radius (0 on planes, up to 1/3 at corners and clutter).
     :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`).
-    :ivar surface_density: mean number of dense neighbours within the normal radius (higher
-        means more completely sampled surfaces; used to pick the plane cloud for ICP).
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
     :ivar num_input_points: finite points of the raw input.
     :ivar prepare_ms: preparation wall time [ms].
@@ -63,7 +61,6 @@ class PreparedCloud:
     normals: np.ndarray
     variation: np.ndarray
     features: CloudFeatures
-    surface_density: float
     voxel_size: float
     backend: str
     num_input_points: int
@@ -148,13 +145,11 @@ class Registrar:
             keep = var >= np.quantile(var, cfg.sparse.saliency_quantile)
             if keep.sum() >= 8:
                 levels[-1] = levels[-1][keep]
-        density = float(np.mean(dense_tree.query_ball_point(levels[0][:512], radius,
-                                                            return_length=True)))
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
         features = self._extractor.encode(feats)
         return PreparedCloud(
             levels=tuple(levels), normals=normals, variation=variation,
-            features=features, surface_density=density, voxel_size=voxel,
+            features=features, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
             sparse_tree=cKDTree(levels[-1]))
@@ -240,6 +235,12 @@ class Registrar:
                                                                   groups, group_w)
                 clock.lap('svd')
         if init is not None:
+            if cfg.prior.mode == 'restrict' and len(hypotheses):
+                # Raw hypotheses are loose (refinement moves them): keep twice the radii here,
+                # the exact radii apply after refinement.
+                rot, trans = relative_motion(init[None], hypotheses)
+                hypotheses = hypotheses[(rot <= 2 * cfg.prior.rotation_radius)
+                                        & (trans <= 2 * cfg.prior.translation_radius)]
             hypotheses = np.concatenate([hypotheses, init[None]])
         info['num_hypotheses'] = int(len(hypotheses))
         if len(hypotheses) == 0:
@@ -258,9 +259,14 @@ class Registrar:
         if cfg.estimation.rescore_top > 0:
             # Re-score the best distinct hypotheses on the dense level after a short refinement.
             candidates = top[:cfg.estimation.rescore_top]
-            refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10)
-                                  for i in candidates])
+            refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
+                                               coarse_to_fine=True) for i in candidates])
             dense_fit = np.array([self._fitness(src, tgt, T)[0] for T in refined_T])
+            if init is not None and cfg.prior.mode == 'restrict':
+                rot, trans = relative_motion(init[None], refined_T)
+                inside = ((rot <= cfg.prior.rotation_radius)
+                          & (trans <= cfg.prior.translation_radius))
+                dense_fit = np.where(inside, dense_fit, -1.0)
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
             fits = dense_fit[order]
@@ -277,7 +283,9 @@ class Registrar:
                                  if len(top) > 1 else 0.0)
             winner_score = float(scores[top[0]])
         # 9. Final refinement.
-        T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations)
+        # A re-scored winner has converged already: a wide gate now would only add bias.
+        T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
+                         coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
         info['support'] = int(np.count_nonzero((rot < acc.distinct_rotation)
@@ -346,7 +354,7 @@ class Registrar:
         return np.linalg.norm(transform_points(init, p) - q, axis=1) <= slack
 
     def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
-                iterations: int) -> np.ndarray:
+                iterations: int, coarse_to_fine: bool = False) -> np.ndarray:
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
         gate = cfg.max_correspondence_distance * voxel
@@ -356,15 +364,18 @@ class Registrar:
             return estimation.gicp(T, src.dense, tgt.dense, max_distance=gate,
                                    iterations=iterations,
                                    neighbor_radius=self.config.features.normal_radius * voxel)
-        # Planes from the more completely sampled cloud (the camera, against a LiDAR map).
-        if src.surface_density > tgt.surface_density:
-            T_inv = estimation.point_to_plane_icp(
-                np.linalg.inv(T), tgt.dense, src.dense_tree, src.dense, src.normals,
-                max_distance=gate, iterations=iterations)
-            return np.linalg.inv(T_inv)
-        return estimation.point_to_plane_icp(T, src.dense, tgt.dense_tree, tgt.dense,
-                                             tgt.normals, max_distance=gate,
-                                             iterations=iterations)
+        # Coarse to fine: a wider gate first pulls in hypotheses that start tens of centimetres
+        # off (an SVD on a few noisy matches, a user's rough initial guess).
+        stages = [(2.0 * gate, max(iterations // 3, 1))] if coarse_to_fine else []
+        stages.append((gate, iterations))
+        # Source points against the target's planes. Measured on simulated camera frames against
+        # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
+        # planes, 67 % with both at once, 67 % with GICP.
+        for stage_gate, stage_iterations in stages:
+            T = estimation.point_to_plane_icp(T, src.dense, tgt.dense_tree, tgt.dense,
+                                              tgt.normals, max_distance=stage_gate,
+                                              iterations=stage_iterations)
+        return T
 
     def _fitness(self, src: PreparedCloud, tgt: PreparedCloud,
                  T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

@@ -1,0 +1,774 @@
+"""Training of :class:`~cross_pcr_ros.model.network.CrossPCRNet` (``cross-pcr train``).
+
+One pair per step (the two clouds of a registration differ too much in size to batch), Adam with
+an exponential learning-rate decay per epoch, the loss of :mod:`.loss`, and periodic validation
+with the paper's metrics:
+
+- IR: share of the ``top_k`` most similar dense feature matches (each source dense point with
+  its nearest target feature) whose residual under the ground truth is below 0.1 m;
+- FMR: share of validation pairs with IR above 5 %;
+- RR: the full registrar chain (``features.backend=learned``) with the current weights on a few
+  validation pairs; RE < 15 deg and TE < 0.3 m for cross-source pairs, RMSE < 0.2 m for
+  same-source ones.
+
+Each run is a folder::
+
+    <out>/config.json        resolved train, model, loss and data settings
+    <out>/run.json           command, versions, device, world size, data, seeds; one entry
+                             per invocation (resumes included)
+    <out>/metrics.jsonl      one JSON record per logged train step and per validation
+    <out>/val_curve.csv      validation metrics per validation step
+    <out>/val_curve.png      the same as a plot (when matplotlib is installed)
+    <out>/checkpoints/last.pt, best.pt   model checkpoints (:func:`.checkpoint.save_checkpoint`)
+    <out>/checkpoints/state.pt           optimizer, scheduler, step and random state (resume)
+    <out>/summary.json       written at the end: steps, best validation, checkpoint hashes
+
+Multi-GPU: start under ``torchrun``; with ``WORLD_SIZE > 1`` the process group is initialised
+from the environment, each rank trains on its :class:`DistributedSampler` share with DDP, and
+only rank 0 validates and writes.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict, dataclass, field, fields, replace
+import datetime
+import json
+import logging
+import math
+import os
+from pathlib import Path
+import platform
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from ..core.errors import ConfigError
+from ..evaluation import metrics
+from .checkpoint import save_checkpoint, sha256_of
+from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
+                   split_overlap, TrainingSample)
+from .loss import build_targets, CrossPCRLoss, LossConfig, LossTargets
+from .network import CrossPCRNet, ModelConfig
+from .pyramid import build_pyramid_tensors, PyramidTensors
+
+_LOG = logging.getLogger(__name__)
+
+#: Record keys of a validation, in the CSV column order.
+VAL_KEYS = ('step', 'epoch', 'loss', 'inlier_ratio', 'feature_matching_recall',
+            'registration_recall', 'rotation_error_deg', 'translation_error', 'num_pairs',
+            'num_rr_pairs', 'time_s')
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (the model, loss and data have their own configs).
+
+    :ivar data: training data folder (``.npz`` cache, 3DMatch or 3DCSR layout).
+    :ivar val_data: validation data folder; empty = no validation (best = last).
+    :ivar out: run folder.
+    :ivar epochs: passes over the training data.
+    :ivar lr: Adam learning rate.
+    :ivar weight_decay: Adam weight decay.
+    :ivar lr_decay: learning-rate factor applied after each epoch.
+    :ivar max_grad_norm: gradient norm clip (0 = off).
+    :ivar device: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N``; under torchrun
+        each rank takes ``cuda:LOCAL_RANK``.
+    :ivar resume: continue the run in ``out`` from its last checkpoint.
+    :ivar max_steps: stop after this many optimizer steps in total (0 = run all epochs).
+    :ivar seed: seed of the data order, the rotation augmentation and the anchor sampling.
+    :ivar rotation: extra random source rotation drawn per epoch and sample: ``so3``, ``yaw``
+        or ``none`` (cached samples already carry the rotation drawn when they were written).
+    :ivar max_rotation_deg: largest angle of that rotation [deg].
+    :ivar val_every: validate every this many steps (0 = after each epoch); always at the end.
+    :ivar val_pairs: validation pairs for the loss, IR and FMR (the first ones).
+    :ivar rr_pairs: of those, pairs registered with the full chain for RR (0 = skip RR).
+    :ivar top_k: feature matches per pair for IR.
+    :ivar log_every: log a train record every this many steps.
+    :ivar checkpoint_every: also save ``last.pt`` every this many steps (0 = at validations
+        and at the end only).
+    :ivar workers: data loader worker processes (0 = load in the training process).
+    :ivar threads: torch intra-op CPU threads of this process (0 = torch's default). On a CPU
+        shared with other work, 1 can be several times faster than more.
+    """
+
+    data: str
+    val_data: str = ''
+    out: str = 'runs/train'
+    epochs: int = 40
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95
+    max_grad_norm: float = 10.0
+    device: str = 'auto'
+    resume: bool = False
+    max_steps: int = 0
+    seed: int = 0
+    rotation: str = 'so3'
+    max_rotation_deg: float = 180.0
+    val_every: int = 0
+    val_pairs: int = 32
+    rr_pairs: int = 4
+    top_k: int = 256
+    log_every: int = 10
+    checkpoint_every: int = 0
+    workers: int = 0
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.rotation not in ('so3', 'yaw', 'none'):
+            raise ConfigError(f'train.rotation: so3, yaw or none, got {self.rotation!r}')
+        if self.epochs < 1 or self.lr <= 0 or self.max_steps < 0:
+            raise ConfigError('train: need epochs >= 1, lr > 0, max_steps >= 0')
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run left behind.
+
+    :ivar run_dir: the run folder.
+    :ivar steps: optimizer steps done in total (resumed runs included).
+    :ivar epoch: epochs begun.
+    :ivar last_checkpoint: path of ``last.pt``.
+    :ivar best_checkpoint: path of ``best.pt``.
+    :ivar best: the validation record of the best checkpoint (empty without validation).
+    :ivar last_val: the last validation record (empty without validation).
+    """
+
+    run_dir: Path
+    steps: int
+    epoch: int
+    last_checkpoint: Path
+    best_checkpoint: Path
+    best: dict[str, Any] = field(default_factory=dict)
+    last_val: dict[str, Any] = field(default_factory=dict)
+
+
+# -- data -----------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class PreparedPair:
+    """A sample ready for the network: pyramid tensors (CPU) and loss targets."""
+
+    sample: TrainingSample
+    source: PyramidTensors
+    target: PyramidTensors
+    targets: LossTargets
+
+
+def pyramid_tensors(levels: Sequence[np.ndarray], config: ModelConfig,
+                    device: torch.device | str = 'cpu') -> PyramidTensors:
+    """Neighbour tables of one cloud with a model config's radii and limits."""
+    return build_pyramid_tensors(
+        levels, voxel_size=config.voxel_size, radius_factor=config.radius_factor,
+        neighbor_limits=config.neighbor_limits, fps_ratio=config.fps_ratio,
+        sparse_radius_scale=config.sparse_radius_scale, device=device)
+
+
+def rotate_source(sample: TrainingSample, R: np.ndarray, angle_deg: float) -> TrainingSample:
+    """The sample with its source rotated by ``R`` about the dense centroid (ground truth
+    follows)."""
+    c = np.asarray(sample.source_levels[0], np.float64).mean(axis=0)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, c - R @ c
+    levels = tuple(((np.asarray(p, np.float64) - c) @ R.T + c).astype(np.float32)
+                   for p in sample.source_levels)
+    meta = dict(sample.meta)
+    if 'up_source' in meta:
+        meta['up_source'] = (R @ np.asarray(meta['up_source'], np.float64)).tolist()
+    meta['train_rotation_deg'] = angle_deg
+    return TrainingSample(levels, sample.target_levels, sample.T_target_source @ np.linalg.inv(A),
+                          meta)
+
+
+class PairDataset(Dataset):
+    """Torch view of a pair dataset: samples fitted to the model, with loss targets.
+
+    :param base: a dataset of :class:`TrainingSample` (see :func:`.data.open_dataset`).
+    :param model_config: the model (voxel, levels, radii).
+    :param loss_config: the loss (radii of the targets).
+    :param max_sparse_points: superpoint cap used when levels are rebuilt.
+    :param rotation: per-epoch extra source rotation (``none`` for validation).
+    :param max_rotation_deg: its largest angle [deg].
+    :param seed: seed of that rotation, drawn from ``(seed, epoch, index)``.
+    """
+
+    def __init__(self, base: Any, model_config: ModelConfig, loss_config: LossConfig, *,
+                 max_sparse_points: int = 256, rotation: str = 'none',
+                 max_rotation_deg: float = 180.0, seed: int = 0) -> None:
+        self.base = base
+        self.model_config = model_config
+        self.loss_config = loss_config
+        self.max_sparse_points = max_sparse_points
+        self.rotation = rotation
+        self.max_rotation_deg = max_rotation_deg
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the random rotations of an epoch."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def sample(self, index: int) -> TrainingSample:
+        """The sample at ``index``, fitted to the model's pyramid and rotated for the epoch."""
+        cfg = self.model_config
+        sample = rebuild_levels(self.base[index], voxel_size=cfg.voxel_size,
+                                num_levels=cfg.num_levels,
+                                max_sparse_points=self.max_sparse_points)
+        if self.rotation != 'none':
+            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+            R, angle = random_rotation(rng, self.rotation, self.max_rotation_deg,
+                                       sample.meta.get('up_source'))
+            sample = rotate_source(sample, R, angle)
+        return sample
+
+    def __getitem__(self, index: int) -> PreparedPair:
+        sample = self.sample(index)
+        cfg = self.model_config
+        targets = build_targets(sample.source_levels, sample.target_levels,
+                                sample.T_target_source, voxel_size=cfg.voxel_size,
+                                config=self.loss_config)
+        return PreparedPair(sample, pyramid_tensors(sample.source_levels, cfg),
+                            pyramid_tensors(sample.target_levels, cfg), targets)
+
+
+def _first(batch: list[PreparedPair]) -> PreparedPair:
+    return batch[0]
+
+
+# -- validation metrics ---------------------------------------------------------------------------
+def feature_match_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarray,
+                               source_points: np.ndarray, target_points: np.ndarray,
+                               T_target_source: np.ndarray, *, top_k: int = 256,
+                               threshold: float = metrics.INLIER_THRESHOLD) -> float:
+    """IR of the ``top_k`` most similar nearest-feature matches.
+
+    Each source point is matched to the target point of the most similar feature; the
+    ``top_k`` matches of highest similarity are kept and scored with
+    :func:`~cross_pcr_ros.evaluation.metrics.inlier_ratio`.
+
+    :param source_feats: (N, C) L2-normalised source features.
+    :param target_feats: (M, C) L2-normalised target features.
+    :param source_points: (N, 3) source points [m], source frame.
+    :param target_points: (M, 3) target points [m], target frame.
+    :param T_target_source: (4, 4) ground truth.
+    :returns: IR in [0, 1] (0 without points).
+    """
+    if len(source_feats) == 0 or len(target_feats) == 0:
+        return 0.0
+    sim = np.asarray(source_feats, np.float32) @ np.asarray(target_feats, np.float32).T
+    best = np.argmax(sim, axis=1)
+    score = sim[np.arange(len(best)), best]
+    keep = np.argsort(-score, kind='stable')[:top_k]
+    return metrics.inlier_ratio(source_points[keep], target_points[best[keep]],
+                                T_target_source, threshold)
+
+
+# -- distributed ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    if world <= 1:
+        return _Dist(), resolve_device(device_text)
+    import torch.distributed as dist
+
+    rank = int(os.environ.get('RANK', '0'))
+    local = int(os.environ.get('LOCAL_RANK', '0'))
+    if torch.cuda.is_available() and device_text != 'cpu':
+        device = torch.device('cuda', local)
+        torch.cuda.set_device(device)
+        backend = 'nccl'
+    else:
+        device = torch.device('cpu')
+        backend = 'gloo'
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend)
+    return _Dist(rank, world, local), device
+
+
+def resolve_device(text: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; otherwise ``torch.device(text)``.
+
+    :raises ConfigError: a malformed name or CUDA asked for but not available.
+    """
+    if text == 'auto':
+        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    try:
+        device = torch.device(text)
+    except RuntimeError as err:
+        raise ConfigError(f'train.device: {err}') from err
+    if device.type == 'cuda' and not torch.cuda.is_available():
+        raise ConfigError(f'train.device: {text} asked for, but CUDA is not available')
+    return device
+
+
+# -- the run --------------------------------------------------------------------------------------
+class _RunFiles:
+    """Paths of a run folder."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.config = root / 'config.json'
+        self.run = root / 'run.json'
+        self.metrics = root / 'metrics.jsonl'
+        self.csv = root / 'val_curve.csv'
+        self.png = root / 'val_curve.png'
+        self.summary = root / 'summary.json'
+        self.checkpoints = root / 'checkpoints'
+        self.last = self.checkpoints / 'last.pt'
+        self.best = self.checkpoints / 'best.pt'
+        self.state = self.checkpoints / 'state.pt'
+
+
+def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
+          loss_config: LossConfig = LossConfig(), data_config: DataConfig | None = None,
+          command: Sequence[str] | None = None,
+          on_step: Callable[[int, int, dict[str, Any]], None] | None = None) -> TrainResult:
+    """Train (or resume training) and write the run folder.
+
+    :param config: run settings.
+    :param model_config: the network; ``None`` = the defaults, or the checkpoint's on resume (a
+        resumed run always keeps the config it started with).
+    :param loss_config: loss hyper-parameters.
+    :param data_config: augmentation of real-data layouts (3DMatch, 3DCSR), made on the fly;
+        its voxel and levels follow the model. Cached ``.npz`` samples keep the augmentation
+        they were written with (plus ``config.rotation``).
+    :param command: the command line recorded in ``run.json``.
+    :param on_step: progress callback ``(step, total_steps, record)`` after each step (rank 0).
+    :returns: a :class:`TrainResult`.
+    :raises ConfigError: the run folder already holds a run and ``resume`` is off, or settings
+        are invalid.
+    :raises InputError: missing or unreadable data.
+    """
+    dist_info, device = _init_distributed(config.device)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    files = _RunFiles(Path(config.out))
+    resume_state = None
+    if files.last.exists() and not config.resume:
+        raise ConfigError(f'{files.root} already holds a run; pass --resume to continue it or '
+                          f'choose another --out')
+    if config.resume:
+        if files.last.exists() and files.state.exists():
+            payload = torch.load(files.last, map_location='cpu', weights_only=True)
+            stored = ModelConfig.from_dict(payload['config'])
+            if model_config is not None and model_config != stored:
+                raise ConfigError(f'{files.last}: the run was started with another model '
+                                  f'config; resume without model overrides')
+            model_config = stored
+            resume_state = (payload, torch.load(files.state, map_location='cpu',
+                                                weights_only=True))
+        else:
+            _LOG.warning('%s: nothing to resume, starting a new run', files.root)
+    model_config = model_config or ModelConfig()
+    torch.manual_seed(config.seed + dist_info.rank)
+
+    data_config = replace(data_config or DataConfig(), voxel_size=model_config.voxel_size,
+                          num_levels=model_config.num_levels)
+    base_train = open_dataset(config.data, data_config, augment=True, seed=config.seed)
+    test_seeds = split_overlap(sample_seeds(base_train), 'test')
+    if test_seeds:
+        _LOG.warning('training data holds %d benchmark test seeds (1000-1099), e.g. %s',
+                     len(test_seeds), test_seeds[:3])
+    max_sparse = _max_sparse(base_train)
+    train_data = PairDataset(base_train, model_config, loss_config, max_sparse_points=max_sparse,
+                             rotation=config.rotation, max_rotation_deg=config.max_rotation_deg,
+                             seed=config.seed)
+    val_data = None
+    if config.val_data:
+        base_val = open_dataset(config.val_data, data_config, augment=False,
+                                seed=config.seed + 1)
+        val_data = PairDataset(base_val, model_config, loss_config, max_sparse_points=max_sparse)
+
+    model = CrossPCRNet(model_config).to(device)
+    criterion = CrossPCRLoss(loss_config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr,
+                                 weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    anchors = torch.Generator().manual_seed(config.seed * 1000 + dist_info.rank)
+    step, best, history = 0, {}, []
+    if resume_state is not None:
+        payload, state = resume_state
+        model.load_state_dict(payload['state_dict'], strict=True)
+        optimizer.load_state_dict(state['optimizer'])
+        scheduler.load_state_dict(state['scheduler'])
+        step = int(state['step'])
+        best = dict(state.get('best', {}))
+        history = list(state.get('history', []))
+        if 'anchor_rng' in state:
+            anchors.set_state(state['anchor_rng'])
+        _LOG.info('resumed %s at step %d', files.root, step)
+
+    net: torch.nn.Module = model
+    if dist_info.world_size > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == 'cuda' else None)
+
+    per_rank = math.ceil(len(train_data) / dist_info.world_size)
+    total = config.epochs * per_rank
+    if config.max_steps:
+        total = min(total, config.max_steps)
+    if dist_info.main:
+        files.root.mkdir(parents=True, exist_ok=True)
+        if resume_state is None:  # leftovers of a run that stopped before its first checkpoint
+            for stale in (files.metrics, files.csv, files.png, files.run, files.summary):
+                stale.unlink(missing_ok=True)
+        _write_json(files.config, {
+            'train': asdict(config), 'model': model_config.to_dict(),
+            'loss': asdict(loss_config),
+            'data': {'train': _describe(base_train), 'val': _describe(val_data and val_data.base),
+                     'max_sparse_points': max_sparse}})
+        _record_invocation(files, command, device, dist_info, config, len(train_data),
+                           0 if val_data is None else len(val_data), step)
+
+    last_val: dict[str, Any] = history[-1] if history else {}
+    epoch = step // per_rank
+    while step < total:
+        train_data.set_epoch(epoch)
+        order = _epoch_order(len(train_data), epoch, config.seed, dist_info)
+        skip = step - epoch * per_rank
+        loader = DataLoader(train_data, batch_size=1, sampler=order[skip:],
+                            num_workers=config.workers, collate_fn=_first)
+        model.train()
+        ready = time.perf_counter()
+        for pair in loader:
+            tick = time.perf_counter()
+            data_time = tick - ready
+            out = net(pair.source.to(device), pair.target.to(device))
+            terms = criterion(out, pair.targets.to_torch(device), anchors)
+            optimizer.zero_grad(set_to_none=True)
+            terms.total.backward()
+            if config.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
+            optimizer.step()
+            step += 1
+            lr = optimizer.param_groups[0]['lr']
+            epoch_done = step % per_rank == 0
+            if epoch_done:
+                scheduler.step()
+            record = {'type': 'train', 'step': step, 'epoch': epoch,
+                      'loss': float(terms.total.detach()),
+                      'loss_sparse': float(terms.sparse.detach()),
+                      'loss_dense': float(terms.dense.detach()),
+                      'lr': lr,
+                      'step_time_s': time.perf_counter() - tick, 'data_time_s': data_time,
+                      'sample': pair.sample.name}
+            if dist_info.main:
+                if step % config.log_every == 0 or step == 1 or step == total:
+                    _append_jsonl(files.metrics, record)
+                    _LOG.info('step %d/%d loss %.4f (sparse %.4f, dense %.4f) %.2f s', step,
+                              total, record['loss'], record['loss_sparse'],
+                              record['loss_dense'], record['step_time_s'])
+                if on_step is not None:
+                    on_step(step, total, record)
+            validate_now = step == total or (
+                config.val_every > 0 and step % config.val_every == 0) or (
+                config.val_every == 0 and epoch_done)
+            if validate_now or (config.checkpoint_every and step % config.checkpoint_every == 0):
+                if dist_info.main:
+                    extra = _extra(config, step, epoch, record, last_val)
+                    save_checkpoint(files.last, model, model_config, extra)
+                    if validate_now:
+                        last_val = validate(model, val_data, config, loss_config, step=step,
+                                            epoch=epoch, checkpoint=files.last, device=device)
+                        if last_val:
+                            history.append(last_val)
+                            _append_jsonl(files.metrics, {'type': 'val', **last_val})
+                            _write_curve(files, history)
+                        improved = not best or _better(last_val, best)
+                        if improved:
+                            best = dict(last_val)
+                        extra = _extra(config, step, epoch, record, last_val)
+                        save_checkpoint(files.last, model, model_config, extra)
+                        if improved:
+                            save_checkpoint(files.best, model, model_config, extra)
+                    torch.save({'optimizer': optimizer.state_dict(),
+                                'scheduler': scheduler.state_dict(), 'step': step,
+                                'best': best, 'history': history,
+                                'anchor_rng': anchors.get_state()}, files.state)
+                _barrier(dist_info)
+            if step >= total:
+                break
+            ready = time.perf_counter()
+        epoch += 1
+    if dist_info.main:
+        summary = {'steps': step, 'epoch': epoch, 'best': best, 'last_val': last_val,
+                   'last_checkpoint': files.last.name,
+                   'last_sha256': sha256_of(files.last) if files.last.exists() else None,
+                   'best_checkpoint': files.best.name,
+                   'best_sha256': sha256_of(files.best) if files.best.exists() else None}
+        _write_json(files.summary, summary)
+    _barrier(dist_info)
+    return TrainResult(files.root, step, epoch, files.last, files.best, best, last_val)
+
+
+def validate(model: CrossPCRNet, data: PairDataset | None, config: TrainConfig,
+             loss_config: LossConfig, *, step: int, epoch: int, checkpoint: Path | None,
+             device: torch.device) -> dict[str, Any]:
+    """Loss, IR and FMR on the first ``val_pairs`` pairs, RR on the first ``rr_pairs``.
+
+    :param checkpoint: the current weights on disk, for the registrar (RR); ``None`` skips RR.
+    :returns: a record with the keys of :data:`VAL_KEYS` (``nan`` where a metric did not run);
+        empty without validation data.
+    """
+    if data is None or len(data) == 0:
+        return {}
+    tick = time.perf_counter()
+    criterion = CrossPCRLoss(loss_config)
+    gen = torch.Generator().manual_seed(12345)
+    count = min(len(data), config.val_pairs)
+    losses, ratios, samples = [], [], []
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        for k in range(count):
+            pair = data[k]
+            out = model(pair.source.to(device), pair.target.to(device))
+            losses.append(float(criterion(out, pair.targets.to_torch(device), gen).total))
+            src_dense, _, tgt_dense, _ = (t.detach().cpu().numpy() for t in out)
+            ratios.append(feature_match_inlier_ratio(
+                src_dense, tgt_dense, pair.sample.source_levels[0],
+                pair.sample.target_levels[0], pair.sample.T_target_source, top_k=config.top_k))
+            samples.append(pair.sample)
+    model.train(was_training)
+    rr = {'registration_recall': math.nan, 'rotation_error_deg': math.nan,
+          'translation_error': math.nan, 'num_rr_pairs': 0}
+    if checkpoint is not None and config.rr_pairs > 0:
+        rr = registration_recall(checkpoint, samples[:config.rr_pairs], model.config, device)
+    return {'step': step, 'epoch': epoch, 'loss': float(np.mean(losses)),
+            'inlier_ratio': float(np.mean(ratios)),
+            'feature_matching_recall': metrics.feature_matching_recall(ratios),
+            **rr, 'num_pairs': count, 'time_s': time.perf_counter() - tick}
+
+
+def registration_recall(checkpoint: Path, samples: Sequence[TrainingSample],
+                        model_config: ModelConfig, device: torch.device) -> dict[str, Any]:
+    """RR of the full registrar chain with the weights of ``checkpoint``.
+
+    :returns: ``registration_recall``, mean ``rotation_error_deg`` / ``translation_error`` over
+        the successes, ``num_rr_pairs``; ``nan`` metrics when the learned backend cannot run.
+    """
+    from ..core import Registrar, RegistrarConfig
+    from ..core.errors import CrossPCRError
+
+    max_sparse = max(len(s.source_levels[-1]) for s in samples) if samples else 256
+    overrides = {'features.backend': 'learned', 'features.checkpoint': str(checkpoint),
+                 'features.device': str(device), 'pyramid.voxel_size': model_config.voxel_size,
+                 'pyramid.num_levels': model_config.num_levels,
+                 'pyramid.max_sparse_points': max(16, max_sparse)}
+    out = {'registration_recall': math.nan, 'rotation_error_deg': math.nan,
+           'translation_error': math.nan, 'num_rr_pairs': 0}
+    try:
+        registrar = Registrar(RegistrarConfig().replace(**overrides))
+    except (CrossPCRError, ImportError) as err:
+        _LOG.warning('RR skipped: the learned backend does not run (%s)', err)
+        return out
+    success, re_ok, te_ok = [], [], []
+    for sample in samples:
+        source, target = sample.source_levels[0], sample.target_levels[0]
+        try:
+            result = registrar.register(source, target)
+        except CrossPCRError as err:
+            _LOG.info('RR: %s failed: %s', sample.name, err)
+            success.append(False)
+            continue
+        T = np.asarray(result.T_target_source, np.float64)
+        re, te = metrics.transform_errors(T, sample.T_target_source)
+        rmse = metrics.alignment_rmse(source, T, sample.T_target_source)
+        ok = metrics.is_success(re, te, rmse=rmse, criterion=(
+            metrics.RMSE if sample.same_source else metrics.CROSS_SOURCE))
+        _LOG.debug('RR %s: RE %.1f deg, TE %.3f m, RMSE %.3f m, %s', sample.name, re, te, rmse,
+                   'ok' if ok else 'fail')
+        success.append(ok)
+        if ok:
+            re_ok.append(re)
+            te_ok.append(te)
+    out.update(registration_recall=metrics.registration_recall(success),
+               rotation_error_deg=float(np.mean(re_ok)) if re_ok else math.nan,
+               translation_error=float(np.mean(te_ok)) if te_ok else math.nan,
+               num_rr_pairs=len(success))
+    return out
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _max_sparse(dataset: Any) -> int:
+    return DataConfig().max_sparse_points if not hasattr(dataset, 'config') else \
+        dataset.config.max_sparse_points
+
+
+def _describe(dataset: Any) -> dict[str, Any] | None:
+    if dataset is None:
+        return None
+    info: dict[str, Any] = {'type': type(dataset).__name__, 'size': len(dataset)}
+    for attr in ('folder',):
+        if hasattr(dataset, attr):
+            info[attr] = Path(getattr(dataset, attr)).as_posix()
+    seeds = sample_seeds(dataset)
+    if seeds:
+        info['seeds'] = [min(seeds), max(seeds)]
+    if hasattr(dataset, 'config'):
+        info['config'] = dataset.config.to_dict()
+    return info
+
+
+def _epoch_order(n: int, epoch: int, seed: int, dist_info: _Dist) -> list[int]:
+    if dist_info.world_size > 1:
+        from torch.utils.data.distributed import DistributedSampler
+
+        sampler = DistributedSampler(range(n), num_replicas=dist_info.world_size,
+                                     rank=dist_info.rank, shuffle=True, seed=seed)
+        sampler.set_epoch(epoch)
+        return list(sampler)
+    gen = torch.Generator().manual_seed(seed * 100003 + epoch)
+    return torch.randperm(n, generator=gen).tolist()
+
+
+def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    def key(r: dict[str, Any]) -> tuple[float, float, float]:
+        def val(name: str) -> float:
+            v = r.get(name, math.nan)
+            return -math.inf if v is None or not math.isfinite(v) else float(v)
+        return (val('registration_recall'), val('inlier_ratio'), -val('loss'))
+    if not a:
+        return False
+    return key(a) > key(b)
+
+
+def _extra(config: TrainConfig, step: int, epoch: int, record: dict[str, Any],
+           val: dict[str, Any]) -> dict[str, Any]:
+    return {'step': step, 'epoch': epoch, 'seed': config.seed, 'data': config.data,
+            'train_loss': record.get('loss'), 'val': _jsonable(val),
+            'trained_with': 'cross_pcr_ros.model.train'}
+
+
+def _record_invocation(files: _RunFiles, command: Sequence[str] | None, device: torch.device,
+                       dist_info: _Dist, config: TrainConfig, num_train: int, num_val: int,
+                       step: int) -> None:
+    from .. import __version__
+
+    entry = {
+        'command': list(command) if command is not None else list(sys.argv),
+        'started': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'start_step': step,
+        'versions': {'cross_pcr_ros': __version__, 'python': platform.python_version(),
+                     'torch': torch.__version__, 'numpy': np.__version__},
+        'device': str(device),
+        'device_name': (torch.cuda.get_device_name(device) if device.type == 'cuda'
+                        else platform.processor() or platform.machine()),
+        'world_size': dist_info.world_size,
+        'data': config.data, 'val_data': config.val_data, 'data_seed': config.seed,
+        'train': asdict(config),
+        'num_train_pairs': num_train, 'num_val_pairs': num_val,
+    }
+    document = {'invocations': []}
+    if files.run.exists():
+        try:
+            document = json.loads(files.run.read_text())
+        except ValueError:
+            pass
+    document.setdefault('invocations', []).append(entry)
+    _write_json(files.run, document)
+
+
+def _write_curve(files: _RunFiles, history: list[dict[str, Any]]) -> None:
+    with open(files.csv, 'w', newline='') as f:
+        writer = csv.DictWriter(f, fieldnames=VAL_KEYS, extrasaction='ignore')
+        writer.writeheader()
+        for row in history:
+            writer.writerow(row)
+    try:
+        import matplotlib
+        matplotlib.use('Agg')
+        import matplotlib.pyplot as plt
+    except ImportError:
+        if not getattr(_write_curve, 'warned', False):
+            _LOG.info('matplotlib is not installed: wrote %s, no plot (pip install matplotlib)',
+                      files.csv)
+            _write_curve.warned = True
+        return
+    steps = [r['step'] for r in history]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for name, label in (('inlier_ratio', 'IR'), ('feature_matching_recall', 'FMR'),
+                        ('registration_recall', 'RR')):
+        top.plot(steps, [r.get(name, math.nan) for r in history], marker='o', label=label)
+    top.set_ylim(0, 1)
+    top.set_ylabel('validation')
+    top.legend()
+    bottom.plot(steps, [r.get('loss', math.nan) for r in history], marker='o', color='k')
+    bottom.set_ylabel('validation loss')
+    bottom.set_xlabel('step')
+    fig.tight_layout()
+    fig.savefig(files.png, dpi=100)
+    plt.close(fig)
+
+
+def _barrier(dist_info: _Dist) -> None:
+    if dist_info.world_size > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
+    with open(path, 'a') as f:
+        f.write(json.dumps(_jsonable(record)) + '\n')
+
+
+def _write_json(path: Path, document: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(json.dumps(_jsonable(document), indent=2) + '\n')
+    os.replace(tmp, path)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (np.floating, np.integer)):
+        return _jsonable(value.item())
+    if isinstance(value, Path):
+        return value.as_posix()
+    return value
+
+
+def train_config_from(**values: Any) -> TrainConfig:
+    """A :class:`TrainConfig` from keyword values, ``None`` meaning the default."""
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f'train: unknown settings {unknown}')
+    base = TrainConfig(data=str(values.pop('data')))
+    return replace(base, **{k: v for k, v in values.items() if v is not None})
+
+
+
+def loss_config_from(overrides: dict[str, Any]) -> LossConfig:
+    """A :class:`LossConfig` with some fields changed; unknown names are a ConfigError."""
+    known = {f.name: f for f in fields(LossConfig)}
+    unknown = sorted(set(overrides) - set(known))
+    if unknown:
+        raise ConfigError(f'loss: unknown keys {unknown}; one of {", ".join(known)}')
+    base = LossConfig()
+    return replace(base, **{k: type(getattr(base, k))(v) for k, v in overrides.items()})

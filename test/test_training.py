@@ -1,0 +1,314 @@
+"""Training data, losses and the training loop, on tiny clouds and a tiny network.
+
+Samples use a 0.2 m voxel, a 96 x 72 camera and at most 32 superpoints, so each step of the
+network takes a fraction of a second on the CPU.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+torch = pytest.importorskip('torch')
+
+from cross_pcr_ros import cli  # noqa: E402
+from cross_pcr_ros.data.io import write_point_cloud  # noqa: E402
+from cross_pcr_ros.data.synthetic import make_room  # noqa: E402
+from cross_pcr_ros.model import data  # noqa: E402
+from cross_pcr_ros.model.checkpoint import load_checkpoint  # noqa: E402
+from cross_pcr_ros.model.loss import (build_targets, CrossPCRLoss, dense_circle_loss,  # noqa: E402
+                                      overlap_aware_circle_loss, patch_overlap_matrix)
+from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig  # noqa: E402
+from cross_pcr_ros.model.train import feature_match_inlier_ratio, pyramid_tensors  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_3DMATCH = REPO.parent / 'shared' / 'data' / '3dmatch'
+
+TINY_DATA = {'voxel_size': 0.2, 'max_dense_points': 2000, 'max_sparse_points': 32,
+             'camera_width': 96, 'camera_height': 72, 'camera_fx': 78.75,
+             'source_voxel_size': 0.1, 'target_crop_margin': 0.2}
+TINY_MODEL = {'voxel_size': 0.2, 'widths': [8, 16, 32], 'dense_dim': 16, 'd_model': 16,
+              'num_heads': 2, 'd_ffn': 16, 'attention_blocks': ['self', 'cross'],
+              'sparse_dim': 16, 'norm_groups': 2, 'kernel_size': 5,
+              'neighbor_limits': [12, 12, 12]}
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _one_thread():
+    # Tiny tensors: a second intra-op thread only adds synchronisation (10x slower on a busy
+    # 2-core machine).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _tiny(kind: str = 'mixed') -> data.DataConfig:
+    return data.DataConfig().replace(kind=kind, **TINY_DATA)
+
+
+def _rigid(euler_deg, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', euler_deg, degrees=True).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _map(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+# -- data -----------------------------------------------------------------------------------------
+def test_splits_never_overlap_the_benchmark_test_seeds():
+    spans = [set(r) for r in data.SPLITS.values()]
+    assert all(not (a & b) for i, a in enumerate(spans) for b in spans[i + 1:])
+    assert data.SPLITS['test'] == range(1000, 1100)
+    assert not data.split_overlap(data.SPLITS['train'], 'test')
+    assert not data.split_overlap(data.SPLITS['val'], 'test')
+    assert data.split_overlap([5, 1000, 1099, 1100], 'test') == [1000, 1099]
+    assert data.parse_seeds('10000:10003') == range(10000, 10003)
+    assert data.parse_seeds('val') == data.SPLITS['val']
+
+
+@pytest.mark.parametrize('kind', ['camera_camera', 'lidar_lidar'])
+def test_dataset_is_deterministic_by_seed(kind):
+    a = data.SyntheticPairDataset([10000, 10001], _tiny(kind))
+    b = data.SyntheticPairDataset([10001, 10000], _tiny(kind))
+    first, again, other = a[0], b[1], a[1]
+    assert first.meta == again.meta
+    np.testing.assert_array_equal(first.T_target_source, again.T_target_source)
+    for x, y in zip(first.source_levels + first.target_levels,
+                    again.source_levels + again.target_levels):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(first.T_target_source, other.T_target_source)
+
+
+def test_kinds_follow_the_mixture_and_the_seed():
+    config = _tiny('mixed')
+    kinds = [data.synthetic_kind(s, config) for s in range(10000, 10200)]
+    assert kinds == [data.synthetic_kind(s, config) for s in range(10000, 10200)]
+    share = {k: kinds.count(k) / len(kinds) for k in data.KINDS}
+    assert 0.25 < share['camera_lidar'] < 0.55 and min(share.values()) > 0.05
+    assert {data.synthetic_kind(s, _tiny('lidar')) for s in range(10000, 10020)} == {
+        'camera_lidar'}
+
+
+@pytest.mark.parametrize('kind', data.KINDS)
+def test_ground_truth_maps_the_source_onto_the_target(kind):
+    sample = data.SyntheticPairDataset([10000], _tiny(kind))[0]
+    assert sample.meta['kind'] == kind and sample.meta['rotation_deg'] > 1.0
+    assert sample.same_source == (kind in ('camera_camera', 'lidar_lidar'))
+    assert len(sample.source_levels) == len(sample.target_levels) == 3
+    assert len(sample.source_levels[-1]) <= 32
+    T = sample.T_target_source
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    mapped = _map(T, sample.source_levels[0])
+    dist, _ = cKDTree(sample.target_levels[0]).query(mapped)
+    assert np.mean(dist < 0.2) > 0.5, np.median(dist)
+    # The rotation augmentation is folded into the ground truth: the ground truth of the clean
+    # sample no longer fits the rotated source.
+    clean = data.SyntheticPairDataset([10000], _tiny(kind), augment=False)[0]
+    wrong, _ = cKDTree(sample.target_levels[0]).query(_map(clean.T_target_source,
+                                                            sample.source_levels[0]))
+    assert np.mean(wrong < 0.2) < np.mean(dist < 0.2) - 0.2
+    if kind in ('camera_lidar', 'camera_sfm'):
+        # The target frame is the world: the mapped view lies on the room's surfaces.
+        on_surface = make_room(10000).distance(mapped)
+        assert np.median(on_surface) < 0.06
+
+
+def test_sample_round_trips_through_npz(tmp_path):
+    sample = data.SyntheticPairDataset([10003], _tiny('camera_camera'))[0]
+    path = sample.save(tmp_path / 'cache' / f'{sample.name}.npz')
+    loaded = data.TrainingSample.load(path)
+    assert loaded.meta['format'] == data.SAMPLE_FORMAT and loaded.name == sample.name
+    np.testing.assert_array_equal(loaded.T_target_source, sample.T_target_source)
+    for x, y in zip(loaded.source_levels + loaded.target_levels,
+                    sample.source_levels + sample.target_levels):
+        np.testing.assert_array_equal(x, y)
+    cached = data.open_dataset(tmp_path / 'cache')
+    assert isinstance(cached, data.CachedPairDataset) and len(cached) == 1
+    assert data.sample_seeds(cached) == [10003]
+
+
+def test_real_layouts_load_with_their_ground_truth(tmp_path):
+    rng = np.random.default_rng(0)
+    world = np.concatenate([np.c_[rng.uniform(0, 3, (3000, 2)), np.zeros(3000)],
+                            np.c_[rng.uniform(0, 3, 3000), np.zeros(3000),
+                                  rng.uniform(0, 2, 3000)],
+                            np.c_[np.zeros(3000), rng.uniform(0, 3, 3000),
+                                  rng.uniform(0, 2, 3000)]]).astype(np.float32)
+    T_w_a, T_w_b = _rigid((5, 10, 20), (0.3, 0.1, 0.2)), _rigid((-10, 0, 70), (1, -0.5, 0))
+    cloud_a = _map(np.linalg.inv(T_w_a), world).astype(np.float32)
+    cloud_b = _map(np.linalg.inv(T_w_b), world).astype(np.float32)
+    T_a_b = np.linalg.inv(T_w_a) @ T_w_b  # maps b into a
+    # 3DMatch: "i j n" then T mapping fragment j into fragment i.
+    scene = tmp_path / '3dmatch' / 'scene-a'
+    scene.mkdir(parents=True)
+    write_point_cloud(scene / 'cloud_bin_0.ply', cloud_a)
+    write_point_cloud(scene / 'cloud_bin_1.ply', cloud_b)
+    rows = '\n'.join(' '.join(f'{v:.12f}' for v in r) for r in T_a_b)
+    (scene / 'gt.log').write_text(f'0\t1\t2\n{rows}\n0\t5\t2\n{rows}\n')
+    pairs = data.threedmatch_pairs(tmp_path / '3dmatch')
+    assert [p.name for p in pairs] == ['3dmatch_scene-a_1_0']  # fragment 5 is missing
+    assert pairs[0].source.name == 'cloud_bin_1.ply'
+    # 3DCSR: T_gt maps the lidar cloud into the kinect frame; the kinect cloud is the source.
+    folder = tmp_path / '3dcsr' / 'kinect_lidar' / 'scene1' / 'pair1'
+    folder.mkdir(parents=True)
+    write_point_cloud(folder / 'kinect.ply', cloud_a)
+    write_point_cloud(folder / 'lidar.ply', cloud_b)
+    np.savetxt(folder / 'T_gt.txt', T_a_b)
+    csr = data.threedcsr_pairs(tmp_path / '3dcsr')
+    assert [p.name for p in csr] == ['3dcsr_kinect_lidar_scene1_pair1']
+    np.testing.assert_allclose(csr[0].T_target_source, np.linalg.inv(T_a_b), atol=1e-9)
+    config = data.DataConfig(voxel_size=0.1, source_voxel_size=0.05)
+    for root in ('3dmatch', '3dcsr'):
+        dataset = data.open_dataset(tmp_path / root, config, augment=True, seed=3)
+        assert isinstance(dataset, data.RealPairDataset)
+        sample = dataset[0]
+        assert sample.meta['overlap'] > 0.9, sample
+        assert sample.same_source == (root == '3dmatch')
+
+
+@pytest.mark.skipif(not (SHARED_3DMATCH / 'redkitchen_21_34').exists(),
+                    reason='shared 3DMatch data not available')
+def test_gt_log_convention_matches_the_shared_pair():
+    log = SHARED_3DMATCH / 'benchmarks' / '3DLoMatch' / '7-scenes-redkitchen' / 'gt.log'
+    blocks = {(i, j): T for i, j, T in data.read_gt_log(log)}
+    expected = np.loadtxt(SHARED_3DMATCH / 'redkitchen_21_34' / 'T_21_34.txt')
+    np.testing.assert_allclose(blocks[(21, 34)], expected, atol=1e-6)
+
+
+# -- loss -----------------------------------------------------------------------------------------
+def test_patch_overlap_matrix_on_known_patches():
+    grid = np.stack(np.meshgrid(np.arange(4), np.arange(4), [0.0]), -1).reshape(-1, 3) * 0.1
+    src = np.concatenate([grid, grid + [5.0, 0, 0]])  # patch 0 and patch 1
+    src_node = np.repeat([0, 1], len(grid))
+    tgt = np.concatenate([grid[:8], grid + [10.0, 0, 0]])  # half of patch 0, then far away
+    tgt_node = np.repeat([0, 1], [8, len(grid)])
+    overlap = patch_overlap_matrix(src, src_node, 2, tgt, tgt_node, 2, radius=0.01)
+    # source side 8/16 of patch 0 is covered, target side 8/8: mean 0.75.
+    np.testing.assert_allclose(overlap, [[0.75, 0.0], [0.0, 0.0]], atol=1e-6)
+
+
+def test_perfect_features_give_zero_loss_and_random_ones_do_not():
+    n = 12
+    overlap = torch.eye(n) * 0.8
+    perfect = torch.eye(n, 16)
+    assert float(overlap_aware_circle_loss(perfect, perfect, overlap)) == pytest.approx(0.0,
+                                                                                       abs=1e-6)
+    gen = torch.Generator().manual_seed(0)
+    random = torch.nn.functional.normalize(torch.randn(n, 16, generator=gen), dim=1)
+    assert float(overlap_aware_circle_loss(random, random.flip(0), overlap)) > 0.5
+    # Dense: a 0.3 m grid matched to itself, one-hot features per point.
+    grid = torch.tensor(np.stack(np.meshgrid(np.arange(4), np.arange(4), [0.0]), -1)
+                        .reshape(-1, 3) * 0.3, dtype=torch.float32)
+    feats = torch.eye(len(grid))
+    corr = torch.arange(len(grid))[:, None].repeat(1, 2)
+    kw = dict(positive_radius=0.05, safe_radius=0.1)
+    assert float(dense_circle_loss(feats, feats, grid, grid, corr, **kw)) == pytest.approx(
+        0.0, abs=1e-6)
+    assert float(dense_circle_loss(feats, feats.roll(1, 0), grid, grid, corr, **kw)) > 0.5
+
+
+def test_loss_is_finite_without_positives():
+    feats = torch.nn.functional.normalize(torch.randn(10, 8), dim=1).requires_grad_()
+    no_overlap = torch.zeros(10, 10)
+    loss = overlap_aware_circle_loss(feats, feats, no_overlap)
+    loss.backward()
+    assert float(loss.detach()) == 0.0 and torch.isfinite(feats.grad).all()
+    empty = torch.zeros((0, 2), dtype=torch.long)
+    points = torch.rand(10, 3)
+    loss = dense_circle_loss(feats, feats, points, points, empty, positive_radius=0.05,
+                             safe_radius=0.1)
+    assert float(loss.detach()) == 0.0
+    # Clouds 100 m apart: the targets hold no positive at all, yet the loss runs.
+    sample = data.SyntheticPairDataset([10003], _tiny('camera_camera'))[0]
+    T = sample.T_target_source.copy()
+    T[:3, 3] += 100.0
+    targets = build_targets(sample.source_levels, sample.target_levels, T, voxel_size=0.2)
+    assert targets.patch_overlap.max() == 0 and len(targets.dense_correspondences) == 0
+    model = CrossPCRNet(ModelConfig.from_dict({**ModelConfig().to_dict(), **TINY_MODEL}))
+    out = model(pyramid_tensors(sample.source_levels, model.config),
+                pyramid_tensors(sample.target_levels, model.config))
+    terms = CrossPCRLoss()(out, targets.to_torch('cpu'))
+    terms.total.backward()
+    assert math.isfinite(float(terms.total.detach()))
+
+
+def test_overfitting_one_pair_lowers_the_loss():
+    torch.manual_seed(0)
+    sample = data.SyntheticPairDataset([10003], _tiny('camera_camera'), augment=False)[0]
+    model = CrossPCRNet(ModelConfig.from_dict({**ModelConfig().to_dict(), **TINY_MODEL}))
+    src = pyramid_tensors(sample.source_levels, model.config)
+    tgt = pyramid_tensors(sample.target_levels, model.config)
+    targets = build_targets(sample.source_levels, sample.target_levels,
+                            sample.T_target_source, voxel_size=0.2).to_torch('cpu')
+    criterion = CrossPCRLoss()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(20):
+        terms = criterion(model(src, tgt), targets, torch.Generator().manual_seed(1))
+        optimizer.zero_grad()
+        terms.total.backward()
+        optimizer.step()
+        losses.append(float(terms.total.detach()))
+    assert np.mean(losses[-3:]) < 0.6 * losses[0], losses
+
+
+def test_feature_match_inlier_ratio_scores_matches_under_the_ground_truth():
+    rng = np.random.default_rng(1)
+    target = rng.uniform(0, 3, (200, 3))
+    T = _rigid((30, -10, 80), (1.0, 2.0, -0.5))
+    source = _map(np.linalg.inv(T), target)  # source[k] is target[k] seen from the source
+    feats = rng.normal(size=(200, 32))
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+    assert feature_match_inlier_ratio(feats, feats, source, target, T, top_k=50) == 1.0
+    shuffled = feats[rng.permutation(200)]
+    assert feature_match_inlier_ratio(feats, shuffled, source, target, T, top_k=50) < 0.2
+    assert feature_match_inlier_ratio(feats, feats, source, target, np.eye(4)) < 0.2
+
+
+# -- training loop --------------------------------------------------------------------------------
+def _sets(flag: str, values: dict) -> list[str]:
+    return [a for k, v in values.items() for a in (flag, f'{k}={json.dumps(v)}')]
+
+
+def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
+    cache = tmp_path / 'cache'
+    assert cli.main(['synth', '--out', str(cache), '--seeds', '10003:10005', '--kind', 'same',
+                     *_sets('--set', TINY_DATA)]) == 0
+    assert sorted(p.name for p in cache.glob('*.npz')) == ['synth_010003.npz',
+                                                           'synth_010004.npz']
+    run = tmp_path / 'run'
+    common = ['train', '--data', str(cache), '--val-data', str(cache), '--out', str(run),
+              '--val-pairs', '1', '--rr-pairs', '0', '--seed', '7']
+    assert cli.main([*common, '--max-steps', '3', *_sets('--model', TINY_MODEL)]) == 0
+    for name in ('config.json', 'run.json', 'metrics.jsonl', 'val_curve.csv', 'summary.json',
+                 'checkpoints/last.pt', 'checkpoints/best.pt', 'checkpoints/state.pt'):
+        assert (run / name).is_file(), name
+    config = json.loads((run / 'config.json').read_text())
+    assert config['model']['widths'] == [8, 16, 32] and config['train']['seed'] == 7
+    invocation = json.loads((run / 'run.json').read_text())['invocations'][0]
+    assert {'command', 'versions', 'device', 'data_seed'} <= set(invocation)
+    assert set(invocation['versions']) >= {'torch', 'numpy', 'python'}
+    records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in records if r['type'] == 'train'] == [1, 3]
+    assert any(r['type'] == 'val' and math.isfinite(r['loss']) for r in records)
+    _, model_config, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
+    assert extra['step'] == 3 and model_config.dense_dim == 16
+    # A second run into the same folder needs --resume; resuming continues the step count.
+    assert cli.main([*common, '--max-steps', '4']) == 2
+    assert 'already holds a run' in capsys.readouterr().err
+    assert cli.main([*common, '--max-steps', '4', '--resume']) == 0
+    summary = json.loads((run / 'summary.json').read_text())
+    assert summary['steps'] == 4
+    records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in records if r['type'] == 'train'] == [1, 3, 4]
+    assert len(json.loads((run / 'run.json').read_text())['invocations']) == 2
+    _, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
+    assert extra['step'] == 4
