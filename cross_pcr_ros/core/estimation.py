@@ -6,6 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import MissingDependencyError
+from .pointcloud import WORKERS
 
 
 def truncated_count_scores(hypotheses: np.ndarray, source: np.ndarray, target_tree: cKDTree,
@@ -27,7 +28,7 @@ def truncated_count_scores(hypotheses: np.ndarray, source: np.ndarray, target_tr
         T = hypotheses[start:start + chunk]
         moved = np.einsum('hij,nj->hni', T[:, :3, :3], src) + T[:, None, :3, 3]
         dist, _ = target_tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=tau,
-                                    workers=-1)
+                                    workers=WORKERS)
         scores[start:start + len(T)] = np.isfinite(dist).reshape(len(T), -1).mean(axis=1)
     return scores
 
@@ -75,7 +76,8 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     scale = max_distance / 3.0
     for _ in range(iterations):
         moved = src @ T[:3, :3].T + T[:3, 3]
-        dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=-1)
+        dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance,
+                                     workers=WORKERS)
         ok = np.isfinite(dist)
         ok[ok] &= has_normal[idx[ok]]
         if ok.sum() < 6:
@@ -175,7 +177,7 @@ def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target
     moved, r_m = moved[keep], r_m[keep]
     k = min(4, len(src))
     dist, idx = rays.query(moved / r_m[:, None], k=k, distance_upper_bound=angular_tolerance,
-                           workers=-1)
+                           workers=WORKERS)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     found = np.isfinite(dist)

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from .config import FeatureConfig
 from .errors import ConfigError, MissingDependencyError
+from .pointcloud import WORKERS
 
 NUM_BINS = 11
 
@@ -131,7 +132,7 @@ class SignInvariantFPFH:
         base = cloud.levels[base_level]
         dense_tree = cKDTree(dense)
         # Normals of the base level: those of the nearest dense point.
-        _, nearest_dense = dense_tree.query(base, k=1, workers=-1)
+        _, nearest_dense = dense_tree.query(base, k=1, workers=WORKERS)
         normals = cloud.normals[nearest_dense].astype(np.float64)
         base_features = _l2_normalise(fpfh(base.astype(np.float64), normals,
                                            radius=cfg.feature_radius * cloud.voxel_size,
@@ -142,24 +143,25 @@ class SignInvariantFPFH:
             # repeats all over a room; the wider context tells the repeats apart.
             ctx_level = min(base_level + 1, len(cloud.levels) - 1)
             ctx = cloud.levels[ctx_level]
-            _, near_ctx = dense_tree.query(ctx, k=1, workers=-1)
+            _, near_ctx = dense_tree.query(ctx, k=1, workers=WORKERS)
             ctx_features = _l2_normalise(fpfh(ctx.astype(np.float64),
                                               cloud.normals[near_ctx].astype(np.float64),
                                               radius=cfg.context_radius * cloud.voxel_size,
                                               max_neighbors=cfg.max_neighbors))
-            _, near_base = cKDTree(ctx).query(base, k=1, workers=-1)
+            _, near_base = cKDTree(ctx).query(base, k=1, workers=WORKERS)
             base_features = np.hstack([base_features, ctx_features[near_base]])
-        _, nearest = base_tree.query(dense, k=1, workers=-1)
+        _, nearest = base_tree.query(dense, k=1, workers=WORKERS)
         dense_features = base_features[nearest]
         sparse = cloud.levels[-1]
         sparse_voxel = cloud.voxel_size * 2 ** (len(cloud.levels) - 1)
         k = min(8, len(base))
-        dist, idx = base_tree.query(sparse, k=k, distance_upper_bound=sparse_voxel, workers=-1)
+        dist, idx = base_tree.query(sparse, k=k, distance_upper_bound=sparse_voxel,
+                                    workers=WORKERS)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         valid = np.isfinite(dist)
         # The nearest base point always counts, even beyond the radius.
-        _, first = base_tree.query(sparse, k=1, workers=-1)
+        _, first = base_tree.query(sparse, k=1, workers=WORKERS)
         idx = np.where(valid, idx, first[:, None])
         valid[:, 0] = True
         sparse_features = (base_features[idx] * valid[..., None]).sum(1)
@@ -181,7 +183,7 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     """
     n = len(points)
     k = int(min(max_neighbors + 1, n))
-    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius, workers=-1)
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius, workers=WORKERS)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     has_normal = np.linalg.norm(normals, axis=1) > 0.5

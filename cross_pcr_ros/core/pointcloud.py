@@ -5,6 +5,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+#: KD-tree query threads. One: the queries here are a few thousand points, where starting
+#: threads costs more than it saves (measured: 0.9 s of 4 s per registration in lock waits).
+WORKERS = 1
+
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Grid subsampling to voxel barycentres.
@@ -64,7 +68,7 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     n = len(points)
     tree = cKDTree(points)
     k = int(min(max_neighbors, n))
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=-1)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=WORKERS)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     valid = np.isfinite(dist)  # (N, k); padding index == n

@@ -36,6 +36,7 @@ from .geometry import as_points, as_transform, relative_motion, transform_points
 from .pointcloud import build_pyramid, cap_points, estimate_normals, farthest_point_sampling
 from .pointcloud import normal_degeneracy
 from .result import RegistrationResult
+from .pointcloud import WORKERS
 
 LOG = logging.getLogger(__name__)
 
@@ -270,11 +271,7 @@ class Registrar:
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
             fits = dense_fit[order]
-            # Distinctness is judged again after refinement (two may converge to one pose).
-            rot, trans = relative_motion(refined_T[order[0]][None], refined_T[order])
-            distinct = (rot >= acc.distinct_rotation) | (trans >= acc.distinct_translation * voxel)
-            second = fits[1:][distinct[1:]]
-            info['ambiguity'] = float(second.max() / max(fits[0], 1e-12)) if len(second) else 0.0
+            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order], fits)
             winner_score = float(scores[candidates[order[0]]])
             clock.lap('rescoring')
         else:
@@ -342,6 +339,34 @@ class Registrar:
         _, ti = tgt.dense_tree.query(ct[used], k=1)
         return hyps, np.stack([si, ti], axis=1).astype(np.int64)
 
+    def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
+                   fits: np.ndarray) -> float:
+        """Fitness of the best pose distinct from the winner, as a fraction of the winner's.
+
+        :param poses: (R, 4, 4) re-scored poses, best first; ``fits``: their (R,) fitness.
+        The runner-up is refined to convergence first: after the short re-scoring refinement a
+        pose can still be on its way to the winner and only look distinct. Alternatives that
+        fail the free-space check are not credible and are passed over.
+        """
+        acc = self.config.acceptance
+        voxel = self.config.pyramid.voxel_size
+        winner, best = poses[0], max(fits[0], 1e-12)
+        for pose in poses[1:]:
+            rot, trans = relative_motion(winner, pose)
+            if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
+                continue
+            pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations)
+            rot, trans = relative_motion(winner, pose)
+            if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
+                continue  # it converged to the winner
+            if acc.free_space_check:
+                violation, _ = estimation.free_space_violation(
+                    pose, src.dense, tgt.dense, margin=acc.free_space_margin * voxel)
+                if violation > acc.max_free_space_violation:
+                    continue  # not a credible alternative: it contradicts what the source saw
+            return float(self._fitness(src, tgt, pose)[0] / best)
+        return 0.0
+
     def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
                                cloud: np.ndarray) -> np.ndarray:
         """Mask of correspondences whose target end lies where the prior can put the source end."""
@@ -381,7 +406,7 @@ class Registrar:
                  T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         threshold = self.config.acceptance.inlier_distance * self.config.pyramid.voxel_size
         moved = transform_points(T, src.dense.astype(np.float64))
-        dist, _ = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold, workers=-1)
+        dist, _ = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold, workers=WORKERS)
         inl = np.isfinite(dist)
         return float(inl.mean()), inl, dist
 
