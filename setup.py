@@ -20,7 +20,6 @@ setup(
     maintainer_email='maintainers@cross-pcr-ros.invalid',
     description='Cross-source point cloud registration (Cross-PCR) with a ROS 2 registrar node.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'registrar = cross_pcr_ros.ros.node:main',
