@@ -34,7 +34,7 @@ registrar:
       # different density); dense and sparse points take the nearest one. Range [0, 5].
       level: 1
       # Neighbour cap for normals and descriptors. Range [8, 5000].
-      max_neighbors: 128
+      max_neighbors: 300
       # Torch device for learned backends: auto, cpu, cuda, cuda:N. (read-only)
       device: 'auto'
     sparse:

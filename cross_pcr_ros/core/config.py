@@ -78,7 +78,7 @@ class FeatureConfig:
         'sensors of different density); dense and sparse points take the nearest one.',
         low=0, high=5)
     max_neighbors: int = param(
-        128, 'Neighbour cap for normals and descriptors.', low=8, high=5000)
+        300, 'Neighbour cap for normals and descriptors.', low=8, high=5000)
     device: str = param(
         'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.')
 
