@@ -30,8 +30,9 @@ import time
 
 import numpy as np
 
-#: Scene used when no seed is given (any seed works; see the README for measured rates).
-DEFAULT_SEED = 7
+#: Scene used when no seed is given. Other seeds give other rooms and views; the README gives
+#: the measured success and rejection rates over many of them.
+DEFAULT_SEED = 1
 
 
 def _share_file(*parts: str) -> Path:
