@@ -86,7 +86,10 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         q = fixed_points[idx[ok]].astype(np.float64)
         n = fixed_normals[idx[ok]].astype(np.float64)
         r = np.einsum('nd,nd->n', n, p - q)
-        J = np.hstack([np.cross(p, n), n])  # d r / d (omega, tau)
+        # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
+        J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
+                             p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
+                             p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n])
         w = 1.0 / (1.0 + (r / scale) ** 2)
         H = J.T @ (J * w[:, None])
         g = J.T @ (w * r)

@@ -93,16 +93,24 @@ def sign_invariant_pair_features(p: np.ndarray, n_p: np.ndarray, q: np.ndarray,
     :param q: (M, 3) neighbour points; ``n_q`` their (M, 3) unit normals.
     :returns: three (M,) arrays in [0, 1], [0, 1] and [0, pi/2].
     """
-    d = q - p
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    v = np.cross(n_p, d)
-    v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-    w = np.cross(n_p, v)
-    alpha = np.abs(np.einsum('md,md->m', v, n_q))
-    phi = np.abs(np.einsum('md,md->m', n_p, d))
-    theta = np.arctan2(np.abs(np.einsum('md,md->m', w, n_q)),
-                       np.abs(np.einsum('md,md->m', n_p, n_q)))
+    # Row-wise 3-vectors as (3, M) float32 columns: several times faster than np.cross here.
+    P, Q = p.T.astype(np.float32), q.T.astype(np.float32)
+    U, N = n_p.T.astype(np.float32), n_q.T.astype(np.float32)
+    d = Q - P
+    d /= np.maximum(np.sqrt((d * d).sum(axis=0)), 1e-12)
+    v = _cross_columns(U, d)
+    v /= np.maximum(np.sqrt((v * v).sum(axis=0)), 1e-12)
+    w = _cross_columns(U, v)
+    alpha = np.abs((v * N).sum(axis=0))
+    phi = np.abs((U * d).sum(axis=0))
+    theta = np.arctan2(np.abs((w * N).sum(axis=0)), np.abs((U * N).sum(axis=0)))
     return alpha, phi, theta
+
+
+def _cross_columns(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of (3, M) column vectors."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 class SignInvariantFPFH:

@@ -42,6 +42,8 @@ LOG = logging.getLogger(__name__)
 
 #: Fewer dense points than this and a cloud cannot be registered meaningfully.
 MIN_DENSE_POINTS = 10
+#: Runner-ups refined to convergence by the ambiguity check, at most (each is one full ICP).
+MAX_AMBIGUITY_REFINEMENTS = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -351,10 +353,14 @@ class Registrar:
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
         winner, best = poses[0], max(fits[0], 1e-12)
+        refined = 0
         for pose in poses[1:]:
             rot, trans = relative_motion(winner, pose)
             if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
                 continue
+            if refined == MAX_AMBIGUITY_REFINEMENTS:
+                break
+            refined += 1
             pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations)
             rot, trans = relative_motion(winner, pose)
             if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
