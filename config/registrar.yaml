@@ -53,7 +53,7 @@ registrar:
       # candidates kept, best by feature similarity).
       spectral: true
       # Number of key correspondences kept by spectral matching. Range [1, 2000].
-      num_keys: 100
+      num_keys: 200
       # Spatial non-maximum suppression radius among key correspondences. [voxels] Range [0, 100].
       nms_radius: 2.0
       # Power-iteration steps for the leading eigenvector. Range [1, 200].

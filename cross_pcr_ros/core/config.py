@@ -103,7 +103,7 @@ class SparseMatchingConfig:
         True, 'Pick key correspondences by spectral matching; off = strict-selection '
         'ablation (all candidates kept, best by feature similarity).')
     num_keys: int = param(
-        100, 'Number of key correspondences kept by spectral matching.', low=1, high=2000)
+        200, 'Number of key correspondences kept by spectral matching.', low=1, high=2000)
     nms_radius: float = param(
         2.0, 'Spatial non-maximum suppression radius among key correspondences.',
         unit='voxels', low=0.0, high=100.0)
