@@ -41,9 +41,6 @@ registrar:
       # Candidates per source sparse point by feature similarity (1 = one-to-one ablation). Range
       # [1, 32].
       top_k: 3
-      # Drop the sparse points whose surface variation is below this quantile of the cloud (0 =
-      # keep all); featureless walls and floors then stop flooding the candidates. Range [0, 0.95].
-      saliency_quantile: 0.0
       # Also keep the target-to-source top-k candidates (symmetric generation).
       mutual: false
       # Consistency threshold sigma_d on pairwise length differences (TRIM). [voxels] Range [0.1,

@@ -73,3 +73,14 @@ def test_fpfh_histograms_sum_to_100_per_block():
     assert desc.shape == (len(pts), 33)
     sums = desc.reshape(-1, 3, 11).sum(axis=2)
     np.testing.assert_allclose(sums[sums.sum(1) > 0], 100.0, rtol=1e-4)
+
+
+def test_context_descriptor_doubles_the_dimension():
+    rng = np.random.default_rng(3)
+    levels = build_pyramid(box_room(rng, 6000), 0.05, 3)
+    normals, _ = estimate_normals(levels[0], 0.3)
+    cloud = FeatureInput(tuple(levels), normals, 0.05)
+    plain = SignInvariantFPFH(FeatureConfig()).encode(cloud)
+    wide = SignInvariantFPFH(FeatureConfig(context_radius=32.0)).encode(cloud)
+    assert plain.dense.shape[1] == 33 and wide.dense.shape[1] == 66
+    np.testing.assert_allclose(np.linalg.norm(wide.sparse, axis=1), 1.0, rtol=1e-5)

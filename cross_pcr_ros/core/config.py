@@ -90,10 +90,6 @@ class SparseMatchingConfig:
     top_k: int = param(
         3, 'Candidates per source sparse point by feature similarity (1 = one-to-one '
         'ablation).', low=1, high=32)
-    saliency_quantile: float = param(
-        0.0, 'Drop the sparse points whose surface variation is below this quantile of the '
-        'cloud (0 = keep all); featureless walls and floors then stop flooding the candidates.',
-        low=0.0, high=0.95)
     mutual: bool = param(
         False, 'Also keep the target-to-source top-k candidates (symmetric generation).')
     sigma: float = param(

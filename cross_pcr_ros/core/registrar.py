@@ -141,13 +141,6 @@ class Registrar:
                                               max_neighbors=cfg.features.max_neighbors,
                                               viewpoint=viewpoint)
         dense_tree = cKDTree(levels[0])
-        if cfg.sparse.saliency_quantile > 0 and len(levels[-1]) > 16:
-            # Plain walls match everywhere: keep the sparse points with the most curvature.
-            _, near = dense_tree.query(levels[-1], k=1)
-            var = variation[near]
-            keep = var >= np.quantile(var, cfg.sparse.saliency_quantile)
-            if keep.sum() >= 8:
-                levels[-1] = levels[-1][keep]
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
         features = self._extractor.encode(feats)
         return PreparedCloud(

@@ -252,7 +252,7 @@ class RawPair:
 def make_levels(points: np.ndarray, *, voxel_size: float, num_levels: int,
                 max_dense_points: int, max_sparse_points: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    """Pyramid of one cloud as the registrar prepares it (without the saliency filter).
+    """Pyramid of one cloud as the registrar prepares it.
 
     :param points: (N, 3) float32 points [m].
     :returns: ``num_levels`` (N_l, 3) float32 arrays; the dense level capped to a random subset

@@ -1,6 +1,6 @@
 """Neighbour tables of one cloud's voxel pyramid, as torch tensors for the network.
 
-The core builds the pyramid itself (grid subsampling, caps, saliency filter: see
+The core builds the pyramid itself (grid subsampling and point caps: see
 :func:`cross_pcr_ros.core.pointcloud.build_pyramid`); this module only adds what the KPConv
 layers need, built on the CPU with scipy k-d trees (no Python loop over points) and then moved
 to the device.
