@@ -81,6 +81,9 @@ registrar:
       # Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse count
       # alone). Range [0, 100].
       rescore_top: 10
+      # Dense source points (an even subset) used while re-scoring; the final refinement and the
+      # acceptance checks use all of them. Range [100, 1e+06].
+      rescore_points: 3000
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.

@@ -146,6 +146,9 @@ class EstimationConfig:
     rescore_top: int = param(
         10, "Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse "
         'count alone).', low=0, high=100)
+    rescore_points: int = param(
+        3000, 'Dense source points (an even subset) used while re-scoring; the final '
+        'refinement and the acceptance checks use all of them.', low=100, high=1_000_000)
 
 
 @dataclass(frozen=True)

@@ -255,9 +255,15 @@ class Registrar:
         if cfg.estimation.rescore_top > 0:
             # Re-score the best distinct hypotheses on the dense level after a short refinement.
             candidates = top[:cfg.estimation.rescore_top]
+            # An evenly strided subset of the dense source keeps this stage cheap; the final
+            # refinement and every acceptance check use all dense points.
+            stride = -(-len(src.dense) // cfg.estimation.rescore_points)
+            subset = src.dense[::stride]
             refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
-                                               coarse_to_fine=True) for i in candidates])
-            dense_fit = np.array([self._fitness(src, tgt, T)[0] for T in refined_T])
+                                               coarse_to_fine=True, points=subset)
+                                  for i in candidates])
+            dense_fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
+                                  for T in refined_T])
             if init is not None and cfg.prior.mode == 'restrict':
                 rot, trans = relative_motion(init[None], refined_T)
                 inside = ((rot <= cfg.prior.rotation_radius)
@@ -265,8 +271,8 @@ class Registrar:
                 dense_fit = np.where(inside, dense_fit, -1.0)
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
-            fits = dense_fit[order]
-            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order], fits)
+            # Only poses the prior allows compete (restrict mode marks the others with -1).
+            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order][dense_fit[order] >= 0])
             winner_score = float(scores[candidates[order[0]]])
             clock.lap('rescoring')
         else:
@@ -334,18 +340,20 @@ class Registrar:
         _, ti = tgt.dense_tree.query(ct[used], k=1)
         return hyps, np.stack([si, ti], axis=1).astype(np.int64)
 
-    def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
-                   fits: np.ndarray) -> float:
+    def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray) -> float:
         """Fitness of the best pose distinct from the winner, as a fraction of the winner's.
 
-        :param poses: (R, 4, 4) re-scored poses, best first; ``fits``: their (R,) fitness.
+        :param poses: (R, 4, 4) re-scored poses, best first.
         The runner-up is refined to convergence first: after the short re-scoring refinement a
         pose can still be on its way to the winner and only look distinct. Alternatives that
         fail the free-space check are not credible and are passed over.
         """
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
-        winner, best = poses[0], max(fits[0], 1e-12)
+        if len(poses) < 2:
+            return 0.0
+        winner = poses[0]
+        best = max(self._fitness(src, tgt, winner)[0], 1e-12)
         refined = 0
         for pose in poses[1:]:
             rot, trans = relative_motion(winner, pose)
@@ -378,7 +386,8 @@ class Registrar:
         return np.linalg.norm(transform_points(init, p) - q, axis=1) <= slack
 
     def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
-                iterations: int, coarse_to_fine: bool = False) -> np.ndarray:
+                iterations: int, coarse_to_fine: bool = False,
+                points: np.ndarray | None = None) -> np.ndarray:
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
         gate = cfg.max_correspondence_distance * voxel
@@ -395,16 +404,18 @@ class Registrar:
         # Source points against the target's planes. Measured on simulated camera frames against
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
+        moving = src.dense if points is None else points
         for stage_gate, stage_iterations in stages:
-            T = estimation.point_to_plane_icp(T, src.dense, tgt.dense_tree, tgt.dense,
+            T = estimation.point_to_plane_icp(T, moving, tgt.dense_tree, tgt.dense,
                                               tgt.normals, max_distance=stage_gate,
                                               iterations=stage_iterations)
         return T
 
-    def _fitness(self, src: PreparedCloud, tgt: PreparedCloud,
-                 T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    def _fitness(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
+                 points: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
         threshold = self.config.acceptance.inlier_distance * self.config.pyramid.voxel_size
-        moved = transform_points(T, src.dense.astype(np.float64))
+        moving = src.dense if points is None else points
+        moved = transform_points(T, moving.astype(np.float64))
         dist, _ = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold, workers=WORKERS)
         inl = np.isfinite(dist)
         return float(inl.mean()), inl, dist
