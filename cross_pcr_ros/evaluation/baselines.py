@@ -80,13 +80,8 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0
     :param icp_iterations: ICP iteration cap.
     :param seed: seed of Open3D's random generator (``None`` leaves it alone).
     """
-    o3d = _open3d()
+    o3d, start, src, src_fpfh, tgt, tgt_fpfh = _start(source, target, voxel_size, seed)
     reg = o3d.pipelines.registration
-    if seed is not None:
-        o3d.utility.random.seed(int(seed))
-    start = time.perf_counter()
-    src, src_fpfh = _prepare(o3d, 'source', source, voxel_size)
-    tgt, tgt_fpfh = _prepare(o3d, 'target', target, voxel_size)
     distance = 1.5 * voxel_size
     result = reg.registration_ransac_based_on_feature_matching(
         src, tgt, src_fpfh, tgt_fpfh, False, distance,
@@ -116,18 +111,25 @@ def fgr(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0.05,
     :param iterations: FGR iterations.
     :param seed: seed of Open3D's random generator (``None`` leaves it alone).
     """
-    o3d = _open3d()
+    o3d, start, src, src_fpfh, tgt, tgt_fpfh = _start(source, target, voxel_size, seed)
     reg = o3d.pipelines.registration
-    if seed is not None:
-        o3d.utility.random.seed(int(seed))
-    start = time.perf_counter()
-    src, src_fpfh = _prepare(o3d, 'source', source, voxel_size)
-    tgt, tgt_fpfh = _prepare(o3d, 'target', target, voxel_size)
     option = reg.FastGlobalRegistrationOption(
         maximum_correspondence_distance=0.5 * voxel_size, iteration_number=int(iterations))
     result = reg.registration_fgr_based_on_feature_matching(src, tgt, src_fpfh, tgt_fpfh, option)
     elapsed = time.perf_counter() - start
     return _result('fgr', result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed)
+
+
+def _start(source: np.ndarray, target: np.ndarray, voxel_size: float,
+           seed: int | None) -> tuple[Any, float, Any, Any, Any, Any]:
+    """Seed Open3D, start the clock, downsample both clouds and compute their FPFH."""
+    o3d = _open3d()
+    if seed is not None:
+        o3d.utility.random.seed(int(seed))
+    start = time.perf_counter()
+    src, src_fpfh = _prepare(o3d, 'source', source, voxel_size)
+    tgt, tgt_fpfh = _prepare(o3d, 'target', target, voxel_size)
+    return o3d, start, src, src_fpfh, tgt, tgt_fpfh
 
 
 def _fpfh_ransac_icp(source: np.ndarray, target: np.ndarray, **kwargs: Any) -> BaselineResult:
