@@ -6,6 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import MissingDependencyError
+from .geometry import relative_motion
 from .pointcloud import WORKERS
 
 
@@ -40,8 +41,6 @@ def distinct_order(hypotheses: np.ndarray, scores: np.ndarray, *, rotation_deg: 
     Two hypotheses are the same pose when they differ by less than ``rotation_deg`` and less
     than ``translation`` [m].
     """
-    from .geometry import relative_motion
-
     chosen: list[int] = []
     for i in np.argsort(-scores, kind='stable'):
         if chosen:

@@ -33,10 +33,9 @@ from .config import RegistrarConfig
 from .errors import InputError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import as_points, as_transform, relative_motion, transform_points, weighted_kabsch
-from .pointcloud import build_pyramid, cap_points, estimate_normals, farthest_point_sampling
-from .pointcloud import normal_degeneracy
+from .pointcloud import (build_pyramid, cap_points, estimate_normals, farthest_point_sampling,
+                         normal_degeneracy, WORKERS)
 from .result import RegistrationResult
-from .pointcloud import WORKERS
 
 LOG = logging.getLogger(__name__)
 
@@ -171,8 +170,7 @@ class Registrar:
             init = as_transform(init_T_target_source, 'init_T_target_source')
         tick = time.perf_counter()
         src = self.prepare(source, name='source', apply_range_gate=True,
-                           viewpoint=np.zeros(3) if not isinstance(source, PreparedCloud)
-                           else None)
+                           viewpoint=np.zeros(3))
         timings['prepare_source'] = (time.perf_counter() - tick) * 1e3
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')
@@ -227,7 +225,7 @@ class Registrar:
                 hypotheses, group_pairs = self._dense_stage(src, tgt, feats, cs[refined],
                                                             ct[refined], init, info, clock)
             else:
-                hypotheses, group_pairs = self._sparse_hypotheses(src, tgt, pairs, cs, ct,
+                hypotheses, group_pairs = self._sparse_hypotheses(src, tgt, cs, ct,
                                                                   groups, group_w)
                 clock.lap('svd')
         if init is not None:
@@ -286,8 +284,7 @@ class Registrar:
                          coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
-        info['support'] = int(np.count_nonzero((rot < acc.distinct_rotation)
-                                               & (trans < acc.distinct_translation * voxel)))
+        info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init)
@@ -325,7 +322,7 @@ class Registrar:
         clock.lap('svd')
         return hyps, dpairs[used]
 
-    def _sparse_hypotheses(self, src, tgt, pairs, cs, ct, groups, group_w):
+    def _sparse_hypotheses(self, src, tgt, cs, ct, groups, group_w):
         """One-stage ablation: one hypothesis per key from its refined sparse group."""
         valid = groups >= 0
         enough = valid.sum(axis=1) >= 3
@@ -340,13 +337,20 @@ class Registrar:
         _, ti = tgt.dense_tree.query(ct[used], k=1)
         return hyps, np.stack([si, ti], axis=1).astype(np.int64)
 
+    def _same_pose(self, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """Whether relative motions [deg], [m] are below the distinctness thresholds."""
+        acc = self.config.acceptance
+        voxel = self.config.pyramid.voxel_size
+        return (rot < acc.distinct_rotation) & (trans < acc.distinct_translation * voxel)
+
     def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray) -> float:
         """Fitness of the best pose distinct from the winner, as a fraction of the winner's.
 
-        :param poses: (R, 4, 4) re-scored poses, best first.
         The runner-up is refined to convergence first: after the short re-scoring refinement a
         pose can still be on its way to the winner and only look distinct. Alternatives that
         fail the free-space check are not credible and are passed over.
+
+        :param poses: (R, 4, 4) re-scored poses, best first.
         """
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
@@ -357,14 +361,14 @@ class Registrar:
         refined = 0
         for pose in poses[1:]:
             rot, trans = relative_motion(winner, pose)
-            if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
+            if self._same_pose(rot, trans):
                 continue
             if refined == MAX_AMBIGUITY_REFINEMENTS:
                 break
             refined += 1
             pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations)
             rot, trans = relative_motion(winner, pose)
-            if rot < acc.distinct_rotation and trans < acc.distinct_translation * voxel:
+            if self._same_pose(rot, trans):
                 continue  # it converged to the winner
             if acc.free_space_check:
                 violation, _ = estimation.free_space_violation(

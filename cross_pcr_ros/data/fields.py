@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+import os
 from typing import Mapping
 
 import numpy as np
+
+from ..core.errors import InputError
 
 
 @dataclass(frozen=True, repr=False)
@@ -65,3 +68,13 @@ class PointCloudFields:
         valid = int(self.finite_mask.sum())
         return (f'PointCloudFields(path={self.path!r}, layout={layout}, finite={valid}, '
                 f'colors={self.colors is not None}, fields={list(self.fields)})')
+
+
+def read_bytes(path: str | os.PathLike) -> tuple[str, bytes]:
+    """The path as a string and the whole file, or an :class:`InputError` naming the path."""
+    path = os.fspath(path)
+    try:
+        with open(path, 'rb') as f:
+            return path, f.read()
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err

@@ -15,7 +15,7 @@ import os
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields
+from .fields import PointCloudFields, read_bytes
 from .lzf import lzf_compress, lzf_decompress
 
 _TYPES = {('F', 4): '<f4', ('F', 8): '<f8',
@@ -96,12 +96,7 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
     :return: the cloud; ``xyz`` is (HEIGHT, WIDTH, 3) when ``HEIGHT > 1``, else (N, 3).
     :raises InputError: on a malformed header, truncated or corrupt data, or missing x/y/z.
     """
-    path = os.fspath(path)
-    try:
-        with open(path, 'rb') as f:
-            raw = f.read()
-    except OSError as err:
-        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    path, raw = read_bytes(path)
     header, offset = _parse_header(path, raw)
     dtype, names = _record_dtype(path, header)
     width = _header_ints(path, header, 'WIDTH')[0] if 'WIDTH' in header else None

@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields
+from .fields import PointCloudFields, read_bytes
 
 _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
           'short': 'i2', 'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2',
@@ -76,12 +76,7 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
     :return: the cloud; ``xyz`` is (N, 3) float32 in the file's frame.
     :raises InputError: on a malformed header, truncated data or missing coordinates.
     """
-    path = os.fspath(path)
-    try:
-        with open(path, 'rb') as f:
-            raw = f.read()
-    except OSError as err:
-        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    path, raw = read_bytes(path)
     fmt, elements, offset = _parse_header(path, raw)
     vertex_at = next((i for i, e in enumerate(elements) if e.name == 'vertex'), None)
     if vertex_at is None:
