@@ -25,8 +25,9 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     dims = keys.max(axis=0) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3), dtype=np.float64)
-    np.add.at(sums, inverse, points)
+    # bincount sums per voxel several times faster than np.add.at.
+    sums = np.stack([np.bincount(inverse, weights=points[:, d], minlength=len(counts))
+                     for d in range(3)], axis=1)
     return (sums / counts[:, None]).astype(np.float32)
 
 
@@ -71,14 +72,20 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=WORKERS)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
-    valid = np.isfinite(dist)  # (N, k); padding index == n
+    valid = np.isfinite(dist)  # (N, k), sorted by distance; padding index == n
+    # Columns past the largest neighbour count are padding only.
+    width = int(valid.any(axis=0).sum())
+    valid, idx = valid[:, :width], idx[:, :width]
     count = valid.sum(axis=1)
-    padded = np.vstack([points, np.zeros((1, 3), np.float32)]).astype(np.float64)
-    nbrs = padded[idx]  # (N, k, 3)
-    w = valid.astype(np.float64)
-    mean = (nbrs * w[..., None]).sum(1) / np.maximum(count, 1)[:, None]
-    centred = (nbrs - mean[:, None]) * w[..., None]
-    cov = np.einsum('nki,nkj->nij', centred, centred) / np.maximum(count, 1)[:, None, None]
+    # Offsets from the query point (padding maps to the point itself, i.e. a zero offset).
+    base = points.astype(np.float64)
+    padded = np.vstack([base, np.zeros((1, 3))])
+    offsets = padded[idx] - base[:, None]
+    offsets[~valid] = 0.0
+    c = np.maximum(count, 1)[:, None]
+    mean = offsets.sum(axis=1) / c
+    cov = (np.einsum('nki,nkj->nij', offsets, offsets) / c[..., None]
+           - mean[:, :, None] * mean[:, None, :])
     evals, evecs = np.linalg.eigh(cov)  # ascending
     normals = evecs[:, :, 0]
     total = evals.sum(axis=1)
