@@ -13,15 +13,22 @@ Staged use (prepare the map once, register many frames)::
     map_cloud = registrar.prepare(map_points)
     for frame in frames:
         result = registrar.register(frame, map_cloud)
+
+Large maps (millions of points): crop around the pose guess with :class:`LocalMap`::
+
+    local = LocalMap(map_points, registrar, radius=8.0)
+    result = registrar.register(frame, local.around(guess[:3, 3]), init_T_target_source=guess)
 """
 
 from .config import RegistrarConfig
 from .errors import (ConfigError, CrossPCRError, InputError, MissingDependencyError,
                      RegistrationError)
+from .localmap import LocalMap, MapIndex
 from .registrar import PreparedCloud, Registrar, register
 from .result import RegistrationResult
 
 __all__ = [
-    'ConfigError', 'CrossPCRError', 'InputError', 'MissingDependencyError', 'PreparedCloud',
-    'Registrar', 'RegistrarConfig', 'RegistrationError', 'RegistrationResult', 'register',
+    'ConfigError', 'CrossPCRError', 'InputError', 'LocalMap', 'MapIndex',
+    'MissingDependencyError', 'PreparedCloud', 'Registrar', 'RegistrarConfig',
+    'RegistrationError', 'RegistrationResult', 'register',
 ]

@@ -1,0 +1,66 @@
+"""Map index crops against a brute-force filter; the local map cache."""
+
+import numpy as np
+import pytest
+
+from cross_pcr_ros.core import InputError, LocalMap, MapIndex, Registrar, RegistrarConfig
+from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+
+@pytest.fixture(scope='module')
+def big_cloud():
+    rng = np.random.default_rng(5)
+    return rng.uniform([-30, -20, -1], [30, 20, 4], (200_000, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize('centre, radius, cell', [((0.0, 0.0, 1.0), 5.0, 2.0),
+                                                  ((29.0, -19.5, 0.0), 3.3, 1.0),
+                                                  ((-10.0, 7.0, 2.0), 12.0, 2.5)])
+def test_crop_equals_a_brute_force_sphere(big_cloud, centre, radius, cell):
+    index = MapIndex(big_cloud, cell_size=cell)
+    got = index.crop(np.array(centre), radius)
+    inside = np.linalg.norm(big_cloud - np.array(centre, np.float32), axis=1) <= radius
+    expected = big_cloud[inside]
+    assert len(got) == len(expected)
+    key = lambda a: a[np.lexsort(a.T)]  # noqa: E731
+    np.testing.assert_array_equal(key(got), key(expected))
+
+
+def test_crop_outside_the_map_is_empty(big_cloud):
+    index = MapIndex(big_cloud)
+    assert index.crop(np.array([500.0, 0.0, 0.0]), 10.0).shape == (0, 3)
+    with pytest.raises(InputError):
+        index.crop(np.array([np.nan, 0.0, 0.0]), 1.0)
+    with pytest.raises(InputError):
+        MapIndex(big_cloud, cell_size=0.0)
+
+
+def test_local_map_reuses_its_crop_until_the_guess_moves():
+    pair = make_well_posed_pair(3)
+    registrar = Registrar(RegistrarConfig())
+    local = LocalMap(pair.target, registrar, radius=6.0, reuse_distance=0.5)
+    centre = pair.T_target_source[:3, 3]
+    first = local.around(centre)
+    assert local.around(centre + [0.3, 0.0, 0.0]) is first
+    assert local.num_prepared == 1
+    moved = local.around(centre + [1.0, 0.0, 0.0])
+    assert moved is not first and local.num_prepared == 2
+    with pytest.raises(InputError, match='is the pose guess in the map'):
+        local.around(centre + [100.0, 0.0, 0.0])
+
+
+def test_registration_against_a_crop_of_a_tiled_map():
+    """The room's map repeated on a grid: only the crop around the guess makes it unique."""
+    pair = make_well_posed_pair(3)
+    span = np.ptp(pair.target, axis=0) + 2.0
+    tiles = [pair.target + np.array([i * span[0], j * span[1], 0], np.float32)
+             for i in range(3) for j in range(3)]
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    guess = pair.T_target_source.copy()
+    guess[:3, 3] += [0.1, -0.1, 0.05]
+    # 6 m: about the depth camera range.
+    local = LocalMap(np.vstack(tiles), registrar, radius=6.0)
+    result = registrar.register(pair.source, local.around(guess[:3, 3]),
+                                init_T_target_source=guess)
+    err = np.linalg.norm(result.T_target_source[:3, 3] - pair.T_target_source[:3, 3])
+    assert err < 0.1
