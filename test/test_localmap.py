@@ -10,12 +10,16 @@ from cross_pcr_ros.data.synthetic import make_well_posed_pair
 @pytest.fixture(scope='module')
 def big_cloud():
     rng = np.random.default_rng(5)
-    return rng.uniform([-30, -20, -1], [30, 20, 4], (200_000, 3)).astype(np.float32)
+    # A dense block plus scattered points: many cells of the grid stay empty.
+    block = rng.uniform([-30, -20, -1], [30, 20, 4], (200_000, 3))
+    scattered = rng.uniform([-300, -200, -10], [300, 200, 40], (2_000, 3))
+    return np.vstack([block, scattered]).astype(np.float32)
 
 
 @pytest.mark.parametrize('centre, radius, cell', [((0.0, 0.0, 1.0), 5.0, 2.0),
                                                   ((29.0, -19.5, 0.0), 3.3, 1.0),
-                                                  ((-10.0, 7.0, 2.0), 12.0, 2.5)])
+                                                  ((-10.0, 7.0, 2.0), 12.0, 2.5),
+                                                  ((100.0, 50.0, 10.0), 60.0, 2.0)])
 def test_crop_equals_a_brute_force_sphere(big_cloud, centre, radius, cell):
     index = MapIndex(big_cloud, cell_size=cell)
     got = index.crop(np.array(centre), radius)

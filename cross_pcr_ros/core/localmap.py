@@ -78,8 +78,9 @@ class MapIndex:
         cells = np.stack(np.meshgrid(*axes, indexing='ij'), axis=-1).reshape(-1, 3)
         wanted = self._flat(cells)
         slot = np.searchsorted(self._keys, wanted)
-        slot = slot[slot < len(self._keys)]
-        slot = slot[np.isin(self._keys[slot], wanted)]
+        inside = slot < len(self._keys)
+        slot, wanted = slot[inside], wanted[inside]
+        slot = slot[self._keys[slot] == wanted]  # occupied cells only
         if len(slot) == 0:
             return np.zeros((0, 3), dtype=np.float32)
         # Gather the runs of the occupied cells without a Python loop over cells.
