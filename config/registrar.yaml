@@ -8,6 +8,10 @@ registrar:
       num_levels: 3
       # Cap on dense-level points per cloud (random subset beyond it). Range [100, 1e+06].
       max_dense_points: 8000
+      # Cap on the points of each level between the dense and the sparse one (random subset beyond
+      # it); descriptors are computed there, so this bounds their time and memory on large maps.
+      # Range [100, 1e+06].
+      max_middle_points: 20000
       # Cap on sparse-level points per cloud (farthest point sampling beyond it). Range [16,
       # 20000].
       max_sparse_points: 800
@@ -69,6 +73,10 @@ registrar:
       top_k: 3
       # Dense correspondences kept per refined sparse correspondence. Range [3, 1000].
       group_size: 40
+      # Sparse-to-dense consistency that ranks the group members: sparse (the mode of
+      # sparse.second_order), hadamard, product, off. Pinning it lets an ablation switch the sparse
+      # strict selection alone. One of: sparse, hadamard, product, off.
+      second_order: 'sparse'
       # Cap on candidate dense correspondences (highest similarity kept). Range [100, 1e+06].
       max_candidates: 20000
       # Cap on refined sparse correspondences that seed a group (hypotheses). Range [1, 10000].

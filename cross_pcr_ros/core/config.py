@@ -45,6 +45,10 @@ class PyramidConfig:
     max_dense_points: int = param(
         8000, 'Cap on dense-level points per cloud (random subset beyond it).', low=100,
         high=1_000_000)
+    max_middle_points: int = param(
+        20000, 'Cap on the points of each level between the dense and the sparse one (random '
+        'subset beyond it); descriptors are computed there, so this bounds their time and '
+        'memory on large maps.', low=100, high=1_000_000)
     max_sparse_points: int = param(
         800, 'Cap on sparse-level points per cloud (farthest point sampling beyond it).',
         low=16, high=20_000)
@@ -125,6 +129,10 @@ class DenseMatchingConfig:
         3, 'Candidates per source dense point by feature similarity.', low=1, high=32)
     group_size: int = param(
         40, 'Dense correspondences kept per refined sparse correspondence.', low=3, high=1000)
+    second_order: str = param(
+        'sparse', 'Sparse-to-dense consistency that ranks the group members: sparse (the mode '
+        'of sparse.second_order), hadamard, product, off. Pinning it lets an ablation switch '
+        'the sparse strict selection alone.', choices=('sparse', 'hadamard', 'product', 'off'))
     max_candidates: int = param(
         20000, 'Cap on candidate dense correspondences (highest similarity kept).', low=100,
         high=1_000_000)

@@ -176,6 +176,10 @@ class SignInvariantFPFH:
         return CloudFeatures(_l2_normalise(dense_features), _l2_normalise(sparse_features))
 
 
+#: Query points per chunk of :func:`fpfh`'s pair features.
+FPFH_CHUNK_ROWS = 2048
+
+
 def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
          max_neighbors: int) -> np.ndarray:
     """Sign-invariant FPFH descriptors.
@@ -197,20 +201,26 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     has_normal = np.linalg.norm(normals, axis=1) > 0.5
     valid = np.isfinite(dist) & (dist > 0)
     valid &= has_normal[np.minimum(idx, n - 1)] & has_normal[:, None]
-    rows, cols = np.nonzero(valid)
-    nbr = idx[rows, cols]
-    alpha, phi, theta = sign_invariant_pair_features(points[rows], normals[rows], points[nbr],
-                                                     normals[nbr])
     width = 3 * NUM_BINS
     spfh = np.zeros(n * width, dtype=np.float64)
-    bins = [np.minimum((alpha * NUM_BINS).astype(np.int64), NUM_BINS - 1),
-            np.minimum((phi * NUM_BINS).astype(np.int64), NUM_BINS - 1),
-            np.minimum((theta / (np.pi / 2) * NUM_BINS).astype(np.int64), NUM_BINS - 1)]
-    for j, b in enumerate(bins):
-        spfh += np.bincount(rows * width + j * NUM_BINS + b, minlength=n * width)
+    # Pair features in row chunks: the (pairs, 3) temporaries of a whole large cloud would take
+    # gigabytes; per chunk they stay near a hundred megabytes. Same result as all at once.
+    for lo in range(0, n, FPFH_CHUNK_ROWS):
+        rows, cols = np.nonzero(valid[lo:lo + FPFH_CHUNK_ROWS])
+        rows += lo
+        nbr = idx[rows, cols]
+        alpha, phi, theta = sign_invariant_pair_features(points[rows], normals[rows],
+                                                         points[nbr], normals[nbr])
+        bins = [np.minimum((alpha * NUM_BINS).astype(np.int64), NUM_BINS - 1),
+                np.minimum((phi * NUM_BINS).astype(np.int64), NUM_BINS - 1),
+                np.minimum((theta / (np.pi / 2) * NUM_BINS).astype(np.int64), NUM_BINS - 1)]
+        for j, b in enumerate(bins):
+            spfh += np.bincount(rows * width + j * NUM_BINS + b, minlength=n * width)
     spfh = spfh.reshape(n, width)
     counts = valid.sum(axis=1)
     spfh /= np.maximum(counts, 1)[:, None] / 100.0
+    rows, cols = np.nonzero(valid)
+    nbr = idx[rows, cols]
     weights = 1.0 / np.maximum(dist[rows, cols], 1e-6)
     pooled = csr_matrix((weights, (rows, nbr)), shape=(n, n)) @ spfh
     out = spfh + pooled / np.maximum(counts, 1)[:, None]

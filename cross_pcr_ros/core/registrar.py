@@ -127,6 +127,8 @@ class Registrar:
         levels = build_pyramid(points, voxel, cfg.pyramid.num_levels)
         rng = np.random.default_rng(cfg.seed)
         levels[0] = cap_points(levels[0], cfg.pyramid.max_dense_points, rng)
+        for i in range(1, len(levels) - 1):
+            levels[i] = cap_points(levels[i], cfg.pyramid.max_middle_points, rng)
         if len(levels[-1]) > cfg.pyramid.max_sparse_points:
             levels[-1] = levels[-1][farthest_point_sampling(levels[-1],
                                                             cfg.pyramid.max_sparse_points)]
@@ -304,9 +306,10 @@ class Registrar:
             dpairs = dpairs[keep]
         info['num_dense_candidates'] = int(len(dpairs))
         ds, dt = src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]]
+        mode = (cfg.sparse.second_order if cfg.dense.second_order == 'sparse'
+                else cfg.dense.second_order)
         groups, weights = matching.dense_groups(seed_src, seed_tgt, ds, dt, sigma,
-                                                cfg.dense.group_size, cfg.sparse.second_order,
-                                                cfg.dense.chunk_size)
+                                                cfg.dense.group_size, mode, cfg.dense.chunk_size)
         clock.lap('dense')
         # Each group: its dense members plus the seed itself (weight = the group's best score).
         valid = groups >= 0
