@@ -1,0 +1,373 @@
+"""How this project's latency and memory grow with the input: ``cross-pcr scaling``.
+
+Two sweeps, each on the project's synthetic data (:mod:`cross_pcr_ros.data.synthetic`), each point
+repeated and summarised by its median:
+
+source size
+    one full 640 x 480 depth frame (about 300k points) randomly subsampled to 5k ... 300k points,
+    registered end to end (prepare the frame, match, estimate, check) against a map prepared
+    once, from an initial guess 0.2 m / 10 deg off the truth (``prior.mode=restrict``).
+map size
+    a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
+    grid (a building of identical rooms: only the guess tells them apart). Two ways:
+    ``crop`` builds a :class:`~cross_pcr_ros.core.MapIndex` once (reported separately) and per
+    frame crops a sphere of ``crop_radius`` around the guess, prepares the crop and registers;
+    ``whole`` prepares the whole map per frame, the cost a user pays without cropping (and its
+    accuracy: the dense cap then thins the map everywhere).
+
+Memory is the peak resident set size above the level just before the call, sampled every
+2 ms by a background thread (:class:`PeakMemory`); it includes everything the call allocates
+(NumPy, SciPy and Open3D buffers), not only Python objects. The growth exponent of a curve is the
+slope of log(latency) over log(size) between its first and last point (1 = linear).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+import json
+import logging
+import math
+import os
+from pathlib import Path
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..core import LocalMap, MapIndex, Registrar, RegistrarConfig
+from ..core.errors import CrossPCRError
+from ..core.geometry import relative_motion
+
+LOG = logging.getLogger(__name__)
+
+#: Source sizes of the sweep [points]; the last one is a whole frame.
+SOURCE_SIZES = (5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 300_000)
+#: Map sizes of the sweep [points].
+MAP_SIZES = (100_000, 300_000, 1_000_000, 3_000_000, 10_000_000)
+#: Largest map prepared whole per frame (beyond it only the cropped variant runs).
+DEFAULT_WHOLE_LIMIT = 10_000_000
+#: Crop radius around the guess [m]: about the range of an indoor depth camera.
+DEFAULT_CROP_RADIUS = 6.0
+#: Synthetic test seed of the frame and the room (never used for tuning).
+DEFAULT_SEED = 1000
+MARKDOWN_NAME = 'scaling.md'
+JSON_NAME = 'scaling.json'
+PLOT_NAME = 'scaling.png'
+
+
+class PeakMemory:
+    """Context manager: peak resident memory above the level at entry, sampled in a thread.
+
+    ``peak_mib`` holds the result after exit. Reads ``/proc/self/statm`` (Linux); elsewhere the
+    result is NaN.
+    """
+
+    def __init__(self, period_s: float = 0.002) -> None:
+        self.period_s = period_s
+        self.peak_mib = math.nan
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._base = 0
+        self._peak = 0
+
+    @staticmethod
+    def rss_bytes() -> int | None:
+        """Resident set size of this process [bytes], None where unknown."""
+        try:
+            with open('/proc/self/statm', 'rb') as f:
+                resident = int(f.read().split()[1])
+        except (OSError, ValueError, IndexError):
+            return None
+        return resident * os.sysconf('SC_PAGE_SIZE')
+
+    def _watch(self) -> None:
+        while not self._stop.is_set():
+            rss = self.rss_bytes() or 0
+            self._peak = max(self._peak, rss)
+            self._stop.wait(self.period_s)
+
+    def __enter__(self) -> 'PeakMemory':
+        base = self.rss_bytes()
+        if base is None:
+            return self
+        self._base = self._peak = base
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._peak = max(self._peak, self.rss_bytes() or 0)
+        self.peak_mib = (self._peak - self._base) / 2 ** 20
+
+
+@dataclass(frozen=True)
+class Point:
+    """One size of one sweep: medians over the repeats."""
+
+    sweep: str
+    size: int
+    latency_s: float
+    peak_mib: float
+    rotation_error_deg: float
+    translation_error_m: float
+    accepted: int
+    repeats: int
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class ScalingReport:
+    points: list[Point]
+    settings: dict[str, Any]
+    environment: dict[str, Any]
+
+    def curve(self, sweep: str) -> list[Point]:
+        return [p for p in self.points if p.sweep == sweep]
+
+    def growth(self, sweep: str) -> float:
+        """log-log slope of latency over size between the first and last point."""
+        pts = self.curve(sweep)
+        if len(pts) < 2 or pts[0].latency_s <= 0:
+            return math.nan
+        return (math.log(pts[-1].latency_s / pts[0].latency_s)
+                / math.log(pts[-1].size / pts[0].size))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {'settings': self.settings, 'environment': self.environment,
+                'growth': {s: _finite(self.growth(s)) for s in self.sweeps()},
+                'points': [{k: _finite(v) if isinstance(v, float) else v
+                            for k, v in asdict(p).items()} for p in self.points]}
+
+    def sweeps(self) -> list[str]:
+        return list(dict.fromkeys(p.sweep for p in self.points))
+
+
+def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
+                map_sizes: Sequence[int] = MAP_SIZES, repeats: int = 3,
+                crop_radius: float = DEFAULT_CROP_RADIUS,
+                whole_limit: int = DEFAULT_WHOLE_LIMIT, seed: int = DEFAULT_SEED,
+                config: RegistrarConfig | None = None, command: Sequence[str] | None = None,
+                on_point: Callable[[Point], None] | None = None) -> ScalingReport:
+    """Run both sweeps and return the report (see the module doc)."""
+    from ..data.synthetic import make_well_posed_pair
+    from .bench import environment
+
+    base = config or RegistrarConfig()
+    cfg = base.replace(**{'prior.mode': 'restrict'})
+    registrar = Registrar(cfg)
+    pair = make_well_posed_pair(seed)
+    frame = pair.source
+    gt = pair.T_target_source
+    guess = _perturbed(gt, rotation_deg=10.0, translation=0.2, seed=seed)
+    rng = np.random.default_rng(seed)
+    points: list[Point] = []
+
+    def emit(point: Point) -> None:
+        points.append(point)
+        LOG.info('%s %d: %.3f s, %.0f MiB', point.sweep, point.size, point.latency_s,
+                 point.peak_mib)
+        if on_point is not None:
+            on_point(point)
+
+    prepared_map = registrar.prepare(pair.target)
+    registrar.register(frame[::10], prepared_map, init_T_target_source=guess)  # warm-up
+    for size in source_sizes:
+        n = min(int(size), len(frame))
+        runs = []
+        for _ in range(repeats):
+            sub = frame[rng.choice(len(frame), n, replace=False)] if n < len(frame) else frame
+            runs.append(_timed(lambda: registrar.register(sub, prepared_map,
+                                                          init_T_target_source=guess), gt))
+        emit(_point('source', n, runs))
+
+    room = pair.target
+    for size in map_sizes:
+        big = _tiled_map(room, int(size))
+        start = time.perf_counter()
+        with PeakMemory() as mem:
+            index = MapIndex(big)
+        index_s, index_mib = time.perf_counter() - start, mem.peak_mib
+        runs = []
+        for _ in range(repeats):
+            # A fresh LocalMap per frame: the crop is prepared every time (no cache hit).
+            local = LocalMap(index, registrar, radius=crop_radius)
+            runs.append(_timed(lambda: registrar.register(
+                frame, local.around(guess[:3, 3]), init_T_target_source=guess), gt))
+        emit(_point('map_crop', size, runs, extra={'index_build_s': index_s,
+                                                   'index_peak_mib': index_mib,
+                                                   'crop_points': float(len(
+                                                       index.crop(guess[:3, 3], crop_radius)))}))
+        if size <= whole_limit:
+            runs = [_timed(lambda: registrar.register(frame, big, init_T_target_source=guess),
+                           gt) for _ in range(max(1, repeats if size <= 1_000_000 else 1))]
+            emit(_point('map_whole', size, runs))
+    settings = {'source_sizes': list(source_sizes), 'map_sizes': list(map_sizes),
+                'repeats': repeats, 'crop_radius_m': crop_radius, 'whole_limit': whole_limit,
+                'seed': seed, 'frame_points': int(len(frame)), 'room_map_points': int(len(room)),
+                'guess_offset': '10 deg about a random axis, 0.2 m',
+                'config_overrides': {'prior.mode': 'restrict'}}
+    return ScalingReport(points, settings, environment(command))
+
+
+def _timed(call: Callable[[], Any], gt: np.ndarray) -> tuple[float, float, float, float, bool]:
+    with PeakMemory() as mem:
+        start = time.perf_counter()
+        try:
+            result = call()
+        except CrossPCRError as exc:
+            LOG.warning('failed: %s', exc)
+            result = None
+        elapsed = time.perf_counter() - start
+    if result is None:
+        return elapsed, mem.peak_mib, math.nan, math.nan, False
+    rot, trans = relative_motion(result.T_target_source, gt)
+    return elapsed, mem.peak_mib, float(rot), float(trans), bool(result.accepted)
+
+
+def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = None) -> Point:
+    arr = np.array([r[:4] for r in runs], dtype=np.float64)
+    return Point(sweep=sweep, size=int(size), latency_s=float(np.median(arr[:, 0])),
+                 peak_mib=float(np.median(arr[:, 1])),
+                 rotation_error_deg=float(np.median(arr[:, 2])),
+                 translation_error_m=float(np.median(arr[:, 3])),
+                 accepted=int(sum(r[4] for r in runs)), repeats=len(runs), extra=extra or {})
+
+
+def _perturbed(T: np.ndarray, *, rotation_deg: float, translation: float,
+               seed: int) -> np.ndarray:
+    rng = np.random.default_rng((seed, 7))
+    axis = rng.normal(size=3)
+    direction = rng.normal(size=3)
+    out = T.copy()
+    turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * math.radians(rotation_deg))
+    out[:3, :3] = turn.as_matrix() @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + translation * direction / np.linalg.norm(direction)
+    return out
+
+
+def _tiled_map(room: np.ndarray, size: int) -> np.ndarray:
+    """``size`` points: copies of ``room`` on a square grid of tiles, tile 0 at the origin.
+
+    Copies after the first are jittered by 1 cm so that they are not exact duplicates.
+    """
+    span = np.ptp(room, axis=0) + 1.0
+    tiles = -(-size // len(room))
+    side = math.ceil(math.sqrt(tiles))
+    out = np.empty((tiles * len(room), 3), dtype=np.float32)
+    rng = np.random.default_rng(0)
+    for t in range(tiles):
+        i, j = divmod(t, side)
+        block = room + np.array([i * span[0], j * span[1], 0.0], dtype=np.float32)
+        if t:
+            block = block + rng.normal(0.0, 0.01, block.shape).astype(np.float32)
+        out[t * len(room):(t + 1) * len(room)] = block
+    return out[:size]
+
+
+# -- report -----------------------------------------------------------------------------------
+def format_markdown(report: ScalingReport, plot: str | None) -> str:
+    env = report.environment
+    hw = env.get('hardware', {})
+    s = report.settings
+    lines = [
+        '# Scaling: latency and memory against input size', '',
+        'Measured by `cross-pcr scaling` (`cross_pcr_ros/evaluation/scaling.py`; the module '
+        'doc says how). Regenerate with `make bench` or:', '',
+        f'    {env.get("command") or "cross-pcr scaling --output-dir docs"}', '',
+        f'- date {env.get("date")}, revision {env.get("source_revision")}; CPU '
+        f'{hw.get("cpu")}, {hw.get("cores")} cores; load average at the start '
+        f'{env.get("load_average")}',
+        f'- frame: synthetic seed {s["seed"]}, {s["frame_points"]} points (640 x 480); '
+        f'guess {s["guess_offset"]} off the truth, `prior.mode=restrict`; '
+        f'{s["repeats"]} repeats per size, medians',
+        f'- maps: copies of one room\'s 16-beam LiDAR map ({s["room_map_points"]} points) on a '
+        f'grid; crop radius {s["crop_radius_m"]} m around the guess', '',
+    ]
+    if plot:
+        lines += [f'![latency and memory against input size]({plot})', '']
+    for sweep, title in (('source', 'Source size (map prepared once)'),
+                         ('map_crop', 'Map size, cropped around the guess'),
+                         ('map_whole', 'Map size, whole map prepared per frame')):
+        pts = report.curve(sweep)
+        if not pts:
+            continue
+        lines += [f'## {title}', '',
+                  f'Growth exponent of the latency (log-log slope, 1 = linear): '
+                  f'{report.growth(sweep):.2f}', '']
+        head = ['points', 'latency [s]', 'peak memory [MiB]', 'RE [deg]', 'TE [m]', 'accepted']
+        if sweep == 'map_crop':
+            head += ['crop points', 'index build [s]', 'index memory [MiB]']
+        lines.append('| ' + ' | '.join(head) + ' |')
+        lines.append('|' + '---|' * len(head))
+        for p in pts:
+            row = [f'{p.size:,}', f'{p.latency_s:.3f}', f'{p.peak_mib:.0f}',
+                   f'{p.rotation_error_deg:.2f}', f'{p.translation_error_m:.3f}',
+                   f'{p.accepted}/{p.repeats}']
+            if sweep == 'map_crop':
+                row += [f'{p.extra.get("crop_points", math.nan):,.0f}',
+                        f'{p.extra.get("index_build_s", math.nan):.2f}',
+                        f'{p.extra.get("index_peak_mib", math.nan):.0f}']
+            lines.append('| ' + ' | '.join(row) + ' |')
+        lines.append('')
+    return '\n'.join(lines)
+
+
+def write_plot(report: ScalingReport, path: Path) -> bool:
+    """Latency and memory against size, log-log; False (with a log line) without matplotlib."""
+    try:
+        import matplotlib
+        matplotlib.use('Agg')
+        import matplotlib.pyplot as plt
+    except ImportError:
+        LOG.warning('matplotlib is not installed (pip install -r requirements-bench.txt): '
+                    'no plot written')
+        return False
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    panels = (('source', 'source points (map prepared once)'),
+              ('map', 'map points'))
+    for col, (sweep, label) in enumerate(panels):
+        names = ['source'] if sweep == 'source' else ['map_crop', 'map_whole']
+        for name in names:
+            pts = report.curve(name)
+            if not pts:
+                continue
+            x = [p.size for p in pts]
+            axes[0, col].plot(x, [p.latency_s for p in pts], 'o-', label=name)
+            axes[1, col].plot(x, [max(p.peak_mib, 0.1) for p in pts], 'o-', label=name)
+        for row, ylabel in enumerate(('latency [s]', 'peak memory above start [MiB]')):
+            ax = axes[row, col]
+            ax.set_xscale('log')
+            ax.set_yscale('log')
+            ax.set_xlabel(label)
+            ax.set_ylabel(ylabel)
+            ax.grid(True, which='both', alpha=0.3)
+            ax.legend()
+    fig.suptitle('cross_pcr_ros scaling, ' + str(report.environment.get('hardware', {})
+                                                   .get('cpu', '')))
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def write_report(report: ScalingReport, output_dir: str | Path) -> list[Path]:
+    """Write ``scaling.md``, ``scaling.json`` and (with matplotlib) ``scaling.png``."""
+    folder = Path(output_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    png = folder / PLOT_NAME
+    plotted = write_plot(report, png)
+    md = folder / MARKDOWN_NAME
+    md.write_text(format_markdown(report, PLOT_NAME if plotted else None))
+    js = folder / JSON_NAME
+    js.write_text(json.dumps(report.to_dict(), indent=1, allow_nan=False) + '\n')
+    return [md, js] + ([png] if plotted else [])
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None

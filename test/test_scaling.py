@@ -1,0 +1,51 @@
+"""The scaling benchmark: a tiny sweep end to end, the memory sampler, the tiled map."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cross_pcr_ros.cli import main
+from cross_pcr_ros.evaluation import scaling
+
+
+def test_peak_memory_sees_a_large_allocation():
+    with scaling.PeakMemory() as mem:
+        block = np.ones((200, 2 ** 20 // 8 * 1), dtype=np.float64) * 2.0  # 200 MiB, touched
+        assert block.sum() > 0
+        del block
+    assert mem.peak_mib > 150
+    with scaling.PeakMemory() as idle:
+        pass
+    assert idle.peak_mib < 50
+
+
+def test_tiled_map_repeats_the_room_on_a_grid():
+    room = np.random.default_rng(0).uniform(0, 4, (1000, 3)).astype(np.float32)
+    big = scaling._tiled_map(room, 4500)
+    assert big.shape == (4500, 3)
+    np.testing.assert_array_equal(big[:1000], room)
+    # The second tile is the room shifted by its extent plus 1 m along one axis, plus jitter.
+    shift = big[1000:2000] - room
+    assert np.allclose(np.median(shift, axis=0), [0, np.ptp(room[:, 1]) + 1.0, 0], atol=0.01)
+
+
+def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
+    code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
+                 '--map-sizes', '100000', '--repeats', '1'])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert 'map_crop' in out and 'wrote' in out
+    report = json.loads((tmp_path / 'scaling.json').read_text())
+    sweeps = {p['sweep'] for p in report['points']}
+    assert sweeps == {'source', 'map_crop', 'map_whole'}
+    for p in report['points']:
+        assert p['latency_s'] > 0
+        # A guess 0.2 m / 10 deg off: every run ends near the truth.
+        assert p['translation_error_m'] < 0.1, p
+    assert '| 12,000 |' in (tmp_path / 'scaling.md').read_text()
+
+
+@pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])
+def test_cli_rejects_bad_options(bad, tmp_path, capsys):
+    assert main(['scaling', '--output-dir', str(tmp_path), bad]) == 2
