@@ -43,7 +43,13 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
         assert p['latency_s'] > 0
         # A guess 0.2 m / 10 deg off: every run ends near the truth.
         assert p['translation_error_m'] < 0.1, p
-    assert '| 12,000 |' in (tmp_path / 'scaling.md').read_text()
+    md = (tmp_path / 'scaling.md').read_text()
+    assert '| 12,000 |' in md
+    # The stage profile of the largest source adds up to (at most) its total.
+    profile = report['profile_ms']
+    stages = sum(v for k, v in profile.items() if k != 'total')
+    assert 0 < stages <= profile['total'] * 1.01
+    assert '| prepare_source |' in md
 
 
 @pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])

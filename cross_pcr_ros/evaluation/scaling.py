@@ -126,6 +126,8 @@ class ScalingReport:
     points: list[Point]
     settings: dict[str, Any]
     environment: dict[str, Any]
+    #: Median wall time per registrar stage [ms] of the largest source of the source sweep.
+    profile: dict[str, float] = field(default_factory=dict)
 
     def curve(self, sweep: str) -> list[Point]:
         return [p for p in self.points if p.sweep == sweep]
@@ -140,6 +142,7 @@ class ScalingReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {'settings': self.settings, 'environment': self.environment,
+                'profile_ms': self.profile,
                 'growth': {s: _finite(self.growth(s)) for s in self.sweeps()},
                 'points': [{k: _finite(v) if isinstance(v, float) else v
                             for k, v in asdict(p).items()} for p in self.points]}
@@ -167,6 +170,7 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
     guess = _perturbed(gt, rotation_deg=10.0, translation=0.2, seed=seed)
     rng = np.random.default_rng(seed)
     points: list[Point] = []
+    stages: list[dict[str, float]] = []
 
     def emit(point: Point) -> None:
         points.append(point)
@@ -177,13 +181,15 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
 
     prepared_map = registrar.prepare(pair.target)
     registrar.register(frame[::10], prepared_map, init_T_target_source=guess)  # warm-up
+    largest = min(max(source_sizes, default=0), len(frame))
     for size in source_sizes:
         n = min(int(size), len(frame))
         runs = []
         for _ in range(repeats):
             sub = frame[rng.choice(len(frame), n, replace=False)] if n < len(frame) else frame
             runs.append(_timed(lambda: registrar.register(sub, prepared_map,
-                                                          init_T_target_source=guess), gt))
+                                                          init_T_target_source=guess), gt,
+                               stages if n == largest else None))
         emit(_point('source', n, runs))
 
     room = pair.target
@@ -212,10 +218,15 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 'seed': seed, 'frame_points': int(len(frame)), 'room_map_points': int(len(room)),
                 'guess_offset': '10 deg about a random axis, 0.2 m',
                 'config_overrides': {'prior.mode': 'restrict'}}
-    return ScalingReport(points, settings, environment(command))
+    profile = {}
+    if stages:
+        names = list(dict.fromkeys(k for run in stages for k in run))
+        profile = {k: float(np.median([run.get(k, 0.0) for run in stages])) for k in names}
+    return ScalingReport(points, settings, environment(command), profile)
 
 
-def _timed(call: Callable[[], Any], gt: np.ndarray) -> tuple[float, float, float, float, bool]:
+def _timed(call: Callable[[], Any], gt: np.ndarray,
+           stages: list[dict[str, float]] | None = None) -> tuple:
     with PeakMemory() as mem:
         start = time.perf_counter()
         try:
@@ -226,6 +237,8 @@ def _timed(call: Callable[[], Any], gt: np.ndarray) -> tuple[float, float, float
         elapsed = time.perf_counter() - start
     if result is None:
         return elapsed, mem.peak_mib, math.nan, math.nan, False
+    if stages is not None:
+        stages.append(dict(result.timings_ms))
     rot, trans = relative_motion(result.T_target_source, gt)
     return elapsed, mem.peak_mib, float(rot), float(trans), bool(result.accepted)
 
@@ -291,6 +304,16 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
     ]
     if plot:
         lines += [f'![latency and memory against input size]({plot})', '']
+    if report.profile:
+        total = report.profile.get('total', math.nan)
+        lines += ['## Where the time goes (largest source, map prepared once)', '',
+                  'Median wall time per stage of the registrar (`RegistrationResult.timings_ms`) '
+                  'over the runs of the largest source of the source sweep:', '',
+                  '| stage | time [ms] | share |', '|---|---|---|']
+        for name, ms in sorted(report.profile.items(), key=lambda kv: -kv[1]):
+            if name != 'total':
+                lines.append(f'| {name} | {ms:.0f} | {ms / total:.0%} |')
+        lines += [f'| total | {total:.0f} | |', '']
     for sweep, title in (('source', 'Source size (map prepared once)'),
                          ('map_crop', 'Map size, cropped around the guess'),
                          ('map_whole', 'Map size, whole map prepared per frame')):
