@@ -20,8 +20,15 @@ lint: venv
 test: venv lint
 	$(PY) -m pytest -q test
 
-bench: venv
+BENCH_STAMP := $(VENV)/.cross_pcr_ros-bench-installed
+
+bench: venv $(BENCH_STAMP)
 	$(PY) -m cross_pcr_ros.cli bench --output-dir docs
+
+# The bench's extra packages; reinstalled only when requirements-bench.txt changes.
+$(BENCH_STAMP): requirements-bench.txt | venv
+	$(VENV)/bin/pip install -q --disable-pip-version-check -r requirements-bench.txt
+	touch $@
 
 clean:
 	rm -rf build install log .pytest_cache .ruff_cache

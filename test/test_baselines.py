@@ -1,13 +1,19 @@
-"""Open3D baselines on a synthetic scene with a known transform."""
+"""Baselines on a synthetic scene with a known transform, local refiners on a real pair."""
+
+from pathlib import Path
+import sys
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cross_pcr_ros.core.errors import InputError
-from cross_pcr_ros.evaluation import baselines, metrics
+from cross_pcr_ros.core.errors import InputError, MissingDependencyError
+from cross_pcr_ros.evaluation import baselines, bench, metrics
 
 pytest.importorskip('open3d')
+
+DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+LOCAL = list(baselines.LOCAL_BASELINES)
 
 
 def _box_surface(rng, center, size, count):
@@ -56,6 +62,10 @@ def test_ransac_recovers_a_rigidly_transformed_copy(easy_case):
     # Identical clouds: most nearest-FPFH matches are exact.
     ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target, T)
     assert ir > 0.3
+    # The matches RANSAC kept under its answer are nearly all true, and far more than a few.
+    assert len(result.selected_source) > 100
+    selected = metrics.inlier_ratio(result.selected_source, result.selected_target, T)
+    assert selected > 0.9 > ir
 
 
 def test_baselines_on_independently_sampled_copy(easy_case):
@@ -87,3 +97,83 @@ def test_bad_inputs():
         baselines.fpfh_ransac(np.zeros((10, 2)), np.zeros((10, 3)))
     with pytest.raises(InputError, match='voxel_size'):
         baselines.fpfh_ransac(np.ones((10, 3)), np.ones((10, 3)), voxel_size=0.0)
+
+
+def _skip_unless_installed(name):
+    why = baselines.availability(name)
+    if why is not None:
+        pytest.skip(f'{name}: {why}')
+
+
+@pytest.fixture(scope='module')
+def rotated_lidar_pair():
+    """The real outdoor LiDAR pair with its source turned by 160 deg (identity is far from the
+    truth) and the bench's guess, 10 deg and 0.5 m off."""
+    if not (DATA / 'manifest.json').is_file():
+        pytest.skip('shared data not present')
+    from cross_pcr_ros.data.io import read_point_cloud
+    from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+    pair = next(p for p in load_manifest(DATA / 'manifest.json') if p.name == 'lidar-small-gicp')
+    source, T = bench.rotate_source(read_point_cloud(pair.source), pair.T_target_source,
+                                    bench.random_rotation(pair.name, 0))
+    guess = bench.perturbed_guess(T, pair.name, (10.0, 0.5))
+    return source, read_point_cloud(pair.target), T, guess
+
+
+@pytest.mark.parametrize('name', LOCAL)
+def test_local_refiner_converges_from_the_perturbed_guess(rotated_lidar_pair, name):
+    _skip_unless_installed(name)
+    source, target, T, guess = rotated_lidar_pair
+    assert metrics.transform_errors(guess, T)[1] == pytest.approx(0.5)
+    assert metrics.transform_errors(np.eye(4), T)[0] > 100.0
+    result = baselines.run_local(name, source, target, guess, voxel_size=0.25)
+    re, te = metrics.transform_errors(result.T_target_source, T)
+    assert re < 3.0 and te < 0.1, (name, re, te)
+    assert result.method == name and result.time_s > 0.0
+    assert np.allclose(result.T_target_source[3], [0, 0, 0, 1])
+    R = result.T_target_source[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+
+
+@pytest.mark.parametrize('name', LOCAL)
+def test_local_refiner_on_a_synthetic_copy(easy_case, name):
+    _skip_unless_installed(name)
+    source, T, rng = easy_case
+    target = metrics.transform_points(T, _scene(rng))
+    guess = bench.perturbed_guess(T, 'synthetic-scene', (5.0, 0.1))
+    result = baselines.run_local(name, source, target, guess, voxel_size=0.05)
+    re, te = metrics.transform_errors(result.T_target_source, T)
+    assert re < 2.0 and te < 0.05, (name, re, te)
+
+
+def test_coarse_to_fine_gates():
+    assert baselines.coarse_to_fine(0.05) == pytest.approx((0.2, 0.1, 0.075))
+    assert baselines.coarse_to_fine(0.25, 2.0) == pytest.approx((2.0, 1.0, 0.5, 0.375))
+    assert baselines.coarse_to_fine(0.1, 0.1) == pytest.approx((0.15,))
+    with pytest.raises(InputError, match='max_correspondence_distance'):
+        baselines.coarse_to_fine(0.1, 0.0)
+    with pytest.raises(InputError, match='voxel_size'):
+        baselines.coarse_to_fine(0.0)
+
+
+def test_missing_package_raises_with_the_install_command(monkeypatch, easy_case):
+    source, T, _ = easy_case
+    for module in ('small_gicp', 'probreg', 'probreg.filterreg'):
+        monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
+    with pytest.raises(MissingDependencyError, match='pip install small-gicp==1.0.1'):
+        baselines.run_local('small_gicp', source, source, T)
+    with pytest.raises(MissingDependencyError, match='pip install probreg==0.3.8'):
+        baselines.run_local('filterreg', source, source, T)
+    assert baselines.availability('small_gicp').startswith('not installed')
+    assert baselines.availability('fgr') is None
+
+
+def test_local_bad_inputs(easy_case):
+    source, T, _ = easy_case
+    with pytest.raises(InputError, match='unknown local baseline'):
+        baselines.run_local('icp', source, source, T)
+    with pytest.raises(InputError, match='init_T_target_source'):
+        baselines.run_local('o3d_icp', source, source, np.eye(3))
+    with pytest.raises(InputError, match='target'):
+        baselines.run_local('o3d_icp', source, np.zeros((5, 2)), T)

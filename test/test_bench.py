@@ -9,31 +9,40 @@ import sys
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.cli import main
 from cross_pcr_ros.core.errors import InputError
-from cross_pcr_ros.evaluation import bench
-from cross_pcr_ros.evaluation.evaluate import PairRecord
+from cross_pcr_ros.evaluation import baselines, bench, metrics
+from cross_pcr_ros.evaluation.evaluate import load_manifest, PairRecord
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 DEMO = '3dmatch-geotransformer-demo'
-METHODS = ['cross_pcr', 'fgr']
-DATASETS = {'real', '3dmatch_dd_0.1', 'synthetic_lidar_all_views', 'synthetic_lidar_well_posed'}
+LIDAR = 'lidar-small-gicp'
+METHODS = ['cross_pcr', 'fgr', 'o3d_icp']
+DATASETS = {'real', 'real_rotated', '3dmatch_dd_0.1', 'synthetic_lidar_all_views',
+            'synthetic_lidar_well_posed'}
 SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_ratio',
                 'feature_matching_recall', 'rotation_error_deg', 'translation_error',
-                'median_time_s', 'num_accepted', 'acceptance_precision', 'p95_time_s'}
+                'median_time_s', 'num_accepted', 'acceptance_precision', 'p95_time_s',
+                'time_ratio', 'time_ratio_guess', 'median_peak_memory_mib',
+                'max_peak_memory_mib', 'selected_inlier_ratio', 'status'}
+needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
+                                reason='shared data not present')
 
 
 @pytest.fixture(scope='module')
 def quick_run(tmp_path_factory):
-    """One real pair (plain and 3DMatch-DD 0.1 m), 2 synthetic LiDAR seeds, 2 methods."""
+    """One real pair (plain, rotated once and 3DMatch-DD 0.1 m), 1 synthetic LiDAR seed, a
+    global baseline and a local refiner."""
     pytest.importorskip('open3d')
     if not (DATA / 'manifest.json').is_file():
         pytest.skip('shared data folder not present')
     out = tmp_path_factory.mktemp('bench')
     argv = ['bench', '--quick', '--output-dir', str(out), '--data', str(DATA), '--pairs', DEMO,
-            '--synthetic-seeds', '1000:1002', '--methods', ','.join(METHODS),
-            '--datasets', 'real,3dmatch_dd,synthetic_lidar', '--target-voxels', '0.1']
+            '--synthetic-seeds', '1000', '--methods', ','.join(METHODS),
+            '--datasets', 'real,real_rotated,3dmatch_dd,synthetic_lidar', '--target-voxels',
+            '0.1', '--rotations', '1', '--perturbation', '5,0.4']
     status = main(argv)
     return status, out
 
@@ -63,7 +72,11 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     assert env['hardware']['cores'] >= 1 and env['hardware']['cpu']
     assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros'} <= set(env['versions'])
     assert doc['methods'] == METHODS
-    assert doc['settings']['synthetic_seeds'] == [1000, 1001]
+    assert doc['unavailable'] == {}
+    assert doc['settings']['synthetic_seeds'] == [1000]
+    assert doc['settings']['rotations'] == 1
+    assert doc['settings']['perturbation'] == {'rotation_deg': 5.0, 'translation': 0.4}
+    assert set(doc['settings']['method_settings']) == set(METHODS)
     assert set(doc['datasets']) == DATASETS
 
     real = doc['datasets']['real']
@@ -73,7 +86,7 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     views = doc['datasets']['synthetic_lidar_all_views']
     assert set(views['subsets']) == {'all', 'well_posed', 'degenerate', 'low_overlap'}
     assert sum(views['subsets'][s]['num_pairs']
-               for s in ('well_posed', 'degenerate', 'low_overlap')) == 2
+               for s in ('well_posed', 'degenerate', 'low_overlap')) == 1
     well_posed = doc['datasets']['synthetic_lidar_well_posed']
     assert all(p['tags']['difficulty'] == 'well_posed' for p in well_posed['pairs'])
 
@@ -81,19 +94,65 @@ def test_quick_bench_writes_a_complete_json(quick_run):
         assert dataset['num_pairs'] == len(dataset['pairs']) >= 1, key
         for pair in dataset['pairs']:
             assert set(pair['methods']) == set(METHODS)
+            guess = np.array(pair['tags']['init_T_target_source'])
+            gt = _ground_truth(pair['name'], pair['tags'])
+            if gt is not None:  # 5 deg and 0.4 m from the (orthonormalised) ground truth
+                delta = guess[:3, :3] @ Rotation.from_matrix(gt[:3, :3]).as_matrix().T
+                assert np.degrees(Rotation.from_matrix(delta).magnitude()) == pytest.approx(
+                    5.0, abs=1e-5)
+                assert np.linalg.norm(guess[:3, 3] - gt[:3, 3]) == pytest.approx(0.4, abs=1e-6)
             for record in pair['methods'].values():
                 assert record['time_s'] is not None and record['time_s'] > 0
                 assert record['rotation_error_deg'] is not None
+                assert record['peak_memory_mib'] is not None and record['peak_memory_mib'] >= 0
+            # The local refiner has no correspondences; the registrar's IR is its own.
+            assert pair['methods']['o3d_icp']['inlier_ratio'] is None
+            assert pair['methods']['cross_pcr']['selected_inlier_ratio'] == pytest.approx(
+                pair['methods']['cross_pcr']['inlier_ratio'])
         all_pairs = dataset['subsets']['all']
         assert all_pairs['num_pairs'] == dataset['num_pairs']
         for method, summary in all_pairs['methods'].items():
             assert set(summary) == SUMMARY_KEYS
+            assert summary['status'] == 'ok'
             assert 0.0 <= summary['registration_recall'] <= 1.0
             assert summary['median_time_s'] <= summary['p95_time_s']
+            assert 0 <= summary['median_peak_memory_mib'] <= summary['max_peak_memory_mib']
+            assert summary['time_ratio'] > 0
             # Only the registrar checks itself; the baselines have no verdict.
             assert (summary['num_accepted'] is None) == (method != 'cross_pcr')
+            assert (summary['inlier_ratio'] is None) == (method == 'o3d_icp')
+        assert all_pairs['methods']['cross_pcr']['time_ratio'] == pytest.approx(1.0)
     for where, value in _numbers(doc):
         assert math.isfinite(value), where
+
+
+def _ground_truth(name, tags):
+    """The ground truth of a manifest-based bench pair, computed here from the manifest and the
+    tags (``None`` for a synthetic pair)."""
+    base = tags.get('base_pair', name)
+    if 'seed' in tags:
+        return None
+    gt = next(p for p in load_manifest(DATA / 'manifest.json') if p.name == base).T_target_source
+    if 'source_rotation' not in tags:
+        return gt
+    R = np.array(tags['source_rotation'])
+    return gt @ np.block([[R.T, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+
+
+def test_rotated_records_are_scored_against_the_composed_ground_truth(quick_run):
+    status, out = quick_run
+    rotated = json.loads((out / bench.JSON_NAME).read_text())['datasets']['real_rotated']
+    assert rotated['num_pairs'] == 1
+    pair = rotated['pairs'][0]
+    assert pair['name'] == f'{DEMO}-rot0' and pair['tags']['base_pair'] == DEMO
+    R = np.array(pair['tags']['source_rotation'])
+    assert pair['tags']['rotation_deg'] == pytest.approx(
+        np.degrees(Rotation.from_matrix(R).magnitude()), abs=0.01)
+    gt = _ground_truth(pair['name'], pair['tags'])
+    for record in pair['methods'].values():
+        re, te = metrics.transform_errors(np.array(record['T_target_source']), gt)
+        assert record['rotation_error_deg'] == pytest.approx(re, abs=1e-6)
+        assert record['translation_error'] == pytest.approx(te, abs=1e-6)
 
 
 def test_quick_bench_writes_markdown_tables(quick_run):
@@ -102,23 +161,38 @@ def test_quick_bench_writes_markdown_tables(quick_run):
     assert text.startswith('# Benchmarks\n')
     assert 'Quick mode' in text
     assert '`cross-pcr bench --quick' in text
-    for needle in ('- hardware: ', '- versions: ', 'numpy ', 'open3d ', 'scipy ', '- date: ',
-                   '## Protocol', '## Settings per dataset', '## Overview: registration recall',
-                   '## Real pairs (manifest)', '## 3DMatch-DD, target voxel 0.1 m',
-                   'well-posed views', 'all views'):
+    for needle in ('- hardware: ', ' GiB memory', '- versions: ', 'numpy ', 'open3d ',
+                   'scipy ', 'small_gicp ', 'probreg ', '- date: ', '## Protocol',
+                   '## Methods', '## Settings per dataset', '## Overview: registration recall',
+                   '## Real pairs (manifest)', '## Real pairs, randomly rotated',
+                   '## 3DMatch-DD, target voxel 0.1 m', 'well-posed views', 'all views',
+                   'rotated by 5 deg', 'shifted by 0.4 m', '- Memory: ', 'VmHWM',
+                   '- random rotations per real pair (real_rotated): 1'):
         assert needle in text, needle
-    header = ('| subset | method | pairs | RR | RE [deg] | TE [m] | IR | FMR | accepted | '
-              'precision | median [s] | p95 [s] |')
+    # The headline table comes first: per dataset, RR and time ratio of every method.
+    assert text.index('## Headline') < text.index('- command: ') < text.index('## Protocol')
+    headline = text.split('## Headline', 1)[1].split('- command: ', 1)[0]
+    assert '| dataset | pairs | ' + ' | '.join(METHODS) + ' |' in headline
+    headline_rows = [line for line in headline.splitlines() if line.startswith('| ')][2:]
+    assert len(headline_rows) == len(DATASETS)
+    for row in headline_rows:
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        assert cells[2].endswith(', 1.00x'), cells
+        assert all('%' in c and c.endswith('x') for c in cells[2:]), cells
+    header = ('| subset | method | pairs | RR | RE [deg] | TE [m] | IR | FMR | IR sel. | '
+              'accepted | precision | median [s] | p95 [s] | x cross_pcr | peak MiB | max MiB |')
     assert text.count(header) == len(DATASETS)
     rows = [line for line in text.splitlines() if line.startswith('| all | ')]
     assert len(rows) == len(DATASETS) * len(METHODS)
     for row in rows:
         cells = [c.strip() for c in row.strip('|').split('|')]
-        assert len(cells) == 12
+        assert len(cells) == 16
         assert cells[1] in METHODS
         assert cells[3].endswith(')') and '%' in cells[3]
-        float(cells[10])
         float(cells[11])
+        float(cells[12])
+        assert cells[13].endswith('x')
+        assert float(cells[14]) <= float(cells[15])
 
 
 def test_bench_help_stays_light():
@@ -132,7 +206,8 @@ def test_bench_help_stays_light():
     done = subprocess.run([sys.executable, '-c', code], cwd=repo, env=env, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert '--synthetic-seeds' in done.stdout
+    for option in ('--synthetic-seeds', '--rotations', '--perturbation'):
+        assert option in done.stdout
 
 
 def test_summarize_method_adds_the_time_percentile():
@@ -165,6 +240,9 @@ def test_parsers():
     (['--datasets', 'kitti'], "unknown dataset 'kitti'"),
     (['--synthetic-seeds', 'a:b'], 'seeds must be'),
     (['--target-voxels', '0'], 'positive'),
+    (['--perturbation', '10'], 'perturbation must be'),
+    (['--perturbation', '200,0.5'], 'perturbation must be'),
+    (['--rotations', '0', '--datasets', 'synthetic_lidar'], 'rotations must be'),
 ])
 def test_bad_options_are_user_errors(capsys, tmp_path, args, match):
     status = main(['bench', '--output-dir', str(tmp_path), *args])
@@ -188,3 +266,151 @@ def test_unknown_pair_is_a_user_error(capsys, tmp_path):
                    '--output-dir', str(tmp_path)])
     assert status == 2
     assert "unknown pair 'nope'" in capsys.readouterr().err
+
+
+def test_perturbed_guess_has_the_stated_size_and_depends_only_on_the_name():
+    rng = np.random.default_rng(3)
+    gt = np.eye(4)
+    gt[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    gt[:3, 3] = rng.normal(size=3)
+    guess = bench.perturbed_guess(gt, 'pair-a', (10.0, 0.5))
+    re, te = metrics.transform_errors(guess, gt)
+    assert re == pytest.approx(10.0, abs=1e-9) and te == pytest.approx(0.5, abs=1e-12)
+    assert not metrics.is_success(re, te)  # the guess alone is no success
+    # The rotation turns about the source origin: the guess maps it 0.5 m from the truth and
+    # moves a point 1 m in front of it by at most 0.5 m + 2 sin(5 deg).
+    point = np.array([0.0, 0.0, 1.0])
+    moved = np.linalg.norm(metrics.transform_points(guess, point[None])
+                           - metrics.transform_points(gt, point[None]))
+    assert moved <= 0.5 + 2 * np.sin(np.radians(5.0)) + 1e-9
+    assert np.array_equal(guess, bench.perturbed_guess(gt, 'pair-a', (10.0, 0.5)))
+    other = bench.perturbed_guess(gt, 'pair-b', (10.0, 0.5))
+    assert not np.allclose(other, guess)
+    assert metrics.transform_errors(other, gt) == pytest.approx((10.0, 0.5), abs=1e-9)
+    assert np.allclose(bench.perturbed_guess(gt, 'pair-a', (0.0, 0.0)), gt)
+    with pytest.raises(InputError, match='perturbation'):
+        bench.perturbed_guess(gt, 'pair-a', (10.0, -1.0))
+
+
+def test_rotate_source_composes_the_ground_truth():
+    rng = np.random.default_rng(5)
+    source = rng.uniform(-3, 3, size=(500, 3)).astype(np.float32)
+    gt = np.eye(4)
+    gt[:3, :3] = Rotation.from_euler('zyx', [30, -10, 5], degrees=True).as_matrix()
+    gt[:3, 3] = [1.0, -2.0, 0.5]
+    angles = []
+    for index in range(200):
+        R = bench.random_rotation('some-pair', index)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0.999999
+        angles.append(np.degrees(Rotation.from_matrix(R).magnitude()))
+    # Uniform on SO(3): the angle density is (1 - cos) / pi, so large angles dominate.
+    assert max(angles) > 150.0 and np.median(angles) > 100.0
+    assert np.array_equal(bench.random_rotation('some-pair', 7), bench.random_rotation(
+        'some-pair', 7))
+    assert not np.allclose(bench.random_rotation('some-pair', 7),
+                           bench.random_rotation('other-pair', 7))
+    R = bench.random_rotation('some-pair', 0)
+    rotated, new_gt = bench.rotate_source(source, gt, R)
+    # Independent: scipy applies the rotation, the old ground truth maps the original points.
+    assert np.allclose(rotated, Rotation.from_matrix(R).apply(source), atol=1e-5)
+    expected = source.astype(float) @ gt[:3, :3].T + gt[:3, 3]
+    assert np.allclose(metrics.transform_points(new_gt, rotated), expected, atol=1e-4)
+    assert np.allclose(new_gt[:3, 3], gt[:3, 3])
+    assert metrics.rotation_error_deg(new_gt[:3, :3], gt[:3, :3]) == pytest.approx(
+        np.degrees(Rotation.from_matrix(R).magnitude()), abs=1e-6)
+
+
+@pytest.mark.parametrize('kernel_peak', [True, False])
+def test_peak_memory_sees_a_200_mb_allocation(kernel_peak):
+    if not Path('/proc/self/statm').exists():
+        pytest.skip('needs /proc/self/statm')
+
+    def allocate():
+        block = np.ones(200 * 2 ** 20 // 8)  # touched pages, so resident
+        total = float(block.sum())
+        del block
+        return total
+
+    with bench.PeakMemory(kernel_peak=kernel_peak) as memory:
+        allocate()
+    assert 190.0 < memory.peak_mib < 400.0, memory.peak_mib
+    with bench.PeakMemory(kernel_peak=kernel_peak) as idle:
+        sum(range(10000))
+    assert 0.0 <= idle.peak_mib < 20.0, idle.peak_mib
+
+
+def test_peak_memory_thread_samples_while_the_call_runs(monkeypatch):
+    if not Path('/proc/self/statm').exists():
+        pytest.skip('needs /proc/self/statm')
+    import time
+
+    with bench.PeakMemory(interval_s=0.001, kernel_peak=False) as memory:
+        block = np.ones(100 * 2 ** 20 // 8)
+        time.sleep(0.05)  # releases the GIL: the thread samples the grown RSS
+        del block
+    assert memory.samples >= 5
+    assert memory.peak_mib > 90.0
+
+
+def test_missing_packages_are_reported_as_not_installed(monkeypatch, tmp_path):
+    pytest.importorskip('open3d')
+    for module in ('small_gicp', 'probreg', 'probreg.filterreg'):
+        monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
+    assert baselines.availability('small_gicp') == (
+        'not installed (pip install small-gicp==1.0.1)')
+    assert baselines.availability('filterreg').startswith('not installed')
+    assert baselines.availability('o3d_icp') is None
+
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=('small_gicp', 'filterreg', 'o3d_icp'),
+                             config=_fast_config())
+    assert set(report.unavailable) == {'small_gicp', 'filterreg'}
+    assert report.methods == ('cross_pcr', 'o3d_icp', 'small_gicp', 'filterreg')
+    for dataset in report.datasets:
+        summaries = dataset.subsets['all']
+        assert summaries['o3d_icp'].ran and summaries['o3d_icp'].summary.num_pairs == 1
+        for method in ('small_gicp', 'filterreg'):
+            assert not summaries[method].ran
+            out = summaries[method].to_dict()
+            assert out['status'].startswith('not installed') and out['registration_recall'] is None
+            assert dataset.records[method][0].reason.startswith('not installed')
+    text = bench.format_markdown(report)
+    headline = text.split('## Headline', 1)[1].split('- command: ', 1)[0]
+    rows = [line for line in headline.splitlines() if line.startswith('| synthetic')]
+    assert rows
+    for row in rows:
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        assert cells[-2:] == ['not installed', 'not installed'], cells
+        assert '%' in cells[2] and '%' in cells[3], cells
+    assert 'not installed (pip install small-gicp==1.0.1)' in text
+    doc = json.loads(json.dumps(report.to_dict(), allow_nan=False))
+    assert doc['unavailable']['filterreg'].startswith('not installed')
+
+
+def _fast_config():
+    from cross_pcr_ros.core.config import RegistrarConfig
+
+    return RegistrarConfig().replace(**{'refinement.method': 'none'})
+
+
+def test_parse_perturbation():
+    assert bench.parse_perturbation('10,0.5') == (10.0, 0.5)
+    assert bench.parse_perturbation(' 0 , 0 ') == (0.0, 0.0)
+    for bad in ('10', '10,0.5,1', 'a,b', '-1,0.5', '181,0.5', '10,-0.1', ''):
+        with pytest.raises(InputError, match='perturbation'):
+            bench.parse_perturbation(bad)
+
+
+def test_summarize_method_ratios_and_memory():
+    def record(name, method, time_s, memory):
+        return bench.BenchRecord(name, method, np.eye(4), 1.0, 0.01, 0.01, math.nan, 0, None,
+                                 '', True, time_s, memory)
+
+    ours = [record(f'p{i}', 'cross_pcr', 2.0 * (i + 1), 100.0) for i in range(3)]
+    theirs = [record(f'p{i}', 'o3d_icp', 0.5 * (i + 1), m) for i, m in enumerate((5, 7, 30))]
+    summary = bench.summarize_method('o3d_icp', theirs, reference=ours)
+    assert summary.time_ratio == pytest.approx(0.25)
+    assert math.isnan(summary.time_ratio_guess)
+    assert summary.median_peak_memory_mib == 7 and summary.max_peak_memory_mib == 30
+    assert math.isnan(summary.summary.inlier_ratio)
+    assert summary.to_dict()['status'] == 'ok'

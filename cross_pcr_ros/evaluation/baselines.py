@@ -1,4 +1,4 @@
-"""Open3D reference registrations to compare Cross-PCR against.
+"""Reference registrations to compare Cross-PCR against (Open3D, small_gicp, probreg).
 
 - :func:`fpfh_ransac`: FPFH features + RANSAC on feature matches (Open3D's global registration
   pipeline), optionally followed by point-to-plane ICP;
@@ -8,13 +8,31 @@ Both voxel-downsample the two clouds with ``voxel_size``, estimate normals withi
 ``2 * voxel_size`` and FPFH within ``5 * voxel_size``. The time they report covers all of it
 (downsampling, normals, features, matching, refinement), from arrays in to transform out.
 
-Open3D is optional for the package; it is imported when a baseline runs.
+Local refiners start from an initial guess ``init_T_target_source`` (:data:`LOCAL_BASELINES`):
+
+- :func:`o3d_icp`: Open3D point-to-plane ICP (target normals within ``2 * voxel_size``);
+- :func:`o3d_gicp`: Open3D generalized ICP;
+- :func:`small_gicp_gicp`: GICP of the ``small_gicp`` package;
+- :func:`filterreg`: FilterReg (point-to-plane, GMM variance annealed) of the ``probreg``
+  package.
+
+They all downsample both clouds with ``voxel_size`` and run the same coarse-to-fine schedule of
+correspondence gates (:func:`coarse_to_fine`): from ``max_correspondence_distance`` (default
+``4 * voxel_size``, the ratio of small_gicp's own defaults) halving down to ``1.5 * voxel_size``;
+FilterReg starts its GMM standard deviation at a quarter of that gate. Gates that cover the
+whole displacement of a 10 deg guess (0.4-0.8 m indoors) pull ICP into wrong minima on partial
+overlap. Their time covers downsampling, normals or covariances and every stage.
+
+Open3D, small_gicp and probreg are optional for the package; each is imported when a baseline
+that needs it runs (:func:`availability` says whether it can).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import importlib
 import math
+import os
 import time
 from typing import Any, Callable
 
@@ -24,6 +42,21 @@ from ..core.errors import InputError, MissingDependencyError
 
 #: Putative matches capped at this many for the inlier-ratio report (random subset beyond it).
 MAX_REPORTED_MATCHES = 5000
+#: First and finest correspondence gate of the local refiners' schedule [voxels].
+COARSE_GATE = 4.0
+FINE_GATE = 1.5
+#: Iterations per stage of the local refiners' schedule.
+STAGE_ITERATIONS = 30
+#: Python module each baseline imports, and the pip requirement that provides it.
+REQUIREMENTS: dict[str, tuple[str, str]] = {
+    'fpfh_ransac': ('open3d', 'open3d==0.20.0'),
+    'fpfh_ransac_icp': ('open3d', 'open3d==0.20.0'),
+    'fgr': ('open3d', 'open3d==0.20.0'),
+    'o3d_icp': ('open3d', 'open3d==0.20.0'),
+    'o3d_gicp': ('open3d', 'open3d==0.20.0'),
+    'small_gicp': ('small_gicp', 'small-gicp==1.0.1'),
+    'filterreg': ('probreg', 'probreg==0.3.8'),
+}
 
 
 @dataclass(frozen=True, repr=False)
@@ -38,6 +71,10 @@ class BaselineResult:
     :ivar correspondences_source: (K, 3) source ends of the putative FPFH matches (nearest
         neighbour in feature space, source to target), source frame [m].
     :ivar correspondences_target: (K, 3) their target ends, target frame [m].
+    :ivar selected_source: (J, 3) source ends of the correspondences the estimate rests on
+        (RANSAC: the putative matches within its inlier distance under its answer; empty for
+        methods that select none), source frame [m].
+    :ivar selected_target: (J, 3) their target ends, target frame [m].
     """
 
     method: str
@@ -47,9 +84,12 @@ class BaselineResult:
     inlier_rmse: float = math.nan
     correspondences_source: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     correspondences_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    selected_source: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    selected_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __post_init__(self) -> None:
-        for name in ('T_target_source', 'correspondences_source', 'correspondences_target'):
+        for name in ('T_target_source', 'correspondences_source', 'correspondences_target',
+                     'selected_source', 'selected_target'):
             getattr(self, name).setflags(write=False)
 
     def __repr__(self) -> str:
@@ -89,6 +129,7 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0
         [reg.CorrespondenceCheckerBasedOnEdgeLength(edge_length_similarity),
          reg.CorrespondenceCheckerBasedOnDistance(distance)],
         reg.RANSACConvergenceCriteria(int(max_iterations), float(confidence)))
+    selected = np.asarray(result.correspondence_set, dtype=np.int64).reshape(-1, 2)
     method = 'fpfh_ransac'
     if icp:
         result = reg.registration_icp(
@@ -97,7 +138,8 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0
             reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)))
         method = 'fpfh_ransac_icp'
     elapsed = time.perf_counter() - start
-    return _result(method, result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed)
+    return _result(method, result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed,
+                   selected=selected)
 
 
 def fgr(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0.05,
@@ -157,14 +199,254 @@ def run_baseline(name: str, source: np.ndarray, target: np.ndarray, *, voxel_siz
     return fn(source, target, voxel_size=voxel_size, seed=seed)
 
 
+# -- local refiners ----------------------------------------------------------------------------
+def coarse_to_fine(voxel_size: float,
+                   max_correspondence_distance: float | None = None) -> tuple[float, ...]:
+    """Gates of the local refiners' stages: halving from the first down to ``1.5 * voxel``.
+
+    :param voxel_size: downsampling voxel [m].
+    :param max_correspondence_distance: first (largest) gate [m] (``None``: ``4 * voxel``).
+    :returns: decreasing gates [m]; the last is ``FINE_GATE * voxel_size``.
+    :raises InputError: on a voxel or gate that is not positive.
+    """
+    if not voxel_size > 0:
+        raise InputError(f'voxel_size must be > 0, got {voxel_size!r}')
+    gate = (COARSE_GATE * voxel_size if max_correspondence_distance is None
+            else float(max_correspondence_distance))
+    if not gate > 0:
+        raise InputError(f'max_correspondence_distance must be > 0, got {gate!r}')
+    fine = FINE_GATE * voxel_size
+    gates = []
+    while gate > fine * 1.01 and len(gates) < 12:
+        gates.append(gate)
+        gate /= 2.0
+    return (*gates, fine)
+
+
+def o3d_icp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.ndarray, *,
+            voxel_size: float = 0.05, max_correspondence_distance: float | None = None,
+            iterations: int = STAGE_ITERATIONS) -> BaselineResult:
+    """Open3D point-to-plane ICP from a guess, coarse to fine (:func:`coarse_to_fine`).
+
+    :param source: (N, 3) source points, source frame [m].
+    :param target: (M, 3) target points, target frame [m].
+    :param init_T_target_source: (4, 4) initial guess.
+    :param voxel_size: downsampling voxel [m]; target normals within ``2 * voxel_size``.
+    :param max_correspondence_distance: gate of the first stage [m] (``None``: 4 voxels).
+    :param iterations: iteration cap per stage.
+    """
+    o3d = _open3d()
+    init = _init('init_T_target_source', init_T_target_source)
+    start = time.perf_counter()
+    src = _downsample(o3d, 'source', source, voxel_size)
+    tgt = _downsample(o3d, 'target', target, voxel_size, normals=True)
+    reg = o3d.pipelines.registration
+    T, result = init, None
+    for gate in coarse_to_fine(voxel_size, max_correspondence_distance):
+        result = reg.registration_icp(
+            src, tgt, gate, T, reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+        T = np.array(result.transformation, dtype=np.float64)
+    return BaselineResult('o3d_icp', T, time.perf_counter() - start,
+                          fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse))
+
+
+def o3d_gicp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.ndarray, *,
+             voxel_size: float = 0.05, max_correspondence_distance: float | None = None,
+             iterations: int = STAGE_ITERATIONS) -> BaselineResult:
+    """Open3D generalized ICP from a guess, coarse to fine (:func:`coarse_to_fine`).
+
+    Covariances come from Open3D's default (20 nearest neighbours on the downsampled clouds).
+
+    :param source: (N, 3) source points, source frame [m].
+    :param target: (M, 3) target points, target frame [m].
+    :param init_T_target_source: (4, 4) initial guess.
+    :param voxel_size: downsampling voxel [m].
+    :param max_correspondence_distance: gate of the first stage [m] (``None``: 4 voxels).
+    :param iterations: iteration cap per stage.
+    """
+    o3d = _open3d()
+    init = _init('init_T_target_source', init_T_target_source)
+    start = time.perf_counter()
+    src = _downsample(o3d, 'source', source, voxel_size)
+    tgt = _downsample(o3d, 'target', target, voxel_size)
+    reg = o3d.pipelines.registration
+    T, result = init, None
+    for gate in coarse_to_fine(voxel_size, max_correspondence_distance):
+        result = reg.registration_generalized_icp(
+            src, tgt, gate, T, reg.TransformationEstimationForGeneralizedICP(),
+            reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+        T = np.array(result.transformation, dtype=np.float64)
+    return BaselineResult('o3d_gicp', T, time.perf_counter() - start,
+                          fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse))
+
+
+def small_gicp_gicp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.ndarray,
+                    *, voxel_size: float = 0.05, max_correspondence_distance: float | None = None,
+                    iterations: int = STAGE_ITERATIONS, num_neighbors: int = 20,
+                    num_threads: int | None = None) -> BaselineResult:
+    """GICP of ``small_gicp`` from a guess, coarse to fine (:func:`coarse_to_fine`).
+
+    Both clouds are preprocessed once (``small_gicp.preprocess_points``: voxel grid, covariances
+    of ``num_neighbors`` neighbours, KD-tree); every stage reuses them.
+
+    :param source: (N, 3) source points, source frame [m].
+    :param target: (M, 3) target points, target frame [m].
+    :param init_T_target_source: (4, 4) initial guess.
+    :param voxel_size: downsampling voxel [m].
+    :param max_correspondence_distance: gate of the first stage [m] (``None``: 4 voxels).
+    :param iterations: iteration cap per stage.
+    :param num_neighbors: neighbours of the covariance estimate.
+    :param num_threads: worker threads (``None``: the usable cores).
+    """
+    sg = _import('small_gicp')
+    init = _init('init_T_target_source', init_T_target_source)
+    threads = usable_cores() if num_threads is None else max(1, int(num_threads))
+    start = time.perf_counter()
+    src_points = _finite_points('source', source, voxel_size)
+    tgt_points = _finite_points('target', target, voxel_size)
+    src, _ = sg.preprocess_points(src_points, downsampling_resolution=float(voxel_size),
+                                  num_neighbors=int(num_neighbors), num_threads=threads)
+    tgt, tree = sg.preprocess_points(tgt_points, downsampling_resolution=float(voxel_size),
+                                     num_neighbors=int(num_neighbors), num_threads=threads)
+    T = init
+    result = None
+    for gate in coarse_to_fine(voxel_size, max_correspondence_distance):
+        result = sg.align(tgt, src, tree, init_T_target_source=T, registration_type='GICP',
+                          max_correspondence_distance=float(gate), num_threads=threads,
+                          max_iterations=int(iterations))
+        T = np.array(result.T_target_source, dtype=np.float64)
+    elapsed = time.perf_counter() - start
+    fitness = float(result.num_inliers) / max(1, src.size())
+    return BaselineResult('small_gicp', T, elapsed, fitness=fitness)
+
+
+def filterreg(source: np.ndarray, target: np.ndarray, init_T_target_source: np.ndarray, *,
+              voxel_size: float = 0.05, max_correspondence_distance: float | None = None,
+              iterations: int = 50, outlier_weight: float = 0.1) -> BaselineResult:
+    """FilterReg of ``probreg`` from a guess: point-to-plane on the target normals.
+
+    The GMM standard deviation starts at a quarter of the first gate of the ICP schedules
+    (``voxel_size`` by default: the Gaussians reach about as far as that gate) and is
+    re-estimated every iteration (``update_sigma2``), down to ``voxel_size / 2``.
+
+    :param source: (N, 3) source points, source frame [m].
+    :param target: (M, 3) target points, target frame [m].
+    :param init_T_target_source: (4, 4) initial guess.
+    :param voxel_size: downsampling voxel [m]; target normals within ``2 * voxel_size``.
+    :param max_correspondence_distance: first ICP gate it matches [m] (``None``: 4 voxels).
+    :param iterations: EM iteration cap.
+    :param outlier_weight: weight of the uniform outlier component in [0, 1).
+    """
+    fr = _import('probreg.filterreg')
+    o3d = _open3d()
+    init = _init('init_T_target_source', init_T_target_source)
+    sigma = coarse_to_fine(voxel_size, max_correspondence_distance)[0] / 4.0
+    start = time.perf_counter()
+    src = _downsample(o3d, 'source', source, voxel_size)
+    tgt = _downsample(o3d, 'target', target, voxel_size, normals=True)
+    result = fr.registration_filterreg(
+        np.asarray(src.points), np.asarray(tgt.points), np.asarray(tgt.normals),
+        sigma2=sigma ** 2, update_sigma2=True,
+        w=float(outlier_weight), objective_type='pt2pl', maxiter=int(iterations),
+        min_sigma2=(0.5 * float(voxel_size)) ** 2,
+        tf_init_params={'rot': init[:3, :3].copy(), 't': init[:3, 3].copy()})
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(result.transformation.rot, dtype=np.float64)
+    T[:3, 3] = np.asarray(result.transformation.t, dtype=np.float64)
+    return BaselineResult('filterreg', T, time.perf_counter() - start)
+
+
+#: Local refiners by name: ``fn(source, target, init_T_target_source, *, voxel_size,
+#: max_correspondence_distance)``.
+LOCAL_BASELINES: dict[str, Callable[..., BaselineResult]] = {
+    'o3d_icp': o3d_icp,
+    'o3d_gicp': o3d_gicp,
+    'small_gicp': small_gicp_gicp,
+    'filterreg': filterreg,
+}
+
+
+def run_local(name: str, source: np.ndarray, target: np.ndarray,
+              init_T_target_source: np.ndarray, *, voxel_size: float = 0.05,
+              max_correspondence_distance: float | None = None) -> BaselineResult:
+    """Run the local refiner called ``name`` (a key of :data:`LOCAL_BASELINES`).
+
+    :raises InputError: on an unknown name.
+    :raises MissingDependencyError: when its package is not installed.
+    """
+    try:
+        fn = LOCAL_BASELINES[name]
+    except KeyError:
+        raise InputError(f'unknown local baseline {name!r}; one of '
+                         f'{", ".join(LOCAL_BASELINES)}') from None
+    return fn(source, target, init_T_target_source, voxel_size=voxel_size,
+              max_correspondence_distance=max_correspondence_distance)
+
+
+def availability(name: str) -> str | None:
+    """``None`` when the baseline ``name`` can run, else why not (``not installed: ...``).
+
+    Imports the baseline's package (once), so a later timed run does not pay for the import.
+    """
+    module, requirement = REQUIREMENTS[name]
+    try:
+        _import(module)
+    except MissingDependencyError:
+        return f'not installed (pip install {requirement})'
+    return None
+
+
 # -- internals ------------------------------------------------------------------------------------
 def _open3d() -> Any:
+    return _import('open3d')
+
+
+def _import(module: str) -> Any:
+    """Import an optional module, or raise :class:`MissingDependencyError` with the pip command.
+    """
     try:
-        import open3d
+        return importlib.import_module(module)
     except ImportError as exc:
+        top = module.split('.')[0]
+        requirement = next((r for m, r in REQUIREMENTS.values() if m == top), top)
         raise MissingDependencyError(
-            'the Open3D baselines need open3d: pip install open3d') from exc
-    return open3d
+            f'this baseline needs {top}: pip install {requirement}') from exc
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _init(name: str, value: Any) -> np.ndarray:
+    T = np.array(value, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise InputError(f'{name} must be a finite (4, 4) matrix, got shape {T.shape}')
+    return T
+
+
+def _finite_points(name: str, points: np.ndarray, voxel_size: float) -> np.ndarray:
+    array = np.asarray(points, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3 or len(array) == 0:
+        raise InputError(f'{name} must be a non-empty (N, 3) array, got shape {array.shape}')
+    if not voxel_size > 0:
+        raise InputError(f'voxel_size must be > 0, got {voxel_size!r}')
+    return np.ascontiguousarray(array[np.isfinite(array).all(axis=1)])
+
+
+def _downsample(o3d: Any, name: str, points: np.ndarray, voxel_size: float, *,
+                normals: bool = False) -> Any:
+    array = _finite_points(name, points, voxel_size)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(array))
+    cloud = cloud.voxel_down_sample(voxel_size)
+    if normals:
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel_size,
+                                                                    max_nn=30))
+    return cloud
 
 
 def _prepare(o3d: Any, name: str, points: np.ndarray, voxel_size: float) -> tuple[Any, Any]:
@@ -184,8 +466,13 @@ def _prepare(o3d: Any, name: str, points: np.ndarray, voxel_size: float) -> tupl
 
 
 def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, src_fpfh: Any,
-            tgt_fpfh: Any, seed: int | None) -> BaselineResult:
+            tgt_fpfh: Any, seed: int | None, *,
+            selected: np.ndarray | None = None) -> BaselineResult:
     src_corr, tgt_corr = _feature_matches(src, tgt, src_fpfh, tgt_fpfh, seed)
+    extra = {}
+    if selected is not None and len(selected):
+        extra = {'selected_source': np.asarray(src.points)[selected[:, 0]],
+                 'selected_target': np.asarray(tgt.points)[selected[:, 1]]}
     return BaselineResult(
         method=method,
         T_target_source=np.array(o3d_result.transformation, dtype=np.float64),
@@ -194,6 +481,7 @@ def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, sr
         inlier_rmse=float(o3d_result.inlier_rmse),
         correspondences_source=src_corr,
         correspondences_target=tgt_corr,
+        **extra,
     )
 
 

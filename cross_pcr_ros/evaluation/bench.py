@@ -1,11 +1,15 @@
 """The benchmark suite behind ``cross-pcr bench``: every dataset, every method, one report.
 
-In one run, this project's :class:`~cross_pcr_ros.core.Registrar` and the Open3D baselines of
+In one run, this project's :class:`~cross_pcr_ros.core.Registrar` and the baselines of
 :mod:`.baselines` register the same pairs of these datasets:
 
 ``real``
     the pairs of ``manifest.json`` in the data folder (3DMatch RGB-D fragments, an outdoor
     spinning-LiDAR pair);
+``real_rotated``
+    the same pairs, each with its source rotated about the source origin by a few random
+    rotations (uniform on SO(3), so up to 180 deg; the rotation is composed into the ground
+    truth), so that no result rests on one lucky pose;
 ``3dmatch_dd``
     the paper's 3DMatch-DD protocol: the manifest pairs under ``3dmatch/`` with only the target
     voxel-downsampled (0.05 and 0.1 m by default);
@@ -16,25 +20,36 @@ In one run, this project's :class:`~cross_pcr_ros.core.Registrar` and the Open3D
 ``synthetic_sfm``
     depth-camera frames against an SfM-like reconstruction, view 0 of every seed.
 
+Methods (:data:`METHODS`, settings in :func:`method_settings`): global ones see only the two
+clouds (``cross_pcr``, Open3D FPFH + RANSAC with and without ICP, FGR); local ones
+(:data:`LOCAL_METHODS`: ``cross_pcr_guess``, Open3D point-to-plane ICP and GICP, small_gicp
+GICP, probreg FilterReg) also get the same initial guess per pair, the ground truth perturbed
+by a fixed rotation and translation in directions drawn from the pair name
+(:func:`perturbed_guess`). A method whose package is missing is reported as not installed.
+
 Each dataset has fixed settings (:data:`PROFILES`): dotted-key overrides of the registrar
 config, applied on top of the config the caller passes (defaults unless ``--config`` / ``--set``),
 and the baselines' voxel, chosen for the sparser cloud of the pair. They are part of the bench
 definition, not of the manifest format, and every report states them.
 
-Scoring reuses :func:`~cross_pcr_ros.evaluation.evaluate.evaluate` (synthetic pairs pass through
-temporary ``.npy`` files so that they follow the same path as the real ones) and
-:func:`~cross_pcr_ros.evaluation.evaluate.summarize_records`; this module adds the 95th
-percentile of the time, the subsets and the report. :func:`write_report` writes
-``benchmarks.md`` (tables, command, hardware, versions, date) and ``benchmarks.json`` (the same
-plus every per-pair record) into one folder.
+Per pair and method (:class:`BenchRecord`): RE, TE, RMSE, IR of the method's correspondences,
+success, wall time and the peak memory of the call (:class:`PeakMemory`). Per dataset, subset
+and method (:class:`MethodSummary`): the paper's summary
+(:func:`~cross_pcr_ros.evaluation.evaluate.summarize_records`), the 95th percentile of the time,
+the ratio of the median time to ``cross_pcr``'s on the same pairs and the peak memory.
+:func:`write_report` writes ``benchmarks.md`` (tables, settings, command, hardware, versions,
+date) and ``benchmarks.json`` (the same plus every per-pair record) into one folder.
 
-Everything is deterministic in the seeds except the times and Open3D's multi-threaded RANSAC.
+Everything is deterministic in the seeds and pair names except the times, the memory and
+Open3D's multi-threaded RANSAC.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+import ctypes
+import ctypes.util
+from dataclasses import dataclass, field
 import datetime
 import importlib.metadata
 import json
@@ -45,25 +60,42 @@ from pathlib import Path
 import platform
 import shlex
 import subprocess
-import tempfile
+import threading
 import time
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+import zlib
 
 import numpy as np
 
 from ..core.config import RegistrarConfig
 from ..core.errors import CrossPCRError, InputError
 from . import metrics
-from .evaluate import CROSS_PCR, evaluate, load_manifest, Pair, PairRecord, summarize_records
+from .evaluate import CROSS_PCR, load_manifest, Pair, PairRecord, summarize_records
 
 LOG = logging.getLogger(__name__)
 
 #: Dataset groups in run order (the ``--datasets`` choices).
-DATASET_GROUPS = ('real', '3dmatch_dd', 'synthetic_lidar', 'synthetic_sfm')
+DATASET_GROUPS = ('real', 'real_rotated', '3dmatch_dd', 'synthetic_lidar', 'synthetic_sfm')
+#: The registrar given the perturbed guess (``prior.mode`` from :data:`GUESS_OVERRIDES`).
+CROSS_PCR_GUESS = 'cross_pcr_guess'
+#: Methods that see only the two clouds.
+GLOBAL_METHODS = (CROSS_PCR, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: Methods that start from the perturbed guess.
+LOCAL_METHODS = (CROSS_PCR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp', 'filterreg')
 #: Methods in report order (the ``--methods`` choices); ``cross_pcr`` always runs.
-METHODS = (CROSS_PCR, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+METHODS = GLOBAL_METHODS + LOCAL_METHODS
+#: Registrar overrides of ``cross_pcr_guess``: the guess restricts candidates and answers
+#: (``prior.translation_radius`` 1 m and ``prior.rotation_radius`` 30 deg cover the guess).
+GUESS_OVERRIDES: Mapping[str, Any] = {'prior.mode': 'restrict'}
+#: Size of the perturbation of the ground truth that makes the guess: rotation [deg] about a
+#: random axis through the source origin, translation [m] in a random direction. The guess has
+#: RE and TE of these sizes; 0.5 m >= 0.3 m makes the guess alone a failure.
+DEFAULT_PERTURBATION = (10.0, 0.5)
+#: Random rotations per real pair in ``real_rotated`` (full and quick mode).
+DEFAULT_ROTATIONS = 3
+QUICK_ROTATIONS = 1
 #: Test seeds of the synthetic datasets (nothing is tuned on them) and the quick-mode subset.
-#: 20 seeds keep a full run under about 15 minutes on 2 busy cores (pass 1000:1030 for more).
+#: 20 seeds keep a full run at about 15 minutes on 2 busy cores (pass 1000:1030 for more).
 DEFAULT_SEEDS = tuple(range(1000, 1020))
 QUICK_SEEDS = tuple(range(1000, 1002))
 #: Quick mode runs the slowest dataset, ``synthetic_sfm``, on fewer seeds.
@@ -80,6 +112,11 @@ MARKDOWN_NAME = 'benchmarks.md'
 JSON_NAME = 'benchmarks.json'
 #: Percentile of the time reported next to the median.
 TIME_PERCENTILE = 95.0
+#: Period of the resident-memory sampler [s].
+MEMORY_INTERVAL_S = 0.002
+#: Random stream tags mixed with the pair name's CRC-32.
+_GUESS_STREAM, _ROTATION_STREAM = 1, 2
+_MIB = float(1 << 20)
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,22 +164,111 @@ FOLDER_PROFILES = {'3dmatch': 'indoor', 'lidar': 'outdoor_lidar'}
 
 
 @dataclass(frozen=True)
+class BenchRecord:
+    """Outcome of one method on one pair (the fields of
+    :class:`~cross_pcr_ros.evaluation.evaluate.PairRecord` plus two).
+
+    :ivar name: pair name.
+    :ivar method: method name.
+    :ivar T_target_source: (4, 4) estimate, or ``None`` when the method raised an error or did
+        not run.
+    :ivar rotation_error_deg: RE [deg] (``nan`` without an estimate).
+    :ivar translation_error: TE [m].
+    :ivar rmse: RMSE of the source cloud under estimate vs ground truth [m].
+    :ivar inlier_ratio: IR of the method's correspondences under the ground truth: the final
+        ones of the registrar, the putative FPFH matches of the FPFH baselines; ``nan`` for
+        methods without correspondences (the local refiners).
+    :ivar num_correspondences: number of correspondences the IR is measured on.
+    :ivar accepted: the method's own verdict (``None`` for methods without a self-check).
+    :ivar reason: why it was rejected (``ok`` when accepted, ``error: ...`` on an error,
+        ``not installed ...`` when its package is missing).
+    :ivar success: whether the pair meets the success criterion.
+    :ivar time_s: wall time of the registration [s] (loading excluded).
+    :ivar peak_memory_mib: peak resident memory of the process during the call above its level
+        just before [MiB] (:class:`PeakMemory`).
+    :ivar selected_inlier_ratio: IR of the correspondences the estimate rests on: the
+        registrar's final ones, RANSAC's inlier matches; ``nan`` for other methods.
+    """
+
+    name: str
+    method: str
+    T_target_source: np.ndarray | None
+    rotation_error_deg: float
+    translation_error: float
+    rmse: float
+    inlier_ratio: float
+    num_correspondences: int
+    accepted: bool | None
+    reason: str
+    success: bool
+    time_s: float
+    peak_memory_mib: float = math.nan
+    selected_inlier_ratio: float = math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form; ``nan`` becomes ``None``."""
+        T = None if self.T_target_source is None else np.asarray(self.T_target_source).tolist()
+        return {
+            'name': self.name,
+            'method': self.method,
+            'T_target_source': T,
+            'rotation_error_deg': _finite(self.rotation_error_deg),
+            'translation_error': _finite(self.translation_error),
+            'rmse': _finite(self.rmse),
+            'inlier_ratio': _finite(self.inlier_ratio),
+            'num_correspondences': int(self.num_correspondences),
+            'accepted': self.accepted,
+            'reason': self.reason,
+            'success': bool(self.success),
+            'time_s': _finite(self.time_s),
+            'peak_memory_mib': _finite(self.peak_memory_mib),
+            'selected_inlier_ratio': _finite(self.selected_inlier_ratio),
+        }
+
+
+@dataclass(frozen=True)
 class MethodSummary:
-    """The paper's metrics of one method on one subset, plus the time percentile.
+    """The paper's metrics of one method on one subset, plus time and memory.
 
     :ivar method: method name.
     :ivar summary: RR, IR, FMR, mean RE / TE over successes, median time, acceptance.
     :ivar p95_time_s: 95th percentile of the wall time per pair [s].
+    :ivar time_ratio: median time over ``cross_pcr``'s median time on the same pairs.
+    :ivar time_ratio_guess: the same against ``cross_pcr_guess`` (``nan`` when it did not run).
+    :ivar median_peak_memory_mib: median of the per-call peak memory [MiB].
+    :ivar max_peak_memory_mib: largest per-call peak memory [MiB].
+    :ivar selected_inlier_ratio: mean IR of the selected correspondences (see
+        :class:`BenchRecord`).
+    :ivar status: ``ok``, or why the method did not run (``not installed (pip install ...)``).
     """
 
     method: str
     summary: metrics.BenchmarkSummary
     p95_time_s: float
+    time_ratio: float = math.nan
+    time_ratio_guess: float = math.nan
+    median_peak_memory_mib: float = math.nan
+    max_peak_memory_mib: float = math.nan
+    selected_inlier_ratio: float = math.nan
+    status: str = 'ok'
+
+    @property
+    def ran(self) -> bool:
+        """Whether the method ran (its package is installed)."""
+        return self.status == 'ok'
 
     def to_dict(self) -> dict[str, Any]:
-        """The summary's JSON form with ``p95_time_s`` added (``nan`` becomes ``None``)."""
+        """The summary's JSON form with the fields above added (``nan`` becomes ``None``); every
+        metric is ``None`` for a method that did not run."""
         out = self.summary.to_dict()
-        out['p95_time_s'] = _finite(self.p95_time_s)
+        out.update(p95_time_s=_finite(self.p95_time_s), time_ratio=_finite(self.time_ratio),
+                   time_ratio_guess=_finite(self.time_ratio_guess),
+                   median_peak_memory_mib=_finite(self.median_peak_memory_mib),
+                   max_peak_memory_mib=_finite(self.max_peak_memory_mib),
+                   selected_inlier_ratio=_finite(self.selected_inlier_ratio))
+        if not self.ran:
+            out = {k: (v if k == 'num_pairs' else None) for k, v in out.items()}
+        out['status'] = self.status
         return out
 
 
@@ -156,11 +282,13 @@ class DatasetResult:
     :ivar profiles: the settings its pairs ran with (the real pairs take one per folder).
     :ivar configs: the registrar config of each profile (its overrides applied to the base).
     :ivar records: method -> one record per pair, in pair order.
-    :ivar tags: pair name -> metadata: ``profile``; synthetic pairs also seed, view, overlap,
-        eigenvalue, difficulty and point counts.
+    :ivar tags: pair name -> metadata: ``profile`` and the guess (``init_T_target_source``);
+        rotated pairs also the base pair and the rotation; synthetic pairs also seed, view,
+        overlap, eigenvalue, difficulty and point counts.
     :ivar subsets: subset name -> method -> summary; ``all`` first.
     :ivar skipped: pairs that could not be made, with the reason.
     :ivar wall_time_s: wall time of the dataset, simulation and loading included [s].
+    :ivar pair_table: whether the report lists every pair.
     """
 
     key: str
@@ -168,11 +296,12 @@ class DatasetResult:
     description: str
     profiles: tuple[Profile, ...]
     configs: tuple[RegistrarConfig, ...]
-    records: dict[str, tuple[PairRecord, ...]]
+    records: dict[str, tuple[BenchRecord, ...]]
     tags: dict[str, dict[str, Any]]
     subsets: dict[str, dict[str, MethodSummary]]
     skipped: tuple[str, ...] = ()
     wall_time_s: float = math.nan
+    pair_table: bool = False
 
     @property
     def num_pairs(self) -> int:
@@ -183,9 +312,9 @@ class DatasetResult:
         """Number of pairs that ran with ``profile``."""
         return sum(t.get('profile') == profile.name for t in self.tags.values())
 
-    def verdicts(self) -> Counter:
-        """Count of the registrar's verdicts by kind (``ok``, ``ambiguous``, ...)."""
-        return Counter(r.reason.split(':')[0] for r in self.records[CROSS_PCR])
+    def verdicts(self, method: str = CROSS_PCR) -> Counter:
+        """Count of a registrar method's verdicts by kind (``ok``, ``ambiguous``, ...)."""
+        return Counter(r.reason.split(':')[0] for r in self.records.get(method, ()))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form with every per-pair record."""
@@ -204,6 +333,7 @@ class DatasetResult:
                                'methods': {m: s.to_dict() for m, s in methods.items()}}
                         for name, methods in self.subsets.items()},
             'cross_pcr_verdicts': dict(self.verdicts()),
+            'cross_pcr_guess_verdicts': dict(self.verdicts(CROSS_PCR_GUESS)),
             'skipped': list(self.skipped),
             'wall_time_s': _finite(self.wall_time_s),
             'pairs': pairs,
@@ -215,10 +345,12 @@ class BenchReport:
     """Result of :func:`run_bench`.
 
     :ivar datasets: one result per dataset, in run order.
-    :ivar methods: the methods that ran.
+    :ivar methods: the methods of the report (those not installed included).
     :ivar environment: command, date, hardware and versions (:func:`environment`).
-    :ivar settings: the run's options (data folder, seeds, target voxels, quick).
+    :ivar settings: the run's options (data folder, seeds, target voxels, rotations,
+        perturbation, quick) and the settings of every method.
     :ivar wall_time_s: wall time of the whole run [s].
+    :ivar unavailable: method -> why it did not run (``not installed (pip install ...)``).
     """
 
     datasets: tuple[DatasetResult, ...]
@@ -226,6 +358,7 @@ class BenchReport:
     environment: dict[str, Any]
     settings: dict[str, Any]
     wall_time_s: float
+    unavailable: dict[str, str] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``benchmarks.json`` document."""
@@ -234,9 +367,29 @@ class BenchReport:
             'settings': self.settings,
             'criterion': _criterion_dict(),
             'methods': list(self.methods),
+            'unavailable': dict(self.unavailable),
             'wall_time_s': _finite(self.wall_time_s),
             'datasets': {d.key: d.to_dict() for d in self.datasets},
         }
+
+
+@dataclass(frozen=True, eq=False)
+class BenchPair:
+    """One pair as the methods get it.
+
+    :ivar name: pair name (it seeds the guess).
+    :ivar source: (N, 3) float32 source points, source frame [m].
+    :ivar target: (M, 3) float32 target points, target frame [m].
+    :ivar T_target_source: (4, 4) float64 ground truth.
+    :ivar init_T_target_source: (4, 4) float64 guess of the local methods
+        (:func:`perturbed_guess`).
+    """
+
+    name: str
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    init_T_target_source: np.ndarray
 
 
 # -- running ----------------------------------------------------------------------------------
@@ -244,24 +397,29 @@ def run_bench(*, data_dir: str | Path | None = None,
               datasets: Sequence[str] = DATASET_GROUPS, methods: Sequence[str] = METHODS,
               seeds: Sequence[int] = DEFAULT_SEEDS, sfm_seeds: Sequence[int] | None = None,
               target_voxels: Sequence[float] = DEFAULT_TARGET_VOXELS,
+              rotations: int = DEFAULT_ROTATIONS,
+              perturbation: tuple[float, float] = DEFAULT_PERTURBATION,
               pair_names: Sequence[str] | None = None, config: RegistrarConfig | None = None,
               quick: bool = False, command: Sequence[str] | None = None,
-              on_record: Callable[[int, int, PairRecord], None] | None = None) -> BenchReport:
+              on_record: Callable[[int, int, BenchRecord], None] | None = None) -> BenchReport:
     """Run the benchmark suite.
 
     :param data_dir: folder holding ``manifest.json`` (``None``: :func:`find_data_dir`); needed
-        only by ``real`` and ``3dmatch_dd``.
+        only by ``real``, ``real_rotated`` and ``3dmatch_dd``.
     :param datasets: groups from :data:`DATASET_GROUPS`.
     :param methods: names from :data:`METHODS`; ``cross_pcr`` runs whether listed or not.
     :param seeds: seeds of the synthetic datasets (one pair per seed and dataset).
     :param sfm_seeds: seeds of ``synthetic_sfm`` (``None``: ``seeds``).
     :param target_voxels: target voxels of the 3DMatch-DD protocol [m].
+    :param rotations: random rotations per real pair in ``real_rotated`` (>= 1).
+    :param perturbation: ``(rotation [deg], translation [m])`` of the guess of the local methods.
     :param pair_names: run only these manifest pairs (``None``: all).
     :param config: base registrar config (``None``: defaults); profiles override it.
     :param quick: recorded in the report (the caller picks the smaller sets).
     :param command: the command line, for the report.
     :param on_record: called as ``on_record(done, total, record)`` after each registration.
-    :raises InputError: on an unknown dataset, method or pair name, or a missing data folder.
+    :raises InputError: on an unknown dataset, method or pair name, a bad seed, voxel, rotation
+        count or perturbation, or a missing data folder.
     """
     datasets = _choose('dataset', datasets, DATASET_GROUPS)
     methods = _choose('method', [CROSS_PCR, *methods], METHODS)
@@ -272,6 +430,9 @@ def run_bench(*, data_dir: str | Path | None = None,
     target_voxels = tuple(float(v) for v in target_voxels)
     if any(not v > 0 for v in target_voxels):
         raise InputError(f'target voxels must be > 0, got {list(target_voxels)}')
+    if isinstance(rotations, bool) or int(rotations) != rotations or rotations < 1:
+        raise InputError(f'rotations must be a whole number >= 1, got {rotations!r}')
+    perturbation = _check_perturbation(perturbation)
     if pair_names is not None and not pair_names:
         raise InputError('the pair selection is empty')
     base = config or RegistrarConfig()
@@ -280,29 +441,34 @@ def run_bench(*, data_dir: str | Path | None = None,
 
     real: list[tuple[Pair, Profile]] = []
     data = None
-    if 'real' in datasets or '3dmatch_dd' in datasets:
+    if {'real', 'real_rotated', '3dmatch_dd'} & set(datasets):
         data = find_data_dir(data_dir)
         real = _manifest_pairs(data, pair_names)
     dd_pairs = [(p, prof) for p, prof in real if _top_folder(p, data) == '3dmatch']
     if '3dmatch_dd' in datasets and not dd_pairs:
         LOG.warning('no 3dmatch pair selected: 3dmatch_dd skipped')
         datasets = tuple(d for d in datasets if d != '3dmatch_dd')
-    counts = {'real': len(real), '3dmatch_dd': len(dd_pairs) * len(target_voxels),
+    unavailable = _unavailable(methods)
+    for method, why in unavailable.items():
+        LOG.warning('%s: %s; reported as such', method, why)
+    counts = {'real': len(real), 'real_rotated': len(real) * int(rotations),
+              '3dmatch_dd': len(dd_pairs) * len(target_voxels),
               'synthetic_lidar': 2 * len(seeds), 'synthetic_sfm': len(sfm_seeds)}
-    runner = _Runner(base, methods[1:], sum(counts[d] for d in datasets) * len(methods),
+    runner = _Runner(base, methods, unavailable, perturbation,
+                     sum(counts[d] for d in datasets) * (len(methods) - len(unavailable)),
                      on_record)
     results: list[DatasetResult] = []
-    with tempfile.TemporaryDirectory(prefix='cross_pcr_bench_') as tmp:
-        scratch = Path(tmp)
-        for group in datasets:
-            if group == 'real':
-                results.append(runner.real(real))
-            elif group == '3dmatch_dd':
-                results.extend(runner.density_difference(dd_pairs, v) for v in target_voxels)
-            elif group == 'synthetic_lidar':
-                results.extend(runner.synthetic_lidar(seeds, scratch))
-            else:
-                results.append(runner.synthetic_sfm(sfm_seeds, scratch))
+    for group in datasets:
+        if group == 'real':
+            results.append(runner.real(real))
+        elif group == 'real_rotated':
+            results.append(runner.real_rotated(real, int(rotations)))
+        elif group == '3dmatch_dd':
+            results.extend(runner.density_difference(dd_pairs, v) for v in target_voxels)
+        elif group == 'synthetic_lidar':
+            results.extend(runner.synthetic_lidar(seeds))
+        else:
+            results.append(runner.synthetic_sfm(sfm_seeds))
     settings = {
         'quick': bool(quick),
         'data': None if data is None else _display_path(data),
@@ -311,62 +477,280 @@ def run_bench(*, data_dir: str | Path | None = None,
         'synthetic_sfm_seeds': list(sfm_seeds),
         'synthetic_beams': SYNTHETIC_BEAMS,
         'target_voxels': list(target_voxels),
+        'rotations': int(rotations),
+        'perturbation': {'rotation_deg': perturbation[0], 'translation': perturbation[1]},
         'pairs': None if pair_names is None else list(pair_names),
         'base_config_overrides': _config_diff(base),
+        'guess_overrides': dict(GUESS_OVERRIDES),
         'profiles': {name: p.to_dict() for name, p in PROFILES.items()},
+        'method_settings': {m: method_settings(base)[m] for m in methods},
+        'memory': PeakMemory.describe(),
     }
     env['load_average'] = _load_average()
     return BenchReport(tuple(results), tuple(methods), env, settings,
-                       time.perf_counter() - start)
+                       time.perf_counter() - start, unavailable)
+
+
+def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
+    """What every method runs with, by name (for the report); ``v`` is the dataset's baseline
+    voxel.
+
+    :param config: the base registrar config, for the prior radii of ``cross_pcr_guess``
+        (``None``: defaults).
+    """
+    from . import baselines as bl
+
+    prior = (config or RegistrarConfig()).prior
+
+    gates = ', '.join(f'{g:g}v' for g in bl.coarse_to_fine(1.0))
+    o3d_common = 'both clouds voxel-downsampled with v, normals within 2v (30 nn), FPFH within 5v'
+    return {
+        CROSS_PCR: "this package's Registrar with the dataset's config (defaults plus the "
+                   'profile overrides under Settings per dataset); no guess.',
+        CROSS_PCR_GUESS: 'the same config plus ' + _overrides_text(GUESS_OVERRIDES)
+                         + f' (with `prior.translation_radius={prior.translation_radius:g}` m, '
+                         f'`prior.rotation_radius={prior.rotation_radius:g}` deg); the guess as '
+                         '`init_T_target_source`.',
+        'fpfh_ransac': f'Open3D: {o3d_common} (100 nn); RANSAC on nearest-FPFH matches (no mutual '
+                       'filter), 3-point samples, edge-length (0.9) and distance (1.5v) checkers, '
+                       'inlier distance 1.5v, 100k iterations, confidence 0.999, seed 0.',
+        'fpfh_ransac_icp': '`fpfh_ransac`, then Open3D point-to-plane ICP with a v gate, 30 '
+                           'iterations.',
+        'fgr': f'Open3D Fast Global Registration on the same FPFH ({o3d_common}), gate 0.5v, 64 '
+               'iterations.',
+        'o3d_icp': f'Open3D point-to-plane ICP from the guess: voxel v, target normals within 2v '
+                   f'(30 nn), gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
+        'o3d_gicp': "Open3D generalized ICP from the guess: voxel v, Open3D's default "
+                    f'covariances, gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
+        'small_gicp': 'small_gicp GICP from the guess: `preprocess_points` at v with 20-neighbour '
+                      f'covariances, gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate, '
+                      f'{bl.usable_cores()} threads (the usable cores).',
+        'filterreg': 'probreg FilterReg from the guess, point-to-plane on the target normals: '
+                     'voxel v, normals within 2v (30 nn), GMM sigma from v re-estimated every EM '
+                     'iteration (floor v/2), outlier weight 0.1, 50 iterations.',
+    }
+
+
+def perturbed_guess(T_target_source: np.ndarray, name: str,
+                    perturbation: tuple[float, float] = DEFAULT_PERTURBATION) -> np.ndarray:
+    """The ground truth perturbed by a fixed-size rigid motion in directions seeded by ``name``.
+
+    The rotation of ``perturbation[0]`` degrees about a random axis through the position of
+    the source origin in the target frame, and the translation of ``perturbation[1]`` m in a
+    random direction: ``R = R_d R_gt``, ``t = t_gt + d``, so the guess has RE and TE of these
+    sizes (:func:`~cross_pcr_ros.evaluation.metrics.transform_errors`; ``R_gt`` is first made
+    exactly orthonormal, so RE is off by the ground truth's own round-off, below 0.2 deg on the
+    manifest pairs).
+
+    :param T_target_source: (4, 4) ground truth.
+    :param name: pair name; its CRC-32 seeds the axis and the direction.
+    :param perturbation: ``(rotation [deg], translation [m])``.
+    :returns: (4, 4) float64 guess.
+    """
+    rotation_deg, translation = _check_perturbation(perturbation)
+    T = np.asarray(T_target_source, dtype=np.float64)
+    rng = np.random.default_rng([_name_seed(name), _GUESS_STREAM])
+    axis = _unit(rng.normal(size=3))
+    direction = _unit(rng.normal(size=3))
+    guess = np.eye(4)
+    guess[:3, :3] = _axis_angle(axis, math.radians(rotation_deg)) @ _orthonormal(T[:3, :3])
+    guess[:3, 3] = T[:3, 3] + translation * direction
+    return guess
+
+
+def random_rotation(name: str, index: int) -> np.ndarray:
+    """Rotation ``index`` of pair ``name`` in ``real_rotated``: uniform on SO(3) (angles up to
+    180 deg), seeded by the name's CRC-32 and the index.
+
+    :returns: (3, 3) float64 rotation matrix.
+    """
+    rng = np.random.default_rng([_name_seed(name), _ROTATION_STREAM, int(index)])
+    w, x, y, z = _unit(rng.normal(size=4))  # uniform unit quaternion
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rotate_source(source: np.ndarray, T_target_source: np.ndarray,
+                  R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate the source about its origin and compose the rotation into the ground truth.
+
+    :param source: (N, 3) source points [m].
+    :param T_target_source: (4, 4) ground truth of the unrotated source.
+    :param R: (3, 3) rotation applied to the source points (``p' = R p``).
+    :returns: ``(R p`` as float32, ``T_target_source @ [[R^T, 0], [0, 1]])``: the new ground
+        truth maps every rotated point where the old one mapped the original.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    points = (np.asarray(source, dtype=np.float64) @ R.T).astype(np.float32)
+    undo = np.eye(4)
+    undo[:3, :3] = R.T
+    return points, np.asarray(T_target_source, dtype=np.float64) @ undo
+
+
+class PeakMemory:
+    """Peak resident memory of this process during a ``with`` block, above the level at entry.
+
+    A background thread reads the resident set size from ``/proc/self/statm`` every
+    ``interval_s``. Python threads cannot run while a C extension holds the GIL, and Open3D and
+    small_gicp do for a whole call, so where the kernel allows it the process's own high-water
+    mark (``VmHWM`` of ``/proc/self/status``, reset at entry by writing ``5`` to
+    ``/proc/self/clear_refs``) is read at exit too, and the larger peak is kept. Before the
+    level at entry is read, freed heap memory goes back to the system (glibc ``malloc_trim``)
+    so that earlier calls do not hide this one's growth.
+
+    :ivar before_mib: resident memory at entry [MiB].
+    :ivar peak_mib: after the block, the peak above ``before_mib`` [MiB] (>= 0; ``nan`` without
+        ``/proc/self/statm``).
+    :ivar samples: number of readings the thread took.
+    :ivar kernel_peak: whether the kernel's high-water mark took part.
+    """
+
+    def __init__(self, interval_s: float = MEMORY_INTERVAL_S, *,
+                 kernel_peak: bool = True) -> None:
+        self.interval_s = float(interval_s)
+        self.before_mib = math.nan
+        self.peak_mib = math.nan
+        self.samples = 0
+        self.kernel_peak = bool(kernel_peak)
+        self._fd: int | None = None
+        self._max = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def describe() -> str:
+        """One line for the report."""
+        return (f'peak resident memory of the process during the call minus its level just '
+                f'before [MiB]: /proc/self/statm sampled every {1e3 * MEMORY_INTERVAL_S:g} ms by '
+                'a thread, and the kernel high-water mark VmHWM reset per call (a thread cannot '
+                'sample while a C extension holds the GIL); freed heap returned to the system '
+                'before each call. Includes the buffers a method allocates for its own '
+                'downsampling and features; shared-library loading happens before.')
+
+    def __enter__(self) -> 'PeakMemory':
+        _trim_heap()
+        try:
+            self._fd = os.open('/proc/self/statm', os.O_RDONLY)
+        except OSError:
+            self._fd = None
+            return self
+        before = self._rss()
+        self.before_mib = before / _MIB
+        self._max = before
+        if self.kernel_peak:
+            self.kernel_peak = _reset_high_water_mark()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._sample, name='peak-memory', daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._fd is None:
+            return
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        peak = max(self._max, self._rss())
+        if self.kernel_peak:
+            hwm = _high_water_mark()
+            if hwm is not None:
+                peak = max(peak, hwm)
+        os.close(self._fd)
+        self._fd = None
+        self.peak_mib = max(0.0, peak / _MIB - self.before_mib)
+
+    def _rss(self) -> int:
+        fields = os.pread(self._fd, 256, 0).split()
+        return int(fields[1]) * _PAGE_SIZE
+
+    def _sample(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            value = self._rss()
+            self.samples += 1
+            if value > self._max:
+                self._max = value
 
 
 class _Runner:
     """Runs the datasets, sharing registrars and the progress count."""
 
-    def __init__(self, base: RegistrarConfig, baselines: Sequence[str], total: int,
-                 on_record: Callable[[int, int, PairRecord], None] | None) -> None:
+    def __init__(self, base: RegistrarConfig, methods: Sequence[str],
+                 unavailable: Mapping[str, str], perturbation: tuple[float, float], total: int,
+                 on_record: Callable[[int, int, BenchRecord], None] | None) -> None:
         self.base = base
-        self.baselines = tuple(baselines)
+        self.methods = tuple(methods)
+        self.unavailable = dict(unavailable)
+        self.perturbation = perturbation
         self.total = total
         self.done = 0
         self.on_record = on_record
         self._registrars: dict[str, Any] = {}
 
+    @property
+    def _runs_per_pair(self) -> int:
+        return len(self.methods) - len(self.unavailable)
+
     # datasets
     def real(self, pairs: Sequence[tuple[Pair, Profile]]) -> DatasetResult:
-        start = time.perf_counter()
-        records: dict[str, list[PairRecord]] = {}
-        order = [p.name for p, _ in pairs]
-        profiles = tuple(dict.fromkeys(prof for _, prof in pairs))
-        for profile in profiles:
-            _extend(records, self._evaluate([p for p, prof in pairs if prof is profile], profile))
-        records = {m: sorted(rs, key=lambda r: order.index(r.name)) for m, rs in records.items()}
-        return self._result(
+        cases = ((self._load(pair), prof, {'profile': prof.name}) for pair, prof in pairs)
+        return self._dataset(
             'real', 'Real pairs (manifest)',
             'The pairs of the shared manifest: 3DMatch RGB-D fragments (one of them a 3DLoMatch '
             'low-overlap pair) and an outdoor spinning-LiDAR pair; each pair takes the settings '
             'of its folder (see Settings).',
-            profiles, records, {p.name: {'profile': prof.name} for p, prof in pairs}, {}, (),
-            start)
+            tuple(dict.fromkeys(prof for _, prof in pairs)), cases, pair_table=True)
+
+    def real_rotated(self, pairs: Sequence[tuple[Pair, Profile]],
+                     rotations: int) -> DatasetResult:
+        def cases() -> Iterator[tuple[BenchPair, Profile, dict[str, Any]]]:
+            for pair, prof in pairs:
+                loaded = self._load(pair)
+                for index in range(rotations):
+                    R = random_rotation(pair.name, index)
+                    source, T = rotate_source(loaded.source, pair.T_target_source, R)
+                    name = f'{pair.name}-rot{index}'
+                    angle = metrics.rotation_error_deg(R, np.eye(3))
+                    yield (self._pair(name, source, loaded.target, T), prof,
+                           {'profile': prof.name, 'base_pair': pair.name, 'rotation': index,
+                            'rotation_deg': round(angle, 2),
+                            'source_rotation': np.round(R, 9).tolist()})
+
+        return self._dataset(
+            'real_rotated', 'Real pairs, randomly rotated',
+            f'Every pair of the manifest {rotations} times, its source rotated about the source '
+            'origin by a random rotation (uniform on SO(3), so up to 180 deg, seeded by the pair '
+            'name and the index) and the rotation composed into the ground truth. The target '
+            'and the profiles are those of the real pairs.',
+            tuple(dict.fromkeys(prof for _, prof in pairs)), cases())
 
     def density_difference(self, pairs: Sequence[tuple[Pair, Profile]],
                            voxel: float) -> DatasetResult:
-        start = time.perf_counter()
+        from ..core.pointcloud import voxel_downsample
+
         indoor = PROFILES['indoor']
         profile = Profile(
             f'3dmatch_dd_{voxel:g}', indoor.registrar_overrides,
             max(indoor.baseline_voxel, voxel),
             f'the default config; baselines at the voxel of the sparser cloud ({voxel:g} m '
             'target) or 0.05 m, whichever is larger.')
-        records = self._evaluate([p for p, _ in pairs], profile, target_voxel=voxel)
-        return self._result(
+
+        def cases() -> Iterator[tuple[BenchPair, Profile, dict[str, Any]]]:
+            for pair, _ in pairs:
+                loaded = self._load(pair)
+                target = voxel_downsample(loaded.target, float(voxel))
+                yield (self._pair(pair.name, loaded.source, target, pair.T_target_source),
+                       profile, {'profile': profile.name})
+
+        return self._dataset(
             f'3dmatch_dd_{voxel:g}', f'3DMatch-DD, target voxel {voxel:g} m',
             f'The 3DMatch pairs of the manifest with only the target voxel-downsampled to '
             f"{voxel:g} m (the paper's density-difference protocol).",
-            (profile,), records, {p.name: {'profile': profile.name} for p, _ in pairs}, {}, (),
-            start)
+            (profile,), cases(), pair_table=True)
 
-    def synthetic_lidar(self, seeds: Sequence[int], scratch: Path) -> list[DatasetResult]:
+    def synthetic_lidar(self, seeds: Sequence[int]) -> list[DatasetResult]:
         from ..data import synthetic
 
         profile = PROFILES['synthetic_lidar']
@@ -378,7 +762,7 @@ class _Runner:
             'of every seed, unfiltered, so degenerate and poorly covered views are included. '
             'Subsets by difficulty: well_posed (overlap >= 0.6 and normal eigenvalue >= 0.03), '
             'degenerate (eigenvalue < 0.03), low_overlap (the rest).',
-            profile, seeds, scratch,
+            profile, seeds,
             lambda seed: synthetic.make_cross_source_pair(
                 seed, target_sensor='lidar', beams=SYNTHETIC_BEAMS), 'lidar', bins=True)
         well_posed = self._synthetic(
@@ -387,12 +771,12 @@ class _Runner:
             'The same rooms and maps; for every seed the first well-posed view (views 0, 1, ... '
             'drawn until overlap >= 0.6 and normal eigenvalue >= 0.03). The acceptance target '
             'of the design is RR >= 80 % here.',
-            profile, seeds, scratch,
+            profile, seeds,
             lambda seed: synthetic.make_well_posed_pair(
                 seed, target_sensor='lidar', beams=SYNTHETIC_BEAMS), 'lidar', bins=False)
         return [all_views, well_posed]
 
-    def synthetic_sfm(self, seeds: Sequence[int], scratch: Path) -> DatasetResult:
+    def synthetic_sfm(self, seeds: Sequence[int]) -> DatasetResult:
         from ..data import synthetic
 
         return self._synthetic(
@@ -400,98 +784,186 @@ class _Runner:
             'A full depth-camera frame (source) against an SfM-like reconstruction of the same '
             'room (target: uneven density, texture-dependent holes, noise); view 0 of every '
             'seed, unfiltered, with the same difficulty subsets.',
-            PROFILES['synthetic_sfm'], seeds, scratch,
+            PROFILES['synthetic_sfm'], seeds,
             lambda seed: synthetic.make_cross_source_pair(seed, target_sensor='sfm'), 'sfm',
             bins=True)
 
     # helpers
     def _synthetic(self, key: str, title: str, description: str, profile: Profile,
-                   seeds: Sequence[int], scratch: Path, make: Callable[[int], Any], prefix: str,
-                   *, bins: bool) -> DatasetResult:
+                   seeds: Sequence[int], make: Callable[[int], Any], prefix: str, *,
+                   bins: bool) -> DatasetResult:
+        skipped: list[str] = []
+
+        def cases() -> Iterator[tuple[BenchPair, Profile, dict[str, Any]]]:
+            for seed in seeds:
+                try:
+                    sample = make(seed)
+                except CrossPCRError as exc:
+                    LOG.warning('%s: seed %d skipped: %s', key, seed, exc)
+                    skipped.append(f'seed {seed}: {exc}')
+                    self.total -= self._runs_per_pair
+                    continue
+                name = f'{prefix}-s{seed}-v{sample.view}'
+                tags = {'profile': profile.name, 'seed': seed, 'view': int(sample.view),
+                        'overlap': round(float(sample.overlap), 4),
+                        'min_normal_eigenvalue': round(float(sample.min_normal_eigenvalue), 4),
+                        'difficulty': sample.difficulty,
+                        'source_points': int(len(sample.source)),
+                        'target_points': int(len(sample.target))}
+                # float32, as the clouds of the real pairs are read
+                pair = self._pair(name, np.asarray(sample.source, dtype=np.float32),
+                                  np.asarray(sample.target, dtype=np.float32),
+                                  np.array(sample.T_target_source, dtype=np.float64))
+                yield pair, profile, tags
+
+        subsets = ('well_posed', 'degenerate', 'low_overlap') if bins else ()
+        return self._dataset(key, title, description, (profile,), cases(), subsets=subsets,
+                             skipped=skipped)
+
+    def _dataset(self, key: str, title: str, description: str, profiles: tuple[Profile, ...],
+                 cases: Iterable[tuple[BenchPair, Profile, dict[str, Any]]], *,
+                 subsets: Sequence[str] = (), skipped: Sequence[str] = (),
+                 pair_table: bool = False) -> DatasetResult:
         start = time.perf_counter()
-        records: dict[str, list[PairRecord]] = {}
+        records: dict[str, list[BenchRecord]] = {m: [] for m in self.methods}
         tags: dict[str, dict[str, Any]] = {}
-        skipped = []
-        for seed in seeds:
-            try:
-                sample = make(seed)
-            except CrossPCRError as exc:
-                LOG.warning('%s: seed %d skipped: %s', key, seed, exc)
-                skipped.append(f'seed {seed}: {exc}')
-                self.total -= 1 + len(self.baselines)
-                continue
-            name = f'{prefix}-s{seed}-v{sample.view}'
-            tags[name] = {'profile': profile.name, 'seed': seed, 'view': int(sample.view),
-                          'overlap': round(float(sample.overlap), 4),
-                          'min_normal_eigenvalue': round(float(sample.min_normal_eigenvalue), 4),
-                          'difficulty': sample.difficulty,
-                          'source_points': int(len(sample.source)),
-                          'target_points': int(len(sample.target))}
-            pair = _scratch_pair(scratch, name, sample)
-            try:
-                _extend(records, self._evaluate([pair], profile))
-            finally:
-                pair.source.unlink(missing_ok=True)
-                pair.target.unlink(missing_ok=True)
-        subsets = {}
-        if bins:
-            for difficulty in ('well_posed', 'degenerate', 'low_overlap'):
-                subsets[difficulty] = {n for n, t in tags.items()
-                                       if t['difficulty'] == difficulty}
-        return self._result(key, title, description, (profile,), records, tags, subsets,
-                            tuple(skipped), start)
+        for pair, profile, pair_tags in cases:
+            tags[pair.name] = dict(pair_tags, init_T_target_source=np.round(
+                pair.init_T_target_source, 9).tolist())
+            for method in self.methods:
+                records[method].append(self._run(method, pair, profile))
+        frozen = {m: tuple(rs) for m, rs in records.items()}
+        members = {'all': None}
+        for difficulty in subsets:
+            members[difficulty] = {n for n, t in tags.items() if t.get('difficulty') == difficulty}
+        summaries = {name: self._summaries(frozen, names) for name, names in members.items()}
+        configs = tuple(self.base.replace(**dict(p.registrar_overrides)) for p in profiles)
+        return DatasetResult(key, title, description, profiles, configs, frozen, tags,
+                             summaries, tuple(skipped), time.perf_counter() - start,
+                             pair_table)
 
-    def _evaluate(self, pairs: Sequence[Pair], profile: Profile, *,
-                  target_voxel: float | None = None) -> dict[str, list[PairRecord]]:
-        if not pairs:
-            return {}
-        report = evaluate(pairs, self._registrar(profile), target_voxel=target_voxel,
-                          baselines=self.baselines, baseline_voxel=profile.baseline_voxel,
-                          criterion=metrics.CROSS_SOURCE, on_record=self._tick)
-        return {m.method: list(m.records) for m in report.methods}
+    def _summaries(self, records: Mapping[str, Sequence[BenchRecord]],
+                   names: set[str] | None) -> dict[str, MethodSummary]:
+        chosen = {m: [r for r in rs if names is None or r.name in names]
+                  for m, rs in records.items()}
+        return {m: summarize_method(m, rs, reference=chosen[CROSS_PCR],
+                                    reference_guess=chosen.get(CROSS_PCR_GUESS),
+                                    status=self.unavailable.get(m, 'ok'))
+                for m, rs in chosen.items()}
 
-    def _registrar(self, profile: Profile) -> Any:
-        from ..core import Registrar
+    def _pair(self, name: str, source: np.ndarray, target: np.ndarray,
+              T: np.ndarray) -> BenchPair:
+        T = np.array(T, dtype=np.float64)
+        guess = perturbed_guess(T, name, self.perturbation)
+        for array in (source, target, T, guess):
+            array.setflags(write=False)
+        return BenchPair(name, source, target, T, guess)
 
-        key = json.dumps(dict(profile.registrar_overrides), sort_keys=True)
-        if key not in self._registrars:
-            config = self.base.replace(**dict(profile.registrar_overrides))
-            self._registrars[key] = Registrar(config)
-        return self._registrars[key]
+    def _load(self, pair: Pair) -> BenchPair:
+        from ..data.io import read_point_cloud
 
-    def _tick(self, done: int, total: int, record: PairRecord) -> None:
+        return self._pair(pair.name, read_point_cloud(pair.source),
+                          read_point_cloud(pair.target), pair.T_target_source)
+
+    def _run(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
+        if method in self.unavailable:
+            return _failure(pair, method, self.unavailable[method], math.nan, None)
+        if method in (CROSS_PCR, CROSS_PCR_GUESS):
+            record = self._run_registrar(method, pair, profile)
+        else:
+            record = self._run_baseline(method, pair, profile)
         self.done += 1
         LOG.info('[%d/%d] %s %s: %s', self.done, self.total, record.name, record.method,
                  'ok' if record.success else 'fail')
         if self.on_record is not None:
             self.on_record(self.done, self.total, record)
+        return record
 
-    def _result(self, key: str, title: str, description: str, profiles: tuple[Profile, ...],
-                records: dict[str, list[PairRecord]], tags: dict[str, dict[str, Any]],
-                subsets: dict[str, set[str]], skipped: tuple[str, ...],
-                start: float) -> DatasetResult:
-        methods = [CROSS_PCR, *self.baselines]
-        frozen = {m: tuple(records.get(m, ())) for m in methods}
-        summaries = {'all': {m: summarize_method(m, rs) for m, rs in frozen.items()}}
-        for name, members in subsets.items():
-            summaries[name] = {m: summarize_method(m, [r for r in rs if r.name in members])
-                               for m, rs in frozen.items()}
-        configs = tuple(self.base.replace(**dict(p.registrar_overrides)) for p in profiles)
-        return DatasetResult(key, title, description, profiles, configs, frozen, tags,
-                             summaries, skipped, time.perf_counter() - start)
+    def _run_registrar(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
+        guess = method == CROSS_PCR_GUESS
+        registrar = self._registrar(profile, guess)
+        init = pair.init_T_target_source if guess else None
+        memory = PeakMemory()
+        start = time.perf_counter()
+        try:
+            with memory:
+                start = time.perf_counter()
+                result = registrar.register(pair.source, pair.target, init_T_target_source=init)
+                elapsed = time.perf_counter() - start
+        except CrossPCRError as exc:
+            return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, False,
+                            memory.peak_mib)
+        ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
+                                  pair.T_target_source)
+        return _score(pair, method, result.T_target_source, ir, result.num_correspondences,
+                      bool(result.accepted), str(result.reason), elapsed, memory.peak_mib, ir)
+
+    def _run_baseline(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
+        from . import baselines
+
+        memory = PeakMemory()
+        voxel = profile.baseline_voxel
+        try:
+            with memory:
+                if method in baselines.LOCAL_BASELINES:
+                    result = baselines.run_local(method, pair.source, pair.target,
+                                                 pair.init_T_target_source, voxel_size=voxel)
+                else:
+                    result = baselines.run_baseline(method, pair.source, pair.target,
+                                                    voxel_size=voxel)
+        except Exception as exc:  # a third-party failure on one pair must not end the run
+            LOG.warning('%s on %s failed: %s', method, pair.name, exc)
+            return _failure(pair, method, f'error: {exc}', math.nan, None, memory.peak_mib)
+        T = pair.T_target_source
+        if method in baselines.LOCAL_BASELINES:
+            ir, count = math.nan, 0
+        else:
+            ir = metrics.inlier_ratio(result.correspondences_source,
+                                      result.correspondences_target, T)
+            count = len(result.correspondences_source)
+        selected = math.nan
+        if method in ('fpfh_ransac', 'fpfh_ransac_icp'):
+            selected = metrics.inlier_ratio(result.selected_source, result.selected_target, T)
+        return _score(pair, method, result.T_target_source, ir, count, None, '', result.time_s,
+                      memory.peak_mib, selected)
+
+    def _registrar(self, profile: Profile, guess: bool) -> Any:
+        from ..core import Registrar
+
+        overrides = dict(profile.registrar_overrides)
+        if guess:
+            overrides.update(GUESS_OVERRIDES)
+        key = json.dumps(overrides, sort_keys=True)
+        if key not in self._registrars:
+            self._registrars[key] = Registrar(self.base.replace(**overrides))
+        return self._registrars[key]
 
 
-def summarize_method(method: str, records: Sequence[PairRecord]) -> MethodSummary:
+def summarize_method(method: str, records: Sequence[BenchRecord | PairRecord], *,
+                     reference: Sequence[BenchRecord | PairRecord] | None = None,
+                     reference_guess: Sequence[BenchRecord | PairRecord] | None = None,
+                     status: str = 'ok') -> MethodSummary:
     """:func:`~cross_pcr_ros.evaluation.evaluate.summarize_records` plus the 95th percentile of
-    the time.
+    the time, the time ratios, the peak memory and the IR of the selected correspondences.
 
     :param method: method name.
     :param records: its records on one subset.
+    :param reference: ``cross_pcr``'s records on the same subset, for ``time_ratio``.
+    :param reference_guess: ``cross_pcr_guess``'s, for ``time_ratio_guess``.
+    :param status: ``ok``, or why the method did not run.
     """
-    times = np.array([r.time_s for r in records], dtype=float)
-    times = times[np.isfinite(times)]
+    times = _finite_values(r.time_s for r in records)
     p95 = float(np.percentile(times, TIME_PERCENTILE)) if times.size else math.nan
-    return MethodSummary(method, summarize_records(records), p95)
+    memory = _finite_values(getattr(r, 'peak_memory_mib', math.nan) for r in records)
+    selected = _finite_values(getattr(r, 'selected_inlier_ratio', math.nan) for r in records)
+    return MethodSummary(
+        method, summarize_records(records), p95,
+        time_ratio=_time_ratio(records, reference),
+        time_ratio_guess=_time_ratio(records, reference_guess),
+        median_peak_memory_mib=float(np.median(memory)) if memory.size else math.nan,
+        max_peak_memory_mib=float(memory.max()) if memory.size else math.nan,
+        selected_inlier_ratio=float(selected.mean()) if selected.size else math.nan,
+        status=status)
 
 
 # -- inputs -----------------------------------------------------------------------------------
@@ -555,6 +1027,21 @@ def parse_voxels(text: str) -> tuple[float, ...]:
     return voxels
 
 
+def parse_perturbation(text: str) -> tuple[float, float]:
+    """``DEG,M``: rotation [deg] in [0, 180] and translation [m] >= 0 of the guess.
+
+    :raises InputError: on anything else.
+    """
+    parts = parse_list(text)
+    try:
+        values = tuple(float(s) for s in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 2:
+        raise InputError(f'the perturbation must be DEG,M (e.g. 10,0.5), got {text!r}')
+    return _check_perturbation(values)
+
+
 def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
     """Command, date, hardware and library versions of a run."""
     try:
@@ -565,13 +1052,14 @@ def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
         'command': None if command is None else shlex.join(command),
         'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'hardware': {'cpu': _cpu_model(), 'cores': os.cpu_count(), 'usable_cores': usable,
-                     'machine': platform.machine()},
+                     'memory_gib': _memory_gib(), 'machine': platform.machine()},
         'platform': platform.platform(terse=True),
         'load_average': _load_average(),
         'source_revision': _source_revision(),
         'versions': {'cross_pcr_ros': _version('cross_pcr_ros'),
                      'python': platform.python_version(), 'numpy': np.__version__,
-                     'scipy': _version('scipy'), 'open3d': _version('open3d')},
+                     'scipy': _version('scipy'), 'open3d': _version('open3d'),
+                     'small_gicp': _version('small_gicp'), 'probreg': _version('probreg')},
     }
 
 
@@ -590,6 +1078,23 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
     return md, js
 
 
+def format_headline(report: BenchReport) -> str:
+    """Markdown table: per dataset (subset ``all``), every method's RR and its median time as a
+    multiple of ``cross_pcr``'s on the same pairs."""
+    head = ['dataset', 'pairs', *report.methods]
+    rows = []
+    for dataset in report.datasets:
+        methods = dataset.subsets['all']
+        if not _subset_size(methods):
+            continue
+        cells = [dataset.key, str(_subset_size(methods))]
+        for method in report.methods:
+            ms = methods[method]
+            cells.append(_status_cell(ms) or f'{_rr(ms.summary)}, {_ratio(ms.time_ratio)}')
+        rows.append(cells)
+    return _table(head, rows)
+
+
 def format_overview(report: BenchReport) -> str:
     """Markdown table of the RR of every method on every dataset and subset."""
     head = ['dataset', 'subset', 'pairs', *report.methods]
@@ -599,7 +1104,8 @@ def format_overview(report: BenchReport) -> str:
             if subset not in ('all', 'well_posed') or not _subset_size(methods):
                 continue
             cells = [dataset.key, subset, str(_subset_size(methods))]
-            cells += [_rr(methods[m].summary) for m in report.methods]
+            cells += [_status_cell(methods[m]) or _rr(methods[m].summary)
+                      for m in report.methods]
             rows.append(cells)
     return _table(head, rows)
 
@@ -611,6 +1117,8 @@ def format_markdown(report: BenchReport) -> str:
     versions = ', '.join(f'{k} {v}' for k, v in env['versions'].items())
     settings = report.settings
     seeds = settings['synthetic_seeds']
+    rotation_deg, translation = _perturbation_of(settings)
+    local = [m for m in report.methods if m in LOCAL_METHODS]
     lines = [
         '# Benchmarks',
         '',
@@ -618,14 +1126,27 @@ def format_markdown(report: BenchReport) -> str:
         + (' **Quick mode: a smoke test on small subsets, not reference numbers.**'
            if settings['quick'] else ''),
         '',
+        '## Headline',
+        '',
+        'Registration recall (RE < {:g} deg and TE < {:g} m) of every method on every dataset, '
+        "then its median time as a multiple of `cross_pcr`'s on the same pairs in the same "
+        'run. `cross_pcr` and the FPFH baselines see only the two clouds'.format(
+            metrics.MAX_ROTATION_ERROR_DEG, metrics.MAX_TRANSLATION_ERROR)
+        + ('; ' + ', '.join(f'`{m}`' for m in local) + f' start from the ground truth '
+           f'perturbed by {rotation_deg:g} deg and {translation:g} m (see Protocol).'
+           if local else '.'),
+        '',
+        format_headline(report),
+        '',
         f'- command: `{env["command"] or "run_bench()"}` (`cross-pcr` is '
         '`python -m cross_pcr_ros.cli`)',
         f'- date: {env["date"]}',
         f'- wall time: {_duration(report.wall_time_s)}',
         f'- hardware: {hw["cpu"]}, {hw["cores"]} cores ({hw["usable_cores"]} usable), '
-        f'{env["platform"]}' + (f'; load average at the end {env["load_average"][0]:g} / '
-                                f'{env["load_average"][1]:g} / {env["load_average"][2]:g} '
-                                '(1 / 5 / 15 min)' if env.get('load_average') else ''),
+        f'{hw.get("memory_gib", "?")} GiB memory, {env["platform"]}'
+        + (f'; load average at the end {env["load_average"][0]:g} / '
+           f'{env["load_average"][1]:g} / {env["load_average"][2]:g} (1 / 5 / 15 min)'
+           if env.get('load_average') else ''),
         f'- versions: {versions}; source revision '
         f'`{env.get("source_revision") or "unknown"}`',
         f'- data: `{settings["data"]}`' if settings['data'] else '- data: not used',
@@ -633,7 +1154,9 @@ def format_markdown(report: BenchReport) -> str:
         f'tuned on them), {settings["synthetic_beams"]}-beam LiDAR maps'
         + ('' if settings['synthetic_sfm_seeds'] == seeds else
            f'; SfM-like pairs on seeds {_seed_text(settings["synthetic_sfm_seeds"])}'),
-        f'- methods: {", ".join(report.methods)}',
+        f'- random rotations per real pair (real_rotated): {settings.get("rotations", "-")}',
+        f'- methods: {", ".join(report.methods)}'
+        + (''.join(f'; `{m}` {why}' for m, why in report.unavailable.items())),
         '',
         '## Protocol',
         '',
@@ -642,23 +1165,43 @@ def format_markdown(report: BenchReport) -> str:
         'every dataset). RR is the share of successful pairs; RE and TE are means over the '
         'successful pairs.',
         f'- IR: share of correspondences within {metrics.INLIER_THRESHOLD:g} m under the ground '
-        'truth; `cross_pcr`: its final correspondences; baselines: the putative FPFH '
-        f'nearest-neighbour matches. FMR: share of pairs with IR > '
-        f'{100 * metrics.FMR_THRESHOLD:g} %.',
-        '- Accepted / precision: `cross_pcr` checks its own answer; precision is the share of '
-        'accepted results that are successes. The baselines have no self-check (`-`).',
+        'truth; `cross_pcr` and `cross_pcr_guess`: their final correspondences; FPFH baselines: '
+        'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
+        f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
+        "correspondences the answer rests on: the registrar's final ones, RANSAC's inlier "
+        'matches under its answer (`correspondence_set`).',
+        '- Accepted / precision: `cross_pcr` and `cross_pcr_guess` check their own answer; '
+        'precision is the share of accepted results that are successes. The baselines have no '
+        'self-check (`-`).',
         '- Time: wall time of one registration, arrays in to transform out, on the CPU '
-        '(loading and simulation excluded): median and 95th percentile.',
-        '- Baselines (Open3D, `evaluation/baselines.py`): both clouds voxel-downsampled with the '
-        'baseline voxel v, normals within 2v, FPFH within 5v. `fpfh_ransac`: RANSAC on FPFH '
-        'matches, 100k iterations, confidence 0.999, inlier distance 1.5v; `fpfh_ransac_icp`: '
-        'then point-to-plane ICP with a v gate; `fgr`: Fast Global Registration, gate 0.5v.',
-        '- Seeds: registrar `seed` 0, Open3D seed 0, synthetic scenes from their seeds; only the '
-        "times and Open3D's multi-threaded RANSAC may vary between runs.",
+        '(loading and simulation excluded): median and 95th percentile; x cross_pcr: the '
+        "method's median divided by `cross_pcr`'s median on the same pairs of the same run "
+        '(the JSON also holds `time_ratio_guess`, against `cross_pcr_guess`).',
+        f'- Memory: {settings.get("memory") or PeakMemory.describe()} Median and largest over '
+        'the pairs.',
+        f'- Guess of the local methods: the ground truth rotated by {rotation_deg:g} deg about '
+        'a random axis through the position of the source origin and shifted by '
+        f'{translation:g} m in a random direction, both directions drawn from a generator '
+        'seeded by the CRC-32 of the pair name; so the guess has TE = '
+        f'{translation:g} m and RE = {rotation_deg:g} deg (up to the round-off of the ground '
+        'truth rotation)'
+        + (' and fails the criterion by itself.' if not metrics.is_success(
+            rotation_deg, translation) else '.')
+        + ' Every local method gets the same guess for a pair.',
+        '- Seeds: registrar `seed` 0, Open3D seed 0, synthetic scenes from their seeds, guesses '
+        'and rotations from the pair names; only the times, the memory and '
+        "Open3D's multi-threaded RANSAC may vary between runs.",
     ]
     if settings['base_config_overrides']:
         lines.append('- Base config (from `--config` / `--set`): ' + ', '.join(
             f'`{k}={v}`' for k, v in settings['base_config_overrides'].items()))
+    described = settings.get('method_settings') or method_settings()
+    lines += ['', '## Methods', '',
+              'v is the baseline voxel of the dataset (Settings per dataset).', '',
+              _table(['method', 'input', 'settings', 'package'],
+                     [[m, 'clouds + guess' if m in LOCAL_METHODS else 'clouds',
+                       described.get(m, '-'), _package_text(m, env, report.unavailable)]
+                      for m in report.methods])]
     lines += ['', '## Settings per dataset', '',
               _table(['dataset', 'profile', 'pairs', 'cross_pcr overrides',
                       'baseline voxel [m]', 'why'],
@@ -674,19 +1217,21 @@ def format_markdown(report: BenchReport) -> str:
             lines += ['Pairs per subset: ' + ', '.join(
                 f'{name} {_subset_size(m)}' for name, m in dataset.subsets.items()) + '.', '']
         lines.append(_summary_table(dataset, report.methods))
-        verdicts = dataset.verdicts()
-        if verdicts:
-            lines += ['', '`cross_pcr` verdicts: ' + ', '.join(
-                f'{k} {n}' for k, n in verdicts.most_common()) + '.']
-        if not dataset.tags or all('difficulty' not in t for t in dataset.tags.values()):
-            lines += ['', _pair_table(dataset, report.methods)]
+        for method in (CROSS_PCR, CROSS_PCR_GUESS):
+            verdicts = dataset.verdicts(method)
+            if method in report.methods and method not in report.unavailable and verdicts:
+                lines += ['', f'`{method}` verdicts: ' + ', '.join(
+                    f'{k} {n}' for k, n in verdicts.most_common()) + '.']
+        if dataset.pair_table:
+            lines += ['', _pair_table(dataset, report.methods, report.unavailable)]
         lines.append(f'\nDataset wall time: {_duration(dataset.wall_time_s)}.')
     return '\n'.join(lines) + '\n'
 
 
 def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
-    head = ['subset', 'method', 'pairs', 'RR', 'RE [deg]', 'TE [m]', 'IR', 'FMR', 'accepted',
-            'precision', 'median [s]', 'p95 [s]']
+    head = ['subset', 'method', 'pairs', 'RR', 'RE [deg]', 'TE [m]', 'IR', 'FMR', 'IR sel.',
+            'accepted', 'precision', 'median [s]', 'p95 [s]', 'x cross_pcr', 'peak MiB',
+            'max MiB']
     rows = []
     for subset, summaries in dataset.subsets.items():
         if not _subset_size(summaries):
@@ -694,27 +1239,38 @@ def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
         for method in methods:
             ms = summaries[method]
             s = ms.summary
+            if not ms.ran:
+                rows.append([subset, method, str(s.num_pairs), _status_cell(ms)]
+                            + ['-'] * (len(head) - 4))
+                continue
             rows.append([
                 subset, method, str(s.num_pairs), _rr(s), _num(s.rotation_error_deg, 2),
                 _num(s.translation_error, 3), _pct(s.inlier_ratio),
-                _pct(s.feature_matching_recall),
+                _pct(s.feature_matching_recall), _pct(ms.selected_inlier_ratio),
                 '-' if s.num_accepted is None else str(s.num_accepted),
                 '-' if s.num_accepted is None else _pct(s.acceptance_precision),
-                _num(s.median_time_s, 2), _num(ms.p95_time_s, 2)])
+                _num(s.median_time_s, 2), _num(ms.p95_time_s, 2), _ratio(ms.time_ratio),
+                _num(ms.median_peak_memory_mib, 0), _num(ms.max_peak_memory_mib, 0)])
     return _table(head, rows)
 
 
-def _pair_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
-    head = ['pair', 'method', 'RE [deg]', 'TE [m]', 'IR', 'accepted', 'success', 'time [s]']
+def _pair_table(dataset: DatasetResult, methods: Sequence[str],
+                unavailable: Mapping[str, str] | None = None) -> str:
+    head = ['pair', 'method', 'RE [deg]', 'TE [m]', 'IR', 'accepted', 'success', 'time [s]',
+            'peak MiB']
     rows = []
+    skip = set(unavailable or ())
     for index, record in enumerate(dataset.records[CROSS_PCR]):
         for method in methods:
+            if method in skip:
+                continue
             r = dataset.records[method][index]
             rows.append([record.name, method, _num(r.rotation_error_deg, 2),
                          _num(r.translation_error, 3), _pct(r.inlier_ratio),
                          '-' if r.accepted is None else ('yes' if r.accepted else
                                                          f'no ({r.reason.split(":")[0]})'),
-                         'yes' if r.success else 'no', _num(r.time_s, 2)])
+                         'yes' if r.success else 'no', _num(r.time_s, 2),
+                         _num(getattr(r, 'peak_memory_mib', math.nan), 0)])
     return _table(head, rows)
 
 
@@ -743,21 +1299,6 @@ def _top_folder(pair: Pair, data: Path | None) -> str:
         return pair.source.resolve().relative_to(data.resolve()).parts[0]
     except (ValueError, AttributeError, IndexError):
         return ''
-
-
-def _scratch_pair(folder: Path, name: str, sample: Any) -> Pair:
-    source = folder / f'{name}.source.npy'
-    target = folder / f'{name}.target.npy'
-    np.save(source, np.asarray(sample.source, dtype=np.float32))
-    np.save(target, np.asarray(sample.target, dtype=np.float32))
-    T = np.array(sample.T_target_source, dtype=np.float64)
-    T.setflags(write=False)
-    return Pair(name, source, target, T)
-
-
-def _extend(records: dict[str, list[PairRecord]], new: Mapping[str, list[PairRecord]]) -> None:
-    for method, rs in new.items():
-        records.setdefault(method, []).extend(rs)
 
 
 def _config_diff(config: RegistrarConfig) -> dict[str, Any]:
@@ -869,3 +1410,163 @@ def _seed_text(seeds: Sequence[int]) -> str:
 
 def _overrides_text(overrides: Mapping[str, Any]) -> str:
     return ', '.join(f'`{k}={v}`' for k, v in overrides.items()) or 'none (defaults)'
+
+
+def _check_perturbation(perturbation: Sequence[float]) -> tuple[float, float]:
+    values = tuple(float(v) for v in perturbation)
+    if (len(values) != 2 or not 0.0 <= values[0] <= 180.0 or not 0.0 <= values[1] < math.inf):
+        raise InputError('the perturbation must be (rotation in [0, 180] deg, translation >= 0 '
+                         f'm), got {list(perturbation)}')
+    return values
+
+
+def _perturbation_of(settings: Mapping[str, Any]) -> tuple[float, float]:
+    value = settings.get('perturbation') or {}
+    return (float(value.get('rotation_deg', DEFAULT_PERTURBATION[0])),
+            float(value.get('translation', DEFAULT_PERTURBATION[1])))
+
+
+def _unavailable(methods: Sequence[str]) -> dict[str, str]:
+    """Methods whose package cannot be imported, with the reason."""
+    from . import baselines
+
+    out = {}
+    for method in methods:
+        if method in baselines.REQUIREMENTS:
+            why = baselines.availability(method)
+            if why is not None:
+                out[method] = why
+    return out
+
+
+def _name_seed(name: str) -> int:
+    return zlib.crc32(name.encode('utf-8'))
+
+
+def _unit(vector: np.ndarray) -> np.ndarray:
+    return vector / np.linalg.norm(vector)
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    """The rotation nearest to ``R`` (SVD projection)."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    return U @ D @ Vt
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: rotation by ``angle`` [rad] about the unit ``axis``."""
+    x, y, z = axis
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
+def _score(pair: BenchPair, method: str, T_est: np.ndarray, ir: float, count: int,
+           accepted: bool | None, reason: str, time_s: float, memory_mib: float,
+           selected_ir: float) -> BenchRecord:
+    T_est = np.array(T_est, dtype=np.float64)
+    re, te = metrics.transform_errors(T_est, pair.T_target_source)
+    rmse = metrics.alignment_rmse(pair.source, T_est, pair.T_target_source)
+    success = metrics.is_success(re, te, criterion=metrics.CROSS_SOURCE)
+    return BenchRecord(pair.name, method, T_est, re, te, rmse, float(ir), int(count), accepted,
+                       reason, success, float(time_s), float(memory_mib), float(selected_ir))
+
+
+def _failure(pair: BenchPair, method: str, reason: str, time_s: float, accepted: bool | None,
+             memory_mib: float = math.nan) -> BenchRecord:
+    from . import baselines
+
+    ir = math.nan if method in baselines.LOCAL_BASELINES else 0.0
+    return BenchRecord(pair.name, method, None, math.nan, math.nan, math.nan, ir, 0, accepted,
+                       reason, False, float(time_s), float(memory_mib), math.nan)
+
+
+def _finite_values(values: Iterable[float]) -> np.ndarray:
+    array = np.array([math.nan if v is None else v for v in values], dtype=float)
+    return array[np.isfinite(array)]
+
+
+def _time_ratio(records: Sequence[Any], reference: Sequence[Any] | None) -> float:
+    """Median time of ``records`` over the median time of ``reference`` on the pairs where both
+    have a time."""
+    if not reference:
+        return math.nan
+    ref = {r.name: r.time_s for r in reference}
+    both = [(r.time_s, ref[r.name]) for r in records
+            if r.name in ref and math.isfinite(r.time_s) and math.isfinite(ref[r.name])]
+    if not both:
+        return math.nan
+    mine, theirs = np.median(np.array(both), axis=0)
+    return float(mine / theirs) if theirs > 0 else math.nan
+
+
+def _memory_gib() -> float | None:
+    try:
+        with open('/proc/meminfo') as info:
+            for line in info:
+                if line.startswith('MemTotal:'):
+                    return round(int(line.split()[1]) / (1 << 20), 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+try:
+    _PAGE_SIZE = os.sysconf('SC_PAGE_SIZE')
+except (AttributeError, ValueError, OSError):  # not on a POSIX system
+    _PAGE_SIZE = 4096
+_LIBC: list[Any] = []
+
+
+def _trim_heap() -> None:
+    """Return freed heap memory to the system (glibc only; a no-op elsewhere)."""
+    if not _LIBC:
+        try:
+            _LIBC.append(ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim)
+        except (OSError, AttributeError):
+            _LIBC.append(None)
+    if _LIBC[0] is not None:
+        _LIBC[0](0)
+
+
+def _reset_high_water_mark() -> bool:
+    """Reset the kernel's peak-RSS mark of this process (Linux >= 4.0); whether it worked."""
+    try:
+        with open('/proc/self/clear_refs', 'w') as refs:
+            refs.write('5')
+    except OSError:
+        return False
+    return _high_water_mark() is not None
+
+
+def _high_water_mark() -> int | None:
+    """``VmHWM`` of this process [bytes], ``None`` where unknown."""
+    try:
+        with open('/proc/self/status') as status:
+            for line in status:
+                if line.startswith('VmHWM:'):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _package_text(method: str, env: Mapping[str, Any], unavailable: Mapping[str, str]) -> str:
+    if method in unavailable:
+        return unavailable[method]
+    versions = env.get('versions', {})
+    package = {'small_gicp': 'small_gicp', 'filterreg': 'probreg'}.get(method)
+    if package is None:
+        package = 'cross_pcr_ros' if method in (CROSS_PCR, CROSS_PCR_GUESS) else 'open3d'
+    return f'{package} {versions.get(package, "?")}'
+
+
+def _status_cell(summary: MethodSummary) -> str:
+    """``not installed`` (or the reason) for a method that did not run, else ``''``."""
+    if summary.ran:
+        return ''
+    return 'not installed' if summary.status.startswith('not installed') else summary.status
+
+
+def _ratio(value: float) -> str:
+    return '-' if value is None or not math.isfinite(value) else f'{value:.2f}x'
