@@ -9,17 +9,6 @@ from cross_pcr_ros.cli import main
 from cross_pcr_ros.evaluation import scaling
 
 
-def test_peak_memory_sees_a_large_allocation():
-    with scaling.PeakMemory() as mem:
-        block = np.ones((200, 2 ** 20 // 8 * 1), dtype=np.float64) * 2.0  # 200 MiB, touched
-        assert block.sum() > 0
-        del block
-    assert mem.peak_mib > 150
-    with scaling.PeakMemory() as idle:
-        pass
-    assert idle.peak_mib < 50
-
-
 def test_tiled_map_repeats_the_room_on_a_grid():
     room = np.random.default_rng(0).uniform(0, 4, (1000, 3)).astype(np.float32)
     big = scaling._tiled_map(room, 4500)

@@ -15,10 +15,11 @@ map size
     ``whole`` prepares the whole map per frame, the cost a user pays without cropping (and its
     accuracy: the dense cap then thins the map everywhere).
 
-Memory is the peak resident set size above the level just before the call, sampled every
-2 ms by a background thread (:class:`PeakMemory`); it includes everything the call allocates
-(NumPy, SciPy and Open3D buffers), not only Python objects. The growth exponent of a curve is the
-slope of log(latency) over log(size) between its first and last point (1 = linear).
+Memory is the peak resident set size above the level just before the call, measured as in the
+benchmark suite (:class:`~cross_pcr_ros.evaluation.bench.PeakMemory`); it includes everything
+the call allocates (NumPy, SciPy and Open3D buffers), not only Python objects. The growth
+exponent of a curve is the slope of log(latency) over log(size) between its first and last point
+(1 = linear).
 """
 
 from __future__ import annotations
@@ -27,9 +28,7 @@ from dataclasses import asdict, dataclass, field
 import json
 import logging
 import math
-import os
 from pathlib import Path
-import threading
 import time
 from typing import Any, Callable, Sequence
 
@@ -39,6 +38,7 @@ from scipy.spatial.transform import Rotation
 from ..core import LocalMap, MapIndex, Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError
 from ..core.geometry import relative_motion
+from .bench import environment, PeakMemory
 
 LOG = logging.getLogger(__name__)
 
@@ -55,55 +55,6 @@ DEFAULT_SEED = 1000
 MARKDOWN_NAME = 'scaling.md'
 JSON_NAME = 'scaling.json'
 PLOT_NAME = 'scaling.png'
-
-
-class PeakMemory:
-    """Context manager: peak resident memory above the level at entry, sampled in a thread.
-
-    ``peak_mib`` holds the result after exit. Reads ``/proc/self/statm`` (Linux); elsewhere the
-    result is NaN.
-    """
-
-    def __init__(self, period_s: float = 0.002) -> None:
-        self.period_s = period_s
-        self.peak_mib = math.nan
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._base = 0
-        self._peak = 0
-
-    @staticmethod
-    def rss_bytes() -> int | None:
-        """Resident set size of this process [bytes], None where unknown."""
-        try:
-            with open('/proc/self/statm', 'rb') as f:
-                resident = int(f.read().split()[1])
-        except (OSError, ValueError, IndexError):
-            return None
-        return resident * os.sysconf('SC_PAGE_SIZE')
-
-    def _watch(self) -> None:
-        while not self._stop.is_set():
-            rss = self.rss_bytes() or 0
-            self._peak = max(self._peak, rss)
-            self._stop.wait(self.period_s)
-
-    def __enter__(self) -> 'PeakMemory':
-        base = self.rss_bytes()
-        if base is None:
-            return self
-        self._base = self._peak = base
-        self._thread = threading.Thread(target=self._watch, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        self._thread.join()
-        self._peak = max(self._peak, self.rss_bytes() or 0)
-        self.peak_mib = (self._peak - self._base) / 2 ** 20
 
 
 @dataclass(frozen=True)
@@ -159,7 +110,6 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 on_point: Callable[[Point], None] | None = None) -> ScalingReport:
     """Run both sweeps and return the report (see the module doc)."""
     from ..data.synthetic import make_well_posed_pair
-    from .bench import environment
 
     base = config or RegistrarConfig()
     cfg = base.replace(**{'prior.mode': 'restrict'})
