@@ -120,7 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
         description='Register every pair of a manifest (JSON list of {"name", "source", '
                     '"target", "gt"}; relative paths against the manifest folder) and report '
                     'RR, IR, FMR, RE, TE and time.')
-    ev.add_argument('manifest', type=Path, help='manifest JSON file')
+    ev.add_argument('manifest', type=Path, nargs='?',
+                    help='manifest JSON file (with --ablation optional: default the 3DMatch '
+                         'pairs of ../shared/data/manifest.json)')
     ev.add_argument('--output', '-o', metavar='JSON', type=Path,
                     help='write per-pair records and the summary as JSON')
     ev.add_argument('--target-voxel', metavar='V', type=_positive_float,
@@ -133,6 +135,22 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument('--criterion', choices=('cross_source', 'rmse'), default='cross_source',
                     help='success: cross_source (RE < 15 deg and TE < 0.3 m, default) or rmse '
                          '(RMSE < 0.2 m)')
+    ev.add_argument('--ablation', action='store_true',
+                    help="run the paper's ablation rows (Table 6: encoder, loose generation, "
+                         'strict selection, one vs two stages) as overrides of the config and '
+                         'print one table per data (see docs/ablation.md)')
+    ev.add_argument('--ablation-checkpoint', metavar='NAME=PATH', dest='ablation_checkpoints',
+                    action='append',
+                    help='learned checkpoint of an encoder row: dre=PATH or fpn=PATH '
+                         '(repeatable; rows without one are printed as skipped)')
+    ev.add_argument('--ablation-rows', metavar='LIST',
+                    help='comma-separated row groups (default: encoder,loose,strict,stage)')
+    ev.add_argument('--ablation-data', metavar='LIST',
+                    help='comma-separated data: manifest, synthetic_lidar, synthetic_sfm '
+                         '(default: manifest)')
+    ev.add_argument('--ablation-seeds', metavar='A:B',
+                    help='seeds of the synthetic data: A:B (A to B-1), a,b,c or n (default '
+                         '1000:1005, test seeds)')
     ev.set_defaults(run=_cmd_evaluate)
 
     cfg = sub.add_parser(
@@ -145,14 +163,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         'bench', parents=[common, configured], help='run the benchmark suite',
-        description='Run the registrar and the Open3D baselines on the real pairs of the data '
-                    'manifest, the 3DMatch-DD protocol and the synthetic cross-source pairs '
-                    '(depth camera vs 16-beam LiDAR map, vs SfM-like cloud); write '
-                    'benchmarks.md and benchmarks.json. Each dataset applies its own config '
-                    'overrides on top of --config / --set (listed in the report).')
+        description='Run the registrar, global baselines (Open3D FPFH + RANSAC with and '
+                    'without ICP, FGR) and local refiners from a perturbed guess (the registrar '
+                    'with the guess, Open3D ICP and GICP, small_gicp, probreg FilterReg) on the '
+                    'real pairs of the data manifest, the same pairs randomly rotated, the '
+                    '3DMatch-DD protocol and the synthetic cross-source pairs (depth camera vs '
+                    '16-beam LiDAR map, vs SfM-like cloud); write benchmarks.md and '
+                    'benchmarks.json. Each dataset applies its own config overrides on top of '
+                    '--config / --set (listed in the report). A method whose package is missing '
+                    'is reported as not installed (pip install -r requirements-bench.txt).')
     bench.add_argument('--quick', action='store_true',
-                       help='smoke test in about a minute: synthetic seeds 1000:1002 (SfM-like '
-                            'pairs 1000 only), 3DMatch-DD target voxel 0.1')
+                       help='smoke test in a few minutes: synthetic seeds 1000:1002 (SfM-like '
+                            'pairs 1000 only), 3DMatch-DD target voxel 0.1, 1 rotation per '
+                            'real pair')
     bench.add_argument('--output-dir', metavar='DIR', type=Path, default=Path('docs'),
                        help='folder of benchmarks.md and benchmarks.json (default: docs)')
     bench.add_argument('--data', metavar='DIR', type=Path,
@@ -162,16 +185,51 @@ def build_parser() -> argparse.ArgumentParser:
                        help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1000:1020; '
                             'nothing is tuned on them)')
     bench.add_argument('--methods', metavar='LIST',
-                       help='comma-separated methods (cross_pcr always runs; default: '
-                            'cross_pcr,' + ','.join(BASELINE_NAMES) + ')')
+                       help='comma-separated methods (cross_pcr always runs; default: all of '
+                            'cross_pcr,fpfh_ransac,fpfh_ransac_icp,fgr,cross_pcr_guess,o3d_icp,'
+                            'o3d_gicp,small_gicp,filterreg)')
     bench.add_argument('--datasets', metavar='LIST',
-                       help='comma-separated datasets (default: real,3dmatch_dd,'
+                       help='comma-separated datasets (default: real,real_rotated,3dmatch_dd,'
                             'synthetic_lidar,synthetic_sfm)')
     bench.add_argument('--pairs', metavar='LIST',
-                       help='only these manifest pairs, by name (real and 3dmatch_dd)')
+                       help='only these manifest pairs, by name (real, real_rotated and '
+                            '3dmatch_dd)')
     bench.add_argument('--target-voxels', metavar='LIST',
                        help='3DMatch-DD target voxels [m] (default 0.05,0.1)')
+    bench.add_argument('--rotations', metavar='N', type=int,
+                       help='random rotations of each real pair in real_rotated (default 3, '
+                            '--quick 1)')
+    bench.add_argument('--perturbation', metavar='DEG,M',
+                       help='guess of the local methods: the ground truth rotated by DEG about '
+                            'a random axis and shifted by M metres (default 10,0.5)')
     bench.set_defaults(run=_cmd_bench)
+
+    scale = sub.add_parser(
+        'scaling', parents=[common, configured],
+        help='latency and memory against source and map size',
+        description='Register a synthetic 640x480 frame subsampled to growing sizes against a '
+                    'prepared map, and a full frame against growing maps (cropped around the '
+                    'guess, and whole); write scaling.md, scaling.json and scaling.png.')
+    scale.add_argument('--output-dir', type=Path, default=Path('docs'),
+                       help='folder for the report (default docs)')
+    scale.add_argument('--source-sizes', metavar='N,N,...', default=None,
+                       help='source sizes (default 5000,...,300000)')
+    scale.add_argument('--map-sizes', metavar='N,N,...', default=None,
+                       help='map sizes (default 100000,...,10000000)')
+    scale.add_argument('--repeats', type=int, default=3, help='runs per size (median)')
+    scale.add_argument('--crop-radius', type=_positive_float, default=None, metavar='M',
+                       help='crop radius around the guess [m] (default 6)')
+    scale.set_defaults(run=_cmd_scaling)
+
+    node_bench = sub.add_parser(
+        'node-bench', parents=[common],
+        help='throughput of the running registrar node (camera clouds at 30 Hz, 1M-point map)',
+        description='Start the registrar node in a child process, publish a 1M-point map and '
+                    '640x480 depth clouds at 30 Hz to it for 60 s, and report frames received, '
+                    'registered and dropped, latency, memory and CPU '
+                    '(docs/node_throughput.md).')
+    add_node_bench_arguments(node_bench)
+    node_bench.set_defaults(run=_cmd_node_bench)
 
     synth = sub.add_parser(
         'synth', parents=[common], help='write training samples (.npz)',
@@ -286,9 +344,42 @@ def _cmd_register(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .core import Registrar
+    from .core.errors import InputError
     from .evaluation.evaluate import evaluate, format_table, load_manifest
 
     config = _load_config(args)
+    ablation_options = {'--ablation-checkpoint': args.ablation_checkpoints,
+                        '--ablation-rows': args.ablation_rows,
+                        '--ablation-data': args.ablation_data,
+                        '--ablation-seeds': args.ablation_seeds}
+    if args.ablation:
+        from .evaluation import ablation, bench
+
+        if args.baselines:
+            raise InputError('--baseline does not combine with --ablation')
+        manifest = None if args.manifest is None else _existing(args.manifest, 'manifest')
+        progress = _Progress()
+        try:
+            report = ablation.run_ablation(
+                config, manifest=manifest,
+                data=bench.parse_list(args.ablation_data or 'manifest'),
+                seeds=bench.parse_seeds(args.ablation_seeds or '1000:1005'),
+                groups=bench.parse_list(args.ablation_rows or ','.join(ablation.GROUPS)),
+                checkpoints=ablation.parse_checkpoints(args.ablation_checkpoints or ()),
+                target_voxel=args.target_voxel, criterion=args.criterion,
+                command=[PROG, *args.argv], on_record=progress)
+        finally:
+            progress.close()
+        print(ablation.format_table(report))
+        if args.output is not None:
+            _write_json(args.output, report.to_dict())
+            _log.info('wrote %s', args.output)
+        return 0
+    given = [name for name, value in ablation_options.items() if value]
+    if given:
+        raise InputError(f'{given[0]} needs --ablation')
+    if args.manifest is None:
+        raise InputError('evaluate: give a MANIFEST (optional only with --ablation)')
     pairs = load_manifest(_existing(args.manifest, 'manifest'))
     baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
     progress = _Progress()
@@ -329,6 +420,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     voxels = bench.QUICK_TARGET_VOXELS if args.quick else bench.DEFAULT_TARGET_VOXELS
     if args.target_voxels is not None:
         voxels = bench.parse_voxels(args.target_voxels)
+    rotations = bench.QUICK_ROTATIONS if args.quick else bench.DEFAULT_ROTATIONS
+    if args.rotations is not None:
+        rotations = args.rotations
+    perturbation = (bench.DEFAULT_PERTURBATION if args.perturbation is None
+                    else bench.parse_perturbation(args.perturbation))
     progress = _Progress()
     try:
         report = bench.run_bench(
@@ -336,7 +432,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             datasets=(bench.DATASET_GROUPS if args.datasets is None
                       else bench.parse_list(args.datasets)),
             methods=bench.METHODS if args.methods is None else bench.parse_list(args.methods),
-            seeds=seeds, sfm_seeds=sfm_seeds, target_voxels=voxels,
+            seeds=seeds, sfm_seeds=sfm_seeds, target_voxels=voxels, rotations=rotations,
+            perturbation=perturbation,
             pair_names=None if args.pairs is None else bench.parse_list(args.pairs),
             config=config, quick=args.quick, command=[PROG, *args.argv], on_record=progress)
     finally:
@@ -345,6 +442,81 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     markdown, document = bench.write_report(report, args.output_dir)
     print(f'wrote {markdown} and {document} ({report.wall_time_s:.0f} s)')
     return 0
+
+
+def _cmd_scaling(args: argparse.Namespace) -> int:
+    from .core.errors import InputError
+    from .evaluation import scaling
+
+    def sizes(text: str | None, default: tuple[int, ...]) -> tuple[int, ...]:
+        if text is None:
+            return default
+        try:
+            values = tuple(int(float(v)) for v in text.split(',') if v.strip())
+        except ValueError:
+            values = ()
+        if not values or min(values) < 100:
+            raise InputError(f'sizes must be integers >= 100, got {text!r}')
+        return values
+
+    if args.repeats < 1:
+        raise InputError('--repeats must be >= 1')
+    report = scaling.run_scaling(
+        source_sizes=sizes(args.source_sizes, scaling.SOURCE_SIZES),
+        map_sizes=sizes(args.map_sizes, scaling.MAP_SIZES), repeats=args.repeats,
+        crop_radius=args.crop_radius or scaling.DEFAULT_CROP_RADIUS,
+        config=_load_config(args), command=[PROG, *args.argv],
+        on_point=lambda p: print(f'{p.sweep:10s} {p.size:>10,d} points  {p.latency_s:7.3f} s  '
+                                 f'{p.peak_mib:7.0f} MiB  TE {p.translation_error_m:.3f} m',
+                                 flush=True))
+    for path in scaling.write_report(report, args.output_dir):
+        print(f'wrote {path}')
+    return 0
+
+
+#: Defaults of `cross-pcr node-bench`: camera clouds at 30 Hz against a 1M-point map for 60 s.
+NODE_BENCH_DURATION = 60.0
+NODE_BENCH_RATE = 30.0
+NODE_BENCH_MAP_POINTS = 1_000_000
+NODE_BENCH_FRAMES = 60
+NODE_BENCH_WIDTH, NODE_BENCH_HEIGHT = 640, 480
+NODE_BENCH_SEED = 1
+
+
+def add_node_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``node-bench`` options to ``parser`` (a subcommand's parser)."""
+    parser.add_argument('--duration', type=float, default=NODE_BENCH_DURATION, metavar='S',
+                        help=f'publishing time [s] (default: {NODE_BENCH_DURATION:g})')
+    parser.add_argument('--rate', type=float, default=NODE_BENCH_RATE, metavar='HZ',
+                        help=f'camera frame rate [Hz] (default: {NODE_BENCH_RATE:g})')
+    parser.add_argument('--map-points', type=int, default=NODE_BENCH_MAP_POINTS, metavar='N',
+                        help=f'points of the published map (default: {NODE_BENCH_MAP_POINTS})')
+    parser.add_argument('--frames', type=int, default=NODE_BENCH_FRAMES, metavar='N',
+                        help=f'distinct camera frames in the loop (default: {NODE_BENCH_FRAMES})')
+    parser.add_argument('--width', type=int, default=NODE_BENCH_WIDTH, metavar='PX',
+                        help=f'camera width [px] (default: {NODE_BENCH_WIDTH})')
+    parser.add_argument('--height', type=int, default=NODE_BENCH_HEIGHT, metavar='PX',
+                        help=f'camera height [px] (default: {NODE_BENCH_HEIGHT})')
+    parser.add_argument('--unorganized', action='store_true',
+                        help='publish only the finite points (1 x N) instead of the organised '
+                             'H x W cloud with NaN')
+    parser.add_argument('--seed', type=int, default=NODE_BENCH_SEED,
+                        help=f'scene seed (default: {NODE_BENCH_SEED})')
+    parser.add_argument('--domain-id', type=int, default=None,
+                        help='ROS domain id of the node and the driver (default: from the '
+                             'process id)')
+    parser.add_argument('--timeout', type=float, default=180.0, metavar='S',
+                        help='limit of each wait: node start, map preparation, drain [s]')
+    parser.add_argument('--output-dir', type=Path, default=Path('docs'), metavar='DIR',
+                        help='folder of node_throughput.json and node_throughput.md '
+                             '(default: docs)')
+    return parser
+
+
+def _cmd_node_bench(args: argparse.Namespace) -> int:
+    from .evaluation import node_bench
+
+    return node_bench.run_from_args(args)
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:

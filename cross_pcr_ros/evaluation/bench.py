@@ -51,7 +51,6 @@ import ctypes
 import ctypes.util
 from dataclasses import dataclass, field
 import datetime
-import importlib.metadata
 import json
 import logging
 import math
@@ -59,7 +58,6 @@ import os
 from pathlib import Path
 import platform
 import shlex
-import subprocess
 import threading
 import time
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -70,6 +68,8 @@ import numpy as np
 from ..core.config import RegistrarConfig
 from ..core.errors import CrossPCRError, InputError
 from . import metrics
+from .machine import (cpu_model as _cpu_model, load_average as _load_average,
+                      source_revision as _source_revision, version as _version)
 from .evaluate import CROSS_PCR, load_manifest, Pair, PairRecord, summarize_records
 
 LOG = logging.getLogger(__name__)
@@ -1325,45 +1325,6 @@ def _display_path(path: Path) -> str:
         return os.path.relpath(path)
     except ValueError:
         return str(path)
-
-
-def _source_revision() -> str | None:
-    """``git describe --always --dirty`` of the package's checkout, ``None`` outside one."""
-    repo = Path(__file__).resolve().parents[2]
-    try:
-        done = subprocess.run(['git', 'describe', '--always', '--dirty', '--abbrev=12'],
-                              cwd=repo, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (done.stdout.strip() or None) if done.returncode == 0 else None
-
-
-def _load_average() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except (AttributeError, OSError):
-        return None
-
-
-def _cpu_model() -> str:
-    try:
-        with open('/proc/cpuinfo') as info:
-            for line in info:
-                if line.startswith('model name'):
-                    return line.split(':', 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or 'unknown CPU'
-
-
-def _version(package: str) -> str:
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        if package == 'cross_pcr_ros':
-            from .. import __version__
-            return __version__
-        return 'not installed'
 
 
 def _finite(value: float) -> float | None:
