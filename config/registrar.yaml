@@ -134,6 +134,13 @@ registrar:
       translation_radius: 1.0
       # restrict: accepted rotation of the answer away from the guess. [deg] Range [0, 180].
       rotation_radius: 30.0
+    gravity:
+      # Direction of gravity in the target frame (REP 103 maps: -z). One of: -z, +z, -y, +y, -x,
+      # +x.
+      target_down: '-z'
+      # Largest accepted angle between the gravity given, mapped by the answer, and the target's
+      # (the IMU's error plus the refinement's freedom). [deg] Range [0.1, 90].
+      tolerance: 5.0
     # Seed of every random choice (subsampling caps). Range [0, inf].
     seed: 0
     ros:
@@ -143,6 +150,10 @@ registrar:
       # Frame of the map: header.frame_id of every output; a map message in another frame is
       # refused. Empty = use the map message's frame.
       map_frame: 'map'
+      # Direction of gravity (down) in the camera frame as "x,y,z", for a camera fixed on a ground
+      # robot (e.g. "0,1,0" for a level optical frame); registration then turns only about the
+      # vertical (see the gravity.* keys). Empty = unknown.
+      gravity_in_camera: ''
       # Required frame of input clouds (child frame of ~/transform). Empty = accept any frame and
       # use each cloud's header.frame_id.
       camera_frame: ''

@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument('target', type=Path, help='target cloud')
     reg.add_argument('--init', metavar='FILE', type=Path,
                      help='initial guess T_target_source: 4x4 matrix file (.txt, .npy)')
+    reg.add_argument('--gravity', metavar='X,Y,Z', type=_vector3,
+                     help='direction of gravity (down) in the source frame, e.g. from an IMU; '
+                          "the target's down is gravity.target_down (default -z)")
     reg.add_argument('--output', '-o', metavar='JSON', type=Path,
                      help='write the result (T_target_source, fitness, inlier_rmse, counts, '
                           'verdict, timings_ms) as JSON')
@@ -321,7 +324,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
             init = read_transform(args.init)
         except InputError as exc:
             raise InputError(f'--init: {exc}') from exc
-    result = Registrar(config).register(source, target, init_T_target_source=init)
+    result = Registrar(config).register(source, target, init_T_target_source=init,
+                                        gravity_source=args.gravity)
     print(repr(result))
     if args.output is not None:
         _write_json(args.output, result.to_dict())
@@ -692,6 +696,18 @@ def _parse_override(text: str) -> tuple[str, Any]:
         # and yes as the strings they are here.
         value = raw
     return key, value
+
+
+def _vector3(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(','))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(abs(v) < float('inf') for v in values) \
+            or not any(values):
+        raise argparse.ArgumentTypeError(f'expected three finite numbers X,Y,Z not all zero, '
+                                         f'got {text!r}')
+    return values  # type: ignore[return-value]
 
 
 def _positive_float(text: str) -> float:

@@ -414,3 +414,19 @@ def test_summarize_method_ratios_and_memory():
     assert summary.median_peak_memory_mib == 7 and summary.max_peak_memory_mib == 30
     assert math.isnan(summary.summary.inlier_ratio)
     assert summary.to_dict()['status'] == 'ok'
+
+
+def test_noisy_gravity_is_the_true_down_off_by_the_stated_error():
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.evaluation.bench import GRAVITY_ERROR_DEG, noisy_gravity
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', [30, -50, 100], degrees=True).as_matrix()
+    down = np.array([0.0, 0.0, -1.0])
+    g = noisy_gravity(T, 'pair-a', down)
+    true = T[:3, :3].T @ down
+    assert np.linalg.norm(g) == pytest.approx(1.0)
+    assert np.degrees(np.arccos(np.clip(g @ true, -1, 1))) == pytest.approx(GRAVITY_ERROR_DEG)
+    assert np.array_equal(g, noisy_gravity(T, 'pair-a', down))
+    assert not np.allclose(g, noisy_gravity(T, 'pair-b', down))

@@ -57,9 +57,9 @@ class FakeRegistrar:
     def __init__(self, config=None):
         self.config = config
 
-    def register(self, source, target, *, init_T_target_source=None):
+    def register(self, source, target, *, init_T_target_source=None, gravity_source=None):
         type(self).calls.append({'config': self.config, 'source': source, 'target': target,
-                                 'init': init_T_target_source})
+                                 'init': init_T_target_source, 'gravity': gravity_source})
         if self.fail:
             raise RegistrationError('too few points')
         src = np.asarray(source[:10], dtype=np.float32)
@@ -194,6 +194,16 @@ def test_register_passes_config_overrides_and_init(capsys, fake, clouds, tmp_pat
     assert call['config'].refinement.method == 'none'
     assert np.allclose(call['init'], _gt())
     assert call['source'].shape == (500, 3)
+    assert call['gravity'] is None
+
+
+def test_register_passes_gravity(capsys, fake, clouds):
+    code, _, err = _run(capsys, 'register', *clouds, '--gravity', '0,1,-0.1')
+    assert code == 0, err
+    assert fake.calls[-1]['gravity'] == (0.0, 1.0, -0.1)
+    for bad in ('0,0,0', '1,2', 'nan,0,1', 'a,b,c'):
+        code, _, err = _run(capsys, 'register', *clouds, '--gravity', bad)
+        assert code == 2 and '--gravity' in err
 
 
 def test_rejected_registration_still_exits_zero(capsys, fake, clouds, tmp_path):

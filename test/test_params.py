@@ -117,6 +117,7 @@ def test_overrides_reach_the_configs(node):
     ('ros.map_durability', 'durable', 'read-only'),
     ('features.device', 'cuda', 'read-only'),
     ('acceptance.min_fitness', 1.5, 'out of range'),
+    ('ros.gravity_in_camera', '0,1', 'gravity_in_camera must be'),
 ])
 def test_bad_changes_are_refused_with_a_reason(node, name, value, reason):
     n = node()
@@ -143,6 +144,9 @@ def test_validate_parameters_without_a_node():
     assert 'sparse.top_k' in validate_parameters({'sparse.top_k': 0}, {})
     assert 'ros.max_frame_age' in validate_parameters({'ros.max_frame_age': -1.0}, {})
     assert 'ros.min_points' in validate_parameters({'ros.min_points': 1.5}, {})
+    assert validate_parameters({'ros.gravity_in_camera': '0, 1, 0'}, {}) is None
+    for bad in ('0,0,0', 'down', '1,nan,0', '1,2,3,4'):
+        assert 'ros.gravity_in_camera' in validate_parameters({'ros.gravity_in_camera': bad}, {})
 
 
 # -- shipped transport profile and launch file ----------------------------------------------------

@@ -220,6 +220,19 @@ class PriorConfig:
 
 
 @dataclass(frozen=True)
+class GravityConfig:
+    """How a gravity direction of the source (``gravity_source``, e.g. from an IMU) is used."""
+
+    target_down: str = param(
+        '-z', 'Direction of gravity in the target frame (REP 103 maps: -z).',
+        choices=('-z', '+z', '-y', '+y', '-x', '+x'))
+    tolerance: float = param(
+        5.0, 'Largest accepted angle between the gravity given, mapped by the answer, and the '
+        "target's (the IMU's error plus the refinement's freedom).", unit='deg', low=0.1,
+        high=90.0)
+
+
+@dataclass(frozen=True)
 class RegistrarConfig:
     """Root of the configuration tree."""
 
@@ -231,6 +244,7 @@ class RegistrarConfig:
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
+    gravity: GravityConfig = field(default_factory=GravityConfig)
     seed: int = param(0, 'Seed of every random choice (subsampling caps).', low=0)
 
     # -- construction -------------------------------------------------------------------------

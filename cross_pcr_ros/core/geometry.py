@@ -96,15 +96,20 @@ def relative_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def weighted_kabsch(source: np.ndarray, target: np.ndarray,
-                    weights: np.ndarray | None = None) -> np.ndarray:
+                    weights: np.ndarray | None = None, *,
+                    axis: np.ndarray | None = None) -> np.ndarray:
     """Batched weighted rigid fit (Kabsch / Umeyama without scale) with determinant correction.
 
-    Solves ``argmin_{R,t} sum_k w_k |R p_k + t - q_k|^2`` per batch element.
+    Solves ``argmin_{R,t} sum_k w_k |R p_k + t - q_k|^2`` per batch element; with ``axis`` the
+    rotation is restricted to turns about that axis (the closed form ``theta = atan2(B, A)`` with
+    ``A = sum w q.p_perp`` and ``B = sum w q.(u x p)`` on centred points), e.g. a yaw-only fit of
+    gravity-aligned clouds.
 
     :param source: (B, K, 3) or (K, 3) source points p.
     :param target: (B, K, 3) or (K, 3) target points q.
     :param weights: (B, K) or (K,) non-negative weights; ``None`` = uniform. A batch element with
         all-zero weights falls back to uniform weights.
+    :param axis: optional (3,) rotation axis (normalised here).
     :returns: (B, 4, 4) or (4, 4) float64 transforms mapping source into target.
     """
     single = source.ndim == 2
@@ -124,6 +129,12 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray,
     q_mean = np.einsum('bk,bkd->bd', W, Q)
     Pc = P - p_mean[:, None]
     Qc = Q - q_mean[:, None]
+    if axis is not None:
+        R = _axis_fit(Pc, Qc, W, np.asarray(axis, dtype=np.float64))
+        T = np.tile(np.eye(4), (len(R), 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = q_mean - np.einsum('bij,bj->bi', R, p_mean)
+        return T[0] if single else T
     H = np.einsum('bk,bki,bkj->bij', W, Pc, Qc)  # (B, 3, 3)
     U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
@@ -137,3 +148,49 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray,
     T[:, :3, :3] = R
     T[:, :3, 3] = q_mean - np.einsum('bij,bj->bi', R, p_mean)
     return T[0] if single else T
+
+
+def _axis_fit(Pc: np.ndarray, Qc: np.ndarray, W: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) best rotations about ``axis`` for centred (B, K, 3) points and (B, K) weights."""
+    u = axis / np.linalg.norm(axis)
+    perp = Pc - (Pc @ u)[..., None] * u
+    A = np.einsum('bk,bkd,bkd->b', W, Qc, perp)
+    B = np.einsum('bk,bkd,bkd->b', W, Qc, np.cross(u, Pc))
+    theta = np.arctan2(B, A)
+    return axis_angle_matrix(u, theta)
+
+
+def axis_angle_matrix(axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Rotations by ``angle`` [rad] (scalar or (B,)) about a unit ``axis`` (3,), by Rodrigues.
+
+    :returns: (3, 3) for a scalar angle, else (B, 3, 3).
+    """
+    u = np.asarray(axis, dtype=np.float64)
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    a = np.asarray(angle, dtype=np.float64)
+    R = (np.eye(3) + np.sin(a)[..., None, None] * K
+         + (1.0 - np.cos(a))[..., None, None] * (K @ K))
+    return R
+
+
+def align_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) that turns direction ``a`` (3,) onto direction ``b`` (3,).
+
+    :raises InputError: on a zero or non-finite vector.
+    """
+    a = np.asarray(a, dtype=np.float64).reshape(3)
+    b = np.asarray(b, dtype=np.float64).reshape(3)
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if not (np.isfinite(na) and np.isfinite(nb) and na > 0 and nb > 0):
+        raise InputError(f'cannot align zero or non-finite vectors {a}, {b}')
+    a, b = a / na, b / nb
+    cross = np.cross(a, b)
+    sin, cos = np.linalg.norm(cross), float(a @ b)
+    if sin < 1e-12:
+        if cos > 0:
+            return np.eye(3)
+        # Opposite: half a turn about any axis perpendicular to a.
+        helper = np.eye(3)[int(np.argmin(np.abs(a)))]
+        perp = np.cross(a, helper)
+        return axis_angle_matrix(perp / np.linalg.norm(perp), np.pi)
+    return axis_angle_matrix(cross / sin, np.arctan2(sin, cos))

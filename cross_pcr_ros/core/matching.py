@@ -15,14 +15,31 @@ from scipy.spatial import cKDTree
 
 
 def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
-                  tgt_b: np.ndarray) -> np.ndarray:
+                  tgt_b: np.ndarray, *, up: np.ndarray | None = None) -> np.ndarray:
     """Pairwise TRIM between correspondence sets ``a`` and ``b``.
+
+    With ``up`` (both clouds gravity-aligned, so the unknown rotation is a turn about ``up``)
+    the measure is stricter: a turn about ``up`` keeps both the horizontal length and the
+    height difference of a pair, so ``TRIM = sqrt(dh^2 + dz^2)`` with ``dh`` the difference of
+    the horizontal lengths and ``dz`` that of the height differences.
 
     :param src_a: (A, 3) source ends of set a; ``tgt_a`` (A, 3) target ends [m].
     :param src_b: (B, 3) source ends of set b; ``tgt_b`` (B, 3) target ends [m].
+    :param up: optional (3,) unit vertical axis shared by both clouds.
     :returns: (A, B) float32 length differences [m].
     """
-    return np.abs(_pairwise_dist(src_a, src_b) - _pairwise_dist(tgt_a, tgt_b))
+    if up is None:
+        return np.abs(_pairwise_dist(src_a, src_b) - _pairwise_dist(tgt_a, tgt_b))
+    u = np.asarray(up, dtype=np.float32)
+
+    def split(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ha, hb = a @ u, b @ u
+        flat = _pairwise_dist(a - ha[:, None] * u, b - hb[:, None] * u)
+        return flat, ha[:, None] - hb[None, :]
+
+    flat_s, dz_s = split(src_a, src_b)
+    flat_t, dz_t = split(tgt_a, tgt_b)
+    return np.sqrt((flat_s - flat_t) ** 2 + (dz_s - dz_t) ** 2)
 
 
 def topk_candidates(feat_src: np.ndarray, feat_tgt: np.ndarray, k: int, *, mutual: bool = False,
@@ -56,7 +73,7 @@ def topk_candidates(feat_src: np.ndarray, feat_tgt: np.ndarray, k: int, *, mutua
 
 
 def spectral_scores(src: np.ndarray, tgt: np.ndarray, sigma: float, *,
-                    iterations: int = 15) -> np.ndarray:
+                    iterations: int = 15, up: np.ndarray | None = None) -> np.ndarray:
     """Leading eigenvector of the compatibility matrix, by power iteration.
 
     ``M_ab = max(0, 1 - TRIM_ab^2 / sigma^2)`` with a zero diagonal (Leordeanu and Hebert's
@@ -64,9 +81,10 @@ def spectral_scores(src: np.ndarray, tgt: np.ndarray, sigma: float, *,
 
     :param src: (K, 3) source ends; ``tgt``: (K, 3) target ends [m].
     :param sigma: consistency scale sigma_d [m].
+    :param up: optional vertical axis of gravity-aligned clouds (see :func:`trim_distance`).
     :returns: (K,) float32 non-negative scores with unit L2 norm.
     """
-    M = np.clip(1.0 - trim_distance(src, tgt, src, tgt) ** 2 / sigma ** 2, 0.0, None)
+    M = np.clip(1.0 - trim_distance(src, tgt, src, tgt, up=up) ** 2 / sigma ** 2, 0.0, None)
     np.fill_diagonal(M, 0.0)
     v = np.ones(len(src), dtype=np.float32)
     for _ in range(iterations):
@@ -105,7 +123,8 @@ def select_keys(src: np.ndarray, scores: np.ndarray, num_keys: int,
 
 
 def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray,
-                        tgt: np.ndarray, sigma: float, mode: str = 'hadamard') -> np.ndarray:
+                        tgt: np.ndarray, sigma: float, mode: str = 'hadamard', *,
+                        up: np.ndarray | None = None) -> np.ndarray:
     """Weighted second-order consistency of every correspondence with every key.
 
     ``S_s[i, j] = 1[TRIM(key_i, g_j) <= sigma]``, ``S_k`` the same among keys and
@@ -118,12 +137,13 @@ def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarra
 
     :param key_src: (A, 3), ``key_tgt``: (A, 3) key correspondences [m].
     :param src: (B, 3), ``tgt``: (B, 3) correspondences to score [m].
+    :param up: optional vertical axis of gravity-aligned clouds (see :func:`trim_distance`).
     :returns: (A, B) float32 scores.
     """
-    S_s = (trim_distance(key_src, key_tgt, src, tgt) <= sigma).astype(np.float32)
+    S_s = (trim_distance(key_src, key_tgt, src, tgt, up=up) <= sigma).astype(np.float32)
     if mode == 'off':
         return S_s
-    d_k = trim_distance(key_src, key_tgt, key_src, key_tgt)
+    d_k = trim_distance(key_src, key_tgt, key_src, key_tgt, up=up)
     S_k = (d_k <= sigma).astype(np.float32)
     W_k = np.exp(-d_k ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
     if mode == 'hadamard':
@@ -134,15 +154,15 @@ def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarra
 
 
 def refine_sparse(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray, tgt: np.ndarray,
-                  sigma: float, k_filter: int, mode: str = 'hadamard'
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  sigma: float, k_filter: int, mode: str = 'hadamard', *,
+                  up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Strict selection: each key keeps its ``k_filter`` best-scoring correspondences.
 
     :returns: ``groups`` (A, k) int64 indices into the candidates (-1 where a key has fewer
         consistent ones), their (A, k) float32 scores, and the union ``refined`` (R,) int64 of
         all kept indices (the refined sparse set G'), ordered by decreasing best score.
     """
-    scores = second_order_scores(key_src, key_tgt, src, tgt, sigma, mode)
+    scores = second_order_scores(key_src, key_tgt, src, tgt, sigma, mode, up=up)
     groups, weights = _topk_positive(scores, k_filter)
     flat = groups[groups >= 0]
     flat_w = weights[groups >= 0]
@@ -155,7 +175,8 @@ def refine_sparse(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray, tgt
 
 def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tgt: np.ndarray,
                  sigma: float, group_size: int, mode: str = 'hadamard',
-                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+                 chunk: int = 4096, *,
+                 up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Prior-guided global dense matching.
 
     Every refined sparse correspondence (seed) i collects the ``group_size`` dense
@@ -169,7 +190,7 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
         their (A, group_size) float32 scores (0 for empty slots).
     """
     A = len(seed_src)
-    d_s = trim_distance(seed_src, seed_tgt, seed_src, seed_tgt)
+    d_s = trim_distance(seed_src, seed_tgt, seed_src, seed_tgt, up=up)
     S_s = (d_s <= sigma).astype(np.float32)
     W_s = np.exp(-d_s ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
     if mode == 'hadamard':
@@ -182,7 +203,7 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
     best_val = np.zeros((A, 0), dtype=np.float32)
     for start in range(0, len(src), chunk):
         stop = min(start + chunk, len(src))
-        S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop])
+        S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop], up=up)
              <= sigma).astype(np.float32)
         scores = S if mixer is None else S * (mixer @ S)
         idx, val = _topk_positive(scores, group_size)

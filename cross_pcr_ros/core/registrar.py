@@ -32,7 +32,8 @@ from . import estimation, matching
 from .config import RegistrarConfig
 from .errors import InputError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
-from .geometry import as_points, as_transform, relative_motion, transform_points, weighted_kabsch
+from .geometry import (align_vectors, as_points, as_transform, relative_motion,
+                       transform_points, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, estimate_normals, farthest_point_sampling,
                          normal_degeneracy, WORKERS)
 from .result import RegistrationResult
@@ -152,7 +153,8 @@ class Registrar:
             sparse_tree=cKDTree(levels[-1]))
 
     def register(self, source: np.ndarray | PreparedCloud, target: np.ndarray | PreparedCloud,
-                 *, init_T_target_source: np.ndarray | None = None) -> RegistrationResult:
+                 *, init_T_target_source: np.ndarray | None = None,
+                 gravity_source: np.ndarray | None = None) -> RegistrationResult:
         """Estimate ``T_target_source`` mapping source points into the target frame.
 
         :param source: (N, 3+) source points [m] in the source frame (e.g. a depth camera), or a
@@ -161,6 +163,11 @@ class Registrar:
             :class:`PreparedCloud` (prepare a map once, register many frames against it).
         :param init_T_target_source: optional (4, 4) initial guess (see :mod:`this module
             <cross_pcr_ros.core.registrar>` for how it is used).
+        :param gravity_source: optional (3,) direction of gravity (down) in the source frame,
+            e.g. from an IMU (the accelerometer at rest reads the opposite, up). The target's
+            down is ``gravity.target_down``. Hypotheses then turn only about the vertical
+            (stricter consistency, yaw-only fits), and answers tilted more than
+            ``gravity.tolerance`` from it are rejected.
         :returns: a :class:`RegistrationResult`; ``accepted`` is False with a ``reason`` when the
             self-check fails (the transform is then the best guess, not to be trusted).
         :raises InputError: on malformed inputs.
@@ -170,6 +177,7 @@ class Registrar:
         init = None
         if init_T_target_source is not None:
             init = as_transform(init_T_target_source, 'init_T_target_source')
+        gravity = None if gravity_source is None else self._gravity(gravity_source)
         tick = time.perf_counter()
         src = self.prepare(source, name='source', apply_range_gate=True,
                            viewpoint=np.zeros(3))
@@ -177,18 +185,31 @@ class Registrar:
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
-        core = self._match_and_estimate(src, tgt, init, timings)
+        core = self._match_and_estimate(src, tgt, init, timings, gravity)
         timings['total'] = (time.perf_counter() - t_start) * 1e3
         return RegistrationResult(timings_ms=timings, **core)
 
     # -- the chain ----------------------------------------------------------------------------
+    def _gravity(self, gravity_source: object) -> '_Gravity':
+        g = np.asarray(gravity_source, dtype=np.float64)
+        if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
+            raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
+                             f'{np.asarray(gravity_source).tolist()}')
+        down = _AXES[self.config.gravity.target_down]
+        g = g / np.linalg.norm(g)
+        return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down))
+
     def _match_and_estimate(self, src: PreparedCloud, tgt: PreparedCloud,
-                            init: np.ndarray | None, timings: dict[str, float]) -> dict:
+                            init: np.ndarray | None, timings: dict[str, float],
+                            gravity: '_Gravity | None' = None) -> dict:
         cfg = self.config
         voxel = cfg.pyramid.voxel_size
         sigma = cfg.sparse.sigma * voxel
         info: dict = {}
         clock = _Clock(timings)
+        # With gravity the consistency and the fits run on the gravity-aligned source (the
+        # matching frame); hypotheses are mapped back to the source frame right after the SVD.
+        up = None if gravity is None else -gravity.target_down
 
         feats = self._extractor.pair(src.features, tgt.features)
         clock.lap('pair_features')
@@ -201,6 +222,8 @@ class Registrar:
                                                init, src.sparse)
             pairs, sims = pairs[keep], sims[keep]
         cs, ct = src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]]
+        if gravity is not None:
+            cs = gravity.to_matching(cs)
         info['num_sparse_candidates'] = int(len(pairs))
         clock.lap('sparse_candidates')
 
@@ -210,7 +233,8 @@ class Registrar:
             # 4. Key correspondences.
             if cfg.sparse.spectral:
                 key_scores = matching.spectral_scores(cs, ct, sigma,
-                                                      iterations=cfg.sparse.power_iterations)
+                                                      iterations=cfg.sparse.power_iterations,
+                                                      up=up)
             else:
                 key_scores = sims
             keys = matching.select_keys(cs, key_scores, cfg.sparse.num_keys,
@@ -219,16 +243,18 @@ class Registrar:
             clock.lap('spectral')
             # 5. Strict selection: second-order consistency around every key.
             groups, group_w, refined = matching.refine_sparse(
-                cs[keys], ct[keys], cs, ct, sigma, cfg.sparse.k_filter, cfg.sparse.second_order)
+                cs[keys], ct[keys], cs, ct, sigma, cfg.sparse.k_filter, cfg.sparse.second_order,
+                up=up)
             refined = refined[:cfg.dense.max_groups]
             info['num_refined'] = int(len(refined))
             clock.lap('second_order')
             if cfg.dense.enabled and len(refined) > 0:
                 hypotheses, group_pairs = self._dense_stage(src, tgt, feats, cs[refined],
-                                                            ct[refined], init, info, clock)
+                                                            ct[refined], init, info, clock,
+                                                            gravity)
             else:
                 hypotheses, group_pairs = self._sparse_hypotheses(src, tgt, cs, ct,
-                                                                  groups, group_w)
+                                                                  groups, group_w, gravity)
                 clock.lap('svd')
         if init is not None:
             if cfg.prior.mode == 'restrict' and len(hypotheses):
@@ -242,7 +268,8 @@ class Registrar:
         if len(hypotheses) == 0:
             T0 = np.eye(4)
             return self._finish(src, tgt, T0, group_pairs, 0, 0.0, info, clock,
-                                reject='no_hypotheses: no consistent correspondences found')
+                                reject='no_hypotheses: no consistent correspondences found',
+                                gravity=gravity)
 
         # 8. Hypothesis selection by the truncated chamfer-like count on the sparse level.
         scores = estimation.truncated_count_scores(hypotheses, src.sparse, tgt.sparse_tree,
@@ -255,13 +282,24 @@ class Registrar:
         if cfg.estimation.rescore_top > 0:
             # Re-score the best distinct hypotheses on the dense level after a short refinement.
             candidates = top[:cfg.estimation.rescore_top]
+            if init is not None:
+                # The guess (the last hypothesis) gets its own, wider refinement below.
+                guess_index = len(hypotheses) - 1
+                candidates = candidates[candidates != guess_index]
             # An evenly strided subset of the dense source keeps this stage cheap; the final
             # refinement and every acceptance check use all dense points.
             stride = -(-len(src.dense) // cfg.estimation.rescore_points)
             subset = src.dense[::stride]
             refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
                                                coarse_to_fine=True, points=subset)
-                                  for i in candidates])
+                                  for i in candidates] or [np.eye(4)])[:len(candidates)]
+            if init is not None:
+                # A user's guess can be further off than the re-scoring gates reach (tens of
+                # centimetres): a wider coarse-to-fine schedule pulls it in.
+                wide = self._refine(src, tgt, init, iterations=10, points=subset,
+                                    schedule=GUESS_SCHEDULE)
+                refined_T = np.concatenate([refined_T, wide[None]])
+                candidates = np.append(candidates, guess_index)
             dense_fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
                                   for T in refined_T])
             if init is not None and cfg.prior.mode == 'restrict':
@@ -269,10 +307,15 @@ class Registrar:
                 inside = ((rot <= cfg.prior.rotation_radius)
                           & (trans <= cfg.prior.translation_radius))
                 dense_fit = np.where(inside, dense_fit, -1.0)
+            if gravity is not None:
+                # Only poses that keep gravity within the tolerance compete.
+                upright = gravity.tilt_deg(refined_T) <= cfg.gravity.tolerance
+                dense_fit = np.where(upright, dense_fit, -1.0)
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
             # Only poses the prior allows compete (restrict mode marks the others with -1).
-            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order][dense_fit[order] >= 0])
+            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order][dense_fit[order] >= 0],
+                                                gravity)
             winner_score = float(scores[candidates[order[0]]])
             clock.lap('rescoring')
         else:
@@ -289,11 +332,13 @@ class Registrar:
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
-                            init=init)
+                            init=init, gravity=gravity)
 
     def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
                      seed_src: np.ndarray, seed_tgt: np.ndarray, init: np.ndarray | None,
-                     info: dict, clock: '_Clock') -> tuple[np.ndarray, np.ndarray]:
+                     info: dict, clock: '_Clock',
+                     gravity: '_Gravity | None' = None) -> tuple[np.ndarray, np.ndarray]:
+        """Dense groups around the seeds (``seed_src`` in the matching frame) and their SVDs."""
         cfg = self.config
         voxel = cfg.pyramid.voxel_size
         sigma = cfg.sparse.sigma * voxel
@@ -306,10 +351,14 @@ class Registrar:
             dpairs = dpairs[keep]
         info['num_dense_candidates'] = int(len(dpairs))
         ds, dt = src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]]
+        up = None
+        if gravity is not None:
+            ds, up = gravity.to_matching(ds), -gravity.target_down
         mode = (cfg.sparse.second_order if cfg.dense.second_order == 'sparse'
                 else cfg.dense.second_order)
         groups, weights = matching.dense_groups(seed_src, seed_tgt, ds, dt, sigma,
-                                                cfg.dense.group_size, mode, cfg.dense.chunk_size)
+                                                cfg.dense.group_size, mode, cfg.dense.chunk_size,
+                                                up=up)
         clock.lap('dense')
         # Each group: its dense members plus the seed itself (weight = the group's best score).
         valid = groups >= 0
@@ -319,21 +368,30 @@ class Registrar:
         seed_w = weights.max(axis=1, initial=0.0)[:, None]
         W = np.concatenate([np.where(valid, weights, 0.0), np.maximum(seed_w, 1e-3)], axis=1)
         enough = (valid.sum(axis=1) >= 3)
-        hyps = weighted_kabsch(P[enough], Q[enough], W[enough]) if enough.any() else \
+        hyps = weighted_kabsch(P[enough], Q[enough], W[enough], axis=up) if enough.any() else \
             np.zeros((0, 4, 4))
+        if gravity is not None:
+            hyps = gravity.from_matching(hyps)
         used = np.unique(groups[valid])
         clock.lap('svd')
         return hyps, dpairs[used]
 
-    def _sparse_hypotheses(self, src, tgt, cs, ct, groups, group_w):
-        """One-stage ablation: one hypothesis per key from its refined sparse group."""
+    def _sparse_hypotheses(self, src, tgt, cs, ct, groups, group_w, gravity=None):
+        """One-stage ablation: one hypothesis per key from its refined sparse group.
+
+        ``cs`` is in the matching frame (gravity-aligned when ``gravity`` is given).
+        """
         valid = groups >= 0
         enough = valid.sum(axis=1) >= 3
         if not enough.any():
             return np.zeros((0, 4, 4)), np.zeros((0, 2), dtype=np.int64)
         safe = np.where(valid, groups, 0)
         hyps = weighted_kabsch(cs[safe][enough], ct[safe][enough],
-                               np.where(valid, group_w, 0.0)[enough])
+                               np.where(valid, group_w, 0.0)[enough],
+                               axis=None if gravity is None else -gravity.target_down)
+        if gravity is not None:
+            hyps = gravity.from_matching(hyps)
+            cs = gravity.to_source(cs)
         used = np.unique(groups[valid])
         # Report sparse correspondences at their nearest dense points.
         _, si = src.dense_tree.query(cs[used], k=1)
@@ -346,7 +404,8 @@ class Registrar:
         voxel = self.config.pyramid.voxel_size
         return (rot < acc.distinct_rotation) & (trans < acc.distinct_translation * voxel)
 
-    def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray) -> float:
+    def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
+                   gravity: '_Gravity | None' = None) -> float:
         """Fitness of the best pose distinct from the winner, as a fraction of the winner's.
 
         The runner-up is refined to convergence first: after the short re-scoring refinement a
@@ -378,6 +437,8 @@ class Registrar:
                     pose, src.dense, tgt.dense, margin=acc.free_space_margin * voxel)
                 if violation > acc.max_free_space_violation:
                     continue  # not a credible alternative: it contradicts what the source saw
+            if gravity is not None and gravity.tilt_deg(pose) > self.config.gravity.tolerance:
+                continue  # not credible either: it tilts the source against the gravity given
             return float(self._fitness(src, tgt, pose)[0] / best)
         return 0.0
 
@@ -394,7 +455,9 @@ class Registrar:
 
     def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
                 iterations: int, coarse_to_fine: bool = False,
-                points: np.ndarray | None = None) -> np.ndarray:
+                points: np.ndarray | None = None,
+                schedule: tuple[float, ...] | None = None) -> np.ndarray:
+        """Refine one pose; ``schedule``: gate multipliers run in turn, ``iterations`` each."""
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
         gate = cfg.max_correspondence_distance * voxel
@@ -408,6 +471,8 @@ class Registrar:
         # off (an SVD on a few noisy matches, a user's rough initial guess).
         stages = [(2.0 * gate, max(iterations // 3, 1))] if coarse_to_fine else []
         stages.append((gate, iterations))
+        if schedule is not None:
+            stages = [(factor * gate, iterations) for factor in schedule]
         # Source points against the target's planes. Measured on simulated camera frames against
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
@@ -428,7 +493,7 @@ class Registrar:
         return float(inl.mean()), inl, dist
 
     def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
-                reject: str | None = None) -> dict:
+                reject: str | None = None, gravity: '_Gravity | None' = None) -> dict:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
@@ -451,6 +516,10 @@ class Registrar:
         info['source_points'] = int(src.num_input_points)
         info['target_points'] = int(tgt.num_input_points)
         info['backend'] = src.backend
+        tilt = None
+        if gravity is not None and np.isfinite(T).all():
+            tilt = float(gravity.tilt_deg(T))
+            info['gravity_tilt_deg'] = tilt
         reason = 'ok'
         if reject is not None:
             reason = reject
@@ -472,6 +541,9 @@ class Registrar:
             reason = (f'free_space_violation: {violation:.3f} of the target points seen by the '
                       'source lie in front of observed surfaces '
                       f'(acceptance.max_free_space_violation {acc.max_free_space_violation:g})')
+        elif tilt is not None and tilt > cfg.gravity.tolerance:
+            reason = (f'gravity: the answer tilts the source {tilt:.1f} deg away from the gravity '
+                      f'given (gravity.tolerance {cfg.gravity.tolerance:g})')
         elif init is not None and cfg.prior.mode == 'restrict':
             rot, trans = relative_motion(init, T)
             info['prior_rotation_deg'] = float(rot)
@@ -499,6 +571,41 @@ class Registrar:
                              f'{self._extractor.name!r}; prepare it again')
 
 
+#: Gate multipliers of the refinement of an initial guess during re-scoring (the last one is the
+#: usual gate): a guess 0.5 m off needs the first gate near that.
+GUESS_SCHEDULE = (4.0, 2.0, 1.0)
+
+#: Unit vectors of the ``gravity.target_down`` choices.
+_AXES = {name: np.eye(3)[i] * (1.0 if sign == '+' else -1.0)
+         for i, axis in enumerate('xyz') for sign in '+-' for name in (sign + axis,)}
+
+
+@dataclass(frozen=True)
+class _Gravity:
+    """Gravity in both frames and the matching frame: the source turned so that they agree."""
+
+    source_down: np.ndarray
+    target_down: np.ndarray
+    align: np.ndarray  # (3, 3): source frame -> matching frame
+
+    def to_matching(self, points: np.ndarray) -> np.ndarray:
+        return (points @ self.align.T).astype(points.dtype)
+
+    def to_source(self, points: np.ndarray) -> np.ndarray:
+        return (points @ self.align).astype(points.dtype)
+
+    def from_matching(self, T: np.ndarray) -> np.ndarray:
+        """Transforms of the matching frame (H, 4, 4) as transforms of the source frame."""
+        out = T.copy()
+        out[..., :3, :3] = T[..., :3, :3] @ self.align
+        return out
+
+    def tilt_deg(self, T: np.ndarray) -> np.ndarray:
+        """Angle [deg] between the source's gravity mapped by T (..., 4, 4) and the target's."""
+        mapped = T[..., :3, :3] @ self.source_down
+        return np.degrees(np.arccos(np.clip(mapped @ self.target_down, -1.0, 1.0)))
+
+
 class _Clock:
     """Accumulates stage wall times [ms] into a dict."""
 
@@ -513,6 +620,8 @@ class _Clock:
 
 
 def register(source: np.ndarray, target: np.ndarray, *, config: RegistrarConfig | None = None,
-             init_T_target_source: np.ndarray | None = None) -> RegistrationResult:
+             init_T_target_source: np.ndarray | None = None,
+             gravity_source: np.ndarray | None = None) -> RegistrationResult:
     """One-call registration: ``Registrar(config).register(source, target, ...)``."""
-    return Registrar(config).register(source, target, init_T_target_source=init_T_target_source)
+    return Registrar(config).register(source, target, init_T_target_source=init_T_target_source,
+                                      gravity_source=gravity_source)

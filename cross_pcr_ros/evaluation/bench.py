@@ -21,7 +21,9 @@ In one run, this project's :class:`~cross_pcr_ros.core.Registrar` and the baseli
     depth-camera frames against an SfM-like reconstruction, view 0 of every seed.
 
 Methods (:data:`METHODS`, settings in :func:`method_settings`): global ones see only the two
-clouds (``cross_pcr``, Open3D FPFH + RANSAC with and without ICP, FGR); local ones
+clouds (``cross_pcr``, Open3D FPFH + RANSAC with and without ICP, FGR); ``cross_pcr_gravity``
+also gets the direction of gravity in the source frame, as an IMU would give it (the ground
+truth's, turned by :data:`GRAVITY_ERROR_DEG` about an axis drawn from the pair name); local ones
 (:data:`LOCAL_METHODS`: ``cross_pcr_guess``, Open3D point-to-plane ICP and GICP, small_gicp
 GICP, probreg FilterReg) also get the same initial guess per pair, the ground truth perturbed
 by a fixed rotation and translation in directions drawn from the pair name
@@ -78,8 +80,14 @@ LOG = logging.getLogger(__name__)
 DATASET_GROUPS = ('real', 'real_rotated', '3dmatch_dd', 'synthetic_lidar', 'synthetic_sfm')
 #: The registrar given the perturbed guess (``prior.mode`` from :data:`GUESS_OVERRIDES`).
 CROSS_PCR_GUESS = 'cross_pcr_guess'
-#: Methods that see only the two clouds.
-GLOBAL_METHODS = (CROSS_PCR, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: The registrar given gravity in the source frame (no pose guess).
+CROSS_PCR_GRAVITY = 'cross_pcr_gravity'
+#: Error of that gravity direction [deg] (a consumer IMU at rest does better than 1 deg).
+GRAVITY_ERROR_DEG = 1.0
+#: Methods that see only the two clouds (``cross_pcr_gravity`` plus a gravity direction).
+GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: The registrar's methods.
+REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_GUESS)
 #: Methods that start from the perturbed guess.
 LOCAL_METHODS = (CROSS_PCR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp', 'filterreg')
 #: Methods in report order (the ``--methods`` choices); ``cross_pcr`` always runs.
@@ -115,7 +123,7 @@ TIME_PERCENTILE = 95.0
 #: Period of the resident-memory sampler [s].
 MEMORY_INTERVAL_S = 0.002
 #: Random stream tags mixed with the pair name's CRC-32.
-_GUESS_STREAM, _ROTATION_STREAM = 1, 2
+_GUESS_STREAM, _ROTATION_STREAM, _GRAVITY_STREAM = 1, 2, 3
 _MIB = float(1 << 20)
 
 
@@ -383,6 +391,8 @@ class BenchPair:
     :ivar T_target_source: (4, 4) float64 ground truth.
     :ivar init_T_target_source: (4, 4) float64 guess of the local methods
         (:func:`perturbed_guess`).
+    :ivar gravity_source: (3,) float64 gravity direction in the source frame given to
+        ``cross_pcr_gravity`` (:func:`noisy_gravity`).
     """
 
     name: str
@@ -390,6 +400,7 @@ class BenchPair:
     target: np.ndarray
     T_target_source: np.ndarray
     init_T_target_source: np.ndarray
+    gravity_source: np.ndarray
 
 
 # -- running ----------------------------------------------------------------------------------
@@ -507,6 +518,10 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
     return {
         CROSS_PCR: "this package's Registrar with the dataset's config (defaults plus the "
                    'profile overrides under Settings per dataset); no guess.',
+        CROSS_PCR_GRAVITY: 'the same as `cross_pcr`, plus `gravity_source`: the direction of '
+                           "gravity in the source frame (the ground truth's, off by "
+                           f'{GRAVITY_ERROR_DEG:g} deg, as from an IMU); `gravity.tolerance='
+                           f'{(config or RegistrarConfig()).gravity.tolerance:g}` deg.',
         CROSS_PCR_GUESS: 'the same config plus ' + _overrides_text(GUESS_OVERRIDES)
                          + f' (with `prior.translation_radius={prior.translation_radius:g}` m, '
                          f'`prior.rotation_radius={prior.rotation_radius:g}` deg); the guess as '
@@ -529,6 +544,20 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                      'voxel v, normals within 2v (30 nn), GMM sigma from v re-estimated every EM '
                      'iteration (floor v/2), outlier weight 0.1, 50 iterations.',
     }
+
+
+def noisy_gravity(T_target_source: np.ndarray, name: str, target_down: np.ndarray, *,
+                  error_deg: float = GRAVITY_ERROR_DEG) -> np.ndarray:
+    """The target's down direction seen in the source frame, turned by ``error_deg`` about an
+    axis drawn from ``name``: what an IMU would report, with its error.
+
+    :returns: (3,) float64 unit vector in the source frame.
+    """
+    T = np.asarray(T_target_source, dtype=np.float64)
+    true = _orthonormal(T[:3, :3]).T @ np.asarray(target_down, dtype=np.float64)
+    rng = np.random.default_rng([_name_seed(name), _GRAVITY_STREAM])
+    axis = _unit(np.cross(true, rng.normal(size=3)))
+    return _axis_angle(axis, math.radians(error_deg)) @ true
 
 
 def perturbed_guess(T_target_source: np.ndarray, name: str,
@@ -855,9 +884,10 @@ class _Runner:
               T: np.ndarray) -> BenchPair:
         T = np.array(T, dtype=np.float64)
         guess = perturbed_guess(T, name, self.perturbation)
-        for array in (source, target, T, guess):
+        gravity = noisy_gravity(T, name, _target_down(self.base))
+        for array in (source, target, T, guess, gravity):
             array.setflags(write=False)
-        return BenchPair(name, source, target, T, guess)
+        return BenchPair(name, source, target, T, guess, gravity)
 
     def _load(self, pair: Pair) -> BenchPair:
         from ..data.io import read_point_cloud
@@ -868,7 +898,7 @@ class _Runner:
     def _run(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         if method in self.unavailable:
             return _failure(pair, method, self.unavailable[method], math.nan, None)
-        if method in (CROSS_PCR, CROSS_PCR_GUESS):
+        if method in REGISTRAR_METHODS:
             record = self._run_registrar(method, pair, profile)
         else:
             record = self._run_baseline(method, pair, profile)
@@ -883,12 +913,14 @@ class _Runner:
         guess = method == CROSS_PCR_GUESS
         registrar = self._registrar(profile, guess)
         init = pair.init_T_target_source if guess else None
+        gravity = pair.gravity_source if method == CROSS_PCR_GRAVITY else None
         memory = PeakMemory()
         start = time.perf_counter()
         try:
             with memory:
                 start = time.perf_counter()
-                result = registrar.register(pair.source, pair.target, init_T_target_source=init)
+                result = registrar.register(pair.source, pair.target, init_T_target_source=init,
+                                            gravity_source=gravity)
                 elapsed = time.perf_counter() - start
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, False,
@@ -1199,7 +1231,8 @@ def format_markdown(report: BenchReport) -> str:
     lines += ['', '## Methods', '',
               'v is the baseline voxel of the dataset (Settings per dataset).', '',
               _table(['method', 'input', 'settings', 'package'],
-                     [[m, 'clouds + guess' if m in LOCAL_METHODS else 'clouds',
+                     [[m, 'clouds + guess' if m in LOCAL_METHODS else
+                       'clouds + gravity' if m == CROSS_PCR_GRAVITY else 'clouds',
                        described.get(m, '-'), _package_text(m, env, report.unavailable)]
                       for m in report.methods])]
     lines += ['', '## Settings per dataset', '',
@@ -1217,7 +1250,7 @@ def format_markdown(report: BenchReport) -> str:
             lines += ['Pairs per subset: ' + ', '.join(
                 f'{name} {_subset_size(m)}' for name, m in dataset.subsets.items()) + '.', '']
         lines.append(_summary_table(dataset, report.methods))
-        for method in (CROSS_PCR, CROSS_PCR_GUESS):
+        for method in REGISTRAR_METHODS:
             verdicts = dataset.verdicts(method)
             if method in report.methods and method not in report.unavailable and verdicts:
                 lines += ['', f'`{method}` verdicts: ' + ', '.join(
@@ -1373,6 +1406,13 @@ def _overrides_text(overrides: Mapping[str, Any]) -> str:
     return ', '.join(f'`{k}={v}`' for k, v in overrides.items()) or 'none (defaults)'
 
 
+def _target_down(config: RegistrarConfig) -> np.ndarray:
+    axis = config.gravity.target_down
+    down = np.zeros(3)
+    down['xyz'.index(axis[1])] = 1.0 if axis[0] == '+' else -1.0
+    return down
+
+
 def _check_perturbation(perturbation: Sequence[float]) -> tuple[float, float]:
     values = tuple(float(v) for v in perturbation)
     if (len(values) != 2 or not 0.0 <= values[0] <= 180.0 or not 0.0 <= values[1] < math.inf):
@@ -1518,7 +1558,7 @@ def _package_text(method: str, env: Mapping[str, Any], unavailable: Mapping[str,
     versions = env.get('versions', {})
     package = {'small_gicp': 'small_gicp', 'filterreg': 'probreg'}.get(method)
     if package is None:
-        package = 'cross_pcr_ros' if method in (CROSS_PCR, CROSS_PCR_GUESS) else 'open3d'
+        package = 'cross_pcr_ros' if method in REGISTRAR_METHODS else 'open3d'
     return f'{package} {versions.get(package, "?")}'
 
 

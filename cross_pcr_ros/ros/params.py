@@ -44,6 +44,10 @@ class NodeSettings:
     map_frame: str = param(
         'map', 'Frame of the map: header.frame_id of every output; a map message in another '
         "frame is refused. Empty = use the map message's frame.")
+    gravity_in_camera: str = param(
+        '', 'Direction of gravity (down) in the camera frame as "x,y,z", for a camera fixed on '
+        'a ground robot (e.g. "0,1,0" for a level optical frame); registration then turns only '
+        'about the vertical (see the gravity.* keys). Empty = unknown.')
     camera_frame: str = param(
         '', 'Required frame of input clouds (child frame of ~/transform). Empty = accept any '
         "frame and use each cloud's header.frame_id.")
@@ -168,7 +172,26 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
             continue
         value = _check_leaf(spec.leaf, values[spec.name])
         kwargs[spec.name[len(_PREFIX):]] = value
-    return NodeSettings(**kwargs)
+    settings = NodeSettings(**kwargs)
+    gravity_vector(settings.gravity_in_camera)
+    return settings
+
+
+def gravity_vector(text: str) -> tuple[float, float, float] | None:
+    """Parse ``ros.gravity_in_camera``: ``None`` when empty.
+
+    :raises ConfigError: unless three finite numbers, not all zero.
+    """
+    if not text.strip():
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(','))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values) or not any(values):
+        raise ConfigError(f'{_PREFIX}gravity_in_camera must be "x,y,z" (three finite numbers, '
+                          f'not all zero) or empty, got {text!r}')
+    return values  # type: ignore[return-value]
 
 
 def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) -> str | None:

@@ -1,0 +1,106 @@
+"""Gravity-aware registration: the yaw-only fit, the vertical TRIM and the registrar's use."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cross_pcr_ros.core import InputError, Registrar, RegistrarConfig
+from cross_pcr_ros.core.geometry import (align_vectors, axis_angle_matrix, relative_motion,
+                                         weighted_kabsch)
+from cross_pcr_ros.core.matching import trim_distance
+from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def test_align_vectors_turns_a_onto_b_by_the_smallest_angle():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        R = align_vectors(a, b)
+        assert np.allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+        angle = np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b),
+                                             -1, 1)))
+        assert np.degrees(Rotation.from_matrix(R).magnitude()) == pytest.approx(angle, abs=1e-6)
+    R = align_vectors(UP, -UP)
+    assert np.allclose(R @ UP, -UP)
+    with pytest.raises(InputError):
+        align_vectors(np.zeros(3), UP)
+
+
+def test_axis_fit_recovers_a_yaw_and_matches_a_brute_force_search():
+    rng = np.random.default_rng(1)
+    P = rng.normal(size=(50, 3))
+    R_true = axis_angle_matrix(UP, 0.7)
+    Q = P @ R_true.T + [1.0, -2.0, 0.5]
+    T = weighted_kabsch(P, Q, axis=UP)
+    assert np.allclose(T[:3, :3], R_true, atol=1e-9)
+    assert np.allclose(T[:3, 3], [1.0, -2.0, 0.5], atol=1e-9)
+    # A tilted motion with noise: the fit is the best turn about UP (checked on a fine grid).
+    R_tilted = Rotation.from_euler('zx', [40, 8], degrees=True).as_matrix()
+    Q = P @ R_tilted.T + rng.normal(0, 0.05, P.shape)
+    w = rng.uniform(0.1, 1.0, len(P))
+    T = weighted_kabsch(P, Q, w, axis=UP)
+    assert np.allclose(T[:3, :3] @ UP, UP, atol=1e-9)
+
+    def cost(R):
+        pc = P - np.average(P, axis=0, weights=w)
+        qc = Q - np.average(Q, axis=0, weights=w)
+        return np.sum(w * np.sum((pc @ R.T - qc) ** 2, axis=1))
+
+    grid = np.radians(np.arange(-180, 180, 0.01))
+    best = min(grid, key=lambda t: cost(axis_angle_matrix(UP, t)))
+    assert cost(T[:3, :3]) <= cost(axis_angle_matrix(UP, best)) + 1e-9
+
+
+def test_vertical_trim_rejects_pairs_a_tilt_would_need():
+    rng = np.random.default_rng(2)
+    p = rng.uniform(-2, 2, (30, 3)).astype(np.float32)
+    yaw = axis_angle_matrix(UP, 1.1)
+    q_yaw = (p @ yaw.T + [0.3, 0.1, -0.2]).astype(np.float32)
+    tilt = Rotation.from_euler('x', 30, degrees=True).as_matrix()
+    q_tilt = (p @ tilt.T).astype(np.float32)
+    # Any rigid motion keeps lengths: plain TRIM is zero for both.
+    # (float32 distances: about 1e-3 m of round-off, against sigma = 0.1 m in use)
+    assert trim_distance(p, q_tilt, p, q_tilt).max() < 5e-3
+    # Turns about the vertical keep horizontal lengths and height differences too; tilts do not.
+    assert trim_distance(p, q_yaw, p, q_yaw, up=UP).max() < 5e-3
+    assert trim_distance(p, q_tilt, p, q_tilt, up=UP).max() > 0.5
+
+
+@pytest.fixture(scope='module')
+def pair():
+    return make_well_posed_pair(1)
+
+
+def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
+    gt = pair.T_target_source
+    down_in_camera = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    registrar = Registrar(RegistrarConfig())
+    result = registrar.register(pair.source, pair.target, gravity_source=down_in_camera)
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert rot < 2.0 and trans < 0.05, result
+    assert result.info['gravity_tilt_deg'] < 1.0
+    # A gravity 40 deg off: no answer that agrees with it fits, so none is accepted as such.
+    wrong = Rotation.from_euler('x', 40, degrees=True).as_matrix() @ down_in_camera
+    bad = registrar.register(pair.source, pair.target, gravity_source=wrong)
+    assert not bad.accepted
+    with pytest.raises(InputError, match='gravity_source'):
+        registrar.register(pair.source, pair.target, gravity_source=[0.0, 0.0, 0.0])
+    with pytest.raises(InputError, match='gravity_source'):
+        registrar.register(pair.source, pair.target, gravity_source=[np.nan, 0.0, 1.0])
+
+
+def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):
+    """The guess gets gates up to 4x the usual one during re-scoring (GUESS_SCHEDULE)."""
+    from cross_pcr_ros.core.registrar import GUESS_SCHEDULE
+
+    registrar = Registrar(RegistrarConfig())
+    src, tgt = registrar.prepare(pair.source), registrar.prepare(pair.target)
+    guess = pair.T_target_source.copy()
+    guess[:3, 3] += [0.35, -0.3, 0.1]  # 0.47 m off
+    narrow = registrar._refine(src, tgt, guess, iterations=10, coarse_to_fine=True)
+    wide = registrar._refine(src, tgt, guess, iterations=10, schedule=GUESS_SCHEDULE)
+    assert relative_motion(narrow, pair.T_target_source)[1] > 0.1
+    assert relative_motion(wide, pair.T_target_source)[1] < 0.05
