@@ -27,7 +27,8 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
     xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
+    # Column by column: an all() over the short axis is an order of magnitude slower.
+    finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.all():
         xyz = np.ascontiguousarray(xyz[finite])
     if len(xyz) < min_points:

@@ -84,7 +84,7 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     offsets[~valid] = 0.0
     c = np.maximum(count, 1)[:, None]
     mean = offsets.sum(axis=1) / c
-    cov = (np.einsum('nki,nkj->nij', offsets, offsets) / c[..., None]
+    cov = (np.matmul(offsets.transpose(0, 2, 1), offsets) / c[..., None]
            - mean[:, :, None] * mean[:, None, :])
     evals, evecs = np.linalg.eigh(cov)  # ascending
     normals = evecs[:, :, 0]
