@@ -3,10 +3,17 @@
 Subcommands::
 
     cross-pcr register SOURCE TARGET [--config FILE] [--set KEY=VALUE ...] [--init FILE]
-                       [--output result.json] [--correspondences corr.ply]
+                       [--gravity X,Y,Z] [--output result.json] [--correspondences corr.ply]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
+    cross-pcr evaluate --ablation [MANIFEST.json] [--ablation-checkpoint NAME=PATH ...]
+                       [--ablation-rows ...] [--ablation-data ...] [--ablation-seeds A:B]
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
+    cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...]
+    cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...]
+    cross-pcr node-bench [--output-dir docs] [--duration 60] [--rate 30] [--map-points N]
+    cross-pcr synth --out DIR --seeds A:B [--kind KIND] [--rotation so3|yaw|none]
+    cross-pcr train --data DIR [--val-data DIR] [--out runs/NAME] [--resume] ...
 
 ``--set`` values are parsed as YAML scalars (``--set sparse.top_k=1 --set
 refinement.method=none``). The manifest format of ``evaluate`` is documented in
@@ -166,8 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         'bench', parents=[common, configured], help='run the benchmark suite',
-        description='Run the registrar, global baselines (Open3D FPFH + RANSAC with and '
-                    'without ICP, FGR) and local refiners from a perturbed guess (the registrar '
+        description='Run the registrar (alone, and given gravity as from an IMU), global '
+                    'baselines (Open3D FPFH + RANSAC with and without ICP, FGR) and local '
+                    'refiners from a perturbed guess (the registrar '
                     'with the guess, Open3D ICP and GICP, small_gicp, probreg FilterReg) on the '
                     'real pairs of the data manifest, the same pairs randomly rotated, the '
                     '3DMatch-DD protocol and the synthetic cross-source pairs (depth camera vs '
