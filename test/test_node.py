@@ -296,6 +296,30 @@ def test_pose_is_published_only_when_accepted(registrar, scene):
     peer.spin_until(lambda: _stamped(peer.received['pose'], 102), 'pose after the reset')
 
 
+def test_gravity_parameter_reaches_the_registrar(registrar, scene):
+    peer = registrar
+    set_param = _parameter_setter(peer)
+    T_true = scene[2]
+    down = T_true[:3, :3].T @ np.array([0.0, 0.0, -1.0])   # the map's -z seen from the camera
+    refused = set_param('ros.gravity_in_camera', '0,0')
+    assert not refused.successful and 'gravity_in_camera' in refused.reason
+    try:
+        assert set_param('ros.gravity_in_camera', ','.join(f'{v:.6f}' for v in down)).successful
+        message, _ = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 110)
+        assert message == 'accepted'
+        T = _transform_of(peer.spin_until(lambda: _stamped(peer.received['transform'], 110),
+                                          'transform')[0])
+        assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
+        # A gravity 40 deg off: no answer agrees with it, so none is accepted.
+        tilted = Rotation.from_euler('x', 40, degrees=True).as_matrix() @ down
+        assert set_param('ros.gravity_in_camera',
+                         ','.join(f'{v:.6f}' for v in tilted)).successful
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 111)
+        assert message.startswith('rejected:'), values
+    finally:
+        assert set_param('ros.gravity_in_camera', '').successful
+
+
 def test_stale_clouds_are_skipped(registrar, scene):
     peer = registrar
     set_param = _parameter_setter(peer)
