@@ -1164,6 +1164,9 @@ def format_markdown(report: BenchReport) -> str:
         "then its median time as a multiple of `cross_pcr`'s on the same pairs in the same "
         'run. `cross_pcr` and the FPFH baselines see only the two clouds'.format(
             metrics.MAX_ROTATION_ERROR_DEG, metrics.MAX_TRANSLATION_ERROR)
+        + (f'; `{CROSS_PCR_GRAVITY}` also gets the direction of gravity in the source frame '
+           f'({GRAVITY_ERROR_DEG:g} deg off, as from an IMU)'
+           if CROSS_PCR_GRAVITY in report.methods else '')
         + ('; ' + ', '.join(f'`{m}`' for m in local) + f' start from the ground truth '
            f'perturbed by {rotation_deg:g} deg and {translation:g} m (see Protocol).'
            if local else '.'),
