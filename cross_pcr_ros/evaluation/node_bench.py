@@ -829,9 +829,10 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
                 'driver_cores': m['driver_cpu_s'] / elapsed,
                 'machine_busy_cores': None if machine is None else machine['busy'],
                 'machine_niced_cores': None if machine is None else machine['nice'],
+                # Two counters (/proc/stat and the processes' own): below zero is round-off.
                 'other_processes_cores': (None if machine is None or m['node_cpu_s'] is None
-                                          else machine['busy'] - (m['node_cpu_s']
-                                                                  + m['driver_cpu_s']) / elapsed),
+                                          else max(0.0, machine['busy'] - (
+                                              m['node_cpu_s'] + m['driver_cpu_s']) / elapsed)),
                 'window_s': elapsed},
         'map': {'points': scene.info['map_points'], 'bytes': m['map_bytes'],
                 'publish_to_ready_s': m['map_ready_s'], 'prepare_ms': m['prepare_ms']},
