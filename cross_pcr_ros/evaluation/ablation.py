@@ -57,6 +57,7 @@ import numpy as np
 from ..core.config import RegistrarConfig
 from ..core.errors import CrossPCRError, InputError
 from . import metrics
+from .bench import choose
 from .evaluate import evaluate, load_manifest, MethodReport, Pair, PairRecord
 
 LOG = logging.getLogger(__name__)
@@ -192,7 +193,7 @@ def ablation_rows(base: RegistrarConfig, *, checkpoints: Mapping[str, str | Path
     :param groups: row groups from :data:`GROUPS`.
     :raises InputError: on an unknown group or checkpoint name.
     """
-    chosen = _choose('ablation row group', groups, GROUPS)
+    chosen = choose('ablation row group', groups, GROUPS)
     checkpoints = dict(checkpoints or {})
     unknown = sorted(set(checkpoints) - set(ENCODERS))
     if unknown:
@@ -409,7 +410,7 @@ def run_ablation(base: RegistrarConfig | None = None, *, manifest: str | Path | 
     :raises InputError: on unknown names, no pairs or a bad criterion.
     """
     base = base or RegistrarConfig()
-    chosen = _choose('ablation data', data, DATASETS)
+    chosen = choose('ablation data', data, DATASETS)
     if not chosen:
         raise InputError(f'no ablation data chosen; one of {", ".join(DATASETS)}')
     if criterion not in metrics.SUCCESS_CRITERIA:
@@ -459,7 +460,7 @@ def run_ablation(base: RegistrarConfig | None = None, *, manifest: str | Path | 
     settings = {'criterion': criterion, 'target_voxel': target_voxel,
                 'manifest': None if manifest is None else str(manifest),
                 'synthetic_seeds': list(seeds) if any(k != 'manifest' for k in chosen) else None,
-                'groups': list(_choose('ablation row group', groups, GROUPS)),
+                'groups': list(choose('ablation row group', groups, GROUPS)),
                 'environment': run_environment}
     return AblationReport(tuple(results), tuple(datasets), base, settings)
 
@@ -562,14 +563,6 @@ def _cells(result: RowResult, key: str) -> tuple[str, ...]:
 
 
 # -- helpers --------------------------------------------------------------------------------------
-def _choose(kind: str, names: Iterable[str], known: Sequence[str]) -> tuple[str, ...]:
-    chosen = set(names)
-    unknown = sorted(chosen - set(known))
-    if unknown:
-        raise InputError(f'unknown {kind} {unknown[0]!r}; one of {", ".join(known)}')
-    return tuple(n for n in known if n in chosen)
-
-
 def _overrides_text(overrides: Mapping[str, Any]) -> str:
     if not overrides:
         return 'none'

@@ -235,20 +235,8 @@ def o3d_icp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.nda
     :param max_correspondence_distance: gate of the first stage [m] (``None``: 4 voxels).
     :param iterations: iteration cap per stage.
     """
-    o3d = _open3d()
-    init = _init('init_T_target_source', init_T_target_source)
-    start = time.perf_counter()
-    src = _downsample(o3d, 'source', source, voxel_size)
-    tgt = _downsample(o3d, 'target', target, voxel_size, normals=True)
-    reg = o3d.pipelines.registration
-    T, result = init, None
-    for gate in coarse_to_fine(voxel_size, max_correspondence_distance):
-        result = reg.registration_icp(
-            src, tgt, gate, T, reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
-        T = np.array(result.transformation, dtype=np.float64)
-    return BaselineResult('o3d_icp', T, time.perf_counter() - start,
-                          fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse))
+    return _o3d_local('o3d_icp', source, target, init_T_target_source, voxel_size,
+                      max_correspondence_distance, iterations)
 
 
 def o3d_gicp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.ndarray, *,
@@ -265,19 +253,30 @@ def o3d_gicp(source: np.ndarray, target: np.ndarray, init_T_target_source: np.nd
     :param max_correspondence_distance: gate of the first stage [m] (``None``: 4 voxels).
     :param iterations: iteration cap per stage.
     """
+    return _o3d_local('o3d_gicp', source, target, init_T_target_source, voxel_size,
+                      max_correspondence_distance, iterations)
+
+
+def _o3d_local(method: str, source: np.ndarray, target: np.ndarray,
+               init_T_target_source: np.ndarray, voxel_size: float,
+               max_correspondence_distance: float | None, iterations: int) -> BaselineResult:
+    """Open3D point-to-plane ICP (``o3d_icp``) or GICP (``o3d_gicp``), coarse to fine."""
     o3d = _open3d()
     init = _init('init_T_target_source', init_T_target_source)
     start = time.perf_counter()
+    plane = method == 'o3d_icp'
     src = _downsample(o3d, 'source', source, voxel_size)
-    tgt = _downsample(o3d, 'target', target, voxel_size)
+    tgt = _downsample(o3d, 'target', target, voxel_size, normals=plane)
     reg = o3d.pipelines.registration
+    run = reg.registration_icp if plane else reg.registration_generalized_icp
+    estimation = (reg.TransformationEstimationPointToPlane() if plane
+                  else reg.TransformationEstimationForGeneralizedICP())
     T, result = init, None
     for gate in coarse_to_fine(voxel_size, max_correspondence_distance):
-        result = reg.registration_generalized_icp(
-            src, tgt, gate, T, reg.TransformationEstimationForGeneralizedICP(),
-            reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+        result = run(src, tgt, gate, T, estimation,
+                     reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
         T = np.array(result.transformation, dtype=np.float64)
-    return BaselineResult('o3d_gicp', T, time.perf_counter() - start,
+    return BaselineResult(method, T, time.perf_counter() - start,
                           fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse))
 
 

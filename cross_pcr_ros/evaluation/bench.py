@@ -172,7 +172,7 @@ FOLDER_PROFILES = {'3dmatch': 'indoor', 'lidar': 'outdoor_lidar'}
 
 
 @dataclass(frozen=True)
-class BenchRecord:
+class BenchRecord(PairRecord):
     """Outcome of one method on one pair (the fields of
     :class:`~cross_pcr_ros.evaluation.evaluate.PairRecord` plus two).
 
@@ -198,40 +198,13 @@ class BenchRecord:
         registrar's final ones, RANSAC's inlier matches; ``nan`` for other methods.
     """
 
-    name: str
-    method: str
-    T_target_source: np.ndarray | None
-    rotation_error_deg: float
-    translation_error: float
-    rmse: float
-    inlier_ratio: float
-    num_correspondences: int
-    accepted: bool | None
-    reason: str
-    success: bool
-    time_s: float
     peak_memory_mib: float = math.nan
     selected_inlier_ratio: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form; ``nan`` becomes ``None``."""
-        T = None if self.T_target_source is None else np.asarray(self.T_target_source).tolist()
-        return {
-            'name': self.name,
-            'method': self.method,
-            'T_target_source': T,
-            'rotation_error_deg': _finite(self.rotation_error_deg),
-            'translation_error': _finite(self.translation_error),
-            'rmse': _finite(self.rmse),
-            'inlier_ratio': _finite(self.inlier_ratio),
-            'num_correspondences': int(self.num_correspondences),
-            'accepted': self.accepted,
-            'reason': self.reason,
-            'success': bool(self.success),
-            'time_s': _finite(self.time_s),
-            'peak_memory_mib': _finite(self.peak_memory_mib),
-            'selected_inlier_ratio': _finite(self.selected_inlier_ratio),
-        }
+        return {**super().to_dict(), 'peak_memory_mib': _finite(self.peak_memory_mib),
+                'selected_inlier_ratio': _finite(self.selected_inlier_ratio)}
 
 
 @dataclass(frozen=True)
@@ -432,8 +405,8 @@ def run_bench(*, data_dir: str | Path | None = None,
     :raises InputError: on an unknown dataset, method or pair name, a bad seed, voxel, rotation
         count or perturbation, or a missing data folder.
     """
-    datasets = _choose('dataset', datasets, DATASET_GROUPS)
-    methods = _choose('method', [CROSS_PCR, *methods], METHODS)
+    datasets = choose('dataset', datasets, DATASET_GROUPS)
+    methods = choose('method', [CROSS_PCR, *methods], METHODS)
     seeds = tuple(int(s) for s in seeds)
     sfm_seeds = seeds if sfm_seeds is None else tuple(int(s) for s in sfm_seeds)
     if any(s < 0 for s in seeds + sfm_seeds):
@@ -1311,7 +1284,11 @@ def _pair_table(dataset: DatasetResult, methods: Sequence[str],
 
 
 # -- internals --------------------------------------------------------------------------------
-def _choose(kind: str, names: Iterable[str], known: Sequence[str]) -> tuple[str, ...]:
+def choose(kind: str, names: Iterable[str], known: Sequence[str]) -> tuple[str, ...]:
+    """``known`` names that are in ``names``, in ``known``'s order.
+
+    :raises InputError: naming the first unknown name.
+    """
     chosen = set(names)
     unknown = sorted(chosen - set(known))
     if unknown:
