@@ -288,6 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help='run folder (default: runs/train)')
     train.add_argument('--epochs', type=int, help='epochs (default 40)')
     train.add_argument('--lr', type=_positive_float, help='Adam learning rate (default 1e-4)')
+    train.add_argument('--lr-decay', type=_positive_float,
+                       help='learning-rate factor per epoch (default 0.95)')
+    train.add_argument('--rotation', choices=('so3', 'yaw', 'none'),
+                       help='extra source rotation drawn per epoch and sample: so3 (default), '
+                            'yaw (about the sample\'s gravity axis) or none')
+    train.add_argument('--max-rotation', type=_positive_float, metavar='DEG',
+                       help='largest angle of that rotation [deg] (default 180)')
     train.add_argument('--device', default='auto',
                        help='auto (default), cpu, cuda, cuda:N')
     train.add_argument('--resume', action='store_true',
@@ -591,7 +598,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                     if args.model_overrides else None)
     config = training.train_config_from(
         data=str(args.data), val_data=None if args.val_data is None else str(args.val_data),
-        out=str(args.out), epochs=args.epochs, lr=args.lr, device=args.device,
+        out=str(args.out), epochs=args.epochs, lr=args.lr, lr_decay=args.lr_decay,
+        rotation=args.rotation, max_rotation_deg=args.max_rotation, device=args.device,
         resume=args.resume, max_steps=args.max_steps, seed=args.seed,
         val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
         workers=args.workers, threads=args.threads)

@@ -17,6 +17,7 @@ from cross_pcr_ros.core.config import FeatureConfig  # noqa: E402
 from cross_pcr_ros.core.errors import ConfigError, MissingDependencyError  # noqa: E402
 from cross_pcr_ros.core.features import FeatureInput  # noqa: E402
 from cross_pcr_ros.core.pointcloud import build_pyramid  # noqa: E402
+from cross_pcr_ros.core.geometry import align_vectors  # noqa: E402
 from cross_pcr_ros.model.attention import (  # noqa: E402
     AttentionBackbone, GeometricStructureEmbedding, MultiHeadAttention, farthest_point_indices,
     sinusoidal_embedding)
@@ -402,6 +403,33 @@ def test_learned_extractor_end_to_end(tiny_checkpoint, tiny_levels):
     with pytest.raises(ConfigError, match='num_levels'):
         extractor.encode(FeatureInput(levels=tuple(tiny_levels[:2]), normals=normals,
                                       voxel_size=VOXEL))
+
+
+def test_gravity_aligned_extractor_levels_a_tilted_cloud(tmp_path, tiny_levels):
+    # A gravity-aligned model sees the cloud levelled by its up direction: a tilted copy that
+    # carries its tilted up gives the features of the upright cloud (the tilt is undone up to a
+    # translation, and KPConv and the structure embedding are translation invariant).
+    net = tiny_net(gravity_aligned=True).eval()
+    path = save_checkpoint(tmp_path / 'level.pt', net, net.config, {})
+    extractor = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(path),
+                                               device='cpu'))
+    z = np.array([0.0, 0.0, 1.0])
+    tilt_up = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    R = align_vectors(z, tilt_up)
+    tilted = tuple((lvl.astype(np.float64) @ R.T).astype(np.float32) for lvl in tiny_levels)
+    normals = np.zeros_like(tiny_levels[0])
+
+    def encode(levels, up):
+        return extractor.encode(FeatureInput(levels=levels, normals=normals, voxel_size=VOXEL,
+                                             up=up))
+
+    upright = encode(tuple(tiny_levels), z)
+    levelled = encode(tilted, tilt_up)
+    np.testing.assert_allclose(levelled.dense, upright.dense, atol=2e-4)
+    np.testing.assert_allclose(levelled.sparse, upright.sparse, atol=2e-4)
+    # Without an up direction the tilted cloud is taken as it is: other features.
+    raw = encode(tilted, None)
+    assert np.abs(raw.dense - upright.dense).max() > 1e-2
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

@@ -23,7 +23,8 @@ from cross_pcr_ros.model.checkpoint import load_checkpoint  # noqa: E402
 from cross_pcr_ros.model.loss import (build_targets, CrossPCRLoss, dense_circle_loss,  # noqa: E402
                                       overlap_aware_circle_loss, patch_overlap_matrix)
 from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig  # noqa: E402
-from cross_pcr_ros.model.train import feature_match_inlier_ratio, pyramid_tensors  # noqa: E402
+from cross_pcr_ros.model.train import (feature_match_inlier_ratio, level_sample,  # noqa: E402
+                                       pyramid_tensors)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_3DMATCH = REPO.parent / 'shared' / 'data' / '3dmatch'
@@ -119,6 +120,31 @@ def test_ground_truth_maps_the_source_onto_the_target(kind):
         # The target frame is the world: the mapped view lies on the room's surfaces.
         on_surface = make_room(10000).distance(mapped)
         assert np.median(on_surface) < 0.06
+
+
+@pytest.mark.parametrize('kind', data.KINDS)
+def test_levelled_sample_keeps_the_ground_truth_and_leaves_only_yaw(kind):
+    sample = data.SyntheticPairDataset([10000], _tiny(kind))[0]
+    flat = level_sample(sample)
+    assert flat.meta['levelled'] and flat.meta['up_source'] == [0.0, 0.0, 1.0]
+    R = flat.T_target_source[:3, :3]
+    # Gravity is +z in both levelled clouds: the ground truth turns about z only.
+    np.testing.assert_allclose(R[:, 2], [0.0, 0.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    # The levelled source mapped by the levelled ground truth lands where the original did,
+    # up to the target's own levelling, which is rigid: distances to the target agree.
+    before, _ = cKDTree(sample.target_levels[0]).query(_map(sample.T_target_source,
+                                                             sample.source_levels[0]))
+    after, _ = cKDTree(flat.target_levels[0]).query(_map(flat.T_target_source,
+                                                          flat.source_levels[0]))
+    np.testing.assert_allclose(after, before, atol=1e-4)
+    for a, b in zip(sample.source_levels + sample.target_levels,
+                    flat.source_levels + flat.target_levels):
+        assert a.shape == b.shape and b.dtype == np.float32
+    # Without an up direction nothing can be levelled.
+    bare = data.TrainingSample(sample.source_levels, sample.target_levels,
+                               sample.T_target_source, {'name': 'bare'})
+    assert level_sample(bare) is bare
 
 
 def test_sample_round_trips_through_npz(tmp_path):

@@ -28,11 +28,15 @@ class FeatureInput:
     :ivar levels: pyramid levels, densest first, each (N_l, 3) float32 [m].
     :ivar normals: (N_0, 3) float32 unit normals of the dense level (0 rows where undefined).
     :ivar voxel_size: dense-level voxel [m].
+    :ivar up: (3,) unit gravity-up direction in the cloud's frame, or ``None`` when unknown.
+        Handcrafted descriptors ignore it; gravity-aligned learned models level the cloud
+        with it.
     """
 
     levels: tuple[np.ndarray, ...]
     normals: np.ndarray
     voxel_size: float
+    up: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,10 +228,11 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     spfh = spfh.reshape(n, width)
     counts = valid.sum(axis=1)
     spfh /= np.maximum(counts, 1)[:, None] / 100.0
-    rows, cols = np.nonzero(valid)
-    nbr = idx[rows, cols]
-    weights = 1.0 / np.maximum(dist[rows, cols], 1e-6)
-    pooled = csr_matrix((weights, (rows, nbr)), shape=(n, n)) @ spfh
+    # The neighbour table is row-major already: build the CSR arrays directly (no COO sort).
+    nbr = idx[valid]
+    weights = 1.0 / np.maximum(dist[valid], 1e-6)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    pooled = csr_matrix((weights, nbr, indptr), shape=(n, n)) @ spfh
     out = spfh + pooled / np.maximum(counts, 1)[:, None]
     # Renormalise each histogram to sum 100 so descriptor scale is density independent.
     out = out.reshape(n, 3, NUM_BINS)

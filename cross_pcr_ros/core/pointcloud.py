@@ -9,6 +9,12 @@ from scipy.spatial import cKDTree
 #: threads costs more than it saves (measured: 0.9 s of 4 s per registration in lock waits).
 WORKERS = 1
 
+#: Query rows per chunk of the pair list in :func:`estimate_normals` (bounds its memory).
+NORMAL_CHUNK_ROWS = 20000
+
+# Upper-triangle entries of a 3 x 3 covariance, in the column order of the moment tables.
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Grid subsampling to voxel barycentres.
@@ -67,25 +73,45 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
         get a zero normal and variation 1/3.
     """
     n = len(points)
-    tree = cKDTree(points)
-    k = int(min(max_neighbors, n))
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=WORKERS)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    valid = np.isfinite(dist)  # (N, k), sorted by distance; padding index == n
-    # Columns past the largest neighbour count are padding only.
-    width = int(valid.any(axis=0).sum())
-    valid, idx = valid[:, :width], idx[:, :width]
-    count = valid.sum(axis=1)
-    # Offsets from the query point (padding maps to the point itself, i.e. a zero offset).
     base = points.astype(np.float64)
-    padded = np.vstack([base, np.zeros((1, 3))])
-    offsets = padded[idx] - base[:, None]
-    offsets[~valid] = 0.0
+    tree = cKDTree(points)
+    count = np.zeros(n, np.int64)
+    s1 = np.zeros((n, 3))
+    s2 = np.zeros((n, 6))
+    # First moments of the offsets to the query point over every pair within the radius (the
+    # point itself included), accumulated per query row. A pair list is several times cheaper
+    # than a sorted k-nearest table; rows over the cap are redone below with their nearest.
+    for lo in range(0, n, NORMAL_CHUNK_ROWS):
+        rows = slice(lo, min(n, lo + NORMAL_CHUNK_ROWS))
+        pairs = cKDTree(points[rows]).sparse_distance_matrix(tree, radius,
+                                                             output_type='ndarray')
+        i, j = pairs['i'], pairs['j']
+        size = rows.stop - lo
+        count[rows] = np.bincount(i, minlength=size)
+        offsets = base[j] - base[i + lo]
+        s1[rows] = np.stack([np.bincount(i, offsets[:, a], size) for a in range(3)], axis=1)
+        s2[rows] = np.stack([np.bincount(i, offsets[:, a] * offsets[:, b], size)
+                             for a, b in _PAIRS], axis=1)
+    over = np.flatnonzero(count > max_neighbors)
+    if len(over):
+        # Too many neighbours: keep the nearest max_neighbors, as a k-nearest query does.
+        dist, idx = tree.query(points[over], k=int(max_neighbors), distance_upper_bound=radius,
+                               workers=WORKERS)
+        dist, idx = dist.reshape(len(over), -1), idx.reshape(len(over), -1)
+        valid = np.isfinite(dist)
+        padded = np.vstack([base, np.zeros((1, 3))])
+        offsets = padded[idx] - base[over][:, None]
+        offsets[~valid] = 0.0
+        count[over] = valid.sum(axis=1)
+        s1[over] = offsets.sum(axis=1)
+        s2[over] = np.stack([(offsets[..., a] * offsets[..., b]).sum(axis=1)
+                             for a, b in _PAIRS], axis=1)
     c = np.maximum(count, 1)[:, None]
-    mean = offsets.sum(axis=1) / c
-    cov = (np.matmul(offsets.transpose(0, 2, 1), offsets) / c[..., None]
-           - mean[:, :, None] * mean[:, None, :])
+    mean = s1 / c
+    second = s2 / c
+    cov = np.empty((n, 3, 3))
+    for k, (a, b) in enumerate(_PAIRS):
+        cov[:, a, b] = cov[:, b, a] = second[:, k] - mean[:, a] * mean[:, b]
     evals, evecs = np.linalg.eigh(cov)  # ascending
     normals = evecs[:, :, 0]
     total = evals.sum(axis=1)

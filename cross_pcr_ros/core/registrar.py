@@ -99,7 +99,8 @@ class Registrar:
     # -- staged API ---------------------------------------------------------------------------
     def prepare(self, cloud: np.ndarray | PreparedCloud, *,
                 viewpoint: np.ndarray | None = None, name: str = 'cloud',
-                apply_range_gate: bool = False) -> PreparedCloud:
+                apply_range_gate: bool = False,
+                up: np.ndarray | str | None = 'map') -> PreparedCloud:
         """Build the pyramid, normals and features of a cloud once.
 
         :param cloud: (N, 3+) points [m] in the cloud's own frame (or an already prepared
@@ -110,6 +111,9 @@ class Registrar:
         :param name: argument name used in error messages.
         :param apply_range_gate: apply ``pyramid.min_range`` / ``max_range`` around the origin
             (done for the source in :meth:`register`).
+        :param up: (3,) gravity-up direction in the cloud's frame for gravity-aligned learned
+            features; ``'map'`` (default, for maps and targets) = the opposite of
+            ``gravity.target_down``; ``None`` = unknown (a source without gravity).
         :raises InputError: on malformed input or too few finite points.
         """
         if isinstance(cloud, PreparedCloud):
@@ -143,7 +147,14 @@ class Registrar:
                                               max_neighbors=cfg.features.max_neighbors,
                                               viewpoint=viewpoint)
         dense_tree = cKDTree(levels[0])
-        feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel)
+        if isinstance(up, str):
+            if up != 'map':
+                raise InputError(f"up must be a 3-vector, None or 'map', got {up!r}")
+            up = -_AXES[cfg.gravity.target_down]
+        elif up is not None:
+            up = np.asarray(up, dtype=np.float64).reshape(3)
+            up = up / max(float(np.linalg.norm(up)), 1e-12)
+        feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel, up=up)
         features = self._extractor.encode(feats)
         return PreparedCloud(
             levels=tuple(levels), normals=normals, variation=variation,
@@ -180,7 +191,8 @@ class Registrar:
         gravity = None if gravity_source is None else self._gravity(gravity_source)
         tick = time.perf_counter()
         src = self.prepare(source, name='source', apply_range_gate=True,
-                           viewpoint=np.zeros(3))
+                           viewpoint=np.zeros(3),
+                           up=None if gravity is None else -gravity.source_down)
         timings['prepare_source'] = (time.perf_counter() - tick) * 1e3
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')

@@ -19,6 +19,7 @@ from ..core.config import FeatureConfig
 from ..core.errors import ConfigError, InputError, MissingDependencyError
 from ..core.features import CloudFeatures, FeatureInput, PairFeatures
 from .checkpoint import load_checkpoint, sha256_of
+from ..core.geometry import align_vectors
 from .network import Encoded
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
@@ -83,6 +84,7 @@ class LearnedExtractor:
         self.checkpoint = path
         self.checkpoint_sha256 = sha256_of(path)
         self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device)
+        self._warned_up = False
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
                   self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
 
@@ -100,6 +102,21 @@ class LearnedExtractor:
                               f'{self.checkpoint.name} was trained with {cfg.num_levels} '
                               f'levels; set pyramid.num_levels to match')
 
+    def _levelled(self, cloud: FeatureInput) -> tuple[np.ndarray, ...]:
+        """The levels turned about the dense centroid so that ``cloud.up`` becomes +z, as in
+        training (rows unchanged, so the features still follow the levels)."""
+        if cloud.up is None:
+            if not self._warned_up:
+                _log.warning('checkpoint %s expects gravity-levelled clouds but a cloud came '
+                             'without an up direction (pass gravity to register); its '
+                             'features will be poor', self.checkpoint.name)
+                self._warned_up = True
+            return cloud.levels
+        R = align_vectors(cloud.up, np.array([0.0, 0.0, 1.0]))
+        c = np.asarray(cloud.levels[0], np.float64).mean(axis=0)
+        return tuple(((np.asarray(p, np.float64) - c) @ R.T + c).astype(np.float32)
+                     for p in cloud.levels)
+
     def encode(self, cloud: FeatureInput) -> CloudFeatures:
         """See :meth:`cross_pcr_ros.core.features.FeatureExtractor.encode`.
 
@@ -108,8 +125,11 @@ class LearnedExtractor:
         :class:`~cross_pcr_ros.model.network.Encoded` that :meth:`pair` needs.
         """
         self._check_input(cloud)
+        levels = cloud.levels
+        if self.model_config.gravity_aligned:
+            levels = self._levelled(cloud)
         with torch.inference_mode():
-            pyr = self.model.pyramid(cloud.levels, self.device)
+            pyr = self.model.pyramid(levels, self.device)
             encoded = self.model.encode(pyr)
             dense = _numpy(F.normalize(encoded.dense, dim=1))
             sparse = _numpy(F.normalize(encoded.sparse, dim=1))

@@ -71,6 +71,14 @@ class ModelConfig:
     :ivar embedding_chunk: element budget of one chunk of the angle embedding.
     :ivar sparse_dim: width of the sparse output features.
     :ivar dropout: dropout in the attention layers (training only).
+
+    Inputs:
+
+    :ivar gravity_aligned: the network sees gravity-levelled clouds: each cloud is turned about
+        its centroid so that its up direction becomes +z before the pyramid (training levels
+        the samples that know their up direction; at inference the extractor levels the clouds
+        whose up is known, see :class:`~cross_pcr_ros.core.features.FeatureInput`). KPConv is
+        not rotation invariant; levelled inputs leave only yaw for the network to learn.
     """
 
     voxel_size: float = 0.05
@@ -98,6 +106,7 @@ class ModelConfig:
     embedding_chunk: int = 1 << 22
     sparse_dim: int = 128
     dropout: float = 0.0
+    gravity_aligned: bool = False
 
     def __post_init__(self) -> None:
         # Lists from a checkpoint or YAML become tuples, so configs compare and hash.

@@ -48,6 +48,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..core.errors import ConfigError
+from ..core.geometry import align_vectors
 from ..evaluation import metrics
 from .checkpoint import save_checkpoint, sha256_of
 from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
@@ -184,6 +185,34 @@ def rotate_source(sample: TrainingSample, R: np.ndarray, angle_deg: float) -> Tr
                           meta)
 
 
+def _turn(points: np.ndarray, R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return ((np.asarray(points, np.float64) - c) @ R.T + c).astype(np.float32)
+
+
+def level_sample(sample: TrainingSample) -> TrainingSample:
+    """The sample with both clouds turned about their dense centroids so that gravity up is +z.
+
+    The source's up is ``meta['up_source']``; the target's is the same direction mapped by the
+    ground truth. The ground truth follows, so what is left between the clouds is a rotation
+    about z. A sample without ``up_source`` is returned unchanged.
+    """
+    if 'up_source' not in sample.meta:
+        return sample
+    T = np.asarray(sample.T_target_source, np.float64)
+    up_s = np.asarray(sample.meta['up_source'], np.float64)
+    z = np.array([0.0, 0.0, 1.0])
+    frames = []
+    for levels, up in ((sample.source_levels, up_s), (sample.target_levels, T[:3, :3] @ up_s)):
+        R = align_vectors(up, z)
+        c = np.asarray(levels[0], np.float64).mean(axis=0)
+        A = np.eye(4)
+        A[:3, :3], A[:3, 3] = R, c - R @ c
+        frames.append((tuple(_turn(p, R, c) for p in levels), A))
+    (src, A_s), (tgt, A_t) = frames
+    meta = {**sample.meta, 'up_source': z.tolist(), 'levelled': True}
+    return TrainingSample(src, tgt, A_t @ T @ np.linalg.inv(A_s), meta)
+
+
 class PairDataset(Dataset):
     """Torch view of a pair dataset: samples fitted to the model, with loss targets.
 
@@ -226,6 +255,8 @@ class PairDataset(Dataset):
             R, angle = random_rotation(rng, self.rotation, self.max_rotation_deg,
                                        sample.meta.get('up_source'))
             sample = rotate_source(sample, R, angle)
+        if cfg.gravity_aligned:
+            sample = level_sample(sample)
         return sample
 
     def __getitem__(self, index: int) -> PreparedPair:
@@ -585,7 +616,10 @@ def registration_recall(checkpoint: Path, samples: Sequence[TrainingSample],
     for sample in samples:
         source, target = sample.source_levels[0], sample.target_levels[0]
         try:
-            result = registrar.register(source, target)
+            # Levelled samples have gravity along -z in both clouds.
+            gravity = (np.array([0.0, 0.0, -1.0])
+                       if model_config.gravity_aligned and sample.meta.get('levelled') else None)
+            result = registrar.register(source, target, gravity_source=gravity)
         except CrossPCRError as err:
             _LOG.info('RR: %s failed: %s', sample.name, err)
             success.append(False)
