@@ -628,7 +628,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if main_rank:
         best = result.best
         scores = ', '.join(f'{k} {best[k]:.3f}' for k in (
-            'inlier_ratio', 'feature_matching_recall', 'registration_recall')
+            'patch_inlier_ratio', 'inlier_ratio', 'feature_matching_recall',
+            'registration_recall')
             if isinstance(best.get(k), float) and best[k] == best[k])
         print(f'{result.steps} steps; run folder {result.run_dir}'
               + (f'; best: {scores}' if scores else ''))

@@ -72,7 +72,10 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     assert env['hardware']['cores'] >= 1 and env['hardware']['cpu']
     assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros'} <= set(env['versions'])
     assert doc['methods'] == METHODS
-    assert doc['unavailable'] == {}
+    # Every package is installed; the learned methods need the shipped checkpoint.
+    expected = {} if bench.learned_availability() is None else {
+        m: bench.learned_availability() for m in bench.LEARNED_METHODS}
+    assert doc['unavailable'] == expected
     assert doc['settings']['synthetic_seeds'] == [1000]
     assert doc['settings']['rotations'] == 1
     assert doc['settings']['perturbation'] == {'rotation_deg': 5.0, 'translation': 0.4}
@@ -385,6 +388,36 @@ def test_missing_packages_are_reported_as_not_installed(monkeypatch, tmp_path):
     assert 'not installed (pip install small-gicp==1.0.1)' in text
     doc = json.loads(json.dumps(report.to_dict(), allow_nan=False))
     assert doc['unavailable']['filterreg'].startswith('not installed')
+
+
+def test_learned_methods_run_the_default_checkpoint_or_say_why_not(monkeypatch, tmp_path):
+    torch = pytest.importorskip('torch')
+    from cross_pcr_ros.model import extractor
+    from cross_pcr_ros.model.checkpoint import save_checkpoint
+    from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig
+
+    monkeypatch.setattr(extractor, 'DEFAULT_CHECKPOINT', tmp_path / 'absent.pt')
+    assert bench.learned_availability().startswith('no checkpoint shipped')
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=bench.LEARNED_METHODS, config=_fast_config())
+    assert set(report.unavailable) == set(bench.LEARNED_METHODS)
+    # With a (tiny, untrained) checkpoint in place both run through the registrar.
+    torch.manual_seed(0)
+    config = ModelConfig(widths=(8, 16, 16), dense_dim=8, norm_groups=4, d_model=16,
+                         num_heads=2, d_ffn=32, attention_blocks=('self', 'cross'),
+                         sparse_dim=16, max_keys=64, gravity_aligned=True)
+    net = CrossPCRNet(config)
+    monkeypatch.setattr(extractor, 'DEFAULT_CHECKPOINT',
+                        save_checkpoint(tmp_path / 'default.pt', net, config, {}))
+    assert bench.learned_availability() is None
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=bench.LEARNED_METHODS, config=_fast_config())
+    assert report.unavailable == {}
+    for dataset in report.datasets:
+        for method in bench.LEARNED_METHODS:
+            (record,) = dataset.records[method]
+            assert not record.reason.startswith('error'), record.reason
+            assert math.isfinite(record.time_s)
 
 
 def _fast_config():

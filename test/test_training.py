@@ -24,7 +24,7 @@ from cross_pcr_ros.model.loss import (build_targets, CrossPCRLoss, dense_circle_
                                       overlap_aware_circle_loss, patch_overlap_matrix)
 from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig  # noqa: E402
 from cross_pcr_ros.model.train import (feature_match_inlier_ratio, level_sample,  # noqa: E402
-                                       pyramid_tensors)
+                                       patch_inlier_ratio, pyramid_tensors)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_3DMATCH = REPO.parent / 'shared' / 'data' / '3dmatch'
@@ -284,6 +284,20 @@ def test_overfitting_one_pair_lowers_the_loss():
         optimizer.step()
         losses.append(float(terms.total.detach()))
     assert np.mean(losses[-3:]) < 0.6 * losses[0], losses
+
+
+def test_patch_inlier_ratio_counts_overlapping_superpoint_matches():
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(40, 8))
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+    overlap = np.zeros((40, 40), np.float32)
+    overlap[np.arange(40), np.arange(40)] = 0.5
+    assert patch_inlier_ratio(feats, feats, overlap, top_k=10) == 1.0
+    # Matches that land on the wrong patch count as outliers.
+    assert patch_inlier_ratio(feats, feats[::-1], overlap, top_k=40) == 0.0
+    overlap[np.arange(40), np.arange(40)[::-1]] = 0.2
+    assert patch_inlier_ratio(feats, feats[::-1], overlap, top_k=40) == 1.0
+    assert patch_inlier_ratio(feats[:0], feats, overlap[:0]) == 0.0
 
 
 def test_feature_match_inlier_ratio_scores_matches_under_the_ground_truth():

@@ -21,8 +21,9 @@ In one run, this project's :class:`~cross_pcr_ros.core.Registrar` and the baseli
     depth-camera frames against an SfM-like reconstruction, view 0 of every seed.
 
 Methods (:data:`METHODS`, settings in :func:`method_settings`): global ones see only the two
-clouds (``cross_pcr``, Open3D FPFH + RANSAC with and without ICP, FGR); ``cross_pcr_gravity``
-also gets the direction of gravity in the source frame, as an IMU would give it (the ground
+clouds (``cross_pcr``, ``cross_pcr_learned`` on the learned backend, Open3D FPFH + RANSAC with
+and without ICP, FGR); ``cross_pcr_gravity`` and ``cross_pcr_learned_gravity`` also get the
+direction of gravity in the source frame, as an IMU would give it (the ground
 truth's, turned by :data:`GRAVITY_ERROR_DEG` about an axis drawn from the pair name); local ones
 (:data:`LOCAL_METHODS`: ``cross_pcr_guess``, Open3D point-to-plane ICP and GICP, small_gicp
 GICP, probreg FilterReg) also get the same initial guess per pair, the ground truth perturbed
@@ -84,10 +85,21 @@ CROSS_PCR_GUESS = 'cross_pcr_guess'
 CROSS_PCR_GRAVITY = 'cross_pcr_gravity'
 #: Error of that gravity direction [deg] (a consumer IMU at rest does better than 1 deg).
 GRAVITY_ERROR_DEG = 1.0
-#: Methods that see only the two clouds (``cross_pcr_gravity`` plus a gravity direction).
-GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: The registrar with the learned backend (the shipped checkpoint), alone and given gravity.
+CROSS_PCR_LEARNED = 'cross_pcr_learned'
+CROSS_PCR_LEARNED_GRAVITY = 'cross_pcr_learned_gravity'
+#: Registrar overrides of the learned methods.
+LEARNED_OVERRIDES: Mapping[str, Any] = {'features.backend': 'learned'}
+#: Methods that see only the two clouds (the ``*_gravity`` ones plus a gravity direction).
+GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY,
+                  'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
 #: The registrar's methods.
-REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_GUESS)
+REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY,
+                     CROSS_PCR_GUESS)
+#: The registrar's methods given gravity.
+GRAVITY_METHODS = (CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED_GRAVITY)
+#: The registrar's methods on the learned backend.
+LEARNED_METHODS = (CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY)
 #: Methods that start from the perturbed guess.
 LOCAL_METHODS = (CROSS_PCR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp', 'filterreg')
 #: Methods in report order (the ``--methods`` choices); ``cross_pcr`` always runs.
@@ -495,6 +507,11 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                            "gravity in the source frame (the ground truth's, off by "
                            f'{GRAVITY_ERROR_DEG:g} deg, as from an IMU); `gravity.tolerance='
                            f'{(config or RegistrarConfig()).gravity.tolerance:g}` deg.',
+        CROSS_PCR_LEARNED: 'the same as `cross_pcr` with `features.backend=learned` (the '
+                           'shipped checkpoint; see docs/training.md).',
+        CROSS_PCR_LEARNED_GRAVITY: 'the same as `cross_pcr_gravity` with '
+                                   '`features.backend=learned`; a gravity-aligned checkpoint '
+                                   'levels both clouds with it.',
         CROSS_PCR_GUESS: 'the same config plus ' + _overrides_text(GUESS_OVERRIDES)
                          + f' (with `prior.translation_radius={prior.translation_radius:g}` m, '
                          f'`prior.rotation_radius={prior.rotation_radius:g}` deg); the guess as '
@@ -884,9 +901,12 @@ class _Runner:
 
     def _run_registrar(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         guess = method == CROSS_PCR_GUESS
-        registrar = self._registrar(profile, guess)
+        try:
+            registrar = self._registrar(profile, guess, learned=method in LEARNED_METHODS)
+        except CrossPCRError as exc:
+            return _failure(pair, method, f'error: {exc}', math.nan, None)
         init = pair.init_T_target_source if guess else None
-        gravity = pair.gravity_source if method == CROSS_PCR_GRAVITY else None
+        gravity = pair.gravity_source if method in GRAVITY_METHODS else None
         memory = PeakMemory()
         start = time.perf_counter()
         try:
@@ -932,12 +952,14 @@ class _Runner:
         return _score(pair, method, result.T_target_source, ir, count, None, '', result.time_s,
                       memory.peak_mib, selected)
 
-    def _registrar(self, profile: Profile, guess: bool) -> Any:
+    def _registrar(self, profile: Profile, guess: bool, learned: bool = False) -> Any:
         from ..core import Registrar
 
         overrides = dict(profile.registrar_overrides)
         if guess:
             overrides.update(GUESS_OVERRIDES)
+        if learned:
+            overrides.update(LEARNED_OVERRIDES)
         key = json.dumps(overrides, sort_keys=True)
         if key not in self._registrars:
             self._registrars[key] = Registrar(self.base.replace(**overrides))
@@ -1137,9 +1159,10 @@ def format_markdown(report: BenchReport) -> str:
         "then its median time as a multiple of `cross_pcr`'s on the same pairs in the same "
         'run. `cross_pcr` and the FPFH baselines see only the two clouds'.format(
             metrics.MAX_ROTATION_ERROR_DEG, metrics.MAX_TRANSLATION_ERROR)
-        + (f'; `{CROSS_PCR_GRAVITY}` also gets the direction of gravity in the source frame '
-           f'({GRAVITY_ERROR_DEG:g} deg off, as from an IMU)'
-           if CROSS_PCR_GRAVITY in report.methods else '')
+        + ('; ' + ', '.join(f'`{m}`' for m in GRAVITY_METHODS if m in report.methods)
+           + f' also get the direction of gravity in the source frame ({GRAVITY_ERROR_DEG:g} '
+           'deg off, as from an IMU)'
+           if any(m in report.methods for m in GRAVITY_METHODS) else '')
         + ('; ' + ', '.join(f'`{m}`' for m in local) + f' start from the ground truth '
            f'perturbed by {rotation_deg:g} deg and {translation:g} m (see Protocol).'
            if local else '.'),
@@ -1208,7 +1231,7 @@ def format_markdown(report: BenchReport) -> str:
               'v is the baseline voxel of the dataset (Settings per dataset).', '',
               _table(['method', 'input', 'settings', 'package'],
                      [[m, 'clouds + guess' if m in LOCAL_METHODS else
-                       'clouds + gravity' if m == CROSS_PCR_GRAVITY else 'clouds',
+                       'clouds + gravity' if m in GRAVITY_METHODS else 'clouds',
                        described.get(m, '-'), _package_text(m, env, report.unavailable)]
                       for m in report.methods])]
     lines += ['', '## Settings per dataset', '',
@@ -1413,11 +1436,28 @@ def _unavailable(methods: Sequence[str]) -> dict[str, str]:
 
     out = {}
     for method in methods:
+        if method in LEARNED_METHODS:
+            why = learned_availability()
+            if why is not None:
+                out[method] = why
         if method in baselines.REQUIREMENTS:
             why = baselines.availability(method)
             if why is not None:
                 out[method] = why
     return out
+
+
+def learned_availability() -> str | None:
+    """``None`` when the learned backend can run with its default checkpoint, else why not."""
+    try:
+        import torch  # noqa: F401
+
+        from ..model.extractor import DEFAULT_CHECKPOINT
+    except ImportError as exc:
+        return f'not installed ({exc})'
+    if not DEFAULT_CHECKPOINT.is_file():
+        return 'no checkpoint shipped (train one: cross-pcr train, see docs/training.md)'
+    return None
 
 
 def _name_seed(name: str) -> int:

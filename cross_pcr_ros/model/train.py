@@ -60,7 +60,8 @@ from .pyramid import build_pyramid_tensors, PyramidTensors
 _LOG = logging.getLogger(__name__)
 
 #: Record keys of a validation, in the CSV column order.
-VAL_KEYS = ('step', 'epoch', 'loss', 'inlier_ratio', 'feature_matching_recall',
+VAL_KEYS = ('step', 'epoch', 'loss', 'patch_inlier_ratio', 'inlier_ratio',
+            'feature_matching_recall',
             'registration_recall', 'rotation_error_deg', 'translation_error', 'num_pairs',
             'num_rr_pairs', 'time_s')
 
@@ -299,6 +300,28 @@ def feature_match_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarra
     keep = np.argsort(-score, kind='stable')[:top_k]
     return metrics.inlier_ratio(source_points[keep], target_points[best[keep]],
                                 T_target_source, threshold)
+
+
+def patch_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarray,
+                       patch_overlap: np.ndarray, *, top_k: int = 64) -> float:
+    """Share of the ``top_k`` most similar superpoint matches whose patches overlap.
+
+    Each source superpoint is matched to the target superpoint of the most similar feature; of
+    the ``top_k`` matches of highest similarity, the share with a patch overlap above 0 under
+    the ground truth (GeoTransformer's patch inlier ratio).
+
+    :param source_feats: (N_s, C) L2-normalised source superpoint features.
+    :param target_feats: (N_t, C) L2-normalised target superpoint features.
+    :param patch_overlap: (N_s, N_t) overlap ratios from :func:`~.loss.build_targets`.
+    :returns: PIR in [0, 1] (0 without superpoints).
+    """
+    if len(source_feats) == 0 or len(target_feats) == 0:
+        return 0.0
+    sim = np.asarray(source_feats, np.float32) @ np.asarray(target_feats, np.float32).T
+    best = np.argmax(sim, axis=1)
+    score = sim[np.arange(len(best)), best]
+    keep = np.argsort(-score, kind='stable')[:top_k]
+    return float(np.mean(np.asarray(patch_overlap)[keep, best[keep]] > 0))
 
 
 # -- distributed ----------------------------------------------------------------------------------
@@ -554,7 +577,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
 def validate(model: CrossPCRNet, data: PairDataset | None, config: TrainConfig,
              loss_config: LossConfig, *, step: int, epoch: int, checkpoint: Path | None,
              device: torch.device) -> dict[str, Any]:
-    """Loss, IR and FMR on the first ``val_pairs`` pairs, RR on the first ``rr_pairs``.
+    """Loss, PIR, IR and FMR on the first ``val_pairs`` pairs, RR on the first ``rr_pairs``.
 
     :param checkpoint: the current weights on disk, for the registrar (RR); ``None`` skips RR.
     :returns: a record with the keys of :data:`VAL_KEYS` (``nan`` where a metric did not run);
@@ -566,7 +589,7 @@ def validate(model: CrossPCRNet, data: PairDataset | None, config: TrainConfig,
     criterion = CrossPCRLoss(loss_config)
     gen = torch.Generator().manual_seed(12345)
     count = min(len(data), config.val_pairs)
-    losses, ratios, samples = [], [], []
+    losses, ratios, patches, samples = [], [], [], []
     was_training = model.training
     model.eval()
     with torch.inference_mode():
@@ -574,7 +597,10 @@ def validate(model: CrossPCRNet, data: PairDataset | None, config: TrainConfig,
             pair = data[k]
             out = model(pair.source.to(device), pair.target.to(device))
             losses.append(float(criterion(out, pair.targets.to_torch(device), gen).total))
-            src_dense, _, tgt_dense, _ = (t.detach().cpu().numpy() for t in out)
+            src_dense, src_sparse, tgt_dense, tgt_sparse = (t.detach().cpu().numpy()
+                                                            for t in out)
+            patches.append(patch_inlier_ratio(src_sparse, tgt_sparse,
+                                              pair.targets.patch_overlap))
             ratios.append(feature_match_inlier_ratio(
                 src_dense, tgt_dense, pair.sample.source_levels[0],
                 pair.sample.target_levels[0], pair.sample.T_target_source, top_k=config.top_k))
@@ -585,6 +611,7 @@ def validate(model: CrossPCRNet, data: PairDataset | None, config: TrainConfig,
     if checkpoint is not None and config.rr_pairs > 0:
         rr = registration_recall(checkpoint, samples[:config.rr_pairs], model.config, device)
     return {'step': step, 'epoch': epoch, 'loss': float(np.mean(losses)),
+            'patch_inlier_ratio': float(np.mean(patches)),
             'inlier_ratio': float(np.mean(ratios)),
             'feature_matching_recall': metrics.feature_matching_recall(ratios),
             **rr, 'num_pairs': count, 'time_s': time.perf_counter() - tick}
@@ -680,7 +707,8 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
         def val(name: str) -> float:
             v = r.get(name, math.nan)
             return -math.inf if v is None or not math.isfinite(v) else float(v)
-        return (val('registration_recall'), val('inlier_ratio'), -val('loss'))
+        return (val('registration_recall'), val('patch_inlier_ratio'), val('inlier_ratio'),
+                -val('loss'))
     if not a:
         return False
     return key(a) > key(b)
@@ -740,7 +768,8 @@ def _write_curve(files: _RunFiles, history: list[dict[str, Any]]) -> None:
         return
     steps = [r['step'] for r in history]
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    for name, label in (('inlier_ratio', 'IR'), ('feature_matching_recall', 'FMR'),
+    for name, label in (('patch_inlier_ratio', 'PIR (sparse)'), ('inlier_ratio', 'IR (dense)'),
+                        ('feature_matching_recall', 'FMR'),
                         ('registration_recall', 'RR')):
         top.plot(steps, [r.get(name, math.nan) for r in history], marker='o', label=label)
     top.set_ylim(0, 1)
