@@ -5,6 +5,7 @@ Everything runs on tiny clouds (a few hundred points) and tiny widths, on the CP
 check runs only where a GPU is present.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,8 +16,8 @@ torch = pytest.importorskip('torch')
 from cross_pcr_ros.core import Registrar, RegistrarConfig  # noqa: E402
 from cross_pcr_ros.core.config import FeatureConfig  # noqa: E402
 from cross_pcr_ros.core.errors import ConfigError, MissingDependencyError  # noqa: E402
-from cross_pcr_ros.core.features import FeatureInput  # noqa: E402
-from cross_pcr_ros.core.pointcloud import build_pyramid  # noqa: E402
+from cross_pcr_ros.core.features import FeatureInput, SignInvariantFPFH  # noqa: E402
+from cross_pcr_ros.core.pointcloud import build_pyramid, estimate_normals  # noqa: E402
 from cross_pcr_ros.core.geometry import align_vectors  # noqa: E402
 from cross_pcr_ros.model.attention import (  # noqa: E402
     AttentionBackbone, GeometricStructureEmbedding, MultiHeadAttention, farthest_point_indices,
@@ -24,6 +25,7 @@ from cross_pcr_ros.model.attention import (  # noqa: E402
 from cross_pcr_ros.model.checkpoint import load_checkpoint, save_checkpoint, sha256_of  # noqa
 from cross_pcr_ros.model.encoder import make_encoder  # noqa: E402
 from cross_pcr_ros.model.extractor import LearnedExtractor  # noqa: E402
+from cross_pcr_ros.model.inputs import FPFH_DIM, input_features  # noqa: E402
 from cross_pcr_ros.model.kpconv import (  # noqa: E402
     KPConv, Neighborhood, ResidualBlock, UnaryBlock, kernel_points)
 from cross_pcr_ros.model.network import CrossPCRNet, ModelConfig  # noqa: E402
@@ -430,6 +432,64 @@ def test_gravity_aligned_extractor_levels_a_tilted_cloud(tmp_path, tiny_levels):
     # Without an up direction the tilted cloud is taken as it is: other features.
     raw = encode(tilted, None)
     assert np.abs(raw.dense - upright.dense).max() > 1e-2
+
+
+def test_fpfh_inputs_are_the_handcrafted_descriptors_and_rotation_invariant(tiny_levels):
+    assert input_features(tiny_levels, 'ones', VOXEL) is None
+    feats = input_features(tiny_levels, 'fpfh', VOXEL)
+    assert feats.shape == (len(tiny_levels[0]), 1 + FPFH_DIM) and feats.dtype == np.float32
+    np.testing.assert_array_equal(feats[:, 0], 1.0)
+    # The rest is the handcrafted backend's dense descriptor with its default settings.
+    normals, _ = estimate_normals(tiny_levels[0], 6 * VOXEL, max_neighbors=300)
+    reference = SignInvariantFPFH(FeatureConfig()).encode(
+        FeatureInput(levels=tuple(tiny_levels), normals=normals, voxel_size=VOXEL)).dense
+    np.testing.assert_allclose(feats[:, 1:], reference, atol=1e-6)
+    # A rigid motion of the cloud leaves them unchanged up to float rounding, which can move
+    # a pair feature over a histogram bin edge: nearly every row stays nearly the same.
+    R = align_vectors(np.array([0.0, 0.0, 1.0]), np.array([0.6, 0.0, 0.8]))
+    moved = [(lvl.astype(np.float64) @ R.T + [2.0, -1.0, 0.5]).astype(np.float32)
+             for lvl in tiny_levels]
+    cosine = np.einsum('nc,nc->n', input_features(moved, 'fpfh', VOXEL)[:, 1:], feats[:, 1:])
+    assert np.median(cosine) > 0.999 and np.mean(cosine > 0.98) > 0.95, np.percentile(cosine, 5)
+    # Another cloud's descriptors differ.
+    other = input_features(levels_of(corner(seed=5)), 'fpfh', VOXEL)
+    assert np.median(other[:len(feats), 1:] @ feats[:, 1:].T) < 0.999
+    with pytest.raises(ValueError, match='input features'):
+        input_features(tiny_levels, 'normals', VOXEL)
+
+
+def test_fpfh_input_model_config_and_forward(tiny_levels):
+    assert TINY.replace(input_features='fpfh').input_dim == 1 + FPFH_DIM
+    with pytest.raises(ConfigError, match='input_dim'):
+        TINY.replace(input_features='fpfh', input_dim=5)
+    with pytest.raises(ConfigError, match='input_features'):
+        TINY.replace(input_features='normals')
+    net = tiny_net(input_features='fpfh').eval()
+    pyr = net.pyramid(tiny_levels)
+    assert pyr.inputs.shape == (len(tiny_levels[0]), 1 + FPFH_DIM)
+    with torch.no_grad():
+        dense, sparse, _, _ = net(pyr, pyr)
+    assert dense.shape == (len(tiny_levels[0]), TINY.dense_dim) and torch.isfinite(dense).all()
+    # The inputs change the output: the model reads them.
+    blank = dataclasses.replace(pyr, inputs=torch.ones_like(pyr.inputs))
+    with torch.no_grad():
+        assert not torch.allclose(net(blank, blank)[0], dense, atol=1e-4)
+    # A pyramid without inputs is refused, not silently fed ones.
+    bare = dataclasses.replace(pyr, inputs=None)
+    with pytest.raises(ValueError, match='fpfh inputs'):
+        net.encode(bare)
+
+
+def test_registrar_with_fpfh_input_checkpoint(tmp_path):
+    net = tiny_net(input_features='fpfh', gravity_aligned=True)
+    path = save_checkpoint(tmp_path / 'fpfh.pt', net, net.config, {})
+    registrar = Registrar(RegistrarConfig().replace(**{
+        'features.backend': 'learned', 'features.checkpoint': str(path),
+        'features.device': 'cpu'}))
+    target = corner(seed=11, size=0.8, n=3000)
+    result = registrar.register(target[::2] + np.float32(0.03), target,
+                                gravity_source=np.array([0.0, 0.0, -1.0]))
+    assert result.T_target_source.shape == (4, 4) and np.isfinite(result.T_target_source).all()
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

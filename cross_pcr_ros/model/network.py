@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from ..core.errors import ConfigError
 from .attention import AttentionBackbone, GeometricStructureEmbedding, farthest_point_indices
 from .encoder import make_encoder
+from .inputs import FPFH_DIM, INPUT_FEATURES, input_features
 from .pyramid import PyramidTensors, build_pyramid_tensors
 
 ENCODERS = ('dre', 'kpconv_fpn')
@@ -50,7 +51,11 @@ class ModelConfig:
     Encoder:
 
     :ivar encoder: ``'dre'`` (density-robust encoder) or ``'kpconv_fpn'`` (the ablation).
-    :ivar input_dim: input feature width (ones: geometry only).
+    :ivar input_features: what each dense point carries into the encoder: ``'ones'`` (geometry
+        only, as in the paper) or ``'fpfh'`` (a one and the point's sign-invariant FPFH, see
+        :mod:`.inputs`).
+    :ivar input_dim: input feature width: 1 for ``ones``, 34 for ``fpfh`` (set from
+        ``input_features`` when left at 1).
     :ivar widths: feature width per level, ``num_levels`` entries.
     :ivar dense_dim: width of the dense-level output features.
     :ivar norm_groups: GroupNorm groups (reduced to a divisor of narrow layers).
@@ -89,6 +94,7 @@ class ModelConfig:
     kernel_extent: float = 0.66
     neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)
     encoder: str = 'dre'
+    input_features: str = 'ones'
     input_dim: int = 1
     widths: tuple[int, ...] = (32, 64, 128)
     dense_dim: int = 64
@@ -113,6 +119,14 @@ class ModelConfig:
         for name in ('neighbor_limits', 'widths', 'attention_blocks'):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         problems = []
+        if self.input_features not in INPUT_FEATURES:
+            problems.append(f'input_features must be one of {INPUT_FEATURES}, got '
+                            f'{self.input_features!r}')
+        elif self.input_features == 'fpfh' and self.input_dim == 1:
+            object.__setattr__(self, 'input_dim', 1 + FPFH_DIM)
+        if self.input_features == 'fpfh' and self.input_dim != 1 + FPFH_DIM:
+            problems.append(f'input_features fpfh needs input_dim {1 + FPFH_DIM}, got '
+                            f'{self.input_dim}')
         if self.voxel_size <= 0:
             problems.append(f'voxel_size must be > 0, got {self.voxel_size}')
         if self.num_levels < 2:
@@ -154,6 +168,17 @@ class ModelConfig:
         data = self.to_dict()
         data.update(changes)
         return ModelConfig.from_dict(data)
+
+
+def model_pyramid(levels: Sequence[np.ndarray], config: ModelConfig,
+                  device: torch.device | str = 'cpu') -> PyramidTensors:
+    """Neighbour tables of one cloud with a model config's radii and limits, plus the input
+    features that config asks for (``None`` for ``ones``)."""
+    return build_pyramid_tensors(
+        levels, voxel_size=config.voxel_size, radius_factor=config.radius_factor,
+        neighbor_limits=config.neighbor_limits, fps_ratio=config.fps_ratio,
+        sparse_radius_scale=config.sparse_radius_scale, device=device,
+        inputs=input_features(levels, config.input_features, config.voxel_size))
 
 
 @dataclass(frozen=True, eq=False)
@@ -204,7 +229,8 @@ class CrossPCRNet(nn.Module):
 
     def pyramid(self, levels: Sequence[np.ndarray],
                 device: torch.device | str | None = None) -> PyramidTensors:
-        """Neighbour tables of one cloud with this model's radii and limits.
+        """Neighbour tables of one cloud with this model's radii and limits, and its input
+        features (:func:`.inputs.input_features`).
 
         :param levels: the core's pyramid, ``num_levels`` (N_l, 3) arrays [m], densest first.
         :param device: default: the model's device.
@@ -212,11 +238,7 @@ class CrossPCRNet(nn.Module):
         cfg = self.config
         if len(levels) != cfg.num_levels:
             raise ValueError(f'model expects {cfg.num_levels} levels, got {len(levels)}')
-        return build_pyramid_tensors(
-            levels, voxel_size=cfg.voxel_size, radius_factor=cfg.radius_factor,
-            neighbor_limits=cfg.neighbor_limits, fps_ratio=cfg.fps_ratio,
-            sparse_radius_scale=cfg.sparse_radius_scale,
-            device=self.device if device is None else device)
+        return model_pyramid(levels, cfg, self.device if device is None else device)
 
     def encode(self, pyr: PyramidTensors) -> Encoded:
         """Per-cloud part: encoder, decoder, input projection, structure embedding.
@@ -225,10 +247,18 @@ class CrossPCRNet(nn.Module):
         :returns: :class:`Encoded`.
         """
         dense_points = pyr.points[0]
-        # 1. Geometry-only input features.
-        ones = dense_points.new_ones(len(dense_points), self.config.input_dim)  # (N_0, 1)
+        # 1. Input features: ones (geometry only) or the ones and FPFH the pyramid carries.
+        if self.config.input_features == 'ones':
+            inputs = dense_points.new_ones(len(dense_points), self.config.input_dim)  # (N_0, 1)
+        else:
+            inputs = pyr.inputs
+            if inputs is None or tuple(inputs.shape) != (len(dense_points),
+                                                         self.config.input_dim):
+                got = None if inputs is None else tuple(inputs.shape)
+                raise ValueError(f'model takes ({len(dense_points)}, {self.config.input_dim}) '
+                                 f'{self.config.input_features} inputs, the pyramid has {got}')
         # 2. Encoder over the pyramid, decoder back to the dense level.
-        dense, sparse = self.encoder(pyr, ones)  # (N_0, C_dense), (N_L, C_L)
+        dense, sparse = self.encoder(pyr, inputs)  # (N_0, C_dense), (N_L, C_L)
         # 3. Project the sparse features to the attention width.
         sparse = self.input_proj(sparse)  # (N_L, d)
         # 4. Structure embedding of the cloud's superpoints towards its keys.

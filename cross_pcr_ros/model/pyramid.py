@@ -51,6 +51,8 @@ class PyramidTensors:
     :ivar interp_weights: matching (N_l, k) float32 inverse distance weights, rows summing to 1.
     :ivar voxel_size: dense voxel [m].
     :ivar sparse_radius_scale: radius factor of the sparser branch.
+    :ivar inputs: (N_0, C) float32 input features of the dense points, or ``None`` (the model
+        then uses ones).
     """
 
     points: tuple[torch.Tensor, ...]
@@ -64,6 +66,7 @@ class PyramidTensors:
     interp_weights: tuple[torch.Tensor, ...]
     voxel_size: float
     sparse_radius_scale: float
+    inputs: torch.Tensor | None = None
 
     @property
     def num_levels(self) -> int:
@@ -85,6 +88,8 @@ class PyramidTensors:
             value = getattr(self, f.name)
             if isinstance(value, tuple) and value and isinstance(value[0], torch.Tensor):
                 value = tuple(t.to(device) for t in value)
+            elif isinstance(value, torch.Tensor):
+                value = value.to(device)
             moved[f.name] = value
         return PyramidTensors(**moved)
 
@@ -167,7 +172,8 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
                           radius_factor: float = 2.5,
                           neighbor_limits: Sequence[int] = DEFAULT_NEIGHBOR_LIMITS,
                           fps_ratio: float = 0.5, sparse_radius_scale: float = 1.26,
-                          device: torch.device | str = 'cpu') -> PyramidTensors:
+                          device: torch.device | str = 'cpu',
+                          inputs: np.ndarray | None = None) -> PyramidTensors:
     """Neighbour tables of one cloud's pyramid.
 
     :param levels: ``L`` arrays (N_l, 3) [m], densest first, level l sampled at about
@@ -180,6 +186,7 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
     :param sparse_radius_scale: radius factor of the sparser branch (1.26 = 2^(1/3) keeps the
         neighbour count in a volume for ratio 1/2).
     :param device: where the tensors go.
+    :param inputs: optional (N_0, C) float32 input features of the dense points, carried along.
     :returns: the tables, on ``device``.
     """
     pts = [np.ascontiguousarray(p, dtype=np.float32).reshape(-1, 3) for p in levels]
@@ -216,4 +223,6 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
         subsampling=tensors(subsampling), upsampling=tensors(upsampling),
         fps_indices=tensors(fps_indices), fps_neighbors=tensors(fps_neighbors),
         interp_indices=tensors(interp_indices), interp_weights=tensors(interp_weights),
-        voxel_size=float(voxel_size), sparse_radius_scale=float(sparse_radius_scale))
+        voxel_size=float(voxel_size), sparse_radius_scale=float(sparse_radius_scale),
+        inputs=None if inputs is None else torch.from_numpy(
+            np.ascontiguousarray(inputs, dtype=np.float32)).to(device))

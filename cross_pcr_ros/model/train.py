@@ -54,8 +54,8 @@ from .checkpoint import save_checkpoint, sha256_of
 from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
                    split_overlap, TrainingSample)
 from .loss import build_targets, CrossPCRLoss, LossConfig, LossTargets
-from .network import CrossPCRNet, ModelConfig
-from .pyramid import build_pyramid_tensors, PyramidTensors
+from .network import CrossPCRNet, model_pyramid, ModelConfig
+from .pyramid import PyramidTensors
 
 _LOG = logging.getLogger(__name__)
 
@@ -163,11 +163,8 @@ class PreparedPair:
 
 def pyramid_tensors(levels: Sequence[np.ndarray], config: ModelConfig,
                     device: torch.device | str = 'cpu') -> PyramidTensors:
-    """Neighbour tables of one cloud with a model config's radii and limits."""
-    return build_pyramid_tensors(
-        levels, voxel_size=config.voxel_size, radius_factor=config.radius_factor,
-        neighbor_limits=config.neighbor_limits, fps_ratio=config.fps_ratio,
-        sparse_radius_scale=config.sparse_radius_scale, device=device)
+    """Neighbour tables (and input features) of one cloud with a model config's settings."""
+    return model_pyramid(levels, config, device)
 
 
 def rotate_source(sample: TrainingSample, R: np.ndarray, angle_deg: float) -> TrainingSample:
