@@ -444,6 +444,11 @@ def test_fpfh_inputs_are_the_handcrafted_descriptors_and_rotation_invariant(tiny
     reference = SignInvariantFPFH(FeatureConfig()).encode(
         FeatureInput(levels=tuple(tiny_levels), normals=normals, voxel_size=VOXEL)).dense
     np.testing.assert_allclose(feats[:, 1:], reference, atol=1e-6)
+    # Normals handed in (as the registrar's, oriented another way) give the same inputs.
+    flipped = normals * np.where(np.arange(len(normals)) % 2, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(input_features(tiny_levels, 'fpfh', VOXEL,
+                                              normals=flipped.astype(np.float32)), feats,
+                               atol=1e-6)
     # A rigid motion of the cloud leaves them unchanged up to float rounding, which can move
     # a pair feature over a histogram bin edge: nearly every row stays nearly the same.
     R = align_vectors(np.array([0.0, 0.0, 1.0]), np.array([0.6, 0.0, 0.8]))

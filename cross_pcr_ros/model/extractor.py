@@ -20,7 +20,8 @@ from ..core.errors import ConfigError, InputError, MissingDependencyError
 from ..core.features import CloudFeatures, FeatureInput, PairFeatures
 from .checkpoint import load_checkpoint, sha256_of
 from ..core.geometry import align_vectors
-from .network import Encoded
+from .inputs import input_features, same_normals
+from .network import Encoded, model_pyramid
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
 """Checkpoint used when ``features.checkpoint`` is empty."""
@@ -125,11 +126,14 @@ class LearnedExtractor:
         :class:`~cross_pcr_ros.model.network.Encoded` that :meth:`pair` needs.
         """
         self._check_input(cloud)
-        levels = cloud.levels
-        if self.model_config.gravity_aligned:
-            levels = self._levelled(cloud)
+        cfg = self.model_config
+        # Input features are rotation invariant: made on the cloud as given, with the
+        # registrar's normals when it estimated them the way the inputs need.
+        inputs = input_features(cloud.levels, cfg.input_features, cfg.voxel_size,
+                                normals=cloud.normals if same_normals(self.config) else None)
+        levels = self._levelled(cloud) if cfg.gravity_aligned else cloud.levels
         with torch.inference_mode():
-            pyr = self.model.pyramid(levels, self.device)
+            pyr = model_pyramid(levels, cfg, self.device, inputs=inputs)
             encoded = self.model.encode(pyr)
             dense = _numpy(F.normalize(encoded.dense, dim=1))
             sparse = _numpy(F.normalize(encoded.sparse, dim=1))

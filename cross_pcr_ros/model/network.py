@@ -171,14 +171,20 @@ class ModelConfig:
 
 
 def model_pyramid(levels: Sequence[np.ndarray], config: ModelConfig,
-                  device: torch.device | str = 'cpu') -> PyramidTensors:
+                  device: torch.device | str = 'cpu', *,
+                  inputs: np.ndarray | None = None) -> PyramidTensors:
     """Neighbour tables of one cloud with a model config's radii and limits, plus the input
-    features that config asks for (``None`` for ``ones``)."""
+    features that config asks for (none for ``ones``).
+
+    :param inputs: (N_0, input_dim) input features made already by
+        :func:`.inputs.input_features`; ``None`` = make them from ``levels``.
+    """
+    if inputs is None:
+        inputs = input_features(levels, config.input_features, config.voxel_size)
     return build_pyramid_tensors(
         levels, voxel_size=config.voxel_size, radius_factor=config.radius_factor,
         neighbor_limits=config.neighbor_limits, fps_ratio=config.fps_ratio,
-        sparse_radius_scale=config.sparse_radius_scale, device=device,
-        inputs=input_features(levels, config.input_features, config.voxel_size))
+        sparse_radius_scale=config.sparse_radius_scale, device=device, inputs=inputs)
 
 
 @dataclass(frozen=True, eq=False)
