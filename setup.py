@@ -8,6 +8,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    # The shipped checkpoint of the learned backend and its recorded SHA-256.
+    package_data={'cross_pcr_ros.model': ['weights/*.pt', 'weights/*.sha256']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -15,7 +17,7 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
-    zip_safe=True,
+    zip_safe=False,
     maintainer='cross_pcr_ros maintainers',
     maintainer_email='maintainers@cross-pcr-ros.invalid',
     description='Cross-source point cloud registration (Cross-PCR) with a ROS 2 registrar node.',

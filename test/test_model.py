@@ -497,6 +497,32 @@ def test_registrar_with_fpfh_input_checkpoint(tmp_path):
     assert result.T_target_source.shape == (4, 4) and np.isfinite(result.T_target_source).all()
 
 
+def test_default_checkpoint_is_checked_against_its_recorded_sha256(tmp_path, monkeypatch):
+    from cross_pcr_ros.model import extractor as ex
+
+    net = tiny_net()
+    path = save_checkpoint(tmp_path / 'default.pt', net, net.config, {})
+    monkeypatch.setattr(ex, 'DEFAULT_CHECKPOINT', path)
+    config = FeatureConfig(backend='learned', device='cpu')
+    assert LearnedExtractor(config).checkpoint == path  # nothing recorded: loads
+    (tmp_path / 'default.pt.sha256').write_text(sha256_of(path) + '  default.pt\n')
+    assert LearnedExtractor(config).checkpoint_sha256 == sha256_of(path)
+    (tmp_path / 'default.pt.sha256').write_text('0' * 64 + '\n')
+    with pytest.raises(ConfigError, match='damaged'):
+        LearnedExtractor(config)
+
+
+def test_shipped_checkpoint_loads_and_matches_its_sha256():
+    from cross_pcr_ros.model.extractor import DEFAULT_CHECKPOINT, recorded_sha256
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip('no checkpoint shipped')
+    assert recorded_sha256(DEFAULT_CHECKPOINT) == sha256_of(DEFAULT_CHECKPOINT)
+    assert DEFAULT_CHECKPOINT.stat().st_size < 30e6
+    model, config, extra = load_checkpoint(DEFAULT_CHECKPOINT)
+    assert not model.training and extra.get('step', 0) > 0
+
+
 def test_missing_checkpoint_says_how_to_train(tmp_path):
     with pytest.raises(MissingDependencyError, match='cross-pcr train'):
         LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tmp_path / 'no.pt')))

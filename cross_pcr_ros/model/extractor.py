@@ -29,6 +29,15 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
 _log = logging.getLogger(__name__)
 
 
+def recorded_sha256(path: Path) -> str | None:
+    """The SHA-256 recorded in ``<path>.sha256`` (first word), or ``None`` without one."""
+    record = path.with_name(path.name + '.sha256')
+    if not record.is_file():
+        return None
+    words = record.read_text().split()
+    return words[0].lower() if words else None
+
+
 def resolve_device(spec: str) -> torch.device:
     """Torch device from ``features.device``: ``auto`` (CUDA when present), ``cpu``, ``cuda``,
     ``cuda:N``.
@@ -84,6 +93,12 @@ class LearnedExtractor:
                 f'as features.checkpoint, or use features.backend=fpfh')
         self.checkpoint = path
         self.checkpoint_sha256 = sha256_of(path)
+        if not config.checkpoint:
+            expected = recorded_sha256(path)
+            if expected is not None and expected != self.checkpoint_sha256:
+                raise ConfigError(f'the shipped checkpoint {path.name} has sha256 '
+                                  f'{self.checkpoint_sha256}, but {expected} is recorded next '
+                                  f'to it: the file is damaged; reinstall the package')
         self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device)
         self._warned_up = False
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
