@@ -69,6 +69,56 @@ def test_vertical_trim_rejects_pairs_a_tilt_would_need():
     assert trim_distance(p, q_tilt, p, q_tilt, up=UP).max() > 0.5
 
 
+def test_icp_about_an_axis_keeps_the_tilt_and_fits_yaw_and_translation():
+    from scipy.spatial import cKDTree
+
+    from cross_pcr_ros.core import estimation
+    from cross_pcr_ros.core.geometry import transform_points
+    from cross_pcr_ros.core.pointcloud import estimate_normals
+
+    rng = np.random.default_rng(8)
+
+    def room(n=6000):
+        # Floor and three walls of a 2 x 3 m room, 2.5 m high.
+        p = rng.uniform([0, 0, 0], [2, 3, 2.5], (n, 3))
+        face = rng.integers(0, 4, n)
+        p[face == 0, 2] = 0.0
+        p[face == 1, 0] = 0.0
+        p[face == 2, 1] = 0.0
+        p[face == 3, 0] = 2.0
+        return p.astype(np.float32)
+
+    tgt = room()
+    normals, _ = estimate_normals(tgt, 0.15)
+    T_true = np.eye(4)
+    T_true[:3, :3] = axis_angle_matrix(UP, 0.6)
+    T_true[:3, 3] = [0.3, -0.2, 0.05]
+    src = transform_points(np.linalg.inv(T_true), room()).astype(np.float32)
+    start = T_true.copy()
+    start[:3, :3] = axis_angle_matrix(UP, 0.04) @ T_true[:3, :3]
+    start[:3, 3] += [0.06, -0.05, 0.03]
+    tree = cKDTree(tgt)
+    est = estimation.point_to_plane_icp(start, src, tree, tgt, normals, max_distance=0.3,
+                                        iterations=40, axis=UP)
+    rot, trans = relative_motion(est, T_true)
+    assert rot < 0.3 and trans < 0.01
+    # From a start tilted by 2 deg the constrained fit keeps exactly that tilt (mapped up
+    # directions make the same angle with the axis), while the free fit removes it.
+    tilted = start.copy()
+    tilted[:3, :3] = Rotation.from_euler('x', 2, degrees=True).as_matrix() @ start[:3, :3]
+    up_src = T_true[:3, :3].T @ UP
+
+    def tilt(T):
+        return np.degrees(np.arccos(np.clip(T[:3, :3] @ up_src @ UP, -1, 1)))
+
+    kept = estimation.point_to_plane_icp(tilted, src, tree, tgt, normals, max_distance=0.3,
+                                         iterations=40, axis=UP)
+    free = estimation.point_to_plane_icp(tilted, src, tree, tgt, normals, max_distance=0.3,
+                                         iterations=40)
+    assert tilt(kept) == pytest.approx(tilt(tilted), abs=1e-6) and tilt(tilted) > 1.9
+    assert tilt(free) < 0.3
+
+
 @pytest.fixture(scope='module')
 def pair():
     return make_well_posed_pair(1)

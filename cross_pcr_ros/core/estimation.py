@@ -56,12 +56,16 @@ def distinct_order(hypotheses: np.ndarray, scores: np.ndarray, *, rotation_deg: 
 def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTree,
                        fixed_points: np.ndarray, fixed_normals: np.ndarray, *,
                        max_distance: float, iterations: int = 30,
-                       tolerance: float = 1e-6) -> np.ndarray:
+                       tolerance: float = 1e-6, axis: np.ndarray | None = None) -> np.ndarray:
     """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)).
 
     Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
     ``max_distance``. The planes come from the fixed cloud, so its normals should be the
     reliable ones (the denser cloud).
+
+    With ``axis`` (a (3,) direction in the fixed frame, e.g. gravity up) the updates turn only
+    about that axis (4 degrees of freedom: yaw and translation), so the angle between ``axis``
+    and any direction mapped by ``T`` stays what it was in ``T_init``.
 
     :param T_init: (4, 4) initial transform mapping moving points into the fixed frame.
     :param moving: (N, 3) moving points [m]; ``fixed_points`` (M, 3) [m] with (M, 3) unit
@@ -73,6 +77,7 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
     scale = max_distance / 3.0
+    up = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
     for _ in range(iterations):
         moved = src @ T[:3, :3].T + T[:3, 3]
         dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance,
@@ -89,13 +94,18 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
                              p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
                              p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n])
+        if up is not None:
+            # d r / d theta for a turn theta about the axis: (p x n) . axis.
+            J = np.column_stack([J[:, :3] @ up, J[:, 3:]])
         w = 1.0 / (1.0 + (r / scale) ** 2)
         H = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
         try:
-            delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            delta = -np.linalg.solve(H + 1e-9 * np.eye(len(H)), g)
         except np.linalg.LinAlgError:
             break
+        if up is not None:
+            delta = np.concatenate([delta[0] * up, delta[1:]])
         T = _se3_exp(delta) @ T
         if np.linalg.norm(delta) < tolerance:
             break

@@ -303,13 +303,14 @@ class Registrar:
             stride = -(-len(src.dense) // cfg.estimation.rescore_points)
             subset = src.dense[::stride]
             refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
-                                               coarse_to_fine=True, points=subset)
+                                               coarse_to_fine=True, points=subset,
+                                               gravity=gravity)
                                   for i in candidates] or [np.eye(4)])[:len(candidates)]
             if init is not None:
                 # A user's guess can be further off than the re-scoring gates reach (tens of
                 # centimetres): a wider coarse-to-fine schedule pulls it in.
                 wide = self._refine(src, tgt, init, iterations=10, points=subset,
-                                    schedule=GUESS_SCHEDULE)
+                                    schedule=GUESS_SCHEDULE, gravity=gravity)
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
             dense_fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
@@ -339,6 +340,10 @@ class Registrar:
         # A re-scored winner has converged already: a wide gate now would only add bias.
         T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
                          coarse_to_fine=cfg.estimation.rescore_top == 0)
+        if gravity is not None and gravity.tilt_deg(T) > cfg.gravity.tolerance:
+            # The free refinement tilted the winner away from gravity: keep it upright.
+            T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
+                             gravity=gravity, coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
@@ -440,7 +445,8 @@ class Registrar:
             if refined == MAX_AMBIGUITY_REFINEMENTS:
                 break
             refined += 1
-            pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations)
+            pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations,
+                                gravity=gravity)
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
                 continue  # it converged to the winner
@@ -468,8 +474,14 @@ class Registrar:
     def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
                 iterations: int, coarse_to_fine: bool = False,
                 points: np.ndarray | None = None,
-                schedule: tuple[float, ...] | None = None) -> np.ndarray:
-        """Refine one pose; ``schedule``: gate multipliers run in turn, ``iterations`` each."""
+                schedule: tuple[float, ...] | None = None,
+                gravity: '_Gravity | None' = None) -> np.ndarray:
+        """Refine one pose; ``schedule``: gate multipliers run in turn, ``iterations`` each.
+
+        With ``gravity``, a pose that keeps it (tilt within ``gravity.tolerance``) is refined
+        about the vertical only, so refinement cannot tilt it away (an unconstrained ICP on a
+        camera frame against a sparse map tilts upright hypotheses by 7-50 deg).
+        """
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
         gate = cfg.max_correspondence_distance * voxel
@@ -489,10 +501,13 @@ class Registrar:
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
         moving = src.dense if points is None else points
+        axis = None
+        if gravity is not None and gravity.tilt_deg(T) <= self.config.gravity.tolerance:
+            axis = -gravity.target_down
         for stage_gate, stage_iterations in stages:
             T = estimation.point_to_plane_icp(T, moving, tgt.dense_tree, tgt.dense,
                                               tgt.normals, max_distance=stage_gate,
-                                              iterations=stage_iterations)
+                                              iterations=stage_iterations, axis=axis)
         return T
 
     def _fitness(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
