@@ -299,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help='auto (default), cpu, cuda, cuda:N')
     train.add_argument('--resume', action='store_true',
                        help='continue the run in --out from its last checkpoint')
+    train.add_argument('--init', metavar='CHECKPOINT',
+                       help='start a new run from the weights of this checkpoint where names '
+                            'and shapes match (fine-tuning; ignored with --resume)')
     train.add_argument('--max-steps', type=int, help='stop after N steps in total')
     train.add_argument('--seed', type=int, help='seed of order and augmentation (default 0)')
     train.add_argument('--val-every', type=int,
@@ -600,7 +603,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         data=str(args.data), val_data=None if args.val_data is None else str(args.val_data),
         out=str(args.out), epochs=args.epochs, lr=args.lr, lr_decay=args.lr_decay,
         rotation=args.rotation, max_rotation_deg=args.max_rotation, device=args.device,
-        resume=args.resume, max_steps=args.max_steps, seed=args.seed,
+        resume=args.resume, init=args.init, max_steps=args.max_steps, seed=args.seed,
         val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
         workers=args.workers, threads=args.threads)
     main_rank = int(os.environ.get('RANK', '0')) == 0

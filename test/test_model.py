@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip('torch')
+import torch.nn.functional as F  # noqa: E402
 
 from cross_pcr_ros.core import Registrar, RegistrarConfig  # noqa: E402
 from cross_pcr_ros.core.config import FeatureConfig  # noqa: E402
@@ -521,6 +522,39 @@ def test_shipped_checkpoint_loads_and_matches_its_sha256():
     assert DEFAULT_CHECKPOINT.stat().st_size < 30e6
     model, config, extra = load_checkpoint(DEFAULT_CHECKPOINT)
     assert not model.training and extra.get('step', 0) > 0
+
+
+def test_sparse_skip_adds_the_pre_attention_features(tiny_pyr):
+    plain = tiny_net(seed=3).eval()
+    skip = tiny_net(seed=3, sparse_skip=True).eval()
+    skip.load_state_dict(plain.state_dict())  # no extra parameters
+    with torch.no_grad():
+        src, tgt = plain.encode(tiny_pyr), plain.encode(tiny_pyr)
+        a, b = plain.backbone(src.sparse, tgt.sparse, source_embedding=src.embedding,
+                              target_embedding=tgt.embedding, source_keys=src.keys,
+                              target_keys=tgt.keys)
+        expect = F.normalize(skip.output_proj(a + src.sparse), dim=1)
+        got = skip.pair(src, tgt)[1]
+        torch.testing.assert_close(got, expect)
+        assert not torch.allclose(plain.pair(src, tgt)[1], got, atol=1e-3)
+
+
+def test_init_from_copies_matching_weights(tmp_path):
+    from cross_pcr_ros.model.train import init_from
+
+    source = tiny_net(seed=1)
+    path = save_checkpoint(tmp_path / 'a.pt', source, source.config, {})
+    same = tiny_net(seed=2, sparse_skip=True)
+    assert init_from(same, path) == (len(source.state_dict()), 0)
+    assert all(torch.equal(x, y) for x, y in zip(same.state_dict().values(),
+                                                  source.state_dict().values()))
+    wider = tiny_net(seed=2, sparse_dim=8)  # the output projection no longer fits
+    copied, fresh = init_from(wider, path)
+    assert fresh == 2 and copied == len(wider.state_dict()) - 2
+    assert not torch.equal(wider.output_proj.weight[:1], source.output_proj.weight[:1])
+    torch.save({'nothing': 1}, tmp_path / 'junk.pt')
+    with pytest.raises(ConfigError, match='not a checkpoint'):
+        init_from(wider, tmp_path / 'junk.pt')
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

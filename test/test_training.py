@@ -352,3 +352,14 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert len(json.loads((run / 'run.json').read_text())['invocations']) == 2
     _, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 4
+    # A new run started from those weights, levelled, with yaw-only augmentation.
+    tuned = tmp_path / 'tuned'
+    assert cli.main(['train', '--data', str(cache), '--out', str(tuned), '--max-steps', '1',
+                     '--rotation', 'yaw', '--max-rotation', '90', '--lr-decay', '0.9',
+                     '--init', str(run / 'checkpoints' / 'last.pt'),
+                     *_sets('--model', {**TINY_MODEL, 'gravity_aligned': True,
+                                        'sparse_skip': True})]) == 0
+    config = json.loads((tuned / 'config.json').read_text())
+    assert config['train']['rotation'] == 'yaw' and config['train']['max_rotation_deg'] == 90
+    assert config['train']['lr_decay'] == 0.9 and config['train']['init'].endswith('last.pt')
+    assert config['model']['gravity_aligned'] and config['model']['sparse_skip']

@@ -76,6 +76,10 @@ class ModelConfig:
     :ivar embedding_chunk: element budget of one chunk of the angle embedding.
     :ivar sparse_dim: width of the sparse output features.
     :ivar dropout: dropout in the attention layers (training only).
+    :ivar sparse_skip: add the superpoint features from before the backbone to its output (a
+        residual around the whole backbone). Post-norm attention stacks can collapse every
+        superpoint onto one feature early in training (measured: mean pairwise cosine 0.998
+        after 1000 CPU steps); the skip keeps the encoder's distinctions in the output.
 
     Inputs:
 
@@ -112,6 +116,7 @@ class ModelConfig:
     embedding_chunk: int = 1 << 22
     sparse_dim: int = 128
     dropout: float = 0.0
+    sparse_skip: bool = False
     gravity_aligned: bool = False
 
     def __post_init__(self) -> None:
@@ -289,6 +294,9 @@ class CrossPCRNet(nn.Module):
         src_sparse, tgt_sparse = self.backbone(
             src.sparse, tgt.sparse, source_embedding=src.embedding,
             target_embedding=tgt.embedding, source_keys=src.keys, target_keys=tgt.keys)
+        if self.config.sparse_skip:
+            src_sparse = src_sparse + src.sparse  # (N_L, d)
+            tgt_sparse = tgt_sparse + tgt.sparse  # (M_L, d)
         # 6. Output projection and normalisation.
         src_sparse = F.normalize(self.output_proj(src_sparse), dim=1)  # (N_L, C_s)
         tgt_sparse = F.normalize(self.output_proj(tgt_sparse), dim=1)  # (M_L, C_s)

@@ -81,6 +81,9 @@ class TrainConfig:
     :ivar device: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N``; under torchrun
         each rank takes ``cuda:LOCAL_RANK``.
     :ivar resume: continue the run in ``out`` from its last checkpoint.
+    :ivar init: checkpoint whose weights start a new run (fine-tuning, or a changed model):
+        every parameter whose name and shape match is copied, the rest keeps its fresh
+        initialisation; ignored when resuming.
     :ivar max_steps: stop after this many optimizer steps in total (0 = run all epochs).
     :ivar seed: seed of the data order, the rotation augmentation and the anchor sampling.
     :ivar rotation: extra random source rotation drawn per epoch and sample: ``so3``, ``yaw``
@@ -108,6 +111,7 @@ class TrainConfig:
     max_grad_norm: float = 10.0
     device: str = 'auto'
     resume: bool = False
+    init: str = ''
     max_steps: int = 0
     seed: int = 0
     rotation: str = 'so3'
@@ -265,6 +269,25 @@ class PairDataset(Dataset):
                                 config=self.loss_config)
         return PreparedPair(sample, pyramid_tensors(sample.source_levels, cfg),
                             pyramid_tensors(sample.target_levels, cfg), targets)
+
+
+def init_from(model: CrossPCRNet, path: Path) -> tuple[int, int]:
+    """Copy the weights of a checkpoint into ``model`` where names and shapes match.
+
+    :returns: ``(tensors copied, tensors left as they were)``.
+    :raises ConfigError: when ``path`` is not a checkpoint or nothing matches.
+    """
+    payload = torch.load(path, map_location='cpu', weights_only=True)
+    if not isinstance(payload, dict) or 'state_dict' not in payload:
+        raise ConfigError(f'--init {path}: not a checkpoint')
+    source = payload['state_dict']
+    state = model.state_dict()
+    match = {k: v for k, v in source.items() if k in state and state[k].shape == v.shape}
+    if not match:
+        raise ConfigError(f'--init {path}: no parameter of that checkpoint fits this model')
+    state.update(match)
+    model.load_state_dict(state)
+    return len(match), len(state) - len(match)
 
 
 def _first(batch: list[PreparedPair]) -> PreparedPair:
@@ -447,7 +470,12 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                                 seed=config.seed + 1)
         val_data = PairDataset(base_val, model_config, loss_config, max_sparse_points=max_sparse)
 
-    model = CrossPCRNet(model_config).to(device)
+    model = CrossPCRNet(model_config)
+    if config.init and resume_state is None:
+        copied, fresh = init_from(model, Path(config.init))
+        _LOG.info('initialised %d tensors from %s; %d keep their fresh values', copied,
+                  config.init, fresh)
+    model = model.to(device)
     criterion = CrossPCRLoss(loss_config)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr,
                                  weight_decay=config.weight_decay)
