@@ -72,10 +72,7 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     assert env['hardware']['cores'] >= 1 and env['hardware']['cpu']
     assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros'} <= set(env['versions'])
     assert doc['methods'] == METHODS
-    # Every package is installed; the learned methods need the shipped checkpoint.
-    expected = {} if bench.learned_availability() is None else {
-        m: bench.learned_availability() for m in bench.LEARNED_METHODS}
-    assert doc['unavailable'] == expected
+    assert doc['unavailable'] == {}
     assert doc['settings']['synthetic_seeds'] == [1000]
     assert doc['settings']['rotations'] == 1
     assert doc['settings']['perturbation'] == {'rotation_deg': 5.0, 'translation': 0.4}
