@@ -292,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help='learning-rate factor per epoch (default 0.95)')
     train.add_argument('--rotation', choices=('so3', 'yaw', 'none'),
                        help='extra source rotation drawn per epoch and sample: so3 (default), '
-                            'yaw (about the sample\'s gravity axis) or none')
+                            "yaw (about the sample's gravity axis) or none")
     train.add_argument('--max-rotation', type=_positive_float, metavar='DEG',
                        help='largest angle of that rotation [deg] (default 180)')
     train.add_argument('--device', default='auto',
