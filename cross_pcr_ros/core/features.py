@@ -28,9 +28,9 @@ class FeatureInput:
     :ivar levels: pyramid levels, densest first, each (N_l, 3) float32 [m].
     :ivar normals: (N_0, 3) float32 unit normals of the dense level (0 rows where undefined).
     :ivar voxel_size: dense-level voxel [m].
-    :ivar up: (3,) unit gravity-up direction in the cloud's frame, or ``None`` when unknown.
-        Handcrafted descriptors ignore it; gravity-aligned learned models level the cloud
-        with it.
+    :ivar up: (3,) gravity-up direction in the cloud's frame (any non-zero length), or
+        ``None`` when unknown. Handcrafted descriptors ignore it; gravity-aligned learned
+        models level the cloud with it.
     """
 
     levels: tuple[np.ndarray, ...]

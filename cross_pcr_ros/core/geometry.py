@@ -195,3 +195,20 @@ def align_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         perp = np.cross(a, helper)
         return axis_angle_matrix(perp / np.linalg.norm(perp), np.pi)
     return axis_angle_matrix(cross / sin, np.arctan2(sin, cos))
+
+
+def turn_about_centroid(levels, R: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Turn every level of a pyramid by ``R`` about the centroid of its first (dense) level.
+
+    :param levels: sequence of (N_l, 3) point arrays [m], densest first.
+    :param R: (3, 3) rotation.
+    :returns: the turned levels as float32, rows unchanged, and the (4, 4) motion
+        ``A = [R, c - R c]`` that maps the old coordinates to the new ones.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    c = np.asarray(levels[0], np.float64).mean(axis=0)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, c - R @ c
+    turned = tuple(((np.asarray(p, np.float64) - c) @ R.T + c).astype(np.float32)
+                   for p in levels)
+    return turned, A

@@ -153,7 +153,6 @@ class Registrar:
             up = -_AXES[cfg.gravity.target_down]
         elif up is not None:
             up = np.asarray(up, dtype=np.float64).reshape(3)
-            up = up / max(float(np.linalg.norm(up)), 1e-12)
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel, up=up)
         features = self._extractor.encode(feats)
         return PreparedCloud(

@@ -19,7 +19,7 @@ from ..core.config import FeatureConfig
 from ..core.errors import ConfigError, InputError, MissingDependencyError
 from ..core.features import CloudFeatures, FeatureInput, PairFeatures
 from .checkpoint import load_checkpoint, sha256_of
-from ..core.geometry import align_vectors
+from ..core.geometry import align_vectors, turn_about_centroid
 from .inputs import input_features, same_normals
 from .network import Encoded, model_pyramid
 
@@ -128,10 +128,9 @@ class LearnedExtractor:
                              'features will be poor', self.checkpoint.name)
                 self._warned_up = True
             return cloud.levels
-        R = align_vectors(cloud.up, np.array([0.0, 0.0, 1.0]))
-        c = np.asarray(cloud.levels[0], np.float64).mean(axis=0)
-        return tuple(((np.asarray(p, np.float64) - c) @ R.T + c).astype(np.float32)
-                     for p in cloud.levels)
+        levels, _ = turn_about_centroid(cloud.levels,
+                                        align_vectors(cloud.up, np.array([0.0, 0.0, 1.0])))
+        return levels
 
     def encode(self, cloud: FeatureInput) -> CloudFeatures:
         """See :meth:`cross_pcr_ros.core.features.FeatureExtractor.encode`.

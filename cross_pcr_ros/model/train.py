@@ -48,7 +48,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..core.errors import ConfigError
-from ..core.geometry import align_vectors
+from ..core.geometry import align_vectors, turn_about_centroid
 from ..evaluation import metrics
 from .checkpoint import save_checkpoint, sha256_of
 from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
@@ -174,21 +174,13 @@ def pyramid_tensors(levels: Sequence[np.ndarray], config: ModelConfig,
 def rotate_source(sample: TrainingSample, R: np.ndarray, angle_deg: float) -> TrainingSample:
     """The sample with its source rotated by ``R`` about the dense centroid (ground truth
     follows)."""
-    c = np.asarray(sample.source_levels[0], np.float64).mean(axis=0)
-    A = np.eye(4)
-    A[:3, :3], A[:3, 3] = R, c - R @ c
-    levels = tuple(((np.asarray(p, np.float64) - c) @ R.T + c).astype(np.float32)
-                   for p in sample.source_levels)
+    levels, A = turn_about_centroid(sample.source_levels, R)
     meta = dict(sample.meta)
     if 'up_source' in meta:
         meta['up_source'] = (R @ np.asarray(meta['up_source'], np.float64)).tolist()
     meta['train_rotation_deg'] = angle_deg
     return TrainingSample(levels, sample.target_levels, sample.T_target_source @ np.linalg.inv(A),
                           meta)
-
-
-def _turn(points: np.ndarray, R: np.ndarray, c: np.ndarray) -> np.ndarray:
-    return ((np.asarray(points, np.float64) - c) @ R.T + c).astype(np.float32)
 
 
 def level_sample(sample: TrainingSample) -> TrainingSample:
@@ -203,14 +195,8 @@ def level_sample(sample: TrainingSample) -> TrainingSample:
     T = np.asarray(sample.T_target_source, np.float64)
     up_s = np.asarray(sample.meta['up_source'], np.float64)
     z = np.array([0.0, 0.0, 1.0])
-    frames = []
-    for levels, up in ((sample.source_levels, up_s), (sample.target_levels, T[:3, :3] @ up_s)):
-        R = align_vectors(up, z)
-        c = np.asarray(levels[0], np.float64).mean(axis=0)
-        A = np.eye(4)
-        A[:3, :3], A[:3, 3] = R, c - R @ c
-        frames.append((tuple(_turn(p, R, c) for p in levels), A))
-    (src, A_s), (tgt, A_t) = frames
+    src, A_s = turn_about_centroid(sample.source_levels, align_vectors(up_s, z))
+    tgt, A_t = turn_about_centroid(sample.target_levels, align_vectors(T[:3, :3] @ up_s, z))
     meta = {**sample.meta, 'up_source': z.tolist(), 'levelled': True}
     return TrainingSample(src, tgt, A_t @ T @ np.linalg.inv(A_s), meta)
 
@@ -314,12 +300,9 @@ def feature_match_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarra
     """
     if len(source_feats) == 0 or len(target_feats) == 0:
         return 0.0
-    sim = np.asarray(source_feats, np.float32) @ np.asarray(target_feats, np.float32).T
-    best = np.argmax(sim, axis=1)
-    score = sim[np.arange(len(best)), best]
-    keep = np.argsort(-score, kind='stable')[:top_k]
-    return metrics.inlier_ratio(source_points[keep], target_points[best[keep]],
-                                T_target_source, threshold)
+    rows, cols = _top_feature_matches(source_feats, target_feats, top_k)
+    return metrics.inlier_ratio(source_points[rows], target_points[cols], T_target_source,
+                                threshold)
 
 
 def patch_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarray,
@@ -337,11 +320,19 @@ def patch_inlier_ratio(source_feats: np.ndarray, target_feats: np.ndarray,
     """
     if len(source_feats) == 0 or len(target_feats) == 0:
         return 0.0
+    rows, cols = _top_feature_matches(source_feats, target_feats, top_k)
+    return float(np.mean(np.asarray(patch_overlap)[rows, cols] > 0))
+
+
+def _top_feature_matches(source_feats: np.ndarray, target_feats: np.ndarray,
+                         top_k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the ``top_k`` most similar nearest-feature matches (non-empty
+    inputs), most similar first."""
     sim = np.asarray(source_feats, np.float32) @ np.asarray(target_feats, np.float32).T
     best = np.argmax(sim, axis=1)
     score = sim[np.arange(len(best)), best]
     keep = np.argsort(-score, kind='stable')[:top_k]
-    return float(np.mean(np.asarray(patch_overlap)[keep, best[keep]] > 0))
+    return keep, best[keep]
 
 
 # -- distributed ----------------------------------------------------------------------------------
