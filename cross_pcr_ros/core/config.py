@@ -196,6 +196,22 @@ class AcceptanceConfig:
     free_space_margin: float = param(
         3.0, 'Depth tolerance in front of an observed surface for the free-space check.',
         unit='voxels', low=0.0, high=100.0)
+    symmetry_search: bool = param(
+        True, 'Before accepting, search all turns about up and all translations (grid '
+        "correlation, no features; up is the gravity given, else the answer's) for distinct "
+        'poses that fit as well: the alternatives of a symmetric room. They count for '
+        'max_ambiguity only, never as the answer. Needs estimation.rescore_top > 0.')
+    search_yaw_steps: int = param(
+        72, 'Turns about up tried by the symmetry search, evenly over 360 degrees.', low=4,
+        high=720)
+    search_cell: float = param(
+        4.0, 'Grid cell of the symmetry search.', unit='voxels', low=1.0, high=100.0)
+    search_candidates: int = param(
+        4, 'Distinct best poses of the symmetry search that are refined and compared.', low=1,
+        high=100)
+    search_max_cells: int = param(
+        4_000_000, 'Cap on the cells of the symmetry search grid (the target bounding box plus '
+        'the source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
     distinct_rotation: float = param(
         10.0, 'Hypotheses further apart than this rotation are distinct.', unit='deg',
         low=0.0, high=180.0)

@@ -12,7 +12,10 @@ Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`
 8. selection by the truncated chamfer-like count (tau_0), optionally re-scored on the dense level
    after a short refinement;
 9. final refinement (point-to-plane ICP on the denser cloud's normals, or GICP);
-10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior).
+10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior);
+    the ambiguity check also weighs the best distinct poses of an exhaustive search over turns
+    about up and translations (:mod:`~cross_pcr_ros.core.correlative`), so a symmetric room's
+    alternatives are seen even when no feature match proposes them.
 
 An initial guess ``init_T_target_source`` always enters as an extra hypothesis
 (``prior.mode = seed``); with ``prior.mode = restrict`` candidates inconsistent with the guess
@@ -28,7 +31,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import estimation, matching
+from . import correlative, estimation, matching
 from .config import RegistrarConfig
 from .errors import InputError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
@@ -326,10 +329,27 @@ class Registrar:
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
             # Only poses the prior allows compete (restrict mode marks the others with -1).
-            info['ambiguity'] = self._ambiguity(src, tgt, refined_T[order][dense_fit[order] >= 0],
-                                                gravity)
-            winner_score = float(scores[candidates[order[0]]])
+            rivals = refined_T[order][dense_fit[order] >= 0]
             clock.lap('rescoring')
+            if acc.symmetry_search and len(rivals) and dense_fit[order[0]] >= 0:
+                # Alternatives the features missed: they count against the winner's certainty
+                # but never replace it (in symmetric rooms they fit as well as the truth).
+                searched = self._symmetry_search(src, tgt, subset, best_T, gravity, info)
+                if init is not None and cfg.prior.mode == 'restrict' and len(searched):
+                    rot, trans = relative_motion(init[None], searched)
+                    searched = searched[(rot <= cfg.prior.rotation_radius)
+                                        & (trans <= cfg.prior.translation_radius)]
+                if len(searched):
+                    fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
+                                    for T in searched])
+                    rest = np.concatenate([rivals[1:], searched])
+                    rest_fit = np.concatenate([dense_fit[order][dense_fit[order] >= 0][1:], fit])
+                    rivals = np.concatenate([rivals[:1],
+                                             rest[np.argsort(-rest_fit, kind='stable')]])
+                clock.lap('symmetry_search')
+            info['ambiguity'] = self._ambiguity(src, tgt, rivals, gravity)
+            winner_score = float(scores[candidates[order[0]]])
+            clock.lap('ambiguity')
         else:
             best_T = hypotheses[top[0]]
             info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
@@ -349,6 +369,31 @@ class Registrar:
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init, gravity=gravity)
+
+    def _symmetry_search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
+                         winner: np.ndarray, gravity: '_Gravity | None',
+                         info: dict) -> np.ndarray:
+        """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
+
+        Up is the gravity given; without it, the up that the winner implies for the source.
+        """
+        acc = self.config.acceptance
+        voxel = self.config.pyramid.voxel_size
+        frame = gravity
+        if frame is None:
+            down = _AXES[self.config.gravity.target_down]
+            frame = self._gravity(winner[:3, :3].T @ down)
+        poses, scores = correlative.yaw_translation_search(
+            frame.to_matching(subset), tgt.dense, up=-frame.target_down,
+            cell=acc.search_cell * voxel, yaw_steps=acc.search_yaw_steps,
+            max_cells=acc.search_max_cells)
+        poses = frame.from_matching(poses)
+        top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
+                                        translation=acc.distinct_translation * voxel,
+                                        limit=acc.search_candidates)
+        info['symmetry_search_best'] = float(scores[0])
+        return np.stack([self._refine(src, tgt, poses[i], iterations=10, coarse_to_fine=True,
+                                      points=subset, gravity=gravity) for i in top])
 
     def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
                      seed_src: np.ndarray, seed_tgt: np.ndarray, init: np.ndarray | None,

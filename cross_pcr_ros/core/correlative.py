@@ -1,0 +1,112 @@
+"""Exhaustive turn-about-up and translation search by grid correlation.
+
+When the up direction of both clouds agrees (gravity from an IMU, or the up implied by a
+hypothesis), a pose has four degrees of freedom: a turn about up and a translation. For every turn
+on an even grid of angles the translation that lands the most source points on the target is
+found at once by a cross-correlation of two occupancy grids through the FFT (the idea of the
+correlative scan matchers of 2-D SLAM, in 3-D). Features play no part, so this finds poses that
+sparse feature matches miss, and the alternatives of a symmetric room that the ambiguity check
+must see.
+
+Cost: ``yaw_steps`` FFTs over a grid the size of the target's bounding box plus the source's
+extent, with ``cell``-sized cells; the cell grows when that grid would exceed ``max_cells``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import fft, ndimage
+
+from .errors import InputError
+from .geometry import align_vectors
+from .pointcloud import WORKERS
+
+
+def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.ndarray,
+                           cell: float, yaw_steps: int = 72, peaks_per_yaw: int = 3,
+                           max_cells: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """Best poses over turns about ``up`` and all translations.
+
+    :param source: (N, 3) source points [m], in a frame whose up agrees with the target's.
+    :param target: (M, 3) target points [m].
+    :param up: (3,) the shared up direction.
+    :param cell: grid cell [m]; a source point counts when it lands in a target cell or in one of
+        the six cells next to it.
+    :param yaw_steps: turns tried, evenly spaced over 360 degrees.
+    :param peaks_per_yaw: best translations kept per turn (at least two cells apart).
+    :param max_cells: cap on the correlation grid; the cell grows beyond it.
+    :returns: poses (H, 4, 4) mapping source points onto the target, best first, and their
+        scores (H,): the fraction of source points landing on target cells.
+    :raises InputError: on empty or non-finite clouds, or a non-positive cell.
+    """
+    S = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    Q = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    if len(S) == 0 or len(Q) == 0:
+        raise InputError('the correlative search needs points in both clouds')
+    if not (np.isfinite(S).all() and np.isfinite(Q).all()):
+        raise InputError('the correlative search got non-finite points')
+    if not cell > 0 or yaw_steps < 1 or peaks_per_yaw < 1:
+        raise InputError(f'bad search settings: cell {cell}, yaw_steps {yaw_steps}, '
+                         f'peaks_per_yaw {peaks_per_yaw}')
+    # Work where up is +z: turns are then about z and grids stay axis-aligned.
+    U = align_vectors(up, np.array([0.0, 0.0, 1.0]))
+    S, Q = S @ U.T, Q @ U.T
+    centre = S.mean(axis=0)
+    S = S - centre
+    radius = float(np.linalg.norm(S[:, :2], axis=1).max())
+    z_lo, z_hi = float(S[:, 2].min()), float(S[:, 2].max())
+    t_lo, t_hi = Q.min(axis=0), Q.max(axis=0)
+
+    def shapes(c: float) -> tuple[np.ndarray, np.ndarray]:
+        n_b = np.ceil((t_hi - t_lo) / c).astype(np.int64) + 3
+        n_h = int(np.ceil(2 * radius / c)) + 2
+        n_a = np.array([n_h, n_h, int(np.ceil((z_hi - z_lo) / c)) + 2])
+        return n_a, n_b
+
+    n_a, n_b = shapes(cell)
+    if np.prod((n_a + n_b).astype(np.float64)) > max_cells:
+        cell *= (np.prod((n_a + n_b).astype(np.float64)) / max_cells) ** (1 / 3)
+        n_a, n_b = shapes(cell)
+    b_lo = t_lo - cell
+    a_lo = np.array([-radius - cell / 2, -radius - cell / 2, z_lo - cell / 2])
+    size = [fft.next_fast_len(int(n)) for n in n_a + n_b]
+
+    occupied = np.zeros(tuple(n_b), dtype=bool)
+    occupied[tuple(np.floor((Q - b_lo) / cell).astype(np.int64).T)] = True
+    field = ndimage.binary_dilation(occupied).astype(np.float32)
+    field_hat = fft.rfftn(field, size, workers=WORKERS)
+
+    poses, scores = [], []
+    min_gap = 2
+    for k in range(yaw_steps):
+        angle = 2 * np.pi * k / yaw_steps
+        c, s = np.cos(angle), np.sin(angle)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        idx = np.floor((S @ Rz.T - a_lo) / cell).astype(np.int64)
+        idx = np.clip(idx, 0, n_a - 1)
+        counts = np.zeros(tuple(n_a), dtype=np.float32)
+        np.add.at(counts, tuple(idx.T), 1.0)
+        corr = fft.irfftn(np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat, size,
+                          workers=WORKERS)
+        flat = corr.ravel()
+        best = np.argpartition(flat, -8 * peaks_per_yaw)[-8 * peaks_per_yaw:]
+        best = best[np.argsort(-flat[best])]
+        kept: list[np.ndarray] = []
+        for f in best:
+            d = np.array(np.unravel_index(f, corr.shape))
+            if any(np.abs(d - e).max() < min_gap for e in kept):
+                continue
+            kept.append(d)
+            # Shifts past the grid's end wrap around: they are the negative ones.
+            shift = np.where(d > np.asarray(size) - n_a, d - np.asarray(size), d)
+            t = b_lo + shift * cell - a_lo  # a source cell i lands on target cell i + shift
+            T = np.eye(4)
+            T[:3, :3] = U.T @ Rz @ U
+            T[:3, 3] = U.T @ (t - Rz @ centre)
+            poses.append(T)
+            scores.append(flat[f] / len(S))
+            if len(kept) == peaks_per_yaw:
+                break
+    poses_arr, scores_arr = np.stack(poses), np.asarray(scores)
+    order = np.argsort(-scores_arr, kind='stable')
+    return poses_arr[order], scores_arr[order]

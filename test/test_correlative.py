@@ -1,0 +1,125 @@
+"""The correlative turn-and-translation search, and the ambiguity check that uses it."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cross_pcr_ros.core import InputError, Registrar, RegistrarConfig
+from cross_pcr_ros.core.correlative import yaw_translation_search
+from cross_pcr_ros.core.geometry import relative_motion, transform_points
+
+
+def plane(rng, origin, u, v, n):
+    """n random points on the parallelogram origin + a u + b v, a, b in [0, 1)."""
+    a, b = rng.random((2, n, 1))
+    return origin + a * np.asarray(u, float) + b * np.asarray(v, float)
+
+
+def asymmetric_corner(rng):
+    """Floor, two walls and a box off-centre: one pose fits, no turn of it does. [m]"""
+    parts = [plane(rng, [0, 0, 0], [5, 0, 0], [0, 4, 0], 6000),
+             plane(rng, [0, 0, 0], [5, 0, 0], [0, 0, 2.5], 3000),
+             plane(rng, [0, 0, 0], [0, 4, 0], [0, 0, 2.5], 2500),
+             plane(rng, [3, 1, 0], [0.8, 0, 0], [0, 0, 1.0], 500),
+             plane(rng, [3, 1, 1.0], [0.8, 0, 0], [0, 0.5, 0], 300),
+             plane(rng, [3, 1.5, 0], [0.8, 0, 0], [0, 0, 1.0], 500)]
+    return np.concatenate(parts)
+
+
+def pose(yaw_deg, t, up_rotation=np.eye(3)):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('z', yaw_deg, degrees=True).as_matrix()
+    T[:3, 3] = t
+    # Conjugate by the frame change so that the turn is about up_rotation @ z.
+    C = np.eye(4)
+    C[:3, :3] = up_rotation
+    return C @ T @ np.linalg.inv(C)
+
+
+@pytest.mark.parametrize('tilted', [False, True])
+def test_search_finds_a_known_turn_and_translation(tilted):
+    rng = np.random.default_rng(0)
+    scene = asymmetric_corner(rng)
+    R_up = (Rotation.from_rotvec([0.4, -0.3, 0.2]).as_matrix() if tilted else np.eye(3))
+    target = scene @ R_up.T
+    up = R_up @ np.array([0.0, 0.0, 1.0])
+    gt = pose(57.0, [0.7, -1.3, 0.2], R_up)
+    # The source: a part of the scene around the box, in its own frame.
+    part = target[np.linalg.norm(scene[:, :2] - [3.2, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part)
+    poses, scores = yaw_translation_search(source, target, up=up, cell=0.1, yaw_steps=120)
+    assert poses.shape[1:] == (4, 4) and scores.shape == (len(poses),)
+    assert np.all(np.diff(scores) <= 1e-9) and 0.0 < scores[0] <= 1.0
+    rot, trans = relative_motion(poses[0], gt)
+    # Within half a yaw step (1.5 deg) and about a cell.
+    assert rot < 2.0 and trans < 0.2, (rot, trans)
+    # Every returned pose keeps up: it turns about up only.
+    np.testing.assert_allclose(poses[:, :3, :3] @ up, np.broadcast_to(up, (len(poses), 3)),
+                               atol=1e-9)
+    # The truth lands nearly all source points on the target's cells.
+    assert scores[0] > 0.9
+
+
+def test_search_grid_cap_coarsens_the_cell_and_still_finds_the_pose():
+    rng = np.random.default_rng(1)
+    target = asymmetric_corner(rng)
+    gt = pose(-100.0, [0.3, 0.4, 0.0])
+    part = target[np.linalg.norm(target[:, :2] - [3.2, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part)
+    poses, _ = yaw_translation_search(source, target, up=[0, 0, 1], cell=0.02, yaw_steps=72,
+                                      max_cells=300_000)
+    rot, trans = relative_motion(poses[0], gt)
+    assert rot < 3.0 and trans < 0.35, (rot, trans)
+
+
+@pytest.mark.parametrize('kwargs', [dict(source=np.zeros((0, 3))),
+                                    dict(target=np.full((5, 3), np.nan)),
+                                    dict(cell=0.0), dict(yaw_steps=0)])
+def test_search_rejects_bad_input(kwargs):
+    rng = np.random.default_rng(2)
+    args = dict(source=rng.random((50, 3)), target=rng.random((50, 3)), up=[0, 0, 1], cell=0.1)
+    args.update(kwargs)
+    with pytest.raises(InputError):
+        yaw_translation_search(**args)
+
+
+def symmetric_room(rng):
+    """A 6 x 4 x 3 m room with two equal boxes placed point-symmetrically: a 180 degree turn
+    about the vertical through the centre maps it onto itself. [m]"""
+    parts = [plane(rng, [0, 0, 0], [6, 0, 0], [0, 4, 0], 12000),
+             plane(rng, [0, 0, 0], [6, 0, 0], [0, 0, 3], 5000),
+             plane(rng, [0, 4, 0], [6, 0, 0], [0, 0, 3], 5000),
+             plane(rng, [0, 0, 0], [0, 4, 0], [0, 0, 3], 4000),
+             plane(rng, [6, 0, 0], [0, 4, 0], [0, 0, 3], 4000)]
+    box = [plane(rng, [1, 0.6, 0], [1.0, 0, 0], [0, 0, 0.8], 600),
+           plane(rng, [1, 0.6, 0.8], [1.0, 0, 0], [0, 0.7, 0], 500),
+           plane(rng, [2, 0.6, 0], [0, 0.7, 0], [0, 0, 0.8], 500)]
+    box = np.concatenate(box)
+    turned = np.array([6.0, 4.0, 0.0]) + box * [-1, -1, 1]
+    return np.concatenate(parts + [box, turned])
+
+
+def test_ambiguity_sees_the_symmetric_alternative_the_search_finds():
+    rng = np.random.default_rng(3)
+    room = symmetric_room(rng)
+    gt = pose(20.0, [0.5, 0.2, 0.0])
+    # The source sees one corner and its box; the other corner looks the same.
+    part = room[np.linalg.norm(room[:, :2] - [1.4, 0.9], axis=1) < 2.0]
+    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
+    base = RegistrarConfig().replace(**{'acceptance.free_space_check': False})
+    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    result = Registrar(base).register(source, room.astype(np.float32),
+                                      init_T_target_source=gt, gravity_source=gravity)
+    # The guess competes, so the answer is the truth or its mirror; either way the check must
+    # see the other one and refuse to choose.
+    assert result.info['ambiguity'] >= 0.9, result.info
+    assert not result.accepted and result.reason.startswith('ambiguous'), result.reason
+    assert 'symmetry_search' in result.timings_ms
+    # Switched off, nothing in the chain proposes the mirror here: accepted, blind to it.
+    off = base.replace(**{'acceptance.symmetry_search': False})
+    plain = Registrar(off).register(source, room.astype(np.float32), init_T_target_source=gt,
+                                    gravity_source=gravity)
+    assert 'symmetry_search' not in plain.timings_ms
+    assert plain.accepted and plain.info['ambiguity'] < 0.75, (plain.reason, plain.info)
+    rot, trans = relative_motion(plain.T_target_source, gt)
+    assert rot < 2.0 and trans < 0.1
