@@ -122,6 +122,20 @@ registrar:
       # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
       # [0, 100].
       free_space_margin: 3.0
+      # Before accepting, search all turns about up and all translations (grid correlation, no
+      # features; up is the gravity given, else the answer's) for distinct poses that fit as well:
+      # the alternatives of a symmetric room. They count for max_ambiguity only, never as the
+      # answer. Needs estimation.rescore_top > 0.
+      symmetry_search: true
+      # Turns about up tried by the symmetry search, evenly over 360 degrees. Range [4, 720].
+      search_yaw_steps: 72
+      # Grid cell of the symmetry search. [voxels] Range [1, 100].
+      search_cell: 4.0
+      # Distinct best poses of the symmetry search that are refined and compared. Range [1, 100].
+      search_candidates: 4
+      # Cap on the cells of the symmetry search grid (the target bounding box plus the source
+      # extent); the cell grows beyond it. Range [10000, 2e+08].
+      search_max_cells: 4000000
       # Hypotheses further apart than this rotation are distinct. [deg] Range [0, 180].
       distinct_rotation: 10.0
       # Hypotheses further apart than this translation are distinct. [voxels] Range [0, inf].
