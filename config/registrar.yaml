@@ -92,6 +92,35 @@ registrar:
       # Dense source points (an even subset) used while re-scoring; the final refinement and the
       # acceptance checks use all of them. Range [100, 1e+06].
       rescore_points: 3000
+      # Score of the re-scored poses: surface (share of source points on a target surface: a target
+      # point within surface_radius, point-to-plane distance under surface_distance, normals within
+      # surface_angle; minus free_space_weight times the free-space violation) or points (share of
+      # source points within acceptance.inlier_distance of a target point). One of: surface,
+      # points.
+      rescore_metric: 'surface'
+      # Search radius for the target surface point of a source point (spans the rings of a sparse
+      # LiDAR map). [voxels] Range [0.5, 100].
+      surface_radius: 6.0
+      # Largest point-to-plane distance that counts as on the surface. [voxels] Range [0.05, 100].
+      surface_distance: 1.0
+      # Largest angle between the source and target normals that counts as the same surface
+      # (sign-free). [deg] Range [1, 90].
+      surface_angle: 30.0
+      # Weight of the free-space violation subtracted from the surface score (0 = off; the
+      # violation needs acceptance.free_space_check, a single-viewpoint source). Range [0, 100].
+      free_space_weight: 5.0
+    search:
+      # Run the search (needs estimation.rescore_top > 0).
+      enabled: true
+      # Turns about up tried, evenly over 360 degrees. Range [4, 720].
+      yaw_steps: 72
+      # Grid cell. [voxels] Range [1, 100].
+      cell: 4.0
+      # Distinct best poses of the search that are refined and re-scored. Range [1, 100].
+      candidates: 10
+      # Cap on the cells of the search grid (the target bounding box plus the source extent); the
+      # cell grows beyond it. Range [10000, 2e+08].
+      max_cells: 500000
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.
@@ -122,20 +151,6 @@ registrar:
       # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
       # [0, 100].
       free_space_margin: 3.0
-      # Before accepting, search all turns about up and all translations (grid correlation, no
-      # features; up is the gravity given, else the answer's) for distinct poses that fit as well:
-      # the alternatives of a symmetric room. They count for max_ambiguity only, never as the
-      # answer. Needs estimation.rescore_top > 0.
-      symmetry_search: true
-      # Turns about up tried by the symmetry search, evenly over 360 degrees. Range [4, 720].
-      search_yaw_steps: 72
-      # Grid cell of the symmetry search. [voxels] Range [1, 100].
-      search_cell: 4.0
-      # Distinct best poses of the symmetry search that are refined and compared. Range [1, 100].
-      search_candidates: 4
-      # Cap on the cells of the symmetry search grid (the target bounding box plus the source
-      # extent); the cell grows beyond it. Range [10000, 2e+08].
-      search_max_cells: 4000000
       # Hypotheses further apart than this rotation are distinct. [deg] Range [0, 180].
       distinct_rotation: 10.0
       # Hypotheses further apart than this translation are distinct. [voxels] Range [0, inf].

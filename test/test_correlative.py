@@ -114,12 +114,41 @@ def test_ambiguity_sees_the_symmetric_alternative_the_search_finds():
     # see the other one and refuse to choose.
     assert result.info['ambiguity'] >= 0.9, result.info
     assert not result.accepted and result.reason.startswith('ambiguous'), result.reason
-    assert 'symmetry_search' in result.timings_ms
+    assert 'search' in result.timings_ms
     # Switched off, nothing in the chain proposes the mirror here: accepted, blind to it.
-    off = base.replace(**{'acceptance.symmetry_search': False})
+    off = base.replace(**{'search.enabled': False})
     plain = Registrar(off).register(source, room.astype(np.float32), init_T_target_source=gt,
                                     gravity_source=gravity)
-    assert 'symmetry_search' not in plain.timings_ms
+    assert 'search' not in plain.timings_ms
     assert plain.accepted and plain.info['ambiguity'] < 0.75, (plain.reason, plain.info)
     rot, trans = relative_motion(plain.T_target_source, gt)
     assert rot < 2.0 and trans < 0.1
+
+
+def test_surface_fitness_matches_a_brute_force_reference():
+    from scipy.spatial import cKDTree
+
+    from cross_pcr_ros.core.estimation import surface_fitness
+    rng = np.random.default_rng(4)
+    target = rng.random((400, 3)) * [4, 4, 0.2]
+    t_normals = rng.normal(size=(400, 3)) + [0, 0, 3]
+    t_normals /= np.linalg.norm(t_normals, axis=1, keepdims=True)
+    source = rng.random((300, 3)) * [4, 4, 0.3]
+    s_normals = rng.normal(size=(300, 3)) + [0, 0, 2]
+    s_normals /= np.linalg.norm(s_normals, axis=1, keepdims=True)
+    T = pose(7.0, [0.05, -0.03, 0.02])
+    radius, distance, angle = 0.3, 0.05, 30.0
+    got = surface_fitness(T, source, s_normals, cKDTree(target), t_normals, radius=radius,
+                          distance=distance, max_angle_deg=angle)
+    count = 0
+    for p, n in zip(source, s_normals):
+        q = T[:3, :3] @ p + T[:3, 3]
+        d = np.linalg.norm(target - q, axis=1)
+        j = int(np.argmin(d))
+        if d[j] > radius:
+            continue
+        on_plane = abs((q - target[j]) @ t_normals[j]) < distance
+        same = abs((T[:3, :3] @ n) @ t_normals[j]) > np.cos(np.radians(angle))
+        count += on_plane and same
+    assert got == pytest.approx(count / len(source))
+    assert 0 < count < len(source)

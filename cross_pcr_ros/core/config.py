@@ -157,6 +157,47 @@ class EstimationConfig:
     rescore_points: int = param(
         3000, 'Dense source points (an even subset) used while re-scoring; the final '
         'refinement and the acceptance checks use all of them.', low=100, high=1_000_000)
+    rescore_metric: str = param(
+        'surface', 'Score of the re-scored poses: surface (share of source points on a target '
+        'surface: a target point within surface_radius, point-to-plane distance under '
+        'surface_distance, normals within surface_angle; minus free_space_weight times the '
+        'free-space violation) or points (share of source points within '
+        'acceptance.inlier_distance of a target point).', choices=('surface', 'points'))
+    surface_radius: float = param(
+        6.0, 'Search radius for the target surface point of a source point (spans the rings of '
+        'a sparse LiDAR map).', unit='voxels', low=0.5, high=100.0)
+    surface_distance: float = param(
+        1.0, 'Largest point-to-plane distance that counts as on the surface.', unit='voxels',
+        low=0.05, high=100.0)
+    surface_angle: float = param(
+        30.0, 'Largest angle between the source and target normals that counts as the same '
+        'surface (sign-free).', unit='deg', low=1.0, high=90.0)
+    free_space_weight: float = param(
+        5.0, 'Weight of the free-space violation subtracted from the surface score (0 = off; '
+        'the violation needs acceptance.free_space_check, a single-viewpoint source).',
+        low=0.0, high=100.0)
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Exhaustive search over turns about up and translations (grid correlation, no features).
+
+    Up is the gravity given, else the one the best re-scored hypothesis implies for the source.
+    The best distinct poses join the re-scored hypotheses: they find what sparse feature matches
+    miss, and they show the ambiguity check the alternatives of a symmetric room.
+    """
+
+    enabled: bool = param(
+        True, 'Run the search (needs estimation.rescore_top > 0).')
+    yaw_steps: int = param(
+        72, 'Turns about up tried, evenly over 360 degrees.', low=4, high=720)
+    cell: float = param(4.0, 'Grid cell.', unit='voxels', low=1.0, high=100.0)
+    candidates: int = param(
+        10, 'Distinct best poses of the search that are refined and re-scored.', low=1,
+        high=100)
+    max_cells: int = param(
+        500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
+        'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
 
 
 @dataclass(frozen=True)
@@ -196,22 +237,6 @@ class AcceptanceConfig:
     free_space_margin: float = param(
         3.0, 'Depth tolerance in front of an observed surface for the free-space check.',
         unit='voxels', low=0.0, high=100.0)
-    symmetry_search: bool = param(
-        True, 'Before accepting, search all turns about up and all translations (grid '
-        "correlation, no features; up is the gravity given, else the answer's) for distinct "
-        'poses that fit as well: the alternatives of a symmetric room. They count for '
-        'max_ambiguity only, never as the answer. Needs estimation.rescore_top > 0.')
-    search_yaw_steps: int = param(
-        72, 'Turns about up tried by the symmetry search, evenly over 360 degrees.', low=4,
-        high=720)
-    search_cell: float = param(
-        4.0, 'Grid cell of the symmetry search.', unit='voxels', low=1.0, high=100.0)
-    search_candidates: int = param(
-        4, 'Distinct best poses of the symmetry search that are refined and compared.', low=1,
-        high=100)
-    search_max_cells: int = param(
-        4_000_000, 'Cap on the cells of the symmetry search grid (the target bounding box plus '
-        'the source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
     distinct_rotation: float = param(
         10.0, 'Hypotheses further apart than this rotation are distinct.', unit='deg',
         low=0.0, high=180.0)
@@ -257,6 +282,7 @@ class RegistrarConfig:
     sparse: SparseMatchingConfig = field(default_factory=SparseMatchingConfig)
     dense: DenseMatchingConfig = field(default_factory=DenseMatchingConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)

@@ -24,7 +24,7 @@ from .pointcloud import WORKERS
 
 def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.ndarray,
                            cell: float, yaw_steps: int = 72, peaks_per_yaw: int = 3,
-                           max_cells: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
+                           max_cells: int = 500_000) -> tuple[np.ndarray, np.ndarray]:
     """Best poses over turns about ``up`` and all translations.
 
     :param source: (N, 3) source points [m], in a frame whose up agrees with the target's.

@@ -154,10 +154,8 @@ def _se3_exp(delta: np.ndarray) -> np.ndarray:
     return T
 
 
-def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target: np.ndarray,
-                         *, margin: float, angular_tolerance: float = 0.02,
-                         min_range: float = 0.1) -> tuple[float, int]:
-    """Fraction of target points that a single-viewpoint source scan says cannot be there.
+class FreeSpaceTest:
+    """The observed rays of a single-viewpoint source scan, built once to test many poses.
 
     The source is taken to be one scan from its frame origin (a depth camera frame, one LiDAR
     sweep): every source point certifies that the ray from the origin to it is empty. A target
@@ -166,39 +164,93 @@ def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target
     poses (a 180 degree flip in a box room) collect such violations from furniture and walls,
     even when their overlap looks as good as the truth's.
 
-    :param T_target_source: (4, 4) hypothesis.
     :param source: (N, 3) source points in the source (sensor) frame [m].
-    :param target: (M, 3) target points in the target frame [m].
-    :param margin: depth tolerance in front of the observed surface [m].
     :param angular_tolerance: chord distance between unit ray directions that counts as the
         same ray (0.02 is about 1.1 degrees).
+    :param min_range: points closer than this to the origin [m] are ignored.
+    """
+
+    def __init__(self, source: np.ndarray, *, angular_tolerance: float = 0.02,
+                 min_range: float = 0.1) -> None:
+        src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+        r_s = np.linalg.norm(src, axis=1)
+        ok = r_s > min_range
+        self._ranges = r_s[ok]
+        self._rays = cKDTree(src[ok] / self._ranges[:, None]) if ok.sum() >= 3 else None
+        self._tolerance = angular_tolerance
+        self._min_range = min_range
+
+    def violation(self, T_target_source: np.ndarray, target: np.ndarray, *,
+                  margin: float) -> tuple[float, int]:
+        """Violation fraction among target points that fall on an observed ray, and that number.
+
+        :param T_target_source: (4, 4) hypothesis.
+        :param target: (M, 3) target points in the target frame [m].
+        :param margin: depth tolerance in front of the observed surface [m].
+        """
+        if self._rays is None:
+            return 0.0, 0
+        T_inv = np.linalg.inv(T_target_source)
+        moved = np.asarray(target, dtype=np.float64) @ T_inv[:3, :3].T + T_inv[:3, 3]
+        r_m = np.linalg.norm(moved, axis=1)
+        keep = r_m > self._min_range
+        moved, r_m = moved[keep], r_m[keep]
+        k = min(4, len(self._ranges))
+        dist, idx = self._rays.query(moved / r_m[:, None], k=k,
+                                     distance_upper_bound=self._tolerance, workers=WORKERS)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        found = np.isfinite(dist)
+        on_ray = found.sum(axis=1) >= 2
+        if not on_ray.any():
+            return 0.0, 0
+        # Every nearby ray must pass well behind the target point: a single ray next to a
+        # silhouette edge may hit the background while the point sits on the foreground object.
+        ranges = np.where(found, self._ranges[np.minimum(idx, len(self._ranges) - 1)],
+                          np.inf)[on_ray]
+        in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)
+        return float(in_front.mean()), int(on_ray.sum())
+
+
+def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target: np.ndarray,
+                         *, margin: float, angular_tolerance: float = 0.02,
+                         min_range: float = 0.1) -> tuple[float, int]:
+    """Fraction of target points that a single-viewpoint source scan says cannot be there.
+
+    One pose of :class:`FreeSpaceTest`; see there.
+
     :returns: violation fraction among target points that fall on an observed ray, and that
         number of target points.
     """
-    src = source.astype(np.float64)
-    r_s = np.linalg.norm(src, axis=1)
-    ok = r_s > min_range
-    src, r_s = src[ok], r_s[ok]
-    if len(src) < 3:
-        return 0.0, 0
-    rays = cKDTree(src / r_s[:, None])
-    T_inv = np.linalg.inv(T_target_source)
-    moved = target.astype(np.float64) @ T_inv[:3, :3].T + T_inv[:3, 3]
-    r_m = np.linalg.norm(moved, axis=1)
-    keep = r_m > min_range
-    moved, r_m = moved[keep], r_m[keep]
-    k = min(4, len(src))
-    dist, idx = rays.query(moved / r_m[:, None], k=k, distance_upper_bound=angular_tolerance,
-                           workers=WORKERS)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
+    test = FreeSpaceTest(source, angular_tolerance=angular_tolerance, min_range=min_range)
+    return test.violation(T_target_source, target, margin=margin)
+
+
+def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                    target_tree: cKDTree, target_normals: np.ndarray, *, radius: float,
+                    distance: float, max_angle_deg: float) -> float:
+    """Share of source points that land on a target surface.
+
+    A moved source point counts when its nearest target point is within ``radius``, its
+    distance to that point's tangent plane is under ``distance`` and the two normals differ by
+    less than ``max_angle_deg`` (sign-free). Against a sparse LiDAR map the plane distance
+    bridges the gaps between rings, which a point-to-point inlier count reads as misses, and
+    the normal test refuses points that only cross a surface.
+
+    :param points: (N, 3) source points [m]; ``normals``: (N, 3) their unit normals.
+    :param target_tree: KD-tree of the target points; ``target_normals``: their unit normals.
+    """
+    R, t = T_target_source[:3, :3], T_target_source[:3, 3]
+    moved = np.asarray(points, dtype=np.float64) @ R.T + t
+    dist, idx = target_tree.query(moved, k=1, distance_upper_bound=radius, workers=WORKERS)
     found = np.isfinite(dist)
-    on_ray = found.sum(axis=1) >= 2
-    if not on_ray.any():
-        return 0.0, 0
-    # Every nearby ray must pass well behind the target point: a single ray next to a
-    # silhouette edge may hit the background while the point sits on the foreground object.
-    ranges = np.where(found, r_s[np.minimum(idx, len(src) - 1)], np.inf)[on_ray]
-    in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)
-    return float(in_front.mean()), int(on_ray.sum())
+    if not found.any():
+        return 0.0
+    idx = idx[found]
+    n_t = target_normals[idx]
+    offset = moved[found] - target_tree.data[idx]
+    plane = np.abs(np.einsum('ij,ij->i', offset, n_t))
+    agree = np.abs(np.einsum('ij,ij->i', np.asarray(normals, np.float64)[found] @ R.T, n_t))
+    on = (plane < distance) & (agree > np.cos(np.radians(max_angle_deg)))
+    return float(on.sum() / len(moved))
 

@@ -10,12 +10,13 @@ Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`
 6. prior-guided global dense matching: one dense group per refined sparse correspondence;
 7. weighted SVD per group (batched) -> hypotheses;
 8. selection by the truncated chamfer-like count (tau_0), optionally re-scored on the dense level
-   after a short refinement;
+   after a short refinement (share of source points on target surfaces, less the free-space
+   violation), together with the best poses of an exhaustive search over turns about up and
+   translations (:mod:`~cross_pcr_ros.core.correlative`): it finds poses no feature match
+   proposes, such as the alternatives of a symmetric room;
 9. final refinement (point-to-plane ICP on the denser cloud's normals, or GICP);
 10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior);
-    the ambiguity check also weighs the best distinct poses of an exhaustive search over turns
-    about up and translations (:mod:`~cross_pcr_ros.core.correlative`), so a symmetric room's
-    alternatives are seen even when no feature match proposes them.
+    the ambiguity check weighs every re-scored pose, including those of the search below.
 
 An initial guess ``init_T_target_source`` always enters as an extra hypothesis
 (``prior.mode = seed``); with ``prior.mode = restrict`` candidates inconsistent with the guess
@@ -315,40 +316,30 @@ class Registrar:
                                     schedule=GUESS_SCHEDULE, gravity=gravity)
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
-            dense_fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
-                                  for T in refined_T])
-            if init is not None and cfg.prior.mode == 'restrict':
-                rot, trans = relative_motion(init[None], refined_T)
-                inside = ((rot <= cfg.prior.rotation_radius)
-                          & (trans <= cfg.prior.translation_radius))
-                dense_fit = np.where(inside, dense_fit, -1.0)
-            if gravity is not None:
-                # Only poses that keep gravity within the tolerance compete.
-                upright = gravity.tilt_deg(refined_T) <= cfg.gravity.tolerance
-                dense_fit = np.where(upright, dense_fit, -1.0)
+            score = self._scorer(src, tgt, stride)
+            dense_fit = self._allowed(refined_T, np.array([score(T) for T in refined_T]), init,
+                                      gravity)
+            num_chain = len(refined_T)
+            clock.lap('rescoring')
+            if cfg.search.enabled and dense_fit.max(initial=-np.inf) > -np.inf:
+                # Poses the features missed, and the alternatives of a symmetric room.
+                searched = self._search(src, tgt, subset, refined_T[np.argmax(dense_fit)],
+                                        gravity, info)
+                refined_T = np.concatenate([refined_T, searched])
+                dense_fit = np.concatenate([dense_fit, self._allowed(
+                    searched, np.array([score(T) for T in searched]), init, gravity)])
+                clock.lap('search')
             order = np.argsort(-dense_fit, kind='stable')
             best_T = refined_T[order[0]]
-            # Only poses the prior allows compete (restrict mode marks the others with -1).
-            rivals = refined_T[order][dense_fit[order] >= 0]
-            clock.lap('rescoring')
-            if acc.symmetry_search and len(rivals) and dense_fit[order[0]] >= 0:
-                # Alternatives the features missed: they count against the winner's certainty
-                # but never replace it (in symmetric rooms they fit as well as the truth).
-                searched = self._symmetry_search(src, tgt, subset, best_T, gravity, info)
-                if init is not None and cfg.prior.mode == 'restrict' and len(searched):
-                    rot, trans = relative_motion(init[None], searched)
-                    searched = searched[(rot <= cfg.prior.rotation_radius)
-                                        & (trans <= cfg.prior.translation_radius)]
-                if len(searched):
-                    fit = np.array([self._fitness(src, tgt, T, points=subset)[0]
-                                    for T in searched])
-                    rest = np.concatenate([rivals[1:], searched])
-                    rest_fit = np.concatenate([dense_fit[order][dense_fit[order] >= 0][1:], fit])
-                    rivals = np.concatenate([rivals[:1],
-                                             rest[np.argsort(-rest_fit, kind='stable')]])
-                clock.lap('symmetry_search')
+            # Only poses the prior and gravity allow compete (the others score -inf).
+            rivals = refined_T[order][np.isfinite(dense_fit[order])]
             info['ambiguity'] = self._ambiguity(src, tgt, rivals, gravity)
-            winner_score = float(scores[candidates[order[0]]])
+            if order[0] < num_chain:
+                winner_score = float(scores[candidates[order[0]]])
+            else:
+                info['winner'] = 'search'
+                winner_score = float(estimation.truncated_count_scores(
+                    best_T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
             clock.lap('ambiguity')
         else:
             best_T = hypotheses[top[0]]
@@ -370,30 +361,69 @@ class Registrar:
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init, gravity=gravity)
 
-    def _symmetry_search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
-                         winner: np.ndarray, gravity: '_Gravity | None',
-                         info: dict) -> np.ndarray:
+    def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
+                best: np.ndarray, gravity: '_Gravity | None', info: dict) -> np.ndarray:
         """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
 
-        Up is the gravity given; without it, the up that the winner implies for the source.
+        Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source.
         """
+        cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
         frame = gravity
         if frame is None:
-            down = _AXES[self.config.gravity.target_down]
-            frame = self._gravity(winner[:3, :3].T @ down)
+            frame = self._gravity(best[:3, :3].T @ _AXES[self.config.gravity.target_down])
         poses, scores = correlative.yaw_translation_search(
-            frame.to_matching(subset), tgt.dense, up=-frame.target_down,
-            cell=acc.search_cell * voxel, yaw_steps=acc.search_yaw_steps,
-            max_cells=acc.search_max_cells)
+            frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
+            yaw_steps=cfg.yaw_steps, max_cells=cfg.max_cells)
         poses = frame.from_matching(poses)
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
                                         translation=acc.distinct_translation * voxel,
-                                        limit=acc.search_candidates)
-        info['symmetry_search_best'] = float(scores[0])
+                                        limit=cfg.candidates)
+        info['search_best_overlap'] = float(scores[0])
         return np.stack([self._refine(src, tgt, poses[i], iterations=10, coarse_to_fine=True,
                                       points=subset, gravity=gravity) for i in top])
+
+    def _scorer(self, src: PreparedCloud, tgt: PreparedCloud, stride: int = 1):
+        """The re-scoring score of a pose (``estimation.rescore_metric``) on every ``stride``-th
+        dense source point: a function of T (4, 4), higher is better."""
+        est = self.config.estimation
+        acc = self.config.acceptance
+        voxel = self.config.pyramid.voxel_size
+        points = src.dense[::stride]
+        if est.rescore_metric == 'points':
+            return lambda T: self._fitness(src, tgt, T, points=points)[0]
+        normals = src.normals[::stride]
+        free_space = None
+        if acc.free_space_check and est.free_space_weight > 0:
+            free_space = estimation.FreeSpaceTest(src.dense)
+
+        def score(T: np.ndarray) -> float:
+            value = estimation.surface_fitness(
+                T, points, normals, tgt.dense_tree, tgt.normals,
+                radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
+                max_angle_deg=est.surface_angle)
+            if free_space is not None:
+                violation, _ = free_space.violation(T, tgt.dense,
+                                                    margin=acc.free_space_margin * voxel)
+                value -= est.free_space_weight * violation
+            return value
+        return score
+
+    def _allowed(self, poses: np.ndarray, values: np.ndarray, init: np.ndarray | None,
+                 gravity: '_Gravity | None') -> np.ndarray:
+        """``values`` with -inf where the prior (restrict mode) or gravity rules a pose out."""
+        cfg = self.config
+        values = np.asarray(values, dtype=np.float64).copy()
+        if not len(poses):
+            return values
+        if init is not None and cfg.prior.mode == 'restrict':
+            rot, trans = relative_motion(init[None], poses)
+            values[(rot > cfg.prior.rotation_radius)
+                   | (trans > cfg.prior.translation_radius)] = -np.inf
+        if gravity is not None:
+            values[gravity.tilt_deg(poses) > cfg.gravity.tolerance] = -np.inf
+        return values
 
     def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
                      seed_src: np.ndarray, seed_tgt: np.ndarray, init: np.ndarray | None,
@@ -467,11 +497,12 @@ class Registrar:
 
     def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
                    gravity: '_Gravity | None' = None) -> float:
-        """Fitness of the best pose distinct from the winner, as a fraction of the winner's.
+        """Score of the best pose distinct from the winner, as a fraction of the winner's.
 
-        The runner-up is refined to convergence first: after the short re-scoring refinement a
-        pose can still be on its way to the winner and only look distinct. Alternatives that
-        fail the free-space check are not credible and are passed over.
+        The score is the re-scoring one (``estimation.rescore_metric``) on all dense source
+        points. The runner-up is refined to convergence first: after the short re-scoring
+        refinement a pose can still be on its way to the winner and only look distinct.
+        Alternatives that fail the free-space check are not credible and are passed over.
 
         :param poses: (R, 4, 4) re-scored poses, best first.
         """
@@ -479,8 +510,9 @@ class Registrar:
         voxel = self.config.pyramid.voxel_size
         if len(poses) < 2:
             return 0.0
+        score = self._scorer(src, tgt)
         winner = poses[0]
-        best = max(self._fitness(src, tgt, winner)[0], 1e-12)
+        best = max(score(winner), 1e-12)
         refined = 0
         for pose in poses[1:]:
             rot, trans = relative_motion(winner, pose)
@@ -501,7 +533,7 @@ class Registrar:
                     continue  # not a credible alternative: it contradicts what the source saw
             if gravity is not None and gravity.tilt_deg(pose) > self.config.gravity.tolerance:
                 continue  # not credible either: it tilts the source against the gravity given
-            return float(self._fitness(src, tgt, pose)[0] / best)
+            return float(max(score(pose), 0.0) / best)
         return 0.0
 
     def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
