@@ -152,3 +152,32 @@ def test_surface_fitness_matches_a_brute_force_reference():
         count += on_plane and same
     assert got == pytest.approx(count / len(source))
     assert 0 < count < len(source)
+
+
+def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkeypatch):
+    """Without a measured up, the search's up is the chain's guess: a pose only the search
+    found is rejected as unconfirmed; with gravity given the same pose is not."""
+    from cross_pcr_ros.core import registrar as registrar_module
+    rng = np.random.default_rng(5)
+    target = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(40.0, [0.4, 0.3, 0.0])
+    part = target[np.linalg.norm(target[:, :2] - [1.5, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
+    # A chain that can only propose a wrong pose, and a search that finds the truth.
+    wrong = pose(-90.0, [3.0, -2.0, 0.0]) @ gt
+    config = RegistrarConfig().replace(**{'acceptance.free_space_check': False})
+    monkeypatch.setattr(registrar_module.Registrar, '_dense_stage',
+                        lambda self, *args, **kwargs: (wrong[None].copy(),
+                                                       np.zeros((0, 2), dtype=np.int64)))
+    monkeypatch.setattr(registrar_module.Registrar, '_search',
+                        lambda self, src, tgt, subset, best, gravity, info: gt[None].copy())
+    result = Registrar(config).register(source, target)
+    assert result.info.get('winner') == 'search'
+    assert result.info['search_confirmed'] is False
+    assert not result.accepted and result.reason.startswith('unconfirmed'), result.reason
+    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    measured = Registrar(config).register(source, target, gravity_source=gravity)
+    assert measured.info.get('winner') == 'search' and 'search_confirmed' not in measured.info
+    assert not measured.reason.startswith('unconfirmed')
+    rot, trans = relative_motion(measured.T_target_source, gt)
+    assert rot < 2.0 and trans < 0.1

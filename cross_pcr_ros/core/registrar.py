@@ -338,6 +338,11 @@ class Registrar:
                 winner_score = float(scores[candidates[order[0]]])
             else:
                 info['winner'] = 'search'
+                if gravity is None:
+                    # Its up came from the chain's best pose, not from a measurement: only a
+                    # chain pose at the same place confirms it.
+                    rot, trans = relative_motion(best_T[None], refined_T[:num_chain])
+                    info['search_confirmed'] = bool(np.any(self._same_pose(rot, trans)))
                 winner_score = float(estimation.truncated_count_scores(
                     best_T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
             clock.lap('ambiguity')
@@ -640,6 +645,10 @@ class Registrar:
         elif info.get('ambiguity', 0.0) >= acc.max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
                       f'(acceptance.max_ambiguity {acc.max_ambiguity:g})')
+        elif info.get('search_confirmed') is False:
+            reason = ('unconfirmed: the best pose comes from the correlative search alone, whose '
+                      'up direction no gravity_source measured and no feature hypothesis '
+                      'supports')
         elif acc.free_space_check and violation > acc.max_free_space_violation:
             reason = (f'free_space_violation: {violation:.3f} of the target points seen by the '
                       'source lie in front of observed surfaces '
