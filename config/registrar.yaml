@@ -110,7 +110,8 @@ registrar:
       # violation needs acceptance.free_space_check, a single-viewpoint source). Range [0, 100].
       free_space_weight: 5.0
     search:
-      # Run the search (needs estimation.rescore_top > 0).
+      # Run the search (needs estimation.rescore_top > 0; skipped under prior.mode restrict, which
+      # rules out the far poses it would add).
       enabled: true
       # Turns about up tried, evenly over 360 degrees. Range [4, 720].
       yaw_steps: 72

@@ -188,7 +188,8 @@ class SearchConfig:
     """
 
     enabled: bool = param(
-        True, 'Run the search (needs estimation.rescore_top > 0).')
+        True, 'Run the search (needs estimation.rescore_top > 0; skipped under prior.mode '
+        'restrict, which rules out the far poses it would add).')
     yaw_steps: int = param(
         72, 'Turns about up tried, evenly over 360 degrees.', low=4, high=720)
     cell: float = param(4.0, 'Grid cell.', unit='voxels', low=1.0, high=100.0)

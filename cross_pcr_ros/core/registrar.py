@@ -321,7 +321,9 @@ class Registrar:
                                       gravity)
             num_chain = len(refined_T)
             clock.lap('rescoring')
-            if cfg.search.enabled and dense_fit.max(initial=-np.inf) > -np.inf:
+            restricted = init is not None and cfg.prior.mode == 'restrict'
+            if cfg.search.enabled and not restricted and \
+                    dense_fit.max(initial=-np.inf) > -np.inf:
                 # Poses the features missed, and the alternatives of a symmetric room.
                 searched = self._search(src, tgt, subset, refined_T[np.argmax(dense_fit)],
                                         gravity, info)
