@@ -225,6 +225,8 @@ class Registrar:
         # With gravity the consistency and the fits run on the gravity-aligned source (the
         # matching frame); hypotheses are mapped back to the source frame right after the SVD.
         up = None if gravity is None else -gravity.target_down
+        # The source's observed rays, for every free-space test of this registration.
+        free_space = estimation.FreeSpaceTest(src.dense)
 
         feats = self._extractor.pair(src.features, tgt.features)
         clock.lap('pair_features')
@@ -284,7 +286,7 @@ class Registrar:
             T0 = np.eye(4)
             return self._finish(src, tgt, T0, group_pairs, 0, 0.0, info, clock,
                                 reject='no_hypotheses: no consistent correspondences found',
-                                gravity=gravity)
+                                gravity=gravity, free_space=free_space)
 
         # 8. Hypothesis selection by the truncated chamfer-like count on the sparse level.
         scores = estimation.truncated_count_scores(hypotheses, src.sparse, tgt.sparse_tree,
@@ -316,7 +318,7 @@ class Registrar:
                                     schedule=GUESS_SCHEDULE, gravity=gravity)
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
-            score = self._scorer(src, tgt, stride)
+            score = self._scorer(src, tgt, free_space, stride)
             dense_fit = self._allowed(refined_T, np.array([score(T) for T in refined_T]), init,
                                       gravity)
             num_chain = len(refined_T)
@@ -335,7 +337,7 @@ class Registrar:
             best_T = refined_T[order[0]]
             # Only poses the prior and gravity allow compete (the others score -inf).
             rivals = refined_T[order][np.isfinite(dense_fit[order])]
-            info['ambiguity'] = self._ambiguity(src, tgt, rivals, gravity)
+            info['ambiguity'] = self._ambiguity(src, tgt, rivals, free_space, gravity)
             if order[0] < num_chain:
                 winner_score = float(scores[candidates[order[0]]])
             else:
@@ -366,7 +368,7 @@ class Registrar:
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
-                            init=init, gravity=gravity)
+                            init=init, gravity=gravity, free_space=free_space)
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
                 best: np.ndarray, gravity: '_Gravity | None', info: dict) -> np.ndarray:
@@ -391,9 +393,11 @@ class Registrar:
         return np.stack([self._refine(src, tgt, poses[i], iterations=10, coarse_to_fine=True,
                                       points=subset, gravity=gravity) for i in top])
 
-    def _scorer(self, src: PreparedCloud, tgt: PreparedCloud, stride: int = 1):
+    def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
+                free_space: estimation.FreeSpaceTest, stride: int = 1):
         """The re-scoring score of a pose (``estimation.rescore_metric``) on every ``stride``-th
-        dense source point: a function of T (4, 4), higher is better."""
+        dense source point: a function of T (4, 4), higher is better. ``free_space``: the
+        source's rays (built once per registration)."""
         est = self.config.estimation
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
@@ -401,16 +405,14 @@ class Registrar:
         if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
-        free_space = None
-        if acc.free_space_check and est.free_space_weight > 0:
-            free_space = estimation.FreeSpaceTest(src.dense)
+        penalise = acc.free_space_check and est.free_space_weight > 0
 
         def score(T: np.ndarray) -> float:
             value = estimation.surface_fitness(
                 T, points, normals, tgt.dense_tree, tgt.normals,
                 radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
                 max_angle_deg=est.surface_angle)
-            if free_space is not None:
+            if penalise:
                 violation, _ = free_space.violation(T, tgt.dense,
                                                     margin=acc.free_space_margin * voxel)
                 value -= est.free_space_weight * violation
@@ -503,6 +505,7 @@ class Registrar:
         return (rot < acc.distinct_rotation) & (trans < acc.distinct_translation * voxel)
 
     def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
+                   free_space: estimation.FreeSpaceTest,
                    gravity: '_Gravity | None' = None) -> float:
         """Score of the best pose distinct from the winner, as a fraction of the winner's.
 
@@ -517,7 +520,7 @@ class Registrar:
         voxel = self.config.pyramid.voxel_size
         if len(poses) < 2:
             return 0.0
-        score = self._scorer(src, tgt)
+        score = self._scorer(src, tgt, free_space)
         winner = poses[0]
         best = max(score(winner), 1e-12)
         refined = 0
@@ -534,8 +537,8 @@ class Registrar:
             if self._same_pose(rot, trans):
                 continue  # it converged to the winner
             if acc.free_space_check:
-                violation, _ = estimation.free_space_violation(
-                    pose, src.dense, tgt.dense, margin=acc.free_space_margin * voxel)
+                violation, _ = free_space.violation(pose, tgt.dense,
+                                                    margin=acc.free_space_margin * voxel)
                 if violation > acc.max_free_space_violation:
                     continue  # not a credible alternative: it contradicts what the source saw
             if gravity is not None and gravity.tilt_deg(pose) > self.config.gravity.tolerance:
@@ -603,7 +606,8 @@ class Registrar:
         return float(inl.mean()), inl, dist
 
     def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
-                reject: str | None = None, gravity: '_Gravity | None' = None) -> dict:
+                reject: str | None = None, gravity: '_Gravity | None' = None,
+                free_space: estimation.FreeSpaceTest) -> dict:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
@@ -617,8 +621,8 @@ class Registrar:
         else:
             inlier_mask = np.zeros(0, dtype=bool)
         eig = normal_degeneracy(src.normals[inl]) if inl.any() else 0.0
-        violation, on_ray = estimation.free_space_violation(
-            T, src.dense, tgt.dense, margin=acc.free_space_margin * voxel)
+        violation, on_ray = free_space.violation(T, tgt.dense,
+                                                 margin=acc.free_space_margin * voxel)
         info['free_space_violation'] = violation
         info['free_space_samples'] = on_ray
         info['normal_eigenvalue'] = eig
