@@ -212,20 +212,6 @@ class FreeSpaceTest:
         return float(in_front.mean()), int(on_ray.sum())
 
 
-def free_space_violation(T_target_source: np.ndarray, source: np.ndarray, target: np.ndarray,
-                         *, margin: float, angular_tolerance: float = 0.02,
-                         min_range: float = 0.1) -> tuple[float, int]:
-    """Fraction of target points that a single-viewpoint source scan says cannot be there.
-
-    One pose of :class:`FreeSpaceTest`; see there.
-
-    :returns: violation fraction among target points that fall on an observed ray, and that
-        number of target points.
-    """
-    test = FreeSpaceTest(source, angular_tolerance=angular_tolerance, min_range=min_range)
-    return test.violation(T_target_source, target, margin=margin)
-
-
 def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     target_tree: cKDTree, target_normals: np.ndarray, *, radius: float,
                     distance: float, max_angle_deg: float) -> float:
