@@ -230,24 +230,71 @@ def _pairwise_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
                chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each row of ``feat_a`` with its ``k`` most similar rows of ``feat_b``.
+
+    Rows of ``feat_a`` in increasing order, each row's matches by decreasing similarity, ties
+    by increasing index. Repeated descriptor rows (handcrafted dense descriptors are copies of
+    a coarser level's, 2-3 per distinct row) are scored once: the similarity matrix is built
+    between distinct rows only and expanded afterwards, with the same output.
+    """
     k = min(k, len(feat_b))
-    rows, cols, sims = [], [], []
-    for start in range(0, len(feat_a), chunk):
-        sim = feat_a[start:start + chunk] @ feat_b.T  # (c, M)
-        top = _row_topk(sim, k)
-        rows.append(np.repeat(np.arange(start, start + len(sim)), k))
-        cols.append(top.reshape(-1))
-        sims.append(np.take_along_axis(sim, top, axis=1).reshape(-1))
-    pairs = np.stack([np.concatenate(rows), np.concatenate(cols)], axis=1).astype(np.int64)
-    return pairs, np.concatenate(sims).astype(np.float32)
+    if k == 0 or len(feat_a) == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.float32)
+    ua, inv_a = _distinct_rows(feat_a)
+    ub, inv_b = _distinct_rows(feat_b)
+    # Members of each distinct row of b, in increasing index: the first k of each are the only
+    # ones that can be among a row's k best (equal similarity, lower index first).
+    members = np.argsort(inv_b, kind='stable')
+    first = np.searchsorted(inv_b[members], np.arange(len(ub)))
+    size = np.diff(np.append(first, len(members)))
+    kb = min(k, len(ub))
+    cols, sims = [], []
+    for start in range(0, len(ua), chunk):
+        sim = ua[start:start + chunk] @ ub.T  # (c, distinct rows of b)
+        top = _row_topk(sim, kb)  # (c, kb) distinct rows of b
+        val = np.take_along_axis(sim, top, axis=1)
+        slot = np.arange(k)
+        cand = first[top][..., None] + slot  # (c, kb, k) member positions
+        ok = slot < size[top][..., None]
+        idx = np.where(ok, members[np.minimum(cand, len(members) - 1)], len(feat_b))
+        v = np.where(ok, val[..., None], -np.inf)
+        idx, v = idx.reshape(len(sim), -1), v.reshape(len(sim), -1)
+        order = np.lexsort((idx, -v), axis=-1)[:, :k]
+        cols.append(np.take_along_axis(idx, order, axis=1))
+        sims.append(np.take_along_axis(v, order, axis=1))
+    cols, sims = np.concatenate(cols)[inv_a], np.concatenate(sims)[inv_a]
+    rows = np.repeat(np.arange(len(feat_a)), k)
+    pairs = np.stack([rows, cols.reshape(-1)], axis=1).astype(np.int64)
+    return pairs, sims.reshape(-1).astype(np.float32)
+
+
+def _distinct_rows(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows (bitwise) of a (N, C) array and the (N,) index of each row among them."""
+    f = np.ascontiguousarray(features, dtype=np.float32)
+    if f.shape[1] == 0:
+        return f[:1], np.zeros(len(f), dtype=np.int64)
+    keys = f.view(np.dtype((np.void, f.itemsize * f.shape[1]))).ravel()
+    _, index, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return f[index], inverse.reshape(-1)
 
 
 def _row_topk(values: np.ndarray, k: int) -> np.ndarray:
-    """(R, k) column indices of the k largest entries per row (unordered for large k)."""
+    """(R, k) column indices of the k largest entries per row (unordered for large k).
+
+    Rows must be free of NaN. Ties at the k-th value go to the lowest column index.
+    """
     if k >= values.shape[1]:
         return np.broadcast_to(np.arange(values.shape[1]), values.shape).copy()
     if k > 8:
-        return np.argpartition(-values, k - 1, axis=1)[:, :k]
+        # The k-th largest value of each row, then every larger entry and the lowest-index
+        # entries equal to it: deterministic on ties (an argpartition's tie choice depends on
+        # the CPU's SIMD sort), in increasing column order.
+        kth = np.partition(values, values.shape[1] - k, axis=1)[:, values.shape[1] - k]
+        above = values > kth[:, None]
+        tied = values == kth[:, None]
+        need = k - above.sum(axis=1)
+        keep = above | (tied & (np.cumsum(tied, axis=1) <= need[:, None]))
+        return np.nonzero(keep)[1].reshape(len(values), k)
     # A few argmax passes are far cheaper than a partition for small k.
     work = values.copy()
     out = np.empty((len(values), k), dtype=np.int64)
