@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from .config import FeatureConfig
 from .errors import ConfigError, MissingDependencyError
-from .pointcloud import WORKERS
+from .pointcloud import LARGE_QUERY_WORKERS, WORKERS
 
 NUM_BINS = 11
 
@@ -98,10 +98,19 @@ def sign_invariant_pair_features(p: np.ndarray, n_p: np.ndarray, q: np.ndarray,
     :returns: three (M,) arrays in [0, 1], [0, 1] and [0, pi/2].
     """
     # Row-wise 3-vectors as (3, M) float32 columns: several times faster than np.cross here.
-    P, Q = p.T.astype(np.float32), q.T.astype(np.float32)
-    U, N = n_p.T.astype(np.float32), n_q.T.astype(np.float32)
+    return _pair_angles(p.T.astype(np.float32), n_p.T.astype(np.float32),
+                        q.T.astype(np.float32), n_q.T.astype(np.float32))
+
+
+def _pair_angles(P: np.ndarray, U: np.ndarray, Q: np.ndarray,
+                 N: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`sign_invariant_pair_features` on float32 vectors stacked along the first axis.
+
+    Each argument is (3, ...) (x, y, z first); the trailing shapes broadcast, so one query point
+    (3, R, 1) meets its whole neighbour table (3, R, K) without copies.
+    """
     d = Q - P
-    d /= np.maximum(np.sqrt(_dot_columns(d, d)), 1e-12)
+    d = d / np.maximum(np.sqrt(_dot_columns(d, d)), 1e-12)
     v = _cross_columns(U, d)
     v /= np.maximum(np.sqrt(_dot_columns(v, v)), 1e-12)
     w = _cross_columns(U, v)
@@ -186,7 +195,7 @@ class SignInvariantFPFH:
 
 
 #: Query points per chunk of :func:`fpfh`'s pair features.
-FPFH_CHUNK_ROWS = 2048
+FPFH_CHUNK_ROWS = 1024
 
 
 def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
@@ -204,7 +213,8 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     """
     n = len(points)
     k = int(min(max_neighbors + 1, n))
-    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius, workers=WORKERS)
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius,
+                                      workers=LARGE_QUERY_WORKERS)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     has_normal = np.linalg.norm(normals, axis=1) > 0.5
@@ -212,19 +222,25 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     valid &= has_normal[np.minimum(idx, n - 1)] & has_normal[:, None]
     width = 3 * NUM_BINS
     spfh = np.zeros(n * width, dtype=np.float64)
-    # Pair features in row chunks: the (pairs, 3) temporaries of a whole large cloud would take
-    # gigabytes; per chunk they stay near a hundred megabytes. Same result as all at once.
+    # (3, N + 1) float32 columns; the extra zero column stands in for missing neighbours
+    # (index N), whose slots ``valid`` masks out.
+    P = np.zeros((3, n + 1), dtype=np.float32)
+    U = np.zeros((3, n + 1), dtype=np.float32)
+    P[:, :n], U[:, :n] = points.T, normals.T
+    # Pair features on the neighbour table in row chunks, each query point broadcast over its
+    # slots: the temporaries of a whole large cloud would take gigabytes, per chunk they stay
+    # near a hundred megabytes. Same result as all at once.
     for lo in range(0, n, FPFH_CHUNK_ROWS):
-        rows, cols = np.nonzero(valid[lo:lo + FPFH_CHUNK_ROWS])
-        rows += lo
-        nbr = idx[rows, cols]
-        alpha, phi, theta = sign_invariant_pair_features(points[rows], normals[rows],
-                                                         points[nbr], normals[nbr])
-        bins = [np.minimum((alpha * NUM_BINS).astype(np.int64), NUM_BINS - 1),
-                np.minimum((phi * NUM_BINS).astype(np.int64), NUM_BINS - 1),
-                np.minimum((theta / (np.pi / 2) * NUM_BINS).astype(np.int64), NUM_BINS - 1)]
-        for j, b in enumerate(bins):
-            spfh += np.bincount(rows * width + j * NUM_BINS + b, minlength=n * width)
+        hi = min(n, lo + FPFH_CHUNK_ROWS)
+        nbr = idx[lo:hi]
+        alpha, phi, theta = _pair_angles(P[:, lo:hi, None], U[:, lo:hi, None],
+                                         P.take(nbr, axis=1), U.take(nbr, axis=1))
+        ok = valid[lo:hi]
+        row_code = (np.arange(lo, hi) * width)[:, None]
+        for j, value in enumerate((alpha, phi, theta / (np.pi / 2))):
+            b = np.minimum((value[ok] * NUM_BINS).astype(np.int64), NUM_BINS - 1)
+            spfh += np.bincount(np.broadcast_to(row_code, ok.shape)[ok] + j * NUM_BINS + b,
+                                minlength=n * width)
     spfh = spfh.reshape(n, width)
     counts = valid.sum(axis=1)
     spfh /= np.maximum(counts, 1)[:, None] / 100.0

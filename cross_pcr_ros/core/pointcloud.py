@@ -8,6 +8,9 @@ from scipy.spatial import cKDTree
 #: KD-tree query threads. One: the queries here are a few thousand points, where starting
 #: threads costs more than it saves (measured: 0.9 s of 4 s per registration in lock waits).
 WORKERS = 1
+#: Threads of the few large queries (hundreds of neighbours per point): all cores, where the
+#: work per point far outweighs the start-up (measured: 119 -> 62 ms on 2 cores).
+LARGE_QUERY_WORKERS = -1
 
 #: Query rows per chunk of the pair list in :func:`estimate_normals` (bounds its memory).
 NORMAL_CHUNK_ROWS = 20000
