@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from cross_pcr_ros.core import pointcloud
 from cross_pcr_ros.core.pointcloud import (estimate_normals, farthest_point_sampling,
                                            voxel_downsample)
 
@@ -38,10 +39,18 @@ def test_voxel_downsample_of_nothing():
 
 
 @pytest.mark.parametrize('max_neighbors', [8, 300])
-def test_normals_match_per_point_pca(cloud, max_neighbors):
+@pytest.mark.parametrize('chunk_rows', [None, 97])
+@pytest.mark.parametrize('offset', [0.0, 1000.0])
+def test_normals_match_per_point_pca(cloud, max_neighbors, chunk_rows, offset, monkeypatch):
+    # chunk_rows: the row-chunked pair list of large clouds; offset: a cloud far from the
+    # origin (a map in UTM-like coordinates) must not lose precision to the raw moments.
+    if chunk_rows is not None:
+        monkeypatch.setattr(pointcloud, 'NORMAL_CHUNK_ROWS', chunk_rows)
+    cloud = (cloud.astype(np.float64) + offset).astype(np.float32)
+    view = np.array([0.0, 0.0, 5.0]) + offset
     radius = 0.15
     normals, variation = estimate_normals(cloud, radius, max_neighbors=max_neighbors,
-                                          viewpoint=np.array([0.0, 0.0, 5.0]))
+                                          viewpoint=view)
     tree = cKDTree(cloud)
     for i in range(0, len(cloud), 7):
         dist, idx = tree.query(cloud[i], k=min(max_neighbors, len(cloud)))
@@ -53,10 +62,10 @@ def test_normals_match_per_point_pca(cloud, max_neighbors):
         nb = cloud[idx].astype(np.float64)
         evals, evecs = np.linalg.eigh(np.cov(nb.T, bias=True))
         n = evecs[:, 0]
-        if n @ (np.array([0.0, 0.0, 5.0]) - cloud[i]) < 0:
+        if n @ (view - cloud[i]) < 0:
             n = -n
         assert abs(float(normals[i] @ n)) == pytest.approx(1.0, abs=1e-4)
-        assert float(normals[i] @ (np.array([0.0, 0.0, 5.0]) - cloud[i])) >= 0
+        assert float(normals[i] @ (view - cloud[i])) >= 0
         assert variation[i] == pytest.approx(evals[0] / evals.sum(), abs=1e-5)
     # The isolated points have no neighbours: zero normal.
     assert not normals[-2:].any()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 #: KD-tree query threads. One: the queries here are a few thousand points, where starting
@@ -12,7 +13,8 @@ WORKERS = 1
 #: work per point far outweighs the start-up (measured: 119 -> 62 ms on 2 cores).
 LARGE_QUERY_WORKERS = -1
 
-#: Query rows per chunk of the pair list in :func:`estimate_normals` (bounds its memory).
+#: Clouds larger than this get their neighbour pairs in row chunks of this size in
+#: :func:`estimate_normals` (bounds the pair list's memory).
 NORMAL_CHUNK_ROWS = 20000
 
 # Upper-triangle entries of a 3 x 3 covariance, in the column order of the moment tables.
@@ -76,25 +78,37 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
         get a zero normal and variation 1/3.
     """
     n = len(points)
-    base = points.astype(np.float64)
+    if n == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
     tree = cKDTree(points)
-    count = np.zeros(n, np.int64)
-    s1 = np.zeros((n, 3))
-    s2 = np.zeros((n, 6))
-    # First moments of the offsets to the query point over every pair within the radius (the
-    # point itself included), accumulated per query row. A pair list is several times cheaper
-    # than a sorted k-nearest table; rows over the cap are redone below with their nearest.
-    for lo in range(0, n, NORMAL_CHUNK_ROWS):
-        rows = slice(lo, min(n, lo + NORMAL_CHUNK_ROWS))
-        pairs = cKDTree(points[rows]).sparse_distance_matrix(tree, radius,
-                                                             output_type='ndarray')
-        i, j = pairs['i'], pairs['j']
-        size = rows.stop - lo
-        count[rows] = np.bincount(i, minlength=size)
-        offsets = base[j] - base[i + lo]
-        s1[rows] = np.stack([np.bincount(i, offsets[:, a], size) for a in range(3)], axis=1)
-        s2[rows] = np.stack([np.bincount(i, offsets[:, a] * offsets[:, b], size)
-                             for a, b in _PAIRS], axis=1)
+    # Raw moments (count, sum x, sum x x^T) of every radius neighbourhood, the point itself
+    # included, as one sparse product A @ F of the 0/1 adjacency with per-point moments: no
+    # per-pair temporaries. Coordinates are centred on the cloud, so the cancellation in
+    # E[x x^T] - E[x] E[x]^T stays near 1e-16 * extent^2 (1e-12 m^2 for a 100 m map), far below
+    # the variance of any real surface. Rows over the cap are redone below with their nearest.
+    base = points.astype(np.float64) - points.mean(axis=0, dtype=np.float64)
+    moments = np.empty((n, 10))
+    moments[:, 0] = 1.0
+    moments[:, 1:4] = base
+    for k, (a, b) in enumerate(_PAIRS):
+        moments[:, 4 + k] = base[:, a] * base[:, b]
+    if n <= NORMAL_CHUNK_ROWS:
+        # Each unordered pair once; the adjacency is its upper triangle plus the transpose.
+        pairs = tree.query_pairs(radius, output_type='ndarray')
+        upper = csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        sums = moments + upper @ moments + upper.T @ moments
+    else:
+        # Large clouds: the adjacency in row chunks bounds the pair list's memory.
+        sums = np.empty_like(moments)
+        for lo in range(0, n, NORMAL_CHUNK_ROWS):
+            rows = slice(lo, min(n, lo + NORMAL_CHUNK_ROWS))
+            pairs = cKDTree(points[rows]).sparse_distance_matrix(tree, radius,
+                                                                 output_type='ndarray')
+            block = csr_matrix((np.ones(len(pairs)), (pairs['i'], pairs['j'])),
+                               shape=(rows.stop - lo, n))
+            sums[rows] = block @ moments
+    count = np.rint(sums[:, 0]).astype(np.int64)
+    s1, s2 = sums[:, 1:4], sums[:, 4:]
     over = np.flatnonzero(count > max_neighbors)
     if len(over):
         # Too many neighbours: keep the nearest max_neighbors, as a k-nearest query does.
@@ -102,13 +116,10 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
                                workers=WORKERS)
         dist, idx = dist.reshape(len(over), -1), idx.reshape(len(over), -1)
         valid = np.isfinite(dist)
-        padded = np.vstack([base, np.zeros((1, 3))])
-        offsets = padded[idx] - base[over][:, None]
-        offsets[~valid] = 0.0
+        picked = np.vstack([moments, np.zeros((1, 10))])[idx]  # missing slots: zero rows
         count[over] = valid.sum(axis=1)
-        s1[over] = offsets.sum(axis=1)
-        s2[over] = np.stack([(offsets[..., a] * offsets[..., b]).sum(axis=1)
-                             for a, b in _PAIRS], axis=1)
+        s1[over] = picked[..., 1:4].sum(axis=1)
+        s2[over] = picked[..., 4:].sum(axis=1)
     c = np.maximum(count, 1)[:, None]
     mean = s1 / c
     second = s2 / c
@@ -116,6 +127,7 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     for k, (a, b) in enumerate(_PAIRS):
         cov[:, a, b] = cov[:, b, a] = second[:, k] - mean[:, a] * mean[:, b]
     evals, evecs = np.linalg.eigh(cov)  # ascending
+    evals = np.maximum(evals, 0.0)  # rounding can leave a flat patch's smallest at -1e-18
     normals = evecs[:, :, 0]
     total = evals.sum(axis=1)
     variation = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 1.0 / 3.0)
