@@ -65,6 +65,38 @@ def test_topk_chunking_is_exact():
     np.testing.assert_allclose(np.sort(s1), np.sort(s2), rtol=1e-6)
 
 
+def _sorted_topk(sim, k):
+    """Slow reference: per row, columns by decreasing value, ties by increasing column."""
+    return [sorted(range(sim.shape[1]), key=lambda j: (-sim[i, j], j))[:k]
+            for i in range(len(sim))]
+
+
+@pytest.mark.parametrize('k', [1, 3, 12])
+def test_topk_with_repeated_descriptors_matches_a_sorted_reference(k):
+    # Handcrafted dense descriptors repeat (copies of a coarser level's): the matcher scores
+    # distinct rows once and must still return each row's k best, ties by lowest index.
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(25, 6)).astype(np.float32)[rng.integers(0, 25, 70)]
+    b = rng.normal(size=(9, 6)).astype(np.float32)[rng.integers(0, 9, 40)]
+    pairs, sims = matching._topk_rows(a, b, k, chunk=8)
+    sim = a.astype(np.float64) @ b.T.astype(np.float64)
+    expected = [(i, j) for i, row in enumerate(_sorted_topk(sim, k)) for j in row]
+    assert [tuple(p) for p in pairs] == expected
+    np.testing.assert_allclose(sims, [sim[i, j] for i, j in expected], atol=1e-5)
+
+
+@pytest.mark.parametrize('k', [3, 20])
+def test_topk_positive_breaks_ties_by_column_and_drops_non_positive(k):
+    rng = np.random.default_rng(12)
+    # Small integer scores: ties everywhere, mostly zero (as consistency scores are).
+    scores = (rng.integers(0, 4, (30, 90)) * (rng.random((30, 90)) < 0.15)).astype(np.float32)
+    idx, val = matching._topk_positive(scores, k)
+    for i, row in enumerate(_sorted_topk(scores, k)):
+        keep = [j for j in row if scores[i, j] > 0]
+        assert idx[i].tolist() == keep + [-1] * (k - len(keep))
+        assert val[i].tolist() == [scores[i, j] for j in keep] + [0.0] * (k - len(keep))
+
+
 def test_spectral_keys_are_inliers():
     src, tgt, inlier, _ = make_correspondences(3)
     scores = matching.spectral_scores(src, tgt, sigma=0.1)
@@ -183,3 +215,21 @@ def test_point_to_plane_icp_converges_from_small_error():
                                         max_distance=0.3, iterations=40)
     rot, trans = relative_motion(est, T_true)
     assert rot < 0.3 and trans < 0.01
+
+
+def test_nearest_cache_answers_exactly_as_the_tree_while_points_drift():
+    # The cache an ICP uses between iterations must give the KD-tree's gated answer for every
+    # point: small steps (served from the cache), larger jumps (per-point re-queries and
+    # rebuilds) and points outside the gate.
+    rng = np.random.default_rng(9)
+    fixed = rng.uniform(0.0, 2.0, (4000, 3))
+    tree = cKDTree(fixed)
+    moving = rng.uniform(-0.3, 2.3, (1500, 3))
+    cache = estimation.NearestCache(tree, 0.12)
+    for step in [0.002] * 10 + [0.03] * 5 + [0.2] + [0.001] * 5:
+        moving = moving + rng.normal(0.0, step, 3) + rng.normal(0.0, step / 3, moving.shape)
+        dist, idx = cache.query(moving)
+        ref_dist, ref_idx = tree.query(moving, k=1, distance_upper_bound=0.12)
+        np.testing.assert_array_equal(idx, ref_idx)
+        np.testing.assert_allclose(dist, ref_dist, rtol=1e-12)
+    assert 1 < cache.rebuilds < 21  # reused on small steps, rebuilt after the jumps

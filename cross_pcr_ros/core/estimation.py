@@ -78,10 +78,14 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
     scale = max_distance / 3.0
     up = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    nearest = NearestCache(fixed_tree, max_distance) if iterations > 3 else None
     for _ in range(iterations):
         moved = src @ T[:3, :3].T + T[:3, 3]
-        dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance,
-                                     workers=WORKERS)
+        if nearest is None:
+            dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance,
+                                         workers=WORKERS)
+        else:
+            dist, idx = nearest.query(moved)
         ok = np.isfinite(dist)
         ok[ok] &= has_normal[idx[ok]]
         if ok.sum() < 6:
@@ -110,6 +114,79 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         if np.linalg.norm(delta) < tolerance:
             break
     return T
+
+
+class NearestCache:
+    """Exact gated nearest neighbours of a point set that moves a little between queries.
+
+    An ICP moves its points by millimetres per iteration, so their nearest fixed points rarely
+    change. The cache keeps the ``k`` nearest fixed points of every moving point at an anchor
+    position; a later query searches only those. It is exact: a fixed point outside the cache
+    was at least ``reach`` from the anchor (the k-th cached distance, or the search bound when
+    fewer were found), so after a shift ``s`` it is at least ``reach - s`` away, and the cached
+    answer stands wherever it is closer than that (or, for "none within the gate", wherever the
+    gate is). Points where it is not are queried again; when many are, the whole cache is
+    rebuilt at the current positions.
+
+    :param tree: KD-tree of the (M, 3) fixed points.
+    :param max_distance: gate [m]: neighbours beyond it are reported as missing.
+    :param k: cached neighbours per point.
+    :param bound: search bound of the cache [m], > ``max_distance`` (default 1.5 x the gate).
+    """
+
+    #: Share of points needing a fresh query above which the whole cache is rebuilt.
+    REBUILD_SHARE = 0.25
+
+    def __init__(self, tree: cKDTree, max_distance: float, *, k: int = 6,
+                 bound: float | None = None) -> None:
+        self._tree = tree
+        self._gate = float(max_distance)
+        self._k = int(min(k, tree.n))
+        self._bound = 1.5 * self._gate if bound is None else float(bound)
+        self._anchor: np.ndarray | None = None
+        self.rebuilds = 0
+
+    def _rebuild(self, moved: np.ndarray) -> None:
+        dist, idx = self._tree.query(moved, k=self._k, distance_upper_bound=self._bound,
+                                     workers=WORKERS)
+        dist, idx = dist.reshape(len(moved), -1), idx.reshape(len(moved), -1)
+        found = np.isfinite(dist)
+        self._anchor = moved.copy()
+        self._idx = np.where(found, idx, -1)
+        # Missing slots sit far away, so they never win.
+        far = np.full(3, 1e30)
+        self._cand = np.where(found[..., None], self._tree.data[np.minimum(idx, self._tree.n - 1)],
+                              far)
+        self._reach = np.where(found[:, -1], dist[:, -1], self._bound)
+        self.rebuilds += 1
+
+    def query(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest fixed point of each (N, 3) moving point within the gate.
+
+        :returns: (N,) distances (inf where none within the gate) and (N,) indices (M there),
+            as ``cKDTree.query(moved, k=1, distance_upper_bound=max_distance)`` returns them.
+        """
+        if self._anchor is None or len(self._anchor) != len(moved):
+            self._rebuild(moved)
+        shift = np.linalg.norm(moved - self._anchor, axis=1)
+        gap = self._cand - moved[:, None]
+        d2 = np.einsum('nkd,nkd->nk', gap, gap)
+        slot = np.argmin(d2, axis=1)
+        rows = np.arange(len(moved))
+        best = np.sqrt(d2[rows, slot])
+        idx = self._idx[rows, slot]
+        safe = np.minimum(best, self._gate) <= self._reach - shift
+        if (~safe).mean() > self.REBUILD_SHARE:
+            self._rebuild(moved)
+            return self.query(moved)
+        dist = np.where(best < self._gate, best, np.inf)
+        idx = np.where(best < self._gate, idx, self._tree.n)
+        redo = np.flatnonzero(~safe)
+        if len(redo):
+            dist[redo], idx[redo] = self._tree.query(moved[redo], k=1,
+                                                     distance_upper_bound=self._gate,
+                                                     workers=WORKERS)
+        return dist, idx
 
 
 def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_distance: float,

@@ -311,8 +311,26 @@ def _topk_positive(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     if k_eff == 0:
         return (np.full((len(scores), k), -1, dtype=np.int64),
                 np.zeros((len(scores), k), dtype=np.float32))
-    top = _row_topk(scores, k_eff)
-    val = np.take_along_axis(scores, top, axis=1)
+    positive = scores > 0
+    per_row = positive.sum(axis=1)
+    width = int(per_row.max(initial=0))
+    if width < scores.shape[1] // 2:
+        # Consistency scores are mostly zero (a tenth positive): pack each row's positive
+        # entries to the left, in column order, and rank only those. Ties still go to the
+        # lowest column; the zero padding is never positive, so it ends up as -1 below.
+        r, c = np.nonzero(positive)
+        slot = np.arange(len(r)) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+        width = max(width, k_eff)
+        packed = np.zeros((len(scores), width), dtype=scores.dtype)
+        packed[r, slot] = scores[r, c]
+        column = np.full((len(scores), width), -1, dtype=np.int64)
+        column[r, slot] = c
+        top = _row_topk(packed, k_eff)
+        val = np.take_along_axis(packed, top, axis=1)
+        top = np.take_along_axis(column, top, axis=1)
+    else:
+        top = _row_topk(scores, k_eff)
+        val = np.take_along_axis(scores, top, axis=1)
     order = np.argsort(-val, axis=1, kind='stable')
     top = np.take_along_axis(top, order, axis=1)
     val = np.take_along_axis(val, order, axis=1)
