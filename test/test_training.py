@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 torch = pytest.importorskip('torch')
 
 from cross_pcr_ros import cli  # noqa: E402
+from cross_pcr_ros.core.geometry import relative_motion  # noqa: E402
 from cross_pcr_ros.data.io import write_point_cloud  # noqa: E402
 from cross_pcr_ros.data.synthetic import make_room  # noqa: E402
 from cross_pcr_ros.model import data  # noqa: E402
@@ -110,12 +111,16 @@ def test_ground_truth_maps_the_source_onto_the_target(kind):
     mapped = _map(T, sample.source_levels[0])
     dist, _ = cKDTree(sample.target_levels[0]).query(mapped)
     assert np.mean(dist < 0.2) > 0.5, np.median(dist)
-    # The rotation augmentation is folded into the ground truth: the ground truth of the clean
-    # sample no longer fits the rotated source.
+    # The rotation augmentation is folded into the ground truth: it differs from the clean
+    # sample's by exactly the drawn rotation, and where that rotation is large the clean
+    # ground truth no longer fits the rotated source (a few degrees can still fit half of it).
     clean = data.SyntheticPairDataset([10000], _tiny(kind), augment=False)[0]
-    wrong, _ = cKDTree(sample.target_levels[0]).query(_map(clean.T_target_source,
-                                                            sample.source_levels[0]))
-    assert np.mean(wrong < 0.2) < np.mean(dist < 0.2) - 0.2
+    rot, _ = relative_motion(sample.T_target_source, clean.T_target_source)
+    assert float(rot) == pytest.approx(sample.meta['rotation_deg'], abs=1e-3)
+    if sample.meta['rotation_deg'] > 20.0:
+        wrong, _ = cKDTree(sample.target_levels[0]).query(_map(clean.T_target_source,
+                                                                sample.source_levels[0]))
+        assert np.mean(wrong < 0.2) < np.mean(dist < 0.2) - 0.2
     if kind in ('camera_lidar', 'camera_sfm'):
         # The target frame is the world: the mapped view lies on the room's surfaces.
         on_surface = make_room(10000).distance(mapped)

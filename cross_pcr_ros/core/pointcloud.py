@@ -53,12 +53,23 @@ def farthest_point_sampling(points: np.ndarray, count: int, *, start: int = 0) -
     n = len(points)
     if count >= n:
         return np.arange(n)
+    # Squared distances on float64 coordinate columns, updated in place: no temporaries per
+    # step (the loop runs ``count`` times over all points).
+    x, y, z = np.asarray(points, dtype=np.float64).T.copy()
     chosen = np.empty(count, dtype=np.int64)
     chosen[0] = start
-    dist = np.linalg.norm(points - points[start], axis=1)
+    nearest = (x - x[start]) ** 2 + (y - y[start]) ** 2 + (z - z[start]) ** 2
+    step, tmp = np.empty_like(nearest), np.empty_like(nearest)
     for i in range(1, count):
-        chosen[i] = int(np.argmax(dist))
-        np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1), out=dist)
+        j = int(np.argmax(nearest))
+        chosen[i] = j
+        np.subtract(x, x[j], out=step)
+        np.square(step, out=step)
+        for axis in (y, z):
+            np.subtract(axis, axis[j], out=tmp)
+            np.square(tmp, out=tmp)
+            step += tmp
+        np.minimum(nearest, step, out=nearest)
     return chosen
 
 
