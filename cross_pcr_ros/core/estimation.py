@@ -76,6 +76,8 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     T = T_init.astype(np.float64).copy()
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
+    # Points and normals side by side: one gather per iteration.
+    fixed = np.hstack([fixed_points, fixed_normals]).astype(np.float64)
     scale = max_distance / 3.0
     up = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
     nearest = NearestCache(fixed_tree, max_distance) if iterations > 3 else None
@@ -91,9 +93,9 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         if ok.sum() < 6:
             break
         p = moved[ok]
-        q = fixed_points[idx[ok]].astype(np.float64)
-        n = fixed_normals[idx[ok]].astype(np.float64)
-        r = np.einsum('nd,nd->n', n, p - q)
+        qn = fixed[idx[ok]]
+        n = qn[:, 3:]
+        r = np.einsum('nd,nd->n', n, p - qn[:, :3])
         # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
         J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
                              p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
@@ -119,31 +121,37 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
 class NearestCache:
     """Exact gated nearest neighbours of a point set that moves a little between queries.
 
-    An ICP moves its points by millimetres per iteration, so their nearest fixed points rarely
-    change. The cache keeps the ``k`` nearest fixed points of every moving point at an anchor
-    position; a later query searches only those. It is exact: a fixed point outside the cache
-    was at least ``reach`` from the anchor (the k-th cached distance, or the search bound when
-    fewer were found), so after a shift ``s`` it is at least ``reach - s`` away, and the cached
-    answer stands wherever it is closer than that (or, for "none within the gate", wherever the
-    gate is). Points where it is not are queried again; when many are, the whole cache is
-    rebuilt at the current positions.
+    An ICP near convergence moves its points by millimetres per iteration, so their nearest
+    fixed points rarely change. The cache keeps the ``k`` nearest fixed points of every moving
+    point at an anchor position; a later query searches only those. It is exact: a fixed point
+    outside the cache was at least ``reach`` from the anchor (the k-th cached distance, or the
+    search bound when fewer were found), so after a shift ``s`` it is at least ``reach - s``
+    away, and the cached answer stands wherever it is closer than that (or, for "none within
+    the gate", wherever the gate is). Points where it is not are queried again. A cache costs
+    about two plain queries to build, so it is built only while the points move slowly (median
+    step under ``slow_step``); while they move fast (a pose still sliding), queries go to the
+    tree directly.
 
     :param tree: KD-tree of the (M, 3) fixed points.
     :param max_distance: gate [m]: neighbours beyond it are reported as missing.
     :param k: cached neighbours per point.
     :param bound: search bound of the cache [m], > ``max_distance`` (default 1.5 x the gate).
+    :param slow_step: median step between queries [m] under which a cache is built (default
+        a tenth of the gate).
     """
 
-    #: Share of points needing a fresh query above which the whole cache is rebuilt.
-    REBUILD_SHARE = 0.25
+    #: Share of points needing a fresh query above which the cache is dropped.
+    STALE_SHARE = 0.25
 
     def __init__(self, tree: cKDTree, max_distance: float, *, k: int = 6,
-                 bound: float | None = None) -> None:
+                 bound: float | None = None, slow_step: float | None = None) -> None:
         self._tree = tree
         self._gate = float(max_distance)
         self._k = int(min(k, tree.n))
         self._bound = 1.5 * self._gate if bound is None else float(bound)
+        self._slow = 0.1 * self._gate if slow_step is None else float(slow_step)
         self._anchor: np.ndarray | None = None
+        self._last: np.ndarray | None = None
         self.rebuilds = 0
 
     def _rebuild(self, moved: np.ndarray) -> None:
@@ -155,8 +163,8 @@ class NearestCache:
         self._idx = np.where(found, idx, -1)
         # Missing slots sit far away, so they never win.
         far = np.full(3, 1e30)
-        self._cand = np.where(found[..., None], self._tree.data[np.minimum(idx, self._tree.n - 1)],
-                              far)
+        self._cand = np.where(found[..., None],
+                              self._tree.data[np.minimum(idx, self._tree.n - 1)], far)
         self._reach = np.where(found[:, -1], dist[:, -1], self._bound)
         self.rebuilds += 1
 
@@ -166,21 +174,35 @@ class NearestCache:
         :returns: (N,) distances (inf where none within the gate) and (N,) indices (M there),
             as ``cKDTree.query(moved, k=1, distance_upper_bound=max_distance)`` returns them.
         """
-        if self._anchor is None or len(self._anchor) != len(moved):
+        if self._last is not None and len(self._last) != len(moved):
+            self._anchor = self._last = None
+        if self._anchor is not None:
+            answer = self._from_cache(moved)
+            if answer is not None:
+                self._last = moved.copy()
+                return answer
+            self._anchor = None
+        slow = (self._last is not None
+                and np.median(np.linalg.norm(moved - self._last, axis=1)) < self._slow)
+        self._last = moved.copy()
+        if slow:
             self._rebuild(moved)
+            return self._from_cache(moved)
+        return self._tree.query(moved, k=1, distance_upper_bound=self._gate, workers=WORKERS)
+
+    def _from_cache(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         shift = np.linalg.norm(moved - self._anchor, axis=1)
         gap = self._cand - moved[:, None]
         d2 = np.einsum('nkd,nkd->nk', gap, gap)
         slot = np.argmin(d2, axis=1)
         rows = np.arange(len(moved))
         best = np.sqrt(d2[rows, slot])
-        idx = self._idx[rows, slot]
         safe = np.minimum(best, self._gate) <= self._reach - shift
-        if (~safe).mean() > self.REBUILD_SHARE:
-            self._rebuild(moved)
-            return self.query(moved)
-        dist = np.where(best < self._gate, best, np.inf)
-        idx = np.where(best < self._gate, idx, self._tree.n)
+        if (~safe).mean() > self.STALE_SHARE:
+            return None
+        inside = best < self._gate
+        dist = np.where(inside, best, np.inf)
+        idx = np.where(inside, self._idx[rows, slot], self._tree.n)
         redo = np.flatnonzero(~safe)
         if len(redo):
             dist[redo], idx[redo] = self._tree.query(moved[redo], k=1,
@@ -254,6 +276,12 @@ class FreeSpaceTest:
         ok = r_s > min_range
         self._ranges = r_s[ok]
         self._rays = cKDTree(src[ok] / self._ranges[:, None]) if ok.sum() >= 3 else None
+        if self._rays is not None:
+            # Box around the ray directions, widened by the tolerance: a direction outside it
+            # is farther than the tolerance from every ray (a camera sees a small part of the
+            # sphere, so most of a map is skipped without a query).
+            self._lo = self._rays.mins - angular_tolerance
+            self._hi = self._rays.maxes + angular_tolerance
         self._tolerance = angular_tolerance
         self._min_range = min_range
 
@@ -272,9 +300,12 @@ class FreeSpaceTest:
         r_m = np.linalg.norm(moved, axis=1)
         keep = r_m > self._min_range
         moved, r_m = moved[keep], r_m[keep]
+        direction = moved / r_m[:, None]
+        near = np.all((direction >= self._lo) & (direction <= self._hi), axis=1)
+        direction, r_m = direction[near], r_m[near]
         k = min(4, len(self._ranges))
-        dist, idx = self._rays.query(moved / r_m[:, None], k=k,
-                                     distance_upper_bound=self._tolerance, workers=WORKERS)
+        dist, idx = self._rays.query(direction, k=k, distance_upper_bound=self._tolerance,
+                                     workers=WORKERS)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         found = np.isfinite(dist)

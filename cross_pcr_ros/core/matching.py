@@ -251,8 +251,7 @@ def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
     cols, sims = [], []
     for start in range(0, len(ua), chunk):
         sim = ua[start:start + chunk] @ ub.T  # (c, distinct rows of b)
-        top = _row_topk(sim, kb)  # (c, kb) distinct rows of b
-        val = np.take_along_axis(sim, top, axis=1)
+        top, val = _row_topk_destructive(sim, kb)  # (c, kb) distinct rows of b
         slot = np.arange(k)
         cand = first[top][..., None] + slot  # (c, kb, k) member positions
         ok = slot < size[top][..., None]
@@ -303,6 +302,24 @@ def _row_topk(values: np.ndarray, k: int) -> np.ndarray:
         out[:, j] = np.argmax(work, axis=1)
         work[rows, out[:, j]] = -np.inf
     return out
+
+
+def _row_topk_destructive(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_row_topk` and the values found, overwriting ``values`` (a temporary) for small k.
+
+    :returns: (R, k) column indices and their (R, k) values.
+    """
+    if k > 8 or k >= values.shape[1]:
+        top = _row_topk(values, k)
+        return top, np.take_along_axis(values, top, axis=1)
+    top = np.empty((len(values), k), dtype=np.int64)
+    val = np.empty((len(values), k), dtype=values.dtype)
+    rows = np.arange(len(values))
+    for j in range(k):
+        top[:, j] = np.argmax(values, axis=1)
+        val[:, j] = values[rows, top[:, j]]
+        values[rows, top[:, j]] = -np.inf
+    return top, val
 
 
 def _topk_positive(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
