@@ -233,3 +233,44 @@ def test_nearest_cache_answers_exactly_as_the_tree_while_points_drift():
         np.testing.assert_array_equal(idx, ref_idx)
         np.testing.assert_allclose(dist, ref_dist, rtol=1e-12)
     assert 1 < cache.rebuilds < 21  # reused on small steps, rebuilt after the jumps
+
+
+def _violation_reference(source, target, T, margin, tolerance=0.02, min_range=0.1):
+    """Brute force of FreeSpaceTest.violation: every ray compared with every target point."""
+    r_s = np.linalg.norm(source, axis=1)
+    keep = r_s > min_range
+    rays, ranges = source[keep] / r_s[keep, None], r_s[keep]
+    moved = transform_points(np.linalg.inv(T), target)
+    r_m = np.linalg.norm(moved, axis=1)
+    on_ray, in_front = 0, 0
+    for p, r in zip(moved[r_m > min_range], r_m[r_m > min_range]):
+        d = np.linalg.norm(rays - p / r, axis=1)
+        near = np.argsort(d, kind='stable')[:4]
+        near = near[d[near] < tolerance]
+        if len(near) >= 2:
+            on_ray += 1
+            in_front += bool(np.all(ranges[near] > r + margin))
+    return (in_front / on_ray if on_ray else 0.0), on_ray
+
+
+def test_free_space_violation_matches_a_brute_force_reference():
+    # A camera-like cone of rays hitting a wall at 3 m; target points in front of the wall on
+    # those rays violate free space, points behind it or outside the cone do not count.
+    rng = np.random.default_rng(10)
+    dirs = np.column_stack([rng.uniform(-0.4, 0.4, (600, 2)), np.ones(600)])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    source = dirs * (3.0 / dirs[:, 2:3])
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    in_view = np.column_stack([rng.uniform(-0.35, 0.35, (300, 2)), np.ones(300)])
+    in_view *= rng.uniform(1.0, 4.0, (300, 1))
+    elsewhere = rng.normal(size=(300, 3)) * 4.0
+    target = transform_points(T, np.vstack([in_view, elsewhere]))
+    test = estimation.FreeSpaceTest(source)
+    for margin in (0.05, 0.5):
+        got = test.violation(T, target, margin=margin)
+        expected = _violation_reference(source, target, T, margin)
+        assert got[1] == expected[1] > 50
+        assert got[0] == pytest.approx(expected[0])
+        assert 0.1 < got[0] < 0.9
