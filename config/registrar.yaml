@@ -91,7 +91,7 @@ registrar:
       rescore_top: 10
       # Dense source points (an even subset) used while re-scoring; the final refinement and the
       # acceptance checks use all of them. Range [100, 1e+06].
-      rescore_points: 3000
+      rescore_points: 2000
       # Score of the re-scored poses: surface (share of source points on a target surface: a target
       # point within surface_radius, point-to-plane distance under surface_distance, normals within
       # surface_angle; minus free_space_weight times the free-space violation) or points (share of

@@ -155,7 +155,7 @@ class EstimationConfig:
         10, "Best hypotheses refined and re-scored on the dense level (0 = the paper's sparse "
         'count alone).', low=0, high=100)
     rescore_points: int = param(
-        3000, 'Dense source points (an even subset) used while re-scoring; the final '
+        2000, 'Dense source points (an even subset) used while re-scoring; the final '
         'refinement and the acceptance checks use all of them.', low=100, high=1_000_000)
     rescore_metric: str = param(
         'surface', 'Score of the re-scored poses: surface (share of source points on a target '
