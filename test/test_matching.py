@@ -78,6 +78,12 @@ def test_topk_with_repeated_descriptors_matches_a_sorted_reference(k):
     rng = np.random.default_rng(11)
     a = rng.normal(size=(25, 6)).astype(np.float32)[rng.integers(0, 25, 70)]
     b = rng.normal(size=(9, 6)).astype(np.float32)[rng.integers(0, 9, 40)]
+    # Exact ties between different rows too: all-zero descriptors (a point without
+    # neighbours) and small-integer rows whose dot products coincide.
+    a[::9] = 0.0
+    b[5::7] = 0.0
+    a[1::4] = rng.integers(-1, 2, (len(a[1::4]), 6))
+    b[2::3] = rng.integers(-1, 2, (len(b[2::3]), 6))
     pairs, sims = matching._topk_rows(a, b, k, chunk=8)
     sim = a.astype(np.float64) @ b.T.astype(np.float64)
     expected = [(i, j) for i, row in enumerate(_sorted_topk(sim, k)) for j in row]
@@ -274,3 +280,17 @@ def test_free_space_violation_matches_a_brute_force_reference():
         assert got[1] == expected[1] > 50
         assert got[0] == pytest.approx(expected[0])
         assert 0.1 < got[0] < 0.9
+
+
+def test_nearest_cache_with_a_single_fixed_point_and_a_bad_bound():
+    tree = cKDTree(np.zeros((1, 3)))
+    cache = estimation.NearestCache(tree, 0.5)  # k = 1: nearest and k-th are the same point
+    moving = np.random.default_rng(13).uniform(-0.6, 0.6, (200, 3))
+    for _ in range(6):
+        moving = moving + 0.001
+        dist, idx = cache.query(moving)
+        ref_dist, ref_idx = tree.query(moving, k=1, distance_upper_bound=0.5)
+        np.testing.assert_array_equal(idx, ref_idx)
+        np.testing.assert_allclose(dist, ref_dist, rtol=1e-12)
+    with pytest.raises(ValueError, match='must exceed the gate'):
+        estimation.NearestCache(tree, 0.5, bound=0.4)

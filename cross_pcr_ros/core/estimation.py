@@ -76,8 +76,6 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     T = T_init.astype(np.float64).copy()
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
-    # Points and normals side by side: one gather per iteration.
-    fixed = np.hstack([fixed_points, fixed_normals]).astype(np.float64)
     scale = max_distance / 3.0
     up = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
     nearest = NearestCache(fixed_tree, max_distance) if iterations > 3 else None
@@ -93,9 +91,9 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         if ok.sum() < 6:
             break
         p = moved[ok]
-        qn = fixed[idx[ok]]
-        n = qn[:, 3:]
-        r = np.einsum('nd,nd->n', n, p - qn[:, :3])
+        q = fixed_points[idx[ok]].astype(np.float64)
+        n = fixed_normals[idx[ok]].astype(np.float64)
+        r = np.einsum('nd,nd->n', n, p - q)
         # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
         J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
                              p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
@@ -126,11 +124,11 @@ class NearestCache:
     point at an anchor position; a later query searches only those. It is exact: a fixed point
     outside the cache was at least ``reach`` from the anchor (the k-th cached distance, or the
     search bound when fewer were found), so after a shift ``s`` it is at least ``reach - s``
-    away, and the cached answer stands wherever it is closer than that (or, for "none within
-    the gate", wherever the gate is). Points where it is not are queried again. A cache costs
-    about two plain queries to build, so it is built only while the points move slowly (median
-    step under ``slow_step``); while they move fast (a pose still sliding), queries go to the
-    tree directly.
+    away, and the cached answer stands wherever it is no farther than that (or, for "none
+    within the gate", wherever the gate is). Points where it is not are queried again. A
+    cache costs about two plain queries to build, so it is built only while the points move
+    slowly (median step under ``slow_step``); while they move fast (a pose still sliding),
+    queries go to the tree directly.
 
     :param tree: KD-tree of the (M, 3) fixed points.
     :param max_distance: gate [m]: neighbours beyond it are reported as missing.
@@ -149,6 +147,8 @@ class NearestCache:
         self._gate = float(max_distance)
         self._k = int(min(k, tree.n))
         self._bound = 1.5 * self._gate if bound is None else float(bound)
+        if not self._bound > self._gate:
+            raise ValueError(f'bound {self._bound:g} must exceed the gate {self._gate:g}')
         self._slow = 0.1 * self._gate if slow_step is None else float(slow_step)
         self._anchor: np.ndarray | None = None
         self._last: np.ndarray | None = None
@@ -187,7 +187,10 @@ class NearestCache:
         self._last = moved.copy()
         if slow:
             self._rebuild(moved)
-            return self._from_cache(moved)
+            answer = self._from_cache(moved)
+            if answer is not None:  # always, but for rounding when k-th == nearest
+                return answer
+            self._anchor = None
         return self._tree.query(moved, k=1, distance_upper_bound=self._gate, workers=WORKERS)
 
     def _from_cache(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

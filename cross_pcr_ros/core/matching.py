@@ -268,13 +268,20 @@ def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
 
 
 def _distinct_rows(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct rows (bitwise) of a (N, C) array and the (N,) index of each row among them."""
+    """Distinct rows (bitwise) of a (N, C) array and the (N,) index of each row among them.
+
+    Distinct rows are numbered by first occurrence, so a tie between two of them goes, as
+    between the original rows, to the one that comes first.
+    """
     f = np.ascontiguousarray(features, dtype=np.float32)
-    if f.shape[1] == 0:
+    if f.shape[1] == 0 or len(f) == 0:
         return f[:1], np.zeros(len(f), dtype=np.int64)
     keys = f.view(np.dtype((np.void, f.itemsize * f.shape[1]))).ravel()
     _, index, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    return f[index], inverse.reshape(-1)
+    order = np.argsort(index)  # byte order -> first-occurrence order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return f[index[order]], rank[inverse.reshape(-1)]
 
 
 def _row_topk(values: np.ndarray, k: int) -> np.ndarray:

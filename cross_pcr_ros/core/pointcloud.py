@@ -121,16 +121,19 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     count = np.rint(sums[:, 0]).astype(np.int64)
     s1, s2 = sums[:, 1:4], sums[:, 4:]
     over = np.flatnonzero(count > max_neighbors)
-    if len(over):
-        # Too many neighbours: keep the nearest max_neighbors, as a k-nearest query does.
-        dist, idx = tree.query(points[over], k=int(max_neighbors), distance_upper_bound=radius,
+    padded = np.vstack([moments, np.zeros((1, 10))]) if len(over) else None  # missing: zeros
+    # Too many neighbours: keep the nearest max_neighbors, as a k-nearest query does, in row
+    # chunks of about two million neighbour slots.
+    step = max(1, 2_000_000 // int(max_neighbors))
+    for lo in range(0, len(over), step):
+        rows = over[lo:lo + step]
+        dist, idx = tree.query(points[rows], k=int(max_neighbors), distance_upper_bound=radius,
                                workers=WORKERS)
-        dist, idx = dist.reshape(len(over), -1), idx.reshape(len(over), -1)
-        valid = np.isfinite(dist)
-        picked = np.vstack([moments, np.zeros((1, 10))])[idx]  # missing slots: zero rows
-        count[over] = valid.sum(axis=1)
-        s1[over] = picked[..., 1:4].sum(axis=1)
-        s2[over] = picked[..., 4:].sum(axis=1)
+        dist, idx = dist.reshape(len(rows), -1), idx.reshape(len(rows), -1)
+        picked = padded[idx]
+        count[rows] = np.isfinite(dist).sum(axis=1)
+        s1[rows] = picked[..., 1:4].sum(axis=1)
+        s2[rows] = picked[..., 4:].sum(axis=1)
     c = np.maximum(count, 1)[:, None]
     mean = s1 / c
     second = s2 / c
@@ -138,7 +141,7 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     for k, (a, b) in enumerate(_PAIRS):
         cov[:, a, b] = cov[:, b, a] = second[:, k] - mean[:, a] * mean[:, b]
     evals, evecs = np.linalg.eigh(cov)  # ascending
-    evals = np.maximum(evals, 0.0)  # rounding can leave a flat patch's smallest at -1e-18
+    evals = np.maximum(evals, 0.0)  # rounding can leave a flat patch's smallest just below 0
     normals = evecs[:, :, 0]
     total = evals.sum(axis=1)
     variation = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 1.0 / 3.0)
