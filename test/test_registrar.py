@@ -132,6 +132,26 @@ def test_bad_inputs_raise_clear_errors():
         registrar.register(good, prepared)
 
 
+def test_non_finite_descriptors_stop_with_a_clear_error():
+    # A backend gone wrong (e.g. a diverged checkpoint) must not reach the matcher: NaN would
+    # rank first among the similarities.
+    from cross_pcr_ros.core import RegistrationError
+    from cross_pcr_ros.core.features import CloudFeatures, SignInvariantFPFH
+
+    class Broken(SignInvariantFPFH):
+        def encode(self, cloud):
+            good = super().encode(cloud)
+            dense = good.dense.copy()
+            dense[0, 0] = np.nan
+            return CloudFeatures(dense, good.sparse)
+
+    registrar = Registrar()
+    registrar._extractor = Broken(registrar.config.features)
+    cloud = np.random.default_rng(2).uniform(-1, 1, (3000, 3))
+    with pytest.raises(RegistrationError, match='non-finite descriptors'):
+        registrar.prepare(cloud)
+
+
 def test_featureless_input_is_rejected_not_trusted():
     # A single plane: translation in the plane is unobservable, so the answer must be rejected.
     rng = np.random.default_rng(1)

@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from . import correlative, estimation, matching
 from .config import RegistrarConfig
-from .errors import InputError
+from .errors import InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_points, as_transform, relative_motion,
                        transform_points, weighted_kabsch)
@@ -159,6 +159,7 @@ class Registrar:
             up = np.asarray(up, dtype=np.float64).reshape(3)
         feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel, up=up)
         features = self._extractor.encode(feats)
+        _check_features(self._extractor.name, features.dense, features.sparse)
         return PreparedCloud(
             levels=tuple(levels), normals=normals, variation=variation,
             features=features, voxel_size=voxel,
@@ -229,6 +230,8 @@ class Registrar:
         free_space = estimation.FreeSpaceTest(src.dense)
 
         feats = self._extractor.pair(src.features, tgt.features)
+        _check_features(self._extractor.name, feats.source_dense, feats.source_sparse,
+                        feats.target_dense, feats.target_sparse)
         clock.lap('pair_features')
         # 3. Loose generation on the sparse level.
         pairs, sims = matching.topk_candidates(
@@ -687,6 +690,15 @@ class Registrar:
                              f'features {cloud.backend!r}, but this registrar uses '
                              f'{self.config.pyramid.voxel_size:g} and '
                              f'{self._extractor.name!r}; prepare it again')
+
+
+def _check_features(backend: str, *arrays: np.ndarray) -> None:
+    """Descriptors must be finite: matching ranks similarities, and NaN would rank first."""
+    for a in arrays:
+        if not np.isfinite(a).all():
+            raise RegistrationError(f'the {backend!r} feature backend produced non-finite '
+                                    'descriptors; the registration cannot run (a learned '
+                                    'checkpoint that diverged, or a cloud outside its range?)')
 
 
 #: Gate multipliers of the refinement of an initial guess during re-scoring (the last one is the
