@@ -10,7 +10,7 @@ Subcommands::
                        [--ablation-rows ...] [--ablation-data ...] [--ablation-seeds A:B]
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
     cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...]
-    cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...]
+    cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...] [--backends ...]
     cross-pcr node-bench [--output-dir docs] [--duration 60] [--rate 30] [--map-points N]
     cross-pcr synth --out DIR --seeds A:B [--kind KIND] [--rotation so3|yaw|none]
     cross-pcr train --data DIR [--val-data DIR] [--out runs/NAME] [--resume] ...
@@ -230,6 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
     scale.add_argument('--repeats', type=int, default=3, help='runs per size (median)')
     scale.add_argument('--crop-radius', type=_positive_float, default=None, metavar='M',
                        help='crop radius around the guess [m] (default 6)')
+    scale.add_argument('--backends', metavar='NAME,...', default='learned',
+                       help='other feature backends also timed on the largest source, each with '
+                            'the map prepared by it (default learned; "" for none)')
     scale.set_defaults(run=_cmd_scaling)
 
     node_bench = sub.add_parser(
@@ -488,6 +491,7 @@ def _cmd_scaling(args: argparse.Namespace) -> int:
         map_sizes=sizes(args.map_sizes, scaling.MAP_SIZES), repeats=args.repeats,
         crop_radius=args.crop_radius or scaling.DEFAULT_CROP_RADIUS,
         config=_load_config(args), command=[PROG, *args.argv],
+        backends=tuple(b.strip() for b in args.backends.split(',') if b.strip()),
         on_point=lambda p: print(f'{p.sweep:10s} {p.size:>10,d} points  {p.latency_s:7.3f} s  '
                                  f'{p.peak_mib:7.0f} MiB  TE {p.translation_error_m:.3f} m',
                                  flush=True))

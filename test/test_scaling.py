@@ -1,5 +1,6 @@
 """The scaling benchmark: a tiny sweep end to end, the memory sampler, the tiled map."""
 
+import importlib.util
 import json
 
 import numpy as np
@@ -21,13 +22,23 @@ def test_tiled_map_repeats_the_room_on_a_grid():
 
 def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
-                 '--map-sizes', '100000', '--repeats', '1'])
+                 '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
     report = json.loads((tmp_path / 'scaling.json').read_text())
     sweeps = {p['sweep'] for p in report['points']}
-    assert sweeps == {'source', 'map_crop', 'map_whole'}
+    assert sweeps == {'source', 'map_crop', 'map_whole', 'backend'}
+    # The learned backend on the largest source (without torch it is reported as not
+    # measured); an unknown one is reported, not dropped.
+    unavailable = report['settings']['unavailable_backends']
+    assert 'nonsense' in unavailable
+    if importlib.util.find_spec('torch') is None:
+        assert 'learned' in unavailable and 'torch' in unavailable['learned']
+    else:
+        (learned,) = [p for p in report['points'] if p['sweep'] == 'backend']
+        assert learned['label'] == 'learned' and learned['size'] == 12000
+        assert '| learned | 12,000 |' in (tmp_path / 'scaling.md').read_text()
     for p in report['points']:
         assert p['latency_s'] > 0
         # A guess 0.2 m / 10 deg off: every run ends near the truth.
@@ -39,6 +50,8 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     stages = sum(v for k, v in profile.items() if k != 'total')
     assert 0 < stages <= profile['total'] * 1.01
     assert '| prepare_source |' in md
+    assert '| fpfh | 12,000 |' in md
+    assert '| nonsense | - | not measured:' in md
 
 
 @pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])

@@ -1,12 +1,15 @@
 """How this project's latency and memory grow with the input: ``cross-pcr scaling``.
 
-Two sweeps, each on the project's synthetic data (:mod:`cross_pcr_ros.data.synthetic`), each point
-repeated and summarised by its median:
+Two sweeps and a backend comparison, each on the project's synthetic data
+(:mod:`cross_pcr_ros.data.synthetic`), each point repeated and summarised by its median:
 
 source size
     one full 640 x 480 depth frame (about 300k points) randomly subsampled to 5k ... 300k points,
     registered end to end (prepare the frame, match, estimate, check) against a map prepared
     once, from an initial guess 0.2 m / 10 deg off the truth (``prior.mode=restrict``).
+feature backends
+    the largest source once more with each other feature backend asked for (``--backends``,
+    default the learned one), against the map prepared with that backend.
 map size
     a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
@@ -70,6 +73,8 @@ class Point:
     accepted: int
     repeats: int
     extra: dict[str, float] = field(default_factory=dict)
+    #: What the point measured besides its size (the feature backend of a ``backend`` point).
+    label: str = ''
 
 
 @dataclass
@@ -107,8 +112,15 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 crop_radius: float = DEFAULT_CROP_RADIUS,
                 whole_limit: int = DEFAULT_WHOLE_LIMIT, seed: int = DEFAULT_SEED,
                 config: RegistrarConfig | None = None, command: Sequence[str] | None = None,
-                on_point: Callable[[Point], None] | None = None) -> ScalingReport:
-    """Run both sweeps and return the report (see the module doc)."""
+                on_point: Callable[[Point], None] | None = None,
+                backends: Sequence[str] = ()) -> ScalingReport:
+    """Run both sweeps and return the report (see the module doc).
+
+    :param backends: other feature backends (``features.backend`` values) registered on the
+        largest source as well, each against the map prepared with it (sweep ``backend``, one
+        point per backend; a backend that cannot run, e.g. without torch, is listed in the
+        report's ``unavailable_backends`` with the reason).
+    """
     from ..data.synthetic import make_well_posed_pair
 
     base = config or RegistrarConfig()
@@ -142,6 +154,22 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                                stages if n == largest else None))
         emit(_point('source', n, runs))
 
+    unavailable: dict[str, str] = {}
+    for backend in dict.fromkeys(b for b in backends if b != cfg.features.backend):
+        try:
+            other = Registrar(cfg.replace(**{'features.backend': backend}))
+            other_map = other.prepare(pair.target)
+            other.register(frame[::10], other_map, init_T_target_source=guess)  # warm-up
+        except CrossPCRError as exc:
+            LOG.warning('backend %s not measured: %s', backend, exc)
+            unavailable[backend] = str(exc)
+            continue
+        sub = frame if largest >= len(frame) else frame[rng.choice(len(frame), largest,
+                                                                   replace=False)]
+        runs = [_timed(lambda: other.register(sub, other_map, init_T_target_source=guess), gt)
+                for _ in range(repeats)]
+        emit(_point('backend', largest, runs, label=backend))
+
     room = pair.target
     for size in map_sizes:
         big = _tiled_map(room, int(size))
@@ -167,7 +195,9 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 'repeats': repeats, 'crop_radius_m': crop_radius, 'whole_limit': whole_limit,
                 'seed': seed, 'frame_points': int(len(frame)), 'room_map_points': int(len(room)),
                 'guess_offset': '10 deg about a random axis, 0.2 m',
-                'config_overrides': {'prior.mode': 'restrict'}}
+                'config_overrides': {'prior.mode': 'restrict'},
+                'backend': cfg.features.backend, 'other_backends': list(backends),
+                'unavailable_backends': unavailable}
     profile = {}
     if stages:
         names = list(dict.fromkeys(k for run in stages for k in run))
@@ -193,13 +223,15 @@ def _timed(call: Callable[[], Any], gt: np.ndarray,
     return elapsed, mem.peak_mib, float(rot), float(trans), bool(result.accepted)
 
 
-def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = None) -> Point:
+def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = None,
+           label: str = '') -> Point:
     arr = np.array([r[:4] for r in runs], dtype=np.float64)
     return Point(sweep=sweep, size=int(size), latency_s=float(np.median(arr[:, 0])),
                  peak_mib=float(np.median(arr[:, 1])),
                  rotation_error_deg=float(np.median(arr[:, 2])),
                  translation_error_m=float(np.median(arr[:, 3])),
-                 accepted=int(sum(r[4] for r in runs)), repeats=len(runs), extra=extra or {})
+                 accepted=int(sum(r[4] for r in runs)), repeats=len(runs), extra=extra or {},
+                 label=label)
 
 
 def _perturbed(T: np.ndarray, *, rotation_deg: float, translation: float,
@@ -264,6 +296,22 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
             if name != 'total':
                 lines.append(f'| {name} | {ms:.0f} | {ms / total:.0%} |')
         lines += [f'| total | {total:.0f} | |', '']
+    others = report.curve('backend')
+    largest = max(report.curve('source'), key=lambda p: p.size, default=None)
+    if others or s.get('unavailable_backends'):
+        lines += ['## Feature backends on the largest source (map prepared once)', '',
+                  'The same frame, map and guess; the map is prepared with each backend.', '',
+                  '| backend | points | latency [s] | peak memory [MiB] | RE [deg] | TE [m] | '
+                  'accepted |', '|---|---|---|---|---|---|---|']
+        rows = ([(s.get('backend', 'default'), largest)] if largest else []) + \
+            [(p.label, p) for p in others]
+        for name, p in rows:
+            lines.append(f'| {name} | {p.size:,} | {p.latency_s:.3f} | {p.peak_mib:.0f} | '
+                         f'{p.rotation_error_deg:.2f} | {p.translation_error_m:.3f} | '
+                         f'{p.accepted}/{p.repeats} |')
+        for name, why in s.get('unavailable_backends', {}).items():
+            lines.append(f'| {name} | - | not measured: {why} | | | | |')
+        lines.append('')
     for sweep, title in (('source', 'Source size (map prepared once)'),
                          ('map_crop', 'Map size, cropped around the guess'),
                          ('map_whole', 'Map size, whole map prepared per frame')):
