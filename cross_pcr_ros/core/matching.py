@@ -302,13 +302,7 @@ def _row_topk(values: np.ndarray, k: int) -> np.ndarray:
         keep = above | (tied & (np.cumsum(tied, axis=1) <= need[:, None]))
         return np.nonzero(keep)[1].reshape(len(values), k)
     # A few argmax passes are far cheaper than a partition for small k.
-    work = values.copy()
-    out = np.empty((len(values), k), dtype=np.int64)
-    rows = np.arange(len(values))
-    for j in range(k):
-        out[:, j] = np.argmax(work, axis=1)
-        work[rows, out[:, j]] = -np.inf
-    return out
+    return _row_topk_destructive(values.copy(), k)[0]
 
 
 def _row_topk_destructive(values: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -319,6 +313,7 @@ def _row_topk_destructive(values: np.ndarray, k: int) -> tuple[np.ndarray, np.nd
     if k > 8 or k >= values.shape[1]:
         top = _row_topk(values, k)
         return top, np.take_along_axis(values, top, axis=1)
+    # Argmax passes, each taking its winner out of the row.
     top = np.empty((len(values), k), dtype=np.int64)
     val = np.empty((len(values), k), dtype=values.dtype)
     rows = np.arange(len(values))

@@ -230,8 +230,13 @@ class Registrar:
         free_space = estimation.FreeSpaceTest(src.dense)
 
         feats = self._extractor.pair(src.features, tgt.features)
-        _check_features(self._extractor.name, feats.source_dense, feats.source_sparse,
-                        feats.target_dense, feats.target_sparse)
+        # Only what the pairwise step made anew: the per-cloud descriptors were checked when
+        # the clouds were prepared.
+        prepared = (src.features.dense, src.features.sparse, tgt.features.dense,
+                    tgt.features.sparse)
+        _check_features(self._extractor.name, *(
+            a for a, b in zip((feats.source_dense, feats.source_sparse, feats.target_dense,
+                               feats.target_sparse), prepared) if a is not b))
         clock.lap('pair_features')
         # 3. Loose generation on the sparse level.
         pairs, sims = matching.topk_candidates(
