@@ -181,3 +181,62 @@ def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkey
     assert not measured.reason.startswith('unconfirmed')
     rot, trans = relative_motion(measured.T_target_source, gt)
     assert rot < 2.0 and trans < 0.1
+
+
+def test_ambiguity_examines_each_distinct_rival_once(monkeypatch):
+    """Copies of one rival (the chain and the search often find the same pose) must not use up
+    the refinement budget before a distinct, credible rival is looked at."""
+    from cross_pcr_ros.core import estimation
+    from cross_pcr_ros.core.registrar import MAX_AMBIGUITY_REFINEMENTS
+
+    rng = np.random.default_rng(5)
+    room = symmetric_room(rng).astype(np.float32)
+    gt = pose(20.0, [0.5, 0.2, 0.0])
+    part = room[np.linalg.norm(room[:, :2] - [1.4, 0.9], axis=1) < 2.0]
+    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
+    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
+    src, tgt = registrar.prepare(source), registrar.prepare(room)
+    gravity = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
+    # The mirror: 180 deg about the vertical through the room centre (3, 2).
+    mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
+    # A rival that tilts the source 30 deg against the gravity given: never credible.
+    tilted = gt.copy()
+    tilted[:3, :3] = Rotation.from_euler('x', 30, degrees=True).as_matrix() @ gt[:3, :3]
+    tilted[:3, 3] += [1.0, 0.0, 0.0]
+    refined = []
+
+    def no_refinement(src_, tgt_, T, **kwargs):
+        refined.append(T)
+        return T
+
+    monkeypatch.setattr(registrar, '_refine', no_refinement)
+    poses = np.stack([gt] + [tilted] * (MAX_AMBIGUITY_REFINEMENTS + 1) + [mirror])
+    free_space = estimation.FreeSpaceTest(src.dense)
+    ambiguity = registrar._ambiguity(src, tgt, poses, free_space, gravity)
+    # The tilted copies were looked at once, then the mirror, which fits about as well.
+    assert len(refined) == 2
+    np.testing.assert_allclose(refined[1], mirror)
+    assert ambiguity > 0.8
+    # The mirror on its own gives the same ratio.
+    refined.clear()
+    alone = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, gravity)
+    assert alone == pytest.approx(ambiguity)
+
+
+def test_map_normal_eigenvalue_reports_the_planes_the_view_lands_on():
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(10.0, [0.2, -0.1, 0.0])
+    source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
+    registrar = Registrar(RegistrarConfig())
+    result = registrar.register(source, corner, init_T_target_source=gt)
+    info = result.info
+    # The same surfaces on both sides: floor, two walls and a box constrain every direction.
+    assert info['map_normal_eigenvalue'] > 0.05
+    assert info['map_normal_eigenvalue'] == pytest.approx(info['normal_eigenvalue'], abs=0.03)
+    # A view of the floor alone: every normal it lands on is vertical.
+    floor = plane(rng, [0, 0, 0], [5, 0, 0], [0, 4, 0], 6000).astype(np.float32)
+    flat = registrar.register(transform_points(np.linalg.inv(gt), floor).astype(np.float32),
+                              corner, init_T_target_source=gt)
+    assert flat.info['map_normal_eigenvalue'] < 0.01
+    assert not flat.accepted

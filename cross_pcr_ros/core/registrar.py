@@ -532,13 +532,21 @@ class Registrar:
         winner = poses[0]
         best = max(score(winner), 1e-12)
         refined = 0
+        examined: list[np.ndarray] = []
         for pose in poses[1:]:
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
                 continue
+            if examined:
+                # A copy of a rival already examined (the chain and the search often find the
+                # same pose) would only repeat its verdict and use up the budget.
+                rot, trans = relative_motion(np.stack(examined), pose[None])
+                if np.any(self._same_pose(rot, trans)):
+                    continue
             if refined == MAX_AMBIGUITY_REFINEMENTS:
                 break
             refined += 1
+            examined.append(pose)
             pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations,
                                 gravity=gravity)
             rot, trans = relative_motion(winner, pose)
@@ -609,9 +617,10 @@ class Registrar:
         threshold = self.config.acceptance.inlier_distance * self.config.pyramid.voxel_size
         moving = src.dense if points is None else points
         moved = transform_points(T, moving.astype(np.float64))
-        dist, _ = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold, workers=WORKERS)
+        dist, idx = tgt.dense_tree.query(moved, k=1, distance_upper_bound=threshold,
+                                         workers=WORKERS)
         inl = np.isfinite(dist)
-        return float(inl.mean()), inl, dist
+        return float(inl.mean()), inl, dist, idx
 
     def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
                 reject: str | None = None, gravity: '_Gravity | None' = None,
@@ -619,7 +628,7 @@ class Registrar:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
-        fitness, inl, dist = self._fitness(src, tgt, T)
+        fitness, inl, dist, nearest = self._fitness(src, tgt, T)
         rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float('nan')
         threshold = acc.inlier_distance * voxel
         if len(corr):
@@ -629,11 +638,15 @@ class Registrar:
         else:
             inlier_mask = np.zeros(0, dtype=bool)
         eig = normal_degeneracy(src.normals[inl]) if inl.any() else 0.0
+        # The same over the map's planes where the inliers land (a diagnostic: on the tuning
+        # seeds a threshold on it rejected as many right answers as wrong ones).
+        map_eig = normal_degeneracy(tgt.normals[nearest[inl]]) if inl.any() else 0.0
         violation, on_ray = free_space.violation(T, tgt.dense,
                                                  margin=acc.free_space_margin * voxel)
         info['free_space_violation'] = violation
         info['free_space_samples'] = on_ray
         info['normal_eigenvalue'] = eig
+        info['map_normal_eigenvalue'] = map_eig
         info['num_dense_inliers'] = int(inl.sum())
         info['source_points'] = int(src.num_input_points)
         info['target_points'] = int(tgt.num_input_points)

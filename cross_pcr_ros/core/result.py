@@ -29,7 +29,10 @@ class RegistrationResult:
     :ivar accepted: whether the self-check passed.
     :ivar reason: ``'ok'`` when accepted, otherwise why it was rejected.
     :ivar timings_ms: wall time per stage in milliseconds (``total`` included).
-    :ivar info: further diagnostics (degeneracy eigenvalue, ambiguity ratio, counts).
+    :ivar info: further diagnostics: ``normal_eigenvalue`` (the degeneracy check's, over the
+        inliers' source normals) and ``map_normal_eigenvalue`` (the same over the target normals
+        where they land), ``ambiguity`` (the best credible distinct pose's score over the
+        winner's), ``free_space_violation``, ``num_dense_inliers``, ``support`` and counts.
     """
 
     T_target_source: np.ndarray
