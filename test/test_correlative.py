@@ -240,3 +240,29 @@ def test_map_normal_eigenvalue_reports_the_planes_the_view_lands_on():
                               corner, init_T_target_source=gt)
     assert flat.info['map_normal_eigenvalue'] < 0.01
     assert not flat.accepted
+
+
+def test_search_score_does_not_saturate_in_a_box_room():
+    """In a plain room most turns put every source point within a cell of some wall: a score
+    that only counts such points ties them all at 1. The likelihood field still ranks the truth
+    first, alone, and places it within a cell."""
+    from cross_pcr_ros.core.estimation import distinct_order
+
+    rng = np.random.default_rng(4)
+    room = np.concatenate([plane(rng, [0, 0, 0], [6, 0, 0], [0, 4, 0], 12000),
+                           plane(rng, [0, 0, 0], [6, 0, 0], [0, 0, 3], 5000),
+                           plane(rng, [0, 4, 0], [6, 0, 0], [0, 0, 3], 5000),
+                           plane(rng, [0, 0, 0], [0, 4, 0], [0, 0, 3], 4000),
+                           plane(rng, [6, 0, 0], [0, 4, 0], [0, 0, 3], 4000),
+                           plane(rng, [1, 0.6, 0], [0.6, 0, 0], [0, 0, 0.5], 300),
+                           plane(rng, [1, 0.6, 0.5], [0.6, 0, 0], [0, 0.4, 0], 200)])
+    gt = pose(35.0, [0.4, -0.2, 0.0])
+    part = room[np.linalg.norm(room[:, :2] - [1.5, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part)
+    cell = 0.2
+    poses, scores = yaw_translation_search(source, room, up=[0, 0, 1], cell=cell, yaw_steps=72)
+    top = distinct_order(poses, scores, rotation_deg=10.0, translation=0.3, limit=5)
+    rot, trans = relative_motion(poses[top[0]], gt)
+    assert rot < 3.0 and trans < cell, (rot, trans)
+    # Every distinct alternative scores clearly lower.
+    assert np.all(scores[top[1:]] < scores[top[0]] - 0.01), scores[top]

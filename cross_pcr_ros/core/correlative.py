@@ -2,11 +2,11 @@
 
 When the up direction of both clouds agrees (gravity from an IMU, or the up implied by a
 hypothesis), a pose has four degrees of freedom: a turn about up and a translation. For every turn
-on an even grid of angles the translation that lands the most source points on the target is
-found at once by a cross-correlation of two occupancy grids through the FFT (the idea of the
-correlative scan matchers of 2-D SLAM, in 3-D). Features play no part, so this finds poses that
-sparse feature matches miss, and the alternatives of a symmetric room that the ambiguity check
-must see.
+on an even grid of angles the translation that scores best is found at once by a
+cross-correlation, through the FFT, of the source's points per cell with a likelihood field of the
+target (the idea of the correlative scan matchers of 2-D SLAM, in 3-D). Features play no part, so
+this finds poses that sparse feature matches miss, and the alternatives of a symmetric room that
+the ambiguity check must see.
 
 Cost: ``yaw_steps`` FFTs over a grid the size of the target's bounding box plus the source's
 extent, with ``cell``-sized cells; the cell grows when that grid would exceed ``max_cells``.
@@ -30,13 +30,15 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     :param source: (N, 3) source points [m], in a frame whose up agrees with the target's.
     :param target: (M, 3) target points [m].
     :param up: (3,) the shared up direction.
-    :param cell: grid cell [m]; a source point counts when it lands in a target cell or in one of
-        the six cells next to it.
+    :param cell: grid cell [m]. A source point scores ``exp(-d^2 / 2)``, d the distance in cells
+        from the cell it lands in to the nearest cell holding a target point: 1 on the target,
+        0.61 one cell off, 0.14 two cells off. (A plain count of points within a cell of the
+        target saturates in a room: most turns put nearly every point next to some wall.)
     :param yaw_steps: turns tried, evenly spaced over 360 degrees.
     :param peaks_per_yaw: best translations kept per turn (at least two cells apart).
     :param max_cells: cap on the correlation grid; the cell grows beyond it.
     :returns: poses (H, 4, 4) mapping source points onto the target, best first, and their
-        scores (H,): the fraction of source points landing on target cells.
+        scores (H,): the mean score of the source points, in [0, 1].
     :raises InputError: on empty or non-finite clouds, or a non-positive cell.
     """
     S = np.asarray(source, dtype=np.float64).reshape(-1, 3)
@@ -73,7 +75,8 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
 
     occupied = np.zeros(tuple(n_b), dtype=bool)
     occupied[tuple(np.floor((Q - b_lo) / cell).astype(np.int64).T)] = True
-    field = ndimage.binary_dilation(occupied).astype(np.float32)
+    # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
+    field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
     field_hat = fft.rfftn(field, size, workers=WORKERS)
 
     poses, scores = [], []
