@@ -212,14 +212,14 @@ def test_ambiguity_examines_each_distinct_rival_once(monkeypatch):
     monkeypatch.setattr(registrar, '_refine', no_refinement)
     poses = np.stack([gt] + [tilted] * (MAX_AMBIGUITY_REFINEMENTS + 1) + [mirror])
     free_space = estimation.FreeSpaceTest(src.dense)
-    ambiguity = registrar._ambiguity(src, tgt, poses, free_space, gravity)
+    ambiguity, better = registrar._ambiguity(src, tgt, poses, free_space, gravity)
     # The tilted copies were looked at once, then the mirror, which fits about as well.
     assert len(refined) == 2
     np.testing.assert_allclose(refined[1], mirror)
     assert ambiguity > 0.8
     # The mirror on its own gives the same ratio.
     refined.clear()
-    alone = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, gravity)
+    alone, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, gravity)
     assert alone == pytest.approx(ambiguity)
 
 
@@ -266,3 +266,29 @@ def test_search_score_does_not_saturate_in_a_box_room():
     assert rot < 3.0 and trans < cell, (rot, trans)
     # Every distinct alternative scores clearly lower.
     assert np.all(scores[top[1:]] < scores[top[0]] - 0.01), scores[top]
+
+
+def test_a_runner_up_that_scores_higher_than_the_winner_is_returned(monkeypatch):
+    """The short re-scoring can prefer a worse pose; refined and scored on every point, the
+    better runner-up is handed back as the answer, and the ratio is the old winner's over it."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(9)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(25.0, [0.3, 0.1, 0.0])
+    part = scene[np.linalg.norm(scene[:, :2] - [3.2, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
+    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
+    src, tgt = registrar.prepare(source), registrar.prepare(scene)
+    monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
+    wrong = pose(0.0, [0.0, 0.0, 0.5]) @ gt  # lifted half a metre off the floor
+    free_space = estimation.FreeSpaceTest(src.dense)
+    ratio, better = registrar._ambiguity(src, tgt, np.stack([wrong, gt]), free_space)
+    assert better is not None and better[0] == 1
+    np.testing.assert_allclose(better[1], gt)
+    score = registrar._scorer(src, tgt, free_space)
+    assert ratio == pytest.approx(score(wrong) / score(gt))
+    assert 0.0 <= ratio < 1.0
+    # In the usual order nothing is handed back.
+    ratio, better = registrar._ambiguity(src, tgt, np.stack([gt, wrong]), free_space)
+    assert better is None and ratio == pytest.approx(score(wrong) / score(gt))

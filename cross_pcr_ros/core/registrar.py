@@ -16,7 +16,9 @@ Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`
    proposes, such as the alternatives of a symmetric room;
 9. final refinement (point-to-plane ICP on the denser cloud's normals, or GICP);
 10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior);
-    the ambiguity check weighs every re-scored pose, including those of the search below.
+    the ambiguity check weighs every re-scored pose, including those of the search: it refines
+    the best distinct credible runner-up to convergence and scores it on every dense point, and
+    when that beats the winner the runner-up becomes the answer (``info['runner_up_won']``).
 
 An initial guess ``init_T_target_source`` always enters as an extra hypothesis
 (``prior.mode = seed``); with ``prior.mode = restrict`` candidates inconsistent with the guess
@@ -342,12 +344,20 @@ class Registrar:
                     searched, np.array([score(T) for T in searched]), init, gravity)])
                 clock.lap('search')
             order = np.argsort(-dense_fit, kind='stable')
-            best_T = refined_T[order[0]]
             # Only poses the prior and gravity allow compete (the others score -inf).
-            rivals = refined_T[order][np.isfinite(dense_fit[order])]
-            info['ambiguity'] = self._ambiguity(src, tgt, rivals, free_space, gravity)
-            if order[0] < num_chain:
-                winner_score = float(scores[candidates[order[0]]])
+            order = order[np.isfinite(dense_fit[order])] if np.isfinite(dense_fit).any() \
+                else order[:1]
+            best_T = refined_T[order[0]]
+            info['ambiguity'], better = self._ambiguity(src, tgt, refined_T[order], free_space,
+                                                        gravity)
+            chosen = order[0]
+            if better is not None:
+                # Refined to convergence and scored on every point, the runner-up beats the
+                # pose the short re-scoring preferred: it is the answer, the other its rival.
+                chosen, best_T = order[better[0]], better[1]
+                info['runner_up_won'] = True
+            if chosen < num_chain:
+                winner_score = float(scores[candidates[chosen]])
             else:
                 info['winner'] = 'search'
                 if gravity is None:
@@ -523,17 +533,20 @@ class Registrar:
         Alternatives that fail the free-space check are not credible and are passed over.
 
         :param poses: (R, 4, 4) re-scored poses, best first.
+        :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
+            higher than the winner (then the ratio is the winner's score over the rival's), or
+            None.
         """
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
         if len(poses) < 2:
-            return 0.0
+            return 0.0, None
         score = self._scorer(src, tgt, free_space)
         winner = poses[0]
         best = max(score(winner), 1e-12)
         refined = 0
         examined: list[np.ndarray] = []
-        for pose in poses[1:]:
+        for index, pose in enumerate(poses[1:], start=1):
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
                 continue
@@ -559,8 +572,11 @@ class Registrar:
                     continue  # not a credible alternative: it contradicts what the source saw
             if gravity is not None and gravity.tilt_deg(pose) > self.config.gravity.tolerance:
                 continue  # not credible either: it tilts the source against the gravity given
-            return float(max(score(pose), 0.0) / best)
-        return 0.0
+            rival = max(score(pose), 0.0)
+            if rival > best:
+                return float(best / rival), (index, pose)
+            return float(rival / best), None
+        return 0.0, None
 
     def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
                                cloud: np.ndarray) -> np.ndarray:
