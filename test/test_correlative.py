@@ -183,6 +183,19 @@ def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkey
     assert rot < 2.0 and trans < 0.1
 
 
+def view_of(scene, gt, centre, radius):
+    """The points of ``scene`` within ``radius`` of ``centre`` (x, y), in the frame that ``gt``
+    maps onto the scene, float32. [m]"""
+    part = scene[np.linalg.norm(scene[:, :2] - np.asarray(centre, float), axis=1) < radius]
+    return transform_points(np.linalg.inv(gt), part).astype(np.float32)
+
+
+def prepared_without_free_space(source, scene):
+    """A registrar without the free-space check, and both clouds prepared by it."""
+    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
+    return registrar, registrar.prepare(source), registrar.prepare(scene)
+
+
 def test_ambiguity_examines_each_distinct_rival_once(monkeypatch):
     """Copies of one rival (the chain and the search often find the same pose) must not use up
     the refinement budget before a distinct, credible rival is looked at."""
@@ -192,10 +205,7 @@ def test_ambiguity_examines_each_distinct_rival_once(monkeypatch):
     rng = np.random.default_rng(5)
     room = symmetric_room(rng).astype(np.float32)
     gt = pose(20.0, [0.5, 0.2, 0.0])
-    part = room[np.linalg.norm(room[:, :2] - [1.4, 0.9], axis=1) < 2.0]
-    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
-    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
-    src, tgt = registrar.prepare(source), registrar.prepare(room)
+    registrar, src, tgt = prepared_without_free_space(view_of(room, gt, [1.4, 0.9], 2.0), room)
     gravity = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
     # The mirror: 180 deg about the vertical through the room centre (3, 2).
     mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
@@ -257,8 +267,7 @@ def test_search_score_does_not_saturate_in_a_box_room():
                            plane(rng, [1, 0.6, 0], [0.6, 0, 0], [0, 0, 0.5], 300),
                            plane(rng, [1, 0.6, 0.5], [0.6, 0, 0], [0, 0.4, 0], 200)])
     gt = pose(35.0, [0.4, -0.2, 0.0])
-    part = room[np.linalg.norm(room[:, :2] - [1.5, 1.2], axis=1) < 2.5]
-    source = transform_points(np.linalg.inv(gt), part)
+    source = view_of(room, gt, [1.5, 1.2], 2.5)
     cell = 0.2
     poses, scores = yaw_translation_search(source, room, up=[0, 0, 1], cell=cell, yaw_steps=72)
     top = distinct_order(poses, scores, rotation_deg=10.0, translation=0.3, limit=5)
@@ -276,10 +285,7 @@ def test_a_runner_up_that_scores_higher_than_the_winner_is_returned(monkeypatch)
     rng = np.random.default_rng(9)
     scene = asymmetric_corner(rng).astype(np.float32)
     gt = pose(25.0, [0.3, 0.1, 0.0])
-    part = scene[np.linalg.norm(scene[:, :2] - [3.2, 1.2], axis=1) < 2.5]
-    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
-    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
-    src, tgt = registrar.prepare(source), registrar.prepare(scene)
+    registrar, src, tgt = prepared_without_free_space(view_of(scene, gt, [3.2, 1.2], 2.5), scene)
     monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
     wrong = pose(0.0, [0.0, 0.0, 0.5]) @ gt  # lifted half a metre off the floor
     free_space = estimation.FreeSpaceTest(src.dense)

@@ -345,8 +345,8 @@ class Registrar:
                 clock.lap('search')
             order = np.argsort(-dense_fit, kind='stable')
             # Only poses the prior and gravity allow compete (the others score -inf).
-            order = order[np.isfinite(dense_fit[order])] if np.isfinite(dense_fit).any() \
-                else order[:1]
+            allowed = order[np.isfinite(dense_fit[order])]
+            order = allowed if len(allowed) else order[:1]
             best_T = refined_T[order[0]]
             info['ambiguity'], better = self._ambiguity(src, tgt, refined_T[order], free_space,
                                                         gravity)
