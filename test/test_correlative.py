@@ -298,3 +298,71 @@ def test_a_runner_up_that_scores_higher_than_the_winner_is_returned(monkeypatch)
     # In the usual order nothing is handed back.
     ratio, better = registrar._ambiguity(src, tgt, np.stack([gt, wrong]), free_space)
     assert better is None and ratio == pytest.approx(score(wrong) / score(gt))
+
+
+def test_a_weak_rival_is_settled_on_the_subset(monkeypatch):
+    """With a stride, a rival is refined on the re-scoring subset first; one that scores under
+    half of max_ambiguity of the winner there is reported at that ratio without the costly
+    refinement on every point, a strong one still gets it."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(11)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(25.0, [0.3, 0.1, 0.0])
+    registrar, src, tgt = prepared_without_free_space(view_of(scene, gt, [3.2, 1.2], 2.5), scene)
+    calls = []
+
+    def no_refinement(src_, tgt_, T, **kwargs):
+        calls.append(kwargs.get('points'))
+        return T
+
+    monkeypatch.setattr(registrar, '_refine', no_refinement)
+    free_space = estimation.FreeSpaceTest(src.dense)
+    stride = 4
+    subset_score = registrar._scorer(src, tgt, free_space, stride)
+    weak = pose(0.0, [1.5, -1.0, 0.8]) @ gt  # lifted and moved: hardly anything lands
+    ratio, better = registrar._ambiguity(src, tgt, np.stack([gt, weak]), free_space,
+                                         stride=stride)
+    assert better is None
+    assert ratio == pytest.approx(max(subset_score(weak), 0.0) / subset_score(gt))
+    assert ratio < 0.5 * registrar.config.acceptance.max_ambiguity
+    assert len(calls) == 1 and len(calls[0]) == len(src.dense[::stride])
+    # A strong rival (the mirror pose of a symmetric room) goes on to every point, and the
+    # ratio is the one on every point, as without a stride.
+    room = symmetric_room(rng).astype(np.float32)
+    gt = pose(20.0, [0.5, 0.2, 0.0])
+    registrar, src, tgt = prepared_without_free_space(view_of(room, gt, [1.4, 0.9], 2.0), room)
+    monkeypatch.setattr(registrar, '_refine', no_refinement)
+    mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
+    free_space = estimation.FreeSpaceTest(src.dense)
+    calls.clear()
+    ratio, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, stride=stride)
+    assert len(calls) == 2 and calls[1] is None
+    plain, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space)
+    assert ratio == pytest.approx(plain) and ratio > 0.8
+
+
+def test_a_restricting_prior_rules_rivals_out_of_the_ambiguity_check(monkeypatch):
+    """In restrict mode a rival outside the prior's radii is no alternative: the answer could
+    not be it. The same rival counts when no prior restricts."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(5)
+    room = symmetric_room(rng).astype(np.float32)
+    gt = pose(20.0, [0.5, 0.2, 0.0])
+    registrar, src, tgt = prepared_without_free_space(view_of(room, gt, [1.4, 0.9], 2.0), room)
+    monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
+    mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
+    free_space = estimation.FreeSpaceTest(src.dense)
+    poses = np.stack([gt, mirror])
+    free, _ = registrar._ambiguity(src, tgt, poses, free_space)
+    assert free > 0.8
+    strict = Registrar(registrar.config.replace(**{'prior.mode': 'restrict'}))
+    monkeypatch.setattr(strict, '_refine', lambda s, t, T, **kwargs: T)
+    restricted, _ = strict._ambiguity(src, tgt, poses, free_space, init=gt)
+    assert restricted == 0.0
+    # A guess between the two (its radii reach both) leaves the rival in.
+    both = Registrar(strict.config.replace(**{'prior.translation_radius': 10.0,
+                                               'prior.rotation_radius': 180.0}))
+    monkeypatch.setattr(both, '_refine', lambda s, t, T, **kwargs: T)
+    assert both._ambiguity(src, tgt, poses, free_space, init=gt)[0] == pytest.approx(free)

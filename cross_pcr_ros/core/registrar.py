@@ -50,6 +50,8 @@ LOG = logging.getLogger(__name__)
 MIN_DENSE_POINTS = 10
 #: Runner-ups refined to convergence by the ambiguity check, at most (each is one full ICP).
 MAX_AMBIGUITY_REFINEMENTS = 3
+#: Raw hypotheses within this multiple of the prior's radii are refined in restrict mode.
+PRIOR_SLACK = 1.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,11 +287,11 @@ class Registrar:
                 clock.lap('svd')
         if init is not None:
             if cfg.prior.mode == 'restrict' and len(hypotheses):
-                # Raw hypotheses are loose (refinement moves them): keep twice the radii here,
+                # Raw hypotheses are loose (refinement moves them): keep a wider region here,
                 # the exact radii apply after refinement.
                 rot, trans = relative_motion(init[None], hypotheses)
-                hypotheses = hypotheses[(rot <= 2 * cfg.prior.rotation_radius)
-                                        & (trans <= 2 * cfg.prior.translation_radius)]
+                hypotheses = hypotheses[(rot <= PRIOR_SLACK * cfg.prior.rotation_radius)
+                                        & (trans <= PRIOR_SLACK * cfg.prior.translation_radius)]
             hypotheses = np.concatenate([hypotheses, init[None]])
         info['num_hypotheses'] = int(len(hypotheses))
         if len(hypotheses) == 0:
@@ -348,8 +350,9 @@ class Registrar:
             allowed = order[np.isfinite(dense_fit[order])]
             order = allowed if len(allowed) else order[:1]
             best_T = refined_T[order[0]]
-            info['ambiguity'], better = self._ambiguity(src, tgt, refined_T[order], free_space,
-                                                        gravity)
+            info['ambiguity'], better = self._ambiguity(
+                src, tgt, refined_T[order], free_space, gravity, stride=stride,
+                init=init if restricted else None)
             chosen = order[0]
             if better is not None:
                 # Refined to convergence and scored on every point, the runner-up beats the
@@ -524,26 +527,38 @@ class Registrar:
 
     def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
                    free_space: estimation.FreeSpaceTest,
-                   gravity: '_Gravity | None' = None) -> float:
+                   gravity: '_Gravity | None' = None, *, stride: int = 0,
+                   init: np.ndarray | None = None) -> float:
         """Score of the best pose distinct from the winner, as a fraction of the winner's.
 
         The score is the re-scoring one (``estimation.rescore_metric``) on all dense source
         points. The runner-up is refined to convergence first: after the short re-scoring
         refinement a pose can still be on its way to the winner and only look distinct.
-        Alternatives that fail the free-space check are not credible and are passed over.
+        Alternatives that fail the free-space check, tilt the source against the gravity given
+        or leave the region a restricting prior allows are not credible and are passed over.
 
         :param poses: (R, 4, 4) re-scored poses, best first.
+        :param stride: with a stride (that of the re-scoring subset), a rival is refined on every
+            ``stride``-th dense point first; one that goes to the winner or out of credibility
+            there, or scores under half of ``acceptance.max_ambiguity`` of the winner on that
+            subset, is settled without the refinement on every point (which costs several
+            times more while a pose still slides).
+        :param init: the prior, when one restricts the answer (``prior.mode`` restrict).
         :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
             higher than the winner (then the ratio is the winner's score over the rival's), or
             None.
         """
         acc = self.config.acceptance
-        voxel = self.config.pyramid.voxel_size
         if len(poses) < 2:
             return 0.0, None
         score = self._scorer(src, tgt, free_space)
         winner = poses[0]
         best = max(score(winner), 1e-12)
+        quick = None
+        if stride > 0:
+            subset = src.dense[::stride]
+            subset_score = self._scorer(src, tgt, free_space, stride)
+            quick_best = max(subset_score(winner), 1e-12)
         refined = 0
         examined: list[np.ndarray] = []
         for index, pose in enumerate(poses[1:], start=1):
@@ -560,23 +575,39 @@ class Registrar:
                 break
             refined += 1
             examined.append(pose)
-            pose = self._refine(src, tgt, pose, iterations=self.config.refinement.max_iterations,
-                                gravity=gravity)
-            rot, trans = relative_motion(winner, pose)
-            if self._same_pose(rot, trans):
-                continue  # it converged to the winner
-            if acc.free_space_check:
-                violation, _ = free_space.violation(pose, tgt.dense,
-                                                    margin=acc.free_space_margin * voxel)
-                if violation > acc.max_free_space_violation:
-                    continue  # not a credible alternative: it contradicts what the source saw
-            if gravity is not None and gravity.tilt_deg(pose) > self.config.gravity.tolerance:
-                continue  # not credible either: it tilts the source against the gravity given
+            iterations = self.config.refinement.max_iterations
+            if stride > 0:
+                pose = self._refine(src, tgt, pose, iterations=iterations, points=subset,
+                                    gravity=gravity)
+                if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
+                    continue
+                quick = max(subset_score(pose), 0.0) / quick_best
+                if quick < 0.5 * acc.max_ambiguity:
+                    return float(quick), None  # a weak rival: the full refinement can't save it
+            pose = self._refine(src, tgt, pose, iterations=iterations, gravity=gravity)
+            if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
+                continue
             rival = max(score(pose), 0.0)
             if rival > best:
                 return float(best / rival), (index, pose)
             return float(rival / best), None
         return 0.0, None
+
+    def _credible_rival(self, winner: np.ndarray, pose: np.ndarray, tgt: PreparedCloud,
+                        free_space: estimation.FreeSpaceTest, gravity: '_Gravity | None',
+                        init: np.ndarray | None) -> bool:
+        """Whether a refined rival ``pose`` (4, 4) is a distinct, credible alternative."""
+        acc = self.config.acceptance
+        rot, trans = relative_motion(winner, pose)
+        if self._same_pose(rot, trans):
+            return False  # it went to the winner
+        if acc.free_space_check:
+            violation, _ = free_space.violation(
+                pose, tgt.dense, margin=acc.free_space_margin * self.config.pyramid.voxel_size)
+            if violation > acc.max_free_space_violation:
+                return False  # it contradicts what the source saw
+        # Tilted against the gravity given, or outside what a restricting prior allows.
+        return bool(np.isfinite(self._allowed(pose[None], np.zeros(1), init, gravity)[0]))
 
     def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
                                cloud: np.ndarray) -> np.ndarray:
