@@ -144,6 +144,10 @@ registrar:
       # Reject when a distinct hypothesis scores at least this fraction of the best (1 = never
       # reject as ambiguous). Range [0, 1].
       max_ambiguity: 0.75
+      # max_ambiguity when a gravity_source is given: the rivals are then only turns about the
+      # vertical and translations, and a close second is less often the truth in disguise. Range
+      # [0, 1].
+      max_ambiguity_gravity: 0.8
       # The source is one scan from its frame origin (a depth frame, one LiDAR sweep): reject poses
       # that put target points on observed rays in front of observed surfaces.
       free_space_check: true

@@ -366,3 +366,28 @@ def test_a_restricting_prior_rules_rivals_out_of_the_ambiguity_check(monkeypatch
                                                'prior.rotation_radius': 180.0}))
     monkeypatch.setattr(both, '_refine', lambda s, t, T, **kwargs: T)
     assert both._ambiguity(src, tgt, poses, free_space, init=gt)[0] == pytest.approx(free)
+
+
+@pytest.mark.parametrize('with_gravity', [False, True])
+def test_gravity_has_its_own_ambiguity_threshold(monkeypatch, with_gravity):
+    """A rival at 0.77 of the winner is ambiguous without gravity (max_ambiguity 0.75) and
+    acceptable given gravity (max_ambiguity_gravity 0.8); 0.85 is ambiguous either way."""
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(10.0, [0.2, -0.1, 0.0])
+    source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
+    registrar = Registrar(RegistrarConfig())
+    acc = registrar.config.acceptance
+    assert acc.max_ambiguity < 0.77 < acc.max_ambiguity_gravity < 0.85
+    kwargs = {'init_T_target_source': gt}
+    if with_gravity:
+        kwargs['gravity_source'] = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    target = registrar.prepare(corner)
+    for ratio in (0.77, 0.85):
+        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, r=ratio, **k: (r, None))
+        result = registrar.register(source, target, **kwargs)
+        ambiguous = ratio >= (acc.max_ambiguity_gravity if with_gravity else acc.max_ambiguity)
+        assert result.accepted is not ambiguous, result.reason
+        if ambiguous:
+            name = 'max_ambiguity_gravity' if with_gravity else 'max_ambiguity'
+            assert result.reason.startswith('ambiguous') and f'acceptance.{name} ' in result.reason

@@ -702,6 +702,8 @@ class Registrar:
         if gravity is not None and np.isfinite(T).all():
             tilt = float(gravity.tilt_deg(T))
             info['gravity_tilt_deg'] = tilt
+        ambiguity_name = 'max_ambiguity' if gravity is None else 'max_ambiguity_gravity'
+        max_ambiguity = getattr(acc, ambiguity_name)
         reason = 'ok'
         if reject is not None:
             reason = reject
@@ -716,9 +718,9 @@ class Registrar:
             reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
                       f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
                       '(the view constrains some direction poorly)')
-        elif info.get('ambiguity', 0.0) >= acc.max_ambiguity:
+        elif info.get('ambiguity', 0.0) >= max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
-                      f'(acceptance.max_ambiguity {acc.max_ambiguity:g})')
+                      f'(acceptance.{ambiguity_name} {max_ambiguity:g})')
         elif info.get('search_confirmed') is False:
             reason = ('unconfirmed: the best pose comes from the correlative search alone, whose '
                       'up direction no gravity_source measured and no feature hypothesis '
