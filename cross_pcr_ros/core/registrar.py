@@ -528,7 +528,8 @@ class Registrar:
     def _ambiguity(self, src: PreparedCloud, tgt: PreparedCloud, poses: np.ndarray,
                    free_space: estimation.FreeSpaceTest,
                    gravity: '_Gravity | None' = None, *, stride: int = 0,
-                   init: np.ndarray | None = None) -> float:
+                   init: np.ndarray | None = None
+                   ) -> tuple[float, tuple[int, np.ndarray] | None]:
         """Score of the best pose distinct from the winner, as a fraction of the winner's.
 
         The score is the re-scoring one (``estimation.rescore_metric``) on all dense source
@@ -554,7 +555,6 @@ class Registrar:
         score = self._scorer(src, tgt, free_space)
         winner = poses[0]
         best = max(score(winner), 1e-12)
-        quick = None
         if stride > 0:
             subset = src.dense[::stride]
             subset_score = self._scorer(src, tgt, free_space, stride)
