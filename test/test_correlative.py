@@ -391,3 +391,33 @@ def test_gravity_has_its_own_ambiguity_threshold(monkeypatch, with_gravity):
         if ambiguous:
             name = 'max_ambiguity_gravity' if with_gravity else 'max_ambiguity'
             assert result.reason.startswith('ambiguous') and f'acceptance.{name} ' in result.reason
+
+
+def test_the_best_of_the_credible_rivals_counts(monkeypatch):
+    """The ambiguity is the best of up to CREDIBLE_RIVALS credible rivals, not the first one:
+    a strong rival behind a weaker one still makes the answer ambiguous, one that beats the
+    winner is handed back, and rivals past the cap are not looked at."""
+    from cross_pcr_ros.core import estimation
+    from cross_pcr_ros.core.registrar import CREDIBLE_RIVALS
+
+    assert CREDIBLE_RIVALS == 3
+    rng = np.random.default_rng(11)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    registrar, src, tgt = prepared_without_free_space(scene, scene)
+    # Poses a metre apart (all distinct), with made-up scores.
+    poses = np.stack([pose(0.0, [float(i), 0.0, 0.0]) for i in range(5)])
+
+    def scorer(values):
+        def make(src_, tgt_, free_space_, stride=1):
+            return lambda T: values[int(round(T[0, 3]))]
+        return make
+
+    monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
+    free_space = estimation.FreeSpaceTest(src.dense)
+    monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 0.5, 0.9, 0.2, 0.99]))
+    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    assert ratio == pytest.approx(0.9) and better is None  # the fifth (0.99) is past the cap
+    monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 0.5, 1.25, 0.2, 0.3]))
+    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    assert better is not None and better[0] == 2
+    assert ratio == pytest.approx(1.0 / 1.25)

@@ -52,6 +52,8 @@ MIN_DENSE_POINTS = 10
 MAX_AMBIGUITY_REFINEMENTS = 3
 #: Raw hypotheses within this multiple of the prior's radii are refined in restrict mode.
 PRIOR_SLACK = 1.5
+#: Credible rivals the ambiguity check compares, at most (the best of them counts).
+CREDIBLE_RIVALS = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -530,11 +532,13 @@ class Registrar:
                    gravity: '_Gravity | None' = None, *, stride: int = 0,
                    init: np.ndarray | None = None
                    ) -> tuple[float, tuple[int, np.ndarray] | None]:
-        """Score of the best pose distinct from the winner, as a fraction of the winner's.
+        """Score of the best credible pose distinct from the winner, as a fraction of the winner's.
 
         The score is the re-scoring one (``estimation.rescore_metric``) on all dense source
-        points. The runner-up is refined to convergence first: after the short re-scoring
-        refinement a pose can still be on its way to the winner and only look distinct.
+        points. Up to :data:`CREDIBLE_RIVALS` rivals are compared, in the re-scoring order, and
+        the best of them counts. Each is refined to convergence first: after the short
+        re-scoring refinement a pose can still be on its way to the winner and only look
+        distinct.
         Alternatives that fail the free-space check, tilt the source against the gravity given
         or leave the region a restricting prior allows are not credible and are passed over.
 
@@ -543,7 +547,7 @@ class Registrar:
             ``stride``-th dense point first; one that goes to the winner or out of credibility
             there, or scores under half of ``acceptance.max_ambiguity`` of the winner on that
             subset, is settled without the refinement on every point (which costs several
-            times more while a pose still slides).
+            times more while a pose still slides; a weak rival counts at its subset ratio).
         :param init: the prior, when one restricts the answer (``prior.mode`` restrict).
         :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
             higher than the winner (then the ratio is the winner's score over the rival's), or
@@ -561,6 +565,7 @@ class Registrar:
             quick_best = max(subset_score(winner), 1e-12)
         refined = 0
         examined: list[np.ndarray] = []
+        top_ratio, top_rival, credible = 0.0, None, 0
         for index, pose in enumerate(poses[1:], start=1):
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
@@ -571,7 +576,7 @@ class Registrar:
                 rot, trans = relative_motion(np.stack(examined), pose[None])
                 if np.any(self._same_pose(rot, trans)):
                     continue
-            if refined == MAX_AMBIGUITY_REFINEMENTS:
+            if refined == MAX_AMBIGUITY_REFINEMENTS or credible == CREDIBLE_RIVALS:
                 break
             refined += 1
             examined.append(pose)
@@ -583,15 +588,21 @@ class Registrar:
                     continue
                 quick = max(subset_score(pose), 0.0) / quick_best
                 if quick < 0.5 * acc.max_ambiguity:
-                    return float(quick), None  # a weak rival: the full refinement can't save it
+                    # A weak rival: the full refinement can't save it.
+                    credible += 1
+                    top_ratio = max(top_ratio, float(quick))
+                    continue
             pose = self._refine(src, tgt, pose, iterations=iterations, gravity=gravity)
             if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
                 continue
-            rival = max(score(pose), 0.0)
-            if rival > best:
-                return float(best / rival), (index, pose)
-            return float(rival / best), None
-        return 0.0, None
+            credible += 1
+            ratio = max(score(pose), 0.0) / best
+            if ratio > top_ratio:
+                top_ratio = float(ratio)
+                top_rival = (index, pose)
+        if top_ratio > 1.0:
+            return float(1.0 / top_ratio), top_rival
+        return float(top_ratio), None
 
     def _credible_rival(self, winner: np.ndarray, pose: np.ndarray, tgt: PreparedCloud,
                         free_space: estimation.FreeSpaceTest, gravity: '_Gravity | None',
