@@ -353,8 +353,7 @@ class Registrar:
             order = allowed if len(allowed) else order[:1]
             best_T = refined_T[order[0]]
             info['ambiguity'], better = self._ambiguity(
-                src, tgt, refined_T[order], free_space, gravity, stride=stride,
-                init=init if restricted else None)
+                src, tgt, refined_T[order], free_space, gravity, stride=stride, init=init)
             chosen = order[0]
             if better is not None:
                 # Refined to convergence and scored on every point, the runner-up beats the
@@ -445,17 +444,23 @@ class Registrar:
     def _allowed(self, poses: np.ndarray, values: np.ndarray, init: np.ndarray | None,
                  gravity: '_Gravity | None') -> np.ndarray:
         """``values`` with -inf where the prior (restrict mode) or gravity rules a pose out."""
-        cfg = self.config
         values = np.asarray(values, dtype=np.float64).copy()
+        values[self._ruled_out(poses, init, gravity)] = -np.inf
+        return values
+
+    def _ruled_out(self, poses: np.ndarray, init: np.ndarray | None,
+                   gravity: '_Gravity | None') -> np.ndarray:
+        """(P,) mask of the (P, 4, 4) poses the prior (restrict mode) or gravity rules out."""
+        cfg = self.config
+        out = np.zeros(len(poses), dtype=bool)
         if not len(poses):
-            return values
+            return out
         if init is not None and cfg.prior.mode == 'restrict':
             rot, trans = relative_motion(init[None], poses)
-            values[(rot > cfg.prior.rotation_radius)
-                   | (trans > cfg.prior.translation_radius)] = -np.inf
+            out |= (rot > cfg.prior.rotation_radius) | (trans > cfg.prior.translation_radius)
         if gravity is not None:
-            values[gravity.tilt_deg(poses) > cfg.gravity.tolerance] = -np.inf
-        return values
+            out |= gravity.tilt_deg(poses) > cfg.gravity.tolerance
+        return out
 
     def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
                      seed_src: np.ndarray, seed_tgt: np.ndarray, init: np.ndarray | None,
@@ -548,7 +553,7 @@ class Registrar:
             there, or scores under half of ``acceptance.max_ambiguity`` of the winner on that
             subset, is settled without the refinement on every point (which costs several
             times more while a pose still slides; a weak rival counts at its subset ratio).
-        :param init: the prior, when one restricts the answer (``prior.mode`` restrict).
+        :param init: the prior; with ``prior.mode`` restrict it rules rivals out.
         :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
             higher than the winner (then the ratio is the winner's score over the rival's), or
             None.
@@ -581,6 +586,7 @@ class Registrar:
             refined += 1
             examined.append(pose)
             iterations = self.config.refinement.max_iterations
+            ratio = None
             if stride > 0:
                 pose = self._refine(src, tgt, pose, iterations=iterations, points=subset,
                                     gravity=gravity)
@@ -588,18 +594,15 @@ class Registrar:
                     continue
                 quick = max(subset_score(pose), 0.0) / quick_best
                 if quick < 0.5 * acc.max_ambiguity:
-                    # A weak rival: the full refinement can't save it.
-                    credible += 1
-                    top_ratio = max(top_ratio, float(quick))
+                    ratio = quick  # a weak rival: the full refinement can't save it
+            if ratio is None:
+                pose = self._refine(src, tgt, pose, iterations=iterations, gravity=gravity)
+                if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
                     continue
-            pose = self._refine(src, tgt, pose, iterations=iterations, gravity=gravity)
-            if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
-                continue
+                ratio = max(score(pose), 0.0) / best
             credible += 1
-            ratio = max(score(pose), 0.0) / best
             if ratio > top_ratio:
-                top_ratio = float(ratio)
-                top_rival = (index, pose)
+                top_ratio, top_rival = float(ratio), (index, pose)
         if top_ratio > 1.0:
             return float(1.0 / top_ratio), top_rival
         return float(top_ratio), None
@@ -618,7 +621,7 @@ class Registrar:
             if violation > acc.max_free_space_violation:
                 return False  # it contradicts what the source saw
         # Tilted against the gravity given, or outside what a restricting prior allows.
-        return bool(np.isfinite(self._allowed(pose[None], np.zeros(1), init, gravity)[0]))
+        return not self._ruled_out(pose[None], init, gravity)[0]
 
     def _consistent_with_prior(self, p: np.ndarray, q: np.ndarray, init: np.ndarray,
                                cloud: np.ndarray) -> np.ndarray:
