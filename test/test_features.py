@@ -1,6 +1,9 @@
 """Handcrafted descriptors: the math of the pair features and invariances of the descriptor."""
 
+import sys
+
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.core.config import FeatureConfig
@@ -73,6 +76,46 @@ def test_fpfh_histograms_sum_to_100_per_block():
     assert desc.shape == (len(pts), 33)
     sums = desc.reshape(-1, 3, 11).sum(axis=2)
     np.testing.assert_allclose(sums[sums.sum(1) > 0], 100.0, rtol=1e-4)
+
+
+def slow_fpfh(points, normals, radius, max_neighbors):
+    """Sign-invariant FPFH point by point, from its definition."""
+    n = len(points)
+    has_normal = np.linalg.norm(normals, axis=1) > 0.5
+    neighbours = []
+    for i in range(n):
+        d = np.linalg.norm(points - points[i], axis=1)
+        order = np.argsort(d, kind='stable')[:max_neighbors + 1]
+        neighbours.append([j for j in order
+                           if 0 < d[j] <= radius and has_normal[i] and has_normal[j]])
+    spfh = np.zeros((n, 33))
+    for i, nb in enumerate(neighbours):
+        for j in nb:
+            alpha, phi, theta = sign_invariant_pair_features(
+                points[i][None], normals[i][None], points[j][None], normals[j][None])
+            for block, value in enumerate((alpha[0], phi[0], theta[0] / (np.pi / 2))):
+                spfh[i, block * 11 + min(int(value * 11), 10)] += 1
+        spfh[i] *= 100.0 / max(len(nb), 1)
+    out = spfh.copy()
+    for i, nb in enumerate(neighbours):
+        for j in nb:
+            out[i] += spfh[j] / np.linalg.norm(points[j] - points[i]) / max(len(nb), 1)
+    blocks = out.reshape(n, 3, 11)
+    blocks *= 100.0 / np.maximum(blocks.sum(axis=2, keepdims=True), 1e-12)
+    return blocks.reshape(n, 33)
+
+
+@pytest.mark.parametrize('with_open3d', [True, False])
+def test_fpfh_matches_its_definition_point_by_point(with_open3d, monkeypatch):
+    if not with_open3d:
+        monkeypatch.setitem(sys.modules, 'open3d', None)  # the KD-tree path
+    rng = np.random.default_rng(6)
+    pts = box_room(rng, 500).astype(np.float64)
+    normals, _ = estimate_normals(pts.astype(np.float32), 0.3)
+    normals = normals.astype(np.float64)
+    normals[::37] = 0.0  # points without a normal take no part
+    desc = fpfh(pts, normals, radius=0.6, max_neighbors=40)  # most rows at the cap
+    np.testing.assert_allclose(desc, slow_fpfh(pts, normals, 0.6, 40), atol=2e-3)
 
 
 def test_context_descriptor_doubles_the_dimension():

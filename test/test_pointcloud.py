@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from cross_pcr_ros.core import pointcloud
 from cross_pcr_ros.core.pointcloud import (estimate_normals, farthest_point_sampling,
-                                           voxel_downsample)
+                                           radius_knn, voxel_downsample)
 
 
 @pytest.fixture
@@ -22,7 +22,11 @@ def cloud():
     return np.vstack([plane, sphere, lonely]).astype(np.float32)
 
 
-def test_voxel_downsample_matches_a_dictionary_of_voxels(cloud):
+@pytest.mark.parametrize('cells_per_point', [0, 10**4])
+def test_voxel_downsample_matches_a_dictionary_of_voxels(cloud, cells_per_point, monkeypatch):
+    # 0: voxel keys sorted; 10^4: counted on the full grid of the bounding box. Both number
+    # the voxels in key order.
+    monkeypatch.setattr(pointcloud, 'DENSE_GRID_CELLS_PER_POINT', cells_per_point)
     voxel = 0.13
     cells = defaultdict(list)
     for p in cloud.astype(np.float64):
@@ -31,7 +35,15 @@ def test_voxel_downsample_matches_a_dictionary_of_voxels(cloud):
     got = voxel_downsample(cloud, voxel)
     assert got.dtype == np.float32
     assert got.shape == expected.shape
-    np.testing.assert_allclose(np.sort(got, axis=0), np.sort(expected, axis=0), atol=1e-6)
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_voxel_downsample_paths_agree_bitwise_on_a_depth_frame_sized_cloud(monkeypatch):
+    rng = np.random.default_rng(8)
+    frame = rng.uniform([-2, -1.5, 0.3], [2, 1.5, 4.0], (50_000, 3)).astype(np.float32)
+    grid = voxel_downsample(frame, 0.05)
+    monkeypatch.setattr(pointcloud, 'DENSE_GRID_CELLS_PER_POINT', 0)
+    np.testing.assert_array_equal(grid, voxel_downsample(frame, 0.05))
 
 
 def test_voxel_downsample_of_nothing():
@@ -82,3 +94,27 @@ def test_farthest_point_sampling_is_greedy_farthest(cloud):
     for j in range(1, 20):
         d = np.min(np.linalg.norm(cloud[:, None] - cloud[chosen[:j]][None], axis=2), axis=1)
         assert d[chosen[j]] == pytest.approx(d.max())
+
+
+@pytest.mark.parametrize('with_open3d', [True, False])
+def test_radius_knn_is_the_kd_tree_table(cloud, with_open3d, monkeypatch):
+    if not with_open3d:
+        monkeypatch.setitem(__import__('sys').modules, 'open3d', None)  # import fails
+    cloud = np.vstack([cloud, cloud[:5]]).astype(np.float64)  # duplicates: zero distances
+    k, radius = 12, 0.2
+    dist, idx = radius_knn(cloud, k, radius)
+    ref_dist, ref_idx = cKDTree(cloud).query(cloud, k=k, distance_upper_bound=radius)
+    assert dist.shape == idx.shape == (len(cloud), k) and idx.dtype == np.int64
+    np.testing.assert_array_equal(np.isfinite(dist), np.isfinite(ref_dist))
+    found = np.isfinite(ref_dist)
+    np.testing.assert_allclose(dist[found], ref_dist[found], atol=1e-9)
+    assert np.all(idx[~found] == len(cloud))
+    # Equal distances may come in another order (and at the cap, either of two tied points):
+    # the nearer ones are the same set, every listed point is at its listed distance.
+    for row in range(len(cloud)):
+        got, ref = idx[row][found[row]], ref_idx[row][found[row]]
+        np.testing.assert_allclose(np.linalg.norm(cloud[got] - cloud[row], axis=1),
+                                   dist[row][found[row]], atol=1e-9)
+        last = ref_dist[row][found[row]].max(initial=0.0)
+        nearer = ref_dist[row][found[row]] < last - 1e-9
+        assert set(got[nearer]) == set(ref[nearer])

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from .config import FeatureConfig
 from .errors import ConfigError, MissingDependencyError
-from .pointcloud import LARGE_QUERY_WORKERS, WORKERS
+from .pointcloud import WORKERS, radius_knn
 
 NUM_BINS = 11
 
@@ -212,11 +212,7 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     :returns: (N, 33) float32 descriptors (not normalised).
     """
     n = len(points)
-    k = int(min(max_neighbors + 1, n))
-    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius,
-                                      workers=LARGE_QUERY_WORKERS)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
+    dist, idx = radius_knn(points, int(min(max_neighbors + 1, n)), radius)
     has_normal = np.linalg.norm(normals, axis=1) > 0.5
     valid = np.isfinite(dist) & (dist > 0)
     valid &= has_normal[np.minimum(idx, n - 1)] & has_normal[:, None]
