@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from .config import FeatureConfig
 from .errors import ConfigError, MissingDependencyError
+from .parallel import thread_map
 from .pointcloud import WORKERS, radius_knn
 
 NUM_BINS = 11
@@ -194,8 +195,8 @@ class SignInvariantFPFH:
         return CloudFeatures(_l2_normalise(dense_features), _l2_normalise(sparse_features))
 
 
-#: Query points per chunk of :func:`fpfh`'s pair features.
-FPFH_CHUNK_ROWS = 1024
+#: Query points per chunk of :func:`fpfh`'s pair features (chunks run on the thread pool).
+FPFH_CHUNK_ROWS = 512
 
 
 def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
@@ -212,40 +213,51 @@ def fpfh(points: np.ndarray, normals: np.ndarray, *, radius: float,
     :returns: (N, 33) float32 descriptors (not normalised).
     """
     n = len(points)
+    if n == 0:
+        return np.zeros((0, 3 * NUM_BINS), dtype=np.float32)
     dist, idx = radius_knn(points, int(min(max_neighbors + 1, n)), radius)
     has_normal = np.linalg.norm(normals, axis=1) > 0.5
     valid = np.isfinite(dist) & (dist > 0)
     valid &= has_normal[np.minimum(idx, n - 1)] & has_normal[:, None]
     width = 3 * NUM_BINS
-    spfh = np.zeros(n * width, dtype=np.float64)
     # (3, N + 1) float32 columns; the extra zero column stands in for missing neighbours
     # (index N), whose slots ``valid`` masks out.
     P = np.zeros((3, n + 1), dtype=np.float32)
     U = np.zeros((3, n + 1), dtype=np.float32)
     P[:, :n], U[:, :n] = points.T, normals.T
-    # Pair features on the neighbour table in row chunks, each query point broadcast over its
-    # slots: the temporaries of a whole large cloud would take gigabytes, per chunk they stay
-    # near a hundred megabytes. Same result as all at once.
-    for lo in range(0, n, FPFH_CHUNK_ROWS):
+
+    def histograms(lo: int) -> np.ndarray:
+        # Pair features of rows lo:hi, each query point broadcast over its slots: the
+        # temporaries of a whole large cloud would take gigabytes, per chunk they stay near
+        # ten megabytes. Same result as all at once.
         hi = min(n, lo + FPFH_CHUNK_ROWS)
         nbr = idx[lo:hi]
         alpha, phi, theta = _pair_angles(P[:, lo:hi, None], U[:, lo:hi, None],
                                          P.take(nbr, axis=1), U.take(nbr, axis=1))
         ok = valid[lo:hi]
-        row_code = (np.arange(lo, hi) * width)[:, None]
+        code = np.broadcast_to((np.arange(hi - lo) * width)[:, None], ok.shape)[ok]
+        out = np.zeros((hi - lo) * width)
         for j, value in enumerate((alpha, phi, theta / (np.pi / 2))):
             b = np.minimum((value[ok] * NUM_BINS).astype(np.int64), NUM_BINS - 1)
-            spfh += np.bincount(np.broadcast_to(row_code, ok.shape)[ok] + j * NUM_BINS + b,
-                                minlength=n * width)
+            out += np.bincount(code + j * NUM_BINS + b, minlength=(hi - lo) * width)
+        return out
+
+    spfh = np.concatenate(thread_map(histograms, range(0, n, FPFH_CHUNK_ROWS)))
     spfh = spfh.reshape(n, width)
     counts = valid.sum(axis=1)
     spfh /= np.maximum(counts, 1)[:, None] / 100.0
-    # The neighbour table is row-major already: build the CSR arrays directly (no COO sort).
-    nbr = idx[valid]
-    weights = 1.0 / np.maximum(dist[valid], 1e-6)
-    indptr = np.concatenate([[0], np.cumsum(counts)])
-    pooled = csr_matrix((weights, nbr, indptr), shape=(n, n)) @ spfh
-    out = spfh + pooled / np.maximum(counts, 1)[:, None]
+
+    def pooled(lo: int) -> np.ndarray:
+        # Distance-weighted sum of the neighbours' SPFH for rows lo:hi. The neighbour table is
+        # row-major already: its CSR arrays come straight from it (no COO sort).
+        hi = min(n, lo + FPFH_CHUNK_ROWS)
+        ok = valid[lo:hi]
+        weights = 1.0 / np.maximum(dist[lo:hi][ok], 1e-6)
+        indptr = np.concatenate([[0], np.cumsum(counts[lo:hi])])
+        return csr_matrix((weights, idx[lo:hi][ok], indptr), shape=(hi - lo, n)) @ spfh
+
+    out = spfh + (np.vstack(thread_map(pooled, range(0, n, FPFH_CHUNK_ROWS)))
+                  / np.maximum(counts, 1)[:, None])
     # Renormalise each histogram to sum 100 so descriptor scale is density independent.
     out = out.reshape(n, 3, NUM_BINS)
     out /= np.maximum(out.sum(axis=2, keepdims=True), 1e-12) / 100.0

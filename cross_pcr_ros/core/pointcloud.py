@@ -6,6 +6,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
+from .parallel import thread_map
+
 #: KD-tree query threads. One: the queries here are a few thousand points, where starting
 #: threads costs more than it saves (measured: 0.9 s of 4 s per registration in lock waits).
 WORKERS = 1
@@ -20,6 +22,9 @@ NORMAL_CHUNK_ROWS = 20000
 #: :func:`voxel_downsample` counts voxels on the full grid of the cloud's bounding box (no sort)
 #: when the grid has at most this many cells per input point, else it sorts the voxel keys.
 DENSE_GRID_CELLS_PER_POINT = 8
+
+#: Covariances per block of :func:`estimate_normals`' eigen-decompositions.
+EIGH_BLOCK = 2048
 
 # Upper-triangle entries of a 3 x 3 covariance, in the column order of the moment tables.
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -192,7 +197,10 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     cov = np.empty((n, 3, 3))
     for k, (a, b) in enumerate(_PAIRS):
         cov[:, a, b] = cov[:, b, a] = second[:, k] - mean[:, a] * mean[:, b]
-    evals, evecs = np.linalg.eigh(cov)  # ascending
+    # Ascending; blocks of matrices on the thread pool (LAPACK releases the GIL).
+    parts = thread_map(np.linalg.eigh, [cov[lo:lo + EIGH_BLOCK] for lo in range(0, n, EIGH_BLOCK)])
+    evals = np.concatenate([part[0] for part in parts])
+    evecs = np.concatenate([part[1] for part in parts])
     evals = np.maximum(evals, 0.0)  # rounding can leave a flat patch's smallest just below 0
     normals = evecs[:, :, 0]
     total = evals.sum(axis=1)

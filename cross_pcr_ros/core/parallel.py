@@ -1,0 +1,85 @@
+"""A small shared thread pool for the numpy-heavy loops of one registration.
+
+Most of a registration's time is spent in numpy and KD-tree calls on arrays of thousands of
+rows, which release the GIL, so independent chunks of work (row blocks of a descriptor table,
+column blocks of a consistency matrix) run side by side on threads. Results never depend on the
+number of threads: every caller splits its work into the same chunks and combines them in the
+same order.
+
+The pool has :func:`max_threads` workers: the ``CROSS_PCR_THREADS`` environment variable when
+set (``1`` = everything on the calling thread), else the number of CPUs the process may use,
+at most 8. Work submitted from inside a pool thread runs on that thread (no nested pools, no
+deadlock).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterable, TypeVar
+
+from .errors import ConfigError
+
+T = TypeVar('T')
+R = TypeVar('R')
+
+#: Upper bound of the default thread count (more rarely pays off for arrays of this size).
+DEFAULT_MAX_THREADS = 8
+
+_lock = threading.Lock()
+_pool: ThreadPoolExecutor | None = None
+_pool_threads = 0
+_inside = threading.local()
+
+
+def max_threads() -> int:
+    """Worker threads of the pool (see the module docstring).
+
+    :raises ConfigError: when ``CROSS_PCR_THREADS`` is set but not a positive integer.
+    """
+    value = os.environ.get('CROSS_PCR_THREADS', '').strip()
+    if value:
+        try:
+            count = int(value)
+        except ValueError:
+            count = 0
+        if count < 1:
+            raise ConfigError(f'CROSS_PCR_THREADS must be a positive integer, got {value!r}')
+        return count
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(DEFAULT_MAX_THREADS, cpus))
+
+
+def thread_map(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
+    """``[function(x) for x in items]``, the calls spread over the pool's threads.
+
+    Exceptions propagate as from the plain loop (the first failing item's, in order).
+    """
+    items = list(items)
+    threads = max_threads()
+    if threads == 1 or len(items) < 2 or getattr(_inside, 'active', False):
+        return [function(x) for x in items]
+    return list(_executor(threads).map(lambda x: _run_inside(function, x), items))
+
+
+def _run_inside(function: Callable[[T], R], item: T) -> R:
+    _inside.active = True
+    try:
+        return function(item)
+    finally:
+        _inside.active = False
+
+
+def _executor(threads: int) -> ThreadPoolExecutor:
+    global _pool, _pool_threads
+    with _lock:
+        if _pool is None or _pool_threads != threads:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix='cross_pcr')
+            _pool_threads = threads
+        return _pool

@@ -1,0 +1,73 @@
+"""The shared thread pool: order, errors, nesting, its setting, and results that never depend on it."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from cross_pcr_ros.core import parallel
+from cross_pcr_ros.core.errors import ConfigError
+from cross_pcr_ros.core.features import fpfh
+from cross_pcr_ros.core.pointcloud import estimate_normals
+
+
+def test_results_come_in_input_order_from_several_threads(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '3')
+    names = set()
+
+    def work(i):
+        names.add(threading.current_thread().name)
+        return i * i
+    assert parallel.thread_map(work, range(50)) == [i * i for i in range(50)]
+    assert all(name.startswith('cross_pcr') for name in names)
+
+
+def test_one_thread_runs_on_the_caller(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '1')
+    assert set(parallel.thread_map(lambda _: threading.current_thread().name, range(5))) == \
+        {threading.current_thread().name}
+
+
+def test_the_first_failing_item_raises(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '2')
+
+    def work(i):
+        if i in (3, 7):
+            raise ValueError(f'item {i}')
+        return i
+    with pytest.raises(ValueError, match='item 3'):
+        parallel.thread_map(work, range(10))
+
+
+def test_nested_maps_run_inline_instead_of_deadlocking(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '2')
+    inner = lambda i: parallel.thread_map(lambda j: (i, j), range(3))  # noqa: E731
+    assert parallel.thread_map(inner, range(4)) == [[(i, j) for j in range(3)]
+                                                    for i in range(4)]
+
+
+@pytest.mark.parametrize('value', ['0', '-2', 'many'])
+def test_a_bad_setting_is_a_config_error(monkeypatch, value):
+    monkeypatch.setenv('CROSS_PCR_THREADS', value)
+    with pytest.raises(ConfigError, match='CROSS_PCR_THREADS'):
+        parallel.max_threads()
+
+
+def test_default_uses_the_cpus_up_to_the_cap(monkeypatch):
+    monkeypatch.delenv('CROSS_PCR_THREADS', raising=False)
+    assert 1 <= parallel.max_threads() <= parallel.DEFAULT_MAX_THREADS
+
+
+def test_descriptors_and_normals_do_not_depend_on_the_thread_count(monkeypatch):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 3, (5000, 3)).astype(np.float32)
+    pts[:, 2] = np.round(pts[:, 2])  # three planes
+    results = []
+    for threads in ('1', '4'):
+        monkeypatch.setenv('CROSS_PCR_THREADS', threads)
+        normals, variation = estimate_normals(pts, 0.2)
+        results.append((normals, variation,
+                        fpfh(pts.astype(np.float64), normals.astype(np.float64), radius=0.4,
+                             max_neighbors=50)))
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
