@@ -1,4 +1,4 @@
-"""The shared thread pool: order, errors, nesting, its setting, and results that never depend on it."""
+"""The shared thread pool: order, errors, nesting, its setting; results independent of it."""
 
 import threading
 
