@@ -161,10 +161,10 @@ class NearestCache:
         found = np.isfinite(dist)
         self._anchor = moved.copy()
         self._idx = np.where(found, idx, -1)
-        # Missing slots sit far away, so they never win.
-        far = np.full(3, 1e30)
-        self._cand = np.where(found[..., None],
-                              self._tree.data[np.minimum(idx, self._tree.n - 1)], far)
+        # Candidates as three contiguous (N, k) coordinate tables (faster than (N, k, 3) rows);
+        # missing slots sit far away, so they never win.
+        picked = self._tree.data[np.minimum(idx, self._tree.n - 1)]
+        self._cand = [np.where(found, picked[..., d], 1e30) for d in range(3)]
         self._reach = np.where(found[:, -1], dist[:, -1], self._bound)
         self.rebuilds += 1
 
@@ -194,9 +194,11 @@ class NearestCache:
         return self._tree.query(moved, k=1, distance_upper_bound=self._gate, workers=WORKERS)
 
     def _from_cache(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        shift = np.linalg.norm(moved - self._anchor, axis=1)
-        gap = self._cand - moved[:, None]
-        d2 = np.einsum('nkd,nkd->nk', gap, gap)
+        step = moved - self._anchor
+        shift = np.sqrt(np.einsum('nd,nd->n', step, step))
+        d2 = np.square(self._cand[0] - moved[:, 0:1])
+        d2 += np.square(self._cand[1] - moved[:, 1:2])
+        d2 += np.square(self._cand[2] - moved[:, 2:3])
         slot = np.argmin(d2, axis=1)
         rows = np.arange(len(moved))
         best = np.sqrt(d2[rows, slot])
