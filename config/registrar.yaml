@@ -232,6 +232,10 @@ registrar:
       # Rejections with the same reason are logged at most once per this period. [s] Range [0,
       # 3600].
       log_throttle: 5.0
+      # Threads of the registration core's block pool (see CROSS_PCR_THREADS); 1 leaves the other
+      # cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 frames/s with 1,
+      # 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the CPUs). Range [0, 256].
+      threads: 1
       # Period of the /diagnostics status while no cloud arrives. [s] Range [0.05, 3600].
       # (read-only)
       status_period: 1.0

@@ -578,6 +578,28 @@ def test_node_attaches_and_detaches_its_log_handler(new_domain_id):
         rclpy.try_shutdown(context=context)
 
 
+def test_threads_parameter_sizes_the_core_pool_and_is_released(new_domain_id, monkeypatch):
+    from rclpy.parameter import Parameter
+
+    from cross_pcr_ros.core import parallel
+    monkeypatch.setenv('CROSS_PCR_THREADS', '3')
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=new_domain_id())
+    try:
+        node = RegistrarNode(context=context)
+        assert parallel.max_threads() == 1  # ros.threads default, over the environment
+        node.set_parameters([Parameter('ros.threads', value=2)])
+        assert parallel.max_threads() == 2
+        node.set_parameters([Parameter('ros.threads', value=0)])  # the core's own choice
+        assert parallel.max_threads() == 3
+        node.set_parameters([Parameter('ros.threads', value=1)])
+        node.destroy_node()
+        assert parallel.max_threads() == 3
+    finally:
+        parallel.set_max_threads(None)
+        rclpy.try_shutdown(context=context)
+
+
 def test_pose_covariance_matches_the_analytic_translation_variance():
     rng = np.random.default_rng(0)
     source = rng.uniform(-2, 2, size=(4000, 3))

@@ -71,3 +71,18 @@ def test_descriptors_and_normals_do_not_depend_on_the_thread_count(monkeypatch):
                              max_neighbors=50)))
     for a, b in zip(*results):
         np.testing.assert_array_equal(a, b)
+
+
+def test_set_max_threads_wins_over_the_environment_until_cleared(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '3')
+    try:
+        parallel.set_max_threads(1)
+        assert parallel.max_threads() == 1
+        assert set(parallel.thread_map(lambda _: threading.current_thread().name, range(4))) \
+            == {threading.current_thread().name}
+    finally:
+        parallel.set_max_threads(None)
+    assert parallel.max_threads() == 3
+    for bad in (0, -1, 2.0, True, '2'):
+        with pytest.raises(ConfigError, match='thread count'):
+            parallel.set_max_threads(bad)

@@ -6,10 +6,13 @@ column blocks of a consistency matrix) run side by side on threads. Results neve
 number of threads: every caller splits its work into the same chunks and combines them in the
 same order.
 
-The pool has :func:`max_threads` workers: the ``CROSS_PCR_THREADS`` environment variable when
-set (``1`` = everything on the calling thread), else the number of CPUs the process may use,
-at most 8. Work submitted from inside a pool thread runs on that thread (no nested pools, no
-deadlock).
+The pool has :func:`max_threads` workers: the count given to :func:`set_max_threads` (the
+node's ``ros.threads``), else the ``CROSS_PCR_THREADS`` environment variable when set (``1`` =
+everything on the calling thread), else the number of CPUs the process may use, at most 8.
+Work submitted from inside a pool thread runs on that thread (no nested pools, no deadlock).
+
+More threads are not always faster: in a process whose other threads need the CPU and the GIL
+as well (a ROS node's executor taking in 30 clouds a second), the blocks compete with them.
 """
 
 from __future__ import annotations
@@ -31,13 +34,28 @@ _lock = threading.Lock()
 _pool: ThreadPoolExecutor | None = None
 _pool_threads = 0
 _inside = threading.local()
+_override: int | None = None
+
+
+def set_max_threads(count: int | None) -> None:
+    """Fix the pool's size for this process (``None``: back to the environment and CPUs).
+
+    :raises ConfigError: when ``count`` is not a positive integer or ``None``.
+    """
+    global _override
+    if count is not None and (isinstance(count, bool) or not isinstance(count, int)
+                              or count < 1):
+        raise ConfigError(f'thread count must be a positive integer or None, got {count!r}')
+    _override = count
 
 
 def max_threads() -> int:
-    """Worker threads of the pool (see the module docstring).
+    """Worker threads of the pool: :func:`set_max_threads`, ``CROSS_PCR_THREADS``, or the CPUs.
 
     :raises ConfigError: when ``CROSS_PCR_THREADS`` is set but not a positive integer.
     """
+    if _override is not None:
+        return _override
     value = os.environ.get('CROSS_PCR_THREADS', '').strip()
     if value:
         try:

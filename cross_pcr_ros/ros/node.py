@@ -68,7 +68,7 @@ from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core import CrossPCRError, Registrar
+from ..core import CrossPCRError, parallel, Registrar
 from ..core.errors import ConfigError
 from .covariance import pose_covariance
 from .params import (core_config, declare_parameters, gravity_vector, node_settings,
@@ -151,6 +151,11 @@ def _qos(reliability: str, durability: str, depth: int) -> QoSProfile:
                     else DurabilityPolicy.VOLATILE))
 
 
+def _apply_threads(settings: NodeSettings) -> None:
+    """Size the core's block pool from ``ros.threads`` (0: the core's own default)."""
+    parallel.set_max_threads(settings.threads or None)
+
+
 def _strip_frame(frame_id: str) -> str:
     return frame_id.lstrip('/')
 
@@ -168,6 +173,7 @@ class RegistrarNode(Node):
         declare_parameters(self)
         values = parameter_values(self)
         self._settings: NodeSettings = node_settings(values)
+        _apply_threads(self._settings)
         self._registrar = Registrar(core_config(values))
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
@@ -254,6 +260,7 @@ class RegistrarNode(Node):
             self._worker.join(timeout=10.0)
         self._package_logger.removeHandler(self._log_handler)
         self._package_logger.setLevel(self._saved_level)
+        parallel.set_max_threads(None)  # the process's default again
         super().destroy_node()
 
     # -- callbacks (store only) ---------------------------------------------------------------
@@ -333,6 +340,7 @@ class RegistrarNode(Node):
         except ConfigError as exc:  # validated already; keep the old settings if not
             self.get_logger().error(f'parameter update not applied: {exc}')
             return
+        _apply_threads(settings)
         with self._cond:
             self._settings = settings
             if names & _CORE_KEYS:

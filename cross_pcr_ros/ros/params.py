@@ -96,6 +96,11 @@ class NodeSettings:
     log_throttle: float = param(
         5.0, 'Rejections with the same reason are logged at most once per this period.',
         unit='s', low=0.0, high=3600.0)
+    threads: int = param(
+        1, "Threads of the registration core's block pool (see CROSS_PCR_THREADS); 1 leaves "
+        'the other cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 '
+        "frames/s with 1, 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the "
+        'CPUs).', low=0, high=256)
     status_period: float = param(
         1.0, 'Period of the /diagnostics status while no cloud arrives.', unit='s', low=0.05,
         high=3600.0)
