@@ -84,10 +84,13 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     flat = (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
     cells = float(np.prod(dims, dtype=np.float64))
     if cells <= DENSE_GRID_CELLS_PER_POINT * len(points):
-        # A depth frame's box holds few cells per point: count on the grid itself, which
-        # numbers the occupied voxels in key order, as the sort below does, in linear time.
-        occupied = np.bincount(flat, minlength=int(cells)) > 0
-        inverse = (np.cumsum(occupied) - 1)[flat]
+        # A depth frame's box holds few cells per point: mark the occupied cells on the grid
+        # itself and number them in key order, as the sort below does, in linear time (5 bytes
+        # per cell, about what the sort needs per point).
+        occupied = np.zeros(int(cells), dtype=bool)
+        occupied[flat] = True
+        rank = np.cumsum(occupied, dtype=np.int32 if cells < 2**31 else np.int64)
+        inverse = rank[flat] - 1
         counts = np.bincount(inverse)
     else:
         _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
