@@ -122,6 +122,15 @@ registrar:
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
       # cell grows beyond it. Range [10000, 2e+08].
       max_cells: 500000
+      # Without gravity, also search about each dominant axis of the source normals (both signs:
+      # the floor, ceiling and wall directions of a room), not only about the up the best
+      # hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 degrees).
+      source_axes: true
+      # Turns about up tried per extra axis of source_axes. Range [4, 720].
+      axis_yaw_steps: 36
+      # Distinct best poses per extra axis of source_axes that are refined and re-scored. Range [1,
+      # 100].
+      axis_candidates: 4
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.

@@ -421,3 +421,34 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
     assert better is not None and better[0] == 2
     assert ratio == pytest.approx(1.0 / 1.25)
+
+
+@pytest.mark.parametrize('flip_deg', [180.0, 90.0])
+def test_without_gravity_the_search_also_turns_about_the_source_axes(flip_deg):
+    """A best hypothesis upside down (or on its side) implies a wrong up, and a search about it
+    alone cannot find the truth; the searches about the source's dominant axes do."""
+    rng = np.random.default_rng(5)
+    target = asymmetric_corner(rng).astype(np.float32)
+    tilt = Rotation.from_euler('xyz', [20.0, -30.0, 50.0], degrees=True).as_matrix()
+    gt = pose(40.0, [0.4, 0.3, 0.0])
+    gt[:3, :3] = gt[:3, :3] @ tilt.T  # the source frame is not levelled
+    source = view_of(target, gt, [1.5, 1.2], 2.5)
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_euler('x', flip_deg, degrees=True).as_matrix()
+    wrong = gt @ flip
+
+    def search(axes):
+        registrar, src, tgt = prepared_without_free_space(source, target)
+        registrar = Registrar(registrar.config.replace(**{'search.source_axes': axes}))
+        stride = -(-len(src.dense) // registrar.config.estimation.rescore_points)
+        info = {}
+        poses = registrar._search(src, tgt, src.dense[::stride], wrong, None, info)
+        rot, trans = relative_motion(gt[None], poses)
+        return float(np.min(rot + 10.0 * trans)), info['search_ups'], len(poses)
+
+    best, ups, count = search(True)
+    assert best < 3.0 and ups >= 4
+    config = RegistrarConfig().search
+    assert count == config.candidates + (ups - 1) * config.axis_candidates
+    best, ups, count = search(False)
+    assert best > 30.0 and ups == 1 and count == config.candidates

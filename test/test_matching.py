@@ -241,7 +241,8 @@ def test_nearest_cache_answers_exactly_as_the_tree_while_points_drift():
     assert 1 < cache.rebuilds < 21  # reused on small steps, rebuilt after the jumps
 
 
-def _violation_reference(source, target, T, margin, tolerance=0.02, min_range=0.1):
+def _violation_reference(source, target, T, margin, tolerance=0.02, silhouette=0.04,
+                         min_range=0.1, rays_at_most=12):
     """Brute force of FreeSpaceTest.violation: every ray compared with every target point."""
     r_s = np.linalg.norm(source, axis=1)
     keep = r_s > min_range
@@ -251,9 +252,9 @@ def _violation_reference(source, target, T, margin, tolerance=0.02, min_range=0.
     on_ray, in_front = 0, 0
     for p, r in zip(moved[r_m > min_range], r_m[r_m > min_range]):
         d = np.linalg.norm(rays - p / r, axis=1)
-        near = np.argsort(d, kind='stable')[:4]
-        near = near[d[near] < tolerance]
-        if len(near) >= 2:
+        near = np.argsort(d, kind='stable')[:rays_at_most]
+        near = near[d[near] < silhouette]
+        if np.count_nonzero(d[near] < tolerance) >= 2:
             on_ray += 1
             in_front += bool(np.all(ranges[near] > r + margin))
     return (in_front / on_ray if on_ray else 0.0), on_ray
@@ -280,6 +281,33 @@ def test_free_space_violation_matches_a_brute_force_reference():
         assert got[1] == expected[1] > 50
         assert got[0] == pytest.approx(expected[0])
         assert 0.1 < got[0] < 0.9
+    narrow = estimation.FreeSpaceTest(source, silhouette_tolerance=0.0)
+    for margin in (0.05, 0.5):
+        got = narrow.violation(T, target, margin=margin)
+        expected = _violation_reference(source, target, T, margin, silhouette=0.02)
+        assert got[1] == expected[1] and got[0] == pytest.approx(expected[0])
+
+
+def test_free_space_spares_map_points_at_a_silhouette():
+    # A camera sees a box at 2 m in front of a wall at 4 m. Map points on the box's edge, pushed
+    # a little past it by noise, sit on rays that hit the wall: with the rays of the box beside them
+    # they are no violation; deep inside the wall's part of the view they still are.
+    u = np.linspace(-0.5, 0.5, 51)  # rays 0.02 apart
+    dirs = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
+    dirs = np.column_stack([dirs, np.ones(len(dirs))])
+    on_box = dirs[:, 0] < -0.01
+    depth = np.where(on_box, 2.0, 4.0)
+    source = dirs * depth[:, None]
+    rows = np.linspace(-0.2, 0.2, 21)
+    # 0.012 past the last box ray's neighbour: 0.032 from the box rays, 0.008-0.012 from the
+    # wall rays next to it.
+    edge = np.column_stack([np.full(21, 0.012), rows, np.ones(21)]) * 2.0
+    deep = np.column_stack([np.full(21, 0.3), rows, np.ones(21)]) * 2.0
+    test = estimation.FreeSpaceTest(source)
+    narrow = estimation.FreeSpaceTest(source, silhouette_tolerance=0.0)
+    assert test.violation(np.eye(4), edge, margin=0.15) == (0.0, 21)
+    assert narrow.violation(np.eye(4), edge, margin=0.15) == (1.0, 21)
+    assert test.violation(np.eye(4), deep, margin=0.15) == (1.0, 21)
 
 
 def test_nearest_cache_with_a_single_fixed_point_and_a_bad_bound():

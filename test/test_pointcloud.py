@@ -118,3 +118,38 @@ def test_radius_knn_is_the_kd_tree_table(cloud, with_open3d, monkeypatch):
         last = ref_dist[row][found[row]].max(initial=0.0)
         nearer = ref_dist[row][found[row]] < last - 1e-9
         assert set(got[nearer]) == set(ref[nearer])
+
+
+def _axis_match(found, expected):
+    """Largest angle [deg] between each found axis and its expected one, sign-free."""
+    cos = np.abs(np.sum(np.asarray(found) * np.asarray(expected), axis=1))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
+
+
+def test_dominant_axes_recover_a_rotated_room_frame_most_populated_first():
+    # Normals of a room seen by a camera: much floor, one wall, a little of another, noise and
+    # some clutter in random directions; the whole frame turned by a random rotation.
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(21)
+    R = Rotation.random(random_state=3).as_matrix()
+    parts = [np.tile(axis, (count, 1)) * rng.choice([-1.0, 1.0], (count, 1))
+             for axis, count in ((np.array([0.0, 0.0, 1.0]), 3000),
+                                 (np.array([1.0, 0.0, 0.0]), 1500),
+                                 (np.array([0.0, 1.0, 0.0]), 600))]
+    normals = np.vstack(parts + [rng.normal(size=(800, 3))])
+    normals[:5100] += rng.normal(0.0, 0.03, (5100, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = normals[rng.permutation(len(normals))] @ R.T
+    axes = pointcloud.dominant_axes(normals)
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-12)
+    assert _axis_match(axes, R.T[[2, 0, 1]]) < 3.0
+
+
+def test_dominant_axes_of_a_single_plane_and_of_too_few_normals():
+    n = np.tile([0.0, 0.6, 0.8], (50, 1))
+    axes = pointcloud.dominant_axes(n)
+    assert _axis_match(axes[:1], n[:1]) < 1e-6
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(pointcloud.dominant_axes(np.zeros((10, 3))), np.eye(3))
+    np.testing.assert_array_equal(pointcloud.dominant_axes(np.zeros((0, 3))), np.eye(3))

@@ -199,6 +199,16 @@ class SearchConfig:
     max_cells: int = param(
         500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
         'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
+    source_axes: bool = param(
+        True, 'Without gravity, also search about each dominant axis of the source normals '
+        '(both signs: the floor, ceiling and wall directions of a room), not only about the up '
+        'the best hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 '
+        'degrees).')
+    axis_yaw_steps: int = param(
+        36, 'Turns about up tried per extra axis of source_axes.', low=4, high=720)
+    axis_candidates: int = param(
+        4, 'Distinct best poses per extra axis of source_axes that are refined and re-scored.',
+        low=1, high=100)
 
 
 @dataclass(frozen=True)

@@ -258,6 +258,10 @@ def _se3_exp(delta: np.ndarray) -> np.ndarray:
     return T
 
 
+#: Nearest rays the free-space test compares a target point with, at most.
+SILHOUETTE_RAYS = 12
+
+
 class FreeSpaceTest:
     """The observed rays of a single-viewpoint source scan, built once to test many poses.
 
@@ -268,14 +272,22 @@ class FreeSpaceTest:
     poses (a 180 degree flip in a box room) collect such violations from furniture and walls,
     even when their overlap looks as good as the truth's.
 
+    A point next to a silhouette is the exception: rays just beside a foreground object hit
+    the background, so a map point on the object's edge (shifted a little by noise) would look
+    like a violation of the truth. A point therefore violates only when every ray within
+    ``silhouette_tolerance`` passes behind it: one ray on the foreground clears it.
+
     :param source: (N, 3) source points in the source (sensor) frame [m].
     :param angular_tolerance: chord distance between unit ray directions that counts as the
-        same ray (0.02 is about 1.1 degrees).
+        same ray (0.02 is about 1.1 degrees); a target point needs two such rays to be tested.
+    :param silhouette_tolerance: chord distance of the rays that must all pass behind a tested
+        point for it to violate (at least ``angular_tolerance``; up to
+        :data:`SILHOUETTE_RAYS` nearest rays are looked at).
     :param min_range: points closer than this to the origin [m] are ignored.
     """
 
     def __init__(self, source: np.ndarray, *, angular_tolerance: float = 0.02,
-                 min_range: float = 0.1) -> None:
+                 silhouette_tolerance: float = 0.04, min_range: float = 0.1) -> None:
         src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
         r_s = np.linalg.norm(src, axis=1)
         ok = r_s > min_range
@@ -288,6 +300,7 @@ class FreeSpaceTest:
             self._lo = self._rays.mins - angular_tolerance
             self._hi = self._rays.maxes + angular_tolerance
         self._tolerance = angular_tolerance
+        self._silhouette = max(silhouette_tolerance, angular_tolerance)
         self._min_range = min_range
 
     def violation(self, T_target_source: np.ndarray, target: np.ndarray, *,
@@ -308,18 +321,16 @@ class FreeSpaceTest:
         direction = moved / r_m[:, None]
         near = np.all((direction >= self._lo) & (direction <= self._hi), axis=1)
         direction, r_m = direction[near], r_m[near]
-        k = min(4, len(self._ranges))
-        dist, idx = self._rays.query(direction, k=k, distance_upper_bound=self._tolerance,
+        k = min(SILHOUETTE_RAYS, len(self._ranges))
+        dist, idx = self._rays.query(direction, k=k, distance_upper_bound=self._silhouette,
                                      workers=WORKERS)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
-        found = np.isfinite(dist)
-        on_ray = found.sum(axis=1) >= 2
+        on_ray = np.count_nonzero(dist <= self._tolerance, axis=1) >= 2
         if not on_ray.any():
             return 0.0, 0
-        # Every nearby ray must pass well behind the target point: a single ray next to a
-        # silhouette edge may hit the background while the point sits on the foreground object.
-        ranges = np.where(found, self._ranges[np.minimum(idx, len(self._ranges) - 1)],
+        # Every ray around the point must pass well behind it (see the class notes).
+        ranges = np.where(np.isfinite(dist), self._ranges[np.minimum(idx, len(self._ranges) - 1)],
                           np.inf)[on_ray]
         in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)
         return float(in_front.mean()), int(on_ray.sum())

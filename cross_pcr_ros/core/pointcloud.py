@@ -232,6 +232,64 @@ def normal_degeneracy(normals: np.ndarray) -> float:
     return float(np.linalg.eigvalsh(n.T @ n / len(n))[0])
 
 
+#: Normals (an even subset) ``dominant_axes`` counts and draws its candidate axes from.
+AXIS_COUNT_NORMALS = 2000
+AXIS_CANDIDATES = 300
+
+
+def dominant_axes(normals: np.ndarray, *, tolerance_deg: float = 10.0) -> np.ndarray:
+    """Three orthogonal directions most normals align with (sign-free): a room's floor/ceiling
+    and wall directions (a Manhattan frame).
+
+    The first axis is the normal direction with the most normals within ``tolerance_deg`` of
+    it (either sign), the second the same among directions perpendicular to the first, the
+    third their cross product; each axis is the mean of the normals that voted for it.
+    Candidates and counts come from evenly strided subsets of the normals, so the result is
+    deterministic and costs O(300 x 2000) dot products.
+
+    :param normals: (N, 3) normals; zero rows are ignored.
+    :returns: (3, 3) unit axes as rows, most populated first; the identity when fewer than 3
+        normals are usable.
+    """
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    length = np.linalg.norm(n, axis=1)
+    n = n[length > 0.5] / length[length > 0.5, None]
+    if len(n) < 3:
+        return np.eye(3)
+    counted = n[::-(-len(n) // AXIS_COUNT_NORMALS)]
+    cos = np.cos(np.radians(tolerance_deg))
+
+    def best(candidates: np.ndarray) -> np.ndarray:
+        votes = np.count_nonzero(np.abs(candidates @ counted.T) > cos, axis=1)
+        axis = candidates[int(np.argmax(votes))]
+        # The mean of the (sign-aligned) normals that voted for it, not one noisy normal.
+        dots = counted @ axis
+        voters = np.abs(dots) > cos
+        if not voters.any():
+            return axis
+        mean = (np.sign(dots[voters])[:, None] * counted[voters]).sum(axis=0)
+        return mean / np.linalg.norm(mean)
+
+    first = best(n[::-(-len(n) // AXIS_CANDIDATES)])
+    # Perpendicular parts of every normal, kept where they are close to perpendicular already
+    # (a normal within 25 deg of the first axis says nothing about the second).
+    perp = n - np.outer(n @ first, first)
+    size = np.linalg.norm(perp, axis=1)
+    keep = size > 0.9
+    if keep.any():
+        cand = perp[keep] / size[keep, None]
+        second = best(cand[::-(-len(cand) // AXIS_CANDIDATES)])
+        second -= (second @ first) * first
+        second /= np.linalg.norm(second)
+    else:
+        # One plane only: any perpendicular direction.
+        helper = np.eye(3)[int(np.argmin(np.abs(first)))]
+        second = np.cross(first, helper)
+        second /= np.linalg.norm(second)
+    third = np.cross(first, second)
+    return np.stack([first, second, third / np.linalg.norm(third)])
+
+
 def build_pyramid(points: np.ndarray, voxel_size: float, num_levels: int) -> list[np.ndarray]:
     """Multi-level voxel pyramid: level l is grid-subsampled at ``voxel_size * 2**l``.
 

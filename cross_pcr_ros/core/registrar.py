@@ -40,8 +40,8 @@ from .errors import InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_points, as_transform, relative_motion,
                        transform_points, weighted_kabsch)
-from .pointcloud import (build_pyramid, cap_points, estimate_normals, farthest_point_sampling,
-                         normal_degeneracy, WORKERS)
+from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
+                         farthest_point_sampling, normal_degeneracy, WORKERS)
 from .result import RegistrationResult
 
 LOG = logging.getLogger(__name__)
@@ -54,6 +54,8 @@ MAX_AMBIGUITY_REFINEMENTS = 3
 PRIOR_SLACK = 1.5
 #: Credible rivals the ambiguity check compares, at most (the best of them counts).
 CREDIBLE_RIVALS = 3
+#: Source ups closer than this [deg] count as one in the correlative search.
+DISTINCT_UP_DEG = 20.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,24 +398,50 @@ class Registrar:
                 best: np.ndarray, gravity: '_Gravity | None', info: dict) -> np.ndarray:
         """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
 
-        Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source.
+        Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source
+        and, with ``search.source_axes``, each signed dominant axis of the source normals that
+        differs from it (and from one another) by more than :data:`DISTINCT_UP_DEG`: those get
+        ``axis_yaw_steps`` turns and ``axis_candidates`` poses each.
         """
+        cfg = self.config.search
+        down = _AXES[self.config.gravity.target_down]
+        runs = [(gravity, cfg.yaw_steps, cfg.candidates)]
+        if gravity is None:
+            ups = [best[:3, :3].T @ -down]
+            if cfg.source_axes:
+                limit = np.cos(np.radians(DISTINCT_UP_DEG))
+                for axis in dominant_axes(src.normals):
+                    for up in (axis, -axis):
+                        if all(up @ other < limit for other in ups):
+                            ups.append(up)
+            runs = [(self._gravity(-up), cfg.yaw_steps, cfg.candidates) if i == 0 else
+                    (self._gravity(-up), cfg.axis_yaw_steps, cfg.axis_candidates)
+                    for i, up in enumerate(ups)]
+        info['search_ups'] = len(runs)
+        found = []
+        for i, (frame, yaw_steps, count) in enumerate(runs):
+            top, score = self._search_about(frame, subset, tgt, yaw_steps, count)
+            if i == 0:
+                info['search_best_overlap'] = score
+            found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
+                                   points=subset, gravity=gravity) for T in top]
+        return np.stack(found)
+
+    def _search_about(self, frame: '_Gravity', subset: np.ndarray, tgt: PreparedCloud,
+                      yaw_steps: int, count: int) -> tuple[np.ndarray, float]:
+        """The ``count`` best distinct raw poses (C, 4, 4) of the search with the source up of
+        ``frame``, in the source frame, and the best search score."""
         cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
-        frame = gravity
-        if frame is None:
-            frame = self._gravity(best[:3, :3].T @ _AXES[self.config.gravity.target_down])
         poses, scores = correlative.yaw_translation_search(
             frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
-            yaw_steps=cfg.yaw_steps, max_cells=cfg.max_cells)
+            yaw_steps=yaw_steps, max_cells=cfg.max_cells)
         poses = frame.from_matching(poses)
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
                                         translation=acc.distinct_translation * voxel,
-                                        limit=cfg.candidates)
-        info['search_best_overlap'] = float(scores[0])
-        return np.stack([self._refine(src, tgt, poses[i], iterations=10, coarse_to_fine=True,
-                                      points=subset, gravity=gravity) for i in top])
+                                        limit=count)
+        return poses[top], float(scores[0])
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
                 free_space: estimation.FreeSpaceTest, stride: int = 1):
