@@ -289,9 +289,9 @@ def test_free_space_violation_matches_a_brute_force_reference():
 
 
 def test_free_space_spares_map_points_at_a_silhouette():
-    # A camera sees a box at 2 m in front of a wall at 4 m. Map points on the box's edge, pushed
-    # a little past it by noise, sit on rays that hit the wall: with the rays of the box beside them
-    # they are no violation; deep inside the wall's part of the view they still are.
+    # A camera sees a box at 2 m in front of a wall at 4 m. Map points on the box's edge,
+    # pushed a little past it by noise, sit on rays that hit the wall: with the rays of the box
+    # beside them they are no violation; deep inside the wall's part of the view they still are.
     u = np.linspace(-0.5, 0.5, 51)  # rays 0.02 apart
     dirs = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     dirs = np.column_stack([dirs, np.ones(len(dirs))])
