@@ -127,10 +127,10 @@ registrar:
       # hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 degrees).
       source_axes: true
       # Turns about up tried per extra axis of source_axes. Range [4, 720].
-      axis_yaw_steps: 36
+      axis_yaw_steps: 24
       # Distinct best poses per extra axis of source_axes that are refined and re-scored. Range [1,
       # 100].
-      axis_candidates: 4
+      axis_candidates: 3
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.

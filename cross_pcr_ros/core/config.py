@@ -205,9 +205,9 @@ class SearchConfig:
         'the best hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 '
         'degrees).')
     axis_yaw_steps: int = param(
-        36, 'Turns about up tried per extra axis of source_axes.', low=4, high=720)
+        24, 'Turns about up tried per extra axis of source_axes.', low=4, high=720)
     axis_candidates: int = param(
-        4, 'Distinct best poses per extra axis of source_axes that are refined and re-scored.',
+        3, 'Distinct best poses per extra axis of source_axes that are refined and re-scored.',
         low=1, high=100)
 
 
