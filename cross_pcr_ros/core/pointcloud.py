@@ -271,8 +271,8 @@ def dominant_axes(normals: np.ndarray, *, tolerance_deg: float = 10.0) -> np.nda
         return mean / np.linalg.norm(mean)
 
     first = best(n[::-(-len(n) // AXIS_CANDIDATES)])
-    # Perpendicular parts of every normal, kept where they are close to perpendicular already
-    # (a normal within 25 deg of the first axis says nothing about the second).
+    # Perpendicular parts of the normals within about 25 deg of perpendicular to the first axis
+    # (the others are mostly the first axis's own surfaces, tilted by noise).
     perp = n - np.outer(n @ first, first)
     size = np.linalg.norm(perp, axis=1)
     keep = size > 0.9
