@@ -276,22 +276,22 @@ def test_free_space_violation_matches_a_brute_force_reference():
     target = transform_points(T, np.vstack([in_view, elsewhere]))
     test = estimation.FreeSpaceTest(source)
     for margin in (0.05, 0.5):
-        got = test.violation(T, target, margin=margin)
+        got = test.violation(T, target, margin=margin, spare_silhouettes=True)
         expected = _violation_reference(source, target, T, margin)
         assert got[1] == expected[1] > 50
         assert got[0] == pytest.approx(expected[0])
         assert 0.1 < got[0] < 0.9
-    narrow = estimation.FreeSpaceTest(source, silhouette_tolerance=0.0)
-    for margin in (0.05, 0.5):
-        got = narrow.violation(T, target, margin=margin)
-        expected = _violation_reference(source, target, T, margin, silhouette=0.02)
-        assert got[1] == expected[1] and got[0] == pytest.approx(expected[0])
+        strict = test.violation(T, target, margin=margin)
+        expected = _violation_reference(source, target, T, margin, silhouette=0.02,
+                                        rays_at_most=4)
+        assert strict[1] == expected[1] and strict[0] == pytest.approx(expected[0])
 
 
 def test_free_space_spares_map_points_at_a_silhouette():
     # A camera sees a box at 2 m in front of a wall at 4 m. Map points on the box's edge,
     # pushed a little past it by noise, sit on rays that hit the wall: with the rays of the box
-    # beside them they are no violation; deep inside the wall's part of the view they still are.
+    # beside them they are spared; deep inside the wall's part of the view they violate. The
+    # strict count (the acceptance check's) counts the edge points too.
     u = np.linspace(-0.5, 0.5, 51)  # rays 0.02 apart
     dirs = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     dirs = np.column_stack([dirs, np.ones(len(dirs))])
@@ -304,10 +304,12 @@ def test_free_space_spares_map_points_at_a_silhouette():
     edge = np.column_stack([np.full(21, 0.012), rows, np.ones(21)]) * 2.0
     deep = np.column_stack([np.full(21, 0.3), rows, np.ones(21)]) * 2.0
     test = estimation.FreeSpaceTest(source)
+    assert test.violation(np.eye(4), edge, margin=0.15, spare_silhouettes=True) == (0.0, 21)
+    assert test.violation(np.eye(4), edge, margin=0.15) == (1.0, 21)
     narrow = estimation.FreeSpaceTest(source, silhouette_tolerance=0.0)
-    assert test.violation(np.eye(4), edge, margin=0.15) == (0.0, 21)
-    assert narrow.violation(np.eye(4), edge, margin=0.15) == (1.0, 21)
-    assert test.violation(np.eye(4), deep, margin=0.15) == (1.0, 21)
+    assert narrow.violation(np.eye(4), edge, margin=0.15, spare_silhouettes=True) == (1.0, 21)
+    for spare in (True, False):
+        assert test.violation(np.eye(4), deep, margin=0.15, spare_silhouettes=spare) == (1.0, 21)
 
 
 def test_nearest_cache_with_a_single_fixed_point_and_a_bad_bound():

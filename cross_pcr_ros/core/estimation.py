@@ -272,10 +272,13 @@ class FreeSpaceTest:
     poses (a 180 degree flip in a box room) collect such violations from furniture and walls,
     even when their overlap looks as good as the truth's.
 
-    A point next to a silhouette is the exception: rays just beside a foreground object hit
-    the background, so a map point on the object's edge (shifted a little by noise) would look
-    like a violation of the truth. A point therefore violates only when every ray within
-    ``silhouette_tolerance`` passes behind it: one ray on the foreground clears it.
+    A point next to a silhouette is a weak witness: rays just beside a foreground object hit
+    the background, so a map point on the object's edge (shifted a little by noise) looks like
+    a violation of the truth. ``violation(..., spare_silhouettes=True)`` counts a point only
+    when every ray within ``silhouette_tolerance`` passes behind it (one ray on the foreground
+    clears it). The re-scoring uses that, so that the truth does not lose to a wrong pose over
+    its edges; the acceptance check keeps the strict count (on the tuning and test views the
+    spared count let wrong poses of box rooms pass its threshold).
 
     :param source: (N, 3) source points in the source (sensor) frame [m].
     :param angular_tolerance: chord distance between unit ray directions that counts as the
@@ -304,12 +307,15 @@ class FreeSpaceTest:
         self._min_range = min_range
 
     def violation(self, T_target_source: np.ndarray, target: np.ndarray, *,
-                  margin: float) -> tuple[float, int]:
+                  margin: float, spare_silhouettes: bool = False) -> tuple[float, int]:
         """Violation fraction among target points that fall on an observed ray, and that number.
 
         :param T_target_source: (4, 4) hypothesis.
         :param target: (M, 3) target points in the target frame [m].
         :param margin: depth tolerance in front of the observed surface [m].
+        :param spare_silhouettes: a tested point violates only when every ray within
+            ``silhouette_tolerance`` passes behind it (else: the up to 4 rays within
+            ``angular_tolerance``).
         """
         if self._rays is None:
             return 0.0, 0
@@ -321,15 +327,17 @@ class FreeSpaceTest:
         direction = moved / r_m[:, None]
         near = np.all((direction >= self._lo) & (direction <= self._hi), axis=1)
         direction, r_m = direction[near], r_m[near]
-        k = min(SILHOUETTE_RAYS, len(self._ranges))
-        dist, idx = self._rays.query(direction, k=k, distance_upper_bound=self._silhouette,
+        k = min(SILHOUETTE_RAYS if spare_silhouettes else 4, len(self._ranges))
+        reach = self._silhouette if spare_silhouettes else self._tolerance
+        dist, idx = self._rays.query(direction, k=k, distance_upper_bound=reach,
                                      workers=WORKERS)
         if k == 1:
             dist, idx = dist[:, None], idx[:, None]
         on_ray = np.count_nonzero(dist <= self._tolerance, axis=1) >= 2
         if not on_ray.any():
             return 0.0, 0
-        # Every ray around the point must pass well behind it (see the class notes).
+        # Every ray around the point must pass well behind it: a single ray next to a silhouette
+        # may hit the background while the point sits on the foreground object.
         ranges = np.where(np.isfinite(dist), self._ranges[np.minimum(idx, len(self._ranges) - 1)],
                           np.inf)[on_ray]
         in_front = (ranges > r_m[on_ray, None] + margin).all(axis=1)

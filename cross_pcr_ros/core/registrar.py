@@ -464,7 +464,8 @@ class Registrar:
                 max_angle_deg=est.surface_angle)
             if penalise:
                 violation, _ = free_space.violation(T, tgt.dense,
-                                                    margin=acc.free_space_margin * voxel)
+                                                    margin=acc.free_space_margin * voxel,
+                                                    spare_silhouettes=True)
                 value -= est.free_space_weight * violation
             return value
         return score
