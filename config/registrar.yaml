@@ -109,6 +109,15 @@ registrar:
       # Weight of the free-space violation subtracted from the surface score (0 = off; the
       # violation needs acceptance.free_space_check, a single-viewpoint source). Range [0, 100].
       free_space_weight: 5.0
+      # Weight in the surface score of the source points on its plane_count largest planes (a
+      # room's floor and walls fit a symmetric room's wrong poses as well as the truth; what stands
+      # off them tells the poses apart). 1 = every point alike. Range [0, 1].
+      plane_weight: 0.3
+      # Largest planes of the source that plane_weight applies to (each must hold a tenth of its
+      # dense points). Range [0, 20].
+      plane_count: 3
+      # Thickness (half-width) of those planes. [voxels] Range [0.05, 100].
+      plane_distance: 0.8
     search:
       # Run the search (needs estimation.rescore_top > 0; skipped under prior.mode restrict, which
       # rules out the far poses it would add).
@@ -122,6 +131,11 @@ registrar:
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
       # cell grows beyond it. Range [10000, 2e+08].
       max_cells: 500000
+      # Correlate horizontal surfaces and the two wall directions of the target separately: a
+      # source point scores only near target surfaces of its own orientation (ranks the truth
+      # higher in the search, but did not raise the registered share on the tuning views; off by
+      # default).
+      normal_channels: false
       # Without gravity, also search about each dominant axis of the source normals (both signs:
       # the floor, ceiling and wall directions of a room), not only about the up the best
       # hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 degrees).

@@ -72,6 +72,53 @@ def test_search_grid_cap_coarsens_the_cell_and_still_finds_the_pose():
     assert rot < 3.0 and trans < 0.35, (rot, trans)
 
 
+@pytest.mark.parametrize('tilted', [False, True])
+def test_with_normals_a_point_scores_only_on_surfaces_of_its_orientation(tilted):
+    """A wall patch fits two places of the target equally by position, but only one by surface
+    orientation (the other's points are given normals of a wall turned by 90 degrees): the
+    plain correlation cannot tell them apart, the one split by orientation can."""
+    rng = np.random.default_rng(3)
+    tilt = (Rotation.from_euler('xy', [25.0, -40.0], degrees=True).as_matrix() if tilted
+            else np.eye(3))
+    patch = plane(rng, [0, 0, 0.5], [0, 1.0, 0], [0, 0, 1.0], 800)
+    floor = plane(rng, [-4, -4, 0], [9, 0, 0], [0, 9, 0], 3000)
+    real = patch + [3.0, 2.0, 0.0]
+    decoy = patch + [-2.0, -3.0, 0.0]
+    target = np.concatenate([floor, real, decoy]) @ tilt.T
+    normals = np.concatenate([np.tile([0, 0, 1.0], (len(floor), 1)),
+                              np.tile([1.0, 0, 0], (len(real), 1)),
+                              np.tile([0, 1.0, 0], (len(decoy), 1))]) @ tilt.T
+    source = patch - [0.0, 0.5, 1.0]  # the patch about its centre, facing x
+    source_normals = np.tile([1.0, 0, 0], (len(source), 1))
+    up = tilt @ [0, 0, 1.0]
+    common = dict(source=source @ tilt.T, target=target, up=up, cell=0.1, yaw_steps=36)
+
+    # Within 0.35 m: along the wall only the patch's edges hold it (the places are 7 m apart).
+    def landing(poses):  # where each pose puts the patch's centre, in the untilted frame
+        return poses[:, :3, 3] @ tilt
+
+    poses, scores = yaw_translation_search(**common)
+    centres = landing(poses)
+    at_decoy = np.linalg.norm(centres - [-2.0, -2.5, 1.0], axis=1) < 0.35
+    at_real = np.linalg.norm(centres - [3.0, 2.5, 1.0], axis=1) < 0.35
+    assert at_decoy.any() and at_real.any()
+    assert scores[at_decoy].max() > 0.9 * scores[at_real].max()
+    poses, scores = yaw_translation_search(**common, source_normals=source_normals @ tilt.T,
+                                           target_normals=normals)
+    centres = landing(poses)
+    assert np.linalg.norm(centres[0] - [3.0, 2.5, 1.0]) < 0.35, centres[0]
+    at_decoy = np.linalg.norm(centres - [-2.0, -2.5, 1.0], axis=1) < 0.35
+    assert not at_decoy.any() or scores[at_decoy].max() < 0.5 * scores[0]
+
+
+def test_search_rejects_normals_that_do_not_match_their_points():
+    rng = np.random.default_rng(2)
+    with pytest.raises(InputError, match='normals'):
+        yaw_translation_search(rng.random((50, 3)), rng.random((40, 3)), up=[0, 0, 1],
+                               cell=0.1, source_normals=rng.random((49, 3)),
+                               target_normals=rng.random((40, 3)))
+
+
 @pytest.mark.parametrize('kwargs', [dict(source=np.zeros((0, 3))),
                                     dict(target=np.full((5, 3), np.nan)),
                                     dict(cell=0.0), dict(yaw_steps=0)])
@@ -140,8 +187,8 @@ def test_surface_fitness_matches_a_brute_force_reference():
     radius, distance, angle = 0.3, 0.05, 30.0
     got = surface_fitness(T, source, s_normals, cKDTree(target), t_normals, radius=radius,
                           distance=distance, max_angle_deg=angle)
-    count = 0
-    for p, n in zip(source, s_normals):
+    on = np.zeros(len(source), dtype=bool)
+    for i, (p, n) in enumerate(zip(source, s_normals)):
         q = T[:3, :3] @ p + T[:3, 3]
         d = np.linalg.norm(target - q, axis=1)
         j = int(np.argmin(d))
@@ -149,9 +196,14 @@ def test_surface_fitness_matches_a_brute_force_reference():
             continue
         on_plane = abs((q - target[j]) @ t_normals[j]) < distance
         same = abs((T[:3, :3] @ n) @ t_normals[j]) > np.cos(np.radians(angle))
-        count += on_plane and same
-    assert got == pytest.approx(count / len(source))
-    assert 0 < count < len(source)
+        on[i] = on_plane and same
+    assert got == pytest.approx(on.mean())
+    assert 0 < on.sum() < len(source)
+    # Weighted: the weight on a surface over the total weight.
+    weights = rng.random(len(source))
+    got = surface_fitness(T, source, s_normals, cKDTree(target), t_normals, radius=radius,
+                          distance=distance, max_angle_deg=angle, weights=weights)
+    assert got == pytest.approx(weights[on].sum() / weights.sum())
 
 
 def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkeypatch):
@@ -170,7 +222,8 @@ def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkey
                         lambda self, *args, **kwargs: (wrong[None].copy(),
                                                        np.zeros((0, 2), dtype=np.int64)))
     monkeypatch.setattr(registrar_module.Registrar, '_search',
-                        lambda self, src, tgt, subset, best, gravity, info: gt[None].copy())
+                        lambda self, src, tgt, subset, normals, best, gravity, info:
+                        gt[None].copy())
     result = Registrar(config).register(source, target)
     assert result.info.get('winner') == 'search'
     assert result.info['search_confirmed'] is False
@@ -442,7 +495,8 @@ def test_without_gravity_the_search_also_turns_about_the_source_axes(flip_deg):
         registrar = Registrar(registrar.config.replace(**{'search.source_axes': axes}))
         stride = -(-len(src.dense) // registrar.config.estimation.rescore_points)
         info = {}
-        poses = registrar._search(src, tgt, src.dense[::stride], wrong, None, info)
+        poses = registrar._search(src, tgt, src.dense[::stride], src.normals[::stride], wrong,
+                                  None, info)
         rot, trans = relative_motion(gt[None], poses)
         return float(np.min(rot + 10.0 * trans)), info['search_ups'], len(poses)
 
@@ -452,3 +506,36 @@ def test_without_gravity_the_search_also_turns_about_the_source_axes(flip_deg):
     assert count == config.candidates + (ups - 1) * config.axis_candidates
     best, ups, count = search(False)
     assert best > 30.0 and ups == 1 and count == config.candidates
+
+
+def test_the_score_weighs_what_stands_off_the_largest_planes_more():
+    """A map with a gap in its wall where the view's wall lands (a patch the LiDAR missed):
+    counted point by point, a slide that moves the view's wall onto covered wall but its box
+    off the map's box fits better than the truth; with the floor and walls weighed at
+    ``estimation.plane_weight`` the truth wins."""
+    rng = np.random.default_rng(12)
+    floor = plane(rng, [0, 0, 0], [6, 0, 0], [0, 6, 0], 9000)
+    wall = plane(rng, [0, 0, 0], [6, 0, 0], [0, 0, 2.5], 6000)
+    box = np.concatenate([plane(rng, [2.5, 2.0, 0], [0.6, 0, 0], [0, 0, 0.8], 500),
+                          plane(rng, [2.5, 2.0, 0.8], [0.6, 0, 0], [0, 0.6, 0], 500),
+                          plane(rng, [2.5, 2.6, 0], [0.6, 0, 0], [0, 0, 0.8], 500)])
+    gap = (wall[:, 0] > 1.2) & (wall[:, 0] < 3.4) & (wall[:, 2] > 0.6)
+    target = np.concatenate([floor, wall[~gap], box]).astype(np.float32)
+    seen = np.concatenate([floor, wall, box])
+    seen = seen[(seen[:, 0] > 1.0) & (seen[:, 0] < 4.0) & (seen[:, 1] < 3.5)]
+    source = seen.astype(np.float32)  # the truth is the identity
+    slide = pose(0.0, [2.2, 0.0, 0.0])
+    registrar, src, tgt = prepared_without_free_space(source, target)
+    assert src.planar.mean() > 0.7 and not src.planar[np.all(
+        (src.dense > [2.5, 2.0, 0.05]) & (src.dense < [3.1, 2.6, 0.75]), axis=1)].any()
+    free_space = None  # the scorer does not use it with the check off
+
+    def scores(weight):
+        r = Registrar(registrar.config.replace(**{'estimation.plane_weight': weight}))
+        score = r._scorer(src, tgt, free_space)
+        return score(np.eye(4)), score(slide)
+
+    truth, wrong = scores(1.0)
+    assert wrong > truth
+    truth, wrong = scores(RegistrarConfig().estimation.plane_weight)
+    assert truth > wrong

@@ -153,3 +153,44 @@ def test_dominant_axes_of_a_single_plane_and_of_too_few_normals():
     np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-12)
     np.testing.assert_array_equal(pointcloud.dominant_axes(np.zeros((10, 3))), np.eye(3))
     np.testing.assert_array_equal(pointcloud.dominant_axes(np.zeros((0, 3))), np.eye(3))
+
+
+def test_largest_planes_find_the_floor_and_walls_of_a_tilted_room_and_not_its_clutter():
+    """A floor, two walls and a box (smaller than a tenth of the points) turned by a random
+    rotation: the three planes are found, the box and scattered clutter are not, whatever
+    order the points come in."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(8)
+
+    def patch(origin, u, v, n, normal):
+        a, b = rng.random((2, n, 1))
+        pts = np.asarray(origin, float) + a * np.asarray(u, float) + b * np.asarray(v, float)
+        return pts + rng.normal(0, 0.005, (n, 3)), np.tile(normal, (n, 1)).astype(float)
+
+    parts = [patch([0, 0, 0], [5, 0, 0], [0, 4, 0], 3000, [0, 0, 1]),
+             patch([0, 0, 0], [5, 0, 0], [0, 0, 2.5], 1500, [0, 1, 0]),
+             patch([0, 0, 0], [0, 4, 0], [0, 0, 2.5], 1200, [1, 0, 0]),
+             patch([2, 2, 0.3], [0.6, 0, 0], [0, 0, 0.6], 300, [0, 1, 0]),
+             patch([2, 2, 0.9], [0.6, 0, 0], [0, 0.6, 0], 300, [0, 0, 1])]
+    clutter = rng.random((400, 3)) * [4, 3, 2] + [0.5, 0.5, 0.2]
+    points = np.vstack([p for p, _ in parts] + [clutter])
+    normals = np.vstack([n for _, n in parts] + [rng.normal(size=(400, 3))])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    truth = np.zeros(len(points), dtype=bool)
+    truth[:5700] = True
+    # Clutter points that happen to lie within the band of a plane count as on it.
+    band = (np.abs(points[:, 2]) < 0.04) | (np.abs(points[:, 1]) < 0.04) | \
+        (np.abs(points[:, 0]) < 0.04)
+    R = Rotation.random(random_state=4).as_matrix()
+    order = rng.permutation(len(points))
+    on = pointcloud.largest_planes(points[order] @ R.T + [1.0, -2.0, 0.5], normals[order] @ R.T,
+                                   count=3, distance=0.04)
+    got = np.empty_like(on)
+    got[order] = on
+    assert got[truth].all()
+    assert not got[(~truth) & ~band].any()
+    # More rounds than planes of a tenth: the box's faces do not qualify.
+    assert (pointcloud.largest_planes(points, normals, count=6, distance=0.04) == got).all()
+    assert not pointcloud.largest_planes(points, normals, count=0, distance=0.04).any()
+    assert not pointcloud.largest_planes(points[:2], normals[:2], count=3, distance=0.04).any()

@@ -176,6 +176,16 @@ class EstimationConfig:
         5.0, 'Weight of the free-space violation subtracted from the surface score (0 = off; '
         'the violation needs acceptance.free_space_check, a single-viewpoint source).',
         low=0.0, high=100.0)
+    plane_weight: float = param(
+        0.3, "Weight in the surface score of the source points on its plane_count largest "
+        "planes (a room's floor and walls fit a symmetric room's wrong poses as well as the "
+        'truth; what stands off them tells the poses apart). 1 = every point alike.',
+        low=0.0, high=1.0)
+    plane_count: int = param(
+        3, 'Largest planes of the source that plane_weight applies to (each must hold a tenth '
+        'of its dense points).', low=0, high=20)
+    plane_distance: float = param(
+        0.8, 'Thickness (half-width) of those planes.', unit='voxels', low=0.05, high=100.0)
 
 
 @dataclass(frozen=True)
@@ -199,6 +209,11 @@ class SearchConfig:
     max_cells: int = param(
         500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
         'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
+    normal_channels: bool = param(
+        False, 'Correlate horizontal surfaces and the two wall directions of the target '
+        'separately: a source point scores only near target surfaces of its own orientation '
+        '(ranks the truth higher in the search, but did not raise the registered share on the '
+        'tuning views; off by default).')
     source_axes: bool = param(
         True, 'Without gravity, also search about each dominant axis of the source normals '
         '(both signs: the floor, ceiling and wall directions of a room), not only about the up '

@@ -8,8 +8,15 @@ target (the idea of the correlative scan matchers of 2-D SLAM, in 3-D). Features
 this finds poses that sparse feature matches miss, and the alternatives of a symmetric room that
 the ambiguity check must see.
 
-Cost: ``yaw_steps`` FFTs over a grid the size of the target's bounding box plus the source's
-extent, with ``cell``-sized cells; the cell grows when that grid would exceed ``max_cells``.
+With the normals of both clouds the correlation is split by surface orientation: floors and
+other horizontal surfaces, and walls in two directions (those of the target's dominant wall axes,
+weighted by cos^2 and sin^2 of a wall normal's azimuth from them). A source wall point then scores
+only near target walls that face its way, not at every corner it passes, so the true pose ranks
+higher among a room's alternatives.
+
+Cost: ``yaw_steps`` FFTs (three with normals) over a grid the size of the target's bounding box
+plus the source's extent, with ``cell``-sized cells; the cell grows when that grid would exceed
+``max_cells``.
 """
 
 from __future__ import annotations
@@ -19,12 +26,19 @@ from scipy import fft, ndimage
 
 from .errors import InputError
 from .geometry import align_vectors
-from .pointcloud import WORKERS
+from .pointcloud import WORKERS, dominant_axes
+
+#: A normal within this cosine of up is a horizontal surface's (floor, table, ceiling).
+HORIZONTAL_COS = 0.7
+#: Target cells whose surfaces of a channel weigh at least this count as occupied in it.
+CHANNEL_OCCUPIED = 0.3
 
 
 def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.ndarray,
                            cell: float, yaw_steps: int = 72, peaks_per_yaw: int = 3,
-                           max_cells: int = 500_000) -> tuple[np.ndarray, np.ndarray]:
+                           max_cells: int = 500_000, source_normals: np.ndarray | None = None,
+                           target_normals: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
     """Best poses over turns about ``up`` and all translations.
 
     :param source: (N, 3) source points [m], in a frame whose up agrees with the target's.
@@ -37,9 +51,12 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     :param yaw_steps: turns tried, evenly spaced over 360 degrees.
     :param peaks_per_yaw: best translations kept per turn (at least two cells apart).
     :param max_cells: cap on the correlation grid; the cell grows beyond it.
+    :param source_normals: (N, 3), ``target_normals``: (M, 3) unit normals (sign-free); with
+        both, a point scores only against target surfaces of its orientation (module notes).
     :returns: poses (H, 4, 4) mapping source points onto the target, best first, and their
         scores (H,): the mean score of the source points, in [0, 1].
-    :raises InputError: on empty or non-finite clouds, or a non-positive cell.
+    :raises InputError: on empty or non-finite clouds, a non-positive cell, or normals that do
+        not match their points.
     """
     S = np.asarray(source, dtype=np.float64).reshape(-1, 3)
     Q = np.asarray(target, dtype=np.float64).reshape(-1, 3)
@@ -50,6 +67,13 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     if not cell > 0 or yaw_steps < 1 or peaks_per_yaw < 1:
         raise InputError(f'bad search settings: cell {cell}, yaw_steps {yaw_steps}, '
                          f'peaks_per_yaw {peaks_per_yaw}')
+    split = source_normals is not None and target_normals is not None
+    if split:
+        Sn = np.asarray(source_normals, dtype=np.float64).reshape(-1, 3)
+        Qn = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)
+        if len(Sn) != len(S) or len(Qn) != len(Q):
+            raise InputError(f'the search got {len(Sn)} source and {len(Qn)} target normals for '
+                             f'{len(S)} and {len(Q)} points')
     # Work where up is +z: turns are then about z and grids stay axis-aligned.
     U = align_vectors(up, np.array([0.0, 0.0, 1.0]))
     S, Q = S @ U.T, Q @ U.T
@@ -73,11 +97,21 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     a_lo = np.array([-radius - cell / 2, -radius - cell / 2, z_lo - cell / 2])
     size = [fft.next_fast_len(int(n)) for n in n_a + n_b]
 
-    occupied = np.zeros(tuple(n_b), dtype=bool)
-    occupied[tuple(np.floor((Q - b_lo) / cell).astype(np.int64).T)] = True
-    # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
-    field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
-    field_hat = fft.rfftn(field, size, workers=WORKERS)
+    target_cells = tuple(np.floor((Q - b_lo) / cell).astype(np.int64).T)
+    if split:
+        Sn, Qn = Sn @ U.T, Qn @ U.T
+        channels = _Channels(Qn)
+        target_weights = channels.weights(Qn)
+    else:
+        target_weights = np.ones((len(Q), 1))
+    field_hats = []
+    for w in target_weights.T:
+        presence = np.zeros(tuple(n_b), dtype=np.float32)
+        np.maximum.at(presence, target_cells, w.astype(np.float32))
+        occupied = presence >= CHANNEL_OCCUPIED
+        # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
+        field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
+        field_hats.append(fft.rfftn(field, size, workers=WORKERS))
 
     poses, scores = [], []
     min_gap = 2
@@ -86,11 +120,15 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         c, s = np.cos(angle), np.sin(angle)
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         idx = np.floor((S @ Rz.T - a_lo) / cell).astype(np.int64)
-        idx = np.clip(idx, 0, n_a - 1)
-        counts = np.zeros(tuple(n_a), dtype=np.float32)
-        np.add.at(counts, tuple(idx.T), 1.0)
-        corr = fft.irfftn(np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat, size,
-                          workers=WORKERS)
+        idx = tuple(np.clip(idx, 0, n_a - 1).T)
+        source_weights = channels.weights(Sn @ Rz.T) if split else np.ones((len(S), 1))
+        product = 0
+        for w, field_hat in zip(source_weights.T, field_hats):
+            counts = np.zeros(tuple(n_a), dtype=np.float32)
+            np.add.at(counts, idx, w.astype(np.float32))
+            product = product + np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat
+        # The transform is linear: one inverse for the sum of the channels.
+        corr = fft.irfftn(product, size, workers=WORKERS)
         flat = corr.ravel()
         best = np.argpartition(flat, -8 * peaks_per_yaw)[-8 * peaks_per_yaw:]
         best = best[np.argsort(-flat[best])]
@@ -113,3 +151,23 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     poses_arr, scores_arr = np.stack(poses), np.asarray(scores)
     order = np.argsort(-scores_arr, kind='stable')
     return poses_arr[order], scores_arr[order]
+
+
+class _Channels:
+    """Surface-orientation weights of points in a frame where up is +z (module notes).
+
+    Horizontal surfaces go to channel 0; a wall normal at azimuth a from the target's first
+    horizontal dominant axis weighs cos^2(a) in channel 1 and sin^2(a) in channel 2 (sign-free,
+    as the normals of a merged LiDAR map point either way).
+    """
+
+    def __init__(self, target_normals: np.ndarray) -> None:
+        walls = [axis for axis in dominant_axes(target_normals) if abs(axis[2]) < HORIZONTAL_COS]
+        self._azimuth = float(np.arctan2(walls[0][1], walls[0][0])) if walls else 0.0
+
+    def weights(self, normals: np.ndarray) -> np.ndarray:
+        """(N, 3) channel weights of (N, 3) normals; each row sums to 1."""
+        horizontal = np.abs(normals[:, 2]) > HORIZONTAL_COS
+        a = np.arctan2(normals[:, 1], normals[:, 0]) - self._azimuth
+        wall = ~horizontal
+        return np.stack([horizontal, wall * np.cos(a) ** 2, wall * np.sin(a) ** 2], axis=1)

@@ -346,8 +346,9 @@ class FreeSpaceTest:
 
 def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     target_tree: cKDTree, target_normals: np.ndarray, *, radius: float,
-                    distance: float, max_angle_deg: float) -> float:
-    """Share of source points that land on a target surface.
+                    distance: float, max_angle_deg: float,
+                    weights: np.ndarray | None = None) -> float:
+    """Share of source points that land on a target surface (by weight, with ``weights``).
 
     A moved source point counts when its nearest target point is within ``radius``, its
     distance to that point's tangent plane is under ``distance`` and the two normals differ by
@@ -357,6 +358,8 @@ def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np
 
     :param points: (N, 3) source points [m]; ``normals``: (N, 3) their unit normals.
     :param target_tree: KD-tree of the target points; ``target_normals``: their unit normals.
+    :param weights: (N,) non-negative weights of the points (default: all 1); the result is the
+        weight of the points on a surface over the total weight.
     """
     R, t = T_target_source[:3, :3], T_target_source[:3, 3]
     moved = np.asarray(points, dtype=np.float64) @ R.T + t
@@ -370,5 +373,9 @@ def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np
     plane = np.abs(np.einsum('ij,ij->i', offset, n_t))
     agree = np.abs(np.einsum('ij,ij->i', np.asarray(normals, np.float64)[found] @ R.T, n_t))
     on = (plane < distance) & (agree > np.cos(np.radians(max_angle_deg)))
-    return float(on.sum() / len(moved))
+    if weights is None:
+        return float(on.sum() / len(moved))
+    weights = np.asarray(weights, dtype=np.float64)
+    total = float(weights.sum())
+    return float(weights[found][on].sum() / total) if total > 0 else 0.0
 

@@ -290,6 +290,49 @@ def dominant_axes(normals: np.ndarray, *, tolerance_deg: float = 10.0) -> np.nda
     return np.stack([first, second, third / np.linalg.norm(third)])
 
 
+#: Candidate planes tried per plane found by :func:`largest_planes` (an even subset of points).
+PLANE_CANDIDATES = 300
+
+
+def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, distance: float,
+                   min_share: float = 0.1) -> np.ndarray:
+    """Which points lie on the ``count`` largest planes of a cloud (a room's floor and walls).
+
+    Greedy and deterministic: each round, the planes through an even subset of the remaining
+    points (each point with its own normal) are candidates; the one with the most remaining
+    points within ``distance`` wins, is refitted to those points by least squares, takes the
+    points within ``distance`` of the refit, and is removed. A round whose plane holds fewer than
+    ``min_share`` of all points ends the search.
+
+    :param points: (N, 3) points [m]; ``normals``: (N, 3) their unit normals (zero rows are
+        not used as candidates).
+    :param distance: plane thickness [m] (half-width of the band).
+    :returns: (N,) bool, True on one of the planes found.
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    on = np.zeros(len(P), dtype=bool)
+    usable = np.linalg.norm(n, axis=1) > 0.5
+    for _ in range(count):
+        free = np.flatnonzero(~on)
+        seeds = free[usable[free]]
+        if len(free) < 3 or len(seeds) == 0:
+            break
+        seeds = seeds[::-(-len(seeds) // PLANE_CANDIDATES)]
+        offsets = np.einsum('ij,ij->i', n[seeds], P[seeds])
+        support = np.count_nonzero(np.abs(P[free] @ n[seeds].T - offsets) < distance, axis=0)
+        best = int(np.argmax(support))
+        members = free[np.abs(P[free] @ n[seeds[best]] - offsets[best]) < distance]
+        if len(members) >= 3:
+            centre = P[members].mean(axis=0)
+            normal = np.linalg.svd(P[members] - centre, full_matrices=False)[2][-1]
+            members = free[np.abs((P[free] - centre) @ normal) < distance]
+        if len(members) < min_share * len(P):
+            break
+        on[members] = True
+    return on
+
+
 def build_pyramid(points: np.ndarray, voxel_size: float, num_levels: int) -> list[np.ndarray]:
     """Multi-level voxel pyramid: level l is grid-subsampled at ``voxel_size * 2**l``.
 

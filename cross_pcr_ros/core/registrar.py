@@ -41,7 +41,8 @@ from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_points, as_transform, relative_motion,
                        transform_points, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
-                         farthest_point_sampling, normal_degeneracy, WORKERS)
+                         farthest_point_sampling, largest_planes, normal_degeneracy,
+                         WORKERS)
 from .result import RegistrationResult
 
 LOG = logging.getLogger(__name__)
@@ -66,6 +67,8 @@ class PreparedCloud:
     :ivar normals: (N_0, 3) float32 unit normals of the dense level.
     :ivar variation: (N_0,) float32 surface variation lambda_min / sum(lambda) of the dense
         level at the normal radius (0 on planes, up to 1/3 at corners and clutter).
+    :ivar planar: (N_0,) bool, the dense points on the cloud's ``estimation.plane_count``
+        largest planes (:func:`~cross_pcr_ros.core.pointcloud.largest_planes`).
     :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`).
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
     :ivar num_input_points: finite points of the raw input.
@@ -75,6 +78,7 @@ class PreparedCloud:
     levels: tuple[np.ndarray, ...]
     normals: np.ndarray
     variation: np.ndarray
+    planar: np.ndarray
     features: CloudFeatures
     voxel_size: float
     backend: str
@@ -158,6 +162,9 @@ class Registrar:
         normals, variation = estimate_normals(levels[0], radius,
                                               max_neighbors=cfg.features.max_neighbors,
                                               viewpoint=viewpoint)
+        est = cfg.estimation
+        planar = largest_planes(levels[0], normals, count=est.plane_count,
+                                distance=est.plane_distance * voxel)
         dense_tree = cKDTree(levels[0])
         if isinstance(up, str):
             if up != 'map':
@@ -169,7 +176,7 @@ class Registrar:
         features = self._extractor.encode(feats)
         _check_features(self._extractor.name, features.dense, features.sparse)
         return PreparedCloud(
-            levels=tuple(levels), normals=normals, variation=variation,
+            levels=tuple(levels), normals=normals, variation=variation, planar=planar,
             features=features, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
@@ -343,8 +350,8 @@ class Registrar:
             if cfg.search.enabled and not restricted and \
                     dense_fit.max(initial=-np.inf) > -np.inf:
                 # Poses the features missed, and the alternatives of a symmetric room.
-                searched = self._search(src, tgt, subset, refined_T[np.argmax(dense_fit)],
-                                        gravity, info)
+                searched = self._search(src, tgt, subset, src.normals[::stride],
+                                        refined_T[np.argmax(dense_fit)], gravity, info)
                 refined_T = np.concatenate([refined_T, searched])
                 dense_fit = np.concatenate([dense_fit, self._allowed(
                     searched, np.array([score(T) for T in searched]), init, gravity)])
@@ -395,8 +402,11 @@ class Registrar:
                             init=init, gravity=gravity, free_space=free_space)
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
-                best: np.ndarray, gravity: '_Gravity | None', info: dict) -> np.ndarray:
+                subset_normals: np.ndarray, best: np.ndarray, gravity: '_Gravity | None',
+                info: dict) -> np.ndarray:
         """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
+
+        ``subset`` (S, 3) and ``subset_normals`` (S, 3): the source points it searches with.
 
         Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source
         and, with ``search.source_axes``, each signed dominant axis of the source normals that
@@ -420,23 +430,29 @@ class Registrar:
         info['search_ups'] = len(runs)
         found = []
         for i, (frame, yaw_steps, count) in enumerate(runs):
-            top, score = self._search_about(frame, subset, tgt, yaw_steps, count)
+            top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count)
             if i == 0:
                 info['search_best_overlap'] = score
             found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
                                    points=subset, gravity=gravity) for T in top]
         return np.stack(found)
 
-    def _search_about(self, frame: '_Gravity', subset: np.ndarray, tgt: PreparedCloud,
-                      yaw_steps: int, count: int) -> tuple[np.ndarray, float]:
+    def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
+                      tgt: PreparedCloud, yaw_steps: int,
+                      count: int) -> tuple[np.ndarray, float]:
         """The ``count`` best distinct raw poses (C, 4, 4) of the search with the source up of
-        ``frame``, in the source frame, and the best search score."""
+        ``frame``, in the source frame, and the best search score. ``subset`` (S, 3) and
+        ``subset_normals`` (S, 3): the source points searched with, in the source frame."""
         cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
+        normals = {}
+        if cfg.normal_channels:
+            normals = dict(source_normals=frame.to_matching(subset_normals),
+                           target_normals=tgt.normals)
         poses, scores = correlative.yaw_translation_search(
             frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
-            yaw_steps=yaw_steps, max_cells=cfg.max_cells)
+            yaw_steps=yaw_steps, max_cells=cfg.max_cells, **normals)
         poses = frame.from_matching(poses)
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
                                         translation=acc.distinct_translation * voxel,
@@ -456,12 +472,17 @@ class Registrar:
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
         penalise = acc.free_space_check and est.free_space_weight > 0
+        weights = None
+        if est.plane_weight < 1 and src.planar[::stride].any():
+            # The floor and walls fit a symmetric room's wrong poses too: what stands off them
+            # (furniture, doors, the room's own shape) decides.
+            weights = np.where(src.planar[::stride], est.plane_weight, 1.0)
 
         def score(T: np.ndarray) -> float:
             value = estimation.surface_fitness(
                 T, points, normals, tgt.dense_tree, tgt.normals,
                 radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
-                max_angle_deg=est.surface_angle)
+                max_angle_deg=est.surface_angle, weights=weights)
             if penalise:
                 violation, _ = free_space.violation(T, tgt.dense,
                                                     margin=acc.free_space_margin * voxel,
