@@ -290,8 +290,10 @@ def dominant_axes(normals: np.ndarray, *, tolerance_deg: float = 10.0) -> np.nda
     return np.stack([first, second, third / np.linalg.norm(third)])
 
 
-#: Candidate planes tried per plane found by :func:`largest_planes` (an even subset of points).
-PLANE_CANDIDATES = 300
+#: Candidate planes tried per plane found by :func:`largest_planes` (an even subset of points),
+#: and the even subset of the remaining points their support is counted on.
+PLANE_CANDIDATES = 150
+PLANE_COUNT_POINTS = 2000
 
 
 def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, distance: float,
@@ -299,10 +301,11 @@ def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, dista
     """Which points lie on the ``count`` largest planes of a cloud (a room's floor and walls).
 
     Greedy and deterministic: each round, the planes through an even subset of the remaining
-    points (each point with its own normal) are candidates; the one with the most remaining
-    points within ``distance`` wins, is refitted to those points by least squares, takes the
-    points within ``distance`` of the refit, and is removed. A round whose plane holds fewer than
-    ``min_share`` of all points ends the search.
+    points (each point with its own normal) are candidates; the one with the most points of an
+    even subset of the remaining ones within ``distance`` wins, is refitted by least squares to
+    the remaining points within ``distance`` of it, takes those within ``distance`` of the refit,
+    and is removed. A round whose plane holds fewer than ``min_share`` of all points ends the
+    search. Cost: O(N) per round plus 150 x 2000 point-plane distances.
 
     :param points: (N, 3) points [m]; ``normals``: (N, 3) their unit normals (zero rows are
         not used as candidates).
@@ -320,7 +323,8 @@ def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, dista
             break
         seeds = seeds[::-(-len(seeds) // PLANE_CANDIDATES)]
         offsets = np.einsum('ij,ij->i', n[seeds], P[seeds])
-        support = np.count_nonzero(np.abs(P[free] @ n[seeds].T - offsets) < distance, axis=0)
+        counted = P[free[::-(-len(free) // PLANE_COUNT_POINTS)]]
+        support = np.count_nonzero(np.abs(counted @ n[seeds].T - offsets) < distance, axis=0)
         best = int(np.argmax(support))
         members = free[np.abs(P[free] @ n[seeds[best]] - offsets[best]) < distance]
         if len(members) >= 3:
