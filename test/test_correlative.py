@@ -539,3 +539,34 @@ def test_the_score_weighs_what_stands_off_the_largest_planes_more():
     assert wrong > truth
     truth, wrong = scores(RegistrarConfig().estimation.plane_weight)
     assert truth > wrong
+
+
+@pytest.mark.parametrize('channels', [False, True])
+def test_the_registrar_hands_the_search_its_normals_only_when_asked(monkeypatch, channels):
+    """``search.normal_channels`` decides whether the search gets the source's (turned into
+    the matching frame) and the map's normals."""
+    from cross_pcr_ros.core import correlative
+    rng = np.random.default_rng(5)
+    target = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(40.0, [0.4, 0.3, 0.0])
+    source = view_of(target, gt, [1.5, 1.2], 2.5)
+    calls = []
+    real = correlative.yaw_translation_search
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(correlative, 'yaw_translation_search', spy)
+    registrar = Registrar(RegistrarConfig().replace(**{'search.normal_channels': channels}))
+    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    result = registrar.register(source, target, gravity_source=gravity)
+    assert len(calls) == 1
+    if not channels:
+        assert 'source_normals' not in calls[0] and 'target_normals' not in calls[0]
+        return
+    n = calls[0]['source_normals']
+    assert n.shape[1] == 3 and np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-4)
+    assert len(calls[0]['target_normals']) == len(registrar.prepare(target).dense)
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert rot < 2.0 and trans < 0.1
