@@ -30,7 +30,7 @@ from .pointcloud import WORKERS, dominant_axes
 
 #: A normal within this cosine of up is a horizontal surface's (floor, table, ceiling).
 HORIZONTAL_COS = 0.7
-#: Target cells whose surfaces of a channel weigh at least this count as occupied in it.
+#: A target cell is occupied in a channel when one of its points weighs at least this there.
 CHANNEL_OCCUPIED = 0.3
 
 
@@ -97,18 +97,17 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     a_lo = np.array([-radius - cell / 2, -radius - cell / 2, z_lo - cell / 2])
     size = [fft.next_fast_len(int(n)) for n in n_a + n_b]
 
-    target_cells = tuple(np.floor((Q - b_lo) / cell).astype(np.int64).T)
+    target_cells = np.floor((Q - b_lo) / cell).astype(np.int64)
     if split:
         Sn, Qn = Sn @ U.T, Qn @ U.T
         channels = _Channels(Qn)
-        target_weights = channels.weights(Qn)
+        members = (channels.weights(Qn) >= CHANNEL_OCCUPIED).T  # (3, M)
     else:
-        target_weights = np.ones((len(Q), 1))
+        members = [slice(None)]
     field_hats = []
-    for w in target_weights.T:
-        presence = np.zeros(tuple(n_b), dtype=np.float32)
-        np.maximum.at(presence, target_cells, w.astype(np.float32))
-        occupied = presence >= CHANNEL_OCCUPIED
+    for rows in members:
+        occupied = np.zeros(tuple(n_b), dtype=bool)
+        occupied[tuple(target_cells[rows].T)] = True
         # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
         field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
         field_hats.append(fft.rfftn(field, size, workers=WORKERS))
@@ -121,11 +120,13 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         idx = np.floor((S @ Rz.T - a_lo) / cell).astype(np.int64)
         idx = tuple(np.clip(idx, 0, n_a - 1).T)
-        source_weights = channels.weights(Sn @ Rz.T) if split else np.ones((len(S), 1))
+        # Each point adds 1 to its cell; split, it adds its weight in each channel.
+        source_weights = (channels.weights(Sn @ Rz.T).T.astype(np.float32) if split
+                          else [1.0])
         product = 0
-        for w, field_hat in zip(source_weights.T, field_hats):
+        for w, field_hat in zip(source_weights, field_hats):
             counts = np.zeros(tuple(n_a), dtype=np.float32)
-            np.add.at(counts, idx, w.astype(np.float32))
+            np.add.at(counts, idx, w)
             product = product + np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat
         # The transform is linear: one inverse for the sum of the channels.
         corr = fft.irfftn(product, size, workers=WORKERS)

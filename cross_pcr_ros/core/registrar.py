@@ -472,11 +472,12 @@ class Registrar:
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
         penalise = acc.free_space_check and est.free_space_weight > 0
+        planar = src.planar[::stride]
         weights = None
-        if est.plane_weight < 1 and src.planar[::stride].any():
+        if est.plane_weight < 1 and planar.any():
             # The floor and walls fit a symmetric room's wrong poses too: what stands off them
             # (furniture, doors, the room's own shape) decides.
-            weights = np.where(src.planar[::stride], est.plane_weight, 1.0)
+            weights = np.where(planar, est.plane_weight, 1.0)
 
         def score(T: np.ndarray) -> float:
             value = estimation.surface_fitness(
