@@ -154,24 +154,3 @@ def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):
     wide = registrar._refine(src, tgt, guess, iterations=10, schedule=GUESS_SCHEDULE)
     assert relative_motion(narrow, pair.T_target_source)[1] > 0.1
     assert relative_motion(wide, pair.T_target_source)[1] < 0.05
-
-
-def test_given_gravity_the_search_poses_get_the_wide_schedule(pair, monkeypatch):
-    """A search pose half a metre off is pulled onto the answer given gravity, so it does not
-    stand as a rival of it; without gravity the search's poses keep the short refinement."""
-    registrar = Registrar(RegistrarConfig())
-    src, tgt = registrar.prepare(pair.source), registrar.prepare(pair.target)
-    off = pair.T_target_source.copy()
-    off[:3, 3] += [0.35, -0.3, 0.1]  # 0.47 m off
-    monkeypatch.setattr(Registrar, '_search_about',
-                        lambda self, *args, **kwargs: (off[None], 1.0))
-    subset = src.dense[::4]
-    gravity = registrar._gravity(pair.T_target_source[:3, :3].T @ -UP)
-    upright = registrar._search(src, tgt, subset, src.normals[::4], pair.T_target_source,
-                                gravity, {})
-    assert upright.shape == (1, 4, 4)
-    assert relative_motion(upright[0], pair.T_target_source)[1] < 0.05
-    free = registrar._search(src, tgt, subset, src.normals[::4], pair.T_target_source, None,
-                             {})
-    # One pose per up searched about, each left where the short refinement stops.
-    assert all(relative_motion(T, pair.T_target_source)[1] > 0.1 for T in free)

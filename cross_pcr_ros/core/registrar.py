@@ -428,20 +428,13 @@ class Registrar:
                     (self._gravity(-up), cfg.axis_yaw_steps, cfg.axis_candidates)
                     for i, up in enumerate(ups)]
         info['search_ups'] = len(runs)
-        # A search pose a grid cell or two from the answer that the short refinement leaves
-        # half-way counts as a distinct rival and makes a right answer look ambiguous. Given
-        # gravity (the refinement keeps poses upright) the guess's wide schedule pulls such
-        # poses in (on the tuning views four more right answers accepted, none wrong); without
-        # it, the wide gates let poses tilt away (one view fewer registered).
-        schedule = GUESS_SCHEDULE if gravity is not None else None
         found = []
         for i, (frame, yaw_steps, count) in enumerate(runs):
             top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count)
             if i == 0:
                 info['search_best_overlap'] = score
             found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
-                                   points=subset, schedule=schedule, gravity=gravity)
-                      for T in top]
+                                   points=subset, gravity=gravity) for T in top]
         return np.stack(found)
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
