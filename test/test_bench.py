@@ -460,3 +460,31 @@ def test_noisy_gravity_is_the_true_down_off_by_the_stated_error():
     assert np.degrees(np.arccos(np.clip(g @ true, -1, 1))) == pytest.approx(GRAVITY_ERROR_DEG)
     assert np.array_equal(g, noisy_gravity(T, 'pair-a', down))
     assert not np.allclose(g, noisy_gravity(T, 'pair-b', down))
+
+
+def test_quick_bench_draws_its_figure_and_links_it(quick_run):
+    pytest.importorskip('matplotlib')
+    _, out = quick_run
+    png = out / bench.PLOT_NAME
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    text = (out / bench.MARKDOWN_NAME).read_text()
+    headline = text.split('## Headline', 1)[1].split('## Protocol', 1)[0]
+    assert f']({bench.PLOT_NAME})' in headline
+
+
+def test_recall_grid_reads_the_document_and_marks_what_did_not_run():
+    def summary(recall, pairs=4, status='ok'):
+        return {'registration_recall': recall, 'num_pairs': pairs, 'median_time_s': 1.0,
+                'status': status}
+    document = {'methods': ['cross_pcr', 'fgr', 'small_gicp'], 'datasets': {
+        'real': {'subsets': {'all': {'methods': {
+            'cross_pcr': summary(0.75), 'fgr': summary(0.25),
+            'small_gicp': summary(None, pairs=0, status='not installed')}}}},
+        'empty': {'subsets': {'all': {'methods': {
+            'cross_pcr': summary(None, pairs=0), 'fgr': summary(None, pairs=0)}}}},
+        'synthetic': {'subsets': {'all': {'methods': {
+            'cross_pcr': summary(0.5), 'fgr': summary(0.0)}}}}}}
+    rows, methods, grid = bench.recall_grid(document)
+    assert rows == ['real', 'synthetic'] and methods == document['methods']
+    np.testing.assert_array_equal(grid[:, :2], [[75.0, 25.0], [50.0, 0.0]])
+    assert np.isnan(grid[:, 2]).all()

@@ -130,6 +130,10 @@ DEFAULT_DATA = Path('..') / 'shared' / 'data'
 #: File names written by :func:`write_report`.
 MARKDOWN_NAME = 'benchmarks.md'
 JSON_NAME = 'benchmarks.json'
+#: The figure next to them (written when matplotlib is installed).
+PLOT_NAME = 'benchmarks.png'
+#: The dataset of the figure's time-against-recall panel: the set of the accuracy target.
+PLOT_TIME_DATASET = 'synthetic_lidar_well_posed'
 #: Percentile of the time reported next to the median.
 TIME_PERCENTILE = 95.0
 #: Period of the resident-memory sampler [s].
@@ -1092,7 +1096,8 @@ def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
 
 # -- report -----------------------------------------------------------------------------------
 def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``benchmarks.md`` and ``benchmarks.json`` into ``output_dir`` (created if needed).
+    """Write ``benchmarks.md``, ``benchmarks.json`` and (with matplotlib) ``benchmarks.png``
+    into ``output_dir`` (created if needed).
 
     :returns: the paths of the markdown and the JSON file.
     """
@@ -1100,9 +1105,97 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
     folder.mkdir(parents=True, exist_ok=True)
     md = folder / MARKDOWN_NAME
     js = folder / JSON_NAME
-    md.write_text(format_markdown(report))
-    js.write_text(json.dumps(report.to_dict(), indent=1, allow_nan=False) + '\n')
+    document = report.to_dict()
+    plotted = write_plot(document, folder / PLOT_NAME)
+    md.write_text(format_markdown(report, plot=PLOT_NAME if plotted else None))
+    js.write_text(json.dumps(document, indent=1, allow_nan=False) + '\n')
     return md, js
+
+
+def recall_grid(document: Mapping[str, Any]) -> tuple[list[str], list[str], np.ndarray]:
+    """Datasets (rows), methods (columns) and their RR [%] on subset ``all`` from a
+    :meth:`BenchReport.to_dict` document (or the JSON file read back); NaN where a method did
+    not run (not installed, failed to load) or a dataset has no pairs."""
+    methods = list(document['methods'])
+    rows, values = [], []
+    for key, dataset in document['datasets'].items():
+        summaries = dataset['subsets'].get('all', {}).get('methods', {})
+        if not any(summaries.get(m, {}).get('num_pairs') for m in methods):
+            continue
+        rows.append(key)
+        values.append([_plot_value(summaries.get(m), 'registration_recall', 100.0)
+                       for m in methods])
+    return rows, methods, np.array(values, dtype=np.float64).reshape(len(rows), len(methods))
+
+
+def write_plot(document: Mapping[str, Any], path: Path) -> bool:
+    """The figure of a bench run: RR of every method on every dataset (a colour table), and
+    each method's median time against its RR on :data:`PLOT_TIME_DATASET` (or the first
+    dataset when that one did not run).
+
+    :param document: :meth:`BenchReport.to_dict` output, or ``benchmarks.json`` read back.
+    :returns: False (with a log line) without matplotlib or without a dataset to draw.
+    """
+    try:
+        import matplotlib
+        matplotlib.use('Agg')
+        import matplotlib.pyplot as plt
+    except ImportError:
+        LOG.warning('matplotlib is not installed (pip install -r requirements-bench.txt): '
+                    'no plot written')
+        return False
+    rows, methods, grid = recall_grid(document)
+    if not rows:
+        LOG.warning('no dataset with pairs: no plot written')
+        return False
+    fig, (left, right) = plt.subplots(1, 2, figsize=(16, 0.45 * len(rows) + 4.5),
+                                      gridspec_kw={'width_ratios': [1.6, 1]})
+    image = left.imshow(np.ma.masked_invalid(grid), cmap='viridis', vmin=0, vmax=100,
+                        aspect='auto')
+    image.cmap.set_bad('lightgrey')
+    for (r, c), value in np.ndenumerate(grid):
+        left.text(c, r, 'n/a' if np.isnan(value) else f'{value:.0f}', ha='center',
+                  va='center', fontsize=8, color='black' if np.isnan(value) or value > 60
+                  else 'white')
+    left.set_xticks(range(len(methods)), methods, rotation=45, ha='right', fontsize=8)
+    left.set_yticks(range(len(rows)), rows, fontsize=8)
+    left.set_title('registration recall [%] (subset all)')
+    fig.colorbar(image, ax=left, fraction=0.03)
+    key = PLOT_TIME_DATASET if PLOT_TIME_DATASET in rows else rows[0]
+    summaries = document['datasets'][key]['subsets']['all']['methods']
+    for method in methods:
+        time_s = _plot_value(summaries.get(method), 'median_time_s')
+        recall = _plot_value(summaries.get(method), 'registration_recall', 100.0)
+        if not (np.isfinite(time_s) and np.isfinite(recall) and time_s > 0):
+            continue
+        ours = method in REGISTRAR_METHODS
+        right.scatter(time_s, recall, marker='o' if method in GLOBAL_METHODS else 's',
+                      color='tab:red' if ours else 'tab:blue', zorder=3)
+        right.annotate(method, (time_s, recall), textcoords='offset points', xytext=(4, 3),
+                       fontsize=7)
+    right.set_xscale('log')
+    right.set_ylim(-5, 105)
+    right.set_xlabel('median time per pair [s] (log)')
+    right.set_ylabel('registration recall [%]')
+    right.set_title(f'{key}: time against recall\n(circles: global, squares: from a guess; '
+                    'red: this package)', fontsize=9)
+    right.grid(True, which='both', alpha=0.3)
+    env = document.get('environment', {})
+    fig.suptitle(f'cross-pcr bench, {env.get("date", "")}, '
+                 f'{env.get("hardware", {}).get("cpu", "")}, revision '
+                 f'{env.get("source_revision") or "unknown"}', fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def _plot_value(summary: Mapping[str, Any] | None, name: str, scale: float = 1.0) -> float:
+    """A summary figure for the plot, NaN when the method did not run or has no value."""
+    if not summary or summary.get('status', 'ok') != 'ok' or not summary.get('num_pairs'):
+        return math.nan
+    value = summary.get(name)
+    return math.nan if value is None else float(value) * scale
 
 
 def format_headline(report: BenchReport) -> str:
@@ -1137,8 +1230,8 @@ def format_overview(report: BenchReport) -> str:
     return _table(head, rows)
 
 
-def format_markdown(report: BenchReport) -> str:
-    """The ``benchmarks.md`` text."""
+def format_markdown(report: BenchReport, plot: str | None = None) -> str:
+    """The ``benchmarks.md`` text; ``plot``: the file name of the figure next to it, if any."""
     env = report.environment
     hw = env['hardware']
     versions = ', '.join(f'{k} {v}' for k, v in env['versions'].items())
@@ -1169,6 +1262,8 @@ def format_markdown(report: BenchReport) -> str:
         '',
         format_headline(report),
         '',
+        *([f'![registration recall of every method on every dataset, and time against recall]'
+           f'({plot})', ''] if plot else []),
         f'- command: `{env["command"] or "run_bench()"}` (`cross-pcr` is '
         '`python -m cross_pcr_ros.cli`)',
         f'- date: {env["date"]}',
