@@ -9,7 +9,7 @@ Subcommands::
     cross-pcr evaluate --ablation [MANIFEST.json] [--ablation-checkpoint NAME=PATH ...]
                        [--ablation-rows ...] [--ablation-data ...] [--ablation-seeds A:B]
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
-    cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...]
+    cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...] [--replot]
     cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...] [--backends ...]
     cross-pcr node-bench [--output-dir docs] [--duration 60] [--rate 30] [--map-points N]
     cross-pcr synth --out DIR --seeds A:B [--kind KIND] [--rotation so3|yaw|none]
@@ -187,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help='smoke test in a few minutes: synthetic seeds 1000:1002 (SfM-like '
                             'pairs 1000 only), 3DMatch-DD target voxel 0.1, 1 rotation per '
                             'real pair')
+    bench.add_argument('--replot', action='store_true',
+                       help='run nothing: draw benchmarks.png again from the benchmarks.json '
+                            'in --output-dir (needs matplotlib)')
     bench.add_argument('--output-dir', metavar='DIR', type=Path, default=Path('docs'),
                        help='folder of benchmarks.md and benchmarks.json (default: docs)')
     bench.add_argument('--data', metavar='DIR', type=Path,
@@ -436,6 +439,26 @@ def _cmd_config(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .evaluation import bench
 
+    if args.replot:
+        document = args.output_dir / bench.JSON_NAME
+        try:
+            data = json.loads(document.read_text())
+        except (OSError, ValueError) as exc:
+            print(f'{PROG} bench: error: cannot read {document}: {exc}', file=sys.stderr)
+            return 2
+        png = args.output_dir / bench.PLOT_NAME
+        try:
+            drawn = bench.write_plot(data, png)
+        except (KeyError, TypeError, AttributeError) as exc:
+            print(f'{PROG} bench: error: {document} is not a benchmarks.json of cross-pcr '
+                  f'bench ({type(exc).__name__}: {exc})', file=sys.stderr)
+            return 2
+        if not drawn:
+            print(f'{PROG} bench: error: no figure drawn (matplotlib missing, or no dataset '
+                  f'with pairs in {document})', file=sys.stderr)
+            return 2
+        print(f'wrote {png}')
+        return 0
     config = _load_config(args)
     seeds = bench.QUICK_SEEDS if args.quick else bench.DEFAULT_SEEDS
     sfm_seeds = bench.QUICK_SFM_SEEDS if args.quick else None

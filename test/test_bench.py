@@ -488,3 +488,23 @@ def test_recall_grid_reads_the_document_and_marks_what_did_not_run():
     assert rows == ['real', 'synthetic'] and methods == document['methods']
     np.testing.assert_array_equal(grid[:, :2], [[75.0, 25.0], [50.0, 0.0]])
     assert np.isnan(grid[:, 2]).all()
+
+
+def test_replot_draws_the_figure_from_a_stored_json(quick_run, tmp_path, capsys):
+    pytest.importorskip('matplotlib')
+    _, out = quick_run
+    (tmp_path / bench.JSON_NAME).write_text((out / bench.JSON_NAME).read_text())
+    assert main(['bench', '--replot', '--output-dir', str(tmp_path)]) == 0
+    assert (tmp_path / bench.PLOT_NAME).read_bytes()[:4] == b'\x89PNG'
+    assert not (tmp_path / bench.MARKDOWN_NAME).exists()  # nothing else is written
+
+
+@pytest.mark.parametrize('content, match', [(None, 'cannot read'), ('{"x": 1', 'cannot read'),
+                                            ('{"methods": []}', 'not a benchmarks.json')])
+def test_replot_of_a_missing_or_foreign_json_is_a_user_error(tmp_path, capsys, content, match):
+    if content is not None:
+        (tmp_path / bench.JSON_NAME).write_text(content)
+    if match == 'not a benchmarks.json':
+        pytest.importorskip('matplotlib')
+    assert main(['bench', '--replot', '--output-dir', str(tmp_path)]) == 2
+    assert match in capsys.readouterr().err
