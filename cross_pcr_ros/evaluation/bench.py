@@ -74,6 +74,7 @@ from . import metrics
 from .machine import (cpu_model as _cpu_model, load_average as _load_average,
                       source_revision as _source_revision, version as _version)
 from .evaluate import CROSS_PCR, load_manifest, Pair, PairRecord, summarize_records
+from .figures import pyplot
 
 LOG = logging.getLogger(__name__)
 
@@ -1136,13 +1137,8 @@ def write_plot(document: Mapping[str, Any], path: Path) -> bool:
     :param document: :meth:`BenchReport.to_dict` output, or ``benchmarks.json`` read back.
     :returns: False (with a log line) without matplotlib or without a dataset to draw.
     """
-    try:
-        import matplotlib
-        matplotlib.use('Agg')
-        import matplotlib.pyplot as plt
-    except ImportError:
-        LOG.warning('matplotlib is not installed (pip install -r requirements-bench.txt): '
-                    'no plot written')
+    plt = pyplot(LOG)
+    if plt is None:
         return False
     rows, methods, grid = recall_grid(document)
     if not rows:

@@ -42,6 +42,7 @@ from ..core import LocalMap, MapIndex, Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError
 from ..core.geometry import relative_motion
 from .bench import environment, PeakMemory
+from .figures import pyplot
 
 LOG = logging.getLogger(__name__)
 
@@ -341,13 +342,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
 
 def write_plot(report: ScalingReport, path: Path) -> bool:
     """Latency and memory against size, log-log; False (with a log line) without matplotlib."""
-    try:
-        import matplotlib
-        matplotlib.use('Agg')
-        import matplotlib.pyplot as plt
-    except ImportError:
-        LOG.warning('matplotlib is not installed (pip install -r requirements-bench.txt): '
-                    'no plot written')
+    plt = pyplot(LOG)
+    if plt is None:
         return False
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
     panels = (('source', 'source points (map prepared once)'),
