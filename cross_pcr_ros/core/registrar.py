@@ -787,8 +787,8 @@ class Registrar:
                       f'{acc.min_inliers}')
         elif surface < acc.min_surface_fitness:
             reason = (f'low_surface_fitness: {surface:.3f} < acceptance.min_surface_fitness '
-                      f'{acc.min_surface_fitness:g} (little of the source lies on the target\'s '
-                      'surfaces, or target points show through it)')
+                      f'{acc.min_surface_fitness:g} (little of the source lies on the surfaces of '
+                      'the target, or target points show through it)')
         elif eig < acc.min_normal_eigenvalue:
             reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
                       f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
