@@ -161,10 +161,6 @@ registrar:
       min_fitness: 0.3
       # Minimum number of inlier dense source points. Range [0, inf].
       min_inliers: 30
-      # Minimum surface score of the answer on every dense source point (the
-      # estimation.rescore_metric surface score: the weighted share of source points on a target
-      # surface minus free_space_weight times the free-space violation); 0 = off. Range [0, 1].
-      min_surface_fitness: 0.25
       # Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the view is
       # degenerate (a wall, a floor-wall corner). Range [0, 0.34].
       min_normal_eigenvalue: 0.03

@@ -8,11 +8,8 @@ import pytest
 
 from cross_pcr_ros.core import (InputError, PreparedCloud, Registrar, RegistrarConfig,
                                 RegistrationResult, register)
-from cross_pcr_ros.core import estimation
 from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.core.pointcloud import voxel_downsample
-from cross_pcr_ros.data.synthetic import make_well_posed_pair
-from cross_pcr_ros.evaluation.bench import perturbed_guess
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').exists(),
@@ -163,69 +160,3 @@ def test_featureless_input_is_rejected_not_trusted():
     result = Registrar().register(plane, shifted)
     assert not result.accepted
     assert np.isfinite(result.T_target_source).all()
-
-
-def _surface_fitness_reference(registrar, src, tgt, T):
-    """The surface score of T by brute force: every source point against every target point."""
-    est, acc = registrar.config.estimation, registrar.config.acceptance
-    voxel = registrar.config.pyramid.voxel_size
-    moved = src.dense.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    target = tgt.dense.astype(np.float64)
-    on = np.zeros(len(moved), dtype=bool)
-    for lo in range(0, len(moved), 256):
-        block = moved[lo:lo + 256]
-        d2 = ((block[:, None, :] - target[None, :, :]) ** 2).sum(axis=2)
-        j = d2.argmin(axis=1)
-        near = np.sqrt(d2[np.arange(len(block)), j]) <= est.surface_radius * voxel
-        n_t = tgt.normals[j].astype(np.float64)
-        plane = np.abs(((block - target[j]) * n_t).sum(axis=1))
-        n_s = src.normals[lo:lo + 256].astype(np.float64) @ T[:3, :3].T
-        agree = np.abs((n_s * n_t).sum(axis=1))
-        on[lo:lo + 256] = (near & (plane < est.surface_distance * voxel)
-                           & (agree > np.cos(np.radians(est.surface_angle))))
-    weights = np.where(src.planar, est.plane_weight, 1.0)
-    free_space = estimation.FreeSpaceTest(src.dense)
-    violation, _ = free_space.violation(T, tgt.dense, margin=acc.free_space_margin * voxel,
-                                        spare_silhouettes=True)
-    return weights[on].sum() / weights.sum() - est.free_space_weight * violation
-
-
-def test_an_answer_off_the_map_surfaces_is_rejected():
-    """Synthetic view 37 (a tuning seed) from the benchmark's guess, 10 deg and 0.5 m off: the
-    answer keeps most of the guess's slide, and after the free-space penalty only about a fifth
-    of the source lies on the map's surfaces, though 57 % of it is within 0.1 m of map points
-    (fitness). The surface check rejects it; without the check it was accepted."""
-    pair = make_well_posed_pair(37)
-    guess = perturbed_guess(pair.T_target_source, f'lidar-s37-v{pair.view}', (10.0, 0.5))
-    config = RegistrarConfig().replace(**{'prior.mode': 'restrict'})
-    registrar = Registrar(config)
-    target = registrar.prepare(pair.target)
-    result = registrar.register(pair.source, target, init_T_target_source=guess)
-    rot, trans = relative_motion(result.T_target_source, pair.T_target_source)
-    assert trans > 0.3  # wrong
-    assert result.fitness > config.acceptance.min_fitness
-    assert not result.accepted
-    assert result.reason.startswith('low_surface_fitness'), result.reason
-    source = registrar.prepare(pair.source, apply_range_gate=True, viewpoint=np.zeros(3),
-                               up=None)
-    reference = _surface_fitness_reference(registrar, source, target, result.T_target_source)
-    assert result.info['surface_fitness'] == pytest.approx(reference, abs=1e-9)
-    assert reference < config.acceptance.min_surface_fitness
-
-    unchecked = Registrar(config.replace(**{'acceptance.min_surface_fitness': 0.0}))
-    again = unchecked.register(pair.source, target, init_T_target_source=guess)
-    assert np.array_equal(again.T_target_source, result.T_target_source)
-    assert again.accepted, again.reason
-
-
-@needs_data
-def test_accepted_real_answer_scores_high_on_the_map_surfaces(demo_pair):
-    src, tgt, gt = demo_pair
-    registrar = Registrar()
-    target = registrar.prepare(tgt)
-    result = registrar.register(src, target)
-    assert result.accepted and success(result, gt), result.reason
-    source = registrar.prepare(src, apply_range_gate=True, viewpoint=np.zeros(3), up=None)
-    reference = _surface_fitness_reference(registrar, source, target, result.T_target_source)
-    assert result.info['surface_fitness'] == pytest.approx(reference, abs=1e-9)
-    assert reference > registrar.config.acceptance.min_surface_fitness

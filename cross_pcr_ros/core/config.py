@@ -249,11 +249,6 @@ class AcceptanceConfig:
         0.3, 'Minimum fraction of dense source points within inlier_distance of the target.',
         low=0.0, high=1.0)
     min_inliers: int = param(30, 'Minimum number of inlier dense source points.', low=0)
-    min_surface_fitness: float = param(
-        0.25, 'Minimum surface score of the answer on every dense source point (the '
-        'estimation.rescore_metric surface score: the weighted share of source points on a '
-        'target surface minus free_space_weight times the free-space violation); 0 = off.',
-        low=0.0, high=1.0)
     min_normal_eigenvalue: float = param(
         0.03, 'Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the '
         'view is degenerate (a wall, a floor-wall corner).', low=0.0, high=0.34)

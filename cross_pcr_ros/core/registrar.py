@@ -460,16 +460,15 @@ class Registrar:
         return poses[top], float(scores[0])
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
-                free_space: estimation.FreeSpaceTest, stride: int = 1,
-                metric: str | None = None):
-        """The re-scoring score of a pose (``metric``, default ``estimation.rescore_metric``)
-        on every ``stride``-th dense source point: a function of T (4, 4), higher is better.
-        ``free_space``: the source's rays (built once per registration)."""
+                free_space: estimation.FreeSpaceTest, stride: int = 1):
+        """The re-scoring score of a pose (``estimation.rescore_metric``) on every ``stride``-th
+        dense source point: a function of T (4, 4), higher is better. ``free_space``: the
+        source's rays (built once per registration)."""
         est = self.config.estimation
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
         points = src.dense[::stride]
-        if (metric or est.rescore_metric) == 'points':
+        if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
         penalise = acc.free_space_check and est.free_space_weight > 0
@@ -756,11 +755,6 @@ class Registrar:
         map_eig = normal_degeneracy(tgt.normals[nearest[inl]]) if inl.any() else 0.0
         violation, on_ray = free_space.violation(T, tgt.dense,
                                                  margin=acc.free_space_margin * voxel)
-        # The re-scoring's surface score on every dense point: the share of the source on the
-        # target's surfaces, less the penalty for target points seen through the source.
-        surface = (float(self._scorer(src, tgt, free_space, metric='surface')(T))
-                   if np.isfinite(T).all() else 0.0)
-        info['surface_fitness'] = surface
         info['free_space_violation'] = violation
         info['free_space_samples'] = on_ray
         info['normal_eigenvalue'] = eig
@@ -785,10 +779,6 @@ class Registrar:
         elif inl.sum() < acc.min_inliers:
             reason = (f'too_few_inliers: {int(inl.sum())} < acceptance.min_inliers '
                       f'{acc.min_inliers}')
-        elif surface < acc.min_surface_fitness:
-            reason = (f'low_surface_fitness: {surface:.3f} < acceptance.min_surface_fitness '
-                      f'{acc.min_surface_fitness:g} (little of the source lies on the surfaces of '
-                      'the target, or target points show through it)')
         elif eig < acc.min_normal_eigenvalue:
             reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
                       f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
