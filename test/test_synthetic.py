@@ -155,6 +155,33 @@ def test_pair_ground_truth(pair):
     assert np.percentile(map_dist, 99.9) < 6 * 0.015
 
 
+def test_room_fit_at_the_truth_and_below_the_floor(pair):
+    T = pair.T_target_source
+    on_surface, see_through = pair.room_fit(T)
+    assert on_surface > 0.95 and see_through < 0.01
+    # Lowered by 0.3 m, the floor's points sink under the floor: off every surface, and their
+    # rays cross the floor 0.3 m / sin(incidence) > 0.1 m before them. Walls stay walls.
+    floor = _to_world(T, pair.source)[:, 2] < 0.02
+    assert floor.mean() > 0.1
+    lowered = T.copy()
+    lowered[2, 3] -= 0.3
+    on_low, through_low = pair.room_fit(lowered)
+    assert through_low >= 0.9 * floor.mean()
+    assert on_low <= on_surface - 0.9 * floor.mean()
+    # A stride gives the same shares within sampling noise.
+    strided = pair.room_fit(T, stride=7)
+    assert abs(strided[0] - on_surface) < 0.02 and strided[1] < 0.01
+
+
+@pytest.mark.parametrize('bad', [dict(T_target_source=np.eye(3)),
+                                 dict(T_target_source=np.full((4, 4), np.nan)),
+                                 dict(T_target_source=np.eye(4), stride=0),
+                                 dict(T_target_source=np.eye(4), stride=1.5)])
+def test_room_fit_rejects_bad_input(pair, bad):
+    with pytest.raises(InputError):
+        pair.room_fit(**bad)
+
+
 def test_organised_frame_has_nan_where_dropped(room):
     T = syn.camera_pose([room.size[0] / 2, room.size[1] / 2, 1.2], yaw=0.5, pitch=0.3)
     frame = syn.simulate_depth_camera(room, T, 11, width=160, height=120, fx=131.25,

@@ -41,6 +41,11 @@ OVERLAP_DISTANCE = 0.1
 METRIC_VOXEL_SIZE = 0.05
 #: Radius of the normal estimation of the eigenvalue metric [m].
 METRIC_NORMAL_RADIUS = 0.1
+#: :meth:`SyntheticPair.room_fit`: a view point within this of the room's surfaces is on them [m].
+ROOM_FIT_DISTANCE = 0.05
+#: :meth:`SyntheticPair.room_fit`: a ray sees through the room when a surface lies more than this
+#: in front of its point [m].
+ROOM_FIT_MARGIN = 0.1
 
 # A camera pose that sees fewer valid pixels than this share is redrawn (at most so many times).
 _MIN_VALID_FRACTION = 0.2
@@ -890,6 +895,42 @@ class SyntheticPair:
         """Whether the pair passes the protocol: overlap >= 0.6 and eigenvalue >= 0.03."""
         return (self.overlap >= WELL_POSED_MIN_OVERLAP
                 and self.min_normal_eigenvalue >= WELL_POSED_MIN_EIGENVALUE)
+
+    def room_fit(self, T_target_source: np.ndarray, *, stride: int = 1) -> tuple[float, float]:
+        """How well the view fits the room's true surfaces when placed with a pose.
+
+        The ground-truth counterpart of a registrar's score: the room's mesh, not the map
+        sampled from it. At the truth the view lies on the surfaces (up to its noise) and sees
+        through none. A wrong pose that scores as well as the truth against the map but fits the
+        room worse lost on what the map covers; one that fits the room as well (a view of a bare
+        corner put into another corner) cannot be told from the truth by any map of this room.
+
+        :param T_target_source: (4, 4) pose of the camera in the map (room) frame.
+        :param stride: use every ``stride``-th source point.
+        :returns: ``(on_surface, see_through)``: the share of the points within
+            :data:`ROOM_FIT_DISTANCE` of a surface, and the share whose ray from the camera
+            meets a surface more than :data:`ROOM_FIT_MARGIN` before the point.
+        :raises InputError: on a malformed pose or stride.
+        """
+        T = np.asarray(T_target_source, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise InputError(f'T_target_source must be a finite (4, 4) matrix, got shape '
+                             f'{T.shape}')
+        if isinstance(stride, bool) or int(stride) != stride or stride < 1:
+            raise InputError(f'stride must be a whole number >= 1, got {stride!r}')
+        points = np.asarray(self.source, dtype=np.float64)[::int(stride)]
+        if len(points) == 0:
+            return 0.0, 0.0
+        world = points @ T[:3, :3].T + T[:3, 3]
+        on_surface = float(np.mean(self.room.distance(world) < ROOM_FIT_DISTANCE))
+        rays = world - T[:3, 3]
+        length = np.linalg.norm(rays, axis=1)
+        seen = length > 1e-9
+        hit, _ = self.room.cast_rays(np.broadcast_to(T[:3, 3], rays[seen].shape),
+                                     rays[seen] / length[seen, None])
+        see_through = float(np.count_nonzero(hit < length[seen] - ROOM_FIT_MARGIN)
+                            / len(points))
+        return on_surface, see_through
 
     @property
     def difficulty(self) -> str:
