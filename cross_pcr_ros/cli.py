@@ -11,6 +11,7 @@ Subcommands::
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
     cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...] [--replot]
     cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...] [--backends ...]
+                      [--rivals ...]
     cross-pcr node-bench [--output-dir docs] [--duration 60] [--rate 30] [--map-points N]
     cross-pcr synth --out DIR --seeds A:B [--kind KIND] [--rotation so3|yaw|none]
     cross-pcr train --data DIR [--val-data DIR] [--out runs/NAME] [--resume] ...
@@ -236,6 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     scale.add_argument('--backends', metavar='NAME,...', default='learned',
                        help='other feature backends also timed on the largest source, each with '
                             'the map prepared by it (default learned; "" for none)')
+    scale.add_argument('--rivals', metavar='NAME,...', default='global,fpfh_ransac',
+                       help='alternatives also timed on the largest source: global (this '
+                            'registrar without the guess), fpfh_ransac (Open3D FPFH + RANSAC, '
+                            'the map\'s features computed once); default both, "" for none')
     scale.set_defaults(run=_cmd_scaling)
 
     node_bench = sub.add_parser(
@@ -515,6 +520,7 @@ def _cmd_scaling(args: argparse.Namespace) -> int:
         crop_radius=args.crop_radius or scaling.DEFAULT_CROP_RADIUS,
         config=_load_config(args), command=[PROG, *args.argv],
         backends=tuple(b.strip() for b in args.backends.split(',') if b.strip()),
+        rivals=tuple(r.strip() for r in args.rivals.split(',') if r.strip()),
         on_point=lambda p: print(f'{p.sweep:10s} {p.size:>10,d} points  {p.latency_s:7.3f} s  '
                                  f'{p.peak_mib:7.0f} MiB  TE {p.translation_error_m:.3f} m',
                                  flush=True))

@@ -79,6 +79,22 @@ def test_baselines_on_independently_sampled_copy(easy_case):
         assert result.method == name
 
 
+def test_a_target_prepared_once_gives_the_same_answer(easy_case):
+    source, T, rng = easy_case
+    target = metrics.transform_points(T, _scene(rng))
+    prepared = baselines.prepare_fpfh(target, 0.05)
+    assert len(prepared.cloud.points) > 0 and prepared.feature.data.shape[0] == 33
+    for fn in (baselines.fpfh_ransac, baselines.fgr):
+        raw = fn(source, target, voxel_size=0.05, seed=3)
+        once = fn(source, prepared, voxel_size=0.05, seed=3)
+        np.testing.assert_array_equal(once.T_target_source, raw.T_target_source)
+        np.testing.assert_array_equal(once.correspondences_target, raw.correspondences_target)
+    with pytest.raises(InputError, match='prepared with voxel_size 0.05'):
+        baselines.fpfh_ransac(source, prepared, voxel_size=0.1)
+    with pytest.raises(InputError, match='target'):
+        baselines.prepare_fpfh(np.zeros((0, 3)), 0.05)
+
+
 def test_result_is_read_only(easy_case):
     source, T, _ = easy_case
     result = baselines.fgr(source, metrics.transform_points(T, source), voxel_size=0.1)

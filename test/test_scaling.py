@@ -22,13 +22,14 @@ def test_tiled_map_repeats_the_room_on_a_grid():
 
 def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
-                 '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense'])
+                 '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense',
+                 '--rivals', 'global,fpfh_ransac,bogus'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
     report = json.loads((tmp_path / 'scaling.json').read_text())
     sweeps = {p['sweep'] for p in report['points']}
-    assert sweeps == {'source', 'map_crop', 'map_whole', 'backend'}
+    assert sweeps == {'source', 'map_crop', 'map_whole', 'backend', 'rival'}
     # The learned backend on the largest source (without torch it is reported as not
     # measured); an unknown one is reported, not dropped.
     unavailable = report['settings']['unavailable_backends']
@@ -41,8 +42,19 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
         assert '| learned | 12,000 |' in (tmp_path / 'scaling.md').read_text()
     for p in report['points']:
         assert p['latency_s'] > 0
-        # A guess 0.2 m / 10 deg off: every run ends near the truth.
-        assert p['translation_error_m'] < 0.1, p
+        if p['sweep'] != 'rival':
+            # A guess 0.2 m / 10 deg off: every run ends near the truth.
+            assert p['translation_error_m'] < 0.1, p
+    # The rivals ran on the largest source; an unknown one is reported, not dropped.
+    rivals = {p['label']: p for p in report['points'] if p['sweep'] == 'rival'}
+    assert 'bogus' in report['settings']['unavailable_rivals']
+    assert rivals['global']['size'] == 12000
+    if importlib.util.find_spec('open3d') is None:
+        assert 'fpfh_ransac' in report['settings']['unavailable_rivals']
+    else:
+        ransac = rivals['fpfh_ransac']
+        assert ransac['size'] == 12000 and ransac['accepted'] == 0
+        assert np.isfinite(ransac['rotation_error_deg'])
     md = (tmp_path / 'scaling.md').read_text()
     assert '| 12,000 |' in md
     # The stage profile of the largest source adds up to (at most) its total.
@@ -52,6 +64,9 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     assert '| prepare_source |' in md
     assert '| fpfh | 12,000 |' in md
     assert '| nonsense | - | not measured:' in md
+    assert '| this registrar from the guess | 12,000 |' in md
+    assert '| this registrar, no guess | 12,000 |' in md
+    assert '| bogus | - | not measured: unknown' in md
 
 
 @pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])

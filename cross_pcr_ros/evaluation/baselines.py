@@ -6,7 +6,9 @@
 
 Both voxel-downsample the two clouds with ``voxel_size``, estimate normals within
 ``2 * voxel_size`` and FPFH within ``5 * voxel_size``. The time they report covers all of it
-(downsampling, normals, features, matching, refinement), from arrays in to transform out.
+(downsampling, normals, features, matching, refinement), from arrays in to transform out; a
+target prepared once with :func:`prepare_fpfh` (a map registered against many frames) leaves its
+own preparation out.
 
 Local refiners start from an initial guess ``init_T_target_source`` (:data:`LOCAL_BASELINES`):
 
@@ -99,7 +101,37 @@ class BaselineResult:
                 f'time={self.time_s:.2f} s)')
 
 
-def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0.05,
+@dataclass(frozen=True, repr=False)
+class PreparedFPFH:
+    """A cloud downsampled, with normals and FPFH as the Open3D baselines prepare it, to register
+    many sources against (a map prepared once; :func:`prepare_fpfh`).
+
+    :ivar cloud: the downsampled ``open3d.geometry.PointCloud`` with normals.
+    :ivar feature: its ``open3d.pipelines.registration.Feature`` (33 x N FPFH).
+    :ivar voxel_size: the voxel it was prepared with [m].
+    """
+
+    cloud: Any
+    feature: Any
+    voxel_size: float
+
+    def __repr__(self) -> str:
+        return f'PreparedFPFH({len(self.cloud.points)} points, voxel_size={self.voxel_size:g})'
+
+
+def prepare_fpfh(points: np.ndarray, voxel_size: float = 0.05) -> PreparedFPFH:
+    """Downsample ``points`` (N, 3) [m] with ``voxel_size``, estimate normals (radius 2x) and FPFH
+    (radius 5x) once, for :func:`fpfh_ransac` and :func:`fgr` as their ``target``.
+
+    :raises InputError: on an empty or malformed cloud or a non-positive voxel.
+    :raises MissingDependencyError: without open3d.
+    """
+    cloud, feature = _prepare(_open3d(), 'target', points, voxel_size)
+    return PreparedFPFH(cloud, feature, float(voxel_size))
+
+
+def fpfh_ransac(source: np.ndarray, target: np.ndarray | PreparedFPFH, *,
+                voxel_size: float = 0.05,
                 max_iterations: int = 100_000, confidence: float = 0.999,
                 edge_length_similarity: float = 0.9, icp: bool = False,
                 icp_iterations: int = 30, seed: int | None = 0) -> BaselineResult:
@@ -110,7 +142,8 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0
     one with the best inlier count at ``1.5 * voxel_size``.
 
     :param source: (N, 3) source points, source frame [m].
-    :param target: (M, 3) target points, target frame [m].
+    :param target: (M, 3) target points, target frame [m], or a :class:`PreparedFPFH` of them
+        (prepared with the same ``voxel_size``; its preparation is then outside the timing).
     :param voxel_size: downsampling voxel [m]; the normal radius is 2x, the FPFH radius 5x, the
         RANSAC inlier distance 1.5x.
     :param max_iterations: RANSAC iteration cap.
@@ -142,12 +175,13 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0
                    selected=selected)
 
 
-def fgr(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0.05,
+def fgr(source: np.ndarray, target: np.ndarray | PreparedFPFH, *, voxel_size: float = 0.05,
         iterations: int = 64, seed: int | None = 0) -> BaselineResult:
     """FPFH + Fast Global Registration (Zhou et al. 2016).
 
     :param source: (N, 3) source points, source frame [m].
-    :param target: (M, 3) target points, target frame [m].
+    :param target: (M, 3) target points, target frame [m], or a :class:`PreparedFPFH` of them
+        (as in :func:`fpfh_ransac`).
     :param voxel_size: downsampling voxel [m]; the normal radius is 2x, the FPFH radius 5x, the
         FGR correspondence distance 0.5x.
     :param iterations: FGR iterations.
@@ -162,15 +196,22 @@ def fgr(source: np.ndarray, target: np.ndarray, *, voxel_size: float = 0.05,
     return _result('fgr', result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed)
 
 
-def _start(source: np.ndarray, target: np.ndarray, voxel_size: float,
+def _start(source: np.ndarray, target: np.ndarray | PreparedFPFH, voxel_size: float,
            seed: int | None) -> tuple[Any, float, Any, Any, Any, Any]:
-    """Seed Open3D, start the clock, downsample both clouds and compute their FPFH."""
+    """Seed Open3D, start the clock, downsample both clouds and compute their FPFH (a prepared
+    target is used as it is)."""
     o3d = _open3d()
+    if isinstance(target, PreparedFPFH) and abs(target.voxel_size - voxel_size) > 1e-12:
+        raise InputError(f'the target was prepared with voxel_size {target.voxel_size:g}, '
+                         f'not {voxel_size:g}')
     if seed is not None:
         o3d.utility.random.seed(int(seed))
     start = time.perf_counter()
     src, src_fpfh = _prepare(o3d, 'source', source, voxel_size)
-    tgt, tgt_fpfh = _prepare(o3d, 'target', target, voxel_size)
+    if isinstance(target, PreparedFPFH):
+        tgt, tgt_fpfh = target.cloud, target.feature
+    else:
+        tgt, tgt_fpfh = _prepare(o3d, 'target', target, voxel_size)
     return o3d, start, src, src_fpfh, tgt, tgt_fpfh
 
 

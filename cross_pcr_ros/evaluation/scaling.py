@@ -10,6 +10,13 @@ source size
 feature backends
     the largest source once more with each other feature backend asked for (``--backends``,
     default the learned one), against the map prepared with that backend.
+rivals
+    the largest source against the same map by what a user would run instead (``--rivals``):
+    ``global``, this registrar without the guess (the map prepared once, as above), and
+    ``fpfh_ransac``, Open3D FPFH + RANSAC (100k iterations) with the benchmark's settings for
+    camera-vs-LiDAR pairs (:data:`RIVAL_VOXEL`), the map's FPFH computed once outside the timing
+    (:func:`~cross_pcr_ros.evaluation.baselines.prepare_fpfh`), so both sides pay for the frame
+    only.
 map size
     a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
@@ -41,7 +48,8 @@ from scipy.spatial.transform import Rotation
 from ..core import LocalMap, MapIndex, Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError
 from ..core.geometry import relative_motion
-from .bench import environment, PeakMemory
+from . import baselines
+from .bench import environment, PeakMemory, PROFILES
 from .figures import pyplot
 
 LOG = logging.getLogger(__name__)
@@ -56,6 +64,12 @@ DEFAULT_WHOLE_LIMIT = 10_000_000
 DEFAULT_CROP_RADIUS = 6.0
 #: Synthetic test seed of the frame and the room (never used for tuning).
 DEFAULT_SEED = 1000
+#: What the ``rival`` sweep can time on the largest source (module doc).
+RIVALS = ('global', 'fpfh_ransac')
+#: Voxel of the Open3D rival [m]: the benchmark's for camera-vs-LiDAR pairs.
+RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
+_RIVAL_TITLES = {'global': 'this registrar, no guess',
+                 'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations'}
 MARKDOWN_NAME = 'scaling.md'
 JSON_NAME = 'scaling.json'
 PLOT_NAME = 'scaling.png'
@@ -92,7 +106,8 @@ class ScalingReport:
     def growth(self, sweep: str) -> float:
         """log-log slope of latency over size between the first and last point."""
         pts = self.curve(sweep)
-        if len(pts) < 2 or pts[0].latency_s <= 0:
+        # Sweeps of one size (the backends, the rivals) have no growth.
+        if len(pts) < 2 or pts[0].latency_s <= 0 or pts[-1].size == pts[0].size:
             return math.nan
         return (math.log(pts[-1].latency_s / pts[0].latency_s)
                 / math.log(pts[-1].size / pts[0].size))
@@ -114,13 +129,15 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 whole_limit: int = DEFAULT_WHOLE_LIMIT, seed: int = DEFAULT_SEED,
                 config: RegistrarConfig | None = None, command: Sequence[str] | None = None,
                 on_point: Callable[[Point], None] | None = None,
-                backends: Sequence[str] = ()) -> ScalingReport:
+                backends: Sequence[str] = (), rivals: Sequence[str] = ()) -> ScalingReport:
     """Run both sweeps and return the report (see the module doc).
 
     :param backends: other feature backends (``features.backend`` values) registered on the
         largest source as well, each against the map prepared with it (sweep ``backend``, one
         point per backend; a backend that cannot run, e.g. without torch, is listed in the
         report's ``unavailable_backends`` with the reason).
+    :param rivals: names of :data:`RIVALS` timed on the largest source (sweep ``rival``, one
+        point each; an unknown name or a missing package is listed in ``unavailable_rivals``).
     """
     from ..data.synthetic import make_well_posed_pair
 
@@ -171,6 +188,29 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 for _ in range(repeats)]
         emit(_point('backend', largest, runs, label=backend))
 
+    largest_frame = frame if largest >= len(frame) else frame[rng.choice(len(frame), largest,
+                                                                         replace=False)]
+    unavailable_rivals: dict[str, str] = {}
+    for rival in dict.fromkeys(rivals):
+        if rival == 'global':
+            alone = Registrar(base)
+            runs = [_timed(lambda: alone.register(largest_frame, prepared_map), gt)
+                    for _ in range(repeats)]
+        elif rival == 'fpfh_ransac':
+            try:
+                prepared = baselines.prepare_fpfh(pair.target, RIVAL_VOXEL)
+            except CrossPCRError as exc:
+                LOG.warning('rival %s not measured: %s', rival, exc)
+                unavailable_rivals[rival] = str(exc)
+                continue
+            runs = [_timed(lambda: baselines.fpfh_ransac(largest_frame, prepared,
+                                                         voxel_size=RIVAL_VOXEL), gt)
+                    for _ in range(repeats)]
+        else:
+            unavailable_rivals[rival] = f'unknown; one of {", ".join(RIVALS)}'
+            continue
+        emit(_point('rival', largest, runs, label=rival))
+
     room = pair.target
     for size in map_sizes:
         big = _tiled_map(room, int(size))
@@ -198,7 +238,8 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 'guess_offset': '10 deg about a random axis, 0.2 m',
                 'config_overrides': {'prior.mode': 'restrict'},
                 'backend': cfg.features.backend, 'other_backends': list(backends),
-                'unavailable_backends': unavailable}
+                'unavailable_backends': unavailable, 'rivals': list(rivals),
+                'rival_voxel_m': RIVAL_VOXEL, 'unavailable_rivals': unavailable_rivals}
     profile = {}
     if stages:
         names = list(dict.fromkeys(k for run in stages for k in run))
@@ -221,7 +262,9 @@ def _timed(call: Callable[[], Any], gt: np.ndarray,
     if stages is not None:
         stages.append(dict(result.timings_ms))
     rot, trans = relative_motion(result.T_target_source, gt)
-    return elapsed, mem.peak_mib, float(rot), float(trans), bool(result.accepted)
+    # A baseline has no self-check: it counts as not accepted.
+    return (elapsed, mem.peak_mib, float(rot), float(trans),
+            bool(getattr(result, 'accepted', False)))
 
 
 def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = None,
@@ -312,6 +355,30 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
                          f'{p.accepted}/{p.repeats} |')
         for name, why in s.get('unavailable_backends', {}).items():
             lines.append(f'| {name} | - | not measured: {why} | | | | |')
+        lines.append('')
+    rivals = report.curve('rival')
+    if rivals or s.get('unavailable_rivals'):
+        lines += ['## Against the alternatives on the largest source', '',
+                  'The same frame and map. This registrar from the guess is the largest source '
+                  'above; without the guess it runs its global search (the map prepared once). '
+                  'Open3D FPFH + RANSAC runs with the camera-vs-LiDAR settings of the benchmark '
+                  f'({s.get("rival_voxel_m", RIVAL_VOXEL):g} m voxel, normals within 2x, FPFH '
+                  'within 5x, inlier distance 1.5x, confidence 0.999), the FPFH of the map '
+                  'computed once outside the timing; it has no self-check. Success: RE < 15 '
+                  'deg and TE < 0.3 m.', '',
+                  '| method | points | latency [s] | peak memory [MiB] | RE [deg] | TE [m] | '
+                  'right | accepted |', '|---|---|---|---|---|---|---|---|']
+        rows = ([('this registrar from the guess', largest, True)] if largest else []) + \
+            [(_RIVAL_TITLES.get(p.label, p.label), p, p.label != 'fpfh_ransac')
+             for p in rivals]
+        for name, p, checks in rows:
+            right = p.rotation_error_deg < 15.0 and p.translation_error_m < 0.3
+            lines.append(f'| {name} | {p.size:,} | {p.latency_s:.3f} | {p.peak_mib:.0f} | '
+                         f'{p.rotation_error_deg:.2f} | {p.translation_error_m:.3f} | '
+                         f'{"yes" if right else "no"} | '
+                         f'{f"{p.accepted}/{p.repeats}" if checks else "-"} |')
+        for name, why in s.get('unavailable_rivals', {}).items():
+            lines.append(f'| {name} | - | not measured: {why} | | | | | |')
         lines.append('')
     for sweep, title in (('source', 'Source size (map prepared once)'),
                          ('map_crop', 'Map size, cropped around the guess'),
