@@ -48,7 +48,7 @@ from scipy.spatial.transform import Rotation
 from ..core import LocalMap, MapIndex, Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError
 from ..core.geometry import relative_motion
-from . import baselines
+from . import baselines, metrics
 from .bench import environment, PeakMemory, PROFILES
 from .figures import pyplot
 
@@ -64,12 +64,12 @@ DEFAULT_WHOLE_LIMIT = 10_000_000
 DEFAULT_CROP_RADIUS = 6.0
 #: Synthetic test seed of the frame and the room (never used for tuning).
 DEFAULT_SEED = 1000
-#: What the ``rival`` sweep can time on the largest source (module doc).
-RIVALS = ('global', 'fpfh_ransac')
 #: Voxel of the Open3D rival [m]: the benchmark's for camera-vs-LiDAR pairs.
 RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
 _RIVAL_TITLES = {'global': 'this registrar, no guess',
                  'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations'}
+#: What the ``rival`` sweep can time on the largest source (module doc).
+RIVALS = tuple(_RIVAL_TITLES)
 MARKDOWN_NAME = 'scaling.md'
 JSON_NAME = 'scaling.json'
 PLOT_NAME = 'scaling.png'
@@ -172,6 +172,9 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                                stages if n == largest else None))
         emit(_point('source', n, runs))
 
+    # The backends and the rivals all register the same largest source.
+    largest_frame = frame if largest >= len(frame) else frame[rng.choice(len(frame), largest,
+                                                                         replace=False)]
     unavailable: dict[str, str] = {}
     for backend in dict.fromkeys(b for b in backends if b != cfg.features.backend):
         try:
@@ -182,14 +185,11 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
             LOG.warning('backend %s not measured: %s', backend, exc)
             unavailable[backend] = str(exc)
             continue
-        sub = frame if largest >= len(frame) else frame[rng.choice(len(frame), largest,
-                                                                   replace=False)]
-        runs = [_timed(lambda: other.register(sub, other_map, init_T_target_source=guess), gt)
+        runs = [_timed(lambda: other.register(largest_frame, other_map,
+                                              init_T_target_source=guess), gt)
                 for _ in range(repeats)]
         emit(_point('backend', largest, runs, label=backend))
 
-    largest_frame = frame if largest >= len(frame) else frame[rng.choice(len(frame), largest,
-                                                                         replace=False)]
     unavailable_rivals: dict[str, str] = {}
     for rival in dict.fromkeys(rivals):
         if rival == 'global':
@@ -364,15 +364,16 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
                   'Open3D FPFH + RANSAC runs with the camera-vs-LiDAR settings of the benchmark '
                   f'({s.get("rival_voxel_m", RIVAL_VOXEL):g} m voxel, normals within 2x, FPFH '
                   'within 5x, inlier distance 1.5x, confidence 0.999), the FPFH of the map '
-                  'computed once outside the timing; it has no self-check. Success: RE < 15 '
-                  'deg and TE < 0.3 m.', '',
+                  'computed once outside the timing; it has no self-check. Success: RE < '
+                  f'{metrics.MAX_ROTATION_ERROR_DEG:g} deg and TE < '
+                  f'{metrics.MAX_TRANSLATION_ERROR:g} m.', '',
                   '| method | points | latency [s] | peak memory [MiB] | RE [deg] | TE [m] | '
                   'right | accepted |', '|---|---|---|---|---|---|---|---|']
         rows = ([('this registrar from the guess', largest, True)] if largest else []) + \
             [(_RIVAL_TITLES.get(p.label, p.label), p, p.label != 'fpfh_ransac')
              for p in rivals]
         for name, p, checks in rows:
-            right = p.rotation_error_deg < 15.0 and p.translation_error_m < 0.3
+            right = metrics.is_success(p.rotation_error_deg, p.translation_error_m)
             lines.append(f'| {name} | {p.size:,} | {p.latency_s:.3f} | {p.peak_mib:.0f} | '
                          f'{p.rotation_error_deg:.2f} | {p.translation_error_m:.3f} | '
                          f'{"yes" if right else "no"} | '
