@@ -38,6 +38,7 @@ import textwrap
 from typing import Any, Sequence
 
 from . import __version__
+from .progress import ProgressBar
 
 PROG = 'cross-pcr'
 #: Names of the Open3D baselines (``cross_pcr_ros.evaluation.baselines.BASELINES``); listed here
@@ -596,21 +597,17 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if clash:
             _log.warning('%d of the seeds are benchmark test seeds (1000-1099)', len(clash))
         dataset = data.SyntheticPairDataset(seeds, config, augment=augment)
-    bar, lines = _bar(len(dataset), 'pair'), []
+    bar, lines = ProgressBar(len(dataset), 'pair', label='synth'), []
 
     def on_sample(done: int, total: int, sample: Any) -> None:
-        if bar is not None:
-            bar.update(done - bar.n)
-        else:
-            print(f'[{done}/{total}] {sample!r}', file=sys.stderr, flush=True)
+        bar.update(done, sample.name, total=total)
         lines.append(sample.name)
 
     try:
         paths = data.write_samples(dataset, args.out, on_sample=on_sample,
                                    overwrite=args.overwrite)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     log = args.out / 'synth.json'
     document = json.loads(log.read_text()) if log.exists() else {'invocations': []}
     document['invocations'].append({
@@ -640,17 +637,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
         workers=args.workers, threads=args.threads)
     main_rank = int(os.environ.get('RANK', '0')) == 0
-    bar = _bar(None, 'step') if main_rank else None
+    bar = ProgressBar(None, 'step', label='train') if main_rank else None
 
     def on_step(step: int, total: int, record: dict) -> None:
-        text = f'loss {record["loss"]:.4f}, {record["step_time_s"]:.2f} s/step'
-        if bar is not None:
-            bar.total = total
-            bar.set_postfix_str(text, refresh=False)
-            bar.update(step - bar.n)
-        elif step == 1 or step % config.log_every == 0 or step == total:
-            print(f'[{step}/{total}] epoch {record["epoch"]} {text}', file=sys.stderr,
-                  flush=True)
+        if bar.done == 0 and step > 1:
+            # A resumed run: its rate counts from the step it resumed at.
+            bar.done = step - 1
+            bar.restart_rate()
+        bar.update(step, f'epoch {record["epoch"]}, loss {record["loss"]:.4f}', total=total)
 
     try:
         result = training.train(
@@ -670,15 +664,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f'{result.steps} steps; run folder {result.run_dir}'
               + (f'; best: {scores}' if scores else ''))
     return 0
-
-
-def _bar(total: int | None, unit: str) -> Any:
-    """A tqdm bar on stderr, or None when tqdm is not installed."""
-    try:
-        import tqdm
-    except ImportError:
-        return None
-    return tqdm.tqdm(total=total, unit=unit, file=sys.stderr)
 
 
 def format_config_yaml(config: Any) -> str:
@@ -833,32 +818,20 @@ def _configure_logging(verbosity: int) -> logging.Handler:
 
 
 class _Progress:
-    """Per-registration progress on stderr: a tqdm bar when tqdm is installed, else lines."""
+    """Per-registration progress on stderr (:class:`~cross_pcr_ros.progress.ProgressBar`)."""
 
     def __init__(self) -> None:
-        self._bar = None
-        try:
-            import tqdm
-        except ImportError:
-            self._tqdm = None
-        else:
-            self._tqdm = tqdm.tqdm
+        self._bar = ProgressBar(None, 'reg', label='evaluate', interval=0.0)
 
     def __call__(self, done: int, total: int, record: Any) -> None:
         status = 'ok' if record.success else 'fail'
-        text = (f'{record.name} {record.method}: {status}, RE {record.rotation_error_deg:.2f} '
-                f'deg, TE {record.translation_error:.3f} m, {record.time_s:.2f} s')
-        if self._tqdm is not None:
-            if self._bar is None:
-                self._bar = self._tqdm(total=total, unit='reg', file=sys.stderr)
-            self._bar.set_postfix_str(text, refresh=False)
-            self._bar.update(1)
-        else:
-            print(f'[{done}/{total}] {text}', file=sys.stderr, flush=True)
+        self._bar.update(done, f'{record.name} {record.method}: {status}, RE '
+                               f'{record.rotation_error_deg:.2f} deg, TE '
+                               f'{record.translation_error:.3f} m, {record.time_s:.2f} s',
+                         total=total)
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
+        self._bar.close()
 
 
 if __name__ == '__main__':

@@ -304,7 +304,8 @@ def test_evaluate_writes_records_and_summary(capsys, fake, clouds, tmp_path):
     code, out, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o', out_json)
     assert code == 0, err
     assert 'relative' in out and 'RR 100.0%' in out
-    assert '[2/2]' in err or 'reg' in err  # plain progress lines, or a tqdm bar
+    # capsys is not a terminal: one progress line per registration.
+    assert 'evaluate 1/2 (50%)' in err and 'evaluate 2/2 (100%)' in err
     doc = json.loads(out_json.read_text())
     assert {'pairs', 'summary', 'config', 'criterion', 'target_voxel', 'manifest'} <= set(doc)
     assert 'baselines' not in doc
