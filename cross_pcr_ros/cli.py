@@ -34,6 +34,7 @@ import json
 import logging
 from pathlib import Path
 import sys
+import tempfile
 import textwrap
 from typing import Any, Sequence
 
@@ -134,7 +135,19 @@ def build_parser() -> argparse.ArgumentParser:
                     'RR, IR, FMR, RE, TE and time.')
     ev.add_argument('manifest', type=Path, nargs='?',
                     help='manifest JSON file (with --ablation optional: default the 3DMatch '
-                         'pairs of ../shared/data/manifest.json)')
+                         'pairs of ../shared/data/manifest.json; not with --synthetic)')
+    ev.add_argument('--synthetic', choices=('lidar', 'sfm'),
+                    help='instead of a manifest, the first well-posed view of each synthetic '
+                         'room: depth camera vs 16-beam LiDAR map (lidar) or vs SfM-like '
+                         'cloud (sfm)')
+    ev.add_argument('--synthetic-seeds', metavar='A:B',
+                    help='room seeds of --synthetic: A:B (A to B-1), a,b,c or n (default '
+                         '1000:1020, the test seeds)')
+    ev.add_argument('--gravity', action='store_true',
+                    help='also give the registrar the direction of gravity in the source '
+                         'frame: the ground truth turned by 1 deg, as from an IMU (the '
+                         "benchmark's cross_pcr_gravity; the target's down is "
+                         'gravity.target_down)')
     ev.add_argument('--output', '-o', metavar='JSON', type=Path,
                     help='write per-pair records and the summary as JSON')
     ev.add_argument('--target-voxel', metavar='V', type=_positive_float,
@@ -412,20 +425,41 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     given = [name for name, value in ablation_options.items() if value]
     if given:
         raise InputError(f'{given[0]} needs --ablation')
-    if args.manifest is None:
-        raise InputError('evaluate: give a MANIFEST (optional only with --ablation)')
-    pairs = load_manifest(_existing(args.manifest, 'manifest'))
-    baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
-    progress = _Progress()
-    try:
-        report = evaluate(
-            pairs, Registrar(config), target_voxel=args.target_voxel,
-            baselines=tuple(dict.fromkeys(args.baselines)), baseline_voxel=baseline_voxel,
-            criterion=args.criterion, on_record=progress,
-            settings={'manifest': str(args.manifest), 'config': config.to_dict(),
-                      'command': [PROG, *args.argv]})
-    finally:
-        progress.close()
+    if args.synthetic_seeds is not None and args.synthetic is None:
+        raise InputError('--synthetic-seeds needs --synthetic')
+    if args.synthetic is not None and args.manifest is not None:
+        raise InputError('evaluate: give a MANIFEST or --synthetic, not both')
+    if args.manifest is None and args.synthetic is None:
+        raise InputError('evaluate: give a MANIFEST or --synthetic (optional with --ablation)')
+    settings = {'config': config.to_dict(), 'command': [PROG, *args.argv]}
+    gravity_down = None
+    if args.gravity:
+        from .evaluation.bench import target_down_vector
+
+        gravity_down = target_down_vector(config)
+    with tempfile.TemporaryDirectory(prefix='cross-pcr-evaluate-') as scratch:
+        if args.synthetic is None:
+            pairs = load_manifest(_existing(args.manifest, 'manifest'))
+            settings['manifest'] = str(args.manifest)
+        else:
+            from .evaluation import ablation, bench
+
+            seeds = bench.parse_seeds(args.synthetic_seeds or '1000:1020')
+            data = ablation.synthetic_data(f'synthetic_{args.synthetic}', seeds, scratch)
+            pairs = list(data.pairs)
+            settings['synthetic'] = {'kind': args.synthetic, 'seeds': list(seeds),
+                                     'title': data.title, 'skipped': list(data.skipped)}
+            _log.info('%s', data.title)
+        baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
+        progress = _Progress()
+        try:
+            report = evaluate(
+                pairs, Registrar(config), target_voxel=args.target_voxel,
+                baselines=tuple(dict.fromkeys(args.baselines)), baseline_voxel=baseline_voxel,
+                criterion=args.criterion, on_record=progress, settings=settings,
+                gravity_down=gravity_down)
+        finally:
+            progress.close()
     print(format_table(report))
     if args.output is not None:
         _write_json(args.output, report.to_dict())

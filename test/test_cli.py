@@ -383,6 +383,40 @@ def test_evaluate_bad_options_exit_2(capsys, fake, clouds, tmp_path):
     manifest = _manifest(tmp_path, clouds)
     _user_error(capsys, 'evaluate', manifest, '--target-voxel', '-1', match='positive')
     _user_error(capsys, 'evaluate', manifest, '--baseline', 'icp', match='invalid choice')
+    _user_error(capsys, 'evaluate', manifest, '--synthetic', 'lidar', match='not both')
+    _user_error(capsys, 'evaluate', manifest, '--synthetic-seeds', '1000',
+                match='needs --synthetic')
+    _user_error(capsys, 'evaluate', match='give a MANIFEST or --synthetic')
+    _user_error(capsys, 'evaluate', '--synthetic', 'camera', match='invalid choice')
+
+
+def test_evaluate_synthetic_pairs_with_gravity(capsys, fake, tmp_path):
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+    out_json = tmp_path / 'results.json'
+    code, out, err = _run(capsys, 'evaluate', '--synthetic', 'lidar', '--synthetic-seeds',
+                          '1000', '--gravity', '-o', out_json)
+    assert code == 0, err
+    doc = json.loads(out_json.read_text())
+    pair = make_well_posed_pair(1000, beams=16)
+    name = f'lidar-s1000-v{pair.view}'
+    assert [r['name'] for r in doc['pairs']] == [name]
+    assert doc['synthetic']['kind'] == 'lidar' and doc['synthetic']['seeds'] == [1000]
+    assert doc['gravity'] == [0.0, 0.0, -1.0]
+    # The registrar got the pair's clouds and the map's down seen from the camera, 1 deg off.
+    (call,) = fake.calls
+    assert np.array_equal(call['source'], pair.source)
+    assert np.array_equal(call['target'], pair.target)
+    true_down = pair.T_target_source[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    gravity = np.asarray(call['gravity'])
+    assert math.isclose(np.linalg.norm(gravity), 1.0, abs_tol=1e-9)
+    assert math.degrees(math.acos(np.clip(gravity @ true_down, -1, 1))) == \
+        pytest.approx(1.0, abs=1e-6)
+    # Without --gravity the registrar sees only the clouds.
+    fake.calls.clear()
+    code, out, err = _run(capsys, 'evaluate', '--synthetic', 'sfm', '--synthetic-seeds', '1000')
+    assert code == 0, err
+    assert fake.calls[0]['gravity'] is None and 'sfm-s1000-v' in out
 
 
 # -- end to end on real pairs ---------------------------------------------------------------------

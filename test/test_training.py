@@ -340,6 +340,8 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert config['model']['widths'] == [8, 16, 32] and config['train']['seed'] == 7
     invocation = json.loads((run / 'run.json').read_text())['invocations'][0]
     assert {'command', 'versions', 'device', 'data_seed'} <= set(invocation)
+    assert invocation['data_seed'] == 7
+    assert invocation['sample_seeds'] == {'train': [10003, 10004], 'val': [10003, 10004]}
     assert set(invocation['versions']) >= {'torch', 'numpy', 'python'}
     records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
     assert [r['step'] for r in records if r['type'] == 'train'] == [1, 3]
@@ -368,3 +370,62 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert config['train']['rotation'] == 'yaw' and config['train']['max_rotation_deg'] == 90
     assert config['train']['lr_decay'] == 0.9 and config['train']['init'].endswith('last.pt')
     assert config['model']['gravity_aligned'] and config['model']['sparse_skip']
+
+
+def _train_run(cache: Path, out: Path, seed: int, steps: int = 3) -> tuple[list[float], dict]:
+    assert cli.main(['train', '--data', str(cache), '--out', str(out), '--max-steps', str(steps),
+                     '--seed', str(seed), '--threads', '1', '--device', 'cpu',
+                     *_sets('--model', TINY_MODEL)]) == 0
+    records = [json.loads(line) for line in (out / 'metrics.jsonl').read_text().splitlines()]
+    model, _, _ = load_checkpoint(out / 'checkpoints' / 'last.pt')
+    return [r['loss'] for r in records if r['type'] == 'train'], model.state_dict()
+
+
+def test_training_is_deterministic_on_the_cpu_under_a_fixed_seed(tmp_path):
+    cache = tmp_path / 'cache'
+    assert cli.main(['synth', '--out', str(cache), '--seeds', '10003:10005', '--kind', 'same',
+                     *_sets('--set', TINY_DATA)]) == 0
+    losses_a, weights_a = _train_run(cache, tmp_path / 'a', seed=3)
+    losses_b, weights_b = _train_run(cache, tmp_path / 'b', seed=3)
+    assert len(losses_a) == 2 and all(math.isfinite(v) for v in losses_a)
+    assert losses_a == losses_b
+    assert weights_a.keys() == weights_b.keys()
+    assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
+    # Another seed draws other initial weights, rotations and anchors.
+    losses_c, weights_c = _train_run(cache, tmp_path / 'c', seed=4)
+    assert losses_c != losses_a
+    assert not all(torch.equal(weights_a[k], weights_c[k]) for k in weights_a)
+
+
+def test_train_runs_under_torchrun_with_two_cpu_ranks(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / 'cache'
+    assert cli.main(['synth', '--out', str(cache), '--seeds', '10003:10007', '--kind', 'same',
+                     *_sets('--set', TINY_DATA)]) == 0
+    run = tmp_path / 'ddp'
+    env = {**os.environ, 'OMP_NUM_THREADS': '1',
+           'PYTHONPATH': os.pathsep.join(filter(None, [str(REPO),
+                                                       os.environ.get('PYTHONPATH')]))}
+    for key in ('WORLD_SIZE', 'RANK', 'LOCAL_RANK', 'MASTER_ADDR', 'MASTER_PORT'):
+        env.pop(key, None)
+    done = subprocess.run(
+        [sys.executable, '-m', 'torch.distributed.run', '--standalone', '--nproc_per_node', '2',
+         '-m', 'cross_pcr_ros.cli', 'train', '--data', str(cache), '--val-data', str(cache),
+         '--out', str(run), '--epochs', '1', '--val-pairs', '1', '--rr-pairs', '0',
+         '--threads', '1', '--device', 'cpu', *_sets('--model', TINY_MODEL)],
+        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    invocation = json.loads((run / 'run.json').read_text())['invocations'][0]
+    assert invocation['world_size'] == 2
+    # Four samples shared by two ranks: one epoch is two steps of each rank.
+    summary = json.loads((run / 'summary.json').read_text())
+    assert summary['steps'] == 2
+    records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in records if r['type'] == 'train'] == [1, 2]
+    assert any(r['type'] == 'val' and math.isfinite(r['loss']) for r in records)
+    model, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
+    assert extra['step'] == 2
+    assert all(torch.isfinite(p).all() for p in model.parameters())

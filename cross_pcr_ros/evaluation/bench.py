@@ -879,7 +879,7 @@ class _Runner:
               T: np.ndarray) -> BenchPair:
         T = np.array(T, dtype=np.float64)
         guess = perturbed_guess(T, name, self.perturbation)
-        gravity = noisy_gravity(T, name, _target_down(self.base))
+        gravity = noisy_gravity(T, name, target_down_vector(self.base))
         for array in (source, target, T, guess, gravity):
             array.setflags(write=False)
         return BenchPair(name, source, target, T, guess, gravity)
@@ -1500,7 +1500,8 @@ def _overrides_text(overrides: Mapping[str, Any]) -> str:
     return ', '.join(f'`{k}={v}`' for k, v in overrides.items()) or 'none (defaults)'
 
 
-def _target_down(config: RegistrarConfig) -> np.ndarray:
+def target_down_vector(config: RegistrarConfig) -> np.ndarray:
+    """(3,) unit vector of ``config.gravity.target_down`` (e.g. ``-z`` -> (0, 0, -1))."""
     axis = config.gravity.target_down
     down = np.zeros(3)
     down['xyz'.index(axis[1])] = 1.0 if axis[0] == '+' else -1.0

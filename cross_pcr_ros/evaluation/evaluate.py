@@ -59,7 +59,8 @@ class SupportsRegister(Protocol):
     """Anything with the :meth:`Registrar.register` signature."""
 
     def register(self, source: np.ndarray, target: np.ndarray, *,
-                 init_T_target_source: np.ndarray | None = None) -> Any: ...
+                 init_T_target_source: np.ndarray | None = None,
+                 gravity_source: np.ndarray | None = None) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -218,7 +219,8 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
              baseline_voxel: float = 0.05, criterion: str = metrics.CROSS_SOURCE,
              inlier_threshold: float = metrics.INLIER_THRESHOLD,
              on_record: Callable[[int, int, PairRecord], None] | None = None,
-             settings: dict[str, Any] | None = None) -> EvaluationReport:
+             settings: dict[str, Any] | None = None,
+             gravity_down: np.ndarray | None = None) -> EvaluationReport:
     """Register every pair with the registrar (and the baselines) and score the results.
 
     Each pair's clouds are loaded once and shared by all methods. An error the registrar raises
@@ -237,6 +239,11 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
     :param inlier_threshold: residual bound of the inlier ratio [m].
     :param on_record: called as ``on_record(done, total, record)`` after each registration.
     :param settings: extra entries for the report's settings (e.g. the manifest path).
+    :param gravity_down: (3,) the target's down direction: the registrar then also gets the
+        direction of gravity in the source frame, from the ground truth turned by
+        :data:`~cross_pcr_ros.evaluation.bench.GRAVITY_ERROR_DEG` about an axis drawn from the
+        pair's name (as an IMU would report it; the benchmark's ``cross_pcr_gravity``).
+        ``None``: the two clouds only.
     """
     if criterion not in metrics.SUCCESS_CRITERIA:
         raise InputError(f'unknown success criterion {criterion!r}; one of '
@@ -262,7 +269,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         for method in methods:
             if method == CROSS_PCR:
                 record = _run_registrar(pair, registrar, source, target, criterion,
-                                        inlier_threshold)
+                                        inlier_threshold, gravity_down)
             else:
                 record = _run_baseline(pair, method, source, target, baseline_voxel, criterion,
                                        inlier_threshold)
@@ -276,6 +283,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         'target_voxel': target_voxel,
         'inlier_threshold': inlier_threshold,
         'baseline_voxel': baseline_voxel if baselines else None,
+        'gravity': None if gravity_down is None else np.asarray(gravity_down, float).tolist(),
         'versions': _versions(),
     }
     run_settings.update(settings or {})
@@ -315,10 +323,16 @@ def format_table(report: EvaluationReport) -> str:
 
 # -- internals ------------------------------------------------------------------------------------
 def _run_registrar(pair: Pair, registrar: SupportsRegister, source: np.ndarray,
-                   target: np.ndarray, criterion: str, threshold: float) -> PairRecord:
+                   target: np.ndarray, criterion: str, threshold: float,
+                   gravity_down: np.ndarray | None = None) -> PairRecord:
+    extra = {}
+    if gravity_down is not None:
+        from .bench import noisy_gravity
+
+        extra['gravity_source'] = noisy_gravity(pair.T_target_source, pair.name, gravity_down)
     start = time.perf_counter()
     try:
-        result = registrar.register(source, target)
+        result = registrar.register(source, target, **extra)
     except CrossPCRError as exc:
         return _failure(pair, CROSS_PCR, f'error: {exc}', time.perf_counter() - start, False)
     elapsed = time.perf_counter() - start

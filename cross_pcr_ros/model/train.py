@@ -507,7 +507,9 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
             'data': {'train': _describe(base_train), 'val': _describe(val_data and val_data.base),
                      'max_sparse_points': max_sparse}})
         _record_invocation(files, command, device, dist_info, config, len(train_data),
-                           0 if val_data is None else len(val_data), step)
+                           0 if val_data is None else len(val_data), step,
+                           sample_seeds={'train': _seed_range(base_train),
+                                         'val': _seed_range(val_data and val_data.base)})
 
     last_val: dict[str, Any] = history[-1] if history else {}
     epoch = step // per_rank
@@ -691,6 +693,11 @@ def _max_sparse(dataset: Any) -> int:
         dataset.config.max_sparse_points
 
 
+def _seed_range(dataset: Any) -> list[int] | None:
+    seeds = sample_seeds(dataset) if dataset is not None else None
+    return [min(seeds), max(seeds)] if seeds else None
+
+
 def _describe(dataset: Any) -> dict[str, Any] | None:
     if dataset is None:
         return None
@@ -698,9 +705,9 @@ def _describe(dataset: Any) -> dict[str, Any] | None:
     for attr in ('folder',):
         if hasattr(dataset, attr):
             info[attr] = Path(getattr(dataset, attr)).as_posix()
-    seeds = sample_seeds(dataset)
+    seeds = _seed_range(dataset)
     if seeds:
-        info['seeds'] = [min(seeds), max(seeds)]
+        info['seeds'] = seeds
     if hasattr(dataset, 'config'):
         info['config'] = dataset.config.to_dict()
     return info
@@ -739,7 +746,7 @@ def _extra(config: TrainConfig, step: int, epoch: int, record: dict[str, Any],
 
 def _record_invocation(files: _RunFiles, command: Sequence[str] | None, device: torch.device,
                        dist_info: _Dist, config: TrainConfig, num_train: int, num_val: int,
-                       step: int) -> None:
+                       step: int, sample_seeds: dict[str, list[int] | None]) -> None:
     from .. import __version__
 
     entry = {
@@ -752,7 +759,10 @@ def _record_invocation(files: _RunFiles, command: Sequence[str] | None, device: 
         'device_name': (torch.cuda.get_device_name(device) if device.type == 'cuda'
                         else platform.processor() or platform.machine()),
         'world_size': dist_info.world_size,
-        'data': config.data, 'val_data': config.val_data, 'data_seed': config.seed,
+        'data': config.data, 'val_data': config.val_data,
+        # The seed of the augmentation and the sample order (and of the weights' start), and
+        # the first and last seed of the synthetic samples (None for real data).
+        'data_seed': config.seed, 'sample_seeds': sample_seeds,
         'train': asdict(config),
         'num_train_pairs': num_train, 'num_val_pairs': num_val,
     }
