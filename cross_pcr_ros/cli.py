@@ -6,6 +6,8 @@ Subcommands::
                        [--gravity X,Y,Z] [--output result.json] [--correspondences corr.ply]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
+                       [--gravity]
+    cross-pcr evaluate --synthetic lidar|sfm [--synthetic-seeds A:B] [--gravity] ...
     cross-pcr evaluate --ablation [MANIFEST.json] [--ablation-checkpoint NAME=PATH ...]
                        [--ablation-rows ...] [--ablation-data ...] [--ablation-seeds A:B]
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
@@ -131,8 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser(
         'evaluate', parents=[common, configured], help='benchmark a manifest of pairs',
         description='Register every pair of a manifest (JSON list of {"name", "source", '
-                    '"target", "gt"}; relative paths against the manifest folder) and report '
-                    'RR, IR, FMR, RE, TE and time.')
+                    '"target", "gt"}; relative paths against the manifest folder), or of '
+                    'simulated rooms (--synthetic), and report RR, IR, FMR, RE, TE and time.')
     ev.add_argument('manifest', type=Path, nargs='?',
                     help='manifest JSON file (with --ablation optional: default the 3DMatch '
                          'pairs of ../shared/data/manifest.json; not with --synthetic)')

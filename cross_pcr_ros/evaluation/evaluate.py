@@ -27,10 +27,15 @@ For the Open3D baselines IR is measured on the putative FPFH matches and there i
 (``accepted`` is ``null``). With ``target_voxel`` the paper's 3DMatch-DD protocol is applied:
 only the target is voxel-downsampled before registration.
 
+With ``gravity_down`` the registrar also gets the direction of gravity in each source frame,
+derived from the ground truth and turned by 1 degree (an IMU's error), as the benchmark's
+``cross_pcr_gravity`` does. ``cross-pcr evaluate --synthetic lidar|sfm`` writes the first
+well-posed view of each synthetic room into a temporary folder and evaluates those pairs.
+
 ``results.json`` (:meth:`EvaluationReport.to_dict`) holds ``pairs`` and ``summary`` of the
-registrar, the settings of the run (``manifest``, ``criterion``, ``target_voxel``,
-``inlier_threshold``, ``config``, ``versions``) and, when baselines ran, ``baselines``:
-``{name: {"voxel_size", "pairs", "summary"}}``.
+registrar, the settings of the run (``manifest`` or ``synthetic``, ``criterion``,
+``target_voxel``, ``inlier_threshold``, ``gravity``, ``config``, ``versions``) and, when
+baselines ran, ``baselines``: ``{name: {"voxel_size", "pairs", "summary"}}``.
 """
 
 from __future__ import annotations
