@@ -154,3 +154,108 @@ def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):
     wide = registrar._refine(src, tgt, guess, iterations=10, schedule=GUESS_SCHEDULE)
     assert relative_motion(narrow, pair.T_target_source)[1] > 0.1
     assert relative_motion(wide, pair.T_target_source)[1] < 0.05
+
+
+# -- a known height (a camera on a ground robot) --------------------------------------------------
+def _box_room(rng, n=6000):
+    # Floor, ceiling and three walls of a 2 x 3 m room, 2.5 m high, plus a 0.7 m table top.
+    p = rng.uniform([0, 0, 0], [2, 3, 2.5], (n, 3))
+    face = rng.integers(0, 6, n)
+    p[face == 0, 2] = 0.0
+    p[face == 1, 0] = 0.0
+    p[face == 2, 1] = 0.0
+    p[face == 3, 0] = 2.0
+    p[face == 4, 2] = 2.5
+    table = face == 5
+    p[table] = rng.uniform([0.4, 0.5, 0.7], [1.2, 1.3, 0.7], (int(table.sum()), 3))
+    return p.astype(np.float32)
+
+
+def test_icp_at_a_known_height_keeps_it_exactly_and_fits_yaw_and_the_horizontal_shift():
+    from scipy.spatial import cKDTree
+
+    from cross_pcr_ros.core import estimation
+    from cross_pcr_ros.core.geometry import transform_points
+    from cross_pcr_ros.core.pointcloud import estimate_normals
+
+    rng = np.random.default_rng(9)
+    tgt = _box_room(rng)
+    normals, _ = estimate_normals(tgt, 0.15)
+    T_true = np.eye(4)
+    T_true[:3, :3] = axis_angle_matrix(UP, 0.6) @ Rotation.from_euler(
+        'x', -100, degrees=True).as_matrix()  # a camera looking sideways, like an optical frame
+    T_true[:3, 3] = [0.9, 1.4, 1.25]
+    src = transform_points(np.linalg.inv(T_true), _box_room(rng)).astype(np.float32)
+    start = T_true.copy()
+    start[:3, :3] = axis_angle_matrix(UP, 0.05) @ T_true[:3, :3]
+    start[:3, 3] += [0.07, -0.06, 0.2]  # 0.2 m too high
+    tree = cKDTree(tgt)
+    est = estimation.point_to_plane_icp(start, src, tree, tgt, normals, max_distance=0.3,
+                                        iterations=40, axis=UP, height=1.25)
+    assert est[2, 3] == pytest.approx(1.25, abs=1e-9)
+    rot, trans = relative_motion(est, T_true)
+    assert rot < 0.3 and trans < 0.01
+    # Held at a wrong height the fit stays there: the height is a constraint, not a start.
+    off = estimation.point_to_plane_icp(start, src, tree, tgt, normals, max_distance=0.3,
+                                        iterations=40, axis=UP, height=1.45)
+    assert off[2, 3] == pytest.approx(1.45, abs=1e-9)
+    # The tilt is kept as with the axis alone.
+    assert np.allclose(est[:3, :3] @ (start[:3, :3].T @ UP), UP, atol=1e-9)
+    with pytest.raises(ValueError, match='height needs axis'):
+        estimation.point_to_plane_icp(start, src, tree, tgt, normals, max_distance=0.3,
+                                      height=1.25)
+
+
+def test_search_at_a_known_height_keeps_only_translations_that_reach_it():
+    from cross_pcr_ros.core.correlative import yaw_translation_search
+    from cross_pcr_ros.core.geometry import transform_points
+
+    rng = np.random.default_rng(10)
+    tgt = _box_room(rng, 8000)
+    T_true = np.eye(4)
+    T_true[:3, :3] = axis_angle_matrix(UP, 1.0)
+    T_true[:3, 3] = [0.9, 1.4, 1.25]
+    src = transform_points(np.linalg.inv(T_true), _box_room(rng, 4000))
+    free, _ = yaw_translation_search(src, tgt, up=UP, cell=0.1, yaw_steps=36)
+    held, scores = yaw_translation_search(src, tgt, up=UP, cell=0.1, yaw_steps=36,
+                                          height=1.25, height_tolerance=0.05)
+    assert len(held) and np.all(np.abs(held[:, 2, 3] - 1.25) <= 0.05 + 0.1 + 1e-9)
+    assert np.all(np.diff(scores) <= 0)
+    rot, trans = relative_motion(held[0], T_true)
+    assert rot < 6.0 and trans < 0.2
+    # Asked for half a metre higher, every pose is there, where the free search has none.
+    high, _ = yaw_translation_search(src, tgt, up=UP, cell=0.1, yaw_steps=36, height=1.75,
+                                     height_tolerance=0.05)
+    assert len(high) and np.all(np.abs(high[:, 2, 3] - 1.75) <= 0.05 + 0.1 + 1e-9)
+    assert np.abs(free[:, 2, 3] - 1.75).min() > 0.3
+    # No translation of the grid puts the source origin 20 m up.
+    none, none_scores = yaw_translation_search(src, tgt, up=UP, cell=0.1, yaw_steps=36,
+                                               height=20.0, height_tolerance=0.05)
+    assert none.shape == (0, 4, 4) and none_scores.shape == (0,)
+
+
+def test_registrar_at_a_known_height(pair):
+    gt = pair.T_target_source
+    down_in_camera = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    registrar = Registrar(RegistrarConfig())
+    height = float(gt[2, 3]) + 0.02  # the mount height, 2 cm off
+    result = registrar.register(pair.source, pair.target, gravity_source=down_in_camera,
+                                source_height=height)
+    assert result.accepted, result.reason
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert rot < 2.0 and trans < 0.05, result
+    assert result.info['height_error'] <= registrar.config.gravity.height_tolerance
+    # The height is a constraint the caller vouches for: given half a metre too high, the
+    # answer is held there (within the tolerance) rather than at the truth.
+    tolerance = registrar.config.gravity.height_tolerance
+    for offset in (0.3, 0.5):
+        held = registrar.register(pair.source, pair.target, gravity_source=down_in_camera,
+                                  source_height=height + offset)
+        assert abs(held.T_target_source[2, 3] - (height + offset)) <= tolerance + 1e-9
+        assert held.info['height_error'] <= tolerance + 1e-9
+    with pytest.raises(InputError, match='source_height needs gravity_source'):
+        registrar.register(pair.source, pair.target, source_height=height)
+    for bad in (float('nan'), 'high', True):
+        with pytest.raises(InputError, match='source_height must be a finite number'):
+            registrar.register(pair.source, pair.target, gravity_source=down_in_camera,
+                               source_height=bad)

@@ -301,6 +301,11 @@ class GravityConfig:
         5.0, 'Largest accepted angle between the gravity given, mapped by the answer, and the '
         "target's (the IMU's error plus the refinement's freedom).", unit='deg', low=0.1,
         high=90.0)
+    height_tolerance: float = param(
+        0.1, 'With a source_height (a camera at a known height on a ground robot): largest '
+        "accepted difference between it and the answer's height of the source origin along "
+        "the target's up; poses further off are ruled out and the refinement keeps the height "
+        'given.', unit='m', low=0.0)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,8 @@ CHANNEL_OCCUPIED = 0.3
 def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.ndarray,
                            cell: float, yaw_steps: int = 72, peaks_per_yaw: int = 3,
                            max_cells: int = 500_000, source_normals: np.ndarray | None = None,
-                           target_normals: np.ndarray | None = None
+                           target_normals: np.ndarray | None = None,
+                           height: float | None = None, height_tolerance: float = 0.0
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Best poses over turns about ``up`` and all translations.
 
@@ -53,8 +54,11 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     :param max_cells: cap on the correlation grid; the cell grows beyond it.
     :param source_normals: (N, 3), ``target_normals``: (M, 3) unit normals (sign-free); with
         both, a point scores only against target surfaces of its orientation (module notes).
+    :param height: only poses that put the source frame's origin at this coordinate [m] along
+        ``up`` (within ``height_tolerance`` plus one cell) are kept: a camera at a known height.
     :returns: poses (H, 4, 4) mapping source points onto the target, best first, and their
-        scores (H,): the mean score of the source points, in [0, 1].
+        scores (H,): the mean score of the source points, in [0, 1]. With ``height`` H is 0
+        when no translation of the grid reaches it.
     :raises InputError: on empty or non-finite clouds, a non-positive cell, or normals that do
         not match their points.
     """
@@ -112,6 +116,16 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
         field_hats.append(fft.rfftn(field, size, workers=WORKERS))
 
+    allowed_z = None
+    if height is not None:
+        # The origin of the (centred) source lands at up-coordinate t_z - centre_z for a shift
+        # whose translation is t (see below); shifts past the grid's end are negative.
+        k = np.arange(size[2])
+        shift_z = np.where(k > size[2] - n_a[2], k - size[2], k)
+        origin_z = b_lo[2] + shift_z * cell - a_lo[2] - centre[2]
+        allowed_z = np.abs(origin_z - float(height)) <= height_tolerance + cell
+        if not allowed_z.any():
+            return np.zeros((0, 4, 4)), np.zeros(0)
     poses, scores = [], []
     min_gap = 2
     for k in range(yaw_steps):
@@ -130,11 +144,15 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
             product = product + np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat
         # The transform is linear: one inverse for the sum of the channels.
         corr = fft.irfftn(product, size, workers=WORKERS)
+        if allowed_z is not None:
+            corr[:, :, ~allowed_z] = -np.inf
         flat = corr.ravel()
         best = np.argpartition(flat, -8 * peaks_per_yaw)[-8 * peaks_per_yaw:]
         best = best[np.argsort(-flat[best])]
         kept: list[np.ndarray] = []
         for f in best:
+            if not np.isfinite(flat[f]):
+                break
             d = np.array(np.unravel_index(f, corr.shape))
             if any(np.abs(d - e).max() < min_gap for e in kept):
                 continue
@@ -149,6 +167,8 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
             scores.append(flat[f] / len(S))
             if len(kept) == peaks_per_yaw:
                 break
+    if not poses:
+        return np.zeros((0, 4, 4)), np.zeros(0)
     poses_arr, scores_arr = np.stack(poses), np.asarray(scores)
     order = np.argsort(-scores_arr, kind='stable')
     return poses_arr[order], scores_arr[order]

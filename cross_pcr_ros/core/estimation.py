@@ -56,7 +56,8 @@ def distinct_order(hypotheses: np.ndarray, scores: np.ndarray, *, rotation_deg: 
 def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTree,
                        fixed_points: np.ndarray, fixed_normals: np.ndarray, *,
                        max_distance: float, iterations: int = 30,
-                       tolerance: float = 1e-6, axis: np.ndarray | None = None) -> np.ndarray:
+                       tolerance: float = 1e-6, axis: np.ndarray | None = None,
+                       height: float | None = None) -> np.ndarray:
     """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)).
 
     Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
@@ -65,19 +66,31 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
 
     With ``axis`` (a (3,) direction in the fixed frame, e.g. gravity up) the updates turn only
     about that axis (4 degrees of freedom: yaw and translation), so the angle between ``axis``
-    and any direction mapped by ``T`` stays what it was in ``T_init``.
+    and any direction mapped by ``T`` stays what it was in ``T_init``. With ``height`` as well
+    the translation moves only across ``axis`` (3 degrees of freedom: yaw and a horizontal
+    shift), and the moving frame's origin is first put at ``height`` along ``axis``: a camera
+    on a ground robot keeps its known height above the floor.
 
     :param T_init: (4, 4) initial transform mapping moving points into the fixed frame.
     :param moving: (N, 3) moving points [m]; ``fixed_points`` (M, 3) [m] with (M, 3) unit
         ``fixed_normals`` (zero rows are ignored) and their KD-tree ``fixed_tree``.
     :param max_distance: correspondence gate [m]; the kernel scale is a third of it.
+    :param height: with ``axis``: the coordinate [m] of the moving frame's origin along
+        ``axis`` that the result keeps.
     :returns: (4, 4) float64 refined transform.
+    :raises ValueError: ``height`` without ``axis``.
     """
     T = T_init.astype(np.float64).copy()
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
     scale = max_distance / 3.0
     up = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    across = None
+    if height is not None:
+        if up is None:
+            raise ValueError('point_to_plane_icp: height needs axis')
+        T[:3, 3] += (float(height) - T[:3, 3] @ up) * up
+        across = _plane_basis(up)  # (3, 2): the horizontal directions
     nearest = NearestCache(fixed_tree, max_distance) if iterations > 3 else None
     for _ in range(iterations):
         moved = src @ T[:3, :3].T + T[:3, 3]
@@ -100,7 +113,7 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
                              p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n])
         if up is not None:
             # d r / d theta for a turn theta about the axis: (p x n) . axis.
-            J = np.column_stack([J[:, :3] @ up, J[:, 3:]])
+            J = np.column_stack([J[:, :3] @ up, J[:, 3:] if across is None else n @ across])
         w = 1.0 / (1.0 + (r / scale) ** 2)
         H = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
@@ -109,7 +122,9 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         except np.linalg.LinAlgError:
             break
         if up is not None:
-            delta = np.concatenate([delta[0] * up, delta[1:]])
+            # A turn about the axis through the origin and a shift across it keep the height.
+            shift = delta[1:] if across is None else across @ delta[1:]
+            delta = np.concatenate([delta[0] * up, shift])
         T = _se3_exp(delta) @ T
         if np.linalg.norm(delta) < tolerance:
             break
@@ -236,6 +251,14 @@ def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_dista
         reg.TransformationEstimationForGeneralizedICP(),
         reg.ICPConvergenceCriteria(max_iteration=iterations))
     return np.asarray(result.transformation, dtype=np.float64)
+
+
+def _plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal directions perpendicular to the unit ``normal`` (3,)."""
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    first = np.cross(normal, helper)
+    first /= np.linalg.norm(first)
+    return np.column_stack([first, np.cross(normal, first)])
 
 
 def _se3_exp(delta: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import logging
+import math
 import time
 
 import numpy as np
@@ -184,7 +185,8 @@ class Registrar:
 
     def register(self, source: np.ndarray | PreparedCloud, target: np.ndarray | PreparedCloud,
                  *, init_T_target_source: np.ndarray | None = None,
-                 gravity_source: np.ndarray | None = None) -> RegistrationResult:
+                 gravity_source: np.ndarray | None = None,
+                 source_height: float | None = None) -> RegistrationResult:
         """Estimate ``T_target_source`` mapping source points into the target frame.
 
         :param source: (N, 3+) source points [m] in the source frame (e.g. a depth camera), or a
@@ -198,16 +200,29 @@ class Registrar:
             down is ``gravity.target_down``. Hypotheses then turn only about the vertical
             (stricter consistency, yaw-only fits), and answers tilted more than
             ``gravity.tolerance`` from it are rejected.
+        :param source_height: optional height [m] of the source origin in the target frame: its
+            coordinate along the target's up (the opposite of ``gravity.target_down``). For a
+            camera fixed on a ground robot, its mount height above the floor plus the floor's
+            height in the map. Needs ``gravity_source``. Poses further than
+            ``gravity.height_tolerance`` from it are ruled out, refinements keep it (a turn
+            about the vertical and a horizontal shift), and an answer off by more is rejected
+            with reason ``height``.
         :returns: a :class:`RegistrationResult`; ``accepted`` is False with a ``reason`` when the
             self-check fails (the transform is then the best guess, not to be trusted).
-        :raises InputError: on malformed inputs.
+        :raises InputError: on malformed inputs, or a ``source_height`` without
+            ``gravity_source``.
         """
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         init = None
         if init_T_target_source is not None:
             init = as_transform(init_T_target_source, 'init_T_target_source')
-        gravity = None if gravity_source is None else self._gravity(gravity_source)
+        if source_height is not None and gravity_source is None:
+            raise InputError('source_height needs gravity_source: the height is measured along '
+                             "the target's up, which only a gravity direction ties to the "
+                             'source')
+        gravity = (None if gravity_source is None
+                   else self._gravity(gravity_source, source_height))
         tick = time.perf_counter()
         src = self.prepare(source, name='source', apply_range_gate=True,
                            viewpoint=np.zeros(3),
@@ -221,14 +236,24 @@ class Registrar:
         return RegistrationResult(timings_ms=timings, **core)
 
     # -- the chain ----------------------------------------------------------------------------
-    def _gravity(self, gravity_source: object) -> '_Gravity':
+    def _gravity(self, gravity_source: object, source_height: object = None) -> '_Gravity':
         g = np.asarray(gravity_source, dtype=np.float64)
         if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
                              f'{np.asarray(gravity_source).tolist()}')
+        height = None
+        if source_height is not None:
+            try:
+                height = float(source_height)
+            except (TypeError, ValueError):
+                height = float('nan')
+            if isinstance(source_height, bool) or not math.isfinite(height):
+                raise InputError(f'source_height must be a finite number [m], got '
+                                 f'{source_height!r}')
         down = _AXES[self.config.gravity.target_down]
         g = g / np.linalg.norm(g)
-        return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down))
+        return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down),
+                        height=height)
 
     def _match_and_estimate(self, src: PreparedCloud, tgt: PreparedCloud,
                             init: np.ndarray | None, timings: dict[str, float],
@@ -390,8 +415,11 @@ class Registrar:
         # A re-scored winner has converged already: a wide gate now would only add bias.
         T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
                          coarse_to_fine=cfg.estimation.rescore_top == 0)
-        if gravity is not None and gravity.tilt_deg(T) > cfg.gravity.tolerance:
-            # The free refinement tilted the winner away from gravity: keep it upright.
+        if gravity is not None and (gravity.tilt_deg(T) > cfg.gravity.tolerance or (
+                gravity.height is not None
+                and gravity.height_error(T) > cfg.gravity.height_tolerance)):
+            # The free refinement tilted the winner away from gravity (or moved it off the
+            # height given): keep it upright (and at that height).
             T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
                              gravity=gravity, coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
@@ -435,7 +463,7 @@ class Registrar:
                 info['search_best_overlap'] = score
             found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
                                    points=subset, gravity=gravity) for T in top]
-        return np.stack(found)
+        return np.stack(found) if found else np.zeros((0, 4, 4))
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
                       tgt: PreparedCloud, yaw_steps: int,
@@ -447,12 +475,17 @@ class Registrar:
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
         normals = {}
+        if frame.height is not None:
+            normals.update(height=frame.height,
+                           height_tolerance=self.config.gravity.height_tolerance)
         if cfg.normal_channels:
-            normals = dict(source_normals=frame.to_matching(subset_normals),
+            normals.update(source_normals=frame.to_matching(subset_normals),
                            target_normals=tgt.normals)
         poses, scores = correlative.yaw_translation_search(
             frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
             yaw_steps=yaw_steps, max_cells=cfg.max_cells, **normals)
+        if not len(poses):
+            return poses, 0.0
         poses = frame.from_matching(poses)
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
                                         translation=acc.distinct_translation * voxel,
@@ -511,6 +544,8 @@ class Registrar:
             out |= (rot > cfg.prior.rotation_radius) | (trans > cfg.prior.translation_radius)
         if gravity is not None:
             out |= gravity.tilt_deg(poses) > cfg.gravity.tolerance
+            if gravity.height is not None:
+                out |= gravity.height_error(poses) > cfg.gravity.height_tolerance
         return out
 
     def _dense_stage(self, src: PreparedCloud, tgt: PreparedCloud, feats: PairFeatures,
@@ -715,13 +750,14 @@ class Registrar:
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
         moving = src.dense if points is None else points
-        axis = None
+        axis = height = None
         if gravity is not None and gravity.tilt_deg(T) <= self.config.gravity.tolerance:
-            axis = -gravity.target_down
+            axis, height = -gravity.target_down, gravity.height
         for stage_gate, stage_iterations in stages:
             T = estimation.point_to_plane_icp(T, moving, tgt.dense_tree, tgt.dense,
                                               tgt.normals, max_distance=stage_gate,
-                                              iterations=stage_iterations, axis=axis)
+                                              iterations=stage_iterations, axis=axis,
+                                              height=height)
         return T
 
     def _fitness(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
@@ -763,10 +799,13 @@ class Registrar:
         info['source_points'] = int(src.num_input_points)
         info['target_points'] = int(tgt.num_input_points)
         info['backend'] = src.backend
-        tilt = None
+        tilt = height_error = None
         if gravity is not None and np.isfinite(T).all():
             tilt = float(gravity.tilt_deg(T))
             info['gravity_tilt_deg'] = tilt
+            if gravity.height is not None:
+                height_error = float(gravity.height_error(T))
+                info['height_error'] = height_error
         ambiguity_name = 'max_ambiguity' if gravity is None else 'max_ambiguity_gravity'
         max_ambiguity = getattr(acc, ambiguity_name)
         reason = 'ok'
@@ -797,6 +836,10 @@ class Registrar:
         elif tilt is not None and tilt > cfg.gravity.tolerance:
             reason = (f'gravity: the answer tilts the source {tilt:.1f} deg away from the gravity '
                       f'given (gravity.tolerance {cfg.gravity.tolerance:g})')
+        elif height_error is not None and height_error > cfg.gravity.height_tolerance:
+            reason = (f'height: the answer puts the source origin {height_error:.2f} m from the '
+                      f'source_height given (gravity.height_tolerance '
+                      f'{cfg.gravity.height_tolerance:g})')
         elif init is not None and cfg.prior.mode == 'restrict':
             rot, trans = relative_motion(init, T)
             info['prior_rotation_deg'] = float(rot)
@@ -849,6 +892,7 @@ class _Gravity:
     source_down: np.ndarray
     target_down: np.ndarray
     align: np.ndarray  # (3, 3): source frame -> matching frame
+    height: float | None = None  # of the source origin along the target's up [m]
 
     def to_matching(self, points: np.ndarray) -> np.ndarray:
         return (points @ self.align.T).astype(points.dtype)
@@ -867,6 +911,10 @@ class _Gravity:
         mapped = T[..., :3, :3] @ self.source_down
         return np.degrees(np.arccos(np.clip(mapped @ self.target_down, -1.0, 1.0)))
 
+    def height_error(self, T: np.ndarray) -> np.ndarray:
+        """|height of the source origin under T (..., 4, 4) - the height given| [m]."""
+        return np.abs(-(T[..., :3, 3] @ self.target_down) - self.height)
+
 
 class _Clock:
     """Accumulates stage wall times [ms] into a dict."""
@@ -883,7 +931,8 @@ class _Clock:
 
 def register(source: np.ndarray, target: np.ndarray, *, config: RegistrarConfig | None = None,
              init_T_target_source: np.ndarray | None = None,
-             gravity_source: np.ndarray | None = None) -> RegistrationResult:
+             gravity_source: np.ndarray | None = None,
+             source_height: float | None = None) -> RegistrationResult:
     """One-call registration: ``Registrar(config).register(source, target, ...)``."""
     return Registrar(config).register(source, target, init_T_target_source=init_T_target_source,
-                                      gravity_source=gravity_source)
+                                      gravity_source=gravity_source, source_height=source_height)
