@@ -198,6 +198,11 @@ registrar:
       # Largest accepted angle between the gravity given, mapped by the answer, and the target's
       # (the IMU's error plus the refinement's freedom). [deg] Range [0.1, 90].
       tolerance: 5.0
+      # With a source_height (a camera at a known height on a ground robot): largest accepted
+      # difference between it and the answer's height of the source origin along the target's up;
+      # poses further off are ruled out and the refinement keeps the height given. [m] Range [0,
+      # inf].
+      height_tolerance: 0.1
     # Seed of every random choice (subsampling caps). Range [0, inf].
     seed: 0
     ros:
@@ -211,6 +216,11 @@ registrar:
       # robot (e.g. "0,1,0" for a level optical frame); registration then turns only about the
       # vertical (see the gravity.* keys). Empty = unknown.
       gravity_in_camera: ''
+      # Height of the camera's origin in the map frame along the map's up [m] (its mount height on
+      # a ground robot plus the floor's height in the map, e.g. "1.2"); needs
+      # ros.gravity_in_camera. Registration then keeps it (see gravity.height_tolerance). Empty =
+      # unknown.
+      camera_height: ''
       # Required frame of input clouds (child frame of ~/transform). Empty = accept any frame and
       # use each cloud's header.frame_id.
       camera_frame: ''

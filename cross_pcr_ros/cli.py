@@ -3,7 +3,8 @@
 Subcommands::
 
     cross-pcr register SOURCE TARGET [--config FILE] [--set KEY=VALUE ...] [--init FILE]
-                       [--gravity X,Y,Z] [--output result.json] [--correspondences corr.ply]
+                       [--gravity X,Y,Z [--height H]] [--output result.json]
+                       [--correspondences corr.ply]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
                        [--gravity]
@@ -122,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument('--gravity', metavar='X,Y,Z', type=_vector3,
                      help='direction of gravity (down) in the source frame, e.g. from an IMU; '
                           "the target's down is gravity.target_down (default -z)")
+    reg.add_argument('--height', metavar='H', type=_finite_float,
+                     help="height of the source origin along the target's up [m], e.g. a "
+                          "camera's mount height on a ground robot whose map has the floor at "
+                          '0 (needs --gravity; see gravity.height_tolerance)')
     reg.add_argument('--output', '-o', metavar='JSON', type=Path,
                      help='write the result (T_target_source, fitness, inlier_rmse, counts, '
                           'verdict, timings_ms) as JSON')
@@ -369,8 +374,10 @@ def _cmd_register(args: argparse.Namespace) -> int:
             init = read_transform(args.init)
         except InputError as exc:
             raise InputError(f'--init: {exc}') from exc
+    if args.height is not None and args.gravity is None:
+        raise InputError('--height needs --gravity')
     result = Registrar(config).register(source, target, init_T_target_source=init,
-                                        gravity_source=args.gravity)
+                                        gravity_source=args.gravity, source_height=args.height)
     print(repr(result))
     if args.output is not None:
         _write_json(args.output, result.to_dict())
@@ -782,6 +789,16 @@ def _vector3(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f'expected three finite numbers X,Y,Z not all zero, '
                                          f'got {text!r}')
     return values  # type: ignore[return-value]
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
+    if not abs(value) < float('inf'):
+        raise argparse.ArgumentTypeError(f'expected a finite number, got {text!r}')
+    return value
 
 
 def _positive_float(text: str) -> float:

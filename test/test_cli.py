@@ -57,9 +57,11 @@ class FakeRegistrar:
     def __init__(self, config=None):
         self.config = config
 
-    def register(self, source, target, *, init_T_target_source=None, gravity_source=None):
+    def register(self, source, target, *, init_T_target_source=None, gravity_source=None,
+                 source_height=None):
         type(self).calls.append({'config': self.config, 'source': source, 'target': target,
-                                 'init': init_T_target_source, 'gravity': gravity_source})
+                                 'init': init_T_target_source, 'gravity': gravity_source,
+                                 'height': source_height})
         if self.fail:
             raise RegistrationError('too few points')
         src = np.asarray(source[:10], dtype=np.float32)
@@ -204,6 +206,17 @@ def test_register_passes_gravity(capsys, fake, clouds):
     for bad in ('0,0,0', '1,2', 'nan,0,1', 'a,b,c'):
         code, _, err = _run(capsys, 'register', *clouds, '--gravity', bad)
         assert code == 2 and '--gravity' in err
+    assert fake.calls[-1]['height'] is None
+
+
+def test_register_passes_a_height_with_gravity_only(capsys, fake, clouds):
+    code, _, err = _run(capsys, 'register', *clouds, '--gravity', '0,1,0', '--height', '1.25')
+    assert code == 0, err
+    assert fake.calls[-1]['height'] == 1.25 and fake.calls[-1]['gravity'] == (0.0, 1.0, 0.0)
+    _user_error(capsys, 'register', *clouds, '--height', '1.25', match='--height needs --gravity')
+    for bad in ('nan', 'inf', 'high'):
+        code, _, err = _run(capsys, 'register', *clouds, '--gravity', '0,1,0', '--height', bad)
+        assert code == 2 and '--height' in err
 
 
 def test_rejected_registration_still_exits_zero(capsys, fake, clouds, tmp_path):

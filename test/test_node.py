@@ -303,6 +303,8 @@ def test_gravity_parameter_reaches_the_registrar(registrar, scene):
     down = T_true[:3, :3].T @ np.array([0.0, 0.0, -1.0])   # the map's -z seen from the camera
     refused = set_param('ros.gravity_in_camera', '0,0')
     assert not refused.successful and 'gravity_in_camera' in refused.reason
+    refused = set_param('ros.camera_height', '1.2')   # no gravity yet
+    assert not refused.successful and 'needs ros.gravity_in_camera' in refused.reason
     try:
         assert set_param('ros.gravity_in_camera', ','.join(f'{v:.6f}' for v in down)).successful
         message, _ = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 110)
@@ -310,6 +312,15 @@ def test_gravity_parameter_reaches_the_registrar(registrar, scene):
         T = _transform_of(peer.spin_until(lambda: _stamped(peer.received['transform'], 110),
                                           'transform')[0])
         assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
+        # The camera's height reaches it too: at the true height the answer stays, 5 m up
+        # nothing fits (the answer is held there) and the frame is rejected.
+        assert set_param('ros.camera_height', f'{T_true[2, 3]:.4f}').successful
+        message, _ = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 112)
+        assert message == 'accepted'
+        assert set_param('ros.camera_height', f'{T_true[2, 3] + 5.0:.4f}').successful
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 113)
+        assert message.startswith('rejected:'), values
+        assert set_param('ros.camera_height', '').successful
         # A gravity 40 deg off: no answer agrees with it, so none is accepted.
         tilted = Rotation.from_euler('x', 40, degrees=True).as_matrix() @ down
         assert set_param('ros.gravity_in_camera',
@@ -317,6 +328,7 @@ def test_gravity_parameter_reaches_the_registrar(registrar, scene):
         message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 111)
         assert message.startswith('rejected:'), values
     finally:
+        assert set_param('ros.camera_height', '').successful
         assert set_param('ros.gravity_in_camera', '').successful
 
 

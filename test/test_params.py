@@ -15,7 +15,8 @@ import yaml
 
 from cross_pcr_ros.core import RegistrarConfig
 from cross_pcr_ros.core.config import leaf_specs
-from cross_pcr_ros.ros.params import (core_config, declare_parameters, default_parameters,
+from cross_pcr_ros.ros.params import (camera_height, core_config, declare_parameters,
+                                      default_parameters,
                                       node_settings, NodeSettings, parameter_specs,
                                       parameter_values, render_yaml, validate_parameters)
 
@@ -118,6 +119,8 @@ def test_overrides_reach_the_configs(node):
     ('features.device', 'cuda', 'read-only'),
     ('acceptance.min_fitness', 1.5, 'out of range'),
     ('ros.gravity_in_camera', '0,1', 'gravity_in_camera must be'),
+    ('ros.camera_height', '1.2', 'camera_height needs ros.gravity_in_camera'),
+    ('ros.camera_height', 'high', 'camera_height must be a finite number'),
 ])
 def test_bad_changes_are_refused_with_a_reason(node, name, value, reason):
     n = node()
@@ -147,6 +150,17 @@ def test_validate_parameters_without_a_node():
     assert validate_parameters({'ros.gravity_in_camera': '0, 1, 0'}, {}) is None
     for bad in ('0,0,0', 'down', '1,nan,0', '1,2,3,4'):
         assert 'ros.gravity_in_camera' in validate_parameters({'ros.gravity_in_camera': bad}, {})
+    # A height needs a gravity, given in the same batch or already set; each alone is checked.
+    level = {'ros.gravity_in_camera': '0,1,0'}
+    assert validate_parameters({'ros.camera_height': '1.2', **level}, {}) is None
+    assert validate_parameters({'ros.camera_height': ' 0.85 '}, level) is None
+    assert 'needs ros.gravity_in_camera' in validate_parameters({'ros.camera_height': '1.2'}, {})
+    assert 'needs ros.gravity_in_camera' in validate_parameters(
+        {'ros.gravity_in_camera': ''}, {'ros.camera_height': '1.2', **level})
+    for bad in ('nan', 'inf', '1.2 m'):
+        assert 'ros.camera_height must be' in validate_parameters({'ros.camera_height': bad},
+                                                                  level)
+    assert camera_height('') is None and camera_height('-0.25') == -0.25
 
 
 # -- shipped transport profile and launch file ----------------------------------------------------

@@ -71,8 +71,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 from ..core import CrossPCRError, parallel, Registrar
 from ..core.errors import ConfigError
 from .covariance import pose_covariance
-from .params import (core_config, declare_parameters, gravity_vector, node_settings,
-                     NodeSettings, parameter_specs, parameter_values)
+from .params import (camera_height, core_config, declare_parameters, gravity_vector,
+                     node_settings, NodeSettings, parameter_specs, parameter_values)
 from .pointcloud2 import (PointCloud2Error, pointcloud2_to_xyz, pointcloud2_to_xyz_rgb,
                           xyz_to_pointcloud2)
 
@@ -532,7 +532,8 @@ class RegistrarNode(Node):
             result = self._registrar.register(points, self._prepared,
                                               init_T_target_source=prior,
                                               gravity_source=gravity_vector(
-                                                  s.gravity_in_camera))
+                                                  s.gravity_in_camera),
+                                              source_height=camera_height(s.camera_height))
         except CrossPCRError as exc:
             raise _Rejected('registration error', f'registration failed: {exc}') from exc
         except Exception as exc:

@@ -48,6 +48,11 @@ class NodeSettings:
         '', 'Direction of gravity (down) in the camera frame as "x,y,z", for a camera fixed on '
         'a ground robot (e.g. "0,1,0" for a level optical frame); registration then turns only '
         'about the vertical (see the gravity.* keys). Empty = unknown.')
+    camera_height: str = param(
+        '', "Height of the camera's origin in the map frame along the map's up [m] (its mount "
+        "height on a ground robot plus the floor's height in the map, e.g. \"1.2\"); needs "
+        'ros.gravity_in_camera. Registration then keeps it (see gravity.height_tolerance). '
+        'Empty = unknown.')
     camera_frame: str = param(
         '', 'Required frame of input clouds (child frame of ~/transform). Empty = accept any '
         "frame and use each cloud's header.frame_id.")
@@ -178,7 +183,10 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
         value = _check_leaf(spec.leaf, values[spec.name])
         kwargs[spec.name[len(_PREFIX):]] = value
     settings = NodeSettings(**kwargs)
-    gravity_vector(settings.gravity_in_camera)
+    gravity = gravity_vector(settings.gravity_in_camera)
+    if camera_height(settings.camera_height) is not None and gravity is None:
+        raise ConfigError(f'{_PREFIX}camera_height needs {_PREFIX}gravity_in_camera (the '
+                          "height is measured along the map's up)")
     return settings
 
 
@@ -199,6 +207,23 @@ def gravity_vector(text: str) -> tuple[float, float, float] | None:
     return values  # type: ignore[return-value]
 
 
+def camera_height(text: str) -> float | None:
+    """Parse ``ros.camera_height``: ``None`` when empty.
+
+    :raises ConfigError: unless one finite number.
+    """
+    if not text.strip():
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float('nan')
+    if not math.isfinite(value):
+        raise ConfigError(f'{_PREFIX}camera_height must be a finite number [m] or empty, got '
+                          f'{text!r}')
+    return value
+
+
 def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) -> str | None:
     """Check a batch of parameter changes against the current values.
 
@@ -210,7 +235,8 @@ def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) 
     try:
         if any(spec.core and spec.name in changes for spec in parameter_specs()):
             core_config(merged)
-        node_settings({k: v for k, v in changes.items() if k.startswith(_PREFIX)})
+        # All node keys: some are checked together (ros.camera_height needs a gravity).
+        node_settings({k: v for k, v in merged.items() if k.startswith(_PREFIX)})
     except ConfigError as exc:
         return str(exc)
     return None
