@@ -508,3 +508,44 @@ def test_replot_of_a_missing_or_foreign_json_is_a_user_error(tmp_path, capsys, c
         pytest.importorskip('matplotlib')
     assert main(['bench', '--replot', '--output-dir', str(tmp_path)]) == 2
     assert match in capsys.readouterr().err
+
+
+def test_noisy_height_is_the_true_height_off_by_the_stated_error():
+    from cross_pcr_ros.evaluation.bench import HEIGHT_ERROR, noisy_height
+
+    T = np.eye(4)
+    T[:3, 3] = [1.0, -2.0, 1.3]
+    down = np.array([0.0, 0.0, -1.0])
+    heights = {name: noisy_height(T, name, down) for name in (f'pair-{i}' for i in range(40))}
+    assert all(abs(abs(h - 1.3) - HEIGHT_ERROR) < 1e-12 for h in heights.values())
+    assert {h > 1.3 for h in heights.values()} == {True, False}  # both signs are drawn
+    assert noisy_height(T, 'pair-0', down) == heights['pair-0']
+    # Along another down axis: the coordinate of the origin along its opposite.
+    assert abs(noisy_height(T, 'pair-0', np.array([0.0, 1.0, 0.0])) - 2.0) == \
+        pytest.approx(HEIGHT_ERROR)
+
+
+def test_planar_methods_give_the_registrar_gravity_and_the_height(monkeypatch):
+    from cross_pcr_ros.core import Registrar
+
+    calls = []
+    original = Registrar.register
+
+    def spy(self, source, target, **kwargs):
+        calls.append(kwargs)
+        return original(self, source, target, **kwargs)
+
+    monkeypatch.setattr(Registrar, 'register', spy)
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=bench.HEIGHT_METHODS, config=_fast_config())
+    for dataset in report.datasets:
+        for method in bench.HEIGHT_METHODS:
+            assert len(dataset.records[method]) >= 1
+    # cross_pcr (always run) gets neither; the planar methods gravity and a height, the guess
+    # method the guess too.
+    plain = [c for c in calls if c.get('source_height') is None]
+    planar = [c for c in calls if c.get('source_height') is not None]
+    assert plain and all(c.get('gravity_source') is None for c in plain)
+    assert planar and all(c.get('gravity_source') is not None for c in planar)
+    assert {c.get('init_T_target_source') is None for c in planar} == {True, False}
+    assert all(math.isfinite(c['source_height']) for c in planar)

@@ -24,8 +24,11 @@ Methods (:data:`METHODS`, settings in :func:`method_settings`): global ones see 
 clouds (``cross_pcr``, ``cross_pcr_learned`` on the learned backend, Open3D FPFH + RANSAC with
 and without ICP, FGR); ``cross_pcr_gravity`` and ``cross_pcr_learned_gravity`` also get the
 direction of gravity in the source frame, as an IMU would give it (the ground
-truth's, turned by :data:`GRAVITY_ERROR_DEG` about an axis drawn from the pair name); local ones
-(:data:`LOCAL_METHODS`: ``cross_pcr_guess``, Open3D point-to-plane ICP and GICP, small_gicp
+truth's, turned by :data:`GRAVITY_ERROR_DEG` about an axis drawn from the pair name);
+``cross_pcr_planar`` gets that gravity and the height of the source origin along the target's
+up, as a camera on a ground robot has it (the ground truth's, off by :data:`HEIGHT_ERROR`);
+local ones (:data:`LOCAL_METHODS`: ``cross_pcr_guess``, ``cross_pcr_planar_guess`` with the
+gravity and the height too, Open3D point-to-plane ICP and GICP, small_gicp
 GICP, probreg FilterReg) also get the same initial guess per pair, the ground truth perturbed
 by a fixed rotation and translation in directions drawn from the pair name
 (:func:`perturbed_guess`). A method whose package is missing is reported as not installed.
@@ -91,18 +94,32 @@ CROSS_PCR_LEARNED = 'cross_pcr_learned'
 CROSS_PCR_LEARNED_GRAVITY = 'cross_pcr_learned_gravity'
 #: Registrar overrides of the learned methods.
 LEARNED_OVERRIDES: Mapping[str, Any] = {'features.backend': 'learned'}
-#: Methods that see only the two clouds (the ``*_gravity`` ones plus a gravity direction).
-GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY,
-                  'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+#: The registrar given gravity and the source origin's height along the target's up (a camera
+#: on a ground robot), without and with the guess.
+CROSS_PCR_PLANAR = 'cross_pcr_planar'
+CROSS_PCR_PLANAR_GUESS = 'cross_pcr_planar_guess'
+#: Error of that height [m], up or down as drawn from the pair name (a mount height measured to
+#: a few centimetres, a floor that is not quite flat).
+HEIGHT_ERROR = 0.02
+#: Methods that see only the two clouds (the ``*_gravity`` ones plus a gravity direction,
+#: ``cross_pcr_planar`` plus gravity and the height).
+GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED,
+                  CROSS_PCR_LEARNED_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
 #: The registrar's methods.
-REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY,
-                     CROSS_PCR_GUESS)
+REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED,
+                     CROSS_PCR_LEARNED_GRAVITY, CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS)
 #: The registrar's methods given gravity.
-GRAVITY_METHODS = (CROSS_PCR_GRAVITY, CROSS_PCR_LEARNED_GRAVITY)
+GRAVITY_METHODS = (CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED_GRAVITY,
+                   CROSS_PCR_PLANAR_GUESS)
+#: The registrar's methods given gravity and the height.
+HEIGHT_METHODS = (CROSS_PCR_PLANAR, CROSS_PCR_PLANAR_GUESS)
 #: The registrar's methods on the learned backend.
 LEARNED_METHODS = (CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY)
+#: The registrar's methods given the guess.
+GUESS_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS)
 #: Methods that start from the perturbed guess.
-LOCAL_METHODS = (CROSS_PCR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp', 'filterreg')
+LOCAL_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp',
+                 'filterreg')
 #: Methods in report order (the ``--methods`` choices); ``cross_pcr`` always runs.
 METHODS = GLOBAL_METHODS + LOCAL_METHODS
 #: Registrar overrides of ``cross_pcr_guess``: the guess restricts candidates and answers
@@ -140,7 +157,7 @@ TIME_PERCENTILE = 95.0
 #: Period of the resident-memory sampler [s].
 MEMORY_INTERVAL_S = 0.002
 #: Random stream tags mixed with the pair name's CRC-32.
-_GUESS_STREAM, _ROTATION_STREAM, _GRAVITY_STREAM = 1, 2, 3
+_GUESS_STREAM, _ROTATION_STREAM, _GRAVITY_STREAM, _HEIGHT_STREAM = 1, 2, 3, 4
 _MIB = float(1 << 20)
 
 
@@ -383,6 +400,8 @@ class BenchPair:
         (:func:`perturbed_guess`).
     :ivar gravity_source: (3,) float64 gravity direction in the source frame given to
         ``cross_pcr_gravity`` (:func:`noisy_gravity`).
+    :ivar source_height: height [m] of the source origin along the target's up given to
+        ``cross_pcr_planar`` (:func:`noisy_height`).
     """
 
     name: str
@@ -391,6 +410,7 @@ class BenchPair:
     T_target_source: np.ndarray
     init_T_target_source: np.ndarray
     gravity_source: np.ndarray
+    source_height: float = math.nan
 
 
 # -- running ----------------------------------------------------------------------------------
@@ -512,6 +532,14 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                            "gravity in the source frame (the ground truth's, off by "
                            f'{GRAVITY_ERROR_DEG:g} deg, as from an IMU); `gravity.tolerance='
                            f'{(config or RegistrarConfig()).gravity.tolerance:g}` deg.',
+        CROSS_PCR_PLANAR: 'the same as `cross_pcr_gravity`, plus `source_height`: the height '
+                          "of the source origin along the target's up (the ground truth's, off "
+                          f'by {HEIGHT_ERROR:g} m up or down, as a measured mount height on a '
+                          'ground robot); `gravity.height_tolerance='
+                          f'{(config or RegistrarConfig()).gravity.height_tolerance:g}` m.',
+        CROSS_PCR_PLANAR_GUESS: 'the same as `cross_pcr_guess`, plus the gravity and the '
+                                'height of `cross_pcr_planar` (a ground robot tracking its '
+                                'pose).',
         CROSS_PCR_LEARNED: 'the same as `cross_pcr` with `features.backend=learned` (the '
                            'shipped checkpoint; see docs/training.md).',
         CROSS_PCR_LEARNED_GRAVITY: 'the same as `cross_pcr_gravity` with '
@@ -553,6 +581,17 @@ def noisy_gravity(T_target_source: np.ndarray, name: str, target_down: np.ndarra
     rng = np.random.default_rng([_name_seed(name), _GRAVITY_STREAM])
     axis = _unit(np.cross(true, rng.normal(size=3)))
     return _axis_angle(axis, math.radians(error_deg)) @ true
+
+
+def noisy_height(T_target_source: np.ndarray, name: str, target_down: np.ndarray, *,
+                 error: float = HEIGHT_ERROR) -> float:
+    """The height of the source origin along the target's up (the opposite of
+    ``target_down``), off by ``error`` [m] up or down as drawn from ``name``: a camera's mount
+    height on a ground robot, measured to a few centimetres."""
+    T = np.asarray(T_target_source, dtype=np.float64)
+    rng = np.random.default_rng([_name_seed(name), _HEIGHT_STREAM])
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    return float(-(T[:3, 3] @ np.asarray(target_down, dtype=np.float64)) + sign * error)
 
 
 def perturbed_guess(T_target_source: np.ndarray, name: str,
@@ -879,10 +918,11 @@ class _Runner:
               T: np.ndarray) -> BenchPair:
         T = np.array(T, dtype=np.float64)
         guess = perturbed_guess(T, name, self.perturbation)
-        gravity = noisy_gravity(T, name, target_down_vector(self.base))
+        down = target_down_vector(self.base)
+        gravity = noisy_gravity(T, name, down)
         for array in (source, target, T, guess, gravity):
             array.setflags(write=False)
-        return BenchPair(name, source, target, T, guess, gravity)
+        return BenchPair(name, source, target, T, guess, gravity, noisy_height(T, name, down))
 
     def _load(self, pair: Pair) -> BenchPair:
         from ..data.io import read_point_cloud
@@ -905,20 +945,21 @@ class _Runner:
         return record
 
     def _run_registrar(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
-        guess = method == CROSS_PCR_GUESS
+        guess = method in GUESS_METHODS
         try:
             registrar = self._registrar(profile, guess, learned=method in LEARNED_METHODS)
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', math.nan, None)
         init = pair.init_T_target_source if guess else None
         gravity = pair.gravity_source if method in GRAVITY_METHODS else None
+        height = pair.source_height if method in HEIGHT_METHODS else None
         memory = PeakMemory()
         start = time.perf_counter()
         try:
             with memory:
                 start = time.perf_counter()
                 result = registrar.register(pair.source, pair.target, init_T_target_source=init,
-                                            gravity_source=gravity)
+                                            gravity_source=gravity, source_height=height)
                 elapsed = time.perf_counter() - start
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, False,
@@ -1194,6 +1235,14 @@ def _plot_value(summary: Mapping[str, Any] | None, name: str, scale: float = 1.0
     return math.nan if value is None else float(value) * scale
 
 
+def _inputs_text(method: str) -> str:
+    """What a method gets besides the clouds, for the Methods table."""
+    extras = (['guess'] if method in LOCAL_METHODS else []) + (
+        ['gravity'] if method in GRAVITY_METHODS else []) + (
+        ['height'] if method in HEIGHT_METHODS else [])
+    return ' + '.join(['clouds', *extras])
+
+
 def format_headline(report: BenchReport) -> str:
     """Markdown table: per dataset (subset ``all``), every method's RR and its median time as a
     multiple of ``cross_pcr``'s on the same pairs."""
@@ -1252,6 +1301,10 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
            + f' also get the direction of gravity in the source frame ({GRAVITY_ERROR_DEG:g} '
            'deg off, as from an IMU)'
            if any(m in report.methods for m in GRAVITY_METHODS) else '')
+        + ('; ' + ', '.join(f'`{m}`' for m in HEIGHT_METHODS if m in report.methods)
+           + f" also the source origin's height along the target's up ({HEIGHT_ERROR:g} m off, "
+           'as a camera on a ground robot)'
+           if any(m in report.methods for m in HEIGHT_METHODS) else '')
         + ('; ' + ', '.join(f'`{m}`' for m in local) + f' start from the ground truth '
            f'perturbed by {rotation_deg:g} deg and {translation:g} m (see Protocol).'
            if local else '.'),
@@ -1321,8 +1374,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
     lines += ['', '## Methods', '',
               'v is the baseline voxel of the dataset (Settings per dataset).', '',
               _table(['method', 'input', 'settings', 'package'],
-                     [[m, 'clouds + guess' if m in LOCAL_METHODS else
-                       'clouds + gravity' if m in GRAVITY_METHODS else 'clouds',
+                     [[m, _inputs_text(m),
                        described.get(m, '-'), _package_text(m, env, report.unavailable)]
                       for m in report.methods])]
     lines += ['', '## Settings per dataset', '',
