@@ -414,7 +414,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.baselines:
             raise InputError('--baseline does not combine with --ablation')
         manifest = None if args.manifest is None else _existing(args.manifest, 'manifest')
-        progress = _Progress()
+        progress = _Progress('ablation')
         try:
             report = ablation.run_ablation(
                 config, manifest=manifest,
@@ -460,7 +460,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                                      'title': data.title, 'skipped': list(data.skipped)}
             _log.info('%s', data.title)
         baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
-        progress = _Progress()
+        progress = _Progress('evaluate')
         try:
             report = evaluate(
                 pairs, Registrar(config), target_voxel=args.target_voxel,
@@ -522,7 +522,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         rotations = args.rotations
     perturbation = (bench.DEFAULT_PERTURBATION if args.perturbation is None
                     else bench.parse_perturbation(args.perturbation))
-    progress = _Progress()
+    progress = _Progress('bench')
     try:
         report = bench.run_bench(
             data_dir=args.data,
@@ -873,8 +873,8 @@ def _configure_logging(verbosity: int) -> logging.Handler:
 class _Progress:
     """Per-registration progress on stderr (:class:`~cross_pcr_ros.progress.ProgressBar`)."""
 
-    def __init__(self) -> None:
-        self._bar = ProgressBar(None, 'reg', label='evaluate', interval=0.0)
+    def __init__(self, label: str) -> None:
+        self._bar = ProgressBar(None, 'reg', label=label, interval=0.0)
 
     def __call__(self, done: int, total: int, record: Any) -> None:
         status = 'ok' if record.success else 'fail'

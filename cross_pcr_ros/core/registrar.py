@@ -474,16 +474,16 @@ class Registrar:
         cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
-        normals = {}
+        options = {}
         if frame.height is not None:
-            normals.update(height=frame.height,
+            options.update(height=frame.height,
                            height_tolerance=self.config.gravity.height_tolerance)
         if cfg.normal_channels:
-            normals.update(source_normals=frame.to_matching(subset_normals),
+            options.update(source_normals=frame.to_matching(subset_normals),
                            target_normals=tgt.normals)
         poses, scores = correlative.yaw_translation_search(
             frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
-            yaw_steps=yaw_steps, max_cells=cfg.max_cells, **normals)
+            yaw_steps=yaw_steps, max_cells=cfg.max_cells, **options)
         if not len(poses):
             return poses, 0.0
         poses = frame.from_matching(poses)
