@@ -7,8 +7,8 @@ Subcommands::
                        [--correspondences corr.ply]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
-                       [--gravity]
-    cross-pcr evaluate --synthetic lidar|sfm [--synthetic-seeds A:B] [--gravity] ...
+                       [--gravity [--height]]
+    cross-pcr evaluate --synthetic lidar|sfm [--synthetic-seeds A:B] [--gravity [--height]] ...
     cross-pcr evaluate --ablation [MANIFEST.json] [--ablation-checkpoint NAME=PATH ...]
                        [--ablation-rows ...] [--ablation-data ...] [--ablation-seeds A:B]
     cross-pcr config [--config FILE] [--set KEY=VALUE ...] [--format yaml|json]
@@ -155,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
                          'frame: the ground truth turned by 1 deg, as from an IMU (the '
                          "benchmark's cross_pcr_gravity; the target's down is "
                          'gravity.target_down)')
+    ev.add_argument('--height', action='store_true',
+                    help="with --gravity, also the source origin's height along the target's "
+                         "up from the ground truth, 2 cm off (the benchmark's "
+                         'cross_pcr_planar: a camera on a ground robot)')
     ev.add_argument('--output', '-o', metavar='JSON', type=Path,
                     help='write per-pair records and the summary as JSON')
     ev.add_argument('--target-voxel', metavar='V', type=_positive_float,
@@ -436,6 +440,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise InputError(f'{given[0]} needs --ablation')
     if args.synthetic_seeds is not None and args.synthetic is None:
         raise InputError('--synthetic-seeds needs --synthetic')
+    if args.height and not args.gravity:
+        raise InputError('--height needs --gravity')
     if args.synthetic is not None and args.manifest is not None:
         raise InputError('evaluate: give a MANIFEST or --synthetic, not both')
     if args.manifest is None and args.synthetic is None:
@@ -466,7 +472,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 pairs, Registrar(config), target_voxel=args.target_voxel,
                 baselines=tuple(dict.fromkeys(args.baselines)), baseline_voxel=baseline_voxel,
                 criterion=args.criterion, on_record=progress, settings=settings,
-                gravity_down=gravity_down)
+                gravity_down=gravity_down, height=args.height)
         finally:
             progress.close()
     print(format_table(report))

@@ -425,6 +425,15 @@ def test_evaluate_synthetic_pairs_with_gravity(capsys, fake, tmp_path):
     assert math.isclose(np.linalg.norm(gravity), 1.0, abs_tol=1e-9)
     assert math.degrees(math.acos(np.clip(gravity @ true_down, -1, 1))) == \
         pytest.approx(1.0, abs=1e-6)
+    assert call['height'] is None and doc['height'] is False
+    # With --height as well: the camera origin's height along the map's up, 2 cm off.
+    fake.calls.clear()
+    code, out, err = _run(capsys, 'evaluate', '--synthetic', 'lidar', '--synthetic-seeds',
+                          '1000', '--gravity', '--height')
+    assert code == 0, err
+    assert abs(fake.calls[0]['height'] - pair.T_target_source[2, 3]) == pytest.approx(0.02)
+    _user_error(capsys, 'evaluate', '--synthetic', 'lidar', '--height',
+                match='--height needs --gravity')
     # Without --gravity the registrar sees only the clouds.
     fake.calls.clear()
     code, out, err = _run(capsys, 'evaluate', '--synthetic', 'sfm', '--synthetic-seeds', '1000')

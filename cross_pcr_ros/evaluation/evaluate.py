@@ -29,12 +29,14 @@ only the target is voxel-downsampled before registration.
 
 With ``gravity_down`` the registrar also gets the direction of gravity in each source frame,
 derived from the ground truth and turned by 1 degree (an IMU's error), as the benchmark's
-``cross_pcr_gravity`` does. ``cross-pcr evaluate --synthetic lidar|sfm`` writes the first
+``cross_pcr_gravity`` does; with ``height`` also the source origin's height, 2 cm off (the
+benchmark's ``cross_pcr_planar``). ``cross-pcr evaluate --synthetic lidar|sfm`` writes the first
 well-posed view of each synthetic room into a temporary folder and evaluates those pairs.
 
 ``results.json`` (:meth:`EvaluationReport.to_dict`) holds ``pairs`` and ``summary`` of the
 registrar, the settings of the run (``manifest`` or ``synthetic``, ``criterion``,
-``target_voxel``, ``inlier_threshold``, ``gravity``, ``config``, ``versions``) and, when
+``target_voxel``, ``inlier_threshold``, ``gravity``, ``height``, ``config``, ``versions``) and,
+when
 baselines ran, ``baselines``: ``{name: {"voxel_size", "pairs", "summary"}}``.
 """
 
@@ -65,7 +67,8 @@ class SupportsRegister(Protocol):
 
     def register(self, source: np.ndarray, target: np.ndarray, *,
                  init_T_target_source: np.ndarray | None = None,
-                 gravity_source: np.ndarray | None = None) -> Any: ...
+                 gravity_source: np.ndarray | None = None,
+                 source_height: float | None = None) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,8 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
              inlier_threshold: float = metrics.INLIER_THRESHOLD,
              on_record: Callable[[int, int, PairRecord], None] | None = None,
              settings: dict[str, Any] | None = None,
-             gravity_down: np.ndarray | None = None) -> EvaluationReport:
+             gravity_down: np.ndarray | None = None,
+             height: bool = False) -> EvaluationReport:
     """Register every pair with the registrar (and the baselines) and score the results.
 
     Each pair's clouds are loaded once and shared by all methods. An error the registrar raises
@@ -249,12 +253,20 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         :data:`~cross_pcr_ros.evaluation.bench.GRAVITY_ERROR_DEG` about an axis drawn from the
         pair's name (as an IMU would report it; the benchmark's ``cross_pcr_gravity``).
         ``None``: the two clouds only.
+    :param height: with ``gravity_down``, also give the registrar ``source_height``: the source
+        origin's height along the opposite of ``gravity_down`` from the ground truth, off by
+        :data:`~cross_pcr_ros.evaluation.bench.HEIGHT_ERROR` up or down as drawn from the
+        pair's name (the benchmark's ``cross_pcr_planar``).
+    :raises InputError: ``height`` without ``gravity_down``, an unknown criterion or baseline,
+        or a bad target voxel.
     """
     if criterion not in metrics.SUCCESS_CRITERIA:
         raise InputError(f'unknown success criterion {criterion!r}; one of '
                          f'{", ".join(metrics.SUCCESS_CRITERIA)}')
     if target_voxel is not None and not target_voxel > 0:
         raise InputError(f'target_voxel must be > 0, got {target_voxel!r}')
+    if height and gravity_down is None:
+        raise InputError('height needs gravity_down: the height is measured along the up')
     if baselines:
         from . import baselines as baseline_module
 
@@ -274,7 +286,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         for method in methods:
             if method == CROSS_PCR:
                 record = _run_registrar(pair, registrar, source, target, criterion,
-                                        inlier_threshold, gravity_down)
+                                        inlier_threshold, gravity_down, height)
             else:
                 record = _run_baseline(pair, method, source, target, baseline_voxel, criterion,
                                        inlier_threshold)
@@ -289,6 +301,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         'inlier_threshold': inlier_threshold,
         'baseline_voxel': baseline_voxel if baselines else None,
         'gravity': None if gravity_down is None else np.asarray(gravity_down, float).tolist(),
+        'height': bool(height),
         'versions': _versions(),
     }
     run_settings.update(settings or {})
@@ -329,12 +342,15 @@ def format_table(report: EvaluationReport) -> str:
 # -- internals ------------------------------------------------------------------------------------
 def _run_registrar(pair: Pair, registrar: SupportsRegister, source: np.ndarray,
                    target: np.ndarray, criterion: str, threshold: float,
-                   gravity_down: np.ndarray | None = None) -> PairRecord:
+                   gravity_down: np.ndarray | None = None, height: bool = False) -> PairRecord:
     extra = {}
     if gravity_down is not None:
-        from .bench import noisy_gravity
+        from .bench import noisy_gravity, noisy_height
 
         extra['gravity_source'] = noisy_gravity(pair.T_target_source, pair.name, gravity_down)
+        if height:
+            extra['source_height'] = noisy_height(pair.T_target_source, pair.name,
+                                                  gravity_down)
     start = time.perf_counter()
     try:
         result = registrar.register(source, target, **extra)
