@@ -32,6 +32,7 @@ interrupt. Heavy modules (the registrar, Open3D, torch) load inside the subcomma
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -225,9 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1000:1020; '
                             'nothing is tuned on them)')
     bench.add_argument('--methods', metavar='LIST',
-                       help='comma-separated methods (cross_pcr always runs; default: all of '
-                            'cross_pcr,fpfh_ransac,fpfh_ransac_icp,fgr,cross_pcr_guess,o3d_icp,'
-                            'o3d_gicp,small_gicp,filterreg)')
+                       help='comma-separated methods (cross_pcr always runs; default: all, '
+                            'as listed in the Methods table of docs/benchmarks.md)')
     bench.add_argument('--datasets', metavar='LIST',
                        help='comma-separated datasets (default: real,real_rotated,3dmatch_dd,'
                             'synthetic_lidar,synthetic_sfm)')
@@ -452,7 +452,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from .evaluation.bench import target_down_vector
 
         gravity_down = target_down_vector(config)
-    with tempfile.TemporaryDirectory(prefix='cross-pcr-evaluate-') as scratch:
+    # Synthetic pairs are written to a folder that lives as long as the evaluation.
+    folder = (tempfile.TemporaryDirectory(prefix='cross-pcr-evaluate-') if args.synthetic
+              else contextlib.nullcontext())
+    with folder as scratch:
         if args.synthetic is None:
             pairs = load_manifest(_existing(args.manifest, 'manifest'))
             settings['manifest'] = str(args.manifest)

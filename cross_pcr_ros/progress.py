@@ -145,7 +145,5 @@ class ProgressBar:
             visible = len(text) - 1
             text = text + ' ' * max(self._drawn - visible, 0)
             self._drawn = visible
-        else:
-            self._drawn = max(self._drawn, 1)
         self.stream.write(text)
         self.stream.flush()

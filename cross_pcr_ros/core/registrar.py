@@ -415,9 +415,7 @@ class Registrar:
         # A re-scored winner has converged already: a wide gate now would only add bias.
         T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
                          coarse_to_fine=cfg.estimation.rescore_top == 0)
-        if gravity is not None and (gravity.tilt_deg(T) > cfg.gravity.tolerance or (
-                gravity.height is not None
-                and gravity.height_error(T) > cfg.gravity.height_tolerance)):
+        if gravity is not None and self._ruled_out(T[None], None, gravity)[0]:
             # The free refinement tilted the winner away from gravity (or moved it off the
             # height given): keep it upright (and at that height).
             T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
