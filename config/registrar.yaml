@@ -128,6 +128,13 @@ registrar:
       cell: 4.0
       # Distinct best poses of the search that are refined and re-scored. Range [1, 100].
       candidates: 10
+      # Poses of the search further apart than this translation (or than
+      # acceptance.distinct_rotation) are distinct candidates. [voxels] Range [0, inf].
+      distinct_translation: 6.0
+      # distinct_translation when a source_height is given: the search then keeps one height, its
+      # best poses crowd around fewer peaks, and a wider spacing spends the candidates on more
+      # places of the map. [voxels] Range [0, inf].
+      height_distinct_translation: 12.0
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
       # cell grows beyond it. Range [10000, 2e+08].
       max_cells: 500000
@@ -176,6 +183,10 @@ registrar:
       free_space_check: true
       # Largest accepted fraction of such target points. Range [0, 1].
       max_free_space_violation: 0.05
+      # Largest free-space violation of a rival that the ambiguity check still counts as credible:
+      # looser than max_free_space_violation, as a rival refined on the re-scoring subset and held
+      # to a gravity a degree off can violate more than it would at its best. Range [0, 1].
+      rival_free_space_violation: 0.1
       # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
       # [0, 100].
       free_space_margin: 3.0

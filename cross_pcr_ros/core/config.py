@@ -206,6 +206,13 @@ class SearchConfig:
     candidates: int = param(
         10, 'Distinct best poses of the search that are refined and re-scored.', low=1,
         high=100)
+    distinct_translation: float = param(
+        6.0, 'Poses of the search further apart than this translation (or than '
+        'acceptance.distinct_rotation) are distinct candidates.', unit='voxels', low=0.0)
+    height_distinct_translation: float = param(
+        12.0, 'distinct_translation when a source_height is given: the search then keeps one '
+        'height, its best poses crowd around fewer peaks, and a wider spacing spends the '
+        'candidates on more places of the map.', unit='voxels', low=0.0)
     max_cells: int = param(
         500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
         'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
@@ -264,6 +271,11 @@ class AcceptanceConfig:
         'reject poses that put target points on observed rays in front of observed surfaces.')
     max_free_space_violation: float = param(
         0.05, 'Largest accepted fraction of such target points.', low=0.0, high=1.0)
+    rival_free_space_violation: float = param(
+        0.1, 'Largest free-space violation of a rival that the ambiguity check still counts '
+        'as credible: looser than max_free_space_violation, as a rival refined on the '
+        're-scoring subset and held to a gravity a degree off can violate more than it would '
+        'at its best.', low=0.0, high=1.0)
     free_space_margin: float = param(
         3.0, 'Depth tolerance in front of an observed surface for the free-space check.',
         unit='voxels', low=0.0, high=100.0)

@@ -468,7 +468,9 @@ class Registrar:
                       count: int) -> tuple[np.ndarray, float]:
         """The ``count`` best distinct raw poses (C, 4, 4) of the search with the source up of
         ``frame``, in the source frame, and the best search score. ``subset`` (S, 3) and
-        ``subset_normals`` (S, 3): the source points searched with, in the source frame."""
+        ``subset_normals`` (S, 3): the source points searched with, in the source frame.
+        Distinct: further apart than ``search.distinct_translation`` (with a height,
+        ``search.height_distinct_translation``) or ``acceptance.distinct_rotation``."""
         cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
@@ -485,9 +487,10 @@ class Registrar:
         if not len(poses):
             return poses, 0.0
         poses = frame.from_matching(poses)
+        spacing = cfg.distinct_translation if frame.height is None else \
+            cfg.height_distinct_translation
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
-                                        translation=acc.distinct_translation * voxel,
-                                        limit=count)
+                                        translation=spacing * voxel, limit=count)
         return poses[top], float(scores[0])
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
@@ -702,7 +705,7 @@ class Registrar:
         if acc.free_space_check:
             violation, _ = free_space.violation(
                 pose, tgt.dense, margin=acc.free_space_margin * self.config.pyramid.voxel_size)
-            if violation > acc.max_free_space_violation:
+            if violation > acc.rival_free_space_violation:
                 return False  # it contradicts what the source saw
         # Tilted against the gravity given, or outside what a restricting prior allows.
         return not self._ruled_out(pose[None], init, gravity)[0]
