@@ -131,10 +131,6 @@ registrar:
       # Poses of the search further apart than this translation (or than
       # acceptance.distinct_rotation) are distinct candidates. [voxels] Range [0, inf].
       distinct_translation: 6.0
-      # distinct_translation when a source_height is given: the search then keeps one height, its
-      # best poses crowd around fewer peaks, and a wider spacing spends the candidates on more
-      # places of the map. [voxels] Range [0, inf].
-      height_distinct_translation: 12.0
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
       # cell grows beyond it. Range [10000, 2e+08].
       max_cells: 500000

@@ -600,40 +600,30 @@ def test_a_rival_needs_only_the_looser_free_space_bound(monkeypatch):
     assert strict._ambiguity(src, tgt, poses, free_space)[0] == 0.0
 
 
-@pytest.mark.parametrize('with_height', [False, True])
-def test_the_search_candidates_are_distinct_by_its_own_translation(with_height):
+@pytest.mark.parametrize('distinct', [6.0, 12.0])
+def test_the_search_candidates_are_distinct_by_its_own_translation(distinct):
     """The search's candidates are its best poses at least ``search.distinct_translation``
-    voxels (with a height, ``search.height_distinct_translation``) or
-    ``acceptance.distinct_rotation`` apart, so a wider spacing spends the candidates on more
+    voxels (or ``acceptance.distinct_rotation``) apart, so a wider spacing spends them on more
     places of the room instead of neighbours of one peak; the best pose stays first."""
     rng = np.random.default_rng(5)
     room = symmetric_room(rng).astype(np.float32)
     gt = pose(20.0, [0.5, 0.2, 0.0])
     registrar, src, tgt = prepared_without_free_space(view_of(room, gt, [1.4, 0.9], 2.0), room)
-    # The spacing that applies is wide, the other one narrow.
-    wide, narrow = 12.0, 6.0
-    used, other = (('height_distinct_translation', 'distinct_translation') if with_height
-                   else ('distinct_translation', 'height_distinct_translation'))
-    registrar = Registrar(registrar.config.replace(**{f'search.{used}': wide,
-                                                       f'search.{other}': narrow}))
+    registrar = Registrar(registrar.config.replace(**{'search.distinct_translation': distinct}))
     cfg = registrar.config
     voxel = cfg.pyramid.voxel_size
     stride = -(-len(src.dense) // cfg.estimation.rescore_points)
-    down = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
-    height = 0.0 if with_height else None  # the truth puts the source origin at z = 0
-    frame = registrar._gravity(down, height)
+    frame = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
     subset = src.dense[::stride]
     poses, best = registrar._search_about(frame, subset, src.normals[::stride], tgt,
                                           cfg.search.yaw_steps, cfg.search.candidates)
     assert len(poses) == cfg.search.candidates
     rot, trans = relative_motion(poses[:, None], poses[None])
-    apart = (rot >= cfg.acceptance.distinct_rotation) | (trans >= wide * voxel)
+    apart = (rot >= cfg.acceptance.distinct_rotation) | (trans >= distinct * voxel)
     assert apart[~np.eye(len(poses), dtype=bool)].all()
-    options = {} if height is None else {'height': height,
-                                         'height_tolerance': cfg.gravity.height_tolerance}
     raw, scores = yaw_translation_search(frame.to_matching(subset), tgt.dense,
                                          up=-frame.target_down, cell=cfg.search.cell * voxel,
                                          yaw_steps=cfg.search.yaw_steps,
-                                         max_cells=cfg.search.max_cells, **options)
+                                         max_cells=cfg.search.max_cells)
     assert best == pytest.approx(scores[0])
     np.testing.assert_allclose(poses[0], frame.from_matching(raw[:1])[0], atol=1e-9)

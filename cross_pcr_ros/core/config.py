@@ -209,10 +209,6 @@ class SearchConfig:
     distinct_translation: float = param(
         6.0, 'Poses of the search further apart than this translation (or than '
         'acceptance.distinct_rotation) are distinct candidates.', unit='voxels', low=0.0)
-    height_distinct_translation: float = param(
-        12.0, 'distinct_translation when a source_height is given: the search then keeps one '
-        'height, its best poses crowd around fewer peaks, and a wider spacing spends the '
-        'candidates on more places of the map.', unit='voxels', low=0.0)
     max_cells: int = param(
         500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
         'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)

@@ -469,8 +469,8 @@ class Registrar:
         """The ``count`` best distinct raw poses (C, 4, 4) of the search with the source up of
         ``frame``, in the source frame, and the best search score. ``subset`` (S, 3) and
         ``subset_normals`` (S, 3): the source points searched with, in the source frame.
-        Distinct: further apart than ``search.distinct_translation`` (with a height,
-        ``search.height_distinct_translation``) or ``acceptance.distinct_rotation``."""
+        Distinct: further apart than ``search.distinct_translation`` or
+        ``acceptance.distinct_rotation``."""
         cfg = self.config.search
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
@@ -487,10 +487,9 @@ class Registrar:
         if not len(poses):
             return poses, 0.0
         poses = frame.from_matching(poses)
-        spacing = cfg.distinct_translation if frame.height is None else \
-            cfg.height_distinct_translation
         top = estimation.distinct_order(poses, scores, rotation_deg=acc.distinct_rotation,
-                                        translation=spacing * voxel, limit=count)
+                                        translation=cfg.distinct_translation * voxel,
+                                        limit=count)
         return poses[top], float(scores[0])
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
@@ -631,8 +630,10 @@ class Registrar:
         the best of them counts. Each is refined to convergence first: after the short
         re-scoring refinement a pose can still be on its way to the winner and only look
         distinct.
-        Alternatives that fail the free-space check, tilt the source against the gravity given
-        or leave the region a restricting prior allows are not credible and are passed over.
+        Alternatives that violate free space by more than
+        ``acceptance.rival_free_space_violation`` (looser than an accepted answer's bound), tilt
+        the source against the gravity given or leave the region a restricting prior allows are
+        not credible and are passed over.
 
         :param poses: (R, 4, 4) re-scored poses, best first.
         :param stride: with a stride (that of the re-scoring subset), a rival is refined on every
