@@ -148,6 +148,13 @@ registrar:
       # Distinct best poses per extra axis of source_axes that are refined and re-scored. Range [1,
       # 100].
       axis_candidates: 3
+      # Symmetric alternatives of the best pose: it is also turned about the target up by every
+      # multiple of 360 / turns degrees (4: the 90, 180 and 270 degree turns of a right-angled
+      # room), and the best translations at each of those turns are refined and re-scored; 1 or
+      # less: off. Range [0, 36].
+      turns: 4
+      # Distinct best translations kept per turn of turns. Range [1, 20].
+      turn_candidates: 2
     refinement:
       # Refinement: point_to_plane (normals of the denser cloud), gicp, none. One of:
       # point_to_plane, gicp, none.

@@ -558,7 +558,9 @@ def test_the_registrar_hands_the_search_its_normals_only_when_asked(monkeypatch,
         return real(*args, **kwargs)
 
     monkeypatch.setattr(correlative, 'yaw_translation_search', spy)
-    registrar = Registrar(RegistrarConfig().replace(**{'search.normal_channels': channels}))
+    # Without the turned alternatives, which search one turn each and never split by normals.
+    registrar = Registrar(RegistrarConfig().replace(**{'search.normal_channels': channels,
+                                                       'search.turns': 1}))
     gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
     result = registrar.register(source, target, gravity_source=gravity)
     assert len(calls) == 1
@@ -627,3 +629,49 @@ def test_the_search_candidates_are_distinct_by_its_own_translation(distinct):
                                          max_cells=cfg.search.max_cells)
     assert best == pytest.approx(scores[0])
     np.testing.assert_allclose(poses[0], frame.from_matching(raw[:1])[0], atol=1e-9)
+
+
+@pytest.mark.parametrize('height', [False, True])
+def test_the_turned_alternatives_of_a_wrong_turn_hold_the_truth(height):
+    """A best pose a quarter turn off the truth: its turns by 90, 180 and 270 degrees about the
+    map's up, each with its own best translations, include the truth (refined), and every one
+    keeps the source upright (and at the height given)."""
+    rng = np.random.default_rng(7)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(20.0, [0.4, -0.3, 1.2])
+    registrar, src, tgt = prepared_without_free_space(view_of(scene, gt, [2.5, 1.8], 2.5), scene)
+    cfg = registrar.config
+    stride = -(-len(src.dense) // cfg.estimation.rescore_points)
+    subset = src.dense[::stride]
+    source_height = 1.2 if height else None
+    frame = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]),
+                               source_height)
+    wrong = pose(90.0, [4.0, 0.5, 0.0]) @ gt
+    turned = registrar._turned(src, tgt, subset, wrong, frame)
+    assert 0 < len(turned) <= (cfg.search.turns - 1) * cfg.search.turn_candidates
+    rot, trans = relative_motion(gt[None], turned)
+    assert np.any((rot < 2.0) & (trans < 0.1)), (rot, trans)
+    assert (frame.tilt_deg(turned) < cfg.gravity.tolerance).all()
+    if height:
+        assert (frame.height_error(turned) <= cfg.gravity.height_tolerance).all()
+    # Each is one of the turns of the wrong pose (before refinement moved it a little).
+    turn = np.degrees(np.arctan2(turned[:, 1, 0], turned[:, 0, 0])
+                      - np.arctan2(wrong[1, 0], wrong[0, 0])) % 90.0
+    assert (np.minimum(turn, 90.0 - turn) < 5.0).all(), turn
+
+
+def test_turns_off_adds_no_turned_poses():
+    rng = np.random.default_rng(7)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(20.0, [0.4, -0.3, 1.2])
+    source = view_of(scene, gt, [2.5, 1.8], 2.5)
+    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    base = RegistrarConfig().replace(**{'acceptance.free_space_check': False})
+    on = Registrar(base).register(source, scene, gravity_source=gravity)
+    off = Registrar(base.replace(**{'search.turns': 1})).register(source, scene,
+                                                                 gravity_source=gravity)
+    assert 'turns' in on.timings_ms and on.info['num_turned'] > 0
+    assert 'turns' not in off.timings_ms and 'num_turned' not in off.info
+    for result in (on, off):
+        rot, trans = relative_motion(result.T_target_source, gt)
+        assert rot < 2.0 and trans < 0.1, (rot, trans)

@@ -227,6 +227,13 @@ class SearchConfig:
     axis_candidates: int = param(
         3, 'Distinct best poses per extra axis of source_axes that are refined and re-scored.',
         low=1, high=100)
+    turns: int = param(
+        4, 'Symmetric alternatives of the best pose: it is also turned about the target up by '
+        'every multiple of 360 / turns degrees (4: the 90, 180 and 270 degree turns of a '
+        'right-angled room), and the best translations at each of those turns are refined and '
+        're-scored; 1 or less: off.', low=0, high=36)
+    turn_candidates: int = param(
+        2, 'Distinct best translations kept per turn of turns.', low=1, high=20)
 
 
 @dataclass(frozen=True)

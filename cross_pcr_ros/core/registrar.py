@@ -39,8 +39,8 @@ from . import correlative, estimation, matching
 from .config import RegistrarConfig
 from .errors import InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
-from .geometry import (align_vectors, as_points, as_transform, relative_motion,
-                       transform_points, weighted_kabsch)
+from .geometry import (align_vectors, as_points, as_transform, axis_angle_matrix,
+                       relative_motion, transform_points, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          WORKERS)
@@ -381,6 +381,16 @@ class Registrar:
                 dense_fit = np.concatenate([dense_fit, self._allowed(
                     searched, np.array([score(T) for T in searched]), init, gravity)])
                 clock.lap('search')
+                if cfg.search.turns > 1 and np.isfinite(dense_fit).any():
+                    # A right-angled room's alternatives of the best pose, each with its own
+                    # best translations: the truth when the best is one, its rivals when not.
+                    turned = self._turned(src, tgt, subset, refined_T[np.argmax(dense_fit)],
+                                          gravity)
+                    info['num_turned'] = int(len(turned))
+                    refined_T = np.concatenate([refined_T, turned])
+                    dense_fit = np.concatenate([dense_fit, self._allowed(
+                        turned, np.array([score(T) for T in turned]), init, gravity)])
+                    clock.lap('turns')
             order = np.argsort(-dense_fit, kind='stable')
             # Only poses the prior and gravity allow compete (the others score -inf).
             allowed = order[np.isfinite(dense_fit[order])]
@@ -491,6 +501,38 @@ class Registrar:
                                         translation=cfg.distinct_translation * voxel,
                                         limit=count)
         return poses[top], float(scores[0])
+
+    def _turned(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
+                best: np.ndarray, gravity: '_Gravity | None') -> np.ndarray:
+        """Refined poses (P, 4, 4) that turn ``best`` (4, 4) about the target's up by each
+        multiple of 360 / ``search.turns`` degrees, with the best distinct translations for each
+        turn (``search.turn_candidates``, found by the search's grid correlation at that turn
+        alone). ``subset`` (S, 3): the source points used, in the source frame."""
+        cfg = self.config.search
+        voxel = self.config.pyramid.voxel_size
+        down = _AXES[self.config.gravity.target_down]
+        options = {}
+        if gravity is not None and gravity.height is not None:
+            options.update(height=gravity.height,
+                           height_tolerance=self.config.gravity.height_tolerance)
+        found = []
+        for k in range(1, cfg.turns):
+            R = axis_angle_matrix(-down, 2 * np.pi * k / cfg.turns) @ best[:3, :3]
+            # Turned about the source origin, so a height given still holds for the origin.
+            poses, scores = correlative.yaw_translation_search(
+                subset @ R.T, tgt.dense, up=-down, cell=cfg.cell * voxel, yaw_steps=1,
+                peaks_per_yaw=4 * cfg.turn_candidates, max_cells=cfg.max_cells, **options)
+            if not len(poses):
+                continue
+            top = estimation.distinct_order(
+                poses, scores, rotation_deg=self.config.acceptance.distinct_rotation,
+                translation=cfg.distinct_translation * voxel, limit=cfg.turn_candidates)
+            for T in poses[top]:
+                T = T.copy()
+                T[:3, :3] = T[:3, :3] @ R
+                found.append(self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
+                                          points=subset, gravity=gravity))
+        return np.stack(found) if found else np.zeros((0, 4, 4))
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
                 free_space: estimation.FreeSpaceTest, stride: int = 1):
