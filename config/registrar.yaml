@@ -29,6 +29,12 @@ registrar:
       checkpoint: ''
       # Radius of the normal estimation neighbourhood. [voxels] Range [1, 100].
       normal_radius: 6.0
+      # Dense points whose normal neighbourhood is a line at least this much (1 - lambda_mid /
+      # lambda_max; one ring of a spinning LiDAR on a floor, whose normal PCA cannot tell) take the
+      # plane of the matched source point, turned across the line, in the refinement and the
+      # re-scoring, where the two normals differ by under 45 deg (0 = off, the default: every point
+      # keeps its own normal; 0.8 is the value measured). Range [0, 1].
+      line_linearity: 0.0
       # Radius of the descriptor support. [voxels] Range [1, 200].
       feature_radius: 16.0
       # Radius of a second, wider descriptor computed one level coarser and concatenated (0 = off).

@@ -222,7 +222,7 @@ def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkey
                         lambda self, *args, **kwargs: (wrong[None].copy(),
                                                        np.zeros((0, 2), dtype=np.int64)))
     monkeypatch.setattr(registrar_module.Registrar, '_search',
-                        lambda self, src, tgt, subset, normals, best, gravity, info:
+                        lambda self, src, tgt, subset, normals, planes, best, gravity, info:
                         gt[None].copy())
     result = Registrar(config).register(source, target)
     assert result.info.get('winner') == 'search'
@@ -495,8 +495,8 @@ def test_without_gravity_the_search_also_turns_about_the_source_axes(flip_deg):
         registrar = Registrar(registrar.config.replace(**{'search.source_axes': axes}))
         stride = -(-len(src.dense) // registrar.config.estimation.rescore_points)
         info = {}
-        poses = registrar._search(src, tgt, src.dense[::stride], src.normals[::stride], wrong,
-                                  None, info)
+        poses = registrar._search(src, tgt, src.dense[::stride], src.normals[::stride],
+                                  src.plane_normals[::stride], wrong, None, info)
         rot, trans = relative_motion(gt[None], poses)
         return float(np.min(rot + 10.0 * trans)), info['search_ups'], len(poses)
 
@@ -647,7 +647,7 @@ def test_the_turned_alternatives_of_a_wrong_turn_hold_the_truth(height):
     frame = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]),
                                source_height)
     wrong = pose(90.0, [4.0, 0.5, 0.0]) @ gt
-    turned = registrar._turned(src, tgt, subset, wrong, frame)
+    turned = registrar._turned(src, tgt, subset, src.plane_normals[::stride], wrong, frame)
     assert 0 < len(turned) <= (cfg.search.turns - 1) * cfg.search.turn_candidates
     rot, trans = relative_motion(gt[None], turned)
     assert np.any((rot < 2.0) & (trans < 0.1)), (rot, trans)

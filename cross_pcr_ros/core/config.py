@@ -72,6 +72,13 @@ class FeatureConfig:
     normal_radius: float = param(
         6.0, 'Radius of the normal estimation neighbourhood.', unit='voxels', low=1.0,
         high=100.0)
+    line_linearity: float = param(
+        0.0, 'Dense points whose normal neighbourhood is a line at least this much '
+        '(1 - lambda_mid / lambda_max; one ring of a spinning LiDAR on a floor, whose normal '
+        'PCA cannot tell) take the plane of the matched source point, turned across the line, in '
+        'the refinement and the re-scoring, where the two normals differ by under 45 deg '
+        '(0 = off, the default: every point keeps its own normal; 0.8 is the value measured).',
+        low=0.0, high=1.0)
     feature_radius: float = param(
         16.0, 'Radius of the descriptor support.', unit='voxels', low=1.0, high=200.0)
     context_radius: float = param(

@@ -57,7 +57,8 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
                        fixed_points: np.ndarray, fixed_normals: np.ndarray, *,
                        max_distance: float, iterations: int = 30,
                        tolerance: float = 1e-6, axis: np.ndarray | None = None,
-                       height: float | None = None) -> np.ndarray:
+                       height: float | None = None, moving_normals: np.ndarray | None = None,
+                       fixed_lines: np.ndarray | None = None) -> np.ndarray:
     """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)).
 
     Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
@@ -77,6 +78,10 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     :param max_distance: correspondence gate [m]; the kernel scale is a third of it.
     :param height: with ``axis``: the coordinate [m] of the moving frame's origin along
         ``axis`` that the result keeps.
+    :param moving_normals: (N, 3) unit normals of the moving points, with ``fixed_lines``
+        (M, 3): the directions of the fixed points that lie on a line (zero rows elsewhere;
+        :func:`~cross_pcr_ros.core.pointcloud.estimate_normals`). At such a point the plane is
+        the moving point's, turned across the line (:func:`across_lines`).
     :returns: (4, 4) float64 refined transform.
     :raises ValueError: ``height`` without ``axis``.
     """
@@ -106,6 +111,8 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         p = moved[ok]
         q = fixed_points[idx[ok]].astype(np.float64)
         n = fixed_normals[idx[ok]].astype(np.float64)
+        if fixed_lines is not None and moving_normals is not None:
+            n = across_lines(n, fixed_lines[idx[ok]], moving_normals[ok] @ T[:3, :3].T)
         r = np.einsum('nd,nd->n', n, p - q)
         # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
         J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
@@ -367,10 +374,44 @@ class FreeSpaceTest:
         return float(in_front.mean()), int(on_ray.sum())
 
 
+#: cos of the largest angle between a source normal and the noisy normal of the target line it
+#: meets for the source's plane to be taken (45 deg).
+LINE_AGREEMENT = float(np.cos(np.radians(45.0)))
+
+
+def across_lines(normals: np.ndarray, lines: np.ndarray, mapped: np.ndarray) -> np.ndarray:
+    """Target normals, with those of target points on a line replaced by the source's.
+
+    A point on a line (one LiDAR ring across a floor) has no normal of its own: any direction
+    across the line fits it. The source normal mapped into the target frame, less its component
+    along the line, is the plane both share. Where the source normal runs along the line, or
+    differs from the line's own (noisy) normal by more than 45 deg, the target's normal stays.
+
+    :param normals: (N, 3) target normals of the matched points; ``lines``: (N, 3) their line
+        directions (zero rows: not on a line); ``mapped``: (N, 3) the matched source normals
+        in the target frame.
+    :returns: (N, 3) float64 normals.
+    """
+    on = np.flatnonzero(np.any(lines != 0, axis=1))
+    if not len(on):
+        return normals
+    out = np.array(normals, dtype=np.float64)
+    d = lines[on].astype(np.float64)
+    m = np.asarray(mapped, dtype=np.float64)[on]
+    across = m - np.einsum('ij,ij->i', m, d)[:, None] * d
+    size = np.linalg.norm(across, axis=1)
+    # Across the line (within 60 deg), and of the same family of surface as the line's noisy
+    # normal: a ring on a floor also fits a wall point at the corner, whose plane it is not.
+    keep = (size > 0.5) & (np.abs(np.einsum('ij,ij->i', m, out[on])) > LINE_AGREEMENT)
+    out[on[keep]] = across[keep] / size[keep, None]
+    return out
+
+
 def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     target_tree: cKDTree, target_normals: np.ndarray, *, radius: float,
                     distance: float, max_angle_deg: float,
-                    weights: np.ndarray | None = None) -> float:
+                    weights: np.ndarray | None = None,
+                    target_lines: np.ndarray | None = None) -> float:
     """Share of source points that land on a target surface (by weight, with ``weights``).
 
     A moved source point counts when its nearest target point is within ``radius``, its
@@ -383,6 +424,8 @@ def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np
     :param target_tree: KD-tree of the target points; ``target_normals``: their unit normals.
     :param weights: (N,) non-negative weights of the points (default: all 1); the result is the
         weight of the points on a surface over the total weight.
+    :param target_lines: (M, 3) line directions of the target points (zero rows: not on a
+        line); a point on one takes its plane from the source (:func:`across_lines`).
     """
     R, t = T_target_source[:3, :3], T_target_source[:3, 3]
     moved = np.asarray(points, dtype=np.float64) @ R.T + t
@@ -392,9 +435,12 @@ def surface_fitness(T_target_source: np.ndarray, points: np.ndarray, normals: np
         return 0.0
     idx = idx[found]
     n_t = target_normals[idx]
+    mapped = np.asarray(normals, np.float64)[found] @ R.T
+    if target_lines is not None:
+        n_t = across_lines(n_t, target_lines[idx], mapped)
     offset = moved[found] - target_tree.data[idx]
     plane = np.abs(np.einsum('ij,ij->i', offset, n_t))
-    agree = np.abs(np.einsum('ij,ij->i', np.asarray(normals, np.float64)[found] @ R.T, n_t))
+    agree = np.abs(np.einsum('ij,ij->i', mapped, n_t))
     on = (plane < distance) & (agree > np.cos(np.radians(max_angle_deg)))
     if weights is None:
         return float(on.sum() / len(moved))

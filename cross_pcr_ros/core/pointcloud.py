@@ -132,7 +132,8 @@ def farthest_point_sampling(points: np.ndarray, count: int, *, start: int = 0) -
 
 
 def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 100,
-                     viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     viewpoint: np.ndarray | None = None,
+                     line_linearity: float | None = None) -> tuple[np.ndarray, ...]:
     """Radius-neighbourhood PCA normals, oriented towards a viewpoint.
 
     Radius (not k-nearest) neighbourhoods keep the support the same size on a dense camera cloud
@@ -145,10 +146,15 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     :returns: (N, 3) float32 unit normals and (N,) float32 planarity-free "surface variation"
         lambda_min / sum(lambda) (0 flat, 1/3 isotropic); points with fewer than 3 neighbours
         get a zero normal and variation 1/3.
+    :param line_linearity: when given, a third (N, 3) float32 array is returned: the unit
+        direction of every point whose neighbourhood is a line, ``1 - lambda_mid / lambda_max``
+        at least ``line_linearity`` (one ring of a spinning LiDAR on a floor: its normal is
+        any direction across the ring, and PCA picks one by noise), zero rows elsewhere.
     """
     n = len(points)
     if n == 0:
-        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        empty = (np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
+        return empty if line_linearity is None else empty + (np.zeros((0, 3), np.float32),)
     tree = cKDTree(points)
     # Raw moments (count, sum x, sum x x^T) of every radius neighbourhood, the point itself
     # included, as one sparse product A @ F of the 0/1 adjacency with per-point moments: no
@@ -214,7 +220,14 @@ def estimate_normals(points: np.ndarray, radius: float, *, max_neighbors: int = 
     bad = count < 3
     normals[bad] = 0.0
     variation[bad] = 1.0 / 3.0
-    return normals.astype(np.float32), variation.astype(np.float32)
+    out = (normals.astype(np.float32), variation.astype(np.float32))
+    if line_linearity is None:
+        return out
+    spread = evals[:, 2]
+    linear = (spread > 0) & ~bad
+    linear[linear] = (1.0 - evals[linear, 1] / spread[linear]) >= line_linearity
+    lines = np.where(linear[:, None], evecs[:, :, 2], 0.0)
+    return out + (lines.astype(np.float32),)
 
 
 def normal_degeneracy(normals: np.ndarray) -> float:

@@ -68,6 +68,9 @@ class PreparedCloud:
     :ivar normals: (N_0, 3) float32 unit normals of the dense level.
     :ivar variation: (N_0,) float32 surface variation lambda_min / sum(lambda) of the dense
         level at the normal radius (0 on planes, up to 1/3 at corners and clutter).
+    :ivar lines: (N_0, 3) float32 unit directions of the dense points whose normal
+        neighbourhood is a line (``features.line_linearity``: one LiDAR ring on a floor, whose
+        normal is not defined across the ring), zero rows elsewhere.
     :ivar planar: (N_0,) bool, the dense points on the cloud's ``estimation.plane_count``
         largest planes (:func:`~cross_pcr_ros.core.pointcloud.largest_planes`).
     :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`).
@@ -79,6 +82,7 @@ class PreparedCloud:
     levels: tuple[np.ndarray, ...]
     normals: np.ndarray
     variation: np.ndarray
+    lines: np.ndarray
     planar: np.ndarray
     features: CloudFeatures
     voxel_size: float
@@ -87,6 +91,11 @@ class PreparedCloud:
     prepare_ms: float
     dense_tree: cKDTree = field(repr=False)
     sparse_tree: cKDTree = field(repr=False)
+
+    @property
+    def plane_normals(self) -> np.ndarray:
+        """(N_0, 3) the dense normals, zero on lines (there PCA's normal is noise)."""
+        return np.where(np.any(self.lines != 0, axis=1)[:, None], np.float32(0), self.normals)
 
     @property
     def dense(self) -> np.ndarray:
@@ -160,9 +169,9 @@ class Registrar:
                              f'dense, {len(levels[-1])} sparse); a smaller '
                              f'pyramid.voxel_size may help')
         radius = cfg.features.normal_radius * voxel
-        normals, variation = estimate_normals(levels[0], radius,
-                                              max_neighbors=cfg.features.max_neighbors,
-                                              viewpoint=viewpoint)
+        normals, variation, lines = estimate_normals(
+            levels[0], radius, max_neighbors=cfg.features.max_neighbors, viewpoint=viewpoint,
+            line_linearity=cfg.features.line_linearity or 2.0)
         est = cfg.estimation
         planar = largest_planes(levels[0], normals, count=est.plane_count,
                                 distance=est.plane_distance * voxel)
@@ -177,7 +186,8 @@ class Registrar:
         features = self._extractor.encode(feats)
         _check_features(self._extractor.name, features.dense, features.sparse)
         return PreparedCloud(
-            levels=tuple(levels), normals=normals, variation=variation, planar=planar,
+            levels=tuple(levels), normals=normals, variation=variation, lines=lines,
+            planar=planar,
             features=features, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
@@ -354,16 +364,17 @@ class Registrar:
             # An evenly strided subset of the dense source keeps this stage cheap; the final
             # refinement and every acceptance check use all dense points.
             stride = -(-len(src.dense) // cfg.estimation.rescore_points)
-            subset = src.dense[::stride]
+            subset, subset_planes = src.dense[::stride], src.plane_normals[::stride]
             refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
                                                coarse_to_fine=True, points=subset,
-                                               gravity=gravity)
+                                               point_normals=subset_planes, gravity=gravity)
                                   for i in candidates] or [np.eye(4)])[:len(candidates)]
             if init is not None:
                 # A user's guess can be further off than the re-scoring gates reach (tens of
                 # centimetres): a wider coarse-to-fine schedule pulls it in.
                 wide = self._refine(src, tgt, init, iterations=10, points=subset,
-                                    schedule=GUESS_SCHEDULE, gravity=gravity)
+                                    point_normals=subset_planes, schedule=GUESS_SCHEDULE,
+                                    gravity=gravity)
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
             score = self._scorer(src, tgt, free_space, stride)
@@ -375,7 +386,7 @@ class Registrar:
             if cfg.search.enabled and not restricted and \
                     dense_fit.max(initial=-np.inf) > -np.inf:
                 # Poses the features missed, and the alternatives of a symmetric room.
-                searched = self._search(src, tgt, subset, src.normals[::stride],
+                searched = self._search(src, tgt, subset, src.normals[::stride], subset_planes,
                                         refined_T[np.argmax(dense_fit)], gravity, info)
                 refined_T = np.concatenate([refined_T, searched])
                 dense_fit = np.concatenate([dense_fit, self._allowed(
@@ -384,8 +395,8 @@ class Registrar:
                 if cfg.search.turns > 1 and np.isfinite(dense_fit).any():
                     # A right-angled room's alternatives of the best pose, each with its own
                     # best translations: the truth when the best is one, its rivals when not.
-                    turned = self._turned(src, tgt, subset, refined_T[np.argmax(dense_fit)],
-                                          gravity)
+                    turned = self._turned(src, tgt, subset, subset_planes,
+                                          refined_T[np.argmax(dense_fit)], gravity)
                     info['num_turned'] = int(len(turned))
                     refined_T = np.concatenate([refined_T, turned])
                     dense_fit = np.concatenate([dense_fit, self._allowed(
@@ -438,11 +449,13 @@ class Registrar:
                             init=init, gravity=gravity, free_space=free_space)
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
-                subset_normals: np.ndarray, best: np.ndarray, gravity: '_Gravity | None',
-                info: dict) -> np.ndarray:
+                subset_normals: np.ndarray, subset_planes: np.ndarray, best: np.ndarray,
+                gravity: '_Gravity | None', info: dict) -> np.ndarray:
         """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
 
-        ``subset`` (S, 3) and ``subset_normals`` (S, 3): the source points it searches with.
+        ``subset`` (S, 3) and ``subset_normals`` (S, 3): the source points it searches with;
+        ``subset_planes`` (S, 3): their normals as the refinement takes them
+        (:attr:`PreparedCloud.plane_normals`).
 
         Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source
         and, with ``search.source_axes``, each signed dominant axis of the source normals that
@@ -470,7 +483,8 @@ class Registrar:
             if i == 0:
                 info['search_best_overlap'] = score
             found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
-                                   points=subset, gravity=gravity) for T in top]
+                                   points=subset, point_normals=subset_planes,
+                                   gravity=gravity) for T in top]
         return np.stack(found) if found else np.zeros((0, 4, 4))
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
@@ -503,11 +517,13 @@ class Registrar:
         return poses[top], float(scores[0])
 
     def _turned(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
-                best: np.ndarray, gravity: '_Gravity | None') -> np.ndarray:
+                subset_planes: np.ndarray, best: np.ndarray,
+                gravity: '_Gravity | None') -> np.ndarray:
         """Refined poses (P, 4, 4) that turn ``best`` (4, 4) about the target's up by each
         multiple of 360 / ``search.turns`` degrees, with the best distinct translations for each
         turn (``search.turn_candidates``, found by the search's grid correlation at that turn
-        alone). ``subset`` (S, 3): the source points used, in the source frame."""
+        alone). ``subset`` (S, 3) and ``subset_planes`` (S, 3): the source points used, in the
+        source frame, and their normals as the refinement takes them."""
         cfg = self.config.search
         voxel = self.config.pyramid.voxel_size
         down = _AXES[self.config.gravity.target_down]
@@ -531,7 +547,8 @@ class Registrar:
                 T = T.copy()
                 T[:3, :3] = T[:3, :3] @ R
                 found.append(self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
-                                          points=subset, gravity=gravity))
+                                          points=subset, point_normals=subset_planes,
+                                          gravity=gravity))
         return np.stack(found) if found else np.zeros((0, 4, 4))
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
@@ -546,6 +563,7 @@ class Registrar:
         if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
+        lines = tgt.lines if tgt.lines.any() else None
         penalise = acc.free_space_check and est.free_space_weight > 0
         planar = src.planar[::stride]
         weights = None
@@ -558,7 +576,7 @@ class Registrar:
             value = estimation.surface_fitness(
                 T, points, normals, tgt.dense_tree, tgt.normals,
                 radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
-                max_angle_deg=est.surface_angle, weights=weights)
+                max_angle_deg=est.surface_angle, weights=weights, target_lines=lines)
             if penalise:
                 violation, _ = free_space.violation(T, tgt.dense,
                                                     margin=acc.free_space_margin * voxel,
@@ -695,7 +713,7 @@ class Registrar:
         winner = poses[0]
         best = max(score(winner), 1e-12)
         if stride > 0:
-            subset = src.dense[::stride]
+            subset, subset_planes = src.dense[::stride], src.plane_normals[::stride]
             subset_score = self._scorer(src, tgt, free_space, stride)
             quick_best = max(subset_score(winner), 1e-12)
         refined = 0
@@ -719,7 +737,7 @@ class Registrar:
             ratio = None
             if stride > 0:
                 pose = self._refine(src, tgt, pose, iterations=iterations, points=subset,
-                                    gravity=gravity)
+                                    point_normals=subset_planes, gravity=gravity)
                 if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
                     continue
                 quick = max(subset_score(pose), 0.0) / quick_best
@@ -766,7 +784,7 @@ class Registrar:
 
     def _refine(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
                 iterations: int, coarse_to_fine: bool = False,
-                points: np.ndarray | None = None,
+                points: np.ndarray | None = None, point_normals: np.ndarray | None = None,
                 schedule: tuple[float, ...] | None = None,
                 gravity: '_Gravity | None' = None) -> np.ndarray:
         """Refine one pose; ``schedule``: gate multipliers run in turn, ``iterations`` each.
@@ -774,6 +792,10 @@ class Registrar:
         With ``gravity``, a pose that keeps it (tilt within ``gravity.tolerance``) is refined
         about the vertical only, so refinement cannot tilt it away (an unconstrained ICP on a
         camera frame against a sparse map tilts upright hypotheses by 7-50 deg).
+
+        ``points`` (S, 3): the source points refined (default: the dense level), with their
+        normals ``point_normals`` (S, 3); without normals, target points on a line (one LiDAR
+        ring) keep their own normal instead of taking the source's.
         """
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
@@ -794,6 +816,8 @@ class Registrar:
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
         moving = src.dense if points is None else points
+        moving_normals = src.plane_normals if points is None else point_normals
+        lines = tgt.lines if tgt.lines.any() else None
         axis = height = None
         if gravity is not None and gravity.tilt_deg(T) <= self.config.gravity.tolerance:
             axis, height = -gravity.target_down, gravity.height
@@ -801,7 +825,8 @@ class Registrar:
             T = estimation.point_to_plane_icp(T, moving, tgt.dense_tree, tgt.dense,
                                               tgt.normals, max_distance=stage_gate,
                                               iterations=stage_iterations, axis=axis,
-                                              height=height)
+                                              height=height, moving_normals=moving_normals,
+                                              fixed_lines=lines)
         return T
 
     def _fitness(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
