@@ -26,7 +26,8 @@ SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_rat
                 'feature_matching_recall', 'rotation_error_deg', 'translation_error',
                 'median_time_s', 'num_accepted', 'acceptance_precision', 'p95_time_s',
                 'time_ratio', 'time_ratio_guess', 'median_peak_memory_mib',
-                'max_peak_memory_mib', 'selected_inlier_ratio', 'status'}
+                'max_peak_memory_mib', 'selected_inlier_ratio', 'status',
+                'registration_recall_ci95'}
 needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
                                 reason='shared data not present')
 
@@ -115,6 +116,8 @@ def test_quick_bench_writes_a_complete_json(quick_run):
             assert set(summary) == SUMMARY_KEYS
             assert summary['status'] == 'ok'
             assert 0.0 <= summary['registration_recall'] <= 1.0
+            low, high = summary['registration_recall_ci95']
+            assert low <= summary['registration_recall'] <= high
             assert summary['median_time_s'] <= summary['p95_time_s']
             assert 0 <= summary['median_peak_memory_mib'] <= summary['max_peak_memory_mib']
             assert summary['time_ratio'] > 0
@@ -179,20 +182,26 @@ def test_quick_bench_writes_markdown_tables(quick_run):
         cells = [c.strip() for c in row.strip('|').split('|')]
         assert cells[2].endswith(', 1.00x'), cells
         assert all('%' in c and c.endswith('x') for c in cells[2:]), cells
-    header = ('| subset | method | pairs | RR | RE [deg] | TE [m] | IR | FMR | IR sel. | '
-              'accepted | precision | median [s] | p95 [s] | x cross_pcr | peak MiB | max MiB |')
+    header = ('| subset | method | pairs | RR | RR 95 % CI | +/- vs cross_pcr | RE [deg] | '
+              'TE [m] | IR | FMR | IR sel. | accepted | precision | median [s] | p95 [s] | '
+              'x cross_pcr | peak MiB | max MiB |')
     assert text.count(header) == len(DATASETS)
     rows = [line for line in text.splitlines() if line.startswith('| all | ')]
     assert len(rows) == len(DATASETS) * len(METHODS)
     for row in rows:
         cells = [c.strip() for c in row.strip('|').split('|')]
-        assert len(cells) == 16
+        assert len(cells) == 18
         assert cells[1] in METHODS
         assert cells[3].endswith(')') and '%' in cells[3]
-        float(cells[11])
-        float(cells[12])
-        assert cells[13].endswith('x')
-        assert float(cells[14]) <= float(cells[15])
+        # The interval holds the rate.
+        rate = float(cells[3].split(' %')[0])
+        low, high = (float(v) for v in cells[4].rstrip(' %').split('-'))
+        assert low <= rate <= high
+        assert (cells[5] == '-') == (cells[1] == 'cross_pcr')
+        float(cells[13])
+        float(cells[14])
+        assert cells[15].endswith('x')
+        assert float(cells[16]) <= float(cells[17])
 
 
 def test_bench_help_stays_light():
@@ -549,3 +558,17 @@ def test_planar_methods_give_the_registrar_gravity_and_the_height(monkeypatch):
     assert planar and all(c.get('gravity_source') is not None for c in planar)
     assert {c.get('init_T_target_source') is None for c in planar} == {True, False}
     assert all(math.isfinite(c['source_height']) for c in planar)
+
+
+def test_paired_counts_compare_two_methods_pair_by_pair():
+    from types import SimpleNamespace as Record
+
+    mine = [Record(name=n, success=ok) for n, ok in
+            [('a', True), ('b', True), ('c', False), ('d', False), ('e', True)]]
+    theirs = [Record(name=n, success=ok) for n, ok in
+              [('a', True), ('b', False), ('c', True), ('d', False), ('f', True)]]
+    # b only mine, c only theirs; e and f have no partner.
+    assert bench.paired_counts(mine, theirs) == (1, 1)
+    assert bench.paired_counts(theirs, mine) == (1, 1)
+    assert bench.paired_counts(mine, theirs, {'a', 'b'}) == (1, 0)
+    assert bench.paired_counts(mine, mine) == (0, 0)

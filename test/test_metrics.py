@@ -155,3 +155,21 @@ def test_summarize_without_successes_or_verdicts():
     assert d['registration_recall'] == 0.0
     with pytest.raises(InputError):
         metrics.summarize([True], [0.1, 0.2], [1.0], [0.1], [1.0])
+
+
+@pytest.mark.parametrize('successes, trials', [(14, 20), (0, 20), (20, 20), (1, 3), (7, 9)])
+@pytest.mark.parametrize('confidence', [0.95, 0.8])
+def test_wilson_interval_matches_scipy(successes, trials, confidence):
+    from scipy.stats import binomtest
+
+    reference = binomtest(successes, trials).proportion_ci(confidence, method='wilson')
+    low, high = metrics.wilson_interval(successes, trials, confidence)
+    assert low == pytest.approx(reference.low, abs=1e-9)
+    assert high == pytest.approx(reference.high, abs=1e-9)
+    assert 0.0 <= low <= successes / trials <= high <= 1.0
+
+
+def test_wilson_interval_rejects_impossible_counts():
+    for args in ((3, 2), (-1, 5), (0, 0), (1, 2, 1.0), (1, 2, 0.0)):
+        with pytest.raises(InputError):
+            metrics.wilson_interval(*args)

@@ -273,7 +273,8 @@ class MethodSummary:
         return self.status == 'ok'
 
     def to_dict(self) -> dict[str, Any]:
-        """The summary's JSON form with the fields above added (``nan`` becomes ``None``); every
+        """The summary's JSON form with the fields above added (``nan`` becomes ``None``) and
+        ``registration_recall_ci95``, the RR's Wilson 95 % interval ``[low, high]``; every
         metric is ``None`` for a method that did not run."""
         out = self.summary.to_dict()
         out.update(p95_time_s=_finite(self.p95_time_s), time_ratio=_finite(self.time_ratio),
@@ -281,6 +282,9 @@ class MethodSummary:
                    median_peak_memory_mib=_finite(self.median_peak_memory_mib),
                    max_peak_memory_mib=_finite(self.max_peak_memory_mib),
                    selected_inlier_ratio=_finite(self.selected_inlier_ratio))
+        s = self.summary
+        out['registration_recall_ci95'] = (
+            list(metrics.wilson_interval(s.num_successes, s.num_pairs)) if s.num_pairs else None)
         if not self.ran:
             out = {k: (v if k == 'num_pairs' else None) for k, v in out.items()}
         out['status'] = self.status
@@ -1339,6 +1343,10 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f"{metrics.MAX_TRANSLATION_ERROR:g} m (the paper's cross-source criterion, used for "
         'every dataset). RR is the share of successful pairs; RE and TE are means over the '
         'successful pairs.',
+        '- RR 95 % CI: the Wilson score interval of the RR over the pairs of the row (a few '
+        'pairs leave it wide: 14 of 20 is 48-85 %). +/- vs cross_pcr: pairs the method '
+        'registers that `cross_pcr` does not, and the other way round, on the same pairs (a '
+        'paired count, which tells methods apart where their intervals overlap).',
         f'- IR: share of correspondences within {metrics.INLIER_THRESHOLD:g} m under the ground '
         'truth; `cross_pcr` and `cross_pcr_guess`: their final correspondences; FPFH baselines: '
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
@@ -1404,13 +1412,15 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
 
 
 def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
-    head = ['subset', 'method', 'pairs', 'RR', 'RE [deg]', 'TE [m]', 'IR', 'FMR', 'IR sel.',
-            'accepted', 'precision', 'median [s]', 'p95 [s]', 'x cross_pcr', 'peak MiB',
-            'max MiB']
+    head = ['subset', 'method', 'pairs', 'RR', 'RR 95 % CI', '+/- vs cross_pcr', 'RE [deg]',
+            'TE [m]', 'IR', 'FMR', 'IR sel.', 'accepted', 'precision', 'median [s]', 'p95 [s]',
+            'x cross_pcr', 'peak MiB', 'max MiB']
     rows = []
     for subset, summaries in dataset.subsets.items():
         if not _subset_size(summaries):
             continue
+        members = None if subset == 'all' else {
+            name for name, tags in dataset.tags.items() if tags.get('difficulty') == subset}
         for method in methods:
             ms = summaries[method]
             s = ms.summary
@@ -1418,8 +1428,12 @@ def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
                 rows.append([subset, method, str(s.num_pairs), _status_cell(ms)]
                             + ['-'] * (len(head) - 4))
                 continue
+            won, lost = paired_counts(dataset.records[method], dataset.records[CROSS_PCR],
+                                      members)
             rows.append([
-                subset, method, str(s.num_pairs), _rr(s), _num(s.rotation_error_deg, 2),
+                subset, method, str(s.num_pairs), _rr(s), _interval(s),
+                '-' if method == CROSS_PCR else f'+{won} / -{lost}',
+                _num(s.rotation_error_deg, 2),
                 _num(s.translation_error, 3), _pct(s.inlier_ratio),
                 _pct(s.feature_matching_recall), _pct(ms.selected_inlier_ratio),
                 '-' if s.num_accepted is None else str(s.num_accepted),
@@ -1514,6 +1528,28 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '|'.join(' --- ' for _ in head) + '|']
     lines += ['| ' + ' | '.join(cell.replace('|', '/') for cell in row) + ' |' for row in rows]
     return '\n'.join(lines)
+
+
+def paired_counts(records: Sequence[Any], reference: Sequence[Any],
+                  names: set[str] | None = None) -> tuple[int, int]:
+    """On the pairs both have a record of (``names`` only, when given): how many ``records``
+    registers and ``reference`` does not, and how many the other way round. A paired count on
+    the same pairs tells two methods apart where their recalls' intervals overlap."""
+    theirs = {r.name: bool(r.success) for r in reference
+              if names is None or r.name in names}
+    won = lost = 0
+    for record in records:
+        if record.name in theirs:
+            won += bool(record.success) and not theirs[record.name]
+            lost += theirs[record.name] and not bool(record.success)
+    return won, lost
+
+
+def _interval(summary: metrics.BenchmarkSummary) -> str:
+    if not summary.num_pairs:
+        return '-'
+    low, high = metrics.wilson_interval(summary.num_successes, summary.num_pairs)
+    return f'{100 * low:.0f}-{100 * high:.0f} %'
 
 
 def _rr(summary: metrics.BenchmarkSummary) -> str:

@@ -147,6 +147,44 @@ def registration_recall(success: Sequence[bool]) -> float:
     return float(flags.mean()) if flags.size else math.nan
 
 
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate, e.g. of an RR over a few pairs.
+
+    With 20 pairs a measured 70 % is 48-85 % at 95 % confidence: differences of one or two
+    pairs between methods or runs are within it.
+
+    :param successes: successes ``k``, ``0 <= k <= trials``.
+    :param trials: trials ``n`` (> 0).
+    :param confidence: two-sided confidence level in (0, 1).
+    :returns: ``(low, high)`` in [0, 1].
+    :raises InputError: on counts or a level outside those ranges.
+    """
+    k, n = int(successes), int(trials)
+    if n <= 0 or not 0 <= k <= n:
+        raise InputError(f'wilson_interval: need 0 <= successes <= trials and trials > 0, got '
+                         f'{successes} of {trials}')
+    if not 0.0 < confidence < 1.0:
+        raise InputError(f'wilson_interval: confidence must be in (0, 1), got {confidence}')
+    # The two-sided normal quantile, by bisection on erf (no scipy needed here).
+    target = confidence
+    lo_z, hi_z = 0.0, 40.0
+    for _ in range(200):
+        mid = 0.5 * (lo_z + hi_z)
+        if math.erf(mid / math.sqrt(2.0)) < target:
+            lo_z = mid
+        else:
+            hi_z = mid
+    z = 0.5 * (lo_z + hi_z)
+    p = k / n
+    denominator = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    # At k = 0 or k = n one end is the rate itself (exactly, not to the last bit).
+    low = 0.0 if k == 0 else max(0.0, centre - half)
+    high = 1.0 if k == n else min(1.0, centre + half)
+    return low, high
+
+
 def feature_matching_recall(inlier_ratios: Sequence[float],
                             threshold: float = FMR_THRESHOLD) -> float:
     """Fraction of pairs whose inlier ratio exceeds ``threshold`` (``nan`` values are ignored).
