@@ -182,7 +182,7 @@ def test_quick_bench_writes_markdown_tables(quick_run):
         cells = [c.strip() for c in row.strip('|').split('|')]
         assert cells[2].endswith(', 1.00x'), cells
         assert all('%' in c and c.endswith('x') for c in cells[2:]), cells
-    header = ('| subset | method | pairs | RR | RR 95 % CI | +/- vs cross_pcr | RE [deg] | '
+    header = ('| subset | method | pairs | RR | RR 95 % CI | +/- vs ref. | RE [deg] | '
               'TE [m] | IR | FMR | IR sel. | accepted | precision | median [s] | p95 [s] | '
               'x cross_pcr | peak MiB | max MiB |')
     assert text.count(header) == len(DATASETS)
@@ -572,3 +572,14 @@ def test_paired_counts_compare_two_methods_pair_by_pair():
     assert bench.paired_counts(theirs, mine) == (1, 1)
     assert bench.paired_counts(mine, theirs, {'a', 'b'}) == (1, 0)
     assert bench.paired_counts(mine, mine) == (0, 0)
+
+
+def test_a_local_method_is_paired_with_the_registrar_from_the_same_guess():
+    everything = bench.METHODS
+    assert bench.paired_reference('small_gicp', everything) == 'cross_pcr_guess'
+    assert bench.paired_reference('cross_pcr_planar_guess', everything) == 'cross_pcr_guess'
+    # The registrar from the guess itself, the global methods, and a run without it: cross_pcr.
+    assert bench.paired_reference('cross_pcr_guess', everything) == 'cross_pcr'
+    assert bench.paired_reference('fpfh_ransac', everything) == 'cross_pcr'
+    assert bench.paired_reference('cross_pcr_gravity', everything) == 'cross_pcr'
+    assert bench.paired_reference('o3d_icp', ['cross_pcr', 'o3d_icp']) == 'cross_pcr'

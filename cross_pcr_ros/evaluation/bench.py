@@ -1344,9 +1344,11 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'every dataset). RR is the share of successful pairs; RE and TE are means over the '
         'successful pairs.',
         '- RR 95 % CI: the Wilson score interval of the RR over the pairs of the row (a few '
-        'pairs leave it wide: 14 of 20 is 48-85 %). +/- vs cross_pcr: pairs the method '
-        'registers that `cross_pcr` does not, and the other way round, on the same pairs (a '
-        'paired count, which tells methods apart where their intervals overlap).',
+        'pairs leave it wide: 14 of 20 is 48-85 %). +/- vs ref.: pairs the method registers '
+        'that the reference does not, and the other way round, on the same pairs (a paired '
+        f'count, which tells methods apart where their intervals overlap); the reference is '
+        f'`{CROSS_PCR_GUESS}` for the other methods that start from the guess (the same '
+        f'inputs), `{CROSS_PCR}` for the rest.',
         f'- IR: share of correspondences within {metrics.INLIER_THRESHOLD:g} m under the ground '
         'truth; `cross_pcr` and `cross_pcr_guess`: their final correspondences; FPFH baselines: '
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
@@ -1412,7 +1414,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
 
 
 def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
-    head = ['subset', 'method', 'pairs', 'RR', 'RR 95 % CI', '+/- vs cross_pcr', 'RE [deg]',
+    head = ['subset', 'method', 'pairs', 'RR', 'RR 95 % CI', '+/- vs ref.', 'RE [deg]',
             'TE [m]', 'IR', 'FMR', 'IR sel.', 'accepted', 'precision', 'median [s]', 'p95 [s]',
             'x cross_pcr', 'peak MiB', 'max MiB']
     rows = []
@@ -1428,7 +1430,8 @@ def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
                 rows.append([subset, method, str(s.num_pairs), _status_cell(ms)]
                             + ['-'] * (len(head) - 4))
                 continue
-            won, lost = paired_counts(dataset.records[method], dataset.records[CROSS_PCR],
+            won, lost = paired_counts(dataset.records[method],
+                                      dataset.records[paired_reference(method, methods)],
                                       members)
             rows.append([
                 subset, method, str(s.num_pairs), _rr(s), _interval(s),
@@ -1528,6 +1531,14 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '|'.join(' --- ' for _ in head) + '|']
     lines += ['| ' + ' | '.join(cell.replace('|', '/') for cell in row) + ' |' for row in rows]
     return '\n'.join(lines)
+
+
+def paired_reference(method: str, methods: Sequence[str]) -> str:
+    """The method a row's paired count compares with: ``cross_pcr_guess`` for the other local
+    methods when it ran (the same inputs: the clouds and the guess), else ``cross_pcr``."""
+    if method in LOCAL_METHODS and method != CROSS_PCR_GUESS and CROSS_PCR_GUESS in methods:
+        return CROSS_PCR_GUESS
+    return CROSS_PCR
 
 
 def paired_counts(records: Sequence[Any], reference: Sequence[Any],
