@@ -28,6 +28,7 @@ are dropped before matching and answers further than the prior radii from it are
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 import logging
 import math
 import time
@@ -92,9 +93,17 @@ class PreparedCloud:
     dense_tree: cKDTree = field(repr=False)
     sparse_tree: cKDTree = field(repr=False)
 
-    @property
+    @cached_property
+    def line_directions(self) -> np.ndarray | None:
+        """:attr:`lines` when some dense point lies on a line, else None (once per cloud: a
+        prepared map serves many registrations)."""
+        return self.lines if self.lines.any() else None
+
+    @cached_property
     def plane_normals(self) -> np.ndarray:
         """(N_0, 3) the dense normals, zero on lines (there PCA's normal is noise)."""
+        if self.line_directions is None:
+            return self.normals
         return np.where(np.any(self.lines != 0, axis=1)[:, None], np.float32(0), self.normals)
 
     @property
@@ -169,9 +178,15 @@ class Registrar:
                              f'dense, {len(levels[-1])} sparse); a smaller '
                              f'pyramid.voxel_size may help')
         radius = cfg.features.normal_radius * voxel
-        normals, variation, lines = estimate_normals(
-            levels[0], radius, max_neighbors=cfg.features.max_neighbors, viewpoint=viewpoint,
-            line_linearity=cfg.features.line_linearity or 2.0)
+        if cfg.features.line_linearity > 0:
+            normals, variation, lines = estimate_normals(
+                levels[0], radius, max_neighbors=cfg.features.max_neighbors,
+                viewpoint=viewpoint, line_linearity=cfg.features.line_linearity)
+        else:
+            normals, variation = estimate_normals(levels[0], radius,
+                                                  max_neighbors=cfg.features.max_neighbors,
+                                                  viewpoint=viewpoint)
+            lines = np.zeros_like(normals)
         est = cfg.estimation
         planar = largest_planes(levels[0], normals, count=est.plane_count,
                                 distance=est.plane_distance * voxel)
@@ -563,7 +578,7 @@ class Registrar:
         if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
-        lines = tgt.lines if tgt.lines.any() else None
+        lines = tgt.line_directions
         penalise = acc.free_space_check and est.free_space_weight > 0
         planar = src.planar[::stride]
         weights = None
@@ -817,7 +832,7 @@ class Registrar:
         # planes, 67 % with both at once, 67 % with GICP.
         moving = src.dense if points is None else points
         moving_normals = src.plane_normals if points is None else point_normals
-        lines = tgt.lines if tgt.lines.any() else None
+        lines = tgt.line_directions
         axis = height = None
         if gravity is not None and gravity.tilt_deg(T) <= self.config.gravity.tolerance:
             axis, height = -gravity.target_down, gravity.height

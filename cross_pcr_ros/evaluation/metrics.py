@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 import math
+from statistics import NormalDist
 from typing import Any, Sequence
 
 import numpy as np
@@ -165,16 +166,7 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
                          f'{successes} of {trials}')
     if not 0.0 < confidence < 1.0:
         raise InputError(f'wilson_interval: confidence must be in (0, 1), got {confidence}')
-    # The two-sided normal quantile, by bisection on erf (no scipy needed here).
-    target = confidence
-    lo_z, hi_z = 0.0, 40.0
-    for _ in range(200):
-        mid = 0.5 * (lo_z + hi_z)
-        if math.erf(mid / math.sqrt(2.0)) < target:
-            lo_z = mid
-        else:
-            hi_z = mid
-    z = 0.5 * (lo_z + hi_z)
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)  # the two-sided normal quantile
     p = k / n
     denominator = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denominator
