@@ -270,6 +270,13 @@ registrar:
       # Also publish ~/transform for rejected results (the status says they were rejected); ~/pose
       # is never published for them.
       publish_rejected_transform: false
+      # Broadcast accepted results on /tf as ros.map_frame -> ros.tf_child_frame
+      # (tf2_msgs/TFMessage, stamped with the cloud). Rejected results never reach /tf.
+      publish_tf: true
+      # Child frame of the /tf broadcast. Empty = the camera frame followed by "_registered", which
+      # never becomes a second parent of a camera frame that the robot's own tree (URDF, drivers)
+      # already places; name the camera frame itself when nothing else publishes it.
+      tf_child_frame: ''
       # Publish ~/aligned_cloud (the input cloud in the map frame) while it has subscribers.
       publish_aligned_cloud: true
       # Publish ~/correspondences and ~/correspondence_markers while they have subscribers.

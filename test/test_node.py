@@ -28,6 +28,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data, Rel
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
 from cross_pcr_ros.ros.covariance import pose_covariance
@@ -39,6 +40,10 @@ MAP_FILE = ROOT / '..' / 'shared' / 'data' / '3dmatch' / 'geotransformer_demo' /
 PARAMS = ROOT / 'config' / 'registrar.yaml'
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+#: Type hash of tf2_msgs/msg/TFMessage in ROS 2 Jazzy (as a real install advertises it).
+JAZZY_TF_MESSAGE_HASH = 'RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087'
 
 pytestmark = pytest.mark.skipif(not MAP_FILE.is_file(), reason='shared 3DMatch data missing')
 
@@ -172,6 +177,7 @@ def registrar(scene, new_domain_id, tmp_path_factory):
         peer.record(PointCloud2, '/registrar/correspondences', 1, 'corr')
         peer.record(MarkerArray, '/registrar/correspondence_markers', 1, 'markers')
         peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
+        peer.record(TFMessage, '/tf', TF_QOS, 'tf')
         peer.record(Log, '/rosout', QoSProfile(depth=500, durability=DurabilityPolicy.
                                                TRANSIENT_LOCAL), 'rosout')
         peer.map_pub = peer.node.create_publisher(PointCloud2, 'map', LATCHED)
@@ -179,7 +185,7 @@ def registrar(scene, new_domain_id, tmp_path_factory):
         peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
                         and peer.map_pub.get_subscription_count() > 0, 'the node to subscribe')
         for topic in ('/registrar/transform', '/registrar/pose', '/registrar/aligned_cloud',
-                      '/registrar/correspondences', '/registrar/correspondence_markers'):
+                      '/registrar/correspondences', '/registrar/correspondence_markers', '/tf'):
             peer.spin_until(lambda: peer.node.count_publishers(topic) > 0, f'{topic} publisher')
         peer.map_pub.publish(xyz_to_pointcloud2(scene[0], frame_id='map'))
         peer.spin_until(lambda: any(_status(m)[0].startswith('map ready')
@@ -217,6 +223,10 @@ def send(peer: Peer, msg: PointCloud2, sec: int, *, resend: float = 3.0):
     return _status(peer.spin_until(reported, f'the status of cloud {sec}'))
 
 
+def _tf_stamped(peer: Peer, sec: int) -> list[TransformStamped]:
+    return [t for m in peer.received['tf'] for t in m.transforms if t.header.stamp.sec == sec]
+
+
 def test_registers_a_cloud_and_publishes_every_output(registrar, scene):
     peer = registrar
     _, camera, T_true = scene
@@ -230,6 +240,11 @@ def test_registers_a_cloud_and_publishes_every_output(registrar, scene):
     T = _transform_of(transform)
     assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.02
     assert _rotation_deg(T[:3, :3], T_true[:3, :3]) < 1.0
+
+    broadcast = peer.spin_until(lambda: _tf_stamped(peer, 100), '/tf')
+    assert [(t.header.frame_id, t.child_frame_id) for t in broadcast] == \
+        [('map', 'camera_registered')]
+    np.testing.assert_array_equal(_transform_of(broadcast[0]), T)
 
     pose = peer.spin_until(lambda: _stamped(peer.received['pose'], 100), 'pose')[0]
     assert pose.header.frame_id == 'map'
@@ -287,6 +302,7 @@ def test_pose_is_published_only_when_accepted(registrar, scene):
         peer.spin_for(1.0)
         assert not _stamped(peer.received['pose'], 101)
         assert not _stamped(peer.received['transform'], 101)   # default: accepted only
+        assert not _tf_stamped(peer, 101)
         rosout = [m.msg for m in peer.received['rosout'] if m.name == 'registrar']
         assert any('registration rejected' in m for m in rosout)
     finally:
@@ -330,6 +346,38 @@ def test_gravity_parameter_reaches_the_registrar(registrar, scene):
     finally:
         assert set_param('ros.camera_height', '').successful
         assert set_param('ros.gravity_in_camera', '').successful
+
+
+def test_tf_child_frame_and_switch(registrar, scene):
+    peer = registrar
+    set_param = _parameter_setter(peer)
+    refused = set_param('ros.tf_child_frame', '/map')
+    assert not refused.successful and 'must differ from ros.map_frame' in refused.reason
+    # The same type as a real Jazzy /tf, so tf2 listeners and RViz take it.
+    infos = [i for i in peer.node.get_publishers_info_by_topic('/tf')
+             if i.node_name == 'registrar']
+    assert [(i.topic_type, str(i.topic_type_hash)) for i in infos] == \
+        [('tf2_msgs/msg/TFMessage', JAZZY_TF_MESSAGE_HASH)]
+    try:
+        assert set_param('ros.tf_child_frame', 'camera_link').successful
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 120)
+        assert message == 'accepted' and values['tf_child_frame'] == 'camera_link'
+        broadcast = peer.spin_until(lambda: _tf_stamped(peer, 120), '/tf')
+        assert [t.child_frame_id for t in broadcast] == ['camera_link']
+        transform = peer.spin_until(lambda: _stamped(peer.received['transform'], 120),
+                                    'transform')[0]
+        assert transform.child_frame_id == 'camera'    # ~/transform keeps the cloud's frame
+        np.testing.assert_array_equal(_transform_of(broadcast[0]), _transform_of(transform))
+
+        assert set_param('ros.publish_tf', False).successful
+        message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 121)
+        assert message == 'accepted' and 'tf_child_frame' not in values
+        peer.spin_until(lambda: _stamped(peer.received['transform'], 121), 'transform')
+        peer.spin_for(0.5)
+        assert not _tf_stamped(peer, 121)
+    finally:
+        assert set_param('ros.publish_tf', True).successful
+        assert set_param('ros.tf_child_frame', '').successful
 
 
 def test_stale_clouds_are_skipped(registrar, scene):
@@ -454,7 +502,8 @@ def test_nothing_published_holds_nan(registrar):
     for msg in peer.received['aligned'] + peer.received['corr']:
         points, _ = pointcloud2_to_xyz_rgb(msg)
         assert len(points) == msg.width * msg.height
-    for msg in peer.received['transform']:
+    for msg in peer.received['transform'] + [t for m in peer.received['tf']
+                                             for t in m.transforms]:
         assert np.isfinite(_transform_of(msg)).all()
     for msg in peer.received['pose']:
         assert np.isfinite(np.asarray(msg.pose.covariance)).all()

@@ -14,6 +14,9 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``ros.publish_rejected_transform``).
     ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped): the same pose, accepted results only,
     with the covariance of :mod:`cross_pcr_ros.ros.covariance`.
+    ``/tf`` (tf2_msgs/TFMessage, with ``ros.publish_tf``): the same transform, accepted results
+    only, as ``map frame -> ros.tf_child_frame`` (default: the camera frame followed by
+    ``_registered``, so it never gives the camera frame a second parent).
     ``~/correspondences`` (PointCloud2 x, y, z, rgb): both ends of every final correspondence in
     the map frame, inliers green, outliers red. ``~/correspondence_markers``
     (visualization_msgs/MarkerArray, one LINE_LIST). ``~/aligned_cloud`` (PointCloud2): the input
@@ -26,7 +29,8 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``ros.status_period`` on the node clock with ``seconds_since_status``.
 
 QoS: ``~/transform`` and ``~/pose`` are reliable + transient-local (depth 1, a late subscriber
-gets the last pose); the debug outputs are reliable + volatile (depth 1).
+gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's broadcasters); the debug
+outputs are reliable + volatile (depth 1).
 
 Services
     ``~/reset`` (std_srvs/Trigger): forget the prior (next frame is a global relocalisation).
@@ -67,6 +71,11 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
+
+try:  # a ROS install has it; a PyPI venv gets it from .ci/build-tf2-msgs
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - depends on the install
+    TFMessage = None
 
 from ..core import CrossPCRError, parallel, Registrar
 from ..core.errors import ConfigError
@@ -218,6 +227,14 @@ class RegistrarNode(Node):
                                                  debug_qos)
         self._aligned_pub = self.create_publisher(PointCloud2, '~/aligned_cloud', debug_qos)
         self._status_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._tf_pub = None
+        if TFMessage is not None:
+            self._tf_pub = self.create_publisher(TFMessage, '/tf',
+                                                 _qos('reliable', 'volatile', 100))
+        elif s.publish_tf:
+            self.get_logger().warning(
+                'ros.publish_tf is set but tf2_msgs cannot be imported: nothing is broadcast '
+                'on /tf (~/transform and ~/pose still carry every result)')
 
         self._cloud_sub = self.create_subscription(
             PointCloud2, 'cloud', self._on_cloud,
@@ -465,6 +482,8 @@ class RegistrarNode(Node):
             self._transform_pub.publish(self._transform_msg(T, stamp, map_frame, child))
         if accepted:
             self._pose_pub.publish(self._pose_msg(T, result, stamp, map_frame))
+            if s.publish_tf:
+                values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
         self._publish_debug(result, T, points, colours, stamp, map_frame)
 
         values.update({
@@ -560,6 +579,20 @@ class RegistrarNode(Node):
         r = msg.transform.rotation
         r.x, r.y, r.z, r.w = (float(v) for v in q)
         return msg
+
+    def _broadcast(self, T: np.ndarray, stamp, map_frame: str, camera_frame: str) -> str:
+        """Send ``T`` on /tf as ``map_frame -> child``; return the child ('' when not sent)."""
+        if self._tf_pub is None:
+            return ''
+        child = _strip_frame(self._settings.tf_child_frame.strip()) or \
+            f'{camera_frame}_registered'
+        if not map_frame or child == map_frame:
+            self._log_rejection('tf', f'not broadcast on /tf: map frame {map_frame!r}, child '
+                                f'frame {child!r} (set ros.map_frame / ros.tf_child_frame)')
+            return ''
+        self._tf_pub.publish(TFMessage(transforms=[
+            self._transform_msg(T, stamp, map_frame, child)]))
+        return child
 
     def _pose_msg(self, T: np.ndarray, result, stamp, map_frame: str) -> PoseWithCovarianceStamped:
         s = self._settings

@@ -83,6 +83,14 @@ class NodeSettings:
     publish_rejected_transform: bool = param(
         False, 'Also publish ~/transform for rejected results (the status says they were '
         'rejected); ~/pose is never published for them.')
+    publish_tf: bool = param(
+        True, 'Broadcast accepted results on /tf as ros.map_frame -> ros.tf_child_frame '
+        '(tf2_msgs/TFMessage, stamped with the cloud). Rejected results never reach /tf.')
+    tf_child_frame: str = param(
+        '', 'Child frame of the /tf broadcast. Empty = the camera frame followed by '
+        '"_registered", which never becomes a second parent of a camera frame that the '
+        "robot's own tree (URDF, drivers) already places; name the camera frame itself when "
+        'nothing else publishes it.')
     publish_aligned_cloud: bool = param(
         True, 'Publish ~/aligned_cloud (the input cloud in the map frame) while it has '
         'subscribers.')
@@ -187,6 +195,10 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
     if camera_height(settings.camera_height) is not None and gravity is None:
         raise ConfigError(f'{_PREFIX}camera_height needs {_PREFIX}gravity_in_camera (the '
                           "height is measured along the map's up)")
+    child = settings.tf_child_frame.strip().lstrip('/')
+    if child and child == settings.map_frame.strip().lstrip('/'):
+        raise ConfigError(f'{_PREFIX}tf_child_frame must differ from {_PREFIX}map_frame, both '
+                          f'are {child!r}')
     return settings
 
 
