@@ -356,3 +356,40 @@ def test_source_voxel_size(pair):
     np.testing.assert_array_equal(small.source_organized, pair.source_organized)
     dist = pair.room.distance(_to_world(small.T_target_source, small.source))
     assert np.median(dist) < 0.02
+
+
+def test_rig_recordings_share_one_extrinsic_and_lie_on_the_room():
+    from cross_pcr_ros.data.synthetic import draw_rig_extrinsic, make_rig_recordings
+
+    recordings = make_rig_recordings(3, 3)
+    T_lc = draw_rig_extrinsic(3)
+    assert len(recordings) == 3 and [r.index for r in recordings] == [0, 1, 2]
+    room = syn.make_room(3)
+    for rec in recordings:
+        np.testing.assert_array_equal(rec.T_target_source, T_lc)
+        # The scan is in the LiDAR frame and the frame in the camera frame: the rig's pose and
+        # the extrinsic put both on the room's surfaces (up to the sensors' noise).
+        T_wl = rec.T_world_target
+        scan_world = rec.target @ T_wl[:3, :3].T + T_wl[:3, 3]
+        assert np.median(room.distance(scan_world)) < 0.02
+        T_wc = T_wl @ T_lc
+        view_world = rec.source[::50] @ T_wc[:3, :3].T + T_wc[:3, 3]
+        assert np.median(room.distance(view_world)) < 0.02
+        assert np.linalg.norm(rec.target, axis=1).min() >= 0.5     # LiDAR min range
+        assert abs(T_wl[2, 2] - 1.0) < 1e-12                      # the rig stands level
+        assert 0.0 <= rec.overlap <= 1.0
+    again = make_rig_recordings(3, 1)[0]
+    np.testing.assert_array_equal(again.source, recordings[0].source)
+    np.testing.assert_array_equal(again.target, recordings[0].target)
+
+
+def test_rig_extrinsic_is_a_camera_ahead_of_and_below_the_lidar():
+    from cross_pcr_ros.data.synthetic import draw_rig_extrinsic
+
+    for seed in range(5):
+        T = draw_rig_extrinsic(seed)
+        assert 0.05 <= T[0, 3] <= 0.25 and abs(T[1, 3]) <= 0.1 and -0.2 <= T[2, 3] <= -0.05
+        forward = T[:3, 2]                                # the optical axis in the LiDAR frame
+        assert forward[0] > np.cos(np.radians(40.0)) and forward[2] <= 1e-9
+    with pytest.raises(InputError, match='count'):
+        syn.make_rig_recordings(0, 0)

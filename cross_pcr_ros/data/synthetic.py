@@ -51,7 +51,7 @@ ROOM_FIT_MARGIN = 0.1
 _MIN_VALID_FRACTION = 0.2
 _MAX_POSE_DRAWS = 20
 # Random stream tags, one per consumer of a seed.
-_ROOM, _LIDAR, _SFM, _VIEW, _CAMERA = 1, 2, 3, 4, 5
+_ROOM, _LIDAR, _SFM, _VIEW, _CAMERA, _RIG = 1, 2, 3, 4, 5, 6
 
 _Seed = int | Sequence[int]
 
@@ -1060,3 +1060,123 @@ def make_well_posed_pair(seed: _Seed, *, max_views: int = 50, target_sensor: str
         if pair.well_posed:
             return pair
     raise CrossPCRError(f'seed {seed!r}: no well-posed view among the first {max_views}')
+
+
+# --------------------------------------------------------------------------------------------
+# A camera-LiDAR rig, for extrinsic calibration
+
+
+def draw_rig_extrinsic(seed: _Seed) -> np.ndarray:
+    """A plausible ``T_lidar_camera`` of a depth camera mounted next to a spinning LiDAR.
+
+    The camera (optical frame) sits 0.05-0.25 m ahead of the LiDAR (frame x forward, z up),
+    up to 0.1 m to the side and 0.05-0.2 m below, looking ahead with a yaw within +-30 deg, a
+    downward pitch of 0-25 deg and a roll within +-5 deg; all drawn from ``seed``.
+
+    :returns: (4, 4) float64, ``p_lidar = T @ p_camera``.
+    """
+    rng = _rng(seed, _RIG)
+    offset = [rng.uniform(0.05, 0.25), rng.uniform(-0.1, 0.1), -rng.uniform(0.05, 0.2)]
+    return camera_pose(offset, yaw=math.radians(rng.uniform(-30.0, 30.0)),
+                       pitch=math.radians(rng.uniform(0.0, 25.0)),
+                       roll=math.radians(rng.uniform(-5.0, 5.0)))
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class RigRecording:
+    """One place of a camera-LiDAR rig: the camera frame and the LiDAR scan taken together.
+
+    :ivar source: (N, 3) float32 camera points [m], camera (optical) frame.
+    :ivar target: (M, 3) float32 points of one LiDAR scan [m], LiDAR frame.
+    :ivar T_target_source: (4, 4) float64 the rig's extrinsic ``T_lidar_camera`` (the same for
+        every recording of a rig).
+    :ivar T_world_target: (4, 4) float64 pose of the LiDAR in the room.
+    :ivar overlap: share of the view (voxelised at 0.05 m) within 0.1 m of the scan.
+    :ivar min_normal_eigenvalue: as :attr:`SyntheticPair.min_normal_eigenvalue`.
+    :ivar seed: the seed of the room and the rig.
+    :ivar index: the place within the room.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    T_world_target: np.ndarray
+    overlap: float
+    min_normal_eigenvalue: float
+    seed: _Seed
+    index: int
+
+    @property
+    def well_posed(self) -> bool:
+        """The protocol of :attr:`SyntheticPair.well_posed`, against the scan."""
+        return (self.overlap >= WELL_POSED_MIN_OVERLAP
+                and self.min_normal_eigenvalue >= WELL_POSED_MIN_EIGENVALUE)
+
+    def __repr__(self) -> str:
+        return (f'RigRecording(seed={self.seed!r}, index={self.index}, '
+                f'source={self.source.shape[0]}, target={self.target.shape[0]}, '
+                f'overlap={self.overlap:.2f}, '
+                f'min_normal_eigenvalue={self.min_normal_eigenvalue:.3f})')
+
+
+def make_rig_recordings(seed: _Seed, count: int = 8, *,
+                        T_lidar_camera: np.ndarray | None = None, beams: int = 16,
+                        horizontal_resolution_deg: float = 0.2,
+                        height: tuple[float, float] = (0.8, 1.5), width: int = 640,
+                        image_height: int = 480, fx: float = 525.0,
+                        room: Room | None = None) -> list[RigRecording]:
+    """Carry a camera-LiDAR rig to ``count`` places in the room of ``seed`` and record each.
+
+    At each place the rig stands level at a free position (``height`` above the floor) with a
+    random heading; the LiDAR takes one scan (:func:`simulate_lidar_map` with that single
+    origin), and the camera, at ``T_world_lidar @ T_lidar_camera``, one frame
+    (:func:`simulate_depth_camera`). A place whose frame has under 20 % valid pixels is drawn
+    again. Recordings are not filtered by overlap or degeneracy (see
+    :attr:`RigRecording.well_posed`): a rig facing a bare wall is part of a calibration run.
+
+    :param seed: non-negative int (or tuple of ints): room, places, noise and, unless given,
+        the extrinsic (:func:`draw_rig_extrinsic`).
+    :param count: places.
+    :param T_lidar_camera: (4, 4) extrinsic; None = drawn from ``seed``.
+    :param beams: LiDAR beams.
+    :param horizontal_resolution_deg: LiDAR azimuth step [deg].
+    :param height: range of the LiDAR's height above the floor [m].
+    :param width: image width [px].
+    :param image_height: image height [px].
+    :param fx: focal length [px].
+    :param room: a room instead of ``make_room(seed)``.
+    :returns: ``count`` recordings sharing one ``T_target_source``.
+    :raises InputError: ``count`` below 1 or a malformed extrinsic.
+    """
+    if isinstance(count, bool) or int(count) != count or count < 1:
+        raise InputError(f'count must be a whole number >= 1, got {count!r}')
+    room = make_room(seed) if room is None else room
+    if T_lidar_camera is None:
+        T_lc = draw_rig_extrinsic(seed)
+    else:
+        T_lc = np.asarray(T_lidar_camera, dtype=np.float64)
+        if T_lc.shape != (4, 4) or not np.isfinite(T_lc).all():
+            raise InputError(f'T_lidar_camera must be a finite (4, 4) matrix, got shape '
+                             f'{T_lc.shape}')
+    T_lc = _frozen(T_lc.copy())
+    rng = _rng(seed, _RIG, 1)
+    out = []
+    for index in range(int(count)):
+        for attempt in range(_MAX_POSE_DRAWS):
+            origin = room.sample_free_positions(rng, 1, height=height, margin=0.6)
+            scan = simulate_lidar_map(room, _seed_list(seed) + [_RIG, index, attempt],
+                                      beams=beams, positions=origin,
+                                      horizontal_resolution_deg=horizontal_resolution_deg)
+            T_wl = scan.scan_poses[0]
+            frame = simulate_depth_camera(room, T_wl @ T_lc,
+                                          _seed_list(seed) + [_RIG, index, attempt],
+                                          width=width, height=image_height, fx=fx)
+            if frame.points.shape[0] >= _MIN_VALID_FRACTION * width * image_height:
+                break
+        target = _frozen(((scan.points - T_wl[:3, 3]) @ T_wl[:3, :3]).astype(np.float32))
+        in_lidar = frame.points @ T_lc[:3, :3].T.astype(np.float32) + T_lc[:3, 3]
+        overlap, eig = view_metrics(in_lidar, cKDTree(target))
+        out.append(RigRecording(source=frame.points, target=target, T_target_source=T_lc,
+                                T_world_target=_frozen(np.array(T_wl)), overlap=overlap,
+                                min_normal_eigenvalue=eig, seed=seed, index=index))
+    return out

@@ -1,0 +1,166 @@
+"""Averaging an extrinsic from many registrations, and its YAML."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+import yaml
+
+from cross_pcr_ros.core.errors import InputError
+from cross_pcr_ros.core.extrinsics import (average_extrinsic, extrinsic_dict, extrinsic_yaml,
+                                           mean_transform, rpy_from_matrix)
+from cross_pcr_ros.core.geometry import relative_motion
+
+
+def _T(rotvec_deg, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _noisy(T: np.ndarray, n: int, rot_deg: float, trans_m: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.repeat(T[None], n, axis=0)
+    for i in range(n):
+        out[i, :3, :3] = Rotation.from_rotvec(
+            np.radians(rng.normal(scale=rot_deg, size=3))).as_matrix() @ T[:3, :3]
+        out[i, :3, 3] += rng.normal(scale=trans_m, size=3)
+    return out
+
+
+TRUTH = _T([10.0, -70.0, 25.0], [0.12, -0.05, -0.1])
+
+
+def test_mean_of_two_turns_about_one_axis_is_the_half_turn():
+    a = _T([0.0, 0.0, 10.0], [0.0, 0.0, 0.0])
+    b = _T([0.0, 0.0, 50.0], [1.0, 2.0, 3.0])
+    mean = mean_transform([a, b])
+    np.testing.assert_allclose(mean[:3, :3], _T([0.0, 0.0, 30.0], [0, 0, 0])[:3, :3],
+                               atol=1e-12)
+    np.testing.assert_allclose(mean[:3, 3], [0.5, 1.0, 1.5])
+    weighted = mean_transform([a, b], weights=[3.0, 1.0])
+    np.testing.assert_allclose(weighted[:3, 3], [0.25, 0.5, 0.75])
+
+
+def test_mean_rotation_agrees_with_the_quaternion_mean():
+    samples = _noisy(TRUTH, 40, 2.0, 0.01, seed=1)
+    mean = mean_transform(samples)
+    # scipy averages quaternions (the eigenvector of their outer products): another estimator
+    # of the same centre, equal to second order for a small spread.
+    reference = Rotation.from_matrix(samples[:, :3, :3]).mean().as_matrix()
+    angle, _ = relative_motion(np.block([[mean[:3, :3], np.zeros((3, 1))], [0, 0, 0, 1]]),
+                               np.block([[reference, np.zeros((3, 1))], [0, 0, 0, 1]]))
+    assert angle < 1e-3
+    assert abs(np.linalg.det(mean[:3, :3]) - 1.0) < 1e-12
+
+
+def test_average_drops_wrong_registrations_and_beats_a_single_one():
+    good = _noisy(TRUTH, 12, 0.8, 0.01, seed=2)
+    flipped = TRUTH.copy()
+    flipped[:3, :3] = Rotation.from_euler('z', 90, degrees=True).as_matrix() @ TRUTH[:3, :3]
+    slid = TRUTH.copy()
+    slid[:3, 3] += [0.6, 0.0, 0.0]
+    tilted = _T([0.0, 5.0, 0.0], [0, 0, 0]) @ TRUTH
+    samples = np.concatenate([good[:5], [flipped], good[5:9], [slid, tilted], good[9:]])
+    estimate = average_extrinsic(samples)
+    assert estimate.num_samples == 15 and estimate.num_used == 12
+    assert not estimate.used[[5, 10, 11]].any() and estimate.used.sum() == 12
+    rot, trans = relative_motion(estimate.T_parent_child, TRUTH)
+    single_rot, single_trans = relative_motion(good, TRUTH)
+    assert rot < np.median(single_rot) and trans < np.median(single_trans)
+    assert rot < 0.6 and trans < 0.008
+    # Spread and standard error describe the kept samples.
+    assert 0.5 < estimate.rotation_spread_deg < 2.5
+    assert estimate.rotation_standard_error_deg == pytest.approx(
+        estimate.rotation_spread_deg / math.sqrt(11))
+    np.testing.assert_allclose(estimate.rotation_deviation_deg,
+                               relative_motion(estimate.T_parent_child, samples)[0])
+
+
+def test_a_wrong_minority_cannot_pull_the_start():
+    good = _noisy(TRUTH, 4, 0.3, 0.005, seed=3)
+    wrong = _noisy(_T([0.0, 0.0, 90.0], [0.5, 0, 0]) @ TRUTH, 3, 0.3, 0.005, seed=4)
+    estimate = average_extrinsic(np.concatenate([wrong, good]))
+    assert estimate.used.tolist() == [False] * 3 + [True] * 4
+    rot, trans = relative_motion(estimate.T_parent_child, TRUTH)
+    assert rot < 0.5 and trans < 0.01
+
+
+def test_agreeing_samples_are_all_kept_thanks_to_the_gate_floors():
+    samples = _noisy(TRUTH, 6, 0.05, 0.001, seed=5)
+    samples[0] = TRUTH                       # one exact sample: the MAD alone would be tiny
+    estimate = average_extrinsic(samples)
+    assert estimate.used.all()
+    assert estimate.rotation_gate_deg >= 1.0 and estimate.translation_gate_m >= 0.02
+
+
+def test_one_sample_is_its_own_estimate():
+    estimate = average_extrinsic([TRUTH])
+    np.testing.assert_allclose(estimate.T_parent_child, TRUTH, atol=1e-12)
+    assert estimate.num_used == 1 and estimate.rotation_standard_error_deg is None
+    assert extrinsic_dict(estimate, 'lidar', 'camera')['samples'][
+        'translation_standard_error_m'] is None
+
+
+@pytest.mark.parametrize('bad, match', [
+    ([], 'no transforms'),
+    ([np.eye(3)], 'must be 4x4'),
+    ([np.diag([1.0, 1.0, 2.0, 1.0])], 'not a rigid transform'),
+])
+def test_bad_transforms_are_refused(bad, match):
+    with pytest.raises(InputError, match=match):
+        average_extrinsic(bad)
+
+
+def test_bad_weights_are_refused():
+    with pytest.raises(InputError, match='weights'):
+        mean_transform([TRUTH, TRUTH], weights=[1.0, -1.0])
+    with pytest.raises(InputError, match='weights'):
+        average_extrinsic([TRUTH, TRUTH], weights=[1.0])
+
+
+def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF's fixed-axis rpy written out: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw), math.sin(yaw))
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+@pytest.mark.parametrize('rpy', [(0.3, -0.4, 2.5), (-2.9, 1.2, -0.7), (0.0, 0.0, 0.0),
+                                 (0.2, math.pi / 2, 0.5), (1.0, -math.pi / 2, -0.3)])
+def test_rpy_reproduces_the_rotation(rpy):
+    R = _rpy_matrix(*rpy)
+    np.testing.assert_allclose(_rpy_matrix(*rpy_from_matrix(R)), R, atol=1e-9)
+
+
+def test_yaml_holds_one_transform_in_every_form():
+    estimate = average_extrinsic(_noisy(TRUTH, 5, 0.5, 0.005, seed=6))
+    text = extrinsic_yaml(estimate, 'velodyne', 'camera_depth_optical_frame')
+    assert text.startswith('# Extrinsic of camera_depth_optical_frame in velodyne: '
+                           'p_velodyne = T * p_camera_depth_optical_frame.')
+    data = yaml.safe_load(text)
+    T = np.asarray(data['matrix'])
+    np.testing.assert_allclose(T, estimate.T_parent_child, atol=1e-8)
+    t, q, rpy = data['translation'], data['rotation'], data['rpy']
+    np.testing.assert_allclose([t['x'], t['y'], t['z']], T[:3, 3], atol=1e-8)
+    np.testing.assert_allclose(Rotation.from_quat([q['x'], q['y'], q['z'], q['w']]).as_matrix(),
+                               T[:3, :3], atol=1e-8)
+    assert q['w'] >= 0
+    np.testing.assert_allclose(_rpy_matrix(rpy['roll'], rpy['pitch'], rpy['yaw']), T[:3, :3],
+                               atol=1e-8)
+    assert (data['parent_frame'], data['child_frame']) == ('velodyne',
+                                                           'camera_depth_optical_frame')
+    assert '<parent link="velodyne"/><child link="camera_depth_optical_frame"/>' in data['urdf']
+    assert f'rpy="{rpy["roll"]:g} {rpy["pitch"]:g} {rpy["yaw"]:g}"' in data['urdf']
+    assert '--frame-id velodyne --child-frame-id camera_depth_optical_frame' in \
+        data['static_transform_publisher']
+    assert (data['samples']['used'], data['samples']['total']) == (estimate.num_used, 5)
+    assert data['samples']['rotation_spread_deg'] == pytest.approx(
+        estimate.rotation_spread_deg, rel=1e-3)
