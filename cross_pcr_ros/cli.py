@@ -5,6 +5,10 @@ Subcommands::
     cross-pcr register SOURCE TARGET [--config FILE] [--set KEY=VALUE ...] [--init FILE]
                        [--gravity X,Y,Z [--height H]] [--output result.json]
                        [--correspondences corr.ply]
+    cross-pcr calibrate SOURCE [SOURCE ...] --target TARGET [--target TARGET ...]
+                        [--init FILE [--radius-m R] [--radius-deg A]] [--parent-frame F]
+                        [--child-frame F] [--min-samples N] [--output extrinsic.yaml]
+                        [--results results.json] [--config FILE] [--set KEY=VALUE ...]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
                        [--gravity [--height]]
@@ -15,6 +19,7 @@ Subcommands::
     cross-pcr bench [--output-dir docs] [--quick] [--datasets ...] [--methods ...] [--replot]
     cross-pcr scaling [--output-dir docs] [--source-sizes ...] [--map-sizes ...] [--backends ...]
                       [--rivals ...]
+    cross-pcr calibration-bench [--output-dir docs] [--seeds A:B] [--places N] [--modes ...]
     cross-pcr node-bench [--output-dir docs] [--duration 60] [--rate 30] [--map-points N]
     cross-pcr synth --out DIR --seeds A:B [--kind KIND] [--rotation so3|yaw|none]
     cross-pcr train --data DIR [--val-data DIR] [--out runs/NAME] [--resume] ...
@@ -23,10 +28,11 @@ Subcommands::
 refinement.method=none``). The manifest format of ``evaluate`` is documented in
 :mod:`cross_pcr_ros.evaluation.evaluate`.
 
-Exit status: 0 when the command ran (a rejected registration included), 2 on bad input (missing
-file, unknown config key, malformed matrix or manifest) with a one-line message on stderr, 130 on
-interrupt. Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so
-``cross-pcr --help`` stays fast.
+Exit status: 0 when the command ran (a rejected registration included), 1 when ``calibrate``
+has fewer accepted registrations than ``--min-samples``, 2 on bad input (missing file, unknown
+config key, malformed matrix or manifest) with a one-line message on stderr, 130 on interrupt.
+Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so ``cross-pcr --help``
+stays fast.
 """
 
 from __future__ import annotations
@@ -135,6 +141,43 @@ def build_parser() -> argparse.ArgumentParser:
                      help='write both ends of each final correspondence in the target frame, '
                           'inliers green, outliers red')
     reg.set_defaults(run=_cmd_register)
+
+    cal = sub.add_parser(
+        'calibrate', parents=[common, configured],
+        help='extrinsic of a camera on a LiDAR from recordings at several places',
+        description='Register each camera frame (SOURCE, camera frame) against the LiDAR scan '
+                    'taken with it (TARGET, LiDAR frame), keep the accepted answers that agree '
+                    'and average them into T_lidar_camera (p_lidar = T p_camera). Print it, '
+                    'with its spread over the recordings; write it as YAML (quaternion, rpy, '
+                    'matrix, URDF joint, static_transform_publisher line).')
+    cal.add_argument('sources', nargs='+', type=Path, metavar='SOURCE',
+                     help='camera clouds, one per recording')
+    cal.add_argument('--target', '-t', dest='targets', action='append', type=Path,
+                     required=True, metavar='TARGET',
+                     help='LiDAR scan of each recording, in the order of the sources; give one '
+                          'to register every source against it (a static rig)')
+    cal.add_argument('--init', metavar='FILE', type=Path,
+                     help='the extrinsic as designed (CAD), a 4x4 matrix file (.txt, .npy): '
+                          'every registration starts from it and stays within --radius-m and '
+                          '--radius-deg of it (prior.mode=restrict); without it each recording '
+                          'is registered globally')
+    cal.add_argument('--radius-m', type=_positive_float, default=0.25, metavar='R',
+                     help='how far the translation may be from --init [m] (default 0.25)')
+    cal.add_argument('--radius-deg', type=_positive_float, default=10.0, metavar='A',
+                     help='how far the rotation may be from --init [deg] (default 10)')
+    cal.add_argument('--parent-frame', default='lidar',
+                     help='frame name of the targets, for the output (default lidar)')
+    cal.add_argument('--child-frame', default='camera',
+                     help='frame name of the sources, for the output (default camera)')
+    cal.add_argument('--min-samples', type=int, default=3, metavar='N',
+                     help='fewest accepted registrations to average (default 3); with fewer the '
+                          'command exits with 1 and writes no extrinsic')
+    cal.add_argument('--output', '-o', metavar='YAML', type=Path,
+                     help='write the extrinsic as YAML')
+    cal.add_argument('--results', metavar='JSON', type=Path,
+                     help='write every registration (T_target_source, verdict, fitness, whether '
+                          'the average kept it) and the extrinsic as JSON')
+    cal.set_defaults(run=_cmd_calibrate)
 
     ev = sub.add_parser(
         'evaluate', parents=[common, configured], help='benchmark a manifest of pairs',
@@ -268,6 +311,23 @@ def build_parser() -> argparse.ArgumentParser:
                             'the map\'s features computed once); default both, "" for none')
     scale.set_defaults(run=_cmd_scaling)
 
+    calbench = sub.add_parser(
+        'calibration-bench', parents=[common],
+        help='how well calibrate recovers simulated camera-LiDAR rigs (docs/calibration.md)',
+        description='Simulate camera-LiDAR rigs on the test seeds, register every recording '
+                    'from a CAD guess and without one, average as `calibrate` does and report '
+                    'the errors against the truth (docs/calibration.md, .json).')
+    calbench.add_argument('--output-dir', type=Path, default=Path('docs'),
+                          help='folder of calibration.md and calibration.json (default docs)')
+    calbench.add_argument('--seeds', metavar='A:B', default='1000:1010',
+                          help='rig seeds: A:B (A to B-1), a,b,c or n (default 1000:1010, test '
+                               'seeds)')
+    calbench.add_argument('--places', type=int, default=12, metavar='N',
+                          help='recordings per rig (default 12)')
+    calbench.add_argument('--modes', nargs='+', choices=('cad', 'global'),
+                          default=['cad', 'global'], help='cad (from a guess), global, or both')
+    calbench.set_defaults(run=_cmd_calibration_bench)
+
     node_bench = sub.add_parser(
         'node-bench', parents=[common],
         help='throughput of the running registrar node (camera clouds at 30 Hz, 1M-point map)',
@@ -400,6 +460,95 @@ def _cmd_register(args: argparse.Namespace) -> int:
                           colors=colors.astype(np.float32))
         _log.info('wrote %s (%d correspondences)', args.correspondences, len(src))
     return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .core import Registrar
+    from .core.errors import InputError
+    from .core.extrinsics import average_extrinsic, extrinsic_dict, extrinsic_yaml
+    from .data.io import read_point_cloud, read_transform
+
+    targets = list(args.targets)
+    if len(targets) not in (1, len(args.sources)):
+        raise InputError(f'give one --target or one per source: {len(args.sources)} sources, '
+                         f'{len(targets)} targets')
+    if args.min_samples < 1:
+        raise InputError(f'--min-samples must be at least 1, got {args.min_samples}')
+    for path in list(args.sources) + targets:
+        _existing(path, 'cloud')
+    config = _load_config(args)
+    init = None
+    if args.init is not None:
+        try:
+            init = read_transform(_existing(args.init, '--init'))
+        except InputError as exc:
+            raise InputError(f'--init: {exc}') from exc
+        prior = {'prior.mode': 'restrict', 'prior.translation_radius': args.radius_m,
+                 'prior.rotation_radius': args.radius_deg}
+        explicit = {key for key, _ in args.overrides}
+        config = config.replace(**{k: v for k, v in prior.items() if k not in explicit})
+    registrar = Registrar(config)
+    if len(targets) == 1:
+        targets = targets * len(args.sources)
+    prepared: dict[Path, Any] = {}
+    records = []
+    for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
+        if target_path not in prepared:
+            prepared = {target_path: registrar.prepare(read_point_cloud(target_path))}
+        result = registrar.register(read_point_cloud(source_path), prepared[target_path],
+                                    init_T_target_source=init)
+        records.append({'source': str(source_path), 'target': str(target_path),
+                        'accepted': bool(result.accepted), 'reason': result.reason,
+                        'fitness': float(result.fitness),
+                        'T_target_source': np.asarray(result.T_target_source).tolist()})
+        verdict = 'accepted' if result.accepted else f'rejected ({result.reason})'
+        print(f'[{i + 1}/{len(args.sources)}] {source_path.name} -> {target_path.name}: '
+              f'{verdict}, fitness {result.fitness:.3f}')
+    accepted = [k for k, r in enumerate(records) if r['accepted']]
+    document: dict[str, Any] = {'registrations': records, 'extrinsic': None}
+    if len(accepted) < args.min_samples:
+        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
+              f'--min-samples {args.min_samples}: no extrinsic (record more places'
+              f'{"" if init is not None else ", or give the designed extrinsic as --init"})',
+              file=sys.stderr)
+        if args.results is not None:
+            _write_json(args.results, document)
+        return 1
+    estimate = average_extrinsic([records[k]['T_target_source'] for k in accepted])
+    for k, used, rot, trans in zip(accepted, estimate.used, estimate.rotation_deviation_deg,
+                                   estimate.translation_deviation_m):
+        records[k].update({'used': bool(used), 'rotation_deviation_deg': float(rot),
+                           'translation_deviation_m': float(trans)})
+    document['extrinsic'] = extrinsic_dict(estimate, args.parent_frame, args.child_frame)
+    _print_extrinsic(document['extrinsic'])
+    if args.output is not None:
+        _parent(args.output)
+        args.output.write_text(extrinsic_yaml(estimate, args.parent_frame, args.child_frame))
+        _log.info('wrote %s', args.output)
+    if args.results is not None:
+        _write_json(args.results, document)
+    return 0
+
+
+def _print_extrinsic(extrinsic: dict) -> None:
+    import math
+
+    t, q, rpy, n = (extrinsic[k] for k in ('translation', 'rotation', 'rpy', 'samples'))
+    se_rot, se_trans = n['rotation_standard_error_deg'], n['translation_standard_error_m']
+    se = '' if se_rot is None else (f'; standard error {se_rot:.3g} deg, '
+                                    f'{1e3 * se_trans:.3g} mm')
+    print(f"T_{extrinsic['parent_frame']}_{extrinsic['child_frame']} "
+          f"(p_{extrinsic['parent_frame']} = T p_{extrinsic['child_frame']}) from "
+          f"{n['used']} of {n['total']} accepted registrations:\n"
+          f"  translation [m]  x {t['x']:.4f}  y {t['y']:.4f}  z {t['z']:.4f}\n"
+          f"  quaternion       x {q['x']:.5f}  y {q['y']:.5f}  z {q['z']:.5f}  w {q['w']:.5f}\n"
+          f"  rpy [deg]        roll {math.degrees(rpy['roll']):.3f}  pitch "
+          f"{math.degrees(rpy['pitch']):.3f}  yaw {math.degrees(rpy['yaw']):.3f}\n"
+          f"  spread over the kept ones: {n['rotation_spread_deg']:.3g} deg, "
+          f"{1e3 * n['translation_spread_m']:.3g} mm (rms){se}\n"
+          f"  {extrinsic['urdf']}")
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -619,6 +768,16 @@ def add_node_bench_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help='folder of node_throughput.json and node_throughput.md '
                              '(default: docs)')
     return parser
+
+
+def _cmd_calibration_bench(args: argparse.Namespace) -> int:
+    from .core.errors import InputError
+    from .evaluation import bench, calibration
+
+    args.seeds = bench.parse_seeds(args.seeds)
+    if args.places < 1:
+        raise InputError(f'--places must be at least 1, got {args.places}')
+    return calibration.run_from_args(args)
 
 
 def _cmd_node_bench(args: argparse.Namespace) -> int:

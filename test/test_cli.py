@@ -20,6 +20,7 @@ from cross_pcr_ros import cli
 from cross_pcr_ros.core import RegistrarConfig, RegistrationResult
 from cross_pcr_ros.core.config import leaf_specs
 from cross_pcr_ros.core.errors import RegistrationError
+from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.data.io import read_point_cloud, read_point_cloud_fields, read_transform
 from cross_pcr_ros.evaluation import metrics
 from cross_pcr_ros.evaluation.evaluate import load_manifest
@@ -481,3 +482,68 @@ def test_evaluate_real_pairs(capsys, tmp_path):
     assert baseline['voxel_size'] == pytest.approx(0.05)
     assert baseline['summary']['num_accepted'] is None
     assert 'fpfh_ransac' in out and 'cross_pcr' in out
+
+
+# -- calibrate ------------------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def rig(tmp_path_factory):
+    """Eight recordings of a simulated camera-LiDAR rig, its extrinsic and a CAD guess of it."""
+    from cross_pcr_ros.data.synthetic import make_rig_recordings
+
+    folder = tmp_path_factory.mktemp('rig')
+    recordings = make_rig_recordings(3, 8)
+    sources, targets = [], []
+    for rec in recordings:
+        sources.append(folder / f'camera{rec.index}.npy')
+        targets.append(folder / f'lidar{rec.index}.npy')
+        np.save(sources[-1], rec.source)
+        np.save(targets[-1], rec.target)
+    truth = recordings[0].T_target_source
+    cad = truth.copy()
+    cad[:3, :3] = Rotation.from_euler('xyz', [3, -2, 4], degrees=True).as_matrix() @ truth[:3, :3]
+    cad[:3, 3] += [0.05, -0.04, 0.03]
+    np.savetxt(folder / 'cad.txt', cad)
+    return folder, sources, targets, truth
+
+
+def test_calibrate_recovers_the_rig_extrinsic_from_a_cad_guess(capsys, rig):
+    folder, sources, targets, truth = rig
+    out_yaml, out_json = folder / 'extrinsic.yaml', folder / 'results.json'
+    code, out, err = _run(capsys, 'calibrate', *sources,
+                          *[a for t in targets for a in ('-t', t)], '--init', folder / 'cad.txt',
+                          '--parent-frame', 'velodyne', '--child-frame', 'camera_optical',
+                          '--output', out_yaml, '--results', out_json)
+    assert code == 0, err
+    assert 'T_velodyne_camera_optical' in out and '<origin xyz=' in out
+    data = yaml.safe_load(out_yaml.read_text())
+    T = np.asarray(data['matrix'])
+    rot, trans = relative_motion(T, truth)
+    # The guess is 5.4 deg and 7 cm off; the average of the kept registrations is far closer.
+    assert rot < 1.0 and trans < 0.03, (rot, trans)
+    document = json.loads(out_json.read_text())
+    records = document['registrations']
+    assert len(records) == 8 and document['extrinsic']['samples']['total'] == sum(
+        r['accepted'] for r in records)
+    kept = [r for r in records if r.get('used')]
+    assert len(kept) == data['samples']['used'] >= 3
+    for r in records:                       # every record says what happened to it
+        assert r['accepted'] or ('used' not in r and r['reason'] != 'ok')
+
+
+def test_calibrate_with_too_few_accepted_writes_no_extrinsic(capsys, rig):
+    folder, sources, targets, _ = rig
+    out_yaml, out_json = folder / 'none.yaml', folder / 'none.json'
+    code, out, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                          folder / 'cad.txt', '--min-samples', 2, '--output', out_yaml,
+                          '--results', out_json)
+    assert code == 1 and 'fewer than --min-samples 2: no extrinsic' in err
+    assert not out_yaml.exists()
+    assert json.loads(out_json.read_text())['extrinsic'] is None
+
+
+def test_calibrate_refuses_mismatched_targets(capsys, rig):
+    folder, sources, targets, _ = rig
+    _user_error(capsys, 'calibrate', *sources[:3], '-t', targets[0], '-t', targets[1],
+                match='give one --target or one per source: 3 sources, 2 targets')
+    _user_error(capsys, 'calibrate', sources[0], '-t', folder / 'missing.npy',
+                match='cloud file not found')

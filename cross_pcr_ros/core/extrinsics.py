@@ -282,5 +282,5 @@ def extrinsic_yaml(estimate: ExtrinsicEstimate, parent_frame: str, child_frame: 
               'pitch, yaw\n# about the fixed axes x, y, z (URDF: R = Rz(yaw) Ry(pitch) '
               'Rx(roll)); matrix: 4 x 4, row-major.\n')
     body = yaml.safe_dump(extrinsic_dict(estimate, parent_frame, child_frame),
-                          sort_keys=False, default_flow_style=None, width=100)
+                          sort_keys=False, default_flow_style=None, width=1000)
     return header + body

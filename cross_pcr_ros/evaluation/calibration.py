@@ -1,0 +1,290 @@
+"""``cross-pcr calibration-bench``: how well ``cross-pcr calibrate`` recovers a rig's extrinsic.
+
+Protocol. Each seed is one room and one camera-LiDAR rig (:func:`draw_rig_extrinsic`: a depth
+camera 0.05-0.25 m ahead of a 16-beam LiDAR, yawed up to 30 deg, pitched 0-25 deg down). The rig
+is carried to ``places`` free positions and records one camera frame and one LiDAR scan at each
+(:func:`make_rig_recordings`; no view is filtered, a rig facing a bare wall included). Every
+frame is registered against its scan with the default config, in two ways:
+
+- ``cad``: from a designed extrinsic (CAD) 5 deg and 0.07 m off the truth, in directions drawn
+  from the seed, with ``prior.mode=restrict`` and the radii of ``cross-pcr calibrate``
+  (0.25 m, 10 deg);
+- ``global``: without any guess.
+
+The accepted registrations are averaged with :func:`average_extrinsic` (as ``calibrate``
+does, at least 3 of them); the report gives, per seed and mode, the accepted and kept counts,
+the median error of the accepted single registrations, the error of the average, and whether
+it lies within twice the standard error the average reports. Seeds 1000 and up are test seeds:
+nothing was tuned on them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import datetime
+import json
+import math
+from pathlib import Path
+import platform
+import sys
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..core import Registrar, RegistrarConfig
+from ..core.extrinsics import average_extrinsic
+from ..core.geometry import relative_motion
+from . import machine
+
+#: Test seeds of the report in docs/ (never used for tuning).
+SEEDS = tuple(range(1000, 1010))
+#: Places per rig.
+PLACES = 12
+#: How far the CAD guess is from the truth.
+CAD_ROTATION_DEG = 5.0
+CAD_TRANSLATION_M = 0.07
+#: The radii ``cross-pcr calibrate`` restricts the search to around ``--init``.
+RADIUS_M = 0.25
+RADIUS_DEG = 10.0
+#: Fewest accepted registrations averaged (``cross-pcr calibrate --min-samples``).
+MIN_SAMPLES = 3
+MODES = ('cad', 'global')
+
+
+@dataclass
+class RigResult:
+    """One seed and mode: the single registrations and their average."""
+
+    seed: int
+    mode: str
+    places: int
+    accepted: int
+    kept: int
+    single_rotation_deg: list[float]      # errors of the accepted registrations
+    single_translation_m: list[float]
+    rotation_error_deg: float | None      # error of the average (None: fewer than MIN_SAMPLES)
+    translation_error_m: float | None
+    rotation_standard_error_deg: float | None
+    translation_standard_error_m: float | None
+    cad_rotation_deg: float | None = None
+    cad_translation_m: float | None = None
+    seconds_per_registration: float = math.nan
+
+    @property
+    def within_two_standard_errors(self) -> bool | None:
+        """Both errors of the average within twice the standard errors it reports."""
+        if self.rotation_error_deg is None or self.rotation_standard_error_deg is None:
+            return None
+        return (self.rotation_error_deg <= 2 * self.rotation_standard_error_deg
+                and self.translation_error_m <= 2 * self.translation_standard_error_m)
+
+
+@dataclass
+class CalibrationReport:
+    results: list[RigResult] = field(default_factory=list)
+    environment: dict[str, Any] = field(default_factory=dict)
+
+
+def cad_guess(T: np.ndarray, seed: int) -> np.ndarray:
+    """The truth turned by :data:`CAD_ROTATION_DEG` and moved by :data:`CAD_TRANSLATION_M`.
+
+    The rotation axis and the direction of the shift are drawn from ``seed``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng([int(seed), 7])
+    axis, shift = rng.normal(size=3), rng.normal(size=3)
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis)
+                                       * math.radians(CAD_ROTATION_DEG)).as_matrix() @ out[:3, :3]
+    out[:3, 3] += CAD_TRANSLATION_M * shift / np.linalg.norm(shift)
+    return out
+
+
+def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
+                          modes: Sequence[str] = MODES, *, progress=None) -> CalibrationReport:
+    """Simulate every rig, calibrate it in every mode and collect the errors."""
+    from ..data.synthetic import make_rig_recordings
+
+    report = CalibrationReport()
+    base = RegistrarConfig()
+    registrars = {
+        'cad': Registrar(base.replace(**{'prior.mode': 'restrict',
+                                         'prior.translation_radius': RADIUS_M,
+                                         'prior.rotation_radius': RADIUS_DEG})),
+        'global': Registrar(base),
+    }
+    for seed in seeds:
+        recordings = make_rig_recordings(int(seed), places)
+        truth = recordings[0].T_target_source
+        guess = cad_guess(truth, int(seed))
+        for mode in modes:
+            registrar = registrars[mode]
+            init = guess if mode == 'cad' else None
+            accepted, seconds = [], 0.0
+            for rec in recordings:
+                t0 = time.perf_counter()
+                result = registrar.register(rec.source, rec.target, init_T_target_source=init)
+                seconds += time.perf_counter() - t0
+                if result.accepted:
+                    accepted.append(np.asarray(result.T_target_source, dtype=np.float64))
+            single_rot, single_trans = ((relative_motion(np.stack(accepted), truth))
+                                        if accepted else (np.zeros(0), np.zeros(0)))
+            row = RigResult(seed=int(seed), mode=mode, places=places, accepted=len(accepted),
+                            kept=0, single_rotation_deg=[float(v) for v in single_rot],
+                            single_translation_m=[float(v) for v in single_trans],
+                            rotation_error_deg=None, translation_error_m=None,
+                            rotation_standard_error_deg=None, translation_standard_error_m=None,
+                            seconds_per_registration=seconds / len(recordings))
+            if mode == 'cad':
+                rot, trans = relative_motion(guess, truth)
+                row.cad_rotation_deg, row.cad_translation_m = float(rot), float(trans)
+            if len(accepted) >= MIN_SAMPLES:
+                estimate = average_extrinsic(accepted)
+                rot, trans = relative_motion(estimate.T_parent_child, truth)
+                row.kept = estimate.num_used
+                row.rotation_error_deg, row.translation_error_m = float(rot), float(trans)
+                row.rotation_standard_error_deg = estimate.rotation_standard_error_deg
+                row.translation_standard_error_m = estimate.translation_standard_error_m
+            report.results.append(row)
+            if progress is not None:
+                progress(row)
+    report.environment = _environment(seeds, places, modes)
+    return report
+
+
+def _environment(seeds, places, modes) -> dict[str, Any]:
+    import os
+
+    return {
+        'command': 'cross-pcr calibration-bench --output-dir docs',
+        'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'source_revision': machine.source_revision(),
+        'hardware': {'cpu': machine.cpu_model(), 'cores': os.cpu_count()},
+        'load_average': machine.load_average(),
+        'python': platform.python_version(),
+        'seeds': [int(s) for s in seeds], 'places': int(places), 'modes': list(modes),
+        'cad_offset': {'rotation_deg': CAD_ROTATION_DEG, 'translation_m': CAD_TRANSLATION_M},
+        'radius': {'translation_m': RADIUS_M, 'rotation_deg': RADIUS_DEG},
+        'min_samples': MIN_SAMPLES,
+    }
+
+
+def _f(value: float | None, fmt: str) -> str:
+    return '-' if value is None else format(value, fmt)
+
+
+def _error(rotation_deg: float | None, translation_m: float | None) -> str:
+    if rotation_deg is None or translation_m is None:
+        return '-'
+    return f'{rotation_deg:.2f} deg, {1e3 * translation_m:.1f} mm'
+
+
+def summary(report: CalibrationReport, mode: str) -> dict[str, Any]:
+    """Counts and medians over the seeds of one mode."""
+    rows = [r for r in report.results if r.mode == mode]
+    done = [r for r in rows if r.rotation_error_deg is not None]
+    singles_rot = [v for r in rows for v in r.single_rotation_deg]
+    singles_trans = [v for r in rows for v in r.single_translation_m]
+
+    def median(values: list) -> float | None:
+        return float(np.median(values)) if values else None
+
+    return {
+        'rigs': len(rows), 'calibrated': len(done),
+        'registrations': sum(r.places for r in rows), 'accepted': sum(r.accepted for r in rows),
+        'accepted_wrong': sum(1 for r in rows for a, b in zip(r.single_rotation_deg,
+                                                               r.single_translation_m)
+                              if a >= 2.0 or b >= 0.05),
+        'median_single_rotation_deg': median(singles_rot),
+        'median_single_translation_m': median(singles_trans),
+        'median_rotation_error_deg': median([r.rotation_error_deg for r in done]),
+        'median_translation_error_m': median([r.translation_error_m for r in done]),
+        'max_rotation_error_deg': max((r.rotation_error_deg for r in done), default=None),
+        'max_translation_error_m': max((r.translation_error_m for r in done), default=None),
+        'within_two_standard_errors': sum(1 for r in done if r.within_two_standard_errors),
+        'median_seconds_per_registration': median([r.seconds_per_registration for r in rows]),
+    }
+
+
+def format_markdown(report: CalibrationReport) -> str:
+    env = report.environment
+    lines = [
+        '# Extrinsic calibration of a camera-LiDAR rig', '',
+        'Generated by `cross-pcr calibration-bench` (`cross_pcr_ros/evaluation/calibration.py`, '
+        'whose module doc gives the protocol); do not edit by hand. Regenerate with `make bench` '
+        'or:', '', f'    {env.get("command")}', '',
+        f'- date {env.get("date")}, revision `{env.get("source_revision")}`; CPU '
+        f'{env.get("hardware", {}).get("cpu")}, {env.get("hardware", {}).get("cores")} cores, '
+        f'python {env.get("python")}',
+        f'- rigs: synthetic seeds {env["seeds"][0]}-{env["seeds"][-1]} (test seeds), '
+        f'{env["places"]} places each, 16-beam LiDAR scan + 640 x 480 depth frame per place, '
+        'no view filtered',
+        f'- `cad`: every registration from a designed extrinsic '
+        f'{env["cad_offset"]["rotation_deg"]:g} deg and {env["cad_offset"]["translation_m"]:g} m '
+        f'off, restricted to {env["radius"]["translation_m"]:g} m and '
+        f'{env["radius"]["rotation_deg"]:g} deg around it (the defaults of `cross-pcr calibrate '
+        '--init`); `global`: no guess',
+        f'- the accepted registrations of a rig are averaged when there are at least '
+        f'{env["min_samples"]}; errors are the angle [deg] and the distance [m] to the truth', '',
+        '## Summary', '',
+        '| mode | rigs calibrated | accepted registrations | accepted but wrong (>= 2 deg or '
+        '>= 5 cm) | median error of one accepted registration | median error of the average | '
+        'largest error of an average | average within 2 standard errors | time per '
+        'registration |',
+        '|---|---|---|---|---|---|---|---|---|',
+    ]
+    for mode in env['modes']:
+        s = summary(report, mode)
+        lines.append(
+            f'| {mode} | {s["calibrated"]} / {s["rigs"]} | {s["accepted"]} / '
+            f'{s["registrations"]} | {s["accepted_wrong"]} | '
+            f'{_error(s["median_single_rotation_deg"], s["median_single_translation_m"])} | '
+            f'{_error(s["median_rotation_error_deg"], s["median_translation_error_m"])} | '
+            f'{_error(s["max_rotation_error_deg"], s["max_translation_error_m"])} | '
+            f'{s["within_two_standard_errors"]} / {s["calibrated"]} | '
+            f'{_f(s["median_seconds_per_registration"], ".2f")} s |')
+    lines += ['', '## Per rig', '',
+              '| seed | mode | accepted | kept | median error of one accepted | error of the '
+              'average | its standard error | CAD guess error |',
+              '|---|---|---|---|---|---|---|---|']
+    for r in report.results:
+        single = (_error(float(np.median(r.single_rotation_deg)),
+                         float(np.median(r.single_translation_m)))
+                  if r.single_rotation_deg else '-')
+        avg = (_error(r.rotation_error_deg, r.translation_error_m)
+               if r.rotation_error_deg is not None else 'not calibrated')
+        se = _error(r.rotation_standard_error_deg, r.translation_standard_error_m)
+        cad = (f'{r.cad_rotation_deg:.1f} deg, {1e3 * r.cad_translation_m:.0f} mm'
+               if r.cad_rotation_deg is not None else '-')
+        lines.append(f'| {r.seed} | {r.mode} | {r.accepted} / {r.places} | {r.kept} | {single} '
+                     f'| {avg} | {se} | {cad} |')
+    return '\n'.join(lines) + '\n'
+
+
+def write_report(report: CalibrationReport, output_dir: str | Path) -> list[Path]:
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md, js = out / 'calibration.md', out / 'calibration.json'
+    md.write_text(format_markdown(report))
+    document = {'environment': report.environment,
+                'summary': {m: summary(report, m) for m in report.environment['modes']},
+                'results': [dict(vars(r), within_two_standard_errors=r.within_two_standard_errors)
+                            for r in report.results]}
+    js.write_text(json.dumps(document, indent=2) + '\n')
+    return [md, js]
+
+
+def run_from_args(args) -> int:
+    """Entry of ``cross-pcr calibration-bench``."""
+    def progress(row: RigResult) -> None:
+        avg = ('not calibrated' if row.rotation_error_deg is None else
+               f'average {_error(row.rotation_error_deg, row.translation_error_m)}')
+        print(f'[calibration-bench] seed {row.seed} {row.mode}: {row.accepted}/{row.places} '
+              f'accepted, {avg}', file=sys.stderr, flush=True)
+
+    report = run_calibration_bench(args.seeds, args.places, args.modes, progress=progress)
+    for path in write_report(report, args.output_dir):
+        print(f'wrote {path}')
+    return 0
