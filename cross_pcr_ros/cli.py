@@ -7,7 +7,7 @@ Subcommands::
                        [--correspondences corr.ply]
     cross-pcr calibrate SOURCE [SOURCE ...] --target TARGET [--target TARGET ...]
                         [--init FILE [--radius-m R] [--radius-deg A]] [--parent-frame F]
-                        [--child-frame F] [--min-samples N] [--output extrinsic.yaml]
+                        [--child-frame F] [--min-samples N] [--no-joint] [--output FILE]
                         [--results results.json] [--config FILE] [--set KEY=VALUE ...]
     cross-pcr evaluate MANIFEST.json [--config FILE] [--set KEY=VALUE ...] [--output results.json]
                        [--target-voxel V] [--baseline NAME ...] [--criterion cross_source|rmse]
@@ -147,9 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
         help='extrinsic of a camera on a LiDAR from recordings at several places',
         description='Register each camera frame (SOURCE, camera frame) against the LiDAR scan '
                     'taken with it (TARGET, LiDAR frame), keep the accepted answers that agree '
-                    'and average them into T_lidar_camera (p_lidar = T p_camera). Print it, '
-                    'with its spread over the recordings; write it as YAML (quaternion, rpy, '
-                    'matrix, URDF joint, static_transform_publisher line).')
+                    'and average them, then fit that one T_lidar_camera (p_lidar = T '
+                    'p_camera) to all recordings at once (point-to-plane, every place '
+                    'constraining the directions it sees). Print it with its spread and '
+                    'sigma; write it as YAML (quaternion, rpy, matrix, URDF joint, '
+                    'static_transform_publisher line).')
     cal.add_argument('sources', nargs='+', type=Path, metavar='SOURCE',
                      help='camera clouds, one per recording')
     cal.add_argument('--target', '-t', dest='targets', action='append', type=Path,
@@ -171,7 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help='frame name of the sources, for the output (default camera)')
     cal.add_argument('--min-samples', type=int, default=3, metavar='N',
                      help='fewest accepted registrations to average (default 3); with fewer the '
-                          'command exits with 1 and writes no extrinsic')
+                          'joint fit starts from --init, and without --init the command exits '
+                          'with 1 and writes no extrinsic')
+    cal.add_argument('--no-joint', dest='joint', action='store_false',
+                     help='report the average of the accepted registrations without fitting it '
+                          'to all recordings at once (the joint fit is on by default)')
     cal.add_argument('--output', '-o', metavar='YAML', type=Path,
                      help='write the extrinsic as YAML')
     cal.add_argument('--results', metavar='JSON', type=Path,
@@ -312,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     scale.set_defaults(run=_cmd_scaling)
 
     calbench = sub.add_parser(
-        'calibration-bench', parents=[common],
+        'calibration-bench', parents=[common, configured],
         help='how well calibrate recovers simulated camera-LiDAR rigs (docs/calibration.md)',
         description='Simulate camera-LiDAR rigs on the test seeds, register every recording '
                     'from a CAD guess and without one, average as `calibrate` does and report '
@@ -467,7 +473,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     from .core import Registrar
     from .core.errors import InputError
-    from .core.extrinsics import average_extrinsic, extrinsic_dict, extrinsic_yaml
+    from .core.extrinsics import (average_extrinsic, extrinsic_dict, extrinsic_yaml,
+                                  refine_extrinsic)
+    from .core.geometry import relative_motion
     from .data.io import read_point_cloud, read_transform
 
     targets = list(args.targets)
@@ -492,13 +500,14 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     registrar = Registrar(config)
     if len(targets) == 1:
         targets = targets * len(args.sources)
-    prepared: dict[Path, Any] = {}
-    records = []
+    scans: dict[Path, Any] = {}
+    recordings, records = [], []
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
-        if target_path not in prepared:
-            prepared = {target_path: registrar.prepare(read_point_cloud(target_path))}
-        result = registrar.register(read_point_cloud(source_path), prepared[target_path],
-                                    init_T_target_source=init)
+        if target_path not in scans:
+            scans[target_path] = registrar.prepare(read_point_cloud(target_path))
+        pair = (registrar.prepare(read_point_cloud(source_path)), scans[target_path])
+        recordings.append(pair)
+        result = registrar.register(*pair, init_T_target_source=init)
         records.append({'source': str(source_path), 'target': str(target_path),
                         'accepted': bool(result.accepted), 'reason': result.reason,
                         'fitness': float(result.fitness),
@@ -508,7 +517,18 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
               f'{verdict}, fitness {result.fitness:.3f}')
     accepted = [k for k, r in enumerate(records) if r['accepted']]
     document: dict[str, Any] = {'registrations': records, 'extrinsic': None}
-    if len(accepted) < args.min_samples:
+    average = None
+    if len(accepted) >= args.min_samples:
+        average = average_extrinsic([records[k]['T_target_source'] for k in accepted])
+        for k, used in zip(accepted, average.used):
+            records[k]['used'] = bool(used)
+        start = average.T_parent_child
+    elif init is not None and args.joint:
+        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
+              f'--min-samples {args.min_samples}: the joint fit starts from --init alone and '
+              'holds only if that is within a few voxels of the truth', file=sys.stderr)
+        start = init
+    else:
         print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
               f'--min-samples {args.min_samples}: no extrinsic (record more places'
               f'{"" if init is not None else ", or give the designed extrinsic as --init"})',
@@ -516,16 +536,28 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if args.results is not None:
             _write_json(args.results, document)
         return 1
-    estimate = average_extrinsic([records[k]['T_target_source'] for k in accepted])
-    for k, used, rot, trans in zip(accepted, estimate.used, estimate.rotation_deviation_deg,
-                                   estimate.translation_deviation_m):
-        records[k].update({'used': bool(used), 'rotation_deviation_deg': float(rot),
+    joint = None
+    if args.joint:
+        voxel = config.pyramid.voxel_size
+        joint = refine_extrinsic(start, recordings, gates_m=(4 * voxel, 2 * voxel, voxel))
+        final = joint.T_parent_child
+    else:
+        final = start
+    for k in accepted:
+        rot, trans = relative_motion(final, np.asarray(records[k]['T_target_source']))
+        records[k].update({'rotation_deviation_deg': float(rot),
                            'translation_deviation_m': float(trans)})
-    document['extrinsic'] = extrinsic_dict(estimate, args.parent_frame, args.child_frame)
+    document['extrinsic'] = extrinsic_dict(final, args.parent_frame, args.child_frame,
+                                           average=average, joint=joint)
+    if average is not None and joint is not None:
+        moved = relative_motion(final, average.T_parent_child)
+        document['extrinsic']['joint']['from_average'] = {
+            'rotation_deg': round(float(moved[0]), 4), 'translation_m': round(float(moved[1]), 5)}
     _print_extrinsic(document['extrinsic'])
     if args.output is not None:
         _parent(args.output)
-        args.output.write_text(extrinsic_yaml(estimate, args.parent_frame, args.child_frame))
+        args.output.write_text(extrinsic_yaml(final, args.parent_frame, args.child_frame,
+                                              average=average, joint=joint))
         _log.info('wrote %s', args.output)
     if args.results is not None:
         _write_json(args.results, document)
@@ -535,20 +567,33 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _print_extrinsic(extrinsic: dict) -> None:
     import math
 
-    t, q, rpy, n = (extrinsic[k] for k in ('translation', 'rotation', 'rpy', 'samples'))
-    se_rot, se_trans = n['rotation_standard_error_deg'], n['translation_standard_error_m']
-    se = '' if se_rot is None else (f'; standard error {se_rot:.3g} deg, '
-                                    f'{1e3 * se_trans:.3g} mm')
-    print(f"T_{extrinsic['parent_frame']}_{extrinsic['child_frame']} "
-          f"(p_{extrinsic['parent_frame']} = T p_{extrinsic['child_frame']}) from "
-          f"{n['used']} of {n['total']} accepted registrations:\n"
-          f"  translation [m]  x {t['x']:.4f}  y {t['y']:.4f}  z {t['z']:.4f}\n"
-          f"  quaternion       x {q['x']:.5f}  y {q['y']:.5f}  z {q['z']:.5f}  w {q['w']:.5f}\n"
-          f"  rpy [deg]        roll {math.degrees(rpy['roll']):.3f}  pitch "
-          f"{math.degrees(rpy['pitch']):.3f}  yaw {math.degrees(rpy['yaw']):.3f}\n"
-          f"  spread over the kept ones: {n['rotation_spread_deg']:.3g} deg, "
-          f"{1e3 * n['translation_spread_m']:.3g} mm (rms){se}\n"
-          f"  {extrinsic['urdf']}")
+    t, q, rpy = (extrinsic[k] for k in ('translation', 'rotation', 'rpy'))
+    parent, child = extrinsic['parent_frame'], extrinsic['child_frame']
+    lines = [f'T_{parent}_{child} (p_{parent} = T p_{child}):',
+             f"  translation [m]  x {t['x']:.4f}  y {t['y']:.4f}  z {t['z']:.4f}",
+             f"  quaternion       x {q['x']:.5f}  y {q['y']:.5f}  z {q['z']:.5f}  w {q['w']:.5f}",
+             f"  rpy [deg]        roll {math.degrees(rpy['roll']):.3f}  pitch "
+             f"{math.degrees(rpy['pitch']):.3f}  yaw {math.degrees(rpy['yaw']):.3f}"]
+    n = extrinsic.get('samples')
+    if n is not None:
+        se = ('' if n['rotation_standard_error_deg'] is None else
+              f"; standard error {n['rotation_standard_error_deg']:.3g} deg, "
+              f"{1e3 * n['translation_standard_error_m']:.3g} mm")
+        lines.append(f"  average of {n['used']} of {n['total']} accepted registrations: spread "
+                     f"{n['rotation_spread_deg']:.3g} deg, {1e3 * n['translation_spread_m']:.3g} "
+                     f'mm (rms){se}')
+    j = extrinsic.get('joint')
+    if j is not None:
+        sigma = ('' if j['rotation_sigma_deg'] is None else
+                 f", sigma {j['rotation_sigma_deg']:.3g} deg, "
+                 f"{1e3 * j['translation_sigma_m']:.3g} mm (a lower bound)")
+        moved = j.get('from_average')
+        shift = ('' if moved is None else f"; {moved['rotation_deg']:.3g} deg, "
+                 f"{1e3 * moved['translation_m']:.3g} mm from the average")
+        lines.append(f"  joint fit over {j['recordings']} recordings: {j['correspondences']} "
+                     f"correspondences, rms {1e3 * j['rms_m']:.3g} mm{sigma}{shift}")
+    lines.append(f"  {extrinsic['urdf']}")
+    print('\n'.join(lines))
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -775,6 +820,7 @@ def _cmd_calibration_bench(args: argparse.Namespace) -> int:
     from .evaluation import bench, calibration
 
     args.seeds = bench.parse_seeds(args.seeds)
+    args.config = _load_config(args)
     if args.places < 1:
         raise InputError(f'--places must be at least 1, got {args.places}')
     return calibration.run_from_args(args)

@@ -524,21 +524,34 @@ def test_calibrate_recovers_the_rig_extrinsic_from_a_cad_guess(capsys, rig):
     records = document['registrations']
     assert len(records) == 8 and document['extrinsic']['samples']['total'] == sum(
         r['accepted'] for r in records)
+    joint = document['extrinsic']['joint']
+    assert joint['recordings'] == 8 and joint['correspondences'] > 1000
+    assert 0 < joint['translation_sigma_m'] < 0.01
     kept = [r for r in records if r.get('used')]
     assert len(kept) == data['samples']['used'] >= 3
     for r in records:                       # every record says what happened to it
         assert r['accepted'] or ('used' not in r and r['reason'] != 'ok')
 
 
-def test_calibrate_with_too_few_accepted_writes_no_extrinsic(capsys, rig):
-    folder, sources, targets, _ = rig
-    out_yaml, out_json = folder / 'none.yaml', folder / 'none.json'
-    code, out, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
-                          folder / 'cad.txt', '--min-samples', 2, '--output', out_yaml,
+def test_calibrate_with_too_few_accepted(capsys, rig):
+    folder, sources, targets, truth = rig
+    # With the designed extrinsic the joint fit starts from it, and says so.
+    out_yaml, out_json = folder / 'cad_only.yaml', folder / 'cad_only.json'
+    code, out, err = _run(capsys, 'calibrate', *sources[:2], '-t', targets[0], '-t', targets[1],
+                          '--init', folder / 'cad.txt', '--min-samples', 3, '--output', out_yaml,
                           '--results', out_json)
-    assert code == 1 and 'fewer than --min-samples 2: no extrinsic' in err
-    assert not out_yaml.exists()
-    assert json.loads(out_json.read_text())['extrinsic'] is None
+    assert code == 0 and 'the joint fit starts from --init alone' in err
+    data = yaml.safe_load(out_yaml.read_text())
+    assert 'samples' not in data and data['joint']['recordings'] == 2
+    # Without the joint fit (or without --init) nothing is written.
+    for extra, hint in ((['--init', folder / 'cad.txt', '--no-joint'], 'record more places)'),
+                        ([], 'or give the designed extrinsic as --init')):
+        out_yaml, out_json = folder / 'none.yaml', folder / 'none.json'
+        code, out, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], *extra,
+                              '--min-samples', 2, '--output', out_yaml, '--results', out_json)
+        assert code == 1 and 'fewer than --min-samples 2: no extrinsic' in err and hint in err
+        assert not out_yaml.exists()
+        assert json.loads(out_json.read_text())['extrinsic'] is None
 
 
 def test_calibrate_refuses_mismatched_targets(capsys, rig):

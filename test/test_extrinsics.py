@@ -102,8 +102,8 @@ def test_one_sample_is_its_own_estimate():
     estimate = average_extrinsic([TRUTH])
     np.testing.assert_allclose(estimate.T_parent_child, TRUTH, atol=1e-12)
     assert estimate.num_used == 1 and estimate.rotation_standard_error_deg is None
-    assert extrinsic_dict(estimate, 'lidar', 'camera')['samples'][
-        'translation_standard_error_m'] is None
+    assert extrinsic_dict(estimate.T_parent_child, 'lidar', 'camera', average=estimate)[
+        'samples']['translation_standard_error_m'] is None
 
 
 @pytest.mark.parametrize('bad, match', [
@@ -142,7 +142,8 @@ def test_rpy_reproduces_the_rotation(rpy):
 
 def test_yaml_holds_one_transform_in_every_form():
     estimate = average_extrinsic(_noisy(TRUTH, 5, 0.5, 0.005, seed=6))
-    text = extrinsic_yaml(estimate, 'velodyne', 'camera_depth_optical_frame')
+    text = extrinsic_yaml(estimate.T_parent_child, 'velodyne', 'camera_depth_optical_frame',
+                          average=estimate)
     assert text.startswith('# Extrinsic of camera_depth_optical_frame in velodyne: '
                            'p_velodyne = T * p_camera_depth_optical_frame.')
     data = yaml.safe_load(text)
@@ -164,3 +165,65 @@ def test_yaml_holds_one_transform_in_every_form():
     assert (data['samples']['used'], data['samples']['total']) == (estimate.num_used, 5)
     assert data['samples']['rotation_spread_deg'] == pytest.approx(
         estimate.rotation_spread_deg, rel=1e-3)
+
+
+# -- joint refinement -----------------------------------------------------------------------------
+def _plane_points(rng, origin, u, v, size, n) -> np.ndarray:
+    a, b = rng.uniform(0.0, size, size=(2, n))
+    return np.asarray(origin) + a[:, None] * np.asarray(u) + b[:, None] * np.asarray(v)
+
+
+def _recording(registrar, planes, T_parent_child, seed):
+    """(child, parent) prepared clouds sampling the same planes independently."""
+    rng = np.random.default_rng(seed)
+    parent = np.concatenate([_plane_points(rng, *plane, 3000) for plane in planes])
+    child_parent = np.concatenate([_plane_points(rng, *plane, 6000) for plane in planes])
+    R, t = T_parent_child[:3, :3], T_parent_child[:3, 3]
+    child = (child_parent - t) @ R                       # p_child = R^T (p_parent - t)
+    return registrar.prepare(child.astype(np.float32)), registrar.prepare(
+        parent.astype(np.float32))
+
+
+FLOOR = ([-1.0, -1.0, 0.0], [1, 0, 0], [0, 1, 0], 3.0)
+WALL_X = ([2.0, -1.0, 0.0], [0, 1, 0], [0, 0, 1], 3.0)     # the plane x = 2
+WALL_Y = ([-1.0, 2.0, 0.0], [1, 0, 0], [0, 0, 1], 3.0)     # the plane y = 2
+
+
+def test_joint_refinement_fixes_what_no_single_recording_constrains():
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import refine_extrinsic
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    # A floor and one wall: a slide along their corner leaves every point on its plane.
+    along_y = _recording(registrar, [FLOOR, WALL_X], truth, 1)
+    along_x = _recording(registrar, [FLOOR, WALL_Y], truth, 2)
+    start = _T([1.0, -1.0, 1.5], [0.0, 0.0, 0.0]) @ truth
+    start[:3, 3] += [0.04, -0.03, 0.02]
+    joint = refine_extrinsic(start, [along_y, along_x], gates_m=(0.2, 0.1, 0.05))
+    rot, trans = relative_motion(joint.T_parent_child, truth)
+    start_rot, start_trans = relative_motion(start, truth)
+    assert start_rot > 2.0 and start_trans > 0.05
+    assert rot < 0.1 and trans < 0.005, (rot, trans)
+    assert joint.translation_sigma_m < 0.002 and (joint.correspondences > 100).all()
+    # One of them alone leaves its slide along y weakly held (only by the patches' edges):
+    # the covariance says so, in that direction.
+    alone = refine_extrinsic(start, [along_y], gates_m=(0.2, 0.1, 0.05))
+    values, vectors = np.linalg.eigh(alone.covariance[3:, 3:])
+    assert abs(vectors[1, -1]) > 0.99                   # the worst direction is y
+    assert values[-1] > 100 * values[-2]                # by far
+    assert alone.translation_sigma_m > 10 * joint.translation_sigma_m
+
+
+def test_joint_refinement_refuses_a_start_with_no_overlap():
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import refine_extrinsic
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    recording = _recording(registrar, [FLOOR, WALL_X, WALL_Y], truth, 3)
+    far = _T([0.0, 0.0, 0.0], [5.0, 5.0, 5.0])
+    with pytest.raises(InputError, match='no correspondences'):
+        refine_extrinsic(far, [recording])
+    with pytest.raises(InputError, match='no recordings'):
+        refine_extrinsic(truth, [])

@@ -4,18 +4,23 @@ A depth camera bolted to a LiDAR sees every scene from the same relative pose
 ``T_parent_child`` (``p_parent = T_parent_child @ p_child``; the parent is the LiDAR, whose
 scan is the registration target, the child the camera, whose cloud is the source). Every
 registration of a camera frame against the LiDAR scan taken at the same instant, at another
-place, estimates it; :func:`average_extrinsic` keeps the estimates that agree and averages them.
+place, estimates it; :func:`average_extrinsic` keeps the estimates that agree and averages them,
+and :func:`refine_extrinsic` then fits that one transform to all recordings at once.
 
 Typical use::
 
     from cross_pcr_ros.core import Registrar
-    from cross_pcr_ros.core.extrinsics import average_extrinsic, extrinsic_yaml
+    from cross_pcr_ros.core.extrinsics import average_extrinsic, extrinsic_yaml, refine_extrinsic
 
     registrar = Registrar(config)
     results = [registrar.register(frame, scan, init_T_target_source=cad_guess)
                for frame, scan in recordings]
-    estimate = average_extrinsic([r.T_target_source for r in results if r.accepted])
-    print(extrinsic_yaml(estimate, 'lidar', 'camera_optical'))
+    average = average_extrinsic([r.T_target_source for r in results if r.accepted])
+    joint = refine_extrinsic(average.T_parent_child, [(registrar.prepare(frame),
+                                                       registrar.prepare(scan))
+                                                      for frame, scan in recordings])
+    print(extrinsic_yaml(joint.T_parent_child, 'lidar', 'camera_optical', average=average,
+                         joint=joint))
 """
 
 from __future__ import annotations
@@ -27,10 +32,10 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_transform, relative_motion
+from .geometry import as_transform, invert, relative_motion
 
-__all__ = ['ExtrinsicEstimate', 'average_extrinsic', 'mean_transform', 'rpy_from_matrix',
-           'extrinsic_dict', 'extrinsic_yaml']
+__all__ = ['ExtrinsicEstimate', 'JointRefinement', 'average_extrinsic', 'mean_transform',
+           'refine_extrinsic', 'rpy_from_matrix', 'extrinsic_dict', 'extrinsic_yaml']
 
 
 
@@ -193,6 +198,147 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
                              translation_gate_m=float(trans_gate))
 
 
+@dataclass(frozen=True, eq=False)
+class JointRefinement:
+    """The extrinsic fitted to every recording at once (:func:`refine_extrinsic`).
+
+    :ivar T_parent_child: (4, 4) float64 refined extrinsic.
+    :ivar covariance: (6, 6) float64 of (rot_x, rot_y, rot_z [rad], x, y, z [m]) in the parent
+        frame: sigma^2 H^-1 of the last Gauss-Newton step, sigma^2 from the weighted residuals.
+        It treats every correspondence as independent, which neighbouring points of one surface
+        are not, so it is a lower bound; the spread of the single registrations is the other
+        check.
+    :ivar correspondences: (R,) int, matched points per recording in the last iteration.
+    :ivar rms_m: weighted root mean square point-to-plane residual [m].
+    :ivar iterations: Gauss-Newton iterations run over all gates.
+    """
+
+    T_parent_child: np.ndarray
+    covariance: np.ndarray
+    correspondences: np.ndarray
+    rms_m: float
+    iterations: int
+
+    @property
+    def rotation_sigma_deg(self) -> float:
+        """Standard deviation of the rotation along its worst axis [deg]."""
+        return math.degrees(math.sqrt(max(np.linalg.eigvalsh(self.covariance[:3, :3])[-1], 0.0)))
+
+    @property
+    def translation_sigma_m(self) -> float:
+        """Standard deviation of the translation along its worst axis [m]."""
+        return math.sqrt(max(np.linalg.eigvalsh(self.covariance[3:, 3:])[-1], 0.0))
+
+
+def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
+                     gates_m: Sequence[float] = (0.2, 0.1), iterations: int = 30,
+                     tolerance: float = 1e-6) -> JointRefinement:
+    """Fit one extrinsic to all recordings together: point-to-plane ICP over every pair.
+
+    A recording alone may constrain the extrinsic in some directions only (a rig facing a wall
+    and the floor leaves a slide along their corner free: the registrar rejects such a view as
+    degenerate). Places see different surfaces, so together they constrain all six degrees of
+    freedom. Each Gauss-Newton step sums, over every recording, the distances of the parent's
+    points (the LiDAR's, accurate along their beams) to the planes of their nearest child points
+    (the dense camera's, whose normals are reliable; a 16-beam scan's are not), with a Cauchy
+    kernel of a third of the gate; the gates run coarse to fine. It solves for the inverse,
+    ``T_child_parent``, and returns ``T_parent_child``.
+
+    :param T_init: (4, 4) start, ``p_parent = T @ p_child`` (e.g. :func:`average_extrinsic`'s
+        result or the designed extrinsic): within about the first gate of the truth.
+    :param recordings: ``(child, parent)`` pairs of prepared clouds
+        (:class:`~cross_pcr_ros.core.registrar.PreparedCloud`: their dense points, the child's
+        normals and KD-tree are used), e.g. camera frame and LiDAR scan of one place.
+    :param gates_m: correspondence gates [m], coarse to fine.
+    :param iterations: cap on iterations per gate.
+    :param tolerance: stop a gate when a step is smaller (rad and m combined).
+    :returns: the refined extrinsic and its covariance.
+    :raises InputError: a bad start, no recordings, or no correspondence at all.
+    """
+    T = as_transform(T_init, 'T_init')
+    if not recordings:
+        raise InputError('no recordings to refine the extrinsic on')
+    if not gates_m or min(gates_m) <= 0 or iterations < 1:
+        raise InputError('gates_m must be positive distances and iterations at least 1')
+    data = []
+    for child, parent in recordings:
+        has_normal = np.linalg.norm(child.normals, axis=1) > 0.5
+        data.append((np.asarray(parent.levels[0], np.float64), child.dense_tree,
+                     np.asarray(child.levels[0], np.float64),
+                     np.asarray(child.normals, np.float64), has_normal))
+    S = invert(T)                                  # T_child_parent: parent points move
+    counts = np.zeros(len(data), dtype=np.int64)
+    H = np.zeros((6, 6))
+    sigma2, rms, total = 1.0, math.nan, 0
+    for gate in gates_m:
+        scale = gate / 3.0
+        for _ in range(iterations):
+            H, g = np.zeros((6, 6)), np.zeros(6)
+            wr2, wsum, n = 0.0, 0.0, 0
+            R, t = S[:3, :3], S[:3, 3]
+            for k, (moving, tree, fixed, normals, has_normal) in enumerate(data):
+                rotated = moving @ R.T
+                dist, idx = tree.query(rotated + t, k=1, distance_upper_bound=gate,
+                                       workers=-1)
+                hit = np.isfinite(dist)
+                hit[hit] = has_normal[idx[hit]]
+                counts[k] = int(hit.sum())
+                if not counts[k]:
+                    continue
+                nrm = normals[idx[hit]]
+                rp = rotated[hit]
+                r = np.einsum('ij,ij->i', nrm, rp + t - fixed[idx[hit]])
+                w = 1.0 / (1.0 + (r / scale) ** 2)
+                # r = n.(R p + t - q) with R <- exp(dtheta) R, t <- t + dt:
+                # dr/dtheta = (R p) x n, dr/dt = n.
+                J = np.concatenate([np.cross(rp, nrm), nrm], axis=1)
+                H += (J * w[:, None]).T @ J
+                g += (J * w[:, None]).T @ r
+                wr2 += float(w @ (r * r))
+                wsum += float(w.sum())
+                n += counts[k]
+            if n < 6:
+                raise InputError(f'no correspondences within {gate:g} m in any recording: the '
+                                 'start is too far from the extrinsic')
+            sigma2 = wr2 / max(wsum - 6.0, 1.0)
+            rms = math.sqrt(wr2 / wsum)
+            total += 1
+            try:
+                delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError as exc:
+                raise InputError(f'the recordings do not constrain the extrinsic: {exc}') \
+                    from exc
+            S_next = np.eye(4)
+            S_next[:3, :3] = _rotvec_matrix(delta[:3]) @ R
+            S_next[:3, 3] = t + delta[3:]
+            S = S_next
+            if float(np.linalg.norm(delta)) < tolerance:
+                break
+    try:
+        cov_S = sigma2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        cov_S = np.full((6, 6), np.inf)
+    # T = S^-1: dtheta_T = -R_S^T dtheta_S, dt_T = -R_S^T (dt_S + t_S x dtheta_S).
+    Rt, ts = S[:3, :3].T, S[:3, 3]
+    skew = np.array([[0.0, -ts[2], ts[1]], [ts[2], 0.0, -ts[0]], [-ts[1], ts[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = -Rt
+    A[3:, :3] = -Rt @ skew
+    A[3:, 3:] = -Rt
+    covariance = A @ cov_S @ A.T if np.isfinite(cov_S).all() else cov_S
+    return JointRefinement(T_parent_child=invert(S), covariance=covariance,
+                           correspondences=counts, rms_m=float(rms), iterations=total)
+
+
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = v / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
+
+
 def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:
     """Roll, pitch, yaw [rad] about the fixed axes x, y, z (URDF): ``R = Rz(y) Ry(p) Rx(r)``.
 
@@ -225,21 +371,24 @@ def _g(value: float, digits: int = 9) -> float:
     return float(f'{value:.{digits}g}')
 
 
-def extrinsic_dict(estimate: ExtrinsicEstimate, parent_frame: str,
-                   child_frame: str) -> dict:
-    """The estimate as plain data: frames, translation, quaternion, rpy, matrix, snippets.
+def extrinsic_dict(T_parent_child: np.ndarray, parent_frame: str, child_frame: str, *,
+                   average: ExtrinsicEstimate | None = None,
+                   joint: JointRefinement | None = None) -> dict:
+    """An extrinsic as plain data: frames, translation, quaternion, rpy, matrix, snippets.
 
-    :param estimate: from :func:`average_extrinsic`.
+    :param T_parent_child: (4, 4) the extrinsic, ``p_parent = T @ p_child``.
     :param parent_frame: frame of the registration target (the LiDAR).
     :param child_frame: frame of the registration source (the camera).
-    :returns: a dict that :func:`extrinsic_yaml` writes; only finite floats, strings and ints.
+    :param average: the average it comes from or started from (adds ``samples``).
+    :param joint: the joint refinement it comes from (adds ``joint``).
+    :returns: a dict that :func:`extrinsic_yaml` writes; only finite floats, strings, ints and
+        None.
     """
-    T = estimate.T_parent_child
+    T = as_transform(T_parent_child, 'T_parent_child')
     x, y, z = (_g(v) for v in T[:3, 3])
     qx, qy, qz, qw = (_g(v) for v in _quaternion_xyzw(T[:3, :3]))
     roll, pitch, yaw = (_g(v) for v in rpy_from_matrix(T[:3, :3]))
-    rot_se, trans_se = estimate.rotation_standard_error_deg, estimate.translation_standard_error_m
-    return {
+    out = {
         'convention': f'p_{parent_frame} = T * p_{child_frame} (the pose of {child_frame} in '
                       f'{parent_frame})',
         'parent_frame': parent_frame,
@@ -255,21 +404,37 @@ def extrinsic_dict(estimate: ExtrinsicEstimate, parent_frame: str,
             f'ros2 run tf2_ros static_transform_publisher --x {x:g} --y {y:g} --z {z:g} '
             f'--qx {qx:g} --qy {qy:g} --qz {qz:g} --qw {qw:g} --frame-id {parent_frame} '
             f'--child-frame-id {child_frame}'),
-        'samples': {
-            'total': estimate.num_samples,
-            'used': estimate.num_used,
-            'rotation_spread_deg': _g(estimate.rotation_spread_deg, 4),
-            'translation_spread_m': _g(estimate.translation_spread_m, 4),
+    }
+    if average is not None:
+        rot_se = average.rotation_standard_error_deg
+        trans_se = average.translation_standard_error_m
+        out['samples'] = {
+            'total': average.num_samples,
+            'used': average.num_used,
+            'rotation_spread_deg': _g(average.rotation_spread_deg, 4),
+            'translation_spread_m': _g(average.translation_spread_m, 4),
             'rotation_standard_error_deg': None if rot_se is None else _g(rot_se, 4),
             'translation_standard_error_m': None if trans_se is None else _g(trans_se, 4),
-            'rotation_gate_deg': _g(estimate.rotation_gate_deg, 4),
-            'translation_gate_m': _g(estimate.translation_gate_m, 4),
-        },
-    }
+            'rotation_gate_deg': _g(average.rotation_gate_deg, 4),
+            'translation_gate_m': _g(average.translation_gate_m, 4),
+        }
+    if joint is not None:
+        finite = bool(np.isfinite(joint.covariance).all())
+        out['joint'] = {
+            'recordings': int(len(joint.correspondences)),
+            'correspondences': int(joint.correspondences.sum()),
+            'rms_m': _g(joint.rms_m, 4),
+            'rotation_sigma_deg': _g(joint.rotation_sigma_deg, 4) if finite else None,
+            'translation_sigma_m': _g(joint.translation_sigma_m, 4) if finite else None,
+            'iterations': int(joint.iterations),
+        }
+    return out
 
 
-def extrinsic_yaml(estimate: ExtrinsicEstimate, parent_frame: str, child_frame: str) -> str:
-    """The estimate as a commented YAML document (see :func:`extrinsic_dict`).
+def extrinsic_yaml(T_parent_child: np.ndarray, parent_frame: str, child_frame: str, *,
+                   average: ExtrinsicEstimate | None = None,
+                   joint: JointRefinement | None = None) -> str:
+    """An extrinsic as a commented YAML document (see :func:`extrinsic_dict`).
 
     Translation in metres, quaternion (x, y, z, w), rpy in radians about the fixed axes x, y, z
     as URDF reads them, the 4 x 4 matrix row-major.
@@ -281,6 +446,7 @@ def extrinsic_yaml(estimate: ExtrinsicEstimate, parent_frame: str, child_frame: 
               '# translation [m]; rotation: unit quaternion (x, y, z, w); rpy [rad]: roll, '
               'pitch, yaw\n# about the fixed axes x, y, z (URDF: R = Rz(yaw) Ry(pitch) '
               'Rx(roll)); matrix: 4 x 4, row-major.\n')
-    body = yaml.safe_dump(extrinsic_dict(estimate, parent_frame, child_frame),
+    body = yaml.safe_dump(extrinsic_dict(T_parent_child, parent_frame, child_frame,
+                                         average=average, joint=joint),
                           sort_keys=False, default_flow_style=None, width=1000)
     return header + body

@@ -11,11 +11,15 @@ frame is registered against its scan with the default config, in two ways:
   (0.25 m, 10 deg);
 - ``global``: without any guess.
 
-The accepted registrations are averaged with :func:`average_extrinsic` (as ``calibrate``
-does, at least 3 of them); the report gives, per seed and mode, the accepted and kept counts,
-the median error of the accepted single registrations, the error of the average, and whether
-it lies within twice the standard error the average reports. Seeds 1000 and up are test seeds:
-nothing was tuned on them.
+As ``cross-pcr calibrate`` does, the accepted registrations are averaged with
+:func:`average_extrinsic` (when there are at least 3), and the extrinsic is then fitted to all
+recordings at once with :func:`refine_extrinsic` (gates of 4, 2 and 1 voxels), starting from
+the average, or in ``cad`` from the designed extrinsic when fewer were accepted. The report
+gives, per seed and mode, the accepted and kept counts, the median error of the accepted single
+registrations, the errors of the average and of the joint fit, and whether they lie within
+twice the standard error (the average's, from its spread) or the sigma (the joint fit's, from
+its Hessian) that each reports. Seeds 1000 and up are test seeds: nothing was tuned on them
+(the joint fit's gates were chosen on seeds 0-9).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core import Registrar, RegistrarConfig
-from ..core.extrinsics import average_extrinsic
+from ..core.extrinsics import average_extrinsic, refine_extrinsic
 from ..core.geometry import relative_motion
 from . import machine
 
@@ -67,6 +71,13 @@ class RigResult:
     translation_error_m: float | None
     rotation_standard_error_deg: float | None
     translation_standard_error_m: float | None
+    reasons: dict[str, int] = field(default_factory=dict)   # rejections by reason
+    joint_start: str | None = None        # 'average', 'cad' or None (no joint fit)
+    joint_rotation_error_deg: float | None = None
+    joint_translation_error_m: float | None = None
+    joint_rotation_sigma_deg: float | None = None
+    joint_translation_sigma_m: float | None = None
+    joint_seconds: float = math.nan
     cad_rotation_deg: float | None = None
     cad_translation_m: float | None = None
     seconds_per_registration: float = math.nan
@@ -78,6 +89,14 @@ class RigResult:
             return None
         return (self.rotation_error_deg <= 2 * self.rotation_standard_error_deg
                 and self.translation_error_m <= 2 * self.translation_standard_error_m)
+
+    @property
+    def joint_within_two_sigma(self) -> bool | None:
+        """Both errors of the joint fit within twice the sigmas it reports."""
+        if self.joint_rotation_error_deg is None or self.joint_rotation_sigma_deg is None:
+            return None
+        return (self.joint_rotation_error_deg <= 2 * self.joint_rotation_sigma_deg
+                and self.joint_translation_error_m <= 2 * self.joint_translation_sigma_m)
 
 
 @dataclass
@@ -103,32 +122,44 @@ def cad_guess(T: np.ndarray, seed: int) -> np.ndarray:
 
 
 def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
-                          modes: Sequence[str] = MODES, *, progress=None) -> CalibrationReport:
-    """Simulate every rig, calibrate it in every mode and collect the errors."""
+                          modes: Sequence[str] = MODES, *, config: RegistrarConfig | None = None,
+                          progress=None) -> CalibrationReport:
+    """Simulate every rig, calibrate it in every mode and collect the errors.
+
+    :param config: registrar config of both modes (``cad`` adds its prior); None = defaults.
+    """
     from ..data.synthetic import make_rig_recordings
 
     report = CalibrationReport()
-    base = RegistrarConfig()
+    base = RegistrarConfig() if config is None else config
     registrars = {
         'cad': Registrar(base.replace(**{'prior.mode': 'restrict',
                                          'prior.translation_radius': RADIUS_M,
                                          'prior.rotation_radius': RADIUS_DEG})),
         'global': Registrar(base),
     }
+    voxel = base.pyramid.voxel_size
     for seed in seeds:
         recordings = make_rig_recordings(int(seed), places)
         truth = recordings[0].T_target_source
         guess = cad_guess(truth, int(seed))
+        t0 = time.perf_counter()
+        prepared = [(registrars['global'].prepare(rec.source),
+                     registrars['global'].prepare(rec.target)) for rec in recordings]
+        prepare_seconds = time.perf_counter() - t0
         for mode in modes:
             registrar = registrars[mode]
             init = guess if mode == 'cad' else None
-            accepted, seconds = [], 0.0
-            for rec in recordings:
+            accepted, seconds, reasons = [], prepare_seconds, {}
+            for pair in prepared:
                 t0 = time.perf_counter()
-                result = registrar.register(rec.source, rec.target, init_T_target_source=init)
+                result = registrar.register(*pair, init_T_target_source=init)
                 seconds += time.perf_counter() - t0
                 if result.accepted:
                     accepted.append(np.asarray(result.T_target_source, dtype=np.float64))
+                else:
+                    kind = str(result.reason).split(':')[0]
+                    reasons[kind] = reasons.get(kind, 0) + 1
             single_rot, single_trans = ((relative_motion(np.stack(accepted), truth))
                                         if accepted else (np.zeros(0), np.zeros(0)))
             row = RigResult(seed=int(seed), mode=mode, places=places, accepted=len(accepted),
@@ -136,10 +167,12 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                             single_translation_m=[float(v) for v in single_trans],
                             rotation_error_deg=None, translation_error_m=None,
                             rotation_standard_error_deg=None, translation_standard_error_m=None,
-                            seconds_per_registration=seconds / len(recordings))
+                            seconds_per_registration=seconds / len(recordings),
+                            reasons=reasons)
             if mode == 'cad':
                 rot, trans = relative_motion(guess, truth)
                 row.cad_rotation_deg, row.cad_translation_m = float(rot), float(trans)
+            start = None
             if len(accepted) >= MIN_SAMPLES:
                 estimate = average_extrinsic(accepted)
                 rot, trans = relative_motion(estimate.T_parent_child, truth)
@@ -147,11 +180,29 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                 row.rotation_error_deg, row.translation_error_m = float(rot), float(trans)
                 row.rotation_standard_error_deg = estimate.rotation_standard_error_deg
                 row.translation_standard_error_m = estimate.translation_standard_error_m
+                start, row.joint_start = estimate.T_parent_child, 'average'
+            elif init is not None:
+                start, row.joint_start = init, 'cad'
+            if start is not None:
+                t0 = time.perf_counter()
+                joint = refine_extrinsic(start, prepared, gates_m=(4 * voxel, 2 * voxel, voxel))
+                row.joint_seconds = time.perf_counter() - t0
+                rot, trans = relative_motion(joint.T_parent_child, truth)
+                row.joint_rotation_error_deg, row.joint_translation_error_m = (float(rot),
+                                                                               float(trans))
+                row.joint_rotation_sigma_deg = joint.rotation_sigma_deg
+                row.joint_translation_sigma_m = joint.translation_sigma_m
             report.results.append(row)
             if progress is not None:
                 progress(row)
     report.environment = _environment(seeds, places, modes)
+    report.environment['config_overrides'] = _differences(RegistrarConfig(), base)
     return report
+
+
+def _differences(default: RegistrarConfig, config: RegistrarConfig) -> dict[str, Any]:
+    flat_default, flat = default.flat(), config.flat()
+    return {k: v for k, v in flat.items() if flat_default.get(k) != v}
 
 
 def _environment(seeds, places, modes) -> dict[str, Any]:
@@ -171,8 +222,8 @@ def _environment(seeds, places, modes) -> dict[str, Any]:
     }
 
 
-def _f(value: float | None, fmt: str) -> str:
-    return '-' if value is None else format(value, fmt)
+def _seconds(value: float | None) -> str:
+    return '-' if value is None else f'{value:.2f} s'
 
 
 def _error(rotation_deg: float | None, translation_m: float | None) -> str:
@@ -184,32 +235,53 @@ def _error(rotation_deg: float | None, translation_m: float | None) -> str:
 def summary(report: CalibrationReport, mode: str) -> dict[str, Any]:
     """Counts and medians over the seeds of one mode."""
     rows = [r for r in report.results if r.mode == mode]
-    done = [r for r in rows if r.rotation_error_deg is not None]
-    singles_rot = [v for r in rows for v in r.single_rotation_deg]
-    singles_trans = [v for r in rows for v in r.single_translation_m]
+    averaged = [r for r in rows if r.rotation_error_deg is not None]
+    fitted = [r for r in rows if r.joint_rotation_error_deg is not None]
 
     def median(values: list) -> float | None:
         return float(np.median(values)) if values else None
 
+    def largest(values: list) -> float | None:
+        return float(max(values)) if values else None
+
     return {
-        'rigs': len(rows), 'calibrated': len(done),
+        'rigs': len(rows), 'averaged': len(averaged), 'fitted': len(fitted),
+        'fitted_from_cad': sum(1 for r in fitted if r.joint_start == 'cad'),
         'registrations': sum(r.places for r in rows), 'accepted': sum(r.accepted for r in rows),
         'accepted_wrong': sum(1 for r in rows for a, b in zip(r.single_rotation_deg,
                                                                r.single_translation_m)
                               if a >= 2.0 or b >= 0.05),
-        'median_single_rotation_deg': median(singles_rot),
-        'median_single_translation_m': median(singles_trans),
-        'median_rotation_error_deg': median([r.rotation_error_deg for r in done]),
-        'median_translation_error_m': median([r.translation_error_m for r in done]),
-        'max_rotation_error_deg': max((r.rotation_error_deg for r in done), default=None),
-        'max_translation_error_m': max((r.translation_error_m for r in done), default=None),
-        'within_two_standard_errors': sum(1 for r in done if r.within_two_standard_errors),
-        'median_seconds_per_registration': median([r.seconds_per_registration for r in rows]),
+        'median_single_rotation_deg': median([v for r in rows for v in r.single_rotation_deg]),
+        'median_single_translation_m': median([v for r in rows
+                                               for v in r.single_translation_m]),
+        'median_rotation_error_deg': median([r.rotation_error_deg for r in averaged]),
+        'median_translation_error_m': median([r.translation_error_m for r in averaged]),
+        'max_rotation_error_deg': largest([r.rotation_error_deg for r in averaged]),
+        'max_translation_error_m': largest([r.translation_error_m for r in averaged]),
+        'within_two_standard_errors': sum(1 for r in averaged if r.within_two_standard_errors),
+        'joint_median_rotation_error_deg': median([r.joint_rotation_error_deg for r in fitted]),
+        'joint_median_translation_error_m': median([r.joint_translation_error_m
+                                                    for r in fitted]),
+        'joint_max_rotation_error_deg': largest([r.joint_rotation_error_deg for r in fitted]),
+        'joint_max_translation_error_m': largest([r.joint_translation_error_m for r in fitted]),
+        'joint_within_two_sigma': sum(1 for r in fitted if r.joint_within_two_sigma),
+        'median_seconds_per_recording': median([r.seconds_per_registration for r in rows]),
+        'median_joint_seconds': median([r.joint_seconds for r in fitted]),
+        'rejected_by_reason': dict(sorted(_count_reasons(rows).items(), key=lambda kv: -kv[1])),
     }
+
+
+def _count_reasons(rows: list[RigResult]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for row in rows:
+        for kind, n in row.reasons.items():
+            counts[kind] = counts.get(kind, 0) + n
+    return counts
 
 
 def format_markdown(report: CalibrationReport) -> str:
     env = report.environment
+    overrides = env.get('config_overrides') or {}
     lines = [
         '# Extrinsic calibration of a camera-LiDAR rig', '',
         'Generated by `cross-pcr calibration-bench` (`cross_pcr_ros/evaluation/calibration.py`, '
@@ -220,46 +292,65 @@ def format_markdown(report: CalibrationReport) -> str:
         f'python {env.get("python")}',
         f'- rigs: synthetic seeds {env["seeds"][0]}-{env["seeds"][-1]} (test seeds), '
         f'{env["places"]} places each, 16-beam LiDAR scan + 640 x 480 depth frame per place, '
-        'no view filtered',
+        'no view filtered; registrar config: '
+        + (', '.join(f'`{k}={v}`' for k, v in overrides.items()) or 'the defaults'),
         f'- `cad`: every registration from a designed extrinsic '
         f'{env["cad_offset"]["rotation_deg"]:g} deg and {env["cad_offset"]["translation_m"]:g} m '
         f'off, restricted to {env["radius"]["translation_m"]:g} m and '
         f'{env["radius"]["rotation_deg"]:g} deg around it (the defaults of `cross-pcr calibrate '
         '--init`); `global`: no guess',
-        f'- the accepted registrations of a rig are averaged when there are at least '
-        f'{env["min_samples"]}; errors are the angle [deg] and the distance [m] to the truth', '',
+        f'- average: of the accepted registrations of a rig, when there are at least '
+        f'{env["min_samples"]}; joint fit: the extrinsic fitted to all {env["places"]} '
+        'recordings at once, from the average (or, in `cad` with fewer accepted, from the '
+        'designed extrinsic); errors: the angle and the distance to the truth', '',
         '## Summary', '',
-        '| mode | rigs calibrated | accepted registrations | accepted but wrong (>= 2 deg or '
-        '>= 5 cm) | median error of one accepted registration | median error of the average | '
-        'largest error of an average | average within 2 standard errors | time per '
-        'registration |',
-        '|---|---|---|---|---|---|---|---|---|',
+        '| mode | accepted registrations | accepted but wrong (>= 2 deg or >= 5 cm) | median '
+        'error of one accepted | rigs averaged | average: median error | average: largest '
+        'error | average within 2 standard errors | rigs fitted jointly | joint: median error '
+        '| joint: largest error | joint within 2 sigma | time per recording | time of the joint '
+        'fit |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|',
     ]
     for mode in env['modes']:
         s = summary(report, mode)
+        from_cad = f' ({s["fitted_from_cad"]} from the CAD guess)' if s['fitted_from_cad'] else ''
         lines.append(
-            f'| {mode} | {s["calibrated"]} / {s["rigs"]} | {s["accepted"]} / '
-            f'{s["registrations"]} | {s["accepted_wrong"]} | '
+            f'| {mode} | {s["accepted"]} / {s["registrations"]} | {s["accepted_wrong"]} | '
             f'{_error(s["median_single_rotation_deg"], s["median_single_translation_m"])} | '
+            f'{s["averaged"]} / {s["rigs"]} | '
             f'{_error(s["median_rotation_error_deg"], s["median_translation_error_m"])} | '
             f'{_error(s["max_rotation_error_deg"], s["max_translation_error_m"])} | '
-            f'{s["within_two_standard_errors"]} / {s["calibrated"]} | '
-            f'{_f(s["median_seconds_per_registration"], ".2f")} s |')
+            f'{s["within_two_standard_errors"]} / {s["averaged"]} | '
+            f'{s["fitted"]} / {s["rigs"]}{from_cad} | '
+            f'{_error(s["joint_median_rotation_error_deg"], s["joint_median_translation_error_m"])}'  # noqa: E501
+            f' | {_error(s["joint_max_rotation_error_deg"], s["joint_max_translation_error_m"])} '
+            f'| {s["joint_within_two_sigma"]} / {s["fitted"]} | '
+            f'{_seconds(s["median_seconds_per_recording"])} | '
+            f'{_seconds(s["median_joint_seconds"])} |')
+    lines += ['', "Rejected registrations by reason (the registrar's own check, "
+              '`RegistrationResult.reason`):', '']
+    for mode in env['modes']:
+        counts = summary(report, mode)['rejected_by_reason']
+        lines.append(f'- {mode}: ' + (', '.join(f'{k} {n}' for k, n in counts.items())
+                                      or 'none'))
     lines += ['', '## Per rig', '',
-              '| seed | mode | accepted | kept | median error of one accepted | error of the '
-              'average | its standard error | CAD guess error |',
-              '|---|---|---|---|---|---|---|---|']
+              '| seed | mode | accepted | kept | median error of one accepted | average: error '
+              '| its standard error | joint fit: start | joint fit: error | its sigma | CAD '
+              'guess error |', '|---|---|---|---|---|---|---|---|---|---|---|']
     for r in report.results:
         single = (_error(float(np.median(r.single_rotation_deg)),
                          float(np.median(r.single_translation_m)))
                   if r.single_rotation_deg else '-')
         avg = (_error(r.rotation_error_deg, r.translation_error_m)
-               if r.rotation_error_deg is not None else 'not calibrated')
+               if r.rotation_error_deg is not None else 'not averaged')
         se = _error(r.rotation_standard_error_deg, r.translation_standard_error_m)
+        joint = (_error(r.joint_rotation_error_deg, r.joint_translation_error_m)
+                 if r.joint_rotation_error_deg is not None else 'not fitted')
+        sigma = _error(r.joint_rotation_sigma_deg, r.joint_translation_sigma_m)
         cad = (f'{r.cad_rotation_deg:.1f} deg, {1e3 * r.cad_translation_m:.0f} mm'
                if r.cad_rotation_deg is not None else '-')
         lines.append(f'| {r.seed} | {r.mode} | {r.accepted} / {r.places} | {r.kept} | {single} '
-                     f'| {avg} | {se} | {cad} |')
+                     f'| {avg} | {se} | {r.joint_start or "-"} | {joint} | {sigma} | {cad} |')
     return '\n'.join(lines) + '\n'
 
 
@@ -270,7 +361,8 @@ def write_report(report: CalibrationReport, output_dir: str | Path) -> list[Path
     md.write_text(format_markdown(report))
     document = {'environment': report.environment,
                 'summary': {m: summary(report, m) for m in report.environment['modes']},
-                'results': [dict(vars(r), within_two_standard_errors=r.within_two_standard_errors)
+                'results': [dict(vars(r), within_two_standard_errors=r.within_two_standard_errors,
+                                 joint_within_two_sigma=r.joint_within_two_sigma)
                             for r in report.results]}
     js.write_text(json.dumps(document, indent=2) + '\n')
     return [md, js]
@@ -279,12 +371,15 @@ def write_report(report: CalibrationReport, output_dir: str | Path) -> list[Path
 def run_from_args(args) -> int:
     """Entry of ``cross-pcr calibration-bench``."""
     def progress(row: RigResult) -> None:
-        avg = ('not calibrated' if row.rotation_error_deg is None else
+        avg = ('not averaged' if row.rotation_error_deg is None else
                f'average {_error(row.rotation_error_deg, row.translation_error_m)}')
+        joint = ('not fitted' if row.joint_rotation_error_deg is None else
+                 f'joint {_error(row.joint_rotation_error_deg, row.joint_translation_error_m)}')
         print(f'[calibration-bench] seed {row.seed} {row.mode}: {row.accepted}/{row.places} '
-              f'accepted, {avg}', file=sys.stderr, flush=True)
+              f'accepted, {avg}, {joint}', file=sys.stderr, flush=True)
 
-    report = run_calibration_bench(args.seeds, args.places, args.modes, progress=progress)
+    report = run_calibration_bench(args.seeds, args.places, args.modes, config=args.config,
+                                   progress=progress)
     for path in write_report(report, args.output_dir):
         print(f'wrote {path}')
     return 0

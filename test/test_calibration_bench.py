@@ -1,0 +1,42 @@
+"""``cross-pcr calibration-bench`` on a small run: what it measures and what it writes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from cross_pcr_ros import cli
+from cross_pcr_ros.core.geometry import relative_motion
+from cross_pcr_ros.evaluation import calibration
+
+
+def test_cad_guess_is_off_by_the_stated_amounts():
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, -0.1]
+    guess = calibration.cad_guess(T, 1000)
+    rot, trans = relative_motion(guess, T)
+    assert abs(rot - calibration.CAD_ROTATION_DEG) < 1e-9
+    assert abs(trans - calibration.CAD_TRANSLATION_M) < 1e-12
+    np.testing.assert_array_equal(calibration.cad_guess(T, 1000), guess)
+
+
+def test_small_run_reports_both_the_average_and_the_joint_fit(tmp_path, capsys):
+    code = cli.main(['calibration-bench', '--output-dir', str(tmp_path), '--seeds', '3',
+                     '--places', '3', '--modes', 'cad'])
+    assert code == 0
+    document = json.loads((tmp_path / 'calibration.json').read_text())
+    (row,) = document['results']
+    assert (row['seed'], row['mode'], row['places']) == (3, 'cad', 3)
+    assert row['accepted'] == len(row['single_rotation_deg']) <= 3
+    # With the designed extrinsic there is always a joint fit: from the average or the guess.
+    assert row['joint_start'] in ('average', 'cad')
+    assert row['joint_rotation_error_deg'] is not None and row['joint_translation_sigma_m'] > 0
+    assert (row['rotation_error_deg'] is None) == (row['accepted'] < calibration.MIN_SAMPLES)
+    assert sum(row['reasons'].values()) == 3 - row['accepted']
+    summary = document['summary']['cad']
+    assert summary['rigs'] == 1 and summary['fitted'] == 1
+    text = (tmp_path / 'calibration.md').read_text()
+    assert '# Extrinsic calibration of a camera-LiDAR rig' in text
+    assert '| 3 | cad |' in text and 'registrar config: the defaults' in text
+    assert 'seed 3 cad:' in capsys.readouterr().err
