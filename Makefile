@@ -25,6 +25,7 @@ BENCH_STAMP := $(VENV)/.cross_pcr_ros-bench-installed
 bench: venv $(BENCH_STAMP)
 	$(PY) -m cross_pcr_ros.cli bench --output-dir docs
 	$(PY) -m cross_pcr_ros.cli scaling --output-dir docs
+	$(PY) -m cross_pcr_ros.cli calibration-bench --output-dir docs
 	$(PY) -m cross_pcr_ros.cli node-bench --output-dir docs
 
 # The bench's extra packages; reinstalled only when requirements-bench.txt changes.
