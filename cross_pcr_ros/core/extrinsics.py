@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_transform, invert, relative_motion
+from .geometry import as_transform, axis_angle_matrix, invert, relative_motion
 
 __all__ = ['ExtrinsicEstimate', 'JointRefinement', 'average_extrinsic', 'mean_transform',
            'refine_extrinsic', 'rpy_from_matrix', 'extrinsic_dict', 'extrinsic_yaml']
@@ -309,7 +309,11 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                 raise InputError(f'the recordings do not constrain the extrinsic: {exc}') \
                     from exc
             S_next = np.eye(4)
-            S_next[:3, :3] = _rotvec_matrix(delta[:3]) @ R
+            angle = float(np.linalg.norm(delta[:3]))
+            if angle > 0.0:
+                S_next[:3, :3] = axis_angle_matrix(delta[:3] / angle, angle) @ R
+            else:
+                S_next[:3, :3] = R
             S_next[:3, 3] = t + delta[3:]
             S = S_next
             if float(np.linalg.norm(delta)) < tolerance:
@@ -328,15 +332,6 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
     covariance = A @ cov_S @ A.T if np.isfinite(cov_S).all() else cov_S
     return JointRefinement(T_parent_child=invert(S), covariance=covariance,
                            correspondences=counts, rms_m=float(rms), iterations=total)
-
-
-def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = v / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
 
 
 def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:
