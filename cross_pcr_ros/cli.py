@@ -473,8 +473,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     from .core import Registrar
     from .core.errors import InputError
-    from .core.extrinsics import (average_extrinsic, extrinsic_dict, extrinsic_yaml,
-                                  refine_extrinsic)
+    from .core.extrinsics import calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml
     from .core.geometry import relative_motion
     from .data.io import read_point_cloud, read_transform
 
@@ -493,21 +492,21 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             init = read_transform(_existing(args.init, '--init'))
         except InputError as exc:
             raise InputError(f'--init: {exc}') from exc
-        prior = {'prior.mode': 'restrict', 'prior.translation_radius': args.radius_m,
-                 'prior.rotation_radius': args.radius_deg}
-        explicit = {key for key, _ in args.overrides}
-        config = config.replace(**{k: v for k, v in prior.items() if k not in explicit})
+        config = calibration_config(config, radius_m=args.radius_m, radius_deg=args.radius_deg,
+                                    keep=[key for key, _ in args.overrides])
     registrar = Registrar(config)
+    calibrator = Calibrator(config.pyramid.voxel_size, min_samples=args.min_samples,
+                            joint=args.joint)
     if len(targets) == 1:
         targets = targets * len(args.sources)
     scans: dict[Path, Any] = {}
-    recordings, records = [], []
+    records = []
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
         if target_path not in scans:
             scans[target_path] = registrar.prepare(read_point_cloud(target_path))
         pair = (registrar.prepare(read_point_cloud(source_path)), scans[target_path])
-        recordings.append(pair)
         result = registrar.register(*pair, init_T_target_source=init)
+        calibrator.add(*pair, result.T_target_source if result.accepted else None)
         records.append({'source': str(source_path), 'target': str(target_path),
                         'accepted': bool(result.accepted), 'reason': result.reason,
                         'fitness': float(result.fitness),
@@ -517,18 +516,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
               f'{verdict}, fitness {result.fitness:.3f}')
     accepted = [k for k, r in enumerate(records) if r['accepted']]
     document: dict[str, Any] = {'registrations': records, 'extrinsic': None}
-    average = None
-    if len(accepted) >= args.min_samples:
-        average = average_extrinsic([records[k]['T_target_source'] for k in accepted])
-        for k, used in zip(accepted, average.used):
-            records[k]['used'] = bool(used)
-        start = average.T_parent_child
-    elif init is not None and args.joint:
-        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
-              f'--min-samples {args.min_samples}: the joint fit starts from --init alone and '
-              'holds only if that is within a few voxels of the truth', file=sys.stderr)
-        start = init
-    else:
+    calibration = calibrator.estimate(init)
+    if calibration is None:
         print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
               f'--min-samples {args.min_samples}: no extrinsic (record more places'
               f'{"" if init is not None else ", or give the designed extrinsic as --init"})',
@@ -536,13 +525,14 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if args.results is not None:
             _write_json(args.results, document)
         return 1
-    joint = None
-    if args.joint:
-        voxel = config.pyramid.voxel_size
-        joint = refine_extrinsic(start, recordings, gates_m=(4 * voxel, 2 * voxel, voxel))
-        final = joint.T_parent_child
-    else:
-        final = start
+    if calibration.start == 'guess':
+        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
+              f'--min-samples {args.min_samples}: the joint fit starts from --init alone and '
+              'holds only if that is within a few voxels of the truth', file=sys.stderr)
+    average, joint, final = calibration.average, calibration.joint, calibration.T_parent_child
+    if average is not None:
+        for k, used in zip(accepted, average.used):
+            records[k]['used'] = bool(used)
     for k in accepted:
         rot, trans = relative_motion(final, np.asarray(records[k]['T_target_source']))
         records[k].update({'rotation_deviation_deg': float(rot),

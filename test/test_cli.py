@@ -560,3 +560,12 @@ def test_calibrate_refuses_mismatched_targets(capsys, rig):
                 match='give one --target or one per source: 3 sources, 2 targets')
     _user_error(capsys, 'calibrate', sources[0], '-t', folder / 'missing.npy',
                 match='cloud file not found')
+
+
+def test_calibrate_defaults_are_the_cores():
+    from cross_pcr_ros.core import extrinsics
+
+    args = cli.build_parser().parse_args(['calibrate', 'a.npy', '-t', 'b.npy'])
+    assert (args.radius_m, args.radius_deg, args.min_samples) == (
+        extrinsics.CALIBRATION_RADIUS_M, extrinsics.CALIBRATION_RADIUS_DEG,
+        extrinsics.MIN_SAMPLES)

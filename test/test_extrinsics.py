@@ -227,3 +227,32 @@ def test_joint_refinement_refuses_a_start_with_no_overlap():
         refine_extrinsic(far, [recording])
     with pytest.raises(InputError, match='no recordings'):
         refine_extrinsic(truth, [])
+
+
+def test_calibrator_averages_then_fits_and_says_where_it_started():
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import Calibrator
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    recordings = [_recording(registrar, planes, truth, seed) for seed, planes in
+                  enumerate([[FLOOR, WALL_X], [FLOOR, WALL_Y], [FLOOR, WALL_X, WALL_Y]])]
+    guess = _T([1.0, -1.0, 1.5], [0.0, 0.0, 0.0]) @ truth
+    calibrator = Calibrator(0.05, min_samples=2, max_recordings=3)
+    assert calibrator.estimate(guess) is None                  # nothing recorded yet
+    calibrator.add(*recordings[0], None)                       # rejected: still fitted
+    calibrator.add(*recordings[1], _noisy(truth, 1, 0.3, 0.01, seed=7)[0])
+    first = calibrator.estimate(guess)
+    assert first.start == 'guess' and first.average is None
+    assert calibrator.estimate() is None                       # one accepted, no guess
+    calibrator.add(*recordings[2], _noisy(truth, 1, 0.3, 0.01, seed=8)[0])
+    second = calibrator.estimate(guess)
+    assert second.start == 'average' and second.average.num_samples == 2
+    assert len(second.joint.correspondences) == 3 == len(calibrator)
+    rot, trans = relative_motion(second.T_parent_child, truth)
+    assert rot < 0.1 and trans < 0.005
+    calibrator.add(*recordings[0], None)                       # the cap drops the oldest
+    assert len(calibrator) == 3 and calibrator.num_accepted == 2
+    assert Calibrator(0.05, joint=False, min_samples=2).estimate(guess) is None
+    calibrator.clear()
+    assert len(calibrator) == 0

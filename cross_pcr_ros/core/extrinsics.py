@@ -34,8 +34,19 @@ import numpy as np
 from .errors import InputError
 from .geometry import as_transform, axis_angle_matrix, invert, relative_motion
 
-__all__ = ['ExtrinsicEstimate', 'JointRefinement', 'average_extrinsic', 'mean_transform',
-           'refine_extrinsic', 'rpy_from_matrix', 'extrinsic_dict', 'extrinsic_yaml']
+__all__ = ['Calibration', 'Calibrator', 'ExtrinsicEstimate', 'JointRefinement',
+           'average_extrinsic', 'calibration_config', 'mean_transform', 'refine_extrinsic',
+           'rpy_from_matrix', 'extrinsic_dict', 'extrinsic_yaml']
+
+#: How far a registration may end from the designed extrinsic (``prior.translation_radius``,
+#: ``prior.rotation_radius`` with ``prior.mode=restrict``): a mount drawn in CAD is rarely off
+#: by more, and a wider radius lets a frame facing a corridor slide.
+CALIBRATION_RADIUS_M = 0.25
+CALIBRATION_RADIUS_DEG = 10.0
+#: Fewest accepted registrations that are averaged.
+MIN_SAMPLES = 3
+#: Gates of the joint fit, coarse to fine [voxels of ``pyramid.voxel_size``].
+JOINT_GATES_VOXELS = (4.0, 2.0, 1.0)
 
 
 
@@ -332,6 +343,117 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
     covariance = A @ cov_S @ A.T if np.isfinite(cov_S).all() else cov_S
     return JointRefinement(T_parent_child=invert(S), covariance=covariance,
                            correspondences=counts, rms_m=float(rms), iterations=total)
+
+
+def calibration_config(config, *, radius_m: float = CALIBRATION_RADIUS_M,
+                       radius_deg: float = CALIBRATION_RADIUS_DEG, keep: Sequence[str] = ()):
+    """``config`` with the prior of a calibration: restrict to ``radius_m`` / ``radius_deg``.
+
+    :param config: a :class:`~cross_pcr_ros.core.config.RegistrarConfig`.
+    :param keep: dotted keys the caller set explicitly; those stay as they are.
+    """
+    prior = {'prior.mode': 'restrict', 'prior.translation_radius': float(radius_m),
+             'prior.rotation_radius': float(radius_deg)}
+    return config.replace(**{k: v for k, v in prior.items() if k not in set(keep)})
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """An extrinsic and what it rests on (:meth:`Calibrator.estimate`).
+
+    :ivar T_parent_child: (4, 4) float64, ``p_parent = T @ p_child``.
+    :ivar start: ``average`` (of the accepted registrations) or ``guess`` (the designed
+        extrinsic, with fewer than ``min_samples`` accepted): where the joint fit started.
+    :ivar average: the average, when there were enough accepted registrations.
+    :ivar joint: the joint fit, unless it was switched off.
+    """
+
+    T_parent_child: np.ndarray
+    start: str
+    average: ExtrinsicEstimate | None
+    joint: JointRefinement | None
+
+
+class Calibrator:
+    """Recordings of a rig and the extrinsic they give, as ``cross-pcr calibrate`` computes it.
+
+    Add each recording (the prepared camera frame and LiDAR scan, and the registration of one
+    onto the other) with :meth:`add`; :meth:`estimate` averages the accepted registrations that
+    agree (:func:`average_extrinsic`, at least ``min_samples`` of them) and fits the result to
+    all recordings at once (:func:`refine_extrinsic`), or starts that fit from the designed
+    extrinsic when fewer were accepted.
+
+    :param voxel_size: the registrar's dense voxel [m]; the joint fit's gates are
+        :data:`JOINT_GATES_VOXELS` of it.
+    :param min_samples: fewest accepted registrations to average.
+    :param max_recordings: the oldest recording is dropped beyond this many (0 = no cap).
+    :param joint: fit jointly (True) or report the average alone.
+    """
+
+    def __init__(self, voxel_size: float, *, min_samples: int = MIN_SAMPLES,
+                 max_recordings: int = 0, joint: bool = True) -> None:
+        if not voxel_size > 0 or min_samples < 1 or max_recordings < 0:
+            raise InputError('voxel_size must be positive, min_samples at least 1 and '
+                             'max_recordings not negative')
+        self.gates_m = tuple(g * float(voxel_size) for g in JOINT_GATES_VOXELS)
+        self.min_samples = int(min_samples)
+        self.max_recordings = int(max_recordings)
+        self.joint = bool(joint)
+        self._recordings: list[tuple] = []       # (child, parent, T or None when rejected)
+
+    def __len__(self) -> int:
+        return len(self._recordings)
+
+    @property
+    def num_accepted(self) -> int:
+        """Recordings whose registration was accepted."""
+        return sum(1 for *_, T in self._recordings if T is not None)
+
+    def add(self, child, parent, T_parent_child: np.ndarray | None) -> None:
+        """Add one recording.
+
+        :param child: prepared camera frame; :param parent: prepared LiDAR scan
+            (:class:`~cross_pcr_ros.core.registrar.PreparedCloud`).
+        :param T_parent_child: the accepted registration of the frame onto the scan, or None
+            when it was rejected (the recording still takes part in the joint fit).
+        """
+        T = None if T_parent_child is None else as_transform(T_parent_child, 'T_parent_child')
+        self._recordings.append((child, parent, T))
+        if self.max_recordings and len(self._recordings) > self.max_recordings:
+            del self._recordings[0]
+
+    def clear(self) -> None:
+        """Forget every recording."""
+        self._recordings.clear()
+
+    def accepted_transforms(self) -> list[np.ndarray]:
+        """The accepted registrations, in the order they were added."""
+        return [T for *_, T in self._recordings if T is not None]
+
+    def estimate(self, guess: np.ndarray | None = None) -> Calibration | None:
+        """The extrinsic from the recordings so far.
+
+        :param guess: the designed extrinsic; the joint fit starts from it when fewer than
+            ``min_samples`` registrations were accepted.
+        :returns: None when there is nothing to start from (too few accepted and no guess, or
+            no joint fit without enough accepted).
+        :raises InputError: the joint fit found no correspondence (a guess far off).
+        """
+        accepted = self.accepted_transforms()
+        average = None
+        if len(accepted) >= self.min_samples:
+            average = average_extrinsic(accepted)
+            start, origin = average.T_parent_child, 'average'
+        elif guess is not None and self.joint and self._recordings:
+            start, origin = as_transform(guess, 'guess'), 'guess'
+        else:
+            return None
+        if not self.joint:
+            return Calibration(T_parent_child=start, start=origin, average=average, joint=None)
+        joint = refine_extrinsic(start, [(c, p) for c, p, _ in self._recordings],
+                                 gates_m=self.gates_m)
+        return Calibration(T_parent_child=joint.T_parent_child, start=origin, average=average,
+                           joint=joint)
 
 
 def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:

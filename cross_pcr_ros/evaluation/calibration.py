@@ -37,7 +37,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core import Registrar, RegistrarConfig
-from ..core.extrinsics import average_extrinsic, refine_extrinsic
+from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
+                               Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
 from . import machine
 
@@ -48,11 +49,6 @@ PLACES = 12
 #: How far the CAD guess is from the truth.
 CAD_ROTATION_DEG = 5.0
 CAD_TRANSLATION_M = 0.07
-#: The radii ``cross-pcr calibrate`` restricts the search to around ``--init``.
-RADIUS_M = 0.25
-RADIUS_DEG = 10.0
-#: Fewest accepted registrations averaged (``cross-pcr calibrate --min-samples``).
-MIN_SAMPLES = 3
 MODES = ('cad', 'global')
 
 
@@ -132,13 +128,7 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
 
     report = CalibrationReport()
     base = RegistrarConfig() if config is None else config
-    registrars = {
-        'cad': Registrar(base.replace(**{'prior.mode': 'restrict',
-                                         'prior.translation_radius': RADIUS_M,
-                                         'prior.rotation_radius': RADIUS_DEG})),
-        'global': Registrar(base),
-    }
-    voxel = base.pyramid.voxel_size
+    registrars = {'cad': Registrar(calibration_config(base)), 'global': Registrar(base)}
     for seed in seeds:
         recordings = make_rig_recordings(int(seed), places)
         truth = recordings[0].T_target_source
@@ -150,16 +140,17 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
         for mode in modes:
             registrar = registrars[mode]
             init = guess if mode == 'cad' else None
-            accepted, seconds, reasons = [], prepare_seconds, {}
+            calibrator = Calibrator(base.pyramid.voxel_size)
+            seconds, reasons = prepare_seconds, {}
             for pair in prepared:
                 t0 = time.perf_counter()
                 result = registrar.register(*pair, init_T_target_source=init)
                 seconds += time.perf_counter() - t0
-                if result.accepted:
-                    accepted.append(np.asarray(result.T_target_source, dtype=np.float64))
-                else:
+                calibrator.add(*pair, result.T_target_source if result.accepted else None)
+                if not result.accepted:
                     kind = str(result.reason).split(':')[0]
                     reasons[kind] = reasons.get(kind, 0) + 1
+            accepted = calibrator.accepted_transforms()
             single_rot, single_trans = ((relative_motion(np.stack(accepted), truth))
                                         if accepted else (np.zeros(0), np.zeros(0)))
             row = RigResult(seed=int(seed), mode=mode, places=places, accepted=len(accepted),
@@ -172,21 +163,20 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
             if mode == 'cad':
                 rot, trans = relative_motion(guess, truth)
                 row.cad_rotation_deg, row.cad_translation_m = float(rot), float(trans)
-            start = None
-            if len(accepted) >= MIN_SAMPLES:
-                estimate = average_extrinsic(accepted)
+            t0 = time.perf_counter()
+            calibration = calibrator.estimate(init)
+            seconds_estimate = time.perf_counter() - t0
+            estimate = None if calibration is None else calibration.average
+            if estimate is not None:
                 rot, trans = relative_motion(estimate.T_parent_child, truth)
                 row.kept = estimate.num_used
                 row.rotation_error_deg, row.translation_error_m = float(rot), float(trans)
                 row.rotation_standard_error_deg = estimate.rotation_standard_error_deg
                 row.translation_standard_error_m = estimate.translation_standard_error_m
-                start, row.joint_start = estimate.T_parent_child, 'average'
-            elif init is not None:
-                start, row.joint_start = init, 'cad'
-            if start is not None:
-                t0 = time.perf_counter()
-                joint = refine_extrinsic(start, prepared, gates_m=(4 * voxel, 2 * voxel, voxel))
-                row.joint_seconds = time.perf_counter() - t0
+            if calibration is not None and calibration.joint is not None:
+                joint = calibration.joint
+                row.joint_start = 'cad' if calibration.start == 'guess' else calibration.start
+                row.joint_seconds = seconds_estimate
                 rot, trans = relative_motion(joint.T_parent_child, truth)
                 row.joint_rotation_error_deg, row.joint_translation_error_m = (float(rot),
                                                                                float(trans))
@@ -217,7 +207,7 @@ def _environment(seeds, places, modes) -> dict[str, Any]:
         'python': platform.python_version(),
         'seeds': [int(s) for s in seeds], 'places': int(places), 'modes': list(modes),
         'cad_offset': {'rotation_deg': CAD_ROTATION_DEG, 'translation_m': CAD_TRANSLATION_M},
-        'radius': {'translation_m': RADIUS_M, 'rotation_deg': RADIUS_DEG},
+        'radius': {'translation_m': CALIBRATION_RADIUS_M, 'rotation_deg': CALIBRATION_RADIUS_DEG},
         'min_samples': MIN_SAMPLES,
     }
 
