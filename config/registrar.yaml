@@ -226,6 +226,11 @@ registrar:
     # Seed of every random choice (subsampling caps). Range [0, inf].
     seed: 0
     ros:
+      # localize: register camera clouds against a map (robot localisation); calibrate: the map
+      # topic carries the LiDAR scans of a camera-LiDAR rig, and every cloud recorded through
+      # ~/record is added to the extrinsic the node fits and publishes on /tf_static (see the
+      # README, Extrinsic calibration). One of: localize, calibrate. (read-only)
+      mode: 'localize'
       # Map cloud file (.pcd, .ply, .npy, map frame) loaded at start; empty = take the map from the
       # map topic instead. (read-only)
       map_file: ''
@@ -296,6 +301,20 @@ registrar:
       # cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 frames/s with 1,
       # 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the CPUs). Range [0, 256].
       threads: 1
+      # calibrate: the extrinsic as designed, T_map_camera as "x,y,z,qx,qy,qz,qw" (m, unit
+      # quaternion); registrations stay near it (prior.mode restrict, 0.25 m, 10 deg) and the joint
+      # fit starts from it until 3 are accepted. Empty = none (~/initial_guess also sets it).
+      calibration_guess: ''
+      # calibrate: YAML file rewritten with the extrinsic after every recording (quaternion, rpy,
+      # matrix, URDF joint); empty = none.
+      calibration_file: ''
+      # calibrate: a cloud is registered only against a scan stamped within this of it (the two
+      # taken together); 0 = any scan. [s] Range [0, 3600].
+      calibration_stamp_tolerance: 0.1
+      # calibrate: recordings kept (the oldest is dropped beyond); the joint fit runs over all of
+      # them after each recording (about 0.1 s per recording on 2 cores). Range [1, 1000].
+      # (read-only)
+      calibration_max_recordings: 30
       # Period of the /diagnostics status while no cloud arrives. [s] Range [0.05, 3600].
       # (read-only)
       status_period: 1.0

@@ -30,6 +30,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
+import yaml
 
 from cross_pcr_ros.ros.covariance import pose_covariance
 from cross_pcr_ros.ros.node import PACKAGE_LOGGER, RegistrarNode, RosLogHandler
@@ -528,6 +529,80 @@ def test_map_from_file(scene, new_domain_id, tmp_path):
         msg = peer.spin_until(lambda: _stamped(transforms, 7), 'transform')[0]
         assert (msg.header.frame_id, msg.child_frame_id) == ('world', 'cam')
         assert np.linalg.norm(_transform_of(msg)[:3, 3] - scene[2][:3, 3]) < 0.02
+    finally:
+        peer.close()
+        assert proc.stop() == 0, proc.output()[-3000:]
+
+
+def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain_id, tmp_path):
+    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+
+    recordings = make_rig_recordings(3, 4)
+    truth = recordings[0].T_target_source
+    cad = truth.copy()
+    cad[:3, :3] = Rotation.from_euler('xyz', [3, -2, 4], degrees=True).as_matrix() @ truth[:3, :3]
+    cad[:3, 3] += [0.05, -0.04, 0.03]
+    guess = ','.join(f'{v:.9f}' for v in [*cad[:3, 3], *Rotation.from_matrix(
+        cad[:3, :3]).as_quat()])
+    out = tmp_path / 'extrinsic.yaml'
+    domain = new_domain_id()
+    proc = NodeProcess(domain, tmp_path / 'registrar.log', 'ros.mode:=calibrate',
+                       'ros.camera_frame:=camera', 'ros.map_frame:=lidar',
+                       f'ros.calibration_file:={out}', f'ros.calibration_guess:={guess}',
+                       'ros.log_throttle:=0.0')
+    peer = Peer(domain, proc)
+    try:
+        peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
+        static = peer.record(TFMessage, '/tf_static', LATCHED, 'tf_static')
+        rosout = peer.record(Log, '/rosout', QoSProfile(
+            depth=500, durability=DurabilityPolicy.TRANSIENT_LOCAL), 'rosout')
+        peer.map_pub = peer.node.create_publisher(PointCloud2, 'map', LATCHED)
+        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
+        record = peer.node.create_client(Trigger, '/registrar/record')
+        assert record.wait_for_service(timeout_sec=10.0)
+        peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
+                        and peer.map_pub.get_subscription_count() > 0, 'the node to subscribe')
+        values = {}
+        for k, rec in enumerate(recordings):
+            sec = 10 * (k + 1)
+            scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+            scan.header.stamp.sec = sec
+            peer.map_pub.publish(scan)
+            peer.spin_until(lambda: sum('map ready' in m.msg for m in rosout) > k,
+                            f'scan {k} to be prepared')
+            camera = voxel_downsample(rec.source, 0.02)
+            if k == 0:   # a frame from another moment is not registered against this scan
+                message, _ = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'), sec + 5)
+                assert message.startswith('skipped: cloud stamped 5.000 s from the last scan')
+            future = record.call_async(Trigger.Request())
+            peer.spin_until(future.done, 'record')
+            assert future.result().success and f'recording {k + 1}' in future.result().message
+            message, values = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'), sec)
+            assert int(values['calibration_recordings']) == k + 1, (message, values)
+            # The designed extrinsic starts the joint fit until three are accepted.
+            assert values['calibration'] == 'updated', values
+        assert int(values['calibration_accepted']) >= 1
+        sent = peer.spin_until(lambda: [t for m in static for t in m.transforms
+                                        if t.header.stamp.sec == 40], '/tf_static')[-1]
+        assert (sent.header.frame_id, sent.child_frame_id) == ('lidar', 'camera_registered')
+        T = _transform_of(sent)
+        assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.02
+        assert _rotation_deg(T[:3, :3], truth[:3, :3]) < 1.0          # the guess: 5.4 deg, 7 cm
+        written = yaml.safe_load(out.read_text())
+        np.testing.assert_allclose(np.asarray(written['matrix']), T, atol=1e-6)
+        assert (written['parent_frame'], written['child_frame']) == ('lidar', 'camera')
+        assert written['joint']['recordings'] == 4
+        # Without a request nothing is recorded; a reset forgets the recordings.
+        scan.header.stamp.sec = 50
+        peer.map_pub.publish(scan)
+        peer.spin_until(lambda: sum('map ready' in m.msg for m in rosout) > 4, 'the last scan')
+        message, values = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'), 50)
+        assert message.split(':')[0] in ('accepted', 'rejected')
+        assert 'calibration_recordings' not in values
+        reset = peer.node.create_client(Trigger, '/registrar/reset')
+        future = reset.call_async(Trigger.Request())
+        peer.spin_until(future.done, 'reset')
+        assert 'recordings and extrinsic cleared' in future.result().message
     finally:
         peer.close()
         assert proc.stop() == 0, proc.output()[-3000:]

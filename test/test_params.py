@@ -225,3 +225,20 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
                       and a.args[0] == 'params_file')
     assert Path(params_arg.kwargs['default_value']) == YAML
     assert node.kwargs['parameters'][0] == ('arg', 'params_file')
+
+
+def test_calibration_guess_is_parsed_or_refused():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.ros.params import calibration_guess, node_settings
+
+    assert calibration_guess('') is None
+    T = calibration_guess('0.1, -0.2, 0.3, 0, 0, 0.7071068, 0.7071068')
+    np.testing.assert_allclose(T[:3, 3], [0.1, -0.2, 0.3])
+    np.testing.assert_allclose(T[:3, :3], Rotation.from_euler('z', 90, degrees=True).as_matrix(),
+                               atol=1e-6)
+    for bad in ('1,2,3', '0,0,0,0,0,0,0', '0,0,0,0,0,0,nan', 'a,b,c,d,e,f,g'):
+        with pytest.raises(ConfigError, match='calibration_guess'):
+            node_settings({'ros.calibration_guess': bad})

@@ -33,7 +33,19 @@ gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's broadca
 outputs are reliable + volatile (depth 1).
 
 Services
-    ``~/reset`` (std_srvs/Trigger): forget the prior (next frame is a global relocalisation).
+    ``~/reset`` (std_srvs/Trigger): forget the prior (next frame is a global relocalisation);
+    with ``ros.mode: calibrate``, forget the recordings and the extrinsic.
+    ``~/record`` (std_srvs/Trigger, ``ros.mode: calibrate`` only): the next cloud paired with a
+    scan becomes a recording of the calibration.
+
+Calibration (``ros.mode: calibrate``)
+    The map topic carries the scans of the LiDAR, the cloud topic the frames of a camera fixed
+    to it. Every cloud is registered against the scan stamped with it (within
+    ``ros.calibration_stamp_tolerance``), near the extrinsic so far or the designed one
+    (``ros.calibration_guess`` or ``~/initial_guess``). After each recording the node
+    averages the accepted ones and fits the extrinsic to all recordings at once
+    (:class:`cross_pcr_ros.core.extrinsics.Calibrator`), publishes it on ``/tf_static`` (map
+    frame -> ``ros.tf_child_frame``) and writes ``ros.calibration_file``.
 
 Callbacks only store messages; a worker thread prepares maps and registers clouds, so the
 executor never stalls. Bad input is logged (throttled per reason) and skipped; nothing published
@@ -46,6 +58,8 @@ from collections import deque
 from dataclasses import dataclass
 import logging
 import math
+import os
+from pathlib import Path
 import sys
 import threading
 import time
@@ -79,9 +93,11 @@ except ImportError:  # pragma: no cover - depends on the install
 
 from ..core import CrossPCRError, parallel, Registrar
 from ..core.errors import ConfigError
+from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES
 from .covariance import pose_covariance
-from .params import (camera_height, core_config, declare_parameters, gravity_vector,
-                     node_settings, NodeSettings, parameter_specs, parameter_values)
+from .params import (calibration_guess, camera_height, core_config, declare_parameters,
+                     gravity_vector, node_settings, NodeSettings, parameter_specs,
+                     parameter_values)
 from .pointcloud2 import (PointCloud2Error, pointcloud2_to_xyz, pointcloud2_to_xyz_rgb,
                           xyz_to_pointcloud2)
 
@@ -183,7 +199,8 @@ class RegistrarNode(Node):
         values = parameter_values(self)
         self._settings: NodeSettings = node_settings(values)
         _apply_threads(self._settings)
-        self._registrar = Registrar(core_config(values))
+        self._calibrating = self._settings.mode == 'calibrate'
+        self._registrar = self._make_registrar(core_config(values))
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
         # The library logs through Python logging; show its records in the ROS log.
@@ -206,9 +223,16 @@ class RegistrarNode(Node):
         # Owned by the worker thread.
         self._map_points: np.ndarray | None = None
         self._map_frame = ''
+        self._map_stamp: Time | None = None   # of the map message; None for a map file
         self._prepared = None
         self._prior: np.ndarray | None = None
         self._consecutive_rejects = 0
+        # Calibration (ros.mode: calibrate).
+        self._calibrator = Calibrator(self._registrar.config.pyramid.voxel_size,
+                                      max_recordings=self._settings.calibration_max_recordings)
+        self._calibration_T: np.ndarray | None = None      # the extrinsic so far
+        self._calibration_init = calibration_guess(self._settings.calibration_guess)
+        self._record_requested = False
         self._throttle = _Throttle()
         self._last_status = self._status(DiagnosticStatus.WARN, 'waiting for a map', {})
         self._last_status_time = time.monotonic()
@@ -227,10 +251,13 @@ class RegistrarNode(Node):
                                                  debug_qos)
         self._aligned_pub = self.create_publisher(PointCloud2, '~/aligned_cloud', debug_qos)
         self._status_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._tf_pub = None
+        self._tf_pub = self._tf_static_pub = None
         if TFMessage is not None:
             self._tf_pub = self.create_publisher(TFMessage, '/tf',
                                                  _qos('reliable', 'volatile', 100))
+            if self._calibrating:
+                self._tf_static_pub = self.create_publisher(
+                    TFMessage, '/tf_static', _qos('reliable', 'transient_local', 1))
         elif s.publish_tf:
             self.get_logger().warning(
                 'ros.publish_tf is set but tf2_msgs cannot be imported: nothing is broadcast '
@@ -256,6 +283,10 @@ class RegistrarNode(Node):
             callback_group=self._service_group)
         self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset,
                                               callback_group=self._service_group)
+        self._record_srv = None
+        if self._calibrating:
+            self._record_srv = self.create_service(Trigger, '~/record', self._on_record,
+                                                   callback_group=self._service_group)
         self._status_timer = self.create_timer(s.status_period, self._on_status_timer,
                                                callback_group=self._service_group)
 
@@ -264,8 +295,13 @@ class RegistrarNode(Node):
         self._worker.start()
         source = f'file {s.map_file}' if s.map_file else f'topic {self._map_sub.topic_name}'
         self.get_logger().info(
-            f'registrar ready: map from {source}, clouds on {self._cloud_sub.topic_name}, '
-            f'voxel {self._registrar.config.pyramid.voxel_size:g} m')
+            f'registrar ready ({s.mode}): map from {source}, clouds on '
+            f'{self._cloud_sub.topic_name}, voxel '
+            f'{self._registrar.config.pyramid.voxel_size:g} m')
+
+    def _make_registrar(self, config) -> Registrar:
+        """The core registrar; calibrating, with the calibration's prior around the guess."""
+        return Registrar(calibration_config(config) if self._calibrating else config)
 
     # -- lifecycle ----------------------------------------------------------------------------
     def destroy_node(self) -> None:
@@ -314,6 +350,8 @@ class RegistrarNode(Node):
         T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
         T[:3, 3] = values
         with self._cond:
+            if self._calibrating:
+                self._calibration_init = T
             self._prior = T
             self._consecutive_rejects = 0
         self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
@@ -322,8 +360,22 @@ class RegistrarNode(Node):
         with self._cond:
             self._prior = None
             self._consecutive_rejects = 0
+            if self._calibrating:
+                self._calibrator.clear()
+                self._calibration_T = None
+                self._record_requested = False
         response.success = True
-        response.message = 'prior cleared; the next frame is registered globally'
+        response.message = ('recordings and extrinsic cleared' if self._calibrating else
+                            'prior cleared; the next frame is registered globally')
+        return response
+
+    def _on_record(self, request: Trigger.Request, response: Trigger.Response):
+        with self._cond:
+            self._record_requested = True
+            count = len(self._calibrator)
+        response.success = True
+        response.message = (f'the next cloud paired with a scan becomes recording {count + 1}; '
+                            'its result follows on /diagnostics')
         return response
 
     def _on_incompatible_qos(self, which: str, info: Any) -> None:
@@ -360,6 +412,8 @@ class RegistrarNode(Node):
         _apply_threads(settings)
         with self._cond:
             self._settings = settings
+            if 'ros.calibration_guess' in names:
+                self._calibration_init = calibration_guess(settings.calibration_guess)
             if names & _CORE_KEYS:
                 self._config_dirty = True
                 self._cond.notify_all()
@@ -424,6 +478,7 @@ class RegistrarNode(Node):
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}', {}, None)
             return
         self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
+        self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
             self._prior = None
             self._consecutive_rejects = 0
@@ -438,8 +493,17 @@ class RegistrarNode(Node):
         except ConfigError as exc:
             self.get_logger().error(f'config not applied: {exc}')
             return
-        self._registrar = Registrar(config)
+        self._registrar = self._make_registrar(config)
         self.get_logger().info('core parameters changed: registrar rebuilt')
+        if self._calibrating:
+            with self._cond:
+                dropped = len(self._calibrator)
+                self._calibrator = Calibrator(
+                    config.pyramid.voxel_size,
+                    max_recordings=self._settings.calibration_max_recordings)
+            if dropped:
+                self.get_logger().warning(f'{dropped} calibration recordings cleared: they '
+                                          'were prepared with the old parameters')
         if self._map_points is not None:
             try:
                 self._prepared = self._registrar.prepare(self._map_points)
@@ -454,7 +518,7 @@ class RegistrarNode(Node):
         t0 = time.perf_counter()
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
         try:
-            result, child, points, colours = self._register(frame, values)
+            result, child, points, colours, recording = self._register(frame, values)
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
@@ -482,8 +546,10 @@ class RegistrarNode(Node):
             self._transform_pub.publish(self._transform_msg(T, stamp, map_frame, child))
         if accepted:
             self._pose_pub.publish(self._pose_msg(T, result, stamp, map_frame))
-            if s.publish_tf:
+            if s.publish_tf and not self._calibrating:
                 values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
+        if recording is not None:
+            self._record(recording, T if accepted else None, stamp, map_frame, child, values)
         self._publish_debug(result, T, points, colours, stamp, map_frame)
 
         values.update({
@@ -544,11 +610,30 @@ class RegistrarNode(Node):
             raise _Rejected('no map', 'no map yet (publish one on '
                             f'{self._map_sub.topic_name if self._map_sub else "the map topic"}'
                             ' or set ros.map_file)')
-        with self._cond:
-            prior = self._prior if s.use_previous_as_prior else None
+        recording, source = None, points
+        if self._calibrating:
+            tolerance = s.calibration_stamp_tolerance
+            if tolerance > 0 and self._map_stamp is not None:
+                gap = abs((Time.from_msg(msg.header.stamp) - self._map_stamp).nanoseconds) * 1e-9
+                values['scan_gap_s'] = gap
+                if gap > tolerance:
+                    raise _Rejected('unpaired', f'cloud stamped {gap:.3f} s from the last scan '
+                                    f'(ros.calibration_stamp_tolerance {tolerance:g} s)')
+            with self._cond:
+                prior = (self._calibration_T if self._calibration_T is not None
+                         else self._calibration_init)
+                record = self._record_requested
+            if record:   # the prepared frame is kept for the joint fit
+                try:
+                    source = recording = self._registrar.prepare(points)
+                except CrossPCRError as exc:
+                    raise _Rejected('registration error', f'cloud not prepared: {exc}') from exc
+        else:
+            with self._cond:
+                prior = self._prior if s.use_previous_as_prior else None
         values['prior'] = prior is not None
         try:
-            result = self._registrar.register(points, self._prepared,
+            result = self._registrar.register(source, self._prepared,
                                               init_T_target_source=prior,
                                               gravity_source=gravity_vector(
                                                   s.gravity_in_camera),
@@ -564,7 +649,65 @@ class RegistrarNode(Node):
         if not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all():
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
                             DiagnosticStatus.ERROR)
-        return result, child, points, colours
+        return result, child, points, colours, recording
+
+    def _record(self, source, T: np.ndarray | None, stamp, map_frame: str, camera_frame: str,
+                values: dict[str, Any]) -> None:
+        """Add a recording to the calibration, refit it, publish it and write it."""
+        s = self._settings
+        with self._cond:
+            self._record_requested = False
+            self._calibrator.add(source, self._prepared, T)
+            count, accepted = len(self._calibrator), self._calibrator.num_accepted
+            guess = self._calibration_init
+        values.update({'calibration_recordings': count, 'calibration_accepted': accepted})
+        try:
+            calibration = self._calibrator.estimate(guess)
+        except CrossPCRError as exc:
+            values['calibration'] = f'not updated: {exc}'
+            self.get_logger().error(f'calibration not updated: {exc}')
+            return
+        if calibration is None:
+            values['calibration'] = (f'waiting: {accepted} of {count} recordings accepted, '
+                                     f'{MIN_SAMPLES} needed (or set ros.calibration_guess)')
+            self.get_logger().info(f'recording {count} added; calibration {values["calibration"]}')
+            return
+        T_cal = calibration.T_parent_child
+        if not np.isfinite(T_cal).all():
+            values['calibration'] = 'not updated: non-finite extrinsic'
+            return
+        with self._cond:
+            self._calibration_T = T_cal.copy()
+        joint, average = calibration.joint, calibration.average
+        values.update({'calibration': 'updated', 'calibration_start': calibration.start,
+                       'calibration_translation': T_cal[:3, 3].round(5).tolist(),
+                       'calibration_quaternion': _quaternion(T_cal).round(6).tolist()})
+        if average is not None:
+            values['calibration_averaged'] = average.num_used
+        if joint is not None:
+            values.update({'calibration_rms_m': joint.rms_m,
+                           'calibration_sigma_deg': joint.rotation_sigma_deg,
+                           'calibration_sigma_m': joint.translation_sigma_m})
+        child = self._tf_child(camera_frame)
+        if self._tf_static_pub is not None and map_frame and child != map_frame:
+            self._tf_static_pub.publish(TFMessage(transforms=[
+                self._transform_msg(T_cal, stamp, map_frame, child)]))
+            values['tf_static_child_frame'] = child
+        if s.calibration_file:
+            path = Path(s.calibration_file).expanduser()
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.name + '.tmp')
+                tmp.write_text(extrinsic_yaml(T_cal, map_frame, camera_frame, average=average,
+                                              joint=joint))
+                os.replace(tmp, path)
+                values['calibration_file'] = str(path)
+            except OSError as exc:
+                values['calibration_file'] = f'not written: {exc}'
+                self.get_logger().error(f'calibration file not written: {exc}')
+        self.get_logger().info(
+            f'recording {count} added ({accepted} accepted); extrinsic from the '
+            f'{calibration.start}: t = {T_cal[:3, 3].round(4).tolist()}')
 
     # -- message builders ---------------------------------------------------------------------
     @staticmethod
@@ -580,12 +723,16 @@ class RegistrarNode(Node):
         r.x, r.y, r.z, r.w = (float(v) for v in q)
         return msg
 
+    def _tf_child(self, camera_frame: str) -> str:
+        """``ros.tf_child_frame``, or the camera frame followed by ``_registered``."""
+        return _strip_frame(self._settings.tf_child_frame.strip()) or \
+            f'{camera_frame}_registered'
+
     def _broadcast(self, T: np.ndarray, stamp, map_frame: str, camera_frame: str) -> str:
         """Send ``T`` on /tf as ``map_frame -> child``; return the child ('' when not sent)."""
         if self._tf_pub is None:
             return ''
-        child = _strip_frame(self._settings.tf_child_frame.strip()) or \
-            f'{camera_frame}_registered'
+        child = self._tf_child(camera_frame)
         if not map_frame or child == map_frame:
             self._log_rejection('tf', f'not broadcast on /tf: map frame {map_frame!r}, child '
                                 f'frame {child!r} (set ros.map_frame / ros.tf_child_frame)')

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import math
 from typing import Any, Callable, Iterable, Mapping
 
+import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 from rclpy.node import Node
@@ -38,6 +39,12 @@ _INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 class NodeSettings:
     """The node's own settings (parameters ``ros.<name>``); the core never sees them."""
 
+    mode: str = param(
+        'localize', 'localize: register camera clouds against a map (robot localisation); '
+        'calibrate: the map topic carries the LiDAR scans of a camera-LiDAR rig, and every '
+        'cloud recorded through ~/record is added to the extrinsic the node fits and publishes '
+        'on /tf_static (see the README, Extrinsic calibration).',
+        choices=('localize', 'calibrate'))
     map_file: str = param(
         '', 'Map cloud file (.pcd, .ply, .npy, map frame) loaded at start; empty = take the map '
         'from the map topic instead.')
@@ -114,6 +121,21 @@ class NodeSettings:
         'the other cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 '
         "frames/s with 1, 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the "
         'CPUs).', low=0, high=256)
+    calibration_guess: str = param(
+        '', 'calibrate: the extrinsic as designed, T_map_camera as "x,y,z,qx,qy,qz,qw" (m, '
+        'unit quaternion); registrations stay near it (prior.mode restrict, 0.25 m, 10 deg) '
+        'and the joint fit starts from it until 3 are accepted. Empty = none (~/initial_guess '
+        'also sets it).')
+    calibration_file: str = param(
+        '', 'calibrate: YAML file rewritten with the extrinsic after every recording '
+        '(quaternion, rpy, matrix, URDF joint); empty = none.')
+    calibration_stamp_tolerance: float = param(
+        0.1, 'calibrate: a cloud is registered only against a scan stamped within this of it '
+        '(the two taken together); 0 = any scan.', unit='s', low=0.0, high=3600.0)
+    calibration_max_recordings: int = param(
+        30, 'calibrate: recordings kept (the oldest is dropped beyond); the joint fit runs over '
+        'all of them after each recording (about 0.1 s per recording on 2 cores).', low=1,
+        high=1000)
     status_period: float = param(
         1.0, 'Period of the /diagnostics status while no cloud arrives.', unit='s', low=0.05,
         high=3600.0)
@@ -121,8 +143,8 @@ class NodeSettings:
 
 #: Node settings that only take effect when the node starts.
 STRUCTURAL_NODE_KEYS = frozenset(_PREFIX + k for k in (
-    'map_file', 'map_durability', 'map_reliability', 'cloud_reliability', 'cloud_queue_size',
-    'status_period'))
+    'mode', 'map_file', 'map_durability', 'map_reliability', 'cloud_reliability',
+    'cloud_queue_size', 'calibration_max_recordings', 'status_period'))
 
 
 @dataclass(frozen=True)
@@ -195,6 +217,7 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
     if camera_height(settings.camera_height) is not None and gravity is None:
         raise ConfigError(f'{_PREFIX}camera_height needs {_PREFIX}gravity_in_camera (the '
                           "height is measured along the map's up)")
+    calibration_guess(settings.calibration_guess)
     child = settings.tf_child_frame.strip().lstrip('/')
     if child and child == settings.map_frame.strip().lstrip('/'):
         raise ConfigError(f'{_PREFIX}tf_child_frame must differ from {_PREFIX}map_frame, both '
@@ -217,6 +240,30 @@ def gravity_vector(text: str) -> tuple[float, float, float] | None:
         raise ConfigError(f'{_PREFIX}gravity_in_camera must be "x,y,z" (three finite numbers, '
                           f'not all zero) or empty, got {text!r}')
     return values  # type: ignore[return-value]
+
+
+def calibration_guess(text: str) -> np.ndarray | None:
+    """Parse ``ros.calibration_guess``: ``None`` when empty, else the (4, 4) transform.
+
+    :raises ConfigError: unless seven finite numbers with a non-zero quaternion.
+    """
+    if not text.strip():
+        return None
+    try:
+        values = [float(v) for v in text.split(',')]
+    except ValueError:
+        values = []
+    quat = np.asarray(values[3:], dtype=np.float64)
+    if (len(values) != 7 or not all(math.isfinite(v) for v in values)
+            or np.linalg.norm(quat) < 1e-9):
+        raise ConfigError(f'{_PREFIX}calibration_guess must be "x,y,z,qx,qy,qz,qw" (seven '
+                          f'finite numbers, a non-zero quaternion) or empty, got {text!r}')
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
+    T[:3, 3] = values[:3]
+    return T
 
 
 def camera_height(text: str) -> float | None:
