@@ -496,7 +496,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                                     keep=[key for key, _ in args.overrides])
     registrar = Registrar(config)
     calibrator = Calibrator(config.pyramid.voxel_size, min_samples=args.min_samples,
-                            joint=args.joint)
+                            joint=args.joint, jackknife=True)
     if len(targets) == 1:
         targets = targets * len(args.sources)
     scans: dict[Path, Any] = {}
@@ -574,9 +574,9 @@ def _print_extrinsic(extrinsic: dict) -> None:
                      f'mm (rms){se}')
     j = extrinsic.get('joint')
     if j is not None:
-        sigma = ('' if j['rotation_sigma_deg'] is None else
-                 f", sigma {j['rotation_sigma_deg']:.3g} deg, "
-                 f"{1e3 * j['translation_sigma_m']:.3g} mm (a lower bound)")
+        sigma = ('' if j['rotation_jackknife_deg'] is None else
+                 f", jackknife sigma {j['rotation_jackknife_deg']:.3g} deg, "
+                 f"{1e3 * j['translation_jackknife_m']:.3g} mm")
         moved = j.get('from_average')
         shift = ('' if moved is None else f"; {moved['rotation_deg']:.3g} deg, "
                  f"{1e3 * moved['translation_m']:.3g} mm from the average")

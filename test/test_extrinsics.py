@@ -256,3 +256,37 @@ def test_calibrator_averages_then_fits_and_says_where_it_started():
     assert Calibrator(0.05, joint=False, min_samples=2).estimate(guess) is None
     calibrator.clear()
     assert len(calibrator) == 0
+
+
+def test_jackknife_sees_the_scatter_between_recordings():
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import jackknife_extrinsic, refine_extrinsic
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    # Each place sees the wall x = 2 shifted by its own bias along x (a systematic error of
+    # that recording); the joint fit averages them, and their scatter is what the jackknife
+    # must report: for a mean of n, the sample deviation over sqrt(n). (Biases well inside the
+    # kernel's scale, 0.017 m at the 0.05 m gate, where the fit is a mean; larger ones are
+    # down-weighted and the jackknife rightly grows.)
+    biases = [-0.0025, 0.0, 0.0025, 0.005, -0.005]
+    recordings = []
+    for k, b in enumerate(biases):
+        rng = np.random.default_rng(10 + k)
+        planes = [FLOOR, WALL_X, WALL_Y]
+        parent = np.concatenate([_plane_points(rng, *plane, 3000) for plane in planes])
+        seen = np.concatenate([_plane_points(rng, *plane, 6000)
+                               + np.array([b, 0.0, 0.0]) * (plane is WALL_X) for plane in planes])
+        child = (seen - truth[:3, 3]) @ truth[:3, :3]
+        recordings.append((registrar.prepare(child.astype(np.float32)),
+                           registrar.prepare(parent.astype(np.float32))))
+    joint = refine_extrinsic(truth, recordings, gates_m=(0.1, 0.05))
+    assert joint.jackknife_covariance is None and joint.translation_jackknife_m is None
+    joint = jackknife_extrinsic(joint, recordings, gate_m=0.05)
+    expected = np.std(biases, ddof=1) / math.sqrt(len(biases))
+    assert joint.translation_jackknife_m == pytest.approx(expected, rel=0.25)
+    assert joint.translation_sigma_m < expected / 5         # the Hessian cannot see it
+    cov = joint.jackknife_covariance
+    assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > -1e-15
+    with pytest.raises(InputError, match='at least 3 recordings'):
+        jackknife_extrinsic(joint, recordings[:2], gate_m=0.05)

@@ -17,9 +17,9 @@ recordings at once with :func:`refine_extrinsic` (gates of 4, 2 and 1 voxels), s
 the average, or in ``cad`` from the designed extrinsic when fewer were accepted. The report
 gives, per seed and mode, the accepted and kept counts, the median error of the accepted single
 registrations, the errors of the average and of the joint fit, and whether they lie within
-twice the standard error (the average's, from its spread) or the sigma (the joint fit's, from
-its Hessian) that each reports. Seeds 1000 and up are test seeds: nothing was tuned on them
-(the joint fit's gates were chosen on seeds 0-9).
+twice the standard error (the average's, from its spread) or the sigmas (the joint fit's, from
+its Hessian and from the jackknife over recordings) that each reports. Seeds 1000 and up are
+test seeds: nothing was tuned on them (the joint fit's gates were chosen on seeds 0-9).
 """
 
 from __future__ import annotations
@@ -73,6 +73,8 @@ class RigResult:
     joint_translation_error_m: float | None = None
     joint_rotation_sigma_deg: float | None = None
     joint_translation_sigma_m: float | None = None
+    joint_rotation_jackknife_deg: float | None = None
+    joint_translation_jackknife_m: float | None = None
     joint_seconds: float = math.nan
     cad_rotation_deg: float | None = None
     cad_translation_m: float | None = None
@@ -88,11 +90,19 @@ class RigResult:
 
     @property
     def joint_within_two_sigma(self) -> bool | None:
-        """Both errors of the joint fit within twice the sigmas it reports."""
+        """Both errors of the joint fit within twice the sigmas of its Hessian."""
         if self.joint_rotation_error_deg is None or self.joint_rotation_sigma_deg is None:
             return None
         return (self.joint_rotation_error_deg <= 2 * self.joint_rotation_sigma_deg
                 and self.joint_translation_error_m <= 2 * self.joint_translation_sigma_m)
+
+    @property
+    def joint_within_two_jackknife(self) -> bool | None:
+        """Both errors of the joint fit within twice its jackknife sigmas."""
+        if self.joint_rotation_error_deg is None or self.joint_rotation_jackknife_deg is None:
+            return None
+        return (self.joint_rotation_error_deg <= 2 * self.joint_rotation_jackknife_deg
+                and self.joint_translation_error_m <= 2 * self.joint_translation_jackknife_m)
 
 
 @dataclass
@@ -140,7 +150,7 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
         for mode in modes:
             registrar = registrars[mode]
             init = guess if mode == 'cad' else None
-            calibrator = Calibrator(base.pyramid.voxel_size)
+            calibrator = Calibrator(base.pyramid.voxel_size, jackknife=True)
             seconds, reasons = prepare_seconds, {}
             for pair in prepared:
                 t0 = time.perf_counter()
@@ -182,6 +192,8 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                                                                                float(trans))
                 row.joint_rotation_sigma_deg = joint.rotation_sigma_deg
                 row.joint_translation_sigma_m = joint.translation_sigma_m
+                row.joint_rotation_jackknife_deg = joint.rotation_jackknife_deg
+                row.joint_translation_jackknife_m = joint.translation_jackknife_m
             report.results.append(row)
             if progress is not None:
                 progress(row)
@@ -255,6 +267,7 @@ def summary(report: CalibrationReport, mode: str) -> dict[str, Any]:
         'joint_max_rotation_error_deg': largest([r.joint_rotation_error_deg for r in fitted]),
         'joint_max_translation_error_m': largest([r.joint_translation_error_m for r in fitted]),
         'joint_within_two_sigma': sum(1 for r in fitted if r.joint_within_two_sigma),
+        'joint_within_two_jackknife': sum(1 for r in fitted if r.joint_within_two_jackknife),
         'median_seconds_per_recording': median([r.seconds_per_registration for r in rows]),
         'median_joint_seconds': median([r.joint_seconds for r in fitted]),
         'rejected_by_reason': dict(sorted(_count_reasons(rows).items(), key=lambda kv: -kv[1])),
@@ -297,9 +310,9 @@ def format_markdown(report: CalibrationReport) -> str:
         '| mode | accepted registrations | accepted but wrong (>= 2 deg or >= 5 cm) | median '
         'error of one accepted | rigs averaged | average: median error | average: largest '
         'error | average within 2 standard errors | rigs fitted jointly | joint: median error '
-        '| joint: largest error | joint within 2 sigma | time per recording | time of the joint '
-        'fit |',
-        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|',
+        '| joint: largest error | joint within 2 sigma (Hessian) | joint within 2 sigma '
+        '(jackknife) | time per recording | time of the joint fit and its jackknife |',
+        '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|',
     ]
     for mode in env['modes']:
         s = summary(report, mode)
@@ -315,6 +328,7 @@ def format_markdown(report: CalibrationReport) -> str:
             f'{_error(s["joint_median_rotation_error_deg"], s["joint_median_translation_error_m"])}'  # noqa: E501
             f' | {_error(s["joint_max_rotation_error_deg"], s["joint_max_translation_error_m"])} '
             f'| {s["joint_within_two_sigma"]} / {s["fitted"]} | '
+            f'{s["joint_within_two_jackknife"]} / {s["fitted"]} | '
             f'{_seconds(s["median_seconds_per_recording"])} | '
             f'{_seconds(s["median_joint_seconds"])} |')
     lines += ['', "Rejected registrations by reason (the registrar's own check, "
@@ -325,8 +339,9 @@ def format_markdown(report: CalibrationReport) -> str:
                                       or 'none'))
     lines += ['', '## Per rig', '',
               '| seed | mode | accepted | kept | median error of one accepted | average: error '
-              '| its standard error | joint fit: start | joint fit: error | its sigma | CAD '
-              'guess error |', '|---|---|---|---|---|---|---|---|---|---|---|']
+              '| its standard error | joint fit: start | joint fit: error | its sigma (Hessian) '
+              '| its sigma (jackknife) | CAD guess error |',
+              '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in report.results:
         single = (_error(float(np.median(r.single_rotation_deg)),
                          float(np.median(r.single_translation_m)))
@@ -337,10 +352,12 @@ def format_markdown(report: CalibrationReport) -> str:
         joint = (_error(r.joint_rotation_error_deg, r.joint_translation_error_m)
                  if r.joint_rotation_error_deg is not None else 'not fitted')
         sigma = _error(r.joint_rotation_sigma_deg, r.joint_translation_sigma_m)
+        jack = _error(r.joint_rotation_jackknife_deg, r.joint_translation_jackknife_m)
         cad = (f'{r.cad_rotation_deg:.1f} deg, {1e3 * r.cad_translation_m:.0f} mm'
                if r.cad_rotation_deg is not None else '-')
         lines.append(f'| {r.seed} | {r.mode} | {r.accepted} / {r.places} | {r.kept} | {single} '
-                     f'| {avg} | {se} | {r.joint_start or "-"} | {joint} | {sigma} | {cad} |')
+                     f'| {avg} | {se} | {r.joint_start or "-"} | {joint} | {sigma} | {jack} '
+                     f'| {cad} |')
     return '\n'.join(lines) + '\n'
 
 
@@ -352,7 +369,8 @@ def write_report(report: CalibrationReport, output_dir: str | Path) -> list[Path
     document = {'environment': report.environment,
                 'summary': {m: summary(report, m) for m in report.environment['modes']},
                 'results': [dict(vars(r), within_two_standard_errors=r.within_two_standard_errors,
-                                 joint_within_two_sigma=r.joint_within_two_sigma)
+                                 joint_within_two_sigma=r.joint_within_two_sigma,
+                                 joint_within_two_jackknife=r.joint_within_two_jackknife)
                             for r in report.results]}
     js.write_text(json.dumps(document, indent=2) + '\n')
     return [md, js]
