@@ -226,8 +226,9 @@ class JointRefinement:
     :ivar iterations: Gauss-Newton iterations run over all gates.
     :ivar jackknife_covariance: (6, 6) float64 of the same parameters, or None: the jackknife
         over recordings (:func:`jackknife_extrinsic`), which sees the errors that differ from
-        place to place and is the one to trust (on ten simulated rigs the error lay within
-        twice its sigma in 9, within twice the Hessian's in 1).
+        place to place and is the one to trust (on simulated rigs the error lay within twice
+        its sigma in 9 of 10 on the tuning seeds and 7 of 10 on the test seeds, within twice
+        the Hessian's in 1 and 2; docs/calibration.md).
     """
 
     T_parent_child: np.ndarray
