@@ -200,9 +200,10 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
             cost = np.where(w > 0, rot_dev / rot_gate + trans_dev / trans_gate, np.inf)
             keep[int(np.argmin(cost))] = True
         center = _mean(Ts[keep], w[keep])
-        if np.array_equal(keep, used):
-            break
+        settled = np.array_equal(keep, used)
         used = keep
+        if settled:
+            break
     rot_dev, trans_dev = relative_motion(center, Ts)
     return ExtrinsicEstimate(T_parent_child=center, used=used,
                              rotation_deviation_deg=np.asarray(rot_dev, dtype=np.float64),
