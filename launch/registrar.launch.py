@@ -4,8 +4,10 @@ Usage::
 
     ros2 launch cross_pcr_ros registrar.launch.py cloud:=/camera/depth/points map:=/map
     ros2 launch cross_pcr_ros registrar.launch.py map_file:=maps/office.pcd use_shm:=false
+    ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points
 
-Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``), ``map_file``
+Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``), ``mode``
+(``ros.mode``: ``localize``, or ``calibrate`` with LiDAR scans on ``map``), ``map_file``
 (overrides ``ros.map_file``; empty = map from the ``map`` topic), ``cloud`` and ``map`` (topic
 remappings), ``use_sim_time``, ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing at
 ``config/fastdds_shm.xml``; every process on the cloud's path needs the same profile), and
@@ -31,12 +33,15 @@ def generate_launch_description() -> LaunchDescription:
 
     params_file = LaunchConfiguration('params_file')
     map_file = LaunchConfiguration('map_file')
+    mode = LaunchConfiguration('mode')
     use_sim_time = LaunchConfiguration('use_sim_time')
     use_shm = LaunchConfiguration('use_shm')
 
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS parameter file of the registrar node.'),
+        DeclareLaunchArgument('mode', default_value='localize',
+                              description='localize, or calibrate (LiDAR scans on map).'),
         DeclareLaunchArgument('map_file', default_value='',
                               description='Map cloud file (.pcd/.ply/.npy); empty = map topic.'),
         DeclareLaunchArgument('cloud', default_value='cloud',
@@ -61,6 +66,7 @@ def generate_launch_description() -> LaunchDescription:
                 params_file,
                 {
                     'ros.map_file': ParameterValue(map_file, value_type=str),
+                    'ros.mode': ParameterValue(mode, value_type=str),
                     'use_sim_time': ParameterValue(use_sim_time, value_type=bool),
                 },
             ],

@@ -225,6 +225,11 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
                       and a.args[0] == 'params_file')
     assert Path(params_arg.kwargs['default_value']) == YAML
     assert node.kwargs['parameters'][0] == ('arg', 'params_file')
+    overrides = node.kwargs['parameters'][1]
+    assert overrides['ros.mode'].args == (('arg', 'mode'),)
+    mode_arg = next(a for a in actions if isinstance(a, _Recorder) and a.args
+                    and a.args[0] == 'mode')
+    assert mode_arg.kwargs['default_value'] == 'localize'
 
 
 def test_calibration_guess_is_parsed_or_refused():
