@@ -516,7 +516,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
               f'{verdict}, fitness {result.fitness:.3f}')
     accepted = [k for k, r in enumerate(records) if r['accepted']]
     document: dict[str, Any] = {'registrations': records, 'extrinsic': None}
-    calibration = calibrator.estimate(init)
+    try:
+        calibration = calibrator.estimate(init)
+    except InputError as exc:
+        print(f'{PROG}: no extrinsic: {exc}', file=sys.stderr)
+        if args.results is not None:
+            _write_json(args.results, document)
+        return 1
     if calibration is None:
         print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
               f'--min-samples {args.min_samples}: no extrinsic (record more places'

@@ -254,6 +254,11 @@ def test_calibrator_averages_then_fits_and_says_where_it_started():
     calibrator.add(*recordings[0], None)                       # the cap drops the oldest
     assert len(calibrator) == 3 and calibrator.num_accepted == 2
     assert Calibrator(0.05, joint=False, min_samples=2).estimate(guess) is None
+    # A start the fit has to move far is not trusted (here: a 2.1 deg turn, 1 deg allowed).
+    wary = Calibrator(0.05, max_turn_deg=1.0)
+    wary.add(*recordings[2], None)
+    with pytest.raises(InputError, match='moved its start'):
+        wary.estimate(guess)
     calibrator.clear()
     assert len(calibrator) == 0
 

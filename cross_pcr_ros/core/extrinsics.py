@@ -448,10 +448,15 @@ class Calibrator:
     :param joint: fit jointly (True) or report the average alone.
     :param jackknife: also the jackknife covariance of the joint fit (one more fit per
         recording, at the finest gate: a few seconds for a dozen recordings on 2 cores).
+    :param max_shift_m: the joint fit may move its start by at most this [m] ...
+    :param max_turn_deg: ... and turn it by at most this [deg]; farther, the start (a guess far
+        off, or an average of wrong registrations) is not trusted and no extrinsic is given.
     """
 
     def __init__(self, voxel_size: float, *, min_samples: int = MIN_SAMPLES,
-                 max_recordings: int = 0, joint: bool = True, jackknife: bool = False) -> None:
+                 max_recordings: int = 0, joint: bool = True, jackknife: bool = False,
+                 max_shift_m: float = CALIBRATION_RADIUS_M,
+                 max_turn_deg: float = CALIBRATION_RADIUS_DEG) -> None:
         if not voxel_size > 0 or min_samples < 1 or max_recordings < 0:
             raise InputError('voxel_size must be positive, min_samples at least 1 and '
                              'max_recordings not negative')
@@ -460,6 +465,7 @@ class Calibrator:
         self.max_recordings = int(max_recordings)
         self.joint = bool(joint)
         self.jackknife = bool(jackknife)
+        self.max_shift_m, self.max_turn_deg = float(max_shift_m), float(max_turn_deg)
         self._recordings: list[tuple] = []       # (child, parent, T or None when rejected)
 
     def __len__(self) -> int:
@@ -498,7 +504,8 @@ class Calibrator:
             ``min_samples`` registrations were accepted.
         :returns: None when there is nothing to start from (too few accepted and no guess, or
             no joint fit without enough accepted).
-        :raises InputError: the joint fit found no correspondence (a guess far off).
+        :raises InputError: the joint fit found no correspondence, or moved its start farther
+            than ``max_shift_m`` / ``max_turn_deg`` (a guess far off).
         """
         accepted = self.accepted_transforms()
         average = None
@@ -513,6 +520,11 @@ class Calibrator:
             return Calibration(T_parent_child=start, start=origin, average=average, joint=None)
         pairs = [(c, p) for c, p, _ in self._recordings]
         joint = refine_extrinsic(start, pairs, gates_m=self.gates_m)
+        turn, shift = relative_motion(joint.T_parent_child, start)
+        if shift > self.max_shift_m or turn > self.max_turn_deg:
+            raise InputError(f'the joint fit moved its start (the {origin}) by {float(shift):.3f} '
+                             f'm and {float(turn):.2f} deg, more than {self.max_shift_m:g} m / '
+                             f'{self.max_turn_deg:g} deg: the start is not trusted')
         if self.jackknife and len(pairs) >= 3:
             joint = jackknife_extrinsic(joint, pairs, gate_m=min(self.gates_m))
         return Calibration(T_parent_child=joint.T_parent_child, start=origin, average=average,

@@ -37,6 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core import Registrar, RegistrarConfig
+from ..core.errors import InputError
 from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
@@ -68,6 +69,7 @@ class RigResult:
     rotation_standard_error_deg: float | None
     translation_standard_error_m: float | None
     reasons: dict[str, int] = field(default_factory=dict)   # rejections by reason
+    failure: str | None = None            # why the calibrator gave no extrinsic, if it raised
     joint_start: str | None = None        # 'average', 'cad' or None (no joint fit)
     joint_rotation_error_deg: float | None = None
     joint_translation_error_m: float | None = None
@@ -174,7 +176,10 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                 rot, trans = relative_motion(guess, truth)
                 row.cad_rotation_deg, row.cad_translation_m = float(rot), float(trans)
             t0 = time.perf_counter()
-            calibration = calibrator.estimate(init)
+            try:
+                calibration = calibrator.estimate(init)
+            except InputError as exc:   # a start the joint fit cannot trust: not calibrated
+                calibration, row.failure = None, str(exc)
             seconds_estimate = time.perf_counter() - t0
             estimate = None if calibration is None else calibration.average
             if estimate is not None:
@@ -350,7 +355,8 @@ def format_markdown(report: CalibrationReport) -> str:
                if r.rotation_error_deg is not None else 'not averaged')
         se = _error(r.rotation_standard_error_deg, r.translation_standard_error_m)
         joint = (_error(r.joint_rotation_error_deg, r.joint_translation_error_m)
-                 if r.joint_rotation_error_deg is not None else 'not fitted')
+                 if r.joint_rotation_error_deg is not None else
+                 'not trusted (moved too far)' if r.failure else 'not fitted')
         sigma = _error(r.joint_rotation_sigma_deg, r.joint_translation_sigma_m)
         jack = _error(r.joint_rotation_jackknife_deg, r.joint_translation_jackknife_m)
         cad = (f'{r.cad_rotation_deg:.1f} deg, {1e3 * r.cad_translation_m:.0f} mm'
