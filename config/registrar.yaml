@@ -315,6 +315,10 @@ registrar:
       # them after each recording (about 0.1 s per recording on 2 cores). Range [1, 1000].
       # (read-only)
       calibration_max_recordings: 30
+      # calibrate: also the jackknife sigma over recordings after each recording (/diagnostics
+      # calibration_jackknife_deg / _m; the sigma to trust, see the README), one more fit per
+      # recording: its cost grows with the square of the recordings. (read-only)
+      calibration_jackknife: false
       # Period of the /diagnostics status while no cloud arrives. [s] Range [0.05, 3600].
       # (read-only)
       status_period: 1.0

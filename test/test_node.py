@@ -549,7 +549,7 @@ def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain
     proc = NodeProcess(domain, tmp_path / 'registrar.log', 'ros.mode:=calibrate',
                        'ros.camera_frame:=camera', 'ros.map_frame:=lidar',
                        f'ros.calibration_file:={out}', f'ros.calibration_guess:={guess}',
-                       'ros.log_throttle:=0.0')
+                       'ros.calibration_jackknife:=true', 'ros.log_throttle:=0.0')
     peer = Peer(domain, proc)
     try:
         peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
@@ -582,6 +582,8 @@ def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain
             # The designed extrinsic starts the joint fit until three are accepted.
             assert values['calibration'] == 'updated', values
         assert int(values['calibration_accepted']) >= 1
+        # The jackknife (on from three recordings) is wider than the Hessian's lower bound.
+        assert float(values['calibration_jackknife_m']) > float(values['calibration_sigma_m'])
         sent = peer.spin_until(lambda: [t for m in static for t in m.transforms
                                         if t.header.stamp.sec == 40], '/tf_static')[-1]
         assert (sent.header.frame_id, sent.child_frame_id) == ('lidar', 'camera_registered')

@@ -228,8 +228,7 @@ class RegistrarNode(Node):
         self._prior: np.ndarray | None = None
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
-        self._calibrator = Calibrator(self._registrar.config.pyramid.voxel_size,
-                                      max_recordings=self._settings.calibration_max_recordings)
+        self._calibrator = self._make_calibrator(self._registrar.config.pyramid.voxel_size)
         self._calibration_T: np.ndarray | None = None      # the extrinsic so far
         self._calibration_init = calibration_guess(self._settings.calibration_guess)
         self._record_requested = False
@@ -298,6 +297,11 @@ class RegistrarNode(Node):
             f'registrar ready ({s.mode}): map from {source}, clouds on '
             f'{self._cloud_sub.topic_name}, voxel '
             f'{self._registrar.config.pyramid.voxel_size:g} m')
+
+    def _make_calibrator(self, voxel_size: float) -> Calibrator:
+        s = self._settings
+        return Calibrator(voxel_size, max_recordings=s.calibration_max_recordings,
+                          jackknife=s.calibration_jackknife)
 
     def _make_registrar(self, config) -> Registrar:
         """The core registrar; calibrating, with the calibration's prior around the guess."""
@@ -498,9 +502,7 @@ class RegistrarNode(Node):
         if self._calibrating:
             with self._cond:
                 dropped = len(self._calibrator)
-                self._calibrator = Calibrator(
-                    config.pyramid.voxel_size,
-                    max_recordings=self._settings.calibration_max_recordings)
+                self._calibrator = self._make_calibrator(config.pyramid.voxel_size)
             if dropped:
                 self.get_logger().warning(f'{dropped} calibration recordings cleared: they '
                                           'were prepared with the old parameters')
@@ -688,6 +690,9 @@ class RegistrarNode(Node):
             values.update({'calibration_rms_m': joint.rms_m,
                            'calibration_sigma_deg': joint.rotation_sigma_deg,
                            'calibration_sigma_m': joint.translation_sigma_m})
+            if joint.jackknife_covariance is not None:
+                values.update({'calibration_jackknife_deg': joint.rotation_jackknife_deg,
+                               'calibration_jackknife_m': joint.translation_jackknife_m})
         child = self._tf_child(camera_frame)
         if self._tf_static_pub is not None and map_frame and child != map_frame:
             self._tf_static_pub.publish(TFMessage(transforms=[

@@ -136,6 +136,10 @@ class NodeSettings:
         30, 'calibrate: recordings kept (the oldest is dropped beyond); the joint fit runs over '
         'all of them after each recording (about 0.1 s per recording on 2 cores).', low=1,
         high=1000)
+    calibration_jackknife: bool = param(
+        False, 'calibrate: also the jackknife sigma over recordings after each recording '
+        '(/diagnostics calibration_jackknife_deg / _m; the sigma to trust, see the README), '
+        'one more fit per recording: its cost grows with the square of the recordings.')
     status_period: float = param(
         1.0, 'Period of the /diagnostics status while no cloud arrives.', unit='s', low=0.05,
         high=3600.0)
@@ -144,7 +148,7 @@ class NodeSettings:
 #: Node settings that only take effect when the node starts.
 STRUCTURAL_NODE_KEYS = frozenset(_PREFIX + k for k in (
     'mode', 'map_file', 'map_durability', 'map_reliability', 'cloud_reliability',
-    'cloud_queue_size', 'calibration_max_recordings', 'status_period'))
+    'cloud_queue_size', 'calibration_max_recordings', 'calibration_jackknife', 'status_period'))
 
 
 @dataclass(frozen=True)
