@@ -242,27 +242,31 @@ class JointRefinement:
     @property
     def rotation_sigma_deg(self) -> float:
         """Standard deviation of the rotation along its worst axis [deg]."""
-        return math.degrees(math.sqrt(max(np.linalg.eigvalsh(self.covariance[:3, :3])[-1], 0.0)))
+        return math.degrees(_worst_axis_sigma(self.covariance[:3, :3]))
 
     @property
     def translation_sigma_m(self) -> float:
         """Standard deviation of the translation along its worst axis [m]."""
-        return math.sqrt(max(np.linalg.eigvalsh(self.covariance[3:, 3:])[-1], 0.0))
+        return _worst_axis_sigma(self.covariance[3:, 3:])
 
     @property
     def rotation_jackknife_deg(self) -> float | None:
         """Jackknife standard deviation of the rotation, worst axis [deg]; None without one."""
         if self.jackknife_covariance is None:
             return None
-        return math.degrees(math.sqrt(max(np.linalg.eigvalsh(
-            self.jackknife_covariance[:3, :3])[-1], 0.0)))
+        return math.degrees(_worst_axis_sigma(self.jackknife_covariance[:3, :3]))
 
     @property
     def translation_jackknife_m(self) -> float | None:
         """Jackknife standard deviation of the translation, worst axis [m]; None without."""
         if self.jackknife_covariance is None:
             return None
-        return math.sqrt(max(np.linalg.eigvalsh(self.jackknife_covariance[3:, 3:])[-1], 0.0))
+        return _worst_axis_sigma(self.jackknife_covariance[3:, 3:])
+
+
+def _worst_axis_sigma(block: np.ndarray) -> float:
+    """Square root of the largest eigenvalue of a (3, 3) covariance block."""
+    return math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
 
 
 def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,

@@ -25,11 +25,9 @@ test seeds: nothing was tuned on them (the joint fit's gates were chosen on seed
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import datetime
 import json
 import math
 from pathlib import Path
-import platform
 import sys
 import time
 from typing import Any, Sequence
@@ -41,7 +39,6 @@ from ..core.errors import InputError
 from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
-from . import machine
 
 #: Test seeds of the report in docs/ (never used for tuning).
 SEEDS = tuple(range(1000, 1010))
@@ -85,26 +82,29 @@ class RigResult:
     @property
     def within_two_standard_errors(self) -> bool | None:
         """Both errors of the average within twice the standard errors it reports."""
-        if self.rotation_error_deg is None or self.rotation_standard_error_deg is None:
-            return None
-        return (self.rotation_error_deg <= 2 * self.rotation_standard_error_deg
-                and self.translation_error_m <= 2 * self.translation_standard_error_m)
+        return _within_two(self.rotation_error_deg, self.translation_error_m,
+                           self.rotation_standard_error_deg, self.translation_standard_error_m)
 
     @property
     def joint_within_two_sigma(self) -> bool | None:
         """Both errors of the joint fit within twice the sigmas of its Hessian."""
-        if self.joint_rotation_error_deg is None or self.joint_rotation_sigma_deg is None:
-            return None
-        return (self.joint_rotation_error_deg <= 2 * self.joint_rotation_sigma_deg
-                and self.joint_translation_error_m <= 2 * self.joint_translation_sigma_m)
+        return _within_two(self.joint_rotation_error_deg, self.joint_translation_error_m,
+                           self.joint_rotation_sigma_deg, self.joint_translation_sigma_m)
 
     @property
     def joint_within_two_jackknife(self) -> bool | None:
         """Both errors of the joint fit within twice its jackknife sigmas."""
-        if self.joint_rotation_error_deg is None or self.joint_rotation_jackknife_deg is None:
-            return None
-        return (self.joint_rotation_error_deg <= 2 * self.joint_rotation_jackknife_deg
-                and self.joint_translation_error_m <= 2 * self.joint_translation_jackknife_m)
+        return _within_two(self.joint_rotation_error_deg, self.joint_translation_error_m,
+                           self.joint_rotation_jackknife_deg,
+                           self.joint_translation_jackknife_m)
+
+
+def _within_two(rotation_error: float | None, translation_error: float | None,
+                rotation_sigma: float | None, translation_sigma: float | None) -> bool | None:
+    """Both errors within twice their sigmas; None when an error or a sigma is missing."""
+    if None in (rotation_error, translation_error, rotation_sigma, translation_sigma):
+        return None
+    return rotation_error <= 2 * rotation_sigma and translation_error <= 2 * translation_sigma
 
 
 @dataclass
@@ -213,20 +213,16 @@ def _differences(default: RegistrarConfig, config: RegistrarConfig) -> dict[str,
 
 
 def _environment(seeds, places, modes) -> dict[str, Any]:
-    import os
+    from .bench import environment
 
-    return {
-        'command': 'cross-pcr calibration-bench --output-dir docs',
-        'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-        'source_revision': machine.source_revision(),
-        'hardware': {'cpu': machine.cpu_model(), 'cores': os.cpu_count()},
-        'load_average': machine.load_average(),
-        'python': platform.python_version(),
+    env = environment(['cross-pcr', 'calibration-bench', '--output-dir', 'docs'])
+    env.update({
         'seeds': [int(s) for s in seeds], 'places': int(places), 'modes': list(modes),
         'cad_offset': {'rotation_deg': CAD_ROTATION_DEG, 'translation_m': CAD_TRANSLATION_M},
         'radius': {'translation_m': CALIBRATION_RADIUS_M, 'rotation_deg': CALIBRATION_RADIUS_DEG},
         'min_samples': MIN_SAMPLES,
-    }
+    })
+    return env
 
 
 def _seconds(value: float | None) -> str:
@@ -297,7 +293,7 @@ def format_markdown(report: CalibrationReport) -> str:
         'or:', '', f'    {env.get("command")}', '',
         f'- date {env.get("date")}, revision `{env.get("source_revision")}`; CPU '
         f'{env.get("hardware", {}).get("cpu")}, {env.get("hardware", {}).get("cores")} cores, '
-        f'python {env.get("python")}',
+        f'python {env.get("versions", {}).get("python")}',
         f'- rigs: synthetic seeds {env["seeds"][0]}-{env["seeds"][-1]} (test seeds), '
         f'{env["places"]} places each, 16-beam LiDAR scan + 640 x 480 depth frame per place, '
         'no view filtered; registrar config: '

@@ -97,7 +97,7 @@ from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MI
 from .covariance import pose_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
                      gravity_vector, node_settings, NodeSettings, parameter_specs,
-                     parameter_values)
+                     parameter_values, pose_matrix)
 from .pointcloud2 import (PointCloud2Error, pointcloud2_to_xyz, pointcloud2_to_xyz_rgb,
                           xyz_to_pointcloud2)
 
@@ -344,15 +344,10 @@ class RegistrarNode(Node):
                 f'{map_frame!r}')
             return
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-        values = np.array([p.x, p.y, p.z], dtype=np.float64)
-        if not (np.isfinite(quat).all() and np.isfinite(values).all()) or \
-                np.linalg.norm(quat) < 1e-9:
+        T = pose_matrix([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+        if T is None:
             self.get_logger().warning('initial guess ignored: non-finite or zero quaternion')
             return
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
-        T[:3, 3] = values
         with self._cond:
             if self._calibrating:
                 self._calibration_init = T

@@ -257,16 +257,27 @@ def calibration_guess(text: str) -> np.ndarray | None:
         values = [float(v) for v in text.split(',')]
     except ValueError:
         values = []
-    quat = np.asarray(values[3:], dtype=np.float64)
-    if (len(values) != 7 or not all(math.isfinite(v) for v in values)
-            or np.linalg.norm(quat) < 1e-9):
+    T = pose_matrix(values[:3], values[3:]) if len(values) == 7 else None
+    if T is None:
         raise ConfigError(f'{_PREFIX}calibration_guess must be "x,y,z,qx,qy,qz,qw" (seven '
                           f'finite numbers, a non-zero quaternion) or empty, got {text!r}')
+    return T
+
+
+def pose_matrix(position, quaternion) -> np.ndarray | None:
+    """(4, 4) pose from a position (3,) [m] and an (x, y, z, w) quaternion (normalised here).
+
+    :returns: None when a value is not finite or the quaternion is zero.
+    """
     from scipy.spatial.transform import Rotation
 
+    t = np.asarray(position, dtype=np.float64).reshape(3)
+    q = np.asarray(quaternion, dtype=np.float64).reshape(4)
+    if not (np.isfinite(t).all() and np.isfinite(q).all()) or np.linalg.norm(q) < 1e-9:
+        return None
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
-    T[:3, 3] = values[:3]
+    T[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    T[:3, 3] = t
     return T
 
 
