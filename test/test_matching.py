@@ -223,6 +223,47 @@ def test_point_to_plane_icp_converges_from_small_error():
     assert rot < 0.3 and trans < 0.01
 
 
+@pytest.mark.parametrize('constraint', ['free', 'axis', 'height'])
+def test_point_to_plane_icp_batch_is_separate_calls(constraint):
+    # A batch refines every pose on its own, to the last bit as separate calls would:
+    # converging ones, one that stops early on its tolerance (the truth itself), and one so far
+    # off that it has no match and stays put.
+    from cross_pcr_ros.core.pointcloud import estimate_normals
+
+    rng = np.random.default_rng(12)
+    tgt = box_scene(rng).astype(np.float32)
+    normals, _ = estimate_normals(tgt, 0.15)
+    src = box_scene(rng).astype(np.float32)
+    starts = [np.eye(4)]
+    for _ in range(4):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, 0.04, 3)).as_matrix()
+        T[:3, 3] = rng.normal(0.0, 0.05, 3)
+        starts.append(T)
+    lost = np.eye(4)
+    lost[:3, 3] = [50.0, 0.0, 0.0]
+    starts = np.stack(starts + [lost])
+    options = {'free': {}, 'axis': {'axis': np.array([0.0, 0.0, 1.0])},
+               'height': {'axis': np.array([0.0, 0.0, 1.0]), 'height': 0.02}}[constraint]
+    tree = cKDTree(tgt)
+    for iterations in (3, 25):  # without and with the nearest-neighbour cache
+        batch = estimation.point_to_plane_icp(starts, src, tree, tgt, normals, max_distance=0.3,
+                                              iterations=iterations, **options)
+        single = np.stack([estimation.point_to_plane_icp(T, src, tree, tgt, normals,
+                                                         max_distance=0.3,
+                                                         iterations=iterations, **options)
+                           for T in starts])
+        assert batch.shape == starts.shape
+        np.testing.assert_array_equal(batch, single)
+        # The pose without matches stays where it was (at the height given, if one is).
+        expected = lost.copy()
+        if 'height' in options:
+            expected[2, 3] = options['height']
+        np.testing.assert_allclose(batch[-1], expected)
+    rot, trans = relative_motion(batch[1], np.eye(4))
+    assert trans < 0.03 + (0.02 if 'height' in options else 0.0)
+
+
 def test_nearest_cache_answers_exactly_as_the_tree_while_points_drift():
     # The cache an ICP uses between iterations must give the KD-tree's gated answer for every
     # point: small steps (served from the cache), larger jumps (per-point re-queries and

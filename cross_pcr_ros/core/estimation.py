@@ -59,11 +59,18 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
                        tolerance: float = 1e-6, axis: np.ndarray | None = None,
                        height: float | None = None, moving_normals: np.ndarray | None = None,
                        fixed_lines: np.ndarray | None = None) -> np.ndarray:
-    """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)).
+    """Point-to-plane ICP with a Cauchy robust kernel (Gauss-Newton on SE(3)), for one pose or
+    a batch of poses refined independently.
 
     Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
     ``max_distance``. The planes come from the fixed cloud, so its normals should be the
     reliable ones (the denser cloud).
+
+    A batch ``T_init`` (B, 4, 4) gives each pose its own iterations, its own stop (converged,
+    or fewer than 6 matches) and its own nearest-neighbour cache, with the same result as B
+    separate calls to the last bit; the poses that no cache serves yet share one KD-tree query
+    per iteration, which keeps both cores busy where B small queries would not (the
+    re-scoring's and the search's candidates).
 
     With ``axis`` (a (3,) direction in the fixed frame, e.g. gravity up) the updates turn only
     about that axis (4 degrees of freedom: yaw and translation), so the angle between ``axis``
@@ -72,7 +79,8 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     shift), and the moving frame's origin is first put at ``height`` along ``axis``: a camera
     on a ground robot keeps its known height above the floor.
 
-    :param T_init: (4, 4) initial transform mapping moving points into the fixed frame.
+    :param T_init: (4, 4) initial transform mapping moving points into the fixed frame, or
+        (B, 4, 4) for a batch.
     :param moving: (N, 3) moving points [m]; ``fixed_points`` (M, 3) [m] with (M, 3) unit
         ``fixed_normals`` (zero rows are ignored) and their KD-tree ``fixed_tree``.
     :param max_distance: correspondence gate [m]; the kernel scale is a third of it.
@@ -82,10 +90,11 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         (M, 3): the directions of the fixed points that lie on a line (zero rows elsewhere;
         :func:`~cross_pcr_ros.core.pointcloud.estimate_normals`). At such a point the plane is
         the moving point's, turned across the line (:func:`across_lines`).
-    :returns: (4, 4) float64 refined transform.
+    :returns: float64 refined transform(s), the shape of ``T_init``.
     :raises ValueError: ``height`` without ``axis``.
     """
-    T = T_init.astype(np.float64).copy()
+    T_init = np.asarray(T_init)
+    T = T_init.astype(np.float64).reshape(-1, 4, 4).copy()
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
     scale = max_distance / 3.0
@@ -94,48 +103,79 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     if height is not None:
         if up is None:
             raise ValueError('point_to_plane_icp: height needs axis')
-        T[:3, 3] += (float(height) - T[:3, 3] @ up) * up
+        T[:, :3, 3] += (float(height) - T[:, :3, 3] @ up)[:, None] * up
         across = _plane_basis(up)  # (3, 2): the horizontal directions
-    nearest = NearestCache(fixed_tree, max_distance) if iterations > 3 else None
+    # A cache per pose (each moves at its own pace); the poses no cache serves yet share one
+    # tree query.
+    caches = [NearestCache(fixed_tree, max_distance) if iterations > 3 else None
+              for _ in range(len(T))]
+    active = list(range(len(T)))
     for _ in range(iterations):
-        moved = src @ T[:3, :3].T + T[:3, 3]
-        if nearest is None:
-            dist, idx = fixed_tree.query(moved, k=1, distance_upper_bound=max_distance,
-                                         workers=WORKERS)
-        else:
-            dist, idx = nearest.query(moved)
-        ok = np.isfinite(dist)
-        ok[ok] &= has_normal[idx[ok]]
-        if ok.sum() < 6:
+        moved = {b: src @ T[b, :3, :3].T + T[b, :3, 3] for b in active}
+        found = {b: None if caches[b] is None else caches[b].lookup(moved[b]) for b in active}
+        pending = [b for b in active if found[b] is None]
+        if pending:
+            dist, idx = fixed_tree.query(np.concatenate([moved[b] for b in pending]), k=1,
+                                         distance_upper_bound=max_distance, workers=WORKERS)
+            for i, b in enumerate(pending):
+                rows = slice(i * len(src), (i + 1) * len(src))
+                found[b] = dist[rows], idx[rows]
+        still = []
+        for b in active:
+            dist, idx = found[b]
+            delta = _plane_step(moved[b], dist, idx, T[b, :3, :3], has_normal, fixed_points,
+                                fixed_normals, scale, up, across,
+                                moving_normals if fixed_lines is not None else None,
+                                fixed_lines)
+            if delta is None:
+                continue  # too few matches, or a singular system: this pose stops here
+            T[b] = _se3_exp(delta) @ T[b]
+            if np.linalg.norm(delta) >= tolerance:
+                still.append(b)
+        active = still
+        if not active:
             break
-        p = moved[ok]
-        q = fixed_points[idx[ok]].astype(np.float64)
-        n = fixed_normals[idx[ok]].astype(np.float64)
-        if fixed_lines is not None and moving_normals is not None:
-            n = across_lines(n, fixed_lines[idx[ok]], moving_normals[ok] @ T[:3, :3].T)
-        r = np.einsum('nd,nd->n', n, p - q)
-        # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
-        J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
-                             p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
-                             p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n])
-        if up is not None:
-            # d r / d theta for a turn theta about the axis: (p x n) . axis.
-            J = np.column_stack([J[:, :3] @ up, J[:, 3:] if across is None else n @ across])
-        w = 1.0 / (1.0 + (r / scale) ** 2)
-        H = J.T @ (J * w[:, None])
-        g = J.T @ (w * r)
-        try:
-            delta = -np.linalg.solve(H + 1e-9 * np.eye(len(H)), g)
-        except np.linalg.LinAlgError:
-            break
-        if up is not None:
-            # A turn about the axis through the origin and a shift across it keep the height.
-            shift = delta[1:] if across is None else across @ delta[1:]
-            delta = np.concatenate([delta[0] * up, shift])
-        T = _se3_exp(delta) @ T
-        if np.linalg.norm(delta) < tolerance:
-            break
-    return T
+    return T.reshape(T_init.shape)
+
+
+def _plane_step(moved: np.ndarray, dist: np.ndarray, idx: np.ndarray, rotation: np.ndarray,
+                has_normal: np.ndarray, fixed_points: np.ndarray, fixed_normals: np.ndarray,
+                scale: float, up: np.ndarray | None, across: np.ndarray | None,
+                moving_normals: np.ndarray | None, fixed_lines: np.ndarray | None
+                ) -> np.ndarray | None:
+    """One Gauss-Newton step of :func:`point_to_plane_icp` for one pose: the (6,) twist
+    ``(omega, tau)`` to apply on the left, or None with fewer than 6 matches or a singular
+    system. ``moved`` (N, 3): the moving points under the pose (its ``rotation`` (3, 3)), with
+    their gated nearest fixed points ``dist``, ``idx`` (N,) as ``cKDTree.query`` gives them."""
+    ok = np.isfinite(dist)
+    ok[ok] &= has_normal[idx[ok]]
+    if ok.sum() < 6:
+        return None
+    p = moved[ok]
+    q = fixed_points[idx[ok]].astype(np.float64)
+    n = fixed_normals[idx[ok]].astype(np.float64)
+    if fixed_lines is not None and moving_normals is not None:
+        n = across_lines(n, fixed_lines[idx[ok]], moving_normals[ok] @ rotation.T)
+    r = np.einsum('nd,nd->n', n, p - q)
+    # d r / d (omega, tau) = [p x n, n]; the cross product written out (np.cross is slow).
+    J = np.column_stack([p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1],
+                         p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2],
+                         p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n])
+    if up is not None:
+        # d r / d theta for a turn theta about the axis: (p x n) . axis.
+        J = np.column_stack([J[:, :3] @ up, J[:, 3:] if across is None else n @ across])
+    w = 1.0 / (1.0 + (r / scale) ** 2)
+    H = J.T @ (J * w[:, None])
+    g = J.T @ (w * r)
+    try:
+        delta = -np.linalg.solve(H + 1e-9 * np.eye(len(H)), g)
+    except np.linalg.LinAlgError:
+        return None
+    if up is not None:
+        # A turn about the axis through the origin and a shift across it keep the height.
+        shift = delta[1:] if across is None else across @ delta[1:]
+        delta = np.concatenate([delta[0] * up, shift])
+    return delta
 
 
 class NearestCache:
@@ -196,6 +236,16 @@ class NearestCache:
         :returns: (N,) distances (inf where none within the gate) and (N,) indices (M there),
             as ``cKDTree.query(moved, k=1, distance_upper_bound=max_distance)`` returns them.
         """
+        answer = self.lookup(moved)
+        if answer is None:
+            answer = self._tree.query(moved, k=1, distance_upper_bound=self._gate,
+                                      workers=WORKERS)
+        return answer
+
+    def lookup(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`query`'s answer where the cache gives it, None where :meth:`query` would ask
+        the tree for all points (they still move fast): the caller then asks the tree itself,
+        e.g. in one call for several point sets. Either way the cache learns of ``moved``."""
         if self._last is not None and len(self._last) != len(moved):
             self._anchor = self._last = None
         if self._anchor is not None:
@@ -213,7 +263,7 @@ class NearestCache:
             if answer is not None:  # always, but for rounding when k-th == nearest
                 return answer
             self._anchor = None
-        return self._tree.query(moved, k=1, distance_upper_bound=self._gate, workers=WORKERS)
+        return None
 
     def _from_cache(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         step = moved - self._anchor

@@ -380,10 +380,9 @@ class Registrar:
             # refinement and every acceptance check use all dense points.
             stride = -(-len(src.dense) // cfg.estimation.rescore_points)
             subset, subset_planes = src.dense[::stride], src.plane_normals[::stride]
-            refined_T = np.stack([self._refine(src, tgt, hypotheses[i], iterations=10,
-                                               coarse_to_fine=True, points=subset,
-                                               point_normals=subset_planes, gravity=gravity)
-                                  for i in candidates] or [np.eye(4)])[:len(candidates)]
+            refined_T = self._refine(src, tgt, hypotheses[candidates], iterations=10,
+                                     coarse_to_fine=True, points=subset,
+                                     point_normals=subset_planes, gravity=gravity)
             if init is not None:
                 # A user's guess can be further off than the re-scoring gates reach (tens of
                 # centimetres): a wider coarse-to-fine schedule pulls it in.
@@ -492,15 +491,14 @@ class Registrar:
                     (self._gravity(-up), cfg.axis_yaw_steps, cfg.axis_candidates)
                     for i, up in enumerate(ups)]
         info['search_ups'] = len(runs)
-        found = []
+        found = [np.zeros((0, 4, 4))]
         for i, (frame, yaw_steps, count) in enumerate(runs):
             top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count)
             if i == 0:
                 info['search_best_overlap'] = score
-            found += [self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
-                                   points=subset, point_normals=subset_planes,
-                                   gravity=gravity) for T in top]
-        return np.stack(found) if found else np.zeros((0, 4, 4))
+            found.append(top)
+        return self._refine(src, tgt, np.concatenate(found), iterations=10, coarse_to_fine=True,
+                            points=subset, point_normals=subset_planes, gravity=gravity)
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
                       tgt: PreparedCloud, yaw_steps: int,
@@ -546,7 +544,7 @@ class Registrar:
         if gravity is not None and gravity.height is not None:
             options.update(height=gravity.height,
                            height_tolerance=self.config.gravity.height_tolerance)
-        found = []
+        found = [np.zeros((0, 4, 4))]
         for k in range(1, cfg.turns):
             R = axis_angle_matrix(-down, 2 * np.pi * k / cfg.turns) @ best[:3, :3]
             # Turned about the source origin, so a height given still holds for the origin.
@@ -558,13 +556,11 @@ class Registrar:
             top = estimation.distinct_order(
                 poses, scores, rotation_deg=self.config.acceptance.distinct_rotation,
                 translation=cfg.distinct_translation * voxel, limit=cfg.turn_candidates)
-            for T in poses[top]:
-                T = T.copy()
-                T[:3, :3] = T[:3, :3] @ R
-                found.append(self._refine(src, tgt, T, iterations=10, coarse_to_fine=True,
-                                          points=subset, point_normals=subset_planes,
-                                          gravity=gravity))
-        return np.stack(found) if found else np.zeros((0, 4, 4))
+            turned = poses[top]
+            turned[:, :3, :3] = turned[:, :3, :3] @ R
+            found.append(turned)
+        return self._refine(src, tgt, np.concatenate(found), iterations=10, coarse_to_fine=True,
+                            points=subset, point_normals=subset_planes, gravity=gravity)
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
                 free_space: estimation.FreeSpaceTest, stride: int = 1):
@@ -802,7 +798,9 @@ class Registrar:
                 points: np.ndarray | None = None, point_normals: np.ndarray | None = None,
                 schedule: tuple[float, ...] | None = None,
                 gravity: '_Gravity | None' = None) -> np.ndarray:
-        """Refine one pose; ``schedule``: gate multipliers run in turn, ``iterations`` each.
+        """Refine one pose ``T`` (4, 4), or a batch (B, 4, 4) each on its own (one call per stage
+        for the whole batch saves the per-call cost of many small refinements); ``schedule``:
+        gate multipliers run in turn, ``iterations`` each. Returns the shape of ``T``.
 
         With ``gravity``, a pose that keeps it (tilt within ``gravity.tolerance``) is refined
         about the vertical only, so refinement cannot tilt it away (an unconstrained ICP on a
@@ -815,12 +813,14 @@ class Registrar:
         cfg = self.config.refinement
         voxel = self.config.pyramid.voxel_size
         gate = cfg.max_correspondence_distance * voxel
-        if cfg.method == 'none':
+        if cfg.method == 'none' or (T.ndim == 3 and len(T) == 0):
             return T
         if cfg.method == 'gicp':
-            return estimation.gicp(T, src.dense, tgt.dense, max_distance=gate,
-                                   iterations=iterations,
-                                   neighbor_radius=self.config.features.normal_radius * voxel)
+            poses = np.stack([estimation.gicp(
+                pose, src.dense, tgt.dense, max_distance=gate, iterations=iterations,
+                neighbor_radius=self.config.features.normal_radius * voxel)
+                for pose in T.reshape(-1, 4, 4)])
+            return poses.reshape(T.shape)
         # Coarse to fine: a wider gate first pulls in hypotheses that start tens of centimetres
         # off (an SVD on a few noisy matches, a user's rough initial guess).
         stages = [(2.0 * gate, max(iterations // 3, 1))] if coarse_to_fine else []
@@ -833,16 +833,24 @@ class Registrar:
         moving = src.dense if points is None else points
         moving_normals = src.plane_normals if points is None else point_normals
         lines = tgt.line_directions
-        axis = height = None
-        if gravity is not None and gravity.tilt_deg(T) <= self.config.gravity.tolerance:
-            axis, height = -gravity.target_down, gravity.height
-        for stage_gate, stage_iterations in stages:
-            T = estimation.point_to_plane_icp(T, moving, tgt.dense_tree, tgt.dense,
-                                              tgt.normals, max_distance=stage_gate,
-                                              iterations=stage_iterations, axis=axis,
-                                              height=height, moving_normals=moving_normals,
-                                              fixed_lines=lines)
-        return T
+        poses = T.astype(np.float64).reshape(-1, 4, 4)
+        upright = np.zeros(len(poses), dtype=bool)
+        if gravity is not None:
+            upright = gravity.tilt_deg(poses) <= self.config.gravity.tolerance
+        for group in (upright, ~upright):
+            if not group.any():
+                continue
+            axis = height = None
+            if group is upright:
+                axis, height = -gravity.target_down, gravity.height
+            refined = poses[group]
+            for stage_gate, stage_iterations in stages:
+                refined = estimation.point_to_plane_icp(
+                    refined, moving, tgt.dense_tree, tgt.dense, tgt.normals,
+                    max_distance=stage_gate, iterations=stage_iterations, axis=axis,
+                    height=height, moving_normals=moving_normals, fixed_lines=lines)
+            poses[group] = refined
+        return poses.reshape(T.shape)
 
     def _fitness(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray, *,
                  points: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
