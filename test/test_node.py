@@ -764,3 +764,74 @@ def test_pose_covariance_of_a_degenerate_view_is_finite_and_capped():
     assert np.isfinite(cov).all() and eig.min() > 0 and np.isclose(eig.max(), 50.0)
     assert np.isclose(cov[3, 3], 50.0)
     assert np.allclose(pose_covariance(np.eye(4), line[:0], line[:0]), np.eye(6) * 1e2)
+
+
+def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_path):
+    """A 1M-point building of identical rooms: thinned whole to the dense cap, the map no longer
+    registers the frame from a guess; cropped around the guess, it does, and the crop is reused
+    while the prior stays near it."""
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+    from cross_pcr_ros.evaluation.bench import perturbed_guess
+    from cross_pcr_ros.evaluation.scaling import _tiled_map
+
+    pair = make_well_posed_pair(1, target_sensor='lidar', beams=16)
+    map_file = tmp_path / 'building.npy'
+    np.save(map_file, _tiled_map(pair.target.astype(np.float32), 1_000_000))
+    frame = pair.source[::10].astype(np.float32)
+    truth = pair.T_target_source
+    guess = perturbed_guess(truth, 'map crop', (10.0, 0.2))
+    domain = new_domain_id()
+    proc = NodeProcess(domain, tmp_path / 'registrar.log', f'ros.map_file:={map_file}',
+                       'ros.map_crop_radius:=6.0', 'prior.mode:=restrict',
+                       'ros.log_throttle:=0.0')
+    peer = Peer(domain, proc)
+    try:
+        transforms = peer.record(TransformStamped, '/registrar/transform', LATCHED)
+        statuses = peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
+        rosout = peer.record(Log, '/rosout', QoSProfile(
+            depth=500, durability=DurabilityPolicy.TRANSIENT_LOCAL), 'rosout')
+        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
+        guess_pub = peer.node.create_publisher(PoseWithCovarianceStamped,
+                                               '/registrar/initial_guess', 1)
+        reset = peer.node.create_client(Trigger, '/registrar/reset')
+        peer.spin_until(lambda: any(_status(m)[0].startswith('map ready') for m in statuses),
+                        'the map file to be prepared', timeout=60.0)
+        peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
+                        and guess_pub.get_subscription_count() > 0, 'subscriptions')
+
+        def give_guess():
+            msg = PoseWithCovarianceStamped()
+            msg.header.frame_id = 'map'
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            p.x, p.y, p.z = guess[:3, 3]
+            q.x, q.y, q.z, q.w = Rotation.from_matrix(guess[:3, :3]).as_quat()
+            taken = sum('initial guess set' in m.msg for m in rosout)
+            guess_pub.publish(msg)
+            peer.spin_until(lambda: sum('initial guess set' in m.msg for m in rosout) > taken,
+                            'the initial guess to be taken')
+
+        give_guess()
+        cloud = xyz_to_pointcloud2(frame, frame_id='camera')
+        message, values = send(peer, cloud, 11)
+        assert message == 'accepted', values.get('reason')
+        assert values['map_crop_prepared'] == 'true'
+        assert 50_000 < int(values['map_crop_points']) < 500_000
+        T = _transform_of(peer.spin_until(lambda: _stamped(transforms, 11), 'transform')[0])
+        assert _rotation_deg(T[:3, :3], truth[:3, :3]) < 1.5
+        assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.05
+        # The next frame starts from that answer, a few centimetres from the guess: same crop.
+        message, values = send(peer, cloud, 12)
+        assert message == 'accepted' and values['map_crop_prepared'] == 'false'
+
+        # The whole map, from the same guess: thinned everywhere, it does not hold the frame.
+        assert _parameter_setter(peer)('ros.map_crop_radius', 0.0).successful
+        assert reset.wait_for_service(timeout_sec=10.0)
+        future = reset.call_async(Trigger.Request())
+        peer.spin_until(future.done, 'reset')
+        give_guess()
+        message, values = send(peer, cloud, 13)
+        assert 'map_crop_points' not in values
+        assert message != 'accepted'
+    finally:
+        peer.close()
+        assert proc.stop() == 0, proc.output()[-3000:]

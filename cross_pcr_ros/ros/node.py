@@ -91,7 +91,7 @@ try:  # a ROS install has it; a PyPI venv gets it from .ci/build-tf2-msgs
 except ImportError:  # pragma: no cover - depends on the install
     TFMessage = None
 
-from ..core import CrossPCRError, parallel, Registrar
+from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError
 from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES
 from .covariance import pose_covariance
@@ -225,6 +225,10 @@ class RegistrarNode(Node):
         self._map_frame = ''
         self._map_stamp: Time | None = None   # of the map message; None for a map file
         self._prepared = None
+        # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
+        # crop around the prior (reused while the prior stays near its centre).
+        self._map_index: MapIndex | None = None
+        self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
@@ -477,6 +481,7 @@ class RegistrarNode(Node):
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}', {}, None)
             return
         self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
+        self._map_index = self._local_map = None
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
             self._prior = None
@@ -493,6 +498,7 @@ class RegistrarNode(Node):
             self.get_logger().error(f'config not applied: {exc}')
             return
         self._registrar = self._make_registrar(config)
+        self._local_map = None   # its crops were prepared with the old parameters
         self.get_logger().info('core parameters changed: registrar rebuilt')
         if self._calibrating:
             with self._cond:
@@ -629,8 +635,11 @@ class RegistrarNode(Node):
             with self._cond:
                 prior = self._prior if s.use_previous_as_prior else None
         values['prior'] = prior is not None
+        target = self._prepared
+        if prior is not None and not self._calibrating and s.map_crop_radius > 0:
+            target = self._map_crop(prior, s.map_crop_radius, values)
         try:
-            result = self._registrar.register(source, self._prepared,
+            result = self._registrar.register(source, target,
                                               init_T_target_source=prior,
                                               gravity_source=gravity_vector(
                                                   s.gravity_in_camera),
@@ -647,6 +656,26 @@ class RegistrarNode(Node):
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
                             DiagnosticStatus.ERROR)
         return result, child, points, colours, recording
+
+    def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
+        """The prepared map points within ``radius`` [m] of the prior's camera position (raises
+        :class:`_Rejected` when there are too few): what a building-scale map looks like near
+        the camera, at full detail, instead of the whole map thinned to its dense cap."""
+        t0 = time.perf_counter()
+        local = self._local_map
+        if local is None or local.radius != radius:
+            if self._map_index is None:
+                self._map_index = MapIndex(self._map_points)
+            local = self._local_map = LocalMap(self._map_index, self._registrar, radius=radius)
+        misses = local.num_prepared
+        try:
+            target = local.around(prior[:3, 3])
+        except CrossPCRError as exc:
+            raise _Rejected('map crop', f'no map crop around the prior: {exc}') from exc
+        values.update({'map_crop_points': int(target.num_input_points),
+                       'map_crop_prepared': local.num_prepared > misses,
+                       'map_crop_ms': 1e3 * (time.perf_counter() - t0)})
+        return target
 
     def _record(self, source, T: np.ndarray | None, stamp, map_frame: str, camera_frame: str,
                 values: dict[str, Any]) -> None:

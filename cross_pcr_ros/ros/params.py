@@ -84,6 +84,14 @@ class NodeSettings:
     use_previous_as_prior: bool = param(
         True, 'Pass the last accepted transform (or ~/initial_guess) to the registrar as '
         'init_T_target_source.')
+    map_crop_radius: float = param(
+        0.0, 'localize: with a prior (the last accepted pose or ~/initial_guess), register '
+        'against the map points within this radius of the camera instead of the whole map, '
+        'which is thinned to pyramid.max_dense_points: a building-scale map keeps its detail '
+        "where the camera is. The camera's useful range plus the prior's uncertainty (e.g. 8 "
+        'for a depth camera). The crop is prepared again once the prior has moved a quarter of '
+        'the radius; without a prior the whole map is used. 0 = always the whole map.',
+        unit='m', low=0.0, high=100_000.0)
     reset_prior_after_rejects: int = param(
         3, 'Forget the prior after this many consecutive rejections (global relocalisation); '
         '0 = never.', low=0, high=1_000_000)
