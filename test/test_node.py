@@ -768,8 +768,8 @@ def test_pose_covariance_of_a_degenerate_view_is_finite_and_capped():
 
 def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_path):
     """A 1M-point building of identical rooms: thinned whole to the dense cap, the map no longer
-    registers the frame from a guess; cropped around the guess, it does, and the crop is reused
-    while the prior stays near it."""
+    registers the frame from a guess (and the node says so when the map arrives); cropped
+    around the guess, it does, and the crop is reused while the prior stays near it."""
     from cross_pcr_ros.data.synthetic import make_well_posed_pair
     from cross_pcr_ros.evaluation.bench import perturbed_guess
     from cross_pcr_ros.evaluation.scaling import _tiled_map
@@ -782,8 +782,7 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
     guess = perturbed_guess(truth, 'map crop', (10.0, 0.2))
     domain = new_domain_id()
     proc = NodeProcess(domain, tmp_path / 'registrar.log', f'ros.map_file:={map_file}',
-                       'ros.map_crop_radius:=6.0', 'prior.mode:=restrict',
-                       'ros.log_throttle:=0.0')
+                       'prior.mode:=restrict', 'ros.log_throttle:=0.0')
     peer = Peer(domain, proc)
     try:
         transforms = peer.record(TransformStamped, '/registrar/transform', LATCHED)
@@ -793,9 +792,12 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
         peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
         guess_pub = peer.node.create_publisher(PoseWithCovarianceStamped,
                                                '/registrar/initial_guess', 1)
-        reset = peer.node.create_client(Trigger, '/registrar/reset')
-        peer.spin_until(lambda: any(_status(m)[0].startswith('map ready') for m in statuses),
-                        'the map file to be prepared', timeout=60.0)
+        ready = peer.spin_until(lambda: next((_status(m) for m in statuses
+                                              if _status(m)[0].startswith('map ready')), None),
+                                'the map file to be prepared', timeout=60.0)
+        assert float(ready[1]['map_dense_spacing_m']) > 0.1   # 2.5 voxels
+        peer.spin_until(lambda: any('ros.map_crop_radius' in m.msg for m in rosout),
+                        'the hint to crop the thinned map')
         peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
                         and guess_pub.get_subscription_count() > 0, 'subscriptions')
 
@@ -810,28 +812,25 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
             peer.spin_until(lambda: sum('initial guess set' in m.msg for m in rosout) > taken,
                             'the initial guess to be taken')
 
-        give_guess()
         cloud = xyz_to_pointcloud2(frame, frame_id='camera')
+        # The whole map, from the guess: thinned everywhere, it does not hold the frame.
+        give_guess()
         message, values = send(peer, cloud, 11)
+        assert values['prior'] == 'true' and 'map_crop_points' not in values
+        assert message != 'accepted'
+
+        assert _parameter_setter(peer)('ros.map_crop_radius', 6.0).successful
+        give_guess()
+        message, values = send(peer, cloud, 12)
         assert message == 'accepted', values.get('reason')
         assert values['map_crop_prepared'] == 'true'
         assert 50_000 < int(values['map_crop_points']) < 500_000
-        T = _transform_of(peer.spin_until(lambda: _stamped(transforms, 11), 'transform')[0])
+        T = _transform_of(peer.spin_until(lambda: _stamped(transforms, 12), 'transform')[0])
         assert _rotation_deg(T[:3, :3], truth[:3, :3]) < 1.5
         assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.05
         # The next frame starts from that answer, a few centimetres from the guess: same crop.
-        message, values = send(peer, cloud, 12)
-        assert message == 'accepted' and values['map_crop_prepared'] == 'false'
-
-        # The whole map, from the same guess: thinned everywhere, it does not hold the frame.
-        assert _parameter_setter(peer)('ros.map_crop_radius', 0.0).successful
-        assert reset.wait_for_service(timeout_sec=10.0)
-        future = reset.call_async(Trigger.Request())
-        peer.spin_until(future.done, 'reset')
-        give_guess()
         message, values = send(peer, cloud, 13)
-        assert 'map_crop_points' not in values
-        assert message != 'accepted'
+        assert message == 'accepted' and values['map_crop_prepared'] == 'false'
     finally:
         peer.close()
         assert proc.stop() == 0, proc.output()[-3000:]

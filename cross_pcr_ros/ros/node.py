@@ -109,8 +109,22 @@ PACKAGE_LOGGER = 'cross_pcr_ros'
 #: Core parameters whose change rebuilds the registrar (and re-prepares the map).
 _CORE_KEYS = frozenset(spec.name for spec in parameter_specs() if spec.core and not spec.read_only)
 
+#: A whole map whose dense points lie further apart than this many voxels (median) is thinned
+#: too much to hold a camera frame (measured: 1.4 voxels in a 300k-point building of rooms still
+#: registers a frame from a guess, 2.5 in a 1M-point one does not); the node then suggests
+#: ros.map_crop_radius.
+THINNED_MAP_VOXELS = 2.0
+
 _GREEN = np.array([0, 255, 0], dtype=np.uint8)
 _RED = np.array([255, 0, 0], dtype=np.uint8)
+
+
+def _dense_spacing(prepared) -> float:
+    """Median distance [m] from each dense point of a prepared cloud to its nearest other."""
+    if len(prepared.dense) < 2:
+        return 0.0
+    dist, _ = prepared.dense_tree.query(prepared.dense, k=2)
+    return float(np.median(dist[:, 1]))
 
 
 class RosLogHandler(logging.Handler):
@@ -489,7 +503,17 @@ class RegistrarNode(Node):
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
-        self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds', {}, None)
+        spacing = _dense_spacing(prepared)
+        voxel = self._registrar.config.pyramid.voxel_size
+        if (spacing > THINNED_MAP_VOXELS * voxel and not self._calibrating
+                and self._settings.map_crop_radius <= 0):
+            self.get_logger().warning(
+                f'the whole map is thinned to {len(prepared.dense)} dense points, '
+                f'{spacing:.3f} m apart (median; pyramid.voxel_size {voxel:g} m): a camera frame '
+                'may not register against it. Set ros.map_crop_radius (e.g. 8) to register '
+                'frames that have a prior against the map near them at full detail.')
+        self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
+                         {'map_points': len(points), 'map_dense_spacing_m': spacing}, None)
 
     def _rebuild(self) -> None:
         try:
