@@ -801,12 +801,12 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
         peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0
                         and guess_pub.get_subscription_count() > 0, 'subscriptions')
 
-        def give_guess():
+        def give_guess(T=guess):
             msg = PoseWithCovarianceStamped()
             msg.header.frame_id = 'map'
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            p.x, p.y, p.z = guess[:3, 3]
-            q.x, q.y, q.z, q.w = Rotation.from_matrix(guess[:3, :3]).as_quat()
+            p.x, p.y, p.z = T[:3, 3]
+            q.x, q.y, q.z, q.w = Rotation.from_matrix(T[:3, :3]).as_quat()
             taken = sum('initial guess set' in m.msg for m in rosout)
             guess_pub.publish(msg)
             peer.spin_until(lambda: sum('initial guess set' in m.msg for m in rosout) > taken,
@@ -831,6 +831,14 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
         # The next frame starts from that answer, a few centimetres from the guess: same crop.
         message, values = send(peer, cloud, 13)
         assert message == 'accepted' and values['map_crop_prepared'] == 'false'
+        # A prior 1 km off the map: no crop there; the frame still goes to the whole map, so
+        # the wrong prior is rejected and counted (not skipped forever).
+        off = guess.copy()
+        off[:3, 3] += [1000.0, 0.0, 0.0]
+        give_guess(off)
+        message, values = send(peer, cloud, 14)
+        assert values['map_crop'].startswith('none, the whole map')
+        assert not message.startswith('skipped') and values['consecutive_rejects'] == '1'
     finally:
         peer.close()
         assert proc.stop() == 0, proc.output()[-3000:]

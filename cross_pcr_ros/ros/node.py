@@ -682,9 +682,11 @@ class RegistrarNode(Node):
         return result, child, points, colours, recording
 
     def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
-        """The prepared map points within ``radius`` [m] of the prior's camera position (raises
-        :class:`_Rejected` when there are too few): what a building-scale map looks like near
-        the camera, at full detail, instead of the whole map thinned to its dense cap."""
+        """The prepared map points within ``radius`` [m] of the prior's camera position: what a
+        building-scale map looks like near the camera, at full detail, instead of the whole map
+        thinned to its dense cap. Where the crop holds too few points (a prior off the map), the
+        whole map, so that the frame is still registered and a wrong prior is rejected, counted
+        and in the end forgotten (``ros.reset_prior_after_rejects``)."""
         t0 = time.perf_counter()
         local = self._local_map
         if local is None or local.radius != radius:
@@ -695,7 +697,10 @@ class RegistrarNode(Node):
         try:
             target = local.around(prior[:3, 3])
         except CrossPCRError as exc:
-            raise _Rejected('map crop', f'no map crop around the prior: {exc}') from exc
+            values['map_crop'] = f'none, the whole map: {exc}'
+            self._log_rejection('map crop', f'no map crop around the prior, the whole map is '
+                                f'used: {exc}')
+            return self._prepared
         values.update({'map_crop_points': int(target.num_input_points),
                        'map_crop_prepared': local.num_prepared > misses,
                        'map_crop_ms': 1e3 * (time.perf_counter() - t0)})

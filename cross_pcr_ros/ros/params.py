@@ -90,7 +90,8 @@ class NodeSettings:
         'which is thinned to pyramid.max_dense_points: a building-scale map keeps its detail '
         "where the camera is. The camera's useful range plus the prior's uncertainty (e.g. 8 "
         'for a depth camera). The crop is prepared again once the prior has moved a quarter of '
-        'the radius; without a prior the whole map is used. 0 = always the whole map.',
+        'the radius; without a prior, or where the crop holds too few points, the whole map is '
+        'used. 0 = always the whole map.',
         unit='m', low=0.0, high=100_000.0)
     reset_prior_after_rejects: int = param(
         3, 'Forget the prior after this many consecutive rejections (global relocalisation); '
