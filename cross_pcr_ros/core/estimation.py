@@ -124,9 +124,7 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         for b in active:
             dist, idx = found[b]
             delta = _plane_step(moved[b], dist, idx, T[b, :3, :3], has_normal, fixed_points,
-                                fixed_normals, scale, up, across,
-                                moving_normals if fixed_lines is not None else None,
-                                fixed_lines)
+                                fixed_normals, scale, up, across, moving_normals, fixed_lines)
             if delta is None:
                 continue  # too few matches, or a singular system: this pose stops here
             T[b] = _se3_exp(delta) @ T[b]
