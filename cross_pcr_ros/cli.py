@@ -127,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument('target', type=Path, help='target cloud')
     reg.add_argument('--init', metavar='FILE', type=Path,
                      help='initial guess T_target_source: 4x4 matrix file (.txt, .npy)')
+    reg.add_argument('--crop-radius', metavar='M', type=_positive_float,
+                     help='register against the target points within M m of the position of '
+                          "--init (the source origin's): a large map keeps its detail near the "
+                          'guess instead of being thinned whole to pyramid.max_dense_points '
+                          "(the camera's useful range plus the guess's uncertainty, e.g. 8)")
     reg.add_argument('--gravity', metavar='X,Y,Z', type=_vector3,
                      help='direction of gravity (down) in the source frame, e.g. from an IMU; '
                           "the target's down is gravity.target_down (default -z)")
@@ -446,6 +451,19 @@ def _cmd_register(args: argparse.Namespace) -> int:
             raise InputError(f'--init: {exc}') from exc
     if args.height is not None and args.gravity is None:
         raise InputError('--height needs --gravity')
+    if args.crop_radius is not None:
+        from .core import MapIndex
+
+        if init is None:
+            raise InputError('--crop-radius needs --init (the crop is centred on its position)')
+        crop = MapIndex(target).crop(init[:3, 3], args.crop_radius)
+        if len(crop) < 3:
+            raise InputError(f'--crop-radius: {len(crop)} target points within '
+                             f'{args.crop_radius:g} m of the --init position '
+                             f'{np.round(init[:3, 3], 3).tolist()}; is the guess in the target?')
+        _log.info('target cropped to %d of %d points within %g m of the guess', len(crop),
+                  len(target), args.crop_radius)
+        target = crop
     result = Registrar(config).register(source, target, init_T_target_source=init,
                                         gravity_source=args.gravity, source_height=args.height)
     print(repr(result))

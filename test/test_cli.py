@@ -210,6 +210,28 @@ def test_register_passes_gravity(capsys, fake, clouds):
     assert fake.calls[-1]['height'] is None
 
 
+def test_register_crops_the_target_around_the_guess(capsys, fake, clouds, tmp_path):
+    _, target = clouds
+    points = np.load(target)
+    init = tmp_path / 'init.txt'
+    np.savetxt(init, _gt())
+    code, _, err = _run(capsys, 'register', *clouds, '--init', init, '--crop-radius', '1.0')
+    assert code == 0, err
+    cropped = np.asarray(fake.calls[-1]['target'])
+    inside = np.linalg.norm(points - _gt()[:3, 3], axis=1) <= 1.0
+    assert 3 <= len(cropped) == inside.sum() < len(points)
+    np.testing.assert_array_equal(np.sort(cropped, axis=0), np.sort(points[inside], axis=0))
+    _user_error(capsys, 'register', *clouds, '--crop-radius', '1.0',
+                match='--crop-radius needs --init')
+    far = _gt()
+    far[:3, 3] += 100.0
+    np.savetxt(init, far)
+    _user_error(capsys, 'register', *clouds, '--init', init, '--crop-radius', '1.0',
+                match='is the guess in the target?')
+    code, _, err = _run(capsys, 'register', *clouds, '--init', init, '--crop-radius', '-1')
+    assert code == 2 and '--crop-radius' in err
+
+
 def test_register_passes_a_height_with_gravity_only(capsys, fake, clouds):
     code, _, err = _run(capsys, 'register', *clouds, '--gravity', '0,1,0', '--height', '1.25')
     assert code == 0, err
