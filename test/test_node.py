@@ -444,23 +444,42 @@ def test_node_keeps_working_after_bad_input(registrar, scene):
     assert int(values['errors']) == 0 and peer.node_log.alive()
 
 
+_SETTLED = ('frames_processed', 'frames_dropped', 'frames_skipped')
+
+
+def _idle(peer: Peer) -> dict:
+    """The counters of the node's latest status once every cloud it received is accounted for:
+    registered, dropped or skipped, none waiting or in work (a slow registration may have made
+    :func:`send` publish a cloud twice)."""
+    def settled():
+        _, values = _status(peer.received['status'][-1])
+        done = sum(int(values[k]) for k in _SETTLED)
+        return values if int(values['frames_received']) == done else None
+
+    return peer.spin_until(settled, 'the node to finish every cloud it received')
+
+
 def test_latest_frame_wins_and_drops_are_counted(registrar, scene):
     peer = registrar
-    _, before = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 400)
+    send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 400)
+    before = _idle(peer)
     msg = xyz_to_pointcloud2(scene[1], frame_id='camera')
     burst = range(401, 406)
     for sec in burst:  # back to back: far faster than the worker registers them
         msg.header.stamp.sec = sec
         peer.cloud_pub.publish(msg)
-    message, after = _status(peer.spin_until(
+    message, _ = _status(peer.spin_until(
         lambda: _stamped(peer.received['status'], 405), 'the status of the last cloud')[-1])
     assert message == 'accepted'                           # the freshest frame is registered
+    after = _idle(peer)
     processed = {m.header.stamp.sec for m in peer.received['status']} & set(burst)
     assert len(processed) <= 3
-    resent = len(_stamped(peer.received['status'], 400)) - 1   # a slow first send is resent
-    received = int(after['frames_received']) - int(before['frames_received'])
-    dropped = int(after['frames_dropped']) - int(before['frames_dropped'])
-    assert received == len(processed) + resent + dropped   # every frame seen is accounted for
+    delta = {k: int(after[k]) - int(before[k]) for k in ('frames_received',) + _SETTLED}
+    # Every cloud seen is accounted for: each registered one reported its own status, the
+    # others were dropped for a newer one (best effort may also lose some on the way: those
+    # were never received).
+    assert delta['frames_processed'] == len(processed) and delta['frames_skipped'] == 0
+    assert delta['frames_received'] == len(processed) + delta['frames_dropped'] <= len(burst)
 
 
 def test_reset_service_and_initial_guess(registrar, scene):

@@ -513,7 +513,7 @@ class RegistrarNode(Node):
                 'may not register against it. Set ros.map_crop_radius (e.g. 8) to register '
                 'frames that have a prior against the map near them at full detail.')
         self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
-                         {'map_points': len(points), 'map_dense_spacing_m': spacing}, None)
+                         {'map_dense_spacing_m': spacing}, None)
 
     def _rebuild(self) -> None:
         try:
