@@ -27,6 +27,11 @@ registrar:
       backend: 'fpfh'
       # Checkpoint of the learned backend; empty = the one shipped in the package.
       checkpoint: ''
+      # Learned backend: where pyramid.voxel_size differs from the voxel the checkpoint was trained
+      # at, the network sees both clouds scaled by the ratio of the two (an outdoor map at 0.25 m
+      # through a checkpoint of 0.05 m rooms: one fifth; every other stage stays in metres); false
+      # = a ConfigError instead.
+      scale_to_checkpoint: true
       # Radius of the normal estimation neighbourhood. [voxels] Range [1, 100].
       normal_radius: 6.0
       # Dense points whose normal neighbourhood is a line at least this much (1 - lambda_mid /

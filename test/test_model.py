@@ -400,12 +400,50 @@ def test_learned_extractor_end_to_end(tiny_checkpoint, tiny_levels):
         np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-5)
     assert pair.source_dense.shape == feats.dense.shape
     assert pair.target_sparse.shape == (len(other.sparse), 16)
+    strict = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tiny_checkpoint),
+                                            device='cpu', scale_to_checkpoint=False))
     with pytest.raises(ConfigError, match='voxel_size'):
-        extractor.encode(FeatureInput(levels=tuple(tiny_levels), normals=normals,
-                                      voxel_size=0.1))
-    with pytest.raises(ConfigError, match='num_levels'):
-        extractor.encode(FeatureInput(levels=tuple(tiny_levels[:2]), normals=normals,
-                                      voxel_size=VOXEL))
+        strict.encode(FeatureInput(levels=tuple(tiny_levels), normals=normals,
+                                   voxel_size=0.1))
+    for each in (extractor, strict):
+        with pytest.raises(ConfigError, match='num_levels'):
+            each.encode(FeatureInput(levels=tuple(tiny_levels[:2]), normals=normals,
+                                     voxel_size=VOXEL))
+
+
+@pytest.mark.parametrize('factor', [5.0, 0.5])
+def test_learned_extractor_scales_clouds_to_the_checkpoint_voxel(tiny_checkpoint, tiny_levels,
+                                                                factor):
+    # A cloud `factor` times larger, at a voxel `factor` times larger, has the features of the
+    # cloud at the checkpoint's voxel (an outdoor map at 0.25 m through a 0.05 m checkpoint),
+    # both alone and paired, since the network sees it scaled back.
+    extractor = LearnedExtractor(FeatureConfig(backend='learned',
+                                               checkpoint=str(tiny_checkpoint), device='cpu'))
+    normals = np.zeros_like(tiny_levels[0])
+    other_levels = tuple(levels_of(corner(seed=5)))
+    other_normals = np.zeros_like(other_levels[0])
+
+    def features(levels, other, voxel):
+        src = extractor.encode(FeatureInput(levels=levels, normals=normals, voxel_size=voxel))
+        tgt = extractor.encode(FeatureInput(levels=other, normals=other_normals,
+                                            voxel_size=voxel))
+        return src, extractor.pair(src, tgt)
+
+    def grown(levels):
+        return tuple((lvl * np.float32(factor)).astype(np.float32) for lvl in levels)
+
+    src, pair = features(tuple(tiny_levels), other_levels, VOXEL)
+    big_src, big_pair = features(grown(tiny_levels), grown(other_levels), VOXEL * factor)
+    np.testing.assert_allclose(big_src.dense, src.dense, atol=2e-4)
+    np.testing.assert_allclose(big_src.sparse, src.sparse, atol=2e-4)
+    for name in ('source_dense', 'source_sparse', 'target_dense', 'target_sparse'):
+        np.testing.assert_allclose(getattr(big_pair, name), getattr(pair, name), atol=2e-4)
+    # Unscaled, the network sees other neighbourhoods: other features.
+    plain = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tiny_checkpoint),
+                                           device='cpu', scale_to_checkpoint=False))
+    seen_raw = plain.encode(FeatureInput(levels=grown(tiny_levels), normals=normals,
+                                         voxel_size=VOXEL))
+    assert np.abs(seen_raw.dense - src.dense).max() > 1e-2
 
 
 def test_gravity_aligned_extractor_levels_a_tilted_cloud(tmp_path, tiny_levels):

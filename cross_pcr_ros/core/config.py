@@ -69,6 +69,11 @@ class FeatureConfig:
         '(the Cross-PCR network; needs torch and a checkpoint).', choices=('fpfh', 'learned'))
     checkpoint: str = param(
         '', 'Checkpoint of the learned backend; empty = the one shipped in the package.')
+    scale_to_checkpoint: bool = param(
+        True, 'Learned backend: where pyramid.voxel_size differs from the voxel the checkpoint '
+        'was trained at, the network sees both clouds scaled by the ratio of the two (an '
+        'outdoor map at 0.25 m through a checkpoint of 0.05 m rooms: one fifth; every other '
+        'stage stays in metres); false = a ConfigError instead.')
     normal_radius: float = param(
         6.0, 'Radius of the normal estimation neighbourhood.', unit='voxels', low=1.0,
         high=100.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -101,22 +102,39 @@ class LearnedExtractor:
                                   f'to it: the file is damaged; reinstall the package')
         self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device)
         self._warned_up = False
+        self._warned_scales: set[float] = set()
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
                   self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
 
     def __repr__(self) -> str:
         return f'LearnedExtractor({self.checkpoint.name}, device={self.device})'
 
-    def _check_input(self, cloud: FeatureInput) -> None:
+    def _scale(self, cloud: FeatureInput) -> float:
+        """The factor the network sees ``cloud``'s coordinates scaled by: 1 at the
+        checkpoint's voxel, else checkpoint voxel / ``cloud.voxel_size``
+        (``features.scale_to_checkpoint``).
+
+        :raises ConfigError: on another pyramid depth, or another voxel with scaling off.
+        """
         cfg = self.model_config
-        if not math.isclose(cloud.voxel_size, cfg.voxel_size, rel_tol=1e-6):
-            raise ConfigError(f'pyramid.voxel_size={cloud.voxel_size:g} m but checkpoint '
-                              f'{self.checkpoint.name} was trained with voxel_size '
-                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match')
         if len(cloud.levels) != cfg.num_levels:
             raise ConfigError(f'pyramid.num_levels={len(cloud.levels)} but checkpoint '
                               f'{self.checkpoint.name} was trained with {cfg.num_levels} '
                               f'levels; set pyramid.num_levels to match')
+        if math.isclose(cloud.voxel_size, cfg.voxel_size, rel_tol=1e-6):
+            return 1.0
+        if not self.config.scale_to_checkpoint:
+            raise ConfigError(f'pyramid.voxel_size={cloud.voxel_size:g} m but checkpoint '
+                              f'{self.checkpoint.name} was trained with voxel_size '
+                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match, or '
+                              f'features.scale_to_checkpoint=true to scale the clouds for it')
+        scale = cfg.voxel_size / cloud.voxel_size
+        if scale not in self._warned_scales:
+            _log.info('checkpoint %s was trained at a %g m voxel, the clouds come at %g m: the '
+                      'network sees them scaled by %.4g (features.scale_to_checkpoint)',
+                      self.checkpoint.name, cfg.voxel_size, cloud.voxel_size, scale)
+            self._warned_scales.add(scale)
+        return scale
 
     def _levelled(self, cloud: FeatureInput) -> tuple[np.ndarray, ...]:
         """The levels turned about the dense centroid so that ``cloud.up`` becomes +z, as in
@@ -139,13 +157,19 @@ class LearnedExtractor:
         sparse features before attention, both L2-normalised; ``state`` is the device-side
         :class:`~cross_pcr_ros.model.network.Encoded` that :meth:`pair` needs.
         """
-        self._check_input(cloud)
+        scale = self._scale(cloud)
         cfg = self.model_config
+        levels = cloud.levels
+        if scale != 1.0:
+            # Every radius of the network is in checkpoint voxels: scaled, the cloud has the
+            # checkpoint's voxel. Normals and turns about the centroid do not change with it.
+            levels = tuple((lvl * np.float32(scale)).astype(np.float32) for lvl in levels)
+            cloud = replace(cloud, levels=levels, voxel_size=cfg.voxel_size)
         # Input features are rotation invariant: made on the cloud as given, with the
         # registrar's normals when it estimated them the way the inputs need.
-        inputs = input_features(cloud.levels, cfg.input_features, cfg.voxel_size,
+        inputs = input_features(levels, cfg.input_features, cfg.voxel_size,
                                 normals=cloud.normals if same_normals(self.config) else None)
-        levels = self._levelled(cloud) if cfg.gravity_aligned else cloud.levels
+        levels = self._levelled(cloud) if cfg.gravity_aligned else levels
         with torch.inference_mode():
             pyr = model_pyramid(levels, cfg, self.device, inputs=inputs)
             encoded = self.model.encode(pyr)
