@@ -545,7 +545,9 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                                 'height of `cross_pcr_planar` (a ground robot tracking its '
                                 'pose).',
         CROSS_PCR_LEARNED: 'the same as `cross_pcr` with `features.backend=learned` (the '
-                           'shipped checkpoint; see docs/training.md).',
+                           'shipped checkpoint, trained at a 0.05 m voxel; at another voxel '
+                           'the network sees the clouds scaled to it, '
+                           '`features.scale_to_checkpoint`; see docs/training.md).',
         CROSS_PCR_LEARNED_GRAVITY: 'the same as `cross_pcr_gravity` with '
                                    '`features.backend=learned`; a gravity-aligned checkpoint '
                                    'levels both clouds with it.',
