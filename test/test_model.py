@@ -615,6 +615,25 @@ def test_registrar_with_learned_backend_registers(tiny_checkpoint):
     assert np.isfinite(result.T_target_source).all()
 
 
+def test_registrar_runs_the_learned_backend_at_another_voxel(tiny_checkpoint):
+    # The checkpoint is trained at 0.05 m; a scene five times larger registered at 0.25 m goes
+    # through the network scaled back (features.scale_to_checkpoint), and only with it.
+    options = {'features.backend': 'learned', 'features.checkpoint': str(tiny_checkpoint),
+               'features.device': 'cpu', 'pyramid.voxel_size': 5 * VOXEL}
+    target = corner(seed=11, size=0.8, n=3000) * np.float32(5.0)
+    angle = 0.2
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                    [0, 0, 1]], np.float32)
+    source = (target - 2.0) @ rot + np.float32(0.25)
+    result = Registrar(RegistrarConfig().replace(**options)).register(source, target)
+    assert result.T_target_source.shape == (4, 4)
+    assert np.isfinite(result.T_target_source).all()
+    strict = Registrar(RegistrarConfig().replace(**options,
+                                                 **{'features.scale_to_checkpoint': False}))
+    with pytest.raises(ConfigError, match='scale_to_checkpoint'):
+        strict.register(source, target)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason='no CUDA device')
 def test_cuda_forward_matches_cpu(tiny_levels):
     net = tiny_net().eval()
