@@ -834,15 +834,14 @@ class Registrar:
         moving_normals = src.plane_normals if points is None else point_normals
         lines = tgt.line_directions
         poses = T.astype(np.float64).reshape(-1, 4, 4)
-        upright = np.zeros(len(poses), dtype=bool)
+        # (poses, the axis and height their updates keep): upright ones turn about up only.
+        groups = [(np.ones(len(poses), dtype=bool), None, None)]
         if gravity is not None:
             upright = gravity.tilt_deg(poses) <= self.config.gravity.tolerance
-        for group in (upright, ~upright):
+            groups = [(upright, -gravity.target_down, gravity.height), (~upright, None, None)]
+        for group, axis, height in groups:
             if not group.any():
                 continue
-            axis = height = None
-            if group is upright:
-                axis, height = -gravity.target_down, gravity.height
             refined = poses[group]
             for stage_gate, stage_iterations in stages:
                 refined = estimation.point_to_plane_icp(

@@ -163,7 +163,8 @@ class LearnedExtractor:
         if scale != 1.0:
             # Every radius of the network is in checkpoint voxels: scaled, the cloud has the
             # checkpoint's voxel. Normals and turns about the centroid do not change with it.
-            levels = tuple((lvl * np.float32(scale)).astype(np.float32) for lvl in levels)
+            levels = tuple((lvl * np.float32(scale)).astype(np.float32, copy=False)
+                           for lvl in levels)
             cloud = replace(cloud, levels=levels, voxel_size=cfg.voxel_size)
         # Input features are rotation invariant: made on the cloud as given, with the
         # registrar's normals when it estimated them the way the inputs need.
