@@ -154,6 +154,12 @@ registrar:
       # the floor, ceiling and wall directions of a room), not only about the up the best
       # hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 degrees).
       source_axes: true
+      # Without gravity, the target direction the search and turns go about: gravity (the up of
+      # gravity.target_down) or auto (that up when it is within 10 degrees of a dominant axis of
+      # the target normals, as in a map with its floor level; else the most populated dominant
+      # axis: a map built in a tilted camera frame, as 3DMatch fragments are). One of: auto,
+      # gravity.
+      target_up: 'auto'
       # Turns about up tried per extra axis of source_axes. Range [4, 720].
       axis_yaw_steps: 24
       # Distinct best poses per extra axis of source_axes that are refined and re-scored. Range [1,

@@ -508,6 +508,52 @@ def test_without_gravity_the_search_also_turns_about_the_source_axes(flip_deg):
     assert best > 30.0 and ups == 1 and count == config.candidates
 
 
+@pytest.mark.parametrize('target_up', ['auto', 'gravity'])
+def test_without_gravity_a_tilted_target_is_searched_about_its_own_axis(target_up,
+                                                                         monkeypatch):
+    """A map in a tilted frame (as 3DMatch fragments are: a camera's): searched about the map's
+    z, which is no axis of its room, no raw pose of the search is upright in the room;
+    ``search.target_up`` auto searches about the map's most populated axis instead, and its
+    raw poses hold the truth. A level map keeps the configured up."""
+    from cross_pcr_ros.core.registrar import _AXES
+
+    rng = np.random.default_rng(5)
+    room = asymmetric_corner(rng)
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler('xyz', [35.0, -20.0, 10.0], degrees=True).as_matrix()
+    target = transform_points(tilt, room).astype(np.float32)
+    gt_room = pose(40.0, [0.4, 0.3, 0.0])
+    source = view_of(room, gt_room, [1.5, 1.2], 2.5)
+    gt = tilt @ gt_room
+    wrong = gt @ pose(180.0, [0.0, 0.0, 0.0])  # a best hypothesis turned half round
+    registrar, src, tgt = prepared_without_free_space(source, target)
+    registrar = Registrar(registrar.config.replace(**{'search.target_up': target_up}))
+    down = registrar._search_down(tgt, None)
+    configured = _AXES[registrar.config.gravity.target_down]
+    room_up = tilt[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    if target_up == 'auto':
+        # The floor has the most normals: its axis, either sign.
+        assert abs(down @ room_up) > 0.99
+        level = registrar.prepare(room.astype(np.float32))
+        np.testing.assert_array_equal(registrar._search_down(level, None), configured)
+    else:
+        np.testing.assert_array_equal(down, configured)
+    # The raw poses of the search (a refinement from far off can still pull some in).
+    monkeypatch.setattr(registrar, '_refine', lambda s_, t_, T, **kwargs: T)
+    stride = -(-len(src.dense) // registrar.config.estimation.rescore_points)
+    poses = registrar._search(src, tgt, src.dense[::stride], src.normals[::stride],
+                              src.plane_normals[::stride], wrong, None, {})
+    rot, trans = relative_motion(gt[None], poses)
+    if target_up == 'auto':
+        # Within half a turn step of the axis searches (360 / 24 deg) and a cell or two.
+        assert np.any((rot < 8.0) & (trans < 0.3)), (rot.min(), trans.min())
+    else:
+        # Every pose stands one of the source's axes along the map's z, which is this far
+        # from each axis of the room.
+        off = np.degrees(np.arccos(np.abs(tilt[:3, :3].T @ np.array([0, 0, 1.0])).max()))
+        assert off > 25.0 and rot.min() > off - 5.0, (off, rot.min())
+
+
 def test_the_score_weighs_what_stands_off_the_largest_planes_more():
     """A map with a gap in its wall where the view's wall lands (a patch the LiDAR missed):
     counted point by point, a slide that moves the view's wall onto covered wall but its box

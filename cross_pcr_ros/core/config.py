@@ -234,6 +234,12 @@ class SearchConfig:
         '(both signs: the floor, ceiling and wall directions of a room), not only about the up '
         'the best hypothesis implies (a wrong hypothesis can imply an up turned by 90 or 180 '
         'degrees).')
+    target_up: str = param(
+        'auto', 'Without gravity, the target direction the search and turns go about: '
+        'gravity (the up of gravity.target_down) or auto (that up when it is within '
+        '10 degrees of a dominant axis of the target normals, as in a map with its '
+        'floor level; else the most populated dominant axis: a map built in a tilted camera '
+        'frame, as 3DMatch fragments are).', choices=('auto', 'gravity'))
     axis_yaw_steps: int = param(
         24, 'Turns about up tried per extra axis of source_axes.', low=4, high=720)
     axis_candidates: int = param(

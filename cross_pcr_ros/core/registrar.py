@@ -59,6 +59,9 @@ PRIOR_SLACK = 1.5
 CREDIBLE_RIVALS = 3
 #: Source ups closer than this [deg] count as one in the correlative search.
 DISTINCT_UP_DEG = 20.0
+#: A target whose up (``gravity.target_down``) is within this [deg] of a dominant axis of its
+#: normals is taken as level by ``search.target_up`` auto.
+UPRIGHT_TARGET_DEG = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +101,12 @@ class PreparedCloud:
         """:attr:`lines` when some dense point lies on a line, else None (once per cloud: a
         prepared map serves many registrations)."""
         return self.lines if self.lines.any() else None
+
+    @cached_property
+    def axes(self) -> np.ndarray:
+        """(3, 3) the dominant axes of the dense normals as rows, most populated first
+        (:func:`~cross_pcr_ros.core.pointcloud.dominant_axes`; once per cloud)."""
+        return dominant_axes(self.normals)
 
     @cached_property
     def plane_normals(self) -> np.ndarray:
@@ -261,7 +270,8 @@ class Registrar:
         return RegistrationResult(timings_ms=timings, **core)
 
     # -- the chain ----------------------------------------------------------------------------
-    def _gravity(self, gravity_source: object, source_height: object = None) -> '_Gravity':
+    def _gravity(self, gravity_source: object, source_height: object = None, *,
+                 target_down: np.ndarray | None = None) -> '_Gravity':
         g = np.asarray(gravity_source, dtype=np.float64)
         if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
@@ -275,7 +285,7 @@ class Registrar:
             if isinstance(source_height, bool) or not math.isfinite(height):
                 raise InputError(f'source_height must be a finite number [m], got '
                                  f'{source_height!r}')
-        down = _AXES[self.config.gravity.target_down]
+        down = _AXES[self.config.gravity.target_down] if target_down is None else target_down
         g = g / np.linalg.norm(g)
         return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down),
                         height=height)
@@ -477,7 +487,7 @@ class Registrar:
         ``axis_yaw_steps`` turns and ``axis_candidates`` poses each.
         """
         cfg = self.config.search
-        down = _AXES[self.config.gravity.target_down]
+        down = self._search_down(tgt, gravity)
         runs = [(gravity, cfg.yaw_steps, cfg.candidates)]
         if gravity is None:
             ups = [best[:3, :3].T @ -down]
@@ -487,8 +497,10 @@ class Registrar:
                     for up in (axis, -axis):
                         if all(up @ other < limit for other in ups):
                             ups.append(up)
-            runs = [(self._gravity(-up), cfg.yaw_steps, cfg.candidates) if i == 0 else
-                    (self._gravity(-up), cfg.axis_yaw_steps, cfg.axis_candidates)
+            runs = [(self._gravity(-up, target_down=down), cfg.yaw_steps, cfg.candidates)
+                    if i == 0 else
+                    (self._gravity(-up, target_down=down), cfg.axis_yaw_steps,
+                     cfg.axis_candidates)
                     for i, up in enumerate(ups)]
         info['search_ups'] = len(runs)
         found = [np.zeros((0, 4, 4))]
@@ -499,6 +511,19 @@ class Registrar:
             found.append(top)
         return self._refine(src, tgt, np.concatenate(found), iterations=10, coarse_to_fine=True,
                             points=subset, point_normals=subset_planes, gravity=gravity)
+
+    def _search_down(self, tgt: PreparedCloud, gravity: '_Gravity | None') -> np.ndarray:
+        """(3,) the target direction the search and the turns take as down: the gravity's;
+        without one ``gravity.target_down``, or with ``search.target_up`` auto and a target
+        whose dominant axes are all further than :data:`UPRIGHT_TARGET_DEG` from it, the
+        target's most populated axis (either sign does: the source's axes are tried both
+        ways and the turns go all round)."""
+        down = _AXES[self.config.gravity.target_down]
+        if gravity is not None or self.config.search.target_up == 'gravity':
+            return down if gravity is None else gravity.target_down
+        if np.abs(tgt.axes @ down).max() >= np.cos(np.radians(UPRIGHT_TARGET_DEG)):
+            return down
+        return -tgt.axes[0]
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
                       tgt: PreparedCloud, yaw_steps: int,
@@ -539,7 +564,7 @@ class Registrar:
         source frame, and their normals as the refinement takes them."""
         cfg = self.config.search
         voxel = self.config.pyramid.voxel_size
-        down = _AXES[self.config.gravity.target_down]
+        down = self._search_down(tgt, gravity)
         options = {}
         if gravity is not None and gravity.height is not None:
             options.update(height=gravity.height,
