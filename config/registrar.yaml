@@ -216,11 +216,15 @@ registrar:
       distinct_translation: 6.0
     prior:
       # seed: add the guess (refined) as a hypothesis; restrict: also keep only candidates
-      # consistent with the guess and reject answers far from it. One of: seed, restrict.
+      # consistent with the guess and reject answers far from it; track: as restrict, but first
+      # refine the guess alone (no descriptors, no matching) and return that answer when it passes
+      # every acceptance check (no ambiguity check: it has no rivals), else run the chain as
+      # restrict (a robot tracking its pose frame to frame). One of: seed, restrict, track.
       mode: 'seed'
-      # restrict: accepted deviation of the answer from the guess. [m] Range [0, inf].
+      # restrict and track: accepted deviation of the answer from the guess. [m] Range [0, inf].
       translation_radius: 1.0
-      # restrict: accepted rotation of the answer away from the guess. [deg] Range [0, 180].
+      # restrict and track: accepted rotation of the answer away from the guess. [deg] Range [0,
+      # 180].
       rotation_radius: 30.0
     gravity:
       # Direction of gravity in the target frame (REP 103 maps: -z). One of: -z, +z, -y, +y, -x,

@@ -560,6 +560,27 @@ def test_planar_methods_give_the_registrar_gravity_and_the_height(monkeypatch):
     assert all(math.isfinite(c['source_height']) for c in planar)
 
 
+def test_the_tracking_method_runs_the_registrar_in_track_mode_from_the_guess(monkeypatch):
+    from cross_pcr_ros.core import Registrar
+
+    calls = []
+    original = Registrar.register
+
+    def spy(self, source, target, **kwargs):
+        calls.append((self.config.prior.mode, kwargs.get('init_T_target_source') is not None))
+        return original(self, source, target, **kwargs)
+
+    monkeypatch.setattr(Registrar, 'register', spy)
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=(bench.CROSS_PCR_GUESS, bench.CROSS_PCR_TRACK),
+                             config=_fast_config())
+    for dataset in report.datasets:
+        assert len(dataset.records[bench.CROSS_PCR_TRACK]) >= 1
+    assert ('track', True) in calls and ('restrict', True) in calls
+    assert all(guessed for mode, guessed in calls if mode == 'track')
+    assert bench.paired_reference(bench.CROSS_PCR_TRACK, bench.METHODS) == 'cross_pcr_guess'
+
+
 def test_paired_counts_compare_two_methods_pair_by_pair():
     from types import SimpleNamespace as Record
 

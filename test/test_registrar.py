@@ -116,6 +116,63 @@ def test_initial_guess_seed_and_restrict(demo_pair):
     assert not (wrong.accepted and not success(wrong, gt))
 
 
+def tracking_case(seed):
+    """A well-posed synthetic view, its map prepared, and the benchmark's guess (10 deg, 0.5 m
+    off the truth)."""
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+    from cross_pcr_ros.evaluation.bench import perturbed_guess
+
+    pair = make_well_posed_pair(seed)
+    guess = perturbed_guess(pair.T_target_source, f'lidar-s{seed}-v{pair.view}')
+    return (pair.source.astype(np.float32), pair.target.astype(np.float32),
+            pair.T_target_source, guess)
+
+
+def test_tracking_returns_the_refined_guess_without_descriptors_when_it_passes(monkeypatch):
+    """prior.mode track: a guess that refines into an answer passing every check is the result;
+    the source gets no descriptors and the chain does not run. The answer is the one the chain
+    finds from the same guess, and its correspondences are inliers under it."""
+    source, target, gt, guess = tracking_case(1)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'}))
+    tgt = registrar.prepare(target)
+    encoded = []
+    encode = registrar._extractor.encode
+    monkeypatch.setattr(registrar._extractor, 'encode',
+                        lambda feats: encoded.append(len(feats.levels[0])) or encode(feats))
+    tracked = registrar.register(source, tgt, init_T_target_source=guess)
+    assert tracked.accepted and tracked.info['track'] is True, tracked.reason
+    assert encoded == [] and 'track' in tracked.timings_ms and 'dense' not in tracked.timings_ms
+    assert success(tracked, gt, 2.0, 0.05)
+    assert tracked.num_correspondences >= registrar.config.acceptance.min_inliers
+    residual = np.linalg.norm(
+        tracked.correspondences_source @ tracked.T_target_source[:3, :3].T
+        + tracked.T_target_source[:3, 3] - tracked.correspondences_target, axis=1)
+    limit = registrar.config.acceptance.inlier_distance * registrar.config.pyramid.voxel_size
+    assert tracked.inlier_mask.all() and (residual < limit).all()
+    chain = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'})).register(
+        source, tgt, init_T_target_source=guess)
+    rot, trans = relative_motion(tracked.T_target_source, chain.T_target_source)
+    assert chain.accepted and rot < 0.1 and trans < 0.005, (rot, trans)
+
+
+def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check():
+    """A guess whose refinement violates free space (it slides to 10 deg and 0.37 m off): the
+    chain runs as with prior.mode restrict, gives the same answer to the bit, and says why the
+    tracked one was rejected."""
+    source, target, gt, guess = tracking_case(7)
+    base = RegistrarConfig()
+    registrar = Registrar(base.replace(**{'prior.mode': 'track'}))
+    tgt = registrar.prepare(target)
+    result = registrar.register(source, tgt, init_T_target_source=guess)
+    assert result.info['track_rejected'].startswith('free_space_violation'), result.info
+    assert 'track' in result.timings_ms and 'dense' in result.timings_ms
+    chain = Registrar(base.replace(**{'prior.mode': 'restrict'})).register(
+        source, tgt, init_T_target_source=guess)
+    np.testing.assert_array_equal(result.T_target_source, chain.T_target_source)
+    assert (result.accepted, result.reason) == (chain.accepted, chain.reason)
+    assert result.accepted and success(result, gt, 5.0, 0.2)
+
+
 def test_bad_inputs_raise_clear_errors():
     registrar = Registrar()
     good = np.random.default_rng(0).uniform(-1, 1, (2000, 3))

@@ -23,7 +23,7 @@ def test_tiled_map_repeats_the_room_on_a_grid():
 def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
                  '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense',
-                 '--rivals', 'global,fpfh_ransac,bogus'])
+                 '--rivals', 'track,global,fpfh_ransac,bogus'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
@@ -49,6 +49,8 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     rivals = {p['label']: p for p in report['points'] if p['sweep'] == 'rival'}
     assert 'bogus' in report['settings']['unavailable_rivals']
     assert rivals['global']['size'] == 12000
+    # Tracking from the same guess ends near the truth, as the chain does.
+    assert rivals['track']['size'] == 12000 and rivals['track']['translation_error_m'] < 0.1
     if importlib.util.find_spec('open3d') is None:
         assert 'fpfh_ransac' in report['settings']['unavailable_rivals']
     else:
@@ -66,6 +68,7 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
     assert '| nonsense | - | not measured:' in md
     assert '| this registrar from the guess | 12,000 |' in md
     assert '| this registrar, no guess | 12,000 |' in md
+    assert '| this registrar tracking from the guess (`prior.mode=track`) | 12,000 |' in md
     assert '| bogus | - | not measured: unknown' in md
 
 

@@ -314,13 +314,17 @@ class PriorConfig:
 
     mode: str = param(
         'seed', 'seed: add the guess (refined) as a hypothesis; restrict: also keep only '
-        'candidates consistent with the guess and reject answers far from it.',
-        choices=('seed', 'restrict'))
+        'candidates consistent with the guess and reject answers far from it; track: as '
+        'restrict, but first refine the guess alone (no descriptors, no matching) and return '
+        'that answer when it passes every acceptance check (no ambiguity check: it has no '
+        'rivals), else run the chain as restrict (a robot tracking its pose frame to frame).',
+        choices=('seed', 'restrict', 'track'))
     translation_radius: float = param(
-        1.0, 'restrict: accepted deviation of the answer from the guess.', unit='m', low=0.0)
+        1.0, 'restrict and track: accepted deviation of the answer from the guess.', unit='m',
+        low=0.0)
     rotation_radius: float = param(
-        30.0, 'restrict: accepted rotation of the answer away from the guess.', unit='deg',
-        low=0.0, high=180.0)
+        30.0, 'restrict and track: accepted rotation of the answer away from the guess.',
+        unit='deg', low=0.0, high=180.0)
 
 
 @dataclass(frozen=True)

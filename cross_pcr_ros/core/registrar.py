@@ -22,12 +22,15 @@ Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`
 
 An initial guess ``init_T_target_source`` always enters as an extra hypothesis
 (``prior.mode = seed``); with ``prior.mode = restrict`` candidates inconsistent with the guess
-are dropped before matching and answers further than the prior radii from it are rejected.
+are dropped before matching and answers further than the prior radii from it are rejected;
+``prior.mode = track`` first refines the guess alone, without descriptors or matching, and
+returns that answer when it passes the acceptance checks (``info['track']``), else runs the
+chain as restrict (``info['track_rejected']`` says why).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 import logging
 import math
@@ -88,7 +91,7 @@ class PreparedCloud:
     variation: np.ndarray
     lines: np.ndarray
     planar: np.ndarray
-    features: CloudFeatures
+    features: CloudFeatures | None  # None only inside a registration that has not needed them
     voxel_size: float
     backend: str
     num_input_points: int
@@ -162,7 +165,14 @@ class Registrar:
         """
         if isinstance(cloud, PreparedCloud):
             self._check_prepared(cloud, name)
-            return cloud
+            return self._described(cloud, up)
+        return self._described(self._geometry(cloud, viewpoint=viewpoint, name=name,
+                                              apply_range_gate=apply_range_gate), up)
+
+    def _geometry(self, cloud: np.ndarray, *, viewpoint: np.ndarray | None, name: str,
+                  apply_range_gate: bool) -> PreparedCloud:
+        """:meth:`prepare` without the descriptors (``features`` None): all that a refinement
+        and the acceptance checks need."""
         start = time.perf_counter()
         cfg = self.config
         points = as_points(cloud, name)
@@ -200,22 +210,31 @@ class Registrar:
         planar = largest_planes(levels[0], normals, count=est.plane_count,
                                 distance=est.plane_distance * voxel)
         dense_tree = cKDTree(levels[0])
-        if isinstance(up, str):
-            if up != 'map':
-                raise InputError(f"up must be a 3-vector, None or 'map', got {up!r}")
-            up = -_AXES[cfg.gravity.target_down]
-        elif up is not None:
-            up = np.asarray(up, dtype=np.float64).reshape(3)
-        feats = FeatureInput(levels=tuple(levels), normals=normals, voxel_size=voxel, up=up)
-        features = self._extractor.encode(feats)
-        _check_features(self._extractor.name, features.dense, features.sparse)
         return PreparedCloud(
             levels=tuple(levels), normals=normals, variation=variation, lines=lines,
-            planar=planar,
-            features=features, voxel_size=voxel,
+            planar=planar, features=None, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
             sparse_tree=cKDTree(levels[-1]))
+
+    def _described(self, cloud: PreparedCloud, up: np.ndarray | str | None) -> PreparedCloud:
+        """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
+        them."""
+        if cloud.features is not None:
+            return cloud
+        start = time.perf_counter()
+        if isinstance(up, str):
+            if up != 'map':
+                raise InputError(f"up must be a 3-vector, None or 'map', got {up!r}")
+            up = -_AXES[self.config.gravity.target_down]
+        elif up is not None:
+            up = np.asarray(up, dtype=np.float64).reshape(3)
+        feats = FeatureInput(levels=cloud.levels, normals=cloud.normals,
+                             voxel_size=cloud.voxel_size, up=up)
+        features = self._extractor.encode(feats)
+        _check_features(self._extractor.name, features.dense, features.sparse)
+        return replace(cloud, features=features,
+                       prepare_ms=cloud.prepare_ms + (time.perf_counter() - start) * 1e3)
 
     def register(self, source: np.ndarray | PreparedCloud, target: np.ndarray | PreparedCloud,
                  *, init_T_target_source: np.ndarray | None = None,
@@ -258,16 +277,67 @@ class Registrar:
         gravity = (None if gravity_source is None
                    else self._gravity(gravity_source, source_height))
         tick = time.perf_counter()
-        src = self.prepare(source, name='source', apply_range_gate=True,
-                           viewpoint=np.zeros(3),
-                           up=None if gravity is None else -gravity.source_down)
+        if isinstance(source, PreparedCloud):
+            self._check_prepared(source, 'source')
+            src = source
+        else:
+            src = self._geometry(source, name='source', apply_range_gate=True,
+                                 viewpoint=np.zeros(3))
         timings['prepare_source'] = (time.perf_counter() - tick) * 1e3
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
+        tracked = None
+        if init is not None and self.config.prior.mode == 'track':
+            tracked = self._track(src, tgt, init, timings, gravity)
+            if tracked['accepted']:
+                timings['total'] = (time.perf_counter() - t_start) * 1e3
+                return RegistrationResult(timings_ms=timings, **tracked)
+        tick = time.perf_counter()
+        src = self._described(src, None if gravity is None else -gravity.source_down)
+        timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
         core = self._match_and_estimate(src, tgt, init, timings, gravity)
+        if tracked is not None:
+            core['info']['track_rejected'] = tracked['reason']
         timings['total'] = (time.perf_counter() - t_start) * 1e3
         return RegistrationResult(timings_ms=timings, **core)
+
+    def _track(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
+               timings: dict[str, float], gravity: '_Gravity | None') -> dict:
+        """``prior.mode`` track: the guess ``init`` (4, 4) alone, refined with the wide schedule
+        a guess gets in the chain and then to convergence, checked like any answer (there are no
+        rivals, so no ambiguity). ``src`` needs no descriptors. Its time goes to
+        ``timings['track']``; the result's correspondences are the refinement's nearest
+        neighbours within ``acceptance.inlier_distance``."""
+        cfg = self.config
+        stages: dict[str, float] = {}
+        clock = _Clock(stages)
+        stride = -(-len(src.dense) // cfg.estimation.rescore_points)
+        wide = self._refine(src, tgt, init, iterations=10, points=src.dense[::stride],
+                            point_normals=src.plane_normals[::stride],
+                            schedule=GUESS_SCHEDULE, gravity=gravity)
+        T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
+        _, inliers, _, nearest = self._fitness(src, tgt, T)
+        corr = np.stack([np.flatnonzero(inliers), nearest[inliers]], axis=1)
+        score = float(estimation.truncated_count_scores(
+            T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * cfg.pyramid.voxel_size)[0])
+        out = self._finish(src, tgt, T, corr, 1, score, {'track': True}, clock, init=init,
+                           gravity=gravity, free_space=estimation.FreeSpaceTest(src.dense))
+        timings['track'] = sum(stages.values())
+        return out
+
+    def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
+                          gravity: '_Gravity | None', *, coarse_to_fine: bool) -> np.ndarray:
+        """The answer's refinement of ``T`` (4, 4) on every dense point; with ``gravity``, held
+        upright (and at the height given) when the free refinement leaves them."""
+        iterations = self.config.refinement.max_iterations
+        refined = self._refine(src, tgt, T, iterations=iterations, coarse_to_fine=coarse_to_fine)
+        if gravity is not None and self._ruled_out(refined[None], None, gravity)[0]:
+            # The free refinement tilted the pose away from gravity (or moved it off the
+            # height given): keep it upright (and at that height).
+            refined = self._refine(src, tgt, T, iterations=iterations, gravity=gravity,
+                                   coarse_to_fine=coarse_to_fine)
+        return refined
 
     # -- the chain ----------------------------------------------------------------------------
     def _gravity(self, gravity_source: object, source_height: object = None, *,
@@ -317,7 +387,7 @@ class Registrar:
         pairs, sims = matching.topk_candidates(
             feats.source_sparse, feats.target_sparse, cfg.sparse.top_k, mutual=cfg.sparse.mutual,
             max_candidates=cfg.sparse.max_candidates)
-        if init is not None and cfg.prior.mode == 'restrict':
+        if init is not None and cfg.prior.mode != 'seed':
             keep = self._consistent_with_prior(src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]],
                                                init, src.sparse)
             pairs, sims = pairs[keep], sims[keep]
@@ -357,7 +427,7 @@ class Registrar:
                                                                   groups, group_w, gravity)
                 clock.lap('svd')
         if init is not None:
-            if cfg.prior.mode == 'restrict' and len(hypotheses):
+            if cfg.prior.mode != 'seed' and len(hypotheses):
                 # Raw hypotheses are loose (refinement moves them): keep a wider region here,
                 # the exact radii apply after refinement.
                 rot, trans = relative_motion(init[None], hypotheses)
@@ -406,7 +476,7 @@ class Registrar:
                                       gravity)
             num_chain = len(refined_T)
             clock.lap('rescoring')
-            restricted = init is not None and cfg.prior.mode == 'restrict'
+            restricted = init is not None and cfg.prior.mode != 'seed'
             if cfg.search.enabled and not restricted and \
                     dense_fit.max(initial=-np.inf) > -np.inf:
                 # Poses the features missed, and the alternatives of a symmetric room.
@@ -458,13 +528,8 @@ class Registrar:
             winner_score = float(scores[top[0]])
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
-        T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
-                         coarse_to_fine=cfg.estimation.rescore_top == 0)
-        if gravity is not None and self._ruled_out(T[None], None, gravity)[0]:
-            # The free refinement tilted the winner away from gravity (or moved it off the
-            # height given): keep it upright (and at that height).
-            T = self._refine(src, tgt, best_T, iterations=cfg.refinement.max_iterations,
-                             gravity=gravity, coarse_to_fine=cfg.estimation.rescore_top == 0)
+        T = self._final_refinement(src, tgt, best_T, gravity,
+                                   coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
@@ -635,7 +700,7 @@ class Registrar:
         out = np.zeros(len(poses), dtype=bool)
         if not len(poses):
             return out
-        if init is not None and cfg.prior.mode == 'restrict':
+        if init is not None and cfg.prior.mode != 'seed':
             rot, trans = relative_motion(init[None], poses)
             out |= (rot > cfg.prior.rotation_radius) | (trans > cfg.prior.translation_radius)
         if gravity is not None:
@@ -655,7 +720,7 @@ class Registrar:
         dpairs, _ = matching.topk_candidates(feats.source_dense, feats.target_dense,
                                              cfg.dense.top_k,
                                              max_candidates=cfg.dense.max_candidates)
-        if init is not None and cfg.prior.mode == 'restrict':
+        if init is not None and cfg.prior.mode != 'seed':
             keep = self._consistent_with_prior(src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]],
                                                init, src.dense)
             dpairs = dpairs[keep]
@@ -956,7 +1021,7 @@ class Registrar:
             reason = (f'height: the answer puts the source origin {height_error:.2f} m from the '
                       f'source_height given (gravity.height_tolerance '
                       f'{cfg.gravity.height_tolerance:g})')
-        elif init is not None and cfg.prior.mode == 'restrict':
+        elif init is not None and cfg.prior.mode != 'seed':
             rot, trans = relative_motion(init, T)
             info['prior_rotation_deg'] = float(rot)
             info['prior_translation'] = float(trans)

@@ -28,10 +28,11 @@ truth's, turned by :data:`GRAVITY_ERROR_DEG` about an axis drawn from the pair n
 ``cross_pcr_planar`` gets that gravity and the height of the source origin along the target's
 up, as a camera on a ground robot has it (the ground truth's, off by :data:`HEIGHT_ERROR`);
 local ones (:data:`LOCAL_METHODS`: ``cross_pcr_guess``, ``cross_pcr_planar_guess`` with the
-gravity and the height too, Open3D point-to-plane ICP and GICP, small_gicp
-GICP, probreg FilterReg) also get the same initial guess per pair, the ground truth perturbed
-by a fixed rotation and translation in directions drawn from the pair name
-(:func:`perturbed_guess`). A method whose package is missing is reported as not installed.
+gravity and the height too, ``cross_pcr_track`` tracking from the guess, Open3D
+point-to-plane ICP and GICP, small_gicp GICP, probreg FilterReg) also get the same initial
+guess per pair, the ground truth perturbed by a fixed rotation and translation in directions
+drawn from the pair name (:func:`perturbed_guess`). A method whose package is missing is
+reported as not installed.
 
 Each dataset has fixed settings (:data:`PROFILES`): dotted-key overrides of the registrar
 config, applied on top of the config the caller passes (defaults unless ``--config`` / ``--set``),
@@ -98,6 +99,9 @@ LEARNED_OVERRIDES: Mapping[str, Any] = {'features.backend': 'learned'}
 #: on a ground robot), without and with the guess.
 CROSS_PCR_PLANAR = 'cross_pcr_planar'
 CROSS_PCR_PLANAR_GUESS = 'cross_pcr_planar_guess'
+#: The registrar given the perturbed guess with ``prior.mode`` track (the guess refined alone
+#: first, the chain only when that answer fails a check).
+CROSS_PCR_TRACK = 'cross_pcr_track'
 #: Error of that height [m], up or down as drawn from the pair name (a mount height measured to
 #: a few centimetres, a floor that is not quite flat).
 HEIGHT_ERROR = 0.02
@@ -107,7 +111,8 @@ GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEAR
                   CROSS_PCR_LEARNED_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
 #: The registrar's methods.
 REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED,
-                     CROSS_PCR_LEARNED_GRAVITY, CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS)
+                     CROSS_PCR_LEARNED_GRAVITY, CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS,
+                     CROSS_PCR_TRACK)
 #: The registrar's methods given gravity.
 GRAVITY_METHODS = (CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED_GRAVITY,
                    CROSS_PCR_PLANAR_GUESS)
@@ -116,15 +121,17 @@ HEIGHT_METHODS = (CROSS_PCR_PLANAR, CROSS_PCR_PLANAR_GUESS)
 #: The registrar's methods on the learned backend.
 LEARNED_METHODS = (CROSS_PCR_LEARNED, CROSS_PCR_LEARNED_GRAVITY)
 #: The registrar's methods given the guess.
-GUESS_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS)
+GUESS_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS, CROSS_PCR_TRACK)
 #: Methods that start from the perturbed guess.
-LOCAL_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS, 'o3d_icp', 'o3d_gicp', 'small_gicp',
-                 'filterreg')
+LOCAL_METHODS = (CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS, CROSS_PCR_TRACK, 'o3d_icp',
+                 'o3d_gicp', 'small_gicp', 'filterreg')
 #: Methods in report order (the ``--methods`` choices); ``cross_pcr`` always runs.
 METHODS = GLOBAL_METHODS + LOCAL_METHODS
 #: Registrar overrides of ``cross_pcr_guess``: the guess restricts candidates and answers
 #: (``prior.translation_radius`` 1 m and ``prior.rotation_radius`` 30 deg cover the guess).
 GUESS_OVERRIDES: Mapping[str, Any] = {'prior.mode': 'restrict'}
+#: Registrar overrides of ``cross_pcr_track`` on top of those.
+TRACK_OVERRIDES: Mapping[str, Any] = {'prior.mode': 'track'}
 #: Size of the perturbation of the ground truth that makes the guess: rotation [deg] about a
 #: random axis through the source origin, translation [m] in a random direction. The guess has
 #: RE and TE of these sizes; 0.5 m >= 0.3 m makes the guess alone a failure.
@@ -544,6 +551,12 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
         CROSS_PCR_PLANAR_GUESS: 'the same as `cross_pcr_guess`, plus the gravity and the '
                                 'height of `cross_pcr_planar` (a ground robot tracking its '
                                 'pose).',
+        CROSS_PCR_TRACK: 'the same as `cross_pcr_guess` with ' + _overrides_text(TRACK_OVERRIDES)
+                         + ': the guess refined alone first, without descriptors or matching, '
+                         'and that answer returned when it passes the acceptance checks (no '
+                         'ambiguity check); else the chain as `cross_pcr_guess`. IR: the '
+                         "refinement's nearest neighbours within the inlier distance where "
+                         'that answer stood.',
         CROSS_PCR_LEARNED: 'the same as `cross_pcr` with `features.backend=learned` (the '
                            'shipped checkpoint, trained at a 0.05 m voxel; at another voxel '
                            'the network sees the clouds scaled to it, '
@@ -953,7 +966,8 @@ class _Runner:
     def _run_registrar(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         guess = method in GUESS_METHODS
         try:
-            registrar = self._registrar(profile, guess, learned=method in LEARNED_METHODS)
+            registrar = self._registrar(profile, guess, learned=method in LEARNED_METHODS,
+                                        track=method == CROSS_PCR_TRACK)
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', math.nan, None)
         init = pair.init_T_target_source if guess else None
@@ -1004,12 +1018,15 @@ class _Runner:
         return _score(pair, method, result.T_target_source, ir, count, None, '', result.time_s,
                       memory.peak_mib, selected)
 
-    def _registrar(self, profile: Profile, guess: bool, learned: bool = False) -> Any:
+    def _registrar(self, profile: Profile, guess: bool, learned: bool = False,
+                   track: bool = False) -> Any:
         from ..core import Registrar
 
         overrides = dict(profile.registrar_overrides)
         if guess:
             overrides.update(GUESS_OVERRIDES)
+        if track:
+            overrides.update(TRACK_OVERRIDES)
         if learned:
             overrides.update(LEARNED_OVERRIDES)
         key = json.dumps(overrides, sort_keys=True)
@@ -1352,12 +1369,14 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'`{CROSS_PCR_GUESS}` for the other methods that start from the guess (the same '
         f'inputs), `{CROSS_PCR}` for the rest.',
         f'- IR: share of correspondences within {metrics.INLIER_THRESHOLD:g} m under the ground '
-        'truth; `cross_pcr` and `cross_pcr_guess`: their final correspondences; FPFH baselines: '
+        "truth; the registrar's methods (`cross_pcr*`): their final correspondences (those of "
+        "`cross_pcr_track` where its tracked answer stood: the refinement's nearest neighbours "
+        'within the inlier distance); FPFH baselines: '
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
         f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
         "correspondences the answer rests on: the registrar's final ones, RANSAC's inlier "
         'matches under its answer (`correspondence_set`).',
-        '- Accepted / precision: `cross_pcr` and `cross_pcr_guess` check their own answer; '
+        "- Accepted / precision: the registrar's methods check their own answer; "
         'precision is the share of accepted results that are successes. The baselines have no '
         'self-check (`-`).',
         '- Time: wall time of one registration, arrays in to transform out, on the CPU '

@@ -12,7 +12,9 @@ feature backends
     default the learned one), against the map prepared with that backend.
 rivals
     the largest source against the same map by what a user would run instead (``--rivals``):
-    ``global``, this registrar without the guess (the map prepared once, as above), and
+    ``track``, this registrar from the same guess with ``prior.mode=track`` (the guess refined
+    alone first, the chain only if that answer fails a check), ``global``, this registrar
+    without the guess (the map prepared once, as above), and
     ``fpfh_ransac``, Open3D FPFH + RANSAC (100k iterations) with the benchmark's settings for
     camera-vs-LiDAR pairs (:data:`RIVAL_VOXEL`), the map's FPFH computed once outside the timing
     (:func:`~cross_pcr_ros.evaluation.baselines.prepare_fpfh`), so both sides pay for the frame
@@ -66,7 +68,8 @@ DEFAULT_CROP_RADIUS = 6.0
 DEFAULT_SEED = 1000
 #: Voxel of the Open3D rival [m]: the benchmark's for camera-vs-LiDAR pairs.
 RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
-_RIVAL_TITLES = {'global': 'this registrar, no guess',
+_RIVAL_TITLES = {'track': 'this registrar tracking from the guess (`prior.mode=track`)',
+                 'global': 'this registrar, no guess',
                  'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations'}
 #: What the ``rival`` sweep can time on the largest source (module doc).
 RIVALS = tuple(_RIVAL_TITLES)
@@ -192,7 +195,12 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
 
     unavailable_rivals: dict[str, str] = {}
     for rival in dict.fromkeys(rivals):
-        if rival == 'global':
+        if rival == 'track':
+            tracker = Registrar(base.replace(**{'prior.mode': 'track'}))
+            runs = [_timed(lambda: tracker.register(largest_frame, prepared_map,
+                                                    init_T_target_source=guess), gt)
+                    for _ in range(repeats)]
+        elif rival == 'global':
             alone = Registrar(base)
             runs = [_timed(lambda: alone.register(largest_frame, prepared_map), gt)
                     for _ in range(repeats)]
@@ -360,7 +368,9 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
     if rivals or s.get('unavailable_rivals'):
         lines += ['## Against the alternatives on the largest source', '',
                   'The same frame and map. This registrar from the guess is the largest source '
-                  'above; without the guess it runs its global search (the map prepared once). '
+                  'above; tracking (`prior.mode=track`) it refines the guess alone first and '
+                  'runs the chain only when that answer fails a check; without the guess it '
+                  'runs its global search (the map prepared once). '
                   'Open3D FPFH + RANSAC runs with the camera-vs-LiDAR settings of the benchmark '
                   f'({s.get("rival_voxel_m", RIVAL_VOXEL):g} m voxel, normals within 2x, FPFH '
                   'within 5x, inlier distance 1.5x, confidence 0.999), the FPFH of the map '
