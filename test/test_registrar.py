@@ -155,15 +155,21 @@ def test_tracking_returns_the_refined_guess_without_descriptors_when_it_passes(m
     assert chain.accepted and rot < 0.1 and trans < 0.005, (rot, trans)
 
 
-def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check():
+def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check(monkeypatch):
     """A guess whose refinement violates free space (it slides to 10 deg and 0.37 m off): the
-    chain runs as with prior.mode restrict, gives the same answer to the bit, and says why the
+    chain runs as with prior.mode restrict, gives the same answer to the bit (taking the
+    attempt's wide refinement of the guess instead of running it again), and says why the
     tracked one was rejected."""
     source, target, gt, guess = tracking_case(7)
     base = RegistrarConfig()
     registrar = Registrar(base.replace(**{'prior.mode': 'track'}))
     tgt = registrar.prepare(target)
+    wide_runs = []
+    refine = registrar._refine
+    monkeypatch.setattr(registrar, '_refine', lambda *a, **k: (
+        wide_runs.append(1) if k.get('schedule') is not None else None) or refine(*a, **k))
     result = registrar.register(source, tgt, init_T_target_source=guess)
+    assert wide_runs == [1]
     assert result.info['track_rejected'].startswith('free_space_violation'), result.info
     assert 'track' in result.timings_ms and 'dense' in result.timings_ms
     chain = Registrar(base.replace(**{'prior.mode': 'restrict'})).register(

@@ -287,28 +287,30 @@ class Registrar:
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
-        tracked = None
+        tracked = guess_wide = None
         if init is not None and self.config.prior.mode == 'track':
-            tracked = self._track(src, tgt, init, timings, gravity)
+            tracked, guess_wide = self._track(src, tgt, init, timings, gravity)
             if tracked['accepted']:
                 timings['total'] = (time.perf_counter() - t_start) * 1e3
                 return RegistrationResult(timings_ms=timings, **tracked)
         tick = time.perf_counter()
         src = self._described(src, None if gravity is None else -gravity.source_down)
         timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
-        core = self._match_and_estimate(src, tgt, init, timings, gravity)
+        core = self._match_and_estimate(src, tgt, init, timings, gravity, guess_wide=guess_wide)
         if tracked is not None:
             core['info']['track_rejected'] = tracked['reason']
         timings['total'] = (time.perf_counter() - t_start) * 1e3
         return RegistrationResult(timings_ms=timings, **core)
 
     def _track(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
-               timings: dict[str, float], gravity: '_Gravity | None') -> dict:
+               timings: dict[str, float],
+               gravity: '_Gravity | None') -> tuple[dict, np.ndarray]:
         """``prior.mode`` track: the guess ``init`` (4, 4) alone, refined with the wide schedule
         a guess gets in the chain and then to convergence, checked like any answer (there are no
         rivals, so no ambiguity). ``src`` needs no descriptors. Its time goes to
         ``timings['track']``; the result's correspondences are the refinement's nearest
-        neighbours within ``acceptance.inlier_distance``."""
+        neighbours within ``acceptance.inlier_distance``. Returns the result and the wide
+        refinement (4, 4), which the chain takes as its own refinement of the guess."""
         cfg = self.config
         stages: dict[str, float] = {}
         clock = _Clock(stages)
@@ -324,7 +326,7 @@ class Registrar:
         out = self._finish(src, tgt, T, corr, 1, score, {'track': True}, clock, init=init,
                            gravity=gravity, free_space=estimation.FreeSpaceTest(src.dense))
         timings['track'] = sum(stages.values())
-        return out
+        return out, wide
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
                           gravity: '_Gravity | None', *, coarse_to_fine: bool) -> np.ndarray:
@@ -362,7 +364,10 @@ class Registrar:
 
     def _match_and_estimate(self, src: PreparedCloud, tgt: PreparedCloud,
                             init: np.ndarray | None, timings: dict[str, float],
-                            gravity: '_Gravity | None' = None) -> dict:
+                            gravity: '_Gravity | None' = None, *,
+                            guess_wide: np.ndarray | None = None) -> dict:
+        """Stages 3-10. ``guess_wide``: the guess's wide refinement when a tracking attempt
+        has made it already (the same computation)."""
         cfg = self.config
         voxel = cfg.pyramid.voxel_size
         sigma = cfg.sparse.sigma * voxel
@@ -466,9 +471,9 @@ class Registrar:
             if init is not None:
                 # A user's guess can be further off than the re-scoring gates reach (tens of
                 # centimetres): a wider coarse-to-fine schedule pulls it in.
-                wide = self._refine(src, tgt, init, iterations=10, points=subset,
-                                    point_normals=subset_planes, schedule=GUESS_SCHEDULE,
-                                    gravity=gravity)
+                wide = guess_wide if guess_wide is not None else self._refine(
+                    src, tgt, init, iterations=10, points=subset, point_normals=subset_planes,
+                    schedule=GUESS_SCHEDULE, gravity=gravity)
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
             score = self._scorer(src, tgt, free_space, stride)
