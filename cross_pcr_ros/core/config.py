@@ -326,6 +326,12 @@ class PriorConfig:
         30.0, 'restrict and track: accepted rotation of the answer away from the guess.',
         unit='deg', low=0.0, high=180.0)
 
+    @property
+    def restricts(self) -> bool:
+        """Whether a guess rules out candidates and answers beyond the radii (restrict and
+        track)."""
+        return self.mode in ('restrict', 'track')
+
 
 @dataclass(frozen=True)
 class GravityConfig:

@@ -314,19 +314,22 @@ class Registrar:
         cfg = self.config
         stages: dict[str, float] = {}
         clock = _Clock(stages)
-        stride = -(-len(src.dense) // cfg.estimation.rescore_points)
+        stride = self._rescore_stride(src)
         wide = self._refine(src, tgt, init, iterations=10, points=src.dense[::stride],
                             point_normals=src.plane_normals[::stride],
                             schedule=GUESS_SCHEDULE, gravity=gravity)
         T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
-        _, inliers, _, nearest = self._fitness(src, tgt, T)
-        corr = np.stack([np.flatnonzero(inliers), nearest[inliers]], axis=1)
         score = float(estimation.truncated_count_scores(
             T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * cfg.pyramid.voxel_size)[0])
-        out = self._finish(src, tgt, T, corr, 1, score, {'track': True}, clock, init=init,
+        out = self._finish(src, tgt, T, None, 1, score, {'track': True}, clock, init=init,
                            gravity=gravity, free_space=estimation.FreeSpaceTest(src.dense))
         timings['track'] = sum(stages.values())
         return out, wide
+
+    def _rescore_stride(self, src: PreparedCloud) -> int:
+        """Stride of the evenly strided dense subset (about ``estimation.rescore_points``
+        points) that the re-scoring, the search and the guess's wide refinement run on."""
+        return -(-len(src.dense) // self.config.estimation.rescore_points)
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
                           gravity: '_Gravity | None', *, coarse_to_fine: bool) -> np.ndarray:
@@ -392,7 +395,7 @@ class Registrar:
         pairs, sims = matching.topk_candidates(
             feats.source_sparse, feats.target_sparse, cfg.sparse.top_k, mutual=cfg.sparse.mutual,
             max_candidates=cfg.sparse.max_candidates)
-        if init is not None and cfg.prior.mode != 'seed':
+        if init is not None and cfg.prior.restricts:
             keep = self._consistent_with_prior(src.sparse[pairs[:, 0]], tgt.sparse[pairs[:, 1]],
                                                init, src.sparse)
             pairs, sims = pairs[keep], sims[keep]
@@ -432,7 +435,7 @@ class Registrar:
                                                                   groups, group_w, gravity)
                 clock.lap('svd')
         if init is not None:
-            if cfg.prior.mode != 'seed' and len(hypotheses):
+            if cfg.prior.restricts and len(hypotheses):
                 # Raw hypotheses are loose (refinement moves them): keep a wider region here,
                 # the exact radii apply after refinement.
                 rot, trans = relative_motion(init[None], hypotheses)
@@ -463,7 +466,7 @@ class Registrar:
                 candidates = candidates[candidates != guess_index]
             # An evenly strided subset of the dense source keeps this stage cheap; the final
             # refinement and every acceptance check use all dense points.
-            stride = -(-len(src.dense) // cfg.estimation.rescore_points)
+            stride = self._rescore_stride(src)
             subset, subset_planes = src.dense[::stride], src.plane_normals[::stride]
             refined_T = self._refine(src, tgt, hypotheses[candidates], iterations=10,
                                      coarse_to_fine=True, points=subset,
@@ -481,7 +484,7 @@ class Registrar:
                                       gravity)
             num_chain = len(refined_T)
             clock.lap('rescoring')
-            restricted = init is not None and cfg.prior.mode != 'seed'
+            restricted = init is not None and cfg.prior.restricts
             if cfg.search.enabled and not restricted and \
                     dense_fit.max(initial=-np.inf) > -np.inf:
                 # Poses the features missed, and the alternatives of a symmetric room.
@@ -705,7 +708,7 @@ class Registrar:
         out = np.zeros(len(poses), dtype=bool)
         if not len(poses):
             return out
-        if init is not None and cfg.prior.mode != 'seed':
+        if init is not None and cfg.prior.restricts:
             rot, trans = relative_motion(init[None], poses)
             out |= (rot > cfg.prior.rotation_radius) | (trans > cfg.prior.translation_radius)
         if gravity is not None:
@@ -725,7 +728,7 @@ class Registrar:
         dpairs, _ = matching.topk_candidates(feats.source_dense, feats.target_dense,
                                              cfg.dense.top_k,
                                              max_candidates=cfg.dense.max_candidates)
-        if init is not None and cfg.prior.mode != 'seed':
+        if init is not None and cfg.prior.restricts:
             keep = self._consistent_with_prior(src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]],
                                                init, src.dense)
             dpairs = dpairs[keep]
@@ -963,6 +966,10 @@ class Registrar:
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
         fitness, inl, dist, nearest = self._fitness(src, tgt, T)
+        if corr is None:
+            # No matches of its own (a tracked answer): the dense inliers and their nearest
+            # target points.
+            corr = np.stack([np.flatnonzero(inl), nearest[inl]], axis=1)
         rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float('nan')
         threshold = acc.inlier_distance * voxel
         if len(corr):
@@ -1026,7 +1033,7 @@ class Registrar:
             reason = (f'height: the answer puts the source origin {height_error:.2f} m from the '
                       f'source_height given (gravity.height_tolerance '
                       f'{cfg.gravity.height_tolerance:g})')
-        elif init is not None and cfg.prior.mode != 'seed':
+        elif init is not None and cfg.prior.restricts:
             rot, trans = relative_motion(init, T)
             info['prior_rotation_deg'] = float(rot)
             info['prior_translation'] = float(trans)
