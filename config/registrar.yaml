@@ -219,8 +219,9 @@ registrar:
       # consistent with the guess and reject answers far from it; track: as restrict, but first
       # refine the guess alone (no descriptors, no matching) and return that answer when it passes
       # every acceptance check (no ambiguity check: it has no rivals), else run the chain as
-      # restrict (a robot tracking its pose frame to frame). One of: seed, restrict, track.
-      mode: 'seed'
+      # restrict (a robot tracking its pose frame to frame). The node defaults to track (the
+      # library to seed). One of: seed, restrict, track.
+      mode: 'track'
       # restrict and track: accepted deviation of the answer from the guess. [m] Range [0, inf].
       translation_radius: 1.0
       # restrict and track: accepted rotation of the answer away from the guess. [deg] Range [0,

@@ -492,17 +492,28 @@ def test_reset_service_and_initial_guess(registrar, scene):
     message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 301)
     assert message == 'accepted' and values['prior'] == 'false'
 
-    guess = PoseWithCovarianceStamped()
-    guess.header.frame_id = 'map'
-    guess.pose.pose.position.x, guess.pose.pose.position.y = 0.45, -0.25
-    guess.pose.pose.orientation.w = 1.0
+    # The node tracks from its prior (prior.mode track): a guess whose heading is 40 deg off
+    # (more than prior.rotation_radius) gives a rejection that says so; one near the truth
+    # (position 6 cm off, heading right, roll and pitch unknown) is accepted.
     pub = peer.node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess', 1)
     peer.spin_until(lambda: pub.get_subscription_count() > 0, 'initial guess subscription')
-    pub.publish(guess)
-    peer.spin_until(lambda: any('initial guess set' in m.msg for m in peer.received['rosout']),
-                    'the initial guess to be taken')
-    message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 302)
-    assert message == 'accepted' and values['prior'] == 'true'
+    verdicts = {}
+    for sec, yaw in ((302, 0.0), (303, 40.0)):
+        guess = PoseWithCovarianceStamped()
+        guess.header.frame_id = 'map'
+        guess.pose.pose.position.x, guess.pose.pose.position.y = 0.45, -0.25
+        q = guess.pose.pose.orientation
+        q.x, q.y, q.z, q.w = Rotation.from_euler('z', yaw, degrees=True).as_quat()
+        seen = sum('initial guess set' in m.msg for m in peer.received['rosout'])
+        pub.publish(guess)
+        peer.spin_until(lambda: sum('initial guess set' in m.msg
+                                    for m in peer.received['rosout']) > seen,
+                        'the initial guess to be taken')
+        verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
+    (far, far_values), (near, near_values) = verdicts[302], verdicts[303]
+    assert far.startswith('rejected: far_from_prior') and 'rotation_radius' in far, far
+    assert near == 'accepted' and near_values['info_track'] == 'true', near
+    assert far_values['prior'] == near_values['prior'] == 'true'
 
 
 def test_incompatible_map_qos_names_the_parameter(registrar):
@@ -568,7 +579,8 @@ def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain
     proc = NodeProcess(domain, tmp_path / 'registrar.log', 'ros.mode:=calibrate',
                        'ros.camera_frame:=camera', 'ros.map_frame:=lidar',
                        f'ros.calibration_file:={out}', f'ros.calibration_guess:={guess}',
-                       'ros.calibration_jackknife:=true', 'ros.log_throttle:=0.0')
+                       'ros.calibration_jackknife:=true', 'ros.log_throttle:=0.0',
+                       'ros.cloud_reliability:=reliable')
     peer = Peer(domain, proc)
     try:
         peer.record(DiagnosticArray, '/diagnostics', 50, 'status')
@@ -576,7 +588,10 @@ def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain
         rosout = peer.record(Log, '/rosout', QoSProfile(
             depth=500, durability=DurabilityPolicy.TRANSIENT_LOCAL), 'rosout')
         peer.map_pub = peer.node.create_publisher(PointCloud2, 'map', LATCHED)
-        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', qos_profile_sensor_data)
+        # Reliable: these clouds (up to 54k points, 0.9 MB) lose fragments over best-effort UDP
+        # without the shared-memory profile; a rig's recordings are taken deliberately anyway.
+        peer.cloud_pub = peer.node.create_publisher(PointCloud2, 'cloud', QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE))
         record = peer.node.create_client(Trigger, '/registrar/record')
         assert record.wait_for_service(timeout_sec=10.0)
         peer.spin_until(lambda: peer.cloud_pub.get_subscription_count() > 0

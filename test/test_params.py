@@ -16,7 +16,7 @@ import yaml
 from cross_pcr_ros.core import RegistrarConfig
 from cross_pcr_ros.core.config import leaf_specs
 from cross_pcr_ros.ros.params import (camera_height, core_config, declare_parameters,
-                                      default_parameters,
+                                      default_parameters, NODE_CORE_DEFAULTS,
                                       node_settings, NodeSettings, parameter_specs,
                                       parameter_values, render_yaml, validate_parameters)
 
@@ -70,8 +70,9 @@ def test_yaml_equals_declared_defaults_exactly():
 
 def test_yaml_is_the_rendered_defaults_and_loads_as_the_default_config():
     assert YAML.read_text() == render_yaml(), REGENERATE
-    assert RegistrarConfig.from_yaml(YAML) == RegistrarConfig()
-    assert core_config(_yaml_parameters()) == RegistrarConfig()
+    node_defaults = RegistrarConfig().replace(**NODE_CORE_DEFAULTS)
+    assert RegistrarConfig.from_yaml(YAML) == node_defaults
+    assert core_config(_yaml_parameters()) == node_defaults
     assert node_settings(_yaml_parameters()) == NodeSettings()
 
 
@@ -109,6 +110,20 @@ def test_overrides_reach_the_configs(node):
     assert core_config(values).pyramid.voxel_size == 0.1
     assert core_config(values).sparse.top_k == 1
     assert node_settings(values).map_frame == 'world'
+
+
+def test_node_tracks_by_default_and_can_be_set_back(node):
+    """The node's prior.mode default is track (the library's stays seed), declared, described
+    and overridable; a core config built from partial values takes the node's default too."""
+    assert RegistrarConfig().prior.mode == 'seed'
+    n = node()
+    assert n.get_parameter('prior.mode').value == 'track'
+    assert core_config(parameter_values(n)).prior.mode == 'track'
+    assert 'The node defaults to track' in n.describe_parameter('prior.mode').description
+    assert core_config({'sparse.top_k': 1}).prior.mode == 'track'
+    assert core_config({'prior.mode': 'seed'}).prior.mode == 'seed'
+    n2 = node(**{'prior.mode': 'seed'})
+    assert core_config(parameter_values(n2)).prior.mode == 'seed'
 
 
 @pytest.mark.parametrize('name, value, reason', [

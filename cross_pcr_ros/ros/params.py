@@ -9,7 +9,7 @@ the config, and a set-parameters callback validates every change before it is ap
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from typing import Any, Callable, Iterable, Mapping
 
@@ -23,7 +23,7 @@ from ..core.config import LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECT
 from ..core.errors import ConfigError
 
 __all__ = [
-    'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters', 'default_parameters',
+    'NODE_CORE_DEFAULTS', 'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters', 'default_parameters',
     'node_settings', 'parameter_specs', 'render_yaml', 'validate_parameters',
 ]
 
@@ -31,6 +31,13 @@ _PREFIX = ROS_SECTION + '.'
 
 #: Core leaves that cannot change while the node runs (they select code, not numbers).
 STRUCTURAL_CORE_KEYS = frozenset({'features.backend', 'features.device'})
+
+#: Core leaves whose default in the node differs from the library's. A node registers a stream
+#: of frames, each from the last accepted pose: tracking refines that pose alone and runs the
+#: chain only when the answer fails a check (4.1 against 1.5 frames per second under restrict in
+#: the node benchmark, the same registration rate on the benchmark's guesses). Without a prior
+#: (the first frame, after ~/reset) the chain runs globally either way.
+NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
 _INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 
@@ -193,11 +200,21 @@ class ParameterSpec:
 
 def parameter_specs() -> list[ParameterSpec]:
     """Every parameter the node declares: core leaves first, then ``ros.*``, in order."""
-    specs = [ParameterSpec(leaf, True, leaf.key in STRUCTURAL_CORE_KEYS)
+    specs = [ParameterSpec(_node_default(leaf), True, leaf.key in STRUCTURAL_CORE_KEYS)
              for leaf in leaf_specs(RegistrarConfig)]
     specs += [ParameterSpec(leaf, False, leaf.key in STRUCTURAL_NODE_KEYS)
               for leaf in leaf_specs(NodeSettings, _PREFIX)]
     return specs
+
+
+def _node_default(leaf: LeafSpec) -> LeafSpec:
+    """``leaf`` with the node's default where :data:`NODE_CORE_DEFAULTS` names one."""
+    if leaf.key not in NODE_CORE_DEFAULTS:
+        return leaf
+    default = NODE_CORE_DEFAULTS[leaf.key]
+    return replace(leaf, default=default,
+                   doc=f'{leaf.doc} The node defaults to {default} (the library to '
+                       f'{leaf.default}).')
 
 
 def default_parameters() -> dict[str, Any]:
@@ -206,12 +223,14 @@ def default_parameters() -> dict[str, Any]:
 
 
 def core_config(values: Mapping[str, Any]) -> RegistrarConfig:
-    """Build the core config from parameter values (``ros.*`` and unknown names ignored).
+    """Build the core config from parameter values (``ros.*`` and unknown names ignored; core
+    keys not given take the node's defaults, :data:`NODE_CORE_DEFAULTS`).
 
     :raises ConfigError: naming the first bad key.
     """
     core_keys = {spec.name for spec in parameter_specs() if spec.core}
-    return RegistrarConfig.from_flat({k: v for k, v in values.items() if k in core_keys})
+    flat = {**NODE_CORE_DEFAULTS, **{k: v for k, v in values.items() if k in core_keys}}
+    return RegistrarConfig.from_flat(flat)
 
 
 def node_settings(values: Mapping[str, Any]) -> NodeSettings:
