@@ -85,8 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                                            'ROS_LOG_DIR')})
     params = _share_file('config', 'registrar.yaml')
     node_cmd = [sys.executable, '-m', 'cross_pcr_ros.ros.node', '--ros-args',
-                '--params-file', str(params), '-p', 'ros.map_frame:=map',
-                '-p', 'prior.mode:=restrict']
+                '--params-file', str(params), '-p', 'ros.map_frame:=map']
     print(f'[demo] starting the registrar node (domain {domain}): {" ".join(node_cmd[1:])}')
     node_proc = subprocess.Popen(node_cmd, env=env)
     try:

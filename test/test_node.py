@@ -816,7 +816,7 @@ def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_p
     guess = perturbed_guess(truth, 'map crop', (10.0, 0.2))
     domain = new_domain_id()
     proc = NodeProcess(domain, tmp_path / 'registrar.log', f'ros.map_file:={map_file}',
-                       'prior.mode:=restrict', 'ros.log_throttle:=0.0')
+                       'ros.log_throttle:=0.0')
     peer = Peer(domain, proc)
     try:
         transforms = peer.record(TransformStamped, '/registrar/transform', LATCHED)
