@@ -81,12 +81,10 @@ GUESS_OFFSET_M = (0.10, -0.05, 0.03)
 GUESS_YAW_DEG = 5.0
 #: Node parameters on top of ``config/registrar.yaml`` (see ``NODE_PARAMETER_REASONS``).
 NODE_PARAMETERS = (
-    'ros.map_frame:=map', 'ros.camera_frame:=camera', 'prior.mode:=track',
+    'ros.map_frame:=map', 'ros.camera_frame:=camera',
     'ros.publish_rejected_transform:=true', 'ros.reset_prior_after_rejects:=0',
 )
 NODE_PARAMETER_REASONS = {
-    'prior.mode:=track': 'tracking: the prior refined alone, the chain (as prior.mode restrict) '
-                         'only when that answer fails a check',
     'ros.publish_rejected_transform:=true': 'every registered frame answers on ~/transform, so '
                                             'the latency covers rejected frames too',
     'ros.reset_prior_after_rejects:=0': 'the workload stays tracking, never a global search',

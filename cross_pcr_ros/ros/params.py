@@ -23,8 +23,8 @@ from ..core.config import LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECT
 from ..core.errors import ConfigError
 
 __all__ = [
-    'NODE_CORE_DEFAULTS', 'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters', 'default_parameters',
-    'node_settings', 'parameter_specs', 'render_yaml', 'validate_parameters',
+    'NODE_CORE_DEFAULTS', 'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters',
+    'default_parameters', 'node_settings', 'parameter_specs', 'render_yaml', 'validate_parameters',
 ]
 
 _PREFIX = ROS_SECTION + '.'
@@ -34,8 +34,9 @@ STRUCTURAL_CORE_KEYS = frozenset({'features.backend', 'features.device'})
 
 #: Core leaves whose default in the node differs from the library's. A node registers a stream
 #: of frames, each from the last accepted pose: tracking refines that pose alone and runs the
-#: chain only when the answer fails a check (4.1 against 1.5 frames per second under restrict in
-#: the node benchmark, the same registration rate on the benchmark's guesses). Without a prior
+#: chain only when the answer fails a check (3.1 and 4.1 against 1.5 frames per second under
+#: restrict in back-to-back node benchmarks; the same registration rate on the benchmark's
+#: guesses, README Tracking). Without a prior
 #: (the first frame, after ~/reset) the chain runs globally either way.
 NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
