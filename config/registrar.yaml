@@ -285,6 +285,13 @@ registrar:
       # Pass the last accepted transform (or ~/initial_guess) to the registrar as
       # init_T_target_source.
       use_previous_as_prior: true
+      # localize, prior.mode track: a frame whose prior is an ~/initial_guess that no accepted
+      # registration has confirmed yet goes through the chain (as prior.mode restrict, with its
+      # ambiguity check) instead of being tracked from it; the node tracks from its own accepted
+      # poses. A user's guess is rough (from a guess 10 deg and 0.5 m off, tracking accepted 3
+      # right and 2 wrong answers more than the chain on 60 test views; the chain called all five
+      # ambiguous).
+      confirm_initial_guess: true
       # localize: with a prior (the last accepted pose or ~/initial_guess), register against the
       # map points within this radius of the camera instead of the whole map, which is thinned to
       # pyramid.max_dense_points: a building-scale map keeps its detail where the camera is. The

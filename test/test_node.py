@@ -492,9 +492,11 @@ def test_reset_service_and_initial_guess(registrar, scene):
     message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 301)
     assert message == 'accepted' and values['prior'] == 'false'
 
-    # The node tracks from its prior (prior.mode track): a guess whose heading is 40 deg off
-    # (more than prior.rotation_radius) gives a rejection that says so; one near the truth
-    # (position 6 cm off, heading right, roll and pitch unknown) is accepted.
+    # The node restricts to its prior (prior.mode track; an initial guess is confirmed by the
+    # chain, as restrict): a guess whose heading is 40 deg off (more than
+    # prior.rotation_radius) gives a rejection that says so; one near the truth (position 6 cm
+    # off, heading right, roll and pitch unknown) is accepted; the next frame is tracked from
+    # that answer.
     pub = peer.node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess', 1)
     peer.spin_until(lambda: pub.get_subscription_count() > 0, 'initial guess subscription')
     verdicts = {}
@@ -510,10 +512,15 @@ def test_reset_service_and_initial_guess(registrar, scene):
                                     for m in peer.received['rosout']) > seen,
                         'the initial guess to be taken')
         verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
-    (far, far_values), (near, near_values) = verdicts[302], verdicts[303]
+    verdicts[304] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 304)
+    (far, far_values), (near, near_values), (next_, next_values) = verdicts.values()
     assert far.startswith('rejected: far_from_prior') and 'rotation_radius' in far, far
-    assert near == 'accepted' and near_values['info_track'] == 'true', near
-    assert far_values['prior'] == near_values['prior'] == 'true'
+    assert near == 'accepted', near
+    for values in (far_values, near_values):
+        assert values['prior_source'] == 'initial_guess' and values['prior_mode'] == 'restrict'
+        assert 'info_track' not in values and 'time_track_ms' not in values
+    assert next_ == 'accepted' and next_values['prior_source'] == 'last_accepted'
+    assert next_values['info_track'] == 'true' and 'prior_mode' not in next_values
 
 
 def test_incompatible_map_qos_names_the_parameter(registrar):

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cross_pcr_ros.core import (InputError, PreparedCloud, Registrar, RegistrarConfig,
+from cross_pcr_ros.core import (ConfigError, InputError, PreparedCloud, Registrar, RegistrarConfig,
                                 RegistrationResult, register)
 from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.core.pointcloud import voxel_downsample
@@ -177,6 +177,28 @@ def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check(m
     np.testing.assert_array_equal(result.T_target_source, chain.T_target_source)
     assert (result.accepted, result.reason) == (chain.accepted, chain.reason)
     assert result.accepted and success(result, gt, 5.0, 0.2)
+
+
+def test_replace_shares_the_extractor_and_takes_the_prepared_clouds():
+    """Registrar.replace: another prior mode on the same extractor; a map prepared by either
+    registers the same as a registrar built afresh with that config; keys that change what a
+    prepared cloud holds are refused."""
+    source, target, _, guess = tracking_case(1)
+    tracking = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'}))
+    restricted = tracking.replace(**{'prior.mode': 'restrict'})
+    assert restricted._extractor is tracking._extractor
+    assert (tracking.config.prior.mode, restricted.config.prior.mode) == ('track', 'restrict')
+    assert restricted.config == RegistrarConfig().replace(**{'prior.mode': 'restrict'})
+    fresh = Registrar(restricted.config)
+    shared = restricted.register(source, tracking.prepare(target), init_T_target_source=guess)
+    alone = fresh.register(source, fresh.prepare(target), init_T_target_source=guess)
+    np.testing.assert_array_equal(shared.T_target_source, alone.T_target_source)
+    assert (shared.accepted, shared.reason) == (alone.accepted, alone.reason)
+    for key, value in (('pyramid.voxel_size', 0.1), ('features.backend', 'learned')):
+        with pytest.raises(ConfigError, match=key):
+            tracking.replace(**{key: value})
+    with pytest.raises(ConfigError, match='prior.mode'):
+        tracking.replace(**{'prior.mode': 'maybe'})
 
 
 def test_bad_inputs_raise_clear_errors():

@@ -30,18 +30,20 @@ chain as restrict (``info['track_rejected']`` says why).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 import logging
 import math
 import time
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import correlative, estimation, matching
 from .config import RegistrarConfig
-from .errors import InputError, RegistrationError
+from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_points, as_transform, axis_angle_matrix,
                        relative_motion, transform_points, weighted_kabsch)
@@ -138,6 +140,23 @@ class Registrar:
     def __init__(self, config: RegistrarConfig | None = None) -> None:
         self.config = config or RegistrarConfig()
         self._extractor = make_extractor(self.config.features)
+
+    def replace(self, **overrides: Any) -> 'Registrar':
+        """A registrar with dotted-key config overrides, e.g.
+        ``replace(**{'prior.mode': 'restrict'})``, that shares this one's feature extractor (a
+        learned backend's network is not loaded twice), so either takes the other's prepared
+        clouds.
+
+        :raises ConfigError: on a bad key or value, or on a ``features.*`` or ``pyramid.*``
+            key (those change what a prepared cloud holds: make a new :class:`Registrar`).
+        """
+        held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
+        if held:
+            raise ConfigError(f'Registrar.replace cannot change {", ".join(held)}: a prepared '
+                              'cloud depends on it; make a new Registrar')
+        other = copy.copy(self)
+        other.config = self.config.replace(**overrides)
+        return other
 
     def __repr__(self) -> str:
         return (f'Registrar(voxel_size={self.config.pyramid.voxel_size}, '

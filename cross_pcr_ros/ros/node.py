@@ -244,6 +244,7 @@ class RegistrarNode(Node):
         self._map_index: MapIndex | None = None
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
+        self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
         self._calibrator = self._make_calibrator(self._registrar.config.pyramid.voxel_size)
@@ -370,6 +371,7 @@ class RegistrarNode(Node):
             if self._calibrating:
                 self._calibration_init = T
             self._prior = T
+            self._prior_is_guess = True
             self._consecutive_rejects = 0
         self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
 
@@ -560,6 +562,7 @@ class RegistrarNode(Node):
             self._counters['frames_accepted' if accepted else 'frames_rejected'] += 1
             if accepted:
                 self._prior = T.copy()
+                self._prior_is_guess = False
                 self._consecutive_rejects = 0
             else:
                 self._consecutive_rejects += 1
@@ -658,12 +661,20 @@ class RegistrarNode(Node):
         else:
             with self._cond:
                 prior = self._prior if s.use_previous_as_prior else None
+                guessed = self._prior_is_guess
         values['prior'] = prior is not None
+        registrar = self._registrar
+        if prior is not None and not self._calibrating:
+            values['prior_source'] = 'initial_guess' if guessed else 'last_accepted'
+            if guessed and s.confirm_initial_guess and registrar.config.prior.mode == 'track':
+                # A user's rough guess is confirmed by the chain, not tracked.
+                registrar = registrar.replace(**{'prior.mode': 'restrict'})
+                values['prior_mode'] = 'restrict'
         target = self._prepared
         if prior is not None and not self._calibrating and s.map_crop_radius > 0:
             target = self._map_crop(prior, s.map_crop_radius, values)
         try:
-            result = self._registrar.register(source, target,
+            result = registrar.register(source, target,
                                               init_T_target_source=prior,
                                               gravity_source=gravity_vector(
                                                   s.gravity_in_camera),
