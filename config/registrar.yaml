@@ -292,6 +292,16 @@ registrar:
       # right and 2 wrong answers more than the chain on 60 test views; the chain called all five
       # ambiguous).
       confirm_initial_guess: true
+      # localize: a frame's prior from the node's own accepted poses. none: the last accepted pose;
+      # constant_velocity: the motion between the last two accepted poses continued to the frame's
+      # stamp (as a tracking odometry assumes), so a turning or driving camera starts nearer its
+      # pose. Falls back to the last pose when those two are more than ros.motion_max_gap apart or
+      # the frame is further after them, after a rejection, and when the step predicted exceeds
+      # prior.translation_radius or prior.rotation_radius. One of: constant_velocity, none.
+      motion_model: 'constant_velocity'
+      # constant_velocity: longest time between the two accepted poses, and from the later one to
+      # the frame, over which the motion is continued. [s] Range [0, 3600].
+      motion_max_gap: 1.0
       # localize: with a prior (the last accepted pose or ~/initial_guess), register against the
       # map points within this radius of the camera instead of the whole map, which is thinned to
       # pyramid.max_dense_points: a building-scale map keeps its detail where the camera is. The

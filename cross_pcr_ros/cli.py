@@ -341,6 +341,25 @@ def build_parser() -> argparse.ArgumentParser:
                           default=['cad', 'global'], help='cad (from a guess), global, or both')
     calbench.set_defaults(run=_cmd_calibration_bench)
 
+    motion = sub.add_parser(
+        'motion-bench', parents=[common, configured],
+        help="the node's priors (ros.motion_model) on a simulated camera sweep "
+             '(docs/motion.md)',
+        description='Simulate a panning and swaying depth camera in tuning rooms, track it at '
+                    'the rate a node registers at from the last accepted pose and from a '
+                    'constant-velocity prediction, and report frames right, accepted and time '
+                    '(docs/motion.md, .json).')
+    motion.add_argument('--output-dir', type=Path, default=Path('docs'),
+                        help='folder of motion.md and motion.json (default docs)')
+    motion.add_argument('--seeds', metavar='A:B', default='1:11',
+                        help='room seeds: A:B (A to B-1), a,b,c or n (default 1:11, tuning '
+                             'seeds)')
+    motion.add_argument('--frames', type=int, default=13, metavar='N',
+                        help='frames per sweep (default 13)')
+    motion.add_argument('--rate', type=float, default=3.0, metavar='HZ',
+                        help='registrations per second (default 3)')
+    motion.set_defaults(run=_cmd_motion_bench)
+
     node_bench = sub.add_parser(
         'node-bench', parents=[common],
         help='throughput of the running registrar node (camera clouds at 30 Hz, 1M-point map)',
@@ -840,6 +859,16 @@ def _cmd_calibration_bench(args: argparse.Namespace) -> int:
     if args.places < 1:
         raise InputError(f'--places must be at least 1, got {args.places}')
     return calibration.run_from_args(args)
+
+
+def _cmd_motion_bench(args: argparse.Namespace) -> int:
+    from .core.errors import InputError
+    from .evaluation import motion
+
+    args.config = _load_config(args)
+    if args.frames < 2 or not args.rate > 0:
+        raise InputError(f'need --frames >= 2 and --rate > 0, got {args.frames}, {args.rate}')
+    return motion.run_from_args(args)
 
 
 def _cmd_node_bench(args: argparse.Namespace) -> int:

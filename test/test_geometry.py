@@ -5,8 +5,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.core.errors import InputError
-from cross_pcr_ros.core.geometry import (as_points, as_transform, invert, relative_motion,
-                                         rotation_angle_deg, transform_points, weighted_kabsch)
+from cross_pcr_ros.core.geometry import (as_points, as_transform, constant_velocity_prior,
+                                         continued_motion, invert,
+                                         relative_motion, rotation_angle_deg, transform_points,
+                                         weighted_kabsch)
 
 
 def random_transform(rng, max_angle=180.0, max_t=2.0):
@@ -61,6 +63,27 @@ def test_invert_and_relative_motion():
     assert rot == pytest.approx(0.0, abs=1e-6) and trans == pytest.approx(0.0)
 
 
+def test_continued_motion_is_constant_velocity():
+    """0 gives the later pose, 1 repeats the motion (T_b T_a^-1 T_b); a camera turning about
+    its own axis while moving along it goes on turning and moving at the same rate."""
+    rng = np.random.default_rng(3)
+    T_a, T_b = random_transform(rng, 40.0), random_transform(rng, 40.0)
+    np.testing.assert_allclose(continued_motion(T_a, T_b, 0.0), T_b, atol=1e-12)
+    np.testing.assert_allclose(continued_motion(T_a, T_b, 1.0), T_b @ invert(T_a) @ T_b,
+                               atol=1e-9)
+    base = random_transform(rng)
+
+    def pose(k):   # k steps of 10 deg about the camera's z and 0.1 m along it
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_euler('z', 10.0 * k, degrees=True).as_matrix()
+        step[2, 3] = 0.1 * k
+        return base @ step
+
+    np.testing.assert_allclose(continued_motion(pose(1), pose(2), 0.5), pose(2.5), atol=1e-9)
+    np.testing.assert_allclose(continued_motion(pose(1), pose(2), 3.0), pose(5), atol=1e-9)
+    np.testing.assert_allclose(continued_motion(pose(2), pose(2), 2.0), pose(2), atol=1e-12)
+
+
 def test_as_points_validation():
     pts = as_points(np.array([[0, 0, 0, 5], [np.nan, 1, 1, 1], [1, 2, 3, 0]], dtype=np.float64))
     assert pts.dtype == np.float32 and pts.shape == (2, 3) and pts.flags.c_contiguous
@@ -78,3 +101,36 @@ def test_as_transform_rejects_non_rigid():
     with pytest.raises(InputError, match='4x4'):
         as_transform(np.eye(3))
     assert as_transform(np.eye(4)).dtype == np.float64
+
+
+def test_constant_velocity_prior_is_the_motion_continued_or_none():
+    """A camera driving on an arc (0.2 m along its own x and 6 deg about its z per 0.5 s) is
+    predicted where it is 0.5 s later, and 0.25 s later half a step on; stale, out-of-order
+    or too large steps give no prediction (the node then takes the last accepted pose)."""
+    step = np.eye(4)
+    step[:3, :3] = Rotation.from_euler('z', 6.0, degrees=True).as_matrix()
+    step[0, 3] = 0.2
+    motion = [(10.0, np.eye(4)), (10.5, step)]
+
+    def predict(poses, stamp):
+        return constant_velocity_prior(poses, stamp, max_gap=1.0, max_rotation_deg=30.0,
+                                       max_translation=1.0)
+
+    np.testing.assert_allclose(predict(motion, 11.0), step @ step, atol=1e-9)
+    # Half the interval: half the turn (about the same axis) and half the distance.
+    quarter = predict(motion, 10.75)
+    rot, trans = relative_motion(quarter, step)
+    assert rot == pytest.approx(3.0, abs=1e-6) and trans == pytest.approx(0.1, abs=1e-9)
+    turn = Rotation.from_matrix(step[:3, :3].T @ quarter[:3, :3]).as_rotvec()
+    np.testing.assert_allclose(turn / np.linalg.norm(turn), [0, 0, 1], atol=1e-9)
+    assert predict(motion[1:], 10.75) is None                       # one pose
+    assert predict(motion, 11.75) is None                           # frame too late
+    assert predict([(9.0, np.eye(4)), motion[1]], 10.75) is None    # poses too far apart
+    assert predict(motion[::-1], 10.75) is None                     # out of order
+    assert predict(motion, 10.5) is None                            # the same stamp
+    jump = np.eye(4)
+    jump[0, 3] = 1.2
+    assert predict([(10.0, np.eye(4)), (10.5, jump)], 11.0) is None  # a 1.2 m step
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler('z', 40.0, degrees=True).as_matrix()
+    assert predict([(10.0, np.eye(4)), (10.5, turn)], 11.0) is None  # a 40 deg step

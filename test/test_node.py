@@ -496,7 +496,7 @@ def test_reset_service_and_initial_guess(registrar, scene):
     # chain, as restrict): a guess whose heading is 40 deg off (more than
     # prior.rotation_radius) gives a rejection that says so; one near the truth (position 6 cm
     # off, heading right, roll and pitch unknown) is accepted; the next frame is tracked from
-    # that answer.
+    # that answer, and the one after from the motion of the last two.
     pub = peer.node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess', 1)
     peer.spin_until(lambda: pub.get_subscription_count() > 0, 'initial guess subscription')
     verdicts = {}
@@ -512,8 +512,10 @@ def test_reset_service_and_initial_guess(registrar, scene):
                                     for m in peer.received['rosout']) > seen,
                         'the initial guess to be taken')
         verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
-    verdicts[304] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 304)
-    (far, far_values), (near, near_values), (next_, next_values) = verdicts.values()
+    for sec in (304, 305):
+        verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
+    (far, far_values), (near, near_values), (next_, next_values), (third, third_values) = \
+        verdicts.values()
     assert far.startswith('rejected: far_from_prior') and 'rotation_radius' in far, far
     assert near == 'accepted', near
     for values in (far_values, near_values):
@@ -521,6 +523,10 @@ def test_reset_service_and_initial_guess(registrar, scene):
         assert 'info_track' not in values and 'time_track_ms' not in values
     assert next_ == 'accepted' and next_values['prior_source'] == 'last_accepted'
     assert next_values['info_track'] == 'true' and 'prior_mode' not in next_values
+    # Two accepted frames 1 s apart (ros.motion_max_gap): the third starts from their motion
+    # continued (the camera stands still, so the same pose) and is tracked.
+    assert third == 'accepted' and third_values['prior_source'] == 'constant_velocity'
+    assert third_values['info_track'] == 'true'
 
 
 def test_incompatible_map_qos_names_the_parameter(registrar):

@@ -96,6 +96,54 @@ def relative_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.nd
     return rotation_angle_deg(R), np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
 
 
+def continued_motion(T_a: np.ndarray, T_b: np.ndarray, fraction: float) -> np.ndarray:
+    """``T_b`` moved on by ``fraction`` times the motion from ``T_a`` to ``T_b``: constant
+    velocity between two poses of a sensor.
+
+    The motion ``D = T_a^-1 T_b`` is taken in the sensor's own frame; its rotation is scaled
+    along its axis and its translation linearly, and the result is ``T_b D^fraction`` (exactly
+    ``T_b T_a^-1 T_b`` at 1, ``T_b`` at 0).
+
+    :param T_a: (4, 4) earlier pose; ``T_b`` (4, 4) later pose (e.g. ``T_map_camera``).
+    :param fraction: time since ``T_b`` over the time from ``T_a`` to ``T_b``.
+    :returns: (4, 4) float64 pose.
+    """
+    from scipy.spatial.transform import Rotation
+
+    D = invert(np.asarray(T_a, dtype=np.float64)) @ np.asarray(T_b, dtype=np.float64)
+    step = np.eye(4)
+    step[:3, :3] = Rotation.from_rotvec(
+        Rotation.from_matrix(D[:3, :3]).as_rotvec() * float(fraction)).as_matrix()
+    step[:3, 3] = D[:3, 3] * float(fraction)
+    return np.asarray(T_b, dtype=np.float64) @ step
+
+
+def constant_velocity_prior(motion, stamp: float, *, max_gap: float, max_rotation_deg: float,
+                            max_translation: float) -> np.ndarray | None:
+    """A tracked sensor's pose at ``stamp`` [s] from its last two poses, at constant velocity
+    (:func:`continued_motion`): the node's ``ros.motion_model: constant_velocity``.
+
+    :param motion: ``[(stamp_a, T_a), (stamp_b, T_b)]``, oldest first (stamps [s], (4, 4)
+        poses); fewer than two give None.
+    :param max_gap: longest time [s] between the two poses, and from the later one to
+        ``stamp``.
+    :param max_rotation_deg: largest trusted predicted step from ``T_b`` [deg];
+        ``max_translation`` the same [m] (a larger one is likelier a wrong pose than motion).
+    :returns: (4, 4) predicted pose, or None where there are fewer than two poses, the stamps
+        are out of order or too far apart, or the step is too large.
+    """
+    if len(motion) < 2:
+        return None
+    (t_a, T_a), (t_b, T_b) = motion[-2:]
+    if not (0.0 < t_b - t_a <= max_gap and 0.0 < stamp - t_b <= max_gap):
+        return None
+    predicted = continued_motion(T_a, T_b, (stamp - t_b) / (t_b - t_a))
+    rot, trans = relative_motion(T_b, predicted)
+    if rot > max_rotation_deg or trans > max_translation:
+        return None
+    return predicted
+
+
 def weighted_kabsch(source: np.ndarray, target: np.ndarray,
                     weights: np.ndarray | None = None, *,
                     axis: np.ndarray | None = None) -> np.ndarray:

@@ -7,6 +7,16 @@ Inputs
     ``~/initial_guess`` (geometry_msgs/PoseWithCovarianceStamped): camera pose in the map frame
     used as the next prior.
 
+Priors (``ros.mode: localize``)
+    A frame is registered from a prior: an ``~/initial_guess`` until a frame is accepted (with
+    ``prior.mode: track``, the node's default, such a frame goes through the chain as under
+    ``restrict``, ``ros.confirm_initial_guess``), then the node's own answers: the last
+    accepted pose, or with ``ros.motion_model: constant_velocity`` the motion of the last two
+    continued to the frame's stamp
+    (:func:`cross_pcr_ros.core.geometry.constant_velocity_prior`). Without a prior (the first
+    frame, after ``~/reset``, after ``ros.reset_prior_after_rejects`` rejections in a row) the
+    frame is registered globally.
+
 Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``~/transform`` (geometry_msgs/TransformStamped): ``T_map_camera``, i.e.
     ``p_map = T * p_camera``; ``header.frame_id`` is the map frame, ``child_frame_id`` the camera
@@ -94,6 +104,7 @@ except ImportError:  # pragma: no cover - depends on the install
 from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError
 from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES
+from ..core.geometry import constant_velocity_prior
 from .covariance import pose_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
                      gravity_vector, node_settings, NodeSettings, parameter_specs,
@@ -195,6 +206,11 @@ def _apply_threads(settings: NodeSettings) -> None:
     parallel.set_max_threads(settings.threads or None)
 
 
+def _seconds(stamp) -> float:
+    """A builtin_interfaces/Time as seconds."""
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
 def _strip_frame(frame_id: str) -> str:
     return frame_id.lstrip('/')
 
@@ -245,6 +261,9 @@ class RegistrarNode(Node):
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
+        # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
+        # otherwise (ros.motion_model).
+        self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
         self._calibrator = self._make_calibrator(self._registrar.config.pyramid.voxel_size)
@@ -372,12 +391,14 @@ class RegistrarNode(Node):
                 self._calibration_init = T
             self._prior = T
             self._prior_is_guess = True
+            self._motion.clear()
             self._consecutive_rejects = 0
         self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
         with self._cond:
             self._prior = None
+            self._motion.clear()
             self._consecutive_rejects = 0
             if self._calibrating:
                 self._calibrator.clear()
@@ -501,6 +522,7 @@ class RegistrarNode(Node):
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
             self._prior = None
+            self._motion.clear()
             self._consecutive_rejects = 0
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
@@ -563,8 +585,10 @@ class RegistrarNode(Node):
             if accepted:
                 self._prior = T.copy()
                 self._prior_is_guess = False
+                self._motion.append((_seconds(stamp), T.copy()))
                 self._consecutive_rejects = 0
             else:
+                self._motion.clear()
                 self._consecutive_rejects += 1
                 if (s.reset_prior_after_rejects
                         and self._consecutive_rejects >= s.reset_prior_after_rejects):
@@ -662,6 +686,7 @@ class RegistrarNode(Node):
             with self._cond:
                 prior = self._prior if s.use_previous_as_prior else None
                 guessed = self._prior_is_guess
+                motion = list(self._motion)
         values['prior'] = prior is not None
         registrar = self._registrar
         if prior is not None and not self._calibrating:
@@ -670,6 +695,15 @@ class RegistrarNode(Node):
                 # A user's rough guess is confirmed by the chain, not tracked.
                 registrar = registrar.replace(**{'prior.mode': 'restrict'})
                 values['prior_mode'] = 'restrict'
+            elif not guessed and s.motion_model == 'constant_velocity':
+                radii = registrar.config.prior
+                predicted = constant_velocity_prior(
+                    motion, _seconds(msg.header.stamp), max_gap=s.motion_max_gap,
+                    max_rotation_deg=radii.rotation_radius,
+                    max_translation=radii.translation_radius)
+                if predicted is not None:
+                    prior = predicted
+                    values['prior_source'] = 'constant_velocity'
         target = self._prepared
         if prior is not None and not self._calibrating and s.map_crop_radius > 0:
             target = self._map_crop(prior, s.map_crop_radius, values)

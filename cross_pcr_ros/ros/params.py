@@ -99,6 +99,18 @@ class NodeSettings:
         "tracks from its own accepted poses. A user's guess is rough (from a guess 10 deg and "
         '0.5 m off, tracking accepted 3 right and 2 wrong answers more than the chain on 60 '
         'test views; the chain called all five ambiguous).')
+    motion_model: str = param(
+        'constant_velocity', "localize: a frame's prior from the node's own accepted poses. "
+        'none: the last accepted pose; constant_velocity: the motion between the last two '
+        "accepted poses continued to the frame's stamp (as a tracking odometry assumes), so a "
+        'turning or driving camera starts nearer its pose. Falls back to the last pose when '
+        'those two are more than ros.motion_max_gap apart or the frame is further after them, '
+        'after a rejection, and when the step predicted exceeds prior.translation_radius or '
+        'prior.rotation_radius.', choices=('constant_velocity', 'none'))
+    motion_max_gap: float = param(
+        1.0, 'constant_velocity: longest time between the two accepted poses, and from the later '
+        'one to the frame, over which the motion is continued.', unit='s', low=0.0,
+        high=3600.0)
     map_crop_radius: float = param(
         0.0, 'localize: with a prior (the last accepted pose or ~/initial_guess), register '
         'against the map points within this radius of the camera instead of the whole map, '

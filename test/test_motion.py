@@ -1,0 +1,35 @@
+"""cross-pcr motion-bench: the node's prior rule on a simulated sweep, end to end."""
+
+import pytest
+
+from cross_pcr_ros.evaluation.motion import (format_markdown, MODELS, run_motion_bench,
+                                             Scenario)
+
+
+@pytest.fixture(scope='module')
+def report():
+    # A still camera and a panning one, 4 frames each of one tuning room at 3 Hz.
+    return run_motion_bench([1], [Scenario(0.0, 0.0, 4.0), Scenario(20.0, 0.2, 2.0)],
+                            frames=4, log=lambda *_: None)
+
+
+def test_both_models_track_a_still_camera_and_only_one_predicts(report):
+    still = report['scenarios'][0]['totals']
+    for model in MODELS:
+        assert still[model]['frames'] == 4 and still[model]['empty'] == 0
+        assert still[model]['right'] == still[model]['accepted'] == 4, still[model]
+        assert still[model]['wrong_accepted'] == 0
+    # From the third frame on the last two accepted poses give the prior.
+    assert still['none']['predicted'] == 0 and still['constant_velocity']['predicted'] == 2
+
+
+def test_a_panning_camera_is_tracked_and_reported(report):
+    sweep = report['scenarios'][1]
+    assert sweep['max_step_deg'] == pytest.approx(20.0)
+    for model in MODELS:
+        totals = sweep['totals'][model]
+        assert totals['right'] >= 3 and totals['accepted'] <= totals['frames']
+        assert len(sweep['rows'][0][model]['times_s']) == 4
+    text = format_markdown(report, 'cross-pcr motion-bench --seeds 1')
+    assert '| ros.motion_model | frames | right | accepted |' in text
+    assert text.count('| `constant_velocity` |') == 2 and 'pan +-20 deg' in text
