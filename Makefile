@@ -26,6 +26,7 @@ bench: venv $(BENCH_STAMP)
 	$(PY) -m cross_pcr_ros.cli bench --output-dir docs
 	$(PY) -m cross_pcr_ros.cli scaling --output-dir docs
 	$(PY) -m cross_pcr_ros.cli calibration-bench --output-dir docs
+	$(PY) -m cross_pcr_ros.cli motion-bench --output-dir docs
 	$(PY) -m cross_pcr_ros.cli node-bench --output-dir docs
 
 # The bench's extra packages; reinstalled only when requirements-bench.txt changes.
