@@ -26,13 +26,15 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core import Registrar, RegistrarConfig
-from ..core.geometry import constant_velocity_prior, relative_motion
+from ..core.geometry import axis_angle_matrix, constant_velocity_prior, relative_motion
 
 __all__ = ['MODELS', 'SCENARIOS', 'Scenario', 'format_markdown', 'run_motion_bench',
            'run_from_args']
 
 #: Motion models of the node (``ros.motion_model``).
 MODELS = ('none', 'constant_velocity')
+#: The rooms' vertical (the map frame's z), the axis the camera pans about.
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -52,12 +54,6 @@ class Scenario:
 SCENARIOS = (Scenario(40.0, 0.3, 4.0), Scenario(20.0, 0.2, 2.0))
 
 
-def _yaw(degrees: float) -> np.ndarray:
-    a = math.radians(degrees)
-    return np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
-                     [0.0, 0.0, 1.0]])
-
-
 def _sweep(seed: int, scenario: Scenario, frames: int, rate_hz: float, width: int,
            height: int):
     """``(pair, stamps (F,), poses (F, 4, 4), clouds)`` of one seed's sweep."""
@@ -71,7 +67,7 @@ def _sweep(seed: int, scenario: Scenario, frames: int, rate_hz: float, width: in
     for i, t in enumerate(stamps):
         s = math.sin(2.0 * math.pi * t / scenario.period_s)
         T = base.copy()
-        T[:3, :3] = _yaw(scenario.pan_deg * s) @ base[:3, :3]
+        T[:3, :3] = axis_angle_matrix(_UP, math.radians(scenario.pan_deg * s)) @ base[:3, :3]
         T[:3, 3] = base[:3, 3] + scenario.sway_m * s * base[:3, 0]
         frame = simulate_depth_camera(pair.room, T, (seed, 500 + i), width=width,
                                       height=height, fx=fx)
