@@ -33,3 +33,17 @@ def test_a_panning_camera_is_tracked_and_reported(report):
     text = format_markdown(report, 'cross-pcr motion-bench --seeds 1')
     assert '| ros.motion_model | frames | right | accepted |' in text
     assert text.count('| `constant_velocity` |') == 2 and 'pan +-20 deg' in text
+
+
+def test_cli_writes_the_report_and_refuses_bad_arguments(tmp_path):
+    import json
+
+    from cross_pcr_ros import cli
+
+    assert cli.main(['motion-bench', '--output-dir', str(tmp_path), '--seeds', '1',
+                     '--frames', '2']) == 0
+    document = json.loads((tmp_path / 'motion.json').read_text())
+    assert document['settings']['seeds'] == [1] and len(document['scenarios']) == 2
+    assert document['scenarios'][0]['totals']['none']['frames'] == 2
+    assert 'cross-pcr motion-bench --seeds 1' in (tmp_path / 'motion.md').read_text()
+    assert cli.main(['motion-bench', '--output-dir', str(tmp_path), '--frames', '1']) != 0
