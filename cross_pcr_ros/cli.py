@@ -844,6 +844,9 @@ def add_node_bench_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                              'process id)')
     parser.add_argument('--timeout', type=float, default=180.0, metavar='S',
                         help='limit of each wait: node start, map preparation, drain [s]')
+    parser.add_argument('--param', action='append', metavar='NAME:=VALUE',
+                        help="one more node parameter, after the benchmark's own (repeatable; "
+                             'e.g. prior.mode:=restrict to compare a setting back to back)')
     parser.add_argument('--output-dir', type=Path, default=Path('docs'), metavar='DIR',
                         help='folder of node_throughput.json and node_throughput.md '
                              '(default: docs)')

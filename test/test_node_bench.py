@@ -25,7 +25,8 @@ DURATION, RATE = 4.0, 5.0
 
 @pytest.fixture(scope='module')
 def bench_run(tmp_path_factory, new_domain_id):
-    """``(report, stdout, output dir)`` of a 4 s run at 5 Hz: 50k-point map, 160 x 120 frames."""
+    """``(report, stdout, output dir)`` of a 4 s run at 5 Hz: 50k-point map, 160 x 120 frames,
+    one node parameter given on the command line."""
     out = tmp_path_factory.mktemp('node_bench')
     path = [str(ROOT)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(path),
@@ -35,7 +36,7 @@ def bench_run(tmp_path_factory, new_domain_id):
         [sys.executable, '-m', 'cross_pcr_ros.evaluation.node_bench', '--duration', str(DURATION),
          '--rate', str(RATE), '--map-points', '50000', '--frames', '4', '--width', '160',
          '--height', '120', '--domain-id', str(new_domain_id()), '--timeout', '40',
-         '--output-dir', str(out)],
+         '--param', 'ros.motion_model:=none', '--output-dir', str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=150)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
     report = json.loads((out / 'node_throughput.json').read_text())
@@ -145,3 +146,21 @@ def test_add_arguments_defaults_are_the_issue_figures():
     args = node_bench.add_arguments(argparse.ArgumentParser()).parse_args([])
     assert (args.duration, args.rate, args.map_points) == (60.0, 30.0, 1_000_000)
     assert args.output_dir == Path('docs') and not args.unorganized
+
+
+def test_extra_parameters_reach_the_node_after_the_benchmarks_own(bench_run):
+    report, _, _ = bench_run
+    settings = report['settings']
+    assert settings['node_parameters'] == [*node_bench.NODE_PARAMETERS, 'ros.motion_model:=none']
+    assert settings['node_command'].endswith('-p ros.motion_model:=none')
+
+
+def test_malformed_extra_parameters_are_refused_before_anything_runs():
+    import argparse
+
+    args = node_bench.add_arguments(argparse.ArgumentParser()).parse_args(
+        ['--param', 'prior.mode:=restrict', '--param', 'ros.threads:=2'])
+    assert args.param == ['prior.mode:=restrict', 'ros.threads:=2']
+    for bad in ('prior.mode=restrict', ':=3'):
+        with pytest.raises(ValueError, match='name:=value'):
+            node_bench.run_node_bench(parameters=[bad])

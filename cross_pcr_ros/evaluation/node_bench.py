@@ -392,11 +392,12 @@ def _versions() -> dict[str, Any]:
 class _NodeProcess:
     """The registrar in a child process, output to a log file."""
 
-    def __init__(self, env: dict[str, str], log_path: Path) -> None:
+    def __init__(self, env: dict[str, str], log_path: Path,
+                 parameters: Sequence[str] = NODE_PARAMETERS) -> None:
         params = _share_file('config', 'registrar.yaml')
         self.args = [sys.executable, '-m', 'cross_pcr_ros.ros.node', '--ros-args',
                      '--params-file', str(params)]
-        for item in NODE_PARAMETERS:
+        for item in parameters:
             self.args += ['-p', item]
         self.log_path = log_path
         self._log = open(log_path, 'wb')
@@ -439,7 +440,8 @@ def run_node_bench(*, duration: float = DEFAULT_DURATION, rate: float = DEFAULT_
                    width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT,
                    organized: bool = True, seed: int = DEFAULT_SEED,
                    domain_id: int | None = None, output_dir: str | Path | None = None,
-                   timeout: float = 180.0, command: str | None = None) -> dict[str, Any]:
+                   timeout: float = 180.0, command: str | None = None,
+                   parameters: Sequence[str] = ()) -> dict[str, Any]:
     """Run the node benchmark and return its report (see the module docstring).
 
     :param duration: publishing time [s].
@@ -456,11 +458,17 @@ def run_node_bench(*, duration: float = DEFAULT_DURATION, rate: float = DEFAULT_
         write nothing).
     :param timeout: limit of each wait (node start, map preparation, drain) [s].
     :param command: the command line recorded in the report.
+    :param parameters: more node parameters as ``name:=value`` (``--param``), after
+        :data:`NODE_PARAMETERS` (so they win), e.g. ``prior.mode:=restrict``.
     :returns: the report (``REPORT_KEYS``).
     :raises RuntimeError: the node died or did not answer in time (with its log tail).
     """
     if duration <= 0 or rate <= 0:
         raise ValueError(f'duration and rate must be positive, got {duration}, {rate}')
+    bad = [p for p in parameters if ':=' not in p or not p.split(':=', 1)[0].strip()]
+    if bad:
+        raise ValueError(f'node parameters must be name:=value, got {", ".join(bad)}')
+    node_parameters = (*NODE_PARAMETERS, *parameters)
     domain = domain_id if domain_id is not None else 100 + os.getpid() % 100
     ros_env = _ros_environment(domain)
     # Fast DDS reads the profile when this process creates its first participant.
@@ -480,7 +488,7 @@ def run_node_bench(*, duration: float = DEFAULT_DURATION, rate: float = DEFAULT_
                                    if p]
     env = dict(os.environ, **ros_env, PYTHONPATH=os.pathsep.join(path))
     env.setdefault('ROS_LOG_DIR', str(scratch / 'ros_log'))
-    node = _NodeProcess(env, scratch / 'registrar.log')
+    node = _NodeProcess(env, scratch / 'registrar.log', node_parameters)
     _LOG.info('registrar started (pid %d, domain %d)', node.pid, domain)
     rss = _RssSampler(node.pid)
     rss.start()
@@ -784,7 +792,8 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
             'domain_id': domain, 'dds_profile': _display(profile),
             'node_command': shlex.join(['python'] + [_display(a) if a.endswith('.yaml') else a
                                                      for a in node_args[1:]]),
-            'node_parameters': list(NODE_PARAMETERS),
+            'node_parameters': [node_args[i + 1] for i, a in enumerate(node_args[:-1])
+                                if a == '-p'],
             'node_parameter_reasons': NODE_PARAMETER_REASONS,
             'qos': {'cloud': 'best effort, volatile, keep last 5 (sensor data); the node keeps '
                              'the latest one (ros.cloud_queue_size 1)',
@@ -1010,7 +1019,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             duration=args.duration, rate=args.rate, map_points=args.map_points,
             frames=args.frames, width=args.width, height=args.height,
             organized=not args.unorganized, seed=args.seed, domain_id=args.domain_id,
-            output_dir=args.output_dir, timeout=args.timeout, command=_command_line())
+            output_dir=args.output_dir, timeout=args.timeout, command=_command_line(),
+            parameters=args.param or ())
     except ValueError as exc:
         print(f'node-bench: {exc}', file=sys.stderr)
         return 2
