@@ -33,11 +33,11 @@ _PREFIX = ROS_SECTION + '.'
 STRUCTURAL_CORE_KEYS = frozenset({'features.backend', 'features.device'})
 
 #: Core leaves whose default in the node differs from the library's. A node registers a stream
-#: of frames, each from the last accepted pose: tracking refines that pose alone and runs the
+#: of frames, each from its own last answers: tracking refines that prior alone and runs the
 #: chain only when the answer fails a check (3.1 and 4.1 against 1.5 frames per second under
 #: restrict in back-to-back node benchmarks; the same registration rate on the benchmark's
-#: guesses, README Tracking). Without a prior
-#: (the first frame, after ~/reset) the chain runs globally either way.
+#: guesses, README Tracking). Without a prior (the first frame, after ~/reset) the chain runs
+#: globally either way.
 NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
 _INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
