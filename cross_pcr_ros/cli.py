@@ -330,11 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
         description='Simulate camera-LiDAR rigs on the test seeds, register every recording '
                     'from a CAD guess and without one, average as `calibrate` does and report '
                     'the errors against the truth (docs/calibration.md, .json).')
-    calbench.add_argument('--output-dir', type=Path, default=Path('docs'),
-                          help='folder of calibration.md and calibration.json (default docs)')
-    calbench.add_argument('--seeds', metavar='A:B', default='1000:1010',
-                          help='rig seeds: A:B (A to B-1), a,b,c or n (default 1000:1010, test '
-                               'seeds)')
+    _add_report_arguments(calbench, 'calibration', 'rig seeds', '1000:1010', 'test seeds')
     calbench.add_argument('--places', type=int, default=12, metavar='N',
                           help='recordings per rig (default 12)')
     calbench.add_argument('--modes', nargs='+', choices=('cad', 'global'),
@@ -349,11 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
                     'the rate a node registers at from the last accepted pose and from a '
                     'constant-velocity prediction, and report frames right, accepted and time '
                     '(docs/motion.md, .json).')
-    motion.add_argument('--output-dir', type=Path, default=Path('docs'),
-                        help='folder of motion.md and motion.json (default docs)')
-    motion.add_argument('--seeds', metavar='A:B', default='1:11',
-                        help='room seeds: A:B (A to B-1), a,b,c or n (default 1:11, tuning '
-                             'seeds)')
+    _add_report_arguments(motion, 'motion', 'room seeds', '1:11', 'tuning seeds')
     motion.add_argument('--frames', type=int, default=13, metavar='N',
                         help='frames per sweep (default 13)')
     motion.add_argument('--rate', type=float, default=3.0, metavar='HZ',
@@ -818,6 +810,15 @@ NODE_BENCH_MAP_POINTS = 1_000_000
 NODE_BENCH_FRAMES = 60
 NODE_BENCH_WIDTH, NODE_BENCH_HEIGHT = 640, 480
 NODE_BENCH_SEED = 1
+
+
+def _add_report_arguments(parser: argparse.ArgumentParser, stem: str, what: str, seeds: str,
+                          kind: str) -> None:
+    """``--output-dir`` (of ``stem``.md and .json) and ``--seeds`` of a simulated benchmark."""
+    parser.add_argument('--output-dir', type=Path, default=Path('docs'),
+                        help=f'folder of {stem}.md and {stem}.json (default docs)')
+    parser.add_argument('--seeds', metavar='A:B', default=seeds,
+                        help=f'{what}: A:B (A to B-1), a,b,c or n (default {seeds}, {kind})')
 
 
 def add_node_bench_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -333,10 +333,7 @@ class Registrar:
         cfg = self.config
         stages: dict[str, float] = {}
         clock = _Clock(stages)
-        stride = self._rescore_stride(src)
-        wide = self._refine(src, tgt, init, iterations=10, points=src.dense[::stride],
-                            point_normals=src.plane_normals[::stride],
-                            schedule=GUESS_SCHEDULE, gravity=gravity)
+        wide = self._guess_refinement(src, tgt, init, gravity)
         T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
         score = float(estimation.truncated_count_scores(
             T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * cfg.pyramid.voxel_size)[0])
@@ -349,6 +346,16 @@ class Registrar:
         """Stride of the evenly strided dense subset (about ``estimation.rescore_points``
         points) that the re-scoring, the search and the guess's wide refinement run on."""
         return -(-len(src.dense) // self.config.estimation.rescore_points)
+
+    def _guess_refinement(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
+                          gravity: '_Gravity | None') -> np.ndarray:
+        """The guess ``init`` (4, 4) refined on the re-scoring subset with the wide schedule
+        (:data:`GUESS_SCHEDULE`): a user's guess can be further off than the re-scoring gates
+        reach (tens of centimetres)."""
+        stride = self._rescore_stride(src)
+        return self._refine(src, tgt, init, iterations=10, points=src.dense[::stride],
+                            point_normals=src.plane_normals[::stride], schedule=GUESS_SCHEDULE,
+                            gravity=gravity)
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
                           gravity: '_Gravity | None', *, coarse_to_fine: bool) -> np.ndarray:
@@ -491,11 +498,8 @@ class Registrar:
                                      coarse_to_fine=True, points=subset,
                                      point_normals=subset_planes, gravity=gravity)
             if init is not None:
-                # A user's guess can be further off than the re-scoring gates reach (tens of
-                # centimetres): a wider coarse-to-fine schedule pulls it in.
-                wide = guess_wide if guess_wide is not None else self._refine(
-                    src, tgt, init, iterations=10, points=subset, point_normals=subset_planes,
-                    schedule=GUESS_SCHEDULE, gravity=gravity)
+                wide = (guess_wide if guess_wide is not None
+                        else self._guess_refinement(src, tgt, init, gravity))
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
             score = self._scorer(src, tgt, free_space, stride)

@@ -196,12 +196,12 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
     unavailable_rivals: dict[str, str] = {}
     for rival in dict.fromkeys(rivals):
         if rival == 'track':
-            tracker = Registrar(base.replace(**{'prior.mode': 'track'}))
+            tracker = registrar.replace(**{'prior.mode': 'track'})
             runs = [_timed(lambda: tracker.register(largest_frame, prepared_map,
                                                     init_T_target_source=guess), gt)
                     for _ in range(repeats)]
         elif rival == 'global':
-            alone = Registrar(base)
+            alone = registrar.replace(**{'prior.mode': base.prior.mode})
             runs = [_timed(lambda: alone.register(largest_frame, prepared_map), gt)
                     for _ in range(repeats)]
         elif rival == 'fpfh_ransac':
