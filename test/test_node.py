@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -489,9 +490,6 @@ def test_reset_service_and_initial_guess(registrar, scene):
     future = client.call_async(Trigger.Request())
     peer.spin_until(future.done, 'reset')
     assert future.result().success
-    message, values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 301)
-    assert message == 'accepted' and values['prior'] == 'false'
-
     # The node restricts to its prior (prior.mode track; an initial guess is confirmed by the
     # chain, as restrict): a guess whose heading is 40 deg off (more than
     # prior.rotation_radius) gives a rejection that says so; one near the truth (position 6 cm
@@ -499,20 +497,36 @@ def test_reset_service_and_initial_guess(registrar, scene):
     # that answer, and the one after from the motion of the last two.
     pub = peer.node.create_publisher(PoseWithCovarianceStamped, '/registrar/initial_guess', 1)
     peer.spin_until(lambda: pub.get_subscription_count() > 0, 'initial guess subscription')
-    verdicts = {}
-    for sec, yaw in ((302, 0.0), (303, 40.0)):
+
+    def guess_msg(yaw: float) -> PoseWithCovarianceStamped:
         guess = PoseWithCovarianceStamped()
         guess.header.frame_id = 'map'
         guess.pose.pose.position.x, guess.pose.pose.position.y = 0.45, -0.25
         q = guess.pose.pose.orientation
         q.x, q.y, q.z, q.w = Rotation.from_euler('z', yaw, degrees=True).as_quat()
-        seen = sum('initial guess set' in m.msg for m in peer.received['rosout'])
-        pub.publish(guess)
-        peer.spin_until(lambda: sum('initial guess set' in m.msg
-                                    for m in peer.received['rosout']) > seen,
-                        'the initial guess to be taken')
-        verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
-    for sec in (304, 305):
+        return guess
+
+    def guess_count() -> int:
+        return sum('initial guess set' in m.msg for m in peer.received['rosout'])
+
+    # The far guess comes while frame 301 (no prior: the global chain) is being registered:
+    # 301's answer must not overwrite it, so 302 starts from the guess. (Should the guess
+    # reach the node first, 301 is itself registered from it; 302 is then the same.)
+    seen = guess_count()
+    timer = threading.Timer(0.15, pub.publish, (guess_msg(0.0),))
+    timer.start()
+    try:
+        first, first_values = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 301)
+    finally:
+        timer.join()
+    peer.spin_until(lambda: guess_count() > seen, 'the initial guess to be taken')
+    assert (first == 'accepted' and first_values['prior'] == 'false'
+            or first_values.get('prior_source') == 'initial_guess'), (first, first_values)
+    verdicts = {302: send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), 302)}
+    seen = guess_count()
+    pub.publish(guess_msg(40.0))
+    peer.spin_until(lambda: guess_count() > seen, 'the initial guess to be taken')
+    for sec in (303, 304, 305):
         verdicts[sec] = send(peer, xyz_to_pointcloud2(scene[1], frame_id='camera'), sec)
     (far, far_values), (near, near_values), (next_, next_values), (third, third_values) = \
         verdicts.values()

@@ -261,6 +261,9 @@ class RegistrarNode(Node):
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
+        # Bumped when the prior is set from outside (guess, reset, new map): a frame registered
+        # from an older prior does not overwrite the newer one when it finishes.
+        self._prior_epoch = 0
         # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
         # otherwise (ros.motion_model).
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
@@ -391,6 +394,7 @@ class RegistrarNode(Node):
                 self._calibration_init = T
             self._prior = T
             self._prior_is_guess = True
+            self._prior_epoch += 1
             self._motion.clear()
             self._consecutive_rejects = 0
         self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
@@ -398,6 +402,7 @@ class RegistrarNode(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
         with self._cond:
             self._prior = None
+            self._prior_epoch += 1
             self._motion.clear()
             self._consecutive_rejects = 0
             if self._calibrating:
@@ -522,6 +527,7 @@ class RegistrarNode(Node):
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
             self._prior = None
+            self._prior_epoch += 1
             self._motion.clear()
             self._consecutive_rejects = 0
         self.get_logger().info(
@@ -569,7 +575,7 @@ class RegistrarNode(Node):
         t0 = time.perf_counter()
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
         try:
-            result, child, points, colours, recording = self._register(frame, values)
+            result, child, points, colours, recording, epoch = self._register(frame, values)
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
@@ -582,7 +588,10 @@ class RegistrarNode(Node):
         with self._cond:
             self._counters['frames_processed'] += 1
             self._counters['frames_accepted' if accepted else 'frames_rejected'] += 1
-            if accepted:
+            if epoch != self._prior_epoch:
+                # A guess, reset or map came while it ran: that prior stands.
+                values['prior_superseded'] = True
+            elif accepted:
                 self._prior = T.copy()
                 self._prior_is_guess = False
                 self._motion.append((_seconds(stamp), T.copy()))
@@ -677,6 +686,7 @@ class RegistrarNode(Node):
                 prior = (self._calibration_T if self._calibration_T is not None
                          else self._calibration_init)
                 record = self._record_requested
+                epoch = self._prior_epoch
             if record:   # the prepared frame is kept for the joint fit
                 try:
                     source = recording = self._registrar.prepare(points)
@@ -687,6 +697,7 @@ class RegistrarNode(Node):
                 prior = self._prior if s.use_previous_as_prior else None
                 guessed = self._prior_is_guess
                 motion = list(self._motion)
+                epoch = self._prior_epoch
         values['prior'] = prior is not None
         registrar = self._registrar
         if prior is not None and not self._calibrating:
@@ -724,7 +735,7 @@ class RegistrarNode(Node):
         if not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all():
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
                             DiagnosticStatus.ERROR)
-        return result, child, points, colours, recording
+        return result, child, points, colours, recording, epoch
 
     def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
         """The prepared map points within ``radius`` [m] of the prior's camera position: what a
