@@ -666,6 +666,31 @@ def test_calibration_mode_fits_publishes_and_writes_the_rig_extrinsic(new_domain
         future = reset.call_async(Trigger.Request())
         peer.spin_until(future.done, 'reset')
         assert 'recordings and extrinsic cleared' in future.result().message
+        # A reset while a requested recording is being registered drops it (should the reset
+        # reach the node first, nothing is recorded); either way the next one is the first.
+        for sec in (60, 70):
+            scan.header.stamp.sec = sec
+            peer.map_pub.publish(scan)
+            peer.spin_until(lambda: sum('map ready' in m.msg for m in rosout) > sec // 10 - 1,
+                            f'the scan at {sec} s')
+            future = record.call_async(Trigger.Request())
+            peer.spin_until(future.done, 'record')
+            if sec == 60:
+                futures = []
+                timer = threading.Timer(
+                    0.15, lambda: futures.append(reset.call_async(Trigger.Request())))
+                timer.start()
+                try:
+                    message, values = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'),
+                                           sec)
+                finally:
+                    timer.join()
+                peer.spin_until(lambda: futures and futures[0].done(), 'reset')
+                assert 'calibration_recordings' not in values, values
+            else:
+                message, values = send(peer, xyz_to_pointcloud2(camera, frame_id='camera'),
+                                       sec)
+                assert int(values['calibration_recordings']) == 1, (message, values)
     finally:
         peer.close()
         assert proc.stop() == 0, proc.output()[-3000:]

@@ -261,9 +261,10 @@ class RegistrarNode(Node):
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
-        # Bumped when the prior is set from outside (guess, reset, new map): a frame registered
-        # from an older prior does not overwrite the newer one when it finishes.
+        # Bumped when the prior is set from outside (a guess, a reset) while the worker may be
+        # registering a frame: that frame's answer does not overwrite the newer prior.
         self._prior_epoch = 0
+        self._resets = 0   # a recording in flight across a ~/reset is dropped
         # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
         # otherwise (ros.motion_model).
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
@@ -403,6 +404,7 @@ class RegistrarNode(Node):
         with self._cond:
             self._prior = None
             self._prior_epoch += 1
+            self._resets += 1
             self._motion.clear()
             self._consecutive_rejects = 0
             if self._calibrating:
@@ -527,7 +529,6 @@ class RegistrarNode(Node):
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
             self._prior = None
-            self._prior_epoch += 1
             self._motion.clear()
             self._consecutive_rejects = 0
         self.get_logger().info(
@@ -574,6 +575,8 @@ class RegistrarNode(Node):
         stamp = msg.header.stamp
         t0 = time.perf_counter()
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
+        with self._cond:
+            resets = self._resets
         try:
             result, child, points, colours, recording, epoch = self._register(frame, values)
         except _Rejected as rej:
@@ -589,7 +592,7 @@ class RegistrarNode(Node):
             self._counters['frames_processed'] += 1
             self._counters['frames_accepted' if accepted else 'frames_rejected'] += 1
             if epoch != self._prior_epoch:
-                # A guess, reset or map came while it ran: that prior stands.
+                # A guess or a reset came while it ran: that prior stands.
                 values['prior_superseded'] = True
             elif accepted:
                 self._prior = T.copy()
@@ -612,7 +615,8 @@ class RegistrarNode(Node):
             if s.publish_tf and not self._calibrating:
                 values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
         if recording is not None:
-            self._record(recording, T if accepted else None, stamp, map_frame, child, values)
+            self._record(recording, T if accepted else None, stamp, map_frame, child, values,
+                         resets)
         self._publish_debug(result, T, points, colours, stamp, map_frame)
 
         values.update({
@@ -763,10 +767,15 @@ class RegistrarNode(Node):
         return target
 
     def _record(self, source, T: np.ndarray | None, stamp, map_frame: str, camera_frame: str,
-                values: dict[str, Any]) -> None:
-        """Add a recording to the calibration, refit it, publish it and write it."""
+                values: dict[str, Any], resets: int) -> None:
+        """Add a recording to the calibration, refit it, publish it and write it; not when a
+        ``~/reset`` came while it was registered (``resets`` is the count before)."""
         s = self._settings
         with self._cond:
+            if resets != self._resets:
+                values['calibration'] = 'recording dropped: ~/reset came while it was registered'
+                self.get_logger().warning(values['calibration'])
+                return
             self._record_requested = False
             self._calibrator.add(source, self._prepared, T)
             count, accepted = len(self._calibrator), self._calibrator.num_accepted
