@@ -251,7 +251,7 @@ registrar:
       # map topic instead. (read-only)
       map_file: ''
       # Frame of the map: header.frame_id of every output; a map message in another frame is
-      # refused. Empty = use the map message's frame.
+      # refused. Empty = use the map message's frame. (read-only)
       map_frame: 'map'
       # Direction of gravity (down) in the camera frame as "x,y,z", for a camera fixed on a ground
       # robot (e.g. "0,1,0" for a level optical frame); registration then turns only about the

@@ -129,7 +129,8 @@ def test_node_tracks_by_default_and_can_be_set_back(node):
 @pytest.mark.parametrize('name, value, reason', [
     ('pyramid.voxel_size', -1.0, 'out of range'),             # descriptor range
     ('sparse.second_order', 'maybe', 'sparse.second_order must be one of'),
-    ('ros.map_frame', 3, 'Wrong parameter type'),
+    ('ros.camera_frame', 3, 'Wrong parameter type'),
+    ('ros.map_frame', 'world', 'read-only'),
     ('ros.map_durability', 'durable', 'read-only'),
     ('features.device', 'cuda', 'read-only'),
     ('acceptance.min_fitness', 1.5, 'out of range'),

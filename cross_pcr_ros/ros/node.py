@@ -66,6 +66,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+import hashlib
 import logging
 import math
 import os
@@ -254,6 +255,7 @@ class RegistrarNode(Node):
         self._map_points: np.ndarray | None = None
         self._map_frame = ''
         self._map_stamp: Time | None = None   # of the map message; None for a map file
+        self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
         # crop around the prior (reused while the prior stays near its centre).
@@ -264,6 +266,7 @@ class RegistrarNode(Node):
         # Bumped when the prior is set from outside (a guess, a reset) while the worker may be
         # registering a frame: that frame's answer does not overwrite the newer prior.
         self._prior_epoch = 0
+        self._map_epoch = 0   # the prior epoch when the waiting map arrived
         self._resets = 0   # a recording in flight across a ~/reset is dropped
         # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
         # otherwise (ros.motion_model).
@@ -273,7 +276,7 @@ class RegistrarNode(Node):
         self._calibrator = self._make_calibrator(self._registrar.config.pyramid.voxel_size)
         self._calibration_T: np.ndarray | None = None      # the extrinsic so far
         self._calibration_init = calibration_guess(self._settings.calibration_guess)
-        self._record_requested = False
+        self._record_requests = 0   # ~/record calls not yet served by a frame
         self._throttle = _Throttle()
         self._last_status = self._status(DiagnosticStatus.WARN, 'waiting for a map', {})
         self._last_status_time = time.monotonic()
@@ -375,6 +378,7 @@ class RegistrarNode(Node):
         with self._cond:
             self._counters['maps_received'] += 1
             self._map_job = ('msg', msg)
+            self._map_epoch = self._prior_epoch   # a guess after this map is meant for it
             self._cond.notify_all()
 
     def _on_initial_guess(self, msg: PoseWithCovarianceStamped) -> None:
@@ -410,7 +414,7 @@ class RegistrarNode(Node):
             if self._calibrating:
                 self._calibrator.clear()
                 self._calibration_T = None
-                self._record_requested = False
+                self._record_requests = 0
         response.success = True
         response.message = ('recordings and extrinsic cleared' if self._calibrating else
                             'prior cleared; the next frame is registered globally')
@@ -418,10 +422,10 @@ class RegistrarNode(Node):
 
     def _on_record(self, request: Trigger.Request, response: Trigger.Response):
         with self._cond:
-            self._record_requested = True
-            count = len(self._calibrator)
+            self._record_requests += 1
+            count = len(self._calibrator) + self._record_requests
         response.success = True
-        response.message = (f'the next cloud paired with a scan becomes recording {count + 1}; '
+        response.message = (f'the next cloud paired with a scan becomes recording {count}; '
                             'its result follows on /diagnostics')
         return response
 
@@ -478,6 +482,9 @@ class RegistrarNode(Node):
 
     # -- worker -------------------------------------------------------------------------------
     def _run_worker(self) -> None:
+        # Each round: a parameter change, then the latest map, then the latest frame, so that
+        # maps arriving faster than they are prepared (a LiDAR's scans when calibrating) do not
+        # starve the frames, and a change that comes with a map is not lost.
         while True:
             with self._cond:
                 while not (self._stop or self._map_job or self._config_dirty or self._frames):
@@ -486,22 +493,24 @@ class RegistrarNode(Node):
                     return
                 map_job, self._map_job = self._map_job, None
                 rebuild, self._config_dirty = self._config_dirty, False
-                frame = None
-                if map_job is None and not rebuild:
-                    frame = self._frames.popleft()
-            try:
-                if map_job is not None:
-                    self._load_map(*map_job)
-                elif rebuild:
-                    self._rebuild()
-                else:
-                    self._process(frame)
-            except Exception:  # the worker must survive anything
-                with self._cond:
-                    self._counters['errors'] += 1
-                if not self._stop:
-                    self.get_logger().error('unexpected error in the registrar worker:\n'
-                                            + traceback.format_exc())
+            if rebuild:
+                self._guarded(self._rebuild)
+            if map_job is not None:
+                self._guarded(self._load_map, *map_job)
+            with self._cond:
+                frame = self._frames.popleft() if self._frames and not self._stop else None
+            if frame is not None:
+                self._guarded(self._process, frame)
+
+    def _guarded(self, step, *args) -> None:
+        try:
+            step(*args)
+        except Exception:  # the worker must survive anything
+            with self._cond:
+                self._counters['errors'] += 1
+            if not self._stop:
+                self.get_logger().error('unexpected error in the registrar worker:\n'
+                                        + traceback.format_exc())
 
     def _output_map_frame(self) -> str:
         return _strip_frame(self._settings.map_frame) or self._map_frame
@@ -509,6 +518,9 @@ class RegistrarNode(Node):
     def _load_map(self, kind: str, payload: Any) -> None:
         t0 = time.perf_counter()
         wanted = _strip_frame(self._settings.map_frame)
+        with self._cond:
+            epoch = self._map_epoch
+        key = None
         try:
             if kind == 'file':
                 points, frame, origin = _read_map_file(payload), wanted or 'map', payload
@@ -518,19 +530,29 @@ class RegistrarNode(Node):
                 if wanted and frame != wanted:
                     raise CrossPCRError(f'map frame {frame!r} is not ros.map_frame {wanted!r} '
                                         '(set ros.map_frame to accept it)')
+                key = None if self._calibrating else _cloud_key(payload)
+                if key is not None and key == self._map_key and self._prepared is not None:
+                    # The same map again (a map server publishing on a timer): keep the
+                    # prepared one and the tracking state.
+                    self._map_stamp = Time.from_msg(payload.header.stamp)
+                    self.get_logger().debug('map unchanged: the prepared one is kept')
+                    return
                 points = pointcloud2_to_xyz(payload)
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
             self.get_logger().error(f'map refused: {exc}')
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}', {}, None)
             return
+        first = self._prepared is None
         self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
+        self._map_key = key
         self._map_index = self._local_map = None
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
-            self._prior = None
-            self._motion.clear()
-            self._consecutive_rejects = 0
+            if epoch == self._prior_epoch:   # else a guess or reset came for this map: it stands
+                self._prior = None
+                self._motion.clear()
+                self._consecutive_rejects = 0
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
@@ -543,8 +565,9 @@ class RegistrarNode(Node):
                 f'{spacing:.3f} m apart (median; pyramid.voxel_size {voxel:g} m): a camera frame '
                 'may not register against it. Set ros.map_crop_radius (e.g. 8) to register '
                 'frames that have a prior against the map near them at full detail.')
-        self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
-                         {'map_dense_spacing_m': spacing}, None)
+        if first or not self._calibrating:   # a rig's scans: the last recording's status stays
+            self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
+                             {'map_dense_spacing_m': spacing}, None)
 
     def _rebuild(self) -> None:
         try:
@@ -689,7 +712,7 @@ class RegistrarNode(Node):
             with self._cond:
                 prior = (self._calibration_T if self._calibration_T is not None
                          else self._calibration_init)
-                record = self._record_requested
+                record = self._record_requests > 0
                 epoch = self._prior_epoch
             if record:   # the prepared frame is kept for the joint fit
                 try:
@@ -776,7 +799,7 @@ class RegistrarNode(Node):
                 values['calibration'] = 'recording dropped: ~/reset came while it was registered'
                 self.get_logger().warning(values['calibration'])
                 return
-            self._record_requested = False
+            self._record_requests = max(0, self._record_requests - 1)
             self._calibrator.add(source, self._prepared, T)
             count, accepted = len(self._calibrator), self._calibrator.num_accepted
             guess = self._calibration_init
@@ -797,6 +820,10 @@ class RegistrarNode(Node):
             values['calibration'] = 'not updated: non-finite extrinsic'
             return
         with self._cond:
+            if resets != self._resets:   # the fit ran outside the lock
+                values['calibration'] = 'not updated: ~/reset came during the fit'
+                self.get_logger().warning(f'calibration {values["calibration"]}')
+                return
             self._calibration_T = T_cal.copy()
         joint, average = calibration.joint, calibration.average
         values.update({'calibration': 'updated', 'calibration_start': calibration.start,
@@ -970,6 +997,14 @@ class RegistrarNode(Node):
         if suppressed:
             text += f' ({suppressed} similar since the last report)'
         self.get_logger().warning(text)
+
+
+def _cloud_key(msg: PointCloud2) -> tuple:
+    """What makes two cloud messages the same cloud: frame, layout and a digest of the data."""
+    fields = tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields)
+    return (_strip_frame(msg.header.frame_id), msg.height, msg.width, msg.point_step,
+            msg.row_step, msg.is_bigendian, fields,
+            hashlib.blake2b(memoryview(msg.data), digest_size=16).digest())
 
 
 def _quaternion(T: np.ndarray) -> np.ndarray:

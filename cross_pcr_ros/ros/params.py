@@ -183,7 +183,7 @@ class NodeSettings:
 
 #: Node settings that only take effect when the node starts.
 STRUCTURAL_NODE_KEYS = frozenset(_PREFIX + k for k in (
-    'mode', 'map_file', 'map_durability', 'map_reliability', 'cloud_reliability',
+    'mode', 'map_file', 'map_frame', 'map_durability', 'map_reliability', 'cloud_reliability',
     'cloud_queue_size', 'calibration_max_recordings', 'calibration_jackknife', 'status_period'))
 
 

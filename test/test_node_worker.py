@@ -1,0 +1,235 @@
+"""The node's worker against its callbacks, in one process: what a map, a guess, a reset, a
+recording request or a parameter change does when it comes while the worker is busy.
+
+The callbacks are called directly, as the executor would, and the registrar's ``prepare`` is
+wrapped to hold the worker where a test needs it held, so the orderings are exact.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+import threading
+import time
+
+from geometry_msgs.msg import PoseWithCovarianceStamped
+import numpy as np
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
+
+from cross_pcr_ros.ros.node import RegistrarNode
+from cross_pcr_ros.ros.pointcloud2 import xyz_to_pointcloud2
+
+ROOT = Path(__file__).resolve().parents[1]
+MAP_FILE = ROOT / '..' / 'shared' / 'data' / '3dmatch' / 'geotransformer_demo' / 'ref.npy'
+
+pytestmark = pytest.mark.skipif(not MAP_FILE.exists(), reason='shared data not found')
+
+
+@pytest.fixture
+def make_node(new_domain_id):
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=new_domain_id())
+    nodes = []
+
+    def make(**overrides) -> RegistrarNode:
+        node = RegistrarNode(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in overrides.items()])
+        nodes.append(node)
+        return node
+
+    yield make
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture(scope='module')
+def map_points() -> np.ndarray:
+    return np.load(MAP_FILE).astype(np.float32)
+
+
+def until(predicate, what: str, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    pytest.fail(f'timed out waiting for {what}')
+
+
+def map_msg(points: np.ndarray, sec: int = 1):
+    msg = xyz_to_pointcloud2(points, frame_id='map')
+    msg.header.stamp.sec = sec
+    return msg
+
+
+def guess_msg(x: float) -> PoseWithCovarianceStamped:
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = 'map'
+    msg.pose.pose.position.x = x
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def drain(node: RegistrarNode, map_points: np.ndarray) -> None:
+    """Wait until the worker has handled what came before: a frame after it is processed."""
+    done = node._counters['frames_skipped']
+    node._on_cloud(xyz_to_pointcloud2(map_points[:10], frame_id='camera'))   # too few points
+    until(lambda: node._counters['frames_skipped'] > done, 'the worker to drain')
+
+
+class HeldPrepare:
+    """Wraps ``registrar.prepare``: each call waits for :meth:`release` (once armed)."""
+
+    def __init__(self, registrar) -> None:
+        self._prepare = registrar.prepare
+        self.armed = False
+        self.entered = threading.Event()
+        self._go = threading.Event()
+        self.calls = 0
+        registrar.prepare = self
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        if self.armed:
+            self.entered.set()
+            assert self._go.wait(30.0), 'never released'
+        return self._prepare(*args, **kwargs)
+
+    def release(self) -> None:
+        self._go.set()
+
+
+def test_maps_faster_than_they_are_prepared_do_not_starve_the_frames(make_node, map_points):
+    node = make_node()
+    registrar = node._registrar
+    prepare = registrar.prepare
+
+    def slow(*args, **kwargs):
+        time.sleep(0.3)
+        return prepare(*args, **kwargs)
+
+    registrar.prepare = slow
+    stop = threading.Event()
+
+    def feed():   # a new map every 0.1 s, three times faster than one is prepared
+        k = 0
+        while not stop.is_set():
+            k += 1
+            node._on_map(map_msg(map_points + np.float32(1e-3 * k), sec=k))
+            time.sleep(0.1)
+
+    feeder = threading.Thread(target=feed)
+    feeder.start()
+    try:
+        until(lambda: node._prepared is not None, 'the first map')
+        node._on_cloud(xyz_to_pointcloud2(map_points[:10], frame_id='camera'))
+        until(lambda: node._counters['frames_skipped'] >= 1, 'the frame to be processed',
+              timeout=10.0)
+        assert node._counters['maps_received'] > 2   # maps kept coming meanwhile
+    finally:
+        stop.set()
+        feeder.join()
+
+
+def test_the_same_map_again_keeps_the_prepared_map_and_the_prior(make_node, map_points):
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    prepared = node._prepared
+    node._on_initial_guess(guess_msg(0.5))
+    # Re-published (a map server on a timer), with a new stamp: kept as it is.
+    node._on_map(map_msg(map_points, sec=2))
+    drain(node, map_points)
+    assert node._prepared is prepared
+    assert node._prior is not None and node._prior[0, 3] == 0.5 and node._prior_is_guess
+    # Another map: prepared anew, and the prior is forgotten.
+    node._on_map(map_msg(map_points + np.float32(0.01), sec=3))
+    until(lambda: node._prepared is not prepared, 'the other map')
+    assert node._prior is None
+
+
+def test_a_guess_while_the_map_is_prepared_is_kept_for_it(make_node, map_points):
+    node = make_node()
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    node._on_map(map_msg(map_points))
+    assert held.entered.wait(30.0)
+    node._on_initial_guess(guess_msg(0.7))   # the user's pose in the map being loaded
+    held.release()
+    until(lambda: node._prepared is not None, 'the map')
+    assert node._prior is not None and node._prior[0, 3] == 0.7 and node._prior_is_guess
+    # A guess that came before the map it is overwritten by does not stand.
+    node._on_initial_guess(guess_msg(0.9))
+    node._on_map(map_msg(map_points + np.float32(0.01), sec=2))
+    until(lambda: node._prepared is not None and node._map_job is None
+          and node._prior is None, 'the second map to clear the older guess')
+
+
+def test_a_parameter_change_that_comes_with_a_map_is_applied(make_node, map_points):
+    node = make_node()
+    held = HeldPrepare(node._registrar)
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    first = node._registrar
+    held.armed = True
+    node._on_map(map_msg(map_points + np.float32(0.01), sec=2))
+    assert held.entered.wait(30.0)
+    # While the worker prepares that map: a core parameter changes and another map comes.
+    result = node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0]
+    assert result.successful, result.reason
+    node._on_map(map_msg(map_points + np.float32(0.02), sec=3))
+    held.release()
+    until(lambda: node._registrar is not first, 'the registrar to be rebuilt')
+    assert node._registrar.config.pyramid.voxel_size == 0.06
+    until(lambda: node._map_points is not None
+          and node._map_points[0, 0] == map_points[0, 0] + np.float32(0.02), 'the last map')
+
+
+def test_every_record_request_is_counted(make_node):
+    node = make_node(**{'ros.mode': 'calibrate'})
+    replies = [node._on_record(Trigger.Request(), Trigger.Response()).message
+               for _ in range(2)]
+    assert 'recording 1;' in replies[0] and 'recording 2;' in replies[1]
+    assert node._record_requests == 2
+    node._on_reset(Trigger.Request(), Trigger.Response())
+    assert node._record_requests == 0
+
+
+def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+
+    rec = make_rig_recordings(3, 1)[0]
+    T = rec.T_target_source
+    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
+    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
+                        'ros.calibration_guess': guess})
+    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+    scan.header.stamp.sec = 10
+    node._on_map(scan)
+    until(lambda: node._prepared is not None, 'the scan')
+    calibrator = node._calibrator
+    estimate = calibrator.estimate
+
+    def reset_during_the_fit(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        assert result is not None   # the designed extrinsic starts a fit of one recording
+        node._on_reset(Trigger.Request(), Trigger.Response())
+        return result
+
+    calibrator.estimate = reset_during_the_fit
+    node._on_record(Trigger.Request(), Trigger.Response())
+    camera = xyz_to_pointcloud2(voxel_downsample(rec.source, 0.02), frame_id='camera')
+    camera.header.stamp.sec = 10
+    node._on_cloud(camera)
+    until(lambda: node._last_status.message.split(':')[0] in ('accepted', 'rejected'),
+          'the recording', timeout=120.0)
+    values = {kv.key: kv.value for kv in node._last_status.values}
+    assert values.get('calibration') == 'not updated: ~/reset came during the fit', (
+        node._last_status.message, values)
+    assert node._calibration_T is None and len(node._calibrator) == 0
