@@ -400,3 +400,41 @@ def test_real_kinect_frames_match_open3d(path):
         np.testing.assert_array_equal(colours, ref_rgb[valid].astype(np.uint8))
     # Independent of Open3D: colours equal the file's packed bytes.
     np.testing.assert_array_equal(colours, unpack_rgb(grid[colour_name][valid]))
+
+
+def test_a_repeated_name_among_the_unwanted_fields_is_left_alone(xyz):
+    # PCL writes padding fields all named '_'; only a repeated x, y or z is an error.
+    arr = structured(xyz, dtype={'names': ['x', 'y', 'z', 'p', 'q'],
+                                 'formats': ['<f4'] * 3 + ['<u4', '<u4']})
+    msg = make_cloud(arr)
+    msg.fields[3].name = msg.fields[4].name = '_'
+    np.testing.assert_array_equal(pointcloud2_to_xyz(msg), xyz)
+    assert set(read_fields(msg)) == {'x', 'y', 'z'}
+    msg.fields[4].name = 'y'
+    with pytest.raises(PointCloud2Error, match="field 'y' twice"):
+        pointcloud2_to_xyz(msg)
+
+
+@pytest.mark.parametrize('dtype, count', [('<f8', 1), ('u1', 3), ('u1', 4), ('<f4', 2)])
+def test_an_unreadable_colour_field_leaves_the_points(xyz, dtype, count):
+    arr = structured(xyz, dtype={'names': ['x', 'y', 'z', 'rgb'],
+                                 'formats': ['<f4'] * 3 + [(dtype, (count,)) if count > 1
+                                                          else dtype]})
+    points, colours = pointcloud2_to_xyz_rgb(make_cloud(arr))
+    np.testing.assert_array_equal(points, xyz)
+    assert colours is None
+
+
+def test_points_at_the_origin_are_no_returns_on_request(xyz):
+    xyz = xyz.copy()
+    xyz[[3, 7]] = 0.0
+    xyz[9] = [0.0, 0.0, 1.0]          # one zero coordinate is a point
+    msg = xyz_to_pointcloud2(xyz, frame_id='lidar', rgb=np.full((50, 3), 9, dtype=np.uint8))
+    assert len(pointcloud2_to_xyz(msg)) == 50    # by the message's definition, points
+    kept = np.ones(50, bool)
+    kept[[3, 7]] = False
+    np.testing.assert_array_equal(pointcloud2_to_xyz(msg, drop_origin=True), xyz[kept])
+    points, colours = pointcloud2_to_xyz_rgb(msg, drop_origin=True)
+    assert len(points) == len(colours) == 48
+    organised = pointcloud2_to_xyz(msg, keep_organized=True, drop_origin=True)
+    assert np.isnan(organised[0, [3, 7]]).all() and not np.isnan(organised[0, 9]).any()

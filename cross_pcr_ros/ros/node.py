@@ -537,7 +537,7 @@ class RegistrarNode(Node):
                     self._map_stamp = Time.from_msg(payload.header.stamp)
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
-                points = pointcloud2_to_xyz(payload)
+                points = pointcloud2_to_xyz(payload, drop_origin=True)
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
             self.get_logger().error(f'map refused: {exc}')
@@ -684,9 +684,9 @@ class RegistrarNode(Node):
         want_colours = s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0
         try:
             if want_colours:
-                points, colours = pointcloud2_to_xyz_rgb(msg)
+                points, colours = pointcloud2_to_xyz_rgb(msg, drop_origin=True)
             else:
-                points, colours = pointcloud2_to_xyz(msg), None
+                points, colours = pointcloud2_to_xyz(msg, drop_origin=True), None
         except PointCloud2Error as exc:
             raise _Rejected('malformed', f'malformed cloud: {exc}') from exc
         total = int(msg.width) * int(msg.height)

@@ -56,15 +56,21 @@ def fields_dtype(msg: PointCloud2, names: Iterable[str] | None = None, *,
     :returns: a structured dtype with the fields at their byte offsets, in the message's byte
         order; a field with ``count > 1`` becomes a sub-array of shape ``(count,)``.
     :raises PointCloud2Error: on an unknown datatype, a field outside ``point_step``, a
-        duplicate or missing field name.
+        missing field name, or a wanted one that the message holds twice (a repeated name
+        among the fields not wanted, such as PCL's ``_`` padding, is left alone).
     """
     order = '>' if msg.is_bigendian else '<'
     by_name: dict[str, PointField] = {}
+    repeated: set[str] = set()
     for f in msg.fields:
         if f.name in by_name:
-            raise PointCloud2Error(f'PointCloud2 has the field {f.name!r} twice')
-        by_name[f.name] = f
-    wanted = list(by_name) if names is None else list(names)
+            repeated.add(f.name)
+        else:
+            by_name[f.name] = f
+    wanted = [n for n in by_name if n not in repeated] if names is None else list(names)
+    twice = [n for n in wanted if n in repeated]
+    if twice:
+        raise PointCloud2Error(f'PointCloud2 has the field {twice[0]!r} twice')
     missing = [n for n in wanted if n not in by_name]
     if missing:
         raise PointCloud2Error(
@@ -145,8 +151,9 @@ def read_fields(msg: PointCloud2, names: Iterable[str] | None = None, *,
     return {name: _native(view[name]) for name in view.dtype.names or ()}
 
 
-def _xyz_organized(msg: PointCloud2) -> np.ndarray:
-    """(height, width, 3) float32 coordinates; a point with any non-finite coordinate is NaN."""
+def _xyz_organized(msg: PointCloud2, drop_origin: bool = False) -> np.ndarray:
+    """(height, width, 3) float32 coordinates; a point with any non-finite coordinate (or,
+    with ``drop_origin``, one exactly at (0, 0, 0)) is NaN."""
     view = _points_view(msg, ('x', 'y', 'z'))
     for axis in 'xyz':
         if view.dtype.fields[axis][0].shape:
@@ -155,11 +162,19 @@ def _xyz_organized(msg: PointCloud2) -> np.ndarray:
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
             xyz[..., i] = view[axis]
-    xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+    # Column by column: a third of the time of isfinite over (..., 3) and all(axis=-1).
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    valid = np.isfinite(x)
+    valid &= np.isfinite(y)
+    valid &= np.isfinite(z)
+    if drop_origin:
+        valid &= (x != 0) | (y != 0) | (z != 0)
+    xyz[~valid] = np.nan
     return xyz
 
 
-def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False) -> np.ndarray:
+def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
+                       drop_origin: bool = False) -> np.ndarray:
     """Decode the x, y, z coordinates of a cloud.
 
     Any numeric datatype is accepted for x, y and z (FLOAT64 included) and cast to float32;
@@ -168,11 +183,13 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False) -> np.
     :param msg: the cloud message.
     :param keep_organized: keep the ``(height, width)`` layout and mark invalid points NaN
         instead of dropping them.
+    :param drop_origin: also treat points exactly at (0, 0, 0) as invalid: drivers such as
+        Ouster's and Livox's mark a missing return so, and a depth of 0 means no depth.
     :returns: (N, 3) float32 finite points in ``msg.header.frame_id`` [m] (row-major order),
         or (height, width, 3) float32 with NaN rows for invalid points when ``keep_organized``.
     :raises PointCloud2Error: on a malformed message or missing x/y/z.
     """
-    xyz = _xyz_organized(msg)
+    xyz = _xyz_organized(msg, drop_origin)
     if keep_organized:
         return xyz
     flat = xyz.reshape(-1, 3)
@@ -185,24 +202,31 @@ def colour_field(msg: PointCloud2) -> str | None:
     return next((n for n in _COLOUR_FIELDS if n in names), None)
 
 
-def pointcloud2_to_xyz_rgb(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray | None]:
-    """Decode finite points and, when the cloud has an ``rgb``/``rgba`` field, their colours.
+def pointcloud2_to_xyz_rgb(msg: PointCloud2, *, drop_origin: bool = False,
+                           ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Decode finite points and, when the cloud has a packed ``rgb``/``rgba`` field (4 bytes:
+    FLOAT32, UINT32 or INT32, count 1), their colours.
 
     :param msg: the cloud message.
+    :param drop_origin: as in :func:`pointcloud2_to_xyz`.
     :returns: ``(points, colours)``: (N, 3) float32 finite points [m] and (N, 3) uint8 RGB of
-        the same points, or ``None`` when the cloud has no packed colour field.
+        the same points, or ``None`` when the cloud has no packed colour field or one of
+        another layout (the colours are optional: the points are still decoded).
     :raises PointCloud2Error: on a malformed message or missing x/y/z.
     """
-    xyz = _xyz_organized(msg).reshape(-1, 3)
+    xyz = _xyz_organized(msg, drop_origin).reshape(-1, 3)
     keep = ~np.isnan(xyz[:, 0])
     points = np.ascontiguousarray(xyz[keep])
     name = colour_field(msg)
     if name is None:
         return points, None
-    packed = read_fields(msg, (name,))[name]
-    if packed.ndim != 1:
-        raise PointCloud2Error(f'PointCloud2 field {name!r} must have count 1')
-    return points, unpack_rgb(packed[keep])
+    try:
+        packed = read_fields(msg, (name,))[name]
+        if packed.ndim != 1:
+            return points, None
+        return points, unpack_rgb(packed[keep])
+    except PointCloud2Error:
+        return points, None
 
 
 def unpack_rgb(packed: np.ndarray, *, alpha: bool = False) -> np.ndarray:
