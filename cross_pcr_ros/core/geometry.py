@@ -37,6 +37,64 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     return xyz
 
 
+#: Coordinates beyond this magnitude [m] are registered about a local origin: float32, which the
+#: pipeline computes in, resolves 1 mm up to here (its spacing at 1e4 m is 0.98 mm).
+LARGE_COORDINATE = 1e4
+#: float32 input beyond this magnitude [m] is refused: its spacing there is 7.8 mm and more
+#: (0.5 m at UTM northings of 4.5e6 m), lost before any origin could be taken.
+FLOAT32_COORDINATE_LIMIT = 1e5
+
+
+def as_local_points(points: object, name: str = 'points', *,
+                    min_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`as_points` about a local origin when the coordinates are large (a map in UTM).
+
+    :returns: ``(xyz, origin)``: (N, 3) float32 finite points ``p - origin`` and the (3,)
+        float64 origin, zeros when no finite coordinate exceeds :data:`LARGE_COORDINATE`
+        (then ``xyz`` is what :func:`as_points` returns, to the bit); else the floor of the
+        centre of the bounding box, taken before any rounding to float32.
+    :raises InputError: as :func:`as_points`, and on float32 (or narrower) input with
+        coordinates beyond :data:`FLOAT32_COORDINATE_LIMIT`.
+    """
+    try:
+        array = np.asarray(points)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f'{name} is not array-like: {exc}') from exc
+    if (array.ndim != 2 or array.shape[1] < 3 or len(array) == 0
+            or not np.issubdtype(array.dtype, np.floating)):
+        return as_points(array, name, min_points=min_points), np.zeros(3)
+    xyz = array[:, :3]
+    if not np.fmax.reduce(np.abs(xyz), axis=None) > LARGE_COORDINATE:   # fmax skips NaN
+        return as_points(array, name, min_points=min_points), np.zeros(3)
+    finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
+    if not finite.any():
+        return as_points(array, name, min_points=min_points), np.zeros(3)
+    lo = xyz[finite].min(axis=0).astype(np.float64)
+    hi = xyz[finite].max(axis=0).astype(np.float64)
+    reach = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    if reach <= LARGE_COORDINATE:
+        return as_points(array, name, min_points=min_points), np.zeros(3)
+    if array.dtype.itemsize < 8 and reach > FLOAT32_COORDINATE_LIMIT:
+        spacing = float(np.spacing(np.float32(reach)))
+        raise InputError(f'{name} has {array.dtype} coordinates up to {reach:.6g} m, where '
+                         f'they are only {spacing:g} m apart: pass float64 points (a map in '
+                         'UTM, say), or subtract a local origin first')
+    origin = np.floor((lo + hi) / 2.0)
+    local = np.ascontiguousarray(xyz[finite].astype(np.float64) - origin, dtype=np.float32)
+    if len(local) < min_points:
+        raise InputError(f'{name} has {len(local)} finite points of {len(array)}; at least '
+                         f'{min_points} needed')
+    return local, origin
+
+
+def translated(T: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """``Tr(offset) @ T``: the (4, 4) transform ``T`` with ``offset`` (3,) added to its
+    translation (a transform into a frame whose origin moved by ``-offset``)."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, 3] += offset
+    return out
+
+
 def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) -> np.ndarray:
     """Validate a rigid transform and return it as a (4, 4) float64 array.
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_points
+from .geometry import as_local_points
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
@@ -34,12 +34,16 @@ class MapIndex:
     :param cell_size: edge of the grid cells [m]; a crop touches about
         ``(2 radius / cell_size + 1)^3`` cells.
     :raises InputError: on malformed points or a non-positive cell size.
+
+    :ivar points: (N, 3) float32 points sorted by cell, relative to :attr:`origin`.
+    :ivar origin: (3,) float64: zeros, or for a map with large coordinates (UTM) the local
+        origin of :func:`~cross_pcr_ros.core.geometry.as_local_points`.
     """
 
     def __init__(self, points: np.ndarray, *, cell_size: float = DEFAULT_CELL_SIZE) -> None:
         if not cell_size > 0:
             raise InputError(f'cell_size must be > 0, got {cell_size}')
-        pts = as_points(points, 'map', min_points=1)
+        pts, self.origin = as_local_points(points, 'map', min_points=1)
         self.cell_size = float(cell_size)
         cells = np.floor(pts / self.cell_size).astype(np.int64)
         self._origin = cells.min(axis=0)
@@ -63,11 +67,18 @@ class MapIndex:
 
         :param centre: (3,) crop centre [m] in the map frame.
         :param radius: crop radius [m], > 0.
-        :returns: (M, 3) float32 points (possibly none), grouped by cell.
+        :returns: (M, 3) float32 points (possibly none), grouped by cell; float64 when the map's
+            coordinates are large (see :attr:`origin`).
         """
         centre = np.asarray(centre, dtype=np.float64).reshape(3)
         if not (np.isfinite(centre).all() and radius > 0):
             raise InputError(f'crop needs a finite centre and radius > 0, got {centre}, {radius}')
+        if self.origin.any():   # the index holds the points about their origin
+            crop = self._crop(centre - self.origin, radius)
+            return crop.astype(np.float64) + self.origin
+        return self._crop(centre, radius)
+
+    def _crop(self, centre: np.ndarray, radius: float) -> np.ndarray:
         lo = np.maximum(np.floor((centre - radius) / self.cell_size).astype(np.int64)
                         - self._origin, 0)
         hi = np.minimum(np.floor((centre + radius) / self.cell_size).astype(np.int64)

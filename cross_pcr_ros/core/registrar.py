@@ -45,8 +45,8 @@ from . import correlative, estimation, matching
 from .config import RegistrarConfig
 from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
-from .geometry import (align_vectors, as_points, as_transform, axis_angle_matrix,
-                       relative_motion, transform_points, weighted_kabsch)
+from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
+                       relative_motion, transform_points, translated, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          WORKERS)
@@ -86,6 +86,12 @@ class PreparedCloud:
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
     :ivar num_input_points: finite points of the raw input.
     :ivar prepare_ms: preparation wall time [ms].
+    :ivar origin: (3,) float64 origin [m] of the cloud's own frame that the levels are
+        relative to: zeros, unless the input had coordinates beyond
+        :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM), when the points
+        are kept about the centre of their bounding box so that float32 holds them to the
+        millimetre. :meth:`Registrar.register` takes and returns transforms in the cloud's
+        own frame either way.
     """
 
     levels: tuple[np.ndarray, ...]
@@ -100,6 +106,7 @@ class PreparedCloud:
     prepare_ms: float
     dense_tree: cKDTree = field(repr=False)
     sparse_tree: cKDTree = field(repr=False)
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @cached_property
     def line_directions(self) -> np.ndarray | None:
@@ -194,7 +201,9 @@ class Registrar:
         and the acceptance checks need."""
         start = time.perf_counter()
         cfg = self.config
-        points = as_points(cloud, name)
+        points, origin = as_local_points(cloud, name)
+        if origin.any() and viewpoint is not None:
+            viewpoint = np.asarray(viewpoint, dtype=np.float64) - origin
         if apply_range_gate and (cfg.pyramid.min_range > 0 or cfg.pyramid.max_range > 0):
             rng_ = np.linalg.norm(points, axis=1)
             keep = rng_ >= cfg.pyramid.min_range
@@ -234,7 +243,7 @@ class Registrar:
             planar=planar, features=None, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
-            sparse_tree=cKDTree(levels[-1]))
+            sparse_tree=cKDTree(levels[-1]), origin=origin)
 
     def _described(self, cloud: PreparedCloud, up: np.ndarray | str | None) -> PreparedCloud:
         """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
@@ -303,15 +312,27 @@ class Registrar:
             src = self._geometry(source, name='source', apply_range_gate=True,
                                  viewpoint=np.zeros(3))
         timings['prepare_source'] = (time.perf_counter() - tick) * 1e3
+        if src.origin.any():
+            raise InputError(f'source coordinates are {np.abs(src.origin).max():.6g} m from '
+                             'its origin: register a cloud in its sensor frame, or subtract a '
+                             'local origin first')
         tick = time.perf_counter()
         tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
+        offset = tgt.origin   # the target's points are about it: so are the poses inside
+        if offset.any():
+            if init is not None:
+                init = translated(init, -offset)
+            if gravity is not None and gravity.height is not None:
+                gravity = replace(gravity, height=gravity.height
+                                  + float(offset @ gravity.target_down))
         tracked = guess_wide = None
         if init is not None and self.config.prior.mode == 'track':
             tracked, guess_wide = self._track(src, tgt, init, timings, gravity)
             if tracked['accepted']:
                 timings['total'] = (time.perf_counter() - t_start) * 1e3
-                return RegistrationResult(timings_ms=timings, **tracked)
+                return RegistrationResult(timings_ms=timings, **_in_target_frame(tracked,
+                                                                                 offset))
         tick = time.perf_counter()
         src = self._described(src, None if gravity is None else -gravity.source_down)
         timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
@@ -319,7 +340,7 @@ class Registrar:
         if tracked is not None:
             core['info']['track_rejected'] = tracked['reason']
         timings['total'] = (time.perf_counter() - t_start) * 1e3
-        return RegistrationResult(timings_ms=timings, **core)
+        return RegistrationResult(timings_ms=timings, **_in_target_frame(core, offset))
 
     def _track(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
                timings: dict[str, float],
@@ -1081,6 +1102,15 @@ class Registrar:
                              f'features {cloud.backend!r}, but this registrar uses '
                              f'{self.config.pyramid.voxel_size:g} and '
                              f'{self._extractor.name!r}; prepare it again')
+
+
+def _in_target_frame(fields: dict, offset: np.ndarray) -> dict:
+    """A result's fields from the target's local frame (origin ``offset``, (3,) float64)
+    back to its own: the pose translated and the target points, then float64, moved."""
+    if not offset.any():
+        return fields
+    return {**fields, 'T_target_source': translated(fields['T_target_source'], offset),
+            'target_points': np.asarray(fields['target_points'], dtype=np.float64) + offset}
 
 
 def _check_features(backend: str, *arrays: np.ndarray) -> None:

@@ -9,6 +9,18 @@ from typing import Mapping
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.geometry import LARGE_COORDINATE
+
+
+def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
+    """A file's (..., 3) coordinates as float32, or as float64 when they are stored in float64
+    and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM:
+    float32 would keep them only to 0.5 m there; the registrar takes a local origin)."""
+    xyz = np.asarray(xyz)
+    if (xyz.dtype.itemsize >= 8 and np.issubdtype(xyz.dtype, np.floating) and xyz.size
+            and np.fmax.reduce(np.abs(xyz), axis=None) > LARGE_COORDINATE):
+        return np.ascontiguousarray(xyz, dtype=np.float64)
+    return np.ascontiguousarray(xyz, dtype=np.float32)
 
 
 @dataclass(frozen=True, repr=False)
@@ -16,7 +28,8 @@ class PointCloudFields:
     """A point cloud as stored in its file, organised layout and invalid points kept.
 
     :ivar path: the file it came from.
-    :ivar xyz: float32 coordinates in the file's frame [m]: (H, W, 3) for an organised cloud
+    :ivar xyz: float32 coordinates in the file's frame [m] (float64 where the file stores
+        float64 beyond 1e4 m: :func:`stored_coordinates`): (H, W, 3) for an organised cloud
         (a PCD with ``HEIGHT > 1``, or an (H, W, C) ``.npy``), otherwise (N, 3). Missing points
         stay NaN.
     :ivar colors: uint8 RGB with the leading shape of ``xyz`` plus (3,), or None.
@@ -53,8 +66,8 @@ class PointCloudFields:
 
     @property
     def points(self) -> np.ndarray:
-        """(N, 3) float32 finite points, in storage (row-major) order."""
-        return np.ascontiguousarray(self.xyz[self.finite_mask], dtype=np.float32)
+        """(N, 3) finite points (the dtype of :attr:`xyz`), in storage (row-major) order."""
+        return np.ascontiguousarray(self.xyz[self.finite_mask])
 
     @property
     def point_colors(self) -> np.ndarray | None:

@@ -18,7 +18,7 @@ import re
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields
+from .fields import PointCloudFields, stored_coordinates
 from .pcd import read_pcd, write_pcd
 from .ply import read_ply, write_ply
 
@@ -71,8 +71,10 @@ def read_point_cloud(path: str | os.PathLike) -> np.ndarray:
     """Read the finite points of a point cloud file.
 
     :param path: a file with one of :data:`POINT_CLOUD_EXTENSIONS`.
-    :return: (N, 3) float32 C-contiguous points in the file's frame [m]; points with a NaN or
-        infinite coordinate are dropped, the rest keep their stored order.
+    :return: (N, 3) float32 C-contiguous points in the file's frame [m] (float64 where the
+        file stores float64 coordinates beyond 1e4 m, a map in UTM: the registrar takes a local
+        origin for them); points with a NaN or infinite coordinate are dropped, the rest keep
+        their stored order.
     :raises InputError: the file is missing, has an unknown extension, a malformed content or
         no finite point.
     """
@@ -91,7 +93,7 @@ def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
                          f'shape {table.shape}')
     if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
         raise InputError(f'{path}: expected a real numeric array, got dtype {table.dtype}')
-    xyz = np.ascontiguousarray(table[..., :3], dtype=np.float32)
+    xyz = stored_coordinates(table[..., :3])
     fields = {'x': xyz[..., 0], 'y': xyz[..., 1], 'z': xyz[..., 2]}
     for c in range(3, table.shape[-1]):
         fields[f'c{c}'] = table[..., c]

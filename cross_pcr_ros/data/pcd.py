@@ -15,7 +15,7 @@ import os
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields, read_bytes
+from .fields import PointCloudFields, read_bytes, stored_coordinates
 from .lzf import lzf_compress, lzf_decompress
 
 _TYPES = {('F', 4): '<f4', ('F', 8): '<f8',
@@ -129,7 +129,7 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
     lead = (height, width) if height > 1 else (points,)
     fields = {name: np.ascontiguousarray(record[name]).reshape(lead + record[name].shape[1:])
               for name in dtype.names if not name.startswith('_')}
-    xyz = np.stack([fields[a] for a in 'xyz'], axis=-1).astype(np.float32, copy=False)
+    xyz = stored_coordinates(np.stack([fields[a] for a in 'xyz'], axis=-1))
     colors = None
     for name in ('rgb', 'rgba'):
         field = fields.get(name)

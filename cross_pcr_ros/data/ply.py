@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields, read_bytes
+from .fields import PointCloudFields, read_bytes, stored_coordinates
 
 _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
           'short': 'i2', 'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2',
@@ -105,7 +105,7 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
         record = np.frombuffer(raw, dtype=dtype, count=vertex.count, offset=offset)
     fields = {name: np.ascontiguousarray(record[name]).astype(record[name].dtype.newbyteorder('='))
               for name in names}
-    xyz = np.stack([fields[a] for a in 'xyz'], axis=-1).astype(np.float32)
+    xyz = stored_coordinates(np.stack([fields[a] for a in 'xyz'], axis=-1))
     return PointCloudFields(path=path, xyz=xyz, colors=_colors(fields), fields=fields)
 
 
