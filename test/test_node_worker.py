@@ -233,3 +233,26 @@ def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
     assert values.get('calibration') == 'not updated: ~/reset came during the fit', (
         node._last_status.message, values)
     assert node._calibration_T is None and len(node._calibrator) == 0
+
+
+def test_a_utm_map_message_registers_in_its_own_coordinates(make_node):
+    from test_large_coordinates import OFFSET
+    from test_pointcloud2 import make_cloud, structured
+    from test_registrar import load_pair
+
+    from cross_pcr_ros.core.geometry import relative_motion, translated
+
+    source, target, gt = load_pair('3dmatch-geotransformer-demo')
+    utm = target.astype(np.float64) + OFFSET
+    msg = make_cloud(structured(utm, dtype={'names': ['x', 'y', 'z'], 'formats': ['<f8'] * 3}))
+    msg.header.frame_id = 'map'
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(msg)
+    until(lambda: node._prepared is not None, 'the UTM map')
+    assert node._map_points.dtype == np.float64 and node._prepared.origin.any()
+    node._on_cloud(xyz_to_pointcloud2(source, frame_id='camera'))
+    until(lambda: node._last_status.message.split(':')[0] in ('accepted', 'rejected', 'skipped'),
+          'the frame', timeout=120.0)
+    assert node._last_status.message == 'accepted', node._last_status.message
+    rot, trans = relative_motion(node._prior, translated(gt, OFFSET))
+    assert rot < 15.0 and trans < 0.3, (rot, trans)   # the criterion; this pair: 1.3 deg, 0.09 m

@@ -438,3 +438,16 @@ def test_points_at_the_origin_are_no_returns_on_request(xyz):
     assert len(points) == len(colours) == 48
     organised = pointcloud2_to_xyz(msg, keep_organized=True, drop_origin=True)
     assert np.isnan(organised[0, [3, 7]]).all() and not np.isnan(organised[0, 9]).any()
+
+
+def test_float64_utm_coordinates_stay_float64_on_request():
+    xyz = np.random.default_rng(5).uniform(-5, 5, size=(40, 3)) + [500_123.4, 4_500_567.8, 101.2]
+    xyz[3] = np.nan
+    msg = make_cloud(structured(xyz, dtype={'names': ['x', 'y', 'z'], 'formats': ['<f8'] * 3}))
+    wide = pointcloud2_to_xyz(msg, large_as_float64=True)
+    assert wide.dtype == np.float64 and len(wide) == 39
+    np.testing.assert_array_equal(wide, np.delete(xyz, 3, axis=0))
+    assert pointcloud2_to_xyz(msg).dtype == np.float32            # the default, as before
+    near = make_cloud(structured(xyz - [500_000, 4_500_000, 0], dtype={
+        'names': ['x', 'y', 'z'], 'formats': ['<f8'] * 3}))
+    assert pointcloud2_to_xyz(near, large_as_float64=True).dtype == np.float32

@@ -537,7 +537,7 @@ class RegistrarNode(Node):
                     self._map_stamp = Time.from_msg(payload.header.stamp)
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
-                points = pointcloud2_to_xyz(payload, drop_origin=True)
+                points = pointcloud2_to_xyz(payload, drop_origin=True, large_as_float64=True)
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
             self.get_logger().error(f'map refused: {exc}')

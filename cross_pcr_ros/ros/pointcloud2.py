@@ -19,6 +19,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from ..core.errors import InputError
+from ..core.geometry import LARGE_COORDINATE
 
 __all__ = [
     'DATATYPES', 'PointCloud2Error', 'colour_field', 'describe', 'fields_dtype', 'pack_rgb',
@@ -151,14 +152,24 @@ def read_fields(msg: PointCloud2, names: Iterable[str] | None = None, *,
     return {name: _native(view[name]) for name in view.dtype.names or ()}
 
 
-def _xyz_organized(msg: PointCloud2, drop_origin: bool = False) -> np.ndarray:
+def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
+                   large_as_float64: bool = False) -> np.ndarray:
     """(height, width, 3) float32 coordinates; a point with any non-finite coordinate (or,
-    with ``drop_origin``, one exactly at (0, 0, 0)) is NaN."""
+    with ``drop_origin``, one exactly at (0, 0, 0)) is NaN. With ``large_as_float64``, FLOAT64
+    coordinates beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` stay float64."""
     view = _points_view(msg, ('x', 'y', 'z'))
     for axis in 'xyz':
         if view.dtype.fields[axis][0].shape:
             raise PointCloud2Error(f'PointCloud2 field {axis!r} must have count 1')
-    xyz = np.empty(view.shape + (3,), dtype=np.float32)
+    dtype = np.float32
+    if large_as_float64 and all(view.dtype.fields[a][0].itemsize == 8
+                                and view.dtype.fields[a][0].kind == 'f' for a in 'xyz'):
+        with np.errstate(invalid='ignore'):
+            reach = max((np.fmax.reduce(np.abs(view[a]), axis=None) if view.size else 0.0)
+                        for a in 'xyz')
+        if reach > LARGE_COORDINATE:
+            dtype = np.float64
+    xyz = np.empty(view.shape + (3,), dtype=dtype)
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
             xyz[..., i] = view[axis]
@@ -174,7 +185,8 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False) -> np.ndarray:
 
 
 def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
-                       drop_origin: bool = False) -> np.ndarray:
+                       drop_origin: bool = False, large_as_float64: bool = False
+                       ) -> np.ndarray:
     """Decode the x, y, z coordinates of a cloud.
 
     Any numeric datatype is accepted for x, y and z (FLOAT64 included) and cast to float32;
@@ -185,11 +197,15 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
         instead of dropping them.
     :param drop_origin: also treat points exactly at (0, 0, 0) as invalid: drivers such as
         Ouster's and Livox's mark a missing return so, and a depth of 0 means no depth.
-    :returns: (N, 3) float32 finite points in ``msg.header.frame_id`` [m] (row-major order),
-        or (height, width, 3) float32 with NaN rows for invalid points when ``keep_organized``.
+    :param large_as_float64: keep FLOAT64 coordinates as float64 when they reach beyond
+        :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM, which float32
+        would round to 0.5 m); the registrar takes a local origin for them.
+    :returns: (N, 3) float32 (float64 under ``large_as_float64``) finite points in
+        ``msg.header.frame_id`` [m] (row-major order), or (height, width, 3) with NaN rows for
+        invalid points when ``keep_organized``.
     :raises PointCloud2Error: on a malformed message or missing x/y/z.
     """
-    xyz = _xyz_organized(msg, drop_origin)
+    xyz = _xyz_organized(msg, drop_origin, large_as_float64)
     if keep_organized:
         return xyz
     flat = xyz.reshape(-1, 3)
