@@ -126,3 +126,41 @@ def test_files_keep_float64_utm_coordinates(tmp_path, suffix):
     (np.save(small, points - OFFSET) if suffix == '.npy'
      else np.savetxt(small, points - OFFSET, fmt='%.6f'))
     assert read_point_cloud(small).dtype == np.float32   # as before
+
+
+PCD_DOUBLE = """# .PCD v0.7
+VERSION 0.7
+FIELDS x y z
+SIZE 8 8 8
+TYPE F F F
+COUNT 1 1 1
+WIDTH 2
+HEIGHT 1
+VIEWPOINT 0 0 0 1 0 0 0
+POINTS 2
+DATA ascii
+500123.4567 4500567.8912 101.2345
+500124.4567 4500568.8912 102.2345
+"""
+PLY_DOUBLE = """ply
+format ascii 1.0
+element vertex 2
+property double x
+property double y
+property double z
+end_header
+500123.4567 4500567.8912 101.2345
+500124.4567 4500568.8912 102.2345
+"""
+
+
+@pytest.mark.parametrize('suffix, text', [('.pcd', PCD_DOUBLE), ('.ply', PLY_DOUBLE)])
+def test_double_fields_of_pcd_and_ply_keep_utm_coordinates(tmp_path, suffix, text):
+    from cross_pcr_ros.data.io import read_point_cloud
+
+    path = tmp_path / f'map{suffix}'
+    path.write_text(text)
+    read = read_point_cloud(path)
+    assert read.dtype == np.float64
+    np.testing.assert_allclose(read, [[500123.4567, 4500567.8912, 101.2345],
+                                      [500124.4567, 4500568.8912, 102.2345]], atol=1e-9)
