@@ -245,3 +245,55 @@ def test_featureless_input_is_rejected_not_trusted():
     result = Registrar().register(plane, shifted)
     assert not result.accepted
     assert np.isfinite(result.T_target_source).all()
+
+
+def test_more_bad_inputs_name_what_is_wrong():
+    registrar = Registrar()
+    good = np.random.default_rng(0).uniform(-1, 1, (2000, 3)).astype(np.float32)
+    with pytest.raises(InputError, match='gravity_source must be a finite non-zero 3-vector'):
+        registrar.register(good, good, gravity_source='down')
+    with pytest.raises(InputError, match='up must be a finite 3-vector'):
+        registrar.prepare(good, up=[0.0, 0.0])
+    with pytest.raises(InputError, match='viewpoint must be a finite 3-vector'):
+        registrar.prepare(good, viewpoint=[0.0, np.nan, 0.0])
+    with pytest.raises(InputError, match='looks transposed'):
+        registrar.register(good.T, good)
+    gated = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 0.01}))
+    with pytest.raises(InputError, match=r'2000 of 2000 outside .*check pyramid.min_range'):
+        gated.register(good, good)
+    # A target prepared with other descriptor settings is refused, naming them.
+    other = Registrar(RegistrarConfig().replace(**{'features.normal_radius': 3.0}))
+    with pytest.raises(InputError, match=r'features.normal_radius 6.0 \(this registrar: 3.0\)'):
+        other.register(good, registrar.prepare(good))
+    # ... but not for settings that leave a prepared cloud as it is.
+    ranged = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 50.0}))
+    ranged.prepare(registrar.prepare(good))
+
+
+def test_numpy_numbers_are_config_values():
+    config = RegistrarConfig().replace(**{'sparse.top_k': np.int64(2),
+                                          'pyramid.voxel_size': np.float64(0.06)})
+    assert config.sparse.top_k == 2 and type(config.sparse.top_k) is int
+    assert type(config.pyramid.voxel_size) is float
+    with pytest.raises(ConfigError, match='must be an int'):
+        RegistrarConfig().replace(**{'sparse.top_k': np.float64(2.5)})
+
+
+def test_an_init_within_the_tolerance_is_made_a_rotation(demo_pair):
+    from cross_pcr_ros.core.geometry import as_transform
+
+    T = np.eye(4)
+    T[:3, :3] *= 1.0003                          # within as_transform's 1e-3 tolerance
+    T[3, 3] = 1.0 + 5e-4
+    fixed = as_transform(T)
+    np.testing.assert_allclose(fixed[:3, :3].T @ fixed[:3, :3], np.eye(3), atol=1e-12)
+    assert fixed[3].tolist() == [0.0, 0.0, 0.0, 1.0]
+    exact = np.eye(4)
+    exact[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    assert np.array_equal(as_transform(exact), exact)   # a rotation is left to the bit
+    source, target, gt = demo_pair
+    guess = gt.copy()
+    guess[:3, :3] *= 1.0003
+    result = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'})).register(
+        source, target, init_T_target_source=guess)
+    assert abs(np.linalg.det(result.T_target_source[:3, :3]) - 1.0) < 1e-9

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+import numbers
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -497,13 +498,15 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f'{key} must be a bool, got {value!r}')
     elif kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise ConfigError(f'{key} must be an int, got {value!r}')
+        # numbers.Integral takes numpy's integers too (a value from an array); bool is not one.
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ConfigError(f'{key} must be an int, got {value!r}')
+        if isinstance(value, numbers.Integral) or float(value).is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(f'{key} must be an int, got {value!r}')
     elif kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f'{key} must be a number, got {value!r}')
         value = float(value)
         if value != value or value in (float('inf'), float('-inf')):

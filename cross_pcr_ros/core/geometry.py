@@ -24,6 +24,9 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     if array.ndim != 2 or array.shape[1] < 3:
         raise InputError(f'{name} must have shape (N, 3) or (N, >3), got {array.shape} '
                          f'({array.dtype})')
+    if array.shape[0] in (3, 4) and array.shape[1] > 4:
+        raise InputError(f'{name} has shape {array.shape}: it looks transposed; pass (N, 3) '
+                         'points, one per row')
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
     xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
@@ -110,10 +113,15 @@ def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) 
     if not np.isfinite(T).all():
         raise InputError(f'{name} has non-finite entries')
     R = T[:3, :3]
-    if (np.abs(R.T @ R - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1.0) > tol
+    off = np.abs(R.T @ R - np.eye(3)).max()
+    if (off > tol or abs(np.linalg.det(R) - 1.0) > tol
             or np.abs(T[3] - [0, 0, 0, 1]).max() > tol):
         raise InputError(f'{name} is not a rigid transform (rotation not orthonormal, det != 1, '
                          f'or last row != [0, 0, 0, 1])')
+    if off > 1e-12:   # within the tolerance but not a rotation: the nearest one
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
+    T[3] = [0.0, 0.0, 0.0, 1.0]
     return T
 
 

@@ -107,6 +107,8 @@ class PreparedCloud:
     dense_tree: cKDTree = field(repr=False)
     sparse_tree: cKDTree = field(repr=False)
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: the pyramid.* and features.* settings it was prepared with (:func:`_preparation`)
+    settings: dict[str, Any] | None = field(default=None, repr=False, compare=False)
 
     @cached_property
     def line_directions(self) -> np.ndarray | None:
@@ -202,13 +204,17 @@ class Registrar:
         start = time.perf_counter()
         cfg = self.config
         points, origin = as_local_points(cloud, name)
-        if origin.any() and viewpoint is not None:
-            viewpoint = np.asarray(viewpoint, dtype=np.float64) - origin
+        if viewpoint is not None:
+            viewpoint = _vector3(viewpoint, 'viewpoint') - origin
+        gated = ''
         if apply_range_gate and (cfg.pyramid.min_range > 0 or cfg.pyramid.max_range > 0):
             rng_ = np.linalg.norm(points, axis=1)
             keep = rng_ >= cfg.pyramid.min_range
             if cfg.pyramid.max_range > 0:
                 keep &= rng_ <= cfg.pyramid.max_range
+            if not keep.all():
+                gated = (f' ({len(points) - int(keep.sum())} of {len(points)} outside '
+                         f'pyramid.min_range / max_range)')
             points = points[keep]
         voxel = cfg.pyramid.voxel_size
         levels = build_pyramid(points, voxel, cfg.pyramid.num_levels)
@@ -221,9 +227,11 @@ class Registrar:
                                                             cfg.pyramid.max_sparse_points)]
         if len(levels[0]) < MIN_DENSE_POINTS or len(levels[-1]) < 3:
             raise InputError(f'{name} has too few points after voxel downsampling at '
-                             f'{voxel:g} m ({len(points)} finite points -> {len(levels[0])} '
-                             f'dense, {len(levels[-1])} sparse); a smaller '
-                             f'pyramid.voxel_size may help')
+                             f'{voxel:g} m ({len(points)} finite points{gated} -> '
+                             f'{len(levels[0])} dense, {len(levels[-1])} sparse); '
+                             + ('check pyramid.min_range / max_range'
+                                if gated and len(points) < MIN_DENSE_POINTS
+                                else 'a smaller pyramid.voxel_size may help'))
         radius = cfg.features.normal_radius * voxel
         if cfg.features.line_linearity > 0:
             normals, variation, lines = estimate_normals(
@@ -243,7 +251,7 @@ class Registrar:
             planar=planar, features=None, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
-            sparse_tree=cKDTree(levels[-1]), origin=origin)
+            sparse_tree=cKDTree(levels[-1]), origin=origin, settings=_preparation(cfg))
 
     def _described(self, cloud: PreparedCloud, up: np.ndarray | str | None) -> PreparedCloud:
         """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
@@ -256,7 +264,7 @@ class Registrar:
                 raise InputError(f"up must be a 3-vector, None or 'map', got {up!r}")
             up = -_AXES[self.config.gravity.target_down]
         elif up is not None:
-            up = np.asarray(up, dtype=np.float64).reshape(3)
+            up = _vector3(up, 'up')
         feats = FeatureInput(levels=cloud.levels, normals=cloud.normals,
                              voxel_size=cloud.voxel_size, up=up)
         features = self._extractor.encode(feats)
@@ -394,7 +402,11 @@ class Registrar:
     # -- the chain ----------------------------------------------------------------------------
     def _gravity(self, gravity_source: object, source_height: object = None, *,
                  target_down: np.ndarray | None = None) -> '_Gravity':
-        g = np.asarray(gravity_source, dtype=np.float64)
+        try:
+            g = np.asarray(gravity_source, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
+                             f'{gravity_source!r}') from exc
         if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
                              f'{np.asarray(gravity_source).tolist()}')
@@ -1102,6 +1114,40 @@ class Registrar:
                              f'features {cloud.backend!r}, but this registrar uses '
                              f'{self.config.pyramid.voxel_size:g} and '
                              f'{self._extractor.name!r}; prepare it again')
+        if cloud.settings is not None:
+            ours = _preparation(self.config)
+            differ = [f'{k} {cloud.settings[k]!r} (this registrar: {ours[k]!r})'
+                      for k in ours if cloud.settings.get(k) != ours[k]]
+            if differ:
+                raise InputError(f'{name} was prepared with other settings: '
+                                 f'{"; ".join(differ)}; prepare it again')
+
+
+def _vector3(value: object, name: str) -> np.ndarray:
+    """A finite (3,) float64 vector, or :class:`InputError` naming ``name``."""
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f'{name} must be a finite 3-vector, got {value!r}') from exc
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise InputError(f'{name} must be a finite 3-vector, got {v.tolist()}')
+    return v
+
+
+#: Settings that do not change what a prepared cloud holds: the source's range gate, the device.
+_NOT_PREPARATION = frozenset({'pyramid.min_range', 'pyramid.max_range', 'features.device'})
+
+
+def _preparation(config: RegistrarConfig) -> dict[str, Any]:
+    """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on."""
+    out = {}
+    for section in ('pyramid', 'features'):
+        part = getattr(config, section)
+        for name in part.__dataclass_fields__:
+            key = f'{section}.{name}'
+            if key not in _NOT_PREPARATION:
+                out[key] = getattr(part, name)
+    return out
 
 
 def _in_target_frame(fields: dict, offset: np.ndarray) -> dict:
