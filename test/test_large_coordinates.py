@@ -41,10 +41,21 @@ def test_large_float64_coordinates_keep_their_millimetres():
     assert origin.any() and np.abs(local).max() < 10.0
 
 
+def test_a_few_stray_far_points_do_not_move_the_cloud():
+    room = np.random.default_rng(6).uniform(-10, 10, size=(1000, 3))
+    room[0] = [1e6, 0.0, 0.0]                       # one stray return
+    local, origin = as_local_points(room)
+    assert not origin.any() and np.array_equal(local, as_points(room))
+    local, origin = as_local_points(room.astype(np.float32) + np.float32(0.0))
+    assert not origin.any()                          # float32: not refused for one point
+    with pytest.raises(InputError, match='looks transposed'):
+        as_local_points((room + OFFSET).T)
+
+
 def test_large_float32_coordinates_are_refused_with_the_resolution():
     points = (np.random.default_rng(2).uniform(-5, 5, size=(100, 3)) + OFFSET).astype(
         np.float32)
-    with pytest.raises(InputError, match=r'float32 coordinates up to .* 0\.5 m apart'):
+    with pytest.raises(InputError, match=r'float32 coordinates about .* 0\.5 m apart'):
         as_local_points(points)
     with pytest.raises(InputError, match='float32 coordinates'):
         Registrar().prepare(points)
@@ -164,3 +175,17 @@ def test_double_fields_of_pcd_and_ply_keep_utm_coordinates(tmp_path, suffix, tex
     assert read.dtype == np.float64
     np.testing.assert_allclose(read, [[500123.4567, 4500567.8912, 101.2345],
                                       [500124.4567, 4500568.8912, 102.2345]], atol=1e-9)
+
+
+@needs_data
+def test_evaluate_downsamples_a_utm_target_about_its_origin(demo_pair, tmp_path):  # noqa: F811
+    from cross_pcr_ros.evaluation.evaluate import evaluate, Pair
+
+    source, target, gt = demo_pair
+    np.save(tmp_path / 'src.npy', source)
+    np.save(tmp_path / 'tgt.npy', target.astype(np.float64) + OFFSET)
+    pair = Pair('utm', tmp_path / 'src.npy', tmp_path / 'tgt.npy', translated(gt, OFFSET))
+    report = evaluate([pair], Registrar(), target_voxel=0.05)
+    (record,) = report.cross_pcr.records
+    assert record.T_target_source is not None, record.reason   # not refused as float32
+    assert record.rotation_error_deg < 15.0 and record.translation_error < 0.3, record

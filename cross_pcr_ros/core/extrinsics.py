@@ -301,8 +301,12 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
         raise InputError('gates_m must be positive distances and iterations at least 1')
     data = []
     for child, parent in recordings:
+        if child.origin.any():
+            raise InputError("a recording's camera frame was prepared about a local origin "
+                             "(coordinates beyond 1e4 m): give it in the camera's own frame")
         has_normal = np.linalg.norm(child.normals, axis=1) > 0.5
-        data.append((np.asarray(parent.levels[0], np.float64), child.dense_tree,
+        # The scan's points in its own frame (a scan prepared about a local origin moved back).
+        data.append((np.asarray(parent.levels[0], np.float64) + parent.origin, child.dense_tree,
                      np.asarray(child.levels[0], np.float64),
                      np.asarray(child.normals, np.float64), has_normal))
     S = invert(T)                                  # T_child_parent: parent points move

@@ -53,36 +53,37 @@ def as_local_points(points: object, name: str = 'points', *,
     """:func:`as_points` about a local origin when the coordinates are large (a map in UTM).
 
     :returns: ``(xyz, origin)``: (N, 3) float32 finite points ``p - origin`` and the (3,)
-        float64 origin, zeros when no finite coordinate exceeds :data:`LARGE_COORDINATE`
-        (then ``xyz`` is what :func:`as_points` returns, to the bit); else the floor of the
-        centre of the bounding box, taken before any rounding to float32.
-    :raises InputError: as :func:`as_points`, and on float32 (or narrower) input with
-        coordinates beyond :data:`FLOAT32_COORDINATE_LIMIT`.
+        float64 origin: zeros when the median point lies within :data:`LARGE_COORDINATE` of
+        the frame's origin (then ``xyz`` is what :func:`as_points` returns, to the bit; a few
+        stray far points do not move the cloud), else the floor of the median point, taken
+        before any rounding to float32.
+    :raises InputError: as :func:`as_points`, and on float32 (or narrower) input whose median
+        point lies beyond :data:`FLOAT32_COORDINATE_LIMIT`.
     """
     try:
         array = np.asarray(points)
     except (TypeError, ValueError) as exc:
         raise InputError(f'{name} is not array-like: {exc}') from exc
     if (array.ndim != 2 or array.shape[1] < 3 or len(array) == 0
+            or (array.shape[0] in (3, 4) and array.shape[1] > 4)
             or not np.issubdtype(array.dtype, np.floating)):
-        return as_points(array, name, min_points=min_points), np.zeros(3)
+        return as_points(array, name, min_points=min_points), np.zeros(3)   # or its error
     xyz = array[:, :3]
     if not np.fmax.reduce(np.abs(xyz), axis=None) > LARGE_COORDINATE:   # fmax skips NaN
         return as_points(array, name, min_points=min_points), np.zeros(3)
     finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.any():
         return as_points(array, name, min_points=min_points), np.zeros(3)
-    lo = xyz[finite].min(axis=0).astype(np.float64)
-    hi = xyz[finite].max(axis=0).astype(np.float64)
-    reach = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    centre = np.median(xyz[finite], axis=0).astype(np.float64)
+    reach = float(np.abs(centre).max())
     if reach <= LARGE_COORDINATE:
         return as_points(array, name, min_points=min_points), np.zeros(3)
     if array.dtype.itemsize < 8 and reach > FLOAT32_COORDINATE_LIMIT:
         spacing = float(np.spacing(np.float32(reach)))
-        raise InputError(f'{name} has {array.dtype} coordinates up to {reach:.6g} m, where '
-                         f'they are only {spacing:g} m apart: pass float64 points (a map in '
-                         'UTM, say), or subtract a local origin first')
-    origin = np.floor((lo + hi) / 2.0)
+        raise InputError(f'{name} has {array.dtype} coordinates about {reach:.6g} m from its '
+                         f'origin, where they are only {spacing:g} m apart: pass float64 '
+                         'points (a map in UTM, say), or subtract a local origin first')
+    origin = np.floor(centre)
     local = np.ascontiguousarray(xyz[finite].astype(np.float64) - origin, dtype=np.float32)
     if len(local) < min_points:
         raise InputError(f'{name} has {len(local)} finite points of {len(array)}; at least '

@@ -53,7 +53,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from ..core.errors import CrossPCRError, InputError
-from ..core.geometry import as_transform
+from ..core.geometry import as_local_points, as_transform
 from ..core.pointcloud import voxel_downsample
 from ..data.io import read_point_cloud, read_transform
 from . import metrics
@@ -281,8 +281,11 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
     for pair in pairs:
         source = read_point_cloud(pair.source)
         target = read_point_cloud(pair.target)
-        if target_voxel is not None:
-            target = voxel_downsample(target, float(target_voxel))
+        if target_voxel is not None:   # about a local origin: a UTM map keeps its millimetres
+            local, origin = as_local_points(target, 'target')
+            target = voxel_downsample(local, float(target_voxel))
+            if origin.any():
+                target = target.astype(np.float64) + origin
         for method in methods:
             if method == CROSS_PCR:
                 record = _run_registrar(pair, registrar, source, target, criterion,

@@ -492,11 +492,12 @@ class RegistrarNode(Node):
                 if self._stop:
                     return
                 map_job, self._map_job = self._map_job, None
+                map_epoch = self._map_epoch
                 rebuild, self._config_dirty = self._config_dirty, False
             if rebuild:
                 self._guarded(self._rebuild)
             if map_job is not None:
-                self._guarded(self._load_map, *map_job)
+                self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
                 frame = self._frames.popleft() if self._frames and not self._stop else None
             if frame is not None:
@@ -515,11 +516,11 @@ class RegistrarNode(Node):
     def _output_map_frame(self) -> str:
         return _strip_frame(self._settings.map_frame) or self._map_frame
 
-    def _load_map(self, kind: str, payload: Any) -> None:
+    def _load_map(self, kind: str, payload: Any, epoch: int = 0) -> None:
+        """Prepare a map; ``epoch``: the prior epoch when it arrived (a guess or reset after
+        that is kept)."""
         t0 = time.perf_counter()
         wanted = _strip_frame(self._settings.map_frame)
-        with self._cond:
-            epoch = self._map_epoch
         key = None
         try:
             if kind == 'file':
@@ -598,10 +599,9 @@ class RegistrarNode(Node):
         stamp = msg.header.stamp
         t0 = time.perf_counter()
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
-        with self._cond:
-            resets = self._resets
         try:
-            result, child, points, colours, recording, epoch = self._register(frame, values)
+            result, child, points, colours, recording, (epoch, resets) = self._register(
+                frame, values)
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
@@ -713,7 +713,7 @@ class RegistrarNode(Node):
                 prior = (self._calibration_T if self._calibration_T is not None
                          else self._calibration_init)
                 record = self._record_requests > 0
-                epoch = self._prior_epoch
+                epoch = self._prior_epoch, self._resets
             if record:   # the prepared frame is kept for the joint fit
                 try:
                     source = recording = self._registrar.prepare(points)
@@ -724,7 +724,7 @@ class RegistrarNode(Node):
                 prior = self._prior if s.use_previous_as_prior else None
                 guessed = self._prior_is_guess
                 motion = list(self._motion)
-                epoch = self._prior_epoch
+                epoch = self._prior_epoch, self._resets
         values['prior'] = prior is not None
         registrar = self._registrar
         if prior is not None and not self._calibrating:
@@ -795,14 +795,16 @@ class RegistrarNode(Node):
         ``~/reset`` came while it was registered (``resets`` is the count before)."""
         s = self._settings
         with self._cond:
-            if resets != self._resets:
-                values['calibration'] = 'recording dropped: ~/reset came while it was registered'
-                self.get_logger().warning(values['calibration'])
-                return
-            self._record_requests = max(0, self._record_requests - 1)
-            self._calibrator.add(source, self._prepared, T)
-            count, accepted = len(self._calibrator), self._calibrator.num_accepted
-            guess = self._calibration_init
+            dropped = resets != self._resets
+            if not dropped:
+                self._record_requests = max(0, self._record_requests - 1)
+                self._calibrator.add(source, self._prepared, T)
+                count, accepted = len(self._calibrator), self._calibrator.num_accepted
+                guess = self._calibration_init
+        if dropped:
+            values['calibration'] = 'recording dropped: ~/reset came while it was registered'
+            self.get_logger().warning(values['calibration'])
+            return
         values.update({'calibration_recordings': count, 'calibration_accepted': accepted})
         try:
             calibration = self._calibrator.estimate(guess)
@@ -820,11 +822,13 @@ class RegistrarNode(Node):
             values['calibration'] = 'not updated: non-finite extrinsic'
             return
         with self._cond:
-            if resets != self._resets:   # the fit ran outside the lock
-                values['calibration'] = 'not updated: ~/reset came during the fit'
-                self.get_logger().warning(f'calibration {values["calibration"]}')
-                return
-            self._calibration_T = T_cal.copy()
+            dropped = resets != self._resets   # the fit ran outside the lock
+            if not dropped:
+                self._calibration_T = T_cal.copy()
+        if dropped:
+            values['calibration'] = 'not updated: ~/reset came during the fit'
+            self.get_logger().warning(f'calibration {values["calibration"]}')
+            return
         joint, average = calibration.joint, calibration.average
         values.update({'calibration': 'updated', 'calibration_start': calibration.start,
                        'calibration_translation': T_cal[:3, 3].round(5).tolist(),
@@ -1024,7 +1028,9 @@ def _format_value(value: Any) -> str:
 
 
 def _read_map_file(path: str) -> np.ndarray:
-    """(N, 3) float32 finite points of a map file (.pcd, .ply, .npy, ...)."""
+    """(N, 3) finite points of a map file (.pcd, .ply, .npy, ...): float32, or float64 where
+    the file stores float64 coordinates beyond 1e4 m (:func:`~cross_pcr_ros.data.io.
+    read_point_cloud`)."""
     try:
         from ..data.io import read_point_cloud
     except ImportError:  # reader module not available: fall back to Open3D / numpy

@@ -189,8 +189,9 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
                        ) -> np.ndarray:
     """Decode the x, y, z coordinates of a cloud.
 
-    Any numeric datatype is accepted for x, y and z (FLOAT64 included) and cast to float32;
-    FLOAT64 values beyond the float32 range become non-finite and are dropped.
+    Any numeric datatype is accepted for x, y and z (FLOAT64 included) and cast to float32
+    (unless ``large_as_float64`` keeps a UTM map in float64); FLOAT64 values beyond the float32
+    range become non-finite and are dropped.
 
     :param msg: the cloud message.
     :param keep_organized: keep the ``(height, width)`` layout and mark invalid points NaN
