@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     reg = sub.add_parser(
         'register', parents=[common, configured], help='register SOURCE onto TARGET',
         description='Register SOURCE onto TARGET and print a one-line summary. Clouds: .ply, '
-                    '.pcd, .npy, .xyz, .txt.')
+                    '.pcd, .npy, .xyz, .txt, .csv.')
     reg.add_argument('source', type=Path, help='source cloud (mapped into the target frame)')
     reg.add_argument('target', type=Path, help='target cloud')
     reg.add_argument('--init', metavar='FILE', type=Path,
@@ -168,9 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
                           'every registration starts from it and stays within --radius-m and '
                           '--radius-deg of it (prior.mode=restrict); without it each recording '
                           'is registered globally')
-    cal.add_argument('--radius-m', type=_positive_float, default=0.25, metavar='R',
+    cal.add_argument('--radius-m', type=_positive_float, default=None, metavar='R',
                      help='how far the translation may be from --init [m] (default 0.25)')
-    cal.add_argument('--radius-deg', type=_positive_float, default=10.0, metavar='A',
+    cal.add_argument('--radius-deg', type=_positive_float, default=None, metavar='A',
                      help='how far the rotation may be from --init [deg] (default 10)')
     cal.add_argument('--parent-frame', default='lidar',
                      help='frame name of the targets, for the output (default lidar)')
@@ -454,6 +454,13 @@ def _cmd_register(args: argparse.Namespace) -> int:
     from .data.io import read_point_cloud, read_transform
 
     config = _load_config(args)
+    # The outputs are checked before the registration runs, so that its result is not lost.
+    if args.output is not None:
+        _writable(args.output, '--output')
+    if args.correspondences is not None:
+        from .data.io import POINT_CLOUD_EXTENSIONS
+
+        _writable(args.correspondences, '--correspondences', POINT_CLOUD_EXTENSIONS)
     source = read_point_cloud(_existing(args.source, 'source'))
     target = read_point_cloud(_existing(args.target, 'target'))
     init = None
@@ -516,26 +523,33 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         raise InputError(f'--min-samples must be at least 1, got {args.min_samples}')
     for path in list(args.sources) + targets:
         _existing(path, 'cloud')
+    if args.init is None and (args.radius_m is not None or args.radius_deg is not None):
+        raise InputError('--radius-m and --radius-deg need --init (they bound the registrations '
+                         'around it)')
     config = _load_config(args)
     init = None
     if args.init is not None:
+        _existing(args.init, '--init')
         try:
-            init = read_transform(_existing(args.init, '--init'))
+            init = read_transform(args.init)
         except InputError as exc:
             raise InputError(f'--init: {exc}') from exc
-        config = calibration_config(config, radius_m=args.radius_m, radius_deg=args.radius_deg,
+        radius_m, radius_deg = _calibration_radii(args)
+        config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=[key for key, _ in args.overrides])
     registrar = Registrar(config)
     calibrator = Calibrator(config.pyramid.voxel_size, min_samples=args.min_samples,
                             joint=args.joint, jackknife=True)
     if len(targets) == 1:
         targets = targets * len(args.sources)
+    # Every cloud is read first: an unreadable one stops the run before any registration.
+    clouds = {path: read_point_cloud(path) for path in dict.fromkeys([*args.sources, *targets])}
     scans: dict[Path, Any] = {}
     records = []
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
         if target_path not in scans:
-            scans[target_path] = registrar.prepare(read_point_cloud(target_path))
-        pair = (registrar.prepare(read_point_cloud(source_path)), scans[target_path])
+            scans[target_path] = registrar.prepare(clouds[target_path])
+        pair = (registrar.prepare(clouds[source_path]), scans[target_path])
         result = registrar.register(*pair, init_T_target_source=init)
         calibrator.add(*pair, result.T_target_source if result.accepted else None)
         records.append({'source': str(source_path), 'target': str(target_path),
@@ -1034,7 +1048,10 @@ def _parse_override(text: str) -> tuple[str, Any]:
     try:
         value = yaml.safe_load(raw) if raw else ''
     except yaml.YAMLError as exc:
-        raise argparse.ArgumentTypeError(f'cannot parse the value of {key}: {exc}') from None
+        from .core.config import yaml_error
+
+        raise argparse.ArgumentTypeError(f'cannot parse the value of {key}: '
+                                         f'{yaml_error(exc)}') from None
     if isinstance(value, bool) and raw.lower() not in ('true', 'false'):
         # YAML 1.2 (and ROS parameter files) read only true/false as booleans: keep off, no, on
         # and yes as the strings they are here.
@@ -1082,6 +1099,35 @@ def _existing(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(f'{what} is not a file: {path}')
     return path
+
+
+def _calibration_radii(args: argparse.Namespace) -> tuple[float, float]:
+    """``calibrate``'s --radius-m / --radius-deg, the core's defaults where not given."""
+    from .core.extrinsics import CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M
+
+    return (CALIBRATION_RADIUS_M if args.radius_m is None else args.radius_m,
+            CALIBRATION_RADIUS_DEG if args.radius_deg is None else args.radius_deg)
+
+
+def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) -> None:
+    """Refuse an output path that cannot be written, before any work is done: a wrong
+    extension, an existing folder, a parent that is a file or not writable."""
+    import os
+
+    from .core.errors import InputError
+
+    if extensions is not None and path.suffix.lower() not in extensions:
+        raise InputError(f'{what}: unknown extension {path.suffix or "(none)"!r} of {path} '
+                         f'(expected one of {", ".join(extensions)})')
+    if path.is_dir():
+        raise InputError(f'{what}: {path} is a folder')
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f'{what}: cannot create the folder of {path}: {parent} is a file')
+    if not os.access(parent, os.W_OK):
+        raise InputError(f'{what}: {parent} is not writable')
 
 
 def _write_json(path: Path, document: Any) -> None:

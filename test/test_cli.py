@@ -588,6 +588,44 @@ def test_calibrate_defaults_are_the_cores():
     from cross_pcr_ros.core import extrinsics
 
     args = cli.build_parser().parse_args(['calibrate', 'a.npy', '-t', 'b.npy'])
-    assert (args.radius_m, args.radius_deg, args.min_samples) == (
+    assert (*cli._calibration_radii(args), args.min_samples) == (
         extrinsics.CALIBRATION_RADIUS_M, extrinsics.CALIBRATION_RADIUS_DEG,
         extrinsics.MIN_SAMPLES)
+    args = cli.build_parser().parse_args(['calibrate', 'a.npy', '-t', 'b.npy', '--radius-m',
+                                          '0.1'])
+    assert cli._calibration_radii(args) == (0.1, extrinsics.CALIBRATION_RADIUS_DEG)
+
+
+def test_register_checks_its_outputs_before_registering(tmp_path, capsys):
+    # A wrong output extension, or an output folder under a file, stops the run at once (no
+    # registration is lost after the work is done).
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('x')
+    src = tmp_path / 'missing_src.npy'   # never read: the outputs are checked first
+    for extra, message in ((['--correspondences', str(tmp_path / 'c.obj')],
+                            "unknown extension '.obj'"),
+                           (['-o', str(blocker / 'r.json')], 'is a file'),
+                           (['-o', str(tmp_path)], 'is a folder')):
+        assert cli.main(['register', str(src), str(src), *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and 'not found' not in err, err
+
+
+def test_config_errors_are_one_line_and_exponent_floats_are_numbers(tmp_path, capsys):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_bytes(b'\xff\xfe\x00bad')
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text('pyramid:\n  voxel_size: [1, 2\n')
+    for path, message in ((bad, "can't decode"), (broken, '(line 3, column 1)')):
+        assert cli.main(['config', '--config', str(path)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert cli.main(['config', '--format', 'json', '--set', 'pyramid.voxel_size=1e-2']) == 0
+    assert json.loads(capsys.readouterr().out)['pyramid']['voxel_size'] == 0.01
+
+
+def test_calibrate_radii_need_init(tmp_path, capsys):
+    cloud = tmp_path / 'c.npy'
+    np.save(cloud, np.zeros((10, 3), dtype=np.float32))
+    assert cli.main(['calibrate', str(cloud), '-t', str(cloud), '--radius-m', '0.1']) == 2
+    assert '--radius-m and --radius-deg need --init' in capsys.readouterr().err

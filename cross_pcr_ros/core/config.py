@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 import numbers
+import re
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -449,15 +450,31 @@ def leaf_specs(cls: type = RegistrarConfig, prefix: str = '') -> Iterator[LeafSp
                        meta.get('low'), meta.get('high'), meta.get('choices'))
 
 
+#: A YAML 1.2 float without a dot or with an exponent only (``1e-2``), which PyYAML's YAML 1.1
+#: reads as a string.
+_YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?')
+
+
+def yaml_error(exc: Exception) -> str:
+    """A YAML parse error in one line: the problem and where."""
+    problem = getattr(exc, 'problem', None)
+    mark = getattr(exc, 'problem_mark', None)
+    if problem and mark is not None:
+        return f'{problem} (line {mark.line + 1}, column {mark.column + 1})'
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 def load_yaml_tree(path: str | Path) -> dict[str, Any]:
     """Read a YAML config file into the nested core mapping (see ``from_yaml``)."""
     import yaml
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f'cannot read config file {path}: {exc}') from exc
+        data = yaml.safe_load(path.read_text(encoding='utf-8')) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f'cannot read config file {path}: {yaml_error(exc)}') from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f'cannot read config file {path}: {exc}') from None
     if not isinstance(data, dict):
         raise ConfigError(f'config file {path} must hold a mapping, got {type(data).__name__}')
     for value in data.values():
@@ -506,6 +523,8 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
         else:
             raise ConfigError(f'{key} must be an int, got {value!r}')
     elif kind is float:
+        if isinstance(value, str) and _YAML12_FLOAT.fullmatch(value.strip()):
+            value = float(value)   # '1e-2': a float in YAML 1.2 (ROS files), a string in 1.1
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f'{key} must be a number, got {value!r}')
         value = float(value)

@@ -215,7 +215,10 @@ def load_manifest(path: str | Path) -> list[Pair]:
             gt_file = _resolve(root, gt)
             if not gt_file.is_file():
                 raise InputError(f'{where}: gt file not found: {gt_file}')
-            gt = read_transform(gt_file)
+            try:
+                gt = read_transform(gt_file)
+            except InputError as exc:
+                raise InputError(f'{where}: gt: {exc}') from None
         T_gt = as_transform(gt, f'{where}: gt')
         T_gt.setflags(write=False)
         pairs.append(Pair(str(name), files['source'], files['target'], T_gt))
