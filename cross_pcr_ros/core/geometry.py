@@ -48,6 +48,16 @@ LARGE_COORDINATE = 1e4
 FLOAT32_COORDINATE_LIMIT = 1e5
 
 
+def reaches_far(values: np.ndarray) -> bool:
+    """Whether any finite entry of ``values`` (any shape) lies beyond
+    :data:`LARGE_COORDINATE` in magnitude; NaN is skipped, an empty array is not far."""
+    values = np.asarray(values)
+    if values.size == 0:
+        return False
+    with np.errstate(invalid='ignore'):
+        return bool(np.fmax.reduce(np.abs(values), axis=None) > LARGE_COORDINATE)
+
+
 def as_local_points(points: object, name: str = 'points', *,
                     min_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """:func:`as_points` about a local origin when the coordinates are large (a map in UTM).
@@ -69,7 +79,7 @@ def as_local_points(points: object, name: str = 'points', *,
             or not np.issubdtype(array.dtype, np.floating)):
         return as_points(array, name, min_points=min_points), np.zeros(3)   # or its error
     xyz = array[:, :3]
-    if not np.fmax.reduce(np.abs(xyz), axis=None) > LARGE_COORDINATE:   # fmax skips NaN
+    if not reaches_far(xyz):
         return as_points(array, name, min_points=min_points), np.zeros(3)
     finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.any():

@@ -402,14 +402,10 @@ class Registrar:
     # -- the chain ----------------------------------------------------------------------------
     def _gravity(self, gravity_source: object, source_height: object = None, *,
                  target_down: np.ndarray | None = None) -> '_Gravity':
-        try:
-            g = np.asarray(gravity_source, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        g = _vector3(gravity_source, 'gravity_source', 'a finite non-zero 3-vector')
+        if np.linalg.norm(g) < 1e-9:
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
-                             f'{gravity_source!r}') from exc
-        if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
-            raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
-                             f'{np.asarray(gravity_source).tolist()}')
+                             f'{g.tolist()}')
         height = None
         if source_height is not None:
             try:
@@ -1123,14 +1119,14 @@ class Registrar:
                                  f'{"; ".join(differ)}; prepare it again')
 
 
-def _vector3(value: object, name: str) -> np.ndarray:
-    """A finite (3,) float64 vector, or :class:`InputError` naming ``name``."""
+def _vector3(value: object, name: str, kind: str = 'a finite 3-vector') -> np.ndarray:
+    """A finite (3,) float64 vector, or :class:`InputError` saying ``name`` must be ``kind``."""
     try:
         v = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise InputError(f'{name} must be a finite 3-vector, got {value!r}') from exc
+        raise InputError(f'{name} must be {kind}, got {value!r}') from exc
     if v.shape != (3,) or not np.isfinite(v).all():
-        raise InputError(f'{name} must be a finite 3-vector, got {v.tolist()}')
+        raise InputError(f'{name} must be {kind}, got {v.tolist()}')
     return v
 
 

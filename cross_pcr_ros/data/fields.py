@@ -9,7 +9,7 @@ from typing import Mapping
 import numpy as np
 
 from ..core.errors import InputError
-from ..core.geometry import LARGE_COORDINATE
+from ..core.geometry import reaches_far
 
 
 def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
@@ -17,8 +17,7 @@ def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
     and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM:
     float32 would keep them only to 0.5 m there; the registrar takes a local origin)."""
     xyz = np.asarray(xyz)
-    if (xyz.dtype.itemsize >= 8 and np.issubdtype(xyz.dtype, np.floating) and xyz.size
-            and np.fmax.reduce(np.abs(xyz), axis=None) > LARGE_COORDINATE):
+    if xyz.dtype.itemsize >= 8 and np.issubdtype(xyz.dtype, np.floating) and reaches_far(xyz):
         return np.ascontiguousarray(xyz, dtype=np.float64)
     return np.ascontiguousarray(xyz, dtype=np.float32)
 

@@ -19,7 +19,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from ..core.errors import InputError
-from ..core.geometry import LARGE_COORDINATE
+from ..core.geometry import reaches_far
 
 __all__ = [
     'DATATYPES', 'PointCloud2Error', 'colour_field', 'describe', 'fields_dtype', 'pack_rgb',
@@ -162,13 +162,10 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
         if view.dtype.fields[axis][0].shape:
             raise PointCloud2Error(f'PointCloud2 field {axis!r} must have count 1')
     dtype = np.float32
-    if large_as_float64 and all(view.dtype.fields[a][0].itemsize == 8
-                                and view.dtype.fields[a][0].kind == 'f' for a in 'xyz'):
-        with np.errstate(invalid='ignore'):
-            reach = max((np.fmax.reduce(np.abs(view[a]), axis=None) if view.size else 0.0)
-                        for a in 'xyz')
-        if reach > LARGE_COORDINATE:
-            dtype = np.float64
+    if (large_as_float64 and all(view.dtype.fields[a][0].itemsize == 8
+                                 and view.dtype.fields[a][0].kind == 'f' for a in 'xyz')
+            and any(reaches_far(view[a]) for a in 'xyz')):
+        dtype = np.float64
     xyz = np.empty(view.shape + (3,), dtype=dtype)
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
