@@ -316,12 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
     scale.add_argument('--backends', metavar='NAME,...', default='learned',
                        help='other feature backends also timed on the largest source, each with '
                             'the map prepared by it (default learned; "" for none)')
-    scale.add_argument('--rivals', metavar='NAME,...', default='track,global,fpfh_ransac',
+    scale.add_argument('--rivals', metavar='NAME,...',
+                       default='track,global,fpfh_ransac,fpfh_ransac_equal',
                        help='alternatives also timed on the largest source: track (this '
                             'registrar from the guess with prior.mode track), global (this '
-                            'registrar without the guess), fpfh_ransac (Open3D FPFH + RANSAC, '
-                            'the map\'s features computed once); default all three, "" for '
-                            'none')
+                            'registrar without the guess), fpfh_ransac (Open3D FPFH + RANSAC '
+                            "at the benchmark's camera-vs-LiDAR voxel, the map's features "
+                            "computed once), fpfh_ransac_equal (the same at this registrar's "
+                            'voxel); default all four, "" for none')
     scale.set_defaults(run=_cmd_scaling)
 
     calbench = sub.add_parser(

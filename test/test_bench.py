@@ -604,3 +604,34 @@ def test_a_local_method_is_paired_with_the_registrar_from_the_same_guess():
     assert bench.paired_reference('fpfh_ransac', everything) == 'cross_pcr'
     assert bench.paired_reference('cross_pcr_gravity', everything) == 'cross_pcr'
     assert bench.paired_reference('o3d_icp', ['cross_pcr', 'o3d_icp']) == 'cross_pcr'
+
+
+def test_ransac_at_equal_settings_runs_at_the_registrars_voxel(monkeypatch):
+    pytest.importorskip('open3d')
+    calls = []
+    original = baselines.run_baseline
+
+    def spy(name, source, target, *, voxel_size, **kwargs):
+        calls.append((name, voxel_size))
+        return original(name, source, target, voxel_size=voxel_size, **kwargs)
+
+    monkeypatch.setattr(baselines, 'run_baseline', spy)
+    config = _fast_config()
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=('fpfh_ransac', bench.FPFH_RANSAC_EQUAL), config=config)
+    lidar = bench.PROFILES['synthetic_lidar']
+    # Both are Open3D's FPFH + RANSAC: one at the voxel tuned for it, one at the registrar's
+    # (the two differ for these pairs, so the test tells them apart).
+    assert lidar.baseline_voxel != config.pyramid.voxel_size
+    pairs = len(report.datasets[0].records['fpfh_ransac'])
+    assert pairs >= 1
+    assert sorted(set(calls)) == [('fpfh_ransac', config.pyramid.voxel_size),
+                                  ('fpfh_ransac', lidar.baseline_voxel)]
+    assert len(calls) == 2 * pairs * len(report.datasets)
+    for dataset in report.datasets:
+        records = dataset.records[bench.FPFH_RANSAC_EQUAL]
+        assert records and all(r.method == bench.FPFH_RANSAC_EQUAL for r in records)
+        # Like the other RANSAC rows: the IR of its inlier matches, no self-check.
+        assert all(math.isfinite(r.selected_inlier_ratio) and r.accepted is None
+                   for r in records)
+    assert bench.FPFH_RANSAC_EQUAL in bench.method_settings(config)

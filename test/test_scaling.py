@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cross_pcr_ros.cli import main
+from cross_pcr_ros.core import RegistrarConfig
 from cross_pcr_ros.evaluation import scaling
 
 
@@ -20,10 +21,20 @@ def test_tiled_map_repeats_the_room_on_a_grid():
     assert np.allclose(np.median(shift, axis=0), [0, np.ptp(room[:, 1]) + 1.0, 0], atol=0.01)
 
 
-def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
+def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
+    from cross_pcr_ros.evaluation import baselines
+
+    voxels = []
+    real_ransac = baselines.fpfh_ransac
+
+    def recording_ransac(*args, voxel_size, **kwargs):
+        voxels.append(voxel_size)
+        return real_ransac(*args, voxel_size=voxel_size, **kwargs)
+
+    monkeypatch.setattr(baselines, 'fpfh_ransac', recording_ransac)
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
                  '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense',
-                 '--rivals', 'track,global,fpfh_ransac,bogus'])
+                 '--rivals', 'track,global,fpfh_ransac,fpfh_ransac_equal,bogus'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
@@ -57,6 +68,12 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys):
         ransac = rivals['fpfh_ransac']
         assert ransac['size'] == 12000 and ransac['accepted'] == 0
         assert np.isfinite(ransac['rotation_error_deg'])
+        # The same RANSAC at the benchmark's camera-vs-LiDAR voxel, then at the registrar's.
+        assert voxels == [scaling.RIVAL_VOXEL, RegistrarConfig().pyramid.voxel_size]
+        assert report['settings']['registrar_voxel_m'] == RegistrarConfig().pyramid.voxel_size
+        assert rivals['fpfh_ransac_equal']['accepted'] == 0
+        assert "| Open3D FPFH + RANSAC, 100k iterations, at this registrar's voxel | 12,000 |" \
+            in (tmp_path / 'scaling.md').read_text()
     md = (tmp_path / 'scaling.md').read_text()
     assert '| 12,000 |' in md
     # The stage profile of the largest source adds up to (at most) its total.

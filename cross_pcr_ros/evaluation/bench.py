@@ -105,10 +105,17 @@ CROSS_PCR_TRACK = 'cross_pcr_track'
 #: Error of that height [m], up or down as drawn from the pair name (a mount height measured to
 #: a few centimetres, a floor that is not quite flat).
 HEIGHT_ERROR = 0.02
+#: Open3D FPFH + RANSAC at the registrar's settings: the dense voxel of the dataset's registrar
+#: config (``pyramid.voxel_size``) instead of the baseline voxel tuned for RANSAC, so both work
+#: at the same resolution and inlier scale (the same FPFH + RANSAC code as ``fpfh_ransac``).
+FPFH_RANSAC_EQUAL = 'fpfh_ransac_equal'
+#: Bench methods that run a baseline under another name, and that baseline.
+BASELINE_OF: Mapping[str, str] = {FPFH_RANSAC_EQUAL: 'fpfh_ransac'}
 #: Methods that see only the two clouds (the ``*_gravity`` ones plus a gravity direction,
 #: ``cross_pcr_planar`` plus gravity and the height).
 GLOBAL_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED,
-                  CROSS_PCR_LEARNED_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', 'fgr')
+                  CROSS_PCR_LEARNED_GRAVITY, 'fpfh_ransac', 'fpfh_ransac_icp', FPFH_RANSAC_EQUAL,
+                  'fgr')
 #: The registrar's methods.
 REGISTRAR_METHODS = (CROSS_PCR, CROSS_PCR_GRAVITY, CROSS_PCR_PLANAR, CROSS_PCR_LEARNED,
                      CROSS_PCR_LEARNED_GRAVITY, CROSS_PCR_GUESS, CROSS_PCR_PLANAR_GUESS,
@@ -573,6 +580,12 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                        'inlier distance 1.5v, 100k iterations, confidence 0.999, seed 0.',
         'fpfh_ransac_icp': '`fpfh_ransac`, then Open3D point-to-plane ICP with a v gate, 30 '
                            'iterations.',
+        FPFH_RANSAC_EQUAL: "`fpfh_ransac` at this registrar's settings: v is the dense voxel of "
+                           "the dataset's registrar config (`pyramid.voxel_size`: "
+                           f'{(config or RegistrarConfig()).pyramid.voxel_size:g} m unless '
+                           'Settings per dataset overrides it) instead of the baseline voxel, '
+                           'so both methods see the clouds at the same resolution and judge '
+                           'inliers on the same scale.',
         'fgr': f'Open3D Fast Global Registration on the same FPFH ({o3d_common}), gate 0.5v, 64 '
                'iterations.',
         'o3d_icp': f'Open3D point-to-plane ICP from the guess: voxel v, target normals within 2v '
@@ -994,14 +1007,16 @@ class _Runner:
 
         memory = PeakMemory()
         voxel = profile.baseline_voxel
+        if method == FPFH_RANSAC_EQUAL:
+            voxel = self.base.replace(**profile.registrar_overrides).pyramid.voxel_size
         try:
             with memory:
                 if method in baselines.LOCAL_BASELINES:
                     result = baselines.run_local(method, pair.source, pair.target,
                                                  pair.init_T_target_source, voxel_size=voxel)
                 else:
-                    result = baselines.run_baseline(method, pair.source, pair.target,
-                                                    voxel_size=voxel)
+                    result = baselines.run_baseline(BASELINE_OF.get(method, method),
+                                                    pair.source, pair.target, voxel_size=voxel)
         except Exception as exc:  # a third-party failure on one pair must not end the run
             LOG.warning('%s on %s failed: %s', method, pair.name, exc)
             return _failure(pair, method, f'error: {exc}', math.nan, None, memory.peak_mib)
@@ -1013,7 +1028,7 @@ class _Runner:
                                       result.correspondences_target, T)
             count = len(result.correspondences_source)
         selected = math.nan
-        if method in ('fpfh_ransac', 'fpfh_ransac_icp'):
+        if method in ('fpfh_ransac', 'fpfh_ransac_icp', FPFH_RANSAC_EQUAL):
             selected = metrics.inlier_ratio(result.selected_source, result.selected_target, T)
         return _score(pair, method, result.T_target_source, ir, count, None, '', result.time_s,
                       memory.peak_mib, selected)
@@ -1652,8 +1667,9 @@ def _unavailable(methods: Sequence[str]) -> dict[str, str]:
             why = learned_availability()
             if why is not None:
                 out[method] = why
-        if method in baselines.REQUIREMENTS:
-            why = baselines.availability(method)
+        baseline = BASELINE_OF.get(method, method)
+        if baseline in baselines.REQUIREMENTS:
+            why = baselines.availability(baseline)
             if why is not None:
                 out[method] = why
     return out

@@ -18,7 +18,8 @@ rivals
     ``fpfh_ransac``, Open3D FPFH + RANSAC (100k iterations) with the benchmark's settings for
     camera-vs-LiDAR pairs (:data:`RIVAL_VOXEL`), the map's FPFH computed once outside the timing
     (:func:`~cross_pcr_ros.evaluation.baselines.prepare_fpfh`), so both sides pay for the frame
-    only.
+    only; and ``fpfh_ransac_equal``, the same at this registrar's settings (its dense voxel,
+    ``pyramid.voxel_size``, instead of :data:`RIVAL_VOXEL`).
 map size
     a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
@@ -70,7 +71,11 @@ DEFAULT_SEED = 1000
 RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
 _RIVAL_TITLES = {'track': 'this registrar tracking from the guess (`prior.mode=track`)',
                  'global': 'this registrar, no guess',
-                 'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations'}
+                 'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations',
+                 'fpfh_ransac_equal': "Open3D FPFH + RANSAC, 100k iterations, at this "
+                                      "registrar's voxel"}
+#: The rivals without a self-check (no accepted count).
+_UNCHECKED_RIVALS = ('fpfh_ransac', 'fpfh_ransac_equal')
 #: What the ``rival`` sweep can time on the largest source (module doc).
 RIVALS = tuple(_RIVAL_TITLES)
 MARKDOWN_NAME = 'scaling.md'
@@ -204,15 +209,16 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
             alone = registrar.replace(**{'prior.mode': base.prior.mode})
             runs = [_timed(lambda: alone.register(largest_frame, prepared_map), gt)
                     for _ in range(repeats)]
-        elif rival == 'fpfh_ransac':
+        elif rival in _UNCHECKED_RIVALS:
+            voxel = RIVAL_VOXEL if rival == 'fpfh_ransac' else cfg.pyramid.voxel_size
             try:
-                prepared = baselines.prepare_fpfh(pair.target, RIVAL_VOXEL)
+                prepared = baselines.prepare_fpfh(pair.target, voxel)
             except CrossPCRError as exc:
                 LOG.warning('rival %s not measured: %s', rival, exc)
                 unavailable_rivals[rival] = str(exc)
                 continue
             runs = [_timed(lambda: baselines.fpfh_ransac(largest_frame, prepared,
-                                                         voxel_size=RIVAL_VOXEL), gt)
+                                                         voxel_size=voxel), gt)
                     for _ in range(repeats)]
         else:
             unavailable_rivals[rival] = f'unknown; one of {", ".join(RIVALS)}'
@@ -247,7 +253,8 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
                 'config_overrides': {'prior.mode': 'restrict'},
                 'backend': cfg.features.backend, 'other_backends': list(backends),
                 'unavailable_backends': unavailable, 'rivals': list(rivals),
-                'rival_voxel_m': RIVAL_VOXEL, 'unavailable_rivals': unavailable_rivals}
+                'rival_voxel_m': RIVAL_VOXEL, 'registrar_voxel_m': cfg.pyramid.voxel_size,
+                'unavailable_rivals': unavailable_rivals}
     profile = {}
     if stages:
         names = list(dict.fromkeys(k for run in stages for k in run))
@@ -374,13 +381,15 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
                   'Open3D FPFH + RANSAC runs with the camera-vs-LiDAR settings of the benchmark '
                   f'({s.get("rival_voxel_m", RIVAL_VOXEL):g} m voxel, normals within 2x, FPFH '
                   'within 5x, inlier distance 1.5x, confidence 0.999), the FPFH of the map '
-                  'computed once outside the timing; it has no self-check. Success: RE < '
+                  "computed once outside the timing; it has no self-check. At this registrar's "
+                  f'voxel ({s.get("registrar_voxel_m", math.nan):g} m) it runs with the same '
+                  'multiples of that voxel. Success: RE < '
                   f'{metrics.MAX_ROTATION_ERROR_DEG:g} deg and TE < '
                   f'{metrics.MAX_TRANSLATION_ERROR:g} m.', '',
                   '| method | points | latency [s] | peak memory [MiB] | RE [deg] | TE [m] | '
                   'right | accepted |', '|---|---|---|---|---|---|---|---|']
         rows = ([('this registrar from the guess', largest, True)] if largest else []) + \
-            [(_RIVAL_TITLES.get(p.label, p.label), p, p.label != 'fpfh_ransac')
+            [(_RIVAL_TITLES.get(p.label, p.label), p, p.label not in _UNCHECKED_RIVALS)
              for p in rivals]
         for name, p, checks in rows:
             right = metrics.is_success(p.rotation_error_deg, p.translation_error_m)
