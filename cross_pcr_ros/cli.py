@@ -530,6 +530,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                          'around it)')
     config = _load_config(args)
     init = None
+    trust: dict[str, float] = {}
     if args.init is not None:
         _existing(args.init, '--init')
         try:
@@ -539,9 +540,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         radius_m, radius_deg = _calibration_radii(args)
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=[key for key, _ in args.overrides])
+        # The joint fit may move its start as far as the registrations may move the guess.
+        trust = {'max_shift_m': radius_m, 'max_turn_deg': radius_deg}
     registrar = Registrar(config)
     calibrator = Calibrator(config.pyramid.voxel_size, min_samples=args.min_samples,
-                            joint=args.joint, jackknife=True)
+                            joint=args.joint, jackknife=True, **trust)
     if len(targets) == 1:
         targets = targets * len(args.sources)
     # Every cloud is read first: an unreadable one stops the run before any registration.

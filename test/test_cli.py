@@ -629,3 +629,28 @@ def test_calibrate_radii_need_init(tmp_path, capsys):
     np.save(cloud, np.zeros((10, 3), dtype=np.float32))
     assert cli.main(['calibrate', str(cloud), '-t', str(cloud), '--radius-m', '0.1']) == 2
     assert '--radius-m and --radius-deg need --init' in capsys.readouterr().err
+
+
+def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypatch):
+    # The joint fit may move the start by as much as the registrations may move the guess
+    # (--radius-m / --radius-deg); without --init, by the core's defaults.
+    from cross_pcr_ros.core import extrinsics
+
+    seen = []
+    real = extrinsics.Calibrator
+
+    def spy(*args, **kwargs):
+        calibrator = real(*args, **kwargs)
+        seen.append((calibrator.max_shift_m, calibrator.max_turn_deg))
+        return calibrator
+
+    monkeypatch.setattr(extrinsics, 'Calibrator', spy)
+    folder, sources, targets, _ = rig
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                        folder / 'cad.txt', '--radius-m', 0.5, '--radius-deg', 20,
+                        '--min-samples', 1, '--output', folder / 'wide.yaml')
+    assert code == 0, err
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--min-samples', 1,
+                        '--output', folder / 'plain.yaml')
+    assert seen == [(0.5, 20.0), (extrinsics.CALIBRATION_RADIUS_M,
+                                  extrinsics.CALIBRATION_RADIUS_DEG)]

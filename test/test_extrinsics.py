@@ -295,3 +295,50 @@ def test_jackknife_sees_the_scatter_between_recordings():
     assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > -1e-15
     with pytest.raises(InputError, match='at least 3 recordings'):
         jackknife_extrinsic(joint, recordings[:2], gate_m=0.05)
+
+
+def test_weights_count_in_the_spread_and_its_standard_error():
+    # Zero-weight samples shape nothing: the estimate's counts, spreads and standard errors are
+    # those of the weighted samples alone.
+    Ts = _noisy(TRUTH, 4, 0.05, 0.001, seed=3)
+    weighted = average_extrinsic(Ts, weights=[1, 1, 0, 0])
+    alone = average_extrinsic(Ts[:2])
+    assert weighted.num_samples == 4 and weighted.num_used == 2 == alone.num_used
+    np.testing.assert_allclose(weighted.T_parent_child, alone.T_parent_child, atol=1e-12)
+    for name in ('rotation_spread_deg', 'translation_spread_m', 'rotation_standard_error_deg',
+                 'translation_standard_error_m'):
+        assert getattr(weighted, name) == pytest.approx(getattr(alone, name), rel=1e-9), name
+    # Unequal weights: the effective count (sum w)^2 / sum w^2 = 25 / 11 of three samples.
+    uneven = average_extrinsic(Ts[:3], weights=[3, 1, 1])
+    w = np.array([3.0, 1.0, 1.0])
+    _, trans = relative_motion(uneven.T_parent_child, Ts[:3])
+    spread = math.sqrt(w @ trans ** 2 / w.sum())
+    assert uneven.translation_spread_m == pytest.approx(spread, rel=1e-9)
+    assert uneven.translation_standard_error_m == pytest.approx(
+        spread / math.sqrt(25 / 11 - 1), rel=1e-9)
+
+
+def test_recordings_that_leave_a_direction_free_are_refused():
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import (Calibrator, JointRefinement, refine_extrinsic)
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    floor_only = [_recording(registrar, [FLOOR], truth, seed) for seed in (20, 21)]
+    # A floor seen alone: its two slides and its turn change no residual.
+    with pytest.raises(InputError, match='do not constrain the extrinsic: a (shift|turn)'):
+        refine_extrinsic(truth, floor_only, gates_m=(0.1, 0.05))
+    # With a place that sees three ways the fit stands; the jackknife, which must fit without
+    # that place, cannot, and is left out with a warning instead of failing the extrinsic.
+    corner = _recording(registrar, [FLOOR, WALL_X, WALL_Y], truth, 22)
+    calibrator = Calibrator(0.05, jackknife=True)
+    for recording in (corner, *floor_only):
+        calibrator.add(*recording, None)
+    calibration = calibrator.estimate(truth)
+    rot, trans = relative_motion(calibration.T_parent_child, truth)
+    assert rot < 0.1 and trans < 0.005
+    assert calibration.joint.jackknife_covariance is None
+    assert calibration.joint.rotation_jackknife_deg is None
+    # A covariance that is not finite reads as an unbounded sigma, not an error.
+    blind = JointRefinement(np.eye(4), np.full((6, 6), np.inf), np.zeros(1, int), 0.0, 1)
+    assert blind.rotation_sigma_deg == math.inf and blind.translation_sigma_m == math.inf

@@ -424,3 +424,118 @@ def test_malformed_pcd_and_ply(tmp_path):
     write_point_cloud(tmp_path / 'short.ply', points)
     (tmp_path / 'short.ply').write_bytes((tmp_path / 'short.ply').read_bytes()[:-5])
     _raises(tmp_path / 'short.ply', 'truncated')
+
+
+# --- what real writers put in files (PCL, PDAL, hand-made headers) -------------------------
+
+def _pcd(tmp_path, name, header, body):
+    path = tmp_path / name
+    path.write_bytes(header + body)
+    return path
+
+
+def test_ascii_pcd_rgb_as_pcl_writes_it(tmp_path):
+    # PCL's ascii writer stores a float rgb as the integer 0xAARRGGBB (TYPE stays F):
+    # 4294901760 is 0xFFFF0000 (opaque red), 4278190335 0xFF0000FF (opaque blue); 'nan'
+    # carries no bits (black); a decimal with an exponent is the float holding the bits
+    # (0x4A92BA80, as older writers put it).
+    header = (b'VERSION .7\nFIELDS x y z rgb\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n'
+              b'WIDTH 4\nHEIGHT 1\nPOINTS 4\nDATA ascii\n')
+    body = b'0 0 0 4294901760\n1 0 0 4278190335\n2 0 0 nan\n3 0 0 4.808e+06\n'
+    cloud = read_point_cloud_fields(_pcd(tmp_path, 'rgb.pcd', header, body))
+    np.testing.assert_array_equal(cloud.colors, [[255, 0, 0], [0, 0, 255], [0, 0, 0],
+                                                 [0x92, 0xBA, 0x80]])
+
+
+def test_ascii_pcd_integers_keep_every_digit_and_their_range(tmp_path):
+    header = (b'VERSION .7\nFIELDS x y z t ring\nSIZE 4 4 4 8 1\nTYPE F F F U U\n'
+              b'COUNT 1 1 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n')
+    body = b'1 2 3 1700000000123456789 7\n4 5 6 18446744073709551615 255\n'
+    cloud = read_point_cloud_fields(_pcd(tmp_path, 'stamps.pcd', header, body))
+    assert cloud.fields['t'].dtype == np.uint64
+    assert cloud.fields['t'].tolist() == [1700000000123456789, 2 ** 64 - 1]
+    assert cloud.fields['ring'].tolist() == [7, 255]
+    _raises(_pcd(tmp_path, 'wrap.pcd', header, body.replace(b' 255\n', b' 300\n')),
+            "field 'ring' has a value outside the range of its type uint8")
+    _raises(_pcd(tmp_path, 'nan.pcd', header, body.replace(b' 7\n', b' nan\n')),
+            "field 'ring' has a value that is not an integer")
+    _raises(_pcd(tmp_path, 'text.pcd', header, body.replace(b'1 2 3', b'1 two 3')),
+            "field 'y' has a value that is not a number")
+
+
+@pytest.mark.parametrize('line, message', [
+    (b'WIDTH\n', 'WIDTH must be one non-negative integer, not nothing'),
+    (b'WIDTH -1\n', 'WIDTH must be one non-negative integer, not -1'),
+    (b'WIDTH 2 3\n', 'WIDTH must be one non-negative integer'),
+])
+def test_pcd_counts_must_be_single_non_negative_integers(tmp_path, line, message):
+    header = (b'VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n' + line
+              + b'HEIGHT 1\nPOINTS 2\nDATA binary\n')
+    _raises(_pcd(tmp_path, 'counts.pcd', header, bytes(24)), message)
+    header = header.replace(line, b'WIDTH 2\n').replace(b'POINTS 2', b'POINTS -1')
+    _raises(_pcd(tmp_path, 'points.pcd', header, bytes(24)), 'POINTS must be one non-negative')
+
+
+def test_pcd_coordinates_with_count_and_a_header_without_final_newline(tmp_path):
+    header = (b'VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 3 1 1\nWIDTH 1\n'
+              b'HEIGHT 1\nPOINTS 1\nDATA ascii\n')
+    _raises(_pcd(tmp_path, 'count.pcd', header, b'1 2 3 4 5\n'),
+            "field 'x' has COUNT 3 \\(a coordinate must have COUNT 1\\)")
+    # A cloud of no points whose DATA line ends the file without a newline: the header is
+    # whole, so the complaint is about the empty cloud, not a missing DATA line.
+    empty = header.replace(b'COUNT 3 1 1', b'COUNT 1 1 1').replace(b'WIDTH 1', b'WIDTH 0')
+    empty = empty.replace(b'POINTS 1', b'POINTS 0').rstrip(b'\n')
+    _raises(_pcd(tmp_path, 'empty.pcd', empty, b''), 'no finite points')
+
+
+def test_pcd_separate_colour_channels(tmp_path):
+    header = (b'VERSION .7\nFIELDS x y z r g b\nSIZE 4 4 4 1 1 1\nTYPE F F F U U U\n'
+              b'COUNT 1 1 1 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n')
+    cloud = read_point_cloud_fields(_pcd(tmp_path, 'rgb3.pcd', header,
+                                         b'0 0 0 255 128 0\n1 1 1 0 0 9\n'))
+    np.testing.assert_array_equal(cloud.colors, [[255, 128, 0], [0, 0, 9]])
+
+
+def test_ply_colours_of_other_widths(tmp_path):
+    def ply(kind, values):
+        header = ('ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n'
+                  f'property float z\nproperty {kind} red\nproperty {kind} green\n'
+                  f'property {kind} blue\nend_header\n')
+        path = tmp_path / f'{kind}.ply'
+        path.write_text(header + '\n'.join(f'0 0 {i} ' + ' '.join(map(str, v))
+                                           for i, v in enumerate(values)) + '\n')
+        return read_point_cloud_fields(path).colors
+
+    # 16-bit colour (PDAL writes a LAS file's so): 65535 is full scale, not a wrap to 255.
+    np.testing.assert_array_equal(ply('ushort', [[65535, 32768, 256], [0, 257, 65280]]),
+                                  [[255, 128, 1], [0, 1, 254]])
+    np.testing.assert_array_equal(ply('int', [[255, 7, 0], [1, 2, 3]]), [[255, 7, 0], [1, 2, 3]])
+    # Integers that are no 8-bit colour leave the cloud uncoloured instead of wrapping.
+    assert ply('int', [[300, 0, 0], [-1, 2, 3]]) is None
+
+
+def test_malformed_ply_headers_and_rows(tmp_path):
+    def header(*properties, count=2):
+        return ('ply\nformat ascii 1.0\n' + f'element vertex {count}\n'
+                + ''.join(f'property {p}\n' for p in properties) + 'end_header\n')
+
+    xyz = ('float x', 'float y', 'float z')
+    cases = [
+        (header(*xyz, 'int64 t'), "PLY property type 'int64' is unknown"),
+        ('ply\nformat ascii 1.0\nproperty float x\nend_header\n', 'property before any element'),
+        (header(*xyz, 'float x'), "has two properties called 'x'"),
+        (header(*xyz, count=-1) + '1 2 3\n', "element 'vertex' has a negative count"),
+        # Rows of the wrong width that add up to the right total are still caught.
+        (header(*xyz) + '1 2\n3 4 5 6\n', 'vertex 0 has 2 values, 3 expected'),
+    ]
+    for i, (text, message) in enumerate(cases):
+        path = tmp_path / f'bad{i}.ply'
+        path.write_text(text)
+        _raises(path, message)
+    # A blank line after end_header holds no vertex.
+    path = tmp_path / 'blank.ply'
+    path.write_text(header(*xyz) + '\n1 2 3\n4 5 6\n')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1, 2, 3], [4, 5, 6]])
+    binary = header(*xyz, 'float x').replace('ascii', 'binary_little_endian').encode()
+    (tmp_path / 'twice.ply').write_bytes(binary + bytes(32))
+    _raises(tmp_path / 'twice.ply', "two properties called 'x'")

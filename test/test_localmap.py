@@ -68,3 +68,35 @@ def test_registration_against_a_crop_of_a_tiled_map():
                                 init_T_target_source=guess)
     err = np.linalg.norm(result.T_target_source[:3, 3] - pair.T_target_source[:3, 3])
     assert err < 0.1
+
+
+def test_crop_wider_than_the_map_and_bad_centres(big_cloud):
+    index = MapIndex(big_cloud, cell_size=2.0)
+    # A box of more cells than the map occupies takes the occupied cells' path: the same sphere.
+    for radius in (1000.0, 1e30):
+        got = index.crop(np.zeros(3), radius)
+        assert len(got) == len(big_cloud)
+    for radius in (np.inf, np.nan, -1.0, 0.0):
+        with pytest.raises(InputError, match='radius must be finite and > 0'):
+            index.crop(np.zeros(3), radius)
+    with pytest.raises(InputError, match='not a 4x4 pose: pass guess'):
+        index.crop(np.eye(4), 3.0)
+    with pytest.raises(InputError, match='3 finite coordinates'):
+        index.crop(np.zeros(2), 3.0)
+
+
+def test_stray_points_far_away_are_refused_with_their_count(big_cloud):
+    # Some tools mark invalid points with a huge finite value: its grid cell would overflow.
+    strays = np.vstack([big_cloud, np.full((2, 3), 1e20, np.float32)])
+    with pytest.raises(InputError, match='the map has 2 points more than 1e\\+06 m'):
+        MapIndex(strays)
+
+
+def test_local_map_reuse_distance_lies_within_the_radius():
+    cloud = np.random.default_rng(0).uniform(-5, 5, (1000, 3)).astype(np.float32)
+    registrar = Registrar(RegistrarConfig())
+    for reuse in (6.0, 8.0, -0.1, np.nan):
+        with pytest.raises(InputError, match='reuse_distance must be at least 0 and less'):
+            LocalMap(cloud, registrar, radius=6.0, reuse_distance=reuse)
+    assert LocalMap(cloud, registrar, radius=6.0).reuse_distance == 1.5
+    assert LocalMap(cloud, registrar, radius=6.0, reuse_distance=0.0).reuse_distance == 0.0

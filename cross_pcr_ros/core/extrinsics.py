@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+import logging
 import math
 from typing import Sequence
 
@@ -34,6 +35,8 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import as_transform, axis_angle_matrix, invert, relative_motion
+
+LOG = logging.getLogger(__name__)
 
 __all__ = ['Calibration', 'Calibrator', 'ExtrinsicEstimate', 'JointRefinement',
            'average_extrinsic', 'calibration_config', 'jackknife_extrinsic', 'mean_transform',
@@ -62,6 +65,8 @@ class ExtrinsicEstimate:
     :ivar translation_deviation_m: (N,) distance of each sample's translation from it [m].
     :ivar rotation_gate_deg: samples farther than this in rotation were dropped [deg].
     :ivar translation_gate_m: samples farther than this in translation were dropped [m].
+    :ivar weights: (N,) the weights of the mean, or None for equal ones; the spreads and the
+        standard errors are weighted as the mean is.
     """
 
     T_parent_child: np.ndarray
@@ -70,6 +75,7 @@ class ExtrinsicEstimate:
     translation_deviation_m: np.ndarray
     rotation_gate_deg: float
     translation_gate_m: float
+    weights: np.ndarray | None = None
 
     @property
     def num_samples(self) -> int:
@@ -78,34 +84,55 @@ class ExtrinsicEstimate:
 
     @property
     def num_used(self) -> int:
-        """Samples kept and averaged."""
-        return int(self.used.sum())
+        """Samples kept and averaged (with a weight above zero)."""
+        return int(np.count_nonzero(self._kept_weights() > 0))
+
+    def _kept_weights(self) -> np.ndarray:
+        """(N,) the weights of the mean: those given, zero where a sample was dropped."""
+        w = np.ones(len(self.used)) if self.weights is None else self.weights
+        return np.where(self.used, w, 0.0)
+
+    def _spread(self, deviation: np.ndarray) -> float:
+        if self.weights is None:
+            return float(np.sqrt(np.mean(deviation[self.used] ** 2)))
+        w = self._kept_weights()
+        return float(np.sqrt(w @ deviation ** 2 / w.sum()))
+
+    def _effective_count(self) -> float:
+        """Kish's effective sample size (sum w)^2 / sum w^2 of the kept samples: their count
+        with equal weights, fewer where a few weights dominate."""
+        if self.weights is None:
+            return float(self.num_used)
+        w = self._kept_weights()
+        return float(w.sum() ** 2 / (w @ w))
 
     @property
     def rotation_spread_deg(self) -> float:
-        """Root mean square angle of the kept samples from the mean [deg]."""
-        return float(np.sqrt(np.mean(self.rotation_deviation_deg[self.used] ** 2)))
+        """Root mean square angle of the kept samples from the mean [deg] (weighted as the
+        mean is)."""
+        return self._spread(self.rotation_deviation_deg)
 
     @property
     def translation_spread_m(self) -> float:
-        """Root mean square distance of the kept samples from the mean [m]."""
-        return float(np.sqrt(np.mean(self.translation_deviation_m[self.used] ** 2)))
+        """Root mean square distance of the kept samples from the mean [m] (weighted)."""
+        return self._spread(self.translation_deviation_m)
 
     @property
     def rotation_standard_error_deg(self) -> float | None:
-        """Standard error of the mean's rotation (spread / sqrt(n - 1)); None for one sample.
+        """Standard error of the mean's rotation, spread / sqrt(n - 1) with n the effective
+        number of kept samples (their count with equal weights); None below two.
 
         Assumes independent errors of the registrations; a bias they share (the same surfaces
         seen at every place) is not in it.
         """
-        n = self.num_used
-        return None if n < 2 else self.rotation_spread_deg / math.sqrt(n - 1)
+        n = self._effective_count()
+        return None if self.num_used < 2 else self.rotation_spread_deg / math.sqrt(n - 1)
 
     @property
     def translation_standard_error_m(self) -> float | None:
-        """Standard error of the mean's translation; None for one sample (see above)."""
-        n = self.num_used
-        return None if n < 2 else self.translation_spread_m / math.sqrt(n - 1)
+        """Standard error of the mean's translation; None below two samples (see above)."""
+        n = self._effective_count()
+        return None if self.num_used < 2 else self.translation_spread_m / math.sqrt(n - 1)
 
 
 def _as_transforms(transforms: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -209,7 +236,8 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
                              rotation_deviation_deg=np.asarray(rot_dev, dtype=np.float64),
                              translation_deviation_m=np.asarray(trans_dev, dtype=np.float64),
                              rotation_gate_deg=float(rot_gate),
-                             translation_gate_m=float(trans_gate))
+                             translation_gate_m=float(trans_gate),
+                             weights=None if weights is None else w)
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,8 +293,17 @@ class JointRefinement:
 
 
 def _worst_axis_sigma(block: np.ndarray) -> float:
-    """Square root of the largest eigenvalue of a (3, 3) covariance block."""
+    """Square root of the largest eigenvalue of a (3, 3) covariance block (inf when the block
+    is not finite: a direction nothing constrains)."""
+    if not np.isfinite(block).all():
+        return math.inf
     return math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
+
+
+#: Smallest eigenvalue of the joint fit's normal matrix, relative to its largest, below which
+#: some direction of the extrinsic is not constrained by the recordings (a plane seen alone
+#: leaves its two slides and its turn free).
+DEGENERATE_EIGENVALUE_RATIO = 1e-10
 
 
 def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
@@ -292,7 +329,8 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
     :param iterations: cap on iterations per gate.
     :param tolerance: stop a gate when a step is smaller (rad and m combined).
     :returns: the refined extrinsic and its covariance.
-    :raises InputError: a bad start, no recordings, or no correspondence at all.
+    :raises InputError: a bad start, no recordings, no correspondence at all, or recordings
+        that leave some direction of the extrinsic free (:data:`DEGENERATE_EIGENVALUE_RATIO`).
     """
     T = as_transform(T_init, 'T_init')
     if not recordings:
@@ -361,10 +399,15 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
             S = S_next
             if float(np.linalg.norm(delta)) < tolerance:
                 break
-    try:
-        cov_S = sigma2 * np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        cov_S = np.full((6, 6), np.inf)
+    eigenvalues, eigenvectors = np.linalg.eigh(H)
+    if not eigenvalues[0] > DEGENERATE_EIGENVALUE_RATIO * eigenvalues[-1]:
+        free = eigenvectors[:, 0]
+        kind = 'a turn' if np.linalg.norm(free[:3]) > np.linalg.norm(free[3:]) else 'a shift'
+        raise InputError('the recordings do not constrain the extrinsic: '
+                         f'{kind} of it changes no residual (normal matrix eigenvalues '
+                         f'{eigenvalues[0]:.3g} against {eigenvalues[-1]:.3g}); record places '
+                         'where the camera and the LiDAR see surfaces facing three ways')
+    cov_S = sigma2 * np.linalg.inv(H)
     # T = S^-1: dtheta_T = -R_S^T dtheta_S, dt_T = -R_S^T (dt_S + t_S x dtheta_S).
     Rt, ts = S[:3, :3].T, S[:3, 3]
     skew = np.array([[0.0, -ts[2], ts[1]], [ts[2], 0.0, -ts[0]], [-ts[1], ts[0], 0.0]])
@@ -401,8 +444,11 @@ def jackknife_extrinsic(joint: JointRefinement, recordings: Sequence[tuple], *,
     params = []
     for i in range(n):
         rest = list(recordings[:i]) + list(recordings[i + 1:])
-        L = refine_extrinsic(T, rest, gates_m=(gate_m,), iterations=iterations,
-                             tolerance=1e-5).T_parent_child
+        try:
+            L = refine_extrinsic(T, rest, gates_m=(gate_m,), iterations=iterations,
+                                 tolerance=1e-5).T_parent_child
+        except InputError as exc:
+            raise InputError(f'the fit without recording {i} failed: {exc}') from exc
         rotvec = Rotation.from_matrix(T[:3, :3].T @ L[:3, :3]).as_rotvec()
         params.append(np.concatenate([T[:3, :3] @ rotvec, L[:3, 3] - T[:3, 3]]))
     P = np.asarray(params)
@@ -512,21 +558,25 @@ class Calibrator:
             ``min_samples`` registrations were accepted.
         :returns: None when there is nothing to start from (too few accepted and no guess, or
             no joint fit without enough accepted).
-        :raises InputError: the joint fit found no correspondence, or moved its start farther
-            than ``max_shift_m`` / ``max_turn_deg`` (a guess far off).
+        :raises InputError: the joint fit found no correspondence, the recordings leave some
+            direction of the extrinsic free, or the fit moved its start farther than
+            ``max_shift_m`` / ``max_turn_deg`` (a guess far off). A jackknife that fails (a
+            recording the others cannot do without) leaves ``jackknife_covariance`` None,
+            with a logged warning.
         """
-        accepted = self.accepted_transforms()
+        recordings = list(self._recordings)   # one view of them, should clear() come meanwhile
+        accepted = [T for *_, T in recordings if T is not None]
         average = None
         if len(accepted) >= self.min_samples:
             average = average_extrinsic(accepted)
             start, origin = average.T_parent_child, 'average'
-        elif guess is not None and self.joint and self._recordings:
+        elif guess is not None and self.joint and recordings:
             start, origin = as_transform(guess, 'guess'), 'guess'
         else:
             return None
         if not self.joint:
             return Calibration(T_parent_child=start, start=origin, average=average, joint=None)
-        pairs = [(c, p) for c, p, _ in self._recordings]
+        pairs = [(c, p) for c, p, _ in recordings]
         joint = refine_extrinsic(start, pairs, gates_m=self.gates_m)
         turn, shift = relative_motion(joint.T_parent_child, start)
         if shift > self.max_shift_m or turn > self.max_turn_deg:
@@ -534,7 +584,12 @@ class Calibrator:
                              f'm and {float(turn):.2f} deg, more than {self.max_shift_m:g} m / '
                              f'{self.max_turn_deg:g} deg: the start is not trusted')
         if self.jackknife and len(pairs) >= 3:
-            joint = jackknife_extrinsic(joint, pairs, gate_m=min(self.gates_m))
+            try:
+                joint = jackknife_extrinsic(joint, pairs, gate_m=min(self.gates_m))
+            except InputError as exc:
+                # A recording the others cannot do without (the only one that sees some
+                # surface): the joint fit stands, without the jackknife's spread.
+                LOG.warning('no jackknife covariance for the extrinsic: %s', exc)
         return Calibration(T_parent_child=joint.T_parent_child, start=origin, average=average,
                            joint=joint)
 

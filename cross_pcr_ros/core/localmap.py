@@ -25,6 +25,21 @@ from .geometry import as_local_points
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
+#: Farthest a map point may lie from the map's (local) origin [m]: 1000 km. Beyond it a point is
+#: a stray or an invalid-point marker (FLT_MAX), and its grid cell would overflow the index.
+MAX_MAP_REACH = 1e6
+
+
+def _centre(centre: object) -> np.ndarray:
+    """(3,) float64 finite crop centre, or a clear error (a whole 4x4 pose is a common slip)."""
+    array = np.asarray(centre, dtype=np.float64)
+    if array.shape == (4, 4):
+        raise InputError('the crop centre is a position (3,), not a 4x4 pose: pass '
+                         'guess[:3, 3]')
+    if array.size != 3 or not np.isfinite(array).all():
+        raise InputError(f'the crop centre must be 3 finite coordinates, got '
+                         f'{np.round(array, 3).tolist()}')
+    return array.reshape(3)
 
 
 class MapIndex:
@@ -44,17 +59,27 @@ class MapIndex:
         if not cell_size > 0:
             raise InputError(f'cell_size must be > 0, got {cell_size}')
         pts, self.origin = as_local_points(points, 'map', min_points=1)
+        far = int(np.count_nonzero(np.abs(pts).max(axis=1) > MAX_MAP_REACH))
+        if far:
+            raise InputError(f'the map has {far} points more than {MAX_MAP_REACH:g} m from its '
+                             'other points (strays, or invalid points marked by a huge value); '
+                             'remove them first')
         self.cell_size = float(cell_size)
         cells = np.floor(pts / self.cell_size).astype(np.int64)
         self._origin = cells.min(axis=0)
         cells -= self._origin
         self._dims = cells.max(axis=0) + 1
+        if np.prod(self._dims.astype(np.float64)) >= 2.0 ** 62:
+            raise InputError(f'the map spans {self._dims.tolist()} cells of {self.cell_size:g} m: '
+                             'too many to index; take a larger cell_size')
         keys = self._flat(cells)
         order = np.argsort(keys, kind='stable')
         self.points = pts[order]
         self._keys, self._starts, counts = np.unique(keys[order], return_index=True,
                                                      return_counts=True)
         self._ends = self._starts + counts
+        # The occupied cells themselves (K, 3), in key order, for crops wider than the map.
+        self._cells = np.stack(np.unravel_index(self._keys, tuple(self._dims)), axis=1)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -70,28 +95,36 @@ class MapIndex:
         :returns: (M, 3) float32 points (possibly none), grouped by cell; float64 when the map's
             coordinates are large (see :attr:`origin`).
         """
-        centre = np.asarray(centre, dtype=np.float64).reshape(3)
-        if not (np.isfinite(centre).all() and radius > 0):
-            raise InputError(f'crop needs a finite centre and radius > 0, got {centre}, {radius}')
+        centre = _centre(centre)
+        if not (np.isfinite(radius) and radius > 0):
+            raise InputError(f'the crop radius must be finite and > 0, got {radius}')
         if self.origin.any():   # the index holds the points about their origin
             crop = self._crop(centre - self.origin, radius)
             return crop.astype(np.float64) + self.origin
         return self._crop(centre, radius)
 
     def _crop(self, centre: np.ndarray, radius: float) -> np.ndarray:
-        lo = np.maximum(np.floor((centre - radius) / self.cell_size).astype(np.int64)
-                        - self._origin, 0)
-        hi = np.minimum(np.floor((centre + radius) / self.cell_size).astype(np.int64)
-                        - self._origin, self._dims - 1)
-        if np.any(hi < lo):
+        # Cell bounds clipped to the grid while still floats: a radius far beyond the map
+        # cannot overflow the integer cells.
+        lo = np.floor((centre - radius) / self.cell_size) - self._origin
+        hi = np.floor((centre + radius) / self.cell_size) - self._origin
+        if np.any(hi < 0) or np.any(lo > self._dims - 1):
             return np.zeros((0, 3), dtype=np.float32)
-        axes = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
-        cells = np.stack(np.meshgrid(*axes, indexing='ij'), axis=-1).reshape(-1, 3)
-        wanted = self._flat(cells)
-        slot = np.searchsorted(self._keys, wanted)
-        inside = slot < len(self._keys)
-        slot, wanted = slot[inside], wanted[inside]
-        slot = slot[self._keys[slot] == wanted]  # occupied cells only
+        lo = np.clip(lo, 0, self._dims - 1).astype(np.int64)
+        hi = np.clip(hi, 0, self._dims - 1).astype(np.int64)
+        if np.prod((hi - lo + 1).astype(np.float64)) <= len(self._keys):
+            axes = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
+            cells = np.stack(np.meshgrid(*axes, indexing='ij'), axis=-1).reshape(-1, 3)
+            wanted = self._flat(cells)
+            slot = np.searchsorted(self._keys, wanted)
+            inside = slot < len(self._keys)
+            slot, wanted = slot[inside], wanted[inside]
+            slot = slot[self._keys[slot] == wanted]  # occupied cells only
+        else:
+            # A box of more cells than the map occupies: test the occupied ones instead (the
+            # same cells in the same key order, in memory that the map bounds).
+            within = np.all((self._cells >= lo) & (self._cells <= hi), axis=1)
+            slot = np.flatnonzero(within)
         if len(slot) == 0:
             return np.zeros((0, 3), dtype=np.float32)
         # Gather the runs of the occupied cells without a Python loop over cells.
@@ -100,6 +133,8 @@ class MapIndex:
         offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
         candidates = self.points[np.arange(lengths.sum()) + offsets]
         d2 = ((candidates - centre.astype(np.float32)) ** 2).sum(axis=1)
+        if radius * radius >= float(np.finfo(np.float32).max):
+            return candidates   # a sphere beyond float32's range holds every candidate
         return candidates[d2 <= radius * radius]
 
 
@@ -110,18 +145,24 @@ class LocalMap:
     :param registrar: the :class:`~cross_pcr_ros.core.Registrar` that prepares the crops.
     :param radius: crop radius [m]: the sensor's useful range plus the pose uncertainty.
     :param reuse_distance: the cached crop is reused while the query centre stays within this
-        distance [m] of the crop's centre; default a quarter of ``radius``.
-    :raises InputError: on a non-positive radius or a crop with too few points.
+        distance [m] of the crop's centre; default a quarter of ``radius``, and less than it
+        (the radius should cover the sensor's range plus this distance).
+    :raises InputError: on a non-positive or infinite radius, a reuse distance outside
+        [0, radius), or a crop with too few points.
     """
 
     def __init__(self, points: np.ndarray | MapIndex, registrar: object, *, radius: float,
                  reuse_distance: float | None = None) -> None:
-        if not radius > 0:
-            raise InputError(f'radius must be > 0, got {radius}')
+        if not (np.isfinite(radius) and radius > 0):
+            raise InputError(f'radius must be finite and > 0, got {radius}')
+        reuse = radius / 4 if reuse_distance is None else reuse_distance
+        if not 0 <= reuse < radius:
+            raise InputError(f'reuse_distance must be at least 0 and less than the radius '
+                             f'({radius:g} m), got {reuse}')
         self.index = points if isinstance(points, MapIndex) else MapIndex(points)
         self.registrar = registrar
         self.radius = float(radius)
-        self.reuse_distance = self.radius / 4 if reuse_distance is None else float(reuse_distance)
+        self.reuse_distance = float(reuse)
         self._centre: np.ndarray | None = None
         self._prepared = None
         #: Crops prepared so far (a cache miss each).
@@ -134,7 +175,7 @@ class LocalMap:
             ``radius`` of the crop centre.
         :raises InputError: when the crop holds too few points to register against.
         """
-        centre = np.asarray(centre, dtype=np.float64).reshape(3)
+        centre = _centre(centre)
         if (self._prepared is not None
                 and np.linalg.norm(centre - self._centre) <= self.reuse_distance):
             return self._prepared

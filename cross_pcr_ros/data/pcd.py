@@ -5,18 +5,24 @@ unsigned) and count, then ``WIDTH`` x ``HEIGHT`` (``HEIGHT > 1`` is an organised
 ``VIEWPOINT``, ``POINTS`` and the ``DATA`` kind. ``binary`` data is an array of packed records;
 ``binary_compressed`` data is ``uint32 compressed_size, uint32 size`` then an LZF stream of the
 fields one after another (all ``x``, then all ``y``, ...). Colour is a 4-byte field ``rgb`` or
-``rgba`` holding ``0xAARRGGBB``, stored as ``F`` (the bits of a float) or ``U``.
+``rgba`` holding ``0xAARRGGBB``, stored as ``F`` (the bits of a float) or ``U``; in ``ascii``
+data an ``F`` colour written as plain digits is the integer ``0xAARRGGBB`` (as PCL writes it),
+one with a point or an exponent the decimal value of the float holding those bits (older
+writers), and ``nan`` black. Separate
+``r g b`` (or ``red green blue``) fields are read as PLY colours are.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Callable
 
 import numpy as np
 
 from ..core.errors import InputError
 from .fields import PointCloudFields, read_bytes, stored_coordinates
 from .lzf import lzf_compress, lzf_decompress
+from .ply import colors_to_uint8
 
 _TYPES = {('F', 4): '<f4', ('F', 8): '<f8',
           ('I', 1): 'i1', ('I', 2): '<i2', ('I', 4): '<i4', ('I', 8): '<i8',
@@ -30,9 +36,10 @@ def _parse_header(path: str, raw: bytes) -> tuple[dict[str, list[str]], int]:
     header: dict[str, list[str]] = {}
     pos = 0
     for _ in range(_MAX_HEADER_LINES):
-        end = raw.find(b'\n', pos)
-        if end < 0:
+        if pos >= len(raw):
             raise InputError(f'{path}: PCD header has no DATA line')
+        end = raw.find(b'\n', pos)
+        end = len(raw) if end < 0 else end  # a last line without its newline
         line = raw[pos:end].decode('ascii', errors='replace').strip()
         pos = end + 1
         if not line or line.startswith('#'):
@@ -55,6 +62,15 @@ def _header_ints(path: str, header: dict[str, list[str]], key: str) -> list[int]
                          f'{header[key]}') from err
 
 
+def _header_count(path: str, header: dict[str, list[str]], key: str) -> int:
+    """The single non-negative integer of the header line ``key``."""
+    values = _header_ints(path, header, key)
+    if len(values) != 1 or values[0] < 0:
+        raise InputError(f'{path}: PCD header {key} must be one non-negative integer, not '
+                         f'{" ".join(header[key]) or "nothing"}')
+    return values[0]
+
+
 def _record_dtype(path: str, header: dict[str, list[str]]) -> tuple[np.dtype, list[str]]:
     """The packed record dtype and the field names as written (padding fields are ``_``)."""
     names = header.get('FIELDS', header.get('COLUMNS'))
@@ -72,8 +88,9 @@ def _record_dtype(path: str, header: dict[str, list[str]]) -> tuple[np.dtype, li
         if (kind, size) not in _TYPES:
             raise InputError(f'{path}: PCD field {name!r} has unsupported TYPE {kind} '
                              f'SIZE {size}')
-        if count < 1:
-            raise InputError(f'{path}: PCD field {name!r} has COUNT {count}')
+        if count < 1 or (count > 1 and name in ('x', 'y', 'z')):
+            raise InputError(f'{path}: PCD field {name!r} has COUNT {count}'
+                             + (' (a coordinate must have COUNT 1)' if count > 1 else ''))
         # Padding fields are all called '_'; any repeated name gets a suffix.
         label = name if name != '_' and name not in unique else f'_{name}{i}'
         unique.append(label)
@@ -99,9 +116,9 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
     path, raw = read_bytes(path)
     header, offset = _parse_header(path, raw)
     dtype, names = _record_dtype(path, header)
-    width = _header_ints(path, header, 'WIDTH')[0] if 'WIDTH' in header else None
-    height = _header_ints(path, header, 'HEIGHT')[0] if 'HEIGHT' in header else 1
-    points = _header_ints(path, header, 'POINTS')[0] if 'POINTS' in header else None
+    width = _header_count(path, header, 'WIDTH') if 'WIDTH' in header else None
+    height = _header_count(path, header, 'HEIGHT') if 'HEIGHT' in header else 1
+    points = _header_count(path, header, 'POINTS') if 'POINTS' in header else None
     if width is None and points is None:
         raise InputError(f'{path}: PCD header has neither WIDTH nor POINTS')
     width = width if width is not None else points // max(height, 1)
@@ -136,6 +153,10 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
         if field is not None and field.dtype.itemsize == 4 and field.shape == lead:
             colors = _unpack_colors(field)
             break
+    for channels in (('r', 'g', 'b'), ('red', 'green', 'blue')):
+        if colors is None and all(fields.get(c) is not None and fields[c].shape == lead
+                                  for c in channels):
+            colors = colors_to_uint8(np.stack([fields[c] for c in channels], axis=-1))
     viewpoint = None
     if len(header.get('VIEWPOINT', [])) == 7:
         try:
@@ -152,24 +173,71 @@ def _read_ascii(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndar
     if len(tokens) < points * columns:
         raise InputError(f'{path}: PCD ascii data holds {len(tokens)} values, '
                          f'{points * columns} expected for {points} points')
+    tokens = tokens[:points * columns]
     try:
-        values = np.array(tokens[:points * columns], dtype=np.float64)
-    except ValueError as err:
-        raise InputError(f'{path}: PCD ascii data has a non-numeric value: {err}') from err
-    values = values.reshape(points, columns)
+        values = np.array(tokens, dtype=np.float64).reshape(points, columns)
+    except ValueError:
+        values = None   # a field below names the value at fault
     record = np.empty(points, dtype=dtype)
     col = 0
     for name in dtype.names:
         width = int(np.prod(dtype[name].shape))
-        column = values[:, col:col + width].reshape((points,) + dtype[name].shape)
         target = record[name]
-        if target.dtype.kind == 'f' and name in ('rgb', 'rgba'):
-            # PCL writes a float rgb as the decimal value of the float holding the bits.
-            target[...] = column.astype(np.float32)
+        parsed = None if values is None else values[:, col:col + width]
+        if parsed is not None and target.dtype.kind == 'f' and name not in ('rgb', 'rgba'):
+            column = parsed
         else:
-            target[...] = column
+            # Integers and colours also from their own tokens: a float64 keeps 53 bits only.
+            def text(first: int = col, width: int = width) -> np.ndarray:
+                return np.array([tokens[c::columns] for c in range(first, first + width)],
+                                dtype=bytes).T.reshape(points, width)
+
+            column = _ascii_column(path, name, text, target.dtype, parsed)
+        target[...] = column.reshape((points,) + dtype[name].shape)
         col += width
+    if values is None:   # pragma: no cover - every non-numeric token fails in its field
+        raise InputError(f'{path}: PCD ascii data has a non-numeric value')
     return record
+
+
+def _ascii_column(path: str, name: str, text: Callable[[], np.ndarray], dtype: np.dtype,
+                  parsed: np.ndarray | None = None) -> np.ndarray:
+    """The values of field ``name`` from its (N, width) tokens (``text()`` makes them), as
+    ``dtype`` exactly: integers parsed as integers (a 64-bit stamp keeps every digit), checked
+    against the type's range. ``parsed``: the same tokens as float64 when they all parsed
+    (exact for integers of up to 32 bits, which then skip a second parse)."""
+    try:
+        if dtype.kind == 'f':
+            values = text().astype(np.float64) if parsed is None else parsed
+        elif parsed is not None and dtype.itemsize <= 4 and np.isfinite(parsed).all() \
+                and (parsed == np.floor(parsed)).all():
+            values = parsed
+        else:
+            tokens = text()
+            try:
+                values = tokens.astype(np.int64)
+            except OverflowError:
+                if dtype.kind != 'u':
+                    raise
+                values = tokens.astype(np.uint64)   # beyond int64: only uint64 holds it
+    except (ValueError, OverflowError) as err:
+        kind = 'a number' if dtype.kind == 'f' else f'an integer of type {dtype}'
+        raise InputError(f'{path}: PCD ascii field {name!r} has a value that is not {kind}: '
+                         f'{err}') from err
+    if dtype.kind in 'iu':
+        info = np.iinfo(dtype)
+        if values.size and (values.min() < info.min or values.max() > info.max):
+            raise InputError(f'{path}: PCD ascii field {name!r} has a value outside the range '
+                             f'of its type {dtype} ({info.min} to {info.max})')
+        return values.astype(dtype)
+    if name in ('rgb', 'rgba'):
+        # PCL writes a float colour as the integer 0xAARRGGBB (digits only); older writers the
+        # decimal value of the float holding those bits. NaN carries no bits in text: black.
+        bits = np.char.isdigit(text()) & (values < 2.0 ** 32)
+        out = np.where(np.isnan(values), 0.0, values).astype(np.float32)
+        out[bits] = values[bits].astype(np.uint32).view(np.float32)
+        return out
+    return values
 
 
 def _read_compressed(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndarray:

@@ -3,12 +3,15 @@
 Only the vertex element is decoded; elements before it are skipped, which for binary files
 requires them to have no list properties (true of every writer we know: vertices come first).
 Colour comes from ``red green blue`` (or ``r g b``, ``diffuse_red ...``) properties: uint8 as is,
-floats in [0, 1] scaled by 255.
+uint16 (16-bit colour, as PDAL writes a LAS file's) scaled to 8 bits, other integers as is when
+they lie in [0, 255], floats in [0, 1] scaled by 255; any other colour leaves the cloud
+uncoloured rather than wrapping it.
 """
 
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 
@@ -22,6 +25,12 @@ _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
 _FORMATS = {'ascii': None, 'binary_little_endian': '<', 'binary_big_endian': '>'}
 _COLOR_NAMES = (('red', 'green', 'blue'), ('r', 'g', 'b'),
                 ('diffuse_red', 'diffuse_green', 'diffuse_blue'))
+#: A line break followed by a line of nothing but blanks, or such a first line.
+_BLANK_LINE = re.compile(rb'[\r\n][ \t\f\v]*(?:\r\n|\r(?!\n)|\n)[ \t\f\v]*\S')
+_BLANK_FIRST_LINE = re.compile(rb'[ \t\f\v]*(?:\r\n|\r|\n)')
+#: Bytes that separate tokens (what ``bytes.split()`` splits on).
+_WHITESPACE = np.zeros(256, dtype=bool)
+_WHITESPACE[list(b' \t\n\r\x0b\x0c')] = True
 
 
 class _Element:
@@ -53,17 +62,26 @@ def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
             elif tokens[0] == 'element':
                 elements.append(_Element(tokens[1], int(tokens[2])))
             elif tokens[0] == 'property':
-                if not elements:
-                    raise InputError(f'{path}: PLY property before any element')
-                if tokens[1] == 'list':
-                    elements[-1].has_list = True
-                    elements[-1].properties.append((tokens[4], 'list'))
-                elif tokens[1] in _TYPES:
-                    elements[-1].properties.append((tokens[2], _TYPES[tokens[1]]))
-                else:
-                    raise InputError(f'{path}: PLY property type {tokens[1]!r} is unknown')
+                if elements:
+                    kind = tokens[1]
+                    name = tokens[4] if kind == 'list' else tokens[2]
         except (IndexError, ValueError) as err:
             raise InputError(f'{path}: malformed PLY header line {line!r}') from err
+        if tokens[0] == 'element' and elements[-1].count < 0:
+            raise InputError(f'{path}: PLY element {elements[-1].name!r} has a negative '
+                             f'count ({elements[-1].count})')
+        if tokens[0] != 'property':
+            continue
+        if not elements:
+            raise InputError(f'{path}: PLY property before any element')
+        element = elements[-1]
+        if kind != 'list' and kind not in _TYPES:
+            raise InputError(f'{path}: PLY property type {kind!r} is unknown')
+        if any(name == other for other, _ in element.properties):
+            raise InputError(f'{path}: PLY element {element.name!r} has two properties called '
+                             f'{name!r}')
+        element.has_list |= kind == 'list'
+        element.properties.append((name, 'list' if kind == 'list' else _TYPES[kind]))
     if fmt not in _FORMATS:
         raise InputError(f'{path}: unsupported PLY format {fmt!r}')
     return fmt, elements, newline + 1
@@ -112,14 +130,22 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
 def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
                          vertex_at: int) -> np.ndarray:
     lines = body.splitlines()
+    if _BLANK_LINE.search(body) or _BLANK_FIRST_LINE.match(body):
+        # Blank lines hold no element (some writers leave one after end_header).
+        lines = [line for line in lines if line.strip()]
     start = sum(e.count for e in elements[:vertex_at])
     vertex = elements[vertex_at]
     rows = lines[start:start + vertex.count]
     width = len(vertex.properties)
+    if len(rows) < vertex.count:
+        raise InputError(f'{path}: PLY ascii data has {len(rows)} vertex lines, '
+                         f'{vertex.count} expected')
+    per_row = _tokens_per_line(rows)
+    if (per_row != width).any():
+        bad = int(np.argmax(per_row != width))
+        raise InputError(f'{path}: PLY ascii vertex {bad} has {per_row[bad]} values, '
+                         f'{width} expected ({" ".join(n for n, _ in vertex.properties)})')
     tokens = b' '.join(rows).split()
-    if len(rows) < vertex.count or len(tokens) != vertex.count * width:
-        raise InputError(f'{path}: PLY ascii data has {len(rows)} vertex lines and '
-                         f'{len(tokens)} values, {vertex.count} x {width} expected')
     try:
         values = np.array(tokens, dtype=np.float64).reshape(vertex.count, width)
     except ValueError as err:
@@ -130,14 +156,39 @@ def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
     return record
 
 
+def _tokens_per_line(rows: list[bytes]) -> np.ndarray:
+    """(R,) the number of whitespace-separated tokens of each row, counted on the bytes at
+    once (a loop over a million rows would cost a second)."""
+    buf = np.frombuffer(b'\n'.join(rows) + b'\n', dtype=np.uint8)
+    space = _WHITESPACE[buf]
+    starts = np.flatnonzero(~space[1:] & space[:-1]) + 1     # the first byte of each token
+    if len(buf) and not space[0]:
+        starts = np.concatenate([[0], starts])
+    breaks = np.flatnonzero(buf == ord('\n'))                # the end of each row
+    return np.bincount(np.searchsorted(breaks, starts), minlength=len(rows))
+
+
 def _colors(fields: dict[str, np.ndarray]) -> np.ndarray | None:
     for names in _COLOR_NAMES:
         if all(n in fields for n in names):
-            rgb = np.stack([fields[n] for n in names], axis=-1)
-            if rgb.dtype.kind == 'f':
-                scale = 255.0 if rgb.size == 0 or np.nanmax(rgb) <= 1.0 else 1.0
-                rgb = np.clip(np.round(np.nan_to_num(rgb) * scale), 0, 255)
-            return rgb.astype(np.uint8)
+            return colors_to_uint8(np.stack([fields[n] for n in names], axis=-1))
+    return None
+
+
+def colors_to_uint8(rgb: np.ndarray) -> np.ndarray | None:
+    """(..., 3) uint8 colours from colour channels stored as ``rgb``'s dtype (module notes), or
+    None where they are not colours this reader knows (an integer channel beyond [0, 255]
+    that is not uint16)."""
+    if rgb.dtype.kind == 'f':
+        scale = 255.0 if rgb.size == 0 or np.nanmax(rgb) <= 1.0 else 1.0
+        return np.clip(np.round(np.nan_to_num(rgb) * scale), 0, 255).astype(np.uint8)
+    if rgb.dtype == np.uint8:
+        return rgb
+    if rgb.dtype == np.uint16:
+        # 16-bit colour: 65535 is full scale (rounded to the nearest 8-bit level).
+        return ((rgb.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+    if rgb.dtype.kind in 'iu' and (rgb.size == 0 or (rgb.min() >= 0 and rgb.max() <= 255)):
+        return rgb.astype(np.uint8)
     return None
 
 
