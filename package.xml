@@ -8,6 +8,8 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
@@ -19,8 +21,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-open3d-pip</exec_depend>
-  <exec_depend>python3-torch</exec_depend>
+  <!-- Optional, from pip (no Ubuntu 24.04 package): open3d (faster neighbour searches, the
+       GICP refinement, the benchmark's baselines) and torch (the learned backend). -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 

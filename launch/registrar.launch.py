@@ -4,13 +4,17 @@ Usage::
 
     ros2 launch cross_pcr_ros registrar.launch.py cloud:=/camera/depth/points map:=/map
     ros2 launch cross_pcr_ros registrar.launch.py map_file:=maps/office.pcd use_shm:=false
-    ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points
+    ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points \\
+        map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort
 
-Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``), ``mode``
+Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``); ``mode``
 (``ros.mode``: ``localize``, or ``calibrate`` with LiDAR scans on ``map``), ``map_file``
-(overrides ``ros.map_file``; empty = map from the ``map`` topic), ``cloud`` and ``map`` (topic
-remappings), ``use_sim_time``, ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing at
-``config/fastdds_shm.xml``; every process on the cloud's path needs the same profile), and
+(``ros.map_file``: a map cloud file instead of the ``map`` topic), ``map_frame``,
+``map_durability`` and ``map_reliability`` (``ros.map_*``: a live LiDAR driver publishes
+volatile, best-effort scans in its own frame) and ``use_sim_time``: each overrides the
+parameter file only when given, so a ``params_file`` of one's own keeps its values; ``cloud``
+and ``map`` (topic remappings); ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing
+at ``config/fastdds_shm.xml``; every process on the cloud's path needs the same profile); and
 ``log_level``.
 """
 
@@ -18,11 +22,45 @@ import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-from launch_ros.parameter_descriptions import ParameterValue
+
+#: Launch arguments that override a node parameter when given: argument, parameter, type.
+OVERRIDES = (('mode', 'ros.mode', str), ('map_file', 'ros.map_file', str),
+             ('map_frame', 'ros.map_frame', str),
+             ('map_durability', 'ros.map_durability', str),
+             ('map_reliability', 'ros.map_reliability', str),
+             ('use_sim_time', 'use_sim_time', bool))
+
+
+def _overrides(context) -> dict:
+    """The parameters the launch arguments set: only those given a value."""
+    out = {}
+    for argument, parameter, kind in OVERRIDES:
+        value = LaunchConfiguration(argument).perform(context).strip()
+        if value:
+            out[parameter] = value.lower() in ('true', '1', 'yes') if kind is bool else value
+    return out
+
+
+def _node(context) -> list:
+    overrides = _overrides(context)
+    parameters = [LaunchConfiguration('params_file')] + ([overrides] if overrides else [])
+    return [Node(
+        package='cross_pcr_ros',
+        executable='registrar',
+        name='registrar',
+        output='screen',
+        emulate_tty=True,
+        parameters=parameters,
+        remappings=[
+            ('cloud', LaunchConfiguration('cloud')),
+            ('map', LaunchConfiguration('map')),
+        ],
+        arguments=['--ros-args', '--log-level', LaunchConfiguration('log_level')],
+    )]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -30,50 +68,32 @@ def generate_launch_description() -> LaunchDescription:
     share = get_package_share_directory('cross_pcr_ros')
     default_params = os.path.join(share, 'config', 'registrar.yaml')
     shm_profile = os.path.join(share, 'config', 'fastdds_shm.xml')
-
-    params_file = LaunchConfiguration('params_file')
-    map_file = LaunchConfiguration('map_file')
-    mode = LaunchConfiguration('mode')
-    use_sim_time = LaunchConfiguration('use_sim_time')
-    use_shm = LaunchConfiguration('use_shm')
-
+    unset = " (default: the parameter file's)"
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS parameter file of the registrar node.'),
-        DeclareLaunchArgument('mode', default_value='localize',
-                              description='localize, or calibrate (LiDAR scans on map).'),
+        DeclareLaunchArgument('mode', default_value='',
+                              description='localize, or calibrate (LiDAR scans on map)' + unset),
         DeclareLaunchArgument('map_file', default_value='',
-                              description='Map cloud file (.pcd/.ply/.npy); empty = map topic.'),
+                              description='Map cloud file (.pcd/.ply/.npy) instead of the map '
+                                          'topic' + unset),
+        DeclareLaunchArgument('map_frame', default_value='',
+                              description='Frame of the map or of the LiDAR scans' + unset),
+        DeclareLaunchArgument('map_durability', default_value='',
+                              description='transient_local or volatile' + unset),
+        DeclareLaunchArgument('map_reliability', default_value='',
+                              description='reliable or best_effort' + unset),
         DeclareLaunchArgument('cloud', default_value='cloud',
                               description='Input camera cloud topic (sensor_msgs/PointCloud2).'),
         DeclareLaunchArgument('map', default_value='map',
                               description='Map cloud topic (sensor_msgs/PointCloud2).'),
-        DeclareLaunchArgument('use_sim_time', default_value='false',
-                              description='Use /clock (bag replay with --clock).'),
+        DeclareLaunchArgument('use_sim_time', default_value='',
+                              description='true to use /clock (bag replay with --clock)' + unset),
         DeclareLaunchArgument('use_shm', default_value='true',
                               description='Use the shared-memory Fast DDS profile.'),
         DeclareLaunchArgument('log_level', default_value='info',
                               description='Log level of the node.'),
         SetEnvironmentVariable('FASTRTPS_DEFAULT_PROFILES_FILE', shm_profile,
-                               condition=IfCondition(use_shm)),
-        Node(
-            package='cross_pcr_ros',
-            executable='registrar',
-            name='registrar',
-            output='screen',
-            emulate_tty=True,
-            parameters=[
-                params_file,
-                {
-                    'ros.map_file': ParameterValue(map_file, value_type=str),
-                    'ros.mode': ParameterValue(mode, value_type=str),
-                    'use_sim_time': ParameterValue(use_sim_time, value_type=bool),
-                },
-            ],
-            remappings=[
-                ('cloud', LaunchConfiguration('cloud')),
-                ('map', LaunchConfiguration('map')),
-            ],
-            arguments=['--ros-args', '--log-level', LaunchConfiguration('log_level')],
-        ),
+                               condition=IfCondition(LaunchConfiguration('use_shm'))),
+        OpaqueFunction(function=_node),
     ])

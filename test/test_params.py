@@ -205,18 +205,30 @@ class _Recorder:
         self.args, self.kwargs = args, kwargs
 
 
+class _Argument:
+    """Stand-in for LaunchConfiguration: performs to the value the test's context gives."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def perform(self, context):
+        return context.get(self.name, '')
+
+    def __eq__(self, other):
+        return isinstance(other, _Argument) and other.name == self.name
+
+
 def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     source = (ROOT / 'launch' / 'registrar.launch.py').read_text()
     ast.parse(source)   # launch / launch_ros are not installable here: stub them
     stubs = {
         'launch': {'LaunchDescription': lambda actions: list(actions)},
-        'launch.actions': {'DeclareLaunchArgument': _Recorder,
+        'launch.actions': {'DeclareLaunchArgument': _Recorder, 'OpaqueFunction': _Recorder,
                            'SetEnvironmentVariable': _Recorder},
         'launch.conditions': {'IfCondition': _Recorder},
-        'launch.substitutions': {'LaunchConfiguration': lambda name: ('arg', name)},
+        'launch.substitutions': {'LaunchConfiguration': _Argument},
         'launch_ros': {},
         'launch_ros.actions': {'Node': _Recorder},
-        'launch_ros.parameter_descriptions': {'ParameterValue': _Recorder},
         'ament_index_python': {},
         'ament_index_python.packages': {
             'get_package_share_directory': lambda pkg: str(ROOT) if pkg == 'cross_pcr_ros'
@@ -234,18 +246,35 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
                and a.args[0] == 'FASTRTPS_DEFAULT_PROFILES_FILE')
     assert Path(env.args[1]) == ROOT / 'config' / 'fastdds_shm.xml'
     assert 'condition' in env.kwargs
-    node = next(a for a in actions if isinstance(a, _Recorder) and 'executable' in a.kwargs)
-    assert node.kwargs['package'] == 'cross_pcr_ros'
-    assert node.kwargs['executable'] == 'registrar' and node.kwargs['name'] == 'registrar'
-    params_arg = next(a for a in actions if isinstance(a, _Recorder) and a.args
-                      and a.args[0] == 'params_file')
-    assert Path(params_arg.kwargs['default_value']) == YAML
-    assert node.kwargs['parameters'][0] == ('arg', 'params_file')
-    overrides = node.kwargs['parameters'][1]
-    assert overrides['ros.mode'].args == (('arg', 'mode'),)
-    mode_arg = next(a for a in actions if isinstance(a, _Recorder) and a.args
-                    and a.args[0] == 'mode')
-    assert mode_arg.kwargs['default_value'] == 'localize'
+    declared = {a.args[0]: a.kwargs['default_value'] for a in actions
+                if isinstance(a, _Recorder) and 'default_value' in a.kwargs}
+    assert Path(declared['params_file']) == YAML
+    (opaque,) = [a for a in actions if isinstance(a, _Recorder) and 'function' in a.kwargs]
+
+    def node_for(**given):
+        context = {**declared, **given}
+        (node,) = opaque.kwargs['function'](context)
+        assert node.kwargs['package'] == 'cross_pcr_ros'
+        assert node.kwargs['executable'] == 'registrar' and node.kwargs['name'] == 'registrar'
+        assert node.kwargs['parameters'][0] == _Argument('params_file')
+        return node.kwargs['parameters'][1:]
+
+    # By default the parameter file alone sets the parameters (its ros.mode, its map file).
+    assert node_for() == []
+    # An argument given overrides its parameter, with the parameter's type; the others stay.
+    (overrides,) = node_for(mode='calibrate', map_frame='velodyne', map_durability='volatile',
+                            map_reliability='best_effort', use_sim_time='true')
+    assert overrides == {'ros.mode': 'calibrate', 'ros.map_frame': 'velodyne',
+                         'ros.map_durability': 'volatile', 'ros.map_reliability': 'best_effort',
+                         'use_sim_time': True}
+    assert node_for(map_file='maps/office.pcd') == [{'ros.map_file': 'maps/office.pcd'}]
+    # Every overridden parameter is one the node declares, with the shipped file's type.
+    from cross_pcr_ros.ros.params import default_parameters
+
+    defaults = default_parameters()
+    for _, parameter, kind in namespace['OVERRIDES']:
+        if parameter != 'use_sim_time':
+            assert isinstance(defaults[parameter], kind), parameter
 
 
 def test_calibration_guess_is_parsed_or_refused():

@@ -1031,29 +1031,9 @@ def _read_map_file(path: str) -> np.ndarray:
     """(N, 3) finite points of a map file (.pcd, .ply, .npy, ...): float32, or float64 where
     the file stores float64 coordinates beyond 1e4 m (:func:`~cross_pcr_ros.data.io.
     read_point_cloud`)."""
-    try:
-        from ..data.io import read_point_cloud
-    except ImportError:  # reader module not available: fall back to Open3D / numpy
-        return _read_map_file_fallback(path)
+    from ..data.io import read_point_cloud
+
     return read_point_cloud(path)
-
-
-def _read_map_file_fallback(path: str) -> np.ndarray:
-    from ..core.errors import InputError
-
-    if path.endswith('.npy'):
-        points = np.load(path)
-    else:
-        try:
-            import open3d as o3d
-        except ImportError as exc:
-            raise InputError(f'cannot read {path}: pip install open3d') from exc
-        points = np.asarray(o3d.io.read_point_cloud(path).points)
-    points = np.asarray(points, dtype=np.float32).reshape(-1, points.shape[-1])[:, :3]
-    points = np.ascontiguousarray(points[np.isfinite(points).all(axis=1)])
-    if len(points) == 0:
-        raise InputError(f'{path}: no finite point')
-    return points
 
 
 def main(args: list[str] | None = None) -> int:
