@@ -256,3 +256,51 @@ def test_a_utm_map_message_registers_in_its_own_coordinates(make_node):
     assert node._last_status.message == 'accepted', node._last_status.message
     rot, trans = relative_motion(node._prior, translated(gt, OFFSET))
     assert rot < 15.0 and trans < 0.3, (rot, trans)   # the criterion; this pair: 1.3 deg, 0.09 m
+
+
+def test_whole_numbers_for_real_parameters_and_an_unquoted_camera_height(make_node):
+    # rclpy types a parameter by its default: without dynamic typing a `1` for a double in a
+    # parameter file stops the node, and `ros2 param set ... 2` is refused.
+    node = make_node(**{'pyramid.voxel_size': 1, 'ros.max_frame_age': 5,
+                        'ros.gravity_in_camera': '0,1,0', 'ros.camera_height': 1.2})
+    assert node._registrar.config.pyramid.voxel_size == 1.0
+    assert node._settings.max_frame_age == 5.0 and isinstance(node._settings.max_frame_age, float)
+    assert node._settings.camera_height == '1.2'
+    result = node.set_parameters([Parameter('ros.covariance_scale', value=2)])[0]
+    assert result.successful, result.reason
+    assert node._settings.covariance_scale == 2.0
+    # The ranges still hold, whatever the type.
+    result = node.set_parameters([Parameter('pyramid.voxel_size', value=-1)])[0]
+    assert not result.successful and 'pyramid.voxel_size' in result.reason
+    result = node.set_parameters([Parameter('ros.max_frame_age', value='soon')])[0]
+    assert not result.successful and 'ros.max_frame_age' in result.reason
+
+
+def test_a_change_the_map_cannot_take_keeps_the_registrar_and_its_map(make_node, map_points):
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    registrar, prepared = node._registrar, node._prepared
+    # Valid on its own, but the 3DMatch fragment (a few metres) thins to too few points.
+    result = node.set_parameters([Parameter('pyramid.voxel_size', value=5.0)])[0]
+    assert result.successful, result.reason
+    until(lambda: 'core parameters not applied' in node._last_status.message, 'the refusal')
+    assert node._registrar is registrar and node._prepared is prepared
+    # A checkpoint that is not there is refused at once.
+    result = node.set_parameters([Parameter('features.checkpoint', value='/nope/x.pt')])[0]
+    assert not result.successful and 'features.checkpoint: no such file' in result.reason
+    # Set back to a value that works, the node rebuilds and prepares the map again.
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the rebuild')
+    assert node._prepared is not None and node._prepared is not prepared
+
+
+def test_calibration_keeps_a_prior_set_by_the_user(make_node):
+    node = make_node(**{'ros.mode': 'calibrate', 'prior.translation_radius': 0.5})
+    prior = node._registrar.config.prior
+    assert (prior.mode, prior.translation_radius, prior.rotation_radius) == ('restrict', 0.5,
+                                                                             10.0)
+    assert (node._calibrator.max_shift_m, node._calibrator.max_turn_deg) == (0.5, 10.0)
+    default = make_node(**{'ros.mode': 'calibrate'})
+    assert default._registrar.config.prior.translation_radius == 0.25
+    assert default._calibrator.max_shift_m == 0.25

@@ -273,7 +273,7 @@ class RegistrarNode(Node):
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
-        self._calibrator = self._make_calibrator(self._registrar.config.pyramid.voxel_size)
+        self._calibrator = self._make_calibrator(core_config(values))
         self._calibration_T: np.ndarray | None = None      # the extrinsic so far
         self._calibration_init = calibration_guess(self._settings.calibration_guess)
         self._record_requests = 0   # ~/record calls not yet served by a frame
@@ -343,14 +343,30 @@ class RegistrarNode(Node):
             f'{self._cloud_sub.topic_name}, voxel '
             f'{self._registrar.config.pyramid.voxel_size:g} m')
 
-    def _make_calibrator(self, voxel_size: float) -> Calibrator:
+    def _make_calibrator(self, config) -> Calibrator:
+        """The calibrator of a registrar config: its joint fit may move the start as far as
+        the registrations may move the guess (the calibration prior's radii)."""
         s = self._settings
-        return Calibrator(voxel_size, max_recordings=s.calibration_max_recordings,
-                          jackknife=s.calibration_jackknife)
+        prior = self._calibration_config(config).prior
+        return Calibrator(config.pyramid.voxel_size, max_recordings=s.calibration_max_recordings,
+                          jackknife=s.calibration_jackknife,
+                          max_shift_m=prior.translation_radius,
+                          max_turn_deg=prior.rotation_radius)
+
+    @staticmethod
+    def _calibration_config(config):
+        """``config`` with the calibration's prior around the guess, but for the ``prior.*``
+        values set to other than the node's defaults (those stay, as in ``cross-pcr
+        calibrate``)."""
+        defaults = core_config({}).flat()
+        values = config.flat()
+        keep = [k for k in ('prior.mode', 'prior.translation_radius', 'prior.rotation_radius')
+                if values[k] != defaults[k]]
+        return calibration_config(config, keep=keep)
 
     def _make_registrar(self, config) -> Registrar:
         """The core registrar; calibrating, with the calibration's prior around the guess."""
-        return Registrar(calibration_config(config) if self._calibrating else config)
+        return Registrar(self._calibration_config(config) if self._calibrating else config)
 
     # -- lifecycle ----------------------------------------------------------------------------
     def destroy_node(self) -> None:
@@ -571,27 +587,30 @@ class RegistrarNode(Node):
                              {'map_dense_spacing_m': spacing}, None)
 
     def _rebuild(self) -> None:
+        # The new registrar and its map are made aside and swapped in only when both work: a
+        # change that the backend or the map cannot take (a checkpoint that does not load, a
+        # voxel too coarse for the map) leaves the node registering as before, and says so.
         try:
             config = core_config(parameter_values(self))
-        except ConfigError as exc:
-            self.get_logger().error(f'config not applied: {exc}')
+            registrar = self._make_registrar(config)
+            prepared = (None if self._map_points is None
+                        else registrar.prepare(self._map_points))
+        except CrossPCRError as exc:
+            message = (f'core parameters not applied ({exc}); the registrar and its map stay '
+                       'as they were: set the parameter back or to a value that works')
+            self.get_logger().error(message)
+            self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
-        self._registrar = self._make_registrar(config)
+        self._registrar, self._prepared = registrar, prepared
         self._local_map = None   # its crops were prepared with the old parameters
         self.get_logger().info('core parameters changed: registrar rebuilt')
         if self._calibrating:
             with self._cond:
                 dropped = len(self._calibrator)
-                self._calibrator = self._make_calibrator(config.pyramid.voxel_size)
+                self._calibrator = self._make_calibrator(config)
             if dropped:
                 self.get_logger().warning(f'{dropped} calibration recordings cleared: they '
                                           'were prepared with the old parameters')
-        if self._map_points is not None:
-            try:
-                self._prepared = self._registrar.prepare(self._map_points)
-            except CrossPCRError as exc:
-                self._prepared = None
-                self.get_logger().error(f'map refused after the parameter change: {exc}')
 
     def _process(self, frame: _Frame) -> None:
         s = self._settings

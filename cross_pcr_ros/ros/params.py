@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 import math
+import os
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
@@ -181,6 +182,9 @@ class NodeSettings:
         high=3600.0)
 
 
+#: Text parameters that hold a number or nothing: an unquoted number given for one is taken
+#: as its text (``-p ros.camera_height:=1.2``).
+NUMERIC_TEXT = frozenset({_PREFIX + 'camera_height'})
 #: Node settings that only take effect when the node starts.
 STRUCTURAL_NODE_KEYS = frozenset(_PREFIX + k for k in (
     'mode', 'map_file', 'map_frame', 'map_durability', 'map_reliability', 'cloud_reliability',
@@ -201,10 +205,17 @@ class ParameterSpec:
         return self.leaf.key
 
     def descriptor(self) -> ParameterDescriptor:
-        """ROS descriptor: description, range or choices, read-only flag."""
+        """ROS descriptor: description, range or choices, read-only flag.
+
+        Real-valued parameters (and :data:`NUMERIC_TEXT`) are dynamically typed: rclpy takes a
+        parameter's type from its default, so a ``1`` for a double in a parameter file or from
+        ``ros2 param set`` would be refused; :func:`validate_parameters` checks the value
+        instead, and an integer counts as the real number it is.
+        """
         leaf = self.leaf
         desc = ParameterDescriptor(name=leaf.key, description=leaf.describe(),
-                                   read_only=self.read_only)
+                                   read_only=self.read_only,
+                                   dynamic_typing=leaf.type is float or leaf.key in NUMERIC_TEXT)
         if leaf.choices:
             desc.additional_constraints = 'One of: ' + ', '.join(leaf.choices)
         if leaf.type is float and (leaf.low is not None or leaf.high is not None):
@@ -356,7 +367,11 @@ def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) 
     merged = {**current, **changes}
     try:
         if any(spec.core and spec.name in changes for spec in parameter_specs()):
-            core_config(merged)
+            config = core_config(merged)
+            checkpoint = config.features.checkpoint
+            if 'features.checkpoint' in changes and checkpoint and \
+                    not os.path.isfile(os.path.expanduser(checkpoint)):
+                return f'features.checkpoint: no such file {checkpoint!r}'
         # All node keys: some are checked together (ros.camera_height needs a gravity).
         node_settings({k: v for k, v in merged.items() if k.startswith(_PREFIX)})
     except ConfigError as exc:
@@ -447,6 +462,11 @@ def _yaml_scalar(value: Any) -> str:
 
 def _check_leaf(leaf: LeafSpec, value: Any) -> Any:
     kind = leaf.type
+    if not isinstance(value, bool) and isinstance(value, (int, float)):
+        if kind is float and isinstance(value, int):
+            value = float(value)   # a YAML or command-line 1 for a real number
+        elif leaf.key in NUMERIC_TEXT:
+            value = repr(float(value))   # an unquoted number for a number-or-empty text
     ok = (isinstance(value, bool) if kind is bool
           else isinstance(value, kind) and not isinstance(value, bool))
     if not ok:
