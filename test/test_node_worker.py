@@ -304,3 +304,26 @@ def test_calibration_keeps_a_prior_set_by_the_user(make_node):
     default = make_node(**{'ros.mode': 'calibrate'})
     assert default._registrar.config.prior.translation_radius == 0.25
     assert default._calibrator.max_shift_m == 0.25
+
+
+def test_calibration_recordings_survive_a_change_that_keeps_their_preparation(make_node,
+                                                                             map_points):
+    node = make_node(**{'ros.mode': 'calibrate'})
+    cloud = node._registrar.prepare(map_points)
+    node._calibrator.add(cloud, cloud, None)
+    registrar = node._registrar
+    # An acceptance threshold: the recorded clouds are prepared as before, so they stay.
+    assert node.set_parameters([Parameter('acceptance.min_fitness', value=0.25)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the rebuild')
+    assert len(node._calibrator) == 1
+    registrar = node._registrar
+    # The voxel: they would be prepared otherwise, so they go.
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the second rebuild')
+    assert len(node._calibrator) == 0
+
+
+def test_a_parameter_the_node_does_not_have_is_reported(make_node, capfd):
+    make_node(**{'pyramid.voxelsize': 0.1})
+    assert "parameter 'pyramid.voxelsize' is not a parameter of this node" in \
+        capfd.readouterr().err

@@ -547,6 +547,12 @@ class Calibrator:
         """Forget every recording."""
         self._recordings.clear()
 
+    @property
+    def recordings(self) -> tuple[tuple, ...]:
+        """The recordings, oldest first: ``(child, parent, T_parent_child or None)`` as
+        :meth:`add` took them."""
+        return tuple(self._recordings)
+
     def accepted_transforms(self) -> list[np.ndarray]:
         """The accepted registrations, in the order they were added."""
         return [T for *_, T in self._recordings if T is not None]

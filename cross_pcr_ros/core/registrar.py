@@ -1103,6 +1103,15 @@ class Registrar:
                     num_hypotheses=int(num_hypotheses), score=float(score),
                     accepted=reason == 'ok', reason=reason, info=info)
 
+    def can_use(self, cloud: PreparedCloud) -> bool:
+        """Whether ``cloud`` was prepared with this registrar's voxel, backend and other
+        preparation settings, so that :meth:`register` takes it as it is."""
+        try:
+            self._check_prepared(cloud, 'cloud')
+        except InputError:
+            return False
+        return True
+
     def _check_prepared(self, cloud: PreparedCloud, name: str) -> None:
         if abs(cloud.voxel_size - self.config.pyramid.voxel_size) > 1e-12 or \
                 cloud.backend != self._extractor.name:

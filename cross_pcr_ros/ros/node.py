@@ -227,6 +227,12 @@ class RegistrarNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('registrar', **kwargs)
         declare_parameters(self)
+        # rclpy keeps overrides of names it never declares: a typo in a parameter file would
+        # otherwise go unnoticed.
+        for name in sorted(getattr(self, '_parameter_overrides', {})):
+            if not self.has_parameter(name):
+                self.get_logger().warning(f'parameter {name!r} is not a parameter of this node '
+                                          '(a typo?); ignored')
         values = parameter_values(self)
         self._settings: NodeSettings = node_settings(values)
         _apply_threads(self._settings)
@@ -606,10 +612,15 @@ class RegistrarNode(Node):
         self.get_logger().info('core parameters changed: registrar rebuilt')
         if self._calibrating:
             with self._cond:
-                dropped = len(self._calibrator)
+                old = self._calibrator.recordings
                 self._calibrator = self._make_calibrator(config)
-            if dropped:
-                self.get_logger().warning(f'{dropped} calibration recordings cleared: they '
+                # Recordings prepared as the new registrar would prepare them stay (a change
+                # of acceptance.* or prior.*); any other preparation setting drops them all.
+                kept = all(registrar.can_use(c) and registrar.can_use(p) for c, p, _ in old)
+                for recording in old if kept else ():
+                    self._calibrator.add(*recording)
+            if old and not kept:
+                self.get_logger().warning(f'{len(old)} calibration recordings cleared: they '
                                           'were prepared with the old parameters')
 
     def _process(self, frame: _Frame) -> None:
