@@ -33,7 +33,7 @@ from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
-from cross_pcr_ros.ros.covariance import pose_covariance
+from cross_pcr_ros.ros.covariance import pose_covariance, surface_covariance
 from cross_pcr_ros.ros.node import PACKAGE_LOGGER, RegistrarNode, RosLogHandler
 from cross_pcr_ros.ros.pointcloud2 import pointcloud2_to_xyz_rgb, xyz_to_pointcloud2
 
@@ -850,6 +850,59 @@ def test_pose_covariance_of_a_degenerate_view_is_finite_and_capped():
     assert np.isfinite(cov).all() and eig.min() > 0 and np.isclose(eig.max(), 50.0)
     assert np.isclose(cov[3, 3], 50.0)
     assert np.allclose(pose_covariance(np.eye(4), line[:0], line[:0]), np.eye(6) * 1e2)
+
+
+def _surfaces(rng, planes, n, noise):
+    """Points on axis-aligned planes through the origin region, with their exact normals and
+    ``noise`` [m] along the normal: (points, normals)."""
+    points, normals = [], []
+    for axis in planes:
+        p = rng.uniform(-2, 2, size=(n, 3))
+        p[:, axis] = 2.0 + rng.normal(scale=noise, size=n)
+        points.append(p)
+        normals.append(np.broadcast_to(np.eye(3)[axis], (n, 3)))
+    return np.concatenate(points), np.concatenate(normals)
+
+
+def test_surface_covariance_sees_what_a_view_of_planes_constrains():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(1)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', [5, -10, 30], degrees=True).as_matrix()
+    T[:3, 3] = [0.0, 0.0, 0.2]   # above the middle of the floor: no lever couples z and tilt
+    sigma = 0.01
+    # The map: a floor (z) seen densely; the camera sees the same floor (in its own frame).
+    map_points, map_normals = _surfaces(rng, [2], 20000, 0.0)
+    seen, _ = _surfaces(rng, [2], 3000, sigma)
+    camera = (seen - T[:3, 3]) @ T[:3, :3]
+    cov = surface_covariance(T, camera, map_points, map_normals, cKDTree(map_points), gate=0.1,
+                             noise_floor=1e-4, max_variance=50.0)
+    # Along the floor's normal: sigma^2 / K, as for a mean of K independent offsets.
+    assert cov[2, 2] == pytest.approx(sigma ** 2 / len(camera), rel=0.15)
+    # A slide along the floor and a turn about its normal change no residual: unconstrained.
+    for i in (0, 1, 5):
+        assert cov[i, i] == pytest.approx(50.0), i
+    # The point-to-point model on nearest neighbours reads those slides as known to millimetres:
+    # what this covariance is for.
+    matched = cKDTree(map_points).query(camera @ T[:3, :3].T + T[:3, 3])[1]
+    naive = pose_covariance(T, camera, map_points[matched], noise_floor=1e-4)
+    assert naive[0, 0] < 1e-5
+    # Three walls: every direction constrained, small and positive definite.
+    map_points, map_normals = _surfaces(rng, [0, 1, 2], 20000, 0.0)
+    seen, _ = _surfaces(rng, [0, 1, 2], 3000, sigma)
+    camera = (seen - T[:3, 3]) @ T[:3, :3]
+    cov = surface_covariance(T, camera, map_points, map_normals, cKDTree(map_points), gate=0.1,
+                             noise_floor=1e-4)
+    eig = np.linalg.eigvalsh(cov)
+    assert np.allclose(cov, cov.T) and eig.min() > 0 and eig.max() < 1e-3
+    np.testing.assert_allclose(np.diag(cov)[:3], sigma ** 2 / 3000, rtol=0.25)
+    # Nothing within the gate, or no finite point: the capped diagonal, never NaN.
+    far = camera + 100.0
+    assert np.allclose(surface_covariance(T, far, map_points, map_normals, cKDTree(map_points),
+                                          gate=0.1), np.eye(6) * 1e2)
+    assert np.allclose(surface_covariance(T, camera[:0], map_points, map_normals,
+                                          cKDTree(map_points), gate=0.1), np.eye(6) * 1e2)
 
 
 def test_map_crop_keeps_a_large_map_detailed_near_the_prior(new_domain_id, tmp_path):

@@ -5,19 +5,24 @@ Semantics: the 6 x 6 covariance of the camera pose in the map frame, ordered
 error as a small rotation about the fixed map axes applied on the left of the rotation [rad^2]
 (``R_true = Exp(dtheta) R``), as REP-103 / ``robot_localization`` read it.
 
-It is the Gauss-Newton covariance of the point-to-point fit over the inlier correspondences,
-``cov = scale * sigma^2 * (sum_i J_i^T J_i)^-1`` with ``J_i = [I, -[R s_i]x]``, where ``sigma`` is
-the per-axis residual standard deviation (never below a noise floor). It treats correspondences
-as independent, so it is optimistic; ``scale`` inflates it. Directions the correspondences do not
-constrain (a degenerate view) get the maximum variance instead of an infinite one, so the matrix is
-always finite, symmetric and positive definite.
+What the node publishes is :func:`surface_covariance`: the Gauss-Newton covariance of the
+point-to-plane fit of the camera's dense points to the map's surfaces at the answer,
+``cov = scale * sigma^2 * (sum_i J_i^T J_i)^-1`` with ``J_i = [n_i, (R s_i) x n_i]`` and ``sigma``
+the point-to-plane residual's standard deviation (never below a noise floor). A slide along a
+wall or a floor changes no point-to-plane residual, so such a direction gets a large variance
+(the view does not observe it), and the figure does not depend on which correspondences the
+registration happened to end with (a tracked answer's or the matching's). :func:`pose_covariance`
+is the same for given point-to-point correspondences (``J_i = [I, -[R s_i]x]``), which also
+count slides along a surface as observed. Both treat correspondences as independent, so they
+are optimistic; ``scale`` inflates them. Directions nothing constrains get the maximum variance
+instead of an infinite one, so the matrix is always finite, symmetric and positive definite.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ['pose_covariance']
+__all__ = ['pose_covariance', 'surface_covariance']
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -61,6 +66,55 @@ def pose_covariance(T_target_source: np.ndarray, source: np.ndarray, target: np.
     jac = np.concatenate([np.broadcast_to(np.eye(3), (len(source), 3, 3)), -_skew(rotated)],
                          axis=2)                                          # (K, 3, 6)
     hessian = np.einsum('kij,kil->jl', jac, jac)                          # (6, 6)
+    return _inverse(hessian, sigma2, scale=scale, min_variance=min_variance,
+                    max_variance=max_variance)
+
+
+def surface_covariance(T_target_source: np.ndarray, source: np.ndarray, target_points: np.ndarray,
+                       target_normals: np.ndarray, target_tree, *, gate: float,
+                       noise_floor: float = 0.01, scale: float = 1.0, min_variance: float = 1e-9,
+                       max_variance: float = 1e2) -> np.ndarray:
+    """Covariance of ``T_target_source`` from the source points on the target's surfaces.
+
+    Each source point moved by the transform is matched to its nearest target point within
+    ``gate``; the pair counts with that point's plane (points without a normal are left out).
+
+    :param T_target_source: (4, 4) transform mapping source (camera) points into the target
+        (map) frame.
+    :param source: (N, 3) source points, source frame [m] (the registration's dense level).
+    :param target_points: (M, 3) target points [m] in the frame of ``target_tree``;
+        ``target_normals`` (M, 3) their unit normals (zero rows: none).
+    :param target_tree: ``scipy.spatial.cKDTree`` of ``target_points``.
+    :param gate: largest distance of a match [m] (the registrar's inlier distance).
+    :param noise_floor: lower bound of the residual standard deviation ``sigma`` [m].
+    :returns: (6, 6) float64 covariance as :func:`pose_covariance`'s.
+    """
+    T = np.asarray(T_target_source, dtype=np.float64)
+    source = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    source = source[np.isfinite(source).all(axis=1)]
+    if len(source) == 0 or not np.isfinite(T).all():
+        return np.eye(6) * max_variance
+    rotated = source @ T[:3, :3].T
+    dist, idx = target_tree.query(rotated + T[:3, 3], k=1, distance_upper_bound=gate)
+    found = np.isfinite(dist)
+    normals = np.asarray(target_normals, dtype=np.float64)[idx[found]]
+    planar = np.linalg.norm(normals, axis=1) > 0.5
+    rotated, normals = rotated[found][planar], normals[planar]
+    if len(rotated) == 0:
+        return np.eye(6) * max_variance
+    nearest = np.asarray(target_points, dtype=np.float64)[idx[found][planar]]
+    residual = np.einsum('kd,kd->k', normals, rotated + T[:3, 3] - nearest)
+    sigma2 = max(float(np.mean(residual ** 2)), noise_floor ** 2)
+    # d r / d (t, theta) for T' = (Exp(theta) R, t + dt) about the camera: n . dt +
+    # ((R s) x n) . theta.
+    jac = np.concatenate([normals, np.cross(rotated, normals)], axis=1)  # (K, 6)
+    return _inverse(jac.T @ jac, sigma2, scale=scale, min_variance=min_variance,
+                    max_variance=max_variance)
+
+
+def _inverse(hessian: np.ndarray, sigma2: float, *, scale: float, min_variance: float,
+             max_variance: float) -> np.ndarray:
+    """``scale * sigma2 * hessian^-1`` with its eigenvalues clipped (module notes)."""
     eigval, eigvec = np.linalg.eigh(hessian)
     # Eigenvalues far below the largest mean the direction is unconstrained.
     tiny = max(float(eigval[-1]), 1.0) * 1e-12

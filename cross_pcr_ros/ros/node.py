@@ -106,7 +106,7 @@ from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError
 from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES
 from ..core.geometry import constant_velocity_prior
-from .covariance import pose_covariance
+from .covariance import surface_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
                      gravity_vector, node_settings, NodeSettings, parameter_specs,
                      parameter_values, pose_matrix)
@@ -630,8 +630,8 @@ class RegistrarNode(Node):
         t0 = time.perf_counter()
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
         try:
-            result, child, points, colours, recording, (epoch, resets) = self._register(
-                frame, values)
+            result, child, points, colours, recording, (epoch, resets), target = \
+                self._register(frame, values)
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
@@ -664,7 +664,7 @@ class RegistrarNode(Node):
         if accepted or s.publish_rejected_transform:
             self._transform_pub.publish(self._transform_msg(T, stamp, map_frame, child))
         if accepted:
-            self._pose_pub.publish(self._pose_msg(T, result, stamp, map_frame))
+            self._pose_pub.publish(self._pose_msg(T, result, target, stamp, map_frame))
             if s.publish_tf and not self._calibrating:
                 values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
         if recording is not None:
@@ -792,7 +792,7 @@ class RegistrarNode(Node):
         if not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all():
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
                             DiagnosticStatus.ERROR)
-        return result, child, points, colours, recording, epoch
+        return result, child, points, colours, recording, epoch, (target, registrar.config)
 
     def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
         """The prepared map points within ``radius`` [m] of the prior's camera position: what a
@@ -925,7 +925,11 @@ class RegistrarNode(Node):
             self._transform_msg(T, stamp, map_frame, child)]))
         return child
 
-    def _pose_msg(self, T: np.ndarray, result, stamp, map_frame: str) -> PoseWithCovarianceStamped:
+    def _pose_msg(self, T: np.ndarray, result, target, stamp,
+                  map_frame: str) -> PoseWithCovarianceStamped:
+        """The pose with the covariance of the camera's dense points on the map's surfaces
+        (:func:`~cross_pcr_ros.ros.covariance.surface_covariance`); ``target``: the prepared
+        map the frame was registered against and the registrar's config."""
         s = self._settings
         msg = PoseWithCovarianceStamped()
         msg.header.stamp = stamp
@@ -934,12 +938,14 @@ class RegistrarNode(Node):
         p.x, p.y, p.z = (float(v) for v in T[:3, 3])
         o = msg.pose.pose.orientation
         o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
-        mask = np.asarray(result.inlier_mask, dtype=bool)
-        src, tgt = result.correspondences_source, result.correspondences_target
-        if len(mask) == len(src):
-            src, tgt = src[mask], tgt[mask]
-        cov = pose_covariance(T, src, tgt, noise_floor=s.covariance_noise_floor,
-                              scale=s.covariance_scale)
+        prepared, config = target
+        local = T.copy()
+        local[:3, 3] -= prepared.origin   # the prepared map's points lie about its origin
+        cov = surface_covariance(local, result.source_points, prepared.dense, prepared.normals,
+                                 prepared.dense_tree,
+                                 gate=config.acceptance.inlier_distance
+                                 * config.pyramid.voxel_size,
+                                 noise_floor=s.covariance_noise_floor, scale=s.covariance_scale)
         msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
         return msg
 
