@@ -19,7 +19,7 @@ import cross_pcr_ros.core
 from cross_pcr_ros import cli
 from cross_pcr_ros.core import RegistrarConfig, RegistrationResult
 from cross_pcr_ros.core.config import leaf_specs
-from cross_pcr_ros.core.errors import RegistrationError
+from cross_pcr_ros.core.errors import InputError, RegistrationError
 from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.data.io import read_point_cloud, read_point_cloud_fields, read_transform
 from cross_pcr_ros.evaluation import metrics
@@ -333,6 +333,15 @@ def test_manifest_paths_and_names(tmp_path, clouds):
     assert [p.name for p in pairs] == ['relative', 'source->target']
     assert pairs[0].source == tmp_path / 'source.npy'
     assert np.allclose(pairs[1].T_target_source, _gt())
+
+
+def test_manifest_names_must_differ(tmp_path, clouds):
+    path = _manifest(tmp_path, clouds)
+    entries = json.loads(Path(path).read_text())
+    entries[1]['name'] = entries[0]['name']
+    Path(path).write_text(json.dumps(entries))
+    with pytest.raises(InputError, match="name 'relative' is taken by an earlier entry"):
+        load_manifest(path)
 
 
 def test_evaluate_writes_records_and_summary(capsys, fake, clouds, tmp_path):

@@ -36,6 +36,25 @@ def test_rotation_error_clips_round_off():
     assert math.isfinite(metrics.rotation_error_deg(-np.eye(3) * (1.0 + 1e-12), np.eye(3)))
 
 
+def test_rotation_error_of_a_nearly_rigid_ground_truth_stays_small():
+    # A ground truth rigid to 2e-4 only (a 3DMatch file's round-off): the arccos of the trace
+    # reads about a degree between it and itself; the angle of its skew part does not.
+    rng = np.random.default_rng(3)
+    R = Rotation.random(random_state=rng).as_matrix() + rng.normal(scale=1e-4, size=(3, 3))
+    assert np.abs(R @ R.T - np.eye(3)).max() > 1e-4
+    cos = (np.trace(R.T @ R) - 1.0) / 2.0
+    assert np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) > 0.2   # what the old form gave
+    assert metrics.rotation_error_deg(R, R) < 0.05
+
+
+def test_a_time_unknown_is_left_out_of_the_median():
+    summary = metrics.summarize([True, False, True], [0.5, 0.0, 0.5], [1.0, math.nan, 2.0],
+                                [0.1, math.nan, 0.1], [1.0, math.nan, 3.0])
+    assert summary.median_time_s == 2.0
+    nothing = metrics.summarize([False], [0.0], [math.nan], [math.nan], [math.nan])
+    assert math.isnan(nothing.median_time_s)
+
+
 def test_translation_error_is_euclidean():
     assert metrics.translation_error([1.0, 2.0, 3.0], [4.0, 6.0, 3.0]) == pytest.approx(5.0)
     assert metrics.translation_error(np.zeros(3), np.zeros((3, 1))) == 0.0

@@ -109,6 +109,8 @@ HEIGHT_ERROR = 0.02
 #: config (``pyramid.voxel_size``) instead of the baseline voxel tuned for RANSAC, so both work
 #: at the same resolution and inlier scale (the same FPFH + RANSAC code as ``fpfh_ransac``).
 FPFH_RANSAC_EQUAL = 'fpfh_ransac_equal'
+#: Baselines that report the correspondences their answer rests on (RANSAC's inliers).
+SELECTING_BASELINES = ('fpfh_ransac', 'fpfh_ransac_icp', FPFH_RANSAC_EQUAL)
 #: Bench methods that run a baseline under another name, and that baseline.
 BASELINE_OF: Mapping[str, str] = {FPFH_RANSAC_EQUAL: 'fpfh_ransac'}
 #: Methods that see only the two clouds (the ``*_gravity`` ones plus a gravity direction,
@@ -634,8 +636,7 @@ def perturbed_guess(T_target_source: np.ndarray, name: str,
     the source origin in the target frame, and the translation of ``perturbation[1]`` m in a
     random direction: ``R = R_d R_gt``, ``t = t_gt + d``, so the guess has RE and TE of these
     sizes (:func:`~cross_pcr_ros.evaluation.metrics.transform_errors`; ``R_gt`` is first made
-    exactly orthonormal, so RE is off by the ground truth's own round-off, below 0.2 deg on the
-    manifest pairs).
+    exactly orthonormal, as the manifest's ground truth already is when it is loaded).
 
     :param T_target_source: (4, 4) ground truth.
     :param name: pair name; its CRC-32 seeds the axis and the direction.
@@ -855,7 +856,8 @@ class _Runner:
             f'A full 640 x 480 depth-camera frame (source) against a merged map of three '
             f'{SYNTHETIC_BEAMS}-beam LiDAR scans of the same procedural room (target); view 0 '
             'of every seed, unfiltered, so degenerate and poorly covered views are included. '
-            'Subsets by difficulty: well_posed (overlap >= 0.6 and normal eigenvalue >= 0.03), '
+            "Subsets by difficulty: well_posed (overlap >= 0.6: the share of the view's 5 cm "
+            'voxels within 0.1 m of the map, and normal eigenvalue >= 0.03 over those voxels), '
             'degenerate (eigenvalue < 0.03), low_overlap (the rest).',
             profile, seeds,
             lambda seed: synthetic.make_cross_source_pair(
@@ -1028,7 +1030,7 @@ class _Runner:
                                       result.correspondences_target, T)
             count = len(result.correspondences_source)
         selected = math.nan
-        if method in ('fpfh_ransac', 'fpfh_ransac_icp', FPFH_RANSAC_EQUAL):
+        if method in SELECTING_BASELINES:
             selected = metrics.inlier_ratio(result.selected_source, result.selected_target, T)
         return _score(pair, method, result.T_target_source, ir, count, None, '', result.time_s,
                       memory.peak_mib, selected)
@@ -1404,8 +1406,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'a random axis through the position of the source origin and shifted by '
         f'{translation:g} m in a random direction, both directions drawn from a generator '
         'seeded by the CRC-32 of the pair name; so the guess has TE = '
-        f'{translation:g} m and RE = {rotation_deg:g} deg (up to the round-off of the ground '
-        'truth rotation)'
+        f'{translation:g} m and RE = {rotation_deg:g} deg'
         + (' and fails the criterion by itself.' if not metrics.is_success(
             rotation_deg, translation) else '.')
         + ' Every local method gets the same guess for a pair.',
@@ -1726,8 +1727,11 @@ def _failure(pair: BenchPair, method: str, reason: str, time_s: float, accepted:
     from . import baselines
 
     ir = math.nan if method in baselines.LOCAL_BASELINES else 0.0
+    # Methods whose answer rests on selected correspondences select none when they fail: 0,
+    # as their IR is, so that both columns average over the same pairs.
+    selected = 0.0 if method in REGISTRAR_METHODS + SELECTING_BASELINES else math.nan
     return BenchRecord(pair.name, method, None, math.nan, math.nan, math.nan, ir, 0, accepted,
-                       reason, False, float(time_s), float(memory_mib), math.nan)
+                       reason, False, float(time_s), float(memory_mib), selected)
 
 
 def _finite_values(values: Iterable[float]) -> np.ndarray:

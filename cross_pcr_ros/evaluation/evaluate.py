@@ -221,6 +221,10 @@ def load_manifest(path: str | Path) -> list[Pair]:
                 raise InputError(f'{where}: gt: {exc}') from None
         T_gt = as_transform(gt, f'{where}: gt')
         T_gt.setflags(write=False)
+        if any(p.name == str(name) for p in pairs):
+            # Records, subsets and paired counts are keyed by name.
+            raise InputError(f'{where}: name {str(name)!r} is taken by an earlier entry; give '
+                             'each pair its own "name"')
         pairs.append(Pair(str(name), files['source'], files['target'], T_gt))
     return pairs
 

@@ -47,13 +47,17 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
 
     :param R_est: (3, 3) estimated rotation.
     :param R_gt: (3, 3) ground-truth rotation.
-    :returns: ``arccos((tr(R_est^T R_gt) - 1) / 2)`` in degrees, in [0, 180]; the cosine is
-        clipped to [-1, 1] so round-off never gives ``nan``.
+    :returns: the angle of ``M = R_est^T R_gt`` in degrees, in [0, 180], as
+        ``atan2(|vee(M - M^T)| / 2, (tr M - 1) / 2)``: for rotations the same as
+        ``arccos((tr M - 1) / 2)``, but well conditioned at small angles, where a ground truth
+        that is rigid to 1e-4 only would move the arccos form by a degree.
     """
     R_est = _matrix('R_est', R_est, 3)
     R_gt = _matrix('R_gt', R_gt, 3)
-    cos = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    M = R_est.T @ R_gt
+    sin = 0.5 * float(np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]))
+    cos = (float(np.trace(M)) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
@@ -241,7 +245,8 @@ def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],
     :param inlier_ratios: (P,) IR per pair (``nan`` where unknown).
     :param rotation_errors: (P,) RE [deg] (``nan`` where the pair produced no transform).
     :param translation_errors: (P,) TE [m].
-    :param times_s: (P,) wall time per pair [s].
+    :param times_s: (P,) wall time per pair [s] (``nan`` where unknown, e.g. a baseline that
+        raised: left out of the median).
     :param accepted: (P,) the method's own verdict per pair; ``None`` (or all entries ``None``)
         for methods without one.
     :param fmr_threshold: IR a pair must exceed to count towards FMR.
@@ -270,7 +275,8 @@ def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],
         feature_matching_recall=feature_matching_recall(ratios, fmr_threshold),
         rotation_error_deg=float(re[flags].mean()) if flags.any() else math.nan,
         translation_error=float(te[flags].mean()) if flags.any() else math.nan,
-        median_time_s=float(np.median(times)) if n else math.nan,
+        median_time_s=(float(np.median(times[np.isfinite(times)]))
+                       if np.isfinite(times).any() else math.nan),
         num_accepted=num_accepted if has_verdict else None,
         acceptance_precision=(float(flags[verdict].mean()) if num_accepted else math.nan),
     )
