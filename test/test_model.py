@@ -653,3 +653,60 @@ def test_farthest_point_sampling_equals_core_reference():
     pts = np.random.default_rng(4).uniform(0, 1, (300, 3)).astype(np.float32)
     assert np.array_equal(farthest_point_sampling(pts, 60), reference(pts.astype(np.float64), 60))
     assert np.array_equal(farthest_point_sampling(pts, 400), np.arange(300))
+
+
+def test_unreadable_checkpoints_are_package_errors(tmp_path, tiny_checkpoint):
+    # Truncated, random, empty, or a torch file of another kind: one ConfigError naming the
+    # file, never a torch or pickle traceback (the CLI and the node report those as bad input).
+    raw = tiny_checkpoint.read_bytes()
+    cases = {'truncated.pt': raw[:len(raw) // 2], 'random.pt': bytes(range(256)) * 8,
+             'empty.pt': b''}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    torch.save({'format': torch.load(tiny_checkpoint, weights_only=True)['format'],
+                'config': 'no'}, tmp_path / 'partial.pt')
+    for name in (*cases, 'partial.pt'):
+        with pytest.raises(ConfigError, match=name):
+            load_checkpoint(tmp_path / name)
+    from cross_pcr_ros.model.train import init_from
+
+    with pytest.raises(ConfigError, match='truncated.pt'):
+        init_from(tiny_net(), tmp_path / 'truncated.pt')
+
+
+def test_cpu_with_an_index_and_clouds_prepared_on_another_device(tiny_checkpoint, tiny_levels):
+    # 'cpu:0' is the CPU: encoding and pairing agree on it (tensors report 'cpu').
+    indexed = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tiny_checkpoint),
+                                             device='cpu:0'))
+    plain = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tiny_checkpoint),
+                                           device='cpu'))
+    cloud = FeatureInput(levels=tuple(tiny_levels), normals=np.zeros_like(tiny_levels[0]),
+                         voxel_size=VOXEL)
+    a, b = indexed.encode(cloud), plain.encode(cloud)
+    np.testing.assert_array_equal(indexed.pair(a, a).source_dense, plain.pair(b, b).source_dense)
+    # A state on another device is moved to the extractor's, not refused (here the 'meta'
+    # device stands in for another one: only its device is looked at before the move).
+    from cross_pcr_ros.model.extractor import _on
+
+    assert _on(b.state, torch.device('cpu')) is b.state
+    moved = _on(b.state, torch.device('meta'))
+    for field in dataclasses.fields(moved):
+        before, after = getattr(b.state, field.name), getattr(moved, field.name)
+        assert (after is None) == (before is None), field.name
+        if after is not None:
+            assert after.device.type == 'meta' and after.shape == before.shape, field.name
+
+
+def test_model_config_values_of_the_wrong_type_are_config_errors():
+    for overrides, field in (({'num_levels': 'abc'}, 'num_levels'), ({'widths': 32}, 'widths'),
+                             ({'voxel_size': 'abc'}, 'voxel_size'),
+                             ({'sparse_skip': 1}, 'sparse_skip'),
+                             ({'attention_blocks': ['self', 3]}, 'attention_blocks')):
+        with pytest.raises(ConfigError, match=field):
+            ModelConfig(**overrides)
+    with pytest.raises(ConfigError, match='num_heads must be >= 1'):
+        ModelConfig(num_heads=0)
+    # A whole number for a real-valued field is that number; lists become tuples.
+    config = ModelConfig(voxel_size=1, widths=[8, 16, 32])
+    assert config.voxel_size == 1.0 and isinstance(config.voxel_size, float)
+    assert config.widths == (8, 16, 32)

@@ -7,6 +7,7 @@ network takes a fraction of a second on the CPU.
 import json
 import math
 from pathlib import Path
+import shutil
 
 import numpy as np
 import pytest
@@ -359,6 +360,22 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert len(json.loads((run / 'run.json').read_text())['invocations']) == 2
     _, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 4
+    # The optimiser's state of that same step was written with the weights.
+    assert torch.load(run / 'checkpoints' / 'state.pt', weights_only=True)['step'] == 4
+    # Weights without their optimiser state cannot be resumed (and are not overwritten), nor
+    # weights and a state of different steps.
+    stale = tmp_path / 'stale'
+    shutil.copytree(run, stale)
+    state = torch.load(stale / 'checkpoints' / 'state.pt', weights_only=True)
+    torch.save({**state, 'step': 3}, stale / 'checkpoints' / 'state.pt')
+    stale_common = [a if a != str(run) else str(stale) for a in common]
+    assert cli.main([*stale_common, '--max-steps', '5', '--resume']) == 2
+    assert 'last.pt is from step 4 and state.pt from step 3' in capsys.readouterr().err
+    (stale / 'checkpoints' / 'state.pt').unlink()
+    weights = (stale / 'checkpoints' / 'last.pt').read_bytes()
+    assert cli.main([*stale_common, '--max-steps', '5', '--resume']) == 2
+    assert 'no state.pt: it cannot be resumed' in capsys.readouterr().err
+    assert (stale / 'checkpoints' / 'last.pt').read_bytes() == weights
     # A new run started from those weights, levelled, with yaw-only augmentation.
     tuned = tmp_path / 'tuned'
     assert cli.main(['train', '--data', str(cache), '--out', str(tuned), '--max-steps', '1',

@@ -9,7 +9,9 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+import pickle
 from typing import Any
+import zipfile
 
 import numpy as np
 import torch
@@ -66,17 +68,36 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
     :returns: ``(model in eval mode on device, config, extra)``.
     :raises ConfigError: when the file is not a checkpoint of this format or its keys differ.
     """
-    payload = torch.load(path, map_location='cpu', weights_only=True)
+    payload = read_torch_file(path)
     if not isinstance(payload, dict) or payload.get('format') != FORMAT:
         raise ConfigError(f'{path} is not a {FORMAT} checkpoint')
-    config = ModelConfig.from_dict(payload['config'])
-    model = CrossPCRNet(config)
+    if not (isinstance(payload.get('config'), dict)
+            and isinstance(payload.get('state_dict'), dict)):
+        raise ConfigError(f'{path}: the checkpoint lacks its config or its weights')
+    try:
+        config = ModelConfig.from_dict(payload['config'])
+        model = CrossPCRNet(config)
+    except (TypeError, ValueError, ZeroDivisionError) as exc:
+        raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
     try:
         model.load_state_dict(payload['state_dict'], strict=True)
     except RuntimeError as exc:
         raise ConfigError(f'{path}: weights do not fit the stored config: {exc}') from exc
     model.to(device).eval()
     return model, config, dict(payload.get('extra', {}))
+
+
+def read_torch_file(path: str | os.PathLike) -> Any:
+    """``torch.load`` on the CPU with ``weights_only``, its failures as one package error.
+
+    :raises ConfigError: on a file that is missing, truncated, corrupt or not of torch's format.
+    """
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError,
+            zipfile.BadZipFile) as exc:
+        raise ConfigError(f'{path}: not a readable checkpoint ({type(exc).__name__}: '
+                          f'{str(exc).splitlines()[0] if str(exc) else "no detail"})') from exc
 
 
 def sha256_of(path: str | os.PathLike) -> str:

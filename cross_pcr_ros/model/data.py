@@ -38,6 +38,7 @@ import os
 from pathlib import Path
 import re
 from typing import Any, Callable, Iterable, Mapping, Sequence
+import zipfile
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -214,7 +215,7 @@ class TrainingSample:
                     sum(1 for k in z.files if k.startswith(f'{side}_level_'))))
                     for side in ('source', 'target')}
                 T = np.asarray(z['T_target_source'], np.float64)
-        except (OSError, KeyError, ValueError) as err:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
             raise InputError(f'{path}: not a training sample: {err}') from err
         if T.shape != (4, 4) or not levels['source'] or not levels['target']:
             raise InputError(f'{path}: not a training sample (levels or ground truth missing)')

@@ -65,7 +65,19 @@ def resolve_device(spec: str) -> torch.device:
     elif device.type != 'cpu':
         raise ConfigError(f'features.device: unsupported device {spec!r} (auto, cpu, cuda, '
                           f'cuda:N)')
+    else:
+        device = torch.device('cpu')   # 'cpu:0' is the CPU, which tensors report as 'cpu'
     return device
+
+
+def _on(state: Encoded, device: torch.device) -> Encoded:
+    """``state`` with its tensors on ``device``: a cloud prepared by a registrar on another
+    device (a map prepared on the CPU, frames on the GPU) is moved, not refused."""
+    if state.dense.device == device:
+        return state
+    return Encoded(*(None if t is None else t.to(device)
+                     for t in (state.dense, state.sparse, state.points, state.keys,
+                               state.embedding)))
 
 
 def _numpy(x: torch.Tensor) -> np.ndarray:
@@ -184,10 +196,7 @@ class LearnedExtractor:
             if not isinstance(feats.state, Encoded):
                 raise InputError(f'{name} features were not made by the learned backend; '
                                  f'prepare the cloud again')
-        src, tgt = source.state, target.state
+        src, tgt = _on(source.state, self.device), _on(target.state, self.device)
         with torch.inference_mode():
-            if src.dense.device != self.device or tgt.dense.device != self.device:
-                raise InputError(f'prepared clouds live on {src.dense.device} and '
-                                 f'{tgt.dense.device}, this backend on {self.device}')
             out = self.model.pair(src, tgt)
         return PairFeatures(*(_numpy(x) for x in out))

@@ -120,10 +120,10 @@ class ModelConfig:
     gravity_aligned: bool = False
 
     def __post_init__(self) -> None:
-        # Lists from a checkpoint or YAML become tuples, so configs compare and hash.
-        for name in ('neighbor_limits', 'widths', 'attention_blocks'):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+        self._check_types()
         problems = []
+        if self.num_heads < 1:
+            raise ConfigError(f'model config: num_heads must be >= 1, got {self.num_heads}')
         if self.input_features not in INPUT_FEATURES:
             problems.append(f'input_features must be one of {INPUT_FEATURES}, got '
                             f'{self.input_features!r}')
@@ -151,6 +151,37 @@ class ModelConfig:
             problems.append(f'fps_ratio must be in (0, 1], got {self.fps_ratio}')
         if self.max_keys < 1 or self.kernel_size < 1 or self.angle_k < 0:
             problems.append('max_keys and kernel_size must be >= 1, angle_k >= 0')
+        if problems:
+            raise ConfigError('model config: ' + '; '.join(problems))
+
+    def _check_types(self) -> None:
+        """Each value of the type of its field's default (a whole number for a real one is
+        taken); lists from a checkpoint or YAML become tuples, so configs compare and hash.
+
+        :raises ConfigError: naming the fields of another type.
+        """
+        problems = []
+        for f in fields(self):
+            value, default = getattr(self, f.name), f.default
+            if isinstance(default, tuple):
+                items = value if isinstance(value, (list, tuple)) else None
+                kind = type(default[0]) if default else object
+                if items is None or not all(isinstance(v, kind) and not isinstance(v, bool)
+                                            for v in items):
+                    problems.append(f'{f.name} must be a list of {kind.__name__}, got {value!r}')
+                else:
+                    object.__setattr__(self, f.name, tuple(items))
+            elif isinstance(default, bool):
+                if not isinstance(value, bool):
+                    problems.append(f'{f.name} must be true or false, got {value!r}')
+            elif isinstance(default, float):
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    problems.append(f'{f.name} must be a number, got {value!r}')
+                else:
+                    object.__setattr__(self, f.name, float(value))
+            elif isinstance(default, (int, str)):
+                if isinstance(value, bool) or not isinstance(value, type(default)):
+                    problems.append(f'{f.name} must be {type(default).__name__}, got {value!r}')
         if problems:
             raise ConfigError('model config: ' + '; '.join(problems))
 

@@ -50,7 +50,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..core.errors import ConfigError
 from ..core.geometry import align_vectors, turn_about_centroid
 from ..evaluation import metrics
-from .checkpoint import save_checkpoint, sha256_of
+from .checkpoint import read_torch_file, save_checkpoint, sha256_of
 from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
                    split_overlap, TrainingSample)
 from .loss import build_targets, CrossPCRLoss, LossConfig, LossTargets
@@ -263,8 +263,8 @@ def init_from(model: CrossPCRNet, path: Path) -> tuple[int, int]:
     :returns: ``(tensors copied, tensors left as they were)``.
     :raises ConfigError: when ``path`` is not a checkpoint or nothing matches.
     """
-    payload = torch.load(path, map_location='cpu', weights_only=True)
-    if not isinstance(payload, dict) or 'state_dict' not in payload:
+    payload = read_torch_file(path)
+    if not isinstance(payload, dict) or not isinstance(payload.get('state_dict'), dict):
         raise ConfigError(f'--init {path}: not a checkpoint')
     source = payload['state_dict']
     state = model.state_dict()
@@ -431,14 +431,28 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                           f'choose another --out')
     if config.resume:
         if files.last.exists() and files.state.exists():
-            payload = torch.load(files.last, map_location='cpu', weights_only=True)
+            payload = read_torch_file(files.last)
+            if not isinstance(payload, dict) or not isinstance(payload.get('config'), dict):
+                raise ConfigError(f'{files.last}: not a checkpoint of this trainer')
             stored = ModelConfig.from_dict(payload['config'])
             if model_config is not None and model_config != stored:
                 raise ConfigError(f'{files.last}: the run was started with another model '
                                   f'config; resume without model overrides')
             model_config = stored
-            resume_state = (payload, torch.load(files.state, map_location='cpu',
-                                                weights_only=True))
+            state = read_torch_file(files.state)
+            steps = (payload.get('extra', {}).get('step'),
+                     state.get('step') if isinstance(state, dict) else None)
+            if steps[0] != steps[1]:
+                raise ConfigError(f'{files.root}: {files.last.name} is from step {steps[0]} and '
+                                  f'{files.state.name} from step {steps[1]} (the run stopped '
+                                  'between writing them): it cannot be resumed consistently')
+            resume_state = (payload, state)
+        elif files.last.exists():
+            # Weights without the optimiser's state (a run stopped before its first state
+            # was written, or a state file removed): starting over would overwrite them.
+            raise ConfigError(f'{files.root} holds {files.last.name} but no '
+                              f'{files.state.name}: it cannot be resumed; choose another --out '
+                              f'or remove the folder')
         else:
             _LOG.warning('%s: nothing to resume, starting a new run', files.root)
     model_config = model_config or ModelConfig()
@@ -558,6 +572,10 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                 if dist_info.main:
                     extra = _extra(config, step, epoch, record, last_val)
                     save_checkpoint(files.last, model, model_config, extra)
+                    # The optimiser's state of the same step at once, before a validation
+                    # that may take minutes: a run stopped in it resumes from this step.
+                    _save_state(files.state, optimizer, scheduler, step, best, history,
+                                anchors)
                     if validate_now:
                         last_val = validate(model, val_data, config, loss_config, step=step,
                                             epoch=epoch, checkpoint=files.last, device=device)
@@ -572,10 +590,8 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                         save_checkpoint(files.last, model, model_config, extra)
                         if improved:
                             save_checkpoint(files.best, model, model_config, extra)
-                    torch.save({'optimizer': optimizer.state_dict(),
-                                'scheduler': scheduler.state_dict(), 'step': step,
-                                'best': best, 'history': history,
-                                'anchor_rng': anchors.get_state()}, files.state)
+                        _save_state(files.state, optimizer, scheduler, step, best, history,
+                                    anchors)
                 _barrier(dist_info)
             if step >= total:
                 break
@@ -735,6 +751,16 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
     if not a:
         return False
     return key(a) > key(b)
+
+
+def _save_state(path: Path, optimizer, scheduler, step: int, best, history, anchors) -> None:
+    """The optimiser's, scheduler's and sampler's state for ``--resume``, written whole or not
+    at all (a temporary file renamed over the old one)."""
+    tmp = path.with_name(path.name + '.tmp')
+    torch.save({'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
+                'step': step, 'best': best, 'history': history,
+                'anchor_rng': anchors.get_state()}, tmp)
+    os.replace(tmp, path)
 
 
 def _extra(config: TrainConfig, step: int, epoch: int, record: dict[str, Any],

@@ -1092,6 +1092,9 @@ def main(args: list[str] | None = None) -> int:
             ConfigError) as exc:
         print(f'registrar: invalid parameter: {exc}', file=sys.stderr)
         status = 1
+    except CrossPCRError as exc:   # e.g. features.backend learned without torch
+        print(f'registrar: cannot start: {exc}', file=sys.stderr)
+        status = 1
     finally:
         if node is not None:
             node.destroy_node()
