@@ -540,8 +540,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         radius_m, radius_deg = _calibration_radii(args)
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=[key for key, _ in args.overrides])
-        # The joint fit may move its start as far as the registrations may move the guess.
-        trust = {'max_shift_m': radius_m, 'max_turn_deg': radius_deg}
+        # The joint fit may move its start as far as the registrations may move the guess
+        # (the radii, or the prior.* values given with --set).
+        trust = {'max_shift_m': config.prior.translation_radius,
+                 'max_turn_deg': config.prior.rotation_radius}
     registrar = Registrar(config)
     calibrator = Calibrator(config.pyramid.voxel_size, min_samples=args.min_samples,
                             joint=args.joint, jackknife=True, **trust)

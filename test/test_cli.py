@@ -661,5 +661,10 @@ def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypa
     assert code == 0, err
     code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--min-samples', 1,
                         '--output', folder / 'plain.yaml')
+    # A prior given with --set bounds both, as it bounds the registrations.
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                        folder / 'cad.txt', '--set', 'prior.translation_radius=0.4',
+                        '--min-samples', 1, '--output', folder / 'set.yaml')
     assert seen == [(0.5, 20.0), (extrinsics.CALIBRATION_RADIUS_M,
-                                  extrinsics.CALIBRATION_RADIUS_DEG)]
+                                  extrinsics.CALIBRATION_RADIUS_DEG),
+                    (0.4, extrinsics.CALIBRATION_RADIUS_DEG)]

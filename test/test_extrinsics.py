@@ -206,13 +206,10 @@ def test_joint_refinement_fixes_what_no_single_recording_constrains():
     assert start_rot > 2.0 and start_trans > 0.05
     assert rot < 0.1 and trans < 0.005, (rot, trans)
     assert joint.translation_sigma_m < 0.002 and (joint.correspondences > 100).all()
-    # One of them alone leaves its slide along y weakly held (only by the patches' edges):
-    # the covariance says so, in that direction.
-    alone = refine_extrinsic(start, [along_y], gates_m=(0.2, 0.1, 0.05))
-    values, vectors = np.linalg.eigh(alone.covariance[3:, 3:])
-    assert abs(vectors[1, -1]) > 0.99                   # the worst direction is y
-    assert values[-1] > 100 * values[-2]                # by far
-    assert alone.translation_sigma_m > 10 * joint.translation_sigma_m
+    # One of them alone leaves its slide along the corner held only by the patches' edges:
+    # the surfaces it matches face two ways, and the fit is refused rather than reported.
+    with pytest.raises(InputError, match='face too few ways'):
+        refine_extrinsic(start, [along_y], gates_m=(0.2, 0.1, 0.05))
 
 
 def test_joint_refinement_refuses_a_start_with_no_overlap():
@@ -326,8 +323,22 @@ def test_recordings_that_leave_a_direction_free_are_refused():
     truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
     floor_only = [_recording(registrar, [FLOOR], truth, seed) for seed in (20, 21)]
     # A floor seen alone: its two slides and its turn change no residual.
-    with pytest.raises(InputError, match='do not constrain the extrinsic: a (shift|turn)'):
+    with pytest.raises(InputError, match='do not constrain the extrinsic'):
         refine_extrinsic(truth, floor_only, gates_m=(0.1, 0.05))
+    # Also with the noise of real depth, whose normals tilt by tenths of a degree and so seem to
+    # hold the slides a little (the normal matrix is then far from singular).
+    rng = np.random.default_rng(23)
+    noisy = []
+    for _ in range(2):
+        parent = _plane_points(rng, *FLOOR, 3000)
+        seen = _plane_points(rng, *FLOOR, 6000) + rng.normal(scale=0.005, size=(6000, 3))
+        child = (seen - truth[:3, 3]) @ truth[:3, :3]
+        noisy.append((registrar.prepare(child.astype(np.float32)),
+                      registrar.prepare(parent.astype(np.float32))))
+    cos = np.abs(noisy[0][0].normals @ (truth[:3, :3].T @ [0, 0, 1]))
+    assert np.median(np.degrees(np.arccos(np.minimum(cos, 1.0)))) > 0.1
+    with pytest.raises(InputError, match='face too few ways'):
+        refine_extrinsic(truth, noisy, gates_m=(0.1, 0.05))
     # With a place that sees three ways the fit stands; the jackknife, which must fit without
     # that place, cannot, and is left out with a warning instead of failing the extrinsic.
     corner = _recording(registrar, [FLOOR, WALL_X, WALL_Y], truth, 22)

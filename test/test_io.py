@@ -510,6 +510,9 @@ def test_ply_colours_of_other_widths(tmp_path):
     np.testing.assert_array_equal(ply('ushort', [[65535, 32768, 256], [0, 257, 65280]]),
                                   [[255, 128, 1], [0, 1, 254]])
     np.testing.assert_array_equal(ply('int', [[255, 7, 0], [1, 2, 3]]), [[255, 7, 0], [1, 2, 3]])
+    # 8-bit values in 16-bit channels (no value above 255) are taken as they are.
+    np.testing.assert_array_equal(ply('ushort', [[255, 7, 0], [1, 2, 3]]),
+                                  [[255, 7, 0], [1, 2, 3]])
     # Integers that are no 8-bit colour leave the cloud uncoloured instead of wrapping.
     assert ply('int', [[300, 0, 0], [-1, 2, 3]]) is None
 

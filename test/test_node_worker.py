@@ -286,13 +286,20 @@ def test_a_change_the_map_cannot_take_keeps_the_registrar_and_its_map(make_node,
     assert result.successful, result.reason
     until(lambda: 'core parameters not applied' in node._last_status.message, 'the refusal')
     assert node._registrar is registrar and node._prepared is prepared
-    # A checkpoint that is not there is refused at once.
+    # Later statuses keep saying so, until a change is applied.
+    drain(node, map_points)
+    keys = {kv.key for kv in node._last_status.values}
+    assert 'parameters_not_applied' in keys and 'skipped' in node._last_status.message
+    # A checkpoint is checked only where the backend uses it.
     result = node.set_parameters([Parameter('features.checkpoint', value='/nope/x.pt')])[0]
-    assert not result.successful and 'features.checkpoint: no such file' in result.reason
+    assert result.successful, result.reason
+    assert node.set_parameters([Parameter('features.checkpoint', value='')])[0].successful
     # Set back to a value that works, the node rebuilds and prepares the map again.
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
     until(lambda: node._registrar is not registrar, 'the rebuild')
     assert node._prepared is not None and node._prepared is not prepared
+    drain(node, map_points)
+    assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
 
 
 def test_calibration_keeps_a_prior_set_by_the_user(make_node):
@@ -311,15 +318,17 @@ def test_calibration_recordings_survive_a_change_that_keeps_their_preparation(ma
     node = make_node(**{'ros.mode': 'calibrate'})
     cloud = node._registrar.prepare(map_points)
     node._calibrator.add(cloud, cloud, None)
-    registrar = node._registrar
     # An acceptance threshold: the recorded clouds are prepared as before, so they stay.
+    calibrator = node._calibrator
     assert node.set_parameters([Parameter('acceptance.min_fitness', value=0.25)])[0].successful
-    until(lambda: node._registrar is not registrar, 'the rebuild')
+    until(lambda: node._calibrator is not calibrator, 'the rebuild')
+    drain(node, map_points)   # the worker's round, the re-added recording with it, is over
     assert len(node._calibrator) == 1
-    registrar = node._registrar
+    calibrator = node._calibrator
     # The voxel: they would be prepared otherwise, so they go.
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
-    until(lambda: node._registrar is not registrar, 'the second rebuild')
+    until(lambda: node._calibrator is not calibrator, 'the second rebuild')
+    drain(node, map_points)
     assert len(node._calibrator) == 0
 
 
@@ -327,3 +336,10 @@ def test_a_parameter_the_node_does_not_have_is_reported(make_node, capfd):
     make_node(**{'pyramid.voxelsize': 0.1})
     assert "parameter 'pyramid.voxelsize' is not a parameter of this node" in \
         capfd.readouterr().err
+
+
+def test_a_missing_checkpoint_of_the_learned_backend_is_refused_at_once(make_node):
+    pytest.importorskip('torch')
+    node = make_node(**{'features.backend': 'learned'})
+    result = node.set_parameters([Parameter('features.checkpoint', value='/nope/x.pt')])[0]
+    assert not result.successful and 'features.checkpoint: no such file' in result.reason

@@ -63,10 +63,13 @@ def colcon_install(tmp_path_factory):
         pytest.skip('colcon is not installed (make venv installs colcon-common-extensions)')
     workspace = tmp_path_factory.mktemp('ws')
     source = workspace / 'src' / 'cross_pcr_ros'
-    tracked = subprocess.run(['git', 'ls-files', '-z'], cwd=ROOT, capture_output=True,
-                             check=True).stdout.decode().split('\0')
+    try:
+        tracked = subprocess.run(['git', 'ls-files', '-z'], cwd=ROOT, capture_output=True,
+                                 check=True).stdout.decode().split('\0')
+    except (OSError, subprocess.CalledProcessError) as exc:
+        pytest.skip(f'not a git checkout, or git is missing ({exc}): no list of tracked files')
     for name in filter(None, tracked):
-        if name.startswith(('.ci/', 'docs/', 'test/')):
+        if name.startswith(('.ci/', 'docs/', 'test/')) or not (ROOT / name).is_file():
             continue
         target = source / name
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -304,6 +304,12 @@ def _worst_axis_sigma(block: np.ndarray) -> float:
 #: some direction of the extrinsic is not constrained by the recordings (a plane seen alone
 #: leaves its two slides and its turn free).
 DEGENERATE_EIGENVALUE_RATIO = 1e-10
+#: Smallest eigenvalue of the mean ``n n^T`` of the normals the joint fit matched, over all
+#: recordings, below which a shift of the extrinsic along the surfaces is left to the normals'
+#: noise (a floor seen at every place, or a floor and one wall: their corner): such a fit is
+#: refused. Three perpendicular surfaces seen alike give 1/3; the registrar's acceptance check
+#: of a single view asks 0.03 (``acceptance.min_normal_eigenvalue``).
+MIN_NORMAL_EIGENVALUE = 0.01
 
 
 def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
@@ -330,7 +336,9 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
     :param tolerance: stop a gate when a step is smaller (rad and m combined).
     :returns: the refined extrinsic and its covariance.
     :raises InputError: a bad start, no recordings, no correspondence at all, or recordings
-        that leave some direction of the extrinsic free (:data:`DEGENERATE_EIGENVALUE_RATIO`).
+        that leave some direction of the extrinsic free (surfaces facing too few ways,
+        :data:`MIN_NORMAL_EIGENVALUE`, or a normal matrix :data:`DEGENERATE_EIGENVALUE_RATIO`
+        from singular).
     """
     T = as_transform(T_init, 'T_init')
     if not recordings:
@@ -355,6 +363,7 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
         scale = gate / 3.0
         for _ in range(iterations):
             H, g = np.zeros((6, 6)), np.zeros(6)
+            spread = np.zeros((3, 3))   # sum of w n n^T: which ways the matched surfaces face
             wr2, wsum, n = 0.0, 0.0, 0
             R, t = S[:3, :3], S[:3, 3]
             for k, (moving, tree, fixed, normals, has_normal) in enumerate(data):
@@ -375,6 +384,7 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                 J = np.concatenate([np.cross(rp, nrm), nrm], axis=1)
                 H += (J * w[:, None]).T @ J
                 g += (J * w[:, None]).T @ r
+                spread += (nrm * w[:, None]).T @ nrm
                 wr2 += float(w @ (r * r))
                 wsum += float(w.sum())
                 n += counts[k]
@@ -399,6 +409,13 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
             S = S_next
             if float(np.linalg.norm(delta)) < tolerance:
                 break
+    facing = np.linalg.eigvalsh(spread / max(wsum, 1e-12))
+    if facing[0] < MIN_NORMAL_EIGENVALUE:
+        raise InputError('the recordings do not constrain the extrinsic: the surfaces they '
+                         f"match face too few ways (smallest eigenvalue of their normals' "
+                         f'mean n n^T {facing[0]:.4f} < {MIN_NORMAL_EIGENVALUE:g}), so a shift '
+                         'along them changes no residual; record places where the camera and '
+                         'the LiDAR see surfaces facing three ways')
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     if not eigenvalues[0] > DEGENERATE_EIGENVALUE_RATIO * eigenvalues[-1]:
         free = eigenvectors[:, 0]

@@ -1144,7 +1144,8 @@ _NOT_PREPARATION = frozenset({'pyramid.min_range', 'pyramid.max_range', 'feature
 
 
 def _preparation(config: RegistrarConfig) -> dict[str, Any]:
-    """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on."""
+    """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on, and the
+    ``estimation.plane_*`` ones of its largest planes."""
     out = {}
     for section in ('pyramid', 'features'):
         part = getattr(config, section)
@@ -1152,6 +1153,8 @@ def _preparation(config: RegistrarConfig) -> dict[str, Any]:
             key = f'{section}.{name}'
             if key not in _NOT_PREPARATION:
                 out[key] = getattr(part, name)
+    for name in ('plane_count', 'plane_distance'):
+        out[f'estimation.{name}'] = getattr(config.estimation, name)
     return out
 
 

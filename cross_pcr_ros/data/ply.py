@@ -3,9 +3,9 @@
 Only the vertex element is decoded; elements before it are skipped, which for binary files
 requires them to have no list properties (true of every writer we know: vertices come first).
 Colour comes from ``red green blue`` (or ``r g b``, ``diffuse_red ...``) properties: uint8 as is,
-uint16 (16-bit colour, as PDAL writes a LAS file's) scaled to 8 bits, other integers as is when
-they lie in [0, 255], floats in [0, 1] scaled by 255; any other colour leaves the cloud
-uncoloured rather than wrapping it.
+uint16 (16-bit colour, as PDAL writes a LAS file's) scaled to 8 bits unless no value exceeds
+255 (8-bit values in 16-bit channels), other integers as is when they lie in [0, 255], floats
+in [0, 1] scaled by 255; any other colour leaves the cloud uncoloured rather than wrapping it.
 """
 
 from __future__ import annotations
@@ -184,8 +184,9 @@ def colors_to_uint8(rgb: np.ndarray) -> np.ndarray | None:
         return np.clip(np.round(np.nan_to_num(rgb) * scale), 0, 255).astype(np.uint8)
     if rgb.dtype == np.uint8:
         return rgb
-    if rgb.dtype == np.uint16:
-        # 16-bit colour: 65535 is full scale (rounded to the nearest 8-bit level).
+    if rgb.dtype == np.uint16 and rgb.size and rgb.max() > 255:
+        # 16-bit colour: 65535 is full scale (rounded to the nearest 8-bit level). Channels
+        # that never exceed 255 hold 8-bit values (many LAS writers store them so).
         return ((rgb.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
     if rgb.dtype.kind in 'iu' and (rgb.size == 0 or (rgb.min() >= 0 and rgb.max() <= 255)):
         return rgb.astype(np.uint8)

@@ -97,7 +97,7 @@ class LearnedExtractor:
     def __init__(self, config: FeatureConfig) -> None:
         self.config = config
         self.device = resolve_device(config.device)
-        path = Path(config.checkpoint) if config.checkpoint else DEFAULT_CHECKPOINT
+        path = Path(config.checkpoint).expanduser() if config.checkpoint else DEFAULT_CHECKPOINT
         if not path.is_file():
             which = ('features.checkpoint' if config.checkpoint
                      else 'the default checkpoint (features.checkpoint is empty)')

@@ -253,6 +253,7 @@ class RegistrarNode(Node):
         self._frames: deque[_Frame] = deque(maxlen=self._settings.cloud_queue_size)
         self._map_job: tuple[str, Any] | None = None
         self._config_dirty = False
+        self._unapplied: str | None = None   # why the last core change was not applied
         self._stop = False
         self._counters = dict.fromkeys(
             ('frames_received', 'frames_dropped', 'frames_processed', 'frames_accepted',
@@ -605,8 +606,10 @@ class RegistrarNode(Node):
             message = (f'core parameters not applied ({exc}); the registrar and its map stay '
                        'as they were: set the parameter back or to a value that works')
             self.get_logger().error(message)
+            self._unapplied = str(exc)
             self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
+        self._unapplied = None
         self._registrar, self._prepared = registrar, prepared
         self._local_map = None   # its crops were prepared with the old parameters
         self.get_logger().info('core parameters changed: registrar rebuilt')
@@ -801,15 +804,16 @@ class RegistrarNode(Node):
         whole map, so that the frame is still registered and a wrong prior is rejected, counted
         and in the end forgotten (``ros.reset_prior_after_rejects``)."""
         t0 = time.perf_counter()
-        local = self._local_map
-        if local is None or local.radius != radius:
-            if self._map_index is None:
-                self._map_index = MapIndex(self._map_points)
-            local = self._local_map = LocalMap(self._map_index, self._registrar, radius=radius)
-        misses = local.num_prepared
         try:
+            local = self._local_map
+            if local is None or local.radius != radius:
+                if self._map_index is None:
+                    self._map_index = MapIndex(self._map_points)
+                local = self._local_map = LocalMap(self._map_index, self._registrar,
+                                                   radius=radius)
+            misses = local.num_prepared
             target = local.around(prior[:3, 3])
-        except CrossPCRError as exc:
+        except CrossPCRError as exc:   # no crop there, or a map the index refuses
             values['map_crop'] = f'none, the whole map: {exc}'
             self._log_rejection('map crop', f'no map crop around the prior, the whole map is '
                                 f'used: {exc}')
@@ -1009,6 +1013,12 @@ class RegistrarNode(Node):
         map_points = 0 if self._map_points is None else len(self._map_points)
         items = {**values, **counters, 'map_points': map_points,
                  'map_frame': self._output_map_frame()}
+        if self._unapplied is not None:
+            # Until a change is applied, every status says the parameters are not those in use.
+            items['parameters_not_applied'] = self._unapplied
+            if level == DiagnosticStatus.OK:
+                level = DiagnosticStatus.WARN
+                message = f'{message} (core parameters not applied: see parameters_not_applied)'
         return DiagnosticStatus(
             level=level,
             name=f'{self.get_name()}: registration', message=message,

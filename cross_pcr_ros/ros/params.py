@@ -370,6 +370,7 @@ def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) 
             config = core_config(merged)
             checkpoint = config.features.checkpoint
             if 'features.checkpoint' in changes and checkpoint and \
+                    config.features.backend == 'learned' and \
                     not os.path.isfile(os.path.expanduser(checkpoint)):
                 return f'features.checkpoint: no such file {checkpoint!r}'
         # All node keys: some are checked together (ros.camera_height needs a gravity).
