@@ -343,3 +343,15 @@ def test_a_missing_checkpoint_of_the_learned_backend_is_refused_at_once(make_nod
     node = make_node(**{'features.backend': 'learned'})
     result = node.set_parameters([Parameter('features.checkpoint', value='/nope/x.pt')])[0]
     assert not result.successful and 'features.checkpoint: no such file' in result.reason
+
+
+def test_a_map_the_index_refuses_falls_back_to_the_whole_map(make_node, map_points):
+    # Two invalid points marked by a huge value: the crop index refuses the map, the frames
+    # are registered against the whole (prepared) map instead of failing.
+    strays = np.vstack([map_points, np.full((2, 3), 2e6, np.float32)])
+    node = make_node(**{'ros.map_crop_radius': 5.0})
+    node._on_map(map_msg(strays))
+    until(lambda: node._prepared is not None, 'the map')
+    values = {}
+    assert node._map_crop(np.eye(4), 5.0, values) is node._prepared
+    assert 'the whole map' in values['map_crop'] and 'more than' in values['map_crop']
