@@ -177,7 +177,7 @@ def _read_ascii(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndar
     try:
         values = np.array(tokens, dtype=np.float64).reshape(points, columns)
     except ValueError:
-        values = None   # a field below names the value at fault
+        values = None   # each field parses its own tokens: the one at fault names itself
     record = np.empty(points, dtype=dtype)
     col = 0
     for name in dtype.names:
@@ -195,8 +195,6 @@ def _read_ascii(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndar
             column = _ascii_column(path, name, text, target.dtype, parsed)
         target[...] = column.reshape((points,) + dtype[name].shape)
         col += width
-    if values is None:   # pragma: no cover - every non-numeric token fails in its field
-        raise InputError(f'{path}: PCD ascii data has a non-numeric value')
     return record
 
 

@@ -28,6 +28,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.geometry import rotation_angle_deg
 
 #: Success criteria understood by :func:`is_success`.
 CROSS_SOURCE = 'cross_source'
@@ -54,10 +55,7 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """
     R_est = _matrix('R_est', R_est, 3)
     R_gt = _matrix('R_gt', R_gt, 3)
-    M = R_est.T @ R_gt
-    sin = 0.5 * float(np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]))
-    cos = (float(np.trace(M)) - 1.0) / 2.0
-    return float(np.degrees(np.arctan2(sin, cos)))
+    return float(rotation_angle_deg(R_est.T @ R_gt))
 
 
 def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
