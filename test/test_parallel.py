@@ -86,3 +86,65 @@ def test_set_max_threads_wins_over_the_environment_until_cleared(monkeypatch):
     for bad in (0, -1, 2.0, True, '2'):
         with pytest.raises(ConfigError, match='thread count'):
             parallel.set_max_threads(bad)
+
+
+def test_submit_runs_beside_the_caller_and_inline_with_one_thread(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '2')
+    here = threading.current_thread().name
+    future = parallel.submit(lambda a, b=0: (threading.current_thread().name, a + b), 2, b=3)
+    name, value = future.result()
+    assert value == 5 and name.startswith('cross_pcr') and name != here
+    # From inside the pool a submission runs at once on that thread: no nesting, no deadlock.
+    inner = parallel.thread_map(
+        lambda _: parallel.submit(lambda: threading.current_thread().name).result()
+        == threading.current_thread().name, range(3))
+    assert inner == [True] * 3
+    monkeypatch.setenv('CROSS_PCR_THREADS', '1')
+    future = parallel.submit(lambda: threading.current_thread().name)
+    assert future.done() and future.result() == here
+
+
+def test_a_failing_submission_raises_from_result(monkeypatch):
+    def fail():
+        raise ValueError('stage failed')
+    for threads in ('1', '2'):
+        monkeypatch.setenv('CROSS_PCR_THREADS', threads)
+        future = parallel.submit(fail)
+        with pytest.raises(ValueError, match='stage failed'):
+            future.result()
+
+
+def test_spare_threads_is_one_inside_the_pool(monkeypatch):
+    monkeypatch.setenv('CROSS_PCR_THREADS', '3')
+    assert parallel.spare_threads() == 3
+    assert parallel.thread_map(lambda _: parallel.spare_threads(), range(4)) == [1] * 4
+
+
+@pytest.mark.parametrize('mode', ['global', 'guess'])
+def test_registrations_do_not_depend_on_the_thread_count(monkeypatch, mode):
+    """Every stage that spreads over the pool (the guess's refinement beside the descriptors,
+    the final refinement beside the ambiguity check, score and refinement batches, the
+    search's turns, the dense blocks) gives the answer of the one-thread run to the bit."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+    from cross_pcr_ros.evaluation.bench import perturbed_guess
+
+    pair = make_well_posed_pair(2)
+    config = RegistrarConfig().replace(**{'pyramid.max_dense_points': 3000})
+    guess = None
+    if mode == 'guess':
+        config = config.replace(**{'prior.mode': 'restrict'})
+        guess = perturbed_guess(pair.T_target_source, 'lidar-s2-v0')
+    results = []
+    for threads in ('1', '3'):
+        monkeypatch.setenv('CROSS_PCR_THREADS', threads)
+        registrar = Registrar(config)
+        results.append(registrar.register(pair.source, pair.target,
+                                          init_T_target_source=guess))
+    one, three = results
+    np.testing.assert_array_equal(one.T_target_source, three.T_target_source)
+    assert (one.reason, one.fitness, one.num_hypotheses, one.score) == \
+        (three.reason, three.fitness, three.num_hypotheses, three.score)
+    np.testing.assert_array_equal(one.correspondence_set, three.correspondence_set)
+    assert {k: repr(v) for k, v in one.info.items()} == {k: repr(v) for k, v in three.info.items()}
+    assert ('guess_refinement' in three.timings_ms) == (mode == 'guess')

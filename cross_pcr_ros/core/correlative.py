@@ -26,6 +26,7 @@ from scipy import fft, ndimage
 
 from .errors import InputError
 from .geometry import align_vectors
+from .parallel import thread_map
 from .pointcloud import WORKERS, dominant_axes
 
 #: A normal within this cosine of up is a horizontal surface's (floor, table, ceiling).
@@ -126,9 +127,12 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         allowed_z = np.abs(origin_z - float(height)) <= height_tolerance + cell
         if not allowed_z.any():
             return np.zeros((0, 4, 4)), np.zeros(0)
-    poses, scores = [], []
     min_gap = 2
-    for k in range(yaw_steps):
+
+    def turn(k: int) -> tuple[list[np.ndarray], list[float]]:
+        # One turn's best translations; the turns run on the thread pool (the FFTs and most
+        # array work release the GIL) and are joined in turn order.
+        poses, scores = [], []
         angle = 2 * np.pi * k / yaw_steps
         c, s = np.cos(angle), np.sin(angle)
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -167,6 +171,11 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
             scores.append(flat[f] / len(S))
             if len(kept) == peaks_per_yaw:
                 break
+        return poses, scores
+
+    found = thread_map(turn, range(yaw_steps))
+    poses = [T for turn_poses, _ in found for T in turn_poses]
+    scores = [v for _, turn_scores in found for v in turn_scores]
     if not poses:
         return np.zeros((0, 4, 4)), np.zeros(0)
     poses_arr, scores_arr = np.stack(poses), np.asarray(scores)

@@ -7,6 +7,7 @@ from scipy.spatial import cKDTree
 
 from .errors import MissingDependencyError
 from .geometry import relative_motion
+from .parallel import spare_threads, thread_map
 from .pointcloud import WORKERS
 
 
@@ -23,15 +24,18 @@ def truncated_count_scores(hypotheses: np.ndarray, source: np.ndarray, target_tr
     :param tau: truncation distance tau_0 [m].
     :returns: (H,) float64 scores in [0, 1].
     """
-    scores = np.empty(len(hypotheses))
     src = source.astype(np.float64)
-    for start in range(0, len(hypotheses), chunk):
+
+    def block(start: int) -> np.ndarray:
+        # Blocks of hypotheses on the thread pool (KD-tree queries release the GIL).
         T = hypotheses[start:start + chunk]
         moved = np.einsum('hij,nj->hni', T[:, :3, :3], src) + T[:, None, :3, 3]
         dist, _ = target_tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=tau,
                                     workers=WORKERS)
-        scores[start:start + len(T)] = np.isfinite(dist).reshape(len(T), -1).mean(axis=1)
-    return scores
+        return np.isfinite(dist).reshape(len(T), -1).mean(axis=1)
+
+    parts = thread_map(block, range(0, len(hypotheses), chunk))
+    return np.concatenate(parts) if parts else np.empty(0)
 
 
 def distinct_order(hypotheses: np.ndarray, scores: np.ndarray, *, rotation_deg: float,
@@ -95,6 +99,16 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     """
     T_init = np.asarray(T_init)
     T = T_init.astype(np.float64).reshape(-1, 4, 4).copy()
+    threads = spare_threads()
+    if len(T) >= 2 and threads > 1:
+        # Poses are refined independently: contiguous shares of the batch go to the thread
+        # pool (inside it, each share runs on its thread as one batch).
+        shares = np.array_split(np.arange(len(T)), min(threads, len(T)))
+        refined = thread_map(lambda rows: point_to_plane_icp(
+            T[rows], moving, fixed_tree, fixed_points, fixed_normals,
+            max_distance=max_distance, iterations=iterations, tolerance=tolerance, axis=axis,
+            height=height, moving_normals=moving_normals, fixed_lines=fixed_lines), shares)
+        return np.concatenate(refined).reshape(T_init.shape)
     src = moving.astype(np.float64)
     has_normal = np.linalg.norm(fixed_normals, axis=1) > 0.5
     scale = max_distance / 3.0

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .parallel import thread_map
+
 
 def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
                   tgt_b: np.ndarray, *, up: np.ndarray | None = None) -> np.ndarray:
@@ -199,21 +201,25 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
         mixer = S_s @ W_s
     else:
         mixer = None
-    best_idx = np.full((A, 0), -1, dtype=np.int64)
-    best_val = np.zeros((A, 0), dtype=np.float32)
-    for start in range(0, len(src), chunk):
+
+    def block(start: int) -> tuple[np.ndarray, np.ndarray]:
+        # Each column block's own top entries, on the thread pool.
         stop = min(start + chunk, len(src))
         S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop], up=up)
              <= sigma).astype(np.float32)
         scores = S if mixer is None else S * (mixer @ S)
         idx, val = _topk_positive(scores, group_size)
-        idx = np.where(idx >= 0, idx + start, -1)
-        best_idx = np.hstack([best_idx, idx])
-        best_val = np.hstack([best_val, val])
-        if best_idx.shape[1] > group_size:
-            keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
-            best_idx = np.take_along_axis(best_idx, keep, axis=1)
-            best_val = np.take_along_axis(best_val, keep, axis=1)
+        return np.where(idx >= 0, idx + start, -1), val
+
+    blocks = thread_map(block, range(0, len(src), chunk))
+    best_idx = np.hstack([np.full((A, 0), -1, dtype=np.int64)] + [b[0] for b in blocks])
+    best_val = np.hstack([np.zeros((A, 0), dtype=np.float32)] + [b[1] for b in blocks])
+    if best_idx.shape[1] > group_size:
+        # Blocks in column order and a stable sort: ties go to the lowest column, as within
+        # a block.
+        keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
+        best_idx = np.take_along_axis(best_idx, keep, axis=1)
+        best_val = np.take_along_axis(best_val, keep, axis=1)
     return best_idx, best_val
 
 
@@ -248,8 +254,8 @@ def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
     first = np.searchsorted(inv_b[members], np.arange(len(ub)))
     size = np.diff(np.append(first, len(members)))
     kb = min(k, len(ub))
-    cols, sims = [], []
-    for start in range(0, len(ua), chunk):
+
+    def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         sim = ua[start:start + chunk] @ ub.T  # (c, distinct rows of b)
         top, val = _row_topk_destructive(sim, kb)  # (c, kb) distinct rows of b
         slot = np.arange(k)
@@ -259,9 +265,12 @@ def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
         v = np.where(ok, val[..., None], -np.inf)
         idx, v = idx.reshape(len(sim), -1), v.reshape(len(sim), -1)
         order = np.lexsort((idx, -v), axis=-1)[:, :k]
-        cols.append(np.take_along_axis(idx, order, axis=1))
-        sims.append(np.take_along_axis(v, order, axis=1))
-    cols, sims = np.concatenate(cols)[inv_a], np.concatenate(sims)[inv_a]
+        return np.take_along_axis(idx, order, axis=1), np.take_along_axis(v, order, axis=1)
+
+    # Row blocks on the thread pool, joined in order.
+    blocks = thread_map(block, range(0, len(ua), chunk))
+    cols = np.concatenate([b[0] for b in blocks])[inv_a]
+    sims = np.concatenate([b[1] for b in blocks])[inv_a]
     rows = np.repeat(np.arange(len(feat_a)), k)
     pairs = np.stack([rows, cols.reshape(-1)], axis=1).astype(np.int64)
     return pairs, sims.reshape(-1).astype(np.float32)

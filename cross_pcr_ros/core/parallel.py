@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Iterable, TypeVar
 
 from .errors import ConfigError
@@ -72,6 +72,12 @@ def max_threads() -> int:
     return max(1, min(DEFAULT_MAX_THREADS, cpus))
 
 
+def spare_threads() -> int:
+    """Threads a caller may spread work over now: 1 inside a pool thread (work given to the
+    pool from there runs on that thread), else :func:`max_threads`."""
+    return 1 if getattr(_inside, 'active', False) else max_threads()
+
+
 def thread_map(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
     """``[function(x) for x in items]``, the calls spread over the pool's threads.
 
@@ -81,13 +87,33 @@ def thread_map(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
     threads = max_threads()
     if threads == 1 or len(items) < 2 or getattr(_inside, 'active', False):
         return [function(x) for x in items]
-    return list(_executor(threads).map(lambda x: _run_inside(function, x), items))
+    return list(_executor(threads).map(lambda x: _run_inside(lambda: function(x)), items))
 
 
-def _run_inside(function: Callable[[T], R], item: T) -> R:
+def submit(function: Callable[..., R], *args: object, **kwargs: object) -> 'Future[R]':
+    """``function(*args, **kwargs)`` started on a pool thread, for the caller to go on beside it.
+
+    With one thread, or from inside a pool thread, it runs at once on the calling thread and
+    the returned future is already done (its exception, if any, comes from ``result()`` as
+    in the other case). Work the call gives to :func:`thread_map` runs on its own thread.
+    Use it for a few independent stages whose inputs are ready (a second core would
+    otherwise idle through the caller's single-threaded parts).
+    """
+    threads = max_threads()
+    if threads == 1 or getattr(_inside, 'active', False):
+        future: Future[R] = Future()
+        try:
+            future.set_result(function(*args, **kwargs))
+        except Exception as exc:  # handed to the caller by result(), as from a thread
+            future.set_exception(exc)
+        return future
+    return _executor(threads).submit(_run_inside, lambda: function(*args, **kwargs))
+
+
+def _run_inside(call: Callable[[], R]) -> R:
     _inside.active = True
     try:
-        return function(item)
+        return call()
     finally:
         _inside.active = False
 

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import correlative, estimation, matching
+from . import correlative, estimation, matching, parallel
 from .config import RegistrarConfig
 from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
@@ -342,8 +342,18 @@ class Registrar:
                 return RegistrationResult(timings_ms=timings, **_in_target_frame(tracked,
                                                                                  offset))
         tick = time.perf_counter()
+        wide = None
+        if init is not None and guess_wide is None and self.config.estimation.rescore_top > 0:
+            # The guess's wide refinement needs no descriptors: it runs beside them (on a
+            # second core when the pool has one; the same computation either way).
+            wide = parallel.submit(self._guess_refinement, src, tgt, init, gravity)
         src = self._described(src, None if gravity is None else -gravity.source_down)
         timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
+        if wide is not None:
+            tick = time.perf_counter()
+            guess_wide = wide.result()
+            # What the refinement took beyond the descriptors (the wait for it).
+            timings['guess_refinement'] = (time.perf_counter() - tick) * 1e3
         core = self._match_and_estimate(src, tgt, init, timings, gravity, guess_wide=guess_wide)
         if tracked is not None:
             core['info']['track_rejected'] = tracked['reason']
@@ -532,8 +542,7 @@ class Registrar:
                 refined_T = np.concatenate([refined_T, wide[None]])
                 candidates = np.append(candidates, guess_index)
             score = self._scorer(src, tgt, free_space, stride)
-            dense_fit = self._allowed(refined_T, np.array([score(T) for T in refined_T]), init,
-                                      gravity)
+            dense_fit = self._allowed(refined_T, self._scores(score, refined_T), init, gravity)
             num_chain = len(refined_T)
             clock.lap('rescoring')
             restricted = init is not None and cfg.prior.restricts
@@ -544,7 +553,7 @@ class Registrar:
                                         refined_T[np.argmax(dense_fit)], gravity, info)
                 refined_T = np.concatenate([refined_T, searched])
                 dense_fit = np.concatenate([dense_fit, self._allowed(
-                    searched, np.array([score(T) for T in searched]), init, gravity)])
+                    searched, self._scores(score, searched), init, gravity)])
                 clock.lap('search')
                 if cfg.search.turns > 1 and np.isfinite(dense_fit).any():
                     # A right-angled room's alternatives of the best pose, each with its own
@@ -554,13 +563,17 @@ class Registrar:
                     info['num_turned'] = int(len(turned))
                     refined_T = np.concatenate([refined_T, turned])
                     dense_fit = np.concatenate([dense_fit, self._allowed(
-                        turned, np.array([score(T) for T in turned]), init, gravity)])
+                        turned, self._scores(score, turned), init, gravity)])
                     clock.lap('turns')
             order = np.argsort(-dense_fit, kind='stable')
             # Only poses the prior and gravity allow compete (the others score -inf).
             allowed = order[np.isfinite(dense_fit[order])]
             order = allowed if len(allowed) else order[:1]
             best_T = refined_T[order[0]]
+            # The winner's final refinement does not wait for the check of its rivals: it runs
+            # beside it, and is redone only when a rival wins.
+            final = parallel.submit(self._final_refinement, src, tgt, best_T, gravity,
+                                    coarse_to_fine=False)
             info['ambiguity'], better = self._ambiguity(
                 src, tgt, refined_T[order], free_space, gravity, stride=stride, init=init)
             chosen = order[0]
@@ -569,6 +582,8 @@ class Registrar:
                 # pose the short re-scoring preferred: it is the answer, the other its rival.
                 chosen, best_T = order[better[0]], better[1]
                 info['runner_up_won'] = True
+                final.result()
+                final = None
             if chosen < num_chain:
                 winner_score = float(scores[candidates[chosen]])
             else:
@@ -586,10 +601,12 @@ class Registrar:
             info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
                                  if len(top) > 1 else 0.0)
             winner_score = float(scores[top[0]])
+            final = None
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
-        T = self._final_refinement(src, tgt, best_T, gravity,
-                                   coarse_to_fine=cfg.estimation.rescore_top == 0)
+        T = (final.result() if final is not None else
+             self._final_refinement(src, tgt, best_T, gravity,
+                                    coarse_to_fine=cfg.estimation.rescore_top == 0))
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
@@ -745,6 +762,11 @@ class Registrar:
                 value -= est.free_space_weight * violation
             return value
         return score
+
+    @staticmethod
+    def _scores(score, poses: np.ndarray) -> np.ndarray:
+        """(P,) ``score(T)`` of each of the (P, 4, 4) poses, spread over the thread pool."""
+        return np.array(parallel.thread_map(score, list(poses)), dtype=np.float64)
 
     def _allowed(self, poses: np.ndarray, values: np.ndarray, init: np.ndarray | None,
                  gravity: '_Gravity | None') -> np.ndarray:
