@@ -166,6 +166,21 @@ def test_dense_groups_collect_inliers_and_chunking_is_exact():
     assert rot.max() < 1.0 and trans.max() < 0.05
 
 
+def test_dense_groups_are_the_same_whatever_the_blocks_per_merge_and_threads(monkeypatch):
+    """Blocks merged one at a time on one thread, or eight at a time on three: the same groups
+    and scores to the bit (ties included: the scores of the hadamard mode repeat often)."""
+    src, tgt, inlier, _ = make_correspondences(8, n_in=300, n_out=900, noise=0.005)
+    seeds = np.flatnonzero(inlier)[:15]
+    out = []
+    for merge, threads in ((1, '1'), (8, '3'), (3, '2')):
+        monkeypatch.setattr(matching, 'DENSE_BLOCKS_PER_MERGE', merge)
+        monkeypatch.setenv('CROSS_PCR_THREADS', threads)
+        out.append(matching.dense_groups(src[seeds], tgt[seeds], src, tgt, 0.1, 40, chunk=64))
+    for groups, weights in out[1:]:
+        np.testing.assert_array_equal(groups, out[0][0])
+        np.testing.assert_array_equal(weights, out[0][1])
+
+
 def test_truncated_count_matches_brute_force_and_picks_truth():
     rng = np.random.default_rng(7)
     src = rng.uniform(-2, 2, (300, 3))

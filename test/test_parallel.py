@@ -39,6 +39,23 @@ def test_the_first_failing_item_raises(monkeypatch):
         parallel.thread_map(work, range(10))
 
 
+def test_a_failing_map_returns_only_after_every_item_has_ended(monkeypatch):
+    """No work of a failed call runs on after it (it would compete with the caller's next
+    call): the items still running when one fails finish before the error is raised."""
+    import time
+    monkeypatch.setenv('CROSS_PCR_THREADS', '3')
+    ended = []
+
+    def work(i):
+        if i == 0:
+            raise ValueError('first item')
+        time.sleep(0.05)
+        ended.append(i)
+    with pytest.raises(ValueError, match='first item'):
+        parallel.thread_map(work, range(6))
+    assert sorted(ended) == [1, 2, 3, 4, 5]
+
+
 def test_nested_maps_run_inline_instead_of_deadlocking(monkeypatch):
     monkeypatch.setenv('CROSS_PCR_THREADS', '2')
     inner = lambda i: parallel.thread_map(lambda j: (i, j), range(3))  # noqa: E731

@@ -15,6 +15,9 @@ from scipy.spatial import cKDTree
 
 from .parallel import thread_map
 
+#: Column blocks of :func:`dense_groups` scored (on the thread pool) between two merges.
+DENSE_BLOCKS_PER_MERGE = 8
+
 
 def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
                   tgt_b: np.ndarray, *, up: np.ndarray | None = None) -> np.ndarray:
@@ -211,15 +214,20 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
         idx, val = _topk_positive(scores, group_size)
         return np.where(idx >= 0, idx + start, -1), val
 
-    blocks = thread_map(block, range(0, len(src), chunk))
-    best_idx = np.hstack([np.full((A, 0), -1, dtype=np.int64)] + [b[0] for b in blocks])
-    best_val = np.hstack([np.zeros((A, 0), dtype=np.float32)] + [b[1] for b in blocks])
-    if best_idx.shape[1] > group_size:
-        # Blocks in column order and a stable sort: ties go to the lowest column, as within
-        # a block.
-        keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
-        best_idx = np.take_along_axis(best_idx, keep, axis=1)
-        best_val = np.take_along_axis(best_val, keep, axis=1)
+    best_idx = np.full((A, 0), -1, dtype=np.int64)
+    best_val = np.zeros((A, 0), dtype=np.float32)
+    starts = list(range(0, len(src), chunk))
+    for first in range(0, len(starts), DENSE_BLOCKS_PER_MERGE):
+        # A few blocks at a time on the thread pool, each merged in column order with a
+        # stable sort (ties go to the lowest column, as within a block): the same groups as
+        # one block at a time, with the memory of a few.
+        blocks = thread_map(block, starts[first:first + DENSE_BLOCKS_PER_MERGE])
+        best_idx = np.hstack([best_idx] + [b[0] for b in blocks])
+        best_val = np.hstack([best_val] + [b[1] for b in blocks])
+        if best_idx.shape[1] > group_size:
+            keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
+            best_idx = np.take_along_axis(best_idx, keep, axis=1)
+            best_val = np.take_along_axis(best_val, keep, axis=1)
     return best_idx, best_val
 
 

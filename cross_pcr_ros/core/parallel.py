@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Callable, Iterable, TypeVar
 
 from .errors import ConfigError
@@ -87,7 +87,10 @@ def thread_map(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
     threads = max_threads()
     if threads == 1 or len(items) < 2 or getattr(_inside, 'active', False):
         return [function(x) for x in items]
-    return list(_executor(threads).map(lambda x: _run_inside(lambda: function(x)), items))
+    futures = [_submit(threads, lambda x=x: function(x)) for x in items]
+    # Every item ends before the call returns or raises: no work of this call runs on after it.
+    wait(futures)
+    return [future.result() for future in futures]
 
 
 def submit(function: Callable[..., R], *args: object, **kwargs: object) -> 'Future[R]':
@@ -107,7 +110,14 @@ def submit(function: Callable[..., R], *args: object, **kwargs: object) -> 'Futu
         except Exception as exc:  # handed to the caller by result(), as from a thread
             future.set_exception(exc)
         return future
-    return _executor(threads).submit(_run_inside, lambda: function(*args, **kwargs))
+    return _submit(threads, lambda: function(*args, **kwargs))
+
+
+def _submit(threads: int, call: Callable[[], R]) -> 'Future[R]':
+    # Under the lock: a resize from another thread cannot shut the pool down between finding
+    # it and handing it the work.
+    with _lock:
+        return _executor(threads).submit(_run_inside, call)
 
 
 def _run_inside(call: Callable[[], R]) -> R:
@@ -119,11 +129,12 @@ def _run_inside(call: Callable[[], R]) -> R:
 
 
 def _executor(threads: int) -> ThreadPoolExecutor:
+    """The pool of ``threads`` workers (a new one when the size changed); call under
+    ``_lock``. A pool replaced here finishes the work it was given."""
     global _pool, _pool_threads
-    with _lock:
-        if _pool is None or _pool_threads != threads:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix='cross_pcr')
-            _pool_threads = threads
-        return _pool
+    if _pool is None or _pool_threads != threads:
+        if _pool is not None:
+            _pool.shutdown(wait=False)
+        _pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix='cross_pcr')
+        _pool_threads = threads
+    return _pool

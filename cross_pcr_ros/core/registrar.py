@@ -30,6 +30,7 @@ chain as restrict (``info['track_rejected']`` says why).
 
 from __future__ import annotations
 
+from concurrent import futures
 import copy
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -341,19 +342,21 @@ class Registrar:
                 timings['total'] = (time.perf_counter() - t_start) * 1e3
                 return RegistrationResult(timings_ms=timings, **_in_target_frame(tracked,
                                                                                  offset))
-        tick = time.perf_counter()
         wide = None
         if init is not None and guess_wide is None and self.config.estimation.rescore_top > 0:
             # The guess's wide refinement needs no descriptors: it runs beside them (on a
             # second core when the pool has one; the same computation either way).
-            wide = parallel.submit(self._guess_refinement, src, tgt, init, gravity)
-        src = self._described(src, None if gravity is None else -gravity.source_down)
-        timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
+            wide = parallel.submit(_timed, timings, 'guess_refinement', self._guess_refinement,
+                                   src, tgt, init, gravity)
+        tick = time.perf_counter()
+        try:
+            src = self._described(src, None if gravity is None else -gravity.source_down)
+            timings['prepare_source'] += (time.perf_counter() - tick) * 1e3
+        finally:
+            if wide is not None:
+                futures.wait([wide])  # no work of this call runs on after it
         if wide is not None:
-            tick = time.perf_counter()
             guess_wide = wide.result()
-            # What the refinement took beyond the descriptors (the wait for it).
-            timings['guess_refinement'] = (time.perf_counter() - tick) * 1e3
         core = self._match_and_estimate(src, tgt, init, timings, gravity, guess_wide=guess_wide)
         if tracked is not None:
             core['info']['track_rejected'] = tracked['reason']
@@ -472,6 +475,7 @@ class Registrar:
 
         hypotheses = np.zeros((0, 4, 4))
         group_pairs = np.zeros((0, 2), dtype=np.int64)
+        final = None  # the winner's final refinement when it runs beside the ambiguity check
         if len(pairs) >= 3:
             # 4. Key correspondences.
             if cfg.sparse.spectral:
@@ -570,38 +574,46 @@ class Registrar:
             allowed = order[np.isfinite(dense_fit[order])]
             order = allowed if len(allowed) else order[:1]
             best_T = refined_T[order[0]]
-            # The winner's final refinement does not wait for the check of its rivals: it runs
-            # beside it, and is redone only when a rival wins.
-            final = parallel.submit(self._final_refinement, src, tgt, best_T, gravity,
-                                    coarse_to_fine=False)
-            info['ambiguity'], better = self._ambiguity(
-                src, tgt, refined_T[order], free_space, gravity, stride=stride, init=init)
-            chosen = order[0]
-            if better is not None:
-                # Refined to convergence and scored on every point, the runner-up beats the
-                # pose the short re-scoring preferred: it is the answer, the other its rival.
-                chosen, best_T = order[better[0]], better[1]
-                info['runner_up_won'] = True
-                final.result()
-                final = None
-            if chosen < num_chain:
-                winner_score = float(scores[candidates[chosen]])
-            else:
-                info['winner'] = 'search'
-                if gravity is None:
-                    # Its up came from the chain's best pose, not from a measurement: only a
-                    # chain pose at the same place confirms it.
-                    rot, trans = relative_motion(best_T[None], refined_T[:num_chain])
-                    info['search_confirmed'] = bool(np.any(self._same_pose(rot, trans)))
-                winner_score = float(estimation.truncated_count_scores(
-                    best_T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
+            if parallel.spare_threads() > 1:
+                # The winner's final refinement does not wait for the check of its rivals: it
+                # runs beside it on another thread (and is redone when a rival wins).
+                final = parallel.submit(_timed, timings, 'refinement', self._final_refinement,
+                                        src, tgt, best_T, gravity, coarse_to_fine=False)
+            try:
+                info['ambiguity'], better = self._ambiguity(
+                    src, tgt, refined_T[order], free_space, gravity, stride=stride, init=init)
+                chosen = order[0]
+                if better is not None:
+                    # Refined to convergence and scored on every point, the runner-up beats the
+                    # pose the short re-scoring preferred: it is the answer, the other its
+                    # rival.
+                    chosen, best_T = order[better[0]], better[1]
+                    info['runner_up_won'] = True
+                    if final is not None:
+                        futures.wait([final])  # the refinement of a pose that lost
+                        timings.pop('refinement', None)
+                        final = None
+                if chosen < num_chain:
+                    winner_score = float(scores[candidates[chosen]])
+                else:
+                    info['winner'] = 'search'
+                    if gravity is None:
+                        # Its up came from the chain's best pose, not from a measurement: only
+                        # a chain pose at the same place confirms it.
+                        rot, trans = relative_motion(best_T[None], refined_T[:num_chain])
+                        info['search_confirmed'] = bool(np.any(self._same_pose(rot, trans)))
+                    winner_score = float(estimation.truncated_count_scores(
+                        best_T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
+            except BaseException:
+                if final is not None:
+                    futures.wait([final])  # no work of this call runs on after it
+                raise
             clock.lap('ambiguity')
         else:
             best_T = hypotheses[top[0]]
             info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
                                  if len(top) > 1 else 0.0)
             winner_score = float(scores[top[0]])
-            final = None
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
         T = (final.result() if final is not None else
@@ -1236,6 +1248,16 @@ class _Gravity:
     def height_error(self, T: np.ndarray) -> np.ndarray:
         """|height of the source origin under T (..., 4, 4) - the height given| [m]."""
         return np.abs(-(T[..., :3, 3] @ self.target_down) - self.height)
+
+
+def _timed(timings: dict[str, float], stage: str, function, *args, **kwargs):
+    """``function(*args, **kwargs)``, its wall time [ms] added to ``timings[stage]``: for a
+    stage that runs beside another one (the two then overlap in time)."""
+    start = time.perf_counter()
+    try:
+        return function(*args, **kwargs)
+    finally:
+        timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - start) * 1e3
 
 
 class _Clock:
