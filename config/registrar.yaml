@@ -75,7 +75,8 @@ registrar:
       second_order: 'hadamard'
       # Refined correspondences kept per key correspondence. Range [1, 500].
       k_filter: 20
-      # Cap on candidate sparse correspondences (highest similarity kept). Range [16, 100000].
+      # Cap on candidate sparse correspondences (highest similarity kept); the consistency matrices
+      # are its square (10000: 400 MB each). Range [16, 10000].
       max_candidates: 4000
     dense:
       # Run the dense stage; off = one-stage (sparse only) ablation.

@@ -529,6 +529,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         raise InputError('--radius-m and --radius-deg need --init (they bound the registrations '
                          'around it)')
     config = _load_config(args)
+    for path, what in ((args.output, '--output'), (args.results, '--results')):
+        if path is not None:
+            _writable(path, what)   # before the registrations, not after them
     init = None
     trust: dict[str, float] = {}
     if args.init is not None:
@@ -650,6 +653,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation.evaluate import evaluate, format_table, load_manifest
 
     config = _load_config(args)
+    if args.output is not None:
+        _writable(args.output, '--output')   # before the registrations, not after them
     ablation_options = {'--ablation-checkpoint': args.ablation_checkpoints,
                         '--ablation-rows': args.ablation_rows,
                         '--ablation-data': args.ablation_data,
@@ -760,6 +765,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f'wrote {png}')
         return 0
     config = _load_config(args)
+    _writable_folder(args.output_dir, '--output-dir')   # before the half hour of runs
     seeds = bench.QUICK_SEEDS if args.quick else bench.DEFAULT_SEEDS
     sfm_seeds = bench.QUICK_SFM_SEEDS if args.quick else None
     if args.synthetic_seeds is not None:
@@ -801,7 +807,7 @@ def _cmd_scaling(args: argparse.Namespace) -> int:
             return default
         try:
             values = tuple(int(float(v)) for v in text.split(',') if v.strip())
-        except ValueError:
+        except (ValueError, OverflowError):   # 'inf' as well as 'many'
             values = ()
         if not values or min(values) < 100:
             raise InputError(f'sizes must be integers >= 100, got {text!r}')
@@ -809,6 +815,7 @@ def _cmd_scaling(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise InputError('--repeats must be >= 1')
+    _writable_folder(args.output_dir, '--output-dir')
     report = scaling.run_scaling(
         source_sizes=sizes(args.source_sizes, scaling.SOURCE_SIZES),
         map_sizes=sizes(args.map_sizes, scaling.MAP_SIZES), repeats=args.repeats,
@@ -936,7 +943,16 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     log = args.out / 'synth.json'
-    document = json.loads(log.read_text()) if log.exists() else {'invocations': []}
+    document = {'invocations': []}
+    if log.exists():
+        try:
+            document = json.loads(log.read_text())
+            if not isinstance(document, dict) or not isinstance(document.get('invocations'),
+                                                                 list):
+                raise ValueError('no list of invocations')
+        except ValueError as exc:
+            raise InputError(f'{log}: not a log of cross-pcr synth ({exc}); the samples are '
+                             'written, move it away to start a new log') from exc
     document['invocations'].append({
         'command': [PROG, *args.argv], 'version': __version__, 'data_config': config.to_dict(),
         'augment': augment, 'from': None if args.real is None else str(args.real),
@@ -1137,9 +1153,32 @@ def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) 
         raise InputError(f'{what}: {parent} is not writable')
 
 
+def _writable_folder(path: Path, what: str) -> None:
+    """Refuse an output folder that is a file, or that cannot be created or written."""
+    import os
+
+    from .core.errors import InputError
+
+    if path.exists() and not path.is_dir():
+        raise InputError(f'{what}: {path} is a file, not a folder')
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f'{what}: cannot create {path}: {parent} is a file')
+    if not os.access(parent, os.W_OK):
+        raise InputError(f'{what}: {parent} is not writable')
+
+
 def _write_json(path: Path, document: Any) -> None:
+    """Write a JSON document whole or not at all (through a file beside it): an interrupted
+    write leaves the previous document."""
+    import os
+
     _parent(path)
-    path.write_text(json.dumps(document, indent=2) + '\n')
+    partial = path.with_name(path.name + '.partial')
+    partial.write_text(json.dumps(document, indent=2) + '\n')
+    os.replace(partial, path)
 
 
 def _parent(path: Path) -> None:

@@ -668,3 +668,26 @@ def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypa
     assert seen == [(0.5, 20.0), (extrinsics.CALIBRATION_RADIUS_M,
                                   extrinsics.CALIBRATION_RADIUS_DEG),
                     (0.4, extrinsics.CALIBRATION_RADIUS_DEG)]
+
+
+def test_calibrate_evaluate_and_benchmarks_check_their_outputs_first(tmp_path, capsys):
+    """An output that cannot be written stops the run before any registration (and before a
+    benchmark's half hour), not after it."""
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('x')
+    cloud = tmp_path / 'c.npy'
+    np.save(cloud, np.zeros((10, 3), dtype=np.float32))
+    manifest = tmp_path / 'm.json'
+    manifest.write_text('[]')
+    for argv, message in (
+            (['calibrate', cloud, '-t', cloud, '--output', tmp_path], 'is a folder'),
+            (['calibrate', cloud, '-t', cloud, '--results', blocker / 'r.json'], 'is a file'),
+            (['evaluate', manifest, '-o', tmp_path], 'is a folder'),
+            (['bench', '--output-dir', blocker], 'is a file, not a folder'),
+            (['scaling', '--output-dir', blocker / 'docs'], 'is a file')):
+        _user_error(capsys, *argv, match=message)
+
+
+def test_scaling_sizes_that_are_not_finite_are_user_errors(capsys):
+    for text in ('inf', '1e400', 'nan'):
+        _user_error(capsys, 'scaling', '--source-sizes', text, match='sizes must be integers')

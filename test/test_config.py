@@ -54,3 +54,31 @@ def test_every_leaf_is_documented_and_ros_typed():
         assert spec.type in (bool, int, float, str), spec.key
         if spec.choices:
             assert spec.default in spec.choices
+
+
+def test_ros_parameter_files_merge_wildcard_and_node_sections(tmp_path):
+    """ROS applies the /** section and then the node's own; a namespaced node (ns: node:) is
+    read as well; sections of two different nodes are refused, not half read."""
+    path = tmp_path / 'params.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    seed: 3\n    sparse:\n      top_k: 4\n'
+                    'registrar:\n  ros__parameters:\n    sparse:\n      top_k: 2\n')
+    config = RegistrarConfig.from_yaml(path)
+    assert (config.seed, config.sparse.top_k) == (3, 2)
+    path.write_text('robot:\n  registrar:\n    ros__parameters:\n      sparse.top_k: 5\n')
+    assert RegistrarConfig.from_yaml(path).sparse.top_k == 5
+    path.write_text('registrar:\n  ros__parameters:\n    seed: 1\n'
+                    'other:\n  ros__parameters:\n    seed: 2\n')
+    with pytest.raises(ConfigError, match='several nodes'):
+        RegistrarConfig.from_yaml(path)
+
+
+def test_odd_keys_and_values_are_config_errors_or_taken():
+    import numpy as np
+    with pytest.raises(ConfigError, match='unknown config key'):
+        RegistrarConfig.from_dict({1: 2, 'x': 3})
+    assert RegistrarConfig.from_dict({'sparse': {'mutual': np.True_}}).sparse.mutual is True
+    with pytest.raises(ConfigError, match='must exceed pyramid.min_range'):
+        RegistrarConfig().replace(**{'pyramid.min_range': 5.0, 'pyramid.max_range': 1.0})
+    assert RegistrarConfig().replace(**{'pyramid.min_range': 5.0}).pyramid.max_range == 0.0
+    with pytest.raises(ConfigError, match='sparse.max_candidates must be <='):
+        RegistrarConfig().replace(**{'sparse.max_candidates': 50_000})

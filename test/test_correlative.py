@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.core import InputError, Registrar, RegistrarConfig
+from cross_pcr_ros.core import correlative as correlative_module
 from cross_pcr_ros.core.correlative import yaw_translation_search
 from cross_pcr_ros.core.geometry import relative_motion, transform_points
 
@@ -721,3 +722,33 @@ def test_turns_off_adds_no_turned_poses():
     for result in (on, off):
         rot, trans = relative_motion(result.T_target_source, gt)
         assert rot < 2.0 and trans < 0.1, (rot, trans)
+
+
+def test_a_grid_smaller_than_the_peaks_asked_for_still_gives_its_best_poses():
+    """A tiny cloud makes a grid of a hundred-odd cells; asking for 16 peaks per turn (the
+    turned alternatives ask for 4 x search.turn_candidates) must not fail."""
+    poses, scores = yaw_translation_search(
+        np.zeros((1, 3)), np.zeros((1, 3)), up=np.array([0.0, 0.0, 1.0]), cell=0.2,
+        yaw_steps=1, peaks_per_yaw=16)
+    assert len(poses) >= 1 and scores[0] == pytest.approx(1.0)
+
+
+def test_the_grid_stays_within_max_cells_for_a_long_flat_map(monkeypatch):
+    """The cell grows until the whole grid (padding included) is within the cap, also for a
+    map long in one direction and flat (where a cube-root growth alone leaves it 2x over)."""
+    from scipy import fft
+    shapes = []
+    forward = fft.rfftn
+
+    def recording(a, s=None, **kw):
+        shapes.append(tuple(s))
+        return forward(a, s, **kw)
+    monkeypatch.setattr(correlative_module.fft, 'rfftn', recording)
+    rng = np.random.default_rng(0)
+    target = np.column_stack([rng.uniform(0, 200, 20000), rng.uniform(0, 200, 20000),
+                              rng.uniform(0, 0.3, 20000)])
+    source = rng.uniform(-1, 1, (500, 3))
+    yaw_translation_search(source, target, up=np.array([0.0, 0.0, 1.0]), cell=0.2,
+                                       yaw_steps=1, max_cells=500_000)
+    # The FFT sizes are the grid's dimensions rounded up to fast lengths (up to 1.25x each).
+    assert shapes and np.prod(shapes[0]) <= 500_000 * 1.25 ** 3

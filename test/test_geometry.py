@@ -134,3 +134,38 @@ def test_constant_velocity_prior_is_the_motion_continued_or_none():
     turn = np.eye(4)
     turn[:3, :3] = Rotation.from_euler('z', 40.0, degrees=True).as_matrix()
     assert predict([(10.0, np.eye(4)), (10.5, turn)], 11.0) is None  # a 40 deg step
+
+
+def test_align_vectors_is_exact_for_nearly_opposite_directions():
+    """Where a and b are a hair from opposite, the cross product is mostly rounding: the turn
+    must still put a on b to machine precision."""
+    from cross_pcr_ros.core.geometry import align_vectors
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(300):
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        p = np.cross(a, rng.normal(size=3))
+        for eps in (1e-11, 1e-9, 1e-7):
+            b = -a + eps * p / np.linalg.norm(p)
+            R = align_vectors(a, b)
+            worst = max(worst, np.linalg.norm(R @ a - b / np.linalg.norm(b)))
+            assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert worst < 1e-12
+
+
+def test_integer_coordinates_far_out_keep_their_local_origin():
+    from cross_pcr_ros.core.geometry import as_local_points
+    rng = np.random.default_rng(0)
+    local = rng.integers(0, 3000, (500, 3))
+    points = local + np.array([4_500_000, 300_000, 10])
+    xyz, origin = as_local_points(points.astype(np.int64))
+    np.testing.assert_allclose(xyz + origin, points, atol=1e-3)
+    assert origin[0] > 4e6
+
+
+def test_an_infinite_value_does_not_make_a_cloud_far():
+    from cross_pcr_ros.core.geometry import reaches_far
+    assert not reaches_far(np.array([[1.0, 2.0, np.inf], [np.nan, 0.0, 0.0]]))
+    assert reaches_far(np.array([[1.0, 2.0, np.inf], [2e4, 0.0, 0.0]]))
+

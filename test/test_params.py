@@ -160,6 +160,9 @@ def test_bad_override_fails_the_start(node):
 
 def test_validate_parameters_without_a_node():
     assert validate_parameters({'sparse.top_k': 2}, {}) is None
+    # `ros2 param set` sends 1e-2 as a string (YAML 1.1): a number for the ros.* reals too.
+    assert validate_parameters({'ros.max_frame_age': '1e-2'}, {}) is None
+    assert 'ros.max_frame_age' in validate_parameters({'ros.max_frame_age': 'soon'}, {})
     assert 'sparse.top_k' in validate_parameters({'sparse.top_k': 0}, {})
     assert 'ros.max_frame_age' in validate_parameters({'ros.max_frame_age': -1.0}, {})
     assert 'ros.min_points' in validate_parameters({'ros.min_points': 1.5}, {})

@@ -446,3 +446,20 @@ def test_train_runs_under_torchrun_with_two_cpu_ranks(tmp_path):
     model, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 2
     assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_synth_refuses_a_damaged_log_in_one_line(tmp_path, capsys):
+    """A synth.json cut short (an interrupted write) or of another shape is named in a clear
+    error, not a traceback; the log is written whole through a file beside it."""
+    cache = tmp_path / 'cache'
+    argv = ['synth', '--out', str(cache), '--seeds', '10003:10004', '--kind', 'same',
+            *_sets('--set', TINY_DATA)]
+    assert cli.main(argv) == 0
+    assert json.loads((cache / 'synth.json').read_text())['invocations']
+    assert not list(cache.glob('*.partial'))
+    capsys.readouterr()
+    for damaged in ('{"invocations": [', '[1, 2]'):
+        (cache / 'synth.json').write_text(damaged)
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert 'not a log of cross-pcr synth' in err and 'Traceback' not in err, err

@@ -21,6 +21,8 @@ import re
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+import numpy as np
+
 from .errors import ConfigError
 
 #: Top-level key of a parameter file that holds the node's own settings (not the core's).
@@ -129,8 +131,8 @@ class SparseMatchingConfig:
     k_filter: int = param(
         20, 'Refined correspondences kept per key correspondence.', low=1, high=500)
     max_candidates: int = param(
-        4000, 'Cap on candidate sparse correspondences (highest similarity kept).', low=16,
-        high=100_000)
+        4000, 'Cap on candidate sparse correspondences (highest similarity kept); the '
+        'consistency matrices are its square (10000: 400 MB each).', low=16, high=10_000)
 
 
 @dataclass(frozen=True)
@@ -376,7 +378,13 @@ class RegistrarConfig:
 
         :raises ConfigError: on an unknown key or a bad value, naming its dotted path.
         """
-        return _build(cls, data or {}, '')
+        config = _build(cls, data or {}, '')
+        pyramid = config.pyramid
+        if 0 < pyramid.max_range <= pyramid.min_range:
+            raise ConfigError(f'pyramid.max_range ({pyramid.max_range:g} m) must exceed '
+                              f'pyramid.min_range ({pyramid.min_range:g} m), or be 0 (off): '
+                              'no source point would be left')
+        return config
 
     @classmethod
     def from_flat(cls, flat: Mapping[str, Any]) -> 'RegistrarConfig':
@@ -387,8 +395,10 @@ class RegistrarConfig:
     def from_yaml(cls, path: str | Path) -> 'RegistrarConfig':
         """Load a plain nested YAML file or a ROS 2 parameter file.
 
-        In a ROS 2 parameter file the first node's ``ros__parameters`` are read and its ``ros``
-        section (the node's own settings) is skipped.
+        In a ROS 2 parameter file the ``ros__parameters`` of wildcard sections (``/**``) and
+        then of the node's own section (``node:`` or ``namespace: node:``) are read, later
+        ones overriding earlier ones, and the ``ros`` section (the node's own settings) is
+        skipped; a file with the sections of two different nodes is refused.
         """
         return cls.from_dict(load_yaml_tree(path))
 
@@ -477,21 +487,55 @@ def load_yaml_tree(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f'cannot read config file {path}: {exc}') from None
     if not isinstance(data, dict):
         raise ConfigError(f'config file {path} must hold a mapping, got {type(data).__name__}')
-    for value in data.values():
-        if isinstance(value, dict) and 'ros__parameters' in value:
-            data = value['ros__parameters'] or {}
-            break
+    sections = list(_ros_sections(data, ''))
+    if sections:
+        data = _merged_ros_parameters(path, sections)
     data = dict(_unflatten(data))
     data.pop(ROS_SECTION, None)
     return data
 
 
 # -- internals ------------------------------------------------------------------------------------
+def _ros_sections(tree: Mapping[Any, Any], path: str) -> Iterator[tuple[str, Any]]:
+    """``(node path, parameters)`` of every ``ros__parameters`` section of a ROS 2 parameter
+    file, at any depth (``node:`` or ``namespace: node:``), in file order."""
+    for key, value in tree.items():
+        if not isinstance(value, Mapping):
+            continue
+        name = f'{path}/{key}'.replace('//', '/')
+        if 'ros__parameters' in value:
+            yield name, value['ros__parameters'] or {}
+        else:
+            yield from _ros_sections(value, name)
+
+
+def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[str, Any]:
+    """One node's parameters from the sections of a ROS 2 parameter file: those of wildcard
+    names (``/**``) first, then the node's own, later ones overriding earlier ones, as ROS
+    applies them. A file with sections for two different nodes is refused: which of them is
+    meant is not known here."""
+    named = sorted({name for name, _ in sections if '*' not in name})
+    if len(named) > 1:
+        raise ConfigError(f'{path} holds the parameters of several nodes ({", ".join(named)}): '
+                          'keep only those of the registrar (wildcard sections such as /** '
+                          'may stay)')
+    merged: dict[str, Any] = {}
+    for wildcard in (True, False):
+        for name, parameters in sections:
+            if ('*' in name) != wildcard:
+                continue
+            if not isinstance(parameters, Mapping):
+                raise ConfigError(f'{path}: the ros__parameters of {name} must be a mapping, '
+                                  f'got {type(parameters).__name__}')
+            _merge(merged, _unflatten(parameters))
+    return merged
+
+
 def _build(cls: type, data: Mapping[str, Any], prefix: str) -> Any:
     if not isinstance(data, Mapping):
         raise ConfigError(f'{prefix.rstrip(".") or "config"} must be a mapping, got {data!r}')
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)
     if unknown:
         raise ConfigError(f'unknown config key {prefix}{unknown[0]} (known under '
                           f'{prefix.rstrip(".") or "the root"}: {", ".join(fields)})')
@@ -512,6 +556,8 @@ def _build(cls: type, data: Mapping[str, Any], prefix: str) -> Any:
 def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
     kind = type(default)
     if kind is bool:
+        if isinstance(value, np.bool_):
+            value = bool(value)   # a value from an array, as numpy's integers are taken
         if not isinstance(value, bool):
             raise ConfigError(f'{key} must be a bool, got {value!r}')
     elif kind is int:

@@ -98,6 +98,11 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     if np.prod((n_a + n_b).astype(np.float64)) > max_cells:
         cell *= (np.prod((n_a + n_b).astype(np.float64)) / max_cells) ** (1 / 3)
         n_a, n_b = shapes(cell)
+        # The padding cells and a flat extent do not shrink with the cube root: grow on until
+        # the grid is within the cap.
+        while np.prod((n_a + n_b).astype(np.float64)) > max_cells:
+            cell *= 1.05
+            n_a, n_b = shapes(cell)
     b_lo = t_lo - cell
     a_lo = np.array([-radius - cell / 2, -radius - cell / 2, z_lo - cell / 2])
     size = [fft.next_fast_len(int(n)) for n in n_a + n_b]
@@ -151,7 +156,8 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         if allowed_z is not None:
             corr[:, :, ~allowed_z] = -np.inf
         flat = corr.ravel()
-        best = np.argpartition(flat, -8 * peaks_per_yaw)[-8 * peaks_per_yaw:]
+        m = min(8 * peaks_per_yaw, flat.size)  # a tiny grid has fewer cells than that
+        best = np.argpartition(flat, -m)[-m:]
         best = best[np.argsort(-flat[best])]
         kept: list[np.ndarray] = []
         for f in best:

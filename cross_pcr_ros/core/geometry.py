@@ -55,7 +55,9 @@ def reaches_far(values: np.ndarray) -> bool:
     if values.size == 0:
         return False
     with np.errstate(invalid='ignore'):
-        return bool(np.fmax.reduce(np.abs(values), axis=None) > LARGE_COORDINATE)
+        magnitude = np.abs(values)
+        # inf is not a coordinate (a dropped return): only finite entries count.
+        return bool(np.any((magnitude > LARGE_COORDINATE) & np.isfinite(magnitude)))
 
 
 def as_local_points(points: object, name: str = 'points', *,
@@ -74,6 +76,9 @@ def as_local_points(points: object, name: str = 'points', *,
         array = np.asarray(points)
     except (TypeError, ValueError) as exc:
         raise InputError(f'{name} is not array-like: {exc}') from exc
+    if np.issubdtype(array.dtype, np.integer):
+        # Integer coordinates (millimetres, say) are exact: float64 keeps them so far out.
+        array = array.astype(np.float64)
     if (array.ndim != 2 or array.shape[1] < 3 or len(array) == 0
             or (array.shape[0] in (3, 4) and array.shape[1] > 4)
             or not np.issubdtype(array.dtype, np.floating)):
@@ -319,7 +324,14 @@ def align_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         helper = np.eye(3)[int(np.argmin(np.abs(a)))]
         perp = np.cross(a, helper)
         return axis_angle_matrix(perp / np.linalg.norm(perp), np.pi)
-    return axis_angle_matrix(cross / sin, np.arctan2(sin, cos))
+    axis = cross / sin
+    if sin < 1e-6:
+        # Nearly opposite (or parallel): the cross product's rounding is then a large part of
+        # it, along a and b; only its part perpendicular to both is the axis.
+        axis = axis - (axis @ a) * a
+        axis = axis - (axis @ b) * b
+        axis /= np.linalg.norm(axis)
+    return axis_angle_matrix(axis, np.arctan2(sin, cos))
 
 
 def turn_about_centroid(levels, R: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
