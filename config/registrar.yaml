@@ -144,7 +144,8 @@ registrar:
       # acceptance.distinct_rotation) are distinct candidates. [voxels] Range [0, inf].
       distinct_translation: 6.0
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
-      # cell grows beyond it. Range [10000, 2e+08].
+      # cell grows beyond it. Each thread of the block pool holds a grid of its own while the turns
+      # run side by side (about 24 bytes per cell). Range [10000, 2e+08].
       max_cells: 500000
       # Correlate horizontal surfaces and the two wall directions of the target separately: a
       # source point scores only near target surfaces of its own orientation (ranks the truth

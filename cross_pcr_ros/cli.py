@@ -931,6 +931,18 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if clash:
             _log.warning('%d of the seeds are benchmark test seeds (1000-1099)', len(clash))
         dataset = data.SyntheticPairDataset(seeds, config, augment=augment)
+    log = args.out / 'synth.json'
+    document = {'invocations': []}
+    if log.exists():
+        # Checked before the samples are made, not after.
+        try:
+            document = json.loads(log.read_text())
+            if not isinstance(document, dict) or not isinstance(document.get('invocations'),
+                                                                 list):
+                raise ValueError('no list of invocations')
+        except (OSError, ValueError) as exc:
+            raise InputError(f'{log}: not a log of cross-pcr synth ({exc}); move it away to '
+                             'start a new log') from exc
     bar, lines = ProgressBar(len(dataset), 'pair', label='synth'), []
 
     def on_sample(done: int, total: int, sample: Any) -> None:
@@ -942,17 +954,6 @@ def _cmd_synth(args: argparse.Namespace) -> int:
                                    overwrite=args.overwrite)
     finally:
         bar.close()
-    log = args.out / 'synth.json'
-    document = {'invocations': []}
-    if log.exists():
-        try:
-            document = json.loads(log.read_text())
-            if not isinstance(document, dict) or not isinstance(document.get('invocations'),
-                                                                 list):
-                raise ValueError('no list of invocations')
-        except ValueError as exc:
-            raise InputError(f'{log}: not a log of cross-pcr synth ({exc}); the samples are '
-                             'written, move it away to start a new log') from exc
     document['invocations'].append({
         'command': [PROG, *args.argv], 'version': __version__, 'data_config': config.to_dict(),
         'augment': augment, 'from': None if args.real is None else str(args.real),
@@ -1177,8 +1178,12 @@ def _write_json(path: Path, document: Any) -> None:
 
     _parent(path)
     partial = path.with_name(path.name + '.partial')
-    partial.write_text(json.dumps(document, indent=2) + '\n')
-    os.replace(partial, path)
+    try:
+        partial.write_text(json.dumps(document, indent=2) + '\n')
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
 
 
 def _parent(path: Path) -> None:

@@ -744,11 +744,15 @@ def test_the_grid_stays_within_max_cells_for_a_long_flat_map(monkeypatch):
         shapes.append(tuple(s))
         return forward(a, s, **kw)
     monkeypatch.setattr(correlative_module.fft, 'rfftn', recording)
+    # FFT sizes as the grid's own: the cap is then checked exactly.
+    monkeypatch.setattr(correlative_module.fft, 'next_fast_len', lambda n: n)
     rng = np.random.default_rng(0)
     target = np.column_stack([rng.uniform(0, 200, 20000), rng.uniform(0, 200, 20000),
                               rng.uniform(0, 0.3, 20000)])
     source = rng.uniform(-1, 1, (500, 3))
     yaw_translation_search(source, target, up=np.array([0.0, 0.0, 1.0]), cell=0.2,
                                        yaw_steps=1, max_cells=500_000)
-    # The FFT sizes are the grid's dimensions rounded up to fast lengths (up to 1.25x each).
-    assert shapes and np.prod(shapes[0]) <= 500_000 * 1.25 ** 3
+    assert shapes and np.prod(shapes[0]) <= 500_000
+    with pytest.raises(InputError, match='max_cells'):
+        yaw_translation_search(source, target, up=np.array([0.0, 0.0, 1.0]), cell=0.2,
+                               max_cells=300)

@@ -227,7 +227,9 @@ class SearchConfig:
         'acceptance.distinct_rotation) are distinct candidates.', unit='voxels', low=0.0)
     max_cells: int = param(
         500_000, 'Cap on the cells of the search grid (the target bounding box plus the '
-        'source extent); the cell grows beyond it.', low=10_000, high=200_000_000)
+        'source extent); the cell grows beyond it. Each thread of the block pool holds a grid '
+        'of its own while the turns run side by side (about 24 bytes per cell).',
+        low=10_000, high=200_000_000)
     normal_channels: bool = param(
         False, 'Correlate horizontal surfaces and the two wall directions of the target '
         'separately: a source point scores only near target surfaces of its own orientation '
@@ -460,6 +462,10 @@ def leaf_specs(cls: type = RegistrarConfig, prefix: str = '') -> Iterator[LeafSp
                        meta.get('low'), meta.get('high'), meta.get('choices'))
 
 
+#: The node's default name (``ros2 run cross_pcr_ros registrar``), as a ROS 2 parameter file
+#: names it.
+NODE_NAME = 'registrar'
+
 #: A YAML 1.2 float without a dot or with an exponent only (``1e-2``), which PyYAML's YAML 1.1
 #: reads as a string.
 _YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?')
@@ -514,6 +520,10 @@ def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[
     names (``/**``) first, then the node's own, later ones overriding earlier ones, as ROS
     applies them. A file with sections for two different nodes is refused: which of them is
     meant is not known here."""
+    # A wildcard section applies to every node when its last part is one (/**, /ns/*), and
+    # to this one when that part is its name (/**/registrar); /**/other_node is another's.
+    sections = [(name, parameters) for name, parameters in sections
+                if '*' not in name or name.rsplit('/', 1)[-1] in ('*', '**', NODE_NAME)]
     named = sorted({name for name, _ in sections if '*' not in name})
     if len(named) > 1:
         raise ConfigError(f'{path} holds the parameters of several nodes ({", ".join(named)}): '

@@ -29,6 +29,8 @@ from .geometry import align_vectors
 from .parallel import thread_map
 from .pointcloud import WORKERS, dominant_axes
 
+#: Smallest ``max_cells``: the grid's padding alone takes several cells along each axis.
+MIN_CELLS = 1000
 #: A normal within this cosine of up is a horizontal surface's (floor, table, ceiling).
 HORIZONTAL_COS = 0.7
 #: A target cell is occupied in a channel when one of its points weighs at least this there.
@@ -69,9 +71,10 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         raise InputError('the correlative search needs points in both clouds')
     if not (np.isfinite(S).all() and np.isfinite(Q).all()):
         raise InputError('the correlative search got non-finite points')
-    if not cell > 0 or yaw_steps < 1 or peaks_per_yaw < 1:
+    if not cell > 0 or yaw_steps < 1 or peaks_per_yaw < 1 or not max_cells >= MIN_CELLS:
         raise InputError(f'bad search settings: cell {cell}, yaw_steps {yaw_steps}, '
-                         f'peaks_per_yaw {peaks_per_yaw}')
+                         f'peaks_per_yaw {peaks_per_yaw}, max_cells {max_cells} (at least '
+                         f'{MIN_CELLS})')
     split = source_normals is not None and target_normals is not None
     if split:
         Sn = np.asarray(source_normals, dtype=np.float64).reshape(-1, 3)

@@ -616,9 +616,12 @@ class Registrar:
             winner_score = float(scores[top[0]])
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
-        T = (final.result() if final is not None else
-             self._final_refinement(src, tgt, best_T, gravity,
-                                    coarse_to_fine=cfg.estimation.rescore_top == 0))
+        if final is not None:
+            T = final.result()
+            clock.last = time.perf_counter()  # its own time is counted, not the wait for it
+        else:
+            T = self._final_refinement(src, tgt, best_T, gravity,
+                                       coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose.
         rot, trans = relative_motion(T[None], hypotheses)
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
