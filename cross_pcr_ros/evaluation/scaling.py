@@ -349,7 +349,10 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         total = report.profile.get('total', math.nan)
         lines += ['## Where the time goes (largest source, map prepared once)', '',
                   'Median wall time per stage of the registrar (`RegistrationResult.timings_ms`) '
-                  'over the runs of the largest source of the source sweep:', '',
+                  'over the runs of the largest source of the source sweep. With more than one '
+                  'thread in the block pool two stages run beside others and keep their own '
+                  'times (`guess_refinement` beside `prepare_source`, `refinement` beside '
+                  '`ambiguity`), so the shares add up to more than 100 %:', '',
                   '| stage | time [ms] | share |', '|---|---|---|']
         for name, ms in sorted(report.profile.items(), key=lambda kv: -kv[1]):
             if name != 'total':
