@@ -104,6 +104,28 @@ def test_result_is_read_only(easy_case):
     with pytest.raises(AttributeError):
         result.time_s = 0.0
     assert repr(result).startswith('BaselineResult(fgr')
+    with pytest.raises(ValueError):
+        result.correspondences_source[0, 0] = 2.0
+
+
+def test_putative_matches_are_found_after_the_call_once(easy_case, monkeypatch):
+    """The FPFH matches that IR is measured on are found when first asked for, after the
+    method returned: neither their time nor their memory is the method's. Asked again, the
+    same arrays come back."""
+    source, T, _ = easy_case
+    calls = []
+    real = baselines._feature_matches
+
+    def counting(*args):
+        calls.append(1)
+        return real(*args)
+    monkeypatch.setattr(baselines, '_feature_matches', counting)
+    result = baselines.fpfh_ransac(source, metrics.transform_points(T, source), voxel_size=0.1)
+    assert calls == []
+    first = result.correspondences_source
+    assert len(first) > 0 and calls == [1]
+    assert result.correspondences_source is first and len(result.correspondences_target) == \
+        len(first) and calls == [1]
 
 
 def test_bad_inputs():

@@ -447,6 +447,106 @@ def test_gravity_has_its_own_ambiguity_threshold(monkeypatch, with_gravity):
             assert result.reason.startswith('ambiguous') and f'acceptance.{name} ' in result.reason
 
 
+def test_max_ambiguity_one_never_rejects_as_ambiguous(monkeypatch):
+    """acceptance.max_ambiguity 1 is documented as "never reject as ambiguous": a rival that
+    ties the winner (ratio 1.0) must not reject the answer then."""
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(10.0, [0.2, -0.1, 0.0])
+    source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
+    for limit, rejected in ((1.0, False), (0.99, True)):
+        registrar = Registrar(RegistrarConfig().replace(**{'acceptance.max_ambiguity': limit}))
+        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, **k: (1.0, None))
+        result = registrar.register(source, corner, init_T_target_source=gt)
+        assert result.reason.startswith('ambiguous') is rejected, result.reason
+
+
+def test_the_weak_rival_shortcut_uses_the_gravity_threshold(monkeypatch):
+    """Given gravity the verdict compares with max_ambiguity_gravity: a rival under half of
+    max_ambiguity but not under half of max_ambiguity_gravity still gets its full refinement
+    (the shortcut must not settle it at its subset ratio by the other threshold)."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(11)
+    scene = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(25.0, [0.3, 0.1, 0.0])
+    registrar, src, tgt = prepared_without_free_space(view_of(scene, gt, [3.2, 1.2], 2.5), scene)
+    free_space = estimation.FreeSpaceTest(src.dense)
+    subset_score = registrar._scorer(src, tgt, free_space, 4)
+    weak = pose(60.0, [0.3, 0.0, 0.0]) @ gt  # a turn: upright, about a fifth lands
+    quick = max(subset_score(weak), 0.0) / subset_score(gt)
+    gravity = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
+    calls = []
+
+    def no_refinement(src_, tgt_, T, **kwargs):
+        calls.append(kwargs.get('points'))
+        return T
+    # Thresholds around the rival's subset ratio: under half of the one, over half of the other.
+    for plain, with_gravity, full in ((2.2 * quick, 1.6 * quick, True),
+                                      (1.6 * quick, 2.2 * quick, False)):
+        config = registrar.config.replace(**{'acceptance.max_ambiguity': min(plain, 1.0),
+                                             'acceptance.max_ambiguity_gravity':
+                                                 min(with_gravity, 1.0)})
+        strict = Registrar(config)
+        monkeypatch.setattr(strict, '_refine', no_refinement)
+        calls.clear()
+        strict._ambiguity(src, tgt, np.stack([gt, weak]), free_space, gravity, stride=4)
+        assert (len(calls) == 2) is full, (quick, plain, with_gravity, len(calls))
+
+
+def test_without_rescoring_the_prior_still_rules_hypotheses_out(monkeypatch):
+    """estimation.rescore_top 0 ranks the raw hypotheses by their sparse counts: in restrict
+    mode one beyond the prior's radii (kept by the loose pre-filter) may neither win nor count
+    as a rival, as on the re-scored path."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(10.0, [0.2, -0.1, 0.0])
+    source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
+    registrar = Registrar(RegistrarConfig().replace(**{
+        'estimation.rescore_top': 0, 'prior.mode': 'restrict', 'search.enabled': False}))
+    far = pose(0.0, [1.3, 0.0, 0.0]) @ gt  # 1.3 m: within the pre-filter's 1.5 m, not 1 m
+    monkeypatch.setattr(registrar, '_dense_stage',
+                        lambda *a, **k: (np.stack([far, gt]), np.zeros((0, 2), np.int64)))
+    monkeypatch.setattr(estimation, 'truncated_count_scores',
+                        lambda hyps, *a, **k: np.array([0.9, 0.6, 0.6][:len(hyps)]))
+    result = registrar.register(source, corner, init_T_target_source=gt)
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert trans < 0.1 and not result.reason.startswith('far_from_prior'), result.reason
+    assert result.info['ambiguity'] == 0.0
+
+
+def test_gicp_refinement_keeps_gravity(monkeypatch):
+    """refinement.method gicp cannot hold a pose upright: given gravity the upright
+    refinements run point-to-plane about the vertical (GICP only where no gravity is held)."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    gt = pose(10.0, [0.2, -0.1, 0.0])
+    source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
+    registrar = Registrar(RegistrarConfig().replace(**{'refinement.method': 'gicp'}))
+    held, gicp_under = [False], []
+    real = Registrar._refine
+
+    def spy(self_, src, tgt, T, **kwargs):
+        held[0] = kwargs.get('gravity') is not None
+        try:
+            return real(self_, src, tgt, T, **kwargs)
+        finally:
+            held[0] = False
+    monkeypatch.setattr(Registrar, '_refine', spy)
+    monkeypatch.setattr(estimation, 'gicp', lambda T, *a, **k: gicp_under.append(held[0])
+                        or np.asarray(T, np.float64))
+    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    result = registrar.register(source, corner, init_T_target_source=gt, gravity_source=gravity)
+    assert not result.reason.startswith('gravity'), result.reason
+    assert True not in gicp_under
+    free = registrar.register(source, corner, init_T_target_source=gt)
+    assert gicp_under and free.T_target_source.shape == (4, 4)   # without gravity: GICP
+
+
 def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     """The ambiguity is the best of up to CREDIBLE_RIVALS credible rivals, not the first one:
     a strong rival behind a weaker one still makes the answer ambiguous, one that beats the

@@ -82,6 +82,11 @@ def test_result_object_is_complete_and_read_only(demo_pair):
         result.T_target_source[0, 0] = 2.0
     assert 'accepted' in repr(result)
     json.dumps(result.to_dict())
+    # Values a caller's own info may hold: numpy NaN and nested arrays, as JSON takes them.
+    from cross_pcr_ros.core.result import _jsonable
+    assert _jsonable(np.float64('nan')) is None
+    nested = {'a': [np.float32(1.5), np.array([np.inf, 2.0])]}
+    assert _jsonable(nested) == {'a': [1.5, [None, 2.0]]}
 
 
 @needs_data

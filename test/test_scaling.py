@@ -76,10 +76,13 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
             in (tmp_path / 'scaling.md').read_text()
     md = (tmp_path / 'scaling.md').read_text()
     assert '| 12,000 |' in md
-    # The stage profile of the largest source adds up to (at most) its total.
+    # The stage profile of the largest source adds up to (at most) its total, but for the
+    # two stages that may run beside others (each of them within the total).
     profile = report['profile_ms']
-    stages = sum(v for k, v in profile.items() if k != 'total')
+    beside = {'guess_refinement', 'refinement'}
+    stages = sum(v for k, v in profile.items() if k != 'total' and k not in beside)
     assert 0 < stages <= profile['total'] * 1.01
+    assert all(profile.get(k, 0.0) <= profile['total'] for k in beside)
     assert '| prepare_source |' in md
     assert '| fpfh | 12,000 |' in md
     assert '| nonsense | - | not measured:' in md

@@ -265,8 +265,9 @@ class RefinementConfig:
     """Final local refinement, robust to density differences."""
 
     method: str = param(
-        'point_to_plane', 'Refinement: point_to_plane (normals of the denser cloud), gicp, '
-        'none.', choices=('point_to_plane', 'gicp', 'none'))
+        'point_to_plane', 'Refinement: point_to_plane (normals of the denser cloud), gicp '
+        '(Open3D; where a pose must stay upright given gravity, point_to_plane about the '
+        'vertical refines it instead), none.', choices=('point_to_plane', 'gicp', 'none'))
     max_iterations: int = param(30, 'ICP iterations.', low=1, high=500)
     max_correspondence_distance: float = param(
         3.0, 'ICP correspondence gate.', unit='voxels', low=0.1, high=100.0)

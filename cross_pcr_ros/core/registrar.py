@@ -610,6 +610,13 @@ class Registrar:
                 raise
             clock.lap('ambiguity')
         else:
+            # Without the re-scoring the sparse counts decide, among the hypotheses the prior
+            # (restrict mode) and gravity allow, as the re-scored poses do.
+            allowed = np.isfinite(self._allowed(hypotheses, scores, init, gravity))
+            pick = np.flatnonzero(allowed) if allowed.any() else np.arange(len(hypotheses))
+            top = pick[estimation.distinct_order(
+                hypotheses[pick], scores[pick], rotation_deg=acc.distinct_rotation,
+                translation=acc.distinct_translation * voxel, limit=2)]
             best_T = hypotheses[top[0]]
             info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
                                  if len(top) > 1 else 0.0)
@@ -896,7 +903,8 @@ class Registrar:
         :param poses: (R, 4, 4) re-scored poses, best first.
         :param stride: with a stride (that of the re-scoring subset), a rival is refined on every
             ``stride``-th dense point first; one that goes to the winner or out of credibility
-            there, or scores under half of ``acceptance.max_ambiguity`` of the winner on that
+            there, or scores under half of the ambiguity threshold (``acceptance.max_ambiguity``,
+            or ``max_ambiguity_gravity`` given gravity) of the winner on that
             subset, is settled without the refinement on every point (which costs several
             times more while a pose still slides; a weak rival counts at its subset ratio).
         :param init: the prior; with ``prior.mode`` restrict it rules rivals out.
@@ -905,6 +913,8 @@ class Registrar:
             None.
         """
         acc = self.config.acceptance
+        # The threshold the verdict will use (given gravity, its own).
+        limit = acc.max_ambiguity if gravity is None else acc.max_ambiguity_gravity
         if len(poses) < 2:
             return 0.0, None
         score = self._scorer(src, tgt, free_space)
@@ -939,7 +949,7 @@ class Registrar:
                 if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
                     continue
                 quick = max(subset_score(pose), 0.0) / quick_best
-                if quick < 0.5 * acc.max_ambiguity:
+                if quick < 0.5 * limit:
                     ratio = quick  # a weak rival: the full refinement can't save it
             if ratio is None:
                 pose = self._refine(src, tgt, pose, iterations=iterations, gravity=gravity)
@@ -1002,7 +1012,9 @@ class Registrar:
         gate = cfg.max_correspondence_distance * voxel
         if cfg.method == 'none' or (T.ndim == 3 and len(T) == 0):
             return T
-        if cfg.method == 'gicp':
+        if cfg.method == 'gicp' and gravity is None:
+            # GICP cannot hold a pose upright: given gravity the point-to-plane refinement
+            # below does (a turn about the vertical, and the height when one is given).
             poses = np.stack([estimation.gicp(
                 pose, src.dense, tgt.dense, max_distance=gate, iterations=iterations,
                 neighbor_radius=self.config.features.normal_radius * voxel)
@@ -1104,7 +1116,7 @@ class Registrar:
             reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
                       f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
                       '(the view constrains some direction poorly)')
-        elif info.get('ambiguity', 0.0) >= max_ambiguity:
+        elif 'ambiguity' in info and max_ambiguity < 1 and info['ambiguity'] >= max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
                       f'(acceptance.{ambiguity_name} {max_ambiguity:g})')
         elif info.get('search_confirmed') is False:
@@ -1127,8 +1139,10 @@ class Registrar:
             info['prior_rotation_deg'] = float(rot)
             info['prior_translation'] = float(trans)
             if trans > cfg.prior.translation_radius or rot > cfg.prior.rotation_radius:
+                prior = cfg.prior
                 reason = (f'far_from_prior: {float(trans):.2f} m / {float(rot):.1f} deg from the '
-                          'initial guess (prior.translation_radius / rotation_radius)')
+                          f'initial guess (prior.translation_radius {prior.translation_radius:g} '
+                          f'm / rotation_radius {prior.rotation_radius:g} deg)')
         if not np.isfinite(T).all():
             T = np.eye(4)
         clock.lap('acceptance')

@@ -103,10 +103,16 @@ class RegistrationResult:
 
 
 def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
+    """``value`` as JSON takes it: numpy scalars and arrays as Python ones, nested lists and
+    dicts element by element, NaN and infinities as None (JSON has no such numbers)."""
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        value = value.tolist()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
     if isinstance(value, float) and not np.isfinite(value):
         return None
     return value

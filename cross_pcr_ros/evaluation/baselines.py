@@ -71,7 +71,9 @@ class BaselineResult:
     :ivar fitness: Open3D fitness of the final alignment on the downsampled clouds, in [0, 1].
     :ivar inlier_rmse: Open3D inlier RMSE of the final alignment [m].
     :ivar correspondences_source: (K, 3) source ends of the putative FPFH matches (nearest
-        neighbour in feature space, source to target), source frame [m].
+        neighbour in feature space, source to target), source frame [m]; found when first
+        asked for, not during the call (so neither its time nor its memory counts as the
+        method's).
     :ivar correspondences_target: (K, 3) their target ends, target frame [m].
     :ivar selected_source: (J, 3) source ends of the correspondences the estimate rests on
         (RANSAC: the putative matches within its inlier distance under its answer; empty for
@@ -84,15 +86,35 @@ class BaselineResult:
     time_s: float
     fitness: float = math.nan
     inlier_rmse: float = math.nan
-    correspondences_source: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    correspondences_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     selected_source: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     selected_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    #: () -> the (K, 3), (K, 3) putative matches, called once when first asked for.
+    matches: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
+        default=None, compare=False)
 
     def __post_init__(self) -> None:
-        for name in ('T_target_source', 'correspondences_source', 'correspondences_target',
-                     'selected_source', 'selected_target'):
+        for name in ('T_target_source', 'selected_source', 'selected_target'):
             getattr(self, name).setflags(write=False)
+
+    def _putative(self) -> tuple[np.ndarray, np.ndarray]:
+        cached = self.__dict__.get('_putative_matches')
+        if cached is None:
+            cached = ((np.zeros((0, 3)), np.zeros((0, 3))) if self.matches is None
+                      else tuple(np.asarray(a, dtype=np.float64) for a in self.matches()))
+            for array in cached:
+                array.setflags(write=False)
+            object.__setattr__(self, '_putative_matches', cached)
+        return cached
+
+    @property
+    def correspondences_source(self) -> np.ndarray:
+        """See the class notes."""
+        return self._putative()[0]
+
+    @property
+    def correspondences_target(self) -> np.ndarray:
+        """See the class notes."""
+        return self._putative()[1]
 
     def __repr__(self) -> str:
         t = self.T_target_source[:3, 3]
@@ -508,7 +530,6 @@ def _prepare(o3d: Any, name: str, points: np.ndarray, voxel_size: float) -> tupl
 def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, src_fpfh: Any,
             tgt_fpfh: Any, seed: int | None, *,
             selected: np.ndarray | None = None) -> BaselineResult:
-    src_corr, tgt_corr = _feature_matches(src, tgt, src_fpfh, tgt_fpfh, seed)
     extra = {}
     if selected is not None and len(selected):
         extra = {'selected_source': np.asarray(src.points)[selected[:, 0]],
@@ -519,8 +540,7 @@ def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, sr
         time_s=float(elapsed),
         fitness=float(o3d_result.fitness),
         inlier_rmse=float(o3d_result.inlier_rmse),
-        correspondences_source=src_corr,
-        correspondences_target=tgt_corr,
+        matches=lambda: _feature_matches(src, tgt, src_fpfh, tgt_fpfh, seed),
         **extra,
     )
 

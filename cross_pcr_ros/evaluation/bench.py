@@ -1011,6 +1011,7 @@ class _Runner:
         voxel = profile.baseline_voxel
         if method == FPFH_RANSAC_EQUAL:
             voxel = self.base.replace(**profile.registrar_overrides).pyramid.voxel_size
+        start = time.perf_counter()
         try:
             with memory:
                 if method in baselines.LOCAL_BASELINES:
@@ -1021,7 +1022,10 @@ class _Runner:
                                                     pair.source, pair.target, voxel_size=voxel)
         except Exception as exc:  # a third-party failure on one pair must not end the run
             LOG.warning('%s on %s failed: %s', method, pair.name, exc)
-            return _failure(pair, method, f'error: {exc}', math.nan, None, memory.peak_mib)
+            # Its time until it failed counts, as a failed registration's does: a method
+            # whose failures left its times out would look faster over fewer pairs.
+            return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, None,
+                            memory.peak_mib)
         T = pair.T_target_source
         if method in baselines.LOCAL_BASELINES:
             ir, count = math.nan, 0
@@ -1392,7 +1396,8 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
         f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
         "correspondences the answer rests on: the registrar's final ones, RANSAC's inlier "
-        'matches under its answer (`correspondence_set`).',
+        'matches under its answer (`correspondence_set`; for `fpfh_ransac_icp` those of its '
+        'RANSAC stage, before the ICP).',
         "- Accepted / precision: the registrar's methods check their own answer; "
         'precision is the share of accepted results that are successes. The baselines have no '
         'self-check (`-`).',
