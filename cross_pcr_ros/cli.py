@@ -1136,7 +1136,6 @@ def _calibration_radii(args: argparse.Namespace) -> tuple[float, float]:
 def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) -> None:
     """Refuse an output path that cannot be written, before any work is done: a wrong
     extension, an existing folder, a parent that is a file or not writable."""
-    import os
 
     from .core.errors import InputError
 
@@ -1145,28 +1144,30 @@ def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) 
                          f'(expected one of {", ".join(extensions)})')
     if path.is_dir():
         raise InputError(f'{what}: {path} is a folder')
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f'{what}: cannot create the folder of {path}: {parent} is a file')
-    if not os.access(parent, os.W_OK):
-        raise InputError(f'{what}: {parent} is not writable')
+    _creatable(path.parent, what, f'the folder of {path}')
 
 
 def _writable_folder(path: Path, what: str) -> None:
     """Refuse an output folder that is a file, or that cannot be created or written."""
-    import os
-
     from .core.errors import InputError
 
     if path.exists() and not path.is_dir():
         raise InputError(f'{what}: {path} is a file, not a folder')
-    parent = path
+    _creatable(path, what, str(path))
+
+
+def _creatable(folder: Path, what: str, name: str) -> None:
+    """Refuse a ``folder`` (``name`` in the message) whose nearest existing ancestor is a file
+    or not writable: it could not be created or written into."""
+    import os
+
+    from .core.errors import InputError
+
+    parent = folder
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
-        raise InputError(f'{what}: cannot create {path}: {parent} is a file')
+        raise InputError(f'{what}: cannot create {name}: {parent} is a file')
     if not os.access(parent, os.W_OK):
         raise InputError(f'{what}: {parent} is not writable')
 

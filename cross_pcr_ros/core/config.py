@@ -472,6 +472,14 @@ NODE_NAME = 'registrar'
 _YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?')
 
 
+def yaml12_float(value: Any) -> Any:
+    """``value`` as a float when it is a string that YAML 1.2 reads as one ('1e-2': a float
+    in ROS parameter files, a string to PyYAML's YAML 1.1), else unchanged."""
+    if isinstance(value, str) and _YAML12_FLOAT.fullmatch(value.strip()):
+        return float(value)
+    return value
+
+
 def yaml_error(exc: Exception) -> str:
     """A YAML parse error in one line: the problem and where."""
     problem = getattr(exc, 'problem', None)
@@ -531,14 +539,12 @@ def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[
                           'keep only those of the registrar (wildcard sections such as /** '
                           'may stay)')
     merged: dict[str, Any] = {}
-    for wildcard in (True, False):
-        for name, parameters in sections:
-            if ('*' in name) != wildcard:
-                continue
-            if not isinstance(parameters, Mapping):
-                raise ConfigError(f'{path}: the ros__parameters of {name} must be a mapping, '
-                                  f'got {type(parameters).__name__}')
-            _merge(merged, _unflatten(parameters))
+    # Wildcard sections first, each group in file order (the sort is stable).
+    for name, parameters in sorted(sections, key=lambda section: '*' not in section[0]):
+        if not isinstance(parameters, Mapping):
+            raise ConfigError(f'{path}: the ros__parameters of {name} must be a mapping, '
+                              f'got {type(parameters).__name__}')
+        _merge(merged, _unflatten(parameters))
     return merged
 
 
@@ -580,8 +586,7 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
         else:
             raise ConfigError(f'{key} must be an int, got {value!r}')
     elif kind is float:
-        if isinstance(value, str) and _YAML12_FLOAT.fullmatch(value.strip()):
-            value = float(value)   # '1e-2': a float in YAML 1.2 (ROS files), a string in 1.1
+        value = yaml12_float(value)
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f'{key} must be a number, got {value!r}')
         value = float(value)

@@ -363,7 +363,6 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
         scale = gate / 3.0
         for _ in range(iterations):
             H, g = np.zeros((6, 6)), np.zeros(6)
-            spread = np.zeros((3, 3))   # sum of w n n^T: which ways the matched surfaces face
             wr2, wsum, n = 0.0, 0.0, 0
             R, t = S[:3, :3], S[:3, 3]
             for k, (moving, tree, fixed, normals, has_normal) in enumerate(data):
@@ -384,7 +383,6 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                 J = np.concatenate([np.cross(rp, nrm), nrm], axis=1)
                 H += (J * w[:, None]).T @ J
                 g += (J * w[:, None]).T @ r
-                spread += (nrm * w[:, None]).T @ nrm
                 wr2 += float(w @ (r * r))
                 wsum += float(w.sum())
                 n += counts[k]
@@ -409,7 +407,8 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
             S = S_next
             if float(np.linalg.norm(delta)) < tolerance:
                 break
-    facing = np.linalg.eigvalsh(spread / max(wsum, 1e-12))
+    # H's translation block is sum w n n^T: which ways the matched surfaces face.
+    facing = np.linalg.eigvalsh(H[3:, 3:] / max(wsum, 1e-12))
     if facing[0] < MIN_NORMAL_EIGENVALUE:
         raise InputError('the recordings do not constrain the extrinsic: the surfaces they '
                          f"match face too few ways (smallest eigenvalue of their normals' "

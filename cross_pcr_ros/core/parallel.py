@@ -84,8 +84,8 @@ def thread_map(function: Callable[[T], R], items: Iterable[T]) -> list[R]:
     Exceptions propagate as from the plain loop (the first failing item's, in order).
     """
     items = list(items)
-    threads = max_threads()
-    if threads == 1 or len(items) < 2 or getattr(_inside, 'active', False):
+    threads = spare_threads()
+    if threads == 1 or len(items) < 2:
         return [function(x) for x in items]
     futures = [_submit(threads, lambda x=x: function(x)) for x in items]
     # Every item ends before the call returns or raises: no work of this call runs on after it.
@@ -102,8 +102,8 @@ def submit(function: Callable[..., R], *args: object, **kwargs: object) -> 'Futu
     Use it for a few independent stages whose inputs are ready (a second core would
     otherwise idle through the caller's single-threaded parts).
     """
-    threads = max_threads()
-    if threads == 1 or getattr(_inside, 'active', False):
+    threads = spare_threads()
+    if threads == 1:
         future: Future[R] = Future()
         try:
             future.set_result(function(*args, **kwargs))

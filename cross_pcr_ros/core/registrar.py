@@ -912,9 +912,8 @@ class Registrar:
             higher than the winner (then the ratio is the winner's score over the rival's), or
             None.
         """
-        acc = self.config.acceptance
         # The threshold the verdict will use (given gravity, its own).
-        limit = acc.max_ambiguity if gravity is None else acc.max_ambiguity_gravity
+        limit = self._ambiguity_limit(gravity)[1]
         if len(poses) < 2:
             return 0.0, None
         score = self._scorer(src, tgt, free_space)
@@ -962,6 +961,12 @@ class Registrar:
         if top_ratio > 1.0:
             return float(1.0 / top_ratio), top_rival
         return float(top_ratio), None
+
+    def _ambiguity_limit(self, gravity: '_Gravity | None') -> tuple[str, float]:
+        """The ambiguity threshold that applies, by its config name: ``max_ambiguity``, or
+        ``max_ambiguity_gravity`` given gravity."""
+        name = 'max_ambiguity' if gravity is None else 'max_ambiguity_gravity'
+        return name, getattr(self.config.acceptance, name)
 
     def _credible_rival(self, winner: np.ndarray, pose: np.ndarray, tgt: PreparedCloud,
                         free_space: estimation.FreeSpaceTest, gravity: '_Gravity | None',
@@ -1100,8 +1105,7 @@ class Registrar:
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
                 info['height_error'] = height_error
-        ambiguity_name = 'max_ambiguity' if gravity is None else 'max_ambiguity_gravity'
-        max_ambiguity = getattr(acc, ambiguity_name)
+        ambiguity_name, max_ambiguity = self._ambiguity_limit(gravity)
         reason = 'ok'
         if reject is not None:
             reason = reject

@@ -237,7 +237,8 @@ class RegistrarNode(Node):
         self._settings: NodeSettings = node_settings(values)
         _apply_threads(self._settings)
         self._calibrating = self._settings.mode == 'calibrate'
-        self._registrar = self._make_registrar(core_config(values))
+        config = core_config(values)
+        self._registrar = self._make_registrar(config)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
         # The library logs through Python logging; show its records in the ROS log.
@@ -280,7 +281,7 @@ class RegistrarNode(Node):
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
-        self._calibrator = self._make_calibrator(core_config(values))
+        self._calibrator = self._make_calibrator(config)
         self._calibration_T: np.ndarray | None = None      # the extrinsic so far
         self._calibration_init = calibration_guess(self._settings.calibration_guess)
         self._record_requests = 0   # ~/record calls not yet served by a frame

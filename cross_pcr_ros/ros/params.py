@@ -20,8 +20,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..core.config import (_YAML12_FLOAT, LeafSpec, leaf_specs, param, RegistrarConfig,
-                           ROS_SECTION)
+from ..core.config import (LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECTION,
+                           yaml12_float)
 from ..core.errors import ConfigError
 
 __all__ = [
@@ -464,10 +464,10 @@ def _yaml_scalar(value: Any) -> str:
 
 def _check_leaf(leaf: LeafSpec, value: Any) -> Any:
     kind = leaf.type
-    if kind is float and isinstance(value, str) and _YAML12_FLOAT.fullmatch(value.strip()):
+    if kind is float:
         # `ros2 param set ... 1e-2` reads the value as YAML 1.1, where it is a string; the
         # core settings take it the same way.
-        value = float(value)
+        value = yaml12_float(value)
     if not isinstance(value, bool) and isinstance(value, (int, float)):
         if kind is float and isinstance(value, int):
             value = float(value)   # a YAML or command-line 1 for a real number
