@@ -317,13 +317,15 @@ def build_parser() -> argparse.ArgumentParser:
                        help='other feature backends also timed on the largest source, each with '
                             'the map prepared by it (default learned; "" for none)')
     scale.add_argument('--rivals', metavar='NAME,...',
-                       default='track,global,fpfh_ransac,fpfh_ransac_equal',
-                       help='alternatives also timed on the largest source: track (this '
+                       default='decoded,track,global,fpfh_ransac,fpfh_ransac_equal',
+                       help='alternatives also timed on the largest source: decoded (this '
+                            'registrar from the guess, decoding the frame from a 640 x 480 '
+                            'PointCloud2 inside the timing), track (this '
                             'registrar from the guess with prior.mode track), global (this '
                             'registrar without the guess), fpfh_ransac (Open3D FPFH + RANSAC '
                             "at the benchmark's camera-vs-LiDAR voxel, the map's features "
                             "computed once), fpfh_ransac_equal (the same at this registrar's "
-                            'voxel); default all four, "" for none')
+                            'voxel); default all five, "" for none')
     scale.set_defaults(run=_cmd_scaling)
 
     calbench = sub.add_parser(

@@ -61,6 +61,25 @@ def test_search_finds_a_known_turn_and_translation(tilted):
     assert scores[0] > 0.9
 
 
+def test_a_stray_source_point_far_out_does_not_coarsen_the_search():
+    """One invalid return kilometres away neither sizes the grid nor changes the poses."""
+    rng = np.random.default_rng(0)
+    scene = asymmetric_corner(rng)
+    gt = pose(57.0, [0.7, -1.3, 0.2])
+    part = scene[np.linalg.norm(scene[:, :2] - [3.2, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part)
+    up = np.array([0.0, 0.0, 1.0])
+    clean, clean_scores = yaw_translation_search(source, scene, up=up, cell=0.1, yaw_steps=120,
+                                                 max_cells=2_000_000)
+    stray = np.vstack([source, [[2000.0, 0.0, 0.0]]])
+    poses, scores = yaw_translation_search(stray, scene, up=up, cell=0.1, yaw_steps=120,
+                                           max_cells=2_000_000)
+    np.testing.assert_allclose(poses, clean, atol=1e-9)
+    np.testing.assert_allclose(scores, clean_scores)
+    rot, trans = relative_motion(poses[0], gt)
+    assert rot < 2.0 and trans < 0.2, (rot, trans)
+
+
 def test_search_grid_cap_coarsens_the_cell_and_still_finds_the_pose():
     rng = np.random.default_rng(1)
     target = asymmetric_corner(rng)
@@ -547,6 +566,54 @@ def test_gicp_refinement_keeps_gravity(monkeypatch):
     assert gicp_under and free.T_target_source.shape == (4, 4)   # without gravity: GICP
 
 
+def test_gicp_keeps_the_pose_where_open3d_returns_nan():
+    """On noise-free planes Open3D's GICP returns NaN (singular covariances): the pose stays."""
+    pytest.importorskip('open3d')
+    from cross_pcr_ros.core import estimation
+
+    g = np.linspace(0.0, 2.0, 15)
+    a, b = (x.ravel() for x in np.meshgrid(g, g))
+    z = np.zeros_like(a)
+    room = np.vstack([np.c_[a, b, z], np.c_[a, z, b], np.c_[z, a, b]])
+    start = pose(0.0, [0.05, 0.02, 0.01])
+    T = estimation.gicp(start, room, room, max_distance=0.15, iterations=30, neighbor_radius=0.3)
+    np.testing.assert_array_equal(T, start)
+
+
+def test_gicp_refinement_takes_the_points_and_gates_asked_for(monkeypatch):
+    """The GICP branch refines the subset it is given, through the same gates as
+    point-to-plane (the guess's wide schedule, coarse to fine)."""
+    from cross_pcr_ros.core import estimation
+
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    registrar = Registrar(RegistrarConfig().replace(**{'refinement.method': 'gicp'}))
+    src = tgt = registrar.prepare(corner)
+    calls = []
+    monkeypatch.setattr(estimation, 'gicp', lambda T, moving, fixed, **k: calls.append(
+        (len(moving), k['max_distance'], k['iterations'])) or np.asarray(T, np.float64))
+    gate = registrar.config.refinement.max_correspondence_distance * \
+        registrar.config.pyramid.voxel_size
+    subset = src.dense[::3]
+    registrar._refine(src, tgt, np.stack([np.eye(4)] * 2), iterations=10, points=subset,
+                      schedule=(4.0, 2.0, 1.0))
+    assert calls == [(len(subset), f * gate, 10) for f in (4.0, 2.0, 1.0)] * 2
+    calls.clear()
+    registrar._refine(src, tgt, np.eye(4), iterations=9, coarse_to_fine=True)
+    assert calls == [(len(src.dense), 2.0 * gate, 3), (len(src.dense), gate, 9)]
+
+
+def test_a_non_finite_estimate_is_rejected_not_raised(monkeypatch):
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    registrar = Registrar()
+    monkeypatch.setattr(registrar, '_final_refinement',
+                        lambda *a, **k: np.full((4, 4), np.nan))
+    result = registrar.register(corner, corner)
+    assert not result.accepted and result.reason.startswith('non_finite')
+    assert np.isfinite(result.T_target_source).all()
+
+
 def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     """The ambiguity is the best of up to CREDIBLE_RIVALS credible rivals, not the first one:
     a strong rival behind a weaker one still makes the answer ambiguous, one that beats the
@@ -575,6 +642,12 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
     assert better is not None and better[0] == 2
     assert ratio == pytest.approx(1.0 / 1.25)
+    # Two rivals beat the winner: the one that wins is measured against the other.
+    for values in ([1.0, 1.35, 1.4, 0.2, 0.3], [1.0, 1.4, 1.35, 0.2, 0.3]):
+        monkeypatch.setattr(registrar, '_scorer', scorer(values))
+        ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+        assert better is not None and better[0] == values.index(1.4)
+        assert ratio == pytest.approx(1.35 / 1.4)
 
 
 @pytest.mark.parametrize('flip_deg', [180.0, 90.0])

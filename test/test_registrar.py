@@ -1,6 +1,8 @@
 """End to end on real 3DMatch scans with ground truth (../shared/data) and API behaviour."""
 
+import copy
 import json
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 from cross_pcr_ros.core import (ConfigError, InputError, PreparedCloud, Registrar, RegistrarConfig,
                                 RegistrationResult, register)
 from cross_pcr_ros.core.geometry import relative_motion
+from cross_pcr_ros.core.result import FrozenDict
 from cross_pcr_ros.core.pointcloud import voxel_downsample
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
@@ -80,7 +83,28 @@ def test_result_object_is_complete_and_read_only(demo_pair):
         assert stage in result.timings_ms
     with pytest.raises(ValueError):
         result.T_target_source[0, 0] = 2.0
+    # Nothing can be made writeable again, and the prepared clouds are not the result's arrays.
+    for array in (result.T_target_source, result.source_points, result.target_points,
+                  result.correspondence_set, result.inlier_mask):
+        with pytest.raises(ValueError):
+            array.setflags(write=True)
+    with pytest.raises(TypeError):
+        result.info['ambiguity'] = 0.0
+    with pytest.raises(TypeError):
+        result.timings_ms.pop('total')
+    with pytest.raises(TypeError):
+        result.info.update(x=1)
+    with pytest.raises(TypeError):
+        result.info.__init__(b=2)
     assert 'accepted' in repr(result)
+    clone = pickle.loads(pickle.dumps(result))
+    np.testing.assert_array_equal(clone.T_target_source, result.T_target_source)
+    assert clone.info == result.info and clone.timings_ms == result.timings_ms
+    assert isinstance(clone.info, FrozenDict) and not clone.source_points.flags.writeable
+    assert copy.deepcopy(result).info == result.info
+    mine = dict(result.info)
+    mine['note'] = 'mine'
+    assert 'note' not in result.info
     json.dumps(result.to_dict())
     # Values a caller's own info may hold: numpy NaN and nested arrays, as JSON takes them.
     from cross_pcr_ros.core.result import _jsonable
@@ -273,6 +297,36 @@ def test_more_bad_inputs_name_what_is_wrong():
     # ... but not for settings that leave a prepared cloud as it is.
     ranged = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 50.0}))
     ranged.prepare(registrar.prepare(good))
+    # A driver's invalid-point marker (FLT_MAX) or a stray far out is named, not an IndexError.
+    for far in (np.finfo(np.float32).max, 1e20, 2e6):
+        marked = np.vstack([good, [[far, 0.0, 0.0]]]).astype(np.float32)
+        with pytest.raises(InputError, match=r'source has 1 points more than 1e\+06 m .*'
+                                             r'pyramid.max_range'):
+            registrar.register(marked, good)
+        with pytest.raises(InputError, match='target has 1 points more than'):
+            registrar.register(good, marked)
+    marked = np.vstack([good, [[1e20, 0.0, 0.0]]]).astype(np.float32)
+    Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 100.0})).prepare(
+        marked, apply_range_gate=True)  # gated out first
+
+
+def test_a_config_built_directly_is_checked_as_a_file_is():
+    from cross_pcr_ros.core.config import PyramidConfig
+
+    with pytest.raises(ConfigError, match='pyramid.voxel_size'):
+        Registrar(RegistrarConfig(pyramid=PyramidConfig(voxel_size=-0.1)))
+    with pytest.raises(ConfigError, match='seed'):
+        Registrar(RegistrarConfig(seed=-1))
+    with pytest.raises(ConfigError, match='must be a RegistrarConfig'):
+        Registrar({'seed': 1})
+    # Zero distinctness or ambiguity would reject every answer: refused.
+    for key in ('acceptance.distinct_rotation', 'acceptance.distinct_translation',
+                'acceptance.max_ambiguity', 'acceptance.max_ambiguity_gravity'):
+        with pytest.raises(ConfigError, match=key):
+            RegistrarConfig().replace(**{key: 0.0})
+    # replace keeps prepared clouds usable: the planes' settings are held, like pyramid's.
+    with pytest.raises(ConfigError, match='estimation.plane_distance'):
+        Registrar().replace(**{'estimation.plane_distance': 1.5})
 
 
 def test_numpy_numbers_are_config_values():

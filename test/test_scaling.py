@@ -34,7 +34,7 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(baselines, 'fpfh_ransac', recording_ransac)
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
                  '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense',
-                 '--rivals', 'track,global,fpfh_ransac,fpfh_ransac_equal,bogus'])
+                 '--rivals', 'decoded,track,global,fpfh_ransac,fpfh_ransac_equal,bogus'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
@@ -60,6 +60,12 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     rivals = {p['label']: p for p in report['points'] if p['sweep'] == 'rival'}
     assert 'bogus' in report['settings']['unavailable_rivals']
     assert rivals['global']['size'] == 12000
+    # From the message: the same frame decoded inside the timing ends where the chain does.
+    if importlib.util.find_spec('sensor_msgs') is None:
+        assert 'decoded' in report['settings']['unavailable_rivals']
+    else:
+        assert rivals['decoded']['size'] == 12000
+        assert rivals['decoded']['translation_error_m'] < 0.1
     # Tracking from the same guess ends near the truth, as the chain does.
     assert rivals['track']['size'] == 12000 and rivals['track']['translation_error_m'] < 0.1
     if importlib.util.find_spec('open3d') is None:
@@ -95,3 +101,16 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])
 def test_cli_rejects_bad_options(bad, tmp_path, capsys):
     assert main(['scaling', '--output-dir', str(tmp_path), bad]) == 2
+
+
+def test_frame_message_is_the_frame_a_camera_sends():
+    pytest.importorskip('sensor_msgs')
+    from cross_pcr_ros.ros.pointcloud2 import pointcloud2_to_xyz
+
+    points = np.random.default_rng(3).uniform(-2, 2, (1000, 3)).astype(np.float32)
+    message = scaling._frame_message(points)
+    assert (message.height, message.width, message.point_step) == (480, 640, 16)
+    assert {f.name for f in message.fields} == {'x', 'y', 'z', 'rgb'} and not message.is_dense
+    np.testing.assert_array_equal(pointcloud2_to_xyz(message, drop_origin=True), points)
+    with pytest.raises(ValueError):
+        scaling._frame_message(np.zeros((10, 3)), width=3, height=3)

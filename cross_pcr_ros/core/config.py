@@ -289,11 +289,11 @@ class AcceptanceConfig:
         'view is degenerate (a wall, a floor-wall corner).', low=0.0, high=0.34)
     max_ambiguity: float = param(
         0.75, 'Reject when a distinct hypothesis scores at least this fraction of the best '
-        '(1 = never reject as ambiguous).', low=0.0, high=1.0)
+        '(1 = never reject as ambiguous).', low=0.01, high=1.0)
     max_ambiguity_gravity: float = param(
         0.8, 'max_ambiguity when a gravity_source is given: the rivals are then only turns about '
         'the vertical and translations, and a close second is less often the truth in disguise.',
-        low=0.0, high=1.0)
+        low=0.01, high=1.0)
     free_space_check: bool = param(
         True, 'The source is one scan from its frame origin (a depth frame, one LiDAR sweep): '
         'reject poses that put target points on observed rays in front of observed surfaces.')
@@ -309,10 +309,10 @@ class AcceptanceConfig:
         unit='voxels', low=0.0, high=100.0)
     distinct_rotation: float = param(
         10.0, 'Hypotheses further apart than this rotation are distinct.', unit='deg',
-        low=0.0, high=180.0)
+        low=0.01, high=180.0)
     distinct_translation: float = param(
         6.0, 'Hypotheses further apart than this translation are distinct.', unit='voxels',
-        low=0.0)
+        low=0.01)
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,9 @@ MIN_CELLS = 1000
 HORIZONTAL_COS = 0.7
 #: A target cell is occupied in a channel when one of its points weighs at least this there.
 CHANNEL_OCCUPIED = 0.3
+#: Source points further from the source's median than this many times the 95th percentile
+#: of that distance are strays (a driver's invalid returns): the search leaves them out.
+STRAY_FACTOR = 3.0
 
 
 def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.ndarray,
@@ -45,7 +48,9 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Best poses over turns about ``up`` and all translations.
 
-    :param source: (N, 3) source points [m], in a frame whose up agrees with the target's.
+    :param source: (N, 3) source points [m], in a frame whose up agrees with the target's;
+        strays (further from the median than :data:`STRAY_FACTOR` times the 95th percentile
+        of that distance) are left out.
     :param target: (M, 3) target points [m].
     :param up: (3,) the shared up direction.
     :param cell: grid cell [m]. A source point scores ``exp(-d^2 / 2)``, d the distance in cells
@@ -82,6 +87,14 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         if len(Sn) != len(S) or len(Qn) != len(Q):
             raise InputError(f'the search got {len(Sn)} source and {len(Qn)} target normals for '
                              f'{len(S)} and {len(Q)} points')
+    # One stray point far out would size the grid: the cell would grow until the room fits in
+    # a few cells, and a symmetric room's alternatives would no longer be found.
+    reach = np.linalg.norm(S - np.median(S, axis=0), axis=1)
+    inside = reach <= STRAY_FACTOR * np.percentile(reach, 95)
+    if not inside.all():
+        S = S[inside]
+        if split:
+            Sn = Sn[inside]
     # Work where up is +z: turns are then about z and grids stay axis-aligned.
     U = align_vectors(up, np.array([0.0, 0.0, 1.0]))
     S, Q = S @ U.T, Q @ U.T

@@ -302,7 +302,11 @@ class NearestCache:
 
 def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_distance: float,
          iterations: int = 30, neighbor_radius: float) -> np.ndarray:
-    """Generalized ICP through Open3D (plane-to-plane), for users who prefer it."""
+    """Generalized ICP through Open3D (plane-to-plane), for users who prefer it.
+
+    :returns: (4, 4) refined transform; ``T_init`` itself when Open3D's answer is not finite
+        (singular covariances on noise-free planes).
+    """
     try:
         import open3d as o3d
     except ImportError as exc:  # pragma: no cover - open3d is a declared dependency
@@ -319,7 +323,10 @@ def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_dista
         cloud(moving), cloud(fixed), max_distance, T_init,
         reg.TransformationEstimationForGeneralizedICP(),
         reg.ICPConvergenceCriteria(max_iteration=iterations))
-    return np.asarray(result.transformation, dtype=np.float64)
+    T = np.asarray(result.transformation, dtype=np.float64)
+    # On noise-free planes the covariances are singular and Open3D can return NaN: the pose
+    # then stays where it was.
+    return T if np.isfinite(T).all() else np.asarray(T_init, dtype=np.float64).copy()
 
 
 def _plane_basis(normal: np.ndarray) -> np.ndarray:

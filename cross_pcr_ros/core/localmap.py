@@ -21,13 +21,12 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points
+from .geometry import as_local_points, MAX_REACH
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
-#: Farthest a map point may lie from the map's (local) origin [m]: 1000 km. Beyond it a point is
-#: a stray or an invalid-point marker (FLT_MAX), and its grid cell would overflow the index.
-MAX_MAP_REACH = 1e6
+#: Farthest a map point may lie from the map's (local) origin [m] (the registrar's bound).
+MAX_MAP_REACH = MAX_REACH
 
 
 def _centre(centre: object) -> np.ndarray:

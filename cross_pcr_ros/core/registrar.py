@@ -47,7 +47,7 @@ from .config import RegistrarConfig
 from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
-                       relative_motion, transform_points, translated, weighted_kabsch)
+                       MAX_REACH, relative_motion, transform_points, translated, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          WORKERS)
@@ -148,7 +148,12 @@ class Registrar:
     """
 
     def __init__(self, config: RegistrarConfig | None = None) -> None:
-        self.config = config or RegistrarConfig()
+        config = config or RegistrarConfig()
+        if not isinstance(config, RegistrarConfig):
+            raise ConfigError(f'config must be a RegistrarConfig, got {type(config).__name__}')
+        # A config built from its dataclasses directly has not been checked yet: the same
+        # checks as a config file's (a ConfigError naming the key).
+        self.config = RegistrarConfig.from_dict(config.to_dict())
         self._extractor = make_extractor(self.config.features)
 
     def replace(self, **overrides: Any) -> 'Registrar':
@@ -157,10 +162,12 @@ class Registrar:
         learned backend's network is not loaded twice), so either takes the other's prepared
         clouds.
 
-        :raises ConfigError: on a bad key or value, or on a ``features.*`` or ``pyramid.*``
-            key (those change what a prepared cloud holds: make a new :class:`Registrar`).
+        :raises ConfigError: on a bad key or value, or on a ``features.*``, ``pyramid.*`` or
+            ``estimation.plane_*`` key (those change what a prepared cloud holds: make a new
+            :class:`Registrar`).
         """
-        held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
+        held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')
+                or k in ('estimation.plane_count', 'estimation.plane_distance')]
         if held:
             raise ConfigError(f'Registrar.replace cannot change {", ".join(held)}: a prepared '
                               'cloud depends on it; make a new Registrar')
@@ -209,7 +216,8 @@ class Registrar:
             viewpoint = _vector3(viewpoint, 'viewpoint') - origin
         gated = ''
         if apply_range_gate and (cfg.pyramid.min_range > 0 or cfg.pyramid.max_range > 0):
-            rng_ = np.linalg.norm(points, axis=1)
+            with np.errstate(over='ignore'):  # a marker at FLT_MAX is out of range: inf
+                rng_ = np.linalg.norm(points, axis=1)
             keep = rng_ >= cfg.pyramid.min_range
             if cfg.pyramid.max_range > 0:
                 keep &= rng_ <= cfg.pyramid.max_range
@@ -217,6 +225,13 @@ class Registrar:
                 gated = (f' ({len(points) - int(keep.sum())} of {len(points)} outside '
                          f'pyramid.min_range / max_range)')
             points = points[keep]
+        far = int(np.count_nonzero(np.abs(points).max(axis=1, initial=0.0) > MAX_REACH))
+        if far:
+            raise InputError(
+                f'{name} has {far} points more than {MAX_REACH:g} m from '
+                + ('its local origin' if origin.any() else "its frame's origin")
+                + ' (strays, or invalid returns marked by a huge value): remove them first'
+                + (', or gate them with pyramid.max_range' if apply_range_gate else ''))
         voxel = cfg.pyramid.voxel_size
         levels = build_pyramid(points, voxel, cfg.pyramid.num_levels)
         rng = np.random.default_rng(cfg.seed)
@@ -909,8 +924,8 @@ class Registrar:
             times more while a pose still slides; a weak rival counts at its subset ratio).
         :param init: the prior; with ``prior.mode`` restrict it rules rivals out.
         :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
-            higher than the winner (then the ratio is the winner's score over the rival's), or
-            None.
+            higher than the winner (then the ratio is that of the best pose besides it, the
+            old winner or another rival, over it), or None.
         """
         # The threshold the verdict will use (given gravity, its own).
         limit = self._ambiguity_limit(gravity)[1]
@@ -926,6 +941,7 @@ class Registrar:
         refined = 0
         examined: list[np.ndarray] = []
         top_ratio, top_rival, credible = 0.0, None, 0
+        second_ratio = 0.0  # the best credible rival after the top one
         for index, pose in enumerate(poses[1:], start=1):
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
@@ -957,9 +973,14 @@ class Registrar:
                 ratio = max(score(pose), 0.0) / best
             credible += 1
             if ratio > top_ratio:
+                second_ratio = top_ratio
                 top_ratio, top_rival = float(ratio), (index, pose)
+            else:
+                second_ratio = max(second_ratio, float(ratio))
         if top_ratio > 1.0:
-            return float(1.0 / top_ratio), top_rival
+            # The rival that wins is the answer; its own best rival is the better of the old
+            # winner (1 in these units) and the runner-up behind it.
+            return float(max(1.0, second_ratio) / top_ratio), top_rival
         return float(top_ratio), None
 
     def _ambiguity_limit(self, gravity: '_Gravity | None') -> tuple[str, float]:
@@ -1017,20 +1038,26 @@ class Registrar:
         gate = cfg.max_correspondence_distance * voxel
         if cfg.method == 'none' or (T.ndim == 3 and len(T) == 0):
             return T
-        if cfg.method == 'gicp' and gravity is None:
-            # GICP cannot hold a pose upright: given gravity the point-to-plane refinement
-            # below does (a turn about the vertical, and the height when one is given).
-            poses = np.stack([estimation.gicp(
-                pose, src.dense, tgt.dense, max_distance=gate, iterations=iterations,
-                neighbor_radius=self.config.features.normal_radius * voxel)
-                for pose in T.reshape(-1, 4, 4)])
-            return poses.reshape(T.shape)
         # Coarse to fine: a wider gate first pulls in hypotheses that start tens of centimetres
         # off (an SVD on a few noisy matches, a user's rough initial guess).
         stages = [(2.0 * gate, max(iterations // 3, 1))] if coarse_to_fine else []
         stages.append((gate, iterations))
         if schedule is not None:
             stages = [(factor * gate, iterations) for factor in schedule]
+        if cfg.method == 'gicp' and gravity is None:
+            # GICP cannot hold a pose upright: given gravity the point-to-plane refinement
+            # below does (a turn about the vertical, and the height when one is given). The
+            # same points and gates as the point-to-plane refinement.
+            moving = src.dense if points is None else points
+            poses = []
+            for pose in T.reshape(-1, 4, 4):
+                for stage_gate, stage_iterations in stages:
+                    pose = estimation.gicp(
+                        pose, moving, tgt.dense, max_distance=stage_gate,
+                        iterations=stage_iterations,
+                        neighbor_radius=self.config.features.normal_radius * voxel)
+                poses.append(pose)
+            return np.stack(poses).reshape(T.shape)
         # Source points against the target's planes. Measured on simulated camera frames against
         # 16-beam maps (0.3 m / 10 deg start): 67 % converge this way, 50 % with the camera's
         # planes, 67 % with both at once, 67 % with GICP.
@@ -1071,6 +1098,11 @@ class Registrar:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
+        if not np.isfinite(T).all():
+            # No check can measure a pose that is not finite: rejected as it is, the identity
+            # reported in its place.
+            reject = reject or 'non_finite: the estimate is not finite'
+            T = np.eye(4)
         fitness, inl, dist, nearest = self._fitness(src, tgt, T)
         if corr is None:
             # No matches of its own (a tracked answer): the dense inliers and their nearest
@@ -1109,8 +1141,6 @@ class Registrar:
         reason = 'ok'
         if reject is not None:
             reason = reject
-        elif not np.isfinite(T).all():
-            reason = 'non_finite: the estimate is not finite'
         elif fitness < acc.min_fitness:
             reason = f'low_fitness: {fitness:.3f} < acceptance.min_fitness {acc.min_fitness:g}'
         elif inl.sum() < acc.min_inliers:

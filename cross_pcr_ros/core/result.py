@@ -2,10 +2,49 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, fields
+from typing import Any, NoReturn
 
 import numpy as np
+
+
+class FrozenDict(dict):
+    """A ``dict`` that refuses every change after it is made (a result's ``info`` and
+    ``timings_ms``): it reads, iterates, compares, copies, pickles and goes to JSON as a dict
+    does. ``dict(frozen)`` gives a plain, changeable copy."""
+
+    __slots__ = ()
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        if self:
+            self._refuse()  # ``frozen.__init__(...)`` would fill it again
+        super().__init__(*args, **kwargs)
+
+    def _refuse(self, *args: object, **kwargs: object) -> NoReturn:
+        raise TypeError(f'{type(self).__name__} is read-only; copy it with dict() to change it')
+
+    __setitem__ = __delitem__ = __ior__ = _refuse
+    clear = pop = popitem = setdefault = update = _refuse
+
+    def __reduce__(self) -> tuple[type, tuple[dict]]:
+        # Rebuilt from a plain dict: the default protocol would set the items one by one.
+        return type(self), (dict(self),)
+
+    def __copy__(self) -> 'FrozenDict':
+        return self
+
+    def __deepcopy__(self, memo: dict) -> 'FrozenDict':
+        from copy import deepcopy
+        return type(self)(deepcopy(dict(self), memo))
+
+
+def _frozen_array(value: np.ndarray) -> np.ndarray:
+    """A read-only copy of ``value`` whose memory is an immutable ``bytes`` object: unlike an
+    array merely flagged read-only, nobody can turn its write flag back on."""
+    if isinstance(value.base, bytes) and not value.flags.writeable:
+        return value  # frozen already (an unpickled array on bytes can still be writeable)
+    frozen = np.frombuffer(np.ascontiguousarray(value).tobytes(), dtype=value.dtype)
+    return frozen.reshape(value.shape)
 
 
 @dataclass(frozen=True, repr=False)
@@ -19,9 +58,13 @@ class RegistrationResult:
     :ivar inlier_rmse: RMSE of those inlier distances [m] (``nan`` when there are none).
     :ivar correspondence_set: (K, 2) int64 indices ``(source_index, target_index)`` into
         :attr:`source_points` / :attr:`target_points` (the dense levels) of the final
-        correspondences (the winning group and its sparse seeds).
+        correspondences: the dense members of every correspondence group the hypotheses came
+        from (each group collects the dense matches consistent with one sparse seed), whichever
+        hypothesis won; for a tracked answer (no matching), the dense inliers and their nearest
+        target points. :attr:`inlier_mask` tells which of them the answer agrees with.
     :ivar source_points: (Ns, 3) float32 dense-level source points, source frame [m].
-    :ivar target_points: (Nt, 3) float32 dense-level target points, target frame [m].
+    :ivar target_points: (Nt, 3) dense-level target points, target frame [m]: float32, or
+        float64 when the target was prepared about a local origin (a map in UTM).
     :ivar inlier_mask: (K,) bool, correspondence residual under the inlier distance after
         alignment.
     :ivar num_hypotheses: number of pose hypotheses scored.
@@ -29,6 +72,11 @@ class RegistrationResult:
     :ivar accepted: whether the self-check passed.
     :ivar reason: ``'ok'`` when accepted, otherwise why it was rejected.
     :ivar timings_ms: wall time per stage in milliseconds (``total`` included).
+
+    Nothing in a result can be changed: its arrays are read-only copies (the prepared clouds
+    that a registration used stay untouched whatever a caller does with the result), and
+    ``timings_ms`` and ``info`` are :class:`FrozenDict` (``dict(result.info)`` for a copy to
+    change).
     :ivar info: further diagnostics: ``normal_eigenvalue`` (the degeneracy check's, over the
         inliers' source normals) and ``map_normal_eigenvalue`` (the same over the target normals
         where they land), ``ambiguity`` (the best credible distinct pose's score over the
@@ -54,7 +102,15 @@ class RegistrationResult:
                      'inlier_mask'):
             value = getattr(self, name)
             if isinstance(value, np.ndarray):
-                value.setflags(write=False)
+                object.__setattr__(self, name, _frozen_array(value))
+        for name in ('timings_ms', 'info'):
+            value = getattr(self, name)
+            if not isinstance(value, FrozenDict):
+                object.__setattr__(self, name, FrozenDict(value))
+
+    def __reduce__(self) -> tuple[type, tuple]:
+        # Through the constructor, so that an unpickled result is as read-only as this one.
+        return type(self), tuple(getattr(self, f.name) for f in fields(self))
 
     @property
     def num_correspondences(self) -> int:

@@ -18,8 +18,12 @@ rivals
     ``fpfh_ransac``, Open3D FPFH + RANSAC (100k iterations) with the benchmark's settings for
     camera-vs-LiDAR pairs (:data:`RIVAL_VOXEL`), the map's FPFH computed once outside the timing
     (:func:`~cross_pcr_ros.evaluation.baselines.prepare_fpfh`), so both sides pay for the frame
-    only; and ``fpfh_ransac_equal``, the same at this registrar's settings (its dense voxel,
-    ``pyramid.voxel_size``, instead of :data:`RIVAL_VOXEL`).
+    only; ``fpfh_ransac_equal``, the same at this registrar's settings (its dense voxel,
+    ``pyramid.voxel_size``, instead of :data:`RIVAL_VOXEL`); and ``decoded``, this registrar
+    from the guess as in the source sweep, but with the frame decoded inside the timing from
+    the ``sensor_msgs/PointCloud2`` a depth camera sends (640 x 480, organised, x, y, z and a
+    packed rgb; pixels without depth NaN), as the node decodes it: the whole path from the
+    message to the answer (needs the ROS message packages).
 map size
     a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
@@ -69,7 +73,8 @@ DEFAULT_CROP_RADIUS = 6.0
 DEFAULT_SEED = 1000
 #: Voxel of the Open3D rival [m]: the benchmark's for camera-vs-LiDAR pairs.
 RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
-_RIVAL_TITLES = {'track': 'this registrar tracking from the guess (`prior.mode=track`)',
+_RIVAL_TITLES = {'decoded': 'this registrar from the guess, decoding the PointCloud2 too',
+                 'track': 'this registrar tracking from the guess (`prior.mode=track`)',
                  'global': 'this registrar, no guess',
                  'fpfh_ransac': 'Open3D FPFH + RANSAC, 100k iterations',
                  'fpfh_ransac_equal': "Open3D FPFH + RANSAC, 100k iterations, at this "
@@ -200,7 +205,18 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
 
     unavailable_rivals: dict[str, str] = {}
     for rival in dict.fromkeys(rivals):
-        if rival == 'track':
+        if rival == 'decoded':
+            try:
+                message = _frame_message(largest_frame)
+                from ..ros.pointcloud2 import pointcloud2_to_xyz
+            except (ImportError, ValueError) as exc:  # no ROS messages; a larger frame
+                LOG.warning('rival %s not measured: %s', rival, exc)
+                unavailable_rivals[rival] = str(exc)
+                continue
+            runs = [_timed(lambda: registrar.register(
+                pointcloud2_to_xyz(message, drop_origin=True), prepared_map,
+                init_T_target_source=guess), gt) for _ in range(repeats)]
+        elif rival == 'track':
             tracker = registrar.replace(**{'prior.mode': 'track'})
             runs = [_timed(lambda: tracker.register(largest_frame, prepared_map,
                                                     init_T_target_source=guess), gt)
@@ -293,6 +309,24 @@ def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = N
                  label=label)
 
 
+def _frame_message(points: np.ndarray, *, width: int = 640, height: int = 480) -> Any:
+    """The PointCloud2 a 640 x 480 RGB-D camera sends with ``points`` (N, 3) [m] as its
+    pixels with depth: organised, x, y, z and a packed rgb (16 bytes a point), the pixels
+    left over NaN (no depth), at most ``width`` x ``height`` points.
+
+    :raises ImportError: without the ROS message packages.
+    """
+    from ..ros.pointcloud2 import xyz_to_pointcloud2
+    if len(points) > width * height:
+        raise ValueError(f'{len(points)} points do not fit a {width} x {height} frame')
+    grid = np.full((height * width, 3), np.nan, dtype=np.float32)
+    grid[:len(points)] = points
+    rgb = np.zeros((height * width, 3), dtype=np.uint8)
+    rgb[:len(points)] = 128
+    return xyz_to_pointcloud2(grid.reshape(height, width, 3), frame_id='camera',
+                              rgb=rgb.reshape(height, width, 3))
+
+
 def _perturbed(T: np.ndarray, *, rotation_deg: float, translation: float,
                seed: int) -> np.ndarray:
     rng = np.random.default_rng((seed, 7))
@@ -378,7 +412,10 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
     if rivals or s.get('unavailable_rivals'):
         lines += ['## Against the alternatives on the largest source', '',
                   'The same frame and map. This registrar from the guess is the largest source '
-                  'above; tracking (`prior.mode=track`) it refines the guess alone first and '
+                  'above; decoding the PointCloud2 too, it takes the frame as a 640 x 480 '
+                  'RGB-D camera sends it (organised, x, y, z and rgb, pixels without depth '
+                  'NaN) and decodes it inside the timing, as the node does; '
+                  'tracking (`prior.mode=track`) it refines the guess alone first and '
                   'runs the chain only when that answer fails a check; without the guess it '
                   'runs its global search (the map prepared once). '
                   'Open3D FPFH + RANSAC runs with the camera-vs-LiDAR settings of the benchmark '
