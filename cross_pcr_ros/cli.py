@@ -204,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
                          'cloud (sfm)')
     ev.add_argument('--synthetic-seeds', metavar='A:B',
                     help='room seeds of --synthetic: A:B (A to B-1), a,b,c or n (default '
-                         '1000:1020, the test seeds)')
+                         "1020:1040, the benchmark's test seeds)")
     ev.add_argument('--gravity', action='store_true',
                     help='also give the registrar the direction of gravity in the source '
                          'frame: the ground truth turned by 1 deg, as from an IMU (the '
@@ -271,14 +271,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--replot', action='store_true',
                        help='run nothing: draw benchmarks.png again from the benchmarks.json '
                             'in --output-dir (needs matplotlib)')
-    bench.add_argument('--output-dir', metavar='DIR', type=Path, default=Path('docs'),
-                       help='folder of benchmarks.md and benchmarks.json (default: docs)')
+    bench.add_argument('--output-dir', metavar='DIR', type=Path,
+                       help='folder of benchmarks.md and benchmarks.json (default: docs; with '
+                            '--quick build/bench-quick, so that a smoke test never replaces '
+                            'the reference results)')
     bench.add_argument('--data', metavar='DIR', type=Path,
                        help='folder of manifest.json (default: ../shared/data next to the '
                             'working directory or the repository)')
     bench.add_argument('--synthetic-seeds', metavar='A:B',
-                       help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1000:1020; '
-                            'nothing is tuned on them)')
+                       help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1020:1040, '
+                            'test seeds that no tuning decision has seen)')
     bench.add_argument('--methods', metavar='LIST',
                        help='comma-separated methods (cross_pcr always runs; default: all, '
                             'as listed in the Methods table of docs/benchmarks.md)')
@@ -711,7 +713,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         else:
             from .evaluation import ablation, bench
 
-            seeds = bench.parse_seeds(args.synthetic_seeds or '1000:1020')
+            seeds = (bench.parse_seeds(args.synthetic_seeds) if args.synthetic_seeds
+                     else bench.DEFAULT_SEEDS)
             data = ablation.synthetic_data(f'synthetic_{args.synthetic}', seeds, scratch)
             pairs = list(data.pairs)
             settings['synthetic'] = {'kind': args.synthetic, 'seeds': list(seeds),
@@ -746,6 +749,8 @@ def _cmd_config(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .evaluation import bench
 
+    if args.output_dir is None:
+        args.output_dir = Path('build/bench-quick' if args.quick else 'docs')
     if args.replot:
         document = args.output_dir / bench.JSON_NAME
         try:

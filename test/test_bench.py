@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.cli import main
+from cross_pcr_ros.core.config import RegistrarConfig
 from cross_pcr_ros.core.errors import InputError
 from cross_pcr_ros.evaluation import baselines, bench, metrics
 from cross_pcr_ros.evaluation.evaluate import load_manifest, PairRecord
@@ -27,7 +28,7 @@ SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_rat
                 'median_time_s', 'num_accepted', 'acceptance_precision', 'p95_time_s',
                 'time_ratio', 'time_ratio_guess', 'median_peak_memory_mib',
                 'max_peak_memory_mib', 'selected_inlier_ratio', 'status',
-                'registration_recall_ci95'}
+                'registration_recall_ci95', 'num_accepted_right'}
 needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
                                 reason='shared data not present')
 
@@ -174,7 +175,8 @@ def test_quick_bench_writes_markdown_tables(quick_run):
         assert needle in text, needle
     # The headline table comes first: per dataset, RR and time ratio of every method.
     assert text.index('## Headline') < text.index('- command: ') < text.index('## Protocol')
-    headline = text.split('## Headline', 1)[1].split('- command: ', 1)[0]
+    headline, accepted = text.split('## Headline', 1)[1].split('- command: ', 1)[0].split(
+        'RR counts every right answer', 1)
     assert '| dataset | pairs | ' + ' | '.join(METHODS) + ' |' in headline
     headline_rows = [line for line in headline.splitlines() if line.startswith('| ')][2:]
     assert len(headline_rows) == len(DATASETS)
@@ -182,15 +184,20 @@ def test_quick_bench_writes_markdown_tables(quick_run):
         cells = [c.strip() for c in row.strip('|').split('|')]
         assert cells[2].endswith(', 1.00x'), cells
         assert all('%' in c and c.endswith('x') for c in cells[2:]), cells
+    # Then what the self-checking methods accepted and got right, per dataset.
+    assert '| dataset | pairs | cross_pcr |' in accepted
+    accepted_rows = [line for line in accepted.splitlines() if line.startswith('| ')][2:]
+    assert len(accepted_rows) == len(DATASETS)
+    assert all('precision' in row for row in accepted_rows)
     header = ('| subset | method | pairs | RR | RR 95 % CI | +/- vs ref. | RE [deg] | '
-              'TE [m] | IR | FMR | IR sel. | accepted | precision | median [s] | p95 [s] | '
-              'x cross_pcr | peak MiB | max MiB |')
+              'TE [m] | IR | FMR | IR sel. | accepted | precision | accepted & right | '
+              'median [s] | p95 [s] | x cross_pcr | peak MiB | max MiB |')
     assert text.count(header) == len(DATASETS)
     rows = [line for line in text.splitlines() if line.startswith('| all | ')]
     assert len(rows) == len(DATASETS) * len(METHODS)
     for row in rows:
         cells = [c.strip() for c in row.strip('|').split('|')]
-        assert len(cells) == 18
+        assert len(cells) == 19
         assert cells[1] in METHODS
         assert cells[3].endswith(')') and '%' in cells[3]
         # The interval holds the rate.
@@ -198,10 +205,12 @@ def test_quick_bench_writes_markdown_tables(quick_run):
         low, high = (float(v) for v in cells[4].rstrip(' %').split('-'))
         assert low <= rate <= high
         assert (cells[5] == '-') == (cells[1] == 'cross_pcr')
-        float(cells[13])
+        # Accepted and right: a count and its share for the registrar, '-' for a baseline.
+        assert (cells[13] == '-') == (cells[1] != 'cross_pcr'), cells
         float(cells[14])
-        assert cells[15].endswith('x')
-        assert float(cells[16]) <= float(cells[17])
+        float(cells[15])
+        assert cells[16].endswith('x')
+        assert float(cells[17]) <= float(cells[18])
 
 
 def test_bench_help_stays_light():
@@ -252,6 +261,7 @@ def test_parsers():
     (['--perturbation', '10'], 'perturbation must be'),
     (['--perturbation', '200,0.5'], 'perturbation must be'),
     (['--rotations', '0', '--datasets', 'synthetic_lidar'], 'rotations must be'),
+    (['--datasets', ','], 'the dataset selection is empty'),
 ])
 def test_bad_options_are_user_errors(capsys, tmp_path, args, match):
     status = main(['bench', '--output-dir', str(tmp_path), *args])
@@ -384,7 +394,7 @@ def test_missing_packages_are_reported_as_not_installed(monkeypatch, tmp_path):
             assert out['status'].startswith('not installed') and out['registration_recall'] is None
             assert dataset.records[method][0].reason.startswith('not installed')
     text = bench.format_markdown(report)
-    headline = text.split('## Headline', 1)[1].split('- command: ', 1)[0]
+    headline = text.split('## Headline', 1)[1].split('RR counts every right answer', 1)[0]
     rows = [line for line in headline.splitlines() if line.startswith('| synthetic')]
     assert rows
     for row in rows:
@@ -635,3 +645,39 @@ def test_ransac_at_equal_settings_runs_at_the_registrars_voxel(monkeypatch):
         assert all(math.isfinite(r.selected_inlier_ratio) and r.accepted is None
                    for r in records)
     assert bench.FPFH_RANSAC_EQUAL in bench.method_settings(config)
+
+
+def test_the_local_baselines_start_from_the_registrars_widest_guess_gate(monkeypatch, tmp_path):
+    """From the same guess both reach as far: the baselines' first gate is the larger of
+    their own 4 voxels and the registrar's widest refinement gate of a guess (0.6 m)."""
+    from cross_pcr_ros.core.registrar import GUESS_SCHEDULE
+
+    config = RegistrarConfig()
+    widest = (GUESS_SCHEDULE[0] * config.refinement.max_correspondence_distance
+              * config.pyramid.voxel_size)
+    assert widest == pytest.approx(0.6)
+    assert bench.local_first_gate(0.05) == pytest.approx(0.6)
+    assert bench.local_first_gate(0.25) == pytest.approx(baselines.COARSE_GATE * 0.25)
+    gates = []
+
+    def spy(name, source, target, init, *, voxel_size, max_correspondence_distance=None):
+        gates.append((name, voxel_size, max_correspondence_distance))
+        return baselines.BaselineResult(name, np.asarray(init, np.float64), 0.01)
+
+    monkeypatch.setattr(baselines, 'run_local', spy)
+    report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
+                             methods=('o3d_icp',), config=_fast_config())
+    assert gates and len(report.datasets[0].records['o3d_icp']) >= 1
+    for name, voxel, gate in gates:
+        assert name == 'o3d_icp'
+        assert gate == pytest.approx(bench.local_first_gate(voxel, _fast_config()))
+
+    # The report replaces its files whole; a figure of an older run does not stay beside it.
+    (tmp_path / bench.PLOT_NAME).write_bytes(b'old figure')
+    (tmp_path / bench.JSON_NAME).write_text('{}')
+    monkeypatch.setattr(bench, 'write_plot', lambda document, path: False)
+    bench.write_report(report, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([bench.JSON_NAME,
+                                                                  bench.MARKDOWN_NAME])
+    assert json.loads((tmp_path / bench.JSON_NAME).read_text())['methods']
+    assert 'accepted & right' in (tmp_path / bench.MARKDOWN_NAME).read_text()

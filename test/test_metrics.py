@@ -158,6 +158,8 @@ def test_summarize_by_hand():
     assert summary.median_time_s == 2.5
     assert summary.num_accepted == 2
     assert summary.acceptance_precision == 0.5
+    # Right twice, but accepted only once of the two: RR 50 %, accepted and right 25 %.
+    assert summary.num_accepted_right == 1 and summary.accepted_recall == 0.25
     assert 'RR  50.0%' in str(summary)
 
 
@@ -169,7 +171,8 @@ def test_summarize_without_successes_or_verdicts():
     assert math.isnan(summary.acceptance_precision)
     d = summary.to_dict()
     assert d['rotation_error_deg'] is None and d['inlier_ratio'] is None
-    assert d['num_accepted'] is None
+    assert d['num_accepted'] is None and d['num_accepted_right'] is None
+    assert math.isnan(summary.accepted_recall)
     assert metrics.summarize([True], [0.5], [1.0], [0.1], [1.0], [False]).num_accepted == 0
     assert d['registration_recall'] == 0.0
     with pytest.raises(InputError):

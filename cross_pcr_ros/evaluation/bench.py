@@ -148,9 +148,12 @@ DEFAULT_PERTURBATION = (10.0, 0.5)
 #: Random rotations per real pair in ``real_rotated`` (full and quick mode).
 DEFAULT_ROTATIONS = 3
 QUICK_ROTATIONS = 1
-#: Test seeds of the synthetic datasets (nothing is tuned on them) and the quick-mode subset.
-#: 20 seeds keep a full run at about 15 minutes on 2 busy cores (pass 1000:1030 for more).
-DEFAULT_SEEDS = tuple(range(1000, 1020))
+#: Seeds of the synthetic datasets' test split (the tuning seeds lie below it, the training
+#: seeds far above). The default set, 1020-1039, had been looked at by no decision when it
+#: became the default; 1000-1019, the default before, had informed some (README, Results).
+TEST_SPLIT = tuple(range(1000, 1100))
+DEFAULT_SEEDS = tuple(range(1020, 1040))
+#: The quick mode's smoke-test subset.
 QUICK_SEEDS = tuple(range(1000, 1002))
 #: Quick mode runs the slowest dataset, ``synthetic_sfm``, on fewer seeds.
 QUICK_SFM_SEEDS = (1000,)
@@ -463,6 +466,8 @@ def run_bench(*, data_dir: str | Path | None = None,
         count or perturbation, or a missing data folder.
     """
     datasets = choose('dataset', datasets, DATASET_GROUPS)
+    if not datasets:
+        raise InputError(f'the dataset selection is empty; one of {", ".join(DATASET_GROUPS)}')
     methods = choose('method', [CROSS_PCR, *methods], METHODS)
     seeds = tuple(int(s) for s in seeds)
     sfm_seeds = seeds if sfm_seeds is None else tuple(int(s) for s in sfm_seeds)
@@ -489,6 +494,9 @@ def run_bench(*, data_dir: str | Path | None = None,
     if '3dmatch_dd' in datasets and not dd_pairs:
         LOG.warning('no 3dmatch pair selected: 3dmatch_dd skipped')
         datasets = tuple(d for d in datasets if d != '3dmatch_dd')
+        if not datasets:
+            raise InputError('no dataset left: 3dmatch_dd needs a 3dmatch pair of the manifest '
+                             'among the pairs selected')
     unavailable = _unavailable(methods)
     for method, why in unavailable.items():
         LOG.warning('%s: %s; reported as such', method, why)
@@ -532,6 +540,20 @@ def run_bench(*, data_dir: str | Path | None = None,
                        time.perf_counter() - start, unavailable)
 
 
+def local_first_gate(voxel: float, config: RegistrarConfig | None = None) -> float:
+    """First (widest) correspondence gate [m] of the local baselines at baseline voxel
+    ``voxel`` [m]: the larger of their own ``COARSE_GATE`` voxels and the widest gate this
+    registrar refines a guess with (``GUESS_SCHEDULE[0]`` times its ICP gate), so that both
+    reach as far from the same guess."""
+    from ..core.registrar import GUESS_SCHEDULE
+    from .baselines import COARSE_GATE
+
+    cfg = config or RegistrarConfig()
+    widest = (GUESS_SCHEDULE[0] * cfg.refinement.max_correspondence_distance
+              * cfg.pyramid.voxel_size)
+    return max(COARSE_GATE * voxel, widest)
+
+
 def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
     """What every method runs with, by name (for the report); ``v`` is the dataset's baseline
     voxel.
@@ -543,7 +565,10 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
 
     prior = (config or RegistrarConfig()).prior
 
-    gates = ', '.join(f'{g:g}v' for g in bl.coarse_to_fine(1.0))
+    widest = local_first_gate(0.0, config)
+    gates = (f'gates halving from the larger of {bl.COARSE_GATE:g}v and {widest:g} m (the widest '
+             "gate this registrar's refinement of a guess takes) down to "
+             f'{bl.FINE_GATE:g}v')
     o3d_common = 'both clouds voxel-downsampled with v, normals within 2v (30 nn), FPFH within 5v'
     return {
         CROSS_PCR: "this package's Registrar with the dataset's config (defaults plus the "
@@ -582,24 +607,29 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                        'inlier distance 1.5v, 100k iterations, confidence 0.999, seed 0.',
         'fpfh_ransac_icp': '`fpfh_ransac`, then Open3D point-to-plane ICP with a v gate, 30 '
                            'iterations.',
-        FPFH_RANSAC_EQUAL: "`fpfh_ransac` at this registrar's settings: v is the dense voxel of "
+        FPFH_RANSAC_EQUAL: "`fpfh_ransac` at this registrar's voxel: v is the dense voxel of "
                            "the dataset's registrar config (`pyramid.voxel_size`: "
                            f'{(config or RegistrarConfig()).pyramid.voxel_size:g} m unless '
                            'Settings per dataset overrides it) instead of the baseline voxel, '
                            'so both methods see the clouds at the same resolution and judge '
-                           'inliers on the same scale.',
+                           'inliers on the same scale. Not the same descriptors: its normals '
+                           'and FPFH keep their radii of 2v and 5v, where this registrar '
+                           "describes a coarser level with radii of "
+                           f'{(config or RegistrarConfig()).features.normal_radius:g} and '
+                           f'{(config or RegistrarConfig()).features.feature_radius:g} voxels.',
         'fgr': f'Open3D Fast Global Registration on the same FPFH ({o3d_common}), gate 0.5v, 64 '
                'iterations.',
         'o3d_icp': f'Open3D point-to-plane ICP from the guess: voxel v, target normals within 2v '
-                   f'(30 nn), gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
+                   f'(30 nn), {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
         'o3d_gicp': "Open3D generalized ICP from the guess: voxel v, Open3D's default "
-                    f'covariances, gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
+                    f'covariances, {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
         'small_gicp': 'small_gicp GICP from the guess: `preprocess_points` at v with 20-neighbour '
-                      f'covariances, gates {gates}, {bl.STAGE_ITERATIONS} iterations per gate, '
+                      f'covariances, {gates}, {bl.STAGE_ITERATIONS} iterations per gate, '
                       f'{bl.usable_cores()} threads (the usable cores).',
         'filterreg': 'probreg FilterReg from the guess, point-to-plane on the target normals: '
-                     'voxel v, normals within 2v (30 nn), GMM sigma from v re-estimated every EM '
-                     'iteration (floor v/2), outlier weight 0.1, 50 iterations.',
+                     'voxel v, normals within 2v (30 nn), GMM sigma from a quarter of the '
+                     "ICP refiners' first gate, re-estimated every EM iteration (floor v/2), "
+                     'outlier weight 0.1, 50 iterations.',
     }
 
 
@@ -1015,8 +1045,11 @@ class _Runner:
         try:
             with memory:
                 if method in baselines.LOCAL_BASELINES:
-                    result = baselines.run_local(method, pair.source, pair.target,
-                                                 pair.init_T_target_source, voxel_size=voxel)
+                    result = baselines.run_local(
+                        method, pair.source, pair.target, pair.init_T_target_source,
+                        voxel_size=voxel,
+                        max_correspondence_distance=local_first_gate(
+                            voxel, self.base.replace(**profile.registrar_overrides)))
                 else:
                     result = baselines.run_baseline(BASELINE_OF.get(method, method),
                                                     pair.source, pair.target, voxel_size=voxel)
@@ -1192,10 +1225,33 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
     md = folder / MARKDOWN_NAME
     js = folder / JSON_NAME
     document = report.to_dict()
-    plotted = write_plot(document, folder / PLOT_NAME)
-    md.write_text(format_markdown(report, plot=PLOT_NAME if plotted else None))
-    js.write_text(json.dumps(document, indent=1, allow_nan=False) + '\n')
+    # Everything is made before anything is replaced: a failure leaves the previous report
+    # whole, and a success leaves no file of another run beside it.
+    text = json.dumps(document, indent=1, allow_nan=False) + '\n'
+    png, fresh = folder / PLOT_NAME, folder / (PLOT_NAME + '.partial.png')
+    try:
+        plotted = write_plot(document, fresh)
+        markdown = format_markdown(report, plot=PLOT_NAME if plotted else None)
+        _replace_text(js, text)
+        _replace_text(md, markdown)
+        if plotted:
+            os.replace(fresh, png)
+        else:
+            png.unlink(missing_ok=True)   # a figure of an older run would contradict the tables
+    finally:
+        fresh.unlink(missing_ok=True)
     return md, js
+
+
+def _replace_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a file beside it, so that ``path`` is either the old
+    file or the new one, never half of one."""
+    partial = path.with_name(path.name + '.partial')
+    try:
+        partial.write_text(text)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
 
 
 def recall_grid(document: Mapping[str, Any]) -> tuple[list[str], list[str], np.ndarray]:
@@ -1304,6 +1360,28 @@ def format_headline(report: BenchReport) -> str:
     return _table(head, rows)
 
 
+def format_accepted(report: BenchReport) -> str:
+    """Markdown table: per dataset (subset ``all``), the share of pairs each self-checking
+    method accepted and got right, then its acceptance precision."""
+    methods = [m for m in report.methods if m.startswith(CROSS_PCR)]
+    head = ['dataset', 'pairs', *methods]
+    rows = []
+    for dataset in report.datasets:
+        summaries = dataset.subsets['all']
+        if not _subset_size(summaries):
+            continue
+        cells = [dataset.key, str(_subset_size(summaries))]
+        for method in methods:
+            ms = summaries[method]
+            s = ms.summary
+            cells.append(_status_cell(ms) or (
+                '-' if s.num_accepted_right is None else
+                f'{_pct(s.accepted_recall)} ({s.num_accepted_right}/{s.num_pairs}), '
+                f'precision {_pct(s.acceptance_precision)}'))
+        rows.append(cells)
+    return _table(head, rows)
+
+
 def format_overview(report: BenchReport) -> str:
     """Markdown table of the RR of every method on every dataset and subset."""
     head = ['dataset', 'subset', 'pairs', *report.methods]
@@ -1355,6 +1433,12 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         '',
         format_headline(report),
         '',
+        'RR counts every right answer, also one the registrar rejected itself. What a user '
+        'who takes only accepted answers gets: the share of pairs accepted and right, then '
+        'the share of accepted answers that are right (precision).',
+        '',
+        format_accepted(report),
+        '',
         *([f'![registration recall of every method on every dataset, and time against recall]'
            f'({plot})', ''] if plot else []),
         f'- command: `{env["command"] or "run_bench()"}` (`cross-pcr` is '
@@ -1369,8 +1453,9 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'- versions: {versions}; source revision '
         f'`{env.get("source_revision") or "unknown"}`',
         f'- data: `{settings["data"]}`' if settings['data'] else '- data: not used',
-        f'- synthetic seeds: {_seed_text(seeds)} ({len(seeds)} seeds, test seeds: nothing is '
-        f'tuned on them), {settings["synthetic_beams"]}-beam LiDAR maps'
+        f'- synthetic seeds: {_seed_text(seeds)} ({len(seeds)} seeds of the test split '
+        f'{_seed_text(TEST_SPLIT)}, apart from the tuning seeds below it and the training '
+        f'seeds above it), {settings["synthetic_beams"]}-beam LiDAR maps'
         + ('' if settings['synthetic_sfm_seeds'] == seeds else
            f'; SfM-like pairs on seeds {_seed_text(settings["synthetic_sfm_seeds"])}'),
         f'- random rotations per real pair (real_rotated): {settings.get("rotations", "-")}',
@@ -1399,8 +1484,10 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'matches under its answer (`correspondence_set`; for `fpfh_ransac_icp` those of its '
         'RANSAC stage, before the ICP).',
         "- Accepted / precision: the registrar's methods check their own answer; "
-        'precision is the share of accepted results that are successes. The baselines have no '
-        'self-check (`-`).',
+        'precision is the share of accepted results that are successes; accepted & right: '
+        'the pairs accepted that are successes (and their share of all pairs). RR counts a '
+        'success whether the method accepted it or not. The baselines have no self-check '
+        '(`-`).',
         '- Time: wall time of one registration, arrays in to transform out, on the CPU '
         '(loading and simulation excluded): median and 95th percentile; x cross_pcr: the '
         "method's median divided by `cross_pcr`'s median on the same pairs of the same run "
@@ -1457,7 +1544,8 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
 
 def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
     head = ['subset', 'method', 'pairs', 'RR', 'RR 95 % CI', '+/- vs ref.', 'RE [deg]',
-            'TE [m]', 'IR', 'FMR', 'IR sel.', 'accepted', 'precision', 'median [s]', 'p95 [s]',
+            'TE [m]', 'IR', 'FMR', 'IR sel.', 'accepted', 'precision', 'accepted & right',
+            'median [s]', 'p95 [s]',
             'x cross_pcr', 'peak MiB', 'max MiB']
     rows = []
     for subset, summaries in dataset.subsets.items():
@@ -1483,6 +1571,8 @@ def _summary_table(dataset: DatasetResult, methods: Sequence[str]) -> str:
                 _pct(s.feature_matching_recall), _pct(ms.selected_inlier_ratio),
                 '-' if s.num_accepted is None else str(s.num_accepted),
                 '-' if s.num_accepted is None else _pct(s.acceptance_precision),
+                '-' if s.num_accepted_right is None else
+                f'{s.num_accepted_right} ({_pct(s.accepted_recall)})',
                 _num(s.median_time_s, 2), _num(ms.p95_time_s, 2), _ratio(ms.time_ratio),
                 _num(ms.median_peak_memory_mib, 0), _num(ms.max_peak_memory_mib, 0)])
     return _table(head, rows)

@@ -206,6 +206,9 @@ class BenchmarkSummary:
     :ivar median_time_s: median wall time per pair [s].
     :ivar num_accepted: pairs the method accepted (``None`` for methods without a self-check).
     :ivar acceptance_precision: fraction of accepted pairs that are successes.
+    :ivar num_accepted_right: pairs the method accepted that are successes (``None`` without a
+        self-check): what a user who trusts only accepted answers gets (RR counts every
+        success, accepted or not).
     """
 
     num_pairs: int
@@ -218,6 +221,14 @@ class BenchmarkSummary:
     median_time_s: float
     num_accepted: int | None
     acceptance_precision: float
+    num_accepted_right: int | None = None
+
+    @property
+    def accepted_recall(self) -> float:
+        """Share of all pairs accepted and right (``nan`` without a self-check or pairs)."""
+        if self.num_accepted_right is None or not self.num_pairs:
+            return math.nan
+        return self.num_accepted_right / self.num_pairs
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form; ``nan`` becomes ``None``."""
@@ -230,7 +241,8 @@ class BenchmarkSummary:
                 f'median time {self.median_time_s:.2f} s  '
                 + ('no self-check' if self.num_accepted is None else
                    f'accepted {self.num_accepted} (precision '
-                   f'{_pct(self.acceptance_precision)})'))
+                   f'{_pct(self.acceptance_precision)}, accepted and right '
+                   f'{self.num_accepted_right})'))
 
 
 def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],
@@ -277,6 +289,7 @@ def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],
                        if np.isfinite(times).any() else math.nan),
         num_accepted=num_accepted if has_verdict else None,
         acceptance_precision=(float(flags[verdict].mean()) if num_accepted else math.nan),
+        num_accepted_right=int((flags & verdict).sum()) if has_verdict else None,
     )
 
 
