@@ -11,6 +11,9 @@
   Use it with:  export FASTRTPS_DEFAULT_PROFILES_FILE=<share>/cross_pcr_ros/config/fastdds_shm.xml
   (the launch file sets it). Every process on the data path needs it. /dev/shm must hold about
   (number of participants) x segment_size.
+
+  Only processes on this host see a process that uses it (UDP on the loopback interface alone).
+  For RViz on another computer, or a driver there, use fastdds_shm_network.xml instead.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>

@@ -195,11 +195,11 @@ registrar:
       # degenerate (a wall, a floor-wall corner). Range [0, 0.34].
       min_normal_eigenvalue: 0.03
       # Reject when a distinct hypothesis scores at least this fraction of the best (1 = never
-      # reject as ambiguous). Range [0, 1].
+      # reject as ambiguous). Range [0.01, 1].
       max_ambiguity: 0.75
       # max_ambiguity when a gravity_source is given: the rivals are then only turns about the
       # vertical and translations, and a close second is less often the truth in disguise. Range
-      # [0, 1].
+      # [0.01, 1].
       max_ambiguity_gravity: 0.8
       # The source is one scan from its frame origin (a depth frame, one LiDAR sweep): reject poses
       # that put target points on observed rays in front of observed surfaces.
@@ -213,9 +213,9 @@ registrar:
       # Depth tolerance in front of an observed surface for the free-space check. [voxels] Range
       # [0, 100].
       free_space_margin: 3.0
-      # Hypotheses further apart than this rotation are distinct. [deg] Range [0, 180].
+      # Hypotheses further apart than this rotation are distinct. [deg] Range [0.01, 180].
       distinct_rotation: 10.0
-      # Hypotheses further apart than this translation are distinct. [voxels] Range [0, inf].
+      # Hypotheses further apart than this translation are distinct. [voxels] Range [0.01, inf].
       distinct_translation: 6.0
     prior:
       # seed: add the guess (refined) as a hypothesis; restrict: also keep only candidates
@@ -285,8 +285,9 @@ registrar:
       max_frame_age: 0.0
       # Refuse clouds with fewer finite points. Range [1, 1e+08].
       min_points: 100
-      # Pass the last accepted transform (or ~/initial_guess) to the registrar as
-      # init_T_target_source.
+      # Pass the last accepted transform to the registrar as init_T_target_source (false: every
+      # frame registers globally, but an ~/initial_guess still counts until a registration is
+      # accepted).
       use_previous_as_prior: true
       # localize, prior.mode track: a frame whose prior is an ~/initial_guess that no accepted
       # registration has confirmed yet goes through the chain (as prior.mode restrict, with its

@@ -563,7 +563,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
         if target_path not in scans:
             scans[target_path] = registrar.prepare(clouds[target_path])
-        pair = (registrar.prepare(clouds[source_path]), scans[target_path])
+        # The frame prepared as register prepares a raw one (normals towards the sensor, the
+        # range gate applied), once for the registration and the joint fit.
+        pair = (registrar.prepare(clouds[source_path], viewpoint=np.zeros(3),
+                                  apply_range_gate=True, name='source', up=None),
+                scans[target_path])
         result = registrar.register(*pair, init_T_target_source=init)
         calibrator.add(*pair, result.T_target_source if result.accepted else None)
         records.append({'source': str(source_path), 'target': str(target_path),

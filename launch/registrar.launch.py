@@ -4,6 +4,8 @@ Usage::
 
     ros2 launch cross_pcr_ros registrar.launch.py cloud:=/camera/depth/points map:=/map
     ros2 launch cross_pcr_ros registrar.launch.py map_file:=maps/office.pcd use_shm:=false
+    ros2 launch cross_pcr_ros registrar.launch.py \
+        dds_profile:=<share>/cross_pcr_ros/config/fastdds_shm_network.xml
     ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points \\
         map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort
 
@@ -14,8 +16,10 @@ Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``); `
 volatile, best-effort scans in its own frame) and ``use_sim_time``: each overrides the
 parameter file only when given, so a ``params_file`` of one's own keeps its values; ``cloud``
 and ``map`` (topic remappings); ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing
-at ``config/fastdds_shm.xml``; every process on the cloud's path needs the same profile); and
-``log_level``.
+at ``dds_profile``; every process on the cloud's path needs the same profile); ``dds_profile``
+(default the installed ``config/fastdds_shm.xml``: shared memory, and UDP on the loopback
+interface only, so that no other machine sees the node; ``config/fastdds_shm_network.xml``
+opens UDP on every interface for RViz or drivers on other computers); and ``log_level``.
 """
 
 import os
@@ -91,9 +95,15 @@ def generate_launch_description() -> LaunchDescription:
                               description='true to use /clock (bag replay with --clock)' + unset),
         DeclareLaunchArgument('use_shm', default_value='true',
                               description='Use the shared-memory Fast DDS profile.'),
+        DeclareLaunchArgument('dds_profile', default_value=shm_profile,
+                              description='Fast DDS profile exported with use_shm (the '
+                                          'default reaches processes on this host only; '
+                                          'config/fastdds_shm_network.xml other machines '
+                                          'too).'),
         DeclareLaunchArgument('log_level', default_value='info',
                               description='Log level of the node.'),
-        SetEnvironmentVariable('FASTRTPS_DEFAULT_PROFILES_FILE', shm_profile,
+        SetEnvironmentVariable('FASTRTPS_DEFAULT_PROFILES_FILE',
+                               LaunchConfiguration('dds_profile'),
                                condition=IfCondition(LaunchConfiguration('use_shm'))),
         OpaqueFunction(function=_node),
     ])

@@ -355,3 +355,78 @@ def test_a_map_the_index_refuses_falls_back_to_the_whole_map(make_node, map_poin
     values = {}
     assert node._map_crop(np.eye(4), 5.0, values) is node._prepared
     assert 'the whole map' in values['map_crop'] and 'more than' in values['map_crop']
+
+
+def test_a_guess_before_the_first_map_is_kept_for_it(make_node, map_points):
+    node = make_node()
+    node._on_initial_guess(guess_msg(0.4))   # sent at start-up, before the map server's map
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    drain(node, map_points)
+    assert node._prior is not None and node._prior[0, 3] == 0.4 and node._prior_is_guess
+
+
+def test_a_change_that_keeps_the_preparation_keeps_the_prepared_map(make_node, map_points):
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    registrar, prepared = node._registrar, node._prepared
+    assert node.set_parameters([Parameter('acceptance.min_fitness', value=0.25)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the rebuild')
+    assert node._prepared is prepared                 # not prepared again
+    assert node._registrar.config.acceptance.min_fitness == 0.25
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
+    until(lambda: node._prepared is not prepared, 'the map prepared again for the voxel')
+
+
+def test_calibrating_the_cloud_nearest_the_scan_is_registered(make_node):
+    from builtin_interfaces.msg import Time as TimeMsg
+    from rclpy.time import Time
+
+    node = make_node(**{'ros.mode': 'calibrate'})
+    assert node._frames.maxlen >= 16
+    assert make_node()._frames.maxlen == 1   # localizing: the latest frame wins
+    clouds = []
+    for sec, nanosec in ((4, 600_000_000), (4, 900_000_000), (5, 50_000_000),
+                         (5, 400_000_000)):
+        msg = xyz_to_pointcloud2(np.zeros((3, 3)), frame_id='camera')
+        msg.header.stamp = TimeMsg(sec=sec, nanosec=nanosec)
+        clouds.append(msg)
+    with node._cond:   # the worker waits for a notification that never comes meanwhile
+        node._map_stamp = Time(seconds=5)
+        node._frames.extend(_frame(c) for c in clouds)
+        dropped = node._counters['frames_dropped']
+        chosen = node._next_frame()
+        left = [f.msg for f in node._frames]
+        node._frames.clear()
+        node._map_stamp = None
+    assert chosen.msg is clouds[2]                      # 0.05 s from the scan
+    assert left == [clouds[3]]                          # a later one waits for the next scan
+    assert node._counters['frames_dropped'] == dropped + 2
+
+
+def _frame(msg):
+    from cross_pcr_ros.ros.node import _Frame
+
+    return _Frame(msg, time.monotonic())
+
+
+def test_a_recording_is_prepared_as_register_prepares_a_frame(make_node, map_points):
+    node = make_node(**{'ros.mode': 'calibrate', 'ros.calibration_stamp_tolerance': 0.0})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the scan')
+    calls = []
+    prepare = node._registrar.prepare
+
+    def spy(cloud, **kwargs):
+        calls.append(kwargs)
+        return prepare(cloud, **kwargs)
+
+    node._registrar.prepare = spy
+    future = node._on_record(Trigger.Request(), Trigger.Response())
+    assert future.success
+    node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))
+    until(lambda: calls, 'the recording to be prepared')
+    (kwargs,) = calls
+    np.testing.assert_array_equal(kwargs['viewpoint'], np.zeros(3))
+    assert kwargs['apply_range_gate'] is True and kwargs['up'] is None

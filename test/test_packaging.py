@@ -95,6 +95,7 @@ def test_colcon_build_installs_what_ros2_run_and_launch_use(colcon_install):
     assert installed.read_bytes() == (PACKAGE / 'ros' / 'node.py').read_bytes()
     share = colcon_install / 'share' / 'cross_pcr_ros'
     for name in ('package.xml', 'config/registrar.yaml', 'config/fastdds_shm.xml',
+                 'config/fastdds_shm_network.xml',
                  'launch/registrar.launch.py'):
         assert (share / name).read_bytes() == (ROOT / name).read_bytes(), name
     marker = colcon_install / 'share' / 'ament_index' / 'resource_index' / 'packages'

@@ -183,9 +183,12 @@ def test_validate_parameters_without_a_node():
 
 
 # -- shipped transport profile and launch file ----------------------------------------------------
-def test_fastdds_profile_is_shm_plus_loopback_udp():
+@pytest.mark.parametrize('name, addresses', [('fastdds_shm.xml', ['127.0.0.1']),
+                                              ('fastdds_shm_network.xml', [])])
+def test_fastdds_profile_is_shm_plus_udp(name, addresses):
+    """The default: UDP on loopback only (this host); the network one: UDP everywhere."""
     ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
-    root = ET.parse(ROOT / 'config' / 'fastdds_shm.xml').getroot()
+    root = ET.parse(ROOT / 'config' / name).getroot()
     descriptors = {d.findtext('f:transport_id', namespaces=ns): d
                    for d in root.iterfind('.//f:transport_descriptor', ns)}
     types_ = {k: d.findtext('f:type', namespaces=ns) for k, d in descriptors.items()}
@@ -193,7 +196,7 @@ def test_fastdds_profile_is_shm_plus_loopback_udp():
     shm = next(d for d in descriptors.values() if d.findtext('f:type', namespaces=ns) == 'SHM')
     assert int(shm.findtext('f:segment_size', namespaces=ns)) >= 8 * 2 ** 20
     udp = next(d for d in descriptors.values() if d.findtext('f:type', namespaces=ns) == 'UDPv4')
-    assert [a.text for a in udp.iterfind('.//f:address', ns)] == ['127.0.0.1']
+    assert [a.text for a in udp.iterfind('.//f:address', ns)] == addresses
     participant = root.find('f:participant', ns)
     assert participant.get('is_default_profile') == 'true'
     assert participant.findtext('.//f:useBuiltinTransports', namespaces=ns) == 'false'
@@ -247,10 +250,11 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
 
     env = next(a for a in actions if isinstance(a, _Recorder) and a.args
                and a.args[0] == 'FASTRTPS_DEFAULT_PROFILES_FILE')
-    assert Path(env.args[1]) == ROOT / 'config' / 'fastdds_shm.xml'
-    assert 'condition' in env.kwargs
+    assert env.args[1] == _Argument('dds_profile') and 'condition' in env.kwargs
     declared = {a.args[0]: a.kwargs['default_value'] for a in actions
                 if isinstance(a, _Recorder) and 'default_value' in a.kwargs}
+    assert Path(declared['dds_profile']) == ROOT / 'config' / 'fastdds_shm.xml'
+    assert (ROOT / 'config' / 'fastdds_shm_network.xml').is_file()
     assert Path(declared['params_file']) == YAML
     (opaque,) = [a for a in actions if isinstance(a, _Recorder) and 'function' in a.kwargs]
 

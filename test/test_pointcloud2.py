@@ -451,3 +451,20 @@ def test_float64_utm_coordinates_stay_float64_on_request():
     near = make_cloud(structured(xyz - [500_000, 4_500_000, 0], dtype={
         'names': ['x', 'y', 'z'], 'formats': ['<f8'] * 3}))
     assert pointcloud2_to_xyz(near, large_as_float64=True).dtype == np.float32
+
+
+def test_utm_points_are_encoded_as_float64_on_request():
+    xyz = np.random.default_rng(6).uniform(-5, 5, size=(30, 3)) + [500_123.4, 4_500_567.8, 1.0]
+    rgb = np.random.default_rng(7).integers(0, 256, size=(30, 3), dtype=np.uint8)
+    msg = xyz_to_pointcloud2(xyz, frame_id='utm', rgb=rgb, large_as_float64=True)
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields] == [
+        ('x', 0, PointField.FLOAT64), ('y', 8, PointField.FLOAT64), ('z', 16, PointField.FLOAT64),
+        ('rgb', 24, PointField.FLOAT32)]
+    assert msg.point_step == 28 and len(msg.data) == 28 * 30
+    np.testing.assert_array_equal(pointcloud2_to_xyz(msg, large_as_float64=True), xyz)
+    points, colours = pointcloud2_to_xyz_rgb(msg)
+    np.testing.assert_array_equal(colours, rgb)
+    # Without the flag, or near the origin, float32 as before.
+    assert xyz_to_pointcloud2(xyz, frame_id='utm').point_step == 12
+    assert xyz_to_pointcloud2(xyz - xyz.mean(0), frame_id='m',
+                              large_as_float64=True).point_step == 12

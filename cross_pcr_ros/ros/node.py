@@ -35,8 +35,9 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, one status named ``registrar:
     registration``): per attempt, stamped like the cloud: accepted, or the reject / skip reason,
     fitness, RMSE, hypothesis score, per-stage timings, queue latency and counters (received,
-    dropped, processed, accepted, rejected, skipped, errors). The last one is repeated every
-    ``ros.status_period`` on the node clock with ``seconds_since_status``.
+    dropped, processed, accepted, rejected, skipped, errors). While no cloud comes, the last
+    one is repeated every ``ros.status_period`` on the node clock with
+    ``seconds_since_status`` (not while statuses of clouds come more often than that).
 
 QoS: ``~/transform`` and ``~/pose`` are reliable + transient-local (depth 1, a late subscriber
 gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's broadcasters); the debug
@@ -126,6 +127,9 @@ _CORE_KEYS = frozenset(spec.name for spec in parameter_specs() if spec.core and 
 #: registers a frame from a guess, 2.5 in a 1M-point one does not); the node then suggests
 #: ros.map_crop_radius.
 THINNED_MAP_VOXELS = 2.0
+#: Calibrating, the clouds kept waiting for the scan stamped nearest them: half a second of a
+#: 30 Hz camera, longer than a LiDAR scan takes to prepare.
+CALIBRATION_FRAME_RING = 16
 
 _GREEN = np.array([0, 255, 0], dtype=np.uint8)
 _RED = np.array([255, 0, 0], dtype=np.uint8)
@@ -251,7 +255,11 @@ class RegistrarNode(Node):
 
         # State shared with the worker thread (guarded by _cond).
         self._cond = threading.Condition()
-        self._frames: deque[_Frame] = deque(maxlen=self._settings.cloud_queue_size)
+        # Calibrating, recent clouds wait for the scan stamped nearest them (a scan is
+        # prepared while the camera sends several clouds).
+        self._frames: deque[_Frame] = deque(maxlen=max(
+            self._settings.cloud_queue_size,
+            CALIBRATION_FRAME_RING if self._calibrating else 1))
         self._map_job: tuple[str, Any] | None = None
         self._config_dirty = False
         self._unapplied: str | None = None   # why the last core change was not applied
@@ -494,6 +502,8 @@ class RegistrarNode(Node):
                 self._cond.notify_all()
 
     def _on_status_timer(self) -> None:
+        if time.monotonic() - self._last_status_time < 0.5 * self._settings.status_period:
+            return   # clouds are coming: their own statuses say it all, stamped like them
         with self._cond:
             counters = dict(self._counters)
         counters['seconds_since_status'] = round(time.monotonic() - self._last_status_time, 3)
@@ -523,9 +533,24 @@ class RegistrarNode(Node):
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
-                frame = self._frames.popleft() if self._frames and not self._stop else None
+                frame = self._next_frame()
             if frame is not None:
                 self._guarded(self._process, frame)
+
+    def _next_frame(self) -> '_Frame | None':
+        """The cloud to register next (under ``_cond``): the oldest one waiting; calibrating,
+        the one stamped nearest the scan (those before it could only be further from any later
+        scan, and are dropped and counted)."""
+        if not self._frames or self._stop:
+            return None
+        if self._calibrating and self._map_stamp is not None and len(self._frames) > 1:
+            scan = self._map_stamp.nanoseconds
+            gaps = [abs(Time.from_msg(f.msg.header.stamp).nanoseconds - scan)
+                    for f in self._frames]
+            for _ in range(int(np.argmin(gaps))):
+                self._frames.popleft()
+                self._counters['frames_dropped'] += 1
+        return self._frames.popleft()
 
     def _guarded(self, step, *args) -> None:
         try:
@@ -548,7 +573,8 @@ class RegistrarNode(Node):
         key = None
         try:
             if kind == 'file':
-                points, frame, origin = _read_map_file(payload), wanted or 'map', payload
+                path = os.path.expanduser(payload)
+                points, frame, origin = _read_map_file(path), wanted or 'map', path
             else:
                 frame = _strip_frame(payload.header.frame_id)
                 origin = f'topic {self._map_sub.topic_name}'
@@ -574,13 +600,17 @@ class RegistrarNode(Node):
         self._map_index = self._local_map = None
         self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
         with self._cond:
-            if epoch == self._prior_epoch:   # else a guess or reset came for this map: it stands
+            # A guess or reset after this map arrived is meant for it, and so is a guess
+            # before the first map (there was no other map it could belong to): they stand.
+            if epoch == self._prior_epoch and not first:
                 self._prior = None
                 self._motion.clear()
                 self._consecutive_rejects = 0
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
+        if self._calibrating and not first:
+            return   # a rig's scans: the last recording's status stays
         spacing = _dense_spacing(prepared)
         voxel = self._registrar.config.pyramid.voxel_size
         if (spacing > THINNED_MAP_VOXELS * voxel and not self._calibrating
@@ -590,9 +620,8 @@ class RegistrarNode(Node):
                 f'{spacing:.3f} m apart (median; pyramid.voxel_size {voxel:g} m): a camera frame '
                 'may not register against it. Set ros.map_crop_radius (e.g. 8) to register '
                 'frames that have a prior against the map near them at full detail.')
-        if first or not self._calibrating:   # a rig's scans: the last recording's status stays
-            self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
-                             {'map_dense_spacing_m': spacing}, None)
+        self._set_status(DiagnosticStatus.OK, 'map ready, waiting for clouds',
+                         {'map_dense_spacing_m': spacing}, None)
 
     def _rebuild(self) -> None:
         # The new registrar and its map are made aside and swapped in only when both work: a
@@ -601,7 +630,10 @@ class RegistrarNode(Node):
         try:
             config = core_config(parameter_values(self))
             registrar = self._make_registrar(config)
-            prepared = (None if self._map_points is None
+            # A change that leaves the preparation as it was (acceptance.*, prior.*, ...)
+            # keeps the prepared map and its crops: a large map takes seconds to prepare.
+            same = self._prepared is not None and registrar.can_use(self._prepared)
+            prepared = (self._prepared if same or self._map_points is None
                         else registrar.prepare(self._map_points))
         except CrossPCRError as exc:
             message = (f'core parameters not applied ({exc}); the registrar and its map stay '
@@ -612,8 +644,10 @@ class RegistrarNode(Node):
             return
         self._unapplied = None
         self._registrar, self._prepared = registrar, prepared
-        self._local_map = None   # its crops were prepared with the old parameters
-        self.get_logger().info('core parameters changed: registrar rebuilt')
+        if not same:
+            self._local_map = None   # its crops were prepared with the old parameters
+        self.get_logger().info('core parameters changed: registrar rebuilt'
+                               + (', the prepared map kept' if same else ''))
         if self._calibrating:
             with self._cond:
                 old = self._calibrator.recordings
@@ -666,9 +700,9 @@ class RegistrarNode(Node):
             return
         map_frame = self._output_map_frame()
         if accepted or s.publish_rejected_transform:
-            self._transform_pub.publish(self._transform_msg(T, stamp, map_frame, child))
+            self._publish(self._transform_pub, self._transform_msg(T, stamp, map_frame, child))
         if accepted:
-            self._pose_pub.publish(self._pose_msg(T, result, target, stamp, map_frame))
+            self._publish(self._pose_pub, self._pose_msg(T, result, target, stamp, map_frame))
             if s.publish_tf and not self._calibrating:
                 values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
         if recording is not None:
@@ -750,12 +784,20 @@ class RegistrarNode(Node):
                 epoch = self._prior_epoch, self._resets
             if record:   # the prepared frame is kept for the joint fit
                 try:
-                    source = recording = self._registrar.prepare(points)
+                    # Prepared as register prepares a raw frame: normals towards the sensor,
+                    # the range gate applied, learned features levelled by the gravity given.
+                    down = gravity_vector(s.gravity_in_camera)
+                    source = recording = self._registrar.prepare(
+                        points, viewpoint=np.zeros(3), apply_range_gate=True, name='source',
+                        up=None if down is None else -np.asarray(down, dtype=np.float64))
                 except CrossPCRError as exc:
                     raise _Rejected('registration error', f'cloud not prepared: {exc}') from exc
         else:
             with self._cond:
-                prior = self._prior if s.use_previous_as_prior else None
+                # Without use_previous_as_prior an ~/initial_guess still counts, until an
+                # accepted registration has confirmed it.
+                prior = (self._prior if s.use_previous_as_prior or self._prior_is_guess
+                         else None)
                 guessed = self._prior_is_guess
                 motion = list(self._motion)
                 epoch = self._prior_epoch, self._resets
@@ -877,11 +919,7 @@ class RegistrarNode(Node):
             if joint.jackknife_covariance is not None:
                 values.update({'calibration_jackknife_deg': joint.rotation_jackknife_deg,
                                'calibration_jackknife_m': joint.translation_jackknife_m})
-        child = self._tf_child(camera_frame)
-        if self._tf_static_pub is not None and map_frame and child != map_frame:
-            self._tf_static_pub.publish(TFMessage(transforms=[
-                self._transform_msg(T_cal, stamp, map_frame, child)]))
-            values['tf_static_child_frame'] = child
+        # The file first: a shutdown that comes during the fit still leaves it written.
         if s.calibration_file:
             path = Path(s.calibration_file).expanduser()
             try:
@@ -894,6 +932,11 @@ class RegistrarNode(Node):
             except OSError as exc:
                 values['calibration_file'] = f'not written: {exc}'
                 self.get_logger().error(f'calibration file not written: {exc}')
+        child = self._tf_child(camera_frame)
+        if self._tf_static_pub is not None and map_frame and child != map_frame:
+            self._publish(self._tf_static_pub, TFMessage(transforms=[
+                self._transform_msg(T_cal, stamp, map_frame, child)]))
+            values['tf_static_child_frame'] = child
         self.get_logger().info(
             f'recording {count} added ({accepted} accepted); extrinsic from the '
             f'{calibration.start}: t = {T_cal[:3, 3].round(4).tolist()}')
@@ -926,7 +969,7 @@ class RegistrarNode(Node):
             self._log_rejection('tf', f'not broadcast on /tf: map frame {map_frame!r}, child '
                                 f'frame {child!r} (set ros.map_frame / ros.tf_child_frame)')
             return ''
-        self._tf_pub.publish(TFMessage(transforms=[
+        self._publish(self._tf_pub, TFMessage(transforms=[
             self._transform_msg(T, stamp, map_frame, child)]))
         return child
 
@@ -959,11 +1002,12 @@ class RegistrarNode(Node):
         s = self._settings
         R, t = T[:3, :3], T[:3, 3]
         if s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0:
-            aligned = (points.astype(np.float64) @ R.T + t).astype(np.float32)
+            # In the map frame: float64 fields where a map in UTM needs them.
+            aligned = points.astype(np.float64) @ R.T + t
             keep = np.isfinite(aligned).all(axis=1)
-            self._aligned_pub.publish(xyz_to_pointcloud2(
+            self._publish(self._aligned_pub, xyz_to_pointcloud2(
                 aligned[keep], frame_id=map_frame, stamp=stamp,
-                rgb=None if colours is None else colours[keep]))
+                rgb=None if colours is None else colours[keep], large_as_float64=True))
         want_cloud = self._corr_pub.get_subscription_count() > 0
         want_markers = self._marker_pub.get_subscription_count() > 0
         if not (s.publish_correspondences and (want_cloud or want_markers)):
@@ -977,11 +1021,11 @@ class RegistrarNode(Node):
         src, tgt, inlier = src[keep], tgt[keep], inlier[keep]
         colour = np.where(inlier[:, None], _GREEN, _RED).astype(np.uint8)
         if want_cloud:
-            self._corr_pub.publish(xyz_to_pointcloud2(
-                np.concatenate([src, tgt]).astype(np.float32), frame_id=map_frame,
-                stamp=stamp, rgb=np.concatenate([colour, colour])))
+            self._publish(self._corr_pub, xyz_to_pointcloud2(
+                np.concatenate([src, tgt]), frame_id=map_frame, stamp=stamp,
+                rgb=np.concatenate([colour, colour]), large_as_float64=True))
         if want_markers:
-            self._marker_pub.publish(self._markers(src, tgt, inlier, stamp, map_frame))
+            self._publish(self._marker_pub, self._markers(src, tgt, inlier, stamp, map_frame))
 
     def _markers(self, src: np.ndarray, tgt: np.ndarray, inlier: np.ndarray, stamp,
                  map_frame: str) -> MarkerArray:
@@ -1035,8 +1079,13 @@ class RegistrarNode(Node):
     def _publish_status(self, status: DiagnosticStatus, stamp) -> None:
         array = DiagnosticArray(status=[status])
         array.header.stamp = stamp
+        self._publish(self._status_pub, array)
+
+    def _publish(self, publisher, msg) -> None:
+        """``publisher.publish(msg)``, quiet when the node is shutting down (its context or
+        its publishers may be gone while the worker finishes a registration or a fit)."""
         try:
-            self._status_pub.publish(array)
+            publisher.publish(msg)
         except Exception:  # publishing during shutdown
             if not self._stop and rclpy.ok(context=self.context):
                 raise

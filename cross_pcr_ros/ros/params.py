@@ -92,8 +92,9 @@ class NodeSettings:
     min_points: int = param(
         100, 'Refuse clouds with fewer finite points.', low=1, high=100_000_000)
     use_previous_as_prior: bool = param(
-        True, 'Pass the last accepted transform (or ~/initial_guess) to the registrar as '
-        'init_T_target_source.')
+        True, 'Pass the last accepted transform to the registrar as init_T_target_source '
+        '(false: every frame registers globally, but an ~/initial_guess still counts until '
+        'a registration is accepted).')
     confirm_initial_guess: bool = param(
         True, 'localize, prior.mode track: a frame whose prior is an ~/initial_guess that no '
         'accepted registration has confirmed yet goes through the chain (as prior.mode '

@@ -280,14 +280,19 @@ def pack_rgb(rgb: np.ndarray) -> np.ndarray:
 
 
 def xyz_to_pointcloud2(points: np.ndarray, *, frame_id: str, stamp: Time | None = None,
-                       rgb: np.ndarray | None = None) -> PointCloud2:
+                       rgb: np.ndarray | None = None,
+                       large_as_float64: bool = False) -> PointCloud2:
     """Encode points (and optional colours) as a little-endian PointCloud2.
 
     The message has FLOAT32 fields ``x``, ``y``, ``z`` (offsets 0, 4, 8) and, when ``rgb`` is
-    given, a FLOAT32 ``rgb`` field at offset 12 holding ``0x00RRGGBB``.
+    given, a FLOAT32 ``rgb`` field at offset 12 holding ``0x00RRGGBB``; with
+    ``large_as_float64`` and coordinates beyond
+    :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM, which float32 would
+    round to 0.5 m), FLOAT64 ``x``, ``y``, ``z`` (offsets 0, 8, 16) and ``rgb`` at 24.
 
     :param points: (N, 3) points, or (H, W, 3) for an organised cloud, in ``frame_id`` [m];
-        cast to float32. ``is_dense`` is set only when every coordinate is finite.
+        cast to float32 (or float64, above). ``is_dense`` is set only when every coordinate is
+        finite.
     :param frame_id: ``header.frame_id``.
     :param stamp: ``header.stamp`` (a ``builtin_interfaces/Time``, or anything with
         ``to_msg()`` such as ``rclpy.time.Time``); zero when ``None``.
@@ -308,7 +313,11 @@ def xyz_to_pointcloud2(points: np.ndarray, *, frame_id: str, stamp: Time | None 
             raise PointCloud2Error(f'rgb must have the shape of points {points.shape}, '
                                    f'got {rgb.shape}')
         names.append('rgb')
-    cloud = np.empty((height, width), dtype={'names': names, 'formats': ['<f4'] * len(names)})
+    wide = large_as_float64 and reaches_far(points)
+    xyz = '<f8' if wide else '<f4'
+    formats = [xyz] * 3 + ['<f4'] * (len(names) - 3)
+    cloud = np.empty((height, width), dtype={'names': names, 'formats': formats})
+    offsets = [cloud.dtype.fields[n][1] for n in names]
     flat = points.reshape(height, width, 3)
     with np.errstate(over='ignore', invalid='ignore'):
         cloud['x'], cloud['y'], cloud['z'] = flat[..., 0], flat[..., 1], flat[..., 2]
@@ -320,10 +329,12 @@ def xyz_to_pointcloud2(points: np.ndarray, *, frame_id: str, stamp: Time | None 
         msg.header.stamp = stamp if isinstance(stamp, Time) else stamp.to_msg()
     msg.header.frame_id = frame_id
     msg.height, msg.width = int(height), int(width)
-    msg.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
-                  for i, n in enumerate(names)]
+    msg.fields = [PointField(name=n, offset=int(offset), count=1,
+                             datatype=PointField.FLOAT64 if wide and n != 'rgb'
+                             else PointField.FLOAT32)
+                  for n, offset in zip(names, offsets)]
     msg.is_bigendian = False
-    msg.point_step = 4 * len(names)
+    msg.point_step = cloud.dtype.itemsize
     msg.row_step = msg.point_step * int(width)
     msg.is_dense = bool(np.isfinite(cloud['x']).all() and np.isfinite(cloud['y']).all()
                         and np.isfinite(cloud['z']).all())
