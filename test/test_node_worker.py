@@ -430,3 +430,20 @@ def test_a_recording_is_prepared_as_register_prepares_a_frame(make_node, map_poi
     (kwargs,) = calls
     np.testing.assert_array_equal(kwargs['viewpoint'], np.zeros(3))
     assert kwargs['apply_range_gate'] is True and kwargs['up'] is None
+
+
+def test_publishing_during_shutdown_is_quiet_and_otherwise_not(make_node):
+    node = make_node()
+
+    class Gone:
+        def publish(self, msg):
+            raise RuntimeError('publisher handle is invalid')
+
+    with pytest.raises(RuntimeError):
+        node._publish(Gone(), object())     # a real failure while running is not hidden
+    with node._cond:                        # the worker stays asleep meanwhile
+        node._stop = True                   # shutting down: the worker finishing a fit
+        try:
+            node._publish(Gone(), object())
+        finally:
+            node._stop = False
