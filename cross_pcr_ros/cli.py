@@ -42,6 +42,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 from pathlib import Path
 import sys
 import tempfile
@@ -670,8 +671,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.ablation:
         from .evaluation import ablation, bench
 
-        if args.baselines:
-            raise InputError('--baseline does not combine with --ablation')
+        # The ablation picks its own data and inputs: these would be ignored silently.
+        ignored = {'--baseline': args.baselines, '--synthetic': args.synthetic,
+                   '--synthetic-seeds': args.synthetic_seeds, '--gravity': args.gravity,
+                   '--height': args.height, '--baseline-voxel': args.baseline_voxel}
+        given = [name for name, value in ignored.items() if value]
+        if given:
+            raise InputError(f'{given[0]} does not combine with --ablation (its rows choose '
+                             'their own inputs; --ablation-data picks the data)')
         manifest = None if args.manifest is None else _existing(args.manifest, 'manifest')
         progress = _Progress('ablation')
         try:
@@ -826,14 +833,24 @@ def _cmd_scaling(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise InputError('--repeats must be >= 1')
+    # Names are checked before the sweeps: a typo would cost the whole run.
+    backends = tuple(b.strip() for b in args.backends.split(',') if b.strip())
+    rivals = tuple(r.strip() for r in args.rivals.split(',') if r.strip())
+    from .core.config import FeatureConfig, leaf_specs
+    known = next(spec.choices for spec in leaf_specs(FeatureConfig, 'features.')
+                 if spec.key == 'features.backend')
+    for kind, names, allowed in (('--backends', backends, known),
+                                 ('--rivals', rivals, scaling.RIVALS)):
+        unknown = [n for n in names if n not in allowed]
+        if unknown:
+            raise InputError(f'{kind}: unknown {unknown[0]!r}; one of {", ".join(allowed)}')
     _writable_folder(args.output_dir, '--output-dir')
     report = scaling.run_scaling(
         source_sizes=sizes(args.source_sizes, scaling.SOURCE_SIZES),
         map_sizes=sizes(args.map_sizes, scaling.MAP_SIZES), repeats=args.repeats,
         crop_radius=args.crop_radius or scaling.DEFAULT_CROP_RADIUS,
         config=_load_config(args), command=[PROG, *args.argv],
-        backends=tuple(b.strip() for b in args.backends.split(',') if b.strip()),
-        rivals=tuple(r.strip() for r in args.rivals.split(',') if r.strip()),
+        backends=backends, rivals=rivals,
         on_point=lambda p: print(f'{p.sweep:10s} {p.size:>10,d} points  {p.latency_s:7.3f} s  '
                                  f'{p.peak_mib:7.0f} MiB  TE {p.translation_error_m:.3f} m',
                                  flush=True))
@@ -901,6 +918,8 @@ def _cmd_calibration_bench(args: argparse.Namespace) -> int:
     args.config = _load_config(args)
     if args.places < 1:
         raise InputError(f'--places must be at least 1, got {args.places}')
+    if getattr(args, 'output_dir', None) is not None:
+        _writable_folder(args.output_dir, '--output-dir')   # before the runs, not after
     return calibration.run_from_args(args)
 
 
@@ -909,14 +928,25 @@ def _cmd_motion_bench(args: argparse.Namespace) -> int:
     from .evaluation import motion
 
     args.config = _load_config(args)
-    if args.frames < 2 or not args.rate > 0:
-        raise InputError(f'need --frames >= 2 and --rate > 0, got {args.frames}, {args.rate}')
+    if args.frames < 2 or not 0 < args.rate < math.inf:
+        raise InputError(f'need --frames >= 2 and a finite --rate > 0, got {args.frames}, '
+                         f'{args.rate}')
+    if getattr(args, 'output_dir', None) is not None:
+        _writable_folder(args.output_dir, '--output-dir')
     return motion.run_from_args(args)
 
 
 def _cmd_node_bench(args: argparse.Namespace) -> int:
+    from .core.errors import InputError
     from .evaluation import node_bench
 
+    # A minute of simulation and a node start come first: refuse what would fail after them.
+    for name in ('duration', 'rate', 'timeout'):
+        value = getattr(args, name)
+        if not 0 < value < math.inf:
+            raise InputError(f'--{name} must be a finite number > 0, got {value}')
+    if args.output_dir is not None:
+        _writable_folder(args.output_dir, '--output-dir')
     return node_bench.run_from_args(args)
 
 

@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -684,8 +685,43 @@ def test_calibrate_evaluate_and_benchmarks_check_their_outputs_first(tmp_path, c
             (['calibrate', cloud, '-t', cloud, '--results', blocker / 'r.json'], 'is a file'),
             (['evaluate', manifest, '-o', tmp_path], 'is a folder'),
             (['bench', '--output-dir', blocker], 'is a file, not a folder'),
-            (['scaling', '--output-dir', blocker / 'docs'], 'is a file')):
+            (['scaling', '--output-dir', blocker / 'docs'], 'is a file'),
+            (['node-bench', '--output-dir', blocker], 'is a file, not a folder'),
+            (['motion-bench', '--output-dir', blocker], 'is a file, not a folder'),
+            (['calibration-bench', '--output-dir', blocker / 'docs'], 'is a file')):
         _user_error(capsys, *argv, match=message)
+
+
+def test_benchmark_durations_and_rates_must_be_finite(capsys):
+    """Refused before the minute of simulation and the node start, not after."""
+    for option in ('--duration', '--rate', '--timeout'):
+        for text in ('inf', 'nan', '0'):
+            _user_error(capsys, 'node-bench', option, text, match=f'{option} must be a finite')
+    for text in ('inf', 'nan'):
+        _user_error(capsys, 'motion-bench', '--rate', text, match='finite --rate')
+
+
+def test_the_ablation_refuses_options_it_would_ignore(capsys, tmp_path):
+    for extra in (['--synthetic', 'lidar'], ['--synthetic-seeds', '1000:1002'], ['--gravity'],
+                  ['--height'], ['--baseline-voxel', '0.1'], ['--baseline', 'fgr']):
+        _user_error(capsys, 'evaluate', '--ablation', *extra,
+                    match=f'{extra[0]} does not combine with --ablation')
+
+
+def test_a_baseline_that_raises_keeps_its_time_and_the_run_goes_on(monkeypatch, clouds):
+    from cross_pcr_ros.evaluation import baselines, evaluate
+    from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+    def crash(name, source, target, *, voxel_size):
+        time.sleep(0.05)
+        raise RuntimeError('[Open3D Error] something inside')
+
+    monkeypatch.setattr(baselines, 'run_baseline', crash)
+    pair = load_manifest(_manifest(clouds[0].parent, clouds))[0]
+    source = np.load(pair.source)
+    record = evaluate._run_baseline(pair, 'fgr', source, source, 0.05, 'cross_source', 0.1)
+    assert not record.success and 'RuntimeError' in record.reason
+    assert record.time_s >= 0.05
 
 
 def test_scaling_sizes_that_are_not_finite_are_user_errors(capsys):

@@ -33,8 +33,8 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(baselines, 'fpfh_ransac', recording_ransac)
     code = main(['scaling', '--output-dir', str(tmp_path), '--source-sizes', '3000,12000',
-                 '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned,nonsense',
-                 '--rivals', 'decoded,track,global,fpfh_ransac,fpfh_ransac_equal,bogus'])
+                 '--map-sizes', '100000', '--repeats', '1', '--backends', 'learned',
+                 '--rivals', 'decoded,track,global,fpfh_ransac,fpfh_ransac_equal'])
     assert code == 0
     out = capsys.readouterr().out
     assert 'map_crop' in out and 'wrote' in out
@@ -44,7 +44,6 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     # The learned backend on the largest source (without torch it is reported as not
     # measured); an unknown one is reported, not dropped.
     unavailable = report['settings']['unavailable_backends']
-    assert 'nonsense' in unavailable
     if importlib.util.find_spec('torch') is None:
         assert 'learned' in unavailable and 'torch' in unavailable['learned']
     else:
@@ -58,7 +57,6 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
             assert p['translation_error_m'] < 0.1, p
     # The rivals ran on the largest source; an unknown one is reported, not dropped.
     rivals = {p['label']: p for p in report['points'] if p['sweep'] == 'rival'}
-    assert 'bogus' in report['settings']['unavailable_rivals']
     assert rivals['global']['size'] == 12000
     # From the message: the same frame decoded inside the timing ends where the chain does.
     if importlib.util.find_spec('sensor_msgs') is None:
@@ -114,3 +112,20 @@ def test_frame_message_is_the_frame_a_camera_sends():
     np.testing.assert_array_equal(pointcloud2_to_xyz(message, drop_origin=True), points)
     with pytest.raises(ValueError):
         scaling._frame_message(np.zeros((10, 3)), width=3, height=3)
+
+
+@pytest.mark.parametrize('option, value, match', [
+    ('--rivals', 'track,bogus', "--rivals: unknown 'bogus'"),
+    ('--backends', 'nonsense', "--backends: unknown 'nonsense'"),
+])
+def test_unknown_names_are_refused_before_the_sweeps(capsys, tmp_path, option, value, match):
+    assert main(['scaling', '--output-dir', str(tmp_path), option, value]) == 2
+    assert match in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_library_reports_unknown_names_instead_of_dropping_them():
+    report = scaling.run_scaling(source_sizes=(3000,), map_sizes=(), repeats=1,
+                                 backends=('nonsense',), rivals=('bogus',))
+    assert 'nonsense' in report.settings['unavailable_backends']
+    assert 'bogus' in report.settings['unavailable_rivals']

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import json
+import logging
 import math
 from pathlib import Path
 import platform
@@ -57,6 +58,8 @@ from ..core.geometry import as_local_points, as_transform
 from ..core.pointcloud import voxel_downsample
 from ..data.io import read_point_cloud, read_transform
 from . import metrics
+
+_LOG = logging.getLogger(__name__)
 
 #: Method name of the registrar in reports.
 CROSS_PCR = 'cross_pcr'
@@ -378,10 +381,16 @@ def _run_baseline(pair: Pair, method: str, source: np.ndarray, target: np.ndarra
                   voxel: float, criterion: str, threshold: float) -> PairRecord:
     from .baselines import run_baseline
 
+    start = time.perf_counter()
     try:
         result = run_baseline(method, source, target, voxel_size=voxel)
     except CrossPCRError as exc:
-        return _failure(pair, method, f'error: {exc}', math.nan, None)
+        return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, None)
+    except Exception as exc:  # a third-party failure on one pair must not end the run
+        _LOG.warning('%s on %s failed: %s', method, pair.name, exc)
+        # Its time until it failed counts, as a failed registration's does (and the bench's).
+        return _failure(pair, method, f'error: {type(exc).__name__}: {exc}',
+                        time.perf_counter() - start, None)
     ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
                               pair.T_target_source, threshold)
     return _score(pair, method, source, result.T_target_source, ir,
