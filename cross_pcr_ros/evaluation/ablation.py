@@ -68,7 +68,7 @@ GROUPS = ('encoder', 'loose', 'strict', 'stage')
 DATASETS = ('manifest', 'synthetic_lidar', 'synthetic_sfm')
 #: Checkpoint names of the encoder rows and the ``ModelConfig.encoder`` each must hold.
 ENCODERS = {'fpn': 'kpconv_fpn', 'dre': 'dre'}
-#: Synthetic test seeds used by default (nothing is tuned on seeds 1000 and up).
+#: Synthetic seeds used by default, of the test split (1000-1099; the tuning seeds lie below).
 DEFAULT_SEEDS = tuple(range(1000, 1005))
 #: LiDAR beams of the synthetic maps.
 SYNTHETIC_BEAMS = 16

@@ -40,7 +40,7 @@ from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, cal
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
 
-#: Test seeds of the report in docs/ (never used for tuning).
+#: Seeds of the report in docs/, of the test split (1000-1099; the tuning seeds lie below).
 SEEDS = tuple(range(1000, 1010))
 #: Places per rig.
 PLACES = 12

@@ -69,7 +69,7 @@ MAP_SIZES = (100_000, 300_000, 1_000_000, 3_000_000, 10_000_000)
 DEFAULT_WHOLE_LIMIT = 10_000_000
 #: Crop radius around the guess [m]: about the range of an indoor depth camera.
 DEFAULT_CROP_RADIUS = 6.0
-#: Synthetic test seed of the frame and the room (never used for tuning).
+#: Synthetic seed of the frame and the room, of the test split (it times; it tunes nothing).
 DEFAULT_SEED = 1000
 #: Voxel of the Open3D rival [m]: the benchmark's for camera-vs-LiDAR pairs.
 RIVAL_VOXEL = PROFILES['synthetic_lidar'].baseline_voxel
