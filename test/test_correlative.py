@@ -611,7 +611,22 @@ def test_a_non_finite_estimate_is_rejected_not_raised(monkeypatch):
                         lambda *a, **k: np.full((4, 4), np.nan))
     result = registrar.register(corner, corner)
     assert not result.accepted and result.reason.startswith('non_finite')
-    assert np.isfinite(result.T_target_source).all()
+    np.testing.assert_array_equal(result.T_target_source, np.eye(4))
+    # A map about a local origin (UTM): still the identity of the map's own frame.
+    far = corner.astype(np.float64) + [500_000.0, 4_500_000.0, 0.0]
+    result = registrar.register(corner, far)
+    assert result.reason.startswith('non_finite')
+    np.testing.assert_allclose(result.T_target_source, np.eye(4), atol=1e-9)
+
+
+def test_replace_refuses_what_a_prepared_cloud_depends_on():
+    from cross_pcr_ros.core.registrar import _preparation
+
+    learned = RegistrarConfig().replace(**{'features.backend': 'learned'})
+    assert 'gravity.target_down' in _preparation(learned)
+    assert 'gravity.target_down' not in _preparation(RegistrarConfig())
+    # The handcrafted descriptors do not level a map: its up can change.
+    Registrar().replace(**{'gravity.target_down': '+z'})
 
 
 def test_the_best_of_the_credible_rivals_counts(monkeypatch):
@@ -648,6 +663,19 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
         ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
         assert better is not None and better[0] == values.index(1.4)
         assert ratio == pytest.approx(1.35 / 1.4)
+    # Two starts that refine to the same better pose are one answer, not rivals of each other.
+
+    def refine(s, t, T, **kwargs):
+        T = np.array(T, dtype=np.float64)
+        if round(T[0, 3]) == 2:
+            T[0, 3] = 1.0   # slides onto the pose the first rival reached
+        return T
+
+    monkeypatch.setattr(registrar, '_refine', refine)
+    monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 1.4, 9.9, 0.5, 0.3]))
+    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    assert better is not None and better[0] == 1
+    assert ratio == pytest.approx(1.0 / 1.4)
 
 
 @pytest.mark.parametrize('flip_deg', [180.0, 90.0])

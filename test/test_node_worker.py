@@ -426,8 +426,9 @@ def test_a_recording_is_prepared_as_register_prepares_a_frame(make_node, map_poi
     future = node._on_record(Trigger.Request(), Trigger.Response())
     assert future.success
     node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))
-    until(lambda: calls, 'the recording to be prepared')
-    (kwargs,) = calls
+    # register() also calls prepare for its (prepared) target: the source's call is the one.
+    until(lambda: [c for c in calls if c.get('name') == 'source'], 'the recording')
+    (kwargs,) = [c for c in calls if c.get('name') == 'source']
     np.testing.assert_array_equal(kwargs['viewpoint'], np.zeros(3))
     assert kwargs['apply_range_gate'] is True and kwargs['up'] is None
 

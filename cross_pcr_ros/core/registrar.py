@@ -173,6 +173,11 @@ class Registrar:
                               'cloud depends on it; make a new Registrar')
         other = copy.copy(self)
         other.config = self.config.replace(**overrides)
+        before = _preparation(self.config)
+        changed = sorted(k for k, v in _preparation(other.config).items() if before.get(k) != v)
+        if changed:
+            raise ConfigError(f'Registrar.replace cannot change {", ".join(changed)}: a prepared '
+                              'cloud depends on it; make a new Registrar')
         return other
 
     def __repr__(self) -> str:
@@ -945,7 +950,7 @@ class Registrar:
         refined = 0
         examined: list[np.ndarray] = []
         top_ratio, top_rival, credible = 0.0, None, 0
-        second_ratio = 0.0  # the best credible rival after the top one
+        rivals: list[tuple[float, np.ndarray]] = []   # every credible one: ratio, refined pose
         for index, pose in enumerate(poses[1:], start=1):
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
@@ -976,15 +981,16 @@ class Registrar:
                     continue
                 ratio = max(score(pose), 0.0) / best
             credible += 1
+            rivals.append((float(ratio), pose))
             if ratio > top_ratio:
-                second_ratio = top_ratio
                 top_ratio, top_rival = float(ratio), (index, pose)
-            else:
-                second_ratio = max(second_ratio, float(ratio))
         if top_ratio > 1.0:
             # The rival that wins is the answer; its own best rival is the better of the old
-            # winner (1 in these units) and the runner-up behind it.
-            return float(max(1.0, second_ratio) / top_ratio), top_rival
+            # winner (1 in these units) and the other rivals that did not refine to the same
+            # pose as it (two starts can slide to one pose: that is no rival).
+            others = [r for r, pose in rivals if pose is not top_rival[1]
+                      and not self._same_pose(*relative_motion(top_rival[1], pose))]
+            return float(max([1.0, *others]) / top_ratio), top_rival
         return float(top_ratio), None
 
     def _ambiguity_limit(self, gravity: '_Gravity | None') -> tuple[str, float]:
@@ -1104,9 +1110,9 @@ class Registrar:
         voxel = cfg.pyramid.voxel_size
         if not np.isfinite(T).all():
             # No check can measure a pose that is not finite: rejected as it is, the identity
-            # reported in its place.
+            # of the target's own frame reported in its place (this frame is about its origin).
             reject = reject or 'non_finite: the estimate is not finite'
-            T = np.eye(4)
+            T = translated(np.eye(4), -tgt.origin)
         fitness, inl, dist, nearest = self._fitness(src, tgt, T)
         if corr is None:
             # No matches of its own (a tracked answer): the dense inliers and their nearest
@@ -1210,7 +1216,7 @@ class Registrar:
                              f'{self._extractor.name!r}; prepare it again')
         if cloud.settings is not None:
             ours = _preparation(self.config)
-            differ = [f'{k} {cloud.settings[k]!r} (this registrar: {ours[k]!r})'
+            differ = [f'{k} {cloud.settings.get(k)!r} (this registrar: {ours[k]!r})'
                       for k in ours if cloud.settings.get(k) != ours[k]]
             if differ:
                 raise InputError(f'{name} was prepared with other settings: '
@@ -1233,8 +1239,9 @@ _NOT_PREPARATION = frozenset({'pyramid.min_range', 'pyramid.max_range', 'feature
 
 
 def _preparation(config: RegistrarConfig) -> dict[str, Any]:
-    """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on, and the
-    ``estimation.plane_*`` ones of its largest planes."""
+    """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on, the
+    ``estimation.plane_*`` ones of its largest planes and, with the learned backend,
+    ``gravity.target_down`` (the up a map is levelled with)."""
     out = {}
     for section in ('pyramid', 'features'):
         part = getattr(config, section)
@@ -1244,6 +1251,9 @@ def _preparation(config: RegistrarConfig) -> dict[str, Any]:
                 out[key] = getattr(part, name)
     for name in ('plane_count', 'plane_distance'):
         out[f'estimation.{name}'] = getattr(config.estimation, name)
+    if config.features.backend == 'learned':
+        # A gravity-levelled checkpoint levels a map with the opposite of this direction.
+        out['gravity.target_down'] = config.gravity.target_down
     return out
 
 

@@ -1453,9 +1453,12 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'- versions: {versions}; source revision '
         f'`{env.get("source_revision") or "unknown"}`',
         f'- data: `{settings["data"]}`' if settings['data'] else '- data: not used',
-        f'- synthetic seeds: {_seed_text(seeds)} ({len(seeds)} seeds of the test split '
-        f'{_seed_text(TEST_SPLIT)}, apart from the tuning seeds below it and the training '
-        f'seeds above it), {settings["synthetic_beams"]}-beam LiDAR maps'
+        f'- synthetic seeds: {_seed_text(seeds)} ({len(seeds)} seeds'
+        + (f' of the test split {_seed_text(TEST_SPLIT)}, apart from the tuning seeds below it '
+           'and the training seeds above it' if set(seeds) <= set(TEST_SPLIT) else
+           ', not all of them in the test split '
+           f'{_seed_text(TEST_SPLIT)}: not held-out figures')
+        + f'), {settings["synthetic_beams"]}-beam LiDAR maps'
         + ('' if settings['synthetic_sfm_seeds'] == seeds else
            f'; SfM-like pairs on seeds {_seed_text(settings["synthetic_sfm_seeds"])}'),
         f'- random rotations per real pair (real_rotated): {settings.get("rotations", "-")}',

@@ -146,7 +146,9 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
         truth = recordings[0].T_target_source
         guess = cad_guess(truth, int(seed))
         t0 = time.perf_counter()
-        prepared = [(registrars['global'].prepare(rec.source),
+        # The frames as the node and `cross-pcr calibrate` prepare them (as register does).
+        prepared = [(registrars['global'].prepare(rec.source, viewpoint=np.zeros(3),
+                                                  apply_range_gate=True, name='source', up=None),
                      registrars['global'].prepare(rec.target)) for rec in recordings]
         prepare_seconds = time.perf_counter() - t0
         for mode in modes:

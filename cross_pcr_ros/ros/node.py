@@ -502,7 +502,7 @@ class RegistrarNode(Node):
                 self._cond.notify_all()
 
     def _on_status_timer(self) -> None:
-        if time.monotonic() - self._last_status_time < 0.5 * self._settings.status_period:
+        if time.monotonic() - self._last_status_time < self._settings.status_period:
             return   # clouds are coming: their own statuses say it all, stamped like them
         with self._cond:
             counters = dict(self._counters)
@@ -835,7 +835,9 @@ class RegistrarNode(Node):
             self.get_logger().error('registration crashed:\n' + traceback.format_exc())
             raise _Rejected('internal error', f'internal error: {type(exc).__name__}: {exc}',
                             DiagnosticStatus.ERROR) from exc
-        if not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all():
+        if (not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all()
+                or result.reason.startswith('non_finite')):
+            # The core reports such an estimate as the identity; it is not a pose to publish.
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
                             DiagnosticStatus.ERROR)
         return result, child, points, colours, recording, epoch, (target, registrar.config)
