@@ -364,6 +364,6 @@ registrar:
       # calibration_jackknife_deg / _m; the sigma to trust, see the README), one more fit per
       # recording: its cost grows with the square of the recordings. (read-only)
       calibration_jackknife: false
-      # Period of the /diagnostics status while no cloud arrives. [s] Range [0.05, 3600].
-      # (read-only)
+      # Period of the /diagnostics heartbeat: the last status again with the counters of the moment
+      # and seconds_since_status, whether clouds arrive or not. [s] Range [0.05, 3600]. (read-only)
       status_period: 1.0

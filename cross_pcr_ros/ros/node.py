@@ -35,9 +35,10 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, one status named ``registrar:
     registration``): per attempt, stamped like the cloud: accepted, or the reject / skip reason,
     fitness, RMSE, hypothesis score, per-stage timings, queue latency and counters (received,
-    dropped, processed, accepted, rejected, skipped, errors). While no cloud comes, the last
-    one is repeated every ``ros.status_period`` on the node clock with
-    ``seconds_since_status`` (not while statuses of clouds come more often than that).
+    dropped, processed, accepted, rejected, skipped, errors). The last one is repeated every
+    ``ros.status_period`` on the node clock with ``seconds_since_status`` and the counters of
+    that moment, whether clouds come or not: a steady heartbeat for diagnostic aggregators and
+    monitors (the statuses of the clouds themselves are stamped like the clouds).
 
 QoS: ``~/transform`` and ``~/pose`` are reliable + transient-local (depth 1, a late subscriber
 gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's broadcasters); the debug
@@ -502,8 +503,6 @@ class RegistrarNode(Node):
                 self._cond.notify_all()
 
     def _on_status_timer(self) -> None:
-        if time.monotonic() - self._last_status_time < self._settings.status_period:
-            return   # clouds are coming: their own statuses say it all, stamped like them
         with self._cond:
             counters = dict(self._counters)
         counters['seconds_since_status'] = round(time.monotonic() - self._last_status_time, 3)

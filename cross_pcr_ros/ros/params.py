@@ -180,8 +180,9 @@ class NodeSettings:
         '(/diagnostics calibration_jackknife_deg / _m; the sigma to trust, see the README), '
         'one more fit per recording: its cost grows with the square of the recordings.')
     status_period: float = param(
-        1.0, 'Period of the /diagnostics status while no cloud arrives.', unit='s', low=0.05,
-        high=3600.0)
+        1.0, 'Period of the /diagnostics heartbeat: the last status again with the counters of '
+        'the moment and seconds_since_status, whether clouds arrive or not.', unit='s',
+        low=0.05, high=3600.0)
 
 
 #: Text parameters that hold a number or nothing: an unquoted number given for one is taken
