@@ -37,7 +37,8 @@ RECORD_KEYS = {'name', 'method', 'T_target_source', 'rotation_error_deg', 'trans
                'time_s'}
 SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_ratio',
                 'feature_matching_recall', 'rotation_error_deg', 'translation_error',
-                'median_time_s', 'num_accepted', 'acceptance_precision'}
+                'median_time_s', 'num_accepted', 'acceptance_precision',
+                'num_accepted_right'}
 
 
 # -- fixtures -------------------------------------------------------------------------------------

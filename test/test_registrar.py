@@ -298,9 +298,9 @@ def test_more_bad_inputs_name_what_is_wrong():
     ranged = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 50.0}))
     ranged.prepare(registrar.prepare(good))
     # A driver's invalid-point marker (FLT_MAX) or a stray far out is named, not an IndexError.
-    for far in (np.finfo(np.float32).max, 1e20, 2e6):
+    for far in (np.finfo(np.float32).max, 1e20, 2e7):
         marked = np.vstack([good, [[far, 0.0, 0.0]]]).astype(np.float32)
-        with pytest.raises(InputError, match=r'source has 1 points more than 1e\+06 m .*'
+        with pytest.raises(InputError, match=r'source has 1 points more than 1e\+07 m .*'
                                              r'pyramid.max_range'):
             registrar.register(marked, good)
         with pytest.raises(InputError, match='target has 1 points more than'):

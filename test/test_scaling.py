@@ -89,11 +89,9 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     assert all(profile.get(k, 0.0) <= profile['total'] for k in beside)
     assert '| prepare_source |' in md
     assert '| fpfh | 12,000 |' in md
-    assert '| nonsense | - | not measured:' in md
     assert '| this registrar from the guess | 12,000 |' in md
     assert '| this registrar, no guess | 12,000 |' in md
     assert '| this registrar tracking from the guess (`prior.mode=track`) | 12,000 |' in md
-    assert '| bogus | - | not measured: unknown' in md
 
 
 @pytest.mark.parametrize('bad', ['--repeats=0', '--source-sizes=abc', '--map-sizes=5'])
@@ -129,3 +127,6 @@ def test_the_library_reports_unknown_names_instead_of_dropping_them():
                                  backends=('nonsense',), rivals=('bogus',))
     assert 'nonsense' in report.settings['unavailable_backends']
     assert 'bogus' in report.settings['unavailable_rivals']
+    md = scaling.format_markdown(report, None)
+    assert '| nonsense | - | not measured:' in md   # reported, not dropped
+    assert '| bogus | - | not measured: unknown' in md

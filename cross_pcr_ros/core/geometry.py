@@ -43,9 +43,10 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
 #: Coordinates beyond this magnitude [m] are registered about a local origin: float32, which the
 #: pipeline computes in, resolves 1 mm up to here (its spacing at 1e4 m is 0.98 mm).
 LARGE_COORDINATE = 1e4
-#: Farthest a point may lie from its cloud's (local) origin [m]: 1000 km. Beyond it a point is a
-#: stray or an invalid-point marker (FLT_MAX), whose voxel key would overflow.
-MAX_REACH = 1e6
+#: Farthest a point may lie from its cloud's (local) origin [m]: 10 000 km, beyond any coordinate
+#: of a frame on Earth. Beyond it a point is an invalid-point marker (FLT_MAX, 1e20), whose voxel
+#: key would overflow.
+MAX_REACH = 1e7
 #: float32 input beyond this magnitude [m] is refused: its spacing there is 7.8 mm and more
 #: (0.5 m at UTM northings of 4.5e6 m), lost before any origin could be taken.
 FLOAT32_COORDINATE_LIMIT = 1e5

@@ -21,12 +21,13 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points, MAX_REACH
+from .geometry import as_local_points
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
-#: Farthest a map point may lie from the map's (local) origin [m] (the registrar's bound).
-MAX_MAP_REACH = MAX_REACH
+#: Farthest a map point may lie from the map's (local) origin [m]: 1000 km. Beyond it a point is
+#: a stray or an invalid-point marker, and the index's grid of cells would grow too large.
+MAX_MAP_REACH = 1e6
 
 
 def _centre(centre: object) -> np.ndarray:
