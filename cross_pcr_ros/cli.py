@@ -1216,16 +1216,10 @@ def _creatable(folder: Path, what: str, name: str) -> None:
 def _write_json(path: Path, document: Any) -> None:
     """Write a JSON document whole or not at all (through a file beside it): an interrupted
     write leaves the previous document."""
-    import os
+    from .data.io import write_text_whole
 
     _parent(path)
-    partial = path.with_name(path.name + '.partial')
-    try:
-        partial.write_text(json.dumps(document, indent=2) + '\n')
-        os.replace(partial, path)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
+    write_text_whole(path, json.dumps(document, indent=2) + '\n')
 
 
 def _parent(path: Path) -> None:

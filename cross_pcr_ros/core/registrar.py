@@ -166,8 +166,7 @@ class Registrar:
             ``estimation.plane_*`` key (those change what a prepared cloud holds: make a new
             :class:`Registrar`).
         """
-        held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')
-                or k in ('estimation.plane_count', 'estimation.plane_distance')]
+        held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
         if held:
             raise ConfigError(f'Registrar.replace cannot change {", ".join(held)}: a prepared '
                               'cloud depends on it; make a new Registrar')
@@ -949,8 +948,7 @@ class Registrar:
             quick_best = max(subset_score(winner), 1e-12)
         refined = 0
         examined: list[np.ndarray] = []
-        top_ratio, top_rival, credible = 0.0, None, 0
-        rivals: list[tuple[float, np.ndarray]] = []   # every credible one: ratio, refined pose
+        rivals: list[tuple[float, int, np.ndarray]] = []   # every credible one, in order
         for index, pose in enumerate(poses[1:], start=1):
             rot, trans = relative_motion(winner, pose)
             if self._same_pose(rot, trans):
@@ -961,7 +959,7 @@ class Registrar:
                 rot, trans = relative_motion(np.stack(examined), pose[None])
                 if np.any(self._same_pose(rot, trans)):
                     continue
-            if refined == MAX_AMBIGUITY_REFINEMENTS or credible == CREDIBLE_RIVALS:
+            if refined == MAX_AMBIGUITY_REFINEMENTS or len(rivals) == CREDIBLE_RIVALS:
                 break
             refined += 1
             examined.append(pose)
@@ -980,17 +978,16 @@ class Registrar:
                 if not self._credible_rival(winner, pose, tgt, free_space, gravity, init):
                     continue
                 ratio = max(score(pose), 0.0) / best
-            credible += 1
-            rivals.append((float(ratio), pose))
-            if ratio > top_ratio:
-                top_ratio, top_rival = float(ratio), (index, pose)
+            rivals.append((float(ratio), index, pose))
+        # The best of them (the first of equals).
+        top_ratio, top_index, top_pose = max(rivals, key=lambda r: r[0], default=(0.0, 0, None))
         if top_ratio > 1.0:
             # The rival that wins is the answer; its own best rival is the better of the old
             # winner (1 in these units) and the other rivals that did not refine to the same
             # pose as it (two starts can slide to one pose: that is no rival).
-            others = [r for r, pose in rivals if pose is not top_rival[1]
-                      and not self._same_pose(*relative_motion(top_rival[1], pose))]
-            return float(max([1.0, *others]) / top_ratio), top_rival
+            others = [r for r, _, pose in rivals if pose is not top_pose
+                      and not self._same_pose(*relative_motion(top_pose, pose))]
+            return float(max([1.0, *others]) / top_ratio), (top_index, top_pose)
         return float(top_ratio), None
 
     def _ambiguity_limit(self, gravity: '_Gravity | None') -> tuple[str, float]:

@@ -41,8 +41,6 @@ class FrozenDict(dict):
 def _frozen_array(value: np.ndarray) -> np.ndarray:
     """A read-only copy of ``value`` whose memory is an immutable ``bytes`` object: unlike an
     array merely flagged read-only, nobody can turn its write flag back on."""
-    if isinstance(value.base, bytes) and not value.flags.writeable:
-        return value  # frozen already (an unpickled array on bytes can still be writeable)
     frozen = np.frombuffer(np.ascontiguousarray(value).tobytes(), dtype=value.dtype)
     return frozen.reshape(value.shape)
 

@@ -31,6 +31,20 @@ _COMMENT = re.compile(rb'#[^\r\n]*')
 _SEPARATORS = bytes.maketrans(b',;', b'  ')
 
 
+def write_text_whole(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a file beside it and ``os.replace``: ``path`` is the
+    old file or the new one, never half of one, and nothing is left behind on failure."""
+    target = os.fspath(path)
+    partial = target + '.partial'
+    try:
+        with open(partial, 'w') as handle:
+            handle.write(text)
+        os.replace(partial, target)
+    finally:
+        if os.path.exists(partial):
+            os.unlink(partial)
+
+
 def _extension(path: str, allowed: tuple[str, ...]) -> str:
     ext = os.path.splitext(path)[1].lower()
     if ext not in allowed:

@@ -1220,6 +1220,8 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
 
     :returns: the paths of the markdown and the JSON file.
     """
+    from ..data.io import write_text_whole
+
     folder = Path(output_dir)
     folder.mkdir(parents=True, exist_ok=True)
     md = folder / MARKDOWN_NAME
@@ -1232,8 +1234,8 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
     try:
         plotted = write_plot(document, fresh)
         markdown = format_markdown(report, plot=PLOT_NAME if plotted else None)
-        _replace_text(js, text)
-        _replace_text(md, markdown)
+        write_text_whole(js, text)
+        write_text_whole(md, markdown)
         if plotted:
             os.replace(fresh, png)
         else:
@@ -1242,16 +1244,6 @@ def write_report(report: BenchReport, output_dir: str | Path) -> tuple[Path, Pat
         fresh.unlink(missing_ok=True)
     return md, js
 
-
-def _replace_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a file beside it, so that ``path`` is either the old
-    file or the new one, never half of one."""
-    partial = path.with_name(path.name + '.partial')
-    try:
-        partial.write_text(text)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
 
 
 def recall_grid(document: Mapping[str, Any]) -> tuple[list[str], list[str], np.ndarray]:
@@ -1346,40 +1338,35 @@ def _inputs_text(method: str) -> str:
 def format_headline(report: BenchReport) -> str:
     """Markdown table: per dataset (subset ``all``), every method's RR and its median time as a
     multiple of ``cross_pcr``'s on the same pairs."""
-    head = ['dataset', 'pairs', *report.methods]
-    rows = []
-    for dataset in report.datasets:
-        methods = dataset.subsets['all']
-        if not _subset_size(methods):
-            continue
-        cells = [dataset.key, str(_subset_size(methods))]
-        for method in report.methods:
-            ms = methods[method]
-            cells.append(_status_cell(ms) or f'{_rr(ms.summary)}, {_ratio(ms.time_ratio)}')
-        rows.append(cells)
-    return _table(head, rows)
+    return _per_dataset(report, report.methods, lambda ms: (
+        f'{_rr(ms.summary)}, {_ratio(ms.time_ratio)}'))
 
 
 def format_accepted(report: BenchReport) -> str:
     """Markdown table: per dataset (subset ``all``), the share of pairs each self-checking
     method accepted and got right, then its acceptance precision."""
-    methods = [m for m in report.methods if m.startswith(CROSS_PCR)]
-    head = ['dataset', 'pairs', *methods]
+    def cell(ms: MethodSummary) -> str:
+        s = ms.summary
+        if s.num_accepted_right is None:
+            return '-'
+        return (f'{_pct(s.accepted_recall)} ({s.num_accepted_right}/{s.num_pairs}), '
+                f'precision {_pct(s.acceptance_precision)}')
+
+    return _per_dataset(report, [m for m in report.methods if m.startswith(CROSS_PCR)], cell)
+
+
+def _per_dataset(report: BenchReport, methods: Sequence[str],
+                 cell: Callable[[MethodSummary], str]) -> str:
+    """Markdown table of one ``cell`` per method and dataset (subset ``all``; a method that did
+    not run shows its status), datasets without pairs left out."""
     rows = []
     for dataset in report.datasets:
         summaries = dataset.subsets['all']
         if not _subset_size(summaries):
             continue
-        cells = [dataset.key, str(_subset_size(summaries))]
-        for method in methods:
-            ms = summaries[method]
-            s = ms.summary
-            cells.append(_status_cell(ms) or (
-                '-' if s.num_accepted_right is None else
-                f'{_pct(s.accepted_recall)} ({s.num_accepted_right}/{s.num_pairs}), '
-                f'precision {_pct(s.acceptance_precision)}'))
-        rows.append(cells)
-    return _table(head, rows)
+        rows.append([dataset.key, str(_subset_size(summaries))]
+                    + [_status_cell(summaries[m]) or cell(summaries[m]) for m in methods])
+    return _table(['dataset', 'pairs', *methods], rows)
 
 
 def format_overview(report: BenchReport) -> str:
