@@ -69,6 +69,24 @@ def test_staged_and_one_call_give_the_same_transform(demo_pair):
 
 
 @needs_data
+def test_prepared_cloud_arrays_are_read_only_and_the_input_is_not(demo_pair):
+    src, tgt, _ = demo_pair
+    registrar = Registrar()
+    prepared = registrar.prepare(tgt)
+    arrays = [*prepared.levels, prepared.normals, prepared.variation, prepared.lines,
+              prepared.planar, prepared.origin, prepared.features.dense,
+              prepared.features.sparse]
+    for array in arrays:
+        with pytest.raises(ValueError):
+            array[...] = 0
+    assert tgt.flags.writeable   # the caller's cloud keeps its flag
+    before = registrar.register(src, prepared)
+    # A read-only map still registers, and gives what a fresh one gives.
+    np.testing.assert_array_equal(before.T_target_source,
+                                  registrar.register(src, tgt).T_target_source)
+
+
+@needs_data
 def test_result_object_is_complete_and_read_only(demo_pair):
     src, tgt, _ = demo_pair
     result = Registrar().register(src, tgt)

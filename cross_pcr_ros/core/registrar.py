@@ -111,6 +111,18 @@ class PreparedCloud:
     #: the pyramid.* and features.* settings it was prepared with (:func:`_preparation`)
     settings: dict[str, Any] | None = field(default=None, repr=False, compare=False)
 
+    def __post_init__(self) -> None:
+        # A prepared map serves many registrations (and the node's crops): its arrays are
+        # read-only, so a caller's in-place edit raises instead of quietly changing every later
+        # answer. The flag is set on these arrays themselves, never on a caller's input.
+        arrays = [*self.levels, self.normals, self.variation, self.lines, self.planar,
+                  self.origin]
+        if self.features is not None:
+            arrays += [self.features.dense, self.features.sparse]
+        for array in arrays:
+            if isinstance(array, np.ndarray):
+                array.flags.writeable = False
+
     @cached_property
     def line_directions(self) -> np.ndarray | None:
         """:attr:`lines` when some dense point lies on a line, else None (once per cloud: a
