@@ -78,6 +78,13 @@ def test_a_stray_source_point_far_out_does_not_coarsen_the_search():
     np.testing.assert_allclose(scores, clean_scores)
     rot, trans = relative_motion(poses[0], gt)
     assert rot < 2.0 and trans < 0.2, (rot, trans)
+    # The same in the target (a map with an invalid return): the poses do not change.
+    for far in ([60.0, 60.0, 20.0], [1e6, 0.0, 0.0]):
+        stray_map = np.vstack([scene, [far]])
+        poses, scores = yaw_translation_search(source, stray_map, up=up, cell=0.1,
+                                               yaw_steps=120, max_cells=2_000_000)
+        np.testing.assert_allclose(poses, clean, atol=1e-9)
+        np.testing.assert_allclose(scores, clean_scores)
 
 
 def test_search_grid_cap_coarsens_the_cell_and_still_finds_the_pose():

@@ -195,6 +195,11 @@ def test_big_endian_ply_after_a_skipped_element(tmp_path):
     cloud = read_point_cloud_fields(path)
     np.testing.assert_array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
     assert cloud.fields['tag'].tolist() == [-7, 9]
+    # A comment that names end_header does not end the header.
+    commented = header.replace(b'element camera', b'comment the end_header line ends it\n'
+                               b'element camera')
+    path.write_bytes(commented + body)
+    np.testing.assert_array_equal(read_point_cloud_fields(path).points, [[1, 2, 3], [4, 5, 6]])
 
 
 def test_text_cloud_with_comments_commas_and_header(tmp_path):

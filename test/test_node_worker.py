@@ -325,9 +325,16 @@ def test_calibration_recordings_survive_a_change_that_keeps_their_preparation(ma
     drain(node, map_points)   # the worker's round, the re-added recording with it, is over
     assert len(node._calibrator) == 1
     calibrator = node._calibrator
+    # The range gate: the recorded camera clouds were gated with the old one, so they go.
+    assert node.set_parameters([Parameter('pyramid.max_range', value=7.5)])[0].successful
+    until(lambda: node._calibrator is not calibrator, 'the second rebuild')
+    drain(node, map_points)
+    assert len(node._calibrator) == 0
+    node._calibrator.add(cloud, cloud, None)
+    calibrator = node._calibrator
     # The voxel: they would be prepared otherwise, so they go.
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
-    until(lambda: node._calibrator is not calibrator, 'the second rebuild')
+    until(lambda: node._calibrator is not calibrator, 'the third rebuild')
     drain(node, map_points)
     assert len(node._calibrator) == 0
 
@@ -355,6 +362,18 @@ def test_a_map_the_index_refuses_falls_back_to_the_whole_map(make_node, map_poin
     values = {}
     assert node._map_crop(np.eye(4), 5.0, values) is node._prepared
     assert 'the whole map' in values['map_crop'] and 'more than' in values['map_crop']
+    # The refusal is remembered for this map: the index (a sort of the whole map) is not
+    # tried again on every frame.
+    import cross_pcr_ros.ros.node as node_module
+    tries = []
+    real = node_module.MapIndex
+    node_module.MapIndex = lambda *a, **k: tries.append(1) or real(*a, **k)
+    try:
+        again = {}
+        assert node._map_crop(np.eye(4), 5.0, again) is node._prepared
+        assert 'more than' in again['map_crop'] and tries == []
+    finally:
+        node_module.MapIndex = real
 
 
 def test_a_guess_before_the_first_map_is_kept_for_it(make_node, map_points):
@@ -387,13 +406,15 @@ def test_calibrating_the_cloud_nearest_the_scan_is_registered(make_node):
     assert node._frames.maxlen >= 16
     assert make_node()._frames.maxlen == 1   # localizing: the latest frame wins
     clouds = []
-    for sec, nanosec in ((4, 600_000_000), (4, 900_000_000), (5, 50_000_000),
-                         (5, 400_000_000)):
+    # A negative stamp among them (rclpy's Time refuses it): no exception, it is never nearest.
+    for sec, nanosec in ((4, 600_000_000), (-1, 0), (5, 50_000_000), (5, 400_000_000)):
         msg = xyz_to_pointcloud2(np.zeros((3, 3)), frame_id='camera')
         msg.header.stamp = TimeMsg(sec=sec, nanosec=nanosec)
         clouds.append(msg)
+    with pytest.raises(ValueError):
+        Time.from_msg(clouds[1].header.stamp)
     with node._cond:   # the worker waits for a notification that never comes meanwhile
-        node._map_stamp = Time(seconds=5)
+        node._map_stamp = 5_000_000_000
         node._frames.extend(_frame(c) for c in clouds)
         dropped = node._counters['frames_dropped']
         chosen = node._next_frame()
@@ -448,3 +469,26 @@ def test_publishing_during_shutdown_is_quiet_and_otherwise_not(make_node):
             node._publish(Gone(), object())
         finally:
             node._stop = False
+
+
+def test_negative_stamps_are_rejected_with_their_reason(make_node, map_points):
+    from builtin_interfaces.msg import Time as TimeMsg
+
+    node = make_node(**{'ros.max_frame_age': 1.0})
+    # A map stamped before 1970: refused before anything of the node changes.
+    bad_map = map_msg(map_points)
+    bad_map.header.stamp = TimeMsg(sec=-5, nanosec=0)
+    node._on_map(bad_map)
+    until(lambda: 'map refused' in node._last_status.message, 'the map refusal')
+    assert node._prepared is None and node._map_stamp is None
+    assert 'not a valid time' in node._last_status.message
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    # A cloud stamped so: skipped with its reason, counted, and the worker goes on.
+    skipped = node._counters['frames_skipped']
+    cloud = xyz_to_pointcloud2(map_points[:5000], frame_id='camera')
+    cloud.header.stamp = TimeMsg(sec=-1, nanosec=0)
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_skipped'] > skipped, 'the skip')
+    assert 'stamp' in node._last_status.message and node._counters['errors'] == 0
+    drain(node, map_points)   # the worker still runs

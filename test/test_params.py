@@ -167,8 +167,13 @@ def test_validate_parameters_without_a_node():
     assert 'ros.max_frame_age' in validate_parameters({'ros.max_frame_age': -1.0}, {})
     assert 'ros.min_points' in validate_parameters({'ros.min_points': 1.5}, {})
     assert validate_parameters({'ros.gravity_in_camera': '0, 1, 0'}, {}) is None
-    for bad in ('0,0,0', 'down', '1,nan,0', '1,2,3,4'):
+    for bad in ('0,0,0', 'down', '1,nan,0', '1,2,3,4', '1e-12,0,0'):
         assert 'ros.gravity_in_camera' in validate_parameters({'ros.gravity_in_camera': bad}, {})
+    # Components so large that their norm overflows: a direction all the same.
+    assert validate_parameters({'ros.gravity_in_camera': '1e200,1e200,0'}, {}) is None
+    from cross_pcr_ros.ros.params import gravity_vector
+    assert gravity_vector('1e200,1e200,0') == pytest.approx((2 ** -0.5, 2 ** -0.5, 0.0))
+    assert gravity_vector('0,9.81,0') == (0.0, 1.0, 0.0)
     # A height needs a gravity, given in the same batch or already set; each alone is checked.
     level = {'ros.gravity_in_camera': '0,1,0'}
     assert validate_parameters({'ros.camera_height': '1.2', **level}, {}) is None
@@ -299,3 +304,9 @@ def test_calibration_guess_is_parsed_or_refused():
     for bad in ('1,2,3', '0,0,0,0,0,0,0', '0,0,0,0,0,0,nan', 'a,b,c,d,e,f,g'):
         with pytest.raises(ConfigError, match='calibration_guess'):
             node_settings({'ros.calibration_guess': bad})
+    # A quaternion whose norm overflows is still a rotation (it crashed the parameter service).
+    huge = calibration_guess('0, 0, 0, 0, 0, 1e200, 1e200')
+    np.testing.assert_allclose(huge[:3, :3], T[:3, :3], atol=1e-6)
+    from cross_pcr_ros.ros.params import pose_matrix
+    np.testing.assert_allclose(pose_matrix([0, 0, 0], [1e300, 0, 0, 0])[:3, :3],
+                               np.diag([1.0, -1.0, -1.0]), atol=1e-12)

@@ -374,3 +374,4 @@ def test_an_init_within_the_tolerance_is_made_a_rotation(demo_pair):
     result = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'})).register(
         source, target, init_T_target_source=guess)
     assert abs(np.linalg.det(result.T_target_source[:3, :3]) - 1.0) < 1e-9
+

@@ -35,7 +35,7 @@ MIN_CELLS = 1000
 HORIZONTAL_COS = 0.7
 #: A target cell is occupied in a channel when one of its points weighs at least this there.
 CHANNEL_OCCUPIED = 0.3
-#: Source points further from the source's median than this many times the 95th percentile
+#: Points of either cloud further from its median than this many times the 95th percentile
 #: of that distance are strays (a driver's invalid returns): the search leaves them out.
 STRAY_FACTOR = 3.0
 
@@ -51,7 +51,8 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     :param source: (N, 3) source points [m], in a frame whose up agrees with the target's;
         strays (further from the median than :data:`STRAY_FACTOR` times the 95th percentile
         of that distance) are left out.
-    :param target: (M, 3) target points [m].
+    :param target: (M, 3) target points [m]; strays are left out as in the source (a map
+        whose parts lie that far from most of its points is best cropped first).
     :param up: (3,) the shared up direction.
     :param cell: grid cell [m]. A source point scores ``exp(-d^2 / 2)``, d the distance in cells
         from the cell it lands in to the nearest cell holding a target point: 1 on the target,
@@ -87,14 +88,20 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         if len(Sn) != len(S) or len(Qn) != len(Q):
             raise InputError(f'the search got {len(Sn)} source and {len(Qn)} target normals for '
                              f'{len(S)} and {len(Q)} points')
-    # One stray point far out would size the grid: the cell would grow until the room fits in
-    # a few cells, and a symmetric room's alternatives would no longer be found.
-    reach = np.linalg.norm(S - np.median(S, axis=0), axis=1)
-    inside = reach <= STRAY_FACTOR * np.percentile(reach, 95)
+    # One stray point far out, in either cloud, would size the grid: the cell would grow until
+    # the room fits in a few cells, and a symmetric room's alternatives would no longer be
+    # found. Points beyond STRAY_FACTOR times the 95th percentile of the distances from the
+    # median point stay out of the search (only of it).
+    inside = _within_reach(S)
     if not inside.all():
         S = S[inside]
         if split:
             Sn = Sn[inside]
+    inside = _within_reach(Q)
+    if not inside.all():
+        Q = Q[inside]
+        if split:
+            Qn = Qn[inside]
     # Work where up is +z: turns are then about z and grids stay axis-aligned.
     U = align_vectors(up, np.array([0.0, 0.0, 1.0]))
     S, Q = S @ U.T, Q @ U.T
@@ -223,3 +230,10 @@ class _Channels:
         a = np.arctan2(normals[:, 1], normals[:, 0]) - self._azimuth
         wall = ~horizontal
         return np.stack([horizontal, wall * np.cos(a) ** 2, wall * np.sin(a) ** 2], axis=1)
+
+
+def _within_reach(points: np.ndarray) -> np.ndarray:
+    """(N,) mask of the points within ``STRAY_FACTOR`` times the 95th percentile of the
+    distances from the median point (the others are strays for the search's grid)."""
+    reach = np.linalg.norm(points - np.median(points, axis=0), axis=1)
+    return reach <= STRAY_FACTOR * np.percentile(reach, 95)

@@ -44,9 +44,11 @@ class _Element:
 def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
     if not raw.startswith(b'ply'):
         raise InputError(f'{path}: not a PLY file (no "ply" magic)')
-    end = raw.find(b'end_header')
-    if end < 0:
+    # The line itself, not the words inside a comment ("comment see end_header below").
+    found = re.search(rb'(?m)^end_header[ \t]*\r?$', raw)
+    if found is None:
         raise InputError(f'{path}: PLY header has no end_header')
+    end = found.start()
     newline = raw.find(b'\n', end)
     if newline < 0:
         raise InputError(f'{path}: PLY file ends inside its header')

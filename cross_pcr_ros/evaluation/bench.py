@@ -155,6 +155,23 @@ TEST_SPLIT = tuple(range(1000, 1100))
 DEFAULT_SEEDS = tuple(range(1020, 1040))
 #: The quick mode's smoke-test subset.
 QUICK_SEEDS = tuple(range(1000, 1002))
+
+
+def seed_split_label(seeds: Sequence[int]) -> str:
+    """What a report calls a seed set: ``test seeds`` (all in :data:`TEST_SPLIT`), ``tuning
+    seeds`` (all below it), ``training seeds`` / ``validation seeds`` (the learned backend's
+    splits), else ``seeds of several splits``."""
+    from ..model.data import SPLITS
+
+    values = [int(s) for s in seeds]
+    spans = {'test seeds': range(TEST_SPLIT[0], TEST_SPLIT[-1] + 1),
+             'tuning seeds': range(0, TEST_SPLIT[0]),
+             'training seeds': SPLITS['train'], 'validation seeds': SPLITS['val']}
+    for label, span in spans.items():
+        if values and all(v in span for v in values):
+            return label
+    return 'seeds of several splits'
+
 #: Quick mode runs the slowest dataset, ``synthetic_sfm``, on fewer seeds.
 QUICK_SFM_SEEDS = (1000,)
 #: Target voxels of the 3DMatch-DD protocol [m].
@@ -1015,6 +1032,9 @@ class _Runner:
                                         track=method == CROSS_PCR_TRACK)
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', math.nan, None)
+        except Exception as exc:  # e.g. a checkpoint torch cannot load: the run goes on
+            LOG.exception('%s: building the registrar failed', method)
+            return _failure(pair, method, f'error: {type(exc).__name__}: {exc}', math.nan, None)
         init = pair.init_T_target_source if guess else None
         gravity = pair.gravity_source if method in GRAVITY_METHODS else None
         height = pair.source_height if method in HEIGHT_METHODS else None
@@ -1029,6 +1049,12 @@ class _Runner:
         except CrossPCRError as exc:
             return _failure(pair, method, f'error: {exc}', time.perf_counter() - start, False,
                             memory.peak_mib)
+        except Exception as exc:
+            # A defect on one pair is recorded as a failure with its error (and logged with
+            # its traceback), not allowed to end a half-hour run without a report.
+            LOG.exception('%s on %s failed', method, pair.name)
+            return _failure(pair, method, f'error: {type(exc).__name__}: {exc}',
+                            time.perf_counter() - start, False, memory.peak_mib)
         ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
                                   pair.T_target_source)
         return _score(pair, method, result.T_target_source, ir, result.num_correspondences,

@@ -39,6 +39,7 @@ from ..core.errors import InputError
 from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
+from .bench import seed_split_label
 
 #: Seeds of the report in docs/, of the test split (1000-1099; the tuning seeds lie below).
 SEEDS = tuple(range(1000, 1010))
@@ -131,10 +132,12 @@ def cad_guess(T: np.ndarray, seed: int) -> np.ndarray:
 
 def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                           modes: Sequence[str] = MODES, *, config: RegistrarConfig | None = None,
-                          progress=None) -> CalibrationReport:
+                          progress=None,
+                          command: Sequence[str] | None = None) -> CalibrationReport:
     """Simulate every rig, calibrate it in every mode and collect the errors.
 
     :param config: registrar config of both modes (``cad`` adds its prior); None = defaults.
+    :param command: the command line recorded in the report (None: the default one).
     """
     from ..data.synthetic import make_rig_recordings
 
@@ -204,7 +207,7 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
             report.results.append(row)
             if progress is not None:
                 progress(row)
-    report.environment = _environment(seeds, places, modes)
+    report.environment = _environment(seeds, places, modes, command)
     report.environment['config_overrides'] = _differences(RegistrarConfig(), base)
     return report
 
@@ -214,10 +217,11 @@ def _differences(default: RegistrarConfig, config: RegistrarConfig) -> dict[str,
     return {k: v for k, v in flat.items() if flat_default.get(k) != v}
 
 
-def _environment(seeds, places, modes) -> dict[str, Any]:
+def _environment(seeds, places, modes, command=None) -> dict[str, Any]:
     from .bench import environment
 
-    env = environment(['cross-pcr', 'calibration-bench', '--output-dir', 'docs'])
+    env = environment(list(command) if command is not None
+                      else ['cross-pcr', 'calibration-bench', '--output-dir', 'docs'])
     env.update({
         'seeds': [int(s) for s in seeds], 'places': int(places), 'modes': list(modes),
         'cad_offset': {'rotation_deg': CAD_ROTATION_DEG, 'translation_m': CAD_TRANSLATION_M},
@@ -296,7 +300,8 @@ def format_markdown(report: CalibrationReport) -> str:
         f'- date {env.get("date")}, revision `{env.get("source_revision")}`; CPU '
         f'{env.get("hardware", {}).get("cpu")}, {env.get("hardware", {}).get("cores")} cores, '
         f'python {env.get("versions", {}).get("python")}',
-        f'- rigs: synthetic seeds {env["seeds"][0]}-{env["seeds"][-1]} (test seeds), '
+        f'- rigs: synthetic seeds {env["seeds"][0]}-{env["seeds"][-1]} '
+        f'({seed_split_label(env["seeds"])}), '
         f'{env["places"]} places each, 16-beam LiDAR scan + 640 x 480 depth frame per place, '
         'no view filtered; registrar config: '
         + (', '.join(f'`{k}={v}`' for k, v in overrides.items()) or 'the defaults'),
@@ -390,8 +395,10 @@ def run_from_args(args) -> int:
         print(f'[calibration-bench] seed {row.seed} {row.mode}: {row.accepted}/{row.places} '
               f'accepted, {avg}, {joint}', file=sys.stderr, flush=True)
 
+    argv = getattr(args, 'argv', None)
     report = run_calibration_bench(args.seeds, args.places, args.modes, config=args.config,
-                                   progress=progress)
+                                   progress=progress,
+                                   command=None if argv is None else ['cross-pcr', *argv])
     for path in write_report(report, args.output_dir):
         print(f'wrote {path}')
     return 0

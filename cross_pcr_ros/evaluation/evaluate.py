@@ -369,6 +369,10 @@ def _run_registrar(pair: Pair, registrar: SupportsRegister, source: np.ndarray,
         result = registrar.register(source, target, **extra)
     except CrossPCRError as exc:
         return _failure(pair, CROSS_PCR, f'error: {exc}', time.perf_counter() - start, False)
+    except Exception as exc:  # a defect on one pair is a recorded failure, not the run's end
+        _LOG.exception('the registrar on %s failed', pair.name)
+        return _failure(pair, CROSS_PCR, f'error: {type(exc).__name__}: {exc}',
+                        time.perf_counter() - start, False)
     elapsed = time.perf_counter() - start
     ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
                               pair.T_target_source, threshold)

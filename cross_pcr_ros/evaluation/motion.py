@@ -20,12 +20,15 @@ from dataclasses import dataclass
 import json
 import math
 from pathlib import Path
+import shlex
 import time
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..core import Registrar, RegistrarConfig
+from ..core import CrossPCRError, Registrar, RegistrarConfig
+from ..data.io import write_text_whole
+from .bench import seed_split_label
 from ..core.geometry import axis_angle_matrix, constant_velocity_prior, relative_motion
 
 __all__ = ['MODELS', 'SCENARIOS', 'Scenario', 'format_markdown', 'run_motion_bench',
@@ -81,7 +84,7 @@ def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> d
     radii = registrar.config.prior
     prior, motion = poses[0].copy(), []
     out = {'frames': len(stamps), 'right': 0, 'accepted': 0, 'wrong_accepted': 0,
-           'tracked': 0, 'predicted': 0, 'empty': 0, 'times_s': []}
+           'tracked': 0, 'predicted': 0, 'empty': 0, 'errors': 0, 'times_s': []}
     for t, truth, cloud in zip(stamps, poses, clouds):
         if len(cloud) < 100:     # the node refuses such a cloud (ros.min_points)
             out['empty'] += 1
@@ -96,7 +99,16 @@ def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> d
                 init = predicted
                 out['predicted'] += 1
         tick = time.perf_counter()
-        result = registrar.register(cloud, target, init_T_target_source=init)
+        try:
+            result = registrar.register(cloud, target, init_T_target_source=init)
+        except CrossPCRError as exc:
+            # The node logs such a frame as rejected and goes on: so does the sweep (the
+            # frame counts, neither right nor accepted, and the motion restarts).
+            out['times_s'].append(time.perf_counter() - tick)
+            out['errors'] += 1
+            out.setdefault('error_messages', []).append(f'{float(t):.3f} s: {exc}')
+            motion = []
+            continue
         out['times_s'].append(time.perf_counter() - tick)
         rot, trans = relative_motion(np.asarray(result.T_target_source), truth)
         right = bool(rot < 15.0 and trans < 0.3)
@@ -141,7 +153,7 @@ def run_motion_bench(seeds: Sequence[int], scenarios: Sequence[Scenario] = SCENA
                 + ', '.join(f'{m} {row[m]["right"]}/{row[m]["frames"]} right' for m in MODELS))
         for model in MODELS:
             keys = ('frames', 'right', 'accepted', 'wrong_accepted', 'tracked', 'predicted',
-                    'empty')
+                    'empty', 'errors')
             totals[model] = {key: sum(r[model][key] for r in rows) for key in keys}
             times = [t for r in rows for t in r[model]['times_s']]
             totals[model]['time_s'] = round(float(np.sum(times)), 3)
@@ -175,7 +187,8 @@ def format_markdown(report: dict[str, Any], command: str) -> str:
              'accepted pose). The first prior is the first true pose. Success: RE < 15 deg and '
              'TE < 0.3 m. The method in full: the doc of `cross_pcr_ros/evaluation/motion.py`.',
              '',
-             f'Seeds {s["seeds"][0]}-{s["seeds"][-1]} (tuning seeds), {s["frames"]} frames each '
+             f'Seeds {s["seeds"][0]}-{s["seeds"][-1]} ({seed_split_label(s["seeds"])}), '
+             f'{s["frames"]} frames each '
              f'at {s["rate_hz"]:g} Hz, {s["width"]} x {s["height"]}; times are registration '
              'times with the map prepared once.', '']
     for sc in report['scenarios']:
@@ -191,6 +204,10 @@ def format_markdown(report: dict[str, Any], command: str) -> str:
                          f'{t["wrong_accepted"]} | {t["tracked"]} | {t["predicted"]} | '
                          f'{t["time_s"]:.2f} | {t["median_s"]} |')
         lines.append('')
+        for model in MODELS:
+            if sc['totals'][model].get('errors'):
+                lines += [f'`{model}`: {sc["totals"][model]["errors"]} frames raised an error '
+                          '(counted as rejected; their messages are in the JSON).', '']
     return '\n'.join(lines)
 
 
@@ -210,12 +227,25 @@ def run_from_args(args: argparse.Namespace) -> int:
             cwd=Path(__file__).resolve().parents[2], check=False).stdout.strip()
     except OSError:
         report['revision'] = ''
-    command = f'cross-pcr motion-bench --seeds {args.seeds} --output-dir {args.output_dir}'
+    argv = getattr(args, 'argv', None)
+    command = (shlex.join(['cross-pcr', *argv]) if argv is not None else
+               f'cross-pcr motion-bench --seeds {args.seeds} --output-dir {args.output_dir}')
+    report['settings']['command'] = command
+    if getattr(args, 'config', None) is not None:
+        report['settings']['config_overrides'] = _overrides(args.config)
     text = format_markdown(report, command)
     print(text)
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'motion.md').write_text(text)
-    (out / 'motion.json').write_text(json.dumps(report, indent=1) + '\n')
+    write_text_whole(out / 'motion.md', text)
+    write_text_whole(out / 'motion.json', json.dumps(report, indent=1) + '\n')
     print(f'wrote {out / "motion.md"} and {out / "motion.json"}')
     return 0
+
+
+def _overrides(config: RegistrarConfig) -> dict[str, Any]:
+    """The settings of ``config`` that differ from the defaults (``prior.mode`` aside, which
+    the sweep sets itself)."""
+    default = RegistrarConfig().flat()
+    return {k: v for k, v in config.flat().items()
+            if default.get(k) != v and k != 'prior.mode'}

@@ -287,6 +287,9 @@ def _timed(call: Callable[[], Any], gt: np.ndarray,
         except CrossPCRError as exc:
             LOG.warning('failed: %s', exc)
             result = None
+        except Exception:  # a rival's (or a defect's) error on one size: that point fails
+            LOG.exception('failed')
+            result = None
         elapsed = time.perf_counter() - start
     if result is None:
         return elapsed, mem.peak_mib, math.nan, math.nan, False

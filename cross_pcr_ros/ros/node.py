@@ -3,7 +3,8 @@
 Inputs
     ``map`` (sensor_msgs/PointCloud2, reliable + transient-local by default, see
     ``ros.map_durability`` / ``ros.map_reliability``), unless ``ros.map_file`` names a file.
-    ``cloud`` (sensor_msgs/PointCloud2, best-effort sensor-data QoS, latest frames only).
+    ``cloud`` (sensor_msgs/PointCloud2, best-effort sensor-data QoS; the latest frame only with
+    the default ``ros.cloud_queue_size`` of 1, a longer queue is first in, first out).
     ``~/initial_guess`` (geometry_msgs/PoseWithCovarianceStamped): camera pose in the map frame
     used as the next prior.
 
@@ -217,6 +218,19 @@ def _seconds(stamp) -> float:
     return stamp.sec + 1e-9 * stamp.nanosec
 
 
+def _stamp_ns(stamp) -> int | None:
+    """A ``builtin_interfaces/Time`` in nanoseconds, a plain int; None for one that rclpy's
+    ``Time`` refuses (negative seconds, nanoseconds of 1e9 or more)."""
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
+    if sec < 0 or not 0 <= nanosec < 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nanosec
+
+
+def _stamp_text(stamp) -> str:
+    return f'{int(stamp.sec)} s {int(stamp.nanosec)} ns'
+
+
 def _strip_frame(frame_id: str) -> str:
     return frame_id.lstrip('/')
 
@@ -271,12 +285,14 @@ class RegistrarNode(Node):
         # Owned by the worker thread.
         self._map_points: np.ndarray | None = None
         self._map_frame = ''
-        self._map_stamp: Time | None = None   # of the map message; None for a map file
+        self._map_stamp: int | None = None   # [ns] of the map message; None for a map file
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
         # crop around the prior (reused while the prior stays near its centre).
         self._map_index: MapIndex | None = None
+        # Why this map has no index (a refusal is not retried on every frame): None = none yet.
+        self._map_index_error: str | None = None
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
@@ -543,8 +559,10 @@ class RegistrarNode(Node):
         if not self._frames or self._stop:
             return None
         if self._calibrating and self._map_stamp is not None and len(self._frames) > 1:
-            scan = self._map_stamp.nanoseconds
-            gaps = [abs(Time.from_msg(f.msg.header.stamp).nanoseconds - scan)
+            scan = self._map_stamp
+            # Plain integers: a negative stamp (which rclpy's Time refuses) is no exception
+            # here; such a cloud is rejected for its stamp when its turn comes.
+            gaps = [math.inf if (ns := _stamp_ns(f.msg.header.stamp)) is None else abs(ns - scan)
                     for f in self._frames]
             for _ in range(int(np.argmin(gaps))):
                 self._frames.popleft()
@@ -577,6 +595,10 @@ class RegistrarNode(Node):
             else:
                 frame = _strip_frame(payload.header.frame_id)
                 origin = f'topic {self._map_sub.topic_name}'
+                if _stamp_ns(payload.header.stamp) is None:
+                    raise CrossPCRError(f'map stamp {_stamp_text(payload.header.stamp)} is not a '
+                                        'valid time (negative seconds, or nanoseconds beyond '
+                                        '1e9)')
                 if wanted and frame != wanted:
                     raise CrossPCRError(f'map frame {frame!r} is not ros.map_frame {wanted!r} '
                                         '(set ros.map_frame to accept it)')
@@ -584,7 +606,7 @@ class RegistrarNode(Node):
                 if key is not None and key == self._map_key and self._prepared is not None:
                     # The same map again (a map server publishing on a timer): keep the
                     # prepared one and the tracking state.
-                    self._map_stamp = Time.from_msg(payload.header.stamp)
+                    self._map_stamp = _stamp_ns(payload.header.stamp)
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
                 points = pointcloud2_to_xyz(payload, drop_origin=True, large_as_float64=True)
@@ -597,7 +619,8 @@ class RegistrarNode(Node):
         self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
         self._map_key = key
         self._map_index = self._local_map = None
-        self._map_stamp = None if kind == 'file' else Time.from_msg(payload.header.stamp)
+        self._map_index_error = None
+        self._map_stamp = None if kind == 'file' else _stamp_ns(payload.header.stamp)
         with self._cond:
             # A guess or reset after this map arrived is meant for it, and so is a guess
             # before the first map (there was no other map it could belong to): they stand.
@@ -642,6 +665,7 @@ class RegistrarNode(Node):
             self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
         self._unapplied = None
+        gate = (self._registrar.config.pyramid.min_range, self._registrar.config.pyramid.max_range)
         self._registrar, self._prepared = registrar, prepared
         if not same:
             self._local_map = None   # its crops were prepared with the old parameters
@@ -652,8 +676,11 @@ class RegistrarNode(Node):
                 old = self._calibrator.recordings
                 self._calibrator = self._make_calibrator(config)
                 # Recordings prepared as the new registrar would prepare them stay (a change
-                # of acceptance.* or prior.*); any other preparation setting drops them all.
-                kept = all(registrar.can_use(c) and registrar.can_use(p) for c, p, _ in old)
+                # of acceptance.* or prior.*); any other preparation setting drops them all,
+                # and so does a new range gate (the camera clouds were gated with the old one).
+                kept = (gate == (config.pyramid.min_range, config.pyramid.max_range)
+                        and all(registrar.can_use(c) and registrar.can_use(p)
+                                for c, p, _ in old))
                 for recording in old if kept else ():
                     self._calibrator.add(*recording)
             if old and not kept:
@@ -732,6 +759,9 @@ class RegistrarNode(Node):
         """Validate and decode a frame, then register it (raises :class:`_Rejected`)."""
         s = self._settings
         msg = frame.msg
+        if _stamp_ns(msg.header.stamp) is None:
+            raise _Rejected('bad stamp', f'cloud stamp {_stamp_text(msg.header.stamp)} is not a '
+                            'valid time (negative seconds, or nanoseconds beyond 1e9)')
         frame_id = _strip_frame(msg.header.frame_id)
         wanted = _strip_frame(s.camera_frame)
         if wanted and frame_id != wanted:
@@ -771,7 +801,7 @@ class RegistrarNode(Node):
         if self._calibrating:
             tolerance = s.calibration_stamp_tolerance
             if tolerance > 0 and self._map_stamp is not None:
-                gap = abs((Time.from_msg(msg.header.stamp) - self._map_stamp).nanoseconds) * 1e-9
+                gap = abs(_stamp_ns(msg.header.stamp) - self._map_stamp) * 1e-9
                 values['scan_gap_s'] = gap
                 if gap > tolerance:
                     raise _Rejected('unpaired', f'cloud stamped {gap:.3f} s from the last scan '
@@ -851,8 +881,15 @@ class RegistrarNode(Node):
         try:
             local = self._local_map
             if local is None or local.radius != radius:
+                if self._map_index_error is not None:
+                    raise CrossPCRError(self._map_index_error)
                 if self._map_index is None:
-                    self._map_index = MapIndex(self._map_points)
+                    try:
+                        self._map_index = MapIndex(self._map_points)
+                    except CrossPCRError as exc:
+                        # Building it sorts the whole map: once per map, not per frame.
+                        self._map_index_error = str(exc)
+                        raise
                 local = self._local_map = LocalMap(self._map_index, self._registrar,
                                                    radius=radius)
             misses = local.num_prepared

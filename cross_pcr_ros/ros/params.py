@@ -292,9 +292,10 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
 
 
 def gravity_vector(text: str) -> tuple[float, float, float] | None:
-    """Parse ``ros.gravity_in_camera``: ``None`` when empty.
+    """Parse ``ros.gravity_in_camera``: ``None`` when empty, else the unit direction.
 
-    :raises ConfigError: unless three finite numbers, not all zero.
+    :raises ConfigError: unless three finite numbers of length at least 1e-9 (what the
+        registrar takes as a direction).
     """
     if not text.strip():
         return None
@@ -302,10 +303,23 @@ def gravity_vector(text: str) -> tuple[float, float, float] | None:
         values = tuple(float(v) for v in text.split(','))
     except ValueError:
         values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values) or not any(values):
+    if len(values) != 3 or not all(math.isfinite(v) for v in values) \
+            or _norm(values) < 1e-9:
         raise ConfigError(f'{_PREFIX}gravity_in_camera must be "x,y,z" (three finite numbers, '
-                          f'not all zero) or empty, got {text!r}')
-    return values  # type: ignore[return-value]
+                          f'of length at least 1e-9) or empty, got {text!r}')
+    return tuple(float(v) for v in _unit(np.array(values)))  # type: ignore[return-value]
+
+
+def _norm(values) -> float:
+    with np.errstate(over='ignore'):   # beyond 1e308: inf, large enough for a check
+        return float(np.linalg.norm(values))
+
+
+def _unit(vector: np.ndarray) -> np.ndarray:
+    """``vector`` / its norm, scaled by its largest component first (finite, non-zero input):
+    the norm of components near 1e200 would overflow to inf."""
+    vector = vector / np.abs(vector).max()
+    return vector / np.linalg.norm(vector)
 
 
 def calibration_guess(text: str) -> np.ndarray | None:
@@ -335,10 +349,14 @@ def pose_matrix(position, quaternion) -> np.ndarray | None:
 
     t = np.asarray(position, dtype=np.float64).reshape(3)
     q = np.asarray(quaternion, dtype=np.float64).reshape(4)
-    if not (np.isfinite(t).all() and np.isfinite(q).all()) or np.linalg.norm(q) < 1e-9:
+    if not (np.isfinite(t).all() and np.isfinite(q).all()):
         return None
+    with np.errstate(over='ignore'):   # a norm beyond 1e308 is inf: large enough here
+        if np.linalg.norm(q) < 1e-9:
+            return None
+    q = _unit(q)   # by its largest component first: a norm of 1e200-sized ones overflows
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()
     T[:3, 3] = t
     return T
 
@@ -380,6 +398,8 @@ def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) 
         node_settings({k: v for k, v in merged.items() if k.startswith(_PREFIX)})
     except ConfigError as exc:
         return str(exc)
+    except Exception as exc:  # noqa: BLE001 - a refusal, never an exception in rclpy's service
+        return f'invalid parameters ({type(exc).__name__}: {exc})'
     return None
 
 
