@@ -88,5 +88,13 @@ def test_odd_keys_and_values_are_config_errors_or_taken():
     with pytest.raises(ConfigError, match='must exceed pyramid.min_range'):
         RegistrarConfig().replace(**{'pyramid.min_range': 5.0, 'pyramid.max_range': 1.0})
     assert RegistrarConfig().replace(**{'pyramid.min_range': 5.0}).pyramid.max_range == 0.0
+    # A descriptor level the pyramid does not have (it was taken as the last one, silently),
+    # and a context descriptor with no coarser level left.
+    with pytest.raises(ConfigError, match='features.level .5. must be at most'):
+        RegistrarConfig().replace(**{'features.level': 5})
+    with pytest.raises(ConfigError, match='features.context_radius needs a level coarser'):
+        RegistrarConfig().replace(**{'features.level': 2, 'features.context_radius': 24.0})
+    assert RegistrarConfig().replace(**{'features.level': 2}).features.level == 2
+    assert RegistrarConfig().replace(**{'features.context_radius': 24.0}).features.level == 1
     with pytest.raises(ConfigError, match='sparse.max_candidates must be <='):
         RegistrarConfig().replace(**{'sparse.max_candidates': 50_000})

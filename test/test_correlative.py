@@ -626,6 +626,22 @@ def test_a_non_finite_estimate_is_rejected_not_raised(monkeypatch):
     np.testing.assert_allclose(result.T_target_source, np.eye(4), atol=1e-9)
 
 
+def test_no_hypotheses_reports_the_identity_of_the_target_frame(monkeypatch):
+    from cross_pcr_ros.core import matching
+
+    rng = np.random.default_rng(8)
+    corner = asymmetric_corner(rng).astype(np.float32)
+    registrar = Registrar()
+    # No candidate survives: nothing to make a hypothesis of.
+    monkeypatch.setattr(matching, 'topk_candidates', lambda a, b, k, **kw: (
+        np.zeros((0, 2), np.int64), np.zeros(0, np.float32)))
+    for target in (corner, corner.astype(np.float64) + [500_000.0, 4_500_000.0, 0.0]):
+        result = registrar.register(corner, target)
+        assert not result.accepted and result.reason.startswith('no_hypotheses')
+        # The identity of the map's own frame, also about a local origin (UTM).
+        np.testing.assert_allclose(result.T_target_source, np.eye(4), atol=1e-9)
+
+
 def test_replace_refuses_what_a_prepared_cloud_depends_on():
     from cross_pcr_ros.core.registrar import _preparation
 

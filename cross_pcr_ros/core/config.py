@@ -387,6 +387,17 @@ class RegistrarConfig:
             raise ConfigError(f'pyramid.max_range ({pyramid.max_range:g} m) must exceed '
                               f'pyramid.min_range ({pyramid.min_range:g} m), or be 0 (off): '
                               'no source point would be left')
+        features = config.features
+        if features.backend == 'fpfh' and features.level > pyramid.num_levels - 1:
+            raise ConfigError(f'features.level ({features.level}) must be at most '
+                              f'pyramid.num_levels - 1 ({pyramid.num_levels - 1}, the sparse '
+                              'level)')
+        if features.backend == 'fpfh' and features.context_radius > 0 \
+                and features.level >= pyramid.num_levels - 1:
+            raise ConfigError(f'features.context_radius needs a level coarser than '
+                              f'features.level ({features.level}); the last of the '
+                              f'{pyramid.num_levels} pyramid levels is the sparse one: lower '
+                              'features.level or add a pyramid level')
         return config
 
     @classmethod

@@ -90,8 +90,8 @@ class PreparedCloud:
     :ivar origin: (3,) float64 origin [m] of the cloud's own frame that the levels are
         relative to: zeros, unless the input had coordinates beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM), when the points
-        are kept about the centre of their bounding box so that float32 holds them to the
-        millimetre. :meth:`Registrar.register` takes and returns transforms in the cloud's
+        are kept about the floor of their median point (whole metres) so that float32 holds
+        them to the millimetre. :meth:`Registrar.register` takes and returns transforms in the cloud's
         own frame either way.
     """
 
@@ -551,7 +551,9 @@ class Registrar:
             hypotheses = np.concatenate([hypotheses, init[None]])
         info['num_hypotheses'] = int(len(hypotheses))
         if len(hypotheses) == 0:
-            T0 = np.eye(4)
+            # Reported as the identity of the target's own frame, as a non-finite estimate is
+            # (poses here are about the target's local origin).
+            T0 = translated(np.eye(4), -tgt.origin)
             return self._finish(src, tgt, T0, group_pairs, 0, 0.0, info, clock,
                                 reject='no_hypotheses: no consistent correspondences found',
                                 gravity=gravity, free_space=free_space)
@@ -1213,8 +1215,6 @@ class Registrar:
                 reason = (f'far_from_prior: {float(trans):.2f} m / {float(rot):.1f} deg from the '
                           f'initial guess (prior.translation_radius {prior.translation_radius:g} '
                           f'm / rotation_radius {prior.rotation_radius:g} deg)')
-        if not np.isfinite(T).all():
-            T = np.eye(4)
         clock.lap('acceptance')
         if reason != 'ok':
             LOG.debug('registration rejected: %s', reason)
