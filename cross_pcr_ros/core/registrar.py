@@ -91,8 +91,8 @@ class PreparedCloud:
         relative to: zeros, unless the input had coordinates beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM), when the points
         are kept about the floor of their median point (whole metres) so that float32 holds
-        them to the millimetre. :meth:`Registrar.register` takes and returns transforms in the cloud's
-        own frame either way.
+        them to the millimetre. :meth:`Registrar.register` takes and returns transforms in the
+        cloud's own frame either way.
     """
 
     levels: tuple[np.ndarray, ...]
