@@ -681,3 +681,23 @@ def test_the_local_baselines_start_from_the_registrars_widest_guess_gate(monkeyp
                                                                   bench.MARKDOWN_NAME])
     assert json.loads((tmp_path / bench.JSON_NAME).read_text())['methods']
     assert 'accepted & right' in (tmp_path / bench.MARKDOWN_NAME).read_text()
+
+
+def test_an_unexpected_error_on_one_pair_is_recorded_and_the_run_goes_on(monkeypatch):
+    """A defect that raises on one pair is that pair's failure with its error, not the end of
+    a half-hour run without a report."""
+    from cross_pcr_ros.core import RegistrarConfig
+
+    runner = bench._Runner(RegistrarConfig(), [bench.CROSS_PCR], {}, (10.0, 0.5), 1, None)
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-1, 1, (400, 3)).astype(np.float32)
+    pair = runner._pair('p', cloud, cloud.copy(), np.eye(4))
+    registrar = runner._registrar(bench.PROFILES['synthetic_sfm'], False)
+
+    def defect(*args, **kwargs):
+        raise ValueError('operands could not be broadcast together')
+
+    monkeypatch.setattr(registrar, 'register', defect)
+    record = runner._run(bench.CROSS_PCR, pair, bench.PROFILES['synthetic_sfm'])
+    assert not record.success and record.accepted is False
+    assert record.reason == 'error: ValueError: operands could not be broadcast together'

@@ -728,3 +728,37 @@ def test_a_baseline_that_raises_keeps_its_time_and_the_run_goes_on(monkeypatch, 
 def test_scaling_sizes_that_are_not_finite_are_user_errors(capsys):
     for text in ('inf', '1e400', 'nan'):
         _user_error(capsys, 'scaling', '--source-sizes', text, match='sizes must be integers')
+
+
+def test_a_baseline_that_is_not_installed_is_refused_before_any_run(monkeypatch, clouds):
+    from cross_pcr_ros.core import MissingDependencyError, Registrar
+    from cross_pcr_ros.evaluation import baselines, evaluate
+    from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+    monkeypatch.setattr(baselines, 'availability',
+                        lambda name: 'not installed (pip install open3d==0.20.0)')
+    pairs = load_manifest(_manifest(clouds[0].parent, clouds))
+    ran = []
+    registrar = Registrar()
+    monkeypatch.setattr(registrar, 'register', lambda *a, **k: ran.append(1))
+    with pytest.raises(MissingDependencyError, match='baseline fgr: not installed'):
+        evaluate.evaluate(pairs, registrar, baselines=('fgr',))
+    assert ran == []
+
+
+def test_an_unexpected_error_of_the_registrar_is_that_pair_s_failure(monkeypatch, clouds):
+    from cross_pcr_ros.core import Registrar
+    from cross_pcr_ros.evaluation import evaluate
+    from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+    pairs = load_manifest(_manifest(clouds[0].parent, clouds))
+    registrar = Registrar()
+
+    def defect(*args, **kwargs):
+        raise IndexError('index 7 is out of bounds')
+
+    monkeypatch.setattr(registrar, 'register', defect)
+    report = evaluate.evaluate(pairs, registrar)
+    records = report.cross_pcr.records
+    assert len(records) == len(pairs)
+    assert all(not r.success and 'IndexError: index 7' in r.reason for r in records)

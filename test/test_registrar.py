@@ -375,3 +375,18 @@ def test_an_init_within_the_tolerance_is_made_a_rotation(demo_pair):
         source, target, init_T_target_source=guess)
     assert abs(np.linalg.det(result.T_target_source[:3, :3]) - 1.0) < 1e-9
 
+
+
+def test_building_a_registrar_imports_open3d_so_no_registration_pays_for_it():
+    import subprocess
+    import sys
+
+    pytest.importorskip('open3d')
+    probe = ('import sys\n'
+             'from cross_pcr_ros.core import Registrar\n'
+             "before = 'open3d' in sys.modules\n"
+             'Registrar()\n'
+             "print(before, 'open3d' in sys.modules)\n")
+    out = subprocess.run([sys.executable, '-c', probe], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
+    assert out == ['False', 'True']

@@ -30,6 +30,17 @@ EIGH_BLOCK = 2048
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
+def open3d_or_none():
+    """The ``open3d`` module, or None when it is not installed. The first call imports it (about
+    a second on a 2-core machine): :class:`~cross_pcr_ros.core.registrar.Registrar` makes that
+    call when it is built, so that no registration pays for the import."""
+    try:
+        import open3d
+    except ImportError:
+        return None
+    return open3d
+
+
 def radius_knn(points: np.ndarray, k: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest neighbours within ``radius`` of every point of a cloud, itself included.
 
@@ -45,10 +56,7 @@ def radius_knn(points: np.ndarray, k: int, radius: float) -> tuple[np.ndarray, n
         int64 indices (``N`` in unused slots).
     """
     n = len(points)
-    try:
-        import open3d as o3d
-    except ImportError:
-        o3d = None
+    o3d = open3d_or_none()
     if o3d is None or n == 0:
         dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius,
                                           workers=LARGE_QUERY_WORKERS)

@@ -50,7 +50,7 @@ from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_
                        MAX_REACH, relative_motion, transform_points, translated, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
-                         WORKERS)
+                         open3d_or_none, WORKERS)
 from .result import RegistrationResult
 
 LOG = logging.getLogger(__name__)
@@ -157,12 +157,17 @@ class Registrar:
     """Cross-PCR registration with a fixed configuration.
 
     :param config: configuration tree; defaults suit indoor scenes at a 5 cm dense voxel.
+
+    The first registrar of a process imports Open3D (its neighbour search serves the
+    descriptors; about a second on a 2-core machine), so that the first registration is timed
+    like the others.
     """
 
     def __init__(self, config: RegistrarConfig | None = None) -> None:
         config = config or RegistrarConfig()
         if not isinstance(config, RegistrarConfig):
             raise ConfigError(f'config must be a RegistrarConfig, got {type(config).__name__}')
+        open3d_or_none()
         # A config built from its dataclasses directly has not been checked yet: the same
         # checks as a config file's (a ConfigError naming the key).
         self.config = RegistrarConfig.from_dict(config.to_dict())

@@ -88,6 +88,15 @@ DATASET_GROUPS = ('real', 'real_rotated', '3dmatch_dd', 'synthetic_lidar', 'synt
 CROSS_PCR_GUESS = 'cross_pcr_guess'
 #: The registrar given gravity in the source frame (no pose guess).
 CROSS_PCR_GRAVITY = 'cross_pcr_gravity'
+#: What "gravity" is on the 3DMatch pairs, whose frames have no vertical (said wherever the
+#: gravity methods are described).
+NO_VERTICAL_NOTE = (
+    "On the 3DMatch pairs, whose frames have no vertical, it is the target frame's "
+    '`gravity.target_down` axis (-z) carried into the source frame by the ground truth: a '
+    "direction known in both frames, as gravity is, but not the room's vertical (none of the "
+    "targets' three dominant plane normals lies within 33 deg of it), so what the "
+    'gravity-aware steps expect of a level floor does not hold there, and the gravity-aligned '
+    'learned checkpoint sees the clouds tilted.')
 #: Error of that gravity direction [deg] (a consumer IMU at rest does better than 1 deg).
 GRAVITY_ERROR_DEG = 1.0
 #: The registrar with the learned backend (the shipped checkpoint), alone and given gravity.
@@ -593,7 +602,8 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
         CROSS_PCR_GRAVITY: 'the same as `cross_pcr`, plus `gravity_source`: the direction of '
                            "gravity in the source frame (the ground truth's, off by "
                            f'{GRAVITY_ERROR_DEG:g} deg, as from an IMU); `gravity.tolerance='
-                           f'{(config or RegistrarConfig()).gravity.tolerance:g}` deg.',
+                           f'{(config or RegistrarConfig()).gravity.tolerance:g}` deg. '
+                           + NO_VERTICAL_NOTE,
         CROSS_PCR_PLANAR: 'the same as `cross_pcr_gravity`, plus `source_height`: the height '
                           "of the source origin along the target's up (the ground truth's, off "
                           f'by {HEIGHT_ERROR:g} m up or down, as a measured mount height on a '
@@ -1434,7 +1444,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
             metrics.MAX_ROTATION_ERROR_DEG, metrics.MAX_TRANSLATION_ERROR)
         + ('; ' + ', '.join(f'`{m}`' for m in GRAVITY_METHODS if m in report.methods)
            + f' also get the direction of gravity in the source frame ({GRAVITY_ERROR_DEG:g} '
-           'deg off, as from an IMU)'
+           'deg off, as from an IMU; ' + NO_VERTICAL_NOTE.rstrip('.') + ')'
            if any(m in report.methods for m in GRAVITY_METHODS) else '')
         + ('; ' + ', '.join(f'`{m}`' for m in HEIGHT_METHODS if m in report.methods)
            + f" also the source origin's height along the target's up ({HEIGHT_ERROR:g} m off, "

@@ -53,7 +53,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from ..core.errors import CrossPCRError, InputError
+from ..core.errors import CrossPCRError, InputError, MissingDependencyError
 from ..core.geometry import as_local_points, as_transform
 from ..core.pointcloud import voxel_downsample
 from ..data.io import read_point_cloud, read_transform
@@ -269,6 +269,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         pair's name (the benchmark's ``cross_pcr_planar``).
     :raises InputError: ``height`` without ``gravity_down``, an unknown criterion or baseline,
         or a bad target voxel.
+    :raises MissingDependencyError: a baseline whose package is not installed.
     """
     if criterion not in metrics.SUCCESS_CRITERIA:
         raise InputError(f'unknown success criterion {criterion!r}; one of '
@@ -284,6 +285,12 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         if unknown:
             raise InputError(f'unknown baseline {unknown[0]!r}; one of '
                              f'{", ".join(baseline_module.BASELINES)}')
+        # Before any run, and importing the package once (not inside the first timed call):
+        # a missing one would otherwise fail on every pair, reported as RR 0.
+        for name in baselines:
+            why = baseline_module.availability(name)
+            if why is not None:
+                raise MissingDependencyError(f'baseline {name}: {why}')
     methods = [CROSS_PCR, *baselines]
     records: dict[str, list[PairRecord]] = {m: [] for m in methods}
     total = len(pairs) * len(methods)
