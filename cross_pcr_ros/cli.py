@@ -679,6 +679,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if given:
             raise InputError(f'{given[0]} does not combine with --ablation (its rows choose '
                              'their own inputs; --ablation-data picks the data)')
+        if args.target_voxel is not None and 'manifest' not in bench.parse_list(
+                args.ablation_data or 'manifest'):
+            raise InputError('--target-voxel applies to the manifest pairs only: add manifest '
+                             'to --ablation-data')
         manifest = None if args.manifest is None else _existing(args.manifest, 'manifest')
         progress = _Progress('ablation')
         try:
@@ -762,6 +766,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     if args.output_dir is None:
         args.output_dir = Path('build/bench-quick' if args.quick else 'docs')
+    _refuse_ignored_bench_options(args, bench)
     if args.replot:
         document = args.output_dir / bench.JSON_NAME
         try:
@@ -814,6 +819,34 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     markdown, document = bench.write_report(report, args.output_dir)
     print(f'wrote {markdown} and {document} ({report.wall_time_s:.0f} s)')
     return 0
+
+
+def _refuse_ignored_bench_options(args: argparse.Namespace, bench) -> None:
+    """An option of ``bench`` that the run would ignore is a user error, not a value recorded
+    in the report's settings that did nothing."""
+    from .core.errors import InputError
+
+    runs = {'--quick': args.quick, '--data': args.data, '--synthetic-seeds': args.synthetic_seeds,
+            '--methods': args.methods, '--datasets': args.datasets, '--pairs': args.pairs,
+            '--target-voxels': args.target_voxels, '--rotations': args.rotations,
+            '--perturbation': args.perturbation, '--config': getattr(args, 'config', None),
+            '--set': getattr(args, 'overrides', None)}
+    if args.replot:
+        given = [name for name, value in runs.items() if value not in (None, False, [])]
+        if given:
+            raise InputError(f'{given[0]} does not combine with --replot (it runs nothing: it '
+                             'draws the figure of the benchmarks.json in --output-dir again)')
+        return
+    chosen = set(bench.DATASET_GROUPS if args.datasets is None
+                 else bench.parse_list(args.datasets))
+    real = {'real', 'real_rotated', '3dmatch_dd'}
+    needs = {'--data': real, '--pairs': real, '--target-voxels': {'3dmatch_dd'},
+             '--rotations': {'real_rotated'},
+             '--synthetic-seeds': {'synthetic_lidar', 'synthetic_sfm'}}
+    for option, datasets in needs.items():
+        if runs[option] is not None and not chosen & datasets:
+            raise InputError(f'{option} applies to the datasets {", ".join(sorted(datasets))}, '
+                             'none of which --datasets selects')
 
 
 def _cmd_scaling(args: argparse.Namespace) -> int:

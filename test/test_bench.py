@@ -260,8 +260,15 @@ def test_parsers():
     (['--target-voxels', '0'], 'positive'),
     (['--perturbation', '10'], 'perturbation must be'),
     (['--perturbation', '200,0.5'], 'perturbation must be'),
-    (['--rotations', '0', '--datasets', 'synthetic_lidar'], 'rotations must be'),
+    (['--rotations', '0', '--datasets', 'real_rotated'], 'rotations must be'),
     (['--datasets', ','], 'the dataset selection is empty'),
+    # Options the selected datasets would ignore, and run options with --replot.
+    (['--pairs', 'demo', '--datasets', 'synthetic_lidar'], '--pairs applies to the datasets'),
+    (['--target-voxels', '0.1', '--datasets', 'real'], '--target-voxels applies to'),
+    (['--rotations', '2', '--datasets', 'real,3dmatch_dd'], '--rotations applies to'),
+    (['--synthetic-seeds', '1000', '--datasets', 'real'], '--synthetic-seeds applies to'),
+    (['--replot', '--quick'], '--quick does not combine with --replot'),
+    (['--replot', '--set', 'sparse.top_k=1'], '--set does not combine with --replot'),
 ])
 def test_bad_options_are_user_errors(capsys, tmp_path, args, match):
     status = main(['bench', '--output-dir', str(tmp_path), *args])

@@ -707,6 +707,8 @@ def test_the_ablation_refuses_options_it_would_ignore(capsys, tmp_path):
                   ['--height'], ['--baseline-voxel', '0.1'], ['--baseline', 'fgr']):
         _user_error(capsys, 'evaluate', '--ablation', *extra,
                     match=f'{extra[0]} does not combine with --ablation')
+    _user_error(capsys, 'evaluate', '--ablation', '--ablation-data', 'synthetic_lidar',
+                '--target-voxel', '0.1', match='--target-voxel applies to the manifest pairs')
 
 
 def test_a_baseline_that_raises_keeps_its_time_and_the_run_goes_on(monkeypatch, clouds):

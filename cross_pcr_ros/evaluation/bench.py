@@ -592,8 +592,9 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
     prior = (config or RegistrarConfig()).prior
 
     widest = local_first_gate(0.0, config)
-    gates = (f'gates halving from the larger of {bl.COARSE_GATE:g}v and {widest:g} m (the widest '
-             "gate this registrar's refinement of a guess takes) down to "
+    gates = (f'gates halving from the larger of {bl.COARSE_GATE:g}v and the widest gate this '
+             f"registrar's refinement of a guess takes ({widest:g} m at its default voxel; the "
+             'first gate of each dataset is under Settings per dataset) down to '
              f'{bl.FINE_GATE:g}v')
     o3d_common = 'both clouds voxel-downsampled with v, normals within 2v (30 nn), FPFH within 5v'
     return {
@@ -1544,10 +1545,11 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
                       for m in report.methods])]
     lines += ['', '## Settings per dataset', '',
               _table(['dataset', 'profile', 'pairs', 'cross_pcr overrides',
-                      'baseline voxel [m]', 'why'],
+                      'baseline voxel [m]', 'local first gate [m]', 'why'],
                      [[d.key, p.name, str(d.profile_size(p)),
-                       _overrides_text(p.registrar_overrides), f'{p.baseline_voxel:g}', p.why]
-                      for d in report.datasets for p in d.profiles]),
+                       _overrides_text(p.registrar_overrides), f'{p.baseline_voxel:g}',
+                       f'{local_first_gate(p.baseline_voxel, c):g}', p.why]
+                      for d in report.datasets for p, c in zip(d.profiles, d.configs)]),
               '', '## Overview: registration recall', '', format_overview(report)]
     for dataset in report.datasets:
         lines += ['', f'## {dataset.title}', '', dataset.description, '']

@@ -699,7 +699,13 @@ def _drive(node: _NodeProcess, scene: BenchScene, domain: int, *, duration: floa
             _LOG.warning('the node still had frames queued when the wait ended')
         time.sleep(0.5)
         window = (t0, t1)
+        # Registrations whose per-frame status came within the window: the rate of the
+        # window, not counting what the node finished while draining after it.
+        in_window = sum(1 for t, _, values in list(statuses)
+                        if 'accepted' in values and 'seconds_since_status' not in values
+                        and t <= wall1 * 1e9)
         return {
+            'registered_in_window': in_window,
             'published': published, 'transforms': list(transforms), 'attempts': dict(attempts),
             'final': final, 'late': late, 'window': window, 'wall_window': (wall0, wall1),
             'node_cpu_s': None if cpu0 is None or cpu1 is None else cpu1 - cpu0,
@@ -811,7 +817,10 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
             'unfinished_at_end': in_flight, 'errors': count['errors'],
             'transforms_received': len(latencies), 'late_publishes': m['late'],
             'publish_rate_hz': len(published) / elapsed,
-            'registration_rate_hz': count['frames_processed'] / elapsed,
+            'registered_in_window': m['registered_in_window'],
+            # Registrations finished inside the window per second of it (those finished while
+            # the node drained afterwards count in 'registered', not here).
+            'registration_rate_hz': m['registered_in_window'] / elapsed,
         },
         'latency_ms': dict(_stats_ms(latencies), accepted=_stats_ms(accepted_latencies),
                            definition='header stamp of the cloud (wall clock at publishing) to '
