@@ -516,8 +516,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .core import Registrar
-    from .core.errors import InputError
+    from .core import Registrar, RegistrarConfig
+    from .core.errors import CrossPCRError, InputError
     from .core.extrinsics import calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml
     from .core.geometry import relative_motion
     from .data.io import read_point_cloud, read_transform
@@ -528,6 +528,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                          f'{len(targets)} targets')
     if args.min_samples < 1:
         raise InputError(f'--min-samples must be at least 1, got {args.min_samples}')
+    parent, child = (name.strip().lstrip('/') for name in (args.parent_frame, args.child_frame))
+    if not parent or not child or parent == child:
+        raise InputError(f'--parent-frame and --child-frame must be two different non-empty '
+                         f'frame names, got {args.parent_frame!r} and {args.child_frame!r} '
+                         '(tf2 refuses a transform from a frame to itself)')
     for path in list(args.sources) + targets:
         _existing(path, 'cloud')
     if args.init is None and (args.radius_m is not None or args.radius_deg is not None):
@@ -546,8 +551,16 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise InputError(f'--init: {exc}') from exc
         radius_m, radius_deg = _calibration_radii(args)
+        # Kept: prior.* given with --set, and those a --config file sets to other than the
+        # defaults (as the node keeps them), unless --radius-m / --radius-deg name them.
+        defaults, values = RegistrarConfig().flat(), config.flat()
+        named = {'prior.translation_radius': args.radius_m,
+                 'prior.rotation_radius': args.radius_deg}
+        keep = [key for key, _ in args.overrides] + [
+            k for k in ('prior.mode', 'prior.translation_radius', 'prior.rotation_radius')
+            if values[k] != defaults[k] and named.get(k) is None]
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
-                                    keep=[key for key, _ in args.overrides])
+                                    keep=keep)
         # The joint fit may move its start as far as the registrations may move the guess
         # (the radii, or the prior.* values given with --set).
         trust = {'max_shift_m': config.prior.translation_radius,
@@ -562,13 +575,24 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     scans: dict[Path, Any] = {}
     records = []
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
-        if target_path not in scans:
-            scans[target_path] = registrar.prepare(clouds[target_path])
-        # The frame prepared as register prepares a raw one (normals towards the sensor, the
-        # range gate applied), once for the registration and the joint fit.
-        pair = (registrar.prepare(clouds[source_path], viewpoint=np.zeros(3),
-                                  apply_range_gate=True, name='source', up=None),
-                scans[target_path])
+        # A recording whose cloud cannot be prepared (too few points, strays) is a failed
+        # recording, named, and the run goes on with the others.
+        try:
+            if target_path not in scans:
+                scans[target_path] = registrar.prepare(clouds[target_path],
+                                                       name=str(target_path))
+            # The frame prepared as register prepares a raw one (normals towards the sensor,
+            # the range gate applied), once for the registration and the joint fit.
+            pair = (registrar.prepare(clouds[source_path], viewpoint=np.zeros(3),
+                                      apply_range_gate=True, name=str(source_path), up=None),
+                    scans[target_path])
+        except CrossPCRError as exc:
+            records.append({'source': str(source_path), 'target': str(target_path),
+                            'accepted': False, 'reason': f'error: {exc}', 'fitness': None,
+                            'T_target_source': None})
+            print(f'[{i + 1}/{len(args.sources)}] {source_path.name} -> {target_path.name}: '
+                  f'not registered ({exc})')
+            continue
         result = registrar.register(*pair, init_T_target_source=init)
         calibrator.add(*pair, result.T_target_source if result.accepted else None)
         records.append({'source': str(source_path), 'target': str(target_path),

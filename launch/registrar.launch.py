@@ -7,13 +7,16 @@ Usage::
     ros2 launch cross_pcr_ros registrar.launch.py \
         dds_profile:=<share>/cross_pcr_ros/config/fastdds_shm_network.xml
     ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points \\
-        map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort
+        map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort \\
+        calibration_guess:="0.1,0,-0.1,-0.5,0.5,-0.5,0.5" calibration_file:=extrinsic.yaml
 
 Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``); ``mode``
 (``ros.mode``: ``localize``, or ``calibrate`` with LiDAR scans on ``map``), ``map_file``
 (``ros.map_file``: a map cloud file instead of the ``map`` topic), ``map_frame``,
 ``map_durability`` and ``map_reliability`` (``ros.map_*``: a live LiDAR driver publishes
-volatile, best-effort scans in its own frame) and ``use_sim_time``: each overrides the
+volatile, best-effort scans in its own frame), ``calibration_guess`` and ``calibration_file``
+(``ros.calibration_*``: the designed extrinsic ``x,y,z,qx,qy,qz,qw`` the registrations start
+from, and where the extrinsic is written) and ``use_sim_time``: each overrides the
 parameter file only when given, so a ``params_file`` of one's own keeps its values; ``cloud``
 and ``map`` (topic remappings); ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing
 at ``dds_profile``; every process on the cloud's path needs the same profile); ``dds_profile``
@@ -36,6 +39,8 @@ OVERRIDES = (('mode', 'ros.mode', str), ('map_file', 'ros.map_file', str),
              ('map_frame', 'ros.map_frame', str),
              ('map_durability', 'ros.map_durability', str),
              ('map_reliability', 'ros.map_reliability', str),
+             ('calibration_guess', 'ros.calibration_guess', str),
+             ('calibration_file', 'ros.calibration_file', str),
              ('use_sim_time', 'use_sim_time', bool))
 
 
@@ -87,6 +92,12 @@ def generate_launch_description() -> LaunchDescription:
                               description='transient_local or volatile' + unset),
         DeclareLaunchArgument('map_reliability', default_value='',
                               description='reliable or best_effort' + unset),
+        DeclareLaunchArgument('calibration_guess', default_value='',
+                              description='Calibrating: the designed extrinsic x,y,z,qx,qy,qz,qw '
+                                          'of the camera in the LiDAR frame' + unset),
+        DeclareLaunchArgument('calibration_file', default_value='',
+                              description='Calibrating: the extrinsic YAML file to write'
+                                          + unset),
         DeclareLaunchArgument('cloud', default_value='cloud',
                               description='Input camera cloud topic (sensor_msgs/PointCloud2).'),
         DeclareLaunchArgument('map', default_value='map',

@@ -667,9 +667,41 @@ def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypa
     code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
                         folder / 'cad.txt', '--set', 'prior.translation_radius=0.4',
                         '--min-samples', 1, '--output', folder / 'set.yaml')
+    # So does one a --config file sets (as the node keeps it), unless --radius-m names it.
+    config = folder / 'wide_prior.yaml'
+    config.write_text('prior:\n  translation_radius: 0.45\n')
+    for extra in ([], ['--radius-m', 0.3]):
+        code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                            folder / 'cad.txt', '--config', config, *extra,
+                            '--min-samples', 1, '--output', folder / 'config.yaml')
+        assert code == 0, err
     assert seen == [(0.5, 20.0), (extrinsics.CALIBRATION_RADIUS_M,
                                   extrinsics.CALIBRATION_RADIUS_DEG),
-                    (0.4, extrinsics.CALIBRATION_RADIUS_DEG)]
+                    (0.4, extrinsics.CALIBRATION_RADIUS_DEG),
+                    (0.45, extrinsics.CALIBRATION_RADIUS_DEG),
+                    (0.3, extrinsics.CALIBRATION_RADIUS_DEG)]
+
+
+def test_calibrate_goes_on_past_a_recording_it_cannot_prepare(capsys, rig, tmp_path):
+    folder, sources, targets, _ = rig
+    few = tmp_path / 'two_points.npy'
+    np.save(few, np.zeros((2, 3), dtype=np.float32))
+    out_json = tmp_path / 'results.json'
+    code, out, err = _run(capsys, 'calibrate', sources[0], few, sources[1], '-t', targets[0],
+                          '-t', targets[1], '-t', targets[1], '--init', folder / 'cad.txt',
+                          '--min-samples', 1, '--results', out_json)
+    assert code == 0, err
+    assert '[2/3] two_points.npy' in out and 'not registered' in out and str(few) in out
+    records = json.loads(out_json.read_text())['registrations']
+    assert len(records) == 3 and records[1]['reason'].startswith('error: ')
+    assert str(few) in records[1]['reason'] and not records[1]['accepted']
+
+
+def test_calibrate_refuses_a_frame_to_itself(capsys, rig):
+    folder, sources, targets, _ = rig
+    for parent, child in (('lidar', 'lidar'), ('/lidar', 'lidar'), ('', 'camera')):
+        _user_error(capsys, 'calibrate', sources[0], '-t', targets[0], '--parent-frame', parent,
+                    '--child-frame', child, match='two different non-empty frame names')
 
 
 def test_calibrate_evaluate_and_benchmarks_check_their_outputs_first(tmp_path, capsys):

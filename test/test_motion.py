@@ -45,5 +45,9 @@ def test_cli_writes_the_report_and_refuses_bad_arguments(tmp_path):
     document = json.loads((tmp_path / 'motion.json').read_text())
     assert document['settings']['seeds'] == [1] and len(document['scenarios']) == 2
     assert document['scenarios'][0]['totals']['none']['frames'] == 2
-    assert 'cross-pcr motion-bench --seeds 1' in (tmp_path / 'motion.md').read_text()
+    text = (tmp_path / 'motion.md').read_text()
+    # The command as it was run, every option (the frames too), and the seeds' split.
+    command = f'cross-pcr motion-bench --output-dir {tmp_path} --seeds 1 --frames 2'
+    assert f'`{command}`' in text and document['settings']['command'] == command
+    assert 'Seeds 1-1 (tuning seeds)' in text
     assert cli.main(['motion-bench', '--output-dir', str(tmp_path), '--frames', '1']) != 0

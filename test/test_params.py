@@ -280,6 +280,8 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
                          'ros.map_durability': 'volatile', 'ros.map_reliability': 'best_effort',
                          'use_sim_time': True}
     assert node_for(map_file='maps/office.pcd') == [{'ros.map_file': 'maps/office.pcd'}]
+    assert node_for(calibration_guess='0,0,0,0,0,0,1', calibration_file='x.yaml') == [
+        {'ros.calibration_guess': '0,0,0,0,0,0,1', 'ros.calibration_file': 'x.yaml'}]
     # Every overridden parameter is one the node declares, with the shipped file's type.
     from cross_pcr_ros.ros.params import default_parameters
 
