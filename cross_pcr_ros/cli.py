@@ -1078,6 +1078,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         resume=args.resume, init=args.init, max_steps=args.max_steps, seed=args.seed,
         val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
         workers=args.workers, threads=args.threads)
+    if args.threads and args.threads > 0:
+        # The data's KD-tree queries follow it too (the pool of cross_pcr_ros.core.parallel).
+        from .core import parallel
+
+        parallel.set_max_threads(args.threads)
     main_rank = int(os.environ.get('RANK', '0')) == 0
     bar = ProgressBar(None, 'step', label='train') if main_rank else None
 

@@ -16,7 +16,8 @@ import torch.nn.functional as F  # noqa: E402
 
 from cross_pcr_ros.core import Registrar, RegistrarConfig  # noqa: E402
 from cross_pcr_ros.core.config import FeatureConfig  # noqa: E402
-from cross_pcr_ros.core.errors import ConfigError, MissingDependencyError  # noqa: E402
+from cross_pcr_ros.core.errors import (ConfigError, InputError,  # noqa: E402
+                                       MissingDependencyError)
 from cross_pcr_ros.core.features import FeatureInput, SignInvariantFPFH  # noqa: E402
 from cross_pcr_ros.core.pointcloud import build_pyramid, estimate_normals  # noqa: E402
 from cross_pcr_ros.core.geometry import align_vectors  # noqa: E402
@@ -126,6 +127,33 @@ def test_pyramid_tables_equal_brute_force(tiny_levels, tiny_pyr):
         w = pyr.interp_weights[level].numpy()
         expect = 1.0 / np.maximum(np.take_along_axis(d, idx, axis=1), 1e-8)
         assert np.allclose(w, expect / expect.sum(1, keepdims=True), atol=1e-5)
+
+
+def test_pyramid_queries_use_the_pool_size_not_every_core(monkeypatch):
+    from cross_pcr_ros.core import parallel
+    from cross_pcr_ros.model import pyramid
+
+    seen = []
+
+    class Tree:
+        def __init__(self, points):
+            self.n = len(points)
+
+        def query(self, queries, k, workers, **kwargs):
+            seen.append(workers)
+            ks = len(k)
+            return (np.zeros((len(queries), ks)),
+                    np.tile(np.arange(ks), (len(queries), 1)) % self.n)
+
+    monkeypatch.setattr(pyramid, 'cKDTree', Tree)
+    points = np.random.default_rng(0).uniform(size=(20, 3))
+    try:
+        parallel.set_max_threads(1)
+        radius_neighbors(points, points, 0.5, 4)
+        pyramid.knn_interpolation(points, points, 3)
+    finally:
+        parallel.set_max_threads(None)
+    assert seen == [1, 1]
 
 
 def test_pyramid_handles_tiny_levels():
@@ -613,6 +641,31 @@ def test_registrar_with_learned_backend_registers(tiny_checkpoint):
     result = registrar.register(source, target)
     assert result.T_target_source.shape == (4, 4)
     assert np.isfinite(result.T_target_source).all()
+
+
+def test_a_checkpoint_retrained_in_place_does_not_take_the_old_prepared_clouds(
+        tiny_checkpoint, tmp_path):
+    """A prepared cloud holds the encoder features of the weights it was prepared with: a
+    registrar whose checkpoint path is the same but whose weights are not refuses it."""
+    import shutil
+
+    path = tmp_path / 'model.pt'
+    shutil.copy(tiny_checkpoint, path)
+    config = RegistrarConfig().replace(**{'features.backend': 'learned',
+                                          'features.checkpoint': str(path),
+                                          'features.device': 'cpu'})
+    old = Registrar(config)
+    prepared = old.prepare(corner(seed=11, size=0.8, n=3000))
+    assert old.can_use(prepared) and Registrar(config).can_use(prepared)
+    net = tiny_net()
+    with torch.no_grad():
+        for parameter in net.parameters():
+            parameter.add_(0.01)
+    save_checkpoint(path, net, net.config, {'note': 'retrained'})
+    retrained = Registrar(config)
+    assert not retrained.can_use(prepared)
+    with pytest.raises(InputError, match='features.checkpoint_sha256'):
+        retrained.register(prepared, prepared)
 
 
 def test_registrar_runs_the_learned_backend_at_another_voxel(tiny_checkpoint):

@@ -463,3 +463,42 @@ def test_synth_refuses_a_damaged_log_in_one_line(tmp_path, capsys):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err
         assert 'not a log of cross-pcr synth' in err and 'Traceback' not in err, err
+
+
+def test_best_checkpoint_choice_ranks_a_non_finite_loss_last():
+    from cross_pcr_ros.model.train import _better
+
+    finite = {'registration_recall': 0.5, 'patch_inlier_ratio': 0.1, 'inlier_ratio': 0.1,
+              'loss': 2.0}
+    diverged = dict(finite, loss=float('nan'))
+    assert _better(finite, diverged) and not _better(diverged, finite)
+    assert _better(dict(finite, loss=1.0), finite)             # ties: the lower loss
+    assert _better(dict(finite, registration_recall=0.6), finite)
+    assert not _better({}, finite)
+
+
+def test_train_device_is_checked_as_the_extractor_checks_it():
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.train import resolve_device
+
+    assert resolve_device('cpu').type == 'cpu'
+    for bad in ('mps', 'meta', 'gpu'):
+        with pytest.raises(ConfigError, match='train.device'):
+            resolve_device(bad)
+    import torch
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match='train.device'):
+            resolve_device('cuda:1')
+
+
+def test_a_stored_config_with_bad_sizes_is_refused_at_loading(tmp_path):
+    import torch
+
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.checkpoint import FORMAT, load_checkpoint
+
+    for bad in ({'sigma_d': 0.0}, {'d_ffn': -4}, {'radius_factor': -1.0}):
+        path = tmp_path / 'bad.pt'
+        torch.save({'format': FORMAT, 'config': bad, 'state_dict': {}, 'extra': {}}, path)
+        with pytest.raises(ConfigError, match='stored model config is not valid'):
+            load_checkpoint(path)

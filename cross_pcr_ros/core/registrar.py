@@ -196,6 +196,16 @@ class Registrar:
                               'cloud depends on it; make a new Registrar')
         return other
 
+    def _preparation(self) -> dict[str, Any]:
+        """What a cloud this registrar prepares depends on: :func:`_preparation` of its config
+        and, for a learned backend, the checkpoint's content (a file retrained in place under
+        the same path gives other encoder features)."""
+        out = _preparation(self.config)
+        digest = getattr(self._extractor, 'checkpoint_sha256', None)
+        if digest is not None:
+            out['features.checkpoint_sha256'] = digest
+        return out
+
     def __repr__(self) -> str:
         return (f'Registrar(voxel_size={self.config.pyramid.voxel_size}, '
                 f'features={self.config.features.backend})')
@@ -292,7 +302,7 @@ class Registrar:
             planar=planar, features=None, voxel_size=voxel,
             backend=self._extractor.name, num_input_points=len(points),
             prepare_ms=(time.perf_counter() - start) * 1e3, dense_tree=dense_tree,
-            sparse_tree=cKDTree(levels[-1]), origin=origin, settings=_preparation(cfg))
+            sparse_tree=cKDTree(levels[-1]), origin=origin, settings=self._preparation())
 
     def _described(self, cloud: PreparedCloud, up: np.ndarray | str | None) -> PreparedCloud:
         """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
@@ -1246,7 +1256,7 @@ class Registrar:
                              f'{self.config.pyramid.voxel_size:g} and '
                              f'{self._extractor.name!r}; prepare it again')
         if cloud.settings is not None:
-            ours = _preparation(self.config)
+            ours = self._preparation()
             differ = [f'{k} {cloud.settings.get(k)!r} (this registrar: {ours[k]!r})'
                       for k in ours if cloud.settings.get(k) != ours[k]]
             if differ:

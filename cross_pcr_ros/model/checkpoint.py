@@ -77,14 +77,18 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
     try:
         config = ModelConfig.from_dict(payload['config'])
         model = CrossPCRNet(config)
-    except (TypeError, ValueError, ZeroDivisionError) as exc:
+    except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as exc:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
     try:
         model.load_state_dict(payload['state_dict'], strict=True)
     except RuntimeError as exc:
         raise ConfigError(f'{path}: weights do not fit the stored config: {exc}') from exc
+    extra = payload.get('extra', {})
+    if not isinstance(extra, dict):
+        raise ConfigError(f'{path}: the checkpoint\'s extra must be a mapping, got '
+                          f'{type(extra).__name__}')
     model.to(device).eval()
-    return model, config, dict(payload.get('extra', {}))
+    return model, config, dict(extra)
 
 
 def read_torch_file(path: str | os.PathLike) -> Any:

@@ -39,9 +39,9 @@ def recorded_sha256(path: Path) -> str | None:
     return words[0].lower() if words else None
 
 
-def resolve_device(spec: str) -> torch.device:
-    """Torch device from ``features.device``: ``auto`` (CUDA when present), ``cpu``, ``cuda``,
-    ``cuda:N``.
+def resolve_device(spec: str, name: str = 'features.device') -> torch.device:
+    """Torch device from ``features.device`` (or the setting ``name``): ``auto`` (CUDA when
+    present), ``cpu``, ``cuda``, ``cuda:N``.
 
     :raises ConfigError: on an unknown name or a CUDA device that is not there.
     """
@@ -50,20 +50,20 @@ def resolve_device(spec: str) -> torch.device:
     try:
         device = torch.device(spec)
     except RuntimeError as exc:
-        raise ConfigError(f'features.device: unknown device {spec!r} (auto, cpu, cuda, '
+        raise ConfigError(f'{name}: unknown device {spec!r} (auto, cpu, cuda, '
                           f'cuda:N)') from exc
     if device.type == 'cuda':
         if not torch.cuda.is_available():
-            raise ConfigError(f'features.device={spec!r} but CUDA is not available; use auto '
+            raise ConfigError(f'{name}={spec!r} but CUDA is not available; use auto '
                               f'or cpu')
         if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ConfigError(f'features.device={spec!r} but only '
+            raise ConfigError(f'{name}={spec!r} but only '
                               f'{torch.cuda.device_count()} CUDA device(s) exist')
         if device.index is None:
             # Tensors report an index; compare like with like.
             device = torch.device('cuda', torch.cuda.current_device())
     elif device.type != 'cpu':
-        raise ConfigError(f'features.device: unsupported device {spec!r} (auto, cpu, cuda, '
+        raise ConfigError(f'{name}: unsupported device {spec!r} (auto, cpu, cuda, '
                           f'cuda:N)')
     else:
         device = torch.device('cpu')   # 'cpu:0' is the CPU, which tensors report as 'cpu'

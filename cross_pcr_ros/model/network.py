@@ -151,6 +151,19 @@ class ModelConfig:
             problems.append(f'fps_ratio must be in (0, 1], got {self.fps_ratio}')
         if self.max_keys < 1 or self.kernel_size < 1 or self.angle_k < 0:
             problems.append('max_keys and kernel_size must be >= 1, angle_k >= 0')
+        # Sizes and scales a stored config could hold wrongly: caught here, not as a torch
+        # error when the network is built or a division by zero at the first cloud.
+        sizes = {'widths': min(self.widths, default=1), 'dense_dim': self.dense_dim,
+                 'd_model': self.d_model, 'd_ffn': self.d_ffn, 'sparse_dim': self.sparse_dim,
+                 'norm_groups': self.norm_groups, 'embedding_chunk': self.embedding_chunk}
+        problems += [f'{name} must be >= 1, got {getattr(self, name)}'
+                     for name, value in sizes.items() if value < 1]
+        scales = ('radius_factor', 'sigma_factor', 'kernel_extent', 'sparse_radius_scale',
+                  'sigma_d', 'sigma_a')
+        problems += [f'{name} must be > 0, got {getattr(self, name)}'
+                     for name in scales if not getattr(self, name) > 0]
+        if not 0 <= self.dropout < 1:
+            problems.append(f'dropout must be in [0, 1), got {self.dropout}')
         if problems:
             raise ConfigError('model config: ' + '; '.join(problems))
 

@@ -116,7 +116,7 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float,
     tree = cKDTree(supports) if tree is None else tree
     # A list of k always gives 2-D results, also for limit 1.
     _, idx = tree.query(queries, k=list(range(1, limit + 1)), distance_upper_bound=radius,
-                        workers=-1)
+                        workers=_workers())
     idx = idx.astype(np.int64)
     counts = (idx < n).sum(axis=1)
     width = max(int(counts.max()), 1)
@@ -162,7 +162,7 @@ def knn_interpolation(queries: np.ndarray, supports: np.ndarray, k: int = 3,
     """
     k = min(k, len(supports))
     tree = cKDTree(supports) if tree is None else tree
-    dist, idx = tree.query(queries, k=list(range(1, k + 1)), workers=-1)
+    dist, idx = tree.query(queries, k=list(range(1, k + 1)), workers=_workers())
     weights = 1.0 / np.maximum(dist, 1e-8)
     weights /= weights.sum(axis=1, keepdims=True)
     return idx.astype(np.int64), weights.astype(np.float32)
@@ -226,3 +226,11 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
         voxel_size=float(voxel_size), sparse_radius_scale=float(sparse_radius_scale),
         inputs=None if inputs is None else torch.from_numpy(
             np.ascontiguousarray(inputs, dtype=np.float32)).to(device))
+
+
+def _workers() -> int:
+    """KD-tree query threads: the core's pool size (``CROSS_PCR_THREADS``, ``ros.threads``,
+    ``train --threads``), not every core of the machine."""
+    from ..core import parallel
+
+    return parallel.max_threads()

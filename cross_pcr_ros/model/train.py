@@ -368,19 +368,15 @@ def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
 
 
 def resolve_device(text: str) -> torch.device:
-    """``auto`` -> CUDA when available, else CPU; otherwise ``torch.device(text)``.
+    """``auto`` -> CUDA when available, else CPU; ``cpu``, ``cuda`` or ``cuda:N`` that exists:
+    the devices the extractor takes too (its validation runs the extractor), checked before
+    any data is opened.
 
-    :raises ConfigError: a malformed name or CUDA asked for but not available.
+    :raises ConfigError: a malformed or unsupported name, or a CUDA device that is not there.
     """
-    if text == 'auto':
-        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    try:
-        device = torch.device(text)
-    except RuntimeError as err:
-        raise ConfigError(f'train.device: {err}') from err
-    if device.type == 'cuda' and not torch.cuda.is_available():
-        raise ConfigError(f'train.device: {text} asked for, but CUDA is not available')
-    return device
+    from .extractor import resolve_device as extractor_device
+
+    return extractor_device(text, name='train.device')
 
 
 # -- the run --------------------------------------------------------------------------------------
@@ -473,6 +469,17 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     if config.val_data:
         base_val = open_dataset(config.val_data, data_config, augment=False,
                                 seed=config.seed + 1)
+        # The validation pairs choose best.pt: test seeds there, or the training rooms
+        # themselves, make the choice a look at data it is later judged on.
+        val_seeds = sample_seeds(base_val)
+        test_val = split_overlap(val_seeds, 'test')
+        if test_val:
+            _LOG.warning('validation data holds %d benchmark test seeds (1000-1099), e.g. %s: '
+                         'best.pt is chosen on them', len(test_val), test_val[:3])
+        shared = sorted(set(val_seeds) & set(sample_seeds(base_train)))
+        if shared:
+            _LOG.warning('validation and training data share %d seeds, e.g. %s',
+                         len(shared), shared[:3])
         val_data = PairDataset(base_val, model_config, loss_config, max_sparse_points=max_sparse)
 
     model = CrossPCRNet(model_config)
@@ -742,12 +749,14 @@ def _epoch_order(n: int, epoch: int, seed: int, dist_info: _Dist) -> list[int]:
 
 
 def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    def key(r: dict[str, Any]) -> tuple[float, float, float]:
-        def val(name: str) -> float:
+    def key(r: dict[str, Any]) -> tuple[float, float, float, float]:
+        def val(name: str, worst: float = -math.inf) -> float:
             v = r.get(name, math.nan)
-            return -math.inf if v is None or not math.isfinite(v) else float(v)
+            return worst if v is None or not math.isfinite(v) else float(v)
+        # Higher is better for the rates, lower for the loss: a missing or non-finite value
+        # is the worst of each (a diverged, NaN loss never wins a tie).
         return (val('registration_recall'), val('patch_inlier_ratio'), val('inlier_ratio'),
-                -val('loss'))
+                -val('loss', math.inf))
     if not a:
         return False
     return key(a) > key(b)
