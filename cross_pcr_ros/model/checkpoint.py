@@ -85,7 +85,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
         raise ConfigError(f'{path}: weights do not fit the stored config: {exc}') from exc
     extra = payload.get('extra', {})
     if not isinstance(extra, dict):
-        raise ConfigError(f'{path}: the checkpoint\'s extra must be a mapping, got '
+        raise ConfigError(f"{path}: the checkpoint's extra must be a mapping, got "
                           f'{type(extra).__name__}')
     model.to(device).eval()
     return model, config, dict(extra)
