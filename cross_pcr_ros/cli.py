@@ -586,6 +586,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             pair = (registrar.prepare(clouds[source_path], viewpoint=np.zeros(3),
                                       apply_range_gate=True, name=str(source_path), up=None),
                     scans[target_path])
+            result = registrar.register(*pair, init_T_target_source=init)
         except CrossPCRError as exc:
             records.append({'source': str(source_path), 'target': str(target_path),
                             'accepted': False, 'reason': f'error: {exc}', 'fitness': None,
@@ -593,7 +594,6 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             print(f'[{i + 1}/{len(args.sources)}] {source_path.name} -> {target_path.name}: '
                   f'not registered ({exc})')
             continue
-        result = registrar.register(*pair, init_T_target_source=init)
         calibrator.add(*pair, result.T_target_source if result.accepted else None)
         records.append({'source': str(source_path), 'target': str(target_path),
                         'accepted': bool(result.accepted), 'reason': result.reason,
@@ -850,7 +850,8 @@ def _refuse_ignored_bench_options(args: argparse.Namespace, bench) -> None:
     in the report's settings that did nothing."""
     from .core.errors import InputError
 
-    runs = {'--quick': args.quick, '--data': args.data, '--synthetic-seeds': args.synthetic_seeds,
+    # --quick stays: with --replot it picks the folder (build/bench-quick) as for a run.
+    runs = {'--data': args.data, '--synthetic-seeds': args.synthetic_seeds,
             '--methods': args.methods, '--datasets': args.datasets, '--pairs': args.pairs,
             '--target-voxels': args.target_voxels, '--rotations': args.rotations,
             '--perturbation': args.perturbation, '--config': getattr(args, 'config', None),
@@ -1078,10 +1079,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         resume=args.resume, init=args.init, max_steps=args.max_steps, seed=args.seed,
         val_every=args.val_every, val_pairs=args.val_pairs, rr_pairs=args.rr_pairs,
         workers=args.workers, threads=args.threads)
-    if args.threads and args.threads > 0:
-        # The data's KD-tree queries follow it too (the pool of cross_pcr_ros.core.parallel).
-        from .core import parallel
+    from .core import parallel
 
+    previous_threads = parallel.thread_override()
+    if args.threads and args.threads > 0:
+        # The data's KD-tree queries follow it too (the pool of cross_pcr_ros.core.parallel),
+        # for this command only.
         parallel.set_max_threads(args.threads)
     main_rank = int(os.environ.get('RANK', '0')) == 0
     bar = ProgressBar(None, 'step', label='train') if main_rank else None
@@ -1100,6 +1103,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             data_config=DataConfig().replace(**dict(args.data_overrides)),
             command=[PROG, *args.argv], on_step=on_step if main_rank else None)
     finally:
+        parallel.set_max_threads(previous_threads)
         if bar is not None:
             bar.close()
     if main_rank:

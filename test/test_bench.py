@@ -267,7 +267,7 @@ def test_parsers():
     (['--target-voxels', '0.1', '--datasets', 'real'], '--target-voxels applies to'),
     (['--rotations', '2', '--datasets', 'real,3dmatch_dd'], '--rotations applies to'),
     (['--synthetic-seeds', '1000', '--datasets', 'real'], '--synthetic-seeds applies to'),
-    (['--replot', '--quick'], '--quick does not combine with --replot'),
+    (['--replot', '--methods', 'cross_pcr'], '--methods does not combine with --replot'),
     (['--replot', '--set', 'sparse.top_k=1'], '--set does not combine with --replot'),
 ])
 def test_bad_options_are_user_errors(capsys, tmp_path, args, match):

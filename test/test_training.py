@@ -393,6 +393,9 @@ def _train_run(cache: Path, out: Path, seed: int, steps: int = 3) -> tuple[list[
     assert cli.main(['train', '--data', str(cache), '--out', str(out), '--max-steps', str(steps),
                      '--seed', str(seed), '--threads', '1', '--device', 'cpu',
                      *_sets('--model', TINY_MODEL)]) == 0
+    # --threads held the pool for the command only: the process's setting is back.
+    from cross_pcr_ros.core import parallel
+    assert parallel.thread_override() is None
     records = [json.loads(line) for line in (out / 'metrics.jsonl').read_text().splitlines()]
     model, _, _ = load_checkpoint(out / 'checkpoints' / 'last.pt')
     return [r['loss'] for r in records if r['type'] == 'train'], model.state_dict()

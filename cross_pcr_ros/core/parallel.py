@@ -49,6 +49,11 @@ def set_max_threads(count: int | None) -> None:
     _override = count
 
 
+def thread_override() -> int | None:
+    """The count :func:`set_max_threads` fixed, or None (to put it back after a change)."""
+    return _override
+
+
 def max_threads() -> int:
     """Worker threads of the pool: :func:`set_max_threads`, ``CROSS_PCR_THREADS``, or the CPUs.
 

@@ -216,7 +216,7 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
             upsampling.append(np.ascontiguousarray(idx[:, 0]))
 
     def tensors(arrays: list[np.ndarray]) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.from_numpy(a).to(device) for a in arrays)
+        return tuple(_tensor(a, device) for a in arrays)
 
     return PyramidTensors(
         points=tensors(pts), radii=radii, neighbors=tensors(neighbors),
@@ -224,8 +224,14 @@ def build_pyramid_tensors(levels: Sequence[np.ndarray], *, voxel_size: float,
         fps_indices=tensors(fps_indices), fps_neighbors=tensors(fps_neighbors),
         interp_indices=tensors(interp_indices), interp_weights=tensors(interp_weights),
         voxel_size=float(voxel_size), sparse_radius_scale=float(sparse_radius_scale),
-        inputs=None if inputs is None else torch.from_numpy(
-            np.ascontiguousarray(inputs, dtype=np.float32)).to(device))
+        inputs=None if inputs is None else _tensor(
+            np.ascontiguousarray(inputs, dtype=np.float32), device))
+
+
+def _tensor(array: np.ndarray, device) -> torch.Tensor:
+    """``array`` on ``device``; a read-only one (a prepared cloud's level) is copied first, as
+    torch takes only writeable memory without a warning."""
+    return torch.from_numpy(array if array.flags.writeable else array.copy()).to(device)
 
 
 def _workers() -> int:
