@@ -492,3 +492,17 @@ def test_negative_stamps_are_rejected_with_their_reason(make_node, map_points):
     until(lambda: node._counters['frames_skipped'] > skipped, 'the skip')
     assert 'stamp' in node._last_status.message and node._counters['errors'] == 0
     drain(node, map_points)   # the worker still runs
+
+
+def test_an_error_that_repeats_on_every_frame_is_logged_throttled(make_node, capfd):
+    node = make_node(**{'ros.log_throttle': 60.0})
+    errors = node._counters['errors']
+
+    def broken(_):
+        raise KeyError('a defect')
+
+    for _ in range(3):
+        node._guarded(broken, None)
+    assert node._counters['errors'] == errors + 3       # every one counted
+    err = capfd.readouterr().err
+    assert err.count('unexpected error in the registrar worker') == 1 and 'KeyError' in err

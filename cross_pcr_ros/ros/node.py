@@ -572,12 +572,21 @@ class RegistrarNode(Node):
     def _guarded(self, step, *args) -> None:
         try:
             step(*args)
-        except Exception:  # the worker must survive anything
+        except Exception as exc:  # the worker must survive anything
             with self._cond:
                 self._counters['errors'] += 1
-            if not self._stop:
-                self.get_logger().error('unexpected error in the registrar worker:\n'
-                                        + traceback.format_exc())
+            if self._stop:
+                return
+            # Throttled as rejections are (ros.log_throttle), per step and error type: one that
+            # repeats on every frame does not flood the log at the camera's rate.
+            suppressed = self._throttle.check(
+                f'error:{getattr(step, "__name__", step)}:{type(exc).__name__}',
+                self._settings.log_throttle)
+            if suppressed is not None:
+                self.get_logger().error(
+                    'unexpected error in the registrar worker'
+                    + (f' ({suppressed} similar since the last report)' if suppressed else '')
+                    + ':\n' + traceback.format_exc())
 
     def _output_map_frame(self) -> str:
         return _strip_frame(self._settings.map_frame) or self._map_frame
