@@ -20,7 +20,8 @@ Each run is a folder::
     <out>/val_curve.csv      validation metrics per validation step
     <out>/val_curve.png      the same as a plot (when matplotlib is installed)
     <out>/checkpoints/last.pt, best.pt   model checkpoints (:func:`.checkpoint.save_checkpoint`)
-    <out>/checkpoints/state.pt           optimizer, scheduler, step and random state (resume)
+    <out>/checkpoints/state.pt           optimizer, scheduler, step, the anchor sampler's
+                                         state (resume; dropout's is not kept)
     <out>/summary.json       written at the end: steps, best validation, checkpoint hashes
 
 Multi-GPU: start under ``torchrun``; with ``WORLD_SIZE > 1`` the process group is initialised
