@@ -175,9 +175,9 @@ registrar:
       # Distinct best translations kept per turn of turns. Range [1, 20].
       turn_candidates: 2
     refinement:
-      # Refinement: point_to_plane (normals of the denser cloud), gicp (Open3D; where a pose must
-      # stay upright given gravity, point_to_plane about the vertical refines it instead), none.
-      # One of: point_to_plane, gicp, none.
+      # Refinement: point_to_plane (onto the target's planes), gicp (Open3D; where a pose must stay
+      # upright given gravity, point_to_plane about the vertical refines it instead), none. One of:
+      # point_to_plane, gicp, none.
       method: 'point_to_plane'
       # ICP iterations. Range [1, 500].
       max_iterations: 30

@@ -265,7 +265,7 @@ class RefinementConfig:
     """Final local refinement, robust to density differences."""
 
     method: str = param(
-        'point_to_plane', 'Refinement: point_to_plane (normals of the denser cloud), gicp '
+        'point_to_plane', "Refinement: point_to_plane (onto the target's planes), gicp "
         '(Open3D; where a pose must stay upright given gravity, point_to_plane about the '
         'vertical refines it instead), none.', choices=('point_to_plane', 'gicp', 'none'))
     max_iterations: int = param(30, 'ICP iterations.', low=1, high=500)

@@ -67,8 +67,9 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
     a batch of poses refined independently.
 
     Minimises ``sum rho(n_q . (T p - q))`` over nearest neighbours ``q`` of ``T p`` closer than
-    ``max_distance``. The planes come from the fixed cloud, so its normals should be the
-    reliable ones (the denser cloud).
+    ``max_distance``. The planes come from the fixed cloud (the registrar's target: measured
+    on camera frames against 16-beam maps, the map's planes converge more often than the
+    camera's).
 
     A batch ``T_init`` (B, 4, 4) gives each pose its own iterations, its own stop (converged,
     or fewer than 6 matches) and its own nearest-neighbour cache, with the same result as B

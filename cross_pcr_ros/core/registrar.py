@@ -14,7 +14,7 @@ Stages (each switchable from :class:`~cross_pcr_ros.core.config.RegistrarConfig`
    violation), together with the best poses of an exhaustive search over turns about up and
    translations (:mod:`~cross_pcr_ros.core.correlative`): it finds poses no feature match
    proposes, such as the alternatives of a symmetric room;
-9. final refinement (point-to-plane ICP on the denser cloud's normals, or GICP);
+9. final refinement (point-to-plane ICP onto the target's planes, or GICP);
 10. acceptance self-check (fitness, inliers, degeneracy, ambiguity, distance to the prior);
     the ambiguity check weighs every re-scored pose, including those of the search: it refines
     the best distinct credible runner-up to convergence and scores it on every dense point, and
@@ -179,9 +179,10 @@ class Registrar:
         learned backend's network is not loaded twice), so either takes the other's prepared
         clouds.
 
-        :raises ConfigError: on a bad key or value, or on a ``features.*``, ``pyramid.*`` or
-            ``estimation.plane_*`` key (those change what a prepared cloud holds: make a new
-            :class:`Registrar`).
+        :raises ConfigError: on a bad key or value, or on a ``features.*``, ``pyramid.*``,
+            ``estimation.plane_count`` or ``estimation.plane_distance`` key (those change what
+            a prepared cloud holds, but for the range gate and the device, which are refused
+            too: make a new :class:`Registrar`).
         """
         held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
         if held:
