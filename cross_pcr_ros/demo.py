@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -56,7 +58,7 @@ def _quaternion_to_matrix(q) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the demo; returns 0 when the node published an answer (accepted or not)."""
+    """Run the demo; returns 0 when one of its two answers was accepted and right, else 1."""
     parser = argparse.ArgumentParser(prog='cross_pcr_ros.demo', description=__doc__.split('\n')[0])
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED, help='scene seed')
     parser.add_argument('--timeout', type=float, default=90.0, help='seconds to wait [s]')
@@ -88,17 +90,26 @@ def main(argv: list[str] | None = None) -> int:
                 '--params-file', str(params), '-p', 'ros.map_frame:=map']
     print(f'[demo] starting the registrar node (domain {domain}): {" ".join(node_cmd[1:])}')
     node_proc = subprocess.Popen(node_cmd, env=env)
+    # A SIGTERM (a CI timeout) ends the demo through the finally below, node included.
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
-        return _run_client(pair, domain, args.timeout, relative_motion)
+        return _run_client(pair, domain, args.timeout, relative_motion, node_proc)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         node_proc.terminate()
         try:
             node_proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             node_proc.kill()
+            node_proc.wait()
+        shutil.rmtree(log_dir, ignore_errors=True)
 
 
-def _run_client(pair, domain: int, timeout: float, relative_motion) -> int:
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=None) -> int:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
@@ -134,6 +145,10 @@ def _run_client(pair, domain: int, timeout: float, relative_motion) -> int:
 
         def spin_until(done, what: str) -> bool:
             while not done():
+                if node_proc is not None and node_proc.poll() is not None:
+                    print(f'[demo] the node exited (status {node_proc.returncode}) before '
+                          f'{what} was ready: see its output above', file=sys.stderr)
+                    return False
                 if time.monotonic() > deadline:
                     print(f'[demo] timed out waiting for {what}', file=sys.stderr)
                     return False
@@ -193,7 +208,8 @@ def _run_client(pair, domain: int, timeout: float, relative_motion) -> int:
         if answer is None:
             return 1
         ok = _report(pair, *answer, relative_motion) or ok
-        return 0
+        # Non-zero when neither answer was accepted and right.
+        return 0 if ok else 1
     finally:
         rclpy.try_shutdown()
 
@@ -214,10 +230,14 @@ def _report(pair, status: dict, transform, relative_motion) -> bool:
     rot, trans = relative_motion(T, pair.T_target_source)
     print('[demo] ground truth T_map_camera:\n' + str(pair.T_target_source))
     print('[demo] estimated T_map_camera (/registrar/transform):\n' + str(T))
-    ok = bool(rot < 15.0 and trans < 0.3)
+    right = bool(rot < 15.0 and trans < 0.3)
+    accepted = str(status.get('accepted', '')).lower() == 'true'
+    ok = right and accepted
+    verdict = 'SUCCESS' if ok else ('FAILURE' if accepted else
+                                    'REJECTED by the node (published as ros.publish_rejected_'
+                                    'transform asks), ' + ('right' if right else 'wrong'))
     print(f'[demo] error vs ground truth: rotation {float(rot):.2f} deg, translation '
-          f'{float(trans):.3f} m -> {"SUCCESS" if ok else "FAILURE"} '
-          '(criterion RE < 15 deg, TE < 0.3 m)')
+          f'{float(trans):.3f} m -> {verdict} (criterion RE < 15 deg, TE < 0.3 m)')
     return ok
 
 

@@ -57,6 +57,7 @@ class ProgressBar:
         self._start = clock()
         self._start_done = 0
         self._last_line = None
+        self._held = None   # the last line held back by the interval (line mode)
         self._drawn = 0
         self._closed = False
 
@@ -92,7 +93,10 @@ class ProgressBar:
         if (self._last_line is None or finished
                 or now - self._last_line >= self._interval):
             self._last_line = now
+            self._held = None
             self._write(self._line(now, text, bar=False) + '\n')
+        else:
+            self._held = self._line(now, text, bar=False)
 
     def close(self) -> None:
         """End the bar (a terminal bar gets its newline); later updates are ignored."""
@@ -101,6 +105,11 @@ class ProgressBar:
         self._closed = True
         if self._drawn and self._is_tty():
             self._write('\n')
+        elif self._held is not None:
+            # The last state, held back by the interval (a run that stopped early): written,
+            # so that a log ends where the work did.
+            self._write(self._held + '\n')
+            self._held = None
 
     def __enter__(self) -> 'ProgressBar':
         return self

@@ -42,6 +42,17 @@ def test_lines_are_throttled_but_first_and_last_always_written():
     assert lines[-1] == 'train 10/10 (100%) 1.00 s/step loss 0.100'  # no ETA when done
 
 
+def test_a_run_that_stops_early_still_logs_its_last_state():
+    clock, out = _Clock(), io.StringIO()
+    bar = ProgressBar(10, 'step', label='train', stream=out, interval=5.0, clock=clock)
+    for step in range(1, 9):         # stops at 8 of 10: the last line was held back
+        clock.now += 1.0
+        bar.update(step)
+    bar.close()
+    bar.close()                      # once only
+    assert [line.split()[1] for line in out.getvalue().splitlines()] == ['1/10', '6/10', '8/10']
+
+
 def test_terminal_bar_redraws_in_place_and_ends_with_a_newline():
     clock, out = _Clock(), _Terminal()
     bar = ProgressBar(4, 'pair', stream=out, width=8, clock=clock)
