@@ -518,7 +518,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     from .core import Registrar, RegistrarConfig
     from .core.errors import CrossPCRError, InputError
-    from .core.extrinsics import calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml
+    from .core.extrinsics import (calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml,
+                                  prior_keys_set)
     from .core.geometry import relative_motion
     from .data.io import read_point_cloud, read_transform
 
@@ -553,12 +554,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         radius_m, radius_deg = _calibration_radii(args)
         # Kept: prior.* given with --set, and those a --config file sets to other than the
         # defaults (as the node keeps them), unless --radius-m / --radius-deg name them.
-        defaults, values = RegistrarConfig().flat(), config.flat()
         named = {'prior.translation_radius': args.radius_m,
                  'prior.rotation_radius': args.radius_deg}
         keep = [key for key, _ in args.overrides] + [
-            k for k in ('prior.mode', 'prior.translation_radius', 'prior.rotation_radius')
-            if values[k] != defaults[k] and named.get(k) is None]
+            k for k in prior_keys_set(config, RegistrarConfig()) if named.get(k) is None]
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=keep)
         # The joint fit may move its start as far as the registrations may move the guess

@@ -485,6 +485,18 @@ def calibration_config(config, *, radius_m: float = CALIBRATION_RADIUS_M,
     return config.replace(**{k: v for k, v in prior.items() if k not in set(keep)})
 
 
+#: The settings :func:`calibration_config` replaces.
+CALIBRATION_PRIOR_KEYS = ('prior.mode', 'prior.translation_radius', 'prior.rotation_radius')
+
+
+def prior_keys_set(config, defaults) -> list[str]:
+    """The :data:`CALIBRATION_PRIOR_KEYS` whose value in ``config`` differs from ``defaults``
+    (both :class:`~cross_pcr_ros.core.config.RegistrarConfig`): a prior the user chose, which a
+    calibration keeps (``keep`` of :func:`calibration_config`)."""
+    values, base = config.flat(), defaults.flat()
+    return [k for k in CALIBRATION_PRIOR_KEYS if values[k] != base[k]]
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """An extrinsic and what it rests on (:meth:`Calibrator.estimate`).

@@ -110,6 +110,18 @@ def as_local_points(points: object, name: str = 'points', *,
     return local, origin
 
 
+def unit_vector(vector: np.ndarray) -> np.ndarray:
+    """``vector`` divided by its norm, scaled by its largest component first, so that
+    components near 1e200 (whose norm overflows to inf) still give their direction.
+
+    :param vector: (N,) finite, not all zero.
+    :returns: (N,) float64 unit vector.
+    """
+    vector = np.asarray(vector, dtype=np.float64)
+    vector = vector / np.abs(vector).max()
+    return vector / np.linalg.norm(vector)
+
+
 def translated(T: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """``Tr(offset) @ T``: the (4, 4) transform ``T`` with ``offset`` (3,) added to its
     translation (a transform into a frame whose origin moved by ``-offset``)."""

@@ -47,7 +47,8 @@ from .config import RegistrarConfig
 from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
-                       MAX_REACH, relative_motion, transform_points, translated, weighted_kabsch)
+                       MAX_REACH, relative_motion, transform_points, translated, unit_vector,
+                       weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          open3d_or_none, WORKERS)
@@ -482,8 +483,7 @@ class Registrar:
                 raise InputError(f'source_height must be a finite number [m], got '
                                  f'{source_height!r}')
         down = _AXES[self.config.gravity.target_down] if target_down is None else target_down
-        g = g / np.abs(g).max()   # first: the norm of 1e200-sized components overflows
-        g = g / np.linalg.norm(g)
+        g = unit_vector(g)
         return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down),
                         height=height)
 

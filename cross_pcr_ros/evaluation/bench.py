@@ -555,7 +555,7 @@ def run_bench(*, data_dir: str | Path | None = None,
         'rotations': int(rotations),
         'perturbation': {'rotation_deg': perturbation[0], 'translation': perturbation[1]},
         'pairs': None if pair_names is None else list(pair_names),
-        'base_config_overrides': _config_diff(base),
+        'base_config_overrides': config_diff(base),
         'guess_overrides': dict(GUESS_OVERRIDES),
         'profiles': {name: p.to_dict() for name, p in PROFILES.items()},
         'method_settings': {m: method_settings(base)[m] for m in methods},
@@ -1657,7 +1657,8 @@ def _top_folder(pair: Pair, data: Path | None) -> str:
         return ''
 
 
-def _config_diff(config: RegistrarConfig) -> dict[str, Any]:
+def config_diff(config: RegistrarConfig) -> dict[str, Any]:
+    """The dotted settings of ``config`` that differ from the defaults (for the reports)."""
     defaults = RegistrarConfig().flat()
     return {k: v for k, v in config.flat().items() if defaults.get(k) != v}
 

@@ -39,7 +39,7 @@ from ..core.errors import InputError
 from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
-from .bench import seed_split_label
+from .bench import config_diff, seed_split_label
 
 #: Seeds of the report in docs/, of the test split (1000-1099; the tuning seeds lie below).
 SEEDS = tuple(range(1000, 1010))
@@ -208,13 +208,8 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
             if progress is not None:
                 progress(row)
     report.environment = _environment(seeds, places, modes, command)
-    report.environment['config_overrides'] = _differences(RegistrarConfig(), base)
+    report.environment['config_overrides'] = config_diff(base)
     return report
-
-
-def _differences(default: RegistrarConfig, config: RegistrarConfig) -> dict[str, Any]:
-    flat_default, flat = default.flat(), config.flat()
-    return {k: v for k, v in flat.items() if flat_default.get(k) != v}
 
 
 def _environment(seeds, places, modes, command=None) -> dict[str, Any]:

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..core import CrossPCRError, Registrar, RegistrarConfig
 from ..data.io import write_text_whole
-from .bench import seed_split_label
+from .bench import config_diff, seed_split_label
 from ..core.geometry import axis_angle_matrix, constant_velocity_prior, relative_motion
 
 __all__ = ['MODELS', 'SCENARIOS', 'Scenario', 'format_markdown', 'run_motion_bench',
@@ -232,7 +232,9 @@ def run_from_args(args: argparse.Namespace) -> int:
                f'cross-pcr motion-bench --seeds {args.seeds} --output-dir {args.output_dir}')
     report['settings']['command'] = command
     if getattr(args, 'config', None) is not None:
-        report['settings']['config_overrides'] = _overrides(args.config)
+        # prior.mode aside, which the sweep sets itself.
+        report['settings']['config_overrides'] = {
+            k: v for k, v in config_diff(args.config).items() if k != 'prior.mode'}
     text = format_markdown(report, command)
     print(text)
     out = Path(args.output_dir)
@@ -241,11 +243,3 @@ def run_from_args(args: argparse.Namespace) -> int:
     write_text_whole(out / 'motion.json', json.dumps(report, indent=1) + '\n')
     print(f'wrote {out / "motion.md"} and {out / "motion.json"}')
     return 0
-
-
-def _overrides(config: RegistrarConfig) -> dict[str, Any]:
-    """The settings of ``config`` that differ from the defaults (``prior.mode`` aside, which
-    the sweep sets itself)."""
-    default = RegistrarConfig().flat()
-    return {k: v for k, v in config.flat().items()
-            if default.get(k) != v and k != 'prior.mode'}

@@ -107,7 +107,8 @@ except ImportError:  # pragma: no cover - depends on the install
 
 from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError
-from ..core.extrinsics import calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES
+from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES,
+                               prior_keys_set)
 from ..core.geometry import constant_velocity_prior
 from .covariance import surface_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
@@ -391,11 +392,7 @@ class RegistrarNode(Node):
         """``config`` with the calibration's prior around the guess, but for the ``prior.*``
         values set to other than the node's defaults (those stay, as in ``cross-pcr
         calibrate``)."""
-        defaults = core_config({}).flat()
-        values = config.flat()
-        keep = [k for k in ('prior.mode', 'prior.translation_radius', 'prior.rotation_radius')
-                if values[k] != defaults[k]]
-        return calibration_config(config, keep=keep)
+        return calibration_config(config, keep=prior_keys_set(config, core_config({})))
 
     def _make_registrar(self, config) -> Registrar:
         """The core registrar; calibrating, with the calibration's prior around the guess."""

@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter
 from ..core.config import (LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECTION,
                            yaml12_float)
 from ..core.errors import ConfigError
+from ..core.geometry import unit_vector
 
 __all__ = [
     'NODE_CORE_DEFAULTS', 'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters',
@@ -307,19 +308,13 @@ def gravity_vector(text: str) -> tuple[float, float, float] | None:
             or _norm(values) < 1e-9:
         raise ConfigError(f'{_PREFIX}gravity_in_camera must be "x,y,z" (three finite numbers, '
                           f'of length at least 1e-9) or empty, got {text!r}')
-    return tuple(float(v) for v in _unit(np.array(values)))  # type: ignore[return-value]
+    return tuple(float(v) for v in unit_vector(np.array(values)))  # type: ignore[return-value]
 
 
 def _norm(values) -> float:
     with np.errstate(over='ignore'):   # beyond 1e308: inf, large enough for a check
         return float(np.linalg.norm(values))
 
-
-def _unit(vector: np.ndarray) -> np.ndarray:
-    """``vector`` / its norm, scaled by its largest component first (finite, non-zero input):
-    the norm of components near 1e200 would overflow to inf."""
-    vector = vector / np.abs(vector).max()
-    return vector / np.linalg.norm(vector)
 
 
 def calibration_guess(text: str) -> np.ndarray | None:
@@ -349,12 +344,9 @@ def pose_matrix(position, quaternion) -> np.ndarray | None:
 
     t = np.asarray(position, dtype=np.float64).reshape(3)
     q = np.asarray(quaternion, dtype=np.float64).reshape(4)
-    if not (np.isfinite(t).all() and np.isfinite(q).all()):
+    if not (np.isfinite(t).all() and np.isfinite(q).all()) or _norm(q) < 1e-9:
         return None
-    with np.errstate(over='ignore'):   # a norm beyond 1e308 is inf: large enough here
-        if np.linalg.norm(q) < 1e-9:
-            return None
-    q = _unit(q)   # by its largest component first: a norm of 1e200-sized ones overflows
+    q = unit_vector(q)
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(q).as_matrix()
     T[:3, 3] = t
