@@ -547,3 +547,64 @@ def test_malformed_ply_headers_and_rows(tmp_path):
     binary = header(*xyz, 'float x').replace('ascii', 'binary_little_endian').encode()
     (tmp_path / 'twice.ply').write_bytes(binary + bytes(32))
     _raises(tmp_path / 'twice.ply', "two properties called 'x'")
+
+
+# --- text formats a user's tools write -------------------------------------------------------
+
+def test_ascii_ply_integers_out_of_range_or_fractional_are_refused(tmp_path):
+    header = (b'ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n'
+              b'property float z\nproperty int label\nproperty uchar red\nproperty uchar green\n'
+              b'property uchar blue\nend_header\n')
+    path = tmp_path / 'labels.ply'
+    path.write_bytes(header + b'1 2 3 7 0 128 255\n4 5 6 -2147483648 1 2 3\n')
+    cloud = read_point_cloud_fields(path)
+    assert cloud.fields['label'].tolist() == [7, -2147483648]     # the type's whole range
+    for row, name in ((b'4 5 6 3000000000 1 2 3\n', 'label'), (b'4 5 6 nan 1 2 3\n', 'label'),
+                      (b'4 5 6 1.5 1 2 3\n', 'label'), (b'4 5 6 8 1 300 3\n', 'green'),
+                      (b'4 5 6 8 1 2 -1\n', 'blue')):
+        path.write_bytes(header + b'1 2 3 7 0 128 255\n' + row)
+        with pytest.raises(InputError, match=f"property '{name}' .*not an integer of type"):
+            read_point_cloud_fields(path)
+
+
+def test_ascii_pcd_is_read_line_by_line(tmp_path):
+    header = (b'# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n'
+              b'WIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n')
+    path = tmp_path / 'lines.pcd'
+    path.write_bytes(header + b'1 2 3\r\n\r\n4 5 6\r\n7 8 9\r\n')   # CRLF and a blank line
+    np.testing.assert_array_equal(read_point_cloud(path), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    # A value too many or too few on one line shifted every later point before.
+    for body, point, count in ((b'1 2 3\n4 5 6 99\n7 8 9\n', 1, 4),
+                               (b'1 2 3\n4 5\n7 8 9\n10 11 12\n', 1, 2)):
+        path.write_bytes(header + body)
+        with pytest.raises(InputError, match=f'point {point} has {count} values, 3 expected'):
+            read_point_cloud(path)
+    path.write_bytes(header + b'1 2 3\n4 5 6\n')
+    with pytest.raises(InputError, match='2 point lines, 3 expected'):
+        read_point_cloud(path)
+
+
+def test_text_cloud_with_decimal_commas_byte_order_mark_and_empty_cells(tmp_path):
+    path = tmp_path / 'export.csv'
+    path.write_text('x;y;z\n1,5;2,5;3,5\n4,25;5,75;6,125\n', encoding='utf-8')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1.5, 2.5, 3.5], [4.25, 5.75, 6.125]])
+    path.write_text('\ufeff1.5,2.5,3.5\n4,5,6\n7,8,9\n', encoding='utf-8')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1.5, 2.5, 3.5], [4, 5, 6], [7, 8, 9]])
+    path.write_text('1,2,3,10,20,30\n4,5,6,,20,30\n')
+    with pytest.raises(InputError, match='line 2 has an empty cell'):
+        read_point_cloud(path)
+    path.write_text('1.5;2,5;3\n')
+    with pytest.raises(InputError, match='cannot tell which is the decimal mark'):
+        read_point_cloud(path)
+    transform = tmp_path / 'T.txt'
+    transform.write_text('\ufeff1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n', encoding='utf-8')
+    np.testing.assert_array_equal(read_transform(transform), np.eye(4))
+
+
+def test_lzf_stops_as_soon_as_the_output_outgrows_the_expected_size():
+    # A 3-byte stream that repeats one byte 264 times: stopped before the end when 10 are
+    # expected.
+    stream = bytes([0]) + b'z' + bytes([(7 << 5) | 0, 255, 0]) * 50
+    assert len(lzf_decompress(stream)) == 1 + 50 * 264
+    with pytest.raises(ValueError, match='more than the 10 bytes expected'):
+        lzf_decompress(stream, expected_size=10)

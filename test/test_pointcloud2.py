@@ -468,3 +468,12 @@ def test_utm_points_are_encoded_as_float64_on_request():
     assert xyz_to_pointcloud2(xyz, frame_id='utm').point_step == 12
     assert xyz_to_pointcloud2(xyz - xyz.mean(0), frame_id='m',
                               large_as_float64=True).point_step == 12
+
+
+def test_a_name_asked_for_twice_is_read_once():
+    xyz = np.arange(12, dtype=np.float32).reshape(4, 3)
+    msg = xyz_to_pointcloud2(xyz, frame_id='a')
+    fields = read_fields(msg, ('x', 'z', 'x'))
+    assert list(fields) == ['x', 'z']
+    np.testing.assert_array_equal(fields['x'], xyz[:, 0])
+    np.testing.assert_array_equal(fields['z'], xyz[:, 2])

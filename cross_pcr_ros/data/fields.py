@@ -4,12 +4,42 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import os
+import re
 from typing import Mapping
 
 import numpy as np
 
 from ..core.errors import InputError
 from ..core.geometry import reaches_far
+
+
+#: A line break followed by a line of nothing but blanks, or such a first line.
+_BLANK_LINE = re.compile(rb'[\r\n][ \t\f\v]*(?:\r\n|\r(?!\n)|\n)[ \t\f\v]*\S')
+_BLANK_FIRST_LINE = re.compile(rb'[ \t\f\v]*(?:\r\n|\r|\n)')
+#: Bytes that separate tokens (what ``bytes.split()`` splits on).
+_WHITESPACE = np.zeros(256, dtype=bool)
+_WHITESPACE[list(b' \t\n\r\x0b\x0c')] = True
+
+
+def text_rows(body: bytes) -> list[bytes]:
+    """The non-blank lines of a text body (``\n``, ``\r\n`` or ``\r`` ends a line): blank
+    lines hold no point (some writers leave one after the header)."""
+    rows = body.splitlines()
+    if _BLANK_LINE.search(body) or _BLANK_FIRST_LINE.match(body):
+        rows = [row for row in rows if row.strip()]
+    return rows
+
+
+def tokens_per_row(rows: list[bytes]) -> np.ndarray:
+    """(R,) the number of whitespace-separated tokens of each row, counted on the bytes at
+    once (a loop over a million rows would cost a second)."""
+    buf = np.frombuffer(b'\n'.join(rows) + b'\n', dtype=np.uint8)
+    space = _WHITESPACE[buf]
+    starts = np.flatnonzero(~space[1:] & space[:-1]) + 1     # the first byte of each token
+    if len(buf) and not space[0]:
+        starts = np.concatenate([[0], starts])
+    breaks = np.flatnonzero(buf == ord('\n'))                # the end of each row
+    return np.bincount(np.searchsorted(breaks, starts), minlength=len(rows))
 
 
 def stored_coordinates(xyz: np.ndarray) -> np.ndarray:

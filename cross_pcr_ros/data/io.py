@@ -12,6 +12,7 @@ Every problem raises :class:`~cross_pcr_ros.core.errors.InputError` naming the f
 
 from __future__ import annotations
 
+import codecs
 import os
 import re
 
@@ -29,6 +30,7 @@ RIGID_TOLERANCE = 1e-3
 
 _COMMENT = re.compile(rb'#[^\r\n]*')
 _SEPARATORS = bytes.maketrans(b',;', b'  ')
+_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
 
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
@@ -135,10 +137,29 @@ def _numeric(tokens: list[bytes]) -> bool:
     return True
 
 
-def _text_rows(raw: bytes) -> list[list[bytes]]:
-    """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate."""
+def _text_rows(path: str, raw: bytes) -> list[list[bytes]]:
+    """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate
+    (with semicolons, a comma is a decimal comma when no full stop is used: a spreadsheet
+    export of a locale that writes 1,5). A leading UTF-8 byte-order mark is dropped.
+
+    :raises InputError: an empty cell between two separators (it would shift every later
+        column of its row), or semicolons, commas and full stops together (the decimal mark
+        cannot be told).
+    """
+    if raw.startswith(codecs.BOM_UTF8):
+        raw = raw[len(codecs.BOM_UTF8):]
     if b'#' in raw:
         raw = _COMMENT.sub(b'', raw)
+    if b';' in raw and b',' in raw:
+        if b'.' in raw:
+            raise InputError(f'{path}: uses ";", "," and "." together: cannot tell which is the '
+                             'decimal mark')
+        raw = raw.replace(b',', b'.')
+    empty = _EMPTY_CELL.search(raw)
+    if empty is not None:
+        line = raw.count(b'\n', 0, empty.start()) + 1
+        raise InputError(f'{path}: line {line} has an empty cell (two separators with no value '
+                         'between them)')
     raw = raw.translate(_SEPARATORS)
     return [line.split() for line in raw.splitlines()]
 
@@ -146,9 +167,10 @@ def _text_rows(raw: bytes) -> list[list[bytes]]:
 def _read_text(path: str) -> PointCloudFields:
     try:
         with open(path, 'rb') as f:
-            rows = _text_rows(f.read())
+            raw = f.read()
     except OSError as err:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    rows = _text_rows(path, raw)
     numbers = [i for i, r in enumerate(rows, start=1) if r]
     rows = [r for r in rows if r]
     if rows and not _numeric(rows[0]):
@@ -289,7 +311,7 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
             raw = f.read()
     except OSError as err:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
-    rows = [r for r in _text_rows(raw) if r]
+    rows = [r for r in _text_rows(path, raw) if r]
     if len(rows) != 4 or any(len(r) != 4 for r in rows):
         raise InputError(f'{path}: expected 4 rows of 4 numbers, got rows of '
                          f'{[len(r) for r in rows]} numbers')

@@ -24,13 +24,18 @@ def lzf_decompress(data: bytes, expected_size: int | None = None) -> bytes:
     :param data: the compressed bytes.
     :param expected_size: the decoded size if known; a mismatch raises :class:`ValueError`.
     :return: the decoded bytes.
-    :raises ValueError: on a truncated or corrupt stream.
+    :raises ValueError: on a truncated or corrupt stream (with ``expected_size``, as soon as
+        the output outgrows it: a corrupt stream can expand about 88 times).
     """
     data = bytes(data)
     out = bytearray()
     i = 0
     n = len(data)
+    limit = float('inf') if expected_size is None else expected_size
     while i < n:
+        if len(out) > limit:
+            raise ValueError(f'LZF stream decodes to more than the {expected_size} bytes '
+                             'expected')
         ctrl = data[i]
         i += 1
         if ctrl < 32:

@@ -16,7 +16,7 @@ import re
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields, read_bytes, stored_coordinates
+from .fields import PointCloudFields, read_bytes, stored_coordinates, text_rows, tokens_per_row
 
 _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
           'short': 'i2', 'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2',
@@ -25,12 +25,6 @@ _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
 _FORMATS = {'ascii': None, 'binary_little_endian': '<', 'binary_big_endian': '>'}
 _COLOR_NAMES = (('red', 'green', 'blue'), ('r', 'g', 'b'),
                 ('diffuse_red', 'diffuse_green', 'diffuse_blue'))
-#: A line break followed by a line of nothing but blanks, or such a first line.
-_BLANK_LINE = re.compile(rb'[\r\n][ \t\f\v]*(?:\r\n|\r(?!\n)|\n)[ \t\f\v]*\S')
-_BLANK_FIRST_LINE = re.compile(rb'[ \t\f\v]*(?:\r\n|\r|\n)')
-#: Bytes that separate tokens (what ``bytes.split()`` splits on).
-_WHITESPACE = np.zeros(256, dtype=bool)
-_WHITESPACE[list(b' \t\n\r\x0b\x0c')] = True
 
 
 class _Element:
@@ -131,10 +125,7 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
 
 def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
                          vertex_at: int) -> np.ndarray:
-    lines = body.splitlines()
-    if _BLANK_LINE.search(body) or _BLANK_FIRST_LINE.match(body):
-        # Blank lines hold no element (some writers leave one after end_header).
-        lines = [line for line in lines if line.strip()]
+    lines = text_rows(body)
     start = sum(e.count for e in elements[:vertex_at])
     vertex = elements[vertex_at]
     rows = lines[start:start + vertex.count]
@@ -142,7 +133,7 @@ def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
     if len(rows) < vertex.count:
         raise InputError(f'{path}: PLY ascii data has {len(rows)} vertex lines, '
                          f'{vertex.count} expected')
-    per_row = _tokens_per_line(rows)
+    per_row = tokens_per_row(rows)
     if (per_row != width).any():
         bad = int(np.argmax(per_row != width))
         raise InputError(f'{path}: PLY ascii vertex {bad} has {per_row[bad]} values, '
@@ -153,21 +144,19 @@ def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
     except ValueError as err:
         raise InputError(f'{path}: PLY ascii vertex data has a non-numeric value') from err
     record = np.empty(vertex.count, dtype=[(n, t) for n, t in vertex.properties])
-    for i, (name, _) in enumerate(vertex.properties):
-        record[name] = values[:, i]
+    for i, (name, type_) in enumerate(vertex.properties):
+        column = values[:, i]
+        kind = np.dtype(type_)
+        if kind.kind in 'iu' and len(column):
+            # Every PLY integer fits a float64 exactly: a fraction, NaN or a value beyond the
+            # type's range is an error, not a silent cast.
+            info = np.iinfo(kind)
+            whole = np.isfinite(column).all() and (column == np.floor(column)).all()
+            if not whole or column.min() < info.min or column.max() > info.max:
+                raise InputError(f'{path}: PLY ascii property {name!r} has a value that is not '
+                                 f'an integer of type {kind} ({info.min} to {info.max})')
+        record[name] = column
     return record
-
-
-def _tokens_per_line(rows: list[bytes]) -> np.ndarray:
-    """(R,) the number of whitespace-separated tokens of each row, counted on the bytes at
-    once (a loop over a million rows would cost a second)."""
-    buf = np.frombuffer(b'\n'.join(rows) + b'\n', dtype=np.uint8)
-    space = _WHITESPACE[buf]
-    starts = np.flatnonzero(~space[1:] & space[:-1]) + 1     # the first byte of each token
-    if len(buf) and not space[0]:
-        starts = np.concatenate([[0], starts])
-    breaks = np.flatnonzero(buf == ord('\n'))                # the end of each row
-    return np.bincount(np.searchsorted(breaks, starts), minlength=len(rows))
 
 
 def _colors(fields: dict[str, np.ndarray]) -> np.ndarray | None:

@@ -68,7 +68,9 @@ def fields_dtype(msg: PointCloud2, names: Iterable[str] | None = None, *,
             repeated.add(f.name)
         else:
             by_name[f.name] = f
-    wanted = [n for n in by_name if n not in repeated] if names is None else list(names)
+    # A name asked for twice is read once.
+    wanted = ([n for n in by_name if n not in repeated] if names is None
+              else list(dict.fromkeys(names)))
     twice = [n for n in wanted if n in repeated]
     if twice:
         raise PointCloud2Error(f'PointCloud2 has the field {twice[0]!r} twice')
