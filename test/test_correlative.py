@@ -980,3 +980,13 @@ def test_the_grid_stays_within_max_cells_for_a_long_flat_map(monkeypatch):
     with pytest.raises(InputError, match='max_cells'):
         yaw_translation_search(source, target, up=np.array([0.0, 0.0, 1.0]), cell=0.2,
                                max_cells=300)
+
+
+def test_an_undefined_normal_weighs_nothing_in_any_channel():
+    # Isolated points have zero normals: they used to count fully as a wall.
+    channels = correlative_module._Channels(np.tile([1.0, 0.0, 0.0], (50, 1)))
+    normals = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0],
+                        [np.sqrt(0.5), np.sqrt(0.5), 0.0]])
+    np.testing.assert_allclose(channels.weights(normals),
+                               [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0.5, 0.5]],
+                               atol=1e-12)

@@ -47,6 +47,27 @@ def test_kabsch_weights_ignore_outliers():
     np.testing.assert_allclose(weighted_kabsch(P, Q, w), T, atol=1e-9)
 
 
+@pytest.mark.parametrize('axis', [None, [0.0, 0.0, 1.0]])
+def test_kabsch_counts_a_non_finite_weight_as_zero(axis):
+    # One NaN and one inf weight on gross outliers: the batch still solves, element by
+    # element, as if those weights were 0 (the SVD of the whole batch used to fail).
+    rng = np.random.default_rng(4)
+    T = random_transform(rng)
+    if axis is not None:
+        T[:3, :3] = Rotation.from_rotvec([0, 0, 0.8]).as_matrix()
+    P = rng.normal(size=(2, 30, 3))
+    Q = transform_points(T, P.reshape(-1, 3)).reshape(2, 30, 3)
+    Q[:, :2] += 10.0
+    W = np.ones((2, 30))
+    W[1, 0], W[1, 1] = np.nan, np.inf
+    zeroed = W.copy()
+    zeroed[1, :2] = 0.0
+    got = weighted_kabsch(P, Q, W, axis=axis)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got[1], T, atol=1e-9)
+    np.testing.assert_allclose(got, weighted_kabsch(P, Q, zeroed, axis=axis), atol=1e-12)
+
+
 def test_kabsch_reflection_is_corrected():
     # Planar points mirrored: the unconstrained optimum is a reflection; we must return det +1.
     P = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=float)

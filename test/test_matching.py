@@ -34,6 +34,32 @@ def test_trim_distance_matches_brute_force():
     np.testing.assert_allclose(matching.trim_distance(a_s, a_t, b_s, b_t), ref, atol=2e-3)
 
 
+@pytest.mark.parametrize('half_width', [5.0, 500.0, 2000.0])
+def test_trim_distance_of_exact_matches_spread_over_a_large_map(half_width):
+    # 50 exact matches 4 m across, 0.9 of the way to the edge of a map +-half_width wide,
+    # among candidates all over it: float32's expanded form made their zero distances up to
+    # 0.7 m at 2 km, past the 0.1 m sigma of the consistency tests.
+    rng = np.random.default_rng(5)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.7]).as_matrix()
+    src = rng.uniform(-2, 2, (200, 3))
+    tgt = transform_points(T, src)
+    tgt[:50] += 0.9 * half_width
+    src[:50] = transform_points(np.linalg.inv(T), tgt[:50] - 0.9 * half_width)
+    tgt[50:] = rng.uniform(-half_width, half_width, (150, 3))
+    tgt = transform_points(np.eye(4), tgt)
+    src, tgt = src.astype(np.float32), tgt.astype(np.float32)
+    ref = np.abs(np.linalg.norm(src[:50, None].astype(np.float64) - src[None, :50], axis=2)
+                 - np.linalg.norm(tgt[:50, None].astype(np.float64) - tgt[None, :50], axis=2))
+    got = matching.trim_distance(src, tgt, src, tgt)[:50, :50]
+    # float32 within a room, its error at a zero distance about 5e-4 times the reach (the
+    # source's, within 4 m of its centre, and a small map's); float64 beyond 20 m.
+    reach = 2 * half_width
+    tolerance = 5e-4 * 4.0 + (5e-4 * reach if reach <= matching.PAIRWISE_FLOAT32_REACH
+                              else 1e-4)
+    assert np.abs(got - ref).max() < tolerance
+
+
 def test_one_to_many_recovers_matches_one_to_one_misses():
     rng = np.random.default_rng(1)
     n = 200
@@ -164,6 +190,17 @@ def test_dense_groups_collect_inliers_and_chunking_is_exact():
     hyps = weighted_kabsch(d_s[safe], d_t[safe], np.where(groups >= 0, weights, 0.0))
     rot, trans = relative_motion(hyps, T[None])
     assert rot.max() < 1.0 and trans.max() < 0.05
+
+
+@pytest.mark.parametrize('candidates', [0, 3])
+def test_dense_groups_have_group_size_slots_with_few_or_no_candidates(candidates):
+    seeds = np.zeros((2, 3), np.float32)
+    seeds[1] = 1.0
+    dense = np.arange(candidates * 3, dtype=np.float32).reshape(candidates, 3) * 0.01
+    idx, val = matching.dense_groups(seeds, seeds, dense, dense, 0.1, group_size=5)
+    assert idx.shape == val.shape == (2, 5)
+    assert (idx[:, candidates:] == -1).all() and (val[:, candidates:] == 0).all()
+    assert set(idx[idx >= 0].tolist()) <= set(range(candidates))
 
 
 def test_dense_groups_are_the_same_whatever_the_blocks_per_merge_and_threads(monkeypatch):

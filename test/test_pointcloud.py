@@ -46,6 +46,26 @@ def test_voxel_downsample_paths_agree_bitwise_on_a_depth_frame_sized_cloud(monke
     np.testing.assert_array_equal(grid, voxel_downsample(frame, 0.05))
 
 
+def test_voxel_downsample_whose_grid_has_more_cells_than_an_int64_counts():
+    # A 1 mm voxel, 100 points in distinct voxels and one stray 4300 km out: the box has
+    # (2^32 - 1) x (2^32 + 1) cells per layer, 2^64 - 1 in all, where one flat int64 key per
+    # voxel wraps round and merged distinct voxels.
+    voxel = 0.001
+    stray = np.array([0.0005, (2**32 - 256 + 0.5) * voxel, (2**32 + 0.5) * voxel])
+    key = [int(np.floor(np.float32(c) / voxel)) for c in stray]
+    j = np.arange(100)
+    real = np.c_[j * voxel + voxel / 2, np.full(100, (key[1] - (2**32 - 2) + 0.5) * voxel),
+                 (key[2] - 2**32 + j + 0.5) * voxel]
+    points = np.vstack([real, stray]).astype(np.float32)
+    cells = defaultdict(list)
+    for p in points:
+        cells[tuple(int(k) for k in np.floor(p / np.float32(voxel)))].append(p.astype(np.float64))
+    expected = np.array([np.mean(cells[k], axis=0) for k in sorted(cells)])
+    got = voxel_downsample(points, voxel)
+    assert got.shape == (101, 3)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+
+
 def test_voxel_downsample_of_nothing():
     assert voxel_downsample(np.zeros((0, 3), np.float32), 0.1).shape == (0, 3)
 

@@ -225,10 +225,13 @@ class _Channels:
         self._azimuth = float(np.arctan2(walls[0][1], walls[0][0])) if walls else 0.0
 
     def weights(self, normals: np.ndarray) -> np.ndarray:
-        """(N, 3) channel weights of (N, 3) normals; each row sums to 1."""
-        horizontal = np.abs(normals[:, 2]) > HORIZONTAL_COS
+        """(N, 3) channel weights of (N, 3) normals; each row sums to 1, except that of an
+        undefined (zero) normal, which is 0 in every channel (an isolated point has no
+        orientation to match)."""
+        defined = np.einsum('ij,ij->i', normals, normals) > 0.25
+        horizontal = (np.abs(normals[:, 2]) > HORIZONTAL_COS) & defined
         a = np.arctan2(normals[:, 1], normals[:, 0]) - self._azimuth
-        wall = ~horizontal
+        wall = ~horizontal & defined
         return np.stack([horizontal, wall * np.cos(a) ** 2, wall * np.sin(a) ** 2], axis=1)
 
 

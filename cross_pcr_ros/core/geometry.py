@@ -44,8 +44,8 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
 #: pipeline computes in, resolves 1 mm up to here (its spacing at 1e4 m is 0.98 mm).
 LARGE_COORDINATE = 1e4
 #: Farthest a point may lie from its cloud's (local) origin [m]: 10 000 km, beyond any coordinate
-#: of a frame on Earth. Beyond it a point is an invalid-point marker (FLT_MAX, 1e20), whose voxel
-#: key would overflow.
+#: of a frame on Earth. Beyond it a point is an invalid-point marker (FLT_MAX, 1e20), whose
+#: per-axis voxel key would overflow.
 MAX_REACH = 1e7
 #: float32 input beyond this magnitude [m] is refused: its spacing there is 7.8 mm and more
 #: (0.5 m at UTM northings of 4.5e6 m), lost before any origin could be taken.
@@ -254,8 +254,9 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray,
 
     :param source: (B, K, 3) or (K, 3) source points p.
     :param target: (B, K, 3) or (K, 3) target points q.
-    :param weights: (B, K) or (K,) non-negative weights; ``None`` = uniform. A batch element with
-        all-zero weights falls back to uniform weights.
+    :param weights: (B, K) or (K,) non-negative weights; ``None`` = uniform. A negative or
+        non-finite weight counts as 0; a batch element without a positive weight falls back to
+        uniform weights.
     :param axis: optional (3,) rotation axis (normalised here).
     :returns: (B, 4, 4) or (4, 4) float64 transforms mapping source into target.
     """
@@ -265,7 +266,8 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray,
     if weights is None:
         W = np.ones(P.shape[:2])
     else:
-        W = np.asarray(weights, dtype=np.float64).reshape(P.shape[:2]).clip(min=0.0)
+        W = np.asarray(weights, dtype=np.float64).reshape(P.shape[:2])
+        W = np.where(np.isfinite(W), W, 0.0).clip(min=0.0)
     total = W.sum(axis=1, keepdims=True)
     empty = total[:, 0] <= 0
     if empty.any():

@@ -17,6 +17,10 @@ from .parallel import thread_map
 
 #: Column blocks of :func:`dense_groups` scored (on the thread pool) between two merges.
 DENSE_BLOCKS_PER_MERGE = 8
+#: Farthest coordinate [m] from the centre of a pairwise-distance block that float32 computes:
+#: the expanded form's error at a zero distance is about 5e-4 times the reach (1 cm at 20 m).
+#: Blocks reaching further (candidates spread over a large map) are computed in float64.
+PAIRWISE_FLOAT32_REACH = 20.0
 
 
 def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
@@ -228,18 +232,28 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
             keep = np.argsort(-best_val, axis=1, kind='stable')[:, :group_size]
             best_idx = np.take_along_axis(best_idx, keep, axis=1)
             best_val = np.take_along_axis(best_val, keep, axis=1)
+    if best_idx.shape[1] < group_size:
+        # Fewer dense candidates than a group holds (or none): empty slots, as promised.
+        pad = group_size - best_idx.shape[1]
+        best_idx = np.pad(best_idx, ((0, 0), (0, pad)), constant_values=-1)
+        best_val = np.pad(best_val, ((0, 0), (0, pad)))
     return best_idx, best_val
 
 
 # -- internals ------------------------------------------------------------------------------------
 def _pairwise_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(A, B) float32 distances [m] between the rows of ``a`` (A, 3) and ``b`` (B, 3)."""
     # Centre first: the expanded form loses precision far from the origin in float32.
     centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
-    a = (a - centre).astype(np.float32)
-    b = (b - centre).astype(np.float32)
+    a = a - centre
+    b = b - centre
+    reach = max(np.abs(a).max(initial=0.0), np.abs(b).max(initial=0.0))
+    if reach <= PAIRWISE_FLOAT32_REACH:
+        a = a.astype(np.float32)
+        b = b.astype(np.float32)
     sq = (np.einsum('ij,ij->i', a, a)[:, None] + np.einsum('ij,ij->i', b, b)[None, :]
           - 2.0 * (a @ b.T))
-    return np.sqrt(np.clip(sq, 0.0, None))
+    return np.sqrt(np.clip(sq, 0.0, None)).astype(np.float32, copy=False)
 
 
 def _topk_rows(feat_a: np.ndarray, feat_b: np.ndarray, k: int,
