@@ -556,6 +556,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         # defaults (as the node keeps them), unless --radius-m / --radius-deg name them.
         named = {'prior.translation_radius': args.radius_m,
                  'prior.rotation_radius': args.radius_deg}
+        flags = {'prior.translation_radius': '--radius-m', 'prior.rotation_radius': '--radius-deg'}
+        twice = [key for key, _ in args.overrides if named.get(key) is not None]
+        if twice:
+            raise InputError(f'--set {twice[0]} and {flags[twice[0]]} both set the same radius: '
+                             'give one of them')
         keep = [key for key, _ in args.overrides] + [
             k for k in prior_keys_set(config, RegistrarConfig()) if named.get(k) is None]
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,

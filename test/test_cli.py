@@ -642,6 +642,19 @@ def test_calibrate_radii_need_init(tmp_path, capsys):
     assert '--radius-m and --radius-deg need --init' in capsys.readouterr().err
 
 
+def test_calibrate_refuses_a_radius_given_twice(tmp_path, capsys):
+    # --set prior.translation_radius used to win silently over --radius-m.
+    cloud = tmp_path / 'c.npy'
+    np.save(cloud, np.zeros((10, 3), dtype=np.float32))
+    guess = tmp_path / 'guess.txt'
+    guess.write_text('1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n')
+    for flag, key in (('--radius-m', 'prior.translation_radius'),
+                      ('--radius-deg', 'prior.rotation_radius')):
+        assert cli.main(['calibrate', str(cloud), '-t', str(cloud), '--init', str(guess), flag,
+                         '0.1', '--set', f'{key}=0.5']) == 2
+        assert f'--set {key} and {flag} both set the same radius' in capsys.readouterr().err
+
+
 def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypatch):
     # The joint fit may move the start by as much as the registrations may move the guess
     # (--radius-m / --radius-deg); without --init, by the core's defaults.

@@ -100,3 +100,30 @@ def test_local_map_reuse_distance_lies_within_the_radius():
             LocalMap(cloud, registrar, radius=6.0, reuse_distance=reuse)
     assert LocalMap(cloud, registrar, radius=6.0).reuse_distance == 1.5
     assert LocalMap(cloud, registrar, radius=6.0, reuse_distance=0.0).reuse_distance == 0.0
+
+
+def test_a_point_on_a_cell_edge_and_the_sphere_is_cropped():
+    # 4.2 = 6 x 0.7 lies on a cell edge: in float32 it fell into the next cell, beyond the
+    # cells that the crop (in float64) looks in, though it lies inside the sphere.
+    cell = 0.7
+    points = np.array([[6 * cell, 0.05, 0.05], [6 * cell + 5, 3, 3], [6 * cell - 5, -3, -3]])
+    centre = np.array([6 * cell - 2.5, 0.05, 0.05])
+    stored = points[0].astype(np.float32).astype(np.float64)
+    assert np.linalg.norm(stored - centre) < 2.5
+    np.testing.assert_array_equal(MapIndex(points, cell_size=cell).crop(centre, 2.5),
+                                  stored[None].astype(np.float32))
+
+
+def test_a_float64_map_reaching_300_km_keeps_its_far_points_exact():
+    # Two clusters 300 km apart in UTM: float32 about the median rounded the far one to 1.5 cm.
+    rng = np.random.default_rng(2)
+    near = rng.uniform(-20, 20, (2000, 3)) + [500_000.0, 4_500_000.0, 100.0]
+    far = rng.uniform(-20, 20, (1000, 3)) + [800_000.0, 4_500_000.0, 100.0]
+    cloud = np.vstack([near, far])
+    index = MapIndex(cloud)
+    for centre in (near[0], far[0]):
+        got = index.crop(centre, 10.0)
+        expected = cloud[np.linalg.norm(cloud - centre, axis=1) <= 10.0]
+        key = lambda a: a[np.lexsort(a.T)]  # noqa: E731
+        assert got.dtype == np.float64 and len(got) == len(expected) > 0
+        np.testing.assert_allclose(key(got), key(expected), rtol=0, atol=1e-6)

@@ -193,7 +193,11 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
     ``gate_medians`` times the median deviation of the kept samples from the mean (for errors
     that are isotropic Gaussian in three dimensions, 2.45 medians is their 99.7 % quantile, the
     three-sigma point of one dimension), but at least the given floor, so tightly agreeing
-    samples are not thinned out by their own precision.
+    samples are not thinned out by their own precision. That quantile holds for many samples:
+    the median of a few is itself noisy, and with both gates above their floors (errors of
+    0.5 deg and 1 cm per axis, floors negligible; 300 simulated sets each) 11 % of agreeing
+    samples fell outside with 3 samples, 4-7 % with 4-6, 3.5 % with 8 and 1.3 % with 20. With
+    the default floors and registrations more precise than them, few are dropped.
 
     :param transforms: (N, 4, 4) estimates of ``T_parent_child``, N >= 1.
     :param weights: (N,) non-negative weights of the mean (e.g. inlier counts); None = equal.

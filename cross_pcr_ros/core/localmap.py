@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points
+from .geometry import as_local_points, reaches_far
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
@@ -50,7 +50,9 @@ class MapIndex:
         ``(2 radius / cell_size + 1)^3`` cells.
     :raises InputError: on malformed points or a non-positive cell size.
 
-    :ivar points: (N, 3) float32 points sorted by cell, relative to :attr:`origin`.
+    :ivar points: (N, 3) float32 points sorted by cell, relative to :attr:`origin` (float64
+        for a float64 map that reaches beyond
+        :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` from it: twice the memory).
     :ivar origin: (3,) float64: zeros, or for a map with large coordinates (UTM) the local
         origin of :func:`~cross_pcr_ros.core.geometry.as_local_points`.
     """
@@ -59,13 +61,21 @@ class MapIndex:
         if not cell_size > 0:
             raise InputError(f'cell_size must be > 0, got {cell_size}')
         pts, self.origin = as_local_points(points, 'map', min_points=1)
+        raw = np.asarray(points)
+        if raw.dtype.itemsize >= 8 and raw.dtype.kind == 'f' and reaches_far(pts):
+            # A float64 map reaching beyond LARGE_COORDINATE from its origin keeps float64:
+            # float32 would round its far parts (1.5 cm at 300 km).
+            xyz = raw[:, :3]
+            pts = xyz[np.isfinite(xyz).all(axis=1)] - self.origin
         far = int(np.count_nonzero(np.abs(pts).max(axis=1) > MAX_MAP_REACH))
         if far:
             raise InputError(f'the map has {far} points more than {MAX_MAP_REACH:g} m from its '
                              'other points (strays, or invalid points marked by a huge value); '
                              'remove them first')
         self.cell_size = float(cell_size)
-        cells = np.floor(pts / self.cell_size).astype(np.int64)
+        # In float64, as the crop's bounds are: a point within a float32 step of a cell edge
+        # lies in the cell that the crop looks in.
+        cells = np.floor(pts.astype(np.float64) / self.cell_size).astype(np.int64)
         self._origin = cells.min(axis=0)
         cells -= self._origin
         self._dims = cells.max(axis=0) + 1
@@ -93,7 +103,7 @@ class MapIndex:
         :param centre: (3,) crop centre [m] in the map frame.
         :param radius: crop radius [m], > 0.
         :returns: (M, 3) float32 points (possibly none), grouped by cell; float64 when the map's
-            coordinates are large (see :attr:`origin`).
+            coordinates are large (see :attr:`origin` and :attr:`points`).
         """
         centre = _centre(centre)
         if not (np.isfinite(radius) and radius > 0):
