@@ -321,7 +321,8 @@ registrar:
       # is never published for them.
       publish_rejected_transform: false
       # Broadcast accepted results on /tf as ros.map_frame -> ros.tf_child_frame
-      # (tf2_msgs/TFMessage, stamped with the cloud). Rejected results never reach /tf.
+      # (tf2_msgs/TFMessage, stamped with the cloud) in ros.mode localize; calibrating, only the
+      # extrinsic is published, on /tf_static. Rejected results never reach /tf.
       publish_tf: true
       # Child frame of the /tf broadcast. Empty = the camera frame followed by "_registered", which
       # never becomes a second parent of a camera frame that the robot's own tree (URDF, drivers)

@@ -132,7 +132,8 @@ class NodeSettings:
         'rejected); ~/pose is never published for them.')
     publish_tf: bool = param(
         True, 'Broadcast accepted results on /tf as ros.map_frame -> ros.tf_child_frame '
-        '(tf2_msgs/TFMessage, stamped with the cloud). Rejected results never reach /tf.')
+        '(tf2_msgs/TFMessage, stamped with the cloud) in ros.mode localize; calibrating, only '
+        'the extrinsic is published, on /tf_static. Rejected results never reach /tf.')
     tf_child_frame: str = param(
         '', 'Child frame of the /tf broadcast. Empty = the camera frame followed by '
         '"_registered", which never becomes a second parent of a camera frame that the '
