@@ -6,12 +6,12 @@ import sys
 import tempfile
 
 
-def test_demo_runs_both_phases_and_reports_the_error():
+def test_demo_runs_both_phases_and_reports_the_error(new_domain_id):
     env = dict(os.environ)
     env['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['ROS_LOG_DIR'] = tempfile.mkdtemp(prefix='cross_pcr_demo_test_')
-    domain = 150 + os.getpid() % 50
+    domain = new_domain_id()
     proc = subprocess.run(
         [sys.executable, '-m', 'cross_pcr_ros.demo', '--domain-id', str(domain), '--timeout',
          '150'], env=env, capture_output=True, text=True, timeout=220)

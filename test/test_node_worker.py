@@ -506,3 +506,43 @@ def test_an_error_that_repeats_on_every_frame_is_logged_throttled(make_node, cap
     assert node._counters['errors'] == errors + 3       # every one counted
     err = capfd.readouterr().err
     assert err.count('unexpected error in the registrar worker') == 1 and 'KeyError' in err
+
+
+def _status_values(node: RegistrarNode) -> dict:
+    return {kv.key: kv.value for kv in node._last_status.values}
+
+
+def _register_frame(node: RegistrarNode, cloud, sec: int) -> tuple[str, dict]:
+    """Hand ``cloud`` stamped ``sec`` to the node and wait for its verdict (the sec-th frame)."""
+    cloud.header.stamp.sec = sec
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_processed'] >= sec and node._last_status is not None
+          and node._last_status.message.split(':')[0] in ('accepted', 'rejected'),
+          f'frame {sec}', timeout=120.0)
+    return node._last_status.message, _status_values(node)
+
+
+def test_the_prior_is_forgotten_after_reset_prior_after_rejects(make_node, map_points):
+    # Every frame rejected (no answer has ten million inliers): the guess stays the prior for
+    # two rejections, then is dropped.
+    node = make_node(**{'ros.reset_prior_after_rejects': 2,
+                        'acceptance.min_inliers': 10_000_000, 'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_initial_guess(guess_msg(0.0))
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    seen = []
+    for sec in (1, 2, 3):
+        message, values = _register_frame(node, cloud, sec)
+        seen.append((message.split(':')[0], values['prior']))
+    assert seen == [('rejected', 'true'), ('rejected', 'true'), ('rejected', 'false')], seen
+
+
+def test_points_at_the_origin_are_dropped_by_the_node(make_node, map_points):
+    # A depth driver marks missing pixels with (0, 0, 0): they are no points.
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    cloud = np.vstack([map_points[::2], np.zeros((400, 3), np.float32)])
+    _, values = _register_frame(node, xyz_to_pointcloud2(cloud, frame_id='camera'), 1)
+    assert int(values['finite_points']) == len(map_points[::2]), values

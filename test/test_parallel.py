@@ -72,7 +72,12 @@ def test_a_bad_setting_is_a_config_error(monkeypatch, value):
 
 def test_default_uses_the_cpus_up_to_the_cap(monkeypatch):
     monkeypatch.delenv('CROSS_PCR_THREADS', raising=False)
-    assert 1 <= parallel.max_threads() <= parallel.DEFAULT_MAX_THREADS
+    monkeypatch.setattr(parallel, '_override', None)
+    for cpus, expected in ((1, 1), (3, 3), (parallel.DEFAULT_MAX_THREADS + 5,
+                                            parallel.DEFAULT_MAX_THREADS)):
+        monkeypatch.setattr(parallel.os, 'sched_getaffinity', lambda _pid, n=cpus: set(range(n)),
+                            raising=False)
+        assert parallel.max_threads() == expected
 
 
 def test_descriptors_and_normals_do_not_depend_on_the_thread_count(monkeypatch):

@@ -291,7 +291,44 @@ def test_featureless_input_is_rejected_not_trusted():
     shifted = plane + np.array([0.3, 0.1, 0.0], np.float32)
     result = Registrar().register(plane, shifted)
     assert not result.accepted
+    # The degeneracy check itself says so (another check would also reject it, for a reason
+    # that does not name the cause).
+    assert result.reason.startswith('degenerate:'), result.reason
     assert np.isfinite(result.T_target_source).all()
+
+
+def test_each_acceptance_check_rejects_with_its_own_reason(monkeypatch):
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+    pair = make_well_posed_pair(1)
+    gt = pair.T_target_source
+    down = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    # Fitness: the truth's own fitness is about 0.7, under a demanded 0.99.
+    result = Registrar(RegistrarConfig().replace(**{'acceptance.min_fitness': 0.99})).register(
+        pair.source, pair.target, init_T_target_source=gt, gravity_source=down)
+    assert result.reason.startswith('low_fitness:'), result.reason
+    # The prior: the answer (the truth) lies 1.3 m from a guess allowed to move 1 m.
+    guess = gt.copy()
+    guess[0, 3] += 1.3
+    restricted = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict',
+                                                        'prior.translation_radius': 1.0}))
+    result = restricted.register(pair.source, pair.target, init_T_target_source=guess)
+    rot, trans = relative_motion(gt, result.T_target_source)
+    assert rot < 5 and trans < 0.1 and result.reason.startswith('far_from_prior:'), result.reason
+    # Gravity and height: refinements keep every answer upright and at the height, so only a
+    # final pose forced off them shows the checks (free space is checked before them: off).
+    tilted = gt.copy()
+    tilted[:3, :3] = Rotation.from_euler('x', 8, degrees=True).as_matrix() @ gt[:3, :3]
+    lifted = gt.copy()
+    lifted[2, 3] += 0.3
+    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
+    for T, kwargs, code in ((tilted, {}, 'gravity'),
+                            (lifted, {'source_height': float(gt[2, 3])}, 'height')):
+        monkeypatch.setattr(registrar, '_final_refinement', lambda *a, T=T, **k: T.copy())
+        result = registrar.register(pair.source, pair.target, gravity_source=down, **kwargs)
+        assert result.reason.split(':')[0] == code, result.reason
 
 
 def test_more_bad_inputs_name_what_is_wrong():
