@@ -608,3 +608,39 @@ def test_lzf_stops_as_soon_as_the_output_outgrows_the_expected_size():
     assert len(lzf_decompress(stream)) == 1 + 50 * 264
     with pytest.raises(ValueError, match='more than the 10 bytes expected'):
         lzf_decompress(stream, expected_size=10)
+
+
+def test_a_text_output_is_the_old_file_or_the_new_one_never_half(tmp_path, monkeypatch):
+    from cross_pcr_ros.data import io as io_module
+
+    path = tmp_path / 'result.json'
+    path.write_text('{"old": true}\n')
+
+    class FailingHandle:
+        """A file whose write stops half way, as a full disk does."""
+
+        def __init__(self, real):
+            self._real = real
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self._real.close()
+            return False
+
+        def write(self, text):
+            self._real.write(text[:len(text) // 2])
+            raise OSError(28, 'No space left on device')
+
+    real_open = open
+    monkeypatch.setattr(io_module, 'open', lambda p, mode='r', *a, **k:
+                        FailingHandle(real_open(p, mode, *a, **k)), raising=False)
+    with pytest.raises(OSError, match='No space left'):
+        io_module.write_text_whole(path, '{"new": true, "padding": "' + 'x' * 1000 + '"}\n')
+    assert path.read_text() == '{"old": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['result.json']
+    monkeypatch.undo()
+    io_module.write_text_whole(path, '{"new": true}\n')
+    assert path.read_text() == '{"new": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['result.json']

@@ -590,6 +590,42 @@ def test_shipped_checkpoint_loads_and_matches_its_sha256():
     assert not model.training and extra.get('step', 0) > 0
 
 
+def test_shipped_checkpoint_registers_camera_views_on_its_own_features():
+    # The correlative search uses no features: off, every hypothesis comes from the learned
+    # descriptors' matches. Two tuning views given gravity, and a control with the target's
+    # descriptors shuffled, which must lose the pose (so the check measures the features).
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+    from cross_pcr_ros.evaluation.metrics import transform_errors
+    from cross_pcr_ros.model.extractor import DEFAULT_CHECKPOINT
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip('no checkpoint shipped')
+    registrar = Registrar(RegistrarConfig().replace(**{'features.backend': 'learned',
+                                                        'search.enabled': False}))
+    pairs = [make_well_posed_pair(seed, beams=16) for seed in (1, 2)]
+
+    def register(pair):
+        down = pair.T_target_source[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+        result = registrar.register(pair.source, pair.target, gravity_source=down)
+        return result, transform_errors(result.T_target_source, pair.T_target_source)
+
+    for pair in pairs:
+        result, (re, te) = register(pair)
+        assert result.accepted and re < 5.0 and te < 0.05, (result.reason, re, te)
+    real_pair = registrar._extractor.pair
+    rng = np.random.default_rng(0)
+
+    def shuffled(source, target):
+        feats = real_pair(source, target)
+        return dataclasses.replace(
+            feats, target_sparse=feats.target_sparse[rng.permutation(len(feats.target_sparse))],
+            target_dense=feats.target_dense[rng.permutation(len(feats.target_dense))])
+
+    registrar._extractor.pair = shuffled
+    result, (re, te) = register(pairs[0])
+    assert not (result.accepted and re < 5.0 and te < 0.05)
+
+
 def test_sparse_skip_adds_the_pre_attention_features(tiny_pyr):
     plain = tiny_net(seed=3).eval()
     skip = tiny_net(seed=3, sparse_skip=True).eval()

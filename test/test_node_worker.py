@@ -546,3 +546,57 @@ def test_points_at_the_origin_are_dropped_by_the_node(make_node, map_points):
     cloud = np.vstack([map_points[::2], np.zeros((400, 3), np.float32)])
     _, values = _register_frame(node, xyz_to_pointcloud2(cloud, frame_id='camera'), 1)
     assert int(values['finite_points']) == len(map_points[::2]), values
+
+
+def test_a_guess_while_a_frame_is_registered_stands_and_the_frame_is_still_published(
+        make_node, map_points):
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    registrar = node._registrar
+    register = registrar.register
+    entered, go = threading.Event(), threading.Event()
+
+    def held(*args, **kwargs):
+        entered.set()
+        assert go.wait(60.0), 'never released'
+        return register(*args, **kwargs)
+
+    registrar.register = held
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    cloud.header.stamp.sec = 1
+    node._on_cloud(cloud)
+    assert entered.wait(30.0)
+    node._on_initial_guess(guess_msg(0.7))     # while the frame is being registered
+    go.set()
+    until(lambda: node._counters['frames_processed'] >= 1 and node._last_status is not None
+          and node._last_status.message.split(':')[0] in ('accepted', 'rejected'), 'the frame',
+          timeout=120.0)
+    values = _status_values(node)
+    assert values.get('prior_superseded') == 'true', values
+    # The guess is the next frame's prior, not the frame's answer.
+    assert node._prior is not None and node._prior[0, 3] == 0.7 and node._prior_is_guess
+
+
+@pytest.mark.parametrize('publish_rejected', [False, True])
+def test_a_rejected_frame_reaches_transform_only_when_asked(make_node, map_points,
+                                                            publish_rejected):
+    node = make_node(**{'ros.publish_rejected_transform': publish_rejected,
+                        'acceptance.min_inliers': 10_000_000, 'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    sent = []
+    publish = node._publish
+
+    def spy(publisher, msg):
+        sent.append((publisher, msg))
+        return publish(publisher, msg)
+
+    node._publish = spy
+    message, _ = _register_frame(node, xyz_to_pointcloud2(map_points[::2], frame_id='camera'), 1)
+    assert message.startswith('rejected'), message
+    transforms = [m for p, m in sent if p is node._transform_pub]
+    assert len(transforms) == int(publish_rejected)
+    assert not [m for p, m in sent if p is node._pose_pub]    # ~/pose: accepted results only
+    if publish_rejected:
+        assert transforms[0].header.frame_id == 'map' and transforms[0].child_frame_id == 'camera'
