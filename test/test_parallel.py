@@ -170,3 +170,32 @@ def test_registrations_do_not_depend_on_the_thread_count(monkeypatch, mode):
     np.testing.assert_array_equal(one.correspondence_set, three.correspondence_set)
     assert {k: repr(v) for k, v in one.info.items()} == {k: repr(v) for k, v in three.info.items()}
     assert ('guess_refinement' in three.timings_ms) == (mode == 'guess')
+
+
+def test_one_registrar_serves_several_threads_at_once():
+    # Three registrations from three threads, sharing one registrar and the threads' pool:
+    # the same answers, to the bit, as one after another.
+    from cross_pcr_ros.core import Registrar
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+    registrar = Registrar()
+    pairs = [make_well_posed_pair(seed) for seed in (1, 2, 3)]
+    targets = [registrar.prepare(pair.target) for pair in pairs]
+
+    def register(i):
+        pair = pairs[i]
+        down = pair.T_target_source[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+        return registrar.register(pair.source, targets[i], gravity_source=down)
+
+    alone = [register(i) for i in range(3)]
+    together = [None] * 3
+    threads = [threading.Thread(target=lambda i=i: together.__setitem__(i, register(i)))
+               for i in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for a, b in zip(alone, together):
+        assert b is not None
+        np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+        assert (a.accepted, a.reason, a.fitness) == (b.accepted, b.reason, b.fitness)

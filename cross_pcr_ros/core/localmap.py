@@ -151,6 +151,9 @@ class MapIndex:
 class LocalMap:
     """The prepared crop of a large map around the current pose guess, re-prepared on demand.
 
+    Threads may share one: a crop is cached together with its centre (two threads that miss
+    the cache at once both prepare a crop, and the later one stays cached).
+
     :param points: (N, 3+) map points [m], or a :class:`MapIndex`.
     :param registrar: the :class:`~cross_pcr_ros.core.Registrar` that prepares the crops.
     :param radius: crop radius [m]: the sensor's useful range plus the pose uncertainty.
@@ -173,8 +176,9 @@ class LocalMap:
         self.registrar = registrar
         self.radius = float(radius)
         self.reuse_distance = float(reuse)
-        self._centre: np.ndarray | None = None
-        self._prepared = None
+        # (centre, prepared crop), replaced as one: a thread reading it never pairs one crop's
+        # centre with another crop.
+        self._cached: tuple[np.ndarray, object] | None = None
         #: Crops prepared so far (a cache miss each).
         self.num_prepared = 0
 
@@ -186,19 +190,18 @@ class LocalMap:
         :raises InputError: when the crop holds too few points to register against.
         """
         centre = _centre(centre)
-        if (self._prepared is not None
-                and np.linalg.norm(centre - self._centre) <= self.reuse_distance):
-            return self._prepared
+        cached = self._cached
+        if cached is not None and np.linalg.norm(centre - cached[0]) <= self.reuse_distance:
+            return cached[1]
         crop = self.index.crop(centre, self.radius)
         if len(crop) < 3:
             raise InputError(f'the map has {len(crop)} points within {self.radius:g} m of '
                              f'{np.round(centre, 2).tolist()}; is the pose guess in the map?')
-        self._prepared = self.registrar.prepare(crop, name='map crop')
-        self._centre = centre
+        prepared = self.registrar.prepare(crop, name='map crop')
+        self._cached = (centre, prepared)
         self.num_prepared += 1
-        return self._prepared
+        return prepared
 
     def reset(self) -> None:
         """Drop the cached crop (e.g. after the map changed)."""
-        self._centre = None
-        self._prepared = None
+        self._cached = None
