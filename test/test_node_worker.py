@@ -250,12 +250,33 @@ def test_a_utm_map_message_registers_in_its_own_coordinates(make_node):
     node._on_map(msg)
     until(lambda: node._prepared is not None, 'the UTM map')
     assert node._map_points.dtype == np.float64 and node._prepared.origin.any()
+    poses = []
+    publish = node._publish
+    node._publish = lambda publisher, m: (poses.append(m) if publisher is node._pose_pub
+                                          else None, publish(publisher, m))
     node._on_cloud(xyz_to_pointcloud2(source, frame_id='camera'))
     until(lambda: node._last_status.message.split(':')[0] in ('accepted', 'rejected', 'skipped'),
           'the frame', timeout=120.0)
     assert node._last_status.message == 'accepted', node._last_status.message
     rot, trans = relative_motion(node._prior, translated(gt, OFFSET))
     assert rot < 15.0 and trans < 0.3, (rot, trans)   # the criterion; this pair: 1.3 deg, 0.09 m
+    # The pose's covariance is measured about the map's local origin: the same figure as for
+    # the map at the origin (a shift left out would put the points 5e5 m off their surfaces).
+    assert len(poses) == 1
+    local = node._registrar.register(source, target)
+    assert local.accepted
+    from cross_pcr_ros.ros.covariance import surface_covariance
+    prepared = node._registrar.prepare(target)
+    expected = surface_covariance(local.T_target_source, local.source_points, prepared.dense,
+                                  prepared.normals, prepared.dense_tree,
+                                  gate=node._registrar.config.acceptance.inlier_distance
+                                  * node._registrar.config.pyramid.voxel_size,
+                                  noise_floor=node._settings.covariance_noise_floor,
+                                  scale=node._settings.covariance_scale)
+    published = np.array(poses[0].pose.covariance).reshape(6, 6)
+    # The two answers differ a little (here 1 % in the variances): 10 % of the largest.
+    np.testing.assert_allclose(published, expected, rtol=0, atol=0.1 * np.diag(expected).max())
+    np.testing.assert_allclose(np.diag(published), np.diag(expected), rtol=0.1)
 
 
 def test_whole_numbers_for_real_parameters_and_an_unquoted_camera_height(make_node):
