@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from cross_pcr_ros.core import InputError, LocalMap, MapIndex, Registrar, RegistrarConfig
+from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.data.synthetic import make_well_posed_pair
 
 
@@ -55,7 +56,7 @@ def test_local_map_reuses_its_crop_until_the_guess_moves():
 
 def test_registration_against_a_crop_of_a_tiled_map():
     """The room's map repeated on a grid: only the crop around the guess makes it unique."""
-    pair = make_well_posed_pair(3)
+    pair = make_well_posed_pair(1)   # a view that constrains every direction
     span = np.ptp(pair.target, axis=0) + 2.0
     tiles = [pair.target + np.array([i * span[0], j * span[1], 0], np.float32)
              for i in range(3) for j in range(3)]
@@ -66,8 +67,11 @@ def test_registration_against_a_crop_of_a_tiled_map():
     local = LocalMap(np.vstack(tiles), registrar, radius=6.0)
     result = registrar.register(pair.source, local.around(guess[:3, 3]),
                                 init_T_target_source=guess)
-    err = np.linalg.norm(result.T_target_source[:3, 3] - pair.T_target_source[:3, 3])
-    assert err < 0.1
+    rot, trans = relative_motion(pair.T_target_source, result.T_target_source)
+    assert result.accepted and rot < 2.0 and trans < 0.1, (result.reason, rot, trans)
+    # Without the crop, the eight other copies of the room are rivals as good as the truth.
+    whole = Registrar().register(pair.source, np.vstack(tiles))
+    assert not whole.accepted, whole.reason
 
 
 def test_crop_wider_than_the_map_and_bad_centres(big_cloud):
