@@ -441,6 +441,15 @@ def test_learned_methods_run_the_default_checkpoint_or_say_why_not(monkeypatch, 
             (record,) = dataset.records[method]
             assert not record.reason.startswith('error'), record.reason
             assert math.isfinite(record.time_s)
+    # A configured checkpoint that does not load: unavailable with the reason, not a run of
+    # failures that reads as RR 0 %.
+    broken = tmp_path / 'broken.pt'
+    broken.write_bytes(b'not a checkpoint')
+    config = _fast_config().replace(**{'features.checkpoint': str(broken)})
+    unavailable = bench._unavailable(('cross_pcr',) + tuple(bench.LEARNED_METHODS), config)
+    assert set(unavailable) == set(bench.LEARNED_METHODS)
+    assert all(why.startswith('the checkpoint does not load') and str(broken) in why
+               for why in unavailable.values()), unavailable
 
 
 def _fast_config():

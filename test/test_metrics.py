@@ -195,3 +195,10 @@ def test_wilson_interval_rejects_impossible_counts():
     for args in ((3, 2), (-1, 5), (0, 0), (1, 2, 1.0), (1, 2, 0.0)):
         with pytest.raises(InputError):
             metrics.wilson_interval(*args)
+
+
+def test_a_summary_without_successes_prints_no_nan():
+    text = str(metrics.summarize([False], [0.0], [170.0], [3.0], [1.5], [False]))
+    assert 'nan' not in text.lower() and 'RE n/a deg' in text and 'TE n/a m' in text
+    assert 'median time 1.50 s' in text
+    assert 'median time n/a s' in str(metrics.summarize([], [], [], [], [], None))

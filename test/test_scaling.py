@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import math
 
 import numpy as np
 import pytest
@@ -130,3 +131,15 @@ def test_the_library_reports_unknown_names_instead_of_dropping_them():
     md = scaling.format_markdown(report, None)
     assert '| nonsense | - | not measured:' in md   # reported, not dropped
     assert '| bogus | - | not measured: unknown' in md
+
+
+def test_a_repeat_that_raised_does_not_fail_a_point_most_repeats_got_right():
+    right = [(1.0, 50.0, 0.3, 0.01, True), (1.2, 52.0, 0.5, 0.02, True)]
+    raised = (0.4, 40.0, math.nan, math.nan, False)
+    point = scaling._point('source', 300_000, right + [raised])
+    assert point.rotation_error_deg == pytest.approx(0.4) and point.translation_error_m == \
+        pytest.approx(0.015)
+    assert point.accepted == 2 and point.repeats == 3
+    # Most repeats raising: the point has no error figure (and so is not right).
+    point = scaling._point('source', 300_000, right[:1] + [raised, raised])
+    assert math.isnan(point.rotation_error_deg) and math.isnan(point.translation_error_m)

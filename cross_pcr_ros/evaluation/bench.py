@@ -523,7 +523,7 @@ def run_bench(*, data_dir: str | Path | None = None,
         if not datasets:
             raise InputError('no dataset left: 3dmatch_dd needs a 3dmatch pair of the manifest '
                              'among the pairs selected')
-    unavailable = _unavailable(methods)
+    unavailable = _unavailable(methods, base)
     for method, why in unavailable.items():
         LOG.warning('%s: %s; reported as such', method, why)
     counts = {'real': len(real), 'real_rotated': len(real) * int(rotations),
@@ -1782,16 +1782,28 @@ def _perturbation_of(settings: Mapping[str, Any]) -> tuple[float, float]:
             float(value.get('translation', DEFAULT_PERTURBATION[1])))
 
 
-def _unavailable(methods: Sequence[str]) -> dict[str, str]:
-    """Methods whose package cannot be imported, with the reason."""
+def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
+    """Methods whose package cannot be imported, or (learned) whose checkpoint does not load
+    with the run's config ``base`` (a ``RegistrarConfig``; None: the defaults), with the
+    reason."""
     from . import baselines
 
     out = {}
+    learned_why: str | None = None
+    if any(m in LEARNED_METHODS for m in methods):
+        learned_why = learned_availability()
+        if learned_why is None:
+            # The checkpoint the run would use, loaded once: one that does not load makes the
+            # method unavailable, not a row of failures that looks like a run.
+            from ..core import Registrar, RegistrarConfig
+
+            try:
+                Registrar((base or RegistrarConfig()).replace(**LEARNED_OVERRIDES))
+            except Exception as exc:
+                learned_why = f'the checkpoint does not load: {type(exc).__name__}: {exc}'
     for method in methods:
-        if method in LEARNED_METHODS:
-            why = learned_availability()
-            if why is not None:
-                out[method] = why
+        if method in LEARNED_METHODS and learned_why is not None:
+            out[method] = learned_why
         baseline = BASELINE_OF.get(method, method)
         if baseline in baselines.REQUIREMENTS:
             why = baselines.availability(baseline)

@@ -237,12 +237,18 @@ class BenchmarkSummary:
     def __str__(self) -> str:
         return (f'RR {_pct(self.registration_recall)} ({self.num_successes}/{self.num_pairs})  '
                 f'IR {_pct(self.inlier_ratio)}  FMR {_pct(self.feature_matching_recall)}  '
-                f'RE {self.rotation_error_deg:.2f} deg  TE {self.translation_error:.3f} m  '
-                f'median time {self.median_time_s:.2f} s  '
+                f'RE {_number(self.rotation_error_deg, 2)} deg  '
+                f'TE {_number(self.translation_error, 3)} m  '
+                f'median time {_number(self.median_time_s, 2)} s  '
                 + ('no self-check' if self.num_accepted is None else
                    f'accepted {self.num_accepted} (precision '
                    f'{_pct(self.acceptance_precision)}, accepted and right '
                    f'{self.num_accepted_right})'))
+
+
+def _number(value: float, digits: int) -> str:
+    """``value`` with ``digits`` decimals, or ``n/a`` when it is not finite (nothing measured)."""
+    return f'{value:.{digits}f}' if math.isfinite(value) else 'n/a'
 
 
 def summarize(success: Sequence[bool], inlier_ratios: Sequence[float],

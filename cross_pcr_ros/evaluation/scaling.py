@@ -304,10 +304,17 @@ def _timed(call: Callable[[], Any], gt: np.ndarray,
 def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = None,
            label: str = '') -> Point:
     arr = np.array([r[:4] for r in runs], dtype=np.float64)
+
+    def error(column: np.ndarray) -> float:
+        # The median over the repeats that ran: one that raised (NaN) does not make the point
+        # fail while most of them answered; most of them raising does.
+        ran = column[np.isfinite(column)]
+        return float(np.median(ran)) if 2 * len(ran) > len(column) else math.nan
+
     return Point(sweep=sweep, size=int(size), latency_s=float(np.median(arr[:, 0])),
                  peak_mib=float(np.median(arr[:, 1])),
-                 rotation_error_deg=float(np.median(arr[:, 2])),
-                 translation_error_m=float(np.median(arr[:, 3])),
+                 rotation_error_deg=error(arr[:, 2]),
+                 translation_error_m=error(arr[:, 3]),
                  accepted=int(sum(r[4] for r in runs)), repeats=len(runs), extra=extra or {},
                  label=label)
 
