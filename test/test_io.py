@@ -590,20 +590,31 @@ def test_text_cloud_with_decimal_commas_byte_order_mark_and_empty_cells(tmp_path
     np.testing.assert_array_equal(read_point_cloud(path), [[1.5, 2.5, 3.5], [4.25, 5.75, 6.125]])
     path.write_text('\ufeff1.5,2.5,3.5\n4,5,6\n7,8,9\n', encoding='utf-8')
     np.testing.assert_array_equal(read_point_cloud(path), [[1.5, 2.5, 3.5], [4, 5, 6], [7, 8, 9]])
-    path.write_text('1,2,3,10,20,30\n4,5,6,,20,30\n')
-    with pytest.raises(InputError, match='line 2 has an empty cell'):
-        read_point_cloud(path)
+    for text, line in (('1,2,3,10,20,30\n4,5,6,,20,30\n', 2), (',1,2,3\n', 1),
+                       ('1;2;3\r\r;4;5\r', 3)):   # inside a line, at its start; CR line ends
+        path.write_bytes(text.encode())
+        with pytest.raises(InputError, match=f'line {line} has an empty cell'):
+            read_point_cloud(path)
     path.write_text('1.5;2,5;3\n')
-    with pytest.raises(InputError, match='cannot tell which is the decimal mark'):
+    with pytest.raises(InputError, match='line 1 .*cannot tell which is the decimal mark'):
         read_point_cloud(path)
+    # Empty cells at the end of a line shift nothing (a spreadsheet pads short rows so); a
+    # semicolon that ends comma-separated lines, or a semicolon header over them, changes no
+    # decimal mark.
+    for text in ('1,2,3;\n4,5,6;\n', '1,2,3,,\r\n4,5,6\r\n', 'x;y;z\n1,2,3\n4,5,6\n',
+                 '1;2;3;;\n4;5;6\n'):
+        path.write_bytes(text.encode())
+        np.testing.assert_array_equal(read_point_cloud(path)[-1], [4, 5, 6])
+    path.write_text('x;y;z;r;g\n1,5;2;3;;\n4;5;6\n')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1.5, 2, 3], [4, 5, 6]])
     transform = tmp_path / 'T.txt'
     transform.write_text('\ufeff1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n', encoding='utf-8')
     np.testing.assert_array_equal(read_transform(transform), np.eye(4))
 
 
 def test_lzf_stops_as_soon_as_the_output_outgrows_the_expected_size():
-    # A 3-byte stream that repeats one byte 264 times: stopped before the end when 10 are
-    # expected.
+    # One literal byte, then 50 back-references that repeat it 264 times each: stopped at the
+    # first when 10 bytes are expected.
     stream = bytes([0]) + b'z' + bytes([(7 << 5) | 0, 255, 0]) * 50
     assert len(lzf_decompress(stream)) == 1 + 50 * 264
     with pytest.raises(ValueError, match='more than the 10 bytes expected'):

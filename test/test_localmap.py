@@ -131,3 +131,20 @@ def test_a_float64_map_reaching_300_km_keeps_its_far_points_exact():
         key = lambda a: a[np.lexsort(a.T)]  # noqa: E731
         assert got.dtype == np.float64 and len(got) == len(expected) > 0
         np.testing.assert_allclose(key(got), key(expected), rtol=0, atol=1e-6)
+
+
+def test_a_float64_crop_centre_is_not_rounded_to_float32():
+    # 300 km out, float32 steps are 3.1 cm: a point 4.99 m from the centre of a 5 m sphere was
+    # dropped when the centre was rounded so.
+    rng = np.random.default_rng(4)
+    centre = np.array([300_000.0123, 0.0, 0.0])
+    cloud = np.vstack([rng.uniform(-5, 5, (1000, 3)),
+                       centre + [[4.99, 0, 0], [-4.99, 0, 0], [5.01, 0, 0]]])
+    got = MapIndex(cloud).crop(centre, 5.0)
+    np.testing.assert_allclose(np.sort(got[:, 0]), centre[0] + np.array([-4.99, 4.99]),
+                               rtol=0, atol=1e-6)
+    # Integer coordinates are exact too: they take the float64 path.
+    whole = np.vstack([rng.integers(-5, 5, (1000, 3)), [[300_003, 0, 0]]]).astype(np.int64)
+    index = MapIndex(whole)
+    assert index.points.dtype == np.float64
+    np.testing.assert_array_equal(index.crop([300_000.0, 0.0, 0.0], 5.0), [[300_003, 0, 0]])

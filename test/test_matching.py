@@ -47,7 +47,6 @@ def test_trim_distance_of_exact_matches_spread_over_a_large_map(half_width):
     tgt[:50] += 0.9 * half_width
     src[:50] = transform_points(np.linalg.inv(T), tgt[:50] - 0.9 * half_width)
     tgt[50:] = rng.uniform(-half_width, half_width, (150, 3))
-    tgt = transform_points(np.eye(4), tgt)
     src, tgt = src.astype(np.float32), tgt.astype(np.float32)
     ref = np.abs(np.linalg.norm(src[:50, None].astype(np.float64) - src[None, :50], axis=2)
                  - np.linalg.norm(tgt[:50, None].astype(np.float64) - tgt[None, :50], axis=2))

@@ -427,3 +427,25 @@ def test_building_a_registrar_imports_open3d_so_no_registration_pays_for_it():
     out = subprocess.run([sys.executable, '-c', probe], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
     assert out == ['False', 'True']
+
+
+def test_a_prior_that_rules_out_every_dense_candidate_leaves_the_guess(monkeypatch):
+    # The sparse candidates pass the prior's filter, the dense ones do not: no dense group can
+    # grow, and the registration goes on with the guess (it used to index an empty array).
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+    pair = make_well_posed_pair(1)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    calls = []
+
+    def sparse_only(self, p, q, init, cloud):
+        calls.append(len(p))
+        return np.full(len(p), len(calls) == 1)
+
+    monkeypatch.setattr(Registrar, '_consistent_with_prior', sparse_only)
+    result = registrar.register(pair.source, pair.target,
+                                init_T_target_source=pair.T_target_source)
+    assert len(calls) == 2 and result.info['num_dense_candidates'] == 0
+    assert np.isfinite(result.T_target_source).all()
+    rot, trans = relative_motion(pair.T_target_source, result.T_target_source)
+    assert rot < 2 and trans < 0.05   # the guess, refined

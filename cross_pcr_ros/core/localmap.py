@@ -51,7 +51,7 @@ class MapIndex:
     :raises InputError: on malformed points or a non-positive cell size.
 
     :ivar points: (N, 3) float32 points sorted by cell, relative to :attr:`origin` (float64
-        for a float64 map that reaches beyond
+        for a float64 or integer map that reaches beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` from it: twice the memory).
     :ivar origin: (3,) float64: zeros, or for a map with large coordinates (UTM) the local
         origin of :func:`~cross_pcr_ros.core.geometry.as_local_points`.
@@ -62,10 +62,11 @@ class MapIndex:
             raise InputError(f'cell_size must be > 0, got {cell_size}')
         pts, self.origin = as_local_points(points, 'map', min_points=1)
         raw = np.asarray(points)
-        if raw.dtype.itemsize >= 8 and raw.dtype.kind == 'f' and reaches_far(pts):
-            # A float64 map reaching beyond LARGE_COORDINATE from its origin keeps float64:
-            # float32 would round its far parts (1.5 cm at 300 km).
-            xyz = raw[:, :3]
+        exact = raw.dtype.kind in 'iu' or (raw.dtype.kind == 'f' and raw.dtype.itemsize >= 8)
+        if exact and reaches_far(pts):
+            # A float64 (or integer) map reaching beyond LARGE_COORDINATE from its origin keeps
+            # float64: float32 would round its far parts (1.5 cm at 300 km).
+            xyz = raw[:, :3].astype(np.float64)
             pts = xyz[np.isfinite(xyz).all(axis=1)] - self.origin
         far = int(np.count_nonzero(np.abs(pts).max(axis=1) > MAX_MAP_REACH))
         if far:
@@ -75,7 +76,7 @@ class MapIndex:
         self.cell_size = float(cell_size)
         # In float64, as the crop's bounds are: a point within a float32 step of a cell edge
         # lies in the cell that the crop looks in.
-        cells = np.floor(pts.astype(np.float64) / self.cell_size).astype(np.int64)
+        cells = np.floor(pts.astype(np.float64, copy=False) / self.cell_size).astype(np.int64)
         self._origin = cells.min(axis=0)
         cells -= self._origin
         self._dims = cells.max(axis=0) + 1
@@ -142,7 +143,8 @@ class MapIndex:
         lengths = ends - starts
         offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
         candidates = self.points[np.arange(lengths.sum()) + offsets]
-        d2 = ((candidates - centre.astype(np.float32)) ** 2).sum(axis=1)
+        # In the points' own precision: a float64 index keeps its far points exact.
+        d2 = ((candidates - centre.astype(candidates.dtype)) ** 2).sum(axis=1)
         if radius * radius >= float(np.finfo(np.float32).max):
             return candidates   # a sphere beyond float32's range holds every candidate
         return candidates[d2 <= radius * radius]

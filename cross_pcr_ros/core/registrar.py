@@ -885,6 +885,10 @@ class Registrar:
                                                init, src.dense)
             dpairs = dpairs[keep]
         info['num_dense_candidates'] = int(len(dpairs))
+        if not len(dpairs):
+            # The prior ruled out every dense candidate: no group to grow.
+            clock.lap('dense')
+            return np.zeros((0, 4, 4)), dpairs
         ds, dt = src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]]
         up = None
         if gravity is not None:

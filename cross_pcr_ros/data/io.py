@@ -30,7 +30,10 @@ RIGID_TOLERANCE = 1e-3
 
 _COMMENT = re.compile(rb'#[^\r\n]*')
 _SEPARATORS = bytes.maketrans(b',;', b'  ')
-_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
+#: Separators (and blanks) that end a line: empty trailing cells.
+_TRAILING_SEPARATORS = re.compile(rb'[ \t]*[,;][,; \t]*$', re.M)
+#: A separator at the start of a line or right after another one: an empty cell.
+_EMPTY_CELL = re.compile(rb'(?:^|[,;])[ \t]*[,;]', re.M)
 
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
@@ -138,30 +141,37 @@ def _numeric(tokens: list[bytes]) -> bool:
 
 
 def _text_rows(path: str, raw: bytes) -> list[list[bytes]]:
-    """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate
-    (with semicolons, a comma is a decimal comma when no full stop is used: a spreadsheet
-    export of a locale that writes 1,5). A leading UTF-8 byte-order mark is dropped.
+    """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate;
+    on a line separated by semicolons, a comma is a decimal comma (a spreadsheet export of a
+    locale that writes 1,5). Separators at the end of a line (empty trailing cells) and a
+    leading UTF-8 byte-order mark are dropped.
 
-    :raises InputError: an empty cell between two separators (it would shift every later
-        column of its row), or semicolons, commas and full stops together (the decimal mark
-        cannot be told).
+    :raises InputError: an empty cell at the start of a line or between two separators (it
+        would shift every later column of its row), or a semicolon line that holds commas and
+        full stops together (the decimal mark cannot be told).
     """
     if raw.startswith(codecs.BOM_UTF8):
         raw = raw[len(codecs.BOM_UTF8):]
+    if b'\r' in raw:   # CRLF or CR line ends: one kind, so that lines and their numbers agree
+        raw = raw.replace(b'\r\n', b'\n').replace(b'\r', b'\n')
     if b'#' in raw:
         raw = _COMMENT.sub(b'', raw)
+    if b',' in raw or b';' in raw:
+        raw = _TRAILING_SEPARATORS.sub(b'', raw)
+        empty = _EMPTY_CELL.search(raw)
+        if empty is not None:
+            line = raw.count(b'\n', 0, empty.start()) + 1
+            raise InputError(f'{path}: line {line} has an empty cell (a separator with no '
+                             'value before it)')
+    lines = raw.splitlines()
     if b';' in raw and b',' in raw:
-        if b'.' in raw:
-            raise InputError(f'{path}: uses ";", "," and "." together: cannot tell which is the '
-                             'decimal mark')
-        raw = raw.replace(b',', b'.')
-    empty = _EMPTY_CELL.search(raw)
-    if empty is not None:
-        line = raw.count(b'\n', 0, empty.start()) + 1
-        raise InputError(f'{path}: line {line} has an empty cell (two separators with no value '
-                         'between them)')
-    raw = raw.translate(_SEPARATORS)
-    return [line.split() for line in raw.splitlines()]
+        for number, line in enumerate(lines):
+            if b';' in line and b',' in line:
+                if b'.' in line:
+                    raise InputError(f'{path}: line {number + 1} uses ";", "," and "." '
+                                     'together: cannot tell which is the decimal mark')
+                lines[number] = line.replace(b',', b'.')
+    return [line.translate(_SEPARATORS).split() for line in lines]
 
 
 def _read_text(path: str) -> PointCloudFields:
