@@ -11,6 +11,7 @@ from pathlib import Path
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 import numpy as np
 import pytest
@@ -318,6 +319,10 @@ def test_a_change_the_map_cannot_take_keeps_the_registrar_and_its_map(make_node,
     # Set back to a value that works, the node rebuilds and prepares the map again.
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
     until(lambda: node._registrar is not registrar, 'the rebuild')
+    # The status says so at once: the heartbeat no longer repeats the refusal's ERROR.
+    until(lambda: node._last_status.message == 'core parameters applied', 'the OK status')
+    assert node._last_status.level == DiagnosticStatus.OK
+    assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
     assert node._prepared is not None and node._prepared is not prepared
     drain(node, map_points)
     assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
@@ -621,3 +626,19 @@ def test_a_rejected_frame_reaches_transform_only_when_asked(make_node, map_point
     assert not [m for p, m in sent if p is node._pose_pub]    # ~/pose: accepted results only
     if publish_rejected:
         assert transforms[0].header.frame_id == 'map' and transforms[0].child_frame_id == 'camera'
+
+
+def test_a_cloud_stamped_ahead_of_the_node_clock_is_skipped(make_node, map_points):
+    # A sender whose clock runs a day ahead: its transform would be stamped in the future.
+    node = make_node(**{'ros.max_frame_age': 1.0, 'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    now = node.get_clock().now().to_msg()
+    cloud.header.stamp.sec, cloud.header.stamp.nanosec = now.sec + 86_400, now.nanosec
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_skipped'] >= 1, 'the refusal')
+    message = node._last_status.message
+    assert message.startswith('skipped: cloud is stamped 86')
+    assert 'ahead of the node clock' in message
+    assert node._counters['frames_processed'] == 0

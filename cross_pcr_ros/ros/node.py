@@ -406,6 +406,11 @@ class RegistrarNode(Node):
             self._cond.notify_all()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=10.0)
+            if self._worker.is_alive():
+                # A job cannot be interrupted half way (a map's preparation, a calibration's
+                # fit): it ends on its own and publishes nothing more.
+                self.get_logger().warning('the worker is still busy after 10 s; the node is '
+                                          'destroyed without waiting for it')
         self._package_logger.removeHandler(self._log_handler)
         self._package_logger.setLevel(self._saved_level)
         parallel.set_max_threads(None)  # the process's default again
@@ -670,7 +675,11 @@ class RegistrarNode(Node):
             self._unapplied = str(exc)
             self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
-        self._unapplied = None
+        refused, self._unapplied = self._unapplied, None
+        if refused is not None:
+            # The ERROR of the refused change would otherwise repeat on every heartbeat until
+            # a cloud or a map comes.
+            self._set_status(DiagnosticStatus.OK, 'core parameters applied', {}, None)
         gate = (self._registrar.config.pyramid.min_range, self._registrar.config.pyramid.max_range)
         self._registrar, self._prepared = registrar, prepared
         if not same:
@@ -784,6 +793,11 @@ class RegistrarNode(Node):
             if age > s.max_frame_age:
                 raise _Rejected('stale', f'cloud is {age:.3f} s old (ros.max_frame_age '
                                 f'{s.max_frame_age:g} s)')
+            if age < -s.max_frame_age:
+                # Stamped ahead of the node clock by more than a frame may age: a sender's
+                # clock that is off (its transform would be stamped in the future on /tf).
+                raise _Rejected('future stamp', f'cloud is stamped {-age:.3f} s ahead of the '
+                                f'node clock (ros.max_frame_age {s.max_frame_age:g} s)')
         want_colours = s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0
         try:
             if want_colours:
