@@ -642,3 +642,11 @@ def test_a_cloud_stamped_ahead_of_the_node_clock_is_skipped(make_node, map_point
     assert message.startswith('skipped: cloud is stamped 86')
     assert 'ahead of the node clock' in message
     assert node._counters['frames_processed'] == 0
+
+
+def test_an_all_nan_map_is_refused_with_its_size(make_node):
+    node = make_node()
+    node._on_map(map_msg(np.full((500, 3), np.nan, np.float32)))
+    until(lambda: 'map refused' in node._last_status.message, 'the refusal')
+    assert 'no finite point (of 500)' in node._last_status.message, node._last_status.message
+    assert node._last_status.level == DiagnosticStatus.ERROR and node._prepared is None
