@@ -281,7 +281,8 @@ registrar:
       # 1000]. (read-only)
       cloud_queue_size: 1
       # Refuse clouds whose stamp is older than this on the node clock (sim time aware), or further
-      # ahead of it (a sender whose clock is off); 0 = off. [s] Range [0, 3600].
+      # ahead of it (a sender whose clock is off); 0 = off. Not checked while a sim-time clock has
+      # not started (no /clock yet). [s] Range [0, 3600].
       max_frame_age: 0.0
       # Refuse clouds with fewer finite points. Range [1, 1e+08].
       min_points: 100

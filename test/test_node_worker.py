@@ -650,3 +650,38 @@ def test_an_all_nan_map_is_refused_with_its_size(make_node):
     until(lambda: 'map refused' in node._last_status.message, 'the refusal')
     assert 'no finite point (of 500)' in node._last_status.message, node._last_status.message
     assert node._last_status.level == DiagnosticStatus.ERROR and node._prepared is None
+
+
+def test_a_sim_time_clock_that_has_not_started_checks_no_age(make_node, map_points):
+    # use_sim_time before the first /clock: the node clock reads 0, and every cloud would be
+    # 'ahead' of it.
+    node = make_node(**{'use_sim_time': True, 'ros.max_frame_age': 1.0,
+                        'ros.camera_frame': 'camera'})
+    assert node.get_clock().now().nanoseconds == 0
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    cloud.header.stamp.sec = 1_700_000_000     # a driver on wall time
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_processed'] + node._counters['frames_skipped'] >= 1,
+          'the frame', timeout=120.0)
+    assert node._counters['frames_processed'] == 1, node._last_status.message
+    assert 'input_age_s' not in _status_values(node)
+
+
+def test_an_applied_change_replaces_only_the_refusal_status(make_node, map_points):
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=5.0)])[0].successful
+    until(lambda: 'core parameters not applied' in node._last_status.message, 'the refusal')
+    # A later, other ERROR (a map in a frame the node does not take) is what stays.
+    wrong = map_msg(map_points + np.float32(0.01), sec=2)
+    wrong.header.frame_id = 'elsewhere'
+    node._on_map(wrong)
+    until(lambda: 'map refused' in node._last_status.message, 'the map refusal')
+    registrar = node._registrar
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the rebuild')
+    assert 'map refused' in node._last_status.message
+    assert node._last_status.level == DiagnosticStatus.ERROR

@@ -446,6 +446,7 @@ def test_a_prior_that_rules_out_every_dense_candidate_leaves_the_guess(monkeypat
     result = registrar.register(pair.source, pair.target,
                                 init_T_target_source=pair.T_target_source)
     assert len(calls) == 2 and result.info['num_dense_candidates'] == 0
+    assert {'dense', 'svd'} <= set(result.timings_ms)   # the stages a frame always reports
     assert np.isfinite(result.T_target_source).all()
     rot, trans = relative_motion(pair.T_target_source, result.T_target_source)
     assert rot < 2 and trans < 0.05   # the guess, refined

@@ -137,9 +137,13 @@ def test_a_repeat_that_raised_does_not_fail_a_point_most_repeats_got_right():
     right = [(1.0, 50.0, 0.3, 0.01, True), (1.2, 52.0, 0.5, 0.02, True)]
     raised = (0.4, 40.0, math.nan, math.nan, False)
     point = scaling._point('source', 300_000, right + [raised])
-    assert point.rotation_error_deg == pytest.approx(0.4) and point.translation_error_m == \
-        pytest.approx(0.015)
+    assert point.rotation_error_deg == pytest.approx(0.5) and point.translation_error_m == \
+        pytest.approx(0.02)
     assert point.accepted == 2 and point.repeats == 3
-    # Most repeats raising: the point has no error figure (and so is not right).
+    # Most repeats raising, or one right among a wrong and a raising one: not right.
     point = scaling._point('source', 300_000, right[:1] + [raised, raised])
     assert math.isnan(point.rotation_error_deg) and math.isnan(point.translation_error_m)
+    wrong = (1.1, 50.0, 25.0, 0.5, False)
+    point = scaling._point('source', 300_000, right[:1] + [wrong, raised])
+    assert point.rotation_error_deg == pytest.approx(25.0)
+    assert point.translation_error_m == pytest.approx(0.5)

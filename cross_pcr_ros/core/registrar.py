@@ -888,6 +888,7 @@ class Registrar:
         if not len(dpairs):
             # The prior ruled out every dense candidate: no group to grow.
             clock.lap('dense')
+            clock.lap('svd')
             return np.zeros((0, 4, 4)), dpairs
         ds, dt = src.dense[dpairs[:, 0]], tgt.dense[dpairs[:, 1]]
         up = None

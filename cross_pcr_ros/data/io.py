@@ -31,9 +31,10 @@ RIGID_TOLERANCE = 1e-3
 _COMMENT = re.compile(rb'#[^\r\n]*')
 _SEPARATORS = bytes.maketrans(b',;', b'  ')
 #: Separators (and blanks) that end a line: empty trailing cells.
-_TRAILING_SEPARATORS = re.compile(rb'[ \t]*[,;][,; \t]*$', re.M)
-#: A separator at the start of a line or right after another one: an empty cell.
-_EMPTY_CELL = re.compile(rb'(?:^|[,;])[ \t]*[,;]', re.M)
+_TRAILING_SEPARATORS = re.compile(rb'[,;][,; \t]*$', re.M)
+#: A separator right after another one, or at the start of a line: an empty cell.
+_INNER_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
+_LEADING_EMPTY_CELL = re.compile(rb'^[ \t]*[,;]', re.M)
 
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
@@ -157,21 +158,32 @@ def _text_rows(path: str, raw: bytes) -> list[list[bytes]]:
     if b'#' in raw:
         raw = _COMMENT.sub(b'', raw)
     if b',' in raw or b';' in raw:
-        raw = _TRAILING_SEPARATORS.sub(b'', raw)
-        empty = _EMPTY_CELL.search(raw)
+        # The regular expressions only where a cheap search finds what they look for (they
+        # would take a third of the time of reading a large file).
+        if any(end in raw for end in (b',\n', b';\n', b' \n', b'\t\n')) or \
+                raw.rstrip(b' \t\n').endswith((b',', b';')):
+            raw = _TRAILING_SEPARATORS.sub(b'', raw)
+        empty = None
+        if any(pair in raw for pair in (b',,', b';;', b',;', b';,', b', ', b'; ', b',\t',
+                                        b';\t')):
+            empty = _INNER_EMPTY_CELL.search(raw)
+        if empty is None and (raw[:1] in (b',', b';', b' ', b'\t') or any(
+                start in raw for start in (b'\n,', b'\n;', b'\n ', b'\n\t'))):
+            empty = _LEADING_EMPTY_CELL.search(raw)
         if empty is not None:
             line = raw.count(b'\n', 0, empty.start()) + 1
             raise InputError(f'{path}: line {line} has an empty cell (a separator with no '
                              'value before it)')
-    lines = raw.splitlines()
     if b';' in raw and b',' in raw:
+        lines = raw.splitlines()
         for number, line in enumerate(lines):
             if b';' in line and b',' in line:
                 if b'.' in line:
                     raise InputError(f'{path}: line {number + 1} uses ";", "," and "." '
                                      'together: cannot tell which is the decimal mark')
                 lines[number] = line.replace(b',', b'.')
-    return [line.translate(_SEPARATORS).split() for line in lines]
+        raw = b'\n'.join(lines)
+    return [line.split() for line in raw.translate(_SEPARATORS).splitlines()]
 
 
 def _read_text(path: str) -> PointCloudFields:

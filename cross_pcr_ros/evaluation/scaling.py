@@ -306,10 +306,11 @@ def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = N
     arr = np.array([r[:4] for r in runs], dtype=np.float64)
 
     def error(column: np.ndarray) -> float:
-        # The median over the repeats that ran: one that raised (NaN) does not make the point
-        # fail while most of them answered; most of them raising does.
-        ran = column[np.isfinite(column)]
-        return float(np.median(ran)) if 2 * len(ran) > len(column) else math.nan
+        # A repeat that raised (NaN) counts as infinitely wrong: the median stays that of the
+        # repeats, so one raising does not fail a point that most repeats got right, and one
+        # right repeat does not pass a point that the others missed.
+        value = float(np.median(np.where(np.isnan(column), np.inf, column)))
+        return value if math.isfinite(value) else math.nan
 
     return Point(sweep=sweep, size=int(size), latency_s=float(np.median(arr[:, 0])),
                  peak_mib=float(np.median(arr[:, 1])),

@@ -680,10 +680,15 @@ class RegistrarNode(Node):
             self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
         refused, self._unapplied = self._unapplied, None
-        if refused is not None:
-            # The ERROR of the refused change would otherwise repeat on every heartbeat until
-            # a cloud or a map comes.
-            self._set_status(DiagnosticStatus.OK, 'core parameters applied', {}, None)
+        if refused is not None and self._last_status.message.startswith(
+                'core parameters not applied'):
+            # The refusal's ERROR would otherwise repeat on every heartbeat until a cloud or a
+            # map comes (a later, other status stays).
+            if prepared is None:
+                self._set_status(DiagnosticStatus.WARN, 'core parameters applied; waiting for '
+                                 'a map', {}, None)
+            else:
+                self._set_status(DiagnosticStatus.OK, 'core parameters applied', {}, None)
         gate = (self._registrar.config.pyramid.min_range, self._registrar.config.pyramid.max_range)
         self._registrar, self._prepared = registrar, prepared
         if not same:
@@ -791,8 +796,10 @@ class RegistrarNode(Node):
             raise _Rejected('no frame', 'cloud has an empty header.frame_id and '
                             'ros.camera_frame is empty')
         values['input_frame'] = frame_id
-        if s.max_frame_age > 0.0:
-            age = (self.get_clock().now() - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
+        now = self.get_clock().now()
+        # A sim-time clock that has not started (no /clock yet) reads 0: no age to measure.
+        if s.max_frame_age > 0.0 and now.nanoseconds > 0:
+            age = (now - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
             values['input_age_s'] = age
             if age > s.max_frame_age:
                 raise _Rejected('stale', f'cloud is {age:.3f} s old (ros.max_frame_age '

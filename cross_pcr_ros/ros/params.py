@@ -89,7 +89,8 @@ class NodeSettings:
         low=1, high=1000)
     max_frame_age: float = param(
         0.0, 'Refuse clouds whose stamp is older than this on the node clock (sim time '
-        'aware), or further ahead of it (a sender whose clock is off); 0 = off.', unit='s',
+        'aware), or further ahead of it (a sender whose clock is off); 0 = off. Not checked '
+        'while a sim-time clock has not started (no /clock yet).', unit='s',
         low=0.0, high=3600.0)
     min_points: int = param(
         100, 'Refuse clouds with fewer finite points.', low=1, high=100_000_000)
