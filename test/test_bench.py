@@ -441,6 +441,11 @@ def test_learned_methods_run_the_default_checkpoint_or_say_why_not(monkeypatch, 
             (record,) = dataset.records[method]
             assert not record.reason.startswith('error'), record.reason
             assert math.isfinite(record.time_s)
+    # A checkpoint the config names needs none shipped.
+    named = save_checkpoint(tmp_path / 'named.pt', net, config, {})
+    monkeypatch.setattr(extractor, 'DEFAULT_CHECKPOINT', tmp_path / 'absent.pt')
+    assert bench._unavailable(bench.LEARNED_METHODS, _fast_config().replace(
+        **{'features.checkpoint': str(named)})) == {}
     # A configured checkpoint that does not load: unavailable with the reason, not a run of
     # failures that reads as RR 0 %.
     broken = tmp_path / 'broken.pt'

@@ -1791,11 +1791,15 @@ def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
     out = {}
     learned_why: str | None = None
     if any(m in LEARNED_METHODS for m in methods):
-        learned_why = learned_availability()
+        from ..core import RegistrarConfig
+
+        named = (base or RegistrarConfig()).features.checkpoint
+        # A checkpoint the config names needs none shipped; the load below checks it.
+        learned_why = learned_availability() if not named else None
         if learned_why is None:
             # The checkpoint the run would use, loaded once: one that does not load makes the
             # method unavailable, not a row of failures that looks like a run.
-            from ..core import Registrar, RegistrarConfig
+            from ..core import Registrar
 
             try:
                 Registrar((base or RegistrarConfig()).replace(**LEARNED_OVERRIDES))
