@@ -90,23 +90,22 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     keys -= keys.min(axis=1, keepdims=True)
     dims = keys.max(axis=1) + 1
     cells = float(np.prod(dims, dtype=np.float64))
-    if cells >= 2.0 ** 63:
-        # One flat int64 key per voxel would wrap (a small voxel and a far stray): the voxels
-        # of the three keys themselves, in the same key order.
+    # One flat int64 key per voxel, unless it would wrap (a small voxel and a far stray).
+    flat = None if cells >= 2.0 ** 63 else (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
+    if flat is None:
+        # The voxels of the three keys themselves, in the same key order.
         _, inverse, counts = np.unique(keys, axis=1, return_inverse=True, return_counts=True)
         inverse = inverse.reshape(-1)
     elif cells <= DENSE_GRID_CELLS_PER_POINT * len(points):
         # A depth frame's box holds few cells per point: mark the occupied cells on the grid
         # itself and number them in key order, as the sort below does, in linear time (5 bytes
         # per cell, about what the sort needs per point).
-        flat = (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
         occupied = np.zeros(int(cells), dtype=bool)
         occupied[flat] = True
         rank = np.cumsum(occupied, dtype=np.int32 if cells < 2**31 else np.int64)
         inverse = rank[flat] - 1
         counts = np.bincount(inverse)
     else:
-        flat = (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
         _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     # bincount sums per voxel several times faster than np.add.at.
     sums = np.stack([np.bincount(inverse, weights=c, minlength=len(counts)) for c in columns],

@@ -42,6 +42,27 @@ def tokens_per_row(rows: list[bytes]) -> np.ndarray:
     return np.bincount(np.searchsorted(breaks, starts), minlength=len(rows))
 
 
+def row_tokens(path: str, rows: list[bytes], count: int, width: int, names: list[str], *,
+               kind: str, item: str) -> list[bytes]:
+    """The tokens of the first ``count`` of ``rows``, each of which must hold ``width`` values
+    (a line with a value too many or too few would shift every later one).
+
+    :param names: the fields a row holds, named in errors; ``kind``: the format (``'PCD'``);
+        ``item``: what a row is (``'point'``).
+    :raises InputError: fewer rows than ``count``, or a row of another width.
+    """
+    if len(rows) < count:
+        raise InputError(f'{path}: {kind} ascii data has {len(rows)} {item} lines, {count} '
+                         'expected')
+    rows = rows[:count]
+    per_row = tokens_per_row(rows)
+    if (per_row != width).any():
+        bad = int(np.argmax(per_row != width))
+        raise InputError(f'{path}: {kind} ascii {item} {bad} has {per_row[bad]} values, '
+                         f'{width} expected ({" ".join(names)})')
+    return b' '.join(rows).split()
+
+
 def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
     """A file's (..., 3) coordinates as float32, or as float64 when they are stored in float64
     and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM:

@@ -141,7 +141,7 @@ def _numeric(tokens: list[bytes]) -> bool:
     return True
 
 
-def _text_rows(path: str, raw: bytes) -> list[list[bytes]]:
+def _tokenised_rows(path: str, raw: bytes) -> list[list[bytes]]:
     """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate;
     on a line separated by semicolons, a comma is a decimal comma (a spreadsheet export of a
     locale that writes 1,5). Separators at the end of a line (empty trailing cells) and a
@@ -192,7 +192,7 @@ def _read_text(path: str) -> PointCloudFields:
             raw = f.read()
     except OSError as err:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
-    rows = _text_rows(path, raw)
+    rows = _tokenised_rows(path, raw)
     numbers = [i for i, r in enumerate(rows, start=1) if r]
     rows = [r for r in rows if r]
     if rows and not _numeric(rows[0]):
@@ -333,7 +333,7 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
             raw = f.read()
     except OSError as err:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
-    rows = [r for r in _text_rows(path, raw) if r]
+    rows = [r for r in _tokenised_rows(path, raw) if r]
     if len(rows) != 4 or any(len(r) != 4 for r in rows):
         raise InputError(f'{path}: expected 4 rows of 4 numbers, got rows of '
                          f'{[len(r) for r in rows]} numbers')

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields, read_bytes, stored_coordinates, text_rows, tokens_per_row
+from .fields import PointCloudFields, read_bytes, row_tokens, stored_coordinates, text_rows
 from .lzf import lzf_compress, lzf_decompress
 from .ply import colors_to_uint8
 
@@ -169,19 +169,9 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
 
 def _read_ascii(path: str, body: bytes, dtype: np.dtype, points: int) -> np.ndarray:
     columns = sum(int(np.prod(dtype[name].shape)) for name in dtype.names)
-    # One point per line: a line with a value too many or too few is an error, where a flat
-    # stream of values would shift every later point.
-    rows = text_rows(body)
-    if len(rows) < points:
-        raise InputError(f'{path}: PCD ascii data has {len(rows)} point lines, {points} '
-                         'expected')
-    rows = rows[:points]
-    per_row = tokens_per_row(rows)
-    if (per_row != columns).any():
-        bad = int(np.argmax(per_row != columns))
-        raise InputError(f'{path}: PCD ascii point {bad} has {per_row[bad]} values, {columns} '
-                         f'expected ({" ".join(dtype.names)})')
-    tokens = b' '.join(rows).split()
+    # One point per line, not a flat stream of values.
+    tokens = row_tokens(path, text_rows(body), points, columns, list(dtype.names), kind='PCD',
+                        item='point')
     try:
         values = np.array(tokens, dtype=np.float64).reshape(points, columns)
     except ValueError:

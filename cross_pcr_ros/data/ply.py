@@ -16,7 +16,7 @@ import re
 import numpy as np
 
 from ..core.errors import InputError
-from .fields import PointCloudFields, read_bytes, stored_coordinates, text_rows, tokens_per_row
+from .fields import PointCloudFields, read_bytes, row_tokens, stored_coordinates, text_rows
 
 _TYPES = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1',
           'short': 'i2', 'int16': 'i2', 'ushort': 'u2', 'uint16': 'u2',
@@ -128,17 +128,9 @@ def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
     lines = text_rows(body)
     start = sum(e.count for e in elements[:vertex_at])
     vertex = elements[vertex_at]
-    rows = lines[start:start + vertex.count]
     width = len(vertex.properties)
-    if len(rows) < vertex.count:
-        raise InputError(f'{path}: PLY ascii data has {len(rows)} vertex lines, '
-                         f'{vertex.count} expected')
-    per_row = tokens_per_row(rows)
-    if (per_row != width).any():
-        bad = int(np.argmax(per_row != width))
-        raise InputError(f'{path}: PLY ascii vertex {bad} has {per_row[bad]} values, '
-                         f'{width} expected ({" ".join(n for n, _ in vertex.properties)})')
-    tokens = b' '.join(rows).split()
+    tokens = row_tokens(path, lines[start:], vertex.count, width,
+                        [n for n, _ in vertex.properties], kind='PLY', item='vertex')
     try:
         values = np.array(tokens, dtype=np.float64).reshape(vertex.count, width)
     except ValueError as err:

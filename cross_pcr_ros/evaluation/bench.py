@@ -1791,18 +1791,16 @@ def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
     out = {}
     learned_why: str | None = None
     if any(m in LEARNED_METHODS for m in methods):
-        from ..core import RegistrarConfig
+        from ..core import Registrar, RegistrarConfig
 
-        named = (base or RegistrarConfig()).features.checkpoint
+        config = base or RegistrarConfig()
         # A checkpoint the config names needs none shipped; the load below checks it.
-        learned_why = learned_availability() if not named else None
+        learned_why = None if config.features.checkpoint else learned_availability()
         if learned_why is None:
             # The checkpoint the run would use, loaded once: one that does not load makes the
             # method unavailable, not a row of failures that looks like a run.
-            from ..core import Registrar
-
             try:
-                Registrar((base or RegistrarConfig()).replace(**LEARNED_OVERRIDES))
+                Registrar(config.replace(**LEARNED_OVERRIDES))
             except Exception as exc:
                 learned_why = f'the checkpoint does not load: {type(exc).__name__}: {exc}'
     for method in methods:

@@ -621,10 +621,10 @@ class RegistrarNode(Node):
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
                 points = pointcloud2_to_xyz(payload, drop_origin=True, large_as_float64=True)
-                total = int(payload.width) * int(payload.height)
                 if len(points) == 0:
                     # Said here: the core sees only the finite points, and would say 0 of 0.
-                    raise InputError(f'the map message has no finite point (of {total})')
+                    raise InputError('the map message has no finite point (of '
+                                     f'{int(payload.width) * int(payload.height)})')
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
             self.get_logger().error(f'map refused: {exc}')
