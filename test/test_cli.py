@@ -29,6 +29,8 @@ from cross_pcr_ros.evaluation.evaluate import load_manifest
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / 'shared' / 'data'
 DEMO = DATA / '3dmatch' / 'geotransformer_demo'
+needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
+                                reason='shared data folder not found')
 
 RESULT_KEYS = {'T_target_source', 'fitness', 'inlier_rmse', 'num_correspondences', 'num_inliers',
                'accepted', 'reason', 'timings_ms'}
@@ -476,6 +478,7 @@ def test_evaluate_synthetic_pairs_with_gravity(capsys, fake, tmp_path):
 
 
 # -- end to end on real pairs ---------------------------------------------------------------------
+@needs_data
 def test_register_real_pair(capsys, tmp_path):
     out_json = tmp_path / 'result.json'
     corr = tmp_path / 'corr.ply'
@@ -491,6 +494,7 @@ def test_register_real_pair(capsys, tmp_path):
     assert len(read_point_cloud(corr)) == 2 * result['num_correspondences']
 
 
+@needs_data
 def test_evaluate_real_pairs(capsys, tmp_path):
     shared = json.loads((DATA / 'manifest.json').read_text())
     demo = dict(shared[0], source=str(DATA / shared[0]['source']),

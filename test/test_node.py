@@ -47,9 +47,6 @@ TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 #: Type hash of tf2_msgs/msg/TFMessage in ROS 2 Jazzy (as a real install advertises it).
 JAZZY_TF_MESSAGE_HASH = 'RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087'
 
-pytestmark = pytest.mark.skipif(not MAP_FILE.is_file(), reason='shared 3DMatch data missing')
-
-
 def _env(domain_id: int, **extra: str) -> dict:
     path = [str(ROOT)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]
     return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONPATH=os.pathsep.join(path),
@@ -154,6 +151,8 @@ def _transform_of(msg: TransformStamped) -> np.ndarray:
 @pytest.fixture(scope='module')
 def scene():
     """(map points, camera points with NaN rows, T_map_camera ground truth)."""
+    if not MAP_FILE.is_file():
+        pytest.skip('shared 3DMatch data missing')
     map_points = np.load(MAP_FILE).astype(np.float32)
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler('zyx', [40.0, 10.0, -5.0], degrees=True).as_matrix()

@@ -25,9 +25,6 @@ from cross_pcr_ros.ros.pointcloud2 import xyz_to_pointcloud2
 ROOT = Path(__file__).resolve().parents[1]
 MAP_FILE = ROOT / '..' / 'shared' / 'data' / '3dmatch' / 'geotransformer_demo' / 'ref.npy'
 
-pytestmark = pytest.mark.skipif(not MAP_FILE.exists(), reason='shared data not found')
-
-
 @pytest.fixture
 def make_node(new_domain_id):
     context = rclpy.Context()
@@ -48,6 +45,8 @@ def make_node(new_domain_id):
 
 @pytest.fixture(scope='module')
 def map_points() -> np.ndarray:
+    if not MAP_FILE.is_file():
+        pytest.skip('shared 3DMatch data missing')
     return np.load(MAP_FILE).astype(np.float32)
 
 

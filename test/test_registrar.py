@@ -20,6 +20,9 @@ needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').exists(),
 
 
 def load_pair(name):
+    """A real pair of the manifest (skips the test when the shared data is missing)."""
+    if not (DATA / 'manifest.json').exists():
+        pytest.skip('shared data folder not found')
     entry = next(e for e in json.loads((DATA / 'manifest.json').read_text())
                  if e['name'] == name)
     src = np.load(DATA / entry['source'])[:, :3].astype(np.float32)
