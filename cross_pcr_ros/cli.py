@@ -44,6 +44,7 @@ import json
 import logging
 import math
 from pathlib import Path
+import re
 import sys
 import tempfile
 import textwrap
@@ -70,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: arguments without the program name (``None``: ``sys.argv[1:]``).
     :returns: the exit status (0 ran, 2 bad input, 130 interrupted).
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = _glue_negative_vectors(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -462,6 +463,9 @@ def _cmd_register(args: argparse.Namespace) -> int:
 
     config = _load_config(args)
     # The outputs are checked before the registration runs, so that its result is not lost.
+    _distinct_outputs([(args.output, '--output'), (args.correspondences, '--correspondences')],
+                      [(args.source, 'the source'), (args.target, 'the target'),
+                       (args.init, '--init')])
     if args.output is not None:
         _writable(args.output, '--output')
     if args.correspondences is not None:
@@ -529,17 +533,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                          f'{len(targets)} targets')
     if args.min_samples < 1:
         raise InputError(f'--min-samples must be at least 1, got {args.min_samples}')
+    # As tf2 names frames: no leading '/', and no blank or quote inside (the outputs put the
+    # names into a URDF and a shell command line).
     parent, child = (name.strip().lstrip('/') for name in (args.parent_frame, args.child_frame))
     if not parent or not child or parent == child:
         raise InputError(f'--parent-frame and --child-frame must be two different non-empty '
                          f'frame names, got {args.parent_frame!r} and {args.child_frame!r} '
                          '(tf2 refuses a transform from a frame to itself)')
+    for name, option in ((parent, '--parent-frame'), (child, '--child-frame')):
+        if re.search(r'[\s\'"]', name):
+            raise InputError(f'{option}: a frame name has no blank or quote, got {name!r}')
     for path in list(args.sources) + targets:
         _existing(path, 'cloud')
     if args.init is None and (args.radius_m is not None or args.radius_deg is not None):
         raise InputError('--radius-m and --radius-deg need --init (they bound the registrations '
                          'around it)')
     config = _load_config(args)
+    _distinct_outputs([(args.output, '--output'), (args.results, '--results')],
+                      [(path, 'a recording') for path in list(args.sources) + targets]
+                      + [(args.init, '--init')])
     for path, what in ((args.output, '--output'), (args.results, '--results')):
         if path is not None:
             _writable(path, what)   # before the registrations, not after them
@@ -635,17 +647,18 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         rot, trans = relative_motion(final, np.asarray(records[k]['T_target_source']))
         records[k].update({'rotation_deviation_deg': float(rot),
                            'translation_deviation_m': float(trans)})
-    document['extrinsic'] = extrinsic_dict(final, args.parent_frame, args.child_frame,
-                                           average=average, joint=joint)
+    document['extrinsic'] = extrinsic_dict(final, parent, child, average=average, joint=joint)
     if average is not None and joint is not None:
         moved = relative_motion(final, average.T_parent_child)
         document['extrinsic']['joint']['from_average'] = {
             'rotation_deg': round(float(moved[0]), 4), 'translation_m': round(float(moved[1]), 5)}
     _print_extrinsic(document['extrinsic'])
     if args.output is not None:
+        from .data.io import write_text_whole
+
         _parent(args.output)
-        args.output.write_text(extrinsic_yaml(final, args.parent_frame, args.child_frame,
-                                              average=average, joint=joint))
+        write_text_whole(args.output, extrinsic_yaml(final, parent, child, average=average,
+                                                     joint=joint))
         _log.info('wrote %s', args.output)
     if args.results is not None:
         _write_json(args.results, document)
@@ -1180,11 +1193,11 @@ def _parse_override(text: str) -> tuple[str, Any]:
     if not sep or not key:
         raise argparse.ArgumentTypeError(f'expected KEY=VALUE, got {text!r}')
     raw = raw.strip()
-    try:
-        value = yaml.safe_load(raw) if raw else ''
-    except yaml.YAMLError as exc:
-        from .core.config import yaml_error
+    from .core.config import yaml_error, yaml_load
 
+    try:
+        value = yaml_load(raw) if raw else ''
+    except yaml.YAMLError as exc:
         raise argparse.ArgumentTypeError(f'cannot parse the value of {key}: '
                                          f'{yaml_error(exc)}') from None
     if isinstance(value, bool) and raw.lower() not in ('true', 'false'):
@@ -1192,6 +1205,34 @@ def _parse_override(text: str) -> tuple[str, Any]:
         # and yes as the strings they are here.
         value = raw
     return key, value
+
+
+#: Options whose value is a vector ``X,Y,Z`` (see :func:`_glue_negative_vectors`).
+VECTOR_OPTIONS = ('--gravity',)
+
+
+def _glue_negative_vectors(argv: list[str]) -> list[str]:
+    """``--gravity -0.1,0.99,0.05`` as ``--gravity=-0.1,0.99,0.05``: argparse takes a value
+    that starts with ``-`` and is not a plain number for an option (an IMU's down vector often
+    has a negative first component)."""
+    out: list[str] = []
+    args = iter(argv)
+    for item in args:
+        if item == '--':
+            out.append(item)
+            out.extend(args)
+            break
+        if item in VECTOR_OPTIONS:
+            value = next(args, None)
+            if value is not None and re.match(r'-[\d.]', value) and ',' in value:
+                out.append(f'{item}={value}')
+                continue
+            out.append(item)
+            if value is not None:
+                out.append(value)
+            continue
+        out.append(item)
+    return out
 
 
 def _vector3(text: str) -> tuple[float, float, float]:
@@ -1242,6 +1283,36 @@ def _calibration_radii(args: argparse.Namespace) -> tuple[float, float]:
 
     return (CALIBRATION_RADIUS_M if args.radius_m is None else args.radius_m,
             CALIBRATION_RADIUS_DEG if args.radius_deg is None else args.radius_deg)
+
+
+def _distinct_outputs(outputs: list[tuple[Path | None, str]],
+                      inputs: list[tuple[Path | None, str]]) -> None:
+    """Refuse two outputs that are one file, and an output that is one of the inputs (it would
+    be overwritten). ``None`` paths (not given) are left out."""
+    from .core.errors import InputError
+
+    seen: list[tuple[Path, str, bool]] = []
+    for path, what, is_output in ([(p, w, True) for p, w in outputs]
+                                  + [(p, w, False) for p, w in inputs]):
+        if path is None:
+            continue
+        for other, other_what, other_output in seen:
+            if not (is_output or other_output) or not _same_file(path, other):
+                continue
+            if is_output and other_output:
+                raise InputError(f'{other_what} and {what} are the same file ({path}): one '
+                                 'would replace the other')
+            raise InputError(f'{other_what} is {what} ({path}): writing it would overwrite '
+                             f'{what}')
+        seen.append((path, what, is_output))
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    import os
+
+    if a.exists() and b.exists():
+        return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
 
 
 def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) -> None:

@@ -153,6 +153,12 @@ def test_baseline_names_match_the_registry():
     ('features.device=cuda:0', 'features.device', 'cuda:0'),
     ('a.b=x=y', 'a.b', 'x=y'),
     (' seed = 3', 'seed', 3),
+    # YAML 1.2, as ROS reads parameters: no octal from a leading 0, no base 60, no '_' digits.
+    ('seed=010', 'seed', 10),
+    ('search.yaw_steps=1:20', 'search.yaw_steps', '1:20'),
+    ('seed=1_000', 'seed', '1_000'),
+    ('seed=0o17', 'seed', 15),
+    ('acceptance.tau=1e-2', 'acceptance.tau', 0.01),
 ])
 def test_set_values_parse_as_yaml_scalars(text, key, value):
     assert cli._parse_override(text) == (key, value)
@@ -212,6 +218,26 @@ def test_register_passes_gravity(capsys, fake, clouds):
         code, _, err = _run(capsys, 'register', *clouds, '--gravity', bad)
         assert code == 2 and '--gravity' in err
     assert fake.calls[-1]['height'] is None
+    # A negative first component, as an IMU's down often has, with or without '='.
+    for argv in (['--gravity', '-0.1,0.99,0.05'], ['--gravity=-0.1,0.99,0.05']):
+        code, _, err = _run(capsys, 'register', *clouds, *argv)
+        assert code == 0, err
+        assert fake.calls[-1]['gravity'] == (-0.1, 0.99, 0.05)
+
+
+def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds, tmp_path):
+    source, target = clouds
+    out = tmp_path / 'out.json'
+    _user_error(capsys, 'register', source, target, '-o', out, '--correspondences',
+                tmp_path / '.' / 'out.json', match='--output and --correspondences are the same')
+    _user_error(capsys, 'register', source, target, '--correspondences', source,
+                match='--correspondences is the source')
+    _user_error(capsys, 'calibrate', source, '-t', target, '-o', out, '--results', out,
+                match='--output and --results are the same file')
+    _user_error(capsys, 'calibrate', source, '-t', target, '-o', target,
+                match='--output is a recording')
+    assert not fake.calls and not out.exists()
+    np.testing.assert_array_equal(np.load(source).shape, (500, 3))   # untouched
 
 
 def test_register_crops_the_target_around_the_guess(capsys, fake, clouds, tmp_path):
@@ -719,6 +745,34 @@ def test_calibrate_refuses_a_frame_to_itself(capsys, rig):
     for parent, child in (('lidar', 'lidar'), ('/lidar', 'lidar'), ('', 'camera')):
         _user_error(capsys, 'calibrate', sources[0], '-t', targets[0], '--parent-frame', parent,
                     '--child-frame', child, match='two different non-empty frame names')
+    for name in ('velo dyne', 'lidar"', "cam'"):
+        _user_error(capsys, 'calibrate', sources[0], '-t', targets[0], '--parent-frame', name,
+                    match='a frame name has no blank or quote')
+
+
+def test_calibrate_writes_frame_names_as_tf2_names_them(capsys, rig, monkeypatch):
+    """A leading '/' and blanks around the names are what was checked, so what is written;
+    the extrinsic file is written whole (through a file beside it)."""
+    import cross_pcr_ros.data.io as io
+
+    folder, sources, targets, _ = rig
+    written = []
+    whole = io.write_text_whole
+    monkeypatch.setattr(io, 'write_text_whole', lambda path, text: (written.append(path),
+                                                                    whole(path, text)))
+    out_yaml, out_json = folder / 'slash.yaml', folder / 'slash.json'
+    code, out, err = _run(capsys, 'calibrate', *sources[:2], '-t', targets[0], '-t', targets[1],
+                          '--init', folder / 'cad.txt', '--min-samples', 3, '--parent-frame',
+                          '/velodyne ', '--child-frame', ' camera_optical', '--output', out_yaml,
+                          '--results', out_json)
+    assert code == 0, err
+    assert out_yaml in written
+    text = out_yaml.read_text()
+    data = yaml.safe_load(text)
+    assert (data['parent_frame'], data['child_frame']) == ('velodyne', 'camera_optical')
+    assert '/velodyne' not in text and '/velodyne' not in out
+    extrinsic = json.loads(out_json.read_text())['extrinsic']
+    assert (extrinsic['parent_frame'], extrinsic['child_frame']) == ('velodyne', 'camera_optical')
 
 
 def test_calibrate_evaluate_and_benchmarks_check_their_outputs_first(tmp_path, capsys):

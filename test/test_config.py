@@ -80,6 +80,30 @@ def test_ros_parameter_files_merge_wildcard_and_node_sections(tmp_path):
         RegistrarConfig.from_yaml(path)
 
 
+def test_ros_parameter_files_may_set_rclpy_parameters_for_every_node(tmp_path):
+    """use_sim_time and the like are rclpy's, which a /** section often sets for all nodes."""
+    path = tmp_path / 'params.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    use_sim_time: true\n    seed: 3\n'
+                    'registrar:\n  ros__parameters:\n    start_type_description_service: false\n'
+                    '    qos_overrides:\n      /map:\n        subscription:\n'
+                    '          reliability: reliable\n')
+    assert RegistrarConfig.from_yaml(path).seed == 3
+    path.write_text('use_sim_time: true\n')   # a plain core file has no such key
+    with pytest.raises(ConfigError, match='unknown config key use_sim_time'):
+        RegistrarConfig.from_yaml(path)
+
+
+def test_config_files_read_numbers_as_yaml_1_2(tmp_path):
+    """As ROS reads a parameter file: 010 is ten, not octal eight; 1:20 is not base 60."""
+    path = tmp_path / 'c.yaml'
+    path.write_text('seed: 010\nsparse:\n  top_k: 0x4\n')
+    config = RegistrarConfig.from_yaml(path)
+    assert (config.seed, config.sparse.top_k) == (10, 4)
+    path.write_text('seed: 1:20\n')
+    with pytest.raises(ConfigError, match='seed'):
+        RegistrarConfig.from_yaml(path)
+
+
 def test_odd_keys_and_values_are_config_errors_or_taken():
     import numpy as np
     with pytest.raises(ConfigError, match='unknown config key'):

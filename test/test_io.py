@@ -321,6 +321,36 @@ def _rigid(seed=0):
     return T
 
 
+def test_upper_case_npy_names_are_written_as_given(tmp_path):
+    """numpy appends .npy to a name that does not end in a lower-case .npy."""
+    points, _ = _cloud(20)
+    write_point_cloud(tmp_path / 'cloud.NPY', points)
+    write_transform(tmp_path / 'T.NPY', _rigid())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['T.NPY', 'cloud.NPY']
+    np.testing.assert_array_equal(read_point_cloud(tmp_path / 'cloud.NPY'), points)
+
+
+def test_a_failed_whole_write_names_its_file_and_keeps_the_old_one(tmp_path):
+    """A write cut short (here by a file size limit) leaves the old file and says which."""
+    import subprocess
+    import sys
+
+    path = tmp_path / 'out.yaml'
+    path.write_text('old\n')
+    code = ('import resource, sys\n'
+            'resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))\n'
+            'from cross_pcr_ros.data.io import write_text_whole\n'
+            'try:\n'
+            '    write_text_whole(sys.argv[1], "x" * 100000)\n'
+            'except OSError as exc:\n'
+            '    print(exc.filename)\n')
+    out = subprocess.run([sys.executable, '-c', code, str(path)], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert out.stdout.strip() == str(path), out.stderr
+    assert path.read_text() == 'old\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out.yaml']
+
+
 @pytest.mark.parametrize('name', ['T.txt', 'T.npy', 'T_gt.log'])
 def test_transform_round_trip(tmp_path, name):
     T = _rigid()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+import functools
 import numbers
 import re
 from pathlib import Path
@@ -132,7 +133,8 @@ class SparseMatchingConfig:
         20, 'Refined correspondences kept per key correspondence.', low=1, high=500)
     max_candidates: int = param(
         4000, 'Cap on candidate sparse correspondences (highest similarity kept); the '
-        'consistency matrices are its square (10000: 400 MB each).', low=16, high=10_000)
+        'consistency matrices are its square (the spectral step peaks at four float32 K x K '
+        'tables: 256 MB at 4000, 1.6 GB at 10000).', low=16, high=10_000)
 
 
 @dataclass(frozen=True)
@@ -478,9 +480,55 @@ def leaf_specs(cls: type = RegistrarConfig, prefix: str = '') -> Iterator[LeafSp
 #: names it.
 NODE_NAME = 'registrar'
 
+#: Parameters rclpy declares on every node, which a ROS 2 parameter file often sets for all
+#: nodes (``/**: ros__parameters: {use_sim_time: true}``): left out of the core config.
+RCLPY_PARAMETERS = ('use_sim_time', 'start_type_description_service', 'qos_overrides')
+
 #: A YAML 1.2 float without a dot or with an exponent only (``1e-2``), which PyYAML's YAML 1.1
 #: reads as a string.
 _YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?')
+
+
+def yaml_load(text: str) -> Any:
+    """``yaml.safe_load`` with numbers read as YAML 1.2 (and ROS parameter files) read them:
+    ``010`` is ten (not octal eight), ``1:20`` and ``1_000`` are strings (not base 60 or a
+    thousand), ``0o17`` and ``0x1f`` are octal and hexadecimal, ``1e-2`` is a float."""
+    return _yaml12_loader().load_text(text)
+
+
+@functools.lru_cache(maxsize=1)
+def _yaml12_loader() -> Any:
+    import yaml
+
+    int_tag, float_tag = 'tag:yaml.org,2002:int', 'tag:yaml.org,2002:float'
+
+    class Loader(yaml.SafeLoader):
+        @classmethod
+        def load_text(cls, text: str) -> Any:
+            loader = cls(text)
+            try:
+                return loader.get_single_data()
+            finally:
+                loader.dispose()
+
+    Loader.yaml_implicit_resolvers = {
+        first: [(tag, rx) for tag, rx in resolvers if tag not in (int_tag, float_tag)]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(int_tag, re.compile(r'^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$'),
+                                 list('-+0123456789'))
+    Loader.add_implicit_resolver(
+        float_tag, re.compile(r'^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?'
+                              r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$'),
+        list('-+0123456789.'))
+
+    def construct_int(loader: Any, node: Any) -> int:
+        text = loader.construct_scalar(node)
+        if text.startswith(('0o', '0x')):
+            return int(text[2:], 8 if text[1] == 'o' else 16)
+        return int(text, 10)
+
+    Loader.add_constructor(int_tag, construct_int)
+    return Loader
 
 
 def yaml12_float(value: Any) -> Any:
@@ -506,7 +554,7 @@ def load_yaml_tree(path: str | Path) -> dict[str, Any]:
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8')) or {}
+        data = yaml_load(path.read_text(encoding='utf-8')) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f'cannot read config file {path}: {yaml_error(exc)}') from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -556,6 +604,8 @@ def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[
             raise ConfigError(f'{path}: the ros__parameters of {name} must be a mapping, '
                               f'got {type(parameters).__name__}')
         _merge(merged, _unflatten(parameters))
+    for name in RCLPY_PARAMETERS:   # every node's, not the registrar's
+        merged.pop(name, None)
     return merged
 
 

@@ -141,8 +141,15 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     for rows in members:
         occupied = np.zeros(tuple(n_b), dtype=bool)
         occupied[tuple(target_cells[rows].T)] = True
-        # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
-        field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2).astype(np.float32)
+        if not occupied.any():
+            # A channel without a target cell (a map with walls of one direction only) supports
+            # nothing; the distance transform of an empty grid would measure to a cell beside
+            # its corner.
+            field = np.zeros(tuple(n_b), dtype=np.float32)
+        else:
+            # A likelihood field: exp(-d^2 / 2) for a cell d cells from the nearest occupied one.
+            field = np.exp(-0.5 * ndimage.distance_transform_edt(~occupied) ** 2
+                           ).astype(np.float32)
         field_hats.append(fft.rfftn(field, size, workers=WORKERS))
 
     allowed_z = None
@@ -187,11 +194,12 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
             if not np.isfinite(flat[f]):
                 break
             d = np.array(np.unravel_index(f, corr.shape))
-            if any(np.abs(d - e).max() < min_gap for e in kept):
-                continue
-            kept.append(d)
-            # Shifts past the grid's end wrap around: they are the negative ones.
+            # Shifts past the grid's end wrap around: they are the negative ones (the peaks
+            # are kept apart by their shifts, so -1 and 0 are neighbours).
             shift = np.where(d > np.asarray(size) - n_a, d - np.asarray(size), d)
+            if any(np.abs(shift - e).max() < min_gap for e in kept):
+                continue
+            kept.append(shift)
             t = b_lo + shift * cell - a_lo  # a source cell i lands on target cell i + shift
             T = np.eye(4)
             T[:3, :3] = U.T @ Rz @ U

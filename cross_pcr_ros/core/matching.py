@@ -18,7 +18,8 @@ from .parallel import thread_map
 #: Column blocks of :func:`dense_groups` scored (on the thread pool) between two merges.
 DENSE_BLOCKS_PER_MERGE = 8
 #: Farthest coordinate [m] from the centre of a pairwise-distance block that float32 computes:
-#: the expanded form's error at a zero distance is about 5e-4 times the reach (1 cm at 20 m).
+#: the expanded form's error at a zero distance is up to about 7.5e-4 times the reach (measured:
+#: 2.8 mm at 5 m, 11 mm at 15 m; about 1.5 cm at 20 m).
 #: Blocks reaching further (candidates spread over a large map) are computed in float64.
 PAIRWISE_FLOAT32_REACH = 20.0
 

@@ -3,8 +3,13 @@
 Most of a registration's time is spent in numpy and KD-tree calls on arrays of thousands of
 rows, which release the GIL, so independent chunks of work (row blocks of a descriptor table,
 column blocks of a consistency matrix) run side by side on threads. Results never depend on the
-number of threads: every caller splits its work into the same chunks and combines them in the
-same order.
+number of threads of this pool: every caller splits its work into the same chunks and combines
+them in the same order. The BLAS library's own threads are another matter: OpenBLAS sums a
+matrix product in an order that depends on its thread count (``OPENBLAS_NUM_THREADS``, by
+default the machine's cores), and scores that tie exactly in real arithmetic (inliers
+consistent with the same keys) can then rank in another order in their last bit. Runs on
+machines with other core counts can so differ in a few hypotheses; pin the BLAS threads for
+bit-identical reruns across machines.
 
 The pool has :func:`max_threads` workers: the count given to :func:`set_max_threads` (the
 node's ``ros.threads``), else the ``CROSS_PCR_THREADS`` environment variable when set (``1`` =

@@ -46,9 +46,20 @@ def write_text_whole(path: str | os.PathLike, text: str) -> None:
         with open(partial, 'w') as handle:
             handle.write(text)
         os.replace(partial, target)
+    except OSError as exc:
+        if exc.filename is None:   # a failed write names no file: name the one asked for
+            raise OSError(exc.errno, exc.strerror or str(exc), target) from exc
+        raise
     finally:
         if os.path.exists(partial):
             os.unlink(partial)
+
+
+def _save_npy(path: str, array: np.ndarray) -> None:
+    """``np.save`` to exactly ``path``: given a name, numpy appends ``.npy`` unless the name
+    ends in a lower-case ``.npy`` (``cloud.NPY`` would become ``cloud.NPY.npy``)."""
+    with open(path, 'wb') as handle:
+        np.save(handle, array)
 
 
 def _extension(path: str, allowed: tuple[str, ...]) -> str:
@@ -268,7 +279,7 @@ def write_point_cloud(path: str | os.PathLike, points: np.ndarray,
         write_ply(path, xyz.reshape(-1, 3), None if rgb is None else rgb.reshape(-1, 3))
     elif ext == '.npy':
         table = xyz if rgb is None else np.concatenate([xyz, rgb.astype(np.float32)], axis=-1)
-        np.save(path, table)
+        _save_npy(path, table)
     else:
         table = xyz.reshape(-1, 3).astype(np.float64)
         fmt = ['%.9g'] * 3
@@ -354,6 +365,6 @@ def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:
     path = os.fspath(path)
     T = check_rigid(T, name=path)
     if path.lower().endswith('.npy'):
-        np.save(path, T)
+        _save_npy(path, T)
     else:
         np.savetxt(path, T, fmt='%.17g')
