@@ -138,6 +138,45 @@ def test_with_normals_a_point_scores_only_on_surfaces_of_its_orientation(tilted)
     assert not at_decoy.any() or scores[at_decoy].max() < 0.5 * scores[0]
 
 
+def test_an_orientation_channel_the_map_lacks_supports_nothing():
+    """A map with walls of one direction only (and a floor): a source wall of the other
+    direction has no surface of its orientation to land on, wherever it goes."""
+    rng = np.random.default_rng(0)
+    yz = rng.uniform([0, 0], [10, 3], (3000, 2))
+    walls = np.vstack([np.c_[np.zeros(3000), yz], np.c_[np.full(3000, 4.0), yz]])
+    floor = np.c_[rng.uniform(0, 4, 3000), rng.uniform(0, 10, 3000), np.zeros(3000)]
+    target = np.vstack([walls, floor])
+    target_normals = np.vstack([np.tile([1.0, 0, 0], (6000, 1)), np.tile([0, 0, 1.0], (3000, 1))])
+    xz = rng.uniform([0, 0], [2, 2], (500, 2))
+    source = np.c_[xz[:, 0], np.full(500, 1.0), xz[:, 1]] + [1, 1, 0.5]
+    _, scores = yaw_translation_search(source, target, up=np.array([0, 0, 1.0]), cell=0.1,
+                                       yaw_steps=1, source_normals=np.tile([0, 1.0, 0], (500, 1)),
+                                       target_normals=target_normals)
+    assert scores.max() < 1e-6
+
+
+def test_the_search_peaks_stay_apart_across_the_grid_wrap():
+    """A source spanning the map's length peaks at the shift 0 along it, whose neighbour -1
+    lies at the far end of the FFT grid: it is one cell away all the same."""
+    rng = np.random.default_rng(1)
+
+    def plane(n, axis, value, hi):
+        p = rng.uniform(0, hi, (n, 3))
+        p[:, axis] = value
+        return p
+
+    size = (4.0, 0.6, 2.0)
+    target = np.vstack([plane(3000, 2, 0, size), plane(1500, 1, 0, size),
+                        plane(1500, 1, size[1], size), plane(300, 0, 0, size),
+                        plane(300, 0, size[0], size)])
+    source = target[rng.choice(len(target), 2000, replace=False)]
+    poses, _ = yaw_translation_search(source, target, up=np.array([0, 0, 1.0]), cell=0.1,
+                                      yaw_steps=1, peaks_per_yaw=4)
+    t = poses[:, :3, 3]
+    gaps = [np.abs(t[i] - t[j]).max() / 0.1 for i in range(len(t)) for j in range(i)]
+    assert min(gaps) > 2 - 1e-6, gaps
+
+
 def test_search_rejects_normals_that_do_not_match_their_points():
     rng = np.random.default_rng(2)
     with pytest.raises(InputError, match='normals'):

@@ -36,6 +36,16 @@ def test_kabsch_recovers_exact_transform_in_batch():
     assert np.allclose(np.linalg.det(est[:, :3, :3]), 1.0)
 
 
+def test_kabsch_takes_one_weighting_for_a_whole_batch():
+    """(K,) weights with (B, K, 3) points, as documented: the same as (B, K) copies."""
+    rng = np.random.default_rng(2)
+    P = rng.normal(size=(3, 20, 3))
+    Q = P + rng.normal(scale=0.1, size=P.shape)
+    w = rng.uniform(0.1, 1.0, 20)
+    np.testing.assert_array_equal(weighted_kabsch(P, Q, w),
+                                  weighted_kabsch(P, Q, np.tile(w, (3, 1))))
+
+
 def test_kabsch_weights_ignore_outliers():
     rng = np.random.default_rng(1)
     T = random_transform(rng)

@@ -202,6 +202,12 @@ def test_dense_groups_have_group_size_slots_with_few_or_no_candidates(candidates
     assert set(idx[idx >= 0].tolist()) <= set(range(candidates))
 
 
+def test_dense_groups_refuse_an_unknown_second_order_mode():
+    seeds = np.zeros((2, 3), np.float32)
+    with pytest.raises(ValueError, match='unknown second-order mode'):
+        matching.dense_groups(seeds, seeds, seeds, seeds, 0.1, 5, 'hadamrd')
+
+
 def test_dense_groups_are_the_same_whatever_the_blocks_per_merge_and_threads(monkeypatch):
     """Blocks merged one at a time on one thread, or eight at a time on three: the same groups
     and scores to the bit (ties included: the scores of the hadamard mode repeat often)."""

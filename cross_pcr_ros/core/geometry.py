@@ -266,7 +266,10 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray,
     if weights is None:
         W = np.ones(P.shape[:2])
     else:
-        W = np.asarray(weights, dtype=np.float64).reshape(P.shape[:2])
+        W = np.asarray(weights, dtype=np.float64)
+        if W.ndim == 1 and len(P) > 1:
+            W = np.broadcast_to(W, P.shape[:2])   # one (K,) weighting for every element
+        W = W.reshape(P.shape[:2])
         W = np.where(np.isfinite(W), W, 0.0).clip(min=0.0)
     total = W.sum(axis=1, keepdims=True)
     empty = total[:, 0] <= 0

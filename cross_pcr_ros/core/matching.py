@@ -207,8 +207,10 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
         mixer = S_s * W_s
     elif mode == 'product':
         mixer = S_s @ W_s
-    else:
+    elif mode == 'off':
         mixer = None
+    else:
+        raise ValueError(f'unknown second-order mode {mode!r}')
 
     def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         # Each column block's own top entries, on the thread pool.
