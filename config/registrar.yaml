@@ -76,7 +76,8 @@ registrar:
       # Refined correspondences kept per key correspondence. Range [1, 500].
       k_filter: 20
       # Cap on candidate sparse correspondences (highest similarity kept); the consistency matrices
-      # are its square (10000: 400 MB each). Range [16, 10000].
+      # are its square (the spectral step peaks at four float32 K x K tables: 256 MB at 4000, 1.6
+      # GB at 10000). Range [16, 10000].
       max_candidates: 4000
     dense:
       # Run the dense stage; off = one-stage (sparse only) ablation.
@@ -271,8 +272,9 @@ registrar:
       # Durability of the map subscription; volatile is needed for map publishers that are volatile
       # (e.g. pcl_ros pcd_to_pointcloud). One of: transient_local, volatile. (read-only)
       map_durability: 'transient_local'
-      # Reliability of the map subscription (best_effort also matches best-effort publishers). One
-      # of: reliable, best_effort. (read-only)
+      # Reliability of the map subscription (best_effort also matches best-effort publishers, and
+      # needs map_durability volatile: DDS keeps no map for a best-effort reader that comes later).
+      # One of: reliable, best_effort. (read-only)
       map_reliability: 'reliable'
       # Reliability of the cloud subscription; best_effort matches every publisher, reliable only
       # reliable ones. One of: best_effort, reliable. (read-only)
@@ -369,3 +371,7 @@ registrar:
       # Period of the /diagnostics heartbeat: the last status again with the counters of the moment
       # and seconds_since_status, whether clouds arrive or not. [s] Range [0.05, 3600]. (read-only)
       status_period: 1.0
+      # A heartbeat this long after the last status (no cloud handled: the camera stopped, or the
+      # worker is busy on one job) says so at WARN level at least, with stale: true (0 = off: it
+      # repeats the last level). [s] Range [0, 86400].
+      stale_after: 10.0

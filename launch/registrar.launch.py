@@ -17,7 +17,8 @@ Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``); `
 volatile, best-effort scans in its own frame), ``calibration_guess`` and ``calibration_file``
 (``ros.calibration_*``: the designed extrinsic ``x,y,z,qx,qy,qz,qw`` the registrations start
 from, and where the extrinsic is written) and ``use_sim_time``: each overrides the
-parameter file only when given, so a ``params_file`` of one's own keeps its values; ``cloud``
+parameter file only when given (``map_frame:=`` too: the map message's own frame), so a
+``params_file`` of one's own keeps its values; ``cloud``
 and ``map`` (topic remappings); ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing
 at ``dds_profile``; every process on the cloud's path needs the same profile); ``dds_profile``
 (default the installed ``config/fastdds_shm.xml``: shared memory, and UDP on the loopback
@@ -44,12 +45,18 @@ OVERRIDES = (('mode', 'ros.mode', str), ('map_file', 'ros.map_file', str),
              ('use_sim_time', 'use_sim_time', bool))
 
 
+#: Default of the overriding arguments: not given (an empty value is one: ``map_frame:=``
+#: means "the map message's frame").
+UNSET = '<unset>'
+
+
 def _overrides(context) -> dict:
-    """The parameters the launch arguments set: only those given a value."""
+    """The parameters the launch arguments set: only those given."""
     out = {}
     for argument, parameter, kind in OVERRIDES:
-        value = LaunchConfiguration(argument).perform(context).strip()
-        if value:
+        value = LaunchConfiguration(argument).perform(context)
+        if value != UNSET:
+            value = value.strip()
             out[parameter] = value.lower() in ('true', '1', 'yes') if kind is bool else value
     return out
 
@@ -81,28 +88,28 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS parameter file of the registrar node.'),
-        DeclareLaunchArgument('mode', default_value='',
+        DeclareLaunchArgument('mode', default_value=UNSET,
                               description='localize, or calibrate (LiDAR scans on map)' + unset),
-        DeclareLaunchArgument('map_file', default_value='',
+        DeclareLaunchArgument('map_file', default_value=UNSET,
                               description='Map cloud file (.pcd/.ply/.npy) instead of the map '
                                           'topic' + unset),
-        DeclareLaunchArgument('map_frame', default_value='',
+        DeclareLaunchArgument('map_frame', default_value=UNSET,
                               description='Frame of the map or of the LiDAR scans' + unset),
-        DeclareLaunchArgument('map_durability', default_value='',
+        DeclareLaunchArgument('map_durability', default_value=UNSET,
                               description='transient_local or volatile' + unset),
-        DeclareLaunchArgument('map_reliability', default_value='',
+        DeclareLaunchArgument('map_reliability', default_value=UNSET,
                               description='reliable or best_effort' + unset),
-        DeclareLaunchArgument('calibration_guess', default_value='',
+        DeclareLaunchArgument('calibration_guess', default_value=UNSET,
                               description='Calibrating: the designed extrinsic x,y,z,qx,qy,qz,qw '
                                           'of the camera in the LiDAR frame' + unset),
-        DeclareLaunchArgument('calibration_file', default_value='',
+        DeclareLaunchArgument('calibration_file', default_value=UNSET,
                               description='Calibrating: the extrinsic YAML file to write'
                                           + unset),
         DeclareLaunchArgument('cloud', default_value='cloud',
                               description='Input camera cloud topic (sensor_msgs/PointCloud2).'),
         DeclareLaunchArgument('map', default_value='map',
                               description='Map cloud topic (sensor_msgs/PointCloud2).'),
-        DeclareLaunchArgument('use_sim_time', default_value='',
+        DeclareLaunchArgument('use_sim_time', default_value=UNSET,
                               description='true to use /clock (bag replay with --clock)' + unset),
         DeclareLaunchArgument('use_shm', default_value='true',
                               description='Use the shared-memory Fast DDS profile.'),

@@ -381,6 +381,12 @@ def test_model_config_round_trip_and_validation():
         ModelConfig(widths=(8, 16))
     with pytest.raises(ConfigError, match='encoder'):
         ModelConfig(encoder='pointnet')
+    # Values a stored config could hold that would fail later, at the first cloud.
+    for key, value in (('voxel_size', float('nan')), ('voxel_size', float('inf')),
+                       ('radius_factor', float('inf')), ('sigma_d', float('nan')),
+                       ('input_dim', 0)):
+        with pytest.raises(ConfigError, match=key):
+            ModelConfig(**{key: value})
 
 
 def test_checkpoint_round_trip(tmp_path, tiny_pyr):
@@ -657,6 +663,25 @@ def test_init_from_copies_matching_weights(tmp_path):
     torch.save({'nothing': 1}, tmp_path / 'junk.pt')
     with pytest.raises(ConfigError, match='not a checkpoint'):
         init_from(wider, tmp_path / 'junk.pt')
+
+
+def test_a_file_that_is_no_checkpoint_is_a_config_error(tmp_path):
+    """torch's weights-only unpickler fails in many ways on a damaged file (here KeyError):
+    each is one package error, from the library and the CLI alike."""
+    from cross_pcr_ros import cli
+
+    bad = tmp_path / 'text.pt'
+    bad.write_bytes(b'hello')
+    with pytest.raises(ConfigError, match='not a readable checkpoint'):
+        load_checkpoint(bad)
+    with pytest.raises(ConfigError, match='not a readable checkpoint'):
+        LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(bad)))
+    cloud = tmp_path / 'c.npy'
+    np.save(cloud, corner(seed=1, size=0.8, n=500))
+    assert cli.main(['register', str(cloud), str(cloud), '--set', 'features.backend=learned',
+                     '--set', f'features.checkpoint={bad}']) == 2
+    with pytest.raises(ConfigError, match='cannot read the checkpoint'):
+        sha256_of(tmp_path)   # a folder: open() fails
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

@@ -11,7 +11,7 @@ from pathlib import Path
 import threading
 import time
 
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 import numpy as np
 import pytest
@@ -684,3 +684,90 @@ def test_an_applied_change_replaces_only_the_refusal_status(make_node, map_point
     until(lambda: node._registrar is not registrar, 'the rebuild')
     assert 'map refused' in node._last_status.message
     assert node._last_status.level == DiagnosticStatus.ERROR
+
+
+def _room(n: int = 6000, seed: int = 0) -> np.ndarray:
+    """Points on the floor and two walls of a 4 x 3 x 2.5 m room (float32)."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform([0, 0, 0], [4, 3, 2.5], (n, 3))
+    side = rng.integers(0, 3, n)
+    p[side == 0, 2] = 0.0
+    p[side == 1, 0] = 0.0
+    p[side == 2, 1] = 0.0
+    return p.astype(np.float32)
+
+
+def _published(node: RegistrarNode) -> list[DiagnosticArray]:
+    """Every /diagnostics array the node publishes from now on."""
+    sent: list[DiagnosticArray] = []
+    publish = node._publish_status
+
+    def record(status, stamp):
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = stamp
+        sent.append(array)
+        publish(status, stamp)
+
+    node._publish_status = record
+    return sent
+
+
+def test_a_bad_stamp_skip_is_stamped_with_the_node_clock(make_node):
+    from builtin_interfaces.msg import Time as TimeMsg
+
+    node = make_node()
+    sent = _published(node)
+    cloud = xyz_to_pointcloud2(_room(500), frame_id='camera')
+    cloud.header.stamp = TimeMsg(sec=-1, nanosec=0)
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_skipped'] >= 1, 'the skip')
+    status = next(a for a in sent if a.status[0].message.startswith('skipped'))
+    values = {kv.key: kv.value for kv in status.status[0].values}
+    assert values['skip_reason'] == 'bad stamp' and values['cloud_stamp'].startswith('-1')
+    assert status.header.stamp.sec > 0     # a time a monitor can read
+
+
+def test_a_crash_on_every_frame_is_logged_throttled_and_forgets_the_prior(make_node, capfd):
+    node = make_node(**{'ros.reset_prior_after_rejects': 2, 'ros.log_throttle': 60.0,
+                        'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(_room()))
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_initial_guess(guess_msg(0.0))
+
+    def broken(*args, **kwargs):
+        raise ValueError('a defect')
+
+    node._registrar.register = broken
+    cloud = xyz_to_pointcloud2(_room(2000, seed=1), frame_id='camera')
+    seen = []
+    for sec in (1, 2, 3):
+        cloud.header.stamp.sec = sec
+        node._on_cloud(cloud)
+        until(lambda: node._counters['frames_skipped'] >= sec, f'frame {sec}')
+        values = _status_values(node)
+        seen.append((values['skip_reason'], values['prior']))
+    assert seen == [('internal error', 'true'), ('internal error', 'true'),
+                    ('internal error', 'false')], seen
+    assert node._counters['errors'] == 3
+    err = capfd.readouterr().err
+    assert err.count('registration crashed') == 1 and 'ValueError: a defect' in err
+
+
+def test_the_heartbeat_says_when_no_status_came_for_too_long(make_node):
+    node = make_node(**{'ros.stale_after': 0.2})
+    sent = _published(node)
+    node._set_status(DiagnosticStatus.OK, 'accepted', {}, None)
+    node._on_status_timer()
+    fresh = sent[-1].status[0]
+    assert (fresh.level, fresh.message) == (DiagnosticStatus.OK, 'accepted')
+    assert {kv.key: kv.value for kv in fresh.values}['stale'] == 'false'
+    time.sleep(0.3)
+    node._on_status_timer()
+    stale = sent[-1].status[0]
+    assert stale.level == DiagnosticStatus.WARN
+    assert stale.message.startswith('stale: no status for') and '(last: accepted)' in stale.message
+    assert {kv.key: kv.value for kv in stale.values}['stale'] == 'true'
+    node._set_status(DiagnosticStatus.ERROR, 'skipped: internal error', {}, None)
+    time.sleep(0.3)
+    node._on_status_timer()
+    assert sent[-1].status[0].level == DiagnosticStatus.ERROR   # never lowered

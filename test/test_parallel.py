@@ -199,3 +199,33 @@ def test_one_registrar_serves_several_threads_at_once():
         assert b is not None
         np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
         assert (a.accepted, a.reason, a.fitness) == (b.accepted, b.reason, b.fitness)
+
+
+def test_a_forked_child_gets_a_pool_of_its_own():
+    """A torch DataLoader worker is a fork of a process whose pool has run: the copy of that
+    pool has no threads, and work handed to it would wait forever."""
+    import os
+    import signal
+
+    parallel.set_max_threads(2)
+    try:
+        assert parallel.thread_map(lambda x: x + 1, range(4)) == [1, 2, 3, 4]   # pool started
+        pid = os.fork()
+        if pid == 0:   # the child: exit 0 only if the pool works
+            code = 1
+            try:
+                code = 0 if parallel.thread_map(lambda x: x * 2, range(4)) == [0, 2, 4, 6] else 1
+            finally:
+                os._exit(code)
+        for _ in range(200):   # 20 s
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            threading.Event().wait(0.1)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail('the forked child hung on the pool')
+        assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+    finally:
+        parallel.set_max_threads(None)

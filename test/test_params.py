@@ -280,6 +280,8 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
                          'ros.map_durability': 'volatile', 'ros.map_reliability': 'best_effort',
                          'use_sim_time': True}
     assert node_for(map_file='maps/office.pcd') == [{'ros.map_file': 'maps/office.pcd'}]
+    # Given empty is given: the map message's own frame (the file's 'map' does not stay).
+    assert node_for(map_frame='') == [{'ros.map_frame': ''}]
     assert node_for(calibration_guess='0,0,0,0,0,0,1', calibration_file='x.yaml') == [
         {'ros.calibration_guess': '0,0,0,0,0,0,1', 'ros.calibration_file': 'x.yaml'}]
     # Every overridden parameter is one the node declares, with the shipped file's type.
@@ -289,6 +291,19 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     for _, parameter, kind in namespace['OVERRIDES']:
         if parameter != 'use_sim_time':
             assert isinstance(defaults[parameter], kind), parameter
+
+
+def test_a_best_effort_map_subscription_must_be_volatile():
+    """DDS keeps a latched map for reliable readers only: best_effort with transient_local
+    would wait for a map forever, without an incompatible-QoS event to say why."""
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.ros.params import node_settings
+
+    with pytest.raises(ConfigError, match='set ros.map_durability to volatile'):
+        node_settings({'ros.map_reliability': 'best_effort'})
+    settings = node_settings({'ros.map_reliability': 'best_effort',
+                              'ros.map_durability': 'volatile'})
+    assert (settings.map_reliability, settings.map_durability) == ('best_effort', 'volatile')
 
 
 def test_calibration_guess_is_parsed_or_refused():

@@ -38,6 +38,18 @@ DEFAULT_MAX_THREADS = 8
 _lock = threading.Lock()
 _pool: ThreadPoolExecutor | None = None
 _pool_threads = 0
+
+
+def _forget_pool_after_fork() -> None:
+    """In a forked child (a torch DataLoader worker): the parent's pool came along without its
+    threads, so work handed to it would wait forever; the child starts a pool of its own (and
+    a lock no parent thread holds)."""
+    global _lock, _pool, _pool_threads
+    _lock, _pool, _pool_threads = threading.Lock(), None, 0
+
+
+if hasattr(os, 'register_at_fork'):
+    os.register_at_fork(after_in_child=_forget_pool_after_fork)
 _inside = threading.local()
 _override: int | None = None
 

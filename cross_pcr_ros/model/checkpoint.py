@@ -9,9 +9,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
-import pickle
 from typing import Any
-import zipfile
 
 import numpy as np
 import torch
@@ -98,8 +96,11 @@ def read_torch_file(path: str | os.PathLike) -> Any:
     """
     try:
         return torch.load(path, map_location='cpu', weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError,
-            zipfile.BadZipFile) as exc:
+    except MemoryError:
+        raise
+    except Exception as exc:
+        # A damaged pickle fails in many ways inside torch's weights-only unpickler (KeyError,
+        # AttributeError, TypeError, UnpicklingError, BadZipFile, ...): all of them one error.
         raise ConfigError(f'{path}: not a readable checkpoint ({type(exc).__name__}: '
                           f'{str(exc).splitlines()[0] if str(exc) else "no detail"})') from exc
 
@@ -107,7 +108,10 @@ def read_torch_file(path: str | os.PathLike) -> Any:
 def sha256_of(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file (recorded in run folders next to results)."""
     digest = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for block in iter(lambda: f.read(1 << 20), b''):
-            digest.update(block)
+    try:
+        with open(path, 'rb') as f:
+            for block in iter(lambda: f.read(1 << 20), b''):
+                digest.update(block)
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read the checkpoint ({exc.strerror or exc})') from exc
     return digest.hexdigest()

@@ -16,6 +16,7 @@ the loaded model, about 1 GB for a training step (forward and backward).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -132,8 +133,8 @@ class ModelConfig:
         if self.input_features == 'fpfh' and self.input_dim != 1 + FPFH_DIM:
             problems.append(f'input_features fpfh needs input_dim {1 + FPFH_DIM}, got '
                             f'{self.input_dim}')
-        if self.voxel_size <= 0:
-            problems.append(f'voxel_size must be > 0, got {self.voxel_size}')
+        if not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
+            problems.append(f'voxel_size must be a finite number > 0, got {self.voxel_size}')
         if self.num_levels < 2:
             problems.append(f'num_levels must be >= 2, got {self.num_levels}')
         if len(self.widths) != self.num_levels:
@@ -153,15 +154,17 @@ class ModelConfig:
             problems.append('max_keys and kernel_size must be >= 1, angle_k >= 0')
         # Sizes and scales a stored config could hold wrongly: caught here, not as a torch
         # error when the network is built or a division by zero at the first cloud.
-        sizes = {'widths': min(self.widths, default=1), 'dense_dim': self.dense_dim,
+        sizes = {'input_dim': self.input_dim, 'widths': min(self.widths, default=1),
+                 'dense_dim': self.dense_dim,
                  'd_model': self.d_model, 'd_ffn': self.d_ffn, 'sparse_dim': self.sparse_dim,
                  'norm_groups': self.norm_groups, 'embedding_chunk': self.embedding_chunk}
         problems += [f'{name} must be >= 1, got {getattr(self, name)}'
                      for name, value in sizes.items() if value < 1]
         scales = ('radius_factor', 'sigma_factor', 'kernel_extent', 'sparse_radius_scale',
                   'sigma_d', 'sigma_a')
-        problems += [f'{name} must be > 0, got {getattr(self, name)}'
-                     for name in scales if not getattr(self, name) > 0]
+        problems += [f'{name} must be a finite number > 0, got {getattr(self, name)}'
+                     for name in scales
+                     if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0)]
         if not 0 <= self.dropout < 1:
             problems.append(f'dropout must be in [0, 1), got {self.dropout}')
         if problems:

@@ -195,9 +195,13 @@ class _Frame:
 class _Rejected(Exception):
     """A frame is skipped: ``kind`` is the throttling key, ``reason`` the full text."""
 
-    def __init__(self, kind: str, reason: str, level: bytes = DiagnosticStatus.WARN) -> None:
+    def __init__(self, kind: str, reason: str, level: bytes = DiagnosticStatus.WARN, *,
+                 epoch: tuple[int, int] | None = None) -> None:
         super().__init__(reason)
         self.kind, self.reason, self.level = kind, reason, level
+        #: The prior's (epoch, resets) when the registration itself failed with it; None
+        #: when the frame was refused before (it says nothing of the prior).
+        self.epoch = epoch
 
 
 def _qos(reliability: str, durability: str, depth: int) -> QoSProfile:
@@ -489,8 +493,9 @@ class RegistrarNode(Node):
             hint = {
                 QoSPolicyKind.DURABILITY: 'set ros.map_durability to volatile (the map '
                                           'publisher is volatile)',
-                QoSPolicyKind.RELIABILITY: 'set ros.map_reliability to best_effort (the map '
-                                           'publisher is best-effort)',
+                QoSPolicyKind.RELIABILITY: 'set ros.map_reliability to best_effort and '
+                                           'ros.map_durability to volatile (the map publisher '
+                                           'is best-effort)',
             }.get(kind, "check the map publisher's QoS")
         else:
             hint = {
@@ -523,11 +528,20 @@ class RegistrarNode(Node):
     def _on_status_timer(self) -> None:
         with self._cond:
             counters = dict(self._counters)
-        counters['seconds_since_status'] = round(time.monotonic() - self._last_status_time, 3)
+        age = time.monotonic() - self._last_status_time
+        counters['seconds_since_status'] = round(age, 3)
         status = self._last_status
+        level, message = status.level, status.message
+        stale = 0 < self._settings.stale_after < age
+        if stale:
+            # No cloud handled for a while: an OK repeated would hide a dead camera or a
+            # stuck worker from a monitor.
+            level = max(level, DiagnosticStatus.WARN)
+            message = f'stale: no status for {age:.0f} s (last: {message})'
+        counters['stale'] = stale
         values = [kv for kv in status.values if kv.key not in counters]
-        values += [KeyValue(key=k, value=str(v)) for k, v in counters.items()]
-        fresh = DiagnosticStatus(level=status.level, name=status.name, message=status.message,
+        values += [KeyValue(key=k, value=_format_value(v)) for k, v in counters.items()]
+        fresh = DiagnosticStatus(level=level, name=status.name, message=message,
                                  hardware_id=status.hardware_id, values=values)
         self._publish_status(fresh, self.get_clock().now().to_msg())
 
@@ -723,7 +737,16 @@ class RegistrarNode(Node):
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
+                if rej.epoch is not None and rej.epoch == (self._prior_epoch, self._resets):
+                    # The registration itself failed with the prior: as a rejection, it
+                    # counts towards forgetting it (ros.reset_prior_after_rejects).
+                    self._rejected_with_prior(s)
             self._log_rejection(rej.kind, f'cloud skipped: {rej.reason}')
+            values['skip_reason'] = rej.kind
+            if rej.kind == 'bad stamp':
+                # Not the cloud's stamp: a monitor could not read it as a time.
+                values['cloud_stamp'] = _stamp_text(stamp)
+                stamp = None
             self._set_status(rej.level, f'skipped: {rej.reason}', values, stamp)
             return
 
@@ -741,11 +764,7 @@ class RegistrarNode(Node):
                 self._motion.append((_seconds(stamp), T.copy()))
                 self._consecutive_rejects = 0
             else:
-                self._motion.clear()
-                self._consecutive_rejects += 1
-                if (s.reset_prior_after_rejects
-                        and self._consecutive_rejects >= s.reset_prior_after_rejects):
-                    self._prior = None
+                self._rejected_with_prior(s)
         if self._stop:
             return
         map_frame = self._output_map_frame()
@@ -778,6 +797,16 @@ class RegistrarNode(Node):
                                 f'registration rejected: {result.reason} '
                                 f'(fitness {result.fitness:.3f})')
             self._set_status(DiagnosticStatus.WARN, f'rejected: {result.reason}', values, stamp)
+
+    def _rejected_with_prior(self, s: NodeSettings) -> None:
+        """Book a frame the prior did not register (under ``self._cond``): the motion model
+        restarts, and the prior is forgotten after ``ros.reset_prior_after_rejects`` in a
+        row."""
+        self._motion.clear()
+        self._consecutive_rejects += 1
+        limit = s.reset_prior_after_rejects
+        if limit and self._consecutive_rejects >= limit:
+            self._prior = None
 
     def _register(self, frame: _Frame, values: dict[str, Any]):
         """Validate and decode a frame, then register it (raises :class:`_Rejected`)."""
@@ -888,18 +917,26 @@ class RegistrarNode(Node):
                                                   s.gravity_in_camera),
                                               source_height=camera_height(s.camera_height))
         except CrossPCRError as exc:
-            raise _Rejected('registration error', f'registration failed: {exc}') from exc
+            raise _Rejected('registration error', f'registration failed: {exc}',
+                            epoch=epoch) from exc
         except Exception as exc:
             with self._cond:
                 self._counters['errors'] += 1
-            self.get_logger().error('registration crashed:\n' + traceback.format_exc())
+            # Throttled as the skips are: an error that repeats on every frame would flood the
+            # log at the camera's rate.
+            kind = f'crash:{type(exc).__name__}'
+            suppressed = self._throttle.check(kind, s.log_throttle)
+            if suppressed is not None:
+                again = f' ({suppressed} similar since the last report)' if suppressed else ''
+                self.get_logger().error(f'registration crashed{again}:\n'
+                                        + traceback.format_exc())
             raise _Rejected('internal error', f'internal error: {type(exc).__name__}: {exc}',
-                            DiagnosticStatus.ERROR) from exc
+                            DiagnosticStatus.ERROR, epoch=epoch) from exc
         if (not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all()
                 or result.reason.startswith('non_finite')):
             # The core reports such an estimate as the identity; it is not a pose to publish.
             raise _Rejected('non-finite', 'registration returned a non-finite transform',
-                            DiagnosticStatus.ERROR)
+                            DiagnosticStatus.ERROR, epoch=epoch)
         return result, child, points, colours, recording, epoch, (target, registrar.config)
 
     def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
@@ -1186,7 +1223,7 @@ def _format_value(value: Any) -> str:
     if isinstance(value, (bool, np.bool_)):
         return 'true' if value else 'false'
     if isinstance(value, (float, np.floating)):
-        return f'{float(value):.6g}' if math.isfinite(value) else 'nan'
+        return f'{float(value):.6g}' if not math.isnan(value) else 'nan'
     if isinstance(value, np.ndarray):
         return str(value.tolist())
     return str(value)

@@ -80,7 +80,8 @@ class NodeSettings:
         choices=('transient_local', 'volatile'))
     map_reliability: str = param(
         'reliable', 'Reliability of the map subscription (best_effort also matches best-effort '
-        'publishers).', choices=('reliable', 'best_effort'))
+        'publishers, and needs map_durability volatile: DDS keeps no map for a best-effort '
+        'reader that comes later).', choices=('reliable', 'best_effort'))
     cloud_reliability: str = param(
         'best_effort', 'Reliability of the cloud subscription; best_effort matches every '
         'publisher, reliable only reliable ones.', choices=('best_effort', 'reliable'))
@@ -187,6 +188,10 @@ class NodeSettings:
         1.0, 'Period of the /diagnostics heartbeat: the last status again with the counters of '
         'the moment and seconds_since_status, whether clouds arrive or not.', unit='s',
         low=0.05, high=3600.0)
+    stale_after: float = param(
+        10.0, 'A heartbeat this long after the last status (no cloud handled: the camera '
+        'stopped, or the worker is busy on one job) says so at WARN level at least, with '
+        'stale: true (0 = off: it repeats the last level).', unit='s', low=0.0, high=86400.0)
 
 
 #: Text parameters that hold a number or nothing: an unquoted number given for one is taken
@@ -288,6 +293,11 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
         raise ConfigError(f'{_PREFIX}camera_height needs {_PREFIX}gravity_in_camera (the '
                           "height is measured along the map's up)")
     calibration_guess(settings.calibration_guess)
+    if settings.map_reliability == 'best_effort' and settings.map_durability == 'transient_local':
+        # DDS hands the samples a publisher keeps for late joiners to reliable readers only.
+        raise ConfigError(f'{_PREFIX}map_reliability best_effort receives no map published '
+                          f'before the node started: set {_PREFIX}map_durability to volatile '
+                          '(a latched map server needs reliable)')
     child = settings.tf_child_frame.strip().lstrip('/')
     if child and child == settings.map_frame.strip().lstrip('/'):
         raise ConfigError(f'{_PREFIX}tf_child_frame must differ from {_PREFIX}map_frame, both '
