@@ -272,6 +272,37 @@ def test_embedding_table_matches_exact_evaluation():
     assert torch.allclose(table(pts), exact(pts), atol=2e-4)
 
 
+def test_embedding_memory_does_not_grow_with_the_cloud_extent_or_its_square(monkeypatch):
+    """One stray point kilometres out would make a distance table of millions of rows (it
+    grows with the largest distance), and the nearest-neighbour search used N x N matrices:
+    the table gives way to exact evaluation, the search goes a block of rows at a time."""
+    import cross_pcr_ros.model.attention as attention
+
+    torch.manual_seed(0)
+    pts = torch.rand(3000, 3) * 3
+    pts[0] = torch.tensor([5000.0, 0.0, 0.0])
+    keys = farthest_point_indices(pts, 8)
+    table = GeometricStructureEmbedding(16, sigma_d=0.2, sigma_a=15.0)
+    exact = GeometricStructureEmbedding(16, sigma_d=0.2, sigma_a=15.0, table_step=0.0)
+    exact.load_state_dict(table.state_dict())
+    rows, cdist = [], torch.cdist
+
+    def embedding(x, dim):
+        rows.append(x.numel())
+        return sinusoidal_embedding(x, dim)
+
+    def blocked(a, b):
+        rows.append(len(a) * len(b))
+        return cdist(a, b)
+
+    monkeypatch.setattr(attention, 'sinusoidal_embedding', embedding)
+    monkeypatch.setattr(attention.torch, 'cdist', blocked)
+    out = table(pts, keys, chunk_rows=500)
+    assert max(rows) <= (1 << 22) + 3000   # a table of 5000 / 0.2 * 64 rows: 1.6 million
+    monkeypatch.undo()
+    assert torch.allclose(out, exact(pts, keys, chunk_rows=500), atol=1e-5)
+
+
 def test_embedding_matches_definition():
     """Distance and angle terms written out for one (query, key) pair."""
     torch.manual_seed(0)

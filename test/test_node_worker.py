@@ -311,19 +311,37 @@ def test_a_change_the_map_cannot_take_keeps_the_registrar_and_its_map(make_node,
     drain(node, map_points)
     keys = {kv.key for kv in node._last_status.values}
     assert 'parameters_not_applied' in keys and 'skipped' in node._last_status.message
+    # Set back to a value that works, the node rebuilds and prepares the map again; the
+    # later status stays, no longer saying the parameters are not applied.
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
+    until(lambda: node._registrar is not registrar, 'the rebuild')
+    until(lambda: 'parameters_not_applied' not in {kv.key for kv in node._last_status.values},
+          'the untagged status')
+    assert 'skipped' in node._last_status.message
+    assert 'not applied' not in node._last_status.message
+    assert node._prepared is not None and node._prepared is not prepared
     # A checkpoint is checked only where the backend uses it.
+    rebuilt = node._registrar
     result = node.set_parameters([Parameter('features.checkpoint', value='/nope/x.pt')])[0]
     assert result.successful, result.reason
-    assert node.set_parameters([Parameter('features.checkpoint', value='')])[0].successful
-    # Set back to a value that works, the node rebuilds and prepares the map again.
+    until(lambda: node._registrar is not rebuilt, 'the rebuild with the checkpoint set')
+    assert node._unapplied is None
+    drain(node, map_points)
+    assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
+
+
+def test_an_applied_change_replaces_the_refusal_with_its_own_status(make_node, map_points):
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=5.0)])[0].successful
+    until(lambda: 'core parameters not applied' in node._last_status.message, 'the refusal')
+    registrar = node._registrar
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
     until(lambda: node._registrar is not registrar, 'the rebuild')
     # The status says so at once: the heartbeat no longer repeats the refusal's ERROR.
     until(lambda: node._last_status.message == 'core parameters applied', 'the OK status')
     assert node._last_status.level == DiagnosticStatus.OK
-    assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
-    assert node._prepared is not None and node._prepared is not prepared
-    drain(node, map_points)
     assert 'parameters_not_applied' not in {kv.key for kv in node._last_status.values}
 
 

@@ -67,7 +67,8 @@ class GeometricStructureEmbedding(nn.Module):
     ``table_step``, in units of sigma) and linearly interpolated; the angle term alone would
     otherwise cost an (N * M * k, d) x (d, d) product. The interpolation error is about
     ``table_step^2 / 8`` times the weight scale (4e-5 at 1/64). ``table_step = 0`` evaluates
-    it exactly.
+    it exactly, and so does a distance table that would have more than ``max(N * M, 65536)``
+    rows (a cloud spanning kilometres: the table grows with the largest distance).
 
     :param d_model: embedding width (even).
     :param sigma_d: distance scale [m].
@@ -92,13 +93,18 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_d = nn.Linear(d_model, d_model)
         self.proj_a = nn.Linear(d_model, d_model)
 
-    def _embedder(self, proj: nn.Linear, x_max: float):
-        """Function x -> proj(g(x)) for x in [0, x_max], exact or through a lookup table."""
+    def _embedder(self, proj: nn.Linear, x_max: float, max_rows: int | None = None):
+        """Function x -> proj(g(x)) for x in [0, x_max], exact or through a lookup table.
+
+        :param max_rows: the table's largest size; beyond it (a cloud kilometres across, one
+            stray point far out) the function is evaluated exactly instead, which then costs
+            less than the table would.
+        """
         d = self.d_model
-        if self.table_step <= 0:
-            return lambda x: proj(sinusoidal_embedding(x, d))
         step = self.table_step
-        size = int(math.ceil(x_max / step)) + 2
+        size = int(math.ceil(x_max / step)) + 2 if step > 0 else 0
+        if step <= 0 or (max_rows is not None and size > max_rows):
+            return lambda x: proj(sinusoidal_embedding(x, d))
         grid = torch.arange(size, device=proj.weight.device, dtype=proj.weight.dtype) * step
         table = proj(sinusoidal_embedding(grid, d))  # (G, d)
 
@@ -126,12 +132,20 @@ class GeometricStructureEmbedding(nn.Module):
         key_points = points if keys is None else points[keys]  # (M, 3)
         m = len(key_points)
         k = min(self.angle_k, n - 1)
-        dist_all = torch.cdist(points, points)  # (N, N)
-        x_max = float(dist_all.max()) / self.sigma_d if self.table_step > 0 else 0.0
-        embed_d = self._embedder(self.proj_d, x_max)
+        # The largest pairwise distance (the table's reach) and each point's k nearest others,
+        # a block of rows at a time: memory O(block * N), not three N x N matrices.
+        block = max(1, (1 << 22) // max(1, n))
+        x_max, knn_blocks = 0.0, []
+        for lo in range(0, n, block):
+            dist = torch.cdist(points[lo:lo + block], points)  # (b, N)
+            x_max = max(x_max, float(dist.max()))
+            if k > 0:
+                rows = torch.arange(lo, min(n, lo + block), device=points.device)
+                dist[rows - lo, rows] = float('inf')   # not its own neighbour
+                knn_blocks.append(dist.topk(k, dim=1, largest=False).indices)
+        embed_d = self._embedder(self.proj_d, x_max / self.sigma_d, max_rows=max(n * m, 1 << 16))
         if k > 0:
-            knn = (dist_all + torch.diag(dist_all.new_full((n,), float('inf')))
-                   ).topk(k, dim=1, largest=False).indices  # (N, k)
+            knn = torch.cat(knn_blocks)  # (N, k)
             ref = points[knn] - points.unsqueeze(1)  # (N, k, 3)
             embed_a = self._embedder(self.proj_a, math.pi * self.factor_a)
         if chunk_rows is None:

@@ -316,7 +316,8 @@ class RegistrarNode(Node):
         self._calibration_init = calibration_guess(self._settings.calibration_guess)
         self._record_requests = 0   # ~/record calls not yet served by a frame
         self._throttle = _Throttle()
-        self._last_status = self._status(DiagnosticStatus.WARN, 'waiting for a map', {})
+        self._last_request = DiagnosticStatus.WARN, 'waiting for a map', {}
+        self._last_status = self._status(*self._last_request)
         self._last_status_time = time.monotonic()
 
         s = self._settings
@@ -694,10 +695,15 @@ class RegistrarNode(Node):
             self._set_status(DiagnosticStatus.ERROR, message, {}, None)
             return
         refused, self._unapplied = self._unapplied, None
-        if refused is not None and self._last_status.message.startswith(
+        tagged = any(kv.key == 'parameters_not_applied' for kv in self._last_status.values)
+        if refused is not None and tagged and not self._last_status.message.startswith(
                 'core parameters not applied'):
+            # A later status that said the parameters were not applied stays, no longer
+            # saying so (the heartbeat repeats it).
+            self._last_status = self._status(*self._last_request)
+        elif refused is not None and tagged:
             # The refusal's ERROR would otherwise repeat on every heartbeat until a cloud or a
-            # map comes (a later, other status stays).
+            # map comes.
             if prepared is None:
                 self._set_status(DiagnosticStatus.WARN, 'core parameters applied; waiting for '
                                  'a map', {}, None)
@@ -1177,6 +1183,7 @@ class RegistrarNode(Node):
             values=[KeyValue(key=k, value=_format_value(v)) for k, v in items.items()])
 
     def _set_status(self, level: bytes, message: str, values: dict[str, Any], stamp) -> None:
+        self._last_request = level, message, values
         status = self._status(level, message, values)
         self._last_status, self._last_status_time = status, time.monotonic()
         if not self._stop:
