@@ -773,10 +773,11 @@ def test_registrar_runs_the_learned_backend_at_another_voxel(tiny_checkpoint):
     result = Registrar(RegistrarConfig().replace(**options)).register(source, target)
     assert result.T_target_source.shape == (4, 4)
     assert np.isfinite(result.T_target_source).all()
-    strict = Registrar(RegistrarConfig().replace(**options,
-                                                 **{'features.scale_to_checkpoint': False}))
+    # A registrar whose pyramid the checkpoint cannot take says so when it is built.
     with pytest.raises(ConfigError, match='scale_to_checkpoint'):
-        strict.register(source, target)
+        Registrar(RegistrarConfig().replace(**options, **{'features.scale_to_checkpoint': False}))
+    with pytest.raises(ConfigError, match='pyramid.num_levels=4 but checkpoint'):
+        Registrar(RegistrarConfig().replace(**options, **{'pyramid.num_levels': 4}))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason='no CUDA device')

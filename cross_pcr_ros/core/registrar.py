@@ -173,6 +173,9 @@ class Registrar:
         # checks as a config file's (a ConfigError naming the key).
         self.config = RegistrarConfig.from_dict(config.to_dict())
         self._extractor = make_extractor(self.config.features)
+        check = getattr(self._extractor, 'check_pyramid', None)
+        if check is not None:   # a learned checkpoint fits one pyramid: said now, not later
+            check(self.config.pyramid.num_levels, self.config.pyramid.voxel_size)
 
     def replace(self, **overrides: Any) -> 'Registrar':
         """A registrar with dotted-key config overrides, e.g.

@@ -121,6 +121,25 @@ class LearnedExtractor:
     def __repr__(self) -> str:
         return f'LearnedExtractor({self.checkpoint.name}, device={self.device})'
 
+    def check_pyramid(self, num_levels: int, voxel_size: float) -> None:
+        """Whether clouds of this pyramid depth and voxel [m] suit the checkpoint (a
+        :class:`~cross_pcr_ros.core.Registrar` asks when it is built, not at its first cloud).
+
+        :raises ConfigError: on another depth, or another voxel with
+            ``features.scale_to_checkpoint`` off.
+        """
+        cfg = self.model_config
+        if num_levels != cfg.num_levels:
+            raise ConfigError(f'pyramid.num_levels={num_levels} but checkpoint '
+                              f'{self.checkpoint.name} was trained with {cfg.num_levels} '
+                              f'levels; set pyramid.num_levels to match')
+        if not (math.isclose(voxel_size, cfg.voxel_size, rel_tol=1e-6)
+                or self.config.scale_to_checkpoint):
+            raise ConfigError(f'pyramid.voxel_size={voxel_size:g} m but checkpoint '
+                              f'{self.checkpoint.name} was trained with voxel_size '
+                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match, or '
+                              f'features.scale_to_checkpoint=true to scale the clouds for it')
+
     def _scale(self, cloud: FeatureInput) -> float:
         """The factor the network sees ``cloud``'s coordinates scaled by: 1 at the
         checkpoint's voxel, else checkpoint voxel / ``cloud.voxel_size``
@@ -129,17 +148,9 @@ class LearnedExtractor:
         :raises ConfigError: on another pyramid depth, or another voxel with scaling off.
         """
         cfg = self.model_config
-        if len(cloud.levels) != cfg.num_levels:
-            raise ConfigError(f'pyramid.num_levels={len(cloud.levels)} but checkpoint '
-                              f'{self.checkpoint.name} was trained with {cfg.num_levels} '
-                              f'levels; set pyramid.num_levels to match')
+        self.check_pyramid(len(cloud.levels), cloud.voxel_size)
         if math.isclose(cloud.voxel_size, cfg.voxel_size, rel_tol=1e-6):
             return 1.0
-        if not self.config.scale_to_checkpoint:
-            raise ConfigError(f'pyramid.voxel_size={cloud.voxel_size:g} m but checkpoint '
-                              f'{self.checkpoint.name} was trained with voxel_size '
-                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match, or '
-                              f'features.scale_to_checkpoint=true to scale the clouds for it')
         scale = cfg.voxel_size / cloud.voxel_size
         if scale not in self._warned_scales:
             _log.info('checkpoint %s was trained at a %g m voxel, the clouds come at %g m: the '
