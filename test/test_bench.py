@@ -722,3 +722,11 @@ def test_an_unexpected_error_on_one_pair_is_recorded_and_the_run_goes_on(monkeyp
     record = runner._run(bench.CROSS_PCR, pair, bench.PROFILES['synthetic_sfm'])
     assert not record.success and record.accepted is False
     assert record.reason == 'error: ValueError: operands could not be broadcast together'
+
+
+def test_the_memory_method_says_whether_the_kernel_mark_took_part():
+    from cross_pcr_ros.evaluation.bench import PeakMemory
+
+    assert 'VmHWM reset per call' in PeakMemory.describe(True)
+    refused = PeakMemory.describe(False)
+    assert 'refused the reset' in refused and 'reset per call' not in refused

@@ -40,3 +40,46 @@ def test_small_run_reports_both_the_average_and_the_joint_fit(tmp_path, capsys):
     assert '# Extrinsic calibration of a camera-LiDAR rig' in text
     assert '| 3 | cad |' in text and 'registrar config: the defaults' in text
     assert 'seed 3 cad:' in capsys.readouterr().err
+
+
+def test_a_recording_that_raises_counts_as_not_registered(monkeypatch):
+    """As `cross-pcr calibrate` takes it: one place lost, the calibration goes on."""
+    from cross_pcr_ros.core import Registrar
+    from cross_pcr_ros.core.errors import InputError
+
+    register, calls = Registrar.register, []
+
+    def first_fails(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise InputError('a recording the registrar cannot take')
+        return register(self, *args, **kwargs)
+
+    monkeypatch.setattr(Registrar, 'register', first_fails)
+    report = calibration.run_calibration_bench([3], 3, modes=('cad',))
+    (row,) = report.results
+    assert row.reasons.get('error') == 1 and row.accepted <= 2
+    assert sum(row.reasons.values()) == 3 - row.accepted
+
+
+def test_bench_seeds_and_voxels_must_not_repeat():
+    import pytest
+
+    from cross_pcr_ros.core.errors import InputError
+    from cross_pcr_ros.evaluation.bench import parse_seeds, parse_voxels
+
+    with pytest.raises(InputError, match='must not repeat'):
+        parse_seeds('1020,1021,1020')
+    with pytest.raises(InputError, match='must not repeat'):
+        parse_voxels('0.1,0.05,0.1')
+    assert parse_seeds('1020:1023') == (1020, 1021, 1022)
+
+
+def test_seed_sets_are_labelled_by_what_saw_them():
+    from cross_pcr_ros.evaluation.bench import DEFAULT_SEEDS, seed_split_label
+
+    assert seed_split_label(DEFAULT_SEEDS) == 'test seeds'
+    assert seed_split_label(calibration.SEEDS) == 'test seeds that earlier decisions saw'
+    assert seed_split_label(range(0, 60)) == 'tuning seeds'
+    assert seed_split_label([1500]) == 'seeds of no split'
+    assert seed_split_label([5, 1030]) == 'seeds of several splits'

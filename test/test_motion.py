@@ -51,3 +51,20 @@ def test_cli_writes_the_report_and_refuses_bad_arguments(tmp_path):
     assert f'`{command}`' in text and document['settings']['command'] == command
     assert 'Seeds 1-1 (tuning seeds)' in text
     assert cli.main(['motion-bench', '--output-dir', str(tmp_path), '--frames', '1']) != 0
+
+
+def test_an_empty_frame_leaves_the_motion_as_the_node_does():
+    """The node refuses a cloud under ros.min_points before registering it: the two accepted
+    poses before it still predict the next prior."""
+    import numpy as np
+
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.evaluation.motion import _sweep, _track
+
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'}))
+    pair, stamps, poses, clouds = _sweep(1, Scenario(0.0, 0.0, 4.0), 5, 3.0, 320, 240)
+    clouds[2] = np.zeros((0, 3), np.float32)
+    out = _track(registrar, registrar.prepare(pair.target.astype(np.float32)), stamps, poses,
+                 clouds, 'constant_velocity')
+    assert out['empty'] == 1 and out['accepted'] == 4, out
+    assert out['predicted'] == 2     # frames 3 and 4, from frames 0-1 and 1-3

@@ -65,13 +65,25 @@ def test_frames_are_received_registered_and_accounted_for(bench_run):
     assert frames['published'] == round(DURATION * RATE)
     assert frames['received'] >= 1 and frames['registered'] >= 1
     assert frames['registered'] == frames['accepted'] + frames['rejected']
-    handled = frames['registered'] + frames['dropped_latest_frame_wins'] + frames['skipped']
+    handled = (frames['registered'] + frames['dropped_latest_frame_wins'] + frames['skipped']
+               + frames['failed_registrations'])
     assert handled <= frames['received'] <= frames['published']
     assert frames['unfinished_at_end'] == frames['received'] - handled
     assert frames['not_delivered'] == frames['published'] - frames['received']
     assert frames['errors'] == 0 and frames['skipped'] == 0
+    assert frames['failed_registrations'] == 0
     # ros.publish_rejected_transform: every registered frame answers on ~/transform
     assert 1 <= frames['transforms_received'] <= frames['registered']
+
+
+def test_registrations_that_raised_are_reported_as_failed_not_skipped(bench_run):
+    import copy
+
+    report = copy.deepcopy(bench_run[0])
+    rows = dict(node_bench._rows(report))
+    assert 'failed' not in rows['registered']          # none: the line as before
+    report['frames'].update(failed_registrations=3, errors=3)
+    assert '; 3 failed with an error (3 errors)' in dict(node_bench._rows(report))['registered']
 
 
 def test_latencies_are_finite_positive_and_ordered(bench_run):

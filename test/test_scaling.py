@@ -147,3 +147,13 @@ def test_a_repeat_that_raised_does_not_fail_a_point_most_repeats_got_right():
     point = scaling._point('source', 300_000, right[:1] + [wrong, raised])
     assert point.rotation_error_deg == pytest.approx(25.0)
     assert point.translation_error_m == pytest.approx(0.5)
+
+
+def test_right_counts_the_repeats_right_on_their_own():
+    """Medians of RE and TE taken apart can come from two repeats: (2 deg, 0.2 m) reads right
+    though only one of these three repeats is."""
+    runs = [(1.0, 50.0, 1.0, 5.0, False), (1.0, 50.0, 20.0, 0.1, False),
+            (1.0, 50.0, 2.0, 0.2, False)]
+    point = scaling._point('rival', 274_411, runs, label='fpfh_ransac')
+    assert (point.rotation_error_deg, point.translation_error_m) == (2.0, 0.2)
+    assert point.right == 1 and point.repeats == 3

@@ -166,19 +166,29 @@ DEFAULT_SEEDS = tuple(range(1020, 1040))
 QUICK_SEEDS = tuple(range(1000, 1002))
 
 
+#: Test seeds that earlier benchmark runs reported on and some decisions then followed (README,
+#: Which seeds): not clean held-out seeds.
+SEEN_TEST_SEEDS = range(1000, 1020)
+
+
 def seed_split_label(seeds: Sequence[int]) -> str:
-    """What a report calls a seed set: ``test seeds`` (all in :data:`TEST_SPLIT`), ``tuning
-    seeds`` (all below it), ``training seeds`` / ``validation seeds`` (the learned backend's
-    splits), else ``seeds of several splits``."""
+    """What a report calls a seed set: ``test seeds`` (all in :data:`TEST_SPLIT` past
+    :data:`SEEN_TEST_SEEDS`), ``test seeds that earlier decisions saw`` (all in those),
+    ``tuning seeds`` (all below the test split), ``training seeds`` / ``validation seeds`` (the
+    learned backend's splits), ``seeds of no split`` (all outside every split), else ``seeds
+    of several splits``."""
     from ..model.data import SPLITS
 
     values = [int(s) for s in seeds]
-    spans = {'test seeds': range(TEST_SPLIT[0], TEST_SPLIT[-1] + 1),
+    spans = {'test seeds': range(SEEN_TEST_SEEDS.stop, TEST_SPLIT[-1] + 1),
+             'test seeds that earlier decisions saw': SEEN_TEST_SEEDS,
              'tuning seeds': range(0, TEST_SPLIT[0]),
              'training seeds': SPLITS['train'], 'validation seeds': SPLITS['val']}
     for label, span in spans.items():
         if values and all(v in span for v in values):
             return label
+    if values and not any(v in span for v in values for span in spans.values()):
+        return 'seeds of no split'
     return 'seeds of several splits'
 
 #: Quick mode runs the slowest dataset, ``synthetic_sfm``, on fewer seeds.
@@ -775,12 +785,18 @@ class PeakMemory:
         self._thread: threading.Thread | None = None
 
     @staticmethod
-    def describe() -> str:
-        """One line for the report."""
+    def describe(kernel_peak: bool | None = None) -> str:
+        """One line for the report. ``kernel_peak``: whether the kernel's high-water mark can
+        be reset here (None: find out now)."""
+        if kernel_peak is None:
+            kernel_peak = _reset_high_water_mark()
+        kernel = ('and the kernel high-water mark VmHWM reset per call (a thread cannot '
+                  'sample while a C extension holds the GIL)' if kernel_peak else
+                  'only: this kernel refused the reset of its high-water mark VmHWM, so what a '
+                  'C extension allocates and frees while it holds the GIL can be missed')
         return (f'peak resident memory of the process during the call minus its level just '
                 f'before [MiB]: /proc/self/statm sampled every {1e3 * MEMORY_INTERVAL_S:g} ms by '
-                'a thread, and the kernel high-water mark VmHWM reset per call (a thread cannot '
-                'sample while a C extension holds the GIL); freed heap returned to the system '
+                f'a thread, {kernel}; freed heap returned to the system '
                 'before each call. Includes the buffers a method allocates for its own '
                 'downsampling and features; shared-library loading happens before.')
 
@@ -1192,6 +1208,10 @@ def parse_seeds(text: str) -> tuple[int, ...]:
         raise InputError(f'seeds must be A:B, a,b,c or n, got {text!r}') from None
     if not seeds or any(s < 0 for s in seeds):
         raise InputError(f'seeds must select at least one non-negative seed, got {text!r}')
+    if len(set(seeds)) != len(seeds):
+        # One pair twice would be two records of one name: paired counts and time ratios
+        # match records by name.
+        raise InputError(f'seeds must not repeat, got {text!r}')
     return seeds
 
 
@@ -1211,6 +1231,8 @@ def parse_voxels(text: str) -> tuple[float, ...]:
         raise InputError(f'target voxels must be numbers, got {text!r}') from None
     if not voxels or any(not (0 < v < math.inf) for v in voxels):
         raise InputError(f'target voxels must be positive numbers, got {text!r}')
+    if len(set(voxels)) != len(voxels):
+        raise InputError(f'target voxels must not repeat (each is one dataset), got {text!r}')
     return voxels
 
 

@@ -18,14 +18,17 @@ the average, or in ``cad`` from the designed extrinsic when fewer were accepted.
 gives, per seed and mode, the accepted and kept counts, the median error of the accepted single
 registrations, the errors of the average and of the joint fit, and whether they lie within
 twice the standard error (the average's, from its spread) or the sigmas (the joint fit's, from
-its Hessian and from the jackknife over recordings) that each reports. Seeds 1000 and up are
-test seeds: nothing was tuned on them (the joint fit's gates were chosen on seeds 0-9).
+its Hessian and from the jackknife over recordings) that each reports. The default seeds,
+1000-1009, belong to the test split (the joint fit's gates were chosen on seeds 0-9), but to its
+part that earlier benchmark runs of the registrar reported on and some of its decisions then
+followed (README, Which seeds).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import json
+import logging
 import math
 from pathlib import Path
 import sys
@@ -35,11 +38,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core import Registrar, RegistrarConfig
-from ..core.errors import InputError
+from ..core.errors import CrossPCRError, InputError
 from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
                                Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
 from .bench import config_diff, seed_split_label
+
+LOG = logging.getLogger(__name__)
 
 #: Seeds of the report in docs/, of the test split (1000-1099; the tuning seeds lie below).
 SEEDS = tuple(range(1000, 1010))
@@ -130,6 +135,19 @@ def cad_guess(T: np.ndarray, seed: int) -> np.ndarray:
     return out
 
 
+
+def _prepared_recording(registrar: Registrar, rec: Any, seed: int) -> tuple | None:
+    """A recording's frame and scan as the node and `cross-pcr calibrate` prepare them (as
+    register does), or None (logged) when either cannot be prepared: that place then counts
+    as not registered, as it does there."""
+    try:
+        return (registrar.prepare(rec.source, viewpoint=np.zeros(3), apply_range_gate=True,
+                                  name='source', up=None),
+                registrar.prepare(rec.target))
+    except CrossPCRError as exc:
+        LOG.warning('seed %d: a recording not prepared: %s', seed, exc)
+        return None
+
 def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                           modes: Sequence[str] = MODES, *, config: RegistrarConfig | None = None,
                           progress=None,
@@ -150,9 +168,7 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
         guess = cad_guess(truth, int(seed))
         t0 = time.perf_counter()
         # The frames as the node and `cross-pcr calibrate` prepare them (as register does).
-        prepared = [(registrars['global'].prepare(rec.source, viewpoint=np.zeros(3),
-                                                  apply_range_gate=True, name='source', up=None),
-                     registrars['global'].prepare(rec.target)) for rec in recordings]
+        prepared = [_prepared_recording(registrars['global'], rec, seed) for rec in recordings]
         prepare_seconds = time.perf_counter() - t0
         for mode in modes:
             registrar = registrars[mode]
@@ -160,8 +176,20 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
             calibrator = Calibrator(base.pyramid.voxel_size, jackknife=True)
             seconds, reasons = prepare_seconds, {}
             for pair in prepared:
+                if pair is None:   # a recording that could not be prepared (logged)
+                    reasons['not prepared'] = reasons.get('not prepared', 0) + 1
+                    continue
                 t0 = time.perf_counter()
-                result = registrar.register(*pair, init_T_target_source=init)
+                try:
+                    result = registrar.register(*pair, init_T_target_source=init)
+                except CrossPCRError as exc:
+                    # As `cross-pcr calibrate` and the node take it: this place not
+                    # registered, the others still count.
+                    seconds += time.perf_counter() - t0
+                    LOG.warning('seed %d, %s: a recording not registered: %s', seed, mode, exc)
+                    calibrator.add(*pair, None)
+                    reasons['error'] = reasons.get('error', 0) + 1
+                    continue
                 seconds += time.perf_counter() - t0
                 calibrator.add(*pair, result.T_target_source if result.accepted else None)
                 if not result.accepted:

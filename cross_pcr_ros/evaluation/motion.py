@@ -86,9 +86,8 @@ def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> d
     out = {'frames': len(stamps), 'right': 0, 'accepted': 0, 'wrong_accepted': 0,
            'tracked': 0, 'predicted': 0, 'empty': 0, 'errors': 0, 'times_s': []}
     for t, truth, cloud in zip(stamps, poses, clouds):
-        if len(cloud) < 100:     # the node refuses such a cloud (ros.min_points)
-            out['empty'] += 1
-            motion = []
+        if len(cloud) < 100:     # the node refuses such a cloud (ros.min_points), before
+            out['empty'] += 1    # registering it: the prior and its motion stay
             continue
         init = prior
         if model == 'constant_velocity':

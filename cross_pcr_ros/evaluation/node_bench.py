@@ -704,8 +704,13 @@ def _drive(node: _NodeProcess, scene: BenchScene, domain: int, *, duration: floa
         in_window = sum(1 for t, _, values in list(statuses)
                         if 'accepted' in values and 'seconds_since_status' not in values
                         and t <= wall1 * 1e9)
+        # Frames whose registration raised: the node books them as skipped (no answer), but
+        # they were not refused for their input.
+        failed = sum(1 for _, _, values in list(statuses)
+                     if values.get('skip_reason') in FAILED_SKIPS
+                     and 'seconds_since_status' not in values)
         return {
-            'registered_in_window': in_window,
+            'registered_in_window': in_window, 'failed': failed,
             'published': published, 'transforms': list(transforms), 'attempts': dict(attempts),
             'final': final, 'late': late, 'window': window, 'wall_window': (wall0, wall1),
             'node_cpu_s': None if cpu0 is None or cpu1 is None else cpu1 - cpu0,
@@ -811,7 +816,9 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
         'frames': {
             'published': len(published), 'received': count['frames_received'],
             'registered': count['frames_processed'], 'accepted': count['frames_accepted'],
-            'rejected': count['frames_rejected'], 'skipped': count['frames_skipped'],
+            'rejected': count['frames_rejected'],
+            'skipped': count['frames_skipped'] - m['failed'],
+            'failed_registrations': m['failed'],
             'dropped_latest_frame_wins': count['frames_dropped'],
             'not_delivered': len(published) - count['frames_received'],
             'unfinished_at_end': in_flight, 'errors': count['errors'],
@@ -867,6 +874,11 @@ def _num(value: Any, digits: int = 1, unit: str = '') -> str:
     return f'{value:.{digits}f}{unit}'
 
 
+#: Skip kinds of the node's statuses (``skip_reason``) that are registrations that raised, not
+#: clouds refused for their input.
+FAILED_SKIPS = frozenset({'registration error', 'internal error', 'non-finite'})
+
+
 def _rows(report: dict[str, Any]) -> list[tuple[str, str]]:
     f, lat, mem, cpu = report['frames'], report['latency_ms'], report['memory'], report['cpu']
     s, scene, timing = report['settings'], report['scene'], report['node_timing_ms']
@@ -880,7 +892,9 @@ def _rows(report: dict[str, Any]) -> list[tuple[str, str]]:
                       f"({_num(f['publish_rate_hz'], 1)} Hz, {f['late_publishes']} late)"),
         ('received by the node', f"{f['received']} ({f['not_delivered']} not delivered)"),
         ('registered', f"{f['registered']} ({f['accepted']} accepted, {f['rejected']} rejected; "
-                       f"{_num(f['registration_rate_hz'], 2)} Hz)"),
+                       f"{_num(f['registration_rate_hz'], 2)} Hz)"
+                       + (f"; {f['failed_registrations']} failed with an error ({f['errors']} "
+                          'errors)' if f.get('failed_registrations') else '')),
         ('dropped by design', f"{f['dropped_latest_frame_wins']} (latest frame wins); "
                               f"{f['skipped']} skipped, {f['unfinished_at_end']} unfinished"),
         ('latency stamp -> ~/transform', f"median {_num(lat['median'], 0)} ms, p95 "

@@ -103,6 +103,9 @@ class Point:
     extra: dict[str, float] = field(default_factory=dict)
     #: What the point measured besides its size (the feature backend of a ``backend`` point).
     label: str = ''
+    #: Repeats right on their own (RE and TE of the same repeat); None in reports from before
+    #: it was counted (their "right" read the medians, which may come from two repeats).
+    right: int | None = None
 
 
 @dataclass
@@ -317,7 +320,7 @@ def _point(sweep: str, size: int, runs: list, extra: dict[str, float] | None = N
                  rotation_error_deg=error(arr[:, 2]),
                  translation_error_m=error(arr[:, 3]),
                  accepted=int(sum(r[4] for r in runs)), repeats=len(runs), extra=extra or {},
-                 label=label)
+                 label=label, right=int(sum(metrics.is_success(r[2], r[3]) for r in runs)))
 
 
 def _frame_message(points: np.ndarray, *, width: int = 640, height: int = 480) -> Any:
@@ -443,10 +446,14 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
             [(_RIVAL_TITLES.get(p.label, p.label), p, p.label not in _UNCHECKED_RIVALS)
              for p in rivals]
         for name, p, checks in rows:
-            right = metrics.is_success(p.rotation_error_deg, p.translation_error_m)
+            if p.right is not None:
+                right = f'{p.right}/{p.repeats}'
+            else:
+                right = ('yes' if metrics.is_success(p.rotation_error_deg, p.translation_error_m)
+                         else 'no')
             lines.append(f'| {name} | {p.size:,} | {p.latency_s:.3f} | {p.peak_mib:.0f} | '
                          f'{p.rotation_error_deg:.2f} | {p.translation_error_m:.3f} | '
-                         f'{"yes" if right else "no"} | '
+                         f'{right} | '
                          f'{f"{p.accepted}/{p.repeats}" if checks else "-"} |')
         for name, why in s.get('unavailable_rivals', {}).items():
             lines.append(f'| {name} | - | not measured: {why} | | | | | |')
