@@ -235,6 +235,46 @@ def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
     assert node._calibration_T is None and len(node._calibrator) == 0
 
 
+def test_a_reset_is_answered_after_the_extrinsic_file_of_the_recordings_before_it(
+        make_node, tmp_path, monkeypatch):
+    """A ~/reset that comes while the extrinsic is being written waits for the write: once it
+    is answered, no file of the recordings it cleared can follow."""
+    from scipy.spatial.transform import Rotation
+
+    import cross_pcr_ros.ros.node as node_module
+    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+
+    rec = make_rig_recordings(3, 1)[0]
+    T = rec.T_target_source
+    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
+    out = tmp_path / 'extrinsic.yaml'
+    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
+                        'ros.calibration_guess': guess, 'ros.calibration_file': str(out)})
+    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+    scan.header.stamp.sec = 10
+    node._on_map(scan)
+    until(lambda: node._prepared is not None, 'the scan')
+    render, seen = node_module.extrinsic_yaml, {}
+
+    def reset_during_the_write(*args, **kwargs):
+        reset = threading.Thread(target=node._on_reset,
+                                 args=(Trigger.Request(), Trigger.Response()))
+        reset.start()
+        reset.join(0.5)
+        seen['reset_waited'] = reset.is_alive()
+        seen['thread'] = reset
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(node_module, 'extrinsic_yaml', reset_during_the_write)
+    node._on_record(Trigger.Request(), Trigger.Response())
+    camera = xyz_to_pointcloud2(voxel_downsample(rec.source, 0.02), frame_id='camera')
+    camera.header.stamp.sec = 10
+    node._on_cloud(camera)
+    until(lambda: 'thread' in seen and not seen['thread'].is_alive(), 'the reset', 120.0)
+    assert seen['reset_waited'] and out.is_file()
+    assert node._calibration_T is None and len(node._calibrator) == 0   # the reset stands
+
+
 def test_a_utm_map_message_registers_in_its_own_coordinates(make_node):
     from test_large_coordinates import OFFSET
     from test_pointcloud2 import make_cloud, structured

@@ -982,7 +982,6 @@ class RegistrarNode(Node):
                 values: dict[str, Any], resets: int) -> None:
         """Add a recording to the calibration, refit it, publish it and write it; not when a
         ``~/reset`` came while it was registered (``resets`` is the count before)."""
-        s = self._settings
         with self._cond:
             dropped = resets != self._resets
             if not dropped:
@@ -1010,15 +1009,19 @@ class RegistrarNode(Node):
         if not np.isfinite(T_cal).all():
             values['calibration'] = 'not updated: non-finite extrinsic'
             return
+        joint, average = calibration.joint, calibration.average
         with self._cond:
             dropped = resets != self._resets   # the fit ran outside the lock
             if not dropped:
                 self._calibration_T = T_cal.copy()
+                # Written and published under the lock: a ~/reset is answered after the file
+                # of the recordings before it, never followed by it.
+                self._publish_extrinsic(T_cal, average, joint, stamp, map_frame, camera_frame,
+                                        values)
         if dropped:
             values['calibration'] = 'not updated: ~/reset came during the fit'
             self.get_logger().warning(f'calibration {values["calibration"]}')
             return
-        joint, average = calibration.joint, calibration.average
         values.update({'calibration': 'updated', 'calibration_start': calibration.start,
                        'calibration_translation': T_cal[:3, 3].round(5).tolist(),
                        'calibration_quaternion': _quaternion(T_cal).round(6).tolist()})
@@ -1031,7 +1034,15 @@ class RegistrarNode(Node):
             if joint.jackknife_covariance is not None:
                 values.update({'calibration_jackknife_deg': joint.rotation_jackknife_deg,
                                'calibration_jackknife_m': joint.translation_jackknife_m})
-        # The file first: a shutdown that comes during the fit still leaves it written.
+        self.get_logger().info(
+            f'recording {count} added ({accepted} accepted); extrinsic from the '
+            f'{calibration.start}: t = {T_cal[:3, 3].round(4).tolist()}')
+
+    def _publish_extrinsic(self, T_cal: np.ndarray, average, joint, stamp, map_frame: str,
+                           camera_frame: str, values: dict[str, Any]) -> None:
+        """Write the extrinsic to ``ros.calibration_file`` (first: a shutdown that comes later
+        still leaves it written) and send it on ``/tf_static``."""
+        s = self._settings
         if s.calibration_file:
             path = Path(s.calibration_file).expanduser()
             try:
@@ -1049,9 +1060,6 @@ class RegistrarNode(Node):
             self._publish(self._tf_static_pub, TFMessage(transforms=[
                 self._transform_msg(T_cal, stamp, map_frame, child)]))
             values['tf_static_child_frame'] = child
-        self.get_logger().info(
-            f'recording {count} added ({accepted} accepted); extrinsic from the '
-            f'{calibration.start}: t = {T_cal[:3, 3].round(4).tolist()}')
 
     # -- message builders ---------------------------------------------------------------------
     @staticmethod
