@@ -1201,8 +1201,9 @@ def _parse_override(text: str) -> tuple[str, Any]:
         raise argparse.ArgumentTypeError(f'cannot parse the value of {key}: '
                                          f'{yaml_error(exc)}') from None
     if isinstance(value, bool) and raw.lower() not in ('true', 'false'):
-        # YAML 1.2 (and ROS parameter files) read only true/false as booleans: keep off, no, on
-        # and yes as the strings they are here.
+        # Keep off, no, on and yes the strings they are here (YAML 1.2 reads only true/false
+        # as booleans; a ROS parameter file reads them too, but every key that takes one of
+        # these words takes it as a string: sparse.second_order=off).
         value = raw
     return key, value
 
@@ -1310,9 +1311,12 @@ def _distinct_outputs(outputs: list[tuple[Path | None, str]],
 def _same_file(a: Path, b: Path) -> bool:
     import os
 
-    if a.exists() and b.exists():
-        return os.path.samefile(a, b)
-    return a.resolve() == b.resolve()
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == b.resolve()
+    except (OSError, RuntimeError):   # a symlink loop: the write reports it, with the path
+        return False
 
 
 def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) -> None:

@@ -45,9 +45,11 @@ OVERRIDES = (('mode', 'ros.mode', str), ('map_file', 'ros.map_file', str),
              ('use_sim_time', 'use_sim_time', bool))
 
 
-#: Default of the overriding arguments: not given (an empty value is one: ``map_frame:=``
-#: means "the map message's frame").
+#: Default of ``map_frame``: not given. Given empty (``map_frame:=``) it is a value, "the map
+#: message's own frame"; the other arguments count as given only when not empty, so that a
+#: launch file of one's own may forward its own empty defaults.
 UNSET = '<unset>'
+EMPTY_IS_A_VALUE = ('map_frame',)
 
 
 def _overrides(context) -> dict:
@@ -55,8 +57,10 @@ def _overrides(context) -> dict:
     out = {}
     for argument, parameter, kind in OVERRIDES:
         value = LaunchConfiguration(argument).perform(context)
-        if value != UNSET:
-            value = value.strip()
+        if value == UNSET:
+            continue
+        value = value.strip()
+        if value or argument in EMPTY_IS_A_VALUE:
             out[parameter] = value.lower() in ('true', '1', 'yes') if kind is bool else value
     return out
 
@@ -88,28 +92,28 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS parameter file of the registrar node.'),
-        DeclareLaunchArgument('mode', default_value=UNSET,
+        DeclareLaunchArgument('mode', default_value='',
                               description='localize, or calibrate (LiDAR scans on map)' + unset),
-        DeclareLaunchArgument('map_file', default_value=UNSET,
+        DeclareLaunchArgument('map_file', default_value='',
                               description='Map cloud file (.pcd/.ply/.npy) instead of the map '
                                           'topic' + unset),
         DeclareLaunchArgument('map_frame', default_value=UNSET,
                               description='Frame of the map or of the LiDAR scans' + unset),
-        DeclareLaunchArgument('map_durability', default_value=UNSET,
+        DeclareLaunchArgument('map_durability', default_value='',
                               description='transient_local or volatile' + unset),
-        DeclareLaunchArgument('map_reliability', default_value=UNSET,
+        DeclareLaunchArgument('map_reliability', default_value='',
                               description='reliable or best_effort' + unset),
-        DeclareLaunchArgument('calibration_guess', default_value=UNSET,
+        DeclareLaunchArgument('calibration_guess', default_value='',
                               description='Calibrating: the designed extrinsic x,y,z,qx,qy,qz,qw '
                                           'of the camera in the LiDAR frame' + unset),
-        DeclareLaunchArgument('calibration_file', default_value=UNSET,
+        DeclareLaunchArgument('calibration_file', default_value='',
                               description='Calibrating: the extrinsic YAML file to write'
                                           + unset),
         DeclareLaunchArgument('cloud', default_value='cloud',
                               description='Input camera cloud topic (sensor_msgs/PointCloud2).'),
         DeclareLaunchArgument('map', default_value='map',
                               description='Map cloud topic (sensor_msgs/PointCloud2).'),
-        DeclareLaunchArgument('use_sim_time', default_value=UNSET,
+        DeclareLaunchArgument('use_sim_time', default_value='',
                               description='true to use /clock (bag replay with --clock)' + unset),
         DeclareLaunchArgument('use_shm', default_value='true',
                               description='Use the shared-memory Fast DDS profile.'),

@@ -153,11 +153,14 @@ def test_baseline_names_match_the_registry():
     ('features.device=cuda:0', 'features.device', 'cuda:0'),
     ('a.b=x=y', 'a.b', 'x=y'),
     (' seed = 3', 'seed', 3),
-    # YAML 1.2, as ROS reads parameters: no octal from a leading 0, no base 60, no '_' digits.
-    ('seed=010', 'seed', 10),
+    # Numbers as a ROS parameter file reads them (rcl): no base 60, no '_' digits, no 0b or
+    # 0o; a leading 0 is octal and 0x hexadecimal, as C's strtol reads them.
     ('search.yaw_steps=1:20', 'search.yaw_steps', '1:20'),
     ('seed=1_000', 'seed', '1_000'),
-    ('seed=0o17', 'seed', 15),
+    ('seed=0b101', 'seed', '0b101'),
+    ('seed=0o17', 'seed', '0o17'),
+    ('seed=010', 'seed', 8),
+    ('seed=-0x1f', 'seed', -31),
     ('acceptance.tau=1e-2', 'acceptance.tau', 0.01),
 ])
 def test_set_values_parse_as_yaml_scalars(text, key, value):
@@ -237,6 +240,11 @@ def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds,
     _user_error(capsys, 'calibrate', source, '-t', target, '-o', target,
                 match='--output is a recording')
     assert not fake.calls and not out.exists()
+    # A symlink loop in an output's folder is the write's error, a message and not a trace.
+    loop = tmp_path / 'loop'
+    loop.symlink_to(loop)
+    code, _, err = _run(capsys, 'register', source, target, '-o', loop / 'x.json')
+    assert code == 2 and 'Traceback' not in err and 'loop' in err, err
     np.testing.assert_array_equal(np.load(source).shape, (500, 3))   # untouched
 
 

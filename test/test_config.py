@@ -93,12 +93,16 @@ def test_ros_parameter_files_may_set_rclpy_parameters_for_every_node(tmp_path):
         RegistrarConfig.from_yaml(path)
 
 
-def test_config_files_read_numbers_as_yaml_1_2(tmp_path):
-    """As ROS reads a parameter file: 010 is ten, not octal eight; 1:20 is not base 60."""
+def test_config_files_read_numbers_as_ros_does(tmp_path):
+    """As rcl reads a parameter file (checked against a node given one): 1:20 is not base 60
+    and 1_000 not a thousand; 010 is octal and 0x4 hexadecimal, as C's strtol reads them."""
     path = tmp_path / 'c.yaml'
     path.write_text('seed: 010\nsparse:\n  top_k: 0x4\n')
     config = RegistrarConfig.from_yaml(path)
-    assert (config.seed, config.sparse.top_k) == (10, 4)
+    assert (config.seed, config.sparse.top_k) == (8, 4)
+    path.write_text('seed: 1_000\n')
+    with pytest.raises(ConfigError, match='seed'):
+        RegistrarConfig.from_yaml(path)
     path.write_text('seed: 1:20\n')
     with pytest.raises(ConfigError, match='seed'):
         RegistrarConfig.from_yaml(path)

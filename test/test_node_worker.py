@@ -762,7 +762,8 @@ def _published(node: RegistrarNode) -> list[DiagnosticArray]:
 
     def record(status, stamp):
         array = DiagnosticArray(status=[status])
-        array.header.stamp = stamp
+        # A copy: the stamp may be the cloud message's own, which a test reuses.
+        array.header.stamp.sec, array.header.stamp.nanosec = stamp.sec, stamp.nanosec
         sent.append(array)
         publish(status, stamp)
 
@@ -778,8 +779,9 @@ def test_a_bad_stamp_skip_is_stamped_with_the_node_clock(make_node):
     cloud = xyz_to_pointcloud2(_room(500), frame_id='camera')
     cloud.header.stamp = TimeMsg(sec=-1, nanosec=0)
     node._on_cloud(cloud)
-    until(lambda: node._counters['frames_skipped'] >= 1, 'the skip')
-    status = next(a for a in sent if a.status[0].message.startswith('skipped'))
+    status = until(lambda: next((a for a in list(sent)
+                                 if a.status[0].message.startswith('skipped')), None),
+                   'the skip')
     values = {kv.key: kv.value for kv in status.status[0].values}
     assert values['skip_reason'] == 'bad stamp' and values['cloud_stamp'].startswith('-1')
     assert status.header.stamp.sec > 0     # a time a monitor can read
@@ -796,13 +798,15 @@ def test_a_crash_on_every_frame_is_logged_throttled_and_forgets_the_prior(make_n
         raise ValueError('a defect')
 
     node._registrar.register = broken
+    sent = _published(node)
     cloud = xyz_to_pointcloud2(_room(2000, seed=1), frame_id='camera')
     seen = []
     for sec in (1, 2, 3):
         cloud.header.stamp.sec = sec
         node._on_cloud(cloud)
-        until(lambda: node._counters['frames_skipped'] >= sec, f'frame {sec}')
-        values = _status_values(node)
+        status = until(lambda: next((a.status[0] for a in list(sent)
+                                     if a.header.stamp.sec == sec), None), f'frame {sec}')
+        values = {kv.key: kv.value for kv in status.values}
         seen.append((values['skip_reason'], values['prior']))
     assert seen == [('internal error', 'true'), ('internal error', 'true'),
                     ('internal error', 'false')], seen
@@ -811,14 +815,41 @@ def test_a_crash_on_every_frame_is_logged_throttled_and_forgets_the_prior(make_n
     assert err.count('registration crashed') == 1 and 'ValueError: a defect' in err
 
 
+def test_a_frame_the_registrar_refuses_leaves_the_prior(make_node):
+    """A frame the registrar refuses as input (here: too few points after its voxels) says no
+    more of the prior than a cloud under ros.min_points: a guess stays."""
+    from cross_pcr_ros.core.errors import InputError
+
+    node = make_node(**{'ros.reset_prior_after_rejects': 1, 'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(_room()))
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_initial_guess(guess_msg(0.0))
+
+    def refuses(*args, **kwargs):
+        raise InputError('source has too few points after voxel downsampling')
+
+    node._registrar.register = refuses
+    sent = _published(node)
+    cloud = xyz_to_pointcloud2(_room(2000, seed=1), frame_id='camera')
+    for sec in (1, 2):
+        cloud.header.stamp.sec = sec
+        node._on_cloud(cloud)
+        status = until(lambda: next((a.status[0] for a in list(sent)
+                                     if a.header.stamp.sec == sec), None), f'frame {sec}')
+        values = {kv.key: kv.value for kv in status.values}
+        assert (values['skip_reason'], values['prior']) == ('registration error', 'true')
+    assert node._prior is not None and node._counters['errors'] == 0
+
+
 def test_the_heartbeat_says_when_no_status_came_for_too_long(make_node):
-    node = make_node(**{'ros.stale_after': 0.2})
+    node = make_node(**{'ros.stale_after': 60.0})
     sent = _published(node)
     node._set_status(DiagnosticStatus.OK, 'accepted', {}, None)
     node._on_status_timer()
     fresh = sent[-1].status[0]
     assert (fresh.level, fresh.message) == (DiagnosticStatus.OK, 'accepted')
     assert {kv.key: kv.value for kv in fresh.values}['stale'] == 'false'
+    assert node.set_parameters([Parameter('ros.stale_after', value=0.2)])[0].successful
     time.sleep(0.3)
     node._on_status_timer()
     stale = sent[-1].status[0]

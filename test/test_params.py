@@ -282,6 +282,9 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     assert node_for(map_file='maps/office.pcd') == [{'ros.map_file': 'maps/office.pcd'}]
     # Given empty is given: the map message's own frame (the file's 'map' does not stay).
     assert node_for(map_frame='') == [{'ros.map_frame': ''}]
+    # The others given empty (a launch file of one's own forwarding its empty defaults) are
+    # not given: the parameter file's values stay.
+    assert node_for(mode='', map_file='', use_sim_time='', calibration_file='') == []
     assert node_for(calibration_guess='0,0,0,0,0,0,1', calibration_file='x.yaml') == [
         {'ros.calibration_guess': '0,0,0,0,0,0,1', 'ros.calibration_file': 'x.yaml'}]
     # Every overridden parameter is one the node declares, with the shipped file's type.
@@ -327,3 +330,27 @@ def test_calibration_guess_is_parsed_or_refused():
     from cross_pcr_ros.ros.params import pose_matrix
     np.testing.assert_allclose(pose_matrix([0, 0, 0], [1e300, 0, 0, 0])[:3, :3],
                                np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+
+
+def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_domain_id):
+    """The core's YAML reader against rcl itself: a node given the same file."""
+    from cross_pcr_ros.core.config import yaml_load
+
+    scalars = ['010', '-010', '08', '0', '+4', '0x1f', '-0x1f', '0o17', '0b101', '1:20',
+               '1_000', '1e-2', '1.', '.5', '-.inf', '3', 'abc', 'true']
+    path = tmp_path / 'p.yaml'
+    path.write_text('probe:\n  ros__parameters:\n'
+                    + ''.join(f'    p{i}: {text}\n' for i, text in enumerate(scalars)))
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
+               domain_id=new_domain_id())
+    try:
+        probe = rclpy.create_node('probe', context=context,
+                                  automatically_declare_parameters_from_overrides=True)
+        for i, text in enumerate(scalars):
+            ros = probe.get_parameter(f'p{i}').value
+            ours = yaml_load(text)
+            assert (type(ours), ours) == (type(ros), ros), (text, ros, ours)
+        probe.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

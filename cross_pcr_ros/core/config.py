@@ -490,9 +490,11 @@ _YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?
 
 
 def yaml_load(text: str) -> Any:
-    """``yaml.safe_load`` with numbers read as YAML 1.2 (and ROS parameter files) read them:
-    ``010`` is ten (not octal eight), ``1:20`` and ``1_000`` are strings (not base 60 or a
-    thousand), ``0o17`` and ``0x1f`` are octal and hexadecimal, ``1e-2`` is a float."""
+    """``yaml.safe_load`` with numbers read as a ROS 2 parameter file reads them (rcl's parser,
+    checked against a node given the file): ``1:20``, ``1_000``, ``0b101`` and ``0o17`` are
+    strings (PyYAML's YAML 1.1 reads base 60, a thousand and five), ``1e-2`` is a float (a
+    string to YAML 1.1), ``0x1f`` is hexadecimal and ``010`` octal eight, as C's ``strtol``
+    reads them."""
     return _yaml12_loader().load_text(text)
 
 
@@ -514,8 +516,9 @@ def _yaml12_loader() -> Any:
     Loader.yaml_implicit_resolvers = {
         first: [(tag, rx) for tag, rx in resolvers if tag not in (int_tag, float_tag)]
         for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
-    Loader.add_implicit_resolver(int_tag, re.compile(r'^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$'),
-                                 list('-+0123456789'))
+    Loader.add_implicit_resolver(
+        int_tag, re.compile(r'^[-+]?(?:0|[1-9][0-9]*|0[0-7]+|0[xX][0-9a-fA-F]+)$'),
+        list('-+0123456789'))
     Loader.add_implicit_resolver(
         float_tag, re.compile(r'^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?'
                               r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$'),
@@ -523,9 +526,11 @@ def _yaml12_loader() -> Any:
 
     def construct_int(loader: Any, node: Any) -> int:
         text = loader.construct_scalar(node)
-        if text.startswith(('0o', '0x')):
-            return int(text[2:], 8 if text[1] == 'o' else 16)
-        return int(text, 10)
+        sign = -1 if text.startswith('-') else 1
+        body = text.lstrip('+-')
+        if body[:2].lower() == '0x':
+            return sign * int(body[2:], 16)
+        return sign * int(body, 8 if len(body) > 1 and body.startswith('0') else 10)
 
     Loader.add_constructor(int_tag, construct_int)
     return Loader

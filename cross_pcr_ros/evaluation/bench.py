@@ -519,6 +519,7 @@ def run_bench(*, data_dir: str | Path | None = None,
         raise InputError('the pair selection is empty')
     base = config or RegistrarConfig()
     start = time.perf_counter()
+    misses = PeakMemory.without_kernel_peak
     env = environment(command)
 
     real: list[tuple[Pair, Profile]] = []
@@ -569,7 +570,7 @@ def run_bench(*, data_dir: str | Path | None = None,
         'guess_overrides': dict(GUESS_OVERRIDES),
         'profiles': {name: p.to_dict() for name, p in PROFILES.items()},
         'method_settings': {m: method_settings(base)[m] for m in methods},
-        'memory': PeakMemory.describe(),
+        'memory': PeakMemory.describe(PeakMemory.without_kernel_peak == misses),
     }
     env['load_average'] = _load_average()
     return BenchReport(tuple(results), tuple(methods), env, settings,
@@ -784,12 +785,14 @@ class PeakMemory:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
+    #: Measurements in this process whose kernel high-water mark could not be reset (they
+    #: rest on the sampling thread alone).
+    without_kernel_peak = 0
+
     @staticmethod
-    def describe(kernel_peak: bool | None = None) -> str:
-        """One line for the report. ``kernel_peak``: whether the kernel's high-water mark can
-        be reset here (None: find out now)."""
-        if kernel_peak is None:
-            kernel_peak = _reset_high_water_mark()
+    def describe(kernel_peak: bool = True) -> str:
+        """One line for the report. ``kernel_peak``: whether the kernel's high-water mark took
+        part in every measurement the report holds."""
         kernel = ('and the kernel high-water mark VmHWM reset per call (a thread cannot '
                   'sample while a C extension holds the GIL)' if kernel_peak else
                   'only: this kernel refused the reset of its high-water mark VmHWM, so what a '
@@ -812,6 +815,7 @@ class PeakMemory:
         self._max = before
         if self.kernel_peak:
             self.kernel_peak = _reset_high_water_mark()
+            PeakMemory.without_kernel_peak += not self.kernel_peak
         self._stop.clear()
         self._thread = threading.Thread(target=self._sample, name='peak-memory', daemon=True)
         self._thread.start()
@@ -1541,8 +1545,8 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         '(loading and simulation excluded): median and 95th percentile; x cross_pcr: the '
         "method's median divided by `cross_pcr`'s median on the same pairs of the same run "
         '(the JSON also holds `time_ratio_guess`, against `cross_pcr_guess`).',
-        f'- Memory: {settings.get("memory") or PeakMemory.describe()} Median and largest over '
-        'the pairs.',
+        f'- Memory: {settings.get("memory") or PeakMemory.describe(True)} Median and largest '
+        'over the pairs.',
         f'- Guess of the local methods: the ground truth rotated by {rotation_deg:g} deg about '
         'a random axis through the position of the source origin and shifted by '
         f'{translation:g} m in a random direction, both directions drawn from a generator '

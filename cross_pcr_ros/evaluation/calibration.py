@@ -183,11 +183,10 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                 try:
                     result = registrar.register(*pair, init_T_target_source=init)
                 except CrossPCRError as exc:
-                    # As `cross-pcr calibrate` and the node take it: this place not
-                    # registered, the others still count.
+                    # As `cross-pcr calibrate` and the node take it: this place left out (not
+                    # in the joint fit either), the others still count.
                     seconds += time.perf_counter() - t0
                     LOG.warning('seed %d, %s: a recording not registered: %s', seed, mode, exc)
-                    calibrator.add(*pair, None)
                     reasons['error'] = reasons.get('error', 0) + 1
                     continue
                 seconds += time.perf_counter() - t0

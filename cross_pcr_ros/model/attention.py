@@ -68,7 +68,9 @@ class GeometricStructureEmbedding(nn.Module):
     otherwise cost an (N * M * k, d) x (d, d) product. The interpolation error is about
     ``table_step^2 / 8`` times the weight scale (4e-5 at 1/64). ``table_step = 0`` evaluates
     it exactly, and so does a distance table that would have more than ``max(N * M, 65536)``
-    rows (a cloud spanning kilometres: the table grows with the largest distance).
+    rows: the table grows with the largest distance (about 320 rows a metre at
+    ``sigma_d`` 0.2), so with 256 superpoints beyond about 200 m in the network's units (a
+    difference of order 1e-5 from the table), and for any cloud with a stray point far out.
 
     :param d_model: embedding width (even).
     :param sigma_d: distance scale [m].

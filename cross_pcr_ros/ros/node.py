@@ -110,6 +110,7 @@ from ..core.errors import ConfigError, InputError
 from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES,
                                prior_keys_set)
 from ..core.geometry import constant_velocity_prior
+from ..data.io import write_text_whole
 from .covariance import surface_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
                      gravity_vector, node_settings, NodeSettings, parameter_specs,
@@ -318,7 +319,7 @@ class RegistrarNode(Node):
         self._throttle = _Throttle()
         self._last_request = DiagnosticStatus.WARN, 'waiting for a map', {}
         self._last_status = self._status(*self._last_request)
-        self._last_status_time = time.monotonic()
+        self._last_status_at = self._last_status, time.monotonic()
 
         s = self._settings
         self._sensor_group = MutuallyExclusiveCallbackGroup()
@@ -529,9 +530,9 @@ class RegistrarNode(Node):
     def _on_status_timer(self) -> None:
         with self._cond:
             counters = dict(self._counters)
-        age = time.monotonic() - self._last_status_time
+        status, when = self._last_status_at
+        age = time.monotonic() - when
         counters['seconds_since_status'] = round(age, 3)
-        status = self._last_status
         level, message = status.level, status.message
         stale = 0 < self._settings.stale_after < age
         if stale:
@@ -700,7 +701,8 @@ class RegistrarNode(Node):
                 'core parameters not applied'):
             # A later status that said the parameters were not applied stays, no longer
             # saying so (the heartbeat repeats it).
-            self._last_status = self._status(*self._last_request)
+            status = self._status(*self._last_request)
+            self._last_status, self._last_status_at = status, (status, self._last_status_at[1])
         elif refused is not None and tagged:
             # The refusal's ERROR would otherwise repeat on every heartbeat until a cloud or a
             # map comes.
@@ -923,8 +925,9 @@ class RegistrarNode(Node):
                                                   s.gravity_in_camera),
                                               source_height=camera_height(s.camera_height))
         except CrossPCRError as exc:
-            raise _Rejected('registration error', f'registration failed: {exc}',
-                            epoch=epoch) from exc
+            # The frame's own fault (too few points left by the range gate or the voxels, ...):
+            # it says no more of the prior than a cloud under ros.min_points does.
+            raise _Rejected('registration error', f'registration failed: {exc}') from exc
         except Exception as exc:
             with self._cond:
                 self._counters['errors'] += 1
@@ -1047,10 +1050,8 @@ class RegistrarNode(Node):
             path = Path(s.calibration_file).expanduser()
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(path.name + '.tmp')
-                tmp.write_text(extrinsic_yaml(T_cal, map_frame, camera_frame, average=average,
-                                              joint=joint))
-                os.replace(tmp, path)
+                write_text_whole(path, extrinsic_yaml(T_cal, map_frame, camera_frame,
+                                                      average=average, joint=joint))
                 values['calibration_file'] = str(path)
             except OSError as exc:
                 values['calibration_file'] = f'not written: {exc}'
@@ -1193,7 +1194,8 @@ class RegistrarNode(Node):
     def _set_status(self, level: bytes, message: str, values: dict[str, Any], stamp) -> None:
         self._last_request = level, message, values
         status = self._status(level, message, values)
-        self._last_status, self._last_status_time = status, time.monotonic()
+        self._last_status = status
+        self._last_status_at = status, time.monotonic()   # read as one by the heartbeat
         if not self._stop:
             self._publish_status(status, stamp or self.get_clock().now().to_msg())
 
