@@ -229,6 +229,24 @@ def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check(m
     assert result.accepted and success(result, gt, 5.0, 0.2)
 
 
+@pytest.mark.parametrize('seed, tracked', [(1, True), (7, False)])
+def test_tracking_describes_a_raw_target_only_when_the_chain_runs(monkeypatch, seed, tracked):
+    """Given the map as points, a tracked answer costs no descriptors of it; when the chain
+    runs, the map gets them then, and every answer is the one given the map prepared."""
+    source, target, _, guess = tracking_case(seed)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'}))
+    expected = registrar.register(source, registrar.prepare(target), init_T_target_source=guess)
+    encoded = []
+    encode = registrar._extractor.encode
+    monkeypatch.setattr(registrar._extractor, 'encode',
+                        lambda feats: encoded.append(len(feats.levels[0])) or encode(feats))
+    result = registrar.register(source, target, init_T_target_source=guess)
+    assert result.info.get('track', False) is tracked
+    assert len(encoded) == (0 if tracked else 2)   # none, or the source's and the map's
+    np.testing.assert_array_equal(result.T_target_source, expected.T_target_source)
+    assert (result.accepted, result.reason) == (expected.accepted, expected.reason)
+
+
 def test_replace_shares_the_extractor_and_takes_the_prepared_clouds():
     """Registrar.replace: another prior mode on the same extractor; a map prepared by either
     registers the same as a registrar built afresh with that config; keys that change what a

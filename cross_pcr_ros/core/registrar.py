@@ -349,9 +349,10 @@ class Registrar:
             coordinate along the target's up (the opposite of ``gravity.target_down``). For a
             camera fixed on a ground robot, its mount height above the floor plus the floor's
             height in the map. Needs ``gravity_source``. Poses further than
-            ``gravity.height_tolerance`` from it are ruled out, refinements keep it (a turn
-            about the vertical and a horizontal shift), and an answer off by more is rejected
-            with reason ``height``.
+            ``gravity.height_tolerance`` from it are ruled out, the candidates' refinements
+            keep it (a turn about the vertical and a horizontal shift), the answer's final
+            refinement is held at it only where it would leave it by more than the tolerance,
+            and an answer off by more is rejected with reason ``height``.
         :returns: a :class:`RegistrationResult`; ``accepted`` is False with a ``reason`` when the
             self-check fails (the transform is then the best guess, not to be trusted).
         :raises InputError: on malformed inputs, or a ``source_height`` without
@@ -381,7 +382,13 @@ class Registrar:
                              'its origin: register a cloud in its sensor frame, or subtract a '
                              'local origin first')
         tick = time.perf_counter()
-        tgt = self.prepare(target, name='target')
+        tracking = init is not None and self.config.prior.mode == 'track'
+        if tracking and not isinstance(target, PreparedCloud):
+            # A tracked answer needs the target's geometry only: its descriptors wait for the
+            # chain (the same computation as prepare's, made only when the chain runs).
+            tgt = self._geometry(target, viewpoint=None, name='target', apply_range_gate=False)
+        else:
+            tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
         offset = tgt.origin   # the target's points are about it: so are the poses inside
         if offset.any():
@@ -391,12 +398,15 @@ class Registrar:
                 gravity = replace(gravity, height=gravity.height
                                   + float(offset @ gravity.target_down))
         tracked = guess_wide = None
-        if init is not None and self.config.prior.mode == 'track':
+        if tracking:
             tracked, guess_wide = self._track(src, tgt, init, timings, gravity)
             if tracked['accepted']:
                 timings['total'] = (time.perf_counter() - t_start) * 1e3
                 return RegistrationResult(timings_ms=timings, **_in_target_frame(tracked,
                                                                                  offset))
+            tick = time.perf_counter()
+            tgt = self._described(tgt, 'map')
+            timings['prepare_target'] += (time.perf_counter() - tick) * 1e3
         wide = None
         if init is not None and guess_wide is None and self.config.estimation.rescore_top > 0:
             # The guess's wide refinement needs no descriptors: it runs beside them (on a

@@ -67,6 +67,11 @@ def _o3d():
 
 
 def _rng(seed: _Seed, *stream: int) -> np.random.Generator:
+    """The generator of one stream of ``seed``: the seed's words and the stream's tags as one
+    list. Kept as it is, since every figure of the docs rests on the data it draws, though two
+    streams can share a list: the depth noise of view v, ``[seed, v, camera tag 5]``, draws what
+    view 5's pose, ``[seed, view tag 4, 5]``, draws when v is 4 (and a tuple seed can collide
+    with another seed's stream). The splits do not meet: their first words differ."""
     entropy = _seed_list(seed)
     if any(s < 0 for s in entropy):
         raise InputError(f'seed must be non-negative, got {seed!r}')
@@ -829,7 +834,10 @@ def sample_camera_pose(room: Room, rng: np.random.Generator, *,
 
 
 def view_metrics(points_world: np.ndarray, target: np.ndarray | cKDTree) -> tuple[float, float]:
-    """Overlap and conditioning of a view against a map, as in the benchmark protocol.
+    """Overlap and conditioning of a view against a map: the benchmark protocol's two measures,
+    taken on the view's voxels where the protocol words the overlap on its points (pixels,
+    most of which lie on the nearest surface; the README says what the pixel share would
+    change).
 
     The view is voxelised at :data:`METRIC_VOXEL_SIZE`. Overlap is the share of its voxels
     within :data:`OVERLAP_DISTANCE` of the map; the eigenvalue is the smallest eigenvalue of
