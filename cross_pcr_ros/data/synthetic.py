@@ -997,6 +997,9 @@ def _make_view(scene: _Scene, seed: _Seed, view: int, *, width: int, height: int
         if frame.points.shape[0] >= _MIN_VALID_FRACTION * width * height:
             break
         _LOG.debug('seed %r view %d: pose %d sees too little, redrawing', seed, view, attempt)
+    else:
+        _LOG.warning('seed %r view %d: no pose of %d drawn sees %.0f %% valid pixels; the last '
+                     'one is used', seed, view, _MAX_POSE_DRAWS, 100 * _MIN_VALID_FRACTION)
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
     overlap, eig = view_metrics(frame.points @ R.T + t, scene.tree)
     source = frame.points
@@ -1022,7 +1025,8 @@ def make_cross_source_pair(seed: _Seed, *, view: int = 0, target_sensor: str = '
     :func:`simulate_sfm_like`) come from ``seed``; the camera pose (:func:`sample_camera_pose`:
     a free position at 0.5-2 m height, random heading, pitch -10..45 deg, roll up to 5 deg) and
     the depth noise come from ``(seed, view)``. A pose that sees less than 20 % valid pixels is
-    redrawn. Views are not filtered: about a third see only a wall or a wall and the floor; see
+    redrawn, up to 20 draws (then the last is kept, with a warning). Views are not filtered:
+    about a third see only a wall or a wall and the floor; see
     :attr:`SyntheticPair.well_posed` and :func:`make_well_posed_pair`.
 
     :param seed: non-negative int (or tuple of ints) of the room and map.
@@ -1181,6 +1185,10 @@ def make_rig_recordings(seed: _Seed, count: int = 8, *,
                                           width=width, height=image_height, fx=fx)
             if frame.points.shape[0] >= _MIN_VALID_FRACTION * width * image_height:
                 break
+        else:
+            _LOG.warning('seed %r recording %d: no place of %d drawn sees %.0f %% valid pixels; '
+                         'the last one is used', seed, index, _MAX_POSE_DRAWS,
+                         100 * _MIN_VALID_FRACTION)
         target = _frozen(((scan.points - T_wl[:3, 3]) @ T_wl[:3, :3]).astype(np.float32))
         in_lidar = frame.points @ T_lc[:3, :3].T.astype(np.float32) + T_lc[:3, 3]
         overlap, eig = view_metrics(in_lidar, cKDTree(target))
