@@ -393,3 +393,16 @@ def test_rig_extrinsic_is_a_camera_ahead_of_and_below_the_lidar():
         assert forward[0] > np.cos(np.radians(40.0)) and forward[2] <= 1e-9
     with pytest.raises(InputError, match='count'):
         syn.make_rig_recordings(0, 0)
+
+
+def test_a_view_kept_after_its_last_pose_draw_is_warned_of(monkeypatch, caplog):
+    """No pose can see more than every pixel: the last draw is kept, and the log says so."""
+    import logging
+
+    monkeypatch.setattr(syn, '_MIN_VALID_FRACTION', 1.01)
+    monkeypatch.setattr(syn, '_MAX_POSE_DRAWS', 2)
+    with caplog.at_level(logging.WARNING, logger=syn._LOG.name):
+        pair = syn.make_cross_source_pair(3, width=64, height=48, fx=52.5)
+    assert len(pair.source) > 0
+    assert any('no pose of 2 drawn sees 101 % valid pixels' in r.getMessage()
+               for r in caplog.records)
