@@ -247,6 +247,23 @@ def test_tracking_describes_a_raw_target_only_when_the_chain_runs(monkeypatch, s
     assert (result.accepted, result.reason) == (expected.accepted, expected.reason)
 
 
+def test_given_gravity_the_search_runs_without_a_feature_hypothesis(monkeypatch):
+    """Given gravity the search's up is measured: when the features make no hypothesis (here
+    the dense stage returns none), the search still finds the pose; without gravity there is
+    no up to search about, and the answer is no_hypotheses."""
+    source, target, gt, _ = tracking_case(1)
+    registrar = Registrar()
+    tgt = registrar.prepare(target)
+    monkeypatch.setattr(registrar, '_dense_stage', lambda *a, **k: (
+        np.zeros((0, 4, 4)), np.zeros((0, 2), dtype=np.int64)))
+    down = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    result = registrar.register(source, tgt, gravity_source=down)
+    assert result.info['num_hypotheses'] == 0 and result.info['winner'] == 'search'
+    assert success(result, gt, 5.0, 0.1), result.reason
+    alone = registrar.register(source, tgt)
+    assert alone.reason.startswith('no_hypotheses')
+
+
 def test_replace_shares_the_extractor_and_takes_the_prepared_clouds():
     """Registrar.replace: another prior mode on the same extractor; a map prepared by either
     registers the same as a registrar built afresh with that config; keys that change what a

@@ -579,7 +579,11 @@ class Registrar:
                                         & (trans <= PRIOR_SLACK * cfg.prior.translation_radius)]
             hypotheses = np.concatenate([hypotheses, init[None]])
         info['num_hypotheses'] = int(len(hypotheses))
-        if len(hypotheses) == 0:
+        # Given gravity the correlative search needs no feature pose (its up is measured): it
+        # runs without one too. Without gravity it takes its up from the best of them.
+        search_alone = (gravity is not None and cfg.search.enabled
+                        and cfg.estimation.rescore_top > 0)
+        if len(hypotheses) == 0 and not search_alone:
             # Reported as the identity of the target's own frame, as a non-finite estimate is
             # (poses here are about the target's local origin).
             T0 = translated(np.eye(4), -tgt.origin)
@@ -619,11 +623,12 @@ class Registrar:
             num_chain = len(refined_T)
             clock.lap('rescoring')
             restricted = init is not None and cfg.prior.restricts
-            if cfg.search.enabled and not restricted and \
-                    dense_fit.max(initial=-np.inf) > -np.inf:
+            if cfg.search.enabled and not restricted and (
+                    gravity is not None or dense_fit.max(initial=-np.inf) > -np.inf):
                 # Poses the features missed, and the alternatives of a symmetric room.
+                best_chain = refined_T[np.argmax(dense_fit)] if len(dense_fit) else None
                 searched = self._search(src, tgt, subset, src.normals[::stride], subset_planes,
-                                        refined_T[np.argmax(dense_fit)], gravity, info)
+                                        best_chain, gravity, info)
                 refined_T = np.concatenate([refined_T, searched])
                 dense_fit = np.concatenate([dense_fit, self._allowed(
                     searched, self._scores(score, searched), init, gravity)])
@@ -638,6 +643,13 @@ class Registrar:
                     dense_fit = np.concatenate([dense_fit, self._allowed(
                         turned, self._scores(score, turned), init, gravity)])
                     clock.lap('turns')
+            if not len(refined_T):
+                # No feature hypothesis, and the search found nothing either.
+                T0 = translated(np.eye(4), -tgt.origin)
+                return self._finish(src, tgt, T0, group_pairs, 0, 0.0, info, clock,
+                                    reject='no_hypotheses: no consistent correspondences '
+                                           'found, and the search found no pose',
+                                    gravity=gravity, free_space=free_space)
             order = np.argsort(-dense_fit, kind='stable')
             # Only poses the prior and gravity allow compete (the others score -inf).
             allowed = order[np.isfinite(dense_fit[order])]
@@ -706,15 +718,16 @@ class Registrar:
                             init=init, gravity=gravity, free_space=free_space)
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
-                subset_normals: np.ndarray, subset_planes: np.ndarray, best: np.ndarray,
-                gravity: '_Gravity | None', info: dict) -> np.ndarray:
+                subset_normals: np.ndarray, subset_planes: np.ndarray,
+                best: np.ndarray | None, gravity: '_Gravity | None', info: dict) -> np.ndarray:
         """Refined distinct poses of the correlative search, (S, 4, 4) in the source frame.
 
         ``subset`` (S, 3) and ``subset_normals`` (S, 3): the source points it searches with;
         ``subset_planes`` (S, 3): their normals as the refinement takes them
         (:attr:`PreparedCloud.plane_normals`).
 
-        Up is the gravity given; without it, the up that ``best`` (4, 4) implies for the source
+        Up is the gravity given (``best`` may then be None); without it, the up that ``best``
+        (4, 4) implies for the source
         and, with ``search.source_axes``, each signed dominant axis of the source normals that
         differs from it (and from one another) by more than :data:`DISTINCT_UP_DEG`: those get
         ``axis_yaw_steps`` turns and ``axis_candidates`` poses each.
