@@ -787,27 +787,39 @@ def test_a_bad_stamp_skip_is_stamped_with_the_node_clock(make_node):
     assert status.header.stamp.sec > 0     # a time a monitor can read
 
 
-def test_a_crash_on_every_frame_is_logged_throttled_and_forgets_the_prior(make_node, capfd):
-    node = make_node(**{'ros.reset_prior_after_rejects': 2, 'ros.log_throttle': 60.0,
-                        'ros.camera_frame': 'camera'})
+def _raising_node_with_a_guess(make_node, error: Exception, **params) -> RegistrarNode:
+    """A node with a map and an initial guess whose registrar raises ``error`` on every frame."""
+    node = make_node(**{'ros.camera_frame': 'camera', **params})
     node._on_map(map_msg(_room()))
     until(lambda: node._prepared is not None, 'the map')
     node._on_initial_guess(guess_msg(0.0))
 
-    def broken(*args, **kwargs):
-        raise ValueError('a defect')
+    def raises(*args, **kwargs):
+        raise error
 
-    node._registrar.register = broken
+    node._registrar.register = raises
+    return node
+
+
+def _frame_statuses(node: RegistrarNode, count: int) -> list[dict]:
+    """The status values of ``count`` frames stamped 1, 2, ... handed to the node in turn."""
     sent = _published(node)
     cloud = xyz_to_pointcloud2(_room(2000, seed=1), frame_id='camera')
-    seen = []
-    for sec in (1, 2, 3):
+    out = []
+    for sec in range(1, count + 1):
         cloud.header.stamp.sec = sec
         node._on_cloud(cloud)
         status = until(lambda: next((a.status[0] for a in list(sent)
                                      if a.header.stamp.sec == sec), None), f'frame {sec}')
-        values = {kv.key: kv.value for kv in status.values}
-        seen.append((values['skip_reason'], values['prior']))
+        out.append({kv.key: kv.value for kv in status.values})
+    return out
+
+
+def test_a_crash_on_every_frame_is_logged_throttled_and_forgets_the_prior(make_node, capfd):
+    node = _raising_node_with_a_guess(make_node, ValueError('a defect'),
+                                      **{'ros.reset_prior_after_rejects': 2,
+                                         'ros.log_throttle': 60.0})
+    seen = [(v['skip_reason'], v['prior']) for v in _frame_statuses(node, 3)]
     assert seen == [('internal error', 'true'), ('internal error', 'true'),
                     ('internal error', 'false')], seen
     assert node._counters['errors'] == 3
@@ -820,23 +832,10 @@ def test_a_frame_the_registrar_refuses_leaves_the_prior(make_node):
     more of the prior than a cloud under ros.min_points: a guess stays."""
     from cross_pcr_ros.core.errors import InputError
 
-    node = make_node(**{'ros.reset_prior_after_rejects': 1, 'ros.camera_frame': 'camera'})
-    node._on_map(map_msg(_room()))
-    until(lambda: node._prepared is not None, 'the map')
-    node._on_initial_guess(guess_msg(0.0))
-
-    def refuses(*args, **kwargs):
-        raise InputError('source has too few points after voxel downsampling')
-
-    node._registrar.register = refuses
-    sent = _published(node)
-    cloud = xyz_to_pointcloud2(_room(2000, seed=1), frame_id='camera')
-    for sec in (1, 2):
-        cloud.header.stamp.sec = sec
-        node._on_cloud(cloud)
-        status = until(lambda: next((a.status[0] for a in list(sent)
-                                     if a.header.stamp.sec == sec), None), f'frame {sec}')
-        values = {kv.key: kv.value for kv in status.values}
+    node = _raising_node_with_a_guess(
+        make_node, InputError('source has too few points after voxel downsampling'),
+        **{'ros.reset_prior_after_rejects': 1})
+    for values in _frame_statuses(node, 2):
         assert (values['skip_reason'], values['prior']) == ('registration error', 'true')
     assert node._prior is not None and node._counters['errors'] == 0
 

@@ -318,8 +318,8 @@ class RegistrarNode(Node):
         self._record_requests = 0   # ~/record calls not yet served by a frame
         self._throttle = _Throttle()
         self._last_request = DiagnosticStatus.WARN, 'waiting for a map', {}
-        self._last_status = self._status(*self._last_request)
-        self._last_status_at = self._last_status, time.monotonic()
+        # The last status and when it was set, as one (the heartbeat reads both).
+        self._last_status_at = self._status(*self._last_request), time.monotonic()
 
         s = self._settings
         self._sensor_group = MutuallyExclusiveCallbackGroup()
@@ -702,7 +702,7 @@ class RegistrarNode(Node):
             # A later status that said the parameters were not applied stays, no longer
             # saying so (the heartbeat repeats it).
             status = self._status(*self._last_request)
-            self._last_status, self._last_status_at = status, (status, self._last_status_at[1])
+            self._last_status_at = status, self._last_status_at[1]
         elif refused is not None and tagged:
             # The refusal's ERROR would otherwise repeat on every heartbeat until a cloud or a
             # map comes.
@@ -805,6 +805,11 @@ class RegistrarNode(Node):
                                 f'registration rejected: {result.reason} '
                                 f'(fitness {result.fitness:.3f})')
             self._set_status(DiagnosticStatus.WARN, f'rejected: {result.reason}', values, stamp)
+
+    @property
+    def _last_status(self) -> DiagnosticStatus:
+        """The status last set (the heartbeat repeats it)."""
+        return self._last_status_at[0]
 
     def _rejected_with_prior(self, s: NodeSettings) -> None:
         """Book a frame the prior did not register (under ``self._cond``): the motion model
@@ -1194,8 +1199,7 @@ class RegistrarNode(Node):
     def _set_status(self, level: bytes, message: str, values: dict[str, Any], stamp) -> None:
         self._last_request = level, message, values
         status = self._status(level, message, values)
-        self._last_status = status
-        self._last_status_at = status, time.monotonic()   # read as one by the heartbeat
+        self._last_status_at = status, time.monotonic()
         if not self._stop:
             self._publish_status(status, stamp or self.get_clock().now().to_msg())
 
