@@ -303,6 +303,19 @@ def test_embedding_memory_does_not_grow_with_the_cloud_extent_or_its_square(monk
     assert torch.allclose(out, exact(pts, keys, chunk_rows=500), atol=1e-5)
 
 
+def test_embedding_of_a_cloud_far_from_the_origin_is_that_of_the_same_cloud_near_it():
+    """cdist's matrix-product form loses the distances of float32 points far out (squared
+    norms of 1e7 m^2 at 3 km): their nearest neighbours, and the angle term, went wrong."""
+    torch.manual_seed(0)
+    pts = torch.rand(256, 3) * 8
+    emb = GeometricStructureEmbedding(32, sigma_d=0.2, sigma_a=15.0)
+    near = emb(pts)
+    for shift in (300.0, 3000.0):
+        far = (pts.double() + torch.tensor([shift, -shift / 2, 10.0], dtype=torch.float64))
+        # What is left is the float32 spacing of the far coordinates (2.4e-4 m at 3 km).
+        assert torch.allclose(emb(far.float()), near, atol=2e-3), shift
+
+
 def test_embedding_matches_definition():
     """Distance and angle terms written out for one (query, key) pair."""
     torch.manual_seed(0)

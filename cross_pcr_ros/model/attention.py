@@ -131,6 +131,10 @@ class GeometricStructureEmbedding(nn.Module):
         :returns: (N, M, d_model).
         """
         n, d = len(points), self.d_model
+        # Every term is translation invariant; about their centroid the points keep the
+        # precision cdist's matrix-product form loses far from the origin (its squared norms,
+        # 1e7 m^2 at 3 km, would leave float32 metres of error in the distances).
+        points = points - points.mean(dim=0) if n else points
         key_points = points if keys is None else points[keys]  # (M, 3)
         m = len(key_points)
         k = min(self.angle_k, n - 1)
