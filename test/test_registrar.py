@@ -488,3 +488,46 @@ def test_a_prior_that_rules_out_every_dense_candidate_leaves_the_guess(monkeypat
     assert np.isfinite(result.T_target_source).all()
     rot, trans = relative_motion(pair.T_target_source, result.T_target_source)
     assert rot < 2 and trans < 0.05   # the guess, refined
+
+
+def _sparse_count(T, source_sparse, target_sparse, tau):
+    """Share of the sparse source points within tau of a sparse target point under T (4, 4),
+    brute force."""
+    moved = source_sparse.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    nearest = np.min(np.linalg.norm(moved[:, None] - target_sparse[None].astype(np.float64),
+                                    axis=2), axis=1)
+    return float(np.mean(nearest < tau))
+
+
+@pytest.mark.parametrize('mode', ['global', 'guess', 'track'])
+def test_score_is_the_answers_own_sparse_count(mode):
+    """``score`` is the truncated count at the returned pose, whichever stage found it (the
+    chain's winner used to report the count of its raw hypothesis, before refinement)."""
+    source, target, gt, guess = tracking_case(1)
+    registrar = Registrar(RegistrarConfig().replace(
+        **{'prior.mode': 'track' if mode == 'track' else 'restrict'}))
+    src = registrar.prepare(source, apply_range_gate=True, viewpoint=np.zeros(3), up=None)
+    tgt = registrar.prepare(target)
+    result = registrar.register(src, tgt, init_T_target_source=None if mode == 'global'
+                                else guess)
+    assert success(result, gt, 5.0, 0.1), result.reason
+    assert result.info.get('track', False) is (mode == 'track')
+    tau = registrar.config.estimation.tau * registrar.config.pyramid.voxel_size
+    expected = _sparse_count(result.T_target_source, src.levels[-1], tgt.levels[-1], tau)
+    assert result.score == pytest.approx(expected, abs=1e-12)
+
+
+def test_support_counts_correspondence_groups_not_the_guess(monkeypatch):
+    """With no correspondence group left the guess is the only hypothesis: it is no vote for
+    the answer (support 0), even a guess at the answer (here the truth itself)."""
+    source, target, gt, guess = tracking_case(2)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    tgt = registrar.prepare(target)
+    with_groups = registrar.register(source, tgt, init_T_target_source=guess)
+    assert with_groups.info['support'] >= 1
+    assert with_groups.info['support'] <= with_groups.num_hypotheses - 1
+    monkeypatch.setattr(registrar, '_dense_stage', lambda *a, **k: (
+        np.zeros((0, 4, 4)), np.zeros((0, 2), dtype=np.int64)))
+    alone = registrar.register(source, tgt, init_T_target_source=gt)
+    assert success(alone, gt, 5.0, 0.1), alone.reason
+    assert alone.num_hypotheses == 1 and alone.info['support'] == 0

@@ -577,6 +577,9 @@ class Registrar:
                 rot, trans = relative_motion(init[None], hypotheses)
                 hypotheses = hypotheses[(rot <= PRIOR_SLACK * cfg.prior.rotation_radius)
                                         & (trans <= PRIOR_SLACK * cfg.prior.translation_radius)]
+        # One pose per correspondence group: the votes the answer's support counts.
+        num_groups = len(hypotheses)
+        if init is not None:
             hypotheses = np.concatenate([hypotheses, init[None]])
         info['num_hypotheses'] = int(len(hypotheses))
         # Given gravity the correlative search needs no feature pose (its up is measured): it
@@ -617,7 +620,6 @@ class Registrar:
                 wide = (guess_wide if guess_wide is not None
                         else self._guess_refinement(src, tgt, init, gravity))
                 refined_T = np.concatenate([refined_T, wide[None]])
-                candidates = np.append(candidates, guess_index)
             score = self._scorer(src, tgt, free_space, stride)
             dense_fit = self._allowed(refined_T, self._scores(score, refined_T), init, gravity)
             num_chain = len(refined_T)
@@ -629,6 +631,7 @@ class Registrar:
                 best_chain = refined_T[np.argmax(dense_fit)] if len(dense_fit) else None
                 searched = self._search(src, tgt, subset, src.normals[::stride], subset_planes,
                                         best_chain, gravity, info)
+                info['num_searched'] = int(len(searched))
                 refined_T = np.concatenate([refined_T, searched])
                 dense_fit = np.concatenate([dense_fit, self._allowed(
                     searched, self._scores(score, searched), init, gravity)])
@@ -674,17 +677,13 @@ class Registrar:
                         futures.wait([final])  # the refinement of a pose that lost
                         timings.pop('refinement', None)
                         final = None
-                if chosen < num_chain:
-                    winner_score = float(scores[candidates[chosen]])
-                else:
+                if chosen >= num_chain:
                     info['winner'] = 'search'
                     if gravity is None:
                         # Its up came from the chain's best pose, not from a measurement: only
                         # a chain pose at the same place confirms it.
                         rot, trans = relative_motion(best_T[None], refined_T[:num_chain])
                         info['search_confirmed'] = bool(np.any(self._same_pose(rot, trans)))
-                    winner_score = float(estimation.truncated_count_scores(
-                        best_T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
             except BaseException:
                 if final is not None:
                     futures.wait([final])  # no work of this call runs on after it
@@ -701,7 +700,6 @@ class Registrar:
             best_T = hypotheses[top[0]]
             info['ambiguity'] = (float(scores[top[1]] / max(scores[top[0]], 1e-12))
                                  if len(top) > 1 else 0.0)
-            winner_score = float(scores[top[0]])
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
         if final is not None:
@@ -710,9 +708,12 @@ class Registrar:
         else:
             T = self._final_refinement(src, tgt, best_T, gravity,
                                        coarse_to_fine=cfg.estimation.rescore_top == 0)
-        # Support: how many independent groups voted for (about) this pose.
-        rot, trans = relative_motion(T[None], hypotheses)
+        # Support: how many independent groups voted for (about) this pose (not the guess).
+        rot, trans = relative_motion(T[None], hypotheses[:num_groups])
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
+        # The answer's own sparse count, whichever stage found it.
+        winner_score = float(estimation.truncated_count_scores(
+            T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init, gravity=gravity, free_space=free_space)

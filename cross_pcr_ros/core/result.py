@@ -65,8 +65,13 @@ class RegistrationResult:
         float64 when the target was prepared about a local origin (a map in UTM).
     :ivar inlier_mask: (K,) bool, correspondence residual under the inlier distance after
         alignment.
-    :ivar num_hypotheses: number of pose hypotheses scored.
-    :ivar score: winning hypothesis score (fraction of sparse source points within tau_0).
+    :ivar num_hypotheses: pose hypotheses the sparse count scored: one per correspondence group
+        that the prior leaves (``prior.mode`` restrict), plus the guess when one is given; 1 for
+        a tracked answer (the guess). The poses the correlative search and the turned
+        alternatives add are ``info['num_searched']`` and ``info['num_turned']``.
+    :ivar score: the answer's truncated chamfer-like count: the fraction of sparse source
+        points within tau_0 (``estimation.tau`` voxels) of a sparse target point at
+        :attr:`T_target_source`, whichever stage found it (0 when no pose was found).
     :ivar accepted: whether the self-check passed.
     :ivar reason: ``'ok'`` when accepted, otherwise why it was rejected.
     :ivar timings_ms: wall time per stage in milliseconds (``total`` included).
@@ -78,7 +83,9 @@ class RegistrationResult:
     :ivar info: further diagnostics: ``normal_eigenvalue`` (the degeneracy check's, over the
         inliers' source normals) and ``map_normal_eigenvalue`` (the same over the target normals
         where they land), ``ambiguity`` (the best credible distinct pose's score over the
-        winner's), ``free_space_violation``, ``num_dense_inliers``, ``support`` and counts.
+        winner's), ``free_space_violation``, ``num_dense_inliers``, ``support`` (the
+        correspondence groups whose hypothesis lies at the answer, within the distinct-pose
+        radii; the guess is not counted) and counts.
     """
 
     T_target_source: np.ndarray
