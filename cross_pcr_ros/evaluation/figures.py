@@ -14,7 +14,7 @@ def pyplot(log: logging.Logger) -> Any:
         matplotlib.use('Agg')
         import matplotlib.pyplot as plt
     except ImportError:
-        log.warning('matplotlib is not installed (pip install -r requirements-bench.txt): '
+        log.warning('matplotlib is not installed (pip install matplotlib==3.11.2): '
                     'no plot written')
         return None
     return plt
