@@ -140,6 +140,23 @@ def test_rpy_reproduces_the_rotation(rpy):
     np.testing.assert_allclose(_rpy_matrix(*rpy_from_matrix(R)), R, atol=1e-9)
 
 
+@pytest.mark.parametrize('pitch', [math.pi / 2 - 1e-7, -math.pi / 2 + 1e-6, math.pi / 2 - 1e-5])
+def test_rpy_keeps_its_digits_next_to_the_gimbal_lock(pitch):
+    # asin(-R20) kept only half the digits there: 1.7e-7 of error in the rebuilt matrix.
+    R = _rpy_matrix(0.4, pitch, -1.1)
+    np.testing.assert_allclose(_rpy_matrix(*rpy_from_matrix(R)), R, atol=1e-12)
+
+
+def test_rpy_angles_stay_in_their_half_open_ranges_for_negative_zeros():
+    # A half turn about x with -0.0 entries: atan2(-0.0, -1) is -pi, outside (-pi, pi].
+    R = np.array([[1.0, -0.0, -0.0], [-0.0, -1.0, -0.0], [-0.0, -0.0, -1.0]])
+    roll, pitch, yaw = rpy_from_matrix(R)
+    assert (roll, pitch, yaw) == (math.pi, 0.0, 0.0)
+    roll, pitch, yaw = rpy_from_matrix(np.diag([-1.0, -1.0, 1.0]) + np.where(
+        np.eye(3) > 0, 0.0, -0.0))
+    assert (roll, yaw) == (0.0, math.pi) and -math.pi < yaw <= math.pi
+
+
 def test_yaml_holds_one_transform_in_every_form():
     estimate = average_extrinsic(_noisy(TRUTH, 5, 0.5, 0.005, seed=6))
     text = extrinsic_yaml(estimate.T_parent_child, 'velodyne', 'camera_depth_optical_frame',
@@ -353,3 +370,44 @@ def test_recordings_that_leave_a_direction_free_are_refused():
     # A covariance that is not finite reads as an unbounded sigma, not an error.
     blind = JointRefinement(np.eye(4), np.full((6, 6), np.inf), np.zeros(1, int), 0.0, 1)
     assert blind.rotation_sigma_deg == math.inf and blind.translation_sigma_m == math.inf
+
+
+def test_the_kept_samples_are_those_the_gates_about_the_mean_keep():
+    """The first round gates about the medoid: when it kept every sample the loop used to stop
+    there, with gates measured about another pose than the mean it returned (a slid sample
+    could stay in that the gates about the mean drop)."""
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        n = int(rng.integers(3, 9))
+        Ts = np.repeat(np.eye(4)[None], n, axis=0)
+        Ts[:, :3, :3] = Rotation.from_rotvec(rng.normal(scale=np.radians(2), size=(n, 3))
+                                             ).as_matrix()
+        Ts[:, :3, 3] = rng.normal(scale=0.03, size=(n, 3))
+        Ts[0, :3, 3] += rng.normal(scale=0.1, size=3) * rng.integers(0, 2)
+        est = average_extrinsic(Ts)
+        rot, trans = relative_motion(est.T_parent_child, Ts)
+        rot_gate = max(1.0, 2.5 * float(np.median(rot[est.used])))
+        trans_gate = max(0.02, 2.5 * float(np.median(trans[est.used])))
+        assert (est.rotation_gate_deg, est.translation_gate_m) == pytest.approx(
+            (rot_gate, trans_gate), rel=1e-9), trial
+        np.testing.assert_array_equal((rot <= rot_gate) & (trans <= trans_gate), est.used,
+                                      err_msg=str(trial))
+
+
+def test_zero_weight_samples_neither_start_nor_gate_the_mean():
+    """A sample of weight zero is reported on, never counted: with five of them, noisier than
+    the rest, the estimate is the one of the weighted samples alone."""
+    rng = np.random.default_rng(0)
+    for trial in range(100):
+        good = _noisy(TRUTH, 5, 0.3, 0.01, seed=trial)
+        slid = TRUTH.copy()
+        slid[:3, 3] += rng.normal(scale=0.06, size=3)
+        ignored = _noisy(TRUTH, 5, 0.3, 0.01 * rng.uniform(2, 5), seed=1000 + trial)
+        samples = np.concatenate([good, slid[None], ignored])
+        weighted = average_extrinsic(samples, weights=[1.0] * 6 + [0.0] * 5)
+        alone = average_extrinsic(samples[:6])
+        np.testing.assert_allclose(weighted.T_parent_child, alone.T_parent_child, atol=1e-12,
+                                   err_msg=str(trial))
+        np.testing.assert_array_equal(weighted.used[:6], alone.used, err_msg=str(trial))
+        assert (weighted.rotation_gate_deg, weighted.translation_gate_m) == pytest.approx(
+            (alone.rotation_gate_deg, alone.translation_gate_m), rel=1e-12)

@@ -201,10 +201,13 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
 
     :param transforms: (N, 4, 4) estimates of ``T_parent_child``, N >= 1.
     :param weights: (N,) non-negative weights of the mean (e.g. inlier counts); None = equal.
+        A sample of weight zero gets its deviations reported, but neither starts, gates nor
+        moves the mean.
     :param gate_medians: width of the gates in median deviations.
     :param min_rotation_gate_deg: floor of the rotation gate [deg].
     :param min_translation_gate_m: floor of the translation gate [m].
-    :param max_iterations: cap on gate-and-average rounds (it stops when the kept set repeats).
+    :param max_iterations: cap on gate-and-average rounds (it stops when the kept set repeats
+        after a round about a mean; the first round gates about the medoid).
     :returns: the estimate with per-sample deviations and the kept mask.
     :raises InputError: no transforms, a non-rigid one, bad weights or gate settings.
     """
@@ -214,24 +217,29 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
             and max_iterations >= 1):
         raise InputError('gate_medians, min_rotation_gate_deg and min_translation_gate_m must be '
                          'positive and max_iterations at least 1')
+    # Zero-weight samples are only reported on: the start and the gates come from the others.
+    weighted = np.flatnonzero(w > 0)
     # Pairwise deviations in units of the gate floors; the medoid minimises their median.
-    rot, trans = relative_motion(Ts[:, None], Ts[None, :])
+    rot, trans = relative_motion(Ts[weighted, None], Ts[None, weighted])
     pair_cost = rot / min_rotation_gate_deg + trans / min_translation_gate_m
-    center = Ts[int(np.argmin(np.median(pair_cost, axis=1)))]
-    used = np.ones(len(Ts), dtype=bool)
+    center = Ts[weighted[int(np.argmin(np.median(pair_cost, axis=1)))]]
+    used = w > 0
     rot_gate, trans_gate = math.inf, math.inf
-    for _ in range(max_iterations):
+    for iteration in range(max_iterations):
         rot_dev, trans_dev = relative_motion(center, Ts)
-        rot_gate = max(min_rotation_gate_deg, gate_medians * float(np.median(rot_dev[used])))
+        counted = used & (w > 0)
+        rot_gate = max(min_rotation_gate_deg, gate_medians * float(np.median(rot_dev[counted])))
         trans_gate = max(min_translation_gate_m,
-                         gate_medians * float(np.median(trans_dev[used])))
+                         gate_medians * float(np.median(trans_dev[counted])))
         keep = (rot_dev <= rot_gate) & (trans_dev <= trans_gate)
         if not (w[keep] > 0).any():  # only zero-weight samples near: keep the nearest weighted
             keep = np.zeros_like(used)
             cost = np.where(w > 0, rot_dev / rot_gate + trans_dev / trans_gate, np.inf)
             keep[int(np.argmin(cost))] = True
         center = _mean(Ts[keep], w[keep])
-        settled = np.array_equal(keep, used)
+        # The first round gates about the medoid, not a mean: it settles nothing, even when it
+        # keeps every sample (its gates were measured about another pose).
+        settled = iteration > 0 and np.array_equal(keep, used)
         used = keep
         if settled:
             break
@@ -640,13 +648,16 @@ def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:
         roll is 0 and yaw takes the whole turn about the vertical.
     """
     R = np.asarray(R, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-    if abs(R[2, 0]) < 1.0 - 1e-12:
-        roll = math.atan2(R[2, 1], R[2, 2])
-        yaw = math.atan2(R[1, 0], R[0, 0])
+    # atan2 of the sine and the cosine: asin loses half the digits near +-pi/2. Adding 0.0
+    # turns a -0.0 entry into 0.0, whose atan2 with a negative cosine is pi, not -pi.
+    cos_pitch = math.hypot(R[0, 0], R[1, 0])
+    pitch = math.atan2(-R[2, 0], cos_pitch)
+    if cos_pitch > 1e-9:
+        roll = math.atan2(R[2, 1] + 0.0, R[2, 2] + 0.0)
+        yaw = math.atan2(R[1, 0] + 0.0, R[0, 0] + 0.0)
     else:  # x axis vertical: only roll - yaw (or roll + yaw) is defined
         roll = 0.0
-        yaw = math.atan2(-R[0, 1], R[1, 1])
+        yaw = math.atan2(-R[0, 1] + 0.0, R[1, 1] + 0.0)
     return roll, pitch, yaw
 
 
