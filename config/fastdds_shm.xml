@@ -4,8 +4,8 @@
 
   With the default transports, best-effort clouds larger than about 0.5 MB are mostly lost
   (UDP fragments dropped without retransmission). This profile moves data between processes on
-  the same host through shared memory (segments of 16 MiB: at least twice the largest message,
-  e.g. a 640 x 480 organised cloud at 32 bytes per point is 9.8 MB) and keeps a UDPv4 transport
+  the same host through shared memory (segments of 16 MiB: more than the largest message, e.g.
+  a 640 x 480 organised cloud at 32 bytes per point is 9.8 MB) and keeps a UDPv4 transport
   bound to the loopback interface for discovery and as a fallback.
 
   Use it with:  export FASTRTPS_DEFAULT_PROFILES_FILE=<share>/cross_pcr_ros/config/fastdds_shm.xml
