@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                     '16-beam LiDAR map, vs SfM-like cloud); write benchmarks.md and '
                     'benchmarks.json. Each dataset applies its own config overrides on top of '
                     '--config / --set (listed in the report). A method whose package is missing '
-                    'is reported as not installed (pip install -r requirements-bench.txt).')
+                    'is reported as not installed, with the pip command that installs it.')
     bench.add_argument('--quick', action='store_true',
                        help='smoke test in a few minutes: synthetic seeds 1000:1002 (SfM-like '
                             'pairs 1000 only), 3DMatch-DD target voxel 0.1, 1 rotation per '

@@ -152,9 +152,13 @@ def test_rpy_angles_stay_in_their_half_open_ranges_for_negative_zeros():
     R = np.array([[1.0, -0.0, -0.0], [-0.0, -1.0, -0.0], [-0.0, -0.0, -1.0]])
     roll, pitch, yaw = rpy_from_matrix(R)
     assert (roll, pitch, yaw) == (math.pi, 0.0, 0.0)
-    roll, pitch, yaw = rpy_from_matrix(np.diag([-1.0, -1.0, 1.0]) + np.where(
-        np.eye(3) > 0, 0.0, -0.0))
-    assert (roll, yaw) == (0.0, math.pi) and -math.pi < yaw <= math.pi
+    roll, pitch, yaw = rpy_from_matrix(np.array([[-1.0, -0.0, -0.0], [-0.0, -1.0, -0.0],
+                                                 [-0.0, -0.0, 1.0]]))
+    assert (roll, yaw) == (0.0, math.pi)
+    # A sine a rounding below zero is the same half turn.
+    _, _, yaw = rpy_from_matrix(np.array([[-1.0, 0.0, 0.0], [-1e-17, -1.0, 0.0],
+                                          [0.0, 0.0, 1.0]]))
+    assert yaw == math.pi
 
 
 def test_yaml_holds_one_transform_in_every_form():

@@ -648,17 +648,17 @@ def rpy_from_matrix(R: np.ndarray) -> tuple[float, float, float]:
         roll is 0 and yaw takes the whole turn about the vertical.
     """
     R = np.asarray(R, dtype=np.float64)
-    # atan2 of the sine and the cosine: asin loses half the digits near +-pi/2. Adding 0.0
-    # turns a -0.0 entry into 0.0, whose atan2 with a negative cosine is pi, not -pi.
+    # atan2 of the sine and the cosine: asin loses half the digits near +-pi/2.
     cos_pitch = math.hypot(R[0, 0], R[1, 0])
     pitch = math.atan2(-R[2, 0], cos_pitch)
     if cos_pitch > 1e-9:
-        roll = math.atan2(R[2, 1] + 0.0, R[2, 2] + 0.0)
-        yaw = math.atan2(R[1, 0] + 0.0, R[0, 0] + 0.0)
+        roll = math.atan2(R[2, 1], R[2, 2])
+        yaw = math.atan2(R[1, 0], R[0, 0])
     else:  # x axis vertical: only roll - yaw (or roll + yaw) is defined
         roll = 0.0
-        yaw = math.atan2(-R[0, 1] + 0.0, R[1, 1] + 0.0)
-    return roll, pitch, yaw
+        yaw = math.atan2(-R[0, 1], R[1, 1])
+    # A half turn whose sine is -0.0 or a rounding below zero comes out as -pi.
+    return (math.pi if roll == -math.pi else roll), pitch, (math.pi if yaw == -math.pi else yaw)
 
 
 def _quaternion_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:

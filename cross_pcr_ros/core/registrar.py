@@ -437,17 +437,25 @@ class Registrar:
         ``timings['track']``; the result's correspondences are the refinement's nearest
         neighbours within ``acceptance.inlier_distance``. Returns the result and the wide
         refinement (4, 4), which the chain takes as its own refinement of the guess."""
-        cfg = self.config
         stages: dict[str, float] = {}
         clock = _Clock(stages)
         wide = self._guess_refinement(src, tgt, init, gravity)
         T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
-        score = float(estimation.truncated_count_scores(
-            T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * cfg.pyramid.voxel_size)[0])
-        out = self._finish(src, tgt, T, None, 1, score, {'track': True}, clock, init=init,
+        out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T), {'track': True},
+                           clock, init=init,
                            gravity=gravity, free_space=estimation.FreeSpaceTest(src.dense))
         timings['track'] = sum(stages.values())
         return out, wide
+
+    def _sparse_count(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray) -> float:
+        """The answer's own score (:attr:`RegistrationResult.score`, whichever stage found it):
+        the truncated count of the sparse source at ``T`` (4, 4); 0 for a non-finite ``T``,
+        which :meth:`_finish` rejects."""
+        if not np.isfinite(T).all():
+            return 0.0
+        tau = self.config.estimation.tau * self.config.pyramid.voxel_size
+        return float(estimation.truncated_count_scores(T[None], src.sparse, tgt.sparse_tree,
+                                                       tau)[0])
 
     def _rescore_stride(self, src: PreparedCloud) -> int:
         """Stride of the evenly strided dense subset (about ``estimation.rescore_points``
@@ -711,9 +719,7 @@ class Registrar:
         # Support: how many independent groups voted for (about) this pose (not the guess).
         rot, trans = relative_motion(T[None], hypotheses[:num_groups])
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
-        # The answer's own sparse count, whichever stage found it.
-        winner_score = float(estimation.truncated_count_scores(
-            T[None], src.sparse, tgt.sparse_tree, cfg.estimation.tau * voxel)[0])
+        winner_score = self._sparse_count(src, tgt, T)
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
                             init=init, gravity=gravity, free_space=free_space)

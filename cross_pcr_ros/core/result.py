@@ -85,7 +85,8 @@ class RegistrationResult:
         where they land), ``ambiguity`` (the best credible distinct pose's score over the
         winner's), ``free_space_violation``, ``num_dense_inliers``, ``support`` (the
         correspondence groups whose hypothesis lies at the answer, within the distinct-pose
-        radii; the guess is not counted) and counts.
+        radii; the guess is not counted), ``num_searched`` (the poses the correlative search
+        added, when it ran) and counts.
     """
 
     T_target_source: np.ndarray
