@@ -441,9 +441,9 @@ class Registrar:
         clock = _Clock(stages)
         wide = self._guess_refinement(src, tgt, init, gravity)
         T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
-        out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T), {'track': True},
-                           clock, init=init,
-                           gravity=gravity, free_space=estimation.FreeSpaceTest(src.dense))
+        out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T),
+                           {'track': True}, clock, init=init, gravity=gravity,
+                           free_space=estimation.FreeSpaceTest(src.dense))
         timings['track'] = sum(stages.values())
         return out, wide
 
