@@ -15,6 +15,11 @@ What it does, end to end, with real ROS 2 pub/sub between two processes:
    ``/diagnostics`` and prints the estimated ``T_map_camera``, the simulation's ground truth and
    the error between them.
 
+Success is the benchmark's criterion (RE < 15 deg and TE < 0.3 m) for the global answer; from
+the guess, whose own error is 10 deg and 0.3 m, an answer must also halve both errors, come
+from that guess (``prior_source``) and be accepted. The exit status is 0 when one answer
+succeeded and none was accepted wrong.
+
 Run ``python -m cross_pcr_ros.demo --help`` for options (``--seed`` picks another scene).
 """
 
@@ -35,6 +40,10 @@ import numpy as np
 #: Scene used when no seed is given. Other seeds give other rooms and views; the README gives
 #: the measured success and rejection rates over many of them.
 DEFAULT_SEED = 1
+#: The initial guess of the second attempt: the true pose turned about the map's z [deg] and
+#: shifted [m] (0.3 m in all).
+GUESS_TURN_DEG = 10.0
+GUESS_SHIFT = np.array([0.2, -0.2, 0.1])
 
 
 def _share_file(*parts: str) -> Path:
@@ -61,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns 0 when one of its two answers was accepted and right, else 1."""
     parser = argparse.ArgumentParser(prog='cross_pcr_ros.demo', description=__doc__.split('\n')[0])
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED, help='scene seed')
-    parser.add_argument('--timeout', type=float, default=90.0, help='seconds to wait [s]')
+    parser.add_argument('--timeout', type=float, default=150.0,
+                        help='seconds to wait for the node, its map and both answers [s]')
     parser.add_argument('--domain-id', type=int, default=None,
                         help='ROS domain id (default: derived from the process id)')
     args = parser.parse_args(argv)
@@ -171,6 +181,10 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
             cloud.header.stamp.sec, cloud.header.stamp.nanosec = sec, 0
             next_send = 0.0
             while sec not in statuses:  # best effort: resend until the node has it
+                if node_proc is not None and node_proc.poll() is not None:
+                    print(f'[demo] the node exited (status {node_proc.returncode}) while '
+                          'registering: see its output above', file=sys.stderr)
+                    return None
                 if time.monotonic() > deadline:
                     print('[demo] no answer from the node in time', file=sys.stderr)
                     return None
@@ -187,13 +201,14 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
         answer = attempt(1)
         if answer is None:
             return 1
-        ok = _report(pair, *answer, relative_motion)
+        verdicts = [_report(pair, *answer, relative_motion)]
 
         print("\n[demo] 2) localisation from a rough initial guess, as from RViz's "
               '"2D Pose Estimate": the true pose moved by 0.3 m and turned by 10 deg')
         guess_T = pair.T_target_source.copy()
-        guess_T[:3, :3] = Rotation.from_euler('z', 10, degrees=True).as_matrix() @ guess_T[:3, :3]
-        guess_T[:3, 3] += [0.2, -0.2, 0.1]
+        guess_T[:3, :3] = (Rotation.from_euler('z', GUESS_TURN_DEG, degrees=True).as_matrix()
+                           @ guess_T[:3, :3])
+        guess_T[:3, 3] += GUESS_SHIFT
         guess = PoseWithCovarianceStamped()
         guess.header.frame_id = 'map'
         guess.pose.pose.position.x, guess.pose.pose.position.y, guess.pose.pose.position.z = (
@@ -207,22 +222,36 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
         answer = attempt(2)
         if answer is None:
             return 1
-        ok = _report(pair, *answer, relative_motion) or ok
-        # Non-zero when neither answer was accepted and right.
-        return 0 if ok else 1
+        verdicts.append(_report(pair, *answer, relative_motion,
+                                guess=(GUESS_TURN_DEG, float(np.linalg.norm(GUESS_SHIFT)))))
+        return exit_status(verdicts)
     finally:
         rclpy.try_shutdown()
 
 
-def _report(pair, status: dict, transform, relative_motion) -> bool:
-    """Print one attempt; returns whether it was accepted and right."""
+def exit_status(verdicts: list[str]) -> int:
+    """0 when one attempt succeeded and none was accepted wrong (an accepted wrong pose is a
+    localiser's worst answer, whatever the other attempt did), else 1."""
+    return 0 if 'success' in verdicts and 'accepted_wrong' not in verdicts else 1
+
+
+def _report(pair, status: dict, transform, relative_motion,
+            guess: tuple[float, float] | None = None) -> str:
+    """Print one attempt; returns its verdict: ``'success'``, ``'accepted_wrong'`` or
+    ``'rejected'``.
+
+    :param guess: the initial guess's own rotation [deg] and translation [m] errors, for an
+        attempt from it: success then also needs both halved and the status's
+        ``prior_source`` to be that guess (an answer that stayed at the guess proves nothing).
+    """
     np.set_printoptions(precision=4, suppress=True)
     print('[demo] node status: ' + ', '.join(
         f'{k}={status[k]}' for k in ('accepted', 'reason', 'fitness', 'inlier_rmse',
-                                     'num_hypotheses', 'time_total_ms') if k in status))
+                                     'num_hypotheses', 'prior_source', 'time_total_ms')
+        if k in status))
     if transform is None:
         print('[demo] the node did not trust this answer and published no transform')
-        return False
+        return 'rejected'
     tf = transform.transform
     T = np.eye(4)
     T[:3, :3] = _quaternion_to_matrix(tf.rotation)
@@ -231,14 +260,20 @@ def _report(pair, status: dict, transform, relative_motion) -> bool:
     print('[demo] ground truth T_map_camera:\n' + str(pair.T_target_source))
     print('[demo] estimated T_map_camera (/registrar/transform):\n' + str(T))
     right = bool(rot < 15.0 and trans < 0.3)
+    criterion = 'RE < 15 deg, TE < 0.3 m'
+    if guess is not None:
+        right = bool(right and rot < guess[0] / 2 and trans < guess[1] / 2
+                     and status.get('prior_source') == 'initial_guess')
+        criterion += (f", and half the guess's {guess[0]:g} deg and {guess[1]:.2f} m, from "
+                      f'that guess (prior_source {status.get("prior_source")})')
     accepted = str(status.get('accepted', '')).lower() == 'true'
     ok = right and accepted
     verdict = 'SUCCESS' if ok else ('FAILURE' if accepted else
                                     'REJECTED by the node (published as ros.publish_rejected_'
                                     'transform asks), ' + ('right' if right else 'wrong'))
     print(f'[demo] error vs ground truth: rotation {float(rot):.2f} deg, translation '
-          f'{float(trans):.3f} m -> {verdict} (criterion RE < 15 deg, TE < 0.3 m)')
-    return ok
+          f'{float(trans):.3f} m -> {verdict} (criterion {criterion})')
+    return 'success' if ok else ('accepted_wrong' if accepted else 'rejected')
 
 
 if __name__ == '__main__':
