@@ -66,14 +66,14 @@ def test_ros_parameter_files_merge_wildcard_and_node_sections(tmp_path):
     assert (config.seed, config.sparse.top_k) == (3, 2)
     path.write_text('robot:\n  registrar:\n    ros__parameters:\n      sparse.top_k: 5\n')
     assert RegistrarConfig.from_yaml(path).sparse.top_k == 5
-    # The node's own section wins wherever it stands; another node's wildcard section is
-    # not read, this node's is.
+    # Sections apply in file order, as a node applies them (test_params checks a real one);
+    # another node's wildcard section is not read, this node's is.
     path.write_text('registrar:\n  ros__parameters:\n    seed: 7\n'
                     '/**:\n  ros__parameters:\n    seed: 3\n    sparse.top_k: 4\n'
                     '/**/other:\n  ros__parameters:\n    no_such_key: 1\n'
                     '/**/registrar:\n  ros__parameters:\n    sparse.top_k: 6\n')
     config = RegistrarConfig.from_yaml(path)
-    assert (config.seed, config.sparse.top_k) == (7, 6)
+    assert (config.seed, config.sparse.top_k) == (3, 6)
     path.write_text('registrar:\n  ros__parameters:\n    seed: 1\n'
                     'other:\n  ros__parameters:\n    seed: 2\n')
     with pytest.raises(ConfigError, match='several nodes'):

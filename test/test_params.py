@@ -158,6 +158,18 @@ def test_bad_override_fails_the_start(node):
         node(**{'sparse.second_order': 'maybe'})
 
 
+def test_overrides_checked_together_are_checked_once_all_are_declared(node):
+    """features.context_radius is declared before features.level: checked as it was
+    declared, it met the default level 1 and refused a valid file (level 0 of 2 levels)."""
+    n = node(**{'pyramid.num_levels': 2, 'features.level': 0, 'features.context_radius': 5.0})
+    config = core_config(parameter_values(n))
+    assert (config.pyramid.num_levels, config.features.level,
+            config.features.context_radius) == (2, 0, 5.0)
+    # Together invalid (no level coarser than 1 of 2): refused, and named.
+    with pytest.raises(InvalidParameterValueException, match='features.context_radius'):
+        node(**{'pyramid.num_levels': 2, 'features.level': 1, 'features.context_radius': 5.0})
+
+
 def test_validate_parameters_without_a_node():
     assert validate_parameters({'sparse.top_k': 2}, {}) is None
     # `ros2 param set` sends 1e-2 as a string (YAML 1.1): a number for the ros.* reals too.
@@ -354,3 +366,39 @@ def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_d
         probe.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize('text', [
+    'registrar:\n  ros__parameters:\n    seed: 1\n/**/registrar:\n  ros__parameters:\n'
+    '    seed: 2\n',
+    '/*/registrar:\n  ros__parameters:\n    seed: 4\n',
+    '/ns/**:\n  ros__parameters:\n    seed: 5\n',
+    'registrar:\n  ros__parameters:\n    seed: 6\n/**:\n  ros__parameters:\n    seed: 7\n'
+    '    sparse.top_k: 5\n',
+    '/**:\n  ros__parameters:\n    seed: 8\nregistrar:\n  ros__parameters:\n    seed: 9\n',
+    '/**/other:\n  ros__parameters:\n    seed: 10\n/**:\n  ros__parameters:\n    sparse:\n'
+    '      top_k: 6\n',
+])
+def test_parameter_file_sections_apply_as_a_node_applies_them(tmp_path, new_domain_id, text):
+    """Which sections of a parameter file reach the node, and in which order, against a node
+    named registrar given the same file: the core's reader used to apply the node's own
+    section last and to read /*/registrar and /ns/** as the node's."""
+    path = tmp_path / 'p.yaml'
+    path.write_text(text)
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
+               domain_id=new_domain_id())
+    try:
+        probe = rclpy.create_node('registrar', context=context,
+                                  automatically_declare_parameters_from_overrides=True)
+        ros = {name: probe.get_parameter(name).value if probe.has_parameter(name) else None
+               for name in ('seed', 'sparse.top_k')}
+        probe.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    config = RegistrarConfig.from_yaml(path)
+    defaults = RegistrarConfig()
+    ours = {'seed': config.seed if config.seed != defaults.seed else None,
+            'sparse.top_k': (config.sparse.top_k if config.sparse.top_k != defaults.sparse.top_k
+                             else None)}
+    assert ours == ros

@@ -411,10 +411,12 @@ class RegistrarConfig:
     def from_yaml(cls, path: str | Path) -> 'RegistrarConfig':
         """Load a plain nested YAML file or a ROS 2 parameter file.
 
-        In a ROS 2 parameter file the ``ros__parameters`` of wildcard sections (``/**``) and
-        then of the node's own section (``node:`` or ``namespace: node:``) are read, later
-        ones overriding earlier ones, and the ``ros`` section (the node's own settings) is
-        skipped; a file with the sections of two different nodes is refused.
+        In a ROS 2 parameter file the ``ros__parameters`` of the node's own section (``node:``
+        or ``namespace: node:``) and of the wildcard sections that name it (``/**``,
+        ``/**/registrar``; not ``/*/registrar`` for a node without a namespace) are read in
+        file order, a later section overriding an earlier one, as a node given the file
+        applies them; the ``ros`` section (the node's own settings) is skipped, and a file
+        with the sections of two different nodes is refused.
         """
         return cls.from_dict(load_yaml_tree(path))
 
@@ -588,23 +590,36 @@ def _ros_sections(tree: Mapping[Any, Any], path: str) -> Iterator[tuple[str, Any
             yield from _ros_sections(value, name)
 
 
+def _ros_name_matches(pattern: str, name: str) -> bool:
+    """Whether a parameter file's node name ``pattern`` (``/**``, ``/*/registrar``,
+    ``registrar``) names the node ``name`` (``/namespace/node``), as rcl matches them: ``*``
+    stands for one namespace or name token, ``**`` for any number of them, none included."""
+    def match(p: list[str], n: list[str]) -> bool:
+        if not p:
+            return not n
+        if p[0] == '**':
+            return any(match(p[1:], n[i:]) for i in range(len(n) + 1))
+        return bool(n) and p[0] in ('*', n[0]) and match(p[1:], n[1:])
+    return match([t for t in pattern.split('/') if t], [t for t in name.split('/') if t])
+
+
 def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[str, Any]:
-    """One node's parameters from the sections of a ROS 2 parameter file: those of wildcard
-    names (``/**``) first, then the node's own, later ones overriding earlier ones, as ROS
-    applies them. A file with sections for two different nodes is refused: which of them is
-    meant is not known here."""
-    # A wildcard section applies to every node when its last part is one (/**, /ns/*), and
-    # to this one when that part is its name (/**/registrar); /**/other_node is another's.
-    sections = [(name, parameters) for name, parameters in sections
-                if '*' not in name or name.rsplit('/', 1)[-1] in ('*', '**', NODE_NAME)]
+    """One node's parameters from the sections of a ROS 2 parameter file: its own and those
+    of the wildcard names that match it, in file order, later ones overriding earlier ones, as
+    a node given the file applies them. A file with sections for two different nodes is
+    refused: which of them is meant is not known here."""
     named = sorted({name for name, _ in sections if '*' not in name})
     if len(named) > 1:
         raise ConfigError(f'{path} holds the parameters of several nodes ({", ".join(named)}): '
                           'keep only those of the registrar (wildcard sections such as /** '
                           'may stay)')
+    # The node is the one section named; a file of wildcards alone, the registrar without a
+    # namespace (/**/other_node and /*/registrar are then another node's).
+    node = named[0] if named else '/' + NODE_NAME
     merged: dict[str, Any] = {}
-    # Wildcard sections first, each group in file order (the sort is stable).
-    for name, parameters in sorted(sections, key=lambda section: '*' not in section[0]):
+    for name, parameters in sections:
+        if not _ros_name_matches(name, node):
+            continue
         if not isinstance(parameters, Mapping):
             raise ConfigError(f'{path}: the ros__parameters of {name} must be a mapping, '
                               f'got {type(parameters).__name__}')

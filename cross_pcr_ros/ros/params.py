@@ -17,6 +17,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -412,13 +413,21 @@ def declare_parameters(node: Node) -> Callable[[list[Parameter]], SetParametersR
     """Declare every parameter on ``node`` with its descriptor and install the validator.
 
     Values come from the node's overrides (``--params-file``, ``-p``) and default to the
-    config defaults. The validator runs for the declaration too, so a bad value in a
-    parameter file fails the node's start with the reason.
+    config defaults. Once all are declared they are checked together, so a bad value in a
+    parameter file fails the node's start with the reason; the installed validator checks
+    every later change.
 
     :returns: the installed set-parameters callback.
     :raises rclpy.exceptions.InvalidParameterValueException: on a bad override.
     """
+    declaring = True
+
     def on_set(params: list[Parameter]) -> SetParametersResult:
+        if declaring:
+            # rclpy declares one parameter at a time: the keys checked together would meet
+            # the defaults of those declared after them, not their overrides (a valid file
+            # refused). All of them are checked at once below.
+            return SetParametersResult(successful=True)
         changes = {p.name: p.value for p in params}
         current = {name: node.get_parameter(name).value for name in names
                    if node.has_parameter(name)}
@@ -430,6 +439,14 @@ def declare_parameters(node: Node) -> Callable[[list[Parameter]], SetParametersR
     node.add_on_set_parameters_callback(on_set)
     node.declare_parameters('', [(spec.name, spec.leaf.default, spec.descriptor())
                                  for spec in specs])
+    declaring = False
+    values = parameter_values(node, names)
+    reason = validate_parameters(values, {})
+    if reason is not None:
+        # The first parameter the reason names (or the file as a whole) and its value.
+        name = next((n for n in sorted(names, key=len, reverse=True) if n in reason),
+                    'parameters')
+        raise InvalidParameterValueException(name, values.get(name, ''), reason)
     return on_set
 
 
