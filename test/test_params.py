@@ -402,3 +402,17 @@ def test_parameter_file_sections_apply_as_a_node_applies_them(tmp_path, new_doma
             'sparse.top_k': (config.sparse.top_k if config.sparse.top_k != defaults.sparse.top_k
                              else None)}
     assert ours == ros
+
+
+def test_a_learned_checkpoint_refuses_a_pyramid_it_does_not_suit(node):
+    """The registrar refuses, when it is built, a pyramid the checkpoint was not trained
+    with: the change was accepted and then left unapplied (blocking every later change); it is
+    refused with the reason now. One it suits is taken."""
+    n = node(**{'features.backend': 'learned'})
+    result = n.set_parameters([Parameter('pyramid.num_levels', value=4)])[0]
+    assert not result.successful and 'trained with 3 levels' in result.reason, result.reason
+    assert n.get_parameter('pyramid.num_levels').value == 3
+    result = n.set_parameters([Parameter('pyramid.voxel_size', value=0.1)])[0]
+    assert result.successful   # features.scale_to_checkpoint is on by default
+    result = n.set_parameters([Parameter('features.scale_to_checkpoint', value=False)])[0]
+    assert not result.successful and 'voxel_size' in result.reason, result.reason

@@ -6,6 +6,7 @@ tensors, so it loads with ``torch.load(weights_only=True)`` (no pickled code run
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -87,6 +88,24 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
                           f'{type(extra).__name__}')
     model.to(device).eval()
     return model, config, dict(extra)
+
+
+@functools.lru_cache(maxsize=8)
+def read_model_config(path: str, mtime_ns: int, size: int) -> ModelConfig:
+    """The model config a checkpoint file stores (the file's version, ``mtime_ns`` and
+    ``size``, keys the cache: a file written anew is read again).
+
+    :raises ConfigError: when the file is not a checkpoint of this format or its config is
+        not valid.
+    """
+    payload = read_torch_file(path)
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT \
+            or not isinstance(payload.get('config'), dict):
+        raise ConfigError(f'{path} is not a {FORMAT} checkpoint')
+    try:
+        return ModelConfig.from_dict(payload['config'])
+    except (TypeError, ValueError, ZeroDivisionError) as exc:
+        raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
 
 
 def read_torch_file(path: str | os.PathLike) -> Any:

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from ..core.config import FeatureConfig
 from ..core.errors import ConfigError, InputError, MissingDependencyError
 from ..core.features import CloudFeatures, FeatureInput, PairFeatures
-from .checkpoint import load_checkpoint, sha256_of
+from .checkpoint import load_checkpoint, read_model_config, sha256_of
 from ..core.geometry import align_vectors, turn_about_centroid
 from .inputs import input_features, same_normals
 from .network import Encoded, model_pyramid
@@ -28,6 +28,42 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
 """Checkpoint used when ``features.checkpoint`` is empty."""
 
 _log = logging.getLogger(__name__)
+
+
+def check_pyramid(model_config, name: str, scale_to_checkpoint: bool, num_levels: int,
+                  voxel_size: float) -> None:
+    """Whether clouds of this pyramid depth and voxel [m] suit a checkpoint trained with
+    ``model_config`` (a :class:`~cross_pcr_ros.model.network.ModelConfig`; ``name`` for the
+    message).
+
+    :raises ConfigError: on another depth, or another voxel with ``scale_to_checkpoint`` off.
+    """
+    if num_levels != model_config.num_levels:
+        raise ConfigError(f'pyramid.num_levels={num_levels} but checkpoint {name} was trained '
+                          f'with {model_config.num_levels} levels; set pyramid.num_levels to '
+                          'match')
+    if not (math.isclose(voxel_size, model_config.voxel_size, rel_tol=1e-6)
+            or scale_to_checkpoint):
+        raise ConfigError(f'pyramid.voxel_size={voxel_size:g} m but checkpoint {name} was '
+                          f'trained with voxel_size {model_config.voxel_size:g} m; set '
+                          'pyramid.voxel_size to match, or features.scale_to_checkpoint=true to '
+                          'scale the clouds for it')
+
+
+def check_config(features: FeatureConfig, num_levels: int, voxel_size: float) -> None:
+    """What building a :class:`LearnedExtractor` of ``features`` for this pyramid would
+    refuse, checked without building it (a node checks a parameter change so): the checkpoint
+    file and its model config (read once per file version).
+
+    :raises MissingDependencyError: no checkpoint file. :raises ConfigError: a file that is no
+        checkpoint, or a pyramid it does not suit.
+    """
+    path = Path(features.checkpoint).expanduser() if features.checkpoint else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise MissingDependencyError(f'features.checkpoint: no file at {path}')
+    stat = path.stat()
+    check_pyramid(read_model_config(str(path), stat.st_mtime_ns, stat.st_size), path.name,
+                  features.scale_to_checkpoint, num_levels, voxel_size)
 
 
 def recorded_sha256(path: Path) -> str | None:
@@ -128,17 +164,8 @@ class LearnedExtractor:
         :raises ConfigError: on another depth, or another voxel with
             ``features.scale_to_checkpoint`` off.
         """
-        cfg = self.model_config
-        if num_levels != cfg.num_levels:
-            raise ConfigError(f'pyramid.num_levels={num_levels} but checkpoint '
-                              f'{self.checkpoint.name} was trained with {cfg.num_levels} '
-                              f'levels; set pyramid.num_levels to match')
-        if not (math.isclose(voxel_size, cfg.voxel_size, rel_tol=1e-6)
-                or self.config.scale_to_checkpoint):
-            raise ConfigError(f'pyramid.voxel_size={voxel_size:g} m but checkpoint '
-                              f'{self.checkpoint.name} was trained with voxel_size '
-                              f'{cfg.voxel_size:g} m; set pyramid.voxel_size to match, or '
-                              f'features.scale_to_checkpoint=true to scale the clouds for it')
+        check_pyramid(self.model_config, self.checkpoint.name, self.config.scale_to_checkpoint,
+                      num_levels, voxel_size)
 
     def _scale(self, cloud: FeatureInput) -> float:
         """The factor the network sees ``cloud``'s coordinates scaled by: 1 at the

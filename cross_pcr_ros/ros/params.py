@@ -384,6 +384,12 @@ def camera_height(text: str) -> float | None:
     return value
 
 
+#: Keys whose change a learned checkpoint may not suit (its pyramid depth and voxel).
+LEARNED_PYRAMID_KEYS = frozenset({'features.backend', 'features.checkpoint',
+                                  'features.scale_to_checkpoint', 'pyramid.num_levels',
+                                  'pyramid.voxel_size'})
+
+
 def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) -> str | None:
     """Check a batch of parameter changes against the current values.
 
@@ -400,6 +406,12 @@ def validate_parameters(changes: Mapping[str, Any], current: Mapping[str, Any]) 
                     config.features.backend == 'learned' and \
                     not os.path.isfile(os.path.expanduser(checkpoint)):
                 return f'features.checkpoint: no such file {checkpoint!r}'
+            if config.features.backend == 'learned' and changes.keys() & LEARNED_PYRAMID_KEYS:
+                # What the registrar refuses at its construction, refused here, not accepted
+                # and then left unapplied.
+                from ..model.extractor import check_config
+                check_config(config.features, config.pyramid.num_levels,
+                             config.pyramid.voxel_size)
         # All node keys: some are checked together (ros.camera_height needs a gravity).
         node_settings({k: v for k, v in merged.items() if k.startswith(_PREFIX)})
     except ConfigError as exc:
