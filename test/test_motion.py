@@ -1,5 +1,6 @@
 """cross-pcr motion-bench: the node's prior rule on a simulated sweep, end to end."""
 
+import numpy as np
 import pytest
 
 from cross_pcr_ros.evaluation.motion import (format_markdown, MODELS, run_motion_bench,
@@ -25,7 +26,9 @@ def test_both_models_track_a_still_camera_and_only_one_predicts(report):
 
 def test_a_panning_camera_is_tracked_and_reported(report):
     sweep = report['scenarios'][1]
-    assert sweep['max_step_deg'] == pytest.approx(20.0)
+    # 4 frames at 3 Hz sample 0, 17.3, 17.3 and 0 deg: 17.3 deg apart at most, where the
+    # sine's steepest chord would say 20 (the frames never straddle it).
+    assert sweep['max_step_deg'] == pytest.approx(17.3)
     for model in MODELS:
         totals = sweep['totals'][model]
         assert totals['right'] >= 3 and totals['accepted'] <= totals['frames']
@@ -68,3 +71,30 @@ def test_an_empty_frame_leaves_the_motion_as_the_node_does():
                  clouds, 'constant_velocity')
     assert out['empty'] == 1 and out['accepted'] == 4, out
     assert out['predicted'] == 2     # frames 3 and 4, from frames 0-1 and 1-3
+
+
+def test_the_prior_is_forgotten_after_the_nodes_rejections_in_a_row():
+    """As the node: after ros.reset_prior_after_rejects rejections in a row (its default) the
+    frames are registered without a prior; the sweep used to go on from the last accepted
+    pose (here the first true pose) for ever."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.evaluation.motion import _sweep, _track, RESET_PRIOR_AFTER_REJECTS
+    from cross_pcr_ros.ros.params import NodeSettings
+
+    assert RESET_PRIOR_AFTER_REJECTS == NodeSettings().reset_prior_after_rejects
+    # Every answer rejected: a fitness no registration reaches.
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track',
+                                                       'acceptance.min_fitness': 1.0}))
+    pair, stamps, poses, clouds = _sweep(1, Scenario(0.0, 0.0, 4.0), 5, 3.0, 160, 120)
+    seen = []
+    register = registrar.register
+
+    def spy(cloud, target, init_T_target_source=None):
+        seen.append(init_T_target_source is not None)
+        return register(cloud, target, init_T_target_source=init_T_target_source)
+
+    registrar.register = spy
+    out = _track(registrar, registrar.prepare(pair.target.astype(np.float32)), stamps, poses,
+                 clouds, 'none')
+    assert out['accepted'] == 0 and out['without_prior'] == 2, out
+    assert seen == [True, True, True, False, False]

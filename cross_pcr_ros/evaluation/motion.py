@@ -6,7 +6,10 @@ prior: a camera at the well-posed view of a tuning seed's room pans about the ve
 period_s``; a 640 x 480 depth frame is simulated every ``1 / rate_hz`` s (the rate a node
 registers at, not the camera's) and registered with ``prior.mode: track`` against the room's
 16-beam map. The first frame's prior is its true pose; then, as in the node, an accepted answer
-becomes the prior and a rejected one leaves it. ``none`` takes the last accepted pose;
+becomes the prior and a rejected one leaves it, until :data:`RESET_PRIOR_AFTER_REJECTS`
+rejections in a row forget it (the node's ``ros.reset_prior_after_rejects`` default): the next
+frames are registered without a prior, globally, until one is accepted. A registration that
+raises counts as neither (the node skips such a frame). ``none`` takes the last accepted pose;
 ``constant_velocity`` continues the motion of the last two accepted frames to the new frame's
 stamp (:func:`cross_pcr_ros.core.geometry.constant_velocity_prior`), and after a rejection
 starts again from the last accepted pose. Both models run on the same frames, in an order that
@@ -34,6 +37,9 @@ from ..core.geometry import axis_angle_matrix, constant_velocity_prior, relative
 __all__ = ['MODELS', 'SCENARIOS', 'Scenario', 'format_markdown', 'run_motion_bench',
            'run_from_args']
 
+#: Rejections in a row after which the prior is forgotten: the node's default of
+#: ``ros.reset_prior_after_rejects``.
+RESET_PRIOR_AFTER_REJECTS = 3
 #: Motion models of the node (``ros.motion_model``).
 MODELS = ('none', 'constant_velocity')
 #: The rooms' vertical (the map frame's z), the axis the camera pans about.
@@ -53,7 +59,7 @@ class Scenario:
         return f'pan +-{self.pan_deg:g} deg, sway +-{self.sway_m:g} m, period {self.period_s:g} s'
 
 
-#: Default sweeps: up to 21 deg between registrations at 3 Hz in both.
+#: Default sweeps: 20 and 17 deg at most between two of their frames at 3 Hz.
 SCENARIOS = (Scenario(40.0, 0.3, 4.0), Scenario(20.0, 0.2, 2.0))
 
 
@@ -82,15 +88,17 @@ def _sweep(seed: int, scenario: Scenario, frames: int, rate_hz: float, width: in
 def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> dict[str, Any]:
     """One model over one sweep: counts and times, the node's prior rule."""
     radii = registrar.config.prior
-    prior, motion = poses[0].copy(), []
+    prior, motion, rejects = poses[0].copy(), [], 0
     out = {'frames': len(stamps), 'right': 0, 'accepted': 0, 'wrong_accepted': 0,
-           'tracked': 0, 'predicted': 0, 'empty': 0, 'errors': 0, 'times_s': []}
+           'tracked': 0, 'predicted': 0, 'empty': 0, 'errors': 0, 'without_prior': 0,
+           'times_s': []}
     for t, truth, cloud in zip(stamps, poses, clouds):
         if len(cloud) < 100:     # the node refuses such a cloud (ros.min_points), before
             out['empty'] += 1    # registering it: the prior and its motion stay
             continue
         init = prior
-        if model == 'constant_velocity':
+        out['without_prior'] += prior is None
+        if model == 'constant_velocity' and prior is not None:
             predicted = constant_velocity_prior(
                 motion, float(t), max_gap=1.0, max_rotation_deg=radii.rotation_radius,
                 max_translation=radii.translation_radius)
@@ -101,12 +109,12 @@ def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> d
         try:
             result = registrar.register(cloud, target, init_T_target_source=init)
         except CrossPCRError as exc:
-            # The node logs such a frame as rejected and goes on: so does the sweep (the
-            # frame counts, neither right nor accepted, and the motion restarts).
+            # The node skips such a frame and goes on: so does the sweep (the frame counts,
+            # neither right nor accepted; as in the node, the prior, its motion and the
+            # rejections in a row stay).
             out['times_s'].append(time.perf_counter() - tick)
             out['errors'] += 1
             out.setdefault('error_messages', []).append(f'{float(t):.3f} s: {exc}')
-            motion = []
             continue
         out['times_s'].append(time.perf_counter() - tick)
         rot, trans = relative_motion(np.asarray(result.T_target_source), truth)
@@ -118,8 +126,12 @@ def _track(registrar: Registrar, target, stamps, poses, clouds, model: str) -> d
             out['wrong_accepted'] += not right
             prior = np.asarray(result.T_target_source, dtype=np.float64)
             motion = (motion + [(float(t), prior)])[-2:]
+            rejects = 0
         else:
             motion = []
+            rejects += 1
+            if rejects >= RESET_PRIOR_AFTER_REJECTS:
+                prior = None
     return out
 
 
@@ -152,7 +164,7 @@ def run_motion_bench(seeds: Sequence[int], scenarios: Sequence[Scenario] = SCENA
                 + ', '.join(f'{m} {row[m]["right"]}/{row[m]["frames"]} right' for m in MODELS))
         for model in MODELS:
             keys = ('frames', 'right', 'accepted', 'wrong_accepted', 'tracked', 'predicted',
-                    'empty', 'errors')
+                    'empty', 'errors', 'without_prior')
             totals[model] = {key: sum(r[model][key] for r in rows) for key in keys}
             times = [t for r in rows for t in r[model]['times_s']]
             totals[model]['time_s'] = round(float(np.sum(times)), 3)
@@ -162,14 +174,18 @@ def run_motion_bench(seeds: Sequence[int], scenarios: Sequence[Scenario] = SCENA
                 r[model]['times_s'] = [round(t, 4) for t in r[model]['times_s']]
         report['scenarios'].append({'scenario': scenario.name, 'pan_deg': scenario.pan_deg,
                                     'sway_m': scenario.sway_m, 'period_s': scenario.period_s,
-                                    'max_step_deg': round(_max_step_deg(scenario, rate_hz), 1),
+                                    'max_step_deg': round(_max_step_deg(scenario, frames,
+                                                                        rate_hz), 1),
                                     'rows': rows, 'totals': totals})
     return report
 
 
-def _max_step_deg(scenario: Scenario, rate_hz: float) -> float:
-    """Largest pan between two registrations [deg] (the sine's steepest chord)."""
-    return 2.0 * scenario.pan_deg * math.sin(math.pi / (scenario.period_s * rate_hz))
+def _max_step_deg(scenario: Scenario, frames: int, rate_hz: float) -> float:
+    """Largest pan between two consecutive frames of the sweep [deg] (the frames sample the
+    sine from t = 0, so not always across its steepest chord)."""
+    stamps = np.arange(frames) / rate_hz
+    pans = scenario.pan_deg * np.sin(2.0 * np.pi * stamps / scenario.period_s)
+    return float(np.abs(np.diff(pans)).max(initial=0.0))
 
 
 def format_markdown(report: dict[str, Any], command: str) -> str:
@@ -183,8 +199,12 @@ def format_markdown(report: dict[str, Any], command: str) -> str:
              "`prior.mode: track` against the room's 16-beam map, from the node's prior: the "
              'last accepted pose (`none`) or the motion of the last two accepted frames '
              'continued to the new stamp (`constant_velocity`; after a rejection the last '
-             'accepted pose). The first prior is the first true pose. Success: RE < 15 deg and '
-             'TE < 0.3 m. The method in full: the doc of `cross_pcr_ros/evaluation/motion.py`.',
+             'accepted pose). The first prior is the first true pose; after '
+             f'{RESET_PRIOR_AFTER_REJECTS} rejections in a row there is none, as in the node '
+             '(`ros.reset_prior_after_rejects`), and frames are registered globally until one '
+             'is accepted ("without prior"). Success: RE < 15 deg and TE < 0.3 m, accepted or '
+             'not ("right"). The method in full: the doc of '
+             '`cross_pcr_ros/evaluation/motion.py`.',
              '',
              f'Seeds {s["seeds"][0]}-{s["seeds"][-1]} ({seed_split_label(s["seeds"])}), '
              f'{s["frames"]} frames each '
@@ -192,21 +212,21 @@ def format_markdown(report: dict[str, Any], command: str) -> str:
              'times with the map prepared once.', '']
     for sc in report['scenarios']:
         lines += [f'## {sc["scenario"]}', '',
-                  f'Up to {sc["max_step_deg"]:g} deg of pan between two registrations.', '',
+                  f'Up to {sc["max_step_deg"]:g} deg of pan between two frames.', '',
                   '| ros.motion_model | frames | right | accepted | accepted wrong | tracked | '
-                  'predicted priors | total time [s] | median [s] |',
-                  '| --- | --- | --- | --- | --- | --- | --- | --- | --- |']
+                  'predicted priors | without prior | total time [s] | median [s] |',
+                  '| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |']
         for model in MODELS:
             t = sc['totals'][model]
             frames = t['frames'] - t['empty']
             lines.append(f'| `{model}` | {frames} | {t["right"]} | {t["accepted"]} | '
                          f'{t["wrong_accepted"]} | {t["tracked"]} | {t["predicted"]} | '
-                         f'{t["time_s"]:.2f} | {t["median_s"]} |')
+                         f'{t.get("without_prior", 0)} | {t["time_s"]:.2f} | {t["median_s"]} |')
         lines.append('')
         for model in MODELS:
             if sc['totals'][model].get('errors'):
                 lines += [f'`{model}`: {sc["totals"][model]["errors"]} frames raised an error '
-                          '(counted as rejected; their messages are in the JSON).', '']
+                          '(neither right nor accepted; their messages are in the JSON).', '']
     return '\n'.join(lines)
 
 
