@@ -83,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     pair = make_well_posed_pair(args.seed)
     print(f'[demo] {pair!r}')
 
-    domain = args.domain_id if args.domain_id is not None else 100 + os.getpid() % 100
+    from cross_pcr_ros.ros import process_domain_id
+
+    domain = args.domain_id if args.domain_id is not None else process_domain_id()
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'

@@ -15,11 +15,12 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_LOG_DIR', tempfile.mkdtemp(prefix='cross_pcr_ros_test_log_'))
 
 # Domain ids for tests that talk DDS: a per-process base so that parallel pytest runs (xdist
-# workers, other checkouts) do not hear each other; 1..200 keeps Fast DDS ports valid.
-_DOMAIN_IDS = itertools.count(1 + (os.getpid() * 7) % 180)
+# workers, other checkouts) do not hear each other; 1..101 keeps Fast DDS ports below Linux's
+# ephemeral range (ROS's advice).
+_DOMAIN_IDS = itertools.count(1 + (os.getpid() * 7) % 101)
 
 
 @pytest.fixture(scope='session')
 def new_domain_id():
     """Factory of ROS domain ids: each call returns one no other test of this process uses."""
-    return lambda: 1 + (next(_DOMAIN_IDS) - 1) % 200
+    return lambda: 1 + (next(_DOMAIN_IDS) - 1) % 101

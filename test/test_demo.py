@@ -123,3 +123,17 @@ def test_the_demo_stops_waiting_when_the_node_dies_while_registering(new_domain_
         node.wait()
     err = capsys.readouterr().err
     assert 'the node exited (status 3) while registering' in err, err
+
+
+def test_the_default_domain_ids_keep_below_the_ephemeral_ports(monkeypatch):
+    """ROS's advice on Linux: domain ids 0-101 (a higher id's Fast DDS ports, 7400 + 250 per
+    id, can meet ports the kernel hands out); 0 is left to a running system."""
+    from cross_pcr_ros import ros
+
+    ids = set()
+    for pid in range(1000, 1400):
+        monkeypatch.setattr(ros.os, 'getpid', lambda pid=pid: pid)
+        ids.add(ros.process_domain_id())
+    assert ids == set(range(1, ros.MAX_SAFE_DOMAIN_ID + 1))
+    # The domain's last unicast port with 50 participants (Fast DDS: 7400 + 250 d + 11 + 2 p).
+    assert 7400 + 250 * ros.MAX_SAFE_DOMAIN_ID + 11 + 2 * 50 < 32768

@@ -469,7 +469,9 @@ def run_node_bench(*, duration: float = DEFAULT_DURATION, rate: float = DEFAULT_
     if bad:
         raise ValueError(f'node parameters must be name:=value, got {", ".join(bad)}')
     node_parameters = (*NODE_PARAMETERS, *parameters)
-    domain = domain_id if domain_id is not None else 100 + os.getpid() % 100
+    from ..ros import process_domain_id
+
+    domain = domain_id if domain_id is not None else process_domain_id()
     ros_env = _ros_environment(domain)
     # Fast DDS reads the profile when this process creates its first participant.
     os.environ.update({k: v for k, v in ros_env.items() if k != 'ROS_DOMAIN_ID'})
