@@ -126,3 +126,14 @@ def test_odd_keys_and_values_are_config_errors_or_taken():
     assert RegistrarConfig().replace(**{'features.context_radius': 24.0}).features.level == 1
     with pytest.raises(ConfigError, match='sparse.max_candidates must be <='):
         RegistrarConfig().replace(**{'sparse.max_candidates': 50_000})
+
+
+def test_a_word_a_parameter_file_reads_as_a_boolean_is_refused_with_the_way_out(tmp_path):
+    """off is a boolean to rcl and to this reader alike (dense.second_order has a mode 'off'):
+    the refusal says to quote it, and quoted it is taken."""
+    path = tmp_path / 'c.yaml'
+    path.write_text('dense:\n  second_order: off\n')
+    with pytest.raises(ConfigError, match="quote the word, 'off'"):
+        RegistrarConfig.from_yaml(path)
+    path.write_text("dense:\n  second_order: 'off'\n")
+    assert RegistrarConfig.from_yaml(path).dense.second_order == 'off'

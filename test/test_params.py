@@ -2,6 +2,7 @@
 and the shipped Fast DDS profile and launch file."""
 
 import ast
+import math
 from pathlib import Path
 import sys
 import types
@@ -349,7 +350,13 @@ def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_d
     from cross_pcr_ros.core.config import yaml_load
 
     scalars = ['010', '-010', '08', '0', '+4', '0x1f', '-0x1f', '0o17', '0b101', '1:20',
-               '1_000', '1e-2', '1.', '.5', '-.inf', '3', 'abc', 'true']
+               '1_000', '1e-2', '1.', '.5', '-.inf', '3', 'abc', 'true',
+               # rcl's booleans, strtod's words and hexadecimal floats, its range errors
+               # (kept as text), integers past int64 (floats), YAML's null words (text).
+               'y', 'N', 'Off', 'inf', '-nan', 'Infinity', '0x1p3', '0X1.8P1', '1e400',
+               '-1e400', '1e-400', '1e-310', '0x1p-1100', '9223372036854775807',
+               '9223372036854775808', '-9223372036854775809', '0x8000000000000000', '~',
+               'null', 'NULL', '2001-12-14', '"3"', "'y'", '1e', '.e5', '0x']
     path = tmp_path / 'p.yaml'
     path.write_text('probe:\n  ros__parameters:\n'
                     + ''.join(f'    p{i}: {text}\n' for i, text in enumerate(scalars)))
@@ -362,7 +369,10 @@ def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_d
         for i, text in enumerate(scalars):
             ros = probe.get_parameter(f'p{i}').value
             ours = yaml_load(text)
-            assert (type(ours), ours) == (type(ros), ros), (text, ros, ours)
+            same = (type(ours), ours) == (type(ros), ros) or (
+                isinstance(ros, float) and math.isnan(ros) and isinstance(ours, float)
+                and math.isnan(ours))
+            assert same, (text, ros, ours)
         probe.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)

@@ -17,8 +17,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 import functools
+import math
 import numbers
 import re
+import sys
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -492,19 +494,73 @@ _YAML12_FLOAT = re.compile(r'[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?
 
 
 def yaml_load(text: str) -> Any:
-    """``yaml.safe_load`` with numbers read as a ROS 2 parameter file reads them (rcl's parser,
-    checked against a node given the file): ``1:20``, ``1_000``, ``0b101`` and ``0o17`` are
-    strings (PyYAML's YAML 1.1 reads base 60, a thousand and five), ``1e-2`` is a float (a
-    string to YAML 1.1), ``0x1f`` is hexadecimal and ``010`` octal eight, as C's ``strtol``
-    reads them."""
-    return _yaml12_loader().load_text(text)
+    """``yaml.safe_load`` with plain scalars typed as a ROS 2 parameter file types them (rcl's
+    parser, checked against a node given the file); quoted ones stay strings.
+
+    A plain scalar is a bool when it is one of rcl's words (``true``, ``yes``, ``on``, ``y``
+    and their capitalised and upper-case forms, and the opposites), else an integer when C's
+    ``strtoll`` reads all of it within int64 (``010`` octal eight, ``0x1f`` hexadecimal), else
+    a float when ``strtod`` reads all of it without a range error (``1e-2``, ``08``, ``inf``,
+    ``nan``, ``0x1p3``, and YAML's ``.inf`` and ``.nan``; not ``1e400``), else a string
+    (``1:20``, ``1_000``, ``0b101``, ``0o17``, ``~`` and ``null``, which PyYAML's YAML 1.1 reads
+    as base 60, a thousand, five, fifteen and None). An empty value is None."""
+    return _rcl_loader().load_text(text)
+
+
+_RCL_TRUE = frozenset({'true', 'True', 'TRUE', 'yes', 'Yes', 'YES', 'on', 'On', 'ON', 'y', 'Y'})
+_RCL_FALSE = frozenset({'false', 'False', 'FALSE', 'no', 'No', 'NO', 'off', 'Off', 'OFF',
+                        'n', 'N'})
+#: What C's strtoll(text, &end, 0) reads whole: a sign, then hexadecimal, octal or decimal.
+_STRTOLL = re.compile(r'[-+]?(?:0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)')
+#: What C's strtod reads whole: decimal and hexadecimal floats, inf, infinity and nan.
+_STRTOD_DECIMAL = re.compile(r'[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?')
+_STRTOD_HEX = re.compile(r'[-+]?0[xX](?:[0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)'
+                         r'(?:[pP][-+]?[0-9]+)?')
+_STRTOD_WORDS = re.compile(r'[-+]?(?:inf|infinity|nan)', re.IGNORECASE)
+#: YAML's spellings of infinity and NaN, which rcl reads too.
+_YAML_SPECIAL_FLOATS = re.compile(r'[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN)')
+
+
+def _rcl_scalar(text: str) -> Any:
+    """A plain scalar typed as rcl types it (:func:`yaml_load`)."""
+    if text == '':
+        return None
+    if text in _RCL_TRUE:
+        return True
+    if text in _RCL_FALSE:
+        return False
+    if _STRTOLL.fullmatch(text):
+        sign = -1 if text.startswith('-') else 1
+        body = text.lstrip('+-')
+        if body[:2].lower() == '0x':
+            value = sign * int(body[2:], 16)
+        else:
+            value = sign * int(body, 8 if len(body) > 1 and body.startswith('0') else 10)
+        if -2 ** 63 <= value < 2 ** 63:
+            return value
+        # Beyond int64 strtoll reports a range error: strtod reads it as a float.
+    if _YAML_SPECIAL_FLOATS.fullmatch(text) or _STRTOD_WORDS.fullmatch(text):
+        return float(text.replace('.', '', 1)) if '.' in text else float(text)
+    hexadecimal = _STRTOD_HEX.fullmatch(text)
+    if hexadecimal or _STRTOD_DECIMAL.fullmatch(text):
+        sign = -1.0 if text.startswith('-') else 1.0
+        value = (sign * float.fromhex(text.lstrip('+-')) if hexadecimal
+                 else float(text))
+        mantissa = re.split('[pP]' if hexadecimal else '[eE]', text)[0]
+        nonzero = any(c not in '0.+-xX' for c in mantissa)
+        # strtod's range error (overflow, or a nonzero value under the normal range): rcl
+        # then keeps the text.
+        if math.isinf(value) or (nonzero and abs(value) < sys.float_info.min):
+            return text
+        return value
+    return text
 
 
 @functools.lru_cache(maxsize=1)
-def _yaml12_loader() -> Any:
+def _rcl_loader() -> Any:
     import yaml
 
-    int_tag, float_tag = 'tag:yaml.org,2002:int', 'tag:yaml.org,2002:float'
+    tag = 'tag:cross-pcr-ros,2026:rcl-scalar'
 
     class Loader(yaml.SafeLoader):
         @classmethod
@@ -515,26 +571,11 @@ def _yaml12_loader() -> Any:
             finally:
                 loader.dispose()
 
-    Loader.yaml_implicit_resolvers = {
-        first: [(tag, rx) for tag, rx in resolvers if tag not in (int_tag, float_tag)]
-        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
-    Loader.add_implicit_resolver(
-        int_tag, re.compile(r'^[-+]?(?:0|[1-9][0-9]*|0[0-7]+|0[xX][0-9a-fA-F]+)$'),
-        list('-+0123456789'))
-    Loader.add_implicit_resolver(
-        float_tag, re.compile(r'^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?'
-                              r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$'),
-        list('-+0123456789.'))
-
-    def construct_int(loader: Any, node: Any) -> int:
-        text = loader.construct_scalar(node)
-        sign = -1 if text.startswith('-') else 1
-        body = text.lstrip('+-')
-        if body[:2].lower() == '0x':
-            return sign * int(body[2:], 16)
-        return sign * int(body, 8 if len(body) > 1 and body.startswith('0') else 10)
-
-    Loader.add_constructor(int_tag, construct_int)
+    # Every plain scalar goes through rcl's typing (quoted ones are strings as ever); YAML
+    # 1.1's other implicit types (timestamps, merge keys) are rcl's strings too.
+    Loader.yaml_implicit_resolvers = {}
+    Loader.add_implicit_resolver(tag, re.compile(r'.*', re.DOTALL), None)
+    Loader.add_constructor(tag, lambda loader, node: _rcl_scalar(loader.construct_scalar(node)))
     return Loader
 
 
@@ -675,7 +716,9 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
             raise ConfigError(f'{key} must be finite, got {value!r}')
     elif kind is str:
         if not isinstance(value, str):
-            raise ConfigError(f'{key} must be a string, got {value!r}')
+            hint = (' (a parameter file reads off, no, n and their kin as booleans, as a node '
+                    "does: quote the word, 'off')" if isinstance(value, bool) else '')
+            raise ConfigError(f'{key} must be a string, got {value!r}{hint}')
     choices = meta.get('choices')
     if choices and value not in choices:
         raise ConfigError(f'{key} must be one of {", ".join(choices)}, got {value!r}')
