@@ -176,3 +176,25 @@ def test_malformed_extra_parameters_are_refused_before_anything_runs():
     for bad in ('prior.mode=restrict', ':=3'):
         with pytest.raises(ValueError, match='name:=value'):
             node_bench.run_node_bench(parameters=[bad])
+
+
+def test_machine_cpu_keeps_the_hypervisors_steal_apart(monkeypatch):
+    """Steal is time the hypervisor gave other machines: it used to count as busy, so as the
+    CPU use of 'other processes' here."""
+    import os
+
+    from cross_pcr_ros.evaluation import node_bench
+
+    class FakePath:
+        def __init__(self, path):
+            assert path == '/proc/stat'
+
+        def read_text(self):
+            return 'cpu  100 20 30 400 5 6 7 50 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n'
+
+    monkeypatch.setattr(node_bench, 'Path', FakePath)
+    tick = os.sysconf('SC_CLK_TCK')
+    cpu = node_bench._machine_cpu()
+    assert cpu['busy'] == pytest.approx((100 + 20 + 30 + 6 + 7) / tick)
+    assert cpu['steal'] == pytest.approx(50 / tick) and cpu['nice'] == pytest.approx(20 / tick)
+    assert cpu['total'] == pytest.approx(618 / tick)

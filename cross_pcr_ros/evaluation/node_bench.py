@@ -238,14 +238,16 @@ def _proc_cpu_seconds(pid: int) -> float | None:
 
 
 def _machine_cpu() -> dict[str, float] | None:
-    """Whole-machine CPU time [s] from the first line of ``/proc/stat``."""
+    """Whole-machine CPU time [s] from the first line of ``/proc/stat``: ``busy`` is this
+    machine's own work; ``steal``, the time a hypervisor ran other machines on its CPUs, is
+    apart (no process here spent it)."""
     try:
         line = Path('/proc/stat').read_text().splitlines()[0].split()
     except (OSError, IndexError):
         return None
     tick = os.sysconf('SC_CLK_TCK')
     user, nice, system, idle, iowait, irq, softirq, steal = (int(v) / tick for v in line[1:9])
-    return {'busy': user + nice + system + irq + softirq + steal, 'nice': nice,
+    return {'busy': user + nice + system + irq + softirq, 'nice': nice, 'steal': steal,
             'total': user + nice + system + idle + iowait + irq + softirq + steal}
 
 
@@ -793,7 +795,8 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
     series = summarize_series([t - t0 for t, _ in samples], [kib / 1024 for _, kib in samples])
     machine = None
     if m['machine0'] and m['machine1']:
-        machine = {k: (m['machine1'][k] - m['machine0'][k]) / elapsed for k in ('busy', 'nice')}
+        machine = {k: (m['machine1'][k] - m['machine0'][k]) / elapsed
+                   for k in ('busy', 'nice', 'steal')}
     te_a, re_a = np.asarray(te), np.asarray(re)
     in_flight = count['frames_received'] - (count['frames_processed'] + count['frames_skipped']
                                             + count['frames_dropped'])
@@ -855,6 +858,7 @@ def _report(scene: BenchScene, m: dict[str, Any], rss: _RssSampler, *, duration:
                 'driver_cores': m['driver_cpu_s'] / elapsed,
                 'machine_busy_cores': None if machine is None else machine['busy'],
                 'machine_niced_cores': None if machine is None else machine['nice'],
+                'machine_stolen_cores': None if machine is None else machine['steal'],
                 # Two counters (/proc/stat and the processes' own): below zero is round-off.
                 'other_processes_cores': (None if machine is None or m['node_cpu_s'] is None
                                           else max(0.0, machine['busy'] - (
@@ -964,7 +968,8 @@ def format_markdown(report: dict[str, Any]) -> str:
         f"during publishing the whole machine was busy "
         f"{_num(report['cpu']['machine_busy_cores'], 2)} cores: the node, the driver and "
         f"{_num(report['cpu'].get('other_processes_cores'), 2)} cores of other processes "
-        f"({_num(report['cpu']['machine_niced_cores'], 2)} of them niced)",
+        f"({_num(report['cpu']['machine_niced_cores'], 2)} of them niced); the hypervisor "
+        f"took {_num(report['cpu'].get('machine_stolen_cores'), 2)} cores for other machines",
         f"- versions: cross_pcr_ros {v.get('cross_pcr_ros')}, python {v.get('python')}, "
         f"numpy {v.get('numpy')}, rclpy {v.get('rclpy')}, Fast DDS {v.get('fastdds')}, "
         f"rmw_fastrtps_cpp {v.get('rmw_fastrtps_cpp')}; source revision "
