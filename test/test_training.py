@@ -362,6 +362,14 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert extra['step'] == 4
     # The optimiser's state of that same step was written with the weights.
     assert torch.load(run / 'checkpoints' / 'state.pt', weights_only=True)['step'] == 4
+    # Settings the optimiser's state or the data order carry cannot change on a resume: the
+    # run used to go on with the old learning rate while its files recorded the new one.
+    assert cli.main([*common, '--max-steps', '5', '--resume', '--lr', '0.05']) == 2
+    assert 'started with lr 0.0001 (now 0.05)' in capsys.readouterr().err
+    assert cli.main([*[a if a != '7' else '8' for a in common], '--max-steps', '5',
+                     '--resume']) == 2
+    assert 'seed 7 (now 8)' in capsys.readouterr().err
+    assert json.loads((run / 'summary.json').read_text())['steps'] == 4
     # Weights without their optimiser state cannot be resumed (and are not overwritten), nor
     # weights and a state of different steps.
     stale = tmp_path / 'stale'

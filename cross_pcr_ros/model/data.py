@@ -97,9 +97,10 @@ class DataConfig:
     :ivar camera_height: simulated depth image height [px].
     :ivar camera_fx: simulated focal length [px].
     :ivar beams: simulated LiDAR beams.
-    :ivar same_view_shift: [m, deg] largest translation and yaw between the two views of a
-        ``camera_camera`` pair.
-    :ivar min_pair_overlap: a same-source pair is redrawn (a few times) below this overlap.
+    :ivar same_view_shift: [m, deg] largest translation per horizontal axis (0.3 times it
+        vertically) and yaw between the two views of a ``camera_camera`` pair.
+    :ivar min_pair_overlap: a ``camera_camera`` pair is redrawn (a few times) below this
+        overlap (``lidar_lidar`` pairs are kept as drawn).
     """
 
     voxel_size: float = 0.05

@@ -495,8 +495,10 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     anchors = torch.Generator().manual_seed(config.seed * 1000 + dist_info.rank)
     step, best, history = 0, {}, []
+    fixed = _fixed_settings(config, len(train_data))
     if resume_state is not None:
         payload, state = resume_state
+        _check_resumed_settings(state, config, len(train_data))
         model.load_state_dict(payload['state_dict'], strict=True)
         optimizer.load_state_dict(state['optimizer'])
         scheduler.load_state_dict(state['scheduler'])
@@ -583,7 +585,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                     # The optimiser's state of the same step at once, before a validation
                     # that may take minutes: a run stopped in it resumes from this step.
                     _save_state(files.state, optimizer, scheduler, step, best, history,
-                                anchors)
+                                anchors, fixed)
                     if validate_now:
                         last_val = validate(model, val_data, config, loss_config, step=step,
                                             epoch=epoch, checkpoint=files.last, device=device)
@@ -599,7 +601,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                         if improved:
                             save_checkpoint(files.best, model, model_config, extra)
                         _save_state(files.state, optimizer, scheduler, step, best, history,
-                                    anchors)
+                                    anchors, fixed)
                 _barrier(dist_info)
             if step >= total:
                 break
@@ -763,13 +765,41 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return key(a) > key(b)
 
 
-def _save_state(path: Path, optimizer, scheduler, step: int, best, history, anchors) -> None:
-    """The optimiser's, scheduler's and sampler's state for ``--resume``, written whole or not
-    at all (a temporary file renamed over the old one)."""
+#: Settings a resumed run must keep: the optimiser's and scheduler's state carry the first
+#: three, and the data order and augmentation of the epochs done depend on the others.
+RESUME_FIXED = ('lr', 'weight_decay', 'lr_decay', 'seed', 'data', 'rotation', 'max_rotation_deg')
+
+
+def _fixed_settings(config: TrainConfig, num_train: int) -> dict[str, Any]:
+    return {**{name: getattr(config, name) for name in RESUME_FIXED}, 'num_train': num_train}
+
+
+def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int) -> None:
+    """Refuse a resume with other :data:`RESUME_FIXED` settings, or another number of
+    training samples, than the run's state was written with (the optimiser's state would keep
+    the old ones while the run's files recorded the new; a state of an older version of this
+    trainer has no record and is not checked)."""
+    stored = state.get('settings')
+    if not isinstance(stored, dict):
+        return
+    now = _fixed_settings(config, num_train)
+    changed = [f'{name} {stored[name]!r} (now {now[name]!r})' for name in now
+               if name in stored and stored[name] != now[name]]
+    if changed:
+        raise ConfigError('the run to resume was started with ' + ', '.join(changed)
+                          + ': resume with its settings, or start a new run (--init takes '
+                          'its weights)')
+
+
+def _save_state(path: Path, optimizer, scheduler, step: int, best, history, anchors,
+                settings: dict[str, Any]) -> None:
+    """The optimiser's, scheduler's and sampler's state for ``--resume`` and the settings it
+    holds (:data:`RESUME_FIXED`), written whole or not at all (a temporary file renamed over
+    the old one)."""
     tmp = path.with_name(path.name + '.tmp')
     torch.save({'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
                 'step': step, 'best': best, 'history': history,
-                'anchor_rng': anchors.get_state()}, tmp)
+                'anchor_rng': anchors.get_state(), 'settings': settings}, tmp)
     os.replace(tmp, path)
 
 
