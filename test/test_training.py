@@ -352,11 +352,16 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     # A second run into the same folder needs --resume; resuming continues the step count.
     assert cli.main([*common, '--max-steps', '4']) == 2
     assert 'already holds a run' in capsys.readouterr().err
+    # A run stopped after logging step 4 but before its checkpoint (and mid-write): the
+    # resumed run logs step 4 again, and only its own record stays.
+    with open(run / 'metrics.jsonl', 'a') as f:
+        f.write(json.dumps({'type': 'train', 'step': 4, 'loss': -1.0}) + '\n{"type": "tr')
     assert cli.main([*common, '--max-steps', '4', '--resume']) == 0
     summary = json.loads((run / 'summary.json').read_text())
     assert summary['steps'] == 4
     records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
     assert [r['step'] for r in records if r['type'] == 'train'] == [1, 3, 4]
+    assert all(r['loss'] != -1.0 for r in records)
     assert len(json.loads((run / 'run.json').read_text())['invocations']) == 2
     _, _, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 4

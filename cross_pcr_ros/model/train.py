@@ -16,7 +16,8 @@ Each run is a folder::
     <out>/config.json        resolved train, model, loss and data settings
     <out>/run.json           command, versions, device, world size, data, seeds; one entry
                              per invocation (resumes included)
-    <out>/metrics.jsonl      one JSON record per logged train step and per validation
+    <out>/metrics.jsonl      one JSON record per logged train step and per validation (a
+                             resume drops those after its checkpoint, which it logs again)
     <out>/val_curve.csv      validation metrics per validation step
     <out>/val_curve.png      the same as a plot (when matplotlib is installed)
     <out>/checkpoints/last.pt, best.pt   model checkpoints (:func:`.checkpoint.save_checkpoint`)
@@ -525,6 +526,10 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
         if resume_state is None:  # leftovers of a run that stopped before its first checkpoint
             for stale in (files.metrics, files.csv, files.png, files.run, files.summary):
                 stale.unlink(missing_ok=True)
+        else:
+            # Records logged after the checkpoint resumed from: the resumed run makes them
+            # again (they used to appear twice).
+            _drop_records_after(files.metrics, step)
         _write_json(files.config, {
             'train': asdict(config), 'model': model_config.to_dict(),
             'loss': asdict(loss_config),
@@ -880,6 +885,24 @@ def _barrier(dist_info: _Dist) -> None:
         import torch.distributed as dist
 
         dist.barrier()
+
+
+def _drop_records_after(path: Path, step: int) -> None:
+    """Rewrite the JSON-lines file ``path`` (whole, or not at all) without its records of
+    steps after ``step``; a line that is not a record (a write cut short) goes too."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and int(record.get('step', 0)) <= step:
+            kept.append(line)
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(''.join(f'{line}\n' for line in kept))
+    os.replace(tmp, path)
 
 
 def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
