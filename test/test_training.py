@@ -518,3 +518,15 @@ def test_a_stored_config_with_bad_sizes_is_refused_at_loading(tmp_path):
         torch.save({'format': FORMAT, 'config': bad, 'state_dict': {}, 'extra': {}}, path)
         with pytest.raises(ConfigError, match='stored model config is not valid'):
             load_checkpoint(path)
+
+
+@pytest.mark.parametrize('option, value, message', [
+    ('--val-pairs', '0', 'val_pairs >= 1 (got 0)'), ('--val-every', '-1', 'val_every >= 0'),
+    ('--rr-pairs', '-2', 'rr_pairs >= 0'), ('--workers', '-1', 'workers >= 0')])
+def test_train_refuses_counts_that_mean_nothing(tmp_path, capsys, option, value, message):
+    """A validation of no pair recorded NaN for every metric; a negative period silently
+    meant another schedule."""
+    assert cli.main(['train', '--data', str(tmp_path), '--out', str(tmp_path / 'run'), option,
+                     value]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / 'run').exists()

@@ -132,6 +132,16 @@ class TrainConfig:
             raise ConfigError(f'train.rotation: so3, yaw or none, got {self.rotation!r}')
         if self.epochs < 1 or self.lr <= 0 or self.max_steps < 0:
             raise ConfigError('train: need epochs >= 1, lr > 0, max_steps >= 0')
+        # A validation of no pair records NaN for every metric; a negative period silently
+        # meant "after each epoch" or "never".
+        counts = {'val_pairs': (self.val_pairs, 1), 'rr_pairs': (self.rr_pairs, 0),
+                  'val_every': (self.val_every, 0), 'log_every': (self.log_every, 1),
+                  'checkpoint_every': (self.checkpoint_every, 0), 'workers': (self.workers, 0),
+                  'threads': (self.threads, 0), 'top_k': (self.top_k, 1)}
+        bad = [f'{name} >= {low} (got {value})' for name, (value, low) in counts.items()
+               if value < low]
+        if bad:
+            raise ConfigError('train: need ' + ', '.join(bad))
 
 
 @dataclass(frozen=True)
