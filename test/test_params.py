@@ -345,6 +345,23 @@ def test_calibration_guess_is_parsed_or_refused():
                                np.diag([1.0, -1.0, -1.0]), atol=1e-12)
 
 
+def _parameters_given(path, node_name, domain_id, names):
+    """``{name: value}`` (None where not set) that a node named ``node_name`` takes from the
+    parameter file ``path``, as rcl reads it."""
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
+               domain_id=domain_id)
+    try:
+        probe = rclpy.create_node(node_name, context=context,
+                                  automatically_declare_parameters_from_overrides=True)
+        values = {name: probe.get_parameter(name).value if probe.has_parameter(name) else None
+                  for name in names}
+        probe.destroy_node()
+        return values
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_domain_id):
     """The core's YAML reader against rcl itself: a node given the same file."""
     from cross_pcr_ros.core.config import yaml_load
@@ -360,22 +377,14 @@ def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_d
     path = tmp_path / 'p.yaml'
     path.write_text('probe:\n  ros__parameters:\n'
                     + ''.join(f'    p{i}: {text}\n' for i, text in enumerate(scalars)))
-    context = rclpy.Context()
-    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
-               domain_id=new_domain_id())
-    try:
-        probe = rclpy.create_node('probe', context=context,
-                                  automatically_declare_parameters_from_overrides=True)
-        for i, text in enumerate(scalars):
-            ros = probe.get_parameter(f'p{i}').value
-            ours = yaml_load(text)
-            same = (type(ours), ours) == (type(ros), ros) or (
-                isinstance(ros, float) and math.isnan(ros) and isinstance(ours, float)
-                and math.isnan(ours))
-            assert same, (text, ros, ours)
-        probe.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
+    given = _parameters_given(path, 'probe', new_domain_id(),
+                              [f'p{i}' for i in range(len(scalars))])
+    for i, text in enumerate(scalars):
+        ros, ours = given[f'p{i}'], yaml_load(text)
+        same = (type(ours), ours) == (type(ros), ros) or (
+            isinstance(ros, float) and math.isnan(ros) and isinstance(ours, float)
+            and math.isnan(ours))
+        assert same, (text, ros, ours)
 
 
 @pytest.mark.parametrize('text', [
@@ -395,17 +404,7 @@ def test_parameter_file_sections_apply_as_a_node_applies_them(tmp_path, new_doma
     section last and to read /*/registrar and /ns/** as the node's."""
     path = tmp_path / 'p.yaml'
     path.write_text(text)
-    context = rclpy.Context()
-    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
-               domain_id=new_domain_id())
-    try:
-        probe = rclpy.create_node('registrar', context=context,
-                                  automatically_declare_parameters_from_overrides=True)
-        ros = {name: probe.get_parameter(name).value if probe.has_parameter(name) else None
-               for name in ('seed', 'sparse.top_k')}
-        probe.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
+    ros = _parameters_given(path, 'registrar', new_domain_id(), ('seed', 'sparse.top_k'))
     config = RegistrarConfig.from_yaml(path)
     defaults = RegistrarConfig()
     ours = {'seed': config.seed if config.seed != defaults.seed else None,

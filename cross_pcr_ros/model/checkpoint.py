@@ -68,13 +68,10 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
     :raises ConfigError: when the file is not a checkpoint of this format or its keys differ.
     """
     payload = read_torch_file(path)
-    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
-        raise ConfigError(f'{path} is not a {FORMAT} checkpoint')
-    if not (isinstance(payload.get('config'), dict)
-            and isinstance(payload.get('state_dict'), dict)):
+    config = _stored_config(path, payload)
+    if not isinstance(payload.get('state_dict'), dict):
         raise ConfigError(f'{path}: the checkpoint lacks its config or its weights')
     try:
-        config = ModelConfig.from_dict(payload['config'])
         model = CrossPCRNet(config)
     except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as exc:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
@@ -98,13 +95,21 @@ def read_model_config(path: str, mtime_ns: int, size: int) -> ModelConfig:
     :raises ConfigError: when the file is not a checkpoint of this format or its config is
         not valid.
     """
-    payload = read_torch_file(path)
-    if not isinstance(payload, dict) or payload.get('format') != FORMAT \
-            or not isinstance(payload.get('config'), dict):
+    return _stored_config(path, read_torch_file(path))
+
+
+def _stored_config(path: str | os.PathLike, payload: Any) -> ModelConfig:
+    """The model config of a checkpoint's ``payload`` (read from ``path``).
+
+    :raises ConfigError: a payload of another format, without a config, or with an invalid one.
+    """
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
         raise ConfigError(f'{path} is not a {FORMAT} checkpoint')
+    if not isinstance(payload.get('config'), dict):
+        raise ConfigError(f'{path}: the checkpoint lacks its config or its weights')
     try:
         return ModelConfig.from_dict(payload['config'])
-    except (TypeError, ValueError, ZeroDivisionError) as exc:
+    except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as exc:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
 
 
