@@ -8,14 +8,16 @@ import sys
 import types
 import xml.etree.ElementTree as ET
 
+import numpy as np
 import pytest
 import rclpy
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.parameter import Parameter
 import yaml
 
 from cross_pcr_ros.core import RegistrarConfig
 from cross_pcr_ros.core.config import leaf_specs
+from cross_pcr_ros.core.errors import ConfigError
 from cross_pcr_ros.ros.params import (camera_height, core_config, declare_parameters,
                                       default_parameters, NODE_CORE_DEFAULTS,
                                       node_settings, NodeSettings, parameter_specs,
@@ -171,6 +173,24 @@ def test_overrides_checked_together_are_checked_once_all_are_declared(node):
         node(**{'pyramid.num_levels': 2, 'features.level': 1, 'features.context_radius': 5.0})
 
 
+def test_a_whole_real_number_for_an_integer_is_refused_by_the_node_and_the_core(tmp_path,
+                                                                              node):
+    """``top_k: 3.0`` in a parameter file: the node refuses a double for an integer parameter,
+    so the core's reader (the CLI's ``--config`` and ``--set``) refuses it too; it used to take
+    it as 3, and a file tuned offline then stopped the node at start-up."""
+    with pytest.raises((InvalidParameterValueException, InvalidParameterTypeException)):
+        node(**{'sparse.top_k': 3.0})
+    path = tmp_path / 'p.yaml'
+    path.write_text('registrar:\n  ros__parameters:\n    sparse:\n      top_k: 3.0\n')
+    with pytest.raises(ConfigError, match=r'sparse.top_k must be an int, got 3.0 \(write 3'):
+        RegistrarConfig.from_yaml(path)
+    with pytest.raises(ConfigError, match='must be an int'):
+        RegistrarConfig().replace(**{'sparse.top_k': np.float64(3.0)})
+    path.write_text('registrar:\n  ros__parameters:\n    sparse:\n      top_k: 3\n')
+    assert RegistrarConfig.from_yaml(path).sparse.top_k == 3
+    node(**{'sparse.top_k': 3})
+
+
 def test_validate_parameters_without_a_node():
     assert validate_parameters({'sparse.top_k': 2}, {}) is None
     # `ros2 param set` sends 1e-2 as a string (YAML 1.1): a number for the ros.* reals too.
@@ -312,7 +332,6 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
 def test_a_best_effort_map_subscription_must_be_volatile():
     """DDS keeps a latched map for reliable readers only: best_effort with transient_local
     would wait for a map forever, without an incompatible-QoS event to say why."""
-    from cross_pcr_ros.core.errors import ConfigError
     from cross_pcr_ros.ros.params import node_settings
 
     with pytest.raises(ConfigError, match='set ros.map_durability to volatile'):
@@ -323,10 +342,8 @@ def test_a_best_effort_map_subscription_must_be_volatile():
 
 
 def test_calibration_guess_is_parsed_or_refused():
-    import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from cross_pcr_ros.core.errors import ConfigError
     from cross_pcr_ros.ros.params import calibration_guess, node_settings
 
     assert calibration_guess('') is None

@@ -701,12 +701,15 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
             raise ConfigError(f'{key} must be a bool, got {value!r}')
     elif kind is int:
         # numbers.Integral takes numpy's integers too (a value from an array); bool is not one.
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise ConfigError(f'{key} must be an int, got {value!r}')
-        if isinstance(value, numbers.Integral) or float(value).is_integer():
-            value = int(value)
-        else:
-            raise ConfigError(f'{key} must be an int, got {value!r}')
+        # A real number is refused even when it is whole, as a node refuses a double for an
+        # integer parameter: a file that works here then works for the node too.
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            hint = (f' (write {int(value)}: a whole number written as a real one is a double '
+                    'to a node, which refuses it for an integer parameter)'
+                    if isinstance(value, numbers.Real) and not isinstance(value, bool)
+                    and math.isfinite(value) and float(value).is_integer() else '')
+            raise ConfigError(f'{key} must be an int, got {value!r}{hint}')
+        value = int(value)
     elif kind is float:
         value = yaml12_float(value)
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
