@@ -324,6 +324,45 @@ def _sets(flag: str, values: dict) -> list[str]:
     return [a for k, v in values.items() for a in (flag, f'{k}={json.dumps(v)}')]
 
 
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize('stop_in', ['validate', '_write_curve'])
+def test_a_run_stopped_in_a_validation_validates_on_resume(tmp_path, monkeypatch, stop_in):
+    """A run stopped in the validation of its checkpoint (or just after logging it) resumes
+    by running that validation, logged once; it used to go on without it."""
+    from cross_pcr_ros.model import train as train_module
+
+    cache = tmp_path / 'cache'
+    assert cli.main(['synth', '--out', str(cache), '--seeds', '10003:10005', '--kind', 'same',
+                     *_sets('--set', TINY_DATA)]) == 0
+    run = tmp_path / 'run'
+    common = ['train', '--data', str(cache), '--val-data', str(cache), '--out', str(run),
+              '--val-pairs', '1', '--rr-pairs', '0', '--seed', '7', '--max-steps', '2',
+              '--val-every', '2']
+    real = getattr(train_module, stop_in)
+
+    def stopped(*args, **kwargs):
+        real(*args, **kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(train_module, stop_in, stopped)
+    with pytest.raises(_Stop):
+        cli.main([*common, *_sets('--model', TINY_MODEL)])
+    state = torch.load(run / 'checkpoints' / 'state.pt', weights_only=True)
+    assert state['step'] == 2 and state['validating'] and state['history'] == []
+    monkeypatch.setattr(train_module, stop_in, real)
+    assert cli.main([*common, '--resume']) == 0
+    records = [json.loads(line) for line in (run / 'metrics.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in records if r['type'] == 'val'] == [2]
+    state = torch.load(run / 'checkpoints' / 'state.pt', weights_only=True)
+    assert not state['validating'] and [v['step'] for v in state['history']] == [2]
+    _, _, extra = load_checkpoint(run / 'checkpoints' / 'best.pt')
+    assert extra['step'] == 2 and extra['val']['step'] == 2
+    assert json.loads((run / 'summary.json').read_text())['last_val']['step'] == 2
+
+
 def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     cache = tmp_path / 'cache'
     assert cli.main(['synth', '--out', str(cache), '--seeds', '10003:10005', '--kind', 'same',
@@ -349,6 +388,7 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert any(r['type'] == 'val' and math.isfinite(r['loss']) for r in records)
     _, model_config, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 3 and model_config.dense_dim == 16
+    state_at_3 = (run / 'checkpoints' / 'state.pt').read_bytes()
     # A second run into the same folder needs --resume; resuming continues the step count.
     assert cli.main([*common, '--max-steps', '4']) == 2
     assert 'already holds a run' in capsys.readouterr().err
@@ -375,11 +415,26 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
                      '--resume']) == 2
     assert 'seed 7 (now 8)' in capsys.readouterr().err
     assert json.loads((run / 'summary.json').read_text())['steps'] == 4
+    # A run stopped between writing last.pt (step 4) and state.pt (still step 3) resumes from
+    # the state's step with the state's weights, and makes the same step 4 to the bit (it
+    # used to be refused).
+    behind = tmp_path / 'behind'
+    shutil.copytree(run, behind)
+    (behind / 'checkpoints' / 'state.pt').write_bytes(state_at_3)
+    assert cli.main([*[a if a != str(run) else str(behind) for a in common], '--max-steps', '4',
+                     '--resume']) == 0
+    assert 'resuming from step 3' in capsys.readouterr().err
+    again, _, extra = load_checkpoint(behind / 'checkpoints' / 'last.pt')
+    first, _, _ = load_checkpoint(run / 'checkpoints' / 'last.pt')
+    assert extra['step'] == 4
+    for key, value in first.state_dict().items():
+        assert torch.equal(value, again.state_dict()[key]), key
     # Weights without their optimiser state cannot be resumed (and are not overwritten), nor
-    # weights and a state of different steps.
+    # weights and a state of different steps when the state holds no weights (an older run's).
     stale = tmp_path / 'stale'
     shutil.copytree(run, stale)
     state = torch.load(stale / 'checkpoints' / 'state.pt', weights_only=True)
+    del state['model']
     torch.save({**state, 'step': 3}, stale / 'checkpoints' / 'state.pt')
     stale_common = [a if a != str(run) else str(stale) for a in common]
     assert cli.main([*stale_common, '--max-steps', '5', '--resume']) == 2

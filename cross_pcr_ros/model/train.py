@@ -451,9 +451,15 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
             steps = (payload.get('extra', {}).get('step'),
                      state.get('step') if isinstance(state, dict) else None)
             if steps[0] != steps[1]:
-                raise ConfigError(f'{files.root}: {files.last.name} is from step {steps[0]} and '
-                                  f'{files.state.name} from step {steps[1]} (the run stopped '
-                                  'between writing them): it cannot be resumed consistently')
+                if not isinstance(state, dict) or 'model' not in state:
+                    raise ConfigError(f'{files.root}: {files.last.name} is from step {steps[0]} '
+                                      f'and {files.state.name} from step {steps[1]} (the run '
+                                      'stopped between writing them): it cannot be resumed '
+                                      'consistently')
+                # The state holds the weights of its own step: the run goes on from there.
+                _LOG.warning('%s: %s is from step %s and %s from step %s (the run stopped '
+                             'between writing them): resuming from step %s', files.root,
+                             files.last.name, steps[0], files.state.name, steps[1], steps[1])
             resume_state = (payload, state)
         elif files.last.exists():
             # Weights without the optimiser's state (a run stopped before its first state
@@ -510,7 +516,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     if resume_state is not None:
         payload, state = resume_state
         _check_resumed_settings(state, config, len(train_data))
-        model.load_state_dict(payload['state_dict'], strict=True)
+        model.load_state_dict(state.get('model', payload['state_dict']), strict=True)
         optimizer.load_state_dict(state['optimizer'])
         scheduler.load_state_dict(state['scheduler'])
         step = int(state['step'])
@@ -539,7 +545,8 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
         else:
             # Records logged after the checkpoint resumed from: the resumed run makes them
             # again (they used to appear twice).
-            _drop_records_after(files.metrics, step)
+            _drop_records_after(files.metrics, step,
+                                validation_too=bool(resume_state[1].get('validating')))
         _write_json(files.config, {
             'train': asdict(config), 'model': model_config.to_dict(),
             'loss': asdict(loss_config),
@@ -551,6 +558,40 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                                          'val': _seed_range(val_data and val_data.base)})
 
     last_val: dict[str, Any] = history[-1] if history else {}
+
+    def checkpoint_validated(step: int, epoch: int,
+                             train_loss: float | None) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Validate the weights of ``step`` (written to ``last.pt``), record the result and
+        save ``last.pt``, ``best.pt`` (when better) and the state with it; returns the
+        validation record and the best record."""
+        val = validate(model, val_data, config, loss_config, step=step, epoch=epoch,
+                       checkpoint=files.last, device=device)
+        if val:
+            history.append(val)
+            _append_jsonl(files.metrics, {'type': 'val', **val})
+            _write_curve(files, history)
+        improved = not best or _better(val, best)
+        new_best = dict(val) if improved else best
+        extra = _extra(config, step, epoch, {'loss': train_loss}, val)
+        save_checkpoint(files.last, model, model_config, extra)
+        if improved:
+            save_checkpoint(files.best, model, model_config, extra)
+        _save_state(files.state, model, optimizer, scheduler, step, new_best, history,
+                    anchors, fixed, extra, validating=False)
+        return val, new_best
+
+    if resume_state is not None and dist_info.main:
+        state = resume_state[1]
+        extra = dict(state.get('extra') or resume_state[0].get('extra', {}))
+        if state.get('model') is not None and resume_state[0].get('extra', {}).get('step') != step:
+            # last.pt is of another step than the state resumed from: the state's weights.
+            save_checkpoint(files.last, model, model_config, extra)
+        if state.get('validating'):
+            # The run stopped in the validation of its last checkpoint: it is done now.
+            _LOG.info('validating step %d, which the run stopped in', step)
+            last_val, best = checkpoint_validated(step, int(extra.get('epoch', 0)),
+                                                  extra.get('train_loss'))
+    _barrier(dist_info)
     epoch = step // per_rank
     while step < total:
         train_data.set_epoch(epoch)
@@ -598,25 +639,12 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                     extra = _extra(config, step, epoch, record, last_val)
                     save_checkpoint(files.last, model, model_config, extra)
                     # The optimiser's state of the same step at once, before a validation
-                    # that may take minutes: a run stopped in it resumes from this step.
-                    _save_state(files.state, optimizer, scheduler, step, best, history,
-                                anchors, fixed)
+                    # that may take minutes: a run stopped in it resumes from this step, and
+                    # validates it first.
+                    _save_state(files.state, model, optimizer, scheduler, step, best, history,
+                                anchors, fixed, extra, validating=validate_now)
                     if validate_now:
-                        last_val = validate(model, val_data, config, loss_config, step=step,
-                                            epoch=epoch, checkpoint=files.last, device=device)
-                        if last_val:
-                            history.append(last_val)
-                            _append_jsonl(files.metrics, {'type': 'val', **last_val})
-                            _write_curve(files, history)
-                        improved = not best or _better(last_val, best)
-                        if improved:
-                            best = dict(last_val)
-                        extra = _extra(config, step, epoch, record, last_val)
-                        save_checkpoint(files.last, model, model_config, extra)
-                        if improved:
-                            save_checkpoint(files.best, model, model_config, extra)
-                        _save_state(files.state, optimizer, scheduler, step, best, history,
-                                    anchors, fixed)
+                        last_val, best = checkpoint_validated(step, epoch, record['loss'])
                 _barrier(dist_info)
             if step >= total:
                 break
@@ -806,15 +834,20 @@ def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int) ->
                           'its weights)')
 
 
-def _save_state(path: Path, optimizer, scheduler, step: int, best, history, anchors,
-                settings: dict[str, Any]) -> None:
-    """The optimiser's, scheduler's and sampler's state for ``--resume`` and the settings it
-    holds (:data:`RESUME_FIXED`), written whole or not at all (a temporary file renamed over
-    the old one)."""
+def _save_state(path: Path, model, optimizer, scheduler, step: int, best, history, anchors,
+                settings: dict[str, Any], extra: dict[str, Any], *, validating: bool) -> None:
+    """What ``--resume`` needs of ``step``, written whole or not at all (a temporary file
+    renamed over the old one): the model's weights (so a run stopped between writing
+    ``last.pt`` and this file resumes from this step), the optimiser's, scheduler's and
+    sampler's state, the settings it holds (:data:`RESUME_FIXED`), the checkpoint's ``extra``,
+    and ``validating``: whether the validation of this step is still to come (a resume then
+    runs it first)."""
     tmp = path.with_name(path.name + '.tmp')
-    torch.save({'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
-                'step': step, 'best': best, 'history': history,
-                'anchor_rng': anchors.get_state(), 'settings': settings}, tmp)
+    weights = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    torch.save({'model': weights, 'optimizer': optimizer.state_dict(),
+                'scheduler': scheduler.state_dict(), 'step': step, 'best': best,
+                'history': history, 'anchor_rng': anchors.get_state(), 'settings': settings,
+                'extra': _jsonable(extra), 'validating': validating}, tmp)
     os.replace(tmp, path)
 
 
@@ -897,9 +930,11 @@ def _barrier(dist_info: _Dist) -> None:
         dist.barrier()
 
 
-def _drop_records_after(path: Path, step: int) -> None:
+def _drop_records_after(path: Path, step: int, *, validation_too: bool = False) -> None:
     """Rewrite the JSON-lines file ``path`` (whole, or not at all) without its records of
-    steps after ``step``; a line that is not a record (a write cut short) goes too."""
+    steps after ``step``, and with ``validation_too`` without the validation record of
+    ``step`` itself (a validation the resume runs again); a line that is not a record (a
+    write cut short) goes too."""
     if not path.exists():
         return
     kept = []
@@ -908,7 +943,10 @@ def _drop_records_after(path: Path, step: int) -> None:
             record = json.loads(line)
         except ValueError:
             continue
-        if isinstance(record, dict) and int(record.get('step', 0)) <= step:
+        if not isinstance(record, dict):
+            continue
+        at = int(record.get('step', 0))
+        if at < step or (at == step and not (validation_too and record.get('type') == 'val')):
             kept.append(line)
     tmp = path.with_name(path.name + '.tmp')
     tmp.write_text(''.join(f'{line}\n' for line in kept))
