@@ -128,6 +128,53 @@ def test_putative_matches_are_found_after_the_call_once(easy_case, monkeypatch):
         len(first) and calls == [1]
 
 
+def test_ransac_selection_is_its_inlier_feature_matches(monkeypatch):
+    """IR sel. of RANSAC: the feature matches within its inlier distance under its answer.
+    Open3D's correspondence_set, used before, pairs every source point with its nearest
+    target point in space under the answer, feature match or not: with half the features
+    scrambled it still held every point, and IR sel. read near 100 %."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    source = _scene(rng)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('z', 30.0, degrees=True).as_matrix()
+    T[:3, 3] = [0.4, 0.1, 0.0]
+    target = metrics.transform_points(T, source)
+    real = baselines._prepare
+    scrambled = {}
+
+    def prepare(o3d, name, points, voxel_size):
+        cloud, feature = real(o3d, name, points, voxel_size)
+        data = np.array(feature.data)
+        if name == 'source':
+            half = rng.permutation(data.shape[1])[: data.shape[1] // 2]
+            data[:, half] = data[:, rng.permutation(half)]
+            feature.data = data
+        scrambled[name] = np.asarray(cloud.points).copy()
+        scrambled[name + '_features'] = data
+        scrambled['points'] = scrambled.get('points', len(cloud.points))
+        return cloud, feature
+
+    monkeypatch.setattr(baselines, '_prepare', prepare)
+    result = baselines.fpfh_ransac(source, target, voxel_size=0.05)
+    re, te = metrics.transform_errors(result.T_target_source, T)
+    assert re < 3.0 and te < 0.05
+    src, tgt = result.selected_source, result.selected_target
+    # The scrambled half's feature matches are mostly wrong: they are not selected (before,
+    # every point within the inlier distance of the map under the answer was).
+    assert 0 < len(src) < 0.7 * scrambled['points']
+    # Every selected pair lies within the inlier distance under the answer, and is a feature
+    # match: its target end is the nearest FPFH neighbour of its source end.
+    moved = metrics.transform_points(result.T_target_source, src)
+    assert (np.linalg.norm(moved - tgt, axis=1) < 0.075).all()
+    row = cKDTree(scrambled['source']).query(src)[1]
+    nearest = cKDTree(scrambled['target_features'].T).query(
+        scrambled['source_features'][:, row].T)[1]
+    np.testing.assert_allclose(scrambled['target'][nearest], tgt)
+    assert metrics.inlier_ratio(src, tgt, T) > 0.9
+
+
 def test_bad_inputs():
     with pytest.raises(InputError, match='unknown baseline'):
         baselines.run_baseline('icp', np.zeros((10, 3)), np.zeros((10, 3)))

@@ -76,8 +76,10 @@ class BaselineResult:
         method's).
     :ivar correspondences_target: (K, 3) their target ends, target frame [m].
     :ivar selected_source: (J, 3) source ends of the correspondences the estimate rests on
-        (RANSAC: the putative matches within its inlier distance under its answer; empty for
-        methods that select none), source frame [m].
+        (RANSAC: those of its feature matches, every source point's nearest FPFH neighbour,
+        within its inlier distance under the answer of its RANSAC stage; empty for methods
+        that select none), source frame [m]; found when first asked for, as the putative
+        matches are.
     :ivar selected_target: (J, 3) their target ends, target frame [m].
     """
 
@@ -86,35 +88,47 @@ class BaselineResult:
     time_s: float
     fitness: float = math.nan
     inlier_rmse: float = math.nan
-    selected_source: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    selected_target: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     #: () -> the (K, 3), (K, 3) putative matches, called once when first asked for.
     matches: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
         default=None, compare=False)
+    #: () -> the (J, 3), (J, 3) selected correspondences, called once when first asked for.
+    selection: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
+        default=None, compare=False)
 
     def __post_init__(self) -> None:
-        for name in ('T_target_source', 'selected_source', 'selected_target'):
-            getattr(self, name).setflags(write=False)
+        self.T_target_source.setflags(write=False)
 
-    def _putative(self) -> tuple[np.ndarray, np.ndarray]:
-        cached = self.__dict__.get('_putative_matches')
+    def _pairs(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        cached = self.__dict__.get('_' + name)
         if cached is None:
-            cached = ((np.zeros((0, 3)), np.zeros((0, 3))) if self.matches is None
-                      else tuple(np.asarray(a, dtype=np.float64) for a in self.matches()))
+            find = getattr(self, name)
+            cached = ((np.zeros((0, 3)), np.zeros((0, 3))) if find is None
+                      else tuple(np.asarray(a, dtype=np.float64).reshape(-1, 3)
+                                 for a in find()))
             for array in cached:
                 array.setflags(write=False)
-            object.__setattr__(self, '_putative_matches', cached)
+            object.__setattr__(self, '_' + name, cached)
         return cached
 
     @property
     def correspondences_source(self) -> np.ndarray:
         """See the class notes."""
-        return self._putative()[0]
+        return self._pairs('matches')[0]
 
     @property
     def correspondences_target(self) -> np.ndarray:
         """See the class notes."""
-        return self._putative()[1]
+        return self._pairs('matches')[1]
+
+    @property
+    def selected_source(self) -> np.ndarray:
+        """See the class notes."""
+        return self._pairs('selection')[0]
+
+    @property
+    def selected_target(self) -> np.ndarray:
+        """See the class notes."""
+        return self._pairs('selection')[1]
 
     def __repr__(self) -> str:
         t = self.T_target_source[:3, 3]
@@ -184,7 +198,10 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray | PreparedFPFH, *,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(edge_length_similarity),
          reg.CorrespondenceCheckerBasedOnDistance(distance)],
         reg.RANSACConvergenceCriteria(int(max_iterations), float(confidence)))
-    selected = np.asarray(result.correspondence_set, dtype=np.int64).reshape(-1, 2)
+    # Open3D's correspondence_set pairs every source point with its nearest target point in
+    # space under the answer, whatever the features matched: not what RANSAC selected. Its
+    # inlier matches are found afterwards, outside the timing (_ransac_inliers).
+    T_ransac = np.array(result.transformation, dtype=np.float64)
     method = 'fpfh_ransac'
     if icp:
         result = reg.registration_icp(
@@ -194,7 +211,8 @@ def fpfh_ransac(source: np.ndarray, target: np.ndarray | PreparedFPFH, *,
         method = 'fpfh_ransac_icp'
     elapsed = time.perf_counter() - start
     return _result(method, result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed,
-                   selected=selected)
+                   selection=lambda: _ransac_inliers(src, tgt, src_fpfh, tgt_fpfh, T_ransac,
+                                                     distance))
 
 
 def fgr(source: np.ndarray, target: np.ndarray | PreparedFPFH, *, voxel_size: float = 0.05,
@@ -529,11 +547,8 @@ def _prepare(o3d: Any, name: str, points: np.ndarray, voxel_size: float) -> tupl
 
 def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, src_fpfh: Any,
             tgt_fpfh: Any, seed: int | None, *,
-            selected: np.ndarray | None = None) -> BaselineResult:
-    extra = {}
-    if selected is not None and len(selected):
-        extra = {'selected_source': np.asarray(src.points)[selected[:, 0]],
-                 'selected_target': np.asarray(tgt.points)[selected[:, 1]]}
+            selection: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None
+            ) -> BaselineResult:
     return BaselineResult(
         method=method,
         T_target_source=np.array(o3d_result.transformation, dtype=np.float64),
@@ -541,23 +556,43 @@ def _result(method: str, o3d_result: Any, elapsed: float, src: Any, tgt: Any, sr
         fitness=float(o3d_result.fitness),
         inlier_rmse=float(o3d_result.inlier_rmse),
         matches=lambda: _feature_matches(src, tgt, src_fpfh, tgt_fpfh, seed),
-        **extra,
+        selection=selection,
     )
+
+
+def _nearest_features(src_fpfh: Any, tgt_fpfh: Any, rows: np.ndarray) -> np.ndarray:
+    """(R,) index of the target point whose FPFH is nearest to that of each source row (the
+    matches RANSAC samples from, without a mutual filter)."""
+    from scipy.spatial import cKDTree
+
+    src_desc = np.asarray(src_fpfh.data).T  # (Ns, 33)
+    tgt_desc = np.asarray(tgt_fpfh.data).T  # (Nt, 33)
+    return cKDTree(tgt_desc).query(src_desc[rows], k=1)[1]
+
+
+def _ransac_inliers(src: Any, tgt: Any, src_fpfh: Any, tgt_fpfh: Any, T: np.ndarray,
+                    distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The feature matches (every source point with its nearest FPFH neighbour) within
+    ``distance`` [m] under RANSAC's answer ``T`` (4, 4): (J, 3) source and (J, 3) target ends
+    (outside the timing)."""
+    src_points = np.asarray(src.points)
+    tgt_points = np.asarray(tgt.points)
+    if len(src_points) == 0 or len(tgt_points) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    nearest = _nearest_features(src_fpfh, tgt_fpfh, np.arange(len(src_points)))
+    moved = src_points @ T[:3, :3].T + T[:3, 3]
+    inside = np.linalg.norm(moved - tgt_points[nearest], axis=1) < distance
+    return src_points[inside], tgt_points[nearest[inside]]
 
 
 def _feature_matches(src: Any, tgt: Any, src_fpfh: Any, tgt_fpfh: Any,
                      seed: int | None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-neighbour FPFH matches source to target, (K, 3) ends each (outside the timing)."""
-    from scipy.spatial import cKDTree
-
     src_points = np.asarray(src.points)
     tgt_points = np.asarray(tgt.points)
-    src_desc = np.asarray(src_fpfh.data).T  # (Ns, 33)
-    tgt_desc = np.asarray(tgt_fpfh.data).T  # (Nt, 33)
     if len(src_points) == 0 or len(tgt_points) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     rows = np.arange(len(src_points))
     if len(rows) > MAX_REPORTED_MATCHES:
         rows = np.random.default_rng(seed).choice(rows, MAX_REPORTED_MATCHES, replace=False)
-    _, nearest = cKDTree(tgt_desc).query(src_desc[rows], k=1)
-    return src_points[rows], tgt_points[nearest]
+    return src_points[rows], tgt_points[_nearest_features(src_fpfh, tgt_fpfh, rows)]

@@ -1534,8 +1534,11 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
         f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
         "correspondences the answer rests on: the registrar's final ones, RANSAC's inlier "
-        'matches under its answer (`correspondence_set`; for `fpfh_ransac_icp` those of its '
-        'RANSAC stage, before the ICP).',
+        'matches (its nearest-FPFH matches of every source point, not a subset, within its '
+        'inlier distance under its answer; for `fpfh_ransac_icp` the answer of its RANSAC '
+        "stage, before the ICP; not Open3D's `correspondence_set`, which pairs every source "
+        'point with its nearest target point under the answer, whatever the features '
+        'matched).',
         "- Accepted / precision: the registrar's methods check their own answer; "
         'precision is the share of accepted results that are successes; accepted & right: '
         'the pairs accepted that are successes (and their share of all pairs). RR counts a '
