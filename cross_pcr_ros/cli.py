@@ -29,8 +29,10 @@ refinement.method=none``). The manifest format of ``evaluate`` is documented in
 :mod:`cross_pcr_ros.evaluation.evaluate`.
 
 Exit status: 0 when the command ran (a rejected registration included), 1 when ``calibrate``
-has fewer accepted registrations than ``--min-samples``, 2 on bad input (missing file, unknown
-config key, malformed matrix or manifest) with a one-line message on stderr, 130 on interrupt.
+writes no extrinsic (fewer accepted registrations than ``--min-samples`` without ``--init``,
+or a joint fit that moved too far from its start), 2 on bad input (missing file, unknown
+config key, malformed matrix or manifest) with a one-line message on stderr, 130 on
+interrupt.
 Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so ``cross-pcr --help``
 stays fast.
 """
@@ -465,7 +467,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
     # The outputs are checked before the registration runs, so that its result is not lost.
     _distinct_outputs([(args.output, '--output'), (args.correspondences, '--correspondences')],
                       [(args.source, 'the source'), (args.target, 'the target'),
-                       (args.init, '--init')])
+                       (args.init, '--init'), (args.config, '--config')])
     if args.output is not None:
         _writable(args.output, '--output')
     if args.correspondences is not None:
@@ -551,7 +553,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     config = _load_config(args)
     _distinct_outputs([(args.output, '--output'), (args.results, '--results')],
                       [(path, 'a recording') for path in list(args.sources) + targets]
-                      + [(args.init, '--init')])
+                      + [(args.init, '--init'), (args.config, '--config')])
     for path, what in ((args.output, '--output'), (args.results, '--results')):
         if path is not None:
             _writable(path, what)   # before the registrations, not after them
@@ -705,6 +707,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = _load_config(args)
     if args.output is not None:
         _writable(args.output, '--output')   # before the registrations, not after them
+        _distinct_outputs([(args.output, '--output')],
+                          [(args.manifest, 'the manifest'), (args.config, '--config')])
     ablation_options = {'--ablation-checkpoint': args.ablation_checkpoints,
                         '--ablation-rows': args.ablation_rows,
                         '--ablation-data': args.ablation_data,
@@ -766,6 +770,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.synthetic is None:
             pairs = load_manifest(_existing(args.manifest, 'manifest'))
             settings['manifest'] = str(args.manifest)
+            _distinct_outputs([(args.output, '--output')],
+                              [(path, f'a file of pair {pair.name}') for pair in pairs
+                               for path in (pair.source, pair.target, pair.gt_file)])
         else:
             from .evaluation import ablation, bench
 
@@ -1031,6 +1038,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     config = data.DataConfig().replace(**dict(args.data_overrides))
     config = config.replace(kind=args.kind)
+    _writable_folder(args.out, '--out')   # before the samples are made
     if args.rotation is not None:
         config = config.replace(rotation=args.rotation)
     augment = not args.no_augment

@@ -240,6 +240,23 @@ def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds,
     _user_error(capsys, 'calibrate', source, '-t', target, '-o', target,
                 match='--output is a recording')
     assert not fake.calls and not out.exists()
+    # Nor --config, nor evaluate's manifest or a file of its pairs: each run used to end
+    # with the input replaced by the report.
+    config = tmp_path / 'my.yaml'
+    config.write_text('seed: 3\n')
+    _user_error(capsys, 'register', source, target, '--config', config, '-o', config,
+                match='--output is --config')
+    _user_error(capsys, 'calibrate', source, '-t', target, '--config', config, '--results',
+                config, match='--results is --config')
+    manifest = _manifest(tmp_path, clouds)
+    before = manifest.read_bytes()
+    _user_error(capsys, 'evaluate', manifest, '-o', manifest, match='--output is the manifest')
+    _user_error(capsys, 'evaluate', manifest, '-o', source,
+                match='--output is a file of pair relative')
+    _user_error(capsys, 'evaluate', manifest, '-o', tmp_path / 'gt.txt',
+                match='--output is a file of pair')
+    assert not fake.calls and manifest.read_bytes() == before
+    assert config.read_text() == 'seed: 3\n'
     # A symlink loop in an output's folder is the write's error, a message and not a trace.
     loop = tmp_path / 'loop'
     loop.symlink_to(loop)
@@ -460,6 +477,23 @@ def test_evaluate_bad_manifest_exits_2(capsys, fake, clouds, tmp_path, content, 
     _user_error(capsys, 'evaluate', path, match=match)
     _user_error(capsys, 'evaluate', tmp_path / 'missing.json', match='not found')
     assert fake.calls == []
+
+
+def test_evaluate_reads_every_cloud_before_the_first_registration(capsys, fake, clouds,
+                                                                  tmp_path):
+    """An unreadable cloud at the second pair used to end the run after the first, its
+    result lost; now nothing is registered and the message names the pair."""
+    manifest = _manifest(tmp_path, clouds)
+    entries = json.loads(manifest.read_text())
+    (tmp_path / 'empty.ply').write_text('ply\nformat ascii 1.0\nelement vertex 0\n'
+                                        'property float x\nproperty float y\n'
+                                        'property float z\nend_header\n')
+    entries[1]['target'] = 'empty.ply'
+    manifest.write_text(json.dumps(entries))
+    out = tmp_path / 'r.json'
+    message = _user_error(capsys, 'evaluate', manifest, '-o', out, match='empty.ply')
+    assert 'pair source->empty' in message
+    assert fake.calls == [] and not out.exists()
 
 
 def test_evaluate_bad_options_exit_2(capsys, fake, clouds, tmp_path):

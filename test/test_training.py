@@ -519,6 +519,33 @@ def test_train_runs_under_torchrun_with_two_cpu_ranks(tmp_path):
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
 
+@pytest.mark.parametrize('setting, match', [
+    ('camera_width=abc', 'data.camera_width must be an int'),
+    ('camera_width=-5', 'data.camera_width must be > 0'),
+    ('camera_width=0', 'data.camera_width must be > 0'),
+    ('camera_width=64.0', 'data.camera_width must be an int'),
+    ('noise_sigma=-0.1', 'data.noise_sigma must be >= 0'),
+    ('noise_sigma=nan', 'data.noise_sigma must be finite'),
+    ('kind_weights=[1, a, 1, 1]', 'data.kind_weights must be a number'),
+])
+def test_synth_refuses_bad_data_settings_in_one_line(tmp_path, capsys, setting, match):
+    """They used to end in a traceback (text for a number, a negative width inside the
+    simulation) or to write no sample and exit 0 (a zero width)."""
+    code = cli.main(['synth', '--out', str(tmp_path / 'out'), '--seeds', '10003', '--set',
+                     setting])
+    err = capsys.readouterr().err
+    assert code == 2 and 'Traceback' not in err and match in err.strip().splitlines()[-1], err
+    assert not (tmp_path / 'out').exists()
+
+
+def test_synth_refuses_a_file_for_its_folder(tmp_path, capsys):
+    file = tmp_path / 'cloud.ply'
+    file.write_text('x')
+    assert cli.main(['synth', '--out', str(file), '--seeds', '10003']) == 2
+    assert 'is a file, not a folder' in capsys.readouterr().err
+    assert file.read_text() == 'x'
+
+
 def test_synth_refuses_a_damaged_log_in_one_line(tmp_path, capsys):
     """A synth.json cut short (an interrupted write) or of another shape is named in a clear
     error, not a traceback; the log is written whole through a file beside it."""

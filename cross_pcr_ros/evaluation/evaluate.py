@@ -82,12 +82,15 @@ class Pair:
     :ivar source: path of the source cloud.
     :ivar target: path of the target cloud.
     :ivar T_target_source: (4, 4) float64 ground truth, source to target frame.
+    :ivar gt_file: the file the ground truth was read from, or ``None`` where the manifest
+        holds the matrix itself.
     """
 
     name: str
     source: Path
     target: Path
     T_target_source: np.ndarray
+    gt_file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -214,6 +217,7 @@ def load_manifest(path: str | Path) -> list[Pair]:
             if not file.is_file():
                 raise InputError(f'{where}: {key} file not found: {file}')
         gt = entry['gt']
+        gt_file = None
         if isinstance(gt, str):
             gt_file = _resolve(root, gt)
             if not gt_file.is_file():
@@ -228,7 +232,7 @@ def load_manifest(path: str | Path) -> list[Pair]:
             # Records, subsets and paired counts are keyed by name.
             raise InputError(f'{where}: name {str(name)!r} is taken by an earlier entry; give '
                              'each pair its own "name"')
-        pairs.append(Pair(str(name), files['source'], files['target'], T_gt))
+        pairs.append(Pair(str(name), files['source'], files['target'], T_gt, gt_file))
     return pairs
 
 
@@ -268,7 +272,8 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         :data:`~cross_pcr_ros.evaluation.bench.HEIGHT_ERROR` up or down as drawn from the
         pair's name (the benchmark's ``cross_pcr_planar``).
     :raises InputError: ``height`` without ``gravity_down``, an unknown criterion or baseline,
-        or a bad target voxel.
+        a bad target voxel, or a cloud that cannot be read (checked before the first
+        registration).
     :raises MissingDependencyError: a baseline whose package is not installed.
     """
     if criterion not in metrics.SUCCESS_CRITERIA:
@@ -291,6 +296,14 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
             why = baseline_module.availability(name)
             if why is not None:
                 raise MissingDependencyError(f'baseline {name}: {why}')
+    # Every cloud is read once before the first registration: an unreadable one found at
+    # pair 50 would end the run and lose the 49 pairs done.
+    for file in dict.fromkeys(path for pair in pairs for path in (pair.source, pair.target)):
+        try:
+            read_point_cloud(file)
+        except InputError as exc:
+            names = [p.name for p in pairs if file in (p.source, p.target)]
+            raise InputError(f'pair {names[0]}: {exc}') from None
     methods = [CROSS_PCR, *baselines]
     records: dict[str, list[PairRecord]] = {m: [] for m in methods}
     total = len(pairs) * len(methods)

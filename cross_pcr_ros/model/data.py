@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import json
 import logging
 import math
+import numbers
 import os
 from pathlib import Path
 import re
@@ -134,9 +135,28 @@ class DataConfig:
         if not self.voxel_size > 0 or self.num_levels < 2:
             raise ConfigError(f'data: need voxel_size > 0 and num_levels >= 2, got '
                               f'{self.voxel_size}, {self.num_levels}')
+        positive = ('max_dense_points', 'max_sparse_points', 'camera_width', 'camera_height',
+                    'camera_fx', 'beams')
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f'data.{name} must be > 0, got {getattr(self, name)!r}')
+        at_least_zero = ('max_rotation_deg', 'noise_sigma', 'target_crop_margin',
+                         'source_voxel_size', 'min_pair_overlap')
+        for name in at_least_zero:
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f'data.{name} must be >= 0, got {getattr(self, name)!r}')
+        if min(self.target_voxel_choices, default=0.0) < 0 or len(self.same_view_shift) != 2 \
+                or min(self.same_view_shift) < 0:
+            raise ConfigError('data: target_voxel_choices and same_view_shift (two values) '
+                              'must not be negative, got '
+                              f'{self.target_voxel_choices!r}, {self.same_view_shift!r}')
 
     def replace(self, **changes: Any) -> DataConfig:
-        """Copy with some fields changed; unknown names and lists are converted or refused."""
+        """Copy with some fields changed: unknown names and values of the wrong type (text
+        for a number, a real number for an integer) are refused, lists become tuples.
+
+        :raises ConfigError: an unknown name, a wrong type or a value out of range.
+        """
         known = {f.name: f for f in fields(self)}
         out = {}
         for key, value in changes.items():
@@ -144,20 +164,33 @@ class DataConfig:
                 raise ConfigError(f'data: unknown key {key!r}; one of {", ".join(known)}')
             default = getattr(self, key)
             if isinstance(default, tuple):
-                value = tuple(float(v) for v in (value if isinstance(value, (list, tuple))
-                                                 else [value]))
+                items = value if isinstance(value, (list, tuple)) else [value]
+                value = tuple(_number(f'data.{key}', v, float) for v in items)
             elif isinstance(default, bool):
+                if not isinstance(value, (bool, np.bool_)):
+                    raise ConfigError(f'data.{key} must be a bool, got {value!r}')
                 value = bool(value)
-            elif isinstance(default, int):
-                value = int(value)
-            elif isinstance(default, float):
-                value = float(value)
+            elif isinstance(default, (int, float)):
+                value = _number(f'data.{key}', value, type(default))
+            elif not isinstance(value, str):
+                raise ConfigError(f'data.{key} must be a string, got {value!r}')
             out[key] = value
         return replace(self, **out)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (tuples as lists)."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def _number(key: str, value: Any, kind: type) -> int | float:
+    """``value`` as a finite number of ``kind`` (int or float); an int takes no real number."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) or (
+            kind is int and not isinstance(value, numbers.Integral)):
+        raise ConfigError(f'{key} must be {"an int" if kind is int else "a number"}, '
+                          f'got {value!r}')
+    if not math.isfinite(value):
+        raise ConfigError(f'{key} must be finite, got {value!r}')
+    return kind(value)
 
 
 @dataclass(frozen=True, eq=False)
