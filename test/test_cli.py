@@ -228,6 +228,17 @@ def test_register_passes_gravity(capsys, fake, clouds):
         assert fake.calls[-1]['gravity'] == (-0.1, 0.99, 0.05)
 
 
+def test_a_result_is_the_next_runs_guess(capsys, fake, clouds, tmp_path):
+    """register's result.json as --init of the next registration (it was refused as rows of
+    the wrong width)."""
+    result = tmp_path / 'result.json'
+    code, _, err = _run(capsys, 'register', *clouds, '-o', result)
+    assert code == 0, err
+    code, _, err = _run(capsys, 'register', *clouds, '--init', result)
+    assert code == 0, err
+    np.testing.assert_allclose(fake.calls[-1]['init'], _gt(), atol=1e-12)
+
+
 def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds, tmp_path):
     source, target = clouds
     out = tmp_path / 'out.json'

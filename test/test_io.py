@@ -1,10 +1,12 @@
 """Point cloud and transform files: round trips, hand-written files, real data, bad inputs."""
 
+import json
 from pathlib import Path
 import struct
 
 import numpy as np
 import pytest
+import yaml
 
 from cross_pcr_ros.core.errors import InputError
 from cross_pcr_ros.data import (
@@ -379,6 +381,38 @@ def test_bad_transforms(tmp_path, text, message):
     with pytest.raises(InputError, match=message) as info:
         read_transform(path)
     assert str(path) in str(info.value)
+
+
+def test_transforms_from_the_json_and_yaml_the_cli_writes(tmp_path):
+    """A register result, an evaluate record, a calibrate extrinsic and a bare list are read
+    as the transform they hold; they used to be refused as rows of the wrong width."""
+    from cross_pcr_ros.core.extrinsics import extrinsic_yaml
+
+    T = _rigid(2)
+    (tmp_path / 'result.json').write_text(json.dumps({'T_target_source': T.tolist(),
+                                                      'fitness': 0.9}))
+    (tmp_path / 'list.json').write_text(json.dumps(T.tolist()))
+    (tmp_path / 'extrinsic.yaml').write_text(extrinsic_yaml(T, 'lidar', 'camera'))
+    (tmp_path / 'list.yml').write_text(yaml.safe_dump(T.tolist()))
+    for name in ('result.json', 'list.json', 'list.yml'):
+        np.testing.assert_array_equal(read_transform(tmp_path / name), T)
+    # The extrinsic's matrix is written to 9 digits.
+    np.testing.assert_allclose(read_transform(tmp_path / 'extrinsic.yaml'), T, atol=1e-8)
+    for text, message in (('{"T_target_source": null}', 'registration it comes from failed'),
+                          ('{"fitness": 1}', 'found the keys fitness'),
+                          ('{"matrix": [[1, 0], [0, 1]]}', '4 x 4'),
+                          ('{"matrix": [[1, 0, 0, 0], [0, 1]]}', 'not a 4 x 4 list'),
+                          ('[1, 2', 'not valid JSON')):
+        (tmp_path / 'bad.json').write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_transform(tmp_path / 'bad.json')
+    (tmp_path / 'bad.yaml').write_text('matrix: [1, 2\n')
+    with pytest.raises(InputError, match='not valid YAML'):
+        read_transform(tmp_path / 'bad.yaml')
+    rounded = tmp_path / 'rounded.txt'
+    np.savetxt(rounded, np.round(_rigid(3), 2))
+    with pytest.raises(InputError, match='rounded to 3 decimals'):
+        read_transform(rounded)
 
 
 def test_transform_tolerance_and_writer_check(tmp_path):

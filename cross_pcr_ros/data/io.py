@@ -13,6 +13,7 @@ Every problem raises :class:`~cross_pcr_ros.core.errors.InputError` naming the f
 from __future__ import annotations
 
 import codecs
+import json
 import os
 import re
 
@@ -313,7 +314,8 @@ def check_rigid(T: np.ndarray, *, name: str = 'transform',
     error = np.abs(R.T @ R - np.eye(3)).max()
     if error > tolerance:
         raise InputError(f'{name}: rotation is not orthonormal (max |R^T R - I| = {error:.3g} > '
-                         f'{tolerance:g})')
+                         f'{tolerance:g}; a matrix rounded to 3 decimals is off by about '
+                         'that much: write it with 6 or more)')
     det = np.linalg.det(R)
     if abs(det - 1.0) > tolerance:
         raise InputError(f'{name}: rotation has determinant {det:.6g}, expected +1')
@@ -324,13 +326,18 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
     """Read a rigid transform, e.g. a ground truth ``T_target_source``.
 
     :param path: a text file of 4 rows of 4 numbers (whitespace or comma separated, ``#``
-        comments), or a ``.npy`` holding a (4, 4) array.
+        comments), a ``.npy`` holding a (4, 4) array, or a ``.json`` / ``.yaml`` / ``.yml``
+        document that is a 4 x 4 list of rows or holds one under ``T_target_source`` (the
+        output of ``cross-pcr register`` and of ``evaluate``'s records) or ``matrix`` (the
+        extrinsic that ``cross-pcr calibrate`` writes).
     :return: (4, 4) float64 homogeneous transform (rotation block and translation in metres).
     :raises InputError: missing file, malformed content or a transform that is not rigid
         within :data:`RIGID_TOLERANCE`.
     """
     path = os.fspath(path)
     _check_exists(path)
+    if path.lower().endswith(('.json', '.yaml', '.yml')):
+        return check_rigid(_document_matrix(path), name=path)
     if path.lower().endswith('.npy'):
         try:
             T = np.load(path, allow_pickle=False)
@@ -353,6 +360,47 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
     except ValueError as err:
         raise InputError(f'{path}: transform has a non-numeric entry: {err}') from err
     return check_rigid(T, name=path)
+
+
+#: Keys under which a JSON or YAML document holds a transform (:func:`read_transform`).
+TRANSFORM_KEYS = ('T_target_source', 'matrix')
+
+
+def _document_matrix(path: str) -> np.ndarray:
+    """The 4 x 4 matrix of a JSON or YAML document: the document itself, or its entry under
+    one of :data:`TRANSFORM_KEYS`."""
+    try:
+        with open(path, 'rb') as f:
+            text = f.read().decode('utf-8-sig')
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    except UnicodeDecodeError as err:
+        raise InputError(f'{path}: not UTF-8 text ({err.reason} at byte {err.start})') from None
+    try:
+        if path.lower().endswith('.json'):
+            document = json.loads(text)
+        else:
+            import yaml
+
+            document = yaml.safe_load(text)
+    except ValueError as err:      # json.JSONDecodeError is a ValueError
+        raise InputError(f'{path}: not valid JSON: {err}') from None
+    except Exception as err:       # yaml.YAMLError and its kin
+        raise InputError(f'{path}: not valid YAML: {err}') from None
+    if isinstance(document, dict):
+        key = next((k for k in TRANSFORM_KEYS if k in document), None)
+        if key is None:
+            raise InputError(f'{path}: expected a 4 x 4 list of rows, or one under '
+                             f'{" or ".join(TRANSFORM_KEYS)}; found the keys '
+                             f'{", ".join(map(str, list(document)[:8]))}')
+        document = document[key]
+    if document is None:
+        raise InputError(f'{path}: holds no transform (T_target_source is null: the '
+                         'registration it comes from failed)')
+    try:
+        return np.array(document, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers: {err}') from None
 
 
 def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:
