@@ -859,3 +859,97 @@ def test_the_heartbeat_says_when_no_status_came_for_too_long(make_node):
     time.sleep(0.3)
     node._on_status_timer()
     assert sent[-1].status[0].level == DiagnosticStatus.ERROR   # never lowered
+
+
+def test_a_refused_map_is_prepared_again_when_the_parameters_change(make_node, map_points):
+    """A map refused for the voxel ('a smaller pyramid.voxel_size may help') used to be
+    dropped: following that advice left the node without a map until it restarted, since a
+    latched map is not sent again."""
+    node = make_node(**{'pyramid.voxel_size': 4.0})
+    node._on_map(map_msg(map_points))
+    until(lambda: 'map refused' in node._last_status.message, 'the refusal')
+    assert 'a change of the core parameters tries it again' in node._last_status.message
+    drain(node, map_points)
+    node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))
+    until(lambda: 'the last one was refused' in node._last_status.message, 'the skip')
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.1)])[0].successful
+    until(lambda: node._last_status.message == 'map ready, waiting for clouds',
+          'the map prepared again')
+    assert node._prepared is not None
+    assert node._map_refusal is None and node._refused_map is None
+    # A map wrong in itself (another frame than ros.map_frame) is not kept for a retry.
+    other = make_node(**{'ros.map_frame': 'map'})
+    wrong = map_msg(map_points)
+    wrong.header.frame_id = 'elsewhere'
+    other._on_map(wrong)
+    until(lambda: 'map refused' in other._last_status.message, 'the refusal')
+    assert other._refused_map is None
+    assert 'tries it again' not in other._last_status.message
+
+
+def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, map_points):
+    """With an empty ros.map_frame the node learns the map's frame from the map: a guess in
+    another frame sent before it used to stand, and be used against that map."""
+    node = make_node(**{'ros.map_frame': ''})
+    node._on_initial_guess(guess_msg(50.0))          # in 'map'
+    odom = map_msg(map_points)
+    odom.header.frame_id = 'odom'
+    node._on_map(odom)
+    drain(node, map_points)                           # the map job is done
+    assert node._prepared is not None and node._prior is None
+    same = make_node(**{'ros.map_frame': ''})
+    same._on_initial_guess(guess_msg(1.0))
+    same._on_map(map_msg(map_points))                 # in 'map' too: the guess stands
+    drain(same, map_points)
+    assert same._prepared is not None and same._prior is not None and same._prior[0, 3] == 1.0
+
+
+def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):
+    """It was reported at OK: a monitor watching levels never saw that the file the node
+    promises to rewrite was not written."""
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+
+    rec = make_rig_recordings(3, 1)[0]
+    T = rec.T_target_source
+    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
+    folder = tmp_path / 'a_folder'
+    folder.mkdir()
+    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
+                        'ros.calibration_guess': guess, 'ros.calibration_file': str(folder)})
+    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+    scan.header.stamp.sec = 10
+    node._on_map(scan)
+    until(lambda: node._prepared is not None, 'the scan')
+    node._on_record(Trigger.Request(), Trigger.Response())
+    camera = xyz_to_pointcloud2(voxel_downsample(rec.source, 0.02), frame_id='camera')
+    camera.header.stamp.sec = 10
+    node._on_cloud(camera)
+    until(lambda: node._last_status.message.split(':')[0].split(';')[0] in ('accepted',
+                                                                             'rejected'),
+          'the recording', timeout=120.0)
+    status = node._last_status
+    assert status.message.startswith('accepted; calibration not written'), status.message
+    assert status.level == DiagnosticStatus.WARN
+
+
+def test_a_cloud_stamped_zero_is_registered_with_a_warning(make_node, map_points):
+    """Its results go out stamped 0, which a tf2 listener does not take as the frame's time:
+    the node says so (throttled) instead of publishing them silently."""
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    warnings = []
+    logger = node.get_logger()
+    node.get_logger = lambda: type('L', (), {'warning': lambda self, text: warnings.append(text),
+                                             '__getattr__': lambda self, n: getattr(logger, n)})()
+    node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))   # stamp 0
+    until(lambda: node._counters['frames_processed'] >= 1, 'the frame', timeout=120.0)
+    assert any('cloud stamped 0 (unset)' in text for text in warnings), warnings
+    stamped = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    stamped.header.stamp.sec = 5
+    warnings.clear()
+    node._on_cloud(stamped)
+    until(lambda: node._counters['frames_processed'] >= 2, 'the frame', timeout=120.0)
+    assert not any('stamped 0' in text for text in warnings), warnings

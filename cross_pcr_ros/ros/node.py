@@ -294,6 +294,10 @@ class RegistrarNode(Node):
         self._map_stamp: int | None = None   # [ns] of the map message; None for a map file
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
+        # The last map the registrar could not prepare (kind, payload, epoch) and why: a change
+        # of the core parameters tries it again (a latched map is not sent twice).
+        self._refused_map: tuple | None = None
+        self._map_refusal: str | None = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
         # crop around the prior (reused while the prior stays near its centre).
         self._map_index: MapIndex | None = None
@@ -302,6 +306,9 @@ class RegistrarNode(Node):
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
+        # The frame of the last ~/initial_guess, checked when a guess came before any map told
+        # the node its frame (an empty ros.map_frame).
+        self._guess_frame = ''
         # Bumped when the prior is set from outside (a guess, a reset) while the worker may be
         # registering a frame: that frame's answer does not overwrite the newer prior.
         self._prior_epoch = 0
@@ -456,6 +463,7 @@ class RegistrarNode(Node):
                 self._calibration_init = T
             self._prior = T
             self._prior_is_guess = True
+            self._guess_frame = frame
             self._prior_epoch += 1
             self._motion.clear()
             self._consecutive_rejects = 0
@@ -563,6 +571,11 @@ class RegistrarNode(Node):
                 rebuild, self._config_dirty = self._config_dirty, False
             if rebuild:
                 self._guarded(self._rebuild)
+                if (map_job is None and self._prepared is None and self._unapplied is None
+                        and self._refused_map is not None):
+                    # The parameters changed, perhaps as the refusal advised: the refused map
+                    # again, with its own prior epoch.
+                    *map_job, map_epoch = self._refused_map
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
@@ -615,6 +628,7 @@ class RegistrarNode(Node):
         t0 = time.perf_counter()
         wanted = _strip_frame(self._settings.map_frame)
         key = None
+        decoded = False
         try:
             if kind == 'file':
                 path = os.path.expanduser(payload)
@@ -641,11 +655,18 @@ class RegistrarNode(Node):
                     # Said here: the core sees only the finite points, and would say 0 of 0.
                     raise InputError('the map message has no finite point (of '
                                      f'{int(payload.width) * int(payload.height)})')
+            decoded = True
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
-            self.get_logger().error(f'map refused: {exc}')
-            self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}', {}, None)
+            # Kept when the registrar's settings refused it (they may change); a map that is
+            # wrong in itself is not tried again.
+            self._refused_map = (kind, payload, epoch) if decoded else None
+            self._map_refusal = str(exc)
+            retry = (' (a change of the core parameters tries it again)' if decoded else '')
+            self.get_logger().error(f'map refused: {exc}{retry}')
+            self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}{retry}', {}, None)
             return
+        self._refused_map = self._map_refusal = None
         first = self._prepared is None
         self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
         self._map_key = key
@@ -659,6 +680,16 @@ class RegistrarNode(Node):
                 self._prior = None
                 self._motion.clear()
                 self._consecutive_rejects = 0
+            elif (first and self._prior_is_guess and self._guess_frame
+                  and self._guess_frame != self._map_frame):
+                # A guess sent before any map said which frame it has: in another frame than
+                # this map's, it is ignored as it would have been had the map come first.
+                self.get_logger().warning(
+                    f'initial guess ignored: its frame {self._guess_frame!r} is not the map '
+                    f'frame {self._map_frame!r}')
+                self._prior = None
+                self._prior_is_guess = False
+                self._motion.clear()
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
@@ -798,7 +829,16 @@ class RegistrarNode(Node):
         })
         values.update({f'time_{k}_ms': v for k, v in result.timings_ms.items()})
         values.update({f'info_{k}': v for k, v in result.info.items()})
-        if accepted:
+        # (A fit a ~/reset overtook is not one: the user asked for it.)
+        trouble = [f'calibration {text}' for key in ('calibration', 'calibration_file')
+                   if str(text := values.get(key, '')).startswith(('not updated', 'not written'))
+                   and '~/reset' not in text]
+        if accepted and trouble:
+            # The registration stands, but what calibrating promises (the extrinsic refitted,
+            # ros.calibration_file rewritten) did not happen: a monitor must see it.
+            self._set_status(DiagnosticStatus.WARN, 'accepted; ' + '; '.join(trouble), values,
+                             stamp)
+        elif accepted:
             self._set_status(DiagnosticStatus.OK, 'accepted', values, stamp)
         else:
             self._log_rejection('rejected:' + str(result.reason).split(':')[0],
@@ -838,6 +878,11 @@ class RegistrarNode(Node):
             raise _Rejected('no frame', 'cloud has an empty header.frame_id and '
                             'ros.camera_frame is empty')
         values['input_frame'] = frame_id
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+            # Registered, but its transform goes out stamped 0 too, which a tf2 listener does
+            # not take as the time of the frame: said (throttled), as the driver should stamp.
+            self._log_rejection('zero stamp', 'cloud stamped 0 (unset): its results are '
+                                'published stamped 0; stamp the clouds with their capture time')
         now = self.get_clock().now()
         # A sim-time clock that has not started (no /clock yet) reads 0: no age to measure.
         if s.max_frame_age > 0.0 and now.nanoseconds > 0:
@@ -867,6 +912,10 @@ class RegistrarNode(Node):
             raise _Rejected('too few points', f'{len(points)} finite points of {total}, '
                             f'fewer than ros.min_points {s.min_points}')
         if self._prepared is None:
+            if self._map_refusal is not None:
+                raise _Rejected('no map', f'no map: the last one was refused ({self._map_refusal})'
+                                + (': a change of the core parameters tries it again'
+                                   if self._refused_map is not None else ''))
             raise _Rejected('no map', 'no map yet (publish one on '
                             f'{self._map_sub.topic_name if self._map_sub else "the map topic"}'
                             ' or set ros.map_file)')
