@@ -702,13 +702,20 @@ def _print_extrinsic(extrinsic: dict) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .core import Registrar
     from .core.errors import InputError
-    from .evaluation.evaluate import evaluate, format_table, load_manifest
+    from .evaluation.evaluate import check_readable, evaluate, format_table, load_manifest
 
     config = _load_config(args)
     if args.output is not None:
         _writable(args.output, '--output')   # before the registrations, not after them
         _distinct_outputs([(args.output, '--output')],
                           [(args.manifest, 'the manifest'), (args.config, '--config')])
+    if args.manifest is not None and args.synthetic is None:
+        # Before any registration: the pairs' files are neither outputs nor unreadable.
+        pairs = load_manifest(_existing(args.manifest, 'manifest'))
+        _distinct_outputs([(args.output, '--output')],
+                          [(path, f'a file of pair {pair.name}') for pair in pairs
+                           for path in (pair.source, pair.target, pair.gt_file)])
+        check_readable(pairs)
     ablation_options = {'--ablation-checkpoint': args.ablation_checkpoints,
                         '--ablation-rows': args.ablation_rows,
                         '--ablation-data': args.ablation_data,
@@ -768,11 +775,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
               else contextlib.nullcontext())
     with folder as scratch:
         if args.synthetic is None:
-            pairs = load_manifest(_existing(args.manifest, 'manifest'))
             settings['manifest'] = str(args.manifest)
-            _distinct_outputs([(args.output, '--output')],
-                              [(path, f'a file of pair {pair.name}') for pair in pairs
-                               for path in (pair.source, pair.target, pair.gt_file)])
         else:
             from .evaluation import ablation, bench
 

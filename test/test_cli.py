@@ -266,6 +266,8 @@ def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds,
                 match='--output is a file of pair relative')
     _user_error(capsys, 'evaluate', manifest, '-o', tmp_path / 'gt.txt',
                 match='--output is a file of pair')
+    _user_error(capsys, 'evaluate', manifest, '--ablation', '-o', target,
+                match='--output is a file of pair')
     assert not fake.calls and manifest.read_bytes() == before
     assert config.read_text() == 'seed: 3\n'
     # A symlink loop in an output's folder is the write's error, a message and not a trace.

@@ -398,6 +398,12 @@ def test_transforms_from_the_json_and_yaml_the_cli_writes(tmp_path):
         np.testing.assert_array_equal(read_transform(tmp_path / name), T)
     # The extrinsic's matrix is written to 9 digits.
     np.testing.assert_allclose(read_transform(tmp_path / 'extrinsic.yaml'), T, atol=1e-8)
+    for name, text, message in (('e.yaml', '', 'an empty document'),
+                                ('n.yaml', 'matrix:\n', 'matrix is null, no transform'),
+                                ('d.yaml', 'matrix: 2001-13-45\n', 'not a 4 x 4 list')):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_transform(tmp_path / name)
     for text, message in (('{"T_target_source": null}', 'registration it comes from failed'),
                           ('{"fitness": 1}', 'found the keys fitness'),
                           ('{"matrix": [[1, 0], [0, 1]]}', '4 x 4'),

@@ -877,6 +877,14 @@ def test_a_refused_map_is_prepared_again_when_the_parameters_change(make_node, m
           'the map prepared again')
     assert node._prepared is not None
     assert node._map_refusal is None and node._refused_map is None
+    # A newer map refused while an older one stands is the one tried again, not the old one.
+    small = map_msg(map_points * np.float32(0.01), sec=2)      # 3 cm across
+    node._on_map(small)
+    until(lambda: node._refused_map is not None, 'the small map refused')
+    assert node._map_points.shape == map_points.shape          # the old map stands
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.002)])[0].successful
+    until(lambda: node._refused_map is None, 'the small map prepared')
+    assert node._map_points.max() < 0.1 and node._map_refusal is None
     # A map wrong in itself (another frame than ros.map_frame) is not kept for a retry.
     other = make_node(**{'ros.map_frame': 'map'})
     wrong = map_msg(map_points)
@@ -902,6 +910,17 @@ def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, ma
     same._on_map(map_msg(map_points))                 # in 'map' too: the guess stands
     drain(same, map_points)
     assert same._prepared is not None and same._prior is not None and same._prior[0, 3] == 1.0
+    # Calibrating, the guess stood for the extrinsic's start too: that goes back to the
+    # parameter's.
+    rig = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': '',
+                       'ros.calibration_guess': '0.1,0,0,0,0,0,1'})
+    rig._on_initial_guess(guess_msg(50.0))
+    assert rig._calibration_init[0, 3] == 50.0
+    scan = map_msg(map_points)
+    scan.header.frame_id = 'lidar'
+    rig._on_map(scan)
+    drain(rig, map_points)
+    assert rig._prior is None and rig._calibration_init[0, 3] == 0.1
 
 
 def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):

@@ -425,8 +425,12 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
                      '--resume']) == 0
     assert 'resuming from step 3' in capsys.readouterr().err
     again, _, extra = load_checkpoint(behind / 'checkpoints' / 'last.pt')
-    first, _, _ = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 4
+    # ... as a run that never stopped makes it.
+    straight = tmp_path / 'straight'
+    assert cli.main([*[a if a != str(run) else str(straight) for a in common], '--max-steps',
+                     '4', *_sets('--model', TINY_MODEL)]) == 0
+    first, _, _ = load_checkpoint(straight / 'checkpoints' / 'last.pt')
     for key, value in first.state_dict().items():
         assert torch.equal(value, again.state_dict()[key]), key
     # Weights without their optimiser state cannot be resumed (and are not overwritten), nor

@@ -376,17 +376,22 @@ def _document_matrix(path: str) -> np.ndarray:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
     except UnicodeDecodeError as err:
         raise InputError(f'{path}: not UTF-8 text ({err.reason} at byte {err.start})') from None
-    try:
-        if path.lower().endswith('.json'):
+    if path.lower().endswith('.json'):
+        try:
             document = json.loads(text)
-        else:
-            import yaml
+        except ValueError as err:      # json.JSONDecodeError
+            raise InputError(f'{path}: not valid JSON: {err}') from None
+    else:
+        import yaml
 
-            document = yaml.safe_load(text)
-    except ValueError as err:      # json.JSONDecodeError is a ValueError
-        raise InputError(f'{path}: not valid JSON: {err}') from None
-    except Exception as err:       # yaml.YAMLError and its kin
-        raise InputError(f'{path}: not valid YAML: {err}') from None
+        from ..core.config import yaml_error, yaml_load
+
+        try:
+            document = yaml_load(text)  # numbers typed as the config files type them
+        except yaml.YAMLError as err:
+            raise InputError(f'{path}: not valid YAML: {yaml_error(err)}') from None
+    if document is None:
+        raise InputError(f'{path}: an empty document, no transform')
     if isinstance(document, dict):
         key = next((k for k in TRANSFORM_KEYS if k in document), None)
         if key is None:
@@ -394,9 +399,10 @@ def _document_matrix(path: str) -> np.ndarray:
                              f'{" or ".join(TRANSFORM_KEYS)}; found the keys '
                              f'{", ".join(map(str, list(document)[:8]))}')
         document = document[key]
-    if document is None:
-        raise InputError(f'{path}: holds no transform (T_target_source is null: the '
-                         'registration it comes from failed)')
+        if document is None:
+            raise InputError(f'{path}: {key} is null, no transform'
+                             + (' (the registration it comes from failed)'
+                                if key == 'T_target_source' else ''))
     try:
         return np.array(document, dtype=np.float64)
     except (TypeError, ValueError) as err:

@@ -236,6 +236,20 @@ def load_manifest(path: str | Path) -> list[Pair]:
     return pairs
 
 
+def check_readable(pairs: Sequence[Pair]) -> None:
+    """Read every cloud of ``pairs`` once (each file once), before a run: an unreadable one
+    found at pair 50 would end the run and lose the 49 pairs done.
+
+    :raises InputError: the first cloud that cannot be read, with its pair's name.
+    """
+    for file in dict.fromkeys(path for pair in pairs for path in (pair.source, pair.target)):
+        try:
+            read_point_cloud(file)
+        except InputError as exc:
+            name = next(p.name for p in pairs if file in (p.source, p.target))
+            raise InputError(f'pair {name}: {exc}') from None
+
+
 def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
              target_voxel: float | None = None, baselines: Sequence[str] = (),
              baseline_voxel: float = 0.05, criterion: str = metrics.CROSS_SOURCE,
@@ -272,8 +286,7 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         :data:`~cross_pcr_ros.evaluation.bench.HEIGHT_ERROR` up or down as drawn from the
         pair's name (the benchmark's ``cross_pcr_planar``).
     :raises InputError: ``height`` without ``gravity_down``, an unknown criterion or baseline,
-        a bad target voxel, or a cloud that cannot be read (checked before the first
-        registration).
+        or a bad target voxel.
     :raises MissingDependencyError: a baseline whose package is not installed.
     """
     if criterion not in metrics.SUCCESS_CRITERIA:
@@ -296,14 +309,6 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
             why = baseline_module.availability(name)
             if why is not None:
                 raise MissingDependencyError(f'baseline {name}: {why}')
-    # Every cloud is read once before the first registration: an unreadable one found at
-    # pair 50 would end the run and lose the 49 pairs done.
-    for file in dict.fromkeys(path for pair in pairs for path in (pair.source, pair.target)):
-        try:
-            read_point_cloud(file)
-        except InputError as exc:
-            names = [p.name for p in pairs if file in (p.source, p.target)]
-            raise InputError(f'pair {names[0]}: {exc}') from None
     methods = [CROSS_PCR, *baselines]
     records: dict[str, list[PairRecord]] = {m: [] for m in methods}
     total = len(pairs) * len(methods)

@@ -571,10 +571,11 @@ class RegistrarNode(Node):
                 rebuild, self._config_dirty = self._config_dirty, False
             if rebuild:
                 self._guarded(self._rebuild)
-                if (map_job is None and self._prepared is None and self._unapplied is None
+                if (map_job is None and self._unapplied is None
                         and self._refused_map is not None):
                     # The parameters changed, perhaps as the refusal advised: the refused map
-                    # again, with its own prior epoch.
+                    # again (the latest one sent, also when an older map stood in its stead),
+                    # with its own prior epoch.
                     *map_job, map_epoch = self._refused_map
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
@@ -690,6 +691,8 @@ class RegistrarNode(Node):
                 self._prior = None
                 self._prior_is_guess = False
                 self._motion.clear()
+                if self._calibrating:   # the guess stood for the extrinsic too
+                    self._calibration_init = calibration_guess(self._settings.calibration_guess)
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
@@ -878,11 +881,6 @@ class RegistrarNode(Node):
             raise _Rejected('no frame', 'cloud has an empty header.frame_id and '
                             'ros.camera_frame is empty')
         values['input_frame'] = frame_id
-        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
-            # Registered, but its transform goes out stamped 0 too, which a tf2 listener does
-            # not take as the time of the frame: said (throttled), as the driver should stamp.
-            self._log_rejection('zero stamp', 'cloud stamped 0 (unset): its results are '
-                                'published stamped 0; stamp the clouds with their capture time')
         now = self.get_clock().now()
         # A sim-time clock that has not started (no /clock yet) reads 0: no age to measure.
         if s.max_frame_age > 0.0 and now.nanoseconds > 0:
@@ -896,6 +894,11 @@ class RegistrarNode(Node):
                 # clock that is off (its transform would be stamped in the future on /tf).
                 raise _Rejected('future stamp', f'cloud is stamped {-age:.3f} s ahead of the '
                                 f'node clock (ros.max_frame_age {s.max_frame_age:g} s)')
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+            # Registered, but its transform goes out stamped 0 too, which a tf2 listener does
+            # not take as the time of the frame: said (throttled), as the driver should stamp.
+            self._log_rejection('zero stamp', 'cloud stamped 0 (unset): its results are '
+                                'published stamped 0; stamp the clouds with their capture time')
         want_colours = s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0
         try:
             if want_colours:
