@@ -263,6 +263,18 @@ def test_embedding_chunked_equals_unchunked_and_keys_are_columns():
     assert torch.allclose(emb(pts, keys), full[:, keys], atol=1e-6)
 
 
+def test_farthest_point_indices_match_the_numpy_sampling():
+    """The device sampling (its index kept on the device, no host read per step) picks what
+    the numpy one of the pyramid picks."""
+    from cross_pcr_ros.model.pyramid import farthest_point_sampling
+
+    torch.manual_seed(1)
+    pts = torch.rand(300, 3) * 4
+    keys = farthest_point_indices(pts, 64)
+    assert keys.dtype == torch.int64 and keys.shape == (64,)
+    np.testing.assert_array_equal(keys.numpy(), farthest_point_sampling(pts.numpy(), 64))
+
+
 def test_embedding_table_matches_exact_evaluation():
     torch.manual_seed(0)
     pts = torch.rand(30, 3) * 3

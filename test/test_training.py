@@ -616,3 +616,23 @@ def test_train_refuses_counts_that_mean_nothing(tmp_path, capsys, option, value,
                      value]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / 'run').exists()
+
+
+def test_a_cuda_that_does_not_start_is_a_config_error_and_auto_takes_the_cpu(monkeypatch):
+    """torch.cuda.is_available() can be true while CUDA cannot start (a busy or broken GPU):
+    'auto' used to pick it and fail later with torch's own RuntimeError (a traceback in the
+    CLI), 'cuda' the same."""
+    import torch
+
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.extractor import resolve_device
+
+    def fails(*args, **kwargs):
+        raise RuntimeError('CUDA error: all CUDA-capable devices are busy or unavailable')
+
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: True)
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 1)
+    monkeypatch.setattr(torch.cuda, 'current_device', fails)
+    assert resolve_device('auto') == torch.device('cpu')
+    with pytest.raises(ConfigError, match='CUDA does not start'):
+        resolve_device('cuda')

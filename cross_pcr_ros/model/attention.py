@@ -51,11 +51,13 @@ def farthest_point_indices(points: torch.Tensor, count: int) -> torch.Tensor:
         return torch.arange(n, device=points.device)
     chosen = torch.empty(count, dtype=torch.int64, device=points.device)
     dist = torch.full((n,), float('inf'), device=points.device, dtype=points.dtype)
-    current = torch.zeros((), dtype=torch.int64, device=points.device)
+    # The index stays a (1,) tensor on the device: indexing with a 0-d one reads it back to the
+    # host, a wait for the GPU on every step.
+    current = torch.zeros(1, dtype=torch.int64, device=points.device)
     for i in range(count):
-        chosen[i] = current
-        dist = torch.minimum(dist, (points - points[current]).square().sum(dim=1))
-        current = torch.argmax(dist)
+        chosen[i:i + 1] = current
+        dist = torch.minimum(dist, (points - points.index_select(0, current)).square().sum(dim=1))
+        current = torch.argmax(dist).view(1)
     return chosen
 
 

@@ -79,10 +79,17 @@ def resolve_device(spec: str, name: str = 'features.device') -> torch.device:
     """Torch device from ``features.device`` (or the setting ``name``): ``auto`` (CUDA when
     present), ``cpu``, ``cuda``, ``cuda:N``.
 
-    :raises ConfigError: on an unknown name or a CUDA device that is not there.
+    :raises ConfigError: on an unknown name, or a CUDA device that is not there or does not
+        start (``auto`` then takes the CPU, with a warning).
     """
     if spec == 'auto':
         spec = 'cuda' if torch.cuda.is_available() else 'cpu'
+        if spec == 'cuda':
+            try:
+                return resolve_device('cuda', name)
+            except ConfigError as exc:
+                _log.warning('%s auto: %s; the CPU is used', name, exc)
+                return torch.device('cpu')
     try:
         device = torch.device(spec)
     except RuntimeError as exc:
@@ -95,9 +102,15 @@ def resolve_device(spec: str, name: str = 'features.device') -> torch.device:
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise ConfigError(f'{name}={spec!r} but only '
                               f'{torch.cuda.device_count()} CUDA device(s) exist')
-        if device.index is None:
-            # Tensors report an index; compare like with like.
-            device = torch.device('cuda', torch.cuda.current_device())
+        try:
+            # CUDA starts here (a busy, broken or driverless GPU fails now, not in the first
+            # cloud's encoding).
+            if device.index is None:
+                # Tensors report an index; compare like with like.
+                device = torch.device('cuda', torch.cuda.current_device())
+            torch.empty(1, device=device)
+        except (RuntimeError, AssertionError) as exc:
+            raise ConfigError(f'{name}={spec!r}: CUDA does not start ({exc}); use cpu') from exc
     elif device.type != 'cpu':
         raise ConfigError(f'{name}: unsupported device {spec!r} (auto, cpu, cuda, '
                           f'cuda:N)')

@@ -367,7 +367,13 @@ def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
 
     rank = int(os.environ.get('RANK', '0'))
     local = int(os.environ.get('LOCAL_RANK', '0'))
-    if torch.cuda.is_available() and device_text != 'cpu':
+    # The device asked for must be there (an explicit cuda without CUDA used to train on the
+    # CPU without a word); each rank then takes the GPU of its local rank.
+    wanted = resolve_device(device_text)
+    if wanted.type == 'cuda':
+        if local >= torch.cuda.device_count():
+            raise ConfigError(f'train.device: LOCAL_RANK {local} but only '
+                              f'{torch.cuda.device_count()} CUDA device(s) exist')
         device = torch.device('cuda', local)
         torch.cuda.set_device(device)
         backend = 'nccl'
