@@ -654,7 +654,7 @@ def test_a_non_finite_estimate_is_rejected_not_raised(monkeypatch):
     corner = asymmetric_corner(rng).astype(np.float32)
     registrar = Registrar()
     monkeypatch.setattr(registrar, '_final_refinement',
-                        lambda *a, **k: np.full((4, 4), np.nan))
+                        lambda *a, **k: (np.full((4, 4), np.nan), None))
     result = registrar.register(corner, corner)
     assert not result.accepted and result.reason.startswith('non_finite')
     np.testing.assert_array_equal(result.T_target_source, np.eye(4))

@@ -132,6 +132,15 @@ def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
     rot, trans = relative_motion(result.T_target_source, gt)
     assert rot < 2.0 and trans < 0.05, result
     assert result.info['gravity_tilt_deg'] < 1.0
+    # Refined without gravity, the answer stays within a degree of it: the data agree.
+    assert result.info['free_tilt_deg'] < 1.5 and result.accepted, result.reason
+    # A gravity 10 deg off (an IMU mounted askew): the answer held upright to it fits well
+    # enough to pass every other check, 10 deg off the truth; it was accepted. The clouds
+    # alone turn it back by the error, which the check reads.
+    askew = Rotation.from_euler('x', 10, degrees=True).as_matrix() @ down_in_camera
+    off = registrar.register(pair.source, pair.target, gravity_source=askew)
+    assert not off.accepted and off.reason.startswith('gravity: the clouds tilt'), off.reason
+    assert off.info['free_tilt_deg'] == pytest.approx(10.0, abs=1.5)
     # A gravity 40 deg off: no answer that agrees with it fits, so none is accepted as such.
     wrong = Rotation.from_euler('x', 40, degrees=True).as_matrix() @ down_in_camera
     bad = registrar.register(pair.source, pair.target, gravity_source=wrong)

@@ -364,7 +364,7 @@ def test_each_acceptance_check_rejects_with_its_own_reason(monkeypatch):
     registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
     for T, kwargs, code in ((tilted, {}, 'gravity'),
                             (lifted, {'source_height': float(gt[2, 3])}, 'height')):
-        monkeypatch.setattr(registrar, '_final_refinement', lambda *a, T=T, **k: T.copy())
+        monkeypatch.setattr(registrar, '_final_refinement', lambda *a, T=T, **k: (T.copy(), None))
         result = registrar.register(pair.source, pair.target, gravity_source=down, **kwargs)
         assert result.reason.split(':')[0] == code, result.reason
 

@@ -440,10 +440,10 @@ class Registrar:
         stages: dict[str, float] = {}
         clock = _Clock(stages)
         wide = self._guess_refinement(src, tgt, init, gravity)
-        T = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
+        T, free_tilt = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
         out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T),
                            {'track': True}, clock, init=init, gravity=gravity,
-                           free_space=estimation.FreeSpaceTest(src.dense))
+                           free_space=estimation.FreeSpaceTest(src.dense), free_tilt=free_tilt)
         timings['track'] = sum(stages.values())
         return out, wide
 
@@ -473,17 +473,23 @@ class Registrar:
                             gravity=gravity)
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
-                          gravity: '_Gravity | None', *, coarse_to_fine: bool) -> np.ndarray:
+                          gravity: '_Gravity | None', *,
+                          coarse_to_fine: bool) -> tuple[np.ndarray, float | None]:
         """The answer's refinement of ``T`` (4, 4) on every dense point; with ``gravity``, held
-        upright (and at the height given) when the free refinement leaves them."""
+        upright (and at the height given) when the free refinement leaves them. Returns it and,
+        with ``gravity``, the free refinement's tilt from it [deg]: how far the clouds alone
+        turn the answer from the gravity given (the acceptance check's measure of it)."""
         iterations = self.config.refinement.max_iterations
         refined = self._refine(src, tgt, T, iterations=iterations, coarse_to_fine=coarse_to_fine)
-        if gravity is not None and self._ruled_out(refined[None], None, gravity)[0]:
+        if gravity is None:
+            return refined, None
+        free_tilt = float(gravity.tilt_deg(refined)) if np.isfinite(refined).all() else None
+        if self._ruled_out(refined[None], None, gravity)[0]:
             # The free refinement tilted the pose away from gravity (or moved it off the
             # height given): keep it upright (and at that height).
             refined = self._refine(src, tgt, T, iterations=iterations, gravity=gravity,
                                    coarse_to_fine=coarse_to_fine)
-        return refined
+        return refined, free_tilt
 
     # -- the chain ----------------------------------------------------------------------------
     def _gravity(self, gravity_source: object, source_height: object = None, *,
@@ -711,18 +717,19 @@ class Registrar:
         # 9. Final refinement.
         # A re-scored winner has converged already: a wide gate now would only add bias.
         if final is not None:
-            T = final.result()
+            T, free_tilt = final.result()
             clock.last = time.perf_counter()  # its own time is counted, not the wait for it
         else:
-            T = self._final_refinement(src, tgt, best_T, gravity,
-                                       coarse_to_fine=cfg.estimation.rescore_top == 0)
+            T, free_tilt = self._final_refinement(src, tgt, best_T, gravity,
+                                                  coarse_to_fine=cfg.estimation.rescore_top == 0)
         # Support: how many independent groups voted for (about) this pose (not the guess).
         rot, trans = relative_motion(T[None], hypotheses[:num_groups])
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
         winner_score = self._sparse_count(src, tgt, T)
         clock.lap('refinement')
         return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
-                            init=init, gravity=gravity, free_space=free_space)
+                            init=init, gravity=gravity, free_space=free_space,
+                            free_tilt=free_tilt)
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
                 subset_normals: np.ndarray, subset_planes: np.ndarray,
@@ -1186,7 +1193,7 @@ class Registrar:
 
     def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
                 reject: str | None = None, gravity: '_Gravity | None' = None,
-                free_space: estimation.FreeSpaceTest) -> dict:
+                free_space: estimation.FreeSpaceTest, free_tilt: float | None = None) -> dict:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
@@ -1224,8 +1231,13 @@ class Registrar:
         info['backend'] = src.backend
         tilt = height_error = None
         if gravity is not None and np.isfinite(T).all():
+            # The answer is held upright when the clouds alone would tilt it: how far they
+            # would (the free refinement's tilt) is what tells a gravity given wrongly.
             tilt = float(gravity.tilt_deg(T))
             info['gravity_tilt_deg'] = tilt
+            if free_tilt is not None:
+                info['free_tilt_deg'] = free_tilt
+                tilt = max(tilt, free_tilt)
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
                 info['height_error'] = height_error
@@ -1254,8 +1266,9 @@ class Registrar:
                       'source lie in front of observed surfaces '
                       f'(acceptance.max_free_space_violation {acc.max_free_space_violation:g})')
         elif tilt is not None and tilt > cfg.gravity.tolerance:
-            reason = (f'gravity: the answer tilts the source {tilt:.1f} deg away from the gravity '
-                      f'given (gravity.tolerance {cfg.gravity.tolerance:g})')
+            reason = (f'gravity: the clouds tilt the answer {tilt:.1f} deg away from the gravity '
+                      f'given (gravity.tolerance {cfg.gravity.tolerance:g}; the gravity given '
+                      'may be off)')
         elif height_error is not None and height_error > cfg.gravity.height_tolerance:
             reason = (f'height: the answer puts the source origin {height_error:.2f} m from the '
                       f'source_height given (gravity.height_tolerance '

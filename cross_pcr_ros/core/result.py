@@ -86,7 +86,10 @@ class RegistrationResult:
         winner's), ``free_space_violation``, ``num_dense_inliers``, ``support`` (the
         correspondence groups whose hypothesis lies at the answer, within the distinct-pose
         radii; the guess is not counted), ``num_searched`` (the poses the correlative search
-        added, when it ran) and counts.
+        added, when it ran); given gravity ``gravity_tilt_deg`` (the answer's tilt from it) and
+        ``free_tilt_deg`` (the tilt of the answer refined without it: how far the clouds alone
+        turn it from the gravity given, which the ``gravity`` check reads), given a height
+        ``height_error`` [m]; and counts.
     """
 
     T_target_source: np.ndarray
