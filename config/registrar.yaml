@@ -243,7 +243,8 @@ registrar:
       # poses further off are ruled out and the refinement keeps the height given. [m] Range [0,
       # inf].
       height_tolerance: 0.1
-    # Seed of every random choice (subsampling caps). Range [0, inf].
+    # Seed of every random choice (the subsets of the point caps, drawn when a cloud is prepared: a
+    # cloud prepared with another seed is refused). Range [0, inf].
     seed: 0
     ros:
       # localize: register camera clouds against a map (robot localisation); calibrate: the map

@@ -420,6 +420,16 @@ def test_a_config_built_directly_is_checked_as_a_file_is():
     # replace keeps prepared clouds usable: the planes' settings are held, like pyramid's.
     with pytest.raises(ConfigError, match='estimation.plane_distance'):
         Registrar().replace(**{'estimation.plane_distance': 1.5})
+    # So is the seed, which draws the point caps' subsets: another seed prepares other points,
+    # and a registration on a cloud prepared with seed 0 gave another answer with seed 5.
+    with pytest.raises(ConfigError, match='seed'):
+        Registrar().replace(seed=5)
+    cloud = np.random.default_rng(0).uniform(-2, 2, (30000, 3))
+    capped = Registrar(RegistrarConfig().replace(**{'pyramid.max_dense_points': 2000}))
+    other = Registrar(capped.config.replace(seed=5))
+    prepared = capped.prepare(cloud)
+    assert not other.can_use(prepared) and capped.can_use(prepared)
+    assert not np.array_equal(other.prepare(cloud).dense, prepared.dense)
 
 
 def test_numpy_numbers_are_config_values():

@@ -376,7 +376,9 @@ class RegistrarConfig:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
-    seed: int = param(0, 'Seed of every random choice (subsampling caps).', low=0)
+    seed: int = param(0, 'Seed of every random choice (the subsets of the point caps, drawn '
+                      'when a cloud is prepared: a cloud prepared with another seed is '
+                      'refused).', low=0)
 
     # -- construction -------------------------------------------------------------------------
     @classmethod

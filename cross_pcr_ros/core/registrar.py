@@ -184,9 +184,9 @@ class Registrar:
         clouds.
 
         :raises ConfigError: on a bad key or value, or on a ``features.*``, ``pyramid.*``,
-            ``estimation.plane_count`` or ``estimation.plane_distance`` key (those change what
-            a prepared cloud holds, but for the range gate and the device, which are refused
-            too: make a new :class:`Registrar`).
+            ``estimation.plane_count``, ``estimation.plane_distance`` or ``seed`` key (those
+            change what a prepared cloud holds, but for the range gate and the device, which
+            are refused too: make a new :class:`Registrar`).
         """
         held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
         if held:
@@ -1333,8 +1333,8 @@ _NOT_PREPARATION = frozenset({'pyramid.min_range', 'pyramid.max_range', 'feature
 
 def _preparation(config: RegistrarConfig) -> dict[str, Any]:
     """The ``pyramid.*`` and ``features.*`` settings a prepared cloud depends on, the
-    ``estimation.plane_*`` ones of its largest planes and, with the learned backend,
-    ``gravity.target_down`` (the up a map is levelled with)."""
+    ``estimation.plane_*`` ones of its largest planes, the ``seed`` of its point caps' subsets
+    and, with the learned backend, ``gravity.target_down`` (the up a map is levelled with)."""
     out = {}
     for section in ('pyramid', 'features'):
         part = getattr(config, section)
@@ -1344,6 +1344,8 @@ def _preparation(config: RegistrarConfig) -> dict[str, Any]:
                 out[key] = getattr(part, name)
     for name in ('plane_count', 'plane_distance'):
         out[f'estimation.{name}'] = getattr(config.estimation, name)
+    # The seed draws the subsets of the point caps: another seed prepares other points.
+    out['seed'] = config.seed
     if config.features.backend == 'learned':
         # A gravity-levelled checkpoint levels a map with the opposite of this direction.
         out['gravity.target_down'] = config.gravity.target_down
