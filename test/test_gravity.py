@@ -149,6 +149,11 @@ def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
         registrar.register(pair.source, pair.target, gravity_source=[0.0, 0.0, 0.0])
     with pytest.raises(InputError, match='gravity_source'):
         registrar.register(pair.source, pair.target, gravity_source=[np.nan, 0.0, 1.0])
+    # text and booleans are not numbers (numpy would read '-1' and True as -1.0 and 1.0)
+    for text in (['0', '0', '-1'], [False, False, True]):
+        with pytest.raises(InputError, match='gravity_source must be a finite non-zero '
+                                             '3-vector of numbers'):
+            registrar.register(pair.source, pair.target, gravity_source=text)
 
 
 def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):
@@ -264,7 +269,7 @@ def test_registrar_at_a_known_height(pair):
         assert held.info['height_error'] <= tolerance + 1e-9
     with pytest.raises(InputError, match='source_height needs gravity_source'):
         registrar.register(pair.source, pair.target, source_height=height)
-    for bad in (float('nan'), 'high', True):
+    for bad in (float('nan'), 'high', True, '1.5', [1.5]):
         with pytest.raises(InputError, match='source_height must be a finite number'):
             registrar.register(pair.source, pair.target, gravity_source=down_in_camera,
                                source_height=bad)

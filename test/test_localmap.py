@@ -99,11 +99,28 @@ def test_stray_points_far_away_are_refused_with_their_count(big_cloud):
 def test_local_map_reuse_distance_lies_within_the_radius():
     cloud = np.random.default_rng(0).uniform(-5, 5, (1000, 3)).astype(np.float32)
     registrar = Registrar(RegistrarConfig())
-    for reuse in (6.0, 8.0, -0.1, np.nan):
+    for reuse in (6.0, 8.0, -0.1):
         with pytest.raises(InputError, match='reuse_distance must be at least 0 and less'):
+            LocalMap(cloud, registrar, radius=6.0, reuse_distance=reuse)
+    for reuse in (np.nan, '1', True):
+        with pytest.raises(InputError, match='reuse_distance must be a finite number'):
             LocalMap(cloud, registrar, radius=6.0, reuse_distance=reuse)
     assert LocalMap(cloud, registrar, radius=6.0).reuse_distance == 1.5
     assert LocalMap(cloud, registrar, radius=6.0, reuse_distance=0.0).reuse_distance == 0.0
+
+
+def test_local_map_radius_is_a_finite_positive_number():
+    cloud = np.random.default_rng(0).uniform(-5, 5, (1000, 3)).astype(np.float32)
+    registrar = Registrar(RegistrarConfig())
+    # text and booleans are refused, not read as numbers ('6' used to raise a bare TypeError)
+    for radius in ('6', True, None, np.inf):
+        with pytest.raises(InputError, match='radius must be a finite number'):
+            LocalMap(cloud, registrar, radius=radius)
+    for radius in (0, -1.0):
+        with pytest.raises(InputError, match='radius must be finite and > 0'):
+            LocalMap(cloud, registrar, radius=radius)
+    assert LocalMap(cloud, registrar, radius=np.float32(6)).radius == 6.0
+    assert LocalMap(cloud, registrar, radius=6).radius == 6.0
 
 
 def test_a_point_on_a_cell_edge_and_the_sphere_is_cropped():

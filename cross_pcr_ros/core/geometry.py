@@ -110,6 +110,24 @@ def as_local_points(points: object, name: str = 'points', *,
     return local, origin
 
 
+def finite_number(value: object, name: str, unit: str = 'm') -> float:
+    """``value`` as a float, or :class:`InputError` when it is not a finite real number.
+
+    Text such as ``'1.5'`` and booleans are refused: ``float()`` would take them, and a
+    caller who passes them has mixed up an argument.
+
+    :param value: an int, float or numpy real scalar.
+    :param name: the argument's name, for the message.
+    :param unit: its unit, for the message.
+    """
+    ok = (isinstance(value, (int, float, np.integer, np.floating))
+          and not isinstance(value, (bool, np.bool_)))
+    number = float(value) if ok else float('nan')
+    if not np.isfinite(number):
+        raise InputError(f'{name} must be a finite number [{unit}], got {value!r}')
+    return number
+
+
 def unit_vector(vector: np.ndarray) -> np.ndarray:
     """``vector`` divided by its norm, scaled by its largest component first, so that
     components near 1e200 (whose norm overflows to inf) still give their direction.

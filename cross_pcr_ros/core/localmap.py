@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points, reaches_far
+from .geometry import as_local_points, finite_number, reaches_far
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
@@ -168,9 +168,11 @@ class LocalMap:
 
     def __init__(self, points: np.ndarray | MapIndex, registrar: object, *, radius: float,
                  reuse_distance: float | None = None) -> None:
-        if not (np.isfinite(radius) and radius > 0):
+        radius = finite_number(radius, 'radius')
+        if radius <= 0:
             raise InputError(f'radius must be finite and > 0, got {radius}')
-        reuse = radius / 4 if reuse_distance is None else reuse_distance
+        reuse = (radius / 4 if reuse_distance is None
+                 else finite_number(reuse_distance, 'reuse_distance'))
         if not 0 <= reuse < radius:
             raise InputError(f'reuse_distance must be at least 0 and less than the radius '
                              f'({radius:g} m), got {reuse}')

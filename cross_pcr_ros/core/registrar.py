@@ -35,7 +35,6 @@ import copy
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 import logging
-import math
 import time
 from typing import Any
 
@@ -47,8 +46,8 @@ from .config import RegistrarConfig
 from .errors import ConfigError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
-                       MAX_REACH, relative_motion, transform_points, translated, unit_vector,
-                       weighted_kabsch)
+                       finite_number, MAX_REACH, relative_motion, transform_points, translated,
+                       unit_vector, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          open3d_or_none, WORKERS)
@@ -500,15 +499,7 @@ class Registrar:
         if tiny:
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
                              f'{g.tolist()}')
-        height = None
-        if source_height is not None:
-            try:
-                height = float(source_height)
-            except (TypeError, ValueError):
-                height = float('nan')
-            if isinstance(source_height, bool) or not math.isfinite(height):
-                raise InputError(f'source_height must be a finite number [m], got '
-                                 f'{source_height!r}')
+        height = None if source_height is None else finite_number(source_height, 'source_height')
         down = _AXES[self.config.gravity.target_down] if target_down is None else target_down
         g = unit_vector(g)
         return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down),
@@ -1319,9 +1310,13 @@ class Registrar:
 def _vector3(value: object, name: str, kind: str = 'a finite 3-vector') -> np.ndarray:
     """A finite (3,) float64 vector, or :class:`InputError` saying ``name`` must be ``kind``."""
     try:
-        v = np.asarray(value, dtype=np.float64)
+        v = np.asarray(value)
+        numeric = v.dtype.kind in 'iuf'   # not text, booleans or objects
+        v = v.astype(np.float64)
     except (TypeError, ValueError) as exc:
         raise InputError(f'{name} must be {kind}, got {value!r}') from exc
+    if not numeric:
+        raise InputError(f'{name} must be {kind} of numbers, got {value!r}')
     if v.shape != (3,) or not np.isfinite(v).all():
         raise InputError(f'{name} must be {kind}, got {v.tolist()}')
     return v
