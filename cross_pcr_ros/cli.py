@@ -130,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument('source', type=Path, help='source cloud (mapped into the target frame)')
     reg.add_argument('target', type=Path, help='target cloud')
     reg.add_argument('--init', metavar='FILE', type=Path,
-                     help='initial guess T_target_source: 4x4 matrix file (.txt, .npy)')
+                     help='initial guess T_target_source: 4x4 matrix file (.txt, .npy, or .json / '
+                          '.yaml holding it, also under T_target_source or matrix)')
     reg.add_argument('--crop-radius', metavar='M', type=_positive_float,
                      help='register against the target points within M m of the position of '
                           "--init (the source origin's): a large map keeps its detail near the "
