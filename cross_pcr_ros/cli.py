@@ -169,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help='LiDAR scan of each recording, in the order of the sources; give one '
                           'to register every source against it (a static rig)')
     cal.add_argument('--init', metavar='FILE', type=Path,
-                     help='the extrinsic as designed (CAD), a 4x4 matrix file (.txt, .npy): '
+                     help='the extrinsic as designed (CAD), a 4x4 matrix file (as for register '
+                          '--init): '
                           'every registration starts from it and stays within --radius-m and '
                           '--radius-deg of it (prior.mode=restrict); without it each recording '
                           'is registered globally')
