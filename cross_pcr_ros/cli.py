@@ -711,13 +711,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         _writable(args.output, '--output')   # before the registrations, not after them
         _distinct_outputs([(args.output, '--output')],
                           [(args.manifest, 'the manifest'), (args.config, '--config')])
-    if args.manifest is not None and args.synthetic is None:
-        # Before any registration: the pairs' files are neither outputs nor unreadable.
+
+    def checked_pairs() -> list:
+        # Before any registration, after the arguments' own checks (reading every cloud
+        # takes a while): the pairs' files are neither outputs nor unreadable.
         pairs = load_manifest(_existing(args.manifest, 'manifest'))
         _distinct_outputs([(args.output, '--output')],
                           [(path, f'a file of pair {pair.name}') for pair in pairs
                            for path in (pair.source, pair.target, pair.gt_file)])
         check_readable(pairs)
+        return pairs
+
     ablation_options = {'--ablation-checkpoint': args.ablation_checkpoints,
                         '--ablation-rows': args.ablation_rows,
                         '--ablation-data': args.ablation_data,
@@ -737,16 +741,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 args.ablation_data or 'manifest'):
             raise InputError('--target-voxel applies to the manifest pairs only: add manifest '
                              'to --ablation-data')
-        manifest = None if args.manifest is None else _existing(args.manifest, 'manifest')
+        data = bench.parse_list(args.ablation_data or 'manifest')
+        seeds = bench.parse_seeds(args.ablation_seeds or '1000:1005')
+        groups = bench.parse_list(args.ablation_rows or ','.join(ablation.GROUPS))
+        checkpoints = ablation.parse_checkpoints(args.ablation_checkpoints or ())
+        manifest = None
+        if args.manifest is not None and 'manifest' in data:
+            checked_pairs()
+            manifest = args.manifest
         progress = _Progress('ablation')
         try:
             report = ablation.run_ablation(
-                config, manifest=manifest,
-                data=bench.parse_list(args.ablation_data or 'manifest'),
-                seeds=bench.parse_seeds(args.ablation_seeds or '1000:1005'),
-                groups=bench.parse_list(args.ablation_rows or ','.join(ablation.GROUPS)),
-                checkpoints=ablation.parse_checkpoints(args.ablation_checkpoints or ()),
-                target_voxel=args.target_voxel, criterion=args.criterion,
+                config, manifest=manifest, data=data, seeds=seeds, groups=groups,
+                checkpoints=checkpoints, target_voxel=args.target_voxel, criterion=args.criterion,
                 command=[PROG, *args.argv], on_record=progress)
         finally:
             progress.close()
@@ -766,6 +773,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise InputError('evaluate: give a MANIFEST or --synthetic, not both')
     if args.manifest is None and args.synthetic is None:
         raise InputError('evaluate: give a MANIFEST or --synthetic (optional with --ablation)')
+    if args.manifest is not None:
+        pairs = checked_pairs()
     settings = {'config': config.to_dict(), 'command': [PROG, *args.argv]}
     gravity_down = None
     if args.gravity:

@@ -507,6 +507,25 @@ def test_evaluate_reads_every_cloud_before_the_first_registration(capsys, fake, 
     message = _user_error(capsys, 'evaluate', manifest, '-o', out, match='empty.ply')
     assert 'pair source->empty' in message
     assert fake.calls == [] and not out.exists()
+    # A bad option is said before the clouds are read (that can take minutes), and the
+    # ablation on other data than the manifest's does not read them.
+    _user_error(capsys, 'evaluate', manifest, '--height', match='--height needs --gravity')
+    _user_error(capsys, 'evaluate', manifest, '--ablation-rows', 'full',
+                match='--ablation-rows needs --ablation')
+    import cross_pcr_ros.evaluation.ablation as ablation_module
+
+    class Ran(Exception):
+        pass
+
+    def run_ablation(*args, **kwargs):
+        raise Ran(kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ablation_module, 'run_ablation', run_ablation)
+        with pytest.raises(Ran) as ran:
+            cli.main(['evaluate', str(manifest), '--ablation', '--ablation-data',
+                      'synthetic_lidar'])
+    assert list(ran.value.args[0]['data']) == ['synthetic_lidar']
 
 
 def test_evaluate_bad_options_exit_2(capsys, fake, clouds, tmp_path):

@@ -150,7 +150,7 @@ def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
     with pytest.raises(InputError, match='gravity_source'):
         registrar.register(pair.source, pair.target, gravity_source=[np.nan, 0.0, 1.0])
     # text and booleans are not numbers (numpy would read '-1' and True as -1.0 and 1.0)
-    for text in (['0', '0', '-1'], [False, False, True]):
+    for text in (['0', '0', '-1'], [False, False, True], [0, 0, True]):
         with pytest.raises(InputError, match='gravity_source must be a finite non-zero '
                                              '3-vector of numbers'):
             registrar.register(pair.source, pair.target, gravity_source=text)

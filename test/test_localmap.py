@@ -113,7 +113,7 @@ def test_local_map_radius_is_a_finite_positive_number():
     cloud = np.random.default_rng(0).uniform(-5, 5, (1000, 3)).astype(np.float32)
     registrar = Registrar(RegistrarConfig())
     # text and booleans are refused, not read as numbers ('6' used to raise a bare TypeError)
-    for radius in ('6', True, None, np.inf):
+    for radius in ('6', True, None, np.inf, 10 ** 400):
         with pytest.raises(InputError, match='radius must be a finite number'):
             LocalMap(cloud, registrar, radius=radius)
     for radius in (0, -1.0):
@@ -121,6 +121,7 @@ def test_local_map_radius_is_a_finite_positive_number():
             LocalMap(cloud, registrar, radius=radius)
     assert LocalMap(cloud, registrar, radius=np.float32(6)).radius == 6.0
     assert LocalMap(cloud, registrar, radius=6).radius == 6.0
+    assert LocalMap(cloud, registrar, radius=np.array(6.0)).radius == 6.0   # a 0-d array
 
 
 def test_a_point_on_a_cell_edge_and_the_sphere_is_cropped():

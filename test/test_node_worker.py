@@ -868,7 +868,8 @@ def test_a_refused_map_is_prepared_again_when_the_parameters_change(make_node, m
     node = make_node(**{'pyramid.voxel_size': 4.0})
     node._on_map(map_msg(map_points))
     until(lambda: 'map refused' in node._last_status.message, 'the refusal')
-    assert 'a change of the core parameters tries it again' in node._last_status.message
+    assert 'a change of the core parameters that prepares it otherwise tries it again' in \
+        node._last_status.message
     drain(node, map_points)
     node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))
     until(lambda: 'the last one was refused' in node._last_status.message, 'the skip')
@@ -883,8 +884,8 @@ def test_a_refused_map_is_prepared_again_when_the_parameters_change(make_node, m
     until(lambda: node._refused_map is not None, 'the small map refused')
     assert node._map_points.shape == map_points.shape          # the old map stands
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.002)])[0].successful
-    until(lambda: node._refused_map is None, 'the small map prepared')
-    assert node._map_points.max() < 0.1 and node._map_refusal is None
+    until(lambda: node._map_points.max() < 0.1, 'the small map prepared')
+    assert node._refused_map is None and node._map_refusal is None
     # A map wrong in itself (another frame than ros.map_frame) is not kept for a retry.
     other = make_node(**{'ros.map_frame': 'map'})
     wrong = map_msg(map_points)
@@ -893,6 +894,34 @@ def test_a_refused_map_is_prepared_again_when_the_parameters_change(make_node, m
     until(lambda: 'map refused' in other._last_status.message, 'the refusal')
     assert other._refused_map is None
     assert 'tries it again' not in other._last_status.message
+
+
+def test_a_refused_map_is_superseded_by_the_map_sent_again(make_node, map_points):
+    """A refused map stayed marked for a retry when the standing map was sent again (a map
+    server on a timer), so a later voxel change swapped in the refused map though the server
+    published the other; and any core change, one that prepares as before too, prepared it
+    again (seconds for a large map)."""
+    node = make_node()
+    standing = map_msg(map_points)
+    node._on_map(standing)
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_map(map_msg(map_points * np.float32(0.01), sec=2))      # 3 cm across: refused
+    until(lambda: node._refused_map is not None, 'the small map refused')
+    refused = node._refused_map
+    # A change that prepares as before: the refused map is not prepared again (a retry
+    # refuses it anew, with the new registrar).
+    assert node.set_parameters([Parameter('acceptance.min_fitness', value=0.2)])[0].successful
+    until(lambda: node._registrar.config.acceptance.min_fitness == 0.2, 'the change')
+    drain(node, map_points)
+    assert node._refused_map is refused
+    # The standing map sent again: the refused one is no longer the map being published.
+    node._on_map(standing)
+    until(lambda: node._refused_map is None, 'the refusal superseded')
+    assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.002)])[0].successful
+    until(lambda: abs(node._registrar.config.pyramid.voxel_size - 0.002) < 1e-12, 'the voxel')
+    drain(node, map_points)
+    assert node._map_points.shape == map_points.shape                # not the small map
+    assert node._map_refusal is None
 
 
 def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, map_points):
@@ -921,6 +950,16 @@ def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, ma
     rig._on_map(scan)
     drain(rig, map_points)
     assert rig._prior is None and rig._calibration_init[0, 3] == 0.1
+    # A reset between the guess and the map clears the prior, not the extrinsic's start: the
+    # map's frame still rules the guess out as that start.
+    reset = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': '',
+                         'ros.calibration_guess': '0.1,0,0,0,0,0,1'})
+    reset._on_initial_guess(guess_msg(50.0))
+    reset._on_reset(Trigger.Request(), Trigger.Response())
+    assert reset._prior is None and not reset._prior_is_guess
+    reset._on_map(scan)
+    drain(reset, map_points)
+    assert reset._calibration_init[0, 3] == 0.1
 
 
 def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):

@@ -523,6 +523,40 @@ def test_train_runs_under_torchrun_with_two_cpu_ranks(tmp_path):
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
 
+def test_each_rank_starts_cuda_on_its_own_gpu(monkeypatch):
+    """Resolving auto or cuda starts CUDA on the current device: it was GPU 0 for every rank
+    (made current only afterwards), so every rank held a context on GPU 0."""
+    import torch.distributed as dist
+
+    from cross_pcr_ros.model import train
+
+    current, started = [0], []
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: True)
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 4)
+    monkeypatch.setattr(torch.cuda, 'current_device', lambda: current[0])
+    monkeypatch.setattr(torch.cuda, 'set_device',
+                        lambda d: current.__setitem__(0, torch.device('cuda', d).index
+                                                      if isinstance(d, int) else d.index))
+
+    def resolve(text):
+        started.append(current[0])   # where the probe would start CUDA
+        return torch.device('cpu') if text == 'cpu' else torch.device('cuda', current[0])
+
+    monkeypatch.setattr(train, 'resolve_device', resolve)
+    monkeypatch.setattr(dist, 'is_initialized', lambda: True)
+    for key, value in (('WORLD_SIZE', '4'), ('RANK', '2'), ('LOCAL_RANK', '2')):
+        monkeypatch.setenv(key, value)
+    for text in ('auto', 'cuda'):
+        current[0] = 0
+        started.clear()
+        ranks, device = train._init_distributed(text)
+        assert started == [2] and device == torch.device('cuda', 2) and ranks.local_rank == 2
+    current[0] = 0
+    started.clear()
+    _, device = train._init_distributed('cpu')
+    assert device == torch.device('cpu') and current[0] == 0   # no GPU touched
+
+
 @pytest.mark.parametrize('setting, match', [
     ('camera_width=abc', 'data.camera_width must be an int'),
     ('camera_width=-5', 'data.camera_width must be > 0'),
@@ -540,6 +574,16 @@ def test_synth_refuses_bad_data_settings_in_one_line(tmp_path, capsys, setting, 
     err = capsys.readouterr().err
     assert code == 2 and 'Traceback' not in err and match in err.strip().splitlines()[-1], err
     assert not (tmp_path / 'out').exists()
+
+
+def test_data_settings_refuse_an_int_too_large_for_a_float():
+    """It raised a bare OverflowError."""
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.data import DataConfig
+
+    for key in ('camera_width', 'noise_sigma'):
+        with pytest.raises(ConfigError, match=f'data.{key} must be finite'):
+            DataConfig().replace(**{key: 10 ** 400})
 
 
 def test_synth_refuses_a_file_for_its_folder(tmp_path, capsys):

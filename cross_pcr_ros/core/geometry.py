@@ -116,13 +116,18 @@ def finite_number(value: object, name: str, unit: str = 'm') -> float:
     Text such as ``'1.5'`` and booleans are refused: ``float()`` would take them, and a
     caller who passes them has mixed up an argument.
 
-    :param value: an int, float or numpy real scalar.
+    :param value: an int, float, numpy real scalar or 0-d array.
     :param name: the argument's name, for the message.
     :param unit: its unit, for the message.
     """
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]   # a 0-d array: its scalar
     ok = (isinstance(value, (int, float, np.integer, np.floating))
           and not isinstance(value, (bool, np.bool_)))
-    number = float(value) if ok else float('nan')
+    try:
+        number = float(value) if ok else float('nan')
+    except OverflowError:   # an int too large for a float
+        number = float('inf')
     if not np.isfinite(number):
         raise InputError(f'{name} must be a finite number [{unit}], got {value!r}')
     return number

@@ -200,6 +200,12 @@ class Registrar:
                               'cloud depends on it; make a new Registrar')
         return other
 
+    def prepares_like(self, other: 'Registrar') -> bool:
+        """Whether ``other`` prepares a cloud as this registrar does (the same preparation
+        settings and, for a learned backend, checkpoint content): what one refused to prepare,
+        the other refuses too."""
+        return self._preparation() == other._preparation()
+
     def _preparation(self) -> dict[str, Any]:
         """What a cloud this registrar prepares depends on: :func:`_preparation` of its config
         and, for a learned backend, the checkpoint's content (a file retrained in place under
@@ -1311,9 +1317,12 @@ def _vector3(value: object, name: str, kind: str = 'a finite 3-vector') -> np.nd
     """A finite (3,) float64 vector, or :class:`InputError` saying ``name`` must be ``kind``."""
     try:
         v = np.asarray(value)
-        numeric = v.dtype.kind in 'iuf'   # not text, booleans or objects
+        # not text, booleans or objects (a list that mixes True with numbers reads as ints)
+        numeric = v.dtype.kind in 'iuf' and not (
+            isinstance(value, (list, tuple))
+            and any(isinstance(x, (bool, np.bool_)) for x in value))
         v = v.astype(np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f'{name} must be {kind}, got {value!r}') from exc
     if not numeric:
         raise InputError(f'{name} must be {kind} of numbers, got {value!r}')

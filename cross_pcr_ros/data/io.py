@@ -404,9 +404,15 @@ def _document_matrix(path: str) -> np.ndarray:
                              + (' (the registration it comes from failed)'
                                 if key == 'T_target_source' else ''))
     try:
-        return np.array(document, dtype=np.float64)
-    except (TypeError, ValueError) as err:
+        matrix = np.array(document)
+        kind = matrix.dtype.kind   # text ('1') and booleans are not numbers
+        matrix = matrix.astype(np.float64)
+    except (TypeError, ValueError, OverflowError) as err:
         raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers: {err}') from None
+    if kind not in 'iuf':
+        raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers (it holds '
+                         f'{"booleans" if kind == "b" else "text or other values"})')
+    return matrix
 
 
 def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:

@@ -188,7 +188,11 @@ def _number(key: str, value: Any, kind: type) -> int | float:
             kind is int and not isinstance(value, numbers.Integral)):
         raise ConfigError(f'{key} must be {"an int" if kind is int else "a number"}, '
                           f'got {value!r}')
-    if not math.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:   # an int too large for a float
+        finite = False
+    if not finite:
         raise ConfigError(f'{key} must be finite, got {value!r}')
     return kind(value)
 

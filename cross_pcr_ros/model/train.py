@@ -368,7 +368,13 @@ def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
     rank = int(os.environ.get('RANK', '0'))
     local = int(os.environ.get('LOCAL_RANK', '0'))
     # The device asked for must be there (an explicit cuda without CUDA used to train on the
-    # CPU without a word); each rank then takes the GPU of its local rank.
+    # CPU without a word); each rank then takes the GPU of its local rank. That GPU is made
+    # current first: resolving auto or cuda starts CUDA on the current device, which would
+    # otherwise be GPU 0 for every rank (a context each there, and a failure on GPUs in
+    # exclusive-process mode).
+    if (not str(device_text).strip().lower().startswith('cpu') and torch.cuda.is_available()
+            and local < torch.cuda.device_count()):
+        torch.cuda.set_device(local)
     wanted = resolve_device(device_text)
     if wanted.type == 'cuda':
         if local >= torch.cuda.device_count():

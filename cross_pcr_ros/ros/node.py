@@ -294,8 +294,9 @@ class RegistrarNode(Node):
         self._map_stamp: int | None = None   # [ns] of the map message; None for a map file
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
-        # The last map the registrar could not prepare (kind, payload, epoch) and why: a change
-        # of the core parameters tries it again (a latched map is not sent twice).
+        # The last map the registrar could not prepare (kind, payload, epoch, the registrar that
+        # refused it) and why: a change of the core parameters that prepares clouds otherwise
+        # tries it again (a latched map is not sent twice).
         self._refused_map: tuple | None = None
         self._map_refusal: str | None = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
@@ -447,31 +448,41 @@ class RegistrarNode(Node):
 
     def _on_initial_guess(self, msg: PoseWithCovarianceStamped) -> None:
         frame = _strip_frame(msg.header.frame_id)
-        map_frame = self._output_map_frame()
-        if frame and map_frame and frame != map_frame:
-            self.get_logger().warning(
-                f'initial guess ignored: its frame {frame!r} is not the map frame '
-                f'{map_frame!r}')
-            return
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         T = pose_matrix([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
         if T is None:
             self.get_logger().warning('initial guess ignored: non-finite or zero quaternion')
             return
         with self._cond:
-            if self._calibrating:
-                self._calibration_init = T
-            self._prior = T
-            self._prior_is_guess = True
-            self._guess_frame = frame
-            self._prior_epoch += 1
-            self._motion.clear()
-            self._consecutive_rejects = 0
+            # Checked and stored under the lock the first map's frame is set under: a guess
+            # that comes while that map is committed is checked against its frame here, or
+            # stored before the worker checks it (_load_map).
+            map_frame = self._output_map_frame()
+            ignored = bool(frame and map_frame and frame != map_frame)
+            if not ignored:
+                self._store_guess(T, frame)
+        if ignored:
+            self.get_logger().warning(
+                f'initial guess ignored: its frame {frame!r} is not the map frame '
+                f'{map_frame!r}')
+            return
         self.get_logger().info(f'initial guess set: t = [{p.x:.3f}, {p.y:.3f}, {p.z:.3f}]')
+
+    def _store_guess(self, T: np.ndarray, frame: str) -> None:
+        """The guess (4, 4) becomes the prior (under ``_cond``)."""
+        if self._calibrating:
+            self._calibration_init = T
+        self._prior = T
+        self._prior_is_guess = True
+        self._guess_frame = frame
+        self._prior_epoch += 1
+        self._motion.clear()
+        self._consecutive_rejects = 0
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
         with self._cond:
             self._prior = None
+            self._prior_is_guess = False
             self._prior_epoch += 1
             self._resets += 1
             self._motion.clear()
@@ -571,12 +582,13 @@ class RegistrarNode(Node):
                 rebuild, self._config_dirty = self._config_dirty, False
             if rebuild:
                 self._guarded(self._rebuild)
-                if (map_job is None and self._unapplied is None
-                        and self._refused_map is not None):
-                    # The parameters changed, perhaps as the refusal advised: the refused map
-                    # again (the latest one sent, also when an older map stood in its stead),
-                    # with its own prior epoch.
-                    *map_job, map_epoch = self._refused_map
+                refused = self._refused_map
+                if (map_job is None and self._unapplied is None and refused is not None
+                        and not self._registrar.prepares_like(refused[-1])):
+                    # The preparation changed, perhaps as the refusal advised: the refused
+                    # map again (the latest one sent, also when an older map stood in its
+                    # stead), with its own prior epoch.
+                    *map_job, map_epoch, _ = refused
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
@@ -628,6 +640,8 @@ class RegistrarNode(Node):
         that is kept)."""
         t0 = time.perf_counter()
         wanted = _strip_frame(self._settings.map_frame)
+        # A later map (or the one that stands, sent again) supersedes a refused one.
+        self._refused_map = self._map_refusal = None
         key = None
         decoded = False
         try:
@@ -661,38 +675,42 @@ class RegistrarNode(Node):
         except CrossPCRError as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
             # wrong in itself is not tried again.
-            self._refused_map = (kind, payload, epoch) if decoded else None
+            self._refused_map = (kind, payload, epoch, self._registrar) if decoded else None
             self._map_refusal = str(exc)
-            retry = (' (a change of the core parameters tries it again)' if decoded else '')
+            retry = (' (a change of the core parameters that prepares it otherwise tries it '
+                     'again)' if decoded else '')
             self.get_logger().error(f'map refused: {exc}{retry}')
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}{retry}', {}, None)
             return
-        self._refused_map = self._map_refusal = None
         first = self._prepared is None
-        self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
-        self._map_key = key
-        self._map_index = self._local_map = None
-        self._map_index_error = None
-        self._map_stamp = None if kind == 'file' else _stamp_ns(payload.header.stamp)
         with self._cond:
+            # Set under the lock a guess's frame is checked under (_on_initial_guess).
+            self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
+            self._map_key = key
+            self._map_index = self._local_map = None
+            self._map_index_error = None
+            self._map_stamp = None if kind == 'file' else _stamp_ns(payload.header.stamp)
             # A guess or reset after this map arrived is meant for it, and so is a guess
             # before the first map (there was no other map it could belong to): they stand.
             if epoch == self._prior_epoch and not first:
                 self._prior = None
                 self._motion.clear()
                 self._consecutive_rejects = 0
-            elif (first and self._prior_is_guess and self._guess_frame
-                  and self._guess_frame != self._map_frame):
+            elif first and self._guess_frame and self._guess_frame != self._map_frame:
                 # A guess sent before any map said which frame it has: in another frame than
-                # this map's, it is ignored as it would have been had the map come first.
+                # this map's, it is ignored as it would have been had the map come first (a
+                # reset since cleared it as the prior, not as the extrinsic's start).
                 self.get_logger().warning(
                     f'initial guess ignored: its frame {self._guess_frame!r} is not the map '
                     f'frame {self._map_frame!r}')
-                self._prior = None
-                self._prior_is_guess = False
-                self._motion.clear()
+                if self._prior_is_guess:
+                    self._prior = None
+                    self._prior_is_guess = False
+                    self._motion.clear()
                 if self._calibrating:   # the guess stood for the extrinsic too
                     self._calibration_init = calibration_guess(self._settings.calibration_guess)
+            if first:
+                self._guess_frame = ''   # checked: later guesses meet the map's frame
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
@@ -917,7 +935,8 @@ class RegistrarNode(Node):
         if self._prepared is None:
             if self._map_refusal is not None:
                 raise _Rejected('no map', f'no map: the last one was refused ({self._map_refusal})'
-                                + (': a change of the core parameters tries it again'
+                                + (': a change of the core parameters that prepares it '
+                                   'otherwise tries it again'
                                    if self._refused_map is not None else ''))
             raise _Rejected('no map', 'no map yet (publish one on '
                             f'{self._map_sub.topic_name if self._map_sub else "the map topic"}'
