@@ -141,6 +141,7 @@ def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
     off = registrar.register(pair.source, pair.target, gravity_source=askew)
     assert not off.accepted and off.reason.startswith('gravity: the clouds tilt'), off.reason
     assert off.info['free_tilt_deg'] == pytest.approx(10.0, abs=1.5)
+    assert off.info['free_fitness'] > off.info['upright_fitness']   # the clouds prefer it
     # A gravity 40 deg off: no answer that agrees with it fits, so none is accepted as such.
     wrong = Rotation.from_euler('x', 40, degrees=True).as_matrix() @ down_in_camera
     bad = registrar.register(pair.source, pair.target, gravity_source=wrong)
@@ -154,6 +155,37 @@ def test_registrar_uses_gravity_and_checks_the_answer_against_it(pair):
         with pytest.raises(InputError, match='gravity_source must be a finite non-zero '
                                              '3-vector of numbers'):
             registrar.register(pair.source, pair.target, gravity_source=text)
+
+
+def test_a_tilt_that_fits_worse_than_upright_is_no_evidence_against_gravity(pair, monkeypatch):
+    """A right answer was rejected as `gravity` because its free refinement wandered 30 deg
+    along what the view leaves loose, fitting worse than the answer held upright (a benchmark
+    view given gravity and its height). Here the free refinement is made to wander so."""
+    gt = pair.T_target_source
+    down_in_camera = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    registrar = Registrar(RegistrarConfig())
+    refine = registrar._refine
+    wandered = []
+
+    def wandering(src, tgt, T, *, iterations, gravity=None, points=None, **kwargs):
+        out = refine(src, tgt, T, iterations=iterations, gravity=gravity, points=points,
+                     **kwargs)
+        if gravity is None and points is None and np.ndim(T) == 2:
+            # the free final refinement: turned 30 deg about a horizontal axis at the camera
+            turn = np.eye(4)
+            turn[:3, :3] = Rotation.from_euler('x', 30, degrees=True).as_matrix()
+            turn[:3, 3] = out[:3, 3] - turn[:3, :3] @ out[:3, 3]
+            wandered.append(1)
+            return turn @ out
+        return out
+
+    monkeypatch.setattr(registrar, '_refine', wandering)
+    result = registrar.register(pair.source, pair.target, gravity_source=down_in_camera)
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert wandered and rot < 2.0 and trans < 0.05
+    assert result.info['free_tilt_deg'] == pytest.approx(30.0, abs=1.5)
+    assert result.info['free_fitness'] < result.info['upright_fitness']
+    assert result.accepted, result.reason
 
 
 def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):

@@ -479,22 +479,33 @@ class Registrar:
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
                           gravity: '_Gravity | None', *,
-                          coarse_to_fine: bool) -> tuple[np.ndarray, float | None]:
+                          coarse_to_fine: bool) -> tuple[np.ndarray, '_FreeTilt | None']:
         """The answer's refinement of ``T`` (4, 4) on every dense point; with ``gravity``, held
         upright (and at the height given) when the free refinement leaves them. Returns it and,
-        with ``gravity``, the free refinement's tilt from it [deg]: how far the clouds alone
-        turn the answer from the gravity given (the acceptance check's measure of it)."""
+        with ``gravity``, what the free refinement says of the gravity given: its tilt from it
+        [deg] (how far the clouds alone turn the answer) and, when that passes
+        ``gravity.tolerance``, whether it fits the clouds better than the answer held upright
+        (the acceptance check's evidence against the gravity given)."""
         iterations = self.config.refinement.max_iterations
-        refined = self._refine(src, tgt, T, iterations=iterations, coarse_to_fine=coarse_to_fine)
+        free = self._refine(src, tgt, T, iterations=iterations, coarse_to_fine=coarse_to_fine)
         if gravity is None:
-            return refined, None
-        free_tilt = float(gravity.tilt_deg(refined)) if np.isfinite(refined).all() else None
-        if self._ruled_out(refined[None], None, gravity)[0]:
-            # The free refinement tilted the pose away from gravity (or moved it off the
-            # height given): keep it upright (and at that height).
-            refined = self._refine(src, tgt, T, iterations=iterations, gravity=gravity,
-                                   coarse_to_fine=coarse_to_fine)
-        return refined, free_tilt
+            return free, None
+        if not np.isfinite(free).all():
+            return free, None
+        tilt = _FreeTilt(float(gravity.tilt_deg(free)))
+        if not self._ruled_out(free[None], None, gravity)[0]:
+            return free, tilt
+        # The free refinement tilted the pose away from gravity (or moved it off the height
+        # given): keep it upright (and at that height).
+        held = self._refine(src, tgt, T, iterations=iterations, gravity=gravity,
+                            coarse_to_fine=coarse_to_fine)
+        if tilt.deg > self.config.gravity.tolerance and np.isfinite(held).all():
+            # A tilt that fits no better than upright is the refinement wandering along what
+            # the view leaves loose, not the clouds contradicting the gravity given (a gravity
+            # 10 deg off: the tilted pose fits better, by 1-35 % on tuning views).
+            tilt = _FreeTilt(tilt.deg, self._fitness(src, tgt, free)[0],
+                             self._fitness(src, tgt, held)[0])
+        return held, tilt
 
     # -- the chain ----------------------------------------------------------------------------
     def _gravity(self, gravity_source: object, source_height: object = None, *,
@@ -1190,7 +1201,8 @@ class Registrar:
 
     def _finish(self, src, tgt, T, corr, num_hypotheses, score, info, clock, *, init=None,
                 reject: str | None = None, gravity: '_Gravity | None' = None,
-                free_space: estimation.FreeSpaceTest, free_tilt: float | None = None) -> dict:
+                free_space: estimation.FreeSpaceTest, free_tilt: '_FreeTilt | None' = None
+                ) -> dict:
         cfg = self.config
         acc = cfg.acceptance
         voxel = cfg.pyramid.voxel_size
@@ -1233,8 +1245,12 @@ class Registrar:
             tilt = float(gravity.tilt_deg(T))
             info['gravity_tilt_deg'] = tilt
             if free_tilt is not None:
-                info['free_tilt_deg'] = free_tilt
-                tilt = max(tilt, free_tilt)
+                info['free_tilt_deg'] = free_tilt.deg
+                if free_tilt.fitness is not None:
+                    info['free_fitness'] = free_tilt.fitness
+                    info['upright_fitness'] = free_tilt.upright_fitness
+                if free_tilt.contradicts:
+                    tilt = max(tilt, free_tilt.deg)
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
                 info['height_error'] = height_error
@@ -1381,6 +1397,23 @@ GUESS_SCHEDULE = (4.0, 2.0, 1.0)
 #: Unit vectors of the ``gravity.target_down`` choices.
 _AXES = {name: np.eye(3)[i] * (1.0 if sign == '+' else -1.0)
          for i, axis in enumerate('xyz') for sign in '+-' for name in (sign + axis,)}
+
+
+@dataclass(frozen=True)
+class _FreeTilt:
+    """What the answer refined without gravity says of the gravity given: its tilt from it
+    [deg] and, where the answer was held upright against a tilt past ``gravity.tolerance``,
+    the fitness of the free and of the held refinement."""
+
+    deg: float
+    fitness: float | None = None
+    upright_fitness: float | None = None
+
+    @property
+    def contradicts(self) -> bool:
+        """Whether the clouds turn the answer from the gravity given: the free refinement
+        tilts it and fits better than upright (or was not compared, within the tolerance)."""
+        return self.fitness is None or self.fitness > self.upright_fitness
 
 
 @dataclass(frozen=True)

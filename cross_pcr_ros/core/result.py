@@ -88,7 +88,10 @@ class RegistrationResult:
         radii; the guess is not counted), ``num_searched`` (the poses the correlative search
         added, when it ran); given gravity ``gravity_tilt_deg`` (the answer's tilt from it) and
         ``free_tilt_deg`` (the tilt of the answer refined without it: how far the clouds alone
-        turn it from the gravity given, which the ``gravity`` check reads), given a height
+        turn it from the gravity given, which the ``gravity`` check reads, where that tilt
+        passes ``gravity.tolerance`` with ``free_fitness`` and ``upright_fitness``, the fitness
+        of the free and of the upright refinement: the tilt counts only where it fits better),
+        given a height
         ``height_error`` [m]; and counts.
     """
 
