@@ -773,6 +773,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise InputError('evaluate: give a MANIFEST or --synthetic, not both')
     if args.manifest is None and args.synthetic is None:
         raise InputError('evaluate: give a MANIFEST or --synthetic (optional with --ablation)')
+    registrar = Registrar(config)   # a checkpoint or device that fails says so before the reads
     if args.manifest is not None:
         pairs = checked_pairs()
     settings = {'config': config.to_dict(), 'command': [PROG, *args.argv]}
@@ -801,7 +802,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         progress = _Progress('evaluate')
         try:
             report = evaluate(
-                pairs, Registrar(config), target_voxel=args.target_voxel,
+                pairs, registrar, target_voxel=args.target_voxel,
                 baselines=tuple(dict.fromkeys(args.baselines)), baseline_voxel=baseline_voxel,
                 criterion=args.criterion, on_record=progress, settings=settings,
                 gravity_down=gravity_down, height=args.height)

@@ -512,6 +512,14 @@ def test_evaluate_reads_every_cloud_before_the_first_registration(capsys, fake, 
     _user_error(capsys, 'evaluate', manifest, '--height', match='--height needs --gravity')
     _user_error(capsys, 'evaluate', manifest, '--ablation-rows', 'full',
                 match='--ablation-rows needs --ablation')
+    from cross_pcr_ros.core.errors import ConfigError
+
+    def no_checkpoint(self, config=None):
+        raise ConfigError('features.checkpoint: no such file')
+
+    with pytest.MonkeyPatch.context() as patch:   # a registrar that cannot be built
+        patch.setattr(fake, '__init__', no_checkpoint)
+        _user_error(capsys, 'evaluate', manifest, match='features.checkpoint: no such file')
     import cross_pcr_ros.evaluation.ablation as ablation_module
 
     class Ran(Exception):

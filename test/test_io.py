@@ -412,7 +412,9 @@ def test_transforms_from_the_json_and_yaml_the_cli_writes(tmp_path):
                           # text and booleans are not numbers (they were read as 1.0 and 0.0)
                           (json.dumps({'matrix': [[str(v) for v in row] for row in
                                                   np.eye(4).tolist()]}), 'holds text'),
-                          (json.dumps({'matrix': (np.eye(4) > 0).tolist()}), 'holds booleans')):
+                          (json.dumps({'matrix': (np.eye(4) > 0).tolist()}), 'holds booleans'),
+                          (json.dumps({'matrix': [[True, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                                  [0, 0, 0, 1]]}), 'holds booleans')):
         (tmp_path / 'bad.json').write_text(text)
         with pytest.raises(InputError, match=message):
             read_transform(tmp_path / 'bad.json')

@@ -286,6 +286,25 @@ def test_replace_shares_the_extractor_and_takes_the_prepared_clouds():
         tracking.replace(**{'prior.mode': 'maybe'})
 
 
+def test_preparation_lists_what_a_prepared_cloud_depends_on():
+    """Equal preparations prepare alike (each can use the other's clouds); what only a
+    registration reads (acceptance, prior, the range gate, the device) leaves it equal."""
+    base = Registrar()
+    cloud = base.prepare(np.random.default_rng(0).uniform(-2, 2, (3000, 3)))
+    for key, value in (('acceptance.min_fitness', 0.5), ('prior.mode', 'track'),
+                       ('pyramid.max_range', 5.0), ('features.device', 'cpu')):
+        other = Registrar(RegistrarConfig().replace(**{key: value}))
+        assert other.preparation() == base.preparation() and other.can_use(cloud), key
+    for key, value in (('pyramid.voxel_size', 0.1), ('seed', 3),
+                       ('estimation.plane_count', 2)):
+        other = Registrar(RegistrarConfig().replace(**{key: value}))
+        assert other.preparation() != base.preparation() and not other.can_use(cloud), key
+        assert other.preparation()[key] == value
+    held = base.preparation()
+    held['seed'] = -1                      # a copy: the registrar's own stays
+    assert base.preparation()['seed'] == 0
+
+
 def test_bad_inputs_raise_clear_errors():
     registrar = Registrar()
     good = np.random.default_rng(0).uniform(-1, 1, (2000, 3))

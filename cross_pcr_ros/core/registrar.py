@@ -200,11 +200,12 @@ class Registrar:
                               'cloud depends on it; make a new Registrar')
         return other
 
-    def prepares_like(self, other: 'Registrar') -> bool:
-        """Whether ``other`` prepares a cloud as this registrar does (the same preparation
-        settings and, for a learned backend, checkpoint content): what one refused to prepare,
-        the other refuses too."""
-        return self._preparation() == other._preparation()
+    def preparation(self) -> dict[str, Any]:
+        """The settings a cloud this registrar prepares depends on (``pyramid.*`` but the range
+        gate, ``features.*`` but the device, ``estimation.plane_*``, ``seed`` and, for a learned
+        backend, ``gravity.target_down`` and the checkpoint's SHA-256): two registrars with
+        equal ones prepare a cloud alike, and what one refused to prepare, the other refuses."""
+        return dict(self._preparation())
 
     def _preparation(self) -> dict[str, Any]:
         """What a cloud this registrar prepares depends on: :func:`_preparation` of its config
@@ -500,7 +501,7 @@ class Registrar:
         held = self._refine(src, tgt, T, iterations=iterations, gravity=gravity,
                             coarse_to_fine=coarse_to_fine)
         if tilt.deg > self.config.gravity.tolerance and np.isfinite(held).all():
-            # A tilt that fits no better than upright is the refinement wandering along what
+            # A tilt that fits worse than upright is the refinement wandering along what
             # the view leaves loose, not the clouds contradicting the gravity given (a gravity
             # 10 deg off: the tilted pose fits better, by 1-35 % on tuning views).
             tilt = _FreeTilt(tilt.deg, self._fitness(src, tgt, free)[0],
@@ -1412,8 +1413,9 @@ class _FreeTilt:
     @property
     def contradicts(self) -> bool:
         """Whether the clouds turn the answer from the gravity given: the free refinement
-        tilts it and fits better than upright (or was not compared, within the tolerance)."""
-        return self.fitness is None or self.fitness > self.upright_fitness
+        tilts it and fits at least as well as upright (or was not compared, within the
+        tolerance)."""
+        return self.fitness is None or self.fitness >= self.upright_fitness
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import codecs
 import json
 import os
 import re
+from typing import Any
 
 import numpy as np
 
@@ -406,6 +407,8 @@ def _document_matrix(path: str) -> np.ndarray:
     try:
         matrix = np.array(document)
         kind = matrix.dtype.kind   # text ('1') and booleans are not numbers
+        if kind in 'iu' and _holds_bool(document):
+            kind = 'b'   # true among numbers: numpy reads it as 1
         matrix = matrix.astype(np.float64)
     except (TypeError, ValueError, OverflowError) as err:
         raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers: {err}') from None
@@ -413,6 +416,13 @@ def _document_matrix(path: str) -> np.ndarray:
         raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers (it holds '
                          f'{"booleans" if kind == "b" else "text or other values"})')
     return matrix
+
+
+def _holds_bool(document: Any) -> bool:
+    """Whether a nested list holds a boolean anywhere."""
+    if isinstance(document, bool):
+        return True
+    return isinstance(document, (list, tuple)) and any(_holds_bool(x) for x in document)
 
 
 def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:

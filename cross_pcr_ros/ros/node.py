@@ -294,9 +294,9 @@ class RegistrarNode(Node):
         self._map_stamp: int | None = None   # [ns] of the map message; None for a map file
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
-        # The last map the registrar could not prepare (kind, payload, epoch, the registrar that
-        # refused it) and why: a change of the core parameters that prepares clouds otherwise
-        # tries it again (a latched map is not sent twice).
+        # The last map the registrar could not prepare (kind, payload, epoch, the preparation
+        # settings that refused it) and why: a change of the core parameters that prepares
+        # clouds otherwise tries it again (a latched map is not sent twice).
         self._refused_map: tuple | None = None
         self._map_refusal: str | None = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
@@ -584,7 +584,7 @@ class RegistrarNode(Node):
                 self._guarded(self._rebuild)
                 refused = self._refused_map
                 if (map_job is None and self._unapplied is None and refused is not None
-                        and not self._registrar.prepares_like(refused[-1])):
+                        and self._registrar.preparation() != refused[-1]):
                     # The preparation changed, perhaps as the refusal advised: the refused
                     # map again (the latest one sent, also when an older map stood in its
                     # stead), with its own prior epoch.
@@ -675,7 +675,8 @@ class RegistrarNode(Node):
         except CrossPCRError as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
             # wrong in itself is not tried again.
-            self._refused_map = (kind, payload, epoch, self._registrar) if decoded else None
+            self._refused_map = ((kind, payload, epoch, self._registrar.preparation())
+                                 if decoded else None)
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
                      'again)' if decoded else '')
@@ -700,9 +701,10 @@ class RegistrarNode(Node):
                 # A guess sent before any map said which frame it has: in another frame than
                 # this map's, it is ignored as it would have been had the map come first (a
                 # reset since cleared it as the prior, not as the extrinsic's start).
-                self.get_logger().warning(
-                    f'initial guess ignored: its frame {self._guess_frame!r} is not the map '
-                    f'frame {self._map_frame!r}')
+                if self._prior_is_guess or self._calibrating:
+                    self.get_logger().warning(
+                        f'initial guess ignored: its frame {self._guess_frame!r} is not the '
+                        f'map frame {self._map_frame!r}')
                 if self._prior_is_guess:
                     self._prior = None
                     self._prior_is_guess = False
