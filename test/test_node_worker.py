@@ -905,8 +905,21 @@ def test_a_refused_map_is_superseded_by_the_map_sent_again(make_node, map_points
     standing = map_msg(map_points)
     node._on_map(standing)
     until(lambda: node._prepared is not None, 'the map')
-    node._on_map(map_msg(map_points * np.float32(0.01), sec=2))      # 3 cm across: refused
+    small = map_msg(map_points * np.float32(0.01), sec=2)            # 3 cm across: refused
+    node._on_map(small)
     until(lambda: node._refused_map is not None, 'the small map refused')
+    # The refused map sent again (a map server on a timer) is refused as it was, not decoded
+    # and prepared once more.
+    prepared = []
+    prepare = node._registrar.prepare
+    node._registrar.prepare = lambda *a, **k: prepared.append(1) or prepare(*a, **k)
+    received = node._counters['maps_received']
+    node._on_map(small)
+    until(lambda: node._counters['maps_received'] > received and node._map_job is None,
+          'the map job taken')
+    drain(node, map_points)
+    assert not prepared and node._refused_map is not None and node._map_refusal is not None
+    del node._registrar.prepare
     refused = node._refused_map
     # A change that prepares as before: the refused map is not prepared again (a retry
     # refuses it anew, with the new registrar).

@@ -295,8 +295,8 @@ class RegistrarNode(Node):
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
         # The last map the registrar could not prepare (kind, payload, epoch, the preparation
-        # settings that refused it) and why: a change of the core parameters that prepares
-        # clouds otherwise tries it again (a latched map is not sent twice).
+        # settings that refused it, its _cloud_key) and why: a change of the core parameters
+        # that prepares clouds otherwise tries it again (a latched map is not sent twice).
         self._refused_map: tuple | None = None
         self._map_refusal: str | None = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
@@ -584,11 +584,11 @@ class RegistrarNode(Node):
                 self._guarded(self._rebuild)
                 refused = self._refused_map
                 if (map_job is None and self._unapplied is None and refused is not None
-                        and self._registrar.preparation() != refused[-1]):
+                        and self._registrar.preparation() != refused[3]):
                     # The preparation changed, perhaps as the refusal advised: the refused
                     # map again (the latest one sent, also when an older map stood in its
                     # stead), with its own prior epoch.
-                    *map_job, map_epoch, _ = refused
+                    *map_job, map_epoch, _, _ = refused
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
@@ -641,6 +641,7 @@ class RegistrarNode(Node):
         t0 = time.perf_counter()
         wanted = _strip_frame(self._settings.map_frame)
         # A later map (or the one that stands, sent again) supersedes a refused one.
+        refused, refusal = self._refused_map, self._map_refusal
         self._refused_map = self._map_refusal = None
         key = None
         decoded = False
@@ -665,6 +666,14 @@ class RegistrarNode(Node):
                     self._map_stamp = _stamp_ns(payload.header.stamp)
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
+                if (key is not None and refused is not None and refused[4] == key
+                        and refused[3] == self._registrar.preparation()):
+                    # The refused map again, to the same settings: refused as it was, without
+                    # decoding and preparing it once more (seconds for a large map).
+                    self._refused_map = (kind, payload, epoch, refused[3], key)
+                    self._map_refusal = refusal
+                    self.get_logger().debug('map unchanged: still refused')
+                    return
                 points = pointcloud2_to_xyz(payload, drop_origin=True, large_as_float64=True)
                 if len(points) == 0:
                     # Said here: the core sees only the finite points, and would say 0 of 0.
@@ -675,7 +684,7 @@ class RegistrarNode(Node):
         except CrossPCRError as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
             # wrong in itself is not tried again.
-            self._refused_map = ((kind, payload, epoch, self._registrar.preparation())
+            self._refused_map = ((kind, payload, epoch, self._registrar.preparation(), key)
                                  if decoded else None)
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
