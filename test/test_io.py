@@ -209,6 +209,14 @@ def test_text_cloud_with_comments_commas_and_header(tmp_path):
     path.write_text('x,y,z,intensity\n# a comment\n1,2,3,9\n4, 5, 6, 8  # trailing\n\n'
                     '7 8 9 7\n')
     np.testing.assert_array_equal(read_point_cloud(path), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    # The first three values of each line, however many follow (as the README says); fewer
+    # than three is refused with the line's number.
+    mixed = tmp_path / 'mixed.xyz'
+    mixed.write_text('1 2 3\n4 5 6 7\n8 9 10 1 1\n')
+    np.testing.assert_array_equal(read_point_cloud(mixed), [[1, 2, 3], [4, 5, 6], [8, 9, 10]])
+    mixed.write_text('1 2 3\n4 5\n')
+    with pytest.raises(InputError, match='line 2 has 2 values, at least 3 expected'):
+        read_point_cloud(mixed)
 
 
 # --- LZF and compressed PCD ----------------------------------------------------------------
