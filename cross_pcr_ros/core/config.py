@@ -355,8 +355,8 @@ class GravityConfig:
         5.0, 'Largest accepted angle between the gravity given, mapped by the answer, and the '
         "target's (the IMU's error plus the refinement's freedom); it also bounds how far the "
         "answer refined without gravity turns from the gravity given (info free_tilt_deg): "
-        "beyond it, where that answer fits better than the one held upright, the answer is "
-        "rejected as gravity.", unit='deg', low=0.1, high=90.0)
+        "beyond it, where that answer fits at least as well as the one held upright, the "
+        "answer is rejected as gravity.", unit='deg', low=0.1, high=90.0)
     height_tolerance: float = param(
         0.1, 'With a source_height (a camera at a known height on a ground robot): largest '
         "accepted difference between it and the answer's height of the source origin along "

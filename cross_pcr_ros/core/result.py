@@ -90,7 +90,8 @@ class RegistrationResult:
         ``free_tilt_deg`` (the tilt of the answer refined without it: how far the clouds alone
         turn it from the gravity given, which the ``gravity`` check reads, where that tilt
         passes ``gravity.tolerance`` with ``free_fitness`` and ``upright_fitness``, the fitness
-        of the free and of the upright refinement: the tilt counts only where it fits better),
+        of the free and of the upright refinement: the tilt counts only where it fits at least as
+        well),
         given a height
         ``height_error`` [m]; and counts.
     """
