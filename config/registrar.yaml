@@ -263,7 +263,9 @@ registrar:
       map_frame: 'map'
       # Direction of gravity (down) in the camera frame as "x,y,z", for a camera fixed on a ground
       # robot (e.g. "0,1,0" for a level optical frame); registration then turns only about the
-      # vertical (see the gravity.* keys). Empty = unknown.
+      # vertical (see the gravity.* keys). It points down: an accelerometer at rest reads up; a
+      # vector pointing up is not caught and can give accepted upside-down answers. Empty =
+      # unknown.
       gravity_in_camera: ''
       # Height of the camera's origin in the map frame along the map's up [m] (its mount height on
       # a ground robot plus the floor's height in the map, e.g. "1.2"); needs
