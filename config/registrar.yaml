@@ -246,6 +246,11 @@ registrar:
       # poses further off are ruled out and the refinement keeps the height given. [m] Range [0,
       # inf].
       height_tolerance: 0.1
+      # A global registration given gravity that passes every check is run again with the gravity
+      # negated; when that answer passes them too and fits the clouds better, the first is rejected
+      # as gravity (the gravity given may point up: an accelerometer reads up at rest). Costs a
+      # second registration per accepted global answer; a guess or a tracked answer skips it.
+      check_sign: false
     # Seed of every random choice (the subsets of the point caps, drawn when a cloud is prepared: a
     # cloud prepared with another seed is refused). Range [0, inf].
     seed: 0

@@ -188,6 +188,31 @@ def test_a_tilt_that_fits_worse_than_upright_is_no_evidence_against_gravity(pair
     assert result.accepted, result.reason
 
 
+def test_the_sign_check_rejects_an_answer_that_the_negated_gravity_beats(pair):
+    """A gravity pointing up (an accelerometer's reading passed as is) gave an answer upside
+    down that passed every check; gravity.check_sign registers again with it negated."""
+    gt = pair.T_target_source
+    down_in_camera = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    plain = Registrar(RegistrarConfig())
+    upside_down = plain.register(pair.source, pair.target, gravity_source=-down_in_camera)
+    rot, _ = relative_motion(upside_down.T_target_source, gt)
+    assert upside_down.accepted and rot > 170   # the failure the check is for
+    checking = plain.replace(**{'gravity.check_sign': True})
+    caught = checking.register(pair.source, pair.target, gravity_source=-down_in_camera)
+    assert not caught.accepted and 'gravity.check_sign' in caught.reason, caught.reason
+    assert caught.info['negated_accepted'] and caught.info['negated_fitness'] > caught.fitness
+    # The right gravity: the negated one fits worse, and the answer stands as without the check.
+    right = checking.register(pair.source, pair.target, gravity_source=down_in_camera)
+    alone = plain.register(pair.source, pair.target, gravity_source=down_in_camera)
+    assert right.accepted and right.info['negated_fitness'] < right.fitness
+    np.testing.assert_array_equal(right.T_target_source, alone.T_target_source)
+    assert right.timings_ms['gravity_sign'] > 0 and 'gravity_sign' not in alone.timings_ms
+    # A guess skips it (the negated gravity would contradict the guess's own tilt).
+    guessed = checking.register(pair.source, pair.target, gravity_source=down_in_camera,
+                                init_T_target_source=gt)
+    assert 'negated_fitness' not in guessed.info
+
+
 def test_a_guess_half_a_metre_off_is_pulled_in_by_the_wide_schedule(pair):
     """The guess gets gates up to 4x the usual one during re-scoring (GUESS_SCHEDULE)."""
     from cross_pcr_ros.core.registrar import GUESS_SCHEDULE

@@ -362,6 +362,12 @@ class GravityConfig:
         "accepted difference between it and the answer's height of the source origin along "
         "the target's up; poses further off are ruled out and the refinement keeps the height "
         'given.', unit='m', low=0.0)
+    check_sign: bool = param(
+        False, 'A global registration given gravity that passes every check is run again with '
+        'the gravity negated; when that answer passes them too and fits the clouds better, the '
+        'first is rejected as gravity (the gravity given may point up: an accelerometer reads '
+        'up at rest). Costs a second registration per accepted global answer; a guess or a '
+        'tracked answer skips it.')
 
 
 @dataclass(frozen=True)

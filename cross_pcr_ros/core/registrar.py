@@ -429,10 +429,39 @@ class Registrar:
         if wide is not None:
             guess_wide = wide.result()
         core = self._match_and_estimate(src, tgt, init, timings, gravity, guess_wide=guess_wide)
+        if (gravity is not None and init is None and core['accepted']
+                and self.config.gravity.check_sign):
+            self._check_gravity_sign(src, tgt, gravity, core, timings)
         if tracked is not None:
             core['info']['track_rejected'] = tracked['reason']
         timings['total'] = (time.perf_counter() - t_start) * 1e3
         return RegistrationResult(timings_ms=timings, **_in_target_frame(core, offset))
+
+    def _check_gravity_sign(self, src: PreparedCloud, tgt: PreparedCloud, gravity: '_Gravity',
+                            core: dict, timings: dict[str, float]) -> None:
+        """``gravity.check_sign``: the registration again under the gravity given negated. When
+        that answer passes the checks too and fits the clouds better (``fitness``), the gravity
+        given points the wrong way, or the view fits better upside down than upright: ``core``
+        (an accepted answer, changed in place) is rejected as ``gravity``. Its time goes to
+        ``timings['gravity_sign']``; ``info['negated_fitness']`` and
+        ``info['negated_accepted']`` say what the negated gravity gave."""
+        tick = time.perf_counter()
+        down = -gravity.source_down
+        negated = replace(gravity, source_down=down,
+                          align=align_vectors(down, gravity.target_down))
+        if src.backend != 'fpfh':
+            # Descriptors levelled with the gravity (the learned backend): levelled again.
+            src = self._described(replace(src, features=None), -down)
+        other = self._match_and_estimate(src, tgt, None, {}, negated)
+        timings['gravity_sign'] = (time.perf_counter() - tick) * 1e3
+        info = core['info']
+        info['negated_fitness'] = float(other['fitness'])
+        info['negated_accepted'] = bool(other['accepted'])
+        if other['accepted'] and other['fitness'] > core['fitness']:
+            core['accepted'] = False
+            core['reason'] = (f'gravity: with the gravity given negated the clouds fit better '
+                              f'(fitness {other["fitness"]:.3f} against {core["fitness"]:.3f}); '
+                              'the gravity given may point up (gravity.check_sign)')
 
     def _track(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
                timings: dict[str, float],

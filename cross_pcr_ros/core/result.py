@@ -92,7 +92,8 @@ class RegistrationResult:
         passes ``gravity.tolerance`` with ``free_fitness`` and ``upright_fitness``, the fitness
         of the free and of the upright refinement: the tilt counts only where it fits at least as
         well),
-        given a height
+        with ``gravity.check_sign`` ``negated_fitness`` and ``negated_accepted`` (what the
+        gravity negated gave), given a height
         ``height_error`` [m]; and counts.
     """
 
