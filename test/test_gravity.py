@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cross_pcr_ros.core import InputError, Registrar, RegistrarConfig
+from cross_pcr_ros.core.errors import RegistrationError
 from cross_pcr_ros.core.geometry import (align_vectors, axis_angle_matrix, relative_motion,
                                          weighted_kabsch)
 from cross_pcr_ros.core.matching import trim_distance
@@ -207,6 +208,22 @@ def test_the_sign_check_rejects_an_answer_that_the_negated_gravity_beats(pair):
     assert right.accepted and right.info['negated_fitness'] < right.fitness
     np.testing.assert_array_equal(right.T_target_source, alone.T_target_source)
     assert right.timings_ms['gravity_sign'] > 0 and 'gravity_sign' not in alone.timings_ms
+    # A second registration that fails leaves the answer as its checks left it, and says so.
+    def failing(*args, **kwargs):
+        raise RegistrationError('descriptors are not finite')
+
+    failed = checking.replace()
+    real = failed._match_and_estimate
+    calls = []
+
+    def first_only(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs) if len(calls) == 1 else failing()
+
+    failed._match_and_estimate = first_only
+    kept = failed.register(pair.source, pair.target, gravity_source=down_in_camera)
+    assert kept.accepted and kept.info['negated_error'] == 'descriptors are not finite'
+    np.testing.assert_array_equal(kept.T_target_source, alone.T_target_source)
     # A guess skips it (the negated gravity would contradict the guess's own tilt).
     guessed = checking.register(pair.source, pair.target, gravity_source=down_in_camera,
                                 init_T_target_source=gt)

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from . import correlative, estimation, matching, parallel
 from .config import RegistrarConfig
-from .errors import ConfigError, InputError, RegistrationError
+from .errors import ConfigError, CrossPCRError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
                        finite_number, MAX_REACH, relative_motion, transform_points, translated,
@@ -449,12 +449,19 @@ class Registrar:
         down = -gravity.source_down
         negated = replace(gravity, source_down=down,
                           align=align_vectors(down, gravity.target_down))
-        if src.backend != 'fpfh':
-            # Descriptors levelled with the gravity (the learned backend): levelled again.
-            src = self._described(replace(src, features=None), -down)
-        other = self._match_and_estimate(src, tgt, None, {}, negated)
-        timings['gravity_sign'] = (time.perf_counter() - tick) * 1e3
         info = core['info']
+        try:
+            if src.backend != 'fpfh':
+                # Descriptors levelled with the gravity (the learned backend): levelled again.
+                src = self._described(replace(src, features=None), -down)
+            other = self._match_and_estimate(src, tgt, None, {}, negated)
+        except CrossPCRError as exc:
+            # The answer stands as the checks left it; that this one did not run is said.
+            info['negated_error'] = str(exc)
+            LOG.warning('gravity.check_sign did not run: %s', exc)
+            return
+        finally:
+            timings['gravity_sign'] = (time.perf_counter() - tick) * 1e3
         info['negated_fitness'] = float(other['fitness'])
         info['negated_accepted'] = bool(other['accepted'])
         if other['accepted'] and other['fitness'] > core['fitness']:

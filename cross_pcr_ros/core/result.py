@@ -92,8 +92,9 @@ class RegistrationResult:
         passes ``gravity.tolerance`` with ``free_fitness`` and ``upright_fitness``, the fitness
         of the free and of the upright refinement: the tilt counts only where it fits at least as
         well),
-        with ``gravity.check_sign`` ``negated_fitness`` and ``negated_accepted`` (what the
-        gravity negated gave), given a height
+        with ``gravity.check_sign``, for an accepted global answer, ``negated_fitness`` and
+        ``negated_accepted`` (what the gravity negated gave; ``negated_error`` where that
+        registration failed), given a height
         ``height_error`` [m]; and counts.
     """
 
