@@ -81,6 +81,25 @@ def drain(node: RegistrarNode, map_points: np.ndarray) -> None:
     until(lambda: node._counters['frames_skipped'] > done, 'the worker to drain')
 
 
+def rig_node(make_node, **params):
+    """A calibrating node given a simulated rig's designed extrinsic, its LiDAR scan (stamp
+    10 s) prepared; returns the node and the recording."""
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.data.synthetic import make_rig_recordings
+
+    rec = make_rig_recordings(3, 1)[0]
+    T = rec.T_target_source
+    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
+    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
+                        'ros.calibration_guess': guess, **params})
+    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+    scan.header.stamp.sec = 10
+    node._on_map(scan)
+    until(lambda: node._prepared is not None, 'the scan')
+    return node, rec
+
+
 class HeldPrepare:
     """Wraps ``registrar.prepare``: each call waits for :meth:`release` (once armed)."""
 
@@ -200,19 +219,9 @@ def test_every_record_request_is_counted(make_node):
 
 
 def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
-    from scipy.spatial.transform import Rotation
+    from cross_pcr_ros.data.synthetic import voxel_downsample
 
-    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
-
-    rec = make_rig_recordings(3, 1)[0]
-    T = rec.T_target_source
-    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
-    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
-                        'ros.calibration_guess': guess})
-    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
-    scan.header.stamp.sec = 10
-    node._on_map(scan)
-    until(lambda: node._prepared is not None, 'the scan')
+    node, rec = rig_node(make_node)
     calibrator = node._calibrator
     estimate = calibrator.estimate
 
@@ -239,21 +248,11 @@ def test_a_reset_is_answered_after_the_extrinsic_file_of_the_recordings_before_i
         make_node, tmp_path, monkeypatch):
     """A ~/reset that comes while the extrinsic is being written waits for the write: once it
     is answered, no file of the recordings it cleared can follow."""
-    from scipy.spatial.transform import Rotation
-
     import cross_pcr_ros.ros.node as node_module
-    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+    from cross_pcr_ros.data.synthetic import voxel_downsample
 
-    rec = make_rig_recordings(3, 1)[0]
-    T = rec.T_target_source
-    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
     out = tmp_path / 'extrinsic.yaml'
-    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
-                        'ros.calibration_guess': guess, 'ros.calibration_file': str(out)})
-    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
-    scan.header.stamp.sec = 10
-    node._on_map(scan)
-    until(lambda: node._prepared is not None, 'the scan')
+    node, rec = rig_node(make_node, **{'ros.calibration_file': str(out)})
     render, seen = node_module.extrinsic_yaml, {}
 
     def reset_during_the_write(*args, **kwargs):
@@ -978,21 +977,11 @@ def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, ma
 def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):
     """It was reported at OK: a monitor watching levels never saw that the file the node
     promises to rewrite was not written."""
-    from scipy.spatial.transform import Rotation
+    from cross_pcr_ros.data.synthetic import voxel_downsample
 
-    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
-
-    rec = make_rig_recordings(3, 1)[0]
-    T = rec.T_target_source
-    guess = ','.join(f'{v:.9f}' for v in [*T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
     folder = tmp_path / 'a_folder'
     folder.mkdir()
-    node = make_node(**{'ros.mode': 'calibrate', 'ros.map_frame': 'lidar',
-                        'ros.calibration_guess': guess, 'ros.calibration_file': str(folder)})
-    scan = xyz_to_pointcloud2(rec.target, frame_id='lidar')
-    scan.header.stamp.sec = 10
-    node._on_map(scan)
-    until(lambda: node._prepared is not None, 'the scan')
+    node, rec = rig_node(make_node, **{'ros.calibration_file': str(folder)})
     node._on_record(Trigger.Request(), Trigger.Response())
     camera = xyz_to_pointcloud2(voxel_downsample(rec.source, 0.02), frame_id='camera')
     camera.header.stamp.sec = 10

@@ -521,8 +521,9 @@ class Registrar:
         upright (and at the height given) when the free refinement leaves them. Returns it and,
         with ``gravity``, what the free refinement says of the gravity given: its tilt from it
         [deg] (how far the clouds alone turn the answer) and, when that passes
-        ``gravity.tolerance``, whether it fits the clouds better than the answer held upright
-        (the acceptance check's evidence against the gravity given)."""
+        ``gravity.tolerance`` and the answer is held upright, the free refinement's fitness,
+        which the acceptance check compares with the answer's own (its evidence against the
+        gravity given)."""
         iterations = self.config.refinement.max_iterations
         free = self._refine(src, tgt, T, iterations=iterations, coarse_to_fine=coarse_to_fine)
         if gravity is None:
@@ -540,8 +541,7 @@ class Registrar:
             # A tilt that fits worse than upright is the refinement wandering along what
             # the view leaves loose, not the clouds contradicting the gravity given (a gravity
             # 10 deg off: the tilted pose fits better, by 1-35 % on tuning views).
-            tilt = _FreeTilt(tilt.deg, self._fitness(src, tgt, free)[0],
-                             self._fitness(src, tgt, held)[0])
+            tilt = _FreeTilt(tilt.deg, self._fitness(src, tgt, free)[0])
         return held, tilt
 
     # -- the chain ----------------------------------------------------------------------------
@@ -1283,10 +1283,13 @@ class Registrar:
             info['gravity_tilt_deg'] = tilt
             if free_tilt is not None:
                 info['free_tilt_deg'] = free_tilt.deg
+                # The clouds turn the answer from the gravity given where the free refinement
+                # tilts it and fits at least as well as the answer held upright (or was not
+                # compared, within the tolerance).
                 if free_tilt.fitness is not None:
                     info['free_fitness'] = free_tilt.fitness
-                    info['upright_fitness'] = free_tilt.upright_fitness
-                if free_tilt.contradicts:
+                    info['upright_fitness'] = fitness
+                if free_tilt.fitness is None or free_tilt.fitness >= fitness:
                     tilt = max(tilt, free_tilt.deg)
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
@@ -1440,18 +1443,10 @@ _AXES = {name: np.eye(3)[i] * (1.0 if sign == '+' else -1.0)
 class _FreeTilt:
     """What the answer refined without gravity says of the gravity given: its tilt from it
     [deg] and, where the answer was held upright against a tilt past ``gravity.tolerance``,
-    the fitness of the free and of the held refinement."""
+    the free refinement's fitness (the answer's own is computed with its other checks)."""
 
     deg: float
     fitness: float | None = None
-    upright_fitness: float | None = None
-
-    @property
-    def contradicts(self) -> bool:
-        """Whether the clouds turn the answer from the gravity given: the free refinement
-        tilts it and fits at least as well as upright (or was not compared, within the
-        tolerance)."""
-        return self.fitness is None or self.fitness >= self.upright_fitness
 
 
 @dataclass(frozen=True)

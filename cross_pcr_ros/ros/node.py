@@ -68,7 +68,7 @@ ever holds a NaN.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import hashlib
 import logging
 import math
@@ -193,6 +193,18 @@ class _Frame:
     received: float  # time.monotonic() at arrival
 
 
+@dataclass(frozen=True)
+class _RefusedMap:
+    """A map the registrar could not prepare: its job (kind, payload, prior epoch), the
+    preparation settings that refused it and its ``_cloud_key`` (None for a file or a scan)."""
+
+    kind: str
+    payload: Any
+    epoch: int
+    preparation: dict
+    key: tuple | None
+
+
 class _Rejected(Exception):
     """A frame is skipped: ``kind`` is the throttling key, ``reason`` the full text."""
 
@@ -294,10 +306,10 @@ class RegistrarNode(Node):
         self._map_stamp: int | None = None   # [ns] of the map message; None for a map file
         self._map_key: tuple | None = None   # what the prepared map message held (_cloud_key)
         self._prepared = None
-        # The last map the registrar could not prepare (kind, payload, epoch, the preparation
-        # settings that refused it, its _cloud_key) and why: a change of the core parameters
-        # that prepares clouds otherwise tries it again (a latched map is not sent twice).
-        self._refused_map: tuple | None = None
+        # The last map the registrar could not prepare, and why: a change of the core
+        # parameters that prepares clouds otherwise tries it again (a latched map is not sent
+        # twice).
+        self._refused_map: _RefusedMap | None = None
         self._map_refusal: str | None = None
         # With ros.map_crop_radius: the map's grid index (built on first use) and the prepared
         # crop around the prior (reused while the prior stays near its centre).
@@ -584,11 +596,11 @@ class RegistrarNode(Node):
                 self._guarded(self._rebuild)
                 refused = self._refused_map
                 if (map_job is None and self._unapplied is None and refused is not None
-                        and self._registrar.preparation() != refused[3]):
+                        and self._registrar.preparation() != refused.preparation):
                     # The preparation changed, perhaps as the refusal advised: the refused
                     # map again (the latest one sent, also when an older map stood in its
                     # stead), with its own prior epoch.
-                    *map_job, map_epoch, _, _ = refused
+                    map_job, map_epoch = (refused.kind, refused.payload), refused.epoch
             if map_job is not None:
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
@@ -666,11 +678,11 @@ class RegistrarNode(Node):
                     self._map_stamp = _stamp_ns(payload.header.stamp)
                     self.get_logger().debug('map unchanged: the prepared one is kept')
                     return
-                if (key is not None and refused is not None and refused[4] == key
-                        and refused[3] == self._registrar.preparation()):
+                if (key is not None and refused is not None and refused.key == key
+                        and refused.preparation == self._registrar.preparation()):
                     # The refused map again, to the same settings: refused as it was, without
                     # decoding and preparing it once more (seconds for a large map).
-                    self._refused_map = (kind, payload, epoch, refused[3], key)
+                    self._refused_map = replace(refused, payload=payload, epoch=epoch)
                     self._map_refusal = refusal
                     self.get_logger().debug('map unchanged: still refused')
                     return
@@ -684,8 +696,8 @@ class RegistrarNode(Node):
         except CrossPCRError as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
             # wrong in itself is not tried again.
-            self._refused_map = ((kind, payload, epoch, self._registrar.preparation(), key)
-                                 if decoded else None)
+            self._refused_map = (_RefusedMap(kind, payload, epoch, self._registrar.preparation(),
+                                             key) if decoded else None)
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
                      'again)' if decoded else '')
