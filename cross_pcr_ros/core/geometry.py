@@ -133,6 +133,14 @@ def finite_number(value: object, name: str, unit: str = 'm') -> float:
     return number
 
 
+def holds_bool(value: object) -> bool:
+    """Whether ``value`` is a boolean or a (nested) list or tuple holding one: numpy reads
+    ``[True, 0, 0]`` as integers, so a dtype check alone does not see it."""
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    return isinstance(value, (list, tuple)) and any(holds_bool(x) for x in value)
+
+
 def unit_vector(vector: np.ndarray) -> np.ndarray:
     """``vector`` divided by its norm, scaled by its largest component first, so that
     components near 1e200 (whose norm overflows to inf) still give their direction.

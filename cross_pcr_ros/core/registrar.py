@@ -46,8 +46,8 @@ from .config import RegistrarConfig
 from .errors import ConfigError, CrossPCRError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
-                       finite_number, MAX_REACH, relative_motion, transform_points, translated,
-                       unit_vector, weighted_kabsch)
+                       finite_number, holds_bool, MAX_REACH, relative_motion, transform_points,
+                       translated, unit_vector, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
                          farthest_point_sampling, largest_planes, normal_degeneracy,
                          open3d_or_none, WORKERS)
@@ -1374,9 +1374,7 @@ def _vector3(value: object, name: str, kind: str = 'a finite 3-vector') -> np.nd
     try:
         v = np.asarray(value)
         # not text, booleans or objects (a list that mixes True with numbers reads as ints)
-        numeric = v.dtype.kind in 'iuf' and not (
-            isinstance(value, (list, tuple))
-            and any(isinstance(x, (bool, np.bool_)) for x in value))
+        numeric = v.dtype.kind in 'iuf' and not holds_bool(value)
         v = v.astype(np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f'{name} must be {kind}, got {value!r}') from exc

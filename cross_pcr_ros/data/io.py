@@ -16,11 +16,11 @@ import codecs
 import json
 import os
 import re
-from typing import Any
 
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.geometry import holds_bool
 from .fields import PointCloudFields, stored_coordinates
 from .pcd import read_pcd, write_pcd
 from .ply import read_ply, write_ply
@@ -407,7 +407,7 @@ def _document_matrix(path: str) -> np.ndarray:
     try:
         matrix = np.array(document)
         kind = matrix.dtype.kind   # text ('1') and booleans are not numbers
-        if kind in 'iu' and _holds_bool(document):
+        if kind in 'iu' and holds_bool(document):
             kind = 'b'   # true among numbers: numpy reads it as 1
         matrix = matrix.astype(np.float64)
     except (TypeError, ValueError, OverflowError) as err:
@@ -416,13 +416,6 @@ def _document_matrix(path: str) -> np.ndarray:
         raise InputError(f'{path}: the transform is not a 4 x 4 list of numbers (it holds '
                          f'{"booleans" if kind == "b" else "text or other values"})')
     return matrix
-
-
-def _holds_bool(document: Any) -> bool:
-    """Whether a nested list holds a boolean anywhere."""
-    if isinstance(document, bool):
-        return True
-    return isinstance(document, (list, tuple)) and any(_holds_bool(x) for x in document)
 
 
 def write_transform(path: str | os.PathLike, T: np.ndarray) -> None:
