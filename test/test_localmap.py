@@ -54,6 +54,35 @@ def test_local_map_reuses_its_crop_until_the_guess_moves():
         local.around(centre + [100.0, 0.0, 0.0])
 
 
+def test_a_local_map_crop_is_described_by_its_first_chain_and_then_kept(monkeypatch):
+    """By default a crop holds its geometry only; the first registration that runs the feature
+    chain describes it, later ones on the same crop reuse that; descriptors=True describes each
+    crop at once. Both give the same answer."""
+    pair = make_well_posed_pair(1)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    guess = pair.T_target_source.copy()
+    guess[:3, 3] += [0.1, -0.1, 0.05]
+    lazy = LocalMap(pair.target, registrar, radius=6.0)
+    eager = LocalMap(pair.target, registrar, radius=6.0, descriptors=True)
+    crop = lazy.around(guess[:3, 3])
+    assert crop.features is None and eager.around(guess[:3, 3]).features is not None
+    encoded = []
+    encode = registrar._extractor.encode
+    monkeypatch.setattr(registrar._extractor, 'encode',
+                        lambda feats: encoded.append(len(feats.levels[0])) or encode(feats))
+    first = registrar.register(pair.source, lazy.around(guess[:3, 3]),
+                               init_T_target_source=guess)
+    second = registrar.register(pair.source, lazy.around(guess[:3, 3]),
+                                init_T_target_source=guess)
+    assert encoded.count(len(crop.dense)) == 1, encoded   # the crop once, the source twice
+    assert len(encoded) == 3
+    reference = registrar.register(pair.source, eager.around(guess[:3, 3]),
+                                   init_T_target_source=guess)
+    for result in (first, second):
+        np.testing.assert_array_equal(result.T_target_source, reference.T_target_source)
+        assert result.accepted == reference.accepted
+
+
 def test_registration_against_a_crop_of_a_tiled_map():
     """The room's map repeated on a grid: only the crop around the guess makes it unique."""
     pair = make_well_posed_pair(1)   # a view that constrains every direction

@@ -247,6 +247,45 @@ def test_tracking_describes_a_raw_target_only_when_the_chain_runs(monkeypatch, s
     assert (result.accepted, result.reason) == (expected.accepted, expected.reason)
 
 
+@pytest.mark.parametrize('seed, tracked', [(1, True), (7, False)])
+def test_a_map_prepared_without_descriptors_is_described_once_when_the_chain_needs_them(
+        monkeypatch, seed, tracked):
+    """prepare(descriptors=False) holds the geometry only. Tracked frames against it compute no
+    descriptors; the first frame that runs the chain describes it, the next ones reuse that (no
+    second description of the map); every answer is the one given the map fully prepared."""
+    source, target, _, guess = tracking_case(seed)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'}))
+    full = registrar.prepare(target)
+    expected = registrar.register(source, full, init_T_target_source=guess)
+    bare = registrar.prepare(target, descriptors=False)
+    assert bare.features is None and full.features is not None
+    np.testing.assert_array_equal(bare.dense, full.dense)
+    encoded = []
+    encode = registrar._extractor.encode
+    monkeypatch.setattr(registrar._extractor, 'encode',
+                        lambda feats: encoded.append(len(feats.levels[0])) or encode(feats))
+    for _ in range(2):
+        result = registrar.register(source, bare, init_T_target_source=guess)
+        assert result.info.get('track', False) is tracked
+        np.testing.assert_array_equal(result.T_target_source, expected.T_target_source)
+        assert (result.accepted, result.reason) == (expected.accepted, expected.reason)
+    map_size = len(bare.dense)
+    # the source's descriptors each time the chain runs, the map's once
+    assert encoded.count(map_size) == (0 if tracked else 1), encoded
+    assert len(encoded) == (0 if tracked else 3), encoded
+    assert bare.features is None   # the prepared cloud itself is as it was (read-only arrays)
+    # Described with the registrar's map up: prepare() with descriptors gives that copy again,
+    # equal to the full preparation's descriptors.
+    described = registrar.prepare(bare)
+    assert described.features is not None
+    np.testing.assert_array_equal(described.features.dense, full.features.dense)
+    np.testing.assert_array_equal(described.features.sparse, full.features.sparse)
+    restricted = registrar.replace(**{'prior.mode': 'restrict'})
+    again = restricted.register(source, bare, init_T_target_source=guess)
+    chain = restricted.register(source, full, init_T_target_source=guess)
+    np.testing.assert_array_equal(again.T_target_source, chain.T_target_source)
+
+
 def test_given_gravity_the_search_runs_without_a_feature_hypothesis(monkeypatch):
     """Given gravity the search's up is measured: when the features make no hypothesis (here
     the dense stage returns none), the search still finds the pose; without gravity there is

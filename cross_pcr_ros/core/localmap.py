@@ -162,12 +162,16 @@ class LocalMap:
     :param reuse_distance: the cached crop is reused while the query centre stays within this
         distance [m] of the crop's centre; default a quarter of ``radius``, and less than it
         (the radius should cover the sensor's range plus this distance).
+    :param descriptors: prepare each crop's descriptors at once; False (default) = its geometry
+        only, described by the first registration that runs the feature chain on it (a tracked
+        frame, ``prior.mode: track``, needs none: a crop change then costs a fraction of the
+        time), and kept so for the crop's next registrations.
     :raises InputError: on a non-positive or infinite radius, a reuse distance outside
         [0, radius), or a crop with too few points.
     """
 
     def __init__(self, points: np.ndarray | MapIndex, registrar: object, *, radius: float,
-                 reuse_distance: float | None = None) -> None:
+                 reuse_distance: float | None = None, descriptors: bool = False) -> None:
         radius = finite_number(radius, 'radius')
         if radius <= 0:
             raise InputError(f'radius must be finite and > 0, got {radius}')
@@ -180,6 +184,7 @@ class LocalMap:
         self.registrar = registrar
         self.radius = float(radius)
         self.reuse_distance = float(reuse)
+        self.descriptors = bool(descriptors)
         # (centre, prepared crop), replaced as one: a thread reading it never pairs one crop's
         # centre with another crop.
         self._cached: tuple[np.ndarray, object] | None = None
@@ -201,7 +206,7 @@ class LocalMap:
         if len(crop) < 3:
             raise InputError(f'the map has {len(crop)} points within {self.radius:g} m of '
                              f'{np.round(centre, 2).tolist()}; is the pose guess in the map?')
-        prepared = self.registrar.prepare(crop, name='map crop')
+        prepared = self.registrar.prepare(crop, name='map crop', descriptors=self.descriptors)
         self._cached = (centre, prepared)
         self.num_prepared += 1
         return prepared

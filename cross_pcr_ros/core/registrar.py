@@ -83,7 +83,10 @@ class PreparedCloud:
         normal is not defined across the ring), zero rows elsewhere.
     :ivar planar: (N_0,) bool, the dense points on the cloud's ``estimation.plane_count``
         largest planes (:func:`~cross_pcr_ros.core.pointcloud.largest_planes`).
-    :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`).
+    :ivar features: per-cloud descriptors (:class:`~cross_pcr_ros.core.features.CloudFeatures`);
+        None for a cloud prepared with ``descriptors=False`` (:meth:`Registrar.prepare`), whose
+        descriptors the first registration that needs them computes, once: the cloud keeps
+        them for the next.
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
     :ivar num_input_points: finite points of the raw input.
     :ivar prepare_ms: preparation wall time [ms].
@@ -100,7 +103,7 @@ class PreparedCloud:
     variation: np.ndarray
     lines: np.ndarray
     planar: np.ndarray
-    features: CloudFeatures | None  # None only inside a registration that has not needed them
+    features: CloudFeatures | None  # None: the geometry only (descriptors=False)
     voxel_size: float
     backend: str
     num_input_points: int
@@ -110,6 +113,8 @@ class PreparedCloud:
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     #: the pyramid.* and features.* settings it was prepared with (:func:`_preparation`)
     settings: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+    #: a cloud without descriptors: the last ``(up, described copy)`` a registrar made of it
+    _memo: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # A prepared map serves many registrations (and the node's crops): its arrays are
@@ -225,7 +230,8 @@ class Registrar:
     def prepare(self, cloud: np.ndarray | PreparedCloud, *,
                 viewpoint: np.ndarray | None = None, name: str = 'cloud',
                 apply_range_gate: bool = False,
-                up: np.ndarray | str | None = 'map') -> PreparedCloud:
+                up: np.ndarray | str | None = 'map',
+                descriptors: bool = True) -> PreparedCloud:
         """Build the pyramid, normals and features of a cloud once.
 
         :param cloud: (N, 3+) points [m] in the cloud's own frame (or an already prepared
@@ -239,13 +245,19 @@ class Registrar:
         :param up: (3,) gravity-up direction in the cloud's frame for gravity-aligned learned
             features; ``'map'`` (default, for maps and targets) = the opposite of
             ``gravity.target_down``; ``None`` = unknown (a source without gravity).
+        :param descriptors: False = the geometry only (pyramid, normals, planes; ``features``
+            None): all that a tracked frame (``prior.mode: track``) needs of its map. The first
+            registration that runs the feature chain against it computes the descriptors and
+            the cloud keeps them for the next (a fraction of the time for a crop that tracking
+            alone may use).
         :raises InputError: on malformed input or too few finite points.
         """
         if isinstance(cloud, PreparedCloud):
             self._check_prepared(cloud, name)
-            return self._described(cloud, up)
-        return self._described(self._geometry(cloud, viewpoint=viewpoint, name=name,
-                                              apply_range_gate=apply_range_gate), up)
+            return self._described(cloud, up) if descriptors else cloud
+        geometry = self._geometry(cloud, viewpoint=viewpoint, name=name,
+                                  apply_range_gate=apply_range_gate)
+        return self._described(geometry, up) if descriptors else geometry
 
     def _geometry(self, cloud: np.ndarray, *, viewpoint: np.ndarray | None, name: str,
                   apply_range_gate: bool) -> PreparedCloud:
@@ -317,7 +329,8 @@ class Registrar:
 
     def _described(self, cloud: PreparedCloud, up: np.ndarray | str | None) -> PreparedCloud:
         """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
-        them."""
+        them, and the copy made last time when it was described before with the same up (a
+        map prepared with ``descriptors=False`` is described once, not per frame)."""
         if cloud.features is not None:
             return cloud
         start = time.perf_counter()
@@ -327,12 +340,19 @@ class Registrar:
             up = -_AXES[self.config.gravity.target_down]
         elif up is not None:
             up = _vector3(up, 'up')
+        key = None if up is None else tuple(float(x) for x in up)
+        memo = cloud._memo
+        made = memo[0] if memo else None   # one read: another thread may replace it
+        if made is not None and made[0] == key:
+            return made[1]
         feats = FeatureInput(levels=cloud.levels, normals=cloud.normals,
                              voxel_size=cloud.voxel_size, up=up)
         features = self._extractor.encode(feats)
         _check_features(self._extractor.name, features.dense, features.sparse)
-        return replace(cloud, features=features,
-                       prepare_ms=cloud.prepare_ms + (time.perf_counter() - start) * 1e3)
+        described = replace(cloud, features=features,
+                            prepare_ms=cloud.prepare_ms + (time.perf_counter() - start) * 1e3)
+        memo[:] = [(key, described)]
+        return described
 
     def register(self, source: np.ndarray | PreparedCloud, target: np.ndarray | PreparedCloud,
                  *, init_T_target_source: np.ndarray | None = None,
@@ -389,10 +409,10 @@ class Registrar:
                              'local origin first')
         tick = time.perf_counter()
         tracking = init is not None and self.config.prior.mode == 'track'
-        if tracking and not isinstance(target, PreparedCloud):
+        if tracking:
             # A tracked answer needs the target's geometry only: its descriptors wait for the
             # chain (the same computation as prepare's, made only when the chain runs).
-            tgt = self._geometry(target, viewpoint=None, name='target', apply_range_gate=False)
+            tgt = self.prepare(target, name='target', descriptors=False)
         else:
             tgt = self.prepare(target, name='target')
         timings['prepare_target'] = (time.perf_counter() - tick) * 1e3
