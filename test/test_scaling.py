@@ -41,7 +41,14 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     assert 'map_crop' in out and 'wrote' in out
     report = json.loads((tmp_path / 'scaling.json').read_text())
     sweeps = {p['sweep'] for p in report['points']}
-    assert sweeps == {'source', 'map_crop', 'map_whole', 'backend', 'rival'}
+    assert sweeps == {'source', 'map_crop', 'map_crop_track', 'map_whole', 'backend', 'rival'}
+    # Tracking against a fresh crop: the same crop, the answer as near the truth.
+    crops = {p['sweep']: p for p in report['points'] if p['sweep'].startswith('map_crop')}
+    assert crops['map_crop_track']['extra']['crop_points'] == \
+        crops['map_crop']['extra']['crop_points'] > 0
+    assert crops['map_crop_track']['accepted'] == 1
+    assert '## Map size, cropped around the guess, tracking' in \
+        (tmp_path / 'scaling.md').read_text()
     # The learned backend on the largest source (without torch it is reported as not
     # measured); an unknown one is reported, not dropped.
     unavailable = report['settings']['unavailable_backends']

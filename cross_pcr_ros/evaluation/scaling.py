@@ -29,6 +29,9 @@ map size
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
     ``crop`` builds a :class:`~cross_pcr_ros.core.MapIndex` once (reported separately) and per
     frame crops a sphere of ``crop_radius`` around the guess, prepares the crop and registers;
+    ``crop_track`` does the same with ``prior.mode=track`` (the node's default): a crop is
+    prepared without its descriptors (:class:`~cross_pcr_ros.core.LocalMap`), which a tracked
+    frame does not need, so a crop change costs less there;
     ``whole`` prepares the whole map per frame, the cost a user pays without cropping (and its
     accuracy: the dense cap then thins the map everywhere).
 
@@ -245,6 +248,7 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
         emit(_point('rival', largest, runs, label=rival))
 
     room = pair.target
+    tracker = registrar.replace(**{'prior.mode': 'track'})
     for size in map_sizes:
         big = _tiled_map(room, int(size))
         start = time.perf_counter()
@@ -257,10 +261,16 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
             local = LocalMap(index, registrar, radius=crop_radius)
             runs.append(_timed(lambda: registrar.register(
                 frame, local.around(guess[:3, 3]), init_T_target_source=guess), gt))
+        crop_points = float(len(index.crop(guess[:3, 3], crop_radius)))
         emit(_point('map_crop', size, runs, extra={'index_build_s': index_s,
                                                    'index_peak_mib': index_mib,
-                                                   'crop_points': float(len(
-                                                       index.crop(guess[:3, 3], crop_radius)))}))
+                                                   'crop_points': crop_points}))
+        runs = []
+        for _ in range(repeats):
+            local = LocalMap(index, tracker, radius=crop_radius)
+            runs.append(_timed(lambda: tracker.register(
+                frame, local.around(guess[:3, 3]), init_T_target_source=guess), gt))
+        emit(_point('map_crop_track', size, runs, extra={'crop_points': crop_points}))
         if size <= whole_limit:
             runs = [_timed(lambda: registrar.register(frame, big, init_T_target_source=guess),
                            gt) for _ in range(max(1, repeats if size <= 1_000_000 else 1))]
@@ -460,6 +470,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         lines.append('')
     for sweep, title in (('source', 'Source size (map prepared once)'),
                          ('map_crop', 'Map size, cropped around the guess'),
+                         ('map_crop_track', 'Map size, cropped around the guess, tracking '
+                          '(`prior.mode=track`, the crop without descriptors)'),
                          ('map_whole', 'Map size, whole map prepared per frame')):
         pts = report.curve(sweep)
         if not pts:
@@ -470,6 +482,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         head = ['points', 'latency [s]', 'peak memory [MiB]', 'RE [deg]', 'TE [m]', 'accepted']
         if sweep == 'map_crop':
             head += ['crop points', 'index build [s]', 'index memory [MiB]']
+        elif sweep == 'map_crop_track':
+            head += ['crop points']
         lines.append('| ' + ' | '.join(head) + ' |')
         lines.append('|' + '---|' * len(head))
         for p in pts:
@@ -480,6 +494,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
                 row += [f'{p.extra.get("crop_points", math.nan):,.0f}',
                         f'{p.extra.get("index_build_s", math.nan):.2f}',
                         f'{p.extra.get("index_peak_mib", math.nan):.0f}']
+            elif sweep == 'map_crop_track':
+                row += [f'{p.extra.get("crop_points", math.nan):,.0f}']
             lines.append('| ' + ' | '.join(row) + ' |')
         lines.append('')
     return '\n'.join(lines)
@@ -494,7 +510,7 @@ def write_plot(report: ScalingReport, path: Path) -> bool:
     panels = (('source', 'source points (map prepared once)'),
               ('map', 'map points'))
     for col, (sweep, label) in enumerate(panels):
-        names = ['source'] if sweep == 'source' else ['map_crop', 'map_whole']
+        names = ['source'] if sweep == 'source' else ['map_crop', 'map_crop_track', 'map_whole']
         for name in names:
             pts = report.curve(name)
             if not pts:
