@@ -188,6 +188,26 @@ def test_a_guess_while_the_map_is_prepared_is_kept_for_it(make_node, map_points)
           and node._prior is None, 'the second map to clear the older guess')
 
 
+def test_a_guess_for_a_waiting_map_stands_when_that_map_is_sent_again(make_node, map_points):
+    """A map server on a timer sends the waiting map again after the user's guess for it: the
+    copy is the same map, and the guess stays meant for it."""
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the first map')
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    node._on_map(map_msg(map_points + np.float32(0.01), sec=2))   # the worker is busy with it
+    assert held.entered.wait(30.0)
+    other = map_points + np.float32(0.02)
+    node._on_map(map_msg(other, sec=3))      # waits for the worker
+    node._on_initial_guess(guess_msg(0.7))   # the user's pose in that map
+    node._on_map(map_msg(other, sec=4))      # the same map again
+    held.release()
+    until(lambda: held.calls == 2 and node._map_job is None and node._prepared is not None
+          and node._map_stamp == 4 * 10**9, 'the waiting map')
+    assert node._prior is not None and node._prior[0, 3] == 0.7 and node._prior_is_guess
+
+
 def test_a_parameter_change_that_comes_with_a_map_is_applied(make_node, map_points):
     node = make_node()
     held = HeldPrepare(node._registrar)

@@ -453,6 +453,19 @@ def test_float64_utm_coordinates_stay_float64_on_request():
     assert pointcloud2_to_xyz(near, large_as_float64=True).dtype == np.float32
 
 
+def test_float64_utm_x_and_y_beside_a_float32_z_stay_float64_on_request():
+    """A map whose x and y are FLOAT64 (UTM) and whose z is FLOAT32: float32 would round x and
+    y to an eighth of a metre or more, so all three come back as float64."""
+    xyz = np.random.default_rng(8).uniform(-5, 5, size=(20, 3)) + [500_000.123, 4_500_000.7, 3.0]
+    msg = make_cloud(structured(xyz, dtype={'names': ['x', 'y', 'z'],
+                                            'formats': ['<f8', '<f8', '<f4']}))
+    wide = pointcloud2_to_xyz(msg, large_as_float64=True)
+    assert wide.dtype == np.float64
+    np.testing.assert_array_equal(wide[:, :2], xyz[:, :2])
+    np.testing.assert_array_equal(wide[:, 2], xyz[:, 2].astype(np.float32))
+    assert pointcloud2_to_xyz(msg).dtype == np.float32            # the default, as before
+
+
 def test_utm_points_are_encoded_as_float64_on_request():
     xyz = np.random.default_rng(6).uniform(-5, 5, size=(30, 3)) + [500_123.4, 4_500_567.8, 1.0]
     rgb = np.random.default_rng(7).integers(0, 256, size=(30, 3), dtype=np.uint8)

@@ -454,8 +454,14 @@ class RegistrarNode(Node):
     def _on_map(self, msg: PointCloud2) -> None:
         with self._cond:
             self._counters['maps_received'] += 1
+            pending = self._map_job
+            # A guess after this map is meant for it. The same map sent again before it was
+            # loaded (a map server on a timer) keeps the epoch of its first copy: a guess sent
+            # between the two copies is meant for it too.
+            if not (pending is not None and pending[0] == 'msg'
+                    and _same_cloud(pending[1], msg)):
+                self._map_epoch = self._prior_epoch
             self._map_job = ('msg', msg)
-            self._map_epoch = self._prior_epoch   # a guess after this map is meant for it
             self._cond.notify_all()
 
     def _on_initial_guess(self, msg: PoseWithCovarianceStamped) -> None:
@@ -716,6 +722,7 @@ class RegistrarNode(Node):
             # before the first map (there was no other map it could belong to): they stand.
             if epoch == self._prior_epoch and not first:
                 self._prior = None
+                self._prior_is_guess = False
                 self._motion.clear()
                 self._consecutive_rejects = 0
             elif first and self._guess_frame and self._guess_frame != self._map_frame:
@@ -904,6 +911,7 @@ class RegistrarNode(Node):
         limit = s.reset_prior_after_rejects
         if limit and self._consecutive_rejects >= limit:
             self._prior = None
+            self._prior_is_guess = False
 
     def _register(self, frame: _Frame, values: dict[str, Any]):
         """Validate and decode a frame, then register it (raises :class:`_Rejected`)."""
@@ -1318,6 +1326,17 @@ class RegistrarNode(Node):
         if suppressed:
             text += f' ({suppressed} similar since the last report)'
         self.get_logger().warning(text)
+
+
+def _same_cloud(a: PointCloud2, b: PointCloud2) -> bool:
+    """Whether two cloud messages hold the same cloud (:func:`_cloud_key`); the digests only
+    when the layouts agree."""
+    if a is b:
+        return True
+    if (a.height, a.width, a.point_step, len(a.data)) != (b.height, b.width, b.point_step,
+                                                          len(b.data)):
+        return False
+    return _cloud_key(a) == _cloud_key(b)
 
 
 def _cloud_key(msg: PointCloud2) -> tuple:

@@ -164,9 +164,10 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
         if view.dtype.fields[axis][0].shape:
             raise PointCloud2Error(f'PointCloud2 field {axis!r} must have count 1')
     dtype = np.float32
-    if (large_as_float64 and all(view.dtype.fields[a][0].itemsize == 8
-                                 and view.dtype.fields[a][0].kind == 'f' for a in 'xyz')
-            and any(reaches_far(view[a]) for a in 'xyz')):
+    wide = [a for a in 'xyz' if view.dtype.fields[a][0].itemsize == 8
+            and view.dtype.fields[a][0].kind == 'f']
+    # Any FLOAT64 axis that reaches far (UTM x and y beside a FLOAT32 z): float32 would round it.
+    if large_as_float64 and any(reaches_far(view[a]) for a in wide):
         dtype = np.float64
     xyz = np.empty(view.shape + (3,), dtype=dtype)
     with np.errstate(over='ignore', invalid='ignore'):
@@ -197,7 +198,8 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
         instead of dropping them.
     :param drop_origin: also treat points exactly at (0, 0, 0) as invalid: drivers such as
         Ouster's and Livox's mark a missing return so, and a depth of 0 means no depth.
-    :param large_as_float64: keep FLOAT64 coordinates as float64 when they reach beyond
+    :param large_as_float64: keep the coordinates as float64 when a FLOAT64 one of them (x and
+        y of a UTM map beside a FLOAT32 z, say) reaches beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM, which float32
         would round to 0.5 m); the registrar takes a local origin for them.
     :returns: (N, 3) float32 (float64 under ``large_as_float64``) finite points in
