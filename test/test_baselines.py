@@ -79,6 +79,32 @@ def test_baselines_on_independently_sampled_copy(easy_case):
         assert result.method == name
 
 
+def test_fgr_runs_the_graduated_non_convexity_down_to_its_gate_in_metres(easy_case,
+                                                                         monkeypatch):
+    """Open3D reads FGR's correspondence distance only with decrease_mu (its default is off),
+    and in units of the clouds' diameter unless use_absolute_scale: the baseline sets both, so
+    its 0.5-voxel gate is a gate in metres that the optimisation reaches."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    made = []
+    real = reg.FastGlobalRegistrationOption
+
+    def recording(**kwargs):
+        option = real(**kwargs)
+        made.append(option)
+        return option
+
+    monkeypatch.setattr(reg, 'FastGlobalRegistrationOption', recording)
+    source, T, rng = easy_case
+    result = baselines.fgr(source, metrics.transform_points(T, _scene(rng)), voxel_size=0.05)
+    (option,) = made
+    assert option.decrease_mu and option.use_absolute_scale
+    assert option.maximum_correspondence_distance == pytest.approx(0.025)
+    re, te = metrics.transform_errors(result.T_target_source, T)
+    assert re < 4.0 and te < 0.08, (re, te)
+
+
 def test_a_target_prepared_once_gives_the_same_answer(easy_case):
     source, T, rng = easy_case
     target = metrics.transform_points(T, _scene(rng))

@@ -223,14 +223,17 @@ def fgr(source: np.ndarray, target: np.ndarray | PreparedFPFH, *, voxel_size: fl
     :param target: (M, 3) target points, target frame [m], or a :class:`PreparedFPFH` of them
         (as in :func:`fpfh_ransac`).
     :param voxel_size: downsampling voxel [m]; the normal radius is 2x, the FPFH radius 5x, the
-        FGR correspondence distance 0.5x.
+        FGR correspondence distance 0.5x (in metres, ``use_absolute_scale``), the end of the
+        graduated non-convexity of the FGR paper (``decrease_mu``: without it, Open3D's
+        default, the scale stays where it starts and the correspondence distance is not used).
     :param iterations: FGR iterations.
     :param seed: seed of Open3D's random generator (``None`` leaves it alone).
     """
     o3d, start, src, src_fpfh, tgt, tgt_fpfh = _start(source, target, voxel_size, seed)
     reg = o3d.pipelines.registration
     option = reg.FastGlobalRegistrationOption(
-        maximum_correspondence_distance=0.5 * voxel_size, iteration_number=int(iterations))
+        maximum_correspondence_distance=0.5 * voxel_size, iteration_number=int(iterations),
+        decrease_mu=True, use_absolute_scale=True)
     result = reg.registration_fgr_based_on_feature_matching(src, tgt, src_fpfh, tgt_fpfh, option)
     elapsed = time.perf_counter() - start
     return _result('fgr', result, elapsed, src, tgt, src_fpfh, tgt_fpfh, seed)

@@ -656,8 +656,9 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
                            "describes a coarser level with radii of "
                            f'{(config or RegistrarConfig()).features.normal_radius:g} and '
                            f'{(config or RegistrarConfig()).features.feature_radius:g} voxels.',
-        'fgr': f'Open3D Fast Global Registration on the same FPFH ({o3d_common}), gate 0.5v, 64 '
-               'iterations.',
+        'fgr': f'Open3D Fast Global Registration on the same FPFH ({o3d_common}), the '
+               "paper's graduated non-convexity (`decrease_mu`) down to a gate of 0.5v in "
+               'metres (`use_absolute_scale`), 64 iterations.',
         'o3d_icp': f'Open3D point-to-plane ICP from the guess: voxel v, target normals within 2v '
                    f'(30 nn), {gates}, {bl.STAGE_ITERATIONS} iterations per gate.',
         'o3d_gicp': "Open3D generalized ICP from the guess: voxel v, Open3D's default "
