@@ -107,10 +107,9 @@ def test_quick_bench_writes_a_complete_json(quick_run):
                 assert record['time_s'] is not None and record['time_s'] > 0
                 assert record['rotation_error_deg'] is not None
                 assert record['peak_memory_mib'] is not None and record['peak_memory_mib'] >= 0
-            # The local refiner has no correspondences; the registrar's IR is its own.
+            # The local refiner has no correspondences; the registrar's IR sel. is a share.
             assert pair['methods']['o3d_icp']['inlier_ratio'] is None
-            assert pair['methods']['cross_pcr']['selected_inlier_ratio'] == pytest.approx(
-                pair['methods']['cross_pcr']['inlier_ratio'])
+            assert 0 <= pair['methods']['cross_pcr']['selected_inlier_ratio'] <= 1
         all_pairs = dataset['subsets']['all']
         assert all_pairs['num_pairs'] == dataset['num_pairs']
         for method, summary in all_pairs['methods'].items():
@@ -730,3 +729,30 @@ def test_the_memory_method_says_whether_the_kernel_mark_took_part():
     assert 'VmHWM reset per call' in PeakMemory.describe(True)
     refused = PeakMemory.describe(False)
     assert 'refused the reset' in refused and 'reset per call' not in refused
+
+
+def test_ir_sel_of_the_registrar_is_the_ir_of_the_correspondences_its_answer_agrees_with():
+    """IR sel.: of the registrar's final correspondences, those within the inlier distance under
+    its answer, judged under the ground truth (computed here from the residuals directly)."""
+    from cross_pcr_ros.core import Registrar
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+
+    pair = make_well_posed_pair(1)
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    guess = bench.perturbed_guess(pair.T_target_source, 'ir-sel')
+    result = registrar.register(pair.source, pair.target, init_T_target_source=guess)
+    src, tgt = result.correspondences_source, result.correspondences_target
+    assert len(src) > 100
+
+    def residual(T):
+        return np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - tgt, axis=1)
+
+    cfg = registrar.config
+    agree = residual(result.T_target_source) < cfg.acceptance.inlier_distance * \
+        cfg.pyramid.voxel_size
+    true = residual(pair.T_target_source) < metrics.INLIER_THRESHOLD
+    assert agree.sum() > 10 and not agree.all()
+    ir, selected = bench.registrar_inlier_ratios(result, pair.T_target_source)
+    assert ir == pytest.approx(true.mean())
+    assert selected == pytest.approx(true[agree].mean())
+    assert selected > ir

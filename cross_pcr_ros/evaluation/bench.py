@@ -284,7 +284,8 @@ class BenchRecord(PairRecord):
     :ivar peak_memory_mib: peak resident memory of the process during the call above its level
         just before [MiB] (:class:`PeakMemory`).
     :ivar selected_inlier_ratio: IR of the correspondences the estimate rests on: the
-        registrar's final ones, RANSAC's inlier matches; ``nan`` for other methods.
+        registrar's final ones that its answer agrees with (:func:`registrar_inlier_ratios`),
+        RANSAC's inlier matches; ``nan`` for other methods.
     """
 
     peak_memory_mib: float = math.nan
@@ -1087,10 +1088,10 @@ class _Runner:
             LOG.exception('%s on %s failed', method, pair.name)
             return _failure(pair, method, f'error: {type(exc).__name__}: {exc}',
                             time.perf_counter() - start, False, memory.peak_mib)
-        ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
-                                  pair.T_target_source)
+        ir, selected = registrar_inlier_ratios(result, pair.T_target_source)
         return _score(pair, method, result.T_target_source, ir, result.num_correspondences,
-                      bool(result.accepted), str(result.reason), elapsed, memory.peak_mib, ir)
+                      bool(result.accepted), str(result.reason), elapsed, memory.peak_mib,
+                      selected)
 
     def _run_baseline(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         from . import baselines
@@ -1145,6 +1146,18 @@ class _Runner:
         if key not in self._registrars:
             self._registrars[key] = Registrar(self.base.replace(**overrides))
         return self._registrars[key]
+
+
+def registrar_inlier_ratios(result: Any, T_gt: np.ndarray) -> tuple[float, float]:
+    """IR and IR sel. of a :class:`~cross_pcr_ros.core.RegistrationResult` under the ground
+    truth ``T_gt`` (4, 4): the IR of all its final correspondences (the dense members of every
+    correspondence group), and of those its answer agrees with (``inlier_mask``: within the
+    inlier distance under the answer, as RANSAC's inlier matches are under its answer); 0 where
+    there are none (an answer of the correlative search rests on no feature match)."""
+    src, tgt = result.correspondences_source, result.correspondences_target
+    mask = np.asarray(result.inlier_mask, dtype=bool)
+    return (metrics.inlier_ratio(src, tgt, T_gt),
+            metrics.inlier_ratio(src[mask], tgt[mask], T_gt))
 
 
 def summarize_method(method: str, records: Sequence[BenchRecord | PairRecord], *,
@@ -1534,7 +1547,9 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'within the inlier distance); FPFH baselines: '
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
         f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
-        "correspondences the answer rests on: the registrar's final ones, RANSAC's inlier "
+        "correspondences the answer rests on: the registrar's final ones that its answer "
+        'agrees with (within its inlier distance under the answer, `inlier_mask`; 0 where '
+        'none does, as for an answer of the correlative search alone), RANSAC\'s inlier '
         'matches (its nearest-FPFH matches of every source point, not a subset, within its '
         'inlier distance under its answer; for `fpfh_ransac_icp` the answer of its RANSAC '
         "stage, before the ICP; not Open3D's `correspondence_set`, which pairs every source "
