@@ -1549,7 +1549,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'share of pairs with IR > {100 * metrics.FMR_THRESHOLD:g} %. IR sel.: IR of the '
         "correspondences the answer rests on: the registrar's final ones that its answer "
         'agrees with (within its inlier distance under the answer, `inlier_mask`; 0 where '
-        'none does, as for an answer of the correlative search alone), RANSAC\'s inlier '
+        "none does, as for an answer of the correlative search alone), RANSAC's inlier "
         'matches (its nearest-FPFH matches of every source point, not a subset, within its '
         'inlier distance under its answer; for `fpfh_ransac_icp` the answer of its RANSAC '
         "stage, before the ICP; not Open3D's `correspondence_set`, which pairs every source "
