@@ -164,3 +164,21 @@ def test_right_counts_the_repeats_right_on_their_own():
     point = scaling._point('rival', 274_411, runs, label='fpfh_ransac')
     assert (point.rotation_error_deg, point.translation_error_m) == (2.0, 0.2)
     assert point.right == 1 and point.repeats == 3
+
+
+def test_growth_is_the_least_squares_log_log_slope_through_every_size():
+    def point(size, latency):
+        return scaling.Point('source', size, latency, 1.0, 0.1, 0.01, 1, 1)
+
+    # Linear time: slope 1. Otherwise the fit through every point, not the ends' ratio.
+    linear = scaling.ScalingReport([point(n, 1e-5 * n) for n in (1000, 10_000, 100_000)], {}, {})
+    assert linear.growth('source') == pytest.approx(1.0)
+    bump = scaling.ScalingReport([point(1000, 1.0), point(10_000, 4.0), point(100_000, 1.0)],
+                                 {}, {})
+    expected = np.polyfit(np.log([1000, 10_000, 100_000]), np.log([1.0, 4.0, 1.0]), 1)[0]
+    assert bump.growth('source') == pytest.approx(expected) == pytest.approx(0.0)
+    steep = scaling.ScalingReport([point(1000, 1.0), point(10_000, 4.0), point(100_000, 4.0)],
+                                  {}, {})
+    assert steep.growth('source') == pytest.approx(
+        np.polyfit(np.log([1e3, 1e4, 1e5]), np.log([1.0, 4.0, 4.0]), 1)[0])
+    assert math.isnan(scaling.ScalingReport([point(1000, 1.0)], {}, {}).growth('source'))

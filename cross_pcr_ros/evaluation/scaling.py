@@ -38,8 +38,8 @@ map size
 Memory is the peak resident set size above the level just before the call, measured as in the
 benchmark suite (:class:`~cross_pcr_ros.evaluation.bench.PeakMemory`); it includes everything
 the call allocates (NumPy, SciPy and Open3D buffers), not only Python objects. The growth
-exponent of a curve is the slope of log(latency) over log(size) between its first and last point
-(1 = linear).
+exponent of a curve is the least-squares slope of log(latency) over log(size) through all of
+its points (1 = linear).
 """
 
 from __future__ import annotations
@@ -123,13 +123,16 @@ class ScalingReport:
         return [p for p in self.points if p.sweep == sweep]
 
     def growth(self, sweep: str) -> float:
-        """log-log slope of latency over size between the first and last point."""
-        pts = self.curve(sweep)
+        """Least-squares slope of log(latency) over log(size) through every point of the
+        sweep (1 = linear), not only its two ends (whose ratio one slow or fast end would
+        decide)."""
+        pts = [p for p in self.curve(sweep) if p.latency_s > 0 and p.size > 0]
         # Sweeps of one size (the backends, the rivals) have no growth.
-        if len(pts) < 2 or pts[0].latency_s <= 0 or pts[-1].size == pts[0].size:
+        if len({p.size for p in pts}) < 2:
             return math.nan
-        return (math.log(pts[-1].latency_s / pts[0].latency_s)
-                / math.log(pts[-1].size / pts[0].size))
+        x = np.log([p.size for p in pts])
+        y = np.log([p.latency_s for p in pts])
+        return float(np.polyfit(x, y, 1)[0])
 
     def to_dict(self) -> dict[str, Any]:
         return {'settings': self.settings, 'environment': self.environment,
@@ -397,7 +400,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         f'{env.get("load_average")}',
         f'- frame: synthetic seed {s["seed"]}, {s["frame_points"]} points (640 x 480); '
         f'guess {s["guess_offset"]} off the truth, `prior.mode=restrict`; '
-        f'{s["repeats"]} repeats per size, medians',
+        f'{s["repeats"]} repeats per size, medians (a whole map beyond 1,000,000 points '
+        'once)',
         f'- maps: copies of one room\'s 16-beam LiDAR map ({s["room_map_points"]} points) on a '
         f'grid; crop radius {s["crop_radius_m"]} m around the guess', '',
     ]
@@ -477,8 +481,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         if not pts:
             continue
         lines += [f'## {title}', '',
-                  f'Growth exponent of the latency (log-log slope, 1 = linear): '
-                  f'{report.growth(sweep):.2f}', '']
+                  f'Growth exponent of the latency (least-squares log-log slope through every '
+                  f'size, 1 = linear): {report.growth(sweep):.2f}', '']
         head = ['points', 'latency [s]', 'peak memory [MiB]', 'RE [deg]', 'TE [m]', 'accepted']
         if sweep == 'map_crop':
             head += ['crop points', 'index build [s]', 'index memory [MiB]']
