@@ -515,8 +515,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
         inlier = np.tile(np.asarray(result.inlier_mask, dtype=bool), 2)
         colors = np.where(inlier[:, None], INLIER_COLOR, OUTLIER_COLOR)
         _parent(args.correspondences)
-        write_point_cloud(args.correspondences, ends.astype(np.float32),
-                          colors=colors.astype(np.float32))
+        # float64 ends beyond 1e4 m (a map in UTM) are written in float64, others in float32
+        write_point_cloud(args.correspondences, ends, colors=colors.astype(np.float32))
         _log.info('wrote %s (%d correspondences)', args.correspondences, len(src))
     return 0
 

@@ -739,3 +739,37 @@ def test_a_text_output_is_the_old_file_or_the_new_one_never_half(tmp_path, monke
     io_module.write_text_whole(path, '{"new": true}\n')
     assert path.read_text() == '{"new": true}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ['result.json']
+
+
+@pytest.mark.parametrize('name', ['map.ply', 'map.pcd', 'map.npy', 'map.xyz', 'map.csv',
+                                  'ascii.pcd', 'packed.pcd'])
+@pytest.mark.parametrize('coloured', [False, True])
+def test_utm_coordinates_are_written_in_float64_and_read_back_exactly(tmp_path, name, coloured):
+    """A float64 map in UTM (500 km, 4500 km): float32 would round it by up to 0.25 m. Every
+    format writes it in float64 and reads it back to the bit; near the origin, float32 as
+    before."""
+    rng = np.random.default_rng(11)
+    xyz = rng.uniform(-20, 20, (200, 3)) + [500_123.456, 4_500_789.012, 105.5]
+    rgb = rng.integers(0, 256, (200, 3), dtype=np.uint8) if coloured else None
+    kind = {'ascii.pcd': 'ascii', 'packed.pcd': 'binary_compressed'}.get(name, 'binary')
+    path = tmp_path / name
+    write_point_cloud(path, xyz, rgb, pcd_data=kind)
+    cloud = read_point_cloud_fields(path)
+    assert cloud.xyz.dtype == np.float64
+    np.testing.assert_array_equal(cloud.xyz, xyz)
+    np.testing.assert_array_equal(read_point_cloud(path), xyz)
+    if coloured:
+        np.testing.assert_array_equal(cloud.colors, rgb)
+    near = tmp_path / ('near-' + name)
+    write_point_cloud(near, xyz - xyz.mean(axis=0), rgb, pcd_data=kind)
+    back = read_point_cloud(near)
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, (xyz - xyz.mean(axis=0)).astype(np.float32))
+
+
+def test_integer_utm_coordinates_are_written_exactly(tmp_path):
+    xyz = np.array([[500_123, 4_500_789, 105], [500_124, 4_500_790, 106]] * 5, dtype=np.int64)
+    write_point_cloud(tmp_path / 'map.ply', xyz)
+    np.testing.assert_array_equal(read_point_cloud(tmp_path / 'map.ply'), xyz)
+    with pytest.raises(InputError, match='real numbers'):
+        write_point_cloud(tmp_path / 'bad.ply', xyz.astype(complex))

@@ -20,7 +20,7 @@ import re
 import numpy as np
 
 from ..core.errors import InputError
-from ..core.geometry import holds_bool
+from ..core.geometry import holds_bool, reaches_far
 from .fields import PointCloudFields, stored_coordinates
 from .pcd import read_pcd, write_pcd
 from .ply import read_ply, write_ply
@@ -230,9 +230,13 @@ def _as_points(path: str, points: np.ndarray) -> np.ndarray:
     arr = np.asarray(points)
     if arr.ndim not in (2, 3) or arr.shape[-1] != 3:
         raise InputError(f'{path}: points must be (N, 3) or (H, W, 3), got shape {arr.shape}')
-    if not np.issubdtype(arr.dtype, np.number):
-        raise InputError(f'{path}: points must be numeric, got dtype {arr.dtype}')
-    return np.ascontiguousarray(arr, dtype=np.float32)
+    if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise InputError(f'{path}: points must be real numbers, got dtype {arr.dtype}')
+    # float64 (or integer) coordinates beyond LARGE_COORDINATE (a map in UTM) are written in
+    # float64: float32 would round them by up to a quarter metre at 4,500 km.
+    exact = arr.dtype.kind in 'iu' or (arr.dtype.kind == 'f' and arr.dtype.itemsize >= 8)
+    wide = exact and reaches_far(arr)
+    return np.ascontiguousarray(arr, dtype=np.float64 if wide else np.float32)
 
 
 def _as_colors(path: str, colors: np.ndarray | None, lead: tuple[int, ...]) -> np.ndarray | None:
@@ -265,8 +269,11 @@ def write_point_cloud(path: str | os.PathLike, points: np.ndarray,
       (comma separated for ``.csv``).
 
     :param path: the output path.
-    :param points: (N, 3) or (H, W, 3) coordinates [m], converted to float32. Only ``.pcd`` and
-        ``.npy`` keep an (H, W) layout; other formats flatten it.
+    :param points: (N, 3) or (H, W, 3) coordinates [m], written as float32; float64 or integer
+        coordinates beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM)
+        as float64 (``double`` in PLY, size 8 in PCD, 17 digits in text), which
+        :func:`read_point_cloud` reads back exactly. Only ``.pcd`` and ``.npy`` keep an (H, W)
+        layout; other formats flatten it.
     :param colors: RGB with the leading shape of ``points``: uint8, or float in [0, 1].
     :param pcd_data: PCD data kind: ``binary``, ``ascii`` or ``binary_compressed``.
     :raises InputError: unknown extension, wrong shapes or colour range.
@@ -280,11 +287,11 @@ def write_point_cloud(path: str | os.PathLike, points: np.ndarray,
     elif ext == '.ply':
         write_ply(path, xyz.reshape(-1, 3), None if rgb is None else rgb.reshape(-1, 3))
     elif ext == '.npy':
-        table = xyz if rgb is None else np.concatenate([xyz, rgb.astype(np.float32)], axis=-1)
+        table = xyz if rgb is None else np.concatenate([xyz, rgb.astype(xyz.dtype)], axis=-1)
         _save_npy(path, table)
     else:
+        fmt = ['%.17g' if xyz.dtype == np.float64 else '%.9g'] * 3
         table = xyz.reshape(-1, 3).astype(np.float64)
-        fmt = ['%.9g'] * 3
         if rgb is not None:
             table = np.concatenate([table, rgb.reshape(-1, 3).astype(np.float64)], axis=1)
             fmt += ['%d'] * 3

@@ -274,8 +274,8 @@ def write_pcd(path: str | os.PathLike, xyz: np.ndarray, colors: np.ndarray | Non
     """Write a PCD file with fields ``x y z`` (and ``rgb`` when colours are given).
 
     :param path: the output ``.pcd`` path.
-    :param xyz: (N, 3), or (H, W, 3) for an organised cloud, float32 coordinates [m]; NaN marks
-        a missing point and is written as is.
+    :param xyz: (N, 3), or (H, W, 3) for an organised cloud, float32 coordinates [m] (float64
+        ones are written with size 8); NaN marks a missing point and is written as is.
     :param colors: uint8 RGB with the leading shape of ``xyz`` plus (3,), or None.
     :param data: ``ascii``, ``binary`` or ``binary_compressed``.
     """
@@ -283,17 +283,19 @@ def write_pcd(path: str | os.PathLike, xyz: np.ndarray, colors: np.ndarray | Non
     if data not in _DATA_KINDS:
         raise InputError(f'{path}: unknown PCD data kind {data!r} (expected one of '
                          f'{", ".join(_DATA_KINDS)})')
-    xyz = np.asarray(xyz, dtype=np.float32)
+    xyz = np.asarray(xyz)
+    xyz = xyz.astype(np.float64 if xyz.dtype == np.float64 else np.float32, copy=False)
     height, width = xyz.shape[:2] if xyz.ndim == 3 else (1, xyz.shape[0])
     flat = xyz.reshape(-1, 3)
     columns = [('x', flat[:, 0]), ('y', flat[:, 1]), ('z', flat[:, 2])]
     if colors is not None:
         columns.append(('rgb', _pack_colors(np.asarray(colors).reshape(-1, 3))))
     names = ' '.join(name for name, _ in columns)
+    kinds = [f'<f{c.dtype.itemsize}' for _, c in columns]
     header = ('# .PCD v0.7 - Point Cloud Data file format\n'
               'VERSION 0.7\n'
               f'FIELDS {names}\n'
-              f'SIZE {" ".join("4" for _ in columns)}\n'
+              f'SIZE {" ".join(k[-1] for k in kinds)}\n'
               f'TYPE {" ".join("F" for _ in columns)}\n'
               f'COUNT {" ".join("1" for _ in columns)}\n'
               f'WIDTH {width}\n'
@@ -303,16 +305,18 @@ def write_pcd(path: str | os.PathLike, xyz: np.ndarray, colors: np.ndarray | Non
               f'DATA {data}\n').encode('ascii')
     if data == 'ascii':
         table = np.stack([c for _, c in columns], axis=1)
-        fmt = ['%.9g'] * 3 + (['%.9g'] if colors is not None else [])
+        fmt = (['%.17g' if flat.dtype == np.float64 else '%.9g'] * 3
+               + (['%.9g'] if colors is not None else []))
         lines = [' '.join(f % v for f, v in zip(fmt, row)) for row in table.tolist()]
         body = ('\n'.join(lines) + '\n').encode('ascii') if lines else b''
     elif data == 'binary':
-        record = np.empty(flat.shape[0], dtype=[(name, '<f4') for name, _ in columns])
+        record = np.empty(flat.shape[0], dtype=[(name, k) for (name, _), k in zip(columns, kinds)])
         for name, column in columns:
             record[name] = column
         body = record.tobytes()
     else:
-        raw = b''.join(np.ascontiguousarray(c, dtype='<f4').tobytes() for _, c in columns)
+        raw = b''.join(np.ascontiguousarray(c, dtype=k).tobytes()
+                       for (_, c), k in zip(columns, kinds))
         packed = lzf_compress(raw)
         body = np.array([len(packed), len(raw)], dtype='<u4').tobytes() + packed
     with open(path, 'wb') as f:

@@ -181,12 +181,14 @@ def write_ply(path: str | os.PathLike, xyz: np.ndarray,
     """Write a binary little-endian PLY with float ``x y z`` and optional uchar ``red green blue``.
 
     :param path: the output ``.ply`` path.
-    :param xyz: (N, 3) float32 coordinates [m].
+    :param xyz: (N, 3) float32 coordinates [m]; float64 ones are written as ``double``.
     :param colors: (N, 3) uint8 RGB, or None.
     """
     path = os.fspath(path)
-    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
-    props = [('x', '<f4'), ('y', '<f4'), ('z', '<f4')]
+    xyz = np.asarray(xyz)
+    coordinate = '<f8' if xyz.dtype == np.float64 else '<f4'
+    xyz = xyz.astype(coordinate[1:], copy=False).reshape(-1, 3)
+    props = [('x', coordinate), ('y', coordinate), ('z', coordinate)]
     if colors is not None:
         props += [('red', 'u1'), ('green', 'u1'), ('blue', 'u1')]
     record = np.empty(xyz.shape[0], dtype=props)
@@ -197,7 +199,8 @@ def write_ply(path: str | os.PathLike, xyz: np.ndarray,
         for i, name in enumerate(('red', 'green', 'blue')):
             record[name] = rgb[:, i]
     header = ['ply', 'format binary_little_endian 1.0', f'element vertex {xyz.shape[0]}']
-    header += [f'property {"float" if t == "<f4" else "uchar"} {n}' for n, t in props]
+    kinds = {'<f4': 'float', '<f8': 'double', 'u1': 'uchar'}
+    header += [f'property {kinds[t]} {n}' for n, t in props]
     header.append('end_header')
     with open(path, 'wb') as f:
         f.write(('\n'.join(header) + '\n').encode('ascii'))
