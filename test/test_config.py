@@ -137,3 +137,10 @@ def test_a_word_a_parameter_file_reads_as_a_boolean_is_refused_with_the_way_out(
         RegistrarConfig.from_yaml(path)
     path.write_text("dense:\n  second_order: 'off'\n")
     assert RegistrarConfig.from_yaml(path).dense.second_order == 'off'
+
+
+def test_an_integer_beyond_the_float_range_is_a_config_error():
+    with pytest.raises(ConfigError, match='pyramid.voxel_size must be finite'):
+        RegistrarConfig.from_flat({'pyramid.voxel_size': 10**400})
+    with pytest.raises(ConfigError, match='prior.translation_radius must be finite'):
+        RegistrarConfig().replace(**{'prior.translation_radius': 10**400})

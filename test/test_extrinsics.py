@@ -415,3 +415,15 @@ def test_zero_weight_samples_neither_start_nor_gate_the_mean():
         np.testing.assert_array_equal(weighted.used[:6], alone.used, err_msg=str(trial))
         assert (weighted.rotation_gate_deg, weighted.translation_gate_m) == pytest.approx(
             (alone.rotation_gate_deg, alone.translation_gate_m), rel=1e-12)
+
+
+def test_one_dominant_weight_gives_no_standard_error():
+    """Kish's effective count of weights (1e9, 1e-9, 1e-9) rounds to 1: one sample in effect,
+    whose mean has no standard error (it was a division by zero)."""
+    steps = [np.eye(4) for _ in range(3)]
+    steps[1][0, 3], steps[2][1, 3] = 1e-3, 1e-3
+    average = average_extrinsic(steps, weights=[1e9, 1e-9, 1e-9])
+    assert average.rotation_standard_error_deg is None
+    assert average.translation_standard_error_m is None
+    even = average_extrinsic(steps)
+    assert even.translation_standard_error_m > 0

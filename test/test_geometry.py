@@ -200,3 +200,11 @@ def test_an_infinite_value_does_not_make_a_cloud_far():
     assert not reaches_far(np.array([[1.0, 2.0, np.inf], [np.nan, 0.0, 0.0]]))
     assert reaches_far(np.array([[1.0, 2.0, np.inf], [2e4, 0.0, 0.0]]))
 
+
+
+@pytest.mark.parametrize('bad', [np.eye(4).astype(str), np.eye(4, dtype=bool),
+                                 np.eye(4) + 0j, [[True, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                                   [0, 0, 0, 1]]])
+def test_a_transform_of_text_booleans_or_complex_numbers_is_refused(bad):
+    with pytest.raises(InputError, match='real numbers'):
+        as_transform(bad, 'init_T_target_source')

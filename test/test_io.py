@@ -773,3 +773,14 @@ def test_integer_utm_coordinates_are_written_exactly(tmp_path):
     np.testing.assert_array_equal(read_point_cloud(tmp_path / 'map.ply'), xyz)
     with pytest.raises(InputError, match='real numbers'):
         write_point_cloud(tmp_path / 'bad.ply', xyz.astype(complex))
+
+
+def test_an_integer_npy_in_utm_is_read_exactly_and_a_complex_transform_is_refused(tmp_path):
+    xyz = np.array([[500_123, 4_500_789, 105], [500_124, 4_500_790, 106]] * 5, dtype=np.int64)
+    np.save(tmp_path / 'map.npy', xyz)
+    back = read_point_cloud(tmp_path / 'map.npy')
+    assert back.dtype == np.float64
+    np.testing.assert_array_equal(back, xyz)
+    np.save(tmp_path / 'T.npy', np.eye(4) + 0j)
+    with pytest.raises(InputError, match='real numbers'):
+        read_transform(tmp_path / 'T.npy')

@@ -189,3 +189,17 @@ def test_evaluate_downsamples_a_utm_target_about_its_origin(demo_pair, tmp_path)
     (record,) = report.cross_pcr.records
     assert record.T_target_source is not None, record.reason   # not refused as float32
     assert record.rotation_error_deg < 15.0 and record.translation_error < 0.3, record
+
+
+def test_the_range_gate_of_a_far_cloud_is_measured_from_its_frames_origin():
+    """prepare(apply_range_gate=True) gates by the distance from the cloud's frame origin, not
+    from the local origin a UTM cloud is kept about: a map 4500 km out has no point within
+    3 m of its frame's origin."""
+    from cross_pcr_ros.core import RegistrarConfig
+
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-4, 4, (20_000, 3)) + [500_000.0, 4_500_000.0, 100.0]
+    registrar = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 3.0}))
+    with pytest.raises(InputError, match='outside pyramid.min_range / max_range'):
+        registrar.prepare(cloud, apply_range_gate=True)
+    assert registrar.prepare(cloud).num_input_points == len(cloud)

@@ -195,3 +195,12 @@ def test_a_float64_crop_centre_is_not_rounded_to_float32():
     index = MapIndex(whole)
     assert index.points.dtype == np.float64
     np.testing.assert_array_equal(index.crop([300_000.0, 0.0, 0.0], 5.0), [[300_003, 0, 0]])
+
+
+def test_crop_arguments_that_are_not_numbers_are_input_errors(big_cloud):
+    index = MapIndex(big_cloud[:1000])
+    for centre, radius in (('abc', 1.0), ((0.0, 0.0, 0.0), '1'), ((0.0, 0.0, 0.0), None)):
+        with pytest.raises(InputError, match='crop'):
+            index.crop(centre, radius)
+    with pytest.raises(InputError, match='cell_size'):
+        MapIndex(big_cloud[:1000], cell_size='2')

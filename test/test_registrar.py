@@ -599,3 +599,22 @@ def test_support_counts_correspondence_groups_not_the_guess(monkeypatch):
     alone = registrar.register(source, tgt, init_T_target_source=gt)
     assert success(alone, gt, 5.0, 0.1), alone.reason
     assert alone.num_hypotheses == 1 and alone.info['support'] == 0
+
+
+def test_a_pickled_prepared_cloud_stays_read_only_and_results_compare_by_identity(demo_pair):
+    """A prepared map sent to a worker process is as read-only as the original; a result
+    compares by identity (its arrays have no single truth value) instead of raising."""
+    import pickle
+
+    source, target, _ = demo_pair
+    registrar = Registrar()
+    prepared = pickle.loads(pickle.dumps(registrar.prepare(target)))
+    assert not prepared.dense.flags.writeable and not prepared.features.dense.flags.writeable
+    with pytest.raises(ValueError):
+        prepared.dense[0, 0] = 1.0
+    result = registrar.register(source, prepared)
+    copy = pickle.loads(pickle.dumps(result))
+    assert result == result and copy != result and copy in [copy]
+    np.testing.assert_array_equal(copy.T_target_source, result.T_target_source)
+    with pytest.raises(ConfigError, match='RegistrarConfig'):
+        Registrar({})

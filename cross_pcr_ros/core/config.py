@@ -724,7 +724,11 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
         value = yaml12_float(value)
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f'{key} must be a number, got {value!r}')
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:   # an int beyond any float (10**400)
+            raise ConfigError(f'{key} must be finite, got an integer beyond the float '
+                              'range') from None
         if value != value or value in (float('inf'), float('-inf')):
             raise ConfigError(f'{key} must be finite, got {value!r}')
     elif kind is str:

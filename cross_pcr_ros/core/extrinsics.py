@@ -120,19 +120,24 @@ class ExtrinsicEstimate:
     @property
     def rotation_standard_error_deg(self) -> float | None:
         """Standard error of the mean's rotation, spread / sqrt(n - 1) with n the effective
-        number of kept samples (their count with equal weights); None below two.
+        number of kept samples (their count with equal weights); None below two, or where one
+        weight holds (nearly) all of the others' (an effective count of 1).
 
         Assumes independent errors of the registrations; a bias they share (the same surfaces
         seen at every place) is not in it.
         """
         n = self._effective_count()
-        return None if self.num_used < 2 else self.rotation_spread_deg / math.sqrt(n - 1)
+        if self.num_used < 2 or n - 1 <= 1e-9:
+            return None
+        return self.rotation_spread_deg / math.sqrt(n - 1)
 
     @property
     def translation_standard_error_m(self) -> float | None:
         """Standard error of the mean's translation; None below two samples (see above)."""
         n = self._effective_count()
-        return None if self.num_used < 2 else self.translation_spread_m / math.sqrt(n - 1)
+        if self.num_used < 2 or n - 1 <= 1e-9:
+            return None
+        return self.translation_spread_m / math.sqrt(n - 1)
 
 
 def _as_transforms(transforms: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:

@@ -168,9 +168,14 @@ def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) 
         determinant +1 (within ``tol``), or its last row is not ``[0, 0, 0, 1]``.
     """
     try:
-        T = np.array(matrix, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+        raw = np.asarray(matrix)
+        # real numbers only: not text, booleans or complex (whose imaginary part a cast drops)
+        real = raw.dtype.kind in 'iuf' and not holds_bool(matrix)
+        T = raw.astype(np.float64) if real else None
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f'{name} is not a numeric 4x4 matrix: {exc}') from exc
+    if T is None:
+        raise InputError(f'{name} must be a 4x4 matrix of real numbers, got dtype {raw.dtype}')
     if T.shape != (4, 4):
         raise InputError(f'{name} must be 4x4, got shape {T.shape}')
     if not np.isfinite(T).all():

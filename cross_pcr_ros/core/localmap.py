@@ -32,7 +32,10 @@ MAX_MAP_REACH = 1e6
 
 def _centre(centre: object) -> np.ndarray:
     """(3,) float64 finite crop centre, or a clear error (a whole 4x4 pose is a common slip)."""
-    array = np.asarray(centre, dtype=np.float64)
+    try:
+        array = np.asarray(centre, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f'the crop centre must be 3 finite coordinates, got {centre!r}') from exc
     if array.shape == (4, 4):
         raise InputError('the crop centre is a position (3,), not a 4x4 pose: pass '
                          'guess[:3, 3]')
@@ -58,6 +61,7 @@ class MapIndex:
     """
 
     def __init__(self, points: np.ndarray, *, cell_size: float = DEFAULT_CELL_SIZE) -> None:
+        cell_size = finite_number(cell_size, 'cell_size')
         if not cell_size > 0:
             raise InputError(f'cell_size must be > 0, got {cell_size}')
         pts, self.origin = as_local_points(points, 'map', min_points=1)
@@ -107,8 +111,13 @@ class MapIndex:
             coordinates are large (see :attr:`origin` and :attr:`points`).
         """
         centre = _centre(centre)
-        if not (np.isfinite(radius) and radius > 0):
-            raise InputError(f'the crop radius must be finite and > 0, got {radius}')
+        try:
+            value = finite_number(radius, 'the crop radius')
+        except InputError:   # text, None, NaN, inf: refused below
+            value = -1.0
+        if not value > 0:
+            raise InputError(f'the crop radius must be finite and > 0, got {radius!r}')
+        radius = value
         if self.origin.any():   # the index holds the points about their origin
             crop = self._crop(centre - self.origin, radius)
             return crop.astype(np.float64) + self.origin

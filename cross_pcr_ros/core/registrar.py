@@ -128,6 +128,11 @@ class PreparedCloud:
             if isinstance(array, np.ndarray):
                 array.flags.writeable = False
 
+    def __setstate__(self, state: dict) -> None:
+        # Unpickled (a worker process's copy of a prepared map): its arrays read-only again.
+        self.__dict__.update(state)
+        self.__post_init__()
+
     @cached_property
     def line_directions(self) -> np.ndarray | None:
         """:attr:`lines` when some dense point lies on a line, else None (once per cloud: a
@@ -169,7 +174,7 @@ class Registrar:
     """
 
     def __init__(self, config: RegistrarConfig | None = None) -> None:
-        config = config or RegistrarConfig()
+        config = RegistrarConfig() if config is None else config
         if not isinstance(config, RegistrarConfig):
             raise ConfigError(f'config must be a RegistrarConfig, got {type(config).__name__}')
         open3d_or_none()
@@ -271,7 +276,8 @@ class Registrar:
         gated = ''
         if apply_range_gate and (cfg.pyramid.min_range > 0 or cfg.pyramid.max_range > 0):
             with np.errstate(over='ignore'):  # a marker at FLT_MAX is out of range: inf
-                rng_ = np.linalg.norm(points, axis=1)
+                # from the frame's origin (the sensor), not from a local origin of the points
+                rng_ = np.linalg.norm(points + origin if origin.any() else points, axis=1)
             keep = rng_ >= cfg.pyramid.min_range
             if cfg.pyramid.max_range > 0:
                 keep &= rng_ <= cfg.pyramid.max_range

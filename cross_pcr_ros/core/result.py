@@ -45,7 +45,7 @@ def _frozen_array(value: np.ndarray) -> np.ndarray:
     return frozen.reshape(value.shape)
 
 
-@dataclass(frozen=True, repr=False)
+@dataclass(frozen=True, repr=False, eq=False)
 class RegistrationResult:
     """Read-only outcome of :meth:`Registrar.register`.
 

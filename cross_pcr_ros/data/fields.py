@@ -65,10 +65,12 @@ def row_tokens(path: str, rows: list[bytes], count: int, width: int, names: list
 
 def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
     """A file's (..., 3) coordinates as float32, or as float64 when they are stored in float64
-    and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM:
-    float32 would keep them only to 0.5 m there; the registrar takes a local origin)."""
+    (or as integers) and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE`
+    (a map in UTM: float32 would keep them only to 0.5 m there; the registrar takes a local
+    origin)."""
     xyz = np.asarray(xyz)
-    if xyz.dtype.itemsize >= 8 and np.issubdtype(xyz.dtype, np.floating) and reaches_far(xyz):
+    exact = xyz.dtype.kind in 'iu' or (xyz.dtype.kind == 'f' and xyz.dtype.itemsize >= 8)
+    if exact and reaches_far(xyz):
         return np.ascontiguousarray(xyz, dtype=np.float64)
     return np.ascontiguousarray(xyz, dtype=np.float32)
 

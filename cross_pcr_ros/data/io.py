@@ -310,7 +310,13 @@ def check_rigid(T: np.ndarray, *, name: str = 'transform',
     :raises InputError: wrong shape, non-finite entries, a non-orthonormal or reflecting
         rotation, or a last row other than ``0 0 0 1``.
     """
-    T = np.array(T, dtype=np.float64)
+    try:
+        raw = np.asarray(T)
+    except ValueError as exc:   # ragged rows
+        raise InputError(f'{name}: expected a 4 x 4 transform ({exc})') from None
+    if raw.dtype.kind not in 'iuf':   # not text, booleans or complex numbers
+        raise InputError(f'{name}: a transform holds real numbers, got dtype {raw.dtype}')
+    T = raw.astype(np.float64)
     if T.shape != (4, 4):
         raise InputError(f'{name}: expected a 4 x 4 transform, got shape {T.shape}')
     if not np.isfinite(T).all():
