@@ -424,7 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help='learning-rate factor per epoch (default 0.95)')
     train.add_argument('--rotation', choices=('so3', 'yaw', 'none'),
                        help='extra source rotation drawn per epoch and sample: so3 (default), '
-                            "yaw (about the sample's gravity axis) or none")
+                            "yaw (about the sample's gravity axis) or none; also the rotation "
+                            "of a real pair's own augmentation (unless --data-set rotation=)")
     train.add_argument('--max-rotation', type=_positive_float, metavar='DEG',
                        help='largest angle of that rotation [deg] (default 180)')
     train.add_argument('--device', default='auto',
@@ -1136,11 +1137,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
             bar.restart_rate()
         bar.update(step, f'epoch {record["epoch"]}, loss {record["loss"]:.4f}', total=total)
 
+    data_overrides = dict(args.data_overrides)
+    # A real pair's own augmentation turns the source too: by the rotation asked for, unless
+    # --data-set names another (a yaw-only run must not get SO(3) turns from its data).
+    if args.rotation is not None:
+        data_overrides.setdefault('rotation', args.rotation)
+    if args.max_rotation is not None:
+        data_overrides.setdefault('max_rotation_deg', args.max_rotation)
     try:
         result = training.train(
             config, model_config=model_config,
             loss_config=training.loss_config_from(dict(args.loss_overrides)),
-            data_config=DataConfig().replace(**dict(args.data_overrides)),
+            data_config=DataConfig().replace(**data_overrides),
             command=[PROG, *args.argv], on_step=on_step if main_rank else None)
     finally:
         parallel.set_max_threads(previous_threads)

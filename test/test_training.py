@@ -680,3 +680,28 @@ def test_a_cuda_that_does_not_start_is_a_config_error_and_auto_takes_the_cpu(mon
     assert resolve_device('auto') == torch.device('cpu')
     with pytest.raises(ConfigError, match='CUDA does not start'):
         resolve_device('cuda')
+
+
+@pytest.mark.parametrize('argv, rotation, max_deg', [
+    ([], 'so3', 180.0),
+    (['--rotation', 'yaw', '--max-rotation', '10'], 'yaw', 10.0),
+    (['--rotation', 'none'], 'none', 180.0),
+    (['--rotation', 'yaw', '--data-set', 'rotation=so3'], 'so3', 180.0)])
+def test_the_rotation_asked_for_also_turns_a_real_pairs_own_augmentation(
+        tmp_path, monkeypatch, argv, rotation, max_deg):
+    """A real pair's augmentation turned its source by the data's default (SO(3), up to
+    180 deg) whatever --rotation said: a yaw-only run trained on SO(3) turns. --rotation and
+    --max-rotation now set it too, unless --data-set names another."""
+    from cross_pcr_ros.model import train as training
+
+    seen = {}
+
+    def fake_train(config, **kwargs):
+        seen['config'], seen['data'] = config, kwargs['data_config']
+        raise training.ConfigError('stop here')
+
+    monkeypatch.setattr(training, 'train', fake_train)
+    assert cli.main(['train', '--data', str(tmp_path), '--out', str(tmp_path / 'run'),
+                     *argv]) == 2
+    assert seen['data'].rotation == rotation and seen['data'].max_rotation_deg == max_deg
+    assert seen['config'].rotation == (rotation if '--data-set' not in argv else 'yaw')
