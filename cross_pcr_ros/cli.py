@@ -1111,8 +1111,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from .model.data import DataConfig
     from .model.network import ModelConfig
 
-    model_config = (ModelConfig().replace(**dict(args.model_overrides))
-                    if args.model_overrides else None)
+    model_config = None
+    if args.model_overrides:
+        # Fine-tuning (--init): the overrides change the checkpoint's model, not the defaults.
+        base = ModelConfig()
+        if args.init and not args.resume:
+            from .model.checkpoint import _stored_config, read_torch_file
+
+            base = _stored_config(args.init, read_torch_file(args.init))
+        model_config = base.replace(**dict(args.model_overrides))
     config = training.train_config_from(
         data=str(args.data), val_data=None if args.val_data is None else str(args.val_data),
         out=str(args.out), epochs=args.epochs, lr=args.lr, lr_decay=args.lr_decay,

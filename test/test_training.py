@@ -459,6 +459,16 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert config['train']['rotation'] == 'yaw' and config['train']['max_rotation_deg'] == 90
     assert config['train']['lr_decay'] == 0.9 and config['train']['init'].endswith('last.pt')
     assert config['model']['gravity_aligned'] and config['model']['sparse_skip']
+    # Fine-tuning that run again: without --model flags its model as it is (the defaults'
+    # model used to take its place), with one the rest of it kept.
+    again, changed = tmp_path / 'again', tmp_path / 'changed'
+    start = ['--init', str(tuned / 'checkpoints' / 'last.pt'), '--max-steps', '1']
+    assert cli.main(['train', '--data', str(cache), '--out', str(again), *start]) == 0
+    assert json.loads((again / 'config.json').read_text())['model'] == config['model']
+    assert cli.main(['train', '--data', str(cache), '--out', str(changed), *start,
+                     '--model', 'sparse_skip=false']) == 0
+    assert json.loads((changed / 'config.json').read_text())['model'] == {
+        **config['model'], 'sparse_skip': False}
 
 
 def _train_run(cache: Path, out: Path, seed: int, steps: int = 3) -> tuple[list[float], dict]:
