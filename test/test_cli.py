@@ -481,7 +481,7 @@ def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
     ('[{"source": "source.npy", "target": "gone.npy", "gt": "gt.txt"}]', 'not found'),
     ('[{"source": "source.npy", "target": "target.npy", "gt": [[1, 0], [0, 1]]}]', '4x4'),
     ('[{"name": "x", "source": "source.npy", "target": "target.npy", "gt": "gone.txt"}]',
-     'pair 0 (x): gt file not found'),
+     'pair 1 of 1 (x): gt file not found'),
     ('[oops', 'not valid JSON'),
 ])
 def test_evaluate_bad_manifest_exits_2(capsys, fake, clouds, tmp_path, content, match):

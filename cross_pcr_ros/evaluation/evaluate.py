@@ -200,7 +200,8 @@ def load_manifest(path: str | Path) -> list[Pair]:
     root = path.parent
     pairs = []
     for index, entry in enumerate(entries):
-        where = f'manifest {path}: pair {index}'
+        # counted from 1, as a reader counts the pairs of the file
+        where = f'manifest {path}: pair {index + 1} of {len(entries)}'
         if not isinstance(entry, dict):
             raise InputError(f'{where} must be an object, got {type(entry).__name__}')
         missing = [key for key in ('source', 'target', 'gt') if key not in entry]
@@ -212,7 +213,7 @@ def load_manifest(path: str | Path) -> list[Pair]:
                 raise InputError(f'{where}: {key} must be a file path')
             files[key] = _resolve(root, entry[key])
         name = entry.get('name') or f'{files["source"].stem}->{files["target"].stem}'
-        where = f'manifest {path}: pair {index} ({name})'
+        where = f'manifest {path}: pair {index + 1} of {len(entries)} ({name})'
         for key, file in files.items():
             if not file.is_file():
                 raise InputError(f'{where}: {key} file not found: {file}')
