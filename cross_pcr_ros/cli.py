@@ -384,12 +384,12 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument('--out', metavar='DIR', type=Path, required=True, help='output folder')
     synth.add_argument('--seeds', metavar='A:B',
                        help='synthetic seeds: A:B (A to B-1), a,b,c, or train / val / test')
-    synth.add_argument('--kind', default='mixed',
+    synth.add_argument('--kind', default=None,
                        choices=('mixed', 'lidar', 'sfm', 'cross', 'same', 'camera_lidar',
                                 'camera_sfm', 'camera_camera', 'lidar_lidar'),
                        help='pair kinds: lidar (camera vs LiDAR map), sfm (camera vs SfM-like '
                             'cloud), same (camera vs camera, LiDAR vs LiDAR), mixed (all, '
-                            'default)')
+                            'default; --set kind= the same)')
     synth.add_argument('--rotation', choices=('so3', 'yaw', 'none'),
                        help='random source rotation: so3 (default), yaw (about gravity), none')
     synth.add_argument('--from', dest='real', metavar='DIR', type=Path,
@@ -557,9 +557,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     _distinct_outputs([(args.output, '--output'), (args.results, '--results')],
                       [(path, 'a recording') for path in list(args.sources) + targets]
                       + [(args.init, '--init'), (args.config, '--config')])
-    for path, what in ((args.output, '--output'), (args.results, '--results')):
+    # The extrinsic is YAML (which --init reads back by its extension), the results JSON.
+    for path, what, kinds in ((args.output, '--output', ('.yaml', '.yml')),
+                              (args.results, '--results', None)):
         if path is not None:
-            _writable(path, what)   # before the registrations, not after them
+            _writable(path, what, kinds)   # before the registrations, not after them
     init = None
     trust: dict[str, float] = {}
     if args.init is not None:
@@ -747,7 +749,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         groups = bench.parse_list(args.ablation_rows or ','.join(ablation.GROUPS))
         checkpoints = ablation.parse_checkpoints(args.ablation_checkpoints or ())
         manifest = None
-        if args.manifest is not None and 'manifest' in data:
+        if args.manifest is not None and 'manifest' not in data:
+            raise InputError(f'{args.manifest}: --ablation-data {",".join(data)} does not use '
+                             'a manifest: leave it out, or add manifest to --ablation-data')
+        if args.manifest is not None:
             checked_pairs()
             manifest = args.manifest
         progress = _Progress('ablation')
@@ -1052,8 +1057,13 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from .core.errors import InputError
     from .model import data
 
-    config = data.DataConfig().replace(**dict(args.data_overrides))
-    config = config.replace(kind=args.kind)
+    overrides = dict(args.data_overrides)
+    if args.kind is not None:
+        if overrides.get('kind', args.kind) != args.kind:
+            raise InputError(f'synth: --kind {args.kind} and --set kind={overrides["kind"]} '
+                             'disagree: give one')
+        overrides['kind'] = args.kind
+    config = data.DataConfig().replace(**overrides)
     _writable_folder(args.out, '--out')   # before the samples are made
     if args.rotation is not None:
         config = config.replace(rotation=args.rotation)
@@ -1363,11 +1373,11 @@ def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) 
 
     from .core.errors import InputError
 
+    if path.is_dir():
+        raise InputError(f'{what}: {path} is a folder')
     if extensions is not None and path.suffix.lower() not in extensions:
         raise InputError(f'{what}: unknown extension {path.suffix or "(none)"!r} of {path} '
                          f'(expected one of {", ".join(extensions)})')
-    if path.is_dir():
-        raise InputError(f'{what}: {path} is a folder')
     _creatable(path.parent, what, f'the folder of {path}')
 
 

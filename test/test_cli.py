@@ -250,6 +250,9 @@ def test_outputs_that_are_one_file_or_an_input_are_refused(capsys, fake, clouds,
                 match='--output and --results are the same file')
     _user_error(capsys, 'calibrate', source, '-t', target, '-o', target,
                 match='--output is a recording')
+    # The extrinsic is YAML: under another extension --init could not read it back.
+    _user_error(capsys, 'calibrate', source, '-t', target, '-o', tmp_path / 'ext.json',
+                match="unknown extension '.json'")
     assert not fake.calls and not out.exists()
     # Nor --config, nor evaluate's manifest or a file of its pairs: each run used to end
     # with the input replaced by the report.
@@ -531,8 +534,11 @@ def test_evaluate_reads_every_cloud_before_the_first_registration(capsys, fake, 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(ablation_module, 'run_ablation', run_ablation)
         with pytest.raises(Ran) as ran:
-            cli.main(['evaluate', str(manifest), '--ablation', '--ablation-data',
-                      'synthetic_lidar'])
+            cli.main(['evaluate', '--ablation', '--ablation-data', 'synthetic_lidar'])
+        # A manifest that ablation data without manifest would ignore is refused, not skipped
+        # (a missing one ran as well).
+        _user_error(capsys, 'evaluate', tmp_path / 'missing.json', '--ablation',
+                    '--ablation-data', 'synthetic_lidar', match='does not use a manifest')
     assert list(ran.value.args[0]['data']) == ['synthetic_lidar']
 
 

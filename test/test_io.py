@@ -784,3 +784,43 @@ def test_an_integer_npy_in_utm_is_read_exactly_and_a_complex_transform_is_refuse
     np.save(tmp_path / 'T.npy', np.eye(4) + 0j)
     with pytest.raises(InputError, match='real numbers'):
         read_transform(tmp_path / 'T.npy')
+
+
+def test_text_outputs_follow_links_and_write_to_pipes(tmp_path):
+    """A JSON or YAML output behind a symbolic link replaces the file it names (the link stays);
+    one that is a pipe (or /dev/stdout) is written to directly, not replaced by a file."""
+    import os
+    import threading
+
+    from cross_pcr_ros.data.io import write_text_whole
+
+    (tmp_path / 'real').mkdir()
+    (tmp_path / 'real' / 'res.json').write_text('old')
+    (tmp_path / 'link.json').symlink_to(tmp_path / 'real' / 'res.json')
+    write_text_whole(tmp_path / 'link.json', 'new')
+    assert (tmp_path / 'link.json').is_symlink()
+    assert (tmp_path / 'real' / 'res.json').read_text() == 'new'
+    assert sorted(p.name for p in (tmp_path / 'real').iterdir()) == ['res.json']
+    fifo = tmp_path / 'out.json'
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    write_text_whole(fifo, '{"a": 1}')
+    reader.join(10)
+    assert got == ['{"a": 1}'] and fifo.is_fifo()
+
+
+def test_a_damaged_or_renamed_npy_is_an_input_error(tmp_path):
+    good = tmp_path / 'ok.npy'
+    np.save(good, np.zeros((50, 3), np.float32))
+    raw = bytearray(good.read_bytes())
+    raw[raw.index(b'}')] = 32   # the header's dict left open
+    (tmp_path / 'bad.npy').write_bytes(bytes(raw))
+    np.savez(tmp_path / 'pts.npz', a=np.zeros((5, 3)))
+    (tmp_path / 'pts.npy').write_bytes((tmp_path / 'pts.npz').read_bytes())
+    for name in ('bad.npy', 'pts.npy'):
+        with pytest.raises(InputError, match='not a'):
+            read_point_cloud(tmp_path / name)
+        with pytest.raises(InputError, match='not a'):
+            read_transform(tmp_path / name)

@@ -621,6 +621,17 @@ def test_synth_refuses_a_damaged_log_in_one_line(tmp_path, capsys):
         assert 'not a log of cross-pcr synth' in err and 'Traceback' not in err, err
 
 
+def test_synth_takes_the_kind_from_set_and_refuses_two_that_disagree(tmp_path, capsys):
+    """--set kind=... was overridden by --kind's default (mixed) without a word."""
+    cache = tmp_path / 'cache'
+    argv = ['synth', '--out', str(cache), '--seeds', '10003:10004', *_sets('--set', TINY_DATA)]
+    assert cli.main([*argv, '--set', 'kind=same']) == 0
+    (run,) = json.loads((cache / 'synth.json').read_text())['invocations']
+    assert json.dumps(run).count('"kind": "same"') >= 1 and '"mixed"' not in json.dumps(run)
+    assert cli.main([*argv, '--kind', 'lidar', '--set', 'kind=sfm']) == 2
+    assert '--kind lidar and --set kind=sfm disagree' in capsys.readouterr().err
+
+
 def test_best_checkpoint_choice_ranks_a_non_finite_loss_last():
     from cross_pcr_ros.model.train import _better
 

@@ -41,8 +41,20 @@ _LEADING_EMPTY_CELL = re.compile(rb'^[ \t]*[,;]', re.M)
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a file beside it and ``os.replace``: ``path`` is the
-    old file or the new one, never half of one, and nothing is left behind on failure."""
+    old file or the new one, never half of one, and nothing is left behind on failure. A
+    symbolic link is followed (the file it names is replaced, the link stays); a path that is
+    not a regular file (``/dev/stdout``, a pipe) is written to directly."""
     target = os.fspath(path)
+    if os.path.exists(target) and not os.path.isfile(target):
+        try:
+            with open(target, 'w') as handle:
+                handle.write(text)
+        except OSError as exc:
+            if exc.filename is None:
+                raise OSError(exc.errno, exc.strerror or str(exc), target) from exc
+            raise
+        return
+    target = os.path.realpath(target)
     partial = target + '.partial'
     try:
         with open(partial, 'w') as handle:
@@ -138,12 +150,25 @@ def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
     return PointCloudFields(path=path, xyz=xyz, colors=colors, fields=fields)
 
 
-def _read_npy(path: str) -> PointCloudFields:
+def _load_npy(path: str) -> np.ndarray:
+    """``np.load`` of one array, or :class:`InputError` (a damaged header fails in numpy's
+    parser in several ways; a renamed ``.npz`` loads as an archive, not an array)."""
     try:
-        table = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as err:
-        raise InputError(f'{path}: not a readable .npy array: {err}') from err
-    return _table_fields(path, table)
+        array = np.load(path, allow_pickle=False)
+    except MemoryError:
+        raise
+    except Exception as err:
+        raise InputError(f'{path}: not a readable .npy array: {type(err).__name__}: '
+                         f'{err}') from err
+    if not isinstance(array, np.ndarray):
+        if hasattr(array, 'close'):
+            array.close()
+        raise InputError(f'{path}: not a .npy array (an .npz archive renamed?)')
+    return array
+
+
+def _read_npy(path: str) -> PointCloudFields:
+    return _table_fields(path, _load_npy(path))
 
 
 def _numeric(tokens: list[bytes]) -> bool:
@@ -353,10 +378,7 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
     if path.lower().endswith(('.json', '.yaml', '.yml')):
         return check_rigid(_document_matrix(path), name=path)
     if path.lower().endswith('.npy'):
-        try:
-            T = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as err:
-            raise InputError(f'{path}: not a readable .npy array: {err}') from err
+        T = _load_npy(path)
         if not np.issubdtype(T.dtype, np.number):
             raise InputError(f'{path}: expected a numeric array, got dtype {T.dtype}')
         return check_rigid(T, name=path)
