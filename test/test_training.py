@@ -415,6 +415,16 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
                      '--resume']) == 2
     assert 'seed 7 (now 8)' in capsys.readouterr().err
     assert json.loads((run / 'summary.json').read_text())['steps'] == 4
+    # A state without the optimiser's (damaged, or of another program) is one clear error.
+    damaged = tmp_path / 'damaged'
+    shutil.copytree(run, damaged)
+    state = torch.load(damaged / 'checkpoints' / 'state.pt', weights_only=True)
+    del state['optimizer']
+    torch.save(state, damaged / 'checkpoints' / 'state.pt')
+    assert cli.main([*[a if a != str(run) else str(damaged) for a in common], '--max-steps', '5',
+                     '--resume']) == 2
+    err = capsys.readouterr().err
+    assert 'not a training state this run can resume from' in err and 'Traceback' not in err
     # A run stopped between writing last.pt (step 4) and state.pt (still step 3) resumes from
     # the state's step with the state's weights, and makes the same step 4 to the bit (it
     # used to be refused).
@@ -726,3 +736,27 @@ def test_the_rotation_asked_for_also_turns_a_real_pairs_own_augmentation(
                      *argv]) == 2
     assert seen['data'].rotation == rotation and seen['data'].max_rotation_deg == max_deg
     assert seen['config'].rotation == (rotation if '--data-set' not in argv else 'yaw')
+
+
+def test_a_resume_on_another_number_of_ranks_and_diverged_weights_are_refused(tmp_path):
+    """Each rank's share of an epoch decides where its epochs and learning-rate steps fall: a
+    run resumed on another number of ranks would decay at other steps and skip or repeat
+    samples. A checkpoint with NaN weights is refused when loaded, not at the first frame."""
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.checkpoint import save_checkpoint
+    from cross_pcr_ros.model.train import _check_resumed_settings, _fixed_settings, TrainConfig
+
+    config = TrainConfig(data='d', out='o')
+    state = {'settings': _fixed_settings(config, 10, 2)}
+    _check_resumed_settings(state, config, 10, 2)
+    with pytest.raises(ConfigError, match='world_size 2 \\(now 1\\)'):
+        _check_resumed_settings(state, config, 10, 1)
+    model_config = ModelConfig(**TINY_MODEL)
+    net = CrossPCRNet(model_config)
+    path = save_checkpoint(tmp_path / 'ok.pt', net, model_config)
+    load_checkpoint(path)
+    with torch.no_grad():
+        next(net.parameters()).fill_(float('nan'))
+    bad = save_checkpoint(tmp_path / 'nan.pt', net, model_config)
+    with pytest.raises(ConfigError, match='hold NaN or inf'):
+        load_checkpoint(bad)

@@ -79,6 +79,12 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
         model.load_state_dict(payload['state_dict'], strict=True)
     except RuntimeError as exc:
         raise ConfigError(f'{path}: weights do not fit the stored config: {exc}') from exc
+    broken = [name for name, tensor in payload['state_dict'].items()
+              if isinstance(tensor, torch.Tensor) and tensor.is_floating_point()
+              and not bool(torch.isfinite(tensor).all())]
+    if broken:   # a run that diverged: said here, not at the first registration
+        raise ConfigError(f'{path}: {len(broken)} weight tensors hold NaN or inf (e.g. '
+                          f'{broken[0]}): the run that wrote it diverged')
     extra = payload.get('extra', {})
     if not isinstance(extra, dict):
         raise ConfigError(f"{path}: the checkpoint's extra must be a mapping, got "

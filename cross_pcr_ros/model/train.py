@@ -529,14 +529,18 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     anchors = torch.Generator().manual_seed(config.seed * 1000 + dist_info.rank)
     step, best, history = 0, {}, []
-    fixed = _fixed_settings(config, len(train_data))
+    fixed = _fixed_settings(config, len(train_data), dist_info.world_size)
     if resume_state is not None:
         payload, state = resume_state
-        _check_resumed_settings(state, config, len(train_data))
-        model.load_state_dict(state.get('model', payload['state_dict']), strict=True)
-        optimizer.load_state_dict(state['optimizer'])
-        scheduler.load_state_dict(state['scheduler'])
-        step = int(state['step'])
+        _check_resumed_settings(state, config, len(train_data), dist_info.world_size)
+        try:
+            model.load_state_dict(state.get('model', payload['state_dict']), strict=True)
+            optimizer.load_state_dict(state['optimizer'])
+            scheduler.load_state_dict(state['scheduler'])
+            step = int(state['step'])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise ConfigError(f'{files.state}: not a training state this run can resume from '
+                              f'({type(exc).__name__}: {exc})') from exc
         best = dict(state.get('best', {}))
         history = list(state.get('history', []))
         if 'anchor_rng' in state:
@@ -830,19 +834,23 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
 RESUME_FIXED = ('lr', 'weight_decay', 'lr_decay', 'seed', 'data', 'rotation', 'max_rotation_deg')
 
 
-def _fixed_settings(config: TrainConfig, num_train: int) -> dict[str, Any]:
-    return {**{name: getattr(config, name) for name in RESUME_FIXED}, 'num_train': num_train}
+def _fixed_settings(config: TrainConfig, num_train: int, world_size: int) -> dict[str, Any]:
+    # The number of ranks too: each rank's share of an epoch, and so the epoch of a step, the
+    # learning-rate decay and the samples of the epoch cut short, follow from it.
+    return {**{name: getattr(config, name) for name in RESUME_FIXED}, 'num_train': num_train,
+            'world_size': world_size}
 
 
-def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int) -> None:
-    """Refuse a resume with other :data:`RESUME_FIXED` settings, or another number of
-    training samples, than the run's state was written with (the optimiser's state would keep
-    the old ones while the run's files recorded the new; a state of an older version of this
-    trainer has no record and is not checked)."""
+def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int,
+                            world_size: int) -> None:
+    """Refuse a resume with other :data:`RESUME_FIXED` settings, another number of
+    training samples or of ranks, than the run's state was written with (the optimiser's state
+    would keep the old ones while the run's files recorded the new; a state of an older version
+    of this trainer has no record and is not checked)."""
     stored = state.get('settings')
     if not isinstance(stored, dict):
         return
-    now = _fixed_settings(config, num_train)
+    now = _fixed_settings(config, num_train, world_size)
     changed = [f'{name} {stored[name]!r} (now {now[name]!r})' for name in now
                if name in stored and stored[name] != now[name]]
     if changed:
