@@ -16,10 +16,10 @@ registrar:
       # 20000].
       max_sparse_points: 800
       # Source points closer than this to the source origin are dropped (0 = off). [m] Range [0,
-      # inf].
+      # inf).
       min_range: 0.0
       # Source points farther than this from the source origin are dropped (0 = off). [m] Range [0,
-      # inf].
+      # inf).
       max_range: 0.0
     features:
       # Feature extractor: fpfh (sign-invariant FPFH on radius normals) or learned (the Cross-PCR
@@ -142,7 +142,7 @@ registrar:
       # Distinct best poses of the search that are refined and re-scored. Range [1, 100].
       candidates: 10
       # Poses of the search further apart than this translation (or than
-      # acceptance.distinct_rotation) are distinct candidates. [voxels] Range [0, inf].
+      # acceptance.distinct_rotation) are distinct candidates. [voxels] Range [0, inf).
       distinct_translation: 6.0
       # Cap on the cells of the search grid (the target bounding box plus the source extent); the
       # cell grows beyond it. Each thread of the block pool holds a grid of its own while the turns
@@ -190,7 +190,7 @@ registrar:
       inlier_distance: 2.0
       # Minimum fraction of dense source points within inlier_distance of the target. Range [0, 1].
       min_fitness: 0.3
-      # Minimum number of inlier dense source points. Range [0, inf].
+      # Minimum number of inlier dense source points. Range [0, inf).
       min_inliers: 30
       # Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the view is
       # degenerate (a wall, a floor-wall corner). Range [0, 0.34].
@@ -216,7 +216,7 @@ registrar:
       free_space_margin: 3.0
       # Hypotheses further apart than this rotation are distinct. [deg] Range [0.01, 180].
       distinct_rotation: 10.0
-      # Hypotheses further apart than this translation are distinct. [voxels] Range [0.01, inf].
+      # Hypotheses further apart than this translation are distinct. [voxels] Range [0.01, inf).
       distinct_translation: 6.0
     prior:
       # seed: add the guess (refined) as a hypothesis; restrict: also keep only candidates
@@ -226,7 +226,7 @@ registrar:
       # restrict (a robot tracking its pose frame to frame). The node defaults to track (the
       # library to seed). One of: seed, restrict, track.
       mode: 'track'
-      # restrict and track: accepted deviation of the answer from the guess. [m] Range [0, inf].
+      # restrict and track: accepted deviation of the answer from the guess. [m] Range [0, inf).
       translation_radius: 1.0
       # restrict and track: accepted rotation of the answer away from the guess. [deg] Range [0,
       # 180].
@@ -244,7 +244,7 @@ registrar:
       # With a source_height (a camera at a known height on a ground robot): largest accepted
       # difference between it and the answer's height of the source origin along the target's up;
       # poses further off are ruled out and the refinement keeps the height given. [m] Range [0,
-      # inf].
+      # inf).
       height_tolerance: 0.1
       # A global registration given gravity that passes every check is run again with the gravity
       # negated; when that answer passes them too and fits the clouds better, the first is rejected
@@ -252,7 +252,7 @@ registrar:
       # second registration per accepted global answer; a guess or a tracked answer skips it.
       check_sign: false
     # Seed of every random choice (the subsets of the point caps, drawn when a cloud is prepared: a
-    # cloud prepared with another seed is refused). Range [0, inf].
+    # cloud prepared with another seed is refused). Range [0, inf).
     seed: 0
     ros:
       # localize: register camera clouds against a map (robot localisation); calibrate: the map

@@ -394,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help='random source rotation: so3 (default), yaw (about gravity), none')
     synth.add_argument('--from', dest='real', metavar='DIR', type=Path,
                        help='convert the pairs of a 3DMatch or 3DCSR folder instead')
-    synth.add_argument('--seed', type=int, default=0,
+    synth.add_argument('--seed', type=int, default=None,
                        help='augmentation seed of --from pairs (default 0)')
     synth.add_argument('--no-augment', action='store_true',
                        help='no density, noise or rotation augmentation')
@@ -804,6 +804,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             settings['synthetic'] = {'kind': args.synthetic, 'seeds': list(seeds),
                                      'title': data.title, 'skipped': list(data.skipped)}
             _log.info('%s', data.title)
+        if args.baseline_voxel is not None and not args.baselines:
+            raise InputError('--baseline-voxel sets the voxel of --baseline methods: give '
+                             '--baseline too')
         baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
         progress = _Progress('evaluate')
         try:
@@ -1069,13 +1072,19 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         config = config.replace(rotation=args.rotation)
     augment = not args.no_augment
     if args.real is not None:
-        dataset = data.open_dataset(args.real, config, augment=augment, seed=args.seed)
+        if args.seeds is not None:
+            raise InputError('synth --from takes every pair of its folder: leave out --seeds')
+        dataset = data.open_dataset(args.real, config, augment=augment,
+                                    seed=0 if args.seed is None else args.seed)
         if not isinstance(dataset, data.RealPairDataset):
             raise InputError(f'--from {args.real}: expected a 3DMatch or 3DCSR folder')
         seeds = None
     else:
         if args.seeds is None:
             raise InputError('synth: give --seeds A:B (or --from DIR)')
+        if args.seed is not None:
+            raise InputError('synth --seed seeds the augmentation of --from pairs; a synthetic '
+                             'sample is drawn from its own seed (--seeds)')
         seeds = data.parse_seeds(args.seeds)
         clash = data.split_overlap(seeds, 'test')
         if clash:

@@ -75,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--domain-id', type=int, default=None,
                         help='ROS domain id (default: derived from the process id)')
     args = parser.parse_args(argv)
+    if not 0 < args.timeout < float('inf'):
+        parser.error(f'--timeout must be a finite number of seconds > 0, got {args.timeout:g}')
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        parser.error(f'--domain-id must be a ROS domain id, 0 to 232, got {args.domain_id}')
 
     from cross_pcr_ros.core.geometry import relative_motion
     from cross_pcr_ros.data.synthetic import make_well_posed_pair

@@ -955,3 +955,38 @@ def test_an_unexpected_error_of_the_registrar_is_that_pair_s_failure(monkeypatch
     records = report.cross_pcr.records
     assert len(records) == len(pairs)
     assert all(not r.success and 'IndexError: index 7' in r.reason for r in records)
+
+
+def test_options_a_command_would_ignore_are_refused(capsys, fake, clouds, tmp_path):
+    """--baseline-voxel without --baseline, synth --seeds with --from and synth --seed without
+    it were dropped without a word."""
+    manifest = _manifest(tmp_path, clouds)
+    _user_error(capsys, 'evaluate', manifest, '--baseline-voxel', '0.1',
+                match='--baseline-voxel sets the voxel of --baseline methods')
+    _user_error(capsys, 'synth', '--out', tmp_path / 's', '--from', tmp_path, '--seeds', '1:2',
+                match='leave out --seeds')
+    _user_error(capsys, 'synth', '--out', tmp_path / 's', '--seeds', '1:2', '--seed', '3',
+                match='synth --seed seeds the augmentation of --from pairs')
+    assert fake.calls == []
+
+
+def test_an_extrinsics_urdf_line_escapes_its_frame_names():
+    from xml.etree import ElementTree
+
+    from cross_pcr_ros.core.extrinsics import extrinsic_dict
+
+    urdf = extrinsic_dict(np.eye(4), 'base&link', 'cam"<1>')['urdf']
+    joint = ElementTree.fromstring(urdf)
+    assert joint.find('parent').get('link') == 'base&link'
+    assert joint.find('child').get('link') == 'cam"<1>'
+
+
+def test_the_demo_refuses_a_timeout_or_domain_id_that_cannot_work(capsys):
+    from cross_pcr_ros import demo
+
+    for argv, match in ((['--timeout', '-1'], '--timeout must be'),
+                        (['--timeout', 'inf'], '--timeout must be'),
+                        (['--domain-id', '300'], '--domain-id must be')):
+        with pytest.raises(SystemExit) as stop:
+            demo.main(argv)
+        assert stop.value.code == 2 and match in capsys.readouterr().err

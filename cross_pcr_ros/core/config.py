@@ -470,9 +470,10 @@ class LeafSpec:
         if self.choices:
             text += ' One of: ' + ', '.join(self.choices) + '.'
         elif self.low is not None or self.high is not None:
-            lo = '-inf' if self.low is None else f'{self.low:g}'
-            hi = 'inf' if self.high is None else f'{self.high:g}'
-            text += f' Range [{lo}, {hi}].'
+            # an open end is not a value: inf is refused (finite numbers only)
+            lo = '(-inf' if self.low is None else f'[{self.low:g}'
+            hi = 'inf)' if self.high is None else f'{self.high:g}]'
+            text += f' Range {lo}, {hi}.'
         return text
 
 

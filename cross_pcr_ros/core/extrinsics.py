@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import logging
 import math
 from typing import Sequence
+from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
@@ -706,9 +707,9 @@ def extrinsic_dict(T_parent_child: np.ndarray, parent_frame: str, child_frame: s
         'rotation': {'x': qx, 'y': qy, 'z': qz, 'w': qw},
         'rpy': {'roll': roll, 'pitch': pitch, 'yaw': yaw},
         'matrix': [[_g(v) for v in row] for row in T.tolist()],
-        'urdf': (f'<joint name="{parent_frame}_to_{child_frame}" type="fixed"><parent '
-                 f'link="{parent_frame}"/><child link="{child_frame}"/><origin '
-                 f'xyz="{x:g} {y:g} {z:g}" rpy="{roll:g} {pitch:g} {yaw:g}"/></joint>'),
+        'urdf': (f'<joint name={quoteattr(f"{parent_frame}_to_{child_frame}")} type="fixed">'
+                 f'<parent link={quoteattr(parent_frame)}/><child link={quoteattr(child_frame)}/>'
+                 f'<origin xyz="{x:g} {y:g} {z:g}" rpy="{roll:g} {pitch:g} {yaw:g}"/></joint>'),
         'static_transform_publisher': (
             f'ros2 run tf2_ros static_transform_publisher --x {x:g} --y {y:g} --z {z:g} '
             f'--qx {qx:g} --qy {qy:g} --qz {qz:g} --qw {qw:g} --frame-id {parent_frame} '
