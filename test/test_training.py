@@ -760,3 +760,26 @@ def test_a_resume_on_another_number_of_ranks_and_diverged_weights_are_refused(tm
     bad = save_checkpoint(tmp_path / 'nan.pt', net, model_config)
     with pytest.raises(ConfigError, match='hold NaN or inf'):
         load_checkpoint(bad)
+
+
+def test_the_validation_registrations_keep_the_maps_sparse_level(monkeypatch, tmp_path):
+    """The registrar of the validation's RR took its sparse cap from the sources alone: maps
+    whose sparse level is larger than every source's were thinned below what training saw."""
+    import types
+
+    import cross_pcr_ros.core as core
+    from cross_pcr_ros.model.train import registration_recall
+
+    seen = []
+
+    class FakeRegistrar:
+        def __init__(self, config):
+            seen.append(config.pyramid.max_sparse_points)
+            raise core.ConfigError('stop')
+
+    monkeypatch.setattr(core, 'Registrar', FakeRegistrar)
+    levels = lambda n: [np.zeros((4 * n, 3)), np.zeros((2 * n, 3)), np.zeros((n, 3))]  # noqa: E731
+    samples = [types.SimpleNamespace(source_levels=levels(117), target_levels=levels(256),
+                                     meta={}, name='s')]
+    out = registration_recall(tmp_path / 'x.pt', samples, ModelConfig(**TINY_MODEL), 'cpu')
+    assert seen == [256] and math.isnan(out['registration_recall'])

@@ -735,7 +735,10 @@ def registration_recall(checkpoint: Path, samples: Sequence[TrainingSample],
     from ..core import Registrar, RegistrarConfig
     from ..core.errors import CrossPCRError
 
-    max_sparse = max(len(s.source_levels[-1]) for s in samples) if samples else 256
+    # The sparse cap the samples were made with: their largest sparse level, sources and
+    # targets alike (the sources alone would thin the maps below what training saw).
+    max_sparse = max((max(len(s.source_levels[-1]), len(s.target_levels[-1]))
+                      for s in samples), default=256)
     overrides = {'features.backend': 'learned', 'features.checkpoint': str(checkpoint),
                  'features.device': str(device), 'pyramid.voxel_size': model_config.voxel_size,
                  'pyramid.num_levels': model_config.num_levels,
