@@ -783,3 +783,18 @@ def test_the_validation_registrations_keep_the_maps_sparse_level(monkeypatch, tm
                                      meta={}, name='s')]
     out = registration_recall(tmp_path / 'x.pt', samples, ModelConfig(**TINY_MODEL), 'cpu')
     assert seen == [256] and math.isnan(out['registration_recall'])
+
+
+def test_synth_refuses_to_keep_samples_of_another_pyramid(tmp_path, capsys):
+    """A second synth into a folder with another voxel kept the old samples and logged the new
+    settings: the folder held one layout and named another."""
+    cache = tmp_path / 'cache'
+    argv = ['synth', '--out', str(cache), '--seeds', '10003:10004', '--kind', 'same',
+            *_sets('--set', TINY_DATA)]
+    assert cli.main(argv) == 0
+    assert cli.main(argv) == 0 and '(0 written)' in capsys.readouterr().out   # the same: kept
+    assert cli.main([*argv, '--set', 'voxel_size=0.25']) == 2
+    assert 'was made with voxel_size 0.2 (now 0.25)' in capsys.readouterr().err
+    assert cli.main([*argv, '--set', 'voxel_size=0.25', '--overwrite']) == 0
+    (sample,) = cache.glob('*.npz')
+    assert data.TrainingSample.load(sample).meta['voxel_size'] == 0.25

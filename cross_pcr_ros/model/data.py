@@ -775,6 +775,7 @@ def write_samples(dataset: Any, out: str | os.PathLike, *,
         elif isinstance(dataset, RealPairDataset):
             name = _safe(dataset.pairs[k].name)
         if name is not None and (out / f'{name}.npz').exists() and not overwrite:
+            _check_kept(out / f'{name}.npz', dataset.config)
             paths.append(out / f'{name}.npz')
             continue
         try:
@@ -786,6 +787,22 @@ def write_samples(dataset: Any, out: str | os.PathLike, *,
         if on_sample is not None:
             on_sample(k + 1, len(dataset), sample)
     return paths
+
+
+def _check_kept(path: Path, config: DataConfig) -> None:
+    """Refuse to keep a sample made with another pyramid than ``config`` asks for (a folder
+    would hold samples of two layouts while its log named one)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z['meta']))
+    except Exception as err:   # a damaged file: made again only on request
+        raise InputError(f'{path}: not a readable sample ({type(err).__name__}); --overwrite '
+                         'makes it again') from err
+    differ = [f'{key} {meta.get(key)!r} (now {getattr(config, key)!r})'
+              for key in ('voxel_size', 'num_levels') if meta.get(key) != getattr(config, key)]
+    if differ:
+        raise InputError(f'{path} was made with {", ".join(differ)}: --overwrite makes the '
+                         'samples again, or write them to another --out')
 
 
 def _safe(name: str) -> str:
