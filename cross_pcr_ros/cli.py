@@ -30,7 +30,7 @@ refinement.method=none``). The manifest format of ``evaluate`` is documented in
 
 Exit status: 0 when the command ran (a rejected registration included), 1 when ``calibrate``
 writes no extrinsic (fewer accepted registrations than ``--min-samples`` without ``--init``,
-or a joint fit that moved too far from its start), 2 on bad input (missing file, unknown
+or with ``--no-joint``, or a joint fit that moved too far from its start), 2 on bad input (missing file, unknown
 config key, malformed matrix or manifest) with a one-line message on stderr, 130 on
 interrupt.
 Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so ``cross-pcr --help``
@@ -184,8 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help='frame name of the sources, for the output (default camera)')
     cal.add_argument('--min-samples', type=int, default=3, metavar='N',
                      help='fewest accepted registrations to average (default 3); with fewer the '
-                          'joint fit starts from --init, and without --init the command exits '
-                          'with 1 and writes no extrinsic')
+                          'joint fit starts from --init, and without --init (or with '
+                          '--no-joint) the command exits with 1 and writes no extrinsic')
     cal.add_argument('--no-joint', dest='joint', action='store_false',
                      help='report the average of the accepted registrations without fitting it '
                           'to all recordings at once (the joint fit is on by default)')
