@@ -30,9 +30,9 @@ refinement.method=none``). The manifest format of ``evaluate`` is documented in
 
 Exit status: 0 when the command ran (a rejected registration included), 1 when ``calibrate``
 writes no extrinsic (fewer accepted registrations than ``--min-samples`` without ``--init``,
-or with ``--no-joint``, or a joint fit that moved too far from its start), 2 on bad input (missing file, unknown
-config key, malformed matrix or manifest) with a one-line message on stderr, 130 on
-interrupt.
+or with ``--no-joint``, or a joint fit that moved too far from its start), 2 on bad input
+(missing file, unknown config key, malformed matrix or manifest) with a one-line message on
+stderr, 130 on interrupt.
 Heavy modules (the registrar, Open3D, torch) load inside the subcommands, so ``cross-pcr --help``
 stays fast.
 """

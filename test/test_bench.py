@@ -362,6 +362,9 @@ def test_peak_memory_sees_a_200_mb_allocation(kernel_peak):
     with bench.PeakMemory(kernel_peak=kernel_peak) as idle:
         sum(range(10000))
     assert 0.0 <= idle.peak_mib < 20.0, idle.peak_mib
+    if memory.kernel_peak:
+        # The kernel's mark measured it: no thread took the GIL inside the timing.
+        assert memory.samples == 0
 
 
 def test_peak_memory_thread_samples_while_the_call_runs(monkeypatch):

@@ -760,11 +760,14 @@ def rotate_source(source: np.ndarray, T_target_source: np.ndarray,
 class PeakMemory:
     """Peak resident memory of this process during a ``with`` block, above the level at entry.
 
-    A background thread reads the resident set size from ``/proc/self/statm`` every
-    ``interval_s``. Python threads cannot run while a C extension holds the GIL, and Open3D and
-    small_gicp do for a whole call, so where the kernel allows it the process's own high-water
-    mark (``VmHWM`` of ``/proc/self/status``, reset at entry by writing ``5`` to
-    ``/proc/self/clear_refs``) is read at exit too, and the larger peak is kept. Before the
+    Where the kernel allows it, the process's own high-water mark (``VmHWM`` of
+    ``/proc/self/status``, reset at entry by writing ``5`` to ``/proc/self/clear_refs``) is read
+    at exit: the exact peak, whatever ran. Where it refuses the reset, a background thread reads
+    the resident set size from ``/proc/self/statm`` every ``interval_s`` instead (it cannot run
+    while a C extension holds the GIL, and Open3D and small_gicp do for a whole call). The
+    thread runs only then: it takes the GIL every ``interval_s``, which slows a Python-heavy
+    method (this registrar) and not one that holds the GIL in C, an unequal cost inside the
+    timing. Before the
     level at entry is read, freed heap memory goes back to the system (glibc ``malloc_trim``)
     so that earlier calls do not hide this one's growth.
 
@@ -795,13 +798,13 @@ class PeakMemory:
     def describe(kernel_peak: bool = True) -> str:
         """One line for the report. ``kernel_peak``: whether the kernel's high-water mark took
         part in every measurement the report holds."""
-        kernel = ('and the kernel high-water mark VmHWM reset per call (a thread cannot '
-                  'sample while a C extension holds the GIL)' if kernel_peak else
-                  'only: this kernel refused the reset of its high-water mark VmHWM, so what a '
-                  'C extension allocates and frees while it holds the GIL can be missed')
+        how = ('the kernel high-water mark VmHWM reset per call (exact; no sampling thread '
+               'runs inside the timing)' if kernel_peak else
+               f'/proc/self/statm sampled every {1e3 * MEMORY_INTERVAL_S:g} ms by a thread '
+               'only: this kernel refused the reset of its high-water mark VmHWM, so what a C '
+               'extension allocates and frees while it holds the GIL can be missed')
         return (f'peak resident memory of the process during the call minus its level just '
-                f'before [MiB]: /proc/self/statm sampled every {1e3 * MEMORY_INTERVAL_S:g} ms by '
-                f'a thread, {kernel}; freed heap returned to the system '
+                f'before [MiB]: {how}; freed heap returned to the system '
                 'before each call. Includes the buffers a method allocates for its own '
                 'downsampling and features; shared-library loading happens before.')
 
@@ -819,8 +822,10 @@ class PeakMemory:
             self.kernel_peak = _reset_high_water_mark()
             PeakMemory.without_kernel_peak += not self.kernel_peak
         self._stop.clear()
-        self._thread = threading.Thread(target=self._sample, name='peak-memory', daemon=True)
-        self._thread.start()
+        if not self.kernel_peak:   # the kernel's mark is exact: no thread in the timing then
+            self._thread = threading.Thread(target=self._sample, name='peak-memory',
+                                            daemon=True)
+            self._thread.start()
         return self
 
     def __exit__(self, *exc: Any) -> None:
