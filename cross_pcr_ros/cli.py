@@ -775,6 +775,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise InputError('--synthetic-seeds needs --synthetic')
     if args.height and not args.gravity:
         raise InputError('--height needs --gravity')
+    if args.baseline_voxel is not None and not args.baselines:
+        raise InputError('--baseline-voxel sets the voxel of --baseline methods: give '
+                         '--baseline too')
     if args.synthetic is not None and args.manifest is not None:
         raise InputError('evaluate: give a MANIFEST or --synthetic, not both')
     if args.manifest is None and args.synthetic is None:
@@ -804,9 +807,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             settings['synthetic'] = {'kind': args.synthetic, 'seeds': list(seeds),
                                      'title': data.title, 'skipped': list(data.skipped)}
             _log.info('%s', data.title)
-        if args.baseline_voxel is not None and not args.baselines:
-            raise InputError('--baseline-voxel sets the voxel of --baseline methods: give '
-                             '--baseline too')
         baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
         progress = _Progress('evaluate')
         try:
@@ -1134,7 +1134,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.model_overrides:
         # Fine-tuning (--init): the overrides change the checkpoint's model, not the defaults.
         base = ModelConfig()
-        if args.init and not args.resume:
+        if args.init:   # a resumed run compares it with the model it was started with
             from .model.checkpoint import _stored_config, read_torch_file
 
             base = _stored_config(args.init, read_torch_file(args.init))
@@ -1166,10 +1166,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     data_overrides = dict(args.data_overrides)
     # A real pair's own augmentation turns the source too: by the rotation asked for, unless
     # --data-set names another (a yaw-only run must not get SO(3) turns from its data).
-    if args.rotation is not None:
-        data_overrides.setdefault('rotation', args.rotation)
-    if args.max_rotation is not None:
-        data_overrides.setdefault('max_rotation_deg', args.max_rotation)
+    if 'rotation' not in data_overrides:   # a rotation --data-set names keeps its own angle
+        if args.rotation is not None:
+            data_overrides['rotation'] = args.rotation
+        if args.max_rotation is not None:
+            data_overrides.setdefault('max_rotation_deg', args.max_rotation)
     try:
         result = training.train(
             config, model_config=model_config,
@@ -1387,6 +1388,10 @@ def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) 
     if extensions is not None and path.suffix.lower() not in extensions:
         raise InputError(f'{what}: unknown extension {path.suffix or "(none)"!r} of {path} '
                          f'(expected one of {", ".join(extensions)})')
+    from .data.io import _stream_path
+
+    if _stream_path(str(path)) or (path.exists() and not path.is_file()):
+        return   # /dev/stdout or a pipe: written to as it is, its folder is not written
     _creatable(path.parent, what, f'the folder of {path}')
 
 

@@ -990,3 +990,11 @@ def test_the_demo_refuses_a_timeout_or_domain_id_that_cannot_work(capsys):
         with pytest.raises(SystemExit) as stop:
             demo.main(argv)
         assert stop.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_register_writes_its_result_to_dev_stdout(capfd, fake, clouds):
+    """`-o /dev/stdout`: the result JSON goes to this process's output, after the printed
+    summary (its folder /dev is not checked for writing)."""
+    code = cli.main(['register', *map(str, clouds), '-o', '/dev/stdout'])
+    out = capfd.readouterr().out
+    assert code == 0 and out.index('RegistrationResult') < out.index('"T_target_source"')

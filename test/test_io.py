@@ -768,7 +768,9 @@ def test_utm_coordinates_are_written_in_float64_and_read_back_exactly(tmp_path, 
 
 
 def test_integer_utm_coordinates_are_written_exactly(tmp_path):
-    xyz = np.array([[500_123, 4_500_789, 105], [500_124, 4_500_790, 106]] * 5, dtype=np.int64)
+    # millimetres in UTM: beyond 2^24, where float32 no longer holds every integer
+    xyz = np.array([[500_123_457, 4_500_789_013, 105_001], [500_124_459, 4_500_790_011, 106_003]]
+                   * 5, dtype=np.int64)
     write_point_cloud(tmp_path / 'map.ply', xyz)
     np.testing.assert_array_equal(read_point_cloud(tmp_path / 'map.ply'), xyz)
     with pytest.raises(InputError, match='real numbers'):
@@ -776,7 +778,9 @@ def test_integer_utm_coordinates_are_written_exactly(tmp_path):
 
 
 def test_an_integer_npy_in_utm_is_read_exactly_and_a_complex_transform_is_refused(tmp_path):
-    xyz = np.array([[500_123, 4_500_789, 105], [500_124, 4_500_790, 106]] * 5, dtype=np.int64)
+    # millimetres in UTM: beyond 2^24, where float32 no longer holds every integer
+    xyz = np.array([[500_123_457, 4_500_789_013, 105_001], [500_124_459, 4_500_790_011, 106_003]]
+                   * 5, dtype=np.int64)
     np.save(tmp_path / 'map.npy', xyz)
     back = read_point_cloud(tmp_path / 'map.npy')
     assert back.dtype == np.float64
@@ -784,6 +788,10 @@ def test_an_integer_npy_in_utm_is_read_exactly_and_a_complex_transform_is_refuse
     np.save(tmp_path / 'T.npy', np.eye(4) + 0j)
     with pytest.raises(InputError, match='real numbers'):
         read_transform(tmp_path / 'T.npy')
+    from cross_pcr_ros.data.io import check_rigid
+
+    with pytest.raises(InputError, match='real numbers'):   # numpy reads it as integers
+        check_rigid([[True, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
 
 
 def test_text_outputs_follow_links_and_write_to_pipes(tmp_path):
@@ -809,6 +817,25 @@ def test_text_outputs_follow_links_and_write_to_pipes(tmp_path):
     write_text_whole(fifo, '{"a": 1}')
     reader.join(10)
     assert got == ['{"a": 1}'] and fifo.is_fifo()
+
+
+@pytest.mark.parametrize('mode', ['a', 'w'])
+def test_a_text_output_to_dev_stdout_redirected_to_a_file_appends_to_it(tmp_path, mode):
+    """`-o /dev/stdout > log` (or `>> log`): /dev/stdout names the log file; replacing it would
+    cut off the rest of the output and, with `>>`, drop what the log held."""
+    import subprocess
+    import sys
+
+    log = tmp_path / 'log.txt'
+    log.write_text('before\n')
+    expected = ('before\n' if mode == 'a' else '') + 'first\njson\nlast\n'
+    code = ('import sys; print("first", flush=True); '
+            'from cross_pcr_ros.data.io import write_text_whole; '
+            'write_text_whole("/dev/stdout", "json\\n"); print("last", flush=True)')
+    with open(log, mode) as out:
+        subprocess.run([sys.executable, '-c', code], stdout=out, check=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert log.read_text() == expected
 
 
 def test_a_damaged_or_renamed_npy_is_an_input_error(tmp_path):

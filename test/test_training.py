@@ -717,7 +717,8 @@ def test_a_cuda_that_does_not_start_is_a_config_error_and_auto_takes_the_cpu(mon
     ([], 'so3', 180.0),
     (['--rotation', 'yaw', '--max-rotation', '10'], 'yaw', 10.0),
     (['--rotation', 'none'], 'none', 180.0),
-    (['--rotation', 'yaw', '--data-set', 'rotation=so3'], 'so3', 180.0)])
+    (['--rotation', 'yaw', '--data-set', 'rotation=so3'], 'so3', 180.0),
+    (['--rotation', 'yaw', '--max-rotation', '10', '--data-set', 'rotation=so3'], 'so3', 180.0)])
 def test_the_rotation_asked_for_also_turns_a_real_pairs_own_augmentation(
         tmp_path, monkeypatch, argv, rotation, max_deg):
     """A real pair's augmentation turned its source by the data's default (SO(3), up to
@@ -798,3 +799,26 @@ def test_synth_refuses_to_keep_samples_of_another_pyramid(tmp_path, capsys):
     assert cli.main([*argv, '--set', 'voxel_size=0.25', '--overwrite']) == 0
     (sample,) = cache.glob('*.npz')
     assert data.TrainingSample.load(sample).meta['voxel_size'] == 0.25
+
+
+@pytest.mark.parametrize('resume', [False, True])
+def test_init_with_model_overrides_starts_from_the_checkpoints_model(tmp_path, monkeypatch,
+                                                                     resume):
+    """--init with --model overrides: the checkpoint's model with them on top, with --resume
+    too (into an empty --out it starts from the checkpoint; into a run it must match it)."""
+    from cross_pcr_ros.model import train as training
+    from cross_pcr_ros.model.checkpoint import save_checkpoint
+
+    tiny = ModelConfig(**TINY_MODEL)
+    path = save_checkpoint(tmp_path / 'tiny.pt', CrossPCRNet(tiny), tiny)
+    seen = {}
+
+    def fake_train(config, **kwargs):
+        seen['model'] = kwargs['model_config']
+        raise training.ConfigError('stop here')
+
+    monkeypatch.setattr(training, 'train', fake_train)
+    assert cli.main(['train', '--data', str(tmp_path), '--out', str(tmp_path / 'run'),
+                     '--init', str(path), '--model', 'sparse_skip=true',
+                     *(['--resume'] if resume else [])]) == 2
+    assert seen['model'] == tiny.replace(sparse_skip=True)

@@ -130,7 +130,7 @@ class PreparedCloud:
 
     def __setstate__(self, state: dict) -> None:
         # Unpickled (a worker process's copy of a prepared map): its arrays read-only again.
-        self.__dict__.update(state)
+        self.__dict__.update({'_memo': [], **state})
         self.__post_init__()
 
     @cached_property

@@ -16,6 +16,7 @@ import codecs
 import json
 import os
 import re
+import sys
 
 import numpy as np
 
@@ -43,12 +44,13 @@ def write_text_whole(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a file beside it and ``os.replace``: ``path`` is the
     old file or the new one, never half of one, and nothing is left behind on failure. A
     symbolic link is followed (the file it names is replaced, the link stays); a path that is
-    not a regular file (``/dev/stdout``, a pipe) is written to directly."""
+    not a regular file (a pipe), or one under ``/dev`` or ``/proc`` (``/dev/stdout``, which may
+    be a file the shell opened: replacing it would cut this process's output off), is written
+    to directly."""
     target = os.fspath(path)
-    if os.path.exists(target) and not os.path.isfile(target):
+    if _stream_path(target) or (os.path.exists(target) and not os.path.isfile(target)):
         try:
-            with open(target, 'w') as handle:
-                handle.write(text)
+            _write_stream(target, text)
         except OSError as exc:
             if exc.filename is None:
                 raise OSError(exc.errno, exc.strerror or str(exc), target) from exc
@@ -67,6 +69,33 @@ def write_text_whole(path: str | os.PathLike, text: str) -> None:
     finally:
         if os.path.exists(partial):
             os.unlink(partial)
+
+
+_DESCRIPTOR = re.compile(r'/dev/(stdout|stderr|fd/(\d+))|/proc/self/fd/(\d+)')
+
+
+def _write_stream(path: str, text: str) -> None:
+    """Write ``text`` to a device, pipe or descriptor path as it is: ``/dev/stdout`` and the
+    like through this process's own descriptor (opened anew, a file the shell redirected it to
+    would be truncated, or written over where the descriptor stands), anything else appended
+    to."""
+    match = _DESCRIPTOR.fullmatch(os.path.abspath(path))
+    if match is None:
+        with open(path, 'a') as handle:
+            handle.write(text)
+        return
+    fd = {'stdout': 1, 'stderr': 2}.get(match.group(1)) or int(match.group(2) or match.group(3))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    data = text.encode()
+    while data:
+        data = data[os.write(fd, data):]
+
+
+def _stream_path(path: str) -> bool:
+    """Whether ``path`` names a device or an open descriptor (``/dev/stdout``,
+    ``/proc/self/fd/1``) rather than a file of a folder."""
+    return os.path.abspath(path).startswith(('/dev/', '/proc/'))
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:
@@ -339,7 +368,7 @@ def check_rigid(T: np.ndarray, *, name: str = 'transform',
         raw = np.asarray(T)
     except ValueError as exc:   # ragged rows
         raise InputError(f'{name}: expected a 4 x 4 transform ({exc})') from None
-    if raw.dtype.kind not in 'iuf':   # not text, booleans or complex numbers
+    if raw.dtype.kind not in 'iuf' or holds_bool(T):   # not text, booleans or complex numbers
         raise InputError(f'{name}: a transform holds real numbers, got dtype {raw.dtype}')
     T = raw.astype(np.float64)
     if T.shape != (4, 4):

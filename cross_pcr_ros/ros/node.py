@@ -454,13 +454,15 @@ class RegistrarNode(Node):
     def _on_map(self, msg: PointCloud2) -> None:
         with self._cond:
             self._counters['maps_received'] += 1
-            pending = self._map_job
-            # A guess after this map is meant for it. The same map sent again before it was
-            # loaded (a map server on a timer) keeps the epoch of its first copy: a guess sent
-            # between the two copies is meant for it too.
-            if not (pending is not None and pending[0] == 'msg'
-                    and _same_cloud(pending[1], msg)):
-                self._map_epoch = self._prior_epoch
+            pending, epoch = self._map_job, self._prior_epoch   # as the map arrived
+        # A guess after this map is meant for it. The same map sent again before it was loaded
+        # (a map server on a timer) keeps the epoch of its first copy: a guess sent between the
+        # two copies is meant for it too. Compared outside the lock (digests of two large maps
+        # would hold up the frames), and kept only while that copy still waits.
+        same = pending is not None and pending[0] == 'msg' and _same_cloud(pending[1], msg)
+        with self._cond:
+            if not (same and self._map_job is pending):
+                self._map_epoch = epoch
             self._map_job = ('msg', msg)
             self._cond.notify_all()
 
