@@ -267,7 +267,8 @@ def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
 def test_a_reset_is_answered_after_the_extrinsic_file_of_the_recordings_before_it(
         make_node, tmp_path, monkeypatch):
     """A ~/reset that comes while the extrinsic is being written waits for the write: once it
-    is answered, no file of the recordings it cleared can follow."""
+    is answered, no file of the recordings it cleared can follow. The node's state lock stays
+    free during the write (a slow disk held up the heartbeat and every callback)."""
     import cross_pcr_ros.ros.node as node_module
     from cross_pcr_ros.data.synthetic import voxel_downsample
 
@@ -282,6 +283,15 @@ def test_a_reset_is_answered_after_the_extrinsic_file_of_the_recordings_before_i
         reset.join(0.5)
         seen['reset_waited'] = reset.is_alive()
         seen['thread'] = reset
+
+        def try_the_lock():
+            seen['lock_free'] = node._cond.acquire(timeout=2.0)
+            if seen['lock_free']:
+                node._cond.release()
+
+        other = threading.Thread(target=try_the_lock)
+        other.start()
+        other.join(5.0)
         return render(*args, **kwargs)
 
     monkeypatch.setattr(node_module, 'extrinsic_yaml', reset_during_the_write)
@@ -290,7 +300,7 @@ def test_a_reset_is_answered_after_the_extrinsic_file_of_the_recordings_before_i
     camera.header.stamp.sec = 10
     node._on_cloud(camera)
     until(lambda: 'thread' in seen and not seen['thread'].is_alive(), 'the reset', 120.0)
-    assert seen['reset_waited'] and out.is_file()
+    assert seen['reset_waited'] and out.is_file() and seen['lock_free']
     assert node._calibration_T is None and len(node._calibrator) == 0   # the reset stands
 
 

@@ -327,6 +327,10 @@ class RegistrarNode(Node):
         self._prior_epoch = 0
         self._map_epoch = 0   # the prior epoch when the waiting map arrived
         self._resets = 0   # a recording in flight across a ~/reset is dropped
+        # Held while the extrinsic is written and published, and by ~/reset: a reset is
+        # answered after the file of the recordings before it, never followed by it, while
+        # the heartbeat and the callbacks (self._cond) go on during a slow write.
+        self._extrinsic_lock = threading.Lock()
         # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
         # otherwise (ros.motion_model).
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
@@ -500,7 +504,7 @@ class RegistrarNode(Node):
         self._consecutive_rejects = 0
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
-        with self._cond:
+        with self._extrinsic_lock, self._cond:
             self._prior = None
             self._prior_is_guess = False
             self._prior_epoch += 1
@@ -1122,12 +1126,15 @@ class RegistrarNode(Node):
             values['calibration'] = 'not updated: non-finite extrinsic'
             return
         joint, average = calibration.joint, calibration.average
-        with self._cond:
-            dropped = resets != self._resets   # the fit ran outside the lock
+        with self._extrinsic_lock:
+            with self._cond:
+                dropped = resets != self._resets   # the fit ran outside the lock
+                if not dropped:
+                    self._calibration_T = T_cal.copy()
             if not dropped:
-                self._calibration_T = T_cal.copy()
-                # Written and published under the lock: a ~/reset is answered after the file
-                # of the recordings before it, never followed by it.
+                # Written and published under the extrinsic's lock only: a ~/reset waits for
+                # it (and is answered after this file, never followed by it); the heartbeat
+                # does not.
                 self._publish_extrinsic(T_cal, average, joint, stamp, map_frame, camera_frame,
                                         values)
         if dropped:
