@@ -17,6 +17,9 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
+    # colcon test runs pytest for a package that names it here (unittest otherwise, which
+    # finds none of test/), as the ament_python template of Jazzy does.
+    extras_require={'test': ['pytest']},
     zip_safe=False,
     maintainer='cross_pcr_ros maintainers',
     maintainer_email='maintainers@cross-pcr-ros.invalid',

@@ -19,19 +19,20 @@ volatile, best-effort scans in its own frame), ``calibration_guess`` and ``calib
 from, and where the extrinsic is written) and ``use_sim_time``: each overrides the
 parameter file only when given (``map_frame:=`` too: the map message's own frame), so a
 ``params_file`` of one's own keeps its values; ``cloud``
-and ``map`` (topic remappings); ``use_shm`` (export ``FASTRTPS_DEFAULT_PROFILES_FILE`` pointing
-at ``dds_profile``; every process on the cloud's path needs the same profile); ``dds_profile``
-(default the installed ``config/fastdds_shm.xml``: shared memory, and UDP on the loopback
-interface only, so that no other machine sees the node; ``config/fastdds_shm_network.xml``
-opens UDP on every interface for RViz or drivers on other computers); and ``log_level``.
+and ``map`` (topic remappings); ``use_shm`` (give this node ``FASTRTPS_DEFAULT_PROFILES_FILE``
+pointing at ``dds_profile``, in its own environment only: the nodes of a launch file that
+includes this one keep theirs; every process on the cloud's path needs the same profile);
+``dds_profile`` (default: the ``FASTRTPS_DEFAULT_PROFILES_FILE`` already exported, else the
+installed ``config/fastdds_shm.xml``: shared memory, and UDP on the loopback interface only,
+so that no other machine sees the node; ``config/fastdds_shm_network.xml`` opens UDP on every
+interface for RViz or drivers on other computers); and ``log_level``.
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
-from launch.conditions import IfCondition
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -65,9 +66,24 @@ def _overrides(context) -> dict:
     return out
 
 
+def _environment(context) -> dict:
+    """The Fast DDS profile of this node's process (``use_shm``): ``dds_profile``, else the
+    one already exported, else the installed shared-memory profile. Set on the node alone (an
+    environment action would reach every later node of a launch file that includes this one)."""
+    use = LaunchConfiguration('use_shm').perform(context).strip().lower()
+    if use not in ('true', '1', 'yes', 'on'):
+        return {}
+    profile = (LaunchConfiguration('dds_profile').perform(context).strip()
+               or os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', '')
+               or os.path.join(get_package_share_directory('cross_pcr_ros'), 'config',
+                               'fastdds_shm.xml'))
+    return {'FASTRTPS_DEFAULT_PROFILES_FILE': profile}
+
+
 def _node(context) -> list:
     overrides = _overrides(context)
     parameters = [LaunchConfiguration('params_file')] + ([overrides] if overrides else [])
+    environment = _environment(context)
     return [Node(
         package='cross_pcr_ros',
         executable='registrar',
@@ -80,6 +96,7 @@ def _node(context) -> list:
             ('map', LaunchConfiguration('map')),
         ],
         arguments=['--ros-args', '--log-level', LaunchConfiguration('log_level')],
+        additional_env=environment or None,
     )]
 
 
@@ -87,7 +104,6 @@ def generate_launch_description() -> LaunchDescription:
     """Build the launch description (see the module docstring for the arguments)."""
     share = get_package_share_directory('cross_pcr_ros')
     default_params = os.path.join(share, 'config', 'registrar.yaml')
-    shm_profile = os.path.join(share, 'config', 'fastdds_shm.xml')
     unset = " (default: the parameter file's)"
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
@@ -117,15 +133,13 @@ def generate_launch_description() -> LaunchDescription:
                               description='true to use /clock (bag replay with --clock)' + unset),
         DeclareLaunchArgument('use_shm', default_value='true',
                               description='Use the shared-memory Fast DDS profile.'),
-        DeclareLaunchArgument('dds_profile', default_value=shm_profile,
-                              description='Fast DDS profile exported with use_shm (the '
-                                          'default reaches processes on this host only; '
-                                          'config/fastdds_shm_network.xml other machines '
-                                          'too).'),
+        DeclareLaunchArgument('dds_profile', default_value='',
+                              description='Fast DDS profile of the node with use_shm (default: '
+                                          'the exported FASTRTPS_DEFAULT_PROFILES_FILE, else '
+                                          'config/fastdds_shm.xml, which reaches processes on '
+                                          'this host only; config/fastdds_shm_network.xml '
+                                          'other machines too).'),
         DeclareLaunchArgument('log_level', default_value='info',
                               description='Log level of the node.'),
-        SetEnvironmentVariable('FASTRTPS_DEFAULT_PROFILES_FILE',
-                               LaunchConfiguration('dds_profile'),
-                               condition=IfCondition(LaunchConfiguration('use_shm'))),
         OpaqueFunction(function=_node),
     ])

@@ -101,3 +101,67 @@ def test_colcon_build_installs_what_ros2_run_and_launch_use(colcon_install):
     marker = colcon_install / 'share' / 'ament_index' / 'resource_index' / 'packages'
     assert (marker / 'cross_pcr_ros').is_file()
     assert (colcon_install / 'lib' / 'cross_pcr_ros' / 'cross-pcr').is_file()
+
+
+def _load_launch_file(monkeypatch, share):
+    """The launch file, imported against small stand-ins of launch, launch_ros and
+    ament_index_python (none is on PyPI): what it declares and the node it makes."""
+    import importlib.util
+    import types
+
+    class Configuration:
+        def __init__(self, name):
+            self.name = name
+
+        def perform(self, context):
+            return context[self.name]
+
+    class Declare:
+        def __init__(self, name, default_value='', description=''):
+            self.name, self.default = name, default_value
+
+    class Opaque:
+        def __init__(self, function):
+            self.function = function
+
+    def module(name, **attributes):
+        mod = types.ModuleType(name)
+        mod.__dict__.update(attributes)
+        monkeypatch.setitem(sys.modules, name, mod)
+
+    module('launch', LaunchDescription=list)
+    module('launch.actions', DeclareLaunchArgument=Declare, OpaqueFunction=Opaque)
+    module('launch.substitutions', LaunchConfiguration=Configuration)
+    module('launch_ros')
+    module('launch_ros.actions', Node=lambda **kwargs: kwargs)
+    module('ament_index_python')
+    module('ament_index_python.packages', get_package_share_directory=lambda name: str(share))
+    spec = importlib.util.spec_from_file_location('registrar_launch',
+                                                  ROOT / 'launch' / 'registrar.launch.py')
+    launch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launch)
+    actions = launch.generate_launch_description()
+    defaults = {a.name: a.default for a in actions if hasattr(a, 'default')}
+    (opaque,) = [a for a in actions if hasattr(a, 'function')]
+    return defaults, lambda **given: opaque.function({**defaults, **given})[0]
+
+
+def test_the_launch_file_gives_the_dds_profile_to_its_node_alone(monkeypatch, tmp_path):
+    """The profile goes into the node's own environment (an environment action would reach
+    every later node of a launch file that includes this one): the one given, else the one
+    exported, else the shipped shared-memory profile; none with use_shm:=false."""
+    monkeypatch.delenv('FASTRTPS_DEFAULT_PROFILES_FILE', raising=False)
+    defaults, node = _load_launch_file(monkeypatch, tmp_path)
+    shipped = str(tmp_path / 'config' / 'fastdds_shm.xml')
+    made = node()
+    assert made['additional_env'] == {'FASTRTPS_DEFAULT_PROFILES_FILE': shipped}
+    assert made['executable'] == 'registrar' and made['name'] == 'registrar'
+    assert node(use_shm='false')['additional_env'] is None
+    assert node(dds_profile='/x/net.xml')['additional_env'] == {
+        'FASTRTPS_DEFAULT_PROFILES_FILE': '/x/net.xml'}
+    monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', '/mine.xml')
+    assert node()['additional_env'] == {'FASTRTPS_DEFAULT_PROFILES_FILE': '/mine.xml'}
+    # An argument left at its default does not override the parameter file.
+    assert [p for p in made['parameters'] if isinstance(p, dict)] == []
+    with_mode = node(mode='calibrate')['parameters'][-1]
+    assert with_mode == {'ros.mode': 'calibrate'}
