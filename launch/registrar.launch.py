@@ -35,6 +35,7 @@ from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
 
 #: Launch arguments that override a node parameter when given: argument, parameter, type.
 OVERRIDES = (('mode', 'ros.mode', str), ('map_file', 'ros.map_file', str),
@@ -62,7 +63,11 @@ def _overrides(context) -> dict:
             continue
         value = value.strip()
         if value or argument in EMPTY_IS_A_VALUE:
-            out[parameter] = value.lower() in ('true', '1', 'yes') if kind is bool else value
+            # A string parameter as the string given: launch_ros would read a bare value as
+            # YAML (calibration_file:=2024 an int, map_frame:=no a bool), which the node
+            # refuses for its string parameter.
+            out[parameter] = (value.lower() in ('true', '1', 'yes') if kind is bool
+                              else ParameterValue(value, value_type=str))
     return out
 
 

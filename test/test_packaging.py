@@ -134,6 +134,8 @@ def _load_launch_file(monkeypatch, share):
     module('launch.substitutions', LaunchConfiguration=Configuration)
     module('launch_ros')
     module('launch_ros.actions', Node=lambda **kwargs: kwargs)
+    module('launch_ros.parameter_descriptions',
+           ParameterValue=lambda value, value_type: (value_type, value))
     module('ament_index_python')
     module('ament_index_python.packages', get_package_share_directory=lambda name: str(share))
     spec = importlib.util.spec_from_file_location('registrar_launch',
@@ -164,4 +166,8 @@ def test_the_launch_file_gives_the_dds_profile_to_its_node_alone(monkeypatch, tm
     # An argument left at its default does not override the parameter file.
     assert [p for p in made['parameters'] if isinstance(p, dict)] == []
     with_mode = node(mode='calibrate')['parameters'][-1]
-    assert with_mode == {'ros.mode': 'calibrate'}
+    assert with_mode == {'ros.mode': (str, 'calibrate')}
+    # Strings stay strings (a bare 2024 or no would be read as YAML), booleans are booleans.
+    given = node(calibration_file='2024', map_frame='no', use_sim_time='true')['parameters'][-1]
+    assert given == {'ros.calibration_file': (str, '2024'), 'ros.map_frame': (str, 'no'),
+                     'use_sim_time': True}
