@@ -267,12 +267,14 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     ast.parse(source)   # launch / launch_ros are not installable here: stub them
     stubs = {
         'launch': {'LaunchDescription': lambda actions: list(actions)},
-        'launch.actions': {'DeclareLaunchArgument': _Recorder, 'OpaqueFunction': _Recorder,
-                           'SetEnvironmentVariable': _Recorder},
-        'launch.conditions': {'IfCondition': _Recorder},
+        'launch.actions': {'DeclareLaunchArgument': _Recorder, 'OpaqueFunction': _Recorder},
         'launch.substitutions': {'LaunchConfiguration': _Argument},
         'launch_ros': {},
         'launch_ros.actions': {'Node': _Recorder},
+        # a string parameter's value, marked as a string (launch_ros would read it as YAML)
+        'launch_ros.parameter_descriptions': {
+            'ParameterValue': lambda value, value_type: value if value_type is str
+            else pytest.fail(value_type)},
         'ament_index_python': {},
         'ament_index_python.packages': {
             'get_package_share_directory': lambda pkg: str(ROOT) if pkg == 'cross_pcr_ros'
@@ -286,13 +288,15 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     exec(compile(source, 'registrar.launch.py', 'exec'), namespace)
     actions = namespace['generate_launch_description']()
 
-    env = next(a for a in actions if isinstance(a, _Recorder) and a.args
-               and a.args[0] == 'FASTRTPS_DEFAULT_PROFILES_FILE')
-    assert env.args[1] == _Argument('dds_profile') and 'condition' in env.kwargs
     declared = {a.args[0]: a.kwargs['default_value'] for a in actions
                 if isinstance(a, _Recorder) and 'default_value' in a.kwargs}
-    assert Path(declared['dds_profile']) == ROOT / 'config' / 'fastdds_shm.xml'
+    assert declared['dds_profile'] == '' and declared['use_shm'] == 'true'
     assert (ROOT / 'config' / 'fastdds_shm_network.xml').is_file()
+    # No environment action (it would reach every later node of a launch file that includes
+    # this one): the profile goes into the node's own environment, the one given, else the
+    # one exported, else the shipped shared-memory profile; none with use_shm:=false.
+    assert all(not a.args or a.args[0] != 'FASTRTPS_DEFAULT_PROFILES_FILE' for a in actions
+               if isinstance(a, _Recorder))
     assert Path(declared['params_file']) == YAML
     (opaque,) = [a for a in actions if isinstance(a, _Recorder) and 'function' in a.kwargs]
 
@@ -303,6 +307,19 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
         assert node.kwargs['executable'] == 'registrar' and node.kwargs['name'] == 'registrar'
         assert node.kwargs['parameters'][0] == _Argument('params_file')
         return node.kwargs['parameters'][1:]
+
+    def environment(**given):
+        (node,) = opaque.kwargs['function']({**declared, **given})
+        return node.kwargs['additional_env']
+
+    monkeypatch.delenv('FASTRTPS_DEFAULT_PROFILES_FILE', raising=False)
+    shipped = str(ROOT / 'config' / 'fastdds_shm.xml')
+    assert environment() == {'FASTRTPS_DEFAULT_PROFILES_FILE': shipped}
+    assert environment(use_shm='false') is None
+    assert environment(dds_profile='/x/net.xml') == {'FASTRTPS_DEFAULT_PROFILES_FILE':
+                                                     '/x/net.xml'}
+    monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', '/mine.xml')
+    assert environment() == {'FASTRTPS_DEFAULT_PROFILES_FILE': '/mine.xml'}
 
     # By default the parameter file alone sets the parameters (its ros.mode, its map file).
     assert node_for() == []
@@ -320,6 +337,10 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     assert node_for(mode='', map_file='', use_sim_time='', calibration_file='') == []
     assert node_for(calibration_guess='0,0,0,0,0,0,1', calibration_file='x.yaml') == [
         {'ros.calibration_guess': '0,0,0,0,0,0,1', 'ros.calibration_file': 'x.yaml'}]
+    # A string that YAML would read as a number or a boolean stays a string (the stub fails on
+    # any other value_type).
+    assert node_for(calibration_file='2024', map_frame='no') == [
+        {'ros.calibration_file': '2024', 'ros.map_frame': 'no'}]
     # Every overridden parameter is one the node declares, with the shipped file's type.
     from cross_pcr_ros.ros.params import default_parameters
 
