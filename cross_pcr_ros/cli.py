@@ -1135,9 +1135,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         # Fine-tuning (--init): the overrides change the checkpoint's model, not the defaults.
         base = ModelConfig()
         if args.init:   # a resumed run compares it with the model it was started with
-            from .model.checkpoint import _stored_config, read_torch_file
+            from .model.checkpoint import stored_model_config
 
-            base = _stored_config(args.init, read_torch_file(args.init))
+            base = stored_model_config(args.init)
         model_config = base.replace(**dict(args.model_overrides))
     config = training.train_config_from(
         data=str(args.data), val_data=None if args.val_data is None else str(args.val_data),
@@ -1388,9 +1388,9 @@ def _writable(path: Path, what: str, extensions: tuple[str, ...] | None = None) 
     if extensions is not None and path.suffix.lower() not in extensions:
         raise InputError(f'{what}: unknown extension {path.suffix or "(none)"!r} of {path} '
                          f'(expected one of {", ".join(extensions)})')
-    from .data.io import _stream_path
+    from .data.io import written_in_place
 
-    if _stream_path(str(path)) or (path.exists() and not path.is_file()):
+    if written_in_place(path):
         return   # /dev/stdout or a pipe: written to as it is, its folder is not written
     _creatable(path.parent, what, f'the folder of {path}')
 

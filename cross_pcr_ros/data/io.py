@@ -48,26 +48,23 @@ def write_text_whole(path: str | os.PathLike, text: str) -> None:
     be a file the shell opened: replacing it would cut this process's output off), is written
     to directly."""
     target = os.fspath(path)
-    if _stream_path(target) or (os.path.exists(target) and not os.path.isfile(target)):
-        try:
-            _write_stream(target, text)
-        except OSError as exc:
-            if exc.filename is None:
-                raise OSError(exc.errno, exc.strerror or str(exc), target) from exc
-            raise
-        return
-    target = os.path.realpath(target)
+    in_place = written_in_place(target)
+    if not in_place:
+        target = os.path.realpath(target)
     partial = target + '.partial'
     try:
-        with open(partial, 'w') as handle:
-            handle.write(text)
-        os.replace(partial, target)
+        if in_place:
+            _write_stream(target, text)
+        else:
+            with open(partial, 'w') as handle:
+                handle.write(text)
+            os.replace(partial, target)
     except OSError as exc:
         if exc.filename is None:   # a failed write names no file: name the one asked for
             raise OSError(exc.errno, exc.strerror or str(exc), target) from exc
         raise
     finally:
-        if os.path.exists(partial):
+        if not in_place and os.path.exists(partial):
             os.unlink(partial)
 
 
@@ -92,10 +89,13 @@ def _write_stream(path: str, text: str) -> None:
         data = data[os.write(fd, data):]
 
 
-def _stream_path(path: str) -> bool:
-    """Whether ``path`` names a device or an open descriptor (``/dev/stdout``,
-    ``/proc/self/fd/1``) rather than a file of a folder."""
-    return os.path.abspath(path).startswith(('/dev/', '/proc/'))
+def written_in_place(path: str | os.PathLike) -> bool:
+    """Whether :func:`write_text_whole` writes ``path`` as it is rather than through a file
+    beside it: a device or an open descriptor (``/dev/stdout``, ``/proc/self/fd/1``), or an
+    existing path that is not a regular file (a pipe)."""
+    path = os.fspath(path)
+    return (os.path.abspath(path).startswith(('/dev/', '/proc/'))
+            or (os.path.exists(path) and not os.path.isfile(path)))
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:

@@ -101,6 +101,15 @@ def read_model_config(path: str, mtime_ns: int, size: int) -> ModelConfig:
     :raises ConfigError: when the file is not a checkpoint of this format or its config is
         not valid.
     """
+    return stored_model_config(path)
+
+
+def stored_model_config(path: str | os.PathLike) -> ModelConfig:
+    """The model config stored in the checkpoint at ``path`` (the model a fine-tuning run
+    from it trains).
+
+    :raises ConfigError: see :func:`read_torch_file` and :func:`_stored_config`.
+    """
     return _stored_config(path, read_torch_file(path))
 
 

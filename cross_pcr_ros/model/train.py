@@ -52,7 +52,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..core.errors import ConfigError
 from ..core.geometry import align_vectors, turn_about_centroid
 from ..evaluation import metrics
-from .checkpoint import _stored_config, read_torch_file, save_checkpoint, sha256_of
+from .checkpoint import read_torch_file, save_checkpoint, sha256_of, stored_model_config
 from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
                    split_overlap, TrainingSample)
 from .loss import build_targets, CrossPCRLoss, LossConfig, LossTargets
@@ -484,7 +484,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     if model_config is None and config.init and resume_state is None:
         # Fine-tuning without model settings: the model of the checkpoint it starts from (the
         # defaults would leave its unmatched tensors, and its input kind, behind).
-        model_config = _stored_config(config.init, read_torch_file(config.init))
+        model_config = stored_model_config(config.init)
         _LOG.info("--init %s: its model config is this run's", config.init)
     model_config = model_config or ModelConfig()
     torch.manual_seed(config.seed + dist_info.rank)
