@@ -1,4 +1,4 @@
-registrar:
+/**:
   ros__parameters:
     pyramid:
       # Voxel size of the dense level; all [voxels] lengths scale with it. [m] Range [0.0001, 100].

@@ -10,7 +10,9 @@ Usage::
         map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort \\
         calibration_guess:="0.1,0,-0.1,-0.5,0.5,-0.5,0.5" calibration_file:=extrinsic.yaml
 
-Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``); ``mode``
+Arguments: ``params_file`` (default: the installed ``config/registrar.yaml``, whose section
+``/**`` reaches the node in any namespace); ``namespace`` (the node's, e.g. ``robot1``: its
+relative topics and services move with it); ``mode``
 (``ros.mode``: ``localize``, or ``calibrate`` with LiDAR scans on ``map``), ``map_file``
 (``ros.map_file``: a map cloud file instead of the ``map`` topic), ``map_frame``,
 ``map_durability`` and ``map_reliability`` (``ros.map_*``: a live LiDAR driver publishes
@@ -93,6 +95,7 @@ def _node(context) -> list:
         package='cross_pcr_ros',
         executable='registrar',
         name='registrar',
+        namespace=LaunchConfiguration('namespace'),
         output='screen',
         emulate_tty=True,
         parameters=parameters,
@@ -113,6 +116,10 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS parameter file of the registrar node.'),
+        DeclareLaunchArgument('namespace', default_value='',
+                              description='Namespace of the node (its topics and services '
+                                          'follow it; the shipped parameter file reaches it '
+                                          'in any namespace).'),
         DeclareLaunchArgument('mode', default_value='',
                               description='localize, or calibrate (LiDAR scans on map)' + unset),
         DeclareLaunchArgument('map_file', default_value='',

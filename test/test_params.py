@@ -40,8 +40,8 @@ def _flatten(tree, prefix=''):
 
 def _yaml_parameters() -> dict:
     data = yaml.safe_load(YAML.read_text())
-    assert list(data) == ['registrar'] and list(data['registrar']) == ['ros__parameters']
-    return _flatten(data['registrar']['ros__parameters'])
+    assert list(data) == ['/**'] and list(data['/**']) == ['ros__parameters']
+    return _flatten(data['/**']['ros__parameters'])
 
 
 @pytest.fixture
@@ -291,6 +291,7 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     declared = {a.args[0]: a.kwargs['default_value'] for a in actions
                 if isinstance(a, _Recorder) and 'default_value' in a.kwargs}
     assert declared['dds_profile'] == '' and declared['use_shm'] == 'true'
+    assert declared['namespace'] == ''
     assert (ROOT / 'config' / 'fastdds_shm_network.xml').is_file()
     # No environment action (it would reach every later node of a launch file that includes
     # this one): the profile goes into the node's own environment, the one given, else the
@@ -306,6 +307,7 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
         assert node.kwargs['package'] == 'cross_pcr_ros'
         assert node.kwargs['executable'] == 'registrar' and node.kwargs['name'] == 'registrar'
         assert node.kwargs['parameters'][0] == _Argument('params_file')
+        assert node.kwargs['namespace'] == _Argument('namespace')
         return node.kwargs['parameters'][1:]
 
     def environment(**given):
@@ -398,6 +400,34 @@ def _parameters_given(path, node_name, domain_id, names):
         return values
     finally:
         rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize('namespace', ['', 'robot1', 'robots/front'])
+def test_shipped_file_reaches_the_node_in_any_namespace(tmp_path, new_domain_id, namespace):
+    """rcl gives the shipped file's section to the registrar also under a namespace (a section
+    named ``registrar`` reaches ``/registrar`` alone, and a namespaced node kept its declared
+    defaults without a word). Checked on a copy of the file with two values changed, as a user
+    edits it, against a node started the way ``Node(namespace=...)`` starts it."""
+    data = yaml.safe_load(YAML.read_text())
+    data['/**']['ros__parameters']['sparse']['top_k'] = 5
+    data['/**']['ros__parameters']['pyramid']['voxel_size'] = 0.1
+    path = tmp_path / 'mine.yaml'
+    path.write_text(yaml.safe_dump(data))
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
+               domain_id=new_domain_id())
+    try:
+        n = rclpy.create_node('registrar', namespace=namespace, context=context)
+        declare_parameters(n)
+        assert n.get_fully_qualified_name() == f'/{namespace}/registrar'.replace('//', '/')
+        values = parameter_values(n, ['sparse.top_k', 'pyramid.voxel_size'])
+        assert values == {'sparse.top_k': 5, 'pyramid.voxel_size': 0.1}
+        assert core_config(parameter_values(n)).sparse.top_k == 5
+        n.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    # The core's reader of a parameter file takes the same section.
+    assert RegistrarConfig.from_yaml(path).sparse.top_k == 5
 
 
 def test_config_files_read_numbers_as_rcl_reads_a_parameter_file(tmp_path, new_domain_id):

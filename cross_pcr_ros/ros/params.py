@@ -470,11 +470,14 @@ def parameter_values(node: Node, names: Iterable[str] | None = None) -> dict[str
     return {p.name: p.value for p in node.get_parameters(names)}
 
 
-def render_yaml(node_name: str = 'registrar') -> str:
+def render_yaml(node_name: str = '/**') -> str:
     """Parameter file with every parameter at its default and its description as a comment.
 
     The output is what ``config/registrar.yaml`` ships (``python -m cross_pcr_ros.ros.params``
-    prints it).
+    prints it). Its section is ``/**`` by default, which rcl gives to the node it is passed to
+    whatever its name and namespace: a section named ``registrar`` would reach ``/registrar``
+    only, and a node launched under a namespace (``/robot1/registrar``) would silently keep
+    its declared defaults instead.
     """
     lines = [f'{node_name}:', '  ros__parameters:']
     section = None
