@@ -12,7 +12,7 @@ setup(
     package_data={'cross_pcr_ros.model': ['weights/*.pt', 'weights/*.sha256']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
-        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name, ['package.xml', 'LICENSE']),
         ('share/' + package_name + '/config', glob('config/*')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],

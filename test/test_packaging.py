@@ -94,7 +94,7 @@ def test_colcon_build_installs_what_ros2_run_and_launch_use(colcon_install):
     (installed,) = colcon_install.glob('lib/python3*/site-packages/cross_pcr_ros/ros/node.py')
     assert installed.read_bytes() == (PACKAGE / 'ros' / 'node.py').read_bytes()
     share = colcon_install / 'share' / 'cross_pcr_ros'
-    for name in ('package.xml', 'config/registrar.yaml', 'config/fastdds_shm.xml',
+    for name in ('package.xml', 'LICENSE', 'config/registrar.yaml', 'config/fastdds_shm.xml',
                  'config/fastdds_shm_network.xml',
                  'launch/registrar.launch.py'):
         assert (share / name).read_bytes() == (ROOT / name).read_bytes(), name
