@@ -279,6 +279,13 @@ def test_calibrator_averages_then_fits_and_says_where_it_started():
         wary.estimate(guess)
     calibrator.clear()
     assert len(calibrator) == 0
+    # NaN limits would turn that check off (nothing compares greater than NaN).
+    for bad in ({'max_turn_deg': math.nan}, {'max_shift_m': math.nan}, {'max_shift_m': -1.0}):
+        with pytest.raises(InputError, match='must be a number >= 0'):
+            Calibrator(0.05, **bad)
+    free = Calibrator(0.05, max_turn_deg=math.inf, max_shift_m=math.inf)   # no limit
+    free.add(*recordings[2], None)
+    assert free.estimate(guess).start == 'guess'
 
 
 def test_jackknife_sees_the_scatter_between_recordings():

@@ -118,6 +118,50 @@ def test_crop_wider_than_the_map_and_bad_centres(big_cloud):
         index.crop(np.zeros(2), 3.0)
 
 
+def test_a_guess_moved_in_place_leaves_the_cached_crop():
+    """The README's ``local.around(guess[:3, 3])`` passes a view of the caller's pose: a loop
+    that moves that pose in place must get the crop of its new place, not the first one
+    forever (the cached centre was that view, and followed the guess)."""
+    rng = np.random.default_rng(2)
+    points = rng.uniform([0, 0, 0], [100, 100, 3], (60_000, 3))
+
+    class Preparer:   # the crop itself stands for the prepared cloud
+        def prepare(self, crop, name, descriptors):
+            return np.array(crop)
+
+    local = LocalMap(points, Preparer(), radius=8.0)
+    guess = np.eye(4)
+    guess[:3, 3] = [10.0, 10.0, 1.0]
+    first = local.around(guess[:3, 3])
+    guess[:3, 3] = [60.0, 60.0, 1.0]
+    second = local.around(guess[:3, 3])
+    assert local.num_prepared == 2 and second is not first
+    np.testing.assert_allclose(second.mean(axis=0)[:2], [60.0, 60.0], atol=0.5)
+    guess[:3, 3] += [20.0, 0.0, 0.0]
+    third = local.around(guess[:3, 3])
+    assert local.num_prepared == 3
+    np.testing.assert_allclose(third.mean(axis=0)[:2], [80.0, 60.0], atol=0.5)
+    # Still reused for a small move, in place or not.
+    guess[:3, 3] += [0.5, 0.0, 0.0]
+    assert local.around(guess[:3, 3]) is third and local.num_prepared == 3
+
+
+def test_float64_markers_beyond_float32_are_refused_not_dropped(big_cloud):
+    """A DBL_MAX (or 1e39) marker in a float64 cloud is refused with its count, as an FLT_MAX
+    one is; it was cast to inf and dropped without a word."""
+    from cross_pcr_ros.core.geometry import as_points
+
+    cloud = np.vstack([big_cloud.astype(np.float64), [[1e39, 0.0, 0.0]],
+                       [[0.0, -np.finfo(np.float64).max, 0.0]], [[np.nan, 0.0, 0.0]]])
+    with pytest.raises(InputError, match='the map has 2 points more than 1e\\+06 m'):
+        MapIndex(cloud)
+    kept = as_points(cloud)
+    assert len(kept) == len(big_cloud) + 2   # the NaN row is dropped, the markers kept
+    assert np.isfinite(kept).all() and kept[-1, 1] == -np.finfo(np.float32).max
+    with pytest.raises(InputError, match='2 points more than 1e\\+07 m'):
+        Registrar().prepare(cloud)
+
+
 def test_stray_points_far_away_are_refused_with_their_count(big_cloud):
     # Some tools mark invalid points with a huge finite value: its grid cell would overflow.
     strays = np.vstack([big_cloud, np.full((2, 3), 1e20, np.float32)])

@@ -9,16 +9,19 @@ and :func:`refine_extrinsic` then fits that one transform to all recordings at o
 
 Typical use::
 
+    import numpy as np
     from cross_pcr_ros.core import Registrar
     from cross_pcr_ros.core.extrinsics import average_extrinsic, extrinsic_yaml, refine_extrinsic
 
     registrar = Registrar(config)
+    # Each cloud prepared once, as a registration prepares it (the camera's range gate and
+    # normals towards the sensor), for its registration and the joint fit alike.
+    pairs = [(registrar.prepare(frame, viewpoint=np.zeros(3), apply_range_gate=True, up=None),
+              registrar.prepare(scan)) for frame, scan in recordings]
     results = [registrar.register(frame, scan, init_T_target_source=cad_guess)
-               for frame, scan in recordings]
+               for frame, scan in pairs]
     average = average_extrinsic([r.T_target_source for r in results if r.accepted])
-    joint = refine_extrinsic(average.T_parent_child, [(registrar.prepare(frame),
-                                                       registrar.prepare(scan))
-                                                      for frame, scan in recordings])
+    joint = refine_extrinsic(average.T_parent_child, pairs)
     print(extrinsic_yaml(joint.T_parent_child, 'lidar', 'camera_optical', average=average,
                          joint=joint))
 """
@@ -125,7 +128,9 @@ class ExtrinsicEstimate:
         weight holds (nearly) all of the others' (an effective count of 1).
 
         Assumes independent errors of the registrations; a bias they share (the same surfaces
-        seen at every place) is not in it.
+        seen at every place) is not in it. It is of the whole angle (the spread is of the 3-D
+        angles), unlike :attr:`JointRefinement.rotation_sigma_deg`, a sigma along one axis:
+        for errors alike on all three axes this is about sqrt(3) times a one-axis sigma.
         """
         n = self._effective_count()
         if self.num_used < 2 or n - 1 <= 1e-9:
@@ -134,7 +139,8 @@ class ExtrinsicEstimate:
 
     @property
     def translation_standard_error_m(self) -> float | None:
-        """Standard error of the mean's translation; None below two samples (see above)."""
+        """Standard error of the mean's translation, of the whole 3-D distance; None below two
+        samples (see above)."""
         n = self._effective_count()
         if self.num_used < 2 or n - 1 <= 1e-9:
             return None
@@ -287,7 +293,8 @@ class JointRefinement:
 
     @property
     def rotation_sigma_deg(self) -> float:
-        """Standard deviation of the rotation along its worst axis [deg]."""
+        """Standard deviation of the rotation along its worst axis [deg] (one axis: the 3-D
+        error it leaves is larger, about sqrt(3) times for errors alike on every axis)."""
         return math.degrees(_worst_axis_sigma(self.covariance[:3, :3]))
 
     @property
@@ -566,6 +573,11 @@ class Calibrator:
         self.joint = bool(joint)
         self.jackknife = bool(jackknife)
         self.max_shift_m, self.max_turn_deg = float(max_shift_m), float(max_turn_deg)
+        # NaN would turn the check of the start off (nothing compares greater than it).
+        for name, value in (('max_shift_m', self.max_shift_m),
+                            ('max_turn_deg', self.max_turn_deg)):
+            if not value >= 0:
+                raise InputError(f'{name} must be a number >= 0 (inf: no limit), got {value}')
         self._recordings: list[tuple] = []       # (child, parent, T or None when rejected)
 
     def __len__(self) -> int:

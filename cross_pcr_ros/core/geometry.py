@@ -11,6 +11,9 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     """Validate and convert an input cloud to a contiguous (N, 3) float32 array.
 
     Extra columns (intensity, colour) are dropped; rows with a non-finite coordinate are removed.
+    A finite float64 coordinate beyond float32's range is kept at float32's extreme (not
+    dropped as the inf a cast makes of it), so that a cloud with such markers is refused with
+    their count, or range-gated, as one with FLT_MAX markers is.
 
     :param points: array-like of shape (N, >=3), any real dtype.
     :param name: argument name used in error messages.
@@ -29,10 +32,21 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
                          'points, one per row')
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
-    xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
+    with np.errstate(over='ignore'):   # float64 beyond float32's range: inf, mended below
+        xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
     # Column by column: an all() over the short axis is an order of magnitude slower.
     finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.all():
+        if array.dtype.kind == 'f' and array.dtype.itemsize > 4:
+            # A finite coordinate past float32's range (a DBL_MAX invalid-point marker) is
+            # not a missing one: kept at float32's extreme, as an FLT_MAX marker is, so that
+            # the range gate or the refusal of far points sees it instead of losing it here.
+            lost = np.flatnonzero(~finite)
+            overflowed = lost[np.isfinite(array[lost, :3]).all(axis=1)]
+            if len(overflowed):
+                top = float(np.finfo(np.float32).max)
+                xyz[overflowed] = np.clip(array[overflowed, :3], -top, top)
+                finite[overflowed] = True
         xyz = np.ascontiguousarray(xyz[finite])
     if len(xyz) < min_points:
         raise InputError(f'{name} has {len(xyz)} finite points of {len(array)}; at least '

@@ -18,6 +18,8 @@ Typical use::
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .errors import InputError
@@ -42,7 +44,11 @@ def _centre(centre: object) -> np.ndarray:
     if array.size != 3 or not np.isfinite(array).all():
         raise InputError(f'the crop centre must be 3 finite coordinates, got '
                          f'{np.round(array, 3).tolist()}')
-    return array.reshape(3)
+    # A copy, read-only: the caller's guess[:3, 3] is a view of its pose, which it may move in
+    # place; a crop's centre kept as that view would follow it and never be left.
+    array = array.reshape(3).copy()
+    array.setflags(write=False)
+    return array
 
 
 class MapIndex:
@@ -197,7 +203,8 @@ class LocalMap:
         # (centre, prepared crop), replaced as one: a thread reading it never pairs one crop's
         # centre with another crop.
         self._cached: tuple[np.ndarray, object] | None = None
-        #: Crops prepared so far (a cache miss each).
+        self._count_lock = threading.Lock()
+        #: Crops prepared so far (a cache miss each; counted under a lock, for threads).
         self.num_prepared = 0
 
     def around(self, centre: np.ndarray):
@@ -217,9 +224,12 @@ class LocalMap:
                              f'{np.round(centre, 2).tolist()}; is the pose guess in the map?')
         prepared = self.registrar.prepare(crop, name='map crop', descriptors=self.descriptors)
         self._cached = (centre, prepared)
-        self.num_prepared += 1
+        with self._count_lock:
+            self.num_prepared += 1
         return prepared
 
     def reset(self) -> None:
-        """Drop the cached crop (e.g. after the map changed)."""
+        """Drop the cached crop: the next :meth:`around` prepares a new one. The index holds
+        a copy of the map's points, so a changed map needs a new ``LocalMap`` (or one built on
+        a new :class:`MapIndex`); this does not read the map again."""
         self._cached = None
