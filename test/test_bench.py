@@ -660,7 +660,8 @@ def test_ransac_at_equal_settings_runs_at_the_registrars_voxel(monkeypatch):
     assert pairs >= 1
     assert sorted(set(calls)) == [('fpfh_ransac', config.pyramid.voxel_size),
                                   ('fpfh_ransac', lidar.baseline_voxel)]
-    assert len(calls) == 2 * pairs * len(report.datasets)
+    # One call per pair and method, and one untimed warm-up call per method.
+    assert len(calls) == 2 * pairs * len(report.datasets) + 2
     for dataset in report.datasets:
         records = dataset.records[bench.FPFH_RANSAC_EQUAL]
         assert records and all(r.method == bench.FPFH_RANSAC_EQUAL for r in records)
@@ -724,6 +725,37 @@ def test_an_unexpected_error_on_one_pair_is_recorded_and_the_run_goes_on(monkeyp
     record = runner._run(bench.CROSS_PCR, pair, bench.PROFILES['synthetic_sfm'])
     assert not record.success and record.accepted is False
     assert record.reason == 'error: ValueError: operands could not be broadcast together'
+
+
+def test_each_method_runs_once_untimed_before_its_first_record(monkeypatch):
+    """The first call of a method in the process pays for code run for the first time: it is
+    made once, untimed and thrown away, and every record after it is measured; the progress
+    count and the records see only the measured calls."""
+    from cross_pcr_ros.core import RegistrarConfig
+
+    seen = []
+    runner = bench._Runner(RegistrarConfig(), [bench.CROSS_PCR], {}, (10.0, 0.5), 2,
+                           lambda done, total, record: seen.append(done))
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-1, 1, (400, 3)).astype(np.float32)
+    pairs = [runner._pair(name, cloud, cloud.copy(), np.eye(4)) for name in ('a', 'b')]
+    registrar = runner._registrar(bench.PROFILES['synthetic_sfm'], False)
+    calls = []
+    real = registrar.register
+    monkeypatch.setattr(registrar, 'register', lambda *a, **k: calls.append(1) or real(*a, **k))
+    records = [runner._run(bench.CROSS_PCR, pair, bench.PROFILES['synthetic_sfm'])
+               for pair in pairs]
+    assert len(calls) == 3 and seen == [1, 2] and runner.done == 2
+    assert [r.name for r in records] == ['a', 'b']
+
+
+def test_peak_memory_collects_garbage_before_the_call(monkeypatch):
+    """An earlier call's garbage is collected on entry, not inside the measured call."""
+    collected = []
+    monkeypatch.setattr(bench.gc, 'collect', lambda *a: collected.append(1) or 0)
+    with bench.PeakMemory():
+        assert collected == [1]
+    assert collected == [1]
 
 
 def test_the_memory_method_says_whether_the_kernel_mark_took_part():

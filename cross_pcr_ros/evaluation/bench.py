@@ -58,6 +58,7 @@ import ctypes
 import ctypes.util
 from dataclasses import dataclass, field
 import datetime
+import gc
 import json
 import logging
 import math
@@ -804,11 +805,15 @@ class PeakMemory:
                'only: this kernel refused the reset of its high-water mark VmHWM, so what a C '
                'extension allocates and frees while it holds the GIL can be missed')
         return (f'peak resident memory of the process during the call minus its level just '
-                f'before [MiB]: {how}; freed heap returned to the system '
+                f'before [MiB]: {how}; garbage collected and freed heap returned to the system '
                 'before each call. Includes the buffers a method allocates for its own '
-                'downsampling and features; shared-library loading happens before.')
+                'downsampling and features; shared-library loading and the first run of '
+                "each method's code (an untimed warm-up call on the run's first pair) happen "
+                'before.')
 
     def __enter__(self) -> 'PeakMemory':
+        # An earlier call's garbage is collected here, not inside this one's timing.
+        gc.collect()
         _trim_heap()
         try:
             self._fd = os.open('/proc/self/statm', os.O_RDONLY)
@@ -869,6 +874,7 @@ class _Runner:
         self.done = 0
         self.on_record = on_record
         self._registrars: dict[str, Any] = {}
+        self._warmed: set[str] = set()
 
     @property
     def _runs_per_pair(self) -> int:
@@ -1052,10 +1058,14 @@ class _Runner:
     def _run(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         if method in self.unavailable:
             return _failure(pair, method, self.unavailable[method], math.nan, None)
-        if method in REGISTRAR_METHODS:
-            record = self._run_registrar(method, pair, profile)
-        else:
-            record = self._run_baseline(method, pair, profile)
+        run = self._run_registrar if method in REGISTRAR_METHODS else self._run_baseline
+        if method not in self._warmed:
+            # One untimed call first, its record thrown away: the first call of a method
+            # pays for code paths run for the first time in the process (lazy imports,
+            # library pages read in), which would count against whichever pair came first.
+            self._warmed.add(method)
+            run(method, pair, profile)
+        record = run(method, pair, profile)
         self.done += 1
         LOG.info('[%d/%d] %s %s: %s', self.done, self.total, record.name, record.method,
                  'ok' if record.success else 'fail')
@@ -1108,6 +1118,7 @@ class _Runner:
         start = time.perf_counter()
         try:
             with memory:
+                start = time.perf_counter()   # after the memory probe's setup, as above
                 if method in baselines.LOCAL_BASELINES:
                     result = baselines.run_local(
                         method, pair.source, pair.target, pair.init_T_target_source,
@@ -1547,7 +1558,9 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'`{CROSS_PCR_GUESS}` for the other methods that start from the guess (the same '
         f'inputs), `{CROSS_PCR}` for the rest.',
         f'- IR: share of correspondences within {metrics.INLIER_THRESHOLD:g} m under the ground '
-        "truth; the registrar's methods (`cross_pcr*`): their final correspondences (those of "
+        'truth (a fixed distance, as in 3DMatch, whatever the voxel: matches between points '
+        'a coarse voxel apart score below 100 % even when they are right); '
+        "the registrar's methods (`cross_pcr*`): their final correspondences (those of "
         "`cross_pcr_track` where its tracked answer stood: the refinement's nearest neighbours "
         'within the inlier distance); FPFH baselines: '
         'the putative FPFH nearest-neighbour matches; the local refiners have none (`-`). FMR: '
@@ -1566,7 +1579,9 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'success whether the method accepted it or not. The baselines have no self-check '
         '(`-`).',
         '- Time: wall time of one registration, arrays in to transform out, on the CPU '
-        '(loading and simulation excluded): median and 95th percentile; x cross_pcr: the '
+        '(loading and simulation excluded; each method first runs once, untimed, on the '
+        "run's first pair): median and 95th percentile (interpolated linearly: with 20 pairs "
+        'between the two longest times, with 2 or 3 pairs near the longest); x cross_pcr: the '
         "method's median divided by `cross_pcr`'s median on the same pairs of the same run "
         '(the JSON also holds `time_ratio_guess`, against `cross_pcr_guess`).',
         f'- Memory: {settings.get("memory") or PeakMemory.describe(True)} Median and largest '
