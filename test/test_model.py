@@ -760,6 +760,39 @@ def test_registrar_with_learned_backend_registers(tiny_checkpoint):
     assert np.isfinite(result.T_target_source).all()
 
 
+def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_path, caplog):
+    """A gravity-levelled network sees a prepared cloud levelled with the up it was described
+    with: a source prepared with another up than the registration's gravity is described
+    again (with a warning), and gives the answer of one prepared with the right up; it was
+    used as it was, the network seeing it tilted, without a word."""
+    net = tiny_net(gravity_aligned=True).eval()
+    path = save_checkpoint(tmp_path / 'level.pt', net, net.config, {})
+    registrar = Registrar(RegistrarConfig().replace(**{
+        'features.backend': 'learned', 'features.checkpoint': str(path),
+        'features.device': 'cpu', 'search.enabled': False}))
+    target = corner(seed=11, size=0.8, n=3000)
+    tilt = align_vectors(np.array([0.0, 0.0, 1.0]), np.array([0.3, -0.5, 0.8]))
+    source = ((target - 0.4) @ tilt).astype(np.float32)   # p_source = tilt^T (p - 0.4)
+    gravity = tilt.T @ np.array([0.0, 0.0, -1.0])         # down, in the source frame
+    wrong = registrar.prepare(source)                     # up='map': +z of the source frame
+    right = registrar.prepare(source, up=-gravity)
+    assert wrong.described_up != right.described_up
+    assert np.abs(wrong.features.dense - right.features.dense).max() > 1e-3
+    with caplog.at_level('WARNING', logger='cross_pcr_ros.core.registrar'):
+        from_wrong = registrar.register(wrong, target, gravity_source=gravity)
+    assert 'described again' in caplog.text
+    from_right = registrar.register(right, target, gravity_source=gravity)
+    np.testing.assert_array_equal(from_wrong.T_target_source, from_right.T_target_source)
+    assert from_wrong.fitness == from_right.fitness
+    # The handcrafted descriptors do not depend on the up: nothing is described again.
+    fpfh = Registrar(RegistrarConfig().replace(**{'search.enabled': False}))
+    prepared = fpfh.prepare(source)
+    caplog.clear()
+    with caplog.at_level('WARNING', logger='cross_pcr_ros.core.registrar'):
+        fpfh.register(prepared, target, gravity_source=gravity)
+    assert 'described again' not in caplog.text
+
+
 def test_a_checkpoint_retrained_in_place_does_not_take_the_old_prepared_clouds(
         tiny_checkpoint, tmp_path):
     """A prepared cloud holds the encoder features of the weights it was prepared with: a

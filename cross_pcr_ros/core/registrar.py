@@ -115,6 +115,9 @@ class PreparedCloud:
     settings: dict[str, Any] | None = field(default=None, repr=False, compare=False)
     #: a cloud without descriptors: the last ``(up, described copy)`` a registrar made of it
     _memo: list = field(default_factory=list, init=False, repr=False, compare=False)
+    #: the up its descriptors were made with (:meth:`Registrar.prepare`'s ``up``, a (3,)
+    #: tuple, or None for none), for the backends whose descriptors depend on it
+    described_up: tuple[float, ...] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # A prepared map serves many registrations (and the node's crops): its arrays are
@@ -130,7 +133,7 @@ class PreparedCloud:
 
     def __setstate__(self, state: dict) -> None:
         # Unpickled (a worker process's copy of a prepared map): its arrays read-only again.
-        self.__dict__.update({'_memo': [], **state})
+        self.__dict__.update({'_memo': [], 'described_up': None, **state})
         self.__post_init__()
 
     @cached_property
@@ -337,7 +340,8 @@ class Registrar:
         """``cloud`` with its descriptors (``up`` as in :meth:`prepare`); as is when it has
         them, and the copy made last time when it was described before with the same up (a
         map prepared with ``descriptors=False`` is described once, not per frame)."""
-        if cloud.features is not None:
+        uses_up = getattr(self._extractor, 'uses_up', False)
+        if cloud.features is not None and not uses_up:
             return cloud
         start = time.perf_counter()
         if isinstance(up, str):
@@ -347,6 +351,15 @@ class Registrar:
         elif up is not None:
             up = _vector3(up, 'up')
         key = None if up is None else tuple(float(x) for x in up)
+        if cloud.features is not None:
+            if cloud.described_up == key:
+                return cloud
+            # Described (levelled) with another up than this registration's gravity says:
+            # the network would see the cloud tilted. Described again from its geometry.
+            LOG.warning('%s cloud was described with up %s, this registration gives %s: '
+                        'described again (prepare it with up=-gravity_source to save this)',
+                        self._extractor.name, _up_text(cloud.described_up), _up_text(key))
+            cloud = replace(cloud, features=None, described_up=None)
         memo = cloud._memo
         made = memo[0] if memo else None   # one read: another thread may replace it
         if made is not None and made[0] == key:
@@ -355,7 +368,7 @@ class Registrar:
                              voxel_size=cloud.voxel_size, up=up)
         features = self._extractor.encode(feats)
         _check_features(self._extractor.name, features.dense, features.sparse)
-        described = replace(cloud, features=features,
+        described = replace(cloud, features=features, described_up=key,
                             prepare_ms=cloud.prepare_ms + (time.perf_counter() - start) * 1e3)
         memo[:] = [(key, described)]
         return described
@@ -1443,6 +1456,10 @@ def _in_target_frame(fields: dict, offset: np.ndarray) -> dict:
         return fields
     return {**fields, 'T_target_source': translated(fields['T_target_source'], offset),
             'target_points': np.asarray(fields['target_points'], dtype=np.float64) + offset}
+
+
+def _up_text(up: tuple[float, ...] | None) -> str:
+    return 'none' if up is None else '[' + ', '.join(f'{v:.3g}' for v in up) + ']'
 
 
 def _check_features(backend: str, *arrays: np.ndarray) -> None:

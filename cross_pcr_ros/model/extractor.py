@@ -170,6 +170,12 @@ class LearnedExtractor:
     def __repr__(self) -> str:
         return f'LearnedExtractor({self.checkpoint.name}, device={self.device})'
 
+    @property
+    def uses_up(self) -> bool:
+        """Whether the features depend on ``FeatureInput.up`` (a gravity-levelled checkpoint):
+        a cloud described with one up is described again for another."""
+        return bool(self.model_config.gravity_aligned)
+
     def check_pyramid(self, num_levels: int, voxel_size: float) -> None:
         """Whether clouds of this pyramid depth and voxel [m] suit the checkpoint (a
         :class:`~cross_pcr_ros.core.Registrar` asks when it is built, not at its first cloud).
