@@ -793,6 +793,37 @@ def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_
     assert 'described again' not in caplog.text
 
 
+def test_the_checkpoint_hash_is_of_the_weights_loaded(tmp_path, monkeypatch):
+    """The hash that keys prepared clouds and the weights loaded come from one read of the
+    file: replaced between the two (a training run writing last.pt), the extractor still
+    holds the weights its hash names."""
+    import shutil
+
+    from cross_pcr_ros.model import extractor as extractor_module
+
+    first, second = tiny_net(), tiny_net()
+    with torch.no_grad():
+        for parameter in second.parameters():
+            parameter.add_(0.5)
+    path = save_checkpoint(tmp_path / 'last.pt', first, first.config, {})
+    other = save_checkpoint(tmp_path / 'other.pt', second, second.config, {})
+    expected = sha256_of(path)
+    real = extractor_module.read_bytes
+
+    def read_then_replace(where):
+        data = real(where)
+        shutil.copy(other, path)   # the file changes after it was read
+        return data
+
+    monkeypatch.setattr(extractor_module, 'read_bytes', read_then_replace)
+    extractor = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(path),
+                                               device='cpu'))
+    assert extractor.checkpoint_sha256 == expected != sha256_of(path)   # the file changed
+    loaded = dict(extractor.model.state_dict())
+    for name, tensor in first.state_dict().items():
+        torch.testing.assert_close(loaded[name], tensor)
+
+
 def test_a_checkpoint_retrained_in_place_does_not_take_the_old_prepared_clouds(
         tiny_checkpoint, tmp_path):
     """A prepared cloud holds the encoder features of the weights it was prepared with: a

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import os
 from pathlib import Path
 from typing import Any
@@ -58,16 +59,20 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cpu'
+def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cpu',
+                    data: bytes | None = None
                     ) -> tuple[CrossPCRNet, ModelConfig, dict[str, Any]]:
     """Load a checkpoint on the CPU (``weights_only``, strict keys), then move it.
 
     :param path: file written by :func:`save_checkpoint`.
     :param device: where the model goes.
+    :param data: the file's bytes, already read (then ``path`` only names it in errors): the
+        weights loaded are those of the bytes a caller hashed, even when the file is replaced
+        in between (a training run writing ``last.pt``).
     :returns: ``(model in eval mode on device, config, extra)``.
     :raises ConfigError: when the file is not a checkpoint of this format or its keys differ.
     """
-    payload = read_torch_file(path)
+    payload = read_torch_file(path, data=data)
     config = _stored_config(path, payload)
     if not isinstance(payload.get('state_dict'), dict):
         raise ConfigError(f'{path}: the checkpoint lacks its config or its weights')
@@ -128,13 +133,15 @@ def _stored_config(path: str | os.PathLike, payload: Any) -> ModelConfig:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
 
 
-def read_torch_file(path: str | os.PathLike) -> Any:
+def read_torch_file(path: str | os.PathLike, *, data: bytes | None = None) -> Any:
     """``torch.load`` on the CPU with ``weights_only``, its failures as one package error.
 
+    :param data: the file's bytes, already read (``path`` then only names it in errors).
     :raises ConfigError: on a file that is missing, truncated, corrupt or not of torch's format.
     """
     try:
-        return torch.load(path, map_location='cpu', weights_only=True)
+        source = path if data is None else io.BytesIO(data)
+        return torch.load(source, map_location='cpu', weights_only=True)
     except MemoryError:
         raise
     except Exception as exc:
@@ -142,6 +149,15 @@ def read_torch_file(path: str | os.PathLike) -> Any:
         # AttributeError, TypeError, UnpicklingError, BadZipFile, ...): all of them one error.
         raise ConfigError(f'{path}: not a readable checkpoint ({type(exc).__name__}: '
                           f'{str(exc).splitlines()[0] if str(exc) else "no detail"})') from exc
+
+
+def read_bytes(path: str | os.PathLike) -> bytes:
+    """The whole file, or a :class:`ConfigError` that says why not."""
+    try:
+        with open(path, 'rb') as f:
+            return f.read()
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read the checkpoint ({exc.strerror or exc})') from exc
 
 
 def sha256_of(path: str | os.PathLike) -> str:

@@ -7,6 +7,7 @@ attention backbone for one source/target pair.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from dataclasses import replace
@@ -19,7 +20,7 @@ import torch.nn.functional as F
 from ..core.config import FeatureConfig
 from ..core.errors import ConfigError, InputError, MissingDependencyError
 from ..core.features import CloudFeatures, FeatureInput, PairFeatures
-from .checkpoint import load_checkpoint, read_model_config, sha256_of
+from .checkpoint import load_checkpoint, read_bytes, read_model_config
 from ..core.geometry import align_vectors, turn_about_centroid
 from .inputs import input_features, same_normals
 from .network import Encoded, model_pyramid
@@ -154,14 +155,19 @@ class LearnedExtractor:
                 f'{which}: no file at {path}. Train one with `cross-pcr train ...` and pass it '
                 f'as features.checkpoint, or use features.backend=fpfh')
         self.checkpoint = path
-        self.checkpoint_sha256 = sha256_of(path)
+        # Read once: the weights loaded are those of the bytes hashed (the hash keys the
+        # prepared clouds), even when the file is replaced in between (a run writing last.pt).
+        data = read_bytes(path)
+        self.checkpoint_sha256 = hashlib.sha256(data).hexdigest()
         if not config.checkpoint:
             expected = recorded_sha256(path)
             if expected is not None and expected != self.checkpoint_sha256:
                 raise ConfigError(f'the shipped checkpoint {path.name} has sha256 '
                                   f'{self.checkpoint_sha256}, but {expected} is recorded next '
                                   f'to it: the file is damaged; reinstall the package')
-        self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device)
+        self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device,
+                                                                    data=data)
+        del data
         self._warned_up = False
         self._warned_scales: set[float] = set()
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
