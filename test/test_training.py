@@ -388,6 +388,9 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert any(r['type'] == 'val' and math.isfinite(r['loss']) for r in records)
     _, model_config, extra = load_checkpoint(run / 'checkpoints' / 'last.pt')
     assert extra['step'] == 3 and model_config.dense_dim == 16
+    # The caps of the clouds it learned on, for the registrar to warn of larger ones.
+    assert extra['caps'] == {'max_dense_points': TINY_DATA['max_dense_points'],
+                             'max_sparse_points': TINY_DATA['max_sparse_points']}
     state_at_3 = (run / 'checkpoints' / 'state.pt').read_bytes()
     # A second run into the same folder needs --resume; resuming continues the step count.
     assert cli.main([*common, '--max-steps', '4']) == 2
@@ -775,7 +778,7 @@ def test_the_validation_registrations_keep_the_maps_sparse_level(monkeypatch, tm
 
     class FakeRegistrar:
         def __init__(self, config):
-            seen.append(config.pyramid.max_sparse_points)
+            seen.append((config.pyramid.max_dense_points, config.pyramid.max_sparse_points))
             raise core.ConfigError('stop')
 
     monkeypatch.setattr(core, 'Registrar', FakeRegistrar)
@@ -783,7 +786,8 @@ def test_the_validation_registrations_keep_the_maps_sparse_level(monkeypatch, tm
     samples = [types.SimpleNamespace(source_levels=levels(117), target_levels=levels(256),
                                      meta={}, name='s')]
     out = registration_recall(tmp_path / 'x.pt', samples, ModelConfig(**TINY_MODEL), 'cpu')
-    assert seen == [256] and math.isnan(out['registration_recall'])
+    # Both caps: the dense one the largest dense level of the samples (none thinned).
+    assert seen == [(4 * 256, 256)] and math.isnan(out['registration_recall'])
 
 
 def test_synth_refuses_to_keep_samples_of_another_pyramid(tmp_path, capsys):

@@ -188,6 +188,9 @@ class Registrar:
         check = getattr(self._extractor, 'check_pyramid', None)
         if check is not None:   # a learned checkpoint fits one pyramid: said now, not later
             check(self.config.pyramid.num_levels, self.config.pyramid.voxel_size)
+        caps = getattr(self._extractor, 'check_caps', None)
+        if caps is not None:    # and was trained on clouds of some size: warned of larger ones
+            caps(self.config.pyramid.max_dense_points, self.config.pyramid.max_sparse_points)
 
     def replace(self, **overrides: Any) -> 'Registrar':
         """A registrar with dotted-key config overrides, e.g.

@@ -388,6 +388,8 @@ def make_sample(pair: RawPair, config: DataConfig, rng: np.random.Generator, *,
                              f'pyramid at {config.voxel_size:g} m '
                              f'({"/".join(str(len(p)) for p in levels)})')
     meta.update(voxel_size=config.voxel_size, num_levels=config.num_levels,
+                max_dense_points=config.max_dense_points,
+                max_sparse_points=config.max_sparse_points,
                 target_voxel=target_voxel, rotation_deg=angle, augmented=bool(augment),
                 up_source=[float(v) for v in up],
                 overlap=pair_overlap(src_levels[0], tgt_levels[0], T),

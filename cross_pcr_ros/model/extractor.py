@@ -26,6 +26,10 @@ from .inputs import input_features, same_normals
 from .network import Encoded, model_pyramid
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / 'weights' / 'default.pt'
+#: The point caps of the clouds the shipped checkpoint was trained on (``DataConfig``'s
+#: defaults, docs/training.md), which its file predates recording (newer checkpoints hold
+#: theirs in ``extra['caps']``).
+SHIPPED_CAPS = {'max_dense_points': 5000, 'max_sparse_points': 256}
 """Checkpoint used when ``features.checkpoint`` is empty."""
 
 _log = logging.getLogger(__name__)
@@ -169,12 +173,46 @@ class LearnedExtractor:
                                                                     data=data)
         del data
         self._warned_up = False
+        self._warned_caps = False
         self._warned_scales: set[float] = set()
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
                   self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
 
     def __repr__(self) -> str:
         return f'LearnedExtractor({self.checkpoint.name}, device={self.device})'
+
+    @property
+    def training_caps(self) -> dict[str, int] | None:
+        """``{'max_dense_points': N, 'max_sparse_points': S}``: the caps of the clouds the
+        checkpoint was trained on, or None where it does not say."""
+        caps = self.extra.get('caps') if isinstance(self.extra, dict) else None
+        if caps is None and self.checkpoint == DEFAULT_CHECKPOINT:
+            caps = SHIPPED_CAPS
+        if not isinstance(caps, dict):
+            return None
+        out = {k: caps.get(k) for k in ('max_dense_points', 'max_sparse_points')}
+        return out if all(isinstance(v, int) and v > 0 for v in out.values()) else None
+
+    def check_caps(self, max_dense_points: int, max_sparse_points: int) -> bool:
+        """Warn (once per extractor) when the registrar's point caps exceed those the checkpoint
+        was trained on: the network then attends over more superpoints than it ever saw in
+        training (on 30 tuning views given gravity, the shipped checkpoint at the registrar's
+        default caps registered as many and took 1.5 times as long as at its own); whether it
+        warned."""
+        caps = self.training_caps
+        if caps is None or self._warned_caps:
+            return False
+        if (max_dense_points <= caps['max_dense_points']
+                and max_sparse_points <= caps['max_sparse_points']):
+            return False
+        self._warned_caps = True
+        _log.warning('checkpoint %s was trained on clouds of at most %d dense and %d sparse '
+                     'points; pyramid.max_dense_points %d and pyramid.max_sparse_points %d give '
+                     'it more than it saw: set them to %d and %d for this backend',
+                     self.checkpoint.name, caps['max_dense_points'], caps['max_sparse_points'],
+                     max_dense_points, max_sparse_points, caps['max_dense_points'],
+                     caps['max_sparse_points'])
+        return True
 
     @property
     def uses_up(self) -> bool:

@@ -497,6 +497,9 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
         _LOG.warning('training data holds %d benchmark test seeds (1000-1099), e.g. %s',
                      len(test_seeds), test_seeds[:3])
     max_sparse = _max_sparse(base_train)
+    # The point caps of the clouds the network learns on, recorded in its checkpoints: a
+    # registrar with larger caps gives it more superpoints than it ever attended over.
+    caps = {'max_dense_points': _max_dense(base_train), 'max_sparse_points': max_sparse}
     train_data = PairDataset(base_train, model_config, loss_config, max_sparse_points=max_sparse,
                              rotation=config.rotation, max_rotation_deg=config.max_rotation_deg,
                              seed=config.seed)
@@ -593,7 +596,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
             _write_curve(files, history)
         improved = not best or _better(val, best)
         new_best = dict(val) if improved else best
-        extra = _extra(config, step, epoch, {'loss': train_loss}, val)
+        extra = _extra(config, step, epoch, {'loss': train_loss}, val, caps)
         save_checkpoint(files.last, model, model_config, extra)
         if improved:
             save_checkpoint(files.best, model, model_config, extra)
@@ -657,7 +660,7 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
                 config.val_every == 0 and epoch_done)
             if validate_now or (config.checkpoint_every and step % config.checkpoint_every == 0):
                 if dist_info.main:
-                    extra = _extra(config, step, epoch, record, last_val)
+                    extra = _extra(config, step, epoch, record, last_val, caps)
                     save_checkpoint(files.last, model, model_config, extra)
                     # The optimiser's state of the same step at once, before a validation
                     # that may take minutes: a run stopped in it resumes from this step, and
@@ -739,9 +742,12 @@ def registration_recall(checkpoint: Path, samples: Sequence[TrainingSample],
     # targets alike (the sources alone would thin the maps below what training saw).
     max_sparse = max((max(len(s.source_levels[-1]), len(s.target_levels[-1]))
                       for s in samples), default=256)
+    max_dense = max((max(len(s.source_levels[0]), len(s.target_levels[0]))
+                     for s in samples), default=5000)
     overrides = {'features.backend': 'learned', 'features.checkpoint': str(checkpoint),
                  'features.device': str(device), 'pyramid.voxel_size': model_config.voxel_size,
                  'pyramid.num_levels': model_config.num_levels,
+                 'pyramid.max_dense_points': max(100, max_dense),
                  'pyramid.max_sparse_points': max(16, max_sparse)}
     out = {'registration_recall': math.nan, 'rotation_error_deg': math.nan,
            'translation_error': math.nan, 'num_rr_pairs': 0}
@@ -781,9 +787,26 @@ def registration_recall(checkpoint: Path, samples: Sequence[TrainingSample],
 
 
 # -- helpers --------------------------------------------------------------------------------------
+def _data_cap(dataset: Any, name: str) -> int:
+    """The point cap ``name`` (``max_dense_points``, ``max_sparse_points``) the dataset's
+    samples were made with: its config's, else (a folder of ``cross-pcr synth`` samples) the
+    one its first sample records, else (samples written before they recorded it)
+    ``DataConfig``'s default."""
+    if hasattr(dataset, 'config'):
+        return int(getattr(dataset.config, name))
+    if dataset is not None and len(dataset):
+        value = dataset[0].meta.get(name)
+        if isinstance(value, int) and value > 0:
+            return value
+    return int(getattr(DataConfig(), name))
+
+
+def _max_dense(dataset: Any) -> int:
+    return _data_cap(dataset, 'max_dense_points')
+
+
 def _max_sparse(dataset: Any) -> int:
-    return DataConfig().max_sparse_points if not hasattr(dataset, 'config') else \
-        dataset.config.max_sparse_points
+    return _data_cap(dataset, 'max_sparse_points')
 
 
 def _seed_range(dataset: Any) -> list[int] | None:
@@ -880,10 +903,10 @@ def _save_state(path: Path, model, optimizer, scheduler, step: int, best, histor
 
 
 def _extra(config: TrainConfig, step: int, epoch: int, record: dict[str, Any],
-           val: dict[str, Any]) -> dict[str, Any]:
+           val: dict[str, Any], caps: dict[str, int]) -> dict[str, Any]:
     return {'step': step, 'epoch': epoch, 'seed': config.seed, 'data': config.data,
             'train_loss': record.get('loss'), 'val': _jsonable(val),
-            'trained_with': 'cross_pcr_ros.model.train'}
+            'trained_with': 'cross_pcr_ros.model.train', 'caps': dict(caps)}
 
 
 def _record_invocation(files: _RunFiles, command: Sequence[str] | None, device: torch.device,
