@@ -1004,14 +1004,18 @@ def test_a_guess_before_the_first_map_is_checked_against_its_frame(make_node, ma
     assert reset._calibration_init[0, 3] == 0.1
 
 
-def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):
+@pytest.mark.parametrize('where', ['folder', 'unknown user'])
+def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path, where):
     """It was reported at OK: a monitor watching levels never saw that the file the node
-    promises to rewrite was not written."""
+    promises to rewrite was not written. A path of an unknown user's home ('~nobody/x')
+    raised outside the write's error handling: an internal error on every recording, the
+    frame's status never sent."""
     from cross_pcr_ros.data.synthetic import voxel_downsample
 
     folder = tmp_path / 'a_folder'
     folder.mkdir()
-    node, rec = rig_node(make_node, **{'ros.calibration_file': str(folder)})
+    path = str(folder) if where == 'folder' else '~no_such_user_of_this_machine/extrinsic.yaml'
+    node, rec = rig_node(make_node, **{'ros.calibration_file': path})
     node._on_record(Trigger.Request(), Trigger.Response())
     camera = xyz_to_pointcloud2(voxel_downsample(rec.source, 0.02), frame_id='camera')
     camera.header.stamp.sec = 10
@@ -1022,6 +1026,42 @@ def test_a_calibration_file_not_written_is_a_warning(make_node, tmp_path):
     status = node._last_status
     assert status.message.startswith('accepted; calibration not written'), status.message
     assert status.level == DiagnosticStatus.WARN
+
+
+def test_reset_heartbeat_and_worker_errors_stay_answered(make_node, map_points, monkeypatch):
+    """A ~/reset waiting for an extrinsic write that hangs answers busy after a bounded wait
+    (it blocked a thread of the executor for good); the heartbeat has its own callback group
+    (it shared the reset's, so it stopped too); an unexpected error in the worker is an ERROR
+    status (the heartbeat went on repeating the last status, OK perhaps); a refused map while
+    an older one stands is said on every later status, not on one."""
+    import cross_pcr_ros.ros.node as node_module
+
+    node = make_node()
+    assert node._status_timer.callback_group is not node._service_group
+    monkeypatch.setattr(node_module, 'RESET_WAIT_S', 0.2)
+    with node._extrinsic_lock:   # as while the worker writes ros.calibration_file
+        busy = node._on_reset(Trigger.Request(), Trigger.Response())
+    assert not busy.success and busy.message.startswith('busy')
+    node._prior = np.eye(4)
+    done = node._on_reset(Trigger.Request(), Trigger.Response())
+    assert done.success and node._prior is None
+
+    def broken():
+        raise ValueError('a defect')
+
+    node._guarded(broken)
+    status = node._last_status
+    assert status.level == DiagnosticStatus.ERROR
+    assert status.message == 'internal error in broken: ValueError: a defect'
+
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_map(map_msg(map_points * np.float32(0.01), sec=2))    # 3 cm across: refused
+    until(lambda: node._map_refusal is not None, 'the small map refused')
+    later = node._status(DiagnosticStatus.OK, 'accepted', {})
+    values = {kv.key: kv.value for kv in later.values}
+    assert later.level == DiagnosticStatus.WARN and 'map_refused' in values
+    assert 'older map' in later.message
 
 
 def test_a_cloud_stamped_zero_is_registered_with_a_warning(make_node, map_points):

@@ -134,6 +134,11 @@ THINNED_MAP_VOXELS = 2.0
 #: Calibrating, the clouds kept waiting for the scan stamped nearest them: half a second of a
 #: 30 Hz camera, longer than a LiDAR scan takes to prepare.
 CALIBRATION_FRAME_RING = 16
+#: The longest a ~/reset waits for an extrinsic being written [s] before it answers busy.
+RESET_WAIT_S = 5.0
+#: The longest the node's destruction waits for the worker's job to end [s]: under the 5 s
+#: after which ros2 launch escalates a Ctrl-C to SIGTERM.
+WORKER_JOIN_S = 3.0
 
 _GREEN = np.array([0, 255, 0], dtype=np.uint8)
 _RED = np.array([255, 0, 0], dtype=np.uint8)
@@ -395,8 +400,10 @@ class RegistrarNode(Node):
         if self._calibrating:
             self._record_srv = self.create_service(Trigger, '~/record', self._on_record,
                                                    callback_group=self._service_group)
+        # Its own group: a ~/reset waiting for a slow calibration write does not hold the
+        # heartbeat (the stale warning is the heartbeat's own).
         self._status_timer = self.create_timer(s.status_period, self._on_status_timer,
-                                               callback_group=self._service_group)
+                                               callback_group=MutuallyExclusiveCallbackGroup())
 
         self._worker = threading.Thread(target=self._run_worker, name='registrar-worker',
                                         daemon=True)
@@ -435,12 +442,14 @@ class RegistrarNode(Node):
             self._stop = True
             self._cond.notify_all()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout=10.0)
+            # Shorter than launch's 5 s before it escalates to SIGTERM: once stopped, the
+            # worker publishes nothing more, and a file it writes is written whole.
+            self._worker.join(timeout=WORKER_JOIN_S)
             if self._worker.is_alive():
                 # A job cannot be interrupted half way (a map's preparation, a calibration's
                 # fit): it ends on its own and publishes nothing more.
-                self.get_logger().warning('the worker is still busy after 10 s; the node is '
-                                          'destroyed without waiting for it')
+                self.get_logger().warning(f'the worker is still busy after {WORKER_JOIN_S:g} '
+                                          's; the node is destroyed without waiting for it')
         self._package_logger.removeHandler(self._log_handler)
         self._package_logger.setLevel(self._saved_level)
         parallel.set_max_threads(None)  # the process's default again
@@ -504,7 +513,25 @@ class RegistrarNode(Node):
         self._consecutive_rejects = 0
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
-        with self._extrinsic_lock, self._cond:
+        # Waits for an extrinsic being written (answered after that file, never followed by
+        # it), but not forever: a file system that hangs leaves the service answering.
+        if not self._extrinsic_lock.acquire(timeout=RESET_WAIT_S):
+            response.success = False
+            response.message = (f'busy: the extrinsic has been written for more than '
+                                f'{RESET_WAIT_S:g} s (ros.calibration_file); nothing was reset, '
+                                'try again')
+            return response
+        try:
+            self._reset_locked()
+        finally:
+            self._extrinsic_lock.release()
+        response.success = True
+        response.message = ('recordings and extrinsic cleared' if self._calibrating else
+                            'prior cleared; the next frame is registered globally')
+        return response
+
+    def _reset_locked(self) -> None:
+        with self._cond:
             self._prior = None
             self._prior_is_guess = False
             self._prior_epoch += 1
@@ -515,10 +542,6 @@ class RegistrarNode(Node):
                 self._calibrator.clear()
                 self._calibration_T = None
                 self._record_requests = 0
-        response.success = True
-        response.message = ('recordings and extrinsic cleared' if self._calibrating else
-                            'prior cleared; the next frame is registered globally')
-        return response
 
     def _on_record(self, request: Trigger.Request, response: Trigger.Response):
         with self._cond:
@@ -655,6 +678,15 @@ class RegistrarNode(Node):
                     'unexpected error in the registrar worker'
                     + (f' ({suppressed} similar since the last report)' if suppressed else '')
                     + ':\n' + traceback.format_exc())
+            # And said on /diagnostics: the heartbeat would repeat the last status, an OK one
+            # perhaps, as if nothing had happened.
+            try:
+                self._set_status(DiagnosticStatus.ERROR,
+                                 f'internal error in {getattr(step, "__name__", step)}: '
+                                 f'{type(exc).__name__}: {exc}',
+                                 {'skip_reason': 'internal error'}, None)
+            except Exception:  # noqa: BLE001 - the status is a courtesy; the worker goes on
+                pass
 
     def _output_map_frame(self) -> str:
         return _strip_frame(self._settings.map_frame) or self._map_frame
@@ -1163,20 +1195,28 @@ class RegistrarNode(Node):
         still leaves it written) and send it on ``/tf_static``."""
         s = self._settings
         if s.calibration_file:
-            path = Path(s.calibration_file).expanduser()
             try:
+                # In the try: '~nobody/x.yaml' fails here (RuntimeError), not later.
+                path = Path(s.calibration_file).expanduser()
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_text_whole(path, extrinsic_yaml(T_cal, map_frame, camera_frame,
                                                       average=average, joint=joint))
                 values['calibration_file'] = str(path)
-            except OSError as exc:
+            except (OSError, RuntimeError, CrossPCRError) as exc:
                 values['calibration_file'] = f'not written: {exc}'
                 self.get_logger().error(f'calibration file not written: {exc}')
         child = self._tf_child(camera_frame)
-        if self._tf_static_pub is not None and map_frame and child != map_frame:
+        if self._tf_static_pub is None:
+            values['tf_static'] = 'not sent: tf2_msgs is not available'
+        elif not map_frame or child == map_frame:
+            values['tf_static'] = (f'not sent: map frame {map_frame!r}, child frame {child!r} '
+                                   '(set ros.map_frame / ros.tf_child_frame)')
+        else:
             self._publish(self._tf_static_pub, TFMessage(transforms=[
                 self._transform_msg(T_cal, stamp, map_frame, child)]))
             values['tf_static_child_frame'] = child
+        if 'tf_static' in values:
+            self._log_rejection('tf_static', f'extrinsic {values["tf_static"]}')
 
     # -- message builders ---------------------------------------------------------------------
     @staticmethod
@@ -1295,6 +1335,14 @@ class RegistrarNode(Node):
         map_points = 0 if self._map_points is None else len(self._map_points)
         items = {**values, **counters, 'map_points': map_points,
                  'map_frame': self._output_map_frame()}
+        refusal = self._map_refusal
+        if refusal is not None and self._prepared is not None:
+            # An older map stands while the latest was refused: said on every status until a
+            # map is taken (one status alone would be gone with the next frame's).
+            items['map_refused'] = refusal
+            if level == DiagnosticStatus.OK:
+                level = DiagnosticStatus.WARN
+                message = f'{message} (registered against an older map: see map_refused)'
         if self._unapplied is not None:
             # Until a change is applied, every status says the parameters are not those in use.
             items['parameters_not_applied'] = self._unapplied
@@ -1405,8 +1453,11 @@ def main(args: list[str] | None = None) -> int:
         print(f'registrar: cannot start: {exc}', file=sys.stderr)
         status = 1
     finally:
-        if node is not None:
-            node.destroy_node()
+        try:
+            if node is not None:
+                node.destroy_node()
+        except KeyboardInterrupt:   # a second Ctrl-C while the worker is joined
+            pass
         rclpy.try_shutdown()
     return status
 
