@@ -793,9 +793,9 @@ def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_
     assert 'described again' not in caplog.text
 
 
-def test_the_registrar_warns_of_caps_beyond_the_checkpoints_training(tmp_path, caplog):
+def test_the_registrar_says_when_its_caps_exceed_the_checkpoints_training(tmp_path, caplog):
     """A checkpoint records the point caps of its training clouds; a registrar with larger
-    ones warns once (the network then attends over more superpoints than it ever saw), one
+    ones says so once (the network then attends over more superpoints than it ever saw), one
     within them does not, and a checkpoint without them (an older one) says nothing."""
     from cross_pcr_ros.model.extractor import DEFAULT_CHECKPOINT, SHIPPED_CAPS
 
@@ -806,7 +806,7 @@ def test_the_registrar_warns_of_caps_beyond_the_checkpoints_training(tmp_path, c
 
     def build(path, dense, sparse):
         caplog.clear()
-        with caplog.at_level('WARNING', logger='cross_pcr_ros.model.extractor'):
+        with caplog.at_level('INFO', logger='cross_pcr_ros.model.extractor'):
             registrar = Registrar(RegistrarConfig().replace(**{
                 'features.backend': 'learned', 'features.checkpoint': str(path),
                 'features.device': 'cpu', 'pyramid.max_dense_points': dense,
@@ -814,13 +814,14 @@ def test_the_registrar_warns_of_caps_beyond_the_checkpoints_training(tmp_path, c
         return registrar, 'trained on clouds of at most 3000 dense and 64 sparse' in caplog.text
 
     registrar, warned = build(recorded, 8000, 800)
-    assert warned and 'set them to 3000 and 64' in caplog.text
+    assert warned and '(3000 and 64 are faster)' in caplog.text
     assert registrar._extractor.training_caps == {'max_dense_points': 3000,
                                                   'max_sparse_points': 64}
     assert not build(recorded, 3000, 64)[1]
     assert build(recorded, 3000, 65)[1]
     registrar, warned = build(silent, 8000, 800)
-    assert not warned and not caplog.text and registrar._extractor.training_caps is None
+    assert not warned and 'trained on clouds' not in caplog.text
+    assert registrar._extractor.training_caps is None
     # The shipped checkpoint predates the record: its caps are known from its training run.
     if DEFAULT_CHECKPOINT.is_file():
         shipped = LearnedExtractor(FeatureConfig(backend='learned', device='cpu'))

@@ -189,7 +189,7 @@ class Registrar:
         if check is not None:   # a learned checkpoint fits one pyramid: said now, not later
             check(self.config.pyramid.num_levels, self.config.pyramid.voxel_size)
         caps = getattr(self._extractor, 'check_caps', None)
-        if caps is not None:    # and was trained on clouds of some size: warned of larger ones
+        if caps is not None:    # and was trained on clouds of some size: larger ones said
             caps(self.config.pyramid.max_dense_points, self.config.pyramid.max_sparse_points)
 
     def replace(self, **overrides: Any) -> 'Registrar':

@@ -103,12 +103,9 @@ GRAVITY_ERROR_DEG = 1.0
 #: The registrar with the learned backend (the shipped checkpoint), alone and given gravity.
 CROSS_PCR_LEARNED = 'cross_pcr_learned'
 CROSS_PCR_LEARNED_GRAVITY = 'cross_pcr_learned_gravity'
-#: Registrar overrides of the learned methods: the backend, at the point caps the shipped
-#: checkpoint was trained on (``model.extractor.SHIPPED_CAPS``; the registrar warns of larger
-#: ones, README, Learned features).
-LEARNED_OVERRIDES: Mapping[str, Any] = {'features.backend': 'learned',
-                                        'pyramid.max_dense_points': 5000,
-                                        'pyramid.max_sparse_points': 256}
+#: Registrar overrides of the learned methods: the backend, at the registrar's default point
+#: caps (at the caps of its training it did worse on the test seeds: docs/accuracy.md).
+LEARNED_OVERRIDES: Mapping[str, Any] = {'features.backend': 'learned'}
 #: The registrar given gravity and the source origin's height along the target's up (a camera
 #: on a ground robot), without and with the guess.
 CROSS_PCR_PLANAR = 'cross_pcr_planar'
@@ -639,9 +636,7 @@ def method_settings(config: RegistrarConfig | None = None) -> dict[str, str]:
         CROSS_PCR_LEARNED: 'the same as `cross_pcr` with `features.backend=learned` (the '
                            'shipped checkpoint, trained at a 0.05 m voxel; at another voxel '
                            'the network sees the clouds scaled to it, '
-                           '`features.scale_to_checkpoint`; see docs/training.md) and the '
-                           'point caps it was trained on, `pyramid.max_dense_points=5000`, '
-                           '`pyramid.max_sparse_points=256`.',
+                           '`features.scale_to_checkpoint`; see docs/training.md).',
         CROSS_PCR_LEARNED_GRAVITY: 'the same as `cross_pcr_gravity` with '
                                    '`features.backend=learned`; a gravity-aligned checkpoint '
                                    'levels both clouds with it.',

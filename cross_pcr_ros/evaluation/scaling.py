@@ -200,11 +200,7 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
     unavailable: dict[str, str] = {}
     for backend in dict.fromkeys(b for b in backends if b != cfg.features.backend):
         try:
-            # The learned backend at the point caps of its training (README, Learned
-            # features), as the bench runs it.
-            caps = ({'pyramid.max_dense_points': 5000, 'pyramid.max_sparse_points': 256}
-                    if backend == 'learned' else {})
-            other = Registrar(cfg.replace(**{'features.backend': backend, **caps}))
+            other = Registrar(cfg.replace(**{'features.backend': backend}))
             other_map = other.prepare(pair.target)
             other.register(frame[::10], other_map, init_T_target_source=guess)  # warm-up
         except CrossPCRError as exc:
@@ -428,9 +424,7 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
     largest = max(report.curve('source'), key=lambda p: p.size, default=None)
     if others or s.get('unavailable_backends'):
         lines += ['## Feature backends on the largest source (map prepared once)', '',
-                  'The same frame, map and guess; the map is prepared with each backend '
-                  '(the learned one at the point caps of its training, '
-                  '`pyramid.max_dense_points=5000`, `pyramid.max_sparse_points=256`).', '',
+                  'The same frame, map and guess; the map is prepared with each backend.', '',
                   '| backend | points | latency [s] | peak memory [MiB] | RE [deg] | TE [m] | '
                   'accepted |', '|---|---|---|---|---|---|---|']
         rows = ([(s.get('backend', 'default'), largest)] if largest else []) + \
