@@ -307,7 +307,7 @@
       # registration has confirmed yet goes through the chain (as prior.mode restrict, with its
       # ambiguity check) instead of being tracked from it; the node tracks from its own accepted
       # poses. A user's guess is rough (from a guess 10 deg and 0.5 m off, tracking accepted 3
-      # right and 2 wrong answers more than the chain on 60 test views; the chain called all five
+      # answers more than the chain on 60 test views, all three wrong; the chain called them
       # ambiguous).
       confirm_initial_guess: true
       # localize: a frame's prior from the node's own accepted poses. none: the last accepted pose;
