@@ -21,7 +21,9 @@ def test_cad_guess_is_off_by_the_stated_amounts():
     np.testing.assert_array_equal(calibration.cad_guess(T, 1000), guess)
 
 
-def test_small_run_reports_both_the_average_and_the_joint_fit(tmp_path, capsys):
+def test_small_run_reports_the_joint_fit_and_the_average_where_there_is_one(tmp_path, capsys):
+    """Three places: a joint fit always (from the average or the designed extrinsic); an
+    average exactly when at least MIN_SAMPLES (3) registrations were accepted."""
     code = cli.main(['calibration-bench', '--output-dir', str(tmp_path), '--seeds', '3',
                      '--places', '3', '--modes', 'cad'])
     assert code == 0

@@ -604,7 +604,7 @@ def test_register_real_pair(capsys, tmp_path):
     assert RESULT_KEYS <= set(result)
     re, te = metrics.transform_errors(np.array(result['T_target_source']),
                                       np.load(DEMO / 'gt.npy'))
-    assert re < 15.0 and te < 0.3, (re, te)
+    assert re < 5.0 and te < 0.2, (re, te)   # this pair: about 1.3 deg, 0.09 m
     assert len(read_point_cloud(corr)) == 2 * result['num_correspondences']
 
 

@@ -84,6 +84,9 @@ def test_kabsch_reflection_is_corrected():
     Q = P * np.array([1, -1, 1])
     T = weighted_kabsch(P, Q)
     assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    # The turn by 180 deg about x maps the plane onto its mirror image exactly.
+    np.testing.assert_allclose(T, np.diag([1.0, -1.0, -1.0, 1.0]), atol=1e-9)
+    np.testing.assert_allclose(transform_points(T, P), Q, atol=1e-9)
 
 
 def test_invert_and_relative_motion():
@@ -92,6 +95,13 @@ def test_invert_and_relative_motion():
     np.testing.assert_allclose(invert(T) @ T, np.eye(4), atol=1e-12)
     rot, trans = relative_motion(T, T)
     assert rot == pytest.approx(0.0, abs=1e-6) and trans == pytest.approx(0.0)
+    # A known step in T's own frame: 30 deg about z and 0.5 m, measured back.
+    step = np.eye(4)
+    c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    step[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    step[:3, 3] = [0.3, 0.0, 0.4]
+    rot, trans = relative_motion(T @ step, T)
+    assert rot == pytest.approx(30.0, abs=1e-6) and trans == pytest.approx(0.5, abs=1e-12)
 
 
 def test_continued_motion_is_constant_velocity():

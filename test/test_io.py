@@ -318,6 +318,10 @@ def test_real_transforms(relative):
     T = read_transform(DATA / relative)
     assert T.shape == (4, 4) and T.dtype == np.float64
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-3)
+    # The numbers of the file, read by numpy itself.
+    path = DATA / relative
+    raw = np.load(path) if path.suffix == '.npy' else np.loadtxt(path)
+    np.testing.assert_array_equal(T, np.asarray(raw, np.float64).reshape(4, 4))
 
 
 # --- transforms ----------------------------------------------------------------------------

@@ -188,7 +188,7 @@ def test_evaluate_downsamples_a_utm_target_about_its_origin(demo_pair, tmp_path)
     report = evaluate([pair], Registrar(), target_voxel=0.05)
     (record,) = report.cross_pcr.records
     assert record.T_target_source is not None, record.reason   # not refused as float32
-    assert record.rotation_error_deg < 15.0 and record.translation_error < 0.3, record
+    assert record.rotation_error_deg < 5.0 and record.translation_error < 0.2, record
 
 
 def test_the_range_gate_of_a_far_cloud_is_measured_from_its_frames_origin():

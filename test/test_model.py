@@ -745,19 +745,38 @@ def test_missing_checkpoint_says_how_to_train(tmp_path):
         LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tmp_path / 'no.pt')))
 
 
-def test_registrar_with_learned_backend_registers(tiny_checkpoint):
+def test_registrar_with_learned_backend_runs_its_network(tiny_checkpoint):
+    """The chain runs on the network's features (an untrained one: no accuracy is asked):
+    both clouds are encoded and paired by it, and its matches make hypotheses (the
+    correlative search, which needs no features, is off)."""
     config = RegistrarConfig().replace(**{'features.backend': 'learned',
                                           'features.checkpoint': str(tiny_checkpoint),
-                                          'features.device': 'cpu'})
+                                          'features.device': 'cpu', 'search.enabled': False})
     registrar = Registrar(config)
+    calls = []
+    extractor = registrar._extractor
+    encode, pair = extractor.encode, extractor.pair
+    extractor.encode = lambda cloud: calls.append('encode') or encode(cloud)
+    extractor.pair = lambda a, b: calls.append('pair') or pair(a, b)
     target = corner(seed=11, size=0.8, n=3000)
     angle = 0.2
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
                     [0, 0, 1]], np.float32)
     source = (target - 0.4) @ rot + np.float32(0.05)
     result = registrar.register(source, target)
-    assert result.T_target_source.shape == (4, 4)
+    assert calls.count('encode') == 2 and calls.count('pair') == 1
+    assert result.num_hypotheses > 0 and result.num_correspondences > 0
     assert np.isfinite(result.T_target_source).all()
+
+
+def test_a_learned_registrar_refuses_another_map_up(tiny_checkpoint):
+    """A learned registrar's prepared maps are levelled with gravity.target_down: replace()
+    refuses to change it (the handcrafted one takes it, test_correlative.py)."""
+    registrar = Registrar(RegistrarConfig().replace(**{
+        'features.backend': 'learned', 'features.checkpoint': str(tiny_checkpoint),
+        'features.device': 'cpu'}))
+    with pytest.raises(ConfigError, match='gravity.target_down'):
+        registrar.replace(**{'gravity.target_down': '+z'})
 
 
 def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_path, caplog):

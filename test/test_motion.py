@@ -31,6 +31,9 @@ def test_a_panning_camera_is_tracked_and_reported(report):
     assert sweep['max_step_deg'] == pytest.approx(17.3)
     for model in MODELS:
         totals = sweep['totals'][model]
+        # Accepted and right, not only right (a rejected frame counts as right when its
+        # answer is), and no wrong answer accepted.
+        assert totals['accepted'] >= 3 and totals['wrong_accepted'] == 0
         assert totals['right'] >= 3 and totals['accepted'] <= totals['frames']
         assert len(sweep['rows'][0][model]['times_s']) == 4
     text = format_markdown(report, 'cross-pcr motion-bench --seeds 1')

@@ -328,7 +328,7 @@ def test_a_utm_map_message_registers_in_its_own_coordinates(make_node):
           'the frame', timeout=120.0)
     assert node._last_status.message == 'accepted', node._last_status.message
     rot, trans = relative_motion(node._prior, translated(gt, OFFSET))
-    assert rot < 15.0 and trans < 0.3, (rot, trans)   # the criterion; this pair: 1.3 deg, 0.09 m
+    assert rot < 5.0 and trans < 0.2, (rot, trans)   # this pair: 1.3 deg, 0.09 m
     # The pose's covariance is measured about the map's local origin: the same figure as for
     # the map at the origin (a shift left out would put the points 5e5 m off their surfaces).
     assert len(poses) == 1

@@ -345,7 +345,11 @@ def test_views_vary(room):
     positions = np.array([p.T_target_source[:3, 3] for p in pairs])
     axes = np.array([p.T_target_source[:3, 2] for p in pairs])
     assert positions.std(axis=0).min() > 0.3
-    assert np.abs(axes @ axes.T - np.eye(12)).max() < 1.0  # not all the same direction
+    assert np.abs(axes @ axes.T - np.eye(12)).max() < 1.0  # no two the same direction
+    # and spread about the room: the typical pair of optical axes is far apart (0.09 here:
+    # about 85 deg), not 12 views of one wall a degree apart.
+    cosines = (axes @ axes.T)[~np.eye(12, dtype=bool)]
+    assert np.median(cosines) < 0.5
     eig = np.array([p.min_normal_eigenvalue for p in pairs])
     assert eig.max() > 0.05  # some views are well-conditioned
 
