@@ -803,6 +803,16 @@ def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_
     from_right = registrar.register(right, target, gravity_source=gravity)
     np.testing.assert_array_equal(from_wrong.T_target_source, from_right.T_target_source)
     assert from_wrong.fitness == from_right.fitness
+    # Described again once: the next registration of the same cloud takes that copy.
+    caplog.clear()
+    encoded = []
+    encode = registrar._extractor.encode
+    registrar._extractor.encode = lambda cloud: encoded.append(1) or encode(cloud)
+    with caplog.at_level('WARNING', logger='cross_pcr_ros.core.registrar'):
+        again = registrar.register(wrong, target, gravity_source=gravity)
+    assert 'described again' not in caplog.text and len(encoded) == 1   # the target alone
+    np.testing.assert_array_equal(again.T_target_source, from_right.T_target_source)
+    del registrar._extractor.encode
     # The handcrafted descriptors do not depend on the up: nothing is described again.
     fpfh = Registrar(RegistrarConfig().replace(**{'search.enabled': False}))
     prepared = fpfh.prepare(source)

@@ -354,25 +354,29 @@ class Registrar:
         elif up is not None:
             up = _vector3(up, 'up')
         key = None if up is None else tuple(float(x) for x in up)
+        if cloud.features is not None and cloud.described_up == key:
+            return cloud
+        # The memo of the cloud given: the copy described last time with this up (for a
+        # cloud described with another up, too: a map used for many frames is described
+        # again once, not per frame).
+        memo = cloud._memo
+        made = memo[0] if memo else None   # one read: another thread may replace it
+        if made is not None and made[0] == key:
+            return made[1]
+        base = cloud
         if cloud.features is not None:
-            if cloud.described_up == key:
-                return cloud
             # Described (levelled) with another up than this registration's gravity says:
             # the network would see the cloud tilted. Described again from its geometry.
             LOG.warning('%s cloud was described with up %s, this registration gives %s: '
                         'described again (prepare it with up=-gravity_source to save this)',
                         self._extractor.name, _up_text(cloud.described_up), _up_text(key))
-            cloud = replace(cloud, features=None, described_up=None)
-        memo = cloud._memo
-        made = memo[0] if memo else None   # one read: another thread may replace it
-        if made is not None and made[0] == key:
-            return made[1]
-        feats = FeatureInput(levels=cloud.levels, normals=cloud.normals,
-                             voxel_size=cloud.voxel_size, up=up)
+            base = replace(cloud, features=None, described_up=None)
+        feats = FeatureInput(levels=base.levels, normals=base.normals,
+                             voxel_size=base.voxel_size, up=up)
         features = self._extractor.encode(feats)
         _check_features(self._extractor.name, features.dense, features.sparse)
-        described = replace(cloud, features=features, described_up=key,
-                            prepare_ms=cloud.prepare_ms + (time.perf_counter() - start) * 1e3)
+        described = replace(base, features=features, described_up=key,
+                            prepare_ms=base.prepare_ms + (time.perf_counter() - start) * 1e3)
         memo[:] = [(key, described)]
         return described
 
