@@ -498,14 +498,20 @@ def test_a_guess_before_the_first_map_is_kept_for_it(make_node, map_points):
 
 
 def test_a_change_that_keeps_the_preparation_keeps_the_prepared_map(make_node, map_points):
-    node = make_node()
+    node = make_node(**{'ros.map_crop_radius': 5.0})
     node._on_map(map_msg(map_points))
     until(lambda: node._prepared is not None, 'the map')
     registrar, prepared = node._registrar, node._prepared
+    node._map_crop(np.eye(4), 5.0, {})
+    local = node._local_map
+    assert local is not None and local.registrar is registrar
     assert node.set_parameters([Parameter('acceptance.min_fitness', value=0.25)])[0].successful
     until(lambda: node._registrar is not registrar, 'the rebuild')
     assert node._prepared is prepared                 # not prepared again
     assert node._registrar.config.acceptance.min_fitness == 0.25
+    # The crops stand, and the next come from the new registrar (the old one, a learned
+    # network with it, was kept alive by the crops' index).
+    assert node._local_map is local and local.registrar is node._registrar
     assert node.set_parameters([Parameter('pyramid.voxel_size', value=0.06)])[0].successful
     until(lambda: node._prepared is not prepared, 'the map prepared again for the voxel')
 

@@ -835,6 +835,10 @@ class RegistrarNode(Node):
         self._registrar, self._prepared = registrar, prepared
         if not same:
             self._local_map = None   # its crops were prepared with the old parameters
+        elif self._local_map is not None:
+            # Its crops stand; the next ones come from the new registrar (the old one, and a
+            # learned backend's network with it, is not kept alive by the crops' index).
+            self._local_map.registrar = registrar
         self.get_logger().info('core parameters changed: registrar rebuilt'
                                + (', the prepared map kept' if same else ''))
         if self._calibrating:
