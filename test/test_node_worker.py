@@ -1070,6 +1070,35 @@ def test_reset_heartbeat_and_worker_errors_stay_answered(make_node, map_points, 
     assert 'older map' in later.message
 
 
+def test_a_frame_keeps_the_settings_it_started_with(make_node, map_points):
+    """A parameter change that lands while a frame is registered takes effect from the next
+    frame: the frame's outputs are made with the settings it started with (each helper read
+    the node's settings again, so one frame could mix two sets)."""
+    import dataclasses
+
+    node = make_node()
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    started, seen = node._settings, {}
+    register, debug = node._register, node._publish_debug
+
+    def register_then_change(frame, values, s=None):
+        out = register(frame, values, s)
+        node._settings = dataclasses.replace(started, max_marker_lines=7)   # mid-frame
+        return out
+
+    def record_debug(*args, **kwargs):
+        seen['s'] = kwargs.get('s')
+        return debug(*args, **kwargs)
+
+    node._register, node._publish_debug = register_then_change, record_debug
+    frame = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    frame.header.stamp.sec = 3
+    node._on_cloud(frame)
+    until(lambda: 's' in seen, 'the frame', timeout=120.0)
+    assert seen['s'] is started and node._settings.max_marker_lines == 7
+
+
 def test_a_cloud_stamped_zero_is_registered_with_a_warning(make_node, map_points):
     """Its results go out stamped 0, which a tf2 listener does not take as the frame's time:
     the node says so (throttled) instead of publishing them silently."""

@@ -865,7 +865,7 @@ class RegistrarNode(Node):
         values: dict[str, Any] = {'queue_ms': 1e3 * (time.monotonic() - frame.received)}
         try:
             result, child, points, colours, recording, (epoch, resets), target = \
-                self._register(frame, values)
+                self._register(frame, values, s)
         except _Rejected as rej:
             with self._cond:
                 self._counters['frames_skipped'] += 1
@@ -903,13 +903,14 @@ class RegistrarNode(Node):
         if accepted or s.publish_rejected_transform:
             self._publish(self._transform_pub, self._transform_msg(T, stamp, map_frame, child))
         if accepted:
-            self._publish(self._pose_pub, self._pose_msg(T, result, target, stamp, map_frame))
+            self._publish(self._pose_pub, self._pose_msg(T, result, target, stamp, map_frame,
+                                                         s=s))
             if s.publish_tf and not self._calibrating:
-                values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child)
+                values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child, s=s)
         if recording is not None:
             self._record(recording, T if accepted else None, stamp, map_frame, child, values,
-                         resets)
-        self._publish_debug(result, T, points, colours, stamp, map_frame)
+                         resets, s=s)
+        self._publish_debug(result, T, points, colours, stamp, map_frame, s=s)
 
         values.update({
             'accepted': accepted, 'reason': result.reason, 'fitness': result.fitness,
@@ -955,9 +956,12 @@ class RegistrarNode(Node):
             self._prior = None
             self._prior_is_guess = False
 
-    def _register(self, frame: _Frame, values: dict[str, Any]):
+    def _register(self, frame: _Frame, values: dict[str, Any],
+                  s: NodeSettings | None = None):
         """Validate and decode a frame, then register it (raises :class:`_Rejected`)."""
-        s = self._settings
+        # The settings of the frame (_process's), read once: a change that lands mid-frame
+        # takes effect from the next frame, not half way through this one.
+        s = self._settings if s is None else s
         msg = frame.msg
         if _stamp_ns(msg.header.stamp) is None:
             raise _Rejected('bad stamp', f'cloud stamp {_stamp_text(msg.header.stamp)} is not a '
@@ -1131,7 +1135,7 @@ class RegistrarNode(Node):
         return target
 
     def _record(self, source, T: np.ndarray | None, stamp, map_frame: str, camera_frame: str,
-                values: dict[str, Any], resets: int) -> None:
+                values: dict[str, Any], resets: int, *, s: NodeSettings | None = None) -> None:
         """Add a recording to the calibration, refit it, publish it and write it; not when a
         ``~/reset`` came while it was registered (``resets`` is the count before)."""
         with self._cond:
@@ -1172,7 +1176,7 @@ class RegistrarNode(Node):
                 # it (and is answered after this file, never followed by it); the heartbeat
                 # does not.
                 self._publish_extrinsic(T_cal, average, joint, stamp, map_frame, camera_frame,
-                                        values)
+                                        values, s=s)
         if dropped:
             values['calibration'] = 'not updated: ~/reset came during the fit'
             self.get_logger().warning(f'calibration {values["calibration"]}')
@@ -1194,10 +1198,11 @@ class RegistrarNode(Node):
             f'{calibration.start}: t = {T_cal[:3, 3].round(4).tolist()}')
 
     def _publish_extrinsic(self, T_cal: np.ndarray, average, joint, stamp, map_frame: str,
-                           camera_frame: str, values: dict[str, Any]) -> None:
+                           camera_frame: str, values: dict[str, Any], *,
+                           s: NodeSettings | None = None) -> None:
         """Write the extrinsic to ``ros.calibration_file`` (first: a shutdown that comes later
         still leaves it written) and send it on ``/tf_static``."""
-        s = self._settings
+        s = self._settings if s is None else s
         if s.calibration_file:
             try:
                 # In the try: '~nobody/x.yaml' fails here (RuntimeError), not later.
@@ -1209,7 +1214,7 @@ class RegistrarNode(Node):
             except (OSError, RuntimeError, CrossPCRError) as exc:
                 values['calibration_file'] = f'not written: {exc}'
                 self.get_logger().error(f'calibration file not written: {exc}')
-        child = self._tf_child(camera_frame)
+        child = self._tf_child(camera_frame, s)
         if self._tf_static_pub is None:
             values['tf_static'] = 'not sent: tf2_msgs is not available'
         elif not map_frame or child == map_frame:
@@ -1236,16 +1241,18 @@ class RegistrarNode(Node):
         r.x, r.y, r.z, r.w = (float(v) for v in q)
         return msg
 
-    def _tf_child(self, camera_frame: str) -> str:
+    def _tf_child(self, camera_frame: str, s: NodeSettings | None = None) -> str:
         """``ros.tf_child_frame``, or the camera frame followed by ``_registered``."""
-        return _strip_frame(self._settings.tf_child_frame.strip()) or \
+        s = self._settings if s is None else s
+        return _strip_frame(s.tf_child_frame.strip()) or \
             f'{camera_frame}_registered'
 
-    def _broadcast(self, T: np.ndarray, stamp, map_frame: str, camera_frame: str) -> str:
+    def _broadcast(self, T: np.ndarray, stamp, map_frame: str, camera_frame: str, *,
+                   s: NodeSettings | None = None) -> str:
         """Send ``T`` on /tf as ``map_frame -> child``; return the child ('' when not sent)."""
         if self._tf_pub is None:
             return ''
-        child = self._tf_child(camera_frame)
+        child = self._tf_child(camera_frame, s)
         if not map_frame or child == map_frame:
             self._log_rejection('tf', f'not broadcast on /tf: map frame {map_frame!r}, child '
                                 f'frame {child!r} (set ros.map_frame / ros.tf_child_frame)')
@@ -1254,12 +1261,12 @@ class RegistrarNode(Node):
             self._transform_msg(T, stamp, map_frame, child)]))
         return child
 
-    def _pose_msg(self, T: np.ndarray, result, target, stamp,
-                  map_frame: str) -> PoseWithCovarianceStamped:
+    def _pose_msg(self, T: np.ndarray, result, target, stamp, map_frame: str, *,
+                  s: NodeSettings | None = None) -> PoseWithCovarianceStamped:
         """The pose with the covariance of the camera's dense points on the map's surfaces
         (:func:`~cross_pcr_ros.ros.covariance.surface_covariance`); ``target``: the prepared
         map the frame was registered against and the registrar's config."""
-        s = self._settings
+        s = self._settings if s is None else s
         msg = PoseWithCovarianceStamped()
         msg.header.stamp = stamp
         msg.header.frame_id = map_frame
@@ -1279,8 +1286,9 @@ class RegistrarNode(Node):
         return msg
 
     def _publish_debug(self, result, T: np.ndarray, points: np.ndarray,
-                       colours: np.ndarray | None, stamp, map_frame: str) -> None:
-        s = self._settings
+                       colours: np.ndarray | None, stamp, map_frame: str, *,
+                       s: NodeSettings | None = None) -> None:
+        s = self._settings if s is None else s
         R, t = T[:3, :3], T[:3, 3]
         if s.publish_aligned_cloud and self._aligned_pub.get_subscription_count() > 0:
             # In the map frame: float64 fields where a map in UTM needs them.
@@ -1306,11 +1314,12 @@ class RegistrarNode(Node):
                 np.concatenate([src, tgt]), frame_id=map_frame, stamp=stamp,
                 rgb=np.concatenate([colour, colour]), large_as_float64=True))
         if want_markers:
-            self._publish(self._marker_pub, self._markers(src, tgt, inlier, stamp, map_frame))
+            self._publish(self._marker_pub, self._markers(src, tgt, inlier, stamp, map_frame,
+                                                          cap=s.max_marker_lines))
 
     def _markers(self, src: np.ndarray, tgt: np.ndarray, inlier: np.ndarray, stamp,
-                 map_frame: str) -> MarkerArray:
-        cap = self._settings.max_marker_lines
+                 map_frame: str, *, cap: int | None = None) -> MarkerArray:
+        cap = self._settings.max_marker_lines if cap is None else cap
         if len(src) > cap:
             pick = np.linspace(0, len(src) - 1, cap).astype(np.int64)
             src, tgt, inlier = src[pick], tgt[pick], inlier[pick]
