@@ -45,6 +45,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 from pathlib import Path
 import re
 import sys
@@ -502,7 +503,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
         target = crop
     result = Registrar(config).register(source, target, init_T_target_source=init,
                                         gravity_source=args.gravity, source_height=args.height)
-    print(repr(result))
+    _print_out(repr(result))
     if args.output is not None:
         _write_json(args.output, result.to_dict())
         _log.info('wrote %s', args.output)
@@ -763,7 +764,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 command=[PROG, *args.argv], on_record=progress)
         finally:
             progress.close()
-        print(ablation.format_table(report))
+        _print_out(ablation.format_table(report))
         if args.output is not None:
             _write_json(args.output, report.to_dict())
             _log.info('wrote %s', args.output)
@@ -817,7 +818,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 gravity_down=gravity_down, height=args.height)
         finally:
             progress.close()
-    print(format_table(report))
+    _print_out(format_table(report))
     if args.output is not None:
         _write_json(args.output, report.to_dict())
         _log.info('wrote %s', args.output)
@@ -1418,6 +1419,21 @@ def _creatable(folder: Path, what: str, name: str) -> None:
         raise InputError(f'{what}: cannot create {name}: {parent} is a file')
     if not os.access(parent, os.W_OK):
         raise InputError(f'{what}: {parent} is not writable')
+
+
+def _print_out(text: str) -> None:
+    """Print ``text``; a reader that closed the pipe (``| head``) ends the printing, not the
+    command: the output file of a run of many minutes is still written."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # Later writes to stdout (and the interpreter's flush at exit) go nowhere.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, sys.stdout.fileno())
+        finally:
+            os.close(devnull)
+        _log.info('standard output was closed: the rest of the printout is left out')
 
 
 def _write_json(path: Path, document: Any) -> None:

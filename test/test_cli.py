@@ -477,6 +477,75 @@ def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
     assert 'error: too few points' in out
 
 
+def test_evaluate_writes_its_results_when_the_reader_closed_the_pipe(fake, clouds, tmp_path,
+                                                                     monkeypatch):
+    """`cross-pcr evaluate ... -o r.json | head`: the table's printing fails on the closed
+    pipe, and the run still writes its results (it exited 2 without them, after the whole
+    run); a non-finite estimate is written as null, so the file stays strict JSON."""
+    import builtins
+
+    wrong = np.full((4, 4), np.nan)
+    fake.T = wrong
+    printed = []
+    real_print = builtins.print
+
+    def closed_pipe(*args, **kwargs):
+        if kwargs.get('file') in (None, sys.stdout):
+            printed.append(args)
+            raise BrokenPipeError(32, 'Broken pipe')
+        return real_print(*args, **kwargs)
+
+    saved = os.dup(sys.stdout.fileno())   # _print_out points the descriptor at /dev/null
+    monkeypatch.setattr(builtins, 'print', closed_pipe)
+    try:
+        code = cli.main(['evaluate', str(_manifest(tmp_path, clouds)), '-o',
+                         str(tmp_path / 'r.json')])
+    finally:
+        fake.T = _gt()
+        os.dup2(saved, sys.stdout.fileno())
+        os.close(saved)
+    assert code == 0 and printed
+    doc = json.loads((tmp_path / 'r.json').read_text(), parse_constant=pytest.fail)
+    assert len(doc['pairs']) == 2 and doc['pairs'][0]['T_target_source'][0] == [None] * 4
+
+
+def test_evaluate_reads_a_manifest_as_utf8_and_refuses_other_text(capsys, fake, clouds,
+                                                                  tmp_path):
+    """A byte-order mark is taken (as the cloud readers take it); Latin-1 text is a one-line
+    error, exit 2 (it was a traceback, exit 1)."""
+    path = _manifest(tmp_path, clouds)
+    text = path.read_text()
+    path.write_bytes(b'\xef\xbb\xbf' + text.encode())
+    code, _, err = _run(capsys, 'evaluate', path, '-o', tmp_path / 'r.json')
+    assert code == 0, err
+    path.write_bytes(text.replace('relative', 'caf\u00e9').encode('latin-1'))
+    _user_error(capsys, 'evaluate', path, match='is not UTF-8 text')
+
+
+def test_evaluate_scores_a_malformed_result_as_that_pairs_failure(tmp_path, clouds):
+    """A registrar of one's own that returns a malformed result fails its pair; the others'
+    records stand (the run ended there, losing them)."""
+    from types import SimpleNamespace
+
+    from cross_pcr_ros.evaluation.evaluate import evaluate, load_manifest
+
+    answers = iter([np.eye(3, 4), _gt()])
+
+    class Own:
+        config = None
+
+        def register(self, source, target, **_):
+            points = np.zeros((0, 3))
+            return SimpleNamespace(T_target_source=next(answers), correspondences_source=points,
+                                   correspondences_target=points, num_correspondences=0,
+                                   accepted=True, reason='ok')
+
+    report = evaluate(load_manifest(_manifest(tmp_path, clouds)), Own())
+    first, second = report.cross_pcr.records
+    assert first.reason.startswith('error: scoring: InputError') and not first.success
+    assert second.success
+
+
 @pytest.mark.parametrize('content, match', [
     ('{"source": "a"}', 'non-empty JSON list'),
     ('[]', 'non-empty JSON list'),

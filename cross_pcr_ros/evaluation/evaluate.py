@@ -126,7 +126,8 @@ class PairRecord:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form; ``nan`` becomes ``None``."""
-        T = None if self.T_target_source is None else np.asarray(self.T_target_source).tolist()
+        T = None if self.T_target_source is None else [
+            [_num(v) for v in row] for row in np.asarray(self.T_target_source, np.float64)]
         return {
             'name': self.name,
             'method': self.method,
@@ -190,9 +191,12 @@ def load_manifest(path: str | Path) -> list[Pair]:
     """
     path = Path(path)
     try:
-        entries = json.loads(path.read_text())
+        # UTF-8 whatever the locale, a byte-order mark allowed (as the cloud readers allow it).
+        entries = json.loads(path.read_bytes().decode('utf-8-sig'))
     except OSError as exc:
         raise InputError(f'cannot read manifest {path}: {exc.strerror or exc}') from exc
+    except UnicodeDecodeError as exc:
+        raise InputError(f'manifest {path} is not UTF-8 text: {exc}') from exc
     except json.JSONDecodeError as exc:
         raise InputError(f'manifest {path} is not valid JSON: {exc}') from exc
     if not isinstance(entries, list) or not entries:
@@ -400,11 +404,16 @@ def _run_registrar(pair: Pair, registrar: SupportsRegister, source: np.ndarray,
         return _failure(pair, CROSS_PCR, f'error: {type(exc).__name__}: {exc}',
                         time.perf_counter() - start, False)
     elapsed = time.perf_counter() - start
-    ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
-                              pair.T_target_source, threshold)
-    return _score(pair, CROSS_PCR, source, result.T_target_source, ir,
-                  result.num_correspondences, bool(result.accepted), str(result.reason),
-                  elapsed, criterion)
+    try:   # a malformed result (a registrar of one's own) fails this pair, not the run
+        ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
+                                  pair.T_target_source, threshold)
+        return _score(pair, CROSS_PCR, source, result.T_target_source, ir,
+                      result.num_correspondences, bool(result.accepted), str(result.reason),
+                      elapsed, criterion)
+    except Exception as exc:
+        _LOG.exception('scoring the registrar on %s failed', pair.name)
+        return _failure(pair, CROSS_PCR, f'error: scoring: {type(exc).__name__}: {exc}',
+                        elapsed, False)
 
 
 def _run_baseline(pair: Pair, method: str, source: np.ndarray, target: np.ndarray,
@@ -421,10 +430,15 @@ def _run_baseline(pair: Pair, method: str, source: np.ndarray, target: np.ndarra
         # Its time until it failed counts, as a failed registration's does (and the bench's).
         return _failure(pair, method, f'error: {type(exc).__name__}: {exc}',
                         time.perf_counter() - start, None)
-    ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
-                              pair.T_target_source, threshold)
-    return _score(pair, method, source, result.T_target_source, ir,
-                  len(result.correspondences_source), None, '', result.time_s, criterion)
+    try:
+        ir = metrics.inlier_ratio(result.correspondences_source, result.correspondences_target,
+                                  pair.T_target_source, threshold)
+        return _score(pair, method, source, result.T_target_source, ir,
+                      len(result.correspondences_source), None, '', result.time_s, criterion)
+    except Exception as exc:
+        _LOG.warning('scoring %s on %s failed: %s', method, pair.name, exc)
+        return _failure(pair, method, f'error: scoring: {type(exc).__name__}: {exc}',
+                        result.time_s, None)
 
 
 def _score(pair: Pair, method: str, source: np.ndarray, T_est: np.ndarray, ir: float,
