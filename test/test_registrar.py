@@ -459,6 +459,19 @@ def test_more_bad_inputs_name_what_is_wrong():
     marked = np.vstack([good, [[1e20, 0.0, 0.0]]]).astype(np.float32)
     Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 100.0})).prepare(
         marked, apply_range_gate=True)  # gated out first
+    # Markers in most rows (a depth frame mostly without returns): the origin is not taken
+    # at a marker, so they are counted and refused, or gated away, and the valid points stay
+    # (the valid ones were refused as far, or gated away, or the message blamed float32).
+    gate = Registrar(RegistrarConfig().replace(**{'pyramid.max_range': 100.0}))
+    for far, dtype in ((np.finfo(np.float32).max, np.float32), (1e20, np.float32),
+                       (1e20, np.float64), (np.finfo(np.float64).max, np.float64)):
+        mostly = np.vstack([good, np.full((3 * len(good), 3), far)]).astype(dtype)
+        with pytest.raises(InputError, match=f'source has {3 * len(good)} points more than'):
+            registrar.register(mostly, good)
+        kept = gate.prepare(mostly, apply_range_gate=True)
+        assert kept.num_input_points == len(good) and not kept.origin.any()
+        np.testing.assert_allclose(kept.dense.mean(axis=0),
+                                   gate.prepare(good).dense.mean(axis=0), atol=1e-6)
 
 
 def test_a_config_built_directly_is_checked_as_a_file_is():

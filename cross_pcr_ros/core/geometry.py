@@ -86,7 +86,8 @@ def as_local_points(points: object, name: str = 'points', *,
         float64 origin: zeros when the median point lies within :data:`LARGE_COORDINATE` of
         the frame's origin (then ``xyz`` is what :func:`as_points` returns, to the bit; a few
         stray far points do not move the cloud), else the floor of the median point, taken
-        before any rounding to float32.
+        before any rounding to float32. The median is over the points within
+        :data:`MAX_REACH` (invalid-point markers, however many, do not move it).
     :raises InputError: as :func:`as_points`, and on float32 (or narrower) input whose median
         point lies beyond :data:`FLOAT32_COORDINATE_LIMIT`.
     """
@@ -107,7 +108,15 @@ def as_local_points(points: object, name: str = 'points', *,
     finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.any():
         return as_points(array, name, min_points=min_points), np.zeros(3)
-    centre = np.median(xyz[finite], axis=0).astype(np.float64)
+    # The median of the points that can be coordinates (within MAX_REACH), in float64: a
+    # frame mostly of invalid-point markers (FLT_MAX, 1e20) must not have its origin taken at
+    # a marker (its valid points were then refused as far, or gated away), and a float32
+    # median of FLT_MAX overflows.
+    candidates = xyz[finite].astype(np.float64)
+    plausible = np.abs(candidates).max(axis=1) <= MAX_REACH
+    if not plausible.any():
+        return as_points(array, name, min_points=min_points), np.zeros(3)
+    centre = np.median(candidates[plausible], axis=0)
     reach = float(np.abs(centre).max())
     if reach <= LARGE_COORDINATE:
         return as_points(array, name, min_points=min_points), np.zeros(3)
