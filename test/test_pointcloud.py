@@ -214,3 +214,18 @@ def test_largest_planes_find_the_floor_and_walls_of_a_tilted_room_and_not_its_cl
     assert (pointcloud.largest_planes(points, normals, count=6, distance=0.04) == got).all()
     assert not pointcloud.largest_planes(points, normals, count=0, distance=0.04).any()
     assert not pointcloud.largest_planes(points[:2], normals[:2], count=3, distance=0.04).any()
+
+
+def test_normal_degeneracy_is_the_smallest_eigenvalue_and_never_negative():
+    """One plane's normals constrain nothing along it: 0, never a rounded -1e-17 (a reason
+    read "normal eigenvalue -0.000"); three orthogonal planes in equal shares: 1/3."""
+    from cross_pcr_ros.core.pointcloud import normal_degeneracy
+
+    rng = np.random.default_rng(0)
+    tilted = rng.normal(size=3)
+    tilted /= np.linalg.norm(tilted)
+    # float32, as a prepared cloud's normals: eigvalsh reads -2e-7 here.
+    flat = np.repeat(tilted[None], 997, axis=0).astype(np.float32)
+    assert normal_degeneracy(flat) == 0.0
+    box = np.repeat(np.eye(3), 100, axis=0)
+    assert normal_degeneracy(box) == pytest.approx(1.0 / 3.0)

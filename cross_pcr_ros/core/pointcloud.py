@@ -255,7 +255,9 @@ def normal_degeneracy(normals: np.ndarray) -> float:
     if good.sum() < 3:
         return 0.0
     n = normals[good].astype(np.float64)
-    return float(np.linalg.eigvalsh(n.T @ n / len(n))[0])
+    # At least 0: the matrix is positive semi-definite, and eigvalsh's rounding can read a
+    # flat view's -1e-17 (said as "-0.000" in a reason).
+    return max(float(np.linalg.eigvalsh(n.T @ n / len(n))[0]), 0.0)
 
 
 #: Normals (an even subset) ``dominant_axes`` counts and draws its candidate axes from.
