@@ -474,6 +474,22 @@ def test_more_bad_inputs_name_what_is_wrong():
                                    gate.prepare(good).dense.mean(axis=0), atol=1e-6)
 
 
+def test_too_few_points_says_what_can_help():
+    """A smaller voxel was advised for every cloud with too few points: also for 5 points, for
+    points that all coincide, and below the smallest voxel allowed, where it cannot help."""
+    registrar = Registrar()
+    rng = np.random.default_rng(1)
+    with pytest.raises(InputError, match='needs at least 10 points'):
+        registrar.prepare(rng.uniform(-1, 1, (5, 3)))
+    with pytest.raises(InputError, match='its points all coincide'):
+        registrar.prepare(np.ones((1000, 3)))
+    tiny = Registrar(RegistrarConfig().replace(**{'pyramid.voxel_size': 1e-4}))
+    with pytest.raises(InputError, match=r'only 0.0001 m across \(scale it up'):
+        tiny.prepare(rng.uniform(0, 1e-4, (1000, 3)))
+    with pytest.raises(InputError, match='a smaller pyramid.voxel_size may help'):
+        registrar.prepare(rng.uniform(0, 0.1, (1000, 3)))
+
+
 def test_a_config_built_directly_is_checked_as_a_file_is():
     from cross_pcr_ros.core.config import PyramidConfig
 

@@ -39,13 +39,17 @@ def param(default: Any, doc: str, *, unit: str = '', low: float | None = None,
         'doc': doc, 'unit': unit, 'low': low, 'high': high, 'choices': choices})
 
 
+#: The smallest ``pyramid.voxel_size`` [m].
+MIN_VOXEL_SIZE = 1e-4
+
+
 @dataclass(frozen=True)
 class PyramidConfig:
     """Voxel pyramid built from each input cloud (grid subsampling to voxel barycentres)."""
 
     voxel_size: float = param(
         0.05, 'Voxel size of the dense level; all [voxels] lengths scale with it.', unit='m',
-        low=1e-4, high=100.0)
+        low=MIN_VOXEL_SIZE, high=100.0)
     num_levels: int = param(
         3, 'Pyramid levels; level l has voxel voxel_size * 2^l, the last one is the sparse '
         'level.', low=2, high=6)

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import correlative, estimation, matching, parallel
-from .config import RegistrarConfig
+from .config import MIN_VOXEL_SIZE, RegistrarConfig
 from .errors import ConfigError, CrossPCRError, InputError, RegistrationError
 from .features import CloudFeatures, FeatureInput, make_extractor, PairFeatures
 from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_matrix,
@@ -315,9 +315,7 @@ class Registrar:
             raise InputError(f'{name} has too few points after voxel downsampling at '
                              f'{voxel:g} m ({len(points)} finite points{gated} -> '
                              f'{len(levels[0])} dense, {len(levels[-1])} sparse); '
-                             + ('check pyramid.min_range / max_range'
-                                if gated and len(points) < MIN_DENSE_POINTS
-                                else 'a smaller pyramid.voxel_size may help'))
+                             + _too_few_advice(points, gated, voxel))
         radius = cfg.features.normal_radius * voxel
         if cfg.features.line_linearity > 0:
             normals, variation, lines = estimate_normals(
@@ -1463,6 +1461,21 @@ def _in_target_frame(fields: dict, offset: np.ndarray) -> dict:
         return fields
     return {**fields, 'T_target_source': translated(fields['T_target_source'], offset),
             'target_points': np.asarray(fields['target_points'], dtype=np.float64) + offset}
+
+
+def _too_few_advice(points: np.ndarray, gated: str, voxel: float) -> str:
+    """What to do about a cloud with too few points for its pyramid: the advice that can help
+    (a smaller voxel cannot, for fewer than MIN_DENSE_POINTS points or points that coincide,
+    or below the smallest voxel allowed)."""
+    if len(points) < MIN_DENSE_POINTS:
+        return ('check pyramid.min_range / max_range' if gated else
+                f'a registration needs at least {MIN_DENSE_POINTS} points')
+    extent = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
+    if extent == 0.0:
+        return 'its points all coincide'
+    if voxel / 2 < MIN_VOXEL_SIZE:
+        return f'the cloud is only {extent:.3g} m across (scale it up, in metres)'
+    return 'a smaller pyramid.voxel_size may help'
 
 
 def _up_text(up: tuple[float, ...] | None) -> str:
