@@ -126,7 +126,7 @@ def as_local_points(points: object, name: str = 'points', *,
                          f'origin, where they are only {spacing:g} m apart: pass float64 '
                          'points (a map in UTM, say), or subtract a local origin first')
     origin = np.floor(centre)
-    local = np.ascontiguousarray(xyz[finite].astype(np.float64) - origin, dtype=np.float32)
+    local = np.ascontiguousarray(candidates - origin, dtype=np.float32)   # cast once, above
     if len(local) < min_points:
         raise InputError(f'{name} has {len(local)} finite points of {len(array)}; at least '
                          f'{min_points} needed')

@@ -173,7 +173,7 @@ class LearnedExtractor:
                                                                     data=data)
         del data
         self._warned_up = False
-        self._warned_caps = False
+        self._said_caps = False
         self._warned_scales: set[float] = set()
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
                   self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
@@ -200,12 +200,12 @@ class LearnedExtractor:
         defaults than at its training caps on the benchmark's test seeds (docs/accuracy.md),
         and 1.5 times as slow; whether it said so."""
         caps = self.training_caps
-        if caps is None or self._warned_caps:
+        if caps is None or self._said_caps:
             return False
         if (max_dense_points <= caps['max_dense_points']
                 and max_sparse_points <= caps['max_sparse_points']):
             return False
-        self._warned_caps = True
+        self._said_caps = True
         _log.info('checkpoint %s was trained on clouds of at most %d dense and %d sparse '
                   'points; pyramid.max_dense_points %d and pyramid.max_sparse_points %d give '
                   'it more than it saw (%d and %d are faster)', self.checkpoint.name,
