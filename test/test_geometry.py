@@ -1,5 +1,7 @@
 """Pure SE(3) math against analytic truth."""
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -142,6 +144,26 @@ def test_as_transform_rejects_non_rigid():
     with pytest.raises(InputError, match='4x4'):
         as_transform(np.eye(3))
     assert as_transform(np.eye(4)).dtype == np.float64
+
+
+@pytest.mark.parametrize('value', [1e300, -3e7, 1e30])
+def test_a_translation_beyond_any_frame_on_earth_is_refused_without_overflow(value):
+    """A translation of 1e300 m (an unset marker) used to reach the registration and overflow
+    in its norms; it is refused, with no floating-point warning on the way, while a UTM-sized
+    one (4.5e6 m) stays valid."""
+    T = np.eye(4)
+    T[1, 3] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with pytest.raises(InputError, match='translates by'):
+            as_transform(T, 'guess')
+        T = np.eye(4)
+        T[:3, :3] = value   # not a rotation: refused without overflowing in R^T R
+        with pytest.raises(InputError, match='rigid'):
+            as_transform(T)
+    T = np.eye(4)
+    T[:3, 3] = [4.5e6, 5.0e5, 100.0]
+    np.testing.assert_array_equal(as_transform(T), T)
 
 
 def test_constant_velocity_prior_is_the_motion_continued_or_none():

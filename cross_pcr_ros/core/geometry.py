@@ -188,7 +188,9 @@ def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) 
     """Validate a rigid transform and return it as a (4, 4) float64 array.
 
     :raises InputError: if it is not 4x4, not finite, or its rotation is not orthonormal with
-        determinant +1 (within ``tol``), or its last row is not ``[0, 0, 0, 1]``.
+        determinant +1 (within ``tol``), or its last row is not ``[0, 0, 0, 1]``, or its
+        translation is longer than twice :data:`MAX_REACH` (no two frames of points within
+        reach of their origins lie that far apart: a unit mix-up, or an unset marker value).
     """
     try:
         raw = np.asarray(matrix)
@@ -203,8 +205,16 @@ def as_transform(matrix: object, name: str = 'transform', *, tol: float = 1e-3) 
         raise InputError(f'{name} must be 4x4, got shape {T.shape}')
     if not np.isfinite(T).all():
         raise InputError(f'{name} has non-finite entries')
+    reach = float(np.abs(T[:3, 3]).max())
+    if reach > 2 * MAX_REACH:
+        # Checked per axis before any norm, which would overflow on 1e300.
+        raise InputError(f'{name} translates by {reach:.3g} m along an axis, more than '
+                         f'{2 * MAX_REACH:g} m: no two frames within reach of the Earth lie '
+                         'that far apart')
     R = T[:3, :3]
-    off = np.abs(R.T @ R - np.eye(3)).max()
+    # A rotation's entries lie in [-1, 1]; larger ones are refused before a product that
+    # could overflow.
+    off = np.abs(R.T @ R - np.eye(3)).max() if np.abs(R).max() <= 2.0 else np.inf
     if (off > tol or abs(np.linalg.det(R) - 1.0) > tol
             or np.abs(T[3] - [0, 0, 0, 1]).max() > tol):
         raise InputError(f'{name} is not a rigid transform (rotation not orthonormal, det != 1, '
