@@ -415,6 +415,35 @@ def test_manifest_names_must_differ(tmp_path, clouds):
         load_manifest(path)
 
 
+def test_unnamed_pairs_of_scenes_with_the_same_file_names_are_named_by_their_paths(tmp_path,
+                                                                                  clouds):
+    """The 3DMatch layout: every scene holds cloud_bin_0 and cloud_bin_1. Unnamed, their pairs
+    were all 'cloud_bin_0->cloud_bin_1' and the second was refused; each is now named by its
+    paths as written, a pair whose short name is its own keeps it, and the same pair written
+    twice is still refused."""
+    for scene in ('kitchen', 'hotel'):
+        (tmp_path / scene).mkdir()
+        for i, cloud in enumerate(clouds):
+            (tmp_path / scene / f'cloud_bin_{i}.npy').write_bytes(Path(cloud).read_bytes())
+    entries = [{'source': f'{scene}/cloud_bin_0.npy', 'target': f'{scene}/cloud_bin_1.npy',
+                'gt': _gt().tolist()} for scene in ('kitchen', 'hotel')]
+    entries.append({'source': str(clouds[0]), 'target': str(clouds[1]), 'gt': _gt().tolist()})
+    path = tmp_path / 'manifest.json'
+    path.write_text(json.dumps(entries))
+    assert [p.name for p in load_manifest(path)] == [
+        'kitchen/cloud_bin_0.npy->kitchen/cloud_bin_1.npy',
+        'hotel/cloud_bin_0.npy->hotel/cloud_bin_1.npy', 'source->target']
+    # An explicit name that a default would take sends the default to its paths.
+    entries[2]['name'] = 'cloud_bin_0->cloud_bin_1'
+    entries = entries[1:]
+    path.write_text(json.dumps(entries))
+    assert [p.name for p in load_manifest(path)] == [
+        'hotel/cloud_bin_0.npy->hotel/cloud_bin_1.npy', 'cloud_bin_0->cloud_bin_1']
+    path.write_text(json.dumps(entries[:1] * 2))
+    with pytest.raises(InputError, match='is taken by an earlier entry'):
+        load_manifest(path)
+
+
 def test_evaluate_writes_records_and_summary(capsys, fake, clouds, tmp_path):
     out_json = tmp_path / 'results.json'
     code, out, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o', out_json)

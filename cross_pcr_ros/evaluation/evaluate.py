@@ -6,7 +6,7 @@ A JSON list with one object per pair::
 
     [
       {
-        "name": "3dmatch-demo",                 (optional; default "<source stem>-><target stem>")
+        "name": "3dmatch-demo",                 (optional; default below)
         "source": "3dmatch/demo/src.npy",       (cloud file: .ply .pcd .npy .xyz .txt)
         "target": "3dmatch/demo/ref.npy",
         "gt": [[r00, r01, r02, tx], [r10, r11, r12, ty], [r20, r21, r22, tz], [0, 0, 0, 1]]
@@ -16,6 +16,9 @@ A JSON list with one object per pair::
 ``gt`` is the ground-truth ``T_target_source`` (it maps source points into the target frame),
 either a 4x4 nested list (row-major) or the path of a transform file. Relative paths are resolved
 against the folder that holds the manifest; absolute paths are allowed. Other keys are ignored.
+A pair without a ``name`` is named ``<source stem>-><target stem>``, or, where that name would
+be another pair's too (``cloud_bin_0->cloud_bin_1`` in every 3DMatch scene), by its paths as
+the manifest writes them: ``7-scenes-redkitchen/cloud_bin_0.ply->7-scenes-redkitchen/...``.
 
 Per pair and method the harness records (:class:`PairRecord`): the estimated ``T_target_source``,
 RE [deg], TE [m], the RMSE of the source cloud under estimate vs ground truth [m], IR at 0.1 m of
@@ -42,6 +45,7 @@ baselines ran, ``baselines``: ``{name: {"voxel_size", "pairs", "summary"}}``.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 import json
 import logging
@@ -203,6 +207,9 @@ def load_manifest(path: str | Path) -> list[Pair]:
         raise InputError(f'manifest {path} must be a non-empty JSON list of pairs')
     root = path.parent
     pairs = []
+    # Default names that more than one pair would take (or that one has taken explicitly).
+    taken = Counter(_short_name(e) if isinstance(e, dict) and not e.get('name')
+                    else str(e.get('name')) if isinstance(e, dict) else None for e in entries)
     for index, entry in enumerate(entries):
         # counted from 1, as a reader counts the pairs of the file
         where = f'manifest {path}: pair {index + 1} of {len(entries)}'
@@ -216,7 +223,9 @@ def load_manifest(path: str | Path) -> list[Pair]:
             if not isinstance(entry[key], str) or not entry[key]:
                 raise InputError(f'{where}: {key} must be a file path')
             files[key] = _resolve(root, entry[key])
-        name = entry.get('name') or f'{files["source"].stem}->{files["target"].stem}'
+        name = entry.get('name') or _short_name(entry)
+        if not entry.get('name') and taken[name] > 1:
+            name = f'{entry["source"]}->{entry["target"]}'
         where = f'manifest {path}: pair {index + 1} of {len(entries)} ({name})'
         for key, file in files.items():
             if not file.is_file():
@@ -239,6 +248,14 @@ def load_manifest(path: str | Path) -> list[Pair]:
                              'each pair its own "name"')
         pairs.append(Pair(str(name), files['source'], files['target'], T_gt, gt_file))
     return pairs
+
+
+def _short_name(entry: dict) -> str | None:
+    """``<source stem>-><target stem>`` of a manifest entry, or None where it has no paths."""
+    source, target = entry.get('source'), entry.get('target')
+    if not (isinstance(source, str) and isinstance(target, str)):
+        return None
+    return f'{Path(source).stem}->{Path(target).stem}'
 
 
 def check_readable(pairs: Sequence[Pair]) -> None:
