@@ -444,6 +444,40 @@ def test_unnamed_pairs_of_scenes_with_the_same_file_names_are_named_by_their_pat
         load_manifest(path)
 
 
+def test_an_inverted_ground_truth_is_doubted_by_name_and_in_the_report(capsys, fake, clouds,
+                                                                         tmp_path):
+    """A gt written as T_source_target scored every method as failing, with nothing to say
+    why: the run now warns, naming the pair, and the report keeps the doubt."""
+    path = tmp_path / 'manifest.json'
+    inverted = np.linalg.inv(_gt())
+    path.write_text(json.dumps([{'name': 'swapped', 'source': str(clouds[0]),
+                                 'target': str(clouds[1]), 'gt': inverted.tolist()}]))
+    out_json = tmp_path / 'results.json'
+    code, _, err = _run(capsys, 'evaluate', path, '-o', out_json)
+    assert code == 0
+    assert 'pair swapped: ' in err and 'T_source_target' in err
+    assert 'T_source_target' in json.loads(out_json.read_text())['ground_truth_doubts']['swapped']
+    # The right one raises no doubt.
+    code, _, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o', out_json)
+    assert code == 0 and 'T_source_target' not in err and 'check the files' not in err
+    assert 'ground_truth_doubts' not in json.loads(out_json.read_text())
+
+
+@needs_data
+def test_the_shared_pairs_ground_truth_is_not_doubted_and_its_inverse_is():
+    from cross_pcr_ros.evaluation.evaluate import ground_truth_doubt
+
+    for pair in load_manifest(DATA / 'manifest.json'):
+        source, target = read_point_cloud(pair.source), read_point_cloud(pair.target)
+        assert ground_truth_doubt(source, target, pair.T_target_source) is None, pair.name
+        doubt = ground_truth_doubt(source, target, np.linalg.inv(pair.T_target_source))
+        assert doubt is not None and 'T_source_target' in doubt, pair.name
+        # Another pair's files: next to nothing overlaps.
+        far = pair.T_target_source.copy()
+        far[:3, 3] += 1000.0
+        assert 'check the files' in ground_truth_doubt(source, target, far), pair.name
+
+
 def test_evaluate_writes_records_and_summary(capsys, fake, clouds, tmp_path):
     out_json = tmp_path / 'results.json'
     code, out, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o', out_json)

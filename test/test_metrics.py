@@ -202,3 +202,19 @@ def test_a_summary_without_successes_prints_no_nan():
     assert 'nan' not in text.lower() and 'RE n/a deg' in text and 'TE n/a m' in text
     assert 'median time 1.50 s' in text
     assert 'median time n/a s' in str(metrics.summarize([], [], [], [], [], None))
+
+
+def test_overlap_matches_a_brute_force_count():
+    """Against every pairwise distance, on a source larger than the stride's sample (the
+    stride keeps every third point here) and with non-finite points left out."""
+    rng = np.random.default_rng(3)
+    source = rng.uniform(-1.0, 1.0, size=(3 * metrics.OVERLAP_SAMPLES - 1, 3))
+    target = rng.uniform(-1.0, 1.0, size=(2000, 3))
+    target[5] = np.nan
+    T = _rigid((0.0, 0.0, 30.0), (0.2, 0.0, 0.0))
+    sample = source[::3]
+    moved = sample @ T[:3, :3].T + T[:3, 3]
+    finite = target[np.isfinite(target).all(axis=1)]
+    nearest = np.sqrt(((moved[:, None, :] - finite[None]) ** 2).sum(-1)).min(axis=1)
+    assert metrics.overlap(source, target, T, 0.08) == pytest.approx(np.mean(nearest < 0.08))
+    assert math.isnan(metrics.overlap(np.zeros((0, 3)), target, T))

@@ -58,7 +58,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from ..core.errors import CrossPCRError, InputError, MissingDependencyError
-from ..core.geometry import as_local_points, as_transform
+from ..core.geometry import as_local_points, as_transform, invert
 from ..core.pointcloud import voxel_downsample
 from ..data.io import read_point_cloud, read_transform
 from . import metrics
@@ -335,9 +335,14 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
     records: dict[str, list[PairRecord]] = {m: [] for m in methods}
     total = len(pairs) * len(methods)
     done = 0
+    doubts: dict[str, str] = {}
     for pair in pairs:
         source = read_point_cloud(pair.source)
         target = read_point_cloud(pair.target)
+        doubt = ground_truth_doubt(source, target, pair.T_target_source, inlier_threshold)
+        if doubt is not None:
+            _LOG.warning('pair %s: %s', pair.name, doubt)
+            doubts[pair.name] = doubt
         if target_voxel is not None:   # about a local origin: a UTM map keeps its millimetres
             local, origin = as_local_points(target, 'target')
             target = voxel_downsample(local, float(target_voxel))
@@ -364,8 +369,47 @@ def evaluate(pairs: Sequence[Pair], registrar: SupportsRegister, *,
         'height': bool(height),
         'versions': _versions(),
     }
+    if doubts:
+        run_settings['ground_truth_doubts'] = doubts
     run_settings.update(settings or {})
     return EvaluationReport(reports.pop(CROSS_PCR), reports, run_settings)
+
+
+#: :func:`ground_truth_doubt` says the inverse fits better when its overlap exceeds the ground
+#: truth's by this much (a share of the source) and by half of it.
+INVERSE_MARGIN = 0.1
+#: ... and that the ground truth overlaps too little below this share.
+MIN_GT_OVERLAP = 0.02
+
+
+def ground_truth_doubt(source: np.ndarray, target: np.ndarray, T_gt: np.ndarray,
+                       threshold: float = metrics.INLIER_THRESHOLD) -> str | None:
+    """Why a pair's ground truth looks wrong, or None.
+
+    A manifest's ``gt`` written the other way round (``T_source_target``, as some datasets
+    store it) or paired with the wrong files scores every method as failing, with nothing to
+    say why. This compares the :func:`~cross_pcr_ros.evaluation.metrics.overlap` of the
+    source under ``T_gt`` and under its inverse (within ``threshold`` of the target): the
+    inverse fitting better by :data:`INVERSE_MARGIN` and by half, or an overlap under
+    :data:`MIN_GT_OVERLAP`, is a doubt. On the real pairs of the shared data the ground truth
+    overlaps 28-72 % and its inverse 2-32 % (at 0.1 m).
+
+    :param source: (N, 3) source points [m]. ``target``: (M, 3) target points [m].
+    :param T_gt: (4, 4) the ground-truth ``T_target_source``.
+    :returns: a one-line reason, or None when the ground truth fits as expected.
+    """
+    fit = metrics.overlap(source, target, T_gt, threshold)
+    if not math.isfinite(fit):
+        return None
+    inverse = metrics.overlap(source, target, invert(T_gt), threshold)
+    if inverse > fit + INVERSE_MARGIN and inverse > 1.5 * fit:
+        return (f'its gt puts {100 * fit:.0f} % of the source within {threshold:g} m of the '
+                f'target and the inverse of its gt {100 * inverse:.0f} %: is the gt written '
+                'as T_source_target? (it must map source points into the target frame)')
+    if fit < MIN_GT_OVERLAP:
+        return (f'its gt puts only {100 * fit:.1f} % of the source within {threshold:g} m of '
+                'the target: check the files and the gt')
+    return None
 
 
 def summarize_records(records: Sequence[PairRecord]) -> metrics.BenchmarkSummary:

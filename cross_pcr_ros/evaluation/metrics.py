@@ -7,7 +7,9 @@ Per pair:
 - IR, :func:`inlier_ratio`: fraction of correspondences whose residual under the ground truth is
   below 0.1 m;
 - :func:`alignment_rmse`: RMSE between the source points mapped by the ground truth and by the
-  estimate [m] (the same-source success criterion).
+  estimate [m] (the same-source success criterion);
+- :func:`overlap`: the share of the source that a transform puts within 0.1 m of the target
+  (a check of a manifest's ground truth, not a score of a method).
 
 A pair is a success (:func:`is_success`) under the cross-source criterion when RE < 15 deg and
 TE < 0.3 m (the default), or under the same-source criterion when the RMSE is below 0.2 m.
@@ -41,6 +43,8 @@ MAX_TRANSLATION_ERROR = 0.3
 MAX_RMSE = 0.2
 INLIER_THRESHOLD = 0.1
 FMR_THRESHOLD = 0.05
+#: Source points that :func:`overlap` compares at most (an even stride through the cloud).
+OVERLAP_SAMPLES = 5000
 
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
@@ -118,6 +122,32 @@ def alignment_rmse(points_source: np.ndarray, T_est: np.ndarray, T_gt: np.ndarra
         return math.nan
     diff = transform_points(T_est, points) - transform_points(T_gt, points)
     return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+
+
+def overlap(points_source: np.ndarray, points_target: np.ndarray, T: np.ndarray,
+            threshold: float = INLIER_THRESHOLD) -> float:
+    """Share of the source points that ``T`` maps within ``threshold`` of a target point.
+
+    :param points_source: (N, 3) source points, source frame [m]; at most
+        :data:`OVERLAP_SAMPLES` of them are compared, an even stride through the cloud.
+    :param points_target: (M, 3) target points, target frame [m]. Non-finite points of
+        either cloud are left out.
+    :param T: (4, 4) ``T_target_source``.
+    :param threshold: distance bound [m].
+    :returns: the share in [0, 1]; ``nan`` when either cloud is empty.
+    """
+    from scipy.spatial import cKDTree
+
+    source = _points('points_source', points_source)
+    target = _points('points_target', points_target)
+    source = source[np.isfinite(source).all(axis=1)]
+    target = target[np.isfinite(target).all(axis=1)]
+    if len(source) == 0 or len(target) == 0:
+        return math.nan
+    source = source[::-(-len(source) // OVERLAP_SAMPLES)]
+    distance, _ = cKDTree(target).query(transform_points(T, source),
+                                        distance_upper_bound=threshold)
+    return float(np.mean(distance < threshold))
 
 
 def is_success(rotation_error: float, translation_error: float, *, rmse: float | None = None,
