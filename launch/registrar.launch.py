@@ -56,6 +56,20 @@ UNSET = '<unset>'
 EMPTY_IS_A_VALUE = ('map_frame',)
 
 
+TRUE_WORDS = ('true', '1', 'yes', 'on')
+FALSE_WORDS = ('false', '0', 'no', 'off')
+
+
+def _flag(argument: str, value: str) -> bool:
+    """A boolean launch argument; anything but the words of true and false is refused (a typo
+    would otherwise mean false without a word)."""
+    word = value.strip().lower()
+    if word not in TRUE_WORDS + FALSE_WORDS:
+        raise ValueError(f'launch argument {argument}:={value!r} is neither true nor false '
+                         f'(one of {", ".join(TRUE_WORDS + FALSE_WORDS)})')
+    return word in TRUE_WORDS
+
+
 def _overrides(context) -> dict:
     """The parameters the launch arguments set: only those given."""
     out = {}
@@ -68,7 +82,7 @@ def _overrides(context) -> dict:
             # A string parameter as the string given: launch_ros would read a bare value as
             # YAML (calibration_file:=2024 an int, map_frame:=no a bool), which the node
             # refuses for its string parameter.
-            out[parameter] = (value.lower() in ('true', '1', 'yes') if kind is bool
+            out[parameter] = (_flag(argument, value) if kind is bool
                               else ParameterValue(value, value_type=str))
     return out
 
@@ -77,8 +91,7 @@ def _environment(context) -> dict:
     """The Fast DDS profile of this node's process (``use_shm``): ``dds_profile``, else the
     one already exported, else the installed shared-memory profile. Set on the node alone (an
     environment action would reach every later node of a launch file that includes this one)."""
-    use = LaunchConfiguration('use_shm').perform(context).strip().lower()
-    if use not in ('true', '1', 'yes', 'on'):
+    if not _flag('use_shm', LaunchConfiguration('use_shm').perform(context)):
         return {}
     profile = (LaunchConfiguration('dds_profile').perform(context).strip()
                or os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', '')

@@ -1118,3 +1118,59 @@ def test_a_cloud_stamped_zero_is_registered_with_a_warning(make_node, map_points
     node._on_cloud(stamped)
     until(lambda: node._counters['frames_processed'] >= 2, 'the frame', timeout=120.0)
     assert not any('stamped 0' in text for text in warnings), warnings
+
+
+def test_a_guess_beyond_any_frame_on_earth_is_ignored_and_frames_go_on(make_node, map_points,
+                                                                      capfd):
+    """A guess 1e300 m out used to become the prior, which the core then refused on every
+    frame (a skip with no prior epoch, so never reset): every frame was skipped."""
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    node._on_initial_guess(guess_msg(1e300))
+    assert node._prior is None
+    assert 'initial guess ignored' in capfd.readouterr().err
+    message, _ = _register_frame(node, xyz_to_pointcloud2(map_points[::2], frame_id='camera'), 1)
+    assert message.split(':')[0] in ('accepted', 'rejected'), message
+
+
+def test_a_status_leaves_out_a_value_that_is_not_finite(make_node, map_points):
+    """A rejected frame without inliers has no RMSE: its status said 'nan', which a monitor
+    reading the values as numbers takes as a number."""
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    node._set_status(DiagnosticStatus.WARN, 'rejected: low_fitness',
+                     {'inlier_rmse': float('nan'), 'fitness': 0.0, 'x': np.float32('inf')}, None)
+    values = _status_values(node)
+    assert 'inlier_rmse' not in values and 'x' not in values and values['fitness'] == '0'
+    node._on_status_timer()   # the heartbeat repeats it the same way
+    assert all(v not in ('nan', 'inf', '-inf') for v in _status_values(node).values())
+
+
+def test_a_cloud_stamped_zero_is_registered_when_frame_ages_are_checked(make_node, map_points):
+    """README: a cloud stamped 0 is registered, with a warning. With ros.max_frame_age set it
+    was skipped as decades old."""
+    node = make_node(**{'ros.camera_frame': 'camera', 'ros.max_frame_age': 0.5})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    node._on_cloud(cloud)   # stamped 0
+    until(lambda: node._counters['frames_processed'] >= 1, 'the frame', timeout=120.0)
+    assert node._counters['frames_skipped'] == 0
+    assert node._last_status.message.split(':')[0] in ('accepted', 'rejected')
+    assert 'input_age_s' not in _status_values(node)
+
+
+def test_a_map_refused_again_and_again_is_logged_throttled(make_node, map_points, capfd):
+    """A map server on a timer re-sends a map the node refuses: one ERROR line per
+    ros.log_throttle, not one per copy; the status still says it every time."""
+    node = make_node(**{'ros.map_frame': 'map', 'ros.log_throttle': 60.0})
+    for sec in (1, 2, 3):
+        msg = map_msg(map_points, sec=sec)
+        msg.header.frame_id = 'odom'
+        node._map_refusal = None
+        node._on_map(msg)
+        until(lambda: node._map_refusal is not None, f'the refusal of map {sec}')
+        assert 'map refused' in node._last_status.message
+    assert capfd.readouterr().err.count('map refused') == 1

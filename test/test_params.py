@@ -317,7 +317,11 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     monkeypatch.delenv('FASTRTPS_DEFAULT_PROFILES_FILE', raising=False)
     shipped = str(ROOT / 'config' / 'fastdds_shm.xml')
     assert environment() == {'FASTRTPS_DEFAULT_PROFILES_FILE': shipped}
-    assert environment(use_shm='false') is None
+    assert environment(use_shm='false') is None and environment(use_shm='Off') is None
+    # A boolean argument that is neither true nor false is refused, not read as false.
+    for bad in ({'use_shm': 'ture'}, {'use_sim_time': 'enabled'}):
+        with pytest.raises(ValueError, match='neither true nor false'):
+            opaque.kwargs['function']({**declared, **bad})
     assert environment(dds_profile='/x/net.xml') == {'FASTRTPS_DEFAULT_PROFILES_FILE':
                                                      '/x/net.xml'}
     monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', '/mine.xml')
@@ -331,6 +335,8 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     assert overrides == {'ros.mode': 'calibrate', 'ros.map_frame': 'velodyne',
                          'ros.map_durability': 'volatile', 'ros.map_reliability': 'best_effort',
                          'use_sim_time': True}
+    assert node_for(use_sim_time='on') == [{'use_sim_time': True}]
+    assert node_for(use_sim_time='No') == [{'use_sim_time': False}]
     assert node_for(map_file='maps/office.pcd') == [{'ros.map_file': 'maps/office.pcd'}]
     # Given empty is given: the map message's own frame (the file's 'map' does not stay).
     assert node_for(map_frame='') == [{'ros.map_frame': ''}]
@@ -374,7 +380,8 @@ def test_calibration_guess_is_parsed_or_refused():
     np.testing.assert_allclose(T[:3, 3], [0.1, -0.2, 0.3])
     np.testing.assert_allclose(T[:3, :3], Rotation.from_euler('z', 90, degrees=True).as_matrix(),
                                atol=1e-6)
-    for bad in ('1,2,3', '0,0,0,0,0,0,0', '0,0,0,0,0,0,nan', 'a,b,c,d,e,f,g'):
+    for bad in ('1,2,3', '0,0,0,0,0,0,0', '0,0,0,0,0,0,nan', 'a,b,c,d,e,f,g',
+                '1e300,0,0,0,0,0,1'):
         with pytest.raises(ConfigError, match='calibration_guess'):
             node_settings({'ros.calibration_guess': bad})
     # A quaternion whose norm overflows is still a rotation (it crashed the parameter service).

@@ -109,7 +109,7 @@ from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError, InputError
 from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES,
                                prior_keys_set)
-from ..core.geometry import constant_velocity_prior
+from ..core.geometry import constant_velocity_prior, MAX_REACH
 from ..data.io import write_text_whole
 from .covariance import surface_covariance
 from .params import (calibration_guess, camera_height, core_config, declare_parameters,
@@ -484,7 +484,8 @@ class RegistrarNode(Node):
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         T = pose_matrix([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
         if T is None:
-            self.get_logger().warning('initial guess ignored: non-finite or zero quaternion')
+            self.get_logger().warning('initial guess ignored: non-finite, a zero quaternion, or '
+                                      f'a position beyond {2 * MAX_REACH:g} m')
             return
         with self._cond:
             # Checked and stored under the lock the first map's frame is set under: a guess
@@ -608,7 +609,8 @@ class RegistrarNode(Node):
             message = f'stale: no status for {age:.0f} s (last: {message})'
         counters['stale'] = stale
         values = [kv for kv in status.values if kv.key not in counters]
-        values += [KeyValue(key=k, value=_format_value(v)) for k, v in counters.items()]
+        values += [KeyValue(key=k, value=_format_value(v)) for k, v in counters.items()
+                   if not _non_finite(v)]
         fresh = DiagnosticStatus(level=level, name=status.name, message=message,
                                  hardware_id=status.hardware_id, values=values)
         self._publish_status(fresh, self.get_clock().now().to_msg())
@@ -745,7 +747,8 @@ class RegistrarNode(Node):
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
                      'again)' if decoded else '')
-            self.get_logger().error(f'map refused: {exc}{retry}')
+            # Throttled per reason: a map server on a timer sends the same map again and again.
+            self._log_rejection(f'map refused: {exc}', f'map refused: {exc}{retry}', error=True)
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}{retry}', {}, None)
             return
         first = self._prepared is None
@@ -978,7 +981,9 @@ class RegistrarNode(Node):
         values['input_frame'] = frame_id
         now = self.get_clock().now()
         # A sim-time clock that has not started (no /clock yet) reads 0: no age to measure.
-        if s.max_frame_age > 0.0 and now.nanoseconds > 0:
+        unstamped = msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0
+        # An unstamped cloud has no age either: it is registered, with the warning below.
+        if s.max_frame_age > 0.0 and now.nanoseconds > 0 and not unstamped:
             age = (now - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
             values['input_age_s'] = age
             if age > s.max_frame_age:
@@ -989,7 +994,7 @@ class RegistrarNode(Node):
                 # clock that is off (its transform would be stamped in the future on /tf).
                 raise _Rejected('future stamp', f'cloud is stamped {-age:.3f} s ahead of the '
                                 f'node clock (ros.max_frame_age {s.max_frame_age:g} s)')
-        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+        if unstamped:
             # Registered, but its transform goes out stamped 0 too, which a tf2 listener does
             # not take as the time of the frame: said (throttled), as the driver should stamp.
             self._log_rejection('zero stamp', 'cloud stamped 0 (unset): its results are '
@@ -1366,7 +1371,8 @@ class RegistrarNode(Node):
             level=level,
             name=f'{self.get_name()}: registration', message=message,
             hardware_id=self.get_fully_qualified_name(),
-            values=[KeyValue(key=k, value=_format_value(v)) for k, v in items.items()])
+            values=[KeyValue(key=k, value=_format_value(v)) for k, v in items.items()
+                    if not _non_finite(v)])
 
     def _set_status(self, level: bytes, message: str, values: dict[str, Any], stamp) -> None:
         self._last_request = level, message, values
@@ -1389,13 +1395,16 @@ class RegistrarNode(Node):
             if not self._stop and rclpy.ok(context=self.context):
                 raise
 
-    def _log_rejection(self, kind: str, text: str) -> None:
+    def _log_rejection(self, kind: str, text: str, *, error: bool = False) -> None:
         suppressed = self._throttle.check(kind, self._settings.log_throttle)
         if suppressed is None:
             return
         if suppressed:
             text += f' ({suppressed} similar since the last report)'
-        self.get_logger().warning(text)
+        if error:
+            self.get_logger().error(text)
+        else:
+            self.get_logger().warning(text)
 
 
 def _same_cloud(a: PointCloud2, b: PointCloud2) -> bool:
@@ -1423,11 +1432,17 @@ def _quaternion(T: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def _non_finite(value: Any) -> bool:
+    """A number that is NaN or infinite (a rejected frame's RMSE of no inliers): a status
+    leaves it out, as a value a monitor would read as a number."""
+    return isinstance(value, (float, np.floating)) and not math.isfinite(value)
+
+
 def _format_value(value: Any) -> str:
     if isinstance(value, (bool, np.bool_)):
         return 'true' if value else 'false'
     if isinstance(value, (float, np.floating)):
-        return f'{float(value):.6g}' if not math.isnan(value) else 'nan'
+        return f'{float(value):.6g}'
     if isinstance(value, np.ndarray):
         return str(value.tolist())
     return str(value)

@@ -24,7 +24,7 @@ from rclpy.parameter import Parameter
 from ..core.config import (LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECTION,
                            yaml12_float)
 from ..core.errors import ConfigError
-from ..core.geometry import unit_vector
+from ..core.geometry import MAX_REACH, unit_vector
 
 __all__ = [
     'NODE_CORE_DEFAULTS', 'NodeSettings', 'ParameterSpec', 'core_config', 'declare_parameters',
@@ -336,7 +336,8 @@ def _norm(values) -> float:
 def calibration_guess(text: str) -> np.ndarray | None:
     """Parse ``ros.calibration_guess``: ``None`` when empty, else the (4, 4) transform.
 
-    :raises ConfigError: unless seven finite numbers with a non-zero quaternion.
+    :raises ConfigError: unless seven finite numbers with a non-zero quaternion and a position
+        within twice :data:`~cross_pcr_ros.core.geometry.MAX_REACH`.
     """
     if not text.strip():
         return None
@@ -347,20 +348,24 @@ def calibration_guess(text: str) -> np.ndarray | None:
     T = pose_matrix(values[:3], values[3:]) if len(values) == 7 else None
     if T is None:
         raise ConfigError(f'{_PREFIX}calibration_guess must be "x,y,z,qx,qy,qz,qw" (seven '
-                          f'finite numbers, a non-zero quaternion) or empty, got {text!r}')
+                          f'finite numbers, a non-zero quaternion, a position within '
+                          f'{2 * MAX_REACH:g} m) or empty, got {text!r}')
     return T
 
 
 def pose_matrix(position, quaternion) -> np.ndarray | None:
     """(4, 4) pose from a position (3,) [m] and an (x, y, z, w) quaternion (normalised here).
 
-    :returns: None when a value is not finite or the quaternion is zero.
+    :returns: None when a value is not finite, the quaternion is zero, or the position lies
+        further than twice :data:`~cross_pcr_ros.core.geometry.MAX_REACH` along an axis (the
+        core refuses such a transform: no two frames on Earth are that far apart).
     """
     from scipy.spatial.transform import Rotation
 
     t = np.asarray(position, dtype=np.float64).reshape(3)
     q = np.asarray(quaternion, dtype=np.float64).reshape(4)
-    if not (np.isfinite(t).all() and np.isfinite(q).all()) or _norm(q) < 1e-9:
+    if (not (np.isfinite(t).all() and np.isfinite(q).all()) or np.abs(t).max() > 2 * MAX_REACH
+            or _norm(q) < 1e-9):
         return None
     q = unit_vector(q)
     T = np.eye(4)
