@@ -218,3 +218,15 @@ def test_overlap_matches_a_brute_force_count():
     nearest = np.sqrt(((moved[:, None, :] - finite[None]) ** 2).sum(-1)).min(axis=1)
     assert metrics.overlap(source, target, T, 0.08) == pytest.approx(np.mean(nearest < 0.08))
     assert math.isnan(metrics.overlap(np.zeros((0, 3)), target, T))
+
+
+def test_overlap_of_several_transforms_is_that_of_each():
+    rng = np.random.default_rng(4)
+    source = rng.uniform(-1.0, 1.0, size=(800, 3))
+    target = rng.uniform(-3.0, 3.0, size=(5000, 3))
+    transforms = np.stack([_rigid((0.0, 0.0, a), (a / 100, 0.0, 0.0)) for a in (0.0, 40.0, 200.0)])
+    assert metrics.overlap(source, target, transforms, 0.1) == [
+        metrics.overlap(source, target, T, 0.1) for T in transforms]
+    # A source mapped where no target point lies overlaps 0, not nan.
+    far = _rigid(t=(100.0, 0.0, 0.0))
+    assert metrics.overlap(source, target, far) == 0.0

@@ -398,10 +398,9 @@ def ground_truth_doubt(source: np.ndarray, target: np.ndarray, T_gt: np.ndarray,
     :param T_gt: (4, 4) the ground-truth ``T_target_source``.
     :returns: a one-line reason, or None when the ground truth fits as expected.
     """
-    fit = metrics.overlap(source, target, T_gt, threshold)
+    fit, inverse = metrics.overlap(source, target, np.stack([T_gt, invert(T_gt)]), threshold)
     if not math.isfinite(fit):
         return None
-    inverse = metrics.overlap(source, target, invert(T_gt), threshold)
     if inverse > fit + INVERSE_MARGIN and inverse > 1.5 * fit:
         return (f'its gt puts {100 * fit:.0f} % of the source within {threshold:g} m of the '
                 f'target and the inverse of its gt {100 * inverse:.0f} %: is the gt written '

@@ -125,29 +125,42 @@ def alignment_rmse(points_source: np.ndarray, T_est: np.ndarray, T_gt: np.ndarra
 
 
 def overlap(points_source: np.ndarray, points_target: np.ndarray, T: np.ndarray,
-            threshold: float = INLIER_THRESHOLD) -> float:
+            threshold: float = INLIER_THRESHOLD) -> float | list[float]:
     """Share of the source points that ``T`` maps within ``threshold`` of a target point.
 
     :param points_source: (N, 3) source points, source frame [m]; at most
         :data:`OVERLAP_SAMPLES` of them are compared, an even stride through the cloud.
     :param points_target: (M, 3) target points, target frame [m]. Non-finite points of
-        either cloud are left out.
-    :param T: (4, 4) ``T_target_source``.
+        either cloud are left out, and so are the target points beyond ``threshold`` of the
+        box the mapped source spans (a large map is searched near the source only).
+    :param T: (4, 4) ``T_target_source``, or (K, 4, 4) transforms, compared over the same
+        target points.
     :param threshold: distance bound [m].
-    :returns: the share in [0, 1]; ``nan`` when either cloud is empty.
+    :returns: the share in [0, 1] (a list of K shares for K transforms); ``nan`` when either
+        cloud is empty.
     """
     from scipy.spatial import cKDTree
 
+    many = np.ndim(T) == 3
+    transforms = [_matrix('T', t, 4) for t in (T if many else [T])]
     source = _points('points_source', points_source)
     target = _points('points_target', points_target)
     source = source[np.isfinite(source).all(axis=1)]
     target = target[np.isfinite(target).all(axis=1)]
     if len(source) == 0 or len(target) == 0:
-        return math.nan
+        return [math.nan] * len(transforms) if many else math.nan
     source = source[::-(-len(source) // OVERLAP_SAMPLES)]
-    distance, _ = cKDTree(target).query(transform_points(T, source),
-                                        distance_upper_bound=threshold)
-    return float(np.mean(distance < threshold))
+    moved = [transform_points(t, source) for t in transforms]
+    lo = np.min([m.min(axis=0) for m in moved], axis=0) - threshold
+    hi = np.max([m.max(axis=0) for m in moved], axis=0) + threshold
+    near = target[((target >= lo) & (target <= hi)).all(axis=1)]
+    if len(near) == 0:
+        shares = [0.0] * len(moved)
+    else:
+        tree = cKDTree(near)
+        shares = [float(np.mean(tree.query(m, distance_upper_bound=threshold)[0] < threshold))
+                  for m in moved]
+    return shares if many else shares[0]
 
 
 def is_success(rotation_error: float, translation_error: float, *, rmse: float | None = None,
