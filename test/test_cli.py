@@ -431,17 +431,33 @@ def test_unnamed_pairs_of_scenes_with_the_same_file_names_are_named_by_their_pat
     path = tmp_path / 'manifest.json'
     path.write_text(json.dumps(entries))
     assert [p.name for p in load_manifest(path)] == [
-        'kitchen/cloud_bin_0.npy->kitchen/cloud_bin_1.npy',
-        'hotel/cloud_bin_0.npy->hotel/cloud_bin_1.npy', 'source->target']
+        'kitchen/cloud_bin_0->cloud_bin_1', 'hotel/cloud_bin_0->cloud_bin_1', 'source->target']
     # An explicit name that a default would take sends the default to its paths.
     entries[2]['name'] = 'cloud_bin_0->cloud_bin_1'
     entries = entries[1:]
     path.write_text(json.dumps(entries))
     assert [p.name for p in load_manifest(path)] == [
-        'hotel/cloud_bin_0.npy->hotel/cloud_bin_1.npy', 'cloud_bin_0->cloud_bin_1']
+        'hotel/cloud_bin_0->cloud_bin_1', 'cloud_bin_0->cloud_bin_1']
+    # Files of two folders: the two paths.
+    entries[0]['target'] = 'kitchen/cloud_bin_1.npy'
+    path.write_text(json.dumps(entries))
+    assert load_manifest(path)[0].name == 'hotel/cloud_bin_0.npy->kitchen/cloud_bin_1.npy'
     path.write_text(json.dumps(entries[:1] * 2))
     with pytest.raises(InputError, match='is taken by an earlier entry'):
         load_manifest(path)
+
+
+def test_the_table_clips_long_names_keeping_their_start_and_end():
+    """Names of 3DMatch scenes share their start: clipped at the end, the rows of one scene
+    read the same."""
+    from cross_pcr_ros.evaluation.evaluate import _clip
+
+    names = [f'sun3d-home_at-home_at_scan1_2013_jan_1/cloud_bin_{i}->cloud_bin_{i + 1}'
+             for i in (0, 1, 10)]
+    clipped = [_clip(n, 50) for n in names]
+    assert all(len(c) == 50 and c.startswith('sun3d-home_at-ho') for c in clipped)
+    assert len(set(clipped)) == 3 and clipped[2].endswith('cloud_bin_10->cloud_bin_11')
+    assert _clip('short', 50) == 'short'
 
 
 def test_an_inverted_ground_truth_is_doubted_by_name_and_in_the_report(capsys, fake, clouds,

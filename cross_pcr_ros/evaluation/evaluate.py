@@ -18,7 +18,8 @@ either a 4x4 nested list (row-major) or the path of a transform file. Relative p
 against the folder that holds the manifest; absolute paths are allowed. Other keys are ignored.
 A pair without a ``name`` is named ``<source stem>-><target stem>``, or, where that name would
 be another pair's too (``cloud_bin_0->cloud_bin_1`` in every 3DMatch scene), by its paths as
-the manifest writes them: ``7-scenes-redkitchen/cloud_bin_0.ply->7-scenes-redkitchen/...``.
+the manifest writes them: ``7-scenes-redkitchen/cloud_bin_0->cloud_bin_1`` for two files of
+one folder.
 
 Per pair and method the harness records (:class:`PairRecord`): the estimated ``T_target_source``,
 RE [deg], TE [m], the RMSE of the source cloud under estimate vs ground truth [m], IR at 0.1 m of
@@ -225,7 +226,7 @@ def load_manifest(path: str | Path) -> list[Pair]:
             files[key] = _resolve(root, entry[key])
         name = entry.get('name') or _short_name(entry)
         if not entry.get('name') and taken[name] > 1:
-            name = f'{entry["source"]}->{entry["target"]}'
+            name = _path_name(entry)
         where = f'manifest {path}: pair {index + 1} of {len(entries)} ({name})'
         for key, file in files.items():
             if not file.is_file():
@@ -256,6 +257,15 @@ def _short_name(entry: dict) -> str | None:
     if not (isinstance(source, str) and isinstance(target, str)):
         return None
     return f'{Path(source).stem}->{Path(target).stem}'
+
+
+def _path_name(entry: dict) -> str:
+    """A pair's name by its paths as written: ``<folder>/<source stem>-><target stem>`` for two
+    files of one folder, else the two paths."""
+    source, target = Path(entry['source']), Path(entry['target'])
+    if source.parent == target.parent and source.parent.name:
+        return f'{source.parent.as_posix()}/{source.stem}->{target.stem}'
+    return f'{entry["source"]}->{entry["target"]}'
 
 
 def check_readable(pairs: Sequence[Pair]) -> None:
@@ -422,7 +432,7 @@ def summarize_records(records: Sequence[PairRecord]) -> metrics.BenchmarkSummary
 def format_table(report: EvaluationReport) -> str:
     """Fixed-width table of every record, then one summary line per method."""
     width = max([4] + [len(r.name) for m in report.methods for r in m.records])
-    width = min(width, 40)
+    width = min(width, 50)
     mwidth = max(len(m.method) for m in report.methods)
     head = (f'{"pair":<{width}}  {"method":<{mwidth}}  {"RE[deg]":>8}  {"TE[m]":>7}  '
             f'{"IR":>6}  {"acc":>3}  {"ok":>2}  {"time[s]":>7}  reason')
@@ -539,4 +549,9 @@ def _fmt(value: float, width: int, digits: int) -> str:
 
 
 def _clip(text: str, width: int) -> str:
-    return text if len(text) <= width else text[:width - 1] + '~'
+    """``text`` in ``width`` characters: its start and its end, which tell pairs apart (the
+    scene folder, the file numbers), joined by ``~``."""
+    if len(text) <= width:
+        return text
+    head = (width - 1) // 3
+    return text[:head] + '~' + text[len(text) - (width - 1 - head):]
