@@ -581,6 +581,20 @@ def test_pcd_coordinates_with_count_and_a_header_without_final_newline(tmp_path)
     _raises(_pcd(tmp_path, 'empty.pcd', empty, b''), 'no finite points')
 
 
+def test_six_columns_are_colours_only_when_they_can_be(tmp_path):
+    """x y z r g b in 0-255 are colours; x y z nx ny nz of axis-aligned surfaces (all 0 or 1)
+    were read as colours too."""
+    path = tmp_path / 'c.txt'
+    path.write_text('1 2 3 0 0 1\n4 5 6 1 0 0\n')
+    assert read_point_cloud_fields(path).colors is None
+    np.save(tmp_path / 'n.npy', np.array([[1, 2, 3, 0, 1, 0.0]]))
+    assert read_point_cloud_fields(tmp_path / 'n.npy').colors is None
+    path.write_text('1 2 3 0 0 255\n4 5 6 10 0 0\n')
+    np.testing.assert_array_equal(read_point_cloud_fields(path).colors, [[0, 0, 255], [10, 0, 0]])
+    path.write_text('1 2 3 0 0.5 1\n')   # unit normals with a fraction: no colours either
+    assert read_point_cloud_fields(path).colors is None
+
+
 def test_pcd_separate_colour_channels(tmp_path):
     header = (b'VERSION .7\nFIELDS x y z r g b\nSIZE 4 4 4 1 1 1\nTYPE F F F U U U\n'
               b'COUNT 1 1 1 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n')
@@ -686,6 +700,18 @@ def test_text_cloud_with_decimal_commas_byte_order_mark_and_empty_cells(tmp_path
     path.write_text('1.5;2,5;3\n')
     with pytest.raises(InputError, match='line 1 .*cannot tell which is the decimal mark'):
         read_point_cloud(path)
+    # Separated by tabs or spaces, with decimal commas (a tab-delimited export of such a
+    # locale): read as (1, 5, 2) before, with colours (5, 3, 5).
+    for sep in ('\t', ' ', '  '):
+        path.write_text(f'x{sep}y{sep}z\n1,5{sep}2,5{sep}3,5\n-4,25{sep}5{sep}6,125e1\n')
+        np.testing.assert_array_equal(read_point_cloud(path),
+                                      [[1.5, 2.5, 3.5], [-4.25, 5, 61.25]])
+    path.write_text('1,5 2,5 3,5\n4.5 5.5 6.5\n')
+    with pytest.raises(InputError, match='line 1 .*decimal commas.*cannot tell'):
+        read_point_cloud(path)
+    # Comma-separated with blanks after the commas stays comma-separated.
+    path.write_text('1, 2, 3\n4.5, 5, 6\n')
+    np.testing.assert_array_equal(read_point_cloud(path), [[1, 2, 3], [4.5, 5, 6]])
     # Empty cells at the end of a line shift nothing (a spreadsheet pads short rows so); a
     # semicolon that ends comma-separated lines, or a semicolon header over them, changes no
     # decimal mark.

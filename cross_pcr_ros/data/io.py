@@ -38,6 +38,10 @@ _TRAILING_SEPARATORS = re.compile(rb'[,;][,; \t]*$', re.M)
 #: A separator right after another one, or at the start of a line: an empty cell.
 _INNER_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
 _LEADING_EMPTY_CELL = re.compile(rb'^[ \t]*[,;]', re.M)
+#: A line that starts with two blank-separated numbers written with a decimal comma (1,5 2,5):
+#: a tab- or space-separated export of a locale that writes 1,5.
+_BLANK_DECIMAL_COMMAS = re.compile(
+    rb'^[ \t]*[-+]?\d*,\d+(?:[eE][-+]?\d+)?[ \t]+[-+]?\d*,\d', re.M)
 
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
@@ -174,7 +178,10 @@ def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
     colors = None
     if table.shape[-1] == 6:
         rgb = table[..., 3:6]
-        if rgb.size and np.all((rgb >= 0) & (rgb <= 255) & (rgb == np.round(rgb))):
+        # Integers in [0, 255], but not all 0 or 1: those are the normals of axis-aligned
+        # surfaces (x y z nx ny nz, as boxes and CAD exports write them).
+        if rgb.size and np.all((rgb >= 0) & (rgb <= 255) & (rgb == np.round(rgb))) and \
+                rgb.max() > 1:
             colors = rgb.astype(np.uint8)
     return PointCloudFields(path=path, xyz=xyz, colors=colors, fields=fields)
 
@@ -211,12 +218,14 @@ def _numeric(tokens: list[bytes]) -> bool:
 def _tokenised_rows(path: str, raw: bytes) -> list[list[bytes]]:
     """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate;
     on a line separated by semicolons, a comma is a decimal comma (a spreadsheet export of a
-    locale that writes 1,5). Separators at the end of a line (empty trailing cells) and a
+    locale that writes 1,5), and so is every comma of a file without semicolons whose values
+    are separated by blanks and a line of which starts with two numbers written so. Separators at the end of a line (empty trailing cells) and a
     leading UTF-8 byte-order mark are dropped.
 
     :raises InputError: an empty cell at the start of a line or between two separators (it
         would shift every later column of its row), or a semicolon line that holds commas and
-        full stops together (the decimal mark cannot be told).
+        full stops together, or a file of blank-separated decimal commas that holds full stops
+        (the decimal mark cannot be told).
     """
     if raw.startswith(codecs.BOM_UTF8):
         raw = raw[len(codecs.BOM_UTF8):]
@@ -224,6 +233,15 @@ def _tokenised_rows(path: str, raw: bytes) -> list[list[bytes]]:
         raw = raw.replace(b'\r\n', b'\n').replace(b'\r', b'\n')
     if b'#' in raw:
         raw = _COMMENT.sub(b'', raw)
+    if b',' in raw and b';' not in raw and (b' ' in raw or b'\t' in raw) and \
+            (blank := _BLANK_DECIMAL_COMMAS.search(raw)) is not None:
+        # Read as commas that separate, 1,5<tab>2,5<tab>3,5 would be the point (1, 5, 2).
+        if b'.' in raw:
+            line = raw.count(b'\n', 0, blank.start()) + 1
+            raise InputError(f'{path}: line {line} separates its values by blanks and writes '
+                             'them with decimal commas, and the file holds full stops too: '
+                             'cannot tell which is the decimal mark')
+        raw = raw.replace(b',', b'.')
     if b',' in raw or b';' in raw:
         # The regular expressions only where a cheap search finds what they look for (they
         # would take a third of the time of reading a large file).
