@@ -581,6 +581,30 @@ def test_pcd_coordinates_with_count_and_a_header_without_final_newline(tmp_path)
     _raises(_pcd(tmp_path, 'empty.pcd', empty, b''), 'no finite points')
 
 
+def test_a_cloud_passed_as_a_transform_is_refused_in_one_short_line(tmp_path):
+    """`--init cloud.xyz` listed the width of every row (3 MB on one line for 1M points); a
+    binary PCD was 'an empty cell' at some line."""
+    big = tmp_path / 'cloud.xyz'
+    np.savetxt(big, np.random.default_rng(0).uniform(size=(20_000, 3)))
+    with pytest.raises(InputError, match='more than 64 KiB of text') as caught:
+        read_transform(big)
+    assert len(str(caught.value)) < 300
+    small = tmp_path / 'cloud.txt'
+    np.savetxt(small, np.zeros((50, 3)))
+    with pytest.raises(InputError, match=r'50 rows, the first of \[3, 3, 3, 3\]') as caught:
+        read_transform(small)
+    assert len(str(caught.value)) < 300
+    points, colors = _cloud(100)
+    for name in ('c.pcd', 'c.ply'):
+        write_point_cloud(tmp_path / name, points, colors)
+        with pytest.raises(InputError, match='a point cloud file, not a 4 x 4 transform'):
+            read_transform(tmp_path / name)
+    binary = tmp_path / 'T.bin'
+    binary.write_bytes(b'1 0 0 0\x00\x01')
+    with pytest.raises(InputError, match='binary content'):
+        read_transform(binary)
+
+
 def test_six_columns_are_colours_only_when_they_can_be(tmp_path):
     """x y z r g b in 0-255 are colours; x y z nx ny nz of axis-aligned surfaces (all 0 or 1)
     were read as colours too."""

@@ -30,6 +30,8 @@ from .ply import read_ply, write_ply
 POINT_CLOUD_EXTENSIONS = ('.ply', '.pcd', '.npy', '.xyz', '.txt', '.csv')
 #: Tolerance of the rigidity check of :func:`read_transform` (absolute, per entry).
 RIGID_TOLERANCE = 1e-3
+#: Largest text transform file :func:`read_transform` reads [bytes]: 16 numbers with comments.
+MAX_TRANSFORM_BYTES = 64 * 1024
 
 _COMMENT = re.compile(rb'#[^\r\n]*')
 _SEPARATORS = bytes.maketrans(b',;', b'  ')
@@ -219,8 +221,8 @@ def _tokenised_rows(path: str, raw: bytes) -> list[list[bytes]]:
     """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate;
     on a line separated by semicolons, a comma is a decimal comma (a spreadsheet export of a
     locale that writes 1,5), and so is every comma of a file without semicolons whose values
-    are separated by blanks and a line of which starts with two numbers written so. Separators at the end of a line (empty trailing cells) and a
-    leading UTF-8 byte-order mark are dropped.
+    are separated by blanks and a line of which starts with two numbers written so. Separators
+    at the end of a line (empty trailing cells) and a leading UTF-8 byte-order mark are dropped.
 
     :raises InputError: an empty cell at the start of a line or between two separators (it
         would shift every later column of its row), or a semicolon line that holds commas and
@@ -429,15 +431,27 @@ def read_transform(path: str | os.PathLike) -> np.ndarray:
         if not np.issubdtype(T.dtype, np.number):
             raise InputError(f'{path}: expected a numeric array, got dtype {T.dtype}')
         return check_rigid(T, name=path)
+    if path.lower().endswith(('.ply', '.pcd')):
+        raise InputError(f'{path}: a point cloud file, not a 4 x 4 transform (a text file of '
+                         '4 rows of 4 numbers, .npy, .json or .yaml)')
     try:
         with open(path, 'rb') as f:
-            raw = f.read()
+            # A transform is a few hundred bytes: more than this is a cloud passed by mistake,
+            # which is not read whole to say so.
+            raw = f.read(MAX_TRANSFORM_BYTES + 1)
     except OSError as err:
         raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    if len(raw) > MAX_TRANSFORM_BYTES or b'\0' in raw:
+        raise InputError(f'{path}: not a 4 x 4 transform: '
+                         + ('binary content' if b'\0' in raw else
+                            f'more than {MAX_TRANSFORM_BYTES // 1024} KiB of text')
+                         + ' (a point cloud passed as a transform?)')
     rows = [r for r in _tokenised_rows(path, raw) if r]
     if len(rows) != 4 or any(len(r) != 4 for r in rows):
-        raise InputError(f'{path}: expected 4 rows of 4 numbers, got rows of '
-                         f'{[len(r) for r in rows]} numbers')
+        widths = [len(r) for r in rows]
+        shown = (str(widths) if len(widths) <= 8
+                 else f'{len(widths)} rows, the first of {widths[:4]}')
+        raise InputError(f'{path}: expected 4 rows of 4 numbers, got {shown} numbers')
     try:
         T = np.array(rows, dtype=np.float64)
     except ValueError as err:
