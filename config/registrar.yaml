@@ -12,8 +12,8 @@
       # it); descriptors are computed there, so this bounds their time and memory on large maps.
       # Range [100, 1e+06].
       max_middle_points: 20000
-      # Cap on sparse-level points per cloud (farthest point sampling beyond it). Range [16,
-      # 20000].
+      # Cap on sparse-level points per cloud (farthest point sampling beyond it, from a random pool
+      # of 20 times the cap where the level holds more). Range [16, 20000].
       max_sparse_points: 800
       # Source points closer than this to the source origin are dropped (0 = off). [m] Range [0,
       # inf).

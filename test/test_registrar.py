@@ -647,3 +647,35 @@ def test_a_pickled_prepared_cloud_stays_read_only_and_results_compare_by_identit
     np.testing.assert_array_equal(copy.T_target_source, result.T_target_source)
     with pytest.raises(ConfigError, match='RegistrarConfig'):
         Registrar({})
+
+
+def test_the_sparse_level_of_a_large_map_is_sampled_from_a_pool_and_covers_it_as_well():
+    """Farthest point sampling over a large map's whole sparse level took 8 of the 10 s of
+    preparing a 2M-point map; it now draws from a random pool of SPARSE_FPS_POOL times the
+    cap. Checked against exact sampling over the whole level: as few as that, from the level,
+    and covering it nearly as closely. A level within the pool is sampled exactly as before."""
+    from scipy.spatial import cKDTree
+
+    from cross_pcr_ros.core.pointcloud import build_pyramid, farthest_point_sampling
+    from cross_pcr_ros.core.registrar import SPARSE_FPS_POOL
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0.0, 60.0, size=(200_000, 2))
+    points = np.column_stack([xy, np.sin(xy[:, 0] / 5.0)]).astype(np.float32)
+    cap = 40
+    config = RegistrarConfig().replace(**{'pyramid.max_sparse_points': cap})
+    level = build_pyramid(points, config.pyramid.voxel_size, config.pyramid.num_levels)[-1]
+    assert len(level) > SPARSE_FPS_POOL * cap   # the pool applies
+    sparse = Registrar(config).prepare(points).sparse
+    assert len(sparse) == cap
+    assert len(cKDTree(level).query(sparse)[0].nonzero()[0]) == 0   # points of the level
+    exact = level[farthest_point_sampling(level, cap)]
+    cover = cKDTree(sparse).query(level)[0].max()
+    assert cover <= 1.3 * cKDTree(exact).query(level)[0].max()
+    # Within the pool: the exact sampling of the whole level, as before.
+    small = points[points[:, 0] < 20.0]
+    level = build_pyramid(small, config.pyramid.voxel_size, config.pyramid.num_levels)[-1]
+    few = RegistrarConfig().replace(**{'pyramid.max_sparse_points': len(level) // 20 + 1})
+    np.testing.assert_array_equal(
+        Registrar(few).prepare(small).sparse,
+        level[farthest_point_sampling(level, few.pyramid.max_sparse_points)])

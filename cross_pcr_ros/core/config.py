@@ -61,7 +61,8 @@ class PyramidConfig:
         'subset beyond it); descriptors are computed there, so this bounds their time and '
         'memory on large maps.', low=100, high=1_000_000)
     max_sparse_points: int = param(
-        800, 'Cap on sparse-level points per cloud (farthest point sampling beyond it).',
+        800, 'Cap on sparse-level points per cloud (farthest point sampling beyond it, from a '
+        'random pool of 20 times the cap where the level holds more).',
         low=16, high=20_000)
     min_range: float = param(
         0.0, 'Source points closer than this to the source origin are dropped (0 = off).',

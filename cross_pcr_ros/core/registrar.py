@@ -57,6 +57,9 @@ LOG = logging.getLogger(__name__)
 
 #: Fewer dense points than this and a cloud cannot be registered meaningfully.
 MIN_DENSE_POINTS = 10
+#: The sparse level's farthest point sampling draws from at most this many times
+#: ``pyramid.max_sparse_points`` points (a random subset of a larger level).
+SPARSE_FPS_POOL = 20
 #: Runner-ups refined to convergence by the ambiguity check, at most (each is one full ICP).
 MAX_AMBIGUITY_REFINEMENTS = 3
 #: Raw hypotheses within this multiple of the prior's radii are refined in restrict mode.
@@ -309,8 +312,11 @@ class Registrar:
         for i in range(1, len(levels) - 1):
             levels[i] = cap_points(levels[i], cfg.pyramid.max_middle_points, rng)
         if len(levels[-1]) > cfg.pyramid.max_sparse_points:
-            levels[-1] = levels[-1][farthest_point_sampling(levels[-1],
-                                                            cfg.pyramid.max_sparse_points)]
+            # Farthest point sampling costs O(level x cap): a level of a large map (150k
+            # points of a 1 km map) is first cut to a random pool of SPARSE_FPS_POOL times
+            # the cap, which covers it as evenly for the sampling (a room's is smaller).
+            pool = cap_points(levels[-1], SPARSE_FPS_POOL * cfg.pyramid.max_sparse_points, rng)
+            levels[-1] = pool[farthest_point_sampling(pool, cfg.pyramid.max_sparse_points)]
         if len(levels[0]) < MIN_DENSE_POINTS or len(levels[-1]) < 3:
             raise InputError(f'{name} has too few points after voxel downsampling at '
                              f'{voxel:g} m ({len(points)} finite points{gated} -> '
