@@ -189,6 +189,23 @@ def test_a_tilt_that_fits_worse_than_upright_is_no_evidence_against_gravity(pair
     assert result.accepted, result.reason
 
 
+def test_a_tilt_that_fits_only_as_well_as_upright_is_no_evidence_against_gravity(pair):
+    """At a coarse voxel the fitness saturates: the free refinement drifts 12 deg and both
+    poses fit 1.0. The tie counted against the gravity, and a right answer given the exact
+    gravity was rejected as 'the gravity given may be off'."""
+    gt = pair.T_target_source
+    down_in_camera = gt[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    registrar = Registrar(RegistrarConfig().replace(**{'pyramid.voxel_size': 0.2,
+                                                       'prior.mode': 'track'}))
+    result = registrar.register(pair.source, pair.target, gravity_source=down_in_camera,
+                                init_T_target_source=gt)
+    assert result.info['free_tilt_deg'] > registrar.config.gravity.tolerance
+    assert result.info['free_fitness'] == result.info['upright_fitness']
+    rot, trans = relative_motion(result.T_target_source, gt)
+    assert rot < 1.0 and trans < 0.1
+    assert result.accepted, result.reason
+
+
 def test_the_sign_check_rejects_an_answer_that_the_negated_gravity_beats(pair):
     """A gravity pointing up (an accelerometer's reading passed as is) gave an answer upside
     down that passed every check; gravity.check_sign registers again with it negated."""

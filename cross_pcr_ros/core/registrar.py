@@ -1334,12 +1334,13 @@ class Registrar:
             if free_tilt is not None:
                 info['free_tilt_deg'] = free_tilt.deg
                 # The clouds turn the answer from the gravity given where the free refinement
-                # tilts it and fits at least as well as the answer held upright (or was not
-                # compared, within the tolerance).
+                # tilts it and fits better than the answer held upright (or was not compared,
+                # within the tolerance). A tie says nothing: at a coarse voxel both fit 1.0
+                # while the free refinement drifts.
                 if free_tilt.fitness is not None:
                     info['free_fitness'] = free_tilt.fitness
                     info['upright_fitness'] = fitness
-                if free_tilt.fitness is None or free_tilt.fitness >= fitness:
+                if free_tilt.fitness is None or free_tilt.fitness > fitness:
                     tilt = max(tilt, free_tilt.deg)
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
