@@ -61,6 +61,22 @@ def test_large_float32_coordinates_are_refused_with_the_resolution():
         Registrar().prepare(points)
 
 
+def test_float16_coordinates_are_refused_where_they_are_coarse():
+    """float16 never reaches the float32 limit (its largest value is 65504): a map 3000 m out
+    in float16, 2 m between its values, was prepared without a word. Near the origin float16
+    stays usable."""
+    rng = np.random.default_rng(4)
+    far = (rng.uniform(-5, 5, size=(100, 3)) + 3000.0).astype(np.float16)
+    with pytest.raises(InputError, match=r'float16 coordinates up to .* 2 m apart'):
+        as_local_points(far)
+    with pytest.raises(InputError, match='float16 coordinates'):
+        Registrar().prepare(far)
+    near = rng.uniform(-5, 5, size=(100, 3)).astype(np.float16)
+    local, origin = as_local_points(near)
+    np.testing.assert_array_equal(local, near.astype(np.float32))
+    assert not origin.any()
+
+
 def test_map_index_crops_a_utm_map_in_its_own_coordinates():
     rng = np.random.default_rng(3)
     points = rng.uniform(-30, 30, size=(20000, 3)) + OFFSET

@@ -64,6 +64,9 @@ MAX_REACH = 1e7
 #: float32 input beyond this magnitude [m] is refused: its spacing there is 7.8 mm and more
 #: (0.5 m at UTM northings of 4.5e6 m), lost before any origin could be taken.
 FLOAT32_COORDINATE_LIMIT = 1e5
+#: Input in a float type narrower than float32 (float16) is refused where its coordinates are
+#: further apart than this [m] (float16: beyond 16 m from the origin).
+COARSEST_SPACING = 0.01
 
 
 def reaches_far(values: np.ndarray) -> bool:
@@ -88,8 +91,9 @@ def as_local_points(points: object, name: str = 'points', *,
         stray far points do not move the cloud), else the floor of the median point, taken
         before any rounding to float32. The median is over the points within
         :data:`MAX_REACH` (invalid-point markers, however many, do not move it).
-    :raises InputError: as :func:`as_points`, and on float32 (or narrower) input whose median
-        point lies beyond :data:`FLOAT32_COORDINATE_LIMIT`.
+    :raises InputError: as :func:`as_points`, on float32 (or narrower) input whose median
+        point lies beyond :data:`FLOAT32_COORDINATE_LIMIT`, and on float16 input whose
+        coordinates reach where they lie more than :data:`COARSEST_SPACING` apart.
     """
     try:
         array = np.asarray(points)
@@ -98,6 +102,17 @@ def as_local_points(points: object, name: str = 'points', *,
     if np.issubdtype(array.dtype, np.integer):
         # Integer coordinates (millimetres, say) are exact: float64 keeps them so far out.
         array = array.astype(np.float64)
+    if array.dtype.kind == 'f' and array.dtype.itemsize < 4 and array.ndim == 2 \
+            and array.shape[1] >= 3:
+        # float16 never reaches the float32 limit below (its largest value is 65504), but its
+        # spacing is 2 m at 3000 m.
+        xyz = array[:, :3]
+        reach = float(np.abs(xyz[np.isfinite(xyz).all(axis=1)]).max(initial=0.0))
+        spacing = float(np.spacing(array.dtype.type(reach)))
+        if spacing > COARSEST_SPACING:
+            raise InputError(f'{name} has {array.dtype} coordinates up to {reach:.6g} m from '
+                             f'its origin, where they are only {spacing:g} m apart: pass '
+                             'float32 or float64 points')
     if (array.ndim != 2 or array.shape[1] < 3 or len(array) == 0
             or (array.shape[0] in (3, 4) and array.shape[1] > 4)
             or not np.issubdtype(array.dtype, np.floating)):
