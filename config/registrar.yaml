@@ -76,8 +76,9 @@
       # Refined correspondences kept per key correspondence. Range [1, 500].
       k_filter: 20
       # Cap on candidate sparse correspondences (highest similarity kept); the consistency matrices
-      # are its square (the spectral step peaks at four float32 K x K tables: 256 MB at 4000, 1.6
-      # GB at 10000). Range [16, 10000].
+      # are its square (the spectral step peaks at 0.25 GB at 4000 and 1.5 GB at 10000, up to twice
+      # that given gravity and with candidates over 20 m from the cloud's centre). Range [16,
+      # 10000].
       max_candidates: 4000
     dense:
       # Run the dense stage; off = one-stage (sparse only) ablation.

@@ -483,6 +483,10 @@ def test_too_few_points_says_what_can_help():
         registrar.prepare(rng.uniform(-1, 1, (5, 3)))
     with pytest.raises(InputError, match='its points all coincide'):
         registrar.prepare(np.ones((1000, 3)))
+    # 300 rows at 3 places: no voxel makes 10 points of them.
+    with pytest.raises(InputError, match='only 3 of its points are distinct; a registration '
+                                         'needs at least 10'):
+        registrar.prepare(np.repeat(rng.uniform(-1, 1, (3, 3)), 100, axis=0))
     tiny = Registrar(RegistrarConfig().replace(**{'pyramid.voxel_size': 1e-4}))
     with pytest.raises(InputError, match=r'only 0.0001 m across \(scale it up'):
         tiny.prepare(rng.uniform(0, 1e-4, (1000, 3)))

@@ -140,8 +140,9 @@ class SparseMatchingConfig:
         20, 'Refined correspondences kept per key correspondence.', low=1, high=500)
     max_candidates: int = param(
         4000, 'Cap on candidate sparse correspondences (highest similarity kept); the '
-        'consistency matrices are its square (the spectral step peaks at four float32 K x K '
-        'tables: 256 MB at 4000, 1.6 GB at 10000).', low=16, high=10_000)
+        'consistency matrices are its square (the spectral step peaks at 0.25 GB at 4000 and '
+        '1.5 GB at 10000, up to twice that given gravity and with candidates over 20 m from '
+        "the cloud's centre).", low=16, high=10_000)
 
 
 @dataclass(frozen=True)

@@ -91,7 +91,8 @@ class PreparedCloud:
         descriptors the first registration that needs them computes, once: the cloud keeps
         them for the next.
     :ivar voxel_size: dense voxel used [m]; :ivar backend: feature backend used.
-    :ivar num_input_points: finite points of the raw input.
+    :ivar num_input_points: finite points of the raw input that pass the range gate
+        (``pyramid.min_range`` / ``max_range``, where it applies).
     :ivar prepare_ms: preparation wall time [ms].
     :ivar origin: (3,) float64 origin [m] of the cloud's own frame that the levels are
         relative to: zeros, unless the input had coordinates beyond
@@ -1477,9 +1478,13 @@ def _too_few_advice(points: np.ndarray, gated: str, voxel: float) -> str:
     if len(points) < MIN_DENSE_POINTS:
         return ('check pyramid.min_range / max_range' if gated else
                 f'a registration needs at least {MIN_DENSE_POINTS} points')
-    extent = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
-    if extent == 0.0:
+    distinct = len(np.unique(points, axis=0))
+    if distinct == 1:
         return 'its points all coincide'
+    if distinct < MIN_DENSE_POINTS:
+        return (f'only {distinct} of its points are distinct; a registration needs at least '
+                f'{MIN_DENSE_POINTS}')
+    extent = float(np.ptp(points, axis=0).max())
     if voxel / 2 < MIN_VOXEL_SIZE:
         return f'the cloud is only {extent:.3g} m across (scale it up, in metres)'
     return 'a smaller pyramid.voxel_size may help'
