@@ -196,6 +196,11 @@
       # Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the view is
       # degenerate (a wall, a floor-wall corner). Range [0, 0.34].
       min_normal_eigenvalue: 0.03
+      # Minimum smallest eigenvalue of mean(n n^T) over the target normals where the inliers land:
+      # below it they lie on surfaces that leave a direction free (a small cloud on one wall of the
+      # map slides along it), and the answer is degenerate. Right answers on tuning views went down
+      # to 0.0038, so this rejects only near-free slides. Range [0, 0.34].
+      min_map_normal_eigenvalue: 0.002
       # Reject when a distinct hypothesis scores at least this fraction of the best (1 = never
       # reject as ambiguous). Range [0.01, 1].
       max_ambiguity: 0.75

@@ -683,3 +683,22 @@ def test_the_sparse_level_of_a_large_map_is_sampled_from_a_pool_and_covers_it_as
     np.testing.assert_array_equal(
         Registrar(few).prepare(small).sparse,
         level[farthest_point_sampling(level, few.pyramid.max_sparse_points)])
+
+
+def test_a_small_blob_on_one_wall_of_the_map_is_not_accepted():
+    """A 3000-point Gaussian blob (5 cm) against a corner of three planes was accepted with no
+    credible rival: its inliers all lie on one plane of the map, along which it slides freely
+    (the map normals' smallest eigenvalue 2e-29; the blob's own normals are noise and passed
+    the source-side check)."""
+    rng = np.random.default_rng(0)
+    room = rng.uniform([0.0, 0.0, 0.0], [4.0, 3.0, 2.5], size=(6000, 3))
+    side = rng.integers(0, 3, size=6000)
+    room[side == 0, 2] = 0.0
+    room[side == 1, 0] = 0.0
+    room[side == 2, 1] = 0.0
+    blob = np.random.default_rng(1).normal(size=(3000, 3)).astype(np.float32) * 0.05 + 30.0
+    result = Registrar().register(blob, room.astype(np.float32))
+    assert result.info['normal_eigenvalue'] > 0.03   # the source-side check passes
+    assert not result.accepted
+    assert result.reason.startswith('degenerate: map normal eigenvalue'), result.reason
+    assert result.info['map_normal_eigenvalue'] < 1e-6

@@ -297,6 +297,12 @@ class AcceptanceConfig:
     min_normal_eigenvalue: float = param(
         0.03, 'Minimum smallest eigenvalue of mean(n n^T) over inlier normals; below it the '
         'view is degenerate (a wall, a floor-wall corner).', low=0.0, high=0.34)
+    min_map_normal_eigenvalue: float = param(
+        0.002, 'Minimum smallest eigenvalue of mean(n n^T) over the target normals where the '
+        'inliers land: below it they lie on surfaces that leave a direction free (a small '
+        'cloud on one wall of the map slides along it), and the answer is degenerate. Right '
+        'answers on tuning views went down to 0.0038, so this rejects only near-free slides.',
+        low=0.0, high=0.34)
     max_ambiguity: float = param(
         0.75, 'Reject when a distinct hypothesis scores at least this fraction of the best '
         '(1 = never reject as ambiguous).', low=0.01, high=1.0)

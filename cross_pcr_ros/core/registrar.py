@@ -1313,8 +1313,10 @@ class Registrar:
         else:
             inlier_mask = np.zeros(0, dtype=bool)
         eig = normal_degeneracy(src.normals[inl]) if inl.any() else 0.0
-        # The same over the map's planes where the inliers land (a diagnostic: on the tuning
-        # seeds a threshold on it rejected as many right answers as wrong ones).
+        # The same over the map's planes where the inliers land: near 0 only where they all lie
+        # on surfaces that leave a direction free (a threshold near the source side's 0.03
+        # rejected as many right answers as wrong ones on the tuning seeds; right ones went
+        # down to 0.0038, hence acceptance.min_map_normal_eigenvalue's 0.002).
         map_eig = normal_degeneracy(tgt.normals[nearest[inl]]) if inl.any() else 0.0
         violation, on_ray = free_space.violation(T, tgt.dense,
                                                  margin=acc.free_space_margin * voxel)
@@ -1359,6 +1361,11 @@ class Registrar:
             reason = (f'degenerate: normal eigenvalue {eig:.3f} < '
                       f'acceptance.min_normal_eigenvalue {acc.min_normal_eigenvalue:g} '
                       '(the view constrains some direction poorly)')
+        elif map_eig < acc.min_map_normal_eigenvalue:
+            reason = (f'degenerate: map normal eigenvalue {map_eig:.4f} < '
+                      f'acceptance.min_map_normal_eigenvalue {acc.min_map_normal_eigenvalue:g} '
+                      '(the map surfaces under the answer leave a direction free: a slide '
+                      'along them fits as well)')
         elif 'ambiguity' in info and max_ambiguity < 1 and info['ambiguity'] >= max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
                       f'(acceptance.{ambiguity_name} {max_ambiguity:g})')
