@@ -822,6 +822,37 @@ def test_a_prepared_source_is_levelled_with_the_gravity_of_its_registration(tmp_
     assert 'described again' not in caplog.text
 
 
+def test_a_source_prepared_with_its_gravity_is_not_described_again(tmp_path, caplog):
+    """README: a source prepared with up=-gravity_source is levelled as its registration
+    needs. The up was compared to the last bit, unnormalised: a raw accelerometer reading
+    (9.81 m/s^2), or a unit vector that normalising again moved by a bit (a quarter of random
+    unit vectors), was encoded a second time on every frame, with a warning."""
+    net = tiny_net(gravity_aligned=True).eval()
+    path = save_checkpoint(tmp_path / 'level.pt', net, net.config, {})
+    registrar = Registrar(RegistrarConfig().replace(**{
+        'features.backend': 'learned', 'features.checkpoint': str(path),
+        'features.device': 'cpu', 'search.enabled': False}))
+    target = registrar.prepare(corner(seed=11, size=0.8, n=3000))
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        unit = rng.normal(size=3)
+        unit /= np.linalg.norm(unit)
+        for gravity in (unit, 9.81 * unit):
+            tilt = align_vectors(np.array([0.0, 0.0, -1.0]), gravity)
+            source = registrar.prepare(((corner(seed=11, size=0.8, n=3000) - 0.4)
+                                        @ tilt).astype(np.float32), up=-gravity)
+            encoded = []
+            encode = registrar._extractor.encode
+            registrar._extractor.encode = lambda cloud: encoded.append(1) or encode(cloud)
+            caplog.clear()
+            with caplog.at_level('WARNING', logger='cross_pcr_ros.core.registrar'):
+                registrar.register(source, target, gravity_source=gravity)
+            del registrar._extractor.encode
+            assert encoded == [] and 'described again' not in caplog.text
+    with pytest.raises(InputError, match='non-zero'):
+        registrar.prepare(corner(seed=11, size=0.8, n=3000), up=[0.0, 0.0, 0.0])
+
+
 def test_the_registrar_says_when_its_caps_exceed_the_checkpoints_training(tmp_path, caplog):
     """A checkpoint records the point caps of its training clouds; a registrar with larger
     ones says so once (the network then attends over more superpoints than it ever saw), one

@@ -35,6 +35,7 @@ import copy
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 import logging
+import math
 import time
 from typing import Any
 
@@ -358,23 +359,29 @@ class Registrar:
             up = -_AXES[self.config.gravity.target_down]
         elif up is not None:
             up = _vector3(up, 'up')
+            if not np.abs(up).max() > 0:
+                raise InputError('up must be a non-zero 3-vector')
+            # A direction: a raw accelerometer reading and its unit vector are the same up,
+            # and so are two unit vectors that normalising again moves by a bit.
+            up = unit_vector(up)
         key = None if up is None else tuple(float(x) for x in up)
-        if cloud.features is not None and cloud.described_up == key:
+        if cloud.features is not None and _same_up(cloud.described_up, key):
             return cloud
         # The memo of the cloud given: the copy described last time with this up (for a
         # cloud described with another up, too: a map used for many frames is described
         # again once, not per frame).
         memo = cloud._memo
         made = memo[0] if memo else None   # one read: another thread may replace it
-        if made is not None and made[0] == key:
+        if made is not None and _same_up(made[0], key):
             return made[1]
         base = cloud
         if cloud.features is not None:
             # Described (levelled) with another up than this registration's gravity says:
             # the network would see the cloud tilted. Described again from its geometry.
-            LOG.warning('%s cloud was described with up %s, this registration gives %s: '
+            LOG.warning('%s cloud was described with up %s, this registration gives %s (%s): '
                         'described again (prepare it with up=-gravity_source to save this)',
-                        self._extractor.name, _up_text(cloud.described_up), _up_text(key))
+                        self._extractor.name, _up_text(cloud.described_up), _up_text(key),
+                        _up_gap(cloud.described_up, key))
             base = replace(cloud, features=None, described_up=None)
         feats = FeatureInput(levels=base.levels, normals=base.normals,
                              voxel_size=base.voxel_size, up=up)
@@ -1495,6 +1502,25 @@ def _too_few_advice(points: np.ndarray, gated: str, voxel: float) -> str:
     if voxel / 2 < MIN_VOXEL_SIZE:
         return f'the cloud is only {extent:.3g} m across (scale it up, in metres)'
     return 'a smaller pyramid.voxel_size may help'
+
+
+#: Two ups of a cloud's descriptors are the same within this angle [rad] (rounding only).
+SAME_UP_RAD = 1e-6
+
+
+def _same_up(a: tuple[float, ...] | None, b: tuple[float, ...] | None) -> bool:
+    """Whether two descriptor ups (unit 3-tuples, or None: not levelled) are the same."""
+    if a is None or b is None:
+        return a is b
+    return float(np.dot(a, b)) >= math.cos(SAME_UP_RAD)
+
+
+def _up_gap(a: tuple[float, ...] | None, b: tuple[float, ...] | None) -> str:
+    """How far apart two descriptor ups are, in words."""
+    if a is None or b is None:
+        return 'one of them not levelled'
+    angle = math.degrees(math.acos(min(1.0, max(-1.0, float(np.dot(a, b))))))
+    return f'{angle:.3g} deg apart'
 
 
 def _up_text(up: tuple[float, ...] | None) -> str:
