@@ -269,6 +269,12 @@ def test_calibrator_averages_then_fits_and_says_where_it_started():
     assert len(second.joint.correspondences) == 3 == len(calibrator)
     rot, trans = relative_motion(second.T_parent_child, truth)
     assert rot < 0.1 and trans < 0.005
+    # Kept without descriptors (the joint fit reads the geometry), sharing the geometry.
+    assert recordings[2][0].features is not None
+    kept_child, kept_parent, _ = calibrator.recordings[2]
+    assert kept_child.features is None and kept_parent.features is None
+    assert kept_child.levels[0] is recordings[2][0].levels[0]
+    assert registrar.can_use(kept_child) and registrar.can_use(kept_parent)
     calibrator.add(*recordings[0], None)                       # the cap drops the oldest
     assert len(calibrator) == 3 and calibrator.num_accepted == 2
     assert Calibrator(0.05, joint=False, min_samples=2).estimate(guess) is None

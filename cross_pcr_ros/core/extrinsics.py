@@ -337,6 +337,13 @@ DEGENERATE_EIGENVALUE_RATIO = 1e-10
 MIN_NORMAL_EIGENVALUE = 0.01
 
 
+def _geometry_only(cloud):
+    """A prepared cloud without its descriptors (the same geometry arrays), or as it is."""
+    if getattr(cloud, 'features', None) is None:
+        return cloud
+    return dataclasses.replace(cloud, features=None, described_up=None)
+
+
 def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                      gates_m: Sequence[float] = (0.2, 0.1), iterations: int = 30,
                      tolerance: float = 1e-6) -> JointRefinement:
@@ -597,7 +604,9 @@ class Calibrator:
             when it was rejected (the recording still takes part in the joint fit).
         """
         T = None if T_parent_child is None else as_transform(T_parent_child, 'T_parent_child')
-        self._recordings.append((child, parent, T))
+        # The joint fit reads the geometry only: a cloud's descriptors are not kept (a learned
+        # backend's hold about 100 MiB per cloud, and the node keeps up to 30 recordings).
+        self._recordings.append((_geometry_only(child), _geometry_only(parent), T))
         if self.max_recordings and len(self._recordings) > self.max_recordings:
             del self._recordings[0]
 
@@ -608,7 +617,7 @@ class Calibrator:
     @property
     def recordings(self) -> tuple[tuple, ...]:
         """The recordings, oldest first: ``(child, parent, T_parent_child or None)`` as
-        :meth:`add` took them."""
+        :meth:`add` took them, less their descriptors."""
         return tuple(self._recordings)
 
     def accepted_transforms(self) -> list[np.ndarray]:
