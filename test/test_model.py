@@ -639,6 +639,22 @@ def test_default_checkpoint_is_checked_against_its_recorded_sha256(tmp_path, mon
     (tmp_path / 'default.pt.sha256').write_text('0' * 64 + '\n')
     with pytest.raises(ConfigError, match='damaged'):
         LearnedExtractor(config)
+    # Named by its path, the shipped file is checked too (it was not).
+    with pytest.raises(ConfigError, match='damaged'):
+        LearnedExtractor(FeatureConfig(backend='learned', device='cpu', checkpoint=str(path)))
+
+
+def test_a_checkpoint_with_integer_weights_is_refused(tmp_path):
+    """load_state_dict casts what it copies: weights stored as integers loaded as zeros."""
+    net = tiny_net()
+    path = save_checkpoint(tmp_path / 'ok.pt', net, net.config, {})
+    payload = torch.load(path, weights_only=True)
+    name = next(n for n, t in payload['state_dict'].items() if t.is_floating_point())
+    payload['state_dict'][name] = payload['state_dict'][name].to(torch.int64)
+    torch.save(payload, tmp_path / 'int.pt')
+    with pytest.raises(ConfigError, match='not floating point'):
+        load_checkpoint(tmp_path / 'int.pt')
+    load_checkpoint(path)   # the saved one loads
 
 
 def test_shipped_checkpoint_loads_and_matches_its_sha256():

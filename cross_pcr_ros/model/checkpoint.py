@@ -80,6 +80,14 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
         model = CrossPCRNet(config)
     except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as exc:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
+    # load_state_dict casts what it copies: integer weights would load as zeros, silently.
+    integral = [name for name, tensor in payload['state_dict'].items()
+                if isinstance(tensor, torch.Tensor) and not tensor.is_floating_point()
+                and tensor.dtype is not torch.bool
+                and name in dict(model.named_parameters())]
+    if integral:
+        raise ConfigError(f'{path}: {len(integral)} weight tensors are not floating point (e.g. '
+                          f'{integral[0]}): not weights this format writes')
     try:
         model.load_state_dict(payload['state_dict'], strict=True)
     except RuntimeError as exc:

@@ -163,7 +163,8 @@ class LearnedExtractor:
         # prepared clouds), even when the file is replaced in between (a run writing last.pt).
         data = read_bytes(path)
         self.checkpoint_sha256 = hashlib.sha256(data).hexdigest()
-        if not config.checkpoint:
+        if path.resolve() == DEFAULT_CHECKPOINT.resolve():
+            # The shipped file, named or by default: checked against its recorded hash.
             expected = recorded_sha256(path)
             if expected is not None and expected != self.checkpoint_sha256:
                 raise ConfigError(f'the shipped checkpoint {path.name} has sha256 '
