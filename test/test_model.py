@@ -596,6 +596,8 @@ def test_fpfh_input_model_config_and_forward(tiny_levels):
     assert TINY.replace(input_features='fpfh').input_dim == 1 + FPFH_DIM
     with pytest.raises(ConfigError, match='input_dim'):
         TINY.replace(input_features='fpfh', input_dim=5)
+    with pytest.raises(ConfigError, match='input_features ones needs input_dim 1'):
+        TINY.replace(input_features='ones', input_dim=1 + FPFH_DIM)
     with pytest.raises(ConfigError, match='input_features'):
         TINY.replace(input_features='normals')
     net = tiny_net(input_features='fpfh').eval()

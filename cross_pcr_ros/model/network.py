@@ -133,6 +133,9 @@ class ModelConfig:
         if self.input_features == 'fpfh' and self.input_dim != 1 + FPFH_DIM:
             problems.append(f'input_features fpfh needs input_dim {1 + FPFH_DIM}, got '
                             f'{self.input_dim}')
+        if self.input_features == 'ones' and self.input_dim != 1:
+            # A stem trained on wider inputs would see all-ones columns.
+            problems.append(f'input_features ones needs input_dim 1, got {self.input_dim}')
         if not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             problems.append(f'voxel_size must be a finite number > 0, got {self.voxel_size}')
         if self.num_levels < 2:
