@@ -527,6 +527,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .core import Registrar, RegistrarConfig
+    from .core.config import is_ros_parameter_file, NODE_CORE_DEFAULTS
     from .core.errors import CrossPCRError, InputError
     from .core.extrinsics import (calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml,
                                   prior_keys_set)
@@ -581,8 +582,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if twice:
             raise InputError(f'--set {twice[0]} and {flags[twice[0]]} both set the same radius: '
                              'give one of them')
+        # A ROS 2 parameter file (the node's) is read against the node's defaults, as the
+        # node reads it: its prior.mode track is the node's default, not a choice.
+        defaults = (RegistrarConfig().replace(**NODE_CORE_DEFAULTS)
+                    if args.config is not None and is_ros_parameter_file(args.config)
+                    else RegistrarConfig())
         keep = [key for key, _ in args.overrides] + [
-            k for k in prior_keys_set(config, RegistrarConfig()) if named.get(k) is None]
+            k for k in prior_keys_set(config, defaults) if named.get(k) is None]
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=keep)
         # The joint fit may move its start as far as the registrations may move the guess

@@ -961,6 +961,36 @@ def test_calibrate_trusts_its_start_as_far_as_the_radii_go(capsys, rig, monkeypa
                     (0.3, extrinsics.CALIBRATION_RADIUS_DEG)]
 
 
+def test_calibrate_with_the_nodes_parameter_file_restricts_as_the_node_does(capsys, rig,
+                                                                          monkeypatch):
+    """The shipped parameter file sets prior.mode track, the node's default: the node then
+    calibrates under restrict about the guess, and calibrate took the file's track as a
+    choice and kept it."""
+    import cross_pcr_ros.core
+
+    seen = []
+    real = cross_pcr_ros.core.Registrar
+
+    def spy(config=None):
+        seen.append(config.prior.mode)
+        return real(config)
+
+    monkeypatch.setattr(cross_pcr_ros.core, 'Registrar', spy)
+    folder, sources, targets, _ = rig
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                        folder / 'cad.txt', '--config', REPO / 'config' / 'registrar.yaml',
+                        '--min-samples', 1, '--output', folder / 'node.yaml')
+    assert code == 0, err
+    # A plain config file that sets track is a choice, kept (as the node keeps one).
+    plain = folder / 'track.yaml'
+    plain.write_text('prior:\n  mode: track\n')
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                        folder / 'cad.txt', '--config', plain, '--min-samples', 1,
+                        '--output', folder / 'plain.yaml')
+    assert code == 0, err
+    assert seen == ['restrict', 'track']
+
+
 def test_calibrate_goes_on_past_a_recording_it_cannot_prepare(capsys, rig, tmp_path):
     folder, sources, targets, _ = rig
     few = tmp_path / 'two_points.npy'

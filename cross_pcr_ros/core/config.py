@@ -30,6 +30,14 @@ from .errors import ConfigError
 
 #: Top-level key of a parameter file that holds the node's own settings (not the core's).
 ROS_SECTION = 'ros'
+#: Core leaves whose default in the node differs from the library's. A node registers a stream
+#: of frames, each from its own last answers: tracking refines that prior alone and runs the
+#: chain only when the answer fails a check (3.1 and 4.1 against 1.5 frames per second under
+#: restrict in back-to-back node benchmarks; the same registration rate on the benchmark's
+#: guesses, README Tracking). Without a prior (the first frame, after ~/reset) the chain runs
+#: globally either way. A ROS 2 parameter file's values are the node's, measured against
+#: these (:func:`is_ros_parameter_file`).
+NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
 
 def param(default: Any, doc: str, *, unit: str = '', low: float | None = None,
@@ -638,6 +646,18 @@ def load_yaml_tree(path: str | Path) -> dict[str, Any]:
     data = dict(_unflatten(data))
     data.pop(ROS_SECTION, None)
     return data
+
+
+def is_ros_parameter_file(path: str | Path) -> bool:
+    """Whether a config file is a ROS 2 parameter file (``ros__parameters`` sections), whose
+    values a node reads against its own defaults (:data:`NODE_CORE_DEFAULTS`)."""
+    import yaml
+
+    try:
+        data = yaml_load(Path(path).read_text(encoding='utf-8'))
+    except (yaml.YAMLError, OSError, UnicodeDecodeError):
+        return False
+    return isinstance(data, dict) and any(True for _ in _ros_sections(data, ''))
 
 
 # -- internals ------------------------------------------------------------------------------------

@@ -21,8 +21,8 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..core.config import (LeafSpec, leaf_specs, param, RegistrarConfig, ROS_SECTION,
-                           yaml12_float)
+from ..core.config import (LeafSpec, leaf_specs, NODE_CORE_DEFAULTS, param, RegistrarConfig,
+                           ROS_SECTION, yaml12_float)
 from ..core.errors import ConfigError
 from ..core.geometry import MAX_REACH, unit_vector
 
@@ -36,13 +36,6 @@ _PREFIX = ROS_SECTION + '.'
 #: Core leaves that cannot change while the node runs (they select code, not numbers).
 STRUCTURAL_CORE_KEYS = frozenset({'features.backend', 'features.device'})
 
-#: Core leaves whose default in the node differs from the library's. A node registers a stream
-#: of frames, each from its own last answers: tracking refines that prior alone and runs the
-#: chain only when the answer fails a check (3.1 and 4.1 against 1.5 frames per second under
-#: restrict in back-to-back node benchmarks; the same registration rate on the benchmark's
-#: guesses, README Tracking). Without a prior (the first frame, after ~/reset) the chain runs
-#: globally either way.
-NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
 _INT64_MIN, _INT64_MAX = -(2 ** 63), 2 ** 63 - 1
 
