@@ -233,6 +233,36 @@ def test_joint_refinement_fixes_what_no_single_recording_constrains():
         refine_extrinsic(start, [along_y], gates_m=(0.2, 0.1, 0.05))
 
 
+def test_places_that_see_the_floor_alone_do_not_undo_a_fit_that_stood():
+    """The facing check measured the share of matches facing each way: places that see the
+    floor alone (a robot driving an open hall) diluted the walls of the place that saw them,
+    and a fit that stood with that place was refused once enough floor was added."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import MIN_NORMAL_EIGENVALUE, refine_extrinsic
+
+    registrar = Registrar(RegistrarConfig())
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    narrow_x = ([2.0, -1.0, 0.0], [0, 1, 0], [0, 0, 1], 1.0)
+    narrow_y = ([-1.0, 2.0, 0.0], [1, 0, 0], [0, 0, 1], 1.0)
+    corner = _recording(registrar, [FLOOR, narrow_x, narrow_y], truth, 31)
+    hall = ([-4.0, -4.0, 0.0], [1, 0, 0], [0, 1, 0], 9.0)
+    floors = [_recording(registrar, [hall], truth, 40 + i) for i in range(18)]
+    start = truth.copy()
+    start[:3, 3] += [0.02, -0.02, 0.01]
+    alone = refine_extrinsic(start, [corner])
+    joint = refine_extrinsic(start, [corner, *floors])
+    rot, trans = relative_motion(joint.T_parent_child, truth)
+    assert rot < 0.1 and trans < 0.005, (rot, trans)
+    assert joint.translation_sigma_m <= 1.5 * alone.translation_sigma_m
+    # The share of the walls is below the threshold here: the count of matches facing the
+    # weakest way holds the fit.
+    walls = sum(np.abs(p.levels[0][:, 2]) > 0.05 for _, p in [corner]).sum()
+    matches = sum(len(p.levels[0]) for _, p in [corner, *floors])
+    assert walls / 2 / matches < MIN_NORMAL_EIGENVALUE
+    with pytest.raises(InputError, match='face too few ways'):
+        refine_extrinsic(start, floors)
+
+
 def test_joint_refinement_refuses_a_start_with_no_overlap():
     from cross_pcr_ros.core import Registrar, RegistrarConfig
     from cross_pcr_ros.core.extrinsics import refine_extrinsic

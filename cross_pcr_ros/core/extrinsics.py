@@ -335,6 +335,12 @@ DEGENERATE_EIGENVALUE_RATIO = 1e-10
 #: refused. Three perpendicular surfaces seen alike give 1/3; the registrar's acceptance check
 #: of a single view asks 0.03 (``acceptance.min_normal_eigenvalue``).
 MIN_NORMAL_EIGENVALUE = 0.01
+#: ... unless at least this many matches (Cauchy-weighted) have a normal within 60 deg
+#: (:data:`FACING_COS`) of the weakest direction: real surfaces facing it, however many
+#: places see the floor alone beside them (the normals' noise tilts them by tenths of a degree,
+#: never by 60).
+MIN_FACING_MATCHES = 100
+FACING_COS = 0.5
 
 
 def _geometry_only(cloud):
@@ -368,9 +374,10 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
     :param tolerance: stop a gate when a step is smaller (rad and m combined).
     :returns: the refined extrinsic and its covariance.
     :raises InputError: a bad start, no recordings, no correspondence at all, or recordings
-        that leave some direction of the extrinsic free (surfaces facing too few ways,
-        :data:`MIN_NORMAL_EIGENVALUE`, or a normal matrix :data:`DEGENERATE_EIGENVALUE_RATIO`
-        from singular).
+        that leave some direction of the extrinsic free (surfaces facing too few ways: under
+        :data:`MIN_NORMAL_EIGENVALUE` and fewer than :data:`MIN_FACING_MATCHES` matches facing
+        the weakest way; or a normal matrix :data:`DEGENERATE_EIGENVALUE_RATIO` from
+        singular).
     """
     T = as_transform(T_init, 'T_init')
     if not recordings:
@@ -396,6 +403,7 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
         for _ in range(iterations):
             H, g = np.zeros((6, 6)), np.zeros(6)
             wr2, wsum, n = 0.0, 0.0, 0
+            matched = []   # (normals, weights) of each recording's matches
             R, t = S[:3, :3], S[:3, 3]
             for k, (moving, tree, fixed, normals, has_normal) in enumerate(data):
                 rotated = moving @ R.T
@@ -413,6 +421,7 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                 # r = n.(R p + t - q) with R <- exp(dtheta) R, t <- t + dt:
                 # dr/dtheta = (R p) x n, dr/dt = n.
                 J = np.concatenate([np.cross(rp, nrm), nrm], axis=1)
+                matched.append((nrm, w))
                 H += (J * w[:, None]).T @ J
                 g += (J * w[:, None]).T @ r
                 wr2 += float(w @ (r * r))
@@ -439,14 +448,19 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
             S = S_next
             if float(np.linalg.norm(delta)) < tolerance:
                 break
-    # H's translation block is sum w n n^T: which ways the matched surfaces face.
-    facing = np.linalg.eigvalsh(H[3:, 3:] / max(wsum, 1e-12))
-    if facing[0] < MIN_NORMAL_EIGENVALUE:
+    # H's translation block is sum w n n^T: which ways the matched surfaces face. Its share
+    # alone would fall as places that see the floor only are added, though they take nothing
+    # away: the matches that face the weakest way, counted, hold it too.
+    facing, axes = np.linalg.eigh(H[3:, 3:] / max(wsum, 1e-12))
+    weak = axes[:, 0]
+    holding = sum(float(w[np.abs(nrm @ weak) >= FACING_COS].sum()) for nrm, w in matched)
+    if facing[0] < MIN_NORMAL_EIGENVALUE and holding < MIN_FACING_MATCHES:
         raise InputError('the recordings do not constrain the extrinsic: the surfaces they '
                          f"match face too few ways (smallest eigenvalue of their normals' "
-                         f'mean n n^T {facing[0]:.4f} < {MIN_NORMAL_EIGENVALUE:g}), so a shift '
-                         'along them changes no residual; record places where the camera and '
-                         'the LiDAR see surfaces facing three ways')
+                         f'mean n n^T {facing[0]:.4f} < {MIN_NORMAL_EIGENVALUE:g}, and '
+                         f'{holding:.0f} matches face that way, under {MIN_FACING_MATCHES}), '
+                         'so a shift along them changes no residual; record places where the '
+                         'camera and the LiDAR see surfaces facing three ways')
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     if not eigenvalues[0] > DEGENERATE_EIGENVALUE_RATIO * eigenvalues[-1]:
         free = eigenvectors[:, 0]
