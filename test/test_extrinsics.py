@@ -277,6 +277,35 @@ def test_joint_refinement_refuses_a_start_with_no_overlap():
         refine_extrinsic(truth, [])
 
 
+def test_two_registrations_that_disagree_are_not_averaged(caplog):
+    """Two samples 30 deg and 0.4 m apart were both kept (the gates of two are 1.25 times
+    their gap) and averaged into a pose neither supports; the joint fit started there."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import Calibrator
+
+    truth = _T([3.0, -2.0, 20.0], [0.15, -0.05, -0.1])
+    wrong = _T([30.0, 0.0, 0.0], [0.4, 0.0, 0.0]) @ truth
+    with pytest.raises(InputError, match='two registrations disagree by 30.00 deg'):
+        average_extrinsic([truth, wrong])
+    close = _noisy(truth, 2, 0.3, 0.005, seed=3)
+    assert average_extrinsic(close).used.all()          # two that agree: averaged
+    registrar = Registrar(RegistrarConfig())
+    place = _recording(registrar, [FLOOR, WALL_X, WALL_Y], truth, 5)
+    calibrator = Calibrator(0.05, min_samples=2)
+    calibrator.add(*place, truth)
+    calibrator.add(*place, wrong)
+    with pytest.raises(InputError, match='disagree'):
+        calibrator.estimate()                          # nothing else to start from
+    guess = truth.copy()
+    guess[:3, 3] += [0.03, 0.0, 0.0]
+    with caplog.at_level('WARNING', logger='cross_pcr_ros.core.extrinsics'):
+        calibration = calibrator.estimate(guess)
+    assert calibration.start == 'guess' and calibration.average is None
+    assert 'not averaged' in caplog.text
+    rot, trans = relative_motion(calibration.T_parent_child, truth)
+    assert rot < 0.1 and trans < 0.005
+
+
 def test_calibrator_averages_then_fits_and_says_where_it_started():
     from cross_pcr_ros.core import Registrar, RegistrarConfig
     from cross_pcr_ros.core.extrinsics import Calibrator

@@ -221,7 +221,9 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
     :param max_iterations: cap on gate-and-average rounds (it stops when the kept set repeats
         after a round about a mean; the first round gates about the medoid).
     :returns: the estimate with per-sample deviations and the kept mask.
-    :raises InputError: no transforms, a non-rigid one, bad weights or gate settings.
+    :raises InputError: no transforms, a non-rigid one, bad weights or gate settings; or two
+        weighted samples further apart than ``gate_medians`` times a floor (two cannot say
+        which is wrong: their mean would be neither).
     """
     Ts = _as_transforms(transforms)
     w = _as_weights(weights, len(Ts))
@@ -231,6 +233,14 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
                          'positive and max_iterations at least 1')
     # Zero-weight samples are only reported on: the start and the gates come from the others.
     weighted = np.flatnonzero(w > 0)
+    if len(weighted) == 2:
+        # The gates of two samples (2.5 times half their gap) always keep both.
+        rot, trans = relative_motion(Ts[weighted[0]], Ts[weighted[1]])
+        if rot > gate_medians * min_rotation_gate_deg or \
+                trans > gate_medians * min_translation_gate_m:
+            raise InputError(f'the two registrations disagree by {float(rot):.2f} deg and '
+                             f'{float(trans):.3f} m: two cannot tell which is wrong; record '
+                             'a third place')
     # Pairwise deviations in units of the gate floors; the medoid minimises their median.
     rot, trans = relative_motion(Ts[weighted, None], Ts[None, weighted])
     pair_cost = rot / min_rotation_gate_deg + trans / min_translation_gate_m
@@ -645,17 +655,26 @@ class Calibrator:
             ``min_samples`` registrations were accepted.
         :returns: None when there is nothing to start from (too few accepted and no guess, or
             no joint fit without enough accepted).
-        :raises InputError: the joint fit found no correspondence, the recordings leave some
-            direction of the extrinsic free, or the fit moved its start farther than
-            ``max_shift_m`` / ``max_turn_deg`` (a guess far off). A jackknife that fails (a
-            recording the others cannot do without) leaves ``jackknife_covariance`` None,
+        :raises InputError: two accepted registrations that disagree and no guess to start
+            from instead (:func:`average_extrinsic`), the joint fit found no correspondence,
+            the recordings leave some direction of the extrinsic free, or the fit moved its
+            start farther than ``max_shift_m`` / ``max_turn_deg`` (a guess far off). A
+            jackknife that fails (a recording the others cannot do without) leaves
+            ``jackknife_covariance`` None,
             with a logged warning.
         """
         recordings = list(self._recordings)   # one view of them, should clear() come meanwhile
         accepted = [T for *_, T in recordings if T is not None]
         average = None
         if len(accepted) >= self.min_samples:
-            average = average_extrinsic(accepted)
+            try:
+                average = average_extrinsic(accepted)
+            except InputError as exc:   # two that disagree: the guess, if there is one
+                if guess is None or not self.joint:
+                    raise
+                LOG.warning('the accepted registrations are not averaged (%s): the joint fit '
+                            'starts from the guess', exc)
+        if average is not None:
             start, origin = average.T_parent_child, 'average'
         elif guess is not None and self.joint and recordings:
             start, origin = as_transform(guess, 'guess'), 'guess'
