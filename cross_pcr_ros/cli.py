@@ -168,7 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument('--target', '-t', dest='targets', action='append', type=Path,
                      required=True, metavar='TARGET',
                      help='LiDAR scan of each recording, in the order of the sources; give one '
-                          'to register every source against it (a static rig)')
+                          'to register every source against it (a static rig: its recordings '
+                          'are then no independent samples, and their spreads understate the '
+                          'uncertainty)')
     cal.add_argument('--init', metavar='FILE', type=Path,
                      help='the extrinsic as designed (CAD), a 4x4 matrix file (as for register '
                           '--init): '
@@ -600,6 +602,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                             joint=args.joint, jackknife=True, **trust)
     if len(targets) == 1:
         targets = targets * len(args.sources)
+    if len(args.sources) > 1 and len(set(targets)) == 1 or \
+            len(set(zip(args.sources, targets))) < len(args.sources):
+        # One scan for every frame (a static rig), or a pair given twice: the recordings are
+        # not independent samples, and the spreads computed as if they were say too little.
+        _log.warning('the recordings share one LiDAR scan (or repeat a pair): their errors are '
+                     'not independent, so the standard errors and the jackknife understate the '
+                     'uncertainty; record places of their own')
     # Every cloud is read first: an unreadable one stops the run before any registration.
     clouds = {path: read_point_cloud(path) for path in dict.fromkeys([*args.sources, *targets])}
     scans: dict[Path, Any] = {}

@@ -830,6 +830,18 @@ def test_calibrate_recovers_the_rig_extrinsic_from_a_cad_guess(capsys, rig):
     assert len(kept) == data['samples']['used'] >= 3
     for r in records:                       # every record says what happened to it
         assert r['accepted'] or ('used' not in r and r['reason'] != 'ok')
+    assert 'not independent' not in err      # eight places of their own
+
+
+def test_calibrate_warns_that_recordings_of_one_scan_are_not_independent(capsys, rig):
+    """Frames against one scan (a static rig, or a pair given twice) are not independent
+    samples: the standard errors and the jackknife read as if they were (0 for repeats)."""
+    folder, sources, targets, _ = rig
+    for argv in ([*sources[:2], '-t', targets[0]],
+                 [sources[0], sources[0], '-t', targets[0], '-t', targets[0]]):
+        code, _, err = _run(capsys, 'calibrate', *argv, '--init', folder / 'cad.txt',
+                            '--min-samples', 1, '--output', folder / 'one_scan.yaml')
+        assert code in (0, 1) and 'not independent' in err, err
 
 
 def test_calibrate_with_too_few_accepted(capsys, rig):
