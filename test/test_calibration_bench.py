@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -85,3 +86,26 @@ def test_seed_sets_are_labelled_by_what_saw_them():
     assert seed_split_label(range(0, 60)) == 'tuning seeds'
     assert seed_split_label([1500]) == 'seeds of no split'
     assert seed_split_label([5, 1030]) == 'seeds of several splits'
+
+
+def test_a_joint_fit_that_fails_keeps_the_average_and_says_why(tmp_path, monkeypatch):
+    """The average came out of the same call as the joint fit: when the fit raised, the row
+    said 'not averaged' and every failure read 'not trusted (moved too far)'."""
+    from cross_pcr_ros.core import extrinsics
+    from cross_pcr_ros.core.errors import InputError
+
+    def refused(*args, **kwargs):
+        raise InputError('the recordings do not constrain the extrinsic: (a test)')
+
+    monkeypatch.setattr(extrinsics, 'refine_extrinsic', refused)
+    # Averaged from two accepted (of four places here), so that the run stays short.
+    monkeypatch.setattr(calibration, 'Calibrator',
+                        functools.partial(extrinsics.Calibrator, min_samples=2))
+    code = cli.main(['calibration-bench', '--output-dir', str(tmp_path), '--seeds', '3',
+                     '--places', '4', '--modes', 'cad'])
+    assert code == 0
+    (row,) = json.loads((tmp_path / 'calibration.json').read_text())['results']
+    assert 'do not constrain' in row['failure'] and row['accepted'] == 2
+    assert row['rotation_error_deg'] is not None and row['kept'] == 2
+    text = (tmp_path / 'calibration.md').read_text()
+    assert 'refused (surfaces face too few ways)' in text and 'moved too far' not in text

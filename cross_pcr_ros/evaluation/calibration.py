@@ -39,8 +39,8 @@ import numpy as np
 
 from ..core import Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError, InputError
-from ..core.extrinsics import (CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M, calibration_config,
-                               Calibrator, MIN_SAMPLES)
+from ..core.extrinsics import (average_extrinsic, CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M,
+                               calibration_config, Calibrator, MIN_SAMPLES)
 from ..core.geometry import relative_motion
 from .bench import config_diff, seed_split_label
 
@@ -210,10 +210,16 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
             t0 = time.perf_counter()
             try:
                 calibration = calibrator.estimate(init)
-            except InputError as exc:   # a start the joint fit cannot trust: not calibrated
+            except InputError as exc:   # the joint fit failed: not calibrated
                 calibration, row.failure = None, str(exc)
             seconds_estimate = time.perf_counter() - t0
             estimate = None if calibration is None else calibration.average
+            if calibration is None and len(accepted) >= calibrator.min_samples:
+                # The average stands on its own where the joint fit after it failed.
+                try:
+                    estimate = average_extrinsic(accepted)
+                except InputError:
+                    estimate = None
             if estimate is not None:
                 rot, trans = relative_motion(estimate.T_parent_child, truth)
                 row.kept = estimate.num_used
@@ -255,6 +261,19 @@ def _environment(seeds, places, modes, command=None) -> dict[str, Any]:
 
 def _seconds(value: float | None) -> str:
     return '-' if value is None else f'{value:.2f} s'
+
+
+def _failure_label(failure: str) -> str:
+    """A joint fit's failure in a few words for the table."""
+    if 'moved its start' in failure:
+        return 'not trusted (moved too far)'
+    if 'do not constrain' in failure:
+        return 'refused (surfaces face too few ways)'
+    if 'no correspondences' in failure:
+        return 'failed (no correspondences)'
+    if 'disagree' in failure:
+        return 'not started (two registrations disagree)'
+    return 'failed'
 
 
 def _error(rotation_deg: float | None, translation_m: float | None) -> str:
@@ -381,7 +400,7 @@ def format_markdown(report: CalibrationReport) -> str:
         se = _error(r.rotation_standard_error_deg, r.translation_standard_error_m)
         joint = (_error(r.joint_rotation_error_deg, r.joint_translation_error_m)
                  if r.joint_rotation_error_deg is not None else
-                 'not trusted (moved too far)' if r.failure else 'not fitted')
+                 _failure_label(r.failure) if r.failure else 'not fitted')
         sigma = _error(r.joint_rotation_sigma_deg, r.joint_translation_sigma_m)
         jack = _error(r.joint_rotation_jackknife_deg, r.joint_translation_jackknife_m)
         cad = (f'{r.cad_rotation_deg:.1f} deg, {1e3 * r.cad_translation_m:.0f} mm'
