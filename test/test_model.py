@@ -646,6 +646,28 @@ def test_default_checkpoint_is_checked_against_its_recorded_sha256(tmp_path, mon
         LearnedExtractor(FeatureConfig(backend='learned', device='cpu', checkpoint=str(path)))
 
 
+def test_a_state_from_another_device_is_moved_once(tiny_checkpoint, tiny_levels):
+    """A map encoded on the CPU and frames registered on a GPU: the map's state (about
+    100 MiB at the default caps) was moved for every registration. Here torch's 'meta'
+    device stands in for the other one."""
+    import gc
+
+    extractor = LearnedExtractor(FeatureConfig(backend='learned', checkpoint=str(tiny_checkpoint),
+                                               device='cpu'))
+    state = extractor.encode(FeatureInput(levels=tuple(tiny_levels),
+                                          normals=np.zeros_like(tiny_levels[0]),
+                                          voxel_size=VOXEL)).state
+    assert extractor._here(state) is state                 # on its device: as it is
+    extractor.device = torch.device('meta')
+    first = extractor._here(state)
+    assert first is not state and first.dense.device.type == 'meta'
+    assert extractor._here(state) is first                 # moved once
+    assert len(extractor._moved) == 1
+    del state, first
+    gc.collect()
+    assert len(extractor._moved) == 0                      # gone with the cloud's own state
+
+
 def test_a_checkpoint_with_integer_weights_is_refused(tmp_path):
     """load_state_dict casts what it copies: weights stored as integers loaded as zeros."""
     net = tiny_net()

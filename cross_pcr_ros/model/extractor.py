@@ -12,6 +12,8 @@ import logging
 import math
 from dataclasses import replace
 from pathlib import Path
+import threading
+import weakref
 
 import numpy as np
 import torch
@@ -176,6 +178,10 @@ class LearnedExtractor:
         self._warned_up = False
         self._said_caps = False
         self._warned_scales: set[float] = set()
+        # A cloud encoded on another device (a map prepared on the CPU, frames on the GPU):
+        # its state moved here once, kept while the cloud's own state lives.
+        self._moved: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._moved_lock = threading.Lock()
         _log.info('learned features: %s (sha256 %s) on %s, %d parameters', path,
                   self.checkpoint_sha256[:12], self.device, self.model.num_parameters())
 
@@ -291,13 +297,24 @@ class LearnedExtractor:
             sparse = _numpy(F.normalize(encoded.sparse, dim=1))
         return CloudFeatures(dense=dense, sparse=sparse, state=encoded)
 
+    def _here(self, state: Encoded) -> Encoded:
+        """``state`` on this extractor's device: as it is, or moved once (a map encoded on
+        another device was moved again, about 100 MiB, for every registration)."""
+        if state.dense.device == self.device:
+            return state
+        with self._moved_lock:
+            moved = self._moved.get(state)
+            if moved is None:
+                moved = self._moved[state] = _on(state, self.device)
+        return moved
+
     def pair(self, source: CloudFeatures, target: CloudFeatures) -> PairFeatures:
         """See :meth:`cross_pcr_ros.core.features.FeatureExtractor.pair`: cross-attention."""
         for name, feats in (('source', source), ('target', target)):
             if not isinstance(feats.state, Encoded):
                 raise InputError(f'{name} features were not made by the learned backend; '
                                  f'prepare the cloud again')
-        src, tgt = _on(source.state, self.device), _on(target.state, self.device)
+        src, tgt = self._here(source.state), self._here(target.state)
         with torch.inference_mode():
             out = self.model.pair(src, tgt)
         return PairFeatures(*(_numpy(x) for x in out))
