@@ -61,7 +61,7 @@ def test_large_float32_coordinates_are_refused_with_the_resolution():
         Registrar().prepare(points)
 
 
-def test_float16_coordinates_are_refused_where_they_are_coarse():
+def test_float16_coordinates_are_refused_where_they_are_coarse(tmp_path):
     """float16 never reaches the float32 limit (its largest value is 65504): a map 3000 m out
     in float16, 2 m between its values, was prepared without a word. Near the origin float16
     stays usable."""
@@ -71,7 +71,15 @@ def test_float16_coordinates_are_refused_where_they_are_coarse():
         as_local_points(far)
     with pytest.raises(InputError, match='float16 coordinates'):
         Registrar().prepare(far)
+    # Read from a file, too (the readers made them float32 before any check).
+    from cross_pcr_ros.data.io import read_point_cloud
+
+    np.save(tmp_path / 'far16.npy', far)
+    with pytest.raises(InputError, match=r'far16.npy has float16 coordinates up to .* 2 m apart'):
+        read_point_cloud(tmp_path / 'far16.npy')
     near = rng.uniform(-5, 5, size=(100, 3)).astype(np.float16)
+    np.save(tmp_path / 'near16.npy', near)
+    assert read_point_cloud(tmp_path / 'near16.npy').dtype == np.float32
     local, origin = as_local_points(near)
     np.testing.assert_array_equal(local, near.astype(np.float32))
     assert not origin.any()

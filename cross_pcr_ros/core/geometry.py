@@ -102,17 +102,8 @@ def as_local_points(points: object, name: str = 'points', *,
     if np.issubdtype(array.dtype, np.integer):
         # Integer coordinates (millimetres, say) are exact: float64 keeps them so far out.
         array = array.astype(np.float64)
-    if array.dtype.kind == 'f' and array.dtype.itemsize < 4 and array.ndim == 2 \
-            and array.shape[1] >= 3:
-        # float16 never reaches the float32 limit below (its largest value is 65504), but its
-        # spacing is 2 m at 3000 m.
-        xyz = array[:, :3]
-        reach = float(np.abs(xyz[np.isfinite(xyz).all(axis=1)]).max(initial=0.0))
-        spacing = float(np.spacing(array.dtype.type(reach)))
-        if spacing > COARSEST_SPACING:
-            raise InputError(f'{name} has {array.dtype} coordinates up to {reach:.6g} m from '
-                             f'its origin, where they are only {spacing:g} m apart: pass '
-                             'float32 or float64 points')
+    if array.ndim == 2 and array.shape[1] >= 3:
+        refuse_coarse_floats(array[:, :3], name)
     if (array.ndim != 2 or array.shape[1] < 3 or len(array) == 0
             or (array.shape[0] in (3, 4) and array.shape[1] > 4)
             or not np.issubdtype(array.dtype, np.floating)):
@@ -146,6 +137,25 @@ def as_local_points(points: object, name: str = 'points', *,
         raise InputError(f'{name} has {len(local)} finite points of {len(array)}; at least '
                          f'{min_points} needed')
     return local, origin
+
+
+def refuse_coarse_floats(xyz: np.ndarray, name: str) -> None:
+    """Refuse (..., 3) coordinates in a float type narrower than float32 (float16) where they
+    lie more than :data:`COARSEST_SPACING` apart: float16 never reaches the float32 limit
+    (its largest value is 65504), but its spacing is 2 m at 3000 m.
+
+    :raises InputError: naming ``name``, the reach and the spacing there.
+    """
+    xyz = np.asarray(xyz)
+    if not (xyz.dtype.kind == 'f' and xyz.dtype.itemsize < 4) or xyz.size == 0:
+        return
+    flat = xyz.reshape(-1, 3)
+    reach = float(np.abs(flat[np.isfinite(flat).all(axis=1)]).max(initial=0.0))
+    spacing = float(np.spacing(xyz.dtype.type(reach)))
+    if spacing > COARSEST_SPACING:
+        raise InputError(f'{name} has {xyz.dtype} coordinates up to {reach:.6g} m from its '
+                         f'origin, where they are only {spacing:g} m apart: pass float32 or '
+                         'float64 points')
 
 
 def finite_number(value: object, name: str, unit: str = 'm') -> float:

@@ -10,7 +10,7 @@ from typing import Mapping
 import numpy as np
 
 from ..core.errors import InputError
-from ..core.geometry import reaches_far
+from ..core.geometry import reaches_far, refuse_coarse_floats
 
 
 #: A line break followed by a line of nothing but blanks, or such a first line.
@@ -63,12 +63,17 @@ def row_tokens(path: str, rows: list[bytes], count: int, width: int, names: list
     return b' '.join(rows).split()
 
 
-def stored_coordinates(xyz: np.ndarray) -> np.ndarray:
+def stored_coordinates(xyz: np.ndarray, path: str = 'the file') -> np.ndarray:
     """A file's (..., 3) coordinates as float32, or as float64 when they are stored in float64
     (or as integers) and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE`
     (a map in UTM: float32 would keep them only to 0.5 m there; the registrar takes a local
-    origin)."""
+    origin).
+
+    :raises InputError: float16 coordinates that lie more than 1 cm apart
+        (:func:`~cross_pcr_ros.core.geometry.refuse_coarse_floats`), named by ``path``.
+    """
     xyz = np.asarray(xyz)
+    refuse_coarse_floats(xyz, path)
     exact = xyz.dtype.kind in 'iu' or (xyz.dtype.kind == 'f' and xyz.dtype.itemsize >= 8)
     if exact and reaches_far(xyz):
         return np.ascontiguousarray(xyz, dtype=np.float64)

@@ -173,7 +173,7 @@ def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
                          f'shape {table.shape}')
     if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
         raise InputError(f'{path}: expected a real numeric array, got dtype {table.dtype}')
-    xyz = stored_coordinates(table[..., :3])
+    xyz = stored_coordinates(table[..., :3], str(path))
     fields = {'x': xyz[..., 0], 'y': xyz[..., 1], 'z': xyz[..., 2]}
     for c in range(3, table.shape[-1]):
         fields[f'c{c}'] = table[..., c]
