@@ -528,11 +528,9 @@ def _cmd_register(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .core import Registrar, RegistrarConfig
-    from .core.config import is_ros_parameter_file, NODE_CORE_DEFAULTS
+    from .core import Registrar
     from .core.errors import CrossPCRError, InputError
-    from .core.extrinsics import (calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml,
-                                  prior_keys_set)
+    from .core.extrinsics import calibration_config, Calibrator, extrinsic_dict, extrinsic_yaml
     from .core.geometry import relative_motion
     from .data.io import read_point_cloud, read_transform
 
@@ -584,13 +582,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if twice:
             raise InputError(f'--set {twice[0]} and {flags[twice[0]]} both set the same radius: '
                              'give one of them')
-        # A ROS 2 parameter file (the node's) is read against the node's defaults, as the
-        # node reads it: its prior.mode track is the node's default, not a choice.
-        defaults = (RegistrarConfig().replace(**NODE_CORE_DEFAULTS)
-                    if args.config is not None and is_ros_parameter_file(args.config)
-                    else RegistrarConfig())
         keep = [key for key, _ in args.overrides] + [
-            k for k in prior_keys_set(config, defaults) if named.get(k) is None]
+            k for k in _chosen_prior(args.config, config) if named.get(k) is None]
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=keep)
         # The joint fit may move its start as far as the registrations may move the guess
@@ -1350,6 +1343,25 @@ def _existing(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(f'{what} is not a file: {path}')
     return path
+
+
+def _chosen_prior(path, config) -> list[str]:
+    """The ``prior.*`` keys that a ``--config`` file chose (``config`` is what it loaded to):
+    a plain config file's values that differ from the library's defaults; a ROS 2 parameter
+    file's (the node's) that it sets and that differ from the node's defaults, as the node
+    reads it (its ``prior.mode: track`` is the node's default, not a choice, and a file that
+    leaves the prior out chooses none)."""
+    from .core.config import (is_ros_parameter_file, load_yaml_tree, NODE_CORE_DEFAULTS,
+                              RegistrarConfig)
+    from .core.extrinsics import CALIBRATION_PRIOR_KEYS, prior_keys_set
+
+    if path is None or not is_ros_parameter_file(path):
+        return prior_keys_set(config, RegistrarConfig())
+    given = load_yaml_tree(path).get('prior', {})
+    node = RegistrarConfig().replace(**NODE_CORE_DEFAULTS).flat()
+    values = config.flat()
+    return [k for k in CALIBRATION_PRIOR_KEYS
+            if k.split('.', 1)[1] in given and values[k] != node[k]]
 
 
 def _calibration_radii(args: argparse.Namespace) -> tuple[float, float]:

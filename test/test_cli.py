@@ -1000,7 +1000,15 @@ def test_calibrate_with_the_nodes_parameter_file_restricts_as_the_node_does(caps
                         folder / 'cad.txt', '--config', plain, '--min-samples', 1,
                         '--output', folder / 'plain.yaml')
     assert code == 0, err
-    assert seen == ['restrict', 'track']
+    # A ROS parameter file of one's own that leaves the prior out chooses none (it was read
+    # as the library's prior.mode seed, which differs from the node's track: kept).
+    own = folder / 'own_ros.yaml'
+    own.write_text('/**:\n  ros__parameters:\n    pyramid:\n      voxel_size: 0.05\n')
+    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                        folder / 'cad.txt', '--config', own, '--min-samples', 1,
+                        '--output', folder / 'own.yaml')
+    assert code == 0, err
+    assert seen == ['restrict', 'track', 'restrict']
 
 
 def test_calibrate_goes_on_past_a_recording_it_cannot_prepare(capsys, rig, tmp_path):
