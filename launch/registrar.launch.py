@@ -91,7 +91,9 @@ def _environment(context) -> dict:
     """The Fast DDS profile of this node's process (``use_shm``): ``dds_profile``, else the
     one already exported, else the installed shared-memory profile. Set on the node alone (an
     environment action would reach every later node of a launch file that includes this one)."""
-    if not _flag('use_shm', LaunchConfiguration('use_shm').perform(context)):
+    use = LaunchConfiguration('use_shm').perform(context)
+    # Given empty (a launch file of one's own forwarding its empty default): the default, on.
+    if use.strip() and not _flag('use_shm', use):
         return {}
     profile = (LaunchConfiguration('dds_profile').perform(context).strip()
                or os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', '')

@@ -644,6 +644,11 @@ def test_default_checkpoint_is_checked_against_its_recorded_sha256(tmp_path, mon
     # Named by its path, the shipped file is checked too (it was not).
     with pytest.raises(ConfigError, match='damaged'):
         LearnedExtractor(FeatureConfig(backend='learned', device='cpu', checkpoint=str(path)))
+    # ... and through a link of another name (whose own .sha256 does not exist).
+    link = tmp_path / 'link.pt'
+    link.symlink_to(path)
+    with pytest.raises(ConfigError, match='damaged'):
+        LearnedExtractor(FeatureConfig(backend='learned', device='cpu', checkpoint=str(link)))
 
 
 def test_a_state_from_another_device_is_moved_once(tiny_checkpoint, tiny_levels):
@@ -678,6 +683,10 @@ def test_a_checkpoint_with_integer_weights_is_refused(tmp_path):
     torch.save(payload, tmp_path / 'int.pt')
     with pytest.raises(ConfigError, match='not floating point'):
         load_checkpoint(tmp_path / 'int.pt')
+    payload['state_dict'][name] = payload['state_dict'][name] > 0   # booleans: 0 and 1
+    torch.save(payload, tmp_path / 'bool.pt')
+    with pytest.raises(ConfigError, match='not floating point'):
+        load_checkpoint(tmp_path / 'bool.pt')
     load_checkpoint(path)   # the saved one loads
 
 

@@ -1174,3 +1174,11 @@ def test_a_map_refused_again_and_again_is_logged_throttled(make_node, map_points
         until(lambda: node._map_refusal is not None, f'the refusal of map {sec}')
         assert 'map refused' in node._last_status.message
     assert capfd.readouterr().err.count('map refused') == 1
+    # The same reason with other counts (each scan of a calibration is a map of its own): one
+    # line too.
+    for sec, count in ((4, 5), (5, 6), (6, 7)):
+        node._map_refusal = None
+        node._on_map(map_msg(map_points[:count], sec=sec))
+        until(lambda: node._map_refusal is not None, f'the refusal of map {sec}')
+    err = capfd.readouterr().err
+    assert err.count('map refused') == 1 and '5 ' in err

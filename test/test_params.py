@@ -318,6 +318,8 @@ def test_launch_file_builds_with_the_shipped_files(monkeypatch):
     shipped = str(ROOT / 'config' / 'fastdds_shm.xml')
     assert environment() == {'FASTRTPS_DEFAULT_PROFILES_FILE': shipped}
     assert environment(use_shm='false') is None and environment(use_shm='Off') is None
+    # Given empty (forwarded from an including launch file's empty default): on, as by default.
+    assert environment(use_shm='') == {'FASTRTPS_DEFAULT_PROFILES_FILE': shipped}
     # A boolean argument that is neither true nor false is refused, not read as false.
     for bad in ({'use_shm': 'ture'}, {'use_sim_time': 'enabled'}):
         with pytest.raises(ValueError, match='neither true nor false'):

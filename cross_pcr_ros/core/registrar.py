@@ -1492,7 +1492,8 @@ def _too_few_advice(points: np.ndarray, gated: str, voxel: float) -> str:
     if len(points) < MIN_DENSE_POINTS:
         return ('check pyramid.min_range / max_range' if gated else
                 f'a registration needs at least {MIN_DENSE_POINTS} points')
-    distinct = len(np.unique(points, axis=0))
+    # Over an even subset of a large cloud (a sort of millions of rows for a message).
+    distinct = len(np.unique(points[::max(1, len(points) // 100_000)], axis=0))
     if distinct == 1:
         return 'its points all coincide'
     if distinct < MIN_DENSE_POINTS:

@@ -80,11 +80,12 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str = 'cp
         model = CrossPCRNet(config)
     except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as exc:
         raise ConfigError(f'{path}: the stored model config is not valid: {exc}') from exc
-    # load_state_dict casts what it copies: integer weights would load as zeros, silently.
+    # load_state_dict casts what it copies: integer (or boolean) weights would load truncated,
+    # silently.
+    parameters = dict(model.named_parameters())
     integral = [name for name, tensor in payload['state_dict'].items()
                 if isinstance(tensor, torch.Tensor) and not tensor.is_floating_point()
-                and tensor.dtype is not torch.bool
-                and name in dict(model.named_parameters())]
+                and name in parameters]
     if integral:
         raise ConfigError(f'{path}: {len(integral)} weight tensors are not floating point (e.g. '
                           f'{integral[0]}): not weights this format writes')

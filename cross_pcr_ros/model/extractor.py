@@ -166,8 +166,9 @@ class LearnedExtractor:
         data = read_bytes(path)
         self.checkpoint_sha256 = hashlib.sha256(data).hexdigest()
         if path.resolve() == DEFAULT_CHECKPOINT.resolve():
-            # The shipped file, named or by default: checked against its recorded hash.
-            expected = recorded_sha256(path)
+            # The shipped file, named or by default (or through a link): checked against the
+            # hash recorded beside it.
+            expected = recorded_sha256(DEFAULT_CHECKPOINT)
             if expected is not None and expected != self.checkpoint_sha256:
                 raise ConfigError(f'the shipped checkpoint {path.name} has sha256 '
                                   f'{self.checkpoint_sha256}, but {expected} is recorded next '

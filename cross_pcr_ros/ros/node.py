@@ -74,6 +74,7 @@ import logging
 import math
 import os
 from pathlib import Path
+import re
 import sys
 import threading
 import time
@@ -747,8 +748,10 @@ class RegistrarNode(Node):
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
                      'again)' if decoded else '')
-            # Throttled per reason: a map server on a timer sends the same map again and again.
-            self._log_rejection(f'map refused: {exc}', f'map refused: {exc}{retry}', error=True)
+            # Throttled per reason, its numbers left out (each LiDAR scan of a calibration is a
+            # map: its counts differ): a map server on a timer sends the same map again and again.
+            self._log_rejection('map refused: ' + _NUMBER.sub('#', str(exc)),
+                                f'map refused: {exc}{retry}', error=True)
             self._set_status(DiagnosticStatus.ERROR, f'map refused: {exc}{retry}', {}, None)
             return
         first = self._prepared is None
@@ -1430,6 +1433,10 @@ def _quaternion(T: np.ndarray) -> np.ndarray:
     """(x, y, z, w) unit quaternion of the rotation block of ``T``."""
     q = Rotation.from_matrix(np.asarray(T, dtype=np.float64)[:3, :3]).as_quat()
     return q / np.linalg.norm(q)
+
+
+#: A number in a message (the reason of a refusal without its counts).
+_NUMBER = re.compile(r'[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?')
 
 
 def _non_finite(value: Any) -> bool:
