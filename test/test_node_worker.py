@@ -1156,10 +1156,18 @@ def test_a_cloud_stamped_zero_is_registered_when_frame_ages_are_checked(make_nod
     until(lambda: node._prepared is not None, 'the map')
     cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
     node._on_cloud(cloud)   # stamped 0
-    until(lambda: node._counters['frames_processed'] >= 1, 'the frame', timeout=120.0)
+    # The count goes up before the frame's status is set: both waited for.
+    until(lambda: node._counters['frames_processed'] >= 1 and node._last_status is not None
+          and node._last_status.message.split(':')[0] in ('accepted', 'rejected'),
+          'the frame', timeout=120.0)
     assert node._counters['frames_skipped'] == 0
-    assert node._last_status.message.split(':')[0] in ('accepted', 'rejected')
     assert 'input_age_s' not in _status_values(node)
+
+
+def _refusal_said(node: RegistrarNode) -> bool:
+    """Whether the map refusal last noted is in the status (set after its log line)."""
+    refusal = node._map_refusal
+    return refusal is not None and node._last_status.message.startswith(f'map refused: {refusal}')
 
 
 def test_a_map_refused_again_and_again_is_logged_throttled(make_node, map_points, capfd):
@@ -1171,14 +1179,13 @@ def test_a_map_refused_again_and_again_is_logged_throttled(make_node, map_points
         msg.header.frame_id = 'odom'
         node._map_refusal = None
         node._on_map(msg)
-        until(lambda: node._map_refusal is not None, f'the refusal of map {sec}')
-        assert 'map refused' in node._last_status.message
+        until(lambda: _refusal_said(node), f'the refusal of map {sec}')
     assert capfd.readouterr().err.count('map refused') == 1
     # The same reason with other counts (each scan of a calibration is a map of its own): one
     # line too.
     for sec, count in ((4, 5), (5, 6), (6, 7)):
         node._map_refusal = None
         node._on_map(map_msg(map_points[:count], sec=sec))
-        until(lambda: node._map_refusal is not None, f'the refusal of map {sec}')
+        until(lambda: _refusal_said(node), f'the refusal of map {sec}')
     err = capfd.readouterr().err
     assert err.count('map refused') == 1 and '5 ' in err
