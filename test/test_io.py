@@ -730,6 +730,11 @@ def test_text_cloud_with_decimal_commas_byte_order_mark_and_empty_cells(tmp_path
         path.write_text(f'x{sep}y{sep}z\n1,5{sep}2,5{sep}3,5\n-4,25{sep}5{sep}6,125e1\n')
         np.testing.assert_array_equal(read_point_cloud(path),
                                       [[1.5, 2.5, 3.5], [-4.25, 5, 61.25]])
+    # A whole number among them, or an index column before them, was not recognised.
+    for text, row in (('1,5 2 3,5\n', [1.5, 2, 3.5]), ('1 0,5 2,5 3,5\n', [1, 0.5, 2.5]),
+                      ('7\t8\t0,25\n', [7, 8, 0.25])):
+        path.write_text(text)
+        np.testing.assert_array_equal(read_point_cloud(path)[0], row)
     path.write_text('1,5 2,5 3,5\n4.5 5.5 6.5\n')
     with pytest.raises(InputError, match='line 1 .*decimal commas.*cannot tell'):
         read_point_cloud(path)

@@ -40,10 +40,12 @@ _TRAILING_SEPARATORS = re.compile(rb'[,;][,; \t]*$', re.M)
 #: A separator right after another one, or at the start of a line: an empty cell.
 _INNER_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
 _LEADING_EMPTY_CELL = re.compile(rb'^[ \t]*[,;]', re.M)
-#: A line that starts with two blank-separated numbers written with a decimal comma (1,5 2,5):
-#: a tab- or space-separated export of a locale that writes 1,5.
+#: A number written with a decimal comma (1,5) that blanks separate from another value on its
+#: line (before or after it): a tab- or space-separated export of a locale that writes 1,5.
+_DECIMAL_COMMA = rb'[-+]?\d*,\d+(?:[eE][-+]?\d+)?'
 _BLANK_DECIMAL_COMMAS = re.compile(
-    rb'^[ \t]*[-+]?\d*,\d+(?:[eE][-+]?\d+)?[ \t]+[-+]?\d*,\d', re.M)
+    rb'(?:^|[ \t])' + _DECIMAL_COMMA + rb'(?=[ \t]+[^\s,;])'
+    rb'|[^\s,;][ \t]+' + _DECIMAL_COMMA + rb'[ \t]*$', re.M)
 
 
 def write_text_whole(path: str | os.PathLike, text: str) -> None:
@@ -221,7 +223,7 @@ def _tokenised_rows(path: str, raw: bytes) -> list[list[bytes]]:
     """Split text into rows of tokens: ``#`` starts a comment, commas and semicolons separate;
     on a line separated by semicolons, a comma is a decimal comma (a spreadsheet export of a
     locale that writes 1,5), and so is every comma of a file without semicolons whose values
-    are separated by blanks and a line of which starts with two numbers written so. Separators
+    are separated by blanks where a number written so stands between blanks. Separators
     at the end of a line (empty trailing cells) and a leading UTF-8 byte-order mark are dropped.
 
     :raises InputError: an empty cell at the start of a line or between two separators (it
