@@ -81,7 +81,9 @@ def test_bench_seeds_and_voxels_must_not_repeat():
 def test_seed_sets_are_labelled_by_what_saw_them():
     from cross_pcr_ros.evaluation.bench import DEFAULT_SEEDS, seed_split_label
 
-    assert seed_split_label(DEFAULT_SEEDS) == 'test seeds'
+    # Decisions have followed the default seeds too since they became the default.
+    assert seed_split_label(DEFAULT_SEEDS) == 'test seeds that earlier decisions saw'
+    assert seed_split_label(range(1040, 1060)) == 'test seeds'
     assert seed_split_label(calibration.SEEDS) == 'test seeds that earlier decisions saw'
     assert seed_split_label(range(0, 60)) == 'tuning seeds'
     assert seed_split_label([1500]) == 'seeds of no split'

@@ -161,7 +161,8 @@ DEFAULT_ROTATIONS = 3
 QUICK_ROTATIONS = 1
 #: Seeds of the synthetic datasets' test split (the tuning seeds lie below it, the training
 #: seeds far above). The default set, 1020-1039, had been looked at by no decision when it
-#: became the default; 1000-1019, the default before, had informed some (README, Results).
+#: became the default; 1000-1019, the default before, had informed some (README, Results), and
+#: two decisions have followed 1020-1039 since (README, Which seeds).
 TEST_SPLIT = tuple(range(1000, 1100))
 DEFAULT_SEEDS = tuple(range(1020, 1040))
 #: The quick mode's smoke-test subset.
@@ -169,8 +170,8 @@ QUICK_SEEDS = tuple(range(1000, 1002))
 
 
 #: Test seeds that earlier benchmark runs reported on and some decisions then followed (README,
-#: Which seeds): not clean held-out seeds.
-SEEN_TEST_SEEDS = range(1000, 1020)
+#: Which seeds): not clean held-out seeds. 1040 and up are unseen.
+SEEN_TEST_SEEDS = range(1000, 1040)
 
 
 def seed_split_label(seeds: Sequence[int]) -> str:
@@ -1536,7 +1537,10 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'- data: `{settings["data"]}`' if settings['data'] else '- data: not used',
         f'- synthetic seeds: {_seed_text(seeds)} ({len(seeds)} seeds'
         + (f' of the test split {_seed_text(TEST_SPLIT)}, apart from the tuning seeds below it '
-           'and the training seeds above it' if set(seeds) <= set(TEST_SPLIT) else
+           'and the training seeds above it'
+           + (f'; {seed_split_label(seeds)}: not clean held-out figures (README, Which seeds)'
+              if any(s in SEEN_TEST_SEEDS for s in seeds) else '')
+           if set(seeds) <= set(TEST_SPLIT) else
            ', not all of them in the test split '
            f'{_seed_text(TEST_SPLIT)}: not held-out figures')
         + f'), {settings["synthetic_beams"]}-beam LiDAR maps'
