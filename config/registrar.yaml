@@ -244,8 +244,8 @@
       # Largest accepted angle between the gravity given, mapped by the answer, and the target's
       # (the IMU's error plus the refinement's freedom); it also bounds how far the answer refined
       # without gravity turns from the gravity given (info free_tilt_deg): beyond it, where that
-      # answer fits at least as well as the one held upright, the answer is rejected as gravity.
-      # [deg] Range [0.1, 90].
+      # answer fits better than the one held upright (a tie is no evidence), the answer is rejected
+      # as gravity. [deg] Range [0.1, 90].
       tolerance: 5.0
       # With a source_height (a camera at a known height on a ground robot): largest accepted
       # difference between it and the answer's height of the source origin along the target's up;

@@ -78,6 +78,14 @@ def test_ros_parameter_files_merge_wildcard_and_node_sections(tmp_path):
                     'other:\n  ros__parameters:\n    seed: 2\n')
     with pytest.raises(ConfigError, match='several nodes'):
         RegistrarConfig.from_yaml(path)
+    # Another node's section alone was read as the registrar's, and the registrar's own
+    # wildcard section dropped.
+    for text in ('camera_driver:\n  ros__parameters:\n    sparse.top_k: 7\n',
+                 '/ns/camera_driver:\n  ros__parameters:\n    sparse.top_k: 7\n'
+                 '/**/registrar:\n  ros__parameters:\n    sparse.num_keys: 50\n'):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match='camera_driver, not of the registrar'):
+            RegistrarConfig.from_yaml(path)
 
 
 def test_ros_parameter_files_may_set_rclpy_parameters_for_every_node(tmp_path):

@@ -521,6 +521,8 @@ def test_a_config_built_directly_is_checked_as_a_file_is():
     prepared = capped.prepare(cloud)
     assert not other.can_use(prepared) and capped.can_use(prepared)
     assert not np.array_equal(other.prepare(cloud).dense, prepared.dense)
+    # An array is no prepared cloud: asked, not raised (it raised AttributeError).
+    assert not capped.can_use(cloud) and not capped.can_use(None)
 
 
 def test_numpy_numbers_are_config_values():

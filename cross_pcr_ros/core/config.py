@@ -375,8 +375,8 @@ class GravityConfig:
         5.0, 'Largest accepted angle between the gravity given, mapped by the answer, and the '
         "target's (the IMU's error plus the refinement's freedom); it also bounds how far the "
         "answer refined without gravity turns from the gravity given (info free_tilt_deg): "
-        "beyond it, where that answer fits at least as well as the one held upright, the "
-        "answer is rejected as gravity.", unit='deg', low=0.1, high=90.0)
+        "beyond it, where that answer fits better than the one held upright (a tie is no "
+        "evidence), the answer is rejected as gravity.", unit='deg', low=0.1, high=90.0)
     height_tolerance: float = param(
         0.1, 'With a source_height (a camera at a known height on a ground robot): largest '
         "accepted difference between it and the answer's height of the source origin along "
@@ -697,6 +697,12 @@ def _merged_ros_parameters(path: Path, sections: list[tuple[str, Any]]) -> dict[
         raise ConfigError(f'{path} holds the parameters of several nodes ({", ".join(named)}): '
                           'keep only those of the registrar (wildcard sections such as /** '
                           'may stay)')
+    if named and named[0].rstrip('/').rsplit('/', 1)[-1] != NODE_NAME:
+        # Another node's section (a camera driver's): applied, it would set the registrar's
+        # keys from it and drop the registrar's own wildcard sections.
+        raise ConfigError(f'{path} holds the parameters of the node {named[0]}, not of the '
+                          f'{NODE_NAME}: name its section {NODE_NAME} (or <namespace>/'
+                          f'{NODE_NAME}, or /**)')
     # The node is the one section named; a file of wildcards alone, the registrar without a
     # namespace (/**/other_node and /*/registrar are then another node's).
     node = named[0] if named else '/' + NODE_NAME

@@ -1413,6 +1413,8 @@ class Registrar:
     def can_use(self, cloud: PreparedCloud) -> bool:
         """Whether ``cloud`` was prepared with this registrar's voxel, backend and other
         preparation settings, so that :meth:`register` takes it as it is."""
+        if not isinstance(cloud, PreparedCloud):
+            return False   # an array (or anything else) is no prepared cloud
         try:
             self._check_prepared(cloud, 'cloud')
         except InputError:

@@ -90,8 +90,7 @@ class RegistrationResult:
         ``free_tilt_deg`` (the tilt of the answer refined without it: how far the clouds alone
         turn it from the gravity given, which the ``gravity`` check reads, where that tilt
         passes ``gravity.tolerance`` with ``free_fitness`` and ``upright_fitness``, the fitness
-        of the free and of the upright refinement: the tilt counts only where it fits at least as
-        well),
+        of the free and of the upright refinement: the tilt counts only where it fits better),
         with ``gravity.check_sign``, for an accepted global answer, ``negated_fitness`` and
         ``negated_accepted`` (what the gravity negated gave; ``negated_error`` where that
         registration failed), given a height
