@@ -197,6 +197,11 @@ def test_constant_velocity_prior_is_the_motion_continued_or_none():
     turn = np.eye(4)
     turn[:3, :3] = Rotation.from_euler('z', 40.0, degrees=True).as_matrix()
     assert predict([(10.0, np.eye(4)), (10.5, turn)], 11.0) is None  # a 40 deg step
+    # Poses 0.1 s apart carried 0.9 s on (nine steps): their noise, not the motion, would
+    # decide; up to twice the step is still carried.
+    near = [(10.4, np.eye(4)), (10.5, step)]
+    assert predict(near, 11.4) is None
+    assert predict(near, 10.7) is not None
 
 
 def test_align_vectors_is_exact_for_nearly_opposite_directions():

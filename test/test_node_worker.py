@@ -1189,3 +1189,32 @@ def test_a_map_refused_again_and_again_is_logged_throttled(make_node, map_points
         until(lambda: _refusal_said(node), f'the refusal of map {sec}')
     err = capfd.readouterr().err
     assert err.count('map refused') == 1 and '5 ' in err
+
+
+def test_the_map_crop_is_centred_where_the_frame_lands_not_on_the_camera(make_node):
+    """A depth camera's points lie ahead of it: the crop was centred on the camera, spending
+    half its sphere behind it, and a crop reused a little further on missed the far part of
+    the frame. It is centred on the prior applied to the frame's median point."""
+    rng = np.random.default_rng(4)
+    world = rng.uniform([-20.0, -20.0, 0.0], [20.0, 20.0, 3.0], size=(200_000, 3))
+    node = make_node(**{'ros.map_crop_radius': 2.0})
+    node._on_map(map_msg(world.astype(np.float32)))
+    until(lambda: node._prepared is not None, 'the map')
+    # The camera at (5, 0, 1) looking along the map's +x (its optical z), the frame 3 m ahead.
+    prior = np.eye(4)
+    prior[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    prior[:3, 3] = [5.0, 0.0, 1.0]
+    frame = rng.uniform([-1.0, -1.0, 2.0], [1.0, 1.0, 4.0], size=(5000, 3)).astype(np.float32)
+    values = {}
+    crop = node._map_crop(prior, 2.0, values, frame)
+    np.testing.assert_allclose(values['map_crop_centre'], [8.0, 0.0, 1.0], atol=0.1)
+    points = crop.levels[0].astype(np.float64) + crop.origin
+    assert np.linalg.norm(points.mean(axis=0)[:2] - [8.0, 0.0]) < 0.3
+    # Where the frame lands, the crop holds the map (the camera's own spot is 3 m away).
+    landed = frame @ prior[:3, :3].T + prior[:3, 3]
+    assert np.linalg.norm(points - landed.mean(axis=0), axis=1).min() < 0.1
+    # Without points (or none finite), the camera's position, as before.
+    node._local_map = None
+    values = {}
+    node._map_crop(prior, 2.0, values, np.full((3, 3), np.nan, np.float32))
+    np.testing.assert_allclose(values['map_crop_centre'], [5.0, 0.0, 1.0])

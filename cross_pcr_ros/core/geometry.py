@@ -310,6 +310,11 @@ def continued_motion(T_a: np.ndarray, T_b: np.ndarray, fraction: float) -> np.nd
     return np.asarray(T_b, dtype=np.float64) @ step
 
 
+#: :func:`constant_velocity_prior` carries the last step at most this many times its own length
+#: ahead: further, the poses' noise outweighs their motion.
+MAX_EXTRAPOLATION = 2.0
+
+
 def constant_velocity_prior(motion, stamp: float, *, max_gap: float, max_rotation_deg: float,
                             max_translation: float) -> np.ndarray | None:
     """A tracked sensor's pose at ``stamp`` [s] from its last two poses, at constant velocity
@@ -322,14 +327,20 @@ def constant_velocity_prior(motion, stamp: float, *, max_gap: float, max_rotatio
     :param max_rotation_deg: largest trusted predicted step from ``T_b`` [deg];
         ``max_translation`` the same [m] (a larger one is likelier a wrong pose than motion).
     :returns: (4, 4) predicted pose, or None where there are fewer than two poses, the stamps
-        are out of order or too far apart, or the step is too large.
+        are out of order or too far apart, ``stamp`` lies more than :data:`MAX_EXTRAPOLATION`
+        times their gap after the later one, or the step is too large.
     """
     if len(motion) < 2:
         return None
     (t_a, T_a), (t_b, T_b) = motion[-2:]
     if not (0.0 < t_b - t_a <= max_gap and 0.0 < stamp - t_b <= max_gap):
         return None
-    predicted = continued_motion(T_a, T_b, (stamp - t_b) / (t_b - t_a))
+    fraction = (stamp - t_b) / (t_b - t_a)
+    if fraction > MAX_EXTRAPOLATION:
+        # Two poses 0.1 s apart carried 10 times further: their noise (a degree, a few
+        # centimetres each) becomes a step of 17 deg and 0.4 m.
+        return None
+    predicted = continued_motion(T_a, T_b, fraction)
     rot, trans = relative_motion(T_b, predicted)
     if rot > max_rotation_deg or trans > max_translation:
         return None

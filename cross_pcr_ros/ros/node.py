@@ -1078,7 +1078,7 @@ class RegistrarNode(Node):
                     values['prior_source'] = 'constant_velocity'
         target = self._prepared
         if prior is not None and not self._calibrating and s.map_crop_radius > 0:
-            target = self._map_crop(prior, s.map_crop_radius, values)
+            target = self._map_crop(prior, s.map_crop_radius, values, points)
         try:
             result = registrar.register(source, target,
                                               init_T_target_source=prior,
@@ -1109,8 +1109,12 @@ class RegistrarNode(Node):
                             DiagnosticStatus.ERROR, epoch=epoch)
         return result, child, points, colours, recording, epoch, (target, registrar.config)
 
-    def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any]):
-        """The prepared map points within ``radius`` [m] of the prior's camera position: what a
+    def _map_crop(self, prior: np.ndarray, radius: float, values: dict[str, Any],
+                  points: np.ndarray | None = None):
+        """The prepared map points within ``radius`` [m] of where the prior puts the middle of
+        the frame's ``points`` (N, 3) (their median; the camera's position without them): a
+        depth camera's points lie ahead of it, and a crop about the camera spent half its
+        sphere behind it and missed the far part of the frame once reused further on. What a
         building-scale map looks like near the camera, at full detail, instead of the whole map
         thinned to its dense cap. Where the crop holds too few points (a prior off the map), the
         whole map, so that the frame is still registered and a wrong prior is rejected, counted
@@ -1131,7 +1135,9 @@ class RegistrarNode(Node):
                 local = self._local_map = LocalMap(self._map_index, self._registrar,
                                                    radius=radius)
             misses = local.num_prepared
-            target = local.around(prior[:3, 3])
+            centre = prior[:3, 3] + prior[:3, :3] @ _frame_middle(points)
+            values['map_crop_centre'] = centre.round(3)
+            target = local.around(centre)
         except CrossPCRError as exc:   # no crop there, or a map the index refuses
             values['map_crop'] = f'none, the whole map: {exc}'
             self._log_rejection('map crop', f'no map crop around the prior, the whole map is '
@@ -1437,6 +1443,16 @@ def _quaternion(T: np.ndarray) -> np.ndarray:
 
 #: A number in a message (the reason of a refusal without its counts).
 _NUMBER = re.compile(r'[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?')
+
+
+def _frame_middle(points: np.ndarray | None) -> np.ndarray:
+    """(3,) float64 median of a frame's finite points, in its own frame (an even subset of at
+    most about 20 000); the origin when there are none."""
+    if points is None or len(points) == 0:
+        return np.zeros(3)
+    subset = np.asarray(points[::max(1, len(points) // 20_000)], dtype=np.float64)
+    subset = subset[np.isfinite(subset).all(axis=1)]
+    return np.median(subset, axis=0) if len(subset) else np.zeros(3)
 
 
 def _non_finite(value: Any) -> bool:

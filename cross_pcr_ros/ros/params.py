@@ -116,12 +116,13 @@ class NodeSettings:
         high=3600.0)
     map_crop_radius: float = param(
         0.0, 'localize: with a prior (the last accepted pose or ~/initial_guess), register '
-        'against the map points within this radius of the camera instead of the whole map, '
-        'which is thinned to pyramid.max_dense_points: a building-scale map keeps its detail '
-        "where the camera is. The camera's useful range plus the prior's uncertainty (e.g. 8 "
-        'for a depth camera). The crop is prepared again once the prior has moved a quarter of '
-        'the radius; without a prior, or where the crop holds too few points, the whole map is '
-        'used. 0 = always the whole map.',
+        'against the map points within this radius of where the prior puts the middle of the '
+        'frame (its median point) instead of the whole map, which is thinned to '
+        'pyramid.max_dense_points: a building-scale map keeps its detail where the camera '
+        "looks. The frame's extent about its middle plus the prior's uncertainty, and a third "
+        'more (e.g. 5 for a depth camera seeing 6 m). The crop is prepared again once its '
+        'centre has moved a quarter of the radius; without a prior, or where the crop holds too '
+        'few points, the whole map is used. 0 = always the whole map.',
         unit='m', low=0.0, high=100_000.0)
     reset_prior_after_rejects: int = param(
         3, 'Forget the prior after this many consecutive rejections (global relocalisation); '
