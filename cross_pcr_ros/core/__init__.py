@@ -14,10 +14,12 @@ Staged use (prepare the map once, register many frames)::
     for frame in frames:
         result = registrar.register(frame, map_cloud)
 
-Large maps (millions of points): crop around the pose guess with :class:`LocalMap`::
+Large maps (millions of points): crop around where the pose guess puts the frame with
+:class:`LocalMap`::
 
-    local = LocalMap(map_points, registrar, radius=8.0)
-    result = registrar.register(frame, local.around(guess[:3, 3]), init_T_target_source=guess)
+    local = LocalMap(map_points, registrar, radius=5.0)
+    middle = guess[:3, :3] @ np.median(frame, axis=0) + guess[:3, 3]
+    result = registrar.register(frame, local.around(middle), init_T_target_source=guess)
 """
 
 from .config import RegistrarConfig

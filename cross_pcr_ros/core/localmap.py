@@ -10,10 +10,11 @@ spherical crop costs time proportional to the points near the query, not to the 
 
 Typical use::
 
-    local = LocalMap(map_points, registrar, radius=8.0)
+    local = LocalMap(map_points, registrar, radius=5.0)
     for frame, guess in frames:
-        result = registrar.register(frame, local.around(guess[:3, 3]),
-                                    init_T_target_source=guess)
+        # Where the guess puts the frame (a depth camera's points lie ahead of it).
+        middle = guess[:3, :3] @ np.median(frame, axis=0) + guess[:3, 3]
+        result = registrar.register(frame, local.around(middle), init_T_target_source=guess)
 """
 
 from __future__ import annotations
@@ -173,10 +174,12 @@ class LocalMap:
 
     :param points: (N, 3+) map points [m], or a :class:`MapIndex`.
     :param registrar: the :class:`~cross_pcr_ros.core.Registrar` that prepares the crops.
-    :param radius: crop radius [m]: the sensor's useful range plus the pose uncertainty.
+    :param radius: crop radius [m] about the centre asked for: with the frame's middle as the
+        centre (where the guess puts the frame's median point), the frame's extent about it
+        plus the pose uncertainty; with the sensor's position, its whole useful range.
     :param reuse_distance: the cached crop is reused while the query centre stays within this
         distance [m] of the crop's centre; default a quarter of ``radius``, and less than it
-        (the radius should cover the sensor's range plus this distance).
+        (the radius should cover this distance too).
     :param descriptors: prepare each crop's descriptors at once; False (default) = its geometry
         only, described by the first registration that runs the feature chain on it (a tracked
         frame, ``prior.mode: track``, needs none: a crop change then costs a fraction of the
