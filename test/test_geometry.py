@@ -202,6 +202,8 @@ def test_constant_velocity_prior_is_the_motion_continued_or_none():
     near = [(10.4, np.eye(4)), (10.5, step)]
     assert predict(near, 11.4) is None
     assert predict(near, 10.7) is not None
+    # A frame skipped at 3 Hz: twice the step, whatever the rounding of the stamps.
+    assert predict([(0.0, np.eye(4)), (1 / 3, step)], 3 / 3) is not None
 
 
 def test_align_vectors_is_exact_for_nearly_opposite_directions():

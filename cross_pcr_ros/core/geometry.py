@@ -336,7 +336,9 @@ def constant_velocity_prior(motion, stamp: float, *, max_gap: float, max_rotatio
     if not (0.0 < t_b - t_a <= max_gap and 0.0 < stamp - t_b <= max_gap):
         return None
     fraction = (stamp - t_b) / (t_b - t_a)
-    if fraction > MAX_EXTRAPOLATION:
+    # Within rounding of the cap: a frame skipped at a fixed rate (stamps k / 3 s) is twice
+    # the step to the bit only on paper.
+    if fraction > MAX_EXTRAPOLATION * (1.0 + 1e-9):
         # Two poses 0.1 s apart carried 10 times further: their noise (a degree, a few
         # centimetres each) becomes a step of 17 deg and 0.4 m.
         return None
