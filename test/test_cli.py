@@ -989,25 +989,19 @@ def test_calibrate_with_the_nodes_parameter_file_restricts_as_the_node_does(caps
 
     monkeypatch.setattr(cross_pcr_ros.core, 'Registrar', spy)
     folder, sources, targets, _ = rig
-    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
-                        folder / 'cad.txt', '--config', REPO / 'config' / 'registrar.yaml',
-                        '--min-samples', 1, '--output', folder / 'node.yaml')
-    assert code == 0, err
     # A plain config file that sets track is a choice, kept (as the node keeps one).
     plain = folder / 'track.yaml'
     plain.write_text('prior:\n  mode: track\n')
-    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
-                        folder / 'cad.txt', '--config', plain, '--min-samples', 1,
-                        '--output', folder / 'plain.yaml')
-    assert code == 0, err
     # A ROS parameter file of one's own that leaves the prior out chooses none (it was read
     # as the library's prior.mode seed, which differs from the node's track: kept).
     own = folder / 'own_ros.yaml'
     own.write_text('/**:\n  ros__parameters:\n    pyramid:\n      voxel_size: 0.05\n')
-    code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
-                        folder / 'cad.txt', '--config', own, '--min-samples', 1,
-                        '--output', folder / 'own.yaml')
-    assert code == 0, err
+    for name, config in (('node', REPO / 'config' / 'registrar.yaml'), ('plain', plain),
+                         ('own', own)):
+        code, _, err = _run(capsys, 'calibrate', sources[0], '-t', targets[0], '--init',
+                            folder / 'cad.txt', '--config', config, '--min-samples', 1,
+                            '--output', folder / f'{name}.yaml')
+        assert code == 0, err
     assert seen == ['restrict', 'track', 'restrict']
 
 
