@@ -1029,3 +1029,26 @@ def test_an_undefined_normal_weighs_nothing_in_any_channel():
     np.testing.assert_allclose(channels.weights(normals),
                                [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0.5, 0.5]],
                                atol=1e-12)
+
+
+@pytest.mark.parametrize('shape, size', [((15, 15, 9), (48, 44, 27)), ((7, 5, 3), (7, 5, 3)),
+                                         ((4, 9, 2), (25, 16, 11))])
+def test_the_pruned_forward_transform_is_rfftn_to_the_bit(shape, size):
+    from scipy import fft
+    grid = np.random.default_rng(1).random(shape).astype(np.float32)
+    assert np.array_equal(correlative_module._padded_rfftn(grid, list(size)),
+                          fft.rfftn(grid, size))
+
+
+def test_the_search_gives_what_it_gave_with_scipys_padded_transform(monkeypatch):
+    from scipy import fft
+    rng = np.random.default_rng(2)
+    target = asymmetric_corner(rng)
+    source = transform_points(pose(30, [0.4, -0.2, 0.1]), target[::7])
+    up = np.array([0.0, 0.0, 1.0])
+    poses, scores = yaw_translation_search(source, target, up=up, cell=0.2, yaw_steps=12)
+    monkeypatch.setattr(correlative_module, '_padded_rfftn',
+                        lambda grid, size: fft.rfftn(grid, size))
+    ref_poses, ref_scores = yaw_translation_search(source, target, up=up, cell=0.2,
+                                                   yaw_steps=12)
+    assert np.array_equal(poses, ref_poses) and np.array_equal(scores, ref_scores)

@@ -180,7 +180,10 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         for w, field_hat in zip(source_weights, field_hats):
             counts = np.zeros(tuple(n_a), dtype=np.float32)
             np.add.at(counts, idx, w)
-            product = product + np.conj(fft.rfftn(counts, size, workers=WORKERS)) * field_hat
+            spectrum = _padded_rfftn(counts, size)
+            np.conjugate(spectrum, out=spectrum)
+            spectrum *= field_hat
+            product = product + spectrum
         # The transform is linear: one inverse for the sum of the channels.
         corr = fft.irfftn(product, size, workers=WORKERS)
         if allowed_z is not None:
@@ -189,15 +192,15 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
         m = min(8 * peaks_per_yaw, flat.size)  # a tiny grid has fewer cells than that
         best = np.argpartition(flat, -m)[-m:]
         best = best[np.argsort(-flat[best])]
+        # Shifts past the grid's end wrap around: they are the negative ones (the peaks are
+        # kept apart by their shifts, so -1 and 0 are neighbours).
+        d = np.stack(np.unravel_index(best, corr.shape), axis=1)
+        shifts = np.where(d > np.asarray(size) - n_a, d - np.asarray(size), d)
         kept: list[np.ndarray] = []
-        for f in best:
+        for f, shift in zip(best, shifts):
             if not np.isfinite(flat[f]):
                 break
-            d = np.array(np.unravel_index(f, corr.shape))
-            # Shifts past the grid's end wrap around: they are the negative ones (the peaks
-            # are kept apart by their shifts, so -1 and 0 are neighbours).
-            shift = np.where(d > np.asarray(size) - n_a, d - np.asarray(size), d)
-            if any(np.abs(shift - e).max() < min_gap for e in kept):
+            if kept and (np.abs(np.asarray(kept) - shift).max(axis=1) < min_gap).any():
                 continue
             kept.append(shift)
             t = b_lo + shift * cell - a_lo  # a source cell i lands on target cell i + shift
@@ -218,6 +221,16 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
     poses_arr, scores_arr = np.stack(poses), np.asarray(scores)
     order = np.argsort(-scores_arr, kind='stable')
     return poses_arr[order], scores_arr[order]
+
+
+def _padded_rfftn(grid: np.ndarray, size: list[int]) -> np.ndarray:
+    """``scipy.fft.rfftn(grid, size)`` of a (X, Y, Z) grid zero-padded to ``size`` (3,),
+    to the same bits, in a quarter of the time for a source grid a third of ``size`` across:
+    each axis is transformed only over the rows that can hold a non-zero value, in the order
+    that ``rfftn`` takes the axes (the last one first, then the first, then the second)."""
+    spectrum = fft.rfft(grid, size[2], axis=2, workers=WORKERS)
+    spectrum = fft.fft(spectrum, size[0], axis=0, workers=WORKERS, overwrite_x=True)
+    return fft.fft(spectrum, size[1], axis=1, workers=WORKERS, overwrite_x=True)
 
 
 class _Channels:
