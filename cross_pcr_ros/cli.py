@@ -323,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help='map sizes (default 100000,...,10000000)')
     scale.add_argument('--repeats', type=int, default=3, help='runs per size (median)')
     scale.add_argument('--crop-radius', type=_positive_float, default=None, metavar='M',
-                       help='crop radius around the guess [m] (default 6)')
+                       help="crop radius [m] about where the guess puts the frame's median "
+                            'point (default 6)')
     scale.add_argument('--backends', metavar='NAME,...', default='learned',
                        help='other feature backends also timed on the largest source, each with '
                             'the map prepared by it (default learned; "" for none)')

@@ -47,6 +47,18 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     assert crops['map_crop_track']['extra']['crop_points'] == \
         crops['map_crop']['extra']['crop_points'] > 0
     assert crops['map_crop_track']['accepted'] == 1
+    # The crop is centred where the guess puts the frame's median point, as the node centres
+    # it (not at the camera: a depth frame lies ahead of it), counted here by brute force.
+    from cross_pcr_ros.data.synthetic import make_well_posed_pair
+    pair = make_well_posed_pair(scaling.DEFAULT_SEED)
+    guess = scaling._perturbed(pair.T_target_source, rotation_deg=10.0, translation=0.2,
+                               seed=scaling.DEFAULT_SEED)
+    middle = guess[:3, :3] @ np.median(pair.source, axis=0) + guess[:3, 3]
+    big = scaling._tiled_map(pair.target, 100_000).astype(np.float64)
+    inside = np.linalg.norm(big - middle, axis=1) <= scaling.DEFAULT_CROP_RADIUS
+    assert crops['map_crop']['extra']['crop_points'] == pytest.approx(inside.sum(), abs=5)
+    at_camera = np.linalg.norm(big - guess[:3, 3], axis=1) <= scaling.DEFAULT_CROP_RADIUS
+    assert at_camera.sum() != inside.sum()
     assert '## Map size, cropped around the guess, tracking' in \
         (tmp_path / 'scaling.md').read_text()
     # The learned backend on the largest source (without torch it is reported as not

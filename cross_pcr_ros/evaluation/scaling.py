@@ -28,7 +28,8 @@ map size
     a map of 100k ... 10M points made of copies of one room's 16-beam LiDAR map laid out on a
     grid (a building of identical rooms: only the guess tells them apart). Two ways:
     ``crop`` builds a :class:`~cross_pcr_ros.core.MapIndex` once (reported separately) and per
-    frame crops a sphere of ``crop_radius`` around the guess, prepares the crop and registers;
+    frame crops a sphere of ``crop_radius`` around where the guess puts the frame's median point
+    (as the node does), prepares the crop and registers;
     ``crop_track`` does the same with ``prior.mode=track`` (the node's default): a crop is
     prepared without its descriptors (:class:`~cross_pcr_ros.core.LocalMap`), which a tracked
     frame does not need, so a crop change costs less there;
@@ -70,7 +71,8 @@ SOURCE_SIZES = (5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 300_000)
 MAP_SIZES = (100_000, 300_000, 1_000_000, 3_000_000, 10_000_000)
 #: Largest map prepared whole per frame (beyond it only the cropped variant runs).
 DEFAULT_WHOLE_LIMIT = 10_000_000
-#: Crop radius around the guess [m]: about the range of an indoor depth camera.
+#: Crop radius [m] about where the guess puts the frame's median point: the frame's extent about
+#: it (an indoor depth camera's range) and the guess's error.
 DEFAULT_CROP_RADIUS = 6.0
 #: Synthetic seed of the frame and the room, of the test split (it times; it tunes nothing).
 DEFAULT_SEED = 1000
@@ -252,6 +254,8 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
 
     room = pair.target
     tracker = registrar.replace(**{'prior.mode': 'track'})
+    # The crop is centred as the node centres it: where the guess puts the frame's middle.
+    middle = guess[:3, :3] @ np.median(frame, axis=0) + guess[:3, 3]
     for size in map_sizes:
         big = _tiled_map(room, int(size))
         start = time.perf_counter()
@@ -263,8 +267,8 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
             # A fresh LocalMap per frame: the crop is prepared every time (no cache hit).
             local = LocalMap(index, registrar, radius=crop_radius)
             runs.append(_timed(lambda: registrar.register(
-                frame, local.around(guess[:3, 3]), init_T_target_source=guess), gt))
-        crop_points = float(len(index.crop(guess[:3, 3], crop_radius)))
+                frame, local.around(middle), init_T_target_source=guess), gt))
+        crop_points = float(len(index.crop(middle, crop_radius)))
         emit(_point('map_crop', size, runs, extra={'index_build_s': index_s,
                                                    'index_peak_mib': index_mib,
                                                    'crop_points': crop_points}))
@@ -272,7 +276,7 @@ def run_scaling(*, source_sizes: Sequence[int] = SOURCE_SIZES,
         for _ in range(repeats):
             local = LocalMap(index, tracker, radius=crop_radius)
             runs.append(_timed(lambda: tracker.register(
-                frame, local.around(guess[:3, 3]), init_T_target_source=guess), gt))
+                frame, local.around(middle), init_T_target_source=guess), gt))
         emit(_point('map_crop_track', size, runs, extra={'crop_points': crop_points}))
         if size <= whole_limit:
             runs = [_timed(lambda: registrar.register(frame, big, init_T_target_source=guess),
@@ -403,7 +407,8 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
         f'{s["repeats"]} repeats per size, medians (a whole map beyond 1,000,000 points '
         'once)',
         f'- maps: copies of one room\'s 16-beam LiDAR map ({s["room_map_points"]} points) on a '
-        f'grid; crop radius {s["crop_radius_m"]} m around the guess', '',
+        f'grid; crop radius {s["crop_radius_m"]} m about where the guess puts the frame\'s median '
+        'point', '',
     ]
     if plot:
         lines += [f'![latency and memory against input size]({plot})', '']
