@@ -175,11 +175,30 @@ def test_float64_coordinates():
     np.testing.assert_array_equal(read_fields(msg, ['x'])['x'], xyz64[:, 0])
 
 
-def test_float64_beyond_float32_range_is_dropped():
-    xyz64 = np.array([[1e300, 0, 0], [1, 2, 3]], dtype=np.float64)
+def test_float64_beyond_float32_range_is_kept_at_its_extreme_as_a_marker():
+    """A finite FLOAT64 marker (1e300, DBL_MAX) comes back at float32's extreme, as an FLT_MAX
+    marker does, so that the registrar refuses or range-gates both alike (as it does for
+    float64 arrays); infinite and NaN values are still no points."""
+    top = np.finfo(np.float32).max
+    xyz64 = np.array([[1e300, 0, 0], [1, 2, 3], [0, -np.finfo(np.float64).max, 1],
+                      [np.inf, 0, 0], [np.nan, 1, 1]], dtype=np.float64)
     dtype = {'names': ['x', 'y', 'z'], 'formats': ['<f8'] * 3}
     np.testing.assert_array_equal(pointcloud2_to_xyz(make_cloud(structured(xyz64, dtype=dtype))),
-                                  [[1, 2, 3]])
+                                  np.array([[top, 0, 0], [1, 2, 3], [0, -top, 1]], np.float32))
+    flt_max = make_cloud(structured(np.array([[top, 0, 0], [1, 2, 3]], np.float32),
+                                    dtype={'names': ['x', 'y', 'z'], 'formats': ['<f4'] * 3}))
+    np.testing.assert_array_equal(pointcloud2_to_xyz(flt_max), [[top, 0, 0], [1, 2, 3]])
+
+
+def test_int32_utm_coordinates_stay_exact_on_request():
+    """INT32 coordinates far out (a UTM map stored as integers) come back as float64, exact,
+    as FLOAT64 ones do; float32 would round them to half a metre."""
+    xyz = np.array([[500_001, 4_500_003, 7], [500_002, 4_500_011, 9]], dtype=np.int32)
+    msg = make_cloud(structured(xyz, dtype={'names': ['x', 'y', 'z'], 'formats': ['<i4'] * 3}))
+    wide = pointcloud2_to_xyz(msg, large_as_float64=True)
+    assert wide.dtype == np.float64
+    np.testing.assert_array_equal(wide, xyz.astype(np.float64))
+    assert pointcloud2_to_xyz(msg).dtype == np.float32            # the default, as before
 
 
 def test_integer_coordinates():
@@ -263,6 +282,11 @@ def test_nan_only_and_empty_clouds():
     bare.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
                    for i, n in enumerate('xyz')]
     assert pointcloud2_to_xyz(bare).shape == (0, 3)
+    # No point but data: malformed, not an empty cloud (a row_step that holds no point).
+    stray = PointCloud2(height=2, width=0, point_step=12, row_step=12, fields=bare.fields,
+                        data=bytes(24))
+    with pytest.raises(PointCloud2Error, match='2 x 0 points but carries 24 data bytes'):
+        pointcloud2_to_xyz(stray)
 
 
 # -- malformed ------------------------------------------------------------------------------------
@@ -413,6 +437,17 @@ def test_a_repeated_name_among_the_unwanted_fields_is_left_alone(xyz):
     msg.fields[4].name = 'y'
     with pytest.raises(PointCloud2Error, match="field 'y' twice"):
         pointcloud2_to_xyz(msg)
+
+
+def test_a_valid_rgba_beside_an_unreadable_rgb_gives_the_colours(xyz):
+    packed = np.arange(len(xyz), dtype=np.uint32) * 0x010203
+    arr = structured(xyz, dtype={'names': ['x', 'y', 'z', 'rgb', 'rgba'],
+                                 'formats': ['<f4'] * 3 + ['<f8', '<u4']})
+    arr['rgba'] = packed
+    points, colours = pointcloud2_to_xyz_rgb(make_cloud(arr))
+    np.testing.assert_array_equal(points, xyz)
+    expected = np.stack([(packed >> 16) & 0xFF, (packed >> 8) & 0xFF, packed & 0xFF], axis=1)
+    np.testing.assert_array_equal(colours, expected.astype(np.uint8))
 
 
 @pytest.mark.parametrize('dtype, count', [('<f8', 1), ('u1', 3), ('u1', 4), ('<f4', 2)])

@@ -40,6 +40,8 @@ DATATYPES: dict[int, str] = {
 }
 
 _COLOUR_FIELDS = ('rgb', 'rgba')
+#: Datatypes a packed colour can have (4 bytes, 0xAARRGGBB).
+_PACKED_COLOUR_TYPES = (PointField.FLOAT32, PointField.UINT32, PointField.INT32)
 
 
 class PointCloud2Error(InputError):
@@ -109,7 +111,8 @@ def _points_view(msg: PointCloud2, names: Iterable[str] | None) -> np.ndarray:
     data = msg.data
     size = len(data)
     if height == 0 or width == 0:
-        if size != 0 and size != row_step * height:
+        # No point: no data either (a row_step that holds no point cannot account for any).
+        if size != 0:
             raise PointCloud2Error(
                 f'PointCloud2 is {height} x {width} points but carries {size} data bytes')
         return np.empty((height, width), dtype=fields_dtype(msg, names, check_fit=False))
@@ -164,15 +167,25 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
         if view.dtype.fields[axis][0].shape:
             raise PointCloud2Error(f'PointCloud2 field {axis!r} must have count 1')
     dtype = np.float32
-    wide = [a for a in 'xyz' if view.dtype.fields[a][0].itemsize == 8
-            and view.dtype.fields[a][0].kind == 'f']
-    # Any FLOAT64 axis that reaches far (UTM x and y beside a FLOAT32 z): float32 would round it.
+    kinds = {a: view.dtype.fields[a][0] for a in 'xyz'}
+    # FLOAT64 and 32-bit integer axes hold values float32 would round (an INT32 UTM northing
+    # in millimetres or metres as much as a FLOAT64 one).
+    wide = [a for a, t in kinds.items() if t.itemsize == 8 or (t.kind in 'iu' and t.itemsize >= 4)]
+    # Any such axis that reaches far (UTM x and y beside a FLOAT32 z): float32 would round it.
     if large_as_float64 and any(reaches_far(view[a]) for a in wide):
         dtype = np.float64
     xyz = np.empty(view.shape + (3,), dtype=dtype)
+    top = float(np.finfo(np.float32).max)
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
-            xyz[..., i] = view[axis]
+            values = view[axis]
+            if dtype == np.float32 and kinds[axis].kind == 'f' and kinds[axis].itemsize == 8:
+                # A finite FLOAT64 value past float32's range (a DBL_MAX or 1e300 invalid-point
+                # marker) is kept at float32's extreme, as an FLT_MAX marker is, so that the
+                # registrar's refusal of far points sees it (as it does for float64 arrays)
+                # instead of losing it here as a non-finite point.
+                values = np.where(np.isfinite(values), np.clip(values, -top, top), values)
+            xyz[..., i] = values
     # Column by column: a third of the time of isfinite over (..., 3) and all(axis=-1).
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
     valid = np.isfinite(x)
@@ -190,16 +203,17 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
     """Decode the x, y, z coordinates of a cloud.
 
     Any numeric datatype is accepted for x, y and z (FLOAT64 included) and cast to float32
-    (unless ``large_as_float64`` keeps a UTM map in float64); FLOAT64 values beyond the float32
-    range become non-finite and are dropped.
+    (unless ``large_as_float64`` keeps a UTM map in float64); a finite FLOAT64 value beyond the
+    float32 range (a DBL_MAX invalid-point marker) comes back at float32's extreme, as an FLT_MAX
+    marker does, for the registrar to refuse or range-gate; NaN and infinite ones are dropped.
 
     :param msg: the cloud message.
     :param keep_organized: keep the ``(height, width)`` layout and mark invalid points NaN
         instead of dropping them.
     :param drop_origin: also treat points exactly at (0, 0, 0) as invalid: drivers such as
         Ouster's and Livox's mark a missing return so, and a depth of 0 means no depth.
-    :param large_as_float64: keep the coordinates as float64 when a FLOAT64 one of them (x and
-        y of a UTM map beside a FLOAT32 z, say) reaches beyond
+    :param large_as_float64: keep the coordinates as float64 when a FLOAT64 or 32/64-bit
+        integer one of them (x and y of a UTM map beside a FLOAT32 z, say) reaches beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM, which float32
         would round to 0.5 m); the registrar takes a local origin for them.
     :returns: (N, 3) float32 (float64 under ``large_as_float64``) finite points in
@@ -215,9 +229,12 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
 
 
 def colour_field(msg: PointCloud2) -> str | None:
-    """Name of the packed colour field (``rgb`` or ``rgba``) of ``msg``, or ``None``."""
-    names = {f.name for f in msg.fields}
-    return next((n for n in _COLOUR_FIELDS if n in names), None)
+    """Name of the packed colour field (``rgb`` or ``rgba``) of ``msg``, or ``None``: the first
+    of them in that order that is readable as one (FLOAT32, UINT32 or INT32, count 1), so that
+    an unusable ``rgb`` beside a valid ``rgba`` does not hide the colours."""
+    usable = {f.name for f in msg.fields
+              if f.datatype in _PACKED_COLOUR_TYPES and max(int(f.count), 1) == 1}
+    return next((n for n in _COLOUR_FIELDS if n in usable), None)
 
 
 def pointcloud2_to_xyz_rgb(msg: PointCloud2, *, drop_origin: bool = False,
