@@ -420,7 +420,7 @@ def _organised_nan(camera):
     (_missing_z, 201, 'lacks the field(s) z'),
     (_unknown_type, 202, 'unknown datatype 42'),
     (lambda c: xyz_to_pointcloud2(c[:0], frame_id='camera'), 203, 'empty cloud'),
-    (_organised_nan, 204, 'empty cloud (0 finite points of 3072)'),
+    (_organised_nan, 204, 'empty cloud (0 valid points of 3072: 3072 not finite)'),
     (lambda c: xyz_to_pointcloud2(c[:50], frame_id='camera'), 205, 'fewer than ros.min_points'),
     (lambda c: xyz_to_pointcloud2(c, frame_id='base_link'), 206, "'base_link' is not ros.camera"),
 ])

@@ -188,6 +188,43 @@ def test_a_guess_while_the_map_is_prepared_is_kept_for_it(make_node, map_points)
           and node._prior is None, 'the second map to clear the older guess')
 
 
+def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_node,
+                                                                            map_points, capfd):
+    """With ``ros.map_frame`` empty a new map may come in another frame. A guess that comes
+    while it is prepared passes the check against the old map's frame; once the new map
+    stands, a guess in the old frame is not a pose in the new one: it is ignored."""
+    node = make_node(**{'ros.map_frame': ''})
+    first = map_msg(map_points)
+    first.header.frame_id = 'utm'
+    node._on_map(first)
+    until(lambda: node._prepared is not None, 'the first map')
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    second = map_msg(map_points + np.float32(0.01), sec=2)
+    second.header.frame_id = 'odom'
+    node._on_map(second)
+    assert held.entered.wait(30.0)
+    guess = guess_msg(0.7)
+    guess.header.frame_id = 'utm'   # the map frame the node still has
+    node._on_initial_guess(guess)
+    assert node._prior is not None and node._prior_is_guess
+    held.release()
+    until(lambda: node._map_frame == 'odom' and node._map_job is None, 'the second map')
+    assert node._prior is None and not node._prior_is_guess
+    assert "initial guess ignored: its frame 'utm' is not the map frame 'odom'" in \
+        capfd.readouterr().err
+    # A guess without a frame, while a third map (in 'map') is prepared, stands for it.
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    node._on_map(map_msg(map_points + np.float32(0.02), sec=3))
+    assert held.entered.wait(30.0)
+    guess.header.frame_id = ''
+    node._on_initial_guess(guess)
+    held.release()
+    until(lambda: node._map_frame == 'map' and node._map_job is None, 'the third map')
+    assert node._prior is not None and node._prior[0, 3] == 0.7 and node._prior_is_guess
+
+
 def test_a_guess_for_a_waiting_map_stands_when_that_map_is_sent_again(make_node, map_points):
     """A map server on a timer sends the waiting map again after the user's guess for it: the
     copy is the same map, and the guess stays meant for it."""
@@ -666,6 +703,52 @@ def test_points_at_the_origin_are_dropped_by_the_node(make_node, map_points):
     assert int(values['finite_points']) == len(map_points[::2]), values
 
 
+def _skip_frame(node: RegistrarNode, cloud, sec: int) -> str:
+    """Hand ``cloud`` stamped ``sec`` to the node and wait for it to be skipped; its status."""
+    cloud.header.stamp.sec = sec
+    skipped = node._counters['frames_skipped']
+    node._on_cloud(cloud)
+    until(lambda: node._counters['frames_skipped'] > skipped
+          and node._last_status.message.startswith('skipped'), f'frame {sec} skipped')
+    return node._last_status.message
+
+
+def test_a_cloud_of_no_returns_is_refused_for_what_its_points_are(make_node, map_points):
+    """Points at the origin are finite: a cloud of them is refused as no returns, not as a
+    cloud without finite points (where a user would look for NaNs); the map alike."""
+    node = make_node(**{'ros.camera_frame': 'camera', 'ros.min_points': 50})
+    node._on_map(map_msg(np.zeros((100, 3), np.float32)))
+    until(lambda: 'map refused' in node._last_status.message, 'the refusal')
+    assert 'no valid point (of 100: 100 at the origin (no return))' in \
+        node._last_status.message, node._last_status.message
+    node._on_map(map_msg(map_points, sec=2))
+    until(lambda: node._prepared is not None, 'the map')
+    cloud = np.vstack([np.zeros((90, 3), np.float32), np.full((6, 3), np.nan, np.float32),
+                       map_points[:4]])
+    message = _skip_frame(node, xyz_to_pointcloud2(cloud, frame_id='camera'), 3)
+    assert '4 valid points of 100: 6 not finite, 90 at the origin (no return), fewer than ' \
+        'ros.min_points 50' in message, message
+    message = _skip_frame(node, xyz_to_pointcloud2(cloud[:90], frame_id='camera'), 4)
+    assert 'empty cloud (0 valid points of 90: 90 at the origin (no return))' in message
+
+
+def test_each_kind_of_malformed_cloud_is_logged_within_the_throttle(make_node, capfd):
+    node = make_node(**{'ros.camera_frame': 'camera', 'ros.log_throttle': 60.0})
+    cloud = np.random.default_rng(0).uniform(-1, 1, (200, 3)).astype(np.float32)
+    no_z = xyz_to_pointcloud2(cloud, frame_id='camera')
+    no_z.fields = no_z.fields[:2]
+    short = xyz_to_pointcloud2(cloud, frame_id='camera')
+    short.data = bytes(short.data)[:-12]
+    shorter = xyz_to_pointcloud2(cloud, frame_id='camera')
+    shorter.data = bytes(shorter.data)[:-24]
+    for sec, msg in enumerate([no_z, short, shorter], start=1):
+        _skip_frame(node, msg, sec)
+    err = capfd.readouterr().err
+    assert 'lacks the field(s) z' in err and 'PointCloud2 data has 2388 bytes' in err
+    # The same malformation with other numbers is the same reason: throttled.
+    assert 'PointCloud2 data has 2376 bytes' not in err
+
+
 def test_a_guess_while_a_frame_is_registered_stands_and_the_frame_is_still_published(
         make_node, map_points):
     node = make_node(**{'ros.camera_frame': 'camera'})
@@ -740,7 +823,8 @@ def test_an_all_nan_map_is_refused_with_its_size(make_node):
     node = make_node()
     node._on_map(map_msg(np.full((500, 3), np.nan, np.float32)))
     until(lambda: 'map refused' in node._last_status.message, 'the refusal')
-    assert 'no finite point (of 500)' in node._last_status.message, node._last_status.message
+    assert 'no valid point (of 500: 500 not finite)' in node._last_status.message, \
+        node._last_status.message
     assert node._last_status.level == DiagnosticStatus.ERROR and node._prepared is None
 
 

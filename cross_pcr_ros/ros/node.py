@@ -212,12 +212,14 @@ class _RefusedMap:
 
 
 class _Rejected(Exception):
-    """A frame is skipped: ``kind`` is the throttling key, ``reason`` the full text."""
+    """A frame is skipped: ``kind`` is the status's ``skip_reason`` and, unless ``throttle``
+    names another, the throttling key; ``reason`` the full text."""
 
     def __init__(self, kind: str, reason: str, level: bytes = DiagnosticStatus.WARN, *,
-                 epoch: tuple[int, int] | None = None) -> None:
+                 epoch: tuple[int, int] | None = None, throttle: str | None = None) -> None:
         super().__init__(reason)
         self.kind, self.reason, self.level = kind, reason, level
+        self.throttle = kind if throttle is None else throttle
         #: The prior's (epoch, resets) when the registration itself failed with it; None
         #: when the frame was refused before (it says nothing of the prior).
         self.epoch = epoch
@@ -735,9 +737,10 @@ class RegistrarNode(Node):
                     return
                 points = pointcloud2_to_xyz(payload, drop_origin=True, large_as_float64=True)
                 if len(points) == 0:
-                    # Said here: the core sees only the finite points, and would say 0 of 0.
-                    raise InputError('the map message has no finite point (of '
-                                     f'{int(payload.width) * int(payload.height)})')
+                    # Said here: the core sees only the valid points, and would say 0 of 0.
+                    total = int(payload.width) * int(payload.height)
+                    raise InputError(f'the map message has no valid point (of {total}'
+                                     f'{_invalid_points(payload, 0, total)})')
             decoded = True
             prepared = self._registrar.prepare(points)
         except CrossPCRError as exc:
@@ -769,10 +772,11 @@ class RegistrarNode(Node):
                 self._prior_is_guess = False
                 self._motion.clear()
                 self._consecutive_rejects = 0
-            elif first and self._guess_frame and self._guess_frame != self._map_frame:
-                # A guess sent before any map said which frame it has: in another frame than
-                # this map's, it is ignored as it would have been had the map come first (a
-                # reset since cleared it as the prior, not as the extrinsic's start).
+            elif self._guess_frame and self._guess_frame != self._map_frame:
+                # A guess that came before this map was committed was checked against the map
+                # before it (or against none, before the first map): in another frame than this
+                # map's, it is ignored as it would have been had this map come first (a reset
+                # since cleared it as the prior, not as the extrinsic's start).
                 if self._prior_is_guess or self._calibrating:
                     self.get_logger().warning(
                         f'initial guess ignored: its frame {self._guess_frame!r} is not the '
@@ -783,8 +787,7 @@ class RegistrarNode(Node):
                     self._motion.clear()
                 if self._calibrating:   # the guess stood for the extrinsic too
                     self._calibration_init = calibration_guess(self._settings.calibration_guess)
-            if first:
-                self._guess_frame = ''   # checked: later guesses meet the map's frame
+            self._guess_frame = ''   # checked: later guesses meet this map's frame
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
             f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
@@ -879,7 +882,7 @@ class RegistrarNode(Node):
                     # The registration itself failed with the prior: as a rejection, it
                     # counts towards forgetting it (ros.reset_prior_after_rejects).
                     self._rejected_with_prior(s)
-            self._log_rejection(rej.kind, f'cloud skipped: {rej.reason}')
+            self._log_rejection(rej.throttle, f'cloud skipped: {rej.reason}')
             values['skip_reason'] = rej.kind
             if rej.kind == 'bad stamp':
                 # Not the cloud's stamp: a monitor could not read it as a time.
@@ -1009,14 +1012,19 @@ class RegistrarNode(Node):
             else:
                 points, colours = pointcloud2_to_xyz(msg, drop_origin=True), None
         except PointCloud2Error as exc:
-            raise _Rejected('malformed', f'malformed cloud: {exc}') from exc
+            # Throttled per reason (its numbers left out): one malformation does not hide
+            # another from the log.
+            raise _Rejected('malformed', f'malformed cloud: {exc}',
+                            throttle='malformed: ' + _NUMBER.sub('#', str(exc))) from exc
         total = int(msg.width) * int(msg.height)
         values.update({'input_points': total, 'finite_points': len(points)})
         if len(points) == 0:
-            raise _Rejected('empty', f'empty cloud (0 finite points of {total})')
+            raise _Rejected('empty', f'empty cloud (0 valid points of {total}'
+                            f'{_invalid_points(msg, 0, total)})')
         if len(points) < s.min_points:
-            raise _Rejected('too few points', f'{len(points)} finite points of {total}, '
-                            f'fewer than ros.min_points {s.min_points}')
+            raise _Rejected('too few points', f'{len(points)} valid points of {total}'
+                            f'{_invalid_points(msg, len(points), total)}, fewer than '
+                            f'ros.min_points {s.min_points}')
         if self._prepared is None:
             if self._map_refusal is not None:
                 raise _Rejected('no map', f'no map: the last one was refused ({self._map_refusal})'
@@ -1453,6 +1461,22 @@ def _frame_middle(points: np.ndarray | None) -> np.ndarray:
     subset = np.asarray(points[::max(1, len(points) // 20_000)], dtype=np.float64)
     subset = subset[np.isfinite(subset).all(axis=1)]
     return np.median(subset, axis=0) if len(subset) else np.zeros(3)
+
+
+def _invalid_points(msg: PointCloud2, valid: int, total: int) -> str:
+    """Why the ``total - valid`` points of a cloud that the node dropped are not points:
+    ``': N not finite, M at the origin (no return)'``, the parts that are not 0 ('' when
+    none is). Decodes the cloud again (only for a cloud refused for too few points)."""
+    if valid >= total:
+        return ''
+    try:
+        finite = len(pointcloud2_to_xyz(msg))
+    except PointCloud2Error:
+        return ''
+    parts = [f'{total - finite} not finite'] if finite < total else []
+    if finite > valid:
+        parts.append(f'{finite - valid} at the origin (no return)')
+    return ': ' + ', '.join(parts) if parts else ''
 
 
 def _non_finite(value: Any) -> bool:
