@@ -25,8 +25,9 @@ Subcommands::
     cross-pcr train --data DIR [--val-data DIR] [--out runs/NAME] [--resume] ...
 
 ``--set`` values are parsed as YAML scalars (``--set sparse.top_k=1 --set
-refinement.method=none``). The manifest format of ``evaluate`` is documented in
-:mod:`cross_pcr_ros.evaluation.evaluate`.
+refinement.method=none``), except that only ``true`` and ``false`` are booleans: ``off``,
+``no``, ``on`` and ``yes`` stay the words they are (``--set sparse.second_order=off``). The
+manifest format of ``evaluate`` is documented in :mod:`cross_pcr_ros.evaluation.evaluate`.
 
 Exit status: 0 when the command ran (a rejected registration included), 1 when ``calibrate``
 writes no extrinsic (fewer accepted registrations than ``--min-samples`` without ``--init``,
@@ -114,8 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
                             help='registrar config: YAML file or ROS 2 parameter file')
     configured.add_argument('--set', metavar='KEY=VALUE', dest='overrides', action='append',
                             type=_parse_override, default=[],
-                            help='override one config leaf, value parsed as YAML, e.g. '
-                                 '--set sparse.top_k=1 (repeatable; see `cross-pcr config`)')
+                            help='override one config leaf, value parsed as YAML but for '
+                                 'booleans, which are only true and false (off, no, on, yes '
+                                 'stay words), e.g. --set sparse.top_k=1 (repeatable; see '
+                                 '`cross-pcr config`)')
 
     parser = argparse.ArgumentParser(
         prog=PROG, description='Cross-source point cloud registration (Cross-PCR).')
@@ -134,10 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help='initial guess T_target_source: 4x4 matrix file (.txt, .npy, or .json / '
                           '.yaml holding it, also under T_target_source or matrix)')
     reg.add_argument('--crop-radius', metavar='M', type=_positive_float,
-                     help='register against the target points within M m of the position of '
-                          "--init (the source origin's): a large map keeps its detail near the "
-                          'guess instead of being thinned whole to pyramid.max_dense_points '
-                          "(the camera's useful range plus the guess's uncertainty, e.g. 8)")
+                     help='register against the target points within M m of where --init '
+                          "puts the source's median point (as the node crops): a large map "
+                          'keeps its detail near the guess instead of being thinned whole to '
+                          "pyramid.max_dense_points (the frame's extent about its middle plus "
+                          "the guess's uncertainty, e.g. 8)")
     reg.add_argument('--gravity', metavar='X,Y,Z', type=_vector3,
                      help='direction of gravity (down) in the source frame, e.g. from an IMU; '
                           "the target's down is gravity.target_down (default -z)")
@@ -495,14 +499,22 @@ def _cmd_register(args: argparse.Namespace) -> int:
         from .core import MapIndex
 
         if init is None:
-            raise InputError('--crop-radius needs --init (the crop is centred on its position)')
-        crop = MapIndex(target).crop(init[:3, 3], args.crop_radius)
+            raise InputError('--crop-radius needs --init (the crop is centred where it puts '
+                             "the source's median point)")
+        # Centred as the node centres its crop: where the guess puts the source's median
+        # point (a depth camera's points lie ahead of it, not about the camera).
+        xyz = np.asarray(source[:, :3], dtype=np.float64)
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        middle = np.median(xyz, axis=0) if len(xyz) else np.zeros(3)
+        centre = init[:3, :3] @ middle + init[:3, 3]
+        crop = MapIndex(target).crop(centre, args.crop_radius)
         if len(crop) < 3:
             raise InputError(f'--crop-radius: {len(crop)} target points within '
-                             f'{args.crop_radius:g} m of the --init position '
-                             f'{np.round(init[:3, 3], 3).tolist()}; is the guess in the target?')
-        _log.info('target cropped to %d of %d points within %g m of the guess', len(crop),
-                  len(target), args.crop_radius)
+                             f'{args.crop_radius:g} m of {np.round(centre, 3).tolist()}, where '
+                             "--init puts the source's median point; is the guess in the "
+                             'target?')
+        _log.info("target cropped to %d of %d points within %g m of where the guess puts the "
+                  "source's median point", len(crop), len(target), args.crop_radius)
         target = crop
     result = Registrar(config).register(source, target, init_T_target_source=init,
                                         gravity_source=args.gravity, source_height=args.height)

@@ -83,6 +83,13 @@ def test_quick_bench_writes_a_complete_json(quick_run):
 
     real = doc['datasets']['real']
     assert real['num_pairs'] == 1 and real['pairs'][0]['name'] == DEMO
+    # The registrar registers the demo pair (1.3 deg and 0.09 m off in the benchmark), scored
+    # here against the manifest's ground truth, and the recall counts it.
+    record = real['pairs'][0]['methods']['cross_pcr']
+    re, te = metrics.transform_errors(np.array(record['T_target_source']),
+                                      _ground_truth(DEMO, real['pairs'][0]['tags']))
+    assert re < 3.0 and te < 0.15 and record['success'] and record['accepted'], (re, te)
+    assert real['subsets']['all']['methods']['cross_pcr']['registration_recall'] == 1.0
     assert real['profiles'][0]['config']['pyramid']['voxel_size'] == pytest.approx(0.05)
     assert doc['datasets']['3dmatch_dd_0.1']['profiles'][0]['baseline_voxel'] == 0.1
     views = doc['datasets']['synthetic_lidar_all_views']

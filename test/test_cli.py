@@ -289,8 +289,12 @@ def test_register_crops_the_target_around_the_guess(capsys, fake, clouds, tmp_pa
     code, _, err = _run(capsys, 'register', *clouds, '--init', init, '--crop-radius', '1.0')
     assert code == 0, err
     cropped = np.asarray(fake.calls[-1]['target'])
-    inside = np.linalg.norm(points - _gt()[:3, 3], axis=1) <= 1.0
-    assert 3 <= len(cropped) == inside.sum() < len(points)
+    # About where the guess puts the source's median point, as the node crops (not about the
+    # source origin, the camera).
+    middle = _gt()[:3, :3] @ np.median(np.load(clouds[0]), axis=0) + _gt()[:3, 3]
+    inside = np.linalg.norm(points - middle, axis=1) <= 1.0
+    at_origin = np.linalg.norm(points - _gt()[:3, 3], axis=1) <= 1.0
+    assert 3 <= len(cropped) == inside.sum() < len(points) and inside.sum() != at_origin.sum()
     np.testing.assert_array_equal(np.sort(cropped, axis=0), np.sort(points[inside], axis=0))
     _user_error(capsys, 'register', *clouds, '--crop-radius', '1.0',
                 match='--crop-radius needs --init')
@@ -554,6 +558,22 @@ def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
     assert doc['pairs'][0]['reason'] == 'error: too few points'
     assert doc['pairs'][0]['T_target_source'] is None
     assert 'error: too few points' in out
+
+
+def test_a_pair_whose_registration_raised_is_a_failure_but_not_a_time():
+    """A pair refused in no time (too few points) would halve the median time of two pairs:
+    it counts in the recall, not in the times; a pair whose scoring failed ran, and counts."""
+    from cross_pcr_ros.evaluation.evaluate import PairRecord, summarize_records
+
+    def record(reason, time_s, success):
+        return PairRecord('p', 'cross_pcr', np.eye(4) if success else None,
+                          1.0 if success else np.nan, 0.01 if success else np.nan, 0.01, 0.5,
+                          10, success, reason, success, time_s)
+
+    summary = summarize_records([record('ok', 1.3, True), record('error: too few', 0.0, False)])
+    assert summary.registration_recall == 0.5 and summary.median_time_s == pytest.approx(1.3)
+    scored = summarize_records([record('ok', 1.3, True), record('error: scoring: x', 0.7, False)])
+    assert scored.median_time_s == pytest.approx(1.0)
 
 
 def test_evaluate_writes_its_results_when_the_reader_closed_the_pipe(fake, clouds, tmp_path,

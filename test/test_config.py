@@ -8,6 +8,11 @@ from cross_pcr_ros.core import ConfigError, RegistrarConfig
 from cross_pcr_ros.core.config import leaf_specs
 
 
+@pytest.mark.parametrize('device', ['auto', 'cpu', 'cuda', 'cuda:0', 'cuda:12'])
+def test_every_device_form_is_taken(device):
+    assert RegistrarConfig.from_flat({'features.device': device}).features.device == device
+
+
 def test_round_trip_and_flat_keys():
     cfg = RegistrarConfig()
     assert RegistrarConfig.from_dict(cfg.to_dict()) == cfg
@@ -29,6 +34,9 @@ def test_replace_with_dotted_keys_and_frozen():
     ('dense.enabled', 'yes', 'bool'),
     ('sparse.top_k', 2.5, 'int'),
     ('bogus', 1, 'bogus'),
+    ('features.device', 'gpu', "features.device: 'gpu' is not one of its forms"),
+    ('features.device', 'cuda:x', 'features.device'),
+    ('features.device', '', 'features.device'),
 ])
 def test_bad_values_name_their_key(key, value, message):
     with pytest.raises(ConfigError, match=message):

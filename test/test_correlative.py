@@ -608,8 +608,10 @@ def test_gicp_refinement_keeps_gravity(monkeypatch):
     result = registrar.register(source, corner, init_T_target_source=gt, gravity_source=gravity)
     assert not result.reason.startswith('gravity'), result.reason
     assert True not in gicp_under
+    before = len(gicp_under)
     free = registrar.register(source, corner, init_T_target_source=gt)
-    assert gicp_under and free.T_target_source.shape == (4, 4)   # without gravity: GICP
+    # Without gravity: GICP, in the refinements of this registration.
+    assert len(gicp_under) > before and free.T_target_source.shape == (4, 4)
 
 
 def test_gicp_keeps_the_pose_where_open3d_returns_nan():

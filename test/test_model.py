@@ -787,6 +787,12 @@ def test_a_file_that_is_no_checkpoint_is_a_config_error(tmp_path):
                      '--set', f'features.checkpoint={bad}']) == 2
     with pytest.raises(ConfigError, match='cannot read the checkpoint'):
         sha256_of(tmp_path)   # a folder: open() fails
+    # A text file fails in the weights-only unpickler, whose advice to load it with
+    # weights_only=False (running any code a pickle holds) is not passed on.
+    bad.write_bytes(b'garbage\n')
+    with pytest.raises(ConfigError, match='not a readable checkpoint') as caught:
+        load_checkpoint(bad)
+    assert 'weights_only' not in str(caught.value) and 'arbitrary code' not in str(caught.value)
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

@@ -97,9 +97,11 @@ def test_latencies_are_finite_positive_and_ordered(bench_run):
     assert registration['count'] >= 1 and registration['min'] > 0
     # a transform cannot come back before the node has registered the cloud
     assert latency['min'] >= 0.9 * registration['min']
+    # The frames are views of the map (4 of them, cycled): each accepted answer is near the
+    # truth (a run measured 0.07 m and 1.4 deg at worst), and some are accepted.
     accuracy = report['accuracy']
-    if accuracy['accepted']:
-        assert accuracy['te_max_m'] < 0.3 and accuracy['re_max_deg'] < 15.0
+    assert accuracy['accepted'] >= 1
+    assert accuracy['te_max_m'] < 0.15 and accuracy['re_max_deg'] < 3.0
 
 
 def test_memory_and_cpu_are_sampled(bench_run):

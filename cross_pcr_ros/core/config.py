@@ -41,10 +41,13 @@ NODE_CORE_DEFAULTS: Mapping[str, Any] = {'prior.mode': 'track'}
 
 
 def param(default: Any, doc: str, *, unit: str = '', low: float | None = None,
-          high: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    """Declare a config leaf with its documentation, unit and valid range (inclusive)."""
+          high: float | None = None, choices: tuple[str, ...] | None = None,
+          pattern: str | None = None) -> Any:
+    """Declare a config leaf with its documentation, unit and valid range (inclusive); a
+    string leaf may give the regular expression its whole value must match (``pattern``)."""
     return field(default=default, metadata={
-        'doc': doc, 'unit': unit, 'low': low, 'high': high, 'choices': choices})
+        'doc': doc, 'unit': unit, 'low': low, 'high': high, 'choices': choices,
+        'pattern': pattern})
 
 
 #: The smallest ``pyramid.voxel_size`` [m].
@@ -116,7 +119,8 @@ class FeatureConfig:
     max_neighbors: int = param(
         300, 'Neighbour cap for normals and descriptors.', low=8, high=5000)
     device: str = param(
-        'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.')
+        'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.',
+        pattern=r'auto|cpu|cuda(:[0-9]+)?')
 
 
 @dataclass(frozen=True)
@@ -778,6 +782,9 @@ def _coerce(key: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
     choices = meta.get('choices')
     if choices and value not in choices:
         raise ConfigError(f'{key} must be one of {", ".join(choices)}, got {value!r}')
+    pattern = meta.get('pattern')
+    if pattern and not re.fullmatch(pattern, value):
+        raise ConfigError(f'{key}: {value!r} is not one of its forms ({meta["doc"]})')
     low, high = meta.get('low'), meta.get('high')
     if low is not None and value < low:
         raise ConfigError(f'{key} must be >= {low:g}, got {value!r}')

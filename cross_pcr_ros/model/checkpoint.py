@@ -156,8 +156,14 @@ def read_torch_file(path: str | os.PathLike, *, data: bytes | None = None) -> An
     except Exception as exc:
         # A damaged pickle fails in many ways inside torch's weights-only unpickler (KeyError,
         # AttributeError, TypeError, UnpicklingError, BadZipFile, ...): all of them one error.
+        # Its first sentence only: torch's unpickler goes on to advise loading the file with
+        # weights_only=False, which runs whatever code a pickle holds, and which a file that is
+        # not a checkpoint would not survive either.
+        detail = str(exc).splitlines()[0] if str(exc) else 'no detail'
+        if 'weights_only' in detail:
+            detail = detail.split('.')[0] + ': the file is no checkpoint of tensors and builtins'
         raise ConfigError(f'{path}: not a readable checkpoint ({type(exc).__name__}: '
-                          f'{str(exc).splitlines()[0] if str(exc) else "no detail"})') from exc
+                          f'{detail})') from exc
 
 
 def read_bytes(path: str | os.PathLike) -> bytes:
