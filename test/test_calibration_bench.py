@@ -35,6 +35,11 @@ def test_small_run_reports_the_joint_fit_and_the_average_where_there_is_one(tmp_
     # With the designed extrinsic there is always a joint fit: from the average or the guess.
     assert row['joint_start'] in ('average', 'cad')
     assert row['joint_rotation_error_deg'] is not None and row['joint_translation_sigma_m'] > 0
+    # The joint fit lands on the rig's extrinsic, well inside the CAD guess's error (measured:
+    # 0.09 deg and 2 mm, two of the three places accepted).
+    assert row['accepted'] >= 1
+    assert row['joint_rotation_error_deg'] < min(0.5, calibration.CAD_ROTATION_DEG / 2)
+    assert row['joint_translation_error_m'] < min(0.01, calibration.CAD_TRANSLATION_M / 2)
     assert (row['rotation_error_deg'] is None) == (row['accepted'] < calibration.MIN_SAMPLES)
     assert sum(row['reasons'].values()) == 3 - row['accepted']
     summary = document['summary']['cad']

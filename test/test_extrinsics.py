@@ -73,7 +73,11 @@ def test_average_drops_wrong_registrations_and_beats_a_single_one():
     single_rot, single_trans = relative_motion(good, TRUTH)
     assert rot < np.median(single_rot) and trans < np.median(single_trans)
     assert rot < 0.6 and trans < 0.008
-    # Spread and standard error describe the kept samples.
+    # Spread and standard error describe the kept samples: the RMS of their rotations from
+    # the average (0.8 deg of noise per axis put in).
+    deviation, _ = relative_motion(estimate.T_parent_child, samples[estimate.used])
+    assert estimate.rotation_spread_deg == pytest.approx(np.sqrt(np.mean(deviation ** 2)),
+                                                         rel=1e-9)
     assert 0.5 < estimate.rotation_spread_deg < 2.5
     assert estimate.rotation_standard_error_deg == pytest.approx(
         estimate.rotation_spread_deg / math.sqrt(11))

@@ -319,6 +319,12 @@ def test_point_to_plane_icp_batch_is_separate_calls(constraint):
         np.testing.assert_allclose(batch[-1], expected)
     rot, trans = relative_motion(batch[1], np.eye(4))
     assert trans < 0.03 + (0.02 if 'height' in options else 0.0)
+    if constraint == 'free':
+        # Unconstrained, every start converges onto the truth (the identity), as the single
+        # ICP above does; about an axis the starts' tilts stay, by design.
+        for refined in batch[:-1]:
+            rot, trans = relative_motion(refined, np.eye(4))
+            assert rot < 0.3 and trans < 0.01, (rot, trans)
 
 
 def test_nearest_cache_answers_exactly_as_the_tree_while_points_drift():

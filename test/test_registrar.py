@@ -727,3 +727,26 @@ def test_a_small_blob_on_one_wall_of_the_map_is_not_accepted():
     assert not result.accepted
     assert result.reason.startswith('degenerate: map normal eigenvalue'), result.reason
     assert result.info['map_normal_eigenvalue'] < 1e-6
+
+
+@needs_data
+@pytest.mark.parametrize('name', ['lidar-small-gicp', '3dlomatch-redkitchen-34-to-21'])
+def test_the_other_real_pairs_register_or_are_rejected_not_accepted_wrong(name):
+    """The outdoor LiDAR pair registers at the benchmark's outdoor voxel (0.3 deg and 7 mm off
+    there); the 3DLoMatch pair (28 % overlap), which the README reports as failing without
+    gravity, is not accepted wrong."""
+    from cross_pcr_ros.data.io import read_point_cloud
+    from cross_pcr_ros.evaluation import bench
+    from cross_pcr_ros.evaluation.evaluate import load_manifest
+
+    pair = next(p for p in load_manifest(DATA / 'manifest.json') if p.name == name)
+    source = read_point_cloud(pair.source)[:, :3]
+    target = read_point_cloud(pair.target)[:, :3]
+    outdoor = name.startswith('lidar')
+    overrides = dict(bench.PROFILES['outdoor_lidar' if outdoor else 'indoor'].registrar_overrides)
+    result = Registrar(RegistrarConfig().replace(**overrides)).register(source, target)
+    rot, trans = relative_motion(result.T_target_source, pair.T_target_source)
+    if outdoor:
+        assert result.accepted and rot < 1.0 and trans < 0.05, (rot, trans, result.reason)
+    else:
+        assert not result.accepted or (rot < 15.0 and trans < 0.3), (rot, trans)
