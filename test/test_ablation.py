@@ -376,3 +376,11 @@ def test_cli_ablation_on_a_real_pair(capsys, tmp_path):
         assert record['method'] == 'cross_pcr' and record['time_s'] > 0
     # The full method registers this easy pair.
     assert doc['rows'][3]['results']['manifest']['pairs'][0]['success'] is True
+
+
+def test_paths_are_shown_relative_only_under_the_working_folder(tmp_path, monkeypatch):
+    from cross_pcr_ros.evaluation import ablation
+
+    monkeypatch.chdir(tmp_path)
+    assert ablation._display(tmp_path / 'runs' / 'dre.pt') == str(Path('runs') / 'dre.pt')
+    assert ablation._display(Path('/nope.pt')) == '/nope.pt'   # not ../../nope.pt

@@ -46,7 +46,6 @@ from dataclasses import dataclass, field, replace
 import json
 import logging
 import math
-import os
 from pathlib import Path
 import pickle
 import tempfile
@@ -525,7 +524,8 @@ def format_table(report: AblationReport) -> str:
         for skipped in dataset.skipped:
             lines.append(f'(no pair for {skipped})')
         lines.append('')
-    lines.append('Rows (overrides on top of the config; * = the config as given):')
+    lines.append('Rows (overrides on top of the config; * = the full method: the config as '
+                 'given, and for the encoder rows the density-robust checkpoint):')
     for result in report.rows:
         lines.append(f'  {result.row.number}) {result.row.label}: '
                      f'{_overrides_text(result.row.overrides)}')
@@ -571,9 +571,12 @@ def _overrides_text(overrides: Mapping[str, Any]) -> str:
 
 
 def _display(path: Path) -> str:
-    """The path relative to the working directory where possible."""
+    """The path relative to the working directory when it lies under it (the shipped
+    checkpoint, from the repository's root: no machine path in the docs), else as given (not
+    ``../../../x.pt`` for a user's ``/x.pt``)."""
+    path = Path(path)
     try:
-        return os.path.relpath(path)
+        return str(path.absolute().relative_to(Path.cwd()))
     except ValueError:
         return str(path)
 
