@@ -1,4 +1,4 @@
-# Every target creates or reuses .venv (see .ci/bootstrap) before it runs.
+# Every target but clean creates or reuses .venv (see .ci/bootstrap) before it runs.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST

@@ -365,8 +365,9 @@
       # 3600].
       log_throttle: 5.0
       # Threads of the registration core's block pool (see CROSS_PCR_THREADS); 1 leaves the other
-      # cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 frames/s with 1,
-      # 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the CPUs). Range [0, 256].
+      # cores to the executor taking in clouds (an early release measured 2.4 frames/s with 1 and
+      # 1.3 with 2 on 2 cores at 30 Hz; later runs showed no difference, docs/node_throughput.md);
+      # 0 = the core's default (CROSS_PCR_THREADS, else the CPUs, at most 8). Range [0, 256].
       threads: 1
       # calibrate: the extrinsic as designed, T_map_camera as "x,y,z,qx,qy,qz,qw" (m, unit
       # quaternion); registrations stay near it (prior.mode restrict, 0.25 m, 10 deg) and the joint

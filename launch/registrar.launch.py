@@ -4,7 +4,7 @@ Usage::
 
     ros2 launch cross_pcr_ros registrar.launch.py cloud:=/camera/depth/points map:=/map
     ros2 launch cross_pcr_ros registrar.launch.py map_file:=maps/office.pcd use_shm:=false
-    ros2 launch cross_pcr_ros registrar.launch.py \
+    ros2 launch cross_pcr_ros registrar.launch.py \\
         dds_profile:=<share>/cross_pcr_ros/config/fastdds_shm_network.xml
     ros2 launch cross_pcr_ros registrar.launch.py mode:=calibrate map:=/velodyne_points \\
         map_frame:=velodyne map_durability:=volatile map_reliability:=best_effort \\

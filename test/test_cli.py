@@ -560,9 +560,9 @@ def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
     assert 'error: too few points' in out
 
 
-def test_a_pair_whose_registration_raised_is_a_failure_but_not_a_time():
-    """A pair refused in no time (too few points) would halve the median time of two pairs:
-    it counts in the recall, not in the times; a pair whose scoring failed ran, and counts."""
+def test_a_pair_whose_registration_raised_counts_with_its_time_until_then():
+    """As the bench counts failures: the time until the pair failed stands, so that a method
+    whose failures are quick does not look faster over fewer pairs (the README says so)."""
     from cross_pcr_ros.evaluation.evaluate import PairRecord, summarize_records
 
     def record(reason, time_s, success):
@@ -570,10 +570,8 @@ def test_a_pair_whose_registration_raised_is_a_failure_but_not_a_time():
                           1.0 if success else np.nan, 0.01 if success else np.nan, 0.01, 0.5,
                           10, success, reason, success, time_s)
 
-    summary = summarize_records([record('ok', 1.3, True), record('error: too few', 0.0, False)])
-    assert summary.registration_recall == 0.5 and summary.median_time_s == pytest.approx(1.3)
-    scored = summarize_records([record('ok', 1.3, True), record('error: scoring: x', 0.7, False)])
-    assert scored.median_time_s == pytest.approx(1.0)
+    summary = summarize_records([record('ok', 1.3, True), record('error: too few', 0.1, False)])
+    assert summary.registration_recall == 0.5 and summary.median_time_s == pytest.approx(0.7)
 
 
 def test_evaluate_writes_its_results_when_the_reader_closed_the_pipe(fake, clouds, tmp_path,

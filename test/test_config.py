@@ -8,7 +8,7 @@ from cross_pcr_ros.core import ConfigError, RegistrarConfig
 from cross_pcr_ros.core.config import leaf_specs
 
 
-@pytest.mark.parametrize('device', ['auto', 'cpu', 'cuda', 'cuda:0', 'cuda:12'])
+@pytest.mark.parametrize('device', ['auto', 'cpu', 'cpu:0', 'cuda', 'cuda:0', 'cuda:12'])
 def test_every_device_form_is_taken(device):
     assert RegistrarConfig.from_flat({'features.device': device}).features.device == device
 

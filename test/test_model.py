@@ -793,6 +793,12 @@ def test_a_file_that_is_no_checkpoint_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match='not a readable checkpoint') as caught:
         load_checkpoint(bad)
     assert 'weights_only' not in str(caught.value) and 'arbitrary code' not in str(caught.value)
+    # A pickle of another object: its global is named, the advice to allow it is not passed on.
+    import argparse
+    torch.save({'state_dict': argparse.Namespace(a=1)}, bad)
+    with pytest.raises(ConfigError, match='argparse.Namespace') as caught:
+        load_checkpoint(bad)
+    assert 'trust' not in str(caught.value) and '\x1b' not in str(caught.value)
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):

@@ -188,6 +188,13 @@ def test_a_guess_while_the_map_is_prepared_is_kept_for_it(make_node, map_points)
           and node._prior is None, 'the second map to clear the older guess')
 
 
+def _map_stands(node: RegistrarNode, frame: str) -> bool:
+    """Whether the map in ``frame`` is committed, read under the lock it is committed under
+    (its frame is set before the prior is settled, in one block)."""
+    with node._cond:
+        return node._map_frame == frame and node._map_job is None
+
+
 def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_node,
                                                                             map_points, capfd):
     """With ``ros.map_frame`` empty a new map may come in another frame. A guess that comes
@@ -209,19 +216,50 @@ def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_
     node._on_initial_guess(guess)
     assert node._prior is not None and node._prior_is_guess
     held.release()
-    until(lambda: node._map_frame == 'odom' and node._map_job is None, 'the second map')
+    until(lambda: _map_stands(node, 'odom'), 'the second map')
     assert node._prior is None and not node._prior_is_guess
     assert "initial guess ignored: its frame 'utm' is not the map frame 'odom'" in \
         capfd.readouterr().err
-    # A guess without a frame, while a third map (in 'map') is prepared, stands for it.
+    # A guess in the standing map's frame ('odom') while a map in 'map' is prepared, which a
+    # frame registered against the 'odom' map before the new one stood: its answer, a pose in
+    # 'odom' too, is dropped with the guess.
     held = HeldPrepare(node._registrar)
     held.armed = True
-    node._on_map(map_msg(map_points + np.float32(0.02), sec=3))
+    node._on_map(map_msg(map_points + np.float32(0.03), sec=5))   # in 'map'
+    assert held.entered.wait(30.0)
+    guess.header.frame_id = 'odom'
+    node._on_initial_guess(guess)
+    assert node._prior is not None and node._prior_is_guess
+    with node._cond:                # as an accepted frame leaves it (_process)
+        node._prior_is_guess = False
+    held.release()
+    until(lambda: _map_stands(node, 'map'), 'the map in map')
+    assert node._prior is None
+    # After a reset, a global answer against the old map ('map') is a pose in its frame: a
+    # map in 'odom' drops it.
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    odom = map_msg(map_points + np.float32(0.04), sec=6)
+    odom.header.frame_id = 'odom'
+    node._on_map(odom)
+    assert held.entered.wait(30.0)
+    node._reset_locked()
+    with node._cond:
+        node._prior = np.eye(4)     # as a frame registered globally against 'map' sets it
+    held.release()
+    until(lambda: _map_stands(node, 'odom'), 'the map in odom')
+    assert node._prior is None
+    assert "prior dropped: it is a pose in the frame 'map' of the map before" in \
+        capfd.readouterr().err
+    # A guess without a frame, while another map (in 'map') is prepared, stands for it.
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    node._on_map(map_msg(map_points + np.float32(0.02), sec=7))
     assert held.entered.wait(30.0)
     guess.header.frame_id = ''
     node._on_initial_guess(guess)
     held.release()
-    until(lambda: node._map_frame == 'map' and node._map_job is None, 'the third map')
+    until(lambda: _map_stands(node, 'map'), 'the third map')
     assert node._prior is not None and node._prior[0, 3] == 0.7 and node._prior_is_guess
 
 

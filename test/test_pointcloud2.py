@@ -188,6 +188,13 @@ def test_float64_beyond_float32_range_is_kept_at_its_extreme_as_a_marker():
     flt_max = make_cloud(structured(np.array([[top, 0, 0], [1, 2, 3]], np.float32),
                                     dtype={'names': ['x', 'y', 'z'], 'formats': ['<f4'] * 3}))
     np.testing.assert_array_equal(pointcloud2_to_xyz(flt_max), [[top, 0, 0], [1, 2, 3]])
+    # Organised, big-endian, with row padding: the same points in their places.
+    grid = make_cloud(structured(np.vstack([xyz64, [[4, 5, 6]]]), dtype=dtype), height=2,
+                      row_pad=5, bigendian=True)
+    organised = pointcloud2_to_xyz(grid, keep_organized=True)
+    np.testing.assert_array_equal(organised[0], [[top, 0, 0], [1, 2, 3], [0, -top, 1]])
+    assert np.isnan(organised[1, :2]).all()
+    np.testing.assert_array_equal(organised[1, 2], [4, 5, 6])
 
 
 def test_int32_utm_coordinates_stay_exact_on_request():
@@ -282,11 +289,13 @@ def test_nan_only_and_empty_clouds():
     bare.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
                    for i, n in enumerate('xyz')]
     assert pointcloud2_to_xyz(bare).shape == (0, 3)
-    # No point but data: malformed, not an empty cloud (a row_step that holds no point).
-    stray = PointCloud2(height=2, width=0, point_step=12, row_step=12, fields=bare.fields,
-                        data=bytes(24))
-    with pytest.raises(PointCloud2Error, match='2 x 0 points but carries 24 data bytes'):
-        pointcloud2_to_xyz(stray)
+    # No point but rows of padding: empty; data that no row_step accounts for: malformed.
+    padded = PointCloud2(height=2, width=0, point_step=12, row_step=12, fields=bare.fields,
+                         data=bytes(24))
+    assert pointcloud2_to_xyz(padded).shape == (0, 3)
+    padded.data = bytes(36)
+    with pytest.raises(PointCloud2Error, match='2 x 0 points but carries 36 data bytes'):
+        pointcloud2_to_xyz(padded)
 
 
 # -- malformed ------------------------------------------------------------------------------------

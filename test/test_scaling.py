@@ -59,7 +59,7 @@ def test_cli_tiny_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     assert crops['map_crop']['extra']['crop_points'] == pytest.approx(inside.sum(), abs=5)
     at_camera = np.linalg.norm(big - guess[:3, 3], axis=1) <= scaling.DEFAULT_CROP_RADIUS
     assert at_camera.sum() != inside.sum()
-    assert '## Map size, cropped around the guess, tracking' in \
+    assert "## Map size, cropped about the frame's middle under the guess, tracking" in \
         (tmp_path / 'scaling.md').read_text()
     # The learned backend on the largest source (without torch it is reported as not
     # measured); an unknown one is reported, not dropped.

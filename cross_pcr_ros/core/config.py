@@ -120,7 +120,7 @@ class FeatureConfig:
         300, 'Neighbour cap for normals and descriptors.', low=8, high=5000)
     device: str = param(
         'auto', 'Torch device for learned backends: auto, cpu, cuda, cuda:N.',
-        pattern=r'auto|cpu|cuda(:[0-9]+)?')
+        pattern=r'auto|cpu(:0)?|cuda(:[0-9]+)?')
 
 
 @dataclass(frozen=True)

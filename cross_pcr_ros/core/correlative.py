@@ -224,10 +224,14 @@ def yaw_translation_search(source: np.ndarray, target: np.ndarray, *, up: np.nda
 
 
 def _padded_rfftn(grid: np.ndarray, size: list[int]) -> np.ndarray:
-    """``scipy.fft.rfftn(grid, size)`` of a (X, Y, Z) grid zero-padded to ``size`` (3,),
-    to the same bits, in a quarter of the time for a source grid a third of ``size`` across:
-    each axis is transformed only over the rows that can hold a non-zero value, in the order
-    that ``rfftn`` takes the axes (the last one first, then the first, then the second)."""
+    """``scipy.fft.rfftn(grid, size)`` of a (X, Y, Z) grid zero-padded to ``size`` (3,), to
+    the same bits: each axis is transformed only over the rows that can hold a non-zero value,
+    in the order that ``rfftn`` takes the axes (the last one first, then the first, then the
+    second). On the search's grids about half the time (0.16 against 0.29 ms for a 15 x 15 x 9
+    source grid padded to 48 x 44 x 27).
+
+    :returns: (size[0], size[1], size[2] // 2 + 1) complex spectrum (complex64 for a float32
+        grid)."""
     spectrum = fft.rfft(grid, size[2], axis=2, workers=WORKERS)
     spectrum = fft.fft(spectrum, size[0], axis=0, workers=WORKERS, overwrite_x=True)
     return fft.fft(spectrum, size[1], axis=1, workers=WORKERS, overwrite_x=True)

@@ -422,21 +422,13 @@ def ground_truth_doubt(source: np.ndarray, target: np.ndarray, T_gt: np.ndarray,
 
 
 def summarize_records(records: Sequence[PairRecord]) -> metrics.BenchmarkSummary:
-    """:func:`~cross_pcr_ros.evaluation.metrics.summarize` over records of one method. The
-    times are those of the pairs that gave a result: a pair whose registration raised (too few
-    points, say, refused in no time) counts as a failure, but not in the median time, which it
-    would understate."""
+    """:func:`~cross_pcr_ros.evaluation.metrics.summarize` over records of one method. A pair
+    whose registration raised counts with its time until it did, as the bench counts it: a
+    method whose failures left their times out would look faster over fewer pairs."""
     return metrics.summarize(
         [r.success for r in records], [r.inlier_ratio for r in records],
         [r.rotation_error_deg for r in records], [r.translation_error for r in records],
-        [math.nan if _raised(r) else r.time_s for r in records],
-        [r.accepted for r in records])
-
-
-def _raised(record: PairRecord) -> bool:
-    """Whether the record's registration raised (its scoring failing does not count: the
-    registration ran and its time stands)."""
-    return record.reason.startswith('error:') and not record.reason.startswith('error: scoring')
+        [r.time_s for r in records], [r.accepted for r in records])
 
 
 def format_table(report: EvaluationReport) -> str:

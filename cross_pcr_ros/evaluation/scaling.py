@@ -478,8 +478,10 @@ def format_markdown(report: ScalingReport, plot: str | None) -> str:
             lines.append(f'| {name} | - | not measured: {why} | | | | | |')
         lines.append('')
     for sweep, title in (('source', 'Source size (map prepared once)'),
-                         ('map_crop', 'Map size, cropped around the guess'),
-                         ('map_crop_track', 'Map size, cropped around the guess, tracking '
+                         ('map_crop', "Map size, cropped about the frame's middle under the "
+                          'guess'),
+                         ('map_crop_track', "Map size, cropped about the frame's middle under "
+                          'the guess, tracking '
                           '(`prior.mode=track`, the crop without descriptors)'),
                          ('map_whole', 'Map size, whole map prepared per frame')):
         pts = report.curve(sweep)

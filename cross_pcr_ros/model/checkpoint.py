@@ -10,6 +10,7 @@ import functools
 import hashlib
 import io
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -156,14 +157,26 @@ def read_torch_file(path: str | os.PathLike, *, data: bytes | None = None) -> An
     except Exception as exc:
         # A damaged pickle fails in many ways inside torch's weights-only unpickler (KeyError,
         # AttributeError, TypeError, UnpicklingError, BadZipFile, ...): all of them one error.
-        # Its first sentence only: torch's unpickler goes on to advise loading the file with
-        # weights_only=False, which runs whatever code a pickle holds, and which a file that is
-        # not a checkpoint would not survive either.
-        detail = str(exc).splitlines()[0] if str(exc) else 'no detail'
-        if 'weights_only' in detail:
-            detail = detail.split('.')[0] + ': the file is no checkpoint of tensors and builtins'
         raise ConfigError(f'{path}: not a readable checkpoint ({type(exc).__name__}: '
-                          f'{detail})') from exc
+                          f'{_torch_detail(exc)})') from exc
+
+
+def _torch_detail(exc: BaseException) -> str:
+    """The line of a ``torch.load`` failure that says what is wrong. The weights-only
+    unpickler's message goes on to advise loading the file with ``weights_only=False`` or
+    allowing its globals, which would run whatever code the pickle holds: only its own error
+    (``WeightsUnpickler error: ...``, which names an unsupported global) is kept."""
+    text = re.sub(r'\x1b\[[0-9;]*m', '', str(exc))
+    if not text.strip():
+        return 'no detail'
+    if not text.startswith('Weights only load failed'):
+        return text.splitlines()[0]
+    for line in text.splitlines():
+        if 'WeightsUnpickler error:' in line:
+            # Its first sentence: what follows advises allowing the global.
+            error = line.split('WeightsUnpickler error:', 1)[1].strip().split('. ')[0]
+            return f'weights-only load failed: {error.rstrip(".")}'
+    return 'weights-only load failed: the file holds more than tensors and builtins'
 
 
 def read_bytes(path: str | os.PathLike) -> bytes:

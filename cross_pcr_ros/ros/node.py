@@ -327,8 +327,9 @@ class RegistrarNode(Node):
         self._local_map: LocalMap | None = None
         self._prior: np.ndarray | None = None
         self._prior_is_guess = False   # the prior is an ~/initial_guess not yet confirmed
-        # The frame of the last ~/initial_guess, checked when a guess came before any map told
-        # the node its frame (an empty ros.map_frame).
+        # The frame of the last ~/initial_guess, checked against the frame of the map committed
+        # after it (with an empty ros.map_frame a map may come in another frame than the one
+        # the guess was checked against, or before any map told the node its frame).
         self._guess_frame = ''
         # Bumped when the prior is set from outside (a guess, a reset) while the worker may be
         # registering a frame: that frame's answer does not overwrite the newer prior.
@@ -491,9 +492,9 @@ class RegistrarNode(Node):
                                       f'a position beyond {2 * MAX_REACH:g} m')
             return
         with self._cond:
-            # Checked and stored under the lock the first map's frame is set under: a guess
-            # that comes while that map is committed is checked against its frame here, or
-            # stored before the worker checks it (_load_map).
+            # Checked and stored under the lock a map's frame is set under: a guess that comes
+            # while a map is committed is checked against its frame here, or stored before the
+            # worker checks it against that frame (_load_map).
             map_frame = self._output_map_frame()
             ignored = bool(frame and map_frame and frame != map_frame)
             if not ignored:
@@ -760,6 +761,7 @@ class RegistrarNode(Node):
         first = self._prepared is None
         with self._cond:
             # Set under the lock a guess's frame is checked under (_on_initial_guess).
+            previous_frame = self._map_frame
             self._map_points, self._map_frame, self._prepared = points, frame or 'map', prepared
             self._map_key = key
             self._map_index = self._local_map = None
@@ -781,12 +783,23 @@ class RegistrarNode(Node):
                     self.get_logger().warning(
                         f'initial guess ignored: its frame {self._guess_frame!r} is not the '
                         f'map frame {self._map_frame!r}')
-                if self._prior_is_guess:
+                if self._prior is not None:
+                    # The guess, or a pose a frame registered from it against the old map: in
+                    # the old frame either way.
                     self._prior = None
                     self._prior_is_guess = False
                     self._motion.clear()
                 if self._calibrating:   # the guess stood for the extrinsic too
                     self._calibration_init = calibration_guess(self._settings.calibration_guess)
+            elif (not first and previous_frame != self._map_frame and self._prior is not None
+                  and not self._prior_is_guess):
+                # A pose registered against the map before (after a reset or a guess for it):
+                # a pose in that map's frame, not in this one.
+                self.get_logger().info(
+                    f'prior dropped: it is a pose in the frame {previous_frame!r} of the map '
+                    f'before, not in {self._map_frame!r}')
+                self._prior = None
+                self._motion.clear()
             self._guess_frame = ''   # checked: later guesses meet this map's frame
         self.get_logger().info(
             f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '

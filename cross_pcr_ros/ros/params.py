@@ -159,9 +159,10 @@ class NodeSettings:
         unit='s', low=0.0, high=3600.0)
     threads: int = param(
         1, "Threads of the registration core's block pool (see CROSS_PCR_THREADS); 1 leaves "
-        'the other cores to the executor taking in clouds (measured on 2 cores at 30 Hz: 2.4 '
-        "frames/s with 1, 1.3 with 2); 0 = the core's default (CROSS_PCR_THREADS, else the "
-        'CPUs).', low=0, high=256)
+        'the other cores to the executor taking in clouds (an early release measured 2.4 '
+        'frames/s with 1 and 1.3 with 2 on 2 cores at 30 Hz; later runs showed no difference, '
+        "docs/node_throughput.md); 0 = the core's default (CROSS_PCR_THREADS, else the CPUs, "
+        'at most 8).', low=0, high=256)
     calibration_guess: str = param(
         '', 'calibrate: the extrinsic as designed, T_map_camera as "x,y,z,qx,qy,qz,qw" (m, '
         'unit quaternion); registrations stay near it (prior.mode restrict, 0.25 m, 10 deg) '

@@ -5,9 +5,9 @@ through it without copying, honouring ``point_step`` padding, field offsets and 
 byte order (``is_bigendian``), organised clouds (``height > 1``) and ``row_step`` padding.
 ``is_dense`` is never trusted: points are filtered with ``isfinite`` after x, y and z are picked.
 
-Colours follow the PCL / RViz convention: a FLOAT32 (or UINT32) field named ``rgb`` or ``rgba``
-whose 32 bits hold ``0xAARRGGBB``. The encoder writes alpha 0 (``0x00RRGGBB``), whose float bit
-pattern can never be a NaN.
+Colours follow the PCL / RViz convention: a FLOAT32 (or UINT32, INT32) field named ``rgb`` or
+``rgba`` whose 32 bits hold ``0xAARRGGBB``. The encoder writes alpha 0 (``0x00RRGGBB``), whose
+float bit pattern can never be a NaN.
 """
 
 from __future__ import annotations
@@ -111,8 +111,8 @@ def _points_view(msg: PointCloud2, names: Iterable[str] | None) -> np.ndarray:
     data = msg.data
     size = len(data)
     if height == 0 or width == 0:
-        # No point: no data either (a row_step that holds no point cannot account for any).
-        if size != 0:
+        # No point: no data, or only rows of padding (row_step x height bytes).
+        if size != 0 and size != row_step * height:
             raise PointCloud2Error(
                 f'PointCloud2 is {height} x {width} points but carries {size} data bytes')
         return np.empty((height, width), dtype=fields_dtype(msg, names, check_fit=False))
@@ -160,16 +160,17 @@ def read_fields(msg: PointCloud2, names: Iterable[str] | None = None, *,
 def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
                    large_as_float64: bool = False) -> np.ndarray:
     """(height, width, 3) float32 coordinates; a point with any non-finite coordinate (or,
-    with ``drop_origin``, one exactly at (0, 0, 0)) is NaN. With ``large_as_float64``, FLOAT64
-    coordinates beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` stay float64."""
+    with ``drop_origin``, one exactly at (0, 0, 0)) is NaN. With ``large_as_float64``, FLOAT64,
+    INT32 and UINT32 coordinates beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE`
+    stay exact, in float64."""
     view = _points_view(msg, ('x', 'y', 'z'))
     for axis in 'xyz':
         if view.dtype.fields[axis][0].shape:
             raise PointCloud2Error(f'PointCloud2 field {axis!r} must have count 1')
     dtype = np.float32
     kinds = {a: view.dtype.fields[a][0] for a in 'xyz'}
-    # FLOAT64 and 32-bit integer axes hold values float32 would round (an INT32 UTM northing
-    # in millimetres or metres as much as a FLOAT64 one).
+    # FLOAT64, INT32 and UINT32 axes hold values float32 would round (a UTM northing in whole
+    # metres or centimetres as much as a FLOAT64 one).
     wide = [a for a, t in kinds.items() if t.itemsize == 8 or (t.kind in 'iu' and t.itemsize >= 4)]
     # Any such axis that reaches far (UTM x and y beside a FLOAT32 z): float32 would round it.
     if large_as_float64 and any(reaches_far(view[a]) for a in wide):
@@ -178,14 +179,19 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
     top = float(np.finfo(np.float32).max)
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
-            values = view[axis]
+            xyz[..., i] = view[axis]
             if dtype == np.float32 and kinds[axis].kind == 'f' and kinds[axis].itemsize == 8:
                 # A finite FLOAT64 value past float32's range (a DBL_MAX or 1e300 invalid-point
                 # marker) is kept at float32's extreme, as an FLT_MAX marker is, so that the
-                # registrar's refusal of far points sees it (as it does for float64 arrays)
-                # instead of losing it here as a non-finite point.
-                values = np.where(np.isfinite(values), np.clip(values, -top, top), values)
-            xyz[..., i] = values
+                # registrar's refusal of far points (or its range gate) sees it, as it does for
+                # float64 arrays, instead of losing it here as a non-finite point. Only the
+                # entries the cast made infinite are looked at again.
+                flat = xyz.reshape(-1, 3)   # a view: xyz is contiguous
+                lost = np.flatnonzero(np.isinf(flat[:, i]))
+                if len(lost):
+                    source = view[axis].reshape(-1)[lost]
+                    finite = np.isfinite(source)
+                    flat[lost[finite], i] = np.clip(source[finite], -top, top)
     # Column by column: a third of the time of isfinite over (..., 3) and all(axis=-1).
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
     valid = np.isfinite(x)
@@ -212,8 +218,8 @@ def pointcloud2_to_xyz(msg: PointCloud2, *, keep_organized: bool = False,
         instead of dropping them.
     :param drop_origin: also treat points exactly at (0, 0, 0) as invalid: drivers such as
         Ouster's and Livox's mark a missing return so, and a depth of 0 means no depth.
-    :param large_as_float64: keep the coordinates as float64 when a FLOAT64 or 32/64-bit
-        integer one of them (x and y of a UTM map beside a FLOAT32 z, say) reaches beyond
+    :param large_as_float64: keep the coordinates as float64 when a FLOAT64, INT32 or UINT32
+        one of them (x and y of a UTM map beside a FLOAT32 z, say) reaches beyond
         :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE` (a map in UTM, which float32
         would round to 0.5 m); the registrar takes a local origin for them.
     :returns: (N, 3) float32 (float64 under ``large_as_float64``) finite points in
