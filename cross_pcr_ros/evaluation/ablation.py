@@ -525,7 +525,7 @@ def format_table(report: AblationReport) -> str:
             lines.append(f'(no pair for {skipped})')
         lines.append('')
     lines.append('Rows (overrides on top of the config; * = the full method: the config as '
-                 'given, and for the encoder rows the density-robust checkpoint):')
+                 'given, for row 2 with the density-robust checkpoint):')
     for result in report.rows:
         lines.append(f'  {result.row.number}) {result.row.label}: '
                      f'{_overrides_text(result.row.overrides)}')
