@@ -910,3 +910,72 @@ def test_a_damaged_or_renamed_npy_is_an_input_error(tmp_path):
             read_point_cloud(tmp_path / name)
         with pytest.raises(InputError, match='not a'):
             read_transform(tmp_path / name)
+
+
+def test_a_comma_with_a_blank_on_one_side_separates(tmp_path):
+    """``1 ,2 ,3`` and left-aligned columns are commas that separate, not decimal commas (a
+    decimal comma has digits on both sides): the points numpy's own comma reader gives."""
+    cases = {'blank_before.csv': b'1 ,2 ,3\n4 ,5 ,6\n',
+             'aligned.csv': b'10    ,20    ,30\n40    ,50    ,60\n'}
+    for name, text in cases.items():
+        path = tmp_path / name
+        path.write_bytes(text)
+        np.testing.assert_array_equal(read_point_cloud(path),
+                                      np.loadtxt(path, delimiter=',').astype(np.float32))
+    decimal = tmp_path / 'decimal.txt'
+    decimal.write_bytes(b'1,5\t2,5\t3,5\n')        # still read as decimal commas
+    np.testing.assert_allclose(read_point_cloud(decimal), [[1.5, 2.5, 3.5]])
+
+
+def test_npy_files_that_are_not_point_tables_say_why(tmp_path):
+    transposed = tmp_path / 'transposed.npy'
+    np.save(transposed, np.random.default_rng(0).random((3, 500)))
+    _raises(transposed, r'looks transposed .*points\.T')
+    structured = tmp_path / 'structured.npy'
+    np.save(structured, np.zeros(5, dtype=[('x', 'f4'), ('y', 'f4'), ('z', 'f4')]))
+    _raises(structured, 'a structured array')
+    text = tmp_path / 'text.npy'
+    text.write_bytes(b'1 2 3\n')
+    with pytest.raises(InputError, match='not a .npy file') as info:
+        read_point_cloud(text)
+    assert 'pickle' not in str(info.value)
+    # A header that promises more than the file holds: refused before numpy allocates it.
+    huge = tmp_path / 'huge.npy'
+    with open(huge, 'wb') as f:
+        np.lib.format.write_array_header_1_0(
+            f, {'descr': '<f4', 'fortran_order': False, 'shape': (100_000_000_000, 3)})
+        f.write(bytes(120))
+    _raises(huge, r'header says shape \(100000000000, 3\).* 120 bytes follow it')
+
+
+def test_a_pcd_count_beyond_any_field_is_a_damaged_header(tmp_path):
+    path = tmp_path / 'count.pcd'
+    path.write_bytes(b'VERSION .7\nFIELDS x y z d\nSIZE 4 4 4 4\nTYPE F F F F\n'
+                     b'COUNT 1 1 1 3000000000\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n'
+                     + bytes(16))
+    _raises(path, "field 'd' has COUNT 3000000000 .*a damaged header")
+
+
+def test_a_bad_value_in_the_first_row_is_reported_not_taken_for_a_header(tmp_path):
+    path = tmp_path / 'bad.xyz'
+    path.write_bytes(b'1 2 3x\n4 5 6\n7 8 9\n')
+    _raises(path, "line 1 has the non-numeric value '3x'")
+    header = tmp_path / 'header.xyz'
+    header.write_bytes(b'x y z\n4 5 6\n7 8 9\n')
+    np.testing.assert_array_equal(read_point_cloud(header), [[4, 5, 6], [7, 8, 9]])
+    later = tmp_path / 'later.xyz'
+    later.write_bytes(b'x y z\n4 5 6\n7 8 nine\n')
+    _raises(later, "line 3 has the non-numeric value 'nine'")
+
+
+def test_a_scaled_matrix_is_not_blamed_on_rounding(tmp_path):
+    scaled = tmp_path / 'scaled.txt'
+    np.savetxt(scaled, np.diag([2.0, 2.0, 2.0, 1.0]))
+    with pytest.raises(InputError, match='scales or shears') as info:
+        read_transform(scaled)
+    assert 'decimals' not in str(info.value)
+    rounded = tmp_path / 'rounded.txt'
+    R = np.array([[0.36, -0.48, 0.8], [0.8, 0.6, 0.0], [-0.48, 0.64, 0.6]]) + 0.002
+    np.savetxt(rounded, np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    with pytest.raises(InputError, match='rounded to 3 decimals'):
+        read_transform(rounded)

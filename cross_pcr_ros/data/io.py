@@ -30,6 +30,9 @@ from .ply import read_ply, write_ply
 POINT_CLOUD_EXTENSIONS = ('.ply', '.pcd', '.npy', '.xyz', '.txt', '.csv')
 #: Tolerance of the rigidity check of :func:`read_transform` (absolute, per entry).
 RIGID_TOLERANCE = 1e-3
+#: More columns than this in a table of 3 or 4 rows: points saved as columns (a transposed
+#: array), not 3 points with that many values each.
+MAX_TABLE_COLUMNS = 16
 #: Largest text transform file :func:`read_transform` reads [bytes]: 16 numbers with comments.
 MAX_TRANSFORM_BYTES = 64 * 1024
 
@@ -40,9 +43,10 @@ _TRAILING_SEPARATORS = re.compile(rb'[,;][,; \t]*$', re.M)
 #: A separator right after another one, or at the start of a line: an empty cell.
 _INNER_EMPTY_CELL = re.compile(rb'[,;][ \t]*[,;]')
 _LEADING_EMPTY_CELL = re.compile(rb'^[ \t]*[,;]', re.M)
-#: A number written with a decimal comma (1,5) that blanks separate from another value on its
-#: line (before or after it): a tab- or space-separated export of a locale that writes 1,5.
-_DECIMAL_COMMA = rb'[-+]?\d*,\d+(?:[eE][-+]?\d+)?'
+#: A number written with a decimal comma (1,5: digits on both sides) that blanks separate from
+#: another value on its line (before or after it): a tab- or space-separated export of a locale
+#: that writes 1,5. A comma with a blank on one side (``1 ,2 ,3``) separates.
+_DECIMAL_COMMA = rb'[-+]?\d+,\d+(?:[eE][-+]?\d+)?'
 _BLANK_DECIMAL_COMMAS = re.compile(
     rb'(?:^|[ \t])' + _DECIMAL_COMMA + rb'(?=[ \t]+[^\s,;])'
     rb'|[^\s,;][ \t]+' + _DECIMAL_COMMA + rb'[ \t]*$', re.M)
@@ -170,9 +174,16 @@ def read_point_cloud(path: str | os.PathLike) -> np.ndarray:
 
 def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
     """A cloud from an (..., C) numeric table: x y z, then ``c3, c4, ...``."""
+    if table.dtype.names is not None:
+        raise InputError(f'{path}: a structured array ({table.dtype}); save the points as an '
+                         'N x 3 (or N x C) numeric array, e.g. np.column_stack([a["x"], a["y"], '
+                         'a["z"]])')
     if table.ndim not in (2, 3) or table.shape[-1] < 3:
         raise InputError(f'{path}: expected an N x C (or H x W x C) array with C >= 3, got '
                          f'shape {table.shape}')
+    if table.ndim == 2 and table.shape[0] in (3, 4) and table.shape[1] > MAX_TABLE_COLUMNS:
+        raise InputError(f'{path}: shape {table.shape} looks transposed (points as columns); '
+                         'save them one per row (points.T)')
     if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
         raise InputError(f'{path}: expected a real numeric array, got dtype {table.dtype}')
     xyz = stored_coordinates(table[..., :3], str(path))
@@ -192,7 +203,10 @@ def _table_fields(path: str, table: np.ndarray) -> PointCloudFields:
 
 def _load_npy(path: str) -> np.ndarray:
     """``np.load`` of one array, or :class:`InputError` (a damaged header fails in numpy's
-    parser in several ways; a renamed ``.npz`` loads as an archive, not an array)."""
+    parser in several ways; a renamed ``.npz`` loads as an archive, not an array; a file that
+    is not a ``.npy`` at all, or whose header promises more data than it holds, is said to be
+    so before numpy reads it)."""
+    _check_npy_header(path)
     try:
         array = np.load(path, allow_pickle=False)
     except MemoryError:
@@ -205,6 +219,44 @@ def _load_npy(path: str) -> np.ndarray:
             array.close()
         raise InputError(f'{path}: not a .npy array (an .npz archive renamed?)')
     return array
+
+
+def _check_npy_header(path: str) -> None:
+    """:class:`InputError` for a file without NumPy's magic (text or another format named
+    ``.npy``: numpy would advise unpickling it) or whose header's shape needs more bytes than
+    follow it (a truncated or damaged file: numpy would try to allocate them first). An
+    ``.npz`` (a zip archive) is left to :func:`_load_npy`."""
+    try:
+        with open(path, 'rb') as f:
+            magic = f.read(6)
+            if magic.startswith(b'PK'):
+                return
+            if magic != b'\x93NUMPY':
+                raise InputError(f'{path}: not a .npy file (no NumPy header; a text cloud '
+                                 'should be named .xyz, .txt or .csv)')
+            f.seek(0)
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                return   # a later format: numpy checks it
+            data_start = f.tell()
+            size = os.fstat(f.fileno()).st_size
+    except InputError:
+        raise
+    except OSError as err:
+        raise InputError(f'{path}: cannot read: {err.strerror}') from err
+    except Exception:  # noqa: BLE001 - a damaged header: np.load says how, below
+        return
+    if dtype.hasobject:
+        return   # refused by np.load (allow_pickle=False)
+    needed = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+    if needed > size - data_start:
+        raise InputError(f'{path}: its header says shape {tuple(shape)} of {dtype} '
+                         f'({needed:,} bytes), but {size - data_start:,} bytes follow it: a '
+                         'truncated or damaged file')
 
 
 def _read_npy(path: str) -> PointCloudFields:
@@ -284,7 +336,7 @@ def _read_text(path: str) -> PointCloudFields:
     rows = _tokenised_rows(path, raw)
     numbers = [i for i, r in enumerate(rows, start=1) if r]
     rows = [r for r in rows if r]
-    if rows and not _numeric(rows[0]):
+    if rows and not any(_numeric([t]) for t in rows[0]):
         rows, numbers = rows[1:], numbers[1:]  # a header row such as "x,y,z"
     widths = [len(r) for r in rows]
     width = min(widths, default=3)
@@ -298,7 +350,12 @@ def _read_text(path: str) -> PointCloudFields:
             flat = [t for r in rows for t in r[:width]]
         table = np.array(flat, dtype=np.float64).reshape(-1, width)
     except ValueError as err:
-        raise InputError(f'{path}: text point cloud has a non-numeric value: {err}') from err
+        # Said with its line (found only now: the conversion above is the fast path).
+        bad = next(((number, token) for number, row in zip(numbers, rows)
+                    for token in row[:width] if not _numeric([token])), None)
+        where = (f'line {bad[0]} has the non-numeric value {bad[1].decode(errors="replace")!r}'
+                 if bad else f'a non-numeric value ({err})')
+        raise InputError(f'{path}: text point cloud: {where}') from err
     return _table_fields(path, table)
 
 
@@ -403,9 +460,10 @@ def check_rigid(T: np.ndarray, *, name: str = 'transform',
     R = T[:3, :3]
     error = np.abs(R.T @ R - np.eye(3)).max()
     if error > tolerance:
+        hint = ('a matrix rounded to 3 decimals is off by about that much: write it with 6 or '
+                'more' if error < 0.01 else 'it scales or shears: not a rotation')
         raise InputError(f'{name}: rotation is not orthonormal (max |R^T R - I| = {error:.3g} > '
-                         f'{tolerance:g}; a matrix rounded to 3 decimals is off by about '
-                         'that much: write it with 6 or more)')
+                         f'{tolerance:g}; {hint})')
     det = np.linalg.det(R)
     if abs(det - 1.0) > tolerance:
         raise InputError(f'{name}: rotation has determinant {det:.6g}, expected +1')

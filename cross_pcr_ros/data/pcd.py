@@ -28,6 +28,9 @@ _TYPES = {('F', 4): '<f4', ('F', 8): '<f8',
           ('I', 1): 'i1', ('I', 2): '<i2', ('I', 4): '<i4', ('I', 8): '<i8',
           ('U', 1): 'u1', ('U', 2): '<u2', ('U', 4): '<u4', ('U', 8): '<u8'}
 _DATA_KINDS = ('ascii', 'binary', 'binary_compressed')
+#: Largest COUNT of a field: far beyond any descriptor's (FPFH 33, SHOT 352); more is a damaged
+#: header, whose record numpy could not even describe.
+MAX_COUNT = 1 << 20
 _MAX_HEADER_LINES = 100
 
 
@@ -88,9 +91,12 @@ def _record_dtype(path: str, header: dict[str, list[str]]) -> tuple[np.dtype, li
         if (kind, size) not in _TYPES:
             raise InputError(f'{path}: PCD field {name!r} has unsupported TYPE {kind} '
                              f'SIZE {size}')
-        if count < 1 or (count > 1 and name in ('x', 'y', 'z')):
+        if count < 1 or (count > 1 and name in ('x', 'y', 'z')) or count > MAX_COUNT:
             raise InputError(f'{path}: PCD field {name!r} has COUNT {count}'
-                             + (' (a coordinate must have COUNT 1)' if count > 1 else ''))
+                             + (' (a coordinate must have COUNT 1)' if name in ('x', 'y', 'z')
+                                and count > 1 else '')
+                             + (f' (more than {MAX_COUNT:,}: a damaged header)'
+                                if count > MAX_COUNT else ''))
         # Padding fields are all called '_'; any repeated name gets a suffix.
         label = name if name != '_' and name not in unique else f'_{name}{i}'
         unique.append(label)
