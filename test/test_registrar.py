@@ -239,8 +239,9 @@ def test_tracking_falls_back_to_the_chain_when_the_refined_guess_fails_a_check(m
     tgt = registrar.prepare(target)
     wide_runs = []
     refine = registrar._refine
+    from cross_pcr_ros.core.registrar import GUESS_SCHEDULE
     monkeypatch.setattr(registrar, '_refine', lambda *a, **k: (
-        wide_runs.append(1) if k.get('schedule') is not None else None) or refine(*a, **k))
+        wide_runs.append(1) if k.get('schedule') == GUESS_SCHEDULE else None) or refine(*a, **k))
     result = registrar.register(source, tgt, init_T_target_source=guess)
     assert wide_runs == [1]
     assert result.info['track_rejected'].startswith('free_space_violation'), result.info
@@ -750,3 +751,18 @@ def test_the_other_real_pairs_register_or_are_rejected_not_accepted_wrong(name):
         assert result.accepted and rot < 1.0 and trans < 0.05, (rot, trans, result.reason)
     else:
         assert not result.accepted or (rot < 15.0 and trans < 0.3), (rot, trans)
+
+
+@needs_data
+def test_tracking_from_the_answer_itself_stays_on_it(demo_pair):
+    """The last pose fed back as the guess (what the node's tracking does): the wide gates of a
+    guess's refinement alone pulled it 0.4 m off on this pair and the frame fell back to the
+    chain; the guess refined at the answer's own gate as well keeps it."""
+    src, tgt, _ = demo_pair
+    answer = Registrar().register(src, tgt)
+    assert answer.accepted
+    tracked = Registrar(RegistrarConfig().replace(**{'prior.mode': 'track'})).register(
+        src, tgt, init_T_target_source=answer.T_target_source)
+    assert tracked.accepted and tracked.info.get('track'), tracked.reason
+    rot, trans = relative_motion(tracked.T_target_source, answer.T_target_source)
+    assert rot < 0.1 and trans < 0.01, (rot, trans)

@@ -67,6 +67,8 @@ MAX_AMBIGUITY_REFINEMENTS = 3
 PRIOR_SLACK = 1.5
 #: Credible rivals the ambiguity check compares, at most (the best of them counts).
 CREDIBLE_RIVALS = 3
+#: Tracking also refines the guess at the answer's own gate, and keeps it where it fits more.
+TRACK_NARROW = True
 #: Source ups closer than this [deg] count as one in the correlative search.
 DISTINCT_UP_DEG = 20.0
 #: A target whose up (``gravity.target_down``) is within this [deg] of a dominant axis of its
@@ -540,7 +542,21 @@ class Registrar:
         stages: dict[str, float] = {}
         clock = _Clock(stages)
         wide = self._guess_refinement(src, tgt, init, gravity)
-        T, free_tilt = self._final_refinement(src, tgt, wide, gravity, coarse_to_fine=False)
+        start = wide
+        if TRACK_NARROW:
+            # A guess that is the answer already (the last pose fed back) is pulled off it by
+            # the wide gates, which reach surfaces beside the ones it sits on: the guess is
+            # refined at the answer's own gate as well, on the same subset, and the one that
+            # fits more of it goes on to the final refinement.
+            stride = self._rescore_stride(src)
+            subset = src.dense[::stride]
+            near = self._refine(src, tgt, init, iterations=10, points=subset,
+                                point_normals=src.plane_normals[::stride], schedule=(1.0,),
+                                gravity=gravity)
+            if (np.isfinite(near).all() and self._fitness(src, tgt, near, points=subset)[0]
+                    > self._fitness(src, tgt, wide, points=subset)[0]):
+                start = near
+        T, free_tilt = self._final_refinement(src, tgt, start, gravity, coarse_to_fine=False)
         out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T),
                            {'track': True}, clock, init=init, gravity=gravity,
                            free_space=estimation.FreeSpaceTest(src.dense), free_tilt=free_tilt)
