@@ -258,7 +258,8 @@
       # second registration per accepted global answer; a guess or a tracked answer skips it.
       check_sign: false
     # Seed of every random choice (the subsets of the point caps, drawn when a cloud is prepared: a
-    # cloud prepared with another seed is refused). Range [0, inf).
+    # cloud prepared with another seed is refused). At most 2^63 - 1, what a ROS integer parameter
+    # and a YAML file hold. Range [0, 9.22337e+18].
     seed: 0
     ros:
       # localize: register camera clouds against a map (robot localisation); calibrate: the map

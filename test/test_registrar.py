@@ -766,3 +766,26 @@ def test_tracking_from_the_answer_itself_stays_on_it(demo_pair):
     assert tracked.accepted and tracked.info.get('track'), tracked.reason
     rot, trans = relative_motion(tracked.T_target_source, answer.T_target_source)
     assert rot < 0.1 and trans < 0.01, (rot, trans)
+
+
+def test_gravity_in_any_unit_and_heights_within_reach():
+    """A raw accelerometer reading in any unit is a direction (only a zero vector is not);
+    a camera height beyond any frame on Earth is refused, as a guess that far is."""
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-2, 2, (3000, 3)).astype(np.float32)
+    registrar = Registrar()
+    tiny = registrar.register(cloud, cloud, gravity_source=[0.0, 0.0, -1e-10])
+    unit = registrar.register(cloud, cloud, gravity_source=[0.0, 0.0, -1.0])
+    np.testing.assert_array_equal(tiny.T_target_source, unit.T_target_source)
+    with pytest.raises(InputError, match='non-zero'):
+        registrar.register(cloud, cloud, gravity_source=[0.0, 0.0, 0.0])
+    with pytest.raises(InputError, match='source_height is 1e\\+300 m'):
+        registrar.register(cloud, cloud, gravity_source=[0.0, 0.0, -1.0], source_height=1e300)
+
+
+def test_replace_names_what_it_refuses_and_seeds_fit_a_ros_integer():
+    with pytest.raises(ConfigError, match='range gate and device included'):
+        Registrar().replace(**{'pyramid.max_range': 2.0})
+    with pytest.raises(ConfigError, match='seed must be <='):
+        RegistrarConfig().replace(seed=2 ** 63)
+    assert RegistrarConfig().replace(seed=2 ** 63 - 1).seed == 2 ** 63 - 1

@@ -410,7 +410,8 @@ class RegistrarConfig:
     gravity: GravityConfig = field(default_factory=GravityConfig)
     seed: int = param(0, 'Seed of every random choice (the subsets of the point caps, drawn '
                       'when a cloud is prepared: a cloud prepared with another seed is '
-                      'refused).', low=0)
+                      'refused). At most 2^63 - 1, what a ROS integer parameter and a YAML '
+                      'file hold.', low=0, high=2 ** 63 - 1)
 
     # -- construction -------------------------------------------------------------------------
     @classmethod

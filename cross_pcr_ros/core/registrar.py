@@ -212,8 +212,12 @@ class Registrar:
         """
         held = [k for k in overrides if k.split('.')[0] in ('features', 'pyramid')]
         if held:
-            raise ConfigError(f'Registrar.replace cannot change {", ".join(held)}: a prepared '
-                              'cloud depends on it; make a new Registrar')
+            # The range gate and the device too: a prepared cloud does not depend on them, but
+            # the shared extractor is built for the device, and the gate is applied before the
+            # preparation of each raw cloud this one hands out.
+            raise ConfigError(f'Registrar.replace cannot change {", ".join(held)} (the '
+                              'feature and pyramid settings, range gate and device included); '
+                              'make a new Registrar')
         other = copy.copy(self)
         other.config = self.config.replace(**overrides)
         before = _preparation(self.config)
@@ -622,12 +626,15 @@ class Registrar:
     def _gravity(self, gravity_source: object, source_height: object = None, *,
                  target_down: np.ndarray | None = None) -> '_Gravity':
         g = _vector3(gravity_source, 'gravity_source', 'a finite non-zero 3-vector')
-        with np.errstate(over='ignore'):   # huge components: inf, and normalised below
-            tiny = np.linalg.norm(g) < 1e-9
-        if tiny:
+        if not np.any(g):
+            # Any other finite vector has a direction (an accelerometer's raw reading in any
+            # unit, as prepare's up): unit_vector scales it by its largest component first.
             raise InputError(f'gravity_source must be a finite non-zero 3-vector, got '
                              f'{g.tolist()}')
         height = None if source_height is None else finite_number(source_height, 'source_height')
+        if height is not None and abs(height) > 2 * MAX_REACH:
+            raise InputError(f'source_height is {height:g} m, more than {2 * MAX_REACH:g} m: no '
+                             'camera stands that high (the same bound as a guess translation)')
         down = _AXES[self.config.gravity.target_down] if target_down is None else target_down
         g = unit_vector(g)
         return _Gravity(source_down=g, target_down=down, align=align_vectors(g, down),
