@@ -497,17 +497,12 @@ def _cmd_register(args: argparse.Namespace) -> int:
     if args.height is not None and args.gravity is None:
         raise InputError('--height needs --gravity')
     if args.crop_radius is not None:
-        from .core import MapIndex
+        from .core import crop_centre, MapIndex
 
         if init is None:
             raise InputError('--crop-radius needs --init (the crop is centred where it puts '
                              "the source's median point)")
-        # Centred as the node centres its crop: where the guess puts the source's median
-        # point (a depth camera's points lie ahead of it, not about the camera).
-        xyz = np.asarray(source[:, :3], dtype=np.float64)
-        xyz = xyz[np.isfinite(xyz).all(axis=1)]
-        middle = np.median(xyz, axis=0) if len(xyz) else np.zeros(3)
-        centre = init[:3, :3] @ middle + init[:3, 3]
+        centre = crop_centre(init, source)   # as the node centres its crop
         crop = MapIndex(target).crop(centre, args.crop_radius)
         if len(crop) < 3:
             raise InputError(f'--crop-radius: {len(crop)} target points within '

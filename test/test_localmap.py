@@ -248,3 +248,20 @@ def test_crop_arguments_that_are_not_numbers_are_input_errors(big_cloud):
             index.crop(centre, radius)
     with pytest.raises(InputError, match='cell_size'):
         MapIndex(big_cloud[:1000], cell_size='2')
+
+
+def test_the_crop_centre_is_where_the_guess_puts_the_frames_median_point():
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.core import crop_centre
+
+    rng = np.random.default_rng(4)
+    frame = rng.uniform(0, 1, (1000, 3)) + [0.0, 0.0, 3.0]   # ahead of the camera
+    frame[::50] = np.nan
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('z', 30, degrees=True).as_matrix()
+    T[:3, 3] = [5.0, -2.0, 1.0]
+    middle = np.median(frame[np.isfinite(frame).all(axis=1)], axis=0)
+    np.testing.assert_allclose(crop_centre(T, frame), T[:3, :3] @ middle + T[:3, 3])
+    np.testing.assert_array_equal(crop_centre(T, None), T[:3, 3])
+    np.testing.assert_array_equal(crop_centre(T, np.full((4, 3), np.nan)), T[:3, 3])

@@ -188,6 +188,18 @@ def test_a_guess_while_the_map_is_prepared_is_kept_for_it(make_node, map_points)
           and node._prior is None, 'the second map to clear the older guess')
 
 
+def _held_map(node: RegistrarNode, points: np.ndarray, sec: int, frame: str) -> HeldPrepare:
+    """Send the map ``points`` in ``frame``, stamped ``sec``, and hold its preparation: the
+    worker waits inside it until :meth:`HeldPrepare.release`."""
+    held = HeldPrepare(node._registrar)
+    held.armed = True
+    msg = map_msg(points, sec=sec)
+    msg.header.frame_id = frame
+    node._on_map(msg)
+    assert held.entered.wait(30.0)
+    return held
+
+
 def _map_stands(node: RegistrarNode, frame: str) -> bool:
     """Whether the map in ``frame`` is committed, read under the lock it is committed under
     (its frame is set before the prior is settled, in one block)."""
@@ -205,12 +217,7 @@ def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_
     first.header.frame_id = 'utm'
     node._on_map(first)
     until(lambda: node._prepared is not None, 'the first map')
-    held = HeldPrepare(node._registrar)
-    held.armed = True
-    second = map_msg(map_points + np.float32(0.01), sec=2)
-    second.header.frame_id = 'odom'
-    node._on_map(second)
-    assert held.entered.wait(30.0)
+    held = _held_map(node, map_points + np.float32(0.01), 2, 'odom')
     guess = guess_msg(0.7)
     guess.header.frame_id = 'utm'   # the map frame the node still has
     node._on_initial_guess(guess)
@@ -223,10 +230,7 @@ def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_
     # A guess in the standing map's frame ('odom') while a map in 'map' is prepared, which a
     # frame registered against the 'odom' map before the new one stood: its answer, a pose in
     # 'odom' too, is dropped with the guess.
-    held = HeldPrepare(node._registrar)
-    held.armed = True
-    node._on_map(map_msg(map_points + np.float32(0.03), sec=5))   # in 'map'
-    assert held.entered.wait(30.0)
+    held = _held_map(node, map_points + np.float32(0.03), 5, 'map')
     guess.header.frame_id = 'odom'
     node._on_initial_guess(guess)
     assert node._prior is not None and node._prior_is_guess
@@ -237,12 +241,7 @@ def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_
     assert node._prior is None
     # After a reset, a global answer against the old map ('map') is a pose in its frame: a
     # map in 'odom' drops it.
-    held = HeldPrepare(node._registrar)
-    held.armed = True
-    odom = map_msg(map_points + np.float32(0.04), sec=6)
-    odom.header.frame_id = 'odom'
-    node._on_map(odom)
-    assert held.entered.wait(30.0)
+    held = _held_map(node, map_points + np.float32(0.04), 6, 'odom')
     node._reset_locked()
     with node._cond:
         node._prior = np.eye(4)     # as a frame registered globally against 'map' sets it
@@ -252,10 +251,7 @@ def test_a_guess_in_the_old_maps_frame_is_dropped_for_a_new_map_in_another(make_
     assert "prior dropped: it is a pose in the frame 'map' of the map before" in \
         capfd.readouterr().err
     # A guess without a frame, while another map (in 'map') is prepared, stands for it.
-    held = HeldPrepare(node._registrar)
-    held.armed = True
-    node._on_map(map_msg(map_points + np.float32(0.02), sec=7))
-    assert held.entered.wait(30.0)
+    held = _held_map(node, map_points + np.float32(0.02), 7, 'map')
     guess.header.frame_id = ''
     node._on_initial_guess(guess)
     held.release()

@@ -18,19 +18,19 @@ Large maps (millions of points): crop around where the pose guess puts the frame
 :class:`LocalMap`::
 
     local = LocalMap(map_points, registrar, radius=5.0)
-    middle = guess[:3, :3] @ np.median(frame, axis=0) + guess[:3, 3]
+    middle = crop_centre(guess, frame)   # where the guess puts the frame's median point
     result = registrar.register(frame, local.around(middle), init_T_target_source=guess)
 """
 
 from .config import RegistrarConfig
 from .errors import (ConfigError, CrossPCRError, InputError, MissingDependencyError,
                      RegistrationError)
-from .localmap import LocalMap, MapIndex
+from .localmap import crop_centre, LocalMap, MapIndex
 from .registrar import PreparedCloud, Registrar, register
 from .result import RegistrationResult
 
 __all__ = [
-    'ConfigError', 'CrossPCRError', 'InputError', 'LocalMap', 'MapIndex',
+    'ConfigError', 'CrossPCRError', 'InputError', 'LocalMap', 'MapIndex', 'crop_centre',
     'MissingDependencyError', 'PreparedCloud', 'Registrar', 'RegistrarConfig',
     'RegistrationError', 'RegistrationResult', 'register',
 ]

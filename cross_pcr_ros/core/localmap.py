@@ -13,7 +13,7 @@ Typical use::
     local = LocalMap(map_points, registrar, radius=5.0)
     for frame, guess in frames:
         # Where the guess puts the frame (a depth camera's points lie ahead of it).
-        middle = guess[:3, :3] @ np.median(frame, axis=0) + guess[:3, 3]
+        middle = crop_centre(guess, frame)
         result = registrar.register(frame, local.around(middle), init_T_target_source=guess)
 """
 
@@ -31,6 +31,26 @@ DEFAULT_CELL_SIZE = 2.0
 #: Farthest a map point may lie from the map's (local) origin [m]: 1000 km. Beyond it a point is
 #: a stray or an invalid-point marker, and the index's grid of cells would grow too large.
 MAX_MAP_REACH = 1e6
+
+
+#: :func:`crop_centre` takes the median of an even subset of at most about this many points.
+CENTRE_POINTS = 20_000
+
+
+def crop_centre(T_target_source: np.ndarray, points: np.ndarray | None) -> np.ndarray:
+    """(3,) float64 crop centre in the target frame: where ``T_target_source`` (4, 4) puts the
+    middle of a frame's (N, 3) ``points`` (the median of the finite ones, over an even subset
+    of about :data:`CENTRE_POINTS`), or the frame's origin without any. A depth camera's points
+    lie ahead of it, so a crop about the camera spends half its sphere behind it."""
+    T = np.asarray(T_target_source, dtype=np.float64)
+    middle = np.zeros(3)
+    if points is not None and len(points):
+        subset = np.asarray(points[::max(1, len(points) // CENTRE_POINTS)],
+                            dtype=np.float64)[:, :3]
+        subset = subset[np.isfinite(subset).all(axis=1)]
+        if len(subset):
+            middle = np.median(subset, axis=0)
+    return T[:3, 3] + T[:3, :3] @ middle
 
 
 def _centre(centre: object) -> np.ndarray:

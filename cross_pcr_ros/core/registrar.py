@@ -67,8 +67,6 @@ MAX_AMBIGUITY_REFINEMENTS = 3
 PRIOR_SLACK = 1.5
 #: Credible rivals the ambiguity check compares, at most (the best of them counts).
 CREDIBLE_RIVALS = 3
-#: Tracking also refines the guess at the answer's own gate, and keeps it where it fits more.
-TRACK_NARROW = True
 #: Source ups closer than this [deg] count as one in the correlative search.
 DISTINCT_UP_DEG = 20.0
 #: A target whose up (``gravity.target_down``) is within this [deg] of a dominant axis of its
@@ -546,20 +544,16 @@ class Registrar:
         stages: dict[str, float] = {}
         clock = _Clock(stages)
         wide = self._guess_refinement(src, tgt, init, gravity)
+        # A guess that is the answer already (the last pose fed back) is pulled off it by the
+        # wide gates, which reach surfaces beside the ones it sits on: the guess is refined at
+        # the answer's own gate as well, on the same subset, and the one that fits more of it
+        # goes on to the final refinement.
+        near = self._guess_refinement(src, tgt, init, gravity, schedule=(1.0,))
+        subset = src.dense[::self._rescore_stride(src)]
         start = wide
-        if TRACK_NARROW:
-            # A guess that is the answer already (the last pose fed back) is pulled off it by
-            # the wide gates, which reach surfaces beside the ones it sits on: the guess is
-            # refined at the answer's own gate as well, on the same subset, and the one that
-            # fits more of it goes on to the final refinement.
-            stride = self._rescore_stride(src)
-            subset = src.dense[::stride]
-            near = self._refine(src, tgt, init, iterations=10, points=subset,
-                                point_normals=src.plane_normals[::stride], schedule=(1.0,),
-                                gravity=gravity)
-            if (np.isfinite(near).all() and self._fitness(src, tgt, near, points=subset)[0]
-                    > self._fitness(src, tgt, wide, points=subset)[0]):
-                start = near
+        if (np.isfinite(near).all() and self._fitness(src, tgt, near, points=subset)[0]
+                > self._fitness(src, tgt, wide, points=subset)[0]):
+            start = near
         T, free_tilt = self._final_refinement(src, tgt, start, gravity, coarse_to_fine=False)
         out = self._finish(src, tgt, T, None, 1, self._sparse_count(src, tgt, T),
                            {'track': True}, clock, init=init, gravity=gravity,
@@ -583,13 +577,16 @@ class Registrar:
         return -(-len(src.dense) // self.config.estimation.rescore_points)
 
     def _guess_refinement(self, src: PreparedCloud, tgt: PreparedCloud, init: np.ndarray,
-                          gravity: '_Gravity | None') -> np.ndarray:
-        """The guess ``init`` (4, 4) refined on the re-scoring subset with the wide schedule
+                          gravity: '_Gravity | None', *,
+                          schedule: tuple[float, ...] | None = None) -> np.ndarray:
+        """The guess ``init`` (4, 4) refined on the re-scoring subset with ``schedule``
+        (gates as multiples of the refinement's own), None for the wide one
         (:data:`GUESS_SCHEDULE`): a user's guess can be further off than the re-scoring gates
         reach (tens of centimetres)."""
         stride = self._rescore_stride(src)
         return self._refine(src, tgt, init, iterations=10, points=src.dense[::stride],
-                            point_normals=src.plane_normals[::stride], schedule=GUESS_SCHEDULE,
+                            point_normals=src.plane_normals[::stride],
+                            schedule=GUESS_SCHEDULE if schedule is None else schedule,
                             gravity=gravity)
 
     def _final_refinement(self, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,

@@ -106,7 +106,7 @@ try:  # a ROS install has it; a PyPI venv gets it from .ci/build-tf2-msgs
 except ImportError:  # pragma: no cover - depends on the install
     TFMessage = None
 
-from ..core import CrossPCRError, LocalMap, MapIndex, parallel, Registrar
+from ..core import crop_centre, CrossPCRError, LocalMap, MapIndex, parallel, Registrar
 from ..core.errors import ConfigError, InputError
 from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES,
                                prior_keys_set)
@@ -1156,7 +1156,7 @@ class RegistrarNode(Node):
                 local = self._local_map = LocalMap(self._map_index, self._registrar,
                                                    radius=radius)
             misses = local.num_prepared
-            centre = prior[:3, 3] + prior[:3, :3] @ _frame_middle(points)
+            centre = crop_centre(prior, points)
             values['map_crop_centre'] = centre.round(3)
             target = local.around(centre)
         except CrossPCRError as exc:   # no crop there, or a map the index refuses
@@ -1464,16 +1464,6 @@ def _quaternion(T: np.ndarray) -> np.ndarray:
 
 #: A number in a message (the reason of a refusal without its counts).
 _NUMBER = re.compile(r'[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?')
-
-
-def _frame_middle(points: np.ndarray | None) -> np.ndarray:
-    """(3,) float64 median of a frame's finite points, in its own frame (an even subset of at
-    most about 20 000); the origin when there are none."""
-    if points is None or len(points) == 0:
-        return np.zeros(3)
-    subset = np.asarray(points[::max(1, len(points) // 20_000)], dtype=np.float64)
-    subset = subset[np.isfinite(subset).all(axis=1)]
-    return np.median(subset, axis=0) if len(subset) else np.zeros(3)
 
 
 def _invalid_points(msg: PointCloud2, valid: int, total: int) -> str:
