@@ -7,6 +7,22 @@ import numpy as np
 from .errors import InputError
 
 
+def keep_overflowed(cast: np.ndarray, source: np.ndarray) -> None:
+    """Put back, in place, the entries of ``cast`` (float32, contiguous or 1-D, so that its
+    flattening is a view) that its cast from ``source`` (float64, as many entries) made
+    infinite although they are finite: at float32's
+    extreme, with their sign. A finite coordinate past float32's range (a DBL_MAX or 1e300
+    invalid-point marker) is not a missing one: kept so, as an FLT_MAX marker is, the range gate
+    or the refusal of far points sees it instead of losing it as a non-finite point."""
+    flat_cast, flat_source = cast.reshape(-1), np.asarray(source).reshape(-1)
+    lost = np.flatnonzero(np.isinf(flat_cast))
+    if len(lost):
+        values = flat_source[lost]
+        finite = np.isfinite(values)
+        top = float(np.finfo(np.float32).max)
+        flat_cast[lost[finite]] = np.clip(values[finite], -top, top)
+
+
 def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> np.ndarray:
     """Validate and convert an input cloud to a contiguous (N, 3) float32 array.
 
@@ -38,15 +54,11 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     if not finite.all():
         if array.dtype.kind == 'f' and array.dtype.itemsize > 4:
-            # A finite coordinate past float32's range (a DBL_MAX invalid-point marker) is
-            # not a missing one: kept at float32's extreme, as an FLT_MAX marker is, so that
-            # the range gate or the refusal of far points sees it instead of losing it here.
             lost = np.flatnonzero(~finite)
-            overflowed = lost[np.isfinite(array[lost, :3]).all(axis=1)]
-            if len(overflowed):
-                top = float(np.finfo(np.float32).max)
-                xyz[overflowed] = np.clip(array[overflowed, :3], -top, top)
-                finite[overflowed] = True
+            restored = xyz[lost]
+            keep_overflowed(restored, array[lost, :3])
+            xyz[lost] = restored
+            finite[lost] = np.isfinite(restored).all(axis=1)
         xyz = np.ascontiguousarray(xyz[finite])
     if len(xyz) < min_points:
         raise InputError(f'{name} has {len(xyz)} finite points of {len(array)}; at least '

@@ -19,7 +19,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from ..core.errors import InputError
-from ..core.geometry import reaches_far
+from ..core.geometry import keep_overflowed, reaches_far
 
 __all__ = [
     'DATATYPES', 'PointCloud2Error', 'colour_field', 'describe', 'fields_dtype', 'pack_rgb',
@@ -176,22 +176,12 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
     if large_as_float64 and any(reaches_far(view[a]) for a in wide):
         dtype = np.float64
     xyz = np.empty(view.shape + (3,), dtype=dtype)
-    top = float(np.finfo(np.float32).max)
     with np.errstate(over='ignore', invalid='ignore'):
         for i, axis in enumerate('xyz'):
             xyz[..., i] = view[axis]
             if dtype == np.float32 and kinds[axis].kind == 'f' and kinds[axis].itemsize == 8:
-                # A finite FLOAT64 value past float32's range (a DBL_MAX or 1e300 invalid-point
-                # marker) is kept at float32's extreme, as an FLT_MAX marker is, so that the
-                # registrar's refusal of far points (or its range gate) sees it, as it does for
-                # float64 arrays, instead of losing it here as a non-finite point. Only the
-                # entries the cast made infinite are looked at again.
-                flat = xyz.reshape(-1, 3)   # a view: xyz is contiguous
-                lost = np.flatnonzero(np.isinf(flat[:, i]))
-                if len(lost):
-                    source = view[axis].reshape(-1)[lost]
-                    finite = np.isfinite(source)
-                    flat[lost[finite], i] = np.clip(source[finite], -top, top)
+                # A DBL_MAX marker kept at FLT_MAX, as the registrar keeps it in float64 arrays.
+                keep_overflowed(xyz.reshape(-1, 3)[:, i], view[axis].reshape(-1))
     # Column by column: a third of the time of isfinite over (..., 3) and all(axis=-1).
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
     valid = np.isfinite(x)
