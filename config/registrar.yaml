@@ -284,6 +284,12 @@
       # ros.gravity_in_camera. Registration then keeps it (see gravity.height_tolerance). Empty =
       # unknown.
       camera_height: ''
+      # The camera's mount on the robot, T_base_camera (the camera frame's pose in the base frame)
+      # as "x,y,z,qx,qy,qz,qw" (m, unit quaternion): each accepted result is also published on
+      # ~/base_pose as the base's pose in the map, T_map_base = T_map_camera T_base_camera^-1, with
+      # its covariance carried over (a pose filter such as robot_localization reads a pose as the
+      # base's). Empty = ~/base_pose is not published.
+      camera_in_base: ''
       # Required frame of input clouds (child frame of ~/transform). Empty = accept any frame and
       # use each cloud's header.frame_id.
       camera_frame: ''

@@ -235,7 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=BASELINE_NAMES, default=[],
                     help='also run an Open3D baseline (repeatable): ' + ', '.join(BASELINE_NAMES))
     ev.add_argument('--baseline-voxel', metavar='V', type=_positive_float,
-                    help='voxel size of the baselines [m] (default: pyramid.voxel_size)')
+                    help='voxel size of the baselines [m] (default: pyramid.voxel_size, or '
+                         '--target-voxel where that is larger, as the bench runs 3DMatch-DD)')
     ev.add_argument('--criterion', choices=('cross_source', 'rmse'), default='cross_source',
                     help='success: cross_source (RE < 15 deg and TE < 0.3 m, default) or rmse '
                          '(RMSE < 0.2 m)')
@@ -502,7 +503,9 @@ def _cmd_register(args: argparse.Namespace) -> int:
         if init is None:
             raise InputError('--crop-radius needs --init (the crop is centred where it puts '
                              "the source's median point)")
-        centre = crop_centre(init, source)   # as the node centres its crop
+        # As the node centres its crop: over the points the range gate keeps.
+        centre = crop_centre(init, source, min_range=config.pyramid.min_range,
+                             max_range=config.pyramid.max_range)
         crop = MapIndex(target).crop(centre, args.crop_radius)
         if len(crop) < 3:
             raise InputError(f'--crop-radius: {len(crop)} target points within '
@@ -615,6 +618,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     clouds = {path: read_point_cloud(path) for path in dict.fromkeys([*args.sources, *targets])}
     scans: dict[Path, Any] = {}
     records = []
+    added: list[str] = []   # the recordings in the calibrator, by name
     for i, (source_path, target_path) in enumerate(zip(args.sources, targets)):
         # A recording whose cloud cannot be prepared (too few points, strays) is a failed
         # recording, named, and the run goes on with the others.
@@ -635,7 +639,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             print(f'[{i + 1}/{len(args.sources)}] {source_path.name} -> {target_path.name}: '
                   f'not registered ({exc})')
             continue
+        repeat = calibrator.same_place(*pair)
+        if repeat is not None:
+            # Kept (the files are the user's choice), but said: it counts a place twice.
+            _log.warning('%s -> %s repeats the place of %s (the camera and the LiDAR see what '
+                         'they saw there): not an independent sample, the standard errors and '
+                         'the jackknife understate the uncertainty', source_path.name,
+                         target_path.name, added[repeat])
         calibrator.add(*pair, result.T_target_source if result.accepted else None)
+        added.append(f'{source_path.name} -> {target_path.name}')
         records.append({'source': str(source_path), 'target': str(target_path),
                         'accepted': bool(result.accepted), 'reason': result.reason,
                         'fitness': float(result.fitness),
@@ -661,9 +673,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             _write_json(args.results, document)
         return 1
     if calibration.start == 'guess':
-        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, fewer than '
-              f'--min-samples {args.min_samples}: the joint fit starts from --init alone and '
-              'holds only if that is within a few voxels of the truth', file=sys.stderr)
+        why = (f'fewer than --min-samples {args.min_samples}' if len(accepted) < args.min_samples
+               else 'that disagree (their average would be neither)')
+        print(f'{PROG}: {len(accepted)} of {len(records)} registrations accepted, {why}: the '
+              'joint fit starts from --init alone and holds only if that is within a few '
+              'voxels of the truth', file=sys.stderr)
     average, joint, final = calibration.average, calibration.joint, calibration.T_parent_child
     if average is not None:
         for k, used in zip(accepted, average.used):
@@ -825,7 +839,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             settings['synthetic'] = {'kind': args.synthetic, 'seeds': list(seeds),
                                      'title': data.title, 'skipped': list(data.skipped)}
             _log.info('%s', data.title)
-        baseline_voxel = args.baseline_voxel or config.pyramid.voxel_size
+        # At the sparser cloud's voxel where the target is downsampled (3DMatch-DD), as the
+        # bench runs them: FPFH at 0.05 m on a 0.1 m target is a handicap.
+        baseline_voxel = args.baseline_voxel or max(config.pyramid.voxel_size,
+                                                    args.target_voxel or 0.0)
         progress = _Progress('evaluate')
         try:
             report = evaluate(
@@ -1039,7 +1056,16 @@ def _cmd_calibration_bench(args: argparse.Namespace) -> int:
     from .evaluation import bench, calibration
 
     args.seeds = bench.parse_seeds(args.seeds)
+    path = args.config
     args.config = _load_config(args)
+    # The prior the cad mode keeps, as `calibrate --init` keeps it: prior.* given with --set,
+    # and those the --config file chose (a ROS 2 parameter file read against the node's
+    # defaults).
+    from .core.extrinsics import CALIBRATION_PRIOR_KEYS
+
+    args.keep_prior = list(dict.fromkeys(
+        [key for key, _ in args.overrides if key in CALIBRATION_PRIOR_KEYS]
+        + _chosen_prior(path, args.config)))
     if args.places < 1:
         raise InputError(f'--places must be at least 1, got {args.places}')
     if getattr(args, 'output_dir', None) is not None:

@@ -116,3 +116,65 @@ def test_a_joint_fit_that_fails_keeps_the_average_and_says_why(tmp_path, monkeyp
     assert row['rotation_error_deg'] is not None and row['kept'] == 2
     text = (tmp_path / 'calibration.md').read_text()
     assert 'refused (surfaces face too few ways)' in text and 'moved too far' not in text
+
+
+def test_cad_mode_keeps_a_prior_the_config_sets(monkeypatch):
+    """The prior given with --set or --config bounds the registrations and the joint fit, as
+    `cross-pcr calibrate --init` keeps it (the bench replaced it by 0.25 m / 10 deg while its
+    report listed the override as used)."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.errors import InputError
+    from cross_pcr_ros.core.extrinsics import Calibrator
+
+    priors, limits = [], []
+
+    def register(self, *args, **kwargs):
+        priors.append((self.config.prior.mode, self.config.prior.translation_radius,
+                       self.config.prior.rotation_radius))
+        raise InputError('not run here')
+
+    init = Calibrator.__init__
+
+    def calibrator(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        limits.append((self.max_shift_m, self.max_turn_deg))
+
+    monkeypatch.setattr(Registrar, 'register', register)
+    monkeypatch.setattr(Calibrator, '__init__', calibrator)
+    config = RegistrarConfig().replace(**{'prior.translation_radius': 0.5,
+                                          'prior.rotation_radius': 20.0})
+    calibration.run_calibration_bench([3], 2, modes=('cad',), config=config)
+    assert priors and set(priors) == {('restrict', 0.5, 20.0)}
+    assert limits == [(0.5, 20.0)]
+    priors.clear()
+    limits.clear()
+    calibration.run_calibration_bench([3], 2, modes=('cad',))
+    assert set(priors) == {('restrict', 0.25, 10.0)} and limits == [(0.25, 10.0)]
+
+
+def test_the_command_keeps_the_prior_as_calibrate_does(monkeypatch, tmp_path):
+    """A --set prior key stays even at its default value, and a ROS 2 parameter file's prior
+    is read against the node's defaults: the shipped file's prior.mode track is no choice."""
+    from pathlib import Path
+
+    import pytest
+
+    shipped = Path(__file__).resolve().parents[1] / 'config' / 'registrar.yaml'
+    kept = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(*args, keep_prior=None, **kwargs):
+        kept.append(keep_prior)
+        raise Stop
+
+    monkeypatch.setattr(calibration, 'run_calibration_bench', spy)
+    for extra, expected in ((['--config', str(shipped)], []),
+                            (['--set', 'prior.translation_radius=1.0'],
+                             ['prior.translation_radius']),
+                            (['--set', 'prior.mode=track'], ['prior.mode'])):
+        with pytest.raises(Stop):
+            cli.main(['calibration-bench', '--output-dir', str(tmp_path), '--seeds', '3',
+                      '--places', '1', *extra])
+        assert kept.pop() == expected

@@ -546,6 +546,29 @@ def test_evaluate_counts_failures_and_applies_target_voxel(capsys, fake, clouds,
     assert doc['summary']['acceptance_precision'] == 0.0
 
 
+def test_evaluate_runs_baselines_at_the_target_voxel_where_that_is_larger(
+        capsys, fake, clouds, tmp_path, monkeypatch):
+    """As the bench runs 3DMatch-DD: FPFH at the sparser cloud's voxel, not at 0.05 m on a
+    0.5 m target; --baseline-voxel still decides where it is given."""
+    import cross_pcr_ros.evaluation.baselines as baselines
+
+    voxels = []
+
+    def run_baseline(name, source, target, *, voxel_size, seed=0):
+        voxels.append(voxel_size)
+        raise baselines.InputError('not run here')
+
+    monkeypatch.setattr(baselines, 'run_baseline', run_baseline)
+    for extra, expected in (([], 0.5), (['--baseline-voxel', '0.2'], 0.2)):
+        voxels.clear()
+        code, _, err = _run(capsys, 'evaluate', _manifest(tmp_path, clouds), '-o',
+                            tmp_path / 'r.json', '--target-voxel', '0.5', '--baseline',
+                            'fpfh_ransac', *extra)
+        assert code == 0, err
+        assert voxels and set(voxels) == {expected}
+        assert json.loads((tmp_path / 'r.json').read_text())['baseline_voxel'] == expected
+
+
 def test_evaluate_records_registrar_errors(capsys, fake, clouds, tmp_path):
     fake.fail = True
     try:
@@ -860,6 +883,30 @@ def test_calibrate_warns_that_recordings_of_one_scan_are_not_independent(capsys,
         code, _, err = _run(capsys, 'calibrate', *argv, '--init', folder / 'cad.txt',
                             '--min-samples', 1, '--output', folder / 'one_scan.yaml')
         assert code in (0, 1) and 'not independent' in err, err
+        # The pair given twice is also told as one place twice; two places against one scan
+        # are two places.
+        assert ('repeats the place of' in err) == (argv[0] == argv[1]), err
+
+
+def test_calibrate_says_why_the_joint_fit_starts_from_the_guess(capsys, rig, monkeypatch):
+    """Enough accepted registrations that disagree also start the joint fit from --init:
+    that is said, not 'fewer than --min-samples'."""
+    import dataclasses
+
+    from cross_pcr_ros.core.extrinsics import Calibrator
+
+    estimate = Calibrator.estimate
+    monkeypatch.setattr(Calibrator, 'estimate', lambda self, guess=None: dataclasses.replace(
+        estimate(self, guess), start='guess', average=None))
+    folder, sources, targets, _ = rig
+    out_json = folder / 'disagree.json'
+    code, _, err = _run(capsys, 'calibrate', *sources[:3], *[a for t in targets[:3]
+                                                              for a in ('-t', t)],
+                        '--init', folder / 'cad.txt', '--min-samples', 1,
+                        '--results', out_json)
+    accepted = sum(r['accepted'] for r in json.loads(out_json.read_text())['registrations'])
+    assert code == 0 and 'the joint fit starts from --init alone' in err
+    assert accepted >= 1 and 'that disagree' in err and 'fewer than' not in err, err
 
 
 def test_calibrate_with_too_few_accepted(capsys, rig):

@@ -503,3 +503,40 @@ def test_one_dominant_weight_gives_no_standard_error():
     assert average.translation_standard_error_m is None
     even = average_extrinsic(steps)
     assert even.translation_standard_error_m > 0
+
+
+def test_a_recording_of_the_same_place_is_told_from_one_of_another():
+    """Calibrator.same_place: a still rig's second recording (its own noise, and another
+    random choice of the dense cap, here 1500 points) repeats the place; the next place does
+    not, nor the rig moved by a step, though its camera slides along what it sees."""
+    from cross_pcr_ros.core import Registrar, RegistrarConfig
+    from cross_pcr_ros.core.extrinsics import Calibrator
+    from cross_pcr_ros.data.synthetic import make_rig_recordings, voxel_downsample
+
+    registrar = Registrar(RegistrarConfig().replace(**{'pyramid.max_dense_points': 1500}))
+    recordings = make_rig_recordings(3, 2)
+    noise = np.random.default_rng(1)
+
+    def place(rec, shift=np.zeros(3), jitter=0.0):
+        camera = voxel_downsample(rec.source, 0.02)
+        camera = camera + noise.normal(scale=jitter, size=camera.shape) if jitter else camera
+        # The rig moved by `shift` (camera axes): the camera's and the LiDAR's points move the
+        # other way, in their own frames.
+        T = rec.T_target_source
+        scan = rec.target - T[:3, :3] @ shift
+        frame = registrar.prepare(camera - shift, viewpoint=np.zeros(3), apply_range_gate=True,
+                                  up=None)
+        assert len(frame.dense) == 1500      # capped: a random choice of its voxels
+        return frame, registrar.prepare(scan)
+
+    calibrator = Calibrator(0.05)
+    first = place(recordings[0])
+    assert calibrator.same_place(*first) is None      # nothing recorded yet
+    calibrator.add(*first, None)
+    assert calibrator.same_place(*place(recordings[0], jitter=0.005)) == 0
+    assert calibrator.same_place(*place(recordings[1])) is None
+    assert calibrator.same_place(*place(recordings[0], shift=np.array([0.3, 0.0, 0.0]))) is None
+    # A place taken again: the recording is put in the earlier one's place.
+    again = place(recordings[0], jitter=0.005)
+    calibrator.retake(0, *again, recordings[0].T_target_source)
+    assert len(calibrator) == 1 and calibrator.num_accepted == 1

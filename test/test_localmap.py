@@ -265,3 +265,28 @@ def test_the_crop_centre_is_where_the_guess_puts_the_frames_median_point():
     np.testing.assert_allclose(crop_centre(T, frame), T[:3, :3] @ middle + T[:3, 3])
     np.testing.assert_array_equal(crop_centre(T, None), T[:3, 3])
     np.testing.assert_array_equal(crop_centre(T, np.full((4, 3), np.nan)), T[:3, 3])
+
+
+def test_the_crop_centre_leaves_out_markers_and_what_the_range_gate_drops():
+    """A driver's FLT_MAX markers of missing returns are finite: in the median they moved the
+    centre 0.3 m at a fifth of the points and out of the map past half of them."""
+    from cross_pcr_ros.core import crop_centre
+
+    rng = np.random.default_rng(5)
+    frame = (rng.uniform(0, 1, (1000, 3)) + [0.0, 0.0, 3.0]).astype(np.float32)
+    clean = np.median(frame.astype(np.float64), axis=0)
+    marked = frame.copy()
+    marked[rng.random(1000) < 0.6] = np.finfo(np.float32).max
+    T = np.eye(4)
+    T[:3, 3] = [5.0, -2.0, 1.0]
+    kept = np.isfinite(marked).all(axis=1) & (marked[:, 0] < 1e30)
+    np.testing.assert_allclose(crop_centre(T, marked),
+                               np.median(marked[kept].astype(np.float64), axis=0) + T[:3, 3])
+    assert np.linalg.norm(crop_centre(T, marked) - (clean + T[:3, 3])) < 0.1
+    # The range gate the registration applies: only the points it keeps count.
+    near = np.concatenate([frame, np.full((3000, 3), [0.0, 0.0, 0.2], np.float32)])
+    gated = crop_centre(T, near, min_range=1.0)
+    np.testing.assert_allclose(gated, clean + T[:3, 3])
+    assert crop_centre(T, near)[2] < 1.5    # ungated, the near points win the median
+    far = np.concatenate([frame, np.full((3000, 3), [0.0, 0.0, 30.0], np.float32)])
+    np.testing.assert_allclose(crop_centre(T, far, max_range=10.0), clean + T[:3, 3])

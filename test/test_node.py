@@ -33,7 +33,7 @@ from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
-from cross_pcr_ros.ros.covariance import pose_covariance, surface_covariance
+from cross_pcr_ros.ros.covariance import carried_covariance, pose_covariance, surface_covariance
 from cross_pcr_ros.ros.node import PACKAGE_LOGGER, RegistrarNode, RosLogHandler
 from cross_pcr_ros.ros.pointcloud2 import pointcloud2_to_xyz_rgb, xyz_to_pointcloud2
 
@@ -821,6 +821,33 @@ def test_threads_parameter_sizes_the_core_pool_and_is_released(new_domain_id, mo
     finally:
         parallel.set_max_threads(None)
         rclpy.try_shutdown(context=context)
+
+
+def test_carried_covariance_matches_sampled_camera_poses():
+    """The base's covariance against samples: camera poses drawn from the camera's covariance
+    (R = Exp(dtheta) R0, t = t0 + dt), each carried through the mount, then the spread of
+    the base's own (dt, dtheta) in the same convention."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    cov = (A @ A.T) * 1e-5                              # small: first order holds
+    R0 = Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix()
+    t0 = np.array([2.0, -1.0, 0.5])
+    T_camera_base = np.eye(4)
+    T_camera_base[:3, :3] = Rotation.from_rotvec([0.5, 0.1, -0.4]).as_matrix()
+    T_camera_base[:3, 3] = [0.4, 1.1, -0.7]
+    base0 = R0 @ T_camera_base[:3, :3], R0 @ T_camera_base[:3, 3] + t0
+    draws = rng.multivariate_normal(np.zeros(6), cov, size=200_000)
+    R = Rotation.from_rotvec(draws[:, 3:]).as_matrix() @ R0
+    t = t0 + draws[:, :3]
+    t_base = np.einsum('nij,j->ni', R, T_camera_base[:3, 3]) + t
+    R_base = R @ T_camera_base[:3, :3]
+    dtheta = Rotation.from_matrix(R_base @ base0[0].T).as_rotvec()
+    sampled = np.cov(np.hstack([t_base - base0[1], dtheta]).T)
+    carried = carried_covariance(cov, R0 @ T_camera_base[:3, 3])
+    scale = np.sqrt(np.outer(np.diag(carried), np.diag(carried)))
+    assert np.abs(sampled - carried).max() / scale.max() < 0.02
+    np.testing.assert_allclose(carried[3:, 3:], cov[3:, 3:])   # one rigid body: one turn
+    np.testing.assert_allclose(carried_covariance(cov, np.zeros(3)), cov)
 
 
 def test_pose_covariance_matches_the_analytic_translation_variance():

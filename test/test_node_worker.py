@@ -60,6 +60,32 @@ def until(predicate, what: str, timeout: float = 30.0):
     pytest.fail(f'timed out waiting for {what}')
 
 
+def spy_published(node: RegistrarNode) -> list:
+    """``(publisher, message)`` of everything the node publishes from now on, each message a
+    copy as it was sent (an output's header holds the cloud's own stamp object)."""
+    import copy
+
+    sent = []
+    publish = node._publish
+
+    def record(publisher, msg):
+        sent.append((publisher, copy.deepcopy(msg)))
+        publish(publisher, msg)
+
+    node._publish = record
+    return sent
+
+
+def frame_status(node: RegistrarNode, sent: list, sec: int) -> dict:
+    """The values of the status the node published for the cloud stamped ``sec`` (its last
+    output: everything else of that frame went out before it), once it has."""
+    def published():
+        return next(({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
+                     if p is node._status_pub and m.header.stamp.sec == sec), None)
+
+    return until(published, f'the status of the cloud stamped {sec}', timeout=120.0)
+
+
 def map_msg(points: np.ndarray, sec: int = 1):
     msg = xyz_to_pointcloud2(points, frame_id='map')
     msg.header.stamp.sec = sec
@@ -307,6 +333,35 @@ def test_every_record_request_is_counted(make_node):
     assert node._record_requests == 2
     node._on_reset(Trigger.Request(), Trigger.Response())
     assert node._record_requests == 0
+
+
+def test_a_second_recording_of_the_same_place_is_refused(make_node):
+    """Several ~/record calls at a standstill: one place counted twice would make the
+    extrinsic's sigmas read small (three copies read 0); the repeat is refused and said."""
+    from cross_pcr_ros.data.synthetic import voxel_downsample
+
+    node, rec = rig_node(make_node)
+    sent = spy_published(node)
+    points = voxel_downsample(rec.source, 0.02)
+    statuses = []
+    for seed, nanosec in ((1, 0), (2, 50_000_000)):
+        node._on_record(Trigger.Request(), Trigger.Response())
+        noisy = points + np.random.default_rng(seed).normal(scale=0.003, size=points.shape)
+        camera = xyz_to_pointcloud2(noisy.astype(np.float32), frame_id='camera')
+        camera.header.stamp.sec, camera.header.stamp.nanosec = 10, nanosec
+        node._on_cloud(camera)
+        statuses.append(until(lambda: next(
+            ({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
+             if p is node._status_pub and m.header.stamp.sec == 10
+             and m.header.stamp.nanosec == nanosec), None), 'the recording', timeout=120.0))
+    first, second = statuses
+    # The first is accepted (from the designed extrinsic, the rig's own): the second repeats
+    # an accepted place, not a rejected one that it could take again.
+    assert first['accepted'] == 'true' and first['calibration_recordings'] == '1', first
+    assert second['calibration'].startswith('recording refused: the camera and the LiDAR see '
+                                            'what recording 1 saw'), second
+    with node._cond:
+        assert len(node._calibrator) == 1 and node._record_requests == 0
 
 
 def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
@@ -1227,15 +1282,71 @@ def test_a_cloud_stamped_zero_is_registered_with_a_warning(make_node, map_points
     logger = node.get_logger()
     node.get_logger = lambda: type('L', (), {'warning': lambda self, text: warnings.append(text),
                                              '__getattr__': lambda self, n: getattr(logger, n)})()
+    sent = spy_published(node)
     node._on_cloud(xyz_to_pointcloud2(map_points[::2], frame_id='camera'))   # stamp 0
-    until(lambda: node._counters['frames_processed'] >= 1, 'the frame', timeout=120.0)
+    assert frame_status(node, sent, 0)['accepted'] == 'true'
     assert any('cloud stamped 0 (unset)' in text for text in warnings), warnings
+    # Its transform goes out stamped 0, but not on /tf: tf2 would keep every such transform.
+    assert [m.header.stamp.sec for pub, m in sent if pub is node._transform_pub] == [0]
+    assert not [m for pub, m in sent if pub is node._tf_pub]
+    assert any('not broadcast on /tf: the cloud is stamped 0' in text for text in warnings)
     stamped = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
     stamped.header.stamp.sec = 5
     warnings.clear()
     node._on_cloud(stamped)
-    until(lambda: node._counters['frames_processed'] >= 2, 'the frame', timeout=120.0)
+    assert frame_status(node, sent, 5)['accepted'] == 'true'
     assert not any('stamped 0' in text for text in warnings), warnings
+    if node._tf_pub is not None:
+        assert [t.header.stamp.sec for pub, m in sent if pub is node._tf_pub
+                for t in m.transforms] == [5]
+
+
+def test_base_pose_is_the_camera_pose_through_the_mount(make_node, map_points):
+    """ros.camera_in_base: each accepted result also goes out on ~/base_pose as the base's pose,
+    T_map_camera T_base_camera^-1, with the covariance carried over; without it, nothing."""
+    from scipy.spatial.transform import Rotation
+
+    from cross_pcr_ros.ros.covariance import carried_covariance
+
+    mount = np.eye(4)
+    mount[:3, :3] = Rotation.from_euler('xyz', [-90, 0, -90], degrees=True).as_matrix()
+    mount[:3, 3] = [0.3, -0.05, 1.2]
+    q = Rotation.from_matrix(mount[:3, :3]).as_quat()
+    text = ','.join(f'{v:.12g}' for v in [*mount[:3, 3], *q])
+    node = make_node(**{'ros.camera_in_base': text})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    sent = spy_published(node)
+    frame = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    frame.header.stamp.sec = 7
+    node._on_cloud(frame)
+    assert frame_status(node, sent, 7)['accepted'] == 'true'
+
+    def pose_of(msg):
+        p, o = msg.pose.pose.position, msg.pose.pose.orientation
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+        T[:3, 3] = [p.x, p.y, p.z]
+        return T, np.asarray(msg.pose.covariance).reshape(6, 6)
+
+    [camera] = [m for pub, m in sent if pub is node._pose_pub]
+    [base] = [m for pub, m in sent if pub is node._base_pose_pub]
+    assert (base.header.frame_id, base.header.stamp.sec) == ('map', 7)
+    T_cam, cov_cam = pose_of(camera)
+    T_base, cov_base = pose_of(base)
+    np.testing.assert_allclose(T_base, T_cam @ np.linalg.inv(mount), atol=1e-9)
+    lever = T_cam[:3, :3] @ np.linalg.inv(mount)[:3, 3]
+    np.testing.assert_allclose(cov_base, carried_covariance(cov_cam, lever), atol=1e-15)
+
+    assert node.set_parameters([Parameter('ros.camera_in_base', value='')])[0].successful
+    again = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    again.header.stamp.sec = 8
+    node._on_cloud(again)
+    assert frame_status(node, sent, 8)['accepted'] == 'true'
+    assert [m.header.stamp.sec for pub, m in sent if pub is node._base_pose_pub] == [7]
+    assert [m.header.stamp.sec for pub, m in sent if pub is node._pose_pub] == [7, 8]
+    refused = node.set_parameters([Parameter('ros.camera_in_base', value='1,2,3')])[0]
+    assert not refused.successful and 'ros.camera_in_base' in refused.reason
 
 
 def test_a_guess_beyond_any_frame_on_earth_is_ignored_and_frames_go_on(make_node, map_points,

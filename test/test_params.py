@@ -140,6 +140,10 @@ def test_node_tracks_by_default_and_can_be_set_back(node):
     ('ros.gravity_in_camera', '0,1', 'gravity_in_camera must be'),
     ('ros.camera_height', '1.2', 'camera_height needs ros.gravity_in_camera'),
     ('ros.camera_height', 'high', 'camera_height must be a finite number'),
+    ('ros.camera_frame', ' camera ', "ros.camera_frame ' camera ' holds a blank"),
+    ('ros.tf_child_frame', 'camera link', 'holds a blank'),
+    ('ros.camera_in_base', '0.1,0,1.2', 'ros.camera_in_base must be "x,y,z,qx,qy,qz,qw"'),
+    ('ros.camera_in_base', '0,0,0,0,0,0,0', 'a non-zero quaternion'),
 ])
 def test_bad_changes_are_refused_with_a_reason(node, name, value, reason):
     n = node()
@@ -159,6 +163,13 @@ def test_good_change_is_applied(node):
 def test_bad_override_fails_the_start(node):
     with pytest.raises(InvalidParameterValueException):
         node(**{'sparse.second_order': 'maybe'})
+    # The error names the first parameter its reason names, with that parameter's value (it
+    # named ros.gravity_in_camera, empty, for a camera height given without it).
+    with pytest.raises(InvalidParameterValueException) as error:
+        node(**{'ros.camera_height': '1.2'})
+    assert '(1.2)' in str(error.value) and 'ros.camera_height needs' in str(error.value)
+    with pytest.raises(InvalidParameterValueException, match="ros.map_frame ' map' holds a"):
+        node(**{'ros.map_frame': ' map'})
 
 
 def test_overrides_checked_together_are_checked_once_all_are_declared(node):

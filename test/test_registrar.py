@@ -78,7 +78,11 @@ def test_prepared_cloud_arrays_are_read_only_and_the_input_is_not(demo_pair):
     prepared = registrar.prepare(tgt)
     arrays = [*prepared.levels, prepared.normals, prepared.variation, prepared.lines,
               prepared.planar, prepared.origin, prepared.features.dense,
-              prepared.features.sparse]
+              prepared.features.sparse, prepared.axes]
+    # The normals without the line points' (a copy of the normals only where lines exist).
+    lined = Registrar(RegistrarConfig().replace(**{'features.line_linearity': 0.8})).prepare(tgt)
+    assert lined.line_directions is not None and lined.plane_normals is not lined.normals
+    arrays += [lined.plane_normals, lined.axes]
     for array in arrays:
         with pytest.raises(ValueError):
             array[...] = 0
@@ -437,6 +441,16 @@ def test_each_acceptance_check_rejects_with_its_own_reason(monkeypatch):
     result = restricted.register(pair.source, pair.target, init_T_target_source=guess)
     rot, trans = relative_motion(gt, result.T_target_source)
     assert rot < 5 and trans < 0.1 and result.reason.startswith('far_from_prior:'), result.reason
+    far = relative_motion(guess, result.T_target_source)
+    assert result.info['prior_translation'] == pytest.approx(float(far[1]))
+    assert result.info['prior_rotation_deg'] == pytest.approx(float(far[0]))
+    # The same distance where an earlier check rejects: a demanded fitness of 0.99.
+    strict = restricted.replace(**{'acceptance.min_fitness': 0.99})
+    result = strict.register(pair.source, pair.target, init_T_target_source=guess)
+    assert result.reason.startswith('low_fitness:'), result.reason
+    far = relative_motion(guess, result.T_target_source)
+    assert result.info['prior_translation'] == pytest.approx(float(far[1]))
+    assert result.info['prior_translation'] > 1.0
     # Gravity and height: refinements keep every answer upright and at the height, so only a
     # final pose forced off them shows the checks (free space is checked before them: off).
     tilted = gt.copy()

@@ -7,23 +7,29 @@ registration of a camera frame against the LiDAR scan taken at the same instant,
 place, estimates it; :func:`average_extrinsic` keeps the estimates that agree and averages them,
 and :func:`refine_extrinsic` then fits that one transform to all recordings at once.
 
-Typical use::
+Typical use, the steps of ``cross-pcr calibrate --init`` and of the node's calibrate mode
+(registrations restricted to the designed extrinsic, :func:`calibration_config`; then
+:class:`Calibrator`: the average and the joint fit at gates of 4, 2 and 1 voxels, with its
+checks)::
 
     import numpy as np
     from cross_pcr_ros.core import Registrar
-    from cross_pcr_ros.core.extrinsics import average_extrinsic, extrinsic_yaml, refine_extrinsic
+    from cross_pcr_ros.core.extrinsics import calibration_config, Calibrator, extrinsic_yaml
 
-    registrar = Registrar(config)
-    # Each cloud prepared once, as a registration prepares it (the camera's range gate and
-    # normals towards the sensor), for its registration and the joint fit alike.
-    pairs = [(registrar.prepare(frame, viewpoint=np.zeros(3), apply_range_gate=True, up=None),
-              registrar.prepare(scan)) for frame, scan in recordings]
-    results = [registrar.register(frame, scan, init_T_target_source=cad_guess)
-               for frame, scan in pairs]
-    average = average_extrinsic([r.T_target_source for r in results if r.accepted])
-    joint = refine_extrinsic(average.T_parent_child, pairs)
-    print(extrinsic_yaml(joint.T_parent_child, 'lidar', 'camera_optical', average=average,
-                         joint=joint))
+    registrar = Registrar(calibration_config(config))    # within 0.25 m / 10 deg of the guess
+    calibrator = Calibrator(config.pyramid.voxel_size, jackknife=True)   # the same limits
+    for frame, scan in recordings:          # one per place: move the rig between them
+        # Each cloud prepared once, as a registration prepares it (the camera's range gate and
+        # normals towards the sensor), for its registration and the joint fit alike.
+        child = registrar.prepare(frame, viewpoint=np.zeros(3), apply_range_gate=True, up=None)
+        parent = registrar.prepare(scan)
+        if calibrator.same_place(child, parent) is not None:
+            continue                        # the rig has not moved: no new sample
+        result = registrar.register(child, parent, init_T_target_source=cad_guess)
+        calibrator.add(child, parent, result.T_target_source if result.accepted else None)
+    calibration = calibrator.estimate(guess=cad_guess)
+    print(extrinsic_yaml(calibration.T_parent_child, 'lidar', 'camera_optical',
+                         average=calibration.average, joint=calibration.joint))
 """
 
 from __future__ import annotations
@@ -56,6 +62,10 @@ CALIBRATION_RADIUS_DEG = 10.0
 MIN_SAMPLES = 3
 #: Gates of the joint fit, coarse to fine [voxels of ``pyramid.voxel_size``].
 JOINT_GATES_VOXELS = (4.0, 2.0, 1.0)
+#: :meth:`Calibrator.same_place`: the share of a cloud's dense points within
+#: :data:`SAME_PLACE_VOXELS` voxels of an earlier recording's that marks it a repeat.
+SAME_PLACE_SHARE = 0.9
+SAME_PLACE_VOXELS = 2.0
 
 
 
@@ -360,6 +370,17 @@ def _geometry_only(cloud):
     return dataclasses.replace(cloud, features=None, described_up=None)
 
 
+def _repeats(cloud, earlier) -> bool:
+    """Whether :data:`SAME_PLACE_SHARE` of ``cloud``'s dense points lie within
+    :data:`SAME_PLACE_VOXELS` voxels of ``earlier``'s (both prepared clouds)."""
+    if cloud.voxel_size != earlier.voxel_size or len(cloud.dense) == 0:
+        return False
+    local = cloud.dense.astype(np.float64) + (cloud.origin - earlier.origin)
+    dist, _ = earlier.dense_tree.query(local, k=1,
+                                       distance_upper_bound=SAME_PLACE_VOXELS * cloud.voxel_size)
+    return float(np.isfinite(dist).mean()) >= SAME_PLACE_SHARE
+
+
 def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
                      gates_m: Sequence[float] = (0.2, 0.1), iterations: int = 30,
                      tolerance: float = 1e-6) -> JointRefinement:
@@ -493,12 +514,14 @@ def refine_extrinsic(T_init: np.ndarray, recordings: Sequence[tuple], *,
 
 
 def jackknife_extrinsic(joint: JointRefinement, recordings: Sequence[tuple], *,
-                        gate_m: float, iterations: int = 10) -> JointRefinement:
+                        gate_m: float, iterations: int = 30) -> JointRefinement:
     """Add the jackknife covariance over recordings to a joint fit.
 
     Refits the extrinsic once without each recording (from the joint answer, at the finest
-    gate ``gate_m``) and takes ``(n - 1) / n`` times the scatter of the n answers about their
-    mean, in rotation vectors and translations. Unlike the Hessian's covariance it carries the
+    gate ``gate_m``, to the joint fit's own convergence: ``iterations`` per gate and a step
+    under 1e-6) and takes ``(n - 1) / n`` times the scatter of the n answers about their mean,
+    in rotation vectors and translations (refits stopped early move less, and the scatter came
+    out 20-30 % small at 10 iterations). Unlike the Hessian's covariance it carries the
     errors that each place brings (a surface the camera sees a little off, a slide a view leaves
     loose), which dominate the real error.
 
@@ -518,7 +541,7 @@ def jackknife_extrinsic(joint: JointRefinement, recordings: Sequence[tuple], *,
         rest = list(recordings[:i]) + list(recordings[i + 1:])
         try:
             L = refine_extrinsic(T, rest, gates_m=(gate_m,), iterations=iterations,
-                                 tolerance=1e-5).T_parent_child
+                                 tolerance=1e-6).T_parent_child
         except InputError as exc:
             raise InputError(f'the fit without recording {i} failed: {exc}') from exc
         rotvec = Rotation.from_matrix(T[:3, :3].T @ L[:3, :3]).as_rotvec()
@@ -633,6 +656,29 @@ class Calibrator:
         self._recordings.append((_geometry_only(child), _geometry_only(parent), T))
         if self.max_recordings and len(self._recordings) > self.max_recordings:
             del self._recordings[0]
+
+    def same_place(self, child, parent) -> int | None:
+        """The index of an earlier recording that ``child`` and ``parent`` (prepared camera
+        frame and LiDAR scan) repeat, or None: a rig that has not moved between two recordings
+        sees its scene from the same pose, and the two are no independent samples (counted
+        twice, a place shrinks the standard errors and the jackknife; three copies read 0).
+
+        A repeat: in both clouds at least :data:`SAME_PLACE_SHARE` of the dense points lie
+        within :data:`SAME_PLACE_VOXELS` voxels of the earlier recording's (a still rig's
+        clouds differ by their noise and by which points the dense cap kept; a step or a turn
+        moves most of the LiDAR's surrounding walls further than that, even where the camera
+        slides along the one surface it sees).
+        """
+        for i, (earlier_child, earlier_parent, _) in enumerate(self._recordings):
+            if _repeats(child, earlier_child) and _repeats(parent, earlier_parent):
+                return i
+        return None
+
+    def retake(self, index: int, child, parent, T_parent_child: np.ndarray | None) -> None:
+        """Put a recording in the place of recording ``index`` (a place taken again: its
+        first registration rejected, this one accepted)."""
+        T = None if T_parent_child is None else as_transform(T_parent_child, 'T_parent_child')
+        self._recordings[index] = (_geometry_only(child), _geometry_only(parent), T)
 
     def clear(self) -> None:
         """Forget every recording."""

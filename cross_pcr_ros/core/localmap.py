@@ -24,7 +24,7 @@ import threading
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points, finite_number, reaches_far
+from .geometry import as_local_points, finite_number, MAX_REACH, reaches_far
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
@@ -37,19 +37,30 @@ MAX_MAP_REACH = 1e6
 CENTRE_POINTS = 20_000
 
 
-def crop_centre(T_target_source: np.ndarray, points: np.ndarray | None) -> np.ndarray:
+def crop_centre(T_target_source: np.ndarray, points: np.ndarray | None, *,
+                min_range: float = 0.0, max_range: float = 0.0) -> np.ndarray:
     """(3,) float64 crop centre in the target frame: where ``T_target_source`` (4, 4) puts the
-    middle of a frame's (N, 3) ``points`` (the median of the finite ones, over an even subset
-    of about :data:`CENTRE_POINTS`), or the frame's origin without any. A depth camera's points
-    lie ahead of it, so a crop about the camera spends half its sphere behind it."""
+    middle of a frame's (N, 3) ``points`` (the median of the ones a registration keeps, over
+    an even subset of about :data:`CENTRE_POINTS`), or the frame's origin without any. A depth
+    camera's points lie ahead of it, so a crop about the camera spends half its sphere behind
+    it.
+
+    Kept are the finite points within :data:`~cross_pcr_ros.core.geometry.MAX_REACH` of the
+    frame's origin (a driver's FLT_MAX markers of missing returns are finite) and within the
+    range gate ``min_range`` / ``max_range`` [m] (0 = off; pass ``pyramid.min_range`` /
+    ``max_range``, as the registration gates the frame)."""
     T = np.asarray(T_target_source, dtype=np.float64)
     middle = np.zeros(3)
     if points is not None and len(points):
         subset = np.asarray(points[::max(1, len(points) // CENTRE_POINTS)],
                             dtype=np.float64)[:, :3]
-        subset = subset[np.isfinite(subset).all(axis=1)]
-        if len(subset):
-            middle = np.median(subset, axis=0)
+        with np.errstate(over='ignore', invalid='ignore'):
+            reach = np.linalg.norm(subset, axis=1)
+        keep = np.isfinite(reach) & (reach <= MAX_REACH) & (reach >= min_range)
+        if max_range > 0:
+            keep &= reach <= max_range
+        if keep.any():
+            middle = np.median(subset[keep], axis=0)
     return T[:3, 3] + T[:3, :3] @ middle
 
 

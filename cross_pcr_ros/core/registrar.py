@@ -150,15 +150,17 @@ class PreparedCloud:
     @cached_property
     def axes(self) -> np.ndarray:
         """(3, 3) the dominant axes of the dense normals as rows, most populated first
-        (:func:`~cross_pcr_ros.core.pointcloud.dominant_axes`; once per cloud)."""
-        return dominant_axes(self.normals)
+        (:func:`~cross_pcr_ros.core.pointcloud.dominant_axes`; once per cloud, read-only as
+        the cloud's other arrays)."""
+        return _read_only(dominant_axes(self.normals))
 
     @cached_property
     def plane_normals(self) -> np.ndarray:
-        """(N_0, 3) the dense normals, zero on lines (there PCA's normal is noise)."""
+        """(N_0, 3) the dense normals, zero on lines (there PCA's normal is noise); read-only."""
         if self.line_directions is None:
             return self.normals
-        return np.where(np.any(self.lines != 0, axis=1)[:, None], np.float32(0), self.normals)
+        return _read_only(np.where(np.any(self.lines != 0, axis=1)[:, None], np.float32(0),
+                                   self.normals))
 
     @property
     def dense(self) -> np.ndarray:
@@ -1375,6 +1377,13 @@ class Registrar:
             if gravity.height is not None:
                 height_error = float(gravity.height_error(T))
                 info['height_error'] = height_error
+        prior_rot = prior_trans = None
+        if init is not None and cfg.prior.restricts and np.isfinite(T).all():
+            # How far the answer lies from the guess, whichever check decides (a rejected
+            # answer's distance is what tells a user whether the guess or the view failed).
+            prior_rot, prior_trans = (float(v) for v in relative_motion(init, T))
+            info['prior_rotation_deg'] = prior_rot
+            info['prior_translation'] = prior_trans
         ambiguity_name, max_ambiguity = self._ambiguity_limit(gravity)
         reason = 'ok'
         if reject is not None:
@@ -1412,15 +1421,12 @@ class Registrar:
             reason = (f'height: the answer puts the source origin {height_error:.2f} m from the '
                       f'source_height given (gravity.height_tolerance '
                       f'{cfg.gravity.height_tolerance:g})')
-        elif init is not None and cfg.prior.restricts:
-            rot, trans = relative_motion(init, T)
-            info['prior_rotation_deg'] = float(rot)
-            info['prior_translation'] = float(trans)
-            if trans > cfg.prior.translation_radius or rot > cfg.prior.rotation_radius:
-                prior = cfg.prior
-                reason = (f'far_from_prior: {float(trans):.2f} m / {float(rot):.1f} deg from the '
-                          f'initial guess (prior.translation_radius {prior.translation_radius:g} '
-                          f'm / rotation_radius {prior.rotation_radius:g} deg)')
+        elif prior_rot is not None and (prior_trans > cfg.prior.translation_radius
+                                        or prior_rot > cfg.prior.rotation_radius):
+            prior = cfg.prior
+            reason = (f'far_from_prior: {prior_trans:.2f} m / {prior_rot:.1f} deg from the '
+                      f'initial guess (prior.translation_radius {prior.translation_radius:g} '
+                      f'm / rotation_radius {prior.rotation_radius:g} deg)')
         clock.lap('acceptance')
         if reason != 'ok':
             LOG.debug('registration rejected: %s', reason)
@@ -1455,6 +1461,13 @@ class Registrar:
             if differ:
                 raise InputError(f'{name} was prepared with other settings: '
                                  f'{"; ".join(differ)}; prepare it again')
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array`` itself, made read-only (a cached array of a prepared cloud serves every later
+    registration: an in-place edit raises instead of changing their answers)."""
+    array.flags.writeable = False
+    return array
 
 
 def _vector3(value: object, name: str, kind: str = 'a finite 3-vector') -> np.ndarray:

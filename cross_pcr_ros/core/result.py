@@ -94,7 +94,9 @@ class RegistrationResult:
         with ``gravity.check_sign``, for an accepted global answer, ``negated_fitness`` and
         ``negated_accepted`` (what the gravity negated gave; ``negated_error`` where that
         registration failed), given a height
-        ``height_error`` [m]; and counts.
+        ``height_error`` [m]; given a guess that bounds the answer (``prior.mode`` restrict or
+        track), ``prior_rotation_deg`` and ``prior_translation`` [m], the answer's distance from
+        it, whatever the verdict; and counts.
     """
 
     T_target_source: np.ndarray

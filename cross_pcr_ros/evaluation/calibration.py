@@ -40,7 +40,7 @@ import numpy as np
 from ..core import Registrar, RegistrarConfig
 from ..core.errors import CrossPCRError, InputError
 from ..core.extrinsics import (average_extrinsic, CALIBRATION_RADIUS_DEG, CALIBRATION_RADIUS_M,
-                               calibration_config, Calibrator, MIN_SAMPLES)
+                               calibration_config, Calibrator, MIN_SAMPLES, prior_keys_set)
 from ..core.geometry import relative_motion
 from .bench import config_diff, seed_split_label
 
@@ -150,18 +150,27 @@ def _prepared_recording(registrar: Registrar, rec: Any, seed: int) -> tuple | No
 
 def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
                           modes: Sequence[str] = MODES, *, config: RegistrarConfig | None = None,
-                          progress=None,
+                          keep_prior: Sequence[str] | None = None, progress=None,
                           command: Sequence[str] | None = None) -> CalibrationReport:
     """Simulate every rig, calibrate it in every mode and collect the errors.
 
     :param config: registrar config of both modes (``cad`` adds its prior); None = defaults.
+    :param keep_prior: the ``prior.*`` keys of ``config`` that ``cad`` keeps instead of the
+        calibration's prior, as ``cross-pcr calibrate`` keeps those given with ``--set`` or
+        chosen by ``--config`` (None: those that differ from the library's defaults).
     :param command: the command line recorded in the report (None: the default one).
     """
     from ..data.synthetic import make_rig_recordings
 
     report = CalibrationReport()
     base = RegistrarConfig() if config is None else config
-    registrars = {'cad': Registrar(calibration_config(base)), 'global': Registrar(base)}
+    # A prior the user chose stays, as `cross-pcr calibrate` keeps it, and bounds the joint
+    # fit's move from its start as there.
+    keep = prior_keys_set(base, RegistrarConfig()) if keep_prior is None else list(keep_prior)
+    cad = calibration_config(base, keep=keep)
+    trust = {'cad': {'max_shift_m': cad.prior.translation_radius,
+                     'max_turn_deg': cad.prior.rotation_radius}, 'global': {}}
+    registrars = {'cad': Registrar(cad), 'global': Registrar(base)}
     for seed in seeds:
         recordings = make_rig_recordings(int(seed), places)
         truth = recordings[0].T_target_source
@@ -173,7 +182,7 @@ def run_calibration_bench(seeds: Sequence[int] = SEEDS, places: int = PLACES,
         for mode in modes:
             registrar = registrars[mode]
             init = guess if mode == 'cad' else None
-            calibrator = Calibrator(base.pyramid.voxel_size, jackknife=True)
+            calibrator = Calibrator(base.pyramid.voxel_size, jackknife=True, **trust[mode])
             seconds, reasons = prepare_seconds, {}
             for pair in prepared:
                 if pair is None:   # a recording that could not be prepared (logged)
@@ -438,6 +447,7 @@ def run_from_args(args) -> int:
 
     argv = getattr(args, 'argv', None)
     report = run_calibration_bench(args.seeds, args.places, args.modes, config=args.config,
+                                   keep_prior=getattr(args, 'keep_prior', None),
                                    progress=progress,
                                    command=None if argv is None else ['cross-pcr', *argv])
     for path in write_report(report, args.output_dir):

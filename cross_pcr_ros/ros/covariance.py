@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ['pose_covariance', 'surface_covariance']
+__all__ = ['carried_covariance', 'pose_covariance', 'surface_covariance']
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -110,6 +110,25 @@ def surface_covariance(T_target_source: np.ndarray, source: np.ndarray, target_p
     jac = np.concatenate([normals, np.cross(rotated, normals)], axis=1)  # (K, 6)
     return _inverse(jac.T @ jac, sigma2, scale=scale, min_variance=min_variance,
                     max_variance=max_variance)
+
+
+def carried_covariance(cov: np.ndarray, lever: np.ndarray) -> np.ndarray:
+    """The covariance of a frame rigidly attached to the camera (a robot's base), from the
+    camera pose's.
+
+    A turn ``dtheta`` of the camera about its own position swings the attached frame's origin,
+    ``lever`` away from it, by ``dtheta x lever``; the turn itself is the same for both frames.
+    So ``cov_base = J cov J^T`` with ``J = [[I, -[lever]x], [0, I]]``.
+
+    :param cov: (6, 6) covariance of the camera pose in this module's convention.
+    :param lever: (3,) from the camera's origin to the attached frame's origin, in map axes [m]
+        (``R_map_camera @ t_camera_base``).
+    :returns: (6, 6) float64 covariance of the attached frame's pose, same convention.
+    """
+    jac = np.eye(6)
+    jac[:3, 3:] = -_skew(np.asarray(lever, dtype=np.float64).reshape(1, 3))[0]
+    out = jac @ np.asarray(cov, dtype=np.float64) @ jac.T
+    return 0.5 * (out + out.T)
 
 
 def _inverse(hessian: np.ndarray, sigma2: float, *, scale: float, min_variance: float,

@@ -25,6 +25,9 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     ``ros.publish_rejected_transform``).
     ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped): the same pose, accepted results only,
     with the covariance of :mod:`cross_pcr_ros.ros.covariance`.
+    ``~/base_pose`` (geometry_msgs/PoseWithCovarianceStamped, with ``ros.camera_in_base``): the
+    robot base's pose ``T_map_base = T_map_camera T_base_camera^-1``, its covariance carried
+    over from the camera's (:func:`~cross_pcr_ros.ros.covariance.carried_covariance`).
     ``/tf`` (tf2_msgs/TFMessage, with ``ros.publish_tf``): the same transform, accepted results
     only, as ``map frame -> ros.tf_child_frame`` (default: the camera frame followed by
     ``_registered``, so it never gives the camera frame a second parent).
@@ -41,9 +44,9 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     that moment, whether clouds come or not: a steady heartbeat for diagnostic aggregators and
     monitors (the statuses of the clouds themselves are stamped like the clouds).
 
-QoS: ``~/transform`` and ``~/pose`` are reliable + transient-local (depth 1, a late subscriber
-gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's broadcasters); the debug
-outputs are reliable + volatile (depth 1).
+QoS: ``~/transform``, ``~/pose`` and ``~/base_pose`` are reliable + transient-local (depth 1,
+a late subscriber gets the last pose); ``/tf`` is reliable + volatile (depth 100, as tf2's
+broadcasters); the debug outputs are reliable + volatile (depth 1).
 
 Services
     ``~/reset`` (std_srvs/Trigger): forget the prior (next frame is a global relocalisation);
@@ -112,8 +115,9 @@ from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, M
                                prior_keys_set)
 from ..core.geometry import constant_velocity_prior, MAX_REACH
 from ..data.io import write_text_whole
-from .covariance import surface_covariance
-from .params import (calibration_guess, camera_height, core_config, declare_parameters,
+from .covariance import carried_covariance, surface_covariance
+from .params import (calibration_guess, camera_height, camera_mount, core_config,
+                     declare_parameters,
                      gravity_vector, node_settings, NodeSettings, parameter_specs,
                      parameter_values, pose_matrix)
 from .pointcloud2 import (PointCloud2Error, pointcloud2_to_xyz, pointcloud2_to_xyz_rgb,
@@ -363,6 +367,8 @@ class RegistrarNode(Node):
         debug_qos = _qos('reliable', 'volatile', 1)
         self._transform_pub = self.create_publisher(TransformStamped, '~/transform', latched)
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', latched)
+        self._base_pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/base_pose',
+                                                    latched)
         self._corr_pub = self.create_publisher(PointCloud2, '~/correspondences', debug_qos)
         self._marker_pub = self.create_publisher(MarkerArray, '~/correspondence_markers',
                                                  debug_qos)
@@ -531,7 +537,9 @@ class RegistrarNode(Node):
         finally:
             self._extrinsic_lock.release()
         response.success = True
-        response.message = ('recordings and extrinsic cleared' if self._calibrating else
+        response.message = ('recordings and extrinsic cleared (the last extrinsic published '
+                            'stays latched on /tf_static, and in ros.calibration_file where '
+                            'set, until a new one is fitted)' if self._calibrating else
                             'prior cleared; the next frame is registered globally')
         return response
 
@@ -925,8 +933,11 @@ class RegistrarNode(Node):
         if accepted or s.publish_rejected_transform:
             self._publish(self._transform_pub, self._transform_msg(T, stamp, map_frame, child))
         if accepted:
-            self._publish(self._pose_pub, self._pose_msg(T, result, target, stamp, map_frame,
-                                                         s=s))
+            pose = self._pose_msg(T, result, target, stamp, map_frame, s=s)
+            self._publish(self._pose_pub, pose)
+            mount = camera_mount(s.camera_in_base)
+            if mount is not None and not self._calibrating:   # calibrating, T is the extrinsic
+                self._publish(self._base_pose_pub, _base_pose_msg(pose, T, mount))
             if s.publish_tf and not self._calibrating:
                 values['tf_child_frame'] = self._broadcast(T, stamp, map_frame, child, s=s)
         if recording is not None:
@@ -1156,7 +1167,9 @@ class RegistrarNode(Node):
                 local = self._local_map = LocalMap(self._map_index, self._registrar,
                                                    radius=radius)
             misses = local.num_prepared
-            centre = crop_centre(prior, points)
+            gate = self._registrar.config.pyramid
+            centre = crop_centre(prior, points, min_range=gate.min_range,
+                                 max_range=gate.max_range)
             values['map_crop_centre'] = centre.round(3)
             target = local.around(centre)
         except CrossPCRError as exc:   # no crop there, or a map the index refuses
@@ -1174,16 +1187,38 @@ class RegistrarNode(Node):
         """Add a recording to the calibration, refit it, publish it and write it; not when a
         ``~/reset`` came while it was registered (``resets`` is the count before)."""
         with self._cond:
-            dropped = resets != self._resets
+            calibrator, scan = self._calibrator, self._prepared
+        # Several ~/record calls at a standstill: one place counted many times would make the
+        # extrinsic's sigmas read small (three copies read 0). Checked outside the lock (a
+        # neighbour search per recording); only this thread adds recordings.
+        repeat = calibrator.same_place(source, scan)
+        retaken = (repeat is not None and T is not None
+                   and calibrator.recordings[repeat][2] is None)
+        with self._cond:
+            dropped = resets != self._resets or calibrator is not self._calibrator
             if not dropped:
                 self._record_requests = max(0, self._record_requests - 1)
-                self._calibrator.add(source, self._prepared, T)
-                count, accepted = len(self._calibrator), self._calibrator.num_accepted
+                if retaken:
+                    calibrator.retake(repeat, source, scan, T)
+                elif repeat is None:
+                    calibrator.add(source, scan, T)
+                count, accepted = len(calibrator), calibrator.num_accepted
                 guess = self._calibration_init
         if dropped:
-            values['calibration'] = 'recording dropped: ~/reset came while it was registered'
+            values['calibration'] = ('recording dropped: ~/reset (or a parameter change) came '
+                                     'while it was registered')
             self.get_logger().warning(values['calibration'])
             return
+        if repeat is not None and not retaken:
+            values['calibration'] = (f'recording refused: the camera and the LiDAR see what '
+                                     f'recording {repeat + 1} saw (the rig has not moved, or '
+                                     'only along surfaces that look the same): no independent '
+                                     'sample; move the rig to the next place first')
+            self.get_logger().warning(values['calibration'])
+            return
+        if retaken:
+            self.get_logger().info(f'recording {repeat + 1} taken again: its place, rejected '
+                                   'before, is accepted now')
         values.update({'calibration_recordings': count, 'calibration_accepted': accepted})
         try:
             calibration = self._calibrator.estimate(guess)
@@ -1286,6 +1321,12 @@ class RegistrarNode(Node):
                    s: NodeSettings | None = None) -> str:
         """Send ``T`` on /tf as ``map_frame -> child``; return the child ('' when not sent)."""
         if self._tf_pub is None:
+            return ''
+        if stamp.sec == 0 and stamp.nanosec == 0:
+            # tf2 keeps every transform stamped 0 and prunes by age from the newest: a listener
+            # fed one per frame at time 0 grows without end.
+            self._log_rejection('tf unstamped', 'not broadcast on /tf: the cloud is stamped 0 '
+                                '(unset); stamp the clouds with their capture time')
             return ''
         child = self._tf_child(camera_frame, s)
         if not map_frame or child == map_frame:
@@ -1435,6 +1476,25 @@ class RegistrarNode(Node):
             self.get_logger().error(text)
         else:
             self.get_logger().warning(text)
+
+
+def _base_pose_msg(pose: PoseWithCovarianceStamped, T_map_camera: np.ndarray,
+                   T_base_camera: np.ndarray) -> PoseWithCovarianceStamped:
+    """The robot base's pose from the camera's ``pose`` message (its header and covariance):
+    ``T_map_base = T_map_camera T_base_camera^-1``, both (4, 4)."""
+    T_camera_base = np.linalg.inv(T_base_camera)
+    T = T_map_camera @ T_camera_base
+    msg = PoseWithCovarianceStamped()
+    msg.header = pose.header
+    p = msg.pose.pose.position
+    p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+    o = msg.pose.pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+    lever = T_map_camera[:3, :3] @ T_camera_base[:3, 3]
+    cov = carried_covariance(np.asarray(pose.pose.covariance, dtype=np.float64).reshape(6, 6),
+                             lever)
+    msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+    return msg
 
 
 def _same_cloud(a: PointCloud2, b: PointCloud2) -> bool:

@@ -67,6 +67,13 @@ class NodeSettings:
         "height on a ground robot plus the floor's height in the map, e.g. \"1.2\"); needs "
         'ros.gravity_in_camera. Registration then keeps it (see gravity.height_tolerance). '
         'Empty = unknown.')
+    camera_in_base: str = param(
+        '', "The camera's mount on the robot, T_base_camera (the camera frame's pose in the "
+        'base frame) as "x,y,z,qx,qy,qz,qw" (m, unit quaternion): each accepted result is also '
+        "published on ~/base_pose as the base's pose in the map, T_map_base = T_map_camera "
+        "T_base_camera^-1, with its covariance carried over (a pose filter such as "
+        "robot_localization reads a pose as the base's). Empty = ~/base_pose is not "
+        'published.')
     camera_frame: str = param(
         '', 'Required frame of input clouds (child frame of ~/transform). Empty = accept any '
         "frame and use each cloud's header.frame_id.")
@@ -274,6 +281,10 @@ def core_config(values: Mapping[str, Any]) -> RegistrarConfig:
     return RegistrarConfig.from_flat(flat)
 
 
+#: The ``ros.*`` settings that name a frame.
+FRAME_KEYS = ('map_frame', 'camera_frame', 'tf_child_frame')
+
+
 def node_settings(values: Mapping[str, Any]) -> NodeSettings:
     """Build the node settings from parameter values (``ros.*``; others ignored).
 
@@ -291,13 +302,20 @@ def node_settings(values: Mapping[str, Any]) -> NodeSettings:
         raise ConfigError(f'{_PREFIX}camera_height needs {_PREFIX}gravity_in_camera (the '
                           "height is measured along the map's up)")
     calibration_guess(settings.calibration_guess)
+    camera_mount(settings.camera_in_base)
     if settings.map_reliability == 'best_effort' and settings.map_durability == 'transient_local':
         # DDS hands the samples a publisher keeps for late joiners to reliable readers only.
         raise ConfigError(f'{_PREFIX}map_reliability best_effort receives no map published '
                           f'before the node started: set {_PREFIX}map_durability to volatile '
                           '(a latched map server needs reliable)')
-    child = settings.tf_child_frame.strip().lstrip('/')
-    if child and child == settings.map_frame.strip().lstrip('/'):
+    for key in FRAME_KEYS:
+        frame = getattr(settings, key)
+        if frame != frame.strip() or any(c.isspace() for c in frame):
+            # A frame id never holds a blank: one left from a copied value would be matched
+            # against the clouds' frame ids, and published, as it stands.
+            raise ConfigError(f'{_PREFIX}{key} {frame!r} holds a blank (frame ids have none)')
+    child = settings.tf_child_frame.lstrip('/')
+    if child and child == settings.map_frame.lstrip('/'):
         raise ConfigError(f'{_PREFIX}tf_child_frame must differ from {_PREFIX}map_frame, both '
                           f'are {child!r}')
     return settings
@@ -334,6 +352,20 @@ def calibration_guess(text: str) -> np.ndarray | None:
     :raises ConfigError: unless seven finite numbers with a non-zero quaternion and a position
         within twice :data:`~cross_pcr_ros.core.geometry.MAX_REACH`.
     """
+    return _pose_text(text, 'calibration_guess')
+
+
+def camera_mount(text: str) -> np.ndarray | None:
+    """Parse ``ros.camera_in_base``: ``None`` when empty, else the (4, 4) ``T_base_camera``.
+
+    :raises ConfigError: as :func:`calibration_guess`.
+    """
+    return _pose_text(text, 'camera_in_base')
+
+
+def _pose_text(text: str, key: str) -> np.ndarray | None:
+    """``"x,y,z,qx,qy,qz,qw"`` as a (4, 4) transform, None for an empty text; the error names
+    ``ros.<key>``."""
     if not text.strip():
         return None
     try:
@@ -342,7 +374,7 @@ def calibration_guess(text: str) -> np.ndarray | None:
         values = []
     T = pose_matrix(values[:3], values[3:]) if len(values) == 7 else None
     if T is None:
-        raise ConfigError(f'{_PREFIX}calibration_guess must be "x,y,z,qx,qy,qz,qw" (seven '
+        raise ConfigError(f'{_PREFIX}{key} must be "x,y,z,qx,qy,qz,qw" (seven '
                           f'finite numbers, a non-zero quaternion, a position within '
                           f'{2 * MAX_REACH:g} m) or empty, got {text!r}')
     return T
@@ -457,9 +489,10 @@ def declare_parameters(node: Node) -> Callable[[list[Parameter]], SetParametersR
     values = parameter_values(node, names)
     reason = validate_parameters(values, {})
     if reason is not None:
-        # The first parameter the reason names (or the file as a whole) and its value.
-        name = next((n for n in sorted(names, key=len, reverse=True) if n in reason),
-                    'parameters')
+        # The first parameter the reason names (or the file as a whole) and its value; of
+        # names found at one place, the longest (ros.map_frame inside ros.map_frame_id).
+        name = min((n for n in names if n in reason),
+                   key=lambda n: (reason.index(n), -len(n)), default='parameters')
         raise InvalidParameterValueException(name, values.get(name, ''), reason)
     return on_set
 
