@@ -5,6 +5,10 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
 export ROS_LOG_DIR ?= $(CURDIR)/build/ros_log
 export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/config/fastdds_shm.xml
+# .venv is whole on its own: a sourced ROS install's paths would mix its packages (another
+# Python's, another build of rclpy and tf2_msgs) into it, and its tf2_msgs would stand in for
+# the one the bootstrap builds into .venv, missing in the next shell.
+unexport PYTHONPATH AMENT_PREFIX_PATH CMAKE_PREFIX_PATH COLCON_PREFIX_PATH
 
 .PHONY: venv demo test lint bench clean
 

@@ -948,6 +948,12 @@ def test_the_registrar_says_when_its_caps_exceed_the_checkpoints_training(tmp_pa
         shipped = LearnedExtractor(FeatureConfig(backend='learned', device='cpu'))
         assert shipped.training_caps == SHIPPED_CAPS == {'max_dense_points': 5000,
                                                          'max_sparse_points': 256}
+        # Named through a link (or a relative path), it is the same file with the same caps.
+        link = tmp_path / 'shipped.pt'
+        link.symlink_to(DEFAULT_CHECKPOINT)
+        linked = LearnedExtractor(FeatureConfig(backend='learned', device='cpu',
+                                                checkpoint=str(link)))
+        assert linked.training_caps == SHIPPED_CAPS
 
 
 def test_the_checkpoint_hash_is_of_the_weights_loaded(tmp_path, monkeypatch):

@@ -826,3 +826,27 @@ def test_init_with_model_overrides_starts_from_the_checkpoints_model(tmp_path, m
                      '--init', str(path), '--model', 'sparse_skip=true',
                      *(['--resume'] if resume else [])]) == 2
     assert seen['model'] == tiny.replace(sparse_skip=True)
+
+
+@pytest.mark.parametrize('overrides, match', [
+    ({'max_dense_anchors': 1.9}, 'max_dense_anchors must be an int'),
+    ({'positive_overlap': True}, 'positive_overlap must be a number'),
+    ({'positive_overlap': 1.0}, r'positive_overlap must be in \[0, 1\)'),
+    ({'log_scale': 0}, 'log_scale must be > 0'),
+    ({'pos_margin': 'abc'}, 'pos_margin must be a number'),
+    ({'neg_margin': float('nan')}, 'neg_margin must be finite'),
+    ({'dense_weight': -1.0}, 'dense_weight must be >= 0'),
+    ({'dense_safe_radius': 0.5}, 'dense_safe_radius .* must be at least dense_positive_radius'),
+    ({'sparse_margin': 1.0}, 'unknown keys'),
+])
+def test_loss_settings_out_of_their_range_are_refused(overrides, match):
+    """--loss values were cast as they came: 1.9 anchors became 1, true an overlap of 1.0 that
+    makes no pair positive, a scale of 0 a NaN loss, and text a traceback."""
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.train import loss_config_from
+
+    with pytest.raises(ConfigError, match=match):
+        loss_config_from(overrides)
+    config = loss_config_from({'log_scale': 16, 'max_dense_anchors': 64})
+    assert (config.log_scale, config.max_dense_anchors) == (16.0, 64)
+    assert isinstance(config.log_scale, float)

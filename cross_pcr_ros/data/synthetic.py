@@ -724,7 +724,8 @@ def simulate_depth_camera(room: Room, T_world_camera: np.ndarray, seed: _Seed, *
     :param fx: focal length [px]; ``fy`` defaults to it, ``cx, cy`` to the image centre.
     :param min_depth: nearest valid depth [m].
     :param max_depth: farthest valid depth [m].
-    :param noise_scale: multiplies the noise sigma (0 = noise-free).
+    :param noise_scale: multiplies the noise sigma (0 = no Gaussian noise; ``quantization``
+        and the missing and flying pixels still apply).
     :param quantization: ``disparity``, ``millimetre`` or ``none``.
     :param baseline: projector-camera baseline of the disparity quantisation [m].
     :param disparity_step: disparity quantum [px].

@@ -975,7 +975,7 @@ class _Runner:
         return self._synthetic(
             'synthetic_sfm_all_views', 'Synthetic: depth camera vs SfM-like cloud, all views',
             'A full depth-camera frame (source) against an SfM-like reconstruction of the same '
-            'room (target: uneven density, texture-dependent holes, noise); view 0 of every '
+            'room (target: texture-dependent density and noise, random holes); view 0 of every '
             'seed, unfiltered, with the same difficulty subsets.',
             PROFILES['synthetic_sfm'], seeds,
             lambda seed: synthetic.make_cross_source_pair(seed, target_sensor='sfm'), 'sfm',

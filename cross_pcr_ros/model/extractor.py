@@ -194,7 +194,7 @@ class LearnedExtractor:
         """``{'max_dense_points': N, 'max_sparse_points': S}``: the caps of the clouds the
         checkpoint was trained on, or None where it does not say."""
         caps = self.extra.get('caps') if isinstance(self.extra, dict) else None
-        if caps is None and self.checkpoint == DEFAULT_CHECKPOINT:
+        if caps is None and Path(self.checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve():
             caps = SHIPPED_CAPS
         if not isinstance(caps, dict):
             return None

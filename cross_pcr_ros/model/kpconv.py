@@ -167,8 +167,9 @@ class KPConv(nn.Module):
 class GroupNorm(nn.Module):
     """Group norm over the points of one cloud: (N, C) -> (N, C).
 
-    :param num_groups: wanted group count; the largest divisor of ``channels`` not above it is
-        used, so narrow layers still work.
+    :param num_groups: wanted group count; its greatest common divisor with ``channels`` is
+        used, so narrow layers still work (8 groups of 12 channels: 4, not 6; the rule is kept,
+        as the group count is not stored in a checkpoint).
     """
 
     def __init__(self, num_groups: int, channels: int) -> None:

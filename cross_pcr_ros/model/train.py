@@ -53,8 +53,8 @@ from ..core.errors import ConfigError
 from ..core.geometry import align_vectors, turn_about_centroid
 from ..evaluation import metrics
 from .checkpoint import read_torch_file, save_checkpoint, sha256_of, stored_model_config
-from .data import (DataConfig, open_dataset, random_rotation, rebuild_levels, sample_seeds,
-                   split_overlap, TrainingSample)
+from .data import (_number, DataConfig, open_dataset, random_rotation, rebuild_levels,
+                   sample_seeds, split_overlap, TrainingSample)
 from .loss import build_targets, CrossPCRLoss, LossConfig, LossTargets
 from .network import CrossPCRNet, model_pyramid, ModelConfig
 from .pyramid import PyramidTensors
@@ -1042,10 +1042,33 @@ def train_config_from(**values: Any) -> TrainConfig:
 
 
 def loss_config_from(overrides: dict[str, Any]) -> LossConfig:
-    """A :class:`LossConfig` with some fields changed; unknown names are a ConfigError."""
+    """A :class:`LossConfig` with some fields changed.
+
+    :raises ConfigError: an unknown name, a value that is not a finite number of the field's
+        kind (an int takes no real number: 1.9 anchors were 1), or one out of its range: radii,
+        ``log_scale`` and anchors above 0 (a scale of 0 made the loss NaN), the safe radius at
+        least the positive one, ``positive_overlap`` in [0, 1) (1.0 made no pair positive),
+        margins and weights not negative.
+    """
     known = {f.name: f for f in fields(LossConfig)}
     unknown = sorted(set(overrides) - set(known))
     if unknown:
         raise ConfigError(f'loss: unknown keys {unknown}; one of {", ".join(known)}')
     base = LossConfig()
-    return replace(base, **{k: type(getattr(base, k))(v) for k, v in overrides.items()})
+    config = replace(base, **{k: _number(f'loss {k}', v, type(getattr(base, k)))
+                              for k, v in overrides.items()})
+    positive = ('patch_radius', 'dense_positive_radius', 'dense_safe_radius', 'log_scale',
+                'max_dense_anchors')
+    for name in positive:
+        if not getattr(config, name) > 0:
+            raise ConfigError(f'loss {name} must be > 0, got {getattr(config, name)}')
+    for name in ('pos_margin', 'neg_margin', 'sparse_weight', 'dense_weight'):
+        if getattr(config, name) < 0:
+            raise ConfigError(f'loss {name} must be >= 0, got {getattr(config, name)}')
+    if not 0 <= config.positive_overlap < 1:
+        raise ConfigError(f'loss positive_overlap must be in [0, 1), got '
+                          f'{config.positive_overlap}')
+    if config.dense_safe_radius < config.dense_positive_radius:
+        raise ConfigError(f'loss dense_safe_radius ({config.dense_safe_radius}) must be at least '
+                          f'dense_positive_radius ({config.dense_positive_radius})')
+    return config
