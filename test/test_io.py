@@ -204,6 +204,35 @@ def test_big_endian_ply_after_a_skipped_element(tmp_path):
     np.testing.assert_array_equal(read_point_cloud_fields(path).points, [[1, 2, 3], [4, 5, 6]])
 
 
+def test_binary_ply_with_faces_before_the_vertices(tmp_path):
+    """A binary element with list properties before the vertices is walked record by record
+    (it was refused): faces of 3 and 4 indices and a scalar beside the list."""
+    for endian in '<>':
+        fmt = 'binary_little_endian' if endian == '<' else 'binary_big_endian'
+        header = (f'ply\nformat {fmt} 1.0\nelement face 2\nproperty uchar flags\n'
+                  'property list uchar int vertex_indices\nproperty float quality\n'
+                  'element vertex 3\nproperty float x\nproperty float y\nproperty float z\n'
+                  'end_header\n').encode()
+        faces = (struct.pack(endian + 'BB3if', 1, 3, 0, 1, 2, 0.5)
+                 + struct.pack(endian + 'BB4if', 0, 4, 0, 1, 2, 0, 0.25))
+        vertices = struct.pack(endian + '9f', 1, 2, 3, 4, 5, 6, 7, 8, 9)
+        path = tmp_path / f'faces{fmt}.ply'
+        path.write_bytes(header + faces + vertices)
+        np.testing.assert_array_equal(read_point_cloud_fields(path).points,
+                                      [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+        # Cut inside the faces, or inside the vertices: truncated, said.
+        for cut in (header + faces[:9], header + faces + vertices[:20]):
+            path.write_bytes(cut)
+            with pytest.raises(InputError, match='truncated'):
+                read_point_cloud_fields(path)
+    bad = tmp_path / 'badlist.ply'
+    bad.write_bytes(b'ply\nformat binary_little_endian 1.0\nelement face 1\n'
+                    b'property list float int vertex_indices\nelement vertex 1\n'
+                    b'property float x\nproperty float y\nproperty float z\nend_header\n')
+    with pytest.raises(InputError, match='an integer count'):
+        read_point_cloud_fields(bad)
+
+
 def test_text_cloud_with_comments_commas_and_header(tmp_path):
     path = tmp_path / 'c.txt'
     path.write_text('x,y,z,intensity\n# a comment\n1,2,3,9\n4, 5, 6, 8  # trailing\n\n'

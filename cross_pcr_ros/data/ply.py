@@ -1,7 +1,8 @@
 """PLY (Stanford polygon) files: the ``vertex`` element of ascii and binary files.
 
-Only the vertex element is decoded; elements before it are skipped, which for binary files
-requires them to have no list properties (true of every writer we know: vertices come first).
+Only the vertex element is decoded; elements before it are skipped (in a binary file one with
+list properties, faces written before the vertices, is walked record by record to find where
+it ends).
 Colour comes from ``red green blue`` (or ``r g b``, ``diffuse_red ...``) properties: uint8 as is,
 uint16 (16-bit colour, as PDAL writes a LAS file's) scaled to 8 bits unless no value exceeds
 255 (8-bit values in 16-bit channels), other integers as is when they lie in [0, 255], floats
@@ -33,6 +34,8 @@ class _Element:
         self.count = count
         self.properties: list[tuple[str, str]] = []
         self.has_list = False
+        #: per list property, by name: the numpy types of its count and of its items
+        self.lists: dict[str, tuple[str, str]] = {}
 
 
 def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
@@ -61,6 +64,7 @@ def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
                 if elements:
                     kind = tokens[1]
                     name = tokens[4] if kind == 'list' else tokens[2]
+                    list_types = (tokens[2], tokens[3]) if kind == 'list' else None
         except (IndexError, ValueError) as err:
             raise InputError(f'{path}: malformed PLY header line {line!r}') from err
         if tokens[0] == 'element' and elements[-1].count < 0:
@@ -73,6 +77,13 @@ def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
         element = elements[-1]
         if kind != 'list' and kind not in _TYPES:
             raise InputError(f'{path}: PLY property type {kind!r} is unknown')
+        if list_types is not None:
+            unknown = [t for t in list_types if t not in _TYPES]
+            if unknown or _TYPES[list_types[0]][0] not in 'iu':
+                raise InputError(f'{path}: PLY list property {name!r} has count and item types '
+                                 f'{list_types[0]!r} and {list_types[1]!r} (an integer count '
+                                 'and a known item type are needed)')
+            element.lists[name] = (_TYPES[list_types[0]], _TYPES[list_types[1]])
         if any(name == other for other, _ in element.properties):
             raise InputError(f'{path}: PLY element {element.name!r} has two properties called '
                              f'{name!r}')
@@ -109,9 +120,9 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
         endian = _FORMATS[fmt]
         for e in elements[:vertex_at]:
             if e.has_list:
-                raise InputError(f'{path}: binary PLY element {e.name!r} with list properties '
-                                 'precedes the vertices, not supported')
-            offset += e.count * np.dtype([(n, endian + t) for n, t in e.properties]).itemsize
+                offset = _skip_records(path, raw, offset, e, endian)
+            else:
+                offset += e.count * np.dtype([(n, endian + t) for n, t in e.properties]).itemsize
         dtype = np.dtype([(n, endian + t) for n, t in vertex.properties])
         if len(raw) - offset < vertex.count * dtype.itemsize:
             raise InputError(f'{path}: PLY data is truncated: {vertex.count} vertices of '
@@ -121,6 +132,29 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
               for name in names}
     xyz = stored_coordinates(np.stack([fields[a] for a in 'xyz'], axis=-1), str(path))
     return PointCloudFields(path=path, xyz=xyz, colors=_colors(fields), fields=fields)
+
+
+def _skip_records(path: str, raw: bytes, offset: int, element: _Element, endian: str) -> int:
+    """The offset past the binary records of ``element``, which holds list properties: each
+    record's lists are as long as their counts say, so the records are walked one by one."""
+    for _ in range(element.count):
+        for name, kind in element.properties:
+            if kind != 'list':
+                offset += np.dtype(kind).itemsize
+                continue
+            count_type, item_type = element.lists[name]
+            size = np.dtype(count_type).itemsize
+            if offset + size > len(raw):
+                raise InputError(f'{path}: PLY data is truncated inside element '
+                                 f'{element.name!r}')
+            count = int(np.frombuffer(raw, dtype=endian + count_type, count=1, offset=offset)[0])
+            if count < 0:
+                raise InputError(f'{path}: PLY element {element.name!r} has a list of '
+                                 f'{count} items')
+            offset += size + count * np.dtype(item_type).itemsize
+    if offset > len(raw):
+        raise InputError(f'{path}: PLY data is truncated inside element {element.name!r}')
+    return offset
 
 
 def _read_ascii_vertices(path: str, body: bytes, elements: list[_Element],
