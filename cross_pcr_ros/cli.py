@@ -1177,10 +1177,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
     model_config = None
     if args.model_overrides:
         # Fine-tuning (--init): the overrides change the checkpoint's model, not the defaults.
-        base = ModelConfig()
-        if args.init:   # a resumed run compares it with the model it was started with
-            from .model.checkpoint import stored_model_config
+        from .model.checkpoint import stored_model_config
 
+        base = ModelConfig()
+        last = Path(args.out) / 'checkpoints' / 'last.pt'
+        if args.resume and last.is_file():
+            # A resumed run compares it with the model it was started with, which its last
+            # checkpoint holds (the --init file, ignored then, may have moved since).
+            base = stored_model_config(last)
+        elif args.init:
             base = stored_model_config(args.init)
         model_config = base.replace(**dict(args.model_overrides))
     config = training.train_config_from(

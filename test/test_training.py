@@ -418,6 +418,16 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
                      '--resume']) == 2
     assert 'seed 7 (now 8)' in capsys.readouterr().err
     assert json.loads((run / 'summary.json').read_text())['steps'] == 4
+    # A fine-tuning run given --model resumes from its own last checkpoint when the --init
+    # file has moved since (it was read before the resume was known, and refused).
+    init = tmp_path / 'init.pt'
+    shutil.copy(run / 'checkpoints' / 'last.pt', init)
+    tune = ['train', '--data', str(cache), '--out', str(tmp_path / 'refit'), '--val-pairs', '1',
+            '--rr-pairs', '0', '--seed', '7', '--init', str(init), '--model', 'dense_dim=16']
+    assert cli.main([*tune, '--max-steps', '1']) == 0
+    init.unlink()
+    assert cli.main([*tune, '--max-steps', '2', '--resume']) == 0
+    assert json.loads((tmp_path / 'refit' / 'summary.json').read_text())['steps'] == 2
     # A state without the optimiser's (damaged, or of another program) is one clear error.
     damaged = tmp_path / 'damaged'
     shutil.copytree(run, damaged)
