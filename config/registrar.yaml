@@ -61,8 +61,9 @@
       # Consistency threshold sigma_d on pairwise length differences (TRIM). [voxels] Range [0.1,
       # 100].
       sigma: 2.0
-      # Pick key correspondences by spectral matching; off = strict-selection ablation (all
-      # candidates kept, best by feature similarity).
+      # Pick key correspondences by spectral matching; off = the keys chosen by feature similarity
+      # instead (an ablation; the strict selection around them still runs, see
+      # sparse.second_order).
       spectral: true
       # Number of key correspondences kept by spectral matching. Range [1, 2000].
       num_keys: 200
@@ -95,7 +96,9 @@
       max_candidates: 20000
       # Cap on refined sparse correspondences that seed a group (hypotheses). Range [1, 10000].
       max_groups: 400
-      # Columns of the sparse-to-dense consistency matrix processed at once. Range [64, 1e+06].
+      # Columns of the sparse-to-dense consistency matrix processed at once (memory against speed;
+      # its float32 sums round by the block, so another size can break exact ties of a dense group
+      # otherwise). Range [64, 1e+06].
       chunk_size: 4096
     estimation:
       # Truncation distance tau_0 of the chamfer-like hypothesis score. [voxels] Range [0.1, 100].

@@ -136,8 +136,9 @@ class SparseMatchingConfig:
         2.0, 'Consistency threshold sigma_d on pairwise length differences (TRIM).',
         unit='voxels', low=0.1, high=100.0)
     spectral: bool = param(
-        True, 'Pick key correspondences by spectral matching; off = strict-selection '
-        'ablation (all candidates kept, best by feature similarity).')
+        True, 'Pick key correspondences by spectral matching; off = the keys chosen by '
+        'feature similarity instead (an ablation; the strict selection around them still '
+        'runs, see sparse.second_order).')
     num_keys: int = param(
         200, 'Number of key correspondences kept by spectral matching.', low=1, high=2000)
     nms_radius: float = param(
@@ -178,8 +179,9 @@ class DenseMatchingConfig:
         400, 'Cap on refined sparse correspondences that seed a group (hypotheses).', low=1,
         high=10_000)
     chunk_size: int = param(
-        4096, 'Columns of the sparse-to-dense consistency matrix processed at once.', low=64,
-        high=1_000_000)
+        4096, 'Columns of the sparse-to-dense consistency matrix processed at once (memory '
+        'against speed; its float32 sums round by the block, so another size can break exact '
+        'ties of a dense group otherwise).', low=64, high=1_000_000)
 
 
 @dataclass(frozen=True)
