@@ -8,7 +8,7 @@ export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/config/fastdds_shm.xml
 # .venv is whole on its own: a sourced ROS install's paths would mix its packages (another
 # Python's, another build of rclpy and tf2_msgs) into it, and its tf2_msgs would stand in for
 # the one the bootstrap builds into .venv, missing in the next shell.
-unexport PYTHONPATH AMENT_PREFIX_PATH CMAKE_PREFIX_PATH COLCON_PREFIX_PATH
+unexport PYTHONPATH AMENT_PREFIX_PATH CMAKE_PREFIX_PATH COLCON_PREFIX_PATH LD_LIBRARY_PATH
 
 .PHONY: venv demo test lint bench clean
 

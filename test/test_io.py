@@ -231,6 +231,13 @@ def test_binary_ply_with_faces_before_the_vertices(tmp_path):
                     b'property float x\nproperty float y\nproperty float z\nend_header\n')
     with pytest.raises(InputError, match='an integer count'):
         read_point_cloud_fields(bad)
+    # Types of lists that are never walked (after the vertices) are no concern of the reader.
+    after = tmp_path / 'after.ply'
+    after.write_bytes(b'ply\nformat binary_little_endian 1.0\nelement vertex 1\n'
+                      b'property float x\nproperty float y\nproperty float z\n'
+                      b'element face 1\nproperty list uchar int64 v\nend_header\n'
+                      + struct.pack('<3f', 1, 2, 3) + struct.pack('<B3q', 3, 0, 0, 0))
+    np.testing.assert_array_equal(read_point_cloud_fields(after).points, [[1, 2, 3]])
 
 
 def test_text_cloud_with_comments_commas_and_header(tmp_path):

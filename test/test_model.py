@@ -954,6 +954,11 @@ def test_the_registrar_says_when_its_caps_exceed_the_checkpoints_training(tmp_pa
         linked = LearnedExtractor(FeatureConfig(backend='learned', device='cpu',
                                                 checkpoint=str(link)))
         assert linked.training_caps == SHIPPED_CAPS
+        copy = tmp_path / 'copied.pt'
+        copy.write_bytes(DEFAULT_CHECKPOINT.read_bytes())
+        copied = LearnedExtractor(FeatureConfig(backend='learned', device='cpu',
+                                                checkpoint=str(copy)))
+        assert copied.training_caps == SHIPPED_CAPS
 
 
 def test_the_checkpoint_hash_is_of_the_weights_loaded(tmp_path, monkeypatch):

@@ -414,6 +414,9 @@ def test_train_writes_a_run_folder_and_resumes(tmp_path, capsys):
     # run used to go on with the old learning rate while its files recorded the new one.
     assert cli.main([*common, '--max-steps', '5', '--resume', '--lr', '0.05']) == 2
     assert 'started with lr 0.0001 (now 0.05)' in capsys.readouterr().err
+    # Nor the loss: a resume without the run's --loss settings went on with the defaults.
+    assert cli.main([*common, '--max-steps', '5', '--resume', '--loss', 'log_scale=16']) == 2
+    assert '--loss log_scale=24.0 (now 16.0)' in capsys.readouterr().err
     assert cli.main([*[a if a != '7' else '8' for a in common], '--max-steps', '5',
                      '--resume']) == 2
     assert 'seed 7 (now 8)' in capsys.readouterr().err

@@ -34,7 +34,7 @@ class _Element:
         self.count = count
         self.properties: list[tuple[str, str]] = []
         self.has_list = False
-        #: per list property, by name: the numpy types of its count and of its items
+        #: per list property, by name: the PLY types of its count and of its items
         self.lists: dict[str, tuple[str, str]] = {}
 
 
@@ -78,12 +78,8 @@ def _parse_header(path: str, raw: bytes) -> tuple[str, list[_Element], int]:
         if kind != 'list' and kind not in _TYPES:
             raise InputError(f'{path}: PLY property type {kind!r} is unknown')
         if list_types is not None:
-            unknown = [t for t in list_types if t not in _TYPES]
-            if unknown or _TYPES[list_types[0]][0] not in 'iu':
-                raise InputError(f'{path}: PLY list property {name!r} has count and item types '
-                                 f'{list_types[0]!r} and {list_types[1]!r} (an integer count '
-                                 'and a known item type are needed)')
-            element.lists[name] = (_TYPES[list_types[0]], _TYPES[list_types[1]])
+            # Checked only where a list is walked (a binary element before the vertices).
+            element.lists[name] = list_types
         if any(name == other for other, _ in element.properties):
             raise InputError(f'{path}: PLY element {element.name!r} has two properties called '
                              f'{name!r}')
@@ -143,6 +139,12 @@ def _skip_records(path: str, raw: bytes, offset: int, element: _Element, endian:
                 offset += np.dtype(kind).itemsize
                 continue
             count_type, item_type = element.lists[name]
+            if count_type not in _TYPES or item_type not in _TYPES or \
+                    _TYPES[count_type][0] not in 'iu':
+                raise InputError(f'{path}: PLY list property {name!r} has count and item types '
+                                 f'{count_type!r} and {item_type!r} (an integer count and a '
+                                 'known item type are needed)')
+            count_type, item_type = _TYPES[count_type], _TYPES[item_type]
             size = np.dtype(count_type).itemsize
             if offset + size > len(raw):
                 raise InputError(f'{path}: PLY data is truncated inside element '

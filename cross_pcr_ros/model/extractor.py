@@ -176,6 +176,10 @@ class LearnedExtractor:
         self.model, self.model_config, self.extra = load_checkpoint(path, device=self.device,
                                                                     data=data)
         del data
+        # The shipped weights by their bytes (a copy or a link of the file too), decided once.
+        shipped = recorded_sha256(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.is_file() else None
+        self._shipped = (path.resolve() == DEFAULT_CHECKPOINT.resolve()
+                         or (shipped is not None and shipped == self.checkpoint_sha256))
         self._warned_up = False
         self._said_caps = False
         self._warned_scales: set[float] = set()
@@ -194,7 +198,7 @@ class LearnedExtractor:
         """``{'max_dense_points': N, 'max_sparse_points': S}``: the caps of the clouds the
         checkpoint was trained on, or None where it does not say."""
         caps = self.extra.get('caps') if isinstance(self.extra, dict) else None
-        if caps is None and Path(self.checkpoint).resolve() == DEFAULT_CHECKPOINT.resolve():
+        if caps is None and self._shipped:
             caps = SHIPPED_CAPS
         if not isinstance(caps, dict):
             return None

@@ -532,10 +532,11 @@ def train(config: TrainConfig, *, model_config: ModelConfig | None = None,
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     anchors = torch.Generator().manual_seed(config.seed * 1000 + dist_info.rank)
     step, best, history = 0, {}, []
-    fixed = _fixed_settings(config, len(train_data), dist_info.world_size)
+    fixed = _fixed_settings(config, len(train_data), dist_info.world_size, loss_config)
     if resume_state is not None:
         payload, state = resume_state
-        _check_resumed_settings(state, config, len(train_data), dist_info.world_size)
+        _check_resumed_settings(state, config, len(train_data), dist_info.world_size,
+                                loss_config)
         try:
             model.load_state_dict(state.get('model', payload['state_dict']), strict=True)
             optimizer.load_state_dict(state['optimizer'])
@@ -860,15 +861,20 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
 RESUME_FIXED = ('lr', 'weight_decay', 'lr_decay', 'seed', 'data', 'rotation', 'max_rotation_deg')
 
 
-def _fixed_settings(config: TrainConfig, num_train: int, world_size: int) -> dict[str, Any]:
+def _fixed_settings(config: TrainConfig, num_train: int, world_size: int,
+                    loss_config: LossConfig | None = None) -> dict[str, Any]:
     # The number of ranks too: each rank's share of an epoch, and so the epoch of a step, the
-    # learning-rate decay and the samples of the epoch cut short, follow from it.
-    return {**{name: getattr(config, name) for name in RESUME_FIXED}, 'num_train': num_train,
-            'world_size': world_size}
+    # learning-rate decay and the samples of the epoch cut short, follow from it. The loss
+    # too: a resume without the run's --loss settings went on with the defaults.
+    fixed = {**{name: getattr(config, name) for name in RESUME_FIXED}, 'num_train': num_train,
+             'world_size': world_size}
+    if loss_config is not None:
+        fixed['loss'] = asdict(loss_config)
+    return fixed
 
 
 def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int,
-                            world_size: int) -> None:
+                            world_size: int, loss_config: LossConfig | None = None) -> None:
     """Refuse a resume with other :data:`RESUME_FIXED` settings, another number of
     training samples or of ranks, than the run's state was written with (the optimiser's state
     would keep the old ones while the run's files recorded the new; a state of an older version
@@ -876,9 +882,13 @@ def _check_resumed_settings(state: dict, config: TrainConfig, num_train: int,
     stored = state.get('settings')
     if not isinstance(stored, dict):
         return
-    now = _fixed_settings(config, num_train, world_size)
+    now = _fixed_settings(config, num_train, world_size, loss_config)
     changed = [f'{name} {stored[name]!r} (now {now[name]!r})' for name in now
-               if name in stored and stored[name] != now[name]]
+               if name in stored and stored[name] != now[name] and name != 'loss']
+    if isinstance(stored.get('loss'), dict) and 'loss' in now:
+        changed += [f'--loss {key}={stored["loss"][key]!r} (now {value!r})'
+                    for key, value in now['loss'].items()
+                    if key in stored['loss'] and stored['loss'][key] != value]
     if changed:
         raise ConfigError('the run to resume was started with ' + ', '.join(changed)
                           + ': resume with its settings, or start a new run (--init takes '
