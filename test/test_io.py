@@ -225,6 +225,17 @@ def test_binary_ply_with_faces_before_the_vertices(tmp_path):
             path.write_bytes(cut)
             with pytest.raises(InputError, match='truncated'):
                 read_point_cloud_fields(path)
+    # Many triangles (read at once as fixed records), and the same with the last face a
+    # quad (walked record by record): the vertices after them either way.
+    header = (b'ply\nformat binary_little_endian 1.0\nelement face 1000\n'
+              b'property list uchar uint vertex_indices\nelement vertex 2\nproperty double x\n'
+              b'property double y\nproperty double z\nend_header\n')
+    triangle = struct.pack('<B3I', 3, 0, 1, 1)
+    vertices = struct.pack('<6d', 1, 2, 3, 4, 5, 6)
+    for faces in (triangle * 1000, triangle * 999 + struct.pack('<B4I', 4, 0, 1, 1, 0)):
+        path = tmp_path / 'mesh.ply'
+        path.write_bytes(header + faces + vertices)
+        np.testing.assert_array_equal(read_point_cloud_fields(path).points, [[1, 2, 3], [4, 5, 6]])
     bad = tmp_path / 'badlist.ply'
     bad.write_bytes(b'ply\nformat binary_little_endian 1.0\nelement face 1\n'
                     b'property list float int vertex_indices\nelement vertex 1\n'

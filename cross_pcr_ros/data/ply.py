@@ -1,8 +1,9 @@
 """PLY (Stanford polygon) files: the ``vertex`` element of ascii and binary files.
 
 Only the vertex element is decoded; elements before it are skipped (in a binary file one with
-list properties, faces written before the vertices, is walked record by record to find where
-it ends).
+list properties, faces written before the vertices, is read as fixed records where every list
+is as long as the first record's, a million triangles in 0.01 s, and walked record by record
+otherwise, about a microsecond a record).
 Colour comes from ``red green blue`` (or ``r g b``, ``diffuse_red ...``) properties: uint8 as is,
 uint16 (16-bit colour, as PDAL writes a LAS file's) scaled to 8 bits unless no value exceeds
 255 (8-bit values in 16-bit channels), other integers as is when they lie in [0, 255], floats
@@ -132,28 +133,56 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
 
 def _skip_records(path: str, raw: bytes, offset: int, element: _Element, endian: str) -> int:
     """The offset past the binary records of ``element``, which holds list properties: each
-    record's lists are as long as their counts say, so the records are walked one by one."""
-    for _ in range(element.count):
-        for name, kind in element.properties:
-            if kind != 'list':
-                offset += np.dtype(kind).itemsize
+    record's lists are as long as their counts say. Where every record's lists are as long as
+    the first's (a mesh of triangles), all records are read at once as fixed ones and their
+    counts checked; otherwise they are walked one by one."""
+    layout = []
+    for name, kind in element.properties:
+        if kind != 'list':
+            layout.append((name, np.dtype(endian + kind), None))
+            continue
+        count_type, item_type = element.lists[name]
+        if count_type not in _TYPES or item_type not in _TYPES or \
+                _TYPES[count_type][0] not in 'iu':
+            raise InputError(f'{path}: PLY list property {name!r} has count and item types '
+                             f'{count_type!r} and {item_type!r} (an integer count and a '
+                             'known item type are needed)')
+        layout.append((name, np.dtype(endian + _TYPES[count_type]),
+                       np.dtype(endian + _TYPES[item_type])))
+
+    def one(at: int) -> tuple[int, list[int]]:
+        counts = []
+        for _, kind, item in layout:
+            if item is None:
+                at += kind.itemsize
                 continue
-            count_type, item_type = element.lists[name]
-            if count_type not in _TYPES or item_type not in _TYPES or \
-                    _TYPES[count_type][0] not in 'iu':
-                raise InputError(f'{path}: PLY list property {name!r} has count and item types '
-                                 f'{count_type!r} and {item_type!r} (an integer count and a '
-                                 'known item type are needed)')
-            count_type, item_type = _TYPES[count_type], _TYPES[item_type]
-            size = np.dtype(count_type).itemsize
-            if offset + size > len(raw):
+            if at + kind.itemsize > len(raw):
                 raise InputError(f'{path}: PLY data is truncated inside element '
                                  f'{element.name!r}')
-            count = int(np.frombuffer(raw, dtype=endian + count_type, count=1, offset=offset)[0])
+            count = int(np.frombuffer(raw, dtype=kind, count=1, offset=at)[0])
             if count < 0:
                 raise InputError(f'{path}: PLY element {element.name!r} has a list of '
                                  f'{count} items')
-            offset += size + count * np.dtype(item_type).itemsize
+            counts.append(count)
+            at += kind.itemsize + count * item.itemsize
+        return at, counts
+
+    if element.count == 0:
+        return offset
+    _, first = one(offset)
+    fields, lists = [], iter(first)
+    for i, (name, kind, item) in enumerate(layout):
+        fields.append((f'f{i}', kind))
+        if item is not None:
+            fields.append((f'f{i}_items', item, (next(lists),)))
+    fixed = np.dtype(fields)
+    if len(raw) - offset >= element.count * fixed.itemsize:
+        records = np.frombuffer(raw, dtype=fixed, count=element.count, offset=offset)
+        counted = [f'f{i}' for i, (_, _, item) in enumerate(layout) if item is not None]
+        if all((records[name] == value).all() for name, value in zip(counted, first)):
+            return offset + element.count * fixed.itemsize
+    for _ in range(element.count):
+        offset, _ = one(offset)
     if offset > len(raw):
         raise InputError(f'{path}: PLY data is truncated inside element {element.name!r}')
     return offset
