@@ -594,8 +594,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if twice:
             raise InputError(f'--set {twice[0]} and {flags[twice[0]]} both set the same radius: '
                              'give one of them')
-        keep = [key for key, _ in args.overrides] + [
-            k for k in _chosen_prior(args.config, config) if named.get(k) is None]
+        keep = _kept_prior(args.overrides, args.config, config,
+                           named=[k for k, v in named.items() if v is not None])
         config = calibration_config(config, radius_m=radius_m, radius_deg=radius_deg,
                                     keep=keep)
         # The joint fit may move its start as far as the registrations may move the guess
@@ -1058,14 +1058,7 @@ def _cmd_calibration_bench(args: argparse.Namespace) -> int:
     args.seeds = bench.parse_seeds(args.seeds)
     path = args.config
     args.config = _load_config(args)
-    # The prior the cad mode keeps, as `calibrate --init` keeps it: prior.* given with --set,
-    # and those the --config file chose (a ROS 2 parameter file read against the node's
-    # defaults).
-    from .core.extrinsics import CALIBRATION_PRIOR_KEYS
-
-    args.keep_prior = list(dict.fromkeys(
-        [key for key, _ in args.overrides if key in CALIBRATION_PRIOR_KEYS]
-        + _chosen_prior(path, args.config)))
+    args.keep_prior = _kept_prior(args.overrides, path, args.config)   # as calibrate keeps it
     if args.places < 1:
         raise InputError(f'--places must be at least 1, got {args.places}')
     if getattr(args, 'output_dir', None) is not None:
@@ -1383,6 +1376,18 @@ def _existing(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(f'{what} is not a file: {path}')
     return path
+
+
+def _kept_prior(overrides, path, config, *, named: Sequence[str] = ()) -> list[str]:
+    """The ``prior.*`` keys a calibration keeps instead of its own prior: those given with
+    ``--set`` (``overrides``, ``(key, value)`` pairs), and those the ``--config`` file at
+    ``path`` chose (:func:`_chosen_prior`, ``config`` what it loaded to) unless a flag
+    ``named`` them."""
+    from .core.extrinsics import CALIBRATION_PRIOR_KEYS
+
+    given = [key for key, _ in overrides if key in CALIBRATION_PRIOR_KEYS]
+    chosen = [k for k in _chosen_prior(path, config) if k not in named]
+    return list(dict.fromkeys(given + chosen))
 
 
 def _chosen_prior(path, config) -> list[str]:

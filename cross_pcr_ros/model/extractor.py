@@ -165,10 +165,11 @@ class LearnedExtractor:
         # prepared clouds), even when the file is replaced in between (a run writing last.pt).
         data = read_bytes(path)
         self.checkpoint_sha256 = hashlib.sha256(data).hexdigest()
-        if path.resolve() == DEFAULT_CHECKPOINT.resolve():
+        expected = recorded_sha256(DEFAULT_CHECKPOINT)
+        named_shipped = path.resolve() == DEFAULT_CHECKPOINT.resolve()
+        if named_shipped:
             # The shipped file, named or by default (or through a link): checked against the
             # hash recorded beside it.
-            expected = recorded_sha256(DEFAULT_CHECKPOINT)
             if expected is not None and expected != self.checkpoint_sha256:
                 raise ConfigError(f'the shipped checkpoint {path.name} has sha256 '
                                   f'{self.checkpoint_sha256}, but {expected} is recorded next '
@@ -177,9 +178,7 @@ class LearnedExtractor:
                                                                     data=data)
         del data
         # The shipped weights by their bytes (a copy or a link of the file too), decided once.
-        shipped = recorded_sha256(DEFAULT_CHECKPOINT) if DEFAULT_CHECKPOINT.is_file() else None
-        self._shipped = (path.resolve() == DEFAULT_CHECKPOINT.resolve()
-                         or (shipped is not None and shipped == self.checkpoint_sha256))
+        self._shipped = named_shipped or expected == self.checkpoint_sha256
         self._warned_up = False
         self._said_caps = False
         self._warned_scales: set[float] = set()

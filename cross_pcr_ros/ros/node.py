@@ -113,7 +113,7 @@ from ..core import crop_centre, CrossPCRError, LocalMap, MapIndex, parallel, Reg
 from ..core.errors import ConfigError, InputError
 from ..core.extrinsics import (calibration_config, Calibrator, extrinsic_yaml, MIN_SAMPLES,
                                prior_keys_set)
-from ..core.geometry import constant_velocity_prior, MAX_REACH
+from ..core.geometry import constant_velocity_prior, invert, MAX_REACH
 from ..data.io import write_text_whole
 from .covariance import carried_covariance, surface_covariance
 from .params import (calibration_guess, camera_height, camera_mount, core_config,
@@ -1346,10 +1346,7 @@ class RegistrarNode(Node):
         msg = PoseWithCovarianceStamped()
         msg.header.stamp = stamp
         msg.header.frame_id = map_frame
-        p = msg.pose.pose.position
-        p.x, p.y, p.z = (float(v) for v in T[:3, 3])
-        o = msg.pose.pose.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+        _set_pose(msg.pose.pose, T)
         prepared, config = target
         local = T.copy()
         local[:3, 3] -= prepared.origin   # the prepared map's points lie about its origin
@@ -1478,18 +1475,22 @@ class RegistrarNode(Node):
             self.get_logger().warning(text)
 
 
+def _set_pose(pose, T: np.ndarray) -> None:
+    """Write the (4, 4) ``T`` into a geometry_msgs/Pose's position and orientation."""
+    p = pose.position
+    p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+    o = pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+
+
 def _base_pose_msg(pose: PoseWithCovarianceStamped, T_map_camera: np.ndarray,
                    T_base_camera: np.ndarray) -> PoseWithCovarianceStamped:
     """The robot base's pose from the camera's ``pose`` message (its header and covariance):
     ``T_map_base = T_map_camera T_base_camera^-1``, both (4, 4)."""
-    T_camera_base = np.linalg.inv(T_base_camera)
-    T = T_map_camera @ T_camera_base
+    T_camera_base = invert(T_base_camera)
     msg = PoseWithCovarianceStamped()
     msg.header = pose.header
-    p = msg.pose.pose.position
-    p.x, p.y, p.z = (float(v) for v in T[:3, 3])
-    o = msg.pose.pose.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+    _set_pose(msg.pose.pose, T_map_camera @ T_camera_base)
     lever = T_map_camera[:3, :3] @ T_camera_base[:3, 3]
     cov = carried_covariance(np.asarray(pose.pose.covariance, dtype=np.float64).reshape(6, 6),
                              lever)
