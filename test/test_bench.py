@@ -28,7 +28,7 @@ SUMMARY_KEYS = {'num_pairs', 'num_successes', 'registration_recall', 'inlier_rat
                 'median_time_s', 'num_accepted', 'acceptance_precision', 'p95_time_s',
                 'time_ratio', 'time_ratio_guess', 'median_peak_memory_mib',
                 'max_peak_memory_mib', 'selected_inlier_ratio', 'status',
-                'registration_recall_ci95', 'num_accepted_right'}
+                'registration_recall_ci95', 'num_accepted_right', 'num_right_with_alternatives'}
 needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
                                 reason='shared data not present')
 
@@ -183,6 +183,16 @@ def test_quick_bench_writes_markdown_tables(quick_run):
     assert text.index('## Headline') < text.index('- command: ') < text.index('## Protocol')
     headline, accepted = text.split('## Headline', 1)[1].split('- command: ', 1)[0].split(
         'RR counts every right answer', 1)
+    accepted, alternatives = accepted.split("Right among the registrar's answer", 1)
+    # The registrar's answer or one of its alternatives right, beside its RR: never fewer.
+    assert '| dataset | pairs | cross_pcr |' in alternatives
+    alternative_rows = [line for line in alternatives.splitlines() if line.startswith('| ')][2:]
+    assert len(alternative_rows) == len(DATASETS)
+    for row in alternative_rows:
+        cell = [c.strip() for c in row.strip('|').split('|')][2]
+        with_alternatives = int(cell.split('(', 1)[1].split('/', 1)[0])
+        plain = int(cell.split('RR ', 1)[1].split('(', 1)[1].split('/', 1)[0])
+        assert with_alternatives >= plain, row
     assert '| dataset | pairs | ' + ' | '.join(METHODS) + ' |' in headline
     headline_rows = [line for line in headline.splitlines() if line.startswith('| ')][2:]
     assert len(headline_rows) == len(DATASETS)
@@ -798,3 +808,33 @@ def test_ir_sel_of_the_registrar_is_the_ir_of_the_correspondences_its_answer_agr
     assert ir == pytest.approx(true.mean())
     assert selected == pytest.approx(true[agree].mean())
     assert selected > ir
+
+
+def test_alternative_rank_finds_the_first_right_alternative_and_the_summary_counts_it():
+    """0 for a right answer, the 1-based rank of the first right alternative, -1 for none; the
+    summary counts the pairs with any of them right, for the registrar's methods only."""
+    gt = np.eye(4)
+    near = np.eye(4)
+    near[:3, 3] = [0.1, 0.0, 0.0]            # within 0.3 m
+    far = np.eye(4)
+    far[:3, 3] = [1.0, 0.0, 0.0]
+    turned = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about z
+    assert bench.alternative_rank(True, np.zeros((0, 4, 4)), gt) == 0
+    assert bench.alternative_rank(False, np.stack([far, turned, near, near]), gt) == 3
+    assert bench.alternative_rank(False, np.stack([far, turned]), gt) == -1
+    assert bench.alternative_rank(False, np.zeros((0, 4, 4)), gt) == -1
+
+    def record(method, success, rank):
+        return bench.BenchRecord('p', method, np.eye(4), 1.0, 0.01, 0.01, math.nan, 0, False,
+                                 'ambiguous', success, 1.0, alternative_rank=rank,
+                                 num_alternatives=None if rank is None else 2)
+
+    records = [record('cross_pcr', True, 0), record('cross_pcr', False, 2),
+               record('cross_pcr', False, -1), record('cross_pcr', False, None)]
+    summary = bench.summarize_method('cross_pcr', records)
+    assert summary.num_right_with_alternatives == 2
+    assert summary.to_dict()['num_right_with_alternatives'] == 2
+    assert records[1].to_dict()['alternative_rank'] == 2
+    baseline = [bench.BenchRecord('p', 'fgr', np.eye(4), 1.0, 0.01, 0.01, 0.1, 5, None, '',
+                                  True, 1.0)]
+    assert bench.summarize_method('fgr', baseline).num_right_with_alternatives is None

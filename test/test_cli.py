@@ -33,7 +33,7 @@ needs_data = pytest.mark.skipif(not (DATA / 'manifest.json').is_file(),
                                 reason='shared data folder not found')
 
 RESULT_KEYS = {'T_target_source', 'fitness', 'inlier_rmse', 'num_correspondences', 'num_inliers',
-               'accepted', 'reason', 'timings_ms'}
+               'accepted', 'reason', 'timings_ms', 'alternatives'}
 RECORD_KEYS = {'name', 'method', 'T_target_source', 'rotation_error_deg', 'translation_error',
                'rmse', 'inlier_ratio', 'num_correspondences', 'accepted', 'reason', 'success',
                'time_s'}

@@ -228,6 +228,28 @@ def test_ambiguity_sees_the_symmetric_alternative_the_search_finds():
     assert result.info['ambiguity'] >= 0.9, result.info
     assert not result.accepted and result.reason.startswith('ambiguous'), result.reason
     assert 'search' in result.timings_ms
+    # The truth and its mirror are the answer and an alternative (one way or the other), the
+    # best alternative the rival the check measured.
+    mirror = np.diag([-1.0, -1.0, 1.0, 1.0])
+    mirror[:2, 3] = [6.0, 4.0]
+    mirror = mirror @ gt
+    poses = np.concatenate([result.T_target_source[None], result.alternatives])
+    for expected in (gt, mirror):
+        rot, trans = relative_motion(expected[None], poses)
+        assert np.any((rot < 3.0) & (trans < 0.15)), (rot, trans)
+    assert result.alternatives.shape[1:] == (4, 4) and not result.alternatives.flags.writeable
+    assert result.alternative_scores[0] == pytest.approx(result.info['ambiguity'])
+    assert np.all(np.diff(result.alternative_scores) <= 0)
+    # A map far from its origin (prepared about a local one): the same poses, moved with it.
+    offset = np.array([5.0e5, 5.0e6, 300.0])
+    far = Registrar(base).register(source, room + offset, init_T_target_source=gt + np.pad(
+        offset[:, None], ((0, 1), (3, 0))), gravity_source=gravity)
+    # (The best alternative, the mirror: weaker ones may refine elsewhere as rounding moves.)
+    assert len(far.alternatives) and far.reason.startswith('ambiguous'), far.reason
+    moved = result.alternatives[0].copy()
+    moved[:3, 3] += offset
+    rot, trans = relative_motion(far.alternatives[0], moved)
+    assert rot < 0.5 and trans < 0.02, (rot, trans)
     # Switched off, nothing in the chain proposes the mirror here: accepted, blind to it.
     off = base.replace(**{'search.enabled': False})
     plain = Registrar(off).register(source, room.astype(np.float32), init_T_target_source=gt,
@@ -341,14 +363,14 @@ def test_ambiguity_examines_each_distinct_rival_once(monkeypatch):
     monkeypatch.setattr(registrar, '_refine', no_refinement)
     poses = np.stack([gt] + [tilted] * (MAX_AMBIGUITY_REFINEMENTS + 1) + [mirror])
     free_space = estimation.FreeSpaceTest(src.dense)
-    ambiguity, better = registrar._ambiguity(src, tgt, poses, free_space, gravity)
+    ambiguity, better, _ = registrar._ambiguity(src, tgt, poses, free_space, gravity)
     # The tilted copies were looked at once, then the mirror, which fits about as well.
     assert len(refined) == 2
     np.testing.assert_allclose(refined[1], mirror)
     assert ambiguity > 0.8
     # The mirror on its own gives the same ratio.
     refined.clear()
-    alone, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, gravity)
+    alone, _, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, gravity)
     assert alone == pytest.approx(ambiguity)
 
 
@@ -408,14 +430,14 @@ def test_a_runner_up_that_scores_higher_than_the_winner_is_returned(monkeypatch)
     monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
     wrong = pose(0.0, [0.0, 0.0, 0.5]) @ gt  # lifted half a metre off the floor
     free_space = estimation.FreeSpaceTest(src.dense)
-    ratio, better = registrar._ambiguity(src, tgt, np.stack([wrong, gt]), free_space)
+    ratio, better, _ = registrar._ambiguity(src, tgt, np.stack([wrong, gt]), free_space)
     assert better is not None and better[0] == 1
     np.testing.assert_allclose(better[1], gt)
     score = registrar._scorer(src, tgt, free_space)
     assert ratio == pytest.approx(score(wrong) / score(gt))
     assert 0.0 <= ratio < 1.0
     # In the usual order nothing is handed back.
-    ratio, better = registrar._ambiguity(src, tgt, np.stack([gt, wrong]), free_space)
+    ratio, better, _ = registrar._ambiguity(src, tgt, np.stack([gt, wrong]), free_space)
     assert better is None and ratio == pytest.approx(score(wrong) / score(gt))
 
 
@@ -440,7 +462,7 @@ def test_a_weak_rival_is_settled_on_the_subset(monkeypatch):
     stride = 4
     subset_score = registrar._scorer(src, tgt, free_space, stride)
     weak = pose(0.0, [1.5, -1.0, 0.8]) @ gt  # lifted and moved: hardly anything lands
-    ratio, better = registrar._ambiguity(src, tgt, np.stack([gt, weak]), free_space,
+    ratio, better, _ = registrar._ambiguity(src, tgt, np.stack([gt, weak]), free_space,
                                          stride=stride)
     assert better is None
     assert ratio == pytest.approx(max(subset_score(weak), 0.0) / subset_score(gt))
@@ -455,9 +477,9 @@ def test_a_weak_rival_is_settled_on_the_subset(monkeypatch):
     mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
     free_space = estimation.FreeSpaceTest(src.dense)
     calls.clear()
-    ratio, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, stride=stride)
+    ratio, _, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space, stride=stride)
     assert len(calls) == 2 and calls[1] is None
-    plain, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space)
+    plain, _, _ = registrar._ambiguity(src, tgt, np.stack([gt, mirror]), free_space)
     assert ratio == pytest.approx(plain) and ratio > 0.8
 
 
@@ -474,11 +496,11 @@ def test_a_restricting_prior_rules_rivals_out_of_the_ambiguity_check(monkeypatch
     mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
     free_space = estimation.FreeSpaceTest(src.dense)
     poses = np.stack([gt, mirror])
-    free, _ = registrar._ambiguity(src, tgt, poses, free_space)
+    free, _, _ = registrar._ambiguity(src, tgt, poses, free_space)
     assert free > 0.8
     strict = Registrar(registrar.config.replace(**{'prior.mode': 'restrict'}))
     monkeypatch.setattr(strict, '_refine', lambda s, t, T, **kwargs: T)
-    restricted, _ = strict._ambiguity(src, tgt, poses, free_space, init=gt)
+    restricted, _, _ = strict._ambiguity(src, tgt, poses, free_space, init=gt)
     assert restricted == 0.0
     # A guess between the two (its radii reach both) leaves the rival in.
     both = Registrar(strict.config.replace(**{'prior.translation_radius': 10.0,
@@ -715,16 +737,22 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
     free_space = estimation.FreeSpaceTest(src.dense)
     monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 0.5, 0.9, 0.2, 0.99]))
-    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    ratio, better, alternatives = registrar._ambiguity(src, tgt, poses, free_space)
     assert ratio == pytest.approx(0.9) and better is None  # the fifth (0.99) is past the cap
+    # Every credible rival compared is an alternative, best first, with its ratio.
+    assert [r for r, _ in alternatives] == pytest.approx([0.9, 0.5, 0.2])
+    assert [T[0, 3] for _, T in alternatives] == [2.0, 1.0, 3.0]
     monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 0.5, 1.25, 0.2, 0.3]))
-    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    ratio, better, alternatives = registrar._ambiguity(src, tgt, poses, free_space)
     assert better is not None and better[0] == 2
     assert ratio == pytest.approx(1.0 / 1.25)
+    # The rival won: the pose it beat joins the alternatives, all measured against it.
+    assert [r for r, _ in alternatives] == pytest.approx([1 / 1.25, 0.5 / 1.25, 0.2 / 1.25])
+    assert [T[0, 3] for _, T in alternatives] == [0.0, 1.0, 3.0]
     # Two rivals beat the winner: the one that wins is measured against the other.
     for values in ([1.0, 1.35, 1.4, 0.2, 0.3], [1.0, 1.4, 1.35, 0.2, 0.3]):
         monkeypatch.setattr(registrar, '_scorer', scorer(values))
-        ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+        ratio, better, _ = registrar._ambiguity(src, tgt, poses, free_space)
         assert better is not None and better[0] == values.index(1.4)
         assert ratio == pytest.approx(1.35 / 1.4)
     # Two starts that refine to the same better pose are one answer, not rivals of each other.
@@ -737,9 +765,11 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
 
     monkeypatch.setattr(registrar, '_refine', refine)
     monkeypatch.setattr(registrar, '_scorer', scorer([1.0, 1.4, 9.9, 0.5, 0.3]))
-    ratio, better = registrar._ambiguity(src, tgt, poses, free_space)
+    ratio, better, alternatives = registrar._ambiguity(src, tgt, poses, free_space)
     assert better is not None and better[0] == 1
     assert ratio == pytest.approx(1.0 / 1.4)
+    # The start that slid onto the answer is neither a rival nor an alternative.
+    assert [T[0, 3] for _, T in alternatives] == [0.0, 3.0]
 
 
 @pytest.mark.parametrize('flip_deg', [180.0, 90.0])
@@ -906,7 +936,7 @@ def test_a_rival_needs_only_the_looser_free_space_bound(monkeypatch):
     free_space = estimation.FreeSpaceTest(src.dense)
     monkeypatch.setattr(free_space, 'violation', lambda T, target, **kwargs: (0.08, None))
     monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
-    ratio, _ = registrar._ambiguity(src, tgt, poses, free_space)
+    ratio, _, _ = registrar._ambiguity(src, tgt, poses, free_space)
     assert ratio > 0.8
     strict = Registrar(registrar.config.replace(**{'acceptance.rival_free_space_violation':
                                                    acc.max_free_space_violation}))

@@ -1447,3 +1447,50 @@ def test_the_map_crop_is_centred_where_the_frame_lands_not_on_the_camera(make_no
     values = {}
     node._map_crop(prior, 2.0, values, np.full((3, 3), np.nan, np.float32))
     np.testing.assert_allclose(values['map_crop_centre'], [5.0, 0.0, 1.0])
+
+
+def test_a_result_with_alternatives_publishes_them_after_the_answer(make_node, map_points):
+    """~/candidates: the answer first, then its alternatives best first, in the map frame at
+    the cloud's stamp; one that is not finite is left out; a frame without alternatives sends
+    none."""
+    import dataclasses
+
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    registrar = node._registrar
+    register = registrar.register
+    turned = np.diag([-1.0, -1.0, 1.0, 1.0])
+    turned[:3, 3] = [1.0, 2.0, 3.0]
+    broken = np.full((4, 4), np.nan)
+    extra = {'alternatives': np.stack([turned, broken]),
+             'alternative_scores': np.array([0.9, 0.5])}
+
+    def with_alternatives(*args, **kwargs):
+        return dataclasses.replace(register(*args, **kwargs), **extra)
+
+    registrar.register = with_alternatives
+    sent = spy_published(node)
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    cloud.header.stamp.sec = 5
+    node._on_cloud(cloud)
+    values = frame_status(node, sent, 5)
+    assert values['num_alternatives'] == '2', values
+    arrays = [m for p, m in sent if p is node._candidates_pub]
+    assert len(arrays) == 1
+    msg = arrays[0]
+    assert msg.header.frame_id == 'map' and msg.header.stamp.sec == 5
+    assert len(msg.poses) == 2
+    transform = next(m for p, m in sent if p is node._transform_pub)
+    first, second = msg.poses
+    assert first.position.x == pytest.approx(transform.transform.translation.x)
+    assert first.orientation.w == pytest.approx(transform.transform.rotation.w)
+    assert (second.position.x, second.position.y, second.position.z) == (1.0, 2.0, 3.0)
+    assert abs(second.orientation.z) == pytest.approx(1.0)   # 180 deg about z
+    # Without alternatives nothing goes to ~/candidates.
+    extra = {}
+    cloud.header.stamp.sec = 6
+    node._on_cloud(cloud)
+    values = frame_status(node, sent, 6)
+    assert values['num_alternatives'] == '0'
+    assert len([m for p, m in sent if p is node._candidates_pub]) == 1

@@ -803,3 +803,28 @@ def test_replace_names_what_it_refuses_and_seeds_fit_a_ros_integer():
     with pytest.raises(ConfigError, match='seed must be <='):
         RegistrarConfig().replace(seed=2 ** 63)
     assert RegistrarConfig().replace(seed=2 ** 63 - 1).seed == 2 ** 63 - 1
+
+
+def test_a_result_carries_its_alternatives_read_only_and_in_its_json():
+    turned = np.diag([-1.0, -1.0, 1.0, 1.0])
+    fields = dict(T_target_source=np.eye(4), fitness=0.5, inlier_rmse=0.01,
+                  correspondence_set=np.zeros((0, 2), np.int64),
+                  source_points=np.zeros((0, 3), np.float32),
+                  target_points=np.zeros((0, 3), np.float32), inlier_mask=np.zeros(0, bool),
+                  num_hypotheses=1, score=0.5, accepted=False, reason='ambiguous')
+    plain = RegistrationResult(**fields)
+    assert plain.alternatives.shape == (0, 4, 4) and plain.alternative_scores.shape == (0,)
+    assert plain.to_dict()['alternatives'] == []
+    result = RegistrationResult(**fields, alternatives=turned[None],
+                                alternative_scores=np.array([0.9]))
+    for array in (result.alternatives, result.alternative_scores):
+        with pytest.raises(ValueError):
+            array.setflags(write=True)
+    assert result.to_dict()['alternatives'] == [{'T_target_source': turned.tolist(),
+                                                 'score': 0.9}]
+    clone = pickle.loads(pickle.dumps(result))
+    np.testing.assert_array_equal(clone.alternatives, result.alternatives)
+    assert not clone.alternatives.flags.writeable
+    with pytest.raises(ValueError, match='1 alternatives but 2'):
+        RegistrationResult(**fields, alternatives=turned[None],
+                           alternative_scores=np.array([0.9, 0.8]))

@@ -682,6 +682,7 @@ class Registrar:
         hypotheses = np.zeros((0, 4, 4))
         group_pairs = np.zeros((0, 2), dtype=np.int64)
         final = None  # the winner's final refinement when it runs beside the ambiguity check
+        alternatives: list[tuple[float, np.ndarray]] = []  # the ambiguity check's rivals
         if len(pairs) >= 3:
             # 4. Key correspondences.
             if cfg.sparse.spectral:
@@ -803,7 +804,7 @@ class Registrar:
                 final = parallel.submit(_timed, timings, 'refinement', self._final_refinement,
                                         src, tgt, best_T, gravity, coarse_to_fine=False)
             try:
-                info['ambiguity'], better = self._ambiguity(
+                info['ambiguity'], better, alternatives = self._ambiguity(
                     src, tgt, refined_T[order], free_space, gravity, stride=stride, init=init)
                 chosen = order[0]
                 if better is not None:
@@ -852,9 +853,16 @@ class Registrar:
         info['support'] = int(np.count_nonzero(self._same_pose(rot, trans)))
         winner_score = self._sparse_count(src, tgt, T)
         clock.lap('refinement')
-        return self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
-                            init=init, gravity=gravity, free_space=free_space,
-                            free_tilt=free_tilt)
+        out = self._finish(src, tgt, T, group_pairs, len(hypotheses), winner_score, info, clock,
+                           init=init, gravity=gravity, free_space=free_space,
+                           free_tilt=free_tilt)
+        # The final refinement can take the answer onto a rival's pose: that one is no
+        # alternative.
+        kept = self._distinct(alternatives, answer=out['T_target_source'])
+        out['alternatives'] = (np.stack([pose for _, pose in kept]) if kept
+                               else np.zeros((0, 4, 4)))
+        out['alternative_scores'] = np.array([ratio for ratio, _ in kept], dtype=np.float64)
+        return out
 
     def _search(self, src: PreparedCloud, tgt: PreparedCloud, subset: np.ndarray,
                 subset_normals: np.ndarray, subset_planes: np.ndarray,
@@ -1113,7 +1121,8 @@ class Registrar:
                    free_space: estimation.FreeSpaceTest,
                    gravity: '_Gravity | None' = None, *, stride: int = 0,
                    init: np.ndarray | None = None
-                   ) -> tuple[float, tuple[int, np.ndarray] | None]:
+                   ) -> tuple[float, tuple[int, np.ndarray] | None,
+                              list[tuple[float, np.ndarray]]]:
         """Score of the best credible pose distinct from the winner, as a fraction of the winner's.
 
         The score is the re-scoring one (``estimation.rescore_metric``) on all dense source
@@ -1134,14 +1143,16 @@ class Registrar:
             subset, is settled without the refinement on every point (which costs several
             times more while a pose still slides; a weak rival counts at its subset ratio).
         :param init: the prior; with ``prior.mode`` restrict it rules rivals out.
-        :returns: the ratio, and ``(index into poses, refined pose)`` of a rival that scores
+        :returns: the ratio, ``(index into poses, refined pose)`` of a rival that scores
             higher than the winner (then the ratio is that of the best pose besides it, the
-            old winner or another rival, over it), or None.
+            old winner or another rival, over it) or None, and the credible alternatives of
+            the answer (the winner's or the rival's that beat it): ``(ratio, pose)`` each,
+            best first, none the same pose as an earlier one.
         """
         # The threshold the verdict will use (given gravity, its own).
         limit = self._ambiguity_limit(gravity)[1]
         if len(poses) < 2:
-            return 0.0, None
+            return 0.0, None, []
         score = self._scorer(src, tgt, free_space)
         winner = poses[0]
         best = max(score(winner), 1e-12)
@@ -1188,10 +1199,25 @@ class Registrar:
             # The rival that wins is the answer; its own best rival is the better of the old
             # winner (1 in these units) and the other rivals that did not refine to the same
             # pose as it (two starts can slide to one pose: that is no rival).
-            others = [r for r, _, pose in rivals if pose is not top_pose
+            others = [(r, pose) for r, _, pose in rivals if pose is not top_pose
                       and not self._same_pose(*relative_motion(top_pose, pose))]
-            return float(max([1.0, *others]) / top_ratio), (top_index, top_pose)
-        return float(top_ratio), None
+            alternatives = [(r / top_ratio, pose) for r, pose in [(1.0, winner), *others]]
+            return (float(max(r for r, _ in [(1.0, winner), *others]) / top_ratio),
+                    (top_index, top_pose), self._distinct(alternatives))
+        return float(top_ratio), None, self._distinct([(r, pose) for r, _, pose in rivals])
+
+    def _distinct(self, alternatives: list[tuple[float, np.ndarray]],
+                  answer: np.ndarray | None = None) -> list[tuple[float, np.ndarray]]:
+        """``alternatives`` (ratio, (4, 4) pose) best first, without those at the same pose
+        (``acceptance.distinct_rotation`` / ``distinct_translation``) as ``answer`` or as a
+        better one."""
+        kept: list[tuple[float, np.ndarray]] = []
+        for ratio, pose in sorted(alternatives, key=lambda a: -a[0]):
+            seen = [p for _, p in kept] + ([] if answer is None else [answer])
+            if seen and np.any(self._same_pose(*relative_motion(np.stack(seen), pose[None]))):
+                continue
+            kept.append((float(ratio), pose))
+        return kept
 
     def _ambiguity_limit(self, gravity: '_Gravity | None') -> tuple[str, float]:
         """The ambiguity threshold that applies, by its config name: ``max_ambiguity``, or
@@ -1516,8 +1542,12 @@ def _in_target_frame(fields: dict, offset: np.ndarray) -> dict:
     back to its own: the pose translated and the target points, then float64, moved."""
     if not offset.any():
         return fields
-    return {**fields, 'T_target_source': translated(fields['T_target_source'], offset),
-            'target_points': np.asarray(fields['target_points'], dtype=np.float64) + offset}
+    moved = {**fields, 'T_target_source': translated(fields['T_target_source'], offset),
+             'target_points': np.asarray(fields['target_points'], dtype=np.float64) + offset}
+    if 'alternatives' in fields:
+        moved['alternatives'] = np.array([translated(T, offset)
+                                          for T in fields['alternatives']]).reshape(-1, 4, 4)
+    return moved
 
 
 def _too_few_advice(points: np.ndarray, gated: str, voxel: float) -> str:

@@ -75,6 +75,20 @@ class RegistrationResult:
     :ivar accepted: whether the self-check passed.
     :ivar reason: ``'ok'`` when accepted, otherwise why it was rejected.
     :ivar timings_ms: wall time per stage in milliseconds (``total`` included).
+    :ivar alternatives: (K, 4, 4) float64 credible distinct poses that the ambiguity check
+        compared with the answer (refined, none within ``acceptance.distinct_rotation`` /
+        ``distinct_translation`` of the answer or of each other, none that violates free space
+        past ``acceptance.rival_free_space_violation``, tilts against the gravity given or leaves
+        a restricting prior), in the target frame, best first; K is at most
+        ``CREDIBLE_RIVALS`` + 1 (the pose a rival beat joins them). Empty where no ambiguity
+        check ran (a tracked answer, ``estimation.rescore_top`` 0, no credible rival). In a
+        symmetric room the truth is often one of them when the answer is ``ambiguous``: a
+        multi-hypothesis tracker, or a second view, can tell them apart.
+    :ivar alternative_scores: (K,) float64 each alternative's score (the re-scoring score,
+        ``estimation.rescore_metric``, on every dense point) as a fraction of the answer's
+        before its final refinement, as ``info['ambiguity']`` reads the best of them. A rival
+        settled on the re-scoring subset (under half of the ambiguity threshold there) is
+        refined and scored on that subset only.
 
     Nothing in a result can be changed: its arrays are read-only copies (the prepared clouds
     that a registration used stay untouched whatever a caller does with the result), and
@@ -112,10 +126,15 @@ class RegistrationResult:
     reason: str
     timings_ms: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    alternatives: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    alternative_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
+        if len(self.alternatives) != len(self.alternative_scores):
+            raise ValueError(f'{len(self.alternatives)} alternatives but '
+                             f'{len(self.alternative_scores)} alternative_scores')
         for name in ('T_target_source', 'correspondence_set', 'source_points', 'target_points',
-                     'inlier_mask'):
+                     'inlier_mask', 'alternatives', 'alternative_scores'):
             value = getattr(self, name)
             if isinstance(value, np.ndarray):
                 object.__setattr__(self, name, _frozen_array(value))
@@ -162,6 +181,8 @@ class RegistrationResult:
             'reason': self.reason,
             'timings_ms': {k: round(float(v), 3) for k, v in self.timings_ms.items()},
             'info': {k: _jsonable(v) for k, v in self.info.items()},
+            'alternatives': [{'T_target_source': T.tolist(), 'score': float(r)}
+                             for T, r in zip(self.alternatives, self.alternative_scores)],
         }
 
     def __repr__(self) -> str:

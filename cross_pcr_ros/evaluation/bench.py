@@ -56,7 +56,7 @@ from __future__ import annotations
 from collections import Counter
 import ctypes
 import ctypes.util
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace as dataclass_replace
 import datetime
 import gc
 import json
@@ -292,15 +292,23 @@ class BenchRecord(PairRecord):
     :ivar selected_inlier_ratio: IR of the correspondences the estimate rests on: the
         registrar's final ones that its answer agrees with (:func:`registrar_inlier_ratios`),
         RANSAC's inlier matches; ``nan`` for other methods.
+    :ivar alternative_rank: the registrar's: 0 when its answer meets the success criterion,
+        else the 1-based rank of the first of its ``alternatives`` that does, ``-1`` when none
+        does; ``None`` for other methods and where no result came back.
+    :ivar num_alternatives: how many alternatives the registrar returned (``None`` as above).
     """
 
     peak_memory_mib: float = math.nan
     selected_inlier_ratio: float = math.nan
+    alternative_rank: int | None = None
+    num_alternatives: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form; ``nan`` becomes ``None``."""
         return {**super().to_dict(), 'peak_memory_mib': _finite(self.peak_memory_mib),
-                'selected_inlier_ratio': _finite(self.selected_inlier_ratio)}
+                'selected_inlier_ratio': _finite(self.selected_inlier_ratio),
+                'alternative_rank': self.alternative_rank,
+                'num_alternatives': self.num_alternatives}
 
 
 @dataclass(frozen=True)
@@ -316,6 +324,9 @@ class MethodSummary:
     :ivar max_peak_memory_mib: largest per-call peak memory [MiB].
     :ivar selected_inlier_ratio: mean IR of the selected correspondences (see
         :class:`BenchRecord`).
+    :ivar num_right_with_alternatives: the registrar's: pairs whose answer or one of its
+        alternatives is right (:attr:`BenchRecord.alternative_rank` >= 0); ``None`` for other
+        methods.
     :ivar status: ``ok``, or why the method did not run (``not installed (pip install ...)``).
     """
 
@@ -327,6 +338,7 @@ class MethodSummary:
     median_peak_memory_mib: float = math.nan
     max_peak_memory_mib: float = math.nan
     selected_inlier_ratio: float = math.nan
+    num_right_with_alternatives: int | None = None
     status: str = 'ok'
 
     @property
@@ -343,7 +355,8 @@ class MethodSummary:
                    time_ratio_guess=_finite(self.time_ratio_guess),
                    median_peak_memory_mib=_finite(self.median_peak_memory_mib),
                    max_peak_memory_mib=_finite(self.max_peak_memory_mib),
-                   selected_inlier_ratio=_finite(self.selected_inlier_ratio))
+                   selected_inlier_ratio=_finite(self.selected_inlier_ratio),
+                   num_right_with_alternatives=self.num_right_with_alternatives)
         s = self.summary
         out['registration_recall_ci95'] = (
             list(metrics.wilson_interval(s.num_successes, s.num_pairs)) if s.num_pairs else None)
@@ -1109,9 +1122,13 @@ class _Runner:
             return _failure(pair, method, f'error: {type(exc).__name__}: {exc}',
                             time.perf_counter() - start, False, memory.peak_mib)
         ir, selected = registrar_inlier_ratios(result, pair.T_target_source)
-        return _score(pair, method, result.T_target_source, ir, result.num_correspondences,
-                      bool(result.accepted), str(result.reason), elapsed, memory.peak_mib,
-                      selected)
+        record = _score(pair, method, result.T_target_source, ir, result.num_correspondences,
+                        bool(result.accepted), str(result.reason), elapsed, memory.peak_mib,
+                        selected)
+        return dataclass_replace(
+            record, alternative_rank=alternative_rank(record.success, result.alternatives,
+                                                      pair.T_target_source),
+            num_alternatives=len(result.alternatives))
 
     def _run_baseline(self, method: str, pair: BenchPair, profile: Profile) -> BenchRecord:
         from . import baselines
@@ -1169,6 +1186,19 @@ class _Runner:
         return self._registrars[key]
 
 
+def alternative_rank(success: bool, alternatives: np.ndarray, T_gt: np.ndarray) -> int:
+    """0 when the answer is right (``success``), else the 1-based rank of the first of
+    ``alternatives`` (K, 4, 4) that meets the success criterion against ``T_gt`` (4, 4), -1
+    when none does."""
+    if success:
+        return 0
+    for rank, T in enumerate(alternatives, start=1):
+        re, te = metrics.transform_errors(np.asarray(T, dtype=np.float64), T_gt)
+        if metrics.is_success(re, te, criterion=metrics.CROSS_SOURCE):
+            return rank
+    return -1
+
+
 def registrar_inlier_ratios(result: Any, T_gt: np.ndarray) -> tuple[float, float]:
     """IR and IR sel. of a :class:`~cross_pcr_ros.core.RegistrationResult` under the ground
     truth ``T_gt`` (4, 4): the IR of all its final correspondences (the dense members of every
@@ -1198,6 +1228,10 @@ def summarize_method(method: str, records: Sequence[BenchRecord | PairRecord], *
     p95 = float(np.percentile(times, TIME_PERCENTILE)) if times.size else math.nan
     memory = _finite_values(getattr(r, 'peak_memory_mib', math.nan) for r in records)
     selected = _finite_values(getattr(r, 'selected_inlier_ratio', math.nan) for r in records)
+    ranks = [getattr(r, 'alternative_rank', None) for r in records]
+    # A registrar's record without a result (an error) counts as wrong; other methods have none.
+    with_alternatives = (sum(1 for rank in ranks if rank is not None and rank >= 0)
+                         if method in REGISTRAR_METHODS else None)
     return MethodSummary(
         method, summarize_records(records), p95,
         time_ratio=_time_ratio(records, reference),
@@ -1205,7 +1239,7 @@ def summarize_method(method: str, records: Sequence[BenchRecord | PairRecord], *
         median_peak_memory_mib=float(np.median(memory)) if memory.size else math.nan,
         max_peak_memory_mib=float(memory.max()) if memory.size else math.nan,
         selected_inlier_ratio=float(selected.mean()) if selected.size else math.nan,
-        status=status)
+        num_right_with_alternatives=with_alternatives, status=status)
 
 
 # -- inputs -----------------------------------------------------------------------------------
@@ -1453,6 +1487,20 @@ def format_accepted(report: BenchReport) -> str:
     return _per_dataset(report, [m for m in report.methods if m.startswith(CROSS_PCR)], cell)
 
 
+def format_alternatives(report: BenchReport) -> str:
+    """Markdown table: per dataset (subset ``all``), the share of pairs where the registrar's
+    answer or one of its ``alternatives`` is right, and the plain RR beside it."""
+    def cell(ms: MethodSummary) -> str:
+        s = ms.summary
+        if ms.num_right_with_alternatives is None or not s.num_pairs:
+            return '-'
+        share = ms.num_right_with_alternatives / s.num_pairs
+        return f'{_pct(share)} ({ms.num_right_with_alternatives}/{s.num_pairs}; RR {_rr(s)})'
+
+    return _per_dataset(report, [m for m in report.methods if m in REGISTRAR_METHODS
+                                 and m != CROSS_PCR_TRACK], cell)
+
+
 def _per_dataset(report: BenchReport, methods: Sequence[str],
                  cell: Callable[[MethodSummary], str]) -> str:
     """Markdown table of one ``cell`` per method and dataset (subset ``all``; a method that did
@@ -1484,6 +1532,8 @@ def format_overview(report: BenchReport) -> str:
 
 def format_markdown(report: BenchReport, plot: str | None = None) -> str:
     """The ``benchmarks.md`` text; ``plot``: the file name of the figure next to it, if any."""
+    from ..core.registrar import CREDIBLE_RIVALS
+
     env = report.environment
     hw = env['hardware']
     versions = ', '.join(f'{k} {v}' for k, v in env['versions'].items())
@@ -1523,6 +1573,13 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         'the share of accepted answers that are right (precision).',
         '',
         format_accepted(report),
+        '',
+        "Right among the registrar's answer and its alternatives (`RegistrationResult."
+        "alternatives`: the credible distinct poses its ambiguity check compared, at most "
+        f'{CREDIBLE_RIVALS + 1}), then its RR: what a multi-hypothesis tracker or a second '
+        'view has to choose from.',
+        '',
+        format_alternatives(report),
         '',
         *([f'![registration recall of every method on every dataset, and time against recall]'
            f'({plot})', ''] if plot else []),

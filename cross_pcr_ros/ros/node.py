@@ -85,7 +85,7 @@ import traceback
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import Point, Pose, PoseArray, PoseWithCovarianceStamped, TransformStamped
 import numpy as np
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -373,6 +373,7 @@ class RegistrarNode(Node):
         self._marker_pub = self.create_publisher(MarkerArray, '~/correspondence_markers',
                                                  debug_qos)
         self._aligned_pub = self.create_publisher(PointCloud2, '~/aligned_cloud', debug_qos)
+        self._candidates_pub = self.create_publisher(PoseArray, '~/candidates', debug_qos)
         self._status_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf_pub = self._tf_static_pub = None
         if TFMessage is not None:
@@ -943,6 +944,12 @@ class RegistrarNode(Node):
         if recording is not None:
             self._record(recording, T if accepted else None, stamp, map_frame, child, values,
                          resets, s=s)
+        elif len(result.alternatives):
+            # The answer and the distinct poses its ambiguity check weighed (a rejected answer's
+            # too): what a multi-hypothesis filter, or a user in RViz, chooses from.
+            self._publish(self._candidates_pub,
+                          _candidates_msg(T, result.alternatives, stamp, map_frame))
+        values['num_alternatives'] = int(len(result.alternatives))
         self._publish_debug(result, T, points, colours, stamp, map_frame, s=s)
 
         values.update({
@@ -1481,6 +1488,19 @@ def _set_pose(pose, T: np.ndarray) -> None:
     p.x, p.y, p.z = (float(v) for v in T[:3, 3])
     o = pose.orientation
     o.x, o.y, o.z, o.w = (float(v) for v in _quaternion(T))
+
+
+def _candidates_msg(T: np.ndarray, alternatives: np.ndarray, stamp, frame_id: str) -> PoseArray:
+    """PoseArray of the answer ``T`` (4, 4) first, then its ``alternatives`` (K, 4, 4), best
+    first (camera poses in the map frame). A pose that is not finite is left out."""
+    msg = PoseArray()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    for pose in (T, *alternatives):
+        if np.isfinite(pose).all():
+            msg.poses.append(Pose())
+            _set_pose(msg.poses[-1], np.asarray(pose, dtype=np.float64))
+    return msg
 
 
 def _base_pose_msg(pose: PoseWithCovarianceStamped, T_map_camera: np.ndarray,
