@@ -1494,3 +1494,90 @@ def test_a_result_with_alternatives_publishes_them_after_the_answer(make_node, m
     values = frame_status(node, sent, 6)
     assert values['num_alternatives'] == '0'
     assert len([m for p, m in sent if p is node._candidates_pub]) == 1
+
+
+def test_the_heartbeat_beats_under_sim_time_before_any_clock(make_node):
+    """With use_sim_time and no /clock (a bag not started) the node clock stands still; the
+    heartbeat runs on the steady clock, so monitors still hear from the node."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    node = make_node(**{'use_sim_time': True, 'ros.status_period': 0.1})
+    sent = _published(node)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 5.0
+        while len(sent) < 3 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
+    assert len(sent) >= 3, len(sent)
+    assert node.get_clock().now().nanoseconds == 0   # sim time, no /clock yet
+
+
+def test_a_map_index_that_fails_otherwise_falls_back_and_is_not_retried(make_node, map_points,
+                                                                        monkeypatch):
+    """Not only the index's own refusals: an error building it (out of memory on a small
+    computer) leaves the frame on the whole map, and is remembered for that map."""
+    import cross_pcr_ros.ros.node as node_module
+
+    node = make_node(**{'ros.map_crop_radius': 5.0})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    tries = []
+
+    def broken(*args, **kwargs):
+        tries.append(1)
+        raise MemoryError('no room for the index')
+
+    monkeypatch.setattr(node_module, 'MapIndex', broken)
+    values = {}
+    assert node._map_crop(np.eye(4), 5.0, values) is node._prepared
+    assert 'MemoryError' in values['map_crop'] and 'the whole map' in values['map_crop']
+    again = {}
+    assert node._map_crop(np.eye(4), 5.0, again) is node._prepared
+    assert tries == [1] and 'MemoryError' in again['map_crop']
+
+
+def test_an_error_before_the_registration_counts_against_the_prior(make_node, map_points,
+                                                                   monkeypatch):
+    """An unexpected error while the prior is made (here the motion model's) is booked as a
+    registration's would be: after ros.reset_prior_after_rejects of them the prior goes."""
+    import cross_pcr_ros.ros.node as node_module
+
+    node = make_node(**{'ros.reset_prior_after_rejects': 2, 'ros.camera_frame': 'camera',
+                        'ros.motion_model': 'constant_velocity'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+
+    def broken(*args, **kwargs):
+        raise RuntimeError('motion model broke')
+
+    monkeypatch.setattr(node_module, 'constant_velocity_prior', broken)
+    with node._cond:
+        node._prior, node._prior_is_guess = np.eye(4), False
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    for sec in (1, 2):
+        cloud.header.stamp.sec = sec
+        node._on_cloud(cloud)
+        until(lambda: node._counters['errors'] >= sec, f'the error of frame {sec}')
+    until(lambda: node._prior is None, 'the prior to be forgotten')
+
+
+def test_a_map_whose_preparation_fails_otherwise_is_refused_with_the_error(make_node,
+                                                                          map_points):
+    """An error preparing the map that is not the registrar's own refusal (out of memory)
+    still leaves a refusal the frames name, not 'no map yet'."""
+    node = make_node(**{'ros.camera_frame': 'camera'})
+
+    def broken(*args, **kwargs):
+        raise MemoryError('no room for the map')
+
+    node._registrar.prepare = broken
+    node._on_map(map_msg(map_points))
+    until(lambda: 'map refused' in node._last_status.message, 'the refusal')
+    assert 'internal error: MemoryError' in node._last_status.message
+    assert node._map_refusal is not None and 'MemoryError' in node._map_refusal
+    message = _skip_frame(node, xyz_to_pointcloud2(map_points[::2], frame_id='camera'), 1)
+    assert 'no map yet' not in message and 'MemoryError' in message, message

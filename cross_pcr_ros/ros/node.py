@@ -89,6 +89,7 @@ from geometry_msgs.msg import Point, Pose, PoseArray, PoseWithCovarianceStamped,
 import numpy as np
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -413,8 +414,11 @@ class RegistrarNode(Node):
                                                    callback_group=self._service_group)
         # Its own group: a ~/reset waiting for a slow calibration write does not hold the
         # heartbeat (the stale warning is the heartbeat's own).
+        # On the steady clock: under use_sim_time with no /clock (a bag not playing yet, or
+        # paused) the node clock stands still, and the heartbeat would stop with it.
         self._status_timer = self.create_timer(s.status_period, self._on_status_timer,
-                                               callback_group=MutuallyExclusiveCallbackGroup())
+                                               callback_group=MutuallyExclusiveCallbackGroup(),
+                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         self._worker = threading.Thread(target=self._run_worker, name='registrar-worker',
                                         daemon=True)
@@ -651,7 +655,8 @@ class RegistrarNode(Node):
                     # map again (the latest one sent, also when an older map stood in its
                     # stead), with its own prior epoch.
                     map_job, map_epoch = (refused.kind, refused.payload), refused.epoch
-            if map_job is not None:
+            if map_job is not None and not self._stop:
+                # (Stopping: no map preparation of seconds after a rebuild.)
                 self._guarded(self._load_map, *map_job, map_epoch)
             with self._cond:
                 frame = self._next_frame()
@@ -753,9 +758,14 @@ class RegistrarNode(Node):
                                      f'{_invalid_points(payload, 0, total)})')
             decoded = True
             prepared = self._registrar.prepare(points)
-        except CrossPCRError as exc:
+        except Exception as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
-            # wrong in itself is not tried again.
+            # wrong in itself is not tried again. Any other error (out of memory on a large
+            # map) is a refusal too, with its traceback logged: the frames then say why there
+            # is no map, rather than that none came.
+            if not isinstance(exc, CrossPCRError):
+                self.get_logger().error('preparing the map failed:\n' + traceback.format_exc())
+                exc = CrossPCRError(f'internal error: {type(exc).__name__}: {exc}')
             self._refused_map = (_RefusedMap(kind, payload, epoch, self._registrar.preparation(),
                                              key) if decoded else None)
             self._map_refusal = str(exc)
@@ -1100,25 +1110,28 @@ class RegistrarNode(Node):
                 epoch = self._prior_epoch, self._resets
         values['prior'] = prior is not None
         registrar = self._registrar
-        if prior is not None and not self._calibrating:
-            values['prior_source'] = 'initial_guess' if guessed else 'last_accepted'
-            if guessed and s.confirm_initial_guess and registrar.config.prior.mode == 'track':
-                # A user's rough guess is confirmed by the chain, not tracked.
-                registrar = registrar.replace(**{'prior.mode': 'restrict'})
-                values['prior_mode'] = 'restrict'
-            elif not guessed and s.motion_model == 'constant_velocity':
-                radii = registrar.config.prior
-                predicted = constant_velocity_prior(
-                    motion, _seconds(msg.header.stamp), max_gap=s.motion_max_gap,
-                    max_rotation_deg=radii.rotation_radius,
-                    max_translation=radii.translation_radius)
-                if predicted is not None:
-                    prior = predicted
-                    values['prior_source'] = 'constant_velocity'
-        target = self._prepared
-        if prior is not None and not self._calibrating and s.map_crop_radius > 0:
-            target = self._map_crop(prior, s.map_crop_radius, values, points)
         try:
+            # Inside the try: an error here (the map index of a huge map out of memory, ...)
+            # is booked against the prior as a registration's would be, not repeated forever.
+            if prior is not None and not self._calibrating:
+                values['prior_source'] = 'initial_guess' if guessed else 'last_accepted'
+                if (guessed and s.confirm_initial_guess
+                        and registrar.config.prior.mode == 'track'):
+                    # A user's rough guess is confirmed by the chain, not tracked.
+                    registrar = registrar.replace(**{'prior.mode': 'restrict'})
+                    values['prior_mode'] = 'restrict'
+                elif not guessed and s.motion_model == 'constant_velocity':
+                    radii = registrar.config.prior
+                    predicted = constant_velocity_prior(
+                        motion, _seconds(msg.header.stamp), max_gap=s.motion_max_gap,
+                        max_rotation_deg=radii.rotation_radius,
+                        max_translation=radii.translation_radius)
+                    if predicted is not None:
+                        prior = predicted
+                        values['prior_source'] = 'constant_velocity'
+            target = self._prepared
+            if prior is not None and not self._calibrating and s.map_crop_radius > 0:
+                target = self._map_crop(prior, s.map_crop_radius, values, points)
             result = registrar.register(source, target,
                                               init_T_target_source=prior,
                                               gravity_source=gravity_vector(
@@ -1167,10 +1180,13 @@ class RegistrarNode(Node):
                 if self._map_index is None:
                     try:
                         self._map_index = MapIndex(self._map_points)
-                    except CrossPCRError as exc:
-                        # Building it sorts the whole map: once per map, not per frame.
-                        self._map_index_error = str(exc)
-                        raise
+                    except Exception as exc:
+                        # Building it sorts the whole map: once per map, not per frame (out of
+                        # memory on a small computer too).
+                        self._map_index_error = (
+                            str(exc) if isinstance(exc, CrossPCRError)
+                            else f'the map index failed: {type(exc).__name__}: {exc}')
+                        raise CrossPCRError(self._map_index_error) from exc
                 local = self._local_map = LocalMap(self._map_index, self._registrar,
                                                    radius=radius)
             misses = local.num_prepared
@@ -1599,7 +1615,9 @@ def main(args: list[str] | None = None) -> int:
     status = 0
     try:
         node = RegistrarNode()
-        executor = MultiThreadedExecutor()
+        # At least four threads whatever the CPU affinity: the callbacks wait (a ~/reset on a
+        # calibration write) rather than compute, and a pool of one would hold everything.
+        executor = MultiThreadedExecutor(num_threads=max(4, os.cpu_count() or 1))
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
