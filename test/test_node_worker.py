@@ -364,6 +364,42 @@ def test_a_second_recording_of_the_same_place_is_refused(make_node):
         assert len(node._calibrator) == 1 and node._record_requests == 0
 
 
+def test_a_reset_during_the_same_place_check_drops_the_recording(make_node):
+    """The same-place check runs outside the lock; a ~/reset landing there clears the
+    recordings, and the repeat's index then points past them: the recording is dropped and
+    said, not an internal error."""
+    from cross_pcr_ros.data.synthetic import voxel_downsample
+
+    node, rec = rig_node(make_node)
+    sent = spy_published(node)
+    points = voxel_downsample(rec.source, 0.02)
+    statuses = []
+    for seed, nanosec in ((1, 0), (2, 50_000_000)):
+        if seed == 2:
+            calibrator = node._calibrator
+            same_place = calibrator.same_place
+
+            def reset_inside(*args, **kwargs):
+                found = same_place(*args, **kwargs)
+                node._on_reset(Trigger.Request(), Trigger.Response())
+                return found
+
+            calibrator.same_place = reset_inside
+        node._on_record(Trigger.Request(), Trigger.Response())
+        noisy = points + np.random.default_rng(seed).normal(scale=0.003, size=points.shape)
+        camera = xyz_to_pointcloud2(noisy.astype(np.float32), frame_id='camera')
+        camera.header.stamp.sec, camera.header.stamp.nanosec = 10, nanosec
+        node._on_cloud(camera)
+        statuses.append(until(lambda: next(
+            ({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
+             if p is node._status_pub and m.header.stamp.sec == 10
+             and m.header.stamp.nanosec == nanosec), None), 'the recording', timeout=120.0))
+    assert statuses[1]['calibration'].startswith('recording dropped: ~/reset'), statuses[1]
+    assert node._counters['errors'] == 0
+    with node._cond:
+        assert len(node._calibrator) == 0
+
+
 def test_a_reset_during_the_calibration_fit_is_not_undone(make_node):
     from cross_pcr_ros.data.synthetic import voxel_downsample
 

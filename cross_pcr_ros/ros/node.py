@@ -1215,11 +1215,14 @@ class RegistrarNode(Node):
         # extrinsic's sigmas read small (three copies read 0). Checked outside the lock (a
         # neighbour search per recording); only this thread adds recordings.
         repeat = calibrator.same_place(source, scan)
-        retaken = (repeat is not None and T is not None
-                   and calibrator.recordings[repeat][2] is None)
+        retaken = False
         with self._cond:
             dropped = resets != self._resets or calibrator is not self._calibrator
             if not dropped:
+                # Read under the lock: a ~/reset clears the recordings (and then drops this
+                # one), so outside it the index could point past them.
+                retaken = (repeat is not None and T is not None
+                           and calibrator.recordings[repeat][2] is None)
                 self._record_requests = max(0, self._record_requests - 1)
                 if retaken:
                     calibrator.retake(repeat, source, scan, T)
