@@ -1026,3 +1026,34 @@ def test_a_scaled_matrix_is_not_blamed_on_rounding(tmp_path):
     np.savetxt(rounded, np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
     with pytest.raises(InputError, match='rounded to 3 decimals'):
         read_transform(rounded)
+
+
+@pytest.mark.parametrize('fmt', ['ply', 'pcd'])
+def test_a_single_float32_coordinate_field_keeps_the_cloud_in_float32(tmp_path, fmt):
+    """A ``double x`` beside ``float y`` and ``float z`` at UTM reach: y and z hold only
+    float32's rounding (0.25-0.5 m there). Read as float64 they would pass for exact and slip
+    past the registrar's refusal of coarse floats; the narrowest field decides."""
+    xyz = np.random.default_rng(4).uniform(-5, 5, (50, 3)) + [5e5, 5e6, 300.0]
+    path = tmp_path / f'mixed.{fmt}'
+    y, z = xyz[:, 1].astype(np.float32), xyz[:, 2].astype(np.float32)
+    if fmt == 'ply':
+        header = ('ply\nformat binary_little_endian 1.0\nelement vertex 50\n'
+                  'property double x\nproperty float y\nproperty float z\nend_header\n')
+    else:
+        header = ('# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 8 4 4\nTYPE F F F\n'
+                  'COUNT 1 1 1\nWIDTH 50\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\n'
+                  'DATA binary\n')
+    record = np.dtype([('x', '<f8'), ('y', '<f4'), ('z', '<f4')])
+    rows = np.empty(50, record)
+    rows['x'], rows['y'], rows['z'] = xyz[:, 0], y, z
+    path.write_bytes(header.encode() + rows.tobytes())
+    cloud = read_point_cloud_fields(path)
+    assert cloud.xyz.dtype == np.float32
+    assert cloud.fields['x'].dtype == np.float64    # the field itself as stored
+    from cross_pcr_ros.core import Registrar
+    with pytest.raises(InputError, match='float32 coordinates'):
+        Registrar().prepare(read_point_cloud(path))
+    # All three in double: float64, exact.
+    exact = tmp_path / f'exact.{fmt}'
+    write_point_cloud(exact, xyz)
+    assert read_point_cloud(exact).dtype == np.float64

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from cross_pcr_ros.core import InputError, LocalMap, MapIndex, Registrar, RegistrarConfig
+from cross_pcr_ros.core import (crop_centre, InputError, LocalMap, MapIndex, Registrar,
+                                RegistrarConfig)
 from cross_pcr_ros.core.geometry import relative_motion
 from cross_pcr_ros.data.synthetic import make_well_posed_pair
 
@@ -290,3 +291,26 @@ def test_the_crop_centre_leaves_out_markers_and_what_the_range_gate_drops():
     assert crop_centre(T, near)[2] < 1.5    # ungated, the near points win the median
     far = np.concatenate([frame, np.full((3000, 3), [0.0, 0.0, 30.0], np.float32)])
     np.testing.assert_allclose(crop_centre(T, far, max_range=10.0), clean + T[:3, 3])
+
+
+def test_crop_centre_refuses_what_is_no_pose_or_no_frame():
+    """A transposed (3, N) frame gave a wrong centre without a word; a 3x3 pose or (N, 2)
+    points raised numpy's errors."""
+    points = np.random.default_rng(0).uniform(-1, 1, (500, 3)) + [0.0, 0.0, 3.0]
+    assert np.allclose(crop_centre(np.eye(4), points), np.median(points, axis=0), atol=0.1)
+    for T, frame, match in ((np.eye(4), points.T, 'transposed'), (np.eye(3), points, '4x4|4, 4'),
+                            (np.eye(4), points[:, :2], 'shape'),
+                            (np.diag([2.0, 2, 2, 1]), points, 'rotation|orthonormal|rigid'),
+                            (np.full((4, 4), np.nan), points, 'finite')):
+        with pytest.raises(InputError, match=match):
+            crop_centre(T, frame)
+
+
+def test_a_cell_size_too_small_for_the_map_is_refused_not_one_cell():
+    """Cell numbers past int64 (or past float64's units) put every point in one cell and
+    every crop came back empty."""
+    points = np.random.default_rng(1).uniform(-10, 10, (1000, 3))
+    for cell_size in (1e-200, 5e-324, 1e-15):
+        with pytest.raises(InputError, match='too many to index'):
+            MapIndex(points, cell_size=cell_size)
+    assert len(MapIndex(points, cell_size=0.5).crop(np.zeros(3), 3.0)) > 0

@@ -23,6 +23,24 @@ def keep_overflowed(cast: np.ndarray, source: np.ndarray) -> None:
         flat_cast[lost[finite]] = np.clip(values[finite], -top, top)
 
 
+def point_array(points: object, name: str = 'points') -> np.ndarray:
+    """``points`` as an array of shape (N, >=3) of real numbers, unconverted (a view where
+    it can be), or a clear :class:`InputError` (wrong shape, transposed, not numbers)."""
+    try:
+        array = np.asarray(points)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f'{name} is not array-like: {exc}') from exc
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise InputError(f'{name} must have shape (N, 3) or (N, >3), got {array.shape} '
+                         f'({array.dtype})')
+    if array.shape[0] in (3, 4) and array.shape[1] > 4:
+        raise InputError(f'{name} has shape {array.shape}: it looks transposed; pass (N, 3) '
+                         'points, one per row')
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
+    return array
+
+
 def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> np.ndarray:
     """Validate and convert an input cloud to a contiguous (N, 3) float32 array.
 
@@ -36,18 +54,7 @@ def as_points(points: object, name: str = 'points', *, min_points: int = 1) -> n
     :param min_points: minimum number of finite points required.
     :raises InputError: on a wrong shape or dtype, or fewer than ``min_points`` finite points.
     """
-    try:
-        array = np.asarray(points)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f'{name} is not array-like: {exc}') from exc
-    if array.ndim != 2 or array.shape[1] < 3:
-        raise InputError(f'{name} must have shape (N, 3) or (N, >3), got {array.shape} '
-                         f'({array.dtype})')
-    if array.shape[0] in (3, 4) and array.shape[1] > 4:
-        raise InputError(f'{name} has shape {array.shape}: it looks transposed; pass (N, 3) '
-                         'points, one per row')
-    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise InputError(f'{name} must hold real numbers, got dtype {array.dtype}')
+    array = point_array(points, name)
     with np.errstate(over='ignore'):   # float64 beyond float32's range: inf, mended below
         xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
     # Column by column: an all() over the short axis is an order of magnitude slower.

@@ -24,7 +24,8 @@ import threading
 import numpy as np
 
 from .errors import InputError
-from .geometry import as_local_points, finite_number, MAX_REACH, reaches_far
+from .geometry import (as_local_points, as_transform, finite_number, MAX_REACH, point_array,
+                       reaches_far)
 
 #: Edge of the coarse grid cells that index the map [m].
 DEFAULT_CELL_SIZE = 2.0
@@ -48,9 +49,15 @@ def crop_centre(T_target_source: np.ndarray, points: np.ndarray | None, *,
     Kept are the finite points within :data:`~cross_pcr_ros.core.geometry.MAX_REACH` of the
     frame's origin (a driver's FLT_MAX markers of missing returns are finite) and within the
     range gate ``min_range`` / ``max_range`` [m] (0 = off; pass ``pyramid.min_range`` /
-    ``max_range``, as the registration gates the frame)."""
-    T = np.asarray(T_target_source, dtype=np.float64)
+    ``max_range``, as the registration gates the frame).
+
+    :raises InputError: on a ``T_target_source`` that is not a rigid transform, or ``points``
+        not of shape (N, >=3) (a transposed (3, N) frame would give a wrong centre silently).
+    """
+    T = as_transform(T_target_source, 'T_target_source')
     middle = np.zeros(3)
+    if points is not None:
+        points = point_array(points, 'points')
     if points is not None and len(points):
         subset = np.asarray(points[::max(1, len(points) // CENTRE_POINTS)],
                             dtype=np.float64)[:, :3]
@@ -118,6 +125,13 @@ class MapIndex:
         self.cell_size = float(cell_size)
         # In float64, as the crop's bounds are: a point within a float32 step of a cell edge
         # lies in the cell that the crop looks in.
+        with np.errstate(over='ignore'):
+            reach = float(np.abs(pts).max()) / self.cell_size
+        if not reach < 2.0 ** 52:
+            # Past it the integer cell numbers overflow (or lose their units): every point
+            # would fall in one cell, and every crop come back empty.
+            raise InputError(f'the map reaches {reach:.3g} cells of {self.cell_size:g} m from '
+                             'its origin: too many to index; take a larger cell_size')
         cells = np.floor(pts.astype(np.float64, copy=False) / self.cell_size).astype(np.int64)
         self._origin = cells.min(axis=0)
         cells -= self._origin

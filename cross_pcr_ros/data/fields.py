@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import os
 import re
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -63,21 +63,33 @@ def row_tokens(path: str, rows: list[bytes], count: int, width: int, names: list
     return b' '.join(rows).split()
 
 
-def stored_coordinates(xyz: np.ndarray, path: str = 'the file') -> np.ndarray:
+def stored_coordinates(xyz: np.ndarray | Sequence[np.ndarray],
+                       path: str = 'the file') -> np.ndarray:
     """A file's (..., 3) coordinates as float32, or as float64 when they are stored in float64
     (or as integers) and reach beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE`
     (a map in UTM: float32 would keep them only to 0.5 m there; the registrar takes a local
     origin).
 
+    :param xyz: the (..., 3) coordinates, or the x, y and z fields as stored, each (...,):
+        their narrowest type decides (a ``double x`` beside a ``float y`` keeps y's float32
+        rounding, which float64 would only hide from the checks that refuse it).
     :raises InputError: float16 coordinates that lie more than 1 cm apart
         (:func:`~cross_pcr_ros.core.geometry.refuse_coarse_floats`), named by ``path``.
     """
-    xyz = np.asarray(xyz)
-    refuse_coarse_floats(xyz, path)
-    exact = xyz.dtype.kind in 'iu' or (xyz.dtype.kind == 'f' and xyz.dtype.itemsize >= 8)
-    if exact and reaches_far(xyz):
-        return np.ascontiguousarray(xyz, dtype=np.float64)
-    return np.ascontiguousarray(xyz, dtype=np.float32)
+    if isinstance(xyz, np.ndarray):
+        columns = [xyz]
+        stacked = xyz
+    else:
+        columns = [np.asarray(c) for c in xyz]
+        stacked = np.stack(columns, axis=-1)
+    floats = [c.dtype for c in columns if c.dtype.kind == 'f']
+    narrowest = min(floats, key=lambda d: d.itemsize) if floats else stacked.dtype
+    refuse_coarse_floats(stacked.astype(narrowest, copy=False) if floats else stacked, path)
+    exact = all(c.dtype.kind in 'iu' or (c.dtype.kind == 'f' and c.dtype.itemsize >= 8)
+                for c in columns)
+    if exact and reaches_far(stacked):
+        return np.ascontiguousarray(stacked, dtype=np.float64)
+    return np.ascontiguousarray(stacked, dtype=np.float32)
 
 
 @dataclass(frozen=True, repr=False)

@@ -152,7 +152,7 @@ def read_pcd(path: str | os.PathLike) -> PointCloudFields:
     lead = (height, width) if height > 1 else (points,)
     fields = {name: np.ascontiguousarray(record[name]).reshape(lead + record[name].shape[1:])
               for name in dtype.names if not name.startswith('_')}
-    xyz = stored_coordinates(np.stack([fields[a] for a in 'xyz'], axis=-1), str(path))
+    xyz = stored_coordinates([fields[a] for a in 'xyz'], str(path))
     colors = None
     for name in ('rgb', 'rgba'):
         field = fields.get(name)

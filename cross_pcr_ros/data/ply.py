@@ -127,7 +127,7 @@ def read_ply(path: str | os.PathLike) -> PointCloudFields:
         record = np.frombuffer(raw, dtype=dtype, count=vertex.count, offset=offset)
     fields = {name: np.ascontiguousarray(record[name]).astype(record[name].dtype.newbyteorder('='))
               for name in names}
-    xyz = stored_coordinates(np.stack([fields[a] for a in 'xyz'], axis=-1), str(path))
+    xyz = stored_coordinates([fields[a] for a in 'xyz'], str(path))
     return PointCloudFields(path=path, xyz=xyz, colors=_colors(fields), fields=fields)
 
 
