@@ -525,7 +525,7 @@ def test_gravity_has_its_own_ambiguity_threshold(monkeypatch, with_gravity):
         kwargs['gravity_source'] = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
     target = registrar.prepare(corner)
     for ratio in (0.77, 0.85):
-        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, r=ratio, **k: (r, None))
+        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, r=ratio, **k: (r, None, []))
         result = registrar.register(source, target, **kwargs)
         ambiguous = ratio >= (acc.max_ambiguity_gravity if with_gravity else acc.max_ambiguity)
         assert result.accepted is not ambiguous, result.reason
@@ -543,7 +543,7 @@ def test_max_ambiguity_one_never_rejects_as_ambiguous(monkeypatch):
     source = transform_points(np.linalg.inv(gt), corner).astype(np.float32)
     for limit, rejected in ((1.0, False), (0.99, True)):
         registrar = Registrar(RegistrarConfig().replace(**{'acceptance.max_ambiguity': limit}))
-        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, **k: (1.0, None))
+        monkeypatch.setattr(registrar, '_ambiguity', lambda *a, **k: (1.0, None, []))
         result = registrar.register(source, corner, init_T_target_source=gt)
         assert result.reason.startswith('ambiguous') is rejected, result.reason
 
