@@ -1617,3 +1617,26 @@ def test_a_map_whose_preparation_fails_otherwise_is_refused_with_the_error(make_
     assert node._map_refusal is not None and 'MemoryError' in node._map_refusal
     message = _skip_frame(node, xyz_to_pointcloud2(map_points[::2], frame_id='camera'), 1)
     assert 'no map yet' not in message and 'MemoryError' in message, message
+
+
+def test_a_cloud_stamped_well_before_the_last_accepted_one_forgets_the_prior(make_node,
+                                                                           map_points):
+    """A bag that loops: its first clouds come after its last ones, and the end pose is no
+    prior for them. A cloud a little out of order keeps it."""
+    node = make_node(**{'ros.camera_frame': 'camera'})
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map')
+    sent = spy_published(node)
+    cloud = xyz_to_pointcloud2(map_points[::2], frame_id='camera')
+    cloud.header.stamp.sec = 100
+    node._on_cloud(cloud)
+    assert frame_status(node, sent, 100)['accepted'] == 'true'
+    cloud.header.stamp.sec = 99         # BACKWARD_JUMP_S (1 s) back: kept
+    node._on_cloud(cloud)
+    kept = frame_status(node, sent, 99)
+    assert kept['prior'] == 'true' and 'time_jump_s' not in kept, kept
+    cloud.header.stamp.sec = 10
+    node._on_cloud(cloud)
+    values = frame_status(node, sent, 10)
+    # (From the frame stamped 99, accepted too.)
+    assert values['prior'] == 'false' and float(values['time_jump_s']) == -89.0, values

@@ -145,6 +145,9 @@ RESET_WAIT_S = 5.0
 #: The longest the node's destruction waits for the worker's job to end [s]: under the 5 s
 #: after which ros2 launch escalates a Ctrl-C to SIGTERM.
 WORKER_JOIN_S = 3.0
+#: A cloud stamped more than this [s] before the last accepted one means time went back (a bag
+#: that loops): the prior from that last pose is forgotten.
+BACKWARD_JUMP_S = 1.0
 
 _GREEN = np.array([0, 255, 0], dtype=np.uint8)
 _RED = np.array([255, 0, 0], dtype=np.uint8)
@@ -348,6 +351,9 @@ class RegistrarNode(Node):
         # (stamp [s], T_map_camera) of the last accepted frames since the prior was last set
         # otherwise (ros.motion_model).
         self._motion: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
+        # The stamp [s] of the last accepted frame: a frame stamped well before it means time
+        # went back.
+        self._last_accepted_stamp: float | None = None
         self._consecutive_rejects = 0
         # Calibration (ros.mode: calibrate).
         self._calibrator = self._make_calibrator(config)
@@ -935,6 +941,7 @@ class RegistrarNode(Node):
                 self._prior = T.copy()
                 self._prior_is_guess = False
                 self._motion.append((_seconds(stamp), T.copy()))
+                self._last_accepted_stamp = _seconds(stamp)
                 self._consecutive_rejects = 0
             else:
                 self._rejected_with_prior(s)
@@ -1101,6 +1108,17 @@ class RegistrarNode(Node):
                     raise _Rejected('registration error', f'cloud not prepared: {exc}') from exc
         else:
             with self._cond:
+                now, last = _seconds(msg.header.stamp), self._last_accepted_stamp
+                if (last is not None and now > 0 and now < last - BACKWARD_JUMP_S
+                        and self._prior is not None and not self._prior_is_guess):
+                    # Time went back (a bag that loops, a restarted simulation): the last
+                    # pose belongs to another moment, not to this frame's neighbourhood.
+                    self._prior = None
+                    self._motion.clear()
+                    self._consecutive_rejects = 0
+                    values['time_jump_s'] = round(now - last, 3)
+                    self._log_rejection('time jump', f'cloud stamped {last - now:.1f} s before '
+                                        'the last accepted one: the prior is forgotten')
                 # Without use_previous_as_prior an ~/initial_guess still counts, until an
                 # accepted registration has confirmed it.
                 prior = (self._prior if s.use_previous_as_prior or self._prior_is_guess
