@@ -188,11 +188,17 @@ def test_quick_bench_writes_markdown_tables(quick_run):
     assert '| dataset | pairs | cross_pcr |' in alternatives
     alternative_rows = [line for line in alternatives.splitlines() if line.startswith('| ')][2:]
     assert len(alternative_rows) == len(DATASETS)
+    doc = json.loads((out / bench.JSON_NAME).read_text())
     for row in alternative_rows:
-        cell = [c.strip() for c in row.strip('|').split('|')][2]
-        with_alternatives = int(cell.split('(', 1)[1].split('/', 1)[0])
-        plain = int(cell.split('RR ', 1)[1].split('(', 1)[1].split('/', 1)[0])
-        assert with_alternatives >= plain, row
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        with_alternatives = int(cells[2].split('(', 1)[1].split('/', 1)[0])
+        # The count is the records' own: the right answers (rank 0) and the pairs whose
+        # alternative of some rank is right, against the ground truth of the run.
+        records = [p['methods']['cross_pcr'] for p in doc['datasets'][cells[0]]['pairs']]
+        assert with_alternatives == sum(1 for r in records if r['alternative_rank'] >= 0)
+        for r in records:
+            assert (r['alternative_rank'] == 0) == r['success'], r
+            assert r['alternative_rank'] <= r['num_alternatives'], r
     assert '| dataset | pairs | ' + ' | '.join(METHODS) + ' |' in headline
     headline_rows = [line for line in headline.splitlines() if line.startswith('| ')][2:]
     assert len(headline_rows) == len(DATASETS)

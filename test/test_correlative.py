@@ -749,6 +749,13 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     # The rival won: the pose it beat joins the alternatives, all measured against it.
     assert [r for r, _ in alternatives] == pytest.approx([1 / 1.25, 0.5 / 1.25, 0.2 / 1.25])
     assert [T[0, 3] for _, T in alternatives] == [0.0, 1.0, 3.0]
+    # ... where it is a credible rival of the new answer (here: not, say, for free space).
+    credible = registrar._credible_rival
+    monkeypatch.setattr(registrar, '_credible_rival', lambda answer, pose, *a: (
+        pose[0, 3] != 0.0 and credible(answer, pose, *a)))
+    _, better, alternatives = registrar._ambiguity(src, tgt, poses, free_space)
+    assert better[0] == 2 and [T[0, 3] for _, T in alternatives] == [1.0, 3.0]
+    monkeypatch.setattr(registrar, '_credible_rival', credible)
     # Two rivals beat the winner: the one that wins is measured against the other.
     for values in ([1.0, 1.35, 1.4, 0.2, 0.3], [1.0, 1.4, 1.35, 0.2, 0.3]):
         monkeypatch.setattr(registrar, '_scorer', scorer(values))

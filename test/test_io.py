@@ -1057,3 +1057,17 @@ def test_a_single_float32_coordinate_field_keeps_the_cloud_in_float32(tmp_path, 
     exact = tmp_path / f'exact.{fmt}'
     write_point_cloud(exact, xyz)
     assert read_point_cloud(exact).dtype == np.float64
+
+
+def test_a_float16_field_is_judged_by_its_own_reach():
+    """Coarse float16 is refused by the field that holds it: a fine ``half x`` beside float32
+    y and z at 5 km is taken; a coarse ``half x`` beside a far float32 y is refused."""
+    from cross_pcr_ros.data.fields import stored_coordinates
+
+    rng = np.random.default_rng(2)
+    fine = rng.uniform(-5, 5, 10).astype(np.float16)
+    far = rng.uniform(4000, 5000, 10).astype(np.float32)
+    assert stored_coordinates([fine, far, far]).dtype == np.float32
+    coarse = rng.uniform(2500, 3000, 10).astype(np.float16)
+    with pytest.raises(InputError, match='float16 coordinates up to'):
+        stored_coordinates([coarse, np.full(10, 7e4, np.float32), far])

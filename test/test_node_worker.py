@@ -394,6 +394,9 @@ def test_a_reset_during_the_same_place_check_drops_the_recording(make_node):
             ({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
              if p is node._status_pub and m.header.stamp.sec == 10
              and m.header.stamp.nanosec == nanosec), None), 'the recording', timeout=120.0))
+    # (Accepted, so that the old code indexed the cleared recordings to see whether it retook
+    # a rejected one.)
+    assert statuses[1]['accepted'] == 'true', statuses[1]
     assert statuses[1]['calibration'].startswith('recording dropped: ~/reset'), statuses[1]
     assert node._counters['errors'] == 0
     with node._cond:
@@ -1488,7 +1491,7 @@ def test_the_map_crop_is_centred_where_the_frame_lands_not_on_the_camera(make_no
 def test_a_result_with_alternatives_publishes_them_after_the_answer(make_node, map_points):
     """~/candidates: the answer first, then its alternatives best first, in the map frame at
     the cloud's stamp; one that is not finite is left out; a frame without alternatives sends
-    none."""
+    the answer alone (no set of an earlier frame left standing)."""
     import dataclasses
 
     node = make_node(**{'ros.camera_frame': 'camera'})
@@ -1523,13 +1526,14 @@ def test_a_result_with_alternatives_publishes_them_after_the_answer(make_node, m
     assert first.orientation.w == pytest.approx(transform.transform.rotation.w)
     assert (second.position.x, second.position.y, second.position.z) == (1.0, 2.0, 3.0)
     assert abs(second.orientation.z) == pytest.approx(1.0)   # 180 deg about z
-    # Without alternatives nothing goes to ~/candidates.
+    # Without alternatives the answer alone.
     extra = {}
     cloud.header.stamp.sec = 6
     node._on_cloud(cloud)
     values = frame_status(node, sent, 6)
     assert values['num_alternatives'] == '0'
-    assert len([m for p, m in sent if p is node._candidates_pub]) == 1
+    arrays = [m for p, m in sent if p is node._candidates_pub]
+    assert len(arrays) == 2 and len(arrays[1].poses) == 1 and arrays[1].header.stamp.sec == 6
 
 
 def test_the_heartbeat_beats_under_sim_time_before_any_clock(make_node):
@@ -1610,13 +1614,20 @@ def test_a_map_whose_preparation_fails_otherwise_is_refused_with_the_error(make_
     def broken(*args, **kwargs):
         raise MemoryError('no room for the map')
 
+    prepare = node._registrar.prepare
     node._registrar.prepare = broken
     node._on_map(map_msg(map_points))
     until(lambda: 'map refused' in node._last_status.message, 'the refusal')
     assert 'internal error: MemoryError' in node._last_status.message
+    assert 'tries it again' not in node._last_status.message   # no parameter will help
     assert node._map_refusal is not None and 'MemoryError' in node._map_refusal
+    assert node._counters['errors'] == 1
     message = _skip_frame(node, xyz_to_pointcloud2(map_points[::2], frame_id='camera'), 1)
     assert 'no map yet' not in message and 'MemoryError' in message, message
+    # The same map sent again (a map server on a timer) is tried again, not refused unseen.
+    node._registrar.prepare = prepare
+    node._on_map(map_msg(map_points))
+    until(lambda: node._prepared is not None, 'the map prepared on its second coming')
 
 
 def test_a_cloud_stamped_well_before_the_last_accepted_one_forgets_the_prior(make_node,

@@ -1201,9 +1201,13 @@ class Registrar:
             # pose as it (two starts can slide to one pose: that is no rival).
             others = [(r, pose) for r, _, pose in rivals if pose is not top_pose
                       and not self._same_pose(*relative_motion(top_pose, pose))]
-            alternatives = [(r / top_ratio, pose) for r, pose in [(1.0, winner), *others]]
-            return (float(max(r for r, _ in [(1.0, winner), *others]) / top_ratio),
-                    (top_index, top_pose), self._distinct(alternatives))
+            ratio = float(max(r for r, _ in [(1.0, winner), *others]) / top_ratio)
+            # The pose it beat is an alternative where it is a credible rival of the new answer
+            # (as the re-scoring refined it: its own full refinement was not kept).
+            beaten = ([(1.0, winner)] if self._credible_rival(top_pose, winner, tgt, free_space,
+                                                              gravity, init) else [])
+            alternatives = [(r / top_ratio, pose) for r, pose in [*beaten, *others]]
+            return ratio, (top_index, top_pose), self._distinct(alternatives)
         return float(top_ratio), None, self._distinct([(r, pose) for r, _, pose in rivals])
 
     def _distinct(self, alternatives: list[tuple[float, np.ndarray]],

@@ -80,15 +80,17 @@ class RegistrationResult:
         ``distinct_translation`` of the answer or of each other, none that violates free space
         past ``acceptance.rival_free_space_violation``, tilts against the gravity given or leaves
         a restricting prior), in the target frame, best first; K is at most
-        ``CREDIBLE_RIVALS`` + 1 (the pose a rival beat joins them). Empty where no ambiguity
-        check ran (a tracked answer, ``estimation.rescore_top`` 0, no credible rival). In a
-        symmetric room the truth is often one of them when the answer is ``ambiguous``: a
-        multi-hypothesis tracker, or a second view, can tell them apart.
+        ``CREDIBLE_RIVALS`` (3). Where a rival beat the re-scoring's winner and became the
+        answer, that winner is one of them as the re-scoring refined it. Empty where no
+        ambiguity check ran (a tracked answer, ``estimation.rescore_top`` 0) or it found no
+        credible rival. A multi-hypothesis tracker, or a second view, can tell them apart.
     :ivar alternative_scores: (K,) float64 each alternative's score (the re-scoring score,
         ``estimation.rescore_metric``, on every dense point) as a fraction of the answer's
-        before its final refinement, as ``info['ambiguity']`` reads the best of them. A rival
-        settled on the re-scoring subset (under half of the ambiguity threshold there) is
-        refined and scored on that subset only.
+        before its final refinement. ``info['ambiguity']``, which the verdict reads, is the
+        best of the rivals the check measured; one that the answer's final refinement then
+        reached is no alternative, so the first score can be lower than it (and the list empty).
+        A rival settled on the re-scoring subset (under half of the ambiguity threshold there)
+        is refined and scored on that subset only.
 
     Nothing in a result can be changed: its arrays are read-only copies (the prepared clouds
     that a registration used stay untouched whatever a caller does with the result), and

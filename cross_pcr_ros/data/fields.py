@@ -82,9 +82,13 @@ def stored_coordinates(xyz: np.ndarray | Sequence[np.ndarray],
     else:
         columns = [np.asarray(c) for c in xyz]
         stacked = np.stack(columns, axis=-1)
-    floats = [c.dtype for c in columns if c.dtype.kind == 'f']
-    narrowest = min(floats, key=lambda d: d.itemsize) if floats else stacked.dtype
-    refuse_coarse_floats(stacked.astype(narrowest, copy=False) if floats else stacked, path)
+    if isinstance(xyz, np.ndarray):
+        refuse_coarse_floats(xyz, path)
+    else:
+        for column in columns:
+            if column.dtype.kind == 'f' and column.dtype.itemsize < 4:
+                # Each field in its own type: refused by its own reach, not a neighbour's.
+                refuse_coarse_floats(np.stack([column] * 3, axis=-1), path)
     exact = all(c.dtype.kind in 'iu' or (c.dtype.kind == 'f' and c.dtype.itemsize >= 8)
                 for c in columns)
     if exact and reaches_far(stacked):

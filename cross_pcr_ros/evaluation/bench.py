@@ -1576,7 +1576,7 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         '',
         "Right among the registrar's answer and its alternatives (`RegistrationResult."
         "alternatives`: the credible distinct poses its ambiguity check compared, at most "
-        f'{CREDIBLE_RIVALS + 1}), then its RR: what a multi-hypothesis tracker or a second '
+        f'{CREDIBLE_RIVALS}), then its RR: what a multi-hypothesis tracker or a second '
         'view has to choose from.',
         '',
         format_alternatives(report),

@@ -36,11 +36,14 @@ Outputs (stamped with the input cloud's stamp; frame ``ros.map_frame``)
     (visualization_msgs/MarkerArray, one LINE_LIST). ``~/aligned_cloud`` (PointCloud2): the input
     cloud moved into the map frame. These three are computed only while subscribed, for every
     registered cloud (rejected ones too, to show why).
+    ``~/candidates`` (geometry_msgs/PoseArray, localizing): for every registered cloud, the
+    answer (accepted or not) and then ``RegistrationResult.alternatives``, best first.
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, one status named ``registrar:
     registration``): per attempt, stamped like the cloud: accepted, or the reject / skip reason,
     fitness, RMSE, hypothesis score, per-stage timings, queue latency and counters (received,
     dropped, processed, accepted, rejected, skipped, errors). The last one is repeated every
-    ``ros.status_period`` on the node clock with ``seconds_since_status`` and the counters of
+    ``ros.status_period`` (timed on the steady clock, stamped with the node clock) with
+    ``seconds_since_status`` and the counters of
     that moment, whether clouds come or not: a steady heartbeat for diagnostic aggregators and
     monitors (the statuses of the clouds themselves are stamped like the clouds).
 
@@ -767,16 +770,28 @@ class RegistrarNode(Node):
         except Exception as exc:
             # Kept when the registrar's settings refused it (they may change); a map that is
             # wrong in itself is not tried again. Any other error (out of memory on a large
-            # map) is a refusal too, with its traceback logged: the frames then say why there
-            # is no map, rather than that none came.
-            if not isinstance(exc, CrossPCRError):
-                self.get_logger().error('preparing the map failed:\n' + traceback.format_exc())
+            # map) is a refusal too, counted and its traceback logged (throttled, as the
+            # worker's errors are): the frames then say why there is no map, rather than that
+            # none came. Such a map is not kept to retry on a parameter change: the same map
+            # sent again (a map server on a timer) is tried again.
+            defect = not isinstance(exc, CrossPCRError)
+            if defect:
+                with self._cond:
+                    self._counters['errors'] += 1
+                kind_key = f'error:_load_map:{type(exc).__name__}'
+                suppressed = self._throttle.check(kind_key, self._settings.log_throttle)
+                if suppressed is not None:
+                    self.get_logger().error(
+                        'preparing the map failed'
+                        + (f' ({suppressed} similar since the last report)' if suppressed
+                           else '') + ':\n' + traceback.format_exc())
                 exc = CrossPCRError(f'internal error: {type(exc).__name__}: {exc}')
+            kept = decoded and not defect
             self._refused_map = (_RefusedMap(kind, payload, epoch, self._registrar.preparation(),
-                                             key) if decoded else None)
+                                             key) if kept else None)
             self._map_refusal = str(exc)
             retry = (' (a change of the core parameters that prepares it otherwise tries it '
-                     'again)' if decoded else '')
+                     'again)' if kept else '')
             # Throttled per reason, its numbers left out (each LiDAR scan of a calibration is a
             # map: its counts differ): a map server on a timer sends the same map again and again.
             self._log_rejection('map refused: ' + _NUMBER.sub('#', str(exc)),
@@ -961,12 +976,14 @@ class RegistrarNode(Node):
         if recording is not None:
             self._record(recording, T if accepted else None, stamp, map_frame, child, values,
                          resets, s=s)
-        elif len(result.alternatives):
+        elif not self._calibrating:
             # The answer and the distinct poses its ambiguity check weighed (a rejected answer's
-            # too): what a multi-hypothesis filter, or a user in RViz, chooses from.
+            # too), for every registered frame (the answer alone where there are none, a
+            # tracked frame's): what a multi-hypothesis filter, or a user in RViz, chooses
+            # from, never a set of an earlier frame left standing.
             self._publish(self._candidates_pub,
                           _candidates_msg(T, result.alternatives, stamp, map_frame))
-        values['num_alternatives'] = int(len(result.alternatives))
+            values['num_alternatives'] = int(len(result.alternatives))
         self._publish_debug(result, T, points, colours, stamp, map_frame, s=s)
 
         values.update({
@@ -1638,7 +1655,7 @@ def main(args: list[str] | None = None) -> int:
         node = RegistrarNode()
         # At least four threads whatever the CPU affinity: the callbacks wait (a ~/reset on a
         # calibration write) rather than compute, and a pool of one would hold everything.
-        executor = MultiThreadedExecutor(num_threads=max(4, os.cpu_count() or 1))
+        executor = MultiThreadedExecutor(num_threads=max(4, len(os.sched_getaffinity(0))))
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
