@@ -128,7 +128,7 @@ def _exit_on_sigterm(signum, frame) -> None:
 def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=None) -> int:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+    from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
     from rclpy.qos import (DurabilityPolicy, QoSProfile, qos_profile_sensor_data,
                            ReliabilityPolicy)
     from scipy.spatial.transform import Rotation
@@ -149,6 +149,9 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
         statuses: dict[int, dict] = {}
         node.create_subscription(TransformStamped, '/registrar/transform',
                                  lambda m: transforms.setdefault(m.header.stamp.sec, m), 10)
+        candidates: dict[int, PoseArray] = {}
+        node.create_subscription(PoseArray, '/registrar/candidates',
+                                 lambda m: candidates.setdefault(m.header.stamp.sec, m), 10)
 
         def on_status(msg: DiagnosticArray) -> None:
             for status in msg.status:
@@ -199,7 +202,8 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
                     next_send = time.monotonic() + 3.0
                 rclpy.spin_once(node, timeout_sec=0.05)
             end = time.monotonic() + 1.0
-            while sec not in transforms and time.monotonic() < end:
+            while ((sec not in transforms or sec not in candidates)
+                   and time.monotonic() < end):
                 rclpy.spin_once(node, timeout_sec=0.05)
             return statuses[sec], transforms.get(sec)
 
@@ -208,6 +212,7 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
         if answer is None:
             return 1
         verdicts = [_report(pair, *answer, relative_motion)]
+        _report_candidates(pair, candidates.get(1), relative_motion)
 
         print("\n[demo] 2) localisation from a rough initial guess, as from RViz's "
               '"2D Pose Estimate": the true pose moved by 0.3 m and turned by 10 deg')
@@ -233,6 +238,23 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
         return exit_status(verdicts)
     finally:
         rclpy.try_shutdown()
+
+
+def _report_candidates(pair, msg, relative_motion) -> None:
+    """Print the poses of ``~/candidates`` (the answer, then its alternatives) against the
+    ground truth."""
+    if msg is None:
+        print('[demo] no candidates received')
+        return
+    print(f'[demo] /registrar/candidates: the answer and {len(msg.poses) - 1} alternative(s) '
+          'the node weighed it against (what a multi-hypothesis filter could track)')
+    for index, pose in enumerate(msg.poses):
+        T = np.eye(4)
+        T[:3, :3] = _quaternion_to_matrix(pose.orientation)
+        T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+        rot, trans = relative_motion(T, pair.T_target_source)
+        print(f'[demo]   {"answer" if index == 0 else f"alternative {index}"}: '
+              f'{float(rot):.1f} deg, {float(trans):.2f} m from the ground truth')
 
 
 def exit_status(verdicts: list[str]) -> int:

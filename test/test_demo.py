@@ -20,6 +20,10 @@ def test_demo_runs_both_phases_and_reports_the_error(new_domain_id):
     assert '1) global relocalisation' in out
     assert '2) localisation from a rough initial guess' in out
     assert out.count('[demo] node status: accepted=') == 2
+    # The first phase's answer and the alternatives it was weighed against, each measured.
+    phase1 = out.split('1) global relocalisation')[1].split('2) localisation')[0]
+    assert '/registrar/candidates: the answer and' in phase1, out
+    assert '[demo]   answer: ' in phase1 and 'from the ground truth' in phase1
     # The prior-guided phase of the default scene is accepted and right (deterministic seed).
     phase2 = out.split('2) localisation')[1]
     assert 'accepted=true' in phase2 and 'SUCCESS' in phase2, out
