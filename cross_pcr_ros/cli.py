@@ -295,7 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument('--synthetic-seeds', metavar='A:B',
                        help='synthetic seeds: A:B (A to B-1), a,b,c or n (default 1020:1040, '
                             'test seeds, which some decisions have followed since: clean '
-                            'held-out figures need 1040 and up)')
+                            'held-out figures need 1040 and up; 1040-1079 were measured once, '
+                            'docs/heldout, and 1080 and up never)')
     bench.add_argument('--methods', metavar='LIST',
                        help='comma-separated methods (cross_pcr always runs; default: all, '
                             'as listed in the Methods table of docs/benchmarks.md)')

@@ -170,7 +170,8 @@ QUICK_SEEDS = tuple(range(1000, 1002))
 
 
 #: Test seeds that earlier benchmark runs reported on and some decisions then followed (README,
-#: Which seeds): not clean held-out seeds. 1040 and up are unseen.
+#: Which seeds): not clean held-out seeds. 1040 and up are unseen by any decision (1040-1079
+#: measured once, docs/heldout; a decision that follows them makes them seen).
 SEEN_TEST_SEEDS = range(1000, 1040)
 
 
