@@ -814,9 +814,11 @@ def test_a_result_carries_its_alternatives_read_only_and_in_its_json():
                   num_hypotheses=1, score=0.5, accepted=False, reason='ambiguous')
     plain = RegistrationResult(**fields)
     assert plain.alternatives.shape == (0, 4, 4) and plain.alternative_scores.shape == (0,)
+    assert 'alternatives' not in repr(plain)
     assert plain.to_dict()['alternatives'] == []
     result = RegistrationResult(**fields, alternatives=turned[None],
                                 alternative_scores=np.array([0.9]))
+    assert 'alternatives=1, ' in repr(result)
     for array in (result.alternatives, result.alternative_scores):
         with pytest.raises(ValueError):
             array.setflags(write=True)

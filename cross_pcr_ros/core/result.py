@@ -194,7 +194,8 @@ class RegistrationResult:
                 f'inlier_rmse={self.inlier_rmse:.4f}, t=[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}], '
                 f'inliers={self.num_inliers}/{self.num_correspondences}, '
                 f'hypotheses={self.num_hypotheses}, '
-                f'time={self.timings_ms.get("total", float("nan")):.0f} ms)')
+                + (f'alternatives={len(self.alternatives)}, ' if len(self.alternatives) else '')
+                + f'time={self.timings_ms.get("total", float("nan")):.0f} ms)')
 
 
 def _jsonable(value: Any) -> Any:
