@@ -72,7 +72,12 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     env = doc['environment']
     assert env['command'].startswith('cross-pcr bench --quick')
     assert env['hardware']['cores'] >= 1 and env['hardware']['cpu']
-    assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros'} <= set(env['versions'])
+    assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros', 'torch'} <= set(
+        env['versions'])
+    # Which GPU the learned backend's auto device took, if any (its times are not the CPU's).
+    assert 'gpu' in env['hardware']
+    markdown = (out / bench.MARKDOWN_NAME).read_text()
+    assert (', no GPU, ' in markdown) == (env['hardware']['gpu'] is None)
     assert doc['methods'] == METHODS
     assert doc['unavailable'] == {}
     assert doc['settings']['synthetic_seeds'] == [1000]

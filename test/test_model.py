@@ -1113,3 +1113,30 @@ def test_model_config_values_of_the_wrong_type_are_config_errors():
     config = ModelConfig(voxel_size=1, widths=[8, 16, 32])
     assert config.voxel_size == 1.0 and isinstance(config.voxel_size, float)
     assert config.widths == (8, 16, 32)
+
+
+def test_an_encoded_cloud_pickles_as_cpu_copies(monkeypatch):
+    """A prepared map sent to a worker process carries the network's per-cloud state: its
+    tensors go as CPU copies (a CUDA tensor's pickle is restored onto CUDA, which fails where
+    there is none or in a forked child)."""
+    import pickle
+
+    import torch
+
+    from cross_pcr_ros.model.network import Encoded
+
+    moved = []
+    cpu = torch.Tensor.cpu
+
+    def spy(tensor, *args, **kwargs):
+        moved.append(tuple(tensor.shape))
+        return cpu(tensor, *args, **kwargs)
+
+    state = Encoded(torch.randn(5, 4), torch.randn(3, 8), torch.randn(3, 3),
+                    torch.arange(2), None)
+    monkeypatch.setattr(torch.Tensor, 'cpu', spy)
+    back = pickle.loads(pickle.dumps(state))
+    assert moved == [(5, 4), (3, 8), (3, 3), (2,)]
+    for a, b in ((state.dense, back.dense), (state.keys, back.keys)):
+        assert torch.equal(a, b) and b.device.type == 'cpu'
+    assert back.embedding is None

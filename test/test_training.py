@@ -591,6 +591,14 @@ def test_each_rank_starts_cuda_on_its_own_gpu(monkeypatch):
     started.clear()
     _, device = train._init_distributed('cpu')
     assert device == torch.device('cpu') and current[0] == 0   # no GPU touched
+    # An explicit cuda:N is each rank's own GPU too: resolving it would start GPU N from every
+    # rank.
+    current[0] = 0
+    started.clear()
+    asked = []
+    monkeypatch.setattr(train, 'resolve_device', lambda text: asked.append(text) or resolve(text))
+    _, device = train._init_distributed('cuda:0')
+    assert asked == ['cuda'] and device == torch.device('cuda', 2)
 
 
 @pytest.mark.parametrize('setting, match', [
@@ -863,3 +871,29 @@ def test_loss_settings_out_of_their_range_are_refused(overrides, match):
     config = loss_config_from({'log_scale': 16, 'max_dense_anchors': 64})
     assert (config.log_scale, config.max_dense_anchors) == (16.0, 64)
     assert isinstance(config.log_scale, float)
+
+
+def test_the_cuda_probe_runs_a_kernel_not_only_an_allocation(monkeypatch):
+    """A torch build without kernels for the GPU (or cuBLAS that cannot start) allocates fine
+    and fails at the first kernel: the probe runs one, so 'auto' takes the CPU and 'cuda' is a
+    ConfigError instead of a RuntimeError at the first cloud."""
+    import torch
+
+    from cross_pcr_ros.core.errors import ConfigError
+    from cross_pcr_ros.model.extractor import resolve_device
+
+    ones = torch.ones
+
+    def no_kernel(*args, device=None, **kwargs):
+        if device is not None and torch.device(device).type == 'cuda':
+            raise RuntimeError('CUDA error: no kernel image is available for execution on the '
+                               'device')
+        return ones(*args, device=device, **kwargs)
+
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: True)
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 1)
+    monkeypatch.setattr(torch.cuda, 'current_device', lambda: 0)
+    monkeypatch.setattr(torch, 'ones', no_kernel)
+    assert resolve_device('auto') == torch.device('cpu')
+    with pytest.raises(ConfigError, match='no kernel image'):
+        resolve_device('cuda')

@@ -1335,15 +1335,31 @@ def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
         'command': None if command is None else shlex.join(command),
         'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'hardware': {'cpu': _cpu_model(), 'cores': os.cpu_count(), 'usable_cores': usable,
-                     'memory_gib': _memory_gib(), 'machine': platform.machine()},
+                     'memory_gib': _memory_gib(), 'machine': platform.machine(),
+                     'gpu': _gpu_name()},
         'platform': platform.platform(terse=True),
         'load_average': _load_average(),
         'source_revision': _source_revision(),
         'versions': {'cross_pcr_ros': _version('cross_pcr_ros'),
                      'python': platform.python_version(), 'numpy': np.__version__,
                      'scipy': _version('scipy'), 'open3d': _version('open3d'),
-                     'small_gicp': _version('small_gicp'), 'probreg': _version('probreg')},
+                     'small_gicp': _version('small_gicp'), 'probreg': _version('probreg'),
+                     'torch': _version('torch')},
     }
+
+
+def _gpu_name() -> str | None:
+    """The first CUDA device's name where torch is loaded and sees one (the learned backend's
+    ``features.device: auto`` then runs on it, and its times are not the CPU's; the peak
+    memory figures count the process's resident memory, not the GPU's), else None."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    try:
+        return torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except Exception:  # noqa: BLE001 - a broken CUDA is no GPU to report
+        return None
 
 
 # -- report -----------------------------------------------------------------------------------
@@ -1589,7 +1605,9 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'- date: {env["date"]}',
         f'- wall time: {_duration(report.wall_time_s)}',
         f'- hardware: {hw["cpu"]}, {hw["cores"]} cores ({hw["usable_cores"]} usable), '
-        f'{hw.get("memory_gib", "?")} GiB memory, {env["platform"]}'
+        f'{hw.get("memory_gib", "?")} GiB memory'
+        + (f', GPU {hw["gpu"]} (the learned backend runs on it: features.device auto)'
+           if hw.get('gpu') else ', no GPU') + f', {env["platform"]}'
         + (f'; load average at the end {env["load_average"][0]:g} / '
            f'{env["load_average"][1]:g} / {env["load_average"][2]:g} (1 / 5 / 15 min)'
            if env.get('load_average') else ''),

@@ -115,7 +115,10 @@ def resolve_device(spec: str, name: str = 'features.device') -> torch.device:
             if device.index is None:
                 # Tensors report an index; compare like with like.
                 device = torch.device('cuda', torch.cuda.current_device())
-            torch.empty(1, device=device)
+            # A kernel and a matmul, not only an allocation: a torch build without kernels for
+            # this GPU, or cuBLAS that cannot start in a nearly full GPU, fail here too.
+            probe = torch.ones(4, 4, device=device)
+            float((probe @ probe).sum())
         except (RuntimeError, AssertionError) as exc:
             raise ConfigError(f'{name}={spec!r}: CUDA does not start ({exc}); use cpu') from exc
     elif device.type != 'cpu':

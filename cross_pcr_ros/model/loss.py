@@ -330,7 +330,7 @@ def dense_circle_loss(source_feats: torch.Tensor, target_feats: torch.Tensor,
     if k == 0:
         return (source_feats.sum() + target_feats.sum()) * 0.0
     if k > max_anchors:
-        pick = torch.randperm(k, generator=generator)[:max_anchors]
+        pick = torch.randperm(k, generator=generator, device='cpu')[:max_anchors]
         correspondences = correspondences[pick.to(correspondences.device)]
     src_idx = torch.unique(correspondences[:, 0])
     tgt_idx = torch.unique(correspondences[:, 1])

@@ -260,6 +260,14 @@ class Encoded:
     keys: torch.Tensor | None
     embedding: torch.Tensor | None
 
+    def __reduce__(self) -> tuple[type, tuple]:
+        # Pickled as CPU copies (a prepared map sent to a worker process): a CUDA tensor's
+        # pickle is restored onto CUDA, which fails where there is none or in a forked child.
+        # The extractor moves a state onto its own device when it uses it.
+        return type(self), tuple(None if t is None else t.detach().cpu()
+                                 for t in (self.dense, self.sparse, self.points, self.keys,
+                                           self.embedding))
+
 
 class CrossPCRNet(nn.Module):
     """Cross-PCR features for the dense and the sparse level of two clouds.

@@ -62,6 +62,9 @@ from .pyramid import PyramidTensors
 _LOG = logging.getLogger(__name__)
 
 #: Record keys of a validation, in the CSV column order.
+#: Collective timeout of a multi-process run: long enough for rank 0's validation between
+#: barriers.
+DIST_TIMEOUT = datetime.timedelta(hours=2)
 VAL_KEYS = ('step', 'epoch', 'loss', 'patch_inlier_ratio', 'inlier_ratio',
             'feature_matching_recall',
             'registration_recall', 'rotation_error_deg', 'translation_error', 'num_pairs',
@@ -367,6 +370,12 @@ def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
 
     rank = int(os.environ.get('RANK', '0'))
     local = int(os.environ.get('LOCAL_RANK', '0'))
+    if str(device_text).strip().lower().startswith('cuda:'):
+        # Each rank takes the GPU of its local rank; resolving cuda:N itself would start a
+        # context on GPU N from every rank.
+        _LOG.warning('train.device %s: under torchrun each rank uses the GPU of its '
+                     'LOCAL_RANK; the index is ignored', device_text)
+        device_text = 'cuda'
     # The device asked for must be there (an explicit cuda without CUDA used to train on the
     # CPU without a word); each rank then takes the GPU of its local rank. That GPU is made
     # current first: resolving auto or cuda starts CUDA on the current device, which would
@@ -387,7 +396,9 @@ def _init_distributed(device_text: str) -> tuple[_Dist, torch.device]:
         device = torch.device('cpu')
         backend = 'gloo'
     if not dist.is_initialized():
-        dist.init_process_group(backend=backend)
+        # The other ranks wait at a barrier while rank 0 validates (minutes, on the CPU-heavy
+        # registrar): NCCL's default timeout could abort them all.
+        dist.init_process_group(backend=backend, timeout=DIST_TIMEOUT)
     return _Dist(rank, world, local), device
 
 
@@ -839,7 +850,7 @@ def _epoch_order(n: int, epoch: int, seed: int, dist_info: _Dist) -> list[int]:
         sampler.set_epoch(epoch)
         return list(sampler)
     gen = torch.Generator().manual_seed(seed * 100003 + epoch)
-    return torch.randperm(n, generator=gen).tolist()
+    return torch.randperm(n, generator=gen, device='cpu').tolist()
 
 
 def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
