@@ -72,12 +72,12 @@ def test_quick_bench_writes_a_complete_json(quick_run):
     env = doc['environment']
     assert env['command'].startswith('cross-pcr bench --quick')
     assert env['hardware']['cores'] >= 1 and env['hardware']['cpu']
-    assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros', 'torch'} <= set(
-        env['versions'])
-    # Which GPU the learned backend's auto device took, if any (its times are not the CPU's).
-    assert 'gpu' in env['hardware']
-    markdown = (out / bench.MARKDOWN_NAME).read_text()
-    assert (', no GPU, ' in markdown) == (env['hardware']['gpu'] is None)
+    assert {'python', 'numpy', 'scipy', 'open3d', 'cross_pcr_ros'} <= set(env['versions'])
+    from importlib.metadata import version
+    assert env['versions']['torch'] == version('torch')
+    # No learned method in this run: no learned device, and none claimed in the report.
+    assert env['hardware']['learned_device'] is None and env['hardware']['gpu'] is None
+    assert 'the learned backend on' not in (out / bench.MARKDOWN_NAME).read_text()
     assert doc['methods'] == METHODS
     assert doc['unavailable'] == {}
     assert doc['settings']['synthetic_seeds'] == [1000]
@@ -454,6 +454,7 @@ def test_learned_methods_run_the_default_checkpoint_or_say_why_not(monkeypatch, 
     report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
                              methods=bench.LEARNED_METHODS, config=_fast_config())
     assert set(report.unavailable) == set(bench.LEARNED_METHODS)
+    assert report.environment['hardware']['learned_device'] is None   # it did not run
     # With a (tiny, untrained) checkpoint in place both run through the registrar.
     torch.manual_seed(0)
     config = ModelConfig(widths=(8, 16, 16), dense_dim=8, norm_groups=4, d_model=16,
@@ -466,6 +467,10 @@ def test_learned_methods_run_the_default_checkpoint_or_say_why_not(monkeypatch, 
     report = bench.run_bench(datasets=('synthetic_lidar',), seeds=(1000,),
                              methods=bench.LEARNED_METHODS, config=_fast_config())
     assert report.unavailable == {}
+    # The device it ran on (features.device auto: the CPU here), said in the report.
+    assert report.environment['hardware']['learned_device'] == str(
+        extractor.resolve_device('auto'))
+    assert 'the learned backend on ' in bench.format_markdown(report)
     for dataset in report.datasets:
         for method in bench.LEARNED_METHODS:
             (record,) = dataset.records[method]

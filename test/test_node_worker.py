@@ -1651,3 +1651,9 @@ def test_a_cloud_stamped_well_before_the_last_accepted_one_forgets_the_prior(mak
     values = frame_status(node, sent, 10)
     # (From the frame stamped 99, accepted too.)
     assert values['prior'] == 'false' and float(values['time_jump_s']) == -89.0, values
+    # Without ros.use_previous_as_prior no last pose is a prior: nothing to forget or say.
+    assert node.set_parameters([Parameter('ros.use_previous_as_prior', value=False)])[
+        0].successful
+    cloud.header.stamp.sec = 2
+    node._on_cloud(cloud)
+    assert 'time_jump_s' not in frame_status(node, sent, 2)

@@ -897,3 +897,20 @@ def test_the_cuda_probe_runs_a_kernel_not_only_an_allocation(monkeypatch):
     assert resolve_device('auto') == torch.device('cpu')
     with pytest.raises(ConfigError, match='no kernel image'):
         resolve_device('cuda')
+
+
+def test_a_multi_process_run_joins_with_the_long_collective_timeout(monkeypatch):
+    """The other ranks wait at a barrier while rank 0 validates (minutes): the process group
+    is joined with train.DIST_TIMEOUT, not the backend's default."""
+    import torch.distributed as dist
+
+    from cross_pcr_ros.model import train
+
+    joined = []
+    monkeypatch.setattr(dist, 'is_initialized', lambda: False)
+    monkeypatch.setattr(dist, 'init_process_group', lambda **kwargs: joined.append(kwargs))
+    for key, value in (('WORLD_SIZE', '2'), ('RANK', '1'), ('LOCAL_RANK', '1')):
+        monkeypatch.setenv(key, value)
+    ranks, device = train._init_distributed('cpu')
+    assert joined == [{'backend': 'gloo', 'timeout': train.DIST_TIMEOUT}]
+    assert train.DIST_TIMEOUT.total_seconds() >= 3600 and ranks.rank == 1

@@ -66,6 +66,7 @@ import os
 from pathlib import Path
 import platform
 import shlex
+import sys
 import threading
 import time
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -555,9 +556,15 @@ def run_bench(*, data_dir: str | Path | None = None,
         if not datasets:
             raise InputError('no dataset left: 3dmatch_dd needs a 3dmatch pair of the manifest '
                              'among the pairs selected')
+    _LEARNED_DEVICE[0] = None
     unavailable = _unavailable(methods, base)
     for method, why in unavailable.items():
         LOG.warning('%s: %s; reported as such', method, why)
+    # The learned backend's device, where it runs (its times are a GPU's there, and the peak
+    # memory figures count the process's resident memory, not the GPU's).
+    env['hardware']['learned_device'] = (
+        None if any(m in unavailable for m in LEARNED_METHODS) else _LEARNED_DEVICE[0])
+    env['hardware']['gpu'] = _gpu_name(env['hardware']['learned_device'])
     counts = {'real': len(real), 'real_rotated': len(real) * int(rotations),
               '3dmatch_dd': len(dd_pairs) * len(target_voxels),
               'synthetic_lidar': 2 * len(seeds), 'synthetic_sfm': len(sfm_seeds)}
@@ -1335,8 +1342,7 @@ def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
         'command': None if command is None else shlex.join(command),
         'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
         'hardware': {'cpu': _cpu_model(), 'cores': os.cpu_count(), 'usable_cores': usable,
-                     'memory_gib': _memory_gib(), 'machine': platform.machine(),
-                     'gpu': _gpu_name()},
+                     'memory_gib': _memory_gib(), 'machine': platform.machine()},
         'platform': platform.platform(terse=True),
         'load_average': _load_average(),
         'source_revision': _source_revision(),
@@ -1348,17 +1354,15 @@ def environment(command: Sequence[str] | None = None) -> dict[str, Any]:
     }
 
 
-def _gpu_name() -> str | None:
-    """The first CUDA device's name where torch is loaded and sees one (the learned backend's
-    ``features.device: auto`` then runs on it, and its times are not the CPU's; the peak
-    memory figures count the process's resident memory, not the GPU's), else None."""
-    try:
-        import torch
-    except ImportError:
+def _gpu_name(device: str | None) -> str | None:
+    """The name of the CUDA ``device`` (``'cuda:N'``) the learned backend runs on, else None
+    (torch is loaded by then: the learned registrar was built)."""
+    torch = sys.modules.get('torch')
+    if torch is None or not device or not device.startswith('cuda'):
         return None
     try:
-        return torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except Exception:  # noqa: BLE001 - a broken CUDA is no GPU to report
+        return torch.cuda.get_device_name(torch.device(device))
+    except Exception:  # noqa: BLE001 - a name is a courtesy of the report
         return None
 
 
@@ -1606,8 +1610,10 @@ def format_markdown(report: BenchReport, plot: str | None = None) -> str:
         f'- wall time: {_duration(report.wall_time_s)}',
         f'- hardware: {hw["cpu"]}, {hw["cores"]} cores ({hw["usable_cores"]} usable), '
         f'{hw.get("memory_gib", "?")} GiB memory'
-        + (f', GPU {hw["gpu"]} (the learned backend runs on it: features.device auto)'
-           if hw.get('gpu') else ', no GPU') + f', {env["platform"]}'
+        + (f'; the learned backend on {hw["learned_device"]}'
+           + (f' ({hw["gpu"]}: its times are the GPU\'s, its memory not in the peak figures)'
+              if hw.get('gpu') else '') if hw.get('learned_device') else '')
+        + f', {env["platform"]}'
         + (f'; load average at the end {env["load_average"][0]:g} / '
            f'{env["load_average"][1]:g} / {env["load_average"][2]:g} (1 / 5 / 15 min)'
            if env.get('load_average') else ''),
@@ -1931,6 +1937,11 @@ def _perturbation_of(settings: Mapping[str, Any]) -> tuple[float, float]:
             float(value.get('translation', DEFAULT_PERTURBATION[1])))
 
 
+#: The device the learned backend resolved to in the last :func:`_unavailable` check (None: no
+#: learned method was to run).
+_LEARNED_DEVICE: list[str | None] = [None]
+
+
 def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
     """Methods whose package cannot be imported, or (learned) whose checkpoint does not load
     with the run's config ``base`` (a ``RegistrarConfig``; None: the defaults), with the
@@ -1949,9 +1960,12 @@ def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
             # The checkpoint the run would use, loaded once: one that does not load makes the
             # method unavailable, not a row of failures that looks like a run.
             try:
-                Registrar(config.replace(**LEARNED_OVERRIDES))
+                learned = Registrar(config.replace(**LEARNED_OVERRIDES))
             except Exception as exc:
                 learned_why = f'the checkpoint does not load: {type(exc).__name__}: {exc}'
+            else:
+                # Where it runs, for the report (features.device auto takes a GPU that works).
+                _LEARNED_DEVICE[0] = str(getattr(learned._extractor, 'device', 'cpu'))
     for method in methods:
         if method in LEARNED_METHODS and learned_why is not None:
             out[method] = learned_why

@@ -61,10 +61,10 @@ from .pyramid import PyramidTensors
 
 _LOG = logging.getLogger(__name__)
 
-#: Record keys of a validation, in the CSV column order.
 #: Collective timeout of a multi-process run: long enough for rank 0's validation between
 #: barriers.
 DIST_TIMEOUT = datetime.timedelta(hours=2)
+#: Record keys of a validation, in the CSV column order.
 VAL_KEYS = ('step', 'epoch', 'loss', 'patch_inlier_ratio', 'inlier_ratio',
             'feature_matching_recall',
             'registration_recall', 'rotation_error_deg', 'translation_error', 'num_pairs',

@@ -1127,7 +1127,8 @@ class RegistrarNode(Node):
             with self._cond:
                 now, last = _seconds(msg.header.stamp), self._last_accepted_stamp
                 if (last is not None and now > 0 and now < last - BACKWARD_JUMP_S
-                        and self._prior is not None and not self._prior_is_guess):
+                        and self._prior is not None and not self._prior_is_guess
+                        and s.use_previous_as_prior):
                     # Time went back (a bag that loops, a restarted simulation): the last
                     # pose belongs to another moment, not to this frame's neighbourhood.
                     self._prior = None
