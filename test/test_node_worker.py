@@ -335,16 +335,18 @@ def test_every_record_request_is_counted(make_node):
     assert node._record_requests == 0
 
 
-def test_a_second_recording_of_the_same_place_is_refused(make_node):
-    """Several ~/record calls at a standstill: one place counted twice would make the
-    extrinsic's sigmas read small (three copies read 0); the repeat is refused and said."""
+def _record_twice(node: RegistrarNode, rec, before_second=None) -> list[dict]:
+    """Two ~/record requests, each answered by the rig's camera frame (its own noise, stamped
+    10 s and 10.05 s, at the scan's stamp); ``before_second()`` runs between them. Returns the
+    two frames' status values."""
     from cross_pcr_ros.data.synthetic import voxel_downsample
 
-    node, rec = rig_node(make_node)
     sent = spy_published(node)
     points = voxel_downsample(rec.source, 0.02)
     statuses = []
     for seed, nanosec in ((1, 0), (2, 50_000_000)):
+        if seed == 2 and before_second is not None:
+            before_second()
         node._on_record(Trigger.Request(), Trigger.Response())
         noisy = points + np.random.default_rng(seed).normal(scale=0.003, size=points.shape)
         camera = xyz_to_pointcloud2(noisy.astype(np.float32), frame_id='camera')
@@ -354,7 +356,14 @@ def test_a_second_recording_of_the_same_place_is_refused(make_node):
             ({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
              if p is node._status_pub and m.header.stamp.sec == 10
              and m.header.stamp.nanosec == nanosec), None), 'the recording', timeout=120.0))
-    first, second = statuses
+    return statuses
+
+
+def test_a_second_recording_of_the_same_place_is_refused(make_node):
+    """Several ~/record calls at a standstill: one place counted twice would make the
+    extrinsic's sigmas read small (three copies read 0); the repeat is refused and said."""
+    node, rec = rig_node(make_node)
+    first, second = _record_twice(node, rec)
     # The first is accepted (from the designed extrinsic, the rig's own): the second repeats
     # an accepted place, not a rejected one that it could take again.
     assert first['accepted'] == 'true' and first['calibration_recordings'] == '1', first
@@ -368,32 +377,19 @@ def test_a_reset_during_the_same_place_check_drops_the_recording(make_node):
     """The same-place check runs outside the lock; a ~/reset landing there clears the
     recordings, and the repeat's index then points past them: the recording is dropped and
     said, not an internal error."""
-    from cross_pcr_ros.data.synthetic import voxel_downsample
-
     node, rec = rig_node(make_node)
-    sent = spy_published(node)
-    points = voxel_downsample(rec.source, 0.02)
-    statuses = []
-    for seed, nanosec in ((1, 0), (2, 50_000_000)):
-        if seed == 2:
-            calibrator = node._calibrator
-            same_place = calibrator.same_place
+    calibrator = node._calibrator
+    same_place = calibrator.same_place
 
-            def reset_inside(*args, **kwargs):
-                found = same_place(*args, **kwargs)
-                node._on_reset(Trigger.Request(), Trigger.Response())
-                return found
+    def reset_inside(*args, **kwargs):
+        found = same_place(*args, **kwargs)
+        node._on_reset(Trigger.Request(), Trigger.Response())
+        return found
 
-            calibrator.same_place = reset_inside
-        node._on_record(Trigger.Request(), Trigger.Response())
-        noisy = points + np.random.default_rng(seed).normal(scale=0.003, size=points.shape)
-        camera = xyz_to_pointcloud2(noisy.astype(np.float32), frame_id='camera')
-        camera.header.stamp.sec, camera.header.stamp.nanosec = 10, nanosec
-        node._on_cloud(camera)
-        statuses.append(until(lambda: next(
-            ({kv.key: kv.value for kv in m.status[0].values} for p, m in sent
-             if p is node._status_pub and m.header.stamp.sec == 10
-             and m.header.stamp.nanosec == nanosec), None), 'the recording', timeout=120.0))
+    def arm():
+        calibrator.same_place = reset_inside
+
+    statuses = _record_twice(node, rec, before_second=arm)
     # (Accepted, so that the old code indexed the cleared recordings to see whether it retook
     # a rejected one.)
     assert statuses[1]['accepted'] == 'true', statuses[1]

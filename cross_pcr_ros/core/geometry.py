@@ -159,16 +159,17 @@ def as_local_points(points: object, name: str = 'points', *,
 
 
 def refuse_coarse_floats(xyz: np.ndarray, name: str) -> None:
-    """Refuse (..., 3) coordinates in a float type narrower than float32 (float16) where they
-    lie more than :data:`COARSEST_SPACING` apart: float16 never reaches the float32 limit
-    (its largest value is 65504), but its spacing is 2 m at 3000 m.
+    """Refuse (..., C) coordinates (C = 3 for points, 1 for one stored field) in a float type
+    narrower than float32 (float16) where they lie more than :data:`COARSEST_SPACING` apart:
+    float16 never reaches the float32 limit (its largest value is 65504), but its spacing is
+    2 m at 3000 m.
 
     :raises InputError: naming ``name``, the reach and the spacing there.
     """
     xyz = np.asarray(xyz)
     if not (xyz.dtype.kind == 'f' and xyz.dtype.itemsize < 4) or xyz.size == 0:
         return
-    flat = xyz.reshape(-1, 3)
+    flat = xyz.reshape(-1, xyz.shape[-1])
     reach = float(np.abs(flat[np.isfinite(flat).all(axis=1)]).max(initial=0.0))
     spacing = float(np.spacing(xyz.dtype.type(reach)))
     if spacing > COARSEST_SPACING:

@@ -88,7 +88,7 @@ def stored_coordinates(xyz: np.ndarray | Sequence[np.ndarray],
         for column in columns:
             if column.dtype.kind == 'f' and column.dtype.itemsize < 4:
                 # Each field in its own type: refused by its own reach, not a neighbour's.
-                refuse_coarse_floats(np.stack([column] * 3, axis=-1), path)
+                refuse_coarse_floats(column[..., None], path)
     exact = all(c.dtype.kind in 'iu' or (c.dtype.kind == 'f' and c.dtype.itemsize >= 8)
                 for c in columns)
     if exact and reaches_far(stacked):

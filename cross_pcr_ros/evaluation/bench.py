@@ -556,14 +556,13 @@ def run_bench(*, data_dir: str | Path | None = None,
         if not datasets:
             raise InputError('no dataset left: 3dmatch_dd needs a 3dmatch pair of the manifest '
                              'among the pairs selected')
-    _LEARNED_DEVICE[0] = None
-    unavailable = _unavailable(methods, base)
+    found: dict[str, str] = {}
+    unavailable = _unavailable(methods, base, found=found)
     for method, why in unavailable.items():
         LOG.warning('%s: %s; reported as such', method, why)
     # The learned backend's device, where it runs (its times are a GPU's there, and the peak
     # memory figures count the process's resident memory, not the GPU's).
-    env['hardware']['learned_device'] = (
-        None if any(m in unavailable for m in LEARNED_METHODS) else _LEARNED_DEVICE[0])
+    env['hardware']['learned_device'] = found.get('learned_device')
     env['hardware']['gpu'] = _gpu_name(env['hardware']['learned_device'])
     counts = {'real': len(real), 'real_rotated': len(real) * int(rotations),
               '3dmatch_dd': len(dd_pairs) * len(target_voxels),
@@ -1937,15 +1936,12 @@ def _perturbation_of(settings: Mapping[str, Any]) -> tuple[float, float]:
             float(value.get('translation', DEFAULT_PERTURBATION[1])))
 
 
-#: The device the learned backend resolved to in the last :func:`_unavailable` check (None: no
-#: learned method was to run).
-_LEARNED_DEVICE: list[str | None] = [None]
-
-
-def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
+def _unavailable(methods: Sequence[str], base: Any = None, *,
+                 found: dict[str, str] | None = None) -> dict[str, str]:
     """Methods whose package cannot be imported, or (learned) whose checkpoint does not load
     with the run's config ``base`` (a ``RegistrarConfig``; None: the defaults), with the
-    reason."""
+    reason. ``found``, where given, gets ``learned_device``: the device the learned registrar
+    built here resolved to (none when it does not run)."""
     from . import baselines
 
     out = {}
@@ -1964,8 +1960,10 @@ def _unavailable(methods: Sequence[str], base: Any = None) -> dict[str, str]:
             except Exception as exc:
                 learned_why = f'the checkpoint does not load: {type(exc).__name__}: {exc}'
             else:
-                # Where it runs, for the report (features.device auto takes a GPU that works).
-                _LEARNED_DEVICE[0] = str(getattr(learned._extractor, 'device', 'cpu'))
+                if found is not None:
+                    # Where it runs, for the report (features.device auto takes a GPU that
+                    # works).
+                    found['learned_device'] = str(getattr(learned._extractor, 'device', 'cpu'))
     for method in methods:
         if method in LEARNED_METHODS and learned_why is not None:
             out[method] = learned_why

@@ -699,14 +699,8 @@ class RegistrarNode(Node):
                 return
             # Throttled as rejections are (ros.log_throttle), per step and error type: one that
             # repeats on every frame does not flood the log at the camera's rate.
-            suppressed = self._throttle.check(
-                f'error:{getattr(step, "__name__", step)}:{type(exc).__name__}',
-                self._settings.log_throttle)
-            if suppressed is not None:
-                self.get_logger().error(
-                    'unexpected error in the registrar worker'
-                    + (f' ({suppressed} similar since the last report)' if suppressed else '')
-                    + ':\n' + traceback.format_exc())
+            self._log_defect(f'error:{getattr(step, "__name__", step)}:{type(exc).__name__}',
+                             'unexpected error in the registrar worker')
             # And said on /diagnostics: the heartbeat would repeat the last status, an OK one
             # perhaps, as if nothing had happened.
             try:
@@ -778,13 +772,8 @@ class RegistrarNode(Node):
             if defect:
                 with self._cond:
                     self._counters['errors'] += 1
-                kind_key = f'error:_load_map:{type(exc).__name__}'
-                suppressed = self._throttle.check(kind_key, self._settings.log_throttle)
-                if suppressed is not None:
-                    self.get_logger().error(
-                        'preparing the map failed'
-                        + (f' ({suppressed} similar since the last report)' if suppressed
-                           else '') + ':\n' + traceback.format_exc())
+                self._log_defect(f'error:_load_map:{type(exc).__name__}',
+                                 'preparing the map failed')
                 exc = CrossPCRError(f'internal error: {type(exc).__name__}: {exc}')
             kept = decoded and not defect
             self._refused_map = (_RefusedMap(kind, payload, epoch, self._registrar.preparation(),
@@ -1182,12 +1171,7 @@ class RegistrarNode(Node):
                 self._counters['errors'] += 1
             # Throttled as the skips are: an error that repeats on every frame would flood the
             # log at the camera's rate.
-            kind = f'crash:{type(exc).__name__}'
-            suppressed = self._throttle.check(kind, s.log_throttle)
-            if suppressed is not None:
-                again = f' ({suppressed} similar since the last report)' if suppressed else ''
-                self.get_logger().error(f'registration crashed{again}:\n'
-                                        + traceback.format_exc())
+            self._log_defect(f'crash:{type(exc).__name__}', 'registration crashed')
             raise _Rejected('internal error', f'internal error: {type(exc).__name__}: {exc}',
                             DiagnosticStatus.ERROR, epoch=epoch) from exc
         if (not np.isfinite(np.asarray(result.T_target_source, dtype=np.float64)).all()
@@ -1524,6 +1508,14 @@ class RegistrarNode(Node):
         except Exception:  # publishing during shutdown
             if not self._stop and rclpy.ok(context=self.context):
                 raise
+
+    def _log_defect(self, kind: str, what: str) -> None:
+        """Log ``what`` and the traceback of the exception being handled as an ERROR, at most
+        once per ``ros.log_throttle`` for ``kind``, with the count of those left out."""
+        suppressed = self._throttle.check(kind, self._settings.log_throttle)
+        if suppressed is not None:
+            again = f' ({suppressed} similar since the last report)' if suppressed else ''
+            self.get_logger().error(f'{what}{again}:\n' + traceback.format_exc())
 
     def _log_rejection(self, kind: str, text: str, *, error: bool = False) -> None:
         suppressed = self._throttle.check(kind, self._settings.log_throttle)
