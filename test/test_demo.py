@@ -106,9 +106,8 @@ rclpy.spin(node)
 
 
 def test_the_demo_stops_waiting_when_the_node_dies_while_registering(new_domain_id, capsys):
-    """It used to resend the cloud until its whole timeout ran out, then blame the time."""
-    import time
-
+    """It used to resend the cloud until its whole timeout ran out, then blame the time: it
+    says the node died instead, and never that it timed out."""
     from cross_pcr_ros.core.geometry import relative_motion
     from cross_pcr_ros.data.synthetic import make_well_posed_pair
     from cross_pcr_ros.demo import _run_client
@@ -119,14 +118,13 @@ def test_the_demo_stops_waiting_when_the_node_dies_while_registering(new_domain_
     node = subprocess.Popen([sys.executable, '-c', FAKE_NODE, str(domain)], env=env)
     try:
         pair = make_well_posed_pair(1)
-        start = time.monotonic()
         assert _run_client(pair, domain, 120.0, relative_motion, node) == 1
-        assert time.monotonic() - start < 60.0
     finally:
         node.kill()
         node.wait()
     err = capsys.readouterr().err
     assert 'the node exited (status 3) while registering' in err, err
+    assert 'timed out' not in err, err
 
 
 def test_the_default_domain_ids_keep_below_the_ephemeral_ports(monkeypatch):

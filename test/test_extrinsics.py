@@ -412,7 +412,7 @@ def test_weights_count_in_the_spread_and_its_standard_error():
         spread / math.sqrt(25 / 11 - 1), rel=1e-9)
 
 
-def test_recordings_that_leave_a_direction_free_are_refused():
+def test_recordings_that_leave_a_direction_free_are_refused(caplog):
     from cross_pcr_ros.core import Registrar, RegistrarConfig
     from cross_pcr_ros.core.extrinsics import (Calibrator, JointRefinement, refine_extrinsic)
 
@@ -447,6 +447,14 @@ def test_recordings_that_leave_a_direction_free_are_refused():
     assert rot < 0.1 and trans < 0.005
     assert calibration.joint.jackknife_covariance is None
     assert calibration.joint.rotation_jackknife_deg is None
+    # Two recordings are too few for a jackknife: left out, and said.
+    calibrator = Calibrator(0.05, jackknife=True)
+    for recording in (corner, _recording(registrar, [FLOOR, WALL_X, WALL_Y], truth, 24)):
+        calibrator.add(*recording, None)
+    with caplog.at_level('WARNING', logger='cross_pcr_ros.core.extrinsics'):
+        calibration = calibrator.estimate(truth)
+    assert calibration.joint.jackknife_covariance is None
+    assert any('needs 3 recordings, there are 2' in r.getMessage() for r in caplog.records)
     # A covariance that is not finite reads as an unbounded sigma, not an error.
     blind = JointRefinement(np.eye(4), np.full((6, 6), np.inf), np.zeros(1, int), 0.0, 1)
     assert blind.rotation_sigma_deg == math.inf and blind.translation_sigma_m == math.inf
@@ -472,6 +480,40 @@ def test_the_kept_samples_are_those_the_gates_about_the_mean_keep():
             (rot_gate, trans_gate), rel=1e-9), trial
         np.testing.assert_array_equal((rot <= rot_gate) & (trans <= trans_gate), est.used,
                                       err_msg=str(trial))
+
+
+def test_rounds_that_swing_between_two_kept_sets_stop_on_the_heavier_one():
+    """Seven agreeing samples where gating about the mean of all seven keeps five and gating
+    about the mean of those five keeps all seven: the loop used to swing between the two until
+    its cap and return whichever set the cap's parity gave (answers 0.4 deg and 2.4 mm apart).
+    It stops at the repeat, keeps the heavier set (all seven), and reports the gates about the
+    mean it returns."""
+    rng = np.random.default_rng(1)
+    for _ in range(5361):   # the 5361st set of this random sequence is such a case
+        n = int(rng.integers(3, 10))
+        Ts = np.repeat(np.eye(4)[None], n, axis=0)
+        Ts[:, :3, :3] = Rotation.from_rotvec(rng.normal(
+            scale=np.radians(rng.uniform(0.3, 4)), size=(n, 3))).as_matrix()
+        Ts[:, :3, 3] = rng.normal(scale=rng.uniform(0.005, 0.05), size=(n, 3))
+    assert n == 7
+    # The swing itself, by hand: the gates about the mean of all keep five, and back.
+    def gated(kept):
+        mean = mean_transform(Ts[kept])
+        rot, trans = relative_motion(mean, Ts)
+        rot_gate = max(1.0, 2.5 * float(np.median(rot[kept])))
+        trans_gate = max(0.02, 2.5 * float(np.median(trans[kept])))
+        return (rot <= rot_gate) & (trans <= trans_gate), (rot_gate, trans_gate)
+
+    every = np.ones(7, bool)
+    five, _ = gated(every)
+    assert five.sum() == 5 and gated(five)[0].all()
+    answers = [average_extrinsic(Ts, max_iterations=k) for k in (3, 4, 20, 21)]
+    for est in answers:
+        assert est.used.all()
+        np.testing.assert_array_equal(est.T_parent_child, answers[0].T_parent_child)
+        np.testing.assert_allclose(est.T_parent_child, mean_transform(Ts), atol=1e-12)
+        assert (est.rotation_gate_deg, est.translation_gate_m) == pytest.approx(
+            gated(every)[1], rel=1e-9)
 
 
 def test_zero_weight_samples_neither_start_nor_gate_the_mean():

@@ -70,6 +70,26 @@ def test_vertical_trim_rejects_pairs_a_tilt_would_need():
     assert trim_distance(p, q_tilt, p, q_tilt, up=UP).max() > 0.5
 
 
+@pytest.mark.parametrize('up', [UP, np.array([0.6, 0.0, -0.8])])
+def test_vertical_trim_matches_brute_force(up):
+    """TRIM given gravity against a double loop: per pair of matches, the difference of their
+    horizontal lengths and of their height differences, combined as sqrt(dh^2 + dz^2)."""
+    rng = np.random.default_rng(4)
+    a_s, a_t, b_s, b_t = (rng.normal(scale=2.0, size=(n, 3)) for n in (6, 6, 8, 8))
+
+    def parts(x, y):
+        d = x - y
+        height = float(d @ up)
+        return np.linalg.norm(d - height * up), height
+
+    ref = np.empty((6, 8))
+    for i in range(6):
+        for j in range(8):
+            (hs, zs), (ht, zt) = parts(a_s[i], b_s[j]), parts(a_t[i], b_t[j])
+            ref[i, j] = np.hypot(hs - ht, zs - zt)
+    np.testing.assert_allclose(trim_distance(a_s, a_t, b_s, b_t, up=up), ref, atol=2e-4)
+
+
 def test_icp_about_an_axis_keeps_the_tilt_and_fits_yaw_and_translation():
     from scipy.spatial import cKDTree
 

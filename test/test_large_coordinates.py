@@ -120,7 +120,8 @@ def test_a_utm_map_registers_as_at_the_origin(demo_pair):  # noqa: F811
     assert np.median(np.linalg.norm(moved - ends, axis=1)[inliers]) < limit
 
     # Tracking from a guess in UTM, and a source height measured in the map's frame: as at
-    # the origin.
+    # the origin, and at the pose the chain found (the guess is 4.4 deg and 0.17 m from it; the
+    # tracked answer 0.01 deg and 1 mm, given gravity and the height 1e-5 deg).
     guess = gt.copy()
     guess[:3, :3] = Rotation.from_euler('z', 4.0, degrees=True).as_matrix() @ guess[:3, :3]
     guess[:3, 3] += [0.08, -0.05, 0.03]
@@ -134,6 +135,7 @@ def test_a_utm_map_registers_as_at_the_origin(demo_pair):  # noqa: F811
         at_origin, in_utm = run(target, np.zeros(3)), run(prepared, OFFSET)
         assert at_origin.accepted and in_utm.accepted, (at_origin.reason, in_utm.reason)
         assert success(in_utm, gt_utm)
+        assert success(at_origin, near.T_target_source, 0.2, 0.01)
         assert success(in_utm, translated(at_origin.T_target_source, OFFSET), 0.5, 0.01)
 
 

@@ -623,9 +623,17 @@ def test_registrar_with_fpfh_input_checkpoint(tmp_path):
         'features.backend': 'learned', 'features.checkpoint': str(path),
         'features.device': 'cpu'}))
     target = corner(seed=11, size=0.8, n=3000)
+    calls = []
+    extractor = registrar._extractor
+    encode, pair = extractor.encode, extractor.pair
+    extractor.encode = lambda cloud: calls.append('encode') or encode(cloud)
+    extractor.pair = lambda a, b: calls.append('pair') or pair(a, b)
     result = registrar.register(target[::2] + np.float32(0.03), target,
                                 gravity_source=np.array([0.0, 0.0, -1.0]))
     assert result.T_target_source.shape == (4, 4) and np.isfinite(result.T_target_source).all()
+    # Both clouds went through the FPFH-input network, and its matches made hypotheses.
+    assert calls.count('encode') == 2 and calls.count('pair') == 1
+    assert result.num_hypotheses > 0 and result.num_correspondences > 0
 
 
 def test_default_checkpoint_is_checked_against_its_recorded_sha256(tmp_path, monkeypatch):
@@ -1027,9 +1035,21 @@ def test_registrar_runs_the_learned_backend_at_another_voxel(tiny_checkpoint):
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
                     [0, 0, 1]], np.float32)
     source = (target - 2.0) @ rot + np.float32(0.25)
-    result = Registrar(RegistrarConfig().replace(**options)).register(source, target)
+    registrar = Registrar(RegistrarConfig().replace(**options))
+    result = registrar.register(source, target)
     assert result.T_target_source.shape == (4, 4)
     assert np.isfinite(result.T_target_source).all()
+    assert result.num_hypotheses > 0 and result.num_correspondences > 0
+    # The network sees the scene at its own scale: the features of the large scene at 0.25 m
+    # are those of the scene itself at the checkpoint's 0.05 m, its levels five times larger.
+    large = registrar.prepare(target)
+    small = Registrar(RegistrarConfig().replace(**{
+        k: v for k, v in options.items() if k != 'pyramid.voxel_size'})).prepare(
+            target / np.float32(5.0))
+    for a, b in zip(large.levels, small.levels):
+        np.testing.assert_allclose(a, 5.0 * b, atol=1e-4)
+    np.testing.assert_allclose(large.features.dense, small.features.dense, atol=2e-4)
+    np.testing.assert_allclose(large.features.sparse, small.features.sparse, atol=2e-4)
     # A registrar whose pyramid the checkpoint cannot take says so when it is built.
     with pytest.raises(ConfigError, match='scale_to_checkpoint'):
         Registrar(RegistrarConfig().replace(**options, **{'features.scale_to_checkpoint': False}))

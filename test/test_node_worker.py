@@ -325,6 +325,39 @@ def test_a_parameter_change_that_comes_with_a_map_is_applied(make_node, map_poin
           and node._map_points[0, 0] == map_points[0, 0] + np.float32(0.02), 'the last map')
 
 
+def test_a_rigs_scans_are_reported_once_per_throttle_period(make_node):
+    """Calibrating, every LiDAR sweep is a new map: the first is reported, later ones at most
+    once per ros.log_throttle, with the count of those left out."""
+    node, rec = rig_node(make_node, **{'ros.log_throttle': 3600.0})
+    lines = []
+    logger = node.get_logger()
+    info = logger.info
+    logger.info = lambda text, *a, **k: (lines.append(text), info(text, *a, **k))
+
+    def ready():
+        return [t for t in lines if t.startswith('map ready')]
+
+    def scan(sec):
+        msg = xyz_to_pointcloud2(rec.target, frame_id='lidar')
+        msg.header.stamp.sec = sec
+        node._on_map(msg)
+
+    try:
+        scan(11)
+        until(ready, 'the scan stamped 11 reported')
+        for sec, left_out in ((12, 1), (13, 2)):   # one at a time (the latest map wins)
+            scan(sec)
+            until(lambda: node._throttle._suppressed.get('calibration scan') == left_out,
+                  f'the scan stamped {sec} left out')
+        assert len(ready()) == 1 and '(prepared in' in ready()[0], ready()
+        node._throttle._last.clear()   # the period is over
+        scan(14)
+        until(lambda: len(ready()) == 2, 'the scan stamped 14 reported')
+    finally:
+        logger.info = info
+    assert ready()[1].endswith('(2 more scans since the last report)'), ready()
+
+
 def test_every_record_request_is_counted(make_node):
     node = make_node(**{'ros.mode': 'calibrate'})
     replies = [node._on_record(Trigger.Request(), Trigger.Response()).message

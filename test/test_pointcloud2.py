@@ -296,6 +296,27 @@ def test_nan_only_and_empty_clouds():
     padded.data = bytes(36)
     with pytest.raises(PointCloud2Error, match='2 x 0 points but carries 36 data bytes'):
         pointcloud2_to_xyz(padded)
+    # A header-only message (no fields either), as some publishers send for "nothing": empty.
+    points, colours = pointcloud2_to_xyz_rgb(PointCloud2())
+    assert points.shape == (0, 3) and colours is None
+    assert pointcloud2_to_xyz(PointCloud2(), keep_organized=True).shape == (0, 0, 3)
+
+
+@pytest.mark.parametrize('layout', [{'point_step': 4_000_000_000},
+                                    {'offset': 3_000_000_000}, {'count': 2_000_000_000}])
+def test_sizes_beyond_a_c_int_are_malformed_not_an_internal_error(layout):
+    """A point_step, offset or count numpy cannot lay out, on a cloud without points (the
+    size checks against the data need points): PointCloud2Error, as for any malformation."""
+    fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+              for i, n in enumerate('xyz')]
+    fields[2].offset = layout.get('offset', 8)
+    fields[2].count = layout.get('count', 1)
+    msg = PointCloud2(height=1, width=0, point_step=layout.get('point_step', 12), row_step=0,
+                      fields=fields)
+    with pytest.raises(PointCloud2Error):
+        pointcloud2_to_xyz(msg)
+    with pytest.raises(PointCloud2Error):
+        read_fields(msg)
 
 
 # -- malformed ------------------------------------------------------------------------------------

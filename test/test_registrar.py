@@ -51,10 +51,13 @@ def test_real_3dmatch_pair_registers_under_density_difference(demo_pair, target_
     rot, trans = relative_motion(result.T_target_source, gt)
     assert result.accepted, result.reason
     assert rot < 5.0 and trans < 0.2, (rot, trans)
-    # Correspondences are mostly right under the ground truth (IR at 0.1 m).
+    # The correspondences the answer agrees with (its inlier_mask) are mostly right under the
+    # ground truth too (0.76-0.79 within 0.1 m at the three target voxels; the ground truth
+    # itself lies 1.3 deg and 0.09 m from the answer).
     res = np.linalg.norm(result.correspondences_source @ gt[:3, :3].T + gt[:3, 3]
                          - result.correspondences_target, axis=1)
-    assert np.mean(res < 0.1) > 0.1
+    assert result.inlier_mask.sum() > 300
+    assert np.mean(res[result.inlier_mask] < 0.1) > 0.6
 
 
 @needs_data
@@ -190,7 +193,102 @@ def test_initial_guess_seed_and_restrict(demo_pair):
     far = gt.copy()
     far[:3, 3] += [2.0, 0.0, 0.0]
     wrong = Registrar(cfg).register(src, tgt, init_T_target_source=far)
-    assert not (wrong.accepted and not success(wrong, gt))
+    assert not wrong.accepted and not success(wrong, gt), wrong.reason
+    # The answer's distance from the guess is reported with it (here 1.4 m and 45 deg).
+    assert wrong.info['prior_translation'] > 1.0
+
+
+def test_a_seed_guess_reaches_a_pose_the_chain_alone_misses():
+    """prior.mode seed (the default): the guess, refined, competes with the chain's poses. On
+    tuning seed 15 the chain alone lands 92 deg off; from the benchmark's guess (10 deg and
+    0.5 m off) the answer is the truth to 0.1 deg and 1 cm, far closer than the guess."""
+    source, target, gt, guess = tracking_case(15)
+    registrar = Registrar()
+    assert registrar.config.prior.mode == 'seed'
+    tgt = registrar.prepare(target)
+    alone = registrar.register(source, tgt)
+    assert not success(alone, gt)
+    seeded = registrar.register(source, tgt, init_T_target_source=guess)
+    assert success(seeded, gt, 1.0, 0.02), relative_motion(seeded.T_target_source, gt)
+
+
+def test_the_prior_filter_keeps_the_matches_of_every_pose_within_its_radii():
+    """restrict mode keeps a candidate match (p, q) only where the guess puts p near q. Every
+    pose within the prior's radii (a turn about the source level's centroid and a shift) keeps
+    all its true matches; a shift beyond the largest slack loses all; and the slack grows
+    with a point's distance from that centroid, not from the source origin."""
+    from scipy.spatial.transform import Rotation
+
+    registrar = Registrar(RegistrarConfig().replace(**{'prior.mode': 'restrict'}))
+    prior = registrar.config.prior
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-2.0, 2.0, size=(400, 3)) + [0.0, 0.0, 4.0]   # 4 m ahead of a camera
+    centre = cloud.mean(axis=0)
+    init = np.eye(4)
+    init[:3, :3] = Rotation.from_euler('xyz', [10, -20, 35], degrees=True).as_matrix()
+    init[:3, 3] = [1.0, -2.0, 0.5]
+
+    def pose(scale):
+        # The guess followed by a turn about the centroid and a shift, each `scale` times the
+        # prior's radius, about and along a random direction.
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis)
+                                    * np.radians(scale * prior.rotation_radius)).as_matrix()
+        local = np.eye(4)
+        local[:3, :3] = turn
+        local[:3, 3] = centre - turn @ centre + shift / np.linalg.norm(shift) * (
+            scale * prior.translation_radius)
+        return init @ local
+
+    for _ in range(5):
+        near = pose(0.99)
+        q = cloud @ near[:3, :3].T + near[:3, 3]
+        assert registrar._consistent_with_prior(cloud, q, init, cloud).all()
+    # A shift beyond the slack of the point farthest from the centroid drops every match.
+    lever = np.linalg.norm(cloud - centre, axis=1).max()
+    slack = (prior.translation_radius + lever * 2 * np.sin(np.radians(prior.rotation_radius) / 2)
+             + 2 * 0.05 * 4)   # two voxels of the sparse level (0.05 m, 3 levels)
+    q = cloud @ init[:3, :3].T + init[:3, 3] + [1.02 * slack, 0.0, 0.0]
+    assert not registrar._consistent_with_prior(cloud, q, init, cloud).any()
+    # Two matches 1.5 m off where the guess puts them: the one near the centroid is dropped,
+    # the one 4 m from it kept (its lever makes room for a turn of the full rotation radius).
+    p = np.array([centre + [0.05, 0.0, 0.0], centre + [4.0, 0.0, 0.0]])
+    q = p @ init[:3, :3].T + init[:3, 3] + [0.0, 1.5, 0.0]
+    assert registrar._consistent_with_prior(p, q, init, cloud).tolist() == [False, True]
+
+
+def test_a_runner_up_that_wins_the_ambiguity_check_is_the_answer(monkeypatch):
+    """When the ambiguity check finds that a runner-up, refined to convergence, beats the
+    re-scoring's winner, the answer is that runner-up's final refinement (the winner's own
+    refinement, run beside the check, is dropped), and the result says so."""
+    from cross_pcr_ros.core import parallel
+
+    source, target, gt, _ = tracking_case(1)
+    seen = {}
+    real = Registrar._ambiguity
+
+    def rival_wins(self, src, tgt, poses, free_space, gravity=None, *, stride=0, init=None):
+        real(self, src, tgt, poses, free_space, gravity, stride=stride, init=init)
+        rot, trans = relative_motion(poses[:1], poses)
+        index = int(np.flatnonzero(~self._same_pose(rot, trans))[0])
+        seen.update(src=src, tgt=tgt, winner=poses[0], rival=poses[index])
+        return 0.5, (index, poses[index]), []
+
+    monkeypatch.setattr(Registrar, '_ambiguity', rival_wins)
+    for threads in (1, 2):
+        parallel.set_max_threads(threads)
+        try:
+            registrar = Registrar()
+            result = registrar.register(source, target)
+        finally:
+            parallel.set_max_threads(None)
+        expected, _ = registrar._final_refinement(seen['src'], seen['tgt'], seen['rival'], None,
+                                                  coarse_to_fine=False)
+        assert result.info['runner_up_won'] is True and result.info['ambiguity'] == 0.5
+        np.testing.assert_allclose(result.T_target_source, expected, atol=1e-9)
+        rot, _ = relative_motion(result.T_target_source, seen['winner'])
+        assert rot > registrar.config.acceptance.distinct_rotation
+        assert 'refinement' in result.timings_ms and len(result.alternatives) == 0
 
 
 def tracking_case(seed):
@@ -765,6 +863,9 @@ def test_the_other_real_pairs_register_or_are_rejected_not_accepted_wrong(name):
         assert result.accepted and rot < 1.0 and trans < 0.05, (rot, trans, result.reason)
     else:
         assert not result.accepted or (rot < 15.0 and trans < 0.3), (rot, trans)
+        # Rejected by one of the checks of an answer (here: degenerate), not for want of one.
+        assert result.accepted or result.reason.split(':')[0] in (
+            'degenerate', 'ambiguous', 'low_fitness', 'free_space_violation'), result.reason
 
 
 @needs_data

@@ -345,7 +345,8 @@ def test_views_vary(room):
     positions = np.array([p.T_target_source[:3, 3] for p in pairs])
     axes = np.array([p.T_target_source[:3, 2] for p in pairs])
     assert positions.std(axis=0).min() > 0.3
-    assert np.abs(axes @ axes.T - np.eye(12)).max() < 1.0  # no two the same direction
+    # No two views look the same way: their optical axes at least 10 deg apart.
+    assert (axes @ axes.T)[~np.eye(12, dtype=bool)].max() < np.cos(np.radians(10.0))
     # and spread about the room: the typical pair of optical axes is far apart (0.09 here:
     # about 85 deg), not 12 views of one wall a degree apart.
     cosines = (axes @ axes.T)[~np.eye(12, dtype=bool)]

@@ -229,7 +229,10 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
     :param min_rotation_gate_deg: floor of the rotation gate [deg].
     :param min_translation_gate_m: floor of the translation gate [m].
     :param max_iterations: cap on gate-and-average rounds (it stops when the kept set repeats
-        after a round about a mean; the first round gates about the medoid).
+        after a round about a mean; the first round gates about the medoid). Where the rounds
+        swing between kept sets instead (a sample on the edge of a gate, which moves with the
+        mean), it stops at the first repeat and keeps the heaviest of the sets (by weight, then
+        count), with the gates measured about that set's mean.
     :returns: the estimate with per-sample deviations and the kept mask.
     :raises InputError: no transforms, a non-rigid one, bad weights or gate settings; or two
         weighted samples further apart than ``gate_medians`` times a floor (two cannot say
@@ -256,22 +259,38 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
     pair_cost = rot / min_rotation_gate_deg + trans / min_translation_gate_m
     center = Ts[weighted[int(np.argmin(np.median(pair_cost, axis=1)))]]
     used = w > 0
-    rot_gate, trans_gate = math.inf, math.inf
-    for iteration in range(max_iterations):
+
+    def gates(center: np.ndarray, kept: np.ndarray) -> tuple[float, float, np.ndarray,
+                                                            np.ndarray]:
+        # Gates from the kept weighted samples' median deviations about ``center``.
         rot_dev, trans_dev = relative_motion(center, Ts)
-        counted = used & (w > 0)
-        rot_gate = max(min_rotation_gate_deg, gate_medians * float(np.median(rot_dev[counted])))
-        trans_gate = max(min_translation_gate_m,
-                         gate_medians * float(np.median(trans_dev[counted])))
+        counted = kept & (w > 0)
+        return (max(min_rotation_gate_deg, gate_medians * float(np.median(rot_dev[counted]))),
+                max(min_translation_gate_m, gate_medians * float(np.median(trans_dev[counted]))),
+                rot_dev, trans_dev)
+
+    bases: list[tuple[bool, ...]] = []   # the kept sets whose means were gated about
+    for iteration in range(max_iterations):
+        if iteration > 0:
+            bases.append(tuple(used))
+        rot_gate, trans_gate, rot_dev, trans_dev = gates(center, used)
         keep = (rot_dev <= rot_gate) & (trans_dev <= trans_gate)
         if not (w[keep] > 0).any():  # only zero-weight samples near: keep the nearest weighted
             keep = np.zeros_like(used)
             cost = np.where(w > 0, rot_dev / rot_gate + trans_dev / trans_gate, np.inf)
             keep[int(np.argmin(cost))] = True
-        center = _mean(Ts[keep], w[keep])
         # The first round gates about the medoid, not a mean: it settles nothing, even when it
         # keeps every sample (its gates were measured about another pose).
         settled = iteration > 0 and np.array_equal(keep, used)
+        if not settled and tuple(keep) in bases[:-1]:
+            # The rounds swing between sets (a sample on the edge of a gate that moves with
+            # the mean): the heaviest of them is kept, with the gates about its own mean.
+            cycle = [np.array(b) for b in bases[bases.index(tuple(keep)):]]
+            used = max(cycle, key=lambda b: (float(w[b].sum()), int(b.sum())))
+            center = _mean(Ts[used], w[used])
+            rot_gate, trans_gate, _, _ = gates(center, used)
+            break
+        center = _mean(Ts[keep], w[keep])
         used = keep
         if settled:
             break
@@ -735,7 +754,11 @@ class Calibrator:
             raise InputError(f'the joint fit moved its start (the {origin}) by {float(shift):.3f} '
                              f'm and {float(turn):.2f} deg, more than {self.max_shift_m:g} m / '
                              f'{self.max_turn_deg:g} deg: the start is not trusted')
-        if self.jackknife and len(pairs) >= 3:
+        if self.jackknife and len(pairs) < 3:
+            LOG.warning('no jackknife covariance for the extrinsic: it needs 3 recordings, '
+                        'there are %d; the Hessian sigma alone is a lower bound (record more '
+                        'places)', len(pairs))
+        elif self.jackknife:
             try:
                 joint = jackknife_extrinsic(joint, pairs, gate_m=min(self.gates_m))
             except InputError as exc:

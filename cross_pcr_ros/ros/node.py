@@ -830,11 +830,17 @@ class RegistrarNode(Node):
                 self._prior = None
                 self._motion.clear()
             self._guess_frame = ''   # checked: later guesses meet this map's frame
-        self.get_logger().info(
-            f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
-            f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
+        ready = (f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
+                 f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
         if self._calibrating and not first:
-            return   # a rig's scans: the last recording's status stays
+            # A rig's scans, one per LiDAR sweep: at most once per ros.log_throttle, not
+            # burying the recordings' lines; the last recording's status stays.
+            suppressed = self._throttle.check('calibration scan', self._settings.log_throttle)
+            if suppressed is not None:
+                self.get_logger().info(ready + (f' ({suppressed} more scans since the last '
+                                                'report)' if suppressed else ''))
+            return
+        self.get_logger().info(ready)
         spacing = _dense_spacing(prepared)
         voxel = self._registrar.config.pyramid.voxel_size
         if (spacing > THINNED_MAP_VOXELS * voxel and not self._calibrating

@@ -101,7 +101,12 @@ def fields_dtype(msg: PointCloud2, names: Iterable[str] | None = None, *,
         spec['names'].append(name)
         spec['formats'].append(base if count == 1 else (base, (count,)))
         spec['offsets'].append(int(f.offset))
-    return np.dtype(spec)
+    try:
+        return np.dtype(spec)
+    except (ValueError, TypeError, OverflowError) as exc:
+        # Sizes numpy cannot lay out (a point_step, offset or count beyond a C int).
+        raise PointCloud2Error(f'PointCloud2 fields cannot be laid out (point_step '
+                               f'{msg.point_step}): {exc}') from None
 
 
 def _points_view(msg: PointCloud2, names: Iterable[str] | None) -> np.ndarray:
@@ -115,6 +120,11 @@ def _points_view(msg: PointCloud2, names: Iterable[str] | None) -> np.ndarray:
         if size != 0 and size != row_step * height:
             raise PointCloud2Error(
                 f'PointCloud2 is {height} x {width} points but carries {size} data bytes')
+        if not msg.fields:
+            # A bare message (no fields, no points: "nothing" from some publishers) is an
+            # empty cloud, not a malformed one.
+            return np.empty((height, width), dtype=[(n, '<f4') for n in dict.fromkeys(
+                names or ())])
         return np.empty((height, width), dtype=fields_dtype(msg, names, check_fit=False))
     if point_step <= 0:
         raise PointCloud2Error(f'PointCloud2 point_step must be positive, got {point_step}')
