@@ -48,6 +48,24 @@ def test_kabsch_takes_one_weighting_for_a_whole_batch():
                                   weighted_kabsch(P, Q, np.tile(w, (3, 1))))
 
 
+@pytest.mark.parametrize('axis', [None, [0.0, 0.0, 1.0]])
+def test_kabsch_falls_back_to_uniform_weights_where_no_weight_is_positive(axis):
+    """A batch element whose weights are all zero, negative or NaN is fitted with uniform
+    weights; the other elements keep their own."""
+    rng = np.random.default_rng(6)
+    P = rng.normal(size=(3, 25, 3))
+    Q = P @ Rotation.from_euler('z', 30, degrees=True).as_matrix().T + [0.2, -0.1, 0.3]
+    Q += rng.normal(scale=0.05, size=Q.shape)
+    W = rng.uniform(0.1, 1.0, (3, 25))
+    W[1] = 0.0
+    W[2] = np.where(np.arange(25) % 2, -1.0, np.nan)
+    got = weighted_kabsch(P, Q, W, axis=axis)
+    np.testing.assert_array_equal(got[0], weighted_kabsch(P[0], Q[0], W[0], axis=axis))
+    for b in (1, 2):
+        np.testing.assert_allclose(got[b], weighted_kabsch(P[b], Q[b], axis=axis), atol=1e-12)
+        assert not np.allclose(got[b], weighted_kabsch(P[b], Q[b], W[0], axis=axis))
+
+
 def test_kabsch_weights_ignore_outliers():
     rng = np.random.default_rng(1)
     T = random_transform(rng)

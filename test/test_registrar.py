@@ -133,7 +133,21 @@ def test_result_object_is_complete_and_read_only(demo_pair):
     mine = dict(result.info)
     mine['note'] = 'mine'
     assert 'note' not in result.info
-    json.dumps(result.to_dict())
+    doc = json.loads(json.dumps(result.to_dict(), allow_nan=False))
+    np.testing.assert_array_equal(doc['T_target_source'], result.T_target_source)
+    assert (doc['accepted'], doc['reason'], doc['num_inliers']) == (
+        result.accepted, result.reason, result.num_inliers)
+    assert doc['fitness'] == result.fitness and doc['info']['ambiguity'] == result.info[
+        'ambiguity']
+    assert doc['timings_ms']['total'] == round(result.timings_ms['total'], 3)
+    assert len(doc['alternatives']) == len(result.alternatives)
+    for alt, T, score in zip(doc['alternatives'], result.alternatives, result.alternative_scores):
+        np.testing.assert_array_equal(alt['T_target_source'], T)
+        assert alt['score'] == score
+    # No inlier: the RMSE is NaN, which JSON has not: null.
+    none = copy.copy(result)
+    object.__setattr__(none, 'inlier_rmse', float('nan'))
+    assert json.loads(json.dumps(none.to_dict(), allow_nan=False))['inlier_rmse'] is None
     # Values a caller's own info may hold: numpy NaN and nested arrays, as JSON takes them.
     from cross_pcr_ros.core.result import _jsonable
     assert _jsonable(np.float64('nan')) is None
