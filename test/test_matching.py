@@ -168,7 +168,17 @@ def test_hadamard_and_literal_product_differ_and_hadamard_counts_common_keys():
             if S_s[i, j]:
                 ref[i, j] = sum(W_k[i, m] for m in range(4) if S_k[i, m] and S_s[m, j])
     np.testing.assert_allclose(had, ref, rtol=1e-5, atol=1e-6)
+    # The formula as printed, S_s * (S_k @ W_k @ S_s), written out as sums over keys m, n.
+    ref_prod = np.zeros_like(prod)
+    for i in range(4):
+        for j in range(len(src)):
+            if S_s[i, j]:
+                ref_prod[i, j] = sum(S_k[i, m] * W_k[m, n] * S_s[n, j]
+                                     for m in range(4) for n in range(4))
+    np.testing.assert_allclose(prod, ref_prod, rtol=1e-5, atol=1e-6)
     assert not np.allclose(had, prod)
+    np.testing.assert_array_equal(matching.second_order_scores(k_s, k_t, src, tgt, 0.1, 'off'),
+                                  S_s)
 
 
 def test_dense_groups_collect_inliers_and_chunking_is_exact():
@@ -182,13 +192,47 @@ def test_dense_groups_collect_inliers_and_chunking_is_exact():
     assert d_in[groups[groups >= 0]].mean() >= 0.95
     groups_big, weights_big = matching.dense_groups(src[seeds], tgt[seeds], d_s, d_t, 0.1, 40,
                                                     chunk=100_000)
-    np.testing.assert_allclose(np.sort(weights, axis=1), np.sort(weights_big, axis=1),
-                               rtol=1e-5)
+    # The same groups and weights to the bit (exact_mixer: no sum rounds), ties to the lowest
+    # column in both.
+    np.testing.assert_array_equal(groups, groups_big)
+    np.testing.assert_array_equal(weights, weights_big)
     # One weighted SVD per group recovers the motion.
     safe = np.where(groups >= 0, groups, 0)
     hyps = weighted_kabsch(d_s[safe], d_t[safe], np.where(groups >= 0, weights, 0.0))
     rot, trans = relative_motion(hyps, T[None])
     assert rot.max() < 1.0 and trans.max() < 0.05
+
+
+def test_exact_mixer_makes_every_sum_order_give_the_same_bits():
+    """The rounded mixer's products with 0/1 matrices are exact in float32: summed in any
+    order, or in float64, the same numbers; and it moves no entry by more than half its grid."""
+    rng = np.random.default_rng(11)
+    for keys in (7, 200, 400):
+        raw = np.exp(-rng.uniform(0, 1, (keys, keys)) ** 2 / 2).astype(np.float32)
+        raw *= rng.uniform(size=raw.shape) < 0.6
+        mixer = matching.exact_mixer(raw)
+        step = 2.0 ** (np.ceil(np.log2(raw.sum(axis=1).max())) - 23)
+        assert np.abs(mixer - raw).max() <= step / 2
+        S = (rng.uniform(size=(keys, 300)) < 0.3).astype(np.float32)
+        exact = mixer.astype(np.float64) @ S.astype(np.float64)
+        np.testing.assert_array_equal(mixer @ S, exact)
+        reverse = np.zeros(S.shape, np.float32)
+        for m in reversed(range(keys)):   # one float32 partial sum at a time, backwards
+            reverse += mixer[:, m:m + 1] * S[m]
+        np.testing.assert_array_equal(reverse, exact)
+    assert not matching.exact_mixer(np.zeros((3, 3))).any()
+
+
+@pytest.mark.parametrize('mode', ['hadamard', 'product'])
+def test_second_order_scores_do_not_depend_on_the_candidates_block(mode):
+    """Scored all at once or a few candidates at a time (other matrix shapes, other BLAS
+    kernels): the same bits."""
+    src, tgt, _, _ = make_correspondences(9, n_in=200, n_out=600, noise=0.005)
+    k_s, k_t = src[:150], tgt[:150]
+    whole = matching.second_order_scores(k_s, k_t, src, tgt, 0.1, mode)
+    parts = np.hstack([matching.second_order_scores(k_s, k_t, src[i:i + 7], tgt[i:i + 7], 0.1,
+                                                    mode) for i in range(0, len(src), 7)])
+    np.testing.assert_array_equal(whole, parts)
 
 
 @pytest.mark.parametrize('candidates', [0, 3])
@@ -248,6 +292,16 @@ def test_distinct_order_merges_near_duplicates():
     order = estimation.distinct_order(np.stack([T, near, far]), np.array([0.9, 0.8, 0.5]),
                                       rotation_deg=5.0, translation=0.1, limit=5)
     assert order.tolist() == [0, 2]
+    # At the same place, a turn of 90 deg is another pose and one of 1 deg the same; both
+    # criteria must hold for a duplicate. The limit cuts the list, best first.
+    turned, nudged = T.copy(), T.copy()
+    turned[:3, :3] = Rotation.from_euler('z', 90, degrees=True).as_matrix()
+    nudged[:3, :3] = Rotation.from_euler('z', 1, degrees=True).as_matrix()
+    poses = np.stack([T, turned, nudged, far])
+    scores = np.array([0.5, 0.7, 0.9, 0.6])
+    kwargs = dict(rotation_deg=5.0, translation=0.1)
+    assert estimation.distinct_order(poses, scores, limit=5, **kwargs).tolist() == [2, 1, 3]
+    assert estimation.distinct_order(poses, scores, limit=2, **kwargs).tolist() == [2, 1]
 
 
 def box_scene(rng, n=6000):

@@ -180,8 +180,8 @@ class DenseMatchingConfig:
         high=10_000)
     chunk_size: int = param(
         4096, 'Columns of the sparse-to-dense consistency matrix processed at once (memory '
-        'against speed; its float32 sums round by the block, so another size can break exact '
-        'ties of a dense group otherwise).', low=64, high=1_000_000)
+        'against speed; the groups do not depend on it: their sums are exact).', low=64,
+        high=1_000_000)
 
 
 @dataclass(frozen=True)

@@ -157,10 +157,34 @@ def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarra
     S_k = (d_k <= sigma).astype(np.float32)
     W_k = np.exp(-d_k ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
     if mode == 'hadamard':
-        return S_s * ((S_k * W_k) @ S_s)
+        return S_s * (exact_mixer(S_k * W_k) @ S_s)
     if mode == 'product':
-        return S_s * (S_k @ (W_k @ S_s))
+        return S_s * (exact_mixer(S_k @ W_k) @ S_s)
     raise ValueError(f'unknown second-order mode {mode!r}')
+
+
+def exact_mixer(mixer: np.ndarray) -> np.ndarray:
+    """``mixer`` (A, A) non-negative, rounded to a power-of-two grid on which its product
+    with any 0/1 matrix is exact in float32.
+
+    Every entry of ``mixer @ S`` (S of zeros and ones) is a sum of entries of one row of
+    ``mixer``: on a grid of ``2**(e - 23)``, with ``2**e`` at least the largest row sum (one
+    bit spare for the rounding itself), each such sum and every partial sum is a float32
+    number, so no order of summation rounds. The
+    scores then do not depend on how BLAS splits the product (its thread count, the CPU's
+    kernels) or on the column blocks of :func:`dense_groups`, and scores equal in real
+    arithmetic (candidates consistent with the same keys, common in these counts) tie
+    exactly, so the documented tie rule (the lowest column) decides them. The grid is about
+    6e-5 for 400 keys of weight at most 1.
+
+    :returns: (A, A) float32 rounded copy (the input itself when all zero).
+    """
+    mixer = np.asarray(mixer, dtype=np.float32)
+    largest = float(mixer.sum(axis=1, dtype=np.float64).max(initial=0.0))
+    if not largest > 0.0:
+        return mixer
+    step = np.float32(2.0 ** (int(np.ceil(np.log2(largest))) - 23))
+    return (np.round(mixer / step) * step).astype(np.float32)
 
 
 def refine_sparse(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarray, tgt: np.ndarray,
@@ -192,7 +216,8 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
     Every refined sparse correspondence (seed) i collects the ``group_size`` dense
     correspondences with the highest sparse-to-dense second-order score
     ``S*_s2d = S_s2d * ((S'_s * W'_s) @ S_s2d)`` over the whole scene (no spatial patch), so a
-    wrong seed cannot corrupt a region. Columns are processed in chunks of ``chunk``.
+    wrong seed cannot corrupt a region. Columns are processed in chunks of ``chunk``; the
+    mixer is rounded by :func:`exact_mixer`, so the groups do not depend on the chunk.
 
     :param seed_src: (A, 3), ``seed_tgt``: (A, 3) refined sparse correspondences [m].
     :param src: (D, 3), ``tgt``: (D, 3) dense candidate correspondences [m].
@@ -204,9 +229,9 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
     S_s = (d_s <= sigma).astype(np.float32)
     W_s = np.exp(-d_s ** 2 / (2.0 * sigma ** 2)).astype(np.float32)
     if mode == 'hadamard':
-        mixer = S_s * W_s
+        mixer = exact_mixer(S_s * W_s)
     elif mode == 'product':
-        mixer = S_s @ W_s
+        mixer = exact_mixer(S_s @ W_s)
     elif mode == 'off':
         mixer = None
     else:

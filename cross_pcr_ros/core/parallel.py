@@ -6,10 +6,11 @@ column blocks of a consistency matrix) run side by side on threads. Results neve
 number of threads of this pool: every caller splits its work into the same chunks and combines
 them in the same order. The BLAS library's own threads are another matter: OpenBLAS sums a
 matrix product in an order that depends on its thread count (``OPENBLAS_NUM_THREADS``, by
-default the machine's cores), and scores that tie exactly in real arithmetic (inliers
-consistent with the same keys) can then rank in another order in their last bit. Runs on
-machines with other core counts can so differ in a few hypotheses; pin the BLAS threads for
-bit-identical reruns across machines.
+default the machine's cores). The second-order counts, whose scores tie exactly in real
+arithmetic (inliers consistent with the same keys), are summed exactly
+(:func:`~cross_pcr_ros.core.matching.exact_mixer`), so their ties do not follow it; other sums
+(an ICP's normal equations) still round in its order in their last bits: pin the BLAS threads
+for bit-identical reruns across machines.
 
 The pool has :func:`max_threads` workers: the count given to :func:`set_max_threads` (the
 node's ``ros.threads``), else the ``CROSS_PCR_THREADS`` environment variable when set (``1`` =
