@@ -61,6 +61,36 @@ def test_search_finds_a_known_turn_and_translation(tilted):
     assert scores[0] > 0.9
 
 
+def test_search_scores_are_the_likelihood_field_at_the_returned_poses():
+    """Each returned score, recomputed by brute force: every source point moved by the pose,
+    binned on the target's grid (a cell below the target's corner), scores exp(-d^2 / 2) with d
+    the distance in cells to the nearest occupied target cell; the mean over the points."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(7)
+    target = asymmetric_corner(rng)
+    gt = pose(33.0, [0.4, -0.6, 0.0])
+    part = target[np.linalg.norm(target[:, :2] - [3.2, 1.2], axis=1) < 1.8]
+    source = transform_points(np.linalg.inv(gt), part[::3])
+    cell = 0.25
+    poses, scores = yaw_translation_search(source, target, up=np.array([0.0, 0.0, 1.0]),
+                                           cell=cell, yaw_steps=36, peaks_per_yaw=2)
+    corner = target.min(axis=0) - cell
+    top = np.ceil((target.max(axis=0) - target.min(axis=0)) / cell).astype(int) + 2  # last cell
+    occupied = np.unique(np.floor((target - corner) / cell).astype(int), axis=0)
+    tree = cKDTree(occupied)
+    checked = 0
+    for T, score in zip(poses[:20], scores[:20]):
+        cells = np.floor((transform_points(T, source) - corner) / cell).astype(int)
+        if (cells < 0).any() or (cells > top).any():
+            continue   # a point off the target's grid scores 0 there: not this reference
+        d, _ = tree.query(cells)
+        # (1e-4: a point within rounding of a cell border may bin into the next cell here.)
+        assert score == pytest.approx(np.mean(np.exp(-0.5 * d ** 2)), abs=1e-4)
+        checked += 1
+    assert checked >= 5
+
+
 def test_a_stray_source_point_far_out_does_not_coarsen_the_search():
     """One invalid return kilometres away neither sizes the grid nor changes the poses."""
     rng = np.random.default_rng(0)
