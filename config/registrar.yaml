@@ -97,7 +97,8 @@
       # Cap on refined sparse correspondences that seed a group (hypotheses). Range [1, 10000].
       max_groups: 400
       # Columns of the sparse-to-dense consistency matrix processed at once (memory against speed;
-      # the groups do not depend on it: their sums are exact). Range [64, 1e+06].
+      # the groups do not depend on it: their sums are exact, and every block takes the whole set's
+      # precision). Range [64, 1e+06].
       chunk_size: 4096
     estimation:
       # Truncation distance tau_0 of the chamfer-like hypothesis score. [voxels] Range [0.1, 100].

@@ -203,6 +203,31 @@ def test_dense_groups_collect_inliers_and_chunking_is_exact():
     assert rot.max() < 1.0 and trans.max() < 0.05
 
 
+def test_dense_groups_of_a_scene_reaching_past_the_float32_reach_do_not_depend_on_chunks():
+    """One candidate 30 m out puts the whole set's distances in float64; the blocks without
+    it took float32 before (errors of about a centimetre at 20 m), and consistency entries
+    near sigma flipped between chunk sizes. Every block now takes the whole set's precision."""
+    rng = np.random.default_rng(1)
+    R = Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix()
+    src = rng.uniform(-19.5, 19.5, (8192, 3))
+    src[-1] = [30.0, 0.0, 0.0]
+    tgt = (src @ R.T + [1.0, 2.0, 0.5] + rng.normal(scale=0.05, size=src.shape)).astype(
+        np.float32)
+    src = src.astype(np.float32)
+    seeds = rng.choice(len(src) - 1, 400, replace=False)
+    assert matching.needs_float64(src[seeds], tgt[seeds], src, tgt)
+    assert not matching.needs_float64(src[seeds] / 4, tgt[seeds] / 4, src / 4, tgt / 4)
+    small, _ = matching.dense_groups(src[seeds], tgt[seeds], src, tgt, 0.1, 40, chunk=4096)
+    whole, _ = matching.dense_groups(src[seeds], tgt[seeds], src, tgt, 0.1, 40, chunk=100_000)
+    np.testing.assert_array_equal(small, whole)
+    # The blocks' distances are the whole set's, to the bit.
+    full = matching.trim_distance(src[seeds], tgt[seeds], src, tgt)
+    parts = np.hstack([matching.trim_distance(src[seeds], tgt[seeds], src[i:i + 4096],
+                                              tgt[i:i + 4096], wide=True)
+                       for i in range(0, len(src), 4096)])
+    np.testing.assert_array_equal(full, parts)
+
+
 def test_exact_mixer_makes_every_sum_order_give_the_same_bits():
     """The rounded mixer's products with 0/1 matrices are exact in float32: summed in any
     order, or in float64, the same numbers; and it moves no entry by more than half its grid."""

@@ -343,19 +343,19 @@ def test_a_rigs_scans_are_reported_once_per_throttle_period(make_node):
         node._on_map(msg)
 
     try:
-        scan(11)
-        until(ready, 'the scan stamped 11 reported')
-        for sec, left_out in ((12, 1), (13, 2)):   # one at a time (the latest map wins)
+        # The first scan (stamped 10, rig_node's) was reported and started the period.
+        for sec, left_out in ((11, 1), (12, 2), (13, 3)):   # one at a time (the latest wins)
             scan(sec)
             until(lambda: node._throttle._suppressed.get('calibration scan') == left_out,
                   f'the scan stamped {sec} left out')
-        assert len(ready()) == 1 and '(prepared in' in ready()[0], ready()
+        assert not ready()
         node._throttle._last.clear()   # the period is over
         scan(14)
-        until(lambda: len(ready()) == 2, 'the scan stamped 14 reported')
+        until(ready, 'the scan stamped 14 reported')
     finally:
         logger.info = info
-    assert ready()[1].endswith('(2 more scans since the last report)'), ready()
+    assert len(ready()) == 1 and '(prepared in' in ready()[0], ready()
+    assert ready()[0].endswith('(3 more scans since the last report)'), ready()
 
 
 def test_every_record_request_is_counted(make_node):

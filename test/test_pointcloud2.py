@@ -300,6 +300,9 @@ def test_nan_only_and_empty_clouds():
     points, colours = pointcloud2_to_xyz_rgb(PointCloud2())
     assert points.shape == (0, 3) and colours is None
     assert pointcloud2_to_xyz(PointCloud2(), keep_organized=True).shape == (0, 0, 3)
+    # Its fields are still not there to read.
+    with pytest.raises(PointCloud2Error, match='lacks the field'):
+        read_fields(PointCloud2(), ['x', 'rgb'])
 
 
 @pytest.mark.parametrize('layout', [{'point_step': 4_000_000_000},

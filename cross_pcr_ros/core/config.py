@@ -180,8 +180,8 @@ class DenseMatchingConfig:
         high=10_000)
     chunk_size: int = param(
         4096, 'Columns of the sparse-to-dense consistency matrix processed at once (memory '
-        'against speed; the groups do not depend on it: their sums are exact).', low=64,
-        high=1_000_000)
+        'against speed; the groups do not depend on it: their sums are exact, and every block '
+        "takes the whole set's precision).", low=64, high=1_000_000)
 
 
 @dataclass(frozen=True)

@@ -79,6 +79,9 @@ class ExtrinsicEstimate:
     :ivar translation_deviation_m: (N,) distance of each sample's translation from it [m].
     :ivar rotation_gate_deg: samples farther than this in rotation were dropped [deg].
     :ivar translation_gate_m: samples farther than this in translation were dropped [m].
+        (Where :func:`average_extrinsic`'s rounds swung between two kept sets, no set is
+        the one its own gates keep: the heavier is kept, and a kept sample can then lie just
+        outside the gates about its mean, which are the ones reported.)
     :ivar weights: (N,) the weights of the mean, or None for equal ones; the spreads and the
         standard errors are weighted as the mean is.
     """
@@ -232,7 +235,7 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
         after a round about a mean; the first round gates about the medoid). Where the rounds
         swing between kept sets instead (a sample on the edge of a gate, which moves with the
         mean), it stops at the first repeat and keeps the heaviest of the sets (by weight, then
-        count), with the gates measured about that set's mean.
+        count of weighted samples), with the gates measured about that set's mean.
     :returns: the estimate with per-sample deviations and the kept mask.
     :raises InputError: no transforms, a non-rigid one, bad weights or gate settings; or two
         weighted samples further apart than ``gate_medians`` times a floor (two cannot say
@@ -286,7 +289,7 @@ def average_extrinsic(transforms: Sequence[np.ndarray] | np.ndarray,
             # The rounds swing between sets (a sample on the edge of a gate that moves with
             # the mean): the heaviest of them is kept, with the gates about its own mean.
             cycle = [np.array(b) for b in bases[bases.index(tuple(keep)):]]
-            used = max(cycle, key=lambda b: (float(w[b].sum()), int(b.sum())))
+            used = max(cycle, key=lambda b: (float(w[b].sum()), int((b & (w > 0)).sum())))
             center = _mean(Ts[used], w[used])
             rot_gate, trans_gate, _, _ = gates(center, used)
             break

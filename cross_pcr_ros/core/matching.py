@@ -25,7 +25,8 @@ PAIRWISE_FLOAT32_REACH = 20.0
 
 
 def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
-                  tgt_b: np.ndarray, *, up: np.ndarray | None = None) -> np.ndarray:
+                  tgt_b: np.ndarray, *, up: np.ndarray | None = None,
+                  wide: bool | None = None) -> np.ndarray:
     """Pairwise TRIM between correspondence sets ``a`` and ``b``.
 
     With ``up`` (both clouds gravity-aligned, so the unknown rotation is a turn about ``up``)
@@ -36,15 +37,18 @@ def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
     :param src_a: (A, 3) source ends of set a; ``tgt_a`` (A, 3) target ends [m].
     :param src_b: (B, 3) source ends of set b; ``tgt_b`` (B, 3) target ends [m].
     :param up: optional (3,) unit vertical axis shared by both clouds.
+    :param wide: distances in float64 (True) or float32 (False); None: float64 where the
+        points reach beyond :data:`PAIRWISE_FLOAT32_REACH` (:func:`needs_float64` decides the
+        same for a whole set that is scored in blocks).
     :returns: (A, B) float32 length differences [m].
     """
     if up is None:
-        return np.abs(_pairwise_dist(src_a, src_b) - _pairwise_dist(tgt_a, tgt_b))
+        return np.abs(_pairwise_dist(src_a, src_b, wide) - _pairwise_dist(tgt_a, tgt_b, wide))
     u = np.asarray(up, dtype=np.float32)
 
     def split(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ha, hb = a @ u, b @ u
-        flat = _pairwise_dist(a - ha[:, None] * u, b - hb[:, None] * u)
+        flat = _pairwise_dist(a - ha[:, None] * u, b - hb[:, None] * u, wide)
         return flat, ha[:, None] - hb[None, :]
 
     flat_s, dz_s = split(src_a, src_b)
@@ -159,8 +163,14 @@ def second_order_scores(key_src: np.ndarray, key_tgt: np.ndarray, src: np.ndarra
     if mode == 'hadamard':
         return S_s * (exact_mixer(S_k * W_k) @ S_s)
     if mode == 'product':
-        return S_s * (exact_mixer(S_k @ W_k) @ S_s)
+        return S_s * (exact_mixer(_exact_product(S_k, W_k)) @ S_s)
     raise ValueError(f'unknown second-order mode {mode!r}')
+
+
+def _exact_product(ones: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``ones @ weights`` for a 0/1 matrix ``ones``, its sums exact: ``weights`` rounded by
+    columns as :func:`exact_mixer` rounds rows (the product sums a column's entries)."""
+    return ones @ exact_mixer(np.ascontiguousarray(weights.T)).T
 
 
 def exact_mixer(mixer: np.ndarray) -> np.ndarray:
@@ -216,7 +226,8 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
     Every refined sparse correspondence (seed) i collects the ``group_size`` dense
     correspondences with the highest sparse-to-dense second-order score
     ``S*_s2d = S_s2d * ((S'_s * W'_s) @ S_s2d)`` over the whole scene (no spatial patch), so a
-    wrong seed cannot corrupt a region. Columns are processed in chunks of ``chunk``; the
+    wrong seed cannot corrupt a region. Columns are processed in chunks of ``chunk``; every
+    chunk's distances take the precision of the whole set (:func:`needs_float64`) and the
     mixer is rounded by :func:`exact_mixer`, so the groups do not depend on the chunk.
 
     :param seed_src: (A, 3), ``seed_tgt``: (A, 3) refined sparse correspondences [m].
@@ -231,17 +242,19 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
     if mode == 'hadamard':
         mixer = exact_mixer(S_s * W_s)
     elif mode == 'product':
-        mixer = exact_mixer(S_s @ W_s)
+        mixer = exact_mixer(_exact_product(S_s, W_s))
     elif mode == 'off':
         mixer = None
     else:
         raise ValueError(f'unknown second-order mode {mode!r}')
+    # Every block in the precision the whole set takes (its reach decides it).
+    wide = needs_float64(seed_src, seed_tgt, src, tgt, up=up)
 
     def block(start: int) -> tuple[np.ndarray, np.ndarray]:
         # Each column block's own top entries, on the thread pool.
         stop = min(start + chunk, len(src))
-        S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop], up=up)
-             <= sigma).astype(np.float32)
+        S = (trim_distance(seed_src, seed_tgt, src[start:stop], tgt[start:stop], up=up,
+                           wide=wide) <= sigma).astype(np.float32)
         scores = S if mixer is None else S * (mixer @ S)
         idx, val = _topk_positive(scores, group_size)
         return np.where(idx >= 0, idx + start, -1), val
@@ -269,14 +282,39 @@ def dense_groups(seed_src: np.ndarray, seed_tgt: np.ndarray, src: np.ndarray, tg
 
 
 # -- internals ------------------------------------------------------------------------------------
-def _pairwise_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(A, B) float32 distances [m] between the rows of ``a`` (A, 3) and ``b`` (B, 3)."""
+def needs_float64(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray, tgt_b: np.ndarray,
+                  *, up: np.ndarray | None = None) -> bool:
+    """Whether :func:`trim_distance` of ``a`` against the whole of ``b`` would compute in
+    float64: some point of either side, taken as it does (about the centroid of ``a``'s
+    ends, across ``up`` when given), reaches beyond :data:`PAIRWISE_FLOAT32_REACH`. Passed as
+    ``wide`` to the calls on blocks of ``b``, so that every block is scored as the whole set
+    would be."""
+    u = None if up is None else np.asarray(up, dtype=np.float32)
+    for a, b in ((src_a, src_b), (tgt_a, tgt_b)):
+        if u is not None:
+            a, b = a - (a @ u)[:, None] * u, b - (b @ u)[:, None] * u
+        if _reach(a, b) > PAIRWISE_FLOAT32_REACH:
+            return True
+    return False
+
+
+def _reach(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest coordinate of the rows of ``a`` and ``b`` about the centroid of ``a`` [m]."""
+    centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
+    return float(max(np.abs(a - centre).max(initial=0.0), np.abs(b - centre).max(initial=0.0)))
+
+
+def _pairwise_dist(a: np.ndarray, b: np.ndarray, wide: bool | None = None) -> np.ndarray:
+    """(A, B) float32 distances [m] between the rows of ``a`` (A, 3) and ``b`` (B, 3), computed
+    in float64 when ``wide`` (None: when they reach beyond :data:`PAIRWISE_FLOAT32_REACH`)."""
     # Centre first: the expanded form loses precision far from the origin in float32.
     centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
     a = a - centre
     b = b - centre
-    reach = max(np.abs(a).max(initial=0.0), np.abs(b).max(initial=0.0))
-    if reach <= PAIRWISE_FLOAT32_REACH:
+    if wide is None:
+        wide = max(np.abs(a).max(initial=0.0), np.abs(b).max(initial=0.0)) > \
+            PAIRWISE_FLOAT32_REACH
+    if not wide:
         a = a.astype(np.float32)
         b = b.astype(np.float32)
     sq = (np.einsum('ij,ij->i', a, a)[:, None] + np.einsum('ij,ij->i', b, b)[None, :]

@@ -112,7 +112,8 @@ def _within_two(rotation_error: float | None, translation_error: float | None,
     The errors are 3-D (an angle, a distance) and a joint fit's sigmas those of its worst axis:
     a right-sized covariance passes each in 74 % (errors alike on every axis: chi with 3
     degrees of freedom under 2) to 95 % (one axis dominant) of rigs, both at once in 55-91 %.
-    An average's standard errors are 3-D figures: a right one passes about 98 % of the time."""
+    An average's standard errors are 3-D figures: right ones pass both in 91 % (one axis
+    dominant) to 98 % (errors alike on every axis) of rigs."""
     if None in (rotation_error, translation_error, rotation_sigma, translation_sigma):
         return None
     return rotation_error <= 2 * rotation_sigma and translation_error <= 2 * translation_sigma

@@ -832,15 +832,17 @@ class RegistrarNode(Node):
             self._guess_frame = ''   # checked: later guesses meet this map's frame
         ready = (f'map ready: {len(points)} points in frame {self._map_frame!r} from {origin} '
                  f'(prepared in {1e3 * (time.perf_counter() - t0):.0f} ms)')
-        if self._calibrating and not first:
-            # A rig's scans, one per LiDAR sweep: at most once per ros.log_throttle, not
-            # burying the recordings' lines; the last recording's status stays.
+        if self._calibrating:
+            # A rig's scans, one per LiDAR sweep: at most once per ros.log_throttle (the first
+            # always, and it starts the period), not burying the recordings' lines.
             suppressed = self._throttle.check('calibration scan', self._settings.log_throttle)
-            if suppressed is not None:
+            if first or suppressed is not None:
                 self.get_logger().info(ready + (f' ({suppressed} more scans since the last '
                                                 'report)' if suppressed else ''))
-            return
-        self.get_logger().info(ready)
+            if not first:
+                return   # the last recording's status stays
+        else:
+            self.get_logger().info(ready)
         spacing = _dense_spacing(prepared)
         voxel = self._registrar.config.pyramid.voxel_size
         if (spacing > THINNED_MAP_VOXELS * voxel and not self._calibrating

@@ -120,11 +120,6 @@ def _points_view(msg: PointCloud2, names: Iterable[str] | None) -> np.ndarray:
         if size != 0 and size != row_step * height:
             raise PointCloud2Error(
                 f'PointCloud2 is {height} x {width} points but carries {size} data bytes')
-        if not msg.fields:
-            # A bare message (no fields, no points: "nothing" from some publishers) is an
-            # empty cloud, not a malformed one.
-            return np.empty((height, width), dtype=[(n, '<f4') for n in dict.fromkeys(
-                names or ())])
         return np.empty((height, width), dtype=fields_dtype(msg, names, check_fit=False))
     if point_step <= 0:
         raise PointCloud2Error(f'PointCloud2 point_step must be positive, got {point_step}')
@@ -173,6 +168,10 @@ def _xyz_organized(msg: PointCloud2, drop_origin: bool = False,
     with ``drop_origin``, one exactly at (0, 0, 0)) is NaN. With ``large_as_float64``, FLOAT64,
     INT32 and UINT32 coordinates beyond :data:`~cross_pcr_ros.core.geometry.LARGE_COORDINATE`
     stay exact, in float64."""
+    if not msg.fields and not len(msg.data) and int(msg.height) * int(msg.width) == 0:
+        # A bare message (no fields, no points: "nothing" from some publishers) is an empty
+        # cloud, not a malformed one.
+        return np.empty((int(msg.height), int(msg.width), 3), dtype=np.float32)
     view = _points_view(msg, ('x', 'y', 'z'))
     for axis in 'xyz':
         if view.dtype.fields[axis][0].shape:
