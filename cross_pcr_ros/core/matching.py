@@ -47,9 +47,8 @@ def trim_distance(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray,
     u = np.asarray(up, dtype=np.float32)
 
     def split(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ha, hb = a @ u, b @ u
-        flat = _pairwise_dist(a - ha[:, None] * u, b - hb[:, None] * u, wide)
-        return flat, ha[:, None] - hb[None, :]
+        flat = _pairwise_dist(_across(a, u), _across(b, u), wide)
+        return flat, (a @ u)[:, None] - (b @ u)[None, :]
 
     flat_s, dz_s = split(src_a, src_b)
     flat_t, dz_t = split(tgt_a, tgt_b)
@@ -292,28 +291,36 @@ def needs_float64(src_a: np.ndarray, tgt_a: np.ndarray, src_b: np.ndarray, tgt_b
     u = None if up is None else np.asarray(up, dtype=np.float32)
     for a, b in ((src_a, src_b), (tgt_a, tgt_b)):
         if u is not None:
-            a, b = a - (a @ u)[:, None] * u, b - (b @ u)[:, None] * u
-        if _reach(a, b) > PAIRWISE_FLOAT32_REACH:
+            a, b = _across(a, u), _across(b, u)
+        if _reaches_far(*_centred(a, b)):
             return True
     return False
 
 
-def _reach(a: np.ndarray, b: np.ndarray) -> float:
-    """Largest coordinate of the rows of ``a`` and ``b`` about the centroid of ``a`` [m]."""
+def _across(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(N, 3) ``points`` with their component along the unit ``up`` taken out."""
+    return points - (points @ up)[:, None] * up
+
+
+def _centred(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``b`` (rows of 3) less the centroid of ``a`` (float64)."""
     centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
-    return float(max(np.abs(a - centre).max(initial=0.0), np.abs(b - centre).max(initial=0.0)))
+    return a - centre, b - centre
+
+
+def _reaches_far(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether a coordinate of the centred rows ``a`` or ``b`` exceeds
+    :data:`PAIRWISE_FLOAT32_REACH`."""
+    return max(np.abs(a).max(initial=0.0), np.abs(b).max(initial=0.0)) > PAIRWISE_FLOAT32_REACH
 
 
 def _pairwise_dist(a: np.ndarray, b: np.ndarray, wide: bool | None = None) -> np.ndarray:
     """(A, B) float32 distances [m] between the rows of ``a`` (A, 3) and ``b`` (B, 3), computed
     in float64 when ``wide`` (None: when they reach beyond :data:`PAIRWISE_FLOAT32_REACH`)."""
     # Centre first: the expanded form loses precision far from the origin in float32.
-    centre = a.mean(axis=0, dtype=np.float64) if len(a) else np.zeros(3)
-    a = a - centre
-    b = b - centre
+    a, b = _centred(a, b)
     if wide is None:
-        wide = max(np.abs(a).max(initial=0.0), np.abs(b).max(initial=0.0)) > \
-            PAIRWISE_FLOAT32_REACH
+        wide = _reaches_far(a, b)
     if not wide:
         a = a.astype(np.float32)
         b = b.astype(np.float32)
