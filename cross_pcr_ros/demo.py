@@ -59,13 +59,6 @@ def _share_file(*parts: str) -> Path:
     return Path(__file__).resolve().parents[1].joinpath(*parts)
 
 
-def _quaternion_to_matrix(q) -> np.ndarray:
-    x, y, z, w = q.x, q.y, q.z, q.w
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns 0 when one of its two answers was accepted and right, else 1."""
     parser = argparse.ArgumentParser(prog='cross_pcr_ros.demo', description=__doc__.split('\n')[0])
@@ -243,15 +236,16 @@ def _run_client(pair, domain: int, timeout: float, relative_motion, node_proc=No
 def _report_candidates(pair, msg, relative_motion) -> None:
     """Print the poses of ``~/candidates`` (the answer, then its alternatives) against the
     ground truth."""
+    from .ros.params import pose_matrix
+
     if msg is None:
         print('[demo] no candidates received')
         return
     print(f'[demo] /registrar/candidates: the answer and {len(msg.poses) - 1} alternative(s) '
           'the node weighed it against (what a multi-hypothesis filter could track)')
     for index, pose in enumerate(msg.poses):
-        T = np.eye(4)
-        T[:3, :3] = _quaternion_to_matrix(pose.orientation)
-        T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+        p, q = pose.position, pose.orientation
+        T = pose_matrix([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
         rot, trans = relative_motion(T, pair.T_target_source)
         print(f'[demo]   {"answer" if index == 0 else f"alternative {index}"}: '
               f'{float(rot):.1f} deg, {float(trans):.2f} m from the ground truth')
@@ -280,10 +274,10 @@ def _report(pair, status: dict, transform, relative_motion,
     if transform is None:
         print('[demo] the node did not trust this answer and published no transform')
         return 'rejected'
-    tf = transform.transform
-    T = np.eye(4)
-    T[:3, :3] = _quaternion_to_matrix(tf.rotation)
-    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+    from .ros.params import pose_matrix
+
+    t, q = transform.transform.translation, transform.transform.rotation
+    T = pose_matrix([t.x, t.y, t.z], [q.x, q.y, q.z, q.w])
     rot, trans = relative_motion(T, pair.T_target_source)
     print('[demo] ground truth T_map_camera:\n' + str(pair.T_target_source))
     print('[demo] estimated T_map_camera (/registrar/transform):\n' + str(T))
