@@ -920,6 +920,70 @@ def test_the_score_weighs_what_stands_off_the_largest_planes_more():
     assert truth > wrong
 
 
+def test_the_score_counts_the_floor_a_sparse_map_lacks():
+    """A room whose map holds its floor only far from the middle (a 16-beam map's arcs) and a
+    view of the middle's floor, a wall and a box: counted against the map alone, a wrong pose
+    that lays the view's floor on a wall (fully mapped) fits better than the truth; with
+    ``estimation.fill_floor`` the floor counts as filled and the truth wins. The filled points
+    score the truth as the surface score on the dense level plus
+    :func:`~cross_pcr_ros.core.pointcloud.floor_gaps`' points does; the wrong pose, whose
+    points land nowhere near the floor, scores the same either way."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation as R_
+
+    from cross_pcr_ros.core import estimation, pointcloud
+    rng = np.random.default_rng(3)
+    floor = plane(rng, [0, 0, 0], [6, 0, 0], [0, 6, 0], 20000)
+    floor = floor[np.linalg.norm(floor[:, :2] - 3.0, axis=1) > 2.6]   # arcs in the corners
+    walls = np.concatenate([plane(rng, [0, 0, 0], [6, 0, 0], [0, 0, 2.5], 5000),
+                            plane(rng, [0, 0, 0], [0, 6, 0], [0, 0, 2.5], 5000),
+                            plane(rng, [6, 0, 0], [0, 6, 0], [0, 0, 2.5], 5000),
+                            plane(rng, [0, 6, 0], [6, 0, 0], [0, 0, 2.5], 5000)])
+    box = np.concatenate([plane(rng, [2.6, 2.6, 0], [0.5, 0, 0], [0, 0, 0.5], 400),
+                          plane(rng, [2.6, 2.6, 0.5], [0.5, 0, 0], [0, 0.5, 0], 400),
+                          plane(rng, [2.6, 2.6, 0], [0, 0.5, 0], [0, 0, 0.5], 400)])
+    target = np.concatenate([floor, walls, box]).astype(np.float32)
+    view_floor = plane(rng, [1.5, 1.5, 0], [2.0, 0, 0], [0, 2.0, 0], 6000)
+    view_wall = plane(rng, [1.5, 0, 0], [2.0, 0, 0], [0, 0, 1.0], 1500)
+    source = np.concatenate([view_floor, view_wall, box]).astype(np.float32)  # truth: identity
+    # The view's floor stood up on the wall x = 0 (turned about y), its wall still on y = 0.
+    wrong = np.eye(4)
+    wrong[:3, :3] = R_.from_euler('y', -90, degrees=True).as_matrix()
+    wrong[:3, 3] = -wrong[:3, :3] @ [1.5, 0, 0] + [0, 0, 0.3]
+    assert np.abs(transform_points(wrong, view_floor)[:, 0]).max() < 1e-9
+    registrar, src, tgt = prepared_without_free_space(source, target)
+
+    def scores(fill):
+        r = Registrar(registrar.config.replace(**{'estimation.fill_floor': fill}))
+        score = r._scorer(src, tgt, None)
+        return score(np.eye(4)), score(wrong)
+
+    truth_off, wrong_off = scores(False)
+    truth_on, wrong_on = scores(True)
+    assert wrong_off > truth_off
+    assert truth_on > wrong_on + 0.3
+    assert wrong_on == wrong_off
+    # The filled points are floor_gaps' on the dense level: the score recomputed on them.
+    est = registrar.config.estimation
+    voxel = registrar.config.pyramid.voxel_size
+    gaps, up = pointcloud.floor_gaps(tgt.dense, tgt.normals, [0, 0, 1.0], cell=2 * voxel,
+                                     close=est.fill_close * voxel,
+                                     thickness=est.plane_distance * voxel)
+    assert len(gaps) > 500 and np.abs(gaps[:, 2]).max() < 0.02
+    weights = np.where(src.planar, est.plane_weight, 1.0)
+    reference = estimation.surface_fitness(
+        np.eye(4), src.dense, src.normals, cKDTree(np.concatenate([tgt.dense, gaps])),
+        np.concatenate([tgt.normals, up]), radius=est.surface_radius * voxel,
+        distance=est.surface_distance * voxel, max_angle_deg=est.surface_angle,
+        weights=weights if src.planar.any() and est.plane_weight < 1 else None)
+    assert truth_on == pytest.approx(reference, abs=1e-12)
+    # Nothing to fill in a map that is not level along its configured up (turned by 30 deg).
+    turned = registrar.prepare(target @ R_.from_rotvec([0.4, 0.3, 0.0]).as_matrix().T)
+    assert registrar._floor_up(turned) is None
+    assert registrar._floor_up(tgt) == pytest.approx([0, 0, 1.0])
+    assert tgt.floor_filled(None, 0.6, 0.04)[0] is tgt.dense_tree
+
+
 @pytest.mark.parametrize('channels', [False, True])
 def test_the_registrar_hands_the_search_its_normals_only_when_asked(monkeypatch, channels):
     """``search.normal_channels`` decides whether the search gets the source's (turned into

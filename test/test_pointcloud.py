@@ -216,6 +216,74 @@ def test_largest_planes_find_the_floor_and_walls_of_a_tilted_room_and_not_its_cl
     assert not pointcloud.largest_planes(points[:2], normals[:2], count=3, distance=0.04).any()
 
 
+def _ring_room(rng, *, floor=True):
+    """A 6 x 5 m room: four walls 2.5 m high, and (with ``floor``) a floor sampled as a
+    spinning LiDAR at (3, 2.5, 1.2) sees it, on rings of 3.2, 3.6 and 4.1 m only (inside the
+    walls), with noisy line normals. Points [m] and unit normals."""
+    parts, normals = [], []
+    for origin, u, v, n in [([0, 0, 0], [6, 0, 0], [0, 0, 2.5], [0, 1, 0]),
+                            ([0, 5, 0], [6, 0, 0], [0, 0, 2.5], [0, 1, 0]),
+                            ([0, 0, 0], [0, 5, 0], [0, 0, 2.5], [1, 0, 0]),
+                            ([6, 0, 0], [0, 5, 0], [0, 0, 2.5], [1, 0, 0])]:
+        a, b = rng.random((2, 3000, 1))
+        parts.append(np.asarray(origin, float) + a * np.asarray(u, float)
+                     + b * np.asarray(v, float))
+        normals.append(np.tile(n, (3000, 1)).astype(float))
+    if floor:
+        theta = rng.random(6000) * 2 * np.pi
+        r = rng.choice([3.2, 3.6, 4.1], 6000)
+        ring = np.column_stack([3 + r * np.cos(theta), 2.5 + r * np.sin(theta),
+                                rng.normal(0, 0.005, 6000)])
+        ring = ring[(ring[:, 0] > 0) & (ring[:, 0] < 6) & (ring[:, 1] > 0) & (ring[:, 1] < 5)]
+        noisy = np.column_stack([rng.normal(0, 0.3, (len(ring), 2)), np.ones(len(ring))])
+        parts.append(ring)
+        normals.append(noisy / np.linalg.norm(noisy, axis=1, keepdims=True))
+    return np.concatenate(parts), np.concatenate(normals)
+
+
+def test_floor_gaps_fill_a_ring_sampled_floor_inside_the_walls_only():
+    """The floor of a room a LiDAR saw in a few arcs comes back whole: every new point on the
+    floor with the up as its normal, every spot of the floor within a cell and a half of a
+    new or a ring point, nothing outside the walls, and no new point where a ring is.
+
+    A ring point's cell and its neighbours get no new point, so a spot next to a ring can be
+    up to two and a half cells from the nearest new one; elsewhere half a cell's diagonal."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(2)
+    points, normals = _ring_room(rng)
+    new, up = pointcloud.floor_gaps(points, normals, np.array([0, 0, 1.0]), cell=0.1,
+                                    close=0.6, thickness=0.04)
+    assert len(new) > 1500 and new.dtype == np.float32
+    assert np.abs(new[:, 2]).max() < 0.01
+    np.testing.assert_array_equal(up, np.tile(np.float32([0, 0, 1]), (len(new), 1)))
+    assert (new[:, 0] > -0.1).all() and (new[:, 0] < 6.1).all()
+    assert (new[:, 1] > -0.1).all() and (new[:, 1] < 5.1).all()
+    floor = points[np.abs(points[:, 2]) < 0.04]  # the band: rings and the walls' feet
+    spots = np.stack(np.meshgrid(np.arange(0.1, 6.0, 0.07), np.arange(0.1, 5.0, 0.07)),
+                     axis=-1).reshape(-1, 2)
+    dist, _ = cKDTree(np.concatenate([new[:, :2], floor[:, :2]])).query(spots)
+    assert dist.max() < 0.25
+    far = cKDTree(floor[:, :2]).query(spots)[0] > 0.3
+    assert far.mean() > 0.5 and cKDTree(new[:, :2]).query(spots[far])[0].max() < 0.075
+    assert cKDTree(floor[:, :2]).query(new[:, :2])[0].min() > 0.05
+
+
+def test_floor_gaps_need_a_floor_and_a_grid_of_bounded_size():
+    """Walls alone: their lowest band holds enough points but faces sideways, so there is no
+    floor to fill; nor for no points, or a footprint of more cells than the bound."""
+    rng = np.random.default_rng(2)
+    points, normals = _ring_room(rng, floor=False)
+    up = np.array([0, 0, 1.0])
+    assert len(pointcloud.floor_gaps(points, normals, up, cell=0.1, close=0.6,
+                                     thickness=0.04)[0]) == 0
+    assert len(pointcloud.floor_gaps(points[:0], normals[:0], up, cell=0.1, close=0.6,
+                                     thickness=0.04)[0]) == 0
+    points, normals = _ring_room(rng)
+    side = int(np.sqrt(pointcloud.MAX_FILL_CELLS))
+    assert len(pointcloud.floor_gaps(points, normals, up, cell=6.0 / side, close=0.6,
+                                     thickness=0.04)[0]) == 0
+
+
 def test_normal_degeneracy_is_the_smallest_eigenvalue_and_never_negative():
     """One plane's normals constrain nothing along it: 0, never a rounded -1e-17 (a reason
     read "normal eigenvalue -0.000"); three orthogonal planes in equal shares: 1/3."""

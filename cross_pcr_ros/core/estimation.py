@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from .errors import MissingDependencyError
 from .geometry import relative_motion
 from .parallel import spare_threads, thread_map
-from .pointcloud import WORKERS
+from .pointcloud import WORKERS, plane_basis
 
 
 def truncated_count_scores(hypotheses: np.ndarray, source: np.ndarray, target_tree: cKDTree,
@@ -119,7 +119,7 @@ def point_to_plane_icp(T_init: np.ndarray, moving: np.ndarray, fixed_tree: cKDTr
         if up is None:
             raise ValueError('point_to_plane_icp: height needs axis')
         T[:, :3, 3] += (float(height) - T[:, :3, 3] @ up)[:, None] * up
-        across = _plane_basis(up)  # (3, 2): the horizontal directions
+        across = plane_basis(up)  # (3, 2): the horizontal directions
     # A cache per pose (each moves at its own pace); the poses no cache serves yet share one
     # tree query.
     caches = [NearestCache(fixed_tree, max_distance) if iterations > 3 else None
@@ -328,14 +328,6 @@ def gicp(T_init: np.ndarray, moving: np.ndarray, fixed: np.ndarray, *, max_dista
     # On noise-free planes the covariances are singular and Open3D can return NaN: the pose
     # then stays where it was.
     return T if np.isfinite(T).all() else np.asarray(T_init, dtype=np.float64).copy()
-
-
-def _plane_basis(normal: np.ndarray) -> np.ndarray:
-    """(3, 2) orthonormal directions perpendicular to the unit ``normal`` (3,)."""
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    first = np.cross(normal, helper)
-    first /= np.linalg.norm(first)
-    return np.column_stack([first, np.cross(normal, first)])
 
 
 def _se3_exp(delta: np.ndarray) -> np.ndarray:

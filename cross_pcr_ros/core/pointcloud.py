@@ -365,6 +365,89 @@ def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, dista
     return on
 
 
+def floor_gaps(points: np.ndarray, normals: np.ndarray, up: np.ndarray, *, cell: float,
+               close: float, thickness: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points where the floor of a level map has gaps: what a 16-beam map does not show.
+
+    A spinning LiDAR's lowest beam meets the floor 2-6 m from where it stood, so a room's map
+    holds its floor in a few arcs, while a camera at the truth sees much of it. The floor is
+    the lowest band (``2 x thickness`` along ``up``) that holds :data:`FLOOR_SHARE` of the
+    points, when at least :data:`FLOOR_NORMAL_SHARE` of its points have a normal within 30 deg
+    of ``up`` (else there is no floor to fill). The map's footprint is the grid of ``cell``
+    across ``up`` under every point above the floor, closed with a disc of radius ``close``
+    and with its enclosed holes filled. The new points lie on the floor's median height, at
+    the centres of the footprint's cells that no floor point is within a cell of, and where
+    no point of the map lies under the floor (within a cell: a floor lower there, or a slope).
+
+    :param points: (N, 3) points [m]; ``normals``: (N, 3) their unit normals.
+    :param up: (3,) unit up of the map.
+    :param cell: grid cell [m]; ``close``: closing radius [m]; ``thickness``: half-width [m]
+        of the floor band.
+    :returns: (M, 3) float32 new points [m] and (M, 3) float32 normals (``up``).
+    """
+    from scipy import ndimage
+    none = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    if len(P) < 3:
+        return none
+    h = P @ up
+    bins = np.floor((h - h.min()) / (2 * thickness)).astype(np.int64)
+    counts = np.bincount(bins)
+    full = np.flatnonzero(counts >= FLOOR_SHARE * len(P))
+    if not len(full):
+        return none
+    level = float(np.median(h[bins == full[0]]))
+    on_floor = np.abs(h - level) < thickness
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)[on_floor]
+    if np.mean(np.abs(n @ up) > np.cos(np.radians(30.0))) < FLOOR_NORMAL_SHARE:
+        return none
+    basis = plane_basis(up)
+    uv = P @ basis
+    reach = max(int(np.ceil(close / cell)), 0)
+    pad = reach + 2
+    low = uv.min(axis=0) - pad * cell
+    ij = np.floor((uv - low) / cell).astype(np.int64)
+    shape = ij.max(axis=0) + pad + 1
+    if np.prod(shape) > MAX_FILL_CELLS:
+        return none
+
+    def grid(mask: np.ndarray) -> np.ndarray:
+        out = np.zeros(shape, dtype=bool)
+        out[ij[mask, 0], ij[mask, 1]] = True
+        return out
+
+    yy, xx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    disc = yy ** 2 + xx ** 2 <= reach ** 2
+    footprint = ndimage.binary_fill_holes(
+        ndimage.binary_closing(grid(h > level - thickness), structure=disc))
+    taken = ndimage.binary_dilation(grid(on_floor) | grid(h <= level - thickness),
+                                    structure=np.ones((3, 3), dtype=bool))
+    gaps = np.argwhere(footprint & ~taken)
+    if not len(gaps):
+        return none
+    at = (gaps + 0.5) * cell + low
+    new = at @ basis.T + level * up
+    return new.astype(np.float32), np.repeat(up[None], len(new), axis=0).astype(np.float32)
+
+
+#: Share of a map's points the lowest band must hold to be taken as its floor (:func:`floor_gaps`).
+FLOOR_SHARE = 0.005
+#: Share of the floor band's points whose normals must be within 30 deg of up.
+FLOOR_NORMAL_SHARE = 0.3
+
+#: Grid cells the footprint of :func:`floor_gaps` may span (the bound of its cost).
+MAX_FILL_CELLS = 4_000_000
+
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal directions perpendicular to the unit ``normal`` (3,)."""
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    first = np.cross(normal, helper)
+    first /= np.linalg.norm(first)
+    return np.column_stack([first, np.cross(normal, first)])
+
+
 def build_pyramid(points: np.ndarray, voxel_size: float, num_levels: int) -> list[np.ndarray]:
     """Multi-level voxel pyramid: level l is grid-subsampled at ``voxel_size * 2**l``.
 

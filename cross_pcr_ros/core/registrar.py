@@ -50,7 +50,7 @@ from .geometry import (align_vectors, as_local_points, as_transform, axis_angle_
                        finite_number, holds_bool, MAX_REACH, relative_motion, transform_points,
                        translated, unit_vector, weighted_kabsch)
 from .pointcloud import (build_pyramid, cap_points, dominant_axes, estimate_normals,
-                         farthest_point_sampling, largest_planes, normal_degeneracy,
+                         farthest_point_sampling, floor_gaps, largest_planes, normal_degeneracy,
                          open3d_or_none, WORKERS)
 from .result import RegistrationResult
 
@@ -120,6 +120,8 @@ class PreparedCloud:
     settings: dict[str, Any] | None = field(default=None, repr=False, compare=False)
     #: a cloud without descriptors: the last ``(up, described copy)`` a registrar made of it
     _memo: list = field(default_factory=list, init=False, repr=False, compare=False)
+    #: the surfaces of :meth:`floor_filled`, by its arguments
+    _filled: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     #: the up its descriptors were made with (:meth:`Registrar.prepare`'s ``up``, a (3,)
     #: tuple, or None for none), for the backends whose descriptors depend on it
     described_up: tuple[float, ...] | None = field(default=None, repr=False, compare=False)
@@ -138,7 +140,7 @@ class PreparedCloud:
 
     def __setstate__(self, state: dict) -> None:
         # Unpickled (a worker process's copy of a prepared map): its arrays read-only again.
-        self.__dict__.update({'_memo': [], 'described_up': None, **state})
+        self.__dict__.update({'_memo': [], '_filled': {}, 'described_up': None, **state})
         self.__post_init__()
 
     @cached_property
@@ -146,6 +148,35 @@ class PreparedCloud:
         """:attr:`lines` when some dense point lies on a line, else None (once per cloud: a
         prepared map serves many registrations)."""
         return self.lines if self.lines.any() else None
+
+    def floor_filled(self, up: np.ndarray | None, close: float, thickness: float
+                     ) -> tuple[cKDTree, np.ndarray, np.ndarray | None]:
+        """The dense level with the gaps of its floor filled
+        (:func:`~cross_pcr_ros.core.pointcloud.floor_gaps`, a cell of two voxels): its KD-tree,
+        (N_0 + F, 3) float32 normals and line directions (:attr:`line_directions`, zero on the
+        filled points), the dense points first; the dense level itself with ``up`` None or
+        nothing to fill. Computed once per argument set (a prepared map serves many frames).
+
+        :param up: (3,) the map's up; ``close``: closing radius [m]; ``thickness``: the floor
+            band's half-width [m].
+        """
+        key = None if up is None else (*np.round(np.asarray(up, float), 12), close, thickness)
+        if key not in self._filled:
+            points = np.zeros((0, 3), np.float32)
+            if up is not None:
+                points, normals = floor_gaps(self.dense, self.normals, up,
+                                             cell=2 * self.voxel_size, close=close,
+                                             thickness=thickness)
+            if not len(points):
+                surface = (self.dense_tree, self.normals, self.line_directions)
+            else:
+                lines = self.line_directions
+                surface = (cKDTree(np.concatenate([self.dense, points])),
+                           _read_only(np.concatenate([self.normals, normals])),
+                           None if lines is None else _read_only(
+                               np.concatenate([lines, np.zeros_like(normals)])))
+            self._filled[key] = surface
+        return self._filled[key]
 
     @cached_property
     def axes(self) -> np.ndarray:
@@ -905,6 +936,17 @@ class Registrar:
         return self._refine(src, tgt, np.concatenate(found), iterations=10, coarse_to_fine=True,
                             points=subset, point_normals=subset_planes, gravity=gravity)
 
+    def _floor_up(self, tgt: PreparedCloud) -> np.ndarray | None:
+        """The up along which ``estimation.fill_floor`` fills the target's floor: the
+        configured one (``gravity.target_down``), where the target is level along it (within
+        :data:`UPRIGHT_TARGET_DEG` of a dominant axis of its normals); else None."""
+        if not self.config.estimation.fill_floor:
+            return None
+        down = _AXES[self.config.gravity.target_down]
+        if np.abs(tgt.axes @ down).max() < np.cos(np.radians(UPRIGHT_TARGET_DEG)):
+            return None
+        return -down
+
     def _search_down(self, tgt: PreparedCloud, gravity: '_Gravity | None') -> np.ndarray:
         """(3,) the target direction the search and the turns take as down: the gravity's;
         without one ``gravity.target_down``, or with ``search.target_up`` auto and a target
@@ -992,7 +1034,8 @@ class Registrar:
         if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
-        lines = tgt.line_directions
+        tree, target_normals, lines = tgt.floor_filled(
+            self._floor_up(tgt), est.fill_close * voxel, est.plane_distance * voxel)
         penalise = acc.free_space_check and est.free_space_weight > 0
         planar = src.planar[::stride]
         weights = None
@@ -1003,7 +1046,7 @@ class Registrar:
 
         def score(T: np.ndarray) -> float:
             value = estimation.surface_fitness(
-                T, points, normals, tgt.dense_tree, tgt.normals,
+                T, points, normals, tree, target_normals,
                 radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
                 max_angle_deg=est.surface_angle, weights=weights, target_lines=lines)
             if penalise:
