@@ -924,7 +924,8 @@ def test_the_score_counts_the_floor_a_sparse_map_lacks():
     """A room whose map holds its floor only far from the middle (a 16-beam map's arcs) and a
     view of the middle's floor, a wall and a box: counted against the map alone, a wrong pose
     that lays the view's floor on a wall (fully mapped) fits better than the truth; with
-    ``estimation.fill_floor`` the floor counts as filled and the truth wins. The filled points
+    ``estimation.fill_floor`` the floor counts as filled and the truth wins (where the up is
+    unknown: no gravity, no restricting prior). The filled points
     score the truth as the surface score on the dense level plus
     :func:`~cross_pcr_ros.core.pointcloud.floor_gaps`' points does; the wrong pose, whose
     points land nowhere near the floor, scores the same either way."""
@@ -953,9 +954,9 @@ def test_the_score_counts_the_floor_a_sparse_map_lacks():
     assert np.abs(transform_points(wrong, view_floor)[:, 0]).max() < 1e-9
     registrar, src, tgt = prepared_without_free_space(source, target)
 
-    def scores(fill):
+    def scores(fill, floor=True):
         r = Registrar(registrar.config.replace(**{'estimation.fill_floor': fill}))
-        score = r._scorer(src, tgt, None)
+        score = r._scorer(src, tgt, None, floor=floor)
         return score(np.eye(4)), score(wrong)
 
     truth_off, wrong_off = scores(False)
@@ -963,6 +964,13 @@ def test_the_score_counts_the_floor_a_sparse_map_lacks():
     assert wrong_off > truth_off
     assert truth_on > wrong_on + 0.3
     assert wrong_on == wrong_off
+    # Only where the up is unknown: given gravity or a restricting guess, the map as it is.
+    assert scores(True, floor=False) == (truth_off, wrong_off)
+    assert registrar._fills_floor(None, None)
+    assert registrar._fills_floor(None, np.eye(4))  # a seed: the chain runs globally
+    assert not registrar._fills_floor(object(), None)
+    restricting = Registrar(registrar.config.replace(**{'prior.mode': 'restrict'}))
+    assert not restricting._fills_floor(None, np.eye(4))
     # The filled points are floor_gaps' on the dense level: the score recomputed on them.
     est = registrar.config.estimation
     voxel = registrar.config.pyramid.voxel_size

@@ -791,7 +791,8 @@ class Registrar:
                 wide = (guess_wide if guess_wide is not None
                         else self._guess_refinement(src, tgt, init, gravity))
                 refined_T = np.concatenate([refined_T, wide[None]])
-            score = self._scorer(src, tgt, free_space, stride)
+            score = self._scorer(src, tgt, free_space, stride,
+                                 floor=self._fills_floor(gravity, init))
             dense_fit = self._allowed(refined_T, self._scores(score, refined_T), init, gravity)
             num_chain = len(refined_T)
             clock.lap('rescoring')
@@ -936,6 +937,15 @@ class Registrar:
         return self._refine(src, tgt, np.concatenate(found), iterations=10, coarse_to_fine=True,
                             points=subset, point_normals=subset_planes, gravity=gravity)
 
+    def _fills_floor(self, gravity: '_Gravity | None', init: np.ndarray | None) -> bool:
+        """Whether the surface score counts the target's floor filled: only where the source's
+        up is unknown (no gravity, no restricting prior). Every pose held upright keeps its
+        floor on the map's floor, where the filled points would add to the right pose and its
+        upright rivals alike and only bring their scores closer; without an up they tell the
+        pose with the view's floor on the floor from those with it on a wall."""
+        restricted = init is not None and self.config.prior.restricts
+        return gravity is None and not restricted
+
     def _floor_up(self, tgt: PreparedCloud) -> np.ndarray | None:
         """The up along which ``estimation.fill_floor`` fills the target's floor: the
         configured one (``gravity.target_down``), where the target is level along it (within
@@ -1023,10 +1033,12 @@ class Registrar:
                             points=subset, point_normals=subset_planes, gravity=gravity)
 
     def _scorer(self, src: PreparedCloud, tgt: PreparedCloud,
-                free_space: estimation.FreeSpaceTest, stride: int = 1):
+                free_space: estimation.FreeSpaceTest, stride: int = 1, *,
+                floor: bool = False):
         """The re-scoring score of a pose (``estimation.rescore_metric``) on every ``stride``-th
         dense source point: a function of T (4, 4), higher is better. ``free_space``: the
-        source's rays (built once per registration)."""
+        source's rays (built once per registration). With ``floor``, the surface score counts
+        the target's floor filled (``estimation.fill_floor``, :meth:`_floor_up`)."""
         est = self.config.estimation
         acc = self.config.acceptance
         voxel = self.config.pyramid.voxel_size
@@ -1035,7 +1047,8 @@ class Registrar:
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
         tree, target_normals, lines = tgt.floor_filled(
-            self._floor_up(tgt), est.fill_close * voxel, est.plane_distance * voxel)
+            self._floor_up(tgt) if floor else None, est.fill_close * voxel,
+            est.plane_distance * voxel)
         penalise = acc.free_space_check and est.free_space_weight > 0
         planar = src.planar[::stride]
         weights = None
@@ -1196,12 +1209,13 @@ class Registrar:
         limit = self._ambiguity_limit(gravity)[1]
         if len(poses) < 2:
             return 0.0, None, []
-        score = self._scorer(src, tgt, free_space)
+        floor = self._fills_floor(gravity, init)
+        score = self._scorer(src, tgt, free_space, floor=floor)
         winner = poses[0]
         best = max(score(winner), 1e-12)
         if stride > 0:
             subset, subset_planes = src.dense[::stride], src.plane_normals[::stride]
-            subset_score = self._scorer(src, tgt, free_space, stride)
+            subset_score = self._scorer(src, tgt, free_space, stride, floor=floor)
             quick_best = max(subset_score(winner), 1e-12)
         refined = 0
         examined: list[np.ndarray] = []
