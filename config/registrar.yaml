@@ -135,13 +135,15 @@
       plane_count: 3
       # Thickness (half-width) of those planes. [voxels] Range [0.05, 100].
       plane_distance: 0.8
-      # The surface score counts a level map's floor as filled over the map's footprint
+      # Where the source's up is unknown (no gravity given, no restricting prior), the surface
+      # score counts a level map's floor as filled over the map's footprint
       # (pointcloud.floor_gaps): a 16-beam map holds a floor in a few arcs 2-6 m from its scan
       # positions, which a camera at the truth sees and a wrong pose with the floor on a wall does
       # not need. The filled points count for the surface score only (the re-scoring and the
       # ambiguity check), not for the refinement, the free-space test or the acceptance fitness; a
       # map not level along gravity.target_down (its up further than 10 deg from its dominant axes)
-      # or without a floor band is not filled.
+      # or without a floor band is not filled. Given an up, every pose keeps its floor on the
+      # floor, and the filling would only bring the scores of the right pose and its rivals closer.
       fill_floor: true
       # Closing radius of the map's footprint for fill_floor (gaps up to twice it between its
       # points are closed; holes it encloses are filled whatever their size). [voxels] Range [0,
