@@ -920,19 +920,10 @@ def test_the_score_weighs_what_stands_off_the_largest_planes_more():
     assert truth > wrong
 
 
-def test_the_score_counts_the_floor_a_sparse_map_lacks():
-    """A room whose map holds its floor only far from the middle (a 16-beam map's arcs) and a
-    view of the middle's floor, a wall and a box: counted against the map alone, a wrong pose
-    that lays the view's floor on a wall (fully mapped) fits better than the truth; with
-    ``estimation.fill_floor`` the floor counts as filled and the truth wins (where the up is
-    unknown: no gravity, no restricting prior). The filled points
-    score the truth as the surface score on the dense level plus
-    :func:`~cross_pcr_ros.core.pointcloud.floor_gaps`' points does; the wrong pose, whose
-    points land nowhere near the floor, scores the same either way."""
-    from scipy.spatial import cKDTree
-    from scipy.spatial.transform import Rotation as R_
-
-    from cross_pcr_ros.core import estimation, pointcloud
+def floorless_room():
+    """A 6 x 6 m room whose map holds its floor only in the corners (a 16-beam map's arcs),
+    and a view of the middle's floor, a wall and a box, whose truth is the identity: (target,
+    source, view floor) float32, float32, float64 [m]."""
     rng = np.random.default_rng(3)
     floor = plane(rng, [0, 0, 0], [6, 0, 0], [0, 6, 0], 20000)
     floor = floor[np.linalg.norm(floor[:, :2] - 3.0, axis=1) > 2.6]   # arcs in the corners
@@ -946,7 +937,24 @@ def test_the_score_counts_the_floor_a_sparse_map_lacks():
     target = np.concatenate([floor, walls, box]).astype(np.float32)
     view_floor = plane(rng, [1.5, 1.5, 0], [2.0, 0, 0], [0, 2.0, 0], 6000)
     view_wall = plane(rng, [1.5, 0, 0], [2.0, 0, 0], [0, 0, 1.0], 1500)
-    source = np.concatenate([view_floor, view_wall, box]).astype(np.float32)  # truth: identity
+    source = np.concatenate([view_floor, view_wall, box]).astype(np.float32)
+    return target, source, view_floor
+
+
+def test_the_score_counts_the_floor_a_sparse_map_lacks():
+    """A room whose map holds its floor only far from the middle (a 16-beam map's arcs) and a
+    view of the middle's floor, a wall and a box: counted against the map alone, a wrong pose
+    that lays the view's floor on a wall (fully mapped) fits better than the truth; with
+    ``estimation.fill_floor`` the floor counts as filled and the truth wins (where the up is
+    unknown: no gravity, no restricting prior). The filled points
+    score the truth as the surface score on the dense level plus
+    :func:`~cross_pcr_ros.core.pointcloud.floor_gaps`' points does; the wrong pose, whose
+    points land nowhere near the floor, scores the same either way."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation as R_
+
+    from cross_pcr_ros.core import estimation, pointcloud
+    target, source, view_floor = floorless_room()
     # The view's floor stood up on the wall x = 0 (turned about y), its wall still on y = 0.
     wrong = np.eye(4)
     wrong[:3, :3] = R_.from_euler('y', -90, degrees=True).as_matrix()
@@ -989,7 +997,31 @@ def test_the_score_counts_the_floor_a_sparse_map_lacks():
     turned = registrar.prepare(target @ R_.from_rotvec([0.4, 0.3, 0.0]).as_matrix().T)
     assert registrar._floor_up(turned) is None
     assert registrar._floor_up(tgt) == pytest.approx([0, 0, 1.0])
-    assert tgt.floor_filled(None, 0.6, 0.04)[0] is tgt.dense_tree
+    assert tgt.floor_filled(None, 0.6, 0.04).tree is tgt.dense_tree
+
+
+@pytest.mark.parametrize('given_gravity', [False, True])
+def test_the_search_looks_in_the_filled_floor_only_without_an_up(monkeypatch, given_gravity):
+    """Without gravity the correlative search (and the turned alternatives) correlate with the
+    map and its filled floor, the points the surface score counts; given gravity with the map
+    as it is."""
+    target, source, _ = floorless_room()
+    registrar = Registrar(RegistrarConfig().replace(**{'acceptance.free_space_check': False}))
+    tgt = registrar.prepare(target)
+    filled = registrar._surface(tgt, floor=True).points
+    assert len(filled) > len(tgt.dense) + 500
+    calls = []
+    real = correlative_module.yaw_translation_search
+
+    def spy(src, map_points, *args, **kwargs):
+        calls.append(map_points)
+        return real(src, map_points, *args, **kwargs)
+
+    monkeypatch.setattr(correlative_module, 'yaw_translation_search', spy)
+    registrar.register(source, tgt, gravity_source=[0, 0, -1.0] if given_gravity else None)
+    assert len(calls) >= 2
+    expected = tgt.dense if given_gravity else filled
+    assert all(points is expected for points in calls)
 
 
 @pytest.mark.parametrize('channels', [False, True])
@@ -1069,7 +1101,8 @@ def test_the_search_candidates_are_distinct_by_its_own_translation(distinct):
     frame = registrar._gravity(np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
     subset = src.dense[::stride]
     poses, best = registrar._search_about(frame, subset, src.normals[::stride], tgt,
-                                          cfg.search.yaw_steps, cfg.search.candidates)
+                                          cfg.search.yaw_steps, cfg.search.candidates,
+                                          tgt.dense)
     assert len(poses) == cfg.search.candidates
     rot, trans = relative_motion(poses[:, None], poses[None])
     apart = (rot >= cfg.acceptance.distinct_rotation) | (trans >= distinct * voxel)

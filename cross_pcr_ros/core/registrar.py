@@ -37,7 +37,7 @@ from functools import cached_property
 import logging
 import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -72,6 +72,20 @@ DISTINCT_UP_DEG = 20.0
 #: A target whose up (``gravity.target_down``) is within this [deg] of a dominant axis of its
 #: normals is taken as level by ``search.target_up`` auto.
 UPRIGHT_TARGET_DEG = 10.0
+
+
+class Surface(NamedTuple):
+    """The target's surfaces that the surface score and the search count
+    (:meth:`PreparedCloud.floor_filled`)."""
+
+    #: (N, 3) float32 points [m], the dense level first
+    points: np.ndarray
+    #: their KD-tree
+    tree: cKDTree
+    #: (N, 3) float32 unit normals
+    normals: np.ndarray
+    #: (N, 3) float32 line directions (:attr:`PreparedCloud.line_directions`), or None
+    lines: np.ndarray | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,13 +163,11 @@ class PreparedCloud:
         prepared map serves many registrations)."""
         return self.lines if self.lines.any() else None
 
-    def floor_filled(self, up: np.ndarray | None, close: float, thickness: float
-                     ) -> tuple[cKDTree, np.ndarray, np.ndarray | None]:
+    def floor_filled(self, up: np.ndarray | None, close: float, thickness: float) -> 'Surface':
         """The dense level with the gaps of its floor filled
-        (:func:`~cross_pcr_ros.core.pointcloud.floor_gaps`, a cell of two voxels): its KD-tree,
-        (N_0 + F, 3) float32 normals and line directions (:attr:`line_directions`, zero on the
-        filled points), the dense points first; the dense level itself with ``up`` None or
-        nothing to fill. Computed once per argument set (a prepared map serves many frames).
+        (:func:`~cross_pcr_ros.core.pointcloud.floor_gaps`, a cell of two voxels), the dense
+        points first; the dense level itself with ``up`` None or nothing to fill. Computed
+        once per argument set (a prepared map serves many frames).
 
         :param up: (3,) the map's up; ``close``: closing radius [m]; ``thickness``: the floor
             band's half-width [m].
@@ -168,13 +180,15 @@ class PreparedCloud:
                                              cell=2 * self.voxel_size, close=close,
                                              thickness=thickness)
             if not len(points):
-                surface = (self.dense_tree, self.normals, self.line_directions)
+                surface = Surface(self.dense, self.dense_tree, self.normals,
+                                  self.line_directions)
             else:
                 lines = self.line_directions
-                surface = (cKDTree(np.concatenate([self.dense, points])),
-                           _read_only(np.concatenate([self.normals, normals])),
-                           None if lines is None else _read_only(
-                               np.concatenate([lines, np.zeros_like(normals)])))
+                every = _read_only(np.concatenate([self.dense, points]))
+                surface = Surface(every, cKDTree(every),
+                                  _read_only(np.concatenate([self.normals, normals])),
+                                  None if lines is None else _read_only(
+                                      np.concatenate([lines, np.zeros_like(normals)])))
             self._filled[key] = surface
         return self._filled[key]
 
@@ -929,8 +943,11 @@ class Registrar:
                     for i, up in enumerate(ups)]
         info['search_ups'] = len(runs)
         found = [np.zeros((0, 4, 4))]
+        # The search runs without a restricting prior: the up is unknown without gravity.
+        surface = self._surface(tgt, floor=gravity is None)
         for i, (frame, yaw_steps, count) in enumerate(runs):
-            top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count)
+            top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count,
+                                            surface.points)
             if i == 0:
                 info['search_best_overlap'] = score
             found.append(top)
@@ -945,6 +962,14 @@ class Registrar:
         pose with the view's floor on the floor from those with it on a wall."""
         restricted = init is not None and self.config.prior.restricts
         return gravity is None and not restricted
+
+    def _surface(self, tgt: PreparedCloud, floor: bool) -> Surface:
+        """The target's surfaces for the surface score and the search: with ``floor``
+        (:meth:`_fills_floor`), its floor filled where ``estimation.fill_floor`` applies."""
+        est = self.config.estimation
+        voxel = self.config.pyramid.voxel_size
+        return tgt.floor_filled(self._floor_up(tgt) if floor else None,
+                                est.fill_close * voxel, est.plane_distance * voxel)
 
     def _floor_up(self, tgt: PreparedCloud) -> np.ndarray | None:
         """The up along which ``estimation.fill_floor`` fills the target's floor: the
@@ -971,11 +996,12 @@ class Registrar:
         return -tgt.axes[0]
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
-                      tgt: PreparedCloud, yaw_steps: int,
-                      count: int) -> tuple[np.ndarray, float]:
+                      tgt: PreparedCloud, yaw_steps: int, count: int,
+                      target: np.ndarray) -> tuple[np.ndarray, float]:
         """The ``count`` best distinct raw poses (C, 4, 4) of the search with the source up of
         ``frame``, in the source frame, and the best search score. ``subset`` (S, 3) and
-        ``subset_normals`` (S, 3): the source points searched with, in the source frame.
+        ``subset_normals`` (S, 3): the source points searched with, in the source frame;
+        ``target`` (T, 3): the map's points searched in (:meth:`_surface`).
         Distinct: further apart than ``search.distinct_translation`` or
         ``acceptance.distinct_rotation``."""
         cfg = self.config.search
@@ -989,7 +1015,7 @@ class Registrar:
             options.update(source_normals=frame.to_matching(subset_normals),
                            target_normals=tgt.normals)
         poses, scores = correlative.yaw_translation_search(
-            frame.to_matching(subset), tgt.dense, up=-frame.target_down, cell=cfg.cell * voxel,
+            frame.to_matching(subset), target, up=-frame.target_down, cell=cfg.cell * voxel,
             yaw_steps=yaw_steps, max_cells=cfg.max_cells, **options)
         if not len(poses):
             return poses, 0.0
@@ -1015,11 +1041,12 @@ class Registrar:
             options.update(height=gravity.height,
                            height_tolerance=self.config.gravity.height_tolerance)
         found = [np.zeros((0, 4, 4))]
+        target = self._surface(tgt, floor=gravity is None).points  # as in _search
         for k in range(1, cfg.turns):
             R = axis_angle_matrix(-down, 2 * np.pi * k / cfg.turns) @ best[:3, :3]
             # Turned about the source origin, so a height given still holds for the origin.
             poses, scores = correlative.yaw_translation_search(
-                subset @ R.T, tgt.dense, up=-down, cell=cfg.cell * voxel, yaw_steps=1,
+                subset @ R.T, target, up=-down, cell=cfg.cell * voxel, yaw_steps=1,
                 peaks_per_yaw=4 * cfg.turn_candidates, max_cells=cfg.max_cells, **options)
             if not len(poses):
                 continue
@@ -1046,9 +1073,7 @@ class Registrar:
         if est.rescore_metric == 'points':
             return lambda T: self._fitness(src, tgt, T, points=points)[0]
         normals = src.normals[::stride]
-        tree, target_normals, lines = tgt.floor_filled(
-            self._floor_up(tgt) if floor else None, est.fill_close * voxel,
-            est.plane_distance * voxel)
+        surface = self._surface(tgt, floor)
         penalise = acc.free_space_check and est.free_space_weight > 0
         planar = src.planar[::stride]
         weights = None
@@ -1059,9 +1084,9 @@ class Registrar:
 
         def score(T: np.ndarray) -> float:
             value = estimation.surface_fitness(
-                T, points, normals, tree, target_normals,
+                T, points, normals, surface.tree, surface.normals,
                 radius=est.surface_radius * voxel, distance=est.surface_distance * voxel,
-                max_angle_deg=est.surface_angle, weights=weights, target_lines=lines)
+                max_angle_deg=est.surface_angle, weights=weights, target_lines=surface.lines)
             if penalise:
                 violation, _ = free_space.violation(T, tgt.dense,
                                                     margin=acc.free_space_margin * voxel,
