@@ -522,6 +522,9 @@ def test_a_restricting_prior_rules_rivals_out_of_the_ambiguity_check(monkeypatch
     room = symmetric_room(rng).astype(np.float32)
     gt = pose(20.0, [0.5, 0.2, 0.0])
     registrar, src, tgt = prepared_without_free_space(view_of(room, gt, [1.4, 0.9], 2.0), room)
+    # Scored on the map as it is with and without the prior (the floor counts as filled only
+    # without a restricting one, estimation.fill_floor), so that the ratios compare.
+    registrar = Registrar(registrar.config.replace(**{'estimation.fill_floor': False}))
     monkeypatch.setattr(registrar, '_refine', lambda s, t, T, **kwargs: T)
     mirror = pose(180.0, [6.0, 4.0, 0.0]) @ gt
     free_space = estimation.FreeSpaceTest(src.dense)
@@ -760,7 +763,7 @@ def test_the_best_of_the_credible_rivals_counts(monkeypatch):
     poses = np.stack([pose(0.0, [float(i), 0.0, 0.0]) for i in range(5)])
 
     def scorer(values):
-        def make(src_, tgt_, free_space_, stride=1):
+        def make(src_, tgt_, free_space_, stride=1, floor=False):
             return lambda T: values[int(round(T[0, 3]))]
         return make
 
