@@ -801,7 +801,9 @@ def test_negative_stamps_are_rejected_with_their_reason(make_node, map_points):
     cloud = xyz_to_pointcloud2(map_points[:5000], frame_id='camera')
     cloud.header.stamp = TimeMsg(sec=-1, nanosec=0)
     node._on_cloud(cloud)
-    until(lambda: node._counters['frames_skipped'] > skipped, 'the skip')
+    # The count goes up before the status is set: wait for both.
+    until(lambda: node._counters['frames_skipped'] > skipped
+          and node._last_status.message.startswith('skipped'), 'the skip')
     assert 'stamp' in node._last_status.message and node._counters['errors'] == 0
     drain(node, map_points)   # the worker still runs
 
@@ -969,7 +971,9 @@ def test_a_cloud_stamped_ahead_of_the_node_clock_is_skipped(make_node, map_point
     now = node.get_clock().now().to_msg()
     cloud.header.stamp.sec, cloud.header.stamp.nanosec = now.sec + 86_400, now.nanosec
     node._on_cloud(cloud)
-    until(lambda: node._counters['frames_skipped'] >= 1, 'the refusal')
+    # The count goes up before the status is set: wait for both.
+    until(lambda: node._counters['frames_skipped'] >= 1
+          and node._last_status.message.startswith('skipped'), 'the refusal')
     message = node._last_status.message
     assert message.startswith('skipped: cloud is stamped 86')
     assert 'ahead of the node clock' in message

@@ -383,7 +383,9 @@ def floor_gaps(points: np.ndarray, normals: np.ndarray, up: np.ndarray, *, cell:
     :param up: (3,) unit up of the map.
     :param cell: grid cell [m]; ``close``: closing radius [m]; ``thickness``: half-width [m]
         of the floor band.
-    :returns: (M, 3) float32 new points [m] and (M, 3) float32 normals (``up``).
+    :returns: (M, 3) float32 new points [m] and (M, 3) float32 normals (``up``); none for
+        fewer than 3 points, no floor, or a footprint of more than :data:`MAX_FILL_CELLS`
+        cells (a whole city's map at a fine voxel: crop it).
     """
     from scipy import ndimage
     none = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
