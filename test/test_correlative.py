@@ -324,34 +324,50 @@ def test_surface_fitness_matches_a_brute_force_reference():
     assert got == pytest.approx(weights[on].sum() / weights.sum())
 
 
-def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkeypatch):
-    """Without a measured up, the search's up is the chain's guess: a pose only the search
-    found is rejected as unconfirmed; with gravity given the same pose is not."""
+@pytest.mark.parametrize('tilted', [False, True])
+def test_a_search_winner_without_gravity_needs_a_chain_pose_to_confirm_it(monkeypatch, tilted):
+    """Without a measured up, a pose only the search found is rejected as unconfirmed where the
+    map is tilted (the search turned about an axis guessed from the map), or everywhere with
+    ``acceptance.confirm_search: always``; in a level map it is accepted, and given gravity the
+    same pose is never unconfirmed."""
     from cross_pcr_ros.core import registrar as registrar_module
     rng = np.random.default_rng(5)
-    target = asymmetric_corner(rng).astype(np.float32)
-    gt = pose(40.0, [0.4, 0.3, 0.0])
-    part = target[np.linalg.norm(target[:, :2] - [1.5, 1.2], axis=1) < 2.5]
-    source = transform_points(np.linalg.inv(gt), part).astype(np.float32)
+    # Tilted by 30 deg, no dominant axis of the map lies within 10 deg of its configured z.
+    R_map = Rotation.from_rotvec([np.radians(30.0), 0.0, 0.0]).as_matrix() if tilted else np.eye(3)
+    level_target = asymmetric_corner(rng)
+    target = (level_target @ R_map.T).astype(np.float32)
+    M = np.eye(4)
+    M[:3, :3] = R_map
+    gt = M @ pose(40.0, [0.4, 0.3, 0.0])
+    part = level_target[np.linalg.norm(level_target[:, :2] - [1.5, 1.2], axis=1) < 2.5]
+    source = transform_points(np.linalg.inv(gt), part @ R_map.T).astype(np.float32)
     # A chain that can only propose a wrong pose, and a search that finds the truth.
-    wrong = pose(-90.0, [3.0, -2.0, 0.0]) @ gt
-    config = RegistrarConfig().replace(**{'acceptance.free_space_check': False})
+    wrong = M @ pose(-90.0, [3.0, -2.0, 0.0]) @ np.linalg.inv(M) @ gt
     monkeypatch.setattr(registrar_module.Registrar, '_dense_stage',
                         lambda self, *args, **kwargs: (wrong[None].copy(),
                                                        np.zeros((0, 2), dtype=np.int64)))
     monkeypatch.setattr(registrar_module.Registrar, '_search',
                         lambda self, src, tgt, subset, normals, planes, best, gravity, info:
                         gt[None].copy())
-    result = Registrar(config).register(source, target)
-    assert result.info.get('winner') == 'search'
-    assert result.info['search_confirmed'] is False
-    assert not result.accepted and result.reason.startswith('unconfirmed'), result.reason
-    gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
-    measured = Registrar(config).register(source, target, gravity_source=gravity)
-    assert measured.info.get('winner') == 'search' and 'search_confirmed' not in measured.info
-    assert not measured.reason.startswith('unconfirmed')
-    rot, trans = relative_motion(measured.T_target_source, gt)
-    assert rot < 2.0 and trans < 0.1
+    base = RegistrarConfig().replace(**{'acceptance.free_space_check': False})
+    for confirm in ('tilted', 'always'):
+        config = base.replace(**{'acceptance.confirm_search': confirm})
+        result = Registrar(config).register(source, target)
+        assert result.info.get('winner') == 'search'
+        assert result.info['search_confirmed'] is False
+        rot, trans = relative_motion(result.T_target_source, gt)
+        assert rot < 2.0 and trans < 0.1
+        if tilted or confirm == 'always':
+            assert not result.accepted and result.reason.startswith('unconfirmed'), result.reason
+        else:
+            assert result.accepted, result.reason
+    if not tilted:
+        gravity = np.linalg.inv(gt)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+        measured = Registrar(base).register(source, target, gravity_source=gravity)
+        assert measured.info.get('winner') == 'search' and 'search_confirmed' not in measured.info
+        assert not measured.reason.startswith('unconfirmed')
+        rot, trans = relative_motion(measured.T_target_source, gt)
+        assert rot < 2.0 and trans < 0.1
 
 
 def view_of(scene, gt, centre, radius):

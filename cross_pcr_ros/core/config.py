@@ -339,6 +339,14 @@ class AcceptanceConfig:
         0.8, 'max_ambiguity when a gravity_source is given: the rivals are then only turns about '
         'the vertical and translations, and a close second is less often the truth in disguise.',
         low=0.01, high=1.0)
+    confirm_search: str = param(
+        'tilted', 'Without gravity, when a pose only the correlative search found must have a '
+        'chain pose at the same place to be accepted (else it is rejected as unconfirmed): '
+        'always; or only where the target is not level along gravity.target_down (tilted), '
+        'so that the search turned about an axis guessed from the map. In a level map the '
+        'search tries the source up of the best hypothesis and of each dominant source axis, '
+        'and its answer must beat all of them as any answer must (max_ambiguity).',
+        choices=('always', 'tilted'))
     free_space_check: bool = param(
         True, 'The source is one scan from its frame origin (a depth frame, one LiDAR sweep): '
         'reject poses that put target points on observed rays in front of observed surfaces.')

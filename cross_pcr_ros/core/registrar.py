@@ -975,12 +975,15 @@ class Registrar:
         """The up along which ``estimation.fill_floor`` fills the target's floor: the
         configured one (``gravity.target_down``), where the target is level along it (within
         :data:`UPRIGHT_TARGET_DEG` of a dominant axis of its normals); else None."""
-        if not self.config.estimation.fill_floor:
+        if not self.config.estimation.fill_floor or not self._level(tgt):
             return None
+        return -_AXES[self.config.gravity.target_down]
+
+    def _level(self, tgt: PreparedCloud) -> bool:
+        """Whether the target is level along ``gravity.target_down``: within
+        :data:`UPRIGHT_TARGET_DEG` of a dominant axis of its normals (every LiDAR map)."""
         down = _AXES[self.config.gravity.target_down]
-        if np.abs(tgt.axes @ down).max() < np.cos(np.radians(UPRIGHT_TARGET_DEG)):
-            return None
-        return -down
+        return bool(np.abs(tgt.axes @ down).max() >= np.cos(np.radians(UPRIGHT_TARGET_DEG)))
 
     def _search_down(self, tgt: PreparedCloud, gravity: '_Gravity | None') -> np.ndarray:
         """(3,) the target direction the search and the turns take as down: the gravity's;
@@ -991,9 +994,7 @@ class Registrar:
         down = _AXES[self.config.gravity.target_down]
         if gravity is not None or self.config.search.target_up == 'gravity':
             return down if gravity is None else gravity.target_down
-        if np.abs(tgt.axes @ down).max() >= np.cos(np.radians(UPRIGHT_TARGET_DEG)):
-            return down
-        return -tgt.axes[0]
+        return down if self._level(tgt) else -tgt.axes[0]
 
     def _search_about(self, frame: '_Gravity', subset: np.ndarray, subset_normals: np.ndarray,
                       tgt: PreparedCloud, yaw_steps: int, count: int,
@@ -1517,7 +1518,8 @@ class Registrar:
         elif 'ambiguity' in info and max_ambiguity < 1 and info['ambiguity'] >= max_ambiguity:
             reason = (f'ambiguous: a distinct pose scores {info["ambiguity"]:.2f} of the best '
                       f'(acceptance.{ambiguity_name} {max_ambiguity:g})')
-        elif info.get('search_confirmed') is False:
+        elif info.get('search_confirmed') is False and (acc.confirm_search == 'always'
+                                                        or not self._level(tgt)):
             reason = ('unconfirmed: the best pose comes from the correlative search alone, whose '
                       'up direction no gravity_source measured and no feature hypothesis '
                       'supports')
