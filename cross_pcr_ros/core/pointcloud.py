@@ -365,6 +365,15 @@ def largest_planes(points: np.ndarray, normals: np.ndarray, *, count: int, dista
     return on
 
 
+#: Share of a map's points the lowest band must hold to be taken as its floor (:func:`floor_gaps`).
+FLOOR_SHARE = 0.005
+#: Share of the floor band's points whose normals must be within 30 deg of up.
+FLOOR_NORMAL_SHARE = 0.3
+
+#: Grid cells the footprint of :func:`floor_gaps` may span (the bound of its cost).
+MAX_FILL_CELLS = 4_000_000
+
+
 def floor_gaps(points: np.ndarray, normals: np.ndarray, up: np.ndarray, *, cell: float,
                close: float, thickness: float) -> tuple[np.ndarray, np.ndarray]:
     """Points where the floor of a level map has gaps: what a 16-beam map does not show.
@@ -431,15 +440,6 @@ def floor_gaps(points: np.ndarray, normals: np.ndarray, up: np.ndarray, *, cell:
     at = (gaps + 0.5) * cell + low
     new = at @ basis.T + level * up
     return new.astype(np.float32), np.repeat(up[None], len(new), axis=0).astype(np.float32)
-
-
-#: Share of a map's points the lowest band must hold to be taken as its floor (:func:`floor_gaps`).
-FLOOR_SHARE = 0.005
-#: Share of the floor band's points whose normals must be within 30 deg of up.
-FLOOR_NORMAL_SHARE = 0.3
-
-#: Grid cells the footprint of :func:`floor_gaps` may span (the bound of its cost).
-MAX_FILL_CELLS = 4_000_000
 
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:

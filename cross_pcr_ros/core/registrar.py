@@ -943,8 +943,8 @@ class Registrar:
                     for i, up in enumerate(ups)]
         info['search_ups'] = len(runs)
         found = [np.zeros((0, 4, 4))]
-        # The search runs without a restricting prior: the up is unknown without gravity.
-        surface = self._surface(tgt, floor=gravity is None)
+        # The search never runs under a restricting prior.
+        surface = self._surface(tgt, floor=self._fills_floor(gravity, None))
         for i, (frame, yaw_steps, count) in enumerate(runs):
             top, score = self._search_about(frame, subset, subset_normals, tgt, yaw_steps, count,
                                             surface.points)
@@ -1042,7 +1042,7 @@ class Registrar:
             options.update(height=gravity.height,
                            height_tolerance=self.config.gravity.height_tolerance)
         found = [np.zeros((0, 4, 4))]
-        target = self._surface(tgt, floor=gravity is None).points  # as in _search
+        target = self._surface(tgt, floor=self._fills_floor(gravity, None)).points  # as _search
         for k in range(1, cfg.turns):
             R = axis_angle_matrix(-down, 2 * np.pi * k / cfg.turns) @ best[:3, :3]
             # Turned about the source origin, so a height given still holds for the origin.
